@@ -1,0 +1,43 @@
+"""Package version and a hash of the ``nhstab/`` source (part of every run id, issue 4).
+
+Computed without importing numba, so ``nhstab/__init__`` can key numba's on-disk cache by it:
+numba checks a cached kernel against its own file only, not against the functions it calls in
+other files, so a cache directory per source hash is what keeps a stale kernel from being used.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from functools import lru_cache
+from pathlib import Path
+
+__version__ = "0.1.0"
+
+_ROOT = Path(__file__).resolve().parent
+
+
+@lru_cache(maxsize=1)
+def source_hash() -> str:
+    """sha256 (first 16 hex digits) over the relative paths and bytes of nhstab/**/*.py."""
+    h = hashlib.sha256()
+    for path in sorted(_ROOT.rglob("*.py")):
+        h.update(path.relative_to(_ROOT).as_posix().encode())
+        h.update(b"\0")
+        h.update(path.read_bytes())
+        h.update(b"\0")
+    return h.hexdigest()[:16]
+
+
+def configure_numba_cache() -> None:
+    """Point numba's cache at a directory keyed by the source hash (unless the user set one)."""
+    if "NUMBA_CACHE_DIR" in os.environ:
+        return
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    os.environ["NUMBA_CACHE_DIR"] = os.path.join(base, "nhstab", "numba", source_hash())
+    import sys
+
+    if "numba" in sys.modules:  # imported before us: make it re-read the environment
+        from numba.core import config
+
+        config.reload_config()

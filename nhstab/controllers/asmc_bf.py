@@ -1,0 +1,156 @@
+"""B3: ASMC with basis-function disturbance estimation (thesis §5.1.3; notes §4 "B3").
+
+As implemented (notes §4), channels i = 1, 2, 3 acting on x2, x4, x6::
+
+    s1 = x1 + c x2,  s2 = x3 + c x4,  s3 = x5 + c x6
+    d_hat_i(t) = sum_j a_ij sin(w_ij t) + b_ij cos(w_ij t)
+    v1 = -(x2 + k s1 + k sgn s1)/c - d_hat_1
+    v2 = -(x4 + k s2 + k sgn s2)/c - d_hat_2
+    w  = -(x6 + k s3 + k sgn s3)/c - x3 v1 - d_hat_3 + w_hat
+
+Estimator forms (``adaptation``):
+
+* ``leakage`` (default): ``a_ij' = c s_i sin(w_ij t) - M a_ij``,
+  ``b_ij' = c s_i cos(w_ij t) - M b_ij``, ``w_hat' = -s3 - k w_hat``;
+* ``oracle`` (non-causal, simulation only; the thesis's literal error dynamics using the true
+  weights of the injected disturbance): ``a_ij' = c s_i sin(w_ij t) + M (a_true - a_ij)``, likewise
+  for b_ij, and ``w_hat' = -s3 + k (b - w_hat)``.
+
+Interpretation: the thesis writes one symbol for the sine and cosine weights; here they are
+separate. Frequencies per channel default to the thesis's 10, 20, 30 rad/s (one per channel).
+With ``leakage`` the estimates stay near zero (on s ~ 0 the gradient has nothing to learn from);
+thesis fig. 5.13 needs ``oracle`` (notes §4).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+from numba import njit
+
+from .base import Controller, positive
+from .switching import Switch, _sgn, as_switch
+
+#: offset of the frequency table in the parameter vector
+_P0 = 10
+
+
+@dataclass(frozen=True)
+class ASMCBF(Controller):
+    """ASMC with basis-function estimation; gains c, k, M (> 0), frequencies per channel."""
+
+    c: float
+    k: float
+    M: float
+    frequencies: tuple = ((10.0,), (20.0,), (30.0,))
+    switch: Switch | str | dict = "sign"
+    adaptation: str = "leakage"
+
+    name: ClassVar[str] = "asmc_bf"
+    code: ClassVar[int] = 3
+    internals: ClassVar[tuple[str, ...]] = (
+        "s1", "s2", "s3", "w_hat", "d1_hat", "d2_hat", "d3_hat",
+    )
+    n_surfaces: ClassVar[int] = 3
+
+    @property
+    def n_work(self) -> int:  # type: ignore[override]
+        # work[0] = time of the cached basis, then (sin, cos) per frequency
+        return 1 + 2 * sum(len(ch) for ch in self.frequencies)
+
+    def __post_init__(self) -> None:
+        for key in ("c", "k", "M"):
+            object.__setattr__(self, key, positive(self.name, key, getattr(self, key)))
+        freqs = self.frequencies
+        if len(freqs) != 3:
+            raise ValueError(
+                f"asmc_bf.frequencies must list 3 channels (d1, d2, d3), got {len(freqs)}"
+            )
+        clean = []
+        for i, ch in enumerate(freqs):
+            ch = (ch,) if isinstance(ch, int | float) else tuple(ch)
+            clean.append(tuple(positive(self.name, f"frequencies[{i}]", w) for w in ch))
+        object.__setattr__(self, "frequencies", tuple(clean))
+        object.__setattr__(self, "switch", as_switch(self.switch))
+        self._check_adaptation()
+
+    def state_names(self):
+        names = ["w_hat"]
+        for i, ch in enumerate(self.frequencies, start=1):
+            for j in range(len(ch)):
+                names += [f"a{i}{j + 1}", f"b{i}{j + 1}"]
+        return tuple(names)
+
+    def pack(self, disturbance) -> np.ndarray:
+        nf = [len(ch) for ch in self.frequencies]
+        omegas = [w for ch in self.frequencies for w in ch]
+        true = []
+        for i, ch in enumerate(self.frequencies):
+            for w in ch:
+                true += list(disturbance.basis_coefficients(i, w))
+        head = [
+            self.c, self.k, self.M, *self.switch.pack(),
+            1.0 if self.adaptation == "oracle" else 0.0, disturbance.bias, *map(float, nf),
+        ]
+        assert len(head) == _P0
+        return np.array(head + omegas + true, dtype=float)
+
+
+@njit(cache=True, inline="always")
+def law(t, x, z, p, u, dz, aux, work):
+    c, k, M, sk, sw, oracle, bias = p[0], p[1], p[2], p[3], p[4], p[5], p[6]
+    s0 = x[0] + c * x[1]
+    s1 = x[2] + c * x[3]
+    s2 = x[4] + c * x[5]
+    ntot = int(p[7] + p[8] + p[9])
+    dhat0 = 0.0
+    dhat1 = 0.0
+    dhat2 = 0.0
+    fresh = t != work[0]
+    work[0] = t
+    idx = 0
+    for i in range(3):
+        si = s0 if i == 0 else (s1 if i == 1 else s2)
+        acc = 0.0
+        for _ in range(int(p[7 + i])):
+            if fresh:
+                work[1 + 2 * idx] = np.sin(p[_P0 + idx] * t)
+                work[2 + 2 * idx] = np.cos(p[_P0 + idx] * t)
+            sn = work[1 + 2 * idx]
+            cs = work[2 + 2 * idx]
+            a = z[1 + 2 * idx]
+            b = z[2 + 2 * idx]
+            acc += a * sn + b * cs
+            if oracle != 0.0:
+                a_true = p[_P0 + ntot + 2 * idx]
+                b_true = p[_P0 + ntot + 2 * idx + 1]
+                dz[1 + 2 * idx] = c * si * sn + M * (a_true - a)
+                dz[2 + 2 * idx] = c * si * cs + M * (b_true - b)
+            else:
+                dz[1 + 2 * idx] = c * si * sn - M * a
+                dz[2 + 2 * idx] = c * si * cs - M * b
+            idx += 1
+        if i == 0:
+            dhat0 = acc
+        elif i == 1:
+            dhat1 = acc
+        else:
+            dhat2 = acc
+    w_hat = z[0]
+    v1 = -(x[1] + k * s0 + k * _sgn(s0, sk, sw)) / c - dhat0
+    u[0] = v1
+    u[1] = -(x[3] + k * s1 + k * _sgn(s1, sk, sw)) / c - dhat1
+    u[2] = -(x[5] + k * s2 + k * _sgn(s2, sk, sw)) / c - x[2] * v1 - dhat2 + w_hat
+    if oracle != 0.0:
+        dz[0] = -s2 + k * (bias - w_hat)
+    else:
+        dz[0] = -s2 - k * w_hat
+    aux[0] = s0
+    aux[1] = s1
+    aux[2] = s2
+    aux[3] = w_hat
+    aux[4] = dhat0
+    aux[5] = dhat1
+    aux[6] = dhat2

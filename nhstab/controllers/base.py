@@ -1,0 +1,123 @@
+"""The controller interface the simulator calls (technical notes §4–5).
+
+A controller is two pieces that belong together:
+
+* a frozen dataclass (this module's :class:`Controller`) holding validated, named gains. It
+  declares its controller-state size, initial state, names of its internals, and packs its gains
+  into the float vector the kernel reads (:meth:`Controller.pack`);
+* a numba-compiled law ``law(t, x, z, p, u, dz, aux, work)`` that, for one run, reads the
+  measured chained state ``x`` (6), its own state ``z`` and parameters ``p``, and writes the
+  inputs ``u = (v1, v2, w)`` (``w`` is NaN for a law without the virtual input), the derivative
+  ``dz`` of its state, and its internals ``aux`` (sliding surfaces first). ``work`` is a
+  per-run scratch array of ``n_work`` floats (NaN at the start) the law may use to cache
+  quantities that depend on time only (RK4 evaluates twice at t + h/2). A law with discrete state
+  (``discrete = True``) also has ``update(t, x, z, p, first)``, called at every evaluation
+  instant before the law, which may overwrite entries of ``z`` whose derivative is 0.
+
+The batched simulator integrates ``z`` together with the plant, so adaptive estimates are the
+controller's own state. A batch is homogeneous in the controller class; gains may differ per run.
+Each law is registered once, in :mod:`nhstab.controllers._dispatch`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import ClassVar
+
+import numpy as np
+
+from ..disturbances import Disturbance
+
+__all__ = ["Controller", "positive", "nonnegative"]
+
+ADAPTATIONS = ("leakage", "oracle")
+
+
+def positive(owner: str, key: str, value) -> float:
+    """Validate a gain that must be a finite number > 0; the error names ``owner.key``."""
+    v = _finite(owner, key, value)
+    if v <= 0.0:
+        raise ValueError(f"{owner}.{key} must be > 0, got {value!r}")
+    return v
+
+
+def nonnegative(owner: str, key: str, value) -> float:
+    v = _finite(owner, key, value)
+    if v < 0.0:
+        raise ValueError(f"{owner}.{key} must be >= 0, got {value!r}")
+    return v
+
+
+def _finite(owner: str, key: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
+        raise ValueError(f"{owner}.{key} must be a number, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"{owner}.{key} must be finite, got {value!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class Controller:
+    """Base of every control law; see the module docstring for the contract."""
+
+    name: ClassVar[str] = "controller"
+    #: integer code of the law in the kernel's dispatch
+    code: ClassVar[int] = -1
+    #: names of the law's internals, in ``aux`` order; the first ``n_surfaces`` are surfaces
+    internals: ClassVar[tuple[str, ...]] = ()
+    n_surfaces: ClassVar[int] = 0
+    #: whether the law computes the thesis's virtual third input w
+    has_w: ClassVar[bool] = True
+    #: whether the law has discrete state updated at evaluation instants
+    discrete: ClassVar[bool] = False
+    #: size of the law's scratch array
+    n_work: ClassVar[int] = 1
+    #: whether the law needs the true disturbance (the non-causal ``oracle`` adaptation)
+    @property
+    def non_causal(self) -> bool:
+        return getattr(self, "adaptation", "leakage") == "oracle"
+
+    @classmethod
+    def from_config(cls, cfg: Mapping) -> Controller:
+        """Build from a plain mapping of named gains; unknown keys are an error naming them."""
+        cfg = dict(cfg)
+        cfg.pop("name", None)
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(cfg) - known)
+        if unknown:
+            raise ValueError(
+                f"unknown key(s) for controller {cls.name}: {', '.join(unknown)}"
+                f" (known: {', '.join(sorted(known))})"
+            )
+        try:
+            return cls(**cfg)
+        except TypeError as exc:
+            missing = [f.name for f in fields(cls) if f.name not in cfg]
+            raise ValueError(
+                f"controller {cls.name}: missing gain(s) {', '.join(missing)} ({exc})"
+            ) from None
+
+    def _check_adaptation(self) -> None:
+        a = getattr(self, "adaptation", "leakage")
+        if a not in ADAPTATIONS:
+            raise ValueError(
+                f"{self.name}.adaptation must be one of {', '.join(ADAPTATIONS)}, got {a!r}"
+            )
+
+    # -- what the simulator asks -------------------------------------------------------------
+    def state_names(self) -> tuple[str, ...]:
+        return ()
+
+    @property
+    def n_state(self) -> int:
+        return len(self.state_names())
+
+    def initial_state(self) -> np.ndarray:
+        return np.zeros(self.n_state)
+
+    def pack(self, disturbance: Disturbance) -> np.ndarray:  # pragma: no cover - abstract
+        """Parameter vector of the kernel law (``disturbance`` feeds the oracle only)."""
+        raise NotImplementedError

@@ -1,0 +1,548 @@
+"""The compiled simulation kernel: one fixed-step loop for every model, law and batch.
+
+One numba function, :func:`run_batch`, integrates a batch of runs in parallel (``prange`` over
+runs): the model state (chained state at ``thesis``/``chained`` fidelity, joint coordinates at
+``physical``) together with the controller's own state, with fixed-step Euler, Heun or RK4
+(technical notes §7). The controller is evaluated at every stage (``continuous``) or held over a
+sampling period (``sampled``, a digital controller). Metrics (technical notes §6) are accumulated
+at every integrator step; the output is decimated separately.
+
+The same per-stage function, :func:`evaluate`, serves the adaptive ``solve_ivp`` path, and the
+same metric accumulator, :func:`metrics_from_samples`, computes its metrics, so each formula is
+written once.
+
+Models (technical notes §1):
+
+* ``thesis``: ``x2' = v1 + d1, x4' = v2 + d2, x6' = x3 v1 + w + d3 - b`` (w applied; a law without
+  w applies 0);
+* ``chained``: the same with w not applied and no bias;
+* ``physical``: ``M(q) q'' + h = tau(f) + M(q) J(q)^-1 d`` with forces f from the input map.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from .controllers._dispatch import control_law, discrete_update
+from .plants import (
+    _fl_accel,
+    _fl_chart,
+    _fl_forces,
+    _fl_jinv,
+    _ppr_accel,
+    _ppr_chart,
+    _ppr_forces,
+    _ppr_jinv,
+)
+
+FIDELITY_CODES = {"thesis": 0, "chained": 1, "physical": 2}
+METHOD_CODES = {"euler": 0, "heun": 1, "rk4": 2}
+STATUS_NAMES = ("ok", "diverged", "left_domain")
+
+#: channel layout of the output array: x1..x6, v1, v2, w, d1..d3, internals, [q, dq, forces]
+BASE_CHANNELS = ("x1", "x2", "x3", "x4", "x5", "x6", "v1", "v2", "w", "d1", "d2", "d3")
+
+#: the metric vector (technical notes §6), in kernel order
+METRIC_NAMES = (
+    "settling_s", "settled",
+    "settling_x1", "settling_x2", "settling_x3", "settling_x4", "settling_x5", "settling_x6",
+    "surface_settling_s1", "surface_settling_s2", "surface_settling_s3", "surface_settling_s",
+    "iae", "ise", "itae",
+    "energy", "fuel", "energy_w", "fuel_w",
+    "peak_v1", "peak_v2", "peak_w",
+    "chattering_tv_v1", "chattering_tv_v2", "chattering_tv_w",
+    "sign_changes_s1", "sign_changes_s2", "sign_changes_s3",
+    "final_norm", "max_abs_theta_deg",
+    "peak_force_x", "peak_force_y", "peak_force", "force_energy", "force_fuel",
+    "t_end",
+)
+N_METRICS = len(METRIC_NAMES)
+_NACC = 48
+
+_HALF_PI = 0.5 * math.pi
+
+
+# --------------------------------------------------------------------------------------------
+# Model pieces
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, inline="always")
+def chained_state(fid, pcode, pp, y, x):
+    """The chained state of model state y (through the chart at ``physical`` fidelity)."""
+    if fid == 2:
+        if pcode == 0:
+            r = _fl_chart(pp[3], y[0], y[1], y[2], y[3], y[4], y[5])
+        else:
+            r = _ppr_chart(pp[5], pp[6], y[0], y[1], y[2], y[3], y[4], y[5])
+        x[0], x[1], x[2], x[3], x[4], x[5] = r
+    else:
+        for i in range(6):
+            x[i] = y[i]
+
+
+@njit(cache=True, inline="always")
+def theta_of(fid, pcode, pp, y, x):
+    """The passive angle: the joint coordinate at ``physical``, else via the chart inverse."""
+    if fid == 2:
+        return y[2]
+    if pcode == 0:
+        return math.atan(x[2])
+    return math.atan(x[2] / pp[5])
+
+
+@njit(cache=True, inline="always")
+def disturbance(terms, nterm, t, x, d, cache):
+    """(d1, d2, d3) = sum of coef * x_s**power * f(omega t + phase) (notes §4).
+
+    ``cache[0]`` holds the last time and ``cache[1 + j]`` term j's time factor at that time:
+    RK4 evaluates twice at t + h/2 and its last stage at the next step's t, so this halves the
+    trigonometric work without changing a single bit of the result.
+    """
+    d[0] = 0.0
+    d[1] = 0.0
+    d[2] = 0.0
+    fresh = t != cache[0]
+    cache[0] = t
+    for j in range(nterm):
+        if fresh:
+            kind = terms[j, 4]
+            arg = terms[j, 5] * t + terms[j, 6]
+            if kind == 0.0:
+                cache[1 + j] = terms[j, 1] * math.sin(arg)
+            elif kind == 1.0:
+                cache[1 + j] = terms[j, 1] * math.cos(arg)
+            else:
+                cache[1 + j] = terms[j, 1]
+        val = cache[1 + j]
+        si = int(terms[j, 2])
+        if si >= 0:
+            for _ in range(int(terms[j, 3])):
+                val *= x[si]
+        d[int(terms[j, 0])] += val
+
+
+@njit(cache=True, inline="always")
+def _clip(v, lim):
+    if math.isfinite(lim) and not math.isnan(v):
+        if v > lim:
+            return lim
+        if v < -lim:
+            return -lim
+    return v
+
+
+@njit(cache=True, inline="always")
+def physical_forces(pcode, pp, y, u, fmax, f):
+    """Forces (x component first) that realize (v1, v2) through the input map, clipped."""
+    if pcode == 0:
+        fx, fy = _fl_forces(pp[0], pp[2], pp[3], y[2], y[5], u[0], u[1])
+    else:
+        fx, fy = _ppr_forces(pp[0], pp[1], pp[3], pp[5], pp[6], y[2], y[5], u[0], u[1])
+    f[0] = _clip(fx, fmax[0])
+    f[1] = _clip(fy, fmax[1])
+
+
+@njit(cache=True, inline="always")
+def model_derivative(fid, pcode, pp, bias, y, u, d, f, dy):
+    """dy/dt of the model (notes §1–3); at ``physical`` ``f`` must hold the forces already."""
+    if fid == 2:
+        if pcode == 0:
+            a0, a1, a2 = _fl_accel(pp[0], pp[1], pp[2], y[2], y[5], f[0], f[1])
+            b0, b1, b2 = _fl_jinv(pp[3], y[2], d[0], d[1], d[2])
+        else:
+            a0, a1, a2 = _ppr_accel(pp[0], pp[1], pp[2], pp[3], pp[4], y[2], y[5], f[0], f[1])
+            b0, b1, b2 = _ppr_jinv(pp[5], pp[6], y[2], d[0], d[1], d[2])
+        dy[0] = y[3]
+        dy[1] = y[4]
+        dy[2] = y[5]
+        dy[3] = a0 + b0
+        dy[4] = a1 + b1
+        dy[5] = a2 + b2
+    else:
+        dy[0] = y[1]
+        dy[1] = u[0] + d[0]
+        dy[2] = y[3]
+        dy[3] = u[1] + d[1]
+        dy[4] = y[5]
+        dy[5] = y[2] * u[0] + d[2]
+        if fid == 0:
+            w = u[2]
+            if math.isnan(w):
+                w = 0.0  # a law without the virtual input applies 0 (notes §1)
+            dy[5] += w - bias
+
+
+# --------------------------------------------------------------------------------------------
+# Measurement noise: a counter-based generator, so each run's noise depends on its seed only.
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def _u01(seed, k, i):
+    z = (np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15)
+         + np.uint64(k) * np.uint64(0xBF58476D1CE4E5B9)
+         + np.uint64(i) * np.uint64(0x94D049BB133111EB) + np.uint64(0x2545F4914F6CDD1D))
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    z = z ^ (z >> np.uint64(31))
+    return (float(z >> np.uint64(11)) + 0.5) * (1.0 / 9007199254740992.0)
+
+
+@njit(cache=True)
+def gaussian_noise(seed, k, std, out):
+    """Standard normal (Box-Muller) times std[i], determined by (seed, k, i) alone."""
+    for i in range(6):
+        if std[i] > 0.0:
+            u1 = _u01(seed, k, 2 * i)
+            u2 = _u01(seed, k, 2 * i + 1)
+            out[i] = std[i] * math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+        else:
+            out[i] = 0.0
+
+
+# --------------------------------------------------------------------------------------------
+# One evaluation of the closed loop
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, inline="always")
+def evaluate(fid, pcode, pp, bias, ccode, cp, terms, nterm, vmax, fmax, t, ya, noise,
+             held, u, dz, aux, d, f, x, xm, dya, cache, work):
+    """Derivative of the augmented state ya = (model state, controller state) at time t.
+
+    With ``held`` False the law is evaluated at the measured state ``x + noise`` and writes
+    ``u``, ``dz``, ``aux``; with ``held`` True the given ``u`` and ``dz`` are used (zero-order
+    hold). Always writes the true chained state ``x``, the disturbance ``d``, the forces ``f``
+    (physical) and ``dya``.
+    """
+    nz = dz.shape[0]
+    chained_state(fid, pcode, pp, ya, x)
+    if not held:
+        for i in range(6):
+            xm[i] = x[i] + noise[i]
+        control_law(ccode, t, xm, ya[6:], cp, u, dz, aux, work)
+        for i in range(3):
+            u[i] = _clip(u[i], vmax[i])
+    disturbance(terms, nterm, t, x, d, cache)
+    if fid == 2:
+        physical_forces(pcode, pp, ya, u, fmax, f)
+    model_derivative(fid, pcode, pp, bias, ya, u, d, f, dya)
+    for i in range(nz):
+        dya[6 + i] = dz[i]
+
+
+# --------------------------------------------------------------------------------------------
+# Metrics (technical notes §6), accumulated sample by sample
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def metrics_init(acc, x0, eps_rel, eps_abs):
+    acc[:] = 0.0
+    nrm = 0.0
+    for i in range(6):
+        nrm = max(nrm, abs(x0[i]))
+    acc[0] = max(eps_rel * nrm, eps_abs)
+    for i in range(1, 11):
+        acc[i] = -1.0  # index of the last sample outside the band
+    acc[33] = -1.0
+
+
+@njit(cache=True, inline="always")
+def metrics_sample(acc, k, t, h, x, u, aux, n_surf, has_w, f, physical, theta, eps_abs):
+    """Add sample k (time t, spacing h) to the accumulator (trapezoidal integrals)."""
+    band = acc[0]
+    nrm = 0.0
+    for i in range(6):
+        a = abs(x[i])
+        nrm = max(nrm, a)
+        if a > band:
+            acc[2 + i] = k
+    if nrm > band:
+        acc[1] = k
+    for j in range(n_surf):
+        if abs(aux[j]) > eps_abs:
+            acc[8 + j] = k
+    v1 = u[0]
+    v2 = u[1]
+    w = u[2] if has_w else 0.0
+    e = v1 * v1 + v2 * v2
+    fu = abs(v1) + abs(v2)
+    fe = 0.0
+    ff = 0.0
+    if physical:
+        fe = f[0] * f[0] + f[1] * f[1]
+        ff = abs(f[0]) + abs(f[1])
+    if k > 0:
+        # trapezoid: 0.5 h (g_{k-1} + g_k); previous integrands are kept in acc[40:47]
+        acc[11] += 0.5 * h * (acc[40] + nrm)
+        acc[12] += 0.5 * h * (acc[40] * acc[40] + nrm * nrm)
+        acc[13] += 0.5 * h * (acc[41] + t * nrm)
+        acc[14] += 0.5 * h * (acc[42] + e)
+        acc[15] += 0.5 * h * (acc[43] + fu)
+        acc[16] += 0.5 * h * (acc[44] * acc[44] + w * w)
+        acc[17] += 0.5 * h * (abs(acc[44]) + abs(w))
+        acc[31] += 0.5 * h * (acc[45] + fe)
+        acc[32] += 0.5 * h * (acc[46] + ff)
+        acc[21] += abs(v1 - acc[34])
+        acc[22] += abs(v2 - acc[35])
+        acc[23] += abs(w - acc[44])
+        for j in range(n_surf):
+            if aux[j] * acc[37 + j] < 0.0:
+                acc[24 + j] += 1.0
+    acc[40] = nrm
+    acc[41] = t * nrm
+    acc[42] = e
+    acc[43] = fu
+    acc[44] = w
+    acc[45] = fe
+    acc[46] = ff
+    acc[34] = v1
+    acc[35] = v2
+    for j in range(n_surf):
+        if aux[j] != 0.0:
+            acc[37 + j] = aux[j]  # last nonzero surface value, for sign changes
+    acc[18] = max(acc[18], abs(v1))
+    acc[19] = max(acc[19], abs(v2))
+    acc[20] = max(acc[20], abs(w))
+    acc[27] = nrm
+    acc[28] = max(acc[28], abs(theta))
+    if physical:
+        acc[29] = max(acc[29], abs(f[0]))
+        acc[30] = max(acc[30], abs(f[1]))
+    acc[33] = k
+    acc[47] = t
+
+
+@njit(cache=True)
+def _settle(last_out, k_last, h, completed):
+    if not completed or k_last < 0 or last_out >= k_last:
+        return np.inf
+    return (last_out + 1.0) * h
+
+
+@njit(cache=True)
+def metrics_final(acc, h, n_surf, has_w, physical, completed, out):
+    """Turn the accumulator into the metric vector :data:`METRIC_NAMES`."""
+    k_last = acc[33]
+    out[0] = _settle(acc[1], k_last, h, completed)
+    out[1] = 1.0 if math.isfinite(out[0]) else 0.0
+    for i in range(6):
+        out[2 + i] = _settle(acc[2 + i], k_last, h, completed)
+    worst = 0.0 if n_surf > 0 else np.nan
+    for j in range(3):
+        if j < n_surf:
+            out[8 + j] = _settle(acc[8 + j], k_last, h, completed)
+            worst = max(worst, out[8 + j])
+        else:
+            out[8 + j] = np.nan
+    out[11] = worst
+    out[12] = acc[11]
+    out[13] = acc[12]
+    out[14] = acc[13]
+    out[15] = acc[14]
+    out[16] = acc[15]
+    out[17] = acc[16] if has_w else np.nan
+    out[18] = acc[17] if has_w else np.nan
+    out[19] = acc[18]
+    out[20] = acc[19]
+    out[21] = acc[20] if has_w else np.nan
+    out[22] = acc[21]
+    out[23] = acc[22]
+    out[24] = acc[23] if has_w else np.nan
+    for j in range(3):
+        out[25 + j] = acc[24 + j] if j < n_surf else np.nan
+    out[28] = acc[27] if k_last >= 0 else np.nan
+    out[29] = math.degrees(acc[28]) if k_last >= 0 else np.nan
+    if physical:
+        out[30] = acc[29]
+        out[31] = acc[30]
+        out[32] = max(acc[29], acc[30])
+        out[33] = acc[31]
+        out[34] = acc[32]
+    else:
+        for j in range(30, 35):
+            out[j] = np.nan
+    out[35] = acc[47] if k_last >= 0 else np.nan
+
+
+@njit(cache=True)
+def metrics_from_samples(t, X, U, AUX, F, TH, n_surf, has_w, physical, completed,
+                         eps_rel, eps_abs):
+    """Metrics of one sampled trajectory on a uniform grid (used by the adaptive path)."""
+    acc = np.zeros(_NACC)
+    out = np.empty(N_METRICS)
+    n = t.shape[0]
+    h = t[1] - t[0] if n > 1 else 0.0
+    metrics_init(acc, X[0], eps_rel, eps_abs)
+    for k in range(n):
+        metrics_sample(acc, k, t[k], h, X[k], U[k], AUX[k], n_surf, has_w, F[k], physical,
+                       TH[k], eps_abs)
+    metrics_final(acc, h, n_surf, has_w, physical, completed, out)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# The batch loop
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, inline="always")
+def _out_of_bounds(ya, bound):
+    for i in range(ya.shape[0]):
+        v = ya[i]
+        if not math.isfinite(v) or abs(v) > bound:
+            return True
+    return False
+
+
+@njit(cache=True, inline="always")
+def _record(out, b, r, t, x, u, d, aux, n_aux, physical, y, f):
+    for i in range(6):
+        out[b, r, i] = x[i]
+    for i in range(3):
+        out[b, r, 6 + i] = u[i]
+        out[b, r, 9 + i] = d[i]
+    for i in range(n_aux):
+        out[b, r, 12 + i] = aux[i]
+    if physical:
+        for i in range(6):
+            out[b, r, 12 + n_aux + i] = y[i]
+        out[b, r, 18 + n_aux] = f[0]
+        out[b, r, 19 + n_aux] = f[1]
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, terms, nterm,
+              y0, z0, method, sampled, hold, n_steps, h, out_every, n_out, out,
+              noise_std, seeds, vmax, fmax, eps_rel, eps_abs, bound, margin,
+              metrics, status, n_rows, t_event):
+    """Integrate every run of the batch; see the module docstring.
+
+    Writes, per run b: ``out[b, :n_rows[b]]`` (decimated rows, channel layout as
+    :data:`BASE_CHANNELS` + internals + plant coordinates and forces at ``physical``),
+    ``metrics[b]`` (:data:`METRIC_NAMES`), ``status[b]`` (index into :data:`STATUS_NAMES`)
+    and ``t_event[b]`` (time of termination, or the horizon).
+    """
+    nb = y0.shape[0]
+    nz = z0.shape[1]
+    na = 6 + nz
+    physical = fid == 2
+    # explicit tableaux whose stage s uses y + h * coef[s] * k_{s-1}: Euler, Heun, classic RK4
+    if method == 0:
+        n_st = 1
+        coef = np.array([0.0])
+        wts = np.array([1.0])
+    elif method == 1:
+        n_st = 2
+        coef = np.array([0.0, 1.0])
+        wts = np.array([0.5, 0.5])
+    else:
+        n_st = 4
+        coef = np.array([0.0, 0.5, 0.5, 1.0])
+        wts = np.array([1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 6.0])
+    record = n_out > 0
+    for b in prange(nb):
+        ya = np.empty(na)
+        ya[:6] = y0[b]
+        ya[6:] = z0[b]
+        ys = np.empty(na)
+        k1 = np.empty(na)
+        kacc = np.empty(na)
+        u = np.zeros(3)
+        dz = np.zeros(nz)
+        aux = np.zeros(max(n_aux, 1))
+        d = np.zeros(3)
+        f = np.zeros(2)
+        x = np.zeros(6)
+        xm = np.zeros(6)
+        noise = np.zeros(6)
+        acc = np.zeros(_NACC)
+        cache = np.full(terms.shape[1] + 1, np.nan)
+        work = np.full(n_work, np.nan)
+        # private copies: views of shared arrays share one reference count, whose atomic
+        # updates on every call would serialize the threads
+        ppb = pp[b].copy()
+        cpb = cp[b].copy()
+        tb = terms[b].copy()
+        ntb = nterm[b]
+        vmx = vmax.copy()
+        fmx = fmax.copy()
+        nstd = noise_std.copy()
+        use_noise = False
+        for i in range(6):
+            if nstd[i] > 0.0:
+                use_noise = True
+        chained_state(fid, pcode, ppb, ya, x)
+        metrics_init(acc, x, eps_rel, eps_abs)
+        st = 0
+        r = 0
+        t_end = n_steps * h
+        completed = True
+        for k in range(n_steps + 1):
+            t = k * h
+            if _out_of_bounds(ya, bound):
+                st = 1
+            elif physical and abs(ya[2]) >= _HALF_PI - margin:
+                st = 2
+            if st != 0:
+                t_end = t
+                completed = False
+                break
+            evaluate_now = (not sampled) or (k % hold == 0)
+            if evaluate_now:
+                if use_noise:
+                    gaussian_noise(seeds[b], k, nstd, noise)
+                chained_state(fid, pcode, ppb, ya, x)
+                for i in range(6):
+                    xm[i] = x[i] + noise[i]
+                discrete_update(ccode, t, xm, ya[6:], cpb, k == 0)
+            # the stages of the explicit method (tableau above), at one call site so that the
+            # inlined closed loop is compiled once; stage 0 is also the sample recorded and fed
+            # to the metrics. In sampled mode later stages hold u and dz (zero-order hold).
+            for sg in range(n_st):
+                if sg == 0:
+                    for i in range(na):
+                        ys[i] = ya[i]
+                    held = not evaluate_now
+                else:
+                    for i in range(na):
+                        ys[i] = ya[i] + h * coef[sg] * k1[i]
+                    held = sampled
+                evaluate(fid, pcode, ppb, bias[b], ccode, cpb, tb, ntb, vmx, fmx,
+                         (k + coef[sg]) * h, ys, noise, held, u, dz, aux, d, f, x, xm, k1, cache,
+                         work)
+                if sg == 0:
+                    th = theta_of(fid, pcode, ppb, ya, x)
+                    if record and (k % out_every == 0 or k == n_steps):
+                        _record(out, b, r, t, x, u, d, aux, n_aux, physical, ya, f)
+                        r += 1
+                    metrics_sample(acc, k, t, h, x, u, aux, n_surf, has_w, f, physical, th,
+                                   eps_abs)
+                    if k == n_steps:
+                        break
+                    for i in range(na):
+                        kacc[i] = 0.0
+                for i in range(na):
+                    kacc[i] += wts[sg] * k1[i]
+            if k == n_steps:
+                break
+            for i in range(na):
+                ya[i] += h * kacc[i]
+        metrics_final(acc, h, n_surf, has_w, physical, completed, metrics[b])
+        status[b] = st
+        n_rows[b] = r
+        t_event[b] = t_end
+
+
+@njit(cache=True)
+def evaluate_single(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, terms, nterm, vmax, fmax, t,
+                    ya):
+    """One evaluation for the adaptive path: returns (dya, u, aux, d, f, x)."""
+    nz = ya.shape[0] - 6
+    u = np.zeros(3)
+    dz = np.zeros(nz)
+    aux = np.zeros(max(n_aux, 1))
+    d = np.zeros(3)
+    f = np.zeros(2)
+    x = np.zeros(6)
+    xm = np.zeros(6)
+    dya = np.zeros(ya.shape[0])
+    evaluate(fid, pcode, pp, bias, ccode, cp, terms, nterm, vmax, fmax, t, ya, np.zeros(6),
+             False, u, dz, aux, d, f, x, xm, dya, np.full(terms.shape[0] + 1, np.nan),
+             np.full(n_work, np.nan))
+    return dya, u, aux, d, f, x

@@ -1,0 +1,370 @@
+"""``simulate``: the one entry point that integrates a batch of closed loops (technical notes §7).
+
+A single run is a batch of one. The fixed-step methods (``euler``, ``heun``, ``rk4``, default)
+run in the compiled kernel (:mod:`nhstab.kernel`); the adaptive methods (``rk45``, ``rk23``,
+``dop853``, ``radau``, ``bdf``, ``lsoda``) go through :func:`scipy.integrate.solve_ivp` run by
+run, for smooth laws, as an accuracy cross-check (an adaptive solver on a sign() law crawls,
+notes §7).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from scipy.integrate import solve_ivp
+
+from . import kernel
+from .controllers.base import Controller
+from .disturbances import Disturbance
+from .models import Model
+
+__all__ = ["simulate", "SimulationResult", "FIXED_METHODS", "ADAPTIVE_METHODS"]
+
+FIXED_METHODS = ("euler", "heun", "rk4")
+ADAPTIVE_METHODS = ("rk45", "rk23", "dop853", "radau", "bdf", "lsoda")
+CONTROL_MODES = ("continuous", "sampled")
+
+_STATUS_MESSAGE = {
+    "ok": "completed the horizon",
+    "diverged": "state became non-finite or exceeded the divergence bound",
+    "left_domain": "the passive angle reached the chart's edge (|angle| >= pi/2 - margin)",
+}
+
+
+def _freeze(a: np.ndarray) -> np.ndarray:
+    a = np.ascontiguousarray(a)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class SimulationResult:
+    """Immutable result of a batch: rows, channels, per-run status and metrics.
+
+    ``data[b, r, c]`` is channel ``channels[c]`` of run ``b`` at time ``t[r]``; only the first
+    ``n_rows[b]`` rows of run ``b`` are valid (a terminated run keeps its trajectory up to the
+    event; the remaining rows are NaN). ``metrics`` maps every name of
+    :data:`nhstab.kernel.METRIC_NAMES` to an array over runs; "not settled" is ``inf`` with
+    ``settled`` False.
+    """
+
+    t: np.ndarray
+    data: np.ndarray
+    channels: tuple[str, ...]
+    n_rows: np.ndarray
+    status: tuple[str, ...]
+    message: tuple[str, ...]
+    t_end: np.ndarray
+    metrics: dict[str, np.ndarray]
+    model: Model
+    controllers: tuple[Controller, ...]
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def batch_size(self) -> int:
+        return len(self.status)
+
+    def channel(self, name: str, run: int = 0) -> np.ndarray:
+        """One channel of one run, valid rows only."""
+        c = self.channels.index(name)
+        return self.data[run, : self.n_rows[run], c]
+
+    def to_frame(self, run: int | None = None) -> pd.DataFrame:
+        """The trajectory table (docs/trajectory-schema.md): ``t`` then every channel.
+
+        With ``run=None`` all runs are stacked with a leading ``run`` column (batch index).
+        """
+        if run is not None:
+            n = int(self.n_rows[run])
+            df = pd.DataFrame(self.data[run, :n], columns=list(self.channels))
+            df.insert(0, "t", self.t[:n])
+            return df
+        frames = [self.to_frame(b).assign(run=b) for b in range(self.batch_size)]
+        df = pd.concat(frames, ignore_index=True)
+        return df[["run"] + [c for c in df.columns if c != "run"]]
+
+    def metrics_frame(self) -> pd.DataFrame:
+        """One row per run: status, message and every metric."""
+        df = pd.DataFrame({k: np.asarray(v) for k, v in self.metrics.items()})
+        df["settled"] = df["settled"].astype(bool)
+        df.insert(0, "status", list(self.status))
+        df.insert(1, "message", list(self.message))
+        return df
+
+
+def _as_list(obj, n: int | None, what: str) -> list:
+    if isinstance(obj, Sequence) and not isinstance(obj, str):
+        items = list(obj)
+        if n is not None and len(items) != n:
+            raise ValueError(f"{what}: got {len(items)} entries for a batch of {n}")
+        return items
+    return [obj] * (n if n is not None else 1)
+
+
+def _steps(value: float, dt: float, key: str) -> int:
+    value = float(value)
+    if not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{key} must be a finite number > 0, got {value!r}")
+    n = round(value / dt)
+    if n < 1 or abs(n * dt - value) > 1e-9 * max(1.0, value):
+        raise ValueError(f"{key} = {value!r} must be a whole multiple of dt = {dt!r}")
+    return int(n)
+
+
+def simulate(
+    model: Model | Sequence[Model],
+    controller: Controller | Sequence[Controller],
+    x0,
+    *,
+    horizon: float,
+    dt: float,
+    method: str = "rk4",
+    control: str = "continuous",
+    sample_period: float | None = None,
+    output_dt: float | None = None,
+    disturbance: Disturbance | Sequence[Disturbance] | None = None,
+    eps_rel: float = 0.02,
+    eps_abs: float = 0.01,
+    divergence_bound: float = 1e6,
+    v_limit: Sequence[float] | float | None = None,
+    force_limit: Sequence[float] | float | None = None,
+    noise_std: Sequence[float] | float = 0.0,
+    noise_seed: int | Sequence[int] = 0,
+    store_trajectory: bool = True,
+    rtol: float = 1e-9,
+    atol: float = 1e-11,
+) -> SimulationResult:
+    """Integrate a batch of closed loops.
+
+    Parameters
+    ----------
+    model, controller, disturbance
+        One object for every run, or one per run. A batch shares fidelity, plant class and
+        controller class; parameters and gains may differ per run.
+    x0
+        Model states, shape ``(batch, 6)`` (``(6,)`` is a batch of one): the chained state at
+        ``thesis``/``chained`` fidelity, ``(q, dq)`` at ``physical`` (see ``Model.initial_state``).
+    horizon, dt
+        Simulated time and integrator step (horizon a whole multiple of dt).
+    method
+        ``rk4`` (default), ``heun``, ``euler`` (fixed step, compiled kernel) or an adaptive
+        ``solve_ivp`` method (``rk45``, ...; continuous control, laws without discrete state).
+    control, sample_period
+        ``continuous`` (law evaluated at every stage) or ``sampled`` (zero-order hold over
+        ``sample_period``, a whole multiple of dt; the controller's own state then advances with
+        its derivative held too, i.e. a forward-Euler estimator update).
+    output_dt
+        Spacing of stored rows (a multiple of dt; default dt). Metrics always use every step.
+    eps_rel, eps_abs
+        Settling band max(eps_rel ||x(0)||_inf, eps_abs) (notes §6); surfaces use eps_abs.
+    divergence_bound
+        A run whose state is non-finite or exceeds this bound stops with status ``diverged``.
+    v_limit, force_limit
+        Actuator saturation on (v1, v2, w) and on the physical forces (None = off).
+    noise_std, noise_seed
+        Gaussian measurement noise on the chained state the controller sees (per component
+        std, 0 = off), reproducible from the per-run seed alone; drawn once per evaluation
+        instant (held over the RK stages of a step).
+    store_trajectory
+        False keeps metrics only (identical numbers, no rows).
+    """
+    x0 = np.asarray(x0, dtype=float)
+    if x0.ndim == 1:
+        x0 = x0[None, :]
+    if x0.ndim != 2 or x0.shape[1] != 6:
+        raise ValueError(f"x0 must have shape (batch, 6), got {x0.shape}")
+    nb = x0.shape[0]
+    if not np.all(np.isfinite(x0)):
+        raise ValueError("x0 must be finite")
+    models = _as_list(model, nb, "model")
+    ctrls = _as_list(controller, nb, "controller")
+    dists = [d if d is not None else Disturbance() for d in _as_list(disturbance, nb,
+                                                                     "disturbance")]
+    m0, c0 = models[0], ctrls[0]
+    for m in models:
+        if not isinstance(m, Model):
+            raise ValueError(f"model must be a nhstab.Model, got {m!r}")
+        if m.fidelity != m0.fidelity or type(m.plant) is not type(m0.plant):
+            raise ValueError("a batch must share one fidelity and one plant class")
+    for c in ctrls:
+        if not isinstance(c, Controller):
+            raise ValueError(f"controller must be a nhstab Controller, got {c!r}")
+        if type(c) is not type(c0) or c.n_state != c0.n_state:
+            raise ValueError("a batch must share one controller class and state size")
+    dt = float(dt)
+    if not math.isfinite(dt) or dt <= 0:
+        raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
+    n_steps = _steps(horizon, dt, "horizon")
+    out_every = 1 if output_dt is None else _steps(output_dt, dt, "output_dt")
+    if control not in CONTROL_MODES:
+        raise ValueError(f"control must be one of {', '.join(CONTROL_MODES)}, got {control!r}")
+    hold = 1
+    if control == "sampled":
+        if sample_period is None:
+            raise ValueError("control = 'sampled' needs sample_period")
+        hold = _steps(sample_period, dt, "sample_period")
+    for key, val in (("eps_rel", eps_rel), ("eps_abs", eps_abs),
+                     ("divergence_bound", divergence_bound)):
+        if not math.isfinite(float(val)) or float(val) <= 0:
+            raise ValueError(f"{key} must be a finite number > 0, got {val!r}")
+
+    fid = kernel.FIDELITY_CODES[m0.fidelity]
+    pcode = m0.plant.code
+    pp = np.stack([m.plant.kernel_params() for m in models])
+    bias = np.array([d.bias if m0.fidelity == "thesis" else 0.0 for d in dists])
+    packed = [c.pack(d) for c, d in zip(ctrls, dists, strict=True)]
+    if len({len(p) for p in packed}) != 1:
+        raise ValueError("a batch's controllers must share one parameter layout"
+                         " (e.g. the same number of basis frequencies)")
+    cp = np.stack(packed).astype(float)
+    z0 = np.stack([c.initial_state() for c in ctrls]).reshape(nb, c0.n_state)
+    tables = [d.pack() for d in dists]
+    nt_max = max(1, max(len(tb) for tb in tables))
+    terms = np.zeros((nb, nt_max, 7))
+    nterm = np.zeros(nb, dtype=np.int64)
+    for b, tb in enumerate(tables):
+        terms[b, : len(tb)] = tb
+        nterm[b] = len(tb)
+    vmax = _limits(v_limit, 3, "v_limit")
+    fmax = _limits(force_limit, 2, "force_limit")
+    std = np.broadcast_to(np.asarray(noise_std, dtype=float), (6,)).copy()
+    if np.any(~np.isfinite(std)) or np.any(std < 0):
+        raise ValueError(f"noise_std must be >= 0, got {noise_std!r}")
+    seeds = np.broadcast_to(np.asarray(noise_seed, dtype=np.int64), (nb,)).copy()
+    seeds &= np.int64(0x7FFFFFFFFFFFFFFF)
+    margin = float(m0.plant.domain_margin)
+
+    n_aux = len(c0.internals)
+    channels = kernel.BASE_CHANNELS + c0.internals
+    if m0.physical:
+        channels = channels + m0.plant.coord_names + m0.plant.force_names
+    n_ch = len(channels)
+    n_full = n_steps // out_every + 1 + (1 if n_steps % out_every else 0)
+    k_rows = np.arange(n_full) * out_every
+    k_rows[-1] = min(k_rows[-1], n_steps)
+    t_rows = k_rows * dt
+
+    if method in FIXED_METHODS:
+        n_out = n_full if store_trajectory else 0
+        out = np.full((nb, n_out, n_ch), np.nan)
+        metrics = np.empty((nb, kernel.N_METRICS))
+        status = np.zeros(nb, dtype=np.int64)
+        n_rows = np.zeros(nb, dtype=np.int64)
+        t_event = np.zeros(nb)
+        kernel.run_batch(
+            fid, pcode, pp, bias, c0.code, cp, n_aux, c0.n_work, c0.n_surfaces, c0.has_w, terms,
+            nterm,
+            x0, z0, kernel.METHOD_CODES[method], control == "sampled", hold, n_steps, dt,
+            out_every, n_out, out, std, seeds, vmax, fmax, float(eps_rel), float(eps_abs),
+            float(divergence_bound), margin, metrics, status, n_rows, t_event,
+        )
+    elif method in ADAPTIVE_METHODS:
+        if control != "continuous" or c0.discrete or np.any(std > 0):
+            raise ValueError(
+                f"method {method!r} (adaptive) needs continuous control, no measurement noise"
+                " and a law without discrete state"
+            )
+        out, metrics, status, n_rows, t_event = _adaptive(
+            method, fid, pcode, pp, bias, c0, cp, terms, nterm, vmax, fmax, x0, z0, t_rows,
+            n_ch, n_aux, eps_rel, eps_abs, divergence_bound, margin, rtol, atol,
+        )
+        if not store_trajectory:
+            out = out[:, :0]
+            n_rows = np.zeros(nb, dtype=np.int64)
+    else:
+        raise ValueError(
+            f"method must be one of {', '.join(FIXED_METHODS + ADAPTIVE_METHODS)}, got {method!r}"
+        )
+    if not store_trajectory:
+        n_rows = np.zeros(nb, dtype=np.int64)
+        t_rows = t_rows[:0]
+    status_names = tuple(kernel.STATUS_NAMES[s] for s in status)
+    messages = tuple(
+        _STATUS_MESSAGE[s] + ("" if s == "ok" else f" at t = {te:.4g} s")
+        for s, te in zip(status_names, t_event, strict=True)
+    )
+    metric_dict = {name: _freeze(metrics[:, i].copy()) for i, name in
+                   enumerate(kernel.METRIC_NAMES)}
+    return SimulationResult(
+        t=_freeze(t_rows), data=_freeze(out), channels=tuple(channels), n_rows=_freeze(n_rows),
+        status=status_names, message=messages, t_end=_freeze(t_event), metrics=metric_dict,
+        model=m0, controllers=tuple(ctrls),
+        settings=dict(horizon=n_steps * dt, dt=dt, method=method, control=control,
+                      sample_period=hold * dt if control == "sampled" else None,
+                      output_dt=out_every * dt, eps_rel=eps_rel, eps_abs=eps_abs),
+    )
+
+
+def _limits(value, n: int, key: str) -> np.ndarray:
+    if value is None:
+        return np.full(n, np.inf)
+    arr = np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
+    if np.any(np.isnan(arr)) or np.any(arr <= 0):
+        raise ValueError(f"{key} must be > 0 (or null for no limit), got {value!r}")
+    return arr
+
+
+def _adaptive(method, fid, pcode, pp, bias, c0, cp, terms, nterm, vmax, fmax, x0, z0, t_rows,
+              n_ch, n_aux, eps_rel, eps_abs, bound, margin, rtol, atol):
+    """Run by run through solve_ivp; rows and metrics on the output grid."""
+    nb = x0.shape[0]
+    out = np.full((nb, len(t_rows), n_ch), np.nan)
+    metrics = np.empty((nb, kernel.N_METRICS))
+    status = np.zeros(nb, dtype=np.int64)
+    n_rows = np.zeros(nb, dtype=np.int64)
+    t_event = np.zeros(nb)
+    physical = fid == 2
+    ev = (fid, pcode)
+    for b in range(nb):
+        args = (pp[b], bias[b], c0.code, cp[b], n_aux, c0.n_work, terms[b], nterm[b], vmax, fmax)
+
+        def rhs(t, ya, args=args):
+            return kernel.evaluate_single(*ev, *args, t, ya)[0]
+
+        def edge(t, ya):
+            return (math.pi / 2 - margin) - abs(ya[2]) if physical else 1.0
+
+        def blowup(t, ya):
+            return bound - np.max(np.abs(ya))
+
+        edge.terminal = True
+        blowup.terminal = True
+        ya0 = np.concatenate([x0[b], z0[b]])
+        sol = solve_ivp(rhs, (t_rows[0], t_rows[-1]), ya0, method=method.upper()
+                        if method != "lsoda" else "LSODA", t_eval=t_rows, rtol=rtol,
+                        atol=atol, events=(edge, blowup))
+        n = sol.t.shape[0]
+        st = 0
+        if sol.status == 1:
+            st = 2 if len(sol.t_events[0]) else 1
+        elif sol.status < 0 or not np.all(np.isfinite(sol.y)):
+            st = 1
+        X = np.empty((n, 6))
+        U = np.empty((n, 3))
+        AUX = np.zeros((n, max(n_aux, 1)))
+        F = np.zeros((n, 2))
+        TH = np.empty(n)
+        for r in range(n):
+            ya = sol.y[:, r]
+            _, u, aux, d, f, x = kernel.evaluate_single(*ev, *args, sol.t[r], ya)
+            X[r], U[r], AUX[r], F[r] = x, u, aux, f
+            TH[r] = kernel.theta_of(fid, pcode, pp[b], ya, x)
+            row = np.concatenate([x, u, d, aux[:n_aux]])
+            if physical:
+                row = np.concatenate([row, ya[:6], f])
+            out[b, r] = row
+        if n:
+            metrics[b] = kernel.metrics_from_samples(
+                sol.t, X, U, AUX, F, TH, c0.n_surfaces, c0.has_w, physical, st == 0,
+                float(eps_rel), float(eps_abs))
+        else:  # pragma: no cover - solve_ivp always returns t0
+            metrics[b] = np.nan
+        status[b] = st
+        n_rows[b] = n
+        t_event[b] = sol.t[-1] if n else 0.0
+    return out, metrics, status, n_rows, t_event
