@@ -17,11 +17,9 @@ __version__ = "0.1.0"
 _ROOT = Path(__file__).resolve().parent
 
 
-@lru_cache(maxsize=1)
-def source_hash() -> str:
-    """sha256 (first 16 hex digits) over the relative paths and bytes of nhstab/**/*.py."""
+def _hash_files(paths) -> str:
     h = hashlib.sha256()
-    for path in sorted(_ROOT.rglob("*.py")):
+    for path in sorted(paths):
         h.update(path.relative_to(_ROOT).as_posix().encode())
         h.update(b"\0")
         h.update(path.read_bytes())
@@ -29,12 +27,25 @@ def source_hash() -> str:
     return h.hexdigest()[:16]
 
 
+@lru_cache(maxsize=1)
+def source_hash() -> str:
+    """sha256 (first 16 hex digits) over the relative paths and bytes of nhstab/**/*.py."""
+    return _hash_files(_ROOT.rglob("*.py"))
+
+
+@lru_cache(maxsize=1)
+def kernel_source_hash() -> str:
+    """Hash of the files whose functions are compiled into the kernel (numba cache key)."""
+    files = [_ROOT / "kernel.py", _ROOT / "plants.py", *(_ROOT / "controllers").glob("*.py")]
+    return _hash_files(files)
+
+
 def configure_numba_cache() -> None:
     """Point numba's cache at a directory keyed by the source hash (unless the user set one)."""
     if "NUMBA_CACHE_DIR" in os.environ:
         return
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    os.environ["NUMBA_CACHE_DIR"] = os.path.join(base, "nhstab", "numba", source_hash())
+    os.environ["NUMBA_CACHE_DIR"] = os.path.join(base, "nhstab", "numba", kernel_source_hash())
     import sys
 
     if "numba" in sys.modules:  # imported before us: make it re-read the environment
