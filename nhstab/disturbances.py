@@ -27,6 +27,16 @@ KINDS = ("sin", "cos", "const")
 TERM_COLUMNS = ("channel", "coef", "state", "power", "kind", "omega", "phase")
 
 
+def _number(what: str, value) -> float:
+    """A finite float; configs are data, so strings (formulas) are rejected, never evaluated."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"{what} must be a number, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"{what} must be finite, got {v!r}")
+    return v
+
+
 @dataclass(frozen=True)
 class Term:
     """One term ``coef * state**power * kind(omega*t + phase)`` on ``channel``."""
@@ -55,12 +65,10 @@ class Term:
                 f"got {self.state!r}"
             )
         for key in ("coef", "omega", "phase"):
-            v = float(getattr(self, key))
-            if not math.isfinite(v):
-                raise ValueError(f"disturbance term {key} must be finite, got {v!r}")
-            object.__setattr__(self, key, v)
+            object.__setattr__(self, key, _number(f"disturbance term {key}", getattr(self, key)))
         p = self.power
-        if isinstance(p, bool) or int(p) != p or p < 0:
+        if (isinstance(p, bool) or not isinstance(p, int | float | np.integer | np.floating)
+                or not math.isfinite(p) or int(p) != p or p < 0):
             raise ValueError(f"disturbance term power must be an integer >= 0, got {p!r}")
         object.__setattr__(self, "power", int(p))
         if self.state is None and self.power != 0:
@@ -94,21 +102,24 @@ class Disturbance:
     def __post_init__(self) -> None:
         terms = tuple(t if isinstance(t, Term) else Term(**dict(t)) for t in self.terms)
         object.__setattr__(self, "terms", terms)
-        b = float(self.bias)
-        if not math.isfinite(b):
-            raise ValueError(f"disturbance bias must be finite, got {b!r}")
-        object.__setattr__(self, "bias", b)
+        object.__setattr__(self, "bias", _number("disturbance bias", self.bias))
 
     @classmethod
     def from_config(cls, cfg: Mapping | None) -> Disturbance:
         """Build from plain data: ``{"terms": [{channel, coef, kind, omega, ...}], "bias": b}``."""
         if cfg is None:
             return cls()
+        if not isinstance(cfg, Mapping):
+            raise ValueError(f"disturbance config must be a mapping, got {cfg!r}")
         unknown = set(cfg) - {"terms", "bias", "name"}
         if unknown:
             raise ValueError(f"unknown disturbance key(s): {', '.join(sorted(unknown))}")
         terms = []
         for i, t in enumerate(cfg.get("terms") or ()):
+            if not isinstance(t, Mapping):
+                raise ValueError(
+                    f"disturbance.terms[{i}] must be a mapping of term fields, got {t!r}"
+                )
             t = dict(t)
             bad = set(t) - {f for f in Term.__dataclass_fields__}
             if bad:

@@ -134,12 +134,28 @@ def _clip(v, lim):
 
 
 @njit(cache=True, inline="always")
-def physical_forces(pcode, pp, y, u, fmax, f):
-    """Forces (x component first) that realize (v1, v2) through the input map, clipped."""
+def physical_forces(pcode, pp, y, xm, noise, u, fmax, f):
+    """Forces (x component first) that realize (v1, v2) through the input map, clipped.
+
+    The input map is part of the controller: it uses the angle and rate the controller
+    measures, i.e. the chart inverse (notes §2–3) of the measured chained state ``xm`` when
+    (x3, x4) carry noise, else the joint state ``y`` itself (bit-identical without noise).
+    """
+    th = y[2]
+    dth = y[5]
+    if noise[2] != 0.0 or noise[3] != 0.0:
+        if pcode == 0:
+            th = math.atan(xm[2])
+            c = math.cos(th)
+            dth = xm[3] * c * c
+        else:
+            th = math.atan(xm[2] / pp[5])
+            c = math.cos(th)
+            dth = xm[3] * c * c / pp[5]
     if pcode == 0:
-        fx, fy = _fl_forces(pp[0], pp[2], pp[3], y[2], y[5], u[0], u[1])
+        fx, fy = _fl_forces(pp[0], pp[2], pp[3], th, dth, u[0], u[1])
     else:
-        fx, fy = _ppr_forces(pp[0], pp[1], pp[3], pp[5], pp[6], y[2], y[5], u[0], u[1])
+        fx, fy = _ppr_forces(pp[0], pp[1], pp[3], pp[5], pp[6], th, dth, u[0], u[1])
     f[0] = _clip(fx, fmax[0])
     f[1] = _clip(fy, fmax[1])
 
@@ -210,8 +226,9 @@ def evaluate(fid, pcode, pp, bias, ccode, cp, terms, nterm, vmax, fmax, t, ya, n
 
     With ``held`` False the law is evaluated at the measured state ``x + noise`` and writes
     ``u``, ``dz``, ``aux``; with ``held`` True the given ``u`` and ``dz`` are used (zero-order
-    hold). Always writes the true chained state ``x``, the disturbance ``d``, the forces ``f``
-    (physical) and ``dya``.
+    hold). At ``physical`` fidelity the forces ``f`` are the controller's output: computed
+    with the law, held with it. Always writes the true chained state ``x``, the disturbance
+    ``d`` and ``dya``.
     """
     nz = dz.shape[0]
     chained_state(fid, pcode, pp, ya, x)
@@ -222,8 +239,8 @@ def evaluate(fid, pcode, pp, bias, ccode, cp, terms, nterm, vmax, fmax, t, ya, n
         for i in range(3):
             u[i] = _clip(u[i], vmax[i])
     disturbance(terms, nterm, t, x, d, cache)
-    if fid == 2:
-        physical_forces(pcode, pp, ya, u, fmax, f)
+    if fid == 2 and not held:
+        physical_forces(pcode, pp, ya, xm, noise, u, fmax, f)
     model_derivative(fid, pcode, pp, bias, ya, u, d, f, dya)
     for i in range(nz):
         dya[6 + i] = dz[i]

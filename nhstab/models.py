@@ -77,7 +77,7 @@ class Model:
         q, dq = self.plant.physical_ic(ic)
         inside = self.plant.in_domain(q)
         if not np.all(inside):
-            theta = np.atleast_1d(ic[..., 2])[~np.atleast_1d(inside)][0]
+            theta = float(np.atleast_1d(ic[..., 2])[~np.atleast_1d(inside)][0])
             limit = math.degrees(math.pi / 2 - self.plant.domain_margin)
             raise ValueError(
                 f"ic theta = {theta!r} rad ({math.degrees(theta):.2f} deg) is outside the chart"

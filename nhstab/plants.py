@@ -349,6 +349,15 @@ class PPR(Plant):
                 f"plant parameters give a5 = (a4 - l3*a2)/(a4 - l3*a1) = 0 (a4={self.a4!r},"
                 f" l3*a2={self.l3 * self.a2!r}): the PPR chart is singular (technical notes §3)"
             )
+        # M(q) of thesis eq. 3.12 has det = a1 a2 a3 - a4^2 (a2 cos^2 q3 + a1 sin^2 q3); it is
+        # positive definite for every q3 iff a3 > a4^2 / min(a1, a2). Physical parameters
+        # (a3 = I3 + m3 d3^2, a4 = m3 d3, a2 = m2 + m3) always satisfy it.
+        if not self.a3 > self.a4**2 / min(self.a1, self.a2):
+            raise ValueError(
+                f"plant parameters a3={self.a3!r}, a4={self.a4!r} make the PPR mass matrix"
+                f" singular or indefinite: need a3 > a4^2/min(a1, a2) ="
+                f" {self.a4**2 / min(self.a1, self.a2)!r} (thesis eq. 3.12)"
+            )
 
     @property
     def a5(self) -> float:

@@ -9,9 +9,11 @@ notes §7).
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -50,7 +52,8 @@ class SimulationResult:
     ``n_rows[b]`` rows of run ``b`` are valid (a terminated run keeps its trajectory up to the
     event; the remaining rows are NaN). ``metrics`` maps every name of
     :data:`nhstab.kernel.METRIC_NAMES` to an array over runs; "not settled" is ``inf`` with
-    ``settled`` False.
+    ``settled`` False. The arrays are read-only and ``metrics`` and ``settings`` are read-only
+    mappings.
     """
 
     t: np.ndarray
@@ -60,10 +63,14 @@ class SimulationResult:
     status: tuple[str, ...]
     message: tuple[str, ...]
     t_end: np.ndarray
-    metrics: dict[str, np.ndarray]
+    metrics: Mapping[str, np.ndarray]
     model: Model
     controllers: tuple[Controller, ...]
-    settings: dict[str, Any] = field(default_factory=dict)
+    settings: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "metrics", MappingProxyType(dict(self.metrics)))
+        object.__setattr__(self, "settings", MappingProxyType(dict(self.settings)))
 
     @property
     def batch_size(self) -> int:
@@ -157,7 +164,9 @@ def simulate(
     control, sample_period
         ``continuous`` (law evaluated at every stage) or ``sampled`` (zero-order hold over
         ``sample_period``, a whole multiple of dt; the controller's own state then advances with
-        its derivative held too, i.e. a forward-Euler estimator update).
+        its derivative held too, i.e. a forward-Euler estimator update; recorded internals are
+        those of the last sampling instant). At ``physical`` fidelity the held command is the
+        pair of forces the input map produced at the sampling instant.
     output_dt
         Spacing of stored rows (a multiple of dt; default dt). Metrics always use every step.
     eps_rel, eps_abs
@@ -169,7 +178,8 @@ def simulate(
     noise_std, noise_seed
         Gaussian measurement noise on the chained state the controller sees (per component
         std, 0 = off), reproducible from the per-run seed alone; drawn once per evaluation
-        instant (held over the RK stages of a step).
+        instant (held over the RK stages of a step). At ``physical`` fidelity the input map
+        also uses the measured angle and rate (chart inverse of the noisy x3, x4).
     store_trajectory
         False keeps metrics only (identical numbers, no rows).
     """
@@ -217,7 +227,9 @@ def simulate(
     pcode = m0.plant.code
     pp = np.stack([m.plant.kernel_params() for m in models])
     bias = np.array([d.bias if m0.fidelity == "thesis" else 0.0 for d in dists])
-    packed = [c.pack(d) for c, d in zip(ctrls, dists, strict=True)]
+    # the oracle adaptation reads the true bias; it is only applied at thesis fidelity
+    packed = [c.pack(d if m0.fidelity == "thesis" else dataclasses.replace(d, bias=0.0))
+              for c, d in zip(ctrls, dists, strict=True)]
     if len({len(p) for p in packed}) != 1:
         raise ValueError("a batch's controllers must share one parameter layout"
                          " (e.g. the same number of basis frequencies)")

@@ -10,7 +10,8 @@ The adaptive bias estimate w_hat (thesis eq. 4.22) has two forms (``adaptation``
 
 * ``leakage`` (default, implementable): ``w_hat' = -e6 - k7 w_hat``. Identical to the thesis's
   error dynamics when the true bias is 0, as in every thesis simulation; with bias b != 0 it
-  leaves the steady offset x5 = -b k7/(k5^2 k7 + k5 k6 k7 + k5 + k7).
+  leaves the steady offset x5 = -b k7/(k5^2 k7 + k5 k6 k7 + k5 + k7); k7 = 0 (allowed) is
+  the pure gradient law ``w_hat' = -e6``, which removes it (notes §4).
 * ``oracle`` (the thesis's literal error dynamics ``w~' = e6 - k7 w~`` with w~ = b - w_hat;
   non-causal, simulation only): ``w_hat' = -e6 + k7 (b - w_hat)``.
 
@@ -28,12 +29,12 @@ from typing import ClassVar
 import numpy as np
 from numba import njit
 
-from .base import Controller, _finite, positive
+from .base import Controller, _finite, nonnegative, positive
 
 
 @dataclass(frozen=True)
 class Backstepping(Controller):
-    """Integral backstepping, gains k1..k7 (all > 0), optional setpoint (x1d, x3d, x5d)."""
+    """Integral backstepping, gains k1..k6 > 0, k7 >= 0, optional setpoint (x1d, x3d, x5d)."""
 
     k1: float
     k2: float
@@ -52,8 +53,10 @@ class Backstepping(Controller):
     internals: ClassVar[tuple[str, ...]] = ("w_hat", "e2", "e4", "e6")
 
     def __post_init__(self) -> None:
-        for i in range(1, 8):
+        for i in range(1, 7):
             object.__setattr__(self, f"k{i}", positive(self.name, f"k{i}", getattr(self, f"k{i}")))
+        # k7 = 0 is the pure gradient law, which removes the leakage offset (notes §4)
+        object.__setattr__(self, "k7", nonnegative(self.name, "k7", self.k7))
         for key in ("x1d", "x3d", "x5d"):
             object.__setattr__(self, key, _finite(self.name, key, getattr(self, key)))
         self._check_adaptation()
