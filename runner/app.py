@@ -1,0 +1,508 @@
+"""``nhstab-run``: the Hydra app. One run, or a sweep with ``-m`` (docs/cli.md).
+
+The task function (:func:`hydra_app`, decorated with ``@hydra.main``) runs one job and never
+raises: Hydra skips the later batches of a sweep after a job that raises, and does not call
+``on_multirun_end`` (docs ecosystem notes). A job that fails to build or simulate becomes a
+``failed`` record; the entry point (:func:`main`) then sets the exit code from the sweep's
+manifest and the stored statuses.
+
+:func:`main` wraps Hydra:
+
+1. it composes every job first (Hydra's compose API, the basic sweeper's own expansion), so a
+   bad config (unknown group option or key, wrong type, bad value) is one paragraph naming the
+   key and value, exit code 2, before anything is launched or written;
+2. it computes every run id and prints how many runs the sweep has, how many are already
+   stored, how many would run (``--dry-run`` stops here); it writes the sweep manifest;
+3. it launches Hydra (any launcher: basic, joblib, submitit, ray) with a progress bar fed from
+   the store, then prints the summary, rewrites the manifest with the counts, compacts the
+   store, writes a report if ``report.enabled``, and exits 1 when any run failed or is missing.
+
+Exit codes: 0 all runs stored (ok, diverged or left_domain are results, not errors); 1 a run
+failed or was not stored; 2 bad input (config or command line).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import logging
+import os
+import secrets
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import hydra
+from omegaconf import DictConfig
+
+from nhstab.store import FINAL_STATUSES, Store
+
+from .compose import (
+    COMPOSE_ERRORS,
+    CONFIG_NAME,
+    compose_job,
+    config_dir_override,
+    describe_error,
+    expand_sweep,
+    experiment_from_config,
+    hydra_context,
+    plain_meta,
+    quote_value,
+)
+from .execute import run_and_store
+from .experiment import ConfigError, normalize_experiment, prepare
+from .schema import register
+
+__all__ = ["main", "hydra_app", "run_job", "sweep_summary"]
+
+log = logging.getLogger("nhstab")
+register()
+
+PROG = "nhstab-run"
+#: outcome of the last single (non -m) run in this process, read by :func:`main`
+_LAST: dict[str, Any] = {}
+
+
+def _say(msg: str, *, err: bool = False) -> None:
+    print(msg, file=sys.stderr if err else sys.stdout, flush=True)
+
+
+def _bad_input(msg: str) -> int:
+    if "hydra/launcher/ray" in msg:
+        msg += (" The ray launcher comes with the optional extra: pip install 'nhstab[ray]'"
+                " (hydra-ray-launcher).")
+    _say(f"{PROG}: error: {msg}", err=True)
+    return 2
+
+
+# --------------------------------------------------------------------------------------------
+# The task function: one job, never raises
+# --------------------------------------------------------------------------------------------
+def run_job(cfg: DictConfig) -> dict:
+    """Run one composed job into the store; return ``{run_id, status, action}``, never raise.
+
+    In a sweep (``-m``) every problem is recorded in the store (a ``failed`` record) or, if the
+    store itself cannot be written, logged; :func:`main` finds the run missing and exits 1.
+    In a single run, bad input is printed and nothing is written (exit code 2).
+    """
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    multirun = HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
+    try:
+        experiment, meta = experiment_from_config(cfg)
+        if not multirun:
+            try:
+                prepare(experiment)
+            except ConfigError as exc:
+                _LAST.update(code=_bad_input(str(exc)))
+                return {"run_id": None, "status": None, "action": "bad_input"}
+        store = meta["store"]
+        outcome = run_and_store(store["root"], [experiment], [meta],
+                                sweep_id=meta["sweep"]["id"] if multirun else None,
+                                rerun=bool(store["rerun"]))
+        rid = outcome.run_ids[0]
+        if rid in outcome.ran:
+            status, action = outcome.ran[rid], "ran"
+        elif rid in outcome.stored:
+            status, action = outcome.stored[rid], "skipped"
+        else:
+            status, action = None, "busy"
+        rec = next((r for r in outcome.records if r["run_id"] == rid), None)
+        if multirun:
+            log.info("run %s: %s%s", rid, action, f" ({status})" if status else "")
+        else:
+            _report_single(rid, action, status, rec, store["root"])
+            _LAST.update(code=1 if status in (None, "failed") else 0)
+        return {"run_id": rid, "status": status, "action": action}
+    except Exception as exc:  # noqa: BLE001 - a job must never raise (see module docstring)
+        log.error("job failed outside any run: %s: %s", type(exc).__name__, exc)
+        if not multirun:
+            _say(f"{PROG}: error: {type(exc).__name__}: {exc}", err=True)
+            _LAST.update(code=1)
+        return {"run_id": None, "status": None, "action": "error", "message": str(exc)}
+
+
+def _report_single(rid: str, action: str, status: str | None, rec: dict | None,
+                   root: str) -> None:
+    if action == "skipped":
+        _say(f"run {rid}: already stored ({status}) in {root}; skipped "
+             "(store.rerun=true runs it again)")
+    elif action == "busy":
+        _say(f"run {rid}: being run by another process right now; skipped")
+    elif status == "failed":
+        _say(f"run {rid}: failed: {rec['message'] if rec else ''}", err=True)
+    else:
+        settle = rec.get("settling_s") if rec else None
+        extra = (f"settling_s = {settle:.4g} s" if settle is not None and settle != float("inf")
+                 else "not settled")
+        _say(f"run {rid}: {status} ({extra}); stored in {root}")
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name=CONFIG_NAME)
+def hydra_app(cfg: DictConfig) -> dict:
+    """The ``@hydra.main`` task function; see :func:`run_job`."""
+    return run_job(cfg)
+
+
+# --------------------------------------------------------------------------------------------
+# The entry point
+# --------------------------------------------------------------------------------------------
+def _hydra(argv: Sequence[str]) -> int:
+    """Run the Hydra app on ``argv``; Hydra's own exit code (0 if it returned)."""
+    saved = sys.argv
+    sys.argv = [PROG, *argv]
+    try:
+        hydra_app()
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else 1
+    except COMPOSE_ERRORS + (ValueError,) as exc:  # e.g. Hydra refusing a flag combination
+        return _bad_input(describe_error(exc))
+    finally:
+        sys.argv = saved
+    return 0
+
+
+def _new_sweep_id() -> str:
+    return _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ") + "-" + secrets.token_hex(3)
+
+
+def _has_key(overrides: Sequence[str], key: str) -> str | None:
+    for o in overrides:
+        k, sep, v = o.lstrip("+~").partition("=")
+        if sep and k == key:
+            return v
+    return None
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Console entry point of ``nhstab-run``; exits with the code described in the module."""
+    sys.exit(run_cli(list(sys.argv[1:] if argv is None else argv)))
+
+
+def run_cli(argv: list[str]) -> int:
+    """:func:`main` without ``sys.exit``: returns the exit code."""
+    from hydra._internal.utils import get_args_parser
+
+    dry_run = "--dry-run" in argv
+    argv = [a for a in argv if a != "--dry-run"]
+    try:
+        args = get_args_parser().parse_args(argv)
+    except SystemExit as exc:  # argparse already printed the usage error
+        return 2 if exc.code else 0
+    if (args.help or args.hydra_help or args.info or args.cfg or args.shell_completion
+            or args.experimental_rerun):
+        return _hydra(argv)  # Hydra's own informational modes
+    if args.config_path is not None:
+        return _bad_input("--config-path is not supported by nhstab-run; use --config-dir DIR "
+                          "to add a directory of configs and --config-name NAME to pick one")
+    config_name = args.config_name or CONFIG_NAME
+    overrides = list(args.overrides) + config_dir_override(args.config_dir)
+    if args.multirun:
+        return _multirun(argv, overrides, config_name, dry_run)
+    return _single(argv, overrides, config_name, dry_run)
+
+
+def _single(argv: list[str], overrides: list[str], config_name: str, dry_run: bool) -> int:
+    try:
+        with hydra_context():
+            cfg = compose_job(overrides, config_name)
+        experiment, meta = experiment_from_config(cfg)
+        prepared = prepare(experiment)
+    except COMPOSE_ERRORS as exc:
+        return _bad_input(describe_error(exc))
+    store = Store(meta["store"]["root"])
+    if dry_run:
+        status = store.stored_status([prepared.run_id]).get(prepared.run_id)
+        runs = 0 if status in FINAL_STATUSES and not meta["store"]["rerun"] else 1
+        _say(f"1 run ({prepared.run_id}): {'stored as ' + status if status else 'not stored'};"
+             f" {runs} would run (dry run: nothing was run)")
+        return 0
+    _LAST.clear()
+    code = _hydra(argv)
+    return _LAST.get("code", code or 1)
+
+
+class _Job:
+    """One composed job of a sweep."""
+
+    __slots__ = ("overrides", "run_id", "meta", "rerun")
+
+    def __init__(self, overrides, run_id, meta, rerun):
+        self.overrides, self.run_id, self.meta, self.rerun = overrides, run_id, meta, rerun
+
+
+def _compose_sweep(overrides: list[str], config_name: str):
+    """Compose every job of a sweep; returns (jobs, first job's config)."""
+    with hydra_context():
+        jobs_ov = expand_sweep(overrides)
+        first = compose_job(jobs_ov[0], config_name)
+        params = first.hydra.sweeper.get("params") or {}
+        if params:
+            jobs_ov = expand_sweep(overrides, [f"{k}={v}" for k, v in params.items()])
+            first = compose_job(jobs_ov[0], config_name)
+        target = str(first.hydra.sweeper.get("_target_", ""))
+        if not target.endswith("BasicSweeper"):
+            return None, first
+        jobs = []
+        for i, ov in enumerate(jobs_ov):
+            cfg = first if i == 0 else compose_job(ov, config_name)
+            experiment, meta = experiment_from_config(cfg)
+            try:
+                rid = _run_id(experiment)
+            except ConfigError as exc:
+                raise ConfigError(f"{exc} [job {i}: {' '.join(ov) or 'no overrides'}]") from None
+            jobs.append(_Job(ov, rid, meta, bool(meta["store"]["rerun"])))
+    return jobs, first
+
+
+def _run_id(experiment: dict) -> str:
+    from nhstab.store import run_id
+
+    return run_id(normalize_experiment(experiment))
+
+
+def _check_launcher(first: DictConfig) -> str | None:
+    target = str(first.hydra.launcher.get("_target_", ""))
+    module, _, name = target.rpartition(".")
+    try:
+        import importlib
+
+        getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError, ValueError):
+        choice = first.hydra.runtime.choices.get("hydra/launcher")
+        return (f"hydra/launcher={choice}: its launcher class {target!r} cannot be imported;"
+                " install its plugin or choose basic, joblib, submitit_local or submitit_slurm")
+    return None
+
+
+def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: bool) -> int:
+    try:
+        jobs, first = _compose_sweep(overrides, config_name)
+    except COMPOSE_ERRORS as exc:
+        return _bad_input(describe_error(exc))
+    problem = _check_launcher(first)
+    if problem:
+        return _bad_input(problem)
+    sweep_id = _has_key(overrides, "sweep.id") or first.sweep.id or _new_sweep_id()
+    extra = [] if _has_key(overrides, "sweep.id") else [f"sweep.id={quote_value(sweep_id)}"]
+    sweep_dir = str(first.hydra.sweep.dir)
+    if _has_key(overrides, "hydra.sweep.dir") is None:
+        extra.append(f"hydra.sweep.dir={quote_value(sweep_dir)}")
+    if jobs is None:  # another sweeper (e.g. the batched one) does its own bookkeeping
+        store = Store(first.store.root)
+        code = _hydra(argv + extra + (["sweep.dry_run=true"] if dry_run else []))
+        if dry_run:
+            return code
+        return _finish_sweep(store, sweep_id, first, None, code, sweep_dir)
+    roots = {os.path.abspath(j.meta["store"]["root"]) for j in jobs}
+    if len(roots) > 1:
+        return _bad_input("store.root differs between the jobs of one sweep ("
+                          + ", ".join(sorted(roots)) + "); a sweep writes one store")
+    store = Store(jobs[0].meta["store"]["root"])
+    ids = list(dict.fromkeys(j.run_id for j in jobs))
+    rerun = {j.run_id for j in jobs if j.rerun}
+    before = store.stored_status(ids)
+    skip = [r for r in ids if before.get(r) in FINAL_STATUSES and r not in rerun]
+    retry = [r for r in ids if before.get(r) == "failed"]
+    todo = [r for r in ids if r not in set(skip)]
+    dup = len(jobs) - len(ids)
+    _say(f"sweep {sweep_id}: {len(jobs)} job(s), {len(ids)} distinct run(s)"
+         + (f" ({dup} job(s) repeat another's experiment)" if dup else "")
+         + f"; {len(skip)} already stored (skipped), {len(todo)} to run"
+         + (f" ({len(retry)} failed before, retried)" if retry else "")
+         + (f"; store {store.root}" if not dry_run else ""))
+    if dry_run:
+        _say(f"dry run: nothing was run ({len(ids)} runs in the sweep, {len(skip)} stored, "
+             f"{len(todo)} would run)")
+        return 0
+    meta = _sweep_meta(argv, overrides, first, len(jobs))
+    store.write_sweep_manifest(sweep_id, ids, dict(meta, state="running"))
+    code = 0
+    if todo:
+        with _Progress(store, sweep_id, len(todo)):
+            code = _hydra(argv + extra)
+    else:
+        _say("nothing to run: every run of the sweep is already stored")
+    return _finish_sweep(store, sweep_id, first, ids, code, sweep_dir, skipped_before=set(skip),
+                         meta=meta)
+
+
+def _sweep_meta(argv: list[str], overrides: list[str], first: DictConfig, n_jobs: int) -> dict:
+    return {
+        "command": " ".join([PROG, *argv]),
+        "overrides": list(overrides),
+        "n_jobs": n_jobs,
+        "launcher": str(first.hydra.runtime.choices.get("hydra/launcher")),
+        "sweeper": str(first.hydra.runtime.choices.get("hydra/sweeper")),
+        "hydra_sweep_dir": str(first.hydra.sweep.dir),
+    }
+
+
+def _wait_for_busy(store: Store, missing: list[str]) -> list[str]:
+    """Wait while runs of this sweep are held by other live processes; return those still
+    missing once nobody holds them."""
+    from nhstab.store import claims
+
+    said = False
+    while missing:
+        held = []
+        for rid in missing:
+            info, age = claims.holder(store.root / "claims" / f"{rid}.claim")
+            if age is not None and not claims.stale_holder(info, age, store.stale_after):
+                held.append(rid)
+        if not held:
+            break
+        if not said:
+            _say(f"waiting for {len(held)} run(s) of this sweep that another process is running")
+            said = True
+        time.sleep(0.5)
+        status = store.stored_status(missing)
+        missing = [r for r in missing if r not in status]
+    return missing
+
+
+def sweep_summary(store: Store, sweep_id: str, run_ids: Sequence[str] | None = None,
+                  skipped_before: set[str] | frozenset = frozenset()) -> dict:
+    """Counts of a sweep from the store: ``ok``, ``diverged``, ``left_domain``, ``failed``,
+    ``skipped`` (stored before, or by another process), ``missing``, and the failed runs'
+    ``(run_id, message)``. ``run_ids`` defaults to the sweep manifest's."""
+    ids = list(run_ids) if run_ids is not None else store.sweep_run_ids(sweep_id)
+    status = store.stored_status(ids)
+    mine = store.query("SELECT run_id FROM runs WHERE sweep_id = "
+                       + "'" + sweep_id.replace("'", "''") + "'")
+    ran = set(mine["run_id"].astype(str)) if len(mine) else set()
+    counts = {k: 0 for k in ("ok", "diverged", "left_domain", "failed", "skipped", "missing")}
+    failed = []
+    for rid in ids:
+        st = status.get(rid)
+        if st is None:
+            counts["missing"] += 1
+        elif st == "failed":
+            counts["failed"] += 1
+            failed.append(rid)
+        elif rid in ran and rid not in skipped_before:
+            counts[st] += 1
+        else:
+            counts["skipped"] += 1
+    messages = []
+    if failed:
+        quoted = ", ".join("'" + r + "'" for r in failed[:50])
+        df = store.query(f"SELECT run_id, message FROM runs WHERE run_id IN ({quoted})")
+        msg = dict(zip(df["run_id"].astype(str), df["message"], strict=True))
+        messages = [(r, msg.get(r)) for r in failed]
+    return {"counts": counts, "failed": messages,
+            "missing": [r for r in ids if r not in status]}
+
+
+def _finish_sweep(store: Store, sweep_id: str, first: DictConfig, ids: list[str] | None,
+                  hydra_code: int, sweep_dir: str, *, skipped_before=frozenset(),
+                  meta: dict | None = None) -> int:
+    try:
+        if ids is None:
+            ids = store.sweep_run_ids(sweep_id)
+            meta = store.sweep_meta(sweep_id)
+    except KeyError:
+        _say(f"{PROG}: the sweeper wrote no manifest for sweep {sweep_id}", err=True)
+        return hydra_code or 1
+    missing = [r for r in ids if r not in store.stored_status(ids)]
+    if missing:
+        _wait_for_busy(store, missing)
+    summary = sweep_summary(store, sweep_id, ids, set(skipped_before))
+    c = summary["counts"]
+    _say(f"sweep {sweep_id}: {c['ok']} ok, {c['diverged']} diverged, {c['left_domain']} "
+         f"left_domain, {c['failed']} failed, {c['skipped']} skipped (already stored)"
+         + (f", {c['missing']} missing (not stored: a job crashed or was killed)"
+            if c["missing"] else ""))
+    for rid, msg in summary["failed"]:
+        _say(f"  failed {rid}: {msg}")
+    for rid in summary["missing"][:20]:
+        _say(f"  missing {rid}")
+    meta = dict(meta or {}, state="finished", counts=c, hydra_exit_code=hydra_code)
+    path = store.write_sweep_manifest(sweep_id, list(ids), plain_meta(meta))
+    _say(f"sweep manifest: {path}")
+    try:
+        store.compact()
+    except Exception as exc:  # noqa: BLE001 - compaction is an optimization, runs are stored
+        _say(f"{PROG}: warning: compaction failed ({type(exc).__name__}: {exc}); run "
+             "`nhstab compact` later", err=True)
+    code = 1 if (c["failed"] or c["missing"] or hydra_code) else 0
+    if first.report.enabled:
+        code = max(code, _sweep_report(store, sweep_id, ids, first, sweep_dir))
+    return code
+
+
+def _sweep_report(store: Store, sweep_id: str, ids: list[str], first: DictConfig,
+                  sweep_dir: str) -> int:
+    from omegaconf import OmegaConf
+
+    import reports
+
+    out = first.report.output or os.path.join(sweep_dir, "report.html")
+    stored = [r for r in ids if r in store.stored_status(ids)]
+    try:
+        path = reports.build_report(
+            store, stored, title=f"Sweep {sweep_id}", command=" ".join([PROG, *sys.argv[1:]]),
+            out_path=out, sweep_id=sweep_id,
+            options=OmegaConf.to_container(first.report.options, resolve=True))
+    except ValueError as exc:
+        _say(f"{PROG}: report not written: {exc}", err=True)
+        return 1
+    _say(f"report: {path}")
+    return 0
+
+
+class _Progress:
+    """A tqdm bar (rate, ETA) fed by polling the store for this sweep's records, so it works
+    for every launcher, including workers on other machines. Only on a terminal."""
+
+    def __init__(self, store: Store, sweep_id: str, total: int):
+        self.store, self.sweep_id, self.total = store, sweep_id, total
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._bar = None
+
+    def __enter__(self):
+        if not sys.stderr.isatty():
+            return self
+        from tqdm import tqdm
+
+        self._bar = tqdm(total=self.total, unit="run", desc="sweep", dynamic_ncols=True,
+                         file=sys.stderr)
+        self._thread = threading.Thread(target=self._poll, daemon=True)
+        self._thread.start()
+        return self
+
+    def _count(self) -> int:
+        sid = self.sweep_id.replace("'", "''")
+        df = self.store.query("SELECT count(DISTINCT run_id) AS n FROM runs WHERE sweep_id = "
+                              f"'{sid}'")
+        return int(df["n"].iloc[0])
+
+    def _poll(self) -> None:
+        interval = 0.5
+        while not self._stop.wait(interval):
+            t0 = time.time()
+            try:
+                n = self._count()
+            except Exception:  # noqa: BLE001 - a progress bar must never break a sweep
+                continue
+            interval = max(0.5, 5 * (time.time() - t0))
+            self._bar.update(max(0, min(n, self.total) - self._bar.n))
+
+    def __exit__(self, *exc):
+        if self._bar is None:
+            return False
+        self._stop.set()
+        self._thread.join(timeout=5)
+        try:
+            self._bar.update(max(0, min(self._count(), self.total) - self._bar.n))
+        except Exception:  # noqa: BLE001
+            pass
+        self._bar.close()
+        return False
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,325 @@
+"""``nhstab``: query and maintain the results store, and write reports (docs/cli.md).
+
+Subcommands (each takes ``--store DIR``, default ``./results``)::
+
+    nhstab query "SQL" [--format table|csv|json|parquet] [-o FILE]
+    nhstab runs list [--where SQL] [--limit N] [--format ...]
+    nhstab runs show RUN_ID          (a unique prefix is enough)
+    nhstab runs verify [--deep]      (exit 1 when a problem is found)
+    nhstab runs gc
+    nhstab compact
+    nhstab report [--sweep ID] [--where SQL] [RUN_ID ...] [-o report.html]
+
+Further subcommands plug in without touching this file's commands: a module listed in
+:data:`PLUGIN_COMMANDS` that exists (e.g. ``runner/reproduce.py`` for ``nhstab reproduce``)
+defines ``add_parser(subparsers, parents)``, which adds its subparser and sets
+``func=callable(args) -> int`` as its default; modules that do not exist add nothing.
+
+Exit codes: 0 success, 1 the command found a problem (``runs verify``) or failed, 2 bad input
+(bad SQL, unknown run id, missing store).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+__all__ = ["main", "build_parser", "PLUGIN_COMMANDS"]
+
+PROG = "nhstab"
+DEFAULT_STORE = "./results"
+#: optional subcommand modules: name -> module that defines ``add_parser(subparsers, parents)``
+PLUGIN_COMMANDS = {"reproduce": "runner.reproduce"}
+FORMATS = ("table", "csv", "json", "parquet")
+#: columns ``runs list`` shows by default (those the store has)
+LIST_COLUMNS = ("run_id", "status", "case", "plant", "controller", "fidelity", "ic_mapping",
+                "adaptation", "settling_s", "final_norm", "max_abs_theta_deg", "sweep_id",
+                "recorded_at")
+
+
+class CommandError(Exception):
+    """Bad input to a subcommand; printed as one line, exit code 2."""
+
+
+def _open_store(root: str, *, must_exist: bool = True):
+    from nhstab.store import Store
+
+    path = Path(root)
+    if must_exist and not (path / "STORE.json").exists():
+        raise CommandError(f"--store {root}: no results store there (run nhstab-run first, or "
+                           "pass --store DIR)")
+    try:
+        return Store(path)
+    except ValueError as exc:
+        raise CommandError(f"--store {root}: {exc}") from None
+
+
+def _sql(store, sql: str):
+    import duckdb
+
+    try:
+        return store.query(sql)
+    except (duckdb.Error, ValueError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CommandError(f"query failed: {first}") from None
+
+
+def _table(df) -> str:
+    import pandas as pd
+
+    if df.empty:
+        return "(no rows)" if len(df.columns) == 0 else \
+            "  ".join(map(str, df.columns)) + "\n(no rows)"
+    df = df.copy()
+    for c in df.columns:  # missing text is blank; missing numbers stay NaN (and inf is inf)
+        if df[c].dtype == object or pd.api.types.is_string_dtype(df[c]):
+            df[c] = df[c].astype(object).where(df[c].notna(), "")
+    with pd.option_context("display.max_colwidth", 60, "display.width", 10_000,
+                           "display.max_columns", None, "display.max_rows", None):
+        return df.to_string(index=False)
+
+
+def _emit(df, fmt: str, out: str | None) -> None:
+    """Write a frame in a format: aligned table, CSV (inf -> empty), JSON (inf -> null), or
+    Parquet (needs ``-o``)."""
+    from nhstab.store import to_csv, to_json
+
+    if fmt == "parquet":
+        if not out:
+            raise CommandError("--format parquet needs -o FILE")
+        df.to_parquet(out, index=False)
+        print(f"wrote {len(df)} row(s) to {out}")
+        return
+    text = {"table": _table, "csv": to_csv, "json": lambda d: to_json(d, indent=1)}[fmt](df)
+    if out:
+        Path(out).write_text(text if text.endswith("\n") else text + "\n")
+        print(f"wrote {len(df)} row(s) to {out}")
+    else:
+        sys.stdout.write(text if text.endswith("\n") else text + "\n")
+
+
+# --------------------------------------------------------------------------------------------
+# Subcommands
+# --------------------------------------------------------------------------------------------
+def cmd_query(args) -> int:
+    store = _open_store(args.store)
+    _emit(_sql(store, args.sql), args.format, args.output)
+    return 0
+
+
+def cmd_runs_list(args) -> int:
+    store = _open_store(args.store)
+    have = set(_sql(store, "SELECT * FROM runs LIMIT 0").columns)
+    cols = [c.strip() for c in args.columns.split(",")] if args.columns else [
+        c for c in LIST_COLUMNS if c in have]
+    unknown = [c for c in cols if c not in have]
+    if unknown:
+        raise CommandError(f"--columns: no such column(s) {', '.join(unknown)} in runs")
+    where = f" WHERE ({args.where})" if args.where else ""
+    limit = f" LIMIT {int(args.limit)}" if args.limit and args.limit > 0 else ""
+    quoted = ", ".join('"' + c.replace('"', '""') + '"' for c in cols)
+    df = _sql(store, f"SELECT {quoted} FROM runs{where} ORDER BY recorded_at, run_id{limit}")
+    total = int(_sql(store, f"SELECT count(*) AS n FROM runs{where}")["n"].iloc[0])
+    _emit(df, args.format, args.output)
+    if args.format == "table" and not args.output and total > len(df):
+        print(f"({len(df)} of {total} runs shown; --limit 0 shows all)")
+    return 0
+
+
+def _resolve_id(store, prefix: str) -> str:
+    from nhstab.store.segments import check_run_id
+
+    try:
+        check_run_id(prefix, "RUN_ID")
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    df = _sql(store, f"SELECT run_id FROM runs WHERE starts_with(run_id, '{prefix}')")
+    ids = sorted(set(df["run_id"].astype(str)))
+    if not ids:
+        raise CommandError(f"RUN_ID {prefix!r}: no stored run has this id (or prefix)")
+    if prefix in ids:
+        return prefix
+    if len(ids) > 1:
+        raise CommandError(f"RUN_ID {prefix!r} is ambiguous: {', '.join(ids[:10])}")
+    return ids[0]
+
+
+def cmd_runs_show(args) -> int:
+    store = _open_store(args.store)
+    rid = _resolve_id(store, args.run_id)
+    df = _sql(store, f"SELECT * FROM runs WHERE run_id = '{rid}'")
+    if args.format != "table":
+        _emit(df, args.format, args.output)
+        return 0
+    from nhstab.store import to_records
+
+    rec = to_records(df)[0]
+    config = rec.pop("config", None)
+    tb = rec.pop("traceback", None)
+    rec = {k: v for k, v in rec.items() if v is not None}  # columns of other laws/plants
+    width = max(len(k) for k in rec)
+    lines = [f"{k:<{width}}  {v}" for k, v in rec.items()]
+    if config:
+        try:
+            config = json.dumps(json.loads(config), indent=2, sort_keys=True)
+        except ValueError:
+            pass
+        lines += ["", "config (the experiment; its hash is the run id):", config]
+    if tb:
+        lines += ["", "traceback:", tb.rstrip()]
+    print("\n".join(lines))
+    return 0
+
+
+def cmd_runs_verify(args) -> int:
+    store = _open_store(args.store)
+    problems = store.verify(deep=args.deep)
+    for p in problems:
+        print(p)
+    if problems:
+        print(f"{len(problems)} problem(s) found in {store.root} (`nhstab runs gc` removes "
+              "leftovers and stale claims; corrupt segments need their runs re-run)")
+        return 1
+    n = int(_sql(store, "SELECT count(*) AS n FROM runs")["n"].iloc[0])
+    print(f"store {store.root}: no problem found ({n} runs{', deep check' if args.deep else ''})")
+    return 0
+
+
+def cmd_runs_gc(args) -> int:
+    store = _open_store(args.store)
+    summary = store.gc()
+    left = summary.pop("left_alone", [])
+    print("gc: " + ", ".join(
+        f"{k.replace('_', ' ')} {v:.2f}" if isinstance(v, float) else f"{k.replace('_', ' ')} {v}"
+        for k, v in summary.items() if not isinstance(v, dict | list)))
+    for item in left:
+        print(f"left alone: {item}")
+    return 0
+
+
+def cmd_compact(args) -> int:
+    store = _open_store(args.store)
+    info = store.compact()
+    if info.get("skipped"):
+        print(f"compact: skipped ({info['skipped']})")
+    elif info.get("changed"):
+        print(f"compact: generation {info.get('generation')}, {info.get('runs')} runs from "
+              f"{info.get('segments')} segment(s) in {info.get('seconds', 0):.2f} s")
+    else:
+        print("compact: already compact")
+    return 0
+
+
+def cmd_report(args) -> int:
+    import reports
+
+    store = _open_store(args.store)
+    try:
+        ids = reports.select_runs(store, sweep=args.sweep, where=args.where,
+                                  run_ids=args.run_ids or None)
+        if not ids:
+            raise CommandError("the selection is empty (check --sweep, --where and the run ids)")
+        title = args.title or (f"Sweep {args.sweep}" if args.sweep else f"{len(ids)} runs")
+        options = json.loads(args.options) if args.options else None
+        path = reports.build_report(store, ids, title=title,
+                                    command=" ".join([PROG, *sys.argv[1:]]),
+                                    out_path=args.output, sweep_id=args.sweep, options=options)
+    except KeyError as exc:
+        raise CommandError(str(exc.args[0]) if exc.args else str(exc)) from None
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    print(f"report: {path} ({len(ids)} runs)")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# Parser
+# --------------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--store", default=argparse.SUPPRESS, metavar="DIR",
+                        help=f"results store root (default {DEFAULT_STORE})")
+    fmt = argparse.ArgumentParser(add_help=False)
+    fmt.add_argument("--format", "-f", choices=FORMATS, default="table",
+                     help="output format (default: aligned table; json writes inf as null, csv"
+                          " as an empty field)")
+    fmt.add_argument("-o", "--output", metavar="FILE", help="write to FILE instead of stdout")
+
+    parser = argparse.ArgumentParser(prog=PROG, description="Query and maintain the nhstab "
+                                     "results store (docs/cli.md). Runs are made by nhstab-run.")
+    parser.add_argument("--store", default=DEFAULT_STORE, metavar="DIR",
+                        help=f"results store root (default {DEFAULT_STORE}); also accepted after"
+                             " the subcommand")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("query", parents=[common, fmt], help="run SQL (DuckDB) over the views "
+                       "runs and trajectories")
+    p.add_argument("sql", help='e.g. "SELECT controller, avg(settling_s) FROM runs GROUP BY 1"')
+    p.set_defaults(func=cmd_query)
+
+    runs = sub.add_parser("runs", help="list, show, verify or clean up stored runs")
+    rsub = runs.add_subparsers(dest="runs_command", required=True, metavar="ACTION")
+    p = rsub.add_parser("list", parents=[common, fmt], help="one line per run")
+    p.add_argument("--where", metavar="SQL", help="condition on runs, e.g. \"status = 'ok'\"")
+    p.add_argument("--limit", type=int, default=50, help="rows to show (0 = all; default 50)")
+    p.add_argument("--columns", metavar="A,B,...", help="columns to show")
+    p.set_defaults(func=cmd_runs_list)
+    p = rsub.add_parser("show", parents=[common, fmt], help="every column of one run")
+    p.add_argument("run_id", metavar="RUN_ID", help="a run id or a unique prefix")
+    p.set_defaults(func=cmd_runs_show)
+    p = rsub.add_parser("verify", parents=[common], help="find incomplete or corrupt runs "
+                        "(exit 1 if any)")
+    p.add_argument("--deep", action="store_true", help="also decode every row group")
+    p.set_defaults(func=cmd_runs_verify)
+    p = rsub.add_parser("gc", parents=[common], help="remove leftovers of killed writers, stale "
+                        "claims and superseded records")
+    p.set_defaults(func=cmd_runs_gc)
+
+    p = sub.add_parser("compact", parents=[common], help="merge run records into one file "
+                       "(fast queries; nhstab-run does this after every sweep)")
+    p.set_defaults(func=cmd_compact)
+
+    p = sub.add_parser("report", parents=[common], help="self-contained HTML comparison report "
+                       "of stored runs")
+    p.add_argument("run_ids", nargs="*", metavar="RUN_ID", help="runs to include")
+    p.add_argument("--sweep", metavar="ID", help="the runs of a sweep (its manifest)")
+    p.add_argument("--where", metavar="SQL", help="condition on runs")
+    p.add_argument("--title", help="page title")
+    p.add_argument("--options", metavar="JSON", help='report options, e.g. \'{"sweep_threshold":'
+                   ' 50}\'')
+    p.add_argument("-o", "--output", default="report.html", metavar="FILE",
+                   help="HTML file to write (default report.html)")
+    p.set_defaults(func=cmd_report)
+
+    for name, module in PLUGIN_COMMANDS.items():
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            if exc.name != module:
+                raise
+            continue
+        mod.add_parser(sub, [common])
+        assert name in sub.choices, f"{module}.add_parser did not add {name!r}"
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Console entry point of ``nhstab``."""
+    sys.exit(run(argv))
+
+
+def run(argv: Sequence[str] | None = None) -> int:
+    """:func:`main` without ``sys.exit``: the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    try:
+        return int(args.func(args) or 0)
+    except CommandError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:  # e.g. `nhstab query ... | head`
+        return 0

@@ -1,0 +1,197 @@
+"""Hydra's side of the runner: composing configs, expanding sweeps, turning errors into text.
+
+This is the only runner module besides :mod:`runner.app` that imports Hydra or OmegaConf.
+:func:`experiment_from_config` is where a composed ``DictConfig`` stops: it becomes a plain
+experiment dict plus plain metadata (docs/architecture.md).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+from hydra import compose, initialize_config_module
+from hydra.core.global_hydra import GlobalHydra
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.errors import HydraException
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from nhstab.store import EXPERIMENT_KEYS
+
+from .schema import ConfigError, register
+
+__all__ = [
+    "CONFIG_MODULE", "CONFIG_NAME", "experiment_from_config", "hydra_context", "compose_job",
+    "expand_sweep", "describe_error", "COMPOSE_ERRORS", "RUNNER_OVERRIDES", "quote_value",
+]
+
+#: the package holding the config groups (``runner/conf``), found by Hydra as pkg://runner.conf
+CONFIG_MODULE = "runner.conf"
+CONFIG_NAME = "config"
+#: overrides the entry point adds to every job of a sweep (not shown as the user's overrides)
+RUNNER_OVERRIDES = ("sweep.id=", "sweep.dry_run=", "hydra.sweep.dir=")
+#: what composition raises for bad input
+COMPOSE_ERRORS = (HydraException, OmegaConfBaseException, ConfigError)
+
+
+def experiment_from_config(cfg: DictConfig) -> tuple[dict, dict]:
+    """A composed config -> (plain experiment dict, plain metadata dict).
+
+    The experiment holds exactly :data:`nhstab.store.EXPERIMENT_KEYS`, as composed (normalize
+    it with :func:`runner.experiment.normalize_experiment`). The metadata holds ``case``,
+    ``store``, ``sweep``, ``report``, ``disturbance`` (the preset's name) and ``overrides``
+    (the job's command-line overrides).
+
+    Raises
+    ------
+    omegaconf.errors.OmegaConfBaseException
+        If an interpolation cannot be resolved or a value is missing.
+    """
+    keys = [k for k in cfg if k != "hydra"]
+    container = OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=True,
+                                       throw_on_missing=True)
+    if "hydra" in cfg:
+        hydra_node = OmegaConf.to_container(cfg.hydra, resolve=False)
+    else:
+        from hydra.core.hydra_config import HydraConfig
+
+        hydra_node = (OmegaConf.to_container(HydraConfig.get(), resolve=False)
+                      if HydraConfig.initialized() else {})
+    choices = (hydra_node.get("runtime") or {}).get("choices") or {}
+    overrides = (hydra_node.get("overrides") or {}).get("task") or []
+    experiment = {k: container[k] for k in EXPERIMENT_KEYS if k in container}
+    meta = {
+        "case": container.get("case"),
+        "store": container.get("store"),
+        "sweep": container.get("sweep"),
+        "report": container.get("report"),
+        "disturbance": choices.get("disturbance"),
+        "overrides": [o for o in overrides if not str(o).startswith(RUNNER_OVERRIDES)],
+    }
+    return experiment, meta
+
+
+@contextlib.contextmanager
+def hydra_context() -> Iterator[None]:
+    """Hydra initialized on ``runner.conf`` (the compose API); restores the previous state."""
+    register()
+    gh = GlobalHydra.instance()
+    if gh.is_initialized():  # e.g. inside a test that initialized Hydra itself
+        gh.clear()
+    with initialize_config_module(config_module=CONFIG_MODULE, version_base="1.3"):
+        yield
+
+
+def compose_job(overrides: Sequence[str], config_name: str = CONFIG_NAME) -> DictConfig:
+    """Compose one job's config (with the ``hydra`` node) inside :func:`hydra_context`."""
+    return compose(config_name=config_name, overrides=list(overrides), return_hydra_config=True)
+
+
+def expand_sweep(overrides: Sequence[str], params: Sequence[str] = ()) -> list[list[str]]:
+    """The jobs of a ``-m`` sweep, each a list of overrides, in the order Hydra's basic sweeper
+    runs them (its own ``split_arguments``): ``params`` (``hydra.sweeper.params``) first, then
+    the command line, a later key replacing an earlier one."""
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+
+    loader = GlobalHydra.instance().config_loader() if GlobalHydra.instance().is_initialized() \
+        else None
+    parser = OverridesParser.create(config_loader=loader)
+    parsed = parser.parse_overrides(list(params) + list(overrides))
+    return BasicSweeper.split_arguments(parsed, None)[0]
+
+
+_NOISE = (
+    "Config search path", "provider=", "reference_type", "object_type",
+    "Set the environment variable HYDRA_FULL_ERROR", "full_key:",
+)
+
+
+def _lines(text: str) -> list[str]:
+    out: list[str] = []
+    pending: list[str] | None = None
+    for raw in text.splitlines():
+        line = raw.strip()
+        if not line or line.startswith(_NOISE):
+            if line.startswith("Config search path"):
+                break
+            continue
+        if line.startswith("In '") and "': " in line:  # "In 'config': Could not find ..."
+            line = line.split("': ", 1)[1]
+        if pending is not None and raw.startswith(("\t", "    ")):
+            pending.append(line)
+            continue
+        if pending is not None:
+            out[-1] += " " + ", ".join(pending)
+            pending = None
+        out.append(line)
+        if line.endswith(":"):
+            pending = []
+    if pending:
+        out[-1] += " " + ", ".join(pending)
+    return out
+
+
+def describe_error(exc: BaseException) -> str:
+    """One paragraph from a composition or validation error and its causes (no traceback)."""
+    seen: list[str] = []
+    e: BaseException | None = exc
+    while e is not None:
+        for line in _lines(str(e)):
+            line = line.rstrip(".")
+            if line and "$VALUE" not in line and not any(line in s for s in seen):
+                seen.append(line)
+        e = _next(e)
+    full_key = _full_key(exc)
+    text = ". ".join(seen) + "."
+    if full_key and full_key not in text:
+        text += f" (key: {full_key})"
+    return text
+
+
+def _next(e: BaseException) -> BaseException | None:
+    """The exception ``e`` was raised from (``raise ... from None`` ends the chain)."""
+    if e.__cause__ is not None:
+        return e.__cause__
+    return None if e.__suppress_context__ else e.__context__
+
+
+def _full_key(exc: BaseException) -> str | None:
+    e: BaseException | None = exc
+    while e is not None:
+        key = getattr(e, "full_key", None)
+        if key:
+            return str(key)
+        e = _next(e)
+    return None
+
+
+_SAFE = re.compile(r"^[A-Za-z0-9_./:+-]*$")
+
+
+def quote_value(value: str) -> str:
+    """A string as a Hydra override value (quoted unless it is plainly safe)."""
+    if _SAFE.match(value):
+        return value
+    return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+def config_dir_override(config_dir: str | None) -> list[str]:
+    """``--config-dir DIR`` as the search-path override the compose API understands."""
+    if not config_dir:
+        return []
+    return [f"hydra.searchpath=[{quote_value('file://' + os.path.abspath(config_dir))}]"]
+
+
+def plain_meta(value: Any) -> Any:
+    """A metadata value as JSON-ready data (for sweep manifests)."""
+    if isinstance(value, dict):
+        return {str(k): plain_meta(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [plain_meta(v) for v in value]
+    if isinstance(value, float) and value != value:
+        return None
+    return value

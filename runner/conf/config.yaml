@@ -1,0 +1,29 @@
+# Primary config of nhstab-run (docs/configs.md). One folder per swappable thing; a thesis case
+# (case=bs_ppr_1 ... asmcbf_fl_1) is a `_global_` preset that picks plant, controller and IC.
+#
+# The run id hashes exactly plant, controller, fidelity, disturbance, ic, sim and metrics
+# (docs/architecture.md); case, store, sweep, report and hydra are metadata.
+defaults:
+  - nhstab_schema          # structured schema (runner/schema.py): types and keys checked
+  - plant: ppr
+  - controller: backstepping
+  - fidelity: thesis
+  - disturbance: none
+  - ic: fixed
+  - sim: default
+  - metrics: default
+  - store: default
+  - report: default
+  - case: none
+  # specializing config: gains that depend on the case *and* the law (gains/<case>_<law>.yaml);
+  # a law without a file for the chosen case keeps its own defaults (controller/<law>.yaml)
+  - optional gains: ${case}_${controller}
+  - _self_
+
+sweep:
+  id: null        # sweep id of a -m run; nhstab-run generates one unless you set it
+  dry_run: false  # set by `nhstab-run -m ... --dry-run`
+
+hydra:
+  job:
+    chdir: false

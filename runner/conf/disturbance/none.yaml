@@ -1,0 +1,6 @@
+# No disturbance.
+defaults:
+  - disturbance_schema
+  - _self_
+terms: []
+bias: 0.0

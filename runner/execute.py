@@ -1,0 +1,392 @@
+"""Run experiments and write them to the store: the one execution path of every sweeper.
+
+:func:`run_experiments` takes plain experiment dicts (docs/architecture.md), groups the valid
+ones into batches that :func:`nhstab.simulate` can run together, and returns one flat record
+per experiment plus the long trajectory table. It never raises for a bad experiment: an
+experiment that fails to build (invalid parameters, singular chart, IC outside the chart
+domain) or whose batch raises while simulating becomes a ``failed`` record carrying its message
+and traceback, and the others are unaffected.
+
+:func:`run_and_store` adds the store: it skips runs already stored with a final status
+(``ok``, ``diverged``, ``left_domain``) unless ``rerun``, claims the rest (exactly once under
+concurrent sweeps), and writes each batch as one segment inside its claim.
+
+Record columns (docs/store.md, "runs columns"): ``run_id``, ``status``, ``message``,
+``traceback``, ``config`` (the experiment as JSON), the flattened config
+(:func:`runner.experiment.config_columns`), every metric of :data:`nhstab.METRIC_NAMES`,
+metadata (``case``, ``claimed_settling_s``, ``claimed_surface_s``, ``trivial_ic``,
+``disturbance``, ``overrides``, ``sweep_id``) and provenance (:func:`provenance`).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import functools
+import hashlib
+import json
+import os
+import platform
+import socket
+import subprocess
+import time
+import traceback as _tb
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+import nhstab
+from nhstab.store import Store, run_id
+
+from .experiment import Prepared, config_columns, normalize_experiment, prepare
+from .schema import ConfigError
+
+__all__ = [
+    "RunOutput", "StoreOutcome", "run_experiments", "run_and_store", "provenance",
+    "metadata_columns",
+]
+
+_PACKAGES = ("numpy", "scipy", "numba", "pandas", "pyarrow", "duckdb", "hydra-core",
+             "omegaconf")
+
+
+@functools.lru_cache(maxsize=1)
+def _git() -> tuple[str | None, bool | None]:
+    """(HEAD sha, dirty) of the checkout nhstab runs from; (None, None) outside a git tree."""
+    root = Path(nhstab.__file__).resolve().parent.parent
+    try:
+        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                             text=True, timeout=10, check=True).stdout.strip()
+        top = subprocess.run(["git", "-C", str(root), "rev-parse", "--show-toplevel"],
+                             capture_output=True, text=True, timeout=10, check=True)
+        if Path(top.stdout.strip()).resolve() != root:
+            return None, None  # an installed copy inside some other repository
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
+                                "--untracked-files=no"], capture_output=True, text=True,
+                               timeout=10, check=True).stdout.strip() != ""
+        return sha, dirty
+    except (OSError, subprocess.SubprocessError):
+        return None, None
+
+
+@functools.lru_cache(maxsize=1)
+def _versions() -> str:
+    out = {"python": platform.python_version(), "nhstab": nhstab.__version__}
+    for name in _PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return json.dumps(out, sort_keys=True)
+
+
+def provenance() -> dict:
+    """Provenance columns shared by every record of this process (metadata, never in the id).
+
+    ``nhstab_version``, ``source_hash``, ``git_sha`` and ``git_dirty`` (of the checkout nhstab
+    runs from; null for an installed copy), ``versions`` (JSON: python and key packages),
+    ``host``, ``pid``.
+    """
+    sha, dirty = _git()
+    return {
+        "nhstab_version": nhstab.__version__, "source_hash": nhstab.source_hash(),
+        "git_sha": sha, "git_dirty": dirty, "versions": _versions(),
+        "host": socket.gethostname(), "pid": os.getpid(),
+    }
+
+
+def metadata_columns(meta: Mapping | None) -> dict:
+    """Record columns from an experiment's metadata (``case``, ``disturbance``, ``overrides``).
+
+    ``meta`` may hold ``case`` (a dict with ``name``, ``claimed_settling_s``,
+    ``claimed_surface_s``, ``trivial_ic``, or just the name), ``disturbance`` (the label of the
+    disturbance preset) and ``overrides`` (list of command-line overrides).
+    """
+    meta = dict(meta or {})
+    case = meta.get("case")
+    if not isinstance(case, Mapping):
+        case = {"name": case}
+    overrides = meta.get("overrides")
+    return {
+        "case": case.get("name"),
+        "claimed_settling_s": case.get("claimed_settling_s"),
+        "claimed_surface_s": case.get("claimed_surface_s"),
+        "trivial_ic": case.get("trivial_ic"),
+        "disturbance": meta.get("disturbance"),
+        "overrides": None if overrides is None else json.dumps(list(overrides)),
+    }
+
+
+def _utc(ts: float) -> _dt.datetime:
+    return _dt.datetime.fromtimestamp(ts, _dt.UTC)
+
+
+@dataclass
+class RunOutput:
+    """What :func:`run_experiments` returns: one record per experiment, in input order, and
+    the trajectories (``run_id`` + ``SimulationResult.to_frame`` columns; None if no run kept
+    rows)."""
+
+    records: list[dict]
+    trajectories: pd.DataFrame | None
+
+
+def _fallback_id(experiment: Any) -> str:
+    """Id of an experiment that cannot be normalized (its failed record needs one)."""
+    try:
+        return run_id(experiment)
+    except (TypeError, ValueError):
+        return hashlib.sha256(repr(experiment).encode()).hexdigest()[:16]
+
+
+def _identify(experiment: Any) -> str:
+    """The run id of a plain experiment or a Prepared one; never raises."""
+    if isinstance(experiment, Prepared):
+        return experiment.run_id
+    try:
+        return run_id(normalize_experiment(experiment))
+    except ConfigError:
+        return _fallback_id(experiment)
+
+
+def _failed_record(rid: str, experiment: Any, exc: BaseException, tb: str | None,
+                   ic: np.ndarray | None = None) -> dict:
+    cols: dict[str, Any] = {}
+    cfg = None
+    if isinstance(experiment, dict):
+        try:
+            exp = normalize_experiment(experiment)
+        except ConfigError:
+            exp = experiment
+        try:
+            cols = config_columns(exp, ic)
+            cfg = json.dumps(exp, sort_keys=True, allow_nan=True, default=repr)
+        except (TypeError, ValueError, AttributeError):
+            cols, cfg = {}, None
+    message = str(exc) if isinstance(exc, ConfigError) else f"{type(exc).__name__}: {exc}"
+    rec = {"run_id": rid, "status": "failed", "message": message, "traceback": tb,
+           "config": cfg}
+    rec.update(cols)
+    for name in nhstab.METRIC_NAMES:
+        rec[name] = False if name == "settled" else float("nan")
+    return rec
+
+
+def _ok_records(batch: list[Prepared], result: nhstab.SimulationResult) -> list[dict]:
+    out = []
+    for b, p in enumerate(batch):
+        rec = {"run_id": p.run_id, "status": result.status[b], "message": result.message[b],
+               "traceback": None, "config": json.dumps(p.experiment, sort_keys=True)}
+        rec.update(config_columns(p.experiment, p.ic))
+        for name in nhstab.METRIC_NAMES:
+            v = result.metrics[name][b]
+            rec[name] = bool(v) if name == "settled" else float(v)
+        out.append(rec)
+    return out
+
+
+def _frames(batch: list[Prepared], result: nhstab.SimulationResult) -> pd.DataFrame | None:
+    if not batch[0].sim_kwargs["store_trajectory"]:
+        return None
+    frames = []
+    for b, p in enumerate(batch):
+        df = result.to_frame(b)
+        df.insert(0, "run_id", p.run_id)
+        frames.append(df)
+    return pd.concat(frames, ignore_index=True)
+
+
+def _simulate(batch: list[Prepared]) -> nhstab.SimulationResult:
+    p0 = batch[0]
+    return nhstab.simulate(
+        [p.model for p in batch], [p.controller for p in batch],
+        np.stack([p.x0 for p in batch]), disturbance=[p.disturbance for p in batch],
+        noise_seed=[p.noise_seed for p in batch], **p0.sim_kwargs,
+    )
+
+
+def _timed(records: list[dict], t0: float, t1: float, n: int) -> list[dict]:
+    for rec in records:
+        rec.update({"utc_start": _utc(t0), "utc_end": _utc(t1), "wall_s": t1 - t0,
+                    "batch_size": n})
+    return records
+
+
+def _run_batch(batch: list[Prepared]) -> tuple[list[dict], list[pd.DataFrame]]:
+    """Simulate one compatible batch; on an exception retry run by run, so that only the run
+    that raises is recorded failed."""
+    t0 = time.time()
+    try:
+        result = _simulate(batch)
+    except Exception as exc:  # noqa: BLE001 - isolate the failing run(s) below
+        if len(batch) == 1:
+            p = batch[0]
+            rec = _failed_record(p.run_id, p.experiment, exc, _tb.format_exc(), p.ic)
+            return _timed([rec], t0, time.time(), 1), []
+        recs, frames = [], []
+        for p in batch:
+            r, f = _run_batch([p])
+            recs += r
+            frames += f
+        return recs, frames
+    t1 = time.time()
+    frame = _frames(batch, result)
+    return _timed(_ok_records(batch, result), t0, t1, len(batch)), (
+        [frame] if frame is not None else [])
+
+
+def _prepare_all(experiments: Sequence[Any]) -> list[Prepared | dict]:
+    """Prepared experiments, or the failed record of each one that cannot be built."""
+    out: list[Prepared | dict] = []
+    for exp in experiments:
+        if isinstance(exp, Prepared):
+            out.append(exp)
+            continue
+        t0 = time.time()
+        try:
+            out.append(prepare(exp))
+        except ConfigError as exc:
+            out.append(_timed([_failed_record(_identify(exp), exp, exc, None)], t0, t0, 1)[0])
+        except Exception as exc:  # noqa: BLE001 - a bug in building must not stop a sweep
+            rec = _failed_record(_identify(exp), exp, exc, _tb.format_exc())
+            out.append(_timed([rec], t0, t0, 1)[0])
+    return out
+
+
+def _groups(items: list[Prepared | dict], max_batch: int) -> list[list[int]]:
+    """Indices of failed records (one group), then of compatible batches of <= max_batch."""
+    failed = [i for i, it in enumerate(items) if isinstance(it, dict)]
+    by_key: dict[tuple, list[int]] = {}
+    for i, it in enumerate(items):
+        if isinstance(it, Prepared):
+            by_key.setdefault(it.batch_key, []).append(i)
+    out = [failed] if failed else []
+    for idx in by_key.values():
+        out += [idx[lo:lo + max_batch] for lo in range(0, len(idx), max_batch)]
+    return out
+
+
+def _finish(records: list[dict], metas: list, sweep_id: str | None) -> list[dict]:
+    prov = provenance()
+    for rec, meta in zip(records, metas, strict=True):
+        rec.update(metadata_columns(meta))
+        rec.update(prov)
+        rec["sweep_id"] = sweep_id
+    return records
+
+
+def run_experiments(experiments: Sequence[Any], metas: Sequence[Mapping | None] | None = None,
+                    *, sweep_id: str | None = None, max_batch: int = 4096) -> RunOutput:
+    """Run experiments (plain dicts) in compatible batches; never raises for a bad one.
+
+    Parameters
+    ----------
+    experiments
+        Plain experiment dicts (docs/architecture.md), or :class:`~runner.experiment.Prepared`
+        objects already built by :func:`~runner.experiment.prepare`.
+    metas
+        Per-experiment metadata for :func:`metadata_columns` (``case``, ``disturbance``,
+        ``overrides``), or None.
+    sweep_id
+        Written to every record's ``sweep_id`` column.
+    max_batch
+        Largest number of runs simulated in one call of :func:`nhstab.simulate`.
+
+    Returns
+    -------
+    RunOutput
+        Records in the order of ``experiments``. ``utc_start``, ``utc_end`` and ``wall_s`` are
+        those of the simulate call a run was part of, ``batch_size`` the size of that call.
+    """
+    metas = list(metas) if metas is not None else [None] * len(experiments)
+    if len(metas) != len(experiments):
+        raise ValueError(f"metas: {len(metas)} entries for {len(experiments)} experiments")
+    items = _prepare_all(experiments)
+    records: list[dict | None] = [it if isinstance(it, dict) else None for it in items]
+    frames: list[pd.DataFrame] = []
+    for idx in _groups(items, max_batch):
+        if isinstance(items[idx[0]], dict):
+            continue
+        recs, fr = _run_batch([items[i] for i in idx])
+        for i, rec in zip(idx, recs, strict=True):
+            records[i] = rec
+        frames += fr
+    traj = pd.concat(frames, ignore_index=True) if frames else None
+    return RunOutput(_finish(records, metas, sweep_id), traj)
+
+
+@dataclass
+class StoreOutcome:
+    """What :func:`run_and_store` did with each requested run id.
+
+    ``ran`` maps run id -> status of the record this call wrote; ``stored`` maps run id ->
+    status of the final record found already stored (skipped); ``busy`` lists ids another
+    live process was running (skipped); ``records`` are the records written.
+    """
+
+    run_ids: list[str]
+    ran: dict[str, str] = field(default_factory=dict)
+    stored: dict[str, str] = field(default_factory=dict)
+    busy: list[str] = field(default_factory=list)
+    records: list[dict] = field(default_factory=list)
+
+
+def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
+                  metas: Sequence[Mapping | None] | None = None, *, sweep_id: str | None = None,
+                  rerun: bool = False, max_batch: int = 4096) -> StoreOutcome:
+    """Run the experiments not yet stored and write them to ``store`` (exactly once).
+
+    Parameters
+    ----------
+    store
+        A :class:`nhstab.store.Store` or its root directory.
+    experiments, metas, sweep_id, max_batch
+        As :func:`run_experiments`. Experiments with equal run ids run once.
+    rerun
+        Run even the runs already stored with a final status (``store.rerun=true``).
+
+    Returns
+    -------
+    StoreOutcome
+        ``run_ids`` in input order (one per experiment; an experiment that cannot be
+        normalized gets the id of its failed record).
+
+    Notes
+    -----
+    Runs already stored as ``failed`` are retried. Each batch's segment is written while its
+    runs are claimed, so a concurrent sweep over the same runs skips them (``busy``) or finds
+    them stored; a process killed midway leaves no partial segment and a stale claim that the
+    next sweep takes over.
+    """
+    if not isinstance(store, Store):
+        store = Store(store)
+    metas = list(metas) if metas is not None else [None] * len(experiments)
+    if len(metas) != len(experiments):
+        raise ValueError(f"metas: {len(metas)} entries for {len(experiments)} experiments")
+    ids = [_identify(exp) for exp in experiments]
+    outcome = StoreOutcome(run_ids=ids)
+    first: dict[str, int] = {}
+    for i, rid in enumerate(ids):
+        first.setdefault(rid, i)
+    with store.claim(list(first), skip_stored=not rerun) as mine:
+        outcome.stored = dict(mine.stored)
+        outcome.busy = list(mine.busy)
+        todo = [first[rid] for rid in mine]
+        items = _prepare_all([experiments[i] for i in todo])
+        for idx in _groups(items, max_batch):
+            if isinstance(items[idx[0]], dict):
+                recs, traj = [items[i] for i in idx], None
+            else:
+                recs, frames = _run_batch([items[i] for i in idx])
+                traj = pd.concat(frames, ignore_index=True) if frames else None
+            recs = _finish(recs, [metas[todo[i]] for i in idx], sweep_id)
+            store.write_segment(recs, traj, sweep_id=sweep_id)
+            mine.release([r["run_id"] for r in recs])
+            for rec in recs:
+                outcome.ran[rec["run_id"]] = rec["status"]
+            outcome.records += recs
+    return outcome

@@ -1,0 +1,407 @@
+"""The structured schema of ``nhstab-run``'s config, and the same checks on plain dicts.
+
+Two users, one source of truth:
+
+* Hydra: :func:`register` stores the dataclasses below in Hydra's ConfigStore; every YAML file
+  of a fixed-shape group names its schema in its defaults list (``- sim_schema``), and the
+  primary config starts from ``nhstab_schema``. A wrong type or an unknown key then fails at
+  composition, naming the key (``sim.dt``), before any job runs.
+* Plain dicts (the batched sweeper, ``nhstab reproduce``, tests): :func:`check_section`
+  applies the same dataclasses without Hydra or OmegaConf (an OmegaConf pass costs ~1.5 ms per
+  job), filling defaults and coercing numbers exactly as OmegaConf does, so both paths give the
+  same experiment dict and therefore the same run id.
+
+``plant`` and ``controller`` have no hand-written schema: their keys and types are read from
+the nhstab dataclass that their ``_target_`` names (:func:`check_component`), so there is no
+second registry of plants or laws.
+"""
+
+import dataclasses
+import importlib
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = [
+    "SimConfig", "MetricsConfig", "TermConfig", "DisturbanceConfig", "FixedIC", "RandomBoxIC",
+    "StoreConfig", "SweepConfig", "ReportConfig", "CaseConfig", "RootConfig", "register",
+    "ConfigError", "check_section", "check_component", "IC_KINDS",
+]
+
+
+class ConfigError(ValueError):
+    """Bad input in a config or experiment dict; the message names the key and the value."""
+
+
+# --------------------------------------------------------------------------------------------
+# Fixed-shape groups
+# --------------------------------------------------------------------------------------------
+@dataclass
+class SimConfig:
+    """``sim``: integration settings handed to :func:`nhstab.simulate` (notes §7)."""
+
+    horizon: float = 10.0
+    dt: float = 0.001
+    method: str = "rk4"
+    control: str = "continuous"
+    sample_period: float | None = None
+    output_dt: float | None = 0.01
+    divergence_bound: float = 1.0e6
+    store_trajectory: bool = True
+    #: null, one number, or [v1, v2, w]
+    v_limit: Any = None
+    #: null, one number, or [f_x, f_y]
+    force_limit: Any = None
+    #: one number or six (x1..x6)
+    noise_std: Any = 0.0
+    noise_seed: int = 0
+    rtol: float = 1.0e-9
+    atol: float = 1.0e-11
+
+
+@dataclass
+class MetricsConfig:
+    """``metrics``: the settling band max(eps_rel ||x(0)||_inf, eps_abs) (notes §6)."""
+
+    eps_rel: float = 0.02
+    eps_abs: float = 0.01
+
+
+@dataclass
+class TermConfig:
+    """One disturbance term ``coef * state**power * kind(omega t + phase)`` (notes §4)."""
+
+    channel: str = "d1"
+    coef: float = 0.0
+    kind: str = "const"
+    omega: float = 0.0
+    phase: float = 0.0
+    state: str | None = None
+    power: int = 0
+
+
+@dataclass
+class DisturbanceConfig:
+    """``disturbance``: terms on the chained channels plus a constant x6 bias (notes §4)."""
+
+    terms: list[TermConfig] = field(default_factory=list)
+    bias: float = 0.0
+
+
+@dataclass
+class FixedIC:
+    """``ic=fixed``: thesis notation [x, y, theta, x', y', theta'] and the IC mapping (§1)."""
+
+    kind: str = "fixed"
+    values: list[float] = field(default_factory=lambda: [0.0] * 6)
+    mapping: str | None = None
+
+
+@dataclass
+class RandomBoxIC:
+    """``ic=random_box``: uniform in [low, high] by ``numpy.random.default_rng(seed)``."""
+
+    kind: str = "random_box"
+    seed: int = 0
+    low: list[float] = field(default_factory=lambda: [-1.0, -1.0, -0.5, -0.5, -0.5, -0.5])
+    high: list[float] = field(default_factory=lambda: [1.0, 1.0, 0.5, 0.5, 0.5, 0.5])
+    mapping: str | None = None
+
+
+IC_KINDS = {"fixed": FixedIC, "random_box": RandomBoxIC}
+
+
+@dataclass
+class StoreConfig:
+    """``store``: where runs go, and whether stored runs are run again."""
+
+    root: str = "./results"
+    rerun: bool = False
+
+
+@dataclass
+class SweepConfig:
+    """``sweep``: metadata of a ``-m`` run (never part of a run id)."""
+
+    id: str | None = None
+    dry_run: bool = False
+
+
+@dataclass
+class ReportConfig:
+    """``report``: a comparison report written when a sweep ends (the reports layer)."""
+
+    enabled: bool = False
+    output: str | None = None
+    #: :class:`reports.ReportOptions` as a mapping, e.g. ``{sweep_threshold: 50}``
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class CaseConfig:
+    """``case``: the thesis case a preset reproduces, and its claims (notes §4; metadata)."""
+
+    name: str | None = None
+    claimed_settling_s: float | None = None
+    claimed_surface_s: float | None = None
+    trivial_ic: bool | None = None
+
+
+@dataclass
+class RootConfig:
+    """The primary config. ``plant``/``controller``/``ic`` are checked by their own schemas."""
+
+    plant: Any = None
+    controller: Any = None
+    fidelity: str = "thesis"
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    ic: Any = None
+    sim: SimConfig = field(default_factory=SimConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    store: StoreConfig = field(default_factory=StoreConfig)
+    sweep: SweepConfig = field(default_factory=SweepConfig)
+    report: ReportConfig = field(default_factory=ReportConfig)
+    case: CaseConfig = field(default_factory=CaseConfig)
+
+
+_GROUP_SCHEMAS = {
+    ("sim", "sim_schema"): SimConfig,
+    ("metrics", "metrics_schema"): MetricsConfig,
+    ("disturbance", "disturbance_schema"): DisturbanceConfig,
+    ("ic", "fixed_schema"): FixedIC,
+    ("ic", "random_box_schema"): RandomBoxIC,
+    ("store", "store_schema"): StoreConfig,
+    ("report", "report_schema"): ReportConfig,
+}
+
+
+def register() -> None:
+    """Store the schemas in Hydra's ConfigStore (idempotent). Only the Hydra path calls this."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    cs.store(name="nhstab_schema", node=RootConfig)
+    for (group, name), node in _GROUP_SCHEMAS.items():
+        cs.store(group=group, name=name, node=node)
+
+
+# --------------------------------------------------------------------------------------------
+# The same checks on plain dicts (no Hydra, no OmegaConf)
+# --------------------------------------------------------------------------------------------
+def _number(path: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"{path} = {value!r}: expected a number")
+    return float(value)
+
+
+def _integer(path: str, value: Any) -> int:
+    if isinstance(value, bool):
+        raise ConfigError(f"{path} = {value!r}: expected an integer")
+    if isinstance(value, float) and math.isfinite(value) and value == int(value):
+        return int(value)
+    if not isinstance(value, int):
+        raise ConfigError(f"{path} = {value!r}: expected an integer")
+    return value
+
+
+def _coerce(path: str, value: Any, typ: Any) -> Any:
+    """Coerce ``value`` to the annotation ``typ`` as OmegaConf would; raise ConfigError."""
+    origin = typing.get_origin(typ)
+    if typ is Any:
+        return plain(path, value)
+    if origin is typing.Union or origin is types.UnionType:
+        args = [a for a in typing.get_args(typ) if a is not type(None)]
+        if value is None:
+            return None
+        return _coerce(path, value, args[0])
+    if origin is list:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{path} = {value!r}: expected a list")
+        (item,) = typing.get_args(typ)
+        return [_coerce(f"{path}[{i}]", v, item) for i, v in enumerate(value)]
+    if dataclasses.is_dataclass(typ):
+        return check_section(path, value, typ)
+    if value is None:
+        raise ConfigError(f"{path} = None: expected a value ({getattr(typ, '__name__', typ)})")
+    if typ is float:
+        return _number(path, value)
+    if typ is int:
+        return _integer(path, value)
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path} = {value!r}: expected true or false")
+        return value
+    if typ is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path} = {value!r}: expected a string")
+        return value
+    raise TypeError(f"schema type {typ!r} of {path} is not supported")  # pragma: no cover
+
+
+def plain(path: str, value: Any) -> Any:
+    """``value`` as plain JSON-like data (tuples become lists); raise ConfigError otherwise."""
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    if isinstance(value, list | tuple):
+        return [plain(f"{path}[{i}]", v) for i, v in enumerate(value)]
+    if isinstance(value, dict):
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise ConfigError(f"{path}: key {k!r} must be a string")
+            out[k] = plain(f"{path}.{k}", v)
+        return out
+    if hasattr(value, "item") and getattr(value, "ndim", None) == 0:  # numpy scalar
+        return plain(path, value.item())
+    raise ConfigError(
+        f"{path} = {value!r}: {type(value).__name__} is not plain data (dict, list, str, number,"
+        " bool or null)"
+    )
+
+
+def check_section(path: str, data: Any, schema: type) -> dict:
+    """Check a plain mapping against a schema dataclass; return it complete and coerced.
+
+    Unknown keys are an error naming them; missing keys take the schema's defaults; numbers
+    are coerced as OmegaConf coerces them (``1`` -> ``1.0`` for a float field).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``path.key`` and the offending value.
+    """
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path} = {data!r}: expected a mapping of keys to values")
+    hints = typing.get_type_hints(schema)
+    fields = {f.name: f for f in dataclasses.fields(schema)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(
+            f"{path}: unknown key(s) {', '.join(unknown)} (known: {', '.join(fields)})"
+        )
+    out = {}
+    for name, f in fields.items():
+        if name in data:
+            out[name] = _coerce(f"{path}.{name}", data[name], hints[name])
+        elif f.default is not dataclasses.MISSING:
+            out[name] = plain(f"{path}.{name}", f.default)
+        else:
+            out[name] = _coerce(f"{path}.{name}", f.default_factory(), hints[name])
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# plant and controller: the schema is the nhstab dataclass named by _target_
+# --------------------------------------------------------------------------------------------
+def resolve_target(path: str, target: Any, base: type) -> type:
+    """The nhstab class named by ``path._target_`` (e.g. ``nhstab.PPR``); must subclass ``base``.
+
+    Only classes of the ``nhstab`` package are accepted: the simulation kernel dispatches on
+    the laws and plants it knows (``nhstab/controllers/_dispatch.py``).
+    """
+    what = base.__name__.lower()
+    example = "nhstab.PPR" if what == "plant" else "nhstab.Backstepping"
+    if not isinstance(target, str) or not target.startswith("nhstab.") or "." not in target:
+        raise ConfigError(
+            f"{path}._target_ = {target!r}: expected the dotted name of a nhstab {what} class,"
+            f" e.g. {example}"
+        )
+    module_name, _, attr = target.rpartition(".")
+    try:
+        obj = getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError):
+        raise ConfigError(f"{path}._target_ = {target!r}: no such class") from None
+    if not (isinstance(obj, type) and issubclass(obj, base) and obj is not base):
+        raise ConfigError(f"{path}._target_ = {target!r} is not a nhstab {what} class")
+    return obj
+
+
+def canonical_target(cls: type) -> str:
+    """``nhstab.<Name>`` when the class is exported by nhstab, else its module path."""
+    import nhstab
+
+    if getattr(nhstab, cls.__name__, None) is cls:
+        return f"nhstab.{cls.__name__}"
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def _coerce_annotated(path: str, value: Any, annotation: str) -> Any:
+    """Coerce a value to an nhstab field annotation (nhstab writes them as strings)."""
+    ann = annotation.replace(" ", "")
+    if ann in ("float", "int", "bool", "str"):
+        return _coerce(path, value, {"float": float, "int": int, "bool": bool, "str": str}[ann])
+    if ann in ("float|None", "float | None"):
+        return None if value is None else _number(path, value)
+    if "Switch" in ann:
+        return _switch(path, value)
+    if ann == "tuple":
+        return _numbers_nested(path, value)
+    return plain(path, value)
+
+
+def _numbers_nested(path: str, value: Any) -> Any:
+    if isinstance(value, list | tuple):
+        return [_numbers_nested(f"{path}[{i}]", v) for i, v in enumerate(value)]
+    return _number(path, value)
+
+
+def _switch(path: str, value: Any) -> dict:
+    from nhstab.controllers.switching import Switch
+
+    if isinstance(value, Switch):
+        value = {"kind": value.kind, "width": value.width}
+    if isinstance(value, str):
+        value = {"kind": value}
+    if not isinstance(value, dict):
+        raise ConfigError(f"{path} = {value!r}: expected sign | sat | tanh or {{kind, width}}")
+    unknown = sorted(set(value) - {"kind", "width"})
+    if unknown:
+        raise ConfigError(f"{path}: unknown key(s) {', '.join(unknown)} (known: kind, width)")
+    default = Switch()
+    return {
+        "kind": _coerce(f"{path}.kind", value.get("kind", default.kind), str),
+        "width": _number(f"{path}.width", value.get("width", default.width)),
+    }
+
+
+def component_fields(cls: type) -> dict[str, dataclasses.Field]:
+    """The constructor fields of an nhstab plant or controller dataclass."""
+    return {f.name: f for f in dataclasses.fields(cls) if f.init}
+
+
+def check_component(path: str, data: Any, base: type) -> tuple[type, dict]:
+    """Check ``plant`` or ``controller`` against the nhstab class its ``_target_`` names.
+
+    Returns the class and the complete, coerced section (``_target_`` canonical, every field
+    present: missing optional ones take the class's defaults). Values are not range-checked
+    here; constructing the object does that.
+
+    Raises
+    ------
+    ConfigError
+        Unknown key, missing required key or wrong type, naming ``path.key`` and the value.
+    """
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path} = {data!r}: expected a mapping with a _target_ key")
+    cls = resolve_target(path, data.get("_target_"), base)
+    fields = component_fields(cls)
+    unknown = sorted(set(data) - set(fields) - {"_target_"})
+    if unknown:
+        raise ConfigError(
+            f"{path}: unknown key(s) {', '.join(unknown)} for {canonical_target(cls)}"
+            f" (known: {', '.join(fields)})"
+        )
+    out: dict[str, Any] = {"_target_": canonical_target(cls)}
+    for name, f in fields.items():
+        if name in data:
+            value = data[name]
+        elif f.default is not dataclasses.MISSING:
+            value = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            value = f.default_factory()
+        else:
+            raise ConfigError(f"{path}.{name} is missing ({canonical_target(cls)} needs it)")
+        out[name] = _coerce_annotated(f"{path}.{name}", value, str(f.type))
+    return cls, out

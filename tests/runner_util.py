@@ -1,0 +1,58 @@
+"""Helpers shared by the runner tests (test_configs, test_runner, test_cli)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+#: ``nhstab-run`` exactly as the console script runs it, without relying on PATH
+NHSTAB_RUN = [sys.executable, "-c", "from runner.app import main; main()"]
+NHSTAB = [sys.executable, "-c", "from runner.cli import main; main()"]
+
+#: a backstepping experiment on the PPR as a plain dict, with every default left out
+PLAIN_BS = {
+    "plant": {"_target_": "nhstab.PPR"},
+    "controller": {"_target_": "nhstab.Backstepping", "k1": 1, "k2": 2.1, "k3": 2, "k4": 2.7,
+                   "k5": 1.2, "k6": 1, "k7": 1.2},
+    "fidelity": "thesis",
+    "disturbance": {},
+    "ic": {"values": [0.5, 0.3, 0.2, 0, 0, 0]},
+    "sim": {"horizon": 0.1},
+    "metrics": {},
+}
+
+
+def env() -> dict:
+    """Environment of a subprocess: no Hydra full errors, the tests' numba cache."""
+    e = dict(os.environ)
+    e.pop("HYDRA_FULL_ERROR", None)
+    return e
+
+
+def run(cmd: list[str], cwd: Path, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout,
+                          env=env())
+
+
+def raw_record_ids(root: Path) -> list[str]:
+    """Every run id in every published segment (duplicates included), read file by file."""
+    ids: list[str] = []
+    for seg in sorted((root / "segments").glob("*")):
+        if seg.name.startswith(".") or not (seg / "manifest.json").exists():
+            continue
+        ids += pq.read_table(seg / "records.parquet", columns=["run_id"]).column(
+            "run_id").to_pylist()
+    return ids
+
+
+def wait_for(predicate, timeout: float, what: str, interval: float = 0.2) -> None:
+    t0 = time.time()
+    while not predicate():
+        if time.time() - t0 > timeout:
+            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+        time.sleep(interval)

@@ -1,0 +1,146 @@
+"""The ``nhstab`` CLI: query formats, runs list/show/verify/gc, compact, report; the Python
+API (load_runs, load_trajectory)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pandas as pd
+import pytest
+from runner_util import PLAIN_BS, raw_record_ids
+
+from nhstab.store import Store
+from runner import load_runs, load_trajectory
+from runner.cli import run
+from runner.execute import run_and_store
+
+
+@pytest.fixture(scope="module")
+def store_dir(tmp_path_factory):
+    """A store with two runs that did not settle in 0.1 s (settling_s = inf) and one failed."""
+    root = tmp_path_factory.mktemp("cli") / "res"
+    bad = dict(PLAIN_BS, plant={"_target_": "nhstab.PPR", "a1": -1.0})
+    out = run_and_store(root, [PLAIN_BS, dict(PLAIN_BS, fidelity="chained"), bad],
+                        [{"case": "demo"}] * 3, sweep_id="demo-sweep")
+    assert sorted(out.ran.values()) == ["failed", "ok", "ok"]
+    Store(root).write_sweep_manifest("demo-sweep", list(dict.fromkeys(out.run_ids)), {})
+    return root
+
+
+def _ids(store_dir):
+    return Store(store_dir).load_runs().set_index("fidelity")["run_id"]
+
+
+def test_query_json_writes_null_for_inf(store_dir, capsys):
+    sql = "SELECT run_id, settling_s, settled FROM runs WHERE status = 'ok' ORDER BY run_id"
+    assert run(["query", sql, "--format", "json", "--store", str(store_dir)]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert len(rows) == 2 and all(r["settling_s"] is None and r["settled"] is False
+                                  for r in rows)
+    # the store itself keeps inf
+    assert math.isinf(Store(store_dir).query(sql)["settling_s"].iloc[0])
+
+
+def test_query_csv_writes_empty_for_inf(store_dir, capsys):
+    sql = "SELECT run_id, settling_s, final_norm FROM runs WHERE status = 'ok' ORDER BY run_id"
+    assert run(["--store", str(store_dir), "query", sql, "-f", "csv"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0] == "run_id,settling_s,final_norm"
+    for line in lines[1:]:
+        rid, settle, final = line.split(",")
+        assert settle == "" and float(final) > 0
+
+
+def test_query_table_and_parquet(store_dir, tmp_path, capsys):
+    sql = "SELECT run_id, status, settling_s FROM runs ORDER BY run_id"
+    assert run(["query", sql, "--store", str(store_dir)]) == 0
+    table = capsys.readouterr().out
+    assert table.splitlines()[0].split() == ["run_id", "status", "settling_s"]
+    assert "inf" in table and "failed" in table
+    out = tmp_path / "q.parquet"
+    assert run(["query", sql, "-f", "parquet", "-o", str(out), "--store", str(store_dir)]) == 0
+    df = pd.read_parquet(out)
+    assert len(df) == 3 and math.isinf(df["settling_s"].dropna().iloc[0])
+    assert run(["query", sql, "-f", "parquet", "--store", str(store_dir)]) == 2
+    assert "needs -o" in capsys.readouterr().err
+
+
+def test_query_trajectories_view(store_dir, capsys):
+    sql = "SELECT count(DISTINCT run_id) AS n, min(t) AS t0 FROM trajectories"
+    assert run(["query", sql, "-f", "json", "--store", str(store_dir)]) == 0
+    assert json.loads(capsys.readouterr().out) == [{"n": 2, "t0": 0.0}]
+
+
+def test_bad_sql_and_missing_store(store_dir, tmp_path, capsys):
+    assert run(["query", "SELECT nope FROM runs", "--store", str(store_dir)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("nhstab: error: query failed:") and "nope" in err
+    assert run(["runs", "list", "--store", str(tmp_path / "none")]) == 2
+    assert "no results store" in capsys.readouterr().err
+
+
+def test_runs_list_and_show(store_dir, capsys):
+    assert run(["runs", "list", "--store", str(store_dir)]) == 0
+    out = capsys.readouterr().out
+    assert out.count("\n") == 4 and "demo" in out and "backstepping" in out
+    ids = _ids(store_dir)
+    rid = ids["chained"]
+    assert run(["runs", "show", rid[:6], "--store", str(store_dir)]) == 0
+    out = capsys.readouterr().out
+    assert "run_id" in out and rid in out and "chained" in out
+    assert '"fidelity": "chained"' in out  # the experiment JSON
+    assert run(["runs", "show", "ffffffffffff", "--store", str(store_dir)]) == 2
+    assert "no stored run" in capsys.readouterr().err
+    assert run(["runs", "list", "--where", "status = 'failed'", "--columns", "run_id,message",
+                "--store", str(store_dir), "-f", "json"]) == 0
+    (row,) = json.loads(capsys.readouterr().out)
+    assert "a1" in row["message"]
+
+
+def test_verify_finds_a_corrupt_file(tmp_path, capsys):
+    root = tmp_path / "res"
+    run_and_store(root, [PLAIN_BS])
+    assert run(["runs", "verify", "--store", str(root)]) == 0
+    assert "no problem found" in capsys.readouterr().out
+    (seg,) = [p for p in (root / "segments").iterdir() if not p.name.startswith(".")]
+    target = seg / "trajectories.parquet"
+    data = bytearray(target.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one flipped byte in the middle of the data
+    target.write_bytes(bytes(data))
+    assert run(["runs", "verify", "--store", str(root)]) == 1
+    out = capsys.readouterr().out
+    assert "checksum_mismatch" in out and "trajectories.parquet" in out
+    assert "1 problem(s) found" in out
+
+
+def test_gc_and_compact(store_dir, capsys):
+    assert run(["compact", "--store", str(store_dir)]) == 0
+    assert "compact:" in capsys.readouterr().out
+    assert run(["runs", "gc", "--store", str(store_dir)]) == 0
+    assert capsys.readouterr().out.startswith("gc: ")
+    assert len(raw_record_ids(store_dir)) == 3
+    assert run(["runs", "verify", "--store", str(store_dir)]) == 0
+
+
+def test_report_command_writes_html(store_dir, tmp_path, capsys):
+    out = tmp_path / "r.html"
+    assert run(["report", "--sweep", "demo-sweep", "-o", str(out), "--store",
+                str(store_dir)]) == 0
+    assert "report:" in capsys.readouterr().out
+    html = out.read_text()
+    assert html.lstrip().lower().startswith("<!doctype html") and "demo-sweep" in html
+    assert run(["report", "--where", "status = 'nothing'", "-o", str(out), "--store",
+                str(store_dir)]) == 2
+    assert "empty" in capsys.readouterr().err
+
+
+def test_python_api(store_dir):
+    runs = load_runs("status = 'ok'", store=store_dir)
+    assert len(runs) == 2 and set(runs.case) == {"demo"}
+    traj = load_trajectory(runs.run_id.iloc[0], store=store_dir)
+    assert list(traj.columns[:3]) == ["run_id", "t", "x1"] and traj.t.iloc[-1] == pytest.approx(
+        0.1)
+    failed = load_runs("status = 'failed'", store=store_dir).run_id.iloc[0]
+    with pytest.raises(KeyError):
+        load_trajectory(failed, store=store_dir)

@@ -1,0 +1,252 @@
+"""nhstab-run end to end: single runs, sweeps, dedupe, failure isolation, resume after SIGKILL,
+concurrent writers, bad input, launchers; and the execute layer on plain dicts."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from collections import Counter
+
+import pytest
+from runner_util import NHSTAB_RUN, PLAIN_BS, env, raw_record_ids, run, wait_for
+
+import nhstab
+from nhstab.store import Store
+from runner.app import run_cli
+from runner.execute import run_and_store, run_experiments
+from runner.experiment import experiment_id
+
+
+def _store_args(tmp_path):
+    return [f"store.root={tmp_path / 'res'}", f"hydra.run.dir={tmp_path / 'out'}",
+            f"hydra.sweep.dir={tmp_path / 'multirun'}"]
+
+
+# --------------------------------------------------------------------------------------------
+# execute layer (plain dicts, no Hydra)
+# --------------------------------------------------------------------------------------------
+def test_run_experiments_isolates_a_bad_experiment():
+    bad = dict(PLAIN_BS, plant={"_target_": "nhstab.PPR", "a1": -1.0})
+    worse = dict(PLAIN_BS, controller={"_target_": "nhstab.Backstepping"})  # gains missing
+    other = dict(PLAIN_BS, fidelity="physical")
+    out = run_experiments([PLAIN_BS, bad, worse, other])
+    st = [r["status"] for r in out.records]
+    assert st[0] == "ok" and st[3] == "ok"
+    assert st[1] == "failed" and "a1" in out.records[1]["message"] and "-1.0" in \
+        out.records[1]["message"]
+    assert st[2] == "failed" and "controller.k1 is missing" in out.records[2]["message"]
+    assert out.records[0]["run_id"] == experiment_id(PLAIN_BS)
+    assert out.records[1]["run_id"] == experiment_id(bad)  # a value error keeps its real id
+    for name in nhstab.METRIC_NAMES:
+        assert name in out.records[0]
+    rec = out.records[3]
+    assert rec["plant"] == "ppr" and rec["controller"] == "backstepping"
+    assert rec["fidelity"] == "physical" and rec["ic_mapping"] == "chart"
+    assert rec["k1"] == 1.0 and rec["plant_a1"] == 2.3 and rec["sim_dt"] == 0.001
+    assert rec["ic_x"] == 0.5 and rec["ic_theta"] == 0.2
+    for key in ("git_sha", "git_dirty", "versions", "host", "utc_start", "utc_end", "wall_s",
+                "source_hash", "nhstab_version"):
+        assert key in rec
+    ids = set(out.trajectories["run_id"])
+    assert ids == {out.records[0]["run_id"], rec["run_id"]}
+
+
+def test_run_and_store_skips_stored_and_retries_failed(tmp_path):
+    bad = dict(PLAIN_BS, plant={"_target_": "nhstab.PPR", "a1": -1.0})
+    first = run_and_store(tmp_path, [PLAIN_BS, bad, PLAIN_BS], sweep_id="one")
+    rid, bid = experiment_id(PLAIN_BS), experiment_id(bad)
+    assert first.ran == {rid: "ok", bid: "failed"} and first.run_ids == [rid, bid, rid]
+    second = run_and_store(tmp_path, [PLAIN_BS, bad], sweep_id="two")
+    assert second.stored == {rid: "ok"} and second.ran == {bid: "failed"}
+    forced = run_and_store(tmp_path, [PLAIN_BS], rerun=True)
+    assert forced.ran == {rid: "ok"}
+    store = Store(tmp_path)
+    assert store.stored_status([rid, bid]) == {rid: "ok", bid: "failed"}
+    assert Counter(raw_record_ids(tmp_path)) == {rid: 2, bid: 2}
+    assert store.verify() == []
+
+
+# --------------------------------------------------------------------------------------------
+# the Hydra app, in process
+# --------------------------------------------------------------------------------------------
+def test_single_run_then_dedupe_in_process(tmp_path, capsys):
+    args = ["case=bs_ppr_2", "sim.horizon=0.1", *_store_args(tmp_path)]
+    assert run_cli(args) == 0
+    out = capsys.readouterr().out
+    assert "ok" in out and "stored in" in out
+    assert run_cli(args) == 0
+    assert "already stored (ok)" in capsys.readouterr().out
+    assert run_cli([*args, "--dry-run"]) == 0
+    assert "0 would run" in capsys.readouterr().out
+    runs = Store(tmp_path / "res").load_runs()
+    assert list(runs["case"]) == ["bs_ppr_2"] and list(runs["claimed_settling_s"]) == [7.0]
+    assert runs["overrides"].iloc[0].startswith('["case=bs_ppr_2"')
+
+
+def test_sweep_dry_run_dedupe_and_summary(tmp_path, capsys):
+    args = ["-m", "case=bs_ppr_1", "fidelity=thesis,chained,physical", "sim.horizon=0.1",
+            *_store_args(tmp_path)]
+    assert run_cli([*args, "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "3 distinct run(s); 0 already stored (skipped), 3 to run" in out
+    assert not (tmp_path / "res").exists()
+    assert run_cli(args) == 0
+    out = capsys.readouterr().out
+    assert "3 ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped" in out
+    store = Store(tmp_path / "res")
+    sweeps = store.sweeps()
+    assert len(sweeps) == 1 and len(store.sweep_run_ids(sweeps.sweep_id[0])) == 3
+    # a second identical sweep runs nothing and says so; its manifest still covers all 3
+    assert run_cli(args) == 0
+    out = capsys.readouterr().out
+    assert "3 already stored (skipped), 0 to run" in out and "nothing to run" in out
+    assert "0 ok, 0 diverged, 0 left_domain, 0 failed, 3 skipped" in out
+    sweeps = store.sweeps()
+    assert len(sweeps) == 2 and all(n == 3 for n in sweeps.n_runs)
+    assert len(raw_record_ids(tmp_path / "res")) == 3
+    runs = store.load_runs()
+    assert sorted(runs.fidelity) == ["chained", "physical", "thesis"]
+    assert set(runs.sweep_id) == {sweeps.sweep_id[0]}
+
+
+COMPOSE_ERRORS = [
+    (["plant=nope"], ["plant/nope", "free_link", "ppr"]),
+    (["controller.k0=1"], ["controller.k0"]),
+    (["+controller.k0=1"], ["controller", "k0"]),
+    (["sim.dt=fast"], ["sim.dt", "fast"]),
+]
+VALUE_ERRORS = [
+    (["plant=free_link", "plant.m=-2"], ["plant", " m ", "-2"]),
+    (["sim.dt=0"], ["sim.dt", "0.0"]),
+    (["sim.horizon=-1"], ["sim.horizon", "-1"]),
+    (["plant.a4=1.15"], ["a4", "1.15", "singular"]),
+    (["fidelity=physical", "ic.values=[0,0,1.6,0,0,0]"], ["theta", "1.6", "chart domain"]),
+]
+
+
+def _assert_bad_input(tmp_path, capsys, args, words):
+    code = run_cli(args)
+    err = capsys.readouterr().err
+    assert code == 2
+    msg = err.strip()
+    assert msg.startswith("nhstab-run: error:") and "\n" not in msg, err
+    assert "Traceback" not in err
+    for w in words:
+        assert w in msg, msg
+    assert not (tmp_path / "res").exists()
+
+
+@pytest.mark.parametrize(("override", "words"), COMPOSE_ERRORS + VALUE_ERRORS)
+def test_bad_input_single_run(tmp_path, capsys, override, words):
+    """Exit 2, one line naming the key and the value, no traceback, no store written."""
+    _assert_bad_input(tmp_path, capsys, ["sim.horizon=0.1", *override, *_store_args(tmp_path)],
+                      words)
+
+
+@pytest.mark.parametrize(("override", "words"), COMPOSE_ERRORS)
+def test_bad_config_in_a_sweep_stops_before_any_job(tmp_path, capsys, override, words):
+    """A bad key or type in any job of a sweep is found before anything runs (a bad *value*
+    in one job is that job's failed record instead: test_failure_isolation_in_a_sweep)."""
+    _assert_bad_input(tmp_path, capsys, ["-m", "controller.k1=1,2", "sim.horizon=0.1",
+                                         *override, *_store_args(tmp_path)], words)
+
+
+def test_failure_isolation_in_a_sweep(tmp_path, capsys):
+    args = ["-m", "plant=free_link", "controller=asmc", "plant.m=1,-1,2", "sim.horizon=0.1",
+            *_store_args(tmp_path)]
+    assert run_cli(args) == 1
+    out = capsys.readouterr().out
+    assert "2 ok, 0 diverged, 0 left_domain, 1 failed, 0 skipped" in out
+    assert "plant parameter m must be a finite number > 0, got -1.0" in out
+    runs = Store(tmp_path / "res").load_runs()
+    assert sorted(runs.status) == ["failed", "ok", "ok"]
+    failed = runs[runs.status == "failed"].iloc[0]
+    assert failed.plant_m == -1.0 and "-1.0" in failed.message
+    assert failed.run_id in out
+    # the failed run is retried by the next identical sweep, the others are skipped
+    assert run_cli(args) == 1
+    out = capsys.readouterr().out
+    assert "2 already stored (skipped), 1 to run (1 failed before, retried)" in out
+
+
+# --------------------------------------------------------------------------------------------
+# subprocesses: the console script, SIGKILL, concurrency, launchers
+# --------------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_resume_after_sigkill(tmp_path):
+    root = tmp_path / "res"
+    cmd = [*NHSTAB_RUN, "-m", "ic=random_box", "ic.seed=range(6)", "sim.horizon=0.5",
+           *_store_args(tmp_path)]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env=env(), start_new_session=True)
+    try:
+        wait_for(lambda: len(raw_record_ids(root)) >= 2 if (root / "segments").exists()
+                 else False, timeout=240, what="two runs stored")
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    done = len(raw_record_ids(root))
+    assert done < 6, "the sweep finished before it could be killed"
+    res = run(cmd, tmp_path)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert f"{done} already stored (skipped), {6 - done} to run" in res.stdout
+    ids = Counter(raw_record_ids(root))
+    assert len(ids) == 6 and set(ids.values()) == {1}, ids
+    store = Store(root)
+    assert store.verify() == []
+    assert set(store.load_runs().status) == {"ok"}
+
+
+@pytest.mark.slow
+def test_concurrent_sweeps_run_each_run_once(tmp_path):
+    root = tmp_path / "res"
+    common = ["sim.horizon=0.5", f"store.root={root}"]
+    a = [*NHSTAB_RUN, "-m", "ic=random_box", "ic.seed=range(0,4)", *common,
+         f"hydra.sweep.dir={tmp_path / 'ma'}"]
+    b = [*NHSTAB_RUN, "-m", "ic=random_box", "ic.seed=range(2,6)", *common,
+         f"hydra.sweep.dir={tmp_path / 'mb'}"]
+    pa = subprocess.Popen(a, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True, env=env())
+    pb = subprocess.Popen(b, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True, env=env())
+    outs = [p.communicate(timeout=300) for p in (pa, pb)]
+    assert pa.returncode == 0 and pb.returncode == 0, outs
+    ids = Counter(raw_record_ids(root))
+    assert len(ids) == 6 and set(ids.values()) == {1}, ids
+    store = Store(root)
+    assert store.verify() == []
+    for sid in store.sweeps().sweep_id:
+        assert len(store.sweep_run_ids(sid)) == 4
+        assert set(store.stored_status(store.sweep_run_ids(sid)).values()) == {"ok"}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("launcher", "n"), [("joblib", 3), ("submitit_local", 2)])
+def test_launchers_write_into_one_store(tmp_path, launcher, n):
+    root = tmp_path / "res"
+    extra = ["hydra.launcher.n_jobs=2"] if launcher == "joblib" else [
+        "hydra.launcher.timeout_min=10"]
+    cmd = [*NHSTAB_RUN, "-m", f"hydra/launcher={launcher}", *extra, "ic=random_box",
+           f"ic.seed=range({n})", "sim.horizon=0.1", *_store_args(tmp_path)]
+    t0 = time.time()
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env())
+    out, err = proc.communicate(timeout=400)
+    assert proc.returncode == 0, out + err
+    assert f"{n} ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped" in out
+    runs = Store(root).load_runs()
+    assert len(runs) == n
+    # every run was written by a worker process, not by nhstab-run itself
+    assert proc.pid not in set(runs["pid"])
+    print(f"{launcher}: {n} jobs end to end in {time.time() - t0:.1f} s")
+
+
+@pytest.mark.slow
+def test_console_script_exit_code_on_bad_input(tmp_path):
+    bad = run([*NHSTAB_RUN, "case=asmc_fl_1", "controller.k1=-1", *_store_args(tmp_path)],
+              tmp_path)
+    assert bad.returncode == 2 and "asmc.k1 must be > 0, got -1.0" in bad.stderr
+    assert "Traceback" not in bad.stderr
+    assert not (tmp_path / "res").exists()
