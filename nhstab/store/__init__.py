@@ -1,0 +1,29 @@
+"""The results store: run segments of Parquet plus manifests, queried through DuckDB.
+
+Layout, formats and guarantees: docs/store.md. The public API::
+
+    from nhstab.store import Store, run_id, experiment_hash
+    store = Store("results")
+    store.write_segment(records, trajectories, sweep_id=...)
+    store.load_runs("status = 'ok'"); store.load_trajectory(rid); store.query(sql)
+"""
+
+from .claims import Claimed
+from .formats import to_csv, to_json, to_records
+from .ids import EXPERIMENT_KEYS, canonical_json, experiment_hash, run_id
+from .maintenance import PROBLEM_KINDS, Problem
+from .segments import (
+    FINAL_STATUSES,
+    RESERVED_COLUMNS,
+    STATUSES,
+    STORE_COLUMNS,
+    SegmentWriter,
+)
+from .store import Store
+
+__all__ = [
+    "Store", "SegmentWriter", "Claimed", "Problem", "PROBLEM_KINDS",
+    "run_id", "experiment_hash", "canonical_json", "EXPERIMENT_KEYS",
+    "STATUSES", "FINAL_STATUSES", "STORE_COLUMNS", "RESERVED_COLUMNS",
+    "to_json", "to_csv", "to_records",
+]

@@ -1,0 +1,220 @@
+"""File-system primitives of the store: owner tags, temporary names, atomic publication.
+
+Only operations that are atomic on a local POSIX file system and on NFS (v3 and later) are relied
+on: ``rename`` within one directory, ``open(O_CREAT | O_EXCL)`` and ``link``. No ``fcntl``/``flock``
+locks: on a cluster's shared file system they are advisory, often unimplemented or silently
+local to one node.
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import json
+import os
+import re
+import secrets
+import shutil
+import socket
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+TMP_PREFIX = ".tmp_"
+TRASH_PREFIX = ".trash_"
+_HOST_RE = re.compile(r"[^A-Za-z0-9.-]")
+
+
+def hostname() -> str:
+    """This machine's name, with every character outside ``[A-Za-z0-9.-]`` replaced by ``-``."""
+    return _HOST_RE.sub("-", socket.gethostname()) or "unknown-host"
+
+
+def owner_tag() -> str:
+    """``<host>_<pid>_<random>``: names a writer, so leftovers can be judged stale."""
+    return f"{hostname()}_{os.getpid()}_{secrets.token_hex(4)}"
+
+
+def tmp_name(final_name: str) -> str:
+    """The temporary name of ``final_name`` in the same directory (hidden, owner-tagged)."""
+    return f"{TMP_PREFIX}{owner_tag()}_{final_name}"
+
+
+@dataclass(frozen=True)
+class Owner:
+    """Who made a temporary entry or a claim: host, process id and a time (seconds, epoch)."""
+
+    host: str
+    pid: int
+    time: float
+
+
+def parse_tmp_owner(name: str) -> tuple[str, int] | None:
+    """``(host, pid)`` of a ``.tmp_<host>_<pid>_<rand>_<final>`` name, or None."""
+    if not name.startswith(TMP_PREFIX):
+        return None
+    parts = name[len(TMP_PREFIX):].split("_", 3)
+    if len(parts) < 3:
+        return None
+    try:
+        return parts[0], int(parts[1])
+    except ValueError:
+        return None
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists on this machine and is not a zombie."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:  # a killed child that nobody has reaped yet still answers kill(0)
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            stat = fh.read()
+        return stat[stat.rindex(b")") + 2: stat.rindex(b")") + 3] != b"Z"
+    except (OSError, ValueError):
+        return True
+
+
+def is_stale(host: str, pid: int, age: float, stale_after: float) -> bool:
+    """The staleness rule for temporary entries, claims and locks.
+
+    Made by this process: never stale. Made by another process on this host: stale once that
+    process is dead. Otherwise (another host, or no owner known): stale when older than
+    ``stale_after`` seconds, the only test possible across hosts.
+    """
+    if host == hostname():
+        if pid == os.getpid():
+            return False
+        if pid > 0 and not pid_alive(pid):
+            return True
+    return age > stale_after
+
+
+def fsync_dir(path: Path) -> None:
+    """Make a rename or new entry in ``path`` durable (no-op where directories cannot be opened)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_bytes_atomic(path: Path, data: bytes, *, durable: bool = True) -> None:
+    """Write ``data`` to a temporary name beside ``path``, then rename it into place."""
+    tmp = path.with_name(tmp_name(path.name))
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            if durable:
+                fh.flush()
+                os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    if durable:
+        fsync_dir(path.parent)
+
+
+def link_bytes_exclusive(path: Path, data: bytes, *, durable: bool = True) -> bool:
+    """Publish ``data`` at ``path`` only if nothing is there yet; False if something is.
+
+    ``link`` is atomic and fails on an existing name, on NFS too. Where hard links are not
+    supported (some FUSE or SMB mounts), an ``O_EXCL`` marker ``<path>.excl`` decides the
+    winner, who then renames the complete file into place.
+    """
+    tmp = path.with_name(tmp_name(path.name))
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            if durable:
+                fh.flush()
+                os.fsync(fh.fileno())
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            return False
+        except OSError as exc:
+            if exc.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.ENOSYS,
+                                 errno.EXDEV, errno.EMLINK):
+                raise
+            if path.exists() or not create_exclusive(path.with_name(path.name + ".excl"), b""):
+                return False
+            os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    if durable:
+        fsync_dir(path.parent)
+    return True
+
+
+def create_exclusive(path: Path, data: bytes) -> bool:
+    """Create ``path`` holding ``data`` with ``O_CREAT | O_EXCL``; False if it already exists."""
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    except FileExistsError:
+        return False
+    try:
+        os.write(fd, data)
+    finally:
+        os.close(fd)
+    return True
+
+
+def owner_record(token: str) -> dict:
+    """The JSON body of a claim or lock file: host, pid, time and a unique token."""
+    return {"host": hostname(), "pid": os.getpid(), "time": time.time(), "token": token}
+
+
+def read_json(path: Path) -> dict | None:
+    """A JSON object from ``path``, or None if it is missing or unreadable."""
+    try:
+        with open(path, "rb") as fh:
+            obj = json.loads(fh.read())
+    except (OSError, ValueError):
+        return None
+    return obj if isinstance(obj, dict) else None
+
+
+def file_digest(path: Path) -> tuple[int, str]:
+    """``(size in bytes, sha256 hex)`` of a file, read in 8 MiB blocks."""
+    h = hashlib.sha256()
+    size = 0
+    with open(path, "rb") as fh:
+        while True:
+            block = fh.read(8 << 20)
+            if not block:
+                break
+            size += len(block)
+            h.update(block)
+    return size, h.hexdigest()
+
+
+def remove_tree(path: Path) -> None:
+    """Delete a directory tree: first rename it to a hidden trash name (one atomic step that
+    takes it out of every reader's view), then remove the files."""
+    trash = path.with_name(f"{TRASH_PREFIX}{owner_tag()}_{path.name}")
+    try:
+        os.rename(path, trash)
+    except FileNotFoundError:
+        return
+    shutil.rmtree(trash, ignore_errors=True)
+
+
+def is_missing_error(exc: BaseException) -> bool:
+    """Whether an exception means a file vanished under us (a concurrent gc or compaction)."""
+    if isinstance(exc, FileNotFoundError):
+        return True
+    if isinstance(exc, OSError) and exc.errno == errno.ENOENT:
+        return True
+    return "No such file" in str(exc)

@@ -1,0 +1,121 @@
+"""Run ids: a hash of the validated experiment plus the code that runs it (issue 4).
+
+The experiment is the plain dict the runner builds (docs/architecture.md: top-level keys
+:data:`EXPERIMENT_KEYS`). Its canonical JSON is what is hashed, so any sweeper, with or
+without Hydra, gets the same id for the same experiment.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from typing import Any
+
+__all__ = ["EXPERIMENT_KEYS", "canonical_json", "experiment_hash", "run_id"]
+
+#: the top-level keys of an experiment dict (docs/architecture.md); everything else is metadata
+EXPERIMENT_KEYS = ("plant", "controller", "fidelity", "disturbance", "ic", "sim", "metrics")
+
+
+def _path(parts: tuple) -> str:
+    return "experiment" + "".join(f"[{p!r}]" for p in parts)
+
+
+def _normalize(value: Any, parts: tuple) -> Any:
+    # bool before int: bool is a subclass of int, and True must not hash like 1
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, int):
+        return int(value)
+    if isinstance(value, float):
+        v = float(value)
+        # integral floats become ints so that 1 and 1.0 (and -0.0 and 0) hash alike, and large
+        # integers (seeds) keep every digit instead of being squeezed through a double
+        if math.isfinite(v) and v == math.floor(v):
+            return int(v)
+        return v
+    if isinstance(value, dict):
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise TypeError(f"{_path(parts)}: keys must be str, got {k!r} ({type(k).__name__})")
+            out[k] = _normalize(v, parts + (k,))
+        return out
+    if isinstance(value, (list, tuple)):
+        return [_normalize(v, parts + (i,)) for i, v in enumerate(value)]
+    raise TypeError(
+        f"{_path(parts)} = {value!r}: unsupported type {type(value).__module__}."
+        f"{type(value).__qualname__} (an experiment is a plain dict of dict, list, str, int, "
+        "float, bool and None; convert Hydra/OmegaConf or numpy objects first)"
+    )
+
+
+def canonical_json(experiment: dict) -> str:
+    """The canonical JSON text of an experiment, the input of :func:`run_id`.
+
+    Keys are sorted, separators carry no whitespace, integral floats are written as integers
+    (so ``1`` and ``1.0`` give the same text) and tuples as lists. Non-finite floats are written
+    as the tokens ``Infinity``, ``-Infinity`` and ``NaN``, which no string value can produce.
+
+    Parameters
+    ----------
+    experiment
+        A plain dict (str keys; values dict, list, tuple, str, int, float, bool or None).
+
+    Returns
+    -------
+    str
+
+    Raises
+    ------
+    TypeError
+        If ``experiment`` is not a dict, or a key or value has another type; the message names
+        the path of the offending entry, e.g. ``experiment['ic']['seed']``.
+    """
+    if not isinstance(experiment, dict):
+        raise TypeError(
+            f"experiment must be a plain dict, got {type(experiment).__module__}."
+            f"{type(experiment).__qualname__}"
+        )
+    return json.dumps(_normalize(experiment, ()), sort_keys=True, separators=(",", ":"),
+                      ensure_ascii=False, allow_nan=True)
+
+
+def experiment_hash(experiment: dict) -> str:
+    """Hash of the experiment alone (16 hex digits), independent of the code version.
+
+    ``sha256(canonical_json(experiment))``, first 16 hex digits. Two runs of one experiment under
+    different versions of nhstab share this hash but not their :func:`run_id`, so a report can
+    line up the same experiment across code versions.
+    """
+    return hashlib.sha256(canonical_json(experiment).encode()).hexdigest()[:16]
+
+
+def run_id(experiment: dict) -> str:
+    """The id of a run: 16 hex digits of a sha256 over the experiment and the code.
+
+    ``sha256(canonical_json(experiment) + "\\0" + nhstab.__version__ + "\\0" +
+    nhstab.source_hash())``, first 16 hex digits. Key order and ``1`` vs ``1.0`` do not change
+    it; any value, the package version or any byte of the ``nhstab/`` source does.
+
+    Parameters
+    ----------
+    experiment
+        The validated experiment (docs/architecture.md), a plain dict; see
+        :func:`canonical_json` for the accepted types.
+
+    Raises
+    ------
+    TypeError
+        As :func:`canonical_json`.
+    """
+    import nhstab  # at call time: the version and source hash are read where they are defined
+
+    h = hashlib.sha256()
+    h.update(canonical_json(experiment).encode())
+    h.update(b"\0")
+    h.update(str(nhstab.__version__).encode())
+    h.update(b"\0")
+    h.update(str(nhstab.source_hash()).encode())
+    return h.hexdigest()[:16]

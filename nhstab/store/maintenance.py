@@ -1,0 +1,374 @@
+"""``verify`` and ``gc``: find what is wrong in a store, and clean up what is safe to clean."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import duckdb
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from . import _fs, claims, compaction
+from .query import LATEST_ORDER, index_files, list_segments, parse_index
+from .segments import MANIFEST, RECORDS, TRAJECTORIES, SegmentWriter, read_manifest
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .store import Store
+
+#: every kind of :class:`Problem` verify() reports
+PROBLEM_KINDS = (
+    "temp_leftover",        # a hidden .tmp_/.trash_ entry of a dead or timed-out writer
+    "no_manifest",          # a segment directory without manifest.json (readers ignore it)
+    "bad_manifest",         # manifest.json is not a valid segment manifest
+    "missing_file",         # a file named by a manifest or index is missing
+    "size_mismatch",        # a file's size differs from its manifest/index entry
+    "checksum_mismatch",    # a file's sha256 differs from its manifest/index entry
+    "unreadable_parquet",   # a Parquet file whose footer or data cannot be decoded
+    "row_count_mismatch",   # a file has another number of rows than its manifest says
+    "run_ids_mismatch",     # records.parquet holds other run ids than the manifest lists
+    "missing_trajectory",   # a non-failed run without trajectory rows in a segment with them
+    "trajectory_index_mismatch",  # the manifest's row-group index disagrees with the file
+    "bad_index",            # a compaction index file that cannot be used
+    "stale_claim",          # a claim or lock of a dead or timed-out process
+)
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One finding of :meth:`nhstab.store.Store.verify`.
+
+    Attributes
+    ----------
+    kind
+        One of :data:`PROBLEM_KINDS`.
+    path
+        The file or directory concerned, relative to the store root.
+    detail
+        A sentence saying what is wrong, with the expected and found values.
+    run_ids
+        The runs concerned, where known.
+    """
+
+    kind: str
+    path: str
+    detail: str
+    run_ids: tuple[str, ...] = ()
+
+    def __str__(self) -> str:
+        runs = f" (runs {', '.join(self.run_ids[:5])}{', ...' if len(self.run_ids) > 5 else ''})"
+        return f"{self.kind}: {self.path}: {self.detail}{runs if self.run_ids else ''}"
+
+
+def _rel(store: Store, path: Path) -> str:
+    try:
+        return str(Path(path).relative_to(store.root))
+    except ValueError:
+        return str(path)
+
+
+def _leftovers(store: Store) -> list[Path]:
+    """Hidden temporary or trash entries whose owner is dead or timed out."""
+    out = []
+    now = time.time()
+    for d in (store.root, store.root / "segments", store.root / "index",
+              store.root / "sweeps", store.root / "claims", store.root / "locks"):
+        try:
+            entries = list(os.scandir(d))
+        except FileNotFoundError:
+            continue
+        for e in entries:
+            name = e.name
+            if name.startswith(_fs.TMP_PREFIX):
+                owner = _fs.parse_tmp_owner(name)
+            elif name.startswith(_fs.TRASH_PREFIX):
+                owner = _fs.parse_tmp_owner(_fs.TMP_PREFIX + name[len(_fs.TRASH_PREFIX):])
+            else:
+                continue
+            try:
+                age = now - e.stat(follow_symlinks=False).st_mtime
+            except FileNotFoundError:
+                continue
+            host, pid = owner if owner is not None else ("", -1)
+            if _fs.is_stale(host, pid, age, store.stale_after):
+                out.append(Path(e.path))
+    if not _maintenance_live(store):  # else a compaction in progress owns its unpublished file
+        out.extend(compaction.orphan_files(store.root))
+    return out
+
+
+def _maintenance_live(store: Store) -> bool:
+    info, age = claims.holder(store.root / "locks" / "maintenance.lock")
+    return age is not None and not claims.stale_holder(info, age, store.stale_after)
+
+
+def _check_file(store: Store, path: Path, entry: dict, problems: list, run_ids=()) -> bool:
+    rel = _rel(store, path)
+    try:
+        size, digest = _fs.file_digest(path)
+    except FileNotFoundError:
+        problems.append(Problem("missing_file", rel, "listed in the manifest but missing",
+                                tuple(run_ids)))
+        return False
+    if size != entry.get("size"):
+        problems.append(Problem("size_mismatch", rel,
+                                f"{size} bytes on disk, {entry.get('size')} in the manifest",
+                                tuple(run_ids)))
+        return False
+    if digest != entry.get("sha256"):
+        problems.append(Problem("checksum_mismatch", rel,
+                                f"sha256 {digest[:12]}... on disk, "
+                                f"{str(entry.get('sha256'))[:12]}... in the manifest",
+                                tuple(run_ids)))
+        return False
+    return True
+
+
+def _open_parquet(store: Store, path: Path, problems: list, run_ids, deep: bool):
+    try:
+        pf = pq.ParquetFile(path)
+        if deep:
+            for i in range(pf.metadata.num_row_groups):
+                pf.read_row_group(i)
+        return pf
+    except (OSError, pa.ArrowException) as exc:
+        problems.append(Problem("unreadable_parquet", _rel(store, path), str(exc),
+                                tuple(run_ids)))
+        return None
+
+
+def verify_segment(store: Store, seg_dir: Path, deep: bool = False) -> list[Problem]:
+    """Check one visible segment against its manifest."""
+    problems: list[Problem] = []
+    rel = _rel(store, seg_dir)
+    if not (seg_dir / MANIFEST).exists():
+        problems.append(Problem("no_manifest", rel,
+                                "segment directory without manifest.json; readers ignore it"))
+        return problems
+    try:
+        man = read_manifest(seg_dir)
+    except (OSError, ValueError) as exc:
+        problems.append(Problem("bad_manifest", rel, str(exc)))
+        return problems
+    ids = list(man["run_ids"])
+    files = man["files"]
+    if RECORDS not in files:
+        problems.append(Problem("bad_manifest", rel, "manifest lists no records.parquet"))
+        return problems
+    if _check_file(store, seg_dir / RECORDS, files[RECORDS], problems, ids):
+        pf = _open_parquet(store, seg_dir / RECORDS, problems, ids, deep)
+        if pf is not None:
+            try:
+                got = pf.read(columns=["run_id"]).column("run_id").to_pylist()
+            except (OSError, pa.ArrowException) as exc:
+                problems.append(Problem("unreadable_parquet", _rel(store, seg_dir / RECORDS),
+                                        str(exc), tuple(ids)))
+            else:
+                if got != ids:
+                    problems.append(Problem(
+                        "run_ids_mismatch", _rel(store, seg_dir / RECORDS),
+                        f"{len(got)} run ids in the file, {len(ids)} in the manifest",
+                        tuple(sorted(set(got) ^ set(ids)))))
+    tix = man["trajectory_index"]
+    if man.get("trajectories"):
+        statuses = man.get("statuses") or [None] * len(ids)
+        have = set(tix["run_ids"])
+        lacking = tuple(r for r, s in zip(ids, statuses, strict=False)
+                        if r not in have and s != "failed")
+        if lacking:
+            problems.append(Problem("missing_trajectory", rel,
+                                    f"{len(lacking)} non-failed run(s) without trajectory rows",
+                                    lacking))
+        if TRAJECTORIES not in files:
+            problems.append(Problem("missing_file", _rel(store, seg_dir / TRAJECTORIES),
+                                    "the manifest says trajectories were stored but lists no "
+                                    "file", tuple(ids)))
+        elif _check_file(store, seg_dir / TRAJECTORIES, files[TRAJECTORIES], problems,
+                         tix["run_ids"]):
+            pf = _open_parquet(store, seg_dir / TRAJECTORIES, problems, tix["run_ids"], deep)
+            if pf is not None:
+                _check_traj_index(store, seg_dir / TRAJECTORIES, pf, tix, files[TRAJECTORIES],
+                                  problems, deep)
+    return problems
+
+
+def _check_traj_index(store, path, pf, tix, entry, problems, deep) -> None:
+    md = pf.metadata
+    rel = _rel(store, path)
+    if md.num_rows != entry.get("rows"):
+        problems.append(Problem("row_count_mismatch", rel,
+                                f"{md.num_rows} rows in the file, {entry.get('rows')} in the "
+                                "manifest", tuple(tix["run_ids"])))
+        return
+    bad = []
+    for rid, rg, off, n in zip(tix["run_ids"], tix["row_group"], tix["offset"], tix["rows"],
+                               strict=True):
+        if not (0 <= rg < md.num_row_groups and off + n <= md.row_group(rg).num_rows):
+            bad.append(rid)
+    if not bad and deep:
+        col = {}
+        for rid, rg, off, n in zip(tix["run_ids"], tix["row_group"], tix["offset"],
+                                   tix["rows"], strict=True):
+            if rg not in col:
+                col[rg] = pf.read_row_group(rg, columns=["run_id"]).column("run_id")
+            part = col[rg].slice(off, n)
+            if n == 0 or pc.all(pc.equal(part, rid)).as_py() is not True:
+                bad.append(rid)
+    if bad:
+        problems.append(Problem("trajectory_index_mismatch", rel,
+                                f"{len(bad)} run(s) are not where the manifest's index puts them",
+                                tuple(bad)))
+
+
+def verify_index(store: Store) -> list[Problem]:
+    """Check the published compaction generations."""
+    problems: list[Problem] = []
+    for _, path in index_files(store.root):
+        try:
+            idx = parse_index(path)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            problems.append(Problem("bad_index", _rel(store, path), str(exc)))
+            continue
+        for name, entry in idx.files.items():
+            p = path.parent / name
+            if _check_file(store, p, entry, problems):
+                pf = _open_parquet(store, p, problems, (), False)
+                if pf is not None and pf.metadata.num_rows != entry.get("rows"):
+                    problems.append(Problem("row_count_mismatch", _rel(store, p),
+                                            f"{pf.metadata.num_rows} rows in the file, "
+                                            f"{entry.get('rows')} in the index"))
+    return problems
+
+
+def stale_claims(store: Store) -> list[Path]:
+    """Claim, takeover and lock files whose holders are stale."""
+    out = []
+    for d in (store.root / "claims", store.root / "locks"):
+        try:
+            entries = list(os.scandir(d))
+        except FileNotFoundError:
+            continue
+        for e in entries:
+            if e.name.startswith("."):
+                continue
+            info, age = claims.holder(Path(e.path))
+            if age is not None and claims.stale_holder(info, age, store.stale_after):
+                out.append(Path(e.path))
+    return out
+
+
+def verify(store: Store, deep: bool = False) -> list[Problem]:
+    """See :meth:`nhstab.store.Store.verify`."""
+    problems: list[Problem] = []
+    for p in _leftovers(store):
+        problems.append(Problem("temp_leftover", _rel(store, p),
+                                "temporary entry of a dead or timed-out writer; gc() removes it"))
+    for seg in list_segments(store.root):
+        problems.extend(verify_segment(store, store.root / "segments" / seg, deep))
+    problems.extend(verify_index(store))
+    for p in stale_claims(store):
+        problems.append(Problem("stale_claim", _rel(store, p),
+                                "claim or lock of a dead or timed-out process; gc() removes it"))
+    return problems
+
+
+def _superseded(store: Store, segs: list[str]) -> dict[str, tuple[list[str], list[str]]]:
+    """Per segment: (run ids whose record there is the latest, run ids superseded elsewhere)."""
+    files = [store.root / "segments" / s / RECORDS for s in segs]
+    if not files:
+        return {}
+    from .query import _sql_list
+
+    con = duckdb.connect(":memory:")
+    try:
+        rows = con.execute(
+            f"SELECT segment, run_id, row_number() OVER (PARTITION BY run_id ORDER BY "
+            f"{LATEST_ORDER}) AS rn FROM read_parquet({_sql_list(files)}, union_by_name = true)"
+        ).fetchall()
+    finally:
+        con.close()
+    out: dict[str, tuple[list[str], list[str]]] = {}
+    for seg, rid, rn in rows:
+        live, dead = out.setdefault(seg, ([], []))
+        (live if rn == 1 else dead).append(rid)
+    return {s: v for s, v in out.items() if v[1]}
+
+
+def _rewrite_segment(store: Store, seg: str, live: list[str]) -> Path:
+    """Copy the live runs of a segment into a new segment (records keep their recorded_at)."""
+    src = store.root / "segments" / seg
+    man = read_manifest(src)
+    keep = pa.array(live, pa.string())
+    rec = pq.read_table(src / RECORDS)
+    rec = rec.filter(pc.is_in(rec.column("run_id"), value_set=keep))
+    rec = rec.drop_columns(["segment", "has_trajectory", "trajectory_rows"])
+    w = SegmentWriter(store.root / "segments", sweep_id=man.get("sweep_id"),
+                      row_group_rows=store.row_group_rows, durable=store.durable,
+                      _keep_recorded_at=True)
+    try:
+        w._add_record_table(rec)
+        if man.get("trajectories") and (src / TRAJECTORIES).exists():
+            pf = pq.ParquetFile(src / TRAJECTORIES)
+            w._traj_given = True
+            for i in range(pf.metadata.num_row_groups):
+                part = pf.read_row_group(i)
+                part = part.filter(pc.is_in(part.column("run_id"), value_set=keep))
+                if part.num_rows:
+                    w._add_trajectories(part)
+        return w.commit()
+    except BaseException:
+        w.abort()
+        raise
+
+
+def gc(store: Store) -> dict:
+    """See :meth:`nhstab.store.Store.gc`."""
+    t0 = time.perf_counter()
+    summary = {"temp_removed": 0, "claims_removed": 0, "segments_removed": 0,
+               "segments_rewritten": 0, "records_removed": 0, "left_alone": []}
+    for p in stale_claims(store):
+        if claims.remove_stale(p, store.stale_after):
+            summary["claims_removed"] += 1
+    orphans = set(compaction.orphan_files(store.root))
+    for p in _leftovers(store):
+        if p in orphans:
+            continue  # removed below, under the maintenance lock
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+        summary["temp_removed"] += 1
+    segs = [s for s in list_segments(store.root)
+            if (store.root / "segments" / s / MANIFEST).exists()]
+    incomplete = [s for s in list_segments(store.root) if s not in set(segs)]
+    for s in incomplete:
+        summary["left_alone"].append(
+            f"segments/{s}: no manifest (not made by this store's writer, or being copied in); "
+            "readers ignore it; remove it by hand if it is garbage")
+    with store._maintenance_lock() as locked:
+        if not locked:
+            summary["left_alone"].append(
+                "superseded records: another process holds the maintenance lock")
+        else:
+            for p in compaction.orphan_files(store.root):
+                p.unlink(missing_ok=True)
+                summary["temp_removed"] += 1
+            changed = False
+            for seg, (live, dead) in sorted(_superseded(store, segs).items()):
+                if live:
+                    _rewrite_segment(store, seg, live)
+                    summary["segments_rewritten"] += 1
+                else:
+                    summary["segments_removed"] += 1
+                _fs.remove_tree(store.root / "segments" / seg)
+                summary["records_removed"] += len(dead)
+                changed = True
+            if changed or index_files(store.root):
+                summary["compaction"] = store._compact_locked()
+    summary["seconds"] = time.perf_counter() - t0
+    return summary

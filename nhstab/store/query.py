@@ -1,0 +1,235 @@
+"""What a reader sees: a snapshot of the store's files, and DuckDB views over it.
+
+A snapshot is the list of visible segments plus the newest compaction index. Records come from
+the index's compacted file(s) for the segments it covers and from each other segment's own
+``records.parquet``; the ``runs`` view keeps the latest record per run id. Files are immutable
+once visible, so a snapshot is consistent; a file removed by a concurrent gc or compaction after
+the snapshot was taken makes the query fail with a missing-file error, and the store retries
+with a fresh snapshot.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import duckdb
+
+from . import _fs
+from .segments import MANIFEST, RECORDS, STORE_COLUMNS, TRAJECTORIES
+
+INDEX_FORMAT = "nhstab-index"
+INDEX_VERSION = 1
+
+_DUCK_TYPES = {
+    "run_id": "VARCHAR", "status": "VARCHAR", "message": "VARCHAR", "traceback": "VARCHAR",
+    "config": "VARCHAR", "sweep_id": "VARCHAR", "segment": "VARCHAR",
+    "recorded_at": "TIMESTAMPTZ", "has_trajectory": "BOOLEAN", "trajectory_rows": "BIGINT",
+}
+assert set(_DUCK_TYPES) == set(STORE_COLUMNS)
+
+#: the order that decides which record of a run is the latest
+LATEST_ORDER = "recorded_at DESC, segment DESC"
+
+
+@dataclass(frozen=True)
+class Index:
+    """A published compaction generation: compacted record files and the segments they cover."""
+
+    generation: int
+    path: Path
+    files: dict[str, dict]
+    segments: frozenset[str]
+    traj_segments: frozenset[str]
+
+    def file_paths(self) -> list[Path]:
+        return [self.path.parent / name for name in self.files]
+
+
+@dataclass
+class Snapshot:
+    """The visible state of a store at one moment."""
+
+    root: Path
+    segments: list[str]
+    index: Index | None
+    uncovered: list[str] = field(default_factory=list)
+    gone: list[str] = field(default_factory=list)
+    uncovered_traj: list[str] = field(default_factory=list)
+
+    def segment_dir(self, seg: str) -> Path:
+        return self.root / "segments" / seg
+
+    def traj_segments(self) -> list[str]:
+        covered = self.index.traj_segments if self.index is not None else frozenset()
+        visible = set(self.segments)
+        return sorted({s for s in covered if s in visible} | set(self.uncovered_traj))
+
+
+def list_segments(root: Path) -> list[str]:
+    """Names of the entries of ``segments/`` that may be segments (not hidden), sorted."""
+    try:
+        with os.scandir(root / "segments") as it:
+            return sorted(e.name for e in it if not e.name.startswith(".") and e.is_dir())
+    except FileNotFoundError:
+        return []
+
+
+def index_files(root: Path) -> list[tuple[int, Path]]:
+    """Published index generations ``(generation, path)``, newest first."""
+    out = []
+    try:
+        with os.scandir(root / "index") as it:
+            for e in it:
+                name = e.name
+                if name.startswith("index-") and name.endswith(".json"):
+                    try:
+                        out.append((int(name[6:-5]), Path(e.path)))
+                    except ValueError:
+                        continue
+    except FileNotFoundError:
+        return []
+    return sorted(out, reverse=True)
+
+
+def parse_index(path: Path) -> Index:
+    """Read one index file; raises ValueError naming it if it is not a valid index."""
+    with open(path, "rb") as fh:
+        raw = fh.read()
+    try:
+        obj = json.loads(raw)
+    except ValueError as exc:
+        raise ValueError(f"{path}: not JSON ({exc})") from None
+    if not isinstance(obj, dict) or obj.get("format") != INDEX_FORMAT:
+        raise ValueError(f"{path}: not a {INDEX_FORMAT} file")
+    if obj.get("version") != INDEX_VERSION:
+        raise ValueError(f"{path}: index version {obj.get('version')!r} is not {INDEX_VERSION}")
+    return Index(generation=int(obj["generation"]), path=path, files=dict(obj["files"]),
+                 segments=frozenset(obj["segments"]),
+                 traj_segments=frozenset(obj.get("traj_segments", ())))
+
+
+class _IndexCache:
+    """Parsed index files by path (an index file never changes once published)."""
+
+    def __init__(self) -> None:
+        self._cache: dict[Path, Index] = {}
+
+    def current(self, root: Path) -> Index | None:
+        for _, path in index_files(root):
+            idx = self._cache.get(path)
+            if idx is None:
+                try:
+                    idx = parse_index(path)
+                except (OSError, ValueError, KeyError, TypeError):
+                    continue  # unreadable (verify reports it): fall back to the previous one
+                self._cache[path] = idx
+            if all(p.exists() for p in idx.file_paths()):
+                return idx
+        return None
+
+
+def take_snapshot(root: Path, cache: _IndexCache) -> Snapshot:
+    """List what a reader may read now (see module docstring)."""
+    # the index first: a segment listed after it is either covered or read on its own
+    index = cache.current(root)
+    segments = list_segments(root)
+    covered = index.segments if index is not None else frozenset()
+    visible = set(segments)
+    uncovered, uncovered_traj = [], []
+    for seg in segments:
+        if seg in covered:
+            continue
+        d = root / "segments" / seg
+        if not (d / MANIFEST).exists():
+            continue  # incomplete: readers ignore it (verify reports it)
+        uncovered.append(seg)
+        if (d / TRAJECTORIES).exists():
+            uncovered_traj.append(seg)
+    gone = sorted(s for s in covered if s not in visible)
+    segments = sorted(set(uncovered) | (covered & visible))
+    return Snapshot(root=root, segments=segments, index=index, uncovered=uncovered,
+                    gone=gone, uncovered_traj=uncovered_traj)
+
+
+def _sql_str(s: str | Path) -> str:
+    return "'" + str(s).replace("'", "''") + "'"
+
+
+def _sql_list(items) -> str:
+    return "[" + ", ".join(_sql_str(x) for x in items) + "]"
+
+
+def _empty_runs_sql() -> str:
+    cols = ", ".join(f"CAST(NULL AS {t}) AS {c}" for c, t in _DUCK_TYPES.items())
+    return f"SELECT {cols} WHERE false"
+
+
+def all_records_sql(snap: Snapshot) -> str | None:
+    """SQL for every record the snapshot can see (compacted ones already deduplicated)."""
+    parts = []
+    if snap.index is not None:
+        files = _sql_list(snap.index.file_paths())
+        q = f"SELECT * FROM read_parquet({files}, union_by_name = true)"
+        if snap.gone:
+            q += f" WHERE segment NOT IN ({', '.join(_sql_str(s) for s in snap.gone)})"
+        parts.append(q)
+    if snap.uncovered:
+        files = _sql_list(snap.segment_dir(s) / RECORDS for s in snap.uncovered)
+        parts.append(f"SELECT * FROM read_parquet({files}, union_by_name = true)")
+    if not parts:
+        return None
+    return " UNION ALL BY NAME ".join(f"({p})" for p in parts)
+
+
+def runs_sql(snap: Snapshot) -> str:
+    """SQL of the ``runs`` view: the latest record per run id."""
+    base = all_records_sql(snap)
+    if base is None:
+        return _empty_runs_sql()
+    if snap.index is not None and not snap.uncovered and not snap.gone:
+        return base  # one compacted generation, already one row per run
+    return (f"SELECT * FROM ({base}) QUALIFY row_number() OVER "
+            f"(PARTITION BY run_id ORDER BY {LATEST_ORDER}) = 1")
+
+
+def trajectories_sql(snap: Snapshot) -> str:
+    """SQL of the ``trajectories`` view: the rows of each run's latest record only."""
+    segs = snap.traj_segments()
+    if not segs:
+        return "SELECT CAST(NULL AS VARCHAR) AS run_id WHERE false"
+    files = _sql_list(snap.segment_dir(s) / TRAJECTORIES for s in segs)
+    # a superseded run's old rows stay on disk until gc: keep the rows whose segment is the one
+    # of the run's latest record
+    return (
+        f"SELECT t.* EXCLUDE (_nhstab_file) FROM read_parquet({files}, union_by_name = true, "
+        "filename = '_nhstab_file') t SEMI JOIN runs r ON t.run_id = r.run_id AND r.segment = "
+        r"regexp_extract(t._nhstab_file, '([^/\\]+)[/\\]trajectories\.parquet$', 1)"
+    )
+
+
+def connect(snap: Snapshot, *, trajectories: bool = True) -> duckdb.DuckDBPyConnection:
+    """An in-memory DuckDB connection with the view ``runs`` (and ``trajectories``).
+
+    Creating a view binds it, which reads the footer of every file it names; the metadata
+    cache makes the query itself reuse those footers instead of reading them again.
+    """
+    con = duckdb.connect(":memory:")
+    con.execute("SET TimeZone = 'UTC'")  # timestamps come back in UTC whatever the host's zone
+    con.execute("SET parquet_metadata_cache = true")
+    con.execute(f"CREATE VIEW runs AS {runs_sql(snap)}")
+    if trajectories:
+        con.execute(f"CREATE VIEW trajectories AS {trajectories_sql(snap)}")
+    return con
+
+
+def missing_file_error(exc: BaseException) -> bool:
+    """Whether a read failed because a file vanished after the snapshot (retry then)."""
+    if _fs.is_missing_error(exc):
+        return True
+    if isinstance(exc, duckdb.Error):
+        text = str(exc)
+        return "No such file" in text or "No files found" in text or "Cannot open" in text
+    return False

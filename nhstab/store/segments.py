@@ -1,0 +1,518 @@
+"""Segments: the unit a store is written in (docs/store.md, "Segments").
+
+A segment is a directory ``segments/<segment id>/`` holding ``records.parquet`` (one row per
+run), optionally ``trajectories.parquet`` (the long trajectory table of its runs) and
+``manifest.json``, written last. The directory is built under a hidden temporary name in the
+same parent and renamed into place in one step, so a reader either sees the whole segment or
+nothing; a process killed at any point leaves at most a hidden ``.tmp_*`` directory.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import re
+import shutil
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from . import _fs
+
+__all__ = [
+    "STATUSES", "FINAL_STATUSES", "STORE_COLUMNS", "RESERVED_COLUMNS", "SegmentWriter",
+    "MANIFEST", "RECORDS", "TRAJECTORIES", "check_run_id", "read_manifest",
+]
+
+#: every status a run record may carry
+STATUSES = ("ok", "diverged", "left_domain", "failed")
+#: statuses a re-run skips; ``failed`` is retried
+FINAL_STATUSES = frozenset({"ok", "diverged", "left_domain"})
+
+MANIFEST = "manifest.json"
+RECORDS = "records.parquet"
+TRAJECTORIES = "trajectories.parquet"
+SEGMENT_FORMAT = "nhstab-segment"
+SEGMENT_VERSION = 1
+
+#: columns the store adds to every record (a record given to the store must not carry them)
+RESERVED_COLUMNS = ("segment", "recorded_at", "has_trajectory", "trajectory_rows")
+#: the columns of the ``runs`` view that the store defines, with their Arrow types
+STORE_COLUMNS: dict[str, pa.DataType] = {
+    "run_id": pa.string(),
+    "status": pa.string(),
+    "message": pa.string(),
+    "traceback": pa.string(),
+    "config": pa.string(),
+    "sweep_id": pa.string(),
+    "segment": pa.string(),
+    "recorded_at": pa.timestamp("us", tz="UTC"),
+    "has_trajectory": pa.bool_(),
+    "trajectory_rows": pa.int64(),
+}
+
+_RUN_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+_SCALARS = (str, bool, int, float, _dt.datetime, _dt.date)
+
+
+def check_run_id(value: Any, where: str = "run_id") -> str:
+    """Return ``value`` if it is a valid run id (it names files: ``[A-Za-z0-9._-]``, <= 128
+    characters, not starting with ``.``, ``_`` or ``-``); raise ValueError naming it otherwise."""
+    if not isinstance(value, str) or not _RUN_ID_RE.match(value):
+        raise ValueError(
+            f"{where} = {value!r} is not a valid run id (1-128 characters from [A-Za-z0-9._-], "
+            "starting with a letter or digit)"
+        )
+    return value
+
+
+def _scalar(value: Any, key: str, rid: str) -> Any:
+    if value is None or isinstance(value, _SCALARS):
+        return value
+    if isinstance(value, np.generic) and value.ndim == 0:
+        return value.item()
+    raise ValueError(
+        f"record {rid!r}: column {key!r} = {value!r} is not a scalar (records are flat dicts of "
+        "str, int, float, bool, datetime or None; serialize nested values, e.g. as JSON)"
+    )
+
+
+def _records_table(records: list[Mapping], sweep_id: str | None) -> pa.Table:
+    """Validate flat record dicts and turn them into one Arrow table (columns first-seen)."""
+    columns: dict[str, list] = {"run_id": [], "status": [], "message": [], "traceback": []}
+    n = 0
+    for i, rec in enumerate(records):
+        if not isinstance(rec, Mapping):
+            raise ValueError(f"records[{i}] must be a dict, got {type(rec).__name__}")
+        rid = check_run_id(rec.get("run_id"), f"records[{i}]['run_id']")
+        status = rec.get("status")
+        if status not in STATUSES:
+            raise ValueError(
+                f"record {rid!r}: status = {status!r} is not one of {', '.join(STATUSES)}"
+            )
+        for key in RESERVED_COLUMNS:
+            if key in rec:
+                raise ValueError(
+                    f"record {rid!r}: column {key!r} is set by the store and must not be given"
+                )
+        if sweep_id is not None and rec.get("sweep_id", sweep_id) != sweep_id:
+            raise ValueError(
+                f"record {rid!r}: sweep_id = {rec['sweep_id']!r} differs from the segment's "
+                f"sweep_id = {sweep_id!r}"
+            )
+        for key, value in rec.items():
+            if not isinstance(key, str):
+                raise ValueError(f"record {rid!r}: column names must be str, got {key!r}")
+            if key == "config" and isinstance(value, dict):
+                value = json.dumps(value, sort_keys=True, allow_nan=True)
+            elif key in ("message", "traceback", "config", "sweep_id") and not (
+                value is None or isinstance(value, str)
+            ):
+                raise ValueError(
+                    f"record {rid!r}: column {key!r} must be a str or None, got {value!r}"
+                )
+            col = columns.get(key)
+            if col is None:
+                col = columns[key] = [None] * n
+            col.append(_scalar(value, key, rid))
+        n += 1
+        for col in columns.values():
+            if len(col) < n:
+                col.append(None)
+    if sweep_id is not None:
+        columns["sweep_id"] = [sweep_id] * n
+    columns.setdefault("sweep_id", [None] * n)
+    arrays = {}
+    for key, values in columns.items():
+        want = STORE_COLUMNS.get(key)
+        try:
+            arrays[key] = pa.array(values, type=want) if want is not None else pa.array(values)
+        except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, OverflowError) as exc:
+            kinds = sorted({type(v).__name__ for v in values if v is not None})
+            raise ValueError(
+                f"column {key!r} mixes value types {kinds} across records ({exc}); give it one "
+                "type in every record of a segment"
+            ) from None
+    return pa.table(arrays)
+
+
+def _as_table(obj: Any) -> pa.Table:
+    if isinstance(obj, pa.Table):
+        table = obj
+    elif isinstance(obj, pa.RecordBatch):
+        table = pa.Table.from_batches([obj])
+    else:
+        import pandas as pd
+
+        if not isinstance(obj, pd.DataFrame):
+            raise ValueError(
+                "trajectories must be a pandas.DataFrame, a pyarrow.Table or an iterable of "
+                f"them, got {type(obj).__name__}"
+            )
+        table = pa.Table.from_pandas(obj, preserve_index=False)
+    table = table.replace_schema_metadata(None)
+    if "run_id" not in table.column_names:
+        raise ValueError(
+            f"trajectories need a 'run_id' column; got columns {table.column_names}"
+        )
+    fields = []
+    for f in table.schema:
+        typ = f.type
+        if pa.types.is_dictionary(typ):
+            typ = typ.value_type
+        if pa.types.is_large_string(typ) or f.name == "run_id":
+            typ = pa.string()  # plain strings: dictionary arrays break group_by across files
+        fields.append(pa.field(f.name, typ))
+    schema = pa.schema(fields)
+    if schema != table.schema:
+        table = table.cast(schema)
+    if table.column("run_id").null_count:
+        raise ValueError("trajectories: column 'run_id' has null values")
+    return table
+
+
+def _run_blocks(table: pa.Table) -> tuple[pa.Table, list[tuple[str, int, int]]]:
+    """Rows grouped by run (stable, so each run keeps its row order): ``(run_id, start, n)``."""
+    if table.num_rows == 0:
+        return table, []
+    col = table.column("run_id").combine_chunks()
+    change = pc.not_equal(col[1:], col[:-1]) if len(col) > 1 else pa.array([], pa.bool_())
+    starts = [0] + [int(i) + 1 for i in np.flatnonzero(change.to_numpy(zero_copy_only=False))]
+    if len(starts) != len(pc.unique(col)):  # runs interleaved: group them (one copy)
+        table = table.take(pc.sort_indices(table, [("run_id", "ascending")]))
+        col = table.column("run_id").combine_chunks()
+        change = pc.not_equal(col[1:], col[:-1])
+        starts = [0] + [int(i) + 1 for i in np.flatnonzero(change.to_numpy(zero_copy_only=False))]
+    ends = starts[1:] + [table.num_rows]
+    ids = col.take(pa.array(starts)).to_pylist()
+    return table, [(rid, s, e - s) for rid, s, e in zip(ids, starts, ends, strict=True)]
+
+
+def _utc_now() -> _dt.datetime:
+    return _dt.datetime.now(_dt.UTC)
+
+
+def new_segment_id(now: _dt.datetime | None = None) -> str:
+    """``<UTC time, microseconds>_<host>_<pid>_<random>``: sorts by creation time."""
+    now = now or _utc_now()
+    return f"{now.strftime('%Y%m%dT%H%M%S%fZ')}_{_fs.owner_tag()}"
+
+
+class SegmentWriter:
+    """Write one segment incrementally; nothing is visible until :meth:`commit`.
+
+    Records are collected in memory (small); trajectory chunks are written to the segment's
+    Parquet file as they arrive, so memory stays bounded by one chunk. Use as a context manager
+    (commits on success, removes the temporary directory on an exception), or call
+    :meth:`commit` / :meth:`abort`.
+
+    Parameters
+    ----------
+    segments_dir
+        The store's ``segments/`` directory.
+    sweep_id
+        Written into the ``sweep_id`` column of every record and into the manifest.
+    row_group_rows
+        Target rows per trajectory row group; row groups hold whole runs, so
+        ``load_trajectory`` decodes one row group of about this size.
+    durable
+        fsync files and directories before renaming them into place.
+    """
+
+    def __init__(self, segments_dir: Path, *, sweep_id: str | None = None,
+                 row_group_rows: int = 8192, durable: bool = True,
+                 _keep_recorded_at: bool = False):
+        if sweep_id is not None and not isinstance(sweep_id, str):
+            raise ValueError(f"sweep_id must be a str or None, got {sweep_id!r}")
+        if int(row_group_rows) < 1:
+            raise ValueError(f"row_group_rows must be >= 1, got {row_group_rows!r}")
+        self.segment_id = new_segment_id()
+        self.sweep_id = sweep_id
+        self._segments_dir = Path(segments_dir)
+        self._segments_dir.mkdir(parents=True, exist_ok=True)
+        self._tmp = self._segments_dir / _fs.tmp_name(self.segment_id)
+        self._tmp.mkdir()
+        self._row_group_rows = int(row_group_rows)
+        self._durable = durable
+        self._keep_recorded_at = _keep_recorded_at
+        self._record_tables: list[pa.Table] = []
+        self._record_ids: dict[str, None] = {}
+        self._traj_given = False
+        self._traj_writer: pq.ParquetWriter | None = None
+        self._traj_tmp = self._tmp / _fs.tmp_name(TRAJECTORIES)
+        self._traj_schema: pa.Schema | None = None
+        self._traj_index: dict[str, tuple[int, int, int]] = {}
+        self._n_row_groups = 0
+        self._traj_rows = 0
+        self._done = False
+
+    # -- adding ---------------------------------------------------------------------------
+    def add(self, records: list[Mapping] | None = None, trajectories: Any = None) -> None:
+        """Add run records (flat dicts) and/or one chunk of trajectories.
+
+        A run's trajectory rows must come in one chunk, in the same call as its record or
+        after it.
+
+        Raises
+        ------
+        ValueError
+            Naming the offending run id or column: invalid or duplicate run id, unknown
+            status, a non-scalar value, trajectory rows of a run without a record, a run
+            split over two chunks, a chunk whose columns differ from the first chunk's.
+        """
+        self._check_open()
+        if records:
+            self._add_record_table(_records_table(list(records), self.sweep_id))
+        if trajectories is not None:
+            self._add_trajectories(_as_table(trajectories))
+
+    def _add_record_table(self, table: pa.Table) -> None:
+        ids = table.column("run_id").to_pylist()
+        seen = self._record_ids
+        for rid in ids:
+            if rid in seen:
+                raise ValueError(f"run_id {rid!r} appears twice in one segment")
+            seen[rid] = None
+        self._record_tables.append(table)
+
+    def _add_trajectories(self, table: pa.Table) -> None:
+        self._traj_given = True
+        table, blocks = _run_blocks(table)
+        for rid, _, _ in blocks:
+            if rid not in self._record_ids:
+                raise ValueError(
+                    f"trajectory rows for run_id {rid!r}, which has no record in this segment"
+                )
+            if rid in self._traj_index:
+                raise ValueError(
+                    f"trajectory rows for run_id {rid!r} arrived in two chunks; give each run's "
+                    "rows in one chunk"
+                )
+        if self._traj_schema is None:
+            self._open_traj_writer(table.schema)
+        elif table.schema != self._traj_schema:
+            table = self._conform(table)
+        target = self._row_group_rows
+        i = 0
+        while i < len(blocks):
+            j, rows = i, 0
+            while j < len(blocks) and (rows == 0 or rows + blocks[j][2] <= target):
+                rows += blocks[j][2]
+                j += 1
+            start = blocks[i][1]
+            part = table.slice(start, rows)
+            self._traj_writer.write_table(part, row_group_size=max(rows, 1))
+            for rid, s, n in blocks[i:j]:
+                self._traj_index[rid] = (self._n_row_groups, s - start, n)
+            self._n_row_groups += 1
+            self._traj_rows += rows
+            i = j
+
+    def _open_traj_writer(self, schema: pa.Schema) -> None:
+        floats = [f.name for f in schema if pa.types.is_floating(f.type)]
+        strings = [f.name for f in schema if pa.types.is_string(f.type)]
+        stats = [n for n in ("run_id", "t") if n in schema.names]
+        self._traj_schema = schema
+        # byte-stream-split floats compress ~30% better and write ~3x faster than zstd on
+        # dictionary-attempted doubles (measured, docs/store.md)
+        self._traj_writer = pq.ParquetWriter(
+            self._traj_tmp, schema, compression="zstd", use_dictionary=strings,
+            use_byte_stream_split=floats or False, write_statistics=stats,
+        )
+
+    def _conform(self, table: pa.Table) -> pa.Table:
+        want = self._traj_schema
+        missing = [n for n in want.names if n not in table.column_names]
+        extra = [n for n in table.column_names if n not in want.names]
+        if missing or extra:
+            raise ValueError(
+                f"trajectory chunk columns differ from the segment's first chunk: missing "
+                f"{missing}, extra {extra}; write runs with other channels in another segment"
+            )
+        try:
+            return table.select(want.names).cast(want)
+        except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
+            raise ValueError(
+                f"trajectory chunk column types differ from the segment's first chunk: {exc}"
+            ) from None
+
+    # -- finishing ------------------------------------------------------------------------
+    def commit(self) -> Path:
+        """Write the records and the manifest (last), then publish the segment directory.
+
+        Returns
+        -------
+        Path
+            ``segments/<segment id>``.
+
+        Raises
+        ------
+        ValueError
+            No records, or trajectories were given but a run whose status is not ``failed``
+            has no rows (the message names the runs).
+        """
+        self._check_open()
+        try:
+            return self._commit()
+        except BaseException:
+            self.abort()
+            raise
+
+    def _commit(self) -> Path:
+        if not self._record_tables:
+            raise ValueError("a segment needs at least one record")
+        records = pa.concat_tables(self._record_tables, promote_options="permissive")
+        self._record_tables = []
+        files: dict[str, dict] = {}
+        if self._traj_writer is not None:
+            self._traj_writer.close()
+            self._traj_writer = None
+            files[TRAJECTORIES] = self._publish_file(self._traj_tmp, TRAJECTORIES,
+                                                     self._traj_rows)
+        ids = records.column("run_id").to_pylist()
+        rows = [self._traj_index.get(rid, (0, 0, 0))[2] for rid in ids]
+        if self._traj_given:
+            status = records.column("status").to_pylist()
+            lacking = [rid for rid, st, n in zip(ids, status, rows, strict=True)
+                       if n == 0 and st != "failed"]
+            if lacking:
+                raise ValueError(
+                    f"trajectories were given but {len(lacking)} run(s) with a status other "
+                    f"than 'failed' have no rows: {lacking[:5]}"
+                )
+        now = _utc_now()
+        n = records.num_rows
+        records = records.append_column("segment", pa.array([self.segment_id] * n, pa.string()))
+        ts_type = STORE_COLUMNS["recorded_at"]
+        if self._keep_recorded_at and "recorded_at" in records.column_names:
+            # a gc rewrite keeps the original write time, so the copy orders like the original
+            rec_at = records.column("recorded_at").cast(ts_type)
+            records = records.drop_columns(["recorded_at"]).append_column("recorded_at", rec_at)
+            us = set(rec_at.cast(pa.int64()).to_pylist())
+            if len(us) != 1:
+                raise ValueError(f"a rewritten segment must come from one segment; got "
+                                 f"{len(us)} different recorded_at values")
+            recorded_at_us = us.pop()
+        else:
+            records = records.append_column("recorded_at", pa.array([now] * n, ts_type))
+            recorded_at_us = records.column("recorded_at").cast(pa.int64())[0].as_py()
+        records = records.append_column("has_trajectory", pa.array([r > 0 for r in rows]))
+        records = records.append_column("trajectory_rows", pa.array(rows, pa.int64()))
+        rec_tmp = self._tmp / _fs.tmp_name(RECORDS)
+        pq.write_table(records, rec_tmp, compression="zstd")
+        files[RECORDS] = self._publish_file(rec_tmp, RECORDS, n)
+        index = {rid: self._traj_index[rid] for rid in ids if rid in self._traj_index}
+        manifest = {
+            "format": SEGMENT_FORMAT,
+            "version": SEGMENT_VERSION,
+            "segment": self.segment_id,
+            "created": now.isoformat(timespec="microseconds"),
+            "recorded_at_us": recorded_at_us,
+            "host": _fs.hostname(),
+            "pid": os.getpid(),
+            "sweep_id": self.sweep_id,
+            "n_runs": n,
+            "run_ids": ids,
+            "statuses": records.column("status").to_pylist(),
+            "files": files,
+            "trajectories": self._traj_given,
+            "trajectory_index": {
+                "run_ids": list(index),
+                "row_group": [v[0] for v in index.values()],
+                "offset": [v[1] for v in index.values()],
+                "rows": [v[2] for v in index.values()],
+            },
+        }
+        data = json.dumps(manifest, separators=(",", ":"), allow_nan=False).encode()
+        _fs.write_bytes_atomic(self._tmp / MANIFEST, data, durable=self._durable)
+        final = self._segments_dir / self.segment_id
+        self._publish_dir(final)
+        self._done = True
+        return final
+
+    def _publish_file(self, tmp: Path, name: str, rows: int) -> dict:
+        if self._durable:
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+        size, digest = _fs.file_digest(tmp)
+        os.replace(tmp, self._tmp / name)
+        return {"size": size, "sha256": digest, "rows": int(rows)}
+
+    def _publish_dir(self, final: Path) -> None:
+        if self._durable:
+            _fs.fsync_dir(self._tmp)
+        os.rename(self._tmp, final)  # the one step that makes the segment visible
+        if self._durable:
+            _fs.fsync_dir(self._segments_dir)
+
+    def abort(self) -> None:
+        """Drop everything written so far (the temporary directory)."""
+        if self._done:
+            return
+        self._done = True
+        if self._traj_writer is not None:
+            try:
+                self._traj_writer.close()
+            except Exception:  # noqa: BLE001 - the file is being thrown away
+                pass
+            self._traj_writer = None
+        shutil.rmtree(self._tmp, ignore_errors=True)
+
+    def _check_open(self) -> None:
+        if self._done:
+            raise RuntimeError(f"segment {self.segment_id} is already committed or aborted")
+
+    def __enter__(self) -> SegmentWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.commit()
+        else:
+            self.abort()
+
+
+def iter_chunks(trajectories: Any) -> Iterable:
+    """``trajectories`` as an iterable of chunks (a single table or frame is one chunk)."""
+    if trajectories is None:
+        return ()
+    if isinstance(trajectories, (pa.Table, pa.RecordBatch)):
+        return (trajectories,)
+    import pandas as pd
+
+    if isinstance(trajectories, pd.DataFrame):
+        return (trajectories,)
+    if isinstance(trajectories, Iterable) and not isinstance(trajectories, (str, bytes, dict)):
+        return trajectories
+    raise ValueError(
+        "trajectories must be a pandas.DataFrame, a pyarrow.Table, an iterable of them or None, "
+        f"got {type(trajectories).__name__}"
+    )
+
+
+def read_manifest(segment_dir: Path) -> dict:
+    """The manifest of a segment; raises ValueError naming the file if it is not one."""
+    path = Path(segment_dir) / MANIFEST
+    with open(path, "rb") as fh:
+        raw = fh.read()
+    try:
+        man = json.loads(raw)
+    except ValueError as exc:
+        raise ValueError(f"{path}: not JSON ({exc})") from None
+    if not isinstance(man, dict) or man.get("format") != SEGMENT_FORMAT:
+        raise ValueError(f"{path}: not a {SEGMENT_FORMAT} manifest")
+    if man.get("version") != SEGMENT_VERSION:
+        raise ValueError(f"{path}: manifest version {man.get('version')!r} is not "
+                         f"{SEGMENT_VERSION}")
+    for key in ("segment", "run_ids", "statuses", "recorded_at_us", "files",
+                "trajectory_index"):
+        if key not in man:
+            raise ValueError(f"{path}: manifest lacks key {key!r}")
+    return man
+

@@ -1,0 +1,534 @@
+"""``Store``: the results database of nhstab runs (docs/store.md)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import secrets
+import time
+import warnings
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from . import _fs, claims, compaction, maintenance, query
+from .segments import (
+    FINAL_STATUSES,
+    TRAJECTORIES,
+    SegmentWriter,
+    check_run_id,
+    iter_chunks,
+    read_manifest,
+)
+
+__all__ = ["Store"]
+
+STORE_FILE = "STORE.json"
+STORE_FORMAT = "nhstab-store"
+STORE_VERSION = 1
+_SWEEP_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._=+-]{0,199}$")
+_RETRIES = 5
+
+
+class Store:
+    """A directory of run segments, queried through DuckDB (docs/store.md).
+
+    Parameters
+    ----------
+    root
+        Any directory, local or on a cluster's shared file system (NFS, Lustre, GPFS, BeeGFS);
+        created with its layout on the first write. Nothing but atomic ``rename``, ``link`` and
+        ``O_CREAT | O_EXCL`` is relied on; no ``fcntl`` locks, no SQLite.
+    stale_after
+        Seconds after which a claim, lock or temporary entry of a process on another host (or
+        whose liveness cannot be checked) counts as abandoned. Must exceed the longest time a
+        sweep holds a claim without :meth:`Claimed.refresh`.
+    row_group_rows
+        Target rows per trajectory row group (whole runs per group); ``load_trajectory``
+        decodes one row group.
+    durable
+        fsync every file and directory before it is renamed into place (a power cut then loses
+        nothing that was reported written). False is faster on local scratch disks.
+    auto_compact
+        After a write, compact when at least this many segments are not covered by the current
+        compaction generation (None or 0: only explicit :meth:`compact`). Keeps ``runs``
+        queries fast for callers that never compact (thousands of single-run segments cost
+        seconds per query; docs/store.md).
+
+    Raises
+    ------
+    ValueError
+        If ``root`` holds a store of another format version, or a parameter is out of range.
+    """
+
+    def __init__(self, root: str | os.PathLike, *, stale_after: float = 6 * 3600.0,
+                 row_group_rows: int = 8192, durable: bool = True,
+                 auto_compact: int | None = 64):
+        self.root = Path(root).expanduser().absolute()
+        if not (float(stale_after) > 0):
+            raise ValueError(f"stale_after must be > 0 seconds, got {stale_after!r}")
+        if int(row_group_rows) < 1:
+            raise ValueError(f"row_group_rows must be >= 1, got {row_group_rows!r}")
+        self.stale_after = float(stale_after)
+        self.row_group_rows = int(row_group_rows)
+        self.durable = bool(durable)
+        if auto_compact is not None and int(auto_compact) < 0:
+            raise ValueError(f"auto_compact must be >= 0 or None, got {auto_compact!r}")
+        self.auto_compact = int(auto_compact or 0)
+        self._indexes = query._IndexCache()
+        self._manifests: dict[str, dict] = {}
+        self._traj_meta: dict[tuple, Any] = {}
+        self._check_format()
+
+    def __repr__(self) -> str:
+        return f"Store({str(self.root)!r})"
+
+    # -- layout ---------------------------------------------------------------------------
+    def _check_format(self) -> None:
+        info = _fs.read_json(self.root / STORE_FILE)
+        if info is None:
+            return
+        if info.get("format") != STORE_FORMAT or info.get("version") != STORE_VERSION:
+            raise ValueError(
+                f"{self.root / STORE_FILE}: format {info.get('format')!r} version "
+                f"{info.get('version')!r}; this nhstab reads {STORE_FORMAT!r} version "
+                f"{STORE_VERSION}"
+            )
+
+    def _ensure_layout(self) -> None:
+        for sub in ("segments", "index", "sweeps", "claims", "locks"):
+            (self.root / sub).mkdir(parents=True, exist_ok=True)
+        marker = self.root / STORE_FILE
+        if not marker.exists():
+            body = json.dumps({"format": STORE_FORMAT, "version": STORE_VERSION}).encode()
+            _fs.link_bytes_exclusive(marker, body, durable=self.durable)
+
+    # -- writing --------------------------------------------------------------------------
+    def open_segment(self, *, sweep_id: str | None = None) -> SegmentWriter:
+        """A :class:`SegmentWriter` for a segment written chunk by chunk (bounded memory).
+
+        ``with store.open_segment(sweep_id=s) as w: w.add(records, traj_chunk); ...`` publishes
+        the segment when the block ends without an exception (then call
+        :meth:`maybe_compact`, as :meth:`write_segment` does).
+        """
+        if sweep_id is not None:
+            self._check_sweep_id(sweep_id)
+        self._ensure_layout()
+        return SegmentWriter(self.root / "segments", sweep_id=sweep_id,
+                             row_group_rows=self.row_group_rows, durable=self.durable)
+
+    def write_segment(self, records: list[dict], trajectories: Any = None, *,
+                      sweep_id: str | None = None) -> Path:
+        """Write runs as one segment, atomically, manifest last.
+
+        Parameters
+        ----------
+        records
+            One flat dict per run: ``run_id``, ``status`` (ok, diverged, left_domain, failed),
+            optionally ``message``, ``traceback``, ``config`` (JSON text, or a dict that is
+            serialized), and any other scalar columns (flattened config, metrics, provenance).
+            Columns may differ between segments.
+        trajectories
+            The long trajectory table of these runs with a ``run_id`` column (DataFrame or
+            Arrow table), an iterable of such chunks (written as they come; each run's rows in
+            one chunk), or None (metrics only). When given, every run whose status is not
+            ``failed`` must have rows.
+        sweep_id
+            Stored in the ``sweep_id`` column and the manifest.
+
+        Returns
+        -------
+        Path
+            The published segment directory.
+
+        Raises
+        ------
+        ValueError
+            Naming the offending run id, column or value (see :meth:`SegmentWriter.add`).
+        """
+        w = self.open_segment(sweep_id=sweep_id)
+        try:
+            w.add(records)
+            for chunk in iter_chunks(trajectories):
+                w.add(None, chunk)
+            path = w.commit()
+        except BaseException:
+            w.abort()
+            raise
+        self.maybe_compact()
+        return path
+
+    def maybe_compact(self) -> dict | None:
+        """Compact if ``auto_compact`` or more segments are uncovered; the summary, or None.
+
+        A failed compaction is reported as a warning, not raised: the segment just written is
+        stored either way, and readers do not need the compaction to see it.
+        """
+        if not (self.auto_compact and len(self.snapshot().uncovered) >= self.auto_compact):
+            return None
+        try:
+            return self.compact()
+        except Exception as exc:  # noqa: BLE001 - see docstring; verify() reports the cause
+            warnings.warn(f"automatic compaction of {self.root} failed: {exc}; run "
+                          "Store.verify() to find the cause", RuntimeWarning, stacklevel=3)
+            return None
+
+    # -- reading --------------------------------------------------------------------------
+    def snapshot(self) -> query.Snapshot:
+        """The files a reader sees now (visible segments and the current compaction index)."""
+        return query.take_snapshot(self.root, self._indexes)
+
+    def _read(self, fn):
+        """Run ``fn(snapshot)``, retrying with a fresh snapshot if a file vanished under it
+        (a concurrent gc or compaction removed it after the snapshot was taken)."""
+        for attempt in range(_RETRIES):
+            snap = self.snapshot()
+            try:
+                return fn(snap)
+            except Exception as exc:  # noqa: BLE001 - re-raised unless a file vanished
+                if attempt == _RETRIES - 1 or not query.missing_file_error(exc):
+                    raise
+                time.sleep(0.01 * (attempt + 1))
+        raise AssertionError("unreachable")
+
+    def query(self, sql: str) -> pd.DataFrame:
+        """Run SQL in DuckDB over the views ``runs`` and ``trajectories``.
+
+        ``runs`` has one row per run id (the latest record); ``trajectories`` holds the rows of
+        those records only. Example: ``store.query("SELECT controller, avg(settling_s) FROM
+        runs WHERE settled GROUP BY 1")``.
+        """
+        # the trajectories view binds runs a second time: create it only when it is used
+        need_traj = "trajectories" in sql.lower()
+
+        def run(snap):
+            con = query.connect(snap, trajectories=need_traj)
+            try:
+                return con.execute(sql).df()
+            finally:
+                con.close()
+        return self._read(run)
+
+    def load_runs(self, where: str | None = None) -> pd.DataFrame:
+        """The ``runs`` view as a DataFrame sorted by ``run_id``.
+
+        Parameters
+        ----------
+        where
+            SQL condition text, e.g. ``"status = 'ok' AND controller = 'asmc'"``.
+        """
+        cond = f" WHERE ({where})" if where else ""
+        return self.query(f"SELECT * FROM runs{cond} ORDER BY run_id")
+
+    def stored_status(self, run_ids: Iterable[str]) -> dict[str, str]:
+        """The status of the latest stored record of each of ``run_ids`` that is stored.
+
+        Runs never stored are absent from the result. Costs one scan of the run ids and
+        statuses (about 10-40 ms for 10,000 runs; docs/store.md).
+        """
+        ids = [check_run_id(r, "run_ids entry") for r in dict.fromkeys(run_ids)]
+        if not ids:
+            return {}
+        wanted = pa.table({"run_id": pa.array(ids, pa.string())})
+
+        def run(snap):
+            con = query.connect(snap, trajectories=False)
+            try:
+                con.register("_wanted", wanted)
+                rows = con.execute(
+                    "SELECT r.run_id, r.status FROM runs r SEMI JOIN _wanted w "
+                    "ON r.run_id = w.run_id").fetchall()
+            finally:
+                con.close()
+            return dict(rows)
+        return self._read(run)
+
+    def _manifest(self, seg: str) -> dict:
+        man = self._manifests.get(seg)
+        if man is None:
+            man = read_manifest(self.root / "segments" / seg)
+            tix = man["trajectory_index"]
+            man["_traj"] = {r: (g, o, n) for r, g, o, n in zip(
+                tix["run_ids"], tix["row_group"], tix["offset"], tix["rows"], strict=True)}
+            man["_pos"] = {r: i for i, r in enumerate(man["run_ids"])}
+            if len(self._manifests) > 4096:
+                self._manifests.clear()
+            self._manifests[seg] = man
+        return man
+
+    def _latest_location(self, snap: query.Snapshot, rid: str) -> tuple[str, str] | None:
+        """``(segment, status)`` of the latest record of ``rid``, from the compacted file's
+        run-id statistics and the uncovered segments' manifests, without DuckDB."""
+        best = None  # (recorded_at in microseconds, segment, status): the view's order
+        if snap.index is not None:
+            gone = set(snap.gone)
+            for path in snap.index.file_paths():
+                hit = _lookup_sorted(path, rid, self._traj_meta)
+                if hit is not None and hit[1] not in gone:
+                    best = max(best, hit) if best is not None else hit
+        for seg in snap.uncovered:
+            man = self._manifest(seg)
+            pos = man["_pos"].get(rid)
+            if pos is not None:
+                cand = (int(man["recorded_at_us"]), seg, man["statuses"][pos])
+                best = max(best, cand) if best is not None else cand
+        return None if best is None else (best[1], best[2])
+
+    def load_trajectory(self, run_id: str) -> pd.DataFrame:
+        """The trajectory table of one run (its latest record), all stored columns.
+
+        Reads one row group of one file: a few milliseconds (docs/store.md).
+
+        Raises
+        ------
+        KeyError
+            If the run is not stored, or its latest record has no trajectory (failed, or the
+            sweep stored metrics only); the message says which.
+        """
+        check_run_id(run_id)
+
+        def run(snap):
+            loc = self._latest_location(snap, run_id)
+            if loc is None:
+                raise KeyError(f"run_id {run_id!r} is not stored in {self.root}")
+            seg, status = loc
+            man = self._manifest(seg)
+            where = man["_traj"].get(run_id)
+            if where is None:
+                why = ("the segment stored metrics only" if not man.get("trajectories")
+                       else f"its status is {status!r}")
+                raise KeyError(f"run_id {run_id!r} has no stored trajectory ({why}; segment "
+                               f"{seg})")
+            rg, off, n = where
+            path = self.root / "segments" / seg / TRAJECTORIES
+            pf = _parquet_file(path, self._traj_meta)
+            return pf.read_row_group(rg).slice(off, n).to_pandas()
+        return self._read(run)
+
+    # -- sweeps ---------------------------------------------------------------------------
+    @staticmethod
+    def _check_sweep_id(sweep_id: Any) -> str:
+        if not isinstance(sweep_id, str) or not _SWEEP_RE.match(sweep_id):
+            raise ValueError(
+                f"sweep_id = {sweep_id!r} is not valid (1-200 characters from "
+                "[A-Za-z0-9._=+-], starting with a letter or digit)"
+            )
+        return sweep_id
+
+    def write_sweep_manifest(self, sweep_id: str, run_ids: list[str], meta: dict) -> Path:
+        """Write (or replace) ``sweeps/<sweep_id>.json`` listing every run the sweep covers.
+
+        Parameters
+        ----------
+        sweep_id
+            1-200 characters from ``[A-Za-z0-9._=+-]``.
+        run_ids
+            Every run of the sweep, including those found already stored.
+        meta
+            JSON-serializable metadata (command, overrides, counts, ...).
+        """
+        self._check_sweep_id(sweep_id)
+        ids = [check_run_id(r, f"run_ids[{i}]") for i, r in enumerate(run_ids)]
+        if not isinstance(meta, dict):
+            raise ValueError(f"meta must be a dict, got {type(meta).__name__}")
+        try:
+            meta_json = json.loads(json.dumps(meta, allow_nan=False))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"sweep {sweep_id!r}: meta is not JSON-serializable ({exc})") from None
+        self._ensure_layout()
+        body = {"format": "nhstab-sweep", "version": 1, "sweep_id": sweep_id,
+                "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "host": _fs.hostname(), "n_runs": len(ids), "run_ids": ids, "meta": meta_json}
+        path = self.root / "sweeps" / f"{sweep_id}.json"
+        _fs.write_bytes_atomic(path, json.dumps(body, separators=(",", ":")).encode(),
+                               durable=self.durable)
+        return path
+
+    def _sweep(self, sweep_id: str) -> dict:
+        self._check_sweep_id(sweep_id)
+        path = self.root / "sweeps" / f"{sweep_id}.json"
+        body = _fs.read_json(path)
+        if body is None:
+            if path.exists():
+                raise ValueError(f"{path}: sweep manifest is not valid JSON")
+            raise KeyError(f"sweep_id {sweep_id!r} has no manifest in {self.root / 'sweeps'}")
+        return body
+
+    def sweep_run_ids(self, sweep_id: str) -> list[str]:
+        """Every run id the sweep's manifest lists (stored or not)."""
+        return list(self._sweep(sweep_id)["run_ids"])
+
+    def sweep_meta(self, sweep_id: str) -> dict:
+        """The ``meta`` dict a sweep manifest was written with."""
+        return dict(self._sweep(sweep_id)["meta"])
+
+    def sweeps(self) -> pd.DataFrame:
+        """One row per sweep manifest: ``sweep_id``, ``created``, ``host``, ``n_runs``,
+        ``meta`` (JSON text), sorted by creation time."""
+        rows = []
+        d = self.root / "sweeps"
+        for p in sorted(d.glob("*.json")) if d.exists() else ():
+            body = _fs.read_json(p)
+            if body is None or body.get("format") != "nhstab-sweep":
+                continue
+            rows.append({"sweep_id": body["sweep_id"], "created": body["created"],
+                         "host": body.get("host"), "n_runs": int(body["n_runs"]),
+                         "meta": json.dumps(body.get("meta", {}), sort_keys=True)})
+        df = pd.DataFrame(rows, columns=["sweep_id", "created", "host", "n_runs", "meta"])
+        return df.sort_values(["created", "sweep_id"], ignore_index=True)
+
+    # -- claims ---------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def claim(self, run_ids: Iterable[str], *, skip_stored: bool = True
+              ) -> Iterator[claims.Claimed]:
+        """Claim runs for this process; yields the subset it may run.
+
+        A run is left out if it is stored with a final status (ok, diverged, left_domain;
+        unless ``skip_stored`` is False, e.g. for ``store.rerun``) or claimed by another live
+        process. Stale claims (dead process on this host, or untouched for ``stale_after``
+        seconds) are taken over. Claims are released when the block ends; write each batch's
+        segment *inside* the block, so a run is visible before its claim goes.
+
+        Yields
+        ------
+        Claimed
+            A list of run ids, with ``.stored`` (id -> status of the skipped stored runs),
+            ``.busy`` (ids held elsewhere), ``.release(ids)`` and ``.refresh()``.
+        """
+        ids = [check_run_id(r, "run_ids entry") for r in dict.fromkeys(run_ids)]
+        self._ensure_layout()
+        cdir = self.root / "claims"
+        token = secrets.token_hex(8)
+        stored = self.stored_status(ids) if skip_stored else {}
+        stored = {r: s for r, s in stored.items() if s in FINAL_STATUSES}
+        mine, busy = [], []
+        for rid in ids:
+            if rid in stored:
+                continue
+            (mine if claims.acquire(cdir / f"{rid}.claim", token, self.stale_after)
+             else busy).append(rid)
+        got = claims.Claimed(cdir, token, mine, stored, busy)
+        try:
+            if skip_stored and mine:
+                # stored (and released) by another process between the first look and our claim
+                again = {r: s for r, s in self.stored_status(mine).items()
+                         if s in FINAL_STATUSES}
+                if again:
+                    got.release(list(again))
+                    stored.update(again)
+                    got[:] = [r for r in got if r not in again]
+            yield got
+        finally:
+            got.release()
+
+    # -- maintenance ----------------------------------------------------------------------
+    @contextlib.contextmanager
+    def _maintenance_lock(self) -> Iterator[bool]:
+        self._ensure_layout()
+        path = self.root / "locks" / "maintenance.lock"
+        token = secrets.token_hex(8)
+        ok = claims.acquire(path, token, self.stale_after)
+        try:
+            yield ok
+        finally:
+            if ok:
+                claims.release(path, token)
+
+    def _compact_locked(self) -> dict:
+        for attempt in range(_RETRIES):
+            try:
+                return compaction.build_generation(self.snapshot(), durable=self.durable)
+            except Exception as exc:  # noqa: BLE001 - retried only if a file vanished
+                if attempt == _RETRIES - 1 or not query.missing_file_error(exc):
+                    raise
+        raise AssertionError("unreachable")
+
+    def compact(self) -> dict:
+        """Merge the run records of every segment into one compacted file (a new generation).
+
+        Readers switch from the old generation to the new one in one atomic step; segments are
+        not modified, so nothing is lost if this is interrupted. A no-op (``changed`` False)
+        when the current generation already covers every visible segment, or when another
+        process holds the maintenance lock (``skipped`` says so).
+
+        Returns
+        -------
+        dict
+            ``changed``, ``generation``, ``segments``, ``runs``, ``seconds`` and, when
+            skipped, ``skipped``.
+        """
+        with self._maintenance_lock() as locked:
+            if not locked:
+                return {"changed": False, "skipped": "another process holds "
+                        f"{self.root / 'locks' / 'maintenance.lock'}"}
+            return self._compact_locked()
+
+    def verify(self, *, deep: bool = False) -> list[maintenance.Problem]:
+        """Check every file of the store; an empty list means no problem was found.
+
+        Finds temporary leftovers of dead writers, segment directories without a manifest,
+        invalid manifests, missing files, size and sha256 mismatches against the manifest,
+        unreadable Parquet, records and trajectory index that disagree with the manifest,
+        non-failed runs without trajectory rows in a segment that stored trajectories, bad
+        compaction indexes and stale claims. ``deep`` also decodes every row group and checks
+        each run's rows against the trajectory index.
+
+        Returns
+        -------
+        list of Problem
+            ``kind`` (see ``nhstab.store.PROBLEM_KINDS``), ``path`` (relative to the root),
+            ``detail``, ``run_ids``.
+        """
+        return maintenance.verify(self, deep=deep)
+
+    def gc(self) -> dict:
+        """Remove what is safe to remove; returns counts of what was removed.
+
+        Removes temporary entries of dead or timed-out writers, stale claims and locks, and
+        superseded records (a segment whose runs all have a later record elsewhere is deleted;
+        one with some live runs is first copied without the superseded ones), then compacts.
+        Segment directories without a manifest that this store did not make are left alone
+        and listed under ``left_alone``.
+        """
+        return maintenance.gc(self)
+
+
+_META_CACHE_MAX = 256
+
+
+def _parquet_file(path: Path, cache: dict) -> pq.ParquetFile:
+    st = os.stat(path)
+    key = (str(path), st.st_size, st.st_mtime_ns)
+    md = cache.get(key)
+    if md is None:
+        if len(cache) > _META_CACHE_MAX:
+            cache.clear()
+        md = cache[key] = pq.read_metadata(path)
+    return pq.ParquetFile(path, metadata=md)
+
+
+def _lookup_sorted(path: Path, rid: str, cache: dict) -> tuple[str, str, str] | None:
+    """Find ``rid`` in a compacted file sorted by run id, decoding only the row groups whose
+    run-id statistics admit it: ``(recorded_at in microseconds, segment, status)`` or None."""
+    pf = _parquet_file(path, cache)
+    md = pf.metadata
+    col = md.schema.to_arrow_schema().get_field_index("run_id")
+    for i in range(md.num_row_groups):
+        stats = md.row_group(i).column(col).statistics
+        if stats is not None and stats.has_min_max and not (stats.min <= rid <= stats.max):
+            continue
+        t = pf.read_row_group(i, columns=["run_id", "recorded_at", "segment", "status"])
+        hit = t.filter(pc.equal(t.column("run_id"), rid))
+        if hit.num_rows:
+            us = hit.column("recorded_at").cast(pa.timestamp("us", tz="UTC")).cast(pa.int64())
+            return (us[0].as_py(), hit.column("segment")[0].as_py(),
+                    hit.column("status")[0].as_py())
+    return None
+
