@@ -378,5 +378,7 @@ def _adaptive(method, fid, pcode, pp, bias, c0, cp, terms, nterm, vmax, fmax, x0
             metrics[b] = np.nan
         status[b] = st
         n_rows[b] = n
-        t_event[b] = sol.t[-1] if n else 0.0
+        events = [te[0] for te in sol.t_events if len(te)]
+        # the time of the terminal event itself, not the last output row before it
+        t_event[b] = min(events) if sol.status == 1 and events else (sol.t[-1] if n else 0.0)
     return out, metrics, status, n_rows, t_event

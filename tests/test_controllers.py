@@ -221,9 +221,10 @@ def test_sigma_process_at_physical_fidelity_from_random_ics(plant):
     through the chart), default 1° margin, 25 s: at least 90 converge (status ok and
     ||x(25)||_inf < 1e-2).
 
-    Measured (seed 20261213): free link 98/100 (2 left_domain), median max|theta| 80.3°,
-    worst 89.0°; PPR 97/100 (3 left_domain), median 84.5°, worst 89.0°. Peak forces: see
-    docs/laws/sigma_process.md. On the chained form from the same ICs all 100 converge.
+    Measured (seed 20261213): free link 100/100, median max|theta| 80.1°, worst 88.08°, peak
+    force median 32.7, max 2519; PPR 98/100 (2 left_domain), median 84.3°, worst 89.00°, peak
+    force median 23.4, max 1505. On the chained form from the same ICs all 100 converge
+    (docs/laws/sigma_process.md).
     """
     rng = np.random.default_rng(20261213)
     ic = rng.uniform(BOX_LOW, BOX_HIGH, size=(100, 6))
@@ -234,8 +235,9 @@ def test_sigma_process_at_physical_fidelity_from_random_ics(plant):
     converged = ok & (r.metrics["final_norm"] < 1e-2)
     theta = r.metrics["max_abs_theta_deg"]
     force = r.metrics["peak_force"]
-    print(f"\n{plant.name}: converged {converged.sum()}/100, statuses "
-          f"{dict(zip(*np.unique(r.status, return_counts=True), strict=True))}, max|theta| "
+    counts = {str(k): int(n) for k, n in zip(*np.unique(r.status, return_counts=True),
+                                              strict=True)}
+    print(f"\n{plant.name}: converged {converged.sum()}/100, statuses {counts}, max|theta| "
           f"median {np.median(theta):.1f} worst {theta.max():.2f} deg, peak force median "
           f"{np.median(force):.1f} max {force.max():.1f}")
     assert converged.sum() >= 90

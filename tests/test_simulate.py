@@ -244,7 +244,10 @@ def test_adaptive_path_terminates_too():
     x0 = m.initial_state([0, 0, 0.1, 0, 0, 0], "chart")
     r = simulate(m, push, x0, horizon=10.0, dt=1e-3, method="rk45", output_dt=0.01)
     assert r.status == ("left_domain",)
-    assert r.t_end[0] < 10.0
+    assert r.t[r.n_rows[0] - 1] < r.t_end[0] < r.t[r.n_rows[0] - 1] + 0.01  # the event time
+    fixed = simulate(m, push, x0, horizon=10.0, dt=1e-3)
+    assert r.t_end[0] == pytest.approx(fixed.t_end[0], abs=2e-3)
+    assert f"at t = {r.t_end[0]:.4g} s" in r.message[0]
     mt = Model(plant, "thesis")
     r = simulate(mt, linear({"v1": {0: -2.0}}), [1.0, 0, 0, 0, 0, 0], horizon=20.0, dt=1e-2,
                  method="rk45")
