@@ -69,8 +69,23 @@ class SimulationResult:
     settings: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "metrics", MappingProxyType(dict(self.metrics)))
+        for key in ("t", "data", "n_rows", "t_end"):
+            object.__setattr__(self, key, _freeze(np.asarray(getattr(self, key))))
+        metrics = {k: _freeze(np.asarray(v)) for k, v in dict(self.metrics).items()}
+        object.__setattr__(self, "metrics", MappingProxyType(metrics))
         object.__setattr__(self, "settings", MappingProxyType(dict(self.settings)))
+
+    # read-only mappings do not pickle: store plain dicts, re-wrap (and re-freeze) on load
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["metrics"] = dict(self.metrics)
+        state["settings"] = dict(self.settings)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        for key, value in state.items():
+            object.__setattr__(self, key, value)
+        self.__post_init__()
 
     @property
     def batch_size(self) -> int:

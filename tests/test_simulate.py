@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -338,6 +339,11 @@ def test_result_is_immutable():
     with pytest.raises(TypeError):
         r.settings["dt"] = 1.0
     assert set(r.metrics) == set(METRIC_NAMES)
+    back = pickle.loads(pickle.dumps(r))  # e.g. returned from a launcher's worker process
+    assert_array_equal(back.data, r.data) and back.status == r.status
+    assert not back.data.flags.writeable and not back.metrics["iae"].flags.writeable
+    with pytest.raises(TypeError):
+        back.metrics["iae"] = np.zeros(1)
     assert r.metrics_frame()["settled"].dtype == bool
     assert r.channel("x1").shape == (101,)
 
