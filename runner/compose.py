@@ -25,7 +25,8 @@ from nhstab.store import EXPERIMENT_KEYS
 from .schema import ConfigError, register
 
 __all__ = [
-    "CONFIG_MODULE", "CONFIG_NAME", "experiment_from_config", "hydra_context", "compose_job",
+    "CONFIG_MODULE", "CONFIG_NAME", "experiment_from_config", "experiment_from_container",
+    "hydra_context", "compose_job",
     "expand_sweep", "describe_error", "COMPOSE_ERRORS", "RUNNER_OVERRIDES", "quote_value",
 ]
 
@@ -63,6 +64,14 @@ def experiment_from_config(cfg: DictConfig) -> tuple[dict, dict]:
                       if HydraConfig.initialized() else {})
     choices = (hydra_node.get("runtime") or {}).get("choices") or {}
     overrides = (hydra_node.get("overrides") or {}).get("task") or []
+    return experiment_from_container(container, choices, overrides)
+
+
+def experiment_from_container(container: dict, choices: dict, overrides: Sequence[str]
+                              ) -> tuple[dict, dict]:
+    """:func:`experiment_from_config` on a resolved plain container (no ``hydra`` key), the
+    Hydra runtime ``choices`` and the job's override strings: the path of the batched sweeper,
+    which applies a sweep's scalar overrides to plain dicts instead of re-composing."""
     experiment = {k: container[k] for k in EXPERIMENT_KEYS if k in container}
     meta = {
         "case": container.get("case"),
