@@ -1,0 +1,20 @@
+"""reports: stored runs -> tables, SVG figures and self-contained HTML (issue 5).
+
+Imports :mod:`nhstab` only (never the runner, never Hydra) and never re-simulates: every
+number and curve comes from the results store.
+
+Public API (the ``nhstab report`` and ``nhstab reproduce`` commands call these):
+
+- :func:`select_runs` (store, *, sweep, where, run_ids) -> list of run ids
+- :func:`build_report` (store, run_ids, *, title, command, out_path, sweep_id, options) -> Path
+- :mod:`reports.reproduction`: :func:`~reports.reproduction.verdict`,
+  :func:`~reports.reproduction.reproduction_table`, :func:`~reports.reproduction.write_table`
+- :func:`build_reproduction_report` (store, table, run_ids, *, command, out_path) -> Path
+- :mod:`reports.figures`: the SVG figure functions
+"""
+
+from . import figures, reproduction
+from .html import ReportOptions, build_report, build_reproduction_report, select_runs
+
+__all__ = ["build_report", "build_reproduction_report", "select_runs", "ReportOptions",
+           "figures", "reproduction"]

@@ -1,0 +1,839 @@
+"""Self-contained HTML reports of stored runs (issue 5): comparison and reproduction.
+
+A report is one file: inline SVG figures (:mod:`reports.figures`), inline CSS, a tiny inline
+script that sorts tables, and nothing else: no request to the network or to any other file.
+Templates are Jinja2 with autoescape on, so config values and run names are escaped. Reports
+read the store (``Store.load_runs``, ``Store.load_trajectory``, ``Store.sweep_run_ids``) and
+never simulate.
+
+Which figures a comparison report shows depends on what the runs have
+(:class:`ReportOptions` holds the thresholds):
+
+* fewer runs than ``sweep_threshold``: overlays of all runs on shared axes (‖x‖∞, positions,
+  inputs; surfaces when a run has them; disturbance estimates when a run has them), and, for a
+  selection of at most ``detail_runs`` runs, the thesis-style figures of each run (positions and
+  velocities, inputs and forces, sliding surfaces for sliding-mode laws, disturbance against
+  estimate, and the arm's motion at ``physical`` fidelity);
+* ``sweep_threshold`` runs or more: sweep statistics from the runs table alone (settling-time
+  histogram with the other outcomes counted beside it, success rate by group, and a
+  region-of-attraction scatter over two initial-condition coordinates).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import subprocess
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import jinja2
+import numpy as np
+import pandas as pd
+from markupsafe import Markup
+
+import nhstab
+
+from . import figures as F
+from .reproduction import ADDED_LAWS, summary_lines
+from .tables import (
+    config_columns,
+    format_value,
+    frame_table,
+    label,
+    summary_table,
+    varying_columns,
+)
+
+__all__ = ["build_report", "build_reproduction_report", "select_runs", "ReportOptions",
+           "inline_svg", "render_provenance"]
+
+#: provenance columns of a run, shown in the report when the store has them
+_RUN_PROVENANCE = ("nhstab_version", "version", "source_hash", "git_sha", "git_dirty",
+                   "experiment_hash")
+_IC_COLUMNS = ("ic_x", "ic_y", "ic_theta", "ic_dx", "ic_dy", "ic_dtheta")
+_GROUP_PREFERENCE = ("controller", "fidelity", "plant", "case", "adaptation", "ic_mapping",
+                     "switch", "method", "control")
+
+
+# --------------------------------------------------------------------------------------------
+# Options
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ReportOptions:
+    """What a comparison report shows; pass as a mapping ``options={"sweep_threshold": 50}``.
+
+    Attributes
+    ----------
+    sweep_threshold : int
+        From this many runs on, the report shows sweep statistics instead of trajectories
+        (default 12).
+    detail_runs : int
+        Per-run thesis-style figures when the selection has at most this many runs (default 2).
+    max_points : int
+        Samples kept per plotted line (min/max per bucket; default 600).
+    arm_instants : int
+        Instants drawn in the arm sketch (default 5).
+    histogram_bins : int
+        Bins of the settling-time histogram (default 20).
+    group_by : str or None
+        Column of the success-rate figure (default: the first varying one of controller,
+        fidelity, plant, case, ...).
+    roa_axes : (str, str) or None
+        Two columns for the region-of-attraction scatter (default: the two ``ic_*`` columns
+        with the most distinct values).
+    """
+
+    sweep_threshold: int = 12
+    detail_runs: int = 2
+    max_points: int = 600
+    arm_instants: int = 5
+    histogram_bins: int = 20
+    group_by: str | None = None
+    roa_axes: tuple[str, str] | None = None
+
+    @classmethod
+    def from_mapping(cls, options: Mapping | ReportOptions | None) -> ReportOptions:
+        """Validate a plain mapping of options (unknown keys and bad values are errors)."""
+        if options is None:
+            return cls()
+        if isinstance(options, ReportOptions):
+            return options
+        if not isinstance(options, Mapping):
+            raise ValueError(f"report options must be a mapping, got {options!r}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ValueError(f"unknown report option(s) {', '.join(unknown)}"
+                             f" (known: {', '.join(sorted(known))})")
+        kw = dict(options)
+        for key in ("sweep_threshold", "detail_runs", "max_points", "arm_instants",
+                    "histogram_bins"):
+            if key in kw:
+                v = kw[key]
+                if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
+                    raise ValueError(f"report option {key} must be an integer >= 0, got {v!r}")
+                kw[key] = int(v)
+        if "group_by" in kw and kw["group_by"] is not None and not isinstance(kw["group_by"],
+                                                                              str):
+            raise ValueError(f"report option group_by must be a column name, got"
+                             f" {kw['group_by']!r}")
+        if kw.get("roa_axes") is not None:
+            ax = kw["roa_axes"]
+            if (isinstance(ax, str) or not isinstance(ax, Sequence) or len(ax) != 2
+                    or not all(isinstance(a, str) for a in ax)):
+                raise ValueError(f"report option roa_axes must be two column names, got {ax!r}")
+            kw["roa_axes"] = (ax[0], ax[1])
+        return cls(**kw)
+
+
+# --------------------------------------------------------------------------------------------
+# Selection and loading
+# --------------------------------------------------------------------------------------------
+def _sql_str(s: str) -> str:
+    return "'" + str(s).replace("'", "''") + "'"
+
+
+def _load_runs(store, run_ids: Sequence[str]) -> pd.DataFrame:
+    """Rows of ``store.load_runs`` for ``run_ids``, in that order; unknown ids are an error."""
+    run_ids = list(dict.fromkeys(str(r) for r in run_ids))
+    if not run_ids:
+        raise ValueError("no runs selected (the selection is empty)")
+    runs = store.load_runs(where="run_id IN (" + ", ".join(map(_sql_str, run_ids)) + ")")
+    runs = runs.drop_duplicates("run_id", keep="last").set_index("run_id", drop=False)
+    missing = [r for r in run_ids if r not in runs.index]
+    if missing:
+        raise ValueError(f"run id(s) not in the store: {', '.join(missing[:10])}"
+                         + (f" and {len(missing) - 10} more" if len(missing) > 10 else ""))
+    return runs.loc[run_ids].reset_index(drop=True)
+
+
+def _ordered(runs: pd.DataFrame) -> pd.DataFrame:
+    """Runs sorted by case, law, fidelity (thesis, chained, physical), mapping, adaptation, id."""
+    fid = {f: i for i, f in enumerate(nhstab.FIDELITIES)}
+    keys = pd.DataFrame({
+        "case": runs["case"].fillna("").astype(str) if "case" in runs else "",
+        "added": runs["controller"].isin(ADDED_LAWS) if "controller" in runs else False,
+        "controller": runs["controller"].fillna("").astype(str) if "controller" in runs else "",
+        "fidelity": runs["fidelity"].map(fid).fillna(9) if "fidelity" in runs else 0,
+        "ic_mapping": runs["ic_mapping"].fillna("").astype(str) if "ic_mapping" in runs else "",
+        "adaptation": runs["adaptation"].fillna("").astype(str) if "adaptation" in runs else "",
+        "run_id": runs["run_id"].astype(str),
+    }, index=runs.index)
+    order = keys.sort_values(list(keys.columns), kind="stable").index
+    return runs.loc[order]
+
+
+def select_runs(store, *, sweep: str | None = None, where: str | None = None,
+                run_ids: Sequence[str] | None = None) -> list[str]:
+    """Run ids of a selection: a sweep, an SQL condition on the ``runs`` view, explicit ids.
+
+    Criteria combine (a run must meet all that are given); none selects every stored run.
+
+    Parameters
+    ----------
+    store : nhstab.store.Store
+        The results store.
+    sweep : str, optional
+        A sweep id (``store.sweep_run_ids``); its order is kept.
+    where : str, optional
+        SQL condition on the ``runs`` view, e.g. ``"fidelity = 'physical' AND settled"``.
+    run_ids : sequence of str, optional
+        Explicit ids; their order is kept. An id not in the store is an error.
+
+    Returns
+    -------
+    list of str
+        The selected ids (order: ``run_ids``, else the sweep's, else by case, law, fidelity,
+        IC mapping, adaptation and run id).
+
+    Raises
+    ------
+    ValueError
+        If an explicit id is not stored.
+    """
+    runs = store.load_runs(where=where) if where else store.load_runs()
+    ids = list(dict.fromkeys(_ordered(runs)["run_id"].astype(str)))
+    if sweep is not None:
+        allowed = set(ids)
+        ids = [r for r in dict.fromkeys(map(str, store.sweep_run_ids(sweep))) if r in allowed]
+    if run_ids is not None:
+        run_ids = list(dict.fromkeys(map(str, run_ids)))
+        if where is None and sweep is None:
+            missing = [r for r in run_ids if r not in set(ids)]
+            if missing:
+                raise ValueError(f"run id(s) not in the store: {', '.join(missing[:10])}")
+        allowed = set(ids)
+        ids = [r for r in run_ids if r in allowed]
+    return ids
+
+
+def _trajectory(store, run_id: str) -> pd.DataFrame | None:
+    try:
+        traj = store.load_trajectory(run_id)
+    except (KeyError, LookupError, FileNotFoundError):
+        return None
+    if traj is None or len(traj) == 0 or "t" not in traj.columns:
+        return None
+    return traj.sort_values("t", kind="stable").reset_index(drop=True)
+
+
+# --------------------------------------------------------------------------------------------
+# Provenance
+# --------------------------------------------------------------------------------------------
+@lru_cache(maxsize=1)
+def _git_sha() -> str:
+    """HEAD of the checkout holding this package (``+dirty`` with tracked changes)."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                             text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
+                                "--untracked-files=no"], capture_output=True, text=True,
+                               timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown (not a git checkout)"
+    return sha + ("+dirty" if dirty else "") if sha else "unknown (not a git checkout)"
+
+
+def render_provenance(command: str, runs: pd.DataFrame, *, sweep_id: str | None = None,
+                      extra: Sequence[str] = ()) -> dict[str, Any]:
+    """The provenance block: package version, source hash, git SHA, command, runs' ids.
+
+    Parameters
+    ----------
+    command : str
+        The command line that made the report.
+    runs : pandas.DataFrame
+        The selected runs; their ids and stored provenance columns are listed.
+    sweep_id : str, optional
+        The sweep the runs come from.
+    extra : sequence of str
+        Further columns to list beside each id (e.g. case, fidelity).
+
+    Returns
+    -------
+    dict
+        Template context.
+    """
+    cols = [c for c in extra if c in runs.columns]
+    cols += [c for c in _RUN_PROVENANCE if c in runs.columns and c not in cols]
+    keys = ["run_id", *cols]
+    return {
+        "nhstab_version": nhstab.__version__,
+        "source_hash": nhstab.source_hash(),
+        "git_sha": _git_sha(),
+        "command": command,
+        "sweep_id": sweep_id,
+        "runs": frame_table(runs, keys, labels=[label(k) for k in keys]),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# SVG inlining
+# --------------------------------------------------------------------------------------------
+_ROOT_SVG = re.compile(r"<svg\b[^>]*>")
+
+
+def inline_svg(svg: str, prefix: str, *, label: str = "") -> Markup:
+    """A standalone matplotlib SVG made safe to inline in an HTML page.
+
+    Drops the XML prolog, DOCTYPE, metadata, comments and namespace declarations (the HTML
+    parser knows SVG; the namespace URIs would be the page's only ``http://`` strings), drops
+    the global ``<style>`` (the page's CSS scopes it to figures), prefixes every element id with
+    ``prefix`` so several figures never share one, and keeps the size and ``viewBox`` (the
+    figure shows at its natural size and shrinks with the page).
+
+    Parameters
+    ----------
+    svg : str
+        Output of a :mod:`reports.figures` function.
+    prefix : str
+        Unique per figure on the page (``[A-Za-z][A-Za-z0-9-]*``).
+    label : str
+        Accessible name of the figure (escaped).
+
+    Returns
+    -------
+    markupsafe.Markup
+    """
+    if not re.fullmatch(r"[A-Za-z][A-Za-z0-9-]*", prefix):
+        raise ValueError(f"inline_svg: bad id prefix {prefix!r}")
+    start = svg.find("<svg")
+    if start < 0:
+        raise ValueError("inline_svg: not an SVG document")
+    s = svg[start:]
+    s = re.sub(r"<metadata>.*?</metadata>\s*", "", s, flags=re.S)
+    s = re.sub(r"<!--.*?-->\s*", "", s, flags=re.S)
+    s = re.sub(r"<style[^>]*>.*?</style>\s*", "", s, flags=re.S)
+    s = re.sub(r"<defs>\s*</defs>\s*", "", s)
+    root = _ROOT_SVG.match(s)
+    if root is None:  # pragma: no cover - find() above found it
+        raise ValueError("inline_svg: not an SVG document")
+    attrs = ""
+    for name in ("width", "height", "viewBox"):
+        m = re.search(rf'\s{name}="([^"]+)"', root.group(0))
+        if m:
+            attrs += f' {name}="{m.group(1)}"'
+    w = re.search(r'\swidth="([\d.]+)pt"', root.group(0))
+    if w:  # shown at 1.25x its natural size (8 pt text reads as 10 pt), shrinking with the page
+        attrs += f' style="width: {float(w.group(1)) * 4 / 3 * 1.25:.0f}px"'
+    aria = str(Markup.escape(label))
+    s = f'<svg{attrs} role="img" aria-label="{aria}">' + s[root.end():]
+    s = re.sub(r'\bid="([^"]+)"', lambda m: f'id="{prefix}-{m.group(1)}"', s)
+    s = re.sub(r'((?:xlink:)?href)="#([^"]+)"', lambda m: f'{m.group(1)}="#{prefix}-{m.group(2)}"',
+               s)
+    s = re.sub(r"url\(#([^)]+)\)", lambda m: f"url(#{prefix}-{m.group(1)})", s)
+    return Markup(s.strip())
+
+
+# --------------------------------------------------------------------------------------------
+# Figure plumbing
+# --------------------------------------------------------------------------------------------
+@dataclass
+class _Section:
+    id: str
+    title: str
+    note: str = ""
+    figures: list[dict] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+
+
+class _Figures:
+    """Numbers figure ids across a page and inlines their SVG."""
+
+    def __init__(self) -> None:
+        self.n = 0
+
+    def make(self, svg: str, caption: str, thesis: str | None = None) -> dict:
+        self.n += 1
+        fid = f"fig{self.n}"
+        return {"id": fid, "svg": inline_svg(svg, fid, label=caption), "caption": caption,
+                "thesis": thesis}
+
+
+_LABEL_PREFERENCE = ("case", "controller", "fidelity", "plant", "adaptation", "ic_mapping")
+
+
+def _run_labels(runs: pd.DataFrame, vary: Sequence[str] | None = None) -> list[str]:
+    """A legend label per run: up to three config values that differ within ``runs``.
+
+    Identity columns (case, controller, fidelity, ...) come first; a value the run does not
+    have (a gain of another law) is left out of its label.
+    """
+    vary = list(varying_columns(runs) if vary is None else vary)
+    vary = ([c for c in _LABEL_PREFERENCE if c in vary]
+            + [c for c in vary if c not in _LABEL_PREFERENCE])
+    labels = []
+    for _, r in runs.iterrows():
+        parts = [f"{c}={format_value(c, r[c])}" for c in vary
+                 if not isinstance(r[c], list | dict | np.ndarray) and not pd.isna(r[c])][:3]
+        text = ", ".join(parts) if parts else str(r["run_id"])[:10]
+        labels.append(text if len(text) <= 70 else text[:67] + "…")
+    if len(set(labels)) < len(labels):  # still ambiguous: say which run
+        labels = [f"{lab} [{str(r)[:8]}]" for lab, r in zip(labels, runs["run_id"], strict=True)]
+    return labels
+
+
+def _band(row) -> tuple[float, float]:
+    """(eps_rel, eps_abs) of the run's settling band, from its stored config (notes §6;
+    the simulator's defaults 0.02 and 0.01 when the record has neither)."""
+    cfg = _config(row)
+    metrics = cfg.get("metrics", {}) if isinstance(cfg.get("metrics"), dict) else {}
+    eps_rel = _num(metrics.get("eps_rel", row.get("metrics_eps_rel")), 0.02)
+    eps_abs = _num(metrics.get("eps_abs", row.get("metrics_eps_abs")), 0.01)
+    return eps_rel, eps_abs
+
+
+def _num(v, default: float) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return default
+    return f if math.isfinite(f) else default
+
+
+def _config(row) -> dict:
+    cfg = row.get("config") if hasattr(row, "get") else None
+    if isinstance(cfg, dict):
+        return cfg
+    if isinstance(cfg, str) and cfg:
+        try:
+            out = json.loads(cfg)
+        except ValueError:
+            return {}
+        return out if isinstance(out, dict) else {}
+    return {}
+
+
+def _band_of(row, traj: pd.DataFrame) -> float:
+    eps_rel, eps_abs = _band(row)
+    x0 = float(F.norm_inf(traj.iloc[:1])[0]) if len(traj) else 0.0
+    return max(eps_rel * x0, eps_abs)
+
+
+def _plant_param(row, name: str) -> float | None:
+    cfg = _config(row)
+    plant = cfg.get("plant") if isinstance(cfg.get("plant"), dict) else {}
+    for v in (plant.get(name), plant.get("params", {}).get(name)
+              if isinstance(plant.get("params"), dict) else None,
+              row.get(f"plant_{name}"), row.get(f"plant.{name}"), row.get(name)):
+        f = _num(v, math.nan)
+        if math.isfinite(f):
+            return f
+    return None
+
+
+def _link_length(row) -> tuple[float, str]:
+    """Drawn passive-link length: 2d (free link) or l3 (PPR), from the run's config."""
+    plant = str(row.get("plant"))
+    if plant == "free_link":
+        d = _plant_param(row, "d")
+        if d is not None:
+            return 2 * d, f"link length 2d = {2 * d:.3g} m"
+        d = nhstab.FreeLink().d
+        return 2 * d, f"link length 2d = {2 * d:.3g} m (illustrative default; not in the record)"
+    l3 = _plant_param(row, "l3")
+    if l3 is not None:
+        return l3, f"link length l3 = {l3:.3g} m"
+    l3 = nhstab.PPR().l3
+    return l3, f"link length l3 = {l3:.3g} m (illustrative default; not in the record)"
+
+
+def _thesis_ref(runs: pd.DataFrame, kind: str) -> str | None:
+    if "case" not in runs.columns:
+        return None
+    refs = [F.THESIS_FIGURES.get(str(c), {}).get(kind) for c in dict.fromkeys(runs["case"])]
+    refs = [r for r in refs if r]
+    return ", ".join(refs) if refs else None
+
+
+def _has(traj: pd.DataFrame | None, ch: str) -> bool:
+    return traj is not None and ch in traj.columns and bool(
+        np.isfinite(traj[ch].to_numpy(dtype=float)).any())
+
+
+# --------------------------------------------------------------------------------------------
+# Comparison report
+# --------------------------------------------------------------------------------------------
+def _overlay_sections(runs, trajs, opts, figs) -> list[_Section]:
+    have = [i for i, tr in enumerate(trajs) if tr is not None]
+    sec = _Section("overlays", "Runs overlaid",
+                   note="All selected runs on shared axes; the legend names what differs.")
+    if len(have) < 2:
+        return []
+    sub = runs.iloc[have].reset_index(drop=True)
+    labs = _run_labels(sub)
+    pairs = [(lab, trajs[i]) for lab, i in zip(labs, have, strict=True)]
+    bands = [_band_of(sub.iloc[k], trajs[i]) for k, i in enumerate(have)]
+    mp = opts.max_points
+    sec.figures.append(figs.make(
+        F.overlay_figure(pairs, ["norm_inf", "x1", "x3", "x5"], ncols=2, band=bands,
+                         max_points=mp),
+        "‖x‖∞ (log scale; dotted: each run's settling band) and the positions x₁, x₃, x₅.",
+        _thesis_ref(sub, "states")))
+    chans = ["v1", "v2"] + (["w"] if any(_has(trajs[i], "w") for i in have) else [])
+    sec.figures.append(figs.make(
+        F.overlay_figure(pairs, chans, max_points=mp),
+        "Control inputs (w: the virtual third input, applied only at thesis fidelity).",
+        _thesis_ref(sub, "inputs")))
+    surf = [c for c in ("s1", "s2", "s3") if any(_has(trajs[i], c) for i in have)]
+    if surf:
+        sp = [p for p, i in zip(pairs, have, strict=True) if _has(trajs[i], "s1")]
+        sec.figures.append(figs.make(F.overlay_figure(sp, surf, max_points=mp),
+                                     "Sliding surfaces of the sliding-mode runs.",
+                                     _thesis_ref(sub, "surfaces")))
+    fp = [p for p, i in zip(pairs, have, strict=True)
+          if any(_has(trajs[i], c) for c in ("f_x", "F_x"))]
+    if fp:
+        sec.figures.append(figs.make(
+            F.overlay_figure(fp, ["force_x", "force_y"], max_points=mp),
+            "Actuator forces of the physical-fidelity runs (free link: f_x, f_y on the prismatic"
+            " joints; PPR: F_x, F_y at the end effector)."))
+    dist = [p for p, i in zip(pairs, have, strict=True) if _has(trajs[i], "d1_hat")]
+    if dist and any(_has(tr, "d1") for _, tr in dist):
+        sec.figures.append(figs.make(
+            F.disturbance_figure(dist, max_points=mp),
+            "Injected disturbances (from the first run) and each run's estimate.",
+            _thesis_ref(sub, "disturbance")))
+    return [sec]
+
+
+def _detail_sections(runs, trajs, opts, figs) -> list[_Section]:
+    out = []
+    mp = opts.max_points
+    for k, (_, row) in enumerate(runs.iterrows()):
+        traj = trajs[k]
+        rid = str(row["run_id"])
+        name = ", ".join(f"{c} {row[c]}" for c in ("case", "controller", "fidelity")
+                         if c in row.index and not pd.isna(row[c]))
+        sec = _Section(f"run-{k + 1}", f"Run {k + 1}: {name or rid}",
+                       note=f"Run id {rid}; status {row.get('status')}"
+                       + (f" ({row.get('message')})" if row.get("message") else "") + ".")
+        out.append(sec)
+        if traj is None:
+            sec.skipped.append("no trajectory is stored for this run (a metrics-only run).")
+            continue
+        one = runs.iloc[[k]]
+        fid = row.get("fidelity")
+        sec.figures.append(figs.make(F.states_figure(traj, max_points=mp),
+                                     "(a) Positions x₁, x₃, x₅ and (b) velocities x₂, x₄, x₆"
+                                     " of the chained state.", _thesis_ref(one, "states")))
+        sec.figures.append(figs.make(
+            F.inputs_figure(traj, w_applied=(fid == "thesis"), max_points=mp),
+            "Control inputs u₁ = v₁, u₂ = v₂ (chained), the virtual input w where the law"
+            " computes it, and the actuator forces at physical fidelity.",
+            _thesis_ref(one, "inputs")))
+        if _has(traj, "s1"):
+            sec.figures.append(figs.make(F.surfaces_figure(traj, max_points=mp),
+                                         "Sliding surfaces.", _thesis_ref(one, "surfaces")))
+        if _has(traj, "d1_hat") and _has(traj, "d1"):
+            sec.figures.append(figs.make(
+                F.disturbance_figure([(f"{row.get('adaptation', '')}".strip() or "estimate",
+                                       traj)], max_points=mp),
+                "Injected disturbances d₁, d₂, d₃ and the law's estimates.",
+                _thesis_ref(one, "disturbance")))
+        plant = str(row.get("plant"))
+        coords = nhstab.FreeLink.coord_names if plant == "free_link" else nhstab.PPR.coord_names
+        if plant in ("free_link", "ppr") and all(_has(traj, c) for c in coords):
+            length, note = _link_length(row)
+            sec.figures.append(figs.make(
+                F.arm_figure(traj, plant=plant, link_length=length, instants=opts.arm_instants,
+                             max_points=mp),
+                f"The arm's motion: joint coordinates against time and the arm at"
+                f" {opts.arm_instants} instants ({note}; later instants darker)."))
+    return out
+
+
+def _auto_group(runs: pd.DataFrame, vary: Sequence[str]) -> str | None:
+    small = [c for c in vary if 2 <= runs[c].astype(str).nunique() <= 20]
+    for c in _GROUP_PREFERENCE:
+        if c in small:
+            return c
+    return small[0] if small else None
+
+
+def _auto_roa(runs: pd.DataFrame) -> tuple[str, str] | None:
+    cand = [(runs[c].nunique(), -i, c) for i, c in enumerate(_IC_COLUMNS)
+            if c in runs.columns and runs[c].nunique() > 1]
+    cand.sort(reverse=True)
+    return (cand[0][2], cand[1][2]) if len(cand) >= 2 else None
+
+
+def _sweep_sections(runs, opts, figs) -> list[_Section]:
+    sec = _Section("sweep", "Sweep statistics",
+                   note=f"{len(runs)} runs: figures from the runs table alone (no trajectories"
+                   " are loaded). A run that did not settle has no settling time; it is"
+                   " counted among the outcomes, never as a number.")
+    sec.figures.append(figs.make(F.settling_histogram(runs, bins=opts.histogram_bins),
+                                 "Settling times of the settled runs, and every run's outcome."))
+    vary = varying_columns(runs)
+    by = opts.group_by or _auto_group(runs, vary)
+    if by is not None:
+        if by not in runs.columns:
+            raise ValueError(f"report option group_by = {by!r}: no such column in the runs")
+        sec.figures.append(figs.make(F.success_rate_figure(runs, by),
+                                     f"Share of runs that settled, by {by}."))
+    else:
+        sec.skipped.append("success rate by group: no configuration column varies over a few"
+                           " values.")
+    axes = opts.roa_axes or _auto_roa(runs)
+    if axes is not None:
+        for a in axes:
+            if a not in runs.columns:
+                raise ValueError(f"report option roa_axes: no column {a!r} in the runs")
+        sec.figures.append(figs.make(
+            F.roa_scatter(runs, *axes),
+            f"Outcome of each run by its initial {axes[0]} and {axes[1]} (thesis notation"
+            " [x, y, θ, x', y', θ']); the other coordinates may vary too."))
+    else:
+        sec.skipped.append("region of attraction: fewer than two initial-condition coordinates"
+                           " vary.")
+    return [sec]
+
+
+def _constant_config(runs: pd.DataFrame) -> list[tuple[str, str]]:
+    vary = set(varying_columns(runs))
+    out = []
+    for c in config_columns(runs):
+        if c in vary or c == "run_id":
+            continue
+        v = runs[c].iloc[0]
+        if isinstance(v, float) and math.isnan(v):
+            continue
+        if v is None:
+            continue
+        out.append((c, format_value(c, v)))
+    return out
+
+
+@lru_cache(maxsize=1)
+def _env() -> jinja2.Environment:
+    return jinja2.Environment(
+        loader=jinja2.PackageLoader("reports", "templates"),
+        autoescape=True,
+        undefined=jinja2.StrictUndefined,
+        trim_blocks=True,
+        lstrip_blocks=True,
+        keep_trailing_newline=True,
+    )
+
+
+def _write(out_path: str | Path, html: str) -> Path:
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    tmp.write_text(html, encoding="utf-8")
+    tmp.replace(out)
+    return out
+
+
+def build_report(store, run_ids: Sequence[str], *, title: str, command: str,
+                 out_path: str | Path, sweep_id: str | None = None,
+                 options: Mapping | ReportOptions | None = None) -> Path:
+    """Write a self-contained comparison report of stored runs.
+
+    Parameters
+    ----------
+    store : nhstab.store.Store
+        The results store the runs are read from (never re-simulated).
+    run_ids : sequence of str
+        The runs, in display order (see :func:`select_runs`).
+    title : str
+        Page title (escaped).
+    command : str
+        The command that made the report, shown in the provenance block.
+    out_path : str or pathlib.Path
+        The HTML file to write (parent directories are created; written atomically).
+    sweep_id : str, optional
+        The sweep the runs belong to, for the provenance block.
+    options : mapping or ReportOptions, optional
+        See :class:`ReportOptions` (e.g. ``{"sweep_threshold": 50, "roa_axes": ["ic_x",
+        "ic_theta"]}``).
+
+    Returns
+    -------
+    pathlib.Path
+        ``out_path``.
+
+    Raises
+    ------
+    ValueError
+        If the selection is empty, an id is not stored, or an option is invalid.
+    """
+    opts = ReportOptions.from_mapping(options)
+    runs = _load_runs(store, run_ids)
+    figs = _Figures()
+    n = len(runs)
+    if n >= max(opts.sweep_threshold, 1):
+        sections = _sweep_sections(runs, opts, figs)
+    else:
+        trajs = [_trajectory(store, str(r)) for r in runs["run_id"]]
+        sections = _overlay_sections(runs, trajs, opts, figs)
+        if n <= opts.detail_runs:
+            sections += _detail_sections(runs, trajs, opts, figs)
+    extra = [c for c in ("case",) if c in runs.columns and runs[c].notna().any()]
+    html = _env().get_template("report.html.j2").render(
+        title=title, n_runs=n, summary=summary_table(runs, extra=extra),
+        constant=_constant_config(runs), sections=sections,
+        provenance=render_provenance(command, runs, sweep_id=sweep_id))
+    return _write(out_path, html)
+
+
+# --------------------------------------------------------------------------------------------
+# Reproduction report
+# --------------------------------------------------------------------------------------------
+_FID_COLOR = {"thesis": "#1f77b4", "chained": "#ff7f0e", "physical": "#2ca02c"}
+
+
+def _repro_style(row) -> dict:
+    color = _FID_COLOR.get(str(row.get("fidelity")), "#7f7f7f")
+    added = row.get("controller") in ADDED_LAWS
+    chart_at_chained = row.get("fidelity") == "chained" and row.get("ic_mapping") == "chart"
+    ls = "--" if added else ("-." if chart_at_chained else "-")
+    return {"color": color, "ls": ls, "lw": 1.0 if added else 1.2}
+
+
+def _repro_label(row) -> str:
+    lab = f"{row.get('controller')} · {row.get('fidelity')}"
+    if row.get("fidelity") == "chained" and row.get("ic_mapping") == "chart":
+        lab += " (chart IC)"
+    return lab
+
+
+def _rms_error(traj: pd.DataFrame, ch: str, lo: float, hi: float) -> float:
+    t = traj["t"].to_numpy(dtype=float)
+    sel = (t >= lo) & (t <= hi)
+    e = traj[f"{ch}_hat"].to_numpy(dtype=float)[sel] - traj[ch].to_numpy(dtype=float)[sel]
+    return float(np.sqrt(np.mean(e * e))) if sel.any() else math.nan
+
+
+def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: _Figures,
+                   max_points: int) -> list[_Section]:
+    """Per case: the thesis law at each fidelity overlaid with sigma_process from the same IC
+    (positions and ‖x‖∞), and, where two adaptations ran, fig. 5.13's estimates under each.
+
+    Kept to about 25 axes for the whole page (matplotlib spends ~0.1 s of CPU per axes,
+    mostly on ticks): the other channels, surfaces and arm of each run are one
+    ``nhstab report`` away.
+    """
+    sections = []
+    for case in dict.fromkeys(table["case"]):
+        rows = runs[runs["case"] == case]
+        if rows.empty:
+            continue
+        sec = _Section(f"case-{re.sub(r'[^A-Za-z0-9-]', '-', str(case))}", f"Case {case}")
+        sections.append(sec)
+        adapt = (rows["adaptation"].fillna("").astype(str) if "adaptation" in rows.columns
+                 else pd.Series("", index=rows.index))
+        law_rows = rows[~rows["controller"].isin(ADDED_LAWS)]
+        main = law_rows[adapt[law_rows.index].isin(["", "leakage"])]
+        if main.empty:
+            main = law_rows
+        shown = pd.concat([main, rows[rows["controller"].isin(ADDED_LAWS)]])
+        rank = {f: i for i, f in enumerate(nhstab.FIDELITIES)}
+        shown = shown.iloc[np.argsort([rank.get(f, 9) for f in shown["fidelity"]],
+                                      kind="stable")]
+        pairs, styles, bands = [], [], []
+        for _, r in shown.iterrows():
+            tr = _trajectory(store, str(r["run_id"]))
+            if tr is None:
+                sec.skipped.append(f"{_repro_label(r)}: no stored trajectory.")
+                continue
+            pairs.append((_repro_label(r), tr))
+            styles.append(_repro_style(r))
+            bands.append(_band_of(r, tr))
+        laws = ", ".join(dict.fromkeys(law_rows["controller"].astype(str))) or "the thesis law"
+        summary = table[table["case"] == case]
+        judged = summary[~summary["controller"].isin(ADDED_LAWS)
+                         & summary["adaptation"].fillna("").isin(["", "leakage"])]
+        verdicts = "; ".join(f"{r.fidelity}: {r.verdict}" for r in judged.itertuples())
+        note = (f"{laws} at each fidelity (solid; dash-dot: chained form from the chart IC)"
+                " and sigma_process from the same initial condition (dashed).")
+        if verdicts:
+            note += f" Verdicts: {verdicts}."
+        claimed = judged["claimed_surface_s"].dropna()
+        if len(claimed):
+            measured = ", ".join(
+                f"{r.fidelity} {format_value('surface_settling_s', r.surface_settling_s)}"
+                + (" s" if np.isfinite(r.surface_settling_s) else "")
+                for r in judged.itertuples() if not pd.isna(r.surface_settling_s))
+            note += (f" The thesis says the sliding surfaces reach 0 in about"
+                     f" {claimed.iloc[0]:g} s (shown, not judged); measured: {measured}.")
+        sec.note = note
+        if pairs:
+            refs = [F.THESIS_FIGURES.get(str(case), {}).get(k) for k in ("states", "inputs")]
+            sec.figures.append(figs.make(
+                F.overlay_figure(pairs, ["norm_inf", "x5", "v2"], styles=styles, band=bands,
+                                 max_points=max_points),
+                f"Case {case}: ‖x‖∞ (log scale; dotted: each run's settling band), the position"
+                " x₅ that only the virtual input w regulates, and the input v₂, at each"
+                " fidelity, sigma_process beside the thesis law. (x₁ … x₄ obey the same"
+                " equations with and without w; every channel of every run is one"
+                " `nhstab report` away.)",
+                ", ".join(r for r in refs if r) or None))
+        # fig. 5.13: the estimates under each adaptation, at thesis fidelity (notes §4)
+        est = law_rows[law_rows["fidelity"] == "thesis"]
+        if adapt[est.index].nunique() > 1:
+            dp = []
+            for _, r in est.sort_values("adaptation").iterrows():
+                tr = _trajectory(store, str(r["run_id"]))
+                if tr is not None and _has(tr, "d1_hat") and _has(tr, "d1"):
+                    dp.append((str(r["adaptation"]), tr))
+            if dp:
+                t_end = float(dp[0][1]["t"].iloc[-1])
+                lo = t_end / 2
+                rms = "; ".join(
+                    f"{lab}: " + ", ".join(f"{_rms_error(tr, f'd{i}', lo, t_end):.2g}"
+                                           for i in (1, 2, 3)) for lab, tr in dp)
+                sec.figures.append(figs.make(
+                    F.disturbance_figure(dp, max_points=max_points),
+                    "Injected disturbances and their estimates at thesis fidelity under each"
+                    f" adaptation (technical notes §4). RMS of d̂ᵢ − dᵢ over {lo:g}–{t_end:g} s"
+                    f" (i = 1, 2, 3), measured from the stored trajectories: {rms}.",
+                    F.THESIS_FIGURES.get(str(case), {}).get("disturbance")))
+    return sections
+
+
+def build_reproduction_report(store, table: pd.DataFrame, run_ids: Sequence[str], *,
+                              command: str, out_path: str | Path) -> Path:
+    """Write the reproduction report: verdict table, generated summary, per-case figures.
+
+    Parameters
+    ----------
+    store : nhstab.store.Store
+        The results store holding the runs (read only).
+    table : pandas.DataFrame
+        :func:`reports.reproduction.reproduction_table` of those runs.
+    run_ids : sequence of str
+        The runs the table was made from (figures and provenance).
+    command : str
+        The command that made the report.
+    out_path : str or pathlib.Path
+        The HTML file to write.
+
+    Returns
+    -------
+    pathlib.Path
+        ``out_path``.
+    """
+    runs = _load_runs(store, run_ids)
+    figs = _Figures()
+    sections = _case_sections(runs, store, table, figs, ReportOptions().max_points)
+    # the CSV's column order, with the verdict moved next to the row's identity for reading
+    keys = [c for c in table.columns if c != "verdict"]
+    keys.insert(keys.index("adaptation") + 1 if "adaptation" in keys else len(keys), "verdict")
+    verdicts = frame_table(table, keys, labels=keys,
+                           settled=[bool(v) for v in table["settled"]])
+    extra = [c for c in ("case", "controller", "fidelity", "ic_mapping", "adaptation")
+             if c in runs.columns]
+    html = _env().get_template("reproduction.html.j2").render(
+        title="nhstab: reproduction of the thesis's simulations", n_runs=len(runs),
+        summary=summary_lines(table), verdicts=verdicts, sections=sections,
+        provenance=render_provenance(command, runs, extra=extra))
+    return _write(out_path, html)

@@ -1,0 +1,208 @@
+"""Tables of stored runs, as cells ready for a template: display text plus an exact sort value.
+
+Each cell keeps the stored value exactly (``repr`` of the float, so ``float(cell.value)`` equals
+the number in the store) beside its display text (4 significant digits). A settling time of a
+run that did not settle is shown as "not settled", never as a number (technical notes §6); a
+missing value (NaN, e.g. forces below ``physical`` fidelity) is shown as "—". The browser's
+sort script reads ``value``; empty values sort last.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+import nhstab
+
+__all__ = ["Cell", "Table", "format_value", "cell", "varying_columns", "config_columns",
+           "summary_table", "frame_table", "label", "KEY_METRICS", "NOT_CONFIG"]
+
+#: metrics shown in a comparison report's summary table (when recorded for some run)
+KEY_METRICS = ("settling_s", "surface_settling_s", "final_norm", "max_abs_theta_deg",
+               "peak_v1", "peak_v2", "peak_force", "force_energy", "energy", "chattering_tv_v2")
+
+#: configuration columns shown first (before status and metrics; other varying config after)
+IDENTITY = ("case", "plant", "controller", "fidelity", "ic_mapping", "adaptation", "disturbance")
+
+#: columns of the runs table that are never configuration (bookkeeping, metadata of claims)
+NOT_CONFIG = frozenset({
+    "run_id", "status", "message", "traceback", "config", "settled", "experiment_hash",
+    "segment", "recorded_at", "has_trajectory", "trajectory_rows",
+    "claimed_settling_s", "claimed_surface_s", "trivial_ic", "sweep_id", "overrides",
+    "created", "created_at", "finished_at", "started_at", "wall_s", "elapsed_s", "host",
+    "nhstab_version", "version", "source_hash", "git_sha", "git_dirty", "command",
+    "python_version", "numba_version", "numpy_version", "hostname", "user", "schema_version",
+    "versions", "pid",
+})
+_NOT_CONFIG_PREFIXES = ("prov_", "provenance", "meta_", "_")
+
+#: columns whose infinite value means "did not settle"
+_SETTLING = frozenset({"settling_s", "surface_settling_s"} |
+                      {m for m in nhstab.METRIC_NAMES if m.startswith(("settling_x",
+                                                                       "surface_settling"))})
+
+_LABELS = {
+    "settling_s": "settling (s)", "surface_settling_s": "surfaces settle (s)",
+    "final_norm": "final ‖x‖∞", "max_abs_theta_deg": "max |θ| (deg)", "peak_v1": "peak |v₁|",
+    "peak_v2": "peak |v₂|", "peak_force": "peak force (N)", "force_energy": "force energy",
+    "energy": "input energy", "chattering_tv_v2": "TV(v₂)", "run_id": "run id",
+    "ic_mapping": "IC mapping", "claimed_settling_s": "claimed (s)",
+    "claimed_surface_s": "claimed surfaces (s)", "trivial_ic": "IC at origin",
+}
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One table cell: what is shown, the exact value the sort uses, and a CSS class."""
+
+    text: str
+    value: str
+    cls: str = ""
+
+
+@dataclass(frozen=True)
+class Table:
+    """Column keys, header labels and rows of cells (one row per run or table row)."""
+
+    keys: tuple[str, ...]
+    labels: tuple[str, ...]
+    rows: tuple[tuple[Cell, ...], ...]
+    numeric: tuple[bool, ...]
+
+
+def _is_missing(v) -> bool:
+    if v is None:
+        return True
+    if isinstance(v, float | np.floating):
+        return math.isnan(float(v))
+    try:
+        return bool(pd.isna(v))
+    except (TypeError, ValueError):
+        return False
+
+
+def format_value(key: str, v) -> str:
+    """Display text of one value of column ``key`` (see the module docstring)."""
+    if _is_missing(v):
+        return "—"
+    if isinstance(v, bool | np.bool_):
+        return "yes" if v else "no"
+    if isinstance(v, int | np.integer):
+        return str(int(v))
+    if isinstance(v, float | np.floating):
+        f = float(v)
+        if math.isinf(f):
+            return "not settled" if key in _SETTLING and f > 0 else ("∞" if f > 0 else "−∞")
+        if f == 0:
+            return "0"
+        return f"{f:.4g}"
+    return str(v)
+
+
+def cell(key: str, v, *, not_settled: bool = False) -> Cell:
+    """A :class:`Cell` for value ``v`` of column ``key``.
+
+    ``not_settled`` forces the "not settled" text (and an empty sort value) whatever ``v`` is,
+    for a settling time of a run whose ``settled`` flag is False.
+    """
+    if not_settled:
+        return Cell("not settled", "", "ns")
+    text = format_value(key, v)
+    if _is_missing(v):
+        return Cell(text, "", "na")
+    if isinstance(v, bool | np.bool_):
+        return Cell(text, "1" if v else "0", "num")
+    if isinstance(v, int | np.integer):
+        return Cell(text, str(int(v)), "num")
+    if isinstance(v, float | np.floating):
+        f = float(v)
+        if math.isinf(f):
+            return Cell(text, "", "ns" if key in _SETTLING else "num")
+        return Cell(text, repr(f), "num")
+    return Cell(text, str(v), "")
+
+
+def config_columns(runs: pd.DataFrame) -> list[str]:
+    """Columns of a runs table that describe configuration (not metrics or bookkeeping)."""
+    metrics = set(nhstab.METRIC_NAMES)
+    return [c for c in runs.columns if c not in metrics and c not in NOT_CONFIG
+            and not c.startswith(_NOT_CONFIG_PREFIXES)]
+
+
+def _hashable(v):
+    if _is_missing(v):
+        return ("<missing>",)
+    if isinstance(v, list | dict | np.ndarray):
+        return repr(v)
+    return v
+
+
+def varying_columns(runs: pd.DataFrame, candidates: Iterable[str] | None = None) -> list[str]:
+    """Configuration columns whose value is not the same for every run of ``runs``."""
+    cols = config_columns(runs) if candidates is None else [c for c in candidates
+                                                            if c in runs.columns]
+    return [c for c in cols if len({_hashable(v) for v in runs[c]}) > 1]
+
+
+def _settled_flags(runs: pd.DataFrame) -> list[bool]:
+    if "settled" not in runs.columns:
+        return [bool(np.isfinite(v)) for v in runs["settling_s"].to_numpy(dtype=float)]
+    return [bool(v) if not _is_missing(v) else False for v in runs["settled"]]
+
+
+def frame_table(df: pd.DataFrame, keys: Sequence[str], *, labels: Sequence[str] | None = None,
+                settled: Sequence[bool] | None = None) -> Table:
+    """Cells of the columns ``keys`` of ``df``; ``settled`` marks rows whose settling is real.
+
+    ``settling_s`` of a row with ``settled`` False is "not settled" whatever is stored.
+    """
+    keys = tuple(keys)
+    labels = tuple(labels) if labels is not None else keys
+    rows = []
+    flags = list(settled) if settled is not None else [True] * len(df)
+    for (_, r), ok in zip(df.iterrows(), flags, strict=True):
+        ns = not ok and r.get("status") != "failed"
+        rows.append(tuple(cell(k, r[k], not_settled=(k == "settling_s" and ns))
+                          for k in keys))
+    numeric = tuple(bool(len(df)) and pd.api.types.is_numeric_dtype(df[k].dtype)
+                    and not pd.api.types.is_bool_dtype(df[k].dtype) for k in keys)
+    return Table(keys, labels, tuple(rows), numeric)
+
+
+def summary_table(runs: pd.DataFrame, *, metrics: Sequence[str] = KEY_METRICS,
+                  extra: Sequence[str] = ()) -> Table:
+    """The comparison report's summary: varying identity columns (case, plant, law, fidelity,
+    ...), status, key metrics, the other varying config (gains, IC, ...), run id.
+
+    Parameters
+    ----------
+    runs : pandas.DataFrame
+        Runs table (``Store.load_runs`` rows of the selection).
+    metrics : sequence of str
+        Metric columns to show; one that is NaN for every run (e.g. forces without a
+        ``physical`` run) is left out.
+    extra : sequence of str
+        Further columns shown after the varying ones (e.g. ``case``).
+
+    Returns
+    -------
+    Table
+    """
+    vary = [c for c in varying_columns(runs) if c not in extra]
+    ident = [c for c in IDENTITY if c in vary]
+    rest = [c for c in vary if c not in ident]
+    shown_metrics = [m for m in metrics if m in runs.columns
+                     and runs[m].notna().any()]
+    keys = [*[c for c in extra if c in runs.columns], *ident, "status", *shown_metrics, *rest,
+            "run_id"]
+    labels = [_LABELS.get(k, k) for k in keys]
+    return frame_table(runs, keys, labels=labels, settled=_settled_flags(runs))
+
+
+def label(key: str) -> str:
+    """Human header of a column (falls back to the column name)."""
+    return _LABELS.get(key, key)
