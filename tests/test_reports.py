@@ -542,3 +542,17 @@ def test_reproduction_report_matches_table_and_store(repro):
         assert rid in html
     wall, cpu = times
     assert cpu < 20, f"the reproduction report took {cpu:.1f} s of CPU ({wall:.1f} s wall)"
+
+
+def test_reports_imports_nhstab_only():
+    """Layering (docs/architecture.md): reports stands on nhstab, never on runner or Hydra."""
+    import subprocess
+    import sys
+
+    code = ("import sys, reports, reports.html, reports.figures, reports.reproduction;"
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in"
+            " ('runner', 'hydra', 'omegaconf', 'hydra_plugins'));"
+            "print(','.join(bad))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=120)
+    assert out.stdout.strip() == ""
