@@ -499,6 +499,17 @@ def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, ter
             if st != 0:
                 t_end = t
                 completed = False
+                if record and k % out_every == 0 and r < n_out:
+                    # the state at the event, on the output grid (so a run stopped at t = 0
+                    # still shows its initial state); inputs and internals are not evaluated
+                    chained_state(fid, pcode, ppb, ya, x)
+                    for i in range(3):
+                        u[i] = np.nan
+                        d[i] = np.nan
+                    aux[:] = np.nan
+                    f[:] = np.nan
+                    _record(out, b, r, t, x, u, d, aux, n_aux, physical, ya, f)
+                    r += 1
                 break
             evaluate_now = (not sampled) or (k % hold == 0)
             if evaluate_now:

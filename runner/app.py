@@ -293,7 +293,7 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
     if jobs is None:  # another sweeper (e.g. the batched one) does its own bookkeeping
         store = Store(first.store.root)
         code = _hydra(argv + extra + (["sweep.dry_run=true"] if dry_run else []))
-        if dry_run:
+        if dry_run or code == 2:  # 2: the sweeper refused bad input and said why
             return code
         return _finish_sweep(store, sweep_id, first, None, code, sweep_dir)
     roots = {os.path.abspath(j.meta["store"]["root"]) for j in jobs}

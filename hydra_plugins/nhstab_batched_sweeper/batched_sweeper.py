@@ -125,6 +125,7 @@ class _Axis:
     compose: bool          # applied at composition (group choice or single-valued override)
     strings: list[str]     # override strings key=value
     values: list[Any]      # typed values (for scalar axes)
+    add: bool = False      # +key / ++key: the key may be new
 
 
 class BatchedSweeper(Sweeper):
@@ -171,9 +172,12 @@ class BatchedSweeper(Sweeper):
                     raise HydraException(
                         f"{key}: the batched sweeper enumerates choice, range and glob sweeps"
                         f" only, not {ov.value_type.name}")
+                if ov.is_delete():
+                    raise HydraException(f"{key}: a deletion cannot be swept")
                 strings = [f"{key}={v}" for v in ov.sweep_string_iterator()]
                 values = [Override._convert_value(v) for v in ov.sweep_iterator()]
-                axes.append(_Axis(key, is_group, strings, values))
+                axes.append(_Axis(ov.key_or_group, is_group, strings, values,
+                                  ov.is_add() or ov.is_force_add()))
             else:
                 axes.append(_Axis(key, True, [f"{key}={ov.get_value_element_as_str()}"], [None]))
         return axes
@@ -183,6 +187,21 @@ class BatchedSweeper(Sweeper):
         return loader.load_configuration(
             config_name=self.config.hydra.job.config_name, overrides=overrides,
             run_mode=RunMode.RUN)
+
+    @staticmethod
+    def _check_values(cfg: DictConfig, axes: list[_Axis]) -> None:
+        """Every distinct value of every swept scalar key, set on the composed (typed,
+        struct) config: unknown keys and wrong types stop the sweep before any job runs, with
+        Hydra's own message naming the key and value, as the per-job path does."""
+        from omegaconf.errors import OmegaConfBaseException
+
+        probe = copy.deepcopy(cfg)
+        for ax in axes:
+            for value, text in zip(ax.values, ax.strings, strict=True):
+                try:
+                    OmegaConf.update(probe, ax.key, value, merge=True, force_add=ax.add)
+                except OmegaConfBaseException as exc:
+                    raise HydraException(f"{text}: {exc}") from None
 
     def _expand(self, arguments: Sequence[str]) -> "tuple[list[dict], list[dict], DictConfig]":
         """Every job as (plain experiment, metadata), in the basic sweeper's order."""
@@ -201,6 +220,7 @@ class BatchedSweeper(Sweeper):
                 keys = [k for k in cfg if k != "hydra"]
                 raw = OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=False)
                 referenced = _interpolated_keys(raw, set())
+                self._check_values(cfg, [axes[i] for i in scal_axes])
                 slow = any(_depends(axes[i].key, referenced) for i in scal_axes)
                 plain = None if slow else OmegaConf.to_container(
                     OmegaConf.masked_copy(cfg, keys), resolve=True, throw_on_missing=True)
@@ -235,8 +255,23 @@ class BatchedSweeper(Sweeper):
 
     # ---------------------------------------------------------------------------------------
     def sweep(self, arguments: list[str]) -> Any:
+        """Expand, identify, dedupe and run the sweep (see the module docstring).
+
+        Bad input (an unknown key, a wrong type, a bad group option) is reported as one
+        paragraph naming the key and value and ends the command with exit code 2 before
+        anything is run or written, exactly as on the per-job path.
+        """
+        from runner.app import _bad_input
+        from runner.compose import COMPOSE_ERRORS, describe_error
+
+        try:
+            return self._sweep(arguments)
+        except COMPOSE_ERRORS as exc:
+            raise SystemExit(_bad_input(describe_error(exc))) from None
+
+    def _sweep(self, arguments: list[str]) -> Any:
         from nhstab.store import FINAL_STATUSES, Store
-        from runner.execute import _identify
+        from runner.experiment import ConfigError, experiment_id
 
         t0 = time.perf_counter()
         experiments, metas, first = self._expand(arguments)
@@ -248,7 +283,14 @@ class BatchedSweeper(Sweeper):
         sweep_cfg = metas[0].get("sweep") or {}
         sweep_id = sweep_cfg.get("id") or time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
         rerun = bool(metas[0]["store"].get("rerun"))
-        ids = [_identify(e) for e in experiments]
+        ids = []
+        for i, (exp, meta) in enumerate(zip(experiments, metas, strict=True)):
+            try:  # a structural error (unknown key, wrong type) refuses the sweep, as per job
+                ids.append(experiment_id(exp))
+            except ConfigError as exc:
+                raise HydraException(
+                    f"{exc} [job {i}: {' '.join(meta['overrides']) or 'no overrides'}]"
+                ) from None
         distinct = list(dict.fromkeys(ids))
         before = store.stored_status(distinct)
         stored = [r for r in distinct if before.get(r) in FINAL_STATUSES and not rerun]

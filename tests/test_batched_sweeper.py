@@ -1,0 +1,147 @@
+"""hydra/sweeper=batched: same sweep syntax and guarantees as the per-job path (issue 6)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+from collections import Counter
+
+import numpy as np
+import pandas as pd
+import pytest
+from runner_util import NHSTAB_RUN, env, raw_record_ids, run, wait_for
+
+from hydra_plugins.nhstab_batched_sweeper.batched_sweeper import _depends, _set_path
+from nhstab.store import Store
+from runner.app import run_cli
+
+
+def _args(tmp_path, name="res"):
+    return [f"store.root={tmp_path / name}", f"hydra.run.dir={tmp_path / 'out'}",
+            f"hydra.sweep.dir={tmp_path / ('multirun-' + name)}"]
+
+
+SWEEP = ["plant=free_link", "controller=asmc", "fidelity=thesis,chained", "ic=random_box",
+         "controller.k1=0.5,1.3", "ic.seed=range(3)", "sim.horizon=0.5"]
+
+
+def _runs(root) -> pd.DataFrame:
+    return Store(root).load_runs().sort_values("run_id").reset_index(drop=True)
+
+
+def test_results_identical_to_the_per_job_path(tmp_path, capsys):
+    assert run_cli(["-m", *SWEEP, *_args(tmp_path, "basic")]) == 0
+    assert run_cli(["-m", "hydra/sweeper=batched", *SWEEP, *_args(tmp_path, "batched")]) == 0
+    out = capsys.readouterr().out
+    assert "12 ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped" in out
+    a, b = _runs(tmp_path / "basic"), _runs(tmp_path / "batched")
+    assert len(a) == 12 and list(a.run_id) == list(b.run_id)
+    for col in ("settling_s", "final_norm", "iae", "energy", "chattering_tv_v2", "peak_v2"):
+        np.testing.assert_array_equal(a[col].to_numpy(), b[col].to_numpy(), err_msg=col)
+    assert list(a.fidelity) == list(b.fidelity) and list(a.k1) == list(b.k1)
+    ta = Store(tmp_path / "basic").load_trajectory(a.run_id[5])
+    tb = Store(tmp_path / "batched").load_trajectory(a.run_id[5])
+    pd.testing.assert_frame_equal(ta.reset_index(drop=True), tb.reset_index(drop=True))
+    # a batched re-run of the same sweep finds everything stored
+    assert run_cli(["-m", "hydra/sweeper=batched", *SWEEP, *_args(tmp_path, "batched")]) == 0
+    out = capsys.readouterr().out
+    assert "12 already stored (skipped), 0 to run" in out
+    assert "0 ok, 0 diverged, 0 left_domain, 0 failed, 12 skipped" in out
+    assert Counter(raw_record_ids(tmp_path / "batched")) == Counter(set(a.run_id))
+
+
+def test_dry_run_counts_without_running(tmp_path, capsys):
+    args = ["-m", "hydra/sweeper=batched", "controller=asmc", "plant=free_link",
+            "ic=random_box", "ic.seed=range(4)", "sim.horizon=0.2", *_args(tmp_path)]
+    assert run_cli(args[:-3] + ["ic.seed=range(2)"] + args[-3:]) == 0
+    capsys.readouterr()
+    assert run_cli([*args, "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "dry run: nothing was run (4 runs in the sweep, 2 stored, 2 would run)" in out
+    assert len(Store(tmp_path / "res").load_runs()) == 2
+
+
+def test_failure_and_divergence_isolated_within_a_batch(tmp_path, capsys):
+    args = ["-m", "hydra/sweeper=batched", "plant=free_link", "controller=asmc",
+            "plant.m=1,-1,2", "sim.divergence_bound=1e6,0.01", "sim.horizon=0.2",
+            *_args(tmp_path)]
+    assert run_cli(args) == 1
+    out = capsys.readouterr().out
+    assert "2 ok, 2 diverged, 0 left_domain, 2 failed, 0 skipped" in out
+    assert "plant parameter m must be a finite number > 0, got -1.0" in out
+    runs = Store(tmp_path / "res").load_runs()
+    assert Counter(runs.status) == {"ok": 2, "diverged": 2, "failed": 2}
+    assert set(runs[runs.status == "failed"].plant_m) == {-1.0}
+    assert set(runs[runs.status == "diverged"].sim_divergence_bound) == {0.01}
+
+
+@pytest.mark.parametrize(("override", "words"), [
+    ("+controller.kk=1,2", "unknown key(s) kk"),
+    ("controller.kx=1,2", "controller.kx"),
+    ("controller.k1=1,abc", "controller.k1 = 'abc'"),
+])
+def test_bad_swept_value_refuses_the_sweep_before_any_run(tmp_path, capsys, override, words):
+    args = ["-m", "hydra/sweeper=batched", "plant=free_link", "controller=asmc", override,
+            "sim.horizon=0.2", *_args(tmp_path)]
+    assert run_cli(args) == 2
+    captured = capsys.readouterr()
+    assert words in captured.out + captured.err
+    assert not (tmp_path / "res" / "segments").exists() or not raw_record_ids(tmp_path / "res")
+
+
+@pytest.mark.slow
+def test_resume_after_sigkill_with_hundreds_of_jobs(tmp_path):
+    root = tmp_path / "res"
+    cmd = [*NHSTAB_RUN, "-m", "hydra/sweeper=batched", "hydra.sweeper.max_batch_size=50",
+           "plant=free_link", "controller=asmc_bf", "disturbance=thesis", "ic=random_box",
+           "ic.seed=range(300)", "sim.horizon=4", "sim.store_trajectory=false",
+           *_args(tmp_path)]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env=env(), start_new_session=True)
+    try:
+        wait_for(lambda: len(raw_record_ids(root)) >= 50 if (root / "segments").exists()
+                 else False, timeout=300, what="a first batch stored")
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    done = len(raw_record_ids(root))
+    assert done < 300, "the sweep finished before it could be killed"
+    res = run(cmd, tmp_path, timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert f"{done} already stored (skipped), {300 - done} to run" in res.stdout
+    ids = Counter(raw_record_ids(root))
+    assert len(ids) == 300 and set(ids.values()) == {1}
+    store = Store(root)
+    assert store.verify() == []
+    assert set(store.load_runs().status) == {"ok"}
+
+
+@pytest.mark.slow
+def test_local_worker_processes(tmp_path, capsys):
+    args = ["-m", "hydra/sweeper=batched", "hydra.sweeper.workers=2",
+            "hydra.sweeper.max_batch_size=3", "plant=free_link", "controller=asmc",
+            "ic=random_box", "ic.seed=range(6)", "sim.horizon=0.2", *_args(tmp_path)]
+    assert run_cli(args) == 0
+    assert "6 ok" in capsys.readouterr().out
+    assert len(Counter(raw_record_ids(tmp_path / "res"))) == 6
+
+
+@pytest.mark.slow
+def test_submitit_local_executor(tmp_path, capsys):
+    args = ["-m", "hydra/sweeper=batched", "hydra.sweeper.executor=submitit",
+            "hydra.sweeper.max_batch_size=2", "plant=free_link", "controller=asmc",
+            "ic=random_box", "ic.seed=range(4)", "sim.horizon=0.2", *_args(tmp_path)]
+    assert run_cli(args) == 0
+    assert "4 ok" in capsys.readouterr().out
+    segs = [p for p in (tmp_path / "res" / "segments").iterdir() if not p.name.startswith(".")]
+    assert len(segs) >= 2  # one segment per submitit job
+
+
+def test_plain_dict_helpers():
+    d = {"a": {"b": 1}}
+    _set_path(d, "a.b", 2)
+    _set_path(d, "x.y", 3)
+    assert d == {"a": {"b": 2}, "x": {"y": 3}}
+    assert _depends("sim.dt", {"sim.dt"}) and _depends("sim", {"sim.dt"})
+    assert _depends("sim.dt.x", {"sim.dt"}) and not _depends("sim.d", {"sim.dt"})
