@@ -11,7 +11,7 @@ and traceback, and the others are unaffected.
 (``ok``, ``diverged``, ``left_domain``) unless ``rerun``, claims the rest (exactly once under
 concurrent sweeps), and writes each batch as one segment inside its claim.
 
-Record columns (docs/store.md, "runs columns"): ``run_id``, ``status``, ``message``,
+Record columns (docs/cli.md, "The runs columns"): ``run_id``, ``status``, ``message``,
 ``traceback``, ``config`` (the experiment as JSON), the flattened config
 (:func:`runner.experiment.config_columns`), every metric of :data:`nhstab.METRIC_NAMES`,
 metadata (``case``, ``claimed_settling_s``, ``claimed_surface_s``, ``trivial_ic``,

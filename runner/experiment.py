@@ -307,7 +307,7 @@ def _column_value(value: Any) -> Any:
 
 
 def config_columns(experiment: dict, ic: np.ndarray | None = None) -> dict:
-    """The flattened config columns of a run record (docs/store.md, "runs columns").
+    """The flattened config columns of a run record (docs/cli.md, "The runs columns").
 
     ``plant``/``controller`` are the class's short names (``ppr``, ``asmc_bf``); gains keep
     their names (``k1``, ``c``, ``M``, ``lam``; ``switch`` becomes ``switch_kind`` and

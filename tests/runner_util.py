@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -34,9 +35,36 @@ def env() -> dict:
     return e
 
 
-def run(cmd: list[str], cwd: Path, timeout: float = 240) -> subprocess.CompletedProcess:
-    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout,
-                          env=env())
+def start(cmd: list[str], cwd: Path) -> subprocess.Popen:
+    """Start a command in its own session (so a test can kill it and all its children)."""
+    return subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env(), start_new_session=True)
+
+
+def finish(proc: subprocess.Popen, timeout: float = 600) -> subprocess.CompletedProcess:
+    """Wait for a started command; on timeout kill its whole process group, then raise."""
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def run(cmd: list[str], cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:
+    return finish(start(cmd, cwd), timeout)
+
+
+def warm_kernel() -> None:
+    """Load (or compile, on a cold cache) the simulation kernel in this process, so that the
+    subprocesses a test starts load numba's cache instead of each compiling the kernel (a
+    cold compile costs about a minute of CPU; the kernel is one function for every fidelity,
+    plant and law)."""
+    from runner.execute import run_experiments
+
+    (rec,) = run_experiments([PLAIN_BS]).records
+    assert rec["status"] == "ok", rec["message"]
 
 
 def raw_record_ids(root: Path) -> list[str]:

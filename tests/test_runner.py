@@ -10,7 +10,17 @@ import time
 from collections import Counter
 
 import pytest
-from runner_util import NHSTAB_RUN, PLAIN_BS, env, raw_record_ids, run, wait_for
+from runner_util import (
+    NHSTAB_RUN,
+    PLAIN_BS,
+    env,
+    finish,
+    raw_record_ids,
+    run,
+    start,
+    wait_for,
+    warm_kernel,
+)
 
 import nhstab
 from nhstab.store import Store
@@ -153,6 +163,19 @@ def test_bad_config_in_a_sweep_stops_before_any_job(tmp_path, capsys, override, 
                                          *override, *_store_args(tmp_path)], words)
 
 
+def test_sweep_writes_its_report_when_enabled(tmp_path, capsys):
+    args = ["-m", "ic=random_box", "ic.seed=0,1", "sim.horizon=0.1", "report.enabled=true",
+            *_store_args(tmp_path)]
+    assert run_cli(args) == 0
+    out = capsys.readouterr().out
+    report = tmp_path / "multirun" / "report.html"
+    assert f"report: {report}" in out
+    html = report.read_text()
+    store = Store(tmp_path / "res")
+    (sid,) = store.sweeps().sweep_id
+    assert sid in html and all(r in html for r in store.sweep_run_ids(sid))
+
+
 def test_failure_isolation_in_a_sweep(tmp_path, capsys):
     args = ["-m", "plant=free_link", "controller=asmc", "plant.m=1,-1,2", "sim.horizon=0.1",
             *_store_args(tmp_path)]
@@ -174,8 +197,13 @@ def test_failure_isolation_in_a_sweep(tmp_path, capsys):
 # --------------------------------------------------------------------------------------------
 # subprocesses: the console script, SIGKILL, concurrency, launchers
 # --------------------------------------------------------------------------------------------
+@pytest.fixture
+def warm():
+    warm_kernel()
+
+
 @pytest.mark.slow
-def test_resume_after_sigkill(tmp_path):
+def test_resume_after_sigkill(tmp_path, warm):
     root = tmp_path / "res"
     cmd = [*NHSTAB_RUN, "-m", "ic=random_box", "ic.seed=range(6)", "sim.horizon=0.5",
            *_store_args(tmp_path)]
@@ -200,19 +228,16 @@ def test_resume_after_sigkill(tmp_path):
 
 
 @pytest.mark.slow
-def test_concurrent_sweeps_run_each_run_once(tmp_path):
+def test_concurrent_sweeps_run_each_run_once(tmp_path, warm):
     root = tmp_path / "res"
     common = ["sim.horizon=0.5", f"store.root={root}"]
     a = [*NHSTAB_RUN, "-m", "ic=random_box", "ic.seed=range(0,4)", *common,
          f"hydra.sweep.dir={tmp_path / 'ma'}"]
     b = [*NHSTAB_RUN, "-m", "ic=random_box", "ic.seed=range(2,6)", *common,
          f"hydra.sweep.dir={tmp_path / 'mb'}"]
-    pa = subprocess.Popen(a, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                          text=True, env=env())
-    pb = subprocess.Popen(b, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                          text=True, env=env())
-    outs = [p.communicate(timeout=300) for p in (pa, pb)]
-    assert pa.returncode == 0 and pb.returncode == 0, outs
+    pa, pb = start(a, tmp_path), start(b, tmp_path)
+    ra, rb = finish(pa), finish(pb)
+    assert ra.returncode == 0 and rb.returncode == 0, (ra.stdout, ra.stderr, rb.stdout, rb.stderr)
     ids = Counter(raw_record_ids(root))
     assert len(ids) == 6 and set(ids.values()) == {1}, ids
     store = Store(root)
@@ -224,17 +249,17 @@ def test_concurrent_sweeps_run_each_run_once(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize(("launcher", "n"), [("joblib", 3), ("submitit_local", 2)])
-def test_launchers_write_into_one_store(tmp_path, launcher, n):
+def test_launchers_write_into_one_store(tmp_path, warm, launcher, n):
     root = tmp_path / "res"
     extra = ["hydra.launcher.n_jobs=2"] if launcher == "joblib" else [
         "hydra.launcher.timeout_min=10"]
     cmd = [*NHSTAB_RUN, "-m", f"hydra/launcher={launcher}", *extra, "ic=random_box",
            f"ic.seed=range({n})", "sim.horizon=0.1", *_store_args(tmp_path)]
     t0 = time.time()
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=env())
-    out, err = proc.communicate(timeout=400)
-    assert proc.returncode == 0, out + err
+    proc = start(cmd, tmp_path)
+    res = finish(proc)
+    out = res.stdout
+    assert res.returncode == 0, out + res.stderr
     assert f"{n} ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped" in out
     runs = Store(root).load_runs()
     assert len(runs) == n
