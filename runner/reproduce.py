@@ -1,0 +1,217 @@
+"""``nhstab reproduce``: the thesis's seven simulations at every fidelity, claims vs measurements.
+
+Runs every thesis case (technical notes §4; the ``case`` config group) at ``thesis``,
+``chained`` and ``physical`` fidelity, asmcbf_fl_1 also with ``adaptation=oracle`` (what thesis
+fig. 5.13 needs), and the added law ``sigma_process`` from the same seven ICs at ``chained``
+and ``physical`` fidelity — through the runner and the store, so the runs are deduplicated,
+resumable and queryable like any other. Then writes ``reproduction.csv``,
+``reproduction.md`` and ``report.html`` (the reports layer) into ``--out``.
+
+The σ-process rows use each case's IC with no disturbance: the law is a stabilizer, not a
+disturbance-rejection design (from the origin under the thesis disturbances its "already
+home" rule keeps it at 0 and the run drifts away; docs/laws/sigma_process.md).
+
+Every extra argument is a Hydra override passed to every run (e.g. ``sim.dt=0.0005``);
+``--step-check`` re-runs everything at half the step and adds, per row, the change in
+settling time, so a reader sees that the verdicts do not hang on the integrator.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import math
+import secrets
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+
+__all__ = ["add_parser", "plan", "reproduce", "CASES", "FIDELITIES"]
+
+#: the thesis cases of technical notes §4, in the thesis's order (``case`` config group)
+CASES = ("bs_ppr_1", "bs_ppr_2", "bs_ppr_3", "asmc_fl_1", "asmc_fl_2", "asmc_fl_3",
+         "asmcbf_fl_1")
+FIDELITIES = ("thesis", "chained", "physical")
+#: the added law runs where the thesis's claim is in question (notes §5)
+ADDED_LAW = "sigma_process"
+ADDED_FIDELITIES = ("chained", "physical")
+#: the case whose figure (5.13) needs the non-causal estimator form
+ORACLE_CASE = "asmcbf_fl_1"
+
+
+def plan(fidelities=FIDELITIES, horizon: float = 20.0, extra=()) -> list[list[str]]:
+    """The Hydra overrides of every reproduction run."""
+    base = [f"sim.horizon={horizon}", *extra]
+    jobs = []
+    for case in CASES:
+        for fid in fidelities:
+            jobs.append([f"case={case}", f"fidelity={fid}", *base])
+            if case == ORACLE_CASE:
+                jobs.append([f"case={case}", f"fidelity={fid}", "controller.adaptation=oracle",
+                             *base])
+        for fid in ADDED_FIDELITIES:
+            if fid in fidelities:
+                jobs.append([f"case={case}", f"controller={ADDED_LAW}", "disturbance=none",
+                             f"fidelity={fid}", *base])
+    return jobs
+
+
+def _compose(jobs: list[list[str]]):
+    """Compose and validate every job; bad input (a non-positive step, an unknown key, ...)
+    stops reproduce before anything runs or is written, naming the key and value."""
+    from .compose import compose_job, experiment_from_config, hydra_context
+    from .experiment import prepare
+
+    experiments, metas = [], []
+    with hydra_context():
+        for ov in jobs:
+            exp, meta = experiment_from_config(compose_job(ov))
+            prepare(exp)
+            experiments.append(exp)
+            metas.append(meta)
+    return experiments, metas
+
+
+def _run(store, jobs, sweep_id: str, command: str, rerun: bool):
+    from .execute import run_and_store
+
+    experiments, metas = _compose(jobs)
+    out = run_and_store(store, experiments, metas, sweep_id=sweep_id, rerun=rerun)
+    ids = list(dict.fromkeys(out.run_ids))
+    store.write_sweep_manifest(sweep_id, ids, {
+        "command": command, "kind": "reproduce", "n_jobs": len(jobs),
+        "state": "finished", "ran": len(out.ran), "skipped": len(out.stored),
+    })
+    return out, metas
+
+
+def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: float = 20.0,
+              overrides=(), step_check: bool = False, rerun: bool = False,
+              command: str = "nhstab reproduce") -> dict:
+    """Run (or find stored) every reproduction run and write the table and the report.
+
+    Returns a dict with the table (DataFrame), the output paths and counts.
+    """
+    import reports
+    from nhstab.store import Store
+    from reports.reproduction import reproduction_table, write_table
+
+    t0 = time.perf_counter()
+    store = Store(store_root)
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+    sweep_id = f"reproduce-{stamp}-{secrets.token_hex(3)}"
+    jobs = plan(fidelities, horizon, overrides)
+    out, metas = _run(store, jobs, sweep_id, command, rerun)
+    ids = list(dict.fromkeys(out.run_ids))
+    runs = _load(store, out.run_ids, metas)
+    table = reproduction_table(runs)
+    if step_check:
+        dts = {float(r["sim_dt"]) for _, r in runs.iterrows()}
+        if len(dts) != 1:
+            raise ValueError(f"--step-check needs one sim.dt across the runs, got {sorted(dts)}")
+        half = dts.pop() / 2
+        out2, metas2 = _run(store, plan(fidelities, horizon, [*overrides, f"sim.dt={half!r}"]),
+                            sweep_id + "-half-dt", command + " (half step)", rerun)
+        table = _add_step_check(table, reproduction_table(_load(store, out2.run_ids, metas2)),
+                                half)
+    out_path = Path(out_dir)
+    out_path.mkdir(parents=True, exist_ok=True)
+    csv_path, md_path = write_table(table, out_path)
+    html = reports.build_reproduction_report(store, table, ids, command=command,
+                                             out_path=out_path / "report.html")
+    failed = int((runs["status"] == "failed").sum())
+    return {"table": table, "csv": csv_path, "md": md_path, "html": html,
+            "ran": len(out.ran), "skipped": len(out.stored), "failed": failed,
+            "sweep_id": sweep_id, "seconds": time.perf_counter() - t0}
+
+
+def _load(store, job_ids: list[str], metas: list[dict]) -> pd.DataFrame:
+    """One row per job. Two jobs may be one stored run (e.g. the σ-process from the origin for
+    asmc_fl_2 and asmcbf_fl_1, both free link with no disturbance): each row then carries its
+    own job's case and claim, not those recorded by the run's first writer."""
+    from .execute import metadata_columns
+
+    ids = list(dict.fromkeys(job_ids))
+    quoted = ", ".join("'" + r.replace("'", "''") + "'" for r in ids)
+    runs = store.load_runs(where=f"run_id IN ({quoted})").set_index("run_id")
+    rows = runs.loc[list(job_ids)].reset_index()
+    for col in ("case", "claimed_settling_s", "claimed_surface_s", "trivial_ic"):
+        rows[col] = [metadata_columns(m)[col] for m in metas]
+    return rows
+
+
+_KEY = ["case", "controller", "fidelity", "ic_mapping", "adaptation"]
+
+
+def _add_step_check(table: pd.DataFrame, half: pd.DataFrame, dt_half: float) -> pd.DataFrame:
+    """Add ``settling_s_half_dt`` and ``delta_settling_s`` (half step minus full step; empty
+    where either run did not settle) and ``verdict_half_dt``."""
+    h = half.set_index(_KEY)[["settling_s", "verdict"]].rename(
+        columns={"settling_s": "settling_s_half_dt", "verdict": "verdict_half_dt"})
+    merged = table.join(h, on=_KEY)
+    merged["delta_settling_s"] = merged["settling_s_half_dt"] - merged["settling_s"]
+    merged.attrs["dt_half"] = dt_half
+    return merged
+
+
+def add_parser(sub, parents) -> None:
+    """The ``reproduce`` subcommand of ``nhstab`` (runner/cli.py)."""
+    p = sub.add_parser(
+        "reproduce", parents=parents,
+        help="re-run the thesis's simulations at every fidelity; write the claims-vs-"
+             "measurements table and the HTML report",
+        description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", default="./reproduction", metavar="DIR",
+                   help="where reproduction.csv, reproduction.md and report.html go "
+                        "(default ./reproduction)")
+    p.add_argument("--fidelity", default=",".join(FIDELITIES), metavar="LIST",
+                   help="comma-separated subset of thesis,chained,physical (default all)")
+    p.add_argument("--horizon", type=float, default=20.0, metavar="S",
+                   help="simulated time of every run in seconds (default 20)")
+    p.add_argument("--step-check", action="store_true",
+                   help="re-run at half the integrator step and add the change in settling time")
+    p.add_argument("--rerun", action="store_true",
+                   help="run again even the runs already stored")
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
+                   help="Hydra overrides passed to every run, e.g. sim.dt=0.0005")
+    p.set_defaults(func=cmd_reproduce)
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from .cli import CommandError
+    from .compose import COMPOSE_ERRORS, describe_error
+
+    fids = tuple(f.strip() for f in args.fidelity.split(",") if f.strip())
+    bad = [f for f in fids if f not in FIDELITIES]
+    if bad or not fids:
+        raise CommandError(f"--fidelity {args.fidelity!r}: expected a comma-separated subset "
+                           f"of {', '.join(FIDELITIES)}")
+    if not (math.isfinite(args.horizon) and args.horizon > 0):
+        raise CommandError(f"--horizon {args.horizon!r}: expected a number of seconds > 0")
+    for ov in args.overrides:
+        if "=" not in ov or ov.split("=", 1)[0].lstrip("+~").split(".")[0] in (
+                "case", "store", "hydra"):
+            raise CommandError(f"override {ov!r}: expected KEY=VALUE for a run setting "
+                               "(case, store and hydra are set by reproduce itself)")
+    command = " ".join(["nhstab", *sys.argv[1:]]) if sys.argv[1:2] == ["reproduce"] else \
+        "nhstab reproduce"
+    try:
+        res = reproduce(args.store, args.out, fidelities=fids, horizon=args.horizon,
+                        overrides=args.overrides, step_check=args.step_check,
+                        rerun=args.rerun, command=command)
+    except COMPOSE_ERRORS as exc:
+        raise CommandError(describe_error(exc)) from None
+    table = res["table"]
+    counts = table.groupby("fidelity", sort=False)["verdict"].value_counts()
+    print(f"reproduce: {len(table)} rows ({res['ran']} run, {res['skipped']} already stored) "
+          f"in {res['seconds']:.1f} s; store {args.store}")
+    for (fid, verdict), n in counts.items():
+        print(f"  {fid:9s} {verdict}: {n}")
+    print(f"table:  {res['csv']}\n        {res['md']}\nreport: {res['html']}")
+    if res["failed"]:
+        print(f"reproduce: {res['failed']} run(s) failed; see the table's status column",
+              file=sys.stderr)
+        return 1
+    return 0
