@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy.integrate import solve_ivp
 
 from . import kernel
 from .controllers.base import Controller
@@ -339,6 +338,7 @@ def _limits(value, n: int, key: str) -> np.ndarray:
 def _adaptive(method, fid, pcode, pp, bias, c0, cp, terms, nterm, vmax, fmax, x0, z0, t_rows,
               n_ch, n_aux, eps_rel, eps_abs, bound, margin, rtol, atol):
     """Run by run through solve_ivp; rows and metrics on the output grid."""
+    from scipy.integrate import solve_ivp  # imported here: it costs ~0.5 s of start-up
     nb = x0.shape[0]
     out = np.full((nb, len(t_rows), n_ch), np.nan)
     metrics = np.empty((nb, kernel.N_METRICS))

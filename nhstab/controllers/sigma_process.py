@@ -27,7 +27,6 @@ from typing import ClassVar
 
 import numpy as np
 from numba import njit
-from scipy.signal import place_poles
 
 from .base import Controller, positive
 
@@ -76,6 +75,8 @@ class SigmaProcess(Controller):
         A = np.array([[0, 1, 0, 0], [-lam**2, 2 * lam, lam**2, 0], [0, 0, 0, 1], [0, 0, 0, 0]],
                      dtype=float)
         B = np.array([[0], [0], [0], [1.0]])
+        from scipy.signal import place_poles  # ~1 s to import: only when the law is built
+
         return place_poles(A, B, np.array(self.poles)).gain_matrix[0]
 
     def state_names(self):
