@@ -17,6 +17,7 @@ second registry of plants or laws.
 """
 
 import dataclasses
+import functools
 import importlib
 import math
 import types
@@ -261,6 +262,13 @@ def plain(path: str, value: Any) -> Any:
     )
 
 
+@functools.cache
+def _schema_fields(schema: type) -> tuple[dict, dict]:
+    """Type hints and fields of a schema dataclass (cached: get_type_hints is slow and a
+    10,000-run sweep checks every section of every run)."""
+    return typing.get_type_hints(schema), {f.name: f for f in dataclasses.fields(schema)}
+
+
 def check_section(path: str, data: Any, schema: type) -> dict:
     """Check a plain mapping against a schema dataclass; return it complete and coerced.
 
@@ -274,8 +282,7 @@ def check_section(path: str, data: Any, schema: type) -> dict:
     """
     if not isinstance(data, dict):
         raise ConfigError(f"{path} = {data!r}: expected a mapping of keys to values")
-    hints = typing.get_type_hints(schema)
-    fields = {f.name: f for f in dataclasses.fields(schema)}
+    hints, fields = _schema_fields(schema)
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ConfigError(

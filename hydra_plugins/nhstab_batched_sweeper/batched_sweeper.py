@@ -101,15 +101,15 @@ def _interpolated_keys(node: Any, acc: set[str]) -> set[str]:
 
 
 def _set_path(container: dict, key: str, value: Any) -> None:
-    """Set a dotted key in a plain dict; creates missing levels, which the experiment's own
-    validation then rejects as unknown keys, naming them (so a typo fails that run only)."""
+    """Set a dotted key in a plain dict, copying each dict on the path first (the rest stays
+    shared between the jobs of one composition: nothing downstream mutates an experiment).
+    Missing levels are created; the experiment's own validation rejects them, naming them."""
     node = container
     parts = key.split(".")
     for p in parts[:-1]:
         nxt = node.get(p)
-        if not isinstance(nxt, dict):
-            nxt = {}
-            node[p] = nxt
+        nxt = dict(nxt) if isinstance(nxt, dict) else {}
+        node[p] = nxt
         node = nxt
     node[parts[-1]] = value
 
@@ -229,9 +229,9 @@ class BatchedSweeper(Sweeper):
                 first_cfg = first_cfg or cfg
             cfg, plain, choices = composed[ckey]
             if plain is not None:
-                container = copy.deepcopy(plain)
+                container = dict(plain)  # copy on write: only the dicts on a swept path
                 for i in scal_axes:
-                    _set_path(container, axes[i].key, axes[i].values[combo[i]])
+                    _set_path(container, axes[i].key, copy.deepcopy(axes[i].values[combo[i]]))
             else:  # a swept key is interpolated elsewhere: let OmegaConf resolve per job
                 job = copy.deepcopy(cfg)
                 for i in scal_axes:
