@@ -352,8 +352,17 @@ class BatchedSweeper(Sweeper):
     def _submitit(self, store, work, sweep_id, rerun, first, bar) -> None:
         import submitit
 
-        conf = OmegaConf.to_container(first.hydra.sweeper.submitit, resolve=True)
-        ex = submitit.AutoExecutor(folder=conf.pop("folder"), cluster=conf.pop("cluster"))
+        sub = self.submitit if self.submitit is not None else SubmititConf()
+        if isinstance(sub, DictConfig):
+            conf = OmegaConf.to_container(sub, resolve=True)
+        elif isinstance(sub, SubmititConf):
+            conf = dict(sub.__dict__)
+        else:
+            conf = dict(sub)
+        folder = str(conf.pop("folder"))
+        if "${" in folder:
+            folder = os.path.join(str(self.config.hydra.sweep.dir), ".submitit")
+        ex = submitit.AutoExecutor(folder=folder, cluster=conf.pop("cluster"))
         extra = conf.pop("slurm_additional_parameters") or {}
         params = {k: v for k, v in conf.items() if v is not None}
         if extra:
