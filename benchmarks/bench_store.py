@@ -90,25 +90,35 @@ def main() -> None:
     line(f"write_segment: {n} metrics-only records, one segment", dt)
     dt, _ = best(lambda: big.stored_status(ids))
     line(f"stored_status: {n} ids, one segment", dt)
+    auto = Store(os.path.join(base, "auto"), durable=False)
+    t0 = time.perf_counter()
+    for r in recs[:1000]:
+        auto.write_segment([r], None)
+    line("write_segment x 1000: one run each, auto_compact=64 (default), per segment",
+         (time.perf_counter() - t0) / 1000)
+    dt, _ = best(lambda: auto.query("SELECT count(*) FROM runs"))
+    line("SELECT count(*) FROM runs: those 1000 runs (auto-compacted)", dt)
     dt, _ = best(lambda: big.query("SELECT count(*) FROM runs"))
     line("SELECT count(*) FROM runs: one segment", dt)
 
     # one segment per run: the worst case before compaction
-    many = Store(os.path.join(base, "many"), durable=False)
+    many = Store(os.path.join(base, "many"), durable=False, auto_compact=None)
     t0 = time.perf_counter()
     for r in recs:
         many.write_segment([r], None)
     line(f"write_segment x {n}: one run each (durable=False), per segment",
          (time.perf_counter() - t0) / n)
-    durable = Store(os.path.join(base, "durable"))
+    durable = Store(os.path.join(base, "durable"), auto_compact=None)
     dt, _ = best(lambda: [durable.write_segment([r], None) for r in recs[:200]], 1)
     line("write_segment x 200: one run each (durable=True), per segment", dt / 200)
     sql = "SELECT count(*) FROM runs"
     dt, out = best(lambda: many.query(sql))
     line(f"{sql}: {n} single-run segments, before compaction", dt,
          f"(count {int(out.iloc[0, 0])})")
+    dt, _ = best(lambda: Store(many.root).stored_status(ids), 1)
+    line(f"stored_status: {n} ids, {n} segments, before compaction, new Store", dt)
     dt, _ = best(lambda: many.stored_status(ids))
-    line(f"stored_status: {n} ids, {n} segments, before compaction", dt)
+    line(f"stored_status: {n} ids, {n} segments, before compaction, manifests cached", dt)
     dt, summary = best(many.compact, 1)
     line(f"compact(): {n} single-run segments", dt, f"(generation {summary['generation']})")
     dt, out = best(lambda: many.query(sql))

@@ -519,6 +519,7 @@ def test_gc_removes_superseded_records_and_keeps_the_view(tmp_path):
     before = store.load_runs().drop(columns="segment")
     traj_before = store.query("SELECT * FROM trajectories ORDER BY run_id, t")
     summary = store.gc()
+    _views(store)  # stored_status agrees with the view after the rewrite too
     assert summary["records_removed"] == 2
     assert summary["segments_removed"] == 1 and summary["segments_rewritten"] == 1
     assert sorted(raw_run_ids(store)) == [rid(0), rid(1), rid(2)]
@@ -624,6 +625,9 @@ def test_claims_of_dead_processes_are_taken_over_live_ones_are_not(tmp_path):
 # compaction
 # --------------------------------------------------------------------------------------------
 def _views(store: Store):
+    runs = store.query("SELECT run_id, status FROM runs")
+    asked = list(runs["run_id"]) + [rid(999)]  # plus one never stored
+    assert store.stored_status(asked) == dict(zip(runs["run_id"], runs["status"], strict=True))
     return (store.query("SELECT * FROM runs ORDER BY run_id"),
             store.query("SELECT * FROM trajectories ORDER BY run_id, t"),
             store.query("SELECT status, count(*) AS n, sum(k1) AS k FROM runs GROUP BY 1 "

@@ -35,6 +35,8 @@ STORE_FORMAT = "nhstab-store"
 STORE_VERSION = 1
 _SWEEP_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._=+-]{0,199}$")
 _RETRIES = 5
+#: the manifest cache is cleared when it holds more run ids than this (bounds its memory)
+_MANIFEST_CACHE_RUNS = 2_000_000
 
 
 class Store:
@@ -83,7 +85,8 @@ class Store:
             raise ValueError(f"auto_compact must be >= 0 or None, got {auto_compact!r}")
         self.auto_compact = int(auto_compact or 0)
         self._indexes = query._IndexCache()
-        self._manifests: dict[str, dict] = {}
+        self._manifests: dict[str, dict] = {}  # segment id -> manifest (immutable once visible)
+        self._manifest_runs = 0
         self._traj_meta: dict[tuple, Any] = {}
         self._check_format()
 
@@ -230,25 +233,46 @@ class Store:
     def stored_status(self, run_ids: Iterable[str]) -> dict[str, str]:
         """The status of the latest stored record of each of ``run_ids`` that is stored.
 
-        Runs never stored are absent from the result. Costs one scan of the run ids and
-        statuses (about 10-40 ms for 10,000 runs; docs/store.md).
+        Runs never stored are absent from the result. Reads four columns of the compacted
+        file and the manifests of the segments it does not cover (cached per Store object);
+        no record file of a segment is opened, so this stays fast before compaction too
+        (docs/store.md, "Performance").
         """
         ids = [check_run_id(r, "run_ids entry") for r in dict.fromkeys(run_ids)]
         if not ids:
             return {}
-        wanted = pa.table({"run_id": pa.array(ids, pa.string())})
+        return self._read(lambda snap: {r: v[2] for r, v in self._latest(snap, ids).items()})
 
-        def run(snap):
-            con = query.connect(snap, trajectories=False)
-            try:
-                con.register("_wanted", wanted)
-                rows = con.execute(
-                    "SELECT r.run_id, r.status FROM runs r SEMI JOIN _wanted w "
-                    "ON r.run_id = w.run_id").fetchall()
-            finally:
-                con.close()
-            return dict(rows)
-        return self._read(run)
+    def _latest(self, snap: query.Snapshot, ids: list[str]) -> dict[str, tuple[int, str, str]]:
+        """``run_id -> (recorded_at in microseconds, segment, status)`` of the latest record
+        of each stored run among ``ids``: the order of the ``runs`` view."""
+        best: dict[str, tuple[int, str, str]] = {}
+        if snap.index is not None:
+            wanted = pa.array(ids, pa.string())
+            gone = set(snap.gone)
+            for path in snap.index.file_paths():
+                t = pq.read_table(path, columns=["run_id", "recorded_at", "segment", "status"])
+                t = t.filter(pc.is_in(t.column("run_id"), value_set=wanted))
+                us = t.column("recorded_at").cast(pa.timestamp("us", tz="UTC")).cast(pa.int64())
+                for r, u, seg, st in zip(t.column("run_id").to_pylist(), us.to_pylist(),
+                                         t.column("segment").to_pylist(),
+                                         t.column("status").to_pylist(), strict=True):
+                    if seg not in gone:
+                        cand = (u, seg, st)
+                        if r not in best or cand > best[r]:
+                            best[r] = cand
+        want = set(ids)
+        for seg in snap.uncovered:
+            man = self._manifest(seg)
+            pos = man["_pos"]
+            us = int(man["recorded_at_us"])
+            hits = want.intersection(pos) if len(pos) > len(want) else (
+                r for r in pos if r in want)
+            for r in hits:
+                cand = (us, seg, man["statuses"][pos[r]])
+                if r not in best or cand > best[r]:
+                    best[r] = cand
+        return best
 
     def _manifest(self, seg: str) -> dict:
         man = self._manifests.get(seg)
@@ -258,8 +282,10 @@ class Store:
             man["_traj"] = {r: (g, o, n) for r, g, o, n in zip(
                 tix["run_ids"], tix["row_group"], tix["offset"], tix["rows"], strict=True)}
             man["_pos"] = {r: i for i, r in enumerate(man["run_ids"])}
-            if len(self._manifests) > 4096:
+            self._manifest_runs += len(man["run_ids"])
+            if self._manifest_runs > _MANIFEST_CACHE_RUNS:
                 self._manifests.clear()
+                self._manifest_runs = len(man["run_ids"])
             self._manifests[seg] = man
         return man
 
