@@ -627,7 +627,10 @@ def test_claims_of_dead_processes_are_taken_over_live_ones_are_not(tmp_path):
 def _views(store: Store):
     runs = store.query("SELECT run_id, status FROM runs")
     asked = list(runs["run_id"]) + [rid(999)]  # plus one never stored
-    assert store.stored_status(asked) == dict(zip(runs["run_id"], runs["status"], strict=True))
+    want = dict(zip(runs["run_id"], runs["status"], strict=True))
+    assert store.stored_status(asked) == want  # a scan of the compacted file
+    few = asked[:3] + asked[-4:]  # up to 8 ids: looked up by row-group statistics
+    assert store.stored_status(few) == {r: want[r] for r in few if r in want}
     return (store.query("SELECT * FROM runs ORDER BY run_id"),
             store.query("SELECT * FROM trajectories ORDER BY run_id, t"),
             store.query("SELECT status, count(*) AS n, sum(k1) AS k FROM runs GROUP BY 1 "

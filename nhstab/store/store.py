@@ -37,6 +37,8 @@ _SWEEP_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._=+-]{0,199}$")
 _RETRIES = 5
 #: the manifest cache is cleared when it holds more run ids than this (bounds its memory)
 _MANIFEST_CACHE_RUNS = 2_000_000
+#: up to this many ids are looked up in a compacted file by row-group statistics, more by a scan
+_FEW = 8
 
 
 class Store:
@@ -247,7 +249,16 @@ class Store:
         """``run_id -> (recorded_at in microseconds, segment, status)`` of the latest record
         of each stored run among ``ids``: the order of the ``runs`` view."""
         best: dict[str, tuple[int, str, str]] = {}
-        if snap.index is not None:
+        if snap.index is not None and len(ids) <= _FEW:
+            # a few ids: decode only the row groups whose run-id statistics admit them
+            gone = set(snap.gone)
+            for path in snap.index.file_paths():
+                for r in ids:
+                    hit = _lookup_sorted(path, r, self._traj_meta)
+                    if hit is not None and hit[1] not in gone and (r not in best
+                                                                   or hit > best[r]):
+                        best[r] = hit
+        elif snap.index is not None:
             wanted = pa.array(ids, pa.string())
             gone = set(snap.gone)
             for path in snap.index.file_paths():
@@ -289,24 +300,6 @@ class Store:
             self._manifests[seg] = man
         return man
 
-    def _latest_location(self, snap: query.Snapshot, rid: str) -> tuple[str, str] | None:
-        """``(segment, status)`` of the latest record of ``rid``, from the compacted file's
-        run-id statistics and the uncovered segments' manifests, without DuckDB."""
-        best = None  # (recorded_at in microseconds, segment, status): the view's order
-        if snap.index is not None:
-            gone = set(snap.gone)
-            for path in snap.index.file_paths():
-                hit = _lookup_sorted(path, rid, self._traj_meta)
-                if hit is not None and hit[1] not in gone:
-                    best = max(best, hit) if best is not None else hit
-        for seg in snap.uncovered:
-            man = self._manifest(seg)
-            pos = man["_pos"].get(rid)
-            if pos is not None:
-                cand = (int(man["recorded_at_us"]), seg, man["statuses"][pos])
-                best = max(best, cand) if best is not None else cand
-        return None if best is None else (best[1], best[2])
-
     def load_trajectory(self, run_id: str) -> pd.DataFrame:
         """The trajectory table of one run (its latest record), all stored columns.
 
@@ -321,10 +314,10 @@ class Store:
         check_run_id(run_id)
 
         def run(snap):
-            loc = self._latest_location(snap, run_id)
+            loc = self._latest(snap, [run_id]).get(run_id)
             if loc is None:
                 raise KeyError(f"run_id {run_id!r} is not stored in {self.root}")
-            seg, status = loc
+            _, seg, status = loc
             man = self._manifest(seg)
             where = man["_traj"].get(run_id)
             if where is None:
