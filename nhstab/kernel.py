@@ -499,9 +499,9 @@ def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, ter
             if st != 0:
                 t_end = t
                 completed = False
-                if record and k % out_every == 0 and r < n_out:
-                    # the state at the event, on the output grid (so a run stopped at t = 0
-                    # still shows its initial state); inputs and internals are not evaluated
+                if record and k == 0 and n_out > 0:
+                    # a run stopped at t = 0 (its IC is already past the bound or the chart's
+                    # edge) keeps its initial state as its one row; inputs are not evaluated
                     chained_state(fid, pcode, ppb, ya, x)
                     for i in range(3):
                         u[i] = np.nan
