@@ -24,12 +24,19 @@ def main(md_path: str = "reproduction/reproduction.md") -> None:
         cells = [c.strip() for c in line.strip("|").split("|")]
         rows.append("| " + " | ".join(cells[i] for i in idx) + " |")
     table = "\n".join(["| " + " | ".join(KEEP) + " |", "|" + "---|" * len(KEEP), *rows])
+    import pandas as pd
+
+    from reports.reproduction import summary_lines
+
+    csv = Path(md_path).with_suffix(".csv")
+    summary = "\n".join(f"- {line}" for line in summary_lines(pd.read_csv(csv)))
     readme = Path("README.md")
     text = readme.read_text()
     head, rest = text.split(START)
     _, tail = rest.split(END)
-    body = (f"{START}\nThe verdict table as `nhstab reproduce` last wrote it (selected columns;"
-            f" all of them are in `reproduction/reproduction.csv`):\n\n{table}\n{END}")
+    body = (f"{START}\nWhat `nhstab reproduce` last found (its own summary, then the verdict"
+            f" table, selected columns; all of them are in `reproduction/reproduction.csv`):"
+            f"\n\n{summary}\n\n{table}\n{END}")
     readme.write_text(head + body + tail)
 
 
