@@ -406,7 +406,8 @@ def _finish_sweep(store: Store, sweep_id: str, first: DictConfig, ids: list[str]
     except KeyError:
         _say(f"{PROG}: the sweeper wrote no manifest for sweep {sweep_id}", err=True)
         return hydra_code or 1
-    missing = [r for r in ids if r not in store.stored_status(ids)]
+    status = store.stored_status(ids)  # once: it reads the store
+    missing = [r for r in ids if r not in status]
     if missing:
         _wait_for_busy(store, missing)
     summary = sweep_summary(store, sweep_id, ids, set(skipped_before))
@@ -440,7 +441,8 @@ def _sweep_report(store: Store, sweep_id: str, ids: list[str], first: DictConfig
     import reports
 
     out = first.report.output or os.path.join(sweep_dir, "report.html")
-    stored = [r for r in ids if r in store.stored_status(ids)]
+    status = store.stored_status(ids)
+    stored = [r for r in ids if r in status]
     try:
         path = reports.build_report(
             store, stored, title=f"Sweep {sweep_id}", command=" ".join([PROG, *sys.argv[1:]]),
