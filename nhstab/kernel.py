@@ -11,6 +11,12 @@ The same per-stage function, :func:`evaluate`, serves the adaptive ``solve_ivp``
 same metric accumulator, :func:`metrics_from_samples`, computes its metrics, so each formula is
 written once.
 
+Time factors: the sines and cosines of omega t that the disturbance terms and a law's basis need
+(:func:`time_basis`) are computed once per stage time and shared. The fixed-step loop evaluates
+them exactly (``math.sin``/``math.cos``) every :data:`_RESYNC` steps and advances them in
+between by angle addition with the exact sin/cos of omega c_s h; they agree with a direct
+evaluation to the rounding of omega t itself (a few 1e-14 at omega t ~ 500).
+
 Models (technical notes §1):
 
 * ``thesis``: ``x2' = v1 + d1, x4' = v2 + d2, x6' = x3 v1 + w + d3 - b`` (w applied; a law without
@@ -63,6 +69,8 @@ N_METRICS = len(METRIC_NAMES)
 _NACC = 48
 
 _HALF_PI = 0.5 * math.pi
+#: steps between exact evaluations of the time factors (angle addition in between)
+_RESYNC = 64
 
 
 # --------------------------------------------------------------------------------------------
@@ -83,44 +91,113 @@ def chained_state(fid, pcode, pp, y, x):
 
 
 @njit(cache=True, inline="always")
-def theta_of(fid, pcode, pp, y, x):
-    """The passive angle: the joint coordinate at ``physical``, else via the chart inverse."""
+def theta_arg(fid, pcode, pp, y, x):
+    """The passive angle's argument: theta at ``physical``, else tan theta (scaled per chart).
+
+    theta = :func:`theta_from_arg` of it, an odd increasing function, so max |theta| is
+    theta_from_arg(max |arg|): the kernel takes one arctangent per run instead of one per step.
+    """
     if fid == 2:
         return y[2]
     if pcode == 0:
-        return math.atan(x[2])
-    return math.atan(x[2] / pp[5])
+        return x[2]
+    return x[2] / pp[5]
 
 
 @njit(cache=True, inline="always")
-def disturbance(terms, nterm, t, x, d, cache):
+def theta_from_arg(fid, a):
+    return a if fid == 2 else math.atan(a)
+
+
+@njit(cache=True, inline="always")
+def theta_of(fid, pcode, pp, y, x):
+    """The passive angle: the joint coordinate at ``physical``, else via the chart inverse."""
+    return theta_from_arg(fid, theta_arg(fid, pcode, pp, y, x))
+
+
+@njit(cache=True, inline="always")
+def int_terms(terms, nterm, iterm):
+    """The integer columns (channel, state, power, j) of the kernel's term table."""
+    for j in range(nterm):
+        iterm[j, 0] = int(terms[j, 0])
+        iterm[j, 1] = int(terms[j, 2])
+        iterm[j, 2] = int(terms[j, 3])
+        iterm[j, 3] = int(terms[j, 4])
+
+
+@njit(cache=True, inline="always")
+def disturbance(terms, iterm, nterm, tf, x, d):
     """(d1, d2, d3) = sum of coef * x_s**power * f(omega t + phase) (notes §4).
 
-    ``cache[0]`` holds the last time and ``cache[1 + j]`` term j's time factor at that time:
-    RK4 evaluates twice at t + h/2 and its last stage at the next step's t, so this halves the
-    trigonometric work without changing a single bit of the result.
+    ``terms`` is the kernel's term table (:func:`time_basis`): per term (channel, coef, state,
+    power, j, alpha, beta) with ``f = alpha sin(omega_j t) + beta cos(omega_j t)`` from the time
+    factors ``tf`` (j = -1: f = 1); ``iterm`` holds its integer columns (:func:`int_terms`).
     """
-    d[0] = 0.0
-    d[1] = 0.0
-    d[2] = 0.0
-    fresh = t != cache[0]
-    cache[0] = t
+    d0 = 0.0
+    d1 = 0.0
+    d2 = 0.0
     for j in range(nterm):
-        if fresh:
-            kind = terms[j, 4]
-            arg = terms[j, 5] * t + terms[j, 6]
-            if kind == 0.0:
-                cache[1 + j] = terms[j, 1] * math.sin(arg)
-            elif kind == 1.0:
-                cache[1 + j] = terms[j, 1] * math.cos(arg)
-            else:
-                cache[1 + j] = terms[j, 1]
-        val = cache[1 + j]
-        si = int(terms[j, 2])
+        val = terms[j, 1]
+        fj = iterm[j, 3]
+        if fj >= 0:
+            val *= terms[j, 5] * tf[2 * fj] + terms[j, 6] * tf[2 * fj + 1]
+        si = iterm[j, 1]
         if si >= 0:
-            for _ in range(int(terms[j, 3])):
-                val *= x[si]
-        d[int(terms[j, 0])] += val
+            xs = x[si]
+            for _ in range(iterm[j, 2]):
+                val *= xs
+        ch = iterm[j, 0]
+        if ch == 0:
+            d0 += val
+        elif ch == 1:
+            d1 += val
+        else:
+            d2 += val
+    d[0] = d0
+    d[1] = d1
+    d[2] = d2
+
+
+def time_basis(freqs, table):
+    """Frequency list and kernel term table of one run (see :func:`disturbance`).
+
+    ``freqs`` are the law's :meth:`~nhstab.controllers.base.Controller.time_frequencies`; the
+    disturbance's frequencies not among them are appended. ``table`` is
+    :meth:`nhstab.disturbances.Disturbance.pack`. sin(w t + p) = cos p sin w t + sin p cos w t
+    and cos(w t + p) = -sin p sin w t + cos p cos w t (p = 0 gives alpha, beta = 1, 0 exactly).
+    """
+    freqs = [float(w) for w in freqs]
+    out = np.zeros((len(table), 7))
+    for i, (ch, coef, st, pw, kind, om, ph) in enumerate(table):
+        out[i, :4] = ch, coef, st, pw
+        if kind == 2.0:  # const
+            out[i, 4:] = -1.0, 0.0, 0.0
+            continue
+        if om not in freqs:
+            freqs.append(float(om))
+        cp, sp = (1.0, 0.0) if ph == 0.0 else (math.cos(ph), math.sin(ph))
+        out[i, 4] = freqs.index(om)
+        out[i, 5:] = (cp, sp) if kind == 0.0 else (-sp, cp)
+    return freqs, out
+
+
+@njit(cache=True, inline="always")
+def exact_time_factors(om, nf, t, tf):
+    """tf[2j], tf[2j + 1] = sin(om_j t), cos(om_j t)."""
+    for j in range(nf):
+        a = om[j] * t
+        tf[2 * j] = math.sin(a)
+        tf[2 * j + 1] = math.cos(a)
+
+
+@njit(cache=True, inline="always")
+def rotate_time_factors(src, rc, rs, r, nf, dst):
+    """dst = src advanced by the angles whose (cos, sin) are (rc[r, j], rs[r, j])."""
+    for j in range(nf):
+        sn = src[2 * j]
+        cs = src[2 * j + 1]
+        dst[2 * j] = sn * rc[r, j] + cs * rs[r, j]
+        dst[2 * j + 1] = cs * rc[r, j] - sn * rs[r, j]
 
 
 @njit(cache=True, inline="always")
@@ -220,9 +297,12 @@ def gaussian_noise(seed, k, std, out):
 # One evaluation of the closed loop
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, inline="always")
-def evaluate(fid, pcode, pp, bias, ccode, cp, terms, nterm, vmax, fmax, t, ya, noise,
-             held, u, dz, aux, d, f, x, xm, dya, cache, work):
+def evaluate(fid, pcode, pp, bias, ccode, cp, terms, iterm, nterm, vmax, fmax, clip_v, t, tf,
+             ya, noise, held, u, dz, aux, d, f, x, xm, dya, work, zb):
     """Derivative of the augmented state ya = (model state, controller state) at time t.
+
+    ``tf`` holds the time factors at t (:func:`time_basis`); ``clip_v`` is whether any entry of
+    ``vmax`` is finite; ``zb`` is scratch for the controller state handed to the law.
 
     With ``held`` False the law is evaluated at the measured state ``x + noise`` and writes
     ``u``, ``dz``, ``aux``; with ``held`` True the given ``u`` and ``dz`` are used (zero-order
@@ -235,10 +315,13 @@ def evaluate(fid, pcode, pp, bias, ccode, cp, terms, nterm, vmax, fmax, t, ya, n
     if not held:
         for i in range(6):
             xm[i] = x[i] + noise[i]
-        control_law(ccode, t, xm, ya[6:], cp, u, dz, aux, work)
-        for i in range(3):
-            u[i] = _clip(u[i], vmax[i])
-    disturbance(terms, nterm, t, x, d, cache)
+        for i in range(nz):
+            zb[i] = ya[6 + i]  # a copy: a view ya[6:] costs two atomic refcount updates a call
+        control_law(ccode, t, tf, xm, zb, cp, u, dz, aux, work)
+        if clip_v:
+            for i in range(3):
+                u[i] = _clip(u[i], vmax[i])
+    disturbance(terms, iterm, nterm, tf, x, d)
     if fid == 2 and not held:
         physical_forces(pcode, pp, ya, xm, noise, u, fmax, f)
     model_derivative(fid, pcode, pp, bias, ya, u, d, f, dya)
@@ -401,8 +484,7 @@ def metrics_from_samples(t, X, U, AUX, F, TH, n_surf, has_w, physical, completed
 @njit(cache=True, inline="always")
 def _out_of_bounds(ya, bound):
     for i in range(ya.shape[0]):
-        v = ya[i]
-        if not math.isfinite(v) or abs(v) > bound:
+        if not abs(ya[i]) <= bound:  # true for NaN too
             return True
     return False
 
@@ -425,7 +507,7 @@ def _record(out, b, r, t, x, u, d, aux, n_aux, physical, y, f):
 
 @njit(parallel=True, cache=True, error_model="numpy")
 def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, terms, nterm,
-              y0, z0, method, sampled, hold, n_steps, h, out_every, n_out, out,
+              omega, nfreq, y0, z0, method, sampled, hold, n_steps, h, out_every, n_out, out,
               noise_std, seeds, vmax, fmax, eps_rel, eps_abs, bound, margin,
               metrics, status, n_rows, t_event):
     """Integrate every run of the batch; see the module docstring.
@@ -433,7 +515,8 @@ def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, ter
     Writes, per run b: ``out[b, :n_rows[b]]`` (decimated rows, channel layout as
     :data:`BASE_CHANNELS` + internals + plant coordinates and forces at ``physical``),
     ``metrics[b]`` (:data:`METRIC_NAMES`), ``status[b]`` (index into :data:`STATUS_NAMES`)
-    and ``t_event[b]`` (time of termination, or the horizon).
+    and ``t_event[b]`` (time of termination, or the horizon). ``omega[b, :nfreq[b]]`` are the
+    frequencies of run b's time factors (:func:`time_basis`).
     """
     nb = y0.shape[0]
     nz = z0.shape[1]
@@ -453,6 +536,7 @@ def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, ter
         coef = np.array([0.0, 0.5, 0.5, 1.0])
         wts = np.array([1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 6.0])
     record = n_out > 0
+    nfm = omega.shape[1]
     for b in prange(nb):
         ya = np.empty(na)
         ya[:6] = y0[b]
@@ -469,17 +553,36 @@ def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, ter
         xm = np.zeros(6)
         noise = np.zeros(6)
         acc = np.zeros(_NACC)
-        cache = np.full(terms.shape[1] + 1, np.nan)
         work = np.full(n_work, np.nan)
+        zb = np.zeros(nz)
         # private copies: views of shared arrays share one reference count, whose atomic
         # updates on every call would serialize the threads
         ppb = pp[b].copy()
         cpb = cp[b].copy()
         tb = terms[b].copy()
         ntb = nterm[b]
+        itb = np.empty((ntb, 4), dtype=np.int64)
+        int_terms(tb, ntb, itb)
         vmx = vmax.copy()
+        clip_v = False
+        for i in range(3):
+            if math.isfinite(vmx[i]):
+                clip_v = True
         fmx = fmax.copy()
         nstd = noise_std.copy()
+        # time factors: tf0 at t_k, exact every _RESYNC steps; rc/rs[s] rotate t_k to stage s's
+        # time, rc/rs[n_st] by one step
+        om = omega[b].copy()
+        nf = nfreq[b]
+        tf0 = np.zeros(2 * nfm)
+        tfs = np.zeros(2 * nfm)
+        rc = np.empty((n_st + 1, nfm))
+        rs = np.empty((n_st + 1, nfm))
+        for sg in range(n_st + 1):
+            cf = coef[sg] if sg < n_st else 1.0
+            for j in range(nf):
+                rc[sg, j] = math.cos(om[j] * (cf * h))
+                rs[sg, j] = math.sin(om[j] * (cf * h))
         use_noise = False
         for i in range(6):
             if nstd[i] > 0.0:
@@ -511,6 +614,8 @@ def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, ter
                     _record(out, b, r, t, x, u, d, aux, n_aux, physical, ya, f)
                     r += 1
                 break
+            if k % _RESYNC == 0:
+                exact_time_factors(om, nf, t, tf0)
             evaluate_now = (not sampled) or (k % hold == 0)
             if evaluate_now:
                 if use_noise:
@@ -518,7 +623,11 @@ def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, ter
                 chained_state(fid, pcode, ppb, ya, x)
                 for i in range(6):
                     xm[i] = x[i] + noise[i]
-                discrete_update(ccode, t, xm, ya[6:], cpb, k == 0)
+                for i in range(nz):
+                    zb[i] = ya[6 + i]
+                discrete_update(ccode, t, xm, zb, cpb, k == 0)
+                for i in range(nz):
+                    ya[6 + i] = zb[i]
             # the stages of the explicit method (tableau above), at one call site so that the
             # inlined closed loop is compiled once; stage 0 is also the sample recorded and fed
             # to the metrics. In sampled mode later stages hold u and dz (zero-order hold).
@@ -526,16 +635,19 @@ def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, ter
                 if sg == 0:
                     for i in range(na):
                         ys[i] = ya[i]
+                    for i in range(2 * nf):
+                        tfs[i] = tf0[i]
                     held = not evaluate_now
                 else:
                     for i in range(na):
                         ys[i] = ya[i] + h * coef[sg] * k1[i]
+                    rotate_time_factors(tf0, rc, rs, sg, nf, tfs)
                     held = sampled
-                evaluate(fid, pcode, ppb, bias[b], ccode, cpb, tb, ntb, vmx, fmx,
-                         (k + coef[sg]) * h, ys, noise, held, u, dz, aux, d, f, x, xm, k1, cache,
-                         work)
+                evaluate(fid, pcode, ppb, bias[b], ccode, cpb, tb, itb, ntb, vmx, fmx, clip_v,
+                         (k + coef[sg]) * h, tfs, ys, noise, held, u, dz, aux, d, f, x, xm, k1,
+                         work, zb)
                 if sg == 0:
-                    th = theta_of(fid, pcode, ppb, ya, x)
+                    th = theta_arg(fid, pcode, ppb, ya, x)  # max |th| -> max |theta| at the end
                     if record and (k % out_every == 0 or k == n_steps):
                         _record(out, b, r, t, x, u, d, aux, n_aux, physical, ya, f)
                         r += 1
@@ -551,6 +663,10 @@ def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, ter
                 break
             for i in range(na):
                 ya[i] += h * kacc[i]
+            rotate_time_factors(tf0, rc, rs, n_st, nf, tfs)
+            for i in range(2 * nf):
+                tf0[i] = tfs[i]
+        acc[28] = theta_from_arg(fid, acc[28])
         metrics_final(acc, h, n_surf, has_w, physical, completed, metrics[b])
         status[b] = st
         n_rows[b] = r
@@ -558,8 +674,8 @@ def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, ter
 
 
 @njit(cache=True)
-def evaluate_single(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, terms, nterm, vmax, fmax, t,
-                    ya):
+def evaluate_single(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, terms, nterm, omega, nfreq,
+                    vmax, fmax, t, ya):
     """One evaluation for the adaptive path: returns (dya, u, aux, d, f, x)."""
     nz = ya.shape[0] - 6
     u = np.zeros(3)
@@ -570,7 +686,11 @@ def evaluate_single(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, terms, nterm
     x = np.zeros(6)
     xm = np.zeros(6)
     dya = np.zeros(ya.shape[0])
-    evaluate(fid, pcode, pp, bias, ccode, cp, terms, nterm, vmax, fmax, t, ya, np.zeros(6),
-             False, u, dz, aux, d, f, x, xm, dya, np.full(terms.shape[0] + 1, np.nan),
-             np.full(n_work, np.nan))
+    tf = np.zeros(2 * omega.shape[0])
+    exact_time_factors(omega, nfreq, t, tf)
+    iterm = np.empty((nterm, 4), dtype=np.int64)
+    int_terms(terms, nterm, iterm)
+    evaluate(fid, pcode, pp, bias, ccode, cp, terms, iterm, nterm, vmax, fmax, True, t, tf, ya,
+             np.zeros(6), False, u, dz, aux, d, f, x, xm, dya, np.full(n_work, np.nan),
+             np.zeros(nz))
     return dya, u, aux, d, f, x

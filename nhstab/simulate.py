@@ -249,13 +249,21 @@ def simulate(
                          " (e.g. the same number of basis frequencies)")
     cp = np.stack(packed).astype(float)
     z0 = np.stack([c.initial_state() for c in ctrls]).reshape(nb, c0.n_state)
-    tables = [d.pack() for d in dists]
-    nt_max = max(1, max(len(tb) for tb in tables))
+    # per run: the frequencies of the shared time factors (the law's, then the disturbance's)
+    # and the disturbance terms as the kernel reads them (kernel.time_basis)
+    bases = [kernel.time_basis(c.time_frequencies(), d.pack())
+             for c, d in zip(ctrls, dists, strict=True)]
+    nt_max = max(1, max(len(tb) for _, tb in bases))
+    nf_max = max(1, max(len(fr) for fr, _ in bases))
     terms = np.zeros((nb, nt_max, 7))
     nterm = np.zeros(nb, dtype=np.int64)
-    for b, tb in enumerate(tables):
+    omega = np.zeros((nb, nf_max))
+    nfreq = np.zeros(nb, dtype=np.int64)
+    for b, (fr, tb) in enumerate(bases):
         terms[b, : len(tb)] = tb
         nterm[b] = len(tb)
+        omega[b, : len(fr)] = fr
+        nfreq[b] = len(fr)
     vmax = _limits(v_limit, 3, "v_limit")
     fmax = _limits(force_limit, 2, "force_limit")
     std = np.broadcast_to(np.asarray(noise_std, dtype=float), (6,)).copy()
@@ -284,10 +292,9 @@ def simulate(
         t_event = np.zeros(nb)
         kernel.run_batch(
             fid, pcode, pp, bias, c0.code, cp, n_aux, c0.n_work, c0.n_surfaces, c0.has_w, terms,
-            nterm,
-            x0, z0, kernel.METHOD_CODES[method], control == "sampled", hold, n_steps, dt,
-            out_every, n_out, out, std, seeds, vmax, fmax, float(eps_rel), float(eps_abs),
-            float(divergence_bound), margin, metrics, status, n_rows, t_event,
+            nterm, omega, nfreq, x0, z0, kernel.METHOD_CODES[method], control == "sampled", hold,
+            n_steps, dt, out_every, n_out, out, std, seeds, vmax, fmax, float(eps_rel),
+            float(eps_abs), float(divergence_bound), margin, metrics, status, n_rows, t_event,
         )
     elif method in ADAPTIVE_METHODS:
         if control != "continuous" or c0.discrete or np.any(std > 0):
@@ -296,7 +303,8 @@ def simulate(
                 " and a law without discrete state"
             )
         out, metrics, status, n_rows, t_event = _adaptive(
-            method, fid, pcode, pp, bias, c0, cp, terms, nterm, vmax, fmax, x0, z0, t_rows,
+            method, fid, pcode, pp, bias, c0, cp, terms, nterm, omega, nfreq, vmax, fmax, x0, z0,
+            t_rows,
             n_ch, n_aux, eps_rel, eps_abs, divergence_bound, margin, rtol, atol,
         )
         if not store_trajectory:
@@ -335,8 +343,8 @@ def _limits(value, n: int, key: str) -> np.ndarray:
     return arr
 
 
-def _adaptive(method, fid, pcode, pp, bias, c0, cp, terms, nterm, vmax, fmax, x0, z0, t_rows,
-              n_ch, n_aux, eps_rel, eps_abs, bound, margin, rtol, atol):
+def _adaptive(method, fid, pcode, pp, bias, c0, cp, terms, nterm, omega, nfreq, vmax, fmax, x0,
+              z0, t_rows, n_ch, n_aux, eps_rel, eps_abs, bound, margin, rtol, atol):
     """Run by run through solve_ivp; rows and metrics on the output grid."""
     from scipy.integrate import solve_ivp  # imported here: it costs ~0.5 s of start-up
     nb = x0.shape[0]
@@ -348,7 +356,8 @@ def _adaptive(method, fid, pcode, pp, bias, c0, cp, terms, nterm, vmax, fmax, x0
     physical = fid == 2
     ev = (fid, pcode)
     for b in range(nb):
-        args = (pp[b], bias[b], c0.code, cp[b], n_aux, c0.n_work, terms[b], nterm[b], vmax, fmax)
+        args = (pp[b], bias[b], c0.code, cp[b], n_aux, c0.n_work, terms[b], nterm[b], omega[b],
+                nfreq[b], vmax, fmax)
 
         def rhs(t, ya, args=args):
             return kernel.evaluate_single(*ev, *args, t, ya)[0]

@@ -11,21 +11,21 @@ from . import asmc, asmc_bf, backstepping, linear, sigma_process
 
 
 @njit(cache=True, inline="always")
-def control_law(code, t, x, z, p, u, dz, aux, work):
+def control_law(code, t, tf, x, z, p, u, dz, aux, work):
     """Evaluate law ``code`` at (t, x, z): writes u = (v1, v2, w), dz and aux."""
     if code == 0:
-        linear.law(t, x, z, p, u, dz, aux, work)
+        linear.law(t, tf, x, z, p, u, dz, aux, work)
     elif code == 1:
-        backstepping.law(t, x, z, p, u, dz, aux, work)
+        backstepping.law(t, tf, x, z, p, u, dz, aux, work)
     elif code == 2:
-        asmc.law(t, x, z, p, u, dz, aux, work)
+        asmc.law(t, tf, x, z, p, u, dz, aux, work)
     elif code == 3:
-        asmc_bf.law(t, x, z, p, u, dz, aux, work)
+        asmc_bf.law(t, tf, x, z, p, u, dz, aux, work)
     elif code == 4:
-        sigma_process.law(t, x, z, p, u, dz, aux, work)
+        sigma_process.law(t, tf, x, z, p, u, dz, aux, work)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")  # as a call, its array arguments cost refcounts
 def discrete_update(code, t, x, z, p, first):
     """Update the discrete state of law ``code`` at an evaluation instant."""
     if code == 4:

@@ -60,7 +60,7 @@ class ASMC(Controller):
 
 
 @njit(cache=True, inline="always")
-def law(t, x, z, p, u, dz, aux, work):
+def law(t, tf, x, z, p, u, dz, aux, work):
     k1, k2, k3, k4, k5, c1, c2 = p[0], p[1], p[2], p[3], p[4], p[5], p[6]
     sk, sw = p[7], p[8]
     s1 = x[0] + c1 * x[1] + c2 * x[2] + x[3]

@@ -33,7 +33,7 @@ from numba import njit
 from .base import Controller, positive
 from .switching import Switch, _sgn, as_switch
 
-#: offset of the frequency table in the parameter vector
+#: offset of the frequency table in the parameter vector (the law reads sin/cos from tf)
 _P0 = 10
 
 
@@ -55,11 +55,6 @@ class ASMCBF(Controller):
     )
     n_surfaces: ClassVar[int] = 3
 
-    @property
-    def n_work(self) -> int:  # type: ignore[override]
-        # work[0] = time of the cached basis, then (sin, cos) per frequency
-        return 1 + 2 * sum(len(ch) for ch in self.frequencies)
-
     def __post_init__(self) -> None:
         for key in ("c", "k", "M"):
             object.__setattr__(self, key, positive(self.name, key, getattr(self, key)))
@@ -75,6 +70,10 @@ class ASMCBF(Controller):
         object.__setattr__(self, "frequencies", tuple(clean))
         object.__setattr__(self, "switch", as_switch(self.switch))
         self._check_adaptation()
+
+    def time_frequencies(self) -> tuple[float, ...]:
+        # the basis sin/cos(w_ij t), channel by channel: tf[2 idx], tf[2 idx + 1] in the law
+        return tuple(w for ch in self.frequencies for w in ch)
 
     def state_names(self):
         names = ["w_hat"]
@@ -99,7 +98,7 @@ class ASMCBF(Controller):
 
 
 @njit(cache=True, inline="always")
-def law(t, x, z, p, u, dz, aux, work):
+def law(t, tf, x, z, p, u, dz, aux, work):
     c, k, M, sk, sw, oracle, bias = p[0], p[1], p[2], p[3], p[4], p[5], p[6]
     s0 = x[0] + c * x[1]
     s1 = x[2] + c * x[3]
@@ -108,18 +107,13 @@ def law(t, x, z, p, u, dz, aux, work):
     dhat0 = 0.0
     dhat1 = 0.0
     dhat2 = 0.0
-    fresh = t != work[0]
-    work[0] = t
     idx = 0
     for i in range(3):
         si = s0 if i == 0 else (s1 if i == 1 else s2)
         acc = 0.0
         for _ in range(int(p[7 + i])):
-            if fresh:
-                work[1 + 2 * idx] = np.sin(p[_P0 + idx] * t)
-                work[2 + 2 * idx] = np.cos(p[_P0 + idx] * t)
-            sn = work[1 + 2 * idx]
-            cs = work[2 + 2 * idx]
+            sn = tf[2 * idx]  # sin(w_ij t) of time_frequencies()[idx]
+            cs = tf[2 * idx + 1]
             a = z[1 + 2 * idx]
             b = z[2 + 2 * idx]
             acc += a * sn + b * cs

@@ -73,7 +73,7 @@ class Backstepping(Controller):
 
 
 @njit(cache=True, inline="always")
-def law(t, x, z, p, u, dz, aux, work):
+def law(t, tf, x, z, p, u, dz, aux, work):
     k1, k2, k3, k4, k5, k6, k7 = p[0], p[1], p[2], p[3], p[4], p[5], p[6]
     e1 = -(x[0] - p[7])
     e2 = x[1] - k1 * e1

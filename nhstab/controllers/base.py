@@ -5,12 +5,15 @@ A controller is two pieces that belong together:
 * a frozen dataclass (this module's :class:`Controller`) holding validated, named gains. It
   declares its controller-state size, initial state, names of its internals, and packs its gains
   into the float vector the kernel reads (:meth:`Controller.pack`);
-* a numba-compiled law ``law(t, x, z, p, u, dz, aux, work)`` that, for one run, reads the
+* a numba-compiled law ``law(t, tf, x, z, p, u, dz, aux, work)`` that, for one run, reads the
   measured chained state ``x`` (6), its own state ``z`` and parameters ``p``, and writes the
   inputs ``u = (v1, v2, w)`` (``w`` is NaN for a law without the virtual input), the derivative
-  ``dz`` of its state, and its internals ``aux`` (sliding surfaces first). ``work`` is a
-  per-run scratch array of ``n_work`` floats (NaN at the start) the law may use to cache
-  quantities that depend on time only (RK4 evaluates twice at t + h/2). A law with discrete state
+  ``dz`` of its state, and its internals ``aux`` (sliding surfaces first). ``tf`` holds the
+  time factors ``tf[2j] = sin(w_j t)``, ``tf[2j + 1] = cos(w_j t)`` of the frequencies w_j the
+  law lists in :meth:`Controller.time_frequencies`, in that order: the kernel computes them
+  once per stage time and shares them with the disturbance (whose own frequencies follow the
+  law's). ``work`` is a per-run scratch array of ``n_work`` floats (NaN at the start) the law
+  may use to cache other quantities that depend on time only. A law with discrete state
   (``discrete = True``) also has ``update(t, x, z, p, first)``, called at every evaluation
   instant before the law, which may overwrite entries of ``z`` whose derivative is 0.
 
@@ -117,6 +120,10 @@ class Controller:
 
     def initial_state(self) -> np.ndarray:
         return np.zeros(self.n_state)
+
+    def time_frequencies(self) -> tuple[float, ...]:
+        """Angular frequencies (rad/s) whose sin and cos of w t the law reads from ``tf``."""
+        return ()
 
     def pack(self, disturbance: Disturbance) -> np.ndarray:  # pragma: no cover - abstract
         """Parameter vector of the kernel law (``disturbance`` feeds the oracle only)."""

@@ -40,7 +40,7 @@ class LinearFeedback(Controller):
 
 
 @njit(cache=True, inline="always")
-def law(t, x, z, p, u, dz, aux, work):
+def law(t, tf, x, z, p, u, dz, aux, work):
     for r in range(3):
         acc = 0.0
         for c in range(6):

@@ -110,7 +110,7 @@ def update(t, x, z, p, first):
 
 
 @njit(cache=True, inline="always")
-def law(t, x, z, p, u, dz, aux, work):
+def law(t, tf, x, z, p, u, dz, aux, work):
     lam, k, kp, kd = p[0], p[1], p[7], p[8]
     phase = z[0]
     zeta = np.nan
