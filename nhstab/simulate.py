@@ -218,7 +218,7 @@ def simulate(
     for c in ctrls:
         if not isinstance(c, Controller):
             raise ValueError(f"controller must be a nhstab Controller, got {c!r}")
-        if type(c) is not type(c0) or c.n_state != c0.n_state:
+        if c is not c0 and (type(c) is not type(c0) or c.n_state != c0.n_state):
             raise ValueError("a batch must share one controller class and state size")
     dt = float(dt)
     if not math.isfinite(dt) or dt <= 0:
@@ -241,18 +241,29 @@ def simulate(
     pcode = m0.plant.code
     pp = np.stack([m.plant.kernel_params() for m in models])
     bias = np.array([d.bias if m0.fidelity == "thesis" else 0.0 for d in dists])
-    # the oracle adaptation reads the true bias; it is only applied at thesis fidelity
-    packed = [c.pack(d if m0.fidelity == "thesis" else dataclasses.replace(d, bias=0.0))
-              for c, d in zip(ctrls, dists, strict=True)]
+    # per run: the packed gains (the oracle adaptation reads the true bias; it is only applied
+    # at thesis fidelity), the initial controller state, the frequencies of the shared time
+    # factors (the law's, then the disturbance's) and the disturbance terms as the kernel reads
+    # them (kernel.time_basis); computed once per distinct (controller, disturbance) pair, as
+    # a batch usually repeats the same objects
+    memo: dict = {}
+
+    def per_pair(c, d):
+        key = (id(c), id(d))
+        if key not in memo:
+            dd = d if m0.fidelity == "thesis" else dataclasses.replace(d, bias=0.0)
+            memo[key] = (c.pack(dd), c.initial_state(),
+                         kernel.time_basis(c.time_frequencies(), d.pack()))
+        return memo[key]
+
+    pairs = [per_pair(c, d) for c, d in zip(ctrls, dists, strict=True)]
+    packed = [pr[0] for pr in pairs]
     if len({len(p) for p in packed}) != 1:
         raise ValueError("a batch's controllers must share one parameter layout"
                          " (e.g. the same number of basis frequencies)")
     cp = np.stack(packed).astype(float)
-    z0 = np.stack([c.initial_state() for c in ctrls]).reshape(nb, c0.n_state)
-    # per run: the frequencies of the shared time factors (the law's, then the disturbance's)
-    # and the disturbance terms as the kernel reads them (kernel.time_basis)
-    bases = [kernel.time_basis(c.time_frequencies(), d.pack())
-             for c, d in zip(ctrls, dists, strict=True)]
+    z0 = np.stack([pr[1] for pr in pairs]).reshape(nb, c0.n_state)
+    bases = [pr[2] for pr in pairs]
     nt_max = max(1, max(len(tb) for _, tb in bases))
     nf_max = max(1, max(len(fr) for fr, _ in bases))
     terms = np.zeros((nb, nt_max, 7))
