@@ -1,7 +1,8 @@
 """Claims and locks: exclusive files that work on a shared file system (docs/store.md).
 
-A claim on run ``r`` is the file ``claims/r.claim``, created with ``O_CREAT | O_EXCL`` and
-holding the owner's host, pid, time and a random token. Whoever creates it may run ``r``; it is
+A claim on run ``r`` is the file ``claims/r.claim``, holding the owner's host, pid, time and a
+random token, created complete: written under a temporary name and hard-linked into place
+(``link`` fails on an existing name, on NFS too; see :func:`_create`). Whoever creates it may run ``r``; it is
 deleted (after checking the token) once the run's segment is visible. A claim is *stale* when
 its process is dead (same host) or its file has not been touched for ``stale_after`` seconds;
 a stale claim is taken over under a second exclusive file ``r.takeover``, so two processes
@@ -24,6 +25,17 @@ __all__ = ["Claimed", "acquire", "release", "holder", "stale_holder"]
 
 def _body(token: str) -> bytes:
     return json.dumps(_fs.owner_record(token)).encode()
+
+
+def _create(path: Path, body: bytes) -> bool:
+    """Create the exclusive file ``path`` complete with ``body``; False if it exists.
+
+    Written to a temporary name and linked into place, so a process killed at any point
+    leaves either no file or a complete one (and at most a temporary leftover that gc
+    removes): an ``O_CREAT | O_EXCL`` file killed before its write would be an empty claim
+    that nobody can judge, blocking its run for ``stale_after`` seconds.
+    """
+    return _fs.link_bytes_exclusive(path, body, durable=False)
 
 
 def holder(path: Path) -> tuple[dict | None, float | None]:
@@ -53,7 +65,7 @@ def acquire(path: Path, token: str, stale_after: float) -> bool:
     """
     body = _body(token)
     for _ in range(3):
-        if _fs.create_exclusive(path, body):
+        if _create(path, body):
             return True
         info, age = holder(path)
         if age is None:
@@ -68,16 +80,16 @@ def acquire(path: Path, token: str, stale_after: float) -> bool:
 
 def _take_over(path: Path, seen: dict | None, token: str, body: bytes) -> bool:
     lock = path.with_name(path.name + ".takeover")
-    if not _fs.create_exclusive(lock, body):
+    if not _create(lock, body):
         return False  # someone else is taking it over right now
     try:
         info, age = holder(path)
         if age is None:
-            return _fs.create_exclusive(path, body)
+            return _create(path, body)
         if (info or {}).get("token") != (seen or {}).get("token"):
             return False  # it changed hands since we judged it stale
         path.unlink(missing_ok=True)
-        return _fs.create_exclusive(path, body)
+        return _create(path, body)
     finally:
         lock.unlink(missing_ok=True)
 
@@ -98,7 +110,7 @@ def remove_stale(path: Path, stale_after: float) -> bool:
         return False
     token = secrets.token_hex(8)
     lock = path.with_name(path.name + ".takeover")
-    if not _fs.create_exclusive(lock, _body(token)):
+    if not _create(lock, _body(token)):
         return False
     try:
         now, age2 = holder(path)
