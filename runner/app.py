@@ -424,6 +424,15 @@ def _finish_sweep(store: Store, sweep_id: str, first: DictConfig, ids: list[str]
     path = store.write_sweep_manifest(sweep_id, list(ids), plain_meta(meta))
     _say(f"sweep manifest: {path}")
     try:
+        removed = store.remove_leftovers()
+    except OSError as exc:
+        removed = 0
+        _say(f"{PROG}: warning: could not remove temporary leftovers ({exc}); run "
+             "`nhstab runs gc` later", err=True)
+    if removed:
+        _say(f"removed {removed} temporary entr{'y' if removed == 1 else 'ies'} left by killed "
+             "writers")
+    try:
         store.compact()
     except Exception as exc:  # noqa: BLE001 - compaction is an optimization, runs are stored
         _say(f"{PROG}: warning: compaction failed ({type(exc).__name__}: {exc}); run "

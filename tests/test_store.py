@@ -385,6 +385,26 @@ def test_sigkill_mid_write_leaves_only_an_ignorable_temp_dir(tmp_path):
     pd.testing.assert_frame_equal(store.load_runs(), before)
 
 
+def test_remove_leftovers_keeps_live_writers_and_published_segments(tmp_path):
+    store = Store(tmp_path / "s")
+    store.write_segment([record(0)], traj([rid(0)]))
+    before = store.load_runs()
+    marker = tmp_path / "reached"
+    p = run_child(CHILD_WRITE, str(store.root), str(marker), wait_for=marker, kill=True)
+    assert p.returncode == -signal.SIGKILL
+    live = store.open_segment(sweep_id="live")  # this process's own unpublished segment
+    live.add([record(1)])
+    tmp = sorted(d.name for d in (store.root / "segments").iterdir()
+                 if d.name.startswith(".tmp_"))
+    assert len(tmp) == 2
+    assert store.remove_leftovers() == 1
+    left = [d.name for d in (store.root / "segments").iterdir() if d.name.startswith(".tmp_")]
+    assert len(left) == 1 and f"_{os.getpid()}_" in left[0]
+    live.commit()
+    assert store.verify() == []
+    assert sorted(store.load_runs().run_id) == sorted([*before.run_id, rid(1)])
+
+
 CHILD_KILL_AT = """
     import os, signal, sys
     from nhstab.store import Store, compaction, segments
@@ -619,6 +639,48 @@ def test_claims_of_dead_processes_are_taken_over_live_ones_are_not(tmp_path):
         sleeper.wait()
     assert store.gc()["claims_removed"] == 1  # the sleeper is dead now; rid(3) is fresh
     assert [p.name for p in cdir.iterdir()] == [f"{rid(3)}.claim"]
+
+
+CHILD_KILLED_CLAIMING = """
+    import os, signal, sys
+    from nhstab.store import Store, _fs
+    root, where = sys.argv[1], sys.argv[2]
+    real_link, real_open = os.link, open
+    def die(*a, **k):
+        os.kill(os.getpid(), signal.SIGKILL)
+    def link_then_die(src, dst, *a, **k):
+        real_link(src, dst, *a, **k)
+        if "claims" in str(dst):
+            die()
+    def open_then_die(path, mode="r", *a, **k):
+        if "claims" in str(path) and "w" in mode:
+            real_open(path, mode, *a, **k).close()  # the file exists, nothing written yet
+            die()
+        return real_open(path, mode, *a, **k)
+    if where == "after_link":
+        os.link = link_then_die
+    else:
+        import builtins
+        builtins.open = open_then_die
+    with Store(root).claim(["00000000000000aa"]):
+        pass
+"""
+
+
+@pytest.mark.parametrize("where", ["before_write", "after_link"])
+def test_a_claimer_killed_mid_claim_never_blocks_the_run(tmp_path, where):
+    store = Store(tmp_path / "s", stale_after=3600)
+    p = run_child(CHILD_KILLED_CLAIMING, str(store.root), where)
+    assert p.returncode == -signal.SIGKILL, p.stderr.read().decode()
+    visible = [c.name for c in (store.root / "claims").iterdir() if not c.name.startswith(".")]
+    # never a claim without its owner's record: either none, or a complete one of a dead pid
+    assert visible == ([] if where == "before_write" else ["00000000000000aa.claim"])
+    for name in visible:
+        assert json.loads((store.root / "claims" / name).read_text())["pid"] == p.pid
+    with store.claim(["00000000000000aa"]) as mine:  # not busy: its claimer is dead
+        assert list(mine) == ["00000000000000aa"] and mine.busy == []
+    assert kinds(store.verify()) == ["temp_leftover"]  # the dead claimer's temporary file
+    assert store.remove_leftovers() == 1 and store.verify() == []
 
 
 # --------------------------------------------------------------------------------------------

@@ -326,6 +326,26 @@ def _rewrite_segment(store: Store, seg: str, live: list[str]) -> Path:
         raise
 
 
+def remove_leftovers(store: Store) -> int:
+    """Remove the hidden temporary and trash entries of dead or timed-out writers (the part of
+    :func:`gc` that never touches a published file); returns how many were removed.
+
+    Compaction's unpublished files are left to :func:`gc`, which removes them under the
+    maintenance lock.
+    """
+    orphans = set(compaction.orphan_files(store.root))
+    n = 0
+    for p in _leftovers(store):
+        if p in orphans:
+            continue
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+        n += 1
+    return n
+
+
 def gc(store: Store) -> dict:
     """See :meth:`nhstab.store.Store.gc`."""
     t0 = time.perf_counter()
@@ -334,15 +354,7 @@ def gc(store: Store) -> dict:
     for p in stale_claims(store):
         if claims.remove_stale(p, store.stale_after):
             summary["claims_removed"] += 1
-    orphans = set(compaction.orphan_files(store.root))
-    for p in _leftovers(store):
-        if p in orphans:
-            continue  # removed below, under the maintenance lock
-        if p.is_dir():
-            shutil.rmtree(p, ignore_errors=True)
-        else:
-            p.unlink(missing_ok=True)
-        summary["temp_removed"] += 1
+    summary["temp_removed"] += remove_leftovers(store)
     segs = [s for s in list_segments(store.root)
             if (store.root / "segments" / s / MANIFEST).exists()]
     incomplete = [s for s in list_segments(store.root) if s not in set(segs)]

@@ -507,6 +507,14 @@ class Store:
         """
         return maintenance.verify(self, deep=deep)
 
+    def remove_leftovers(self) -> int:
+        """Remove the temporary entries that killed writers left behind (a writer on this host
+        whose process is gone, or any writer silent for ``stale_after`` seconds); returns how
+        many were removed. Published segments, claims and records are not touched; a sweep
+        calls this when it finishes, :meth:`gc` does it and more.
+        """
+        return maintenance.remove_leftovers(self)
+
     def gc(self) -> dict:
         """Remove what is safe to remove; returns counts of what was removed.
 
