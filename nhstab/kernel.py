@@ -298,26 +298,29 @@ def gaussian_noise(seed, k, std, out):
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, inline="always")
 def evaluate(fid, pcode, pp, bias, ccode, cp, terms, iterm, nterm, vmax, fmax, clip_v, t, tf,
-             ya, noise, held, u, dz, aux, d, f, x, xm, dya, work, zb):
+             ya, noise, use_noise, held, u, dz, aux, d, f, x, xm, z, dya, work):
     """Derivative of the augmented state ya = (model state, controller state) at time t.
 
     ``tf`` holds the time factors at t (:func:`time_basis`); ``clip_v`` is whether any entry of
-    ``vmax`` is finite; ``zb`` is scratch for the controller state handed to the law.
+    ``vmax`` is finite. The caller passes views made once per run (a view made per call costs
+    two atomic reference-count updates): ``x`` is a scratch array at ``physical`` fidelity,
+    where the chained state is computed into it, and the view ``ya[:6]`` elsewhere; ``z`` is
+    ``ya[6:]``; ``xm`` receives the measured state ``x + noise`` if ``use_noise``, else it is
+    ``x`` itself.
 
-    With ``held`` False the law is evaluated at the measured state ``x + noise`` and writes
-    ``u``, ``dz``, ``aux``; with ``held`` True the given ``u`` and ``dz`` are used (zero-order
-    hold). At ``physical`` fidelity the forces ``f`` are the controller's output: computed
-    with the law, held with it. Always writes the true chained state ``x``, the disturbance
-    ``d`` and ``dya``.
+    With ``held`` False the law is evaluated at the measured state and writes ``u``, ``dz``,
+    ``aux``; with ``held`` True the given ``u`` and ``dz`` are used (zero-order hold). At
+    ``physical`` fidelity the forces ``f`` are the controller's output: computed with the law,
+    held with it. Always writes the disturbance ``d`` and ``dya``.
     """
     nz = dz.shape[0]
-    chained_state(fid, pcode, pp, ya, x)
+    if fid == 2:
+        chained_state(fid, pcode, pp, ya, x)
     if not held:
-        for i in range(6):
-            xm[i] = x[i] + noise[i]
-        for i in range(nz):
-            zb[i] = ya[6 + i]  # a copy: a view ya[6:] costs two atomic refcount updates a call
-        control_law(ccode, t, tf, xm, zb, cp, u, dz, aux, work)
+        if use_noise:
+            for i in range(6):
+                xm[i] = x[i] + noise[i]
+        control_law(ccode, t, tf, xm, z, cp, u, dz, aux, work)
         if clip_v:
             for i in range(3):
                 u[i] = _clip(u[i], vmax[i])
@@ -554,7 +557,6 @@ def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, ter
         noise = np.zeros(6)
         acc = np.zeros(_NACC)
         work = np.full(n_work, np.nan)
-        zb = np.zeros(nz)
         # private copies: views of shared arrays share one reference count, whose atomic
         # updates on every call would serialize the threads
         ppb = pp[b].copy()
@@ -587,6 +589,14 @@ def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, ter
         for i in range(6):
             if nstd[i] > 0.0:
                 use_noise = True
+        # views made once per run (see evaluate): chained and controller parts of ys and ya,
+        # and the measured state
+        xs = x if physical else ys[:6]
+        xa = x if physical else ya[:6]
+        zs = ys[6:]
+        za = ya[6:]
+        xms = xm if use_noise else xs
+        xma = xm if use_noise else xa
         chained_state(fid, pcode, ppb, ya, x)
         metrics_init(acc, x, eps_rel, eps_abs)
         st = 0
@@ -620,14 +630,12 @@ def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, ter
             if evaluate_now:
                 if use_noise:
                     gaussian_noise(seeds[b], k, nstd, noise)
-                chained_state(fid, pcode, ppb, ya, x)
-                for i in range(6):
-                    xm[i] = x[i] + noise[i]
-                for i in range(nz):
-                    zb[i] = ya[6 + i]
-                discrete_update(ccode, t, xm, zb, cpb, k == 0)
-                for i in range(nz):
-                    ya[6 + i] = zb[i]
+                if physical:
+                    chained_state(fid, pcode, ppb, ya, x)
+                if use_noise:
+                    for i in range(6):
+                        xm[i] = xa[i] + noise[i]
+                discrete_update(ccode, t, xma, za, cpb, k == 0)
             # the stages of the explicit method (tableau above), at one call site so that the
             # inlined closed loop is compiled once; stage 0 is also the sample recorded and fed
             # to the metrics. In sampled mode later stages hold u and dz (zero-order hold).
@@ -644,14 +652,14 @@ def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, ter
                     rotate_time_factors(tf0, rc, rs, sg, nf, tfs)
                     held = sampled
                 evaluate(fid, pcode, ppb, bias[b], ccode, cpb, tb, itb, ntb, vmx, fmx, clip_v,
-                         (k + coef[sg]) * h, tfs, ys, noise, held, u, dz, aux, d, f, x, xm, k1,
-                         work, zb)
-                if sg == 0:
-                    th = theta_arg(fid, pcode, ppb, ya, x)  # max |th| -> max |theta| at the end
+                         (k + coef[sg]) * h, tfs, ys, noise, use_noise, held, u, dz, aux, d, f,
+                         xs, xms, zs, k1, work)
+                if sg == 0:  # ys = ya here, so xs is the chained state at t
+                    th = theta_arg(fid, pcode, ppb, ya, xs)  # max |th| -> max |theta| at the end
                     if record and (k % out_every == 0 or k == n_steps):
-                        _record(out, b, r, t, x, u, d, aux, n_aux, physical, ya, f)
+                        _record(out, b, r, t, xs, u, d, aux, n_aux, physical, ya, f)
                         r += 1
-                    metrics_sample(acc, k, t, h, x, u, aux, n_surf, has_w, f, physical, th,
+                    metrics_sample(acc, k, t, h, xs, u, aux, n_surf, has_w, f, physical, th,
                                    eps_abs)
                     if k == n_steps:
                         break
@@ -684,13 +692,13 @@ def evaluate_single(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, terms, nterm
     d = np.zeros(3)
     f = np.zeros(2)
     x = np.zeros(6)
-    xm = np.zeros(6)
     dya = np.zeros(ya.shape[0])
     tf = np.zeros(2 * omega.shape[0])
     exact_time_factors(omega, nfreq, t, tf)
     iterm = np.empty((nterm, 4), dtype=np.int64)
     int_terms(terms, nterm, iterm)
+    chained_state(fid, pcode, pp, ya, x)
     evaluate(fid, pcode, pp, bias, ccode, cp, terms, iterm, nterm, vmax, fmax, True, t, tf, ya,
-             np.zeros(6), False, u, dz, aux, d, f, x, xm, dya, np.full(n_work, np.nan),
-             np.zeros(nz))
+             np.zeros(6), False, False, u, dz, aux, d, f, x, x, ya[6:], dya,
+             np.full(n_work, np.nan))
     return dya, u, aux, d, f, x
