@@ -48,18 +48,29 @@ def problem(n: int, seed0: int = 0):
     return model, ctrl, x0, nhstab.THESIS_DISTURBANCE
 
 
-def simulate_target1(n: int, horizon: float = 10.0, dt: float = 1e-3, seed0: int = 0,
-                     store_trajectory: bool = False, **kw):
-    """Run target 1 through :func:`nhstab.simulate`; returns (result, wall seconds of the call).
+def target1(n: int, horizon: float = 10.0, dt: float = 1e-3, seed0: int = 0,
+            store_trajectory: bool = False, **kw):
+    """A zero-argument callable running target 1 on ``n`` runs through :func:`nhstab.simulate`.
 
-    The ICs are drawn before the clock starts: the figure is the simulator's.
+    The ICs are drawn when the callable is made, so timing the call times the simulator only.
     """
     import nhstab
 
     model, ctrl, x0, dist = problem(n, seed0)
+
+    def run():
+        return nhstab.simulate(model, ctrl, x0, horizon=horizon, dt=dt, method="rk4",
+                               disturbance=dist, store_trajectory=store_trajectory, **kw)
+
+    return run
+
+
+def simulate_target1(n: int, horizon: float = 10.0, dt: float = 1e-3, seed0: int = 0,
+                     store_trajectory: bool = False, **kw):
+    """Run target 1 once; returns (result, wall seconds of the simulate call)."""
+    run = target1(n, horizon, dt, seed0, store_trajectory, **kw)
     t0 = time.perf_counter()
-    res = nhstab.simulate(model, ctrl, x0, horizon=horizon, dt=dt, method="rk4",
-                          disturbance=dist, store_trajectory=store_trajectory, **kw)
+    res = run()
     return res, time.perf_counter() - t0
 
 
@@ -146,6 +157,55 @@ def table(rows: list[dict], columns: list[str]) -> None:
         print("  ".join(v.ljust(w) for v, w in zip(row, widths, strict=True)), flush=True)
 
 
+def _proc_stat() -> tuple[float, float, float] | None:
+    """(busy, total, steal) jiffies of all CPUs from /proc/stat, or None off Linux."""
+    try:
+        f = [float(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+    idle = f[3] + (f[4] if len(f) > 4 else 0.0)
+    steal = f[7] if len(f) > 7 else 0.0
+    total = sum(f[:8])
+    return total - idle, total, steal
+
+
+class LoadMonitor:
+    """How busy the machine was while a measurement ran, besides this process.
+
+    ``others`` is the share of all CPUs used by other processes (machine busy time minus this
+    process's CPU time), ``steal`` the share the hypervisor gave to other guests; both in
+    0..1 of ``nproc`` CPUs. A figure with ``others`` well above 0 was measured on a loaded
+    machine.
+    """
+
+    def __enter__(self):
+        self._stat = _proc_stat()
+        self._cpu = sum(os.times()[:4])
+        self._t = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        wall = time.perf_counter() - self._t
+        mine = sum(os.times()[:4]) - self._cpu
+        end = _proc_stat()
+        self.result = {"wall_s": wall, "own_cpu_s": mine}
+        if self._stat and end:
+            tick = os.sysconf("SC_CLK_TCK")
+            busy = (end[0] - self._stat[0]) / tick
+            total = (end[1] - self._stat[1]) / tick
+            steal = (end[2] - self._stat[2]) / tick
+            if total > 0:
+                self.result.update(others=max(busy - steal - mine, 0.0) / total,
+                                   steal=steal / total)
+        return False
+
+    def note(self) -> str:
+        r = self.result
+        if "others" not in r:
+            return ""
+        return f"others {r['others']:.0%} of the CPUs, steal {r['steal']:.0%}"
+
+
 def write_json(path: str | None, payload: dict) -> None:
     if not path:
         return
@@ -156,6 +216,24 @@ def write_json(path: str | None, payload: dict) -> None:
     print(f"# wrote {p}")
 
 
-def stats(times: list[float]) -> dict:
+def stats(times: list[float], loads: list[dict] | None = None) -> dict:
+    """Best and median of repeated timings, with the load seen by each (LoadMonitor.result)."""
     a = np.asarray(times, dtype=float)
-    return {"min_s": float(a.min()), "median_s": float(np.median(a)), "all_s": a.tolist()}
+    out = {"min_s": float(a.min()), "median_s": float(np.median(a)), "all_s": a.tolist()}
+    if loads:
+        out["loads"] = loads
+        others = [x["others"] for x in loads if "others" in x]
+        if others:
+            out["others_max"] = max(others)
+    return out
+
+
+def timed(fn, repeat: int):
+    """Call fn() repeat times under a LoadMonitor: (stats dict, last return value)."""
+    times, loads, out = [], [], None
+    for _ in range(repeat):
+        with LoadMonitor() as mon:
+            out = fn()
+        times.append(mon.result["wall_s"])
+        loads.append(mon.result)
+    return stats(times, loads), out

@@ -105,7 +105,7 @@ def _rot(tf, rc, rs):
             tf[8] * rc[4] + tf[9] * rs[4], tf[9] * rc[4] - tf[8] * rs[4])
 
 
-@njit(parallel=True, cache=True, error_model="numpy", fastmath={"contract"})
+@njit(parallel=True, cache=True, error_model="numpy")  # as nhstab.kernel.run_batch
 def handwritten(x0, c, k, M, h, n_steps, exact, final, settling, final_norm):
     om = (10.0, 20.0, 30.0, 50.0, 2.0)
     hc = (math.cos(om[0] * (0.5 * h)), math.cos(om[1] * (0.5 * h)), math.cos(om[2] * (0.5 * h)),
@@ -217,23 +217,33 @@ def main() -> None:
           f" {chk['settling_equal']}/{chk['runs']}, final norm max rel diff"
           f" {chk['max_rel_diff_final_norm']:.3g} -> {'agree' if chk['agree'] else 'DIFFER'}")
     _, _, x0, _ = _common.problem(args.runs)
+    framework = _common.target1(args.runs, horizon=args.horizon)
     rows, raw = [], []
     for t in [int(s) for s in args.threads.split(",")]:
         numba.set_num_threads(t)
-        th, tw = [], []
+        th, tw, lh, lw = [], [], [], []
         for _ in range(args.repeat):  # alternate, so both see the same machine load
-            th.append(run_hand(x0, args.horizon, dt, args.exact_trig)[3])
-            tw.append(_common.simulate_target1(args.runs, horizon=args.horizon)[1])
-        sh, sw = _common.stats(th), _common.stats(tw)
+            with _common.LoadMonitor() as mon:
+                run_hand(x0, args.horizon, dt, args.exact_trig)
+            th.append(mon.result["wall_s"])
+            lh.append(mon.result)
+            with _common.LoadMonitor() as mon:
+                framework()
+            tw.append(mon.result["wall_s"])
+            lw.append(mon.result)
+        sh, sw = _common.stats(th, lh), _common.stats(tw, lw)
         ratio = sw["min_s"] / sh["min_s"]
         raw.append({"threads": t, "runs": args.runs, "hand": sh, "nhstab": sw, "ratio": ratio})
         for name, s in (("hand-written", sh), ("nhstab.simulate", sw)):
             rows.append({"path": name, "threads": t, "runs": args.runs, "best s": s["min_s"],
                          "median s": s["median_s"],
-                         "ms/run x threads": s["min_s"] / args.runs * 1e3 * t})
+                         "ms/run x threads": s["min_s"] / args.runs * 1e3 * t,
+                         "others (max)": f"{s.get('others_max', float('nan')):.0%}"})
         rows.append({"path": "ratio nhstab / hand", "threads": t, "best s": ratio})
     print()
-    _common.table(rows, ["path", "threads", "runs", "best s", "median s", "ms/run x threads"])
+    _common.table(rows, ["path", "threads", "runs", "best s", "median s", "ms/run x threads",
+                         "others (max)"])
+    print("# others = share of the CPUs used by other processes during the measurement")
     _common.write_json(args.json, {"benchmark": "bench_handwritten", "args": vars(args),
                                    "first_call_s": {"hand": t_hand_first, "nhstab": t_fw_first},
                                    "check": chk, "timings": raw})

@@ -62,13 +62,14 @@ def fresh(runs: int, threads: int, cache_dir: str | None) -> dict:
     env = dict(os.environ)
     if cache_dir is not None:
         env["NUMBA_CACHE_DIR"] = cache_dir
-    t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, __file__, "--child", "--runs", str(runs),
-                          "--threads", str(threads)], env=env, capture_output=True, text=True,
-                         check=True)
-    total = time.perf_counter() - t0
+    with _common.LoadMonitor() as mon:
+        out = subprocess.run([sys.executable, __file__, "--child", "--runs", str(runs),
+                              "--threads", str(threads)], env=env, capture_output=True,
+                             text=True, check=True)
     rec = json.loads(out.stdout.strip().splitlines()[-1])
-    rec["process_total_s"] = total
+    rec["process_total_s"] = mon.result["wall_s"]
+    rec["load"] = mon.result
+    rec["load_note"] = mon.note()
     return rec
 
 
@@ -98,14 +99,11 @@ def main() -> None:
     warmup = time.perf_counter() - t0
     print(f"# warm-up call (cache load or compile): {warmup:.2f} s;"
           f" cache {os.environ.get('NUMBA_CACHE_DIR')}")
+    run = _common.target1(n)
     rows, raw = [], {"warmup_s": warmup, "in_process": [], "fresh": []}
     for t in threads:
         numba.set_num_threads(t)
-        times, res = [], None
-        for _ in range(args.repeat):
-            res, dt = _common.simulate_target1(n)
-            times.append(dt)
-        st = _common.stats(times)
+        st, res = _common.timed(run, args.repeat)
         ok = sum(s == "ok" for s in res.status)
         settled = float(res.metrics["settled"].mean())
         rec = {"threads": t, "runs": n, **st, "ok": ok, "settled_fraction": settled,
@@ -114,7 +112,8 @@ def main() -> None:
         rows.append({"measurement": "in-process (warm)", "threads": t, "runs": n,
                      "best s": st["min_s"], "median s": st["median_s"],
                      "ms/run x threads": rec["ms_per_run_core"],
-                     "note": f"{ok}/{n} ok, {settled:.1%} settled"})
+                     "note": f"{ok}/{n} ok, {settled:.1%} settled; other processes used up to"
+                             f" {st.get('others_max', float('nan')):.0%} of the CPUs"})
     if not args.no_fresh:
         tmax = max(threads)
         kinds = [("fresh process, warm cache", None)]
@@ -131,7 +130,7 @@ def main() -> None:
                          "note": f"import {rec['import_s']:.2f} s + first call"
                                  f" {rec['first_call_s']:.2f} s + simulate"
                                  f" {rec['simulate_s']:.2f} s; process"
-                                 f" {rec['process_total_s']:.2f} s"})
+                                 f" {rec['process_total_s']:.2f} s; {rec['load_note']}"})
     print()
     _common.table(rows, ["measurement", "threads", "runs", "best s", "median s",
                          "ms/run x threads", "note"])

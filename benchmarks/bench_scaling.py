@@ -2,7 +2,8 @@
 
     python benchmarks/bench_scaling.py [--runs 1,10,100,1000,10000] [--horizons 1,2,5,10,20]
                                        [--horizon-runs 1000] [--repeat 3] [--threads N]
-                                       [--img-dir docs/img] [--json PATH] [--note TEXT]
+                                       [--img-dir docs/img] [--json docs/img/scaling.json]
+                                       [--note TEXT]
 
 Target 1's problem (asmc_bf, thesis fidelity, thesis disturbances, random ICs, RK4 at
 h = 1 ms, metrics only) through ``nhstab.simulate`` with a warm kernel, in one process:
@@ -25,8 +26,8 @@ import _common  # noqa: E402
 
 
 def measure(n: int, horizon: float, repeat: int) -> dict:
-    times = [_common.simulate_target1(n, horizon=horizon)[1] for _ in range(repeat)]
-    return {"runs": n, "horizon_s": horizon, **_common.stats(times)}
+    st, _ = _common.timed(_common.target1(n, horizon=horizon), repeat)
+    return {"runs": n, "horizon_s": horizon, **st}
 
 
 def plot(points: list[dict], x_key: str, xlabel: str, title: str, path: Path, log: bool) -> None:
@@ -64,7 +65,8 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--threads", type=int, default=None, help="numba threads (default: all)")
     ap.add_argument("--img-dir", default=str(_common.ROOT / "docs" / "img"))
-    ap.add_argument("--json", default=None)
+    ap.add_argument("--json", default=str(_common.ROOT / "docs" / "img" / "scaling.json"),
+                    help="raw figures (default beside the SVGs; '' to skip)")
     ap.add_argument("--note", default="", help="appended to the figure titles")
     args = ap.parse_args()
     import numba
@@ -82,11 +84,13 @@ def main() -> None:
     by_h = [measure(args.horizon_runs, float(h), args.repeat) for h in args.horizons.split(",")]
     rows = [{"sweep": sweep, "runs": p["runs"], "horizon s": p["horizon_s"],
              "best s": p["min_s"], "median s": p["median_s"],
-             "ms per run-second": p["min_s"] / p["runs"] / p["horizon_s"] * 1e3}
+             "ms per run-second": p["min_s"] / p["runs"] / p["horizon_s"] * 1e3,
+             "others (max)": f"{p.get('others_max', float('nan')):.0%}"}
             for sweep, pts in (("runs", by_runs), ("horizon", by_h)) for p in pts]
     print()
     _common.table(rows, ["sweep", "runs", "horizon s", "best s", "median s",
-                         "ms per run-second"])
+                         "ms per run-second", "others (max)"])
+    print("# others = share of the CPUs used by other processes during the measurement")
     note = f" {args.note}" if args.note else ""
     img = Path(args.img_dir)
     plot(by_runs, "runs", "number of runs (10 s horizon each)",

@@ -75,28 +75,28 @@ def main() -> None:
     rows, raw = [], []
     for i in range(args.runs):
         calls[0] = 0
-        t0 = time.perf_counter()
         finished = True
-        signal.setitimer(signal.ITIMER_REAL, args.timeout)
-        try:
-            res = nhstab.simulate(model, ctrl, x0[i:i + 1], horizon=args.sim_time, dt=1e-3,
-                                  method="rk45", disturbance=dist, store_trajectory=False,
-                                  **tol)
-            status = res.status[0]
-        except _Timeout:
-            finished = False
-            status = "timed out"
-        finally:
-            signal.setitimer(signal.ITIMER_REAL, 0)
-        wall = time.perf_counter() - t0
+        with _common.LoadMonitor() as mon:
+            signal.setitimer(signal.ITIMER_REAL, args.timeout)
+            try:
+                res = nhstab.simulate(model, ctrl, x0[i:i + 1], horizon=args.sim_time,
+                                      dt=1e-3, method="rk45", disturbance=dist,
+                                      store_trajectory=False, **tol)
+                status = res.status[0]
+            except _Timeout:
+                finished = False
+                status = "timed out"
+            finally:
+                signal.setitimer(signal.ITIMER_REAL, 0)
+        wall = mon.result["wall_s"]
         rec = {"seed": i, "finished": finished, "status": status, "wall_s": wall,
-               "rhs_evaluations": calls[0]}
+               "rhs_evaluations": calls[0], "load": mon.result}
         raw.append(rec)
         rows.append({"seed": i, "simulated s": args.sim_time,
                      "wall s": wall if finished else f"> {args.timeout:g} (bound)",
-                     "RHS evals": calls[0], "status": status})
+                     "RHS evals": calls[0], "status": status, "load": mon.note()})
     print()
-    _common.table(rows, ["seed", "simulated s", "wall s", "RHS evals", "status"])
+    _common.table(rows, ["seed", "simulated s", "wall s", "RHS evals", "status", "load"])
     walls = [r["wall_s"] for r in raw]
     per_sim_s = sum(walls) / len(walls) / args.sim_time  # a lower bound if any timed out
     bound = not all(r["finished"] for r in raw)
