@@ -3,11 +3,11 @@
 A claim on run ``r`` is the file ``claims/r.claim``, holding the owner's host, pid, time and a
 random token, created complete: written under a temporary name and hard-linked into place
 (``link`` fails on an existing name, on NFS too; see :func:`_create`). Whoever creates it may
-run ``r``; it is deleted (after checking the token) once the run's segment is visible. A claim is *stale* when
-its process is dead (same host) or its file has not been touched for ``stale_after`` seconds;
-a stale claim is taken over under a second exclusive file ``r.takeover``, so two processes
-taking over the same stale claim cannot both win. The maintenance lock (compaction and gc) is
-the same mechanism on ``locks/maintenance.lock``.
+run ``r``; it is deleted (after checking the token) once the run's segment is visible. A claim
+is *stale* when its process is dead (same host) or its file has not been touched for
+``stale_after`` seconds; a stale claim is taken over under a second exclusive file
+``r.takeover``, so two processes taking over the same stale claim cannot both win. The
+maintenance lock (compaction and gc) is the same mechanism on ``locks/maintenance.lock``.
 """
 
 from __future__ import annotations
