@@ -91,13 +91,15 @@ def run_job(cfg: DictConfig) -> dict:
 
     multirun = HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
     try:
-        experiment, meta = experiment_from_config(cfg)
         if not multirun:
             try:
+                experiment, meta = experiment_from_config(cfg)
                 prepare(experiment)
-            except ConfigError as exc:
-                _LAST.update(code=_bad_input(str(exc)))
+            except COMPOSE_ERRORS as exc:
+                _LAST.update(code=_bad_input(describe_error(exc)))
                 return {"run_id": None, "status": None, "action": "bad_input"}
+        else:
+            experiment, meta = experiment_from_config(cfg)
         store = meta["store"]
         outcome = run_and_store(store["root"], [experiment], [meta],
                                 sweep_id=meta["sweep"]["id"] if multirun else None,
@@ -201,10 +203,19 @@ def run_cli(argv: list[str]) -> int:
     overrides = list(args.overrides) + config_dir_override(args.config_dir)
     if args.multirun:
         return _multirun(argv, overrides, config_name, dry_run)
-    return _single(argv, overrides, config_name, dry_run)
+    return _single(argv, overrides, config_name, dry_run, list(args.overrides), args.config_dir)
 
 
-def _single(argv: list[str], overrides: list[str], config_name: str, dry_run: bool) -> int:
+def _single(argv: list[str], overrides: list[str], config_name: str, dry_run: bool,
+            cli_overrides: list[str], config_dir: str | None) -> int:
+    if dry_run:
+        return _single_dry_run(overrides, config_name)
+    _LAST.clear()  # run_job validates the composed config (exit 2 on bad input) and reports
+    code = _hydra_run(argv, cli_overrides, config_name, config_dir)
+    return _LAST.get("code", code or 1)
+
+
+def _single_dry_run(overrides: list[str], config_name: str) -> int:
     try:
         with hydra_context():
             cfg = compose_job(overrides, config_name)
@@ -213,15 +224,55 @@ def _single(argv: list[str], overrides: list[str], config_name: str, dry_run: bo
     except COMPOSE_ERRORS as exc:
         return _bad_input(describe_error(exc))
     store = Store(meta["store"]["root"])
-    if dry_run:
-        status = store.stored_status([prepared.run_id]).get(prepared.run_id)
-        runs = 0 if status in FINAL_STATUSES and not meta["store"]["rerun"] else 1
-        _say(f"1 run ({prepared.run_id}): {'stored as ' + status if status else 'not stored'};"
-             f" {runs} would run (dry run: nothing was run)")
-        return 0
-    _LAST.clear()
-    code = _hydra(argv)
-    return _LAST.get("code", code or 1)
+    status = store.stored_status([prepared.run_id]).get(prepared.run_id)
+    runs = 0 if status in FINAL_STATUSES and not meta["store"]["rerun"] else 1
+    _say(f"1 run ({prepared.run_id}): {'stored as ' + status if status else 'not stored'};"
+         f" {runs} would run (dry run: nothing was run)")
+    return 0
+
+
+def _hydra_run(argv: list[str], overrides: list[str], config_name: str,
+               config_dir: str | None) -> int:
+    """One run through Hydra's own ``Hydra.run`` (output directory, ``.hydra/`` files, job
+    logging and callbacks exactly as ``@hydra.main`` sets them up), composing the config once.
+
+    ``@hydra.main`` composes it twice (once only to read ``hydra.mode``) and reports a bad
+    config itself with exit code 1; here Hydra's exceptions reach us, so a bad config is one
+    line and exit code 2. The setup mirrors ``hydra._internal.utils._run_hydra`` of the pinned
+    hydra-core (1.3); a run that sets ``hydra.mode`` takes ``@hydra.main``'s own path.
+    """
+    if _has_key(overrides, "hydra.mode") is not None:
+        return _hydra(argv)
+    from hydra._internal.hydra import Hydra
+    from hydra._internal.utils import (
+        create_automatic_config_search_path,
+        detect_calling_file_or_module_from_task_function,
+        detect_task_name,
+    )
+    from hydra.core.global_hydra import GlobalHydra
+
+    task = hydra_app.__wrapped__
+    calling_file, calling_module = detect_calling_file_or_module_from_task_function(task)
+    search_path = create_automatic_config_search_path(calling_file, calling_module, "conf")
+    if config_dir is not None:
+        from hydra.core.config_search_path import SearchPathQuery
+
+        search_path.prepend(provider="command-line", path=f"file://{os.path.abspath(config_dir)}",
+                            anchor=SearchPathQuery(provider="schema"))
+    saved = sys.argv
+    sys.argv = [PROG, *argv]
+    try:
+        app = Hydra.create_main_hydra2(task_name=detect_task_name(calling_file, calling_module),
+                                       config_search_path=search_path)
+        ret = app.run(config_name=config_name, task_function=task,
+                      overrides=[*overrides, "hydra.mode=RUN"])
+        _ = ret.return_value  # re-raises what the task raised (it never should)
+    except COMPOSE_ERRORS + (ValueError,) as exc:
+        return _bad_input(describe_error(exc))
+    finally:
+        sys.argv = saved
+        GlobalHydra.instance().clear()
+    return 0
 
 
 class _Job:
