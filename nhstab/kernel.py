@@ -349,48 +349,78 @@ def metrics_init(acc, x0, eps_rel, eps_abs):
 
 @njit(cache=True, inline="always")
 def metrics_sample(acc, k, t, h, x, u, aux, n_surf, has_w, f, physical, theta, eps_abs):
-    """Add sample k (time t, spacing h) to the accumulator (trapezoidal integrals)."""
-    band = acc[0]
-    nrm = 0.0
-    for i in range(6):
-        a = abs(x[i])
-        nrm = max(nrm, a)
-        if a > band:
-            acc[2 + i] = k
-    if nrm > band:
-        acc[1] = k
-    for j in range(n_surf):
-        if abs(aux[j]) > eps_abs:
-            acc[8 + j] = k
+    """Add sample k (time t, spacing h) to the accumulator (trapezoidal integrals).
+
+    The inputs are read into locals before ``acc`` is written (the compiler cannot know the
+    arrays are distinct, so a read after a write would be a reload).
+    """
+    x0, x1, x2, x3, x4, x5 = abs(x[0]), abs(x[1]), abs(x[2]), abs(x[3]), abs(x[4]), abs(x[5])
     v1 = u[0]
     v2 = u[1]
     w = u[2] if has_w else 0.0
-    e = v1 * v1 + v2 * v2
-    fu = abs(v1) + abs(v2)
+    s0 = aux[0] if n_surf > 0 else 0.0
+    s1 = aux[1] if n_surf > 1 else 0.0
+    s2 = aux[2] if n_surf > 2 else 0.0
     fe = 0.0
     ff = 0.0
+    f0 = 0.0
+    f1 = 0.0
     if physical:
-        fe = f[0] * f[0] + f[1] * f[1]
-        ff = abs(f[0]) + abs(f[1])
+        f0 = abs(f[0])
+        f1 = abs(f[1])
+        fe = f0 * f0 + f1 * f1
+        ff = f0 + f1
+    band = acc[0]
+    nrm = max(max(max(x0, x1), max(x2, x3)), max(x4, x5))
+    kf = float(k)
+    if x0 > band:
+        acc[2] = kf
+    if x1 > band:
+        acc[3] = kf
+    if x2 > band:
+        acc[4] = kf
+    if x3 > band:
+        acc[5] = kf
+    if x4 > band:
+        acc[6] = kf
+    if x5 > band:
+        acc[7] = kf
+    if nrm > band:
+        acc[1] = kf
+    if n_surf > 0 and abs(s0) > eps_abs:
+        acc[8] = kf
+    if n_surf > 1 and abs(s1) > eps_abs:
+        acc[9] = kf
+    if n_surf > 2 and abs(s2) > eps_abs:
+        acc[10] = kf
+    e = v1 * v1 + v2 * v2
+    fu = abs(v1) + abs(v2)
+    tn = t * nrm
     if k > 0:
         # trapezoid: 0.5 h (g_{k-1} + g_k); previous integrands are kept in acc[40:47]
-        acc[11] += 0.5 * h * (acc[40] + nrm)
-        acc[12] += 0.5 * h * (acc[40] * acc[40] + nrm * nrm)
-        acc[13] += 0.5 * h * (acc[41] + t * nrm)
-        acc[14] += 0.5 * h * (acc[42] + e)
-        acc[15] += 0.5 * h * (acc[43] + fu)
-        acc[16] += 0.5 * h * (acc[44] * acc[44] + w * w)
-        acc[17] += 0.5 * h * (abs(acc[44]) + abs(w))
-        acc[31] += 0.5 * h * (acc[45] + fe)
-        acc[32] += 0.5 * h * (acc[46] + ff)
+        hh = 0.5 * h
+        p_nrm = acc[40]
+        p_w = acc[44]
+        acc[11] += hh * (p_nrm + nrm)
+        acc[12] += hh * (p_nrm * p_nrm + nrm * nrm)
+        acc[13] += hh * (acc[41] + tn)
+        acc[14] += hh * (acc[42] + e)
+        acc[15] += hh * (acc[43] + fu)
+        acc[16] += hh * (p_w * p_w + w * w)
+        acc[17] += hh * (abs(p_w) + abs(w))
+        acc[31] += hh * (acc[45] + fe)
+        acc[32] += hh * (acc[46] + ff)
         acc[21] += abs(v1 - acc[34])
         acc[22] += abs(v2 - acc[35])
-        acc[23] += abs(w - acc[44])
-        for j in range(n_surf):
-            if aux[j] * acc[37 + j] < 0.0:
-                acc[24 + j] += 1.0
+        acc[23] += abs(w - p_w)
+        if n_surf > 0 and s0 * acc[37] < 0.0:
+            acc[24] += 1.0
+        if n_surf > 1 and s1 * acc[38] < 0.0:
+            acc[25] += 1.0
+        if n_surf > 2 and s2 * acc[39] < 0.0:
+            acc[26] += 1.0
     acc[40] = nrm
-    acc[41] = t * nrm
+    acc[41] = tn
     acc[42] = e
     acc[43] = fu
     acc[44] = w
@@ -398,18 +428,22 @@ def metrics_sample(acc, k, t, h, x, u, aux, n_surf, has_w, f, physical, theta, e
     acc[46] = ff
     acc[34] = v1
     acc[35] = v2
-    for j in range(n_surf):
-        if aux[j] != 0.0:
-            acc[37 + j] = aux[j]  # last nonzero surface value, for sign changes
+    # last nonzero surface value, for sign changes
+    if n_surf > 0 and s0 != 0.0:
+        acc[37] = s0
+    if n_surf > 1 and s1 != 0.0:
+        acc[38] = s1
+    if n_surf > 2 and s2 != 0.0:
+        acc[39] = s2
     acc[18] = max(acc[18], abs(v1))
     acc[19] = max(acc[19], abs(v2))
     acc[20] = max(acc[20], abs(w))
     acc[27] = nrm
     acc[28] = max(acc[28], abs(theta))
     if physical:
-        acc[29] = max(acc[29], abs(f[0]))
-        acc[30] = max(acc[30], abs(f[1]))
-    acc[33] = k
+        acc[29] = max(acc[29], f0)
+        acc[30] = max(acc[30], f1)
+    acc[33] = kf
     acc[47] = t
 
 
