@@ -12,18 +12,18 @@ atol 1e-11) or, with ``--scipy-default-tol``, at SciPy's defaults (rtol 1e-3, at
 Right-hand-side evaluations are counted by wrapping ``evaluate_single`` (the count includes
 the evaluations on the 1 ms output grid that the metrics need).
 
-Each measurement is bounded by ``--timeout`` seconds of wall time (SIGALRM): a run that does
-not finish is reported as "> timeout" with the evaluations done so far. The figures for 10 s
-and for 10,000 runs are *extrapolated* linearly from the measured time (a sign() law chatters
-all along, so the cost per simulated second does not fall), assuming the runs are spread over
-every core with no overhead; they are labelled as such. Not a test: nothing is asserted.
+Each measurement is bounded by ``--timeout`` seconds of wall time (checked before each
+right-hand-side evaluation): a run that does not finish is reported with the simulated time it
+reached and the evaluations done so far. The figures for 10 s and for 10,000 runs are
+*extrapolated* linearly from the measured cost per simulated second (a sign() law chatters all
+along, so that cost does not fall later), assuming the runs are spread over every core with no
+overhead; they are labelled as such. Not a test: nothing is asserted.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
 import time
 from pathlib import Path
@@ -34,10 +34,6 @@ import _common  # noqa: E402
 
 class _Timeout(Exception):
     pass
-
-
-def _alarm(signum, frame):
-    raise _Timeout
 
 
 def main() -> None:
@@ -58,10 +54,17 @@ def main() -> None:
     _common.header("bench_solve_ivp: per-run solve_ivp RK45 on the target-1 closed loop")
     tol = dict(rtol=1e-3, atol=1e-6) if args.scipy_default_tol else dict(rtol=1e-9, atol=1e-11)
     calls = [0]
+    deadline = [float("inf")]
+    reached = [0.0]  # the latest simulated time evaluated so far
     inner = kernel.evaluate_single
 
     def counted(*a):
+        # the time bound is checked here, between two compiled calls: an exception raised by
+        # a signal handler while numba code runs surfaces as a SystemError instead
+        if time.perf_counter() > deadline[0]:
+            raise _Timeout
         calls[0] += 1
+        reached[0] = max(reached[0], a[-2])  # evaluate_single(..., t, ya)
         return inner(*a)
 
     kernel.evaluate_single = counted  # simulate's adaptive path looks it up at call time
@@ -71,13 +74,13 @@ def main() -> None:
                     disturbance=dist, store_trajectory=False, **tol)
     print(f"# warm-up (compile or cache load of evaluate_single, 1 ms simulated):"
           f" {time.perf_counter() - t0:.2f} s; tolerances {tol}")
-    signal.signal(signal.SIGALRM, _alarm)
     rows, raw = [], []
     for i in range(args.runs):
         calls[0] = 0
+        reached[0] = 0.0
         finished = True
         with _common.LoadMonitor() as mon:
-            signal.setitimer(signal.ITIMER_REAL, args.timeout)
+            deadline[0] = time.perf_counter() + args.timeout
             try:
                 res = nhstab.simulate(model, ctrl, x0[i:i + 1], horizon=args.sim_time,
                                       dt=1e-3, method="rk45", disturbance=dist,
@@ -87,29 +90,32 @@ def main() -> None:
                 finished = False
                 status = "timed out"
             finally:
-                signal.setitimer(signal.ITIMER_REAL, 0)
+                deadline[0] = float("inf")
         wall = mon.result["wall_s"]
+        done_s = args.sim_time if finished else reached[0]
         rec = {"seed": i, "finished": finished, "status": status, "wall_s": wall,
-               "rhs_evaluations": calls[0], "load": mon.result}
+               "simulated_s": done_s, "rhs_evaluations": calls[0], "load": mon.result}
         raw.append(rec)
-        rows.append({"seed": i, "simulated s": args.sim_time,
-                     "wall s": wall if finished else f"> {args.timeout:g} (bound)",
-                     "RHS evals": calls[0], "status": status, "load": mon.note()})
+        rows.append({"seed": i, "simulated s": f"{done_s:.4g}" + ("" if finished else
+                                                                  " (reached at the timeout)"),
+                     "wall s": wall, "RHS evals": calls[0], "status": status,
+                     "load": mon.note()})
     print()
     _common.table(rows, ["seed", "simulated s", "wall s", "RHS evals", "status", "load"])
-    walls = [r["wall_s"] for r in raw]
-    per_sim_s = sum(walls) / len(walls) / args.sim_time  # a lower bound if any timed out
-    bound = not all(r["finished"] for r in raw)
-    qual = "at least " if bound else ""
+    # cost per simulated second over what was simulated: finished runs, and the part of a
+    # timed-out run done before its bound (the sign() law chatters all along, so the rate
+    # does not fall later)
+    per_sim_s = sum(r["wall_s"] for r in raw) / max(sum(r["simulated_s"] for r in raw), 1e-300)
+    partial = not all(r["finished"] for r in raw)
     per_run_10 = per_sim_s * 10.0
     total = per_run_10 * 10000 / max(args.cores, 1)
     print(f"\n# EXTRAPOLATED (linear in simulated time, {args.cores} cores, no overhead):"
-          f" one 10 s run {qual}{per_run_10:.4g} s; 10,000 runs {qual}{total:.4g} s"
-          f" ({qual}{total / 3600:.3g} h)"
-          + (" -- from the timeout bound, not a finished run" if bound else ""))
+          f" one 10 s run {per_run_10:.4g} s ({per_run_10 / 3600:.3g} h); 10,000 runs"
+          f" {total:.4g} s ({total / 86400:.3g} days)"
+          + (" -- from the part simulated before the timeout" if partial else ""))
     _common.write_json(args.json, {
         "benchmark": "bench_solve_ivp", "args": vars(args), "tolerances": tol, "runs": raw,
-        "extrapolated": {"lower_bound": bound, "per_simulated_second_s": per_sim_s,
+        "extrapolated": {"from_partial_run": partial, "per_simulated_second_s": per_sim_s,
                          "one_10s_run_s": per_run_10, "runs_10000_s": total,
                          "cores": args.cores}})
 

@@ -8,7 +8,9 @@ process tree's maximum RSS, from ``resource.getrusage(RUSAGE_CHILDREN)``):
   fidelity with the thesis disturbances, random ICs, 10 s horizon, h = 1 ms RK4, trajectories
   stored at 100 Hz — then the same command again (every run already stored);
 * ``per_job``: the batched sweeper against Hydra's basic sweeper on the same J-job sweep
-  (1 s horizon), reported as cost per job;
+  (1 s horizon), reported as cost per job, and beside them one job of that sweep through
+  per-run ``solve_ivp`` RK45 (``bench_solve_ivp.py``: 1 s simulated, bounded by a timeout,
+  the 10 s figure extrapolated and labelled so);
 * ``single``: ``nhstab-run case=bs_ppr_1`` end to end, including start-up (warm numba cache).
 
 Usage::
@@ -57,7 +59,7 @@ def bench_cli(n: int, tmp: Path) -> dict:
     return {"runs": n, "first": first, "repeat": again}
 
 
-def bench_per_job(jobs: int, tmp: Path) -> dict:
+def bench_per_job(jobs: int, tmp: Path, ivp_timeout: float = 120.0) -> dict:
     common = ["plant=free_link", "controller=asmc_bf", "fidelity=thesis", "disturbance=thesis",
               "ic=random_box", f"ic.seed=range({jobs})", "sim.horizon=1"]
     out = {}
@@ -68,6 +70,21 @@ def bench_per_job(jobs: int, tmp: Path) -> dict:
         out[name] = r
     out["ratio_basic_over_batched"] = out["basic"]["wall_s"] / out["batched"]["wall_s"]
     out["jobs"] = jobs
+    # per-run solve_ivp RK45 on the same closed loop over the same 1 s, side by side in this
+    # benchmark run (bench_solve_ivp.py, one IC, bounded by a timeout, extrapolated)
+    raw = tmp / "solve_ivp.json"
+    _timed([sys.executable, str(Path(__file__).with_name("bench_solve_ivp.py")), "--runs", "1",
+            "--sim-time", "1", "--timeout", str(ivp_timeout), "--json", str(raw)], tmp)
+    ivp = json.loads(raw.read_text())
+    run = ivp["runs"][0]
+    out["solve_ivp"] = {"wall_s": run["wall_s"], "finished": run["finished"],
+                        "simulated_s": run["simulated_s"],
+                        "rhs_evaluations": run["rhs_evaluations"],
+                        "extrapolated": ivp["extrapolated"]}
+    # one 1 s job through solve_ivp (extrapolated from the part done if it timed out) over
+    # the batched sweeper's cost per 1 s job
+    out["ratio_solve_ivp_over_batched_per_job"] = (
+        ivp["extrapolated"]["per_simulated_second_s"] / out["batched"]["per_job_s"])
     return out
 
 
@@ -102,6 +119,15 @@ def main() -> None:
                   f"({r['basic']['per_job_s'] * 1e3:.0f} ms/job), batched "
                   f"{r['batched']['wall_s']:.1f} s ({r['batched']['per_job_s'] * 1e3:.0f} "
                   f"ms/job): ratio {r['ratio_basic_over_batched']:.1f}x")
+            ivp = r["solve_ivp"]
+            print(f"solve_ivp RK45, one job of the same sweep: {ivp['wall_s']:.1f} s for "
+                  f"{ivp['simulated_s']:.4g} s simulated"
+                  f"{'' if ivp['finished'] else ' (stopped at the timeout)'}, "
+                  f"{ivp['rhs_evaluations']} RHS evaluations; "
+                  f"{'EXTRAPOLATED ' if not ivp['finished'] else ''}per 1 s job "
+                  f"{ivp['extrapolated']['per_simulated_second_s']:.4g} s = "
+                  f"{r['ratio_solve_ivp_over_batched_per_job']:.0f}x the batched cost per job; "
+                  f"EXTRAPOLATED one 10 s run {ivp['extrapolated']['one_10s_run_s']:.4g} s")
         if "cli10k" in todo:
             r = results["cli10k"] = bench_cli(args.runs, tmp)
             print(f"CLI sweep of {args.runs} runs: {r['first']['wall_s']:.1f} s, peak RSS "
