@@ -10,7 +10,8 @@ manifest and the stored statuses.
 
 1. it composes every job first (Hydra's compose API, the basic sweeper's own expansion), so a
    bad config (unknown group option or key, wrong type, bad value) is one paragraph naming the
-   key and value, exit code 2, before anything is launched or written;
+   key and value, exit code 2, before anything is launched or written; a single run is composed
+   once, by Hydra's own ``run`` (:func:`_hydra_run`), and checked by the task before it runs;
 2. it computes every run id and prints how many runs the sweep has, how many are already
    stored, how many would run (``--dry-run`` stops here); it writes the sweep manifest;
 3. it launches Hydra (any launcher: basic, joblib, submitit, ray) with a progress bar fed from
@@ -84,7 +85,7 @@ def run_job(cfg: DictConfig) -> dict:
 
     In a sweep (``-m``) every problem is recorded in the store (a ``failed`` record) or, if the
     store itself cannot be written, logged; :func:`main` finds the run missing and exits 1.
-    In a single run, bad input is printed and nothing is written (exit code 2).
+    In a single run, bad input is printed and nothing is stored (exit code 2).
     """
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
@@ -256,6 +257,10 @@ def _hydra_run(argv: list[str], overrides: list[str], config_name: str,
     search_path = create_automatic_config_search_path(calling_file, calling_module, "conf")
     if config_dir is not None:
         from hydra.core.config_search_path import SearchPathQuery
+
+        if not os.path.isdir(config_dir):
+            return _bad_input(f"--config-dir {config_dir}: no such directory "
+                              f"({os.path.abspath(config_dir)})")
 
         search_path.prepend(provider="command-line", path=f"file://{os.path.abspath(config_dir)}",
                             anchor=SearchPathQuery(provider="schema"))

@@ -121,6 +121,22 @@ def test_sweep_dry_run_dedupe_and_summary(tmp_path, capsys):
     assert set(runs.sweep_id) == {sweeps.sweep_id[0]}
 
 
+def test_single_run_with_a_users_config_dir(tmp_path, capsys):
+    mine = tmp_path / "myconf" / "ic"
+    mine.mkdir(parents=True)
+    (mine / "near.yaml").write_text("defaults:\n  - fixed_schema\n  - _self_\nkind: fixed\n"
+                                    "values: [0.01, 0.0, 0.0, 0.0, 0.0, 0.0]\nmapping: null\n")
+    args = ["--config-dir", str(tmp_path / "myconf"), "ic=near", "sim.horizon=0.1",
+            *_store_args(tmp_path)]
+    assert run_cli(args) == 0, capsys.readouterr()
+    assert "ok" in capsys.readouterr().out
+    runs = Store(tmp_path / "res").load_runs()
+    assert len(runs) == 1 and runs["ic_x"].iloc[0] == 0.01
+    assert run_cli(["--config-dir", str(tmp_path / "nope"), *args[2:]]) == 2
+    err = capsys.readouterr().err
+    assert "--config-dir" in err and "nope" in err
+
+
 COMPOSE_ERRORS = [
     (["plant=nope"], ["plant/nope", "free_link", "ppr"]),
     (["controller.k0=1"], ["controller.k0"]),

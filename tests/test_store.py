@@ -366,13 +366,20 @@ CHILD_WRITE = """
 """
 
 
-def test_sigkill_mid_write_leaves_only_an_ignorable_temp_dir(tmp_path):
+def _store_with_a_writer_killed_mid_write(tmp_path) -> tuple[Store, pd.DataFrame]:
+    """A store holding one run, and a writer SIGKILLed in the middle of its segment; returns
+    the store and its runs before the killed write."""
     store = Store(tmp_path / "s")
     store.write_segment([record(0)], traj([rid(0)]))
     before = store.load_runs()
     marker = tmp_path / "reached"
     p = run_child(CHILD_WRITE, str(store.root), str(marker), wait_for=marker, kill=True)
     assert p.returncode == -signal.SIGKILL
+    return store, before
+
+
+def test_sigkill_mid_write_leaves_only_an_ignorable_temp_dir(tmp_path):
+    store, before = _store_with_a_writer_killed_mid_write(tmp_path)
     tmp_dirs = [d for d in (store.root / "segments").iterdir() if d.name.startswith(".tmp_")]
     assert len(tmp_dirs) == 1 and any(tmp_dirs[0].iterdir())  # a partial write was on disk
     pd.testing.assert_frame_equal(store.load_runs(), before)
@@ -386,12 +393,7 @@ def test_sigkill_mid_write_leaves_only_an_ignorable_temp_dir(tmp_path):
 
 
 def test_remove_leftovers_keeps_live_writers_and_published_segments(tmp_path):
-    store = Store(tmp_path / "s")
-    store.write_segment([record(0)], traj([rid(0)]))
-    before = store.load_runs()
-    marker = tmp_path / "reached"
-    p = run_child(CHILD_WRITE, str(store.root), str(marker), wait_for=marker, kill=True)
-    assert p.returncode == -signal.SIGKILL
+    store, before = _store_with_a_writer_killed_mid_write(tmp_path)
     live = store.open_segment(sweep_id="live")  # this process's own unpublished segment
     live.add([record(1)])
     tmp = sorted(d.name for d in (store.root / "segments").iterdir()
