@@ -274,6 +274,9 @@ def _hydra_run(argv: list[str], overrides: list[str], config_name: str,
         _ = ret.return_value  # re-raises what the task raised (it never should)
     except COMPOSE_ERRORS + (ValueError,) as exc:
         return _bad_input(describe_error(exc))
+    except OSError as exc:  # e.g. Hydra cannot create the run's output directory
+        _say(f"{PROG}: error: {exc}", err=True)
+        return 1
     finally:
         sys.argv = saved
         GlobalHydra.instance().clear()

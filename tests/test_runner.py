@@ -137,6 +137,15 @@ def test_single_run_with_a_users_config_dir(tmp_path, capsys):
     assert "--config-dir" in err and "nope" in err
 
 
+def test_single_run_whose_output_dir_cannot_be_made(tmp_path, capsys):
+    (tmp_path / "afile").write_text("")
+    code = run_cli(["case=bs_ppr_2", "sim.horizon=0.1", f"store.root={tmp_path / 'res'}",
+                    f"hydra.run.dir={tmp_path / 'afile' / 'out'}"])
+    err = capsys.readouterr().err
+    assert code == 1 and err.startswith("nhstab-run: error:") and "afile" in err, err
+    assert "Traceback" not in err and not (tmp_path / "res").exists()
+
+
 COMPOSE_ERRORS = [
     (["plant=nope"], ["plant/nope", "free_link", "ppr"]),
     (["controller.k0=1"], ["controller.k0"]),
