@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -84,3 +85,32 @@ def wait_for(predicate, timeout: float, what: str, interval: float = 0.2) -> Non
         if time.time() - t0 > timeout:
             raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
         time.sleep(interval)
+
+
+def kill_then_resume(cmd: list[str], cwd: Path, root: Path, n_runs: int, kill_at: int,
+                     timeout: float, resume_timeout: float = 600) -> subprocess.CompletedProcess:
+    """SIGKILL the sweep ``cmd`` (its whole process group) once ``kill_at`` runs are in the
+    store ``root``, run the same command again, and check the guarantees of a resume: it
+    skips exactly what was stored, stores every one of the ``n_runs`` runs exactly once, and
+    leaves a store that verifies clean with every run ``ok``. Returns the resumed run."""
+    from nhstab.store import Store
+
+    proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env=env(), start_new_session=True)
+    try:
+        wait_for(lambda: len(raw_record_ids(root)) >= kill_at if (root / "segments").exists()
+                 else False, timeout=timeout, what=f"{kill_at} runs stored")
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    done = len(raw_record_ids(root))
+    assert done < n_runs, "the sweep finished before it could be killed"
+    res = run(cmd, cwd, timeout=resume_timeout)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert f"{done} already stored (skipped), {n_runs - done} to run" in res.stdout
+    ids = Counter(raw_record_ids(root))
+    assert len(ids) == n_runs and set(ids.values()) == {1}, ids
+    store = Store(root)
+    assert store.verify() == []
+    assert set(store.load_runs().status) == {"ok"}
+    return res

@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
 from collections import Counter
 
 import numpy as np
 import pandas as pd
 import pytest
-from runner_util import NHSTAB_RUN, env, raw_record_ids, run, wait_for
+from runner_util import NHSTAB_RUN, kill_then_resume, raw_record_ids
 
 from hydra_plugins.nhstab_batched_sweeper.batched_sweeper import _depends, _set_path
 from nhstab.store import Store
@@ -97,24 +94,7 @@ def test_resume_after_sigkill_with_hundreds_of_jobs(tmp_path):
            "plant=free_link", "controller=asmc_bf", "disturbance=thesis", "ic=random_box",
            "ic.seed=range(300)", "sim.horizon=4", "sim.store_trajectory=false",
            *_args(tmp_path)]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, env=env(), start_new_session=True)
-    try:
-        wait_for(lambda: len(raw_record_ids(root)) >= 50 if (root / "segments").exists()
-                 else False, timeout=300, what="a first batch stored")
-    finally:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-    done = len(raw_record_ids(root))
-    assert done < 300, "the sweep finished before it could be killed"
-    res = run(cmd, tmp_path, timeout=600)
-    assert res.returncode == 0, res.stdout + res.stderr
-    assert f"{done} already stored (skipped), {300 - done} to run" in res.stdout
-    ids = Counter(raw_record_ids(root))
-    assert len(ids) == 300 and set(ids.values()) == {1}
-    store = Store(root)
-    assert store.verify() == []
-    assert set(store.load_runs().status) == {"ok"}
+    kill_then_resume(cmd, tmp_path, root, n_runs=300, kill_at=50, timeout=300)
 
 
 @pytest.mark.slow

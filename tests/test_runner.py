@@ -3,9 +3,6 @@ concurrent writers, bad input, launchers; and the execute layer on plain dicts."
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
 import time
 from collections import Counter
 
@@ -13,12 +10,11 @@ import pytest
 from runner_util import (
     NHSTAB_RUN,
     PLAIN_BS,
-    env,
     finish,
+    kill_then_resume,
     raw_record_ids,
     run,
     start,
-    wait_for,
     warm_kernel,
 )
 
@@ -232,24 +228,7 @@ def test_resume_after_sigkill(tmp_path, warm):
     root = tmp_path / "res"
     cmd = [*NHSTAB_RUN, "-m", "ic=random_box", "ic.seed=range(6)", "sim.horizon=0.5",
            *_store_args(tmp_path)]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, env=env(), start_new_session=True)
-    try:
-        wait_for(lambda: len(raw_record_ids(root)) >= 2 if (root / "segments").exists()
-                 else False, timeout=240, what="two runs stored")
-    finally:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-    done = len(raw_record_ids(root))
-    assert done < 6, "the sweep finished before it could be killed"
-    res = run(cmd, tmp_path)
-    assert res.returncode == 0, res.stdout + res.stderr
-    assert f"{done} already stored (skipped), {6 - done} to run" in res.stdout
-    ids = Counter(raw_record_ids(root))
-    assert len(ids) == 6 and set(ids.values()) == {1}, ids
-    store = Store(root)
-    assert store.verify() == []
-    assert set(store.load_runs().status) == {"ok"}
+    kill_then_resume(cmd, tmp_path, root, n_runs=6, kill_at=2, timeout=240)
 
 
 @pytest.mark.slow
