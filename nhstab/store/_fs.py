@@ -109,15 +109,20 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _write_file(path: Path, data: bytes, durable: bool) -> None:
+    """Write ``data`` to a new file ``path``, flushed to disk if ``durable``."""
+    with open(path, "wb") as fh:
+        fh.write(data)
+        if durable:
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
 def write_bytes_atomic(path: Path, data: bytes, *, durable: bool = True) -> None:
     """Write ``data`` to a temporary name beside ``path``, then rename it into place."""
     tmp = path.with_name(tmp_name(path.name))
     try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            if durable:
-                fh.flush()
-                os.fsync(fh.fileno())
+        _write_file(tmp, data, durable)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -135,11 +140,7 @@ def link_bytes_exclusive(path: Path, data: bytes, *, durable: bool = True) -> bo
     """
     tmp = path.with_name(tmp_name(path.name))
     try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            if durable:
-                fh.flush()
-                os.fsync(fh.fileno())
+        _write_file(tmp, data, durable)
         try:
             os.link(tmp, path)
         except FileExistsError:
