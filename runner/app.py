@@ -51,7 +51,7 @@ from .compose import (
     plain_meta,
     quote_value,
 )
-from .execute import run_and_store
+from .execute import check_store_root, run_and_store
 from .experiment import ConfigError, normalize_experiment, prepare
 from .schema import register
 
@@ -96,8 +96,10 @@ def run_job(cfg: DictConfig) -> dict:
             try:
                 experiment, meta = experiment_from_config(cfg)
                 prepare(experiment)
+                check_store_root(meta["store"]["root"])
             except COMPOSE_ERRORS as exc:
                 _LAST.update(code=_bad_input(describe_error(exc)))
+                _remove_run_dir(HydraConfig.get())
                 return {"run_id": None, "status": None, "action": "bad_input"}
         else:
             experiment, meta = experiment_from_config(cfg)
@@ -125,6 +127,38 @@ def run_job(cfg: DictConfig) -> dict:
             _say(f"{PROG}: error: {type(exc).__name__}: {exc}", err=True)
             _LAST.update(code=1)
         return {"run_id": None, "status": None, "action": "error", "message": str(exc)}
+
+
+#: what Hydra writes into a single run's output directory before the task runs
+_HYDRA_FILES = (".hydra/config.yaml", ".hydra/hydra.yaml", ".hydra/overrides.yaml", ".hydra")
+
+
+def _remove_run_dir(hydra_cfg) -> None:
+    """Remove the output directory Hydra made for a single run that is refused as bad input:
+    the files Hydra wrote there (``.hydra/``, the job's log), the directory, and its parents
+    that are left empty below the working directory (``outputs/<date>/``, ``outputs/``).
+    Anything else in them (another run's files) is left alone."""
+    from pathlib import Path
+
+    out = Path(hydra_cfg.runtime.output_dir)
+    cwd = Path.cwd().resolve()
+    for name in (*_HYDRA_FILES[:-1], f"{hydra_cfg.job.name}.log", _HYDRA_FILES[-1]):
+        p = out / name
+        try:
+            p.rmdir() if p.is_dir() else p.unlink(missing_ok=True)
+        except OSError:
+            return
+    try:
+        out.rmdir()
+    except OSError:
+        return
+    for d in out.parents:
+        if cwd not in d.resolve().parents:  # the working directory and above stay
+            break
+        try:
+            d.rmdir()
+        except OSError:  # not empty
+            break
 
 
 def _report_single(rid: str, action: str, status: str | None, rec: dict | None,
@@ -222,9 +256,9 @@ def _single_dry_run(overrides: list[str], config_name: str) -> int:
             cfg = compose_job(overrides, config_name)
         experiment, meta = experiment_from_config(cfg)
         prepared = prepare(experiment)
+        store = Store(check_store_root(meta["store"]["root"]))
     except COMPOSE_ERRORS as exc:
         return _bad_input(describe_error(exc))
-    store = Store(meta["store"]["root"])
     status = store.stored_status([prepared.run_id]).get(prepared.run_id)
     runs = 0 if status in FINAL_STATUSES and not meta["store"]["rerun"] else 1
     _say(f"1 run ({prepared.run_id}): {'stored as ' + status if status else 'not stored'};"
@@ -339,6 +373,8 @@ def _check_launcher(first: DictConfig) -> str | None:
 def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: bool) -> int:
     try:
         jobs, first = _compose_sweep(overrides, config_name)
+        for root in {str(j.meta["store"]["root"]) for j in jobs or ()} or {str(first.store.root)}:
+            check_store_root(root)
     except COMPOSE_ERRORS as exc:
         return _bad_input(describe_error(exc))
     problem = _check_launcher(first)

@@ -48,6 +48,13 @@ class CommandError(Exception):
 def _open_store(root: str, *, must_exist: bool = True):
     from nhstab.store import Store
 
+    from .execute import check_store_root
+    from .schema import ConfigError
+
+    try:
+        check_store_root(root, "--store")
+    except ConfigError as exc:
+        raise CommandError(str(exc)) from None
     path = Path(root)
     if must_exist and not (path / "STORE.json").exists():
         raise CommandError(f"--store {root}: no results store there (run nhstab-run first, or "

@@ -197,7 +197,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
                                "(case, store and hydra are set by reproduce itself)")
     command = " ".join(["nhstab", *sys.argv[1:]]) if sys.argv[1:2] == ["reproduce"] else \
         "nhstab reproduce"
+    from .execute import check_store_root
+
     try:
+        check_store_root(args.store, "--store")
         res = reproduce(args.store, args.out, fidelities=fids, horizon=args.horizon,
                         overrides=args.overrides, step_check=args.step_check,
                         rerun=args.rerun, command=command)

@@ -144,3 +144,19 @@ def test_python_api(store_dir):
     failed = load_runs("status = 'failed'", store=store_dir).run_id.iloc[0]
     with pytest.raises(KeyError):
         load_trajectory(failed, store=store_dir)
+
+
+@pytest.mark.parametrize("argv", [["query", "SELECT 1"], ["runs", "list"], ["runs", "show", "ab"],
+                                  ["runs", "verify"], ["runs", "gc"], ["compact"], ["report"],
+                                  ["reproduce"]])
+@pytest.mark.parametrize("root", ["afile", "afile/res"])
+def test_store_that_is_a_file(tmp_path, capsys, monkeypatch, argv, root):
+    """--store naming an existing file (or a path under one): one line, exit 2, the file kept."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "afile").write_text("keep")
+    assert run([*argv, "--store", root]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"nhstab: error: --store {root}: ") and "\n" not in err, err
+    assert "not a directory" in err and "Traceback" not in err
+    assert (tmp_path / "afile").read_text() == "keep"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]

@@ -167,6 +167,7 @@ def _assert_bad_input(tmp_path, capsys, args, words):
     for w in words:
         assert w in msg, msg
     assert not (tmp_path / "res").exists()
+    assert not (tmp_path / "out").exists()  # no output directory of a refused single run
 
 
 @pytest.mark.parametrize(("override", "words"), COMPOSE_ERRORS + VALUE_ERRORS)
@@ -182,6 +183,40 @@ def test_bad_config_in_a_sweep_stops_before_any_job(tmp_path, capsys, override, 
     in one job is that job's failed record instead: test_failure_isolation_in_a_sweep)."""
     _assert_bad_input(tmp_path, capsys, ["-m", "controller.k1=1,2", "sim.horizon=0.1",
                                          *override, *_store_args(tmp_path)], words)
+
+
+def test_bad_values_leave_no_outputs_folder(tmp_path, capsys, monkeypatch):
+    """Hydra makes outputs/<date>/<time>/ before the task runs; a refused run removes it (and
+    the date folder, and outputs/, when they are left empty), but never anything else."""
+    monkeypatch.chdir(tmp_path)
+    assert run_cli(["sim.dt=0", "store.root=res"]) == 2
+    assert "sim.dt" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+    (tmp_path / "outputs" / "mine").mkdir(parents=True)
+    assert run_cli(["plant.a4=1.15", "store.root=res"]) == 2
+    assert [str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")] == [
+        "outputs", "outputs/mine"]
+
+
+def _store_root_is_a_file(tmp_path, capsys, args):
+    (tmp_path / "afile").write_text("keep")
+    code = run_cli(args)
+    err = capsys.readouterr().err.strip()
+    assert code == 2, err
+    assert err.startswith("nhstab-run: error: store.root=") and "\n" not in err, err
+    assert "afile" in err and "not a directory" in err and "Traceback" not in err
+    assert (tmp_path / "afile").read_text() == "keep"
+    assert not (tmp_path / "out").exists() and not (tmp_path / "multirun").exists()
+
+
+@pytest.mark.parametrize("mode", [[], ["--dry-run"], ["-m", "sim.horizon=0.1,0.2"],
+                                  ["-m", "hydra/sweeper=batched", "sim.horizon=0.1,0.2"]],
+                         ids=["single", "dry-run", "sweep", "batched-sweep"])
+@pytest.mark.parametrize("root", ["afile", "afile/res"])
+def test_store_root_that_is_a_file(tmp_path, capsys, mode, root):
+    _store_root_is_a_file(tmp_path, capsys, [*mode, "case=bs_ppr_2", "sim.horizon=0.1",
+                                             *_store_args(tmp_path),
+                                             f"store.root={tmp_path / root}"])
 
 
 def test_sweep_writes_its_report_when_enabled(tmp_path, capsys):

@@ -271,6 +271,7 @@ class BatchedSweeper(Sweeper):
 
     def _sweep(self, arguments: list[str]) -> Any:
         from nhstab.store import FINAL_STATUSES, Store
+        from runner.execute import check_store_root
         from runner.experiment import ConfigError, experiment_id
 
         t0 = time.perf_counter()
@@ -279,7 +280,7 @@ class BatchedSweeper(Sweeper):
         if len(roots) > 1:
             raise HydraException("store.root differs between the jobs of one sweep ("
                                  + ", ".join(sorted(roots)) + "); a sweep writes one store")
-        store = Store(metas[0]["store"]["root"])
+        store = Store(check_store_root(metas[0]["store"]["root"]))
         sweep_cfg = metas[0].get("sweep") or {}
         sweep_id = sweep_cfg.get("id") or time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
         rerun = bool(metas[0]["store"].get("rerun"))
