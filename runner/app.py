@@ -228,7 +228,9 @@ def run_cli(argv: list[str]) -> int:
         args = get_args_parser().parse_args(argv)
     except SystemExit as exc:  # argparse already printed the usage error
         return 2 if exc.code else 0
-    if (args.help or args.hydra_help or args.info or args.cfg or args.shell_completion
+    if args.help:
+        return _help()
+    if (args.hydra_help or args.info or args.cfg or args.shell_completion
             or args.experimental_rerun):
         return _hydra(argv)  # Hydra's own informational modes
     if args.config_path is not None:
@@ -239,6 +241,60 @@ def run_cli(argv: list[str]) -> int:
     if args.multirun:
         return _multirun(argv, overrides, config_name, dry_run)
     return _single(argv, overrides, config_name, dry_run, list(args.overrides), args.config_dir)
+
+
+_USAGE = f"""usage: {PROG} [OVERRIDE ...]                one run into the results store
+       {PROG} -m [OVERRIDE ...]             a sweep: every combination of a=1,2,3 lists
+       {PROG} -m [OVERRIDE ...] --dry-run   count a sweep's runs (and the stored ones); run none
+
+Runs the thesis's controllers on its plants and stores every run (docs/cli.md).
+
+options:
+  -m, --multirun        run a sweep (any Hydra launcher; hydra/sweeper=batched for big ones)
+  --dry-run             say how many runs there are, how many are stored, how many would run
+  --config-dir DIR      add a directory of your own configs (searched before nhstab's)
+  --config-name NAME    another primary config (default: {CONFIG_NAME})
+  --cfg job             print the composed config and exit (--cfg hydra: Hydra's part)
+  --info                Hydra's information about the config search path and defaults
+  --hydra-help          Hydra's own options and flags
+  -h, --help            this help
+
+config groups (group=option; [default]):
+{{groups}}
+
+Any key of the composed config is an override too (key=value; --cfg job lists them), e.g.
+  {PROG} case=bs_ppr_1 fidelity=physical
+  {PROG} -m controller=asmc controller.k1=0.5,1,2 ic=random_box 'ic.seed=range(20)'
+Exit codes: 0 every run stored, 1 a run failed or is missing, 2 bad input, 130 interrupted."""
+
+
+def _help() -> int:
+    """``nhstab-run --help``: nhstab's own options and the config groups a user picks from
+    (the schema nodes of runner/schema.py are internal and left out)."""
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.object_type import ObjectType
+
+    from .schema import SCHEMA_OPTIONS
+
+    lines = []
+    with hydra_context():
+        loader = GlobalHydra.instance().config_loader()
+        choices = compose_job([]).hydra.runtime.choices
+
+        def options(group: str) -> str:
+            return ", ".join(
+                f"[{n}]" if n == choices.get(group) else n
+                for n in loader.get_group_options(group, results_filter=ObjectType.CONFIG)
+                if (group, n) not in SCHEMA_OPTIONS)
+
+        for group in loader.list_groups(""):
+            if group == "gains":
+                lines.append("  gains: picked from case and controller (gains/<case>_<law>.yaml)")
+            elif group != "hydra":
+                lines.append(f"  {group}: {options(group)}")
+        lines += [f"  {g} (with -m): {options(g)}" for g in ("hydra/sweeper", "hydra/launcher")]
+    _say(_USAGE.format(groups="\n".join(lines)))
+    return 0
 
 
 def _single(argv: list[str], overrides: list[str], config_name: str, dry_run: bool,

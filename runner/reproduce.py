@@ -162,7 +162,7 @@ def add_parser(sub, parents) -> None:
         "reproduce", parents=parents,
         help="re-run the thesis's simulations at every fidelity; write the claims-vs-"
              "measurements table and the HTML report",
-        description=__doc__.split("\n\n")[0])
+        description=__doc__.split("\n\n")[0].replace("``", ""))
     p.add_argument("--out", default="./reproduction", metavar="DIR",
                    help="where reproduction.csv, reproduction.md and report.html go "
                         "(default ./reproduction)")

@@ -177,6 +177,9 @@ _GROUP_SCHEMAS = {
     ("report", "report_schema"): ReportConfig,
 }
 
+#: the (group, option) names of the schema nodes above: internal, not options a user picks
+SCHEMA_OPTIONS = frozenset(_GROUP_SCHEMAS)
+
 
 def register() -> None:
     """Store the schemas in Hydra's ConfigStore (idempotent). Only the Hydra path calls this."""

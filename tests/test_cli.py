@@ -160,3 +160,11 @@ def test_store_that_is_a_file(tmp_path, capsys, monkeypatch, argv, root):
     assert "not a directory" in err and "Traceback" not in err
     assert (tmp_path / "afile").read_text() == "keep"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_reproduce_help_is_plain_text(capsys):
+    with pytest.raises(SystemExit) as exc:
+        run(["reproduce", "--help"])
+    out = capsys.readouterr().out
+    assert exc.value.code == 0
+    assert "nhstab reproduce: the thesis's seven simulations" in out and "``" not in out

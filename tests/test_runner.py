@@ -219,6 +219,31 @@ def test_store_root_that_is_a_file(tmp_path, capsys, mode, root):
                                              f"store.root={tmp_path / root}"])
 
 
+def test_help_shows_user_groups_and_nhstab_options(capsys):
+    """The groups and options are those of the YAML files in runner/conf, no schema node."""
+    from pathlib import Path
+
+    import runner
+
+    assert run_cli(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert "_schema" not in out and "Powered by Hydra" not in out
+    for flag in ("--dry-run", "-m, --multirun", "--config-dir", "--cfg job", "--hydra-help"):
+        assert flag in out, flag
+    conf = Path(runner.__file__).parent / "conf"
+    shown = {line.split(":")[0].strip(): line.split(":", 1)[1] for line in out.splitlines()
+             if line.startswith("  ") and ":" in line and not line.strip().startswith("-")
+             and "nhstab-run" not in line}
+    groups = sorted(d.name for d in conf.iterdir() if d.is_dir() and d.name != "__pycache__")
+    assert sorted(g for g in shown if "/" not in g and not g.startswith("hydra")) == groups
+    for g in groups:
+        if g == "gains":
+            continue
+        names = sorted(n.strip().strip("[]") for n in shown[g].split(","))
+        assert names == sorted(f.stem for f in (conf / g).glob("*.yaml")), g
+    assert "  plant: free_link, [ppr]" in out and "batched" in shown["hydra/sweeper (with -m)"]
+
+
 def test_sweep_writes_its_report_when_enabled(tmp_path, capsys):
     args = ["-m", "ic=random_box", "ic.seed=0,1", "sim.horizon=0.1", "report.enabled=true",
             *_store_args(tmp_path)]
