@@ -24,6 +24,7 @@ failed or was not stored; 2 bad input (config or command line).
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import logging
 import os
@@ -51,7 +52,15 @@ from .compose import (
     plain_meta,
     quote_value,
 )
-from .execute import check_store_root, run_and_store
+from .execute import (
+    Interrupted,
+    check_interrupt,
+    check_store_root,
+    deferred_interrupts,
+    interruptible,
+    report_interrupt,
+    run_and_store,
+)
 from .experiment import ConfigError, normalize_experiment, prepare
 from .schema import register
 
@@ -91,6 +100,7 @@ def run_job(cfg: DictConfig) -> dict:
     from hydra.types import RunMode
 
     multirun = HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
+    check_interrupt()  # Ctrl-C while Hydra composed this job: stop before it runs
     try:
         if not multirun:
             try:
@@ -219,7 +229,17 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 
 def run_cli(argv: list[str]) -> int:
-    """:func:`main` without ``sys.exit``: returns the exit code."""
+    """:func:`main` without ``sys.exit``: returns the exit code (130 after Ctrl-C)."""
+    try:
+        with deferred_interrupts():
+            return _run_cli(argv)
+    except Interrupted as exc:  # a single run: in run_and_store, its claim released
+        return report_interrupt(PROG, exc.store, exc.run_ids)
+    except KeyboardInterrupt:  # before anything was run
+        return report_interrupt(PROG, None, None)
+
+
+def _run_cli(argv: list[str]) -> int:
     from hydra._internal.utils import get_args_parser
 
     dry_run = "--dry-run" in argv
@@ -443,7 +463,10 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
         extra.append(f"hydra.sweep.dir={quote_value(sweep_dir)}")
     if jobs is None:  # another sweeper (e.g. the batched one) does its own bookkeeping
         store = Store(first.store.root)
-        code = _hydra(argv + extra + (["sweep.dry_run=true"] if dry_run else []))
+        try:
+            code = _hydra(argv + extra + (["sweep.dry_run=true"] if dry_run else []))
+        except KeyboardInterrupt:
+            return _interrupted(store, sweep_id, None, None)
         if dry_run or code == 2:  # 2: the sweeper refused bad input and said why
             return code
         return _finish_sweep(store, sweep_id, first, None, code, sweep_dir)
@@ -472,12 +495,38 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
     store.write_sweep_manifest(sweep_id, ids, dict(meta, state="running"))
     code = 0
     if todo:
-        with _Progress(store, sweep_id, len(todo)):
-            code = _hydra(argv + extra)
+        # with another launcher the jobs run in other processes: Ctrl-C may stop this one
+        # anywhere (it only waits)
+        other = str(first.hydra.runtime.choices.get("hydra/launcher")) != "basic"
+        try:
+            with _Progress(store, sweep_id, len(todo)), \
+                    interruptible() if other else contextlib.nullcontext():
+                code = _hydra(argv + extra)
+        except KeyboardInterrupt:
+            return _interrupted(store, sweep_id, ids, meta)
     else:
         _say("nothing to run: every run of the sweep is already stored")
     return _finish_sweep(store, sweep_id, first, ids, code, sweep_dir, skipped_before=set(skip),
                          meta=meta)
+
+
+def _interrupted(store: Store, sweep_id: str, ids: list[str] | None, meta: dict | None) -> int:
+    """Ctrl-C during a sweep: mark its manifest ``interrupted``, say what is stored, 130."""
+    import signal
+
+    saved = signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut this
+    try:
+        if ids is None:  # the sweeper wrote the manifest (or was stopped before it did)
+            try:
+                ids, meta = store.sweep_run_ids(sweep_id), store.sweep_meta(sweep_id)
+            except KeyError:
+                ids = None
+        if ids is not None:
+            store.write_sweep_manifest(sweep_id, ids, plain_meta(dict(meta or {},
+                                                                      state="interrupted")))
+    finally:
+        signal.signal(signal.SIGINT, saved)
+    return report_interrupt(PROG, store, ids, f" of sweep {sweep_id}")
 
 
 def _sweep_meta(argv: list[str], overrides: list[str], first: DictConfig, n_jobs: int) -> dict:

@@ -330,3 +330,6 @@ def run(argv: Sequence[str] | None = None) -> int:
         return 2
     except BrokenPipeError:  # e.g. `nhstab query ... | head`
         return 0
+    except KeyboardInterrupt:  # queries and reports write nothing into the store
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130

@@ -20,17 +20,20 @@ metadata (``case``, ``claimed_settling_s``, ``claimed_surface_s``, ``trivial_ic`
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import functools
 import hashlib
 import json
 import os
 import platform
+import signal
 import socket
 import subprocess
+import sys
 import time
 import traceback as _tb
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -40,15 +43,19 @@ import numpy as np
 import pandas as pd
 
 import nhstab
-from nhstab.store import Store, run_id
+from nhstab.store import FINAL_STATUSES, Store, run_id
 
 from .experiment import Prepared, config_columns, normalize_experiment, prepare
 from .schema import ConfigError
 
 __all__ = [
     "RunOutput", "StoreOutcome", "run_experiments", "run_and_store", "provenance",
-    "metadata_columns", "check_store_root",
+    "metadata_columns", "check_store_root", "Interrupted", "EXIT_INTERRUPTED",
+    "report_interrupt", "deferred_interrupts", "interruptible", "check_interrupt",
 ]
+
+#: exit code of a command stopped by Ctrl-C (128 + SIGINT, as a shell reports it)
+EXIT_INTERRUPTED = 128 + signal.SIGINT
 
 _PACKAGES = ("numpy", "scipy", "numba", "pandas", "pyarrow", "duckdb", "hydra-core",
              "omegaconf")
@@ -78,6 +85,103 @@ def check_store_root(root: str | os.PathLike, key: str = "store.root") -> Path:
                               f"directory (choose another {key}).")
         break
     return path
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C inside :func:`run_and_store`, after its claims were released; ``run_ids`` are
+    the distinct runs it was asked for (some of them may be stored in ``store``)."""
+
+    def __init__(self, store: Store, run_ids: Sequence[str]):
+        super().__init__()
+        self.store, self.run_ids = store, list(run_ids)
+
+
+def report_interrupt(prog: str, store: Store | None, run_ids: Sequence[str] | None,
+                     what: str = "") -> int:
+    """Say in one line what an interrupted command left in the store; return 130.
+
+    A run is either stored whole or not at all: a segment becomes visible only when its
+    manifest is written, and the claims of the runs cut short are released by
+    :func:`run_and_store` (a killed process's claims go stale and are taken over), so the same
+    command run again resumes. Temporary entries of this process are removed here; a second
+    Ctrl-C while this runs is ignored.
+    """
+    main = signal.getsignal(signal.SIGINT) if _main_thread() else None
+    if main is not None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        if store is None or not run_ids:
+            print(f"{prog}: interrupted; nothing was stored", file=sys.stderr, flush=True)
+            return EXIT_INTERRUPTED
+        ids = list(dict.fromkeys(run_ids))
+        try:
+            done = sum(1 for st in store.stored_status(ids).values() if st in FINAL_STATUSES)
+            store.remove_leftovers()
+        except OSError:
+            done = None
+        told = f"{done} of {len(ids)}" if done is not None else f"? of {len(ids)}"
+        print(f"{prog}: interrupted: {told} run(s){what} are stored in {store.root}, each one "
+              "whole; run the same command again to resume (it skips the stored runs)",
+              file=sys.stderr, flush=True)
+        return EXIT_INTERRUPTED
+    finally:
+        if main is not None:
+            signal.signal(signal.SIGINT, main)
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+class _Gate:
+    """State of :func:`deferred_interrupts`: ``open`` inside :func:`interruptible` code,
+    ``requested`` once Ctrl-C came while it was closed."""
+
+    open = False
+    requested = False
+
+
+@contextlib.contextmanager
+def deferred_interrupts() -> Iterator[None]:
+    """Ctrl-C inside this block raises KeyboardInterrupt at once only in :func:`interruptible`
+    code (nhstab's own: running and storing runs, waiting for workers); elsewhere (Hydra and
+    OmegaConf composing a job, which turn an exception raised inside them into an unrelated
+    error) it is remembered and raised by the next :func:`check_interrupt` or
+    :func:`interruptible`. A second Ctrl-C raises at once. Main thread only."""
+    if not _main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        if _Gate.open or _Gate.requested:
+            raise KeyboardInterrupt
+        _Gate.requested = True
+
+    saved = signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, saved)
+        _Gate.requested = _Gate.open = False
+
+
+def check_interrupt() -> None:
+    """Raise the KeyboardInterrupt that :func:`deferred_interrupts` held back, if any."""
+    if _Gate.requested:
+        raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def interruptible() -> Iterator[None]:
+    """Code that Ctrl-C may stop at any point (see :func:`deferred_interrupts`)."""
+    check_interrupt()
+    was, _Gate.open = _Gate.open, True
+    try:
+        yield
+    finally:
+        _Gate.open = was
 
 
 @functools.lru_cache(maxsize=1)
@@ -398,6 +502,17 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
     first: dict[str, int] = {}
     for i, rid in enumerate(ids):
         first.setdefault(rid, i)
+    try:
+        with interruptible():
+            _claim_run_store(store, experiments, metas, ids, first, outcome, sweep_id, rerun,
+                             max_batch)
+    except KeyboardInterrupt:
+        raise Interrupted(store, list(first)) from None
+    return outcome
+
+
+def _claim_run_store(store: Store, experiments, metas, ids, first, outcome: StoreOutcome,
+                     sweep_id, rerun: bool, max_batch: int) -> None:
     with store.claim(list(first), skip_stored=not rerun) as mine:
         outcome.stored = dict(mine.stored)
         outcome.busy = list(mine.busy)
@@ -415,4 +530,3 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
             for rec in recs:
                 outcome.ran[rec["run_id"]] = rec["status"]
             outcome.records += recs
-    return outcome

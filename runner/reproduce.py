@@ -197,15 +197,23 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
                                "(case, store and hydra are set by reproduce itself)")
     command = " ".join(["nhstab", *sys.argv[1:]]) if sys.argv[1:2] == ["reproduce"] else \
         "nhstab reproduce"
-    from .execute import check_store_root
+    from .execute import (
+        Interrupted,
+        check_store_root,
+        deferred_interrupts,
+        report_interrupt,
+    )
 
     try:
         check_store_root(args.store, "--store")
-        res = reproduce(args.store, args.out, fidelities=fids, horizon=args.horizon,
-                        overrides=args.overrides, step_check=args.step_check,
-                        rerun=args.rerun, command=command)
+        with deferred_interrupts():  # Ctrl-C: stop in run_and_store, not inside Hydra
+            res = reproduce(args.store, args.out, fidelities=fids, horizon=args.horizon,
+                            overrides=args.overrides, step_check=args.step_check,
+                            rerun=args.rerun, command=command)
     except COMPOSE_ERRORS as exc:
         raise CommandError(describe_error(exc)) from None
+    except Interrupted as exc:
+        return report_interrupt("nhstab reproduce", exc.store, exc.run_ids)
     table = res["table"]
     counts = table.groupby("fidelity", sort=False)["verdict"].value_counts()
     print(f"reproduce: {len(table)} rows ({res['ran']} run, {res['skipped']} already stored) "

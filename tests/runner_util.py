@@ -88,26 +88,43 @@ def wait_for(predicate, timeout: float, what: str, interval: float = 0.2) -> Non
 
 
 def kill_then_resume(cmd: list[str], cwd: Path, root: Path, n_runs: int, kill_at: int,
-                     timeout: float, resume_timeout: float = 600) -> subprocess.CompletedProcess:
-    """SIGKILL the sweep ``cmd`` (its whole process group) once ``kill_at`` runs are in the
-    store ``root``, run the same command again, and check the guarantees of a resume: it
-    skips exactly what was stored, stores every one of the ``n_runs`` runs exactly once, and
-    leaves a store that verifies clean with every run ``ok``. Returns the resumed run."""
+                     timeout: float, resume_timeout: float = 600, sig: int = signal.SIGKILL,
+                     resumed: str = "{done} already stored (skipped), {todo} to run",
+                     ) -> subprocess.CompletedProcess:
+    """Send ``sig`` (SIGKILL, or SIGINT as Ctrl-C on a terminal does) to the sweep ``cmd``
+    (its whole process group) once ``kill_at`` runs are in the store ``root``, run the same
+    command again, and check the guarantees of a resume: it says it skips exactly what was
+    stored (``resumed``, formatted with ``done`` and ``todo``), stores every one of the
+    ``n_runs`` runs exactly once, and leaves a store that verifies clean with every run
+    ``ok``. After SIGINT the command must also exit 130 with one line on stderr saying how
+    many runs are stored and that a re-run resumes, and hold no claim. Returns the resumed
+    run."""
     from nhstab.store import Store
 
-    proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, env=env(), start_new_session=True)
+    out = subprocess.PIPE if sig == signal.SIGINT else subprocess.DEVNULL
+    proc = subprocess.Popen(cmd, cwd=cwd, stdout=out, stderr=out, text=True, env=env(),
+                            start_new_session=True)
     try:
         wait_for(lambda: len(raw_record_ids(root)) >= kill_at if (root / "segments").exists()
                  else False, timeout=timeout, what=f"{kill_at} runs stored")
+        os.killpg(proc.pid, sig)
+        _, err = proc.communicate(timeout=120)
     finally:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
     done = len(raw_record_ids(root))
-    assert done < n_runs, "the sweep finished before it could be killed"
+    assert done < n_runs, "the sweep finished before it could be stopped"
+    if sig == signal.SIGINT:
+        lines = err.strip().splitlines()
+        assert proc.returncode == 130 and len(lines) == 1, (proc.returncode, err)
+        assert f"interrupted: {done} of {n_runs} run(s)" in lines[0], lines[0]
+        assert "run the same command again to resume" in lines[0]
+        assert not list((root / "claims").iterdir()), "a claim was left behind"
+        assert Store(root).verify() == []
     res = run(cmd, cwd, timeout=resume_timeout)
     assert res.returncode == 0, res.stdout + res.stderr
-    assert f"{done} already stored (skipped), {n_runs - done} to run" in res.stdout
+    assert resumed.format(done=done, todo=n_runs - done) in res.stdout
     ids = Counter(raw_record_ids(root))
     assert len(ids) == n_runs and set(ids.values()) == {1}, ids
     store = Store(root)

@@ -88,6 +88,21 @@ def test_bad_swept_value_refuses_the_sweep_before_any_run(tmp_path, capsys, over
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("workers", [1, 2])
+def test_ctrl_c_then_resume(tmp_path, workers):
+    """Ctrl-C to the process group (this process and its local workers): exit 130, one line
+    on stderr (no worker traceback), no claim held, and the same command resumes."""
+    import signal
+
+    root = tmp_path / "res"
+    cmd = [*NHSTAB_RUN, "-m", "hydra/sweeper=batched", "hydra.sweeper.max_batch_size=4",
+           f"hydra.sweeper.workers={workers}", "plant=free_link", "controller=asmc",
+           "ic=random_box", "ic.seed=range(120)", "sim.horizon=2", *_args(tmp_path)]
+    kill_then_resume(cmd, tmp_path, root, n_runs=120, kill_at=8, timeout=300,
+                     sig=signal.SIGINT)
+
+
+@pytest.mark.slow
 def test_resume_after_sigkill_with_hundreds_of_jobs(tmp_path):
     root = tmp_path / "res"
     cmd = [*NHSTAB_RUN, "-m", "hydra/sweeper=batched", "hydra.sweeper.max_batch_size=50",

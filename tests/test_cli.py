@@ -8,11 +8,12 @@ import math
 
 import pandas as pd
 import pytest
-from runner_util import PLAIN_BS, raw_record_ids
+from runner_util import NHSTAB, PLAIN_BS, kill_then_resume, raw_record_ids, warm_kernel
 
 from nhstab.store import Store
 from runner import load_runs, load_trajectory
 from runner.cli import run
+from runner.cli import run as nhstab_cli
 from runner.execute import run_and_store
 
 
@@ -168,3 +169,42 @@ def test_reproduce_help_is_plain_text(capsys):
     out = capsys.readouterr().out
     assert exc.value.code == 0
     assert "nhstab reproduce: the thesis's seven simulations" in out and "``" not in out
+
+
+@pytest.mark.slow
+def test_reproduce_step_check(tmp_path, capsys):
+    """--step-check re-runs every row at half the step: the added columns are the stored
+    half-step runs' own numbers, and RK4's settling times move by well under a step."""
+    store_dir, out = tmp_path / "res", tmp_path / "rep"
+    assert nhstab_cli(["reproduce", "--store", str(store_dir), "--out", str(out),
+                       "--fidelity", "thesis", "--step-check"]) == 0
+    table = pd.read_csv(out / "reproduction.csv")
+    assert len(table) == 8
+    runs = Store(store_dir).load_runs()
+    assert sorted(runs.sim_dt.unique()) == [0.0005, 0.001]
+    assert (runs.sim_dt == 0.0005).sum() == (runs.sim_dt == 0.001).sum() == 8
+    half = runs[runs.sim_dt == 0.0005]
+    for _, r in table.iterrows():
+        same = half[(half.case == r.case) & (half.controller == r.controller)
+                    & (half.adaptation == r.adaptation)]
+        (stored,) = same.settling_s
+        assert r.settling_s_half_dt == pytest.approx(stored, abs=1e-12), r.case
+        assert r.delta_settling_s == pytest.approx(stored - r.settling_s, abs=1e-12), r.case
+        # measured 2026-12-16: |delta| <= 0.0015 s (dt = 1e-3 s); a verdict never flips
+        assert abs(r.delta_settling_s) <= 0.015, (r.case, r.delta_settling_s)
+        assert r.verdict_half_dt == r.verdict, r.case
+    assert any(s.endswith("-half-dt") for s in Store(store_dir).sweeps().sweep_id)
+
+
+@pytest.mark.slow
+def test_reproduce_ctrl_c_then_resume(tmp_path):
+    """Ctrl-C during nhstab reproduce: exit 130, one line, no claim held; the same command
+    then runs only what is missing."""
+    import signal
+
+    warm_kernel()
+    root = tmp_path / "res"
+    cmd = [*NHSTAB, "reproduce", "--store", str(root), "--out", str(tmp_path / "rep"),
+           "--fidelity", "thesis,chained", "--horizon", "5"]
+    kill_then_resume(cmd, tmp_path, root, n_runs=22, kill_at=1, timeout=300,
+                     sig=signal.SIGINT, resumed="({todo} run, {done} already stored)")

@@ -292,6 +292,20 @@ def test_resume_after_sigkill(tmp_path, warm):
 
 
 @pytest.mark.slow
+def test_ctrl_c_then_resume(tmp_path, warm):
+    """Ctrl-C (SIGINT to the process group) mid-sweep: exit 130, one line, nothing held."""
+    import signal
+
+    root = tmp_path / "res"
+    cmd = [*NHSTAB_RUN, "-m", "ic=random_box", "ic.seed=range(8)", "sim.horizon=0.5",
+           *_store_args(tmp_path)]
+    kill_then_resume(cmd, tmp_path, root, n_runs=8, kill_at=2, timeout=240, sig=signal.SIGINT)
+    store = Store(root)
+    assert sorted(store.sweep_meta(s)["state"] for s in store.sweeps().sweep_id) == [
+        "finished", "interrupted"]
+
+
+@pytest.mark.slow
 def test_concurrent_sweeps_run_each_run_once(tmp_path, warm):
     root = tmp_path / "res"
     common = ["sim.horizon=0.5", f"store.root={root}"]

@@ -27,6 +27,7 @@ import itertools
 import logging
 import os
 import re
+import signal
 import sys
 import time
 from collections import OrderedDict
@@ -341,14 +342,24 @@ class BatchedSweeper(Sweeper):
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
+        from runner.execute import interruptible
+
         threads = max(1, (os.cpu_count() or 1) // self.workers)
         with ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
                                  initializer=_worker_init, initargs=(threads,)) as pool:
-            futs = {pool.submit(run_chunk, str(store.root), exps, metas, sweep_id, rerun,
+            futs = {pool.submit(_worker_chunk, str(store.root), exps, metas, sweep_id, rerun,
                                 self.max_batch_size): len(exps) for exps, metas in work}
-            for fut in as_completed(futs):
-                fut.result()
-                bar.update(futs[fut])
+            try:
+                with interruptible():  # this process only waits
+                    for fut in as_completed(futs):
+                        fut.result()
+                        bar.update(futs[fut])
+            except KeyboardInterrupt:
+                # Ctrl-C reached the workers too (one process group): the chunks they were
+                # running stop inside run_and_store, claims released; the queued ones never
+                # start, and the pool is joined before the entry point reports what is stored
+                pool.shutdown(wait=True, cancel_futures=True)
+                raise
 
     def _submitit(self, store, work, sweep_id, rerun, first, bar) -> None:
         import submitit
@@ -388,6 +399,20 @@ def _compat_key(exp: dict) -> tuple:
 
 def _worker_init(threads: int) -> None:
     os.environ.setdefault("NUMBA_NUM_THREADS", str(threads))
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # idle workers: see _worker_chunk
+
+
+def _worker_chunk(*args) -> dict:
+    """:func:`run_chunk` in a local worker process. Ctrl-C interrupts the chunk it is running
+    (returned as ``interrupted``, not raised: the parent is interrupted itself) and is
+    ignored while the worker waits for work, where it would print a traceback."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        return run_chunk(*args)
+    except KeyboardInterrupt:
+        return {"interrupted": True}
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def run_chunk(store_root: str, experiments: list[dict], metas: list[dict], sweep_id: str,
