@@ -67,6 +67,10 @@ from .schema import register
 __all__ = ["main", "hydra_app", "run_job", "sweep_summary"]
 
 log = logging.getLogger("nhstab")
+#: the logger of the one line each job of a sweep logs (see :class:`ConsoleHandler`)
+JOB_LOGGER = "nhstab.job"
+#: Hydra's basic launcher logs "#N : overrides" before each job
+_HYDRA_JOB_LOGGERS = (JOB_LOGGER, "hydra._internal.core_plugins.basic_launcher")
 register()
 
 PROG = "nhstab-run"
@@ -126,7 +130,8 @@ def run_job(cfg: DictConfig) -> dict:
             status, action = None, "busy"
         rec = next((r for r in outcome.records if r["run_id"] == rid), None)
         if multirun:
-            log.info("run %s: %s%s", rid, action, f" ({status})" if status else "")
+            logging.getLogger(JOB_LOGGER).info("run %s: %s%s", rid, action,
+                                               f" ({status})" if status else "")
         else:
             _report_single(rid, action, status, rec, store["root"])
             _LAST.update(code=1 if status in (None, "failed") else 0)
@@ -664,9 +669,44 @@ def _sweep_report(store: Store, sweep_id: str, ids: list[str], first: DictConfig
     return 0
 
 
+class ConsoleHandler(logging.StreamHandler):
+    """The console handler of ``nhstab-run``'s logging (conf/config.yaml sets it in Hydra's
+    ``job_logging`` and ``hydra_logging``).
+
+    * While a sweep's progress bar is on the terminal, a log line is written with
+      ``tqdm.write``, which clears the bar, writes the line and redraws the bar below it: a log
+      line never glues onto the bar.
+    * The per-job lines of a sweep (``nhstab.job``: "run <id>: ran (ok)"; Hydra's launcher:
+      "#N : overrides") are console DEBUG: shown only when that logger is at DEBUG
+      (``hydra.verbose=nhstab.job`` or ``hydra.verbose=true``). The job's log file, a plain
+      FileHandler at INFO, keeps them.
+    """
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if (record.name in _HYDRA_JOB_LOGGERS and record.levelno <= logging.INFO
+                and not logging.getLogger(JOB_LOGGER).isEnabledFor(logging.DEBUG)):
+            return False
+        return bool(super().filter(record))
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if _Progress.active is None:
+            super().emit(record)
+            return
+        try:
+            from tqdm import tqdm
+
+            tqdm.write(self.format(record), file=self.stream)
+            self.flush()
+        except Exception:  # noqa: BLE001 - logging's own convention
+            self.handleError(record)
+
+
 class _Progress:
     """A tqdm bar (rate, ETA) fed by polling the store for this sweep's records, so it works
     for every launcher, including workers on other machines. Only on a terminal."""
+
+    #: the bar on the terminal right now (read by :class:`ConsoleHandler`), or None
+    active = None
 
     def __init__(self, store: Store, sweep_id: str, total: int):
         self.store, self.sweep_id, self.total = store, sweep_id, total
@@ -681,6 +721,7 @@ class _Progress:
 
         self._bar = tqdm(total=self.total, unit="run", desc="sweep", dynamic_ncols=True,
                          file=sys.stderr)
+        _Progress.active = self._bar
         self._thread = threading.Thread(target=self._poll, daemon=True)
         self._thread.start()
         return self
@@ -711,6 +752,7 @@ class _Progress:
             self._bar.update(max(0, min(self._count(), self.total) - self._bar.n))
         except Exception:  # noqa: BLE001
             pass
+        _Progress.active = None
         self._bar.close()
         return False
 

@@ -53,6 +53,44 @@ def finish(proc: subprocess.Popen, timeout: float = 600) -> subprocess.Completed
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
+def run_on_terminal(cmd: list[str], cwd: Path, timeout: float = 600, columns: int = 120
+                    ) -> tuple[int, str]:
+    """Run a command with stdout and stderr on a pseudo-terminal ``columns`` wide, as a user
+    at a terminal sees it; returns (exit code, everything it wrote, carriage returns kept)."""
+    import fcntl
+    import pty
+    import select
+    import struct
+    import termios
+
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, columns, 0, 0))
+    proc = subprocess.Popen(cmd, cwd=cwd, stdout=slave, stderr=slave, stdin=subprocess.DEVNULL,
+                            env=env(), start_new_session=True)
+    os.close(slave)
+    chunks, t0 = [], time.time()
+    try:
+        while time.time() - t0 < timeout:
+            ready, _, _ = select.select([master], [], [], 1.0)
+            if not ready:
+                if proc.poll() is not None:
+                    break
+                continue
+            try:
+                data = os.read(master, 65536)
+            except OSError:  # the terminal closed: every writer is gone
+                break
+            if not data:
+                break
+            chunks.append(data)
+        else:
+            os.killpg(proc.pid, signal.SIGKILL)
+            raise AssertionError(f"timed out after {timeout:.0f} s: {' '.join(cmd)}")
+    finally:
+        os.close(master)
+    return proc.wait(timeout=60), b"".join(chunks).decode(errors="replace")
+
+
 def run(cmd: list[str], cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:
     return finish(start(cmd, cwd), timeout)
 

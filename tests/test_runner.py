@@ -14,6 +14,7 @@ from runner_util import (
     kill_then_resume,
     raw_record_ids,
     run,
+    run_on_terminal,
     start,
     warm_kernel,
 )
@@ -303,6 +304,36 @@ def test_ctrl_c_then_resume(tmp_path, warm):
     store = Store(root)
     assert sorted(store.sweep_meta(s)["state"] for s in store.sweeps().sweep_id) == [
         "finished", "interrupted"]
+
+
+@pytest.mark.slow
+def test_sweep_console_on_a_terminal(tmp_path, warm):
+    """On a terminal a per-job sweep shows its progress bar and the summary, not two log lines
+    per job (they are console DEBUG; each job's log file keeps its line); with
+    hydra.verbose=nhstab.job the lines are shown, each on its own line above the bar."""
+    import re
+
+    cmd = [*NHSTAB_RUN, "-m", "ic=random_box", "ic.seed=range(3)", "sim.horizon=0.2",
+           *_store_args(tmp_path)]
+    code, screen = run_on_terminal(cmd, tmp_path)
+    assert code == 0, screen
+    pieces = re.split(r"[\r\n]+", screen)
+    assert any(re.match(r"sweep: 100%\|.*\| 3/3 ", p) for p in pieces), screen
+    assert "ran (ok)" not in screen and "#0 :" not in screen and "[HYDRA]" not in screen
+    assert "3 ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped" in screen
+    logs = sorted((tmp_path / "multirun").glob("*/app.log"))
+    assert len(logs) == 3 and all(re.search(r"\[nhstab\.job\]\[INFO\] - run [0-9a-f]{16}: "
+                                            r"ran \(ok\)", p.read_text()) for p in logs)
+
+    code, screen = run_on_terminal([*cmd, "store.rerun=true", "hydra.verbose=nhstab.job"],
+                                   tmp_path)
+    assert code == 0, screen
+    pieces = [p for p in re.split(r"[\r\n]+", screen) if p.strip()]
+    lines = [p for p in pieces if "[nhstab.job]" in p or "[HYDRA]" in p]
+    assert sum("ran (ok)" in p for p in lines) == 3, screen
+    assert sum(re.search(r"\[HYDRA\] \t#\d : ", p) is not None for p in lines) == 3, screen
+    for p in lines:  # each starts a line of its own: nothing of the bar before or after it
+        assert p.startswith("[") and "%|" not in p and "run/s" not in p, repr(p)
 
 
 @pytest.mark.slow

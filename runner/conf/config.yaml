@@ -27,3 +27,14 @@ sweep:
 hydra:
   job:
     chdir: false
+  # the console handler keeps a sweep's progress bar on its own line and shows the per-job
+  # lines (logger nhstab.job, Hydra's "#N : overrides") only at DEBUG, e.g. with
+  # hydra.verbose=nhstab.job; the job's log file keeps them (runner/app.py, ConsoleHandler)
+  job_logging:
+    handlers:
+      console:
+        class: runner.app.ConsoleHandler
+  hydra_logging:
+    handlers:
+      console:
+        class: runner.app.ConsoleHandler
