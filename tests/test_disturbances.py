@@ -273,3 +273,70 @@ def test_oracle_sees_no_bias_where_none_is_applied():
                          disturbance=Disturbance(bias=0.5), **kw)
     without = simulate(m, make_controller(c, adaptation="oracle"), x0, **kw)
     np.testing.assert_array_equal(with_bias.data, without.data)
+
+
+# --------------------------------------------------------------------------------------------
+# The disturbance config group (conf/disturbance/*.yaml) against the thesis's own equations
+# --------------------------------------------------------------------------------------------
+def _composed_disturbance(name: str) -> Disturbance:
+    """``disturbance=<name>`` composed as nhstab-run composes it (schema defaults included)."""
+    from omegaconf import OmegaConf
+
+    from runner.compose import compose_job, hydra_context
+
+    with hydra_context():
+        cfg = compose_job([f"disturbance={name}"])
+    return Disturbance.from_config(OmegaConf.to_container(cfg.disturbance, resolve=True))
+
+
+def _thesis_d(t, x):
+    """The injected disturbances as the thesis prints them (§5.1.4.1, "Simulation Results",
+    beside fig. 5.14; channels of eq. 5.16: d1 on x2, d2 on x4, d3 on x6), typed from the
+    thesis text, not from nhstab's preset:
+    d1 = 0.61 sin(10t) + 0.1 x1², d2 = 0.6 sin(20t) + x2² sin(50t),
+    d3 = 0.5 sin(30t) − 0.3 x1² cos(2t)."""
+    x1, x2 = x[..., 0], x[..., 1]
+    return np.stack([0.61 * np.sin(10 * t) + 0.1 * x1**2,
+                     0.6 * np.sin(20 * t) + x2**2 * np.sin(50 * t),
+                     0.5 * np.sin(30 * t) - 0.3 * x1**2 * np.cos(2 * t)], axis=-1)
+
+
+def test_thesis_yaml_is_the_thesis_equations():
+    dist = _composed_disturbance("thesis")
+    rng = np.random.default_rng(7)
+    t = rng.uniform(0, 20, 200)
+    x = rng.uniform(-3, 3, (200, 6))
+    assert_allclose(dist.evaluate(t, x), _thesis_d(t, x), rtol=1e-13, atol=1e-14)
+    assert dist.bias == 0.0
+    # B3's basis functions see exactly the sinusoids the thesis injects (notes §4)
+    assert dist.basis_coefficients(0, 10.0) == pytest.approx((0.61, 0.0))
+    assert dist.basis_coefficients(1, 20.0) == pytest.approx((0.6, 0.0))
+    assert dist.basis_coefficients(2, 30.0) == pytest.approx((0.5, 0.0))
+
+
+def test_thesis_yaml_drives_the_thesis_system_5_16():
+    """Zero inputs from the origin at thesis fidelity: the run equals an independent
+    integration (SciPy, tight tolerances) of thesis eq. 5.16 with v1 = v2 = w = 0 and the
+    disturbances of _thesis_d; RK4 at dt = 1e-3 s."""
+    from scipy.integrate import solve_ivp
+
+    def rhs(t, x):
+        d1, d2, d3 = _thesis_d(np.float64(t), x)
+        return [x[1], d1, x[3], d2, x[5], d3]  # eq. 5.16, x6' = x3 v1 + d3 with v1 = 0
+
+    r = simulate(Model(FreeLink(), "thesis"), ZERO, np.zeros(6), horizon=3.0, dt=1e-3,
+                 output_dt=0.01, disturbance=_composed_disturbance("thesis"))
+    ref = solve_ivp(rhs, (0, 3.0), np.zeros(6), t_eval=r.t, rtol=1e-11, atol=1e-13,
+                    method="DOP853").y
+    x = np.stack([r.channel(f"x{i}") for i in range(1, 7)])
+    assert np.abs(x).max() > 0.1  # the disturbances moved the state
+    assert_allclose(x, ref, rtol=0, atol=1.5e-10)  # measured 2026-12-16 07:20: 1.46e-11
+
+
+def test_bias_and_none_yaml():
+    """bias.yaml: x6' = x3 v1 + w − b with b = 0.5 (notes §4; 0.5 is illustrative), no terms;
+    none.yaml: nothing."""
+    bias = _composed_disturbance("bias")
+    assert bias.terms == () and bias.bias == 0.5
+    none = _composed_disturbance("none")
+    assert none.terms == () and none.bias == 0.0 and not none.active
