@@ -367,3 +367,86 @@ def test_default_domain_margin_is_one_degree():
     assert PPR().domain_margin == pytest.approx(math.radians(1.0))
     q = np.array([[0, 0, math.radians(88.9)], [0, 0, math.radians(89.1)]])
     assert FreeLink().in_domain(q).tolist() == [True, False]
+
+
+# --------------------------------------------------------------------------------------------
+# Velocity terms h against an independent derivation from the Lagrangian (notes §2–3)
+# --------------------------------------------------------------------------------------------
+def _euler_lagrange(kinetic, q, dq, point, force):
+    """M(q), h(q, q') and the generalized force Q(q, F) of a planar system with kinetic energy
+    ``kinetic`` (no potential: the arms move in the horizontal plane) and a force ``force``
+    applied at ``point`` (Q = J_pointᵀ F, virtual work), from d/dt ∂T/∂q' − ∂T/∂q = Q."""
+    ddq = sp.symbols("ddq1:4")
+    lhs = [_ddt(sp.diff(kinetic, b), q, dq, ddq) - sp.diff(kinetic, a)
+           for a, b in zip(q, dq, strict=True)]
+    mass = sp.Matrix([[sp.expand(e).coeff(a) for a in ddq] for e in lhs])
+    h = sp.Matrix([sp.expand(e).subs(dict.fromkeys(ddq, 0)) for e in lhs])
+    jac = sp.Matrix(point).jacobian(sp.Matrix(q))
+    return mass, h, jac.T * sp.Matrix(force)
+
+
+def _free_link_lagrangian(m, inertia, d):
+    """Link 3 (mass m, inertia I about its centre of mass at distance d from the joint) on two
+    prismatic joints x, y; the forces f_x, f_y act on the joints (thesis §3.4, notes §2)."""
+    x, y, th = q = sp.symbols("x y theta")
+    dq = sp.symbols("dx dy dtheta")
+    cx, cy = x + d * sp.cos(th), y + d * sp.sin(th)
+    vx, vy = _ddt(cx, q, dq, (0, 0, 0)), _ddt(cy, q, dq, (0, 0, 0))
+    kinetic = m * (vx**2 + vy**2) / 2 + inertia * dq[2] ** 2 / 2
+    f = sp.symbols("f_x f_y")
+    # the joint forces do work along x and y only: as a force at the point (x, y)
+    return q, dq, f, _euler_lagrange(kinetic, q, dq, (x, y), f)
+
+
+def _ppr_lagrangian(m1, m2, m3, d3, i3, l3):
+    """q1 prismatic along y carries links 1-3, q2 along x carries links 2-3, q3 the revolute
+    link 3 (mass m3, centre of mass at d3, inertia I3); (F_x, F_y) act at distance l3 along
+    link 3 (thesis §3.5, notes §3: a1 = m1+m2+m3, a2 = m2+m3, a3 = I3 + m3 d3², a4 = m3 d3)."""
+    q1, q2, q3 = q = sp.symbols("q1 q2 q3")
+    dq = sp.symbols("dq1 dq2 dq3")
+    rate = lambda e: _ddt(e, q, dq, (0, 0, 0))  # noqa: E731
+    cx, cy = q2 + d3 * sp.cos(q3), q1 + d3 * sp.sin(q3)
+    kinetic = (m1 * dq[0] ** 2 + m2 * (dq[0] ** 2 + dq[1] ** 2)
+               + m3 * (rate(cx) ** 2 + rate(cy) ** 2) + i3 * dq[2] ** 2) / 2
+    f = sp.symbols("F_x F_y")
+    point = (q2 + l3 * sp.cos(q3), q1 + l3 * sp.sin(q3))
+    return q, dq, f, _euler_lagrange(kinetic, q, dq, point, f)
+
+
+# physical parameters and the plant they make (the PPR ones are notes §3's example)
+_LAGRANGE_CASES = {
+    "free_link": (lambda: _free_link_lagrangian(1.0, 0.1, 0.5), FreeLink()),
+    "free_link_other": (lambda: _free_link_lagrangian(2.5, 0.03, 0.2),
+                        FreeLink(m=2.5, I=0.03, d=0.2)),
+    "ppr": (lambda: _ppr_lagrangian(1.0, 0.8, 0.5, 0.2, 0.01, 0.5), PPR()),
+    "ppr_other": (lambda: _ppr_lagrangian(1.2, 0.5, 0.6, 0.5, 0.02, 0.4),
+                  PPR(a1=2.3, a2=1.1, a3=0.17, a4=0.3, l3=0.4)),
+}
+
+
+@pytest.mark.parametrize("name", list(_LAGRANGE_CASES))
+def test_velocity_terms_h_match_the_lagrangian(name):
+    """M(q) (``mass_matrix``) and the forward dynamics (``accelerations``) of each plant equal
+    those of its Lagrangian derived here with SymPy: h(q, q') = −M q'' at zero force, and
+    q'' = M⁻¹(Q(q, F) − h) for any force. Independent of the plant's own formulas."""
+    build, plant = _LAGRANGE_CASES[name]
+    q, dq, f, (mass, h, gen_force) = build()
+    num_m = sp.lambdify([q], mass, "numpy")
+    num_h = sp.lambdify([q, dq], h, "numpy")
+    num_q = sp.lambdify([q, f], gen_force, "numpy")
+    rng = np.random.default_rng(3)
+    worst_h = 0.0
+    for _ in range(50):
+        qq = np.array([rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(-1.5, 1.5)])
+        dd = rng.uniform(-3, 3, 3)
+        ff = rng.uniform(-20, 20, 2)
+        m_ref = np.array(num_m(qq), dtype=float)
+        h_ref = np.array(num_h(qq, dd), dtype=float).ravel()
+        assert_allclose(plant.mass_matrix(qq), m_ref, rtol=1e-13, atol=1e-15)
+        h_code = -plant.mass_matrix(qq) @ plant.accelerations(qq, dd, np.zeros(2))
+        worst_h = max(worst_h, np.abs(h_code - h_ref).max() / max(1.0, np.abs(h_ref).max()))
+        acc_ref = np.linalg.solve(m_ref, np.array(num_q(qq, ff), dtype=float).ravel() - h_ref)
+        assert_allclose(plant.accelerations(qq, dd, ff), acc_ref, rtol=5e-14, atol=5e-14)
+    # measured 2026-12-16 07:40: worst h error 7.1e-16 (relative to max(1, |h|)), worst
+    # acceleration error 4.6e-15 (relative to |q''| + 1); the bounds are about 10x those
+    assert worst_h < 1e-14, worst_h
