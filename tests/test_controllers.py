@@ -67,8 +67,8 @@ def test_backstepping_does_not_settle_on_the_true_chained_form():
     assert r.status == ("ok",)
     assert r.metrics["settled"][0] == 0.0 and math.isinf(r.metrics["settling_s"][0])
     x = r.data[0, -1, :6]
-    assert x[4] == pytest.approx(-129.13, abs=0.05)
-    assert np.max(np.abs(x[:4])) < 1e-6
+    assert x[4] == pytest.approx(-129.13, abs=0.005)  # measured -129.1285 (2026-12-16)
+    assert np.max(np.abs(x[:4])) < 3e-12  # measured 2.8e-13
     assert np.isfinite(r.channel("w")).all() and np.abs(r.channel("w")).max() > 1  # recorded
 
 
@@ -81,7 +81,7 @@ def test_asmc_does_not_settle_on_the_true_chained_form():
     assert r.metrics["settled"][0] == 0.0 and math.isinf(r.metrics["settling_s"][0])
     x6 = r.channel("x6")
     assert np.all(np.diff(x6) >= -1e-12)
-    assert r.channel("x5")[-1] == pytest.approx(140.74, abs=0.05)
+    assert r.channel("x5")[-1] == pytest.approx(140.74, abs=0.005)  # measured 140.7396
     assert math.isinf(r.metrics["surface_settling_s2"][0])
     assert math.isfinite(r.metrics["surface_settling_s1"][0])  # the first subsystem is fine
 
@@ -114,27 +114,28 @@ def test_asmcbf_rejects_the_thesis_disturbances(asmcbf_runs, adaptation):
 
 
 def test_asmcbf_oracle_estimate_tracks_the_injected_sinusoid(asmcbf_runs):
-    """oracle (non-causal): RMS(d1_hat - 0.61 sin 10t) over 5–10 s < 5 % of RMS(0.61 sin 10t)
-    (measured 9.5e-6 relative)."""
+    """oracle (non-causal): RMS(d1_hat - 0.61 sin 10t) over 5–10 s < 1e-4 of RMS(0.61 sin 10t)
+    (measured 9.5e-6 relative, 2026-12-16; the bound was 5 %)."""
     est, ref = _d1_window(asmcbf_runs["oracle"])
     rms_ref = np.sqrt(np.mean(ref**2))
     assert rms_ref == pytest.approx(0.61 / math.sqrt(2), rel=5e-3)  # 7.96 periods
-    assert np.sqrt(np.mean((est - ref) ** 2)) < 0.05 * rms_ref
+    assert np.sqrt(np.mean((est - ref) ** 2)) < 1e-4 * rms_ref
     assert asmcbf_runs["oracle"].controllers[0].non_causal
 
 
 def test_asmcbf_leakage_estimate_stays_near_zero(asmcbf_runs):
-    """leakage (implementable): RMS(d1_hat) over 5–10 s < 1 % of RMS(0.61 sin 10t) (measured
-    1.4e-4 relative): the sign() term does the rejecting, fig. 5.13 needs the oracle form."""
+    """leakage (implementable): RMS(d1_hat) over 5–10 s < 1.5e-3 of RMS(0.61 sin 10t)
+    (measured 1.35e-4 relative, 2026-12-16): the sign() term does the rejecting, fig. 5.13
+    needs the oracle form."""
     est, ref = _d1_window(asmcbf_runs["leakage"])
-    assert np.sqrt(np.mean(est**2)) < 0.01 * np.sqrt(np.mean(ref**2))
+    assert np.sqrt(np.mean(est**2)) < 1.5e-3 * np.sqrt(np.mean(ref**2))
 
 
 def test_chattering_is_reduced_by_sat_and_tanh():
     """asmc_bf, sampled at T_s = 1 ms (h = 1 ms), thesis disturbances, nonzero IC: sat/tanh
-    with width 0.01 cut TV(v2) by more than 100x against sign and settle within 1.25x of
+    with width 0.01 cut TV(v2) by more than 100x against sign and settle within 1.1x of
     sign's settling time (measured: TV 22172 sign, 78.3 sat, 78.1 tanh; settling 4.286 s,
-    4.334 s, 4.335 s)."""
+    4.334 s, 4.335 s: ratio 1.011)."""
     m = Model(FreeLink(), "thesis")
     x0 = m.initial_state([0.5, -0.4, 0.3, 0.0, 0.2, 0.0])
     g = case("asmcbf_fl_1").gains
@@ -150,7 +151,7 @@ def test_chattering_is_reduced_by_sat_and_tanh():
         met = res[kind]
         assert met["chattering_tv_v2"][0] < 0.01 * ref["chattering_tv_v2"][0], kind
         assert met["settled"][0] == 1.0, kind
-        assert met["settling_s"][0] <= 1.25 * ref["settling_s"][0], kind
+        assert met["settling_s"][0] <= 1.1 * ref["settling_s"][0], kind
         assert met["final_norm"][0] < 1e-2, kind
 
 
@@ -160,14 +161,14 @@ def test_chattering_is_reduced_by_sat_and_tanh():
 @pytest.mark.parametrize("mapping", ["positional", "chart"])
 def test_sigma_process_stabilizes_the_chained_form_from_the_thesis_ics(mapping):
     """The seven thesis ICs (each through its own plant's chart or positionally) reach
-    ||x||_inf < 1e-2 by 25 s at chained fidelity."""
+    ||x||_inf < 4e-9 by 25 s at chained fidelity (measured at most 3.7e-10, 2026-12-16)."""
     for plant_name in ("ppr", "free_link"):
         cs = [c for c in CASES if c.plant == plant_name]
         m = Model(make_plant(plant_name), "chained")
         x0 = m.initial_state(np.array([c.ic for c in cs], float), mapping)
         r = simulate(m, SigmaProcess(), x0, horizon=25.0, dt=H, store_trajectory=False)
         assert r.status == ("ok",) * len(cs)
-        assert np.all(r.metrics["final_norm"] < 1e-2), (plant_name, r.metrics["final_norm"])
+        assert np.all(r.metrics["final_norm"] < 4e-9), (plant_name, r.metrics["final_norm"])
 
 
 @pytest.mark.parametrize("ic", [
@@ -192,7 +193,7 @@ def test_sigma_process_uses_phase_zero_when_x1_starts_at_zero(ic):
     s = x2 + sp.lam * x1
     assert abs(x1 - 1.0) < 0.05 and abs(x2) < 0.05  # x1* = c sgn(x1(0)) = +1 (sgn(0) = +1)
     assert x1 * (x1 + s / (sp.k - sp.lam)) > sp.eps**2
-    assert r.metrics["final_norm"][0] < 1e-2
+    assert r.metrics["final_norm"][0] < 4e-9  # measured at most 3.7e-10 (2026-12-16)
     assert np.isnan(r.channel("w")).all()
 
 

@@ -330,7 +330,7 @@ def test_thesis_yaml_drives_the_thesis_system_5_16():
                     method="DOP853").y
     x = np.stack([r.channel(f"x{i}") for i in range(1, 7)])
     assert np.abs(x).max() > 0.1  # the disturbances moved the state
-    assert_allclose(x, ref, rtol=0, atol=1.5e-10)  # measured 2026-12-16 07:20: 1.46e-11
+    assert_allclose(x, ref, rtol=0, atol=1.5e-10)  # measured 2026-12-16 07:29: 1.46e-11
 
 
 def test_bias_and_none_yaml():

@@ -447,6 +447,6 @@ def test_velocity_terms_h_match_the_lagrangian(name):
         worst_h = max(worst_h, np.abs(h_code - h_ref).max() / max(1.0, np.abs(h_ref).max()))
         acc_ref = np.linalg.solve(m_ref, np.array(num_q(qq, ff), dtype=float).ravel() - h_ref)
         assert_allclose(plant.accelerations(qq, dd, ff), acc_ref, rtol=5e-14, atol=5e-14)
-    # measured 2026-12-16 07:40: worst h error 7.1e-16 (relative to max(1, |h|)), worst
+    # measured 2026-12-16 07:31: worst h error 7.1e-16 (relative to max(1, |h|)), worst
     # acceleration error 4.6e-15 (relative to |q''| + 1); the bounds are about 10x those
     assert worst_h < 1e-14, worst_h
