@@ -144,8 +144,9 @@ def run_job(cfg: DictConfig) -> dict:
         return {"run_id": None, "status": None, "action": "error", "message": str(exc)}
 
 
-#: what Hydra writes into a single run's output directory before the task runs
-_HYDRA_FILES = (".hydra/config.yaml", ".hydra/hydra.yaml", ".hydra/overrides.yaml", ".hydra")
+#: what Hydra writes into a single run's output directory before the task runs (and the
+#: job's log, ``<hydra.job.name>.log``)
+_HYDRA_FILES = (".hydra/config.yaml", ".hydra/hydra.yaml", ".hydra/overrides.yaml")
 
 
 def _remove_run_dir(hydra_cfg) -> None:
@@ -156,16 +157,14 @@ def _remove_run_dir(hydra_cfg) -> None:
     from pathlib import Path
 
     out = Path(hydra_cfg.runtime.output_dir)
-    cwd = Path.cwd().resolve()
-    for name in (*_HYDRA_FILES[:-1], f"{hydra_cfg.job.name}.log", _HYDRA_FILES[-1]):
-        p = out / name
-        try:
-            p.rmdir() if p.is_dir() else p.unlink(missing_ok=True)
-        except OSError:
-            return
+    cwd = Path(hydra_cfg.runtime.cwd).resolve()  # where nhstab-run started (hydra.job.chdir)
     try:
+        for name in (*_HYDRA_FILES, f"{hydra_cfg.job.name}.log"):
+            (out / name).unlink(missing_ok=True)
+        if (out / ".hydra").is_dir():
+            (out / ".hydra").rmdir()
         out.rmdir()
-    except OSError:
+    except OSError:  # something else is in there
         return
     for d in out.parents:
         if cwd not in d.resolve().parents:  # the working directory and above stay
