@@ -208,3 +208,27 @@ def test_reproduce_ctrl_c_then_resume(tmp_path):
            "--fidelity", "thesis,chained", "--horizon", "5"]
     kill_then_resume(cmd, tmp_path, root, n_runs=22, kill_at=1, timeout=300,
                      sig=signal.SIGINT, resumed="({todo} run, {done} already stored)")
+
+
+def test_console_scripts_report_ctrl_c_while_importing(monkeypatch, capsys):
+    """The console scripts (pyproject.toml) import their command only in runner.entry, so
+    Ctrl-C in the first seconds, while Hydra and numba load, is one line and exit 130."""
+    import importlib
+    import tomllib
+    from pathlib import Path
+
+    import runner.entry
+
+    scripts = tomllib.loads((Path(runner.__file__).parent.parent / "pyproject.toml")
+                            .read_text())["project"]["scripts"]
+    assert scripts == {"nhstab": "runner.entry:nhstab", "nhstab-run": "runner.entry:nhstab_run"}
+
+    def interrupted(name):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(importlib, "import_module", interrupted)
+    for prog, entry in (("nhstab", runner.entry.nhstab), ("nhstab-run", runner.entry.nhstab_run)):
+        with pytest.raises(SystemExit) as exc:
+            entry()
+        assert exc.value.code == 130
+        assert capsys.readouterr().err == f"{prog}: interrupted; nothing was run\n"
