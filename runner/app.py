@@ -69,8 +69,10 @@ __all__ = ["main", "hydra_app", "run_job", "sweep_summary"]
 log = logging.getLogger("nhstab")
 #: the logger of the one line each job of a sweep logs (see :class:`ConsoleHandler`)
 JOB_LOGGER = "nhstab.job"
-#: Hydra's basic launcher logs "#N : overrides" before each job
-_HYDRA_JOB_LOGGERS = (JOB_LOGGER, "hydra._internal.core_plugins.basic_launcher")
+#: Hydra's launchers log "#N : overrides" for each job
+_LAUNCHER_LOGGERS = ("hydra._internal.core_plugins.basic_launcher",
+                     "hydra_plugins.hydra_joblib_launcher._core",
+                     "hydra_plugins.hydra_submitit_launcher.submitit_launcher")
 register()
 
 PROG = "nhstab-run"
@@ -682,7 +684,9 @@ class ConsoleHandler(logging.StreamHandler):
     """
 
     def filter(self, record: logging.LogRecord) -> bool:
-        if (record.name in _HYDRA_JOB_LOGGERS and record.levelno <= logging.INFO
+        per_job = record.name == JOB_LOGGER or (
+            record.name in _LAUNCHER_LOGGERS and record.getMessage().lstrip().startswith("#"))
+        if (per_job and record.levelno <= logging.INFO
                 and not logging.getLogger(JOB_LOGGER).isEnabledFor(logging.DEBUG)):
             return False
         return bool(super().filter(record))

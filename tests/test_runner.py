@@ -319,7 +319,7 @@ def test_sweep_console_on_a_terminal(tmp_path, warm):
     assert code == 0, screen
     pieces = re.split(r"[\r\n]+", screen)
     assert any(re.match(r"sweep: 100%\|.*\| 3/3 ", p) for p in pieces), screen
-    assert "ran (ok)" not in screen and "#0 :" not in screen and "[HYDRA]" not in screen
+    assert "ran (ok)" not in screen and "#0 :" not in screen
     assert "3 ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped" in screen
     logs = sorted((tmp_path / "multirun").glob("*/app.log"))
     assert len(logs) == 3 and all(re.search(r"\[nhstab\.job\]\[INFO\] - run [0-9a-f]{16}: "
