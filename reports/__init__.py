@@ -7,14 +7,24 @@ Public API (the ``nhstab report`` and ``nhstab reproduce`` commands call these):
 
 - :func:`select_runs` (store, *, sweep, where, run_ids) -> list of run ids
 - :func:`build_report` (store, run_ids, *, title, command, out_path, sweep_id, options) -> Path
+- :func:`build_compare_report` (store, [(name, run_ids), (name, run_ids)], *, title, command,
+  out_path, options) -> Path: two selections side by side
+- :mod:`reports.comparison`: groups of a sweep and their comparison rows;
+  :func:`reports.stats.clopper_pearson`: the interval of a success rate
 - :mod:`reports.reproduction`: :func:`~reports.reproduction.verdict`,
   :func:`~reports.reproduction.reproduction_table`, :func:`~reports.reproduction.write_table`
 - :func:`build_reproduction_report` (store, table, run_ids, *, command, out_path) -> Path
 - :mod:`reports.figures`: the SVG figure functions
 """
 
-from . import figures, reproduction
-from .html import ReportOptions, build_report, build_reproduction_report, select_runs
+from . import comparison, figures, reproduction, stats
+from .html import (
+    ReportOptions,
+    build_compare_report,
+    build_report,
+    build_reproduction_report,
+    select_runs,
+)
 
-__all__ = ["build_report", "build_reproduction_report", "select_runs", "ReportOptions",
-           "figures", "reproduction"]
+__all__ = ["build_report", "build_compare_report", "build_reproduction_report", "select_runs",
+           "ReportOptions", "figures", "reproduction", "comparison", "stats"]

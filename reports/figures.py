@@ -48,6 +48,7 @@ __all__ = [
     "THESIS_FIGURES", "OUTCOMES", "STATE_CHANNELS", "outcome", "outcomes", "norm_inf",
     "states_figure", "inputs_figure", "surfaces_figure", "disturbance_figure", "overlay_figure",
     "arm_figure", "settling_histogram", "success_rate_figure", "roa_scatter", "to_svg",
+    "group_color", "settling_ecdf", "success_interval_figure", "roa_panels", "band_figure",
 ]
 
 #: thesis figure numbers per case preset (technical notes §4) and figure kind
@@ -815,3 +816,214 @@ def _ic_label(col: str) -> str:
     name = col.removeprefix("ic_")
     unit = _IC_UNITS.get(name)
     return f"initial {_label(name)} ({unit})" if col.startswith("ic_") and unit else col
+
+
+# --------------------------------------------------------------------------------------------
+# Sweeps split by group (issue 16): every group on its own, on shared axes
+# --------------------------------------------------------------------------------------------
+def group_color(i: int) -> str:
+    """The colour of the i-th group, the same in every figure of a page."""
+    return _COLORS[i % len(_COLORS)]
+
+
+def settling_ecdf(groups: Sequence[tuple[str, np.ndarray, int]], *,
+                  xlim: tuple[float, float] | None = None, title: str | None = None) -> str:
+    """Empirical distribution of settling times per group, on shared axes.
+
+    For a group of n runs with settling times t₍₁₎ ≤ … ≤ t₍ₖ₎ of its k settled runs, the step
+    curve is F(t) = #{i : t₍ᵢ₎ ≤ t} / n: the share of *all* the group's runs settled by time t
+    (settling time as in technical notes §6). A run that did not settle has no time; it keeps the
+    curve below 1, which ends at the group's success rate k / n.
+
+    Parameters
+    ----------
+    groups : sequence of (label, settling times of the settled runs, n)
+        One entry per group, in display order.
+    xlim : (float, float), optional
+        Time axis (shared by several figures); default 0 to the largest time.
+    title : str, optional
+
+    Returns
+    -------
+    str
+        SVG document.
+    """
+    if not groups:
+        raise ValueError("settling_ecdf: no groups given")
+    with _style():
+        fig = _new_figure(_WIDTH, 2.9)
+        ax = fig.subplots()
+        t_max = max((float(np.max(s)) for _, s, _ in groups if len(s)), default=1.0)
+        hi = xlim[1] if xlim else max(t_max * 1.05, 1e-9)
+        for i, (lab, st, n) in enumerate(groups):
+            st = np.sort(np.asarray(st, dtype=float))
+            k = len(st)
+            xs = np.concatenate([[0.0], st, [hi]])
+            ys = np.concatenate([[0.0], np.arange(1, k + 1) / max(n, 1), [k / max(n, 1)]])
+            ax.step(xs, 100 * ys, where="post", color=group_color(i),
+                    ls=_LINESTYLES[i // len(_COLORS) % 4],
+                    label=f"{lab}: {k} of {n} settled")
+        ax.set_xlim(*(xlim or (0.0, hi)))
+        ax.set_ylim(0, 102)
+        ax.set_xlabel("settling time t (s)")
+        ax.set_ylabel("runs settled by t (%)")
+        _title(ax, "Settling time by group: share of each group's runs settled by t")
+        fig.legend(loc="outside lower center", ncols=_legend_cols([g[0] + " 00 of 000 settled"
+                                                                   for g in groups]))
+        if title:
+            fig.suptitle(title, fontsize=9)
+        return to_svg(fig)
+
+
+def success_interval_figure(frame: pd.DataFrame, *, title: str | None = None) -> str:
+    """Success rate per group with its 95 % interval (columns of
+    :func:`reports.comparison.comparison_frame`: ``group``, ``settled``, ``n``,
+    ``success_rate``, ``ci_low``, ``ci_high``; Clopper–Pearson, :mod:`reports.stats`).
+
+    Returns
+    -------
+    str
+        SVG document.
+    """
+    if frame.empty:
+        raise ValueError("success_interval_figure: no groups given")
+    labels = [str(g) for g in frame["group"]]
+    rate = 100 * frame["success_rate"].to_numpy(dtype=float)
+    lo = 100 * frame["ci_low"].to_numpy(dtype=float)
+    hi = 100 * frame["ci_high"].to_numpy(dtype=float)
+    with _style():
+        fig = _new_figure(_WIDTH, 0.9 + 0.3 * len(labels))
+        ax = fig.subplots()
+        y = np.arange(len(labels))
+        ax.barh(y, rate, color=[group_color(i) for i in range(len(labels))], alpha=0.55)
+        ax.errorbar(rate, y, xerr=[rate - lo, hi - rate], fmt="none", ecolor="#222222",
+                    elinewidth=1.0, capsize=3)
+        ax.set_yticks(y, labels)
+        ax.invert_yaxis()
+        for yi, r, a, b, k, n in zip(y, rate, lo, hi, frame["settled"], frame["n"],
+                                     strict=True):
+            ax.annotate(f"{r:.0f}% ({k} of {n}; 95% CI {a:.0f}–{b:.0f}%)", (b, yi),
+                        xytext=(4, 0), textcoords="offset points", va="center", fontsize=7)
+        ax.set_xlim(0, 160)
+        ax.xaxis.set_major_locator(FixedLocator([0, 25, 50, 75, 100]))
+        ax.set_xlabel("runs that settled (%), with the exact (Clopper–Pearson) 95% interval")
+        _title(ax, "Success rate by group")
+        ax.grid(axis="y", visible=False)
+        if title:
+            fig.suptitle(title, fontsize=9)
+        return to_svg(fig)
+
+
+def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
+               order: Sequence[str] | None = None, ncols: int = 3,
+               lims: tuple[tuple[float, float], tuple[float, float]] | None = None,
+               title: str | None = None) -> str:
+    """Region of attraction per group: one panel per group on the same axes, each run marked by
+    its outcome, so two laws from the same initial conditions never hide each other.
+
+    Parameters
+    ----------
+    runs : pandas.DataFrame
+        Runs table (``status``, ``settled``, ``x``, ``y``).
+    labels : pandas.Series
+        Each run's group label, aligned with ``runs``.
+    x, y : str
+        Initial-condition columns (e.g. ``ic_x``, ``ic_theta``).
+    order : sequence of str, optional
+        Groups in panel order (default: first appearance).
+    ncols : int
+        Panels per row.
+    lims : ((x0, x1), (y0, y1)), optional
+        Axis limits (shared by several figures); default the runs' range.
+    title : str, optional
+
+    Returns
+    -------
+    str
+        SVG document.
+    """
+    for c in (x, y):
+        if c not in runs.columns:
+            raise ValueError(f"roa_panels: no column {c!r} in the runs table")
+    order = list(order) if order is not None else list(dict.fromkeys(labels))
+    out = outcomes(runs)
+    xs_all = runs[x].to_numpy(dtype=float)
+    ys_all = runs[y].to_numpy(dtype=float)
+    if lims is None:
+        pad = lambda a: (0.05 * (np.nanmax(a) - np.nanmin(a)) or 0.5)  # noqa: E731
+        lims = ((np.nanmin(xs_all) - pad(xs_all), np.nanmax(xs_all) + pad(xs_all)),
+                (np.nanmin(ys_all) - pad(ys_all), np.nanmax(ys_all) + pad(ys_all)))
+    ncols = max(1, min(ncols, len(order)))
+    nrows = math.ceil(len(order) / ncols)
+    width = _WIDTH if ncols > 1 else _WIDTH * 0.6
+    with _style():
+        fig = _new_figure(width, 0.5 + 2.3 * nrows)
+        axs = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False, sharex=True,
+                                         sharey=True)).ravel()
+        seen = set()
+        for i, (ax, g) in enumerate(zip(axs, order, strict=False)):
+            in_g = (labels == g).to_numpy()
+            for o in OUTCOMES:
+                sel = in_g & (out == o).to_numpy()
+                if sel.any():
+                    col, mk = _OUTCOME_STYLE[o]
+                    ax.scatter(xs_all[sel], ys_all[sel], s=10, c=col, marker=mk, linewidths=0.3,
+                               label=o if o not in seen else None)
+                    seen.add(o)
+            k = int((in_g & (out == "settled").to_numpy()).sum())
+            _title(ax, f"{_panel_letter(i)} {g}: {k} of {int(in_g.sum())} settled")
+            ax.set_xlim(*lims[0])
+            ax.set_ylim(*lims[1])
+            ax.xaxis.set_major_locator(MaxNLocator(4))
+            ax.yaxis.set_major_locator(MaxNLocator(4))
+        for ax in axs[len(order):]:
+            ax.set_visible(False)
+        for k, ax in enumerate(axs[: len(order)]):
+            if k % ncols == 0:
+                ax.set_ylabel(_ic_label(y))
+            if k + ncols >= len(order):
+                ax.set_xlabel(_ic_label(x))
+        fig.legend(loc="outside lower center", ncols=len(OUTCOMES))
+        if title:
+            fig.suptitle(title, fontsize=9)
+        return to_svg(fig)
+
+
+def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None,
+                channels: Sequence[str] = ("norm_inf", "v1", "v2"),
+                title: str | None = None) -> str:
+    """Median and 10–90 % band per group against time, one panel per channel.
+
+    ``bands`` is :func:`reports.comparison.trajectory_bands`: per group and time bin the
+    quantiles ``<channel>_q10``, ``_q50``, ``_q90`` over the group's runs (computed in the
+    store by DuckDB). ‖x‖∞ (notes §6) is drawn on a log scale.
+
+    Returns
+    -------
+    str
+        SVG document.
+    """
+    if bands.empty:
+        raise ValueError("band_figure: no bands given")
+    order = list(order) if order is not None else list(dict.fromkeys(bands["group"]))
+    channels = [c for c in channels if f"{c}_q50" in bands.columns]
+    with _style():
+        fig, axs = _figure(1, len(channels), height=2.7)
+        for j, (ax, ch) in enumerate(zip(axs, channels, strict=True)):
+            for i, g in enumerate(order):
+                b = bands[bands["group"] == g]
+                if b.empty:
+                    continue
+                t = b["t"].to_numpy(dtype=float)
+                lo, med, hi = (b[f"{ch}_{q}"].to_numpy(dtype=float)
+                               for q in ("q10", "q50", "q90"))
+                if ch == "norm_inf":
+                    lo, med, hi = (np.where(a > 0, a, np.nan) for a in (lo, med, hi))
+                ax.fill_between(t, lo, hi, color=group_color(i), alpha=0.18, linewidth=0)
+                ax.plot(t, med, color=group_color(i), lw=1.1, label=g if j == 0 else None)
+            if ch == "norm_inf":
+                _log_axis(ax, "log")
+            _title(ax, f"{_panel_letter(j)} {_label(ch)}: median, 10–90%")
+            ax.set_ylabel(_ylabel(ch))
+        fig.legend(loc="outside lower center", ncols=_legend_cols(order))
+        return _finish(axs, fig, title)

@@ -21,6 +21,8 @@ Which figures a comparison report shows depends on what the runs have
 
 from __future__ import annotations
 
+import base64
+import gzip
 import json
 import math
 import os
@@ -39,19 +41,25 @@ from markupsafe import Markup
 
 import nhstab
 
+from . import comparison as C
 from . import figures as F
 from .reproduction import ADDED_LAWS, summary_lines
 from .tables import (
+    SETTLING_COLUMNS,
+    Cell,
+    Table,
+    cell,
     config_columns,
     format_value,
     frame_table,
     label,
+    summary_keys,
     summary_table,
     varying_columns,
 )
 
-__all__ = ["build_report", "build_reproduction_report", "select_runs", "ReportOptions",
-           "inline_svg", "render_provenance"]
+__all__ = ["build_report", "build_compare_report", "build_reproduction_report", "select_runs",
+           "ReportOptions", "inline_svg", "render_provenance", "provenance_groups"]
 
 #: provenance columns of a run, shown in the report when the store has them
 _RUN_PROVENANCE = ("nhstab_version", "version", "source_hash", "git_sha", "git_dirty",
@@ -81,12 +89,15 @@ class ReportOptions:
         Instants drawn in the arm sketch (default 5).
     histogram_bins : int
         Bins of the settling-time histogram (default 20).
-    group_by : str or None
-        Column of the success-rate figure (default: the first varying one of controller,
-        fidelity, plant, case, ...).
+    group_by : sequence of str, str or None
+        Columns the sweep statistics group the runs by (``"controller,fidelity"`` or a list;
+        ``[]``: one group of all runs). Default: the keys the selection varies other than
+        initial conditions and seeds (:func:`reports.comparison.group_keys`).
     roa_axes : (str, str) or None
-        Two columns for the region-of-attraction scatter (default: the two ``ic_*`` columns
+        Two columns for the region-of-attraction panels (default: the two ``ic_*`` columns
         with the most distinct values).
+    page_size : int
+        Rows per page of a sweep's per-run table (default 50).
     """
 
     sweep_threshold: int = 12
@@ -94,8 +105,9 @@ class ReportOptions:
     max_points: int = 600
     arm_instants: int = 5
     histogram_bins: int = 20
-    group_by: str | None = None
+    group_by: tuple[str, ...] | None = None
     roa_axes: tuple[str, str] | None = None
+    page_size: int = 50
 
     @classmethod
     def from_mapping(cls, options: Mapping | ReportOptions | None) -> ReportOptions:
@@ -113,16 +125,16 @@ class ReportOptions:
                              f" (known: {', '.join(sorted(known))})")
         kw = dict(options)
         for key in ("sweep_threshold", "detail_runs", "max_points", "arm_instants",
-                    "histogram_bins"):
+                    "histogram_bins", "page_size"):
             if key in kw:
                 v = kw[key]
                 if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
                     raise ValueError(f"report option {key} must be an integer >= 0, got {v!r}")
                 kw[key] = int(v)
-        if "group_by" in kw and kw["group_by"] is not None and not isinstance(kw["group_by"],
-                                                                              str):
-            raise ValueError(f"report option group_by must be a column name, got"
-                             f" {kw['group_by']!r}")
+        if kw.get("group_by") is not None:
+            kw["group_by"] = _group_by(kw["group_by"])
+        if kw.get("page_size", 1) < 1:
+            raise ValueError(f"report option page_size must be >= 1, got {kw['page_size']!r}")
         if kw.get("roa_axes") is not None:
             ax = kw["roa_axes"]
             if (isinstance(ax, str) or not isinstance(ax, Sequence) or len(ax) != 2
@@ -130,6 +142,16 @@ class ReportOptions:
                 raise ValueError(f"report option roa_axes must be two column names, got {ax!r}")
             kw["roa_axes"] = (ax[0], ax[1])
         return cls(**kw)
+
+
+def _group_by(v) -> tuple[str, ...]:
+    """``"controller, fidelity"`` or ``["controller", "fidelity"]`` -> a tuple of names."""
+    if isinstance(v, str):
+        return tuple(p.strip() for p in v.split(",") if p.strip())
+    if isinstance(v, Sequence) and all(isinstance(p, str) and p.strip() for p in v):
+        return tuple(p.strip() for p in v)
+    raise ValueError(f"report option group_by must be column names (a list, or one string"
+                     f" separated by commas), got {v!r}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -241,8 +263,22 @@ def _git_sha() -> str:
     return sha + ("+dirty" if dirty else "") if sha else "unknown (not a git checkout)"
 
 
+def provenance_groups(runs: pd.DataFrame) -> Table:
+    """Each distinct stored provenance (version, source hash, git SHA, dirty flag) of the
+    runs with its run count, most runs first (the per-run ids are in the runs table)."""
+    cols = [c for c in _RUN_PROVENANCE if c in runs.columns and c != "experiment_hash"]
+    if not cols:
+        df = pd.DataFrame({"runs": [len(runs)]})
+    else:
+        keyed = runs[cols].astype(object).where(runs[cols].notna(), "—").astype(str)
+        df = (keyed.groupby(cols, sort=True, dropna=False).size().rename("runs")
+              .reset_index().sort_values("runs", ascending=False, kind="stable"))
+    keys = [*cols, "runs"]
+    return frame_table(df.reset_index(drop=True), keys, labels=[label(k) for k in keys])
+
+
 def render_provenance(command: str, runs: pd.DataFrame, *, sweep_id: str | None = None,
-                      extra: Sequence[str] = ()) -> dict[str, Any]:
+                      extra: Sequence[str] = (), grouped: bool = False) -> dict[str, Any]:
     """The provenance block: package version, source hash, git SHA, command, runs' ids.
 
     Parameters
@@ -255,23 +291,36 @@ def render_provenance(command: str, runs: pd.DataFrame, *, sweep_id: str | None 
         The sweep the runs come from.
     extra : sequence of str
         Further columns to list beside each id (e.g. case, fidelity).
+    grouped : bool
+        List each distinct stored provenance once with its run count
+        (:func:`provenance_groups`) instead of one row per run.
 
     Returns
     -------
     dict
         Template context.
     """
-    cols = [c for c in extra if c in runs.columns]
-    cols += [c for c in _RUN_PROVENANCE if c in runs.columns and c not in cols]
-    keys = ["run_id", *cols]
-    return {
+    out = {
         "nhstab_version": nhstab.__version__,
         "source_hash": nhstab.source_hash(),
         "git_sha": _git_sha(),
         "command": command,
         "sweep_id": sweep_id,
-        "runs": frame_table(runs, keys, labels=[label(k) for k in keys]),
+        "n_runs": len(runs),
     }
+    if grouped:
+        return {**out, "runs": provenance_groups(runs),
+                "caption": "Code that produced the runs: each distinct stored provenance and"
+                " its number of runs",
+                "note": "The code the runs were stored with, each distinct version, source hash"
+                " and git SHA once with its number of runs (each run's id is in the runs table"
+                " and its download):"}
+    cols = [c for c in extra if c in runs.columns]
+    cols += [c for c in _RUN_PROVENANCE if c in runs.columns and c not in cols]
+    keys = ["run_id", *cols]
+    return {**out, "runs": frame_table(runs, keys, labels=[label(k) for k in keys]),
+            "caption": "Stored runs and their provenance",
+            "note": "Each run's id and the code that produced it, as stored with the run:"}
 
 
 # --------------------------------------------------------------------------------------------
@@ -550,14 +599,6 @@ def _detail_sections(runs, trajs, opts, figs) -> list[_Section]:
     return out
 
 
-def _auto_group(runs: pd.DataFrame, vary: Sequence[str]) -> str | None:
-    small = [c for c in vary if 2 <= runs[c].astype(str).nunique() <= 20]
-    for c in _GROUP_PREFERENCE:
-        if c in small:
-            return c
-    return small[0] if small else None
-
-
 def _auto_roa(runs: pd.DataFrame) -> tuple[str, str] | None:
     cand = [(runs[c].nunique(), -i, c) for i, c in enumerate(_IC_COLUMNS)
             if c in runs.columns and runs[c].nunique() > 1]
@@ -565,36 +606,165 @@ def _auto_roa(runs: pd.DataFrame) -> tuple[str, str] | None:
     return (cand[0][2], cand[1][2]) if len(cand) >= 2 else None
 
 
-def _sweep_sections(runs, opts, figs) -> list[_Section]:
-    sec = _Section("sweep", "Sweep statistics",
-                   note=f"{len(runs)} runs: figures from the runs table alone (no trajectories"
-                   " are loaded). A run that did not settle has no settling time; it is"
-                   " counted among the outcomes, never as a number.")
-    sec.figures.append(figs.make(F.settling_histogram(runs, bins=opts.histogram_bins),
-                                 "Settling times of the settled runs, and every run's outcome."))
-    vary = varying_columns(runs)
-    by = opts.group_by or _auto_group(runs, vary)
-    if by is not None:
-        if by not in runs.columns:
-            raise ValueError(f"report option group_by = {by!r}: no such column in the runs")
-        sec.figures.append(figs.make(F.success_rate_figure(runs, by),
-                                     f"Share of runs that settled, by {by}."))
-    else:
-        sec.skipped.append("success rate by group: no configuration column varies over a few"
-                           " values.")
-    axes = opts.roa_axes or _auto_roa(runs)
+@dataclass
+class _Grouped:
+    """One selection split into groups: keys, each run's label, the comparison rows."""
+
+    runs: pd.DataFrame
+    keys: list[str]
+    labels: pd.Series
+    frame: pd.DataFrame
+
+    @property
+    def order(self) -> list[str]:
+        return list(self.frame["group"])
+
+    def settling(self) -> list[tuple[str, np.ndarray, int]]:
+        ok = (F.outcomes(self.runs) == "settled").to_numpy()
+        st = self.runs["settling_s"].to_numpy(dtype=float)
+        out = []
+        for g in self.order:
+            sel = (self.labels == g).to_numpy()
+            v = st[sel & ok]
+            out.append((g, v[np.isfinite(v)], int(sel.sum())))
+        return out
+
+
+def _grouped(runs: pd.DataFrame, opts: ReportOptions) -> _Grouped:
+    keys = C.group_keys(runs, opts.group_by)
+    return _Grouped(runs, keys, C.group_labels(runs, keys), C.comparison_frame(runs, keys))
+
+
+def _pct(v: float) -> str:
+    return "—" if not np.isfinite(v) else f"{100 * v:.1f}%"
+
+
+#: comparison-table columns after the group keys: (frame column, header)
+_COMPARISON_COLUMNS = (
+    ("n", "n"), ("settled", "settled"), ("success_rate", "success rate"),
+    ("ci", "95% interval"), ("settling_median", "settling median (s)"),
+    ("settling_iqr", "settling IQR (s)"), ("settling_p95", "settling p95 (s)"),
+    ("max_abs_theta_deg_median", "max |θ| median (deg)"),
+    ("max_abs_theta_deg_max", "max |θ| worst (deg)"), ("peak_v1_median", "peak |v₁| median"),
+    ("peak_v2_median", "peak |v₂| median"), ("peak_force_median", "peak force median (N)"),
+    ("peak_force_max", "peak force worst (N)"), ("chattering_tv_v2_median", "TV(v₂) median"),
+)
+
+
+def _comparison_table(frame: pd.DataFrame, keys: Sequence[str], *,
+                      highlight: Mapping[tuple[str, str], str] | None = None) -> Table:
+    """The comparison table's cells: group keys, counts, success rate with its interval,
+    settling statistics, per-run peaks (columns that are NaN for every group left out; an
+    outcome other than settled / not settled shown when some run had it)."""
+    cols = [(k, label(k)) for k in keys] if keys else [("group", "group")]
+    for name, head in _COMPARISON_COLUMNS:
+        if name == "settled":
+            cols.append((name, head))
+            cols += [(o, o) for o in F.OUTCOMES[1:] if o in frame and
+                     (o == "not settled" or frame[o].sum() > 0)]
+            continue
+        if name == "ci" or name in frame.columns and frame[name].notna().any():
+            cols.append((name, head))
+    rows = []
+    hl = highlight or {}
+    for _, r in frame.iterrows():
+        cells = []
+        for name, _head in cols:
+            if name == "success_rate":
+                c = Cell(_pct(r[name]), repr(float(r[name])), "num")
+            elif name == "ci":
+                c = Cell(f"{_pct(r['ci_low'])} – {_pct(r['ci_high'])}",
+                         repr(float(r["ci_low"])), "num")
+            elif name.startswith("settling_") and not np.isfinite(r[name]):
+                c = Cell("none settled", "", "ns")
+            else:
+                c = cell(name, r[name])
+            cls = hl.get((str(r["group"]), name))
+            if cls:
+                c = Cell(c.text, c.value, f"{c.cls} {cls}".strip())
+            cells.append(c)
+        rows.append(tuple(cells))
+    numeric = tuple(n not in (*keys, "group") for n, _ in cols)
+    return Table(tuple(n for n, _ in cols), tuple(h for _, h in cols), tuple(rows), numeric)
+
+
+def _group_sections(g: _Grouped, store, opts: ReportOptions, figs: _Figures, *,
+                    suffix: str = "", xlim=None, roa_lims=None) -> list[_Section]:
+    """Figures of a grouped selection: settling ECDFs, success rates with intervals, region
+    of attraction per group, and (where trajectories are stored) bands per group."""
+    by = ", ".join(g.keys) if g.keys else "nothing (one group of all runs)"
+    sec = _Section(f"groups{suffix}", "Figures by group",
+                   note=f"Runs grouped by {by}; every figure shows each group on its own, on"
+                   " shared axes, in the colours of the comparison table's order. A run that"
+                   " did not settle has no settling time: it keeps its group's curve below"
+                   " 100%, never as a number.")
+    sec.figures.append(figs.make(F.settling_ecdf(g.settling(), xlim=xlim),
+                                 "Share of each group's runs settled by time t (settling time"
+                                 " as in technical notes §6); each curve ends at the group's"
+                                 " success rate."))
+    sec.figures.append(figs.make(F.success_interval_figure(g.frame),
+                                 "Success rate per group with its exact (Clopper–Pearson) 95%"
+                                 " interval."))
+    axes = opts.roa_axes or _auto_roa(g.runs)
     if axes is not None:
         for a in axes:
-            if a not in runs.columns:
+            if a not in g.runs.columns:
                 raise ValueError(f"report option roa_axes: no column {a!r} in the runs")
         sec.figures.append(figs.make(
-            F.roa_scatter(runs, *axes),
-            f"Outcome of each run by its initial {axes[0]} and {axes[1]} (thesis notation"
-            " [x, y, θ, x', y', θ']); the other coordinates may vary too."))
+            F.roa_panels(g.runs, g.labels, *axes, order=g.order, lims=roa_lims),
+            f"Region of attraction per group: outcome of each run by its initial {axes[0]}"
+            f" and {axes[1]} (thesis notation [x, y, θ, x', y', θ']; the other coordinates"
+            " may vary too), one panel per group on the same axes."))
     else:
         sec.skipped.append("region of attraction: fewer than two initial-condition coordinates"
                            " vary.")
+    bands = C.trajectory_bands(store, g.runs, g.labels, max_points=opts.max_points)
+    if not bands.empty:
+        sec.figures.append(figs.make(
+            F.band_figure(bands, order=g.order),
+            "Median (line) and 10–90% band of ‖x‖∞ (log scale) and of the inputs v₁, v₂ per"
+            " group against time, over the group's runs with a stored trajectory (quantiles"
+            " computed by DuckDB in the store; a run that stopped early counts up to its last"
+            " sample)."))
+    else:
+        sec.skipped.append("bands of ‖x‖∞ and of the inputs: no run of the selection has a"
+                           " stored trajectory (sim.store_trajectory=false).")
     return [sec]
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9]+", "-", str(text)).strip("-").lower()[:60] or "runs"
+
+
+def _runs_download(runs: pd.DataFrame, keys: Sequence[str], name: str) -> dict:
+    """The selection's runs table (the per-run table's columns and ``settled``) as gzip CSV in
+    a data URI: embedded once, the download link and the paged table's source.
+
+    Floats are written at full precision (``repr``: they read back exactly), ``inf`` as
+    ``inf`` (a run that did not settle), NaN and missing values as empty fields. Gzip with
+    mtime 0: the same runs give the same bytes.
+    """
+    cols = list(dict.fromkeys([*keys, *(["settled"] if "settled" in runs.columns else [])]))
+    df = runs[cols].copy()
+    for c in df.columns:
+        if df[c].dtype == object:
+            df[c] = df[c].map(lambda v: v if not isinstance(v, list | dict | np.ndarray)
+                              else json.dumps(v if not isinstance(v, np.ndarray)
+                                              else v.tolist()))
+    text = df.to_csv(index=False, na_rep="", lineterminator="\n")
+    data = gzip.compress(text.encode("utf-8"), compresslevel=9, mtime=0)
+    return {"href": "data:application/gzip;base64," + base64.b64encode(data).decode("ascii"),
+            "filename": f"{name}.csv.gz", "bytes": len(data), "rows": len(df)}
+
+
+def _paged_table(runs: pd.DataFrame, keys: Sequence[str]) -> dict:
+    """Header of a per-run table that the page fills, sorts, filters and pages from its
+    embedded download (``paged.js.j2``)."""
+    numeric = [bool(len(runs)) and pd.api.types.is_numeric_dtype(runs[k].dtype)
+               and not pd.api.types.is_bool_dtype(runs[k].dtype) for k in keys]
+    settling = [k in SETTLING_COLUMNS for k in keys]
+    return {"columns": list(keys), "labels": [label(k) for k in keys], "numeric": numeric,
+            "settling": settling, "n": len(runs)}
 
 
 def _constant_config(runs: pd.DataFrame) -> list[tuple[str, str]]:
@@ -670,19 +840,178 @@ def build_report(store, run_ids: Sequence[str], *, title: str, command: str,
     runs = _load_runs(store, run_ids)
     figs = _Figures()
     n = len(runs)
+    extra = [c for c in ("case",) if c in runs.columns and runs[c].notna().any()]
+    ctx: dict[str, Any] = {"title": title, "n_runs": n, "constant": _constant_config(runs),
+                           "provenance": render_provenance(command, runs, sweep_id=sweep_id,
+                                                           grouped=True)}
     if n >= max(opts.sweep_threshold, 1):
-        sections = _sweep_sections(runs, opts, figs)
+        g = _grouped(runs, opts)
+        keys = summary_keys(runs, extra=extra)
+        ctx.update(sweep=_sweep_context(g, keys, title, opts),
+                   sections=_group_sections(g, store, opts, figs), summary=None)
     else:
         trajs = [_trajectory(store, str(r)) for r in runs["run_id"]]
         sections = _overlay_sections(runs, trajs, opts, figs)
         if n <= opts.detail_runs:
             sections += _detail_sections(runs, trajs, opts, figs)
-    extra = [c for c in ("case",) if c in runs.columns and runs[c].notna().any()]
-    html = _env().get_template("report.html.j2").render(
-        title=title, n_runs=n, summary=summary_table(runs, extra=extra),
-        constant=_constant_config(runs), sections=sections,
-        provenance=render_provenance(command, runs, sweep_id=sweep_id))
+        ctx.update(sweep=None, sections=sections, summary=summary_table(runs, extra=extra))
+    html = _env().get_template("report.html.j2").render(**ctx)
     return _write(out_path, html)
+
+
+def _sweep_context(g: _Grouped, keys: Sequence[str], name: str, opts: ReportOptions, *,
+                   highlight=None, suffix: str = "") -> dict:
+    """Template context of one grouped selection: comparison table, group keys, the other
+    keys one could group by, the runs' download and the paged per-run table."""
+    others = C.other_group_keys(g.runs, g.keys)
+    return {"comparison": _comparison_table(g.frame, g.keys, highlight=highlight),
+            "group_keys": g.keys, "other_keys": others, "n_groups": len(g.frame),
+            "download": _runs_download(g.runs, keys, _slug(name) + "-runs"),
+            "paged": _paged_table(g.runs, keys), "page_size": opts.page_size,
+            "suffix": suffix}
+
+
+#: a relative difference of a statistic beyond which the side-by-side view highlights it
+DIFFERENCE_RTOL = 0.10
+
+#: statistics compared between two selections: (frame column, header)
+_DIFF_COLUMNS = (("success_rate", "success rate"), ("settling_median", "settling median (s)"),
+                 ("settling_p95", "settling p95 (s)"),
+                 ("max_abs_theta_deg_max", "max |θ| worst (deg)"),
+                 ("peak_v2_median", "peak |v₂| median"),
+                 ("peak_force_median", "peak force median (N)"))
+
+
+def _differences(fa: pd.DataFrame, fb: pd.DataFrame, names: tuple[str, str]):
+    """Table of the groups both selections have: each statistic in A, in B and B − A.
+
+    A success rate differs when the two 95 % intervals are disjoint; another statistic when
+    it changed by more than :data:`DIFFERENCE_RTOL` of the larger magnitude (or one side has
+    it and the other not). Returns the table and the cells to highlight on each side.
+    """
+    a = fa.set_index("group")
+    b = fb.set_index("group")
+    common = [gr for gr in a.index if gr in b.index]
+    cols = [(c, h) for c, h in _DIFF_COLUMNS if c in a.columns and c in b.columns
+            and (a.loc[common, c].notna().any() or b.loc[common, c].notna().any())]
+    keys = ["group"]
+    labels = ["group"]
+    for c, h in cols:
+        keys += [f"{c}_a", f"{c}_b", f"{c}_delta"]
+        labels += [f"{h}: {names[0]}", f"{h}: {names[1]}", f"{h}: change"]
+    rows, hl = [], {}
+    for gr in common:
+        ra, rb = a.loc[gr], b.loc[gr]
+        cells = [Cell(str(gr), str(gr))]
+        for c, _h in cols:
+            va, vb = float(ra[c]), float(rb[c])
+            if c == "success_rate":
+                differs = ra["ci_high"] < rb["ci_low"] or rb["ci_high"] < ra["ci_low"]
+                ta, tb = Cell(_pct(va), repr(va), "num"), Cell(_pct(vb), repr(vb), "num")
+                d = vb - va
+                td = Cell(f"{100 * d:+.1f} pp", repr(d), "num")
+            else:
+                fa_, fb_ = np.isfinite(va), np.isfinite(vb)
+                big = max(abs(va) if fa_ else 0.0, abs(vb) if fb_ else 0.0)
+                differs = (fa_ != fb_) or (fa_ and fb_ and abs(vb - va) > DIFFERENCE_RTOL * big)
+                ta = cell(c, va) if fa_ else Cell("none", "", "na")
+                tb = cell(c, vb) if fb_ else Cell("none", "", "na")
+                td = (Cell(f"{vb - va:+.4g}", repr(vb - va), "num") if fa_ and fb_
+                      else Cell("—", "", "na"))
+            if differs:
+                td = Cell(td.text, td.value, f"{td.cls} differs")
+                hl[(str(gr), c)] = "differs"
+            cells += [ta, tb, td]
+        rows.append(tuple(cells))
+    numeric = tuple(k != "group" for k in keys)
+    only = ([f"{names[0]} only: {gr}" for gr in a.index if gr not in b.index]
+            + [f"{names[1]} only: {gr}" for gr in b.index if gr not in a.index])
+    return Table(tuple(keys), tuple(labels), tuple(rows), numeric), hl, only
+
+
+def build_compare_report(store, selections: Sequence[tuple[str, Sequence[str]]], *,
+                         title: str, command: str, out_path: str | Path,
+                         options: Mapping | ReportOptions | None = None) -> Path:
+    """Write a report of two selections side by side, differences highlighted.
+
+    Both selections are grouped by the same keys (``group_by``, else the union of the keys
+    each varies, :func:`reports.comparison.group_keys`); a table of the groups they share
+    lists each statistic in both and its change; then each selection's comparison table and
+    figures stand next to each other on shared axes (settling time, region of attraction).
+
+    Parameters
+    ----------
+    store : nhstab.store.Store
+    selections : two (name, run ids) pairs
+        E.g. ``[("sweep A", ids_a), ("fidelity = 'physical'", ids_b)]``.
+    title, command, out_path, options
+        As :func:`build_report`.
+
+    Returns
+    -------
+    pathlib.Path
+        ``out_path``.
+
+    Raises
+    ------
+    ValueError
+        Not two selections, an empty selection, an id not stored, or a bad option.
+    """
+    if len(selections) != 2:
+        raise ValueError(f"compare: need two selections, got {len(selections)}")
+    opts = ReportOptions.from_mapping(options)
+    names = (str(selections[0][0]), str(selections[1][0]))
+    if names[0] == names[1]:
+        names = (names[0] + " (A)", names[1] + " (B)")
+    loaded = []
+    for nm, ids in selections:
+        try:
+            loaded.append(_load_runs(store, ids))
+        except ValueError as exc:
+            raise ValueError(f"selection {nm}: {exc}") from None
+    if opts.group_by is not None:
+        keys = list(opts.group_by)
+    else:
+        keys = list(dict.fromkeys(k for r in loaded for k in C.group_keys(r)))
+    grouped = []
+    for r in loaded:
+        ks = C.group_keys(r, keys)
+        grouped.append(_Grouped(r, ks, C.group_labels(r, ks), C.comparison_frame(r, ks)))
+    both = pd.concat(loaded, ignore_index=True)
+    st = [v for g in grouped for _, v, _ in g.settling() if len(v)]
+    t_max = max((float(np.max(v)) for v in st), default=1.0)
+    xlim = (0.0, t_max * 1.05)
+    axes = opts.roa_axes or _auto_roa(both)
+    roa_lims = None
+    if axes is not None and all(a in both.columns for a in axes):
+        roa_lims = tuple(_padded(both[a].to_numpy(dtype=float)) for a in axes)
+        opts = ReportOptions(**{**{f.name: getattr(opts, f.name) for f in fields(opts)},
+                                "roa_axes": axes})
+    diff, hl, only = _differences(grouped[0].frame, grouped[1].frame, names)
+    figs = _Figures()
+    sides = []
+    for i, (nm, g) in enumerate(zip(names, grouped, strict=True)):
+        extra = [c for c in ("case",) if c in g.runs.columns and g.runs[c].notna().any()]
+        sk = summary_keys(g.runs, extra=extra)
+        suffix = "-" + "ab"[i]
+        sides.append({"name": nm, "n_runs": len(g.runs),
+                      "sweep": _sweep_context(g, sk, f"{title} {nm}", opts, highlight=hl,
+                                              suffix=suffix),
+                      "sections": _group_sections(g, store, opts, figs, suffix=suffix,
+                                                  xlim=xlim, roa_lims=roa_lims)})
+    html = _env().get_template("compare.html.j2").render(
+        title=title, n_runs=len(both), names=names, sides=sides, diff=diff, only=only,
+        group_keys=keys, rtol=DIFFERENCE_RTOL,
+        provenance=render_provenance(command, both.drop_duplicates("run_id"), grouped=True))
+    return _write(out_path, html)
+
+
+def _padded(a: np.ndarray) -> tuple[float, float]:
+    a = a[np.isfinite(a)]
+    if not len(a):
+        return (-1.0, 1.0)
+    pad = 0.05 * (a.max() - a.min()) or 0.5
+    return (float(a.min() - pad), float(a.max() + pad))
 
 
 # --------------------------------------------------------------------------------------------

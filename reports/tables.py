@@ -19,7 +19,8 @@ import pandas as pd
 import nhstab
 
 __all__ = ["Cell", "Table", "format_value", "cell", "varying_columns", "config_columns",
-           "summary_table", "frame_table", "label", "KEY_METRICS", "NOT_CONFIG"]
+           "summary_table", "summary_keys", "frame_table", "label", "KEY_METRICS", "NOT_CONFIG",
+           "SETTLING_COLUMNS"]
 
 #: metrics shown in a comparison report's summary table (when recorded for some run)
 KEY_METRICS = ("settling_s", "surface_settling_s", "final_norm", "max_abs_theta_deg",
@@ -44,6 +45,9 @@ _NOT_CONFIG_PREFIXES = ("prov_", "provenance", "meta_", "_")
 _SETTLING = frozenset({"settling_s", "surface_settling_s"} |
                       {m for m in nhstab.METRIC_NAMES if m.startswith(("settling_x",
                                                                        "surface_settling"))})
+
+#: columns whose infinite value means "did not settle" (public name for the other modules)
+SETTLING_COLUMNS = _SETTLING
 
 _LABELS = {
     "settling_s": "settling (s)", "surface_settling_s": "surfaces settle (s)",
@@ -192,15 +196,21 @@ def summary_table(runs: pd.DataFrame, *, metrics: Sequence[str] = KEY_METRICS,
     -------
     Table
     """
+    keys = summary_keys(runs, metrics=metrics, extra=extra)
+    labels = [_LABELS.get(k, k) for k in keys]
+    return frame_table(runs, keys, labels=labels, settled=_settled_flags(runs))
+
+
+def summary_keys(runs: pd.DataFrame, *, metrics: Sequence[str] = KEY_METRICS,
+                 extra: Sequence[str] = ()) -> list[str]:
+    """The columns of :func:`summary_table`, in its order (without building any cell)."""
     vary = [c for c in varying_columns(runs) if c not in extra]
     ident = [c for c in IDENTITY if c in vary]
     rest = [c for c in vary if c not in ident]
     shown_metrics = [m for m in metrics if m in runs.columns
                      and runs[m].notna().any()]
-    keys = [*[c for c in extra if c in runs.columns], *ident, "status", *shown_metrics, *rest,
+    return [*[c for c in extra if c in runs.columns], *ident, "status", *shown_metrics, *rest,
             "run_id"]
-    labels = [_LABELS.get(k, k) for k in keys]
-    return frame_table(runs, keys, labels=labels, settled=_settled_flags(runs))
 
 
 def label(key: str) -> str:

@@ -8,7 +8,8 @@ Subcommands (each takes ``--store DIR``, default ``./results``)::
     nhstab runs verify [--deep]      (exit 1 when a problem is found)
     nhstab runs gc
     nhstab compact
-    nhstab report [--sweep ID] [--where SQL] [RUN_ID ...] [-o report.html]
+    nhstab report [--sweep ID] [--where SQL] [RUN_ID ...] [--group-by KEYS] [-o report.html]
+    nhstab report --compare A B [--where SQL] [--group-by KEYS] [-o report.html]
 
 Further subcommands plug in without touching this file's commands: a module listed in
 :data:`PLUGIN_COMMANDS` that exists (e.g. ``runner/reproduce.py`` for ``nhstab reproduce``)
@@ -219,21 +220,63 @@ def cmd_report(args) -> int:
 
     store = _open_store(args.store)
     try:
-        ids = reports.select_runs(store, sweep=args.sweep, where=args.where,
-                                  run_ids=args.run_ids or None)
-        if not ids:
-            raise CommandError("the selection is empty (check --sweep, --where and the run ids)")
-        title = args.title or (f"Sweep {args.sweep}" if args.sweep else f"{len(ids)} runs")
         options = json.loads(args.options) if args.options else None
-        path = reports.build_report(store, ids, title=title,
-                                    command=" ".join([PROG, *sys.argv[1:]]),
-                                    out_path=args.output, sweep_id=args.sweep, options=options)
+    except ValueError as exc:
+        raise CommandError(f"--options {args.options}: not JSON ({exc})") from None
+    if options is not None and not isinstance(options, dict):
+        raise CommandError(f"--options {args.options}: must be a JSON object")
+    if args.group_by is not None:
+        options = {**(options or {}), "group_by": args.group_by}
+    command = " ".join([PROG, *sys.argv[1:]])
+    try:
+        if args.compare:
+            if args.sweep or args.run_ids:
+                raise CommandError("--compare A B: give the two selections there, not also"
+                                   " --sweep or run ids (--where applies to both)")
+            known = set(store.sweeps()["sweep_id"].astype(str))
+            selections = []
+            for sel in args.compare:
+                if sel in known:
+                    ids, name = reports.select_runs(store, sweep=sel, where=args.where), \
+                        f"sweep {sel}"
+                else:
+                    where = f"({sel}) AND ({args.where})" if args.where else sel
+                    ids, name = reports.select_runs(store, where=where), sel
+                if not ids:
+                    raise CommandError(f"--compare {sel}: selects no run (a sweep id or an SQL"
+                                       " condition on runs)")
+                selections.append((name, ids))
+            title = args.title or f"{selections[0][0]} against {selections[1][0]}"
+            path = reports.build_compare_report(store, selections, title=title,
+                                                command=command, out_path=args.output,
+                                                options=options)
+            n = sum(len(i) for _, i in selections)
+        else:
+            ids = reports.select_runs(store, sweep=args.sweep, where=args.where,
+                                      run_ids=args.run_ids or None)
+            if not ids:
+                raise CommandError("the selection is empty (check --sweep, --where and the run"
+                                   " ids)")
+            title = args.title or (f"Sweep {args.sweep}" if args.sweep else f"{len(ids)} runs")
+            path = reports.build_report(store, ids, title=title, command=command,
+                                        out_path=args.output, sweep_id=args.sweep,
+                                        options=options)
+            n = len(ids)
     except KeyError as exc:
         raise CommandError(str(exc.args[0]) if exc.args else str(exc)) from None
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    print(f"report: {path} ({len(ids)} runs)")
+    except _duckdb_error() as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CommandError(f"query failed: {first}") from None
+    print(f"report: {path} ({n} runs)")
     return 0
+
+
+def _duckdb_error():
+    import duckdb
+
+    return duckdb.Error
 
 
 # --------------------------------------------------------------------------------------------
@@ -291,6 +334,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--title", help="page title")
     p.add_argument("--options", metavar="JSON", help='report options, e.g. \'{"sweep_threshold":'
                    ' 50}\'')
+    p.add_argument("--group-by", metavar="KEY,KEY", help="columns a sweep's runs are grouped"
+                   " and compared by (default: the keys the selection varies other than ICs"
+                   " and seeds; '' for one group)")
+    p.add_argument("--compare", nargs=2, metavar=("A", "B"), help="two selections side by"
+                   " side, each a sweep id or an SQL condition on runs")
     p.add_argument("-o", "--output", default="report.html", metavar="FILE",
                    help="HTML file to write (default report.html)")
     p.set_defaults(func=cmd_report)

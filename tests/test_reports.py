@@ -6,7 +6,10 @@ The runs come from ``nhstab.simulate`` written into a real ``nhstab.store.Store`
 
 from __future__ import annotations
 
+import base64
 import csv
+import gzip
+import io
 import math
 import re
 import time
@@ -28,7 +31,9 @@ import reports
 from nhstab.store import Store
 from reports import figures as F
 from reports import reproduction as R
+from reports.comparison import comparison_frame, group_keys, group_labels, trajectory_bands
 from reports.html import ReportOptions, inline_svg
+from reports.stats import clopper_pearson
 from reports.tables import format_value
 
 EVIL = "<script>alert(1)</script>"
@@ -177,7 +182,8 @@ def _assert_self_contained(html: str) -> None:
         assert value.startswith(("#", "data:")), f"{attr}={value!r} points outside the page"
     for value in re.findall(r"url\(\s*['\"]?([^'\")]*)", html):
         assert value.startswith(("#", "data:")), f"url({value}) points outside the page"
-    assert html.count("<script") == 1, "exactly one (inline) script: the table sorter"
+    scripts = html.count("<script")
+    assert scripts in (1, 2), "inline scripts only: the table sorter (and the sweep's pager)"
 
 
 def test_comparison_report_is_self_contained(store, tmp_path):
@@ -264,7 +270,15 @@ def test_summary_table_numbers_equal_the_store(store, runs, tmp_path):
     assert shown == ids
 
 
-def test_sweep_report_statistics_and_table(store, runs, tmp_path):
+def _runs_csv(html: str, suffix: str = "") -> pd.DataFrame:
+    """The runs download embedded in a sweep page (gzip CSV in a data URI)."""
+    m = re.search(rf'id="runs-download{suffix}" href="data:application/gzip;base64,([^"]+)"',
+                  html)
+    assert m, "no embedded runs download"
+    return pd.read_csv(io.BytesIO(gzip.decompress(base64.b64decode(m.group(1)))))
+
+
+def test_sweep_report_groups_compares_and_embeds_the_runs(store, runs, tmp_path):
     ids = reports.select_runs(store, sweep=SWEEP)
     assert ids == store.sweep_run_ids(SWEEP)
     out = reports.build_report(store, ids, title="sweep", command="nhstab report --sweep",
@@ -272,14 +286,237 @@ def test_sweep_report_statistics_and_table(store, runs, tmp_path):
                                options={"sweep_threshold": 10, "roa_axes": ["ic_x", "ic_y"]})
     html = out.read_text()
     _assert_self_contained(html)
-    assert html.count("<figure") == 3  # histogram, success rate, region of attraction
-    t = parse_tables(html)["summary-table"]
-    assert len(t["rows"]) == N_SWEEP
-    _check_cells_against(t["keys"], t["rows"], runs)
+    # settling ECDF, success rate with intervals, region of attraction per group; no bands
+    # (this sweep stored no trajectory), and the page says so
+    assert html.count("<figure") == 3
+    assert "no run of the selection has a stored trajectory" in html
+    # it opens with the comparison: one row per group (the sweep varies the fidelity; the ICs
+    # are its Monte Carlo axis), numbers equal to comparison_frame of the stored runs
+    assert html.index('id="comparison"') < html.index('id="groups"') < html.index('id="runs"')
+    t = parse_tables(html)["comparison-table"]
+    sw = runs.loc[ids]
+    frame = comparison_frame(sw, ["fidelity"])
+    assert [r[0][1] for r in t["rows"]] == ["thesis", "chained"] == list(frame["fidelity"])
+    for row, (_, exp) in zip(t["rows"], frame.iterrows(), strict=True):
+        cells = dict(zip(t["keys"], row, strict=True))
+        assert int(cells["n"][0]) == exp["n"] == N_SWEEP // 2
+        assert float(cells["success_rate"][0]) == exp["success_rate"]
+        assert float(cells["ci"][0]) == exp["ci_low"]
+        if exp["settled"]:
+            assert float(cells["settling_median"][0]) == exp["settling_median"]
+    # no per-run HTML rows: the runs are embedded once, as a download the page's table reads
+    assert "summary-table" not in html and html.count("<tr>") < 20
+    got = _runs_csv(html).set_index("run_id")
+    assert list(got.index) == ids
+    for col in ("settling_s", "final_norm", "peak_v2", "ic_x", "ic_y"):
+        exp = sw[col].to_numpy(dtype=float)
+        have = got[col].to_numpy(dtype=float)
+        assert np.array_equal(have, exp, equal_nan=True), col  # exact, inf kept
+    assert list(got["settled"]) == [bool(v) for v in sw["settled"]]
+    # provenance: each distinct stored version / source hash once, with its run count
+    prov = parse_tables(html)["runs-provenance"]
+    counts = [int(dict(zip(prov["keys"], r, strict=True))["runs"][0]) for r in prov["rows"]]
+    assert sum(counts) == N_SWEEP and len(prov["rows"]) == 1
+    # the same runs give the same bytes
+    again = reports.build_report(store, ids, title="sweep", command="nhstab report --sweep",
+                                 out_path=tmp_path / "sw2.html", sweep_id=SWEEP,
+                                 options={"sweep_threshold": 10, "roa_axes": ["ic_x", "ic_y"]})
+    assert again.read_text() == html
     # below the threshold the same runs get trajectory figures instead: none is stored here
     few = reports.build_report(store, ids[:2], title="few", command="c",
                                out_path=tmp_path / "few.html").read_text()
     assert few.count("no trajectory is stored") == 2 and "<figure" not in few
+
+
+def test_group_by_option_and_one_group(store, tmp_path):
+    ids = reports.select_runs(store, sweep=SWEEP)
+    one = reports.build_report(store, ids, title="s", command="c", out_path=tmp_path / "a.html",
+                               options={"sweep_threshold": 10, "group_by": []}).read_text()
+    rows = parse_tables(one)["comparison-table"]["rows"]
+    assert [r[0][1] for r in rows] == ["all runs"]
+    two = reports.build_report(store, ids, title="s", command="c", out_path=tmp_path / "b.html",
+                               options={"sweep_threshold": 10,
+                                        "group_by": "fidelity, controller"}).read_text()
+    t = parse_tables(two)["comparison-table"]
+    assert t["keys"][:2] == ["fidelity", "controller"] and len(t["rows"]) == 2
+    with pytest.raises(ValueError, match="group_by: no column 'nope'"):
+        reports.build_report(store, ids, title="s", command="c", out_path=tmp_path / "c.html",
+                             options={"sweep_threshold": 10, "group_by": ["nope"]})
+    assert not (tmp_path / "c.html").exists()
+
+
+def test_clopper_pearson_is_the_exact_interval():
+    from scipy.stats import binomtest
+
+    for k, n in [(0, 1), (1, 1), (0, 10), (3, 10), (10, 10), (194, 200), (1, 200), (50, 51)]:
+        ci = binomtest(k, n).proportion_ci(0.95, method="exact")
+        lo, hi = clopper_pearson(k, n)
+        assert lo == pytest.approx(ci.low, abs=1e-12) and hi == pytest.approx(ci.high, abs=1e-12)
+        assert 0 <= lo <= k / n <= hi <= 1
+    assert clopper_pearson(0, 5)[0] == 0.0 and clopper_pearson(5, 5)[1] == 1.0
+    assert all(math.isnan(v) for v in clopper_pearson(0, 0))
+    lo90, hi90 = clopper_pearson(3, 10, 0.90)
+    lo95, hi95 = clopper_pearson(3, 10)
+    assert lo95 < lo90 < hi90 < hi95
+    for bad in [(-1, 3), (4, 3), (1, -1)]:
+        with pytest.raises(ValueError):
+            clopper_pearson(*bad)
+    with pytest.raises(ValueError, match="level"):
+        clopper_pearson(1, 2, 1.0)
+
+
+def _two_law_runs() -> pd.DataFrame:
+    """Two laws from the same ICs (the issue's example): per-law gains are NaN for the other."""
+    rng = np.random.default_rng(3)
+    n = 40
+    ics = rng.uniform(-1, 1, size=(n // 2, 2))
+    rows = []
+    for law, every in (("sigma_process", 10), ("backstepping", 4)):
+        for i, (x, th) in enumerate(ics):
+            settled = (i % every != 0) if law == "sigma_process" else (i % every == 0)
+            rows.append({"run_id": f"{law[:2]}{i:014d}", "status": "ok", "controller": law,
+                         "fidelity": "physical", "ic_mapping": "chart", "seed": i,
+                         "ic_x": x, "ic_theta": th,
+                         "k1": 2.0 if law == "backstepping" else math.nan,
+                         "lam": 1.5 if law == "sigma_process" else math.nan,
+                         "settled": settled,
+                         "settling_s": rng.uniform(4, 9) if settled else math.inf,
+                         "max_abs_theta_deg": rng.uniform(0, 80), "peak_v2": rng.uniform(1, 9)})
+    return pd.DataFrame(rows)
+
+
+def test_group_keys_leave_out_the_monte_carlo_axis_and_dependent_keys():
+    runs = _two_law_runs()
+    # ICs and seeds are the Monte Carlo axis; the gains and the mapping follow from the law
+    assert group_keys(runs) == ["controller"]
+    assert group_keys(runs, ["fidelity", "controller"]) == ["fidelity", "controller"]
+    swept = runs.assign(k1=np.where(runs["controller"] == "backstepping",
+                                    np.tile([1.0, 2.0], len(runs) // 2), math.nan))
+    assert group_keys(swept) == ["controller", "k1"]  # a swept gain of one law is a key
+    assert group_keys(runs[runs["controller"] == "backstepping"]) == []  # one law, MC only
+    frame = comparison_frame(runs, ["controller"])
+    assert list(frame["group"]) == ["backstepping", "sigma_process"]  # alphabetical
+    for _, r in frame.iterrows():
+        g = runs[runs["controller"] == r["group"]]
+        st = g.loc[g["settled"], "settling_s"].to_numpy()
+        assert r["n"] == len(g) == 20 and r["settled"] == len(st)
+        assert r["not settled"] == len(g) - len(st)
+        assert r["success_rate"] == len(st) / len(g)
+        assert (r["ci_low"], r["ci_high"]) == clopper_pearson(len(st), len(g))
+        assert r["settling_median"] == np.median(st)
+        assert r["settling_p95"] == np.quantile(st, 0.95)
+        assert r["settling_iqr"] == np.quantile(st, 0.75) - np.quantile(st, 0.25)
+        assert r["max_abs_theta_deg_max"] == g["max_abs_theta_deg"].max()
+
+
+def test_roa_panels_draw_each_group_on_its_own():
+    runs = _two_law_runs()
+    labels = group_labels(runs, ["controller"])
+    svg = F.roa_panels(runs, labels, "ic_x", "ic_theta", order=["backstepping", "sigma_process"])
+    _check_svg(svg)
+    assert svg == F.roa_panels(runs, labels, "ic_x", "ic_theta",
+                               order=["backstepping", "sigma_process"])
+    # one panel (axes) per group: matplotlib names each axes' group "axes_<n>"
+    assert len(re.findall(r'<g id="axes_\d+"', svg)) == 2
+    pooled = F.roa_scatter(runs, "ic_x", "ic_theta")
+    assert len(re.findall(r'<g id="axes_\d+"', pooled)) == 1
+
+
+def test_trajectory_bands_equal_quantiles_of_the_stored_trajectories(store, runs):
+    ids = [r for r in store.ids if runs.loc[r, "fidelity"] == "chained"]
+    sel = runs.loc[ids].reset_index(drop=True)
+    labels = group_labels(sel, ["controller"])
+    bands = trajectory_bands(store, sel, labels, max_points=50)
+    assert set(bands["group"]) == set(labels)
+    width = float(sel["t_end"].max()) / 50
+    for g in dict.fromkeys(labels):
+        frames = [store.load_trajectory(r) for r in sel.loc[labels == g, "run_id"]]
+        tr = pd.concat(frames, ignore_index=True)
+        b = np.minimum(np.floor(tr["t"].to_numpy() / width), 49)
+        norm = np.abs(tr[list(F.STATE_CHANNELS)].to_numpy()).max(axis=1)
+        got = bands[bands["group"] == g].reset_index(drop=True)
+        assert len(got) == len(np.unique(b))
+        for k in (0, 10, 49):
+            row = got.iloc[k]
+            assert row["t"] == pytest.approx((k + 0.5) * width)
+            for q, name in ((0.1, "q10"), (0.5, "q50"), (0.9, "q90")):
+                np.testing.assert_allclose(row[f"norm_inf_{name}"], np.quantile(norm[b == k], q),
+                                           rtol=1e-12)
+                np.testing.assert_allclose(row[f"v2_{name}"],
+                                           np.quantile(tr["v2"].to_numpy()[b == k], q),
+                                           rtol=1e-12, atol=1e-300)
+            assert row["runs"] == len(frames)
+
+
+def test_grouped_report_with_trajectories_has_bands(store, tmp_path):
+    ids = [r for r in store.ids]
+    html = reports.build_report(store, ids, title="t", command="c", out_path=tmp_path / "g.html",
+                                options={"sweep_threshold": 10, "group_by": ["controller"]}
+                                ).read_text()
+    assert "Median (line) and 10–90% band" in html
+    rows = parse_tables(html)["comparison-table"]["rows"]
+    assert [r[0][1] for r in rows] == ["asmc", "asmc_bf", "backstepping", "sigma_process"]
+
+
+def test_compare_report_puts_two_selections_side_by_side(store, tmp_path):
+    a = reports.select_runs(store, where="sweep_id IS NULL AND fidelity = 'thesis'")
+    b = reports.select_runs(store, where="sweep_id IS NULL AND fidelity = 'physical'")
+    out = reports.build_compare_report(store, [("thesis", a), ("physical", b)], title="t vs p",
+                                       command="nhstab report --compare", out_path=tmp_path /
+                                       "cmp.html", options={"group_by": ["controller"]})
+    html = out.read_text()
+    _assert_self_contained(html)
+    tables = parse_tables(html)
+    assert {"difference-table", "comparison-table-a", "comparison-table-b"} <= set(tables)
+    diff = tables["difference-table"]
+    assert [r[0][1] for r in diff["rows"]] == ["asmc", "asmc_bf", "backstepping"]
+    runs = store.load_runs().set_index("run_id")
+    for row in diff["rows"]:
+        cells = dict(zip(diff["keys"], row, strict=True))
+        law = cells["group"][1]
+        ra = runs.loc[[r for r in a if runs.loc[r, "controller"] == law]]
+        rb = runs.loc[[r for r in b if runs.loc[r, "controller"] == law]]
+        sa, sb = ra["settled"].mean(), rb["settled"].mean()
+        assert float(cells["success_rate_a"][0]) == sa
+        assert float(cells["success_rate_b"][0]) == sb
+        assert float(cells["success_rate_delta"][0]) == sb - sa
+    # sigma_process ran at chained and physical only: it is on one side, and the page says so
+    assert "physical only: sigma_process" in html
+    # a change is highlighted in the difference table and in the side's comparison table
+    assert 'class="num differs"' in html
+    assert html.count('<section id="groups-a"') == 1 and html.count('<section id="groups-b"') == 1
+    with pytest.raises(ValueError, match="two selections"):
+        reports.build_compare_report(store, [("a", a)], title="t", command="c",
+                                     out_path=tmp_path / "x.html")
+
+
+def test_report_command_group_by_and_compare(store, tmp_path, capsys):
+    from runner.cli import run as main
+
+    root = str(store.root)
+    out = tmp_path / "g.html"
+    assert main(["report", "--sweep", SWEEP, "--group-by", "fidelity", "--options",
+                 '{"sweep_threshold": 10}', "-o", str(out), "--store", root]) == 0
+    assert "16 runs" in capsys.readouterr().out
+    assert parse_tables(out.read_text())["comparison-table"]["keys"][0] == "fidelity"
+    assert main(["report", "--sweep", SWEEP, "--group-by", "nope", "--options",
+                 '{"sweep_threshold": 10}', "-o", str(out), "--store", root]) == 2
+    assert "group_by: no column 'nope'" in capsys.readouterr().err
+    cmp_out = tmp_path / "c.html"
+    assert main(["report", "--compare", SWEEP, "sweep_id IS NULL AND fidelity = 'thesis'",
+                 "--group-by", "controller", "-o", str(cmp_out), "--store", root]) == 0
+    html = cmp_out.read_text()
+    assert f"sweep {SWEEP}" in html and "difference-table" in html
+    assert main(["report", "--compare", SWEEP, "fidelity = 'nope'", "-o", str(cmp_out),
+                 "--store", root]) == 2
+    assert "selects no run" in capsys.readouterr().err
+    assert main(["report", "--compare", SWEEP, "no such column = 1", "-o", str(cmp_out),
+                 "--store", root]) == 2
+    err = capsys.readouterr().err
+    assert "query failed" in err and "Traceback" not in err
+    assert main(["report", "--sweep", SWEEP, "--options", "{bad", "-o", str(cmp_out),
+                 "--store", root]) == 2
+    assert "not JSON" in capsys.readouterr().err
 
 
 def test_figures_follow_what_the_runs_have(store, tmp_path):
@@ -325,6 +562,14 @@ def test_report_options_are_validated():
         ReportOptions.from_mapping({"detail_runs": "2"})
     with pytest.raises(ValueError, match="two column names"):
         ReportOptions.from_mapping({"roa_axes": "ic_x"})
+    assert ReportOptions.from_mapping({"group_by": "controller, fidelity"}).group_by == (
+        "controller", "fidelity")
+    assert ReportOptions.from_mapping({"group_by": ["fidelity"]}).group_by == ("fidelity",)
+    assert ReportOptions.from_mapping({"group_by": ""}).group_by == ()
+    with pytest.raises(ValueError, match="group_by must be column names"):
+        ReportOptions.from_mapping({"group_by": 3})
+    with pytest.raises(ValueError, match="page_size must be >= 1"):
+        ReportOptions.from_mapping({"page_size": 0})
 
 
 # --------------------------------------------------------------------------------------------

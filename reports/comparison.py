@@ -1,0 +1,253 @@
+"""Groups of a sweep and the numbers a reader compares between them (issue 16).
+
+A sweep varies a few configuration keys (the law, the fidelity, a gain) and, as its Monte Carlo
+axis, the initial conditions and seeds. The report groups the runs by the former
+(:func:`group_keys`), labels each group (:func:`group_labels`), and summarises each group in one
+row of a comparison table (:func:`comparison_frame`): n, success rate with its exact 95 %
+interval, settling-time median / IQR / p95 over the settled runs, and per-run peaks. Time bands
+of ‖x‖∞ and of the inputs per group (:func:`trajectory_bands`) are quantiles computed by DuckDB
+in the store, never by loading the trajectories into memory.
+
+Nothing here draws or renders; :mod:`reports.html` and :mod:`reports.figures` do.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import pandas as pd
+
+import nhstab
+
+from .figures import OUTCOMES, STATE_CHANNELS, outcomes
+from .stats import clopper_pearson
+from .tables import IDENTITY, format_value, varying_columns
+
+__all__ = ["MAX_GROUP_VALUES", "GROUP_METRICS", "group_keys", "group_labels", "group_order",
+           "comparison_frame", "trajectory_bands", "is_monte_carlo_axis", "BAND_CHANNELS",
+           "other_group_keys", "label_of"]
+
+#: a key with more distinct values than this is a continuous axis, not a comparison
+MAX_GROUP_VALUES = 20
+
+#: per-run metrics summarised per group: (column, statistic over the group's runs)
+GROUP_METRICS = (("max_abs_theta_deg", "median"), ("max_abs_theta_deg", "max"),
+                 ("peak_v1", "median"), ("peak_v2", "median"), ("peak_force", "median"),
+                 ("peak_force", "max"), ("chattering_tv_v2", "median"))
+
+#: trajectory channels of the per-group bands (``norm_inf`` is ‖x‖∞, notes §6)
+BAND_CHANNELS = ("norm_inf", "v1", "v2")
+
+
+def is_monte_carlo_axis(col: str) -> bool:
+    """Initial conditions and seeds: what a Monte Carlo sweep draws, never a group."""
+    return col.startswith("ic_") or "seed" in col
+
+
+def group_keys(runs: pd.DataFrame, group_by: Sequence[str] | None = None) -> list[str]:
+    """The configuration keys a selection's groups are made of.
+
+    ``group_by`` given: those columns (each must exist). Otherwise the keys the selection varies,
+    other than initial conditions and seeds (:func:`is_monte_carlo_axis`) and keys with more
+    than :data:`MAX_GROUP_VALUES` values; identity keys (case, plant, law, fidelity, ...) first;
+    a key whose value follows from the keys already chosen (a gain of one law, NaN for the
+    other; the IC mapping that follows the fidelity) adds no group and is left out.
+
+    Raises
+    ------
+    ValueError
+        If a ``group_by`` column is not in the runs table.
+    """
+    if group_by is not None:
+        keys = [str(k) for k in group_by]
+        missing = [k for k in keys if k not in runs.columns]
+        if missing:
+            raise ValueError(f"group_by: no column {missing[0]!r} in the runs (choose among:"
+                             f" {', '.join(varying_columns(runs)) or 'none vary'})")
+        return list(dict.fromkeys(keys))
+    return _independent(runs, _candidates(runs), [])
+
+
+def _candidates(runs: pd.DataFrame) -> list[str]:
+    vary = [c for c in varying_columns(runs) if not is_monte_carlo_axis(c)]
+    vary = [c for c in vary if _hashed(runs[c]).nunique() <= MAX_GROUP_VALUES]
+    return [c for c in IDENTITY if c in vary] + [c for c in vary if c not in IDENTITY]
+
+
+def _independent(runs: pd.DataFrame, candidates: Sequence[str], keys: list[str]) -> list[str]:
+    """``keys`` extended by each candidate that splits the groups of the keys so far."""
+    keys = list(keys)
+    n_groups = _hashed(runs[keys]).drop_duplicates().shape[0] if keys else 1
+    for c in candidates:
+        if c in keys:
+            continue
+        n = _hashed(runs[[*keys, c]]).drop_duplicates().shape[0]
+        if n > n_groups:
+            keys.append(c)
+            n_groups = n
+    return keys
+
+
+def other_group_keys(runs: pd.DataFrame, keys: Sequence[str]) -> list[str]:
+    """Keys that would split the groups of ``keys`` further (choices for ``--group-by``)."""
+    keys = list(keys)
+    return [c for c in _candidates(runs) if c not in keys
+            and len(_independent(runs, [c], keys)) > len(keys)]
+
+
+def _hashed(df):
+    """Values as text (NaN as "—") so lists and NaN compare; Series or DataFrame."""
+    if isinstance(df, pd.Series):
+        return df.map(lambda v: format_value(df.name, v) if not isinstance(v, list | dict)
+                      else repr(v))
+    return pd.DataFrame({c: _hashed(df[c]) for c in df.columns}, index=df.index)
+
+
+def _sort_key(col: str, v):
+    if col == "fidelity" and v in nhstab.FIDELITIES:
+        return (0, nhstab.FIDELITIES.index(v), "")
+    if isinstance(v, int | float | np.integer | np.floating) and not pd.isna(v):
+        return (1, float(v), "")
+    return (2, 0.0, str(v))
+
+
+def group_order(runs: pd.DataFrame, keys: Sequence[str]) -> list[tuple]:
+    """Distinct value tuples of ``keys`` in display order (fidelities thesis, chained,
+    physical; numbers ascending; text alphabetically)."""
+    if not keys:
+        return [()]
+    seen = list(dict.fromkeys(tuple(r) for r in runs[list(keys)].itertuples(index=False,
+                                                                            name=None)))
+    # NaN != NaN: collapse them by their text
+    uniq = {tuple(format_value(k, v) for k, v in zip(keys, t, strict=True)): t for t in seen}
+    return sorted(uniq.values(), key=lambda t: [_sort_key(k, v)
+                                                for k, v in zip(keys, t, strict=True)])
+
+
+def group_labels(runs: pd.DataFrame, keys: Sequence[str]) -> pd.Series:
+    """Each run's group as display text ("sigma_process · physical"; "all runs" without keys)."""
+    if not keys:
+        return pd.Series("all runs", index=runs.index)
+    parts = [runs[k].map(lambda v, k=k: format_value(k, v)) for k in keys]
+    out = parts[0].astype(str)
+    for p in parts[1:]:
+        out = out + " · " + p.astype(str)
+    return out
+
+
+def label_of(keys: Sequence[str], values: tuple) -> str:
+    """The label :func:`group_labels` gives the group ``values`` of ``keys``."""
+    if not keys:
+        return "all runs"
+    return " · ".join(format_value(k, v) for k, v in zip(keys, values, strict=True))
+
+
+def _q(x: np.ndarray, q: float) -> float:
+    return float(np.quantile(x, q)) if len(x) else math.nan
+
+
+def comparison_frame(runs: pd.DataFrame, keys: Sequence[str], *,
+                     level: float = 0.95) -> pd.DataFrame:
+    """One row per group: the numbers a reader compares.
+
+    Columns: the group keys, ``group`` (label), ``n``, one count per outcome
+    (:data:`reports.figures.OUTCOMES`), ``success_rate`` (settled / n), ``ci_low``,
+    ``ci_high`` (Clopper–Pearson, :func:`reports.stats.clopper_pearson`), ``settling_median``,
+    ``settling_iqr`` (q75 − q25), ``settling_p95`` over the group's *settled* runs (settling
+    time as defined in technical notes §6; a run that did not settle has none; quantiles by
+    linear interpolation, numpy's default), then ``<metric>_<stat>`` for each of
+    :data:`GROUP_METRICS` present in the runs (NaN-skipping: forces exist at ``physical``
+    only).
+    """
+    keys = list(keys)
+    labels = group_labels(runs, keys)
+    out_all = outcomes(runs)
+    rows = []
+    for values in group_order(runs, keys):
+        lab = label_of(keys, values)
+        sel = (labels == lab).to_numpy()
+        g = runs.loc[sel]
+        oc = out_all[sel]
+        n = int(sel.sum())
+        k = int((oc == "settled").sum())
+        lo, hi = clopper_pearson(k, n, level)
+        st = g.loc[oc == "settled", "settling_s"].to_numpy(dtype=float)
+        st = st[np.isfinite(st)]
+        row = {**dict(zip(keys, values, strict=True)), "group": lab, "n": n}
+        for o in OUTCOMES:
+            row[o] = int((oc == o).sum())
+        row.update(success_rate=k / n if n else math.nan, ci_low=lo, ci_high=hi,
+                   settling_median=_q(st, 0.5), settling_iqr=_q(st, 0.75) - _q(st, 0.25),
+                   settling_p95=_q(st, 0.95))
+        for col, stat in GROUP_METRICS:
+            if col not in runs.columns:
+                continue
+            v = g[col].to_numpy(dtype=float)
+            v = v[np.isfinite(v)]
+            row[f"{col}_{stat}"] = (float(np.median(v)) if stat == "median" else
+                                    float(np.max(v))) if len(v) else math.nan
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _sql_str(s: str) -> str:
+    return "'" + str(s).replace("'", "''") + "'"
+
+
+def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
+                     quantiles: tuple[float, float, float] = (0.1, 0.5, 0.9),
+                     max_points: int = 600) -> pd.DataFrame:
+    """Per group and time bin, the 10 %, 50 % and 90 % quantiles of ‖x‖∞ and of v₁, v₂.
+
+    Computed by DuckDB over the store's ``trajectories`` view (``Store.query``): the
+    trajectories are never loaded one by one. ‖x‖∞ = max |xᵢ| over the six chained states
+    (technical notes §6). Time is cut into at most ``max_points`` bins of equal width over the
+    longest run; a bin's quantiles are over every sample of the group's runs in it (with one
+    sample per run and bin when the output step is at least the bin width). A run that stopped
+    early (diverged, left the domain) contributes up to its last sample; ``runs`` says how many
+    runs a bin holds.
+
+    Parameters
+    ----------
+    store : nhstab.store.Store
+    runs : pandas.DataFrame
+        The selection (``run_id``; ``t_end`` sizes the bins when present).
+    labels : pandas.Series
+        Each run's group label (:func:`group_labels`), aligned with ``runs``.
+
+    Returns
+    -------
+    pandas.DataFrame
+        Columns ``group``, ``t`` (bin centre), ``runs`` and ``<channel>_q10``,
+        ``<channel>_q50``, ``<channel>_q90`` for each of :data:`BAND_CHANNELS`; empty when no
+        run of the selection has a stored trajectory.
+    """
+    if "t_end" in runs.columns and np.isfinite(runs["t_end"].to_numpy(dtype=float)).any():
+        t_max = float(np.nanmax(runs["t_end"].to_numpy(dtype=float)))
+    else:
+        t_max = float(store.query("SELECT max(t) AS t FROM trajectories")["t"].iloc[0] or 0.0)
+    if not (t_max > 0):
+        return pd.DataFrame()
+    width = t_max / max(int(max_points), 1)
+    groups = list(dict.fromkeys(labels))
+    values = ", ".join(f"({_sql_str(r)}, {groups.index(g)})"
+                       for r, g in zip(runs["run_id"], labels, strict=True))
+    norm = "greatest(" + ", ".join(f"abs({c})" for c in STATE_CHANNELS) + ")"
+    names = ("q10", "q50", "q90")
+    qcols = ", ".join(
+        f"quantile_cont({ch}, {q}) AS {ch}_{name}"
+        for ch in BAND_CHANNELS for q, name in zip(quantiles, names, strict=True))
+    sql = (f"WITH g(run_id, grp) AS (VALUES {values}), "
+           f"s AS (SELECT g.grp, least(floor(tr.t / {width!r}), {int(max_points) - 1}) AS bin, "
+           f"tr.run_id, {norm} AS norm_inf, tr.v1, tr.v2 FROM trajectories tr "
+           "JOIN g ON tr.run_id = g.run_id) "
+           f"SELECT grp, bin, count(DISTINCT run_id) AS runs, {qcols} FROM s "
+           "GROUP BY grp, bin ORDER BY grp, bin")
+    df = store.query(sql)
+    if df.empty:
+        return pd.DataFrame()
+    df.insert(0, "group", [groups[int(i)] for i in df["grp"]])
+    df.insert(1, "t", (df["bin"].to_numpy(dtype=float) + 0.5) * width)
+    return df.drop(columns=["grp", "bin"]).reset_index(drop=True)

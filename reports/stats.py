@@ -1,0 +1,58 @@
+"""Small statistics shared by the reports (and by anything else that counts successes).
+
+One place for the interval of a success rate, so every page and every table computes it the
+same way.
+"""
+
+from __future__ import annotations
+
+import math
+
+from scipy import stats
+
+__all__ = ["clopper_pearson"]
+
+
+def clopper_pearson(successes: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """Exact (Clopper–Pearson) confidence interval of a binomial proportion.
+
+    With ``k`` successes in ``n`` trials and ``alpha = 1 - level`` the interval is::
+
+        lower = B(alpha/2; k, n - k + 1)        (0 when k = 0)
+        upper = B(1 - alpha/2; k + 1, n - k)    (1 when k = n)
+
+    where ``B(q; a, b)`` is the ``q`` quantile of the beta distribution (Clopper & Pearson,
+    Biometrika 26, 1934; the interval of ``scipy.stats.binomtest(...).proportion_ci(method=
+    "exact")``). It never leaves [0, 1] and covers the true rate with probability at least
+    ``level`` for every n, which matters for the small groups of a sweep.
+
+    Parameters
+    ----------
+    successes : int
+        Number of successes ``k`` (0 <= k <= n).
+    n : int
+        Number of trials; 0 gives ``(nan, nan)`` (no information).
+    level : float
+        Confidence level in (0, 1), default 0.95.
+
+    Returns
+    -------
+    (float, float)
+        Lower and upper bound of the rate.
+
+    Raises
+    ------
+    ValueError
+        If ``successes`` is not in [0, n], ``n`` is negative or ``level`` not in (0, 1).
+    """
+    k, n = int(successes), int(n)
+    if n < 0 or not 0 <= k <= max(n, 0):
+        raise ValueError(f"clopper_pearson: need 0 <= successes <= n, got {k} of {n}")
+    if not 0 < level < 1:
+        raise ValueError(f"clopper_pearson: level must be in (0, 1), got {level!r}")
+    if n == 0:
+        return math.nan, math.nan
+    alpha = 1.0 - level
+    lo = 0.0 if k == 0 else float(stats.beta.ppf(alpha / 2, k, n - k + 1))
+    hi = 1.0 if k == n else float(stats.beta.ppf(1 - alpha / 2, k + 1, n - k))
+    return lo, hi
