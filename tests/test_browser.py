@@ -14,6 +14,7 @@ import io
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 from playwright import sync_api
 from reports_store import reproduction_specs, simulate_into
@@ -161,3 +162,153 @@ def _readme_screenshot(browser, url: str) -> None:
     if not README_SHOT.exists() or README_SHOT.read_bytes() != buf.getvalue():
         README_SHOT.write_bytes(buf.getvalue())
     assert 5_000 < README_SHOT.stat().st_size < 250_000
+
+
+# --------------------------------------------------------------------------------------------
+# A grouped sweep report (issue 16): figures per group, sorting, pagination, the filter
+# --------------------------------------------------------------------------------------------
+N_GROUPED = 40
+PAGE = 10
+
+
+@pytest.fixture(scope="module")
+def grouped(tmp_path_factory):
+    from reports_store import sweep_specs
+
+    st = Store(tmp_path_factory.mktemp("grouped-store"))
+    ids = simulate_into(st, sweep_specs(N_GROUPED, seed=5), sweep_id="g")
+    st.write_sweep_manifest("g", ids, {"command": "test"})
+    out_dir = tmp_path_factory.mktemp("grouped-out")
+    page = reports.build_report(st, ids, title="grouped <b>sweep</b>", command="c",
+                                out_path=out_dir / "g.html", sweep_id="g",
+                                options={"page_size": PAGE, "roa_axes": ["ic_x", "ic_theta"]})
+    half = len(ids) // 2
+    cmp = reports.build_compare_report(st, [("first half", ids[:half]),
+                                            ("second half", ids[half:])], title="halves",
+                                       command="c", out_path=out_dir / "c.html",
+                                       options={"page_size": PAGE})
+    return st, ids, page, cmp
+
+
+def _open(browser, path):
+    url = path.resolve().as_uri()
+    ctx = browser.new_context(viewport={"width": 1280, "height": 900}, offline=True)
+    page = ctx.new_page()
+    errors, foreign = [], []
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: errors.append(str(e)))
+
+    def route(r):
+        if r.request.url == url or r.request.url.startswith("data:"):
+            r.continue_()
+        else:
+            foreign.append(r.request.url)
+            r.abort()
+
+    ctx.route("**/*", route)
+    page.goto(url, wait_until="load")
+    page.wait_for_selector("div.paged[data-ready]", state="attached", timeout=20_000)
+    return ctx, page, errors, foreign
+
+
+def _page_rows(page, table_id="runs-table"):
+    return page.eval_on_selector(
+        f"#{table_id}",
+        "t => [...t.tBodies[0].rows].map(r => [...r.cells].map(c =>"
+        " [c.dataset.value, c.textContent.trim()]))")
+
+
+def test_grouped_sweep_report_in_chromium(grouped, browser, tmp_path):
+    from reports.tables import format_value
+
+    st, ids, path, _ = grouped
+    runs = st.load_runs().set_index("run_id", drop=False)
+    ctx, page, errors, foreign = _open(browser, path)
+    assert page.title() == "grouped <b>sweep</b>"  # escaped text, not markup
+
+    # each group on its own: ECDF, success rate, ROA with one panel per group, bands
+    figs = page.eval_on_selector_all(
+        "#groups figure.fig svg",
+        "els => els.map(s => [s.querySelectorAll('path').length,"
+        " s.querySelectorAll('g[id$=\"-axes_1\"], g[id$=\"-axes_2\"], g[id$=\"-axes_3\"]')"
+        ".length, s.getBoundingClientRect().width])")
+    assert len(figs) == 4
+    assert all(n > 20 and w > 300 for n, _, w in figs)
+    assert figs[2][1] == 2  # region of attraction: a panel for thesis and one for chained
+    comp = page.eval_on_selector(
+        "#comparison-table", "t => [...t.tBodies[0].rows].map(r => r.cells[0].textContent)")
+    assert comp == ["thesis", "chained"]
+
+    # the comparison table sorts
+    page.locator('#comparison-table th[data-key="success_rate"]').click()
+    vals = page.eval_on_selector(
+        "#comparison-table",
+        "t => { const i = [...t.tHead.rows[0].cells].findIndex(h => h.dataset.key ==="
+        " 'success_rate'); return [...t.tBodies[0].rows].map(r => +r.cells[i].dataset.value) }")
+    assert vals == sorted(vals)
+
+    # the per-run table is collapsed, and pages through every run
+    assert page.eval_on_selector("details.runs", "d => d.open") is False
+    page.locator("details.runs > summary").click()
+    keys = page.eval_on_selector(
+        "#runs-table", "t => [...t.tHead.rows[0].cells].map(th => th.dataset.key)")
+    info = page.locator("div.paged .page-info")
+    assert info.text_content() == f"page 1 of {N_GROUPED // PAGE} ({N_GROUPED} of {N_GROUPED} runs)"
+    seen = []
+    for k in range(N_GROUPED // PAGE):
+        rows = _page_rows(page)
+        assert len(rows) == PAGE
+        seen += [dict(zip(keys, r, strict=True)) for r in rows]
+        if k < N_GROUPED // PAGE - 1:
+            page.locator("div.paged button.next").click()
+    assert page.locator("div.paged button.next").is_disabled()
+    assert [c["run_id"][1] for c in seen] == ids  # the sweep's order, each run once
+    # every cell shows the stored value (4 digits) and keeps it exactly in data-value
+    for c in seen:
+        rec = runs.loc[c["run_id"][1]]
+        for key, (value, text) in c.items():
+            v = rec[key]
+            if key == "settling_s" and not bool(rec["settled"]):
+                assert (value, text) == ("", "not settled")
+                continue
+            assert text == format_value(key, v), (key, text, v)
+            if isinstance(v, float) and np.isfinite(v):
+                assert float(value) == v
+
+    # sorting works across pages: ascending settling times, the unsettled last
+    page.locator('#runs-table th[data-key="settling_s"]').click()
+    settled = sorted(float(runs.loc[r, "settling_s"]) for r in ids if runs.loc[r, "settled"])
+    first = [float(v) for v, _ in (r[keys.index("settling_s")] for r in _page_rows(page))]
+    assert first == settled[:PAGE]
+    page.locator('#runs-table th[data-key="settling_s"]').click()
+    first = [float(v) for v, _ in (r[keys.index("settling_s")] for r in _page_rows(page))]
+    assert first == sorted(settled, reverse=True)[:PAGE]
+
+    # the filter keeps the rows that contain its text
+    n_ns = sum(not bool(runs.loc[r, "settled"]) for r in ids)
+    page.locator("div.paged input.filter").fill("not settled")
+    assert info.text_content().endswith(f"({n_ns} of {N_GROUPED} runs)")
+    rows = _page_rows(page)
+    assert len(rows) == min(n_ns, PAGE)
+    assert all(r[keys.index("settling_s")][1] == "not settled" for r in rows)
+    page.locator("div.paged input.filter").fill("")
+    assert info.text_content().startswith("page 1 of")
+
+    page.screenshot(path=str(tmp_path / "grouped.png"), full_page=True)
+    assert (tmp_path / "grouped.png").stat().st_size > 10_000
+    assert errors == [] and foreign == []
+    ctx.close()
+
+
+def test_compare_report_in_chromium(grouped, browser):
+    _, _, _, path = grouped
+    ctx, page, errors, foreign = _open(browser, path)
+    page.wait_for_function("document.querySelectorAll('div.paged[data-ready]').length === 2")
+    assert page.locator("#difference-table tbody tr").count() == 2  # thesis, chained
+    # the two sides stand next to each other
+    a = page.locator(".side").nth(0).bounding_box()
+    b = page.locator(".side").nth(1).bounding_box()
+    assert a["x"] + a["width"] <= b["x"] and abs(a["y"] - b["y"]) < 1
+    assert page.locator(".side figure.fig svg").count() == 8
+    assert errors == [] and foreign == []
+    ctx.close()
