@@ -27,7 +27,7 @@ from .tables import IDENTITY, format_value, varying_columns
 
 __all__ = ["MAX_GROUP_VALUES", "GROUP_METRICS", "group_keys", "group_labels", "group_order",
            "comparison_frame", "trajectory_bands", "is_monte_carlo_axis", "BAND_CHANNELS",
-           "other_group_keys", "label_of"]
+           "other_group_keys", "per_group_constants"]
 
 #: a key with more distinct values than this is a continuous axis, not a comparison
 MAX_GROUP_VALUES = 20
@@ -72,7 +72,7 @@ def group_keys(runs: pd.DataFrame, group_by: Sequence[str] | None = None) -> lis
 
 def _candidates(runs: pd.DataFrame) -> list[str]:
     vary = [c for c in varying_columns(runs) if not is_monte_carlo_axis(c)]
-    vary = [c for c in vary if _hashed(runs[c]).nunique() <= MAX_GROUP_VALUES]
+    vary = [c for c in vary if _hashed(runs[c]).nunique(dropna=False) <= MAX_GROUP_VALUES]
     return [c for c in IDENTITY if c in vary] + [c for c in vary if c not in IDENTITY]
 
 
@@ -90,6 +90,23 @@ def _independent(runs: pd.DataFrame, candidates: Sequence[str], keys: list[str])
     return keys
 
 
+def per_group_constants(runs: pd.DataFrame, keys: Sequence[str],
+                        columns: Sequence[str]) -> list[str]:
+    """Those of ``columns`` (other than ``keys``) that have one value within every group of
+    ``keys``: they follow from the group (a law's gains) and need no per-run column."""
+    if not keys:
+        return []
+    h = _hashed(runs[[*keys, *[c for c in columns if c not in keys]]])
+    grouped = h.groupby(list(keys), dropna=False, sort=False)
+    out = []
+    for c in columns:
+        if c in keys or c not in runs.columns:
+            continue
+        if (grouped[c].nunique(dropna=False) <= 1).all():
+            out.append(c)
+    return out
+
+
 def other_group_keys(runs: pd.DataFrame, keys: Sequence[str]) -> list[str]:
     """Keys that would split the groups of ``keys`` further (choices for ``--group-by``)."""
     keys = list(keys)
@@ -98,11 +115,13 @@ def other_group_keys(runs: pd.DataFrame, keys: Sequence[str]) -> list[str]:
 
 
 def _hashed(df):
-    """Values as text (NaN as "—") so lists and NaN compare; Series or DataFrame."""
-    if isinstance(df, pd.Series):
-        return df.map(lambda v: format_value(df.name, v) if not isinstance(v, list | dict)
-                      else repr(v))
-    return pd.DataFrame({c: _hashed(df[c]) for c in df.columns}, index=df.index)
+    """A Series or DataFrame whose values hash: lists, dicts and arrays as their repr (missing
+    values stay missing, and pandas treats them as one value when it counts or deduplicates)."""
+    if isinstance(df, pd.DataFrame):
+        return pd.DataFrame({c: _hashed(df[c]) for c in df.columns}, index=df.index)
+    if df.dtype != object:
+        return df
+    return df.map(lambda v: repr(v) if isinstance(v, list | dict | np.ndarray) else v)
 
 
 def _sort_key(col: str, v):
@@ -113,35 +132,42 @@ def _sort_key(col: str, v):
     return (2, 0.0, str(v))
 
 
+def _groups(runs: pd.DataFrame, keys: Sequence[str]) -> tuple[np.ndarray, list[tuple],
+                                                             list[str]]:
+    """Each run's group number, the groups' value tuples and labels, in display order.
+
+    Groups are told apart by their exact values; a label shows each value as the tables do (4
+    significant digits), or at full precision where that would give two groups one label.
+    """
+    keys = list(keys)
+    if not keys:
+        return np.zeros(len(runs), dtype=int), [()], ["all runs"]
+    h = _hashed(runs[keys])
+    codes = h.groupby(keys, dropna=False, sort=False).ngroup().to_numpy()
+    first = pd.Series(np.arange(len(runs))).groupby(codes).first().to_numpy()
+    values = [tuple(runs[k].iloc[i] for k in keys) for i in first]
+    order = sorted(range(len(values)), key=lambda j: [
+        _sort_key(k, v) for k, v in zip(keys, values[j], strict=True)])
+    rank = np.empty(len(order), dtype=int)
+    rank[order] = np.arange(len(order))
+    values = [values[j] for j in order]
+    labels = [" · ".join(format_value(k, v) for k, v in zip(keys, t, strict=True))
+              for t in values]
+    if len(set(labels)) < len(labels):
+        labels = [" · ".join(str(v) for v in t) for t in values]
+    return rank[codes], values, labels
+
+
 def group_order(runs: pd.DataFrame, keys: Sequence[str]) -> list[tuple]:
     """Distinct value tuples of ``keys`` in display order (fidelities thesis, chained,
     physical; numbers ascending; text alphabetically)."""
-    if not keys:
-        return [()]
-    seen = list(dict.fromkeys(tuple(r) for r in runs[list(keys)].itertuples(index=False,
-                                                                            name=None)))
-    # NaN != NaN: collapse them by their text
-    uniq = {tuple(format_value(k, v) for k, v in zip(keys, t, strict=True)): t for t in seen}
-    return sorted(uniq.values(), key=lambda t: [_sort_key(k, v)
-                                                for k, v in zip(keys, t, strict=True)])
+    return _groups(runs, keys)[1]
 
 
 def group_labels(runs: pd.DataFrame, keys: Sequence[str]) -> pd.Series:
     """Each run's group as display text ("sigma_process · physical"; "all runs" without keys)."""
-    if not keys:
-        return pd.Series("all runs", index=runs.index)
-    parts = [runs[k].map(lambda v, k=k: format_value(k, v)) for k in keys]
-    out = parts[0].astype(str)
-    for p in parts[1:]:
-        out = out + " · " + p.astype(str)
-    return out
-
-
-def label_of(keys: Sequence[str], values: tuple) -> str:
-    """The label :func:`group_labels` gives the group ``values`` of ``keys``."""
-    if not keys:
-        return "all runs"
-    return " · ".join(format_value(k, v) for k, v in zip(keys, values, strict=True))
+    codes, _, labels = _groups(runs, keys)
+    return pd.Series(np.asarray(labels, dtype=object)[codes], index=runs.index)
 
 
 def _q(x: np.ndarray, q: float) -> float:
@@ -162,12 +188,11 @@ def comparison_frame(runs: pd.DataFrame, keys: Sequence[str], *,
     only).
     """
     keys = list(keys)
-    labels = group_labels(runs, keys)
+    codes, groups, names = _groups(runs, keys)
     out_all = outcomes(runs)
     rows = []
-    for values in group_order(runs, keys):
-        lab = label_of(keys, values)
-        sel = (labels == lab).to_numpy()
+    for j, (values, lab) in enumerate(zip(groups, names, strict=True)):
+        sel = codes == j
         g = runs.loc[sel]
         oc = out_all[sel]
         n = int(sel.sum())
@@ -206,8 +231,8 @@ def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
     (technical notes §6). Time is cut into at most ``max_points`` bins of equal width over the
     longest run; a bin's quantiles are over every sample of the group's runs in it (with one
     sample per run and bin when the output step is at least the bin width). A run that stopped
-    early (diverged, left the domain) contributes up to its last sample; ``runs`` says how many
-    runs a bin holds.
+    early (diverged, left the domain) contributes up to its last sample; ``samples`` says how
+    many samples a bin holds (counting distinct runs instead cost DuckDB a third more).
 
     Parameters
     ----------
@@ -220,7 +245,7 @@ def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
     Returns
     -------
     pandas.DataFrame
-        Columns ``group``, ``t`` (bin centre), ``runs`` and ``<channel>_q10``,
+        Columns ``group``, ``t`` (bin centre), ``samples`` and ``<channel>_q10``,
         ``<channel>_q50``, ``<channel>_q90`` for each of :data:`BAND_CHANNELS`; empty when no
         run of the selection has a stored trajectory.
     """
@@ -236,18 +261,24 @@ def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
                        for r, g in zip(runs["run_id"], labels, strict=True))
     norm = "greatest(" + ", ".join(f"abs({c})" for c in STATE_CHANNELS) + ")"
     names = ("q10", "q50", "q90")
-    qcols = ", ".join(
-        f"quantile_cont({ch}, {q}) AS {ch}_{name}"
-        for ch in BAND_CHANNELS for q, name in zip(quantiles, names, strict=True))
+    qlist = "[" + ", ".join(repr(float(q)) for q in quantiles) + "]"
+    # one list-valued quantile per channel: DuckDB sorts each group's values once
+    qcols = ", ".join(f"quantile_cont({ch}, {qlist}) AS {ch}_q" for ch in BAND_CHANNELS)
     sql = (f"WITH g(run_id, grp) AS (VALUES {values}), "
            f"s AS (SELECT g.grp, least(floor(tr.t / {width!r}), {int(max_points) - 1}) AS bin, "
-           f"tr.run_id, {norm} AS norm_inf, tr.v1, tr.v2 FROM trajectories tr "
+           f"{norm} AS norm_inf, tr.v1, tr.v2 FROM trajectories tr "
            "JOIN g ON tr.run_id = g.run_id) "
-           f"SELECT grp, bin, count(DISTINCT run_id) AS runs, {qcols} FROM s "
+           f"SELECT grp, bin, count(*) AS samples, {qcols} FROM s "
            "GROUP BY grp, bin ORDER BY grp, bin")
     df = store.query(sql)
     if df.empty:
         return pd.DataFrame()
+    for ch in BAND_CHANNELS:
+        q = np.array([list(v) if v is not None else [np.nan] * 3 for v in df[f"{ch}_q"]],
+                     dtype=float).reshape(len(df), 3)
+        for j, name in enumerate(names):
+            df[f"{ch}_{name}"] = q[:, j]
+        df = df.drop(columns=[f"{ch}_q"])
     df.insert(0, "group", [groups[int(i)] for i in df["grp"]])
     df.insert(1, "t", (df["bin"].to_numpy(dtype=float) + 0.5) * width)
     return df.drop(columns=["grp", "bin"]).reset_index(drop=True)

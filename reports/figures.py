@@ -914,6 +914,10 @@ def success_interval_figure(frame: pd.DataFrame, *, title: str | None = None) ->
         return to_svg(fig)
 
 
+#: above this many runs the region-of-attraction markers are one embedded image per panel
+RASTER_MARKERS = 2000
+
+
 def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
                order: Sequence[str] | None = None, ncols: int = 3,
                lims: tuple[tuple[float, float], tuple[float, float]] | None = None,
@@ -956,8 +960,13 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
     ncols = max(1, min(ncols, len(order)))
     nrows = math.ceil(len(order) / ncols)
     width = _WIDTH if ncols > 1 else _WIDTH * 0.6
+    # thousands of markers as SVG elements weigh ~140 bytes each: draw them as one embedded
+    # image instead (axes, ticks and text stay vector)
+    raster = len(runs) > RASTER_MARKERS
     with _style():
         fig = _new_figure(width, 0.5 + 2.3 * nrows)
+        if raster:
+            fig.set_dpi(150)
         axs = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False, sharex=True,
                                          sharey=True)).ravel()
         seen = set()
@@ -967,7 +976,8 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
                 sel = in_g & (out == o).to_numpy()
                 if sel.any():
                     col, mk = _OUTCOME_STYLE[o]
-                    ax.scatter(xs_all[sel], ys_all[sel], s=10, c=col, marker=mk, linewidths=0.3,
+                    ax.scatter(xs_all[sel], ys_all[sel], s=10 if not raster else 5, c=col,
+                               marker=mk, linewidths=0.3, rasterized=raster,
                                label=o if o not in seen else None)
                     seen.add(o)
             k = int((in_g & (out == "settled").to_numpy()).sum())

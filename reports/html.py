@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import base64
 import gzip
+import io
 import json
 import math
 import os
@@ -37,6 +38,8 @@ from typing import Any
 import jinja2
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.csv as pa_csv
 from markupsafe import Markup
 
 import nhstab
@@ -191,6 +194,18 @@ def _ordered(runs: pd.DataFrame) -> pd.DataFrame:
     return runs.loc[order]
 
 
+_ORDER_COLUMNS = ("run_id", "case", "controller", "fidelity", "ic_mapping", "adaptation")
+
+
+def _order_columns(store, where: str | None) -> pd.DataFrame:
+    """The runs meeting ``where``, with only the columns :func:`_ordered` sorts by (a sweep of
+    10,000 runs has ~100 columns; reading them all cost more than the rest of the selection)."""
+    have = set(store.query("SELECT * FROM runs LIMIT 0").columns)
+    cols = ", ".join(f'"{c}"' for c in _ORDER_COLUMNS if c in have)
+    cond = f" WHERE ({where})" if where else ""
+    return store.query(f"SELECT {cols} FROM runs{cond} ORDER BY run_id")
+
+
 def select_runs(store, *, sweep: str | None = None, where: str | None = None,
                 run_ids: Sequence[str] | None = None) -> list[str]:
     """Run ids of a selection: a sweep, an SQL condition on the ``runs`` view, explicit ids.
@@ -219,7 +234,7 @@ def select_runs(store, *, sweep: str | None = None, where: str | None = None,
     ValueError
         If an explicit id is not stored.
     """
-    runs = store.load_runs(where=where) if where else store.load_runs()
+    runs = _order_columns(store, where)
     ids = list(dict.fromkeys(_ordered(runs)["run_id"].astype(str)))
     if sweep is not None:
         allowed = set(ids)
@@ -740,9 +755,9 @@ def _runs_download(runs: pd.DataFrame, keys: Sequence[str], name: str) -> dict:
     """The selection's runs table (the per-run table's columns and ``settled``) as gzip CSV in
     a data URI: embedded once, the download link and the paged table's source.
 
-    Floats are written at full precision (``repr``: they read back exactly), ``inf`` as
-    ``inf`` (a run that did not settle), NaN and missing values as empty fields. Gzip with
-    mtime 0: the same runs give the same bytes.
+    Floats are written at full precision (the shortest text that reads back exactly),
+    ``inf`` as ``inf`` (a run that did not settle), NaN and missing values as empty fields,
+    booleans as ``true``/``false``. Gzip with mtime 0: the same runs give the same bytes.
     """
     cols = list(dict.fromkeys([*keys, *(["settled"] if "settled" in runs.columns else [])]))
     df = runs[cols].copy()
@@ -751,8 +766,10 @@ def _runs_download(runs: pd.DataFrame, keys: Sequence[str], name: str) -> dict:
             df[c] = df[c].map(lambda v: v if not isinstance(v, list | dict | np.ndarray)
                               else json.dumps(v if not isinstance(v, np.ndarray)
                                               else v.tolist()))
-    text = df.to_csv(index=False, na_rep="", lineterminator="\n")
-    data = gzip.compress(text.encode("utf-8"), compresslevel=9, mtime=0)
+    buf = io.BytesIO()  # Arrow's writer: shortest round-trip floats, ~10x pandas' to_csv
+    pa_csv.write_csv(pa.Table.from_pandas(df, preserve_index=False), buf,
+                     pa_csv.WriteOptions(quoting_style="needed"))
+    data = gzip.compress(buf.getvalue(), compresslevel=6, mtime=0)
     return {"href": "data:application/gzip;base64," + base64.b64encode(data).decode("ascii"),
             "filename": f"{name}.csv.gz", "bytes": len(data), "rows": len(df)}
 
@@ -864,11 +881,34 @@ def _sweep_context(g: _Grouped, keys: Sequence[str], name: str, opts: ReportOpti
     """Template context of one grouped selection: comparison table, group keys, the other
     keys one could group by, the runs' download and the paged per-run table."""
     others = C.other_group_keys(g.runs, g.keys)
+    config = set(config_columns(g.runs))
+    fixed = C.per_group_constants(g.runs, g.keys, [k for k in keys if k in config])
+    keys = [k for k in keys if k not in fixed]
     return {"comparison": _comparison_table(g.frame, g.keys, highlight=highlight),
             "group_keys": g.keys, "other_keys": others, "n_groups": len(g.frame),
+            "group_config": _group_config(g, fixed),
             "download": _runs_download(g.runs, keys, _slug(name) + "-runs"),
             "paged": _paged_table(g.runs, keys), "page_size": opts.page_size,
             "suffix": suffix}
+
+
+def _group_config(g: _Grouped, columns: Sequence[str]) -> list[tuple[str, str]]:
+    """Per group, the configuration that follows from it (one value in the group; missing
+    values left out): ``[(group, "k1 = 1; k2 = 2.1"), ...]``."""
+    out = []
+    for lab in g.order:
+        rows = g.runs.loc[(g.labels == lab).to_numpy()]
+        parts = [f"{c} = {format_value(c, rows[c].iloc[0])}" for c in columns
+                 if len(rows) and not _missing(rows[c].iloc[0])]
+        if parts:
+            out.append((lab, "; ".join(parts)))
+    return out
+
+
+def _missing(v) -> bool:
+    if isinstance(v, list | dict | np.ndarray):
+        return False
+    return v is None or bool(pd.isna(v))
 
 
 #: a relative difference of a statistic beyond which the side-by-side view highlights it

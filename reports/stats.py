@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 
-from scipy import stats
+from scipy import special
 
 __all__ = ["clopper_pearson"]
 
@@ -23,8 +23,10 @@ def clopper_pearson(successes: int, n: int, level: float = 0.95) -> tuple[float,
 
     where ``B(q; a, b)`` is the ``q`` quantile of the beta distribution (Clopper & Pearson,
     Biometrika 26, 1934; the interval of ``scipy.stats.binomtest(...).proportion_ci(method=
-    "exact")``). It never leaves [0, 1] and covers the true rate with probability at least
-    ``level`` for every n, which matters for the small groups of a sweep.
+    "exact")``), computed as ``scipy.special.betaincinv(a, b, q)`` (the inverse of the
+    regularized incomplete beta function, which is the beta quantile; ``scipy.stats`` takes
+    about a second to import). It never leaves [0, 1] and covers the true rate with
+    probability at least ``level`` for every n, which matters for the small groups of a sweep.
 
     Parameters
     ----------
@@ -53,6 +55,6 @@ def clopper_pearson(successes: int, n: int, level: float = 0.95) -> tuple[float,
     if n == 0:
         return math.nan, math.nan
     alpha = 1.0 - level
-    lo = 0.0 if k == 0 else float(stats.beta.ppf(alpha / 2, k, n - k + 1))
-    hi = 1.0 if k == n else float(stats.beta.ppf(1 - alpha / 2, k + 1, n - k))
+    lo = 0.0 if k == 0 else float(special.betaincinv(k, n - k + 1, alpha / 2))
+    hi = 1.0 if k == n else float(special.betaincinv(k + 1, n - k, 1 - alpha / 2))
     return lo, hi

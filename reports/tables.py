@@ -37,7 +37,7 @@ NOT_CONFIG = frozenset({
     "created", "created_at", "finished_at", "started_at", "wall_s", "elapsed_s", "host",
     "nhstab_version", "version", "source_hash", "git_sha", "git_dirty", "command",
     "python_version", "numba_version", "numpy_version", "hostname", "user", "schema_version",
-    "versions", "pid",
+    "versions", "pid", "utc_start", "utc_end", "batch_size",
 })
 _NOT_CONFIG_PREFIXES = ("prov_", "provenance", "meta_", "_")
 
@@ -149,7 +149,14 @@ def varying_columns(runs: pd.DataFrame, candidates: Iterable[str] | None = None)
     """Configuration columns whose value is not the same for every run of ``runs``."""
     cols = config_columns(runs) if candidates is None else [c for c in candidates
                                                             if c in runs.columns]
-    return [c for c in cols if len({_hashable(v) for v in runs[c]}) > 1]
+    return [c for c in cols if _varies(runs[c])]
+
+
+def _varies(col: pd.Series) -> bool:
+    """More than one value (every missing value counts as one: None, NaN, NA)."""
+    if col.dtype != object:  # hashable scalars: pandas counts them (NaN as one value) in C
+        return col.nunique(dropna=False) > 1
+    return len({_hashable(v) for v in col}) > 1
 
 
 def _settled_flags(runs: pd.DataFrame) -> list[bool]:

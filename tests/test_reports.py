@@ -445,7 +445,7 @@ def test_trajectory_bands_equal_quantiles_of_the_stored_trajectories(store, runs
                 np.testing.assert_allclose(row[f"v2_{name}"],
                                            np.quantile(tr["v2"].to_numpy()[b == k], q),
                                            rtol=1e-12, atol=1e-300)
-            assert row["runs"] == len(frames)
+            assert row["samples"] == int((b == k).sum())
 
 
 def test_grouped_report_with_trajectories_has_bands(store, tmp_path):
@@ -456,6 +456,32 @@ def test_grouped_report_with_trajectories_has_bands(store, tmp_path):
     assert "Median (line) and 10–90% band" in html
     rows = parse_tables(html)["comparison-table"]["rows"]
     assert [r[0][1] for r in rows] == ["asmc", "asmc_bf", "backstepping", "sigma_process"]
+    # what follows from the group (sigma_process's gains: one value in its group, NaN in the
+    # others) is listed once per group, not in every run's row; what varies within a group (a
+    # law's gains differ between cases) stays a per-run column
+    got = _runs_csv(html)
+    runs = store.load_runs().set_index("run_id").loc[ids]
+    sig = runs[runs["controller"] == "sigma_process"]
+    fixed = [c for c in ("lam", "kp", "kd") if c in runs.columns]
+    assert fixed and all(sig[c].nunique() == 1 for c in fixed)
+    assert not set(fixed) & set(got.columns)
+    assert "k1" in got.columns and "fidelity" in got.columns
+    for c in fixed:
+        assert re.search(rf"<strong>sigma_process</strong>: <code>[^<]*\b{c} = ", html), c
+
+
+def test_roa_panels_draw_thousands_of_markers_as_one_image():
+    rng = np.random.default_rng(0)
+    n = 3000
+    runs = pd.DataFrame({"status": "ok", "settled": rng.random(n) < 0.5,
+                         "ic_x": rng.uniform(-1, 1, n), "ic_theta": rng.uniform(-1, 1, n),
+                         "controller": np.where(np.arange(n) % 2, "a", "b")})
+    labels = group_labels(runs, ["controller"])
+    big = F.roa_panels(runs, labels, "ic_x", "ic_theta")
+    assert big.count("<image") == 2 and len(big) < 400_000  # one raster per panel
+    assert big == F.roa_panels(runs, labels, "ic_x", "ic_theta")  # still deterministic
+    small = F.roa_panels(runs.iloc[:200], labels.iloc[:200], "ic_x", "ic_theta")
+    assert "<image" not in small
 
 
 def test_compare_report_puts_two_selections_side_by_side(store, tmp_path):
