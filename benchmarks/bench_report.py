@@ -12,6 +12,8 @@ up to 2x within an hour, and other engineers load it): each repeat times
 
 1. ``nhstab query "SELECT * FROM runs WHERE sweep_id = 'ID'" --format csv -o FILE`` (a process,
    like the report),
+1b. ``nhstab query`` of the quantiles the report's bands read from the trajectories (the issue's
+   reference reads the runs only; this one also reads what the report reads beyond them),
 2. the figures' own drawing: the report's figure functions on their precomputed inputs
    (comparison rows, group labels, DuckDB bands), in this process,
 3. ``nhstab report --sweep ID -o FILE`` (a process),
@@ -101,14 +103,24 @@ def main(argv=None) -> int:
     page = tmp / "report.html"
     q = [str(BIN / "nhstab"), "query", f"SELECT * FROM runs WHERE sweep_id = '{a.sweep}'",
          "--format", "csv", "-o", str(tmp / "runs.csv"), "--store", a.store]
+    # the same quantiles the report's bands read, as one query (grouped by the law here)
+    qb = [str(BIN / "nhstab"), "query",
+          "SELECT r.controller, least(floor(tr.t / (10.0 / 600)), 599) AS bin, count(*),"
+          " quantile_cont(greatest(abs(x1), abs(x2), abs(x3), abs(x4), abs(x5), abs(x6)),"
+          " [0.1, 0.5, 0.9]), quantile_cont(tr.v1, [0.1, 0.5, 0.9]),"
+          " quantile_cont(tr.v2, [0.1, 0.5, 0.9]) FROM trajectories tr JOIN runs r"
+          f" ON tr.run_id = r.run_id WHERE r.sweep_id = '{a.sweep}' GROUP BY 1, 2",
+          "--format", "csv", "-o", str(tmp / "bands.csv"), "--store", a.store]
     r = [str(BIN / "nhstab"), "report", "--sweep", a.sweep, "-o", str(page), "--store", a.store]
-    res = {k: ([], []) for k in ("query", "figures", "report", "open_load", "open_ready")}
+    res = {k: ([], []) for k in ("query", "query_bands", "figures", "report", "open_load",
+                                 "open_ready")}
     errors = []
     with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True,
                                     args=["--no-sandbox", "--disable-gpu"])
         for _ in range(a.repeat):
-            for name, fn in (("query", lambda: _proc(q)), ("figures", draw),
+            for name, fn in (("query", lambda: _proc(q)), ("query_bands", lambda: _proc(qb)),
+                             ("figures", draw),
                              ("report", lambda: _proc(r))):
                 with LoadMonitor() as mon:
                     fn()
@@ -125,6 +137,8 @@ def main(argv=None) -> int:
     size = page.stat().st_size
     ref = [qs + fs for qs, fs in zip(res["query"][0], res["figures"][0], strict=True)]
     ratios = [rep / rf for rep, rf in zip(res["report"][0], ref, strict=True)]
+    ref2 = [x + b for x, b in zip(ref, res["query_bands"][0], strict=True)]
+    ratios2 = [rep / rf for rep, rf in zip(res["report"][0], ref2, strict=True)]
     rows = [{"measure": k, "best_s": v["min_s"], "median_s": v["median_s"],
              "others_max": f"{v.get('others_max', float('nan')):.0%}"} for k, v in out.items()]
     print(f"# {n_runs} runs in {n_groups} groups; HTML {size / 1e6:.2f} MB"
@@ -132,8 +146,10 @@ def main(argv=None) -> int:
     table(rows, ["measure", "best_s", "median_s", "others_max"])
     print(f"# report / (query + figures), per repeat: {', '.join(f'{x:.2f}' for x in ratios)}"
           f" (target <= 1.5)")
+    print(f"# report / (query + bands query + figures): {', '.join(f'{x:.2f}' for x in ratios2)}")
     write_json(a.json, {"runs": n_runs, "groups": n_groups, "html_bytes": size,
-                        "ratio_report_over_query_plus_figures": ratios, "timings": out,
+                        "ratio_report_over_query_plus_figures": ratios,
+                        "ratio_report_over_query_bands_plus_figures": ratios2, "timings": out,
                         "page_errors": errors, "command": " ".join([sys.executable, *sys.argv])})
     os.remove(page)
     return 0

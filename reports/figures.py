@@ -786,9 +786,7 @@ def roa_scatter(runs: pd.DataFrame, x: str, y: str, *, title: str | None = None)
     str
         SVG document.
     """
-    for c in (x, y):
-        if c not in runs.columns:
-            raise ValueError(f"roa_scatter: no column {c!r} in the runs table")
+    _require(runs, (x, y), "roa_scatter")
     out = outcomes(runs)
     with _style():
         fig = _new_figure(_WIDTH * 0.75, 3.8)
@@ -807,6 +805,12 @@ def roa_scatter(runs: pd.DataFrame, x: str, y: str, *, title: str | None = None)
         if title:
             fig.suptitle(title, fontsize=9)
         return to_svg(fig)
+
+
+def _require(runs: pd.DataFrame, cols: Sequence[str], fn: str) -> None:
+    for c in cols:
+        if c not in runs.columns:
+            raise ValueError(f"{fn}: no column {c!r} in the runs table")
 
 
 _IC_UNITS = {"x": "m", "y": "m", "theta": "rad", "dx": "m/s", "dy": "m/s", "dtheta": "rad/s"}
@@ -946,9 +950,7 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
     str
         SVG document.
     """
-    for c in (x, y):
-        if c not in runs.columns:
-            raise ValueError(f"roa_panels: no column {c!r} in the runs table")
+    _require(runs, (x, y), "roa_panels")
     order = list(order) if order is not None else list(dict.fromkeys(labels))
     out = outcomes(runs)
     xs_all = runs[x].to_numpy(dtype=float)

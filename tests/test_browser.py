@@ -69,18 +69,21 @@ def _sorted_ok(values: list[str], descending: bool) -> bool:
     return nums == sorted(nums, reverse=descending)
 
 
-def test_reproduction_report_in_chromium(page_file, browser, tmp_path):
-    path, table = page_file
+def _open(browser, path, ready: str | None = "div.paged[data-ready]"):
+    """A page loaded offline: (context, page, console errors, blocked requests, requests).
+
+    Every request passes the route (file:// too): only the page itself and data: URLs may
+    load; any other is aborted and recorded. ``ready``: a selector to wait for after load.
+    """
     url = path.resolve().as_uri()
     ctx = browser.new_context(viewport={"width": 1280, "height": 900}, offline=True)
     page = ctx.new_page()
     errors, requests, foreign = [], [], []
     page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
     page.on("pageerror", lambda e: errors.append(str(e)))
-
     page.on("request", lambda r: requests.append(r.url))
 
-    def route(r):  # every request passes here (file:// too): only the page itself may load
+    def route(r):
         if r.request.url == url or r.request.url.startswith("data:"):
             r.continue_()
         else:
@@ -89,6 +92,15 @@ def test_reproduction_report_in_chromium(page_file, browser, tmp_path):
 
     ctx.route("**/*", route)
     page.goto(url, wait_until="load")
+    if ready:
+        page.wait_for_selector(ready, state="attached", timeout=20_000)
+    return ctx, page, errors, foreign, requests
+
+
+def test_reproduction_report_in_chromium(page_file, browser, tmp_path):
+    path, table = page_file
+    url = path.resolve().as_uri()
+    ctx, page, errors, foreign, requests = _open(browser, path, ready=None)
     page.wait_for_timeout(200)  # late requests (favicon, fonts) would show up here
 
     assert errors == []
@@ -190,25 +202,6 @@ def grouped(tmp_path_factory):
     return st, ids, page, cmp
 
 
-def _open(browser, path):
-    url = path.resolve().as_uri()
-    ctx = browser.new_context(viewport={"width": 1280, "height": 900}, offline=True)
-    page = ctx.new_page()
-    errors, foreign = [], []
-    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-    page.on("pageerror", lambda e: errors.append(str(e)))
-
-    def route(r):
-        if r.request.url == url or r.request.url.startswith("data:"):
-            r.continue_()
-        else:
-            foreign.append(r.request.url)
-            r.abort()
-
-    ctx.route("**/*", route)
-    page.goto(url, wait_until="load")
-    page.wait_for_selector("div.paged[data-ready]", state="attached", timeout=20_000)
-    return ctx, page, errors, foreign
 
 
 def _page_rows(page, table_id="runs-table"):
@@ -223,7 +216,7 @@ def test_grouped_sweep_report_in_chromium(grouped, browser, tmp_path):
 
     st, ids, path, _ = grouped
     runs = st.load_runs().set_index("run_id", drop=False)
-    ctx, page, errors, foreign = _open(browser, path)
+    ctx, page, errors, foreign, _ = _open(browser, path)
     assert page.title() == "grouped <b>sweep</b>"  # escaped text, not markup
 
     # each group on its own: ECDF, success rate, ROA with one panel per group, bands
@@ -302,7 +295,7 @@ def test_grouped_sweep_report_in_chromium(grouped, browser, tmp_path):
 
 def test_compare_report_in_chromium(grouped, browser):
     _, _, _, path = grouped
-    ctx, page, errors, foreign = _open(browser, path)
+    ctx, page, errors, foreign, _ = _open(browser, path)
     page.wait_for_function("document.querySelectorAll('div.paged[data-ready]').length === 2")
     assert page.locator("#difference-table tbody tr").count() == 2  # thesis, chained
     # the two sides stand next to each other
