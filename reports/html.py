@@ -762,16 +762,30 @@ def _runs_download(runs: pd.DataFrame, keys: Sequence[str], name: str) -> dict:
     cols = list(dict.fromkeys([*keys, *(["settled"] if "settled" in runs.columns else [])]))
     df = runs[cols].copy()
     for c in df.columns:
-        if df[c].dtype == object:
-            df[c] = df[c].map(lambda v: v if not isinstance(v, list | dict | np.ndarray)
-                              else json.dumps(v if not isinstance(v, np.ndarray)
-                                              else v.tolist()))
+        if df[c].dtype == object:  # mixed Python values: one text column Arrow can write
+            df[c] = df[c].map(_csv_text).astype("string")
     buf = io.BytesIO()  # Arrow's writer: shortest round-trip floats, ~10x pandas' to_csv
     pa_csv.write_csv(pa.Table.from_pandas(df, preserve_index=False), buf,
                      pa_csv.WriteOptions(quoting_style="needed"))
     data = gzip.compress(buf.getvalue(), compresslevel=6, mtime=0)
     return {"href": "data:application/gzip;base64," + base64.b64encode(data).decode("ascii"),
             "filename": f"{name}.csv.gz", "bytes": len(data), "rows": len(df)}
+
+
+def _csv_text(v) -> str | None:
+    """A value of a mixed (object) column as CSV text: lists and dicts as JSON, booleans as
+    ``true``/``false`` like Arrow's bool columns, numbers exactly, missing as empty."""
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if isinstance(v, list | dict):
+        return json.dumps(v)
+    if _missing(v):
+        return None
+    if isinstance(v, bool | np.bool_):
+        return "true" if v else "false"
+    if isinstance(v, float | np.floating):
+        return repr(float(v))
+    return str(v)
 
 
 def _paged_table(runs: pd.DataFrame, keys: Sequence[str]) -> dict:

@@ -328,6 +328,25 @@ def test_sweep_report_groups_compares_and_embeds_the_runs(store, runs, tmp_path)
     assert few.count("no trajectory is stored") == 2 and "<figure" not in few
 
 
+def test_runs_download_reads_back_exactly_with_mixed_columns():
+    from reports.html import _runs_download
+
+    df = pd.DataFrame({"run_id": ["a", "b", "c", "d"],
+                       "mixed": [1, "x,y", None, 2.5],
+                       "poles": [[-2.0, -2.5], None, [-1.0], [0.1]],
+                       "flag": [True, None, False, True],
+                       "settling_s": [0.1 + 0.2, math.inf, math.nan, 1e-300],
+                       "settled": [True, False, False, True]})
+    d = _runs_download(df, list(df.columns), "t")
+    back = pd.read_csv(io.BytesIO(gzip.decompress(base64.b64decode(d["href"].split(",")[1]))))
+    assert list(back["mixed"].fillna("")) == ["1", "x,y", "", "2.5"]
+    assert back["poles"][0] == "[-2.0, -2.5]" and pd.isna(back["poles"][1])
+    assert [None if pd.isna(v) else bool(v) for v in back["flag"]] == [True, None, False, True]
+    np.testing.assert_array_equal(back["settling_s"].to_numpy(), df["settling_s"].to_numpy())
+    assert list(back["settled"]) == [True, False, False, True]
+    assert d["rows"] == 4 and _runs_download(df, list(df.columns), "t") == d
+
+
 def test_group_by_option_and_one_group(store, tmp_path):
     ids = reports.select_runs(store, sweep=SWEEP)
     one = reports.build_report(store, ids, title="s", command="c", out_path=tmp_path / "a.html",
