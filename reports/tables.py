@@ -19,7 +19,8 @@ import pandas as pd
 import nhstab
 
 __all__ = ["Cell", "Table", "format_value", "cell", "varying_columns", "config_columns",
-           "summary_table", "frame_table", "label", "KEY_METRICS", "NOT_CONFIG"]
+           "summary_table", "summary_keys", "frame_table", "label", "KEY_METRICS", "NOT_CONFIG",
+           "SETTLING_COLUMNS"]
 
 #: metrics shown in a comparison report's summary table (when recorded for some run)
 KEY_METRICS = ("settling_s", "surface_settling_s", "final_norm", "max_abs_theta_deg",
@@ -36,7 +37,7 @@ NOT_CONFIG = frozenset({
     "created", "created_at", "finished_at", "started_at", "wall_s", "elapsed_s", "host",
     "nhstab_version", "version", "source_hash", "git_sha", "git_dirty", "command",
     "python_version", "numba_version", "numpy_version", "hostname", "user", "schema_version",
-    "versions", "pid",
+    "versions", "pid", "utc_start", "utc_end", "batch_size",
 })
 _NOT_CONFIG_PREFIXES = ("prov_", "provenance", "meta_", "_")
 
@@ -44,6 +45,9 @@ _NOT_CONFIG_PREFIXES = ("prov_", "provenance", "meta_", "_")
 _SETTLING = frozenset({"settling_s", "surface_settling_s"} |
                       {m for m in nhstab.METRIC_NAMES if m.startswith(("settling_x",
                                                                        "surface_settling"))})
+
+#: columns whose infinite value means "did not settle" (public name for the other modules)
+SETTLING_COLUMNS = _SETTLING
 
 _LABELS = {
     "settling_s": "settling (s)", "surface_settling_s": "surfaces settle (s)",
@@ -145,7 +149,14 @@ def varying_columns(runs: pd.DataFrame, candidates: Iterable[str] | None = None)
     """Configuration columns whose value is not the same for every run of ``runs``."""
     cols = config_columns(runs) if candidates is None else [c for c in candidates
                                                             if c in runs.columns]
-    return [c for c in cols if len({_hashable(v) for v in runs[c]}) > 1]
+    return [c for c in cols if _varies(runs[c])]
+
+
+def _varies(col: pd.Series) -> bool:
+    """More than one value (every missing value counts as one: None, NaN, NA)."""
+    if col.dtype != object:  # hashable scalars: pandas counts them (NaN as one value) in C
+        return col.nunique(dropna=False) > 1
+    return len({_hashable(v) for v in col}) > 1
 
 
 def _settled_flags(runs: pd.DataFrame) -> list[bool]:
@@ -192,15 +203,21 @@ def summary_table(runs: pd.DataFrame, *, metrics: Sequence[str] = KEY_METRICS,
     -------
     Table
     """
+    keys = summary_keys(runs, metrics=metrics, extra=extra)
+    labels = [_LABELS.get(k, k) for k in keys]
+    return frame_table(runs, keys, labels=labels, settled=_settled_flags(runs))
+
+
+def summary_keys(runs: pd.DataFrame, *, metrics: Sequence[str] = KEY_METRICS,
+                 extra: Sequence[str] = ()) -> list[str]:
+    """The columns of :func:`summary_table`, in its order (without building any cell)."""
     vary = [c for c in varying_columns(runs) if c not in extra]
     ident = [c for c in IDENTITY if c in vary]
     rest = [c for c in vary if c not in ident]
     shown_metrics = [m for m in metrics if m in runs.columns
                      and runs[m].notna().any()]
-    keys = [*[c for c in extra if c in runs.columns], *ident, "status", *shown_metrics, *rest,
+    return [*[c for c in extra if c in runs.columns], *ident, "status", *shown_metrics, *rest,
             "run_id"]
-    labels = [_LABELS.get(k, k) for k in keys]
-    return frame_table(runs, keys, labels=labels, settled=_settled_flags(runs))
 
 
 def label(key: str) -> str:
