@@ -1,29 +1,45 @@
-"""The reproduction table: each thesis claim against the measurement, with a verdict (issue 5).
+"""The reproduction table: each thesis claim against the measurement, with a verdict (issue 9).
 
 One row per (case, law, fidelity, IC mapping, adaptation) of the stored runs. The claim values
 (``claimed_settling_s``, ``claimed_surface_s``, ``trivial_ic``) are metadata columns the runner
 stores beside each run, from the case presets of technical notes §4; nothing here knows the
-thesis's numbers. The verdict rules, applied in this order (issue 5):
+thesis's numbers.
+
+Like is compared with like (technical notes §1: thesis → chained isolates dropping ``w``,
+chained(chart) → physical isolates the plant). "Meets the claim" (:func:`passes`) means the run
+settled no later than the claimed time. The verdict rules, applied in this order:
 
 1. status ``failed`` → ``failed``; ``diverged`` → ``diverged``; ``left_domain`` →
    ``left domain``;
-2. the added law (``sigma_process``, notes §5) → ``no claim``;
-3. a ``thesis``-fidelity row → ``claim holds`` if it settled with settling_s ≤ the claimed time,
-   else ``claim fails``;
-4. a ``chained``/``physical`` row → ``claim holds`` if it passes the same test,
-   ``holds only with the virtual input`` if it fails while the case's ``thesis`` row holds, else
+2. the added law (``sigma_process``, notes §5), a row the runner marked with a
+   ``no_claim_reason`` (an override changed what the case preset sets, or the horizon is
+   shorter than the claim) and a row without a claimed time → ``no claim``;
+3. ``thesis``(M), for IC mapping M = positional or chart → ``claim holds`` if it meets the
+   claim, else ``claim fails``;
+4. ``chained``(M) → ``claim holds`` if it meets the claim; ``holds only with the virtual input``
+   if ``thesis``(M) meets it; else ``claim fails``;
+5. ``physical`` (always from the chart IC) → ``claim holds`` if it meets the claim; ``fails on
+   the plant`` if ``chained``(chart) meets it (same IC, same two inputs: only the plant
+   differs); ``holds only with the virtual input`` if ``thesis``(chart) meets it; else
    ``claim fails``.
 
-A row of a thesis law without a claimed time (the runner stored none) cannot be judged and gets
-``no claim`` as well. The surface claims ("s → 0 in ≈ 5 s") are shown beside the measurement,
-not judged. ``settling_s`` is empty (NaN) when the run did not settle, never a made-up number;
-``surface_settling_s`` keeps ``inf`` for surfaces that never settled (NaN: the law has none).
+Where both mappings give the same chained state (the runner checks; e.g. a case that starts at
+the origin) one row stands for both: its ``ic_mapping`` is :data:`SAME_IC` and it is the
+reference of either mapping.
+
+*Counted* rows (column ``counted``) make the summary: per fidelity, one row per case — the thesis
+law with the causal estimator (``leakage``), from the positional IC at ``thesis`` and
+``chained``, from the chart IC at ``physical``. ``thesis``(chart), ``chained``(chart) and the
+``oracle`` estimator's rows are shown beside them, uncounted. The surface claims ("s → 0 in
+≈ 5 s") are shown beside the measurement, not judged. ``settling_s`` is empty (NaN) when the run
+did not settle, never a made-up number; ``surface_settling_s`` keeps ``inf`` for surfaces that
+never settled (NaN: the law has none).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -34,34 +50,57 @@ import nhstab
 from .figures import THESIS_FIGURES
 from .tables import format_value
 
-__all__ = ["COLUMNS", "VERDICTS", "JUDGED", "ADDED_LAWS", "verdict", "passes",
-           "reproduction_table", "write_table", "verdict_counts", "summary_lines",
+__all__ = ["COLUMNS", "KEY_COLUMNS", "VERDICTS", "JUDGED", "ADDED_LAWS", "SAME_IC", "verdict",
+           "passes", "reproduction_table", "write_table", "verdict_counts", "summary_lines",
            "to_markdown"]
 
-#: columns of the reproduction table, in order (issue 5)
+#: the columns a reader needs first (case, law, fidelity, IC mapping, claim, measurement,
+#: verdict), then what tells rows apart and why; then every other measurement
+KEY_COLUMNS = ("case", "controller", "fidelity", "ic_mapping", "claimed_settling_s",
+               "settling_s", "verdict")
+#: columns of the reproduction table, in order (CSV, Markdown and the report's table)
 COLUMNS = (
-    "case", "plant", "controller", "fidelity", "ic_mapping", "adaptation", "trivial_ic",
-    "claimed_settling_s", "settling_s", "settled", "claimed_surface_s", "surface_settling_s",
-    "final_norm", "max_abs_theta_deg", "peak_v1", "peak_v2", "peak_force", "force_energy",
-    "energy", "chattering_tv_v2", "status", "verdict",
+    *KEY_COLUMNS, "adaptation", "disturbance", "counted", "trivial_ic", "note",
+    "no_claim_reason",
+    "claimed_surface_s", "surface_settling_s", "final_norm", "max_abs_theta_deg", "peak_force",
+    "peak_v1", "peak_v2", "force_energy", "energy", "chattering_tv_v2", "settled", "plant",
+    "status", "run_id",
 )
 
 HOLDS = "claim holds"
 FAILS = "claim fails"
 VIRTUAL = "holds only with the virtual input"
+PLANT = "fails on the plant"
 NO_CLAIM = "no claim"
 
 #: every verdict, in display order
-VERDICTS = (HOLDS, VIRTUAL, FAILS, NO_CLAIM, "diverged", "left domain", "failed")
+VERDICTS = (HOLDS, VIRTUAL, PLANT, FAILS, NO_CLAIM, "diverged", "left domain", "failed")
 #: verdicts that judge a claim (the rest say why none was judged)
-JUDGED = (HOLDS, VIRTUAL, FAILS)
+JUDGED = (HOLDS, VIRTUAL, PLANT, FAILS)
 
 #: laws the project adds beyond the thesis: they make no claim (notes §5)
 ADDED_LAWS = frozenset({"sigma_process"})
+#: ``ic_mapping`` of a row that stands for both mappings (they give the same chained state)
+SAME_IC = "positional = chart"
 
 _STATUS_VERDICT = {"failed": "failed", "diverged": "diverged", "left_domain": "left domain"}
-_MAPPING_ORDER = ("positional", "chart")
+_MAPPING_ORDER = ("positional", SAME_IC, "chart")
+#: the causal estimator first (counted); ``oracle`` is non-causal, shown beside (notes §4)
 _ADAPTATION_ORDER = ("leakage", "oracle")
+#: why a row makes no claim although its law makes one (runner-supplied, optional input
+#: column; empty where the claim applies)
+NO_CLAIM_REASON = "no_claim_reason"
+#: how the summary names a number of rows with each verdict (one, several)
+_PHRASES = {
+    HOLDS: ("claim holds", "claims hold"),
+    VIRTUAL: ("claim holds only with the virtual input", "claims hold only with the virtual input"),
+    PLANT: ("claim fails on the plant", "claims fail on the plant"),
+    FAILS: ("claim fails", "claims fail"),
+    NO_CLAIM: ("row makes no claim", "rows make no claim"),
+    "diverged": ("run diverged", "runs diverged"),
+    "left domain": ("run left the chart domain", "runs left the chart domain"),
+    "failed": ("run failed", "runs failed"),
+}
 
 
 def _missing(v) -> bool:
@@ -79,6 +118,10 @@ def _flag(v) -> bool:
     if isinstance(v, str):
         return v.strip().lower() in ("true", "1", "yes")
     return bool(v)
+
+
+def _text(v) -> str:
+    return "" if _missing(v) else str(v)
 
 
 def passes(row: Mapping) -> bool:
@@ -103,17 +146,21 @@ def passes(row: Mapping) -> bool:
     return math.isfinite(s) and s <= c
 
 
-def verdict(row: Mapping, thesis_row_verdict: str | None = None) -> str:
-    """The verdict of one row by the rules of the module docstring (issue 5), in their order.
+def verdict(row: Mapping, thesis: Mapping | None = None,
+            chained: Mapping | None = None) -> str:
+    """The verdict of one row by the rules of the module docstring, in their order.
 
     Parameters
     ----------
     row : mapping
         A run's values: ``status``, ``controller``, ``fidelity``, ``settled``, ``settling_s``,
-        ``claimed_settling_s`` (a pandas Series or a dict).
-    thesis_row_verdict : str, optional
-        The verdict of the same case's (same law and adaptation) ``thesis``-fidelity row; only
-        read for ``chained``/``physical`` rows. None when there is no such row.
+        ``claimed_settling_s`` and optionally ``no_claim_reason`` (a pandas Series or a dict).
+    thesis : mapping, optional
+        The same case's, law's and adaptation's ``thesis`` row from the same IC mapping as
+        ``row`` (for a ``physical`` row: from the chart IC). Read for ``chained`` and
+        ``physical`` rows; None when there is no such row.
+    chained : mapping, optional
+        For a ``physical`` row: the ``chained`` row from the chart IC. None when there is none.
 
     Returns
     -------
@@ -134,24 +181,82 @@ def verdict(row: Mapping, thesis_row_verdict: str | None = None) -> str:
     if fidelity not in nhstab.FIDELITIES:
         raise ValueError(f"reproduction row: fidelity must be one of"
                          f" {', '.join(nhstab.FIDELITIES)}, got {fidelity!r}")
-    if _missing(row.get("claimed_settling_s")):
+    if _text(row.get(NO_CLAIM_REASON)) or _missing(row.get("claimed_settling_s")):
         return NO_CLAIM
-    ok = passes(row)
-    if fidelity == "thesis":
-        return HOLDS if ok else FAILS
-    if ok:
+    if passes(row):
         return HOLDS
-    return VIRTUAL if thesis_row_verdict == HOLDS else FAILS
+    if fidelity == "thesis":
+        return FAILS
+    if fidelity == "physical" and chained is not None and passes(chained):
+        return PLANT
+    return VIRTUAL if thesis is not None and passes(thesis) else FAILS
+
+
+def _never_left(row: Mapping) -> bool:
+    """Starts at the origin and never leaves the settling band: the claim holds trivially."""
+    return (_flag(row.get("trivial_ic")) and _flag(row.get("settled"))
+            and not _missing(row.get("settling_s")) and float(row.get("settling_s")) == 0.0)
+
+
+def _origin_note(row: Mapping) -> str:
+    """What happened to a run that starts at the origin (issue 9: "trivially" must be true)."""
+    if _never_left(row):
+        return "starts at the origin and never leaves the settling band"
+    dist = _text(row.get("disturbance"))
+    by = f" by the {dist} disturbance" if dist and dist != "none" else ""
+    if _flag(row.get("settled")):
+        return (f"starts at the origin, is pushed out of the settling band{by} and is back"
+                f" in it from {format_value('settling_s', row.get('settling_s'))} s")
+    return f"starts at the origin and is pushed out of the settling band{by}"
+
+
+def _counted(row: Mapping) -> bool:
+    """The row the summary counts for its case at its fidelity (module docstring)."""
+    if row.get("controller") in ADDED_LAWS:
+        return False
+    adaptation = _text(row.get("adaptation"))
+    if adaptation not in ("", _ADAPTATION_ORDER[0]):
+        return False
+    mapping = _text(row.get("ic_mapping"))
+    return mapping == "chart" if row.get("fidelity") == "physical" else mapping in (
+        "positional", SAME_IC)
+
+
+def _note(row: Mapping) -> str:
+    parts = []
+    if row.get("controller") in ADDED_LAWS:
+        parts.append("added law (notes §5)")
+    mapping, fidelity = _text(row.get("ic_mapping")), row.get("fidelity")
+    if mapping == SAME_IC:
+        parts.append("both IC mappings give this chained state: one row for both")
+    elif mapping == "chart" and fidelity == "thesis":
+        parts.append("reference for chained and physical from the chart IC")
+    elif mapping == "chart" and fidelity == "chained":
+        parts.append("same IC and inputs as physical")
+    if _text(row.get("adaptation")) not in ("", _ADAPTATION_ORDER[0]):
+        parts.append(f"{row.get('adaptation')} estimator (non-causal, notes §4)")
+    if _flag(row.get("trivial_ic")):
+        parts.append(_origin_note(row))
+    if row.get("controller") not in ADDED_LAWS and not _counted(row):
+        parts.append("not counted")
+    return "; ".join(parts)
 
 
 def _key(row: Mapping) -> tuple:
-    return tuple("" if _missing(row.get(k)) else str(row.get(k))
-                 for k in ("case", "controller", "fidelity", "ic_mapping", "adaptation"))
+    return tuple(_text(row.get(k)) for k in ("case", "controller", "fidelity", "ic_mapping",
+                                              "adaptation"))
 
 
 def _rank(value, order) -> tuple:
-    value = "" if _missing(value) else str(value)
+    value = _text(value)
     return (order.index(value), "") if value in order else (len(order), value)
+
+
+#: columns the table derives (the rest come from the runs)
+_DERIVED = ("verdict", "counted", "note", NO_CLAIM_REASON)
+_FLOATS = ("claimed_settling_s", "settling_s", "claimed_surface_s", "surface_settling_s",
+           "final_norm", "max_abs_theta_deg", "peak_v1", "peak_v2", "peak_force",
+           "force_energy", "energy", "chattering_tv_v2")
 
 
 def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
@@ -160,68 +265,75 @@ def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
     Parameters
     ----------
     runs : pandas.DataFrame
-        Rows of ``Store.load_runs`` (one per run): the thesis cases at each fidelity and the
-        added law from the same ICs. Must hold every column of :data:`COLUMNS` but
-        ``verdict``.
+        One row per reproduction job (``Store.load_runs`` rows; two jobs may be one stored
+        run): the thesis cases at each fidelity and IC mapping and the added law from the same
+        ICs. Must hold every column of :data:`COLUMNS` but ``verdict``, ``counted`` and
+        ``note``; may hold ``no_claim_reason`` (text; empty where the claim applies).
+        ``ic_mapping`` may be :data:`SAME_IC`.
 
     Returns
     -------
     pandas.DataFrame
         One row per (case, controller, fidelity, ic_mapping, adaptation), ordered by case (the
-        thesis's order), law (thesis law first), fidelity, mapping and adaptation.
+        thesis's order), law (thesis law first), adaptation, mapping (positional, both,
+        chart) and fidelity, so that each compared pair is adjacent.
 
     Raises
     ------
     ValueError
         If a column is missing or two runs share one row's key.
     """
-    need = [c for c in COLUMNS if c != "verdict"]
+    need = [c for c in COLUMNS if c not in _DERIVED]
     missing = [c for c in need if c not in runs.columns]
     if missing:
         raise ValueError(
             f"reproduction_table: the runs lack column(s) {', '.join(missing)} (the runner"
             " stores the claim metadata claimed_settling_s, claimed_surface_s, trivial_ic"
-            " beside each run of a case preset)")
+            " and disturbance beside each run of a case preset)")
     df = runs[need].copy().reset_index(drop=True)
-    keys = [_key(r) for _, r in df.iterrows()]
-    seen: dict[tuple, int] = {}
-    for i, k in enumerate(keys):
+    df[NO_CLAIM_REASON] = (runs[NO_CLAIM_REASON].map(_text).to_numpy()
+                           if NO_CLAIM_REASON in runs.columns else "")
+    seen: set[tuple] = set()
+    for _, r in df.iterrows():
+        k = _key(r)
         if k in seen:
             raise ValueError(
                 "reproduction_table: two runs for one row (case, controller, fidelity,"
                 f" ic_mapping, adaptation) = {k}: select one run per row")
-        seen[k] = i
+        seen.add(k)
     df["settled"] = [_flag(v) for v in df["settled"]]
     df["trivial_ic"] = [_flag(v) for v in df["trivial_ic"]]
-    for c in ("claimed_settling_s", "settling_s", "claimed_surface_s", "surface_settling_s",
-              "final_norm", "max_abs_theta_deg", "peak_v1", "peak_v2", "peak_force",
-              "force_energy", "energy", "chattering_tv_v2"):
+    for c in _FLOATS:
         df[c] = pd.to_numeric(df[c], errors="coerce").astype(float)
     # not settled: empty, never a number (issue 5)
     df.loc[~df["settled"], "settling_s"] = np.nan
-    # the thesis rows first: the others' verdict depends on them
-    thesis_verdict: dict[tuple, list[tuple[str, str]]] = {}
-    verdicts: list[str | None] = [None] * len(df)
-    for i, r in df.iterrows():
-        if r["fidelity"] == "thesis":
-            v = verdict(r)
-            verdicts[i] = v
-            k = _key(r)
-            thesis_verdict.setdefault((k[0], k[1], k[4]), []).append((k[3], v))
-    for i, r in df.iterrows():
-        if verdicts[i] is None:
-            k = _key(r)
-            cands = sorted(thesis_verdict.get((k[0], k[1], k[4]), []),
-                           key=lambda mv: _rank(mv[0], _MAPPING_ORDER))
-            verdicts[i] = verdict(r, cands[0][1] if cands else None)
+    # the reference rows by (case, law, adaptation, fidelity, mapping); one row for both
+    # mappings is the reference of either
+    ref: dict[tuple, Mapping] = {}
+    for _, r in df.iterrows():
+        k = _key(r)
+        for m in (("positional", "chart") if k[3] == SAME_IC else (k[3],)):
+            ref[(k[0], k[1], k[4], k[2], m)] = r
+    verdicts = []
+    for _, r in df.iterrows():
+        k = _key(r)
+        if r["fidelity"] == "physical":
+            th, ch = ref.get((k[0], k[1], k[4], "thesis", "chart")), ref.get(
+                (k[0], k[1], k[4], "chained", "chart"))
+        else:
+            m = "positional" if k[3] == SAME_IC else k[3]
+            th, ch = ref.get((k[0], k[1], k[4], "thesis", m)), None
+        verdicts.append(verdict(r, th, ch))
     df["verdict"] = verdicts
+    df["counted"] = [_counted(r) for _, r in df.iterrows()]
+    df["note"] = [_note(r) for _, r in df.iterrows()]
     case_order = tuple(THESIS_FIGURES)
     order = sorted(range(len(df)), key=lambda i: (
         _rank(df.at[i, "case"], case_order),
         (1 if df.at[i, "controller"] in ADDED_LAWS else 0, str(df.at[i, "controller"])),
-        _rank(df.at[i, "fidelity"], nhstab.FIDELITIES),
-        _rank(df.at[i, "ic_mapping"], _MAPPING_ORDER),
         _rank(df.at[i, "adaptation"], _ADAPTATION_ORDER),
+        _rank(df.at[i, "ic_mapping"], _MAPPING_ORDER),
+        _rank(df.at[i, "fidelity"], nhstab.FIDELITIES),
     ))
     return df.loc[order, list(COLUMNS)].reset_index(drop=True)
 
@@ -258,8 +370,8 @@ def write_table(table: pd.DataFrame, out_dir: str | Path) -> tuple[Path, Path]:
     """Write ``reproduction.csv`` and ``reproduction.md`` into ``out_dir``.
 
     CSV: every value at full precision (a float round-trips exactly), an empty cell for a
-    run that did not settle and for NaN or infinite values (notes §6); ``settled`` and
-    ``trivial_ic`` as ``True``/``False``. Markdown: the same rows for reading.
+    run that did not settle and for NaN or infinite values (notes §6); ``settled``,
+    ``counted`` and ``trivial_ic`` as ``True``/``False``. Markdown: the same rows for reading.
 
     Parameters
     ----------
@@ -288,51 +400,139 @@ def _atomic_write(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
+def _counted_rows(table: pd.DataFrame) -> pd.DataFrame:
+    return table[[_flag(v) for v in table["counted"]]]
+
+
 def verdict_counts(table: pd.DataFrame) -> pd.DataFrame:
-    """Counts of each verdict per fidelity (rows: fidelities in order; columns: verdicts)."""
-    fids = [f for f in nhstab.FIDELITIES if (table["fidelity"] == f).any()]
-    data = {v: [int(((table["fidelity"] == f) & (table["verdict"] == v)).sum()) for f in fids]
-            for v in VERDICTS}
+    """Counts of each verdict among the counted rows (one per case) per fidelity.
+
+    Rows: fidelities in order; columns: :data:`VERDICTS`.
+    """
+    counted = _counted_rows(table)
+    fids = [f for f in nhstab.FIDELITIES if (counted["fidelity"] == f).any()]
+    data = {v: [int(((counted["fidelity"] == f) & (counted["verdict"] == v)).sum())
+                for f in fids] for v in VERDICTS}
     return pd.DataFrame(data, index=pd.Index(fids, name="fidelity"))
 
 
+def _phrase(n: int, v: str) -> str:
+    one, many = _PHRASES[v]
+    return f"{n} {one if n == 1 else many}"
+
+
+def _and(items: Sequence[str]) -> str:
+    items = list(items)
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
+
+
+def _fidelity_line(fid: str, rows: pd.DataFrame) -> str:
+    n = rows["case"].nunique()
+    holds = rows[rows["verdict"] == HOLDS]
+    trivial = [str(r["case"]) for _, r in holds.iterrows() if _never_left(r)]
+    head = f"{fid}: {len(holds)} of {n} thesis claims {'holds' if len(holds) == 1 else 'hold'}"
+    if trivial:
+        head += (f" ({len(trivial)} trivially, starting at the origin and never leaving the"
+                 f" settling band: {_and(trivial)})")
+    parts = [head]
+    for v in VERDICTS:
+        sel = rows[rows["verdict"] == v]
+        if v == HOLDS or sel.empty:
+            continue
+        cases = [str(r["case"]) + (f", which {_origin_note(r)}"
+                                   if _flag(r["trivial_ic"]) and v in JUDGED else "")
+                 for _, r in sel.iterrows()]
+        text = f"{_phrase(len(sel), v)} ({'; '.join(cases)})"
+        if v == NO_CLAIM:
+            reasons = [_text(r.get(NO_CLAIM_REASON)) for _, r in sel.iterrows()]
+            reasons = [x for x in dict.fromkeys(reasons) if x]
+            if reasons:
+                text += ": " + "; ".join(reasons)
+        parts.append(text)
+    return "; ".join(parts) + "."
+
+
+def _reference_lines(table: pd.DataFrame) -> list[str]:
+    law = table[~table["controller"].isin(ADDED_LAWS) & ~table["counted"].astype(bool)]
+    lines = []
+    ref = law[(law["fidelity"] == "thesis") & (law["ic_mapping"] == "chart")
+              & law["adaptation"].fillna("").isin(["", _ADAPTATION_ORDER[0]])]
+    same = table[(table["ic_mapping"] == SAME_IC) & (table["fidelity"] == "thesis")
+                 & ~table["controller"].isin(ADDED_LAWS)
+                 & table["adaptation"].fillna("").isin(["", _ADAPTATION_ORDER[0]])]
+    if len(ref) or len(same):
+        parts = []
+        ref = ref[ref["verdict"].isin(JUDGED)]
+        if len(ref):
+            fails = [str(r["case"]) for _, r in ref.iterrows() if not passes(r)]
+            n = len(ref)
+            parts.append(f"from the chart IC (the IC of physical) the thesis form meets the"
+                         f" claim in {n - len(fails)} of {n} case{'' if n == 1 else 's'}"
+                         f" where it differs from the positional IC"
+                         + (f" (not in {_and(fails)})" if fails else ""))
+        if len(same):
+            cases = list(dict.fromkeys(same["case"].astype(str)))
+            parts.append(f"in {_and(cases)} both IC mappings give the same chained state, so"
+                         f" one row stands for both")
+        lines.append("Not counted: " + "; ".join(parts) + ".")
+    other = law[~law["adaptation"].fillna("").isin(["", _ADAPTATION_ORDER[0]])]
+    for (case, adaptation), rows in other.groupby(["case", "adaptation"], sort=False):
+        per = "; ".join(f"{r['fidelity']}" + (f" ({r['ic_mapping']} IC)"
+                                              if r["fidelity"] != "physical" else "")
+                        + f": {r['verdict']}" for _, r in rows.iterrows())
+        lines.append(f"Not counted: {case} with the {adaptation} estimator (non-causal,"
+                     f" notes §4): {per}.")
+    return lines
+
+
+def _added_law_line(law: str, rows: pd.DataFrame) -> str:
+    dists = [d for d in dict.fromkeys(rows["disturbance"].map(_text)) if d]
+    run_with = ("without disturbance" if dists == ["none"]
+                else "with disturbance " + ", ".join(dists) if dists else "")
+    per_fid, origin = [], {}
+    for fid in nhstab.FIDELITIES:
+        r = rows[rows["fidelity"] == fid]
+        if r.empty:
+            continue
+        distinct = r.drop_duplicates("run_id")
+        per_fid.append(f"{int(distinct['settled'].sum())} of {len(distinct)} distinct runs"
+                       f" at {fid}")
+        for _rid, grp in r[[_flag(v) for v in r["trivial_ic"]]].groupby("run_id", sort=False):
+            origin.setdefault(fid, []).append(list(grp["case"].astype(str)))
+    text = f"{law} (added law, no thesis claim; run {run_with}) settled in " + ", ".join(
+        per_fid)
+    if origin:
+        groups = next(iter(origin.values()))
+        desc = "; ".join(_and(g) + (" share one run" if len(g) > 1 else "") for g in groups)
+        n = len(groups)
+        each = "at each fidelity " if len(per_fid) > 1 else ""
+        text += (f"; {each}{n} of these {'starts' if n == 1 else 'start'} at the"
+                 f" origin, trivial for it too ({desc})")
+    return text + "."
+
+
 def summary_lines(table: pd.DataFrame) -> list[str]:
-    """A short plain-language summary computed from the table: claims that hold per fidelity.
+    """The summary of a reproduction table in plain language, ordered by fidelity.
+
+    Counts *cases* (the counted rows, one per case and fidelity), names the cases behind each
+    verdict, says what happened to runs that start at the origin, then the uncounted rows and
+    the added law (distinct runs counted once).
 
     Parameters
     ----------
     table : pandas.DataFrame
-        A :func:`reproduction_table`.
+        A :func:`reproduction_table` (or its CSV read back).
 
     Returns
     -------
     list of str
-        One sentence per fidelity level, then one for the added law(s).
+        One sentence per fidelity level, then the uncounted rows, then one per added law.
     """
-    lines = []
-    for fid, counts in verdict_counts(table).iterrows():
-        rows = table[table["fidelity"] == fid]
-        claim_rows = rows[~rows["controller"].isin(ADDED_LAWS)]
-        n_claims = len(claim_rows)
-        if not n_claims:
-            continue
-        holds = claim_rows[claim_rows["verdict"] == HOLDS]
-        trivial = int(holds["trivial_ic"].sum())
-        parts = [f"{fid}: {counts[HOLDS]} of {n_claims} thesis claims hold"
-                 + (f" ({trivial} trivially: the run starts at the origin)" if trivial else "")]
-        for v in (VIRTUAL, FAILS, "diverged", "left domain", "failed", NO_CLAIM):
-            k = int((claim_rows["verdict"] == v).sum())
-            if k:
-                parts.append(f"{k} {v}")
-        lines.append("; ".join(parts) + ".")
+    counted = _counted_rows(table)
+    lines = [_fidelity_line(fid, counted[counted["fidelity"] == fid])
+             for fid in nhstab.FIDELITIES if (counted["fidelity"] == fid).any()]
+    lines += _reference_lines(table)
     added = table[table["controller"].isin(ADDED_LAWS)]
     for law in sorted(set(added["controller"])):
-        rows = added[added["controller"] == law]
-        per_fid = []
-        for fid in nhstab.FIDELITIES:
-            r = rows[rows["fidelity"] == fid]
-            if len(r):
-                per_fid.append(f"{int(r['settled'].sum())} of {len(r)} at {fid}")
-        lines.append(f"{law} (added law, no thesis claim) settled in " + ", ".join(per_fid)
-                     + ".")
+        lines.append(_added_law_line(law, added[added["controller"] == law]))
     return lines

@@ -1,19 +1,27 @@
 """``nhstab reproduce``: the thesis's seven simulations at every fidelity, claims vs measurements.
 
-Runs every thesis case (technical notes §4; the ``case`` config group) at ``thesis``,
-``chained`` and ``physical`` fidelity, asmcbf_fl_1 also with ``adaptation=oracle`` (what thesis
-fig. 5.13 needs), and the added law ``sigma_process`` from the same seven ICs at ``chained``
-and ``physical`` fidelity — through the runner and the store, so the runs are deduplicated,
-resumable and queryable like any other. Then writes ``reproduction.csv``,
-``reproduction.md`` and ``report.html`` (the reports layer) into ``--out``.
+Runs every thesis case (technical notes §4; the ``case`` config group) at ``thesis`` and
+``chained`` fidelity from both IC mappings (positional, the thesis's reading, and the plant's
+chart, the IC of ``physical``; notes §1) and at ``physical`` fidelity, asmcbf_fl_1 also with
+``adaptation=oracle`` (what thesis fig. 5.13 needs), and the added law ``sigma_process`` from
+the same seven ICs at ``chained`` and ``physical`` fidelity — through the runner and the store,
+so the runs are deduplicated, resumable and queryable like any other. Where both mappings give
+the same chained state (e.g. a case that starts at the origin) the chart runs at ``thesis`` and
+``chained`` are left out and one row stands for both. Then writes ``reproduction.csv``,
+``reproduction.md`` and ``report.html`` (the reports layer) into ``--out``; the verdict rules
+are in :mod:`reports.reproduction`.
 
 The σ-process rows use each case's IC with no disturbance: the law is a stabilizer, not a
 disturbance-rejection design (from the origin under the thesis disturbances its "already
 home" rule keeps it at 0 and the run drifts away; docs/laws/sigma_process.md).
 
-Every extra argument is a Hydra override passed to every run (e.g. ``sim.dt=0.0005``);
-``--step-check`` re-runs everything at half the step and adds, per row, the change in
-settling time, so a reader sees that the verdicts do not hang on the integrator.
+Every extra argument is a Hydra override passed to every run (e.g. ``sim.dt=0.0005``). An
+override of a key a case preset sets (``ic.*``, ``plant.*``, ``controller.*``, ``gains``,
+``disturbance``) or a horizon shorter than a claim makes the rows ``no claim``, saying why:
+they no longer reproduce the thesis's simulation. Numerics-only overrides (``sim.dt``,
+``sim.method``, ...) keep the claims. ``--step-check`` re-runs everything at half the step
+and adds, per row, the change in settling time, so a reader sees that the verdicts do not
+hang on the integrator.
 """
 
 from __future__ import annotations
@@ -24,8 +32,10 @@ import math
 import secrets
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 __all__ = ["add_parser", "plan", "reproduce", "CASES", "FIDELITIES"]
@@ -41,16 +51,35 @@ ADDED_FIDELITIES = ("chained", "physical")
 ORACLE_CASE = "asmcbf_fl_1"
 
 
+#: the top-level config keys a case preset sets: overriding one leaves the thesis's simulation
+CASE_KEYS = ("ic", "plant", "controller", "gains", "disturbance")
+#: keys reproduce sets itself (``--fidelity``, ``--store``; both IC mappings are run)
+OWN_KEYS = ("case", "store", "hydra", "fidelity", "ic.mapping")
+
+
 def plan(fidelities=FIDELITIES, horizon: float = 20.0, extra=()) -> list[list[str]]:
-    """The Hydra overrides of every reproduction run."""
+    """The Hydra overrides of every reproduction job.
+
+    Per case: the thesis law at ``thesis`` and ``chained`` from the positional IC and from the
+    chart IC (``ic.mapping=chart``), at ``physical`` (chart; its only meaning), the oracle
+    estimator beside each for :data:`ORACLE_CASE`, and the added law at
+    :data:`ADDED_FIDELITIES` from the fidelity's default mapping. :func:`reproduce` drops the
+    chart jobs of a case whose two mappings give the same chained state.
+    """
     base = [f"sim.horizon={horizon}", *extra]
     jobs = []
     for case in CASES:
-        for fid in fidelities:
-            jobs.append([f"case={case}", f"fidelity={fid}", *base])
-            if case == ORACLE_CASE:
-                jobs.append([f"case={case}", f"fidelity={fid}", "controller.adaptation=oracle",
-                             *base])
+        variants = [[]] + ([["controller.adaptation=oracle"]] if case == ORACLE_CASE else [])
+        for v in variants:
+            for mapping in ("positional", "chart"):
+                for fid in fidelities:
+                    if fid == "physical" and mapping == "positional":
+                        continue
+                    if fid == "physical" or mapping == "positional":
+                        jobs.append([f"case={case}", f"fidelity={fid}", *v, *base])
+                    else:
+                        jobs.append([f"case={case}", f"fidelity={fid}", "ic.mapping=chart", *v,
+                                     *base])
         for fid in ADDED_FIDELITIES:
             if fid in fidelities:
                 jobs.append([f"case={case}", f"controller={ADDED_LAW}", "disturbance=none",
@@ -58,33 +87,94 @@ def plan(fidelities=FIDELITIES, horizon: float = 20.0, extra=()) -> list[list[st
     return jobs
 
 
+def _override_key(ov: str) -> str:
+    return ov.split("=", 1)[0].lstrip("+~")
+
+
+def _no_claim_reason(exp: dict, meta: dict, extra: Sequence[str]) -> str:
+    """Why a job's row must not carry the thesis's claim ("" if it may)."""
+    from .execute import metadata_columns
+
+    changed = [ov for ov in extra if _override_key(ov).split(".")[0] in CASE_KEYS]
+    if changed:
+        many = len(changed) > 1
+        return (f"the override{'s' if many else ''} {', '.join(changed)}"
+                f" change{'' if many else 's'} what the case preset sets")
+    claimed = metadata_columns(meta)["claimed_settling_s"]
+    horizon = float(exp["sim"]["horizon"])
+    if claimed is not None and horizon < float(claimed):
+        return f"horizon {horizon:g} s is shorter than the claimed {float(claimed):g} s"
+    return ""
+
+
 def _compose(jobs: list[list[str]]):
     """Compose and validate every job; bad input (a non-positive step, an unknown key, ...)
-    stops reproduce before anything runs or is written, naming the key and value."""
+    stops reproduce before anything runs or is written, naming the key and value.
+
+    Returns the experiments, their metadata, their initial model states and their roles
+    (:func:`_role` of the normalized experiment)."""
     from .compose import compose_job, experiment_from_config, hydra_context
     from .experiment import prepare
 
-    experiments, metas = [], []
+    experiments, metas, x0s, roles = [], [], [], []
     with hydra_context():
         for ov in jobs:
             exp, meta = experiment_from_config(compose_job(ov))
-            prepare(exp)
+            prepared = prepare(exp)
+            x0s.append(prepared.x0)
+            roles.append(_role(prepared.experiment, meta))
             experiments.append(exp)
             metas.append(meta)
-    return experiments, metas
+    return experiments, metas, x0s, roles
 
 
-def _run(store, jobs, sweep_id: str, command: str, rerun: bool):
+def _role(exp: dict, meta: dict) -> tuple:
+    """(case, law, adaptation, fidelity, mapping) of a normalized experiment."""
+    from .execute import metadata_columns
+
+    ctrl = exp["controller"]
+    return (metadata_columns(meta)["case"], str(ctrl.get("_target_", "")),
+            str(ctrl.get("adaptation", "")), exp["fidelity"], exp["ic"]["mapping"])
+
+
+def _merge_same_ic(roles, x0s):
+    """Drop the chart jobs at ``thesis``/``chained`` whose chained state equals the positional
+    one (same case, law and adaptation) and mark those positional jobs as standing for both.
+
+    Returns the kept indices and the set of kept indices that stand for both mappings."""
+    at = {r: i for i, r in enumerate(roles)}
+    drop, both = set(), set()
+    for i, (case, law, adapt, fid, mapping) in enumerate(roles):
+        if mapping != "chart" or fid == "physical":
+            continue
+        j = at.get((case, law, adapt, fid, "positional"))
+        if j is None:
+            continue
+        a, b = np.asarray(x0s[i], dtype=float), np.asarray(x0s[j], dtype=float)
+        # equal up to rounding of the chart's arithmetic (notes §2/§3)
+        if a.shape == b.shape and np.all(np.abs(a - b) <= 1e-12 * max(1.0, np.max(np.abs(b)))):
+            drop.add(i)
+            both.add(j)
+    return [i for i in range(len(roles)) if i not in drop], both
+
+
+def _run(store, jobs, sweep_id: str, command: str, rerun: bool, extra: Sequence[str]):
+    """Compose, merge the same-IC jobs, run what is not stored, record the sweep; the rows."""
     from .execute import run_and_store
 
-    experiments, metas = _compose(jobs)
+    experiments, metas, x0s, roles = _compose(jobs)
+    keep, both = _merge_same_ic(roles, x0s)
+    experiments = [experiments[i] for i in keep]
+    metas = [metas[i] for i in keep]
+    reasons = [_no_claim_reason(e, m, extra) for e, m in zip(experiments, metas, strict=True)]
+    same = [i in both for i in keep]
     out = run_and_store(store, experiments, metas, sweep_id=sweep_id, rerun=rerun)
     ids = list(dict.fromkeys(out.run_ids))
     store.write_sweep_manifest(sweep_id, ids, {
-        "command": command, "kind": "reproduce", "n_jobs": len(jobs),
+        "command": command, "kind": "reproduce", "n_jobs": len(experiments),
         "state": "finished", "ran": len(out.ran), "skipped": len(out.stored),
     })
-    return out, metas
+    return out, _load(store, out.run_ids, metas, reasons, same)
 
 
 def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: float = 20.0,
@@ -92,53 +182,58 @@ def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: 
               command: str = "nhstab reproduce") -> dict:
     """Run (or find stored) every reproduction run and write the table and the report.
 
-    Returns a dict with the table (DataFrame), the output paths and counts.
+    Returns a dict with the table (DataFrame), its summary lines, the output paths and counts.
     """
     import reports
     from nhstab.store import Store
-    from reports.reproduction import reproduction_table, write_table
+    from reports.reproduction import reproduction_table, summary_lines, write_table
 
     t0 = time.perf_counter()
     store = Store(store_root)
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     sweep_id = f"reproduce-{stamp}-{secrets.token_hex(3)}"
-    jobs = plan(fidelities, horizon, overrides)
-    out, metas = _run(store, jobs, sweep_id, command, rerun)
+    out, runs = _run(store, plan(fidelities, horizon, overrides), sweep_id, command, rerun,
+                     overrides)
     ids = list(dict.fromkeys(out.run_ids))
-    runs = _load(store, out.run_ids, metas)
     table = reproduction_table(runs)
     if step_check:
         dts = {float(r["sim_dt"]) for _, r in runs.iterrows()}
         if len(dts) != 1:
             raise ValueError(f"--step-check needs one sim.dt across the runs, got {sorted(dts)}")
         half = dts.pop() / 2
-        out2, metas2 = _run(store, plan(fidelities, horizon, [*overrides, f"sim.dt={half!r}"]),
-                            sweep_id + "-half-dt", command + " (half step)", rerun)
-        table = _add_step_check(table, reproduction_table(_load(store, out2.run_ids, metas2)),
-                                half)
+        half_ov = [*overrides, f"sim.dt={half!r}"]
+        _, runs2 = _run(store, plan(fidelities, horizon, half_ov), sweep_id + "-half-dt",
+                        command + " (half step)", rerun, half_ov)
+        table = _add_step_check(table, reproduction_table(runs2), half)
     out_path = Path(out_dir)
     out_path.mkdir(parents=True, exist_ok=True)
     csv_path, md_path = write_table(table, out_path)
     html = reports.build_reproduction_report(store, table, ids, command=command,
                                              out_path=out_path / "report.html")
     failed = int((runs["status"] == "failed").sum())
-    return {"table": table, "csv": csv_path, "md": md_path, "html": html,
-            "ran": len(out.ran), "skipped": len(out.stored), "failed": failed,
+    return {"table": table, "summary": summary_lines(table), "csv": csv_path, "md": md_path,
+            "html": html, "ran": len(out.ran), "skipped": len(out.stored), "failed": failed,
             "sweep_id": sweep_id, "seconds": time.perf_counter() - t0}
 
 
-def _load(store, job_ids: list[str], metas: list[dict]) -> pd.DataFrame:
+def _load(store, job_ids: list[str], metas: list[dict], reasons: list[str],
+          same: list[bool]) -> pd.DataFrame:
     """One row per job. Two jobs may be one stored run (e.g. the σ-process from the origin for
     asmc_fl_2 and asmcbf_fl_1, both free link with no disturbance): each row then carries its
-    own job's case and claim, not those recorded by the run's first writer."""
+    own job's case, claim and disturbance label, not those recorded by the run's first writer.
+    ``reasons``: why a job makes no claim (""); ``same``: the job stands for both mappings."""
+    from reports.reproduction import NO_CLAIM_REASON, SAME_IC
+
     from .execute import metadata_columns
 
     ids = list(dict.fromkeys(job_ids))
     quoted = ", ".join("'" + r.replace("'", "''") + "'" for r in ids)
     runs = store.load_runs(where=f"run_id IN ({quoted})").set_index("run_id")
     rows = runs.loc[list(job_ids)].reset_index()
-    for col in ("case", "claimed_settling_s", "claimed_surface_s", "trivial_ic"):
+    for col in ("case", "claimed_settling_s", "claimed_surface_s", "trivial_ic", "disturbance"):
         rows[col] = [metadata_columns(m)[col] for m in metas]
+    rows[NO_CLAIM_REASON] = reasons
+    rows.loc[same, "ic_mapping"] = SAME_IC
     return rows
 
 
@@ -191,10 +286,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.horizon) and args.horizon > 0):
         raise CommandError(f"--horizon {args.horizon!r}: expected a number of seconds > 0")
     for ov in args.overrides:
-        if "=" not in ov or ov.split("=", 1)[0].lstrip("+~").split(".")[0] in (
-                "case", "store", "hydra"):
+        key = _override_key(ov)
+        if "=" not in ov or key.split(".")[0] in OWN_KEYS or key in OWN_KEYS:
             raise CommandError(f"override {ov!r}: expected KEY=VALUE for a run setting "
-                               "(case, store and hydra are set by reproduce itself)")
+                               f"({', '.join(OWN_KEYS)} are set by reproduce itself)")
     command = " ".join(["nhstab", *sys.argv[1:]]) if sys.argv[1:2] == ["reproduce"] else \
         "nhstab reproduce"
     try:
@@ -204,11 +299,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     except COMPOSE_ERRORS as exc:
         raise CommandError(describe_error(exc)) from None
     table = res["table"]
-    counts = table.groupby("fidelity", sort=False)["verdict"].value_counts()
     print(f"reproduce: {len(table)} rows ({res['ran']} run, {res['skipped']} already stored) "
           f"in {res['seconds']:.1f} s; store {args.store}")
-    for (fid, verdict), n in counts.items():
-        print(f"  {fid:9s} {verdict}: {n}")
+    for line in res["summary"]:  # the report's wording, ordered by fidelity
+        print(f"  - {line}")
     print(f"table:  {res['csv']}\n        {res['md']}\nreport: {res['html']}")
     if res["failed"]:
         print(f"reproduce: {res['failed']} run(s) failed; see the table's status column",

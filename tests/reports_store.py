@@ -47,9 +47,12 @@ class Spec:
     adaptation: str | None
     ic: tuple
     extra: tuple = ()  # extra (column, value) pairs for the record
+    ic_mapping: str | None = None  # None: the fidelity's default (notes §1)
 
     @property
     def mapping(self) -> str:
+        if self.ic_mapping is not None:
+            return self.ic_mapping
         return "chart" if self.fidelity == "physical" else "positional"
 
 
@@ -103,6 +106,7 @@ def _record(spec: Spec, plant, ctrl, metrics: dict, status: str, message: str) -
         "claimed_settling_s": claimed,
         "claimed_surface_s": surface if surface is not None else math.nan,
         "trivial_ic": spec.case.trivial_ic,
+        "disturbance": spec.case.disturbance or "none",
         "nhstab_version": nhstab.__version__,
         "source_hash": nhstab.source_hash(),
     }
@@ -144,16 +148,19 @@ def simulate_into(store: Store, specs: Sequence[Spec], *, trajectories: bool = T
 
 
 def reproduction_specs(cases: Sequence[str] | None = None) -> list[Spec]:
-    """What ``nhstab reproduce`` runs (issue 5): each case at three fidelities, sigma_process
-    from the same ICs at chained and physical, and asmcbf_fl_1 with the oracle adaptation."""
+    """What ``nhstab reproduce`` runs (issue 9): each case at three fidelities, at thesis and
+    chained also from the chart IC, sigma_process from the same ICs at chained and physical,
+    and asmcbf_fl_1 with the oracle adaptation. (Unlike ``nhstab reproduce``, the chart rows
+    are kept where both mappings give the same state.)"""
     out = []
     for c in CASES:
         if cases is not None and c.name not in cases:
             continue
-        for fid in nhstab.FIDELITIES:
-            out.append(Spec(c, c.law, fid, "leakage", c.ic))
-            if c.law == "asmc_bf":
-                out.append(Spec(c, c.law, fid, "oracle", c.ic))
+        for adaptation in ("leakage", "oracle") if c.law == "asmc_bf" else ("leakage",):
+            for fid in nhstab.FIDELITIES:
+                out.append(Spec(c, c.law, fid, adaptation, c.ic))
+            for fid in ("thesis", "chained"):
+                out.append(Spec(c, c.law, fid, adaptation, c.ic, ic_mapping="chart"))
         for fid in ("chained", "physical"):
             out.append(Spec(c, "sigma_process", fid, None, c.ic))
     return out

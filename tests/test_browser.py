@@ -109,7 +109,7 @@ def test_reproduction_report_in_chromium(page_file, browser, tmp_path):
         "t => [...t.tBodies[0].rows].map(r => [...r.cells].map(c => c.textContent.trim()))")
     keys = page.eval_on_selector(
         "#verdict-table", "t => [...t.tHead.rows[0].cells].map(th => th.dataset.key)")
-    assert len(rows) == len(table) == 38
+    assert len(rows) == len(table) == 54
     for shown, (_, expected) in zip(rows, table.iterrows(), strict=True):
         cells = dict(zip(keys, shown, strict=True))
         assert (cells["case"], cells["controller"], cells["fidelity"], cells["verdict"]) == (

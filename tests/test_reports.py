@@ -383,42 +383,137 @@ def _synthetic(rows):
     base = dict(plant="free_link", ic_mapping="positional", adaptation="leakage",
                 trivial_ic=False, claimed_surface_s=5.0, surface_settling_s=2.0,
                 final_norm=0.001, max_abs_theta_deg=10.0, peak_v1=1.0, peak_v2=2.0,
-                peak_force=math.nan, force_energy=math.nan, energy=3.0, chattering_tv_v2=4.0)
-    return pd.DataFrame([{**base, **r} for r in rows])
+                peak_force=math.nan, force_energy=math.nan, energy=3.0, chattering_tv_v2=4.0,
+                disturbance="none")
+    return pd.DataFrame([{**base, "run_id": f"r{i}", **r} for i, r in enumerate(rows)])
 
 
-def test_reproduction_table_uses_the_cases_thesis_row():
+def _row(case, fidelity, mapping, settling, claimed, controller="asmc", status="ok", **kw):
+    return dict(case=case, controller=controller, fidelity=fidelity, ic_mapping=mapping,
+                status=status, settled=math.isfinite(settling), settling_s=settling,
+                claimed_settling_s=claimed, **kw)
+
+
+def test_reproduction_verdicts_compare_like_with_like():
+    """Issue 9: chained(M) against thesis(M); physical against chained(chart), then
+    thesis(chart); literal verdicts, in the table's order (case, law, adaptation, mapping,
+    fidelity)."""
+    inf = math.inf
     df = _synthetic([
-        dict(case="asmc_fl_3", controller="asmc", fidelity="physical", status="ok",
-             settled=False, settling_s=math.inf, claimed_settling_s=6.0, ic_mapping="chart"),
-        dict(case="asmc_fl_3", controller="asmc", fidelity="thesis", status="ok",
-             settled=True, settling_s=5.7, claimed_settling_s=6.0),
-        dict(case="asmc_fl_3", controller="asmc", fidelity="chained", status="ok",
-             settled=False, settling_s=math.inf, claimed_settling_s=6.0),
-        dict(case="asmc_fl_1", controller="asmc", fidelity="thesis", status="ok",
-             settled=True, settling_s=8.7, claimed_settling_s=7.0),
-        dict(case="asmc_fl_1", controller="asmc", fidelity="chained", status="ok",
-             settled=False, settling_s=math.inf, claimed_settling_s=7.0),
-        dict(case="asmc_fl_1", controller="sigma_process", fidelity="chained", status="ok",
-             settled=True, settling_s=5.9, claimed_settling_s=7.0, adaptation=None),
-        dict(case="asmc_fl_1", controller="asmc", fidelity="physical", status="diverged",
-             settled=False, settling_s=math.inf, claimed_settling_s=7.0, ic_mapping="chart"),
+        # physical fails where chained(chart) holds: the plant's fault
+        _row("c_plant", "physical", "chart", inf, 6.0),
+        _row("c_plant", "thesis", "positional", 5.0, 6.0),
+        _row("c_plant", "chained", "positional", inf, 6.0),
+        _row("c_plant", "thesis", "chart", 5.0, 6.0),
+        _row("c_plant", "chained", "chart", 5.5, 6.0),
+        # thesis(chart) holds, chained(chart) does not: only with w, although thesis(pos) fails
+        _row("c_virtual", "thesis", "positional", 7.0, 6.0),
+        _row("c_virtual", "chained", "positional", inf, 6.0),
+        _row("c_virtual", "thesis", "chart", 5.0, 6.0),
+        _row("c_virtual", "chained", "chart", inf, 6.0),
+        _row("c_virtual", "physical", "chart", inf, 6.0),
+        # thesis(pos) holds but thesis(chart) does not: physical and chained(chart) fail
+        _row("c_fails", "thesis", "positional", 5.0, 6.0),
+        _row("c_fails", "chained", "positional", inf, 6.0),
+        _row("c_fails", "thesis", "chart", 7.8, 6.0),
+        _row("c_fails", "chained", "chart", inf, 6.0),
+        _row("c_fails", "physical", "chart", inf, 6.0),
+        # one row for both mappings is the reference of either; a diverged physical run
+        _row("c_same", "thesis", "positional = chart", 0.0, 5.0, trivial_ic=True),
+        _row("c_same", "chained", "positional = chart", inf, 5.0, trivial_ic=True,
+             disturbance="thesis"),
+        _row("c_same", "physical", "chart", inf, 5.0, status="diverged", trivial_ic=True),
+        _row("c_same", "chained", "positional", 5.9, 5.0, controller="sigma_process",
+             adaptation=None),
+        # a row the runner marked (an override changed the case)
+        _row("c_over", "thesis", "positional", 1.0, 6.0, no_claim_reason="the override"
+             " plant.m=2 changes what the case preset sets"),
     ])
     t = R.reproduction_table(df)
     assert list(t.columns) == list(R.COLUMNS)
-    got = [(r.case, r.controller, r.fidelity, r.verdict) for r in t.itertuples()]
+    got = [(r.case, r.controller, r.fidelity, r.ic_mapping, r.verdict, r.counted)
+           for r in t.itertuples()]
     assert got == [
-        ("asmc_fl_1", "asmc", "thesis", "claim fails"),
-        ("asmc_fl_1", "asmc", "chained", "claim fails"),
-        ("asmc_fl_1", "asmc", "physical", "diverged"),
-        ("asmc_fl_1", "sigma_process", "chained", "no claim"),
-        ("asmc_fl_3", "asmc", "thesis", "claim holds"),
-        ("asmc_fl_3", "asmc", "chained", "holds only with the virtual input"),
-        ("asmc_fl_3", "asmc", "physical", "holds only with the virtual input"),
+        ("c_fails", "asmc", "thesis", "positional", "claim holds", True),
+        ("c_fails", "asmc", "chained", "positional", "holds only with the virtual input", True),
+        ("c_fails", "asmc", "thesis", "chart", "claim fails", False),
+        ("c_fails", "asmc", "chained", "chart", "claim fails", False),
+        ("c_fails", "asmc", "physical", "chart", "claim fails", True),
+        ("c_over", "asmc", "thesis", "positional", "no claim", True),
+        ("c_plant", "asmc", "thesis", "positional", "claim holds", True),
+        ("c_plant", "asmc", "chained", "positional", "holds only with the virtual input", True),
+        ("c_plant", "asmc", "thesis", "chart", "claim holds", False),
+        ("c_plant", "asmc", "chained", "chart", "claim holds", False),
+        ("c_plant", "asmc", "physical", "chart", "fails on the plant", True),
+        ("c_same", "asmc", "thesis", "positional = chart", "claim holds", True),
+        ("c_same", "asmc", "chained", "positional = chart", "holds only with the virtual input",
+         True),
+        ("c_same", "asmc", "physical", "chart", "diverged", True),
+        ("c_same", "sigma_process", "chained", "positional", "no claim", False),
+        ("c_virtual", "asmc", "thesis", "positional", "claim fails", True),
+        ("c_virtual", "asmc", "chained", "positional", "claim fails", True),
+        ("c_virtual", "asmc", "thesis", "chart", "claim holds", False),
+        ("c_virtual", "asmc", "chained", "chart", "holds only with the virtual input", False),
+        ("c_virtual", "asmc", "physical", "chart", "holds only with the virtual input", True),
     ]
+    notes = dict(zip(zip(t.case, t.fidelity, t.ic_mapping, strict=True), t.note, strict=True))
+    assert t.loc[t.case == "c_over", "no_claim_reason"].tolist() == [
+        "the override plant.m=2 changes what the case preset sets"]
+    assert set(t.loc[t.case != "c_over", "no_claim_reason"].fillna("")) == {""}
+    assert notes[("c_same", "thesis", "positional = chart")] == (
+        "both IC mappings give this chained state: one row for both; starts at the origin and"
+        " never leaves the settling band")
+    assert notes[("c_same", "chained", "positional = chart")] == (
+        "both IC mappings give this chained state: one row for both; starts at the origin and"
+        " is pushed out of the settling band by the thesis disturbance")
+    assert notes[("c_plant", "thesis", "chart")] == (
+        "reference for chained and physical from the chart IC; not counted")
     # not settled: empty, never a number
     assert t.loc[~t["settled"], "settling_s"].isna().all()
     assert t.loc[t["settled"], "settling_s"].notna().all()
+
+
+def test_reproduction_summary_counts_cases_in_plain_words():
+    inf = math.inf
+    df = _synthetic([
+        _row("a", "thesis", "positional", 5.0, 6.0),
+        _row("a", "chained", "positional", inf, 6.0),
+        _row("a", "physical", "chart", inf, 6.0),
+        _row("a", "thesis", "chart", 5.0, 6.0),
+        _row("a", "chained", "chart", 5.0, 6.0),
+        _row("b", "thesis", "positional = chart", 0.0, 5.0, trivial_ic=True,
+             disturbance="thesis"),
+        _row("b", "chained", "positional = chart", inf, 5.0, trivial_ic=True,
+             disturbance="thesis"),
+        _row("b", "physical", "chart", inf, 5.0, trivial_ic=True, disturbance="thesis"),
+        _row("b", "thesis", "positional = chart", 0.0, 5.0, trivial_ic=True,
+             disturbance="thesis", adaptation="oracle"),
+        _row("a", "chained", "positional", 4.0, 6.0, controller="sigma_process",
+             adaptation=None, run_id="s1"),
+        _row("b", "chained", "positional", 0.0, 5.0, controller="sigma_process",
+             adaptation=None, trivial_ic=True, run_id="s0"),
+        _row("c", "chained", "positional", 0.0, 5.0, controller="sigma_process",
+             adaptation=None, trivial_ic=True, run_id="s0"),
+    ])
+    t = R.reproduction_table(df)
+    assert R.summary_lines(t) == [
+        "thesis: 2 of 2 thesis claims hold (1 trivially, starting at the origin and never"
+        " leaving the settling band: b).",
+        "chained: 0 of 2 thesis claims hold; 2 claims hold only with the virtual input (a; b,"
+        " which starts at the origin and is pushed out of the settling band by the thesis"
+        " disturbance).",
+        "physical: 0 of 2 thesis claims hold; 1 claim holds only with the virtual input (b,"
+        " which starts at the origin and is pushed out of the settling band by the thesis"
+        " disturbance); 1 claim fails on the plant (a).",
+        "Not counted: from the chart IC (the IC of physical) the thesis form meets the claim in"
+        " 1 of 1 case where it differs from the positional IC; in b both IC mappings give"
+        " the same chained state, so one row stands for both.",
+        "Not counted: b with the oracle estimator (non-causal, notes §4): thesis (positional ="
+        " chart IC): claim holds.",
+        "sigma_process (added law, no thesis claim; run without disturbance) settled in 2 of 2"
+        " distinct runs at chained; 1 of these starts at the origin, trivial for it too (b and"
+        " c share one run).",
+    ]
 
 
 def test_reproduction_table_rejects_bad_input():
@@ -460,13 +555,14 @@ def test_reproduction_csv_equals_the_store(repro):
     with csv_path.open(newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert list(rows[0]) == list(R.COLUMNS)
-    assert len(rows) == len(runs) == 38  # 7 cases x 3 fidelities + 3 oracle + 7 x 2 sigma
+    # 7 cases x (3 fidelities + 2 chart) + 5 oracle + 7 x 2 sigma
+    assert len(rows) == len(runs) == 54
     stored = {_key_of(r.get): r for _, r in runs.iterrows()}
     assert len(stored) == len(runs)
     for row in rows:
         rec = stored[_key_of(lambda k, row=row: row[k] or None)]
         for col in R.COLUMNS:
-            if col == "verdict":
+            if col in ("verdict", "counted", "note", "no_claim_reason"):  # derived
                 continue
             v, cell = rec[col], row[col]
             if col == "settling_s" and not rec["settled"]:
@@ -494,15 +590,23 @@ def test_reproduction_csv_equals_the_store(repro):
 
 def test_reproduction_verdicts_follow_the_rules(repro):
     _, table, *_ = repro
-    by_key = {(r.case, r.controller, r.adaptation): r.verdict
-              for r in table.itertuples() if r.fidelity == "thesis"}
+    ref = {(r.case, r.controller, r.adaptation, r.fidelity, r.ic_mapping): r._asdict()
+           for r in table.itertuples()}
     for r in table.itertuples():
-        thesis = by_key.get((r.case, r.controller, r.adaptation))
-        assert r.verdict == R.verdict(r._asdict(), None if r.fidelity == "thesis" else thesis)
+        m = "chart" if r.fidelity == "physical" else r.ic_mapping
+        thesis = ref.get((r.case, r.controller, r.adaptation, "thesis", m))
+        chained = (ref.get((r.case, r.controller, r.adaptation, "chained", "chart"))
+                   if r.fidelity == "physical" else None)
+        assert r.verdict == R.verdict(r._asdict(), thesis, chained)
     assert set(table.loc[table["controller"] == "sigma_process", "verdict"]) <= {
         "no claim", "diverged", "left domain", "failed"}
     assert set(table.loc[table["trivial_ic"], "case"]) == {"asmc_fl_2", "asmcbf_fl_1"}
     assert not table.loc[~table["case"].isin(["asmc_fl_2", "asmcbf_fl_1"]), "trivial_ic"].any()
+    # one counted row per case and fidelity: the thesis law, leakage, positional (physical: chart)
+    counted = table[table["counted"]]
+    assert len(counted) == 7 * 3
+    assert set(counted["adaptation"]) == {"leakage"}
+    assert set(counted.loc[counted["fidelity"] != "physical", "ic_mapping"]) == {"positional"}
 
 
 def test_reproduction_report_matches_table_and_store(repro):
@@ -530,11 +634,11 @@ def test_reproduction_report_matches_table_and_store(repro):
     for line in R.summary_lines(table):
         assert line.replace("'", "&#39;") in html
     counts = R.verdict_counts(table)
-    holds = table[(table["verdict"] == "claim holds")]
+    holds = table[(table["verdict"] == "claim holds") & table["counted"]]
     assert counts["claim holds"].sum() == len(holds)
     for fid in ("thesis", "chained", "physical"):
-        n = int(((table["fidelity"] == fid) & (table["verdict"] == "claim holds")).sum())
-        assert any(line.startswith(f"{fid}: {n} of ") for line in R.summary_lines(table))
+        n = int(((holds["fidelity"] == fid)).sum())
+        assert any(line.startswith(f"{fid}: {n} of 7 ") for line in R.summary_lines(table))
     # 7 per-case figures and fig. 5.13 (leakage vs oracle)
     assert html.count("<figure") == 8
     assert "Cf. thesis fig. 5.13" in html

@@ -1,83 +1,222 @@
-"""``nhstab reproduce``: the main job, end to end through the runner, the store and reports."""
+"""``nhstab reproduce``: the main job, end to end through the runner, the store and reports.
+
+The verdicts and the summary of the thesis cases are pinned to literal text (issue 9): they are
+what the thesis's claims meet on this code, and a change of any of them must be deliberate.
+"""
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import pandas as pd
 import pytest
 
 from nhstab.store import Store
 from runner.cli import run as nhstab
-from runner.reproduce import CASES, plan
+from runner.reproduce import CASES, _no_claim_reason, plan
+
+H, V, F, N = ("claim holds", "holds only with the virtual input", "claim fails", "no claim")
+POS, CHART, BOTH = "positional", "chart", "positional = chart"
+
+#: (case, law, fidelity, IC mapping, adaptation, verdict) of every row, in the table's order
+PINNED_ROWS = [
+    ('bs_ppr_1', 'backstepping', 'thesis', POS, 'leakage', H),
+    ('bs_ppr_1', 'backstepping', 'chained', POS, 'leakage', V),
+    ('bs_ppr_1', 'backstepping', 'thesis', CHART, 'leakage', H),
+    ('bs_ppr_1', 'backstepping', 'chained', CHART, 'leakage', V),
+    ('bs_ppr_1', 'backstepping', 'physical', CHART, 'leakage', V),
+    ('bs_ppr_1', 'sigma_process', 'chained', POS, None, N),
+    ('bs_ppr_1', 'sigma_process', 'physical', CHART, None, N),
+    ('bs_ppr_2', 'backstepping', 'thesis', BOTH, 'leakage', H),
+    ('bs_ppr_2', 'backstepping', 'chained', BOTH, 'leakage', H),
+    ('bs_ppr_2', 'backstepping', 'physical', CHART, 'leakage', H),
+    ('bs_ppr_2', 'sigma_process', 'chained', POS, None, N),
+    ('bs_ppr_2', 'sigma_process', 'physical', CHART, None, N),
+    ('bs_ppr_3', 'backstepping', 'thesis', POS, 'leakage', H),
+    ('bs_ppr_3', 'backstepping', 'chained', POS, 'leakage', V),
+    ('bs_ppr_3', 'backstepping', 'thesis', CHART, 'leakage', H),
+    ('bs_ppr_3', 'backstepping', 'chained', CHART, 'leakage', V),
+    ('bs_ppr_3', 'backstepping', 'physical', CHART, 'leakage', V),
+    ('bs_ppr_3', 'sigma_process', 'chained', POS, None, N),
+    ('bs_ppr_3', 'sigma_process', 'physical', CHART, None, N),
+    ('asmc_fl_1', 'asmc', 'thesis', POS, 'leakage', F),
+    ('asmc_fl_1', 'asmc', 'chained', POS, 'leakage', F),
+    ('asmc_fl_1', 'asmc', 'thesis', CHART, 'leakage', F),
+    ('asmc_fl_1', 'asmc', 'chained', CHART, 'leakage', F),
+    ('asmc_fl_1', 'asmc', 'physical', CHART, 'leakage', F),
+    ('asmc_fl_1', 'sigma_process', 'chained', POS, None, N),
+    ('asmc_fl_1', 'sigma_process', 'physical', CHART, None, N),
+    ('asmc_fl_2', 'asmc', 'thesis', BOTH, 'leakage', H),
+    ('asmc_fl_2', 'asmc', 'chained', BOTH, 'leakage', H),
+    ('asmc_fl_2', 'asmc', 'physical', CHART, 'leakage', H),
+    ('asmc_fl_2', 'sigma_process', 'chained', POS, None, N),
+    ('asmc_fl_2', 'sigma_process', 'physical', CHART, None, N),
+    ('asmc_fl_3', 'asmc', 'thesis', POS, 'leakage', H),
+    ('asmc_fl_3', 'asmc', 'chained', POS, 'leakage', V),
+    ('asmc_fl_3', 'asmc', 'thesis', CHART, 'leakage', F),
+    ('asmc_fl_3', 'asmc', 'chained', CHART, 'leakage', F),
+    ('asmc_fl_3', 'asmc', 'physical', CHART, 'leakage', F),
+    ('asmc_fl_3', 'sigma_process', 'chained', POS, None, N),
+    ('asmc_fl_3', 'sigma_process', 'physical', CHART, None, N),
+    ('asmcbf_fl_1', 'asmc_bf', 'thesis', BOTH, 'leakage', H),
+    ('asmcbf_fl_1', 'asmc_bf', 'chained', BOTH, 'leakage', V),
+    ('asmcbf_fl_1', 'asmc_bf', 'physical', CHART, 'leakage', V),
+    ('asmcbf_fl_1', 'asmc_bf', 'thesis', BOTH, 'oracle', H),
+    ('asmcbf_fl_1', 'asmc_bf', 'chained', BOTH, 'oracle', V),
+    ('asmcbf_fl_1', 'asmc_bf', 'physical', CHART, 'oracle', V),
+    ('asmcbf_fl_1', 'sigma_process', 'chained', POS, None, N),
+    ('asmcbf_fl_1', 'sigma_process', 'physical', CHART, None, N),
+]
+
+PINNED_SUMMARY = [
+    "thesis: 6 of 7 thesis claims hold (2 trivially, starting at the origin and never leaving"
+    " the settling band: asmc_fl_2 and asmcbf_fl_1); 1 claim fails (asmc_fl_1).",
+    "chained: 2 of 7 thesis claims hold (1 trivially, starting at the origin and never leaving"
+    " the settling band: asmc_fl_2); 4 claims hold only with the virtual input (bs_ppr_1;"
+    " bs_ppr_3; asmc_fl_3; asmcbf_fl_1, which starts at the origin and is pushed out of the"
+    " settling band by the thesis disturbance); 1 claim fails (asmc_fl_1).",
+    "physical: 2 of 7 thesis claims hold (1 trivially, starting at the origin and never leaving"
+    " the settling band: asmc_fl_2); 3 claims hold only with the virtual input (bs_ppr_1;"
+    " bs_ppr_3; asmcbf_fl_1, which starts at the origin and is pushed out of the settling band"
+    " by the thesis disturbance); 2 claims fail (asmc_fl_1; asmc_fl_3).",
+    "Not counted: from the chart IC (the IC of physical) the thesis form meets the claim in 2"
+    " of 4 cases where it differs from the positional IC (not in asmc_fl_1 and asmc_fl_3); in"
+    " bs_ppr_2, asmc_fl_2 and asmcbf_fl_1 both IC mappings give the same chained state, so one"
+    " row stands for both.",
+    "Not counted: asmcbf_fl_1 with the oracle estimator (non-causal, notes §4): thesis"
+    " (positional = chart IC): claim holds; chained (positional = chart IC): holds only with"
+    " the virtual input; physical: holds only with the virtual input.",
+    "sigma_process (added law, no thesis claim; run without disturbance) settled in 6 of 6"
+    " distinct runs at chained, 6 of 6 distinct runs at physical; at each fidelity 1 of these"
+    " starts at the origin, trivial for it too (asmc_fl_2 and asmcbf_fl_1 share one run).",
+]
 
 
-def test_plan_covers_every_case_fidelity_and_the_added_law():
+def test_plan_covers_every_case_fidelity_mapping_and_the_added_law():
     jobs = plan()
-    assert len(jobs) == 7 * 3 + 3 + 7 * 2
-    assert sum("controller.adaptation=oracle" in j for j in jobs) == 3
+    # per case: thesis and chained from both mappings, physical; the oracle beside asmcbf_fl_1
+    assert len(jobs) == 7 * 5 + 5 + 7 * 2
+    assert sum("controller.adaptation=oracle" in j for j in jobs) == 5
+    assert sum("ic.mapping=chart" in j for j in jobs) == 7 * 2 + 2
+    assert not any("ic.mapping=chart" in j and "fidelity=physical" in j for j in jobs)
     added = [j for j in jobs if "controller=sigma_process" in j]
     assert {j[0] for j in added} == {f"case={c}" for c in CASES}
     assert all("fidelity=thesis" not in j for j in added)
-    assert len(plan(("thesis",))) == 7 + 1
+    assert len(plan(("thesis",))) == 7 * 2 + 2
+
+
+def _exp(horizon=20.0):
+    return {"sim": {"horizon": horizon}}
+
+
+@pytest.mark.parametrize(("extra", "horizon", "reason"), [
+    ([], 20.0, ""),
+    (["sim.dt=0.0005", "sim.method=heun"], 20.0, ""),  # numerics only: the claim stands
+    (["plant.m=2"], 20.0, "the override plant.m=2 changes what the case preset sets"),
+    (["+controller.k1=3", "disturbance=none"], 20.0,
+     "the overrides +controller.k1=3, disturbance=none change what the case preset sets"),
+    (["ic.values=[0,0,0,0,0,0]"], 20.0,
+     "the override ic.values=[0,0,0,0,0,0] changes what the case preset sets"),
+    (["gains=none"], 20.0, "the override gains=none changes what the case preset sets"),
+    ([], 6.0, "horizon 6 s is shorter than the claimed 8 s"),
+    ([], 8.0, ""),
+])
+def test_overrides_of_the_case_make_no_claim(extra, horizon, reason):
+    meta = {"case": {"name": "bs_ppr_1", "claimed_settling_s": 8.0}}
+    assert _no_claim_reason(_exp(horizon), meta, extra) == reason
 
 
 @pytest.mark.slow
-def test_reproduce_writes_table_and_report_equal_to_the_store(tmp_path, capsys):
-    store_dir, out = tmp_path / "res", tmp_path / "rep"
-    assert nhstab(["reproduce", "--store", str(store_dir), "--out", str(out)]) == 0
+def test_reproduce_with_a_case_override_labels_no_claim(tmp_path, capsys):
+    args = ["reproduce", "--store", str(tmp_path / "res"), "--out", str(tmp_path / "rep"),
+            "--fidelity", "thesis", "--horizon", "6"]
+    assert nhstab([*args, "sim.dt=0.002"]) == 0
+    table = pd.read_csv(tmp_path / "rep" / "reproduction.csv")
+    judged = table[table.verdict != N]
+    # horizon 6 s: only the claims of at most 6 s are judged
+    assert sorted(set(judged.case)) == ["asmc_fl_3", "asmcbf_fl_1", "bs_ppr_3"]
+    reasons = set(table.loc[table.case == "bs_ppr_1", "no_claim_reason"])
+    assert reasons == {"horizon 6 s is shorter than the claimed 8 s"}
+    capsys.readouterr()
+    assert nhstab([*args, "disturbance=none"]) == 0
     printed = capsys.readouterr().out
-    assert "38 rows" in printed and "report:" in printed
+    table = pd.read_csv(tmp_path / "rep" / "reproduction.csv")
+    assert set(table.verdict) == {N}
+    assert ("thesis: 0 of 7 thesis claims hold; 7 rows make no claim (bs_ppr_1; bs_ppr_2;"
+            " bs_ppr_3; asmc_fl_1; asmc_fl_2; asmc_fl_3; asmcbf_fl_1): the override"
+            " disturbance=none changes what the case preset sets.") in printed
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    """One real ``nhstab reproduce`` (cold kernel cache in CI: ~1 min of compile)."""
+    import contextlib
+    import io
+
+    root = tmp_path_factory.mktemp("reproduce")
+    store_dir, out = root / "res", root / "rep"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = nhstab(["reproduce", "--store", str(store_dir), "--out", str(out)])
+    assert code == 0
+    return store_dir, out, buf.getvalue()
+
+
+@pytest.mark.slow
+def test_reproduce_verdicts_and_summary_are_the_pinned_text(reproduced):
+    from reports.reproduction import summary_lines
+
+    _, out, printed = reproduced
     table = pd.read_csv(out / "reproduction.csv")
-    assert len(table) == 38
-    assert (out / "reproduction.md").read_text().count("\n| ") >= 38
+    got = [(r.case, r.controller, r.fidelity, r.ic_mapping,
+            r.adaptation if isinstance(r.adaptation, str) else None, r.verdict)
+           for r in table.itertuples()]
+    assert got == PINNED_ROWS
+    assert summary_lines(table) == PINNED_SUMMARY
+    # the terminal prints the same lines, in the same (fidelity) order
+    lines = [ln[4:] for ln in printed.splitlines() if ln.startswith("  - ")]
+    assert lines == PINNED_SUMMARY
+    html = (out / "report.html").read_text()
+    for line in PINNED_SUMMARY:
+        assert line.replace("'", "&#39;") in html
+
+
+@pytest.mark.slow
+def test_reproduce_writes_table_and_report_equal_to_the_store(reproduced, capsys):
+    store_dir, out, printed = reproduced
+    assert "46 rows (44 run, 0 already stored)" in printed and "report:" in printed
+    table = pd.read_csv(out / "reproduction.csv")
+    assert (out / "reproduction.md").read_text().count("\n| ") >= len(table)
     html = (out / "report.html").read_text()
     assert "<svg" in html and "holds only with the virtual input" in html
-
-    def row(case, controller, fidelity, adaptation=None):
-        sel = (table.case == case) & (table.controller == controller) & \
-            (table.fidelity == fidelity)
-        if adaptation:
-            sel &= table.adaptation == adaptation
-        (i,) = table.index[sel]
-        return table.loc[i]
-
-    # the thesis's structural flaw, pinned: backstepping settles only with the virtual input
-    assert row("bs_ppr_1", "backstepping", "thesis").verdict == "claim holds"
-    assert row("bs_ppr_1", "backstepping", "chained").verdict == \
-        "holds only with the virtual input"
-    assert math.isnan(row("bs_ppr_1", "backstepping", "chained").settling_s)  # empty cell
-    assert row("bs_ppr_1", "sigma_process", "physical").verdict == "no claim"
-    assert row("bs_ppr_1", "sigma_process", "physical").settled
-    assert row("asmcbf_fl_1", "asmc_bf", "thesis", "oracle").verdict == "claim holds"
-    assert bool(row("asmc_fl_2", "asmc", "thesis").trivial_ic)
-    # every number in the table is the stored one
-    runs = Store(store_dir).load_runs()
-    key = ["controller", "fidelity", "ic_mapping", "adaptation", "settling_s", "final_norm",
-           "max_abs_theta_deg", "peak_v2", "energy"]
+    sel = (table.case == "bs_ppr_1") & (table.fidelity == "chained") & (table.ic_mapping == POS)
+    assert math.isnan(table.loc[sel & (table.controller == "backstepping"),
+                                "settling_s"].item())  # empty cell
+    # every number in the table is the stored one (the run id names the run)
+    runs = Store(store_dir).load_runs().set_index("run_id")
     for _, r in table.iterrows():
-        match = runs[(runs.controller == r.controller) & (runs.fidelity == r.fidelity)
-                     & (runs.ic_mapping == r.ic_mapping)
-                     & (runs.final_norm.astype(float).round(12) == round(r.final_norm, 12)
-                        if r.final_norm == r.final_norm else runs.final_norm.isna())]
-        assert len(match) >= 1, r.to_dict()
-        stored = match.iloc[0]
-        for col in key[4:]:
-            a, b = float(stored[col]), float(r[col]) if r[col] == r[col] else math.inf
+        stored = runs.loc[r.run_id]
+        assert (stored.controller, stored.fidelity) == (r.controller, r.fidelity)
+        assert stored.ic_mapping == (POS if r.ic_mapping == BOTH else r.ic_mapping)
+        for col in ("settling_s", "final_norm", "max_abs_theta_deg", "peak_v2", "energy"):
+            a, b = float(stored[col]), float(r[col])
             if math.isinf(a):
-                assert math.isinf(b) or math.isnan(float(r[col])), (col, r.to_dict())
+                assert math.isnan(b), (col, r.to_dict())
             else:
-                assert a == pytest.approx(b, rel=1e-9, abs=1e-300), (col, r.case, r.fidelity)
+                assert a == pytest.approx(b, rel=1e-12, abs=1e-300), (col, r.case, r.fidelity)
     # a second reproduce finds everything stored and gives the same table
-    assert nhstab(["reproduce", "--store", str(store_dir), "--out", str(out)]) == 0
-    assert "0 run, 36 already stored" in capsys.readouterr().out
-    pd.testing.assert_frame_equal(table, pd.read_csv(out / "reproduction.csv"))
+    assert nhstab(["reproduce", "--store", str(store_dir), "--out", str(out / "again")]) == 0
+    assert "0 run, 44 already stored" in capsys.readouterr().out
+    pd.testing.assert_frame_equal(table, pd.read_csv(out / "again" / "reproduction.csv"))
 
 
 @pytest.mark.parametrize(("args", "words"), [
     (["--fidelity", "thesis,quantum"], "--fidelity"),
     (["--horizon", "-1"], "--horizon"),
     (["case=bs_ppr_1"], "case"),
+    (["ic.mapping=chart"], "ic.mapping"),
+    (["fidelity=thesis"], "fidelity"),
     (["sim.dt=-1"], "sim.dt"),
 ])
 def test_reproduce_bad_input(tmp_path, capsys, args, words):
@@ -86,3 +225,33 @@ def test_reproduce_bad_input(tmp_path, capsys, args, words):
     assert code == 2
     assert words in capsys.readouterr().err
     assert not (tmp_path / "rep" / "reproduction.csv").exists()
+
+
+def test_physical_and_chained_from_the_chart_agree_to_rk4_accuracy():
+    """Same IC (chart), same two inputs: physical and chained differ only by the plant's own
+    numerics until the chart's edge (issue 9). Backstepping from bs_ppr_1's chart IC over the
+    whole 20 s (|θ| peaks at 70°; rows from where |θ| first reaches 80° on would be left out).
+    Measured max |Δx| (states up to 109): 4.4e-9 at dt = 2 ms, 2.8e-10 at 1 ms (16x, RK4's
+    order); bounds about 10x that."""
+    import nhstab
+
+    ic = np.array([math.pi, 1.8, -1.2, 1.0, 0.5, -0.5])
+    ctrl = nhstab.Backstepping(k1=1, k2=2.1, k3=2, k4=2.7, k5=1.2, k6=1, k7=1.2)
+    plant = nhstab.PPR()
+    diffs = []
+    for dt in (2e-3, 1e-3):
+        frames = {}
+        for fid in ("chained", "physical"):
+            model = nhstab.Model(plant, fid)
+            x0 = model.initial_state(ic[None, :], "chart")
+            res = nhstab.simulate(model, [ctrl], x0, horizon=20.0, dt=dt, output_dt=0.01)
+            frames[fid] = res.to_frame(0)
+        ch, ph = frames["chained"], frames["physical"]
+        theta = np.degrees(np.arctan(ch["x3"].to_numpy() / plant.a5))
+        inside = np.cumprod(np.abs(theta) < 80.0).astype(bool)
+        assert inside.all()
+        names = [f"x{i}" for i in range(1, 7)]
+        d = np.abs(ch[names].to_numpy()[inside] - ph[names].to_numpy()[inside]).max()
+        diffs.append(d)
+    assert diffs[1] < 3e-9, diffs
+    assert diffs[0] / diffs[1] > 12, diffs  # 4th order: ~16x
