@@ -52,7 +52,7 @@ from .tables import format_value
 
 __all__ = ["COLUMNS", "KEY_COLUMNS", "VERDICTS", "JUDGED", "ADDED_LAWS", "SAME_IC", "verdict",
            "passes", "reproduction_table", "write_table", "verdict_counts", "summary_lines",
-           "to_markdown"]
+           "to_markdown", "README_COLUMNS", "readme_markdown", "table_digest"]
 
 #: the columns a reader needs first (case, law, fidelity, IC mapping, claim, measurement,
 #: verdict), then what tells rows apart and why; then every other measurement
@@ -536,3 +536,29 @@ def summary_lines(table: pd.DataFrame) -> list[str]:
     for law in sorted(set(added["controller"])):
         lines.append(_added_law_line(law, added[added["controller"] == law]))
     return lines
+
+
+#: the columns the README's copy of the table shows (all of them are in the CSV)
+README_COLUMNS = (*KEY_COLUMNS, "adaptation", "disturbance", "counted", "final_norm",
+                  "max_abs_theta_deg", "peak_force")
+
+
+def readme_markdown(table: pd.DataFrame) -> str:
+    """What the README shows of a reproduction: the summary as a list, then the table's
+    :data:`README_COLUMNS` (``tools/readme_table.py`` writes it; a test compares it with what
+    ``nhstab reproduce`` produces now).
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        A :func:`reproduction_table`, or ``reproduction.csv`` read back with pandas.
+    """
+    summary = "\n".join(f"- {line}" for line in summary_lines(table))
+    return f"{summary}\n\n{to_markdown(table[list(README_COLUMNS)])}"
+
+
+def table_digest(table: pd.DataFrame) -> str:
+    """sha256 of :func:`readme_markdown`: names the table a screenshot was rendered from."""
+    import hashlib
+
+    return hashlib.sha256(readme_markdown(table).encode("utf-8")).hexdigest()

@@ -3,16 +3,15 @@
 Checks: zero console errors, zero network requests (every request is logged; only the page's
 own file:// URL and data: URLs are allowed; any other is aborted and fails the test),
 every figure a non-empty SVG, the verdict table's rows, sorting by a column header, the print
-layout, and a screenshot (a tmp path, plus docs/img/report.png for the README).
+layout, and a screenshot (into a tmp path: no test writes tracked files; the README's
+docs/img/report.png comes from ``python tools/screenshot.py``, from the command's real output).
 
 Never runs ``playwright install``: it uses /usr/bin/chromium (``.ci/run`` installs it).
 """
 
 from __future__ import annotations
 
-import io
 import os
-from pathlib import Path
 
 import pytest
 from playwright import sync_api
@@ -26,7 +25,6 @@ CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-component-update", "--no-first-run", "--disable-default-apps",
         "--disable-sync", "--disable-extensions"]
-README_SHOT = Path(__file__).resolve().parent.parent / "docs" / "img" / "report.png"
 
 pytestmark = pytest.mark.skipif(not os.path.exists(CHROMIUM),
                                 reason=f"{CHROMIUM} is missing (apt-get install -y chromium)")
@@ -142,22 +140,3 @@ def test_reproduction_report_in_chromium(page_file, browser, tmp_path):
     page.emulate_media(media="screen")
     assert errors == [] and foreign == []
     ctx.close()
-    _readme_screenshot(browser, url)
-
-
-def _readme_screenshot(browser, url: str) -> None:
-    """A small screenshot of the report's top for the README (docs/img/report.png)."""
-    ctx = browser.new_context(viewport={"width": 1100, "height": 760}, offline=True)
-    page = ctx.new_page()
-    page.goto(url, wait_until="load")
-    png = page.screenshot(full_page=False)
-    ctx.close()
-    from PIL import Image  # pillow comes with matplotlib
-
-    img = Image.open(io.BytesIO(png)).convert("RGB").quantize(colors=64, dither=Image.NONE)
-    buf = io.BytesIO()
-    img.save(buf, format="PNG", optimize=True)
-    README_SHOT.parent.mkdir(parents=True, exist_ok=True)
-    if not README_SHOT.exists() or README_SHOT.read_bytes() != buf.getvalue():
-        README_SHOT.write_bytes(buf.getvalue())
-    assert 5_000 < README_SHOT.stat().st_size < 250_000

@@ -7,14 +7,20 @@ what the thesis's claims meet on this code, and a change of any of them must be 
 from __future__ import annotations
 
 import math
+import re
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+from runner_util import NHSTAB_RUN
 
 from nhstab.store import Store
 from runner.cli import run as nhstab
 from runner.reproduce import CASES, _no_claim_reason, plan
+
+ROOT = Path(__file__).resolve().parent.parent
 
 H, V, F, N = ("claim holds", "holds only with the virtual input", "claim fails", "no claim")
 POS, CHART, BOTH = "positional", "chart", "positional = chart"
@@ -255,3 +261,46 @@ def test_physical_and_chained_from_the_chart_agree_to_rk4_accuracy():
         diffs.append(d)
     assert diffs[1] < 3e-9, diffs
     assert diffs[0] / diffs[1] > 12, diffs  # 4th order: ~16x
+
+
+def _block(path: Path, name: str) -> str:
+    text = path.read_text(encoding="utf-8")
+    start, end = f"<!-- {name}:start -->\n", f"<!-- {name}:end -->"
+    assert text.count(start) == 1 and text.count(end) == 1, (path, name)
+    return text.split(start)[1].split(end)[0]
+
+
+@pytest.mark.slow
+def test_readme_docs_and_screenshot_show_what_reproduce_produces_now(reproduced):
+    """Drift (issue 9): README's summary and table, docs/cli.md's quoted output and the
+    screenshot's table digest are what ``nhstab reproduce`` produces on this code. Values are
+    compared, not run ids, times or the stamp. Fix: ``python tools/readme_table.py`` and
+    ``python tools/screenshot.py``."""
+    from reports.reproduction import readme_markdown, summary_lines, table_digest
+
+    _, out, _ = reproduced
+    table = pd.read_csv(out / "reproduction.csv")
+    stamp, body = _block(ROOT / "README.md", "reproduction-table").split("\n\n", 1)
+    assert "nhstab source hash" in stamp
+    assert body == readme_markdown(table), "README.md differs: python tools/readme_table.py"
+    cli = _block(ROOT / "docs" / "cli.md", "reproduce-output")
+    quoted = [ln[len("      - "):] for ln in cli.splitlines() if ln.startswith("      - ")]
+    assert quoted == summary_lines(table), "docs/cli.md differs: python tools/readme_table.py"
+    assert re.search(r"reproduce: (\d+) rows", cli).group(1) == str(len(table))
+    digest = (ROOT / "docs" / "img" / "report.table-sha256").read_text().split()[0]
+    assert digest == table_digest(table), "docs/img/report.png shows another table:" \
+        " python tools/screenshot.py"
+
+
+@pytest.mark.slow
+def test_the_single_run_example_of_docs_cli_is_measured(tmp_path):
+    """docs/cli.md quotes ``nhstab-run case=bs_ppr_2``'s settling time: run it."""
+    cli = (ROOT / "docs" / "cli.md").read_text(encoding="utf-8")
+    m = re.search(r"\$ nhstab-run case=bs_ppr_2\n\s+run \S+: ok \(settling_s = ([\d.]+) s\)",
+                  cli)
+    assert m, "docs/cli.md: the nhstab-run case=bs_ppr_2 example is gone"
+    res = subprocess.run([*NHSTAB_RUN, "case=bs_ppr_2", f"store.root={tmp_path / 'res'}"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    got = re.search(r"settling_s = ([\d.]+) s", res.stdout)
+    assert got and got.group(1) == m.group(1), (res.stdout, m.group(1))

@@ -1,44 +1,62 @@
-"""Copy the verdict table that `nhstab reproduce` wrote into README.md (between the markers).
+"""Copy what ``nhstab reproduce`` produces now into README.md and docs/cli.md.
 
-Usage: python tools/readme_table.py [reproduction/reproduction.md]
-The README shows the command's own output, never a hand-typed table.
+Usage: ``python tools/readme_table.py [--store DIR] [--out DIR]`` (defaults ``results``,
+``reproduction``). Runs ``nhstab reproduce`` (stored runs are found, not re-run), then replaces
+
+* README.md between ``<!-- reproduction-table:start -->`` and ``…:end -->``: a line stamped
+  with nhstab's source hash and the date, the command's summary, the table's README columns
+  (``reports.reproduction.readme_markdown``);
+* docs/cli.md between ``<!-- reproduce-output:start -->`` and ``…:end -->``: what the command
+  printed.
+
+The README and the docs show the command's own output, never hand-typed numbers;
+tests/test_reproduce.py fails when they differ from what the command produces now.
 """
 
 from __future__ import annotations
 
+import datetime as _dt
 import sys
-from pathlib import Path
 
-START, END = "<!-- reproduction-table:start -->", "<!-- reproduction-table:end -->"
-KEEP = ["case", "controller", "fidelity", "ic_mapping", "adaptation", "trivial_ic",
-        "claimed_settling_s", "settling_s", "final_norm", "max_abs_theta_deg", "peak_force",
-        "status", "verdict"]
+import _reproduce
+
+README = ("<!-- reproduction-table:start -->", "<!-- reproduction-table:end -->")
+CLI = ("<!-- reproduce-output:start -->", "<!-- reproduce-output:end -->")
 
 
-def main(md_path: str = "reproduction/reproduction.md") -> None:
-    lines = Path(md_path).read_text().strip().splitlines()
-    header = [c.strip() for c in lines[0].strip("|").split("|")]
-    idx = [header.index(c) for c in KEEP]
-    rows = []
-    for line in lines[2:]:
-        cells = [c.strip() for c in line.strip("|").split("|")]
-        rows.append("| " + " | ".join(cells[i] for i in idx) + " |")
-    table = "\n".join(["| " + " | ".join(KEEP) + " |", "|" + "---|" * len(KEEP), *rows])
+def replace_block(path, markers: tuple[str, str], body: str) -> None:
+    """Replace the text between the two marker lines of ``path`` by ``body``."""
+    text = path.read_text(encoding="utf-8")
+    start, end = markers
+    if text.count(start) != 1 or text.count(end) != 1:
+        raise SystemExit(f"{path}: expected one {start} and one {end}")
+    head, rest = text.split(start)
+    _, tail = rest.split(end)
+    path.write_text(f"{head}{start}\n{body}{end}{tail}", encoding="utf-8")
+
+
+def main(argv: list[str]) -> None:
+    store, out = _reproduce.args(argv, __doc__.split("\n\n")[0])
+    printed = _reproduce.run_reproduce(store, out)
+
     import pandas as pd
 
-    from reports.reproduction import summary_lines
+    import nhstab
+    from reports.reproduction import readme_markdown
 
-    csv = Path(md_path).with_suffix(".csv")
-    summary = "\n".join(f"- {line}" for line in summary_lines(pd.read_csv(csv)))
-    readme = Path("README.md")
-    text = readme.read_text()
-    head, rest = text.split(START)
-    _, tail = rest.split(END)
-    body = (f"{START}\nWhat `nhstab reproduce` last found (its own summary, then the verdict"
-            f" table, selected columns; all of them are in `reproduction/reproduction.csv`):"
-            f"\n\n{summary}\n\n{table}\n{END}")
-    readme.write_text(head + body + tail)
+    table = pd.read_csv(_reproduce.ROOT / out / "reproduction.csv")
+    today = _dt.datetime.now(_dt.UTC).date().isoformat()
+    stamp = (f"What `nhstab reproduce` produced on {today} from nhstab source hash"
+             f" `{nhstab.source_hash()}` (`python tools/readme_table.py` writes this block): its"
+             f" summary, then the verdict table, selected columns; all of them are in"
+             f" `reproduction/reproduction.csv`:\n\n")
+    replace_block(_reproduce.ROOT / "README.md", README, stamp + readme_markdown(table))
+    shown = "".join(f"    {line}\n" if line else "\n"
+                    for line in [_reproduce.command(store, out),
+                                 *printed.rstrip("\n").splitlines()])
+    replace_block(_reproduce.ROOT / "docs" / "cli.md", CLI, shown)
+    print("README.md and docs/cli.md: updated from this output")
 
 
 if __name__ == "__main__":
-    main(*sys.argv[1:])
+    main(sys.argv[1:])
