@@ -48,6 +48,7 @@ __all__ = [
     "THESIS_FIGURES", "OUTCOMES", "STATE_CHANNELS", "outcome", "outcomes", "norm_inf",
     "states_figure", "inputs_figure", "surfaces_figure", "disturbance_figure", "overlay_figure",
     "arm_figure", "settling_histogram", "success_rate_figure", "roa_scatter", "to_svg",
+    "chatters", "envelope_figure",
 ]
 
 #: thesis figure numbers per case preset (technical notes §4) and figure kind
@@ -515,6 +516,94 @@ def overlay_figure(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[
                     labels.append(lab)
         fig.legend(handles, labels, loc="outside lower center", ncols=_legend_cols(labels))
         return _finish(axs[:n], fig, title)
+
+
+def chatters(traj: pd.DataFrame, ch: str, *, share: float = 0.3) -> bool:
+    """True when ``ch`` reverses direction at more than ``share`` of its stored samples (a
+    switching law's input, drawn as a line, fills a solid block)."""
+    if not _has(traj, ch):
+        return False
+    y = _series(traj, ch)
+    d = np.sign(np.diff(y[np.isfinite(y)]))
+    d = d[d != 0]
+    return len(d) > 10 and float(np.mean(d[1:] != d[:-1])) > share
+
+
+def _bins(t: np.ndarray, y: np.ndarray, n: int):
+    """Per time bin: centre, min, max and mean of the finite samples."""
+    edges = np.linspace(t[0], t[-1], n + 1)
+    k = np.clip(np.searchsorted(edges, t, side="right") - 1, 0, n - 1)
+    ok = np.isfinite(y)
+    cnt = np.bincount(k[ok], minlength=n).astype(float)
+    mean = np.bincount(k[ok], weights=y[ok], minlength=n) / np.where(cnt > 0, cnt, np.nan)
+    lo, hi = np.full(n, np.inf), np.full(n, -np.inf)
+    np.minimum.at(lo, k[ok], y[ok])
+    np.maximum.at(hi, k[ok], y[ok])
+    keep = cnt > 0
+    return (0.5 * (edges[:-1] + edges[1:]))[keep], lo[keep], hi[keep], mean[keep]
+
+
+def envelope_figure(runs: Sequence[tuple[str, pd.DataFrame]], channel: str, *,
+                    styles: Sequence[Mapping] | None = None,
+                    zoom: tuple[float, float] | None = None, bins: int = 40,
+                    title: str | None = None) -> str:
+    """An input that chatters: per run its envelope (min–max per time bin, shaded) and its
+    bin mean (line), beside a panel of the stored samples over ``zoom``.
+
+    Parameters
+    ----------
+    runs : sequence of (label, trajectory)
+        The runs; one that does not record ``channel`` is skipped.
+    channel : str
+        The input, e.g. ``v2``.
+    styles : sequence of mappings, optional
+        Line properties per run (``color``, ``ls``, ``lw``).
+    zoom : (float, float), optional
+        Time window of the zoomed panel (default: 0.5 s from a tenth of the horizon).
+    bins : int
+        Time bins of the envelope.
+    title : str, optional
+        Figure title.
+
+    Returns
+    -------
+    str
+        SVG document.
+    """
+    runs = [(lab, tr) for lab, tr in runs if _has(tr, channel)]
+    if not runs:
+        raise ValueError(f"envelope_figure: no run records {channel!r}")
+    if styles is None:
+        styles = [dict(color=_COLORS[i % 10]) for i in range(len(runs))]
+    t_end = max(float(tr["t"].iloc[-1]) for _, tr in runs)
+    if zoom is None:
+        zoom = (0.1 * t_end, 0.1 * t_end + min(0.5, 0.1 * t_end))
+    with _style():
+        fig, axs = _figure(1, 2, height=2.9)
+        ax, zax = axs
+        peaks = []
+        for (lab, tr), st in zip(runs, styles, strict=False):
+            t, y = tr["t"].to_numpy(dtype=float), _series(tr, channel)
+            c, lo, hi, mean = _bins(t, y, bins)
+            color = st.get("color", "#444444")
+            ax.fill_between(c, lo, hi, color=color, alpha=0.18, lw=0)
+            ax.plot(c, mean, color=color, ls=st.get("ls", "-"), lw=st.get("lw", 1.2),
+                    label=f"{lab} (band: min–max, line: mean)")
+            sel = (t >= zoom[0]) & (t <= zoom[1])
+            zax.plot(t[sel], y[sel], color=color, ls=st.get("ls", "-"), lw=0.8)
+            peaks.append(float(np.nanmax(np.abs(y))))
+        if _wide_range(peaks):
+            lin = max(min(p for p in peaks if p > 0), 1e-6)
+            for a in (ax, zax):
+                _log_axis(a, "symlog", linthresh=lin)
+                _symlog_ticks(a, lin)
+        ax.axvspan(*zoom, color="#888888", alpha=0.15, lw=0)
+        _title(ax, f"(a) {_label(channel)}: envelope and mean per {t_end / bins:.2g} s")
+        _title(zax, f"(b) stored samples, {zoom[0]:g}–{zoom[1]:g} s (shaded in a)")
+        ax.set_ylabel(_ylabel(channel))
+        handles, labels = ax.get_legend_handles_labels()
+        fig.legend(handles, labels, loc="outside lower center", ncols=_legend_cols(labels))
+        return _finish(axs, fig, title)
 
 
 def _symlog_ticks(ax, linthresh: float) -> None:

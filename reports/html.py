@@ -40,7 +40,7 @@ from markupsafe import Markup
 import nhstab
 
 from . import figures as F
-from .reproduction import ADDED_LAWS, summary_lines
+from .reproduction import ADDED_LAWS, KEY_COLUMNS, SAME_IC, summary_lines
 from .tables import (
     config_columns,
     format_value,
@@ -699,11 +699,53 @@ def _repro_style(row) -> dict:
     return {"color": color, "ls": ls, "lw": 1.0 if added else 1.2}
 
 
-def _repro_label(row) -> str:
-    lab = f"{row.get('controller')} · {row.get('fidelity')}"
-    if row.get("fidelity") == "chained" and row.get("ic_mapping") == "chart":
-        lab += " (chart IC)"
+def _repro_fidelity(row) -> str:
+    """The fidelity as the legend names it, with the IC where it is not the fidelity's own."""
+    fid = str(row.get("fidelity"))
+    mapping = row.get("ic_mapping")
+    if fid != "physical" and mapping == "chart":
+        return f"{fid} (chart IC)"
+    if mapping == SAME_IC and row.get("controller") not in ADDED_LAWS:
+        return f"{fid} (either IC)"
+    return fid
+
+
+def _repro_label(row, with_adaptation: bool = False) -> str:
+    lab = f"{row.get('controller')} · {_repro_fidelity(row)}"
+    if with_adaptation and not pd.isna(row.get("adaptation")):
+        lab += f", {row.get('adaptation')} estimator"
     return lab
+
+
+#: the channels of a case's overlay; two runs whose curves agree on all of them are one curve
+_CASE_CHANNELS = ("norm_inf", "x5", "v2")
+
+
+def _same_curves(a: pd.DataFrame, b: pd.DataFrame) -> bool:
+    """The plotted channels agree to 1e-9 of their scale (e.g. bs_ppr_2: w stays 0, so thesis,
+    chained and physical give one trajectory)."""
+    if len(a) != len(b) or not np.array_equal(a["t"].to_numpy(), b["t"].to_numpy()):
+        return False
+    for ch in _CASE_CHANNELS:
+        if ch == "norm_inf":
+            ya, yb = F.norm_inf(a), F.norm_inf(b)
+        elif ch in a.columns and ch in b.columns:
+            ya, yb = a[ch].to_numpy(dtype=float), b[ch].to_numpy(dtype=float)
+        else:
+            return False
+        scale = max(1.0, float(np.nanmax(np.abs(ya))) if np.isfinite(ya).any() else 1.0)
+        if not np.allclose(ya, yb, rtol=0, atol=1e-9 * scale, equal_nan=True):
+            return False
+    return True
+
+
+def _merged_label(members: list) -> str:
+    """``backstepping · thesis = chained = physical``: curves that coincide, one legend entry."""
+    by_law: dict[str, list[str]] = {}
+    for r in members:
+        by_law.setdefault(str(r.get("controller")), []).append(_repro_fidelity(r))
+    text = " = ".join(f"{law} · {' = '.join(f)}" for law, f in by_law.items())
+    return text + (" (curves coincide)" if len(members) > 1 else "")
 
 
 def _rms_error(traj: pd.DataFrame, ch: str, lo: float, hi: float) -> float:
@@ -715,48 +757,66 @@ def _rms_error(traj: pd.DataFrame, ch: str, lo: float, hi: float) -> float:
 
 def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: _Figures,
                    max_points: int) -> list[_Section]:
-    """Per case: the thesis law at each fidelity overlaid with sigma_process from the same IC
-    (positions and ‖x‖∞), and, where two adaptations ran, fig. 5.13's estimates under each.
+    """Per case: the thesis law at each fidelity — chained also from the chart IC, the IC of
+    physical (dash-dot) — overlaid with sigma_process from the same IC (dashed): ‖x‖∞, x₅ and
+    v₂; a chattering v₂ as envelope and mean with a zoomed inset; where two adaptations ran,
+    fig. 5.13's estimates under each. Curves that coincide are drawn once, their legend entry
+    names them all. The thesis form from the chart IC is in the table, not drawn.
 
-    Kept to about 25 axes for the whole page (matplotlib spends ~0.1 s of CPU per axes,
+    Kept to about 30 axes for the whole page (matplotlib spends ~0.1 s of CPU per axes,
     mostly on ticks): the other channels, surfaces and arm of each run are one
     ``nhstab report`` away.
     """
     sections = []
+    rank = {f: i for i, f in enumerate(nhstab.FIDELITIES)}
+    by_id = runs.drop_duplicates("run_id").set_index("run_id", drop=False)
     for case in dict.fromkeys(table["case"]):
-        rows = runs[runs["case"] == case]
-        if rows.empty:
+        # the table's rows, not the store's: a run shared by two cases (sigma_process from the
+        # origin) is stored with its first writer's case, and a row standing for both IC
+        # mappings says so in the table only
+        mine = table[(table["case"] == case) & table["run_id"].isin(by_id.index)]
+        if mine.empty:
             continue
+        rows = by_id.loc[mine["run_id"]].reset_index(drop=True)
+        rows["case"], rows["ic_mapping"] = case, mine["ic_mapping"].to_numpy()
         sec = _Section(f"case-{re.sub(r'[^A-Za-z0-9-]', '-', str(case))}", f"Case {case}")
         sections.append(sec)
         adapt = (rows["adaptation"].fillna("").astype(str) if "adaptation" in rows.columns
                  else pd.Series("", index=rows.index))
         law_rows = rows[~rows["controller"].isin(ADDED_LAWS)]
+        several = adapt[law_rows.index].nunique() > 1
         main = law_rows[adapt[law_rows.index].isin(["", "leakage"])]
         if main.empty:
             main = law_rows
+        main = main[~((main["fidelity"] == "thesis") & (main["ic_mapping"] == "chart"))]
         shown = pd.concat([main, rows[rows["controller"].isin(ADDED_LAWS)]])
-        rank = {f: i for i, f in enumerate(nhstab.FIDELITIES)}
-        shown = shown.iloc[np.argsort([rank.get(f, 9) for f in shown["fidelity"]],
-                                      kind="stable")]
-        pairs, styles, bands = [], [], []
+        shown = shown.iloc[np.argsort([2 * rank.get(f, 9) + (m == "chart") for f, m in
+                                       zip(shown["fidelity"], shown["ic_mapping"],
+                                           strict=True)], kind="stable")]
+        groups: list[list] = []  # [[rows...], trajectory, style, band]
         for _, r in shown.iterrows():
             tr = _trajectory(store, str(r["run_id"]))
             if tr is None:
                 sec.skipped.append(f"{_repro_label(r)}: no stored trajectory.")
                 continue
-            pairs.append((_repro_label(r), tr))
-            styles.append(_repro_style(r))
-            bands.append(_band_of(r, tr))
+            for g in groups:
+                if _same_curves(g[1], tr):
+                    g[0].append(r)
+                    break
+            else:
+                groups.append([[r], tr, _repro_style(r), _band_of(r, tr)])
+        pairs = [(_merged_label(g[0]) + (", leakage estimator" if several and g[0][0].get(
+            "controller") not in ADDED_LAWS else ""), g[1]) for g in groups]
+        styles, bands = [g[2] for g in groups], [g[3] for g in groups]
         laws = ", ".join(dict.fromkeys(law_rows["controller"].astype(str))) or "the thesis law"
         summary = table[table["case"] == case]
-        judged = summary[~summary["controller"].isin(ADDED_LAWS)
-                         & summary["adaptation"].fillna("").isin(["", "leakage"])]
+        judged = summary[summary["counted"].astype(bool)]
         verdicts = "; ".join(f"{r.fidelity}: {r.verdict}" for r in judged.itertuples())
-        note = (f"{laws} at each fidelity (solid; dash-dot: chained form from the chart IC)"
-                " and sigma_process from the same initial condition (dashed).")
+        note = (f"{laws} at each fidelity (solid; dash-dot: the chained form from the chart IC,"
+                " the IC of physical) and sigma_process from the same initial condition"
+                " (dashed); the thesis form from the chart IC is in the table.")
         if verdicts:
-            note += f" Verdicts: {verdicts}."
+            note += f" Counted verdicts: {verdicts}."
         claimed = judged["claimed_surface_s"].dropna()
         if len(claimed):
             measured = ", ".join(
@@ -768,34 +828,52 @@ def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: _Figure
         sec.note = note
         if pairs:
             refs = [F.THESIS_FIGURES.get(str(case), {}).get(k) for k in ("states", "inputs")]
+            still = all(not np.any(F.norm_inf(tr)) for _, tr in pairs)
+            chatter = [i for i, (_, tr) in enumerate(pairs) if F.chatters(tr, "v2")]
+            channels = [c for c in _CASE_CHANNELS if not (c == "norm_inf" and still)
+                        and not (c == "v2" and chatter)]
+            caption = (f"Case {case}: " + ("‖x‖∞ (log scale; dotted: each run's settling"
+                                            " band), " if not still else "")
+                       + "the position x₅ that only the virtual input w regulates"
+                       + (", and the input v₂," if "v2" in channels else ",")
+                       + " at each fidelity, sigma_process beside the thesis law."
+                       + (" Every run stays at the origin (‖x‖∞ = 0 throughout: no log"
+                          " axis)." if still else "")
+                       + " (x₁ … x₄ obey the same equations with and without w; every channel"
+                       " of every run is one `nhstab report` away.)")
             sec.figures.append(figs.make(
-                F.overlay_figure(pairs, ["norm_inf", "x5", "v2"], styles=styles, band=bands,
+                F.overlay_figure(pairs, channels, styles=styles, band=bands,
                                  max_points=max_points),
-                f"Case {case}: ‖x‖∞ (log scale; dotted: each run's settling band), the position"
-                " x₅ that only the virtual input w regulates, and the input v₂, at each"
-                " fidelity, sigma_process beside the thesis law. (x₁ … x₄ obey the same"
-                " equations with and without w; every channel of every run is one"
-                " `nhstab report` away.)",
-                ", ".join(r for r in refs if r) or None))
+                caption, ", ".join(r for r in refs if r) or None))
+            if chatter:
+                sec.figures.append(figs.make(
+                    F.envelope_figure(pairs, "v2", styles=styles),
+                    f"Case {case}: the input v₂ switches faster than a line can show, so"
+                    " (a) draws each run as its envelope (shaded: min–max per bin) and its"
+                    " mean (line), and (b) the stored samples of a short window.",
+                    F.THESIS_FIGURES.get(str(case), {}).get("inputs")))
         # fig. 5.13: the estimates under each adaptation, at thesis fidelity (notes §4)
-        est = law_rows[law_rows["fidelity"] == "thesis"]
+        est = law_rows[(law_rows["fidelity"] == "thesis") & (law_rows["ic_mapping"] != "chart")]
         if adapt[est.index].nunique() > 1:
             dp = []
             for _, r in est.sort_values("adaptation").iterrows():
                 tr = _trajectory(store, str(r["run_id"]))
                 if tr is not None and _has(tr, "d1_hat") and _has(tr, "d1"):
-                    dp.append((str(r["adaptation"]), tr))
+                    dp.append((f"{r['controller']} · thesis, {r['adaptation']} estimator", tr))
             if dp:
                 t_end = float(dp[0][1]["t"].iloc[-1])
                 lo = t_end / 2
                 rms = "; ".join(
-                    f"{lab}: " + ", ".join(f"{_rms_error(tr, f'd{i}', lo, t_end):.2g}"
-                                           for i in (1, 2, 3)) for lab, tr in dp)
+                    f"{lab.split(', ')[-1]}: " + ", ".join(
+                        f"{_rms_error(tr, f'd{i}', lo, t_end):.2g}" for i in (1, 2, 3))
+                    for lab, tr in dp)
                 sec.figures.append(figs.make(
                     F.disturbance_figure(dp, max_points=max_points),
                     "Injected disturbances and their estimates at thesis fidelity under each"
-                    f" adaptation (technical notes §4). RMS of d̂ᵢ − dᵢ over {lo:g}–{t_end:g} s"
-                    f" (i = 1, 2, 3), measured from the stored trajectories: {rms}.",
+                    " estimator (leakage: causal, counted; oracle: the thesis's literal,"
+                    " non-causal error dynamics; technical notes §4). RMS of d̂ᵢ − dᵢ over"
+                    f" {lo:g}–{t_end:g} s (i = 1, 2, 3), measured from the stored trajectories:"
+                    f" {rms}.",
                     F.THESIS_FIGURES.get(str(case), {}).get("disturbance")))
     return sections
 
@@ -825,9 +903,9 @@ def build_reproduction_report(store, table: pd.DataFrame, run_ids: Sequence[str]
     runs = _load_runs(store, run_ids)
     figs = _Figures()
     sections = _case_sections(runs, store, table, figs, ReportOptions().max_points)
-    # the CSV's column order, with the verdict moved next to the row's identity for reading
-    keys = [c for c in table.columns if c != "verdict"]
-    keys.insert(keys.index("adaptation") + 1 if "adaptation" in keys else len(keys), "verdict")
+    # the CSV's column order: the key columns first, so that they fit a laptop's width; the
+    # rest scroll sideways inside the table's frame
+    keys = list(table.columns)
     verdicts = frame_table(table, keys, labels=keys,
                            settled=[bool(v) for v in table["settled"]])
     extra = [c for c in ("case", "controller", "fidelity", "ic_mapping", "adaptation")
@@ -835,5 +913,6 @@ def build_reproduction_report(store, table: pd.DataFrame, run_ids: Sequence[str]
     html = _env().get_template("reproduction.html.j2").render(
         title="nhstab: reproduction of the thesis's simulations", n_runs=len(runs),
         summary=summary_lines(table), verdicts=verdicts, sections=sections,
+        n_key=len([c for c in KEY_COLUMNS if c in keys]),
         provenance=render_provenance(command, runs, extra=extra))
     return _write(out_path, html)

@@ -97,7 +97,7 @@ def test_reproduction_report_in_chromium(page_file, browser, tmp_path):
         "figure.fig svg",
         "els => els.map(s => [s.querySelectorAll('path').length,"
         " s.getBoundingClientRect().width, s.getBoundingClientRect().height])")
-    assert len(figs) == 8  # one per case and thesis fig. 5.13
+    assert len(figs) == 9  # one per case, asmcbf_fl_1's chattering v2, thesis fig. 5.13
     for n_paths, w, h in figs:
         assert n_paths > 20 and w > 300 and h > 100
 

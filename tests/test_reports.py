@@ -639,8 +639,8 @@ def test_reproduction_report_matches_table_and_store(repro):
     for fid in ("thesis", "chained", "physical"):
         n = int(((holds["fidelity"] == fid)).sum())
         assert any(line.startswith(f"{fid}: {n} of 7 ") for line in R.summary_lines(table))
-    # 7 per-case figures and fig. 5.13 (leakage vs oracle)
-    assert html.count("<figure") == 8
+    # 7 per-case figures, the chattering v2 of asmcbf_fl_1 and fig. 5.13 (leakage vs oracle)
+    assert html.count("<figure") == 9  # + the envelope of asmcbf_fl_1's chattering v2
     assert "Cf. thesis fig. 5.13" in html
     for rid in runs["run_id"]:
         assert rid in html
@@ -660,3 +660,46 @@ def test_reports_imports_nhstab_only():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, timeout=120)
     assert out.stdout.strip() == ""
+
+
+def _repro_traj(store, table, case, controller, fidelity, mapping):
+    sel = table[(table.case == case) & (table.controller == controller)
+                & (table.fidelity == fidelity) & (table.ic_mapping == mapping)
+                & table.adaptation.fillna("leakage").eq("leakage")]
+    (rid,) = sel["run_id"]
+    return sel.iloc[0], store.load_trajectory(rid).sort_values("t").reset_index(drop=True)
+
+
+def test_reproduction_figures_say_what_they_draw(store, repro):
+    """Issue 9: coinciding curves are one legend entry naming them all; the chained run from
+    the chart IC is drawn (dash-dot); a case that stays at 0 gets no log axis; a chattering
+    input is drawn as envelope and mean; fig. 5.13 names each curve's estimator."""
+    from reports import html as H
+
+    _, table, _, _, html_path, _ = repro
+    rows = {}
+    for fid, m in (("thesis", "positional"), ("chained", "positional"), ("physical", "chart"),
+                   ("chained", "chart")):
+        rows[fid, m] = _repro_traj(store, table, "bs_ppr_2", "backstepping", fid, m)
+    (r0, t0), (r1, t1) = rows["thesis", "positional"], rows["physical", "chart"]
+    assert H._same_curves(t0, t1)  # bs_ppr_2: w stays 0, the plant follows the chained form
+    assert H._merged_label([r0, rows["chained", "chart"][0], r1]) == (
+        "backstepping · thesis = chained (chart IC) = physical (curves coincide)")
+    (_, a), (rc, b) = (_repro_traj(store, table, "bs_ppr_1", "backstepping", f, m)
+                       for f, m in (("thesis", "positional"), ("chained", "chart")))
+    assert not H._same_curves(a, b)
+    assert H._repro_style(rc)["ls"] == "-." and H._repro_label(rc) == (
+        "backstepping · chained (chart IC)")
+    _, v = _repro_traj(store, table, "asmcbf_fl_1", "asmc_bf", "physical", "chart")
+    assert F.chatters(v, "v2") and not F.chatters(a, "v2")
+    svg = F.envelope_figure([("physical", v)], "v2")
+    assert svg.count("<g id=\"axes_") == 2
+    page = html_path.read_text()
+    sections = {m.group(1): m.group(2) for m in re.finditer(
+        r'<section id="(case-[^"]+)" class="figs">(.*?)</section>', page, flags=re.S)}
+    assert "no log axis" in sections["case-asmc-fl-2"]
+    assert "no log axis" not in sections["case-bs-ppr-1"]
+    assert "envelope" in sections["case-asmcbf-fl-1"]
+    assert "envelope" not in sections["case-bs-ppr-1"]
+    assert "leakage estimator: 0." in sections["case-asmcbf-fl-1"]  # RMS error per estimator
+    assert "oracle estimator: " in sections["case-asmcbf-fl-1"]
