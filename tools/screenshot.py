@@ -3,7 +3,7 @@
 Usage: ``python tools/screenshot.py [--store DIR] [--out DIR]`` (defaults ``./results``,
 ``./reproduction``). Runs ``nhstab reproduce`` (stored runs are found, not re-run), opens its
 ``report.html`` in headless chromium (/usr/bin/chromium through Playwright; never
-``playwright install``) at 1280 × 900 px, and writes the top of the page to
+``playwright install``) at 1280 × 1200 px, and writes the top of the page to
 docs/img/report.png and, beside it, docs/img/report.table-sha256: the sha256 of the table it
 shows (``reports.reproduction.table_digest``). tests/test_reproduce.py checks that digest
 against the table the command produces now.
@@ -22,7 +22,7 @@ ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-sync", "--disable-extensions"]
 PNG = _reproduce.ROOT / "docs" / "img" / "report.png"
 DIGEST = _reproduce.ROOT / "docs" / "img" / "report.table-sha256"
-WIDTH, HEIGHT = 1280, 900
+WIDTH, HEIGHT = 1280, 1200
 
 
 def screenshot(html_path) -> bytes:
