@@ -60,6 +60,8 @@ def _where(**kw) -> str:
 
 
 def _one(store, **kw) -> str:
+    if "fidelity" in kw and "ic_mapping" not in kw:  # the reproduction also runs chart ICs
+        kw["ic_mapping"] = "chart" if kw["fidelity"] == "physical" else "positional"
     ids = reports.select_runs(store, where=_where(**kw) + " AND sweep_id IS NULL")
     assert len(ids) == 1, (kw, ids)
     return ids[0]
@@ -252,7 +254,7 @@ def _check_cells_against(keys, rows, stored: pd.DataFrame, id_col: str = "run_id
 
 def test_summary_table_numbers_equal_the_store(store, runs, tmp_path):
     ids = reports.select_runs(store, where=_where(case="asmc_fl_1") + " AND sweep_id IS NULL")
-    assert len(ids) == 5
+    assert len(ids) == 7  # 3 fidelities + thesis and chained from the chart IC + 2 sigma_process
     html = reports.build_report(store, ids, title="t", command="c",
                                 out_path=tmp_path / "s.html").read_text()
     t = parse_tables(html)["summary-table"]
@@ -337,41 +339,55 @@ def _row(**kw):
     return base
 
 
+#: reference rows: one that meets the claim, one that does not, one that diverged
+_MEETS, _MISSES = _row(settling_s=5.0), _row(settled=False, settling_s=math.inf)
+_DIVERGED = _row(status="diverged", settled=False, settling_s=math.inf)
+
+#: (row, thesis reference, chained(chart) reference, expected verdict)
 VERDICT_CASES = [
     # status first, whatever the numbers say
-    (_row(status="failed"), None, "failed"),
-    (_row(status="failed", controller="sigma_process"), None, "failed"),
-    (_row(status="diverged", settled=False, settling_s=math.inf), None, "diverged"),
-    (_row(status="left_domain", fidelity="physical"), "claim holds", "left domain"),
-    # the added law
-    (_row(controller="sigma_process", fidelity="chained"), "claim holds", "no claim"),
-    (_row(controller="sigma_process", settled=False, settling_s=math.inf), None, "no claim"),
+    (_row(status="failed"), None, None, "failed"),
+    (_row(status="failed", controller="sigma_process"), None, None, "failed"),
+    (_row(status="diverged", settled=False, settling_s=math.inf), None, None, "diverged"),
+    (_row(status="left_domain", fidelity="physical"), _MEETS, _MEETS, "left domain"),
+    # the added law; a row the runner marked; no claimed time
+    (_row(controller="sigma_process", fidelity="chained"), _MEETS, None, "no claim"),
+    (_row(controller="sigma_process", settled=False, settling_s=math.inf), None, None,
+     "no claim"),
+    (_row(no_claim_reason="horizon 6 s is shorter than the claimed 7 s"), None, None,
+     "no claim"),
+    (_row(claimed_settling_s=math.nan), None, None, "no claim"),
     # thesis rows
-    (_row(), None, "claim holds"),
-    (_row(settling_s=7.0), None, "claim holds"),  # "settles < 7 s" read as <=
-    (_row(settling_s=7.001), None, "claim fails"),
-    (_row(settled=False, settling_s=math.inf), None, "claim fails"),
-    (_row(settled=False, settling_s=3.0), None, "claim fails"),  # the flag decides
-    (_row(claimed_settling_s=math.nan), None, "no claim"),
-    # chained / physical rows
-    (_row(fidelity="chained"), "claim fails", "claim holds"),
-    (_row(fidelity="physical", settling_s=6.5), "claim holds", "claim holds"),
-    (_row(fidelity="chained", settled=False, settling_s=math.inf), "claim holds",
+    (_row(), None, None, "claim holds"),
+    (_row(settling_s=7.0), None, None, "claim holds"),  # "settles < 7 s" read as <=
+    (_row(settling_s=7.001), None, None, "claim fails"),
+    (_row(settled=False, settling_s=math.inf), None, None, "claim fails"),
+    (_row(settled=False, settling_s=3.0), None, None, "claim fails"),  # the flag decides
+    # chained(M) against thesis(M)
+    (_row(fidelity="chained"), _MISSES, None, "claim holds"),
+    (_row(fidelity="chained", settled=False, settling_s=math.inf), _MEETS, None,
      "holds only with the virtual input"),
-    (_row(fidelity="physical", settling_s=9.0), "claim holds",
-     "holds only with the virtual input"),
-    (_row(fidelity="chained", settled=False, settling_s=math.inf), "claim fails",
+    (_row(fidelity="chained", settled=False, settling_s=math.inf), _MISSES, None,
      "claim fails"),
-    (_row(fidelity="physical", settled=False, settling_s=math.inf), None, "claim fails"),
-    (_row(fidelity="physical", settled=False, settling_s=math.inf), "diverged",
+    (_row(fidelity="chained", settled=False, settling_s=math.inf), None, None, "claim fails"),
+    # physical against chained(chart), then thesis(chart)
+    (_row(fidelity="physical", settling_s=6.5), _MISSES, _MISSES, "claim holds"),
+    (_row(fidelity="physical", settling_s=9.0), _MEETS, _MEETS, "fails on the plant"),
+    (_row(fidelity="physical", settling_s=9.0), _MISSES, _MEETS, "fails on the plant"),
+    (_row(fidelity="physical", settling_s=9.0), _MEETS, _MISSES,
+     "holds only with the virtual input"),
+    (_row(fidelity="physical", settled=False, settling_s=math.inf), _MISSES, _MISSES,
+     "claim fails"),
+    (_row(fidelity="physical", settled=False, settling_s=math.inf), None, None, "claim fails"),
+    (_row(fidelity="physical", settled=False, settling_s=math.inf), _DIVERGED, _DIVERGED,
      "claim fails"),
 ]
 
 
-@pytest.mark.parametrize(("row", "thesis_verdict", "expected"), VERDICT_CASES)
-def test_verdict_rules(row, thesis_verdict, expected):
-    assert R.verdict(row, thesis_verdict) == expected
-    assert R.verdict(pd.Series(row), thesis_verdict) == expected
+@pytest.mark.parametrize(("row", "thesis", "chained", "expected"), VERDICT_CASES)
+def test_verdict_rules(row, thesis, chained, expected):
+    assert R.verdict(row, thesis, chained) == expected
+    assert R.verdict(pd.Series(row), thesis and pd.Series(thesis), chained) == expected
 
 
 def test_verdict_rejects_an_unknown_fidelity():
@@ -388,7 +404,7 @@ def _synthetic(rows):
     return pd.DataFrame([{**base, "run_id": f"r{i}", **r} for i, r in enumerate(rows)])
 
 
-def _row(case, fidelity, mapping, settling, claimed, controller="asmc", status="ok", **kw):
+def _trow(case, fidelity, mapping, settling, claimed, controller="asmc", status="ok", **kw):
     return dict(case=case, controller=controller, fidelity=fidelity, ic_mapping=mapping,
                 status=status, settled=math.isfinite(settling), settling_s=settling,
                 claimed_settling_s=claimed, **kw)
@@ -401,32 +417,32 @@ def test_reproduction_verdicts_compare_like_with_like():
     inf = math.inf
     df = _synthetic([
         # physical fails where chained(chart) holds: the plant's fault
-        _row("c_plant", "physical", "chart", inf, 6.0),
-        _row("c_plant", "thesis", "positional", 5.0, 6.0),
-        _row("c_plant", "chained", "positional", inf, 6.0),
-        _row("c_plant", "thesis", "chart", 5.0, 6.0),
-        _row("c_plant", "chained", "chart", 5.5, 6.0),
+        _trow("c_plant", "physical", "chart", inf, 6.0),
+        _trow("c_plant", "thesis", "positional", 5.0, 6.0),
+        _trow("c_plant", "chained", "positional", inf, 6.0),
+        _trow("c_plant", "thesis", "chart", 5.0, 6.0),
+        _trow("c_plant", "chained", "chart", 5.5, 6.0),
         # thesis(chart) holds, chained(chart) does not: only with w, although thesis(pos) fails
-        _row("c_virtual", "thesis", "positional", 7.0, 6.0),
-        _row("c_virtual", "chained", "positional", inf, 6.0),
-        _row("c_virtual", "thesis", "chart", 5.0, 6.0),
-        _row("c_virtual", "chained", "chart", inf, 6.0),
-        _row("c_virtual", "physical", "chart", inf, 6.0),
+        _trow("c_virtual", "thesis", "positional", 7.0, 6.0),
+        _trow("c_virtual", "chained", "positional", inf, 6.0),
+        _trow("c_virtual", "thesis", "chart", 5.0, 6.0),
+        _trow("c_virtual", "chained", "chart", inf, 6.0),
+        _trow("c_virtual", "physical", "chart", inf, 6.0),
         # thesis(pos) holds but thesis(chart) does not: physical and chained(chart) fail
-        _row("c_fails", "thesis", "positional", 5.0, 6.0),
-        _row("c_fails", "chained", "positional", inf, 6.0),
-        _row("c_fails", "thesis", "chart", 7.8, 6.0),
-        _row("c_fails", "chained", "chart", inf, 6.0),
-        _row("c_fails", "physical", "chart", inf, 6.0),
+        _trow("c_fails", "thesis", "positional", 5.0, 6.0),
+        _trow("c_fails", "chained", "positional", inf, 6.0),
+        _trow("c_fails", "thesis", "chart", 7.8, 6.0),
+        _trow("c_fails", "chained", "chart", inf, 6.0),
+        _trow("c_fails", "physical", "chart", inf, 6.0),
         # one row for both mappings is the reference of either; a diverged physical run
-        _row("c_same", "thesis", "positional = chart", 0.0, 5.0, trivial_ic=True),
-        _row("c_same", "chained", "positional = chart", inf, 5.0, trivial_ic=True,
+        _trow("c_same", "thesis", "positional = chart", 0.0, 5.0, trivial_ic=True),
+        _trow("c_same", "chained", "positional = chart", inf, 5.0, trivial_ic=True,
              disturbance="thesis"),
-        _row("c_same", "physical", "chart", inf, 5.0, status="diverged", trivial_ic=True),
-        _row("c_same", "chained", "positional", 5.9, 5.0, controller="sigma_process",
+        _trow("c_same", "physical", "chart", inf, 5.0, status="diverged", trivial_ic=True),
+        _trow("c_same", "chained", "positional", 5.9, 5.0, controller="sigma_process",
              adaptation=None),
         # a row the runner marked (an override changed the case)
-        _row("c_over", "thesis", "positional", 1.0, 6.0, no_claim_reason="the override"
+        _trow("c_over", "thesis", "positional", 1.0, 6.0, no_claim_reason="the override"
              " plant.m=2 changes what the case preset sets"),
     ])
     t = R.reproduction_table(df)
@@ -476,23 +492,23 @@ def test_reproduction_verdicts_compare_like_with_like():
 def test_reproduction_summary_counts_cases_in_plain_words():
     inf = math.inf
     df = _synthetic([
-        _row("a", "thesis", "positional", 5.0, 6.0),
-        _row("a", "chained", "positional", inf, 6.0),
-        _row("a", "physical", "chart", inf, 6.0),
-        _row("a", "thesis", "chart", 5.0, 6.0),
-        _row("a", "chained", "chart", 5.0, 6.0),
-        _row("b", "thesis", "positional = chart", 0.0, 5.0, trivial_ic=True,
+        _trow("a", "thesis", "positional", 5.0, 6.0),
+        _trow("a", "chained", "positional", inf, 6.0),
+        _trow("a", "physical", "chart", inf, 6.0),
+        _trow("a", "thesis", "chart", 5.0, 6.0),
+        _trow("a", "chained", "chart", 5.0, 6.0),
+        _trow("b", "thesis", "positional = chart", 0.0, 5.0, trivial_ic=True,
              disturbance="thesis"),
-        _row("b", "chained", "positional = chart", inf, 5.0, trivial_ic=True,
+        _trow("b", "chained", "positional = chart", inf, 5.0, trivial_ic=True,
              disturbance="thesis"),
-        _row("b", "physical", "chart", inf, 5.0, trivial_ic=True, disturbance="thesis"),
-        _row("b", "thesis", "positional = chart", 0.0, 5.0, trivial_ic=True,
+        _trow("b", "physical", "chart", inf, 5.0, trivial_ic=True, disturbance="thesis"),
+        _trow("b", "thesis", "positional = chart", 0.0, 5.0, trivial_ic=True,
              disturbance="thesis", adaptation="oracle"),
-        _row("a", "chained", "positional", 4.0, 6.0, controller="sigma_process",
+        _trow("a", "chained", "positional", 4.0, 6.0, controller="sigma_process",
              adaptation=None, run_id="s1"),
-        _row("b", "chained", "positional", 0.0, 5.0, controller="sigma_process",
+        _trow("b", "chained", "positional", 0.0, 5.0, controller="sigma_process",
              adaptation=None, trivial_ic=True, run_id="s0"),
-        _row("c", "chained", "positional", 0.0, 5.0, controller="sigma_process",
+        _trow("c", "chained", "positional", 0.0, 5.0, controller="sigma_process",
              adaptation=None, trivial_ic=True, run_id="s0"),
     ])
     t = R.reproduction_table(df)
