@@ -3,16 +3,15 @@
 Checks: zero console errors, zero network requests (every request is logged; only the page's
 own file:// URL and data: URLs are allowed; any other is aborted and fails the test),
 every figure a non-empty SVG, the verdict table's rows, sorting by a column header, the print
-layout, and a screenshot (a tmp path, plus docs/img/report.png for the README).
+layout, and a screenshot (into a tmp path: no test writes tracked files; the README's
+docs/img/report.png comes from ``python tools/screenshot.py``, from the command's real output).
 
 Never runs ``playwright install``: it uses /usr/bin/chromium (``.ci/run`` installs it).
 """
 
 from __future__ import annotations
 
-import io
 import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,7 +26,6 @@ CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-component-update", "--no-first-run", "--disable-default-apps",
         "--disable-sync", "--disable-extensions"]
-README_SHOT = Path(__file__).resolve().parent.parent / "docs" / "img" / "report.png"
 
 pytestmark = pytest.mark.skipif(not os.path.exists(CHROMIUM),
                                 reason=f"{CHROMIUM} is missing (apt-get install -y chromium)")
@@ -112,7 +110,7 @@ def test_reproduction_report_in_chromium(page_file, browser, tmp_path):
         "figure.fig svg",
         "els => els.map(s => [s.querySelectorAll('path').length,"
         " s.getBoundingClientRect().width, s.getBoundingClientRect().height])")
-    assert len(figs) == 8  # one per case and thesis fig. 5.13
+    assert len(figs) == 9  # one per case, asmcbf_fl_1's chattering v2, thesis fig. 5.13
     for n_paths, w, h in figs:
         assert n_paths > 20 and w > 300 and h > 100
 
@@ -122,7 +120,7 @@ def test_reproduction_report_in_chromium(page_file, browser, tmp_path):
         "t => [...t.tBodies[0].rows].map(r => [...r.cells].map(c => c.textContent.trim()))")
     keys = page.eval_on_selector(
         "#verdict-table", "t => [...t.tHead.rows[0].cells].map(th => th.dataset.key)")
-    assert len(rows) == len(table) == 38
+    assert len(rows) == len(table) == 54
     for shown, (_, expected) in zip(rows, table.iterrows(), strict=True):
         cells = dict(zip(keys, shown, strict=True))
         assert (cells["case"], cells["controller"], cells["fidelity"], cells["verdict"]) == (
@@ -155,25 +153,6 @@ def test_reproduction_report_in_chromium(page_file, browser, tmp_path):
     page.emulate_media(media="screen")
     assert errors == [] and foreign == []
     ctx.close()
-    _readme_screenshot(browser, url)
-
-
-def _readme_screenshot(browser, url: str) -> None:
-    """A small screenshot of the report's top for the README (docs/img/report.png)."""
-    ctx = browser.new_context(viewport={"width": 1100, "height": 760}, offline=True)
-    page = ctx.new_page()
-    page.goto(url, wait_until="load")
-    png = page.screenshot(full_page=False)
-    ctx.close()
-    from PIL import Image  # pillow comes with matplotlib
-
-    img = Image.open(io.BytesIO(png)).convert("RGB").quantize(colors=64, dither=Image.NONE)
-    buf = io.BytesIO()
-    img.save(buf, format="PNG", optimize=True)
-    README_SHOT.parent.mkdir(parents=True, exist_ok=True)
-    if not README_SHOT.exists() or README_SHOT.read_bytes() != buf.getvalue():
-        README_SHOT.write_bytes(buf.getvalue())
-    assert 5_000 < README_SHOT.stat().st_size < 250_000
 
 
 # --------------------------------------------------------------------------------------------
