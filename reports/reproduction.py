@@ -346,9 +346,13 @@ def _csv_frame(table: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
-def to_markdown(table: pd.DataFrame) -> str:
-    """The table as a GitHub Markdown pipe table (4 significant digits, "not settled", "—")."""
-    cols = list(table.columns)
+def to_markdown(table: pd.DataFrame, columns: Sequence[str] | None = None) -> str:
+    """The table as a GitHub Markdown pipe table (4 significant digits, "not settled", "—").
+
+    ``columns`` selects the columns shown (default: all); "not settled" is decided from the
+    row's ``settled`` and ``status`` whether or not they are shown.
+    """
+    cols = list(table.columns if columns is None else columns)
     lines = ["| " + " | ".join(cols) + " |",
              "|" + "|".join("---:" if pd.api.types.is_numeric_dtype(table[c].dtype)
                             and not pd.api.types.is_bool_dtype(table[c].dtype) else "---"
@@ -554,7 +558,7 @@ def readme_markdown(table: pd.DataFrame) -> str:
         A :func:`reproduction_table`, or ``reproduction.csv`` read back with pandas.
     """
     summary = "\n".join(f"- {line}" for line in summary_lines(table))
-    return f"{summary}\n\n{to_markdown(table[list(README_COLUMNS)])}"
+    return f"{summary}\n\n{to_markdown(table, README_COLUMNS)}"
 
 
 def table_digest(table: pd.DataFrame) -> str:

@@ -1009,3 +1009,18 @@ def test_reproduction_figures_say_what_they_draw(store, repro):
     assert "envelope" not in sections["case-bs-ppr-1"]
     assert "leakage estimator: 0." in sections["case-asmcbf-fl-1"]  # RMS error per estimator
     assert "oracle estimator: " in sections["case-asmcbf-fl-1"]
+
+
+def test_readme_markdown_shows_the_settling_time_of_a_settled_row():
+    """The README's column subset leaves ``settled`` out; a settled row still shows its time."""
+    row = {c: None for c in R.README_COLUMNS}
+    settled = {**row, "case": "bs_ppr_2", "settling_s": 1.968, "settled": True, "status": "ok"}
+    unsettled = {**row, "case": "bs_ppr_1", "settling_s": np.nan, "settled": False,
+                 "status": "ok"}
+    md = R.to_markdown(pd.DataFrame([settled, unsettled]), R.README_COLUMNS)
+    lines = md.splitlines()
+    header = [c.strip() for c in lines[0].strip("|").split("|")]
+    assert "settled" not in header
+    i = header.index("settling_s")
+    assert lines[2].strip("|").split("|")[i].strip() == "1.968"
+    assert lines[3].strip("|").split("|")[i].strip() == "not settled"
