@@ -179,14 +179,16 @@ def test_reproduce_step_check(tmp_path, capsys):
     assert nhstab_cli(["reproduce", "--store", str(store_dir), "--out", str(out),
                        "--fidelity", "thesis", "--step-check"]) == 0
     table = pd.read_csv(out / "reproduction.csv")
-    assert len(table) == 8
+    # 8 rows from the positional IC and 4 from the chart IC where the two differ (issue 9)
+    assert len(table) == 12
     runs = Store(store_dir).load_runs()
     assert sorted(runs.sim_dt.unique()) == [0.0005, 0.001]
-    assert (runs.sim_dt == 0.0005).sum() == (runs.sim_dt == 0.001).sum() == 8
+    assert (runs.sim_dt == 0.0005).sum() == (runs.sim_dt == 0.001).sum() == 12
     half = runs[runs.sim_dt == 0.0005]
     for _, r in table.iterrows():
+        mapping = r.ic_mapping.split(" = ")[0]  # "positional = chart" ran as positional
         same = half[(half.case == r.case) & (half.controller == r.controller)
-                    & (half.adaptation == r.adaptation)]
+                    & (half.adaptation == r.adaptation) & (half.ic_mapping == mapping)]
         (stored,) = same.settling_s
         assert r.settling_s_half_dt == pytest.approx(stored, abs=1e-12), r.case
         assert r.delta_settling_s == pytest.approx(stored - r.settling_s, abs=1e-12), r.case
@@ -206,7 +208,7 @@ def test_reproduce_ctrl_c_then_resume(tmp_path):
     root = tmp_path / "res"
     cmd = [*NHSTAB, "reproduce", "--store", str(root), "--out", str(tmp_path / "rep"),
            "--fidelity", "thesis,chained", "--horizon", "5"]
-    kill_then_resume(cmd, tmp_path, root, n_runs=22, kill_at=1, timeout=300,
+    kill_then_resume(cmd, tmp_path, root, n_runs=30, kill_at=1, timeout=300,
                      sig=signal.SIGINT, resumed="({todo} run, {done} already stored)")
 
 
