@@ -102,7 +102,7 @@ def run_job(cfg: DictConfig) -> dict:
         else:
             experiment, meta = experiment_from_config(cfg)
         store = meta["store"]
-        outcome = run_and_store(store["root"], [experiment], [meta],
+        outcome = run_and_store(Store.from_settings(store), [experiment], [meta],
                                 sweep_id=meta["sweep"]["id"] if multirun else None,
                                 rerun=bool(store["rerun"]))
         rid = outcome.run_ids[0]
@@ -359,7 +359,7 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
     if len(roots) > 1:
         return _bad_input("store.root differs between the jobs of one sweep ("
                           + ", ".join(sorted(roots)) + "); a sweep writes one store")
-    store = Store(jobs[0].meta["store"]["root"])
+    store = Store.from_settings(jobs[0].meta["store"])
     ids = list(dict.fromkeys(j.run_id for j in jobs))
     rerun = {j.run_id for j in jobs if j.rerun}
     before = store.stored_status(ids)
@@ -399,27 +399,25 @@ def _sweep_meta(argv: list[str], overrides: list[str], first: DictConfig, n_jobs
     }
 
 
-def _wait_for_busy(store: Store, missing: list[str]) -> list[str]:
-    """Wait while runs of this sweep are held by other live processes; return those still
-    missing once nobody holds them."""
-    from nhstab.store import claims
+def _wait_for_busy(store: Store, missing: list[str], timeout: float | None) -> None:
+    """Wait (at most ``timeout`` s) while other live processes hold runs of this sweep; on
+    time-out say which runs, whose claims, and what to do (the runs are then missing)."""
+    from nhstab.store.claims import describe_holders
 
-    said = False
-    while missing:
-        held = []
-        for rid in missing:
-            info, age = claims.holder(store.root / "claims" / f"{rid}.claim")
-            if age is not None and not claims.stale_holder(info, age, store.stale_after):
-                held.append(rid)
-        if not held:
-            break
-        if not said:
-            _say(f"waiting for {len(held)} run(s) of this sweep that another process is running")
-            said = True
-        time.sleep(0.5)
-        status = store.stored_status(missing)
-        missing = [r for r in missing if r not in status]
-    return missing
+    def started(held):
+        _say(f"waiting for {len(held)} run(s) of this sweep that another process is running "
+             f"({describe_holders(held)})" + (f"; at most {timeout:g} s (store.wait_timeout)"
+                                              if timeout is not None else ""))
+
+    _, held = store.wait_for(missing, timeout=timeout, on_wait=started)
+    if held:
+        hosts = sorted({str(h["host"]) for h in held.values()})
+        _say(f"{PROG}: gave up waiting after {timeout:g} s (store.wait_timeout) for "
+             f"{len(held)} run(s) claimed by other processes: {describe_holders(held)}. If "
+             "those jobs are still running, re-run this sweep later to pick their runs up; if "
+             "they are dead (scancel, time limit, preemption), free their claims with "
+             f"`nhstab runs gc --store {store.root} --release-host "
+             f"{hosts[0] if len(hosts) == 1 else 'HOST'}` and re-run", err=True)
 
 
 def sweep_summary(store: Store, sweep_id: str, run_ids: Sequence[str] | None = None,
@@ -468,7 +466,7 @@ def _finish_sweep(store: Store, sweep_id: str, first: DictConfig, ids: list[str]
     status = store.stored_status(ids)  # once: it reads the store
     missing = [r for r in ids if r not in status]
     if missing:
-        _wait_for_busy(store, missing)
+        _wait_for_busy(store, missing, first.store.get("wait_timeout"))
     summary = sweep_summary(store, sweep_id, ids, set(skipped_before))
     c = summary["counts"]
     _say(f"sweep {sweep_id}: {c['ok']} ok, {c['diverged']} diverged, {c['left_domain']} "

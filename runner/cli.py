@@ -6,7 +6,7 @@ Subcommands (each takes ``--store DIR``, default ``./results``)::
     nhstab runs list [--where SQL] [--limit N] [--format ...]
     nhstab runs show RUN_ID          (a unique prefix is enough)
     nhstab runs verify [--deep]      (exit 1 when a problem is found)
-    nhstab runs gc
+    nhstab runs gc [--release-host HOST] [--release-older-than SECONDS]
     nhstab compact
     nhstab report [--sweep ID] [--where SQL] [RUN_ID ...] [-o report.html]
 
@@ -191,7 +191,11 @@ def cmd_runs_verify(args) -> int:
 
 def cmd_runs_gc(args) -> int:
     store = _open_store(args.store)
-    summary = store.gc()
+    if args.release_older_than is not None and not args.release_older_than >= 0:
+        raise CommandError(f"--release-older-than {args.release_older_than:g}: must be >= 0 "
+                           "seconds")
+    summary = store.gc(release_host=args.release_host,
+                       release_older_than=args.release_older_than)
     left = summary.pop("left_alone", [])
     print("gc: " + ", ".join(
         f"{k.replace('_', ' ')} {v:.2f}" if isinstance(v, float) else f"{k.replace('_', ' ')} {v}"
@@ -277,6 +281,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_runs_verify)
     p = rsub.add_parser("gc", parents=[common], help="remove leftovers of killed writers, stale "
                         "claims and superseded records")
+    p.add_argument("--release-host", metavar="HOST",
+                   help="also free every claim held under this host name (a job killed there "
+                        "by scancel, a time limit or preemption), whatever its lease")
+    p.add_argument("--release-older-than", type=float, metavar="SECONDS",
+                   help="also free claims whose last heartbeat is older than this")
     p.set_defaults(func=cmd_runs_gc)
 
     p = sub.add_parser("compact", parents=[common], help="merge run records into one file "

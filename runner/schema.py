@@ -116,10 +116,15 @@ IC_KINDS = {"fixed": FixedIC, "random_box": RandomBoxIC}
 
 @dataclass
 class StoreConfig:
-    """``store``: where runs go, and whether stored runs are run again."""
+    """``store``: where runs go, whether stored runs are run again, and how long claims last
+    (docs/store.md, "Concurrency: claims")."""
 
     root: str = "./results"
     rerun: bool = False
+    #: seconds a claim stays valid without a heartbeat (refreshed every lease / 4 while held)
+    lease: float = 600.0
+    #: seconds a sweep waits at its end for runs other processes hold (null: no limit)
+    wait_timeout: float | None = 3600.0
 
 
 @dataclass

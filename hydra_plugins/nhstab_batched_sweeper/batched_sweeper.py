@@ -279,7 +279,7 @@ class BatchedSweeper(Sweeper):
         if len(roots) > 1:
             raise HydraException("store.root differs between the jobs of one sweep ("
                                  + ", ".join(sorted(roots)) + "); a sweep writes one store")
-        store = Store(metas[0]["store"]["root"])
+        store = Store.from_settings(metas[0]["store"])
         sweep_cfg = metas[0].get("sweep") or {}
         sweep_id = sweep_cfg.get("id") or time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
         rerun = bool(metas[0]["store"].get("rerun"))
@@ -394,10 +394,12 @@ def run_chunk(store_root: str, experiments: list[dict], metas: list[dict], sweep
     """Run one chunk of a batched sweep into the store (in this process, a local worker or a
     submitit job): the runner's own execution path, so ids, dedupe, claims and failure
     isolation are exactly the per-job path's."""
+    from nhstab.store import Store
     from runner.execute import run_and_store
 
-    out = run_and_store(store_root, experiments, metas, sweep_id=sweep_id, rerun=rerun,
-                        max_batch=max_batch)
+    settings = dict(metas[0]["store"], root=store_root) if metas else {"root": store_root}
+    out = run_and_store(Store.from_settings(settings), experiments, metas, sweep_id=sweep_id,
+                        rerun=rerun, max_batch=max_batch)
     return {"ran": len(out.ran), "stored": len(out.stored), "busy": len(out.busy)}
 
 

@@ -23,11 +23,20 @@ from pathlib import Path
 TMP_PREFIX = ".tmp_"
 TRASH_PREFIX = ".trash_"
 _HOST_RE = re.compile(r"[^A-Za-z0-9.-]")
+#: environment variable that overrides the host name the store records (docs/cluster.md)
+HOST_ENV = "NHSTAB_HOST"
 
 
 def hostname() -> str:
-    """This machine's name, with every character outside ``[A-Za-z0-9.-]`` replaced by ``-``."""
-    return _HOST_RE.sub("-", socket.gethostname()) or "unknown-host"
+    """The name this process writes into claims and temporary names: ``$NHSTAB_HOST`` if set,
+    else the machine's name; every character outside ``[A-Za-z0-9.-]`` replaced by ``-``.
+
+    Processes with the same name judge each other's claims by process id (dead pid: stale at
+    once); processes with different names only by the lease. Give workers that share a machine
+    but not a process namespace (containers, tests posing as other hosts) distinct names.
+    """
+    name = os.environ.get(HOST_ENV) or socket.gethostname()
+    return _HOST_RE.sub("-", name) or "unknown-host"
 
 
 def owner_tag() -> str:
@@ -149,7 +158,7 @@ def link_bytes_exclusive(path: Path, data: bytes, *, durable: bool = True) -> bo
             if exc.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.ENOSYS,
                                  errno.EXDEV, errno.EMLINK):
                 raise
-            if path.exists() or not create_exclusive(path.with_name(path.name + ".excl"), b""):
+            if path.exists() or not create_exclusive(excl_marker(path), data):
                 return False
             os.replace(tmp, path)
     finally:
@@ -157,6 +166,12 @@ def link_bytes_exclusive(path: Path, data: bytes, *, durable: bool = True) -> bo
     if durable:
         fsync_dir(path.parent)
     return True
+
+
+def excl_marker(path: Path) -> Path:
+    """The ``O_EXCL`` marker :func:`link_bytes_exclusive` uses beside ``path`` where hard links
+    are not supported; whoever deletes ``path`` deletes it too."""
+    return path.with_name(path.name + ".excl")
 
 
 def create_exclusive(path: Path, data: bytes) -> bool:

@@ -3,11 +3,14 @@
 A claim on run ``r`` is the file ``claims/r.claim``, holding the owner's host, pid, time and a
 random token, created complete: written under a temporary name and hard-linked into place
 (``link`` fails on an existing name, on NFS too; see :func:`_create`). Whoever creates it may
-run ``r``; it is deleted (after checking the token) once the run's segment is visible. A claim
-is *stale* when its process is dead (same host) or its file has not been touched for
-``stale_after`` seconds; a stale claim is taken over under a second exclusive file
-``r.takeover``, so two processes taking over the same stale claim cannot both win. The
-maintenance lock (compaction and gc) is the same mechanism on ``locks/maintenance.lock``.
+run ``r``; it is deleted (after checking the token) once the run's segment is visible.
+
+A claim is a *lease*: its file's modification time is its holder's last heartbeat
+(:class:`Heartbeat` touches it every ``lease / 4`` seconds while the claim is held). It is
+*stale* when its process is dead (same host) or it has not been touched for ``lease`` seconds;
+a stale claim is taken over under a second exclusive file ``r.takeover``, so two processes
+taking over the same stale claim cannot both win. The maintenance lock (compaction and gc) is
+the same mechanism on ``locks/maintenance.lock``.
 """
 
 from __future__ import annotations
@@ -15,12 +18,15 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 from . import _fs
 
-__all__ = ["Claimed", "acquire", "release", "holder", "stale_holder"]
+__all__ = ["Claimed", "Heartbeat", "acquire", "release", "holder", "stale_holder",
+           "release_matching", "describe_holders"]
 
 
 def _body(token: str) -> bytes:
@@ -33,7 +39,7 @@ def _create(path: Path, body: bytes) -> bool:
     Written to a temporary name and linked into place, so a process killed at any point
     leaves either no file or a complete one (and at most a temporary leftover that gc
     removes): an ``O_CREAT | O_EXCL`` file killed before its write would be an empty claim
-    that nobody can judge, blocking its run for ``stale_after`` seconds.
+    that nobody can judge, blocking its run for ``lease`` seconds.
     """
     return _fs.link_bytes_exclusive(path, body, durable=False)
 
@@ -47,18 +53,18 @@ def holder(path: Path) -> tuple[dict | None, float | None]:
     return _fs.read_json(path), max(0.0, time.time() - st.st_mtime)
 
 
-def stale_holder(info: dict | None, age: float, stale_after: float) -> bool:
+def stale_holder(info: dict | None, age: float, lease: float) -> bool:
     """Whether the holder of an exclusive file may be displaced (see module docstring)."""
     if info is None:  # created but never written (killed in between), or not ours
-        return age > stale_after
+        return age > lease
     try:
         host, pid = str(info["host"]), int(info["pid"])
     except (KeyError, TypeError, ValueError):
-        return age > stale_after
-    return _fs.is_stale(host, pid, age, stale_after)
+        return age > lease
+    return _fs.is_stale(host, pid, age, lease)
 
 
-def acquire(path: Path, token: str, stale_after: float) -> bool:
+def acquire(path: Path, token: str, lease: float) -> bool:
     """Create the exclusive file ``path`` for ``token``, taking over a stale holder.
 
     Returns True if this call now holds it.
@@ -69,10 +75,14 @@ def acquire(path: Path, token: str, stale_after: float) -> bool:
             return True
         info, age = holder(path)
         if age is None:
-            continue  # released between our attempt and the look: try again
+            # released between our attempt and the look, or (no hard links) a claimer was
+            # killed after its marker and before its claim: judge the marker like a claim
+            marker = _fs.excl_marker(path)
+            release_matching(marker, lambda i, a: stale_holder(i, a, lease))
+            continue
         if info is not None and info.get("token") == token:
             return True
-        if not stale_holder(info, age, stale_after):
+        if not stale_holder(info, age, lease):
             return False
         return _take_over(path, info, token, body)
     return False
@@ -88,25 +98,59 @@ def _take_over(path: Path, seen: dict | None, token: str, body: bytes) -> bool:
             return _create(path, body)
         if (info or {}).get("token") != (seen or {}).get("token"):
             return False  # it changed hands since we judged it stale
-        path.unlink(missing_ok=True)
+        _unlink(path)
         return _create(path, body)
     finally:
-        lock.unlink(missing_ok=True)
+        _unlink(lock)
+
+
+def _unlink(path: Path) -> None:
+    """Delete an exclusive file and the ``.excl`` marker the no-hardlink fallback of
+    :func:`nhstab.store._fs.link_bytes_exclusive` leaves beside it (else the name could never
+    be created again)."""
+    path.unlink(missing_ok=True)
+    _fs.excl_marker(path).unlink(missing_ok=True)
 
 
 def release(path: Path, token: str) -> bool:
-    """Delete ``path`` if ``token`` holds it; True if it was ours."""
+    """Delete ``path`` if ``token`` holds it; True if it was ours.
+
+    The file is first renamed to a private name and its token checked there, so a process
+    that took the claim over between our look and our delete keeps it: if the renamed file
+    is not ours it is linked back (where a new claim has been made meanwhile, that one stays).
+    """
     info = _fs.read_json(path)
     if info is None or info.get("token") != token:
         return False
-    path.unlink(missing_ok=True)
-    return True
+    aside = path.with_name(_fs.tmp_name(path.name))
+    try:
+        os.rename(path, aside)
+    except FileNotFoundError:
+        return False
+    try:
+        now = _fs.read_json(aside)
+        if (now or {}).get("token") != token:
+            try:
+                os.link(aside, path)  # not ours any more: put it back
+            except OSError:
+                pass
+            return False
+        _fs.excl_marker(path).unlink(missing_ok=True)
+        return True
+    finally:
+        aside.unlink(missing_ok=True)
 
 
-def remove_stale(path: Path, stale_after: float) -> bool:
+def remove_stale(path: Path, lease: float) -> bool:
     """Delete ``path`` if its holder is stale (under the takeover lock); True if removed."""
+    return release_matching(path, lambda info, age: stale_holder(info, age, lease))
+
+
+def release_matching(path: Path, judge) -> bool:
+    """Delete ``path`` if ``judge(owner record or None, age in s)`` says so, under the takeover
+    lock and only if it did not change hands meanwhile; True if removed."""
     info, age = holder(path)
-    if age is None or not stale_holder(info, age, stale_after):
+    if age is None or not judge(info, age):
         return False
     token = secrets.token_hex(8)
     lock = path.with_name(path.name + ".takeover")
@@ -116,10 +160,27 @@ def remove_stale(path: Path, stale_after: float) -> bool:
         now, age2 = holder(path)
         if age2 is None or (now or {}).get("token") != (info or {}).get("token"):
             return False
-        path.unlink(missing_ok=True)
+        _unlink(path)
         return True
     finally:
-        lock.unlink(missing_ok=True)
+        _unlink(lock)
+
+
+def describe_holders(held: dict[str, dict], limit: int = 3) -> str:
+    """``held`` (run id -> {host, pid, age_s}, from :meth:`Store.claim_holders`) as one
+    phrase: who holds how many runs, with a few run ids each."""
+    by: dict[tuple, list[str]] = {}
+    age: dict[tuple, float] = {}
+    for rid, h in held.items():
+        key = (h.get("host"), h.get("pid"))
+        by.setdefault(key, []).append(rid)
+        age[key] = min(age.get(key, float("inf")), float(h.get("age_s") or 0.0))
+    parts = []
+    for (host, pid), rids in sorted(by.items(), key=lambda kv: (str(kv[0][0]), str(kv[0][1]))):
+        more = ", ..." if len(rids) > limit else ""
+        parts.append(f"host {host} pid {pid}: {len(rids)} run(s) ({', '.join(rids[:limit])}"
+                     f"{more}), last heartbeat {age[(host, pid)]:.0f} s ago")
+    return "; ".join(parts)
 
 
 class Claimed(list):
@@ -142,6 +203,10 @@ class Claimed(list):
         self._token = token
         self._held = set(mine)
 
+    def hold(self, run_id: str) -> None:
+        """Record that this object now holds the claim of ``run_id`` (released with it)."""
+        self._held.add(run_id)
+
     def release(self, run_ids=None) -> None:
         """Give up the claims on ``run_ids`` (default: all still held), e.g. once their segment
         is written. Releasing a run before its segment is visible lets another process run it
@@ -153,7 +218,7 @@ class Claimed(list):
 
     def refresh(self) -> None:
         """Touch every held claim file, so a holder on another host is not judged stale by age
-        (call it more often than the store's ``stale_after``)."""
+        (call it more often than the store's ``lease``)."""
         for rid in list(self._held):
             try:
                 os.utime(self._dir / f"{rid}.claim")
@@ -164,3 +229,90 @@ class Claimed(list):
     def held(self) -> frozenset[str]:
         """The run ids still claimed."""
         return frozenset(self._held)
+
+
+#: the heartbeat process: touches each (path, token) it is given while the file still holds
+#: that token; exits when its stdin closes (the parent finished, or was killed)
+_HEARTBEAT_CODE = r"""
+import json, os, select, signal, sys, time
+signal.signal(signal.SIGINT, signal.SIG_IGN)
+interval = float(sys.argv[1])
+held, buf, fd = {}, b"", sys.stdin.fileno()
+deadline = time.monotonic() + interval
+while True:
+    ready, _, _ = select.select([fd], [], [], max(0.0, deadline - time.monotonic()))
+    if ready:
+        data = os.read(fd, 65536)
+        if not data:
+            break
+        buf += data
+        *lines, buf = buf.split(b"\n")
+        for line in lines:
+            token, _, path = line.decode().partition(" ")
+            held[path] = token
+        continue
+    for path, token in list(held.items()):
+        try:
+            with open(path, "rb") as fh:
+                ours = json.loads(fh.read()).get("token") == token
+            if ours:
+                os.utime(path)
+            else:
+                del held[path]
+        except (OSError, ValueError, AttributeError):
+            del held[path]
+    deadline = time.monotonic() + interval
+"""
+
+
+class Heartbeat:
+    """Keeps leases alive: touches the claim and lock files it is given every ``interval``
+    seconds while this object is open, from a small child process.
+
+    A child process rather than a thread because the simulation kernel holds the GIL for a
+    whole batch: a thread would not run until the batch is over, and a batch longer than the
+    lease would be taken over and run twice. The child exits when its stdin closes, so a
+    parent that is killed stops refreshing and its leases expire. Only files that still hold
+    the given token are touched (a released or taken-over claim is left alone).
+    """
+
+    def __init__(self, interval: float):
+        self.interval = float(interval)
+        self._proc: subprocess.Popen | None = None
+
+    def add(self, paths, token: str) -> None:
+        """Keep ``paths`` (held with ``token``) alive from now on."""
+        lines = "".join(f"{token} {p}\n" for p in paths)
+        if not lines:
+            return
+        if self._proc is None:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-I", "-S", "-c", _HEARTBEAT_CODE, repr(self.interval)],
+                stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                close_fds=True)
+        try:
+            self._proc.stdin.write(lines.encode())
+            self._proc.stdin.flush()
+        except (BrokenPipeError, OSError):
+            pass  # the child died: the leases expire, which is what a dead holder's do
+
+    def close(self) -> None:
+        """Stop refreshing (the child exits on end of input)."""
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        try:
+            proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+    def __enter__(self) -> Heartbeat:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -133,7 +133,7 @@ def drop_old_generations(root: Path, keep: int = KEEP_GENERATIONS) -> int:
     removed = 0
     for gen, path in index_files(root)[keep:]:
         path.unlink(missing_ok=True)
-        path.with_name(path.name + ".excl").unlink(missing_ok=True)  # see link_bytes_exclusive
+        _fs.excl_marker(path).unlink(missing_ok=True)  # see link_bytes_exclusive
         (index_dir / _records_name(gen)).unlink(missing_ok=True)
         removed += 1
     for p in orphan_files(root):

@@ -104,7 +104,7 @@ def _leftovers(store: Store) -> list[Path]:
 
 def _maintenance_live(store: Store) -> bool:
     info, age = claims.holder(store.root / "locks" / "maintenance.lock")
-    return age is not None and not claims.stale_holder(info, age, store.stale_after)
+    return age is not None and not claims.stale_holder(info, age, store.lease)
 
 
 def _check_file(store: Store, path: Path, entry: dict, problems: list, run_ids=()) -> bool:
@@ -248,17 +248,10 @@ def verify_index(store: Store) -> list[Problem]:
 def stale_claims(store: Store) -> list[Path]:
     """Claim, takeover and lock files whose holders are stale."""
     out = []
-    for d in (store.root / "claims", store.root / "locks"):
-        try:
-            entries = list(os.scandir(d))
-        except FileNotFoundError:
-            continue
-        for e in entries:
-            if e.name.startswith("."):
-                continue
-            info, age = claims.holder(Path(e.path))
-            if age is not None and claims.stale_holder(info, age, store.stale_after):
-                out.append(Path(e.path))
+    for p in claim_files(store):
+        info, age = claims.holder(p)
+        if age is not None and claims.stale_holder(info, age, store.lease):
+            out.append(p)
     return out
 
 
@@ -346,13 +339,47 @@ def remove_leftovers(store: Store) -> int:
     return n
 
 
-def gc(store: Store) -> dict:
+def release_judge(store: Store, host: str | None = None, older_than: float | None = None):
+    """The rule ``gc`` removes a claim by: stale, or held by ``host`` (except by a live
+    process of this host under this name), or untouched for more than ``older_than`` s."""
+    me = _fs.hostname()
+
+    def judge(info: dict | None, age: float) -> bool:
+        if claims.stale_holder(info, age, store.lease):
+            return True
+        if older_than is not None and age > older_than:
+            return True
+        if host is not None and info is not None and str(info.get("host")) == host:
+            try:
+                pid = int(info.get("pid", -1))
+            except (TypeError, ValueError):
+                pid = -1
+            return not (host == me and (pid == os.getpid() or _fs.pid_alive(pid)))
+        return False
+    return judge
+
+
+def claim_files(store: Store) -> list[Path]:
+    """Every claim, takeover and lock file (not hidden temporary names)."""
+    out = []
+    for d in (store.root / "claims", store.root / "locks"):
+        try:
+            entries = list(os.scandir(d))
+        except FileNotFoundError:
+            continue
+        out.extend(Path(e.path) for e in entries if not e.name.startswith("."))
+    return out
+
+
+def gc(store: Store, *, release_host: str | None = None,
+       release_older_than: float | None = None) -> dict:
     """See :meth:`nhstab.store.Store.gc`."""
     t0 = time.perf_counter()
     summary = {"temp_removed": 0, "claims_removed": 0, "segments_removed": 0,
                "segments_rewritten": 0, "records_removed": 0, "left_alone": []}
-    for p in stale_claims(store):
-        if claims.remove_stale(p, store.stale_after):
+    judge = release_judge(store, release_host, release_older_than)
+    for p in claim_files(store):
+        if claims.release_matching(p, judge):
             summary["claims_removed"] += 1
     summary["temp_removed"] += remove_leftovers(store)
     segs = [s for s in list_segments(store.root)

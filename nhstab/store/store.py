@@ -37,6 +37,8 @@ _SWEEP_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._=+-]{0,199}$")
 _RETRIES = 5
 #: the manifest cache is cleared when it holds more run ids than this (bounds its memory)
 _MANIFEST_CACHE_RUNS = 2_000_000
+#: default lease of claims and locks, seconds (a heartbeat refreshes them every quarter)
+DEFAULT_LEASE = 600.0
 #: up to this many ids are looked up in a compacted file by row-group statistics, more by a scan
 _FEW = 8
 
@@ -51,9 +53,16 @@ class Store:
         created with its layout on the first write. Nothing but atomic ``rename``, ``link`` and
         ``O_CREAT | O_EXCL`` is relied on; no ``fcntl`` locks, no SQLite.
     stale_after
-        Seconds after which a claim, lock or temporary entry of a process on another host (or
-        whose liveness cannot be checked) counts as abandoned. Must exceed the longest time a
-        sweep holds a claim without :meth:`Claimed.refresh`.
+        Seconds after which a temporary entry of a writer on another host (or whose liveness
+        cannot be checked) counts as abandoned. Must exceed the longest time one segment takes
+        to write.
+    lease
+        Seconds a claim or lock of a process on another host stays valid without a heartbeat.
+        Claims taken by :meth:`claim` and the maintenance lock are refreshed every
+        ``lease / 4`` seconds while held (:class:`~nhstab.store.claims.Heartbeat`), so a
+        batch may run longer than the lease; the claims of a host that dies expire ``lease``
+        seconds after its last heartbeat (``nhstab runs gc --release-host`` frees them at
+        once).
     row_group_rows
         Target rows per trajectory row group (whole runs per group); ``load_trajectory``
         decodes one row group.
@@ -73,11 +82,14 @@ class Store:
     """
 
     def __init__(self, root: str | os.PathLike, *, stale_after: float = 6 * 3600.0,
-                 row_group_rows: int = 8192, durable: bool = True,
-                 auto_compact: int | None = 64):
+                 lease: float = DEFAULT_LEASE, row_group_rows: int = 8192,
+                 durable: bool = True, auto_compact: int | None = 64):
         self.root = Path(root).expanduser().absolute()
         if not (float(stale_after) > 0):
             raise ValueError(f"stale_after must be > 0 seconds, got {stale_after!r}")
+        if not (float(lease) > 0):
+            raise ValueError(f"lease must be > 0 seconds, got {lease!r}")
+        self.lease = float(lease)
         if int(row_group_rows) < 1:
             raise ValueError(f"row_group_rows must be >= 1, got {row_group_rows!r}")
         self.stale_after = float(stale_after)
@@ -91,6 +103,13 @@ class Store:
         self._manifest_runs = 0
         self._traj_meta: dict[tuple, Any] = {}
         self._check_format()
+
+    @classmethod
+    def from_settings(cls, settings) -> Store:
+        """A store from the runner's plain ``store`` settings (a mapping with ``root`` and
+        optionally ``lease``, seconds; other keys are the runner's)."""
+        lease = settings.get("lease")
+        return cls(settings["root"], lease=DEFAULT_LEASE if lease is None else float(lease))
 
     def __repr__(self) -> str:
         return f"Store({str(self.root)!r})"
@@ -427,14 +446,22 @@ class Store:
         token = secrets.token_hex(8)
         stored = self.stored_status(ids) if skip_stored else {}
         stored = {r: s for r, s in stored.items() if s in FINAL_STATUSES}
-        mine, busy = [], []
-        for rid in ids:
-            if rid in stored:
-                continue
-            (mine if claims.acquire(cdir / f"{rid}.claim", token, self.stale_after)
-             else busy).append(rid)
-        got = claims.Claimed(cdir, token, mine, stored, busy)
+        beat = claims.Heartbeat(self.lease / 4)
+        got = claims.Claimed(cdir, token, [], stored, [])
         try:
+            mine, busy = [], []
+            for rid in ids:  # an exception (or Ctrl-C) here releases what was claimed so far
+                if rid in stored:
+                    continue
+                path = cdir / f"{rid}.claim"
+                if claims.acquire(path, token, self.lease):
+                    got.hold(rid)
+                    beat.add([path], token)
+                    mine.append(rid)
+                else:
+                    busy.append(rid)
+            got[:] = mine
+            got.busy = busy
             if skip_stored and mine:
                 # stored (and released) by another process between the first look and our claim
                 again = {r: s for r, s in self.stored_status(mine).items()
@@ -446,6 +473,7 @@ class Store:
             yield got
         finally:
             got.release()
+            beat.close()
 
     # -- maintenance ----------------------------------------------------------------------
     @contextlib.contextmanager
@@ -453,9 +481,12 @@ class Store:
         self._ensure_layout()
         path = self.root / "locks" / "maintenance.lock"
         token = secrets.token_hex(8)
-        ok = claims.acquire(path, token, self.stale_after)
+        ok = claims.acquire(path, token, self.lease)
         try:
-            yield ok
+            with claims.Heartbeat(self.lease / 4) as beat:
+                if ok:
+                    beat.add([path], token)
+                yield ok
         finally:
             if ok:
                 claims.release(path, token)
@@ -515,7 +546,8 @@ class Store:
         """
         return maintenance.remove_leftovers(self)
 
-    def gc(self) -> dict:
+    def gc(self, *, release_host: str | None = None,
+           release_older_than: float | None = None) -> dict:
         """Remove what is safe to remove; returns counts of what was removed.
 
         Removes temporary entries of dead or timed-out writers, stale claims and locks, and
@@ -523,8 +555,63 @@ class Store:
         one with some live runs is first copied without the superseded ones), then compacts.
         Segment directories without a manifest that this store did not make are left alone
         and listed under ``left_alone``.
+
+        Parameters
+        ----------
+        release_host
+            Also remove every claim and lock held under this host name (see
+            :func:`nhstab.store._fs.hostname`), whatever its age: for a job killed on
+            another host (``scancel``, time limit, preemption) that you know is gone. Live
+            processes of *this* host under this name are never released.
+        release_older_than
+            Also remove claims and locks whose last heartbeat is older than this many
+            seconds (shorter than the lease, e.g. after a cluster-wide outage).
         """
-        return maintenance.gc(self)
+        if release_older_than is not None and not (float(release_older_than) >= 0):
+            raise ValueError(f"release_older_than must be >= 0 seconds, got "
+                             f"{release_older_than!r}")
+        return maintenance.gc(self, release_host=release_host,
+                              release_older_than=release_older_than)
+
+    def claim_holders(self, run_ids: Iterable[str]) -> dict[str, dict]:
+        """The live claims among ``run_ids``: ``run_id -> {host, pid, age_s}`` (age of the
+        last heartbeat); runs nobody holds, or whose claim is stale, are absent."""
+        out = {}
+        for rid in dict.fromkeys(run_ids):
+            info, age = claims.holder(self.root / "claims" / f"{check_run_id(rid)}.claim")
+            if age is not None and not claims.stale_holder(info, age, self.lease):
+                info = info or {}
+                out[rid] = {"host": info.get("host"), "pid": info.get("pid"), "age_s": age}
+        return out
+
+    def wait_for(self, run_ids: Iterable[str], *, timeout: float | None,
+                 poll: float = 0.5, on_wait=None) -> tuple[list[str], dict[str, dict]]:
+        """Wait while other processes hold claims on the runs of ``run_ids`` not yet stored.
+
+        Returns ``(missing, held)``: the runs still not stored, and those of them still held
+        by a live claim (``run_id -> {host, pid, age_s}``; non-empty only when ``timeout``
+        seconds passed). ``on_wait(held)`` is called once, when waiting starts. A claim whose
+        holder dies expires after the lease and stops the wait; see :meth:`gc` to free the
+        claims of a host known to be gone.
+        """
+        missing = [r for r in dict.fromkeys(run_ids)]
+        status = self.stored_status(missing)
+        missing = [r for r in missing if r not in status]
+        start = time.monotonic()
+        said = False
+        while missing:
+            held = self.claim_holders(missing)
+            if not held:
+                return missing, {}
+            if timeout is not None and time.monotonic() - start >= timeout:
+                return missing, held
+            if not said and on_wait is not None:
+                on_wait(held)
+            said = True
+            time.sleep(poll)
+            status = self.stored_status(missing)
+            missing = [r for r in missing if r not in status]
+        return [], {}
 
 
 _META_CACHE_MAX = 256

@@ -1,0 +1,230 @@
+"""Claims as leases on a cluster (issue 11): heartbeat, gc release of a dead host's claims,
+a bounded wait, host identities, no leaked claims, the no-hardlink fallback."""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from nhstab.store import Store, _fs, claims
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def rid(i: int) -> str:
+    return f"{i:016x}"
+
+
+def fake_claim(store: Store, run: str, host: str, pid: int = 4242, age: float = 0.0) -> Path:
+    """A claim as a process on ``host`` would have left it, last touched ``age`` s ago."""
+    (store.root / "claims").mkdir(parents=True, exist_ok=True)
+    path = store.root / "claims" / f"{run}.claim"
+    path.write_text(json.dumps({"host": host, "pid": pid, "time": time.time() - age,
+                                "token": "theirs"}))
+    os.utime(path, (time.time() - age,) * 2)
+    return path
+
+
+def child(code: str, *args: str, host: str | None = None) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    if host is not None:
+        env[_fs.HOST_ENV] = host
+    return subprocess.Popen([sys.executable, "-c", textwrap.dedent(code), *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_host_name_comes_from_the_environment(monkeypatch):
+    monkeypatch.setenv(_fs.HOST_ENV, "node 7/a")
+    assert _fs.hostname() == "node-7-a"
+    monkeypatch.delenv(_fs.HOST_ENV)
+    assert _fs.hostname() != "node-7-a"
+
+
+HOLD_LONG = """
+    import os, sys, time
+    from nhstab.store import Store
+    store = Store(sys.argv[1], lease=float(sys.argv[2]))
+    with store.claim([sys.argv[3]]) as mine:
+        assert list(mine) == [sys.argv[3]]
+        print("claimed", flush=True)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < float(sys.argv[4]) and not os.path.exists(sys.argv[5]):
+            sum(range(20000))  # busy, like a batch (the kernel holds the GIL)
+        store.write_segment([{"run_id": sys.argv[3], "status": "ok"}])
+    print("done", flush=True)
+"""
+
+
+def test_a_batch_longer_than_the_lease_keeps_its_claim(tmp_path):
+    """Without a heartbeat the claim would be taken over once 0.4 s old."""
+    store = Store(tmp_path / "s", lease=0.4)
+    stop = tmp_path / "stop"
+    p = child(HOLD_LONG, str(store.root), "0.4", rid(1), "60", str(stop), host="worker-a")
+    try:
+        assert p.stdout.readline().strip() == "claimed"
+        t_claimed = time.monotonic()
+        time.sleep(0.8)  # two leases since the claim was made
+        other = child("""
+            import sys
+            from nhstab.store import Store
+            with Store(sys.argv[1], lease=0.4).claim([sys.argv[2]]) as mine:
+                print(list(mine), mine.busy)
+        """, str(store.root), rid(1), host="worker-b")
+        out, err = other.communicate(timeout=60)
+        assert time.monotonic() - t_claimed > 2 * 0.4
+        assert out.strip() == f"[] ['{rid(1)}']", err
+        stop.touch()
+        assert p.wait(timeout=60) == 0, p.stderr.read()
+    finally:
+        p.kill()
+        p.wait()
+    assert store.stored_status([rid(1)]) == {rid(1): "ok"}
+    assert list((store.root / "claims").iterdir()) == []
+
+
+def test_a_killed_holder_stops_its_heartbeat_and_its_lease_expires(tmp_path):
+    store = Store(tmp_path / "s", lease=0.5)
+    p = child(HOLD_LONG, str(store.root), "0.5", rid(2), "60", str(tmp_path / "stop"),
+              host="worker-a")
+    try:
+        assert p.stdout.readline().strip() == "claimed"
+    finally:
+        p.kill()
+        p.wait()
+    time.sleep(1.0)  # the heartbeat child saw its stdin close and stopped
+    assert Store(tmp_path / "s", lease=0.5).claim_holders([rid(2)]) == {}
+    with store.claim([rid(2)]) as mine:
+        assert list(mine) == [rid(2)]
+
+
+def test_gc_releases_the_claims_of_a_named_dead_host_at_once(tmp_path):
+    store = Store(tmp_path / "s")  # lease 10 min: the claims below are fresh
+    fake_claim(store, rid(1), "dead-node")
+    fake_claim(store, rid(2), "dead-node", age=120)
+    fake_claim(store, rid(3), "live-node")
+    fake_claim(store, rid(4), "live-node", age=300)
+    assert store.gc()["claims_removed"] == 0  # fresh leases: the plain rule keeps them
+    assert store.gc(release_host="dead-node")["claims_removed"] == 2
+    assert sorted(p.name for p in (store.root / "claims").iterdir()) == [
+        f"{rid(3)}.claim", f"{rid(4)}.claim"]
+    assert store.gc(release_older_than=200)["claims_removed"] == 1
+    assert [p.name for p in (store.root / "claims").iterdir()] == [f"{rid(3)}.claim"]
+    with store.claim([rid(1), rid(2), rid(3)]) as mine:
+        assert list(mine) == [rid(1), rid(2)] and mine.busy == [rid(3)]
+
+
+def test_gc_release_host_never_frees_a_live_process_of_this_host(tmp_path):
+    store = Store(tmp_path / "s")
+    with store.claim([rid(1)]) as mine:
+        assert store.gc(release_host=_fs.hostname())["claims_removed"] == 0
+        assert mine.held == {rid(1)}
+        assert (store.root / "claims" / f"{rid(1)}.claim").exists()
+
+
+def test_waiting_for_a_dead_hosts_claims_times_out_naming_them(tmp_path):
+    store = Store(tmp_path / "s")
+    fake_claim(store, rid(1), "dead-node", pid=77)
+    fake_claim(store, rid(2), "dead-node", pid=77)
+    store.write_segment([{"run_id": rid(3), "status": "ok"}])
+    seen = []
+    t0 = time.monotonic()
+    missing, held = store.wait_for([rid(1), rid(2), rid(3), rid(4)], timeout=0.3, poll=0.05,
+                                   on_wait=seen.append)
+    assert time.monotonic() - t0 < 5
+    assert missing == [rid(1), rid(2), rid(4)] and sorted(held) == [rid(1), rid(2)]
+    assert len(seen) == 1
+    text = claims.describe_holders(held)
+    assert "host dead-node pid 77: 2 run(s)" in text and rid(1) in text
+    # nobody holds them any more: no wait at all
+    store.gc(release_host="dead-node")
+    assert store.wait_for([rid(1), rid(3)], timeout=None) == ([rid(1)], {})
+
+
+def test_an_exception_in_the_claim_loop_releases_what_was_claimed(tmp_path, monkeypatch):
+    store = Store(tmp_path / "s")
+    real = claims.acquire
+    calls = []
+
+    def flaky(path, token, lease):
+        calls.append(path)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(path, token, lease)
+
+    monkeypatch.setattr(claims, "acquire", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        with store.claim([rid(i) for i in range(5)]):
+            pass
+    assert list((store.root / "claims").iterdir()) == []
+
+
+def test_release_does_not_delete_a_claim_taken_over_meanwhile(tmp_path, monkeypatch):
+    store = Store(tmp_path / "s")
+    path = store.root / "claims" / f"{rid(1)}.claim"
+    with store.claim([rid(1)]) as mine:
+        token = json.loads(path.read_text())["token"]
+        real_read = _fs.read_json
+
+        def read_then_taken_over(p):
+            out = real_read(p)
+            if Path(p) == path:  # a takeover lands between our look and our delete
+                path.unlink()
+                path.write_text(json.dumps({"host": "x", "pid": 1, "time": 0, "token": "new"}))
+            return out
+
+        monkeypatch.setattr(_fs, "read_json", read_then_taken_over)
+        assert claims.release(path, token) is False
+        monkeypatch.setattr(_fs, "read_json", real_read)
+        assert json.loads(path.read_text())["token"] == "new"
+        mine._held.clear()
+
+
+def test_no_hardlink_fallback_leaves_no_marker_and_the_run_can_be_claimed_again(
+        tmp_path, monkeypatch):
+    def no_link(src, dst, *a, **k):
+        raise OSError(errno.EPERM, "Operation not permitted")
+
+    monkeypatch.setattr(os, "link", no_link)
+    store = Store(tmp_path / "s")
+    with store.claim([rid(1)]) as mine:
+        assert list(mine) == [rid(1)]
+        assert (store.root / "claims" / f"{rid(1)}.claim.excl").exists()
+    assert list((store.root / "claims").iterdir()) == []
+    with store.claim([rid(1)]) as mine:
+        assert list(mine) == [rid(1)]
+
+
+def test_no_hardlink_marker_of_a_killed_claimer_is_judged_like_a_claim(tmp_path, monkeypatch):
+    monkeypatch.setattr(os, "link", lambda *a, **k: (_ for _ in ()).throw(
+        OSError(errno.ENOTSUP, "no links")))
+    store = Store(tmp_path / "s")
+    (store.root / "claims").mkdir(parents=True)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)
+    marker = store.root / "claims" / f"{rid(1)}.claim.excl"
+    marker.write_text(json.dumps({"host": _fs.hostname(), "pid": int(dead.stdout),
+                                  "time": 0, "token": "dead"}))
+    with store.claim([rid(1)]) as mine:  # the marker's process is dead: not busy
+        assert list(mine) == [rid(1)]
+
+
+def test_cli_gc_release_host(tmp_path, capsys):
+    from runner import cli
+
+    store = Store(tmp_path / "s")
+    store.write_segment([{"run_id": rid(9), "status": "ok"}])
+    fake_claim(store, rid(1), "dead-node")
+    assert cli.run(["runs", "gc", "--store", str(store.root), "--release-host",
+                    "dead-node"]) == 0
+    assert "claims removed 1" in capsys.readouterr().out
+    assert cli.run(["runs", "gc", "--store", str(store.root), "--release-older-than",
+                    "-1"]) == 2
+    assert "--release-older-than -1: must be >= 0" in capsys.readouterr().err
