@@ -384,9 +384,10 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
                 recs, frames = _run_batch([items[i] for i in idx])
                 traj = pd.concat(frames, ignore_index=True) if frames else None
             recs = _finish(recs, [metas[todo[i]] for i in idx], sweep_id)
-            store.write_segment(recs, traj, sweep_id=sweep_id)
+            unstorable = store.write_salvaging(recs, traj, sweep_id=sweep_id)
             mine.release([r["run_id"] for r in recs])
             for rec in recs:
-                outcome.ran[rec["run_id"]] = rec["status"]
+                outcome.ran[rec["run_id"]] = ("failed" if rec["run_id"] in unstorable
+                                              else rec["status"])
             outcome.records += recs
     return outcome

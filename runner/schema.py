@@ -209,6 +209,16 @@ def _integer(path: str, value: Any) -> int:
         return int(value)
     if not isinstance(value, int):
         raise ConfigError(f"{path} = {value!r}: expected an integer")
+    return _in_int_range(path, value)
+
+
+def _in_int_range(path: str, value: int) -> int:
+    """``value`` if the results store can hold it (a 64-bit signed integer)."""
+    from nhstab.store.segments import INT_MAX, INT_MIN
+
+    if not INT_MIN <= value <= INT_MAX:
+        raise ConfigError(f"{path} = {value!r}: out of range (integers must lie in "
+                          f"{INT_MIN}..{INT_MAX}, 64-bit)")
     return value
 
 
@@ -248,6 +258,8 @@ def _coerce(path: str, value: Any, typ: Any) -> Any:
 
 def plain(path: str, value: Any) -> Any:
     """``value`` as plain JSON-like data (tuples become lists); raise ConfigError otherwise."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        return _in_int_range(path, value)
     if value is None or isinstance(value, bool | int | float | str):
         return value
     if isinstance(value, list | tuple):

@@ -27,7 +27,8 @@ from . import _fs
 
 __all__ = [
     "STATUSES", "FINAL_STATUSES", "STORE_COLUMNS", "RESERVED_COLUMNS", "SegmentWriter",
-    "MANIFEST", "RECORDS", "TRAJECTORIES", "check_run_id", "read_manifest",
+    "MANIFEST", "RECORDS", "TRAJECTORIES", "check_run_id", "read_manifest", "INT_MIN",
+    "INT_MAX", "storable",
 ]
 
 #: every status a run record may carry
@@ -57,6 +58,9 @@ STORE_COLUMNS: dict[str, pa.DataType] = {
     "trajectory_rows": pa.int64(),
 }
 
+#: the integers a record column can hold (Parquet INT64); larger ones cannot be stored
+INT_MIN, INT_MAX = -(2**63), 2**63 - 1
+
 _RUN_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 _SCALARS = (str, bool, int, float, _dt.datetime, _dt.date)
 
@@ -72,11 +76,25 @@ def check_run_id(value: Any, where: str = "run_id") -> str:
     return value
 
 
+def storable(value: Any) -> bool:
+    """Whether ``value`` can be a record column's value on its own (a scalar; an integer in
+    ``INT_MIN..INT_MAX``)."""
+    if isinstance(value, np.generic) and value.ndim == 0:
+        value = value.item()
+    if isinstance(value, int) and not isinstance(value, bool):
+        return INT_MIN <= value <= INT_MAX
+    return value is None or isinstance(value, _SCALARS)
+
+
 def _scalar(value: Any, key: str, rid: str) -> Any:
+    if isinstance(value, np.generic) and value.ndim == 0:
+        value = value.item()
+    if isinstance(value, int) and not isinstance(value, bool) and not (
+            INT_MIN <= value <= INT_MAX):
+        raise ValueError(f"record {rid!r}: column {key!r} = {value!r} is outside the 64-bit "
+                         f"integer range a store column holds ({INT_MIN}..{INT_MAX})")
     if value is None or isinstance(value, _SCALARS):
         return value
-    if isinstance(value, np.generic) and value.ndim == 0:
-        return value.item()
     raise ValueError(
         f"record {rid!r}: column {key!r} = {value!r} is not a scalar (records are flat dicts of "
         "str, int, float, bool, datetime or None; serialize nested values, e.g. as JSON)"
@@ -134,12 +152,72 @@ def _records_table(records: list[Mapping], sweep_id: str | None) -> pa.Table:
         try:
             arrays[key] = pa.array(values, type=want) if want is not None else pa.array(values)
         except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, OverflowError) as exc:
+            for rid, v in zip(columns["run_id"], values, strict=True):
+                try:
+                    pa.array([v], type=want) if want is not None else pa.array([v])
+                except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, OverflowError) as one:
+                    raise ValueError(f"record {rid!r}: column {key!r} = {v!r} cannot be "
+                                     f"stored ({one})") from None
             kinds = sorted({type(v).__name__ for v in values if v is not None})
             raise ValueError(
                 f"column {key!r} mixes value types {kinds} across records ({exc}); give it one "
                 "type in every record of a segment"
             ) from None
     return pa.table(arrays)
+
+
+def salvage_records(records: list[Mapping], sweep_id: str | None
+                    ) -> tuple[list[list[dict]], dict[str, str]]:
+    """Split records that cannot be stored together into storable groups.
+
+    Returns ``(groups, failed)``: each group converts into one segment; ``failed`` maps the run
+    id of every record that cannot be stored even alone to the reason, and such a record is
+    replaced (in a group) by a ``failed`` record that keeps its storable columns and says why.
+    Records that only conflict with each other (a column of another type in another record) go
+    into groups of their own. Records without a valid run id are dropped (they cannot be
+    named).
+    """
+    good, failed = [], {}
+    for rec in records:
+        try:
+            _records_table([rec], sweep_id)
+            good.append(dict(rec))
+        except ValueError as exc:
+            rid = rec.get("run_id") if isinstance(rec, Mapping) else None
+            try:
+                check_run_id(rid)
+            except ValueError:
+                continue
+            failed[rid] = str(exc)
+            keep = {k: v for k, v in rec.items() if isinstance(k, str) and storable(v)
+                    and k not in RESERVED_COLUMNS and not isinstance(v, (_dt.datetime,
+                                                                         _dt.date))}
+            why = f"the record could not be stored as given: {exc}"
+            if rec.get("status") == "failed" and isinstance(rec.get("message"), str):
+                why = f"{rec['message']} ({why})"  # the run's own failure comes first
+            keep.update(run_id=rid, status="failed", message=why)
+            if not isinstance(keep.get("traceback"), str):
+                keep["traceback"] = None
+            for k in ("config", "sweep_id"):
+                if k in keep and not isinstance(keep[k], str):
+                    keep.pop(k)
+            good.append(keep)
+    try:
+        _records_table(good, sweep_id)
+        return ([good] if good else []), failed
+    except ValueError:
+        groups: list[list[dict]] = []
+        for rec in good:  # rare: records of one batch disagree on a column's type
+            for g in groups:
+                try:
+                    _records_table([*g, rec], sweep_id)
+                except ValueError:
+                    continue
+                g.append(rec)
+                break
+            else:
+                groups.append([rec])
+        return groups, failed
 
 
 def _as_table(obj: Any) -> pa.Table:

@@ -23,9 +23,11 @@ from .segments import (
     FINAL_STATUSES,
     TRAJECTORIES,
     SegmentWriter,
+    _as_table,
     check_run_id,
     iter_chunks,
     read_manifest,
+    salvage_records,
 )
 
 __all__ = ["Store"]
@@ -188,6 +190,51 @@ class Store:
             raise
         self.maybe_compact()
         return path
+
+    def write_salvaging(self, records: list[dict], trajectories: Any = None, *,
+                        sweep_id: str | None = None) -> dict[str, str]:
+        """:meth:`write_segment`, but a record that cannot be stored does not lose the others.
+
+        When the records convert as one segment this is :meth:`write_segment`. Otherwise
+        every record that cannot be stored even alone (a value out of range, a non-scalar) is
+        stored as a ``failed`` record naming the column and value (its trajectory rows are
+        dropped), and records that conflict only with each other are written in separate
+        segments. Returns ``run_id -> reason`` of the records stored as failed.
+
+        Raises
+        ------
+        ValueError
+            As :meth:`write_segment` for problems that are not a record's (bad trajectories,
+            a bad ``sweep_id``).
+        """
+        w = self.open_segment(sweep_id=sweep_id)
+        try:
+            w.add(records)
+        except ValueError:
+            w.abort()  # some record cannot be stored: salvage the others below
+        else:
+            try:
+                for chunk in iter_chunks(trajectories):
+                    w.add(None, chunk)
+                w.commit()
+            except BaseException:
+                w.abort()
+                raise
+            self.maybe_compact()
+            return {}
+        groups, failed = salvage_records(records, sweep_id)
+        chunks = list(iter_chunks(trajectories))
+        traj = None
+        if chunks:
+            traj = pa.concat_tables([_as_table(c) for c in chunks], promote_options="permissive")
+        for group in groups:
+            keep = [r["run_id"] for r in group if r["run_id"] not in failed]
+            part = None
+            if traj is not None:
+                part = traj.filter(pc.is_in(traj.column("run_id"),
+                                            value_set=pa.array(keep, pa.string())))
+            self.write_segment(group, part, sweep_id=sweep_id)
+        return failed
 
     def maybe_compact(self) -> dict | None:
         """Compact if ``auto_compact`` or more segments are uncovered; the summary, or None.
