@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 
 import nhstab
+from nhstab.store import STORE_COLUMNS
 
 __all__ = ["Cell", "Table", "format_value", "cell", "varying_columns", "config_columns",
            "summary_table", "frame_table", "label", "KEY_METRICS", "NOT_CONFIG"]
@@ -31,7 +32,7 @@ IDENTITY = ("case", "plant", "controller", "fidelity", "ic_mapping", "adaptation
 #: columns of the runs table that are never configuration (bookkeeping, metadata of claims)
 NOT_CONFIG = frozenset({
     "run_id", "status", "message", "traceback", "config", "settled", "experiment_hash",
-    "segment", "recorded_at", "has_trajectory", "trajectory_rows",
+    *STORE_COLUMNS,
     "claimed_settling_s", "claimed_surface_s", "trivial_ic", "sweep_id", "overrides",
     "created", "created_at", "finished_at", "started_at", "wall_s", "elapsed_s", "host",
     "nhstab_version", "version", "source_hash", "git_sha", "git_dirty", "command",

@@ -15,7 +15,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from . import _fs, claims, compaction
-from .query import LATEST_ORDER, index_files, list_segments, parse_index
+from .query import LATEST_ORDER, index_files, list_segments, parse_index, records_sql
 from .segments import MANIFEST, RECORDS, TRAJECTORIES, SegmentWriter, read_manifest
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -270,25 +270,30 @@ def verify(store: Store, deep: bool = False) -> list[Problem]:
     return problems
 
 
-def _superseded(store: Store, segs: list[str]) -> dict[str, tuple[list[str], list[str]]]:
-    """Per segment: (run ids whose record there is the latest, run ids superseded elsewhere)."""
+def _superseded(store: Store, segs: list[str]
+                ) -> dict[str, tuple[list[str], list[str], set[str]]]:
+    """Per segment with superseded records: (run ids whose record there is the latest, run ids
+    superseded elsewhere, the segments holding their latest records)."""
     files = [store.root / "segments" / s / RECORDS for s in segs]
     if not files:
         return {}
-    from .query import _sql_list
-
     con = duckdb.connect(":memory:")
     try:
+        win = f"OVER (PARTITION BY run_id ORDER BY {LATEST_ORDER})"
         rows = con.execute(
-            f"SELECT segment, run_id, row_number() OVER (PARTITION BY run_id ORDER BY "
-            f"{LATEST_ORDER}) AS rn FROM read_parquet({_sql_list(files)}, union_by_name = true)"
+            f"SELECT segment, run_id, row_number() {win} AS rn, first_value(segment) {win} "
+            f"FROM ({records_sql(files)})"
         ).fetchall()
     finally:
         con.close()
-    out: dict[str, tuple[list[str], list[str]]] = {}
-    for seg, rid, rn in rows:
-        live, dead = out.setdefault(seg, ([], []))
-        (live if rn == 1 else dead).append(rid)
+    out: dict[str, tuple[list[str], list[str], set[str]]] = {}
+    for seg, rid, rn, winner in rows:
+        live, dead, winners = out.setdefault(seg, ([], [], set()))
+        if rn == 1:
+            live.append(rid)
+        else:
+            dead.append(rid)
+            winners.add(winner)
     return {s: v for s, v in out.items() if v[1]}
 
 
@@ -398,7 +403,17 @@ def gc(store: Store, *, release_host: str | None = None,
                 p.unlink(missing_ok=True)
                 summary["temp_removed"] += 1
             changed = False
-            for seg, (live, dead) in sorted(_superseded(store, segs).items()):
+            sound: dict[str, bool] = {}
+            for seg, (live, dead, winners) in sorted(_superseded(store, segs).items()):
+                for w in winners - set(sound):
+                    sound[w] = not verify_segment(store, store.root / "segments" / w)
+                bad = sorted(w for w in winners if not sound[w])
+                if bad:  # never drop a verified copy for one that fails verification
+                    summary["left_alone"].append(
+                        f"segments/{seg}: {len(dead)} superseded record(s) kept, their newer "
+                        f"records in {', '.join('segments/' + b for b in bad)} fail "
+                        "verification (`nhstab runs verify`)")
+                    continue
                 if live:
                     _rewrite_segment(store, seg, live)
                     summary["segments_rewritten"] += 1

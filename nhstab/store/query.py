@@ -26,12 +26,19 @@ INDEX_VERSION = 1
 _DUCK_TYPES = {
     "run_id": "VARCHAR", "status": "VARCHAR", "message": "VARCHAR", "traceback": "VARCHAR",
     "config": "VARCHAR", "sweep_id": "VARCHAR", "segment": "VARCHAR",
-    "recorded_at": "TIMESTAMPTZ", "has_trajectory": "BOOLEAN", "trajectory_rows": "BIGINT",
+    "recorded_at": "TIMESTAMPTZ", "revision": "BIGINT", "has_trajectory": "BOOLEAN",
+    "trajectory_rows": "BIGINT",
 }
 assert set(_DUCK_TYPES) == set(STORE_COLUMNS)
 
-#: the order that decides which record of a run is the latest
-LATEST_ORDER = "recorded_at DESC, segment DESC"
+#: the order that decides which record of a run is the latest: its revision (stores written
+#: before revisions existed have none: 0), then the writer's clock, then the segment id
+LATEST_ORDER = "coalesce(revision, 0) DESC, recorded_at DESC, segment DESC"
+
+
+def latest_key(revision, recorded_at_us: int, segment: str) -> tuple[int, int, str]:
+    """:data:`LATEST_ORDER` as a Python sort key (larger is later)."""
+    return (int(revision or 0), int(recorded_at_us), segment)
 
 
 @dataclass(frozen=True)
@@ -181,7 +188,16 @@ def all_records_sql(snap: Snapshot) -> str | None:
         parts.append(f"SELECT * FROM read_parquet({files}, union_by_name = true)")
     if not parts:
         return None
+    # the typed empty relation gives every store column (e.g. revision, absent from stores
+    # written before it existed) its type, present or not in the files
+    parts.append(_empty_runs_sql())
     return " UNION ALL BY NAME ".join(f"({p})" for p in parts)
+
+
+def records_sql(files) -> str:
+    """SQL of every record in the records files ``files``, with every store column typed."""
+    return (f"(SELECT * FROM read_parquet({_sql_list(files)}, union_by_name = true)) "
+            f"UNION ALL BY NAME ({_empty_runs_sql()})")
 
 
 def runs_sql(snap: Snapshot) -> str:

@@ -43,7 +43,7 @@ SEGMENT_FORMAT = "nhstab-segment"
 SEGMENT_VERSION = 1
 
 #: columns the store adds to every record (a record given to the store must not carry them)
-RESERVED_COLUMNS = ("segment", "recorded_at", "has_trajectory", "trajectory_rows")
+RESERVED_COLUMNS = ("segment", "recorded_at", "revision", "has_trajectory", "trajectory_rows")
 #: the columns of the ``runs`` view that the store defines, with their Arrow types
 STORE_COLUMNS: dict[str, pa.DataType] = {
     "run_id": pa.string(),
@@ -54,6 +54,8 @@ STORE_COLUMNS: dict[str, pa.DataType] = {
     "sweep_id": pa.string(),
     "segment": pa.string(),
     "recorded_at": pa.timestamp("us", tz="UTC"),
+    #: per run, 1 + the highest revision stored before this record (docs/store.md, "Dedupe")
+    "revision": pa.int64(),
     "has_trajectory": pa.bool_(),
     "trajectory_rows": pa.int64(),
 }
@@ -305,7 +307,7 @@ class SegmentWriter:
 
     def __init__(self, segments_dir: Path, *, sweep_id: str | None = None,
                  row_group_rows: int = 8192, durable: bool = True,
-                 _keep_recorded_at: bool = False):
+                 revisions=None, _keep_recorded_at: bool = False):
         if sweep_id is not None and not isinstance(sweep_id, str):
             raise ValueError(f"sweep_id must be a str or None, got {sweep_id!r}")
         if int(row_group_rows) < 1:
@@ -319,6 +321,8 @@ class SegmentWriter:
         self._row_group_rows = int(row_group_rows)
         self._durable = durable
         self._keep_recorded_at = _keep_recorded_at
+        #: ``revisions(run_ids) -> {run_id: highest stored revision}``, asked at commit time
+        self._revisions = revisions
         self._record_tables: list[pa.Table] = []
         self._record_ids: dict[str, None] = {}
         self._traj_given = False
@@ -480,6 +484,16 @@ class SegmentWriter:
         else:
             records = records.append_column("recorded_at", pa.array([now] * n, ts_type))
             recorded_at_us = records.column("recorded_at").cast(pa.int64())[0].as_py()
+        if self._keep_recorded_at:  # a gc rewrite keeps the order of the original too
+            rev = (records.column("revision").cast(pa.int64())
+                   if "revision" in records.column_names else pa.nulls(n, pa.int64()))
+            if "revision" in records.column_names:
+                records = records.drop_columns(["revision"])
+        else:
+            # asked as late as possible: after every earlier writer of these runs published
+            seen = self._revisions(ids) if self._revisions is not None else {}
+            rev = pa.array([int(seen.get(r, 0)) + 1 for r in ids], pa.int64())
+        records = records.append_column("revision", rev)
         records = records.append_column("has_trajectory", pa.array([r > 0 for r in rows]))
         records = records.append_column("trajectory_rows", pa.array(rows, pa.int64()))
         rec_tmp = self._tmp / _fs.tmp_name(RECORDS)
@@ -498,6 +512,7 @@ class SegmentWriter:
             "n_runs": n,
             "run_ids": ids,
             "statuses": records.column("status").to_pylist(),
+            "revisions": records.column("revision").to_pylist(),
             "files": files,
             "trajectories": self._traj_given,
             "trajectory_index": {

@@ -148,7 +148,8 @@ class Store:
             self._check_sweep_id(sweep_id)
         self._ensure_layout()
         return SegmentWriter(self.root / "segments", sweep_id=sweep_id,
-                             row_group_rows=self.row_group_rows, durable=self.durable)
+                             row_group_rows=self.row_group_rows, durable=self.durable,
+                             revisions=self._revisions)
 
     def write_segment(self, records: list[dict], trajectories: Any = None, *,
                       sweep_id: str | None = None) -> Path:
@@ -311,54 +312,72 @@ class Store:
             return {}
         return self._read(lambda snap: {r: v[2] for r, v in self._latest(snap, ids).items()})
 
-    def _latest(self, snap: query.Snapshot, ids: list[str]) -> dict[str, tuple[int, str, str]]:
-        """``run_id -> (recorded_at in microseconds, segment, status)`` of the latest record
-        of each stored run among ``ids``: the order of the ``runs`` view."""
-        best: dict[str, tuple[int, str, str]] = {}
+    def _latest(self, snap: query.Snapshot, ids: list[str]
+                ) -> dict[str, tuple[tuple[int, int, str], str, str]]:
+        """``run_id -> (order key, segment, status)`` of the latest record of each stored run
+        among ``ids``: the order of the ``runs`` view (:func:`query.latest_key`)."""
+        best: dict[str, tuple[tuple[int, int, str], str, str]] = {}
+
+        def offer(r, cand):
+            if r not in best or cand[0] > best[r][0]:
+                best[r] = cand
+
         if snap.index is not None and len(ids) <= _FEW:
             # a few ids: decode only the row groups whose run-id statistics admit them
             gone = set(snap.gone)
             for path in snap.index.file_paths():
                 for r in ids:
                     hit = _lookup_sorted(path, r, self._traj_meta)
-                    if hit is not None and hit[1] not in gone and (r not in best
-                                                                   or hit > best[r]):
-                        best[r] = hit
+                    if hit is not None and hit[1] not in gone:
+                        offer(r, hit)
         elif snap.index is not None:
             wanted = pa.array(ids, pa.string())
             gone = set(snap.gone)
             for path in snap.index.file_paths():
-                t = pq.read_table(path, columns=["run_id", "recorded_at", "segment", "status"])
+                t = _order_columns(pq.read_table(path, columns=_order_names(path,
+                                                                              self._traj_meta)))
                 t = t.filter(pc.is_in(t.column("run_id"), value_set=wanted))
-                us = t.column("recorded_at").cast(pa.timestamp("us", tz="UTC")).cast(pa.int64())
-                for r, u, seg, st in zip(t.column("run_id").to_pylist(), us.to_pylist(),
-                                         t.column("segment").to_pylist(),
-                                         t.column("status").to_pylist(), strict=True):
-                    if seg not in gone:
-                        cand = (u, seg, st)
-                        if r not in best or cand > best[r]:
-                            best[r] = cand
+                for r, cand in _order_rows(t):
+                    if cand[1] not in gone:
+                        offer(r, cand)
         want = set(ids)
         for seg in snap.uncovered:
             man = self._manifest(seg)
+            if man is None:
+                continue  # unreadable manifest: readers skip the segment (verify reports it)
             pos = man["_pos"]
             us = int(man["recorded_at_us"])
+            revs = man.get("revisions") or [0] * len(man["run_ids"])
             hits = want.intersection(pos) if len(pos) > len(want) else (
                 r for r in pos if r in want)
             for r in hits:
-                cand = (us, seg, man["statuses"][pos[r]])
-                if r not in best or cand > best[r]:
-                    best[r] = cand
+                k = pos[r]
+                offer(r, (query.latest_key(revs[k], us, seg), seg, man["statuses"][k]))
         return best
 
-    def _manifest(self, seg: str) -> dict:
+    def _revisions(self, ids: list[str]) -> dict[str, int]:
+        """The highest stored revision of each of ``ids`` that is stored (for a new record)."""
+        ids = list(dict.fromkeys(ids))
+        return self._read(lambda snap: {r: v[0][0] for r, v in self._latest(snap, ids).items()})
+
+    def _manifest(self, seg: str) -> dict | None:
+        """The parsed manifest of a visible segment, or None if it is not a valid one (the
+        segment is then skipped by readers, reported by verify and moved aside by
+        ``verify(repair=True)``)."""
         man = self._manifests.get(seg)
         if man is None:
-            man = read_manifest(self.root / "segments" / seg)
-            tix = man["trajectory_index"]
-            man["_traj"] = {r: (g, o, n) for r, g, o, n in zip(
-                tix["run_ids"], tix["row_group"], tix["offset"], tix["rows"], strict=True)}
-            man["_pos"] = {r: i for i, r in enumerate(man["run_ids"])}
+            try:
+                man = read_manifest(self.root / "segments" / seg)
+                tix = man["trajectory_index"]
+                man["_traj"] = {r: (g, o, n) for r, g, o, n in zip(
+                    tix["run_ids"], tix["row_group"], tix["offset"], tix["rows"], strict=True)}
+                man["_pos"] = {r: i for i, r in enumerate(man["run_ids"])}
+                if len(man["statuses"]) != len(man["run_ids"]):
+                    raise ValueError("statuses and run_ids differ in length")
+            except FileNotFoundError:
+                raise
+            except (OSError, ValueError, KeyError, TypeError, AttributeError):
+                return None
             self._manifest_runs += len(man["run_ids"])
             if self._manifest_runs > _MANIFEST_CACHE_RUNS:
                 self._manifests.clear()
@@ -385,9 +404,9 @@ class Store:
                 raise KeyError(f"run_id {run_id!r} is not stored in {self.root}")
             _, seg, status = loc
             man = self._manifest(seg)
-            where = man["_traj"].get(run_id)
+            where = None if man is None else man["_traj"].get(run_id)
             if where is None:
-                why = ("the segment stored metrics only" if not man.get("trajectories")
+                why = ("the segment stored metrics only" if not (man or {}).get("trajectories")
                        else f"its status is {status!r}")
                 raise KeyError(f"run_id {run_id!r} has no stored trajectory ({why}; segment "
                                f"{seg})")
@@ -675,21 +694,43 @@ def _parquet_file(path: Path, cache: dict) -> pq.ParquetFile:
     return pq.ParquetFile(path, metadata=md)
 
 
-def _lookup_sorted(path: Path, rid: str, cache: dict) -> tuple[str, str, str] | None:
+def _order_names(path: Path, cache: dict) -> list[str]:
+    """The columns of a compacted file that decide the latest record (revision may be absent:
+    files compacted before revisions existed)."""
+    names = _parquet_file(path, cache).schema_arrow.names
+    return ["run_id", "recorded_at", "segment", "status"] + (
+        ["revision"] if "revision" in names else [])
+
+
+def _order_columns(t: pa.Table) -> pa.Table:
+    if "revision" not in t.column_names:
+        t = t.append_column("revision", pa.nulls(t.num_rows, pa.int64()))
+    return t
+
+
+def _order_rows(t: pa.Table):
+    """``(run_id, (order key, segment, status))`` for each row of ``t``."""
+    us = t.column("recorded_at").cast(pa.timestamp("us", tz="UTC")).cast(pa.int64())
+    for r, u, seg, st, rev in zip(t.column("run_id").to_pylist(), us.to_pylist(),
+                                  t.column("segment").to_pylist(),
+                                  t.column("status").to_pylist(),
+                                  t.column("revision").to_pylist(), strict=True):
+        yield r, (query.latest_key(rev, u, seg), seg, st)
+
+
+def _lookup_sorted(path: Path, rid: str, cache: dict):
     """Find ``rid`` in a compacted file sorted by run id, decoding only the row groups whose
-    run-id statistics admit it: ``(recorded_at in microseconds, segment, status)`` or None."""
+    run-id statistics admit it: ``(order key, segment, status)`` or None."""
     pf = _parquet_file(path, cache)
     md = pf.metadata
     col = md.schema.to_arrow_schema().get_field_index("run_id")
+    names = _order_names(path, cache)
     for i in range(md.num_row_groups):
         stats = md.row_group(i).column(col).statistics
         if stats is not None and stats.has_min_max and not (stats.min <= rid <= stats.max):
             continue
-        t = pf.read_row_group(i, columns=["run_id", "recorded_at", "segment", "status"])
+        t = _order_columns(pf.read_row_group(i, columns=names))
         hit = t.filter(pc.equal(t.column("run_id"), rid))
         if hit.num_rows:
-            us = hit.column("recorded_at").cast(pa.timestamp("us", tz="UTC")).cast(pa.int64())
-            return (us[0].as_py(), hit.column("segment")[0].as_py(),
-                    hit.column("status")[0].as_py())
+            return next(_order_rows(hit))[1]
     return None
-

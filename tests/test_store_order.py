@@ -1,0 +1,102 @@
+"""Which record of a run is current does not depend on a writer's clock (issue 11): per-run
+revisions, stores written before revisions existed, and gc never deleting the only verified
+copy."""
+
+from __future__ import annotations
+
+import datetime as dt
+import shutil
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from nhstab.store import Store, segments
+
+DATA = Path(__file__).resolve().parent / "data" / "store_before_revisions"
+A, B = "00000000000000a1", "00000000000000b2"
+
+
+def skew(monkeypatch, hours: float) -> None:
+    """Make this writer's clock run ``hours`` behind (negative: ahead)."""
+    real = segments._utc_now
+    monkeypatch.setattr(segments, "_utc_now", lambda: real() - dt.timedelta(hours=hours))
+
+
+def messages(store: Store) -> dict[str, str]:
+    df = store.query("SELECT run_id, message FROM runs ORDER BY run_id")
+    return dict(zip(df["run_id"], df["message"], strict=True))
+
+
+@pytest.mark.parametrize("compact_between", [False, True])
+def test_a_rerun_on_a_host_whose_clock_is_behind_wins(tmp_path, monkeypatch, compact_between):
+    store = Store(tmp_path / "s", auto_compact=None)
+    store.write_segment([{"run_id": A, "status": "failed", "message": "first"}])
+    if compact_between:
+        store.compact()
+    skew(monkeypatch, 5)  # the re-run's host is 5 h behind
+    with store.claim([A]) as mine:
+        assert list(mine) == [A]  # failed runs are retried
+        store.write_segment([{"run_id": A, "status": "ok", "message": "second"}],
+                            pd.DataFrame({"run_id": [A], "t": [0.0]}))
+    assert store.stored_status([A]) == {A: "ok"}
+    assert messages(store) == {A: "second"}
+    assert store.query("SELECT revision FROM runs")["revision"].tolist() == [2]
+    assert len(store.load_trajectory(A)) == 1
+    summary = store.gc()
+    assert summary["records_removed"] == 1  # the old record goes, not the new one
+    assert messages(store) == {A: "second"} and store.stored_status([A]) == {A: "ok"}
+    assert store.verify() == []
+
+
+def test_many_ids_and_few_ids_agree_with_the_view(tmp_path, monkeypatch):
+    store = Store(tmp_path / "s", auto_compact=None)
+    ids = [f"{i:016x}" for i in range(20)]
+    store.write_segment([{"run_id": r, "status": "failed"} for r in ids])
+    store.compact()
+    skew(monkeypatch, 2)
+    store.write_segment([{"run_id": r, "status": "ok"} for r in ids[::2]])
+    want = {r: ("ok" if i % 2 == 0 else "failed") for i, r in enumerate(ids)}
+    assert store.stored_status(ids) == want  # a scan (more than a few ids)
+    assert store.stored_status(ids[:4]) == {r: want[r] for r in ids[:4]}  # row-group lookup
+    view = store.query("SELECT run_id, status FROM runs")
+    assert dict(zip(view["run_id"], view["status"], strict=True)) == want
+    store.compact()
+    view = store.query("SELECT run_id, status FROM runs")
+    assert dict(zip(view["run_id"], view["status"], strict=True)) == want
+
+
+def test_a_store_written_before_revisions_reads_and_takes_new_records(tmp_path):
+    root = tmp_path / "old"
+    shutil.copytree(DATA, root)
+    store = Store(root, auto_compact=None)
+    assert store.verify() == []
+    assert messages(store) == {A: "second try", B: "b rerun"}  # recorded_at decides there
+    assert store.stored_status([A, B]) == {A: "ok", B: "ok"}
+    assert store.stored_status([A, B, *[f"{i:016x}" for i in range(10)]]) == {A: "ok", B: "ok"}
+    assert len(store.load_trajectory(A)) == 2
+    assert store.query("SELECT count(*) AS n FROM runs WHERE revision IS NULL")["n"][0] == 2
+    store.write_segment([{"run_id": B, "status": "ok", "message": "b third"}])
+    assert messages(store)[B] == "b third"
+    assert store.query(f"SELECT revision FROM runs WHERE run_id = '{B}'")["revision"][0] == 1
+    store.compact()
+    assert messages(store) == {A: "second try", B: "b third"}
+    store.gc()
+    assert messages(store) == {A: "second try", B: "b third"}
+    assert store.verify() == []
+
+
+def test_gc_keeps_the_only_verified_copy(tmp_path):
+    store = Store(tmp_path / "s", auto_compact=None)
+    store.write_segment([{"run_id": A, "status": "ok", "message": "old"}],
+                        pd.DataFrame({"run_id": [A], "t": [0.0]}))
+    new = store.write_segment([{"run_id": A, "status": "ok", "message": "new"}],
+                              pd.DataFrame({"run_id": [A], "t": [1.0]}))
+    with open(new / "trajectories.parquet", "r+b") as fh:  # bit rot in the newer copy
+        fh.seek(10)
+        fh.write(b"\xff\xff\xff\xff")
+    summary = store.gc()
+    assert summary["records_removed"] == 0 and summary["segments_removed"] == 0
+    assert any("fail verification" in s for s in summary["left_alone"])
+    assert len([d for d in (store.root / "segments").iterdir()
+                if not d.name.startswith(".")]) == 2
