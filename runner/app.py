@@ -203,7 +203,16 @@ def run_cli(argv: list[str]) -> int:
     config_name = args.config_name or CONFIG_NAME
     overrides = list(args.overrides) + config_dir_override(args.config_dir)
     if args.multirun:
-        return _multirun(argv, overrides, config_name, dry_run)
+        try:
+            return _multirun(argv, overrides, config_name, dry_run)
+        except Exception as exc:  # a read-only or unreadable store: one line, exit 1
+            from nhstab.store import fault_message
+
+            line = fault_message(exc)
+            if line is None:
+                raise
+            _say(f"{PROG}: error: store: {line}", err=True)
+            return 1
     return _single(argv, overrides, config_name, dry_run, list(args.overrides), args.config_dir)
 
 

@@ -5,7 +5,7 @@ Subcommands (each takes ``--store DIR``, default ``./results``)::
     nhstab query "SQL" [--format table|csv|json|parquet] [-o FILE]
     nhstab runs list [--where SQL] [--limit N] [--format ...]
     nhstab runs show RUN_ID          (a unique prefix is enough)
-    nhstab runs verify [--deep]      (exit 1 when a problem is found)
+    nhstab runs verify [--deep] [--repair]  (exit 1 when a problem is found)
     nhstab runs gc [--release-host HOST] [--release-older-than SECONDS]
     nhstab compact
     nhstab report [--sweep ID] [--where SQL] [RUN_ID ...] [-o report.html]
@@ -15,8 +15,9 @@ Further subcommands plug in without touching this file's commands: a module list
 defines ``add_parser(subparsers, parents)``, which adds its subparser and sets
 ``func=callable(args) -> int`` as its default; modules that do not exist add nothing.
 
-Exit codes: 0 success, 1 the command found a problem (``runs verify``) or failed, 2 bad input
-(bad SQL, unknown run id, missing store).
+Exit codes: 0 success, 1 the command found a problem (``runs verify``) or failed (a store file
+that cannot be read, a store that cannot be written), 2 bad input (bad or non-read-only SQL,
+unknown run id, missing store). Every error is one line on stderr.
 """
 
 from __future__ import annotations
@@ -59,13 +60,13 @@ def _open_store(root: str, *, must_exist: bool = True):
 
 
 def _sql(store, sql: str):
-    import duckdb
+    """``store.query(sql)``; bad SQL is a :class:`CommandError` (a store fault propagates)."""
+    from nhstab.store import QueryError
 
     try:
         return store.query(sql)
-    except (duckdb.Error, ValueError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CommandError(f"query failed: {first}") from None
+    except QueryError as exc:
+        raise CommandError(f"query failed: {exc}") from None
 
 
 def _table(df) -> str:
@@ -177,12 +178,25 @@ def cmd_runs_show(args) -> int:
 
 def cmd_runs_verify(args) -> int:
     store = _open_store(args.store)
+    if args.repair:
+        summary = store.repair(deep=args.deep)
+        for q in summary["quarantined"]:
+            ids = q["run_ids"]
+            runs = (f" ({len(ids)} run(s): {', '.join(ids[:5])}{', ...' if len(ids) > 5 else ''})"
+                    if ids else "")
+            print(f"quarantined {q['from']} -> {q['path']}{runs}")
+        for item in summary["left_alone"]:
+            print(f"left alone: {item}")
+        if summary["runs"]:
+            print(f"{len(summary['runs'])} run(s) were in quarantined segments and are no "
+                  "longer stored: re-run their sweeps to run them again")
     problems = store.verify(deep=args.deep)
     for p in problems:
         print(p)
     if problems:
-        print(f"{len(problems)} problem(s) found in {store.root} (`nhstab runs gc` removes "
-              "leftovers and stale claims; corrupt segments need their runs re-run)")
+        print(f"{len(problems)} problem(s) found in {store.root} (`nhstab runs verify --repair` "
+              "moves corrupt segments aside; `nhstab runs gc` removes leftovers and stale "
+              "claims)")
         return 1
     n = int(_sql(store, "SELECT count(*) AS n FROM runs")["n"].iloc[0])
     print(f"store {store.root}: no problem found ({n} runs{', deep check' if args.deep else ''})")
@@ -278,6 +292,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = rsub.add_parser("verify", parents=[common], help="find incomplete or corrupt runs "
                         "(exit 1 if any)")
     p.add_argument("--deep", action="store_true", help="also decode every row group")
+    p.add_argument("--repair", action="store_true", help="move corrupt segments (and bad "
+                   "compaction files) into quarantine/, say which runs they held, then verify")
     p.set_defaults(func=cmd_runs_verify)
     p = rsub.add_parser("gc", parents=[common], help="remove leftovers of killed writers, stale "
                         "claims and superseded records")
@@ -332,3 +348,11 @@ def run(argv: Sequence[str] | None = None) -> int:
         return 2
     except BrokenPipeError:  # e.g. `nhstab query ... | head`
         return 0
+    except Exception as exc:  # a store file that cannot be read, a store that cannot be written
+        from nhstab.store import fault_message
+
+        line = fault_message(exc)
+        if line is None:
+            raise
+        print(f"{PROG}: error: {line}", file=sys.stderr)
+        return 1

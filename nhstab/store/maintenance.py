@@ -144,17 +144,41 @@ def _open_parquet(store: Store, path: Path, problems: list, run_ids, deep: bool)
 
 def verify_segment(store: Store, seg_dir: Path, deep: bool = False) -> list[Problem]:
     """Check one visible segment against its manifest."""
-    problems: list[Problem] = []
     rel = _rel(store, seg_dir)
     if not (seg_dir / MANIFEST).exists():
-        problems.append(Problem("no_manifest", rel,
-                                "segment directory without manifest.json; readers ignore it"))
-        return problems
+        return [Problem("no_manifest", rel,
+                        "segment directory without manifest.json; readers ignore it")]
     try:
         man = read_manifest(seg_dir)
     except (OSError, ValueError) as exc:
-        problems.append(Problem("bad_manifest", rel, str(exc)))
-        return problems
+        return [Problem("bad_manifest", rel, str(exc), _record_ids(seg_dir))]
+    try:
+        return _verify_segment(store, seg_dir, man, deep)
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
+        # a manifest of the right format whose entries have the wrong shape
+        what = f"key {exc.args[0]!r} missing" if isinstance(exc, KeyError) else str(exc)
+        return [Problem("bad_manifest", rel, f"{seg_dir / MANIFEST}: {what}",
+                        _record_ids(seg_dir))]
+
+
+def _record_ids(seg_dir: Path) -> tuple[str, ...]:
+    """The run ids a segment holds, from its manifest or else its records file; () if neither
+    can be read."""
+    try:
+        ids = read_manifest(seg_dir)["run_ids"]
+        if isinstance(ids, list) and all(isinstance(r, str) for r in ids):
+            return tuple(ids)
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    try:
+        return tuple(pq.read_table(seg_dir / RECORDS, columns=["run_id"]).column(0).to_pylist())
+    except (OSError, pa.ArrowException, KeyError):
+        return ()
+
+
+def _verify_segment(store: Store, seg_dir: Path, man: dict, deep: bool) -> list[Problem]:
+    problems: list[Problem] = []
+    rel = _rel(store, seg_dir)
     ids = list(man["run_ids"])
     files = man["files"]
     if RECORDS not in files:
@@ -268,6 +292,72 @@ def verify(store: Store, deep: bool = False) -> list[Problem]:
         problems.append(Problem("stale_claim", _rel(store, p),
                                 "claim or lock of a dead or timed-out process; gc() removes it"))
     return problems
+
+
+#: problems that make a segment unreadable or untrustworthy: repair moves it to quarantine/
+QUARANTINE_KINDS = frozenset({
+    "bad_manifest", "missing_file", "size_mismatch", "checksum_mismatch", "unreadable_parquet",
+    "row_count_mismatch", "run_ids_mismatch", "missing_trajectory",
+    "trajectory_index_mismatch",
+})
+QUARANTINE = "quarantine"
+
+
+def _quarantine_dest(store: Store, name: str) -> Path:
+    qdir = store.root / QUARANTINE
+    qdir.mkdir(exist_ok=True)
+    dest = qdir / name
+    k = 1
+    while dest.exists():
+        dest = qdir / f"{name}.{k}"
+        k += 1
+    return dest
+
+
+def repair(store: Store, deep: bool = False) -> dict:
+    """See :meth:`nhstab.store.Store.repair`."""
+    summary: dict = {"quarantined": [], "runs": [], "left_alone": []}
+    with store._maintenance_lock() as locked:
+        if not locked:
+            summary["left_alone"].append("another process holds the maintenance lock; try "
+                                         "again when its compaction or gc has finished")
+            return summary
+        problems = verify(store, deep)
+        bad_segs: dict[str, set[str]] = {}
+        bad_gens: set[int] = set()
+        for prob in problems:
+            parts = Path(prob.path).parts
+            if prob.kind in QUARANTINE_KINDS and len(parts) >= 2 and parts[0] == "segments":
+                bad_segs.setdefault(parts[1], set()).update(prob.run_ids)
+            elif parts and parts[0] == "index" and prob.kind != "temp_leftover":
+                name = parts[-1]
+                digits = "".join(ch for ch in name if ch.isdigit())
+                if digits:
+                    bad_gens.add(int(digits))
+        for seg, ids in sorted(bad_segs.items()):
+            src = store.root / "segments" / seg
+            held = sorted(set(_record_ids(src)) | ids)
+            dest = _quarantine_dest(store, seg)
+            os.rename(src, dest)  # one atomic step out of every reader's view
+            summary["quarantined"].append({"path": _rel(store, dest), "from": f"segments/{seg}",
+                                           "run_ids": held})
+            summary["runs"].extend(held)
+        for gen in sorted(bad_gens):  # compacted files are derived: rebuilt from segments
+            for name in (compaction._index_name(gen), compaction._records_name(gen)):
+                src = store.root / "index" / name
+                if src.exists():
+                    dest = _quarantine_dest(store, name)
+                    os.rename(src, dest)
+                    summary["quarantined"].append({"path": _rel(store, dest),
+                                                   "from": f"index/{name}", "run_ids": []})
+        if bad_segs or bad_gens:
+            summary["compaction"] = store._compact_locked()
+    summary["temp_removed"] = remove_leftovers(store)
+    judge = release_judge(store)
+    summary["claims_removed"] = sum(claims.release_matching(p, judge)
+                                    for p in stale_claims(store))
+    summary["runs"] = sorted(set(summary["runs"]))
+    return summary
 
 
 def _superseded(store: Store, segs: list[str]

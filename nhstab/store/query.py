@@ -12,12 +12,14 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import duckdb
 
 from . import _fs
+from .errors import QueryError
 from .segments import MANIFEST, RECORDS, STORE_COLUMNS, TRAJECTORIES
 
 INDEX_FORMAT = "nhstab-index"
@@ -227,18 +229,109 @@ def trajectories_sql(snap: Snapshot) -> str:
 
 
 def connect(snap: Snapshot, *, trajectories: bool = True) -> duckdb.DuckDBPyConnection:
-    """An in-memory DuckDB connection with the view ``runs`` (and ``trajectories``).
+    """An in-memory DuckDB connection with the view ``runs`` (and ``trajectories``), locked
+    down for user text (see :func:`read_only_statement`): it reads only files under the
+    store's root, installs and loads no extensions, and its configuration cannot be changed.
 
     Creating a view binds it, which reads the footer of every file it names; the metadata
     cache makes the query itself reuse those footers instead of reading them again.
     """
     con = duckdb.connect(":memory:")
-    con.execute("SET TimeZone = 'UTC'")  # timestamps come back in UTC whatever the host's zone
-    con.execute("SET parquet_metadata_cache = true")
-    con.execute(f"CREATE VIEW runs AS {runs_sql(snap)}")
-    if trajectories:
-        con.execute(f"CREATE VIEW trajectories AS {trajectories_sql(snap)}")
+    try:
+        con.execute("SET TimeZone = 'UTC'")  # timestamps come back in UTC whatever the zone
+        con.execute("SET parquet_metadata_cache = true")
+        con.execute(f"CREATE VIEW runs AS {runs_sql(snap)}")
+        if trajectories:
+            con.execute(f"CREATE VIEW trajectories AS {trajectories_sql(snap)}")
+        root = str(snap.root).rstrip("/\\") + os.sep
+        con.execute(f"SET allowed_directories = [{_sql_str(root)}]")
+        con.execute("SET enable_external_access = false")
+        con.execute("SET autoinstall_known_extensions = false")
+        con.execute("SET autoload_known_extensions = false")
+        con.execute("SET lock_configuration = true")
+    except BaseException:
+        con.close()
+        raise
     return con
+
+
+#: statement types a query may be (DuckDB's parser classifies SHOW, DESCRIBE and SUMMARIZE as
+#: SELECT); EXPLAIN only of a SELECT and never EXPLAIN ANALYZE, which executes its statement
+_READ_ONLY = (duckdb.StatementType.SELECT,)
+_EXPLAIN_RE = re.compile(r"^\s*explain\s*(\((?P<opts>[^)]*)\))?\s*(?P<rest>.*)$",
+                         re.IGNORECASE | re.DOTALL)
+_COMMENTS_RE = re.compile(r"--[^\n]*|/\*.*?\*/", re.DOTALL)
+
+
+def read_only_statement(sql: str) -> str:
+    """The one read-only statement in ``sql``; raise :class:`QueryError` otherwise.
+
+    Classified by DuckDB's own parser (``duckdb.extract_statements``): exactly one statement,
+    of type SELECT (``WITH ... SELECT``, ``FROM ...``, ``DESCRIBE``, ``SHOW``, ``SUMMARIZE``),
+    or an ``EXPLAIN`` of such a statement (not ``EXPLAIN ANALYZE``, which runs it).
+    """
+    if not isinstance(sql, str) or not sql.strip():
+        raise QueryError("the query is empty")
+    try:
+        stmts = duckdb.extract_statements(sql)
+    except duckdb.Error as exc:
+        err = QueryError(_first_line(exc))
+        err.parse_error = True  # the caller may add keyword_hint()
+        raise err from None
+    if len(stmts) != 1:
+        raise QueryError(f"give exactly one statement, got {len(stmts)} (a query is read-only:"
+                         " one SELECT, WITH, DESCRIBE, SHOW or EXPLAIN)")
+    stmt = stmts[0]
+    if stmt.type == duckdb.StatementType.EXPLAIN:
+        m = _EXPLAIN_RE.match(_COMMENTS_RE.sub(" ", stmt.query).strip().rstrip(";"))
+        rest = m.group("rest") if m else ""
+        opts = (m.group("opts") or "") if m else ""
+        if re.match(r"analy[sz]e\b", rest, re.IGNORECASE) or re.search(
+                r"\banaly[sz]e\b", opts, re.IGNORECASE):
+            raise QueryError("EXPLAIN ANALYZE runs its statement; a query is read-only (use "
+                             "EXPLAIN without ANALYZE)")
+        try:
+            inner = duckdb.extract_statements(rest) if rest else []
+        except duckdb.Error as exc:
+            raise QueryError(_first_line(exc)) from None
+        if len(inner) != 1 or inner[0].type not in _READ_ONLY:
+            raise QueryError("EXPLAIN is accepted only of a SELECT (a query is read-only)")
+        return sql
+    if stmt.type not in _READ_ONLY:
+        kind = str(stmt.type).rsplit(".", 1)[-1]
+        raise QueryError(f"{kind} statements are not allowed: a query is read-only (one "
+                         "SELECT, WITH, DESCRIBE, SHOW or EXPLAIN)")
+    return sql
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def keyword_hint(con: duckdb.DuckDBPyConnection, sql: str) -> str:
+    """For a parse error: which column names of the views used unquoted in ``sql`` are SQL
+    reserved words (``case``, ``order``, ...), with the quoting that fixes it; or ''."""
+    try:
+        reserved = {r[0].lower() for r in con.execute(
+            "SELECT keyword_name FROM duckdb_keywords() WHERE keyword_category = 'reserved'"
+        ).fetchall()}
+        cols = set()
+        for view in ("runs", "trajectories"):
+            try:
+                cols |= {r[0] for r in con.execute(f"DESCRIBE {view}").fetchall()}
+            except duckdb.Error:
+                continue
+    except duckdb.Error:
+        return ""
+    bare = _COMMENTS_RE.sub(" ", re.sub(r"'(?:[^']|'')*'|\"(?:[^\"]|\"\")*\"", " ", sql))
+    words = {w.lower() for w in re.findall(r"[A-Za-z_][A-Za-z0-9_]*", bare)}
+    hits = sorted(c for c in cols if c.lower() in reserved and c.lower() in words)
+    if not hits:
+        return ""
+    quoted = ", ".join(f'"{c}"' for c in hits)
+    return (f" ({', '.join(hits)} {'is an SQL keyword' if len(hits) == 1 else 'are SQL keywords'}"
+            f": quote {'it' if len(hits) == 1 else 'them'} as a column name, {quoted})")
 
 
 def missing_file_error(exc: BaseException) -> bool:

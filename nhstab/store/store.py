@@ -13,12 +13,14 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
+import duckdb
 import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from . import _fs, claims, compaction, maintenance, query
+from .errors import QueryError, StoreFault
 from .segments import (
     FINAL_STATUSES,
     TRAJECTORIES,
@@ -277,16 +279,64 @@ class Store:
         those records only. Example: ``store.query("SELECT controller, avg(settling_s) FROM
         runs WHERE settled GROUP BY 1")``.
         """
+        try:
+            query.read_only_statement(sql)
+        except QueryError as exc:
+            if getattr(exc, "parse_error", False):
+                raise QueryError(f"{exc}{self._keyword_hint(sql)}") from None
+            raise
         # the trajectories view binds runs a second time: create it only when it is used
         need_traj = "trajectories" in sql.lower()
 
         def run(snap):
-            con = query.connect(snap, trajectories=need_traj)
+            try:
+                con = query.connect(snap, trajectories=need_traj)
+            except duckdb.Error as exc:
+                if query.missing_file_error(exc):
+                    raise
+                raise self._fault(exc) from None
             try:
                 return con.execute(sql).df()
+            except duckdb.Error as exc:
+                if query.missing_file_error(exc):
+                    raise
+                raise self._classify(exc, con, sql) from None
             finally:
                 con.close()
         return self._read(run)
+
+    def _keyword_hint(self, sql: str) -> str:
+        def run(snap):
+            con = query.connect(snap, trajectories=True)
+            try:
+                return query.keyword_hint(con, sql)
+            finally:
+                con.close()
+        try:
+            return self._read(run)
+        except (duckdb.Error, OSError, ValueError):
+            return ""
+
+    def _fault(self, exc: BaseException) -> StoreFault:
+        line = query._first_line(exc)
+        return StoreFault(f"a file of the store {self.root} cannot be read ({line}); "
+                          "`nhstab runs verify` names it, `nhstab runs verify --repair` moves "
+                          "it aside")
+
+    def _classify(self, exc: duckdb.Error, con, sql: str) -> Exception:
+        """A failed user query as :class:`QueryError` (the SQL's fault) or :class:`StoreFault`
+        (a store file's)."""
+        line = query._first_line(exc)
+        if isinstance(exc, duckdb.ParserException):
+            return QueryError(line + query.keyword_hint(con, sql))
+        if isinstance(exc, duckdb.PermissionException):
+            return QueryError(f"{line} (a query reads only the store's own files, through the "
+                              "views runs and trajectories)")
+        text = str(exc)
+        if isinstance(exc, (duckdb.IOException, duckdb.InvalidInputException)) and (
+                str(self.root) in text or "arquet" in text) or "TProtocolException" in text:
+            return self._fault(exc)
+        return QueryError(line)
 
     def load_runs(self, where: str | None = None) -> pd.DataFrame:
         """The ``runs`` view as a DataFrame sorted by ``run_id``.
@@ -603,6 +653,25 @@ class Store:
             ``detail``, ``run_ids``.
         """
         return maintenance.verify(self, deep=deep)
+
+    def repair(self, *, deep: bool = False) -> dict:
+        """Move what :meth:`verify` finds unreadable out of the way, so the store queries and
+        verifies clean again; returns what was done.
+
+        Every segment with a problem that makes it unreadable or untrustworthy (kinds
+        ``nhstab.store.maintenance.QUARANTINE_KINDS``) is renamed, whole, into
+        ``quarantine/`` (nothing is deleted: inspect or delete it by hand); a bad compaction
+        generation is moved there too and the index rebuilt from the segments. Then temporary
+        leftovers and stale claims are removed, as :meth:`gc` does.
+
+        Returns
+        -------
+        dict
+            ``quarantined`` (``{path, from, run_ids}`` per moved entry), ``runs`` (every run
+            id the moved segments held: re-run them), ``temp_removed``, ``claims_removed``,
+            ``left_alone``, and ``compaction`` when the index was rebuilt.
+        """
+        return maintenance.repair(self, deep=deep)
 
     def remove_leftovers(self) -> int:
         """Remove the temporary entries that killed writers left behind (a writer on this host
