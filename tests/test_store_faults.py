@@ -179,3 +179,65 @@ def test_nhstab_run_m_on_a_read_only_store_is_one_line_exit_1(tmp_path, capsys, 
     err = capsys.readouterr().err
     assert code == 1 and err.count("\n") == 1, err
     assert "store: Read-only file system" in err and str(tmp_path / "res") in err
+
+
+# -- bounded memory -------------------------------------------------------------------------
+def test_a_long_lived_reader_keeps_only_the_published_index_generations(tmp_path):
+    from nhstab.store import query
+
+    writer = Store(tmp_path / "s", auto_compact=None)
+    reader = Store(tmp_path / "s")
+    for i in range(12):  # a poller watching a sweep that compacts as it goes
+        writer.write_segment([{"run_id": rid(i), "status": "ok"}])
+        writer.compact()
+        assert len(reader.query("SELECT * FROM runs")) == i + 1
+        assert len(reader._indexes) <= query.CACHE_GENERATIONS
+
+
+# -- the smaller ones -----------------------------------------------------------------------
+def test_a_failing_directory_fsync_is_raised_not_swallowed(tmp_path, monkeypatch):
+    import os
+
+    store = Store(tmp_path / "s")
+    store.write_segment([{"run_id": rid(0), "status": "ok"}])
+    real = os.fsync
+
+    def fsync(fd):
+        import stat
+
+        if stat.S_ISDIR(os.fstat(fd).st_mode):
+            raise OSError(errno.EIO, "Input/output error")
+        return real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    with pytest.raises(OSError, match="Input/output error"):
+        store.write_segment([{"run_id": rid(1), "status": "ok"}])
+    monkeypatch.setattr(os, "fsync", lambda fd: (_ for _ in ()).throw(
+        OSError(errno.EINVAL, "Invalid argument")) if __import__("stat").S_ISDIR(
+        os.fstat(fd).st_mode) else real(fd))
+    store.write_segment([{"run_id": rid(2), "status": "ok"}])  # "not supported here": fine
+
+
+def test_new_directories_are_fsynced_into_their_parents(tmp_path, monkeypatch):
+    synced = []
+    real = _fs.fsync_dir
+    monkeypatch.setattr(_fs, "fsync_dir", lambda p: (synced.append(str(p)), real(p)))
+    Store(tmp_path / "a" / "s").write_segment([{"run_id": rid(0), "status": "ok"}])
+    for d in (tmp_path, tmp_path / "a", tmp_path / "a" / "s"):
+        assert str(d) in synced
+
+
+def test_a_live_appender_on_another_host_keeps_its_temporary_segment(tmp_path):
+    import os
+    import time
+
+    store = Store(tmp_path / "s", stale_after=60)
+    store.write_segment([{"run_id": rid(0), "status": "ok"}])
+    tmp = store.root / "segments" / ".tmp_other-node_4242_abcd_20260101T000000Z_x"
+    tmp.mkdir()
+    (tmp / "chunk").write_bytes(b"being appended")  # fresh: the writer is alive
+    old = time.time() - 3600
+    os.utime(tmp, (old, old))  # the directory itself was made an hour ago
+    assert store.remove_leftovers() == 0 and tmp.exists()
+    os.utime(tmp / "chunk", (old, old))  # silent for an hour: abandoned
+    assert store.remove_leftovers() == 1 and not tmp.exists()

@@ -104,18 +104,48 @@ def is_stale(host: str, pid: int, age: float, stale_after: float) -> bool:
     return age > stale_after
 
 
+#: errors of fsync on a directory that mean "not supported here", not "not written"
+_NO_DIR_FSYNC = (errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EBADF, errno.EISDIR)
+
+
 def fsync_dir(path: Path) -> None:
-    """Make a rename or new entry in ``path`` durable (no-op where directories cannot be opened)."""
+    """Make a rename or new entry in ``path`` durable.
+
+    A no-op where directories cannot be opened or fsynced (some platforms and FUSE mounts
+    answer EINVAL or ENOTSUP); any other error (EIO, ENOSPC, ...) is raised: the entry may not
+    be on disk, and the caller must not report it written.
+    """
     try:
         fd = os.open(path, os.O_RDONLY)
-    except OSError:
+    except (PermissionError, IsADirectoryError):
         return
     try:
         os.fsync(fd)
-    except OSError:
-        pass
+    except OSError as exc:
+        if exc.errno not in _NO_DIR_FSYNC:
+            raise
     finally:
         os.close(fd)
+
+
+def make_dir(path: Path, *, durable: bool = True) -> None:
+    """``mkdir -p path``; with ``durable``, each directory created is fsynced into its parent
+    (a new directory's entry is not on disk until its parent is)."""
+    path = Path(path)
+    missing = []
+    p = path
+    while not p.exists():
+        missing.append(p)
+        if p.parent == p:
+            break
+        p = p.parent
+    for d in reversed(missing):
+        try:
+            d.mkdir()
+        except FileExistsError:
+            continue
+        if durable:
+            fsync_dir(d.parent)
 
 
 def _write_file(path: Path, data: bytes, durable: bool) -> None:

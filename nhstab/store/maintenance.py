@@ -91,7 +91,7 @@ def _leftovers(store: Store) -> list[Path]:
             else:
                 continue
             try:
-                age = now - e.stat(follow_symlinks=False).st_mtime
+                age = now - _newest_mtime(e)
             except FileNotFoundError:
                 continue
             host, pid = owner if owner is not None else ("", -1)
@@ -100,6 +100,24 @@ def _leftovers(store: Store) -> list[Path]:
     if not _maintenance_live(store):  # else a compaction in progress owns its unpublished file
         out.extend(compaction.orphan_files(store.root))
     return out
+
+
+def _newest_mtime(entry: os.DirEntry) -> float:
+    """The latest modification time of a temporary entry and, for a directory, of what is in
+    it: a writer appending to a file inside its temporary segment directory leaves the
+    directory's own mtime old, yet is alive."""
+    newest = entry.stat(follow_symlinks=False).st_mtime
+    if entry.is_dir(follow_symlinks=False):
+        try:
+            with os.scandir(entry.path) as it:
+                for sub in it:
+                    try:
+                        newest = max(newest, sub.stat(follow_symlinks=False).st_mtime)
+                    except FileNotFoundError:
+                        continue
+        except (FileNotFoundError, NotADirectoryError):
+            pass
+    return newest
 
 
 def _maintenance_live(store: Store) -> bool:

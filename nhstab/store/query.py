@@ -22,6 +22,8 @@ from . import _fs
 from .errors import QueryError
 from .segments import MANIFEST, RECORDS, STORE_COLUMNS, TRAJECTORIES
 
+#: parsed index generations a reader keeps (the published ones: compaction keeps two)
+CACHE_GENERATIONS = 3
 INDEX_FORMAT = "nhstab-index"
 INDEX_VERSION = 1
 
@@ -121,20 +123,34 @@ def parse_index(path: Path) -> Index:
 
 
 class _IndexCache:
-    """Parsed index files by path (an index file never changes once published)."""
+    """Parsed index files by path (an index file never changes once published).
+
+    Holds only generations that are still published (at most :data:`CACHE_GENERATIONS`): an
+    index lists every segment it covers, so keeping each generation a long-lived reader ever
+    saw (a sweep's progress poller sees thousands) would grow memory with the square of the
+    number of segments.
+    """
 
     def __init__(self) -> None:
         self._cache: dict[Path, Index] = {}
 
+    def __len__(self) -> int:
+        return len(self._cache)
+
     def current(self, root: Path) -> Index | None:
-        for _, path in index_files(root):
+        published = index_files(root)
+        keep = {path for _, path in published[:CACHE_GENERATIONS]}
+        for path in [p for p in self._cache if p not in keep]:
+            del self._cache[path]
+        for _, path in published:
             idx = self._cache.get(path)
             if idx is None:
                 try:
                     idx = parse_index(path)
                 except (OSError, ValueError, KeyError, TypeError):
                     continue  # unreadable (verify reports it): fall back to the previous one
-                self._cache[path] = idx
+                if path in keep:
+                    self._cache[path] = idx
             if all(p.exists() for p in idx.file_paths()):
                 return idx
         return None

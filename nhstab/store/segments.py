@@ -315,9 +315,9 @@ class SegmentWriter:
         self.segment_id = new_segment_id()
         self.sweep_id = sweep_id
         self._segments_dir = Path(segments_dir)
-        self._segments_dir.mkdir(parents=True, exist_ok=True)
+        _fs.make_dir(self._segments_dir, durable=durable)
         self._tmp = self._segments_dir / _fs.tmp_name(self.segment_id)
-        self._tmp.mkdir()
+        self._tmp.mkdir()  # fsynced into segments/ when it is renamed into place
         self._row_group_rows = int(row_group_rows)
         self._durable = durable
         self._keep_recorded_at = _keep_recorded_at

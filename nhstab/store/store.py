@@ -132,7 +132,7 @@ class Store:
 
     def _ensure_layout(self) -> None:
         for sub in ("segments", "index", "sweeps", "claims", "locks"):
-            (self.root / sub).mkdir(parents=True, exist_ok=True)
+            _fs.make_dir(self.root / sub, durable=self.durable)
         marker = self.root / STORE_FILE
         if not marker.exists():
             body = json.dumps({"format": STORE_FORMAT, "version": STORE_VERSION}).encode()
