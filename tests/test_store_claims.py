@@ -228,3 +228,31 @@ def test_cli_gc_release_host(tmp_path, capsys):
     assert cli.run(["runs", "gc", "--store", str(store.root), "--release-older-than",
                     "-1"]) == 2
     assert "--release-older-than -1: must be >= 0" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_sweep_waiting_on_a_dead_hosts_claim_times_out_and_says_what_to_do(tmp_path, capsys):
+    from runner import cli
+    from runner.app import run_cli
+
+    def args(store):
+        return ["-m", "case=bs_ppr_1", "fidelity=thesis,chained", "sim.horizon=0.1",
+                f"store.root={store}", f"hydra.run.dir={tmp_path / 'out'}",
+                f"hydra.sweep.dir={tmp_path / 'multirun'}"]
+    assert run_cli(args(tmp_path / "first")) == 0  # only to learn the sweep's run ids
+    ids = sorted(Store(tmp_path / "first").query("SELECT run_id FROM runs")["run_id"])
+    store = Store(tmp_path / "res")
+    fake_claim(store, ids[0], "dead-node", pid=31337)  # a job scancel'ed on another node
+    capsys.readouterr()
+    t0 = time.monotonic()
+    assert run_cli([*args(store.root), "store.wait_timeout=0.5"]) == 1
+    assert time.monotonic() - t0 < 120
+    captured = capsys.readouterr()
+    err = captured.err
+    assert "gave up waiting after 0.5 s (store.wait_timeout) for 1 run(s)" in err
+    assert f"host dead-node pid 31337: 1 run(s) ({ids[0]})" in err
+    assert "--release-host dead-node" in err
+    assert "1 missing" in captured.out
+    assert cli.run(["runs", "gc", "--store", str(store.root), "--release-host", "dead-node"]) == 0
+    assert run_cli([*args(store.root), "store.wait_timeout=0.5"]) == 0
+    assert store.stored_status(ids) == {r: "ok" for r in ids}
