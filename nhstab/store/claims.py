@@ -297,7 +297,12 @@ class Heartbeat:
             pass  # the child died: the leases expire, which is what a dead holder's do
 
     def close(self) -> None:
-        """Stop refreshing (the child exits on end of input)."""
+        """Stop refreshing: the child exits when it reads the end of its input.
+
+        Not waited for (its interpreter may still be starting, ~tens of ms that a per-job
+        sweep would pay per job); :mod:`subprocess` reaps it later. It touches nothing after
+        the end of input, and only files that still hold our token before it.
+        """
         proc, self._proc = self._proc, None
         if proc is None:
             return
@@ -305,11 +310,7 @@ class Heartbeat:
             proc.stdin.close()
         except OSError:
             pass
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        proc.poll()
 
     def __enter__(self) -> Heartbeat:
         return self
