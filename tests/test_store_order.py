@@ -100,3 +100,44 @@ def test_gc_keeps_the_only_verified_copy(tmp_path):
     assert any("fail verification" in s for s in summary["left_alone"])
     assert len([d for d in (store.root / "segments").iterdir()
                 if not d.name.startswith(".")]) == 2
+
+
+def test_compaction_merges_small_segments_keeping_every_view(tmp_path, monkeypatch):
+    from nhstab.store import maintenance
+
+    monkeypatch.setattr(maintenance, "MERGE_AT", 40)
+    store = Store(tmp_path / "s", auto_compact=None)
+    ids = [f"{i:016x}" for i in range(40)]
+    for r in ids:  # one run per segment, as the basic sweeper writes
+        store.write_segment([{"run_id": r, "status": "failed", "message": "first", "k": 1}],
+                            pd.DataFrame({"run_id": [r] * 2, "t": [0.0, 0.1]}))
+    for r in ids[:10]:  # re-runs: the same runs again, later
+        store.write_segment([{"run_id": r, "status": "ok", "message": "second", "k": 2}],
+                            pd.DataFrame({"run_id": [r] * 3, "t": [0.0, 0.1, 0.2]}))
+    cols = "run_id, status, message, k, revision, recorded_at, has_trajectory, trajectory_rows"
+    before = store.query(f"SELECT {cols} FROM runs ORDER BY run_id")
+    traj = store.query("SELECT * FROM trajectories ORDER BY run_id, t")
+    info = store.compact()
+    assert info["merged_segments"] >= 40
+    assert len(store.snapshot().segments) <= 3
+    pd.testing.assert_frame_equal(store.query(f"SELECT {cols} FROM runs ORDER BY run_id"), before)
+    pd.testing.assert_frame_equal(store.query("SELECT * FROM trajectories ORDER BY run_id, t"),
+                                  traj)
+    assert store.stored_status(ids) == {r: ("ok" if i < 10 else "failed")
+                                        for i, r in enumerate(ids)}
+    assert store.stored_status(ids[:3]) == {r: "ok" for r in ids[:3]}
+    assert len(store.load_trajectory(ids[0])) == 3 and len(store.load_trajectory(ids[20])) == 2
+    assert store.verify() == []
+    reader = Store(store.root)  # without the index, the merged manifests alone order records
+    for f in (store.root / "index").iterdir():
+        f.rename(tmp_path / f.name)
+    assert reader.stored_status(ids) == store.stored_status(ids[:0]) | {
+        r: ("ok" if i < 10 else "failed") for i, r in enumerate(ids)}
+    pd.testing.assert_frame_equal(reader.query(f"SELECT {cols} FROM runs ORDER BY run_id"),
+                                  before)
+    for f in tmp_path.iterdir():
+        if f.name.startswith(("index-", "records-")):
+            f.rename(store.root / "index" / f.name)
+    store.gc()  # the superseded first records go; the views stay
+    pd.testing.assert_frame_equal(store.query(f"SELECT {cols} FROM runs ORDER BY run_id"), before)
+    assert store.verify() == []

@@ -432,6 +432,79 @@ def _rewrite_segment(store: Store, seg: str, live: list[str]) -> Path:
         raise
 
 
+#: compaction merges small segments once this many segment directories are visible
+MERGE_AT = 256
+#: a segment of at most this many runs is small; a merged segment holds up to MERGE_RUNS
+SMALL_RUNS, MERGE_RUNS = 256, 16384
+
+
+def merge_small_segments(store: Store) -> int:
+    """Merge small covered segments into larger ones (records and trajectories, every record
+    kept with its revision and recorded_at, so the views are unchanged but for ``segment``);
+    returns how many segments were merged away. Call with the maintenance lock held, after a
+    compaction (only segments the current generation covers are merged)."""
+    snap = store.snapshot()
+    if snap.index is None or len(snap.segments) < MERGE_AT:
+        return 0
+    groups: dict[tuple, list[tuple[str, dict]]] = {}
+    for seg in snap.segments:
+        if seg not in snap.index.segments:
+            continue
+        man = store._manifest(seg)
+        if man is None or len(man["run_ids"]) > SMALL_RUNS:
+            continue
+        d = store.root / "segments" / seg
+        schema = None
+        if man.get("trajectories") and (d / TRAJECTORIES).exists():
+            try:
+                schema = pq.read_schema(d / TRAJECTORIES).remove_metadata().to_string()
+            except (OSError, pa.ArrowException):
+                continue
+        groups.setdefault((man.get("sweep_id"), bool(man.get("trajectories")), schema),
+                          []).append((seg, man))
+    merged = 0
+    for (sweep_id, with_traj, _), members in groups.items():
+        batch: list[tuple[str, dict]] = []
+        seen: set[str] = set()
+        for seg, man in members + [(None, None)]:
+            ids = set(man["run_ids"]) if man is not None else set()
+            full = man is None or (sum(len(m["run_ids"]) for _, m in batch) + len(ids)
+                                   > MERGE_RUNS) or ids & seen
+            if full and len(batch) >= 2:
+                _merge(store, [s for s, _ in batch], sweep_id, with_traj)
+                merged += len(batch)
+            if full:
+                batch, seen = [], set()
+            if man is not None:
+                batch.append((seg, man))
+                seen |= ids
+    return merged
+
+
+def _merge(store: Store, segs: list[str], sweep_id, with_traj: bool) -> None:
+    w = SegmentWriter(store.root / "segments", sweep_id=sweep_id,
+                      row_group_rows=store.row_group_rows, durable=store.durable,
+                      _keep_recorded_at=True)
+    try:
+        for seg in segs:
+            src = store.root / "segments" / seg
+            rec = pq.read_table(src / RECORDS)
+            rec = rec.drop_columns([c for c in ("segment", "has_trajectory", "trajectory_rows")
+                                    if c in rec.column_names])
+            w._add_record_table(rec)
+            if with_traj:
+                w._traj_given = True
+                part = pq.read_table(src / TRAJECTORIES)
+                if part.num_rows:
+                    w._add_trajectories(part)
+        w.commit()
+    except BaseException:
+        w.abort()
+        raise
+    for seg in segs:  # the merged copy is visible: the originals go (readers retry)
+        _fs.remove_tree(store.root / "segments" / seg)
+
+
 def remove_leftovers(store: Store) -> int:
     """Remove the hidden temporary and trash entries of dead or timed-out writers (the part of
     :func:`gc` that never touches a published file); returns how many were removed.

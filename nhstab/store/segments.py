@@ -323,6 +323,7 @@ class SegmentWriter:
         self._keep_recorded_at = _keep_recorded_at
         #: ``revisions(run_ids) -> {run_id: highest stored revision}``, asked at commit time
         self._revisions = revisions
+        self._recorded_at_runs: list[int] | None = None
         self._record_tables: list[pa.Table] = []
         self._record_ids: dict[str, None] = {}
         self._traj_given = False
@@ -476,11 +477,10 @@ class SegmentWriter:
             # a gc rewrite keeps the original write time, so the copy orders like the original
             rec_at = records.column("recorded_at").cast(ts_type)
             records = records.drop_columns(["recorded_at"]).append_column("recorded_at", rec_at)
-            us = set(rec_at.cast(pa.int64()).to_pylist())
-            if len(us) != 1:
-                raise ValueError(f"a rewritten segment must come from one segment; got "
-                                 f"{len(us)} different recorded_at values")
-            recorded_at_us = us.pop()
+            per_run = rec_at.cast(pa.int64()).to_pylist()
+            recorded_at_us = max(per_run)
+            if len(set(per_run)) > 1:  # merged from several segments (compaction)
+                self._recorded_at_runs = per_run
         else:
             records = records.append_column("recorded_at", pa.array([now] * n, ts_type))
             recorded_at_us = records.column("recorded_at").cast(pa.int64())[0].as_py()
@@ -513,6 +513,8 @@ class SegmentWriter:
             "run_ids": ids,
             "statuses": records.column("status").to_pylist(),
             "revisions": records.column("revision").to_pylist(),
+            **({"recorded_at_us_runs": self._recorded_at_runs}
+               if self._recorded_at_runs is not None else {}),
             "files": files,
             "trajectories": self._traj_given,
             "trajectory_index": {

@@ -397,12 +397,14 @@ class Store:
                 continue  # unreadable manifest: readers skip the segment (verify reports it)
             pos = man["_pos"]
             us = int(man["recorded_at_us"])
+            per_run = man.get("recorded_at_us_runs")  # a segment merged by compaction
             revs = man.get("revisions") or [0] * len(man["run_ids"])
             hits = want.intersection(pos) if len(pos) > len(want) else (
                 r for r in pos if r in want)
             for r in hits:
                 k = pos[r]
-                offer(r, (query.latest_key(revs[k], us, seg), seg, man["statuses"][k]))
+                t = per_run[k] if per_run else us
+                offer(r, (query.latest_key(revs[k], t, seg), seg, man["statuses"][k]))
         return best
 
     def _revisions(self, ids: list[str]) -> dict[str, int]:
@@ -634,7 +636,11 @@ class Store:
             if not locked:
                 return {"changed": False, "skipped": "another process holds "
                         f"{self.root / 'locks' / 'maintenance.lock'}"}
-            return self._compact_locked()
+            info = self._compact_locked()
+            merged = maintenance.merge_small_segments(self)
+            if merged:
+                info = dict(self._compact_locked(), merged_segments=merged)
+            return info
 
     def verify(self, *, deep: bool = False) -> list[maintenance.Problem]:
         """Check every file of the store; an empty list means no problem was found.
