@@ -5,8 +5,8 @@ Subcommands (each takes ``--store DIR``, default ``./results``)::
     nhstab query "SQL" [--format table|csv|json|parquet] [-o FILE]
     nhstab runs list [--where SQL] [--limit N] [--format ...]
     nhstab runs show RUN_ID          (a unique prefix is enough)
-    nhstab runs verify [--deep]      (exit 1 when a problem is found)
-    nhstab runs gc
+    nhstab runs verify [--deep] [--repair]  (exit 1 when a problem is found)
+    nhstab runs gc [--release-host HOST] [--release-older-than SECONDS]
     nhstab compact
     nhstab report [--sweep ID] [--where SQL] [RUN_ID ...] [--group-by KEYS] [-o report.html]
     nhstab report --compare A B [--where SQL] [--group-by KEYS] [-o report.html]
@@ -16,8 +16,9 @@ Further subcommands plug in without touching this file's commands: a module list
 defines ``add_parser(subparsers, parents)``, which adds its subparser and sets
 ``func=callable(args) -> int`` as its default; modules that do not exist add nothing.
 
-Exit codes: 0 success, 1 the command found a problem (``runs verify``) or failed, 2 bad input
-(bad SQL, unknown run id, missing store).
+Exit codes: 0 success, 1 the command found a problem (``runs verify``) or failed (a store file
+that cannot be read, a store that cannot be written), 2 bad input (bad or non-read-only SQL,
+unknown run id, missing store). Every error is one line on stderr.
 """
 
 from __future__ import annotations
@@ -67,13 +68,13 @@ def _open_store(root: str, *, must_exist: bool = True):
 
 
 def _sql(store, sql: str):
-    import duckdb
+    """``store.query(sql)``; bad SQL is a :class:`CommandError` (a store fault propagates)."""
+    from nhstab.store import QueryError
 
     try:
         return store.query(sql)
-    except (duckdb.Error, ValueError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CommandError(f"query failed: {first}") from None
+    except QueryError as exc:
+        raise CommandError(f"query failed: {exc}") from None
 
 
 def _table(df) -> str:
@@ -185,12 +186,25 @@ def cmd_runs_show(args) -> int:
 
 def cmd_runs_verify(args) -> int:
     store = _open_store(args.store)
+    if args.repair:
+        summary = store.repair(deep=args.deep)
+        for q in summary["quarantined"]:
+            ids = q["run_ids"]
+            runs = (f" ({len(ids)} run(s): {', '.join(ids[:5])}{', ...' if len(ids) > 5 else ''})"
+                    if ids else "")
+            print(f"quarantined {q['from']} -> {q['path']}{runs}")
+        for item in summary["left_alone"]:
+            print(f"left alone: {item}")
+        if summary["runs"]:
+            print(f"{len(summary['runs'])} run(s) were in quarantined segments and are no "
+                  "longer stored: re-run their sweeps to run them again")
     problems = store.verify(deep=args.deep)
     for p in problems:
         print(p)
     if problems:
-        print(f"{len(problems)} problem(s) found in {store.root} (`nhstab runs gc` removes "
-              "leftovers and stale claims; corrupt segments need their runs re-run)")
+        print(f"{len(problems)} problem(s) found in {store.root} (`nhstab runs verify --repair` "
+              "moves corrupt segments aside; `nhstab runs gc` removes leftovers and stale "
+              "claims)")
         return 1
     n = int(_sql(store, "SELECT count(*) AS n FROM runs")["n"].iloc[0])
     print(f"store {store.root}: no problem found ({n} runs{', deep check' if args.deep else ''})")
@@ -199,7 +213,11 @@ def cmd_runs_verify(args) -> int:
 
 def cmd_runs_gc(args) -> int:
     store = _open_store(args.store)
-    summary = store.gc()
+    if args.release_older_than is not None and not args.release_older_than >= 0:
+        raise CommandError(f"--release-older-than {args.release_older_than:g}: must be >= 0 "
+                           "seconds")
+    summary = store.gc(release_host=args.release_host,
+                       release_older_than=args.release_older_than)
     left = summary.pop("left_alone", [])
     print("gc: " + ", ".join(
         f"{k.replace('_', ' ')} {v:.2f}" if isinstance(v, float) else f"{k.replace('_', ' ')} {v}"
@@ -324,9 +342,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = rsub.add_parser("verify", parents=[common], help="find incomplete or corrupt runs "
                         "(exit 1 if any)")
     p.add_argument("--deep", action="store_true", help="also decode every row group")
+    p.add_argument("--repair", action="store_true", help="move corrupt segments (and bad "
+                   "compaction files) into quarantine/, say which runs they held, then verify")
     p.set_defaults(func=cmd_runs_verify)
     p = rsub.add_parser("gc", parents=[common], help="remove leftovers of killed writers, stale "
                         "claims and superseded records")
+    p.add_argument("--release-host", metavar="HOST",
+                   help="also free every claim held under this host name (a job killed there "
+                        "by scancel, a time limit or preemption), whatever its lease")
+    p.add_argument("--release-older-than", type=float, metavar="SECONDS",
+                   help="also free claims whose last heartbeat is older than this")
     p.set_defaults(func=cmd_runs_gc)
 
     p = sub.add_parser("compact", parents=[common], help="merge run records into one file "
@@ -381,3 +406,11 @@ def run(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:  # queries and reports write nothing into the store
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # a store file that cannot be read, a store that cannot be written
+        from nhstab.store import fault_message
+
+        line = fault_message(exc)
+        if line is None:
+            raise
+        print(f"{PROG}: error: {line}", file=sys.stderr)
+        return 1

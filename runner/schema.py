@@ -116,10 +116,15 @@ IC_KINDS = {"fixed": FixedIC, "random_box": RandomBoxIC}
 
 @dataclass
 class StoreConfig:
-    """``store``: where runs go, and whether stored runs are run again."""
+    """``store``: where runs go, whether stored runs are run again, and how long claims last
+    (docs/store.md, "Concurrency: claims")."""
 
     root: str = "./results"
     rerun: bool = False
+    #: seconds a claim stays valid without a heartbeat (refreshed every lease / 4 while held)
+    lease: float = 600.0
+    #: seconds a sweep waits at its end for runs other processes hold (null: no limit)
+    wait_timeout: float | None = 3600.0
 
 
 @dataclass
@@ -207,6 +212,16 @@ def _integer(path: str, value: Any) -> int:
         return int(value)
     if not isinstance(value, int):
         raise ConfigError(f"{path} = {value!r}: expected an integer")
+    return _in_int_range(path, value)
+
+
+def _in_int_range(path: str, value: int) -> int:
+    """``value`` if the results store can hold it (a 64-bit signed integer)."""
+    from nhstab.store.segments import INT_MAX, INT_MIN
+
+    if not INT_MIN <= value <= INT_MAX:
+        raise ConfigError(f"{path} = {value!r}: out of range (integers must lie in "
+                          f"{INT_MIN}..{INT_MAX}, 64-bit)")
     return value
 
 
@@ -246,6 +261,8 @@ def _coerce(path: str, value: Any, typ: Any) -> Any:
 
 def plain(path: str, value: Any) -> Any:
     """``value`` as plain JSON-like data (tuples become lists); raise ConfigError otherwise."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        return _in_int_range(path, value)
     if value is None or isinstance(value, bool | int | float | str):
         return value
     if isinstance(value, list | tuple):

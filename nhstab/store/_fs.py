@@ -23,11 +23,20 @@ from pathlib import Path
 TMP_PREFIX = ".tmp_"
 TRASH_PREFIX = ".trash_"
 _HOST_RE = re.compile(r"[^A-Za-z0-9.-]")
+#: environment variable that overrides the host name the store records (docs/cluster.md)
+HOST_ENV = "NHSTAB_HOST"
 
 
 def hostname() -> str:
-    """This machine's name, with every character outside ``[A-Za-z0-9.-]`` replaced by ``-``."""
-    return _HOST_RE.sub("-", socket.gethostname()) or "unknown-host"
+    """The name this process writes into claims and temporary names: ``$NHSTAB_HOST`` if set,
+    else the machine's name; every character outside ``[A-Za-z0-9.-]`` replaced by ``-``.
+
+    Processes with the same name judge each other's claims by process id (dead pid: stale at
+    once); processes with different names only by the lease. Give workers that share a machine
+    but not a process namespace (containers, tests posing as other hosts) distinct names.
+    """
+    name = os.environ.get(HOST_ENV) or socket.gethostname()
+    return _HOST_RE.sub("-", name) or "unknown-host"
 
 
 def owner_tag() -> str:
@@ -95,18 +104,48 @@ def is_stale(host: str, pid: int, age: float, stale_after: float) -> bool:
     return age > stale_after
 
 
+#: errors of fsync on a directory that mean "not supported here", not "not written"
+_NO_DIR_FSYNC = (errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EBADF, errno.EISDIR)
+
+
 def fsync_dir(path: Path) -> None:
-    """Make a rename or new entry in ``path`` durable (no-op where directories cannot be opened)."""
+    """Make a rename or new entry in ``path`` durable.
+
+    A no-op where directories cannot be opened or fsynced (some platforms and FUSE mounts
+    answer EINVAL or ENOTSUP); any other error (EIO, ENOSPC, ...) is raised: the entry may not
+    be on disk, and the caller must not report it written.
+    """
     try:
         fd = os.open(path, os.O_RDONLY)
-    except OSError:
+    except (PermissionError, IsADirectoryError):
         return
     try:
         os.fsync(fd)
-    except OSError:
-        pass
+    except OSError as exc:
+        if exc.errno not in _NO_DIR_FSYNC:
+            raise
     finally:
         os.close(fd)
+
+
+def make_dir(path: Path, *, durable: bool = True) -> None:
+    """``mkdir -p path``; with ``durable``, each directory created is fsynced into its parent
+    (a new directory's entry is not on disk until its parent is)."""
+    path = Path(path)
+    missing = []
+    p = path
+    while not p.exists():
+        missing.append(p)
+        if p.parent == p:
+            break
+        p = p.parent
+    for d in reversed(missing):
+        try:
+            d.mkdir()
+        except FileExistsError:
+            continue
+        if durable:
+            fsync_dir(d.parent)
 
 
 def _write_file(path: Path, data: bytes, durable: bool) -> None:
@@ -149,7 +188,7 @@ def link_bytes_exclusive(path: Path, data: bytes, *, durable: bool = True) -> bo
             if exc.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.ENOSYS,
                                  errno.EXDEV, errno.EMLINK):
                 raise
-            if path.exists() or not create_exclusive(path.with_name(path.name + ".excl"), b""):
+            if path.exists() or not create_exclusive(excl_marker(path), data):
                 return False
             os.replace(tmp, path)
     finally:
@@ -157,6 +196,12 @@ def link_bytes_exclusive(path: Path, data: bytes, *, durable: bool = True) -> bo
     if durable:
         fsync_dir(path.parent)
     return True
+
+
+def excl_marker(path: Path) -> Path:
+    """The ``O_EXCL`` marker :func:`link_bytes_exclusive` uses beside ``path`` where hard links
+    are not supported; whoever deletes ``path`` deletes it too."""
+    return path.with_name(path.name + ".excl")
 
 
 def create_exclusive(path: Path, data: bytes) -> bool:

@@ -15,7 +15,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from . import _fs, claims, compaction
-from .query import LATEST_ORDER, index_files, list_segments, parse_index
+from .query import LATEST_ORDER, index_files, list_segments, parse_index, records_sql
 from .segments import MANIFEST, RECORDS, TRAJECTORIES, SegmentWriter, read_manifest
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -91,7 +91,7 @@ def _leftovers(store: Store) -> list[Path]:
             else:
                 continue
             try:
-                age = now - e.stat(follow_symlinks=False).st_mtime
+                age = now - _newest_mtime(e)
             except FileNotFoundError:
                 continue
             host, pid = owner if owner is not None else ("", -1)
@@ -102,9 +102,27 @@ def _leftovers(store: Store) -> list[Path]:
     return out
 
 
+def _newest_mtime(entry: os.DirEntry) -> float:
+    """The latest modification time of a temporary entry and, for a directory, of what is in
+    it: a writer appending to a file inside its temporary segment directory leaves the
+    directory's own mtime old, yet is alive."""
+    newest = entry.stat(follow_symlinks=False).st_mtime
+    if entry.is_dir(follow_symlinks=False):
+        try:
+            with os.scandir(entry.path) as it:
+                for sub in it:
+                    try:
+                        newest = max(newest, sub.stat(follow_symlinks=False).st_mtime)
+                    except FileNotFoundError:
+                        continue
+        except (FileNotFoundError, NotADirectoryError):
+            pass
+    return newest
+
+
 def _maintenance_live(store: Store) -> bool:
     info, age = claims.holder(store.root / "locks" / "maintenance.lock")
-    return age is not None and not claims.stale_holder(info, age, store.stale_after)
+    return age is not None and not claims.stale_holder(info, age, store.lease)
 
 
 def _check_file(store: Store, path: Path, entry: dict, problems: list, run_ids=()) -> bool:
@@ -144,17 +162,41 @@ def _open_parquet(store: Store, path: Path, problems: list, run_ids, deep: bool)
 
 def verify_segment(store: Store, seg_dir: Path, deep: bool = False) -> list[Problem]:
     """Check one visible segment against its manifest."""
-    problems: list[Problem] = []
     rel = _rel(store, seg_dir)
     if not (seg_dir / MANIFEST).exists():
-        problems.append(Problem("no_manifest", rel,
-                                "segment directory without manifest.json; readers ignore it"))
-        return problems
+        return [Problem("no_manifest", rel,
+                        "segment directory without manifest.json; readers ignore it")]
     try:
         man = read_manifest(seg_dir)
     except (OSError, ValueError) as exc:
-        problems.append(Problem("bad_manifest", rel, str(exc)))
-        return problems
+        return [Problem("bad_manifest", rel, str(exc), _record_ids(seg_dir))]
+    try:
+        return _verify_segment(store, seg_dir, man, deep)
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
+        # a manifest of the right format whose entries have the wrong shape
+        what = f"key {exc.args[0]!r} missing" if isinstance(exc, KeyError) else str(exc)
+        return [Problem("bad_manifest", rel, f"{seg_dir / MANIFEST}: {what}",
+                        _record_ids(seg_dir))]
+
+
+def _record_ids(seg_dir: Path) -> tuple[str, ...]:
+    """The run ids a segment holds, from its manifest or else its records file; () if neither
+    can be read."""
+    try:
+        ids = read_manifest(seg_dir)["run_ids"]
+        if isinstance(ids, list) and all(isinstance(r, str) for r in ids):
+            return tuple(ids)
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    try:
+        return tuple(pq.read_table(seg_dir / RECORDS, columns=["run_id"]).column(0).to_pylist())
+    except (OSError, pa.ArrowException, KeyError):
+        return ()
+
+
+def _verify_segment(store: Store, seg_dir: Path, man: dict, deep: bool) -> list[Problem]:
+    problems: list[Problem] = []
+    rel = _rel(store, seg_dir)
     ids = list(man["run_ids"])
     files = man["files"]
     if RECORDS not in files:
@@ -248,17 +290,10 @@ def verify_index(store: Store) -> list[Problem]:
 def stale_claims(store: Store) -> list[Path]:
     """Claim, takeover and lock files whose holders are stale."""
     out = []
-    for d in (store.root / "claims", store.root / "locks"):
-        try:
-            entries = list(os.scandir(d))
-        except FileNotFoundError:
-            continue
-        for e in entries:
-            if e.name.startswith("."):
-                continue
-            info, age = claims.holder(Path(e.path))
-            if age is not None and claims.stale_holder(info, age, store.stale_after):
-                out.append(Path(e.path))
+    for p in claim_files(store):
+        info, age = claims.holder(p)
+        if age is not None and claims.stale_holder(info, age, store.lease):
+            out.append(p)
     return out
 
 
@@ -277,25 +312,96 @@ def verify(store: Store, deep: bool = False) -> list[Problem]:
     return problems
 
 
-def _superseded(store: Store, segs: list[str]) -> dict[str, tuple[list[str], list[str]]]:
-    """Per segment: (run ids whose record there is the latest, run ids superseded elsewhere)."""
+#: problems that make a segment unreadable or untrustworthy: repair moves it to quarantine/
+QUARANTINE_KINDS = frozenset({
+    "bad_manifest", "missing_file", "size_mismatch", "checksum_mismatch", "unreadable_parquet",
+    "row_count_mismatch", "run_ids_mismatch", "missing_trajectory",
+    "trajectory_index_mismatch",
+})
+QUARANTINE = "quarantine"
+
+
+def _quarantine_dest(store: Store, name: str) -> Path:
+    qdir = store.root / QUARANTINE
+    qdir.mkdir(exist_ok=True)
+    dest = qdir / name
+    k = 1
+    while dest.exists():
+        dest = qdir / f"{name}.{k}"
+        k += 1
+    return dest
+
+
+def repair(store: Store, deep: bool = False) -> dict:
+    """See :meth:`nhstab.store.Store.repair`."""
+    summary: dict = {"quarantined": [], "runs": [], "left_alone": []}
+    with store._maintenance_lock() as locked:
+        if not locked:
+            summary["left_alone"].append("another process holds the maintenance lock; try "
+                                         "again when its compaction or gc has finished")
+            return summary
+        problems = verify(store, deep)
+        bad_segs: dict[str, set[str]] = {}
+        bad_gens: set[int] = set()
+        for prob in problems:
+            parts = Path(prob.path).parts
+            if prob.kind in QUARANTINE_KINDS and len(parts) >= 2 and parts[0] == "segments":
+                bad_segs.setdefault(parts[1], set()).update(prob.run_ids)
+            elif parts and parts[0] == "index" and prob.kind != "temp_leftover":
+                name = parts[-1]
+                digits = "".join(ch for ch in name if ch.isdigit())
+                if digits:
+                    bad_gens.add(int(digits))
+        for seg, ids in sorted(bad_segs.items()):
+            src = store.root / "segments" / seg
+            held = sorted(set(_record_ids(src)) | ids)
+            dest = _quarantine_dest(store, seg)
+            os.rename(src, dest)  # one atomic step out of every reader's view
+            summary["quarantined"].append({"path": _rel(store, dest), "from": f"segments/{seg}",
+                                           "run_ids": held})
+            summary["runs"].extend(held)
+        for gen in sorted(bad_gens):  # compacted files are derived: rebuilt from segments
+            for name in (compaction._index_name(gen), compaction._records_name(gen)):
+                src = store.root / "index" / name
+                if src.exists():
+                    dest = _quarantine_dest(store, name)
+                    os.rename(src, dest)
+                    summary["quarantined"].append({"path": _rel(store, dest),
+                                                   "from": f"index/{name}", "run_ids": []})
+        if bad_segs or bad_gens:
+            summary["compaction"] = store._compact_locked()
+    summary["temp_removed"] = remove_leftovers(store)
+    judge = release_judge(store)
+    summary["claims_removed"] = sum(claims.release_matching(p, judge)
+                                    for p in stale_claims(store))
+    summary["runs"] = sorted(set(summary["runs"]))
+    return summary
+
+
+def _superseded(store: Store, segs: list[str]
+                ) -> dict[str, tuple[list[str], list[str], set[str]]]:
+    """Per segment with superseded records: (run ids whose record there is the latest, run ids
+    superseded elsewhere, the segments holding their latest records)."""
     files = [store.root / "segments" / s / RECORDS for s in segs]
     if not files:
         return {}
-    from .query import _sql_list
-
     con = duckdb.connect(":memory:")
     try:
+        win = f"OVER (PARTITION BY run_id ORDER BY {LATEST_ORDER})"
         rows = con.execute(
-            f"SELECT segment, run_id, row_number() OVER (PARTITION BY run_id ORDER BY "
-            f"{LATEST_ORDER}) AS rn FROM read_parquet({_sql_list(files)}, union_by_name = true)"
+            f"SELECT segment, run_id, row_number() {win} AS rn, first_value(segment) {win} "
+            f"FROM ({records_sql(files)})"
         ).fetchall()
     finally:
         con.close()
-    out: dict[str, tuple[list[str], list[str]]] = {}
-    for seg, rid, rn in rows:
-        live, dead = out.setdefault(seg, ([], []))
-        (live if rn == 1 else dead).append(rid)
+    out: dict[str, tuple[list[str], list[str], set[str]]] = {}
+    for seg, rid, rn, winner in rows:
+        live, dead, winners = out.setdefault(seg, ([], [], set()))
+        if rn == 1:
+            live.append(rid)
+        else:
+            dead.append(rid)
+            winners.add(winner)
     return {s: v for s, v in out.items() if v[1]}
 
 
@@ -326,6 +432,79 @@ def _rewrite_segment(store: Store, seg: str, live: list[str]) -> Path:
         raise
 
 
+#: compaction merges small segments once this many segment directories are visible
+MERGE_AT = 256
+#: a segment of at most this many runs is small; a merged segment holds up to MERGE_RUNS
+SMALL_RUNS, MERGE_RUNS = 256, 16384
+
+
+def merge_small_segments(store: Store) -> int:
+    """Merge small covered segments into larger ones (records and trajectories, every record
+    kept with its revision and recorded_at, so the views are unchanged but for ``segment``);
+    returns how many segments were merged away. Call with the maintenance lock held, after a
+    compaction (only segments the current generation covers are merged)."""
+    snap = store.snapshot()
+    if snap.index is None or len(snap.segments) < MERGE_AT:
+        return 0
+    groups: dict[tuple, list[tuple[str, dict]]] = {}
+    for seg in snap.segments:
+        if seg not in snap.index.segments:
+            continue
+        man = store._manifest(seg)
+        if man is None or len(man["run_ids"]) > SMALL_RUNS:
+            continue
+        d = store.root / "segments" / seg
+        schema = None
+        if man.get("trajectories") and (d / TRAJECTORIES).exists():
+            try:
+                schema = pq.read_schema(d / TRAJECTORIES).remove_metadata().to_string()
+            except (OSError, pa.ArrowException):
+                continue
+        groups.setdefault((man.get("sweep_id"), bool(man.get("trajectories")), schema),
+                          []).append((seg, man))
+    merged = 0
+    for (sweep_id, with_traj, _), members in groups.items():
+        batch: list[tuple[str, dict]] = []
+        seen: set[str] = set()
+        for seg, man in members + [(None, None)]:
+            ids = set(man["run_ids"]) if man is not None else set()
+            full = man is None or (sum(len(m["run_ids"]) for _, m in batch) + len(ids)
+                                   > MERGE_RUNS) or ids & seen
+            if full and len(batch) >= 2:
+                _merge(store, [s for s, _ in batch], sweep_id, with_traj)
+                merged += len(batch)
+            if full:
+                batch, seen = [], set()
+            if man is not None:
+                batch.append((seg, man))
+                seen |= ids
+    return merged
+
+
+def _merge(store: Store, segs: list[str], sweep_id, with_traj: bool) -> None:
+    w = SegmentWriter(store.root / "segments", sweep_id=sweep_id,
+                      row_group_rows=store.row_group_rows, durable=store.durable,
+                      _keep_recorded_at=True)
+    try:
+        for seg in segs:
+            src = store.root / "segments" / seg
+            rec = pq.read_table(src / RECORDS)
+            rec = rec.drop_columns([c for c in ("segment", "has_trajectory", "trajectory_rows")
+                                    if c in rec.column_names])
+            w._add_record_table(rec)
+            if with_traj:
+                w._traj_given = True
+                part = pq.read_table(src / TRAJECTORIES)
+                if part.num_rows:
+                    w._add_trajectories(part)
+        w.commit()
+    except BaseException:
+        w.abort()
+        raise
+    for seg in segs:  # the merged copy is visible: the originals go (readers retry)
+        _fs.remove_tree(store.root / "segments" / seg)
+
+
 def remove_leftovers(store: Store) -> int:
     """Remove the hidden temporary and trash entries of dead or timed-out writers (the part of
     :func:`gc` that never touches a published file); returns how many were removed.
@@ -346,13 +525,47 @@ def remove_leftovers(store: Store) -> int:
     return n
 
 
-def gc(store: Store) -> dict:
+def release_judge(store: Store, host: str | None = None, older_than: float | None = None):
+    """The rule ``gc`` removes a claim by: stale, or held by ``host`` (except by a live
+    process of this host under this name), or untouched for more than ``older_than`` s."""
+    me = _fs.hostname()
+
+    def judge(info: dict | None, age: float) -> bool:
+        if claims.stale_holder(info, age, store.lease):
+            return True
+        if older_than is not None and age > older_than:
+            return True
+        if host is not None and info is not None and str(info.get("host")) == host:
+            try:
+                pid = int(info.get("pid", -1))
+            except (TypeError, ValueError):
+                pid = -1
+            return not (host == me and (pid == os.getpid() or _fs.pid_alive(pid)))
+        return False
+    return judge
+
+
+def claim_files(store: Store) -> list[Path]:
+    """Every claim, takeover and lock file (not hidden temporary names)."""
+    out = []
+    for d in (store.root / "claims", store.root / "locks"):
+        try:
+            entries = list(os.scandir(d))
+        except FileNotFoundError:
+            continue
+        out.extend(Path(e.path) for e in entries if not e.name.startswith("."))
+    return out
+
+
+def gc(store: Store, *, release_host: str | None = None,
+       release_older_than: float | None = None) -> dict:
     """See :meth:`nhstab.store.Store.gc`."""
     t0 = time.perf_counter()
     summary = {"temp_removed": 0, "claims_removed": 0, "segments_removed": 0,
                "segments_rewritten": 0, "records_removed": 0, "left_alone": []}
-    for p in stale_claims(store):
-        if claims.remove_stale(p, store.stale_after):
+    judge = release_judge(store, release_host, release_older_than)
+    for p in claim_files(store):
+        if claims.release_matching(p, judge):
             summary["claims_removed"] += 1
     summary["temp_removed"] += remove_leftovers(store)
     segs = [s for s in list_segments(store.root)
@@ -371,7 +584,17 @@ def gc(store: Store) -> dict:
                 p.unlink(missing_ok=True)
                 summary["temp_removed"] += 1
             changed = False
-            for seg, (live, dead) in sorted(_superseded(store, segs).items()):
+            sound: dict[str, bool] = {}
+            for seg, (live, dead, winners) in sorted(_superseded(store, segs).items()):
+                for w in winners - set(sound):
+                    sound[w] = not verify_segment(store, store.root / "segments" / w)
+                bad = sorted(w for w in winners if not sound[w])
+                if bad:  # never drop a verified copy for one that fails verification
+                    summary["left_alone"].append(
+                        f"segments/{seg}: {len(dead)} superseded record(s) kept, their newer "
+                        f"records in {', '.join('segments/' + b for b in bad)} fail "
+                        "verification (`nhstab runs verify`)")
+                    continue
                 if live:
                     _rewrite_segment(store, seg, live)
                     summary["segments_rewritten"] += 1

@@ -27,7 +27,8 @@ from . import _fs
 
 __all__ = [
     "STATUSES", "FINAL_STATUSES", "STORE_COLUMNS", "RESERVED_COLUMNS", "SegmentWriter",
-    "MANIFEST", "RECORDS", "TRAJECTORIES", "check_run_id", "read_manifest",
+    "MANIFEST", "RECORDS", "TRAJECTORIES", "check_run_id", "read_manifest", "INT_MIN",
+    "INT_MAX", "storable",
 ]
 
 #: every status a run record may carry
@@ -42,7 +43,7 @@ SEGMENT_FORMAT = "nhstab-segment"
 SEGMENT_VERSION = 1
 
 #: columns the store adds to every record (a record given to the store must not carry them)
-RESERVED_COLUMNS = ("segment", "recorded_at", "has_trajectory", "trajectory_rows")
+RESERVED_COLUMNS = ("segment", "recorded_at", "revision", "has_trajectory", "trajectory_rows")
 #: the columns of the ``runs`` view that the store defines, with their Arrow types
 STORE_COLUMNS: dict[str, pa.DataType] = {
     "run_id": pa.string(),
@@ -53,9 +54,14 @@ STORE_COLUMNS: dict[str, pa.DataType] = {
     "sweep_id": pa.string(),
     "segment": pa.string(),
     "recorded_at": pa.timestamp("us", tz="UTC"),
+    #: per run, 1 + the highest revision stored before this record (docs/store.md, "Dedupe")
+    "revision": pa.int64(),
     "has_trajectory": pa.bool_(),
     "trajectory_rows": pa.int64(),
 }
+
+#: the integers a record column can hold (Parquet INT64); larger ones cannot be stored
+INT_MIN, INT_MAX = -(2**63), 2**63 - 1
 
 _RUN_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 _SCALARS = (str, bool, int, float, _dt.datetime, _dt.date)
@@ -72,11 +78,25 @@ def check_run_id(value: Any, where: str = "run_id") -> str:
     return value
 
 
+def storable(value: Any) -> bool:
+    """Whether ``value`` can be a record column's value on its own (a scalar; an integer in
+    ``INT_MIN..INT_MAX``)."""
+    if isinstance(value, np.generic) and value.ndim == 0:
+        value = value.item()
+    if isinstance(value, int) and not isinstance(value, bool):
+        return INT_MIN <= value <= INT_MAX
+    return value is None or isinstance(value, _SCALARS)
+
+
 def _scalar(value: Any, key: str, rid: str) -> Any:
+    if isinstance(value, np.generic) and value.ndim == 0:
+        value = value.item()
+    if isinstance(value, int) and not isinstance(value, bool) and not (
+            INT_MIN <= value <= INT_MAX):
+        raise ValueError(f"record {rid!r}: column {key!r} = {value!r} is outside the 64-bit "
+                         f"integer range a store column holds ({INT_MIN}..{INT_MAX})")
     if value is None or isinstance(value, _SCALARS):
         return value
-    if isinstance(value, np.generic) and value.ndim == 0:
-        return value.item()
     raise ValueError(
         f"record {rid!r}: column {key!r} = {value!r} is not a scalar (records are flat dicts of "
         "str, int, float, bool, datetime or None; serialize nested values, e.g. as JSON)"
@@ -134,12 +154,72 @@ def _records_table(records: list[Mapping], sweep_id: str | None) -> pa.Table:
         try:
             arrays[key] = pa.array(values, type=want) if want is not None else pa.array(values)
         except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, OverflowError) as exc:
+            for rid, v in zip(columns["run_id"], values, strict=True):
+                try:
+                    pa.array([v], type=want) if want is not None else pa.array([v])
+                except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, OverflowError) as one:
+                    raise ValueError(f"record {rid!r}: column {key!r} = {v!r} cannot be "
+                                     f"stored ({one})") from None
             kinds = sorted({type(v).__name__ for v in values if v is not None})
             raise ValueError(
                 f"column {key!r} mixes value types {kinds} across records ({exc}); give it one "
                 "type in every record of a segment"
             ) from None
     return pa.table(arrays)
+
+
+def salvage_records(records: list[Mapping], sweep_id: str | None
+                    ) -> tuple[list[list[dict]], dict[str, str]]:
+    """Split records that cannot be stored together into storable groups.
+
+    Returns ``(groups, failed)``: each group converts into one segment; ``failed`` maps the run
+    id of every record that cannot be stored even alone to the reason, and such a record is
+    replaced (in a group) by a ``failed`` record that keeps its storable columns and says why.
+    Records that only conflict with each other (a column of another type in another record) go
+    into groups of their own. Records without a valid run id are dropped (they cannot be
+    named).
+    """
+    good, failed = [], {}
+    for rec in records:
+        try:
+            _records_table([rec], sweep_id)
+            good.append(dict(rec))
+        except ValueError as exc:
+            rid = rec.get("run_id") if isinstance(rec, Mapping) else None
+            try:
+                check_run_id(rid)
+            except ValueError:
+                continue
+            failed[rid] = str(exc)
+            keep = {k: v for k, v in rec.items() if isinstance(k, str) and storable(v)
+                    and k not in RESERVED_COLUMNS and not isinstance(v, (_dt.datetime,
+                                                                         _dt.date))}
+            why = f"the record could not be stored as given: {exc}"
+            if rec.get("status") == "failed" and isinstance(rec.get("message"), str):
+                why = f"{rec['message']} ({why})"  # the run's own failure comes first
+            keep.update(run_id=rid, status="failed", message=why)
+            if not isinstance(keep.get("traceback"), str):
+                keep["traceback"] = None
+            for k in ("config", "sweep_id"):
+                if k in keep and not isinstance(keep[k], str):
+                    keep.pop(k)
+            good.append(keep)
+    try:
+        _records_table(good, sweep_id)
+        return ([good] if good else []), failed
+    except ValueError:
+        groups: list[list[dict]] = []
+        for rec in good:  # rare: records of one batch disagree on a column's type
+            for g in groups:
+                try:
+                    _records_table([*g, rec], sweep_id)
+                except ValueError:
+                    continue
+                g.append(rec)
+                break
+            else:
+                groups.append([rec])
+        return groups, failed
 
 
 def _as_table(obj: Any) -> pa.Table:
@@ -227,7 +307,7 @@ class SegmentWriter:
 
     def __init__(self, segments_dir: Path, *, sweep_id: str | None = None,
                  row_group_rows: int = 8192, durable: bool = True,
-                 _keep_recorded_at: bool = False):
+                 revisions=None, _keep_recorded_at: bool = False):
         if sweep_id is not None and not isinstance(sweep_id, str):
             raise ValueError(f"sweep_id must be a str or None, got {sweep_id!r}")
         if int(row_group_rows) < 1:
@@ -235,12 +315,15 @@ class SegmentWriter:
         self.segment_id = new_segment_id()
         self.sweep_id = sweep_id
         self._segments_dir = Path(segments_dir)
-        self._segments_dir.mkdir(parents=True, exist_ok=True)
+        _fs.make_dir(self._segments_dir, durable=durable)
         self._tmp = self._segments_dir / _fs.tmp_name(self.segment_id)
-        self._tmp.mkdir()
+        self._tmp.mkdir()  # fsynced into segments/ when it is renamed into place
         self._row_group_rows = int(row_group_rows)
         self._durable = durable
         self._keep_recorded_at = _keep_recorded_at
+        #: ``revisions(run_ids) -> {run_id: highest stored revision}``, asked at commit time
+        self._revisions = revisions
+        self._recorded_at_runs: list[int] | None = None
         self._record_tables: list[pa.Table] = []
         self._record_ids: dict[str, None] = {}
         self._traj_given = False
@@ -394,14 +477,23 @@ class SegmentWriter:
             # a gc rewrite keeps the original write time, so the copy orders like the original
             rec_at = records.column("recorded_at").cast(ts_type)
             records = records.drop_columns(["recorded_at"]).append_column("recorded_at", rec_at)
-            us = set(rec_at.cast(pa.int64()).to_pylist())
-            if len(us) != 1:
-                raise ValueError(f"a rewritten segment must come from one segment; got "
-                                 f"{len(us)} different recorded_at values")
-            recorded_at_us = us.pop()
+            per_run = rec_at.cast(pa.int64()).to_pylist()
+            recorded_at_us = max(per_run)
+            if len(set(per_run)) > 1:  # merged from several segments (compaction)
+                self._recorded_at_runs = per_run
         else:
             records = records.append_column("recorded_at", pa.array([now] * n, ts_type))
             recorded_at_us = records.column("recorded_at").cast(pa.int64())[0].as_py()
+        if self._keep_recorded_at:  # a gc rewrite keeps the order of the original too
+            rev = (records.column("revision").cast(pa.int64())
+                   if "revision" in records.column_names else pa.nulls(n, pa.int64()))
+            if "revision" in records.column_names:
+                records = records.drop_columns(["revision"])
+        else:
+            # asked as late as possible: after every earlier writer of these runs published
+            seen = self._revisions(ids) if self._revisions is not None else {}
+            rev = pa.array([int(seen.get(r, 0)) + 1 for r in ids], pa.int64())
+        records = records.append_column("revision", rev)
         records = records.append_column("has_trajectory", pa.array([r > 0 for r in rows]))
         records = records.append_column("trajectory_rows", pa.array(rows, pa.int64()))
         rec_tmp = self._tmp / _fs.tmp_name(RECORDS)
@@ -420,6 +512,9 @@ class SegmentWriter:
             "n_runs": n,
             "run_ids": ids,
             "statuses": records.column("status").to_pylist(),
+            "revisions": records.column("revision").to_pylist(),
+            **({"recorded_at_us_runs": self._recorded_at_runs}
+               if self._recorded_at_runs is not None else {}),
             "files": files,
             "trajectories": self._traj_given,
             "trajectory_index": {

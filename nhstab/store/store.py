@@ -13,19 +13,23 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
+import duckdb
 import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from . import _fs, claims, compaction, maintenance, query
+from .errors import QueryError, StoreFault
 from .segments import (
     FINAL_STATUSES,
     TRAJECTORIES,
     SegmentWriter,
+    _as_table,
     check_run_id,
     iter_chunks,
     read_manifest,
+    salvage_records,
 )
 
 __all__ = ["Store"]
@@ -37,6 +41,8 @@ _SWEEP_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._=+-]{0,199}$")
 _RETRIES = 5
 #: the manifest cache is cleared when it holds more run ids than this (bounds its memory)
 _MANIFEST_CACHE_RUNS = 2_000_000
+#: default lease of claims and locks, seconds (a heartbeat refreshes them every quarter)
+DEFAULT_LEASE = 600.0
 #: up to this many ids are looked up in a compacted file by row-group statistics, more by a scan
 _FEW = 8
 
@@ -51,9 +57,16 @@ class Store:
         created with its layout on the first write. Nothing but atomic ``rename``, ``link`` and
         ``O_CREAT | O_EXCL`` is relied on; no ``fcntl`` locks, no SQLite.
     stale_after
-        Seconds after which a claim, lock or temporary entry of a process on another host (or
-        whose liveness cannot be checked) counts as abandoned. Must exceed the longest time a
-        sweep holds a claim without :meth:`Claimed.refresh`.
+        Seconds after which a temporary entry of a writer on another host (or whose liveness
+        cannot be checked) counts as abandoned. Must exceed the longest time one segment takes
+        to write.
+    lease
+        Seconds a claim or lock of a process on another host stays valid without a heartbeat.
+        Claims taken by :meth:`claim` and the maintenance lock are refreshed every
+        ``lease / 4`` seconds while held (:class:`~nhstab.store.claims.Heartbeat`), so a
+        batch may run longer than the lease; the claims of a host that dies expire ``lease``
+        seconds after its last heartbeat (``nhstab runs gc --release-host`` frees them at
+        once).
     row_group_rows
         Target rows per trajectory row group (whole runs per group); ``load_trajectory``
         decodes one row group.
@@ -73,11 +86,14 @@ class Store:
     """
 
     def __init__(self, root: str | os.PathLike, *, stale_after: float = 6 * 3600.0,
-                 row_group_rows: int = 8192, durable: bool = True,
-                 auto_compact: int | None = 64):
+                 lease: float = DEFAULT_LEASE, row_group_rows: int = 8192,
+                 durable: bool = True, auto_compact: int | None = 64):
         self.root = Path(root).expanduser().absolute()
         if not (float(stale_after) > 0):
             raise ValueError(f"stale_after must be > 0 seconds, got {stale_after!r}")
+        if not (float(lease) > 0):
+            raise ValueError(f"lease must be > 0 seconds, got {lease!r}")
+        self.lease = float(lease)
         if int(row_group_rows) < 1:
             raise ValueError(f"row_group_rows must be >= 1, got {row_group_rows!r}")
         self.stale_after = float(stale_after)
@@ -91,6 +107,13 @@ class Store:
         self._manifest_runs = 0
         self._traj_meta: dict[tuple, Any] = {}
         self._check_format()
+
+    @classmethod
+    def from_settings(cls, settings) -> Store:
+        """A store from the runner's plain ``store`` settings (a mapping with ``root`` and
+        optionally ``lease``, seconds; other keys are the runner's)."""
+        lease = settings.get("lease")
+        return cls(settings["root"], lease=DEFAULT_LEASE if lease is None else float(lease))
 
     def __repr__(self) -> str:
         return f"Store({str(self.root)!r})"
@@ -109,7 +132,7 @@ class Store:
 
     def _ensure_layout(self) -> None:
         for sub in ("segments", "index", "sweeps", "claims", "locks"):
-            (self.root / sub).mkdir(parents=True, exist_ok=True)
+            _fs.make_dir(self.root / sub, durable=self.durable)
         marker = self.root / STORE_FILE
         if not marker.exists():
             body = json.dumps({"format": STORE_FORMAT, "version": STORE_VERSION}).encode()
@@ -127,7 +150,8 @@ class Store:
             self._check_sweep_id(sweep_id)
         self._ensure_layout()
         return SegmentWriter(self.root / "segments", sweep_id=sweep_id,
-                             row_group_rows=self.row_group_rows, durable=self.durable)
+                             row_group_rows=self.row_group_rows, durable=self.durable,
+                             revisions=self._revisions)
 
     def write_segment(self, records: list[dict], trajectories: Any = None, *,
                       sweep_id: str | None = None) -> Path:
@@ -170,6 +194,51 @@ class Store:
         self.maybe_compact()
         return path
 
+    def write_salvaging(self, records: list[dict], trajectories: Any = None, *,
+                        sweep_id: str | None = None) -> dict[str, str]:
+        """:meth:`write_segment`, but a record that cannot be stored does not lose the others.
+
+        When the records convert as one segment this is :meth:`write_segment`. Otherwise
+        every record that cannot be stored even alone (a value out of range, a non-scalar) is
+        stored as a ``failed`` record naming the column and value (its trajectory rows are
+        dropped), and records that conflict only with each other are written in separate
+        segments. Returns ``run_id -> reason`` of the records stored as failed.
+
+        Raises
+        ------
+        ValueError
+            As :meth:`write_segment` for problems that are not a record's (bad trajectories,
+            a bad ``sweep_id``).
+        """
+        w = self.open_segment(sweep_id=sweep_id)
+        try:
+            w.add(records)
+        except ValueError:
+            w.abort()  # some record cannot be stored: salvage the others below
+        else:
+            try:
+                for chunk in iter_chunks(trajectories):
+                    w.add(None, chunk)
+                w.commit()
+            except BaseException:
+                w.abort()
+                raise
+            self.maybe_compact()
+            return {}
+        groups, failed = salvage_records(records, sweep_id)
+        chunks = list(iter_chunks(trajectories))
+        traj = None
+        if chunks:
+            traj = pa.concat_tables([_as_table(c) for c in chunks], promote_options="permissive")
+        for group in groups:
+            keep = [r["run_id"] for r in group if r["run_id"] not in failed]
+            part = None
+            if traj is not None:
+                part = traj.filter(pc.is_in(traj.column("run_id"),
+                                            value_set=pa.array(keep, pa.string())))
+            self.write_segment(group, part, sweep_id=sweep_id)
+        return failed
+
     def maybe_compact(self) -> dict | None:
         """Compact if ``auto_compact`` or more segments are uncovered; the summary, or None.
 
@@ -210,16 +279,64 @@ class Store:
         those records only. Example: ``store.query("SELECT controller, avg(settling_s) FROM
         runs WHERE settled GROUP BY 1")``.
         """
+        try:
+            query.read_only_statement(sql)
+        except QueryError as exc:
+            if getattr(exc, "parse_error", False):
+                raise QueryError(f"{exc}{self._keyword_hint(sql)}") from None
+            raise
         # the trajectories view binds runs a second time: create it only when it is used
         need_traj = "trajectories" in sql.lower()
 
         def run(snap):
-            con = query.connect(snap, trajectories=need_traj)
+            try:
+                con = query.connect(snap, trajectories=need_traj)
+            except duckdb.Error as exc:
+                if query.missing_file_error(exc):
+                    raise
+                raise self._fault(exc) from None
             try:
                 return con.execute(sql).df()
+            except duckdb.Error as exc:
+                if query.missing_file_error(exc):
+                    raise
+                raise self._classify(exc, con, sql) from None
             finally:
                 con.close()
         return self._read(run)
+
+    def _keyword_hint(self, sql: str) -> str:
+        def run(snap):
+            con = query.connect(snap, trajectories=True)
+            try:
+                return query.keyword_hint(con, sql)
+            finally:
+                con.close()
+        try:
+            return self._read(run)
+        except (duckdb.Error, OSError, ValueError):
+            return ""
+
+    def _fault(self, exc: BaseException) -> StoreFault:
+        line = query._first_line(exc)
+        return StoreFault(f"a file of the store {self.root} cannot be read ({line}); "
+                          "`nhstab runs verify` names it, `nhstab runs verify --repair` moves "
+                          "it aside")
+
+    def _classify(self, exc: duckdb.Error, con, sql: str) -> Exception:
+        """A failed user query as :class:`QueryError` (the SQL's fault) or :class:`StoreFault`
+        (a store file's)."""
+        line = query._first_line(exc)
+        if isinstance(exc, duckdb.ParserException):
+            return QueryError(line + query.keyword_hint(con, sql))
+        if isinstance(exc, duckdb.PermissionException):
+            return QueryError(f"{line} (a query reads only the store's own files, through the "
+                              "views runs and trajectories)")
+        text = str(exc)
+        if isinstance(exc, (duckdb.IOException, duckdb.InvalidInputException)) and (
+                str(self.root) in text or "arquet" in text) or "TProtocolException" in text:
+            return self._fault(exc)
+        return QueryError(line)
 
     def load_runs(self, where: str | None = None) -> pd.DataFrame:
         """The ``runs`` view as a DataFrame sorted by ``run_id``.
@@ -245,54 +362,74 @@ class Store:
             return {}
         return self._read(lambda snap: {r: v[2] for r, v in self._latest(snap, ids).items()})
 
-    def _latest(self, snap: query.Snapshot, ids: list[str]) -> dict[str, tuple[int, str, str]]:
-        """``run_id -> (recorded_at in microseconds, segment, status)`` of the latest record
-        of each stored run among ``ids``: the order of the ``runs`` view."""
-        best: dict[str, tuple[int, str, str]] = {}
+    def _latest(self, snap: query.Snapshot, ids: list[str]
+                ) -> dict[str, tuple[tuple[int, int, str], str, str]]:
+        """``run_id -> (order key, segment, status)`` of the latest record of each stored run
+        among ``ids``: the order of the ``runs`` view (:func:`query.latest_key`)."""
+        best: dict[str, tuple[tuple[int, int, str], str, str]] = {}
+
+        def offer(r, cand):
+            if r not in best or cand[0] > best[r][0]:
+                best[r] = cand
+
         if snap.index is not None and len(ids) <= _FEW:
             # a few ids: decode only the row groups whose run-id statistics admit them
             gone = set(snap.gone)
             for path in snap.index.file_paths():
                 for r in ids:
                     hit = _lookup_sorted(path, r, self._traj_meta)
-                    if hit is not None and hit[1] not in gone and (r not in best
-                                                                   or hit > best[r]):
-                        best[r] = hit
+                    if hit is not None and hit[1] not in gone:
+                        offer(r, hit)
         elif snap.index is not None:
             wanted = pa.array(ids, pa.string())
             gone = set(snap.gone)
             for path in snap.index.file_paths():
-                t = pq.read_table(path, columns=["run_id", "recorded_at", "segment", "status"])
+                t = _order_columns(pq.read_table(path, columns=_order_names(path,
+                                                                              self._traj_meta)))
                 t = t.filter(pc.is_in(t.column("run_id"), value_set=wanted))
-                us = t.column("recorded_at").cast(pa.timestamp("us", tz="UTC")).cast(pa.int64())
-                for r, u, seg, st in zip(t.column("run_id").to_pylist(), us.to_pylist(),
-                                         t.column("segment").to_pylist(),
-                                         t.column("status").to_pylist(), strict=True):
-                    if seg not in gone:
-                        cand = (u, seg, st)
-                        if r not in best or cand > best[r]:
-                            best[r] = cand
+                for r, cand in _order_rows(t):
+                    if cand[1] not in gone:
+                        offer(r, cand)
         want = set(ids)
         for seg in snap.uncovered:
             man = self._manifest(seg)
+            if man is None:
+                continue  # unreadable manifest: readers skip the segment (verify reports it)
             pos = man["_pos"]
             us = int(man["recorded_at_us"])
+            per_run = man.get("recorded_at_us_runs")  # a segment merged by compaction
+            revs = man.get("revisions") or [0] * len(man["run_ids"])
             hits = want.intersection(pos) if len(pos) > len(want) else (
                 r for r in pos if r in want)
             for r in hits:
-                cand = (us, seg, man["statuses"][pos[r]])
-                if r not in best or cand > best[r]:
-                    best[r] = cand
+                k = pos[r]
+                t = per_run[k] if per_run else us
+                offer(r, (query.latest_key(revs[k], t, seg), seg, man["statuses"][k]))
         return best
 
-    def _manifest(self, seg: str) -> dict:
+    def _revisions(self, ids: list[str]) -> dict[str, int]:
+        """The highest stored revision of each of ``ids`` that is stored (for a new record)."""
+        ids = list(dict.fromkeys(ids))
+        return self._read(lambda snap: {r: v[0][0] for r, v in self._latest(snap, ids).items()})
+
+    def _manifest(self, seg: str) -> dict | None:
+        """The parsed manifest of a visible segment, or None if it is not a valid one (the
+        segment is then skipped by readers, reported by verify and moved aside by
+        ``verify(repair=True)``)."""
         man = self._manifests.get(seg)
         if man is None:
-            man = read_manifest(self.root / "segments" / seg)
-            tix = man["trajectory_index"]
-            man["_traj"] = {r: (g, o, n) for r, g, o, n in zip(
-                tix["run_ids"], tix["row_group"], tix["offset"], tix["rows"], strict=True)}
-            man["_pos"] = {r: i for i, r in enumerate(man["run_ids"])}
+            try:
+                man = read_manifest(self.root / "segments" / seg)
+                tix = man["trajectory_index"]
+                man["_traj"] = {r: (g, o, n) for r, g, o, n in zip(
+                    tix["run_ids"], tix["row_group"], tix["offset"], tix["rows"], strict=True)}
+                man["_pos"] = {r: i for i, r in enumerate(man["run_ids"])}
+                if len(man["statuses"]) != len(man["run_ids"]):
+                    raise ValueError("statuses and run_ids differ in length")
+            except FileNotFoundError:
+                raise
+            except (OSError, ValueError, KeyError, TypeError, AttributeError):
+                return None
             self._manifest_runs += len(man["run_ids"])
             if self._manifest_runs > _MANIFEST_CACHE_RUNS:
                 self._manifests.clear()
@@ -319,9 +456,9 @@ class Store:
                 raise KeyError(f"run_id {run_id!r} is not stored in {self.root}")
             _, seg, status = loc
             man = self._manifest(seg)
-            where = man["_traj"].get(run_id)
+            where = None if man is None else man["_traj"].get(run_id)
             if where is None:
-                why = ("the segment stored metrics only" if not man.get("trajectories")
+                why = ("the segment stored metrics only" if not (man or {}).get("trajectories")
                        else f"its status is {status!r}")
                 raise KeyError(f"run_id {run_id!r} has no stored trajectory ({why}; segment "
                                f"{seg})")
@@ -427,14 +564,22 @@ class Store:
         token = secrets.token_hex(8)
         stored = self.stored_status(ids) if skip_stored else {}
         stored = {r: s for r, s in stored.items() if s in FINAL_STATUSES}
-        mine, busy = [], []
-        for rid in ids:
-            if rid in stored:
-                continue
-            (mine if claims.acquire(cdir / f"{rid}.claim", token, self.stale_after)
-             else busy).append(rid)
-        got = claims.Claimed(cdir, token, mine, stored, busy)
+        beat = claims.Heartbeat(self.lease / 4)
+        got = claims.Claimed(cdir, token, [], stored, [])
         try:
+            mine, busy = [], []
+            for rid in ids:  # an exception (or Ctrl-C) here releases what was claimed so far
+                if rid in stored:
+                    continue
+                path = cdir / f"{rid}.claim"
+                if claims.acquire(path, token, self.lease):
+                    got.hold(rid)
+                    beat.add([path], token)
+                    mine.append(rid)
+                else:
+                    busy.append(rid)
+            got[:] = mine
+            got.busy = busy
             if skip_stored and mine:
                 # stored (and released) by another process between the first look and our claim
                 again = {r: s for r, s in self.stored_status(mine).items()
@@ -446,6 +591,7 @@ class Store:
             yield got
         finally:
             got.release()
+            beat.close()
 
     # -- maintenance ----------------------------------------------------------------------
     @contextlib.contextmanager
@@ -453,9 +599,12 @@ class Store:
         self._ensure_layout()
         path = self.root / "locks" / "maintenance.lock"
         token = secrets.token_hex(8)
-        ok = claims.acquire(path, token, self.stale_after)
+        ok = claims.acquire(path, token, self.lease)
         try:
-            yield ok
+            with claims.Heartbeat(self.lease / 4) as beat:
+                if ok:
+                    beat.add([path], token)
+                yield ok
         finally:
             if ok:
                 claims.release(path, token)
@@ -487,7 +636,11 @@ class Store:
             if not locked:
                 return {"changed": False, "skipped": "another process holds "
                         f"{self.root / 'locks' / 'maintenance.lock'}"}
-            return self._compact_locked()
+            info = self._compact_locked()
+            merged = maintenance.merge_small_segments(self)
+            if merged:
+                info = dict(self._compact_locked(), merged_segments=merged)
+            return info
 
     def verify(self, *, deep: bool = False) -> list[maintenance.Problem]:
         """Check every file of the store; an empty list means no problem was found.
@@ -507,6 +660,25 @@ class Store:
         """
         return maintenance.verify(self, deep=deep)
 
+    def repair(self, *, deep: bool = False) -> dict:
+        """Move what :meth:`verify` finds unreadable out of the way, so the store queries and
+        verifies clean again; returns what was done.
+
+        Every segment with a problem that makes it unreadable or untrustworthy (kinds
+        ``nhstab.store.maintenance.QUARANTINE_KINDS``) is renamed, whole, into
+        ``quarantine/`` (nothing is deleted: inspect or delete it by hand); a bad compaction
+        generation is moved there too and the index rebuilt from the segments. Then temporary
+        leftovers and stale claims are removed, as :meth:`gc` does.
+
+        Returns
+        -------
+        dict
+            ``quarantined`` (``{path, from, run_ids}`` per moved entry), ``runs`` (every run
+            id the moved segments held: re-run them), ``temp_removed``, ``claims_removed``,
+            ``left_alone``, and ``compaction`` when the index was rebuilt.
+        """
+        return maintenance.repair(self, deep=deep)
+
     def remove_leftovers(self) -> int:
         """Remove the temporary entries that killed writers left behind (a writer on this host
         whose process is gone, or any writer silent for ``stale_after`` seconds); returns how
@@ -515,7 +687,8 @@ class Store:
         """
         return maintenance.remove_leftovers(self)
 
-    def gc(self) -> dict:
+    def gc(self, *, release_host: str | None = None,
+           release_older_than: float | None = None) -> dict:
         """Remove what is safe to remove; returns counts of what was removed.
 
         Removes temporary entries of dead or timed-out writers, stale claims and locks, and
@@ -523,8 +696,63 @@ class Store:
         one with some live runs is first copied without the superseded ones), then compacts.
         Segment directories without a manifest that this store did not make are left alone
         and listed under ``left_alone``.
+
+        Parameters
+        ----------
+        release_host
+            Also remove every claim and lock held under this host name (see
+            :func:`nhstab.store._fs.hostname`), whatever its age: for a job killed on
+            another host (``scancel``, time limit, preemption) that you know is gone. Live
+            processes of *this* host under this name are never released.
+        release_older_than
+            Also remove claims and locks whose last heartbeat is older than this many
+            seconds (shorter than the lease, e.g. after a cluster-wide outage).
         """
-        return maintenance.gc(self)
+        if release_older_than is not None and not (float(release_older_than) >= 0):
+            raise ValueError(f"release_older_than must be >= 0 seconds, got "
+                             f"{release_older_than!r}")
+        return maintenance.gc(self, release_host=release_host,
+                              release_older_than=release_older_than)
+
+    def claim_holders(self, run_ids: Iterable[str]) -> dict[str, dict]:
+        """The live claims among ``run_ids``: ``run_id -> {host, pid, age_s}`` (age of the
+        last heartbeat); runs nobody holds, or whose claim is stale, are absent."""
+        out = {}
+        for rid in dict.fromkeys(run_ids):
+            info, age = claims.holder(self.root / "claims" / f"{check_run_id(rid)}.claim")
+            if age is not None and not claims.stale_holder(info, age, self.lease):
+                info = info or {}
+                out[rid] = {"host": info.get("host"), "pid": info.get("pid"), "age_s": age}
+        return out
+
+    def wait_for(self, run_ids: Iterable[str], *, timeout: float | None,
+                 poll: float = 0.5, on_wait=None) -> tuple[list[str], dict[str, dict]]:
+        """Wait while other processes hold claims on the runs of ``run_ids`` not yet stored.
+
+        Returns ``(missing, held)``: the runs still not stored, and those of them still held
+        by a live claim (``run_id -> {host, pid, age_s}``; non-empty only when ``timeout``
+        seconds passed). ``on_wait(held)`` is called once, when waiting starts. A claim whose
+        holder dies expires after the lease and stops the wait; see :meth:`gc` to free the
+        claims of a host known to be gone.
+        """
+        missing = [r for r in dict.fromkeys(run_ids)]
+        status = self.stored_status(missing)
+        missing = [r for r in missing if r not in status]
+        start = time.monotonic()
+        said = False
+        while missing:
+            held = self.claim_holders(missing)
+            if not held:
+                return missing, {}
+            if timeout is not None and time.monotonic() - start >= timeout:
+                return missing, held
+            if not said and on_wait is not None:
+                on_wait(held)
+            said = True
+            time.sleep(poll)
+            status = self.stored_status(missing)
+            missing = [r for r in missing if r not in status]
+        return [], {}
 
 
 _META_CACHE_MAX = 256
@@ -541,21 +769,43 @@ def _parquet_file(path: Path, cache: dict) -> pq.ParquetFile:
     return pq.ParquetFile(path, metadata=md)
 
 
-def _lookup_sorted(path: Path, rid: str, cache: dict) -> tuple[str, str, str] | None:
+def _order_names(path: Path, cache: dict) -> list[str]:
+    """The columns of a compacted file that decide the latest record (revision may be absent:
+    files compacted before revisions existed)."""
+    names = _parquet_file(path, cache).schema_arrow.names
+    return ["run_id", "recorded_at", "segment", "status"] + (
+        ["revision"] if "revision" in names else [])
+
+
+def _order_columns(t: pa.Table) -> pa.Table:
+    if "revision" not in t.column_names:
+        t = t.append_column("revision", pa.nulls(t.num_rows, pa.int64()))
+    return t
+
+
+def _order_rows(t: pa.Table):
+    """``(run_id, (order key, segment, status))`` for each row of ``t``."""
+    us = t.column("recorded_at").cast(pa.timestamp("us", tz="UTC")).cast(pa.int64())
+    for r, u, seg, st, rev in zip(t.column("run_id").to_pylist(), us.to_pylist(),
+                                  t.column("segment").to_pylist(),
+                                  t.column("status").to_pylist(),
+                                  t.column("revision").to_pylist(), strict=True):
+        yield r, (query.latest_key(rev, u, seg), seg, st)
+
+
+def _lookup_sorted(path: Path, rid: str, cache: dict):
     """Find ``rid`` in a compacted file sorted by run id, decoding only the row groups whose
-    run-id statistics admit it: ``(recorded_at in microseconds, segment, status)`` or None."""
+    run-id statistics admit it: ``(order key, segment, status)`` or None."""
     pf = _parquet_file(path, cache)
     md = pf.metadata
     col = md.schema.to_arrow_schema().get_field_index("run_id")
+    names = _order_names(path, cache)
     for i in range(md.num_row_groups):
         stats = md.row_group(i).column(col).statistics
         if stats is not None and stats.has_min_max and not (stats.min <= rid <= stats.max):
             continue
-        t = pf.read_row_group(i, columns=["run_id", "recorded_at", "segment", "status"])
+        t = _order_columns(pf.read_row_group(i, columns=names))
         hit = t.filter(pc.equal(t.column("run_id"), rid))
         if hit.num_rows:
-            us = hit.column("recorded_at").cast(pa.timestamp("us", tz="UTC")).cast(pa.int64())
-            return (us[0].as_py(), hit.column("segment")[0].as_py(),
-                    hit.column("status")[0].as_py())
+            return next(_order_rows(hit))[1]
     return None
-
