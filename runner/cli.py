@@ -242,6 +242,7 @@ def cmd_compact(args) -> int:
 
 def cmd_report(args) -> int:
     import reports
+    from nhstab.store import QueryError
 
     store = _open_store(args.store)
     try:
@@ -289,6 +290,8 @@ def cmd_report(args) -> int:
             n = len(ids)
     except KeyError as exc:
         raise CommandError(str(exc.args[0]) if exc.args else str(exc)) from None
+    except QueryError as exc:  # --where / --compare text the store's read-only gate refused
+        raise CommandError(f"query failed: {exc}") from None
     except ValueError as exc:
         raise CommandError(str(exc)) from None
     except _duckdb_error() as exc:
