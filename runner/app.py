@@ -54,6 +54,7 @@ from .compose import (
 from .execute import run_and_store
 from .experiment import ConfigError, normalize_experiment, prepare
 from .schema import register
+from .version import version_text
 
 __all__ = ["main", "hydra_app", "run_job", "sweep_summary"]
 
@@ -188,6 +189,9 @@ def run_cli(argv: list[str]) -> int:
     """:func:`main` without ``sys.exit``: returns the exit code."""
     from hydra._internal.utils import get_args_parser
 
+    if "--version" in argv:  # ours (nhstab, source hash, Hydra) instead of Hydra's own
+        print(version_text(PROG))
+        return 0
     dry_run = "--dry-run" in argv
     argv = [a for a in argv if a != "--dry-run"]
     try:

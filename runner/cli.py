@@ -28,6 +28,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from .version import VersionAction
+
 __all__ = ["main", "build_parser", "PLUGIN_COMMANDS"]
 
 PROG = "nhstab"
@@ -254,6 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--store", default=DEFAULT_STORE, metavar="DIR",
                         help=f"results store root (default {DEFAULT_STORE}); also accepted after"
                              " the subcommand")
+    parser.add_argument("--version", action=VersionAction)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("query", parents=[common, fmt], help="run SQL (DuckDB) over the views "
