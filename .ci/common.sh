@@ -11,7 +11,7 @@ MINIMUMS=requirements/minimums.txt # the lowest versions pyproject.toml allows (
 # (tests/test_packaging.py checks).
 CI_PYTHONS="3.11 3.12 3.13"
 # The fast subset the lower-bound environment runs (pytest arguments: no browser, no slow tests):
-FAST_TESTS=(-m "not slow" tests/test_store.py tests/test_cli.py tests/test_simulate.py
+FAST_TESTS=(-n 2 -m "not slow" tests/test_store.py tests/test_cli.py tests/test_simulate.py
             tests/test_reports.py tests/test_configs.py tests/test_runner.py)
 
 # step NAME COMMAND...: run COMMAND, then say how long it took (CI's time is limited).

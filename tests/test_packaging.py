@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 import yaml
 from packaging.requirements import Requirement
+from packaging.specifiers import SpecifierSet
 from packaging.utils import canonicalize_name
 from packaging.version import Version
 
@@ -180,8 +181,6 @@ def test_readme_and_ci_run_the_same_test_command():
 
 def test_python_versions_readme_requires_python_and_ci_agree():
     spec = PROJECT["requires-python"]
-    from packaging.specifiers import SpecifierSet
-
     allowed = SpecifierSet(spec)
     tested = [Version(v) for v in CI_PYTHONS]
     assert all(Version(f"{v}.0") in allowed for v in CI_PYTHONS), spec
@@ -232,6 +231,7 @@ def test_the_wheel_ships_every_module_config_template_and_the_license(tmp_path):
     assert f"{dist_info}/licenses/LICENSE" in names
     meta = zipfile.ZipFile(wheel).read(f"{dist_info}/METADATA").decode()
     assert "License-Expression: MIT" in meta
-    assert f"Requires-Python: {PROJECT['requires-python']}" in meta
+    (requires_python,) = re.findall(r"^Requires-Python: (.+)$", meta, re.M)
+    assert SpecifierSet(requires_python) == SpecifierSet(PROJECT["requires-python"])
     entry = zipfile.ZipFile(wheel).read(f"{dist_info}/entry_points.txt").decode()
     assert "nhstab = runner.cli:main" in entry and "nhstab-run = runner.app:main" in entry
