@@ -197,12 +197,11 @@ def test_python_versions_readme_requires_python_and_ci_agree():
 
 def test_the_install_check_fails_on_a_source_checkout(tmp_path):
     """.ci/check_installed.py must refuse an editable install (this environment)."""
+    if not Path(nhstab.__file__).resolve().is_relative_to(ROOT):
+        pytest.skip("nhstab is installed from a wheel here, not from this checkout")
     proc = subprocess.run([sys.executable, str(ROOT / ".ci/check_installed.py"), str(ROOT),
                            nhstab.source_hash()], capture_output=True, text=True,
                           cwd=tmp_path, timeout=120)
-    editable = Path(nhstab.__file__).resolve().is_relative_to(ROOT)
-    if not editable:
-        pytest.skip("nhstab is installed from a wheel here")
     assert proc.returncode == 1
     assert "nhstab imported from" in proc.stderr and "hydra_plugins" in proc.stderr
 
