@@ -63,6 +63,7 @@ from .execute import (
 )
 from .experiment import ConfigError, normalize_experiment, prepare
 from .schema import register
+from .version import version_text
 
 __all__ = ["main", "hydra_app", "run_job", "sweep_summary"]
 
@@ -248,6 +249,9 @@ def run_cli(argv: list[str]) -> int:
 def _run_cli(argv: list[str]) -> int:
     from hydra._internal.utils import get_args_parser
 
+    if "--version" in argv:  # ours (nhstab, source hash, Hydra) instead of Hydra's own
+        print(version_text(PROG))
+        return 0
     dry_run = "--dry-run" in argv
     argv = [a for a in argv if a != "--dry-run"]
     try:
