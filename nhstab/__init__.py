@@ -19,7 +19,7 @@ from .controllers import (  # noqa: E402
 )
 from .disturbances import THESIS as THESIS_DISTURBANCE  # noqa: E402
 from .disturbances import Disturbance, Term  # noqa: E402
-from .kernel import METRIC_NAMES  # noqa: E402
+from .metrics import METRIC_NAMES  # noqa: E402
 from .models import FIDELITIES, Model  # noqa: E402
 from .plants import PPR, FreeLink  # noqa: E402
 from .simulate import SimulationResult, simulate  # noqa: E402

@@ -8,7 +8,7 @@ sampling period (``sampled``, a digital controller). Metrics (technical notes §
 at every integrator step; the output is decimated separately.
 
 The same per-stage function, :func:`evaluate`, serves the adaptive ``solve_ivp`` path, and the
-same metric accumulator, :func:`metrics_from_samples`, computes its metrics, so each formula is
+same metric accumulator (:mod:`nhstab.metrics`) computes its metrics, so each formula is
 written once.
 
 Time factors: the sines and cosines of omega t that the disturbance terms and a law's basis need
@@ -33,7 +33,10 @@ import numpy as np
 from numba import njit, prange
 
 from .controllers._dispatch import control_law, discrete_update
+from .metrics import ACC, N_ACC, metrics_final, metrics_init, metrics_sample
 from .plants import (
+    FL,
+    PP,
     _fl_accel,
     _fl_chart,
     _fl_forces,
@@ -51,22 +54,6 @@ STATUS_NAMES = ("ok", "diverged", "left_domain")
 #: channel layout of the output array: x1..x6, v1, v2, w, d1..d3, internals, [q, dq, forces]
 BASE_CHANNELS = ("x1", "x2", "x3", "x4", "x5", "x6", "v1", "v2", "w", "d1", "d2", "d3")
 
-#: the metric vector (technical notes §6), in kernel order
-METRIC_NAMES = (
-    "settling_s", "settled",
-    "settling_x1", "settling_x2", "settling_x3", "settling_x4", "settling_x5", "settling_x6",
-    "surface_settling_s1", "surface_settling_s2", "surface_settling_s3", "surface_settling_s",
-    "iae", "ise", "itae",
-    "energy", "fuel", "energy_w", "fuel_w",
-    "peak_v1", "peak_v2", "peak_w",
-    "chattering_tv_v1", "chattering_tv_v2", "chattering_tv_w",
-    "sign_changes_s1", "sign_changes_s2", "sign_changes_s3",
-    "final_norm", "max_abs_theta_deg",
-    "peak_force_x", "peak_force_y", "peak_force", "force_energy", "force_fuel",
-    "t_end",
-)
-N_METRICS = len(METRIC_NAMES)
-_NACC = 48
 
 _HALF_PI = 0.5 * math.pi
 #: steps between exact evaluations of the time factors (angle addition in between)
@@ -81,9 +68,9 @@ def chained_state(fid, pcode, pp, y, x):
     """The chained state of model state y (through the chart at ``physical`` fidelity)."""
     if fid == 2:
         if pcode == 0:
-            r = _fl_chart(pp[3], y[0], y[1], y[2], y[3], y[4], y[5])
+            r = _fl_chart(pp[FL.gamma], y[0], y[1], y[2], y[3], y[4], y[5])
         else:
-            r = _ppr_chart(pp[5], pp[6], y[0], y[1], y[2], y[3], y[4], y[5])
+            r = _ppr_chart(pp[PP.a5], pp[PP.a6], y[0], y[1], y[2], y[3], y[4], y[5])
         x[0], x[1], x[2], x[3], x[4], x[5] = r
     else:
         for i in range(6):
@@ -101,7 +88,7 @@ def theta_arg(fid, pcode, pp, y, x):
         return y[2]
     if pcode == 0:
         return x[2]
-    return x[2] / pp[5]
+    return x[2] / pp[PP.a5]
 
 
 @njit(cache=True, inline="always")
@@ -226,13 +213,14 @@ def physical_forces(pcode, pp, y, xm, noise, u, fmax, f):
             c = math.cos(th)
             dth = xm[3] * c * c
         else:
-            th = math.atan(xm[2] / pp[5])
+            th = math.atan(xm[2] / pp[PP.a5])
             c = math.cos(th)
-            dth = xm[3] * c * c / pp[5]
+            dth = xm[3] * c * c / pp[PP.a5]
     if pcode == 0:
-        fx, fy = _fl_forces(pp[0], pp[2], pp[3], th, dth, u[0], u[1])
+        fx, fy = _fl_forces(pp[FL.m], pp[FL.d], pp[FL.gamma], th, dth, u[0], u[1])
     else:
-        fx, fy = _ppr_forces(pp[0], pp[1], pp[3], pp[5], pp[6], th, dth, u[0], u[1])
+        fx, fy = _ppr_forces(pp[PP.a1], pp[PP.a2], pp[PP.a4], pp[PP.a5], pp[PP.a6],
+                            th, dth, u[0], u[1])
     f[0] = _clip(fx, fmax[0])
     f[1] = _clip(fy, fmax[1])
 
@@ -242,11 +230,12 @@ def model_derivative(fid, pcode, pp, bias, y, u, d, f, dy):
     """dy/dt of the model (notes §1–3); at ``physical`` ``f`` must hold the forces already."""
     if fid == 2:
         if pcode == 0:
-            a0, a1, a2 = _fl_accel(pp[0], pp[1], pp[2], y[2], y[5], f[0], f[1])
-            b0, b1, b2 = _fl_jinv(pp[3], y[2], d[0], d[1], d[2])
+            a0, a1, a2 = _fl_accel(pp[FL.m], pp[FL.I], pp[FL.d], y[2], y[5], f[0], f[1])
+            b0, b1, b2 = _fl_jinv(pp[FL.gamma], y[2], d[0], d[1], d[2])
         else:
-            a0, a1, a2 = _ppr_accel(pp[0], pp[1], pp[2], pp[3], pp[4], y[2], y[5], f[0], f[1])
-            b0, b1, b2 = _ppr_jinv(pp[5], pp[6], y[2], d[0], d[1], d[2])
+            a0, a1, a2 = _ppr_accel(pp[PP.a1], pp[PP.a2], pp[PP.a3], pp[PP.a4], pp[PP.l3], y[2],
+                                    y[5], f[0], f[1])
+            b0, b1, b2 = _ppr_jinv(pp[PP.a5], pp[PP.a6], y[2], d[0], d[1], d[2])
         dy[0] = y[3]
         dy[1] = y[4]
         dy[2] = y[5]
@@ -333,189 +322,6 @@ def evaluate(fid, pcode, pp, bias, ccode, cp, terms, iterm, nterm, vmax, fmax, c
 
 
 # --------------------------------------------------------------------------------------------
-# Metrics (technical notes §6), accumulated sample by sample
-# --------------------------------------------------------------------------------------------
-@njit(cache=True)
-def metrics_init(acc, x0, eps_rel, eps_abs):
-    acc[:] = 0.0
-    nrm = 0.0
-    for i in range(6):
-        nrm = max(nrm, abs(x0[i]))
-    acc[0] = max(eps_rel * nrm, eps_abs)
-    for i in range(1, 11):
-        acc[i] = -1.0  # index of the last sample outside the band
-    acc[33] = -1.0
-
-
-@njit(cache=True, inline="always")
-def metrics_sample(acc, k, t, h, x, u, aux, n_surf, has_w, f, physical, theta, eps_abs):
-    """Add sample k (time t, spacing h) to the accumulator (trapezoidal integrals).
-
-    The inputs are read into locals before ``acc`` is written (the compiler cannot know the
-    arrays are distinct, so a read after a write would be a reload).
-    """
-    x0, x1, x2, x3, x4, x5 = abs(x[0]), abs(x[1]), abs(x[2]), abs(x[3]), abs(x[4]), abs(x[5])
-    v1 = u[0]
-    v2 = u[1]
-    w = u[2] if has_w else 0.0
-    s0 = aux[0] if n_surf > 0 else 0.0
-    s1 = aux[1] if n_surf > 1 else 0.0
-    s2 = aux[2] if n_surf > 2 else 0.0
-    fe = 0.0
-    ff = 0.0
-    f0 = 0.0
-    f1 = 0.0
-    if physical:
-        f0 = abs(f[0])
-        f1 = abs(f[1])
-        fe = f0 * f0 + f1 * f1
-        ff = f0 + f1
-    band = acc[0]
-    nrm = max(max(max(x0, x1), max(x2, x3)), max(x4, x5))
-    kf = float(k)
-    if x0 > band:
-        acc[2] = kf
-    if x1 > band:
-        acc[3] = kf
-    if x2 > band:
-        acc[4] = kf
-    if x3 > band:
-        acc[5] = kf
-    if x4 > band:
-        acc[6] = kf
-    if x5 > band:
-        acc[7] = kf
-    if nrm > band:
-        acc[1] = kf
-    if n_surf > 0 and abs(s0) > eps_abs:
-        acc[8] = kf
-    if n_surf > 1 and abs(s1) > eps_abs:
-        acc[9] = kf
-    if n_surf > 2 and abs(s2) > eps_abs:
-        acc[10] = kf
-    e = v1 * v1 + v2 * v2
-    fu = abs(v1) + abs(v2)
-    tn = t * nrm
-    if k > 0:
-        # trapezoid: 0.5 h (g_{k-1} + g_k); previous integrands are kept in acc[40:47]
-        hh = 0.5 * h
-        p_nrm = acc[40]
-        p_w = acc[44]
-        acc[11] += hh * (p_nrm + nrm)
-        acc[12] += hh * (p_nrm * p_nrm + nrm * nrm)
-        acc[13] += hh * (acc[41] + tn)
-        acc[14] += hh * (acc[42] + e)
-        acc[15] += hh * (acc[43] + fu)
-        acc[16] += hh * (p_w * p_w + w * w)
-        acc[17] += hh * (abs(p_w) + abs(w))
-        acc[31] += hh * (acc[45] + fe)
-        acc[32] += hh * (acc[46] + ff)
-        acc[21] += abs(v1 - acc[34])
-        acc[22] += abs(v2 - acc[35])
-        acc[23] += abs(w - p_w)
-        if n_surf > 0 and s0 * acc[37] < 0.0:
-            acc[24] += 1.0
-        if n_surf > 1 and s1 * acc[38] < 0.0:
-            acc[25] += 1.0
-        if n_surf > 2 and s2 * acc[39] < 0.0:
-            acc[26] += 1.0
-    acc[40] = nrm
-    acc[41] = tn
-    acc[42] = e
-    acc[43] = fu
-    acc[44] = w
-    acc[45] = fe
-    acc[46] = ff
-    acc[34] = v1
-    acc[35] = v2
-    # last nonzero surface value, for sign changes
-    if n_surf > 0 and s0 != 0.0:
-        acc[37] = s0
-    if n_surf > 1 and s1 != 0.0:
-        acc[38] = s1
-    if n_surf > 2 and s2 != 0.0:
-        acc[39] = s2
-    acc[18] = max(acc[18], abs(v1))
-    acc[19] = max(acc[19], abs(v2))
-    acc[20] = max(acc[20], abs(w))
-    acc[27] = nrm
-    acc[28] = max(acc[28], abs(theta))
-    if physical:
-        acc[29] = max(acc[29], f0)
-        acc[30] = max(acc[30], f1)
-    acc[33] = kf
-    acc[47] = t
-
-
-@njit(cache=True)
-def _settle(last_out, k_last, h, completed):
-    if not completed or k_last < 0 or last_out >= k_last:
-        return np.inf
-    return (last_out + 1.0) * h
-
-
-@njit(cache=True)
-def metrics_final(acc, h, n_surf, has_w, physical, completed, out):
-    """Turn the accumulator into the metric vector :data:`METRIC_NAMES`."""
-    k_last = acc[33]
-    out[0] = _settle(acc[1], k_last, h, completed)
-    out[1] = 1.0 if math.isfinite(out[0]) else 0.0
-    for i in range(6):
-        out[2 + i] = _settle(acc[2 + i], k_last, h, completed)
-    worst = 0.0 if n_surf > 0 else np.nan
-    for j in range(3):
-        if j < n_surf:
-            out[8 + j] = _settle(acc[8 + j], k_last, h, completed)
-            worst = max(worst, out[8 + j])
-        else:
-            out[8 + j] = np.nan
-    out[11] = worst
-    out[12] = acc[11]
-    out[13] = acc[12]
-    out[14] = acc[13]
-    out[15] = acc[14]
-    out[16] = acc[15]
-    out[17] = acc[16] if has_w else np.nan
-    out[18] = acc[17] if has_w else np.nan
-    out[19] = acc[18]
-    out[20] = acc[19]
-    out[21] = acc[20] if has_w else np.nan
-    out[22] = acc[21]
-    out[23] = acc[22]
-    out[24] = acc[23] if has_w else np.nan
-    for j in range(3):
-        out[25 + j] = acc[24 + j] if j < n_surf else np.nan
-    out[28] = acc[27] if k_last >= 0 else np.nan
-    out[29] = math.degrees(acc[28]) if k_last >= 0 else np.nan
-    if physical:
-        out[30] = acc[29]
-        out[31] = acc[30]
-        out[32] = max(acc[29], acc[30])
-        out[33] = acc[31]
-        out[34] = acc[32]
-    else:
-        for j in range(30, 35):
-            out[j] = np.nan
-    out[35] = acc[47] if k_last >= 0 else np.nan
-
-
-@njit(cache=True)
-def metrics_from_samples(t, X, U, AUX, F, TH, n_surf, has_w, physical, completed,
-                         eps_rel, eps_abs):
-    """Metrics of one sampled trajectory on a uniform grid (used by the adaptive path)."""
-    acc = np.zeros(_NACC)
-    out = np.empty(N_METRICS)
-    n = t.shape[0]
-    h = t[1] - t[0] if n > 1 else 0.0
-    metrics_init(acc, X[0], eps_rel, eps_abs)
-    for k in range(n):
-        metrics_sample(acc, k, t[k], h, X[k], U[k], AUX[k], n_surf, has_w, F[k], physical,
-                       TH[k], eps_abs)
-    metrics_final(acc, h, n_surf, has_w, physical, completed, out)
-    return out
-
-
-# --------------------------------------------------------------------------------------------
 # The batch loop
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, inline="always")
@@ -551,9 +357,9 @@ def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, ter
 
     Writes, per run b: ``out[b, :n_rows[b]]`` (decimated rows, channel layout as
     :data:`BASE_CHANNELS` + internals + plant coordinates and forces at ``physical``),
-    ``metrics[b]`` (:data:`METRIC_NAMES`), ``status[b]`` (index into :data:`STATUS_NAMES`)
-    and ``t_event[b]`` (time of termination, or the horizon). ``omega[b, :nfreq[b]]`` are the
-    frequencies of run b's time factors (:func:`time_basis`).
+    ``metrics[b]`` (:data:`nhstab.metrics.OUT`), ``status[b]`` (index into
+    :data:`STATUS_NAMES`) and ``t_event[b]`` (time of termination, or the horizon).
+    ``omega[b, :nfreq[b]]`` are the frequencies of run b's time factors (:func:`time_basis`).
     """
     nb = y0.shape[0]
     nz = z0.shape[1]
@@ -589,7 +395,7 @@ def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, ter
         x = np.zeros(6)
         xm = np.zeros(6)
         noise = np.zeros(6)
-        acc = np.zeros(_NACC)
+        acc = np.zeros(N_ACC)
         work = np.full(n_work, np.nan)
         # private copies: views of shared arrays share one reference count, whose atomic
         # updates on every call would serialize the threads
@@ -708,7 +514,7 @@ def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, ter
             rotate_time_factors(tf0, rc, rs, n_st, nf, tfs)
             for i in range(2 * nf):
                 tf0[i] = tfs[i]
-        acc[28] = theta_from_arg(fid, acc[28])
+        acc[ACC.max_theta] = theta_from_arg(fid, acc[ACC.max_theta])
         metrics_final(acc, h, n_surf, has_w, physical, completed, metrics[b])
         status[b] = st
         n_rows[b] = r

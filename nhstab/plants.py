@@ -18,10 +18,16 @@ from typing import ClassVar
 import numpy as np
 from numba import njit
 
-__all__ = ["FreeLink", "PPR", "Plant", "PLANT_CODES"]
+from .layout import layout, pack
+
+__all__ = ["FreeLink", "PPR", "Plant", "PLANT_CODES", "FL", "PP"]
 
 #: integer code of each plant inside the simulation kernel
 PLANT_CODES = {"free_link": 0, "ppr": 1}
+
+#: the kernel's parameter vector of each plant (gamma, a5, a6 derived, notes §2–3)
+FL = layout("FreeLinkParams", ("m", "I", "d", "gamma"))
+PP = layout("PPRParams", ("a1", "a2", "a3", "a4", "l3", "a5", "a6"))
 
 _HALF_PI = 0.5 * math.pi
 
@@ -270,7 +276,7 @@ class FreeLink(Plant):
         return self.d + self.I / (self.m * self.d)
 
     def kernel_params(self) -> np.ndarray:
-        return np.array([self.m, self.I, self.d, self.gamma, 0.0, 0.0, 0.0])
+        return pack(FL, dict(m=self.m, I=self.I, d=self.d, gamma=self.gamma))
 
     def to_chained(self, q, dq) -> np.ndarray:
         x, y, th = _split(q, 3, "q")
@@ -370,7 +376,7 @@ class PPR(Plant):
         return (self.l3 * self.a4 - self.a3) / (self.a4 - self.l3 * self.a1)
 
     def kernel_params(self) -> np.ndarray:
-        return np.array([self.a1, self.a2, self.a3, self.a4, self.l3, self.a5, self.a6])
+        return pack(PP, {k: getattr(self, k) for k in PP._fields})
 
     def to_chained(self, q, dq) -> np.ndarray:
         q1, q2, q3 = _split(q, 3, "q")

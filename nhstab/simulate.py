@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from . import kernel
+from . import metrics as _metrics
 from .controllers.base import Controller
 from .disturbances import Disturbance
 from .models import Model
@@ -50,7 +51,7 @@ class SimulationResult:
     ``data[b, r, c]`` is channel ``channels[c]`` of run ``b`` at time ``t[r]``; only the first
     ``n_rows[b]`` rows of run ``b`` are valid (a terminated run keeps its trajectory up to the
     event; the remaining rows are NaN). ``metrics`` maps every name of
-    :data:`nhstab.kernel.METRIC_NAMES` to an array over runs; "not settled" is ``inf`` with
+    :data:`nhstab._metrics.METRIC_NAMES` to an array over runs; "not settled" is ``inf`` with
     ``settled`` False. The arrays are read-only and ``metrics`` and ``settings`` are read-only
     mappings.
     """
@@ -297,7 +298,7 @@ def simulate(
     if method in FIXED_METHODS:
         n_out = n_full if store_trajectory else 0
         out = np.full((nb, n_out, n_ch), np.nan)
-        metrics = np.empty((nb, kernel.N_METRICS))
+        metrics = np.empty((nb, _metrics.N_METRICS))
         status = np.zeros(nb, dtype=np.int64)
         n_rows = np.zeros(nb, dtype=np.int64)
         t_event = np.zeros(nb)
@@ -334,7 +335,7 @@ def simulate(
         for s, te in zip(status_names, t_event, strict=True)
     )
     metric_dict = {name: _freeze(metrics[:, i].copy()) for i, name in
-                   enumerate(kernel.METRIC_NAMES)}
+                   enumerate(_metrics.METRIC_NAMES)}
     return SimulationResult(
         t=_freeze(t_rows), data=_freeze(out), channels=tuple(channels), n_rows=_freeze(n_rows),
         status=status_names, message=messages, t_end=_freeze(t_event), metrics=metric_dict,
@@ -360,7 +361,7 @@ def _adaptive(method, fid, pcode, pp, bias, c0, cp, terms, nterm, omega, nfreq, 
     from scipy.integrate import solve_ivp  # imported here: it costs ~0.5 s of start-up
     nb = x0.shape[0]
     out = np.full((nb, len(t_rows), n_ch), np.nan)
-    metrics = np.empty((nb, kernel.N_METRICS))
+    metrics = np.empty((nb, _metrics.N_METRICS))
     status = np.zeros(nb, dtype=np.int64)
     n_rows = np.zeros(nb, dtype=np.int64)
     t_event = np.zeros(nb)
@@ -406,7 +407,7 @@ def _adaptive(method, fid, pcode, pp, bias, c0, cp, terms, nterm, omega, nfreq, 
                 row = np.concatenate([row, ya[:6], f])
             out[b, r] = row
         if n:
-            metrics[b] = kernel.metrics_from_samples(
+            metrics[b] = _metrics.metrics_from_samples(
                 sol.t, X, U, AUX, F, TH, c0.n_surfaces, c0.has_w, physical, st == 0,
                 float(eps_rel), float(eps_abs))
         else:  # pragma: no cover - solve_ivp always returns t0

@@ -26,7 +26,7 @@ from nhstab import (
     Switch,
     simulate,
 )
-from nhstab.kernel import METRIC_NAMES
+from nhstab.metrics import METRIC_NAMES
 
 H = 1e-3
 

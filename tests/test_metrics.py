@@ -15,7 +15,7 @@ from cases import case, make_controller
 from numpy.testing import assert_allclose
 
 from nhstab import ASMC, PPR, FreeLink, LinearFeedback, Model, simulate
-from nhstab.kernel import METRIC_NAMES
+from nhstab.metrics import METRIC_NAMES
 
 T = 10.0
 H = 1e-3

@@ -23,7 +23,7 @@ from nhstab import (
     SigmaProcess,
     simulate,
 )
-from nhstab.kernel import METRIC_NAMES
+from nhstab.metrics import METRIC_NAMES
 
 BS = make_controller(case("bs_ppr_1"))
 IC = [0.5, 0.3, 0.6, 0.0, 1.2, -0.25]  # thesis notation, inside every chart's domain

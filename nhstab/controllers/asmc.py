@@ -17,62 +17,64 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
-import numpy as np
 from numba import njit
 
-from .base import Controller, positive
+from ..layout import layout
+from .base import Controller, gain
 from .switching import Switch, _sgn, as_switch
+
+#: the packed parameters, the state and the exported internals, by name
+P = layout("ASMCParams", ("k1", "k2", "k3", "k4", "k5", "c1", "c2", "switch_kind",
+                          "switch_width", "oracle", "bias"))
+Z = layout("ASMCState", ("w_hat",))
+A = layout("ASMCInternals", ("s1", "s2", "w_hat"))
 
 
 @dataclass(frozen=True)
 class ASMC(Controller):
     """Adaptive sliding mode control, gains k1..k5 (> 0), surface coefficients c1, c2."""
 
-    k1: float
-    k2: float
-    k3: float
-    k4: float
-    k5: float
-    c1: float = 3.0
-    c2: float = 3.0
+    k1: float = gain()
+    k2: float = gain()
+    k3: float = gain()
+    k4: float = gain()
+    k5: float = gain()
+    c1: float = gain(default=3.0)
+    c2: float = gain(default=3.0)
     switch: Switch | str | dict = "sign"
     adaptation: str = "leakage"
 
     name: ClassVar[str] = "asmc"
     code: ClassVar[int] = 2
-    internals: ClassVar[tuple[str, ...]] = ("s1", "s2", "w_hat")
+    internals: ClassVar[tuple[str, ...]] = A._fields
     n_surfaces: ClassVar[int] = 2
+    params: ClassVar = P
+    equations: ClassVar[tuple[str, ...]] = ("thesis Algorithm 1 (§5.1.1)", "notes §4 B2")
 
     def __post_init__(self) -> None:
-        for key in ("k1", "k2", "k3", "k4", "k5", "c1", "c2"):
-            object.__setattr__(self, key, positive(self.name, key, getattr(self, key)))
+        super().__post_init__()
         object.__setattr__(self, "switch", as_switch(self.switch))
         self._check_adaptation()
 
     def state_names(self):
-        return ("w_hat",)
-
-    def pack(self, disturbance) -> np.ndarray:
-        return np.array([
-            self.k1, self.k2, self.k3, self.k4, self.k5, self.c1, self.c2,
-            *self.switch.pack(), 1.0 if self.adaptation == "oracle" else 0.0, disturbance.bias,
-        ])
+        return Z._fields
 
 
 @njit(cache=True, inline="always")
 def law(t, tf, x, z, p, u, dz, aux, work):
-    k1, k2, k3, k4, k5, c1, c2 = p[0], p[1], p[2], p[3], p[4], p[5], p[6]
-    sk, sw = p[7], p[8]
+    k1, k2, k3, k4, k5 = p[P.k1], p[P.k2], p[P.k3], p[P.k4], p[P.k5]
+    c1, c2 = p[P.c1], p[P.c2]
+    sk, sw = p[P.switch_kind], p[P.switch_width]
     s1 = x[0] + c1 * x[1] + c2 * x[2] + x[3]
     s2 = x[4] + x[5]
-    w_hat = z[0]
+    w_hat = z[Z.w_hat]
     u[0] = x[2]
     u[1] = -x[1] - c1 * x[2] - c2 * x[3] - k1 * s1 - k2 * _sgn(s1, sk, sw)
     u[2] = -x[5] - x[2] * x[2] + w_hat - k3 * s2 - k4 * _sgn(s2, sk, sw)
-    if p[9] != 0.0:
-        dz[0] = -s2 + k5 * (p[10] - w_hat)
+    if p[P.oracle] != 0.0:
+        dz[Z.w_hat] = -s2 + k5 * (p[P.bias] - w_hat)
     else:
-        dz[0] = -s2 - k5 * w_hat
-    aux[0] = s1
-    aux[1] = s2
-    aux[2] = w_hat
+        dz[Z.w_hat] = -s2 - k5 * w_hat
+    aux[A.s1] = s1
+    aux[A.s2] = s2
+    aux[A.w_hat] = w_hat

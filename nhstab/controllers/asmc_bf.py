@@ -27,37 +27,43 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
-import numpy as np
 from numba import njit
 
-from .base import Controller, positive
+from ..layout import layout
+from .base import Controller, gain, positive
 from .switching import Switch, _sgn, as_switch
 
-#: offset of the frequency table in the parameter vector (the law reads sin/cos from tf)
-_P0 = 10
+#: the packed parameters: these slots, then the frequency table (one omega per basis pair,
+#: channel by channel) and, for the oracle, the true weights (a, b) of each pair
+P = layout("ASMCBFParams", ("c", "k", "M", "switch_kind", "switch_width", "oracle", "bias",
+                            "n1", "n2", "n3"))
+#: the state: w_hat, then the weights (a_ij, b_ij) pair by pair
+Z = layout("ASMCBFState", ("w_hat",))
+A = layout("ASMCBFInternals", ("s1", "s2", "s3", "w_hat", "d1_hat", "d2_hat", "d3_hat"))
+_P0 = len(P)
+_Z0 = len(Z)
 
 
 @dataclass(frozen=True)
 class ASMCBF(Controller):
     """ASMC with basis-function estimation; gains c, k, M (> 0), frequencies per channel."""
 
-    c: float
-    k: float
-    M: float
+    c: float = gain()
+    k: float = gain()
+    M: float = gain()
     frequencies: tuple = ((10.0,), (20.0,), (30.0,))
     switch: Switch | str | dict = "sign"
     adaptation: str = "leakage"
 
     name: ClassVar[str] = "asmc_bf"
     code: ClassVar[int] = 3
-    internals: ClassVar[tuple[str, ...]] = (
-        "s1", "s2", "s3", "w_hat", "d1_hat", "d2_hat", "d3_hat",
-    )
+    internals: ClassVar[tuple[str, ...]] = A._fields
     n_surfaces: ClassVar[int] = 3
+    params: ClassVar = P
+    equations: ClassVar[tuple[str, ...]] = ("thesis §5.1.3", "notes §4 B3")
 
     def __post_init__(self) -> None:
-        for key in ("c", "k", "M"):
-            object.__setattr__(self, key, positive(self.name, key, getattr(self, key)))
+        super().__post_init__()
         freqs = self.frequencies
         if len(freqs) != 3:
             raise ValueError(
@@ -76,34 +82,33 @@ class ASMCBF(Controller):
         return tuple(w for ch in self.frequencies for w in ch)
 
     def state_names(self):
-        names = ["w_hat"]
+        names = list(Z._fields)
         for i, ch in enumerate(self.frequencies, start=1):
             for j in range(len(ch)):
                 names += [f"a{i}{j + 1}", f"b{i}{j + 1}"]
         return tuple(names)
 
-    def pack(self, disturbance) -> np.ndarray:
-        nf = [len(ch) for ch in self.frequencies]
-        omegas = [w for ch in self.frequencies for w in ch]
+    def param_value(self, slot: str, disturbance) -> float:
+        if slot in ("n1", "n2", "n3"):  # basis pairs of channel i
+            return float(len(self.frequencies[int(slot[1]) - 1]))
+        return super().param_value(slot, disturbance)
+
+    def param_tail(self, disturbance) -> list[float]:
         true = []
         for i, ch in enumerate(self.frequencies):
             for w in ch:
                 true += list(disturbance.basis_coefficients(i, w))
-        head = [
-            self.c, self.k, self.M, *self.switch.pack(),
-            1.0 if self.adaptation == "oracle" else 0.0, disturbance.bias, *map(float, nf),
-        ]
-        assert len(head) == _P0
-        return np.array(head + omegas + true, dtype=float)
+        return list(self.time_frequencies()) + true
 
 
 @njit(cache=True, inline="always")
 def law(t, tf, x, z, p, u, dz, aux, work):
-    c, k, M, sk, sw, oracle, bias = p[0], p[1], p[2], p[3], p[4], p[5], p[6]
+    c, k, M = p[P.c], p[P.k], p[P.M]
+    sk, sw, oracle, bias = p[P.switch_kind], p[P.switch_width], p[P.oracle], p[P.bias]
     s0 = x[0] + c * x[1]
     s1 = x[2] + c * x[3]
     s2 = x[4] + c * x[5]
-    ntot = int(p[7] + p[8] + p[9])
+    ntot = int(p[P.n1] + p[P.n2] + p[P.n3])
     dhat0 = 0.0
     dhat1 = 0.0
     dhat2 = 0.0
@@ -111,20 +116,20 @@ def law(t, tf, x, z, p, u, dz, aux, work):
     for i in range(3):
         si = s0 if i == 0 else (s1 if i == 1 else s2)
         acc = 0.0
-        for _ in range(int(p[7 + i])):
+        for _ in range(int(p[P.n1 + i])):
             sn = tf[2 * idx]  # sin(w_ij t) of time_frequencies()[idx]
             cs = tf[2 * idx + 1]
-            a = z[1 + 2 * idx]
-            b = z[2 + 2 * idx]
+            a = z[_Z0 + 2 * idx]
+            b = z[_Z0 + 1 + 2 * idx]
             acc += a * sn + b * cs
             if oracle != 0.0:
                 a_true = p[_P0 + ntot + 2 * idx]
                 b_true = p[_P0 + ntot + 2 * idx + 1]
-                dz[1 + 2 * idx] = c * si * sn + M * (a_true - a)
-                dz[2 + 2 * idx] = c * si * cs + M * (b_true - b)
+                dz[_Z0 + 2 * idx] = c * si * sn + M * (a_true - a)
+                dz[_Z0 + 1 + 2 * idx] = c * si * cs + M * (b_true - b)
             else:
-                dz[1 + 2 * idx] = c * si * sn - M * a
-                dz[2 + 2 * idx] = c * si * cs - M * b
+                dz[_Z0 + 2 * idx] = c * si * sn - M * a
+                dz[_Z0 + 1 + 2 * idx] = c * si * cs - M * b
             idx += 1
         if i == 0:
             dhat0 = acc
@@ -132,19 +137,19 @@ def law(t, tf, x, z, p, u, dz, aux, work):
             dhat1 = acc
         else:
             dhat2 = acc
-    w_hat = z[0]
+    w_hat = z[Z.w_hat]
     v1 = -(x[1] + k * s0 + k * _sgn(s0, sk, sw)) / c - dhat0
     u[0] = v1
     u[1] = -(x[3] + k * s1 + k * _sgn(s1, sk, sw)) / c - dhat1
     u[2] = -(x[5] + k * s2 + k * _sgn(s2, sk, sw)) / c - x[2] * v1 - dhat2 + w_hat
     if oracle != 0.0:
-        dz[0] = -s2 + k * (bias - w_hat)
+        dz[Z.w_hat] = -s2 + k * (bias - w_hat)
     else:
-        dz[0] = -s2 - k * w_hat
-    aux[0] = s0
-    aux[1] = s1
-    aux[2] = s2
-    aux[3] = w_hat
-    aux[4] = dhat0
-    aux[5] = dhat1
-    aux[6] = dhat2
+        dz[Z.w_hat] = -s2 - k * w_hat
+    aux[A.s1] = s0
+    aux[A.s2] = s1
+    aux[A.s3] = s2
+    aux[A.w_hat] = w_hat
+    aux[A.d1_hat] = dhat0
+    aux[A.d2_hat] = dhat1
+    aux[A.d3_hat] = dhat2

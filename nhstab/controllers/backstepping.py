@@ -26,72 +26,70 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
-import numpy as np
 from numba import njit
 
-from .base import Controller, _finite, nonnegative, positive
+from ..layout import layout
+from .base import Controller, finite, gain, nonnegative
+
+#: the packed parameters, the state and the exported internals, by name
+P = layout("BacksteppingParams", ("k1", "k2", "k3", "k4", "k5", "k6", "k7", "x1d", "x3d",
+                                  "x5d", "oracle", "bias"))
+Z = layout("BacksteppingState", ("w_hat",))
+A = layout("BacksteppingInternals", ("w_hat", "e2", "e4", "e6"))
 
 
 @dataclass(frozen=True)
 class Backstepping(Controller):
     """Integral backstepping, gains k1..k6 > 0, k7 >= 0, optional setpoint (x1d, x3d, x5d)."""
 
-    k1: float
-    k2: float
-    k3: float
-    k4: float
-    k5: float
-    k6: float
-    k7: float
-    x1d: float = 0.0
-    x3d: float = 0.0
-    x5d: float = 0.0
+    k1: float = gain()
+    k2: float = gain()
+    k3: float = gain()
+    k4: float = gain()
+    k5: float = gain()
+    k6: float = gain()
+    # k7 = 0 is the pure gradient law, which removes the leakage offset (notes §4)
+    k7: float = gain(nonnegative)
+    x1d: float = gain(finite, 0.0)
+    x3d: float = gain(finite, 0.0)
+    x5d: float = gain(finite, 0.0)
     adaptation: str = "leakage"
 
     name: ClassVar[str] = "backstepping"
     code: ClassVar[int] = 1
-    internals: ClassVar[tuple[str, ...]] = ("w_hat", "e2", "e4", "e6")
+    internals: ClassVar[tuple[str, ...]] = A._fields
+    params: ClassVar = P
+    equations: ClassVar[tuple[str, ...]] = ("thesis eqs. 4.5-4.23", "notes §4 B1")
 
     def __post_init__(self) -> None:
-        for i in range(1, 7):
-            object.__setattr__(self, f"k{i}", positive(self.name, f"k{i}", getattr(self, f"k{i}")))
-        # k7 = 0 is the pure gradient law, which removes the leakage offset (notes §4)
-        object.__setattr__(self, "k7", nonnegative(self.name, "k7", self.k7))
-        for key in ("x1d", "x3d", "x5d"):
-            object.__setattr__(self, key, _finite(self.name, key, getattr(self, key)))
+        super().__post_init__()
         self._check_adaptation()
 
     def state_names(self):
-        return ("w_hat",)
-
-    def pack(self, disturbance) -> np.ndarray:
-        return np.array([
-            self.k1, self.k2, self.k3, self.k4, self.k5, self.k6, self.k7,
-            self.x1d, self.x3d, self.x5d,
-            1.0 if self.adaptation == "oracle" else 0.0, disturbance.bias,
-        ])
+        return Z._fields
 
 
 @njit(cache=True, inline="always")
 def law(t, tf, x, z, p, u, dz, aux, work):
-    k1, k2, k3, k4, k5, k6, k7 = p[0], p[1], p[2], p[3], p[4], p[5], p[6]
-    e1 = -(x[0] - p[7])
+    k1, k2, k3, k4, k5 = p[P.k1], p[P.k2], p[P.k3], p[P.k4], p[P.k5]
+    k6, k7 = p[P.k6], p[P.k7]
+    e1 = -(x[0] - p[P.x1d])
     e2 = x[1] - k1 * e1
     v1 = e1 - (k1 + k2) * e2
-    e3 = -(x[2] - p[8])
+    e3 = -(x[2] - p[P.x3d])
     e4 = x[3] - k3 * e3
     v2 = e3 - (k3 + k4) * e4
-    e5 = -(x[4] - p[9])
+    e5 = -(x[4] - p[P.x5d])
     e6 = x[5] - k5 * e5
-    w_hat = z[0]
+    w_hat = z[Z.w_hat]
     u[0] = v1
     u[1] = v2
     u[2] = e5 - x[2] * v1 + w_hat - (k5 + k6) * e6
-    if p[10] != 0.0:  # oracle: the thesis's error dynamics with the true bias p[11]
-        dz[0] = -e6 + k7 * (p[11] - w_hat)
+    if p[P.oracle] != 0.0:  # oracle: the thesis's error dynamics with the true bias
+        dz[Z.w_hat] = -e6 + k7 * (p[P.bias] - w_hat)
     else:
-        dz[0] = -e6 - k7 * w_hat
-    aux[0] = w_hat
-    aux[1] = e2
-    aux[2] = e4
-    aux[3] = e6
+        dz[Z.w_hat] = -e6 - k7 * w_hat
+    aux[A.w_hat] = w_hat
+    aux[A.e2] = e2
+    aux[A.e4] = e4
+    aux[A.e6] = e6

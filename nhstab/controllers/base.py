@@ -25,15 +25,16 @@ Each law is registered once, in :mod:`nhstab.controllers._dispatch`.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
-from dataclasses import dataclass, fields
-from typing import ClassVar
+from collections.abc import Callable, Mapping
+from dataclasses import MISSING, dataclass, field, fields
+from typing import Any, ClassVar
 
 import numpy as np
 
 from ..disturbances import Disturbance
+from ..layout import pack
 
-__all__ = ["Controller", "positive", "nonnegative"]
+__all__ = ["Controller", "positive", "nonnegative", "finite", "gain", "ADAPTATIONS"]
 
 ADAPTATIONS = ("leakage", "oracle")
 
@@ -51,6 +52,22 @@ def nonnegative(owner: str, key: str, value) -> float:
     if v < 0.0:
         raise ValueError(f"{owner}.{key} must be >= 0, got {value!r}")
     return v
+
+
+def finite(owner: str, key: str, value) -> float:
+    """Validate a gain that must be a finite number."""
+    return _finite(owner, key, value)
+
+
+def gain(check: Callable[[str, str, Any], Any] = positive, default: Any = MISSING,
+         doc: str = "") -> Any:
+    """Declare a gain: a dataclass field whose value ``check(law, key, value)`` validates.
+
+    The declaration is the single source of the gain's validation (run by
+    :meth:`Controller.__post_init__`) and of the config schema (``runner/schema.py`` reads the
+    law's fields).
+    """
+    return field(default=default, metadata={"check": check, "doc": doc})
 
 
 def _finite(owner: str, key: str, value) -> float:
@@ -78,6 +95,19 @@ class Controller:
     discrete: ClassVar[bool] = False
     #: size of the law's scratch array
     n_work: ClassVar[int] = 1
+    #: layout of the packed parameter vector the compiled law reads (``nhstab.layout``);
+    #: :meth:`param_values` gives a value for every slot
+    params: ClassVar[Any] = None
+    #: the thesis equations (or technical-notes sections) the law implements
+    equations: ClassVar[tuple[str, ...]] = ()
+
+    def __post_init__(self) -> None:
+        """Run every declared gain's check (:func:`gain`), storing the normalized value."""
+        for f in fields(self):
+            check = f.metadata.get("check")
+            if check is not None:
+                object.__setattr__(self, f.name, check(self.name, f.name,
+                                                       getattr(self, f.name)))
     #: whether the law needs the true disturbance (the non-causal ``oracle`` adaptation)
     @property
     def non_causal(self) -> bool:
@@ -125,6 +155,28 @@ class Controller:
         """Angular frequencies (rad/s) whose sin and cos of w t the law reads from ``tf``."""
         return ()
 
-    def pack(self, disturbance: Disturbance) -> np.ndarray:  # pragma: no cover - abstract
-        """Parameter vector of the kernel law (``disturbance`` feeds the oracle only)."""
-        raise NotImplementedError
+    def param_values(self, disturbance: Disturbance) -> dict[str, float]:
+        """A value for every slot of :attr:`params` (``disturbance`` feeds the oracle only)."""
+        return {slot: self.param_value(slot, disturbance) for slot in self.params._fields}
+
+    def param_value(self, slot: str, disturbance: Disturbance) -> float:
+        """The value of one parameter slot: the attribute of that name by default, and
+        ``switch_kind``, ``switch_width``, ``oracle`` and ``bias`` from the switch, the
+        adaptation and the disturbance."""
+        if slot == "switch_kind":
+            return self.switch.pack()[0]
+        if slot == "switch_width":
+            return self.switch.width
+        if slot == "oracle":
+            return 1.0 if self.non_causal else 0.0
+        if slot == "bias":
+            return disturbance.bias
+        return getattr(self, slot)
+
+    def param_tail(self, disturbance: Disturbance) -> list[float]:
+        """Variable-length parameters after the declared slots (none by default)."""
+        return []
+
+    def pack(self, disturbance: Disturbance) -> np.ndarray:
+        """Parameter vector of the kernel law: :attr:`params` then :meth:`param_tail`."""
+        return pack(self.params, self.param_values(disturbance), self.param_tail(disturbance))

@@ -12,7 +12,13 @@ from typing import ClassVar
 import numpy as np
 from numba import njit
 
+from ..layout import layout
 from .base import Controller
+
+_ROWS = ("v1", "v2", "w")
+_COLS = ("x1", "x2", "x3", "x4", "x5", "x6")
+#: the packed parameters: K row by row (K_<input>_<state>), then use_w
+P = layout("LinearParams", [f"K_{r}_{c}" for r in _ROWS for c in _COLS] + ["use_w"])
 
 
 @dataclass(frozen=True)
@@ -24,6 +30,8 @@ class LinearFeedback(Controller):
 
     name: ClassVar[str] = "linear"
     code: ClassVar[int] = 0
+    params: ClassVar = P
+    equations: ClassVar[tuple[str, ...]] = ("u = -K x (a reference law, not from the thesis)",)
 
     def __post_init__(self) -> None:
         K = np.asarray(self.K, dtype=float)
@@ -35,8 +43,11 @@ class LinearFeedback(Controller):
     def has_w(self) -> bool:  # type: ignore[override]
         return bool(self.use_w)
 
-    def pack(self, disturbance) -> np.ndarray:
-        return np.concatenate([np.asarray(self.K, float).ravel(), [1.0 if self.use_w else 0.0]])
+    def param_value(self, slot: str, disturbance) -> float:
+        if slot == "use_w":
+            return 1.0 if self.use_w else 0.0
+        _, r, c = slot.split("_")
+        return self.K[_ROWS.index(r)][_COLS.index(c)]
 
 
 @njit(cache=True, inline="always")
@@ -44,7 +55,7 @@ def law(t, tf, x, z, p, u, dz, aux, work):
     for r in range(3):
         acc = 0.0
         for c in range(6):
-            acc -= p[6 * r + c] * x[c]
+            acc -= p[P.K_v1_x1 + 6 * r + c] * x[c]
         u[r] = acc
-    if p[18] == 0.0:
+    if p[P.use_w] == 0.0:
         u[2] = np.nan

@@ -28,31 +28,40 @@ from typing import ClassVar
 import numpy as np
 from numba import njit
 
-from .base import Controller, positive
+from ..layout import layout
+from .base import Controller, gain, positive
+
+#: the packed parameters (K: the xi loop's gains on zeta, zeta', x3, x4), the discrete state
+#: and the exported internals, by name
+P = layout("SigmaProcessParams", ("lam", "k", "K_zeta", "K_zeta_dot", "K_x3", "K_x4", "c",
+                                  "kp", "kd", "eps", "eps_abs"))
+Z = layout("SigmaProcessState", ("phase", "x1_star"))
+A = layout("SigmaProcessInternals", ("phase", "zeta", "zeta_dot", "s"))
 
 
 @dataclass(frozen=True)
 class SigmaProcess(Controller):
     """Two-phase sigma-process stabilizer (notes §5)."""
 
-    lam: float = 1.0
-    k: float = 3.0
+    lam: float = gain(default=1.0)
+    k: float = gain(default=3.0)
     poles: tuple = (-2.0, -2.5, -3.0, -3.5)
-    c: float = 1.0
-    kp: float = 4.0
-    kd: float = 4.0
+    c: float = gain(default=1.0)
+    kp: float = gain(default=4.0)
+    kd: float = gain(default=4.0)
     eps: float | None = None
-    eps_abs: float = 0.01
+    eps_abs: float = gain(default=0.01)
 
     name: ClassVar[str] = "sigma_process"
     code: ClassVar[int] = 4
-    internals: ClassVar[tuple[str, ...]] = ("phase", "zeta", "zeta_dot", "s")
+    internals: ClassVar[tuple[str, ...]] = A._fields
     has_w: ClassVar[bool] = False
     discrete: ClassVar[bool] = True
+    params: ClassVar = P
+    equations: ClassVar[tuple[str, ...]] = ("notes §5 (Sun, Ge, Huo & Lee 2001)",)
 
     def __post_init__(self) -> None:
-        for key in ("lam", "k", "c", "kp", "kd", "eps_abs"):
-            object.__setattr__(self, key, positive(self.name, key, getattr(self, key)))
+        super().__post_init__()
         if self.k <= self.lam:
             raise ValueError(
                 f"sigma_process.k must be > sigma_process.lam, got k={self.k!r}, lam={self.lam!r}"
@@ -80,39 +89,41 @@ class SigmaProcess(Controller):
         return place_poles(A, B, np.array(self.poles)).gain_matrix[0]
 
     def state_names(self):
-        return ("phase", "x1_star")
+        return Z._fields
 
-    def pack(self, disturbance) -> np.ndarray:
-        return np.array([self.lam, self.k, *self.gain_matrix, self.c, self.kp, self.kd,
-                         self.eps, self.eps_abs])
+    def param_values(self, disturbance) -> dict[str, float]:
+        K = self.gain_matrix
+        out = {s: getattr(self, s) for s in P._fields if not s.startswith("K_")}
+        out.update(K_zeta=K[0], K_zeta_dot=K[1], K_x3=K[2], K_x4=K[3])
+        return out
 
 
 @njit(cache=True)
 def update(t, x, z, p, first):
     """Phase logic (notes §5); z = (phase, x1_star), phase -1 home, 0 approach, 1 sigma."""
-    lam, k, c, eps, eps_abs = p[0], p[1], p[6], p[9], p[10]
+    lam, k, c, eps, eps_abs = p[P.lam], p[P.k], p[P.c], p[P.eps], p[P.eps_abs]
     s = x[1] + lam * x[0]
     crossing_ok = abs(x[0]) > eps and x[0] * (x[0] + s / (k - lam)) > eps * eps
     if first:
         nrm = 0.0
         for i in range(6):
             nrm = max(nrm, abs(x[i]))
-        z[1] = c if x[0] >= 0.0 else -c
+        z[Z.x1_star] = c if x[0] >= 0.0 else -c
         if nrm <= eps_abs:
-            z[0] = -1.0
+            z[Z.phase] = -1.0
         elif crossing_ok:
-            z[0] = 1.0
+            z[Z.phase] = 1.0
         else:
-            z[0] = 0.0
-    elif z[0] == 0.0:
-        if abs(x[0] - z[1]) < 0.05 * c and abs(x[1]) < 0.05 * c and crossing_ok:
-            z[0] = 1.0
+            z[Z.phase] = 0.0
+    elif z[Z.phase] == 0.0:
+        if abs(x[0] - z[Z.x1_star]) < 0.05 * c and abs(x[1]) < 0.05 * c and crossing_ok:
+            z[Z.phase] = 1.0
 
 
 @njit(cache=True, inline="always")
 def law(t, tf, x, z, p, u, dz, aux, work):
-    lam, k, kp, kd = p[0], p[1], p[7], p[8]
-    phase = z[0]
+    lam, k, kp, kd = p[P.lam], p[P.k], p[P.kp], p[P.kd]
+    phase = z[Z.phase]
     zeta = np.nan
     zeta_dot = np.nan
     s = x[1] + lam * x[0]
@@ -120,17 +131,18 @@ def law(t, tf, x, z, p, u, dz, aux, work):
         zeta = x[4] / x[0]
         zeta_dot = (x[5] - zeta * x[1]) / x[0]
         u[0] = -(k + lam) * x[1] - k * lam * x[0]
-        u[1] = -(p[2] * zeta + p[3] * zeta_dot + p[4] * x[2] + p[5] * x[3])
+        u[1] = -(p[P.K_zeta] * zeta + p[P.K_zeta_dot] * zeta_dot + p[P.K_x3] * x[2]
+                 + p[P.K_x4] * x[3])
     elif phase == 0.0:
-        u[0] = -kp * (x[0] - z[1]) - kd * x[1]
+        u[0] = -kp * (x[0] - z[Z.x1_star]) - kd * x[1]
         u[1] = -kp * x[2] - kd * x[3]
     else:
         u[0] = 0.0
         u[1] = 0.0
     u[2] = np.nan
-    dz[0] = 0.0
-    dz[1] = 0.0
-    aux[0] = phase
-    aux[1] = zeta
-    aux[2] = zeta_dot
-    aux[3] = s
+    dz[Z.phase] = 0.0
+    dz[Z.x1_star] = 0.0
+    aux[A.phase] = phase
+    aux[A.zeta] = zeta
+    aux[A.zeta_dot] = zeta_dot
+    aux[A.s] = s

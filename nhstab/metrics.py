@@ -1,0 +1,237 @@
+"""Metrics of a closed-loop run (technical notes §6), accumulated sample by sample.
+
+The metric vector is the layout :data:`OUT` (its names are :data:`METRIC_NAMES`, the run
+table's metric columns); the running accumulator is the layout :data:`ACC`. Both are declared
+here once, by name (:mod:`nhstab.layout`); the compiled functions read the slots by name.
+
+Definitions (notes §6): settling time = first time after which the state stays in the band
+max(eps_rel ||x(0)||_inf, eps_abs) to the end of the horizon (per component and for the
+norm); surface settling likewise with the band eps_abs; IAE/ISE/ITAE of ||x||_inf, energy and
+fuel of (v1, v2) and of w, by the trapezoidal rule; peaks; chattering as total variation of the
+inputs; sign changes of the surfaces; final norm; max |theta|; peak forces, force energy and
+fuel at ``physical``; t_end, the time of the last sample.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .layout import layout, names
+
+__all__ = ["METRIC_NAMES", "N_METRICS", "OUT", "ACC", "metrics_init", "metrics_sample",
+           "metrics_final", "metrics_from_samples"]
+
+#: the metric vector (technical notes §6)
+OUT = layout("Metrics", (
+    "settling_s", "settled",
+    "settling_x1", "settling_x2", "settling_x3", "settling_x4", "settling_x5", "settling_x6",
+    "surface_settling_s1", "surface_settling_s2", "surface_settling_s3", "surface_settling_s",
+    "iae", "ise", "itae",
+    "energy", "fuel", "energy_w", "fuel_w",
+    "peak_v1", "peak_v2", "peak_w",
+    "chattering_tv_v1", "chattering_tv_v2", "chattering_tv_w",
+    "sign_changes_s1", "sign_changes_s2", "sign_changes_s3",
+    "final_norm", "max_abs_theta_deg",
+    "peak_force_x", "peak_force_y", "peak_force", "force_energy", "force_fuel",
+    "t_end",
+))
+METRIC_NAMES = names(OUT)
+N_METRICS = len(OUT)
+
+#: the accumulator: ``out_*`` = index of the last sample outside the band (-1: none), the
+#: running integrals, sums and peaks, and ``prev_*`` = the previous sample's integrands
+ACC = layout("Accumulator", (
+    "band", "out_norm", "out_x1", "out_x2", "out_x3", "out_x4", "out_x5", "out_x6",
+    "out_s1", "out_s2", "out_s3",
+    "iae", "ise", "itae", "energy", "fuel", "energy_w", "fuel_w",
+    "peak_v1", "peak_v2", "peak_w", "tv_v1", "tv_v2", "tv_w",
+    "sc_s1", "sc_s2", "sc_s3", "last_norm", "max_theta", "peak_fx", "peak_fy",
+    "force_energy", "force_fuel", "k_last",
+    "prev_v1", "prev_v2", "prev_s1", "prev_s2", "prev_s3",
+    "prev_norm", "prev_tn", "prev_e", "prev_fu", "prev_w", "prev_fe", "prev_ff", "t_last",
+))
+N_ACC = len(ACC)
+
+
+@njit(cache=True)
+def metrics_init(acc, x0, eps_rel, eps_abs):
+    acc[:] = 0.0
+    nrm = 0.0
+    for i in range(6):
+        nrm = max(nrm, abs(x0[i]))
+    acc[ACC.band] = max(eps_rel * nrm, eps_abs)
+    for i in range(ACC.out_norm, ACC.out_s3 + 1):
+        acc[i] = -1.0
+    acc[ACC.k_last] = -1.0
+
+
+@njit(cache=True, inline="always")
+def metrics_sample(acc, k, t, h, x, u, aux, n_surf, has_w, f, physical, theta, eps_abs):
+    """Add sample k (time t, spacing h) to the accumulator (trapezoidal integrals).
+
+    The inputs are read into locals before ``acc`` is written (the compiler cannot know the
+    arrays are distinct, so a read after a write would be a reload).
+    """
+    x0, x1, x2, x3, x4, x5 = abs(x[0]), abs(x[1]), abs(x[2]), abs(x[3]), abs(x[4]), abs(x[5])
+    v1 = u[0]
+    v2 = u[1]
+    w = u[2] if has_w else 0.0
+    s0 = aux[0] if n_surf > 0 else 0.0
+    s1 = aux[1] if n_surf > 1 else 0.0
+    s2 = aux[2] if n_surf > 2 else 0.0
+    fe = 0.0
+    ff = 0.0
+    f0 = 0.0
+    f1 = 0.0
+    if physical:
+        f0 = abs(f[0])
+        f1 = abs(f[1])
+        fe = f0 * f0 + f1 * f1
+        ff = f0 + f1
+    band = acc[ACC.band]
+    nrm = max(max(max(x0, x1), max(x2, x3)), max(x4, x5))
+    kf = float(k)
+    if x0 > band:
+        acc[ACC.out_x1] = kf
+    if x1 > band:
+        acc[ACC.out_x2] = kf
+    if x2 > band:
+        acc[ACC.out_x3] = kf
+    if x3 > band:
+        acc[ACC.out_x4] = kf
+    if x4 > band:
+        acc[ACC.out_x5] = kf
+    if x5 > band:
+        acc[ACC.out_x6] = kf
+    if nrm > band:
+        acc[ACC.out_norm] = kf
+    if n_surf > 0 and abs(s0) > eps_abs:
+        acc[ACC.out_s1] = kf
+    if n_surf > 1 and abs(s1) > eps_abs:
+        acc[ACC.out_s2] = kf
+    if n_surf > 2 and abs(s2) > eps_abs:
+        acc[ACC.out_s3] = kf
+    e = v1 * v1 + v2 * v2
+    fu = abs(v1) + abs(v2)
+    tn = t * nrm
+    if k > 0:
+        # trapezoid: 0.5 h (g_{k-1} + g_k)
+        hh = 0.5 * h
+        p_nrm = acc[ACC.prev_norm]
+        p_w = acc[ACC.prev_w]
+        acc[ACC.iae] += hh * (p_nrm + nrm)
+        acc[ACC.ise] += hh * (p_nrm * p_nrm + nrm * nrm)
+        acc[ACC.itae] += hh * (acc[ACC.prev_tn] + tn)
+        acc[ACC.energy] += hh * (acc[ACC.prev_e] + e)
+        acc[ACC.fuel] += hh * (acc[ACC.prev_fu] + fu)
+        acc[ACC.energy_w] += hh * (p_w * p_w + w * w)
+        acc[ACC.fuel_w] += hh * (abs(p_w) + abs(w))
+        acc[ACC.force_energy] += hh * (acc[ACC.prev_fe] + fe)
+        acc[ACC.force_fuel] += hh * (acc[ACC.prev_ff] + ff)
+        acc[ACC.tv_v1] += abs(v1 - acc[ACC.prev_v1])
+        acc[ACC.tv_v2] += abs(v2 - acc[ACC.prev_v2])
+        acc[ACC.tv_w] += abs(w - p_w)
+        if n_surf > 0 and s0 * acc[ACC.prev_s1] < 0.0:
+            acc[ACC.sc_s1] += 1.0
+        if n_surf > 1 and s1 * acc[ACC.prev_s2] < 0.0:
+            acc[ACC.sc_s2] += 1.0
+        if n_surf > 2 and s2 * acc[ACC.prev_s3] < 0.0:
+            acc[ACC.sc_s3] += 1.0
+    acc[ACC.prev_norm] = nrm
+    acc[ACC.prev_tn] = tn
+    acc[ACC.prev_e] = e
+    acc[ACC.prev_fu] = fu
+    acc[ACC.prev_w] = w
+    acc[ACC.prev_fe] = fe
+    acc[ACC.prev_ff] = ff
+    acc[ACC.prev_v1] = v1
+    acc[ACC.prev_v2] = v2
+    # last nonzero surface value, for sign changes
+    if n_surf > 0 and s0 != 0.0:
+        acc[ACC.prev_s1] = s0
+    if n_surf > 1 and s1 != 0.0:
+        acc[ACC.prev_s2] = s1
+    if n_surf > 2 and s2 != 0.0:
+        acc[ACC.prev_s3] = s2
+    acc[ACC.peak_v1] = max(acc[ACC.peak_v1], abs(v1))
+    acc[ACC.peak_v2] = max(acc[ACC.peak_v2], abs(v2))
+    acc[ACC.peak_w] = max(acc[ACC.peak_w], abs(w))
+    acc[ACC.last_norm] = nrm
+    acc[ACC.max_theta] = max(acc[ACC.max_theta], abs(theta))
+    if physical:
+        acc[ACC.peak_fx] = max(acc[ACC.peak_fx], f0)
+        acc[ACC.peak_fy] = max(acc[ACC.peak_fy], f1)
+    acc[ACC.k_last] = kf
+    acc[ACC.t_last] = t
+
+
+@njit(cache=True)
+def _settle(last_out, k_last, h, completed):
+    if not completed or k_last < 0 or last_out >= k_last:
+        return np.inf
+    return (last_out + 1.0) * h
+
+
+@njit(cache=True)
+def metrics_final(acc, h, n_surf, has_w, physical, completed, out):
+    """Turn the accumulator into the metric vector :data:`OUT`."""
+    k_last = acc[ACC.k_last]
+    out[OUT.settling_s] = _settle(acc[ACC.out_norm], k_last, h, completed)
+    out[OUT.settled] = 1.0 if math.isfinite(out[OUT.settling_s]) else 0.0
+    for i in range(6):
+        out[OUT.settling_x1 + i] = _settle(acc[ACC.out_x1 + i], k_last, h, completed)
+    worst = 0.0 if n_surf > 0 else np.nan
+    for j in range(3):
+        if j < n_surf:
+            out[OUT.surface_settling_s1 + j] = _settle(acc[ACC.out_s1 + j], k_last, h,
+                                                       completed)
+            worst = max(worst, out[OUT.surface_settling_s1 + j])
+        else:
+            out[OUT.surface_settling_s1 + j] = np.nan
+    out[OUT.surface_settling_s] = worst
+    out[OUT.iae] = acc[ACC.iae]
+    out[OUT.ise] = acc[ACC.ise]
+    out[OUT.itae] = acc[ACC.itae]
+    out[OUT.energy] = acc[ACC.energy]
+    out[OUT.fuel] = acc[ACC.fuel]
+    out[OUT.energy_w] = acc[ACC.energy_w] if has_w else np.nan
+    out[OUT.fuel_w] = acc[ACC.fuel_w] if has_w else np.nan
+    out[OUT.peak_v1] = acc[ACC.peak_v1]
+    out[OUT.peak_v2] = acc[ACC.peak_v2]
+    out[OUT.peak_w] = acc[ACC.peak_w] if has_w else np.nan
+    out[OUT.chattering_tv_v1] = acc[ACC.tv_v1]
+    out[OUT.chattering_tv_v2] = acc[ACC.tv_v2]
+    out[OUT.chattering_tv_w] = acc[ACC.tv_w] if has_w else np.nan
+    for j in range(3):
+        out[OUT.sign_changes_s1 + j] = acc[ACC.sc_s1 + j] if j < n_surf else np.nan
+    out[OUT.final_norm] = acc[ACC.last_norm] if k_last >= 0 else np.nan
+    out[OUT.max_abs_theta_deg] = math.degrees(acc[ACC.max_theta]) if k_last >= 0 else np.nan
+    if physical:
+        out[OUT.peak_force_x] = acc[ACC.peak_fx]
+        out[OUT.peak_force_y] = acc[ACC.peak_fy]
+        out[OUT.peak_force] = max(acc[ACC.peak_fx], acc[ACC.peak_fy])
+        out[OUT.force_energy] = acc[ACC.force_energy]
+        out[OUT.force_fuel] = acc[ACC.force_fuel]
+    else:
+        for j in range(OUT.peak_force_x, OUT.force_fuel + 1):
+            out[j] = np.nan
+    out[OUT.t_end] = acc[ACC.t_last] if k_last >= 0 else np.nan
+
+
+@njit(cache=True)
+def metrics_from_samples(t, X, U, AUX, F, TH, n_surf, has_w, physical, completed,
+                         eps_rel, eps_abs):
+    """Metrics of one sampled trajectory on a uniform grid (used by the adaptive path)."""
+    acc = np.zeros(N_ACC)
+    out = np.empty(N_METRICS)
+    n = t.shape[0]
+    h = t[1] - t[0] if n > 1 else 0.0
+    metrics_init(acc, X[0], eps_rel, eps_abs)
+    for k in range(n):
+        metrics_sample(acc, k, t[k], h, X[k], U[k], AUX[k], n_surf, has_w, F[k], physical,
+                       TH[k], eps_abs)
+    metrics_final(acc, h, n_surf, has_w, physical, completed, out)
+    return out
