@@ -1,15 +1,14 @@
-"""The compiled simulation kernel: one fixed-step loop for every model, law and batch.
+"""The pieces of the compiled simulation kernel: model, disturbance, time factors, noise.
 
-One numba function, :func:`run_batch`, integrates a batch of runs in parallel (``prange`` over
-runs): the model state (chained state at ``thesis``/``chained`` fidelity, joint coordinates at
-``physical``) together with the controller's own state, with fixed-step Euler, Heun or RK4
-(technical notes §7). The controller is evaluated at every stage (``continuous``) or held over a
-sampling period (``sampled``, a digital controller). Metrics (technical notes §6) are accumulated
-at every integrator step; the output is decimated separately.
-
-The same per-stage function, :func:`evaluate`, serves the adaptive ``solve_ivp`` path, and the
-same metric accumulator (:mod:`nhstab.metrics`) computes its metrics, so each formula is
-written once.
+The loop itself (:func:`run_batch`, :func:`evaluate`, :func:`evaluate_single`) is in
+:mod:`nhstab.kernel_loop`, a template compiled once per law (:mod:`nhstab.kernels`): it
+integrates a batch of runs in parallel (``prange`` over runs), the model state (chained state
+at ``thesis``/``chained`` fidelity, joint coordinates at ``physical``) together with the
+controller's own state, with fixed-step Euler, Heun or RK4 (technical notes §7). The controller
+is evaluated at every stage (``continuous``) or held over a sampling period (``sampled``, a
+digital controller). Metrics (technical notes §6, :mod:`nhstab.metrics`) are accumulated at
+every integrator step; the output is decimated separately. The same per-stage evaluation
+serves the adaptive ``solve_ivp`` path, so each formula is written once.
 
 Time factors: the sines and cosines of omega t that the disturbance terms and a law's basis need
 (:func:`time_basis`) are computed once per stage time and shared. The fixed-step loop evaluates
@@ -30,10 +29,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
-from .controllers._dispatch import control_law, discrete_update
-from .metrics import ACC, N_ACC, metrics_final, metrics_init, metrics_sample
 from .plants import (
     FL,
     PP,
@@ -283,45 +280,6 @@ def gaussian_noise(seed, k, std, out):
 
 
 # --------------------------------------------------------------------------------------------
-# One evaluation of the closed loop
-# --------------------------------------------------------------------------------------------
-@njit(cache=True, inline="always")
-def evaluate(fid, pcode, pp, bias, ccode, cp, terms, iterm, nterm, vmax, fmax, clip_v, t, tf,
-             ya, noise, use_noise, held, u, dz, aux, d, f, x, xm, z, dya, work):
-    """Derivative of the augmented state ya = (model state, controller state) at time t.
-
-    ``tf`` holds the time factors at t (:func:`time_basis`); ``clip_v`` is whether any entry of
-    ``vmax`` is finite. The caller passes views made once per run (a view made per call costs
-    two atomic reference-count updates): ``x`` is a scratch array at ``physical`` fidelity,
-    where the chained state is computed into it, and the view ``ya[:6]`` elsewhere; ``z`` is
-    ``ya[6:]``; ``xm`` receives the measured state ``x + noise`` if ``use_noise``, else it is
-    ``x`` itself.
-
-    With ``held`` False the law is evaluated at the measured state and writes ``u``, ``dz``,
-    ``aux``; with ``held`` True the given ``u`` and ``dz`` are used (zero-order hold). At
-    ``physical`` fidelity the forces ``f`` are the controller's output: computed with the law,
-    held with it. Always writes the disturbance ``d`` and ``dya``.
-    """
-    nz = dz.shape[0]
-    if fid == 2:
-        chained_state(fid, pcode, pp, ya, x)
-    if not held:
-        if use_noise:
-            for i in range(6):
-                xm[i] = x[i] + noise[i]
-        control_law(ccode, t, tf, xm, z, cp, u, dz, aux, work)
-        if clip_v:
-            for i in range(3):
-                u[i] = _clip(u[i], vmax[i])
-    disturbance(terms, iterm, nterm, tf, x, d)
-    if fid == 2 and not held:
-        physical_forces(pcode, pp, ya, xm, noise, u, fmax, f)
-    model_derivative(fid, pcode, pp, bias, ya, u, d, f, dya)
-    for i in range(nz):
-        dya[6 + i] = dz[i]
-
-
-# --------------------------------------------------------------------------------------------
 # The batch loop
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, inline="always")
@@ -346,199 +304,3 @@ def _record(out, b, r, t, x, u, d, aux, n_aux, physical, y, f):
             out[b, r, 12 + n_aux + i] = y[i]
         out[b, r, 18 + n_aux] = f[0]
         out[b, r, 19 + n_aux] = f[1]
-
-
-@njit(parallel=True, cache=True, error_model="numpy")
-def run_batch(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, n_surf, has_w, terms, nterm,
-              omega, nfreq, y0, z0, method, sampled, hold, n_steps, h, out_every, n_out, out,
-              noise_std, seeds, vmax, fmax, eps_rel, eps_abs, bound, margin,
-              metrics, status, n_rows, t_event):
-    """Integrate every run of the batch; see the module docstring.
-
-    Writes, per run b: ``out[b, :n_rows[b]]`` (decimated rows, channel layout as
-    :data:`BASE_CHANNELS` + internals + plant coordinates and forces at ``physical``),
-    ``metrics[b]`` (:data:`nhstab.metrics.OUT`), ``status[b]`` (index into
-    :data:`STATUS_NAMES`) and ``t_event[b]`` (time of termination, or the horizon).
-    ``omega[b, :nfreq[b]]`` are the frequencies of run b's time factors (:func:`time_basis`).
-    """
-    nb = y0.shape[0]
-    nz = z0.shape[1]
-    na = 6 + nz
-    physical = fid == 2
-    # explicit tableaux whose stage s uses y + h * coef[s] * k_{s-1}: Euler, Heun, classic RK4
-    if method == 0:
-        n_st = 1
-        coef = np.array([0.0])
-        wts = np.array([1.0])
-    elif method == 1:
-        n_st = 2
-        coef = np.array([0.0, 1.0])
-        wts = np.array([0.5, 0.5])
-    else:
-        n_st = 4
-        coef = np.array([0.0, 0.5, 0.5, 1.0])
-        wts = np.array([1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 6.0])
-    record = n_out > 0
-    nfm = omega.shape[1]
-    for b in prange(nb):
-        ya = np.empty(na)
-        ya[:6] = y0[b]
-        ya[6:] = z0[b]
-        ys = np.empty(na)
-        k1 = np.empty(na)
-        kacc = np.empty(na)
-        u = np.zeros(3)
-        dz = np.zeros(nz)
-        aux = np.zeros(max(n_aux, 1))
-        d = np.zeros(3)
-        f = np.zeros(2)
-        x = np.zeros(6)
-        xm = np.zeros(6)
-        noise = np.zeros(6)
-        acc = np.zeros(N_ACC)
-        work = np.full(n_work, np.nan)
-        # private copies: views of shared arrays share one reference count, whose atomic
-        # updates on every call would serialize the threads
-        ppb = pp[b].copy()
-        cpb = cp[b].copy()
-        tb = terms[b].copy()
-        ntb = nterm[b]
-        itb = np.empty((ntb, 4), dtype=np.int64)
-        int_terms(tb, ntb, itb)
-        vmx = vmax.copy()
-        clip_v = False
-        for i in range(3):
-            if math.isfinite(vmx[i]):
-                clip_v = True
-        fmx = fmax.copy()
-        nstd = noise_std.copy()
-        # time factors: tf0 at t_k, exact every _RESYNC steps; rc/rs[s] rotate t_k to stage s's
-        # time, rc/rs[n_st] by one step
-        om = omega[b].copy()
-        nf = nfreq[b]
-        tf0 = np.zeros(2 * nfm)
-        tfs = np.zeros(2 * nfm)
-        rc = np.empty((n_st + 1, nfm))
-        rs = np.empty((n_st + 1, nfm))
-        for sg in range(n_st + 1):
-            cf = coef[sg] if sg < n_st else 1.0
-            for j in range(nf):
-                rc[sg, j] = math.cos(om[j] * (cf * h))
-                rs[sg, j] = math.sin(om[j] * (cf * h))
-        use_noise = False
-        for i in range(6):
-            if nstd[i] > 0.0:
-                use_noise = True
-        # views made once per run (see evaluate): chained and controller parts of ys and ya,
-        # and the measured state
-        xs = x if physical else ys[:6]
-        xa = x if physical else ya[:6]
-        zs = ys[6:]
-        za = ya[6:]
-        xms = xm if use_noise else xs
-        xma = xm if use_noise else xa
-        chained_state(fid, pcode, ppb, ya, x)
-        metrics_init(acc, x, eps_rel, eps_abs)
-        st = 0
-        r = 0
-        t_end = n_steps * h
-        completed = True
-        for k in range(n_steps + 1):
-            t = k * h
-            if _out_of_bounds(ya, bound):
-                st = 1
-            elif physical and abs(ya[2]) >= _HALF_PI - margin:
-                st = 2
-            if st != 0:
-                t_end = t
-                completed = False
-                if record and k == 0 and n_out > 0:
-                    # a run stopped at t = 0 (its IC is already past the bound or the chart's
-                    # edge) keeps its initial state as its one row; inputs are not evaluated
-                    chained_state(fid, pcode, ppb, ya, x)
-                    for i in range(3):
-                        u[i] = np.nan
-                        d[i] = np.nan
-                    aux[:] = np.nan
-                    f[:] = np.nan
-                    _record(out, b, r, t, x, u, d, aux, n_aux, physical, ya, f)
-                    r += 1
-                break
-            if k % _RESYNC == 0:
-                exact_time_factors(om, nf, t, tf0)
-            evaluate_now = (not sampled) or (k % hold == 0)
-            if evaluate_now:
-                if use_noise:
-                    gaussian_noise(seeds[b], k, nstd, noise)
-                if physical:
-                    chained_state(fid, pcode, ppb, ya, x)
-                if use_noise:
-                    for i in range(6):
-                        xm[i] = xa[i] + noise[i]
-                discrete_update(ccode, t, xma, za, cpb, k == 0)
-            # the stages of the explicit method (tableau above), at one call site so that the
-            # inlined closed loop is compiled once; stage 0 is also the sample recorded and fed
-            # to the metrics. In sampled mode later stages hold u and dz (zero-order hold).
-            for sg in range(n_st):
-                if sg == 0:
-                    for i in range(na):
-                        ys[i] = ya[i]
-                    for i in range(2 * nf):
-                        tfs[i] = tf0[i]
-                    held = not evaluate_now
-                else:
-                    for i in range(na):
-                        ys[i] = ya[i] + h * coef[sg] * k1[i]
-                    rotate_time_factors(tf0, rc, rs, sg, nf, tfs)
-                    held = sampled
-                evaluate(fid, pcode, ppb, bias[b], ccode, cpb, tb, itb, ntb, vmx, fmx, clip_v,
-                         (k + coef[sg]) * h, tfs, ys, noise, use_noise, held, u, dz, aux, d, f,
-                         xs, xms, zs, k1, work)
-                if sg == 0:  # ys = ya here, so xs is the chained state at t
-                    th = theta_arg(fid, pcode, ppb, ya, xs)  # max |th| -> max |theta| at the end
-                    if record and (k % out_every == 0 or k == n_steps):
-                        _record(out, b, r, t, xs, u, d, aux, n_aux, physical, ya, f)
-                        r += 1
-                    metrics_sample(acc, k, t, h, xs, u, aux, n_surf, has_w, f, physical, th,
-                                   eps_abs)
-                    if k == n_steps:
-                        break
-                    for i in range(na):
-                        kacc[i] = 0.0
-                for i in range(na):
-                    kacc[i] += wts[sg] * k1[i]
-            if k == n_steps:
-                break
-            for i in range(na):
-                ya[i] += h * kacc[i]
-            rotate_time_factors(tf0, rc, rs, n_st, nf, tfs)
-            for i in range(2 * nf):
-                tf0[i] = tfs[i]
-        acc[ACC.max_theta] = theta_from_arg(fid, acc[ACC.max_theta])
-        metrics_final(acc, h, n_surf, has_w, physical, completed, metrics[b])
-        status[b] = st
-        n_rows[b] = r
-        t_event[b] = t_end
-
-
-@njit(cache=True)
-def evaluate_single(fid, pcode, pp, bias, ccode, cp, n_aux, n_work, terms, nterm, omega, nfreq,
-                    vmax, fmax, t, ya):
-    """One evaluation for the adaptive path: returns (dya, u, aux, d, f, x)."""
-    nz = ya.shape[0] - 6
-    u = np.zeros(3)
-    dz = np.zeros(nz)
-    aux = np.zeros(max(n_aux, 1))
-    d = np.zeros(3)
-    f = np.zeros(2)
-    x = np.zeros(6)
-    dya = np.zeros(ya.shape[0])
-    tf = np.zeros(2 * omega.shape[0])
-    exact_time_factors(omega, nfreq, t, tf)
-    iterm = np.empty((nterm, 4), dtype=np.int64)
-    int_terms(terms, nterm, iterm)
-    chained_state(fid, pcode, pp, ya, x)
-    evaluate(fid, pcode, pp, bias, ccode, cp, terms, iterm, nterm, vmax, fmax, True, t, tf, ya,
-             np.zeros(6), False, False, u, dz, aux, d, f, x, x, ya[6:], dya,
-             np.full(n_work, np.nan))
-    return dya, u, aux, d, f, x

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
@@ -19,7 +21,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import kernel
+from . import kernel, kernels
 from . import metrics as _metrics
 from .controllers.base import Controller
 from .disturbances import Disturbance
@@ -302,12 +304,18 @@ def simulate(
         status = np.zeros(nb, dtype=np.int64)
         n_rows = np.zeros(nb, dtype=np.int64)
         t_event = np.zeros(nb)
-        kernel.run_batch(
-            fid, pcode, pp, bias, c0.code, cp, n_aux, c0.n_work, c0.n_surfaces, c0.has_w, terms,
-            nterm, omega, nfreq, x0, z0, kernel.METHOD_CODES[method], control == "sampled", hold,
-            n_steps, dt, out_every, n_out, out, std, seeds, vmax, fmax, float(eps_rel),
-            float(eps_abs), float(divergence_bound), margin, metrics, status, n_rows, t_event,
+        mod = _kernel(type(c0))
+        args = kernels.batch_args(
+            mod, fid=fid, pcode=pcode, pp=pp, bias=bias, cp=cp, n_aux=n_aux, n_work=c0.n_work,
+            n_surf=c0.n_surfaces, has_w=c0.has_w, terms=terms, nterm=nterm, omega=omega,
+            nfreq=nfreq, y0=x0, z0=z0, method=kernel.METHOD_CODES[method],
+            sampled=control == "sampled", hold=hold, n_steps=n_steps, h=dt,
+            out_every=out_every, n_out=n_out, out=out, noise_std=std, seeds=seeds, vmax=vmax,
+            fmax=fmax, eps_rel=float(eps_rel), eps_abs=float(eps_abs),
+            bound=float(divergence_bound), margin=margin, metrics=metrics, status=status,
+            n_rows=n_rows, t_event=t_event, lo=0, hi=0,
         )
+        _in_threads(mod.run_batch, args[:-2], nb)
     elif method in ADAPTIVE_METHODS:
         if control != "continuous" or c0.discrete or np.any(std > 0):
             raise ValueError(
@@ -346,6 +354,34 @@ def simulate(
     )
 
 
+def n_threads() -> int:
+    """Threads a batch runs on: ``NUMBA_NUM_THREADS`` if set, else every core."""
+    env = os.environ.get("NUMBA_NUM_THREADS")
+    return max(1, int(env)) if env and env.isdigit() else (os.cpu_count() or 1)
+
+
+def _in_threads(fn, args: tuple, nb: int) -> None:
+    """``fn(*args, lo, hi)`` over disjoint ranges of the nb runs, in parallel threads (the
+    kernel releases the GIL). Ranges are handed out in order, several per thread, so runs
+    that stop early do not leave a thread idle."""
+    nt = min(n_threads(), nb)
+    if nt <= 1:
+        fn(*args, 0, nb)
+        return
+    step = max(1, -(-nb // (4 * nt)))
+    with ThreadPoolExecutor(max_workers=nt) as pool:
+        for fut in [pool.submit(fn, *args, lo, min(lo + step, nb))
+                    for lo in range(0, nb, step)]:
+            fut.result()
+
+
+def _kernel(cls: type):
+    """The law's compiled kernel module, compiled (and marked cached) on first use."""
+    if not kernels.is_compiled(cls):
+        kernels.compile_one(cls)
+    return kernels.kernel(cls)
+
+
 def _limits(value, n: int, key: str) -> np.ndarray:
     if value is None:
         return np.full(n, np.inf)
@@ -367,12 +403,13 @@ def _adaptive(method, fid, pcode, pp, bias, c0, cp, terms, nterm, omega, nfreq, 
     t_event = np.zeros(nb)
     physical = fid == 2
     ev = (fid, pcode)
+    mod = _kernel(type(c0))
     for b in range(nb):
-        args = (pp[b], bias[b], c0.code, cp[b], n_aux, c0.n_work, terms[b], nterm[b], omega[b],
+        args = (pp[b], bias[b], cp[b], n_aux, c0.n_work, terms[b], nterm[b], omega[b],
                 nfreq[b], vmax, fmax)
 
         def rhs(t, ya, args=args):
-            return kernel.evaluate_single(*ev, *args, t, ya)[0]
+            return mod.evaluate_single(*ev, *args, t, ya)[0]
 
         def edge(t, ya):
             return (math.pi / 2 - margin) - abs(ya[2]) if physical else 1.0
@@ -399,7 +436,7 @@ def _adaptive(method, fid, pcode, pp, bias, c0, cp, terms, nterm, omega, nfreq, 
         TH = np.empty(n)
         for r in range(n):
             ya = sol.y[:, r]
-            _, u, aux, d, f, x = kernel.evaluate_single(*ev, *args, sol.t[r], ya)
+            _, u, aux, d, f, x = mod.evaluate_single(*ev, *args, sol.t[r], ya)
             X[r], U[r], AUX[r], F[r] = x, u, aux, f
             TH[r] = kernel.theta_of(fid, pcode, pp[b], ya, x)
             row = np.concatenate([x, u, d, aux[:n_aux]])

@@ -45,7 +45,6 @@ class ASMC(Controller):
     adaptation: str = "leakage"
 
     name: ClassVar[str] = "asmc"
-    code: ClassVar[int] = 2
     internals: ClassVar[tuple[str, ...]] = A._fields
     n_surfaces: ClassVar[int] = 2
     params: ClassVar = P

@@ -56,7 +56,6 @@ class ASMCBF(Controller):
     adaptation: str = "leakage"
 
     name: ClassVar[str] = "asmc_bf"
-    code: ClassVar[int] = 3
     internals: ClassVar[tuple[str, ...]] = A._fields
     n_surfaces: ClassVar[int] = 3
     params: ClassVar = P

@@ -56,7 +56,6 @@ class Backstepping(Controller):
     adaptation: str = "leakage"
 
     name: ClassVar[str] = "backstepping"
-    code: ClassVar[int] = 1
     internals: ClassVar[tuple[str, ...]] = A._fields
     params: ClassVar = P
     equations: ClassVar[tuple[str, ...]] = ("thesis eqs. 4.5-4.23", "notes §4 B1")

@@ -84,8 +84,6 @@ class Controller:
     """Base of every control law; see the module docstring for the contract."""
 
     name: ClassVar[str] = "controller"
-    #: integer code of the law in the kernel's dispatch
-    code: ClassVar[int] = -1
     #: names of the law's internals, in ``aux`` order; the first ``n_surfaces`` are surfaces
     internals: ClassVar[tuple[str, ...]] = ()
     n_surfaces: ClassVar[int] = 0

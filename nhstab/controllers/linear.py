@@ -29,7 +29,6 @@ class LinearFeedback(Controller):
     use_w: bool = True
 
     name: ClassVar[str] = "linear"
-    code: ClassVar[int] = 0
     params: ClassVar = P
     equations: ClassVar[tuple[str, ...]] = ("u = -K x (a reference law, not from the thesis)",)
 

@@ -53,7 +53,6 @@ class SigmaProcess(Controller):
     eps_abs: float = gain(default=0.01)
 
     name: ClassVar[str] = "sigma_process"
-    code: ClassVar[int] = 4
     internals: ClassVar[tuple[str, ...]] = A._fields
     has_w: ClassVar[bool] = False
     discrete: ClassVar[bool] = True

@@ -1,0 +1,256 @@
+"""Specialized compiled kernels: the closed loop compiled once per law, cached on disk.
+
+:mod:`nhstab.kernel_loop` is a template. For a law (a :class:`~nhstab.controllers.Controller`
+subclass whose module defines a compiled ``law`` and, for a law with discrete state,
+``update``), :func:`kernel` writes the template with ``_law``/``_update`` bound to that law
+into ``<numba cache>/nhstab_kernels/<key>/`` and imports it; numba compiles it on first use and
+caches it beside (``cache=True``). The law is called directly and inlined: no dispatch on a law
+code runs per step, and only the laws a run needs are compiled.
+
+Why a generated file per law: numba's cache checks a cached function against its own source
+file only (not the functions it calls in other files), and cannot cache ``exec``-generated
+code. The key is a hash of the template, of nhstab's kernel sources
+(:func:`nhstab._provenance.kernel_source_hash`) and of every source file of the law's own
+package, so editing any of them makes a new file, hence a fresh compile.
+
+:func:`compile_kernels` compiles the kernels a set of laws needs, in parallel processes when
+there are several, reporting progress through a callback (the runner prints it).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import inspect
+import os
+import sys
+import time
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor
+from functools import cache
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+from numba import njit
+
+from ._provenance import kernel_source_hash
+
+__all__ = ["kernel", "kernel_key", "compile_kernels", "is_compiled", "no_update",
+           "law_source_files", "COMPILE_ESTIMATE_S", "KernelError"]
+
+_TEMPLATE = Path(__file__).with_name("kernel_loop.py")
+_MARK = "# END-OF-HEADER"
+#: cold compile time of one law's kernel measured on the 2-core reference machine (s),
+#: quoted to the user before a compile (docs/benchmarks.md, "Cold start")
+COMPILE_ESTIMATE_S = 25
+
+
+class KernelError(ValueError):
+    """A law whose compiled functions are missing or do not compile (names the law)."""
+
+
+@njit(cache=True, inline="always")
+def no_update(t, x, z, p, first):
+    """The discrete update of a law without discrete state: nothing."""
+    return None
+
+
+def _law_module(cls: type) -> ModuleType:
+    mod = sys.modules.get(cls.__module__)
+    if mod is None:  # pragma: no cover - a class always has its module imported
+        raise KernelError(f"law {cls.__name__}: module {cls.__module__} is not imported")
+    return mod
+
+
+def _check_law(cls: type) -> tuple[str, bool]:
+    """(module name, has update) of a law class; a missing compiled function is an error."""
+    mod = _law_module(cls)
+    name = getattr(cls, "name", cls.__name__)
+    law = getattr(mod, "law", None)
+    if law is None or not hasattr(law, "py_func"):
+        raise KernelError(
+            f"law {name!r} ({cls.__module__}.{cls.__qualname__}): its module must define a"
+            " numba-compiled function law(t, tf, x, z, p, u, dz, aux, work) (@njit)"
+        )
+    update = getattr(mod, "update", None)
+    if getattr(cls, "discrete", False) and (update is None or not hasattr(update, "py_func")):
+        raise KernelError(
+            f"law {name!r} ({cls.__module__}): declares discrete state but its module defines"
+            " no numba-compiled update(t, x, z, p, first)"
+        )
+    return mod.__name__, bool(getattr(cls, "discrete", False))
+
+
+def law_source_files(cls: type) -> list[Path]:
+    """The source files of the law's package (its module alone for a top-level module)."""
+    mod = _law_module(cls)
+    path = Path(inspect.getfile(mod)).resolve()
+    top = sys.modules.get(mod.__name__.split(".")[0])
+    if top is not None and getattr(top, "__path__", None):
+        root = Path(list(top.__path__)[0]).resolve()
+        return sorted(root.rglob("*.py"))
+    return [path]
+
+
+def kernel_key(cls: type) -> str:
+    """Hash of everything the law's kernel is compiled from (16 hex digits)."""
+    h = hashlib.sha256()
+    h.update(kernel_source_hash().encode())
+    h.update(_TEMPLATE.read_bytes())
+    h.update(f"{cls.__module__}:{cls.__qualname__}".encode())
+    for path in law_source_files(cls):
+        h.update(str(path.name).encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _cache_root() -> Path:
+    base = os.environ.get("NUMBA_CACHE_DIR")
+    if not base:  # pragma: no cover - nhstab/__init__ sets it
+        base = os.path.join(os.path.expanduser("~"), ".cache", "nhstab", "numba")
+    return Path(base) / "nhstab_kernels"
+
+
+def _source(module: str, has_update: bool) -> str:
+    text = _TEMPLATE.read_text()
+    head, sep, body = text.partition(_MARK)
+    if not sep:  # pragma: no cover - the template always has it
+        raise RuntimeError(f"{_TEMPLATE}: no {_MARK} line")
+    lines = []
+    for line in head.splitlines():
+        if line.endswith("# replaced per law"):
+            if "_law" in line:
+                line = f"from {module} import law as _law"
+            else:
+                line = (f"from {module} import update as _update" if has_update
+                        else "from nhstab.kernels import no_update as _update")
+        lines.append(line)
+    return "\n".join(lines) + "\n" + sep + body
+
+
+def _paths(cls: type) -> tuple[Path, str]:
+    key = kernel_key(cls)
+    stem = f"nhstab_kernel_{getattr(cls, 'name', cls.__name__)}_{key}"
+    return _cache_root() / key / f"{stem}.py", stem
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+@cache
+def _load(cls: type) -> ModuleType:
+    module, has_update = _check_law(cls)
+    path, stem = _paths(cls)
+    text = _source(module, has_update)
+    if not path.exists() or path.read_text() != text:
+        _write_atomic(path, text)
+    spec = importlib.util.spec_from_file_location(stem, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[stem] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def kernel(cls: type) -> ModuleType:
+    """The specialized kernel module of law class ``cls`` (``run_batch``, ``evaluate_single``)."""
+    return _load(cls)
+
+
+def _marker(cls: type) -> Path:
+    return _paths(cls)[0].with_suffix(".compiled")
+
+
+def is_compiled(cls: type) -> bool:
+    """Whether the law's kernel is in the on-disk cache already (a start loads, not compiles)."""
+    return _marker(cls).exists()
+
+
+def batch_args(mod: ModuleType, **kw) -> tuple:
+    """The positional arguments of ``run_batch`` in order, from keywords (one place)."""
+    names = inspect.signature(mod.run_batch.py_func).parameters
+    return tuple(kw[n] for n in names)
+
+
+def _empty_batch() -> dict:
+    """A batch of zero runs with exactly the argument types :func:`nhstab.simulate` passes."""
+    i = np.int64
+    return dict(
+        fid=0, pcode=0, pp=np.zeros((0, 7)), bias=np.zeros(0), cp=np.zeros((0, 1)), n_aux=0,
+        n_work=1, n_surf=0, has_w=True, terms=np.zeros((0, 1, 7)), nterm=np.zeros(0, i),
+        omega=np.zeros((0, 1)), nfreq=np.zeros(0, i), y0=np.zeros((0, 6)), z0=np.zeros((0, 0)),
+        method=2, sampled=False, hold=1, n_steps=1, h=0.001, out_every=1, n_out=0,
+        out=np.zeros((0, 0, 1)), noise_std=np.zeros(6), seeds=np.zeros(0, i),
+        vmax=np.zeros(3), fmax=np.zeros(2), eps_rel=0.02, eps_abs=0.01, bound=1e6,
+        margin=0.01, metrics=np.zeros((0, 1)), status=np.zeros(0, i), n_rows=np.zeros(0, i),
+        t_event=np.zeros(0), lo=0, hi=0,
+    )
+
+
+def compile_one(cls: type) -> float:
+    """Compile (or load from the cache) the kernel of ``cls``; returns the seconds it took."""
+    t0 = time.perf_counter()
+    mod = kernel(cls)
+    try:
+        mod.run_batch(*batch_args(mod, **_empty_batch()))
+    except Exception as exc:  # noqa: BLE001 - any numba error: say which law, briefly
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise KernelError(f"law {getattr(cls, 'name', cls.__name__)!r}"
+                          f" ({cls.__module__}): its kernel does not compile: {first}") from None
+    _marker(cls).write_text(f"{time.perf_counter() - t0:.1f}\n")
+    return time.perf_counter() - t0
+
+
+def _compile_by_name(module: str, qualname: str) -> float:
+    obj = importlib.import_module(module)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    return compile_one(obj)
+
+
+def compile_kernels(classes: Iterable[type],
+                    progress: Callable[[str], None] | None = None) -> dict[str, float]:
+    """Compile the kernels of these law classes that are not cached yet; law name -> seconds.
+
+    Several are compiled in parallel processes (one per core, at most one per law);
+    ``progress`` receives one line before the compile (what, how long roughly) and one per
+    kernel done.
+    """
+    todo = []
+    for cls in dict.fromkeys(classes):
+        _check_law(cls)
+        if not is_compiled(cls):
+            todo.append(cls)
+    if not todo:
+        return {}
+    say = progress or (lambda line: None)
+    names = [getattr(c, "name", c.__name__) for c in todo]
+    workers = min(len(todo), os.cpu_count() or 1)
+    rounds = -(-len(todo) // workers)
+    say(f"compiling the simulation kernel of {', '.join(names)} (first use on this machine;"
+        f" about {COMPILE_ESTIMATE_S * rounds} s on {workers} core(s), cached afterwards)")
+    done: dict[str, float] = {}
+    t0 = time.perf_counter()
+    if workers == 1:
+        for cls, name in zip(todo, names, strict=True):
+            done[name] = compile_one(cls)
+            say(f"  compiled {name} ({len(done)}/{len(todo)}) in {done[name]:.0f} s")
+        return done
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")  # numba's threads do not survive a fork
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        futs = {pool.submit(_compile_by_name, c.__module__, c.__qualname__): n
+                for c, n in zip(todo, names, strict=True)}
+        from concurrent.futures import as_completed
+
+        for fut in as_completed(futs):
+            name = futs[fut]
+            done[name] = fut.result()
+            say(f"  compiled {name} ({len(done)}/{len(todo)}) after"
+                f" {time.perf_counter() - t0:.0f} s")
+    return done
