@@ -83,8 +83,11 @@ def _check_law(cls: type) -> tuple[str, bool]:
 
 
 def law_source_files(cls: type) -> list[Path]:
-    """The source files of the law's package (its module alone for a top-level module)."""
+    """The source files of the law's package (its module alone for a top-level module); none
+    for nhstab's own laws, which :func:`~nhstab._provenance.kernel_source_hash` covers."""
     mod = _law_module(cls)
+    if mod.__name__.startswith("nhstab."):
+        return []
     path = Path(inspect.getfile(mod)).resolve()
     top = sys.modules.get(mod.__name__.split(".")[0])
     if top is not None and getattr(top, "__path__", None):
@@ -93,6 +96,7 @@ def law_source_files(cls: type) -> list[Path]:
     return [path]
 
 
+@cache
 def kernel_key(cls: type) -> str:
     """Hash of everything the law's kernel is compiled from (16 hex digits)."""
     h = hashlib.sha256()

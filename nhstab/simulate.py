@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -355,9 +354,11 @@ def simulate(
 
 
 def n_threads() -> int:
-    """Threads a batch runs on: ``NUMBA_NUM_THREADS`` if set, else every core."""
-    env = os.environ.get("NUMBA_NUM_THREADS")
-    return max(1, int(env)) if env and env.isdigit() else (os.cpu_count() or 1)
+    """Threads a batch runs on: numba's thread count (``NUMBA_NUM_THREADS``, every core by
+    default, or what ``numba.set_num_threads`` set)."""
+    import numba
+
+    return max(1, int(numba.get_num_threads()))
 
 
 def _in_threads(fn, args: tuple, nb: int) -> None:

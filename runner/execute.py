@@ -28,9 +28,10 @@ import os
 import platform
 import socket
 import subprocess
+import sys
 import time
 import traceback as _tb
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -239,8 +240,26 @@ def _run_batch(batch: list[Prepared]) -> tuple[list[dict], list[pd.DataFrame]]:
         [frame] if frame is not None else [])
 
 
+def _say(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def compile_kernels(prepared: Iterable[Prepared]) -> None:
+    """Compile the kernels these runs need that are not cached yet, saying so on stderr
+    (a first start on a machine compiles; issue 9). A law whose kernel does not compile is a
+    ConfigError naming it, raised before any run is stored."""
+    from nhstab.kernels import KernelError
+    from nhstab.kernels import compile_kernels as _compile
+
+    try:
+        _compile((type(p.controller) for p in prepared), progress=_say)
+    except KernelError as exc:
+        raise ConfigError(str(exc)) from None
+
+
 def _prepare_all(experiments: Sequence[Any]) -> list[Prepared | dict]:
-    """Prepared experiments, or the failed record of each one that cannot be built."""
+    """Prepared experiments, or the failed record of each one that cannot be built; the
+    kernels the prepared ones need are compiled (if not cached) before this returns."""
     out: list[Prepared | dict] = []
     for exp in experiments:
         if isinstance(exp, Prepared):
@@ -254,6 +273,7 @@ def _prepare_all(experiments: Sequence[Any]) -> list[Prepared | dict]:
         except Exception as exc:  # noqa: BLE001 - a bug in building must not stop a sweep
             rec = _failed_record(_identify(exp), exp, exc, _tb.format_exc())
             out.append(_timed([rec], t0, t0, 1)[0])
+    compile_kernels(it for it in out if isinstance(it, Prepared))
     return out
 
 

@@ -1,0 +1,67 @@
+"""Issue 10, target 2: a cold ``nhstab reproduce``, this checkout against a reference commit.
+
+    python benchmarks/bench_cold.py --base /path/to/worktree/of/f04d104 [--rounds 1]
+                                    [--json PATH]
+
+Each round runs, one after the other (never at once), ``nhstab reproduce`` from the reference
+worktree and from this checkout, each with an empty ``NUMBA_CACHE_DIR`` (the kernel cache
+emptied) and an empty store, and measures wall time, the child's CPU time and the machine's
+load average beside it. The ratio new/base of each round is the figure (the machine's speed
+drifts within an hour; a ratio measured side by side is what is comparable). Both use this
+interpreter: the reference's packages are found first on ``PYTHONPATH``.
+
+Not a test: nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent.parent
+
+
+def one(checkout: Path) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, NUMBA_CACHE_DIR=f"{tmp}/numba", PYTHONPATH=str(checkout))
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        proc = subprocess.run(
+            [sys.executable, "-c", "from runner.cli import main; main()", "reproduce",
+             "--store", f"{tmp}/res", "--out", f"{tmp}/rep"],
+            cwd=checkout, env=env, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return {"checkout": str(checkout), "rc": proc.returncode, "wall_s": round(wall, 2),
+                "cpu_s": round((r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime), 2),
+                "load_avg_1m": os.getloadavg()[0], "stderr_tail": proc.stderr[-600:],
+                "stdout_head": proc.stdout[:200]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--base", required=True, type=Path)
+    ap.add_argument("--rounds", type=int, default=1)
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args()
+    out = []
+    for r in range(a.rounds):
+        base = one(a.base.resolve())
+        new = one(HERE)
+        row = {"round": r, "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+               "base": base, "new": new, "ratio_wall": round(new["wall_s"] / base["wall_s"], 3)}
+        print(json.dumps(row), flush=True)
+        out.append(row)
+    if a.json:
+        a.json.write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
