@@ -103,6 +103,11 @@ def kernel_key(cls: type) -> str:
     h.update(kernel_source_hash().encode())
     h.update(_TEMPLATE.read_bytes())
     h.update(f"{cls.__module__}:{cls.__qualname__}".encode())
+    from .registry import plugin_of
+
+    plugin = plugin_of(cls)
+    if plugin is not None:
+        h.update(f"{plugin.dist} {plugin.version}".encode())
     for path in law_source_files(cls):
         h.update(str(path.name).encode())
         h.update(path.read_bytes())

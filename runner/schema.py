@@ -18,7 +18,6 @@ second registry of plants or laws.
 
 import dataclasses
 import functools
-import importlib
 import math
 import types
 import typing
@@ -303,30 +302,36 @@ def check_section(path: str, data: Any, schema: type) -> dict:
 # plant and controller: the schema is the nhstab dataclass named by _target_
 # --------------------------------------------------------------------------------------------
 def resolve_target(path: str, target: Any, base: type) -> type:
-    """The nhstab class named by ``path._target_`` (e.g. ``nhstab.PPR``); must subclass ``base``.
+    """The class named by ``path._target_``: one of nhstab's (e.g. ``nhstab.PPR``) or a
+    registered plug-in (its dotted path or entry-point name, :mod:`nhstab.registry`).
 
-    Only classes of the ``nhstab`` package are accepted: the simulation kernel dispatches on
-    the laws and plants it knows (``nhstab/controllers/_dispatch.py``).
+    Nothing else is instantiable, and nothing is imported to find out: a ``_target_`` that is
+    not registered is refused by name.
     """
+    from nhstab.registry import PluginError, builtin_targets, plugins, resolve
+
     what = base.__name__.lower()
     example = "nhstab.PPR" if what == "plant" else "nhstab.Backstepping"
-    if not isinstance(target, str) or not target.startswith("nhstab.") or "." not in target:
+    if not isinstance(target, str) or not target:
         raise ConfigError(
             f"{path}._target_ = {target!r}: expected the dotted name of a nhstab {what} class,"
-            f" e.g. {example}"
+            f" e.g. {example}, or a registered plug-in"
         )
-    module_name, _, attr = target.rpartition(".")
     try:
-        obj = getattr(importlib.import_module(module_name), attr)
-    except (ImportError, AttributeError):
-        raise ConfigError(f"{path}._target_ = {target!r}: no such class") from None
-    if not (isinstance(obj, type) and issubclass(obj, base) and obj is not base):
-        raise ConfigError(f"{path}._target_ = {target!r} is not a nhstab {what} class")
-    return obj
+        return resolve(what, target)
+    except PluginError as exc:
+        raise ConfigError(f"{path}._target_ = {target!r}: {exc}") from None
+    except KeyError:
+        known = sorted(builtin_targets(what)) + sorted(
+            {p.name for p in plugins(what).values()})
+        raise ConfigError(
+            f"{path}._target_ = {target!r}: not a nhstab {what} class nor a registered plug-in"
+            f" (entry-point group nhstab.{what}s); known: {', '.join(known)}"
+        ) from None
 
 
 def canonical_target(cls: type) -> str:
-    """``nhstab.<Name>`` when the class is exported by nhstab, else its module path."""
+    """``nhstab.<Name>`` when the class is exported by nhstab, else its dotted path."""
     import nhstab
 
     if getattr(nhstab, cls.__name__, None) is cls:

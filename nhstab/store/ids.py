@@ -96,8 +96,10 @@ def run_id(experiment: dict) -> str:
     """The id of a run: 16 hex digits of a sha256 over the experiment and the code.
 
     ``sha256(canonical_json(experiment) + "\\0" + nhstab.__version__ + "\\0" +
-    nhstab.source_hash())``, first 16 hex digits. Key order and ``1`` vs ``1.0`` do not change
-    it; any value, the package version or any byte of the ``nhstab/`` source does.
+    nhstab.source_hash() [+ "\\0" + plug-ins])``, first 16 hex digits (the plug-ins part,
+    :func:`nhstab._provenance.code_provenance`, only for a run on a plug-in law or plant).
+    Key order and ``1`` vs ``1.0`` do not change it; any value, the package version, any byte
+    of the ``nhstab/`` source or of a plug-in's package does.
 
     Parameters
     ----------
@@ -111,6 +113,7 @@ def run_id(experiment: dict) -> str:
         As :func:`canonical_json`.
     """
     import nhstab  # at call time: the version and source hash are read where they are defined
+    from nhstab._provenance import code_provenance
 
     h = hashlib.sha256()
     h.update(canonical_json(experiment).encode())
@@ -118,4 +121,8 @@ def run_id(experiment: dict) -> str:
     h.update(str(nhstab.__version__).encode())
     h.update(b"\0")
     h.update(str(nhstab.source_hash()).encode())
+    plugins = code_provenance(experiment)
+    if plugins:  # a plug-in's name, version and source hash (empty for nhstab's own classes)
+        h.update(b"\0")
+        h.update(plugins.encode())
     return h.hexdigest()[:16]
