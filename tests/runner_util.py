@@ -58,10 +58,9 @@ def run(cmd: list[str], cwd: Path, timeout: float = 600) -> subprocess.Completed
 
 
 def warm_kernel() -> None:
-    """Load (or compile, on a cold cache) the simulation kernel in this process, so that the
-    subprocesses a test starts load numba's cache instead of each compiling the kernel (a
-    cold compile costs about a minute of CPU; the kernel is one function for every fidelity,
-    plant and law)."""
+    """Load (or compile, on a cold cache) backstepping's simulation kernel in this process, so
+    that the subprocesses a test starts load numba's cache instead of each compiling it (a
+    cold compile costs 12-15 s of CPU; there is one kernel per law, docs/simulator.md)."""
     from runner.execute import run_experiments
 
     (rec,) = run_experiments([PLAIN_BS]).records
