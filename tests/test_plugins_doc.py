@@ -79,3 +79,15 @@ def test_plugins_page_end_to_end(tmp_path):
          tmp_path, env)
     html = (tmp_path / "sta-vs-asmc.html").read_text()
     assert "super_twisting" in html and "<svg" in html
+
+
+def test_the_example_package_is_the_page():
+    """examples/nhstab-supertwisting holds exactly the files docs/plugins.md shows."""
+    files, _ = blocks(DOC.read_text())
+    examples = DOC.parent.parent / "examples"
+    for rel, body in files.items():
+        assert (examples / rel).read_text() == body, rel
+    on_disk = {p.relative_to(examples).as_posix()
+               for p in (examples / "nhstab-supertwisting").rglob("*") if p.is_file()
+               and "__pycache__" not in p.parts and ".egg-info" not in p.as_posix()}
+    assert on_disk == set(files)
