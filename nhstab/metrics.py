@@ -55,6 +55,17 @@ ACC = layout("Accumulator", (
 ))
 N_ACC = len(ACC)
 
+# slots read in loops: tuples of indices, so no slot's position relative to another is assumed
+_OUT_SETTLING_X = tuple(getattr(OUT, f"settling_x{i}") for i in range(1, 7))
+_OUT_SURFACE = tuple(getattr(OUT, f"surface_settling_s{i}") for i in range(1, 4))
+_OUT_SIGN = tuple(getattr(OUT, f"sign_changes_s{i}") for i in range(1, 4))
+_OUT_FORCE = (OUT.peak_force_x, OUT.peak_force_y, OUT.peak_force, OUT.force_energy,
+              OUT.force_fuel)
+_ACC_OUT_X = tuple(getattr(ACC, f"out_x{i}") for i in range(1, 7))
+_ACC_OUT_S = tuple(getattr(ACC, f"out_s{i}") for i in range(1, 4))
+_ACC_SC = tuple(getattr(ACC, f"sc_s{i}") for i in range(1, 4))
+_ACC_OUTSIDE = (ACC.out_norm, *_ACC_OUT_X, *_ACC_OUT_S)
+
 
 @njit(cache=True)
 def metrics_init(acc, x0, eps_rel, eps_abs):
@@ -63,7 +74,7 @@ def metrics_init(acc, x0, eps_rel, eps_abs):
     for i in range(6):
         nrm = max(nrm, abs(x0[i]))
     acc[ACC.band] = max(eps_rel * nrm, eps_abs)
-    for i in range(ACC.out_norm, ACC.out_s3 + 1):
+    for i in _ACC_OUTSIDE:
         acc[i] = -1.0
     acc[ACC.k_last] = -1.0
 
@@ -182,15 +193,14 @@ def metrics_final(acc, h, n_surf, has_w, physical, completed, out):
     out[OUT.settling_s] = _settle(acc[ACC.out_norm], k_last, h, completed)
     out[OUT.settled] = 1.0 if math.isfinite(out[OUT.settling_s]) else 0.0
     for i in range(6):
-        out[OUT.settling_x1 + i] = _settle(acc[ACC.out_x1 + i], k_last, h, completed)
+        out[_OUT_SETTLING_X[i]] = _settle(acc[_ACC_OUT_X[i]], k_last, h, completed)
     worst = 0.0 if n_surf > 0 else np.nan
     for j in range(3):
         if j < n_surf:
-            out[OUT.surface_settling_s1 + j] = _settle(acc[ACC.out_s1 + j], k_last, h,
-                                                       completed)
-            worst = max(worst, out[OUT.surface_settling_s1 + j])
+            out[_OUT_SURFACE[j]] = _settle(acc[_ACC_OUT_S[j]], k_last, h, completed)
+            worst = max(worst, out[_OUT_SURFACE[j]])
         else:
-            out[OUT.surface_settling_s1 + j] = np.nan
+            out[_OUT_SURFACE[j]] = np.nan
     out[OUT.surface_settling_s] = worst
     out[OUT.iae] = acc[ACC.iae]
     out[OUT.ise] = acc[ACC.ise]
@@ -206,7 +216,7 @@ def metrics_final(acc, h, n_surf, has_w, physical, completed, out):
     out[OUT.chattering_tv_v2] = acc[ACC.tv_v2]
     out[OUT.chattering_tv_w] = acc[ACC.tv_w] if has_w else np.nan
     for j in range(3):
-        out[OUT.sign_changes_s1 + j] = acc[ACC.sc_s1 + j] if j < n_surf else np.nan
+        out[_OUT_SIGN[j]] = acc[_ACC_SC[j]] if j < n_surf else np.nan
     out[OUT.final_norm] = acc[ACC.last_norm] if k_last >= 0 else np.nan
     out[OUT.max_abs_theta_deg] = math.degrees(acc[ACC.max_theta]) if k_last >= 0 else np.nan
     if physical:
@@ -216,7 +226,7 @@ def metrics_final(acc, h, n_surf, has_w, physical, completed, out):
         out[OUT.force_energy] = acc[ACC.force_energy]
         out[OUT.force_fuel] = acc[ACC.force_fuel]
     else:
-        for j in range(OUT.peak_force_x, OUT.force_fuel + 1):
+        for j in _OUT_FORCE:
             out[j] = np.nan
     out[OUT.t_end] = acc[ACC.t_last] if k_last >= 0 else np.nan
 

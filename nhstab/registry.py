@@ -66,12 +66,17 @@ def _bases():
 
 @cache
 def builtin_targets(kind: str) -> dict[str, type]:
-    """``nhstab.<Name>`` -> class, for every class nhstab exports of that kind."""
+    """``nhstab.<Name>`` (and the class's module path, e.g. ``nhstab.plants.PPR``) -> class,
+    for every class nhstab exports of that kind."""
     import nhstab
 
     base = _bases()[kind]
-    return {f"nhstab.{n}": obj for n, obj in vars(nhstab).items()
-            if isinstance(obj, type) and issubclass(obj, base) and obj is not base}
+    out = {}
+    for n, obj in vars(nhstab).items():
+        if isinstance(obj, type) and issubclass(obj, base) and obj is not base:
+            out[f"nhstab.{n}"] = obj
+            out[f"{obj.__module__}.{obj.__qualname__}"] = obj
+    return out
 
 
 @cache

@@ -322,7 +322,7 @@ def resolve_target(path: str, target: Any, base: type) -> type:
     except PluginError as exc:
         raise ConfigError(f"{path}._target_ = {target!r}: {exc}") from None
     except KeyError:
-        known = sorted(builtin_targets(what)) + sorted(
+        known = sorted(t for t in builtin_targets(what) if t.count(".") == 1) + sorted(
             {p.name for p in plugins(what).values()})
         raise ConfigError(
             f"{path}._target_ = {target!r}: not a nhstab {what} class nor a registered plug-in"

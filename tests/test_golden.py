@@ -103,3 +103,73 @@ def test_golden_files_cover_every_law_plant_and_fidelity():
             for fid in nhstab.FIDELITIES:
                 assert f"{law}-{plant}-{fid}" in labels
     assert set(pd.read_parquet(GOLDEN / "metrics.parquet").label) == labels
+
+
+@pytest.mark.parametrize("label", [lab for lab, (law, _, fid, kw) in make_golden.RUNS.items()
+                                   if fid == "thesis" and law != "sigma_process" and not kw])
+def test_reference_law_equals_the_kernel_at_t0(label, golden_traj, golden_metrics):
+    """Controller.reference (plain numpy) gives the inputs and internals the kernel recorded."""
+    law, _, _, _ = make_golden.RUNS[label]
+    ctrl, dist = make_golden.laws()[law]
+    disturbance = nhstab.THESIS_DISTURBANCE if dist == "thesis" else nhstab.Disturbance()
+    row = golden_traj[golden_traj.label == label].iloc[0]
+    x = row[["x1", "x2", "x3", "x4", "x5", "x6"]].to_numpy(float)
+    u, _, aux = ctrl.reference(0.0, x, disturbance=disturbance)
+    want_u = row[["v1", "v2", "w"]].to_numpy(float)
+    np.testing.assert_allclose(u, want_u, rtol=1e-14, atol=0, err_msg=label)
+    np.testing.assert_allclose(aux, row[list(ctrl.internals)].to_numpy(float), rtol=1e-14,
+                               atol=0, err_msg=label)
+
+
+PERMUTED = """
+import importlib.util, json, math, sys
+spec = importlib.util.spec_from_file_location("nhstab.layout", sys.argv[1])
+lay = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(lay)
+orig = lay.layout
+lay.layout = lambda typename, slots: orig(typename, tuple(reversed(tuple(slots))))
+sys.modules["nhstab.layout"] = lay
+sys.path.insert(0, sys.argv[2])
+import make_golden
+import nhstab
+from nhstab.controllers.asmc import P
+assert P.k1 == len(P) - 1, "not permuted"
+out = {}
+for label in sys.argv[3:]:
+    df, row = make_golden.trajectory_and_metrics(label)
+    out[label] = {"metrics": {k: row[k] for k in nhstab.METRIC_NAMES},
+                  "traj": {c: df[c].tolist() for c in df.columns if c != "label"}}
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.slow
+def test_permuted_declarations_reproduce_the_golden_outputs(tmp_path, golden_traj,
+                                                             golden_metrics):
+    """Every layout declared in reverse order (a fresh kernel cache) gives bitwise the same
+    trajectories and metrics: nothing reads a slot by its position."""
+    import json
+    import os
+    import subprocess
+
+    labels = ["asmc-free_link-physical", "backstepping-ppr-thesis",
+              "asmc_bf_oracle-free_link-thesis", "sigma_process-ppr-physical",
+              "linear-free_link-chained"]
+    layout_py = Path(nhstab.__file__).with_name("layout.py")
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"),
+               PYTHONPATH=str(GOLDEN.parent))
+    proc = subprocess.run([sys.executable, "-c", PERMUTED, str(layout_py), str(GOLDEN),
+                           *labels], env=env, capture_output=True, text=True, timeout=1200)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    for label in labels:
+        want = golden_metrics.loc[label]
+        for name, a in got[label]["metrics"].items():
+            b = float(want[name])
+            assert a == b or (math.isnan(a) and math.isnan(b)), (label, name, a, b)
+        cols = want["columns"].split(",")
+        assert sorted(got[label]["traj"]) == sorted(["t", *cols]), label
+        ref = golden_traj[golden_traj.label == label]
+        for c in cols:
+            np.testing.assert_array_equal(np.asarray(got[label]["traj"][c], float),
+                                          ref[c].to_numpy(float), err_msg=f"{label}: {c}")

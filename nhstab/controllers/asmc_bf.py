@@ -41,6 +41,7 @@ P = layout("ASMCBFParams", ("c", "k", "M", "switch_kind", "switch_width", "oracl
 Z = layout("ASMCBFState", ("w_hat",))
 A = layout("ASMCBFInternals", ("s1", "s2", "s3", "w_hat", "d1_hat", "d2_hat", "d3_hat"))
 _P0 = len(P)
+_N = (P.n1, P.n2, P.n3)
 _Z0 = len(Z)
 
 
@@ -115,7 +116,7 @@ def law(t, tf, x, z, p, u, dz, aux, work):
     for i in range(3):
         si = s0 if i == 0 else (s1 if i == 1 else s2)
         acc = 0.0
-        for _ in range(int(p[P.n1 + i])):
+        for _ in range(int(p[_N[i]])):
             sn = tf[2 * idx]  # sin(w_ij t) of time_frequencies()[idx]
             cs = tf[2 * idx + 1]
             a = z[_Z0 + 2 * idx]

@@ -153,6 +153,31 @@ class Controller:
         """Angular frequencies (rad/s) whose sin and cos of w t the law reads from ``tf``."""
         return ()
 
+    def reference(self, t: float, x, z=None, disturbance: Disturbance | None = None):
+        """The law evaluated in plain Python/numpy: ``(u, dz, aux)`` at time t.
+
+        ``u = (v1, v2, w)``, ``dz`` the derivative of the state ``z`` (default: the initial
+        state), ``aux`` the internals in :attr:`internals` order; the same source as the
+        compiled law (its ``py_func``), like python-control's ``updfcn(t, x, u, params)``, for
+        tests and for checking one's own law. A law with discrete state is evaluated with the
+        given ``z`` as it stands (its ``update`` is not called).
+        """
+        import sys
+
+        law = sys.modules[type(self).__module__].law
+        p = self.pack(disturbance if disturbance is not None else Disturbance())
+        omegas = np.asarray(self.time_frequencies(), dtype=float)
+        tf = np.zeros(2 * max(1, len(omegas)))
+        tf[0:2 * len(omegas):2] = np.sin(omegas * t)
+        tf[1:2 * len(omegas):2] = np.cos(omegas * t)
+        z = self.initial_state() if z is None else np.array(z, dtype=float)
+        u = np.zeros(3)
+        dz = np.zeros(len(z))
+        aux = np.zeros(max(1, len(self.internals)))
+        law.py_func(float(t), tf, np.asarray(x, dtype=float), z, p, u, dz, aux,
+                    np.full(self.n_work, np.nan))
+        return u, dz, aux[:len(self.internals)]
+
     def param_values(self, disturbance: Disturbance) -> dict[str, float]:
         """A value for every slot of :attr:`params` (``disturbance`` feeds the oracle only)."""
         return {slot: self.param_value(slot, disturbance) for slot in self.params._fields}

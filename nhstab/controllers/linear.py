@@ -19,6 +19,8 @@ _ROWS = ("v1", "v2", "w")
 _COLS = ("x1", "x2", "x3", "x4", "x5", "x6")
 #: the packed parameters: K row by row (K_<input>_<state>), then use_w
 P = layout("LinearParams", [f"K_{r}_{c}" for r in _ROWS for c in _COLS] + ["use_w"])
+#: the slot of K[r][c] at position 6 r + c
+_K = tuple(getattr(P, f"K_{r}_{c}") for r in _ROWS for c in _COLS)
 
 
 @dataclass(frozen=True)
@@ -54,7 +56,7 @@ def law(t, tf, x, z, p, u, dz, aux, work):
     for r in range(3):
         acc = 0.0
         for c in range(6):
-            acc -= p[P.K_v1_x1 + 6 * r + c] * x[c]
+            acc -= p[_K[6 * r + c]] * x[c]
         u[r] = acc
     if p[P.use_w] == 0.0:
         u[2] = np.nan
