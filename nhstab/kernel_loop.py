@@ -83,7 +83,7 @@ def evaluate(fid, pcode, pp, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, 
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def run_batch(fid, pcode, pp, bias, cp, n_aux, n_work, n_surf, has_w, terms, nterm,
+def run_batch(fid, pcode, pp, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, nterm,
               omega, nfreq, y0, z0, method, sampled, hold, n_steps, h, out_every, n_out, out,
               noise_std, seeds, vmax, fmax, eps_rel, eps_abs, bound, margin,
               metrics, status, n_rows, t_event, lo, hi):
@@ -148,6 +148,7 @@ def run_batch(fid, pcode, pp, bias, cp, n_aux, n_work, n_surf, has_w, terms, nte
             if math.isfinite(vmx[i]):
                 clip_v = True
         fmx = fmax.copy()
+        surfb = surf.copy()
         nstd = noise_std.copy()
         # time factors: tf0 at t_k, exact every _RESYNC steps; rc/rs[s] rotate t_k to stage s's
         # time, rc/rs[n_st] by one step
@@ -236,7 +237,7 @@ def run_batch(fid, pcode, pp, bias, cp, n_aux, n_work, n_surf, has_w, terms, nte
                     if record and (k % out_every == 0 or k == n_steps):
                         _record(out, b, r, t, xs, u, d, aux, n_aux, physical, ya, f)
                         r += 1
-                    metrics_sample(acc, k, t, h, xs, u, aux, n_surf, has_w, f, physical, th,
+                    metrics_sample(acc, k, t, h, xs, u, aux, n_surf, surfb, has_w, f, physical, th,
                                    eps_abs)
                     if k == n_steps:
                         break

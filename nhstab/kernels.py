@@ -190,7 +190,8 @@ def _empty_batch() -> dict:
     i = np.int64
     return dict(
         fid=0, pcode=0, pp=np.zeros((0, 7)), bias=np.zeros(0), cp=np.zeros((0, 1)), n_aux=0,
-        n_work=1, n_surf=0, has_w=True, terms=np.zeros((0, 1, 7)), nterm=np.zeros(0, i),
+        n_work=1, n_surf=0, surf=np.zeros(3, i), has_w=True, terms=np.zeros((0, 1, 7)),
+        nterm=np.zeros(0, i),
         omega=np.zeros((0, 1)), nfreq=np.zeros(0, i), y0=np.zeros((0, 6)), z0=np.zeros((0, 0)),
         method=2, sampled=False, hold=1, n_steps=1, h=0.001, out_every=1, n_out=0,
         out=np.zeros((0, 0, 1)), noise_std=np.zeros(6), seeds=np.zeros(0, i),

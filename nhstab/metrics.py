@@ -80,8 +80,10 @@ def metrics_init(acc, x0, eps_rel, eps_abs):
 
 
 @njit(cache=True, inline="always")
-def metrics_sample(acc, k, t, h, x, u, aux, n_surf, has_w, f, physical, theta, eps_abs):
+def metrics_sample(acc, k, t, h, x, u, aux, n_surf, surf, has_w, f, physical, theta, eps_abs):
     """Add sample k (time t, spacing h) to the accumulator (trapezoidal integrals).
+
+    The law's surfaces are ``aux[surf[j]]``, j < n_surf.
 
     The inputs are read into locals before ``acc`` is written (the compiler cannot know the
     arrays are distinct, so a read after a write would be a reload).
@@ -90,9 +92,9 @@ def metrics_sample(acc, k, t, h, x, u, aux, n_surf, has_w, f, physical, theta, e
     v1 = u[0]
     v2 = u[1]
     w = u[2] if has_w else 0.0
-    s0 = aux[0] if n_surf > 0 else 0.0
-    s1 = aux[1] if n_surf > 1 else 0.0
-    s2 = aux[2] if n_surf > 2 else 0.0
+    s0 = aux[surf[0]] if n_surf > 0 else 0.0
+    s1 = aux[surf[1]] if n_surf > 1 else 0.0
+    s2 = aux[surf[2]] if n_surf > 2 else 0.0
     fe = 0.0
     ff = 0.0
     f0 = 0.0
@@ -232,7 +234,7 @@ def metrics_final(acc, h, n_surf, has_w, physical, completed, out):
 
 
 @njit(cache=True)
-def metrics_from_samples(t, X, U, AUX, F, TH, n_surf, has_w, physical, completed,
+def metrics_from_samples(t, X, U, AUX, F, TH, n_surf, surf, has_w, physical, completed,
                          eps_rel, eps_abs):
     """Metrics of one sampled trajectory on a uniform grid (used by the adaptive path)."""
     acc = np.zeros(N_ACC)
@@ -241,7 +243,7 @@ def metrics_from_samples(t, X, U, AUX, F, TH, n_surf, has_w, physical, completed
     h = t[1] - t[0] if n > 1 else 0.0
     metrics_init(acc, X[0], eps_rel, eps_abs)
     for k in range(n):
-        metrics_sample(acc, k, t[k], h, X[k], U[k], AUX[k], n_surf, has_w, F[k], physical,
-                       TH[k], eps_abs)
+        metrics_sample(acc, k, t[k], h, X[k], U[k], AUX[k], n_surf, surf, has_w, F[k],
+                       physical, TH[k], eps_abs)
     metrics_final(acc, h, n_surf, has_w, physical, completed, out)
     return out

@@ -109,8 +109,9 @@ def check_controller(cls: type, label: str) -> None:
     internals = cls.internals
     if not isinstance(internals, tuple) or not all(isinstance(s, str) for s in internals):
         raise bad(f"internals must be a tuple of names, got {internals!r}")
-    if not 0 <= cls.n_surfaces <= min(3, len(internals)):
-        raise bad(f"n_surfaces = {cls.n_surfaces!r}: must be 0..3 and name its internals first")
+    surfaces = cls.surfaces
+    if len(surfaces) > 3 or any(s not in internals for s in surfaces):
+        raise bad(f"surfaces = {surfaces!r}: at most 3, each one of its internals")
     try:
         _check_law(cls)
     except KernelError as exc:

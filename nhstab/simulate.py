@@ -287,6 +287,9 @@ def simulate(
     margin = float(m0.plant.domain_margin)
 
     n_aux = len(c0.internals)
+    # where the law's surfaces are among its internals (0 pads the unused entries)
+    surf = np.zeros(3, dtype=np.int64)
+    surf[:c0.n_surfaces] = [c0.internals.index(s) for s in c0.surfaces]
     channels = kernel.BASE_CHANNELS + c0.internals
     if m0.physical:
         channels = channels + m0.plant.coord_names + m0.plant.force_names
@@ -306,7 +309,7 @@ def simulate(
         mod = _kernel(type(c0))
         args = kernels.batch_args(
             mod, fid=fid, pcode=pcode, pp=pp, bias=bias, cp=cp, n_aux=n_aux, n_work=c0.n_work,
-            n_surf=c0.n_surfaces, has_w=c0.has_w, terms=terms, nterm=nterm, omega=omega,
+            n_surf=c0.n_surfaces, surf=surf, has_w=c0.has_w, terms=terms, nterm=nterm, omega=omega,
             nfreq=nfreq, y0=x0, z0=z0, method=kernel.METHOD_CODES[method],
             sampled=control == "sampled", hold=hold, n_steps=n_steps, h=dt,
             out_every=out_every, n_out=n_out, out=out, noise_std=std, seeds=seeds, vmax=vmax,
@@ -322,9 +325,8 @@ def simulate(
                 " and a law without discrete state"
             )
         out, metrics, status, n_rows, t_event = _adaptive(
-            method, fid, pcode, pp, bias, c0, cp, terms, nterm, omega, nfreq, vmax, fmax, x0, z0,
-            t_rows,
-            n_ch, n_aux, eps_rel, eps_abs, divergence_bound, margin, rtol, atol,
+            method, fid, pcode, pp, bias, c0, surf, cp, terms, nterm, omega, nfreq, vmax, fmax,
+            x0, z0, t_rows, n_ch, n_aux, eps_rel, eps_abs, divergence_bound, margin, rtol, atol,
         )
         if not store_trajectory:
             out = out[:, :0]
@@ -392,8 +394,8 @@ def _limits(value, n: int, key: str) -> np.ndarray:
     return arr
 
 
-def _adaptive(method, fid, pcode, pp, bias, c0, cp, terms, nterm, omega, nfreq, vmax, fmax, x0,
-              z0, t_rows, n_ch, n_aux, eps_rel, eps_abs, bound, margin, rtol, atol):
+def _adaptive(method, fid, pcode, pp, bias, c0, surf, cp, terms, nterm, omega, nfreq, vmax,
+              fmax, x0, z0, t_rows, n_ch, n_aux, eps_rel, eps_abs, bound, margin, rtol, atol):
     """Run by run through solve_ivp; rows and metrics on the output grid."""
     from scipy.integrate import solve_ivp  # imported here: it costs ~0.5 s of start-up
     nb = x0.shape[0]
@@ -446,7 +448,7 @@ def _adaptive(method, fid, pcode, pp, bias, c0, cp, terms, nterm, omega, nfreq, 
             out[b, r] = row
         if n:
             metrics[b] = _metrics.metrics_from_samples(
-                sol.t, X, U, AUX, F, TH, c0.n_surfaces, c0.has_w, physical, st == 0,
+                sol.t, X, U, AUX, F, TH, c0.n_surfaces, surf, c0.has_w, physical, st == 0,
                 float(eps_rel), float(eps_abs))
         else:  # pragma: no cover - solve_ivp always returns t0
             metrics[b] = np.nan

@@ -168,7 +168,7 @@ def test_permuted_declarations_reproduce_the_golden_outputs(tmp_path, golden_tra
             b = float(want[name])
             assert a == b or (math.isnan(a) and math.isnan(b)), (label, name, a, b)
         cols = want["columns"].split(",")
-        assert sorted(got[label]["traj"]) == sorted(["t", *cols]), label
+        assert sorted(got[label]["traj"]) == sorted(cols), label
         ref = golden_traj[golden_traj.label == label]
         for c in cols:
             np.testing.assert_array_equal(np.asarray(got[label]["traj"][c], float),

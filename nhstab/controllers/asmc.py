@@ -46,7 +46,7 @@ class ASMC(Controller):
 
     name: ClassVar[str] = "asmc"
     internals: ClassVar[tuple[str, ...]] = A._fields
-    n_surfaces: ClassVar[int] = 2
+    surfaces: ClassVar[tuple[str, ...]] = ("s1", "s2")
     params: ClassVar = P
     equations: ClassVar[tuple[str, ...]] = ("thesis Algorithm 1 (§5.1.1)", "notes §4 B2")
 

@@ -58,7 +58,7 @@ class ASMCBF(Controller):
 
     name: ClassVar[str] = "asmc_bf"
     internals: ClassVar[tuple[str, ...]] = A._fields
-    n_surfaces: ClassVar[int] = 3
+    surfaces: ClassVar[tuple[str, ...]] = ("s1", "s2", "s3")
     params: ClassVar = P
     equations: ClassVar[tuple[str, ...]] = ("thesis §5.1.3", "notes §4 B3")
 

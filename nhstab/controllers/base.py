@@ -84,9 +84,16 @@ class Controller:
     """Base of every control law; see the module docstring for the contract."""
 
     name: ClassVar[str] = "controller"
-    #: names of the law's internals, in ``aux`` order; the first ``n_surfaces`` are surfaces
+    #: names of the law's internals, in ``aux`` order
     internals: ClassVar[tuple[str, ...]] = ()
+    #: which internals are sliding surfaces (at most 3; their settling and sign changes are
+    #: metrics); ``n_surfaces`` is their number
+    surfaces: ClassVar[tuple[str, ...]] = ()
     n_surfaces: ClassVar[int] = 0
+
+    def __init_subclass__(cls, **kw) -> None:
+        super().__init_subclass__(**kw)
+        cls.n_surfaces = len(cls.surfaces)
     #: whether the law computes the thesis's virtual third input w
     has_w: ClassVar[bool] = True
     #: whether the law has discrete state updated at evaluation instants

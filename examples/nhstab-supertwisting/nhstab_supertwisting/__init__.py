@@ -29,8 +29,8 @@ class SuperTwisting(Controller):
     c2: float = gain(default=3.0)
 
     name: ClassVar[str] = "super_twisting"
-    internals: ClassVar[tuple[str, ...]] = A._fields  # the surfaces first
-    n_surfaces: ClassVar[int] = 2
+    internals: ClassVar[tuple[str, ...]] = A._fields
+    surfaces: ClassVar[tuple[str, ...]] = ("s1", "s2")  # their settling is a metric
     params: ClassVar = P
     equations: ClassVar[tuple[str, ...]] = ("Levant 1993 (super-twisting)", "notes §4 B2")
 
