@@ -8,7 +8,8 @@ A controller is two pieces that belong together:
 * a numba-compiled law ``law(t, tf, x, z, p, u, dz, aux, work)`` that, for one run, reads the
   measured chained state ``x`` (6), its own state ``z`` and parameters ``p``, and writes the
   inputs ``u = (v1, v2, w)`` (``w`` is NaN for a law without the virtual input), the derivative
-  ``dz`` of its state, and its internals ``aux`` (sliding surfaces first). ``tf`` holds the
+  ``dz`` of its state, and its internals ``aux`` (:attr:`Controller.surfaces` names which
+  are sliding surfaces). ``tf`` holds the
   time factors ``tf[2j] = sin(w_j t)``, ``tf[2j + 1] = cos(w_j t)`` of the frequencies w_j the
   law lists in :meth:`Controller.time_frequencies`, in that order: the kernel computes them
   once per stage time and shares them with the disturbance (whose own frequencies follow the
