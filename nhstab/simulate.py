@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
@@ -19,7 +20,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import kernel
+from . import kernel, kernels
+from . import metrics as _metrics
 from .controllers.base import Controller
 from .disturbances import Disturbance
 from .models import Model
@@ -50,7 +52,7 @@ class SimulationResult:
     ``data[b, r, c]`` is channel ``channels[c]`` of run ``b`` at time ``t[r]``; only the first
     ``n_rows[b]`` rows of run ``b`` are valid (a terminated run keeps its trajectory up to the
     event; the remaining rows are NaN). ``metrics`` maps every name of
-    :data:`nhstab.kernel.METRIC_NAMES` to an array over runs; "not settled" is ``inf`` with
+    :data:`nhstab._metrics.METRIC_NAMES` to an array over runs; "not settled" is ``inf`` with
     ``settled`` False. The arrays are read-only and ``metrics`` and ``settings`` are read-only
     mappings.
     """
@@ -285,6 +287,9 @@ def simulate(
     margin = float(m0.plant.domain_margin)
 
     n_aux = len(c0.internals)
+    # where the law's surfaces are among its internals (0 pads the unused entries)
+    surf = np.zeros(3, dtype=np.int64)
+    surf[:c0.n_surfaces] = [c0.internals.index(s) for s in c0.surfaces]
     channels = kernel.BASE_CHANNELS + c0.internals
     if m0.physical:
         channels = channels + m0.plant.coord_names + m0.plant.force_names
@@ -297,16 +302,22 @@ def simulate(
     if method in FIXED_METHODS:
         n_out = n_full if store_trajectory else 0
         out = np.full((nb, n_out, n_ch), np.nan)
-        metrics = np.empty((nb, kernel.N_METRICS))
+        metrics = np.empty((nb, _metrics.N_METRICS))
         status = np.zeros(nb, dtype=np.int64)
         n_rows = np.zeros(nb, dtype=np.int64)
         t_event = np.zeros(nb)
-        kernel.run_batch(
-            fid, pcode, pp, bias, c0.code, cp, n_aux, c0.n_work, c0.n_surfaces, c0.has_w, terms,
-            nterm, omega, nfreq, x0, z0, kernel.METHOD_CODES[method], control == "sampled", hold,
-            n_steps, dt, out_every, n_out, out, std, seeds, vmax, fmax, float(eps_rel),
-            float(eps_abs), float(divergence_bound), margin, metrics, status, n_rows, t_event,
+        mod = _kernel(type(c0))
+        args = kernels.batch_args(
+            mod, fid=fid, pcode=pcode, pp=pp, bias=bias, cp=cp, n_aux=n_aux, n_work=c0.n_work,
+            n_surf=c0.n_surfaces, surf=surf, has_w=c0.has_w, terms=terms, nterm=nterm, omega=omega,
+            nfreq=nfreq, y0=x0, z0=z0, method=kernel.METHOD_CODES[method],
+            sampled=control == "sampled", hold=hold, n_steps=n_steps, h=dt,
+            out_every=out_every, n_out=n_out, out=out, noise_std=std, seeds=seeds, vmax=vmax,
+            fmax=fmax, eps_rel=float(eps_rel), eps_abs=float(eps_abs),
+            bound=float(divergence_bound), margin=margin, metrics=metrics, status=status,
+            n_rows=n_rows, t_event=t_event, lo=0, hi=0,
         )
+        _in_threads(mod.run_batch, args[:-2], nb)
     elif method in ADAPTIVE_METHODS:
         if control != "continuous" or c0.discrete or np.any(std > 0):
             raise ValueError(
@@ -314,9 +325,8 @@ def simulate(
                 " and a law without discrete state"
             )
         out, metrics, status, n_rows, t_event = _adaptive(
-            method, fid, pcode, pp, bias, c0, cp, terms, nterm, omega, nfreq, vmax, fmax, x0, z0,
-            t_rows,
-            n_ch, n_aux, eps_rel, eps_abs, divergence_bound, margin, rtol, atol,
+            method, fid, pcode, pp, bias, c0, surf, cp, terms, nterm, omega, nfreq, vmax, fmax,
+            x0, z0, t_rows, n_ch, n_aux, eps_rel, eps_abs, divergence_bound, margin, rtol, atol,
         )
         if not store_trajectory:
             out = out[:, :0]
@@ -334,7 +344,7 @@ def simulate(
         for s, te in zip(status_names, t_event, strict=True)
     )
     metric_dict = {name: _freeze(metrics[:, i].copy()) for i, name in
-                   enumerate(kernel.METRIC_NAMES)}
+                   enumerate(_metrics.METRIC_NAMES)}
     return SimulationResult(
         t=_freeze(t_rows), data=_freeze(out), channels=tuple(channels), n_rows=_freeze(n_rows),
         status=status_names, message=messages, t_end=_freeze(t_event), metrics=metric_dict,
@@ -343,6 +353,36 @@ def simulate(
                       sample_period=hold * dt if control == "sampled" else None,
                       output_dt=out_every * dt, eps_rel=eps_rel, eps_abs=eps_abs),
     )
+
+
+def n_threads() -> int:
+    """Threads a batch runs on: numba's thread count (``NUMBA_NUM_THREADS``, every core by
+    default, or what ``numba.set_num_threads`` set)."""
+    import numba
+
+    return max(1, int(numba.get_num_threads()))
+
+
+def _in_threads(fn, args: tuple, nb: int) -> None:
+    """``fn(*args, lo, hi)`` over disjoint ranges of the nb runs, in parallel threads (the
+    kernel releases the GIL). Ranges are handed out in order, several per thread, so runs
+    that stop early do not leave a thread idle."""
+    nt = min(n_threads(), nb)
+    if nt <= 1:
+        fn(*args, 0, nb)
+        return
+    step = max(1, -(-nb // (4 * nt)))
+    with ThreadPoolExecutor(max_workers=nt) as pool:
+        for fut in [pool.submit(fn, *args, lo, min(lo + step, nb))
+                    for lo in range(0, nb, step)]:
+            fut.result()
+
+
+def _kernel(cls: type):
+    """The law's compiled kernel module, compiled (and marked cached) on first use."""
+    if not kernels.is_compiled(cls):
+        kernels.compile_one(cls)
+    return kernels.kernel(cls)
 
 
 def _limits(value, n: int, key: str) -> np.ndarray:
@@ -354,24 +394,25 @@ def _limits(value, n: int, key: str) -> np.ndarray:
     return arr
 
 
-def _adaptive(method, fid, pcode, pp, bias, c0, cp, terms, nterm, omega, nfreq, vmax, fmax, x0,
-              z0, t_rows, n_ch, n_aux, eps_rel, eps_abs, bound, margin, rtol, atol):
+def _adaptive(method, fid, pcode, pp, bias, c0, surf, cp, terms, nterm, omega, nfreq, vmax,
+              fmax, x0, z0, t_rows, n_ch, n_aux, eps_rel, eps_abs, bound, margin, rtol, atol):
     """Run by run through solve_ivp; rows and metrics on the output grid."""
     from scipy.integrate import solve_ivp  # imported here: it costs ~0.5 s of start-up
     nb = x0.shape[0]
     out = np.full((nb, len(t_rows), n_ch), np.nan)
-    metrics = np.empty((nb, kernel.N_METRICS))
+    metrics = np.empty((nb, _metrics.N_METRICS))
     status = np.zeros(nb, dtype=np.int64)
     n_rows = np.zeros(nb, dtype=np.int64)
     t_event = np.zeros(nb)
     physical = fid == 2
     ev = (fid, pcode)
+    mod = _kernel(type(c0))
     for b in range(nb):
-        args = (pp[b], bias[b], c0.code, cp[b], n_aux, c0.n_work, terms[b], nterm[b], omega[b],
+        args = (pp[b], bias[b], cp[b], n_aux, c0.n_work, terms[b], nterm[b], omega[b],
                 nfreq[b], vmax, fmax)
 
         def rhs(t, ya, args=args):
-            return kernel.evaluate_single(*ev, *args, t, ya)[0]
+            return mod.evaluate_single(*ev, *args, t, ya)[0]
 
         def edge(t, ya):
             return (math.pi / 2 - margin) - abs(ya[2]) if physical else 1.0
@@ -398,7 +439,7 @@ def _adaptive(method, fid, pcode, pp, bias, c0, cp, terms, nterm, omega, nfreq, 
         TH = np.empty(n)
         for r in range(n):
             ya = sol.y[:, r]
-            _, u, aux, d, f, x = kernel.evaluate_single(*ev, *args, sol.t[r], ya)
+            _, u, aux, d, f, x = mod.evaluate_single(*ev, *args, sol.t[r], ya)
             X[r], U[r], AUX[r], F[r] = x, u, aux, f
             TH[r] = kernel.theta_of(fid, pcode, pp[b], ya, x)
             row = np.concatenate([x, u, d, aux[:n_aux]])
@@ -406,8 +447,8 @@ def _adaptive(method, fid, pcode, pp, bias, c0, cp, terms, nterm, omega, nfreq, 
                 row = np.concatenate([row, ya[:6], f])
             out[b, r] = row
         if n:
-            metrics[b] = kernel.metrics_from_samples(
-                sol.t, X, U, AUX, F, TH, c0.n_surfaces, c0.has_w, physical, st == 0,
+            metrics[b] = _metrics.metrics_from_samples(
+                sol.t, X, U, AUX, F, TH, c0.n_surfaces, surf, c0.has_w, physical, st == 0,
                 float(eps_rel), float(eps_abs))
         else:  # pragma: no cover - solve_ivp always returns t0
             metrics[b] = np.nan
