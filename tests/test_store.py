@@ -559,11 +559,16 @@ def test_gc_removes_superseded_records_and_keeps_the_view(tmp_path):
 CHILD_SWEEP = """
     import sys, time
     from nhstab.store import Store
-    root, spec, name, start = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
+    from pathlib import Path
+    root, spec, name, barrier = sys.argv[1], sys.argv[2], sys.argv[3], Path(sys.argv[4])
     ids = [f"{i:016x}" for part in spec.split(",")
            for i in range(*map(int, part.split(":")))]
     store = Store(root)
-    while time.time() < start:  # both writers begin together, on the same runs
+    # both writers begin together, on the same runs: a barrier, not a clock time (under load
+    # one child's imports outlasted a fixed start delay and the other took every run)
+    (barrier / name).touch()
+    deadline = time.time() + 60
+    while len(list(barrier.iterdir())) < 2 and time.time() < deadline:
         time.sleep(0.001)
     ran = []
     for b in range(0, len(ids), 5):
@@ -582,7 +587,9 @@ CHILD_SWEEP = """
 def test_two_concurrent_writers_store_each_run_once(tmp_path):
     store = Store(tmp_path / "s")
     store.write_segment([record(i) for i in range(40, 45)])  # some runs stored already
-    start = str(time.time() + 2.0)
+    barrier = tmp_path / "barrier"
+    barrier.mkdir()
+    start = str(barrier)
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     # both walk the overlap 30..79 first, in the same order, then their own runs
     sweeps = (("30:80,0:30", "sweep-a"), ("30:80,80:110", "sweep-b"))
