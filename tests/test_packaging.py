@@ -233,4 +233,5 @@ def test_the_wheel_ships_every_module_config_template_and_the_license(tmp_path):
     (requires_python,) = re.findall(r"^Requires-Python: (.+)$", meta, re.M)
     assert SpecifierSet(requires_python) == SpecifierSet(PROJECT["requires-python"])
     entry = zipfile.ZipFile(wheel).read(f"{dist_info}/entry_points.txt").decode()
-    assert "nhstab = runner.cli:main" in entry and "nhstab-run = runner.app:main" in entry
+    for name, target in PROJECT["scripts"].items():  # the console scripts pyproject declares
+        assert f"{name} = {target}" in entry, (name, entry)

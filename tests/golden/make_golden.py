@@ -123,7 +123,10 @@ def reproduction_metrics() -> pd.DataFrame:
     from runner.execute import run_experiments
     from runner.reproduce import _compose, plan
 
-    experiments, metas = _compose(plan())
+    # the jobs of f04d104's plan: issue 9 added thesis/chained jobs from the chart IC
+    # (``ic.mapping=chart``), which the golden capture predates
+    jobs = [j for j in plan() if "ic.mapping=chart" not in j]
+    experiments, metas, _, _ = _compose(jobs)
     out = run_experiments(experiments, metas)
     rows = []
     for rec in out.records:
