@@ -116,7 +116,7 @@ def report_interrupt(prog: str, store: Store | None, run_ids: Sequence[str] | No
         ids = list(dict.fromkeys(run_ids))
         try:
             done = sum(1 for st in store.stored_status(ids).values() if st in FINAL_STATUSES)
-            store.remove_leftovers()
+            store.remove_leftovers(own=True)
         except OSError:
             done = None
         told = f"{done} of {len(ids)}" if done is not None else f"? of {len(ids)}"

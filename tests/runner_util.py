@@ -158,13 +158,15 @@ def kill_then_resume(cmd: list[str], cwd: Path, root: Path, n_runs: int, kill_at
         assert f"interrupted: {done} of {n_runs} run(s)" in lines[0], lines[0]
         assert "run the same command again to resume" in lines[0]
         assert not list((root / "claims").iterdir()), "a claim was left behind"
-        assert Store(root).verify() == []
+        left = [str(p) for p in Store(root).verify()]
+        assert left == [], left
     res = run(cmd, cwd, timeout=resume_timeout)
     assert res.returncode == 0, res.stdout + res.stderr
     assert resumed.format(done=done, todo=n_runs - done) in res.stdout
     ids = Counter(raw_record_ids(root))
     assert len(ids) == n_runs and set(ids.values()) == {1}, ids
     store = Store(root)
-    assert store.verify() == []
+    left = [str(p) for p in store.verify()]
+    assert left == [], left
     assert set(store.load_runs().status) == {"ok"}
     return res

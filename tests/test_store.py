@@ -407,6 +407,28 @@ def test_remove_leftovers_keeps_live_writers_and_published_segments(tmp_path):
     assert sorted(store.load_runs().run_id) == sorted([*before.run_id, rid(1)])
 
 
+
+def test_an_interrupted_command_removes_its_own_unpublished_segment(tmp_path, capsys):
+    """Ctrl-C inside a segment write (the open segment is never committed nor aborted):
+    ``report_interrupt`` removes this process's own temporary entries, which no other check
+    could (its pid is alive, so they are never stale to it), and the store verifies clean in
+    the next process too (CI failure: a ``temp_leftover`` after ``nhstab reproduce`` +
+    Ctrl-C)."""
+    from nhstab.store import _fs
+    from runner.execute import report_interrupt
+
+    store = Store(tmp_path / "res")
+    store.write_segment([record(0)], None)
+    cut = store.open_segment(sweep_id="cut")
+    cut.add([record(1)])
+    assert store.remove_leftovers() == 0  # alive and ours: a plain pass keeps it
+    assert report_interrupt("nhstab", store, [rid(0), rid(1)]) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "interrupted: 1 of 2 run(s)" in err[0], err
+    assert not [d for d in (store.root / "segments").iterdir()
+                if d.name.startswith(_fs.TMP_PREFIX)]
+    assert store.verify() == [] and list(store.load_runs().run_id) == [rid(0)]
+
 CHILD_KILL_AT = """
     import os, signal, sys
     from nhstab.store import Store, compaction, segments

@@ -72,8 +72,9 @@ def _rel(store: Store, path: Path) -> str:
         return str(path)
 
 
-def _leftovers(store: Store) -> list[Path]:
-    """Hidden temporary or trash entries whose owner is dead or timed out."""
+def _leftovers(store: Store, own: bool = False) -> list[Path]:
+    """Hidden temporary or trash entries whose owner is dead or timed out (or, with ``own``,
+    is this process)."""
     out = []
     now = time.time()
     for d in (store.root, store.root / "segments", store.root / "index",
@@ -95,7 +96,8 @@ def _leftovers(store: Store) -> list[Path]:
             except FileNotFoundError:
                 continue
             host, pid = owner if owner is not None else ("", -1)
-            if _fs.is_stale(host, pid, age, store.stale_after):
+            mine = own and host == _fs.hostname() and pid == os.getpid()
+            if mine or _fs.is_stale(host, pid, age, store.stale_after):
                 out.append(Path(e.path))
     if not _maintenance_live(store):  # else a compaction in progress owns its unpublished file
         out.extend(compaction.orphan_files(store.root))
@@ -505,16 +507,17 @@ def _merge(store: Store, segs: list[str], sweep_id, with_traj: bool) -> None:
         _fs.remove_tree(store.root / "segments" / seg)
 
 
-def remove_leftovers(store: Store) -> int:
+def remove_leftovers(store: Store, own: bool = False) -> int:
     """Remove the hidden temporary and trash entries of dead or timed-out writers (the part of
-    :func:`gc` that never touches a published file); returns how many were removed.
+    :func:`gc` that never touches a published file); returns how many were removed. With
+    ``own``, also this process's own: only for a process that has stopped writing (Ctrl-C).
 
     Compaction's unpublished files are left to :func:`gc`, which removes them under the
     maintenance lock.
     """
     orphans = set(compaction.orphan_files(store.root))
     n = 0
-    for p in _leftovers(store):
+    for p in _leftovers(store, own):
         if p in orphans:
             continue
         if p.is_dir():
