@@ -277,9 +277,16 @@ def _runs_csv(html: str, suffix: str = "") -> pd.DataFrame:
     m = re.search(rf'id="runs-download{suffix}" href="data:application/gzip;base64,([^"]+)"',
                   html)
     assert m, "no embedded runs download"
-    # round_trip: exact at every pandas the project allows (3.0's default parser is 1 ulp off)
-    return pd.read_csv(io.BytesIO(gzip.decompress(base64.b64decode(m.group(1)))),
-                       float_precision="round_trip")
+    return _read_exact(gzip.decompress(base64.b64decode(m.group(1))))
+
+
+def _read_exact(data: bytes) -> pd.DataFrame:
+    """Read a runs download back exactly: pandas 3.0's default float parser is 1 ulp off, so it
+    needs ``float_precision="round_trip"``; 3.1 parses exactly by default and deprecates the
+    argument (Pandas4Warning), as docs/reports.md says."""
+    if tuple(int(p) for p in pd.__version__.split(".")[:2]) < (3, 1):
+        return pd.read_csv(io.BytesIO(data), float_precision="round_trip")
+    return pd.read_csv(io.BytesIO(data))
 
 
 def test_sweep_report_groups_compares_and_embeds_the_runs(store, runs, tmp_path):
@@ -342,8 +349,7 @@ def test_runs_download_reads_back_exactly_with_mixed_columns():
                        "settling_s": [0.1 + 0.2, math.inf, math.nan, 1e-300],
                        "settled": [True, False, False, True]})
     d = _runs_download(df, list(df.columns), "t")
-    back = pd.read_csv(io.BytesIO(gzip.decompress(base64.b64decode(d["href"].split(",")[1]))),
-                       float_precision="round_trip")
+    back = _read_exact(gzip.decompress(base64.b64decode(d["href"].split(",")[1])))
     assert list(back["mixed"].fillna("")) == ["1", "x,y", "", "2.5"]
     assert back["poles"][0] == "[-2.0, -2.5]" and pd.isna(back["poles"][1])
     assert [None if pd.isna(v) else bool(v) for v in back["flag"]] == [True, None, False, True]
