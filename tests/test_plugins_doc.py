@@ -91,3 +91,36 @@ def test_the_example_package_is_the_page():
                for p in (examples / "nhstab-supertwisting").rglob("*") if p.is_file()
                and "__pycache__" not in p.parts and ".egg-info" not in p.as_posix()}
     assert on_disk == set(files)
+
+
+ROOT = DOC.parent.parent
+STA_PAGE = ROOT / "docs" / "laws" / "super_twisting.md"
+
+
+@pytest.mark.slow
+def test_super_twisting_comparison_is_what_its_script_gives(tmp_path):
+    """docs/laws/super_twisting.md's comparison with asmc is what tools/sta_table.py gives from
+    a fresh store: the installed example plug-in runs every thesis ASMC case at all three
+    fidelities through a sweep and the store; a report renders the sweep; a page whose numbers
+    drift fails the check."""
+    res = tmp_path / "res"
+    script = [sys.executable, str(ROOT / "tools" / "sta_table.py"), "--store", str(res)]
+    proc = subprocess.run([*script, "--check"], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=900)
+    assert proc.returncode == 0, (proc.stdout[-4000:], proc.stderr[-3000:])
+    runs = Store(res).load_runs()
+    assert len(runs) == 36 and set(runs["status"]) == {"ok"}
+    assert set(runs["fidelity"]) == {"thesis", "chained", "physical"}
+    assert (runs.groupby("controller")["fidelity"].nunique() == 3).all()
+    _run([str(BIN / "nhstab"), "report", "--store", str(res), "--sweep", "sta-vs-asmc-sampled",
+          "-o", str(tmp_path / "sta.html")], tmp_path, dict(os.environ))
+    html = (tmp_path / "sta.html").read_text()
+    assert "super_twisting" in html and "physical" in html and "<svg" in html
+    drifted = tmp_path / "drifted.md"
+    text = STA_PAGE.read_text()
+    cell = "| asmc_fl_3 | thesis | positional | super_twisting | "
+    assert text.count(cell) == 2
+    drifted.write_text(text.replace(cell, cell + "9", 1))
+    proc = subprocess.run([*script, "--check", "--page", str(drifted)], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 1 and "differs from the stored runs" in proc.stdout, proc.stdout
