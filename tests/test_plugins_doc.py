@@ -26,7 +26,7 @@ BIN = Path(sys.executable).parent
 def blocks(text: str) -> tuple[dict[str, str], dict[str, str]]:
     """(path -> content of every ``<!-- file: path -->`` block, marker -> command)."""
     files, commands = {}, {}
-    pat = re.compile(r"<!-- (file: (?P<path>\S+)|(?P<cmd>sweep|report)) -->\n"
+    pat = re.compile(r"<!-- (file: (?P<path>\S+)|(?P<cmd>sweep|report|bench)) -->\n"
                      r"```\w*\n(?P<body>.*?)```", re.S)
     for m in pat.finditer(text):
         if m["path"]:
@@ -41,8 +41,9 @@ def test_the_page_has_the_files_and_commands_it_promises():
     assert {"nhstab-supertwisting/pyproject.toml",
             "nhstab-supertwisting/nhstab_supertwisting/__init__.py",
             "nhstab-supertwisting/conf/controller/super_twisting.yaml",
-            "nhstab-supertwisting/test_super_twisting.py"} <= set(files)
-    assert set(commands) == {"sweep", "report"}
+            "nhstab-supertwisting/test_super_twisting.py",
+            "nhstab-supertwisting/bench_super_twisting.py"} <= set(files)
+    assert set(commands) == {"sweep", "report", "bench"}
 
 
 def _run(cmd: list[str], cwd: Path, env: dict) -> subprocess.CompletedProcess:
@@ -70,15 +71,22 @@ def test_plugins_page_end_to_end(tmp_path):
     assert sweep[0] == "nhstab-run"
     _run([str(BIN / "nhstab-run"), *sweep[1:], *store], tmp_path, env)
     runs = Store(tmp_path / "res").load_runs()
-    assert len(runs) == 4 and set(runs["status"]) == {"ok"}, runs[["controller", "status"]]
+    assert len(runs) == 6 and set(runs["status"]) == {"ok"}, runs[["controller", "status"]]
     sta = runs[runs["controller"] == "super_twisting"]
-    assert len(sta) == 2 and sta["chattering_tv_v2"].notna().all()
+    assert set(sta["fidelity"]) == {"thesis", "chained", "physical"}
+    assert sta["chattering_tv_v2"].notna().all() and sta["peak_force"].notna().sum() == 1
     report = shlex.split(commands["report"])
     assert report[0] == "nhstab"
     _run([str(BIN / "nhstab"), report[1], "--store", str(tmp_path / "res"), *report[2:]],
          tmp_path, env)
     html = (tmp_path / "sta-vs-asmc.html").read_text()
     assert "super_twisting" in html and "<svg" in html
+    bench = shlex.split(commands["bench"])
+    assert bench[0] == "python"
+    # the page's benchmark, on a small batch (the last of a repeated option wins)
+    out = _run([sys.executable, *bench[1:], "--runs", "20", "--horizon", "0.5", "--repeat", "1"],
+               tmp_path, env).stdout
+    assert "super_twisting / asmc: " in out and "asmc: best of 1" in out, out
 
 
 def test_the_example_package_is_the_page():

@@ -3,6 +3,8 @@ import math
 import numpy as np
 from nhstab_supertwisting import SuperTwisting
 
+import nhstab
+
 
 def test_on_the_surfaces_the_law_is_the_equivalent_control():
     law = SuperTwisting()
@@ -13,3 +15,15 @@ def test_on_the_surfaces_the_law_is_the_equivalent_control():
     assert math.isclose(u[1], -x[1] - 3 * x[2] - 3 * x[3] - 3.0 * math.sqrt(s1) + 0.1)
     assert math.isclose(u[2], -x[5] - x[2] ** 2 - 0.2)
     assert list(dz) == [-2.0, 0.0]
+
+
+def test_the_compiled_law_is_the_reference_and_it_settles():
+    # the thesis IC of asmc_fl_3, [x, y, theta, x', y', theta'], at thesis fidelity
+    model = nhstab.Model(nhstab.FreeLink(), "thesis")
+    x0 = model.initial_state(np.array([0, 0.01, 0.6, 0, 1.2, -0.25]))
+    law = SuperTwisting()
+    res = nhstab.simulate(model, law, x0, horizon=10.0, dt=1e-3, output_dt=0.5)
+    u, _, aux = law.reference(0.0, x0)
+    recorded = [res.channel(c)[0] for c in ("v1", "v2", "w", "s1", "s2")]
+    np.testing.assert_allclose(recorded, [*u, *aux[:2]], rtol=1e-12)
+    assert res.status[0] == "ok" and res.metrics["settling_s"][0] < 6.0
