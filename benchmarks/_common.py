@@ -74,6 +74,95 @@ def simulate_target1(n: int, horizon: float = 10.0, dt: float = 1e-3, seed0: int
     return res, time.perf_counter() - t0
 
 
+def agreement(final, settling, final_norm, horizon: float, dt: float) -> dict:
+    """How a peer of target 1 agrees with ``nhstab.simulate`` on the first ``len(final)`` runs.
+
+    ``final``: the peer's final states (x1..x6, w_hat first), ``settling``, ``final_norm``: its
+    two metrics. Agreement: states and w_hat to 1e-9 absolute (the same arithmetic up to
+    rounding order), settling times equal.
+    """
+    import nhstab
+
+    n = len(final)
+    model, ctrl, x0, dist = problem(n)
+    res = nhstab.simulate(model, ctrl, x0, horizon=horizon, dt=dt, disturbance=dist,
+                          output_dt=horizon)
+    fw_x = res.data[:, -1, :6]
+    fw_what = res.data[:, -1, res.channels.index("w_hat")]
+    dx = float(np.max(np.abs(final[:, :6] - fw_x)))
+    dw = float(np.max(np.abs(final[:, 6] - fw_what)))
+    same_settle = int(np.sum(settling == res.metrics["settling_s"]))
+    dn = float(np.max(np.abs(final_norm - res.metrics["final_norm"])
+                      / np.maximum(res.metrics["final_norm"], 1e-300)))
+    return {"runs": n, "max_abs_diff_x": dx, "max_abs_diff_w_hat": dw,
+            "settling_equal": same_settle, "max_rel_diff_final_norm": dn,
+            "agree": bool(dx <= 1e-9 and dw <= 1e-9 and same_settle == n)}
+
+
+def peer_arguments(description: str):
+    """The command line every peer of target 1 shares (an ``argparse.ArgumentParser``)."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--runs", type=int, default=10000)
+    ap.add_argument("--threads", default="2", help="nhstab's numba threads (comma-separated)")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--horizon", type=float, default=10.0)
+    ap.add_argument("--check-runs", type=int, default=200)
+    ap.add_argument("--json", default=None)
+    return ap
+
+
+def agreement_line(chk: dict, peer: str) -> str:
+    """The printed line of an :func:`agreement` result."""
+    return (f"# check on {chk['runs']} runs: max |x_{peer} - x_nhstab| ="
+            f" {chk['max_abs_diff_x']:.3g}, max |w_hat diff| = {chk['max_abs_diff_w_hat']:.3g},"
+            f" settling equal in {chk['settling_equal']}/{chk['runs']}, final norm max rel diff"
+            f" {chk['max_rel_diff_final_norm']:.3g} -> {'agree' if chk['agree'] else 'DIFFER'}")
+
+
+#: the columns of :func:`side_by_side`'s rows, for :func:`table`
+SIDE_BY_SIDE_COLUMNS = ["path", "threads", "runs", "best s", "median s", "ms/run x threads",
+                        "cpu s (best)", "others (max)"]
+
+
+def side_by_side(peer: tuple[str, str], run_peer, run_nhstab, threads: list[int], repeat: int,
+                 runs: int) -> tuple[list[dict], list[dict]]:
+    """Time a peer of target 1 and ``nhstab.simulate`` alternately (so both see the same
+    machine load), ``repeat`` times at each numba thread count; the ratio nhstab / peer of the
+    best times. ``peer`` = (key in the raw figures, label in the table).
+
+    Returns (table rows, raw figures).
+    """
+    import numba
+
+    key, label = peer
+    rows, raw = [], []
+    for t in threads:
+        numba.set_num_threads(t)
+        tp, tw, lp, lw = [], [], [], []
+        for _ in range(repeat):
+            with LoadMonitor() as mon:
+                run_peer()
+            tp.append(mon.result["wall_s"])
+            lp.append(mon.result)
+            with LoadMonitor() as mon:
+                run_nhstab()
+            tw.append(mon.result["wall_s"])
+            lw.append(mon.result)
+        sp, sw = stats(tp, lp), stats(tw, lw)
+        ratio = sw["min_s"] / sp["min_s"]
+        raw.append({"threads": t, "runs": runs, key: sp, "nhstab": sw, "ratio": ratio})
+        for name, s, loads in ((label, sp, lp), ("nhstab.simulate", sw, lw)):
+            rows.append({"path": name, "threads": t, "runs": runs, "best s": s["min_s"],
+                         "median s": s["median_s"],
+                         "ms/run x threads": s["min_s"] / runs * 1e3 * t,
+                         "cpu s (best)": min(x["own_cpu_s"] for x in loads),
+                         "others (max)": f"{s.get('others_max', float('nan')):.0%}"})
+        rows.append({"path": f"ratio nhstab / {key}", "threads": t, "best s": ratio})
+    return rows, raw
+
+
 def _cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

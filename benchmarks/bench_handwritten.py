@@ -21,7 +21,6 @@ Not a test: nothing is asserted about speed.
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
@@ -168,36 +167,16 @@ def run_hand(x0, horizon, dt, exact):
 
 def check(n: int, horizon: float, dt: float, exact: bool) -> dict:
     """Final states, settling times and final norms of both paths on n runs."""
-    import nhstab
-
-    model, ctrl, x0, dist = _common.problem(n)
+    _, _, x0, _ = _common.problem(n)
     final, settling, fnorm, _ = run_hand(x0, horizon, dt, exact)
-    res = nhstab.simulate(model, ctrl, x0, horizon=horizon, dt=dt, disturbance=dist,
-                          output_dt=horizon)
-    fw_x = res.data[:, -1, :6]
-    fw_what = res.data[:, -1, res.channels.index("w_hat")]
-    dx = float(np.max(np.abs(final[:, :6] - fw_x)))
-    dw = float(np.max(np.abs(final[:, 6] - fw_what)))
-    same_settle = int(np.sum(settling == res.metrics["settling_s"]))
-    dn = float(np.max(np.abs(fnorm - res.metrics["final_norm"])
-                      / np.maximum(res.metrics["final_norm"], 1e-300)))
-    return {"runs": n, "max_abs_diff_x": dx, "max_abs_diff_w_hat": dw,
-            "settling_equal": same_settle, "max_rel_diff_final_norm": dn,
-            "agree": bool(dx <= 1e-9 and dw <= 1e-9 and same_settle == n)}
+    return _common.agreement(final, settling, fnorm, horizon, dt)
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--runs", type=int, default=10000)
-    ap.add_argument("--threads", default="2", help="comma-separated thread counts")
-    ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--horizon", type=float, default=10.0)
-    ap.add_argument("--check-runs", type=int, default=200)
+    ap = _common.peer_arguments(__doc__.splitlines()[0])
     ap.add_argument("--exact-trig", action="store_true",
                     help="sin/cos at every stage time instead of angle addition")
-    ap.add_argument("--json", default=None)
     args = ap.parse_args()
-    import numba
 
     import nhstab  # noqa: F401  (configures the numba cache)
 
@@ -212,37 +191,14 @@ def main() -> None:
     print(f"# first calls (compile or cache load): hand-written {t_hand_first:.2f} s,"
           f" nhstab {t_fw_first:.2f} s")
     chk = check(args.check_runs, args.horizon, dt, args.exact_trig)
-    print(f"# check on {chk['runs']} runs: max |x_hand - x_nhstab| = {chk['max_abs_diff_x']:.3g},"
-          f" max |w_hat diff| = {chk['max_abs_diff_w_hat']:.3g}, settling equal in"
-          f" {chk['settling_equal']}/{chk['runs']}, final norm max rel diff"
-          f" {chk['max_rel_diff_final_norm']:.3g} -> {'agree' if chk['agree'] else 'DIFFER'}")
+    print(_common.agreement_line(chk, "hand"))
     _, _, x0, _ = _common.problem(args.runs)
     framework = _common.target1(args.runs, horizon=args.horizon)
-    rows, raw = [], []
-    for t in [int(s) for s in args.threads.split(",")]:
-        numba.set_num_threads(t)
-        th, tw, lh, lw = [], [], [], []
-        for _ in range(args.repeat):  # alternate, so both see the same machine load
-            with _common.LoadMonitor() as mon:
-                run_hand(x0, args.horizon, dt, args.exact_trig)
-            th.append(mon.result["wall_s"])
-            lh.append(mon.result)
-            with _common.LoadMonitor() as mon:
-                framework()
-            tw.append(mon.result["wall_s"])
-            lw.append(mon.result)
-        sh, sw = _common.stats(th, lh), _common.stats(tw, lw)
-        ratio = sw["min_s"] / sh["min_s"]
-        raw.append({"threads": t, "runs": args.runs, "hand": sh, "nhstab": sw, "ratio": ratio})
-        for name, s in (("hand-written", sh), ("nhstab.simulate", sw)):
-            rows.append({"path": name, "threads": t, "runs": args.runs, "best s": s["min_s"],
-                         "median s": s["median_s"],
-                         "ms/run x threads": s["min_s"] / args.runs * 1e3 * t,
-                         "others (max)": f"{s.get('others_max', float('nan')):.0%}"})
-        rows.append({"path": "ratio nhstab / hand", "threads": t, "best s": ratio})
+    rows, raw = _common.side_by_side(
+        ("hand", "hand-written"), lambda: run_hand(x0, args.horizon, dt, args.exact_trig),
+        framework, [int(s) for s in args.threads.split(",")], args.repeat, args.runs)
     print()
-    _common.table(rows, ["path", "threads", "runs", "best s", "median s", "ms/run x threads",
-                         "others (max)"])
+    _common.table(rows, _common.SIDE_BY_SIDE_COLUMNS)
     print("# others = share of the CPUs used by other processes during the measurement")
     _common.write_json(args.json, {"benchmark": "bench_handwritten", "args": vars(args),
                                    "first_call_s": {"hand": t_hand_first, "nhstab": t_fw_first},
