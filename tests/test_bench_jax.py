@@ -15,6 +15,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 import bench_jax  # noqa: E402
 
 
+@pytest.mark.slow  # ~20 s: jax import and compile, nhstab kernel load
 def test_jax_peer_agrees_with_nhstab_simulate():
     """Final states, w_hat, settling times and final norms of 12 target-1 runs over 10 s equal
     nhstab.simulate's (states to 1e-9: the same arithmetic up to rounding order)."""
