@@ -26,7 +26,7 @@ BIN = Path(sys.executable).parent
 def blocks(text: str) -> tuple[dict[str, str], dict[str, str]]:
     """(path -> content of every ``<!-- file: path -->`` block, marker -> command)."""
     files, commands = {}, {}
-    pat = re.compile(r"<!-- (file: (?P<path>\S+)|(?P<cmd>sweep|report)) -->\n"
+    pat = re.compile(r"<!-- (file: (?P<path>\S+)|(?P<cmd>sweep|report|bench)) -->\n"
                      r"```\w*\n(?P<body>.*?)```", re.S)
     for m in pat.finditer(text):
         if m["path"]:
@@ -41,8 +41,9 @@ def test_the_page_has_the_files_and_commands_it_promises():
     assert {"nhstab-supertwisting/pyproject.toml",
             "nhstab-supertwisting/nhstab_supertwisting/__init__.py",
             "nhstab-supertwisting/conf/controller/super_twisting.yaml",
-            "nhstab-supertwisting/test_super_twisting.py"} <= set(files)
-    assert set(commands) == {"sweep", "report"}
+            "nhstab-supertwisting/test_super_twisting.py",
+            "nhstab-supertwisting/bench_super_twisting.py"} <= set(files)
+    assert set(commands) == {"sweep", "report", "bench"}
 
 
 def _run(cmd: list[str], cwd: Path, env: dict) -> subprocess.CompletedProcess:
@@ -70,15 +71,22 @@ def test_plugins_page_end_to_end(tmp_path):
     assert sweep[0] == "nhstab-run"
     _run([str(BIN / "nhstab-run"), *sweep[1:], *store], tmp_path, env)
     runs = Store(tmp_path / "res").load_runs()
-    assert len(runs) == 4 and set(runs["status"]) == {"ok"}, runs[["controller", "status"]]
+    assert len(runs) == 6 and set(runs["status"]) == {"ok"}, runs[["controller", "status"]]
     sta = runs[runs["controller"] == "super_twisting"]
-    assert len(sta) == 2 and sta["chattering_tv_v2"].notna().all()
+    assert set(sta["fidelity"]) == {"thesis", "chained", "physical"}
+    assert sta["chattering_tv_v2"].notna().all() and sta["peak_force"].notna().sum() == 1
     report = shlex.split(commands["report"])
     assert report[0] == "nhstab"
     _run([str(BIN / "nhstab"), report[1], "--store", str(tmp_path / "res"), *report[2:]],
          tmp_path, env)
     html = (tmp_path / "sta-vs-asmc.html").read_text()
     assert "super_twisting" in html and "<svg" in html
+    bench = shlex.split(commands["bench"])
+    assert bench[0] == "python"
+    # the page's benchmark, on a small batch (the last of a repeated option wins)
+    out = _run([sys.executable, *bench[1:], "--runs", "20", "--horizon", "0.5", "--repeat", "1"],
+               tmp_path, env).stdout
+    assert "super_twisting / asmc: " in out and "asmc: best of 1" in out, out
 
 
 def test_the_example_package_is_the_page():
@@ -91,3 +99,36 @@ def test_the_example_package_is_the_page():
                for p in (examples / "nhstab-supertwisting").rglob("*") if p.is_file()
                and "__pycache__" not in p.parts and ".egg-info" not in p.as_posix()}
     assert on_disk == set(files)
+
+
+ROOT = DOC.parent.parent
+STA_PAGE = ROOT / "docs" / "laws" / "super_twisting.md"
+
+
+@pytest.mark.slow
+def test_super_twisting_comparison_is_what_its_script_gives(tmp_path):
+    """docs/laws/super_twisting.md's comparison with asmc is what tools/sta_table.py gives from
+    a fresh store: the installed example plug-in runs every thesis ASMC case at all three
+    fidelities through a sweep and the store; a report renders the sweep; a page whose numbers
+    drift fails the check."""
+    res = tmp_path / "res"
+    script = [sys.executable, str(ROOT / "tools" / "sta_table.py"), "--store", str(res)]
+    proc = subprocess.run([*script, "--check"], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=900)
+    assert proc.returncode == 0, (proc.stdout[-4000:], proc.stderr[-3000:])
+    runs = Store(res).load_runs()
+    assert len(runs) == 36 and set(runs["status"]) == {"ok"}
+    assert set(runs["fidelity"]) == {"thesis", "chained", "physical"}
+    assert (runs.groupby("controller")["fidelity"].nunique() == 3).all()
+    _run([str(BIN / "nhstab"), "report", "--store", str(res), "--sweep", "sta-vs-asmc-sampled",
+          "-o", str(tmp_path / "sta.html")], tmp_path, dict(os.environ))
+    html = (tmp_path / "sta.html").read_text()
+    assert "super_twisting" in html and "physical" in html and "<svg" in html
+    drifted = tmp_path / "drifted.md"
+    text = STA_PAGE.read_text()
+    cell = "| asmc_fl_3 | thesis | positional | super_twisting | "
+    assert text.count(cell) == 2
+    drifted.write_text(text.replace(cell, cell + "9", 1))
+    proc = subprocess.run([*script, "--check", "--page", str(drifted)], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 1 and "differs from the stored runs" in proc.stdout, proc.stdout
