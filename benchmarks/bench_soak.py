@@ -7,9 +7,13 @@ memory of a per-job sweep's processes as the sweep grows (docs/store.md, "Soak")
 Part 1 writes ``--runs`` metrics-only records through ``Store.write_segment`` in segments of
 ``--per-segment`` runs (auto-compaction on, as a sweep leaves it), and, side by side in the same
 script run, a reference store of the same runs written in batches of 10,000. For each it reports
-the write time, the number of segment directories, the latency of a ``GROUP BY`` over ``runs``
-in process (fresh ``Store`` object, best of 5) and the time of ``verify()``; the ratio small /
-batched is the figure that the machine's drifting speed does not move.
+the write time, what compaction rewrote (rows and bytes of compacted files, rows copied by
+merging small segments), the number of segment directories, the latency of a ``GROUP BY`` over
+``runs`` in process (fresh ``Store`` object, best of 5; split into taking the snapshot, creating
+the views, running the query) and the time of ``verify()``; the ratio small / batched is the
+figure that the machine's drifting speed does not move. ``--full-rewrite N`` also writes N runs
+in small segments with every compaction rewriting all tiers (what compaction did before tiers)
+and, side by side, the same N with tiers.
 
 Part 2 plays a per-job sweep of N jobs the way the basic launcher drives the store: one process
 claims and writes each job's run as its own segment (what ``run_and_store`` does per job), while
@@ -36,31 +40,74 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine  # noqa: E402
 from bench_store import record  # noqa: E402
 
-from nhstab.store import Store  # noqa: E402
+from nhstab.store import Store, compaction, maintenance, query  # noqa: E402
+from nhstab.store.segments import read_manifest  # noqa: E402
 
 GROUP_BY = "SELECT controller, settled, count(*), avg(final_norm) FROM runs GROUP BY 1, 2"
 
 
-def build(root: Path, runs: int, per_segment: int) -> float:
+def build(root: Path, runs: int, per_segment: int, full_rewrite: bool = False) -> dict:
+    """Write the store; the write time and what compaction rewrote meanwhile."""
     store = Store(root, durable=False)
-    t0 = time.perf_counter()
-    for lo in range(0, runs, per_segment):
-        store.write_segment([record(i) for i in range(lo, min(runs, lo + per_segment))])
-    store.compact()
-    return time.perf_counter() - t0
+    counts = {"compactions": 0, "tier_rows_written": 0, "tier_bytes_written": 0,
+              "merge_rows_written": 0}
+    real_build, real_merge, ratio = (compaction.build_generation, maintenance._merge,
+                                     compaction.TIER_RATIO)
+
+    def counting_build(snap, **kw):
+        info = real_build(snap, **kw)
+        if info.get("changed"):
+            counts["compactions"] += 1
+            counts["tier_rows_written"] += info.get("rows_written", 0)
+            counts["tier_bytes_written"] += info.get("bytes_written", 0)
+        return info
+
+    def counting_merge(st, segs, *a, **kw):
+        counts["merge_rows_written"] += sum(
+            len(read_manifest(st.root / "segments" / s)["run_ids"]) for s in segs)
+        return real_merge(st, segs, *a, **kw)
+
+    compaction.build_generation, maintenance._merge = counting_build, counting_merge
+    if full_rewrite:  # every compaction merges every tier: one compacted file, as before tiers
+        compaction.TIER_RATIO = float("inf")
+    try:
+        t0 = time.perf_counter()
+        for lo in range(0, runs, per_segment):
+            store.write_segment([record(i) for i in range(lo, min(runs, lo + per_segment))])
+        store.compact()
+        counts["write_s"] = time.perf_counter() - t0
+    finally:
+        compaction.build_generation, maintenance._merge = real_build, real_merge
+        compaction.TIER_RATIO = ratio
+    counts["tiers"] = len(store.snapshot().index.files)
+    return counts
 
 
 def measure(root: Path) -> dict:
     n_segments = sum(1 for e in os.scandir(root / "segments") if not e.name.startswith("."))
-    times = []
+    times, parts = [], []
     for _ in range(5):
         t0 = time.perf_counter()
         Store(root).query(GROUP_BY)
         times.append(time.perf_counter() - t0)
+    for _ in range(5):  # the same query in its three steps
+        t0 = time.perf_counter()
+        snap = Store(root).snapshot()
+        t1 = time.perf_counter()
+        con = query.connect(snap, trajectories=False)
+        t2 = time.perf_counter()
+        con.execute(GROUP_BY).df()
+        t3 = time.perf_counter()
+        con.close()
+        parts.append((t1 - t0, t2 - t1, t3 - t2))
+    snapshot_s, views_s, execute_s = (min(p[k] for p in parts) for k in range(3))
     t0 = time.perf_counter()
     problems = Store(root).verify()
     verify_s = time.perf_counter() - t0
-    return {"segments": n_segments, "group_by_s": min(times), "verify_s": verify_s,
+    return {"segments": n_segments, "group_by_s": min(times), "snapshot_s": snapshot_s,
+            "views_s": views_s, "execute_s": execute_s,
+            "compacted_files": len(snap.index.files), "uncovered": len(snap.uncovered),
+            "gone": len(snap.gone), "disjoint": snap.index.disjoint, "verify_s": verify_s,
             "problems": len(problems)}
 
 
@@ -123,6 +170,8 @@ def main() -> None:
     ap.add_argument("--jobs", default="500,1000,2000")
     ap.add_argument("--json", metavar="PATH")
     ap.add_argument("--skip-soak", action="store_true")
+    ap.add_argument("--full-rewrite", type=int, default=0, metavar="N",
+                    help="also compare N runs in small segments, tiers against full rewrites")
     args = ap.parse_args()
     info = {"machine": machine(), "command": " ".join(sys.argv)}
     print(json.dumps(info["machine"]))
@@ -130,13 +179,18 @@ def main() -> None:
     try:
         if not args.skip_soak:
             small, batched = tmp / "small", tmp / "batched"
-            info["small"] = {"write_s": build(small, args.runs, args.per_segment),
-                             **measure(small)}
+            info["small"] = {**build(small, args.runs, args.per_segment), **measure(small)}
             print("small segments:", info["small"], flush=True)
-            info["batched"] = {"write_s": build(batched, args.runs, 10_000), **measure(batched)}
+            info["batched"] = {**build(batched, args.runs, 10_000), **measure(batched)}
             print("batched:       ", info["batched"], flush=True)
             info["ratio_group_by"] = info["small"]["group_by_s"] / info["batched"]["group_by_s"]
             print(f"GROUP BY small/batched: {info['ratio_group_by']:.2f}", flush=True)
+        if args.full_rewrite:
+            for name, full in (("tiers", False), ("full_rewrite", True)):
+                root = tmp / f"cmp_{name}"
+                info[f"compare_{name}"] = {**build(root, args.full_rewrite, args.per_segment,
+                                                   full_rewrite=full), **measure(root)}
+                print(f"{name}:", info[f"compare_{name}"], flush=True)
         info["sweeps"] = []
         for n in [int(x) for x in args.jobs.split(",") if x]:
             row = sweep_memory(tmp, n)

@@ -272,6 +272,7 @@ def _check_traj_index(store, path, pf, tix, entry, problems, deep) -> None:
 def verify_index(store: Store) -> list[Problem]:
     """Check the published compaction generations."""
     problems: list[Problem] = []
+    checked: set[str] = set()  # a tier is listed by every generation that kept it: check once
     for _, path in index_files(store.root):
         try:
             idx = parse_index(path)
@@ -279,6 +280,9 @@ def verify_index(store: Store) -> list[Problem]:
             problems.append(Problem("bad_index", _rel(store, path), str(exc)))
             continue
         for name, entry in idx.files.items():
+            if name in checked:
+                continue
+            checked.add(name)
             p = path.parent / name
             if _check_file(store, p, entry, problems):
                 pf = _open_parquet(store, p, problems, (), False)
@@ -344,16 +348,15 @@ def repair(store: Store, deep: bool = False) -> dict:
             return summary
         problems = verify(store, deep)
         bad_segs: dict[str, set[str]] = {}
-        bad_gens: set[int] = set()
+        bad_index: set[str] = set()  # names in index/: bad files and every index listing one
         for prob in problems:
             parts = Path(prob.path).parts
             if prob.kind in QUARANTINE_KINDS and len(parts) >= 2 and parts[0] == "segments":
                 bad_segs.setdefault(parts[1], set()).update(prob.run_ids)
-            elif parts and parts[0] == "index" and prob.kind != "temp_leftover":
-                name = parts[-1]
-                digits = "".join(ch for ch in name if ch.isdigit())
-                if digits:
-                    bad_gens.add(int(digits))
+            elif len(parts) == 2 and parts[0] == "index" and prob.kind != "temp_leftover":
+                bad_index.add(parts[1])
+                bad_index.update(p.name for p in compaction.indexes_listing(store.root,
+                                                                            parts[1]))
         for seg, ids in sorted(bad_segs.items()):
             src = store.root / "segments" / seg
             held = sorted(set(_record_ids(src)) | ids)
@@ -362,15 +365,16 @@ def repair(store: Store, deep: bool = False) -> dict:
             summary["quarantined"].append({"path": _rel(store, dest), "from": f"segments/{seg}",
                                            "run_ids": held})
             summary["runs"].extend(held)
-        for gen in sorted(bad_gens):  # compacted files are derived: rebuilt from segments
-            for name in (compaction._index_name(gen), compaction._records_name(gen)):
-                src = store.root / "index" / name
-                if src.exists():
-                    dest = _quarantine_dest(store, name)
-                    os.rename(src, dest)
-                    summary["quarantined"].append({"path": _rel(store, dest),
-                                                   "from": f"index/{name}", "run_ids": []})
-        if bad_segs or bad_gens:
+        # compacted files are derived: a bad one, and the generations listing it, go; the index
+        # is rebuilt from the segments (and the tiers of the generation still standing)
+        for name in sorted(bad_index):
+            src = store.root / "index" / name
+            if src.exists():
+                dest = _quarantine_dest(store, name)
+                os.rename(src, dest)
+                summary["quarantined"].append({"path": _rel(store, dest),
+                                               "from": f"index/{name}", "run_ids": []})
+        if bad_segs or bad_index:
             summary["compaction"] = store._compact_locked()
     summary["temp_removed"] = remove_leftovers(store)
     judge = release_judge(store)

@@ -25,7 +25,14 @@ from .segments import MANIFEST, RECORDS, STORE_COLUMNS, TRAJECTORIES
 #: parsed index generations a reader keeps (the published ones: compaction keeps two)
 CACHE_GENERATIONS = 3
 INDEX_FORMAT = "nhstab-index"
-INDEX_VERSION = 1
+#: 2: several compacted files (tiers), each listing the segments whose records it holds, and
+#: whether they are disjoint in run ids; 1 (still read): one file covering ``segments``
+INDEX_VERSION = 2
+INDEX_VERSIONS = (1, 2)
+#: the table a reader's connection holds the ids of segments no longer visible in, whose
+#: records compacted files may still hold (filtered out by an anti-join: a literal
+#: ``NOT IN (...)`` list of thousands of ids costs tens of ms to parse, measured)
+GONE_TABLE = "_nhstab_gone"
 
 _DUCK_TYPES = {
     "run_id": "VARCHAR", "status": "VARCHAR", "message": "VARCHAR", "traceback": "VARCHAR",
@@ -47,13 +54,22 @@ def latest_key(revision, recorded_at_us: int, segment: str) -> tuple[int, int, s
 
 @dataclass(frozen=True)
 class Index:
-    """A published compaction generation: compacted record files and the segments they cover."""
+    """A published compaction generation: compacted record files (tiers, oldest first) and
+    the segments they cover.
+
+    ``segments`` are the segments that were visible when it was written (their records are in
+    the files); ``held`` every segment whose records the files hold, including segments
+    removed since a file was written (gc, merging: readers filter those rows out);
+    ``disjoint`` says no run id has a live row in two files (then the files need no dedupe).
+    """
 
     generation: int
     path: Path
     files: dict[str, dict]
     segments: frozenset[str]
     traj_segments: frozenset[str]
+    held: frozenset[str] = frozenset()
+    disjoint: bool = True
 
     def file_paths(self) -> list[Path]:
         return [self.path.parent / name for name in self.files]
@@ -115,11 +131,17 @@ def parse_index(path: Path) -> Index:
         raise ValueError(f"{path}: not JSON ({exc})") from None
     if not isinstance(obj, dict) or obj.get("format") != INDEX_FORMAT:
         raise ValueError(f"{path}: not a {INDEX_FORMAT} file")
-    if obj.get("version") != INDEX_VERSION:
-        raise ValueError(f"{path}: index version {obj.get('version')!r} is not {INDEX_VERSION}")
-    return Index(generation=int(obj["generation"]), path=path, files=dict(obj["files"]),
-                 segments=frozenset(obj["segments"]),
-                 traj_segments=frozenset(obj.get("traj_segments", ())))
+    if obj.get("version") not in INDEX_VERSIONS:
+        raise ValueError(f"{path}: index version {obj.get('version')!r} is not one of "
+                         f"{INDEX_VERSIONS}")
+    files = dict(obj["files"])
+    segments = frozenset(obj["segments"])
+    held = set(segments)
+    for entry in files.values():
+        held.update(entry.get("segments") or ())
+    return Index(generation=int(obj["generation"]), path=path, files=files, segments=segments,
+                 traj_segments=frozenset(obj.get("traj_segments", ())), held=frozenset(held),
+                 disjoint=bool(obj.get("disjoint", len(files) <= 1)))
 
 
 class _IndexCache:
@@ -173,7 +195,9 @@ def take_snapshot(root: Path, cache: _IndexCache) -> Snapshot:
         uncovered.append(seg)
         if (d / TRAJECTORIES).exists():
             uncovered_traj.append(seg)
-    gone = sorted(s for s in covered if s not in visible)
+    # rows of a segment no longer visible (or removed before this generation was written, and
+    # still in an older tier) are filtered out
+    gone = sorted((index.held - (covered & visible)) if index is not None else ())
     segments = sorted(set(uncovered) | (covered & visible))
     return Snapshot(root=root, segments=segments, index=index, uncovered=uncovered,
                     gone=gone, uncovered_traj=uncovered_traj)
@@ -192,15 +216,31 @@ def _empty_runs_sql() -> str:
     return f"SELECT {cols} WHERE false"
 
 
-def all_records_sql(snap: Snapshot) -> str | None:
-    """SQL for every record the snapshot can see (compacted ones already deduplicated)."""
+def register_gone(con: duckdb.DuckDBPyConnection, gone) -> None:
+    """Create :data:`GONE_TABLE` on ``con`` holding the segment ids ``gone`` (call before
+    creating a view from :func:`all_records_sql` of a snapshot whose ``gone`` is not empty)."""
+    con.execute(f"CREATE TABLE {GONE_TABLE} AS SELECT unnest($1::VARCHAR[]) AS segment",
+                [list(gone)])
+
+
+def tier_sql(files, gone: bool) -> str:
+    """SQL of the rows of compacted files ``files``, without those of gone segments (the
+    connection has :data:`GONE_TABLE` when ``gone``)."""
+    q = f"SELECT * FROM read_parquet({_sql_list(files)}, union_by_name = true)"
+    if gone:
+        q += f" WHERE segment NOT IN (SELECT segment FROM {GONE_TABLE})"
+    return q
+
+
+def all_records_sql(snap: Snapshot, tiers=None) -> str | None:
+    """SQL for every record the snapshot can see: the compacted files' (each deduplicated;
+    ``tiers``: only these of them) and every uncovered segment's. Needs :func:`register_gone`
+    of ``snap.gone`` on the connection when that is not empty."""
     parts = []
     if snap.index is not None:
-        files = _sql_list(snap.index.file_paths())
-        q = f"SELECT * FROM read_parquet({files}, union_by_name = true)"
-        if snap.gone:
-            q += f" WHERE segment NOT IN ({', '.join(_sql_str(s) for s in snap.gone)})"
-        parts.append(q)
+        files = snap.index.file_paths() if tiers is None else list(tiers)
+        if files:
+            parts.append(tier_sql(files, bool(snap.gone)))
     if snap.uncovered:
         files = _sql_list(snap.segment_dir(s) / RECORDS for s in snap.uncovered)
         parts.append(f"SELECT * FROM read_parquet({files}, union_by_name = true)")
@@ -223,8 +263,8 @@ def runs_sql(snap: Snapshot) -> str:
     base = all_records_sql(snap)
     if base is None:
         return _empty_runs_sql()
-    if snap.index is not None and not snap.uncovered and not snap.gone:
-        return base  # one compacted generation, already one row per run
+    if snap.index is not None and not snap.uncovered and snap.index.disjoint:
+        return base  # compacted files only, disjoint in run ids: already one row per run
     return (f"SELECT * FROM ({base}) QUALIFY row_number() OVER "
             f"(PARTITION BY run_id ORDER BY {LATEST_ORDER}) = 1")
 
@@ -256,6 +296,8 @@ def connect(snap: Snapshot, *, trajectories: bool = True) -> duckdb.DuckDBPyConn
     try:
         con.execute("SET TimeZone = 'UTC'")  # timestamps come back in UTC whatever the zone
         con.execute("SET parquet_metadata_cache = true")
+        if snap.gone:
+            register_gone(con, snap.gone)
         con.execute(f"CREATE VIEW runs AS {runs_sql(snap)}")
         if trajectories:
             con.execute(f"CREATE VIEW trajectories AS {trajectories_sql(snap)}")
