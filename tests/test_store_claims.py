@@ -256,3 +256,40 @@ def test_a_sweep_waiting_on_a_dead_hosts_claim_times_out_and_says_what_to_do(tmp
     assert cli.run(["runs", "gc", "--store", str(store.root), "--release-host", "dead-node"]) == 0
     assert run_cli([*args(store.root), "store.wait_timeout=0.5"]) == 0
     assert store.stored_status(ids) == {r: "ok" for r in ids}
+
+
+@pytest.mark.parametrize("skew_h", [-3.0, 3.0])
+def test_lease_ages_are_judged_by_the_file_systems_clock_not_the_observers(
+        tmp_path, monkeypatch, skew_h):
+    store = Store(tmp_path / "s", lease=60, stale_after=3600)
+    fake_claim(store, rid(1), "other-node", age=5)    # heartbeat 5 s ago: alive
+    fake_claim(store, rid(2), "other-node", age=600)  # silent for 10 min: expired
+    store._ensure_layout()
+    writing = store.root / "segments" / f"{_fs.TMP_PREFIX}other-node_99_abcd_seg"
+    writing.mkdir()  # another host's segment being written right now
+    # this observer's clock is off by hours; the file system stamped the files with its own
+    real = time.time
+    monkeypatch.setattr(time, "time", lambda: real() + skew_h * 3600)
+    _fs._clock_probes.clear()
+    assert set(store.claim_holders([rid(1), rid(2)])) == {rid(1)}
+    assert [p.kind for p in store.verify()] == ["stale_claim"]
+    with store.claim([rid(1), rid(2)]) as mine:
+        assert list(mine) == [rid(2)] and mine.busy == [rid(1)]
+    assert writing.exists() and store.remove_leftovers() == 0
+    assert not list((store.root / "claims").glob(".tmp_*clock"))  # the probe is removed
+
+
+def test_the_file_system_clock_is_extrapolated_between_probes(tmp_path, monkeypatch):
+    _fs._clock_probes.clear()
+    first = _fs.fs_now(tmp_path)
+    assert abs(first - time.time()) < 5  # a local file system stamps with this clock
+    calls = []
+    real_utime = os.utime
+    monkeypatch.setattr(os, "utime", lambda *a, **k: (calls.append(a), real_utime(*a, **k)))
+    time.sleep(0.05)
+    later = _fs.fs_now(tmp_path)
+    assert later > first and not calls  # no new probe within CLOCK_PROBE_EVERY
+    monkeypatch.setattr(_fs, "CLOCK_PROBE_EVERY", 0.0)
+    _fs.fs_now(tmp_path)
+    assert calls and list(tmp_path.iterdir()) == []
+    assert _fs.fs_now(tmp_path / "missing") == pytest.approx(time.time(), abs=1)

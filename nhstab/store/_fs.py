@@ -104,6 +104,43 @@ def is_stale(host: str, pid: int, age: float, stale_after: float) -> bool:
     return age > stale_after
 
 
+#: seconds a reading of the file system's clock is extrapolated (with this process's monotonic
+#: clock) before it is read again
+CLOCK_PROBE_EVERY = 5.0
+_clock_probes: dict[str, tuple[float, float]] = {}
+
+
+def fs_now(directory: Path) -> float:
+    """Now, by the clock that stamps modification times in ``directory``: on NFS the file
+    server's, locally the kernel's; the local wall clock only where nothing can be written.
+
+    A lease's age is ``fs_now(dir) - st_mtime`` of its file: both stamps come from that one
+    clock (a heartbeat touches with ``utime(path)``, no times given, which NFS sets to the
+    server's time), so the clocks of the holder's and the observer's hosts do not enter
+    (docs/store.md, "Claims"). Read by creating, touching and removing a hidden file of this
+    process, at most every :data:`CLOCK_PROBE_EVERY` seconds per directory; in between it
+    advances with ``time.monotonic()``, which the wall clock's jumps do not move.
+    """
+    key = str(directory)
+    mono = time.monotonic()
+    hit = _clock_probes.get(key)
+    if hit is not None and mono - hit[1] < CLOCK_PROBE_EVERY:
+        return hit[0] + (mono - hit[1])
+    probe = Path(directory) / f"{TMP_PREFIX}{owner_tag()}_clock"
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        try:
+            os.close(fd)
+            os.utime(probe)
+            stamp = os.stat(probe).st_mtime
+        finally:
+            probe.unlink(missing_ok=True)
+    except OSError:  # read-only or missing directory: nobody can hold a lease written here
+        return time.time()
+    _clock_probes[key] = (stamp, time.monotonic())
+    return stamp
+
+
 #: errors of fsync on a directory that mean "not supported here", not "not written"
 _NO_DIR_FSYNC = (errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EBADF, errno.EISDIR)
 

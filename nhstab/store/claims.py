@@ -7,7 +7,8 @@ run ``r``; it is deleted (after checking the token) once the run's segment is vi
 
 A claim is a *lease*: its file's modification time is its holder's last heartbeat
 (:class:`Heartbeat` touches it every ``lease / 4`` seconds while the claim is held). It is
-*stale* when its process is dead (same host) or it has not been touched for ``lease`` seconds;
+*stale* when its process is dead (same host) or it has not been touched for ``lease`` seconds
+by the file system's clock (:func:`holder`);
 a stale claim is taken over under a second exclusive file ``r.takeover``, so two processes
 taking over the same stale claim cannot both win. The maintenance lock (compaction and gc) is
 the same mechanism on ``locks/maintenance.lock``.
@@ -20,7 +21,6 @@ import os
 import secrets
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 from . import _fs
@@ -45,12 +45,16 @@ def _create(path: Path, body: bytes) -> bool:
 
 
 def holder(path: Path) -> tuple[dict | None, float | None]:
-    """``(owner record or None if unreadable, age in seconds or None if there is no file)``."""
+    """``(owner record or None if unreadable, age in seconds or None if there is no file)``.
+
+    The age is judged by the file system's clock (:func:`nhstab.store._fs.fs_now`), not this
+    host's: a skew between the holder's, the observer's and the file server's clocks does not
+    make a live lease look expired or a dead one look alive."""
     try:
         st = os.stat(path)
     except FileNotFoundError:
         return None, None
-    return _fs.read_json(path), max(0.0, time.time() - st.st_mtime)
+    return _fs.read_json(path), max(0.0, _fs.fs_now(path.parent) - st.st_mtime)
 
 
 def stale_holder(info: dict | None, age: float, lease: float) -> bool:

@@ -76,13 +76,15 @@ def _leftovers(store: Store, own: bool = False) -> list[Path]:
     """Hidden temporary or trash entries whose owner is dead or timed out (or, with ``own``,
     is this process)."""
     out = []
-    now = time.time()
     for d in (store.root, store.root / "segments", store.root / "index",
               store.root / "sweeps", store.root / "claims", store.root / "locks"):
         try:
             entries = list(os.scandir(d))
         except FileNotFoundError:
             continue
+        if not entries:
+            continue
+        now = _fs.fs_now(d)  # ages by the clock that stamped the entries (see claims.holder)
         for e in entries:
             name = e.name
             if name.startswith(_fs.TMP_PREFIX):
