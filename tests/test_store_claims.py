@@ -293,3 +293,33 @@ def test_the_file_system_clock_is_extrapolated_between_probes(tmp_path, monkeypa
     _fs.fs_now(tmp_path)
     assert calls and list(tmp_path.iterdir()) == []
     assert _fs.fs_now(tmp_path / "missing") == pytest.approx(time.time(), abs=1)
+
+
+def test_claims_of_a_writer_killed_after_its_segment_are_removed_at_the_end_of_a_sweep(
+        tmp_path):
+    """Killed between publishing its segment and releasing its claims (the window the resume
+    tests kill in: right after the first batch is stored), a writer leaves claims on stored
+    runs. A resumed sweep skips those runs without taking the claims over, so only the
+    sweep's final cleanup can remove them (flaky CI: verify() found them after the resume)."""
+    root = tmp_path / "s"
+    ids = [rid(i) for i in range(3)]
+    p = child("""
+        import os, signal, sys
+        from nhstab.store import Store
+        store = Store(sys.argv[1])
+        ids = sys.argv[2:]
+        with store.claim(ids) as mine:
+            store.write_segment([{"run_id": r, "status": "ok"} for r in mine])
+            os.kill(os.getpid(), signal.SIGKILL)  # before the claims are released
+    """, str(root), *ids)
+    p.communicate(timeout=60)
+    assert p.returncode == -9
+    store = Store(root)
+    assert sorted(q.name for q in (root / "claims").iterdir()) == sorted(
+        f"{r}.claim" for r in ids)
+    with store.claim(ids) as mine:  # the resumed sweep: everything is stored
+        assert list(mine) == [] and set(mine.stored) == set(ids)
+    assert store.remove_leftovers() == 3  # what the sweep calls when it finishes
+    assert store.verify() == [] and not list((root / "claims").iterdir())
+    live = fake_claim(store, rid(9), "other-node", age=1)
+    assert store.remove_leftovers() == 0 and live.exists()  # a live lease stays

@@ -378,10 +378,8 @@ def repair(store: Store, deep: bool = False) -> dict:
                                                "from": f"index/{name}", "run_ids": []})
         if bad_segs or bad_index:
             summary["compaction"] = store._compact_locked()
-    summary["temp_removed"] = remove_leftovers(store)
-    judge = release_judge(store)
-    summary["claims_removed"] = sum(claims.release_matching(p, judge)
-                                    for p in stale_claims(store))
+    summary["temp_removed"] = _remove_temp(store)
+    summary["claims_removed"] = _remove_stale_claims(store)
     summary["runs"] = sorted(set(summary["runs"]))
     return summary
 
@@ -514,13 +512,20 @@ def _merge(store: Store, segs: list[str], sweep_id, with_traj: bool) -> None:
 
 
 def remove_leftovers(store: Store, own: bool = False) -> int:
-    """Remove the hidden temporary and trash entries of dead or timed-out writers (the part of
-    :func:`gc` that never touches a published file); returns how many were removed. With
-    ``own``, also this process's own: only for a process that has stopped writing (Ctrl-C).
+    """Remove the hidden temporary and trash entries of dead or timed-out writers, and stale
+    claims and locks (the part of :func:`gc` that never touches a published file); returns
+    how many were removed. With ``own``, also this process's own temporary entries: only for a
+    process that has stopped writing (Ctrl-C).
 
-    Compaction's unpublished files are left to :func:`gc`, which removes them under the
-    maintenance lock.
+    Stale claims matter here because a writer killed after publishing its segment and before
+    releasing its claims leaves claims on *stored* runs: a resumed sweep skips those runs and
+    never takes their claims over, so nothing else would remove them. Compaction's
+    unpublished files are left to :func:`gc`, which removes them under the maintenance lock.
     """
+    return _remove_temp(store, own) + _remove_stale_claims(store)
+
+
+def _remove_temp(store: Store, own: bool = False) -> int:
     orphans = set(compaction.orphan_files(store.root))
     n = 0
     for p in _leftovers(store, own):
@@ -532,6 +537,11 @@ def remove_leftovers(store: Store, own: bool = False) -> int:
             p.unlink(missing_ok=True)
         n += 1
     return n
+
+
+def _remove_stale_claims(store: Store) -> int:
+    judge = release_judge(store)
+    return sum(claims.release_matching(p, judge) for p in stale_claims(store))
 
 
 def release_judge(store: Store, host: str | None = None, older_than: float | None = None):
@@ -576,7 +586,7 @@ def gc(store: Store, *, release_host: str | None = None,
     for p in claim_files(store):
         if claims.release_matching(p, judge):
             summary["claims_removed"] += 1
-    summary["temp_removed"] += remove_leftovers(store)
+    summary["temp_removed"] += _remove_temp(store)
     segs = [s for s in list_segments(store.root)
             if (store.root / "segments" / s / MANIFEST).exists()]
     incomplete = [s for s in list_segments(store.root) if s not in set(segs)]

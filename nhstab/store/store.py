@@ -680,12 +680,15 @@ class Store:
         return maintenance.repair(self, deep=deep)
 
     def remove_leftovers(self, own: bool = False) -> int:
-        """Remove the temporary entries that killed writers left behind (a writer on this host
-        whose process is gone, or any writer silent for ``stale_after`` seconds); returns how
-        many were removed. Published segments, claims and records are not touched; a sweep
-        calls this when it finishes, :meth:`gc` does it and more. ``own=True`` also removes
-        this process's own temporary entries: call it only once this process has stopped
-        writing to the store (a command cut short by Ctrl-C leaves the ones it was writing).
+        """Remove what killed writers left behind: temporary entries (a writer on this host
+        whose process is gone, or any writer silent for ``stale_after`` seconds) and stale
+        claims and locks (dead holder, or no heartbeat for ``lease`` seconds); returns how
+        many were removed. Published segments and records are not touched; a sweep calls this
+        when it finishes (a writer killed after its segment and before releasing leaves claims
+        on stored runs, which no resumed sweep takes over), :meth:`gc` does it and more.
+        ``own=True`` also removes this process's own temporary entries: call it only once this
+        process has stopped writing to the store (a command cut short by Ctrl-C leaves the
+        ones it was writing).
         """
         return maintenance.remove_leftovers(self, own=own)
 
