@@ -133,7 +133,8 @@ def cmd_runs_list(args) -> int:
     where = f" WHERE ({args.where})" if args.where else ""
     limit = f" LIMIT {int(args.limit)}" if args.limit and args.limit > 0 else ""
     quoted = ", ".join('"' + c.replace('"', '""') + '"' for c in cols)
-    df = _sql(store, f"SELECT {quoted} FROM runs{where} ORDER BY recorded_at, run_id{limit}")
+    df = _sql(store, f"SELECT {quoted} FROM runs{where} ORDER BY \"sequence\" NULLS FIRST, "
+                           f"recorded_at, run_id{limit}")  # the store's order, not a clock
     total = int(_sql(store, f"SELECT count(*) AS n FROM runs{where}")["n"].iloc[0])
     _emit(df, args.format, args.output)
     if args.format == "table" and not args.output and total > len(df):

@@ -141,3 +141,47 @@ def test_compaction_merges_small_segments_keeping_every_view(tmp_path, monkeypat
     store.gc()  # the superseded first records go; the views stay
     pd.testing.assert_frame_equal(store.query(f"SELECT {cols} FROM runs ORDER BY run_id"), before)
     assert store.verify() == []
+
+
+def test_sequence_orders_runs_as_stored_whatever_the_writers_clocks(tmp_path, monkeypatch,
+                                                                     capsys):
+    """``sequence`` is 1 + the highest stored when a segment is committed: a run stored after
+    another orders after it even if its writer's clock is hours behind; ``nhstab runs list``
+    lists in that order (it sorted by ``recorded_at``, the writer's clock)."""
+    from runner.cli import run as nhstab_cli
+
+    store = Store(tmp_path / "s", auto_compact=None)
+    ids = [f"{i:016x}" for i in (9, 3, 7, 1)]
+    store.write_segment([{"run_id": ids[0], "status": "ok"}])
+    skew(monkeypatch, 5)  # the next writer's clock is 5 h behind
+    store.write_segment([{"run_id": ids[1], "status": "ok"}])
+    store.compact()  # the order survives compaction (the index keeps the highest sequence)
+    skew(monkeypatch, -3)  # and this one's 3 h ahead
+    store.write_segment([{"run_id": ids[2], "status": "ok"}, {"run_id": ids[3], "status": "ok"}])
+    seq = store.query("SELECT run_id, sequence FROM runs ORDER BY sequence, run_id")
+    assert seq["run_id"].tolist() == [ids[0], ids[1], ids[3], ids[2]]
+    assert seq["sequence"].tolist() == [1, 2, 3, 3]  # one segment, one place
+    monkeypatch.undo()
+    for _ in range(300):  # merged small segments keep each record's place
+        store.write_segment([{"run_id": "ffff" + f"{_:012x}", "status": "ok"}])
+    store.compact()
+    assert store.query("SELECT sequence FROM runs WHERE run_id = "
+                       f"'{ids[1]}'")["sequence"][0] == 2
+    capsys.readouterr()
+    assert nhstab_cli(["runs", "list", "--store", str(store.root), "--columns", "run_id",
+                       "--format", "csv", "--limit", "4"]) == 0
+    out = capsys.readouterr().out.split()
+    assert out[1:] == [ids[0], ids[1], ids[3], ids[2]], out
+
+
+def test_a_store_without_sequences_lists_by_recorded_at(tmp_path, capsys):
+    from runner.cli import run as nhstab_cli
+
+    root = tmp_path / "old"
+    shutil.copytree(DATA, root)
+    store = Store(root, auto_compact=None)
+    assert store.query("SELECT count(*) AS n FROM runs WHERE sequence IS NULL")["n"][0] == 2
+    store.write_segment([{"run_id": "00000000000000c3", "status": "ok"}])
+    assert nhstab_cli(["runs", "list", "--store", str(root), "--columns", "run_id",
+                       "--format", "csv"]) == 0
+    assert capsys.readouterr().out.split()[1:] == [A, B, "00000000000000c3"]

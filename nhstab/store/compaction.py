@@ -66,13 +66,14 @@ def _records_name(gen: int) -> str:
     return f"records-{gen:010d}.parquet"
 
 
-def _segment_rows(snap: Snapshot, seg: str) -> int:
-    """Records in an uncovered segment (from its manifest; 0 if unreadable)."""
+def _segment_info(snap: Snapshot, seg: str) -> tuple[int, int]:
+    """``(records, highest sequence)`` of an uncovered segment, from its manifest (0 if
+    unreadable or absent)."""
     man = _fs.read_json(snap.segment_dir(seg) / MANIFEST) or {}
     try:
-        return int(man.get("n_runs", 0))
+        return int(man.get("n_runs") or 0), int(man.get("sequence") or 0)
     except (TypeError, ValueError):
-        return 0
+        return 0, 0
 
 
 def plan_merge(tiers: list[tuple[str, dict]], visible: set[str], new_rows: int) -> set[int]:
@@ -125,7 +126,9 @@ def build_generation(snap: Snapshot, *, durable: bool = True) -> dict:
                 "seconds": time.perf_counter() - t0}
     published = index_files(snap.root)
     gen = (published[0][0] if published else 0) + 1
-    merge = plan_merge(tiers, visible, sum(_segment_rows(snap, s) for s in snap.uncovered))
+    info = [_segment_info(snap, s) for s in snap.uncovered]
+    merge = plan_merge(tiers, visible, sum(n for n, _ in info))
+    max_sequence = max([prev.max_sequence if prev is not None else 0] + [q for _, q in info])
     kept = [(n, e) for i, (n, e) in enumerate(tiers) if i not in merge]
     files = {n: e for n, e in kept}
     disjoint = prev is None or prev.disjoint or len(kept) <= 1
@@ -165,6 +168,7 @@ def build_generation(snap: Snapshot, *, durable: bool = True) -> dict:
         "segments": sorted(visible),
         "traj_segments": sorted(visible & traj),
         "disjoint": bool(disjoint),
+        "max_sequence": int(max_sequence),
     }
     data = json.dumps(body, separators=(",", ":")).encode()
     runs = sum(int(e["rows"]) for e in files.values())

@@ -37,7 +37,8 @@ GONE_TABLE = "_nhstab_gone"
 _DUCK_TYPES = {
     "run_id": "VARCHAR", "status": "VARCHAR", "message": "VARCHAR", "traceback": "VARCHAR",
     "config": "VARCHAR", "sweep_id": "VARCHAR", "segment": "VARCHAR",
-    "recorded_at": "TIMESTAMPTZ", "revision": "BIGINT", "has_trajectory": "BOOLEAN",
+    "recorded_at": "TIMESTAMPTZ", "revision": "BIGINT", "sequence": "BIGINT",
+    "has_trajectory": "BOOLEAN",
     "trajectory_rows": "BIGINT",
 }
 assert set(_DUCK_TYPES) == set(STORE_COLUMNS)
@@ -70,6 +71,8 @@ class Index:
     traj_segments: frozenset[str]
     held: frozenset[str] = frozenset()
     disjoint: bool = True
+    #: the highest ``sequence`` of any record of the covered segments (0: none)
+    max_sequence: int = 0
 
     def file_paths(self) -> list[Path]:
         return [self.path.parent / name for name in self.files]
@@ -141,7 +144,8 @@ def parse_index(path: Path) -> Index:
         held.update(entry.get("segments") or ())
     return Index(generation=int(obj["generation"]), path=path, files=files, segments=segments,
                  traj_segments=frozenset(obj.get("traj_segments", ())), held=frozenset(held),
-                 disjoint=bool(obj.get("disjoint", len(files) <= 1)))
+                 disjoint=bool(obj.get("disjoint", len(files) <= 1)),
+                 max_sequence=int(obj.get("max_sequence") or 0))
 
 
 class _IndexCache:

@@ -43,7 +43,8 @@ SEGMENT_FORMAT = "nhstab-segment"
 SEGMENT_VERSION = 1
 
 #: columns the store adds to every record (a record given to the store must not carry them)
-RESERVED_COLUMNS = ("segment", "recorded_at", "revision", "has_trajectory", "trajectory_rows")
+RESERVED_COLUMNS = ("segment", "recorded_at", "revision", "sequence", "has_trajectory",
+                    "trajectory_rows")
 #: the columns of the ``runs`` view that the store defines, with their Arrow types
 STORE_COLUMNS: dict[str, pa.DataType] = {
     "run_id": pa.string(),
@@ -56,6 +57,9 @@ STORE_COLUMNS: dict[str, pa.DataType] = {
     "recorded_at": pa.timestamp("us", tz="UTC"),
     #: per run, 1 + the highest revision stored before this record (docs/store.md, "Dedupe")
     "revision": pa.int64(),
+    #: store-wide: 1 + the highest sequence visible when the segment was committed; the order
+    #: runs were stored in, by no clock (docs/store.md, "Dedupe")
+    "sequence": pa.int64(),
     "has_trajectory": pa.bool_(),
     "trajectory_rows": pa.int64(),
 }
@@ -307,7 +311,7 @@ class SegmentWriter:
 
     def __init__(self, segments_dir: Path, *, sweep_id: str | None = None,
                  row_group_rows: int = 8192, durable: bool = True,
-                 revisions=None, _keep_recorded_at: bool = False):
+                 revisions=None, sequence=None, _keep_recorded_at: bool = False):
         if sweep_id is not None and not isinstance(sweep_id, str):
             raise ValueError(f"sweep_id must be a str or None, got {sweep_id!r}")
         if int(row_group_rows) < 1:
@@ -323,6 +327,8 @@ class SegmentWriter:
         self._keep_recorded_at = _keep_recorded_at
         #: ``revisions(run_ids) -> {run_id: highest stored revision}``, asked at commit time
         self._revisions = revisions
+        #: ``sequence() -> highest sequence stored``, asked at commit time
+        self._sequence = sequence
         self._recorded_at_runs: list[int] | None = None
         self._record_tables: list[pa.Table] = []
         self._record_ids: dict[str, None] = {}
@@ -494,6 +500,16 @@ class SegmentWriter:
             seen = self._revisions(ids) if self._revisions is not None else {}
             rev = pa.array([int(seen.get(r, 0)) + 1 for r in ids], pa.int64())
         records = records.append_column("revision", rev)
+        if self._keep_recorded_at:  # a merge or gc rewrite keeps each record's place
+            seq = (records.column("sequence").cast(pa.int64())
+                   if "sequence" in records.column_names else pa.nulls(n, pa.int64()))
+            if "sequence" in records.column_names:
+                records = records.drop_columns(["sequence"])
+        else:
+            top = int(self._sequence()) if self._sequence is not None else 0
+            seq = pa.array([top + 1] * n, pa.int64())
+        records = records.append_column("sequence", seq)
+        seq_max = pc.max(seq).as_py()
         records = records.append_column("has_trajectory", pa.array([r > 0 for r in rows]))
         records = records.append_column("trajectory_rows", pa.array(rows, pa.int64()))
         rec_tmp = self._tmp / _fs.tmp_name(RECORDS)
@@ -513,6 +529,7 @@ class SegmentWriter:
             "run_ids": ids,
             "statuses": records.column("status").to_pylist(),
             "revisions": records.column("revision").to_pylist(),
+            "sequence": seq_max,
             **({"recorded_at_us_runs": self._recorded_at_runs}
                if self._recorded_at_runs is not None else {}),
             "files": files,

@@ -151,7 +151,7 @@ class Store:
         self._ensure_layout()
         return SegmentWriter(self.root / "segments", sweep_id=sweep_id,
                              row_group_rows=self.row_group_rows, durable=self.durable,
-                             revisions=self._revisions)
+                             revisions=self._revisions, sequence=self._max_sequence)
 
     def write_segment(self, records: list[dict], trajectories: Any = None, *,
                       sweep_id: str | None = None) -> Path:
@@ -411,6 +411,19 @@ class Store:
         """The highest stored revision of each of ``ids`` that is stored (for a new record)."""
         ids = list(dict.fromkeys(ids))
         return self._read(lambda snap: {r: v[0][0] for r, v in self._latest(snap, ids).items()})
+
+    def _max_sequence(self) -> int:
+        """The highest ``sequence`` stored (0 if none): the current index's and that of every
+        segment it does not cover. A new segment gets one more; a segment visible before
+        another was committed therefore orders before it, whatever the writers' clocks."""
+        def run(snap):
+            best = snap.index.max_sequence if snap.index is not None else 0
+            for seg in snap.uncovered:
+                man = self._manifest(seg)
+                if man is not None:
+                    best = max(best, int(man.get("sequence") or 0))
+            return best
+        return self._read(run)
 
     def _manifest(self, seg: str) -> dict | None:
         """The parsed manifest of a visible segment, or None if it is not a valid one (the
