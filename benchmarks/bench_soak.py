@@ -83,6 +83,19 @@ def build(root: Path, runs: int, per_segment: int, full_rewrite: bool = False) -
     return counts
 
 
+def interleaved(roots: list[Path], repeat: int = 15) -> list[float]:
+    """Best ``GROUP BY`` time of each store (fresh ``Store`` each), the stores taking turns, so
+    the machine's drifting load hits them alike (a ratio of separate best-of-5 runs moved by
+    2x on this VM)."""
+    best = [float("inf")] * len(roots)
+    for _ in range(repeat):
+        for k, root in enumerate(roots):
+            t0 = time.perf_counter()
+            Store(root).query(GROUP_BY)
+            best[k] = min(best[k], time.perf_counter() - t0)
+    return best
+
+
 def measure(root: Path) -> dict:
     n_segments = sum(1 for e in os.scandir(root / "segments") if not e.name.startswith("."))
     times, parts = [], []
@@ -185,12 +198,19 @@ def main() -> None:
             print("batched:       ", info["batched"], flush=True)
             info["ratio_group_by"] = info["small"]["group_by_s"] / info["batched"]["group_by_s"]
             print(f"GROUP BY small/batched: {info['ratio_group_by']:.2f}", flush=True)
+            a, b = interleaved([small, batched])
+            info["interleaved_group_by_s"] = {"small": a, "batched": b, "ratio": a / b}
+            print("GROUP BY interleaved:", info["interleaved_group_by_s"], flush=True)
         if args.full_rewrite:
             for name, full in (("tiers", False), ("full_rewrite", True)):
                 root = tmp / f"cmp_{name}"
                 info[f"compare_{name}"] = {**build(root, args.full_rewrite, args.per_segment,
                                                    full_rewrite=full), **measure(root)}
                 print(f"{name}:", info[f"compare_{name}"], flush=True)
+            a, b = interleaved([tmp / "cmp_tiers", tmp / "cmp_full_rewrite"])
+            info["compare_interleaved_group_by_s"] = {"tiers": a, "full_rewrite": b,
+                                                      "ratio": a / b}
+            print("GROUP BY interleaved:", info["compare_interleaved_group_by_s"], flush=True)
         info["sweeps"] = []
         for n in [int(x) for x in args.jobs.split(",") if x]:
             row = sweep_memory(tmp, n)
