@@ -145,3 +145,23 @@ def test_a_version_1_index_is_read_and_rewritten_once(tmp_path):
     after = store.query("SELECT run_id, status, message FROM runs ORDER BY run_id")
     assert after.iloc[:len(before)].reset_index(drop=True).equals(before)
     assert store.verify() == []
+
+
+def test_a_full_compaction_leaves_one_file_without_dead_rows(tmp_path):
+    store = Store(tmp_path / "s", durable=False, auto_compact=None)
+    for i in range(60):
+        store.write_segment([rec(i)])
+        if i % 7 == 6:
+            store.compact()
+    store.write_segment([rec(i, msg="again") for i in range(5)])
+    store.compact()
+    store.gc()  # superseded segments removed: dead rows in the tiers
+    before = store.query("SELECT run_id, msg FROM runs ORDER BY run_id")
+    assert len(store.snapshot().index.files) > 1
+    info = store.compact(full=True)
+    snap = store.snapshot()
+    assert info["changed"] and len(snap.index.files) == 1 and not snap.gone
+    assert snap.index.disjoint and info["rows_written"] == 60
+    assert store.query("SELECT run_id, msg FROM runs ORDER BY run_id").equals(before)
+    assert store.compact(full=True)["changed"] is False  # nothing left to do
+    assert store.verify() == []

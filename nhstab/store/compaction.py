@@ -103,13 +103,14 @@ def plan_merge(tiers: list[tuple[str, dict]], visible: set[str], new_rows: int) 
     return merge
 
 
-def build_generation(snap: Snapshot, *, durable: bool = True) -> dict:
+def build_generation(snap: Snapshot, *, durable: bool = True, full: bool = False) -> dict:
     """Write the next generation from ``snap``; see :meth:`nhstab.store.Store.compact`.
 
     Returns a summary with, besides ``changed``, ``generation``, ``segments`` and ``runs``
     (rows in the compacted files), ``rows_written`` and ``bytes_written`` (of the new
     compacted file; 0 when only the list of covered segments changed), ``tiers`` and
-    ``disjoint``.
+    ``disjoint``. With ``full``, every tier is rewritten into one file (unless it is one
+    already, holding no removed segment's rows).
     """
     t0 = time.perf_counter()
     index_dir = snap.root / "index"
@@ -117,7 +118,9 @@ def build_generation(snap: Snapshot, *, durable: bool = True) -> dict:
     prev = snap.index
     visible = set(snap.segments)
     tiers = list(prev.files.items()) if prev is not None else []
-    if prev is not None and not snap.uncovered and prev.segments <= visible:
+    settled = len(tiers) <= 1 and not snap.gone  # one file, no dead rows
+    if prev is not None and not snap.uncovered and prev.segments <= visible and (
+            not full or settled):
         return {"changed": False, "generation": prev.generation, "segments": len(visible),
                 "runs": sum(int(f.get("rows", 0)) for f in prev.files.values()),
                 "seconds": time.perf_counter() - t0}
@@ -127,7 +130,8 @@ def build_generation(snap: Snapshot, *, durable: bool = True) -> dict:
     published = index_files(snap.root)
     gen = (published[0][0] if published else 0) + 1
     info = [_segment_info(snap, s) for s in snap.uncovered]
-    merge = plan_merge(tiers, visible, sum(n for n, _ in info))
+    merge = (set(range(len(tiers))) if full else
+             plan_merge(tiers, visible, sum(n for n, _ in info)))
     max_sequence = max([prev.max_sequence if prev is not None else 0] + [q for _, q in info])
     kept = [(n, e) for i, (n, e) in enumerate(tiers) if i not in merge]
     files = {n: e for n, e in kept}

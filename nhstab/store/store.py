@@ -622,28 +622,38 @@ class Store:
             if ok:
                 claims.release(path, token)
 
-    def _compact_locked(self) -> dict:
+    def _compact_locked(self, full: bool = False) -> dict:
         for attempt in range(_RETRIES):
             try:
-                return compaction.build_generation(self.snapshot(), durable=self.durable)
+                return compaction.build_generation(self.snapshot(), durable=self.durable,
+                                                   full=full)
             except Exception as exc:  # noqa: BLE001 - retried only if a file vanished
                 if attempt == _RETRIES - 1 or not query.missing_file_error(exc):
                     raise
         raise AssertionError("unreachable")
 
-    def compact(self) -> dict:
-        """Merge the run records of every segment into one compacted file (a new generation).
+    def compact(self, *, full: bool = False) -> dict:
+        """Merge the run records of the uncovered segments into the compacted tiers (a new
+        generation; docs/store.md, "Compaction").
 
         Readers switch from the old generation to the new one in one atomic step; segments are
         not modified, so nothing is lost if this is interrupted. A no-op (``changed`` False)
-        when the current generation already covers every visible segment, or when another
-        process holds the maintenance lock (``skipped`` says so).
+        when the current generation already covers every visible segment (unless ``full``),
+        or when another process holds the maintenance lock (``skipped`` says so).
+
+        Parameters
+        ----------
+        full
+            Rewrite every tier into one file, dropping the rows of removed segments: what a
+            store written in batches has, and what queries read fastest (docs/store.md,
+            "Soak"). Costs one rewrite of every record; ordinary compaction stays O(log N)
+            rewrites per record.
 
         Returns
         -------
         dict
-            ``changed``, ``generation``, ``segments``, ``runs``, ``seconds`` and, when
-            skipped, ``skipped``.
+            ``changed``, ``generation``, ``segments``, ``runs``, ``seconds``,
+            ``rows_written``, ``tiers`` and, when skipped, ``skipped``.
         """
         with self._maintenance_lock() as locked:
             if not locked:
@@ -651,8 +661,9 @@ class Store:
                         f"{self.root / 'locks' / 'maintenance.lock'}"}
             info = self._compact_locked()
             merged = maintenance.merge_small_segments(self)
-            if merged:
-                info = dict(self._compact_locked(), merged_segments=merged)
+            if merged or full:
+                info = dict(self._compact_locked(full=full),
+                            **({"merged_segments": merged} if merged else {}))
             return info
 
     def verify(self, *, deep: bool = False) -> list[maintenance.Problem]:
