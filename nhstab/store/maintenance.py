@@ -76,13 +76,15 @@ def _leftovers(store: Store, own: bool = False) -> list[Path]:
     """Hidden temporary or trash entries whose owner is dead or timed out (or, with ``own``,
     is this process)."""
     out = []
-    now = time.time()
     for d in (store.root, store.root / "segments", store.root / "index",
               store.root / "sweeps", store.root / "claims", store.root / "locks"):
         try:
             entries = list(os.scandir(d))
         except FileNotFoundError:
             continue
+        if not entries:
+            continue
+        now = _fs.fs_now(d)  # ages by the clock that stamped the entries (see claims.holder)
         for e in entries:
             name = e.name
             if name.startswith(_fs.TMP_PREFIX):
@@ -272,6 +274,7 @@ def _check_traj_index(store, path, pf, tix, entry, problems, deep) -> None:
 def verify_index(store: Store) -> list[Problem]:
     """Check the published compaction generations."""
     problems: list[Problem] = []
+    checked: set[str] = set()  # a tier is listed by every generation that kept it: check once
     for _, path in index_files(store.root):
         try:
             idx = parse_index(path)
@@ -279,6 +282,9 @@ def verify_index(store: Store) -> list[Problem]:
             problems.append(Problem("bad_index", _rel(store, path), str(exc)))
             continue
         for name, entry in idx.files.items():
+            if name in checked:
+                continue
+            checked.add(name)
             p = path.parent / name
             if _check_file(store, p, entry, problems):
                 pf = _open_parquet(store, p, problems, (), False)
@@ -344,16 +350,15 @@ def repair(store: Store, deep: bool = False) -> dict:
             return summary
         problems = verify(store, deep)
         bad_segs: dict[str, set[str]] = {}
-        bad_gens: set[int] = set()
+        bad_index: set[str] = set()  # names in index/: bad files and every index listing one
         for prob in problems:
             parts = Path(prob.path).parts
             if prob.kind in QUARANTINE_KINDS and len(parts) >= 2 and parts[0] == "segments":
                 bad_segs.setdefault(parts[1], set()).update(prob.run_ids)
-            elif parts and parts[0] == "index" and prob.kind != "temp_leftover":
-                name = parts[-1]
-                digits = "".join(ch for ch in name if ch.isdigit())
-                if digits:
-                    bad_gens.add(int(digits))
+            elif len(parts) == 2 and parts[0] == "index" and prob.kind != "temp_leftover":
+                bad_index.add(parts[1])
+                bad_index.update(p.name for p in compaction.indexes_listing(store.root,
+                                                                            parts[1]))
         for seg, ids in sorted(bad_segs.items()):
             src = store.root / "segments" / seg
             held = sorted(set(_record_ids(src)) | ids)
@@ -362,20 +367,19 @@ def repair(store: Store, deep: bool = False) -> dict:
             summary["quarantined"].append({"path": _rel(store, dest), "from": f"segments/{seg}",
                                            "run_ids": held})
             summary["runs"].extend(held)
-        for gen in sorted(bad_gens):  # compacted files are derived: rebuilt from segments
-            for name in (compaction._index_name(gen), compaction._records_name(gen)):
-                src = store.root / "index" / name
-                if src.exists():
-                    dest = _quarantine_dest(store, name)
-                    os.rename(src, dest)
-                    summary["quarantined"].append({"path": _rel(store, dest),
-                                                   "from": f"index/{name}", "run_ids": []})
-        if bad_segs or bad_gens:
+        # compacted files are derived: a bad one, and the generations listing it, go; the index
+        # is rebuilt from the segments (and the tiers of the generation still standing)
+        for name in sorted(bad_index):
+            src = store.root / "index" / name
+            if src.exists():
+                dest = _quarantine_dest(store, name)
+                os.rename(src, dest)
+                summary["quarantined"].append({"path": _rel(store, dest),
+                                               "from": f"index/{name}", "run_ids": []})
+        if bad_segs or bad_index:
             summary["compaction"] = store._compact_locked()
-    summary["temp_removed"] = remove_leftovers(store)
-    judge = release_judge(store)
-    summary["claims_removed"] = sum(claims.release_matching(p, judge)
-                                    for p in stale_claims(store))
+    summary["temp_removed"] = _remove_temp(store)
+    summary["claims_removed"] = _remove_stale_claims(store)
     summary["runs"] = sorted(set(summary["runs"]))
     return summary
 
@@ -508,13 +512,20 @@ def _merge(store: Store, segs: list[str], sweep_id, with_traj: bool) -> None:
 
 
 def remove_leftovers(store: Store, own: bool = False) -> int:
-    """Remove the hidden temporary and trash entries of dead or timed-out writers (the part of
-    :func:`gc` that never touches a published file); returns how many were removed. With
-    ``own``, also this process's own: only for a process that has stopped writing (Ctrl-C).
+    """Remove the hidden temporary and trash entries of dead or timed-out writers, and stale
+    claims and locks (the part of :func:`gc` that never touches a published file); returns
+    how many were removed. With ``own``, also this process's own temporary entries: only for a
+    process that has stopped writing (Ctrl-C).
 
-    Compaction's unpublished files are left to :func:`gc`, which removes them under the
-    maintenance lock.
+    Stale claims matter here because a writer killed after publishing its segment and before
+    releasing its claims leaves claims on *stored* runs: a resumed sweep skips those runs and
+    never takes their claims over, so nothing else would remove them. Compaction's
+    unpublished files are left to :func:`gc`, which removes them under the maintenance lock.
     """
+    return _remove_temp(store, own) + _remove_stale_claims(store)
+
+
+def _remove_temp(store: Store, own: bool = False) -> int:
     orphans = set(compaction.orphan_files(store.root))
     n = 0
     for p in _leftovers(store, own):
@@ -526,6 +537,11 @@ def remove_leftovers(store: Store, own: bool = False) -> int:
             p.unlink(missing_ok=True)
         n += 1
     return n
+
+
+def _remove_stale_claims(store: Store) -> int:
+    judge = release_judge(store)
+    return sum(claims.release_matching(p, judge) for p in stale_claims(store))
 
 
 def release_judge(store: Store, host: str | None = None, older_than: float | None = None):
@@ -570,7 +586,7 @@ def gc(store: Store, *, release_host: str | None = None,
     for p in claim_files(store):
         if claims.release_matching(p, judge):
             summary["claims_removed"] += 1
-    summary["temp_removed"] += remove_leftovers(store)
+    summary["temp_removed"] += _remove_temp(store)
     segs = [s for s in list_segments(store.root)
             if (store.root / "segments" / s / MANIFEST).exists()]
     incomplete = [s for s in list_segments(store.root) if s not in set(segs)]

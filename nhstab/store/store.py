@@ -151,7 +151,7 @@ class Store:
         self._ensure_layout()
         return SegmentWriter(self.root / "segments", sweep_id=sweep_id,
                              row_group_rows=self.row_group_rows, durable=self.durable,
-                             revisions=self._revisions)
+                             revisions=self._revisions, sequence=self._max_sequence)
 
     def write_segment(self, records: list[dict], trajectories: Any = None, *,
                       sweep_id: str | None = None) -> Path:
@@ -412,6 +412,19 @@ class Store:
         ids = list(dict.fromkeys(ids))
         return self._read(lambda snap: {r: v[0][0] for r, v in self._latest(snap, ids).items()})
 
+    def _max_sequence(self) -> int:
+        """The highest ``sequence`` stored (0 if none): the current index's and that of every
+        segment it does not cover. A new segment gets one more; a segment visible before
+        another was committed therefore orders before it, whatever the writers' clocks."""
+        def run(snap):
+            best = snap.index.max_sequence if snap.index is not None else 0
+            for seg in snap.uncovered:
+                man = self._manifest(seg)
+                if man is not None:
+                    best = max(best, int(man.get("sequence") or 0))
+            return best
+        return self._read(run)
+
     def _manifest(self, seg: str) -> dict | None:
         """The parsed manifest of a visible segment, or None if it is not a valid one (the
         segment is then skipped by readers, reported by verify and moved aside by
@@ -609,28 +622,38 @@ class Store:
             if ok:
                 claims.release(path, token)
 
-    def _compact_locked(self) -> dict:
+    def _compact_locked(self, full: bool = False) -> dict:
         for attempt in range(_RETRIES):
             try:
-                return compaction.build_generation(self.snapshot(), durable=self.durable)
+                return compaction.build_generation(self.snapshot(), durable=self.durable,
+                                                   full=full)
             except Exception as exc:  # noqa: BLE001 - retried only if a file vanished
                 if attempt == _RETRIES - 1 or not query.missing_file_error(exc):
                     raise
         raise AssertionError("unreachable")
 
-    def compact(self) -> dict:
-        """Merge the run records of every segment into one compacted file (a new generation).
+    def compact(self, *, full: bool = False) -> dict:
+        """Merge the run records of the uncovered segments into the compacted tiers (a new
+        generation; docs/store.md, "Compaction").
 
         Readers switch from the old generation to the new one in one atomic step; segments are
         not modified, so nothing is lost if this is interrupted. A no-op (``changed`` False)
-        when the current generation already covers every visible segment, or when another
-        process holds the maintenance lock (``skipped`` says so).
+        when the current generation already covers every visible segment (unless ``full``),
+        or when another process holds the maintenance lock (``skipped`` says so).
+
+        Parameters
+        ----------
+        full
+            Rewrite every tier into one file, dropping the rows of removed segments: what a
+            store written in batches has, and what queries read fastest (docs/store.md,
+            "Soak"). Costs one rewrite of every record; ordinary compaction stays O(log N)
+            rewrites per record.
 
         Returns
         -------
         dict
-            ``changed``, ``generation``, ``segments``, ``runs``, ``seconds`` and, when
-            skipped, ``skipped``.
+            ``changed``, ``generation``, ``segments``, ``runs``, ``seconds``,
+            ``rows_written``, ``tiers`` and, when skipped, ``skipped``.
         """
         with self._maintenance_lock() as locked:
             if not locked:
@@ -638,8 +661,9 @@ class Store:
                         f"{self.root / 'locks' / 'maintenance.lock'}"}
             info = self._compact_locked()
             merged = maintenance.merge_small_segments(self)
-            if merged:
-                info = dict(self._compact_locked(), merged_segments=merged)
+            if merged or full:
+                info = dict(self._compact_locked(full=full),
+                            **({"merged_segments": merged} if merged else {}))
             return info
 
     def verify(self, *, deep: bool = False) -> list[maintenance.Problem]:
@@ -680,12 +704,15 @@ class Store:
         return maintenance.repair(self, deep=deep)
 
     def remove_leftovers(self, own: bool = False) -> int:
-        """Remove the temporary entries that killed writers left behind (a writer on this host
-        whose process is gone, or any writer silent for ``stale_after`` seconds); returns how
-        many were removed. Published segments, claims and records are not touched; a sweep
-        calls this when it finishes, :meth:`gc` does it and more. ``own=True`` also removes
-        this process's own temporary entries: call it only once this process has stopped
-        writing to the store (a command cut short by Ctrl-C leaves the ones it was writing).
+        """Remove what killed writers left behind: temporary entries (a writer on this host
+        whose process is gone, or any writer silent for ``stale_after`` seconds) and stale
+        claims and locks (dead holder, or no heartbeat for ``lease`` seconds); returns how
+        many were removed. Published segments and records are not touched; a sweep calls this
+        when it finishes (a writer killed after its segment and before releasing leaves claims
+        on stored runs, which no resumed sweep takes over), :meth:`gc` does it and more.
+        ``own=True`` also removes this process's own temporary entries: call it only once this
+        process has stopped writing to the store (a command cut short by Ctrl-C leaves the
+        ones it was writing).
         """
         return maintenance.remove_leftovers(self, own=own)
 
