@@ -481,7 +481,9 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
     if _has_key(overrides, "hydra.sweep.dir") is None:
         extra.append(f"hydra.sweep.dir={quote_value(sweep_dir)}")
     if jobs is None:  # another sweeper (e.g. the batched one) does its own bookkeeping
-        store = Store(first.store.root)
+        # with the sweep's store settings: store.lease decides when the end-of-sweep wait
+        # gives up on a dead worker's claims
+        store = Store.from_settings(first.store)
         try:
             code = _hydra(argv + extra + (["sweep.dry_run=true"] if dry_run else []))
         except KeyboardInterrupt:

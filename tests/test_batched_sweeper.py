@@ -140,3 +140,36 @@ def test_plain_dict_helpers():
     assert d == {"a": {"b": 2}, "x": {"y": 3}}
     assert _depends("sim.dt", {"sim.dt"}) and _depends("sim", {"sim.dt"})
     assert _depends("sim.dt.x", {"sim.dt"}) and not _depends("sim.d", {"sim.dt"})
+
+
+@pytest.mark.slow
+def test_end_of_sweep_wait_ends_after_the_sweeps_own_lease(tmp_path, capsys):
+    """The runs of a sweep that another host holds are waited for, at the end, only until
+    that host's claims expire by the sweep's ``store.lease`` (here 8 s), not the default 600 s
+    (found on the SLURM cluster, issue 14: a scancelled job's runs kept the submitter waiting
+    for store.wait_timeout); they are then counted missing and a re-run runs them."""
+    import json
+    import time
+
+    sweep = ["-m", "hydra/sweeper=batched", "plant=free_link", "controller=asmc",
+             "ic=random_box", "ic.seed=range(2)", "sim.horizon=0.2", "store.lease=8",
+             "store.wait_timeout=60"]
+    assert run_cli([*sweep, *_args(tmp_path, "probe")]) == 0
+    ids = sorted(_runs(tmp_path / "probe").run_id)
+    claims = tmp_path / "res" / "claims"
+    claims.mkdir(parents=True)
+    for rid in ids:  # a worker on another host holds both runs, then dies (no heartbeat)
+        (claims / f"{rid}.claim").write_text(json.dumps(
+            {"host": "dead-node", "pid": 4242, "time": time.time(), "token": "0123abcd"}))
+    capsys.readouterr()
+    t0 = time.monotonic()
+    assert run_cli([*sweep, *_args(tmp_path)]) == 1
+    waited = time.monotonic() - t0
+    out = "".join(capsys.readouterr())
+    assert "waiting for 2 run(s) of this sweep that another process is running (host " \
+           "dead-node pid 4242" in out, out
+    assert "gave up waiting" not in out and "2 missing" in out, out
+    assert waited < 60, f"waited {waited:.0f} s for claims with an 8 s lease"
+    assert run_cli([*sweep, *_args(tmp_path)]) == 0
+    assert "2 ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped" in capsys.readouterr().out
+    assert sorted(_runs(tmp_path / "res").run_id) == ids
