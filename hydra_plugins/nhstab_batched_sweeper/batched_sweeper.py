@@ -33,7 +33,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Dict, Optional  # noqa: UP035 - OmegaConf structured configs
+from typing import Any, Dict, List, Optional  # noqa: UP035 - OmegaConf structured configs
 
 from hydra.core.config_store import ConfigStore
 from hydra.core.override_parser.overrides_parser import OverridesParser
@@ -59,6 +59,9 @@ class SubmititConf:
     mem_gb: Optional[float] = None  # noqa: UP045
     slurm_partition: Optional[str] = None  # noqa: UP045
     slurm_additional_parameters: Dict[str, Any] = field(default_factory=dict)  # noqa: UP006
+    #: shell lines each SLURM job runs before its task (activate an environment, export
+    #: NHSTAB_HOST per job; docs/cluster.md): submitit's ``setup``
+    slurm_setup: Optional[List[str]] = None  # noqa: UP006, UP045
 
 
 @dataclass

@@ -1,0 +1,135 @@
+"""The batched sweeper on a real SLURM cluster (issue 14; docs/cluster.md, "The CI cluster").
+
+`.ci/slurm-up` starts a one-node cluster on the machine (slurmctld, slurmd, and slurmdbd with
+MariaDB, so that ``sacct`` and hence submitit see a cancelled job's state) and `.ci/run` sets
+``NHSTAB_TEST_SLURM=1`` after it came up. Without the variable (a developer's machine with no
+SLURM) the test is skipped; with it, a cluster that does not answer fails the test.
+
+The sweep runs with ``hydra.sweeper.executor=submitit hydra.sweeper.submitit.cluster=slurm``,
+every job exporting its own store host name ``NHSTAB_HOST=slurm-$SLURM_JOB_ID`` (submitit's
+``setup``, ``hydra.sweeper.submitit.slurm_setup``) and the submitter another one, so that every
+claim is judged by its lease (the cross-host path), never by the dead-pid shortcut of
+processes that share a host name.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from collections import Counter
+from pathlib import Path
+
+import pytest
+from runner_util import NHSTAB_RUN, env, raw_record_ids, wait_for
+
+from nhstab.store import Store
+
+#: set by .ci/run once .ci/slurm-up has started the cluster
+SLURM_ENV = "NHSTAB_TEST_SLURM"
+#: the store's lease in this test, seconds: a cancelled job's claims expire this long after
+#: its heartbeat stopped (every lease / 4 s while it ran)
+LEASE = 8
+SUBMITTER = "nhstab-submitter"
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(not os.environ.get(SLURM_ENV),
+                       reason=f"{SLURM_ENV} is not set: no SLURM cluster here (.ci/slurm-up "
+                              "starts one as root; .ci/run sets it)"),
+]
+
+
+def _slurm(*args: str, timeout: float = 60) -> str:
+    """A SLURM command's output; fails the test (never skips) if it does not work."""
+    if shutil.which(args[0]) is None:
+        pytest.fail(f"{SLURM_ENV} is set but {args[0]} is not installed: run .ci/slurm-up")
+    p = subprocess.run(args, capture_output=True, text=True, timeout=timeout)
+    if p.returncode != 0:
+        pytest.fail(f"{SLURM_ENV} is set but `{' '.join(args)}` failed "
+                    f"(exit {p.returncode}): {p.stderr.strip()}; run .ci/slurm-up")
+    return p.stdout
+
+
+def _claim_hosts(root: Path) -> dict[str, str]:
+    """run id -> the host name in its claim file, for every claim held now."""
+    out = {}
+    for p in (root / "claims").glob("*.claim"):
+        try:
+            out[p.stem] = str(json.loads(p.read_text())["host"])
+        except (OSError, ValueError, KeyError):
+            pass  # released (or being written) while we looked
+    return out
+
+
+def test_batched_sweep_on_slurm_survives_scancel(tmp_path):
+    states = _slurm("sinfo", "-h", "-o", "%t").split()
+    assert any(s in ("idle", "mix", "alloc") for s in states), f"no usable node: {states}"
+    root = tmp_path / "res"
+    # four runs in two jobs of two: the short pair (horizon 0.2 s) and the long pair, whose
+    # 3,000 s horizon keeps its job simulating for seconds, long enough to scancel it there
+    cmd = [*NHSTAB_RUN, "-m", "hydra/sweeper=batched", "hydra.sweeper.executor=submitit",
+           "hydra.sweeper.submitit.cluster=slurm", "hydra.sweeper.max_batch_size=2",
+           "hydra.sweeper.submitit.timeout_min=10",
+           'hydra.sweeper.submitit.slurm_setup=["export NHSTAB_HOST=slurm-$SLURM_JOB_ID"]',
+           "plant=free_link", "controller=asmc", "ic=random_box", "sim.horizon=0.2,3000",
+           "ic.seed=range(2)", "sim.store_trajectory=false", f"store.lease={LEASE}",
+           "store.wait_timeout=300", f"store.root={root}", f"hydra.run.dir={tmp_path / 'out'}",
+           f"hydra.sweep.dir={tmp_path / 'multirun'}"]
+    sub_env = dict(env(), NHSTAB_HOST=SUBMITTER)
+
+    log1 = tmp_path / "sweep1.log"
+    with open(log1, "w") as fh:
+        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=fh, stderr=subprocess.STDOUT,
+                                text=True, env=sub_env, start_new_session=True)
+    try:
+        # the short job has stored its pair and the long job holds claims on the other two
+        wait_for(lambda: len(raw_record_ids(root)) >= 2 and len(_claim_hosts(root)) == 2
+                 if (root / "segments").exists() else False,
+                 timeout=240, what="the short job's runs stored and the long job's claims")
+        hosts = set(_claim_hosts(root).values())
+        assert len(hosts) == 1 and next(iter(hosts)).startswith("slurm-"), hosts
+        host = hosts.pop()
+        job_id = host.removeprefix("slurm-")
+        assert host != SUBMITTER
+        _slurm("scancel", job_id)
+        code = proc.wait(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, 9)
+            proc.wait()
+    out1 = log1.read_text()
+    assert len(raw_record_ids(root)) == 2, "the cancelled job's runs were stored: it finished " \
+                                           "before it could be cancelled\n" + out1
+    # submitit read the job's fate from the accounting (sacct); the submitter, another host
+    # name, could free the dead job's claims only by their lease (waiting for them if it
+    # noticed the cancel within it), then counted the two runs missing
+    acct = _slurm("sacct", "-n", "-X", "-P", "-j", job_id, "-o", "State").split()
+    assert acct and acct[0].startswith("CANCELLED"), acct
+    assert code == 1, out1
+    assert f"submitit job {job_id} failed" in out1 and "CANCELLED" in out1, out1
+    assert "gave up waiting" not in out1, out1
+    assert "2 ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped (already stored), 2 missing" \
+        in out1, out1
+
+    # the same command again: the stored pair is skipped, a new job (another host name) takes
+    # the expired claims over and runs the rest
+    rerun = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, env=sub_env,
+                           timeout=600)
+    out2 = rerun.stdout + rerun.stderr
+    assert rerun.returncode == 0, out2
+    assert "2 already stored (skipped), 2 to run" in out2, out2
+    assert "2 ok, 0 diverged, 0 left_domain, 0 failed, 2 skipped (already stored)" in out2, out2
+
+    store = Store(root)
+    runs = store.load_runs()
+    assert len(runs) == 4 and set(runs.status) == {"ok"}
+    assert sorted(runs.sim_horizon) == [0.2, 0.2, 3000.0, 3000.0]
+    assert Counter(raw_record_ids(root)) == Counter(set(runs.run_id)), "a run stored twice"
+    assert [str(p) for p in store.verify()] == []
+    # every segment was written by a SLURM job under its own host name, the cancelled one's by
+    # none (segment names carry the writer's host name)
+    writers = {s.split("_")[1] for s in runs.segment}
+    assert all(w.startswith("slurm-") for w in writers) and host not in writers, writers
+    assert len(writers) == 2, writers
