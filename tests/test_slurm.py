@@ -133,3 +133,30 @@ def test_batched_sweep_on_slurm_survives_scancel(tmp_path):
     writers = {s.split("_")[1] for s in runs.segment}
     assert all(w.startswith("slurm-") for w in writers) and host not in writers, writers
     assert len(writers) == 2, writers
+
+
+def test_submitit_slurm_launcher_runs_a_sweep_as_one_array(tmp_path):
+    """The per-job path on the cluster (``hydra/launcher=submitit_slurm``, docs/cluster.md
+    "SLURM"): one SLURM array, a task per run, every run stored once; a re-run skips them."""
+    _slurm("sinfo", "-h")
+    root = tmp_path / "res"
+    cmd = [*NHSTAB_RUN, "-m", "hydra/launcher=submitit_slurm", "hydra.launcher.timeout_min=10",
+           "plant=free_link", "controller=asmc", "ic=random_box", "ic.seed=range(3)",
+           "sim.horizon=0.2", f"store.root={root}", f"hydra.run.dir={tmp_path / 'out'}",
+           f"hydra.sweep.dir={tmp_path / 'multirun'}"]
+    first = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, env=env(),
+                           timeout=600)
+    assert first.returncode == 0, first.stdout + first.stderr
+    assert "3 ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped" in first.stdout, first.stdout
+    (array,) = [p.name for p in (tmp_path / "multirun" / ".submitit").iterdir()
+                if p.name.isdigit()]
+    tasks = dict(line.split("|") for line in
+                 _slurm("sacct", "-n", "-X", "-P", "-j", array, "-o", "JobID,State").split())
+    assert tasks == {f"{array}_{i}": "COMPLETED" for i in range(3)}, tasks
+    again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, env=env(),
+                           timeout=600)
+    assert again.returncode == 0 and "3 already stored (skipped), 0 to run" in again.stdout, \
+        again.stdout + again.stderr
+    store = Store(root)
+    assert Counter(raw_record_ids(root)) == Counter(set(store.load_runs().run_id))
+    assert len(store.load_runs()) == 3 and [str(p) for p in store.verify()] == []
