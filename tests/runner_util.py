@@ -163,10 +163,20 @@ def kill_then_resume(cmd: list[str], cwd: Path, root: Path, n_runs: int, kill_at
     res = run(cmd, cwd, timeout=resume_timeout)
     assert res.returncode == 0, res.stdout + res.stderr
     assert resumed.format(done=done, todo=n_runs - done) in res.stdout
+    assert_stored_once(root, n_runs)
+    return res
+
+
+def assert_stored_once(root: Path, n_runs: int):
+    """The store ``root`` holds ``n_runs`` runs, each ``ok`` and in exactly one record of all
+    its segments, and verifies clean; returns its ``runs`` table."""
+    from nhstab.store import Store
+
     ids = Counter(raw_record_ids(root))
     assert len(ids) == n_runs and set(ids.values()) == {1}, ids
     store = Store(root)
     left = [str(p) for p in store.verify()]
     assert left == [], left
-    assert set(store.load_runs().status) == {"ok"}
-    return res
+    runs = store.load_runs()
+    assert set(runs.status) == {"ok"} and len(runs) == n_runs, runs[["run_id", "status"]]
+    return runs

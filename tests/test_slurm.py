@@ -18,13 +18,10 @@ import json
 import os
 import shutil
 import subprocess
-from collections import Counter
 from pathlib import Path
 
 import pytest
-from runner_util import NHSTAB_RUN, env, raw_record_ids, wait_for
-
-from nhstab.store import Store
+from runner_util import NHSTAB_RUN, assert_stored_once, env, raw_record_ids, wait_for
 
 #: set by .ci/run once .ci/slurm-up has started the cluster
 SLURM_ENV = "NHSTAB_TEST_SLURM"
@@ -122,12 +119,8 @@ def test_batched_sweep_on_slurm_survives_scancel(tmp_path):
     assert "2 already stored (skipped), 2 to run" in out2, out2
     assert "2 ok, 0 diverged, 0 left_domain, 0 failed, 2 skipped (already stored)" in out2, out2
 
-    store = Store(root)
-    runs = store.load_runs()
-    assert len(runs) == 4 and set(runs.status) == {"ok"}
+    runs = assert_stored_once(root, 4)
     assert sorted(runs.sim_horizon) == [0.2, 0.2, 3000.0, 3000.0]
-    assert Counter(raw_record_ids(root)) == Counter(set(runs.run_id)), "a run stored twice"
-    assert [str(p) for p in store.verify()] == []
     # every segment was written by a SLURM job under its own host name, the cancelled one's by
     # none (segment names carry the writer's host name)
     writers = {s.split("_")[1] for s in runs.segment}
@@ -157,6 +150,4 @@ def test_submitit_slurm_launcher_runs_a_sweep_as_one_array(tmp_path):
                            timeout=600)
     assert again.returncode == 0 and "3 already stored (skipped), 0 to run" in again.stdout, \
         again.stdout + again.stderr
-    store = Store(root)
-    assert Counter(raw_record_ids(root)) == Counter(set(store.load_runs().run_id))
-    assert len(store.load_runs()) == 3 and [str(p) for p in store.verify()] == []
+    assert_stored_once(root, 3)
