@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections import Counter
 
 import numpy as np
@@ -149,6 +150,7 @@ def test_end_of_sweep_wait_ends_after_the_sweeps_own_lease(tmp_path, capsys):
     (found on the SLURM cluster, issue 14: a scancelled job's runs kept the submitter waiting
     for store.wait_timeout); they are then counted missing and a re-run runs them."""
     import json
+    import threading
     import time
 
     sweep = ["-m", "hydra/sweeper=batched", "plant=free_link", "controller=asmc",
@@ -156,20 +158,34 @@ def test_end_of_sweep_wait_ends_after_the_sweeps_own_lease(tmp_path, capsys):
              "store.wait_timeout=60"]
     assert run_cli([*sweep, *_args(tmp_path, "probe")]) == 0
     ids = sorted(_runs(tmp_path / "probe").run_id)
-    claims = tmp_path / "res" / "claims"
+    root = tmp_path / "res"
+    claims = root / "claims"
     claims.mkdir(parents=True)
-    for rid in ids:  # a worker on another host holds both runs, then dies (no heartbeat)
+    for rid in ids:  # a worker on another host holds both runs ...
         (claims / f"{rid}.claim").write_text(json.dumps(
             {"host": "dead-node", "pid": 4242, "time": time.time(), "token": "0123abcd"}))
+    started = []
+
+    def heartbeat():  # ... alive until the sweep starts running (its manifest is written),
+        while not list((root / "sweeps").glob("*.json")):  # then it dies
+            for rid in ids:
+                os.utime(claims / f"{rid}.claim")
+            time.sleep(0.25)
+        started.append(time.monotonic())
+
+    beat = threading.Thread(target=heartbeat, daemon=True)
+    beat.start()
     capsys.readouterr()
-    t0 = time.monotonic()
-    assert run_cli([*sweep, *_args(tmp_path)]) == 1
-    waited = time.monotonic() - t0
+    try:
+        assert run_cli([*sweep, *_args(tmp_path)]) == 1
+    finally:
+        beat.join(timeout=5)
+    waited = time.monotonic() - started[0]
     out = "".join(capsys.readouterr())
     assert "waiting for 2 run(s) of this sweep that another process is running (host " \
            "dead-node pid 4242" in out, out
     assert "gave up waiting" not in out and "2 missing" in out, out
-    assert waited < 60, f"waited {waited:.0f} s for claims with an 8 s lease"
+    assert waited < 50, f"waited {waited:.0f} s for claims with an 8 s lease"
     assert run_cli([*sweep, *_args(tmp_path)]) == 0
     assert "2 ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped" in capsys.readouterr().out
-    assert sorted(_runs(tmp_path / "res").run_id) == ids
+    assert sorted(_runs(root).run_id) == ids
