@@ -204,3 +204,32 @@ def plain_meta(value: Any) -> Any:
     if isinstance(value, float) and value != value:
         return None
     return value
+
+
+def parse_setting(text: str) -> tuple[str, Any]:
+    """One ``KEY=VALUE`` in Hydra's override grammar -> ``(key, value)`` as plain data.
+
+    A sweep value becomes a plain dict (``nhstab tune``'s search ranges, runner/tune.py):
+    ``interval(a, b)`` -> ``{"kind": "interval", "low": a, "high": b, "log": bool}``
+    (``tag(log, interval(a, b))`` sets ``log``), ``range(a, b[, step])`` -> ``{"kind":
+    "range", "values": [...]}`` (Hydra's range: ``b`` excluded), ``choice(...)`` or
+    ``a,b,c`` -> ``{"kind": "choice", "values": [...]}``; any other value stays as parsed.
+
+    Raises
+    ------
+    hydra.errors.HydraException
+        If ``text`` is not an override (one of :data:`COMPOSE_ERRORS`).
+    """
+    from hydra.core.override_parser.types import ChoiceSweep, IntervalSweep, RangeSweep
+
+    ov = OverridesParser.create().parse_override(text)
+    value = ov.value()
+    if isinstance(value, IntervalSweep):
+        value = {"kind": "interval", "low": value.start, "high": value.end,
+                 "log": "log" in value.tags}
+    elif isinstance(value, RangeSweep):
+        value = {"kind": "range", "values": list(ov.sweep_iterator()),
+                 "log": "log" in value.tags}
+    elif isinstance(value, ChoiceSweep):
+        value = {"kind": "choice", "values": list(value.list), "log": "log" in value.tags}
+    return ov.key_or_group, value

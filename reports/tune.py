@@ -1,0 +1,256 @@
+"""The report of a tuning study (``nhstab tune``, runner/tune.py; docs/tuning.md).
+
+Reads the study table (trial -> run ids, parameter, objective and constraint values; one row
+per trial x IC) and stored trajectories; never re-simulates and never imports Optuna: the
+runner passes Optuna's parameter importances in as plain numbers. One self-contained HTML page:
+settings, the best trial or the Pareto set (with the gains files written), the optimization
+history, the Pareto front (each point's SVG ``<title>`` names its trial, shown on hover),
+parameter importances, and the shown trials' trajectories beside the experiment's own gains.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping, Sequence
+from html import escape
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from markupsafe import Markup
+
+from . import figures
+from .html import _env, _Figures, _load_runs, _Section, _trajectory, _write, render_provenance
+from .tables import frame_table
+
+__all__ = ["build_tune_report", "history_figure", "pareto_figure", "importance_figure",
+           "trials_frame"]
+
+_FEASIBLE, _INFEASIBLE, _BEST = "#1f77b4", "#bbbbbb", "#d62728"
+
+
+def trials_frame(table: pd.DataFrame, objectives: Sequence[str]) -> pd.DataFrame:
+    """One row per trial (the study table has one per trial x IC): trial, state, feasible,
+    the objective values, the parameter and constraint columns, the number of runs."""
+    if table.empty:
+        return table
+    keep = [c for c in table.columns if c.startswith(("value_", "param_", "constraint_"))]
+    g = table.groupby("trial", sort=True)
+    out = g[["state", "feasible", *keep]].first()
+    out["runs"] = g.size()
+    return out.reset_index()
+
+
+def _points(ax, x, y, colors, titles: Sequence[str], gid: str, size: float = 14):
+    coll = ax.scatter(x, y, s=size, c=colors, linewidths=0)
+    coll.set_gid(gid)
+    return titles
+
+
+def _with_titles(svg: str, groups: Mapping[str, Sequence[str]]) -> str:
+    """Give each marker of the scatter collections ``groups`` (gid -> one title per point, in
+    order) an SVG ``<title>`` child: a browser shows it when the pointer rests on the point.
+    Matplotlib writes one ``<use>`` per marker inside the collection's ``<g id=gid>``."""
+    for gid, titles in groups.items():
+        start = svg.find(f'<g id="{gid}">')
+        if start < 0:
+            continue
+        depth, end = 0, -1
+        for tok in re.finditer(r"<g\b|</g>", svg[start:]):  # the group's own closing tag
+            depth += 1 if tok.group(0) == "<g" else -1
+            if depth == 0:
+                end = start + tok.end()
+                break
+        it = iter(titles)
+
+        def add(u, it=it):
+            t = next(it, None)
+            if t is None:
+                return u.group(0)
+            return u.group(0)[:-2].rstrip() + f"><title>{escape(t)}</title></use>"
+
+        svg = svg[:start] + re.sub(r"<use\b[^>]*/>", add, svg[start:end]) + svg[end:]
+    return svg
+
+
+def _title_of(row, objectives: Sequence[str], params: Sequence[str]) -> str:
+    vals = ", ".join(f"{o} {row[f'value_{o}']:.4g}" for o in objectives)
+    ps = ", ".join(f"{p[6:]} {row[p]:.4g}" if isinstance(row[p], float) else f"{p[6:]} {row[p]}"
+                   for p in params)
+    feas = "feasible" if row["feasible"] else "infeasible"
+    return f"trial {int(row['trial'])} ({feas}): {vals}; {ps}"
+
+
+def history_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Sequence[str],
+                   best: Sequence[int]) -> str:
+    """Each objective against the trial number (feasible blue, infeasible grey, best red) and,
+    for one objective, the best feasible value so far."""
+    done = trials[trials["state"] == "COMPLETE"]
+    with figures._style():
+        fig, axs = figures._figure(len(objectives), 1, height=0.6 + 1.9 * len(objectives))
+        groups = {}
+        for i, (ax, o) in enumerate(zip(axs, objectives, strict=True)):
+            y = done[f"value_{o}"].astype(float)
+            finite = np.isfinite(y)
+            d = done[finite]
+            colors = [_BEST if t in best else (_FEASIBLE if f else _INFEASIBLE)
+                      for t, f in zip(d["trial"], d["feasible"], strict=True)]
+            groups[f"hist{i}"] = _points(ax, d["trial"], y[finite], colors,
+                                         [_title_of(r, objectives, params)
+                                          for _, r in d.iterrows()], f"hist{i}")
+            if len(objectives) == 1:
+                feas = done[done["feasible"].astype(bool)].sort_values("trial")
+                if len(feas):
+                    run = np.minimum.accumulate(feas[f"value_{o}"].astype(float).to_numpy())
+                    ax.step(feas["trial"], run, where="post", color=_BEST, lw=1.0,
+                            label="best feasible so far")
+                    ax.legend(loc="upper right")
+            ax.set_ylabel(o)
+            n_inf = int((~finite).sum())
+            figures._title(ax, f"{figures._panel_letter(i)} {o}" + (
+                f" ({n_inf} trial(s) with inf not drawn)" if n_inf else ""))
+        axs[-1].set_xlabel("trial")
+        return _with_titles(figures.to_svg(fig), groups)
+
+
+def pareto_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Sequence[str],
+                  best: Sequence[int]) -> str:
+    """The objectives pairwise (2 objectives: one panel; 3: three), feasible trials blue,
+    infeasible grey, the Pareto set red; hover a point for its trial."""
+    done = trials[trials["state"] == "COMPLETE"]
+    pairs = [(a, b) for i, a in enumerate(objectives) for b in objectives[i + 1:]]
+    with figures._style():
+        ncols = min(len(pairs), 3)
+        fig, axs = figures._figure(int(np.ceil(len(pairs) / ncols)), ncols,
+                                   height=3.0 if len(pairs) > 1 else 3.6)
+        groups = {}
+        for i, (ax, (a, b)) in enumerate(zip(axs, pairs, strict=False)):
+            x, y = done[f"value_{a}"].astype(float), done[f"value_{b}"].astype(float)
+            ok = np.isfinite(x) & np.isfinite(y)
+            d = done[ok].assign(_best=done[ok]["trial"].isin(list(best)))
+            d = d.sort_values("_best", kind="stable")  # the Pareto set drawn on top
+            colors = [_BEST if bb else (_FEASIBLE if f else _INFEASIBLE)
+                      for bb, f in zip(d["_best"], d["feasible"], strict=True)]
+            groups[f"pareto{i}"] = _points(ax, d[f"value_{a}"], d[f"value_{b}"], colors,
+                                           [_title_of(r, objectives, params)
+                                            for _, r in d.iterrows()], f"pareto{i}", size=16)
+            ax.set_xlabel(a)
+            ax.set_ylabel(b)
+            figures._title(ax, f"{figures._panel_letter(i)} {b} vs {a}")
+        for ax in axs[len(pairs):]:
+            ax.set_visible(False)
+        return _with_titles(figures.to_svg(fig), groups)
+
+
+def importance_figure(importances: Mapping[str, Mapping[str, float]]) -> str:
+    """Optuna's parameter importances, one panel per objective (horizontal bars)."""
+    with figures._style():
+        n = len(importances)
+        fig, axs = figures._figure(1, n, height=0.9 + 0.3 * max(len(v) for v in
+                                                               importances.values()))
+        for i, (ax, (o, imp)) in enumerate(zip(axs, importances.items(), strict=True)):
+            names = list(imp)[::-1]
+            ax.barh(names, [imp[k] for k in names], color=_FEASIBLE)
+            ax.set_xlim(0, 1)
+            ax.set_xlabel("importance (sums to 1)")
+            figures._title(ax, f"{figures._panel_letter(i)} {o}")
+        return figures.to_svg(fig)
+
+
+def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
+                      params: Sequence[str], best: Sequence[int], gains: Mapping[int, str],
+                      importances: Mapping[str, Mapping[str, float]],
+                      shown: Sequence[tuple[str, str]], title: str, command: str,
+                      settings: Sequence[tuple[str, str]], out_path: str | Path) -> Path:
+    """Write the study's self-contained HTML report.
+
+    Parameters
+    ----------
+    store : nhstab.store.Store
+        Where the shown runs' trajectories are read.
+    table : pandas.DataFrame
+        The study table (runner.tune.trial_table): one row per trial x IC.
+    objectives, params : sequence of str
+        Objective metric names (column ``value_<name>``) and parameter columns (``param_*``).
+    best : sequence of int
+        The best trial's number, or the Pareto set's (feasible only).
+    gains : mapping
+        Trial number -> the gains file written for it.
+    importances : mapping
+        Objective -> {parameter: importance} (Optuna's, computed by the runner).
+    shown : sequence of (label, run_id)
+        Runs whose trajectories are drawn (best trials beside the experiment's own gains).
+    title, command : str
+        Page title; the command, for the provenance block.
+    settings : sequence of (name, text)
+        The study's settings, listed at the top.
+    out_path : str or pathlib.Path
+        The HTML file (written atomically).
+    """
+    trials = trials_frame(table, objectives)
+    figs = _Figures()
+    sections = []
+    if len(trials):
+        sections.append(_Section("history", "Optimization history", note=(
+            "Each objective per trial; blue feasible, grey infeasible (a constraint not met), "
+            "red the best trial or the Pareto set. Rest the pointer on a point for its trial."),
+            figures=[figs.make(history_figure(trials, objectives, params, best),
+                               "Objectives against the trial number")]))
+    if len(objectives) > 1 and len(trials):
+        sections.append(_Section("pareto", "Pareto front", note=(
+            "Objectives pairwise; red: the feasible Pareto set (no feasible trial is better in "
+            "every objective). Rest the pointer on a point for its trial and gains."),
+            figures=[figs.make(pareto_figure(trials, objectives, params, best),
+                               "Pareto front, objectives pairwise")]))
+    imp = {o: v for o, v in importances.items() if v}
+    sec = _Section("importance", "Parameter importances", note=(
+        "Optuna's own (optuna.importance.get_param_importances, its default evaluator) on the "
+        "completed trials, per objective."))
+    if imp:
+        sec.figures.append(figs.make(importance_figure(imp), "Parameter importances"))
+    else:
+        sec.skipped.append("Not available: fewer than two tuned parameters or completed "
+                           "trials with finite objective values.")
+    sections.append(sec)
+    runs = _load_runs(store, [rid for _, rid in shown]) if shown else pd.DataFrame()
+    sec = _Section("trajectories", "Trajectories of the best trials", note=(
+        "Each shown trial at the IC where its first objective is worst, beside the "
+        "experiment's own gains (the thesis's, for a thesis case) from the same IC; read from "
+        "the store."))
+    trajs = [(label, _trajectory(store, rid)) for label, rid in shown]
+    trajs = [(lab, t) for lab, t in trajs if t is not None]
+    if trajs:
+        channels = [c for c in ("norm_inf", "x5", "v1", "v2", "force_x", "force_y")
+                    if c == "norm_inf" or any(figures._has(t, c) for _, t in trajs)]
+        sec.figures.append(figs.make(figures.overlay_figure(trajs, channels),
+                                     "Best trials beside the experiment's own gains"))
+    else:
+        sec.skipped.append("No trajectory stored for the shown trials (no feasible trial).")
+    sections.append(sec)
+    best_rows = trials[trials["trial"].isin(list(best))].copy() if len(trials) else trials
+    if len(best_rows):
+        best_rows["gains"] = [Path(gains.get(int(t), "")).name for t in best_rows["trial"]]
+        keys = ["trial", *[f"value_{o}" for o in objectives], *params, "gains"]
+        best_table = frame_table(best_rows, keys, labels=[k.removeprefix("value_").removeprefix(
+            "param_") for k in keys])
+    else:
+        best_table = None
+    top = trials[trials["state"] == "COMPLETE"].sort_values(
+        [f"value_{objectives[0]}", "trial"]).head(20) if len(trials) else trials
+    tkeys = ["trial", "feasible", *[f"value_{o}" for o in objectives], *params,
+             *[c for c in trials.columns if c.startswith("constraint_")], "runs"]
+    n = {"trials": len(trials),
+         "complete": int((trials["state"] == "COMPLETE").sum()) if len(trials) else 0,
+         "feasible": int(trials["feasible"].astype(bool).sum()) if len(trials) else 0}
+    prov_runs = _load_runs(store, list(dict.fromkeys(table["run_id"]))[:2000]) \
+        if len(table) else runs
+    ctx = {
+        "title": title, "settings": settings, "n": n, "sections": sections,
+        "best": best_table, "multi": len(objectives) > 1,
+        "top": frame_table(top, tkeys, labels=[k.removeprefix("value_").removeprefix("param_")
+                                               for k in tkeys]) if len(top) else None,
+        "provenance": render_provenance(command, prov_runs, grouped=True),
+        "svg_note": Markup(""),
+    }
+    html = _env().get_template("tune.html.j2").render(**ctx)
+    return _write(out_path, html)
