@@ -233,3 +233,14 @@ def parse_setting(text: str) -> tuple[str, Any]:
     elif isinstance(value, ChoiceSweep):
         value = {"kind": "choice", "values": list(value.list), "log": "log" in value.tags}
     return ov.key_or_group, value
+
+
+def compose_container(overrides: Sequence[str]) -> tuple[dict, dict]:
+    """Compose one job (inside :func:`hydra_context`) -> (resolved plain container without
+    ``hydra``, Hydra's runtime choices): what :func:`experiment_from_container` takes after a
+    caller set further keys on plain dicts (``nhstab tune``'s trials, runner/tune.py)."""
+    cfg = compose_job(overrides)
+    keys = [k for k in cfg if k != "hydra"]
+    container = OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=True,
+                                       throw_on_missing=True)
+    return container, OmegaConf.to_container(cfg.hydra.runtime.choices, resolve=False)

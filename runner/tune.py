@@ -407,16 +407,10 @@ def compose_bases(spec: TuneSpec) -> list[Base]:
     """Compose the experiment once, then one :class:`Base` per combination of ``over``."""
     import itertools
 
-    from omegaconf import OmegaConf
-
-    from .compose import compose_job, hydra_context
+    from .compose import compose_container, hydra_context
 
     with hydra_context():
-        cfg = compose_job(list(spec.experiment))
-        keys = [k for k in cfg if k != "hydra"]
-        plain = OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=True,
-                                       throw_on_missing=True)
-        choices = OmegaConf.to_container(cfg.hydra.runtime.choices, resolve=False)
+        plain, choices = compose_container(list(spec.experiment))
     bases = []
     for combo in itertools.product(*(vals for _, vals in spec.over)):
         container = plain
@@ -463,6 +457,11 @@ def check_space(spec: TuneSpec, bases: Sequence[Base]) -> None:
             raise TuneError(f"tune.params.{p.key}: no such key in the composed experiment "
                             f"(the law {ctrl.get('_target_')} has {gains})")
     mid = {p.key: (p.low if p.kind == "interval" else p.values[0]) for p in spec.params}
+    exps, _ = trial_experiments(bases[:1], {})  # the experiment as composed
+    try:
+        prepare(exps[0])
+    except ConfigError as exc:
+        raise TuneError(f"experiment: {exc}") from None
     for p in spec.params:
         for v in p.extremes():
             exps, _ = trial_experiments(bases[:1], {**mid, p.key: v})
@@ -838,11 +837,16 @@ def len_over(spec: TuneSpec) -> int:
 def importances(study, spec: TuneSpec) -> dict[str, dict[str, float]]:
     """Optuna's parameter importances per objective (its default evaluator), on the completed
     trials; an objective it cannot rate (too few trials, one parameter value) is left out."""
+    import warnings
+
     import optuna
 
     out = {}
     if len(spec.params) < 2:
         return out
+    # PED-ANOVA says it rates importance for low values: what minimized objectives are
+    warnings.filterwarnings("ignore", message="PedAnovaImportanceEvaluator computes",
+                            category=UserWarning)
     for i, o in enumerate(spec.objectives):
         done = [t for t in study.get_trials(deepcopy=False)
                 if t.state == optuna.trial.TrialState.COMPLETE and math.isfinite(t.values[i])]

@@ -1,0 +1,349 @@
+"""``nhstab tune`` (issue 14): Optuna studies whose trials are stored runs (runner/tune.py,
+reports/tune.py, docs/tuning.md)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+optuna = pytest.importorskip("optuna")
+
+from runner_util import NHSTAB, NHSTAB_RUN, env, finish, start  # noqa: E402
+
+from nhstab.store import Store  # noqa: E402
+from runner import tune  # noqa: E402
+from runner.cli import run as cli_run  # noqa: E402
+
+#: a short asmc_fl_1 (the case's IC, 10 s): every trial is one quick run
+QUICK = ["case=asmc_fl_1", "sim.horizon=10"]
+
+
+def _preset(tmp_path: Path, name: str = "study", experiment=QUICK, **settings) -> Path:
+    """A preset file of the form of conf/tune/*.yaml."""
+    base = {"params": {"controller.k1": "interval(0.5, 5)"}, "objectives": ["settling_s"],
+            "trials": 4, "batch": 2, "seed": 1}
+    base.update(settings)
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(json.dumps({"experiment": list(experiment), "tune": base}))
+    return path
+
+
+def _tune(tmp_path: Path, preset, *overrides, store="results", out="out"):
+    return subprocess.run([*NHSTAB, "tune", str(preset), *overrides, "--store", store,
+                           "--out", out], cwd=tmp_path, capture_output=True, text=True,
+                          env=env(), timeout=600)
+
+
+def _study(tmp_path: Path, name: str = "study", store="results"):
+    storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(
+        str(tmp_path / store / "tune" / name / "journal.log")))
+    return optuna.load_study(study_name=name, storage=storage)
+
+
+# --------------------------------------------------------------------------------------------
+# Settings
+# --------------------------------------------------------------------------------------------
+def test_presets_load_and_name_their_search_space():
+    for name in tune.preset_names():
+        spec = tune.load_spec(name)
+        assert spec.name == name
+        assert spec.params and spec.objectives
+        assert all(p.key.startswith("controller.") for p in spec.params)
+    fixed = tune.load_spec("asmc_fl_1_surface_fixed")
+    assert {p.key for p in fixed.params} == {f"controller.k{i}" for i in range(1, 6)}
+    free = tune.load_spec("asmc_fl_1_surface_free")
+    assert {"controller.c1", "controller.c2"} <= {p.key for p in free.params}
+    box = tune.load_spec("sigma_process_box_ppr")
+    assert box.over == (("ic.seed", tuple(range(100))),) and tune.len_over(box) == 100
+    assert box.sampler_name() == "nsgaii" and fixed.sampler_name() == "tpe"
+
+
+def test_command_line_settings_use_hydras_sweep_syntax(tmp_path):
+    spec = tune.load_spec(str(_preset(tmp_path)), [
+        "tune.params.controller.k2=tag(log, interval(0.1, 10))",
+        "tune.params.controller.switch.kind=choice(sign,tanh)",
+        "tune.objectives=[settling_s,peak_v2]", "tune.constraints=[settled,'peak_v2 <= 40']",
+        "tune.aggregate=q90", "tune.trials=9", "sim.dt=0.002"])
+    by = {p.key: p for p in spec.params}
+    assert by["controller.k2"].log and by["controller.k2"].low == 0.1
+    assert by["controller.switch.kind"].values == ("sign", "tanh")
+    assert spec.objectives == ("settling_s", "peak_v2") and spec.trials == 9
+    assert [c.text for c in spec.constraints] == ["settled", "peak_v2 <= 40"]
+    assert spec.experiment[-1] == "sim.dt=0.002"
+    assert isinstance(by["controller.k2"].distribution(),
+                      optuna.distributions.FloatDistribution)
+
+
+@pytest.mark.parametrize("override, words", [
+    ("tune.params.controller.k9=interval(0.1,2)", ["tune.params.controller.k9", "no such key"]),
+    ("tune.params.controller.k1=interval(5,1)", ["tune.params.controller.k1", "LOW < HIGH"]),
+    ("tune.params.controller.k1=interval(-1,2)", ["tune.params.controller.k1", "-1.0"]),
+    ("tune.params.controller.k1=3", ["tune.params.controller.k1", "search range"]),
+    ("tune.params.sim.dt=interval(0.001,0.002)", ["tune.params.sim.dt", "controller"]),
+    ("tune.objectives=[settling_time]", ["tune.objectives", "'settling_time'"]),
+    ("tune.objectives=[settled]", ["tune.objectives", "constraint"]),
+    ("tune.constraints=['peak_v9 <= 3']", ["tune.constraints", "peak_v9"]),
+    ("tune.constraints=['peak_v2 < 3']", ["tune.constraints", "'peak_v2 < 3'"]),
+    ("tune.aggregate=worst", ["tune.aggregate", "'worst'"]),
+    ("tune.batch=0", ["tune.batch", "0"]),
+    ("tune.sampler=cmaes", ["tune.sampler", "'cmaes'"]),
+    ("tune.budget=3", ["tune.budget", "unknown setting"]),
+    ("tune.over.ic.seed=interval(0,3)", ["tune.over.ic.seed", "range"]),
+    ("controller.k2=-2", ["experiment: controller", "k2", "-2"]),
+])
+def test_bad_input_is_one_line_exit_2_and_stores_nothing(tmp_path, capsys, override, words):
+    code = cli_run(["tune", str(_preset(tmp_path)), override, "--store",
+                    str(tmp_path / "results"), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.startswith("nhstab: error: ") and err.count("\n") == 1, err
+    assert "Traceback" not in err
+    for w in words:
+        assert w in err, err
+    results = tmp_path / "results"
+    assert not results.exists() or Store(results).load_runs().empty
+    assert not (tmp_path / "out").exists()
+
+
+def test_unknown_preset_names_the_presets(tmp_path, capsys):
+    assert cli_run(["tune", "no_such", "--store", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "'no_such'" in err and "asmc_fl_1_surface_fixed" in err
+
+
+# --------------------------------------------------------------------------------------------
+# Aggregates and constraints
+# --------------------------------------------------------------------------------------------
+def test_aggregates_over_the_ics():
+    v = [3.0, 1.0, 7.0, 5.0]
+    assert tune.aggregate(v, "max") == 7.0
+    assert tune.aggregate(v, "mean") == 4.0
+    assert tune.aggregate(v, "median") == 4.0
+    assert tune.aggregate(v, "q90") == pytest.approx(np.quantile(v, 0.9))
+    assert tune.aggregate([1.0, math.inf], "max") == math.inf
+    assert math.isnan(tune.aggregate([1.0, math.nan], "q50"))
+
+
+def test_settled_is_a_constraint_not_a_penalty():
+    import pandas as pd
+
+    spec = tune.load_spec("asmc_fl_1_surface_fixed", ["tune.constraints=[settled,"
+                                                      "'max_abs_theta_deg <= 70']"])
+    runs = pd.DataFrame({"status": ["ok", "ok", "diverged"], "settled": [True, False, False],
+                         "settling_s": [2.0, math.inf, math.inf],
+                         "max_abs_theta_deg": [10.0, 80.0, 20.0]})
+    values, cons = tune.evaluate(spec, runs)
+    assert values == [math.inf]  # the objective is what was measured
+    assert cons["settled"] == 2.0  # two runs did not settle: infeasible
+    assert cons[spec.constraints[1].key] == pytest.approx(10.0)  # worst case 80 - 70
+    values, cons = tune.evaluate(spec, runs.iloc[:1])
+    assert values == [2.0] and all(c <= 0 for c in cons.values())
+
+
+# --------------------------------------------------------------------------------------------
+# A study end to end
+# --------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def quick_study(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("tune")
+    preset = _preset(tmp, trials=6, batch=3)
+    r = _tune(tmp, preset)
+    assert r.returncode == 0, r.stderr
+    return tmp, preset, r
+
+
+def test_every_trial_is_a_stored_run_in_the_study_table(quick_study):
+    tmp, _, r = quick_study
+    table = tune.trial_table(tmp / "results", "study")
+    assert sorted(table["trial"]) == list(range(6))
+    store = Store(tmp / "results")
+    status = store.stored_status(table["run_id"].tolist())
+    assert set(status) == set(table["run_id"]) and set(status.values()) <= {"ok", "diverged"}
+    study = _study(tmp)
+    for _, row in table.iterrows():  # the table agrees with Optuna's journal
+        t = study.trials[int(row["trial"])]
+        assert t.params["controller.k1"] == row["param_k1"]
+        assert t.values[0] == pytest.approx(row["value_settling_s"])
+    runs = store.load_runs().set_index("run_id")
+    for _, row in table.iterrows():  # and with the stored runs
+        assert runs.loc[row["run_id"], "k1"] == row["param_k1"]
+        assert runs.loc[row["run_id"], "settling_s"] == row["value_settling_s"]
+    assert "trials 0-2 (3 runs" in r.stderr and "trials 3-5 (3 runs" in r.stderr
+
+
+def test_the_study_table_is_queryable_beside_runs(quick_study):
+    tmp, _, _ = quick_study
+    sql = ("SELECT t.trial, r.k1, r.settling_s FROM read_parquet('results/tune/study/trials/"
+           "*.parquet') t JOIN runs r USING (run_id) ORDER BY t.trial")
+    r = subprocess.run([*NHSTAB, "query", sql, "--store", "results", "--format", "json"],
+                       cwd=tmp, capture_output=True, text=True, env=env(), timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert [row["trial"] for row in json.loads(r.stdout)] == list(range(6))
+
+
+def test_the_gains_file_runs_through_nhstab_run_as_it_is(quick_study):
+    tmp, _, r = quick_study
+    gains = tmp / "out" / "gains" / "study.yaml"
+    assert "gains:  out/gains/study.yaml" in r.stdout, r.stdout
+    text = gains.read_text()
+    assert text.startswith("# @package controller\n")
+    study = _study(tmp)
+    best = study.best_trial
+    table = tune.trial_table(tmp / "results", "study")
+    best_id = table.loc[table["trial"] == best.number, "run_id"].item()
+    store_dir = tmp / "rerun"
+    p = subprocess.run([*NHSTAB_RUN, "--config-dir", "out", *QUICK, "gains=study",
+                        f"store.root={store_dir}"], cwd=tmp, capture_output=True, text=True,
+                       env=env(), timeout=600)
+    assert p.returncode == 0, p.stderr
+    (rid,) = Store(store_dir).load_runs()["run_id"]
+    assert rid == best_id  # the same experiment, hence the same run id
+    assert f"k1: {best.params['controller.k1']!r}" in text
+
+
+def test_the_report_is_self_contained_with_history_and_trajectories(quick_study):
+    tmp, _, r = quick_study
+    html = (tmp / "out" / "report.html").read_text()
+    assert "report: out/report.html" in r.stdout
+    for part in ('id="history"', 'id="importance"', 'id="trajectories"', 'id="best"',
+                 "experiment&#39;s own gains", "<title>trial 0 "):
+        assert part in html, part
+    assert "http://" not in html and "https://" not in html and "<script src" not in html
+
+
+def test_rerunning_a_finished_study_runs_nothing_and_a_bigger_budget_continues(quick_study):
+    tmp, preset, _ = quick_study
+    r = _tune(tmp, preset, "tune.trials=8", "--no-report")
+    assert r.returncode == 0, r.stderr
+    assert "trials 6-7 (2 runs" in r.stderr
+    assert len(_study(tmp).trials) == 8
+    r = _tune(tmp, preset, "tune.trials=8", "--no-report")
+    assert r.returncode == 0 and "0 run(s) this call" in r.stdout, r.stdout + r.stderr
+
+
+def test_a_study_with_another_search_space_is_refused(quick_study):
+    tmp, preset, _ = quick_study
+    r = _tune(tmp, preset, "tune.params.controller.k1=interval(0.5,6)")
+    assert r.returncode == 2
+    assert "tune.study = 'study'" in r.stderr and "params" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_identical_trials_are_one_run(tmp_path):
+    preset = _preset(tmp_path, params={"controller.k1": "choice(1.0, 2.0)"}, trials=6,
+                     batch=3, sampler="random")
+    r = _tune(tmp_path, preset, "--no-report")
+    assert r.returncode == 0, r.stderr
+    table = tune.trial_table(tmp_path / "results", "study")
+    assert len(table) == 6 and table["run_id"].nunique() <= 2
+    by_value = table.groupby("param_k1")["run_id"].nunique()
+    assert (by_value == 1).all()  # equal gains -> one run id
+    assert len(Store(tmp_path / "results").load_runs()) == table["run_id"].nunique()
+
+
+def test_several_objectives_over_a_set_of_ics_give_a_pareto_set(tmp_path):
+    preset = _preset(
+        tmp_path, experiment=["plant=free_link", "controller=asmc", "ic=random_box",
+                              "sim.horizon=3", "sim.store_trajectory=false"],
+        params={"controller.k1": "interval(0.5, 5)", "controller.k2": "interval(0.5, 5)"},
+        objectives=["final_norm", "peak_v2"], over={"ic.seed": "range(3)"}, trials=6, batch=3)
+    r = _tune(tmp_path, preset)
+    assert r.returncode == 0, r.stderr
+    table = tune.trial_table(tmp_path / "results", "study")
+    assert len(table) == 18 and sorted(set(table["ic"])) == [0, 1, 2]
+    runs = Store(tmp_path / "results").load_runs().set_index("run_id")
+    t0 = table[table["trial"] == 0]
+    worst = max(runs.loc[rid, "final_norm"] for rid in t0["run_id"])
+    assert t0["value_final_norm"].iloc[0] == worst  # max = the worst case over the ICs
+    study = _study(tmp_path)
+    spec = tune.load_spec(str(preset))
+    assert isinstance(tune._sampler(spec), optuna.samplers.NSGAIISampler)
+    pareto = sorted(t.number for t in study.best_trials)
+    files = sorted(p.name for p in (tmp_path / "out" / "gains").iterdir())
+    assert files == sorted(f"study_t{n}.yaml" for n in pareto)
+    html = (tmp_path / "out" / "report.html").read_text()
+    assert 'id="pareto"' in html and html.count("<title>trial ") >= 2 * 6
+    # the shown runs were run again with their trajectories (the study's runs have none)
+    shown = runs[runs["sweep_id"].astype(str).str.endswith("-shown")]
+    assert len(shown) >= 2 and (shown["sim_store_trajectory"] == True).all()  # noqa: E712
+
+
+def test_the_same_seed_gives_the_same_trials(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        d.mkdir()
+        assert _tune(d, _preset(d, trials=6, batch=3), "--no-report").returncode == 0
+    pa = [t.params for t in _study(a).trials]
+    pb = [t.params for t in _study(b).trials]
+    assert pa == pb
+
+
+# --------------------------------------------------------------------------------------------
+# Resuming
+# --------------------------------------------------------------------------------------------
+def test_trials_of_a_killed_process_are_asked_again(tmp_path):
+    preset = _preset(tmp_path, trials=3, batch=3)
+    spec = tune.load_spec(str(preset))
+    (tmp_path / "results").mkdir()
+    Store(tmp_path / "results")
+    study = tune._open_study(spec, str(tmp_path / "results"))
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    t = study.ask({p.key: p.distribution() for p in spec.params})
+    t.set_user_attr("host", os.uname().nodename)
+    t.set_user_attr("pid", dead.pid)
+    k1 = t.params["controller.k1"]
+    r = _tune(tmp_path, preset, "--no-report")
+    assert r.returncode == 0, r.stderr
+    assert "1 trial(s) of a killed process are asked again" in r.stderr
+    study = _study(tmp_path)
+    states = [s.state.name for s in study.trials]
+    assert states == ["FAIL", "COMPLETE", "COMPLETE", "COMPLETE"]  # the budget is kept
+    assert study.trials[1].params["controller.k1"] == k1  # asked again with its gains
+
+
+def _wait_for_table(tmp_path: Path, proc, timeout: float = 300) -> None:
+    trials = tmp_path / "results" / "tune" / "study" / "trials"
+    t0 = time.monotonic()
+    while not (trials.exists() and list(trials.glob("*.parquet"))):
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() - t0 < timeout
+        time.sleep(0.05)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
+def test_a_killed_study_resumes(tmp_path, sig):
+    preset = _preset(tmp_path, trials=12, batch=2)
+    cmd = [*NHSTAB, "tune", str(preset), "--store", "results", "--no-report"]
+    proc = start(cmd, tmp_path)
+    _wait_for_table(tmp_path, proc)
+    os.kill(proc.pid, sig)
+    done = finish(proc)
+    if sig == signal.SIGINT and done.returncode != 0:
+        assert done.returncode == 130, done.stderr
+        assert "run the same command again to resume" in done.stderr
+        assert "Traceback" not in done.stderr
+    r = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, env=env(),
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    study = _study(tmp_path)
+    complete = [t for t in study.trials if t.state.name == "COMPLETE"]
+    failed = [t for t in study.trials if t.state.name == "FAIL"]
+    assert len(complete) == 12 and not [t for t in study.trials if t.state.name == "RUNNING"]
+    assert len(failed) == sum(1 for k in study.user_attrs if k.startswith("nhstab_requeued_"))
+    table = tune.trial_table(tmp_path / "results", "study")
+    assert {t.number for t in complete} <= set(table["trial"])
+    store = Store(tmp_path / "results")
+    assert store.verify() == []
+    status = store.stored_status(table["run_id"].tolist())
+    assert set(status) == set(table["run_id"])
