@@ -521,8 +521,11 @@ def _storage(spec: TuneSpec, store_root: str):
 
     if spec.storage is not None:
         return spec.storage
-    d = study_dir(store_root, spec.name)
+    d = study_dir(store_root, spec.name).absolute()
     d.mkdir(parents=True, exist_ok=True)
+    # an absolute path: Optuna's lock is a symlink to it, and it finds a killed holder's stale
+    # lock (grace period 30 s) by stat()-ing through the link, which a relative target breaks
+    # (the next process then waits forever)
     return optuna.storages.JournalStorage(
         optuna.storages.journal.JournalFileBackend(str(d / "journal.log")))
 
@@ -572,15 +575,29 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+#: seconds after which a running trial that never got its host and pid is taken as stale
+#: (its process was killed between Optuna's ask and the next call, milliseconds apart)
+ORPHAN_AFTER_S = 10.0
+
+
 def _stale(study) -> list:
-    """This host's running trials whose process is gone (a killed ``nhstab tune``)."""
+    """Running trials whose process is gone: this host's with a dead pid (a killed ``nhstab
+    tune``; the user attribute ``owner`` is ``host:pid``), and any that never got an owner
+    within :data:`ORPHAN_AFTER_S`."""
     from optuna.trial import TrialState
 
     host = socket.gethostname()
+    now = _dt.datetime.now()
     out = []
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-        if t.user_attrs.get("host") == host and t.user_attrs.get("pid") != os.getpid() \
-                and not _pid_alive(int(t.user_attrs.get("pid", 0))):
+        owner = t.user_attrs.get("owner")
+        if owner is None:
+            start = t.datetime_start
+            if start is not None and (now - start).total_seconds() > ORPHAN_AFTER_S:
+                out.append(t)
+            continue
+        o_host, _, o_pid = str(owner).rpartition(":")
+        if o_host == host and int(o_pid) != os.getpid() and not _pid_alive(int(o_pid)):
             out.append(t)
     return out
 
@@ -646,6 +663,7 @@ def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id:
     n_ic = len(bases)
     rows = []
     host, pid = socket.gethostname(), os.getpid()
+    t_tell = time.perf_counter()
     for i, t in enumerate(trials):
         ids = out.run_ids[i * n_ic:(i + 1) * n_ic]
         recs = runs.loc[ids].reset_index()
@@ -668,9 +686,11 @@ def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id:
             row.update({"sweep_id": sweep_id, "host": host, "pid": pid,
                         "recorded_at": _dt.datetime.now(_dt.UTC)})
             rows.append(row)
+    t_tell = time.perf_counter() - t_tell
     _write_table(store.root, spec.name, rows)
-    return {"runs": len(exps), "distinct": len(set(out.run_ids)), "ran": len(out.ran),
-            "stored": len(out.stored), "seconds": sim_s}
+    return {"trials": len(trials), "runs": len(exps), "distinct": len(set(out.run_ids)),
+            "ran": len(out.ran),
+            "stored": len(out.stored), "seconds": sim_s, "tell_s": t_tell}
 
 
 def _count(study) -> int:
@@ -741,6 +761,7 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
             "command": " ".join(["nhstab", *sys.argv[1:]]), "kind": "tune",
             "study": spec.name, "state": state, "n_jobs": len(ids)})
 
+    t_loop = time.perf_counter()
     try:
         if stale:
             _requeue(study, stale)
@@ -752,12 +773,14 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
             if k <= 0:
                 break
             trials = []
+            t_ask = time.perf_counter()
             for _ in range(k):
                 t = study.ask(dists)
-                t.set_user_attr("host", host)
-                t.set_user_attr("pid", pid)
+                t.set_user_attr("owner", f"{host}:{pid}")  # one journal write: each fsyncs
                 trials.append(t)
+            t_ask = time.perf_counter() - t_ask
             info = _evaluate_batch(study, spec, store, bases, trials, sweep_id, ids)
+            info["ask_s"] = t_ask
             batches.append(info)
             manifest("running")
             progress(f"tune: {spec.name}: trials {trials[0].number}-{trials[-1].number} "
@@ -768,6 +791,7 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
         if ids:
             manifest("running")
     manifest("finished")
+    res["loop_s"] = time.perf_counter() - t_loop
     res["seconds"] = time.perf_counter() - t0
     return res
 
@@ -965,6 +989,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from .cli import CommandError
     from .compose import COMPOSE_ERRORS, describe_error
     from .execute import (
+        EXIT_INTERRUPTED,
         Interrupted,
         check_store_root,
         deferred_interrupts,
@@ -990,12 +1015,23 @@ def cmd_tune(args: argparse.Namespace) -> int:
         raise CommandError(str(exc)) from None
     except COMPOSE_ERRORS as exc:
         raise CommandError(describe_error(exc)) from None
-    except Interrupted as exc:
-        code = report_interrupt("nhstab tune", exc.store, exc.run_ids)
-        print("nhstab tune: the study is kept; run the same command again to resume it",
-              file=sys.stderr)
+    except KeyboardInterrupt as exc:  # Interrupted inside run_and_store, else between batches
+        if isinstance(exc, Interrupted):
+            code = report_interrupt("nhstab tune", exc.store, exc.run_ids)
+        else:
+            print("nhstab tune: interrupted between batches", file=sys.stderr)
+            code = EXIT_INTERRUPTED
+        print("nhstab tune: the study is kept (every finished batch is stored and told); run "
+              "the same command again to resume it", file=sys.stderr)
         return code
     study = res["study"]
+    b = res["batches"]
+    if b:
+        n_t = sum(x["trials"] for x in b)
+        optuna_s = sum(x.get("ask_s", 0.0) + x["tell_s"] for x in b)
+        print(f"tune: time: runs (simulate + store) {sum(x['seconds'] for x in b):.2f} s, "
+              f"Optuna ask + tell {optuna_s:.2f} s ({1000 * optuna_s / n_t:.1f} ms per trial), "
+              f"whole study loop {res['loop_s']:.2f} s for {n_t} trial(s)")
     print(f"tune: study {spec.name}: {len(study.trials)} trial(s) in the study, "
           f"{sum(b['runs'] for b in res['batches'])} run(s) this call "
           f"({sum(b['ran'] for b in res['batches'])} ran) in {res['seconds']:.1f} s; "

@@ -299,8 +299,7 @@ def test_trials_of_a_killed_process_are_asked_again(tmp_path):
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
     t = study.ask({p.key: p.distribution() for p in spec.params})
-    t.set_user_attr("host", os.uname().nodename)
-    t.set_user_attr("pid", dead.pid)
+    t.set_user_attr("owner", f"{os.uname().nodename}:{dead.pid}")
     k1 = t.params["controller.k1"]
     r = _tune(tmp_path, preset, "--no-report")
     assert r.returncode == 0, r.stderr
@@ -336,6 +335,13 @@ def test_a_killed_study_resumes(tmp_path, sig):
     r = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, env=env(),
                        timeout=600)
     assert r.returncode == 0, r.stderr
+    orphans = [t for t in _study(tmp_path).trials if t.state.name == "RUNNING"]
+    if orphans:  # killed between Optuna's ask and the next call: no pid to check
+        assert all("owner" not in t.user_attrs for t in orphans)
+        time.sleep(tune.ORPHAN_AFTER_S + 1)
+        r = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, env=env(),
+                           timeout=600)
+        assert r.returncode == 0 and "of a killed process are asked again" in r.stderr
     study = _study(tmp_path)
     complete = [t for t in study.trials if t.state.name == "COMPLETE"]
     failed = [t for t in study.trials if t.state.name == "FAIL"]
@@ -347,3 +353,29 @@ def test_a_killed_study_resumes(tmp_path, sig):
     assert store.verify() == []
     status = store.stored_status(table["run_id"].tolist())
     assert set(status) == set(table["run_id"])
+
+
+@pytest.mark.slow
+def test_a_journal_lock_left_by_a_killed_process_is_taken_over(tmp_path):
+    """SIGKILL while Optuna holds the journal's lock (here: inside its fsync) leaves the lock;
+    the next ``nhstab tune`` takes it over after Optuna's grace period (30 s) instead of
+    waiting forever (it did, with a relative store path: the lock's symlink target was
+    relative and Optuna's staleness check could not stat it)."""
+    preset = _preset(tmp_path, trials=2, batch=2)
+    child = (
+        "import os, signal, sys\n"
+        "import optuna\n"
+        "from runner import tune\n"
+        "spec = tune.load_spec(sys.argv[1])\n"
+        "storage = tune._storage(spec, 'results')\n"
+        "os.fsync = lambda fd: os.kill(os.getpid(), signal.SIGKILL)\n"
+        "optuna.create_study(study_name=spec.name, storage=storage)\n")
+    (tmp_path / "results").mkdir()
+    Store(tmp_path / "results")
+    p = subprocess.run([sys.executable, "-c", child, str(preset)], cwd=tmp_path, env=env(),
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == -signal.SIGKILL, p.stderr
+    assert (tmp_path / "results" / "tune" / "study" / "journal.log.lock").is_symlink()
+    r = _tune(tmp_path, preset, "--no-report")
+    assert r.returncode == 0, r.stderr
+    assert len(_study(tmp_path).trials) == 2
