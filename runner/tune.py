@@ -32,7 +32,6 @@ import math
 import os
 import re
 import secrets
-import socket
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -565,16 +564,6 @@ def _open_study(spec: TuneSpec, store_root: str):
     return study
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 #: seconds after which a running trial that never got its host and pid is taken as stale
 #: (its process was killed between Optuna's ask and the next call, milliseconds apart)
 ORPHAN_AFTER_S = 10.0
@@ -583,10 +572,13 @@ ORPHAN_AFTER_S = 10.0
 def _stale(study) -> list:
     """Running trials whose process is gone: this host's with a dead pid (a killed ``nhstab
     tune``; the user attribute ``owner`` is ``host:pid``), and any that never got an owner
-    within :data:`ORPHAN_AFTER_S`."""
+    within :data:`ORPHAN_AFTER_S`. Hosts are named as the store's claims name them
+    (``$NHSTAB_HOST`` or the machine's name)."""
     from optuna.trial import TrialState
 
-    host = socket.gethostname()
+    from nhstab.store._fs import hostname, pid_alive
+
+    host = hostname()
     now = _dt.datetime.now()
     out = []
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
@@ -597,7 +589,7 @@ def _stale(study) -> list:
                 out.append(t)
             continue
         o_host, _, o_pid = str(owner).rpartition(":")
-        if o_host == host and int(o_pid) != os.getpid() and not _pid_alive(int(o_pid)):
+        if o_host == host and int(o_pid) != os.getpid() and not pid_alive(int(o_pid)):
             out.append(t)
     return out
 
@@ -615,10 +607,12 @@ def trial_table(store_root: str | os.PathLike, name: str) -> pd.DataFrame:
 
 
 def _write_table(store_root: str, name: str, rows: list[dict]) -> Path:
+    from nhstab.store._fs import hostname
+
     d = study_dir(store_root, name) / "trials"
     d.mkdir(parents=True, exist_ok=True)
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%S%fZ")
-    path = d / f"{stamp}-{socket.gethostname()}-{os.getpid()}.parquet"
+    path = d / f"{stamp}-{hostname()}-{os.getpid()}.parquet"
     tmp = d / f".{path.name}.tmp"
     pd.DataFrame(rows).to_parquet(tmp, index=False)
     tmp.replace(path)
@@ -643,6 +637,8 @@ def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id:
     """Run one ask-batch's runs (one run_and_store call), tell Optuna, write the table."""
     from optuna.trial import TrialState
 
+    from nhstab.store._fs import hostname
+
     from .execute import run_and_store
 
     exps, metas = [], []
@@ -662,7 +658,7 @@ def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id:
     runs = _runs_of(store, out.run_ids)
     n_ic = len(bases)
     rows = []
-    host, pid = socket.gethostname(), os.getpid()
+    host, pid = hostname(), os.getpid()
     t_tell = time.perf_counter()
     for i, t in enumerate(trials):
         ids = out.run_ids[i * n_ic:(i + 1) * n_ic]
@@ -738,6 +734,7 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
     runs, distinct, ran, stored, seconds) and ``seconds``.
     """
     from nhstab.store import Store
+    from nhstab.store._fs import hostname
 
     from .execute import check_interrupt
 
@@ -752,7 +749,7 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
     ids: list[str] = []
     batches = []
     stale = _stale(study)
-    host, pid = socket.gethostname(), os.getpid()
+    host, pid = hostname(), os.getpid()
     res = {"study": study, "bases": bases, "sweep_id": sweep_id, "run_ids": ids,
            "recovered": len(stale), "batches": batches}
 
