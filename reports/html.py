@@ -160,16 +160,12 @@ def _group_by(v) -> tuple[str, ...]:
 # --------------------------------------------------------------------------------------------
 # Selection and loading
 # --------------------------------------------------------------------------------------------
-def _sql_str(s: str) -> str:
-    return "'" + str(s).replace("'", "''") + "'"
-
-
 def _load_runs(store, run_ids: Sequence[str]) -> pd.DataFrame:
     """Rows of ``store.load_runs`` for ``run_ids``, in that order; unknown ids are an error."""
     run_ids = list(dict.fromkeys(str(r) for r in run_ids))
     if not run_ids:
         raise ValueError("no runs selected (the selection is empty)")
-    runs = store.load_runs(where="run_id IN (" + ", ".join(map(_sql_str, run_ids)) + ")")
+    runs = store.load_runs(run_ids=run_ids)
     runs = runs.drop_duplicates("run_id", keep="last").set_index("run_id", drop=False)
     missing = [r for r in run_ids if r not in runs.index]
     if missing:

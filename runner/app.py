@@ -25,10 +25,8 @@ failed or was not stored; 2 bad input (config or command line).
 from __future__ import annotations
 
 import contextlib
-import datetime as _dt
 import logging
 import os
-import secrets
 import sys
 import threading
 import time
@@ -43,10 +41,10 @@ from nhstab.store import FINAL_STATUSES, Store
 from .compose import (
     COMPOSE_ERRORS,
     CONFIG_NAME,
+    bad_input,
     compose_job,
     config_dir_override,
     describe_error,
-    expand_sweep,
     experiment_from_config,
     hydra_context,
     plain_meta,
@@ -55,17 +53,18 @@ from .compose import (
 from .execute import (
     Interrupted,
     check_interrupt,
-    check_store_root,
     deferred_interrupts,
     interruptible,
+    open_store,
     report_interrupt,
     run_and_store,
 )
-from .experiment import ConfigError, normalize_experiment, prepare
+from .experiment import prepare
 from .schema import register
+from .sweep import Expander, Job, finish_sweep, new_sweep_id, plan_sweep
 from .version import version_text
 
-__all__ = ["main", "hydra_app", "run_job", "sweep_summary"]
+__all__ = ["main", "hydra_app", "run_job"]
 
 log = logging.getLogger("nhstab")
 #: the logger of the one line each job of a sweep logs (see :class:`ConsoleHandler`)
@@ -86,11 +85,7 @@ def _say(msg: str, *, err: bool = False) -> None:
 
 
 def _bad_input(msg: str) -> int:
-    if "hydra/launcher/ray" in msg:
-        msg += (" The ray launcher comes with the optional extra: pip install 'nhstab[ray]'"
-                " (hydra-ray-launcher).")
-    _say(f"{PROG}: error: {msg}", err=True)
-    return 2
+    return bad_input(msg, PROG)
 
 
 # --------------------------------------------------------------------------------------------
@@ -109,21 +104,21 @@ def run_job(cfg: DictConfig) -> dict:
     multirun = HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
     check_interrupt()  # Ctrl-C while Hydra composed this job: stop before it runs
     try:
-        if not multirun:
+        if not multirun:  # bad input is refused before anything is stored (exit code 2)
             try:
                 experiment, meta = experiment_from_config(cfg)
-                prepare(experiment)
-                check_store_root(meta["store"]["root"])
+                experiment = prepare(experiment)  # built once: run_and_store takes it as is
+                store = open_store(meta["store"])
             except COMPOSE_ERRORS as exc:
                 _LAST.update(code=_bad_input(describe_error(exc)))
                 _remove_run_dir(HydraConfig.get())
                 return {"run_id": None, "status": None, "action": "bad_input"}
-        else:
+        else:  # in a sweep a bad experiment becomes a failed record (run_and_store)
             experiment, meta = experiment_from_config(cfg)
-        store = meta["store"]
-        outcome = run_and_store(Store.from_settings(store), [experiment], [meta],
+            store = open_store(meta["store"])
+        outcome = run_and_store(store, [experiment], [meta],
                                 sweep_id=meta["sweep"]["id"] if multirun else None,
-                                rerun=bool(store["rerun"]))
+                                rerun=bool(meta["store"]["rerun"]))
         rid = outcome.run_ids[0]
         if rid in outcome.ran:
             status, action = outcome.ran[rid], "ran"
@@ -136,7 +131,7 @@ def run_job(cfg: DictConfig) -> dict:
             logging.getLogger(JOB_LOGGER).info("run %s: %s%s", rid, action,
                                                f" ({status})" if status else "")
         else:
-            _report_single(rid, action, status, rec, store["root"])
+            _report_single(rid, action, status, rec, meta["store"]["root"])
             _LAST.update(code=1 if status in (None, "failed") else 0)
         return {"run_id": rid, "status": status, "action": action}
     except Exception as exc:  # noqa: BLE001 - a job must never raise (see module docstring)
@@ -216,10 +211,6 @@ def _hydra(argv: Sequence[str]) -> int:
     finally:
         sys.argv = saved
     return 0
-
-
-def _new_sweep_id() -> str:
-    return _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ") + "-" + secrets.token_hex(3)
 
 
 def _has_key(overrides: Sequence[str], key: str) -> str | None:
@@ -351,7 +342,7 @@ def _single_dry_run(overrides: list[str], config_name: str) -> int:
             cfg = compose_job(overrides, config_name)
         experiment, meta = experiment_from_config(cfg)
         prepared = prepare(experiment)
-        store = Store(check_store_root(meta["store"]["root"]))
+        store = open_store(meta["store"])
     except COMPOSE_ERRORS as exc:
         return _bad_input(describe_error(exc))
     status = store.stored_status([prepared.run_id]).get(prepared.run_id)
@@ -412,43 +403,29 @@ def _hydra_run(argv: list[str], overrides: list[str], config_name: str,
     return 0
 
 
-class _Job:
-    """One composed job of a sweep."""
+def _first(overrides: list[str], config_name: str) -> DictConfig:
+    """The first job's composed config (which sweeper, launcher, store and report apply)."""
+    from hydra.core.global_hydra import GlobalHydra
 
-    __slots__ = ("overrides", "run_id", "meta", "rerun")
-
-    def __init__(self, overrides, run_id, meta, rerun):
-        self.overrides, self.run_id, self.meta, self.rerun = overrides, run_id, meta, rerun
-
-
-def _compose_sweep(overrides: list[str], config_name: str):
-    """Compose every job of a sweep; returns (jobs, first job's config)."""
     with hydra_context():
-        jobs_ov = expand_sweep(overrides)
-        first = compose_job(jobs_ov[0], config_name)
+        expander = Expander(GlobalHydra.instance().config_loader(),
+                            lambda ov: compose_job(ov, config_name))
+        first = expander.compose(expander.first_overrides(overrides))
         params = first.hydra.sweeper.get("params") or {}
         if params:
-            jobs_ov = expand_sweep(overrides, [f"{k}={v}" for k, v in params.items()])
-            first = compose_job(jobs_ov[0], config_name)
-        target = str(first.hydra.sweeper.get("_target_", ""))
-        if not target.endswith("BasicSweeper"):
-            return None, first
-        jobs = []
-        for i, ov in enumerate(jobs_ov):
-            cfg = first if i == 0 else compose_job(ov, config_name)
-            experiment, meta = experiment_from_config(cfg)
-            try:
-                rid = _run_id(experiment)
-            except ConfigError as exc:
-                raise ConfigError(f"{exc} [job {i}: {' '.join(ov) or 'no overrides'}]") from None
-            jobs.append(_Job(ov, rid, meta, bool(meta["store"]["rerun"])))
-    return jobs, first
+            first = expander.compose(expander.first_overrides(
+                overrides, [f"{k}={v}" for k, v in params.items()]))
+    return first
 
 
-def _run_id(experiment: dict) -> str:
-    from nhstab.store import run_id
+def _expand(overrides: list[str], config_name: str) -> list[Job]:
+    """Every job of a per-job sweep, planned without composing each (:class:`Expander`)."""
+    from hydra.core.global_hydra import GlobalHydra
 
-    return run_id(normalize_experiment(experiment))
+    with hydra_context():
+        expander = Expander(GlobalHydra.instance().config_loader(),
+                            lambda ov: compose_job(ov, config_name))
+        return expander.expand(overrides)[0]
 
 
 def _check_launcher(first: DictConfig) -> str | None:
@@ -465,68 +442,62 @@ def _check_launcher(first: DictConfig) -> str | None:
     return None
 
 
+def _per_job_sweeper(first: DictConfig) -> bool:
+    """Whether the sweeper launches one Hydra job per run (then nhstab-run plans the sweep);
+    the batched sweeper plans it itself, with the same planner."""
+    return str(first.hydra.sweeper.get("_target_", "")).endswith("BasicSweeper")
+
+
 def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: bool) -> int:
+    t0 = time.perf_counter()
     try:
-        jobs, first = _compose_sweep(overrides, config_name)
-        for root in {str(j.meta["store"]["root"]) for j in jobs or ()} or {str(first.store.root)}:
-            check_store_root(root)
+        first = _first(overrides, config_name)
+        open_store(first.store)
     except COMPOSE_ERRORS as exc:
         return _bad_input(describe_error(exc))
     problem = _check_launcher(first)
     if problem:
         return _bad_input(problem)
-    sweep_id = _has_key(overrides, "sweep.id") or first.sweep.id or _new_sweep_id()
+    sweep_id = _has_key(overrides, "sweep.id") or first.sweep.id or new_sweep_id()
     extra = [] if _has_key(overrides, "sweep.id") else [f"sweep.id={quote_value(sweep_id)}"]
     sweep_dir = str(first.hydra.sweep.dir)
     if _has_key(overrides, "hydra.sweep.dir") is None:
         extra.append(f"hydra.sweep.dir={quote_value(sweep_dir)}")
-    if jobs is None:  # another sweeper (e.g. the batched one) does its own bookkeeping
-        store = Store(first.store.root)
+    if not _per_job_sweeper(first):  # e.g. the batched sweeper: it plans with runner.sweep
+        store = open_store(first.store)
         try:
             code = _hydra(argv + extra + (["sweep.dry_run=true"] if dry_run else []))
         except KeyboardInterrupt:
             return _interrupted(store, sweep_id, None, None)
         if dry_run or code == 2:  # 2: the sweeper refused bad input and said why
             return code
-        return _finish_sweep(store, sweep_id, first, None, code, sweep_dir)
-    roots = {os.path.abspath(j.meta["store"]["root"]) for j in jobs}
-    if len(roots) > 1:
-        return _bad_input("store.root differs between the jobs of one sweep ("
-                          + ", ".join(sorted(roots)) + "); a sweep writes one store")
-    store = Store.from_settings(jobs[0].meta["store"])
-    ids = list(dict.fromkeys(j.run_id for j in jobs))
-    rerun = {j.run_id for j in jobs if j.rerun}
-    before = store.stored_status(ids)
-    skip = [r for r in ids if before.get(r) in FINAL_STATUSES and r not in rerun]
-    retry = [r for r in ids if before.get(r) == "failed"]
-    todo = [r for r in ids if r not in set(skip)]
-    dup = len(jobs) - len(ids)
-    _say(f"sweep {sweep_id}: {len(jobs)} job(s), {len(ids)} distinct run(s)"
-         + (f" ({dup} job(s) repeat another's experiment)" if dup else "")
-         + f"; {len(skip)} already stored (skipped), {len(todo)} to run"
-         + (f" ({len(retry)} failed before, retried)" if retry else "")
-         + (f"; store {store.root}" if not dry_run else ""))
+        return _finish(store, sweep_id, first, None, code, sweep_dir)
+    try:
+        plan = plan_sweep(_expand(overrides, config_name), sweep_id, dry_run=dry_run, t0=t0)
+    except COMPOSE_ERRORS as exc:
+        return _bad_input(describe_error(exc))
+    _say(plan.count_line())
     if dry_run:
-        _say(f"dry run: nothing was run ({len(ids)} runs in the sweep, {len(skip)} stored, "
-             f"{len(todo)} would run)")
+        _say(plan.dry_line())
         return 0
-    meta = _sweep_meta(argv, overrides, first, len(jobs))
-    store.write_sweep_manifest(sweep_id, ids, dict(meta, state="running"))
+    store, ids = plan.store, plan.distinct
+    meta = _sweep_meta(argv, overrides, first, len(plan.run_ids))
+    plan.write_manifest(meta)
     code = 0
-    if todo:
+    if plan.todo:
         # with another launcher the jobs run in other processes: Ctrl-C may stop this one
         # anywhere (it only waits)
         other = str(first.hydra.runtime.choices.get("hydra/launcher")) != "basic"
         try:
-            with _Progress(store, sweep_id, len(todo)), \
+            with _Progress(store, sweep_id, len(plan.todo)), \
                     interruptible() if other else contextlib.nullcontext():
                 code = _hydra(argv + extra)
         except KeyboardInterrupt:
             return _interrupted(store, sweep_id, ids, meta)
     else:
         _say("nothing to run: every run of the sweep is already stored")
-    return _finish_sweep(store, sweep_id, first, ids, code, sweep_dir, skipped_before=set(skip),
-                         meta=meta)
+    return _finish(store, sweep_id, first, ids, code, sweep_dir,
+                   skipped_before=set(plan.skipped), meta=meta)
 
 
 def _interrupted(store: Store, sweep_id: str, ids: list[str] | None, meta: dict | None) -> int:
@@ -559,63 +530,11 @@ def _sweep_meta(argv: list[str], overrides: list[str], first: DictConfig, n_jobs
     }
 
 
-def _wait_for_busy(store: Store, missing: list[str], timeout: float | None) -> None:
-    """Wait (at most ``timeout`` s) while other live processes hold runs of this sweep; on
-    time-out say which runs, whose claims, and what to do (the runs are then missing)."""
-    from nhstab.store.claims import describe_holders
-
-    def started(held):
-        _say(f"waiting for {len(held)} run(s) of this sweep that another process is running "
-             f"({describe_holders(held)})" + (f"; at most {timeout:g} s (store.wait_timeout)"
-                                              if timeout is not None else ""))
-
-    _, held = store.wait_for(missing, timeout=timeout, on_wait=started)
-    if held:
-        hosts = sorted({str(h["host"]) for h in held.values()})
-        _say(f"{PROG}: gave up waiting after {timeout:g} s (store.wait_timeout) for "
-             f"{len(held)} run(s) claimed by other processes: {describe_holders(held)}. If "
-             "those jobs are still running, re-run this sweep later to pick their runs up; if "
-             "they are dead (scancel, time limit, preemption), free their claims with "
-             f"`nhstab runs gc --store {store.root} --release-host "
-             f"{hosts[0] if len(hosts) == 1 else 'HOST'}` and re-run", err=True)
-
-
-def sweep_summary(store: Store, sweep_id: str, run_ids: Sequence[str] | None = None,
-                  skipped_before: set[str] | frozenset = frozenset()) -> dict:
-    """Counts of a sweep from the store: ``ok``, ``diverged``, ``left_domain``, ``failed``,
-    ``skipped`` (stored before, or by another process), ``missing``, and the failed runs'
-    ``(run_id, message)``. ``run_ids`` defaults to the sweep manifest's."""
-    ids = list(run_ids) if run_ids is not None else store.sweep_run_ids(sweep_id)
-    status = store.stored_status(ids)
-    mine = store.query("SELECT run_id FROM runs WHERE sweep_id = "
-                       + "'" + sweep_id.replace("'", "''") + "'")
-    ran = set(mine["run_id"].astype(str)) if len(mine) else set()
-    counts = {k: 0 for k in ("ok", "diverged", "left_domain", "failed", "skipped", "missing")}
-    failed = []
-    for rid in ids:
-        st = status.get(rid)
-        if st is None:
-            counts["missing"] += 1
-        elif st == "failed":
-            counts["failed"] += 1
-            failed.append(rid)
-        elif rid in ran and rid not in skipped_before:
-            counts[st] += 1
-        else:
-            counts["skipped"] += 1
-    messages = []
-    if failed:
-        quoted = ", ".join("'" + r + "'" for r in failed[:50])
-        df = store.query(f"SELECT run_id, message FROM runs WHERE run_id IN ({quoted})")
-        msg = dict(zip(df["run_id"].astype(str), df["message"], strict=True))
-        messages = [(r, msg.get(r)) for r in failed]
-    return {"counts": counts, "failed": messages,
-            "missing": [r for r in ids if r not in status]}
-
-
-def _finish_sweep(store: Store, sweep_id: str, first: DictConfig, ids: list[str] | None,
-                  hydra_code: int, sweep_dir: str, *, skipped_before=frozenset(),
-                  meta: dict | None = None) -> int:
+def _finish(store: Store, sweep_id: str, first: DictConfig, ids: list[str] | None,
+            hydra_code: int, sweep_dir: str, *, skipped_before=frozenset(),
+            meta: dict | None = None) -> int:
+    """:func:`runner.sweep.finish_sweep`, then the sweep's report if ``report.enabled``;
+    ``ids is None``: the sweeper wrote the manifest (read it)."""
     try:
         if ids is None:
             ids = store.sweep_run_ids(sweep_id)
@@ -623,38 +542,8 @@ def _finish_sweep(store: Store, sweep_id: str, first: DictConfig, ids: list[str]
     except KeyError:
         _say(f"{PROG}: the sweeper wrote no manifest for sweep {sweep_id}", err=True)
         return hydra_code or 1
-    status = store.stored_status(ids)  # once: it reads the store
-    missing = [r for r in ids if r not in status]
-    if missing:
-        _wait_for_busy(store, missing, first.store.get("wait_timeout"))
-    summary = sweep_summary(store, sweep_id, ids, set(skipped_before))
-    c = summary["counts"]
-    _say(f"sweep {sweep_id}: {c['ok']} ok, {c['diverged']} diverged, {c['left_domain']} "
-         f"left_domain, {c['failed']} failed, {c['skipped']} skipped (already stored)"
-         + (f", {c['missing']} missing (not stored: a job crashed or was killed)"
-            if c["missing"] else ""))
-    for rid, msg in summary["failed"]:
-        _say(f"  failed {rid}: {msg}")
-    for rid in summary["missing"][:20]:
-        _say(f"  missing {rid}")
-    meta = dict(meta or {}, state="finished", counts=c, hydra_exit_code=hydra_code)
-    path = store.write_sweep_manifest(sweep_id, list(ids), plain_meta(meta))
-    _say(f"sweep manifest: {path}")
-    try:
-        removed = store.remove_leftovers()
-    except OSError as exc:
-        removed = 0
-        _say(f"{PROG}: warning: could not remove temporary leftovers ({exc}); run "
-             "`nhstab runs gc` later", err=True)
-    if removed:
-        _say(f"removed {removed} temporary entr{'y' if removed == 1 else 'ies'} left by killed "
-             "writers")
-    try:
-        store.compact()
-    except Exception as exc:  # noqa: BLE001 - compaction is an optimization, runs are stored
-        _say(f"{PROG}: warning: compaction failed ({type(exc).__name__}: {exc}); run "
-             "`nhstab compact` later", err=True)
-    code = 1 if (c["failed"] or c["missing"] or hydra_code) else 0
+    code = finish_sweep(store, sweep_id, ids, meta, hydra_code, first.store.get("wait_timeout"),
+                        skipped_before=skipped_before, prog=PROG)
     if first.report.enabled:
         code = max(code, _sweep_report(store, sweep_id, ids, first, sweep_dir))
     return code

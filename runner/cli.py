@@ -30,12 +30,12 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from . import DEFAULT_STORE
 from .version import VersionAction
 
 __all__ = ["main", "build_parser", "PLUGIN_COMMANDS"]
 
 PROG = "nhstab"
-DEFAULT_STORE = "./results"
 #: optional subcommand modules: name -> module that defines ``add_parser(subparsers, parents)``
 PLUGIN_COMMANDS = {"reproduce": "runner.reproduce"}
 FORMATS = ("table", "csv", "json", "parquet")

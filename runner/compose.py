@@ -15,7 +15,6 @@ from typing import Any
 
 from hydra import compose, initialize_config_module
 from hydra.core.global_hydra import GlobalHydra
-from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -27,7 +26,8 @@ from .schema import ConfigError, register
 __all__ = [
     "CONFIG_MODULE", "CONFIG_NAME", "experiment_from_config", "experiment_from_container",
     "hydra_context", "compose_job",
-    "expand_sweep", "describe_error", "COMPOSE_ERRORS", "RUNNER_OVERRIDES", "quote_value",
+    "describe_error", "bad_input", "COMPOSE_ERRORS", "RUNNER_OVERRIDES",
+    "quote_value",
 ]
 
 #: the package holding the config groups (``runner/conf``), found by Hydra as pkg://runner.conf
@@ -100,19 +100,6 @@ def compose_job(overrides: Sequence[str], config_name: str = CONFIG_NAME) -> Dic
     return compose(config_name=config_name, overrides=list(overrides), return_hydra_config=True)
 
 
-def expand_sweep(overrides: Sequence[str], params: Sequence[str] = ()) -> list[list[str]]:
-    """The jobs of a ``-m`` sweep, each a list of overrides, in the order Hydra's basic sweeper
-    runs them (its own ``split_arguments``): ``params`` (``hydra.sweeper.params``) first, then
-    the command line, a later key replacing an earlier one."""
-    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
-
-    loader = GlobalHydra.instance().config_loader() if GlobalHydra.instance().is_initialized() \
-        else None
-    parser = OverridesParser.create(config_loader=loader)
-    parsed = parser.parse_overrides(list(params) + list(overrides))
-    return BasicSweeper.split_arguments(parsed, None)[0]
-
-
 _NOISE = (
     "Config search path", "provider=", "reference_type", "object_type",
     "Set the environment variable HYDRA_FULL_ERROR", "full_key:",
@@ -159,6 +146,17 @@ def describe_error(exc: BaseException) -> str:
     if full_key and full_key not in text:
         text += f" (key: {full_key})"
     return text
+
+
+def bad_input(msg: str, prog: str = "nhstab-run") -> int:
+    """Print bad input as one line ``prog: error: msg`` on stderr; return its exit code, 2."""
+    import sys
+
+    if "hydra/launcher/ray" in msg:
+        msg += (" The ray launcher comes with the optional extra: pip install 'nhstab[ray]'"
+                " (hydra-ray-launcher).")
+    print(f"{prog}: error: {msg}", file=sys.stderr, flush=True)
+    return 2
 
 
 def _next(e: BaseException) -> BaseException | None:

@@ -50,7 +50,7 @@ from .schema import ConfigError
 
 __all__ = [
     "RunOutput", "StoreOutcome", "run_experiments", "run_and_store", "provenance",
-    "metadata_columns", "check_store_root", "Interrupted", "EXIT_INTERRUPTED",
+    "metadata_columns", "check_store_root", "open_store", "Interrupted", "EXIT_INTERRUPTED",
     "report_interrupt", "deferred_interrupts", "interruptible", "check_interrupt",
 ]
 
@@ -85,6 +85,20 @@ def check_store_root(root: str | os.PathLike, key: str = "store.root") -> Path:
                               f"directory (choose another {key}).")
         break
     return path
+
+
+def open_store(settings: Mapping, key: str = "store.root") -> Store:
+    """The store of the runner's plain ``store`` settings (a mapping with ``root`` and
+    optionally ``lease``; conf/store), after :func:`check_store_root`: the one way the runner
+    opens the store a config names.
+
+    Raises
+    ------
+    ConfigError
+        If the root is, or lies under, an existing file (naming ``key`` and the value).
+    """
+    check_store_root(settings["root"], key)
+    return Store.from_settings(settings)
 
 
 class Interrupted(KeyboardInterrupt):

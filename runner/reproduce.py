@@ -227,8 +227,7 @@ def _load(store, job_ids: list[str], metas: list[dict], reasons: list[str],
     from .execute import metadata_columns
 
     ids = list(dict.fromkeys(job_ids))
-    quoted = ", ".join("'" + r.replace("'", "''") + "'" for r in ids)
-    runs = store.load_runs(where=f"run_id IN ({quoted})").set_index("run_id")
+    runs = store.load_runs(run_ids=ids).set_index("run_id")
     rows = runs.loc[list(job_ids)].reset_index()
     for col in ("case", "claimed_settling_s", "claimed_surface_s", "trivial_ic", "disturbance"):
         rows[col] = [metadata_columns(m)[col] for m in metas]

@@ -24,6 +24,8 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from . import DEFAULT_STORE
+
 __all__ = [
     "SimConfig", "MetricsConfig", "TermConfig", "DisturbanceConfig", "FixedIC", "RandomBoxIC",
     "StoreConfig", "SweepConfig", "ReportConfig", "CaseConfig", "RootConfig", "register",
@@ -118,7 +120,7 @@ class StoreConfig:
     """``store``: where runs go, whether stored runs are run again, and how long claims last
     (docs/store.md, "Concurrency: claims")."""
 
-    root: str = "./results"
+    root: str = DEFAULT_STORE
     rerun: bool = False
     #: seconds a claim stays valid without a heartbeat (refreshed every lease / 4 while held)
     lease: float = 600.0

@@ -9,9 +9,10 @@ import pandas as pd
 import pytest
 from runner_util import NHSTAB_RUN, kill_then_resume, raw_record_ids
 
-from hydra_plugins.nhstab_batched_sweeper.batched_sweeper import _depends, _set_path
 from nhstab.store import Store
 from runner.app import run_cli
+from runner.sweep import depends as _depends
+from runner.sweep import set_path as _set_path
 
 
 def _args(tmp_path, name="res"):

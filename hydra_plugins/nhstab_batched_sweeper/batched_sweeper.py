@@ -22,22 +22,16 @@ or ``workers`` local processes) or ``submitit`` (``submitit.cluster: local`` or 
 so ``hydra/launcher`` does not apply to it.
 """
 
-import copy
-import itertools
 import logging
 import os
-import re
 import signal
 import sys
 import time
-from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Dict, Optional  # noqa: UP035 - OmegaConf structured configs
 
 from hydra.core.config_store import ConfigStore
-from hydra.core.override_parser.overrides_parser import OverridesParser
-from hydra.core.override_parser.types import Override
 from hydra.errors import HydraException
 from hydra.plugins.sweeper import Sweeper
 from hydra.types import HydraContext, RunMode, TaskFunction
@@ -77,58 +71,6 @@ class BatchedSweeperConf:
 ConfigStore.instance().store(group="hydra/sweeper", name="batched", node=BatchedSweeperConf,
                              provider="nhstab")
 
-_INTERP = re.compile(r"\$\{([^${}]+)\}")
-
-
-def _groups(loader, parent: str = "") -> set[str]:
-    out: set[str] = set()
-    for g in loader.list_groups(parent):
-        full = f"{parent}/{g}" if parent else g
-        out.add(full)
-        out |= _groups(loader, full)
-    return out
-
-
-def _interpolated_keys(node: Any, acc: set[str]) -> set[str]:
-    if isinstance(node, dict):
-        for v in node.values():
-            _interpolated_keys(v, acc)
-    elif isinstance(node, list):
-        for v in node:
-            _interpolated_keys(v, acc)
-    elif isinstance(node, str):
-        acc.update(m.strip() for m in _INTERP.findall(node))
-    return acc
-
-
-def _set_path(container: dict, key: str, value: Any) -> None:
-    """Set a dotted key in a plain dict, copying each dict on the path first (the rest stays
-    shared between the jobs of one composition: nothing downstream mutates an experiment).
-    Missing levels are created; the experiment's own validation rejects them, naming them."""
-    node = container
-    parts = key.split(".")
-    for p in parts[:-1]:
-        nxt = node.get(p)
-        nxt = dict(nxt) if isinstance(nxt, dict) else {}
-        node[p] = nxt
-        node = nxt
-    node[parts[-1]] = value
-
-
-def _depends(key: str, referenced: set[str]) -> bool:
-    return any(r == key or r.startswith(key + ".") or key.startswith(r + ".")
-               for r in referenced)
-
-
-@dataclass
-class _Axis:
-    key: str
-    compose: bool          # applied at composition (group choice or single-valued override)
-    strings: list[str]     # override strings key=value
-    values: list[Any]      # typed values (for scalar axes)
-    add: bool = False      # +key / ++key: the key may be new
-
-
 class BatchedSweeper(Sweeper):
     """See the module docstring."""
 
@@ -156,171 +98,64 @@ class BatchedSweeper(Sweeper):
         self.hydra_context = hydra_context
         self.config = config
 
-    # ---------------------------------------------------------------------------------------
-    def _axes(self, arguments: Sequence[str]) -> list[_Axis]:
+    def _expand(self, arguments: Sequence[str]):
+        """Every job (plain experiment and metadata) in the basic sweeper's order, and the
+        first composed config: :class:`runner.sweep.Expander` on Hydra's config loader."""
+        from runner.sweep import Expander
+
         loader = self.hydra_context.config_loader
-        parser = OverridesParser.create(config_loader=loader)
+
+        def compose(overrides: list[str]) -> DictConfig:
+            return loader.load_configuration(config_name=self.config.hydra.job.config_name,
+                                             overrides=overrides, run_mode=RunMode.RUN)
+
         params = [f"{k}={v}" for k, v in self.params.items()]
-        parsed: OrderedDict[str, Override] = OrderedDict()
-        for ov in parser.parse_overrides(params + list(arguments)):
-            parsed[ov.get_key_element()] = ov  # a later key replaces an earlier one
-        groups = _groups(loader)
-        axes = []
-        for key, ov in parsed.items():
-            is_group = ov.key_or_group in groups or ov.is_hydra_override()
-            if ov.is_sweep_override():
-                if not ov.is_discrete_sweep():
-                    raise HydraException(
-                        f"{key}: the batched sweeper enumerates choice, range and glob sweeps"
-                        f" only, not {ov.value_type.name}")
-                if ov.is_delete():
-                    raise HydraException(f"{key}: a deletion cannot be swept")
-                strings = [f"{key}={v}" for v in ov.sweep_string_iterator()]
-                values = [Override._convert_value(v) for v in ov.sweep_iterator()]
-                axes.append(_Axis(ov.key_or_group, is_group, strings, values,
-                                  ov.is_add() or ov.is_force_add()))
-            else:
-                axes.append(_Axis(key, True, [f"{key}={ov.get_value_element_as_str()}"], [None]))
-        return axes
-
-    def _compose(self, overrides: list[str]) -> DictConfig:
-        loader = self.hydra_context.config_loader
-        return loader.load_configuration(
-            config_name=self.config.hydra.job.config_name, overrides=overrides,
-            run_mode=RunMode.RUN)
-
-    @staticmethod
-    def _check_values(cfg: DictConfig, axes: list[_Axis]) -> None:
-        """Every distinct value of every swept scalar key, set on the composed (typed,
-        struct) config: unknown keys and wrong types stop the sweep before any job runs, with
-        Hydra's own message naming the key and value, as the per-job path does."""
-        from omegaconf.errors import OmegaConfBaseException
-
-        probe = copy.deepcopy(cfg)
-        for ax in axes:
-            for value, text in zip(ax.values, ax.strings, strict=True):
-                try:
-                    OmegaConf.update(probe, ax.key, value, merge=True, force_add=ax.add)
-                except OmegaConfBaseException as exc:
-                    raise HydraException(f"{text}: {exc}") from None
-
-    def _expand(self, arguments: Sequence[str]) -> "tuple[list[dict], list[dict], DictConfig]":
-        """Every job as (plain experiment, metadata), in the basic sweeper's order."""
-        from runner.compose import experiment_from_container
-
-        axes = self._axes(arguments)
-        comp_axes = [i for i, a in enumerate(axes) if a.compose]
-        scal_axes = [i for i, a in enumerate(axes) if not a.compose]
-        composed: dict[tuple, tuple] = {}
-        experiments, metas = [], []
-        first_cfg = None
-        for combo in itertools.product(*(range(len(a.strings)) for a in axes)):
-            ckey = tuple(combo[i] for i in comp_axes)
-            if ckey not in composed:
-                cfg = self._compose([axes[i].strings[combo[i]] for i in comp_axes])
-                keys = [k for k in cfg if k != "hydra"]
-                raw = OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=False)
-                referenced = _interpolated_keys(raw, set())
-                self._check_values(cfg, [axes[i] for i in scal_axes])
-                slow = any(_depends(axes[i].key, referenced) for i in scal_axes)
-                plain = None if slow else OmegaConf.to_container(
-                    OmegaConf.masked_copy(cfg, keys), resolve=True, throw_on_missing=True)
-                choices = OmegaConf.to_container(cfg.hydra.runtime.choices, resolve=False)
-                composed[ckey] = (cfg, plain, choices)
-                first_cfg = first_cfg or cfg
-            cfg, plain, choices = composed[ckey]
-            if plain is not None:
-                container = dict(plain)  # copy on write: only the dicts on a swept path
-                for i in scal_axes:
-                    _set_path(container, axes[i].key, copy.deepcopy(axes[i].values[combo[i]]))
-            else:  # a swept key is interpolated elsewhere: let OmegaConf resolve per job
-                job = copy.deepcopy(cfg)
-                for i in scal_axes:
-                    OmegaConf.update(job, axes[i].key, axes[i].values[combo[i]], merge=False,
-                                     force_add=True)
-                keys = [k for k in job if k != "hydra"]
-                container = OmegaConf.to_container(OmegaConf.masked_copy(job, keys),
-                                                   resolve=True, throw_on_missing=True)
-            job_overrides = [axes[i].strings[combo[i]] for i in range(len(axes))]
-            exp, meta = experiment_from_container(container, choices, job_overrides)
-            experiments.append(exp)
-            metas.append(meta)
-        if first_cfg is None:  # no overrides at all: one job, the primary config
-            first_cfg = self._compose([])
-            exp, meta = experiment_from_container(
-                OmegaConf.to_container(OmegaConf.masked_copy(
-                    first_cfg, [k for k in first_cfg if k != "hydra"]), resolve=True),
-                OmegaConf.to_container(first_cfg.hydra.runtime.choices), [])
-            experiments, metas = [exp], [meta]
-        return experiments, metas, first_cfg
+        return Expander(loader, compose).expand(arguments, params)
 
     # ---------------------------------------------------------------------------------------
     def sweep(self, arguments: list[str]) -> Any:
-        """Expand, identify, dedupe and run the sweep (see the module docstring).
+        """Plan (:mod:`runner.sweep`: expand, identify, dedupe, manifest) and run the sweep.
 
         Bad input (an unknown key, a wrong type, a bad group option) is reported as one
         paragraph naming the key and value and ends the command with exit code 2 before
-        anything is run or written, exactly as on the per-job path.
+        anything is run or written, exactly as on the per-job path. The summary at the end
+        (after waiting for runs another live process holds) is ``nhstab-run``'s, the same
+        planner's as on the per-job path.
         """
-        from runner.app import _bad_input
-        from runner.compose import COMPOSE_ERRORS, describe_error
+        from runner.compose import COMPOSE_ERRORS, bad_input, describe_error
 
         try:
             return self._sweep(arguments)
         except COMPOSE_ERRORS as exc:
-            raise SystemExit(_bad_input(describe_error(exc))) from None
+            raise SystemExit(bad_input(describe_error(exc))) from None
 
     def _sweep(self, arguments: list[str]) -> Any:
-        from nhstab.store import FINAL_STATUSES, Store
-        from runner.execute import check_store_root
-        from runner.experiment import ConfigError, experiment_id
+        from runner.sweep import plan_sweep
 
         t0 = time.perf_counter()
-        experiments, metas, first = self._expand(arguments)
-        roots = {os.path.abspath(str(m["store"]["root"])) for m in metas}
-        if len(roots) > 1:
-            raise HydraException("store.root differs between the jobs of one sweep ("
-                                 + ", ".join(sorted(roots)) + "); a sweep writes one store")
-        check_store_root(metas[0]["store"]["root"])
-        store = Store.from_settings(metas[0]["store"])
-        sweep_cfg = metas[0].get("sweep") or {}
-        sweep_id = sweep_cfg.get("id") or time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-        rerun = bool(metas[0]["store"].get("rerun"))
-        ids = []
-        for i, (exp, meta) in enumerate(zip(experiments, metas, strict=True)):
-            try:  # a structural error (unknown key, wrong type) refuses the sweep, as per job
-                ids.append(experiment_id(exp))
-            except ConfigError as exc:
-                raise HydraException(
-                    f"{exc} [job {i}: {' '.join(meta['overrides']) or 'no overrides'}]"
-                ) from None
-        distinct = list(dict.fromkeys(ids))
-        before = store.stored_status(distinct)
-        stored = [r for r in distinct if before.get(r) in FINAL_STATUSES and not rerun]
-        todo = len(distinct) - len(stored)
-        print(f"batched sweep {sweep_id}: {len(experiments)} job(s), {len(distinct)} distinct "
-              f"run(s); {len(stored)} already stored (skipped), {todo} to run "
-              f"(expanded and identified in {time.perf_counter() - t0:.2f} s)", flush=True)
-        if sweep_cfg.get("dry_run"):
-            print(f"dry run: nothing was run ({len(distinct)} runs in the sweep, {len(stored)} "
-                  f"stored, {todo} would run)", flush=True)
+        jobs, first = self._expand(arguments)
+        sweep_cfg = jobs[0].meta.get("sweep") or {}
+        plan = plan_sweep(jobs, sweep_cfg.get("id"), dry_run=bool(sweep_cfg.get("dry_run")),
+                          t0=t0)
+        print(plan.count_line(), flush=True)
+        if plan.dry_run:
+            print(plan.dry_line(), flush=True)
             return []
-        meta = {
+        plan.write_manifest({
             "command": " ".join(["nhstab-run", *sys.argv[1:]]),
-            "overrides": list(arguments), "n_jobs": len(experiments), "sweeper": "batched",
+            "overrides": list(arguments), "n_jobs": len(jobs), "sweeper": "batched",
             "executor": self.executor, "hydra_sweep_dir": str(first.hydra.sweep.dir),
-            "state": "running",
-        }
-        store.write_sweep_manifest(sweep_id, distinct, meta)
-        skip = set(stored)
-        pending = [i for i, r in enumerate(ids) if r not in skip]
+        })
+        todo = set(plan.todo)
+        pending = [i for i, r in enumerate(plan.run_ids) if r in todo]
         # keep compatible runs together so each chunk is few simulate calls
-        pending.sort(key=lambda i: _compat_key(experiments[i]))
+        pending.sort(key=lambda i: _compat_key(jobs[i].experiment))
         chunks = [pending[i:i + self.max_batch_size]
                   for i in range(0, len(pending), self.max_batch_size)]
-        work = [([experiments[i] for i in ch], [metas[i] for i in ch]) for ch in chunks]
+        work = [([jobs[i].experiment for i in ch], [jobs[i].meta for i in ch]) for ch in chunks]
         if work:
-            self._dispatch(store, work, sweep_id, rerun, first)
+            rerun = any(j.meta["store"].get("rerun") for j in jobs)
+            self._dispatch(plan.store, work, plan.sweep_id, rerun, first)
         return []
 
     def _dispatch(self, store, work, sweep_id: str, rerun: bool, first: DictConfig) -> None:
@@ -421,11 +256,10 @@ def run_chunk(store_root: str, experiments: list[dict], metas: list[dict], sweep
     """Run one chunk of a batched sweep into the store (in this process, a local worker or a
     submitit job): the runner's own execution path, so ids, dedupe, claims and failure
     isolation are exactly the per-job path's."""
-    from nhstab.store import Store
-    from runner.execute import run_and_store
+    from runner.execute import open_store, run_and_store
 
     settings = dict(metas[0]["store"], root=store_root) if metas else {"root": store_root}
-    out = run_and_store(Store.from_settings(settings), experiments, metas, sweep_id=sweep_id,
+    out = run_and_store(open_store(settings), experiments, metas, sweep_id=sweep_id,
                         rerun=rerun, max_batch=max_batch)
     return {"ran": len(out.ran), "stored": len(out.stored), "busy": len(out.busy)}
 

@@ -338,15 +338,25 @@ class Store:
             return self._fault(exc)
         return QueryError(line)
 
-    def load_runs(self, where: str | None = None) -> pd.DataFrame:
+    def load_runs(self, where: str | None = None, *,
+                  run_ids: Iterable[str] | None = None) -> pd.DataFrame:
         """The ``runs`` view as a DataFrame sorted by ``run_id``.
 
         Parameters
         ----------
         where
             SQL condition text, e.g. ``"status = 'ok' AND controller = 'asmc'"``.
+        run_ids
+            Only these runs (the one way to select runs by id; each is checked to be a run
+            id, so no text reaches the SQL unescaped). Ids not stored are absent; an empty
+            list selects nothing. Combined with ``where`` by AND.
         """
-        cond = f" WHERE ({where})" if where else ""
+        conds = [f"({where})"] if where else []
+        if run_ids is not None:
+            ids = [check_run_id(r, "run_ids entry") for r in dict.fromkeys(run_ids)]
+            conds.append(f"run_id IN ({', '.join(map(query._sql_str, ids))})" if ids
+                         else "FALSE")
+        cond = f" WHERE {' AND '.join(conds)}" if conds else ""
         return self.query(f"SELECT * FROM runs{cond} ORDER BY run_id")
 
     def stored_status(self, run_ids: Iterable[str]) -> dict[str, str]:

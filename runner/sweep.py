@@ -1,0 +1,422 @@
+"""Sweep planning: the one place where a ``-m`` sweep is expanded, identified, deduplicated
+against the store, recorded in its manifest and summed up (docs/architecture.md, "Sweeps").
+
+Both ``-m`` paths use it: ``nhstab-run -m`` with any Hydra launcher (:mod:`runner.app`) and
+``hydra/sweeper=batched`` (:mod:`hydra_plugins.nhstab_batched_sweeper`). So the job count
+line, the dry run, the one-store rule, the sweep id, the manifest and the closing summary
+(including the wait for runs that another live process is running) are written once.
+
+Expansion (:class:`Expander`) uses Hydra's own override parser, so the sweep syntax and the
+order of jobs are the basic sweeper's; it composes each distinct combination of config-group
+choices (and the sweep's single-valued overrides) once and applies the swept scalar values to
+plain copies of it, checking every distinct value once on the composed, typed config. A job is
+therefore not composed here at all: on the per-job path the launcher composes it (once), on
+the batched path nobody does.
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime as _dt
+import itertools
+import os
+import re
+import secrets
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.core.override_parser.types import Override
+from hydra.errors import HydraException
+from omegaconf import DictConfig, OmegaConf
+
+from nhstab.store import FINAL_STATUSES, STATUSES, Store
+
+from .compose import experiment_from_container
+from .execute import open_store
+from .experiment import experiment_id
+from .schema import ConfigError
+
+__all__ = ["new_sweep_id", "Expander", "Job", "Plan", "plan_sweep",
+           "sweep_summary", "wait_for_busy", "finish_sweep", "SUMMARY_KEYS"]
+
+#: the counts of a sweep's summary: every record status, then the runs it did not run itself
+SUMMARY_KEYS = (*STATUSES, "skipped", "missing")
+
+
+def new_sweep_id() -> str:
+    """A new sweep id: UTC time to the second and 6 random hex digits,
+    ``20261216T093500Z-1a2b3c`` (sortable by start, unique across concurrent sweeps)."""
+    return _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ") + "-" + secrets.token_hex(3)
+
+
+# --------------------------------------------------------------------------------------------
+# Expansion
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Job:
+    """One job of a sweep: its plain experiment and metadata (:mod:`runner.compose`) and its
+    override strings, in the basic sweeper's form ``key=value``."""
+
+    experiment: dict
+    meta: dict
+    overrides: list[str]
+
+
+_INTERP = re.compile(r"\$\{([^${}]+)\}")
+
+
+def _groups(loader, parent: str = "") -> set[str]:
+    out: set[str] = set()
+    for g in loader.list_groups(parent):
+        full = f"{parent}/{g}" if parent else g
+        out.add(full)
+        out |= _groups(loader, full)
+    return out
+
+
+def _interpolated_keys(node: Any, acc: set[str]) -> set[str]:
+    if isinstance(node, dict):
+        for v in node.values():
+            _interpolated_keys(v, acc)
+    elif isinstance(node, list):
+        for v in node:
+            _interpolated_keys(v, acc)
+    elif isinstance(node, str):
+        acc.update(m.strip() for m in _INTERP.findall(node))
+    return acc
+
+
+def set_path(container: dict, key: str, value: Any) -> None:
+    """Set a dotted key in a plain dict, copying each dict on the path first (the rest stays
+    shared between the jobs of one composition: nothing downstream mutates an experiment).
+    Missing levels are created; the experiment's own validation rejects them, naming them."""
+    node = container
+    parts = key.split(".")
+    for p in parts[:-1]:
+        nxt = node.get(p)
+        nxt = dict(nxt) if isinstance(nxt, dict) else {}
+        node[p] = nxt
+        node = nxt
+    node[parts[-1]] = value
+
+
+def depends(key: str, referenced: set[str]) -> bool:
+    """Whether ``key`` is, contains or lies inside one of the ``referenced`` keys."""
+    return any(r == key or r.startswith(key + ".") or key.startswith(r + ".")
+               for r in referenced)
+
+
+@dataclass
+class _Axis:
+    key: str
+    compose: bool          # applied at composition (group choice or single-valued override)
+    strings: list[str]     # override strings key=value
+    values: list[Any]      # typed values (for scalar axes)
+    add: bool = False      # +key / ++key: the key may be new
+
+
+def _plain(cfg: DictConfig) -> dict:
+    keys = [k for k in cfg if k != "hydra"]
+    return OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=True,
+                                  throw_on_missing=True)
+
+
+class Expander:
+    """Expand a sweep's overrides into plain jobs (see the module docstring).
+
+    Parameters
+    ----------
+    loader
+        Hydra's config loader (for the override parser and the list of config groups).
+    compose
+        ``compose(overrides) -> DictConfig``: one composition with the ``hydra`` node.
+    """
+
+    def __init__(self, loader, compose: Callable[[list[str]], DictConfig]):
+        self.loader, self.compose = loader, compose
+        self.compositions = 0
+
+    def _compose(self, overrides: list[str]) -> DictConfig:
+        self.compositions += 1
+        return self.compose(overrides)
+
+    def axes(self, arguments: Sequence[str], params: Sequence[str] = ()) -> list[_Axis]:
+        """One axis per key: ``params`` (``hydra.sweeper.params``) first, then ``arguments``,
+        a later key replacing an earlier one (the basic sweeper's ``split_arguments``)."""
+        parser = OverridesParser.create(config_loader=self.loader)
+        parsed: OrderedDict[str, Override] = OrderedDict()
+        for ov in parser.parse_overrides(list(params) + list(arguments)):
+            parsed[ov.get_key_element()] = ov
+        groups = _groups(self.loader)
+        axes = []
+        for key, ov in parsed.items():
+            is_group = ov.key_or_group in groups or ov.is_hydra_override()
+            if ov.is_sweep_override():
+                if not ov.is_discrete_sweep():
+                    raise HydraException(
+                        f"{key}: a sweep enumerates choice, range and glob sweeps only, not "
+                        f"{ov.value_type.name}")
+                if ov.is_delete():
+                    raise HydraException(f"{key}: a deletion cannot be swept")
+                strings = [f"{key}={v}" for v in ov.sweep_string_iterator()]
+                values = [Override._convert_value(v) for v in ov.sweep_iterator()]
+                axes.append(_Axis(ov.key_or_group, is_group, strings, values,
+                                  ov.is_add() or ov.is_force_add()))
+            else:
+                axes.append(_Axis(key, True, [f"{key}={ov.get_value_element_as_str()}"], [None]))
+        return axes
+
+    def first_overrides(self, arguments: Sequence[str], params: Sequence[str] = ()
+                        ) -> list[str]:
+        """The overrides of the sweep's first job."""
+        return [a.strings[0] for a in self.axes(arguments, params)]
+
+    @staticmethod
+    def _check_values(cfg: DictConfig, axes: list[_Axis]) -> None:
+        """Every distinct value of every swept scalar key, set on the composed (typed,
+        struct) config: unknown keys and wrong types stop the sweep before any job runs, with
+        OmegaConf's own message naming the key and value."""
+        from omegaconf.errors import OmegaConfBaseException
+
+        probe = copy.deepcopy(cfg)
+        for ax in axes:
+            for value, text in zip(ax.values, ax.strings, strict=True):
+                try:
+                    OmegaConf.update(probe, ax.key, value, merge=True, force_add=ax.add)
+                except OmegaConfBaseException as exc:
+                    raise HydraException(f"{text}: {exc}") from None
+
+    def expand(self, arguments: Sequence[str], params: Sequence[str] = ()
+               ) -> tuple[list[Job], DictConfig]:
+        """Every job, in the basic sweeper's order, and the first composed config. When the
+        primary config sets ``hydra.sweeper.params``, they are read from it and expanded
+        too (``params`` given here take their place)."""
+        axes = self.axes(arguments, params)
+        comp = [i for i, a in enumerate(axes) if a.compose]
+        scal = [i for i, a in enumerate(axes) if not a.compose]
+        composed: dict[tuple, tuple] = {}
+        jobs: list[Job] = []
+        first: DictConfig | None = None
+        for combo in itertools.product(*(range(len(a.strings)) for a in axes)):
+            ckey = tuple(combo[i] for i in comp)
+            if ckey not in composed:
+                cfg = self._compose([axes[i].strings[combo[i]] for i in comp])
+                if first is None and not params:
+                    swept = cfg.hydra.sweeper.get("params") or {}
+                    if swept:  # the config's own sweep: expand again with it
+                        return self.expand(arguments, [f"{k}={v}" for k, v in swept.items()])
+                keys = [k for k in cfg if k != "hydra"]
+                raw = OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=False)
+                referenced = _interpolated_keys(raw, set())
+                self._check_values(cfg, [axes[i] for i in scal])
+                slow = any(depends(axes[i].key, referenced) for i in scal)
+                choices = OmegaConf.to_container(cfg.hydra.runtime.choices, resolve=False)
+                composed[ckey] = (cfg, None if slow else _plain(cfg), choices)
+                first = first if first is not None else cfg
+            cfg, plain, choices = composed[ckey]
+            if plain is not None:
+                container = dict(plain)  # copy on write: only the dicts on a swept path
+                for i in scal:
+                    set_path(container, axes[i].key, copy.deepcopy(axes[i].values[combo[i]]))
+            else:  # a swept key is interpolated elsewhere: let OmegaConf resolve per job
+                job = copy.deepcopy(cfg)
+                for i in scal:
+                    OmegaConf.update(job, axes[i].key, axes[i].values[combo[i]], merge=False,
+                                     force_add=True)
+                container = _plain(job)
+            overrides = [axes[i].strings[combo[i]] for i in range(len(axes))]
+            exp, meta = experiment_from_container(container, choices, overrides)
+            jobs.append(Job(exp, meta, overrides))
+        if first is None:  # no overrides at all: one job, the primary config
+            first = self._compose([])
+            swept = first.hydra.sweeper.get("params") or {}
+            if swept and not params:
+                return self.expand(arguments, [f"{k}={v}" for k, v in swept.items()])
+            exp, meta = experiment_from_container(
+                _plain(first), OmegaConf.to_container(first.hydra.runtime.choices), [])
+            jobs = [Job(exp, meta, [])]
+        return jobs, first
+
+
+# --------------------------------------------------------------------------------------------
+# Identify and dedupe
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Plan:
+    """A sweep identified against its store: every job's run id, the distinct runs, those
+    already stored (skipped) and those to run."""
+
+    sweep_id: str
+    store: Store
+    run_ids: list[str]
+    distinct: list[str]
+    skipped: list[str]
+    retried: list[str]
+    todo: list[str]
+    seconds: float = 0.0
+    dry_run: bool = False
+    jobs: list[Job] = field(default_factory=list, repr=False)
+
+    def count_line(self) -> str:
+        """The line a sweep starts with (and all a dry run says besides :meth:`dry_line`)."""
+        dup = len(self.run_ids) - len(self.distinct)
+        return (f"sweep {self.sweep_id}: {len(self.run_ids)} job(s), {len(self.distinct)} "
+                "distinct run(s)" + (f" ({dup} job(s) repeat another's experiment)" if dup else "")
+                + f"; {len(self.skipped)} already stored (skipped), {len(self.todo)} to run"
+                + (f" ({len(self.retried)} failed before, retried)" if self.retried else "")
+                + (f"; store {self.store.root}" if not self.dry_run else "")
+                + f" (planned in {self.seconds:.2f} s)")
+
+    def dry_line(self) -> str:
+        return (f"dry run: nothing was run ({len(self.distinct)} runs in the sweep, "
+                f"{len(self.skipped)} stored, {len(self.todo)} would run)")
+
+    def write_manifest(self, meta: Mapping, state: str = "running"):
+        from .compose import plain_meta
+
+        return self.store.write_sweep_manifest(self.sweep_id, list(self.distinct),
+                                               plain_meta(dict(meta, state=state)))
+
+
+def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: bool = False,
+               t0: float | None = None) -> Plan:
+    """Identify every job, check that they share one store, and dedupe against it.
+
+    Raises
+    ------
+    ConfigError
+        A job whose experiment is structurally bad (naming the job and its overrides), or
+        jobs that write different stores, or a store root that is a file.
+    """
+    t0 = time.perf_counter() if t0 is None else t0
+    ids = []
+    for i, job in enumerate(jobs):
+        try:
+            ids.append(experiment_id(job.experiment))
+        except ConfigError as exc:
+            raise ConfigError(
+                f"{exc} [job {i}: {' '.join(job.overrides) or 'no overrides'}]") from None
+    roots = {os.path.abspath(str(j.meta["store"]["root"])) for j in jobs}
+    if len(roots) > 1:
+        raise ConfigError("store.root differs between the jobs of one sweep ("
+                          + ", ".join(sorted(roots)) + "); a sweep writes one store")
+    store = open_store(jobs[0].meta["store"])
+    distinct = list(dict.fromkeys(ids))
+    rerun = {r for r, j in zip(ids, jobs, strict=True) if j.meta["store"].get("rerun")}
+    before = store.stored_status(distinct)
+    skipped = [r for r in distinct if before.get(r) in FINAL_STATUSES and r not in rerun]
+    retried = [r for r in distinct if before.get(r) == "failed"]
+    gone = set(skipped)
+    return Plan(sweep_id or new_sweep_id(), store, ids, distinct, skipped, retried,
+                [r for r in distinct if r not in gone], time.perf_counter() - t0, dry_run,
+                list(jobs))
+
+
+# --------------------------------------------------------------------------------------------
+# The end of a sweep
+# --------------------------------------------------------------------------------------------
+def _say(msg: str, *, err: bool = False) -> None:
+    import sys
+
+    print(msg, file=sys.stderr if err else sys.stdout, flush=True)
+
+
+def wait_for_busy(store: Store, missing: list[str], timeout: float | None,
+                  prog: str = "nhstab-run") -> None:
+    """Wait (at most ``timeout`` s, ``store.wait_timeout``) while other live processes hold
+    runs of this sweep; on time-out say which runs, whose claims, and what to do (the runs
+    are then missing)."""
+    from nhstab.store.claims import describe_holders
+
+    def started(held):
+        _say(f"waiting for {len(held)} run(s) of this sweep that another process is running "
+             f"({describe_holders(held)})" + (f"; at most {timeout:g} s (store.wait_timeout)"
+                                              if timeout is not None else ""))
+
+    _, held = store.wait_for(missing, timeout=timeout, on_wait=started)
+    if held:
+        hosts = sorted({str(h["host"]) for h in held.values()})
+        _say(f"{prog}: gave up waiting after {timeout:g} s (store.wait_timeout) for "
+             f"{len(held)} run(s) claimed by other processes: {describe_holders(held)}. If "
+             "those jobs are still running, re-run this sweep later to pick their runs up; if "
+             "they are dead (scancel, time limit, preemption), free their claims with "
+             f"`nhstab runs gc --store {store.root} --release-host "
+             f"{hosts[0] if len(hosts) == 1 else 'HOST'}` and re-run", err=True)
+
+
+def sweep_summary(store: Store, sweep_id: str, run_ids: Sequence[str] | None = None,
+                  skipped_before: set[str] | frozenset = frozenset()) -> dict:
+    """Counts of a sweep from the store (:data:`SUMMARY_KEYS`: every status, ``skipped`` =
+    stored before or by another process, ``missing``), the failed runs' ``(run_id,
+    message)`` and the missing run ids. ``run_ids`` defaults to the sweep manifest's."""
+    ids = list(run_ids) if run_ids is not None else store.sweep_run_ids(sweep_id)
+    status = store.stored_status(ids)
+    mine = store.query("SELECT run_id FROM runs WHERE sweep_id = "
+                       + "'" + sweep_id.replace("'", "''") + "'")
+    ran = set(mine["run_id"].astype(str)) if len(mine) else set()
+    counts = dict.fromkeys(SUMMARY_KEYS, 0)
+    failed = []
+    for rid in ids:
+        st = status.get(rid)
+        if st is None:
+            counts["missing"] += 1
+        elif st == "failed":
+            counts["failed"] += 1
+            failed.append(rid)
+        elif rid in ran and rid not in skipped_before:
+            counts[st] += 1
+        else:
+            counts["skipped"] += 1
+    messages = []
+    if failed:
+        df = store.load_runs(run_ids=failed[:50])
+        msg = dict(zip(df["run_id"].astype(str), df["message"], strict=True))
+        messages = [(r, msg.get(r)) for r in failed]
+    return {"counts": counts, "failed": messages,
+            "missing": [r for r in ids if r not in status]}
+
+
+def finish_sweep(store: Store, sweep_id: str, ids: list[str], meta: Mapping | None,
+                 hydra_code: int, wait_timeout: float | None, *,
+                 skipped_before=frozenset(), prog: str = "nhstab-run") -> int:
+    """The end of every sweep: wait for runs other live processes hold, print the summary,
+    rewrite the manifest with the counts, remove temporary leftovers, compact. Returns 1 when
+    a run failed or is missing (or ``hydra_code`` is non-zero), else 0."""
+    from .compose import plain_meta
+
+    status = store.stored_status(ids)  # once: it reads the store
+    missing = [r for r in ids if r not in status]
+    if missing:
+        wait_for_busy(store, missing, wait_timeout, prog)
+    summary = sweep_summary(store, sweep_id, ids, set(skipped_before))
+    c = summary["counts"]
+    _say(f"sweep {sweep_id}: {c['ok']} ok, {c['diverged']} diverged, {c['left_domain']} "
+         f"left_domain, {c['failed']} failed, {c['skipped']} skipped (already stored)"
+         + (f", {c['missing']} missing (not stored: a job crashed or was killed)"
+            if c["missing"] else ""))
+    for rid, msg in summary["failed"]:
+        _say(f"  failed {rid}: {msg}")
+    for rid in summary["missing"][:20]:
+        _say(f"  missing {rid}")
+    meta = dict(meta or {}, state="finished", counts=c, hydra_exit_code=hydra_code)
+    path = store.write_sweep_manifest(sweep_id, list(ids), plain_meta(meta))
+    _say(f"sweep manifest: {path}")
+    try:
+        removed = store.remove_leftovers()
+    except OSError as exc:
+        removed = 0
+        _say(f"{prog}: warning: could not remove temporary leftovers ({exc}); run "
+             "`nhstab runs gc` later", err=True)
+    if removed:
+        _say(f"removed {removed} temporary entr{'y' if removed == 1 else 'ies'} left by killed "
+             "writers")
+    try:
+        store.compact()
+    except Exception as exc:  # noqa: BLE001 - compaction is an optimization, runs are stored
+        _say(f"{prog}: warning: compaction failed ({type(exc).__name__}: {exc}); run "
+             "`nhstab compact` later", err=True)
+    return 1 if (c["failed"] or c["missing"] or hydra_code) else 0

@@ -1,0 +1,79 @@
+"""runner.sweep: the one sweep planner of both -m paths (issue 12), and Store.load_runs(run_ids=)
+as the one way to select runs by id."""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+
+import pytest
+from runner_util import PLAIN_BS
+
+from nhstab.store import Store
+from runner.app import run_cli
+from runner.execute import open_store
+from runner.schema import ConfigError
+from runner.sweep import SUMMARY_KEYS, Job, new_sweep_id, plan_sweep
+
+
+def _job(root, **changes) -> Job:
+    return Job(dict(PLAIN_BS, **changes), {"store": {"root": str(root), "rerun": False}}, [])
+
+
+def test_one_sweep_id_format():
+    a, b = new_sweep_id(), new_sweep_id()
+    assert re.fullmatch(r"\d{8}T\d{6}Z-[0-9a-f]{6}", a) and a != b
+
+
+def test_plan_dedupes_names_the_bad_job_and_refuses_two_stores(tmp_path):
+    plan = plan_sweep([_job(tmp_path), _job(tmp_path), _job(tmp_path, fidelity="chained")],
+                      "s1")
+    assert len(plan.run_ids) == 3 and len(plan.distinct) == 2 and plan.todo == plan.distinct
+    assert "3 job(s), 2 distinct run(s) (1 job(s) repeat another's experiment)" in \
+        plan.count_line()
+    with pytest.raises(ConfigError, match=r"fidelity = 'nope'.*\[job 1: no overrides\]"):
+        plan_sweep([_job(tmp_path), _job(tmp_path, fidelity="nope")])
+    with pytest.raises(ConfigError, match="store.root differs between the jobs of one sweep"):
+        plan_sweep([_job(tmp_path / "a"), _job(tmp_path / "b")])
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ConfigError, match="store.root=.*file: is an existing file"):
+        open_store({"root": str(tmp_path / "file")})
+
+
+def test_load_runs_by_id_selects_escapes_and_refuses_non_ids(tmp_path):
+    store = Store(tmp_path)
+    store.write_segment([{"run_id": f"r{i}", "status": "ok"} for i in range(4)])
+    assert list(store.load_runs(run_ids=["r2", "r0", "r2", "zz"]).run_id) == ["r0", "r2"]
+    assert len(store.load_runs(run_ids=[])) == 0
+    assert list(store.load_runs("run_id <> 'r1'", run_ids=["r1", "r3"]).run_id) == ["r3"]
+    with pytest.raises(ValueError, match="is not a valid run id"):
+        store.load_runs(run_ids=["x' OR '1'='1"])
+
+
+def test_summary_counts_every_status():
+    assert SUMMARY_KEYS == ("ok", "diverged", "left_domain", "failed", "skipped", "missing")
+
+
+def test_batched_sweep_waits_for_runs_another_process_holds(tmp_path, capsys):
+    """The batched path ends like the per-job one: it waits (store.wait_timeout) for the
+    runs another live process holds, then says what to do (issue 11)."""
+    def args(root):
+        return ["-m", "hydra/sweeper=batched", "case=bs_ppr_1", "fidelity=thesis,chained",
+                "sim.horizon=0.1", f"store.root={root}", f"hydra.sweep.dir={tmp_path / 'm'}",
+                "store.wait_timeout=0.5"]
+    assert run_cli(["--dry-run", *args(tmp_path / "first")]) == 0
+    assert run_cli(args(tmp_path / "first")) == 0
+    ids = sorted(Store(tmp_path / "first").query("SELECT run_id FROM runs")["run_id"])
+    store = Store(tmp_path / "res")
+    (store.root / "claims").mkdir(parents=True)
+    (store.root / "claims" / f"{ids[0]}.claim").write_text(json.dumps(
+        {"host": "other-node", "pid": 4242, "time": time.time(), "token": "theirs"}))
+    capsys.readouterr()
+    assert run_cli(args(store.root)) == 1
+    out, err = capsys.readouterr()
+    assert "waiting for 1 run(s) of this sweep that another process is running" in out
+    assert "gave up waiting after 0.5 s (store.wait_timeout) for 1 run(s)" in err
+    assert "1 ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped (already stored), 1 missing" \
+        in out
+    assert store.stored_status(ids) == {ids[1]: "ok"}
