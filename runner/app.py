@@ -38,6 +38,7 @@ from omegaconf import DictConfig
 
 from nhstab.store import FINAL_STATUSES, Store
 
+from . import _hydra as _hydra_private
 from .compose import (
     COMPOSE_ERRORS,
     CONFIG_NAME,
@@ -69,10 +70,6 @@ __all__ = ["main", "hydra_app", "run_job"]
 log = logging.getLogger("nhstab")
 #: the logger of the one line each job of a sweep logs (see :class:`ConsoleHandler`)
 JOB_LOGGER = "nhstab.job"
-#: Hydra's launchers log "#N : overrides" for each job
-_LAUNCHER_LOGGERS = ("hydra._internal.core_plugins.basic_launcher",
-                     "hydra_plugins.hydra_joblib_launcher._core",
-                     "hydra_plugins.hydra_submitit_launcher.submitit_launcher")
 register()
 
 PROG = "nhstab-run"
@@ -238,15 +235,13 @@ def run_cli(argv: list[str]) -> int:
 
 
 def _run_cli(argv: list[str]) -> int:
-    from hydra._internal.utils import get_args_parser
-
     if "--version" in argv:  # ours (nhstab, source hash, Hydra) instead of Hydra's own
         print(version_text(PROG))
         return 0
     dry_run = "--dry-run" in argv
     argv = [a for a in argv if a != "--dry-run"]
     try:
-        args = get_args_parser().parse_args(argv)
+        args = _hydra_private.args_parser().parse_args(argv)
     except SystemExit as exc:  # argparse already printed the usage error
         return 2 if exc.code else 0
     if args.help:
@@ -359,39 +354,18 @@ def _hydra_run(argv: list[str], overrides: list[str], config_name: str,
 
     ``@hydra.main`` composes it twice (once only to read ``hydra.mode``) and reports a bad
     config itself with exit code 1; here Hydra's exceptions reach us, so a bad config is one
-    line and exit code 2. The setup mirrors ``hydra._internal.utils._run_hydra`` of the pinned
-    hydra-core (1.3); a run that sets ``hydra.mode`` takes ``@hydra.main``'s own path.
+    line and exit code 2 (:func:`runner._hydra.run_once`, Hydra's private API); a run that
+    sets ``hydra.mode`` takes ``@hydra.main``'s own path.
     """
     if _has_key(overrides, "hydra.mode") is not None:
         return _hydra(argv)
-    from hydra._internal.hydra import Hydra
-    from hydra._internal.utils import (
-        create_automatic_config_search_path,
-        detect_calling_file_or_module_from_task_function,
-        detect_task_name,
-    )
-    from hydra.core.global_hydra import GlobalHydra
-
-    task = hydra_app.__wrapped__
-    calling_file, calling_module = detect_calling_file_or_module_from_task_function(task)
-    search_path = create_automatic_config_search_path(calling_file, calling_module, "conf")
-    if config_dir is not None:
-        from hydra.core.config_search_path import SearchPathQuery
-
-        if not os.path.isdir(config_dir):
-            return _bad_input(f"--config-dir {config_dir}: no such directory "
-                              f"({os.path.abspath(config_dir)})")
-
-        search_path.prepend(provider="command-line", path=f"file://{os.path.abspath(config_dir)}",
-                            anchor=SearchPathQuery(provider="schema"))
+    if config_dir is not None and not os.path.isdir(config_dir):
+        return _bad_input(f"--config-dir {config_dir}: no such directory "
+                          f"({os.path.abspath(config_dir)})")
     saved = sys.argv
     sys.argv = [PROG, *argv]
     try:
-        app = Hydra.create_main_hydra2(task_name=detect_task_name(calling_file, calling_module),
-                                       config_search_path=search_path)
-        ret = app.run(config_name=config_name, task_function=task,
-                      overrides=[*overrides, "hydra.mode=RUN"])
-        _ = ret.return_value  # re-raises what the task raised (it never should)
+        _hydra_private.run_once(hydra_app.__wrapped__, config_name, overrides, config_dir)
     except COMPOSE_ERRORS + (ValueError,) as exc:
         return _bad_input(describe_error(exc))
     except OSError as exc:  # e.g. Hydra cannot create the run's output directory
@@ -399,7 +373,6 @@ def _hydra_run(argv: list[str], overrides: list[str], config_name: str,
         return 1
     finally:
         sys.argv = saved
-        GlobalHydra.instance().clear()
     return 0
 
 
@@ -445,7 +418,8 @@ def _check_launcher(first: DictConfig) -> str | None:
 def _per_job_sweeper(first: DictConfig) -> bool:
     """Whether the sweeper launches one Hydra job per run (then nhstab-run plans the sweep);
     the batched sweeper plans it itself, with the same planner."""
-    return str(first.hydra.sweeper.get("_target_", "")).endswith("BasicSweeper")
+    return str(first.hydra.sweeper.get("_target_", "")).endswith(("BasicSweeper",
+                                                                  "PerJobSweeper"))
 
 
 def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: bool) -> int:
@@ -585,7 +559,8 @@ class ConsoleHandler(logging.StreamHandler):
 
     def filter(self, record: logging.LogRecord) -> bool:
         per_job = record.name == JOB_LOGGER or (
-            record.name in _LAUNCHER_LOGGERS and record.getMessage().lstrip().startswith("#"))
+            record.name in _hydra_private.LAUNCHER_LOGGERS
+            and record.getMessage().lstrip().startswith("#"))
         if (per_job and record.levelno <= logging.INFO
                 and not logging.getLogger(JOB_LOGGER).isEnabledFor(logging.DEBUG)):
             return False

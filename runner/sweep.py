@@ -35,6 +35,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from nhstab.store import FINAL_STATUSES, STATUSES, Store
 
+from ._hydra import convert_value
 from .compose import experiment_from_container
 from .execute import open_store
 from .experiment import experiment_id
@@ -133,10 +134,11 @@ class Expander:
     loader
         Hydra's config loader (for the override parser and the list of config groups).
     compose
-        ``compose(overrides) -> DictConfig``: one composition with the ``hydra`` node.
+        ``compose(overrides) -> DictConfig``: one composition with the ``hydra`` node (None
+        when only :meth:`job_overrides` is needed).
     """
 
-    def __init__(self, loader, compose: Callable[[list[str]], DictConfig]):
+    def __init__(self, loader, compose: Callable[[list[str]], DictConfig] | None):
         self.loader, self.compose = loader, compose
         self.compositions = 0
 
@@ -163,12 +165,18 @@ class Expander:
                 if ov.is_delete():
                     raise HydraException(f"{key}: a deletion cannot be swept")
                 strings = [f"{key}={v}" for v in ov.sweep_string_iterator()]
-                values = [Override._convert_value(v) for v in ov.sweep_iterator()]
+                values = [convert_value(v) for v in ov.sweep_iterator()]
                 axes.append(_Axis(ov.key_or_group, is_group, strings, values,
                                   ov.is_add() or ov.is_force_add()))
             else:
                 axes.append(_Axis(key, True, [f"{key}={ov.get_value_element_as_str()}"], [None]))
         return axes
+
+    def job_overrides(self, arguments: Sequence[str], params: Sequence[str] = ()
+                      ) -> list[list[str]]:
+        """Every job's overrides, in the basic sweeper's order, without composing."""
+        return [list(c) for c in itertools.product(*(a.strings
+                                                     for a in self.axes(arguments, params)))]
 
     def first_overrides(self, arguments: Sequence[str], params: Sequence[str] = ()
                         ) -> list[str]:

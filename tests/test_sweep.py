@@ -77,3 +77,28 @@ def test_batched_sweep_waits_for_runs_another_process_holds(tmp_path, capsys):
     assert "1 ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped (already stored), 1 missing" \
         in out
     assert store.stored_status(ids) == {ids[1]: "ok"}
+
+
+def test_a_per_job_sweep_composes_each_job_once(tmp_path, monkeypatch, capsys):
+    """nhstab-run plans the sweep without composing every job and the per_job sweeper does not
+    re-validate, so only the launcher composes a job (issue 12: it was three times)."""
+    from hydra._internal.config_loader_impl import ConfigLoaderImpl
+
+    calls = []
+    real = ConfigLoaderImpl.load_configuration
+
+    def counted(self, *args, **kwargs):
+        calls.append(kwargs.get("overrides"))
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(ConfigLoaderImpl, "load_configuration", counted)
+    sweep = ["-m", "case=bs_ppr_2", "controller.k1=1,2,3,4,5,6", "sim.horizon=0.05",
+             f"store.root={tmp_path / 'res'}", f"hydra.sweep.dir={tmp_path / 'm'}"]
+    assert run_cli(sweep) == 0
+    assert "6 ok, 0 diverged" in capsys.readouterr().out
+    # 6 jobs; besides them: the first job and one composition while planning, and Hydra's own
+    # two of the primary config (its run mode, the sweep's config)
+    assert len(calls) <= 6 + 4, calls
+    calls.clear()  # Hydra's basic sweeper composes each job once more, to validate it
+    assert run_cli([*sweep, "hydra/sweeper=basic", "store.rerun=true"]) == 0
+    assert len(calls) >= 2 * 6 + 2, calls

@@ -1,0 +1,70 @@
+"""runner/_hydra.py holds every use of Hydra's private API: each is checked against the
+installed Hydra, and a Hydra release the module was not reviewed for fails here, loudly."""
+
+from __future__ import annotations
+
+import inspect
+
+import hydra
+
+from runner import _hydra
+
+
+def _version(text: str) -> tuple[int, ...]:
+    return tuple(int(p) for p in text.split(".")[:3] if p.isdigit())
+
+
+def test_installed_hydra_is_one_the_private_module_was_reviewed_for():
+    lo, hi = _hydra.TESTED
+    assert lo <= _version(hydra.__version__) <= hi, (
+        f"hydra-core {hydra.__version__} is outside {lo}..{hi}, the releases runner/_hydra.py "
+        "was reviewed against: compare its functions with this Hydra's private API "
+        "(hydra._internal.utils._run_hydra, get_args_parser, Override._convert_value, the "
+        "launcher logger names), then widen runner._hydra.TESTED and pyproject.toml's range")
+
+
+def test_the_private_names_exist_with_the_signatures_used():
+    from hydra._internal.hydra import Hydra
+    from hydra._internal.utils import (
+        _run_hydra,
+        create_automatic_config_search_path,
+        detect_calling_file_or_module_from_task_function,
+        detect_task_name,
+    )
+    from hydra.core.override_parser.types import Override
+
+    def params(fn):
+        return list(inspect.signature(fn).parameters)
+
+    assert params(create_automatic_config_search_path)[:3] == [
+        "calling_file", "calling_module", "config_path"]
+    assert params(detect_calling_file_or_module_from_task_function) == ["task_function"]
+    assert params(detect_task_name) == ["calling_file", "calling_module"]
+    assert {"task_name", "config_search_path"} <= set(params(Hydra.create_main_hydra2))
+    assert {"config_name", "task_function", "overrides"} <= set(params(Hydra.run))
+    # run_once mirrors these steps of _run_hydra (and _run_app: hydra.run for RUN mode)
+    src = inspect.getsource(_run_hydra)
+    for step in ("detect_calling_file_or_module_from_task_function(", "detect_task_name(",
+                 "create_automatic_config_search_path(", "create_main_hydra2(",
+                 'provider="command-line"', "hydra.get_mode(", "_run_app("):
+        assert step in src, f"hydra._internal.utils._run_hydra no longer does {step}"
+    from hydra._internal.utils import _run_app
+
+    assert "hydra.run(" in inspect.getsource(_run_app)
+    assert params(Override._convert_value) == ["value"]
+    args = _hydra.args_parser().parse_args(["-m", "--config-dir", "d", "--config-name", "c",
+                                            "a=1"])
+    assert (args.multirun, args.config_dir, args.config_name, args.overrides) == (
+        True, "d", "c", ["a=1"])
+    for flag in ("help", "hydra_help", "info", "cfg", "shell_completion",
+                 "experimental_rerun", "config_path"):  # what runner.app reads
+        assert hasattr(args, flag), flag
+
+def test_quoted_values_are_unquoted_and_logger_names_are_hydras():
+    import importlib
+
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    (ov,) = OverridesParser.create().parse_overrides(["a='x,y',3"])
+    assert [_hydra.convert_value(v) for v in ov.sweep_iterator()] == ["x,y", 3]
+    importlib.import_module(_hydra.LAUNCHER_LOGGERS[0])  # the basic launcher's module
