@@ -25,6 +25,7 @@ import datetime as _dt
 import functools
 import hashlib
 import json
+import math
 import os
 import platform
 import signal
@@ -37,10 +38,9 @@ from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 import nhstab
 from nhstab.store import FINAL_STATUSES, Store, run_id
@@ -48,10 +48,14 @@ from nhstab.store import FINAL_STATUSES, Store, run_id
 from .experiment import Prepared, config_columns, normalize_experiment, prepare
 from .schema import ConfigError
 
+if TYPE_CHECKING:
+    import pandas as pd
+
 __all__ = [
     "RunOutput", "StoreOutcome", "run_experiments", "run_and_store", "provenance",
     "metadata_columns", "check_store_root", "open_store", "Interrupted", "EXIT_INTERRUPTED",
     "report_interrupt", "deferred_interrupts", "interruptible", "check_interrupt",
+    "memory_budget", "DEFAULT_MEMORY_BUDGET_MB",
 ]
 
 #: exit code of a command stopped by Ctrl-C (128 + SIGINT, as a shell reports it)
@@ -333,15 +337,14 @@ def _ok_records(batch: list[Prepared], result: nhstab.SimulationResult) -> list[
     return out
 
 
-def _frames(batch: list[Prepared], result: nhstab.SimulationResult) -> pd.DataFrame | None:
+def _chunk(batch: list[Prepared], result: nhstab.SimulationResult):
+    """The batch's trajectories as one Arrow chunk with its run boundaries (None: metrics
+    only): :func:`nhstab.trajectories.run_chunk`."""
     if not batch[0].sim_kwargs["store_trajectory"]:
         return None
-    frames = []
-    for b, p in enumerate(batch):
-        df = result.to_frame(b)
-        df.insert(0, "run_id", p.run_id)
-        frames.append(df)
-    return pd.concat(frames, ignore_index=True)
+    from nhstab.trajectories import run_chunk
+
+    return run_chunk(result, [p.run_id for p in batch])
 
 
 def _simulate(batch: list[Prepared]) -> nhstab.SimulationResult:
@@ -360,27 +363,36 @@ def _timed(records: list[dict], t0: float, t1: float, n: int) -> list[dict]:
     return records
 
 
-def _run_batch(batch: list[Prepared]) -> tuple[list[dict], list[pd.DataFrame]]:
-    """Simulate one compatible batch; on an exception retry run by run, so that only the run
-    that raises is recorded failed."""
+def _run_parts(batch: list[Prepared]) -> Iterator[tuple[list[dict], Any]]:
+    """Simulate one compatible batch; yield ``(records, trajectory chunk or None)`` as each
+    part is done. Normally the batch is one part. When the batch raises, it is retried in
+    parts, each yielded (and written by the caller) as soon as it is done, so nothing holds
+    every run's rows: after a MemoryError in halves, after any other exception run by run, so
+    that only the run that raises is recorded failed."""
     t0 = time.time()
     try:
         result = _simulate(batch)
     except Exception as exc:  # noqa: BLE001 - isolate the failing run(s) below
         if len(batch) == 1:
             p = batch[0]
-            rec = _failed_record(p.run_id, p.experiment, exc, _tb.format_exc(), p.ic)
-            return _timed([rec], t0, time.time(), 1), []
-        recs, frames = [], []
-        for p in batch:
-            r, f = _run_batch([p])
-            recs += r
-            frames += f
-        return recs, frames
+            yield _timed([_failed_record(p.run_id, p.experiment, exc, _tb.format_exc(), p.ic)],
+                         t0, time.time(), 1), None
+            return
+        if isinstance(exc, MemoryError):
+            half = (len(batch) + 1) // 2
+            _say(f"a batch of {len(batch)} runs ran out of memory: running it in batches of "
+                 f"{half} (hydra.sweeper.memory_budget_mb sets the batch memory)")
+            parts = [batch[:half], batch[half:]]
+        else:
+            parts = [[p] for p in batch]
+        for part in parts:
+            yield from _run_parts(part)
+        return
     t1 = time.time()
-    frame = _frames(batch, result)
-    return _timed(_ok_records(batch, result), t0, t1, len(batch)), (
-        [frame] if frame is not None else [])
+    records = _timed(_ok_records(batch, result), t0, t1, len(batch))
+    chunk = _chunk(batch, result)
+    del result  # the chunk holds the rows now: the kernel's array can go before the write
+    yield records, chunk
 
 
 def _say(line: str) -> None:
@@ -420,8 +432,45 @@ def _prepare_all(experiments: Sequence[Any]) -> list[Prepared | dict]:
     return out
 
 
-def _groups(items: list[Prepared | dict], max_batch: int) -> list[list[int]]:
-    """Indices of failed records (one group), then of compatible batches of <= max_batch."""
+#: default memory budget of one batch's trajectories (MiB; at most 1/8 of the machine's RAM)
+DEFAULT_MEMORY_BUDGET_MB = 512.0
+
+
+def memory_budget(mb: float | None = None) -> int:
+    """The memory budget in bytes: ``mb`` MiB, or the default (:data:`DEFAULT_MEMORY_BUDGET_MB`,
+    at most an eighth of the physical memory)."""
+    if mb is not None:
+        if not (isinstance(mb, int | float) and math.isfinite(mb) and mb > 0):
+            raise ConfigError(f"hydra.sweeper.memory_budget_mb = {mb!r}: expected a number of "
+                              "MiB > 0 (or null for the default)")
+        return int(mb * 2**20)
+    budget = int(DEFAULT_MEMORY_BUDGET_MB * 2**20)
+    try:
+        ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return budget
+    return min(budget, ram // 8)
+
+
+def _batch_runs(p: Prepared, budget: int) -> tuple[int, int]:
+    """(runs per batch within ``budget``, bytes per run) for batches like ``p``."""
+    if not p.sim_kwargs["store_trajectory"]:
+        return 2**62, 0
+    from nhstab.trajectories import output_shape, trajectory_bytes
+
+    kw = p.sim_kwargs
+    rows, channels = output_shape(p.model, p.controller, horizon=kw["horizon"], dt=kw["dt"],
+                                  output_dt=kw["output_dt"])
+    per_run = trajectory_bytes(1, rows, channels)
+    return max(1, budget // per_run), per_run
+
+
+def _groups(items: list[Prepared | dict], max_batch: int,
+            budget: int | None = None) -> list[list[int]]:
+    """Indices of failed records (one group), then of compatible batches of at most
+    ``max_batch`` runs whose trajectories fit in ``budget`` bytes (:func:`memory_budget`);
+    a batch that had to be split for memory is said on stderr."""
+    budget = memory_budget() if budget is None else budget
     failed = [i for i, it in enumerate(items) if isinstance(it, dict)]
     by_key: dict[tuple, list[int]] = {}
     for i, it in enumerate(items):
@@ -429,7 +478,15 @@ def _groups(items: list[Prepared | dict], max_batch: int) -> list[list[int]]:
             by_key.setdefault(it.batch_key, []).append(i)
     out = [failed] if failed else []
     for idx in by_key.values():
-        out += [idx[lo:lo + max_batch] for lo in range(0, len(idx), max_batch)]
+        fit, per_run = _batch_runs(items[idx[0]], budget)
+        size = min(max_batch, fit)
+        if size < min(max_batch, len(idx)):
+            n = -(-len(idx) // size)
+            _say(f"{len(idx)} runs need {len(idx) * per_run / 2**20:.0f} MiB of trajectories "
+                 f"in batches of {min(max_batch, len(idx))}: run as {n} batch(es) of <= {size} "
+                 f"runs to stay within the memory budget of {budget / 2**20:.0f} MiB "
+                 "(hydra.sweeper.memory_budget_mb)")
+        out += [idx[lo:lo + size] for lo in range(0, len(idx), size)]
     return out
 
 
@@ -443,7 +500,8 @@ def _finish(records: list[dict], metas: list, sweep_id: str | None) -> list[dict
 
 
 def run_experiments(experiments: Sequence[Any], metas: Sequence[Mapping | None] | None = None,
-                    *, sweep_id: str | None = None, max_batch: int = 4096) -> RunOutput:
+                    *, sweep_id: str | None = None, max_batch: int = 4096,
+                    memory_budget_mb: float | None = None) -> RunOutput:
     """Run experiments (plain dicts) in compatible batches; never raises for a bad one.
 
     Parameters
@@ -458,6 +516,9 @@ def run_experiments(experiments: Sequence[Any], metas: Sequence[Mapping | None] 
         Written to every record's ``sweep_id`` column.
     max_batch
         Largest number of runs simulated in one call of :func:`nhstab.simulate`.
+    memory_budget_mb
+        Most MiB a batch's trajectories may take (:func:`memory_budget`; default 512, at most
+        an eighth of the RAM): larger batches are split, and the split is said on stderr.
 
     Returns
     -------
@@ -470,15 +531,21 @@ def run_experiments(experiments: Sequence[Any], metas: Sequence[Mapping | None] 
         raise ValueError(f"metas: {len(metas)} entries for {len(experiments)} experiments")
     items = _prepare_all(experiments)
     records: list[dict | None] = [it if isinstance(it, dict) else None for it in items]
-    frames: list[pd.DataFrame] = []
-    for idx in _groups(items, max_batch):
+    tables = []
+    for idx in _groups(items, max_batch, memory_budget(memory_budget_mb)):
         if isinstance(items[idx[0]], dict):
             continue
-        recs, fr = _run_batch([items[i] for i in idx])
-        for i, rec in zip(idx, recs, strict=True):
-            records[i] = rec
-        frames += fr
-    traj = pd.concat(frames, ignore_index=True) if frames else None
+        slots = iter(idx)  # parts come in batch order, each run's record in its slot
+        for recs, chunk in _run_parts([items[i] for i in idx]):
+            for rec in recs:
+                records[next(slots)] = rec
+            if chunk is not None:
+                tables.append(chunk.table)
+    traj = None
+    if tables:
+        import pyarrow as pa
+
+        traj = pa.concat_tables(tables, promote_options="permissive").to_pandas()
     return RunOutput(_finish(records, metas, sweep_id), traj)
 
 
@@ -500,14 +567,15 @@ class StoreOutcome:
 
 def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
                   metas: Sequence[Mapping | None] | None = None, *, sweep_id: str | None = None,
-                  rerun: bool = False, max_batch: int = 4096) -> StoreOutcome:
+                  rerun: bool = False, max_batch: int = 4096,
+                  memory_budget_mb: float | None = None) -> StoreOutcome:
     """Run the experiments not yet stored and write them to ``store`` (exactly once).
 
     Parameters
     ----------
     store
         A :class:`nhstab.store.Store` or its root directory.
-    experiments, metas, sweep_id, max_batch
+    experiments, metas, sweep_id, max_batch, memory_budget_mb
         As :func:`run_experiments`. Experiments with equal run ids run once.
     rerun
         Run even the runs already stored with a final status (``store.rerun=true``).
@@ -521,12 +589,14 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
     Notes
     -----
     Runs already stored as ``failed`` are retried. Each batch's segment is written while its
-    runs are claimed, so a concurrent sweep over the same runs skips them (``busy``) or finds
-    them stored; a process killed midway leaves no partial segment and a stale claim that the
-    next sweep takes over.
+    runs are claimed (a batch retried in parts writes a segment per part, as each is done),
+    so a concurrent sweep over the same runs skips them (``busy``) or finds them stored; a
+    process killed midway leaves no partial segment and a stale claim that the next sweep
+    takes over.
     """
     if not isinstance(store, Store):
         store = Store(store)
+    budget = memory_budget(memory_budget_mb)
     metas = list(metas) if metas is not None else [None] * len(experiments)
     if len(metas) != len(experiments):
         raise ValueError(f"metas: {len(metas)} entries for {len(experiments)} experiments")
@@ -538,29 +608,30 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
     try:
         with interruptible():
             _claim_run_store(store, experiments, metas, ids, first, outcome, sweep_id, rerun,
-                             max_batch)
+                             max_batch, budget)
     except KeyboardInterrupt:
         raise Interrupted(store, list(first)) from None
     return outcome
 
 
 def _claim_run_store(store: Store, experiments, metas, ids, first, outcome: StoreOutcome,
-                     sweep_id, rerun: bool, max_batch: int) -> None:
+                     sweep_id, rerun: bool, max_batch: int, budget: int) -> None:
     with store.claim(list(first), skip_stored=not rerun) as mine:
         outcome.stored = dict(mine.stored)
         outcome.busy = list(mine.busy)
         todo = [first[rid] for rid in mine]
         items = _prepare_all([experiments[i] for i in todo])
-        for idx in _groups(items, max_batch):
+        meta_of = {ids[i]: metas[i] for i in todo}
+        for idx in _groups(items, max_batch, budget):
             if isinstance(items[idx[0]], dict):
-                recs, traj = [items[i] for i in idx], None
+                parts = iter([([items[i] for i in idx], None)])
             else:
-                recs, frames = _run_batch([items[i] for i in idx])
-                traj = pd.concat(frames, ignore_index=True) if frames else None
-            recs = _finish(recs, [metas[todo[i]] for i in idx], sweep_id)
-            unstorable = store.write_salvaging(recs, traj, sweep_id=sweep_id)
-            mine.release([r["run_id"] for r in recs])
-            for rec in recs:
-                outcome.ran[rec["run_id"]] = ("failed" if rec["run_id"] in unstorable
-                                              else rec["status"])
-            outcome.records += recs
+                parts = _run_parts([items[i] for i in idx])
+            for recs, chunk in parts:  # each part written as soon as it is done
+                recs = _finish(recs, [meta_of.get(r["run_id"]) for r in recs], sweep_id)
+                unstorable = store.write_salvaging(recs, chunk, sweep_id=sweep_id)
+                mine.release([r["run_id"] for r in recs])
+                for rec in recs:
+                    outcome.ran[rec["run_id"]] = ("failed" if rec["run_id"] in unstorable
+                                                  else rec["status"])
+                outcome.records += recs

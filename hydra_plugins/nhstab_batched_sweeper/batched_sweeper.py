@@ -60,6 +60,9 @@ class BatchedSweeperConf:
     _target_: str = "hydra_plugins.nhstab_batched_sweeper.batched_sweeper.BatchedSweeper"
     #: most runs in one simulate call and one store segment
     max_batch_size: int = 2000
+    #: most MiB one batch's trajectories may take (null: 512, at most 1/8 of the RAM); a
+    #: larger batch is split, and the log says so
+    memory_budget_mb: Optional[float] = None  # noqa: UP045
     #: local | submitit
     executor: str = "local"
     #: local worker processes (1 = run the batches in this process, using every core)
@@ -75,7 +78,8 @@ class BatchedSweeper(Sweeper):
     """See the module docstring."""
 
     def __init__(self, max_batch_size: int = 2000, executor: str = "local", workers: int = 1,
-                 submitit: Any = None, params: dict[str, str] | None = None) -> None:
+                 submitit: Any = None, params: dict[str, str] | None = None,
+                 memory_budget_mb: float | None = None) -> None:
         super().__init__()
         if executor not in EXECUTORS:
             raise HydraException(
@@ -86,6 +90,14 @@ class BatchedSweeper(Sweeper):
         if int(workers) < 1:
             raise HydraException(f"hydra.sweeper.workers = {workers!r}: expected >= 1")
         self.max_batch_size = int(max_batch_size)
+        from runner.execute import memory_budget
+        from runner.schema import ConfigError
+
+        try:
+            memory_budget(memory_budget_mb)
+        except ConfigError as exc:
+            raise HydraException(str(exc)) from None
+        self.memory_budget_mb = memory_budget_mb
         self.executor = executor
         self.workers = int(workers)
         self.submitit = submitit
@@ -169,7 +181,7 @@ class BatchedSweeper(Sweeper):
             else:
                 for exps, metas in work:
                     run_chunk(str(store.root), exps, metas, sweep_id, rerun,
-                              self.max_batch_size)
+                              self.max_batch_size, self.memory_budget_mb)
                     bar.update(len(exps))
         finally:
             bar.close()
@@ -184,7 +196,8 @@ class BatchedSweeper(Sweeper):
         with ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
                                  initializer=_worker_init, initargs=(threads,)) as pool:
             futs = {pool.submit(_worker_chunk, str(store.root), exps, metas, sweep_id, rerun,
-                                self.max_batch_size): len(exps) for exps, metas in work}
+                                self.max_batch_size, self.memory_budget_mb): len(exps)
+                    for exps, metas in work}
             try:
                 with interruptible():  # this process only waits
                     for fut in as_completed(futs):
@@ -217,7 +230,7 @@ class BatchedSweeper(Sweeper):
             params["slurm_additional_parameters"] = extra
         ex.update_parameters(**params)
         jobs = [ex.submit(run_chunk, str(store.root), exps, metas, sweep_id, rerun,
-                          self.max_batch_size) for exps, metas in work]
+                          self.max_batch_size, self.memory_budget_mb) for exps, metas in work]
         for job, (exps, _) in zip(jobs, work, strict=True):
             try:
                 job.result()
@@ -252,7 +265,7 @@ def _worker_chunk(*args) -> dict:
 
 
 def run_chunk(store_root: str, experiments: list[dict], metas: list[dict], sweep_id: str,
-              rerun: bool, max_batch: int) -> dict:
+              rerun: bool, max_batch: int, memory_budget_mb: float | None = None) -> dict:
     """Run one chunk of a batched sweep into the store (in this process, a local worker or a
     submitit job): the runner's own execution path, so ids, dedupe, claims and failure
     isolation are exactly the per-job path's."""
@@ -260,7 +273,7 @@ def run_chunk(store_root: str, experiments: list[dict], metas: list[dict], sweep
 
     settings = dict(metas[0]["store"], root=store_root) if metas else {"root": store_root}
     out = run_and_store(open_store(settings), experiments, metas, sweep_id=sweep_id,
-                        rerun=rerun, max_batch=max_batch)
+                        rerun=rerun, max_batch=max_batch, memory_budget_mb=memory_budget_mb)
     return {"ran": len(out.ran), "stored": len(out.stored), "busy": len(out.busy)}
 
 

@@ -18,13 +18,14 @@ from .segments import (
     RESERVED_COLUMNS,
     STATUSES,
     STORE_COLUMNS,
+    RunChunk,
     SegmentWriter,
 )
 from .store import Store
 
 __all__ = [
-    "Store", "SegmentWriter", "Claimed", "Problem", "PROBLEM_KINDS", "QueryError", "StoreFault",
-    "fault_message",
+    "Store", "SegmentWriter", "RunChunk", "Claimed", "Problem", "PROBLEM_KINDS", "QueryError",
+    "StoreFault", "fault_message",
     "run_id", "experiment_hash", "canonical_json", "EXPERIMENT_KEYS",
     "STATUSES", "FINAL_STATUSES", "STORE_COLUMNS", "RESERVED_COLUMNS",
     "to_json", "to_csv", "to_records",

@@ -15,6 +15,7 @@ import os
 import re
 import shutil
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +28,7 @@ from . import _fs
 
 __all__ = [
     "STATUSES", "FINAL_STATUSES", "STORE_COLUMNS", "RESERVED_COLUMNS", "SegmentWriter",
-    "MANIFEST", "RECORDS", "TRAJECTORIES", "check_run_id", "read_manifest", "INT_MIN",
+    "MANIFEST", "RECORDS", "TRAJECTORIES", "RunChunk", "check_run_id", "read_manifest", "INT_MIN",
     "INT_MAX", "storable",
 ]
 
@@ -222,7 +223,32 @@ def salvage_records(records: list[Mapping], sweep_id: str | None
         return groups, failed
 
 
+@dataclass(frozen=True)
+class RunChunk:
+    """A trajectory chunk whose run boundaries are known: the rows of ``run_ids[i]`` are the
+    next ``counts[i]`` rows of ``table`` (the simulator's row counts, passed along so that the
+    writer does not find them again by comparing ``run_id`` strings)."""
+
+    table: pa.Table
+    run_ids: tuple[str, ...]
+    counts: tuple[int, ...]
+
+    def blocks(self) -> list[tuple[str, int, int]]:
+        """``(run_id, start, n)`` of each run with rows."""
+        out, start = [], 0
+        for rid, n in zip(self.run_ids, self.counts, strict=True):
+            if n:
+                out.append((rid, start, int(n)))
+            start += int(n)
+        if start != self.table.num_rows:
+            raise ValueError(f"trajectories: row counts add up to {start}, the chunk has "
+                             f"{self.table.num_rows} rows")
+        return out
+
+
 def _as_table(obj: Any) -> pa.Table:
+    if isinstance(obj, RunChunk):
+        obj = obj.table
     if isinstance(obj, pa.Table):
         table = obj
     elif isinstance(obj, pa.RecordBatch):
@@ -353,7 +379,8 @@ class SegmentWriter:
         if records:
             self._add_record_table(_records_table(list(records), self.sweep_id))
         if trajectories is not None:
-            self._add_trajectories(_as_table(trajectories))
+            blocks = trajectories.blocks() if isinstance(trajectories, RunChunk) else None
+            self._add_trajectories(_as_table(trajectories), blocks)
 
     def _add_record_table(self, table: pa.Table) -> None:
         ids = table.column("run_id").to_pylist()
@@ -364,9 +391,11 @@ class SegmentWriter:
             seen[rid] = None
         self._record_tables.append(table)
 
-    def _add_trajectories(self, table: pa.Table) -> None:
+    def _add_trajectories(self, table: pa.Table,
+                          blocks: list[tuple[str, int, int]] | None = None) -> None:
         self._traj_given = True
-        table, blocks = _run_blocks(table)
+        if blocks is None:
+            table, blocks = _run_blocks(table)
         for rid, _, _ in blocks:
             if rid not in self._record_ids:
                 raise ValueError(
@@ -577,7 +606,7 @@ def iter_chunks(trajectories: Any) -> Iterable:
     """``trajectories`` as an iterable of chunks (a single table or frame is one chunk)."""
     if trajectories is None:
         return ()
-    if isinstance(trajectories, (pa.Table, pa.RecordBatch)):
+    if isinstance(trajectories, (pa.Table, pa.RecordBatch, RunChunk)):
         return (trajectories,)
     import pandas as pd
 

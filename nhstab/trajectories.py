@@ -1,0 +1,65 @@
+"""A batch's trajectories as one Arrow table, straight from the simulator's arrays.
+
+:func:`run_chunk` gathers the valid rows of every run of a :class:`~nhstab.SimulationResult`
+(``data[b, :n_rows[b]]``) column by column into Arrow arrays — one copy of the kernel's
+output, no pandas frame per run, no concatenation — and passes the row counts along to the
+store's segment writer (:class:`nhstab.store.RunChunk`), so it does not find the run boundaries
+again. The table is the long trajectory table of docs/trajectory-schema.md with a leading
+``run_id`` column: exactly the rows and values of ``result.to_frame(b)`` for each run ``b``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pyarrow as pa
+
+from .controllers.base import Controller
+from .kernel import BASE_CHANNELS
+from .models import Model
+from .simulate import SimulationResult
+from .store import RunChunk
+
+__all__ = ["run_chunk", "output_shape", "trajectory_bytes"]
+
+
+def run_chunk(result: SimulationResult, run_ids: Sequence[str]) -> RunChunk:
+    """The trajectories of every run of ``result`` (run ``b`` named ``run_ids[b]``)."""
+    nb = result.batch_size
+    if len(run_ids) != nb:
+        raise ValueError(f"run_ids: {len(run_ids)} ids for a batch of {nb}")
+    counts = np.asarray(result.n_rows, dtype=np.int64)
+    n_out = result.data.shape[1]
+    valid = np.arange(n_out)[None, :] < counts[:, None]  # (runs, rows): the rows to keep
+    index = np.repeat(np.arange(nb, dtype=np.int32), counts)
+    names = pa.array(list(run_ids), pa.string())
+    columns = {
+        "run_id": pa.DictionaryArray.from_arrays(pa.array(index), names).cast(pa.string()),
+        "t": pa.array(np.broadcast_to(result.t, (nb, n_out))[valid]),
+    }
+    for c, name in enumerate(result.channels):
+        columns[name] = pa.array(result.data[:, :, c][valid])  # one contiguous copy each
+    return RunChunk(pa.table(columns), tuple(run_ids), tuple(int(n) for n in counts))
+
+
+def output_shape(model: Model, controller: Controller, *, horizon: float, dt: float,
+                 output_dt: float | None) -> tuple[int, int]:
+    """``(rows, channels)`` of one run's trajectory array in :func:`nhstab.simulate` (its
+    output grid: every ``output_dt`` from 0 and the horizon itself; its channels: the base
+    channels, the law's internals and, at physical fidelity, the plant's coordinates and
+    forces; docs/trajectory-schema.md)."""
+    n_steps = round(horizon / dt)
+    every = 1 if output_dt is None else max(1, round(output_dt / dt))
+    rows = n_steps // every + 1 + (1 if n_steps % every else 0)
+    channels = len(BASE_CHANNELS) + len(controller.internals)
+    if model.physical:
+        channels += len(model.plant.coord_names) + len(model.plant.force_names)
+    return rows, channels
+
+
+def trajectory_bytes(n_runs: int, rows: int, channels: int) -> int:
+    """Bytes a batch's trajectories hold at most on their way to the store: the simulator's
+    float64 array (runs x rows x channels) and the one copy :func:`run_chunk` makes of it
+    (with its time column)."""
+    return 8 * int(n_runs) * int(rows) * (2 * int(channels) + 1)

@@ -1,0 +1,93 @@
+"""nhstab.trajectories: a batch's rows go from the kernel's array to Arrow directly, run
+boundaries passed along (issue 12); the runner's memory budget and its split batches."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pytest
+from runner_util import PLAIN_BS, raw_record_ids
+
+import nhstab
+from nhstab.store import Store
+from nhstab.trajectories import output_shape, run_chunk
+from runner import execute
+from runner.execute import memory_budget, run_and_store, run_experiments
+from runner.experiment import prepare
+from runner.schema import ConfigError
+
+
+@pytest.mark.parametrize("fidelity", ["thesis", "physical"])
+def test_run_chunk_equals_the_per_run_frames(fidelity):
+    prepared = [prepare(dict(PLAIN_BS, fidelity=fidelity, ic={"values": [v, 0.3, 0.2, 0, 0, 0]}))
+                for v in (0.5, 0.4, 0.3)]
+    p0 = prepared[0]
+    res = nhstab.simulate([p.model for p in prepared], [p.controller for p in prepared],
+                          np.stack([p.x0 for p in prepared]), **p0.sim_kwargs)
+    # as if the second run had stopped early (an event): fewer valid rows than the others
+    res = dataclasses.replace(res, n_rows=np.array([11, 4, 11]))
+    ids = [p.run_id + str(i) for i, p in enumerate(prepared)]
+    chunk = run_chunk(res, ids)
+    frames = []
+    for b, rid in enumerate(ids):
+        df = res.to_frame(b)
+        df.insert(0, "run_id", rid)
+        frames.append(df)
+    want = pa.Table.from_pandas(pd.concat(frames, ignore_index=True), preserve_index=False)
+    assert chunk.table.equals(want.replace_schema_metadata(None).cast(chunk.table.schema))
+    assert chunk.table.num_rows == 26
+    assert chunk.counts == tuple(int(n) for n in res.n_rows)
+    assert [b[0] for b in chunk.blocks()] == ids
+    assert output_shape(p0.model, p0.controller, horizon=p0.sim_kwargs["horizon"],
+                        dt=p0.sim_kwargs["dt"], output_dt=p0.sim_kwargs["output_dt"]) == \
+        res.data.shape[1:]
+
+
+def test_output_shape_counts_the_last_partial_interval():
+    p = prepare(dict(PLAIN_BS, sim={"horizon": 0.105, "dt": 0.005, "output_dt": 0.01}))
+    res = nhstab.simulate([p.model], [p.controller], p.x0[None], **p.sim_kwargs)
+    assert output_shape(p.model, p.controller, horizon=0.105, dt=0.005, output_dt=0.01) == \
+        res.data.shape[1:]
+
+
+def test_memory_budget_splits_batches_and_says_so(tmp_path, capsys):
+    exps = [dict(PLAIN_BS, ic={"values": [0.1 * i, 0.3, 0.2, 0, 0, 0]}) for i in range(5)]
+    whole = run_experiments(exps)
+    # 0.1 s at h = 1 ms, rows every 10 ms: 11 rows of ~20 channels, ~3.6 kB a run
+    out = run_and_store(tmp_path, exps, memory_budget_mb=8e-3)
+    err = capsys.readouterr().err
+    assert "5 runs need" in err and "memory budget" in err and "batch(es) of <= 2 runs" in err
+    assert {r["batch_size"] for r in out.records} == {2, 1}
+    store = Store(tmp_path)
+    for rec in whole.records:
+        got = store.load_trajectory(rec["run_id"]).drop(columns=["run_id"], errors="ignore")
+        want = whole.trajectories[whole.trajectories.run_id == rec["run_id"]]
+        pd.testing.assert_frame_equal(got.reset_index(drop=True)[list(want.columns[1:])],
+                                      want.drop(columns="run_id").reset_index(drop=True))
+    with pytest.raises(ConfigError, match="memory_budget_mb = -1"):
+        memory_budget(-1)
+    assert 0 < memory_budget() <= 512 * 2**20
+
+
+def test_a_batch_out_of_memory_is_run_in_halves_each_written_as_it_is_done(tmp_path, capsys,
+                                                                           monkeypatch):
+    real = execute._simulate
+    written = []
+
+    def simulate(batch):
+        if len(batch) > 2:
+            raise MemoryError("Unable to allocate the trajectories")
+        written.append(len(raw_record_ids(tmp_path)) if (tmp_path / "segments").exists()
+                       else 0)
+        return real(batch)
+
+    monkeypatch.setattr(execute, "_simulate", simulate)
+    exps = [dict(PLAIN_BS, ic={"values": [0.1 * i, 0.3, 0.2, 0, 0, 0]}) for i in range(5)]
+    out = run_and_store(tmp_path, exps)
+    assert set(out.ran.values()) == {"ok"} and len(out.ran) == 5
+    assert "ran out of memory: running it in batches of 3" in capsys.readouterr().err
+    assert written == [0, 2, 3]  # each part was stored before the next one ran
+    assert len(list((tmp_path / "segments").glob("[!.]*"))) == 3
