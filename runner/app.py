@@ -56,12 +56,11 @@ from .execute import (
     check_interrupt,
     deferred_interrupts,
     interruptible,
-    open_store,
     report_interrupt,
     run_and_store,
 )
 from .experiment import prepare
-from .schema import register
+from .schema import open_store, register
 from .sweep import Expander, Job, finish_sweep, new_sweep_id, plan_sweep
 from .version import version_text
 

@@ -52,8 +52,7 @@ class CommandError(Exception):
 def _open_store(root: str, *, must_exist: bool = True):
     from nhstab.store import Store
 
-    from .execute import check_store_root
-    from .schema import ConfigError
+    from .schema import ConfigError, check_store_root
 
     try:
         check_store_root(root, "--store")

@@ -53,7 +53,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "RunOutput", "StoreOutcome", "run_experiments", "run_and_store", "provenance",
-    "metadata_columns", "check_store_root", "open_store", "Interrupted", "EXIT_INTERRUPTED",
+    "metadata_columns", "Interrupted", "EXIT_INTERRUPTED",
     "report_interrupt", "deferred_interrupts", "interruptible", "check_interrupt",
     "memory_budget", "DEFAULT_MEMORY_BUDGET_MB",
 ]
@@ -63,46 +63,6 @@ EXIT_INTERRUPTED = 128 + signal.SIGINT
 
 _PACKAGES = ("numpy", "scipy", "numba", "pandas", "pyarrow", "duckdb", "hydra-core",
              "omegaconf")
-
-
-def check_store_root(root: str | os.PathLike, key: str = "store.root") -> Path:
-    """The absolute path of a results-store root, after checking that a store can live there.
-
-    Every command that opens a store calls this first (``nhstab-run`` single runs and sweeps,
-    the batched sweeper, ``nhstab reproduce`` and the ``nhstab`` subcommands), so that a root
-    that is an existing file, or lies under one, is one line naming ``key`` and the value
-    (exit code 2), before anything is run or written.
-
-    Raises
-    ------
-    ConfigError
-        If ``root`` or one of its parents is an existing file.
-    """
-    path = Path(root).expanduser().absolute()
-    for parent in (path, *path.parents):
-        if not parent.exists():
-            continue
-        if not parent.is_dir():
-            where = "is an existing file" if parent == path else f"lies under the file {parent}"
-            named = f"{key} {root}" if key.startswith("--") else f"{key}={root}"
-            raise ConfigError(f"{named}: {where}, not a directory; a results store is a "
-                              f"directory (choose another {key}).")
-        break
-    return path
-
-
-def open_store(settings: Mapping, key: str = "store.root") -> Store:
-    """The store of the runner's plain ``store`` settings (a mapping with ``root`` and
-    optionally ``lease``; conf/store), after :func:`check_store_root`: the one way the runner
-    opens the store a config names.
-
-    Raises
-    ------
-    ConfigError
-        If the root is, or lies under, an existing file (naming ``key`` and the value).
-    """
-    check_store_root(settings["root"], key)
-    return Store.from_settings(settings)
 
 
 class Interrupted(KeyboardInterrupt):

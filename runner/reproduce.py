@@ -291,12 +291,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
                                f"({', '.join(OWN_KEYS)} are set by reproduce itself)")
     command = " ".join(["nhstab", *sys.argv[1:]]) if sys.argv[1:2] == ["reproduce"] else \
         "nhstab reproduce"
-    from .execute import (
-        Interrupted,
-        check_store_root,
-        deferred_interrupts,
-        report_interrupt,
-    )
+    from .execute import Interrupted, deferred_interrupts, report_interrupt
+    from .schema import check_store_root
 
     try:
         check_store_root(args.store, "--store")

@@ -19,9 +19,11 @@ second registry of plants or laws.
 import dataclasses
 import functools
 import math
+import os
 import types
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from . import DEFAULT_STORE
@@ -29,7 +31,8 @@ from . import DEFAULT_STORE
 __all__ = [
     "SimConfig", "MetricsConfig", "TermConfig", "DisturbanceConfig", "FixedIC", "RandomBoxIC",
     "StoreConfig", "SweepConfig", "ReportConfig", "CaseConfig", "RootConfig", "register",
-    "ConfigError", "check_section", "check_component", "IC_KINDS",
+    "ConfigError", "check_section", "check_component", "IC_KINDS", "check_store_root",
+    "open_store",
 ]
 
 
@@ -113,6 +116,48 @@ class RandomBoxIC:
 
 
 IC_KINDS = {"fixed": FixedIC, "random_box": RandomBoxIC}
+
+
+def check_store_root(root: str | os.PathLike, key: str = "store.root") -> Path:
+    """The absolute path of a results-store root, after checking that a store can live there.
+
+    Every command that opens a store calls this first (``nhstab-run`` single runs and sweeps,
+    the batched sweeper, ``nhstab reproduce`` and the ``nhstab`` subcommands), so that a root
+    that is an existing file, or lies under one, is one line naming ``key`` and the value
+    (exit code 2), before anything is run or written.
+
+    Raises
+    ------
+    ConfigError
+        If ``root`` or one of its parents is an existing file.
+    """
+    path = Path(root).expanduser().absolute()
+    for parent in (path, *path.parents):
+        if not parent.exists():
+            continue
+        if not parent.is_dir():
+            where = "is an existing file" if parent == path else f"lies under the file {parent}"
+            named = f"{key} {root}" if key.startswith("--") else f"{key}={root}"
+            raise ConfigError(f"{named}: {where}, not a directory; a results store is a "
+                              f"directory (choose another {key}).")
+        break
+    return path
+
+
+def open_store(settings, key: str = "store.root"):
+    """The store of the runner's plain ``store`` settings (a mapping with ``root`` and
+    optionally ``lease``; conf/store), after :func:`check_store_root`: the one way the runner
+    opens the store a config names.
+
+    Raises
+    ------
+    ConfigError
+        If the root is, or lies under, an existing file (naming ``key`` and the value).
+    """
+    from nhstab.store import Store
+
+    check_store_root(settings["root"], key)
+    return Store.from_settings(settings)
 
 
 @dataclass

@@ -37,9 +37,8 @@ from nhstab.store import FINAL_STATUSES, STATUSES, Store
 
 from ._hydra import convert_value
 from .compose import experiment_from_container
-from .execute import open_store
 from .experiment import experiment_id
-from .schema import ConfigError
+from .schema import ConfigError, open_store
 
 __all__ = ["new_sweep_id", "Expander", "Job", "Plan", "plan_sweep",
            "sweep_summary", "wait_for_busy", "finish_sweep", "SUMMARY_KEYS"]

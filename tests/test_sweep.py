@@ -12,8 +12,7 @@ from runner_util import PLAIN_BS
 
 from nhstab.store import Store
 from runner.app import run_cli
-from runner.execute import open_store
-from runner.schema import ConfigError
+from runner.schema import ConfigError, open_store
 from runner.sweep import SUMMARY_KEYS, Job, new_sweep_id, plan_sweep
 
 

@@ -269,7 +269,8 @@ def run_chunk(store_root: str, experiments: list[dict], metas: list[dict], sweep
     """Run one chunk of a batched sweep into the store (in this process, a local worker or a
     submitit job): the runner's own execution path, so ids, dedupe, claims and failure
     isolation are exactly the per-job path's."""
-    from runner.execute import open_store, run_and_store
+    from runner.execute import run_and_store
+    from runner.schema import open_store
 
     settings = dict(metas[0]["store"], root=store_root) if metas else {"root": store_root}
     out = run_and_store(open_store(settings), experiments, metas, sweep_id=sweep_id,

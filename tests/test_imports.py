@@ -1,0 +1,54 @@
+"""Lazy imports (issue 12): `nhstab query` and `nhstab runs` load neither the numerics (numba,
+scipy) nor Hydra nor the reports' matplotlib; `import nhstab` alone loads no numba."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+HEAVY = ("numba", "scipy", "hydra", "omegaconf", "matplotlib", "nhstab.simulate",
+         "nhstab.controllers")
+
+
+def _loaded(code: str, cwd) -> dict[str, bool]:
+    probe = (f"{code}\nimport sys, json\n"
+             f"print(json.dumps({{m: m in sys.modules for m in {HEAVY!r}}}))")
+    out = subprocess.run([sys.executable, "-c", probe], cwd=cwd, capture_output=True, text=True,
+                         check=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    from nhstab.store import Store
+
+    root = tmp_path_factory.mktemp("lazy") / "st"
+    Store(root).write_segment([{"run_id": "r1", "status": "ok"}])
+    return root
+
+
+@pytest.mark.parametrize("argv", [["query", "SELECT count(*) AS n FROM runs"],
+                                  ["runs", "list"], ["runs", "show", "r1"]])
+def test_store_commands_import_only_what_they_use(store, argv):
+    code = f"from runner.cli import run\nassert run({[*argv, '--store', str(store)]!r}) == 0"
+    loaded = _loaded(code, store.parent)
+    assert not any(loaded.values()), {m for m, v in loaded.items() if v}
+
+
+def test_import_nhstab_is_light_and_its_names_load_on_use(tmp_path):
+    loaded = _loaded("import nhstab, nhstab.store", tmp_path)
+    assert not any(loaded.values()), {m for m, v in loaded.items() if v}
+    loaded = _loaded("import nhstab\nassert nhstab.simulate and nhstab.PPR", tmp_path)
+    assert loaded["nhstab.simulate"] and loaded["numba"]
+    # the function, not the submodule of the same name, once that is imported too
+    loaded = _loaded("import nhstab\nimport nhstab.simulate, nhstab.trajectories\n"
+                     "assert callable(nhstab.simulate) and nhstab.simulate.__name__ == "
+                     "'simulate'", tmp_path)
+    import nhstab
+
+    assert "simulate" in dir(nhstab) and set(nhstab.__all__) <= set(dir(nhstab))
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        _ = nhstab.nope
