@@ -11,13 +11,21 @@ process tree's maximum RSS, from ``resource.getrusage(RUSAGE_CHILDREN)``):
   (1 s horizon), reported as cost per job, and beside them one job of that sweep through
   per-run ``solve_ivp`` RK45 (``bench_solve_ivp.py``: 1 s simulated, bounded by a timeout,
   the 10 s figure extrapolated and labelled so);
-* ``single``: ``nhstab-run case=bs_ppr_1`` end to end, including start-up (warm numba cache).
+* ``single``: ``nhstab-run case=bs_ppr_1`` end to end, including start-up (warm numba cache);
+* ``targets12`` (issue 12, not in the default set): each target beside its reference in the same
+  run — the 10,000-run CLI sweep (with 100 Hz trajectories and metrics only, first and repeat,
+  peak RSS) beside the in-process ``nhstab.simulate`` of its runs; a single run and ``nhstab
+  query`` beside a bare ``import hydra, numba, pyarrow``; the Hydra compositions of a 60-job
+  per-job sweep; a warm ``nhstab reproduce``. With ``--baseline DIR`` (a plain checkout of the
+  code before, imported through PYTHONPATH) every command also runs on that code, beside.
 
 Usage::
 
     python benchmarks/bench_sweep.py                     # everything, N = 10000, J = 200
     python benchmarks/bench_sweep.py --only single --repeat 5
     python benchmarks/bench_sweep.py --runs 2000 --jobs 50 --json out.json
+    git archive ebef11b | tar -x -C /tmp/base
+    python benchmarks/bench_sweep.py --only targets12 --baseline /tmp/base --json t12.json
 """
 
 from __future__ import annotations
@@ -96,12 +104,179 @@ def bench_single(repeat: int, tmp: Path) -> dict:
     return {"walls_s": walls, "median_s": sorted(walls)[len(walls) // 2]}
 
 
+# --------------------------------------------------------------------------------------------
+# Issue 12's targets: each a ratio against a reference measured beside it in this run
+# --------------------------------------------------------------------------------------------
+SWEEP10K = ["plant=free_link", "controller=asmc_bf", "fidelity=thesis", "disturbance=thesis",
+            "ic=random_box", "sim.horizon=10", "sim.dt=0.001", "sim.method=rk4",
+            "sim.output_dt=0.01"]
+
+#: in-process reference: nhstab.simulate on the runs of the CLI sweep, batches of 2000, only
+#: the simulate calls timed (the experiments are composed and built beforehand)
+_SIMULATE_REF = """
+import json, sys, time
+from runner.compose import compose_job, experiment_from_config, hydra_context
+from runner.experiment import prepare
+from runner.execute import _simulate
+n, traj, overrides = int(sys.argv[1]), sys.argv[2] == "1", sys.argv[3:]
+with hydra_context():
+    cfg = compose_job([*overrides, "ic.seed=0", f"sim.store_trajectory={str(traj).lower()}"])
+exp, _ = experiment_from_config(cfg)
+preps = [prepare(dict(exp, ic=dict(exp["ic"], seed=i))) for i in range(n)]
+_simulate(preps[:2])  # load the kernel from numba's cache
+t0 = time.perf_counter()
+for lo in range(0, n, 2000):
+    _simulate(preps[lo:lo + 2000])
+print(json.dumps({"simulate_s": time.perf_counter() - t0}))
+"""
+
+#: a per-job sweep run in process with every Hydra composition timed
+_COMPOSE_COUNT = """
+import json, sys, time
+from hydra._internal.config_loader_impl import ConfigLoaderImpl
+real, spent = ConfigLoaderImpl.load_configuration, []
+def timed(self, *a, **k):
+    t0 = time.perf_counter()
+    try:
+        return real(self, *a, **k)
+    finally:
+        spent.append(time.perf_counter() - t0)
+ConfigLoaderImpl.load_configuration = timed
+from runner.app import run_cli
+t0 = time.perf_counter()
+code = run_cli(sys.argv[2:])
+print(json.dumps({"code": code, "wall_s": time.perf_counter() - t0, "jobs": int(sys.argv[1]),
+                  "compositions": len(spent), "compose_s": sum(spent)}))
+"""
+
+
+def _env(code_dir: Path | None) -> dict:
+    env = dict(os.environ)
+    if code_dir is not None:  # a plain checkout of the reference commit, imported first
+        env["PYTHONPATH"] = str(code_dir) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def _run(cmd: list[str], cwd: Path, code_dir: Path | None = None, ok=(0,)) -> dict:
+    """Wall time and the command's own peak RSS (GNU time's %M), the last line of stdout."""
+    rss = cwd / ".rss"
+    t0 = time.perf_counter()
+    res = subprocess.run(["/usr/bin/time", "-o", str(rss), "-f", "%M", *cmd], cwd=cwd,
+                         capture_output=True, text=True, env=_env(code_dir))
+    wall = time.perf_counter() - t0
+    if res.returncode not in ok:
+        raise RuntimeError(f"{' '.join(cmd)} exited {res.returncode}:\n{res.stdout[-2000:]}\n"
+                           f"{res.stderr[-2000:]}")
+    lines = res.stdout.strip().splitlines()
+    return {"wall_s": wall, "peak_rss_mib": int(rss.read_text().split()[-1]) / 1024,
+            "last": lines[-1] if lines else ""}
+
+
+def _label(code_dir: Path | None) -> str:
+    return "reference" if code_dir else "current"
+
+
+def bench_targets12(n: int, tmp: Path, baseline: Path | None, repeat: int) -> dict:
+    """Issue 12's targets, side by side (``baseline``: a checkout of the code before it)."""
+    out: dict = {"runs": n, "baseline": str(baseline) if baseline else None}
+    codes = [None] + ([baseline] if baseline else [])
+    # single run and query against a bare import, interleaved
+    bare = [sys.executable, "-c", "import hydra, numba, pyarrow"]
+    for code in codes:
+        single = [*RUN, "case=bs_ppr_1", f"store.root={tmp / 'single'}", "store.rerun=true",
+                  f"hydra.run.dir={tmp / 'single-out'}"]
+        _run(single, tmp, code)
+        rows = [(_run(bare, tmp)["wall_s"], _run(single, tmp, code)["wall_s"])
+                for _ in range(repeat)]
+        out[f"single_{_label(code)}"] = {"bare_s": [r[0] for r in rows],
+                                        "single_s": [r[1] for r in rows]}
+    # the 10,000-run sweep: CLI (first, repeat) beside the in-process simulate of its runs
+    for traj in (True, False):
+        tag = "traj" if traj else "metrics"
+        ref = _run([sys.executable, "-c", _SIMULATE_REF, str(n), "1" if traj else "0",
+                    *SWEEP10K], tmp)
+        out[f"simulate_{tag}_s"] = json.loads(ref["last"])["simulate_s"]
+        for code in codes:
+            root = tmp / f"s10k-{tag}-{_label(code)}"
+            cmd = [*RUN, "-m", "hydra/sweeper=batched", *SWEEP10K, f"ic.seed=range({n})",
+                   f"sim.store_trajectory={str(traj).lower()}", f"store.root={root}",
+                   f"hydra.sweep.dir={root}-m"]
+            first = _run(cmd, tmp, code)
+            again = _run(cmd, tmp, code)
+            out[f"cli_{tag}_{_label(code)}"] = {"first": first, "repeat": again}
+            if traj and code is None:  # nhstab query over the 10,000-run store
+                q = [sys.executable, "-c", "from runner.cli import main; main()", "query",
+                     "SELECT count(*) AS n, avg(settling_s) AS s FROM runs", "--store",
+                     str(root)]
+                rows = [(_run(bare, tmp)["wall_s"], _run(q, tmp)["wall_s"])
+                        for _ in range(repeat)]
+                out["query"] = {"bare_s": [r[0] for r in rows], "query_s": [r[1] for r in rows]}
+    # composition in a 60-job per-job sweep
+    for code in codes:
+        root = tmp / f"c60-{_label(code)}"
+        r = _run([sys.executable, "-c", _COMPOSE_COUNT, "60", "-m", "case=bs_ppr_1",
+                  "controller.k1=range(1,61)", "sim.horizon=0.1", f"store.root={root}",
+                  f"hydra.sweep.dir={root}-m"], tmp, code)
+        out[f"compose60_{_label(code)}"] = json.loads(r["last"])
+    # a warm nhstab reproduce (everything stored), current and reference alternating
+    for code in codes:
+        cmd = [sys.executable, "-c", "from runner.cli import main; main()", "reproduce",
+               "--store", str(tmp / f"repro-{_label(code)}"), "--out",
+               str(tmp / f"repro-out-{_label(code)}")]
+        _run(cmd, tmp, code, ok=(0, 1))  # fills the store
+        out[f"reproduce_{_label(code)}_s"] = [_run(cmd, tmp, code, ok=(0, 1))["wall_s"]
+                                              for _ in range(2)]
+    return out
+
+
+def _median(xs):
+    xs = sorted(xs)
+    return xs[len(xs) // 2]
+
+
+def _print12(r: dict) -> None:
+    for code in ("current", "reference"):
+        s = r.get(f"single_{code}")
+        if s:
+            b, m = _median(s["bare_s"]), _median(s["single_s"])
+            print(f"single run ({code}): median {m:.2f} s vs bare import {b:.2f} s: "
+                  f"{m / b:.2f}x")
+    if "query" in r:
+        b, q = _median(r["query"]["bare_s"]), _median(r["query"]["query_s"])
+        print(f"nhstab query over {r['runs']} runs: median {q:.2f} s vs bare import {b:.2f} s: "
+              f"{q / b:.2f}x")
+    for tag in ("traj", "metrics"):
+        sim = r[f"simulate_{tag}_s"]
+        for code in ("current", "reference"):
+            c = r.get(f"cli_{tag}_{code}")
+            if c:
+                f, a = c["first"], c["repeat"]
+                print(f"{r['runs']}-run CLI sweep, {tag} ({code}): {f['wall_s']:.1f} s = "
+                      f"{f['wall_s'] / sim:.2f}x the in-process simulate ({sim:.1f} s); peak "
+                      f"RSS {f['peak_rss_mib']:.0f} MiB; repeat {a['wall_s']:.2f} s = "
+                      f"{a['wall_s'] / f['wall_s']:.3f}x")
+    for code in ("current", "reference"):
+        c = r.get(f"compose60_{code}")
+        if c:
+            print(f"60-job per-job sweep ({code}): {c['compositions']} compositions, "
+                  f"{c['compose_s']:.1f} s in all = {c['compose_s'] / c['jobs'] * 1e3:.0f} ms "
+                  f"per job; wall {c['wall_s']:.1f} s")
+    for code in ("current", "reference"):
+        w = r.get(f"reproduce_{code}_s")
+        if w:
+            print(f"warm nhstab reproduce ({code}): {', '.join(f'{x:.1f}' for x in w)} s")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=10000)
     ap.add_argument("--jobs", type=int, default=200)
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--only", choices=("cli10k", "per_job", "single"), action="append")
+    ap.add_argument("--only", choices=("cli10k", "per_job", "single", "targets12"),
+                    action="append")
+    ap.add_argument("--baseline", type=Path, metavar="DIR",
+                    help="targets12: a checkout of the reference code (git archive REF | tar -x"
+                         " -C DIR), run beside the current one")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args()
     todo = args.only or ["single", "per_job", "cli10k"]
@@ -133,6 +308,10 @@ def main() -> None:
             print(f"CLI sweep of {args.runs} runs: {r['first']['wall_s']:.1f} s, peak RSS "
                   f"{r['first']['peak_rss_mib']} MiB; repeat (all stored) "
                   f"{r['repeat']['wall_s']:.1f} s")
+        if "targets12" in todo:
+            r = results["targets12"] = bench_targets12(args.runs, tmp, args.baseline,
+                                                       args.repeat)
+            _print12(r)
     results["loadavg_after"] = os.getloadavg()
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))

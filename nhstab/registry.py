@@ -72,7 +72,8 @@ def builtin_targets(kind: str) -> dict[str, type]:
 
     base = _bases()[kind]
     out = {}
-    for n, obj in vars(nhstab).items():
+    for n in nhstab.__all__:  # the public names load on first use (nhstab/__init__.py)
+        obj = getattr(nhstab, n)
         if isinstance(obj, type) and issubclass(obj, base) and obj is not base:
             out[f"nhstab.{n}"] = obj
             out[f"{obj.__module__}.{obj.__qualname__}"] = obj

@@ -52,3 +52,12 @@ def test_import_nhstab_is_light_and_its_names_load_on_use(tmp_path):
     assert "simulate" in dir(nhstab) and set(nhstab.__all__) <= set(dir(nhstab))
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         _ = nhstab.nope
+
+
+def test_a_fresh_interpreter_knows_every_builtin_target(tmp_path):
+    """The registry finds nhstab's classes although nothing loaded them yet (they load lazily:
+    a fresh nhstab-run said 'nhstab.PPR: not a nhstab plant class')."""
+    code = ("from nhstab.registry import builtin_targets\n"
+            "assert {'nhstab.PPR', 'nhstab.FreeLink'} <= set(builtin_targets('plant'))\n"
+            "assert 'nhstab.Backstepping' in builtin_targets('controller')")
+    _loaded(code, tmp_path)
