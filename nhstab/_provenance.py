@@ -74,3 +74,26 @@ def code_provenance(experiment: dict) -> str:
             if prov:
                 out.append(f"{kind}={prov}")
     return ";".join(out)
+
+
+@lru_cache(maxsize=1)
+def git_revision() -> tuple[str | None, bool | None]:
+    """(HEAD sha, dirty: tracked files changed) of the git checkout nhstab runs from; (None,
+    None) for an installed copy (outside a git tree, or inside some other repository). The
+    one place provenance asks git (run records, report pages)."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                             text=True, timeout=10, check=True).stdout.strip()
+        top = subprocess.run(["git", "-C", str(root), "rev-parse", "--show-toplevel"],
+                             capture_output=True, text=True, timeout=10, check=True)
+        if Path(top.stdout.strip()).resolve() != root:
+            return None, None  # an installed copy inside some other repository
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
+                                "--untracked-files=no"], capture_output=True, text=True,
+                               timeout=10, check=True).stdout.strip() != ""
+        return sha, dirty
+    except (OSError, subprocess.SubprocessError):
+        return None, None

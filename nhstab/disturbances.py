@@ -17,10 +17,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .models import CHAINED_NAMES
+
 __all__ = ["Term", "Disturbance", "THESIS", "CHANNELS", "STATES", "KINDS"]
 
 CHANNELS = ("d1", "d2", "d3")
-STATES = ("x1", "x2", "x3", "x4", "x5", "x6")
+#: the chained states a term may multiply (x1..x6, named once in nhstab.models)
+STATES = CHAINED_NAMES
 KINDS = ("sin", "cos", "const")
 
 #: columns of the packed term table handed to the kernel

@@ -28,7 +28,6 @@ import json
 import math
 import os
 import re
-import subprocess
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from functools import lru_cache
@@ -259,18 +258,11 @@ def _trajectory(store, run_id: str) -> pd.DataFrame | None:
 # --------------------------------------------------------------------------------------------
 # Provenance
 # --------------------------------------------------------------------------------------------
-@lru_cache(maxsize=1)
 def _git_sha() -> str:
-    """HEAD of the checkout holding this package (``+dirty`` with tracked changes)."""
-    root = Path(__file__).resolve().parent.parent
-    try:
-        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
-                             text=True, timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
-                                "--untracked-files=no"], capture_output=True, text=True,
-                               timeout=10, check=True).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown (not a git checkout)"
+    """HEAD of the checkout holding nhstab (``+dirty`` with tracked changes)."""
+    from nhstab._provenance import git_revision
+
+    sha, dirty = git_revision()
     return sha + ("+dirty" if dirty else "") if sha else "unknown (not a git checkout)"
 
 

@@ -30,14 +30,12 @@ import os
 import platform
 import signal
 import socket
-import subprocess
 import sys
 import time
 import traceback as _tb
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import metadata
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -163,25 +161,6 @@ def interruptible() -> Iterator[None]:
 
 
 @functools.lru_cache(maxsize=1)
-def _git() -> tuple[str | None, bool | None]:
-    """(HEAD sha, dirty) of the checkout nhstab runs from; (None, None) outside a git tree."""
-    root = Path(nhstab.__file__).resolve().parent.parent
-    try:
-        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
-                             text=True, timeout=10, check=True).stdout.strip()
-        top = subprocess.run(["git", "-C", str(root), "rev-parse", "--show-toplevel"],
-                             capture_output=True, text=True, timeout=10, check=True)
-        if Path(top.stdout.strip()).resolve() != root:
-            return None, None  # an installed copy inside some other repository
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
-                                "--untracked-files=no"], capture_output=True, text=True,
-                               timeout=10, check=True).stdout.strip() != ""
-        return sha, dirty
-    except (OSError, subprocess.SubprocessError):
-        return None, None
-
-
-@functools.lru_cache(maxsize=1)
 def _versions() -> str:
     out = {"python": platform.python_version(), "nhstab": nhstab.__version__}
     for name in _PACKAGES:
@@ -199,7 +178,9 @@ def provenance() -> dict:
     runs from; null for an installed copy), ``versions`` (JSON: python and key packages),
     ``host``, ``pid``.
     """
-    sha, dirty = _git()
+    from nhstab._provenance import git_revision
+
+    sha, dirty = git_revision()
     return {
         "nhstab_version": nhstab.__version__, "source_hash": nhstab.source_hash(),
         "git_sha": sha, "git_dirty": dirty, "versions": _versions(),
