@@ -176,9 +176,19 @@ def _label(code_dir: Path | None) -> str:
     return "reference" if code_dir else "current"
 
 
+class _Noted(dict):
+    """The results so far; each one is printed as it is measured (a long run cut short keeps
+    what it measured)."""
+
+    def __setitem__(self, key, value) -> None:
+        super().__setitem__(key, value)
+        print(f"[{time.strftime('%H:%M:%S')} load {os.getloadavg()[0]:.1f}] {key}: "
+              f"{json.dumps(value)}", flush=True)
+
+
 def bench_targets12(n: int, tmp: Path, baseline: Path | None, repeat: int) -> dict:
     """Issue 12's targets, side by side (``baseline``: a checkout of the code before it)."""
-    out: dict = {"runs": n, "baseline": str(baseline) if baseline else None}
+    out: dict = _Noted(runs=n, baseline=str(baseline) if baseline else None)
     codes = [None] + ([baseline] if baseline else [])
     # single run and query against a bare import, interleaved
     bare = [sys.executable, "-c", "import hydra, numba, pyarrow"]
