@@ -31,12 +31,12 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from . import DEFAULT_STORE
 from .version import VersionAction
 
 __all__ = ["main", "build_parser", "PLUGIN_COMMANDS"]
 
 PROG = "nhstab"
-DEFAULT_STORE = "./results"
 #: optional subcommand modules: name -> module that defines ``add_parser(subparsers, parents)``
 PLUGIN_COMMANDS = {"reproduce": "runner.reproduce", "tune": "runner.tune"}
 FORMATS = ("table", "csv", "json", "parquet")
@@ -53,8 +53,7 @@ class CommandError(Exception):
 def _open_store(root: str, *, must_exist: bool = True):
     from nhstab.store import Store
 
-    from .execute import check_store_root
-    from .schema import ConfigError
+    from .schema import ConfigError, check_store_root
 
     try:
         check_store_root(root, "--store")

@@ -227,8 +227,7 @@ def _load(store, job_ids: list[str], metas: list[dict], reasons: list[str],
     from .execute import metadata_columns
 
     ids = list(dict.fromkeys(job_ids))
-    quoted = ", ".join("'" + r.replace("'", "''") + "'" for r in ids)
-    runs = store.load_runs(where=f"run_id IN ({quoted})").set_index("run_id")
+    runs = store.load_runs(run_ids=ids).set_index("run_id")
     rows = runs.loc[list(job_ids)].reset_index()
     for col in ("case", "claimed_settling_s", "claimed_surface_s", "trivial_ic", "disturbance"):
         rows[col] = [metadata_columns(m)[col] for m in metas]
@@ -292,12 +291,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
                                f"({', '.join(OWN_KEYS)} are set by reproduce itself)")
     command = " ".join(["nhstab", *sys.argv[1:]]) if sys.argv[1:2] == ["reproduce"] else \
         "nhstab reproduce"
-    from .execute import (
-        Interrupted,
-        check_store_root,
-        deferred_interrupts,
-        report_interrupt,
-    )
+    from .execute import Interrupted, deferred_interrupts, report_interrupt
+    from .schema import check_store_root
 
     try:
         check_store_root(args.store, "--store")
