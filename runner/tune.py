@@ -31,7 +31,6 @@ import json
 import math
 import os
 import re
-import secrets
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -627,9 +626,8 @@ def _say(line: str) -> None:
 
 
 def _runs_of(store, ids: Sequence[str]) -> pd.DataFrame:
-    quoted = ", ".join("'" + r.replace("'", "''") + "'" for r in dict.fromkeys(ids))
-    return store.load_runs(where=f"run_id IN ({quoted})").drop_duplicates(
-        "run_id", keep="last").set_index("run_id")
+    return store.load_runs(run_ids=ids).drop_duplicates("run_id", keep="last").set_index(
+        "run_id")
 
 
 def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id: str,
@@ -737,14 +735,14 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
     from nhstab.store._fs import hostname
 
     from .execute import check_interrupt
+    from .sweep import new_sweep_id
 
     t0 = time.perf_counter()
     bases = compose_bases(spec)
     check_space(spec, bases)
     store = Store(store_root)
     study = _open_study(spec, store_root)
-    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
-    sweep_id = f"tune-{spec.name}-{stamp}-{secrets.token_hex(3)}"
+    sweep_id = f"tune-{spec.name}-{new_sweep_id()}"  # the planner's format, named
     dists = {p.key: p.distribution() for p in spec.params}
     ids: list[str] = []
     batches = []
@@ -988,10 +986,10 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from .execute import (
         EXIT_INTERRUPTED,
         Interrupted,
-        check_store_root,
         deferred_interrupts,
         report_interrupt,
     )
+    from .schema import check_store_root
 
     try:
         import optuna  # noqa: F401
