@@ -218,6 +218,7 @@ def parse_setting(text: str) -> tuple[str, Any]:
     hydra.errors.HydraException
         If ``text`` is not an override (one of :data:`COMPOSE_ERRORS`).
     """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
     from hydra.core.override_parser.types import ChoiceSweep, IntervalSweep, RangeSweep
 
     ov = OverridesParser.create().parse_override(text)
