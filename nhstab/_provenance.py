@@ -37,7 +37,7 @@ def source_hash() -> str:
 def kernel_source_hash() -> str:
     """Hash of the files whose functions are compiled into the kernel (numba cache key)."""
     files = [_ROOT / name for name in ("kernel.py", "kernel_loop.py", "kernels.py", "metrics.py",
-                                       "layout.py", "plants.py")]
+                                       "layout.py", "plants.py", "_numba_pipeline.py")]
     files += list((_ROOT / "controllers").glob("*.py"))
     return _hash_files(files)
 

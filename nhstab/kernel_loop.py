@@ -18,6 +18,7 @@ import math
 import numpy as np
 from numba import njit
 
+from nhstab._numba_pipeline import KernelPipeline
 from nhstab.controllers.linear import law as _law  # replaced per law
 from nhstab.kernel import (
     _HALF_PI,
@@ -82,7 +83,7 @@ def evaluate(fid, pcode, pp, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, 
 
 
 
-@njit(cache=True, error_model="numpy", nogil=True)
+@njit(cache=True, error_model="numpy", nogil=True, pipeline_class=KernelPipeline)
 def run_batch(fid, pcode, pp, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, nterm,
               omega, nfreq, y0, z0, method, sampled, hold, n_steps, h, out_every, n_out, out,
               noise_std, seeds, vmax, fmax, eps_rel, eps_abs, bound, margin,
@@ -91,7 +92,10 @@ def run_batch(fid, pcode, pp, bias, cp, n_aux, n_work, n_surf, surf, has_w, term
 
     Serial and without the GIL: the caller runs disjoint ranges of runs in threads
     (:func:`nhstab.simulate`). numba's ``parallel=True`` did the same with ``prange`` but
-    tripled the compile time of the kernel (docs/benchmarks.md, "Cold start").
+    tripled the compile time of the kernel (docs/benchmarks.md, "Cold start"). Compiled with
+    :class:`~nhstab._numba_pipeline.KernelPipeline`: without its copy propagation every array
+    parameter of the inlined ``evaluate`` and law costs two atomic reference-count updates per
+    stage, which made this loop 5x slower than the parallel one (docs/benchmarks.md).
 
     Writes, per run b: ``out[b, :n_rows[b]]`` (decimated rows, channel layout as
     :data:`BASE_CHANNELS` + internals + plant coordinates and forces at ``physical``),
@@ -259,7 +263,7 @@ def run_batch(fid, pcode, pp, bias, cp, n_aux, n_work, n_surf, surf, has_w, term
         t_event[b] = t_end
 
 
-@njit(cache=True)
+@njit(cache=True, pipeline_class=KernelPipeline)
 def evaluate_single(fid, pcode, pp, bias, cp, n_aux, n_work, terms, nterm, omega, nfreq,
                     vmax, fmax, t, ya):
     """One evaluation for the adaptive path: returns (dya, u, aux, d, f, x)."""

@@ -31,3 +31,48 @@ def test_kernel_key_differs_per_law_and_the_source_names_the_law():
     assert "from nhstab.kernels import no_update as _update" in src
     src = kernels._source("nhstab.controllers.sigma_process", True)
     assert "from nhstab.controllers.sigma_process import update as _update" in src
+
+
+def _array_copies(dispatcher) -> list[str]:
+    """Assignments ``array_var = other_var`` left in a compiled function's typed IR."""
+    from numba.core import ir
+
+    ann = dispatcher.overloads[dispatcher.signatures[0]].type_annotation
+    return [str(st) for blk in ann.blocks.values() for st in blk.body
+            if isinstance(st, ir.Assign) and isinstance(st.value, ir.Var)
+            and "array" in str(ann.typemap[st.target.name])]
+
+
+def test_kernel_pipeline_removes_the_copies_inlining_makes():
+    """The 5x regression of the per-law kernels (docs/benchmarks.md): an ``inline="always"``
+    callee's array parameters become copies of the caller's arrays, each an atomic reference
+    count per call; the kernel's pipeline propagates them away, as numba's parfors do."""
+    import numpy as np
+    from numba import njit
+
+    from nhstab._numba_pipeline import KernelPipeline
+
+    @njit(inline="always")
+    def axpy(a, b, c, i):
+        c[i] = a[i] * b[i]
+
+    def loop(a, b, c):
+        for i in range(a.shape[0]):
+            axpy(a, b, c, i)
+
+    plain = njit(loop)
+    kernel_like = njit(pipeline_class=KernelPipeline)(loop)
+    for fn in (plain, kernel_like):
+        a, c = np.arange(4.0), np.zeros(4)
+        fn(a, a, c)
+        assert c.tolist() == [0.0, 1.0, 4.0, 9.0]
+    assert len(_array_copies(plain)) == 3  # numba's own pipeline: the copies are there
+    assert _array_copies(kernel_like) == []
+
+
+def test_generated_kernels_use_the_kernel_pipeline():
+    from nhstab._numba_pipeline import KernelPipeline
+
+    mod = kernels.kernel(nhstab.ASMC)
+    for fn in (mod.run_batch, mod.evaluate_single):
+        assert fn._compiler.pipeline_class is KernelPipeline
