@@ -2,6 +2,7 @@
 
     python benchmarks/bench_kernel.py [--runs 10000] [--threads 1,2] [--repeat 3]
                                       [--no-fresh] [--no-cold] [--json PATH]
+    python benchmarks/bench_kernel.py --plugin-vs-builtin [--runs 2000] [--repeat 5]
 
 The problem: asmc_bf (c = 1, k = 1.5, M = 2) at ``thesis`` fidelity with the thesis
 disturbances (``nhstab.THESIS_DISTURBANCE``), random ICs (the runner's ``ic=random_box`` with
@@ -18,6 +19,12 @@ Measured:
   from its cache) and simulates all runs once: import, first call (cache load), simulate, total.
 * ``fresh process, cold cache``: the same with an empty ``NUMBA_CACHE_DIR``, so the first call
   compiles the kernel: the cold-start figure, reported beside the warm one.
+
+``--plugin-vs-builtin`` (issue 10: a plug-in law costs what a built-in one does): the built-in
+``asmc`` registered as a plug-in (a subclass in a package of its own, written into a temporary
+directory with its entry point, exactly as tests/test_plugins.py does) against ``nhstab.ASMC``
+itself, both at ``thesis`` fidelity on the free-link arm from the same random ICs, 10 s, RK4,
+timed alternately in one process; the ratio is plug-in / built-in of the best times.
 
 Not a test: nothing is asserted. The ICs are drawn before the clock starts.
 """
@@ -73,6 +80,93 @@ def fresh(runs: int, threads: int, cache_dir: str | None) -> dict:
     return rec
 
 
+PLUGIN_PKG = "nhstab_benchplug"
+PLUGIN_SRC = '''
+"""The built-in asmc registered as a plug-in (its own class, hence its own kernel)."""
+from dataclasses import dataclass
+from typing import ClassVar
+
+from nhstab import ASMC
+from nhstab.controllers.asmc import law  # noqa: F401 - the compiled law the kernel binds
+
+
+@dataclass(frozen=True)
+class AsmcPlugin(ASMC):
+    name: ClassVar[str] = "asmc_plugin"
+'''
+
+
+def plugin_vs_builtin(runs: int, repeat: int, threads: int, json_path: str | None) -> None:
+    import numba
+
+    import nhstab
+    from nhstab import registry
+
+    _common.header("bench_kernel --plugin-vs-builtin: asmc as a plug-in vs nhstab.ASMC")
+    numba.set_num_threads(threads)
+    with tempfile.TemporaryDirectory(prefix="nhstab-benchplug-") as tmp:
+        root = Path(tmp)
+        (root / PLUGIN_PKG).mkdir()
+        (root / PLUGIN_PKG / "__init__.py").write_text(PLUGIN_SRC)
+        info = root / f"{PLUGIN_PKG}-0.1.dist-info"
+        info.mkdir()
+        (info / "METADATA").write_text(
+            f"Metadata-Version: 2.1\nName: {PLUGIN_PKG}\nVersion: 0.1\n")
+        (info / "entry_points.txt").write_text(
+            f"[nhstab.controllers]\nasmc_plugin = {PLUGIN_PKG}:AsmcPlugin\n")
+        sys.path.insert(0, str(root))
+        registry.plugins.cache_clear()
+        plug_cls = registry.resolve("controller", "asmc_plugin")
+        gains = dict(k1=1.3, k2=2.0, k3=1.0, k4=1.6, k5=1.5)
+        model = nhstab.Model(nhstab.FreeLink(), "thesis")
+        x0 = model.initial_state(_common.random_ics(runs))
+        laws = {"built-in asmc": nhstab.ASMC(**gains), "asmc as a plug-in": plug_cls(**gains)}
+
+        def runner(ctrl, n=runs, horizon=10.0):
+            return lambda: nhstab.simulate(model, ctrl, x0[:n], horizon=horizon, dt=1e-3,
+                                           store_trajectory=False)
+
+        first = {}
+        for name, ctrl in laws.items():  # compile or load both kernels before timing
+            t0 = time.perf_counter()
+            runner(ctrl, 1, 1e-3)()
+            first[name] = time.perf_counter() - t0
+        same = all(
+            np_equal(a, b) for a, b in zip(
+                runner(laws["built-in asmc"], 20, 1.0)().metrics.values(),
+                runner(laws["asmc as a plug-in"], 20, 1.0)().metrics.values(), strict=True))
+        times = {name: [] for name in laws}
+        loads = {name: [] for name in laws}
+        for _ in range(repeat):  # alternate, so both see the same machine
+            for name, ctrl in laws.items():
+                with _common.LoadMonitor() as mon:
+                    runner(ctrl)()
+                times[name].append(mon.result["wall_s"])
+                loads[name].append(mon.result)
+        sys.path.remove(str(root))
+    stats = {name: _common.stats(times[name], loads[name]) for name in laws}
+    ratio = stats["asmc as a plug-in"]["min_s"] / stats["built-in asmc"]["min_s"]
+    print(f"# first calls (compile or cache load): {first}; metrics identical on 20 runs:"
+          f" {same}")
+    rows = [{"law": name, "threads": threads, "runs": runs, "best s": st["min_s"],
+             "median s": st["median_s"],
+             "others (max)": f"{st.get('others_max', float('nan')):.0%}"}
+            for name, st in stats.items()]
+    rows.append({"law": "ratio plug-in / built-in", "best s": ratio})
+    _common.table(rows, ["law", "threads", "runs", "best s", "median s", "others (max)"])
+    print("# others = share of the CPUs used by other processes during the measurement")
+    _common.write_json(json_path, {"benchmark": "bench_kernel --plugin-vs-builtin",
+                                   "runs": runs, "repeat": repeat, "threads": threads,
+                                   "first_call_s": first, "identical_metrics": same,
+                                   "timings": stats, "ratio": ratio})
+
+
+def np_equal(a, b) -> bool:
+    import numpy as np
+
+    return bool(np.array_equal(a, b, equal_nan=True))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=10000)
@@ -81,9 +175,14 @@ def main() -> None:
     ap.add_argument("--no-fresh", action="store_true", help="skip the fresh-process figures")
     ap.add_argument("--no-cold", action="store_true", help="skip the cold-cache figure")
     ap.add_argument("--json", default=None, help="write the raw figures here")
+    ap.add_argument("--plugin-vs-builtin", action="store_true",
+                    help="time asmc registered as a plug-in against the built-in asmc")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     threads = [int(t) for t in args.threads.split(",")]
+    if args.plugin_vs_builtin:
+        plugin_vs_builtin(args.runs, args.repeat, max(threads), args.json)
+        return
     if args.child:
         child(args.runs, threads[0])
         return

@@ -21,11 +21,12 @@ from .disturbances import THESIS as THESIS_DISTURBANCE  # noqa: E402
 from .disturbances import Disturbance, Term  # noqa: E402
 from .metrics import METRIC_NAMES  # noqa: E402
 from .models import FIDELITIES, Model  # noqa: E402
-from .plants import PPR, FreeLink  # noqa: E402
+from .plants import PPR, FreeLink, Plant, PlantFunctions  # noqa: E402
 from .simulate import SimulationResult, simulate  # noqa: E402
 
 __all__ = [
     "__version__", "source_hash", "simulate", "SimulationResult", "Model", "FIDELITIES",
-    "FreeLink", "PPR", "Controller", "Backstepping", "ASMC", "ASMCBF", "SigmaProcess",
-    "LinearFeedback", "Switch", "Disturbance", "Term", "THESIS_DISTURBANCE", "METRIC_NAMES",
+    "FreeLink", "PPR", "Plant", "PlantFunctions", "Controller", "Backstepping", "ASMC",
+    "ASMCBF", "SigmaProcess", "LinearFeedback", "Switch", "Disturbance", "Term",
+    "THESIS_DISTURBANCE", "METRIC_NAMES",
 ]

@@ -1,8 +1,9 @@
 """The pieces of the compiled simulation kernel: model, disturbance, time factors, noise.
 
-The loop itself (:func:`run_batch`, :func:`evaluate`, :func:`evaluate_single`) is in
-:mod:`nhstab.kernel_loop`, a template compiled once per law (:mod:`nhstab.kernels`): it
-integrates a batch of runs in parallel (``prange`` over runs), the model state (chained state
+The loop itself (:func:`run_batch`, :func:`evaluate`, :func:`evaluate_single`) and the pieces
+that call the plant's compiled functions are in :mod:`nhstab.kernel_loop`, a template compiled
+once per law and plant class (:mod:`nhstab.kernels`): it
+integrates a batch of runs (ranges of runs in parallel threads), the model state (chained state
 at ``thesis``/``chained`` fidelity, joint coordinates at ``physical``) together with the
 controller's own state, with fixed-step Euler, Heun or RK4 (technical notes §7). The controller
 is evaluated at every stage (``continuous``) or held over a sampling period (``sampled``, a
@@ -31,19 +32,6 @@ import math
 import numpy as np
 from numba import njit
 
-from .plants import (
-    FL,
-    PP,
-    _fl_accel,
-    _fl_chart,
-    _fl_forces,
-    _fl_jinv,
-    _ppr_accel,
-    _ppr_chart,
-    _ppr_forces,
-    _ppr_jinv,
-)
-
 FIDELITY_CODES = {"thesis": 0, "chained": 1, "physical": 2}
 METHOD_CODES = {"euler": 0, "heun": 1, "rk4": 2}
 STATUS_NAMES = ("ok", "diverged", "left_domain")
@@ -58,47 +46,9 @@ _RESYNC = 64
 
 
 # --------------------------------------------------------------------------------------------
-# Model pieces
+# Model pieces that do not depend on the plant (the plant's are bound per kernel:
+# nhstab/kernel_loop.py, chained_state, physical_forces, model_derivative)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, inline="always")
-def chained_state(fid, pcode, pp, y, x):
-    """The chained state of model state y (through the chart at ``physical`` fidelity)."""
-    if fid == 2:
-        if pcode == 0:
-            r = _fl_chart(pp[FL.gamma], y[0], y[1], y[2], y[3], y[4], y[5])
-        else:
-            r = _ppr_chart(pp[PP.a5], pp[PP.a6], y[0], y[1], y[2], y[3], y[4], y[5])
-        x[0], x[1], x[2], x[3], x[4], x[5] = r
-    else:
-        for i in range(6):
-            x[i] = y[i]
-
-
-@njit(cache=True, inline="always")
-def theta_arg(fid, pcode, pp, y, x):
-    """The passive angle's argument: theta at ``physical``, else tan theta (scaled per chart).
-
-    theta = :func:`theta_from_arg` of it, an odd increasing function, so max |theta| is
-    theta_from_arg(max |arg|): the kernel takes one arctangent per run instead of one per step.
-    """
-    if fid == 2:
-        return y[2]
-    if pcode == 0:
-        return x[2]
-    return x[2] / pp[PP.a5]
-
-
-@njit(cache=True, inline="always")
-def theta_from_arg(fid, a):
-    return a if fid == 2 else math.atan(a)
-
-
-@njit(cache=True, inline="always")
-def theta_of(fid, pcode, pp, y, x):
-    """The passive angle: the joint coordinate at ``physical``, else via the chart inverse."""
-    return theta_from_arg(fid, theta_arg(fid, pcode, pp, y, x))
-
-
 @njit(cache=True, inline="always")
 def int_terms(terms, nterm, iterm):
     """The integer columns (channel, state, power, j) of the kernel's term table."""
@@ -195,62 +145,19 @@ def _clip(v, lim):
 
 
 @njit(cache=True, inline="always")
-def physical_forces(pcode, pp, y, xm, noise, u, fmax, f):
-    """Forces (x component first) that realize (v1, v2) through the input map, clipped.
-
-    The input map is part of the controller: it uses the angle and rate the controller
-    measures, i.e. the chart inverse (notes §2–3) of the measured chained state ``xm`` when
-    (x3, x4) carry noise, else the joint state ``y`` itself (bit-identical without noise).
-    """
-    th = y[2]
-    dth = y[5]
-    if noise[2] != 0.0 or noise[3] != 0.0:
-        if pcode == 0:
-            th = math.atan(xm[2])
-            c = math.cos(th)
-            dth = xm[3] * c * c
-        else:
-            th = math.atan(xm[2] / pp[PP.a5])
-            c = math.cos(th)
-            dth = xm[3] * c * c / pp[PP.a5]
-    if pcode == 0:
-        fx, fy = _fl_forces(pp[FL.m], pp[FL.d], pp[FL.gamma], th, dth, u[0], u[1])
-    else:
-        fx, fy = _ppr_forces(pp[PP.a1], pp[PP.a2], pp[PP.a4], pp[PP.a5], pp[PP.a6],
-                            th, dth, u[0], u[1])
-    f[0] = _clip(fx, fmax[0])
-    f[1] = _clip(fy, fmax[1])
-
-
-@njit(cache=True, inline="always")
-def model_derivative(fid, pcode, pp, bias, y, u, d, f, dy):
-    """dy/dt of the model (notes §1–3); at ``physical`` ``f`` must hold the forces already."""
-    if fid == 2:
-        if pcode == 0:
-            a0, a1, a2 = _fl_accel(pp[FL.m], pp[FL.I], pp[FL.d], y[2], y[5], f[0], f[1])
-            b0, b1, b2 = _fl_jinv(pp[FL.gamma], y[2], d[0], d[1], d[2])
-        else:
-            a0, a1, a2 = _ppr_accel(pp[PP.a1], pp[PP.a2], pp[PP.a3], pp[PP.a4], pp[PP.l3], y[2],
-                                    y[5], f[0], f[1])
-            b0, b1, b2 = _ppr_jinv(pp[PP.a5], pp[PP.a6], y[2], d[0], d[1], d[2])
-        dy[0] = y[3]
-        dy[1] = y[4]
-        dy[2] = y[5]
-        dy[3] = a0 + b0
-        dy[4] = a1 + b1
-        dy[5] = a2 + b2
-    else:
-        dy[0] = y[1]
-        dy[1] = u[0] + d[0]
-        dy[2] = y[3]
-        dy[3] = u[1] + d[1]
-        dy[4] = y[5]
-        dy[5] = y[2] * u[0] + d[2]
-        if fid == 0:
-            w = u[2]
-            if math.isnan(w):
-                w = 0.0  # a law without the virtual input applies 0 (notes §1)
-            dy[5] += w - bias
+def chained_derivative(fid, bias, y, u, d, dy):
+    """dy/dt of the chained form at ``thesis`` (w applied, bias b) or ``chained`` (notes §1)."""
+    dy[0] = y[1]
+    dy[1] = u[0] + d[0]
+    dy[2] = y[3]
+    dy[3] = u[1] + d[1]
+    dy[4] = y[5]
+    dy[5] = y[2] * u[0] + d[2]
+    if fid == 0:
+        w = u[2]
+        if math.isnan(w):
+            w = 0.0  # a law without the virtual input applies 0 (notes §1)
+        dy[5] += w - bias
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,16 +1,23 @@
-"""Template of the compiled closed loop: one copy is generated per law (nhstab/kernels.py).
+"""Template of the compiled closed loop: one copy is generated per law and plant class.
 
-Never imported as it stands: :mod:`nhstab.kernels` writes, per law (built-in or plug-in), a
-module made of the header below with ``_law`` and ``_update`` bound to that law's compiled
-functions, followed by everything after the END-OF-HEADER marker, into a cache directory keyed
-by the hash of every file involved, and imports it. numba then compiles and caches each law's
-loop separately: the law is called directly (no dispatch on a law code) and inlined.
+Never imported as it stands: :mod:`nhstab.kernels` writes, per law (built-in or plug-in) and
+plant class (built-in or plug-in), a module made of the header below with every line tagged
+``# bound: <role>`` replaced by that law's and that plant's compiled functions and constants,
+followed by everything after the END-OF-HEADER marker, into a cache directory keyed by the hash
+of every file involved, and imports it. numba then compiles and caches each kernel separately:
+the law and the plant's chart, inverse chart, input map and dynamics are called directly (no
+dispatch on a law or plant code) and inlined.
 
 The loop (technical notes §6-7): :func:`run_batch` integrates a range of the runs of a batch
 (the caller runs ranges in parallel threads), the model state and the controller's own state
 together, with fixed-step Euler, Heun or RK4; :func:`evaluate` is one evaluation of the
 closed loop, shared with the adaptive path (:func:`evaluate_single`). See
-:mod:`nhstab.kernel` for the pieces.
+:mod:`nhstab.kernel` for the plant-independent pieces.
+
+Plant parameters come as two vectors: ``pc`` is what the controller side (chart, inverse
+chart, input map, passive angle) reads, ``pd`` what the plant's dynamics read. Today both hold
+the plant's own parameters (:func:`nhstab.simulate`); they are separate so that a controller's
+belief of the plant can differ from the plant later.
 """
 
 import math
@@ -19,35 +26,115 @@ import numpy as np
 from numba import njit
 
 from nhstab._numba_pipeline import KernelPipeline
-from nhstab.controllers.linear import law as _law  # replaced per law
+from nhstab.controllers.linear import law as _law  # bound: law
 from nhstab.kernel import (
     _HALF_PI,
     _RESYNC,
     _clip,
     _out_of_bounds,
     _record,
-    chained_state,
+    chained_derivative,
     disturbance,
     exact_time_factors,
     gaussian_noise,
     int_terms,
-    model_derivative,
-    physical_forces,
     rotate_time_factors,
-    theta_arg,
-    theta_from_arg,
 )
-from nhstab.kernels import no_update as _update  # replaced per law
+from nhstab.kernels import no_update as _update  # bound: update
 from nhstab.metrics import ACC, N_ACC, metrics_final, metrics_init, metrics_sample
+from nhstab.plants import fl_angle as _angle  # bound: angle
+from nhstab.plants import fl_chart as _chart  # bound: chart
+from nhstab.plants import fl_chart_inv as _chart_inv  # bound: chart_inv
+from nhstab.plants import fl_dynamics as _dynamics  # bound: dynamics
+from nhstab.plants import fl_input_map as _input_map  # bound: input_map
+
+_ANGLE = 2  # bound: angle_index
 
 # END-OF-HEADER
+
+
+# --------------------------------------------------------------------------------------------
+# The plant's pieces (its bound functions; notes §1-3)
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, inline="always")
+def chained_state(fid, pc, y, x):
+    """The chained state of model state y (through the chart at ``physical`` fidelity)."""
+    if fid == 2:
+        x[0], x[1], x[2], x[3], x[4], x[5] = _chart(pc, y)
+    else:
+        for i in range(6):
+            x[i] = y[i]
+
+
+@njit(cache=True, inline="always")
+def theta_arg(fid, y, x):
+    """What the kernel maximizes for max |theta|: the joint angle at ``physical`` (for a plant
+    whose q holds it, ``angle_index`` >= 0), else x3.
+
+    theta = :func:`theta_from_arg` of its maximum modulus (the plant's ``angle`` is monotone
+    in x3), so the kernel takes one arctangent per run instead of one per step.
+    """
+    if fid == 2 and _ANGLE >= 0:
+        return y[_ANGLE]
+    return x[2]
+
+
+@njit(cache=True, inline="always")
+def theta_from_arg(fid, pc, a):
+    return a if fid == 2 and _ANGLE >= 0 else abs(_angle(pc, a))
+
+
+@njit(cache=True)
+def theta_of(fid, pc, y, x):
+    """The passive angle: the joint coordinate at ``physical``, else the plant's ``angle``."""
+    if fid == 2 and _ANGLE >= 0:
+        return y[_ANGLE]
+    return _angle(pc, x[2])
+
+
+@njit(cache=True, inline="always")
+def left_domain(physical, y, margin):
+    """Whether the arm reached the chart's edge |angle| >= pi/2 - margin (``physical``; a
+    plant without a passive joint angle, ``angle_index`` None, has no edge)."""
+    return physical and _ANGLE >= 0 and abs(y[_ANGLE]) >= _HALF_PI - margin
+
+
+@njit(cache=True, inline="always")
+def physical_forces(pc, y, xm, use_noise, u, fmax, f):
+    """Forces (x component first) that realize (v1, v2) through the input map, clipped.
+
+    The input map is part of the controller: it uses the joint state the controller measures,
+    the chart inverse (notes §2–3) of the measured chained state ``xm`` when there is noise,
+    else the joint state ``y`` itself (bit-identical without noise).
+    """
+    if use_noise:
+        fx, fy = _input_map(pc, _chart_inv(pc, xm), u[0], u[1])
+    else:
+        fx, fy = _input_map(pc, y, u[0], u[1])
+    f[0] = _clip(fx, fmax[0])
+    f[1] = _clip(fy, fmax[1])
+
+
+@njit(cache=True, inline="always")
+def model_derivative(fid, pd, bias, y, u, d, f, dy):
+    """dy/dt of the model (notes §1–3); at ``physical`` ``f`` must hold the forces already."""
+    if fid == 2:
+        a0, a1, a2 = _dynamics(pd, y, f[0], f[1], d[0], d[1], d[2])
+        dy[0] = y[3]
+        dy[1] = y[4]
+        dy[2] = y[5]
+        dy[3] = a0
+        dy[4] = a1
+        dy[5] = a2
+    else:
+        chained_derivative(fid, bias, y, u, d, dy)
 
 
 # --------------------------------------------------------------------------------------------
 # One evaluation of the closed loop
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, inline="always")
-def evaluate(fid, pcode, pp, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, t, tf,
+def evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, t, tf,
              ya, noise, use_noise, held, u, dz, aux, d, f, x, xm, z, dya, work):
     """Derivative of the augmented state ya = (model state, controller state) at time t.
 
@@ -65,7 +152,7 @@ def evaluate(fid, pcode, pp, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, 
     """
     nz = dz.shape[0]
     if fid == 2:
-        chained_state(fid, pcode, pp, ya, x)
+        chained_state(fid, pc, ya, x)
     if not held:
         if use_noise:
             for i in range(6):
@@ -76,15 +163,15 @@ def evaluate(fid, pcode, pp, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, 
                 u[i] = _clip(u[i], vmax[i])
     disturbance(terms, iterm, nterm, tf, x, d)
     if fid == 2 and not held:
-        physical_forces(pcode, pp, ya, xm, noise, u, fmax, f)
-    model_derivative(fid, pcode, pp, bias, ya, u, d, f, dya)
+        physical_forces(pc, ya, xm, use_noise, u, fmax, f)
+    model_derivative(fid, pd, bias, ya, u, d, f, dya)
     for i in range(nz):
         dya[6 + i] = dz[i]
 
 
 
 @njit(cache=True, error_model="numpy", nogil=True, pipeline_class=KernelPipeline)
-def run_batch(fid, pcode, pp, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, nterm,
+def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, nterm,
               omega, nfreq, y0, z0, method, sampled, hold, n_steps, h, out_every, n_out, out,
               noise_std, seeds, vmax, fmax, eps_rel, eps_abs, bound, margin,
               metrics, status, n_rows, t_event, lo, hi):
@@ -140,7 +227,8 @@ def run_batch(fid, pcode, pp, bias, cp, n_aux, n_work, n_surf, surf, has_w, term
         work = np.full(n_work, np.nan)
         # private copies: views of shared arrays share one reference count, whose atomic
         # updates on every call would serialize the threads
-        ppb = pp[b].copy()
+        pcb = pc[b].copy()
+        pdb = pd[b].copy()
         cpb = cp[b].copy()
         tb = terms[b].copy()
         ntb = nterm[b]
@@ -179,7 +267,7 @@ def run_batch(fid, pcode, pp, bias, cp, n_aux, n_work, n_surf, surf, has_w, term
         za = ya[6:]
         xms = xm if use_noise else xs
         xma = xm if use_noise else xa
-        chained_state(fid, pcode, ppb, ya, x)
+        chained_state(fid, pcb, ya, x)
         metrics_init(acc, x, eps_rel, eps_abs)
         st = 0
         r = 0
@@ -189,7 +277,7 @@ def run_batch(fid, pcode, pp, bias, cp, n_aux, n_work, n_surf, surf, has_w, term
             t = k * h
             if _out_of_bounds(ya, bound):
                 st = 1
-            elif physical and abs(ya[2]) >= _HALF_PI - margin:
+            elif left_domain(physical, ya, margin):
                 st = 2
             if st != 0:
                 t_end = t
@@ -197,7 +285,7 @@ def run_batch(fid, pcode, pp, bias, cp, n_aux, n_work, n_surf, surf, has_w, term
                 if record and k == 0 and n_out > 0:
                     # a run stopped at t = 0 (its IC is already past the bound or the chart's
                     # edge) keeps its initial state as its one row; inputs are not evaluated
-                    chained_state(fid, pcode, ppb, ya, x)
+                    chained_state(fid, pcb, ya, x)
                     for i in range(3):
                         u[i] = np.nan
                         d[i] = np.nan
@@ -213,7 +301,7 @@ def run_batch(fid, pcode, pp, bias, cp, n_aux, n_work, n_surf, surf, has_w, term
                 if use_noise:
                     gaussian_noise(seeds[b], k, nstd, noise)
                 if physical:
-                    chained_state(fid, pcode, ppb, ya, x)
+                    chained_state(fid, pcb, ya, x)
                 if use_noise:
                     for i in range(6):
                         xm[i] = xa[i] + noise[i]
@@ -233,11 +321,11 @@ def run_batch(fid, pcode, pp, bias, cp, n_aux, n_work, n_surf, surf, has_w, term
                         ys[i] = ya[i] + h * coef[sg] * k1[i]
                     rotate_time_factors(tf0, rc, rs, sg, nf, tfs)
                     held = sampled
-                evaluate(fid, pcode, ppb, bias[b], cpb, tb, itb, ntb, vmx, fmx, clip_v,
+                evaluate(fid, pcb, pdb, bias[b], cpb, tb, itb, ntb, vmx, fmx, clip_v,
                          (k + coef[sg]) * h, tfs, ys, noise, use_noise, held, u, dz, aux, d, f,
                          xs, xms, zs, k1, work)
                 if sg == 0:  # ys = ya here, so xs is the chained state at t
-                    th = theta_arg(fid, pcode, ppb, ya, xs)  # max |th| -> max |theta| at the end
+                    th = theta_arg(fid, ya, xs)  # max |th| -> max |theta| at the end
                     if record and (k % out_every == 0 or k == n_steps):
                         _record(out, b, r, t, xs, u, d, aux, n_aux, physical, ya, f)
                         r += 1
@@ -256,7 +344,7 @@ def run_batch(fid, pcode, pp, bias, cp, n_aux, n_work, n_surf, surf, has_w, term
             rotate_time_factors(tf0, rc, rs, n_st, nf, tfs)
             for i in range(2 * nf):
                 tf0[i] = tfs[i]
-        acc[ACC.max_theta] = theta_from_arg(fid, acc[ACC.max_theta])
+        acc[ACC.max_theta] = theta_from_arg(fid, pcb, acc[ACC.max_theta])
         metrics_final(acc, h, n_surf, has_w, physical, completed, metrics[b])
         status[b] = st
         n_rows[b] = r
@@ -264,7 +352,7 @@ def run_batch(fid, pcode, pp, bias, cp, n_aux, n_work, n_surf, surf, has_w, term
 
 
 @njit(cache=True, pipeline_class=KernelPipeline)
-def evaluate_single(fid, pcode, pp, bias, cp, n_aux, n_work, terms, nterm, omega, nfreq,
+def evaluate_single(fid, pc, pd, bias, cp, n_aux, n_work, terms, nterm, omega, nfreq,
                     vmax, fmax, t, ya):
     """One evaluation for the adaptive path: returns (dya, u, aux, d, f, x)."""
     nz = ya.shape[0] - 6
@@ -279,8 +367,8 @@ def evaluate_single(fid, pcode, pp, bias, cp, n_aux, n_work, terms, nterm, omega
     exact_time_factors(omega, nfreq, t, tf)
     iterm = np.empty((nterm, 4), dtype=np.int64)
     int_terms(terms, nterm, iterm)
-    chained_state(fid, pcode, pp, ya, x)
-    evaluate(fid, pcode, pp, bias, cp, terms, iterm, nterm, vmax, fmax, True, t, tf, ya,
+    chained_state(fid, pc, ya, x)
+    evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, True, t, tf, ya,
              np.zeros(6), False, False, u, dz, aux, d, f, x, x, ya[6:], dya,
              np.full(n_work, np.nan))
     return dya, u, aux, d, f, x

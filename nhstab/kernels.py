@@ -1,20 +1,23 @@
-"""Specialized compiled kernels: the closed loop compiled once per law, cached on disk.
+"""Specialized compiled kernels: the closed loop compiled once per law and plant, cached on disk.
 
 :mod:`nhstab.kernel_loop` is a template. For a law (a :class:`~nhstab.controllers.Controller`
 subclass whose module defines a compiled ``law`` and, for a law with discrete state,
-``update``), :func:`kernel` writes the template with ``_law``/``_update`` bound to that law
-into ``<numba cache>/nhstab_kernels/<key>/`` and imports it; numba compiles it on first use and
-caches it beside (``cache=True``). The law is called directly and inlined: no dispatch on a law
-code runs per step, and only the laws a run needs are compiled.
+``update``) and a plant class (a :class:`~nhstab.plants.Plant` subclass declaring its
+compiled functions, :class:`~nhstab.plants.PlantFunctions`), :func:`kernel` writes the template
+with the law and the plant's chart, inverse chart, input map, dynamics and angle bound into
+``<numba cache>/nhstab_kernels/<key>/`` and imports it; numba compiles it on first use and
+caches it beside (``cache=True``). Law and plant are called directly and inlined: no dispatch on
+a law or plant code runs per step, and only the (law, plant) pairs a run needs are compiled.
 
-Why a generated file per law: numba's cache checks a cached function against its own source
+Why a generated file per pair: numba's cache checks a cached function against its own source
 file only (not the functions it calls in other files), and cannot cache ``exec``-generated
 code. The key is a hash of the template, of nhstab's kernel sources
-(:func:`nhstab._provenance.kernel_source_hash`) and of every source file of the law's own
-package, so editing any of them makes a new file, hence a fresh compile.
+(:func:`nhstab._provenance.kernel_source_hash`) and, for a plug-in law or plant, of its
+name and version and every source file of its package, so editing any of them makes a new
+file, hence a fresh compile.
 
-:func:`compile_kernels` compiles the kernels a set of laws needs, in parallel processes when
-there are several, reporting progress through a callback (the runner prints it).
+:func:`compile_kernels` compiles the kernels a set of (law, plant) pairs needs, in parallel
+processes when there are several, reporting progress through a callback (the runner prints it).
 """
 
 from __future__ import annotations
@@ -47,7 +50,7 @@ COMPILE_ESTIMATE_S = 25
 
 
 class KernelError(ValueError):
-    """A law whose compiled functions are missing or do not compile (names the law)."""
+    """A law or plant whose compiled functions are missing or do not compile (names it)."""
 
 
 @njit(cache=True, inline="always")
@@ -82,9 +85,43 @@ def _check_law(cls: type) -> tuple[str, bool]:
     return mod.__name__, bool(getattr(cls, "discrete", False))
 
 
+def _check_plant(cls: type) -> None:
+    """A plant class's kernel declaration: layout and five compiled functions, or an error."""
+    from .plants import Plant, PlantFunctions
+
+    name = getattr(cls, "name", cls.__name__)
+    where = f"plant {name!r} ({cls.__module__}.{cls.__qualname__})"
+    if not (isinstance(cls, type) and issubclass(cls, Plant)) or cls is Plant:
+        raise KernelError(f"{where}: is not a subclass of nhstab.Plant")
+    if getattr(cls.params, "_fields", None) is None:
+        raise KernelError(f"{where}: declares no parameter layout"
+                          " (params = nhstab.layout.layout(...))")
+    fns = cls.functions
+    if not isinstance(fns, PlantFunctions):
+        raise KernelError(f"{where}: declares no compiled functions"
+                          " (functions = nhstab.PlantFunctions(chart, chart_inv, input_map,"
+                          " dynamics, angle))")
+    for role in PlantFunctions.ROLES:
+        fn = getattr(fns, role)
+        if not hasattr(fn, "py_func"):
+            raise KernelError(f"{where}: functions.{role} = {fn!r} is not a numba-compiled"
+                              " function (@njit)")
+        if sys.modules.get(fn.py_func.__module__) is None or getattr(
+                sys.modules[fn.py_func.__module__], fn.py_func.__name__, None) is not fn:
+            raise KernelError(f"{where}: functions.{role} ({fn.py_func.__name__}) must be a"
+                              " module-level function of an importable module")
+    if len(cls.coord_names) != 6 or len(cls.force_names) != 2:
+        raise KernelError(f"{where}: coord_names must name 6 state entries and force_names"
+                          f" 2 forces, got {cls.coord_names!r} and {cls.force_names!r}")
+    if cls.angle_index not in (0, 1, 2, None) or isinstance(cls.angle_index, bool):
+        raise KernelError(f"{where}: angle_index must be 0, 1, 2 or None, got"
+                          f" {cls.angle_index!r}")
+
+
 def law_source_files(cls: type) -> list[Path]:
-    """The source files of the law's package (its module alone for a top-level module); none
-    for nhstab's own laws, which :func:`~nhstab._provenance.kernel_source_hash` covers."""
+    """The source files of the law's (or plant's) package (its module alone for a top-level
+    module); none for nhstab's own classes, which
+    :func:`~nhstab._provenance.kernel_source_hash` covers."""
     mod = _law_module(cls)
     if mod.__name__.startswith("nhstab."):
         return []
@@ -96,21 +133,30 @@ def law_source_files(cls: type) -> list[Path]:
     return [path]
 
 
+def _default_plant() -> type:
+    from .plants import FreeLink
+
+    return FreeLink
+
+
 @cache
-def kernel_key(cls: type) -> str:
-    """Hash of everything the law's kernel is compiled from (16 hex digits)."""
+def kernel_key(cls: type, plant: type | None = None) -> str:
+    """Hash of everything the kernel of law ``cls`` and plant class ``plant`` (default
+    :class:`~nhstab.FreeLink`) is compiled from (16 hex digits)."""
+    from .registry import plugin_of
+
+    plant = plant or _default_plant()
     h = hashlib.sha256()
     h.update(kernel_source_hash().encode())
     h.update(_TEMPLATE.read_bytes())
-    h.update(f"{cls.__module__}:{cls.__qualname__}".encode())
-    from .registry import plugin_of
-
-    plugin = plugin_of(cls)
-    if plugin is not None:
-        h.update(f"{plugin.dist} {plugin.version}".encode())
-    for path in law_source_files(cls):
-        h.update(str(path.name).encode())
-        h.update(path.read_bytes())
+    for part in (cls, plant):
+        h.update(f"{part.__module__}:{part.__qualname__}".encode())
+        plugin = plugin_of(part)
+        if plugin is not None:
+            h.update(f"{plugin.dist} {plugin.version}".encode())
+        for path in law_source_files(part):
+            h.update(str(path.name).encode())
+            h.update(path.read_bytes())
     return h.hexdigest()[:16]
 
 
@@ -121,27 +167,46 @@ def _cache_root() -> Path:
     return Path(base) / "nhstab_kernels"
 
 
-def _source(module: str, has_update: bool) -> str:
+def _bindings(module: str, has_update: bool, plant: type | None = None) -> dict[str, str]:
+    """The header line of every ``# bound: <role>`` of the template, for a law and a plant."""
+    from .plants import PlantFunctions
+
+    plant = plant or _default_plant()
+    out = {"law": f"from {module} import law as _law",
+           "update": (f"from {module} import update as _update" if has_update
+                      else "from nhstab.kernels import no_update as _update")}
+    for role in PlantFunctions.ROLES:
+        fn = getattr(plant.functions, role).py_func
+        out[role] = f"from {fn.__module__} import {fn.__name__} as _{role}"
+    out["angle_index"] = f"_ANGLE = {-1 if plant.angle_index is None else plant.angle_index}"
+    return out
+
+
+def _source(module: str, has_update: bool, plant: type | None = None) -> str:
     text = _TEMPLATE.read_text()
     head, sep, body = text.partition(_MARK)
     if not sep:  # pragma: no cover - the template always has it
         raise RuntimeError(f"{_TEMPLATE}: no {_MARK} line")
+    bound = _bindings(module, has_update, plant)
     lines = []
     for line in head.splitlines():
-        if line.endswith("# replaced per law"):
-            if "_law" in line:
-                line = f"from {module} import law as _law"
-            else:
-                line = (f"from {module} import update as _update" if has_update
-                        else "from nhstab.kernels import no_update as _update")
+        code, tag, role = line.partition("  # bound: ")
+        if tag:
+            line = bound[role.strip()]
         lines.append(line)
     return "\n".join(lines) + "\n" + sep + body
 
 
-def _paths(cls: type) -> tuple[Path, str]:
-    key = kernel_key(cls)
-    stem = f"nhstab_kernel_{getattr(cls, 'name', cls.__name__)}_{key}"
+def _paths(cls: type, plant: type | None = None) -> tuple[Path, str]:
+    plant = plant or _default_plant()
+    key = kernel_key(cls, plant)
+    stem = f"nhstab_kernel_{_label(cls, plant)}_{key}".replace("-", "_").replace(" ", "_")
     return _cache_root() / key / f"{stem}.py", stem
+
+
+def _label(cls: type, plant: type | None = None) -> str:
+    plant = plant or _default_plant()
+    return f"{getattr(cls, 'name', cls.__name__)}-{getattr(plant, 'name', plant.__name__)}"
 
 
 def _write_atomic(path: Path, text: str) -> None:
@@ -152,10 +217,11 @@ def _write_atomic(path: Path, text: str) -> None:
 
 
 @cache
-def _load(cls: type) -> ModuleType:
+def _load(cls: type, plant: type) -> ModuleType:
     module, has_update = _check_law(cls)
-    path, stem = _paths(cls)
-    text = _source(module, has_update)
+    _check_plant(plant)
+    path, stem = _paths(cls, plant)
+    text = _source(module, has_update, plant)
     if not path.exists() or path.read_text() != text:
         _write_atomic(path, text)
     spec = importlib.util.spec_from_file_location(stem, path)
@@ -165,18 +231,19 @@ def _load(cls: type) -> ModuleType:
     return mod
 
 
-def kernel(cls: type) -> ModuleType:
-    """The specialized kernel module of law class ``cls`` (``run_batch``, ``evaluate_single``)."""
-    return _load(cls)
+def kernel(cls: type, plant: type | None = None) -> ModuleType:
+    """The specialized kernel module of law class ``cls`` and plant class ``plant`` (default
+    :class:`~nhstab.FreeLink`): ``run_batch``, ``evaluate_single``, ``theta_of``."""
+    return _load(cls, plant or _default_plant())
 
 
-def _marker(cls: type) -> Path:
-    return _paths(cls)[0].with_suffix(".compiled")
+def _marker(cls: type, plant: type | None = None) -> Path:
+    return _paths(cls, plant)[0].with_suffix(".compiled")
 
 
-def is_compiled(cls: type) -> bool:
-    """Whether the law's kernel is in the on-disk cache already (a start loads, not compiles)."""
-    return _marker(cls).exists()
+def is_compiled(cls: type, plant: type | None = None) -> bool:
+    """Whether the kernel is in the on-disk cache already (a start loads, not compiles)."""
+    return _marker(cls, plant).exists()
 
 
 def batch_args(mod: ModuleType, **kw) -> tuple:
@@ -189,9 +256,9 @@ def _empty_batch() -> dict:
     """A batch of zero runs with exactly the argument types :func:`nhstab.simulate` passes."""
     i = np.int64
     return dict(
-        fid=0, pcode=0, pp=np.zeros((0, 7)), bias=np.zeros(0), cp=np.zeros((0, 1)), n_aux=0,
-        n_work=1, n_surf=0, surf=np.zeros(3, i), has_w=True, terms=np.zeros((0, 1, 7)),
-        nterm=np.zeros(0, i),
+        fid=0, pc=np.zeros((0, 1)), pd=np.zeros((0, 1)), bias=np.zeros(0),
+        cp=np.zeros((0, 1)), n_aux=0, n_work=1, n_surf=0, surf=np.zeros(3, i), has_w=True,
+        terms=np.zeros((0, 1, 7)), nterm=np.zeros(0, i),
         omega=np.zeros((0, 1)), nfreq=np.zeros(0, i), y0=np.zeros((0, 6)), z0=np.zeros((0, 0)),
         method=2, sampled=False, hold=1, n_steps=1, h=0.001, out_every=1, n_out=0,
         out=np.zeros((0, 0, 1)), noise_std=np.zeros(6), seeds=np.zeros(0, i),
@@ -201,44 +268,55 @@ def _empty_batch() -> dict:
     )
 
 
-def compile_one(cls: type) -> float:
-    """Compile (or load from the cache) the kernel of ``cls``; returns the seconds it took."""
+def compile_one(cls: type, plant: type | None = None) -> float:
+    """Compile (or load from the cache) the kernel of law ``cls`` and plant class ``plant``;
+    returns the seconds it took."""
+    plant = plant or _default_plant()
     t0 = time.perf_counter()
-    mod = kernel(cls)
+    mod = kernel(cls, plant)
     try:
         mod.run_batch(*batch_args(mod, **_empty_batch()))
     except Exception as exc:  # noqa: BLE001 - any numba error: say which law, briefly
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise KernelError(f"law {getattr(cls, 'name', cls.__name__)!r}"
-                          f" ({cls.__module__}): its kernel does not compile: {first}") from None
-    _marker(cls).write_text(f"{time.perf_counter() - t0:.1f}\n")
+        raise KernelError(f"law {getattr(cls, 'name', cls.__name__)!r} ({cls.__module__}) on"
+                          f" plant {getattr(plant, 'name', plant.__name__)!r}"
+                          f" ({plant.__module__}): its kernel does not compile: {first}"
+                          ) from None
+    _marker(cls, plant).write_text(f"{time.perf_counter() - t0:.1f}\n")
     return time.perf_counter() - t0
 
 
-def _compile_by_name(module: str, qualname: str) -> float:
+def _by_name(module: str, qualname: str) -> type:
     obj = importlib.import_module(module)
     for part in qualname.split("."):
         obj = getattr(obj, part)
-    return compile_one(obj)
+    return obj
 
 
-def compile_kernels(classes: Iterable[type],
+def _compile_by_name(law: tuple[str, str], plant: tuple[str, str]) -> float:
+    return compile_one(_by_name(*law), _by_name(*plant))
+
+
+def compile_kernels(pairs: Iterable[tuple[type, type] | type],
                     progress: Callable[[str], None] | None = None) -> dict[str, float]:
-    """Compile the kernels of these law classes that are not cached yet; law name -> seconds.
+    """Compile the kernels of these (law class, plant class) pairs that are not cached yet
+    (a bare law class means the default plant); ``law-plant`` label -> seconds.
 
-    Several are compiled in parallel processes (one per core, at most one per law);
+    Several are compiled in parallel processes (one per core, at most one per kernel);
     ``progress`` receives one line before the compile (what, how long roughly) and one per
     kernel done.
     """
     todo = []
-    for cls in dict.fromkeys(classes):
-        _check_law(cls)
-        if not is_compiled(cls):
-            todo.append(cls)
+    for pair in dict.fromkeys(p if isinstance(p, tuple) else (p, _default_plant())
+                              for p in pairs):
+        _check_law(pair[0])
+        _check_plant(pair[1])
+        if not is_compiled(*pair):
+            todo.append(pair)
     if not todo:
         return {}
     say = progress or (lambda line: None)
-    names = [getattr(c, "name", c.__name__) for c in todo]
+    names = [_label(*pair) for pair in todo]
     workers = min(len(todo), os.cpu_count() or 1)
     rounds = -(-len(todo) // workers)
     say(f"compiling the simulation kernel of {', '.join(names)} (first use on this machine;"
@@ -246,16 +324,17 @@ def compile_kernels(classes: Iterable[type],
     done: dict[str, float] = {}
     t0 = time.perf_counter()
     if workers == 1:
-        for cls, name in zip(todo, names, strict=True):
-            done[name] = compile_one(cls)
+        for pair, name in zip(todo, names, strict=True):
+            done[name] = compile_one(*pair)
             say(f"  compiled {name} ({len(done)}/{len(todo)}) in {done[name]:.0f} s")
         return done
     import multiprocessing
 
     ctx = multiprocessing.get_context("spawn")  # numba's threads do not survive a fork
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        futs = {pool.submit(_compile_by_name, c.__module__, c.__qualname__): n
-                for c, n in zip(todo, names, strict=True)}
+        futs = {pool.submit(_compile_by_name, (law.__module__, law.__qualname__),
+                            (plant.__module__, plant.__qualname__)): n
+                for (law, plant), n in zip(todo, names, strict=True)}
         from concurrent.futures import as_completed
 
         for fut in as_completed(futs):

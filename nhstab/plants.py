@@ -5,6 +5,13 @@ Every formula is written once, as a scalar function of plain floats compiled wit
 batch-vectorized methods of :class:`FreeLink` and :class:`PPR` call the very same Python source
 (``.py_func``) on numpy arrays, so the arrays broadcast elementwise over any leading batch axes.
 
+What the kernel needs from a plant is declared once per plant class (:class:`PlantFunctions`,
+``Plant.functions``, and the parameter layout ``Plant.params``): five compiled functions with
+uniform signatures that read the plant's parameter vector by slot name. The kernel generator
+(:mod:`nhstab.kernels`) binds them into the compiled loop, one kernel per law and plant class,
+exactly as it binds a law, so a plant plug-in (entry-point group ``nhstab.plants``) is compiled
+the same way as nhstab's two plants and nothing in the kernel branches on which plant it is.
+
 Sources: technical notes §2 (plant A, thesis §3.4) and §3 (plant B, thesis §3.5), with the
 thesis typos corrected as listed there.
 """
@@ -13,17 +20,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 from numba import njit
 
 from .layout import layout, pack
 
-__all__ = ["FreeLink", "PPR", "Plant", "PLANT_CODES", "FL", "PP"]
-
-#: integer code of each plant inside the simulation kernel
-PLANT_CODES = {"free_link": 0, "ppr": 1}
+__all__ = ["FreeLink", "PPR", "Plant", "PlantFunctions", "FL", "PP"]
 
 #: the kernel's parameter vector of each plant (gamma, a5, a6 derived, notes §2–3)
 FL = layout("FreeLinkParams", ("m", "I", "d", "gamma"))
@@ -186,6 +190,98 @@ def _ppr_jinv(a5, a6, q3, d1, d2, d3):
 
 
 # --------------------------------------------------------------------------------------------
+# What the kernel binds per plant: uniform signatures, parameters read by slot name
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PlantFunctions:
+    """The compiled functions a plant declares for the kernel (``@njit``, numba dispatchers).
+
+    ``p`` is the plant's parameter vector (layout ``Plant.params``), ``y`` its state
+    ``(q1, q2, q3, dq1, dq2, dq3)`` and ``x`` a chained state, each indexable by 0..5 (an array
+    or a tuple); every function returns a tuple of floats:
+
+    * ``chart(p, y) -> x``, ``chart_inv(p, x) -> y``: the chart and its inverse (notes §1);
+    * ``input_map(p, y, v1, v2) -> (f1, f2)``: the forces that realize the chained inputs
+      (v1, v2) at state y (a controller-side map: it is given the state the controller
+      measures);
+    * ``dynamics(p, y, f1, f2, d1, d2, d3) -> (ddq1, ddq2, ddq3)``: the forward dynamics under
+      the forces, with the chained-form disturbance (d1, d2, d3) mapped to the joints;
+    * ``angle(p, x3) -> theta``: the passive angle from the chained x3 alone, monotone in x3
+      (for both thesis plants x3 is a multiple of tan theta); the kernel tracks max |x3| and
+      calls it once per run for the ``max_abs_theta_deg`` metric at ``thesis``/``chained``.
+
+    The controller-side functions (``chart``, ``chart_inv``, ``input_map``, ``angle``) and the
+    plant-side one (``dynamics``) receive separate parameter vectors in the kernel (today the
+    same values), so a controller's belief of the plant can later differ from the plant.
+    """
+
+    chart: object
+    chart_inv: object
+    input_map: object
+    dynamics: object
+    angle: object
+
+    ROLES = ("chart", "chart_inv", "input_map", "dynamics", "angle")
+
+
+@njit(cache=True, inline="always")
+def fl_chart(p, y):
+    return _fl_chart(p[FL.gamma], y[0], y[1], y[2], y[3], y[4], y[5])
+
+
+@njit(cache=True, inline="always")
+def fl_chart_inv(p, x):
+    return _fl_chart_inv(p[FL.gamma], x[0], x[1], x[2], x[3], x[4], x[5])
+
+
+@njit(cache=True, inline="always")
+def fl_input_map(p, y, v1, v2):
+    return _fl_forces(p[FL.m], p[FL.d], p[FL.gamma], y[2], y[5], v1, v2)
+
+
+@njit(cache=True, inline="always")
+def fl_dynamics(p, y, f1, f2, d1, d2, d3):
+    a0, a1, a2 = _fl_accel(p[FL.m], p[FL.I], p[FL.d], y[2], y[5], f1, f2)
+    b0, b1, b2 = _fl_jinv(p[FL.gamma], y[2], d1, d2, d3)
+    return a0 + b0, a1 + b1, a2 + b2
+
+
+@njit(cache=True, inline="always")
+def fl_angle(p, x3):
+    """theta = arctan x3 (notes §2: x3 = tan theta)."""
+    return math.atan(x3)
+
+
+@njit(cache=True, inline="always")
+def ppr_chart(p, y):
+    return _ppr_chart(p[PP.a5], p[PP.a6], y[0], y[1], y[2], y[3], y[4], y[5])
+
+
+@njit(cache=True, inline="always")
+def ppr_chart_inv(p, x):
+    return _ppr_chart_inv(p[PP.a5], p[PP.a6], x[0], x[1], x[2], x[3], x[4], x[5])
+
+
+@njit(cache=True, inline="always")
+def ppr_input_map(p, y, v1, v2):
+    return _ppr_forces(p[PP.a1], p[PP.a2], p[PP.a4], p[PP.a5], p[PP.a6], y[2], y[5], v1, v2)
+
+
+@njit(cache=True, inline="always")
+def ppr_dynamics(p, y, f1, f2, d1, d2, d3):
+    a0, a1, a2 = _ppr_accel(p[PP.a1], p[PP.a2], p[PP.a3], p[PP.a4], p[PP.l3], y[2], y[5],
+                            f1, f2)
+    b0, b1, b2 = _ppr_jinv(p[PP.a5], p[PP.a6], y[2], d1, d2, d3)
+    return a0 + b0, a1 + b1, a2 + b2
+
+
+@njit(cache=True, inline="always")
+def ppr_angle(p, x3):
+    """q3 = arctan(x3 / a5) (notes §3: x3 = a5 tan q3)."""
+    return math.atan(x3 / p[PP.a5])
+
+
+# --------------------------------------------------------------------------------------------
 # Public classes
 # --------------------------------------------------------------------------------------------
 def _check_positive(name: str, value: float) -> float:
@@ -214,38 +310,69 @@ class Plant:
     domain_margin: float = field(default=math.radians(1.0), kw_only=True)
 
     name: ClassVar[str] = "plant"
-    code: ClassVar[int] = -1
     #: names of (q1, q2, q3) in the trajectory table, then their rates, then the forces
     coord_names: ClassVar[tuple[str, ...]] = ()
     force_names: ClassVar[tuple[str, ...]] = ()
-    #: index (into q) of the passive angle
-    angle_index: ClassVar[int] = 2
+    #: index (into q) of the passive angle; the chart ends at |q[angle_index]| = pi/2 (runs
+    #: stop there, status ``left_domain``). None: no joint is that angle (no chart edge; max
+    #: |theta| comes from ``functions.angle`` of x3 at every fidelity)
+    angle_index: ClassVar[int | None] = 2
+    #: the layout of the parameter vector the compiled functions read (``nhstab.layout``);
+    #: each slot's value is the attribute (or property) of that name
+    params: ClassVar[Any] = None
+    #: the compiled functions the kernel binds (:class:`PlantFunctions`)
+    functions: ClassVar[PlantFunctions | None] = None
 
     def __post_init__(self) -> None:
         m = float(self.domain_margin)
         if not math.isfinite(m) or not 0.0 <= m < _HALF_PI:
             raise ValueError(f"plant parameter domain_margin must be in [0, pi/2), got {m!r}")
 
-    # numeric parameter vector handed to the kernel
-    def kernel_params(self) -> np.ndarray:  # pragma: no cover - abstract
-        raise NotImplementedError
+    def kernel_params(self) -> np.ndarray:
+        """The parameter vector of :attr:`params` (each slot: the attribute of that name)."""
+        return pack(self.params, {s: getattr(self, s) for s in self.params._fields})
 
     def in_domain(self, q) -> np.ndarray:
         """True where |angle| < pi/2 - domain_margin (the chart's domain, notes §2–3)."""
         q = np.asarray(q, dtype=float)
+        if self.angle_index is None:
+            return np.ones(q.shape[:-1], dtype=bool)
         return np.abs(q[..., self.angle_index]) < _HALF_PI - self.domain_margin
 
+    # The defaults below evaluate the declared compiled functions sample by sample (for ICs
+    # and checks, not for simulation); nhstab's plants override them with vectorized numpy.
+    def _rows(self, fn, rows, *extra) -> np.ndarray:
+        a = np.asarray(rows, dtype=float)
+        p = self.kernel_params()
+        flat = a.reshape(-1, a.shape[-1])
+        out = np.array([fn(p, tuple(float(v) for v in r), *extra) for r in flat], dtype=float)
+        return out.reshape(a.shape[:-1] + out.shape[1:])
+
     def physical_ic(self, ic) -> tuple[np.ndarray, np.ndarray]:
-        """Thesis-notation IC [x, y, theta, x', y', theta'] -> (q, dq) of this plant."""
-        raise NotImplementedError  # pragma: no cover
+        """Thesis-notation IC [x, y, theta, x', y', theta'] -> (q, dq) of this plant
+        (default: q = (x, y, theta), dq their rates)."""
+        ic = np.asarray(ic, dtype=float)
+        return ic[..., 0:3], ic[..., 3:6]
 
     def thesis_coords(self, q, dq) -> np.ndarray:
         """(q, dq) -> thesis notation [x, y, theta, x', y', theta'] (inverse of physical_ic)."""
-        raise NotImplementedError  # pragma: no cover
+        return np.concatenate([np.asarray(q, float), np.asarray(dq, float)], axis=-1)
+
+    def to_chained(self, q, dq) -> np.ndarray:
+        """The chart (notes §1): joint state -> chained state, shape (..., 6)."""
+        y = np.concatenate([np.asarray(q, float), np.asarray(dq, float)], axis=-1)
+        return self._rows(self.functions.chart, y)
+
+    def from_chained(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """The inverse chart: chained state -> (q, dq)."""
+        y = self._rows(self.functions.chart_inv, x)
+        return y[..., :3], y[..., 3:]
 
     def theta_of_chained(self, x) -> np.ndarray:
-        """The passive angle recovered from the chained state through the chart inverse."""
-        raise NotImplementedError  # pragma: no cover
+        """The passive angle recovered from the chained state (``functions.angle`` of x3)."""
+        x3 = np.asarray(x, dtype=float)[..., 2:3]
+        p = self.kernel_params()
+        return np.vectorize(lambda v: self.functions.angle(p, float(v)))(x3[..., 0])
 
 
 @dataclass(frozen=True)
@@ -261,9 +388,10 @@ class FreeLink(Plant):
     d: float = 0.5
 
     name = "free_link"
-    code = 0
     coord_names = ("x", "y", "theta", "dx", "dy", "dtheta")
     force_names = ("f_x", "f_y")
+    params = FL
+    functions = PlantFunctions(fl_chart, fl_chart_inv, fl_input_map, fl_dynamics, fl_angle)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -274,9 +402,6 @@ class FreeLink(Plant):
     def gamma(self) -> float:
         """gamma = d + I / (m d) (notes §2)."""
         return self.d + self.I / (self.m * self.d)
-
-    def kernel_params(self) -> np.ndarray:
-        return pack(FL, dict(m=self.m, I=self.I, d=self.d, gamma=self.gamma))
 
     def to_chained(self, q, dq) -> np.ndarray:
         x, y, th = _split(q, 3, "q")
@@ -336,9 +461,11 @@ class PPR(Plant):
     l3: float = 0.5
 
     name = "ppr"
-    code = 1
     coord_names = ("q1", "q2", "q3", "dq1", "dq2", "dq3")
     force_names = ("F_x", "F_y")
+    params = PP
+    functions = PlantFunctions(ppr_chart, ppr_chart_inv, ppr_input_map, ppr_dynamics,
+                               ppr_angle)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -374,9 +501,6 @@ class PPR(Plant):
     def a6(self) -> float:
         """a6 = (l3 a4 − a3)/(a4 − l3 a1) (notes §3; the thesis prints a1 for a3)."""
         return (self.l3 * self.a4 - self.a3) / (self.a4 - self.l3 * self.a1)
-
-    def kernel_params(self) -> np.ndarray:
-        return pack(PP, {k: getattr(self, k) for k in PP._fields})
 
     def to_chained(self, q, dq) -> np.ndarray:
         q1, q2, q3 = _split(q, 3, "q")

@@ -16,8 +16,10 @@ broken one raises :class:`PluginError` naming the plug-in and the problem. Its n
 and source hash (:func:`plugin_provenance`) enter the kernel cache key
 (:mod:`nhstab.kernels`) and the run id (:func:`nhstab._provenance.code_provenance`).
 
-Plant plug-ins (group ``nhstab.plants``) are not supported yet: the kernel still dispatches on
-nhstab's two plants (issue 10, step 4); a registered one is refused with that reason.
+A plug-in plant is a :class:`~nhstab.plants.Plant` subclass registered under
+``nhstab.plants`` the same way; it declares its parameter layout and its compiled chart,
+inverse chart, input map, dynamics and angle (:class:`~nhstab.plants.PlantFunctions`), which
+the kernel generator binds into the compiled loop as it binds a law (:func:`check_plant`).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from importlib import metadata
 from pathlib import Path
 
 __all__ = ["GROUPS", "PluginError", "Plugin", "resolve", "plugins", "builtin_targets",
-           "check_controller", "plugin_provenance", "plugin_of"]
+           "check_controller", "check_plant", "plugin_provenance", "plugin_of"]
 
 #: the entry-point group of each kind of component
 GROUPS = {"controller": "nhstab.controllers", "plant": "nhstab.plants"}
@@ -118,17 +120,24 @@ def check_controller(cls: type, label: str) -> None:
         raise bad(str(exc)) from None
 
 
+def check_plant(cls: type, label: str) -> None:
+    """Check a plant's declaration; :class:`PluginError` names ``label`` and the problem."""
+    from .kernels import KernelError, _check_plant
+
+    try:
+        _check_plant(cls)
+    except KernelError as exc:
+        raise PluginError(f"{label}: {exc}") from None
+
+
 def _load(p: Plugin) -> type:
-    if p.kind == "plant":
-        raise PluginError(f"{p.label}: plant plug-ins are not supported yet (the kernel runs"
-                          " nhstab's FreeLink and PPR only)")
     try:
         cls = p.entry_point.load()
     except AttributeError as exc:  # a gain read but not declared: P.<name> at import
         raise PluginError(f"{p.label}: fails to import: {exc}") from None
     except Exception as exc:  # noqa: BLE001 - any import error of user code: one line
         raise PluginError(f"{p.label}: fails to import: {type(exc).__name__}: {exc}") from None
-    check_controller(cls, p.label)
+    (check_plant if p.kind == "plant" else check_controller)(cls, p.label)
     return cls
 
 

@@ -240,8 +240,11 @@ def simulate(
             raise ValueError(f"{key} must be a finite number > 0, got {val!r}")
 
     fid = kernel.FIDELITY_CODES[m0.fidelity]
-    pcode = m0.plant.code
-    pp = np.stack([m.plant.kernel_params() for m in models])
+    plant_cls = type(m0.plant)
+    # the plant's parameters as the controller side reads them (chart, input map) and as the
+    # plant's dynamics do: the same values today (nhstab.kernel_loop, "pc"/"pd")
+    pd = np.stack([m.plant.kernel_params() for m in models])
+    pc = pd
     bias = np.array([d.bias if m0.fidelity == "thesis" else 0.0 for d in dists])
     # per run: the packed gains (the oracle adaptation reads the true bias; it is only applied
     # at thesis fidelity), the initial controller state, the frequencies of the shared time
@@ -306,9 +309,9 @@ def simulate(
         status = np.zeros(nb, dtype=np.int64)
         n_rows = np.zeros(nb, dtype=np.int64)
         t_event = np.zeros(nb)
-        mod = _kernel(type(c0))
+        mod = _kernel(type(c0), plant_cls)
         args = kernels.batch_args(
-            mod, fid=fid, pcode=pcode, pp=pp, bias=bias, cp=cp, n_aux=n_aux, n_work=c0.n_work,
+            mod, fid=fid, pc=pc, pd=pd, bias=bias, cp=cp, n_aux=n_aux, n_work=c0.n_work,
             n_surf=c0.n_surfaces, surf=surf, has_w=c0.has_w, terms=terms, nterm=nterm, omega=omega,
             nfreq=nfreq, y0=x0, z0=z0, method=kernel.METHOD_CODES[method],
             sampled=control == "sampled", hold=hold, n_steps=n_steps, h=dt,
@@ -325,8 +328,9 @@ def simulate(
                 " and a law without discrete state"
             )
         out, metrics, status, n_rows, t_event = _adaptive(
-            method, fid, pcode, pp, bias, c0, surf, cp, terms, nterm, omega, nfreq, vmax, fmax,
-            x0, z0, t_rows, n_ch, n_aux, eps_rel, eps_abs, divergence_bound, margin, rtol, atol,
+            method, fid, m0.plant, pc, pd, bias, c0, surf, cp, terms, nterm, omega, nfreq, vmax,
+            fmax, x0, z0, t_rows, n_ch, n_aux, eps_rel, eps_abs, divergence_bound, margin, rtol,
+            atol,
         )
         if not store_trajectory:
             out = out[:, :0]
@@ -378,11 +382,12 @@ def _in_threads(fn, args: tuple, nb: int) -> None:
             fut.result()
 
 
-def _kernel(cls: type):
-    """The law's compiled kernel module, compiled (and marked cached) on first use."""
-    if not kernels.is_compiled(cls):
-        kernels.compile_one(cls)
-    return kernels.kernel(cls)
+def _kernel(cls: type, plant: type):
+    """The compiled kernel module of a law and plant class, compiled (and marked cached) on
+    first use."""
+    if not kernels.is_compiled(cls, plant):
+        kernels.compile_one(cls, plant)
+    return kernels.kernel(cls, plant)
 
 
 def _limits(value, n: int, key: str) -> np.ndarray:
@@ -394,7 +399,7 @@ def _limits(value, n: int, key: str) -> np.ndarray:
     return arr
 
 
-def _adaptive(method, fid, pcode, pp, bias, c0, surf, cp, terms, nterm, omega, nfreq, vmax,
+def _adaptive(method, fid, plant, pc, pd, bias, c0, surf, cp, terms, nterm, omega, nfreq, vmax,
               fmax, x0, z0, t_rows, n_ch, n_aux, eps_rel, eps_abs, bound, margin, rtol, atol):
     """Run by run through solve_ivp; rows and metrics on the output grid."""
     from scipy.integrate import solve_ivp  # imported here: it costs ~0.5 s of start-up
@@ -405,17 +410,20 @@ def _adaptive(method, fid, pcode, pp, bias, c0, surf, cp, terms, nterm, omega, n
     n_rows = np.zeros(nb, dtype=np.int64)
     t_event = np.zeros(nb)
     physical = fid == 2
-    ev = (fid, pcode)
-    mod = _kernel(type(c0))
+    mod = _kernel(type(c0), type(plant))
+    edge_at = plant.angle_index
     for b in range(nb):
-        args = (pp[b], bias[b], cp[b], n_aux, c0.n_work, terms[b], nterm[b], omega[b],
+        ev = (fid, pc[b], pd[b])
+        args = (bias[b], cp[b], n_aux, c0.n_work, terms[b], nterm[b], omega[b],
                 nfreq[b], vmax, fmax)
 
-        def rhs(t, ya, args=args):
+        def rhs(t, ya, args=args, ev=ev):
             return mod.evaluate_single(*ev, *args, t, ya)[0]
 
         def edge(t, ya):
-            return (math.pi / 2 - margin) - abs(ya[2]) if physical else 1.0
+            if physical and edge_at is not None:
+                return (math.pi / 2 - margin) - abs(ya[edge_at])
+            return 1.0
 
         def blowup(t, ya):
             return bound - np.max(np.abs(ya))
@@ -441,7 +449,7 @@ def _adaptive(method, fid, pcode, pp, bias, c0, surf, cp, terms, nterm, omega, n
             ya = sol.y[:, r]
             _, u, aux, d, f, x = mod.evaluate_single(*ev, *args, sol.t[r], ya)
             X[r], U[r], AUX[r], F[r] = x, u, aux, f
-            TH[r] = kernel.theta_of(fid, pcode, pp[b], ya, x)
+            TH[r] = mod.theta_of(fid, pc[b], ya, x)
             row = np.concatenate([x, u, d, aux[:n_aux]])
             if physical:
                 row = np.concatenate([row, ya[:6], f])

@@ -381,7 +381,7 @@ def compile_kernels(prepared: Iterable[Prepared]) -> None:
     from nhstab.kernels import compile_kernels as _compile
 
     try:
-        _compile((type(p.controller) for p in prepared), progress=_say)
+        _compile(((type(p.controller), type(p.model.plant)) for p in prepared), progress=_say)
     except KernelError as exc:
         raise ConfigError(str(exc)) from None
 

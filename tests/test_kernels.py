@@ -10,15 +10,17 @@ def test_compile_message_says_what_and_how_long_then_progress(monkeypatch):
     """A cold start is not silent: one line naming the laws and a rough duration, then one line
     per kernel compiled; a warm start says nothing."""
     compiled = set()
-    monkeypatch.setattr(kernels, "is_compiled", lambda cls: cls in compiled)
-    monkeypatch.setattr(kernels, "compile_one", lambda cls: compiled.add(cls) or 12.0)
+    monkeypatch.setattr(kernels, "is_compiled", lambda *pair: pair in compiled)
+    monkeypatch.setattr(kernels, "compile_one", lambda *pair: compiled.add(pair) or 12.0)
     monkeypatch.setattr(kernels.os, "cpu_count", lambda: 1)
     lines: list[str] = []
     done = kernels.compile_kernels([nhstab.ASMC, nhstab.Backstepping, nhstab.ASMC], lines.append)
-    assert done == {"asmc": 12.0, "backstepping": 12.0}
-    assert lines[0].startswith("compiling the simulation kernel of asmc, backstepping")
+    assert done == {"asmc-free_link": 12.0, "backstepping-free_link": 12.0}
+    assert lines[0].startswith(
+        "compiling the simulation kernel of asmc-free_link, backstepping-free_link")
     assert f"about {2 * kernels.COMPILE_ESTIMATE_S} s" in lines[0]
-    assert lines[1:] == ["  compiled asmc (1/2) in 12 s", "  compiled backstepping (2/2) in 12 s"]
+    assert lines[1:] == ["  compiled asmc-free_link (1/2) in 12 s",
+                         "  compiled backstepping-free_link (2/2) in 12 s"]
     lines.clear()
     assert kernels.compile_kernels([nhstab.ASMC], lines.append) == {}
     assert lines == []
@@ -26,9 +28,13 @@ def test_compile_message_says_what_and_how_long_then_progress(monkeypatch):
 
 def test_kernel_key_differs_per_law_and_the_source_names_the_law():
     assert kernels.kernel_key(nhstab.ASMC) != kernels.kernel_key(nhstab.ASMCBF)
-    src = kernels._source("nhstab.controllers.asmc", False)
+    assert kernels.kernel_key(nhstab.ASMC, nhstab.PPR) != kernels.kernel_key(nhstab.ASMC)
+    src = kernels._source("nhstab.controllers.asmc", False, nhstab.PPR)
     assert "from nhstab.controllers.asmc import law as _law" in src
     assert "from nhstab.kernels import no_update as _update" in src
+    assert "from nhstab.plants import ppr_dynamics as _dynamics" in src
+    assert not [line for line in src.partition("# END-OF-HEADER")[0].splitlines()
+                if "  # bound: " in line]
     src = kernels._source("nhstab.controllers.sigma_process", True)
     assert "from nhstab.controllers.sigma_process import update as _update" in src
 
