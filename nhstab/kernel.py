@@ -32,12 +32,26 @@ import math
 import numpy as np
 from numba import njit
 
+from .layout import layout, names, pack
+
 FIDELITY_CODES = {"thesis": 0, "chained": 1, "physical": 2}
 METHOD_CODES = {"euler": 0, "heun": 1, "rk4": 2}
 STATUS_NAMES = ("ok", "diverged", "left_domain")
 
-#: channel layout of the output array: x1..x6, v1, v2, w, d1..d3, internals, [q, dq, forces]
-BASE_CHANNELS = ("x1", "x2", "x3", "x4", "x5", "x6", "v1", "v2", "w", "d1", "d2", "d3")
+#: channel layout of the output array: x1..x6, v1, v2, w, d1..d3, then internals and, at
+#: ``physical``, the plant's state and forces
+CH = layout("BaseChannels", ("x1", "x2", "x3", "x4", "x5", "x6", "v1", "v2", "w",
+                             "d1", "d2", "d3"))
+BASE_CHANNELS = names(CH)
+_CH_X = (CH.x1, CH.x2, CH.x3, CH.x4, CH.x5, CH.x6)
+_CH_U = (CH.v1, CH.v2, CH.w)
+_CH_D = (CH.d1, CH.d2, CH.d3)
+_N_BASE = len(CH)
+
+#: the columns of the kernel's disturbance-term table (:func:`time_basis`) and of its integer
+#: copy (:func:`int_terms`)
+TERM = layout("KernelTerm", ("channel", "coef", "state", "power", "freq", "alpha", "beta"))
+ITERM = layout("KernelTermInt", ("channel", "state", "power", "freq"))
 
 
 _HALF_PI = 0.5 * math.pi
@@ -53,10 +67,10 @@ _RESYNC = 64
 def int_terms(terms, nterm, iterm):
     """The integer columns (channel, state, power, j) of the kernel's term table."""
     for j in range(nterm):
-        iterm[j, 0] = int(terms[j, 0])
-        iterm[j, 1] = int(terms[j, 2])
-        iterm[j, 2] = int(terms[j, 3])
-        iterm[j, 3] = int(terms[j, 4])
+        iterm[j, ITERM.channel] = int(terms[j, TERM.channel])
+        iterm[j, ITERM.state] = int(terms[j, TERM.state])
+        iterm[j, ITERM.power] = int(terms[j, TERM.power])
+        iterm[j, ITERM.freq] = int(terms[j, TERM.freq])
 
 
 @njit(cache=True, inline="always")
@@ -71,16 +85,16 @@ def disturbance(terms, iterm, nterm, tf, x, d):
     d1 = 0.0
     d2 = 0.0
     for j in range(nterm):
-        val = terms[j, 1]
-        fj = iterm[j, 3]
+        val = terms[j, TERM.coef]
+        fj = iterm[j, ITERM.freq]
         if fj >= 0:
-            val *= terms[j, 5] * tf[2 * fj] + terms[j, 6] * tf[2 * fj + 1]
-        si = iterm[j, 1]
+            val *= terms[j, TERM.alpha] * tf[2 * fj] + terms[j, TERM.beta] * tf[2 * fj + 1]
+        si = iterm[j, ITERM.state]
         if si >= 0:
             xs = x[si]
-            for _ in range(iterm[j, 2]):
+            for _ in range(iterm[j, ITERM.power]):
                 val *= xs
-        ch = iterm[j, 0]
+        ch = iterm[j, ITERM.channel]
         if ch == 0:
             d0 += val
         elif ch == 1:
@@ -101,17 +115,18 @@ def time_basis(freqs, table):
     and cos(w t + p) = -sin p sin w t + cos p cos w t (p = 0 gives alpha, beta = 1, 0 exactly).
     """
     freqs = [float(w) for w in freqs]
-    out = np.zeros((len(table), 7))
+    out = np.zeros((len(table), len(TERM)))
     for i, (ch, coef, st, pw, kind, om, ph) in enumerate(table):
-        out[i, :4] = ch, coef, st, pw
+        row = dict(channel=ch, coef=coef, state=st, power=pw)
         if kind == 2.0:  # const
-            out[i, 4:] = -1.0, 0.0, 0.0
-            continue
-        if om not in freqs:
-            freqs.append(float(om))
-        cp, sp = (1.0, 0.0) if ph == 0.0 else (math.cos(ph), math.sin(ph))
-        out[i, 4] = freqs.index(om)
-        out[i, 5:] = (cp, sp) if kind == 0.0 else (-sp, cp)
+            row.update(freq=-1.0, alpha=0.0, beta=0.0)
+        else:
+            if om not in freqs:
+                freqs.append(float(om))
+            cp, sp = (1.0, 0.0) if ph == 0.0 else (math.cos(ph), math.sin(ph))
+            alpha, beta = (cp, sp) if kind == 0.0 else (-sp, cp)
+            row.update(freq=freqs.index(om), alpha=alpha, beta=beta)
+        out[i] = pack(TERM, row)
     return freqs, out
 
 
@@ -199,15 +214,17 @@ def _out_of_bounds(ya, bound):
 
 @njit(cache=True, inline="always")
 def _record(out, b, r, t, x, u, d, aux, n_aux, physical, y, f):
+    """Row r of run b: the channels :data:`BASE_CHANNELS` (:data:`CH`), then the law's
+    internals, then at ``physical`` the plant's state and its two forces."""
     for i in range(6):
-        out[b, r, i] = x[i]
+        out[b, r, _CH_X[i]] = x[i]
     for i in range(3):
-        out[b, r, 6 + i] = u[i]
-        out[b, r, 9 + i] = d[i]
+        out[b, r, _CH_U[i]] = u[i]
+        out[b, r, _CH_D[i]] = d[i]
     for i in range(n_aux):
-        out[b, r, 12 + i] = aux[i]
+        out[b, r, _N_BASE + i] = aux[i]
     if physical:
         for i in range(6):
-            out[b, r, 12 + n_aux + i] = y[i]
-        out[b, r, 18 + n_aux] = f[0]
-        out[b, r, 19 + n_aux] = f[1]
+            out[b, r, _N_BASE + n_aux + i] = y[i]
+        for i in range(2):
+            out[b, r, _N_BASE + n_aux + 6 + i] = f[i]
