@@ -9,15 +9,12 @@ subprocesses).
 
 from __future__ import annotations
 
-import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from plugin_util import on_path, probe, write_package
 
 import nhstab
 from nhstab import Plant, kernels, registry
@@ -124,36 +121,13 @@ no_layout = {PKG}.no_layout:NoLayout
 
 
 def write_plugin(root: Path, version: str = "0.1") -> Path:
-    pkg = root / PKG
-    pkg.mkdir(parents=True, exist_ok=True)
-    (pkg / "__init__.py").write_text('"""A test plant plug-in package."""\n')
-    (pkg / "chained.py").write_text(CHAINED_PLANT)
-    (pkg / "uncompiled.py").write_text(NOT_COMPILED)
-    (pkg / "no_layout.py").write_text(NO_LAYOUT)
-    info = root / f"{PKG}-{version}.dist-info"
-    info.mkdir(exist_ok=True)
-    (info / "METADATA").write_text(
-        f"Metadata-Version: 2.1\nName: {PKG.replace('_', '-')}\nVersion: {version}\n")
-    (info / "entry_points.txt").write_text(ENTRY_POINTS)
-    return root
-
-
-def _clear_caches() -> None:
-    for fn in (registry.plugins, registry._resolve_plugin, registry.plugin_provenance,
-               kernels.kernel_key):
-        fn.cache_clear()
+    return write_package(root, PKG, {"chained": CHAINED_PLANT, "uncompiled": NOT_COMPILED,
+                                     "no_layout": NO_LAYOUT}, ENTRY_POINTS, version)
 
 
 @pytest.fixture()
 def plugin_path(tmp_path):
-    root = write_plugin(tmp_path / "site")
-    sys.path.insert(0, str(root))
-    _clear_caches()
-    yield root
-    sys.path.remove(str(root))
-    for name in [m for m in sys.modules if m.startswith(PKG)]:
-        del sys.modules[name]
-    _clear_caches()
+    yield from on_path(write_plugin(tmp_path / "site"), PKG)
 
 
 def test_a_registered_plant_resolves_by_name_and_path_and_nothing_else(plugin_path):
@@ -234,11 +208,7 @@ print(json.dumps([kernels.kernel_key(ASMC, cls), run_id(exp), run_id(builtin),
 
 
 def _probe(root: Path) -> list:
-    env = dict(os.environ, PYTHONPATH=str(root))
-    proc = subprocess.run([sys.executable, "-c", PROBE], env=env, capture_output=True,
-                          text=True)
-    assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return probe(root, PROBE)
 
 
 def test_editing_a_plant_plugin_changes_its_kernel_key_and_run_ids_only(plugin_path):

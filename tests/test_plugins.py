@@ -8,15 +8,13 @@ directory is put on ``sys.path`` (and ``PYTHONPATH`` for subprocesses).
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from plugin_util import on_path, probe, write_package
 
 from nhstab import Controller, kernels, registry
 from runner.execute import run_experiments
@@ -86,36 +84,13 @@ no_law = {PKG}.no_law:NoLaw
 
 
 def write_plugin(root: Path, version: str = "0.1") -> Path:
-    pkg = root / PKG
-    pkg.mkdir(parents=True, exist_ok=True)
-    (pkg / "__init__.py").write_text('"""A test plug-in package."""\n')
-    (pkg / "asmc_plugin.py").write_text(ASMC_PLUGIN)
-    (pkg / "broken.py").write_text(BROKEN_GAIN)
-    (pkg / "no_law.py").write_text(NO_LAW)
-    info = root / f"{PKG}-{version}.dist-info"
-    info.mkdir(exist_ok=True)
-    (info / "METADATA").write_text(
-        f"Metadata-Version: 2.1\nName: {PKG.replace('_', '-')}\nVersion: {version}\n")
-    (info / "entry_points.txt").write_text(ENTRY_POINTS)
-    return root
-
-
-def _clear_caches() -> None:
-    for fn in (registry.plugins, registry._resolve_plugin, registry.plugin_provenance,
-               kernels.kernel_key):
-        fn.cache_clear()
+    return write_package(root, PKG, {"asmc_plugin": ASMC_PLUGIN, "broken": BROKEN_GAIN,
+                                     "no_law": NO_LAW}, ENTRY_POINTS, version)
 
 
 @pytest.fixture()
 def plugin_path(tmp_path):
-    root = write_plugin(tmp_path / "site")
-    sys.path.insert(0, str(root))
-    _clear_caches()
-    yield root
-    sys.path.remove(str(root))
-    for name in [m for m in sys.modules if m.startswith(PKG)]:
-        del sys.modules[name]
-    _clear_caches()
+    yield from on_path(write_plugin(tmp_path / "site"), PKG)
 
 
 def test_only_nhstab_classes_and_registered_plugins_are_instantiable(plugin_path):
@@ -163,11 +138,7 @@ print(json.dumps([kernels.kernel_key(cls), run_id(exp), run_id(builtin),
 
 
 def _probe(root: Path) -> list:
-    env = dict(os.environ, PYTHONPATH=str(root))
-    proc = subprocess.run([sys.executable, "-c", PROBE], env=env, capture_output=True,
-                          text=True)
-    assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return probe(root, PROBE)
 
 
 def test_editing_a_plugin_changes_its_kernel_key_and_run_ids_only(plugin_path):
