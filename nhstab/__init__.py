@@ -29,13 +29,15 @@ _LAZY = {
     "METRIC_NAMES": ("metrics", "METRIC_NAMES"),
     "FIDELITIES": ("models", "FIDELITIES"), "Model": ("models", "Model"),
     "PPR": ("plants", "PPR"), "FreeLink": ("plants", "FreeLink"),
+    "Plant": ("plants", "Plant"), "PlantFunctions": ("plants", "PlantFunctions"),
     "SimulationResult": ("simulate", "SimulationResult"),
 }
 
 __all__ = [
     "__version__", "source_hash", "simulate", "SimulationResult", "Model", "FIDELITIES",
-    "FreeLink", "PPR", "Controller", "Backstepping", "ASMC", "ASMCBF", "SigmaProcess",
-    "LinearFeedback", "Switch", "Disturbance", "Term", "THESIS_DISTURBANCE", "METRIC_NAMES",
+    "FreeLink", "PPR", "Plant", "PlantFunctions", "Controller", "Backstepping", "ASMC",
+    "ASMCBF", "SigmaProcess", "LinearFeedback", "Switch", "Disturbance", "Term",
+    "THESIS_DISTURBANCE", "METRIC_NAMES",
 ]
 
 
@@ -85,5 +87,5 @@ if TYPE_CHECKING:
     from .disturbances import Disturbance, Term
     from .metrics import METRIC_NAMES
     from .models import FIDELITIES, Model
-    from .plants import PPR, FreeLink
+    from .plants import PPR, FreeLink, Plant, PlantFunctions
     from .simulate import SimulationResult, simulate

@@ -1,8 +1,9 @@
 """The pieces of the compiled simulation kernel: model, disturbance, time factors, noise.
 
-The loop itself (:func:`run_batch`, :func:`evaluate`, :func:`evaluate_single`) is in
-:mod:`nhstab.kernel_loop`, a template compiled once per law (:mod:`nhstab.kernels`): it
-integrates a batch of runs in parallel (``prange`` over runs), the model state (chained state
+The loop itself (:func:`run_batch`, :func:`evaluate`, :func:`evaluate_single`) and the pieces
+that call the plant's compiled functions are in :mod:`nhstab.kernel_loop`, a template compiled
+once per law and plant class (:mod:`nhstab.kernels`): it
+integrates a batch of runs (ranges of runs in parallel threads), the model state (chained state
 at ``thesis``/``chained`` fidelity, joint coordinates at ``physical``) together with the
 controller's own state, with fixed-step Euler, Heun or RK4 (technical notes §7). The controller
 is evaluated at every stage (``continuous``) or held over a sampling period (``sampled``, a
@@ -31,25 +32,26 @@ import math
 import numpy as np
 from numba import njit
 
-from .plants import (
-    FL,
-    PP,
-    _fl_accel,
-    _fl_chart,
-    _fl_forces,
-    _fl_jinv,
-    _ppr_accel,
-    _ppr_chart,
-    _ppr_forces,
-    _ppr_jinv,
-)
+from .layout import layout, names, pack
 
 FIDELITY_CODES = {"thesis": 0, "chained": 1, "physical": 2}
 METHOD_CODES = {"euler": 0, "heun": 1, "rk4": 2}
 STATUS_NAMES = ("ok", "diverged", "left_domain")
 
-#: channel layout of the output array: x1..x6, v1, v2, w, d1..d3, internals, [q, dq, forces]
-BASE_CHANNELS = ("x1", "x2", "x3", "x4", "x5", "x6", "v1", "v2", "w", "d1", "d2", "d3")
+#: channel layout of the output array: x1..x6, v1, v2, w, d1..d3, then internals and, at
+#: ``physical``, the plant's state and forces
+CH = layout("BaseChannels", ("x1", "x2", "x3", "x4", "x5", "x6", "v1", "v2", "w",
+                             "d1", "d2", "d3"))
+BASE_CHANNELS = names(CH)
+_CH_X = (CH.x1, CH.x2, CH.x3, CH.x4, CH.x5, CH.x6)
+_CH_U = (CH.v1, CH.v2, CH.w)
+_CH_D = (CH.d1, CH.d2, CH.d3)
+_N_BASE = len(CH)
+
+#: the columns of the kernel's disturbance-term table (:func:`time_basis`) and of its integer
+#: copy (:func:`int_terms`)
+TERM = layout("KernelTerm", ("channel", "coef", "state", "power", "freq", "alpha", "beta"))
+ITERM = layout("KernelTermInt", ("channel", "state", "power", "freq"))
 
 
 _HALF_PI = 0.5 * math.pi
@@ -58,55 +60,17 @@ _RESYNC = 64
 
 
 # --------------------------------------------------------------------------------------------
-# Model pieces
+# Model pieces that do not depend on the plant (the plant's are bound per kernel:
+# nhstab/kernel_loop.py, chained_state, physical_forces, model_derivative)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, inline="always")
-def chained_state(fid, pcode, pp, y, x):
-    """The chained state of model state y (through the chart at ``physical`` fidelity)."""
-    if fid == 2:
-        if pcode == 0:
-            r = _fl_chart(pp[FL.gamma], y[0], y[1], y[2], y[3], y[4], y[5])
-        else:
-            r = _ppr_chart(pp[PP.a5], pp[PP.a6], y[0], y[1], y[2], y[3], y[4], y[5])
-        x[0], x[1], x[2], x[3], x[4], x[5] = r
-    else:
-        for i in range(6):
-            x[i] = y[i]
-
-
-@njit(cache=True, inline="always")
-def theta_arg(fid, pcode, pp, y, x):
-    """The passive angle's argument: theta at ``physical``, else tan theta (scaled per chart).
-
-    theta = :func:`theta_from_arg` of it, an odd increasing function, so max |theta| is
-    theta_from_arg(max |arg|): the kernel takes one arctangent per run instead of one per step.
-    """
-    if fid == 2:
-        return y[2]
-    if pcode == 0:
-        return x[2]
-    return x[2] / pp[PP.a5]
-
-
-@njit(cache=True, inline="always")
-def theta_from_arg(fid, a):
-    return a if fid == 2 else math.atan(a)
-
-
-@njit(cache=True, inline="always")
-def theta_of(fid, pcode, pp, y, x):
-    """The passive angle: the joint coordinate at ``physical``, else via the chart inverse."""
-    return theta_from_arg(fid, theta_arg(fid, pcode, pp, y, x))
-
-
 @njit(cache=True, inline="always")
 def int_terms(terms, nterm, iterm):
     """The integer columns (channel, state, power, j) of the kernel's term table."""
     for j in range(nterm):
-        iterm[j, 0] = int(terms[j, 0])
-        iterm[j, 1] = int(terms[j, 2])
-        iterm[j, 2] = int(terms[j, 3])
-        iterm[j, 3] = int(terms[j, 4])
+        iterm[j, ITERM.channel] = int(terms[j, TERM.channel])
+        iterm[j, ITERM.state] = int(terms[j, TERM.state])
+        iterm[j, ITERM.power] = int(terms[j, TERM.power])
+        iterm[j, ITERM.freq] = int(terms[j, TERM.freq])
 
 
 @njit(cache=True, inline="always")
@@ -121,16 +85,16 @@ def disturbance(terms, iterm, nterm, tf, x, d):
     d1 = 0.0
     d2 = 0.0
     for j in range(nterm):
-        val = terms[j, 1]
-        fj = iterm[j, 3]
+        val = terms[j, TERM.coef]
+        fj = iterm[j, ITERM.freq]
         if fj >= 0:
-            val *= terms[j, 5] * tf[2 * fj] + terms[j, 6] * tf[2 * fj + 1]
-        si = iterm[j, 1]
+            val *= terms[j, TERM.alpha] * tf[2 * fj] + terms[j, TERM.beta] * tf[2 * fj + 1]
+        si = iterm[j, ITERM.state]
         if si >= 0:
             xs = x[si]
-            for _ in range(iterm[j, 2]):
+            for _ in range(iterm[j, ITERM.power]):
                 val *= xs
-        ch = iterm[j, 0]
+        ch = iterm[j, ITERM.channel]
         if ch == 0:
             d0 += val
         elif ch == 1:
@@ -151,17 +115,18 @@ def time_basis(freqs, table):
     and cos(w t + p) = -sin p sin w t + cos p cos w t (p = 0 gives alpha, beta = 1, 0 exactly).
     """
     freqs = [float(w) for w in freqs]
-    out = np.zeros((len(table), 7))
+    out = np.zeros((len(table), len(TERM)))
     for i, (ch, coef, st, pw, kind, om, ph) in enumerate(table):
-        out[i, :4] = ch, coef, st, pw
+        row = dict(channel=ch, coef=coef, state=st, power=pw)
         if kind == 2.0:  # const
-            out[i, 4:] = -1.0, 0.0, 0.0
-            continue
-        if om not in freqs:
-            freqs.append(float(om))
-        cp, sp = (1.0, 0.0) if ph == 0.0 else (math.cos(ph), math.sin(ph))
-        out[i, 4] = freqs.index(om)
-        out[i, 5:] = (cp, sp) if kind == 0.0 else (-sp, cp)
+            row.update(freq=-1.0, alpha=0.0, beta=0.0)
+        else:
+            if om not in freqs:
+                freqs.append(float(om))
+            cp, sp = (1.0, 0.0) if ph == 0.0 else (math.cos(ph), math.sin(ph))
+            alpha, beta = (cp, sp) if kind == 0.0 else (-sp, cp)
+            row.update(freq=freqs.index(om), alpha=alpha, beta=beta)
+        out[i] = pack(TERM, row)
     return freqs, out
 
 
@@ -195,62 +160,19 @@ def _clip(v, lim):
 
 
 @njit(cache=True, inline="always")
-def physical_forces(pcode, pp, y, xm, noise, u, fmax, f):
-    """Forces (x component first) that realize (v1, v2) through the input map, clipped.
-
-    The input map is part of the controller: it uses the angle and rate the controller
-    measures, i.e. the chart inverse (notes §2–3) of the measured chained state ``xm`` when
-    (x3, x4) carry noise, else the joint state ``y`` itself (bit-identical without noise).
-    """
-    th = y[2]
-    dth = y[5]
-    if noise[2] != 0.0 or noise[3] != 0.0:
-        if pcode == 0:
-            th = math.atan(xm[2])
-            c = math.cos(th)
-            dth = xm[3] * c * c
-        else:
-            th = math.atan(xm[2] / pp[PP.a5])
-            c = math.cos(th)
-            dth = xm[3] * c * c / pp[PP.a5]
-    if pcode == 0:
-        fx, fy = _fl_forces(pp[FL.m], pp[FL.d], pp[FL.gamma], th, dth, u[0], u[1])
-    else:
-        fx, fy = _ppr_forces(pp[PP.a1], pp[PP.a2], pp[PP.a4], pp[PP.a5], pp[PP.a6],
-                            th, dth, u[0], u[1])
-    f[0] = _clip(fx, fmax[0])
-    f[1] = _clip(fy, fmax[1])
-
-
-@njit(cache=True, inline="always")
-def model_derivative(fid, pcode, pp, bias, y, u, d, f, dy):
-    """dy/dt of the model (notes §1–3); at ``physical`` ``f`` must hold the forces already."""
-    if fid == 2:
-        if pcode == 0:
-            a0, a1, a2 = _fl_accel(pp[FL.m], pp[FL.I], pp[FL.d], y[2], y[5], f[0], f[1])
-            b0, b1, b2 = _fl_jinv(pp[FL.gamma], y[2], d[0], d[1], d[2])
-        else:
-            a0, a1, a2 = _ppr_accel(pp[PP.a1], pp[PP.a2], pp[PP.a3], pp[PP.a4], pp[PP.l3], y[2],
-                                    y[5], f[0], f[1])
-            b0, b1, b2 = _ppr_jinv(pp[PP.a5], pp[PP.a6], y[2], d[0], d[1], d[2])
-        dy[0] = y[3]
-        dy[1] = y[4]
-        dy[2] = y[5]
-        dy[3] = a0 + b0
-        dy[4] = a1 + b1
-        dy[5] = a2 + b2
-    else:
-        dy[0] = y[1]
-        dy[1] = u[0] + d[0]
-        dy[2] = y[3]
-        dy[3] = u[1] + d[1]
-        dy[4] = y[5]
-        dy[5] = y[2] * u[0] + d[2]
-        if fid == 0:
-            w = u[2]
-            if math.isnan(w):
-                w = 0.0  # a law without the virtual input applies 0 (notes §1)
-            dy[5] += w - bias
+def chained_derivative(fid, bias, y, u, d, dy):
+    """dy/dt of the chained form at ``thesis`` (w applied, bias b) or ``chained`` (notes §1)."""
+    dy[0] = y[1]
+    dy[1] = u[0] + d[0]
+    dy[2] = y[3]
+    dy[3] = u[1] + d[1]
+    dy[4] = y[5]
+    dy[5] = y[2] * u[0] + d[2]
+    if fid == 0:
+        w = u[2]
+        if math.isnan(w):
+            w = 0.0  # a law without the virtual input applies 0 (notes §1)
+        dy[5] += w - bias
 
 
 # --------------------------------------------------------------------------------------------
@@ -292,15 +214,17 @@ def _out_of_bounds(ya, bound):
 
 @njit(cache=True, inline="always")
 def _record(out, b, r, t, x, u, d, aux, n_aux, physical, y, f):
+    """Row r of run b: the channels :data:`BASE_CHANNELS` (:data:`CH`), then the law's
+    internals, then at ``physical`` the plant's state and its two forces."""
     for i in range(6):
-        out[b, r, i] = x[i]
+        out[b, r, _CH_X[i]] = x[i]
     for i in range(3):
-        out[b, r, 6 + i] = u[i]
-        out[b, r, 9 + i] = d[i]
+        out[b, r, _CH_U[i]] = u[i]
+        out[b, r, _CH_D[i]] = d[i]
     for i in range(n_aux):
-        out[b, r, 12 + i] = aux[i]
+        out[b, r, _N_BASE + i] = aux[i]
     if physical:
         for i in range(6):
-            out[b, r, 12 + n_aux + i] = y[i]
-        out[b, r, 18 + n_aux] = f[0]
-        out[b, r, 19 + n_aux] = f[1]
+            out[b, r, _N_BASE + n_aux + i] = y[i]
+        for i in range(2):
+            out[b, r, _N_BASE + n_aux + 6 + i] = f[i]
