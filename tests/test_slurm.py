@@ -65,12 +65,14 @@ def test_batched_sweep_on_slurm_survives_scancel(tmp_path):
     assert any(s in ("idle", "mix", "alloc") for s in states), f"no usable node: {states}"
     root = tmp_path / "res"
     # four runs in two jobs of two: the short pair (horizon 0.2 s) and the long pair, whose
-    # 3,000 s horizon keeps its job simulating for seconds, long enough to scancel it there
+    # 100,000 s horizon (10^8 RK4 steps, ~10 s at the kernel's ~100 ns per step) keeps its job
+    # simulating long enough to scancel it there (3,000 s was enough only while the kernel
+    # was 5x slower: CI then saw the long job finish before the cancel)
     cmd = [*NHSTAB_RUN, "-m", "hydra/sweeper=batched", "hydra.sweeper.executor=submitit",
            "hydra.sweeper.submitit.cluster=slurm", "hydra.sweeper.max_batch_size=2",
            "hydra.sweeper.submitit.timeout_min=10",
            'hydra.sweeper.submitit.slurm_setup=["export NHSTAB_HOST=slurm-$SLURM_JOB_ID"]',
-           "plant=free_link", "controller=asmc", "ic=random_box", "sim.horizon=0.2,3000",
+           "plant=free_link", "controller=asmc", "ic=random_box", "sim.horizon=0.2,100000",
            "ic.seed=range(2)", "sim.store_trajectory=false", f"store.lease={LEASE}",
            "store.wait_timeout=300", f"store.root={root}", f"hydra.run.dir={tmp_path / 'out'}",
            f"hydra.sweep.dir={tmp_path / 'multirun'}"]
@@ -120,7 +122,7 @@ def test_batched_sweep_on_slurm_survives_scancel(tmp_path):
     assert "2 ok, 0 diverged, 0 left_domain, 0 failed, 2 skipped (already stored)" in out2, out2
 
     runs = assert_stored_once(root, 4)
-    assert sorted(runs.sim_horizon) == [0.2, 0.2, 3000.0, 3000.0]
+    assert sorted(runs.sim_horizon) == [0.2, 0.2, 100000.0, 100000.0]
     # every segment was written by a SLURM job under its own host name, the cancelled one's by
     # none (segment names carry the writer's host name)
     writers = {s.split("_")[1] for s in runs.segment}
