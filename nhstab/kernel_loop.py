@@ -14,10 +14,13 @@ together, with fixed-step Euler, Heun or RK4; :func:`evaluate` is one evaluation
 closed loop, shared with the adaptive path (:func:`evaluate_single`). See
 :mod:`nhstab.kernel` for the plant-independent pieces.
 
-Plant parameters come as two vectors: ``pc`` is what the controller side (chart, inverse
-chart, input map, passive angle) reads, ``pd`` what the plant's dynamics read. Today both hold
-the plant's own parameters (:func:`nhstab.simulate`); they are separate so that a controller's
-belief of the plant can differ from the plant later.
+Plant parameters come as two vectors: ``pc`` is what the controller believes (its chart,
+inverse chart and input map), ``pd`` the plant's true parameters (its dynamics, and the chained
+state that the disturbances, the metrics and the recorded trajectory see). They hold the same
+values unless a run's model has a belief of its own (``nhstab.Model.belief``, issue 13); then,
+at ``physical`` fidelity, the controller maps the measured joint state through *its* chart and
+converts (v1, v2) to forces with *its* input map, while the plant integrates its true
+parameters (docs/robustness.md).
 """
 
 import math
@@ -135,7 +138,7 @@ def model_derivative(fid, pd, bias, y, u, d, f, dy):
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, inline="always")
 def evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, t, tf,
-             ya, noise, use_noise, held, u, dz, aux, d, f, x, xm, z, dya, work):
+             ya, noise, use_noise, believe, held, u, dz, aux, d, f, x, xm, z, dya, work):
     """Derivative of the augmented state ya = (model state, controller state) at time t.
 
     ``tf`` holds the time factors at t (:func:`time_basis`); ``clip_v`` is whether any entry of
@@ -143,7 +146,9 @@ def evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, t, 
     two atomic reference-count updates): ``x`` is a scratch array at ``physical`` fidelity,
     where the chained state is computed into it, and the view ``ya[:6]`` elsewhere; ``z`` is
     ``ya[6:]``; ``xm`` receives the measured state ``x + noise`` if ``use_noise``, else it is
-    ``x`` itself.
+    ``x`` itself. With ``believe`` (``physical`` only: ``pc`` differs from ``pd``) ``x`` is the
+    true chained state (chart of ``pd``) and ``xm`` the controller's own (chart of ``pc``,
+    plus the noise).
 
     With ``held`` False the law is evaluated at the measured state and writes ``u``, ``dz``,
     ``aux``; with ``held`` True the given ``u`` and ``dz`` are used (zero-order hold). At
@@ -152,9 +157,14 @@ def evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, t, 
     """
     nz = dz.shape[0]
     if fid == 2:
-        chained_state(fid, pc, ya, x)
+        chained_state(fid, pd, ya, x)
     if not held:
-        if use_noise:
+        if believe:
+            chained_state(fid, pc, ya, xm)
+            if use_noise:
+                for i in range(6):
+                    xm[i] += noise[i]
+        elif use_noise:
             for i in range(6):
                 xm[i] = x[i] + noise[i]
         _law(t, tf, xm, z, cp, u, dz, aux, work)
@@ -259,15 +269,22 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
         for i in range(6):
             if nstd[i] > 0.0:
                 use_noise = True
+        # the controller's belief of the plant differs from the plant (issue 13): it measures
+        # through its own chart, so its measured state needs its own array
+        believe = False
+        if physical:
+            for i in range(pcb.shape[0]):
+                if pcb[i] != pdb[i]:
+                    believe = True
         # views made once per run (see evaluate): chained and controller parts of ys and ya,
         # and the measured state
         xs = x if physical else ys[:6]
         xa = x if physical else ya[:6]
         zs = ys[6:]
         za = ya[6:]
-        xms = xm if use_noise else xs
-        xma = xm if use_noise else xa
-        chained_state(fid, pcb, ya, x)
+        xms = xm if use_noise or believe else xs
+        xma = xm if use_noise or believe else xa
+        chained_state(fid, pdb, ya, x)
         metrics_init(acc, x, eps_rel, eps_abs)
         st = 0
         r = 0
@@ -285,7 +302,7 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                 if record and k == 0 and n_out > 0:
                     # a run stopped at t = 0 (its IC is already past the bound or the chart's
                     # edge) keeps its initial state as its one row; inputs are not evaluated
-                    chained_state(fid, pcb, ya, x)
+                    chained_state(fid, pdb, ya, x)
                     for i in range(3):
                         u[i] = np.nan
                         d[i] = np.nan
@@ -301,8 +318,13 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                 if use_noise:
                     gaussian_noise(seeds[b], k, nstd, noise)
                 if physical:
-                    chained_state(fid, pcb, ya, x)
-                if use_noise:
+                    chained_state(fid, pdb, ya, x)
+                if believe:
+                    chained_state(fid, pcb, ya, xm)
+                    if use_noise:
+                        for i in range(6):
+                            xm[i] += noise[i]
+                elif use_noise:
                     for i in range(6):
                         xm[i] = xa[i] + noise[i]
                 _update(t, xma, za, cpb, k == 0)
@@ -322,7 +344,8 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                     rotate_time_factors(tf0, rc, rs, sg, nf, tfs)
                     held = sampled
                 evaluate(fid, pcb, pdb, bias[b], cpb, tb, itb, ntb, vmx, fmx, clip_v,
-                         (k + coef[sg]) * h, tfs, ys, noise, use_noise, held, u, dz, aux, d, f,
+                         (k + coef[sg]) * h, tfs, ys, noise, use_noise, believe, held, u, dz, aux,
+                         d, f,
                          xs, xms, zs, k1, work)
                 if sg == 0:  # ys = ya here, so xs is the chained state at t
                     th = theta_arg(fid, ya, xs)  # max |th| -> max |theta| at the end
@@ -344,7 +367,7 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
             rotate_time_factors(tf0, rc, rs, n_st, nf, tfs)
             for i in range(2 * nf):
                 tf0[i] = tfs[i]
-        acc[ACC.max_theta] = theta_from_arg(fid, pcb, acc[ACC.max_theta])
+        acc[ACC.max_theta] = theta_from_arg(fid, pdb, acc[ACC.max_theta])
         metrics_final(acc, h, n_surf, has_w, physical, completed, metrics[b])
         status[b] = st
         n_rows[b] = r
@@ -367,8 +390,14 @@ def evaluate_single(fid, pc, pd, bias, cp, n_aux, n_work, terms, nterm, omega, n
     exact_time_factors(omega, nfreq, t, tf)
     iterm = np.empty((nterm, 4), dtype=np.int64)
     int_terms(terms, nterm, iterm)
-    chained_state(fid, pc, ya, x)
+    believe = False
+    if fid == 2:
+        for i in range(pc.shape[0]):
+            if pc[i] != pd[i]:
+                believe = True
+    xm = np.zeros(6) if believe else x
+    chained_state(fid, pd, ya, x)
     evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, True, t, tf, ya,
-             np.zeros(6), False, False, u, dz, aux, d, f, x, x, ya[6:], dya,
+             np.zeros(6), False, believe, False, u, dz, aux, d, f, x, xm, ya[6:], dya,
              np.full(n_work, np.nan))
     return dya, u, aux, d, f, x

@@ -30,10 +30,19 @@ CHAINED_NAMES = ("x1", "x2", "x3", "x4", "x5", "x6")
 
 @dataclass(frozen=True)
 class Model:
-    """A plant simulated at one fidelity level (notes §1)."""
+    """A plant simulated at one fidelity level (notes §1).
+
+    ``belief`` is the plant the controller believes (issue 13, docs/robustness.md): at
+    ``physical`` fidelity the controller maps the measured joint state through the belief's
+    chart and converts (v1, v2) to forces with its input map, while ``plant`` is integrated.
+    None (the default) means the controller knows the plant. A belief must be of the plant's
+    class, and is refused at ``thesis`` and ``chained`` fidelity, whose loop has no plant
+    parameters (a belief error has no meaning there).
+    """
 
     plant: Plant = field(default_factory=FreeLink)
     fidelity: str = "thesis"
+    belief: Plant | None = None
 
     def __post_init__(self) -> None:
         if self.fidelity not in FIDELITIES:
@@ -42,6 +51,20 @@ class Model:
             )
         if not isinstance(self.plant, Plant):
             raise ValueError(f"model plant must be a Plant, got {self.plant!r}")
+        if self.belief is not None:
+            if type(self.belief) is not type(self.plant):
+                raise ValueError(f"model belief must be a {type(self.plant).__name__} like the "
+                                 f"plant, got {self.belief!r}")
+            if not self.physical and self.belief != self.plant:
+                raise ValueError(
+                    f"model belief: has no meaning at {self.fidelity} fidelity (its loop has no"
+                    " plant parameters; a belief acts through the chart and the input map at"
+                    f" physical fidelity), got {self.belief!r}")
+
+    @property
+    def controller_plant(self) -> Plant:
+        """The plant the controller believes: ``belief``, or the plant itself."""
+        return self.plant if self.belief is None else self.belief
 
     @property
     def physical(self) -> bool:

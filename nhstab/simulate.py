@@ -241,10 +241,11 @@ def simulate(
 
     fid = kernel.FIDELITY_CODES[m0.fidelity]
     plant_cls = type(m0.plant)
-    # the plant's parameters as the controller side reads them (chart, input map) and as the
-    # plant's dynamics do: the same values today (nhstab.kernel_loop, "pc"/"pd")
+    # the plant's parameters as the controller believes them (its chart and input map) and the
+    # true ones (the dynamics, the metrics): the same unless a model has a belief (issue 13;
+    # nhstab.kernel_loop, "pc"/"pd")
     pd = np.stack([m.plant.kernel_params() for m in models])
-    pc = pd
+    pc = np.stack([m.controller_plant.kernel_params() for m in models])
     bias = np.array([d.bias if m0.fidelity == "thesis" else 0.0 for d in dists])
     # per run: the packed gains (the oracle adaptation reads the true bias; it is only applied
     # at thesis fidelity), the initial controller state, the frequencies of the shared time
@@ -449,7 +450,7 @@ def _adaptive(method, fid, plant, pc, pd, bias, c0, surf, cp, terms, nterm, omeg
             ya = sol.y[:, r]
             _, u, aux, d, f, x = mod.evaluate_single(*ev, *args, sol.t[r], ya)
             X[r], U[r], AUX[r], F[r] = x, u, aux, f
-            TH[r] = mod.theta_of(fid, pc[b], ya, x)
+            TH[r] = mod.theta_of(fid, pd[b], ya, x)
             row = np.concatenate([x, u, d, aux[:n_aux]])
             if physical:
                 row = np.concatenate([row, ya[:6], f])
