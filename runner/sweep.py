@@ -41,7 +41,7 @@ from .experiment import experiment_id
 from .schema import ConfigError, open_store
 
 __all__ = ["new_sweep_id", "Expander", "Job", "Plan", "plan_sweep",
-           "sweep_summary", "wait_for_busy", "finish_sweep", "SUMMARY_KEYS"]
+           "sweep_summary", "wait_for_busy", "finish_sweep", "remove_leftovers", "SUMMARY_KEYS"]
 
 #: the counts of a sweep's summary: every record status, then the runs it did not run itself
 SUMMARY_KEYS = (*STATUSES, "skipped", "missing")
@@ -387,6 +387,22 @@ def sweep_summary(store: Store, sweep_id: str, run_ids: Sequence[str] | None = N
             "missing": [r for r in ids if r not in status]}
 
 
+def remove_leftovers(store: Store, prog: str) -> int:
+    """What every command that ran runs does when it ends: remove the temporary entries and
+    stale claims of killed writers (``Store.remove_leftovers``), saying how many; a store
+    fault is a warning (the runs are stored), not an error."""
+    try:
+        removed = store.remove_leftovers()
+    except OSError as exc:
+        _say(f"{prog}: warning: could not remove temporary leftovers ({exc}); run "
+             "`nhstab runs gc` later", err=True)
+        return 0
+    if removed:
+        _say(f"removed {removed} temporary entr{'y' if removed == 1 else 'ies'} left by killed "
+             "writers")
+    return removed
+
+
 def finish_sweep(store: Store, sweep_id: str, ids: list[str], meta: Mapping | None,
                  hydra_code: int, wait_timeout: float | None, *,
                  skipped_before=frozenset(), prog: str = "nhstab-run") -> int:
@@ -412,15 +428,7 @@ def finish_sweep(store: Store, sweep_id: str, ids: list[str], meta: Mapping | No
     meta = dict(meta or {}, state="finished", counts=c, hydra_exit_code=hydra_code)
     path = store.write_sweep_manifest(sweep_id, list(ids), plain_meta(meta))
     _say(f"sweep manifest: {path}")
-    try:
-        removed = store.remove_leftovers()
-    except OSError as exc:
-        removed = 0
-        _say(f"{prog}: warning: could not remove temporary leftovers ({exc}); run "
-             "`nhstab runs gc` later", err=True)
-    if removed:
-        _say(f"removed {removed} temporary entr{'y' if removed == 1 else 'ies'} left by killed "
-             "writers")
+    remove_leftovers(store, prog)
     try:
         store.compact()
     except Exception as exc:  # noqa: BLE001 - compaction is an optimization, runs are stored

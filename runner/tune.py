@@ -735,7 +735,7 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
     from nhstab.store._fs import hostname
 
     from .execute import check_interrupt
-    from .sweep import new_sweep_id
+    from .sweep import new_sweep_id, remove_leftovers
 
     t0 = time.perf_counter()
     bases = compose_bases(spec)
@@ -786,6 +786,7 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
         if ids:
             manifest("running")
     manifest("finished")
+    remove_leftovers(store, "nhstab")  # a killed process's unpublished segments (like a sweep)
     res["loop_s"] = time.perf_counter() - t_loop
     res["seconds"] = time.perf_counter() - t0
     return res

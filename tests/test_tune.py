@@ -332,6 +332,12 @@ def test_a_killed_study_resumes(tmp_path, sig):
         assert done.returncode == 130, done.stderr
         assert "run the same command again to resume" in done.stderr
         assert "Traceback" not in done.stderr
+    # what a kill inside a segment write leaves (CI once hit it): the resumed study removes it
+    from nhstab.store import _fs
+
+    seg_dir = tmp_path / "results" / "segments"
+    seg_dir.mkdir(parents=True, exist_ok=True)
+    (seg_dir / f"{_fs.TMP_PREFIX}{_fs.hostname()}_{proc.pid}_0badc0de_cut").mkdir()
     r = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, env=env(),
                        timeout=600)
     assert r.returncode == 0, r.stderr
