@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .plants import PPR, FreeLink, Plant
+from .plants import PPR, FreeLink, Plant, _check_positive
 
 __all__ = ["PHYSICAL", "Draws", "unit_draws", "physical_of", "plant_from_physical", "perturb",
            "PPR_D3"]
@@ -76,10 +76,8 @@ def plant_from_physical(name: str, params: Mapping[str, float], **kw) -> Plant:
     name = _name(name)
     if name == "free_link":
         return FreeLink(m=params["m"], I=params["I"], d=params["d"], **kw)
-    m1, m2, m3, d3, i3 = (float(params[k]) for k in ("m1", "m2", "m3", "d3", "I3"))
-    for key, value in (("m1", m1), ("m2", m2), ("m3", m3), ("d3", d3), ("I3", i3)):
-        if not value > 0:
-            raise ValueError(f"plant parameter {key} must be a finite number > 0, got {value!r}")
+    # the masses and inertia must be positive themselves, not only the a1..a4 they sum to
+    m1, m2, m3, d3, i3 = (_check_positive(k, params[k]) for k in ("m1", "m2", "m3", "d3", "I3"))
     return PPR(a1=m1 + m2 + m3, a2=m2 + m3, a3=i3 + m3 * d3 * d3, a4=m3 * d3,
                l3=params["l3"], **kw)
 

@@ -92,8 +92,8 @@ def margin_table(runs: pd.DataFrame, by: Sequence[str], *, trivial: pd.Series | 
     for key, g in runs.groupby(list(by), sort=True, dropna=False):
         key = key if isinstance(key, tuple) else (key,)
         lv = levels_of(g["delta"], g["success"], g["valid"] if "valid" in g else None, level)
-        triv = bool(trivial.get(key if len(key) > 1 else key[0], False)) \
-            if trivial is not None else False
+        label = key if len(key) > 1 else key[0]  # how a Series indexed by the groups names it
+        triv = trivial is not None and bool(trivial.get(label, False))
         row = dict(zip(by, key, strict=True))
         row["margin"] = margin(lv, trivial=triv, threshold=threshold)
         for x in lv:
