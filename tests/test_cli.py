@@ -206,8 +206,10 @@ def test_reproduce_ctrl_c_then_resume(tmp_path):
 
     warm_kernel()
     root = tmp_path / "res"
+    # a 400 s horizon spreads the 8 segments' writes over ~2 s (5 s did over 0.26 s once the
+    # kernel was 5x faster, and CI saw the command finish before its Ctrl-C arrived)
     cmd = [*NHSTAB, "reproduce", "--store", str(root), "--out", str(tmp_path / "rep"),
-           "--fidelity", "thesis,chained", "--horizon", "5"]
+           "--fidelity", "thesis,chained", "--horizon", "400"]
     kill_then_resume(cmd, tmp_path, root, n_runs=30, kill_at=1, timeout=300,
                      sig=signal.SIGINT, resumed="({todo} run, {done} already stored)")
 
