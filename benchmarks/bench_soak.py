@@ -183,18 +183,35 @@ def main() -> None:
     ap.add_argument("--jobs", default="500,1000,2000")
     ap.add_argument("--json", metavar="PATH")
     ap.add_argument("--skip-soak", action="store_true")
+    ap.add_argument("--keep", metavar="DIR",
+                    help="build the stores in DIR and keep them; stores already in DIR are not "
+                         "rebuilt, only measured (so a build on a busy machine can be measured "
+                         "later on a quiet one)")
     ap.add_argument("--full-rewrite", type=int, default=0, metavar="N",
                     help="also compare N runs in small segments, tiers against full rewrites")
     args = ap.parse_args()
     info = {"machine": machine(), "command": " ".join(sys.argv)}
     print(json.dumps(info["machine"]))
-    tmp = Path(tempfile.mkdtemp(prefix="nhstab_soak_"))
+    keep = Path(args.keep) if args.keep else None
+    tmp = keep or Path(tempfile.mkdtemp(prefix="nhstab_soak_"))
+    tmp.mkdir(parents=True, exist_ok=True)
+
+    def built(root: Path, runs: int, per_segment: int) -> dict:
+        done = root / "built.json"  # written once the build finished: a kept store's figures
+        if done.exists():
+            print(f"{root}: built before, measuring only", flush=True)
+            return json.loads(done.read_text())
+        counts = build(root, runs, per_segment)
+        if keep:
+            done.write_text(json.dumps(counts))
+        return counts
+
     try:
         if not args.skip_soak:
             small, batched = tmp / "small", tmp / "batched"
-            info["small"] = {**build(small, args.runs, args.per_segment), **measure(small)}
+            info["small"] = {**built(small, args.runs, args.per_segment), **measure(small)}
             print("small segments:", info["small"], flush=True)
-            info["batched"] = {**build(batched, args.runs, 10_000), **measure(batched)}
+            info["batched"] = {**built(batched, args.runs, 10_000), **measure(batched)}
             print("batched:       ", info["batched"], flush=True)
             info["ratio_group_by"] = info["small"]["group_by_s"] / info["batched"]["group_by_s"]
             print(f"GROUP BY small/batched: {info['ratio_group_by']:.2f}", flush=True)
@@ -219,7 +236,8 @@ def main() -> None:
         info["machine_after"] = machine()["loadavg"]
         info["self_peak_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if not keep:
+            shutil.rmtree(tmp, ignore_errors=True)
     if args.json:
         Path(args.json).write_text(json.dumps(info, indent=1))
 
