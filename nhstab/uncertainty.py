@@ -26,7 +26,7 @@ import numpy as np
 from .plants import PPR, FreeLink, Plant, _check_positive
 
 __all__ = ["PHYSICAL", "Draws", "unit_draws", "physical_of", "plant_from_physical", "perturb",
-           "PPR_D3"]
+           "PPR_D3", "TARGETS", "unit_vector", "plant_params"]
 
 #: the physical parameters each plant's draws perturb, in the order of a draw's columns
 PHYSICAL: dict[str, tuple[str, ...]] = {
@@ -70,16 +70,30 @@ def physical_of(plant: Plant, d3: float = PPR_D3) -> dict[str, float]:
     return out
 
 
-def plant_from_physical(name: str, params: Mapping[str, float], **kw) -> Plant:
-    """The plant of physical parameters ``params`` (notes §2–3); raises ``ValueError`` when it
-    is invalid. ``kw`` (e.g. ``domain_margin``) go to the plant's constructor."""
+def plant_params(name: str, params: Mapping[str, float]) -> dict[str, float]:
+    """The constructor parameters of the plant of physical parameters ``params``, unchecked:
+    the free link's own; the PPR's a1 = m1+m2+m3, a2 = m2+m3, a3 = I3+m3 d3², a4 = m3 d3 and l3
+    (notes §3). What a run record stores as the true ``plant_*`` values of a draw, valid or
+    not."""
     name = _name(name)
     if name == "free_link":
-        return FreeLink(m=params["m"], I=params["I"], d=params["d"], **kw)
+        return {"m": float(params["m"]), "I": float(params["I"]), "d": float(params["d"])}
+    m1, m2, m3, d3, i3 = (float(params[k]) for k in ("m1", "m2", "m3", "d3", "I3"))
+    return {"a1": m1 + m2 + m3, "a2": m2 + m3, "a3": i3 + m3 * d3 * d3, "a4": m3 * d3,
+            "l3": float(params["l3"])}
+
+
+def plant_from_physical(name: str, params: Mapping[str, float], **kw) -> Plant:
+    """The plant of physical parameters ``params`` (notes §2–3, :func:`plant_params`); raises
+    ``ValueError`` when it is invalid. ``kw`` (e.g. ``domain_margin``) go to the plant's
+    constructor."""
+    name = _name(name)
+    if name == "free_link":
+        return FreeLink(**plant_params(name, params), **kw)
     # the masses and inertia must be positive themselves, not only the a1..a4 they sum to
-    m1, m2, m3, d3, i3 = (_check_positive(k, params[k]) for k in ("m1", "m2", "m3", "d3", "I3"))
-    return PPR(a1=m1 + m2 + m3, a2=m2 + m3, a3=i3 + m3 * d3 * d3, a4=m3 * d3,
-               l3=params["l3"], **kw)
+    for k in ("m1", "m2", "m3", "d3", "I3"):
+        _check_positive(k, params[k])
+    return PPR(**plant_params(name, params), **kw)
 
 
 def unit_draws(seed: int, n: int, k: int) -> np.ndarray:
@@ -88,6 +102,25 @@ def unit_draws(seed: int, n: int, k: int) -> np.ndarray:
     if n < 0 or k < 0:
         raise ValueError(f"uncertainty: need n >= 0 and k >= 0, got n={n}, k={k}")
     return np.random.Generator(np.random.PCG64(int(seed))).uniform(-1.0, 1.0, size=(n, k))
+
+
+#: what a random uncertainty of one run may perturb (conf/uncertainty/random.yaml), each drawn
+#: from its own stream of the run's seed
+TARGETS = ("plant", "input_gain")
+
+
+def unit_vector(seed: int, k: int, target: str) -> np.ndarray:
+    """The unit perturbation of one run: ``k`` numbers uniform on [-1, 1] from ``seed`` and
+    ``target`` (:data:`TARGETS`) alone (PCG64 seeded by ``SeedSequence([seed, index of
+    target])``). It does not depend on δ (common random numbers, docs/robustness.md), and the
+    plant's draw does not depend on whether the input gains are drawn too."""
+    if target not in TARGETS:
+        raise ValueError(f"uncertainty: target must be one of {', '.join(TARGETS)}, "
+                         f"got {target!r}")
+    if int(seed) < 0 or k < 0:
+        raise ValueError(f"uncertainty: need seed >= 0 and k >= 0, got seed={seed}, k={k}")
+    seq = np.random.SeedSequence([int(seed), TARGETS.index(target)])
+    return np.random.Generator(np.random.PCG64(seq)).uniform(-1.0, 1.0, size=k)
 
 
 @dataclass(frozen=True)

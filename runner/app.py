@@ -178,6 +178,8 @@ def _report_single(rid: str, action: str, status: str | None, rec: dict | None,
         _say(f"run {rid}: being run by another process right now; skipped")
     elif status == "failed":
         _say(f"run {rid}: failed: {rec['message'] if rec else ''}", err=True)
+    elif status == "rejected":  # a random draw whose plant is invalid: a result, not an error
+        _say(f"run {rid}: rejected ({rec['message'] if rec else ''}); stored in {root}")
     else:
         settle = rec.get("settling_s") if rec else None
         extra = (f"settling_s = {settle:.4g} s" if settle is not None and settle != float("inf")

@@ -19,7 +19,7 @@ from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from nhstab.store import EXPERIMENT_KEYS
+from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS
 
 from .schema import ConfigError, register
 
@@ -72,7 +72,7 @@ def experiment_from_container(container: dict, choices: dict, overrides: Sequenc
     """:func:`experiment_from_config` on a resolved plain container (no ``hydra`` key), the
     Hydra runtime ``choices`` and the job's override strings: the path of the batched sweeper,
     which applies a sweep's scalar overrides to plain dicts instead of re-composing."""
-    experiment = {k: container[k] for k in EXPERIMENT_KEYS if k in container}
+    experiment = {k: container[k] for k in EXPERIMENT_KEYS + OPTIONAL_KEYS if k in container}
     meta = {
         "case": container.get("case"),
         "store": container.get("store"),

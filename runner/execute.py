@@ -43,7 +43,7 @@ import numpy as np
 import nhstab
 from nhstab.store import FINAL_STATUSES, Store, run_id
 
-from .experiment import Prepared, config_columns, normalize_experiment, prepare
+from .experiment import Prepared, Rejected, config_columns, normalize_experiment, prepare
 from .schema import ConfigError
 
 if TYPE_CHECKING:
@@ -244,21 +244,25 @@ def _identify(experiment: Any) -> str:
 
 def _failed_record(rid: str, experiment: Any, exc: BaseException, tb: str | None,
                    ic: np.ndarray | None = None) -> dict:
+    """The record of a run that was not simulated: ``failed`` with the error, or ``rejected``
+    (a random draw whose plant is invalid, :class:`~runner.experiment.Rejected`) with the
+    reason and the drawn values as its ``plant_*`` columns."""
     cols: dict[str, Any] = {}
     cfg = None
+    rejected = isinstance(exc, Rejected)
     if isinstance(experiment, dict):
         try:
             exp = normalize_experiment(experiment)
         except ConfigError:
             exp = experiment
         try:
-            cols = config_columns(exp, ic)
+            cols = config_columns(exp, ic, exc.realized if rejected else None)
             cfg = json.dumps(exp, sort_keys=True, allow_nan=True, default=repr)
         except (TypeError, ValueError, AttributeError):
             cols, cfg = {}, None
     message = str(exc) if isinstance(exc, ConfigError) else f"{type(exc).__name__}: {exc}"
-    rec = {"run_id": rid, "status": "failed", "message": message, "traceback": tb,
-           "config": cfg}
+    rec = {"run_id": rid, "status": "rejected" if rejected else "failed", "message": message,
+           "traceback": tb, "config": cfg}
     rec.update(cols)
     for name in nhstab.METRIC_NAMES:
         rec[name] = False if name == "settled" else float("nan")
@@ -270,7 +274,7 @@ def _ok_records(batch: list[Prepared], result: nhstab.SimulationResult) -> list[
     for b, p in enumerate(batch):
         rec = {"run_id": p.run_id, "status": result.status[b], "message": result.message[b],
                "traceback": None, "config": json.dumps(p.experiment, sort_keys=True)}
-        rec.update(config_columns(p.experiment, p.ic))
+        rec.update(config_columns(p.experiment, p.ic, p.realized))
         for name in nhstab.METRIC_NAMES:
             v = result.metrics[name][b]
             rec[name] = bool(v) if name == "settled" else float(v)

@@ -32,21 +32,24 @@ from nhstab.controllers.base import Controller
 from nhstab.models import FIDELITIES, MAPPINGS
 from nhstab.plants import Plant
 from nhstab.simulate import ADAPTIVE_METHODS, CONTROL_MODES, FIXED_METHODS
-from nhstab.store import EXPERIMENT_KEYS, experiment_hash, run_id
+from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, experiment_hash, run_id
+from nhstab.uncertainty import PHYSICAL, TARGETS, perturb, plant_params, unit_vector
 
 from .schema import (
     IC_KINDS,
+    UNCERTAINTY_KINDS,
     ConfigError,
     DisturbanceConfig,
     MetricsConfig,
     SimConfig,
     check_component,
     check_section,
+    resolve_target,
 )
 
 __all__ = [
     "EXPERIMENT_KEYS", "normalize_experiment", "experiment_id", "Prepared", "prepare",
-    "ic_values", "config_columns", "ConfigError",
+    "ic_values", "config_columns", "ConfigError", "Rejected", "Realized", "realize",
 ]
 
 #: names of the six thesis-notation IC entries, as record columns ic_<name>
@@ -134,7 +137,7 @@ def normalize_experiment(experiment: Any) -> dict:
     """
     if not isinstance(experiment, dict):
         raise ConfigError(f"experiment = {experiment!r}: expected a dict")
-    unknown = sorted(set(experiment) - set(EXPERIMENT_KEYS))
+    unknown = sorted(set(experiment) - set(EXPERIMENT_KEYS) - set(OPTIONAL_KEYS))
     missing = [k for k in EXPERIMENT_KEYS if k not in experiment]
     if unknown:
         raise ConfigError(
@@ -152,7 +155,7 @@ def normalize_experiment(experiment: Any) -> dict:
     sim["v_limit"] = _vector("sim.v_limit", sim["v_limit"], 3, allow_none=True)
     sim["force_limit"] = _vector("sim.force_limit", sim["force_limit"], 2, allow_none=True)
     sim["noise_std"] = _vector("sim.noise_std", sim["noise_std"], 6, allow_none=False)
-    return {
+    out = {
         "plant": plant,
         "controller": controller,
         "fidelity": fidelity,
@@ -162,6 +165,77 @@ def normalize_experiment(experiment: Any) -> dict:
         "sim": sim,
         "metrics": check_section("metrics", experiment["metrics"], MetricsConfig),
     }
+    belief = _check_belief(experiment.get("belief"), plant, fidelity)
+    if belief is not None:
+        out["belief"] = belief
+    uncertainty = _check_uncertainty(experiment.get("uncertainty"), fidelity)
+    if uncertainty is not None:
+        out["uncertainty"] = uncertainty
+    return out
+
+
+def _check_belief(belief: Any, plant: dict, fidelity: str) -> dict | None:
+    """The complete belief section (the plant's keys, the believed values), or None when the
+    controller believes the plant (issue 13; docs/robustness.md)."""
+    if belief is None or belief == {}:
+        return None
+    if not isinstance(belief, dict):
+        raise ConfigError(f"belief = {belief!r}: expected a mapping of the plant's parameters "
+                          "(e.g. belief.m=1.2) or {} (the controller believes the plant)")
+    plant_cls, _ = check_component("plant", plant, Plant)
+    target = belief.get("_target_", plant["_target_"])
+    if resolve_target("belief", target, Plant) is not plant_cls:
+        raise ConfigError(f"belief._target_ = {target!r}: a belief is of the plant's class "
+                          f"(plant._target_ = {plant['_target_']}); set belief to {{}} or to "
+                          f"parameters of {plant['_target_']}")
+    _, merged = check_component("belief", {**plant, **belief, "_target_": plant["_target_"]},
+                                Plant)
+    if merged == plant:
+        return None
+    if fidelity != "physical":
+        key = next(k for k in merged if merged[k] != plant[k])
+        raise ConfigError(
+            f"belief.{key} = {merged[key]!r}: a belief has no meaning at {fidelity} fidelity "
+            f"(its loop has no plant parameters; plant.{key} = {plant[key]!r}); a belief acts "
+            "through the chart and the input map at fidelity=physical")
+    return merged
+
+
+def _check_uncertainty(unc: Any, fidelity: str) -> dict | None:
+    """The checked ``uncertainty`` section, or None when nothing is perturbed (kind ``none``,
+    or ``delta = 0``, whose draws are all the nominal run; docs/robustness.md)."""
+    if unc is None:
+        return None
+    if not isinstance(unc, dict):
+        raise ConfigError(f"uncertainty = {unc!r}: expected a mapping with a 'kind' key")
+    kind = unc.get("kind", "none")
+    schema = UNCERTAINTY_KINDS.get(kind)
+    if schema is None:
+        raise ConfigError(f"uncertainty.kind = {kind!r}: expected one of "
+                          f"{', '.join(UNCERTAINTY_KINDS)}")
+    out = check_section("uncertainty", unc, schema)
+    if kind == "none":
+        return None
+    delta = out["delta"]
+    if not (math.isfinite(delta) and 0 <= delta < 1):
+        raise ConfigError(f"uncertainty.delta = {delta!r}: must be a number in [0, 1) (the "
+                          "relative error; 1 would allow a zero parameter or gain)")
+    if out["seed"] < 0:
+        raise ConfigError(f"uncertainty.seed = {out['seed']!r}: must be an integer >= 0")
+    perturb = out["perturb"]
+    bad = [t for t in perturb if t not in TARGETS]
+    if bad or not perturb or len(set(perturb)) != len(perturb):
+        raise ConfigError(f"uncertainty.perturb = {perturb!r}: expected a non-empty list of "
+                          f"distinct entries from {', '.join(TARGETS)}")
+    if "plant" in perturb and fidelity != "physical":
+        raise ConfigError(
+            f"uncertainty.perturb = {perturb!r}: the plant's parameters have no meaning at "
+            f"{fidelity} fidelity (its loop has none); perturb them at fidelity=physical, or "
+            "set uncertainty.perturb=[input_gain]")
+    out["perturb"] = [t for t in TARGETS if t in perturb]
+    if delta == 0:
+        return None
+    return out
 
 
 def experiment_id(experiment: dict) -> str:
@@ -199,6 +273,8 @@ class Prepared:
     sim_kwargs: dict
     noise_seed: int
     batch_key: tuple = field(repr=False)
+    #: the true and believed plant sections (:func:`realize`), for the record's columns
+    realized: Realized | None = field(default=None, repr=False)
 
 
 def _check_sim(sim: dict, metrics: dict) -> None:
@@ -250,6 +326,69 @@ def _build(section: str, target: str, fn):
         raise ConfigError(f"{section} ({target}): {exc}") from None
 
 
+class Rejected(ConfigError):
+    """A random draw whose plant is invalid (docs/robustness.md): recorded as a run of status
+    ``rejected`` with the reason, never simulated and never scored as the law's failure."""
+
+    def __init__(self, message: str, realized: Realized):
+        super().__init__(message)
+        self.realized = realized
+
+    @classmethod
+    def of(cls, exp: dict, why: str, realized: Realized) -> Rejected:
+        unc = exp["uncertainty"]
+        return cls(f"uncertainty: the draw of uncertainty.seed = {unc['seed']} at "
+                   f"uncertainty.delta = {unc['delta']!r} {why}", realized)
+
+
+@dataclass(frozen=True)
+class Realized:
+    """What a normalized experiment's belief and uncertainty make of its plant (issue 13).
+
+    ``plant`` is the true plant's section (the config's, or the random draw's values);
+    ``belief`` the section the controller believes (the ``belief`` key, else the config's
+    plant: a draw lies around the belief); ``input_gain`` the drawn gains of the input
+    channels, or None; ``reason`` says why the drawn plant is invalid (None: valid).
+    """
+
+    plant: dict
+    belief: dict
+    input_gain: tuple[float, ...] | None = None
+    reason: str | None = None
+
+
+def _plant_kwargs(section: dict) -> dict:
+    return {k: v for k, v in section.items() if k != "_target_"}
+
+
+def realize(exp: dict) -> Realized:
+    """The true and believed plant sections (and drawn input gains) of a normalized
+    experiment: each perturbed physical parameter is its nominal value times ``1 + delta *
+    u_i``, ``u = nhstab.uncertainty.unit_vector(seed, k, "plant")`` (docs/robustness.md).
+
+    Raises
+    ------
+    ConfigError
+        The nominal plant cannot be built or has no declared physical parameters.
+    """
+    plant = exp["plant"]
+    belief = exp.get("belief") or plant
+    unc = exp.get("uncertainty")
+    if unc is None or "plant" not in unc["perturb"]:
+        return Realized(plant, belief)
+    cls, _ = check_component("plant", plant, Plant)
+    base = _build("plant", plant["_target_"], lambda: cls(**_plant_kwargs(plant)))
+    names = PHYSICAL.get(cls.name)
+    if names is None:
+        raise ConfigError(f"uncertainty.perturb = {unc['perturb']!r}: the plant {cls.name} "
+                          f"declares no physical parameters to perturb (known: "
+                          f"{', '.join(PHYSICAL)})")
+    unit = unit_vector(unc["seed"], len(names), "plant")
+    draws = _build("uncertainty", "random", lambda: perturb(base, unit[None, :], unc["delta"]))
+    drawn = plant_params(cls.name, dict(zip(draws.names, draws.params[0], strict=True)))
+    return Realized({**plant, **drawn}, belief, None, draws.reasons[0])
+
+
 def prepare(experiment: dict) -> Prepared:
     """Normalize an experiment and build what :func:`nhstab.simulate` needs.
 
@@ -265,13 +404,17 @@ def prepare(experiment: dict) -> Prepared:
     plant_cls, _ = check_component("plant", exp["plant"], Plant)
     ctrl_cls, _ = check_component("controller", exp["controller"], Controller)
     p_target, c_target = exp["plant"]["_target_"], exp["controller"]["_target_"]
-    plant = _build("plant", p_target, lambda: plant_cls(
-        **{k: v for k, v in exp["plant"].items() if k != "_target_"}))
+    real = realize(exp)
+    if real.reason is not None:
+        raise Rejected.of(exp, f"is not a valid plant: {real.reason}", real)
+    plant = _build("plant", p_target, lambda: plant_cls(**_plant_kwargs(real.plant)))
+    belief = None if real.belief == real.plant else _build(
+        "belief", p_target, lambda: plant_cls(**_plant_kwargs(real.belief)))
     controller = _build("controller", c_target, lambda: ctrl_cls.from_config(
         {k: v for k, v in exp["controller"].items() if k != "_target_"}))
     disturbance = _build("disturbance", "terms", lambda: nhstab.Disturbance.from_config(
         exp["disturbance"]))
-    model = nhstab.Model(plant, exp["fidelity"])
+    model = _build("belief", p_target, lambda: nhstab.Model(plant, exp["fidelity"], belief=belief))
     sim, metrics = exp["sim"], exp["metrics"]
     _check_sim(sim, metrics)
     if sim["method"] in ADAPTIVE_METHODS and (controller.discrete or any(sim["noise_std"])):
@@ -281,7 +424,14 @@ def prepare(experiment: dict) -> Prepared:
             f" {sim['noise_std']!r} do not qualify"
         )
     ic = ic_values(exp["ic"])
-    x0 = _build("ic", exp["ic"]["kind"], lambda: model.initial_state(ic, exp["ic"]["mapping"]))
+    try:
+        x0 = _build("ic", exp["ic"]["kind"],
+                    lambda: model.initial_state(ic, exp["ic"]["mapping"]))
+    except ConfigError as exc:
+        if real.plant == exp["plant"]:
+            raise
+        # the drawn plant's chart cannot take the case's IC: the draw's fault, not the law's
+        raise Rejected.of(exp, f"cannot start from the IC: {exc}", real) from None
     packed = _build("controller", c_target, lambda: controller.pack(disturbance))
     kwargs = dict(
         horizon=sim["horizon"], dt=sim["dt"], method=sim["method"], control=sim["control"],
@@ -297,7 +447,7 @@ def prepare(experiment: dict) -> Prepared:
     )
     return Prepared(experiment=exp, run_id=rid, model=model, controller=controller,
                     disturbance=disturbance, ic=ic, x0=x0, sim_kwargs=kwargs,
-                    noise_seed=sim["noise_seed"], batch_key=key)
+                    noise_seed=sim["noise_seed"], batch_key=key, realized=real)
 
 
 def _column_value(value: Any) -> Any:
@@ -306,12 +456,26 @@ def _column_value(value: Any) -> Any:
     return value
 
 
-def config_columns(experiment: dict, ic: np.ndarray | None = None) -> dict:
+def _realized_or_config(exp: dict) -> Realized | None:
+    """:func:`realize` of a normalized experiment; None where it cannot be realized (a failed
+    record's columns then show the config's values)."""
+    try:
+        return realize(exp)
+    except (ConfigError, KeyError, TypeError, ValueError):
+        return None
+
+
+def config_columns(experiment: dict, ic: np.ndarray | None = None,
+                   realized: Realized | None = None) -> dict:
     """The flattened config columns of a run record (docs/cli.md, "The runs columns").
 
     ``plant``/``controller`` are the class's short names (``ppr``, ``asmc_bf``); gains keep
     their names (``k1``, ``c``, ``M``, ``lam``; ``switch`` becomes ``switch_kind`` and
-    ``switch_width``; list-valued gains are JSON text); plant parameters are ``plant_<name>``,
+    ``switch_width``; list-valued gains are JSON text); plant parameters are ``plant_<name>``
+    (the **true** values: a random draw's, :func:`realize`), the believed ones ``belief_<name>``
+    (equal to ``plant_<name>`` when the controller knows the plant), the uncertainty
+    ``uncertainty_kind``, ``uncertainty_delta`` (0 when none), ``uncertainty_seed`` and
+    ``uncertainty_perturb`` (JSON text),
     sim settings ``sim_<name>``, band parameters ``metrics_<name>``; the IC is ``ic_kind``,
     ``ic_mapping``, ``seed`` (random_box) and the drawn or given values ``ic_x`` ...
     ``ic_dtheta``.
@@ -339,9 +503,20 @@ def config_columns(experiment: dict, ic: np.ndarray | None = None) -> dict:
             cols["switch_width"] = v.get("width")
         else:
             cols[k] = _column_value(v)
-    for k, v in (exp.get("plant") or {}).items():
-        if k != "_target_":
-            cols[f"plant_{k}"] = _column_value(v)
+    real = realized
+    if real is None and any(k in exp for k in OPTIONAL_KEYS):
+        real = _realized_or_config(exp)
+    plant_sec = real.plant if real is not None else (exp.get("plant") or {})
+    belief_sec = real.belief if real is not None else plant_sec
+    for prefix, section in (("plant", plant_sec), ("belief", belief_sec)):
+        for k, v in section.items():
+            if k != "_target_":
+                cols[f"{prefix}_{k}"] = _column_value(v)
+    unc = exp.get("uncertainty") or {}
+    cols["uncertainty_kind"] = unc.get("kind", "none")
+    cols["uncertainty_delta"] = float(unc.get("delta", 0.0))
+    cols["uncertainty_seed"] = unc.get("seed")
+    cols["uncertainty_perturb"] = _column_value(unc["perturb"]) if "perturb" in unc else None
     icd = exp.get("ic") or {}
     cols["ic_kind"] = icd.get("kind")
     cols["ic_mapping"] = icd.get("mapping")

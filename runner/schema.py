@@ -32,7 +32,7 @@ __all__ = [
     "SimConfig", "MetricsConfig", "TermConfig", "DisturbanceConfig", "FixedIC", "RandomBoxIC",
     "StoreConfig", "SweepConfig", "ReportConfig", "CaseConfig", "RootConfig", "register",
     "ConfigError", "check_section", "check_component", "IC_KINDS", "check_store_root",
-    "open_store",
+    "open_store", "NoUncertainty", "RandomUncertainty", "UNCERTAINTY_KINDS",
 ]
 
 
@@ -116,6 +116,28 @@ class RandomBoxIC:
 
 
 IC_KINDS = {"fixed": FixedIC, "random_box": RandomBoxIC}
+
+
+@dataclass
+class NoUncertainty:
+    """``uncertainty=none``: the plant and the inputs as configured (issue 13)."""
+
+    kind: str = "none"
+
+
+@dataclass
+class RandomUncertainty:
+    """``uncertainty=random``: every perturbed quantity times ``1 + delta * u_i``, the unit
+    vector ``u`` (uniform on [-1, 1]) drawn from ``seed`` alone (docs/robustness.md)."""
+
+    kind: str = "random"
+    delta: float = 0.1
+    seed: int = 0
+    #: any of ``plant`` (physical parameters, physical fidelity) and ``input_gain``
+    perturb: list[str] = field(default_factory=lambda: ["plant"])
+
+
+UNCERTAINTY_KINDS = {"none": NoUncertainty, "random": RandomUncertainty}
 
 
 def check_store_root(root: str | os.PathLike, key: str = "store.root") -> Path:
@@ -216,6 +238,10 @@ class RootConfig:
     sweep: SweepConfig = field(default_factory=SweepConfig)
     report: ReportConfig = field(default_factory=ReportConfig)
     case: CaseConfig = field(default_factory=CaseConfig)
+    #: the plant parameters the controller believes (a partial plant mapping; {} = the plant)
+    belief: Any = None
+    #: checked by :data:`UNCERTAINTY_KINDS`
+    uncertainty: Any = None
 
 
 _GROUP_SCHEMAS = {
@@ -226,6 +252,8 @@ _GROUP_SCHEMAS = {
     ("ic", "random_box_schema"): RandomBoxIC,
     ("store", "store_schema"): StoreConfig,
     ("report", "report_schema"): ReportConfig,
+    ("uncertainty", "none_schema"): NoUncertainty,
+    ("uncertainty", "random_schema"): RandomUncertainty,
 }
 
 #: the (group, option) names of the schema nodes above: internal, not options a user picks

@@ -27,9 +27,14 @@ from runner.schema import ConfigError
 
 CONF = resources.files("runner.conf")
 GROUPS = ("plant", "controller", "fidelity", "disturbance", "ic", "sim", "metrics", "store",
-          "report", "case")
+          "report", "case", "belief", "uncertainty")
 OPTIONS = [(g, p.name[:-5]) for g in GROUPS for p in sorted(CONF.joinpath(g).iterdir())
            if p.name.endswith(".yaml")]
+#: what an option needs beside it to mean something (a belief of its own plant at physical
+#: fidelity; random plant draws at physical fidelity)
+WITH = {("belief", "free_link"): ["plant=free_link", "fidelity=physical", "belief.m=1.1"],
+        ("belief", "ppr"): ["fidelity=physical", "belief.a1=2.4"],
+        ("uncertainty", "random"): ["fidelity=physical"]}
 
 # technical notes §4, typed in from the table (independent of the YAML files)
 PI = math.pi
@@ -71,16 +76,24 @@ def test_every_group_has_its_options():
     assert {"none", "thesis", "bias"} <= names["disturbance"]
     assert names["ic"] == {"fixed", "random_box"}
     assert set(CASES) <= names["case"]
+    assert names["belief"] == {"none", "free_link", "ppr"}
+    assert names["uncertainty"] == {"none", "random"}
 
 
 @pytest.mark.parametrize(("group", "option"), OPTIONS)
 def test_option_composes_and_instantiates(hydra, group, option):
-    cfg, experiment, meta = compose(f"{group}={option}")
+    cfg, experiment, meta = compose(f"{group}={option}", *WITH.get((group, option), ()))
     assert cfg.hydra.runtime.choices[group] == option
     prepared = prepare(experiment)
     # Hydra's own instantiate of the _target_ nodes gives the same objects as the plain path
     plant = instantiate(cfg.plant, _convert_="all")
-    assert plant == prepared.model.plant
+    if group == "uncertainty" and option != "none":  # the true plant is a draw around it
+        assert type(plant) is type(prepared.model.plant) and plant != prepared.model.plant
+        assert prepared.model.belief == plant
+    else:
+        assert plant == prepared.model.plant
+    if group == "belief" and option != "none":
+        assert prepared.model.belief == instantiate(cfg.belief, _convert_="all") != plant
     ctrl = instantiate(cfg.controller, _convert_="all")
     assert type(ctrl) is type(prepared.controller)
     assert ctrl == prepared.controller
@@ -89,7 +102,7 @@ def test_option_composes_and_instantiates(hydra, group, option):
 
 
 def test_every_option_runs_briefly(hydra):
-    exps = [compose(f"{g}={o}", "sim.horizon=0.1")[1] for g, o in OPTIONS]
+    exps = [compose(f"{g}={o}", "sim.horizon=0.1", *WITH.get((g, o), ()))[1] for g, o in OPTIONS]
     out = run_experiments(exps)
     bad = [(o, r["status"], r["message"]) for o, r in zip(OPTIONS, out.records, strict=True)
            if r["status"] == "failed"]

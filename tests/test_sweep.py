@@ -51,7 +51,8 @@ def test_load_runs_by_id_selects_escapes_and_refuses_non_ids(tmp_path):
 
 
 def test_summary_counts_every_status():
-    assert SUMMARY_KEYS == ("ok", "diverged", "left_domain", "failed", "skipped", "missing")
+    assert SUMMARY_KEYS == ("ok", "diverged", "left_domain", "failed", "rejected", "skipped",
+                            "missing")
 
 
 def test_batched_sweep_waits_for_runs_another_process_holds(tmp_path, capsys):

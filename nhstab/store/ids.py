@@ -12,10 +12,14 @@ import json
 import math
 from typing import Any
 
-__all__ = ["EXPERIMENT_KEYS", "canonical_json", "experiment_hash", "run_id"]
+__all__ = ["EXPERIMENT_KEYS", "OPTIONAL_KEYS", "canonical_json", "experiment_hash", "run_id"]
 
 #: the top-level keys of an experiment dict (docs/architecture.md); everything else is metadata
 EXPERIMENT_KEYS = ("plant", "controller", "fidelity", "disturbance", "ic", "sim", "metrics")
+#: top-level keys an experiment holds only when they are set (issue 13): the plant the
+#: controller believes and the run's random uncertainty. A nominal experiment has neither, so
+#: it hashes as it did before they existed.
+OPTIONAL_KEYS = ("belief", "uncertainty")
 
 
 def _path(parts: tuple) -> str:

@@ -16,7 +16,14 @@ import pyarrow.parquet as pq
 
 from . import _fs, claims, compaction
 from .query import LATEST_ORDER, index_files, list_segments, parse_index, records_sql
-from .segments import MANIFEST, RECORDS, TRAJECTORIES, SegmentWriter, read_manifest
+from .segments import (
+    MANIFEST,
+    RECORDS,
+    ROWLESS_STATUSES,
+    TRAJECTORIES,
+    SegmentWriter,
+    read_manifest,
+)
 
 if TYPE_CHECKING:  # pragma: no cover
     from .store import Store
@@ -225,10 +232,10 @@ def _verify_segment(store: Store, seg_dir: Path, man: dict, deep: bool) -> list[
         statuses = man.get("statuses") or [None] * len(ids)
         have = set(tix["run_ids"])
         lacking = tuple(r for r, s in zip(ids, statuses, strict=False)
-                        if r not in have and s != "failed")
+                        if r not in have and s not in ROWLESS_STATUSES)
         if lacking:
             problems.append(Problem("missing_trajectory", rel,
-                                    f"{len(lacking)} non-failed run(s) without trajectory rows",
+                                    f"{len(lacking)} simulated run(s) without trajectory rows",
                                     lacking))
         if TRAJECTORIES not in files:
             problems.append(Problem("missing_file", _rel(store, seg_dir / TRAJECTORIES),

@@ -27,15 +27,19 @@ import pyarrow.parquet as pq
 from . import _fs
 
 __all__ = [
-    "STATUSES", "FINAL_STATUSES", "STORE_COLUMNS", "RESERVED_COLUMNS", "SegmentWriter",
+    "STATUSES", "FINAL_STATUSES", "ROWLESS_STATUSES", "STORE_COLUMNS", "RESERVED_COLUMNS",
+    "SegmentWriter",
     "MANIFEST", "RECORDS", "TRAJECTORIES", "RunChunk", "check_run_id", "read_manifest", "INT_MIN",
     "INT_MAX", "storable",
 ]
 
-#: every status a run record may carry
-STATUSES = ("ok", "diverged", "left_domain", "failed")
-#: statuses a re-run skips; ``failed`` is retried
-FINAL_STATUSES = frozenset({"ok", "diverged", "left_domain"})
+#: every status a run record may carry; ``rejected``: a random draw whose plant is invalid
+#: (issue 13, docs/robustness.md), recorded with its reason and never simulated
+STATUSES = ("ok", "diverged", "left_domain", "failed", "rejected")
+#: statuses a re-run skips; ``failed`` is retried (a rejected draw is rejected again)
+FINAL_STATUSES = frozenset({"ok", "diverged", "left_domain", "rejected"})
+#: statuses of runs that were never simulated to the end, so have no trajectory rows
+ROWLESS_STATUSES = frozenset({"failed", "rejected"})
 
 MANIFEST = "manifest.json"
 RECORDS = "records.parquet"
@@ -498,11 +502,11 @@ class SegmentWriter:
         if self._traj_given:
             status = records.column("status").to_pylist()
             lacking = [rid for rid, st, n in zip(ids, status, rows, strict=True)
-                       if n == 0 and st != "failed"]
+                       if n == 0 and st not in ROWLESS_STATUSES]
             if lacking:
                 raise ValueError(
                     f"trajectories were given but {len(lacking)} run(s) with a status other "
-                    f"than 'failed' have no rows: {lacking[:5]}"
+                    f"than {' or '.join(sorted(ROWLESS_STATUSES))} have no rows: {lacking[:5]}"
                 )
         now = _utc_now()
         n = records.num_rows

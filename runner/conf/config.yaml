@@ -1,8 +1,9 @@
 # Primary config of nhstab-run (docs/configs.md). One folder per swappable thing; a thesis case
 # (case=bs_ppr_1 ... asmcbf_fl_1) is a `_global_` preset that picks plant, controller and IC.
 #
-# The run id hashes exactly plant, controller, fidelity, disturbance, ic, sim and metrics
-# (docs/architecture.md); case, store, sweep, report and hydra are metadata.
+# The run id hashes exactly plant, controller, fidelity, disturbance, ic, sim and metrics, and
+# belief and uncertainty when they are set (docs/architecture.md); case, store, sweep, report
+# and hydra are metadata.
 defaults:
   - nhstab_schema          # structured schema (runner/schema.py): types and keys checked
   - plant: ppr
@@ -12,6 +13,8 @@ defaults:
   - ic: fixed
   - sim: default
   - metrics: default
+  - belief: none           # the plant parameters the controller believes (physical only)
+  - uncertainty: none      # random perturbations of the plant / input gains (issue 13)
   - store: default
   - report: default
   - case: none
