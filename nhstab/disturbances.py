@@ -11,6 +11,7 @@ the same chained accelerations, ``M(q) J(q)^-1 d`` (notes §4).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -109,12 +110,13 @@ class Disturbance:
 
     @classmethod
     def from_config(cls, cfg: Mapping | None) -> Disturbance:
-        """Build from plain data: ``{"terms": [{channel, coef, kind, omega, ...}], "bias": b}``."""
+        """Build from plain data: ``{"terms": [{channel, coef, kind, omega, ...}], "bias": b,
+        "scale": alpha}`` (``scale``, default 1: :meth:`scaled`)."""
         if cfg is None:
             return cls()
         if not isinstance(cfg, Mapping):
             raise ValueError(f"disturbance config must be a mapping, got {cfg!r}")
-        unknown = set(cfg) - {"terms", "bias", "name"}
+        unknown = set(cfg) - {"terms", "bias", "name", "scale"}
         if unknown:
             raise ValueError(f"unknown disturbance key(s): {', '.join(sorted(unknown))}")
         terms = []
@@ -135,7 +137,20 @@ class Disturbance:
                 raise ValueError(f"disturbance.terms[{i}]: {exc}") from None
             except ValueError as exc:
                 raise ValueError(f"disturbance.terms[{i}]: {exc}") from None
-        return cls(terms=tuple(terms), bias=cfg.get("bias", 0.0))
+        return cls(terms=tuple(terms), bias=cfg.get("bias", 0.0)).scaled(cfg.get("scale", 1.0))
+
+    def scaled(self, alpha: float) -> Disturbance:
+        """The disturbance times ``alpha``: every term's coefficient and the bias (the
+        robustness study's disturbance family scales the thesis's d1..d3 of thesis eq. 5.16,
+        notes §4, by alpha in {0, 0.5, 1, 2, 4}; docs/robustness.md). ``alpha`` = 1 is this
+        disturbance itself."""
+        alpha = _number("disturbance scale", alpha)
+        if alpha < 0:
+            raise ValueError(f"disturbance scale must be >= 0, got {alpha!r}")
+        if alpha == 1.0:
+            return self
+        return Disturbance(tuple(dataclasses.replace(t, coef=t.coef * alpha) for t in self.terms),
+                           self.bias * alpha)
 
     @property
     def active(self) -> bool:

@@ -165,6 +165,11 @@ def normalize_experiment(experiment: Any) -> dict:
         "sim": sim,
         "metrics": check_section("metrics", experiment["metrics"], MetricsConfig),
     }
+    dist = out["disturbance"]
+    if not (math.isfinite(dist["scale"]) and dist["scale"] >= 0):
+        raise ConfigError(f"disturbance.scale = {dist['scale']!r}: must be a finite number >= 0")
+    if dist["scale"] == 1.0:  # as given: not part of the id, so nominal runs hash as before
+        del dist["scale"]
     belief = _check_belief(experiment.get("belief"), plant, fidelity)
     if belief is not None:
         out["belief"] = belief
@@ -527,6 +532,7 @@ def config_columns(experiment: dict, ic: np.ndarray | None = None,
     dist = exp.get("disturbance") or {}
     cols["disturbance_terms"] = len(dist.get("terms") or ())
     cols["disturbance_bias"] = dist.get("bias")
+    cols["disturbance_scale"] = float(dist.get("scale", 1.0))
     for k, v in (exp.get("sim") or {}).items():
         cols[f"sim_{k}"] = _column_value(v)
     for k, v in (exp.get("metrics") or {}).items():

@@ -93,6 +93,9 @@ class DisturbanceConfig:
 
     terms: list[TermConfig] = field(default_factory=list)
     bias: float = 0.0
+    #: every term's coefficient and the bias times this factor (thesis eq. 5.16, notes §4;
+    #: the robustness study's disturbance family; 1 = as given)
+    scale: float = 1.0
 
 
 @dataclass

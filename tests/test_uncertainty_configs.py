@@ -167,3 +167,17 @@ def test_nhstab_run_exits_2_with_one_line(tmp_path, args, words):
     err = res.stderr.strip().splitlines()
     assert res.returncode == 2 and len(err) == 1 and words in err[0], res.stderr
     assert "Traceback" not in res.stderr and not (tmp_path / "r").exists()
+
+
+def test_disturbance_scale_multiplies_every_term_and_the_bias(hydra):
+    base = ("case=asmcbf_fl_1", "sim.horizon=0.2")
+    p1, p2 = prepare(exp(*base)), prepare(exp(*base, "disturbance.scale=2"))
+    assert [t.coef * 2 for t in p1.disturbance.terms] == [t.coef for t in p2.disturbance.terms]
+    assert nhstab.Disturbance.from_config({"bias": 0.5, "scale": 4}).bias == 2.0
+    # scale 1 is the disturbance as given: the same run; any other scale is another run
+    assert experiment_id(exp(*base, "disturbance.scale=1")) == p1.run_id != p2.run_id
+    zero = run_experiments([exp(*base, "disturbance.scale=0"),
+                            exp(*base, "disturbance=none")]).records
+    assert zero[0]["final_norm"] == zero[1]["final_norm"] == 0  # the origin, nothing moves it
+    with pytest.raises(ConfigError, match=r"disturbance.scale = -1.0: must be a finite"):
+        normalize_experiment(exp(*base, "disturbance.scale=-1"))

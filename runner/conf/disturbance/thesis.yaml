@@ -2,6 +2,8 @@
 #   d1 = 0.61 sin 10t + 0.1 x1^2,  d2 = 0.6 sin 20t + x2^2 sin 50t,
 #   d3 = 0.5 sin 30t - 0.3 x1^2 cos 2t
 # Each term is coef * state^power * kind(omega t + phase), kind in sin | cos | const.
+# disturbance.scale=alpha multiplies every term (and the bias) by alpha >= 0 (default 1; the
+# robustness study's disturbance family, docs/robustness.md).
 defaults:
   - disturbance_schema
   - _self_
