@@ -1,0 +1,411 @@
+"""The HTML report of a robustness study (issue 13; docs/robustness.md, "Reading the report").
+
+Input is the study's per-run frame, one row per run (``runner.robustness.run_study``):
+``run_id, family, case, law, fidelity, delta, seed, valid, reason, success, status,
+settling_s`` and optionally ``trivial``. Per family (belief errors, input-gain errors, the
+thesis disturbances scaled by α) the page shows
+
+* the success rate against δ of each case's laws with its Clopper–Pearson 95 % band
+  (:func:`reports.stats.clopper_pearson`) and the 0.95 line of the margin;
+* the settling times of the successful runs against δ: median and 10–90 % band;
+* the margin table (:func:`reports.robustness.margin_table`) with the thesis's word beside
+  each case's own law (:data:`reports.robustness.THESIS_WORDS`).
+
+"fails nominally", "trivial", levels not run and rejected draws are shown in words, never as
+rates. A level with a single run (the nominal level, and every level of a deterministic family
+such as the disturbance scale) says "succeeds" or "fails": an interval of one run says nothing.
+One self-contained file like every report (:mod:`reports.html`); nothing is re-simulated.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from . import figures as F
+from .html import _env, _Figures, _Section, _write, render_provenance
+from .robustness import (
+    BELIEF,
+    DISTURBANCE,
+    FAILS_NOMINALLY,
+    GROUP_KEYS,
+    INPUT_GAIN,
+    THESIS_WORDS,
+    TRIVIAL,
+    judged_rows,
+    levels_of,
+    margin_table,
+)
+from .tables import Cell, Table
+
+__all__ = ["render", "REQUIRED", "FAMILY_TEXT", "success_figure", "settling_figure",
+           "family_table"]
+
+#: the per-run frame's columns the report reads (``trivial`` and ``reason`` are optional)
+REQUIRED = ("run_id", "family", "case", "law", "fidelity", "delta", "valid", "success",
+            "status", "settling_s")
+
+#: title, what the level means (axis label) and what the family perturbs, per family
+FAMILY_TEXT = {
+    BELIEF: ("Belief errors", "δ",
+             "The controller believes the nominal plant; each true physical parameter is the"
+             " belief times 1 + δ·u with u uniform on [−1, 1] (common random numbers:"
+             " the same u at every δ). Physical fidelity only."),
+    INPUT_GAIN: ("Input-gain errors", "δ",
+                 "Every input channel the loop applies is multiplied by its own gain"
+                 " 1 + δ·u, u uniform on [−1, 1] (the same u at every δ)."),
+    DISTURBANCE: ("Disturbance scale", "α",
+                  "The thesis disturbances d₁…d₃ (thesis eq. 5.16, technical notes §4)"
+                  " multiplied by α; nominal gains and inputs."),
+}
+_FAMILY_ORDER = (BELIEF, INPUT_GAIN, DISTURBANCE)
+_FID_STYLE = {"thesis": "-", "chained": "--", "physical": ":"}
+_QUANTILES = (0.1, 0.5, 0.9)
+
+
+def _check(runs: pd.DataFrame) -> pd.DataFrame:
+    missing = [c for c in REQUIRED if c not in runs.columns]
+    if missing:
+        raise ValueError(f"robustness report: the runs lack column(s) {', '.join(missing)}")
+    if runs.empty:
+        raise ValueError("robustness report: no runs given")
+    df = runs.copy()
+    df["delta"] = pd.to_numeric(df["delta"], errors="raise").astype(float)
+    df["valid"] = df["valid"].fillna(False).astype(bool)
+    df["success"] = df["success"].fillna(False).astype(bool) & df["valid"]
+    df["settling_s"] = pd.to_numeric(df["settling_s"], errors="coerce").astype(float)
+    df["trivial"] = (df["trivial"].fillna(False).astype(bool) if "trivial" in df
+                     else False)
+    return df
+
+
+def _case_rank(case: str) -> tuple:
+    cases = list(F.THESIS_FIGURES)
+    return (cases.index(case), "") if case in cases else (len(cases), case)
+
+
+def _families(df: pd.DataFrame) -> list[str]:
+    have = list(dict.fromkeys(df["family"].astype(str)))
+    return [f for f in _FAMILY_ORDER if f in have] + [f for f in have if f not in _FAMILY_ORDER]
+
+
+def _table(df: pd.DataFrame) -> pd.DataFrame:
+    """:func:`margin_table` of every row (family, case, law, fidelity), with its trivial rows."""
+    keys = list(GROUP_KEYS)
+    triv = df.groupby(keys, sort=True)["trivial"].any()
+    t = margin_table(df, keys, trivial=triv)
+    order = sorted(range(len(t)), key=lambda i: (
+        _families(df).index(t.at[i, "family"]), _case_rank(t.at[i, "case"]),
+        _word_of(t.at[i, "case"], t.at[i, "law"]) is None, t.at[i, "law"], t.at[i, "fidelity"]))
+    return t.loc[order].reset_index(drop=True)
+
+
+def _word_of(case: str, law: str) -> str | None:
+    w = THESIS_WORDS.get(case)
+    return w.word if w is not None and w.law == law else None
+
+
+def _single(levels) -> bool:
+    """Every level above 0 has at most one valid run (a deterministic family)."""
+    return all(x.n <= 1 for x in levels if x.delta > 0)
+
+
+def _reach(levels) -> float:
+    """The largest level up to which every single run succeeds (0 if the first above 0 fails)."""
+    best = 0.0
+    for x in sorted(levels, key=lambda v: v.delta):
+        if x.delta == 0:
+            continue
+        if x.n == 0 or x.successes < x.n:
+            break
+        best = x.delta
+    return best
+
+
+def _pct(v: float) -> str:
+    return f"{100 * v:.1f}%"
+
+
+def _level_cell(x, single: bool) -> Cell:
+    """One level of a row: ``k of n (95% CI lo–hi)``; one run: succeeds / fails; rejected
+    draws named as such."""
+    rej = f"; {x.rejected} draw{'s' if x.rejected != 1 else ''} rejected" if x.rejected else ""
+    if x.n == 0:
+        return Cell(f"no valid draw{rej}", "", "na")
+    if x.delta == 0 or single or x.n == 1:
+        ok = x.successes == x.n
+        n = f" ({x.n} identical draws)" if x.n > 1 and x.delta == 0 else ""
+        return Cell(("succeeds" if ok else "fails") + n + rej, "1" if ok else "0", "")
+    return Cell(f"{x.successes} of {x.n} · {_pct(x.rate)} ({_pct(x.lo)}–{_pct(x.hi)})" + rej,
+                repr(float(x.rate)), "num")
+
+
+def _margin_cell(m, levels, symbol: str) -> Cell:
+    if m in (FAILS_NOMINALLY, TRIVIAL):
+        return Cell(str(m), "", "ns")
+    if _single(levels):
+        r = _reach(levels)
+        return Cell(f"succeeds up to {symbol} = {r:g} (one run per level)", repr(r), "num")
+    return Cell(f"{float(m):g}", repr(float(m)), "num")
+
+
+def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
+    """The margin table of one family as cells: case, law, fidelity, the thesis's word, the
+    margin, then one column per grid level (a level a row did not run: "not run")."""
+    symbol = FAMILY_TEXT.get(family, (family, "δ"))[1]
+    rows_t = table[table["family"] == family]
+    sub = df[df["family"] == family]
+    grid = sorted(set(sub["delta"]))
+    keys = ["case", "law", "fidelity", "thesis_word", "margin",
+            *[f"level@{d:g}" for d in grid]]
+    labels = ["case", "law", "fidelity", "thesis's word", "margin",
+              *[f"{symbol} = {d:g}" for d in grid]]
+    rows = []
+    for _, r in rows_t.iterrows():
+        g = sub[(sub["case"] == r["case"]) & (sub["law"] == r["law"])
+                & (sub["fidelity"] == r["fidelity"])]
+        lv = {x.delta: x for x in levels_of(g["delta"], g["success"], g["valid"])}
+        single = _single(lv.values())
+        word = _word_of(r["case"], r["law"])
+        cells = [Cell(str(r["case"]), str(r["case"])), Cell(str(r["law"]), str(r["law"])),
+                 Cell(str(r["fidelity"]), str(r["fidelity"])),
+                 Cell(f"“{word}”" if word else "—", word or "", "" if word else "na"),
+                 _margin_cell(r["margin"], lv.values(), symbol)]
+        for d in grid:
+            if d in lv:
+                cells.append(_level_cell(lv[d], single))
+            else:
+                why = {FAILS_NOMINALLY: "not run (fails nominally)",
+                       TRIVIAL: "not run (trivial)"}.get(r["margin"], "not run")
+                cells.append(Cell(why, "", "na"))
+        rows.append(tuple(cells))
+    numeric = tuple(k == "margin" or k.startswith("level@") for k in keys)
+    return Table(tuple(keys), tuple(labels), tuple(rows), numeric)
+
+
+def _panels(n: int) -> tuple[int, int]:
+    ncols = min(n, 3)
+    return math.ceil(n / ncols), ncols
+
+
+def _curves(sub: pd.DataFrame, case: str):
+    """(law, fidelity, rows) of one case in a family, the thesis's law first."""
+    g = sub[sub["case"] == case]
+    pairs = list(dict.fromkeys(zip(g["law"], g["fidelity"], strict=True)))
+    pairs.sort(key=lambda p: (_word_of(case, p[0]) is None, p[0], p[1]))
+    return [(law, fid, g[(g["law"] == law) & (g["fidelity"] == fid)]) for law, fid in pairs]
+
+
+def _xlim(sub: pd.DataFrame) -> tuple[float, float]:
+    """The family's grid, the same on every panel (a row run at level 0 only included)."""
+    lo, hi = float(sub["delta"].min()), float(sub["delta"].max())
+    pad = 0.04 * (hi - lo) or 0.05
+    return lo - pad, hi + pad
+
+
+def _law_colors(sub: pd.DataFrame) -> dict[str, str]:
+    words = {w.law for w in THESIS_WORDS.values()}
+    laws = sorted(set(sub["law"].astype(str)), key=lambda law: (law not in words, law))
+    return {law: F.group_color(i) for i, law in enumerate(laws)}
+
+
+def success_figure(sub: pd.DataFrame, family: str, trivial: pd.Series | None = None,
+                   threshold: float = 0.95) -> str:
+    """Success rate against the level, one panel per case, one curve per (law, fidelity) with
+    its Clopper–Pearson 95 % band (shaded) and the margin's ``threshold`` line."""
+    symbol = FAMILY_TEXT.get(family, (family, "δ"))[1]
+    cases = sorted(set(sub["case"]), key=_case_rank)
+    colors = _law_colors(sub)
+    xlim = _xlim(sub)
+    nrows, ncols = _panels(len(cases))
+    with F._style():
+        fig, axs = F._figure(nrows, ncols, height=0.7 + 2.0 * nrows)
+        for i, (ax, case) in enumerate(zip(axs, cases, strict=False)):
+            ax.axhline(threshold, color="#555555", lw=0.8, ls="--",
+                       label=f"{threshold:g} (margin)" if i == 0 else None)
+            for law, fid, g in _curves(sub, case):
+                lv = levels_of(g["delta"], g["success"], g["valid"])
+                lv = [x for x in lv if x.n]
+                d = np.array([x.delta for x in lv])
+                rate = np.array([x.rate for x in lv])
+                # an interval of one run (the nominal level; a deterministic family) says
+                # nothing: no band there
+                lo = np.array([x.lo if x.n > 1 else np.nan for x in lv])
+                hi = np.array([x.hi if x.n > 1 else np.nan for x in lv])
+                note = ""
+                if bool(g["trivial"].any()):
+                    note = f" ({TRIVIAL})"
+                elif len(lv) == 1 and lv[0].delta == 0 and lv[0].successes < lv[0].n:
+                    note = f" ({FAILS_NOMINALLY})"
+                c, ls = colors[str(law)], _FID_STYLE.get(str(fid), "-.")
+                ax.fill_between(d, lo, hi, color=c, alpha=0.15, lw=0)
+                ax.plot(d, rate, color=c, ls=ls, marker="o", ms=2.5,
+                        label=f"{law} · {fid}{note}")
+            ax.set_ylim(-0.03, 1.03)
+            ax.set_xlim(*xlim)
+            F._title(ax, f"{F._panel_letter(i)} {case}")
+            ax.set_xlabel(symbol)
+            ax.set_ylabel("success rate")
+            ax.legend(loc="lower left", fontsize=6)
+        for ax in axs[len(cases):]:
+            ax.set_visible(False)
+        return F.to_svg(fig)
+
+
+def settling_figure(sub: pd.DataFrame, family: str) -> str:
+    """Settling time of the successful runs against the level, one panel per case: median
+    (line) and 10–90 % band (shaded) per (law, fidelity); a level without a success is not
+    drawn."""
+    symbol = FAMILY_TEXT.get(family, (family, "δ"))[1]
+    cases = sorted(set(sub["case"]), key=_case_rank)
+    colors = _law_colors(sub)
+    xlim = _xlim(sub)
+    nrows, ncols = _panels(len(cases))
+    with F._style():
+        fig, axs = F._figure(nrows, ncols, height=0.7 + 2.0 * nrows)
+        for i, (ax, case) in enumerate(zip(axs, cases, strict=False)):
+            drawn = False
+            for law, fid, g in _curves(sub, case):
+                q = _settling_quantiles(g)
+                if q.empty:
+                    continue
+                c, ls = colors[str(law)], _FID_STYLE.get(str(fid), "-.")
+                ax.fill_between(q.index, q[0.1], q[0.9], color=c, alpha=0.15, lw=0)
+                ax.plot(q.index, q[0.5], color=c, ls=ls, marker="o", ms=2.5,
+                        label=f"{law} · {fid}")
+                drawn = True
+            F._title(ax, f"{F._panel_letter(i)} {case}")
+            ax.set_xlim(*xlim)
+            ax.set_xlabel(symbol)
+            ax.set_ylabel("settling time (s)")
+            if drawn:
+                ax.legend(loc="upper left", fontsize=6)
+            else:
+                ax.text(0.5, 0.5, "no run succeeded", transform=ax.transAxes, ha="center",
+                        va="center", fontsize=7)
+        for ax in axs[len(cases):]:
+            ax.set_visible(False)
+        return F.to_svg(fig)
+
+
+def _settling_quantiles(g: pd.DataFrame) -> pd.DataFrame:
+    """Per level: the 10 %, 50 % and 90 % quantiles of the successful runs' settling times."""
+    ok = g[g["success"] & np.isfinite(g["settling_s"])]
+    if ok.empty:
+        return pd.DataFrame(columns=list(_QUANTILES))
+    return ok.groupby("delta")["settling_s"].quantile(list(_QUANTILES)).unstack()
+
+
+def _judged(df: pd.DataFrame) -> Table | None:
+    """The thesis's words judged (docs/robustness.md), where the study has both families at
+    thesis fidelity for a case's own law."""
+    ok = []
+    for case, w in THESIS_WORDS.items():
+        have = df[(df["case"] == case) & (df["law"] == w.law) & (df["fidelity"] == "thesis")]
+        if {INPUT_GAIN, DISTURBANCE} <= set(have["family"]) and (
+                (have["family"] == DISTURBANCE) & (have["delta"] == 1.0)).any():
+            ok.append(case)
+    if not ok:
+        return None
+    j = judged_rows(df[df["case"].isin(ok)])
+    keys = ("case", "controller", "thesis_word", "input_gain_margin", "succeeds_at_alpha_1",
+            "robust", "verdict", "reason")
+    labels = ("case", "law", "thesis's word", "input-gain margin", "succeeds at α = 1",
+              "robust by the criterion", "verdict", "why")
+    rows = []
+    for _, r in j.iterrows():
+        m = r["input_gain_margin"]
+        rows.append((Cell(r["case"], r["case"]), Cell(r["controller"], r["controller"]),
+                     Cell(f"“{r['thesis_word']}”", r["thesis_word"]),
+                     Cell(str(m), "", "ns") if isinstance(m, str)
+                     else Cell(f"{m:g}", repr(float(m)), "num"),
+                     Cell("yes" if r["succeeds_at_alpha_1"] else "no",
+                          "1" if r["succeeds_at_alpha_1"] else "0"),
+                     Cell("yes" if r["robust"] else "no", "1" if r["robust"] else "0"),
+                     Cell(r["verdict"], r["verdict"]), Cell(r["reason"], r["reason"])))
+    return Table(keys, labels, tuple(rows), (False,) * 3 + (True,) + (False,) * 4)
+
+
+def _rejections(sub: pd.DataFrame) -> str:
+    bad = sub[~sub["valid"]]
+    if bad.empty:
+        return ""
+    reasons = bad["reason"].fillna("").astype(str) if "reason" in bad else pd.Series(
+        "", index=bad.index)
+    counts = reasons.replace("", "no reason recorded").value_counts()
+    text = "; ".join(f"{n} × {why}" for why, n in counts.items())
+    return (f" {len(bad)} draw{'s were' if len(bad) != 1 else ' was'} rejected (an invalid"
+            f" plant, counted and not scored): {text}.")
+
+
+def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: robustness study",
+           command: str = "nhstab robustness", filename: str = "robustness.html",
+           provenance: pd.DataFrame | None = None, threshold: float = 0.95) -> Path:
+    """Write the robustness report of a study's per-run frame.
+
+    Parameters
+    ----------
+    runs : pandas.DataFrame
+        One row per run with the columns :data:`REQUIRED` (``run_study``'s frame); a
+        ``trivial`` column marks the rows whose IC is the origin and that nothing moves; a
+        ``reason`` column says why a draw was rejected (``valid`` False).
+    out_dir : str or pathlib.Path
+        Directory of the report (created if absent).
+    title, command : str
+        Page title; the command that made the study, for the provenance block.
+    filename : str
+        The HTML file's name in ``out_dir`` (default ``robustness.html``).
+    provenance : pandas.DataFrame, optional
+        The runs' stored rows (``Store.load_runs``), whose version, source hash and git SHA
+        the provenance block counts; default the per-run frame itself.
+    threshold : float
+        The margin's lower-bound threshold (docs/robustness.md: 0.95).
+
+    Returns
+    -------
+    pathlib.Path
+        The report's path.
+
+    Raises
+    ------
+    ValueError
+        If a required column is missing or ``runs`` is empty.
+    """
+    df = _check(runs)
+    table = _table(df)
+    figs = _Figures()
+    families = []
+    for fam in _families(df):
+        name, symbol, what = FAMILY_TEXT.get(fam, (fam, "δ", ""))
+        sub = df[df["family"] == fam]
+        fid = ", ".join(dict.fromkeys(sub["fidelity"].astype(str)))
+        n = int(sub[sub["valid"]].groupby(["case", "law", "fidelity", "delta"]).size().max()) \
+            if sub["valid"].any() else 0
+        band = (f"one run per level: no interval; dashed grey: {threshold:g}" if n <= 1 else
+                f"shaded: the exact (Clopper–Pearson) 95% interval of each level of more than"
+                f" one run; dashed grey: {threshold:g}, which every level's lower bound must"
+                f" reach up to the margin")
+        sec = _Section(f"family-{re.sub(r'[^A-Za-z0-9_-]', '-', fam)}", f"{name} ({fid})",
+                       note=(f"{what} {len(sub)} runs, at most {n} valid draws per level."
+                             + _rejections(sub)).strip())
+        sec.figures.append(figs.make(
+            success_figure(sub, fam, threshold=threshold),
+            f"{name}: the share of runs that succeed (settle, technical notes §6, with status"
+            f" ok) against {symbol}, per law and fidelity (solid thesis, dashed chained,"
+            f" dotted physical); {band}. The level {symbol} = 0 is one nominal run."))
+        sec.figures.append(figs.make(
+            settling_figure(sub, fam),
+            f"{name}: settling time of the successful runs against {symbol}: median (line)"
+            " and 10–90% band (shaded); levels where no run succeeded are not drawn."))
+        families.append({"section": sec, "table": family_table(df, table, fam),
+                         "id": f"margin-{re.sub(r'[^A-Za-z0-9_-]', '-', fam)}", "name": name})
+    prov = provenance if provenance is not None else df
+    html = _env().get_template("robustness.html.j2").render(
+        title=title, n_runs=len(df), families=families, judged=_judged(df),
+        threshold=threshold, provenance=render_provenance(command, prov, grouped=True))
+    return _write(Path(out_dir) / filename, html)
+
