@@ -45,7 +45,7 @@ import nhstab
 
 from . import comparison as C
 from . import figures as F
-from .reproduction import ADDED_LAWS, KEY_COLUMNS, SAME_IC, summary_lines
+from .reproduction import ADDED_LAWS, KEY_COLUMNS, SAME_IC, robustness_lines, summary_lines
 from .tables import (
     SETTLING_COLUMNS,
     Cell,
@@ -1250,7 +1250,8 @@ def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: _Figure
 
 
 def build_reproduction_report(store, table: pd.DataFrame, run_ids: Sequence[str], *,
-                              command: str, out_path: str | Path) -> Path:
+                              command: str, out_path: str | Path,
+                              claims: pd.DataFrame | None = None) -> Path:
     """Write the reproduction report: verdict table, generated summary, per-case figures.
 
     Parameters
@@ -1265,6 +1266,9 @@ def build_reproduction_report(store, table: pd.DataFrame, run_ids: Sequence[str]
         The command that made the report.
     out_path : str or pathlib.Path
         The HTML file to write.
+    claims : pandas.DataFrame, optional
+        :func:`reports.reproduction.robustness_claims`: the thesis's robustness words,
+        judged, shown in a table of their own.
 
     Returns
     -------
@@ -1284,6 +1288,16 @@ def build_reproduction_report(store, table: pd.DataFrame, run_ids: Sequence[str]
     html = _env().get_template("reproduction.html.j2").render(
         title="nhstab: reproduction of the thesis's simulations", n_runs=len(runs),
         summary=summary_lines(table), verdicts=verdicts, sections=sections,
+        robustness=_robustness_context(claims),
         n_key=len([c for c in KEY_COLUMNS if c in keys]),
         provenance=render_provenance(command, runs, extra=extra))
     return _write(out_path, html)
+
+
+def _robustness_context(claims: pd.DataFrame | None) -> dict | None:
+    """The robustness words' section of the reproduction report (None: not judged)."""
+    if claims is None or claims.empty:
+        return None
+    keys = list(claims.columns)
+    return {"lines": robustness_lines(claims),
+            "table": frame_table(claims, keys, labels=[k.replace("_", " ") for k in keys])}

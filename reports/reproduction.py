@@ -34,6 +34,11 @@ law with the causal estimator (``leakage``), from the positional IC at ``thesis`
 ≈ 5 s") are shown beside the measurement, not judged. ``settling_s`` is empty (NaN) when the run
 did not settle, never a made-up number; ``surface_settling_s`` keeps ``inf`` for surfaces that
 never settled (NaN: the law has none).
+
+The thesis's robustness words ("not robust", "robust") are verdicts of another kind and have a
+table of their own (:func:`robustness_claims`, one row per case at ``thesis`` fidelity, written
+beside the settling claims as :data:`ROBUSTNESS_CSV`): the word holds when the criterion of
+docs/robustness.md (:func:`reports.robustness.judge`) finds what it says.
 """
 
 from __future__ import annotations
@@ -48,11 +53,13 @@ import pandas as pd
 import nhstab
 
 from .figures import THESIS_FIGURES
+from .robustness import JUDGED_COLUMNS, ROBUST_MARGIN, judged_rows
 from .tables import format_value
 
 __all__ = ["COLUMNS", "KEY_COLUMNS", "VERDICTS", "JUDGED", "ADDED_LAWS", "SAME_IC", "verdict",
            "passes", "reproduction_table", "write_table", "verdict_counts", "summary_lines",
-           "to_markdown", "README_COLUMNS", "readme_markdown", "table_digest"]
+           "to_markdown", "README_COLUMNS", "readme_markdown", "table_digest",
+           "ROBUSTNESS_COLUMNS", "ROBUSTNESS_CSV", "robustness_claims", "robustness_lines"]
 
 #: the columns a reader needs first (case, law, fidelity, IC mapping, claim, measurement,
 #: verdict), then what tells rows apart and why; then every other measurement
@@ -370,8 +377,10 @@ def to_markdown(table: pd.DataFrame, columns: Sequence[str] | None = None) -> st
     return "\n".join(lines) + "\n"
 
 
-def write_table(table: pd.DataFrame, out_dir: str | Path) -> tuple[Path, Path]:
-    """Write ``reproduction.csv`` and ``reproduction.md`` into ``out_dir``.
+def write_table(table: pd.DataFrame, out_dir: str | Path,
+                claims: pd.DataFrame | None = None) -> tuple[Path, Path]:
+    """Write ``reproduction.csv`` and ``reproduction.md`` into ``out_dir`` (with ``claims``,
+    also :data:`ROBUSTNESS_CSV`, and its table below the other in the Markdown).
 
     CSV: every value at full precision (a float round-trips exactly), an empty cell for a
     run that did not settle and for NaN or infinite values (notes §6); ``settled``,
@@ -383,6 +392,8 @@ def write_table(table: pd.DataFrame, out_dir: str | Path) -> tuple[Path, Path]:
         A :func:`reproduction_table`.
     out_dir : str or pathlib.Path
         Directory (created if absent).
+    claims : pandas.DataFrame, optional
+        :func:`robustness_claims`; without it a stale :data:`ROBUSTNESS_CSV` is removed.
 
     Returns
     -------
@@ -394,7 +405,16 @@ def write_table(table: pd.DataFrame, out_dir: str | Path) -> tuple[Path, Path]:
     csv_path, md_path = out / "reproduction.csv", out / "reproduction.md"
     _atomic_write(csv_path, _csv_frame(table).to_csv(index=False, na_rep="",
                                                      lineterminator="\n"))
-    _atomic_write(md_path, to_markdown(table))
+    md = to_markdown(table)
+    if claims is not None and len(claims):
+        _atomic_write(out / ROBUSTNESS_CSV, claims.to_csv(index=False, na_rep="",
+                                                          lineterminator="\n"))
+        md += ("\n## The thesis's robustness words (docs/robustness.md)\n\n"
+               + "".join(f"- {line}\n" for line in robustness_lines(claims)) + "\n"
+               + to_markdown(claims))
+    else:
+        (out / ROBUSTNESS_CSV).unlink(missing_ok=True)
+    _atomic_write(md_path, md)
     return csv_path, md_path
 
 
@@ -547,18 +567,25 @@ README_COLUMNS = (*KEY_COLUMNS, "adaptation", "disturbance", "counted", "final_n
                   "max_abs_theta_deg", "peak_force")
 
 
-def readme_markdown(table: pd.DataFrame) -> str:
+def readme_markdown(table: pd.DataFrame, claims: pd.DataFrame | None = None) -> str:
     """What the README shows of a reproduction: the summary as a list, then the table's
     :data:`README_COLUMNS` (``tools/readme_table.py`` writes it; a test compares it with what
-    ``nhstab reproduce`` produces now).
+    ``nhstab reproduce`` produces now); with ``claims``, then the robustness words' lines and
+    table.
 
     Parameters
     ----------
     table : pandas.DataFrame
         A :func:`reproduction_table`, or ``reproduction.csv`` read back with pandas.
+    claims : pandas.DataFrame, optional
+        :func:`robustness_claims`, or :data:`ROBUSTNESS_CSV` read back with pandas.
     """
     summary = "\n".join(f"- {line}" for line in summary_lines(table))
-    return f"{summary}\n\n{to_markdown(table, README_COLUMNS)}"
+    out = f"{summary}\n\n{to_markdown(table, README_COLUMNS)}"
+    if claims is not None and len(claims):
+        words = "\n".join(f"- {line}" for line in robustness_lines(claims))
+        out += f"\n{words}\n\n{to_markdown(claims, ROBUSTNESS_README_COLUMNS)}"
+    return out
 
 
 def table_digest(table: pd.DataFrame) -> str:
@@ -566,3 +593,73 @@ def table_digest(table: pd.DataFrame) -> str:
     import hashlib
 
     return hashlib.sha256(readme_markdown(table).encode("utf-8")).hexdigest()
+
+
+# --------------------------------------------------------------------------------------------
+# The thesis's robustness words (docs/robustness.md)
+# --------------------------------------------------------------------------------------------
+#: columns of :func:`robustness_claims`, in order (its CSV, Markdown and the report's table)
+ROBUSTNESS_COLUMNS = tuple("verdict" if c == "holds" else c for c in JUDGED_COLUMNS)
+#: the README's columns of the robustness table (the CSV has all of them)
+ROBUSTNESS_README_COLUMNS = ("case", "controller", "thesis_word", "input_gain_margin",
+                             "succeeds_at_alpha_1", "robust", "verdict")
+#: the file :func:`write_table` writes the robustness words' table to
+ROBUSTNESS_CSV = "robustness_claims.csv"
+
+
+def robustness_claims(study_runs: pd.DataFrame) -> pd.DataFrame:
+    """One judged row per case: the thesis's robustness word against docs/robustness.md's
+    criterion at ``thesis`` fidelity, verdict :data:`HOLDS` when the word says what the
+    criterion finds, else :data:`FAILS` (columns :data:`ROBUSTNESS_COLUMNS`).
+
+    Parameters
+    ----------
+    study_runs : pandas.DataFrame
+        A robustness study's per-run frame with the input-gain family and the disturbance
+        family at α = 1 of each case's own law at ``thesis`` fidelity
+        (:func:`reports.robustness.judge` says what it reads).
+    """
+    j = judged_rows(study_runs)
+    j["holds"] = [HOLDS if h else FAILS for h in j["holds"]]
+    return j.rename(columns={"holds": "verdict"})[list(ROBUSTNESS_COLUMNS)]
+
+
+def robustness_lines(claims: pd.DataFrame) -> list[str]:
+    """The robustness words in plain language: how many hold, and why each that fails does.
+
+    Parameters
+    ----------
+    claims : pandas.DataFrame
+        :func:`robustness_claims` (or its CSV read back).
+    """
+    if claims.empty:
+        return []
+    holds = claims[claims["verdict"] == HOLDS]
+    fails = claims[claims["verdict"] != HOLDS]
+    draws = sorted({int(d) for d in claims["draws"] if not _missing(d) and int(d) > 0})
+    n = (f"{_and([str(d) for d in draws])} input-gain draws per level" if draws
+         else "no input-gain draw above the nominal level")
+    head = (f"thesis robustness words (docs/robustness.md: robust = input-gain margin"
+            f" ≥ {ROBUST_MARGIN:g} and succeeds under the thesis disturbances at α = 1; {n}):"
+            f" {len(holds)} of {len(claims)} {'holds' if len(holds) == 1 else 'hold'}")
+    if len(holds):
+        head += f" ({_and(list(holds['case'].astype(str)))})"
+    if len(fails):
+        why = "; ".join(f"{r['case']} is called “{r['thesis_word']}”, but {_found(r)}"
+                        for _, r in fails.iterrows())
+        head += f"; {len(fails)} {'fails' if len(fails) == 1 else 'fail'} ({why})"
+    return [head + "."]
+
+
+def _found(row: Mapping) -> str:
+    """What the criterion found for a failed word, in words."""
+    m = row["input_gain_margin"]
+    try:
+        m = float(m)
+        margin = f"input-gain margin {m:g}"
+    except (TypeError, ValueError):
+        margin = f"input-gain margin: {m}"
+    ok = _flag(row["succeeds_at_alpha_1"])
+    dist = ("succeeds" if ok else "does not succeed") + " at α = 1"
+    return f"the criterion finds it {'robust' if _flag(row['robust']) else 'not robust'}" \
+        f" ({margin}; {dist})"

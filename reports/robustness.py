@@ -232,14 +232,14 @@ def judge(runs: pd.DataFrame, case: str, *, law: str | None = None,
 
 #: columns of :func:`judged_rows`, in order
 JUDGED_COLUMNS = ("case", "controller", "fidelity", "thesis_word", "input_gain_margin",
-                  "succeeds_at_alpha_1", "robust", "verdict", "draws", "reason")
+                  "succeeds_at_alpha_1", "robust", "holds", "draws", "reason")
 
 
-def judged_rows(runs: pd.DataFrame, *, holds: str = "claim holds",
-                fails: str = "claim fails") -> pd.DataFrame:
-    """One judged row per case of :data:`THESIS_WORDS` in ``runs`` (thesis order), columns
-    :data:`JUDGED_COLUMNS`; ``verdict`` is ``holds`` when the thesis's word agrees with the
-    criterion (:func:`judge`), else ``fails``."""
+def judged_rows(runs: pd.DataFrame) -> pd.DataFrame:
+    """One judged row per case of :data:`THESIS_WORDS` in ``runs`` (the thesis's order),
+    columns :data:`JUDGED_COLUMNS` (:func:`judge`; ``holds``: the thesis's word agrees with the
+    criterion). The reproduction table names the verdicts
+    (:func:`reports.reproduction.robustness_claims`)."""
     present = set(runs["case"]) if "case" in runs else set()
     rows = []
     for case in THESIS_WORDS:
@@ -248,7 +248,6 @@ def judged_rows(runs: pd.DataFrame, *, holds: str = "claim holds",
         j = judge(runs, case)
         rows.append({"case": case, "controller": j.law, "fidelity": "thesis",
                      "thesis_word": j.word, "input_gain_margin": j.margin,
-                     "succeeds_at_alpha_1": j.disturbed, "robust": j.robust,
-                     "verdict": holds if j.holds else fails, "draws": j.draws,
-                     "reason": j.reason})
+                     "succeeds_at_alpha_1": j.disturbed, "robust": j.robust, "holds": j.holds,
+                     "draws": j.draws, "reason": j.reason})
     return pd.DataFrame(rows, columns=list(JUDGED_COLUMNS))

@@ -28,6 +28,7 @@ import pandas as pd
 
 from . import figures as F
 from .html import _env, _Figures, _Section, _write, render_provenance
+from .reproduction import robustness_claims
 from .robustness import (
     BELIEF,
     DISTURBANCE,
@@ -36,11 +37,10 @@ from .robustness import (
     INPUT_GAIN,
     THESIS_WORDS,
     TRIVIAL,
-    judged_rows,
     levels_of,
     margin_table,
 )
-from .tables import Cell, Table
+from .tables import Cell, Table, frame_table
 
 __all__ = ["render", "REQUIRED", "FAMILY_TEXT", "success_figure", "settling_figure",
            "family_table"]
@@ -311,23 +311,12 @@ def _judged(df: pd.DataFrame) -> Table | None:
             ok.append(case)
     if not ok:
         return None
-    j = judged_rows(df[df["case"].isin(ok)])
-    keys = ("case", "controller", "thesis_word", "input_gain_margin", "succeeds_at_alpha_1",
-            "robust", "verdict", "reason")
-    labels = ("case", "law", "thesis's word", "input-gain margin", "succeeds at α = 1",
-              "robust by the criterion", "verdict", "why")
-    rows = []
-    for _, r in j.iterrows():
-        m = r["input_gain_margin"]
-        rows.append((Cell(r["case"], r["case"]), Cell(r["controller"], r["controller"]),
-                     Cell(f"“{r['thesis_word']}”", r["thesis_word"]),
-                     Cell(str(m), "", "ns") if isinstance(m, str)
-                     else Cell(f"{m:g}", repr(float(m)), "num"),
-                     Cell("yes" if r["succeeds_at_alpha_1"] else "no",
-                          "1" if r["succeeds_at_alpha_1"] else "0"),
-                     Cell("yes" if r["robust"] else "no", "1" if r["robust"] else "0"),
-                     Cell(r["verdict"], r["verdict"]), Cell(r["reason"], r["reason"])))
-    return Table(keys, labels, tuple(rows), (False,) * 3 + (True,) + (False,) * 4)
+    j = robustness_claims(df[df["case"].isin(ok)])
+    keys = ["case", "controller", "thesis_word", "input_gain_margin", "succeeds_at_alpha_1",
+            "robust", "verdict", "reason"]
+    labels = ["case", "law", "thesis's word", "input-gain margin", "succeeds at α = 1",
+              "robust by the criterion", "verdict", "why"]
+    return frame_table(j, keys, labels=labels)
 
 
 def _rejections(sub: pd.DataFrame) -> str:

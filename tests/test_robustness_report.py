@@ -10,12 +10,12 @@ import pandas as pd
 import pytest
 from reports_store import parse_tables
 
+from reports.reproduction import ROBUSTNESS_COLUMNS, robustness_claims, robustness_lines
 from reports.robustness import (
     FAILS_NOMINALLY,
     THESIS_WORDS,
     TRIVIAL,
     judge,
-    judged_rows,
     levels_of,
     margin_table,
 )
@@ -227,8 +227,8 @@ def test_a_reversed_measurement_reverses_the_verdict(study):
     at1 = ((flip["case"] == "asmc_fl_2") & (flip["family"] == "disturbance")
            & (flip["delta"] == 1.0))
     flip.loc[at1, "success"] = False
-    before = judged_rows(study).set_index("case")["verdict"]
-    after = judged_rows(flip).set_index("case")["verdict"]
+    before = robustness_claims(study).set_index("case")["verdict"]
+    after = robustness_claims(flip).set_index("case")["verdict"]
     for case in ("bs_ppr_1", "asmc_fl_1", "asmc_fl_2"):
         assert (before[case], after[case]) == ("claim holds", "claim fails"), case
     assert judge(flip, "bs_ppr_1").margin == 0.5
@@ -250,6 +250,70 @@ def test_judge_reads_only_the_thesis_rows_of_the_cases_own_law(study):
         judge(other, "bs_ppr_1")
     with pytest.raises(ValueError, match="no thesis word"):
         judge(study, "my_case")
-    rows = judged_rows(study)
+    rows = robustness_claims(study)
     assert list(rows["case"]) == ["bs_ppr_1", "asmc_fl_1", "asmc_fl_2", "asmc_fl_3"]
     assert set(rows["fidelity"]) == {"thesis"}
+
+
+# --------------------------------------------------------------------------------------------
+# The judged rows beside the reproduction table (reports/reproduction.py, reports/html.py)
+# --------------------------------------------------------------------------------------------
+def test_the_robustness_line_names_what_holds_and_why_a_word_fails(study):
+    claims = robustness_claims(study)
+    assert list(claims.columns) == list(ROBUSTNESS_COLUMNS)
+    assert robustness_lines(claims) == [
+        "thesis robustness words (docs/robustness.md: robust = input-gain margin ≥ 0.2 and"
+        " succeeds under the thesis disturbances at α = 1; 200 input-gain draws per level):"
+        " 3 of 4 hold (bs_ppr_1, asmc_fl_1 and asmc_fl_2); 1 fails (asmc_fl_3 is called"
+        " “robust”, but the criterion finds it not robust (input-gain margin: fails"
+        " nominally; does not succeed at α = 1))."]
+
+
+@pytest.fixture(scope="module")
+def small_store(tmp_path_factory):
+    from reports_store import reproduction_specs, simulate_into
+
+    from nhstab.store import Store
+
+    st = Store(tmp_path_factory.mktemp("store"))
+    st.ids = simulate_into(st, reproduction_specs(["bs_ppr_2"]))
+    return st
+
+
+def test_the_judged_rows_are_written_and_shown_beside_the_claims(study, small_store, tmp_path):
+    import reports
+    from reports import reproduction as R
+
+    runs = small_store.load_runs(run_ids=small_store.ids)
+    table = R.reproduction_table(runs)
+    claims = robustness_claims(study)
+    csv_path, md_path = R.write_table(table, tmp_path, claims)
+    back = pd.read_csv(tmp_path / R.ROBUSTNESS_CSV)
+    assert list(back["case"]) == list(claims["case"])
+    assert list(back["verdict"]) == list(claims["verdict"])
+    assert list(back["input_gain_margin"].astype(str)) == ["0.05", "0.2", TRIVIAL,
+                                                          FAILS_NOMINALLY]
+    assert R.robustness_lines(back) == R.robustness_lines(claims)  # the CSV reads back
+    md = md_path.read_text(encoding="utf-8")
+    assert md.startswith(R.to_markdown(table)) and R.robustness_lines(claims)[0] in md
+    readme = R.readme_markdown(table, back)
+    assert readme.startswith(R.readme_markdown(table))
+    assert "| asmc_fl_3 | asmc | robust | fails nominally | no | no | claim fails |" in readme
+    # the settling claims' table is unchanged by the words beside it
+    assert pd.read_csv(csv_path).columns.tolist() == list(R.COLUMNS)
+    html = reports.build_reproduction_report(
+        small_store, table, small_store.ids, command="nhstab reproduce",
+        out_path=tmp_path / "report.html", claims=claims).read_text(encoding="utf-8")
+    shown = parse_tables(html)["robustness-table"]
+    assert shown["keys"] == list(R.ROBUSTNESS_COLUMNS)
+    col = shown["keys"].index("verdict")
+    assert [r[col][1] for r in shown["rows"]] == list(claims["verdict"])
+    assert [r[0][1] for r in shown["rows"]] == list(claims["case"])
+    assert 'href="#robustness"' in html
+    # without judged rows: no section, and a stale CSV of an earlier run is removed
+    R.write_table(table, tmp_path)
+    assert not (tmp_path / R.ROBUSTNESS_CSV).exists()
+    html = reports.build_reproduction_report(
+        small_store, table, small_store.ids, command="nhstab reproduce",
+        out_path=tmp_path / "report.html").read_text(encoding="utf-8")
+    assert 'id="robustness"' not in html
