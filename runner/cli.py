@@ -38,7 +38,8 @@ __all__ = ["main", "build_parser", "PLUGIN_COMMANDS"]
 
 PROG = "nhstab"
 #: optional subcommand modules: name -> module that defines ``add_parser(subparsers, parents)``
-PLUGIN_COMMANDS = {"reproduce": "runner.reproduce", "tune": "runner.tune"}
+PLUGIN_COMMANDS = {"reproduce": "runner.reproduce", "tune": "runner.tune",
+                   "robustness": "runner.robustness"}
 FORMATS = ("table", "csv", "json", "parquet")
 #: columns ``runs list`` shows by default (those the store has)
 LIST_COLUMNS = ("run_id", "status", "case", "plant", "controller", "fidelity", "ic_mapping",

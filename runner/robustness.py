@@ -1,0 +1,552 @@
+"""``nhstab robustness``: how wrong may the model be before a law stops stabilizing?
+
+A robustness study (issue 13; the uncertainty model, the success criterion and the margin are
+fixed in docs/robustness.md) runs, for each thesis case (technical notes §4; the ``case``
+config group) and each law of interest — the case's own law, ``sigma_process`` and every
+registered plug-in law, each with its default gains — three families, each its own table:
+
+* ``belief`` at ``physical`` fidelity: the true plant's physical parameters are the belief's
+  times ``1 + δ·u`` (``uncertainty=random``, ``uncertainty.perturb=[plant]``);
+* ``input_gain`` at ``thesis`` and ``physical``: every input channel times ``1 + δ·u``
+  (``uncertainty.perturb=[input_gain]``);
+* ``disturbance`` at ``thesis``: the thesis disturbances d1..d3 (thesis eq. 5.16, notes §4)
+  times α (``disturbance=thesis disturbance.scale=α``); the per-run frame's ``delta`` holds α.
+
+The δ grid (default 0, 0.05, 0.1, 0.2, 0.3, 0.5) uses common random numbers: draw ``i`` of
+every level is ``uncertainty.seed = seed + i`` (:func:`nhstab.uncertainty.unit_vector`), so
+only δ changes between levels. At δ = 0 every draw is the nominal run, which runs first; a row
+whose nominal run does not succeed, or that is trivial (the IC is the origin and nothing moves
+it), is not run at δ > 0. Every run goes through the runner's sweep planner
+(:func:`runner.sweep.plan_sweep`: identified, deduplicated against the store) and
+:func:`runner.execute.run_and_store` (claimed, stored), so a killed study resumes where it
+stopped and a repeated one runs nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import datetime as _dt
+import math
+import secrets
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pandas as pd
+
+from reports.robustness import BELIEF, DISTURBANCE, GROUP_KEYS, INPUT_GAIN, THESIS_WORDS
+
+from .reproduce import CASES
+
+__all__ = ["FAMILIES", "FAMILY_FIDELITIES", "DELTAS", "ALPHAS", "DRAWS", "Options", "Row",
+           "StudyResult", "laws_of_interest", "plan", "run_study", "per_level_table",
+           "write_outputs", "add_parser", "FRAME_COLUMNS"]
+
+#: the families of a study, in the report's order (docs/robustness.md)
+FAMILIES = (BELIEF, INPUT_GAIN, DISTURBANCE)
+#: where each family is measured
+FAMILY_FIDELITIES = {BELIEF: ("physical",), INPUT_GAIN: ("thesis", "physical"),
+                     DISTURBANCE: ("thesis",)}
+#: the default δ grid and the disturbance scales α (docs/robustness.md)
+DELTAS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5)
+ALPHAS = (0.0, 0.5, 1.0, 2.0, 4.0)
+#: the default number of common random draws per level
+DRAWS = 200
+#: the added law every case is also run with (notes §5)
+ADDED_LAW = "sigma_process"
+#: what each family perturbs (conf/uncertainty/random.yaml)
+_PERTURB = {BELIEF: "plant", INPUT_GAIN: "input_gain"}
+#: keys the study sets itself: an override of them is refused
+OWN_KEYS = ("case", "controller", "fidelity", "uncertainty", "belief", "store", "hydra",
+            "sim.store_trajectory")
+
+#: columns of the per-run frame, in order (``delta`` holds α in the disturbance family)
+FRAME_COLUMNS = ("run_id", "family", "case", "law", "fidelity", "delta", "seed", "valid",
+                 "reason", "success", "status", "settling_s", "trivial", "peak_v1", "peak_v2",
+                 "peak_w", "peak_force")
+
+
+@dataclass(frozen=True)
+class Options:
+    """What a study runs. ``laws``: law names (conf/controller options or plug-in entry-point
+    names) or None for :func:`laws_of_interest`; ``overrides``: Hydra overrides for every
+    run (e.g. ``sim.dt=0.0005``); ``seed``: the first draw's uncertainty seed."""
+
+    cases: tuple[str, ...] = CASES
+    laws: tuple[str, ...] | None = None
+    families: tuple[str, ...] = FAMILIES
+    deltas: tuple[float, ...] = DELTAS
+    alphas: tuple[float, ...] = ALPHAS
+    draws: int = DRAWS
+    seed: int = 0
+    horizon: float = 20.0
+    overrides: tuple[str, ...] = ()
+    rerun: bool = False
+    #: runs per call of run_and_store (one progress step, one claim, a few segments)
+    chunk: int = 4000
+
+    def check(self) -> Options:
+        """Raise :class:`~runner.schema.ConfigError` naming the option and value."""
+        from .schema import ConfigError
+
+        bad = [c for c in self.cases if c not in CASES]
+        if bad or not self.cases:
+            raise ConfigError(f"cases = {list(self.cases)!r}: expected a non-empty subset of "
+                              f"{', '.join(CASES)}")
+        bad = [f for f in self.families if f not in FAMILIES]
+        if bad or not self.families:
+            raise ConfigError(f"families = {list(self.families)!r}: expected a non-empty "
+                              f"subset of {', '.join(FAMILIES)}")
+        for name, grid in (("deltas", self.deltas), ("alphas", self.alphas)):
+            if not grid or any(not (math.isfinite(v) and v >= 0) for v in grid) \
+                    or len(set(grid)) != len(grid):
+                raise ConfigError(f"{name} = {list(grid)!r}: expected distinct finite numbers "
+                                  ">= 0")
+        if 0.0 not in self.deltas or any(d >= 1 for d in self.deltas):
+            raise ConfigError(f"deltas = {list(self.deltas)!r}: the grid needs the nominal "
+                              "level 0 and levels below 1 (uncertainty.delta)")
+        if isinstance(self.draws, bool) or not isinstance(self.draws, int) or self.draws < 1:
+            raise ConfigError(f"draws = {self.draws!r}: expected an integer >= 1")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"seed = {self.seed!r}: expected an integer >= 0")
+        if isinstance(self.chunk, bool) or not isinstance(self.chunk, int) or self.chunk < 1:
+            raise ConfigError(f"chunk = {self.chunk!r}: expected an integer >= 1")
+        if not (math.isfinite(self.horizon) and self.horizon > 0):
+            raise ConfigError(f"horizon = {self.horizon!r}: expected seconds > 0")
+        for ov in self.overrides:
+            key = ov.split("=", 1)[0].lstrip("+~")
+            if "=" not in ov or any(key == k or key.startswith(k + ".") for k in OWN_KEYS):
+                raise ConfigError(f"override {ov!r}: expected KEY=VALUE for a run setting "
+                                  f"({', '.join(OWN_KEYS)} are set by the study)")
+        return self
+
+
+@dataclass
+class Row:
+    """One table row of a study: its nominal experiment (plain, not normalized) and what
+    tells its draws apart."""
+
+    family: str
+    case: str
+    law: str
+    fidelity: str
+    experiment: dict
+    meta: dict
+    trivial: bool = False
+
+
+def laws_of_interest(case_law: str) -> tuple[str, ...]:
+    """The case's own law, :data:`ADDED_LAW` and every registered plug-in law (by its
+    entry-point name), without repeats."""
+    from nhstab.registry import plugins
+
+    named = sorted({p.name for p in plugins("controller").values()})
+    return tuple(dict.fromkeys([case_law, ADDED_LAW, *named]))
+
+
+def _is_trivial(exp: dict) -> bool:
+    """The IC is the origin and nothing moves the state: no disturbance term or bias (after
+    its scale) and no measurement noise (docs/robustness.md, "trivial")."""
+    from .experiment import ic_values, normalize_experiment
+
+    n = normalize_experiment(exp)
+    dist = n["disturbance"]
+    moved = (dist["terms"] or dist["bias"]) and dist.get("scale", 1.0) != 0
+    return bool(not ic_values(n["ic"]).any() and not moved and not any(n["sim"]["noise_std"]))
+
+
+def _controller_section(law: str, composed: dict) -> dict:
+    """A plug-in law's section: its entry-point name and its declared default gains."""
+    from nhstab.registry import plugins
+
+    if law in plugins("controller"):
+        return {"_target_": law}
+    return composed
+
+
+def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]]:
+    """The rows of a study (nominal experiments composed once per case, law and fidelity) and
+    the notes on what was left out (a law that cannot run a case's plant, with its reason).
+
+    Raises
+    ------
+    ConfigError, hydra.errors.HydraException
+        Bad options or overrides, naming them.
+    """
+    from nhstab.controllers.base import Controller
+    from nhstab.registry import plugins
+
+    from .compose import compose_job, experiment_from_config, hydra_context
+    from .experiment import prepare
+    from .schema import ConfigError, check_component
+
+    options.check()
+    base = [f"sim.horizon={options.horizon}", "sim.store_trajectory=false",
+            f"store.root={store_root}", *options.overrides]
+    rows: list[Row] = []
+    notes: list[str] = []
+    plug = plugins("controller")
+    with hydra_context():
+        for case in options.cases:
+            own = experiment_from_config(compose_job([f"case={case}", *base]))[0]
+            case_law = check_component("controller", own["controller"], Controller)[0].name
+            laws = options.laws or laws_of_interest(case_law)
+            for law in laws:
+                law_ov = [] if law == case_law or law in plug else [f"controller={law}"]
+                for family in options.families:
+                    dist_ov = ["disturbance=thesis"] if family == DISTURBANCE else []
+                    for fid in FAMILY_FIDELITIES[family]:
+                        exp, meta = experiment_from_config(compose_job(
+                            [f"case={case}", *law_ov, f"fidelity={fid}", *dist_ov, *base]))
+                        exp = dict(exp, controller=_controller_section(law, exp["controller"]))
+                        try:
+                            prepare(exp)
+                        except ConfigError as exc:
+                            if law == case_law and not options.overrides:
+                                raise
+                            notes.append(f"{case} {law} at {fid}: left out ({exc})")
+                            continue
+                        trivial = family != DISTURBANCE and _is_trivial(exp)
+                        rows.append(Row(family, case, law, fid, exp, meta, trivial))
+    return rows, notes
+
+
+def _draw(row: Row, level: float, seed: int | None) -> dict:
+    """The experiment of one run of ``row``: at ``level`` δ (α for the disturbance family),
+    draw ``seed`` (None: the nominal run)."""
+    exp = copy.deepcopy(row.experiment)
+    if row.family == DISTURBANCE:
+        exp["disturbance"] = dict(exp["disturbance"], scale=float(level))
+    elif seed is not None and level > 0:
+        exp["uncertainty"] = {"kind": "random", "delta": float(level), "seed": int(seed),
+                              "perturb": [_PERTURB[row.family]]}
+    return exp
+
+
+@dataclass
+class StudyResult:
+    """A finished study: the per-run frame (:data:`FRAME_COLUMNS`), the per-level table
+    (:func:`per_level_table`), the counts and the sweep id its runs are recorded under."""
+
+    runs: pd.DataFrame
+    table: pd.DataFrame
+    sweep_id: str
+    n_runs: int
+    ran: int
+    skipped: int
+    gated: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
+             options: Options, progress, counts: dict, all_ids: list[str]) -> list[str]:
+    """Plan (:func:`runner.sweep.plan_sweep`) and run one stage; the run id of every job."""
+    from .execute import Interrupted, run_and_store
+    from .sweep import Job, plan_sweep
+
+    for m in metas:
+        m["store"] = dict(m["store"], rerun=options.rerun)
+    jobs = [Job(e, m, []) for e, m in zip(exps, metas, strict=True)]
+    p = plan_sweep(jobs, sweep_id)
+    all_ids += p.distinct
+    counts["skipped"] += len(p.skipped)
+    todo = set(p.todo)
+    first = {}
+    for i, rid in enumerate(p.run_ids):
+        if rid in todo:
+            first.setdefault(rid, i)
+    pending = list(first.values())
+    for lo in range(0, len(pending), options.chunk):
+        part = pending[lo:lo + options.chunk]
+        try:
+            out = run_and_store(store, [exps[i] for i in part], [metas[i] for i in part],
+                                sweep_id=sweep_id, rerun=options.rerun)
+        except Interrupted:
+            raise Interrupted(store, list(dict.fromkeys(all_ids))) from None
+        counts["ran"] += len(out.ran)
+        counts["done"] += len(part)
+        if progress is not None:
+            progress(counts["done"], counts["planned"])
+    return p.run_ids
+
+
+def run_study(store, options: Options = Options(), *,
+              progress: Callable[[int, int], None] | None = None,
+              command: str = "nhstab robustness") -> StudyResult:
+    """Run (or find stored) every run of a study and return its frame and table.
+
+    Parameters
+    ----------
+    store
+        A :class:`nhstab.store.Store` or its root directory.
+    options
+        :class:`Options` (checked: bad values raise ConfigError naming them).
+    progress
+        Called with (runs done, runs planned so far) after each chunk.
+
+    Raises
+    ------
+    runner.execute.Interrupted
+        On Ctrl-C (every stored run is whole; the same call resumes).
+    """
+    from nhstab.store import Store
+
+    t0 = time.perf_counter()
+    store = store if isinstance(store, Store) else Store(store)
+    rows, notes = plan(options, store.root)
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+    sweep_id = f"robustness-{stamp}-{secrets.token_hex(3)}"
+    counts = {"ran": 0, "skipped": 0, "done": 0, "planned": 0}
+    all_ids: list[str] = []
+    # stage 1: the nominal runs (δ = 0) and the deterministic disturbance levels
+    keys1, exps1, metas1 = [], [], []
+    for r, row in enumerate(rows):
+        levels = options.alphas if row.family == DISTURBANCE else (0.0,)
+        for level in levels:
+            keys1.append((r, float(level), None))
+            exps1.append(_draw(row, level, None))
+            metas1.append(copy.deepcopy(row.meta))
+    counts["planned"] = len(exps1)
+    ids1 = _execute(store, exps1, metas1, sweep_id, options, progress, counts, all_ids)
+    status = _outcomes(store, ids1)
+    # stage 2: the draws of the rows whose nominal run succeeds and that are not trivial
+    gated, keys2, exps2, metas2 = [], [], [], []
+    nominal = {k[0]: rid for k, rid in zip(keys1, ids1, strict=True) if k[1] == 0.0}
+    for r, row in enumerate(rows):
+        if row.family == DISTURBANCE:
+            continue
+        label = f"{row.family} {row.case} {row.law} {row.fidelity}"
+        if row.trivial:
+            gated.append(f"{label}: trivial")
+            continue
+        if not status[nominal[r]]["success"]:
+            gated.append(f"{label}: fails nominally")
+            continue
+        for level in options.deltas:
+            if level == 0:
+                continue
+            for i in range(options.draws):
+                keys2.append((r, float(level), options.seed + i))
+                exps2.append(_draw(row, level, options.seed + i))
+                metas2.append(copy.deepcopy(row.meta))
+    counts["planned"] += len(exps2)
+    ids2 = _execute(store, exps2, metas2, sweep_id, options, progress, counts, all_ids)
+    status.update(_outcomes(store, ids2))
+    frame = _frame(rows, keys1 + keys2, ids1 + ids2, status)
+    distinct = list(dict.fromkeys(all_ids))
+    store.write_sweep_manifest(sweep_id, distinct, {
+        "command": command, "kind": "robustness", "n_jobs": len(keys1) + len(keys2),
+        "state": "finished", "ran": counts["ran"], "skipped": counts["skipped"],
+        "options": {k: list(v) if isinstance(v, tuple) else v
+                    for k, v in options.__dict__.items()},
+    })
+    from .sweep import remove_leftovers
+
+    remove_leftovers(store, "nhstab robustness")
+    return StudyResult(frame, per_level_table(frame), sweep_id, len(distinct), counts["ran"],
+                       counts["skipped"], gated, notes, time.perf_counter() - t0)
+
+
+def _outcomes(store, ids: Sequence[str]) -> dict[str, dict]:
+    """Per run id: status, success (docs/robustness.md: settled and status ok), settling time,
+    the rejection reason and the peak inputs, from the store."""
+    want = list(dict.fromkeys(ids))
+    if not want:
+        return {}
+    df = store.load_runs(run_ids=want)
+    out = {}
+    for rec in df.to_dict("records"):
+        st = rec["status"]
+        out[str(rec["run_id"])] = {
+            "status": st, "success": bool(st == "ok" and rec.get("settled")),
+            "settling_s": rec.get("settling_s"), "valid": st != "rejected",
+            "reason": rec.get("message") if st == "rejected" else None,
+            **{k: rec.get(k) for k in ("peak_v1", "peak_v2", "peak_w", "peak_force")}}
+    missing = [r for r in want if r not in out]
+    if missing:  # another process holds them, or they could not be stored
+        from nhstab.store import StoreFault
+
+        raise StoreFault(f"robustness: {len(missing)} run(s) of the study are not stored "
+                         f"(e.g. {missing[0]}); run the same command again")
+    return out
+
+
+def _frame(rows: list[Row], keys: list[tuple], ids: list[str], status: dict) -> pd.DataFrame:
+    recs = []
+    for (r, level, seed), rid in zip(keys, ids, strict=True):
+        row, st = rows[r], status[rid]
+        recs.append({"run_id": rid, "family": row.family, "case": row.case, "law": row.law,
+                     "fidelity": row.fidelity, "delta": level, "seed": seed,
+                     "valid": st["valid"], "reason": st["reason"], "success": st["success"],
+                     "status": st["status"], "settling_s": st["settling_s"],
+                     "trivial": row.trivial,
+                     **{k: st[k] for k in ("peak_v1", "peak_v2", "peak_w", "peak_force")}})
+    return pd.DataFrame(recs, columns=list(FRAME_COLUMNS))
+
+
+def per_level_table(runs: pd.DataFrame) -> pd.DataFrame:
+    """The per-level table of a per-run frame: one row per family, case, law and fidelity
+    with the margin, per level the success rate, its Clopper–Pearson 95 % bounds, the valid
+    and rejected counts (:func:`reports.robustness.margin_table`), the runs it took and the
+    thesis's word where the thesis has one (the case's own law; thesis §4, §5.1)."""
+    from reports.robustness import margin_table
+
+    if runs.empty:
+        return pd.DataFrame(columns=[*GROUP_KEYS, "margin", "thesis_word", "runs"])
+    keys = list(GROUP_KEYS)
+    trivial = runs.groupby(keys)["trivial"].any()
+    table = margin_table(runs, keys, trivial=trivial)
+    # the disturbance family's levels are single deterministic runs (no draws, so no
+    # interval to bound): its margin is the largest α up to which every level succeeds
+    for i, r in table.iterrows():
+        if r["family"] == DISTURBANCE:
+            table.at[i, "margin"] = _alpha_margin(runs[
+                (runs["family"] == DISTURBANCE) & (runs["case"] == r["case"])
+                & (runs["law"] == r["law"]) & (runs["fidelity"] == r["fidelity"])])
+    words = []
+    for _, r in table.iterrows():
+        w = THESIS_WORDS.get(r["case"])
+        words.append(w.word if w is not None and w.law == r["law"] else "")
+    table.insert(len(keys) + 1, "thesis_word", words)
+    n = runs.groupby(keys).size().rename("runs").reset_index()
+    return table.merge(n, on=keys, how="left")
+
+
+def _alpha_margin(rows: pd.DataFrame) -> float | str:
+    """The largest α of the grid such that the run at every α up to it succeeds;
+    ``fails nominally`` (reports.robustness.FAILS_NOMINALLY) when α = 0 already fails."""
+    from reports.robustness import FAILS_NOMINALLY
+
+    best: float | str = FAILS_NOMINALLY
+    for alpha, g in rows.groupby("delta", sort=True):
+        if not g.loc[g["valid"].astype(bool), "success"].astype(bool).all():
+            break
+        best = float(alpha)
+    return best
+
+
+def write_outputs(result: StudyResult, out_dir: str | Path, *, command: str,
+                  provenance: pd.DataFrame | None = None) -> dict[str, Path]:
+    """``robustness.csv`` (the per-level table), ``robustness_runs.csv`` (the per-run frame)
+    and the HTML report (:func:`reports.robustness_report.render`) in ``out_dir``."""
+    from reports.robustness_report import render
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    csv = out / "robustness.csv"
+    result.table.to_csv(csv, index=False)
+    runs_csv = out / "robustness_runs.csv"
+    result.runs.to_csv(runs_csv, index=False)
+    html = render(result.runs, out, command=command, provenance=provenance)
+    return {"csv": csv, "runs": runs_csv, "html": html}
+
+
+# --------------------------------------------------------------------------------------------
+# the `nhstab robustness` subcommand (runner/cli.py)
+# --------------------------------------------------------------------------------------------
+def _floats(text: str, what: str) -> tuple[float, ...]:
+    from .cli import CommandError
+
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise CommandError(f"--{what} {text!r}: expected comma-separated numbers") from None
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(v.strip() for v in text.split(",") if v.strip())
+
+
+def add_parser(sub, parents) -> None:
+    """The ``robustness`` subcommand of ``nhstab`` (runner/cli.py)."""
+    p = sub.add_parser(
+        "robustness", parents=parents,
+        help="success rate vs model and input errors per thesis case and law, with the "
+             "robustness margin; write robustness.csv and the HTML report",
+        description=__doc__.split("\n\n")[0].replace("``", ""))
+    p.add_argument("--out", default="./robustness", metavar="DIR",
+                   help="where robustness.csv, robustness_runs.csv and robustness.html go "
+                        "(default ./robustness)")
+    p.add_argument("--cases", default=",".join(CASES), metavar="LIST",
+                   help="comma-separated thesis cases (default all seven)")
+    p.add_argument("--laws", default=None, metavar="LIST",
+                   help="comma-separated laws (default: the case's own, sigma_process and "
+                        "every registered plug-in law)")
+    p.add_argument("--families", default=",".join(FAMILIES), metavar="LIST",
+                   help=f"comma-separated subset of {','.join(FAMILIES)} (default all)")
+    p.add_argument("--deltas", default=",".join(f"{d:g}" for d in DELTAS), metavar="LIST",
+                   help="the δ grid, with 0 (default 0,0.05,0.1,0.2,0.3,0.5)")
+    p.add_argument("--alphas", default=",".join(f"{a:g}" for a in ALPHAS), metavar="LIST",
+                   help="the disturbance scales α (default 0,0.5,1,2,4)")
+    p.add_argument("--draws", type=int, default=DRAWS, metavar="N",
+                   help=f"common random draws per level (default {DRAWS})")
+    p.add_argument("--seed", type=int, default=0, metavar="S",
+                   help="uncertainty seed of the first draw (draw i uses S + i; default 0)")
+    p.add_argument("--horizon", type=float, default=20.0, metavar="S",
+                   help="simulated time of every run in seconds (default 20, as reproduce)")
+    p.add_argument("--chunk", type=int, default=Options.chunk, metavar="N",
+                   help=f"runs stored per step (default {Options.chunk}); a killed study "
+                        "loses at most the step it was in")
+    p.add_argument("--rerun", action="store_true", help="run again even the runs already stored")
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
+                   help="Hydra overrides passed to every run, e.g. sim.dt=0.0005")
+    p.set_defaults(func=cmd_robustness)
+
+
+def cmd_robustness(args: argparse.Namespace) -> int:
+    from .cli import CommandError
+    from .compose import COMPOSE_ERRORS, describe_error
+    from .execute import Interrupted, deferred_interrupts, report_interrupt
+    from .schema import check_store_root
+
+    options = Options(cases=_names(args.cases),
+                      laws=_names(args.laws) if args.laws is not None else None,
+                      families=_names(args.families), deltas=_floats(args.deltas, "deltas"),
+                      alphas=_floats(args.alphas, "alphas"), draws=args.draws, seed=args.seed,
+                      horizon=args.horizon, overrides=tuple(args.overrides), rerun=args.rerun,
+                      chunk=args.chunk)
+    command = " ".join(["nhstab", *sys.argv[1:]]) if sys.argv[1:2] == ["robustness"] else \
+        "nhstab robustness"
+    try:
+        check_store_root(args.store, "--store")
+        options.check()
+    except COMPOSE_ERRORS as exc:
+        raise CommandError(_option_message(describe_error(exc))) from None
+
+    def progress(done: int, planned: int) -> None:
+        print(f"robustness: {done} of {planned} planned run(s) done", flush=True)
+
+    try:
+        with deferred_interrupts():  # Ctrl-C: stop in run_and_store, not inside Hydra
+            res = run_study(args.store, options, progress=progress, command=command)
+    except COMPOSE_ERRORS as exc:
+        raise CommandError(describe_error(exc)) from None
+    except Interrupted as exc:
+        return report_interrupt("nhstab robustness", exc.store, exc.run_ids)
+    from nhstab.store import Store
+
+    stored = Store(args.store).load_runs(run_ids=list(dict.fromkeys(res.runs["run_id"])))
+    paths = write_outputs(res, args.out, command=command, provenance=stored)
+    rejected = int((~res.runs["valid"].astype(bool)).sum())
+    print(f"robustness: {len(res.table)} rows, {res.n_runs} distinct runs ({res.ran} run, "
+          f"{res.skipped} already stored), {rejected} rejected draw(s), in "
+          f"{res.seconds:.1f} s; store {args.store}")
+    if res.gated:
+        print(f"  not run above δ = 0 ({len(res.gated)} rows): " + "; ".join(res.gated))
+    for note in res.notes:
+        print(f"  {note}")
+    print(f"table:  {paths['csv']}\n        {paths['runs']}\nreport: {paths['html']}")
+    return 0
+
+
+def _option_message(text: str) -> str:
+    """A ConfigError of :meth:`Options.check` in the command's words (``--draws 0``)."""
+    for name in ("cases", "laws", "families", "deltas", "alphas", "draws", "seed", "horizon",
+                 "chunk"):
+        if text.startswith(f"{name} = "):
+            return f"--{name}" + text[len(name) + 2:]
+    return text

@@ -1,0 +1,118 @@
+"""``nhstab robustness`` and :mod:`runner.robustness`: the planned study, its frame and table,
+resume, bad options (issue 13, docs/robustness.md)."""
+
+from __future__ import annotations
+
+import signal
+
+import pytest
+from runner_util import NHSTAB, kill_then_resume, run, warm_kernel
+
+from nhstab.store import Store
+from reports.robustness import FAILS_NOMINALLY, TRIVIAL
+from runner.robustness import FRAME_COLUMNS, Options, laws_of_interest, run_study
+from runner.schema import ConfigError
+
+SMALL = Options(cases=("bs_ppr_2", "asmc_fl_2"), laws=("backstepping", "asmc", "sigma_process"),
+                families=("belief", "disturbance"), deltas=(0.0, 0.1, 0.5), draws=4,
+                horizon=8.0)
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    root = tmp_path_factory.mktemp("study") / "res"
+    return root, run_study(root, SMALL)
+
+
+def test_the_frame_has_one_row_per_run_with_common_random_numbers(study):
+    root, res = study
+    runs = res.runs
+    assert tuple(runs.columns) == FRAME_COLUMNS
+    draws = runs[(runs["family"] == "belief") & (runs["delta"] > 0)]
+    # the same seeds at every level; each (row, level, seed) its own run
+    by_level = draws.groupby(["case", "law", "delta"])["seed"].apply(lambda s: sorted(s))
+    assert {tuple(v) for v in by_level} == {(0, 1, 2, 3)}
+    assert draws["run_id"].is_unique
+    # success is the store's outcome: status ok and settled (docs/robustness.md)
+    stored = Store(root).load_runs(run_ids=list(runs["run_id"])).set_index("run_id")
+    for _, r in runs.iterrows():
+        s = stored.loc[r["run_id"]]
+        assert r["success"] == (s["status"] == "ok" and bool(s["settled"]))
+        assert r["status"] == s["status"]
+    # the draws are stored with their true and believed parameters
+    d = stored.loc[list(draws["run_id"])]
+    assert (d["uncertainty_kind"] == "random").all() and (d["plant_a1"] != d["belief_a1"]).all()
+
+
+def test_rows_that_fail_nominally_or_are_trivial_are_not_run_above_zero(study):
+    _, res = study
+    t = res.table.set_index(["family", "case", "law", "fidelity"])
+    # asmc_fl_2 starts at the origin with no disturbance: trivial, one run only
+    assert t.loc[("belief", "asmc_fl_2", "asmc", "physical"), "margin"] == TRIVIAL
+    assert t.loc[("belief", "asmc_fl_2", "asmc", "physical"), "runs"] == 1
+    assert "belief asmc_fl_2 asmc physical: trivial" in res.gated
+    for key, row in t.iterrows():
+        if row["margin"] in (FAILS_NOMINALLY, TRIVIAL) and key[0] == "belief":
+            assert row["runs"] == 1
+        elif key[0] == "belief":
+            assert row["runs"] == 1 + 2 * SMALL.draws
+    # the thesis's word beside the case's own law, nothing beside the others
+    assert t.loc[("belief", "bs_ppr_2", "backstepping", "physical"), "thesis_word"] == \
+        "not robust"
+    assert t.loc[("belief", "bs_ppr_2", "sigma_process", "physical"), "thesis_word"] == ""
+    # the disturbance family: α = 0, 0.5, 1, 2, 4 at thesis fidelity, one run each
+    dist = res.runs[res.runs["family"] == "disturbance"]
+    assert set(dist["fidelity"]) == {"thesis"}
+    assert sorted(set(dist["delta"])) == [0.0, 0.5, 1.0, 2.0, 4.0]
+    assert dist.groupby(["case", "law"]).size().eq(5).all()
+
+
+def test_a_repeated_study_runs_nothing_and_gives_the_same_table(study):
+    root, res = study
+    again = run_study(root, SMALL)
+    assert again.ran == 0 and again.skipped == res.n_runs == again.n_runs
+    assert again.table.astype(str).equals(res.table.astype(str))
+
+
+def test_laws_of_interest_are_the_cases_sigma_process_and_every_plug_in():
+    laws = laws_of_interest("asmc")
+    assert laws[:2] == ("asmc", "sigma_process") and "super_twisting" in laws
+    assert len(laws) == len(set(laws))
+
+
+@pytest.mark.parametrize(("kw", "words"), [
+    ({"draws": 0}, "draws = 0"), ({"deltas": (0.1, 0.2)}, "the nominal level 0"),
+    ({"deltas": (0.0, 1.0)}, "levels below 1"), ({"cases": ("bs_ppr_9",)}, "bs_ppr_9"),
+    ({"families": ("mass",)}, "families = ['mass']"), ({"seed": -1}, "seed = -1"),
+    ({"overrides": ("uncertainty.delta=0.1",)}, "override 'uncertainty.delta=0.1'"),
+])
+def test_bad_options_name_the_option(kw, words):
+    with pytest.raises(ConfigError, match=None) as info:
+        Options(**kw).check()
+    assert words in str(info.value)
+
+
+def test_the_command_refuses_bad_input_with_one_line_and_exit_2(tmp_path):
+    res = run([*NHSTAB, "robustness", "--store", str(tmp_path / "r"), "--draws", "0"], tmp_path)
+    err = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(err) == 1, res.stderr
+    assert "--draws 0: expected an integer >= 1" in err[0] and not (tmp_path / "r").exists()
+
+
+@pytest.mark.slow
+def test_ctrl_c_then_resume_and_the_outputs(tmp_path):
+    """Ctrl-C during a study: exit 130, one line, no claim held; the same command resumes,
+    runs only what is missing, and writes robustness.csv and the report."""
+    warm_kernel()
+    root, out = tmp_path / "res", tmp_path / "out"
+    cmd = [*NHSTAB, "robustness", "--store", str(root), "--out", str(out), "--cases",
+           "bs_ppr_2", "--laws", "backstepping", "--families", "belief", "--deltas",
+           "0,0.1,0.2", "--draws", "20", "--chunk", "4", "--horizon", "200"]
+    kill_then_resume(cmd, tmp_path, root, n_runs=41, kill_at=6, timeout=300,
+                     sig=signal.SIGINT, resumed="({todo} run, {done} already stored)")
+    import pandas as pd
+
+    table = pd.read_csv(out / "robustness.csv")
+    assert list(table[["family", "case", "law", "fidelity"]].iloc[0]) == [
+        "belief", "bs_ppr_2", "backstepping", "physical"]
+    assert table["runs"].iloc[0] == 41 and (out / "robustness.html").exists()
