@@ -254,6 +254,8 @@ def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
     p = plan_sweep(jobs, sweep_id)
     all_ids += p.distinct
     counts["skipped"] += len(p.skipped)
+    counts["planned"] += len(p.distinct)
+    counts["done"] += len(p.skipped)
     todo = set(p.todo)
     first = {}
     for i, rid in enumerate(p.run_ids):
@@ -286,7 +288,8 @@ def run_study(store, options: Options = Options(), *,
     options
         :class:`Options` (checked: bad values raise ConfigError naming them).
     progress
-        Called with (runs done, runs planned so far) after each chunk.
+        Called with (distinct runs stored, distinct runs planned so far) after each chunk
+        (the draws are planned once the nominal runs are known).
 
     Raises
     ------
@@ -310,7 +313,6 @@ def run_study(store, options: Options = Options(), *,
             keys1.append((r, float(level), None))
             exps1.append(_draw(row, level, None))
             metas1.append(copy.deepcopy(row.meta))
-    counts["planned"] = len(exps1)
     ids1 = _execute(store, exps1, metas1, sweep_id, options, progress, counts, all_ids)
     status = _outcomes(store, ids1)
     # stage 2: the draws of the rows whose nominal run succeeds and that are not trivial
@@ -333,7 +335,6 @@ def run_study(store, options: Options = Options(), *,
                 keys2.append((r, float(level), options.seed + i))
                 exps2.append(_draw(row, level, options.seed + i))
                 metas2.append(copy.deepcopy(row.meta))
-    counts["planned"] += len(exps2)
     ids2 = _execute(store, exps2, metas2, sweep_id, options, progress, counts, all_ids)
     status.update(_outcomes(store, ids2))
     frame = _frame(rows, keys1 + keys2, ids1 + ids2, status)
@@ -518,7 +519,7 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         raise CommandError(_option_message(describe_error(exc))) from None
 
     def progress(done: int, planned: int) -> None:
-        print(f"robustness: {done} of {planned} planned run(s) done", flush=True)
+        print(f"robustness: {done} of {planned} run(s) planned so far are stored", flush=True)
 
     try:
         with deferred_interrupts():  # Ctrl-C: stop in run_and_store, not inside Hydra
