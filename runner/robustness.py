@@ -57,6 +57,8 @@ ALPHAS = (0.0, 0.5, 1.0, 2.0, 4.0)
 DRAWS = 200
 #: the added law every case is also run with (notes §5)
 ADDED_LAW = "sigma_process"
+#: the law name that stands for each case's own law (``--laws own,sigma_process``)
+OWN_LAW = "own"
 #: what each family perturbs (conf/uncertainty/random.yaml)
 _PERTURB = {BELIEF: "plant", INPUT_GAIN: "input_gain"}
 #: keys the study sets itself: an override of them is refused
@@ -72,8 +74,9 @@ FRAME_COLUMNS = ("run_id", "family", "case", "law", "fidelity", "delta", "seed",
 @dataclass(frozen=True)
 class Options:
     """What a study runs. ``laws``: law names (conf/controller options or plug-in entry-point
-    names) or None for :func:`laws_of_interest`; ``overrides``: Hydra overrides for every
-    run (e.g. ``sim.dt=0.0005``); ``seed``: the first draw's uncertainty seed."""
+    names; ``own``: each case's own law) or None for :func:`laws_of_interest`;
+    ``overrides``: Hydra overrides for every run (e.g. ``sim.dt=0.0005``); ``seed``: the
+    first draw's uncertainty seed."""
 
     cases: tuple[str, ...] = CASES
     laws: tuple[str, ...] | None = None
@@ -193,7 +196,8 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
         for case in options.cases:
             own = experiment_from_config(compose_job([f"case={case}", *base]))[0]
             case_law = check_component("controller", own["controller"], Controller)[0].name
-            laws = options.laws or laws_of_interest(case_law)
+            laws = dict.fromkeys(case_law if law == OWN_LAW else law
+                                 for law in (options.laws or laws_of_interest(case_law)))
             for law in laws:
                 law_ov = [] if law == case_law or law in plug else [f"controller={law}"]
                 for family in options.families:
@@ -475,8 +479,8 @@ def add_parser(sub, parents) -> None:
     p.add_argument("--cases", default=",".join(CASES), metavar="LIST",
                    help="comma-separated thesis cases (default all seven)")
     p.add_argument("--laws", default=None, metavar="LIST",
-                   help="comma-separated laws (default: the case's own, sigma_process and "
-                        "every registered plug-in law)")
+                   help="comma-separated laws; 'own' is each case's own law (default: own, "
+                        "sigma_process and every registered plug-in law)")
     p.add_argument("--families", default=",".join(FAMILIES), metavar="LIST",
                    help=f"comma-separated subset of {','.join(FAMILIES)} (default all)")
     p.add_argument("--deltas", default=",".join(f"{d:g}" for d in DELTAS), metavar="LIST",

@@ -13,7 +13,7 @@ from reports.robustness import FAILS_NOMINALLY, TRIVIAL
 from runner.robustness import FRAME_COLUMNS, Options, laws_of_interest, run_study
 from runner.schema import ConfigError
 
-SMALL = Options(cases=("bs_ppr_2", "asmc_fl_2"), laws=("backstepping", "asmc", "sigma_process"),
+SMALL = Options(cases=("bs_ppr_2", "asmc_fl_2"), laws=("own", "sigma_process"),
                 families=("belief", "disturbance"), deltas=(0.0, 0.1, 0.5), draws=4,
                 horizon=8.0)
 
