@@ -103,19 +103,63 @@ def left_domain(physical, y, margin):
 
 
 @njit(cache=True, inline="always")
-def physical_forces(pc, y, xm, use_noise, u, fmax, f):
-    """Forces (x component first) that realize (v1, v2) through the input map, clipped.
+def physical_forces(pc, y, xm, use_noise, u, fmax, ierr, f):
+    """Forces (x component first) that realize (v1, v2) through the input map, as the
+    actuators deliver them: ``gain * f + bias`` (:func:`chained_inputs`), then clipped.
 
     The input map is part of the controller: it uses the joint state the controller measures,
     the chart inverse (notes §2–3) of the measured chained state ``xm`` when there is noise,
-    else the joint state ``y`` itself (bit-identical without noise).
+    else the joint state ``y`` itself (bit-identical without noise). The actuators' error
+    acts on the commanded force, their limit on what they deliver (docs/simulator.md, "Input
+    channels").
     """
     if use_noise:
         fx, fy = _input_map(pc, _chart_inv(pc, xm), u[0], u[1])
     else:
         fx, fy = _input_map(pc, y, u[0], u[1])
+    if ierr.shape[0] > 0:
+        fx = ierr[0, 0] * fx + ierr[1, 0]
+        fy = ierr[0, 1] * fy + ierr[1, 1]
     f[0] = _clip(fx, fmax[0])
     f[1] = _clip(fy, fmax[1])
+
+
+@njit(cache=True, inline="always")
+def chained_inputs(fid, ierr, u):
+    """The chained inputs as the actuators deliver them (``thesis``: v1, v2, w; ``chained``:
+    v1, v2, w not being applied): ``gain * u + bias`` per channel, ``ierr`` holding the gains
+    (row 0) and biases (row 1), or no rows for the nominal inputs (untouched, bit for bit). A
+    law without w commands 0 on it (notes §1), so at ``thesis`` a bias on w acts alone."""
+    if ierr.shape[0] > 0:
+        n = 3 if fid == 0 else 2
+        for i in range(n):
+            c = u[i]
+            if math.isnan(c) and i == 2:
+                c = 0.0
+            u[i] = ierr[0, i] * c + ierr[1, i]
+
+
+@njit(cache=True, inline="always")
+def delayed_inputs(fid, buf, u, f):
+    """Actuator delay of ``buf.shape[0]`` control periods (sampled control; called once per
+    sampling instant): the inputs delivered now (``f`` at ``physical``, else ``u``) join the
+    delay line ``buf`` (oldest first; at the start every row is the delivery of a zero
+    command) and its oldest row, the delivery of that many periods earlier, takes their
+    place. A line of no rows is no delay."""
+    nd = buf.shape[0]
+    if nd == 0:
+        return
+    n = 2 if fid == 2 else 3
+    for i in range(n):
+        now = f[i] if fid == 2 else u[i]
+        old = buf[0, i]
+        for j in range(nd - 1):
+            buf[j, i] = buf[j + 1, i]
+        buf[nd - 1, i] = now
+        if fid == 2:
+            f[i] = old
+        else:
+            u[i] = old
 
 
 @njit(cache=True, inline="always")
@@ -133,11 +177,27 @@ def model_derivative(fid, pd, bias, y, u, d, f, dy):
         chained_derivative(fid, bias, y, u, d, dy)
 
 
+@njit(cache=True, inline="always")
+def input_errors(gain, ibias):
+    """The input-channel errors as :func:`evaluate` reads them: rows (gains, biases), or no
+    rows when every gain is 1 and every bias 0 (the nominal path, bit for bit)."""
+    nominal = True
+    for i in range(3):
+        if gain[i] != 1.0 or ibias[i] != 0.0:
+            nominal = False
+    out = np.empty((0 if nominal else 2, 3))
+    if not nominal:
+        for i in range(3):
+            out[0, i] = gain[i]
+            out[1, i] = ibias[i]
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # One evaluation of the closed loop
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, inline="always")
-def evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, t, tf,
+def evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, ierr, buf, t, tf,
              ya, noise, use_noise, believe, held, u, dz, aux, d, f, x, xm, z, dya, work):
     """Derivative of the augmented state ya = (model state, controller state) at time t.
 
@@ -154,6 +214,15 @@ def evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, t, 
     ``aux``; with ``held`` True the given ``u`` and ``dz`` are used (zero-order hold). At
     ``physical`` fidelity the forces ``f`` are the controller's output: computed with the law,
     held with it. Always writes the disturbance ``d`` and ``dya``.
+
+    Input channels (issue 13, docs/simulator.md "Input channels"): the delivered inputs are
+    ``gain * command + bias`` per channel (``ierr``, :func:`chained_inputs`: v1, v2 and at
+    ``thesis`` w; the forces at ``physical``), then saturated; with a delay line ``buf`` of
+    rows (sampled control, where held is False only at a sampling instant) the delivery of
+    that many periods earlier replaces it (:func:`delayed_inputs`). ``u`` and ``f`` hold what
+    is delivered, so the recorded rows and the metrics see the delivered inputs. (At most 30
+    arguments: CPython compiles a call with more through ``*args``, which numba cannot
+    inline.)
     """
     nz = dz.shape[0]
     if fid == 2:
@@ -168,12 +237,16 @@ def evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, t, 
             for i in range(6):
                 xm[i] = x[i] + noise[i]
         _law(t, tf, xm, z, cp, u, dz, aux, work)
+        if fid != 2:
+            chained_inputs(fid, ierr, u)
         if clip_v:
             for i in range(3):
                 u[i] = _clip(u[i], vmax[i])
     disturbance(terms, iterm, nterm, tf, x, d)
     if fid == 2 and not held:
-        physical_forces(pc, ya, xm, use_noise, u, fmax, f)
+        physical_forces(pc, ya, xm, use_noise, u, fmax, ierr, f)
+    if not held:
+        delayed_inputs(fid, buf, u, f)
     model_derivative(fid, pd, bias, ya, u, d, f, dya)
     for i in range(nz):
         dya[6 + i] = dz[i]
@@ -183,7 +256,7 @@ def evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, t, 
 @njit(cache=True, error_model="numpy", nogil=True, pipeline_class=KernelPipeline)
 def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, nterm,
               omega, nfreq, y0, z0, method, sampled, hold, n_steps, h, out_every, n_out, out,
-              noise_std, seeds, vmax, fmax, eps_rel, eps_abs, bound, margin,
+              noise_std, seeds, vmax, fmax, gain, ibias, delay, eps_rel, eps_abs, bound, margin,
               metrics, status, n_rows, t_event, lo, hi):
     """Integrate runs ``lo`` to ``hi - 1`` of the batch; see the module docstring.
 
@@ -199,6 +272,9 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
     ``metrics[b]`` (:data:`nhstab.metrics.OUT`), ``status[b]`` (index into
     :data:`STATUS_NAMES`) and ``t_event[b]`` (time of termination, or the horizon).
     ``omega[b, :nfreq[b]]`` are the frequencies of run b's time factors (:func:`time_basis`).
+    ``gain[b]``, ``ibias[b]`` are run b's input-channel gains and biases (3 entries: v1, v2, w,
+    or the two forces first at ``physical``; unused entries 1 and 0) and ``delay`` the
+    actuator delay in control periods (sampled control only; :func:`evaluate`).
     """
     nz = z0.shape[1]
     na = 6 + nz
@@ -252,6 +328,16 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
         fmx = fmax.copy()
         surfb = surf.copy()
         nstd = noise_std.copy()
+        # input-channel errors (issue 13): off unless a gain differs from 1 or a bias from 0,
+        # so that the nominal run takes exactly the nominal path
+        ierr = input_errors(gain[b], ibias[b])
+        # the actuator delay line: every row starts as the delivery of a zero command
+        buf = np.zeros((delay, 3))
+        for i in range(3):
+            c = ierr[1, i] if ierr.shape[0] > 0 else 0.0
+            c = _clip(c, fmx[i]) if physical and i < 2 else _clip(c, vmx[i])
+            for j in range(delay):
+                buf[j, i] = c
         # time factors: tf0 at t_k, exact every _RESYNC steps; rc/rs[s] rotate t_k to stage s's
         # time, rc/rs[n_st] by one step
         om = omega[b].copy()
@@ -343,10 +429,9 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                         ys[i] = ya[i] + h * coef[sg] * k1[i]
                     rotate_time_factors(tf0, rc, rs, sg, nf, tfs)
                     held = sampled
-                evaluate(fid, pcb, pdb, bias[b], cpb, tb, itb, ntb, vmx, fmx, clip_v,
+                evaluate(fid, pcb, pdb, bias[b], cpb, tb, itb, ntb, vmx, fmx, clip_v, ierr, buf,
                          (k + coef[sg]) * h, tfs, ys, noise, use_noise, believe, held, u, dz, aux,
-                         d, f,
-                         xs, xms, zs, k1, work)
+                         d, f, xs, xms, zs, k1, work)
                 if sg == 0:  # ys = ya here, so xs is the chained state at t
                     th = theta_arg(fid, ya, xs)  # max |th| -> max |theta| at the end
                     if record and (k % out_every == 0 or k == n_steps):
@@ -376,7 +461,7 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
 
 @njit(cache=True, pipeline_class=KernelPipeline)
 def evaluate_single(fid, pc, pd, bias, cp, n_aux, n_work, terms, nterm, omega, nfreq,
-                    vmax, fmax, t, ya):
+                    vmax, fmax, gain, ibias, t, ya):
     """One evaluation for the adaptive path: returns (dya, u, aux, d, f, x)."""
     nz = ya.shape[0] - 6
     u = np.zeros(3)
@@ -397,7 +482,7 @@ def evaluate_single(fid, pc, pd, bias, cp, n_aux, n_work, terms, nterm, omega, n
                 believe = True
     xm = np.zeros(6) if believe else x
     chained_state(fid, pd, ya, x)
-    evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, True, t, tf, ya,
-             np.zeros(6), False, believe, False, u, dz, aux, d, f, x, xm, ya[6:], dya,
-             np.full(n_work, np.nan))
+    evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, True,
+             input_errors(gain, ibias), np.zeros((0, 3)), t, tf, ya, np.zeros(6), False,
+             believe, False, u, dz, aux, d, f, x, xm, ya[6:], dya, np.full(n_work, np.nan))
     return dya, u, aux, d, f, x

@@ -25,6 +25,7 @@ from . import metrics as _metrics
 from .controllers.base import Controller
 from .disturbances import Disturbance
 from .models import Model
+from .uncertainty import input_channels
 
 __all__ = ["simulate", "SimulationResult", "FIXED_METHODS", "ADAPTIVE_METHODS"]
 
@@ -158,6 +159,9 @@ def simulate(
     force_limit: Sequence[float] | float | None = None,
     noise_std: Sequence[float] | float = 0.0,
     noise_seed: int | Sequence[int] = 0,
+    input_gain=None,
+    input_bias=None,
+    input_delay: int = 0,
     store_trajectory: bool = True,
     rtol: float = 1e-9,
     atol: float = 1e-11,
@@ -196,6 +200,18 @@ def simulate(
         std, 0 = off), reproducible from the per-run seed alone; drawn once per evaluation
         instant (held over the RK stages of a step). At ``physical`` fidelity the input map
         also uses the measured angle and rate (chart inverse of the noisy x3, x4).
+    input_gain, input_bias
+        Input-channel errors (docs/simulator.md, "Input channels"): the inputs the loop applies
+        (:func:`nhstab.uncertainty.input_channels`: v1, v2, w at ``thesis``; v1, v2 at
+        ``chained``; the plant's two forces at ``physical``) are delivered as
+        ``gain * command + bias`` per channel, then saturated (``v_limit``, or ``force_limit``
+        at ``physical``). One number, one row of one entry per channel, or one row per run
+        (shape ``(batch, n_channels)``); None is gain 1, bias 0: exactly the nominal run. The
+        recorded inputs (v1, v2, w, or the forces at ``physical``) are the delivered ones.
+    input_delay
+        Actuator delay in whole control periods (``control = 'sampled'`` only): the command
+        held from a sampling instant reaches the plant ``input_delay`` periods later; until
+        the first one arrives the actuators deliver a zero command (their bias).
     store_trajectory
         False keeps metrics only (identical numbers, no rows).
     """
@@ -234,6 +250,8 @@ def simulate(
         if sample_period is None:
             raise ValueError("control = 'sampled' needs sample_period")
         hold = _steps(sample_period, dt, "sample_period")
+    gain, ibias = _input_errors(input_gain, input_bias, m0, nb)
+    delay = _delay(input_delay, control)
     for key, val in (("eps_rel", eps_rel), ("eps_abs", eps_abs),
                      ("divergence_bound", divergence_bound)):
         if not math.isfinite(float(val)) or float(val) <= 0:
@@ -317,7 +335,8 @@ def simulate(
             nfreq=nfreq, y0=x0, z0=z0, method=kernel.METHOD_CODES[method],
             sampled=control == "sampled", hold=hold, n_steps=n_steps, h=dt,
             out_every=out_every, n_out=n_out, out=out, noise_std=std, seeds=seeds, vmax=vmax,
-            fmax=fmax, eps_rel=float(eps_rel), eps_abs=float(eps_abs),
+            fmax=fmax, gain=gain, ibias=ibias, delay=delay, eps_rel=float(eps_rel),
+            eps_abs=float(eps_abs),
             bound=float(divergence_bound), margin=margin, metrics=metrics, status=status,
             n_rows=n_rows, t_event=t_event, lo=0, hi=0,
         )
@@ -330,8 +349,8 @@ def simulate(
             )
         out, metrics, status, n_rows, t_event = _adaptive(
             method, fid, m0.plant, pc, pd, bias, c0, surf, cp, terms, nterm, omega, nfreq, vmax,
-            fmax, x0, z0, t_rows, n_ch, n_aux, eps_rel, eps_abs, divergence_bound, margin, rtol,
-            atol,
+            fmax, gain, ibias, x0, z0, t_rows, n_ch, n_aux, eps_rel, eps_abs, divergence_bound,
+            margin, rtol, atol,
         )
         if not store_trajectory:
             out = out[:, :0]
@@ -356,7 +375,8 @@ def simulate(
         model=m0, controllers=tuple(ctrls),
         settings=dict(horizon=n_steps * dt, dt=dt, method=method, control=control,
                       sample_period=hold * dt if control == "sampled" else None,
-                      output_dt=out_every * dt, eps_rel=eps_rel, eps_abs=eps_abs),
+                      output_dt=out_every * dt, eps_rel=eps_rel, eps_abs=eps_abs,
+                      input_delay=delay),
     )
 
 
@@ -400,8 +420,42 @@ def _limits(value, n: int, key: str) -> np.ndarray:
     return arr
 
 
+def _input_errors(gain, bias, model: Model, nb: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-run gains and biases of the input channels, shape ``(nb, 3)`` as the kernel reads
+    them (the fidelity's channels first; an unused entry has gain 1, bias 0)."""
+    names = input_channels(model.fidelity, model.plant)
+    out = []
+    for key, value, nominal in (("input_gain", gain, 1.0), ("input_bias", bias, 0.0)):
+        full = np.full((nb, 3), nominal)
+        if value is not None:
+            arr = np.asarray(value, dtype=float)
+            try:
+                arr = np.broadcast_to(arr, (nb, len(names)))
+            except ValueError:
+                raise ValueError(
+                    f"{key} must be one number, {len(names)} ({', '.join(names)} at"
+                    f" {model.fidelity} fidelity) or one row of {len(names)} per run of a batch"
+                    f" of {nb}, got shape {arr.shape}") from None
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"{key} must be finite, got {value!r}")
+            full[:, :len(names)] = arr
+        out.append(np.ascontiguousarray(full))
+    return out[0], out[1]
+
+
+def _delay(value, control: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
+        raise ValueError(f"input_delay must be a whole number of control periods >= 0, got"
+                         f" {value!r}")
+    if value > 0 and control != "sampled":
+        raise ValueError(f"input_delay = {value!r} needs control = 'sampled' (a delay counts"
+                         f" control periods), got control = {control!r}")
+    return int(value)
+
+
 def _adaptive(method, fid, plant, pc, pd, bias, c0, surf, cp, terms, nterm, omega, nfreq, vmax,
-              fmax, x0, z0, t_rows, n_ch, n_aux, eps_rel, eps_abs, bound, margin, rtol, atol):
+              fmax, gain, ibias, x0, z0, t_rows, n_ch, n_aux, eps_rel, eps_abs, bound, margin,
+              rtol, atol):
     """Run by run through solve_ivp; rows and metrics on the output grid."""
     from scipy.integrate import solve_ivp  # imported here: it costs ~0.5 s of start-up
     nb = x0.shape[0]
@@ -416,7 +470,7 @@ def _adaptive(method, fid, plant, pc, pd, bias, c0, surf, cp, terms, nterm, omeg
     for b in range(nb):
         ev = (fid, pc[b], pd[b])
         args = (bias[b], cp[b], n_aux, c0.n_work, terms[b], nterm[b], omega[b],
-                nfreq[b], vmax, fmax)
+                nfreq[b], vmax, fmax, gain[b], ibias[b])
 
         def rhs(t, ya, args=args, ev=ev):
             return mod.evaluate_single(*ev, *args, t, ya)[0]

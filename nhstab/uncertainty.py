@@ -11,6 +11,9 @@ controller believes before a law stops stabilizing. Its draws are made here, in 
   level δ scales them: parameter_i = belief_i · (1 + δ · u_i) (:func:`perturb`). The unit draws
   do not depend on δ, so every level of a study sees the same N perturbations (common random
   numbers): success rates at two levels differ only because the level does.
+* :func:`input_channels` names the inputs the loop applies at each fidelity, the channels of
+  the input-channel gains and biases of :func:`nhstab.simulate` (``input_gain``,
+  ``input_bias``) and of the ``sim.input_gain`` / ``sim.input_bias`` config keys.
 * A draw whose plant is still invalid (a non-positive parameter, a singular PPR constraint or
   chart, notes §3) is returned as invalid with its reason; the study counts it and never scores
   it as the law's failure.
@@ -23,10 +26,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .kernel import BASE_CHANNELS, CH
+from .models import FIDELITIES
 from .plants import PPR, FreeLink, Plant, _check_positive
 
 __all__ = ["PHYSICAL", "Draws", "unit_draws", "physical_of", "plant_from_physical", "perturb",
-           "PPR_D3"]
+           "PPR_D3", "input_channels"]
 
 #: the physical parameters each plant's draws perturb, in the order of a draw's columns
 PHYSICAL: dict[str, tuple[str, ...]] = {
@@ -37,6 +42,24 @@ PHYSICAL: dict[str, tuple[str, ...]] = {
 #: the PPR's centre-of-mass distance d3 used to split a1..a4 into masses when only a1..a4 are
 #: given (notes §3's example: m = (1.0, 0.8, 0.5), d3 = 0.2, I3 = 0.01 give the defaults)
 PPR_D3 = 0.2
+
+
+#: the chained inputs the loop applies (technical notes §1): v1, v2 and, at ``thesis`` only, w
+_V1_V2_W = BASE_CHANNELS[CH.v1:CH.w + 1]
+
+
+def input_channels(fidelity: str, plant: Plant | type[Plant] | None = None) -> tuple[str, ...]:
+    """The input channels the loop applies at ``fidelity`` (issue 13, docs/robustness.md):
+    ``thesis`` (v1, v2, w), ``chained`` (v1, v2; w is computed, not applied, notes §1),
+    ``physical`` the plant's two forces (its ``force_names``; the free link's ``f_x, f_y``
+    when no plant is given). Per-channel input gains and biases follow this order."""
+    if fidelity not in FIDELITIES:
+        raise ValueError(f"fidelity must be one of {', '.join(FIDELITIES)}, got {fidelity!r}")
+    if fidelity == "thesis":
+        return _V1_V2_W
+    if fidelity == "chained":
+        return _V1_V2_W[:2]
+    return tuple((plant or FreeLink).force_names)
 
 
 def _name(plant: Plant | str) -> str:
