@@ -294,10 +294,15 @@ def _chunk(batch: list[Prepared], result: nhstab.SimulationResult):
 
 def _simulate(batch: list[Prepared]) -> nhstab.SimulationResult:
     p0 = batch[0]
+    gains = None
+    if any(p.input_gain is not None for p in batch):  # drawn gains (uncertainty=random)
+        n = max(len(p.input_gain) for p in batch if p.input_gain is not None)
+        gains = np.array([p.input_gain if p.input_gain is not None else (1.0,) * n
+                          for p in batch])
     return nhstab.simulate(
         [p.model for p in batch], [p.controller for p in batch],
         np.stack([p.x0 for p in batch]), disturbance=[p.disturbance for p in batch],
-        noise_seed=[p.noise_seed for p in batch], **p0.sim_kwargs,
+        noise_seed=[p.noise_seed for p in batch], input_gain=gains, **p0.sim_kwargs,
     )
 
 

@@ -33,7 +33,14 @@ from nhstab.models import FIDELITIES, MAPPINGS
 from nhstab.plants import Plant
 from nhstab.simulate import ADAPTIVE_METHODS, CONTROL_MODES, FIXED_METHODS
 from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, experiment_hash, run_id
-from nhstab.uncertainty import PHYSICAL, TARGETS, perturb, plant_params, unit_vector
+from nhstab.uncertainty import (
+    PHYSICAL,
+    TARGETS,
+    input_channels,
+    perturb,
+    plant_params,
+    unit_vector,
+)
 
 from .schema import (
     IC_KINDS,
@@ -280,6 +287,9 @@ class Prepared:
     batch_key: tuple = field(repr=False)
     #: the true and believed plant sections (:func:`realize`), for the record's columns
     realized: Realized | None = field(default=None, repr=False)
+    #: this run's drawn input-channel gains (``uncertainty.perturb`` has ``input_gain``), in
+    #: the order of :func:`nhstab.uncertainty.input_channels`; None: every gain 1
+    input_gain: tuple[float, ...] | None = None
 
 
 def _check_sim(sim: dict, metrics: dict) -> None:
@@ -379,9 +389,15 @@ def realize(exp: dict) -> Realized:
     plant = exp["plant"]
     belief = exp.get("belief") or plant
     unc = exp.get("uncertainty")
-    if unc is None or "plant" not in unc["perturb"]:
+    if unc is None:
         return Realized(plant, belief)
     cls, _ = check_component("plant", plant, Plant)
+    gains = None
+    if "input_gain" in unc["perturb"]:  # every channel the loop applies, 1 + delta * u_i
+        unit = unit_vector(unc["seed"], len(input_channels(exp["fidelity"], cls)), "input_gain")
+        gains = tuple((1.0 + unc["delta"] * unit).tolist())
+    if "plant" not in unc["perturb"]:
+        return Realized(plant, belief, gains)
     base = _build("plant", plant["_target_"], lambda: cls(**_plant_kwargs(plant)))
     names = PHYSICAL.get(cls.name)
     if names is None:
@@ -391,7 +407,7 @@ def realize(exp: dict) -> Realized:
     unit = unit_vector(unc["seed"], len(names), "plant")
     draws = _build("uncertainty", "random", lambda: perturb(base, unit[None, :], unc["delta"]))
     drawn = plant_params(cls.name, dict(zip(draws.names, draws.params[0], strict=True)))
-    return Realized({**plant, **drawn}, belief, None, draws.reasons[0])
+    return Realized({**plant, **drawn}, belief, gains, draws.reasons[0])
 
 
 def prepare(experiment: dict) -> Prepared:
@@ -452,7 +468,8 @@ def prepare(experiment: dict) -> Prepared:
     )
     return Prepared(experiment=exp, run_id=rid, model=model, controller=controller,
                     disturbance=disturbance, ic=ic, x0=x0, sim_kwargs=kwargs,
-                    noise_seed=sim["noise_seed"], batch_key=key, realized=real)
+                    noise_seed=sim["noise_seed"], batch_key=key, realized=real,
+                    input_gain=real.input_gain)
 
 
 def _column_value(value: Any) -> Any:
@@ -522,6 +539,10 @@ def config_columns(experiment: dict, ic: np.ndarray | None = None,
     cols["uncertainty_delta"] = float(unc.get("delta", 0.0))
     cols["uncertainty_seed"] = unc.get("seed")
     cols["uncertainty_perturb"] = _column_value(unc["perturb"]) if "perturb" in unc else None
+    if real is not None and real.input_gain is not None and cols["plant"] is not None:
+        names = input_channels(exp["fidelity"], check_component("plant", exp["plant"], Plant)[0])
+        for name, g in zip(names, real.input_gain, strict=True):
+            cols[f"input_gain_{name}"] = g
     icd = exp.get("ic") or {}
     cols["ic_kind"] = icd.get("kind")
     cols["ic_mapping"] = icd.get("mapping")

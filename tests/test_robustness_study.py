@@ -14,7 +14,7 @@ from runner.robustness import FRAME_COLUMNS, Options, laws_of_interest, run_stud
 from runner.schema import ConfigError
 
 SMALL = Options(cases=("bs_ppr_2", "asmc_fl_2"), laws=("own", "sigma_process"),
-                families=("belief", "disturbance"), deltas=(0.0, 0.1, 0.5), draws=4,
+                deltas=(0.0, 0.1, 0.5), draws=4,
                 horizon=8.0)
 
 
@@ -39,9 +39,12 @@ def test_the_frame_has_one_row_per_run_with_common_random_numbers(study):
         s = stored.loc[r["run_id"]]
         assert r["success"] == (s["status"] == "ok" and bool(s["settled"]))
         assert r["status"] == s["status"]
-    # the draws are stored with their true and believed parameters
+    # the draws are stored with their true and believed parameters, or their gains
     d = stored.loc[list(draws["run_id"])]
     assert (d["uncertainty_kind"] == "random").all() and (d["plant_a1"] != d["belief_a1"]).all()
+    g = runs[(runs["family"] == "input_gain") & (runs["delta"] > 0)]
+    gs = stored.loc[list(g["run_id"])]
+    assert gs["input_gain_v1"].notna().any() and (gs["plant_a1"] == gs["belief_a1"]).all()
 
 
 def test_rows_that_fail_nominally_or_are_trivial_are_not_run_above_zero(study):
@@ -52,14 +55,23 @@ def test_rows_that_fail_nominally_or_are_trivial_are_not_run_above_zero(study):
     assert t.loc[("belief", "asmc_fl_2", "asmc", "physical"), "runs"] == 1
     assert "belief asmc_fl_2 asmc physical: trivial" in res.gated
     for key, row in t.iterrows():
-        if row["margin"] in (FAILS_NOMINALLY, TRIVIAL) and key[0] == "belief":
+        if key[0] == "disturbance":
+            continue
+        if row["margin"] in (FAILS_NOMINALLY, TRIVIAL):
             assert row["runs"] == 1
-        elif key[0] == "belief":
+        else:
             assert row["runs"] == 1 + 2 * SMALL.draws
     # the thesis's word beside the case's own law, nothing beside the others
     assert t.loc[("belief", "bs_ppr_2", "backstepping", "physical"), "thesis_word"] == \
         "not robust"
     assert t.loc[("belief", "bs_ppr_2", "sigma_process", "physical"), "thesis_word"] == ""
+    # every family at its fidelities; the nominal run of belief and input_gain at physical is
+    # one run
+    fams = res.runs.groupby("family")["fidelity"].apply(lambda f: sorted(set(f))).to_dict()
+    assert fams == {"belief": ["physical"], "input_gain": ["physical", "thesis"],
+                    "disturbance": ["thesis"]}
+    nom = res.runs[(res.runs["delta"] == 0) & (res.runs["fidelity"] == "physical")]
+    assert nom.groupby(["case", "law"])["run_id"].nunique().eq(1).all()
     # the disturbance family: α = 0, 0.5, 1, 2, 4 at thesis fidelity, one run each
     dist = res.runs[res.runs["family"] == "disturbance"]
     assert set(dist["fidelity"]) == {"thesis"}

@@ -181,3 +181,31 @@ def test_disturbance_scale_multiplies_every_term_and_the_bias(hydra):
     assert zero[0]["final_norm"] == zero[1]["final_norm"] == 0  # the origin, nothing moves it
     with pytest.raises(ConfigError, match=r"disturbance.scale = -1.0: must be a finite"):
         normalize_experiment(exp(*base, "disturbance.scale=-1"))
+
+
+@pytest.mark.parametrize(("fidelity", "channels"), [("thesis", ("v1", "v2", "w")),
+                                                    ("physical", ("f_x", "f_y"))])
+def test_input_gain_draws_are_the_gains_simulate_applies(hydra, fidelity, channels):
+    """An input-gain draw is nhstab.simulate with gains 1 + delta * u (u from the seed alone,
+    the same at every delta); its columns hold the gains."""
+    base = ("case=asmc_fl_1", f"fidelity={fidelity}", "sim.horizon=0.3")
+    unit = unit_vector(3, len(channels), "input_gain")
+    recs = run_experiments([exp(*base, "uncertainty=random", "uncertainty.perturb=[input_gain]",
+                                f"uncertainty.delta={d}", "uncertainty.seed=3")
+                            for d in (0.1, 0.4)]).records
+    p = prepare(exp(*base))
+    for rec, d in zip(recs, (0.1, 0.4), strict=True):
+        gains = 1 + d * unit
+        assert [rec[f"input_gain_{c}"] for c in channels] == pytest.approx(gains, rel=1e-15)
+        ref = nhstab.simulate(p.model, p.controller, p.x0, disturbance=p.disturbance,
+                              noise_seed=p.noise_seed, input_gain=gains, **p.sim_kwargs)
+        assert rec["final_norm"] == ref.metrics["final_norm"][0]
+        assert rec["plant_m"] == rec["belief_m"] == 1.0  # the plant is not drawn
+    assert recs[0]["final_norm"] != recs[1]["final_norm"]
+
+
+def test_plant_and_input_gain_draws_come_from_their_own_streams(hydra):
+    both = realize(normalize_experiment(random(0.2, 9, "uncertainty.perturb=[plant,input_gain]")))
+    alone = realize(normalize_experiment(random(0.2, 9)))
+    assert both.plant == alone.plant and alone.input_gain is None
+    assert both.input_gain == pytest.approx(tuple(1 + 0.2 * unit_vector(9, 2, "input_gain")))
