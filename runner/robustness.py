@@ -43,7 +43,7 @@ from .reproduce import CASES
 
 __all__ = ["FAMILIES", "FAMILY_FIDELITIES", "DELTAS", "ALPHAS", "DRAWS", "Options", "Row",
            "StudyResult", "laws_of_interest", "plan", "run_study", "per_level_table",
-           "write_outputs", "add_parser", "FRAME_COLUMNS"]
+           "write_outputs", "add_parser", "FRAME_COLUMNS", "min_draws"]
 
 #: the families of a study, in the report's order (docs/robustness.md)
 FAMILIES = (BELIEF, INPUT_GAIN, DISTURBANCE)
@@ -544,8 +544,22 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         print(f"  not run above δ = 0 ({len(res.gated)} rows): " + "; ".join(res.gated))
     for note in res.notes:
         print(f"  {note}")
+    if options.draws < min_draws():
+        print(f"  note: with --draws {options.draws} < {min_draws()} no level's lower bound "
+              "can reach 0.95, so every margin above 'fails nominally'/'trivial' is 0")
     print(f"table:  {paths['csv']}\n        {paths['runs']}\nreport: {paths['html']}")
     return 0
+
+
+def min_draws(threshold: float = 0.95, level: float = 0.95) -> int:
+    """The fewest draws whose all-success level has a Clopper–Pearson lower bound >=
+    ``threshold`` (72 for 0.95 at 95 %: (0.025)^(1/n) >= 0.95): below it every margin is 0."""
+    from reports.stats import clopper_pearson
+
+    n = 1
+    while clopper_pearson(n, n, level)[0] < threshold:
+        n += 1
+    return n
 
 
 def _option_message(text: str) -> str:

@@ -86,6 +86,14 @@ def test_a_repeated_study_runs_nothing_and_gives_the_same_table(study):
     assert again.table.astype(str).equals(res.table.astype(str))
 
 
+def test_min_draws_is_where_all_successes_can_clear_the_threshold():
+    from reports.stats import clopper_pearson
+    from runner.robustness import min_draws
+
+    n = min_draws()
+    assert n == 72 and clopper_pearson(n, n)[0] >= 0.95 > clopper_pearson(n - 1, n - 1)[0]
+
+
 def test_laws_of_interest_are_the_cases_sigma_process_and_every_plug_in():
     laws = laws_of_interest("asmc")
     assert laws[:2] == ("asmc", "sigma_process") and "super_twisting" in laws
