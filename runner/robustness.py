@@ -403,15 +403,14 @@ def per_level_table(runs: pd.DataFrame) -> pd.DataFrame:
     if runs.empty:
         return pd.DataFrame(columns=[*GROUP_KEYS, "margin", "thesis_word", "runs"])
     keys = list(GROUP_KEYS)
-    trivial = runs.groupby(keys)["trivial"].any()
-    table = margin_table(runs, keys, trivial=trivial)
-    # the disturbance family's levels are single deterministic runs (no draws, so no
-    # interval to bound): its margin is the largest α up to which every level succeeds
-    for i, r in table.iterrows():
-        if r["family"] == DISTURBANCE:
-            table.at[i, "margin"] = _alpha_margin(runs[
-                (runs["family"] == DISTURBANCE) & (runs["case"] == r["case"])
-                & (runs["law"] == r["law"]) & (runs["fidelity"] == r["fidelity"])])
+    rand = runs[runs["family"] != DISTURBANCE]
+    parts = []
+    if len(rand):
+        parts.append(margin_table(rand, keys, trivial=rand.groupby(keys)["trivial"].any()))
+    dist = runs[runs["family"] == DISTURBANCE]
+    if len(dist):
+        parts.append(_alpha_table(dist, keys))
+    table = pd.concat(parts, ignore_index=True)
     words = []
     for _, r in table.iterrows():
         w = THESIS_WORDS.get(r["case"])
@@ -421,9 +420,27 @@ def per_level_table(runs: pd.DataFrame) -> pd.DataFrame:
     return table.merge(n, on=keys, how="left")
 
 
+def _alpha_table(runs: pd.DataFrame, keys: list[str]) -> pd.DataFrame:
+    """:func:`reports.robustness.margin_table`'s columns for the disturbance family, whose
+    levels are single deterministic runs (no draws, so no interval to bound): the margin is
+    the largest α up to which every level succeeds (:func:`_alpha_margin`)."""
+    from reports.robustness import levels_of
+
+    rows = []
+    for key, g in runs.groupby(keys, sort=True):
+        row = dict(zip(keys, key, strict=True), margin=_alpha_margin(g))
+        for x in levels_of(g["delta"], g["success"], g["valid"]):
+            tag = f"{x.delta:g}"
+            row.update({f"rate@{tag}": x.rate, f"lo@{tag}": x.lo, f"hi@{tag}": x.hi,
+                        f"n@{tag}": x.n, f"rejected@{tag}": x.rejected})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def _alpha_margin(rows: pd.DataFrame) -> float | str:
     """The largest α of the grid such that the run at every α up to it succeeds;
-    ``fails nominally`` (reports.robustness.FAILS_NOMINALLY) when α = 0 already fails."""
+    ``fails nominally`` (reports.robustness.FAILS_NOMINALLY) when the smallest α already
+    fails."""
     from reports.robustness import FAILS_NOMINALLY
 
     best: float | str = FAILS_NOMINALLY

@@ -136,3 +136,21 @@ def test_ctrl_c_then_resume_and_the_outputs(tmp_path):
     assert list(table[["family", "case", "law", "fidelity"]].iloc[0]) == [
         "belief", "bs_ppr_2", "backstepping", "physical"]
     assert table["runs"].iloc[0] == 41 and (out / "robustness.html").exists()
+
+
+def test_the_disturbance_margin_is_the_largest_alpha_up_to_which_every_level_succeeds(study):
+    from runner.robustness import per_level_table
+
+    _, res = study
+    runs = res.runs
+    dist = runs[runs["family"] == "disturbance"]
+    t = res.table[res.table["family"] == "disturbance"].set_index(["case", "law"])
+    for (case, law), g in dist.groupby(["case", "law"]):
+        ok = g.sort_values("delta")["success"].tolist()
+        n_ok = ok.index(False) if False in ok else len(ok)
+        want = FAILS_NOMINALLY if n_ok == 0 else sorted(g["delta"])[n_ok - 1]
+        assert t.loc[(case, law), "margin"] == want
+    # a grid without α = 0 (only the thesis's own disturbances) is a table too
+    only1 = runs[(runs["family"] != "disturbance") | (runs["delta"] == 1.0)]
+    t1 = per_level_table(only1)
+    assert set(t1.loc[t1["family"] == "disturbance", "n@1"]) == {1}
