@@ -43,7 +43,7 @@ import numpy as np
 import nhstab
 from nhstab.store import FINAL_STATUSES, Store, run_id
 
-from .experiment import Prepared, config_columns, normalize_experiment, prepare
+from .experiment import Prepared, config_columns, normalize_experiment, prepare, run_kwargs
 from .schema import ConfigError
 
 if TYPE_CHECKING:
@@ -293,7 +293,7 @@ def _simulate(batch: list[Prepared]) -> nhstab.SimulationResult:
     return nhstab.simulate(
         [p.model for p in batch], [p.controller for p in batch],
         np.stack([p.x0 for p in batch]), disturbance=[p.disturbance for p in batch],
-        noise_seed=[p.noise_seed for p in batch], **p0.sim_kwargs,
+        **run_kwargs(batch), **p0.sim_kwargs,
     )
 
 

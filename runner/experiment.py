@@ -33,6 +33,7 @@ from nhstab.models import FIDELITIES, MAPPINGS
 from nhstab.plants import Plant
 from nhstab.simulate import ADAPTIVE_METHODS, CONTROL_MODES, FIXED_METHODS
 from nhstab.store import EXPERIMENT_KEYS, experiment_hash, run_id
+from nhstab.uncertainty import input_channels
 
 from .schema import (
     IC_KINDS,
@@ -46,7 +47,7 @@ from .schema import (
 
 __all__ = [
     "EXPERIMENT_KEYS", "normalize_experiment", "experiment_id", "Prepared", "prepare",
-    "ic_values", "config_columns", "ConfigError",
+    "ic_values", "config_columns", "ConfigError", "run_kwargs",
 ]
 
 #: names of the six thesis-notation IC entries, as record columns ic_<name>
@@ -74,6 +75,24 @@ def _vector(path: str, value: Any, n: int, *, allow_none: bool) -> list[float] |
             isinstance(v, int | float) and not isinstance(v, bool) for v in value):
         return [float(v) for v in value]
     raise ConfigError(f"{path} = {value!r}: expected one number or a list of {n} numbers")
+
+
+#: the per-channel sim keys (issue 13) and their nominal value
+INPUT_KEYS = {"input_gain": 1.0, "input_bias": 0.0}
+
+
+def _channels(path: str, value: Any, names: tuple[str, ...], nominal: float) -> list[float]:
+    """An input-channel setting as one float per channel (null: the nominal value)."""
+    n = len(names)
+    if value is None:
+        return [nominal] * n
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return [float(value)] * n
+    if isinstance(value, list) and len(value) == n and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+        return [float(v) for v in value]
+    raise ConfigError(f"{path} = {value!r}: expected null, one number or a list of {n} numbers,"
+                      f" one per input channel ({', '.join(names)})")
 
 
 def _check_ic(ic: Any, fidelity: str) -> dict:
@@ -124,8 +143,9 @@ def normalize_experiment(experiment: Any) -> dict:
     dict
         A new dict: every key present, numbers coerced to the schema's types, ``_target_``
         canonical, ``ic.mapping`` resolved, ``sim.v_limit``/``force_limit``/``noise_std``
-        broadcast to lists. ``normalize_experiment(normalize_experiment(e)) ==
-        normalize_experiment(e)``.
+        broadcast to lists, ``sim.input_gain``/``input_bias`` to one float per input channel
+        of the fidelity (null: 1 and 0, so an explicit nominal value is the same run).
+        ``normalize_experiment(normalize_experiment(e)) == normalize_experiment(e)``.
 
     Raises
     ------
@@ -152,6 +172,9 @@ def normalize_experiment(experiment: Any) -> dict:
     sim["v_limit"] = _vector("sim.v_limit", sim["v_limit"], 3, allow_none=True)
     sim["force_limit"] = _vector("sim.force_limit", sim["force_limit"], 2, allow_none=True)
     sim["noise_std"] = _vector("sim.noise_std", sim["noise_std"], 6, allow_none=False)
+    channels = input_channels(fidelity, check_component("plant", experiment["plant"], Plant)[0])
+    for key, nominal in INPUT_KEYS.items():
+        sim[key] = _channels(f"sim.{key}", sim[key], channels, nominal)
     return {
         "plant": plant,
         "controller": controller,
@@ -199,6 +222,18 @@ class Prepared:
     sim_kwargs: dict
     noise_seed: int
     batch_key: tuple = field(repr=False)
+    #: the run's input-channel gains and biases, one per channel (sim.input_gain/input_bias);
+    #: per run, like noise_seed, so that runs differing only in them share a batch
+    input_gain: tuple[float, ...] = ()
+    input_bias: tuple[float, ...] = ()
+
+
+def run_kwargs(batch: list[Prepared]) -> dict:
+    """The per-run keywords of :func:`nhstab.simulate` for a batch of prepared experiments
+    (the batch-wide ones are ``batch[0].sim_kwargs``)."""
+    return dict(noise_seed=[p.noise_seed for p in batch],
+                input_gain=[list(p.input_gain) for p in batch],
+                input_bias=[list(p.input_bias) for p in batch])
 
 
 def _check_sim(sim: dict, metrics: dict) -> None:
@@ -237,6 +272,15 @@ def _check_sim(sim: dict, metrics: dict) -> None:
         raise ConfigError(f"sim.noise_std = {sim['noise_std']!r}: must be finite and >= 0")
     if sim["noise_seed"] < 0:
         raise ConfigError(f"sim.noise_seed = {sim['noise_seed']!r}: must be >= 0")
+    for key in INPUT_KEYS:
+        if not all(math.isfinite(v) for v in sim[key]):
+            raise ConfigError(f"sim.{key} = {sim[key]!r}: every entry must be finite")
+    if sim["input_delay"] < 0:
+        raise ConfigError(f"sim.input_delay = {sim['input_delay']!r}: must be a whole number"
+                          " of control periods >= 0")
+    if sim["input_delay"] > 0 and sim["control"] != "sampled":
+        raise ConfigError(f"sim.input_delay = {sim['input_delay']!r}: needs sim.control ="
+                          f" sampled (a delay counts control periods), got {sim['control']!r}")
     for key in ("eps_rel", "eps_abs"):
         _finite_positive(f"metrics.{key}", metrics[key])
 
@@ -290,6 +334,7 @@ def prepare(experiment: dict) -> Prepared:
         divergence_bound=sim["divergence_bound"], v_limit=sim["v_limit"],
         force_limit=sim["force_limit"], noise_std=sim["noise_std"],
         store_trajectory=sim["store_trajectory"], rtol=sim["rtol"], atol=sim["atol"],
+        input_delay=sim["input_delay"],
     )
     key = (
         exp["fidelity"], plant_cls, ctrl_cls, controller.n_state, len(packed),
@@ -297,7 +342,8 @@ def prepare(experiment: dict) -> Prepared:
     )
     return Prepared(experiment=exp, run_id=rid, model=model, controller=controller,
                     disturbance=disturbance, ic=ic, x0=x0, sim_kwargs=kwargs,
-                    noise_seed=sim["noise_seed"], batch_key=key)
+                    noise_seed=sim["noise_seed"], batch_key=key,
+                    input_gain=tuple(sim["input_gain"]), input_bias=tuple(sim["input_bias"]))
 
 
 def _column_value(value: Any) -> Any:
@@ -306,13 +352,32 @@ def _column_value(value: Any) -> Any:
     return value
 
 
+def _input_columns(exp: dict) -> dict:
+    """``sim_input_gain_<channel>`` and ``sim_input_bias_<channel>`` as numbers, one per input
+    channel of the run's fidelity (``sim_input_gain_v1``, ``sim_input_bias_f_x``), so that a
+    query selects runs by one channel's gain."""
+    sim = exp.get("sim") or {}
+    try:
+        plant_cls = check_component("plant", exp["plant"], Plant)[0]
+        names = input_channels(exp.get("fidelity"), plant_cls)
+    except (ConfigError, KeyError, TypeError, ValueError):
+        return {}
+    cols = {}
+    for key in INPUT_KEYS:
+        values = sim.get(key)
+        if isinstance(values, list) and len(values) == len(names):
+            cols.update({f"sim_{key}_{name}": v for name, v in zip(names, values, strict=True)})
+    return cols
+
+
 def config_columns(experiment: dict, ic: np.ndarray | None = None) -> dict:
     """The flattened config columns of a run record (docs/cli.md, "The runs columns").
 
     ``plant``/``controller`` are the class's short names (``ppr``, ``asmc_bf``); gains keep
     their names (``k1``, ``c``, ``M``, ``lam``; ``switch`` becomes ``switch_kind`` and
     ``switch_width``; list-valued gains are JSON text); plant parameters are ``plant_<name>``,
-    sim settings ``sim_<name>``, band parameters ``metrics_<name>``; the IC is ``ic_kind``,
+    sim settings ``sim_<name>`` (and the input channels' gains and biases one by one,
+    ``sim_input_gain_v1`` ...), band parameters ``metrics_<name>``; the IC is ``ic_kind``,
     ``ic_mapping``, ``seed`` (random_box) and the drawn or given values ``ic_x`` ...
     ``ic_dtheta``.
     """
@@ -354,6 +419,7 @@ def config_columns(experiment: dict, ic: np.ndarray | None = None) -> dict:
     cols["disturbance_bias"] = dist.get("bias")
     for k, v in (exp.get("sim") or {}).items():
         cols[f"sim_{k}"] = _column_value(v)
+    cols.update(_input_columns(exp))
     for k, v in (exp.get("metrics") or {}).items():
         cols[f"metrics_{k}"] = v
     return cols

@@ -62,6 +62,14 @@ class SimConfig:
     #: one number or six (x1..x6)
     noise_std: Any = 0.0
     noise_seed: int = 0
+    #: input-channel gain (issue 13): null (1), one number, or one per channel the loop applies
+    #: (nhstab.uncertainty.input_channels: [v1, v2, w] at thesis, [v1, v2] at chained, the two
+    #: forces at physical)
+    input_gain: Any = None
+    #: input-channel bias: null (0), one number, or one per channel (as input_gain)
+    input_bias: Any = None
+    #: actuator delay in whole control periods (needs control = sampled)
+    input_delay: int = 0
     rtol: float = 1.0e-9
     atol: float = 1.0e-11
 

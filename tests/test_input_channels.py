@@ -13,10 +13,16 @@ import numpy as np
 import pytest
 from cases import case, make_controller, make_plant
 from numpy.testing import assert_allclose, assert_array_equal
+from runner_util import PLAIN_BS
 from scipy.integrate import solve_ivp
 
 from nhstab import PPR, FreeLink, LinearFeedback, Model, SigmaProcess, simulate
+from nhstab.store import Store
 from nhstab.uncertainty import input_channels
+from runner.app import run_cli
+from runner.execute import run_and_store
+from runner.experiment import experiment_id, normalize_experiment, prepare, run_kwargs
+from runner.schema import ConfigError
 
 # --------------------------------------------------------------------------------------------
 # independent references (technical notes §1-3), plain numpy
@@ -46,15 +52,17 @@ def thesis_loop(ctrl, gain, bias):
     return rhs
 
 
-def physical_loop(plant, ctrl, gain, bias):
+def physical_loop(plant, ctrl, gain, bias, belief=None):
     """d(q, q', z)/dt of the physical model (notes §2-3): the law at the chart of (q, q'), the
-    input map to forces, the forces delivered with the input errors, the plant's dynamics."""
+    input map to forces (both of the ``belief``, default the plant itself), the forces
+    delivered with the input errors, the plant's dynamics."""
     nz = ctrl.n_state
+    believed = belief if belief is not None else plant
 
     def rhs(t, ya):
         q, dq, z = ya[:3], ya[3:6], ya[6:]
-        u, dz, _ = ctrl.reference(t, plant.to_chained(q, dq), z if nz else None)
-        f = np.asarray(gain) * plant.forces(q, dq, u[:2]) + np.asarray(bias)
+        u, dz, _ = ctrl.reference(t, believed.to_chained(q, dq), z if nz else None)
+        f = np.asarray(gain) * believed.forces(q, dq, u[:2]) + np.asarray(bias)
         return np.concatenate([dq, plant.accelerations(q, dq, f), dz])
 
     return rhs
@@ -206,6 +214,33 @@ def test_force_errors_at_physical_fidelity_equal_solve_ivp(plant):
                     atol=1e-10)
 
 
+@pytest.mark.parametrize("plant,belief", [(FreeLink(), FreeLink(m=1.2, I=0.08, d=0.55)),
+                                          (PPR(), PPR(a1=2.6, a2=1.2, a3=0.035, a4=0.11))],
+                         ids=["free_link", "ppr"])
+def test_a_belief_works_on_the_adaptive_path_and_composes_with_force_errors(plant, belief):
+    """Model.belief with an adaptive method: the DOP853 path and the kernel's RK4 against
+    DOP853 of the loop whose controller measures through the belief's chart and commands
+    through its input map while the plant integrates its true dynamics."""
+    ctrl = make_controller(case("bs_ppr_3"))
+    m = Model(plant, "physical", belief=belief)
+    x0 = m.initial_state([0.3, -0.2, 0.4, 0.1, 0.0, -0.2], "chart")
+    for gain, bias in (([1.0, 1.0], [0.0, 0.0]), ([0.9, 1.1], [0.02, 0.0])):
+        kw = dict(horizon=2.0, dt=1e-3, output_dt=0.01, input_gain=gain, input_bias=bias)
+        ref = _dop853(physical_loop(plant, ctrl, gain, bias, belief),
+                      np.concatenate([x0, ctrl.initial_state()]),
+                      simulate(m, ctrl, x0, **kw).t)
+        q_cols = None
+        for method, tol in (("dop853", 1e-8), ("rk4", 1e-7)):
+            res = simulate(m, ctrl, x0, method=method, rtol=1e-10, atol=1e-12, **kw)
+            assert res.status == ("ok",)
+            q_cols = [list(res.channels).index(c) for c in plant.coord_names]
+            assert_allclose(res.data[0, :, q_cols], ref[:, :6].T, rtol=0, atol=tol,
+                            err_msg=method)
+        truth = _dop853(physical_loop(plant, ctrl, gain, bias),
+                        np.concatenate([x0, ctrl.initial_state()]), res.t)
+        assert np.abs(res.data[0, :, q_cols] - truth[:, :6].T).max() > 1e-3  # belief matters
+
+
 # --------------------------------------------------------------------------------------------
 # saturation, noise and delay compose with the errors
 # --------------------------------------------------------------------------------------------
@@ -312,3 +347,94 @@ def test_bad_input_channel_arguments_are_refused(kw, match):
     m, ctrl, x0 = case_run("asmc_fl_3", "thesis")
     with pytest.raises(ValueError, match=match):
         simulate(m, ctrl, x0, horizon=0.01, dt=1e-3, **kw)
+
+
+# --------------------------------------------------------------------------------------------
+# the config keys sim.input_gain, sim.input_bias, sim.input_delay
+# --------------------------------------------------------------------------------------------
+def _exp(fidelity="thesis", **sim):
+    return dict(PLAIN_BS, fidelity=fidelity, sim=dict(PLAIN_BS["sim"], **sim))
+
+
+def test_the_input_keys_are_part_of_the_run_identity():
+    nominal = experiment_id(_exp())
+    # an explicit nominal value is the same experiment, hence the same run
+    assert experiment_id(_exp(input_gain=1.0, input_bias=[0, 0, 0])) == nominal
+    assert experiment_id(_exp(input_gain=[1, 1, 1], input_bias=None)) == nominal
+    ids = {experiment_id(e) for e in (_exp(input_gain=1.1), _exp(input_gain=[1, 1, 0.9]),
+                                      _exp(input_bias=0.01),
+                                      _exp(control="sampled", sample_period=0.01,
+                                           input_delay=1))}
+    assert len(ids) == 4 and nominal not in ids
+    sim = normalize_experiment(_exp("physical", input_gain=0.9))["sim"]
+    assert sim["input_gain"] == [0.9, 0.9] and sim["input_bias"] == [0.0, 0.0]
+    assert sim["input_delay"] == 0
+
+
+@pytest.mark.parametrize("fidelity,sim,match", [
+    ("thesis", dict(input_gain=[1.0, 1.1]),
+     r"sim\.input_gain = \[1\.0, 1\.1\]: expected null, one number or a list of 3 numbers, one"
+     r" per input channel \(v1, v2, w\)"),
+    ("chained", dict(input_bias=[0, 0, 0]), r"sim\.input_bias = \[0, 0, 0\]: .* list of 2"
+     r" numbers, one per input channel \(v1, v2\)"),
+    ("physical", dict(input_gain="high"), r"sim\.input_gain = 'high': .*\(F_x, F_y\)"),
+    ("thesis", dict(input_gain=float("inf")), r"sim\.input_gain = \[inf, inf, inf\]: every"
+     " entry must be finite"),
+    ("thesis", dict(input_delay=-2), r"sim\.input_delay = -2: must be a whole number of"
+     " control periods >= 0"),
+    ("thesis", dict(input_delay=1), r"sim\.input_delay = 1: needs sim\.control = sampled"),
+])
+def test_bad_input_keys_name_the_key_and_the_value(fidelity, sim, match):
+    with pytest.raises(ConfigError, match=match):
+        prepare(_exp(fidelity, **sim))
+
+
+def test_runs_differing_in_gains_share_a_batch_and_are_selected_by_gain(tmp_path):
+    exps = [_exp(input_gain=g) for g in (0.9, [1.1, 1.0, 1.0], None)]
+    prepared = [prepare(e) for e in exps]
+    assert len({p.batch_key for p in prepared}) == 1
+    assert run_kwargs(prepared)["input_gain"] == [[0.9] * 3, [1.1, 1.0, 1.0], [1.0] * 3]
+    run_and_store(tmp_path, exps)
+    store = Store(tmp_path)
+    runs = store.query("SELECT run_id, sim_input_gain, sim_input_gain_v1, sim_input_gain_w,"
+                       " sim_input_bias_v2, sim_input_delay, final_norm FROM runs"
+                       " ORDER BY sim_input_gain_v1")
+    assert list(runs["sim_input_gain_v1"]) == [0.9, 1.0, 1.1]
+    assert list(runs["sim_input_gain_w"]) == [0.9, 1.0, 1.0]
+    assert list(runs["sim_input_bias_v2"]) == [0.0] * 3 and list(runs["sim_input_delay"]) == [0] * 3
+    assert runs["sim_input_gain"].iloc[0] == "[0.9, 0.9, 0.9]"
+    picked = store.query("SELECT run_id FROM runs WHERE sim_input_gain_v1 > 1")
+    assert list(picked["run_id"]) == [prepared[1].run_id]
+    # each stored run is the run simulated on its own with its gains
+    for p in prepared:
+        one = simulate(p.model, p.controller, p.x0, input_gain=list(p.input_gain),
+                       **p.sim_kwargs)
+        stored = runs.set_index("run_id").loc[p.run_id, "final_norm"]
+        assert stored == pytest.approx(float(one.metrics["final_norm"][0]), rel=0, abs=0)
+
+
+@pytest.mark.parametrize("override,match", [
+    ("sim.input_gain=[1.0,2.0]", "sim.input_gain = [1.0, 2.0]: expected null, one number or a"
+     " list of 3 numbers"),
+    ("sim.input_delay=3", "sim.input_delay = 3: needs sim.control = sampled"),
+])
+def test_bad_input_keys_through_nhstab_run_give_one_line_and_exit_2(tmp_path, capsys, override,
+                                                                   match):
+
+    args = ["case=asmc_fl_1", "fidelity=thesis", "sim.horizon=0.1", override,
+            f"store.root={tmp_path / 'res'}", f"hydra.run.dir={tmp_path / 'out'}"]
+    assert run_cli(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err, err
+    assert "Traceback" not in err
+    assert not (tmp_path / "res").exists()
+
+
+def test_gains_through_nhstab_run_are_stored_with_the_run(tmp_path, capsys):
+    args = ["case=asmc_fl_1", "fidelity=physical", "sim.horizon=0.1",
+            "sim.input_gain=[0.8,1.2]", "sim.input_bias=0.05", f"store.root={tmp_path / 'res'}",
+            f"hydra.run.dir={tmp_path / 'out'}"]
+    assert run_cli(args) == 0, capsys.readouterr().err
+    runs = Store(tmp_path / "res").load_runs()
+    assert list(runs["sim_input_gain_f_x"]) == [0.8] and list(runs["sim_input_gain_f_y"]) == [1.2]
+    assert list(runs["sim_input_bias_f_y"]) == [0.05] and list(runs["status"]) == ["ok"]

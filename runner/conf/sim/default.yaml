@@ -14,5 +14,9 @@ v_limit: null            # saturation of (v1, v2, w): null, one number, or [v1, 
 force_limit: null        # saturation of the physical forces: null, one number, or [f_x, f_y]
 noise_std: 0.0           # measurement noise std on x1..x6: one number or six
 noise_seed: 0            # seed of the measurement noise
+input_gain: null         # input-channel gain: null (1), one number, or one per channel:
+                         # [v1, v2, w] at thesis, [v1, v2] at chained, [f_x, f_y] at physical
+input_bias: null         # input-channel bias: null (0), one number, or one per channel
+input_delay: 0           # actuator delay in whole control periods (needs control = sampled)
 rtol: 1.0e-9             # adaptive methods only
 atol: 1.0e-11
