@@ -355,7 +355,9 @@ def _column_value(value: Any) -> Any:
 def _input_columns(exp: dict) -> dict:
     """``sim_input_gain_<channel>`` and ``sim_input_bias_<channel>`` as numbers, one per input
     channel of the run's fidelity (``sim_input_gain_v1``, ``sim_input_bias_f_x``), so that a
-    query selects runs by one channel's gain."""
+    query selects runs by one channel's gain. The channel name is lower-cased: SQL names are
+    case-insensitive, so the PPR's ``F_x`` and the free link's ``f_x`` are one column, and its
+    spelling must not depend on which run DuckDB reads first."""
     sim = exp.get("sim") or {}
     try:
         plant_cls = check_component("plant", exp["plant"], Plant)[0]
@@ -366,7 +368,8 @@ def _input_columns(exp: dict) -> dict:
     for key in INPUT_KEYS:
         values = sim.get(key)
         if isinstance(values, list) and len(values) == len(names):
-            cols.update({f"sim_{key}_{name}": v for name, v in zip(names, values, strict=True)})
+            cols.update({f"sim_{key}_{name.lower()}": v
+                         for name, v in zip(names, values, strict=True)})
     return cols
 
 

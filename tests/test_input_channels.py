@@ -438,3 +438,29 @@ def test_gains_through_nhstab_run_are_stored_with_the_run(tmp_path, capsys):
     runs = Store(tmp_path / "res").load_runs()
     assert list(runs["sim_input_gain_f_x"]) == [0.8] and list(runs["sim_input_gain_f_y"]) == [1.2]
     assert list(runs["sim_input_bias_f_y"]) == [0.05] and list(runs["status"]) == ["ok"]
+
+
+def test_the_force_channels_of_both_plants_share_one_column(tmp_path):
+    """SQL names are case-insensitive: the PPR's F_x and the free link's f_x must be one
+    column with one spelling, whichever run is read first."""
+    ppr = _exp("physical", input_gain=[0.9, 1.1])
+    link = dict(ppr, plant={"_target_": "nhstab.FreeLink"},
+                controller={"_target_": "nhstab.ASMC", "k1": 1, "k2": 2, "k3": 1, "k4": 1,
+                            "k5": 1})
+    for first, second in ((ppr, link), (link, ppr)):
+        root = tmp_path / str(len(list(tmp_path.iterdir())))
+        run_and_store(root, [first])
+        run_and_store(root, [second])
+        runs = Store(root).load_runs()
+        cols = [c for c in runs.columns if c.startswith("sim_input_gain_")]
+        assert cols == ["sim_input_gain_f_x", "sim_input_gain_f_y"]
+        assert sorted(runs["plant"]) == ["free_link", "ppr"]
+        assert list(runs["sim_input_gain_f_y"]) == [1.1, 1.1]
+
+
+def test_a_sweep_over_gains_dedupes_the_nominal_spellings(tmp_path, capsys):
+    args = ["-m", "case=asmc_fl_1", "fidelity=thesis", "sim.horizon=0.1",
+            "sim.input_gain=null,1.0,[1,1,1],0.9", f"store.root={tmp_path / 'res'}",
+            f"hydra.sweep.dir={tmp_path / 'mr'}", "--dry-run"]
+    assert run_cli(args) == 0
+    assert "4 job(s), 2 distinct run(s)" in capsys.readouterr().out
