@@ -464,3 +464,16 @@ def test_a_sweep_over_gains_dedupes_the_nominal_spellings(tmp_path, capsys):
             f"hydra.sweep.dir={tmp_path / 'mr'}", "--dry-run"]
     assert run_cli(args) == 0
     assert "4 job(s), 2 distinct run(s)" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_the_console_script_refuses_a_bad_gain_in_one_line(tmp_path):
+    from runner_util import NHSTAB_RUN, run
+
+    res = run([*NHSTAB_RUN, "case=bs_ppr_1", "fidelity=chained", "sim.input_gain=[1,1,1]",
+               f"store.root={tmp_path / 'res'}", f"hydra.run.dir={tmp_path / 'out'}"], tmp_path)
+    assert res.returncode == 2
+    assert res.stderr.strip() == ("nhstab-run: error: sim.input_gain = [1, 1, 1]: expected"
+                                  " null, one number or a list of 2 numbers, one per input"
+                                  " channel (v1, v2).")
+    assert not (tmp_path / "res").exists()
