@@ -57,6 +57,7 @@ from .schema import (
 __all__ = [
     "EXPERIMENT_KEYS", "normalize_experiment", "experiment_id", "Prepared", "prepare",
     "ic_values", "config_columns", "ConfigError", "Rejected", "Realized", "realize",
+    "run_kwargs",
 ]
 
 #: names of the six thesis-notation IC entries, as record columns ic_<name>
@@ -84,6 +85,24 @@ def _vector(path: str, value: Any, n: int, *, allow_none: bool) -> list[float] |
             isinstance(v, int | float) and not isinstance(v, bool) for v in value):
         return [float(v) for v in value]
     raise ConfigError(f"{path} = {value!r}: expected one number or a list of {n} numbers")
+
+
+#: the per-channel sim keys (issue 13) and their nominal value
+INPUT_KEYS = {"input_gain": 1.0, "input_bias": 0.0}
+
+
+def _channels(path: str, value: Any, names: tuple[str, ...], nominal: float) -> list[float]:
+    """An input-channel setting as one float per channel (null: the nominal value)."""
+    n = len(names)
+    if value is None:
+        return [nominal] * n
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return [float(value)] * n
+    if isinstance(value, list) and len(value) == n and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+        return [float(v) for v in value]
+    raise ConfigError(f"{path} = {value!r}: expected null, one number or a list of {n} numbers,"
+                      f" one per input channel ({', '.join(names)})")
 
 
 def _check_ic(ic: Any, fidelity: str) -> dict:
@@ -134,8 +153,9 @@ def normalize_experiment(experiment: Any) -> dict:
     dict
         A new dict: every key present, numbers coerced to the schema's types, ``_target_``
         canonical, ``ic.mapping`` resolved, ``sim.v_limit``/``force_limit``/``noise_std``
-        broadcast to lists. ``normalize_experiment(normalize_experiment(e)) ==
-        normalize_experiment(e)``.
+        broadcast to lists, ``sim.input_gain``/``input_bias`` to one float per input channel
+        of the fidelity (null: 1 and 0, so an explicit nominal value is the same run).
+        ``normalize_experiment(normalize_experiment(e)) == normalize_experiment(e)``.
 
     Raises
     ------
@@ -162,6 +182,9 @@ def normalize_experiment(experiment: Any) -> dict:
     sim["v_limit"] = _vector("sim.v_limit", sim["v_limit"], 3, allow_none=True)
     sim["force_limit"] = _vector("sim.force_limit", sim["force_limit"], 2, allow_none=True)
     sim["noise_std"] = _vector("sim.noise_std", sim["noise_std"], 6, allow_none=False)
+    channels = input_channels(fidelity, check_component("plant", experiment["plant"], Plant)[0])
+    for key, nominal in INPUT_KEYS.items():
+        sim[key] = _channels(f"sim.{key}", sim[key], channels, nominal)
     out = {
         "plant": plant,
         "controller": controller,
@@ -287,9 +310,28 @@ class Prepared:
     batch_key: tuple = field(repr=False)
     #: the true and believed plant sections (:func:`realize`), for the record's columns
     realized: Realized | None = field(default=None, repr=False)
-    #: this run's drawn input-channel gains (``uncertainty.perturb`` has ``input_gain``), in
-    #: the order of :func:`nhstab.uncertainty.input_channels`; None: every gain 1
-    input_gain: tuple[float, ...] | None = None
+    #: the run's input-channel gains and biases, one per channel: sim.input_gain times the
+    #: drawn gains of ``uncertainty.perturb=[input_gain]`` (:func:`realize`), sim.input_bias;
+    #: per run, like noise_seed, so that runs differing only in them share a batch
+    input_gain: tuple[float, ...] = ()
+    input_bias: tuple[float, ...] = ()
+
+
+def _applied_gains(configured: list[float], drawn: tuple[float, ...] | None
+                   ) -> tuple[float, ...]:
+    """The gains the loop applies: ``sim.input_gain`` times the drawn gains, channel by
+    channel (docs/robustness.md)."""
+    if drawn is None:
+        return tuple(configured)
+    return tuple(c * d for c, d in zip(configured, drawn, strict=True))
+
+
+def run_kwargs(batch: list[Prepared]) -> dict:
+    """The per-run keywords of :func:`nhstab.simulate` for a batch of prepared experiments
+    (the batch-wide ones are ``batch[0].sim_kwargs``)."""
+    return dict(noise_seed=[p.noise_seed for p in batch],
+                input_gain=[list(p.input_gain) for p in batch],
+                input_bias=[list(p.input_bias) for p in batch])
 
 
 def _check_sim(sim: dict, metrics: dict) -> None:
@@ -328,6 +370,15 @@ def _check_sim(sim: dict, metrics: dict) -> None:
         raise ConfigError(f"sim.noise_std = {sim['noise_std']!r}: must be finite and >= 0")
     if sim["noise_seed"] < 0:
         raise ConfigError(f"sim.noise_seed = {sim['noise_seed']!r}: must be >= 0")
+    for key in INPUT_KEYS:
+        if not all(math.isfinite(v) for v in sim[key]):
+            raise ConfigError(f"sim.{key} = {sim[key]!r}: every entry must be finite")
+    if sim["input_delay"] < 0:
+        raise ConfigError(f"sim.input_delay = {sim['input_delay']!r}: must be a whole number"
+                          " of control periods >= 0")
+    if sim["input_delay"] > 0 and sim["control"] != "sampled":
+        raise ConfigError(f"sim.input_delay = {sim['input_delay']!r}: needs sim.control ="
+                          f" sampled (a delay counts control periods), got {sim['control']!r}")
     for key in ("eps_rel", "eps_abs"):
         _finite_positive(f"metrics.{key}", metrics[key])
 
@@ -461,6 +512,7 @@ def prepare(experiment: dict) -> Prepared:
         divergence_bound=sim["divergence_bound"], v_limit=sim["v_limit"],
         force_limit=sim["force_limit"], noise_std=sim["noise_std"],
         store_trajectory=sim["store_trajectory"], rtol=sim["rtol"], atol=sim["atol"],
+        input_delay=sim["input_delay"],
     )
     key = (
         exp["fidelity"], plant_cls, ctrl_cls, controller.n_state, len(packed),
@@ -469,7 +521,8 @@ def prepare(experiment: dict) -> Prepared:
     return Prepared(experiment=exp, run_id=rid, model=model, controller=controller,
                     disturbance=disturbance, ic=ic, x0=x0, sim_kwargs=kwargs,
                     noise_seed=sim["noise_seed"], batch_key=key, realized=real,
-                    input_gain=real.input_gain)
+                    input_gain=_applied_gains(sim["input_gain"], real.input_gain),
+                    input_bias=tuple(sim["input_bias"]))
 
 
 def _column_value(value: Any) -> Any:
@@ -487,6 +540,27 @@ def _realized_or_config(exp: dict) -> Realized | None:
         return None
 
 
+def _input_columns(exp: dict) -> dict:
+    """``sim_input_gain_<channel>`` and ``sim_input_bias_<channel>`` as numbers, one per input
+    channel of the run's fidelity (``sim_input_gain_v1``, ``sim_input_bias_f_x``), so that a
+    query selects runs by one channel's gain. The channel name is lower-cased: SQL names are
+    case-insensitive, so the PPR's ``F_x`` and the free link's ``f_x`` are one column, and its
+    spelling must not depend on which run DuckDB reads first."""
+    sim = exp.get("sim") or {}
+    try:
+        plant_cls = check_component("plant", exp["plant"], Plant)[0]
+        names = input_channels(exp.get("fidelity"), plant_cls)
+    except (ConfigError, KeyError, TypeError, ValueError):
+        return {}
+    cols = {}
+    for key in INPUT_KEYS:
+        values = sim.get(key)
+        if isinstance(values, list) and len(values) == len(names):
+            cols.update({f"sim_{key}_{name.lower()}": v
+                         for name, v in zip(names, values, strict=True)})
+    return cols
+
+
 def config_columns(experiment: dict, ic: np.ndarray | None = None,
                    realized: Realized | None = None) -> dict:
     """The flattened config columns of a run record (docs/cli.md, "The runs columns").
@@ -496,9 +570,10 @@ def config_columns(experiment: dict, ic: np.ndarray | None = None,
     ``switch_width``; list-valued gains are JSON text); plant parameters are ``plant_<name>``
     (the **true** values: a random draw's, :func:`realize`), the believed ones ``belief_<name>``
     (equal to ``plant_<name>`` when the controller knows the plant), the uncertainty
-    ``uncertainty_kind``, ``uncertainty_delta`` (0 when none), ``uncertainty_seed`` and
-    ``uncertainty_perturb`` (JSON text),
-    sim settings ``sim_<name>``, band parameters ``metrics_<name>``; the IC is ``ic_kind``,
+    ``uncertainty_kind``, ``uncertainty_delta`` (0 when none), ``uncertainty_seed``,
+    ``uncertainty_perturb`` (JSON text) and the drawn gains ``uncertainty_gain_<channel>``,
+    sim settings ``sim_<name>`` (and the input channels' gains and biases one by one,
+    ``sim_input_gain_v1`` ...), band parameters ``metrics_<name>``; the IC is ``ic_kind``,
     ``ic_mapping``, ``seed`` (random_box) and the drawn or given values ``ic_x`` ...
     ``ic_dtheta``.
     """
@@ -541,8 +616,8 @@ def config_columns(experiment: dict, ic: np.ndarray | None = None,
     cols["uncertainty_perturb"] = _column_value(unc["perturb"]) if "perturb" in unc else None
     if real is not None and real.input_gain is not None and cols["plant"] is not None:
         names = input_channels(exp["fidelity"], check_component("plant", exp["plant"], Plant)[0])
-        for name, g in zip(names, real.input_gain, strict=True):
-            cols[f"input_gain_{name}"] = g
+        for name, g in zip(names, real.input_gain, strict=True):  # lower-cased like sim_input_*
+            cols[f"uncertainty_gain_{name.lower()}"] = g
     icd = exp.get("ic") or {}
     cols["ic_kind"] = icd.get("kind")
     cols["ic_mapping"] = icd.get("mapping")
@@ -556,6 +631,7 @@ def config_columns(experiment: dict, ic: np.ndarray | None = None,
     cols["disturbance_scale"] = float(dist.get("scale", 1.0))
     for k, v in (exp.get("sim") or {}).items():
         cols[f"sim_{k}"] = _column_value(v)
+    cols.update(_input_columns(exp))
     for k, v in (exp.get("metrics") or {}).items():
         cols[f"metrics_{k}"] = v
     return cols

@@ -44,7 +44,7 @@ def test_the_frame_has_one_row_per_run_with_common_random_numbers(study):
     assert (d["uncertainty_kind"] == "random").all() and (d["plant_a1"] != d["belief_a1"]).all()
     g = runs[(runs["family"] == "input_gain") & (runs["delta"] > 0)]
     gs = stored.loc[list(g["run_id"])]
-    assert gs["input_gain_v1"].notna().any() and (gs["plant_a1"] == gs["belief_a1"]).all()
+    assert gs["uncertainty_gain_v1"].notna().any() and (gs["plant_a1"] == gs["belief_a1"]).all()
 
 
 def test_rows_that_fail_nominally_or_are_trivial_are_not_run_above_zero(study):

@@ -196,7 +196,7 @@ def test_input_gain_draws_are_the_gains_simulate_applies(hydra, fidelity, channe
     p = prepare(exp(*base))
     for rec, d in zip(recs, (0.1, 0.4), strict=True):
         gains = 1 + d * unit
-        assert [rec[f"input_gain_{c}"] for c in channels] == pytest.approx(gains, rel=1e-15)
+        assert [rec[f"uncertainty_gain_{c}"] for c in channels] == pytest.approx(gains, rel=1e-15)
         ref = nhstab.simulate(p.model, p.controller, p.x0, disturbance=p.disturbance,
                               noise_seed=p.noise_seed, input_gain=gains, **p.sim_kwargs)
         assert rec["final_norm"] == ref.metrics["final_norm"][0]
@@ -209,3 +209,10 @@ def test_plant_and_input_gain_draws_come_from_their_own_streams(hydra):
     alone = realize(normalize_experiment(random(0.2, 9)))
     assert both.plant == alone.plant and alone.input_gain is None
     assert both.input_gain == pytest.approx(tuple(1 + 0.2 * unit_vector(9, 2, "input_gain")))
+
+
+def test_the_loop_applies_the_configured_gains_times_the_drawn_ones(hydra):
+    e = exp("case=asmc_fl_1", "sim.input_gain=[0.5,2,1]", "uncertainty=random",
+            "uncertainty.perturb=[input_gain]", "uncertainty.delta=0.3", "uncertainty.seed=2")
+    drawn = 1 + 0.3 * unit_vector(2, 3, "input_gain")
+    assert prepare(e).input_gain == pytest.approx(tuple(np.array([0.5, 2, 1]) * drawn))
