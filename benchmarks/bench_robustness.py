@@ -78,7 +78,7 @@ def main() -> None:
     args = ap.parse_args()
     facts = machine()
     with tempfile.TemporaryDirectory() as warm:  # compile or load every kernel first
-        study(1, Path(warm), ["--deltas", "0,0.1", "--alphas", "1", "--horizon", "0.1"])
+        study(1, Path(warm), ["--deltas", "0,0.1", "--alphas", "0,1", "--horizon", "0.1"])
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         wall, out = study(args.draws, tmp)

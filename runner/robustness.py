@@ -108,6 +108,9 @@ class Options:
                     or len(set(grid)) != len(grid):
                 raise ConfigError(f"{name} = {list(grid)!r}: expected distinct finite numbers "
                                   ">= 0")
+        if DISTURBANCE in self.families and 0.0 not in self.alphas:
+            raise ConfigError(f"alphas = {list(self.alphas)!r}: the grid needs 0 (no "
+                              "disturbance), the family's first level")
         if 0.0 not in self.deltas or any(d >= 1 for d in self.deltas):
             raise ConfigError(f"deltas = {list(self.deltas)!r}: the grid needs the nominal "
                               "level 0 and levels below 1 (uncertainty.delta)")

@@ -102,7 +102,8 @@ def test_laws_of_interest_are_the_cases_sigma_process_and_every_plug_in():
 
 @pytest.mark.parametrize(("kw", "words"), [
     ({"draws": 0}, "draws = 0"), ({"deltas": (0.1, 0.2)}, "the nominal level 0"),
-    ({"deltas": (0.0, 1.0)}, "levels below 1"), ({"cases": ("bs_ppr_9",)}, "bs_ppr_9"),
+    ({"deltas": (0.0, 1.0)}, "levels below 1"), ({"alphas": (1.0,)}, "alphas = [1.0]"),
+    ({"cases": ("bs_ppr_9",)}, "bs_ppr_9"),
     ({"families": ("mass",)}, "families = ['mass']"), ({"seed": -1}, "seed = -1"),
     ({"overrides": ("uncertainty.delta=0.1",)}, "override 'uncertainty.delta=0.1'"),
 ])
