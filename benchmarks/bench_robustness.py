@@ -84,7 +84,7 @@ def main() -> None:
         wall, out = study(args.draws, tmp)
         ref = reference(tmp)
     ratio = wall / ref["simulate_s"]
-    line = next((ln for ln in out.splitlines() if ln.startswith("robustness: ")), "")
+    line = next((ln for ln in out.splitlines() if " rows, " in ln), "")
     print(f"nhstab robustness --draws {args.draws}: {wall:.1f} s end to end ({line})")
     print(f"nhstab.simulate of the same {ref['runs']} runs in {ref['batches']} batches: "
           f"{ref['simulate_s']:.1f} s")

@@ -20,6 +20,7 @@ the config key and the value.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import dataclass, field
@@ -461,6 +462,23 @@ def realize(exp: dict) -> Realized:
     return Realized({**plant, **drawn}, belief, gains, draws.reasons[0])
 
 
+@functools.lru_cache(maxsize=256)
+def _pack_cached(controller: Controller, disturbance: nhstab.Disturbance) -> np.ndarray:
+    packed = np.asarray(controller.pack(disturbance))
+    packed.setflags(write=False)  # shared by every run of this law and disturbance
+    return packed
+
+
+def _pack(controller: Controller, disturbance: nhstab.Disturbance) -> np.ndarray:
+    """``controller.pack(disturbance)``, computed once per distinct law and disturbance: the
+    runs of a robustness study differ in their plant or gains only, and a law's parameters
+    can be costly to derive (sigma_process places poles)."""
+    try:
+        return _pack_cached(controller, disturbance)
+    except TypeError:  # an unhashable field (a plug-in law's list, say): no cache
+        return controller.pack(disturbance)
+
+
 def prepare(experiment: dict) -> Prepared:
     """Normalize an experiment and build what :func:`nhstab.simulate` needs.
 
@@ -504,7 +522,7 @@ def prepare(experiment: dict) -> Prepared:
             raise
         # the drawn plant's chart cannot take the case's IC: the draw's fault, not the law's
         raise Rejected.of(exp, f"cannot start from the IC: {exc}", real) from None
-    packed = _build("controller", c_target, lambda: controller.pack(disturbance))
+    packed = _build("controller", c_target, lambda: _pack(controller, disturbance))
     kwargs = dict(
         horizon=sim["horizon"], dt=sim["dt"], method=sim["method"], control=sim["control"],
         sample_period=sim["sample_period"], output_dt=sim["output_dt"],

@@ -25,7 +25,6 @@ stopped and a repeated one runs nothing.
 from __future__ import annotations
 
 import argparse
-import copy
 import datetime as _dt
 import math
 import secrets
@@ -195,20 +194,35 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
     rows: list[Row] = []
     notes: list[str] = []
     plug = plugins("controller")
+
+    def composed(overrides: list[str]) -> tuple[dict, dict]:
+        return experiment_from_config(compose_job([*overrides, *base]))
+
     with hydra_context():
         for case in options.cases:
-            own = experiment_from_config(compose_job([f"case={case}", *base]))[0]
+            # three compositions per case at most (its own law, another conf/controller law,
+            # the thesis disturbances); fidelities and plug-in laws are plain edits of them:
+            # a fidelity option sets only the top-level `fidelity` (conf/fidelity)
+            own, own_meta = composed([f"case={case}"])
             case_law = check_component("controller", own["controller"], Controller)[0].name
             laws = dict.fromkeys(case_law if law == OWN_LAW else law
                                  for law in (options.laws or laws_of_interest(case_law)))
+            thesis_dist = (composed([f"case={case}", "disturbance=thesis"])[0]["disturbance"]
+                           if DISTURBANCE in options.families else None)
             for law in laws:
-                law_ov = [] if law == case_law or law in plug else [f"controller={law}"]
+                if law == case_law or law in plug:
+                    exp0, meta0 = own, own_meta
+                else:
+                    exp0, meta0 = composed([f"case={case}", f"controller={law}"])
+                exp0 = dict(exp0, controller=_controller_section(law, exp0["controller"]))
                 for family in options.families:
-                    dist_ov = ["disturbance=thesis"] if family == DISTURBANCE else []
                     for fid in FAMILY_FIDELITIES[family]:
-                        exp, meta = experiment_from_config(compose_job(
-                            [f"case={case}", *law_ov, f"fidelity={fid}", *dist_ov, *base]))
-                        exp = dict(exp, controller=_controller_section(law, exp["controller"]))
+                        exp = dict(exp0, fidelity=fid)
+                        meta = dict(meta0, overrides=[f"case={case}", f"controller={law}",
+                                                      f"fidelity={fid}", *base])
+                        if family == DISTURBANCE:
+                            exp["disturbance"] = thesis_dist
+                            meta["disturbance"] = "thesis"
                         try:
                             prepare(exp)
                         except ConfigError as exc:
@@ -224,7 +238,7 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
 def _draw(row: Row, level: float, seed: int | None) -> dict:
     """The experiment of one run of ``row``: at ``level`` δ (α for the disturbance family),
     draw ``seed`` (None: the nominal run)."""
-    exp = copy.deepcopy(row.experiment)
+    exp = dict(row.experiment)  # shallow: nothing downstream mutates an experiment
     if row.family == DISTURBANCE:
         exp["disturbance"] = dict(exp["disturbance"], scale=float(level))
     elif seed is not None and level > 0:
@@ -255,8 +269,7 @@ def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
     from .execute import Interrupted, run_and_store
     from .sweep import Job, plan_sweep
 
-    for m in metas:
-        m["store"] = dict(m["store"], rerun=options.rerun)
+    metas = [dict(m, store=dict(m["store"], rerun=options.rerun)) for m in metas]
     jobs = [Job(e, m, []) for e, m in zip(exps, metas, strict=True)]
     p = plan_sweep(jobs, sweep_id)
     all_ids += p.distinct
@@ -319,7 +332,7 @@ def run_study(store, options: Options = Options(), *,
         for level in levels:
             keys1.append((r, float(level), None))
             exps1.append(_draw(row, level, None))
-            metas1.append(copy.deepcopy(row.meta))
+            metas1.append(row.meta)
     ids1 = _execute(store, exps1, metas1, sweep_id, options, progress, counts, all_ids)
     status = _outcomes(store, ids1)
     # stage 2: the draws of the rows whose nominal run succeeds and that are not trivial
@@ -341,7 +354,7 @@ def run_study(store, options: Options = Options(), *,
             for i in range(options.draws):
                 keys2.append((r, float(level), options.seed + i))
                 exps2.append(_draw(row, level, options.seed + i))
-                metas2.append(copy.deepcopy(row.meta))
+                metas2.append(row.meta)
     ids2 = _execute(store, exps2, metas2, sweep_id, options, progress, counts, all_ids)
     status.update(_outcomes(store, ids2))
     frame = _frame(rows, keys1 + keys2, ids1 + ids2, status)

@@ -155,3 +155,22 @@ def test_the_disturbance_margin_is_the_largest_alpha_up_to_which_every_level_suc
     only1 = runs[(runs["family"] != "disturbance") | (runs["delta"] == 1.0)]
     t1 = per_level_table(only1)
     assert set(t1.loc[t1["family"] == "disturbance", "n@1"]) == {1}
+
+
+def test_a_rows_nominal_experiment_is_the_composed_one(tmp_path):
+    """The study composes each case and law once and edits fidelity and disturbance as plain
+    data: the nominal runs have the ids `nhstab-run case=... fidelity=...` gives."""
+    from runner.compose import compose_job, experiment_from_config, hydra_context
+    from runner.experiment import experiment_id
+    from runner.robustness import plan
+
+    opts = Options(cases=("asmc_fl_1",), laws=("own", "sigma_process"), horizon=8.0)
+    rows, _ = plan(opts, tmp_path)
+    base = ["sim.horizon=8.0", "sim.store_trajectory=false", f"store.root={tmp_path}"]
+    with hydra_context():
+        for row in rows:
+            ov = [f"case={row.case}", f"fidelity={row.fidelity}", *base]
+            ov += [] if row.law == "asmc" else [f"controller={row.law}"]
+            ov += ["disturbance=thesis"] if row.family == "disturbance" else []
+            want = experiment_from_config(compose_job(ov))[0]
+            assert experiment_id(row.experiment) == experiment_id(want), row.family
