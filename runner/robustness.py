@@ -36,19 +36,38 @@ from pathlib import Path
 
 import pandas as pd
 
-from reports.robustness import BELIEF, DISTURBANCE, GROUP_KEYS, INPUT_GAIN, THESIS_WORDS
-
 from .reproduce import CASES
 
-__all__ = ["FAMILIES", "FAMILY_FIDELITIES", "DELTAS", "ALPHAS", "DRAWS", "Options", "Row",
+__all__ = ["DELTAS", "ALPHAS", "DRAWS", "Options", "Row",
            "StudyResult", "laws_of_interest", "plan", "run_study", "per_level_table",
            "write_outputs", "add_parser", "FRAME_COLUMNS", "min_draws"]
 
-#: the families of a study, in the report's order (docs/robustness.md)
-FAMILIES = (BELIEF, INPUT_GAIN, DISTURBANCE)
-#: where each family is measured
-FAMILY_FIDELITIES = {BELIEF: ("physical",), INPUT_GAIN: ("thesis", "physical"),
-                     DISTURBANCE: ("thesis",)}
+
+
+def _families() -> tuple[str, ...]:
+    """The families of a study, in the report's order (docs/robustness.md; named in
+    :mod:`reports.robustness`, imported on use: ``nhstab`` builds every subcommand's parser,
+    and ``nhstab query`` must load neither scipy nor matplotlib, tests/test_imports.py)."""
+    from reports.robustness import BELIEF, DISTURBANCE, INPUT_GAIN
+
+    return (BELIEF, INPUT_GAIN, DISTURBANCE)
+
+
+def _family_fidelities() -> dict[str, tuple[str, ...]]:
+    """Where each family is measured."""
+    belief, input_gain, disturbance = _families()
+    return {belief: ("physical",), input_gain: ("thesis", "physical"),
+            disturbance: ("thesis",)}
+
+
+def __getattr__(name: str):
+    """``FAMILIES`` and ``FAMILY_FIDELITIES``, computed on use (:func:`_families`)."""
+    if name == "FAMILIES":
+        return _families()
+    if name == "FAMILY_FIDELITIES":
+        return _family_fidelities()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 #: the default δ grid and the disturbance scales α (docs/robustness.md)
 DELTAS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5)
 ALPHAS = (0.0, 0.5, 1.0, 2.0, 4.0)
@@ -58,8 +77,6 @@ DRAWS = 200
 ADDED_LAW = "sigma_process"
 #: the law name that stands for each case's own law (``--laws own,sigma_process``)
 OWN_LAW = "own"
-#: what each family perturbs (conf/uncertainty/random.yaml)
-_PERTURB = {BELIEF: "plant", INPUT_GAIN: "input_gain"}
 #: keys the study sets itself: an override of them is refused
 OWN_KEYS = ("case", "controller", "fidelity", "uncertainty", "belief", "store", "hydra",
             "sim.store_trajectory")
@@ -79,7 +96,8 @@ class Options:
 
     cases: tuple[str, ...] = CASES
     laws: tuple[str, ...] | None = None
-    families: tuple[str, ...] = FAMILIES
+    #: None: every family (:data:`FAMILIES`)
+    families: tuple[str, ...] | None = None
     deltas: tuple[float, ...] = DELTAS
     alphas: tuple[float, ...] = ALPHAS
     draws: int = DRAWS
@@ -98,10 +116,14 @@ class Options:
         if bad or not self.cases:
             raise ConfigError(f"cases = {list(self.cases)!r}: expected a non-empty subset of "
                               f"{', '.join(CASES)}")
-        bad = [f for f in self.families if f not in FAMILIES]
+        from reports.robustness import DISTURBANCE
+
+        if self.families is None:
+            object.__setattr__(self, "families", _families())
+        bad = [f for f in self.families if f not in _families()]
         if bad or not self.families:
             raise ConfigError(f"families = {list(self.families)!r}: expected a non-empty "
-                              f"subset of {', '.join(FAMILIES)}")
+                              f"subset of {', '.join(_families())}")
         for name, grid in (("deltas", self.deltas), ("alphas", self.alphas)):
             if not grid or any(not (math.isfinite(v) and v >= 0) for v in grid) \
                     or len(set(grid)) != len(grid):
@@ -183,6 +205,7 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
     """
     from nhstab.controllers.base import Controller
     from nhstab.registry import plugins
+    from reports.robustness import DISTURBANCE
 
     from .compose import compose_job, experiment_from_config, hydra_context
     from .experiment import prepare
@@ -216,7 +239,7 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
                     exp0, meta0 = composed([f"case={case}", f"controller={law}"])
                 exp0 = dict(exp0, controller=_controller_section(law, exp0["controller"]))
                 for family in options.families:
-                    for fid in FAMILY_FIDELITIES[family]:
+                    for fid in _family_fidelities()[family]:
                         exp = dict(exp0, fidelity=fid)
                         meta = dict(meta0, overrides=[f"case={case}", f"controller={law}",
                                                       f"fidelity={fid}", *base])
@@ -238,12 +261,14 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
 def _draw(row: Row, level: float, seed: int | None) -> dict:
     """The experiment of one run of ``row``: at ``level`` δ (α for the disturbance family),
     draw ``seed`` (None: the nominal run)."""
+    from reports.robustness import BELIEF, DISTURBANCE, INPUT_GAIN
+
     exp = dict(row.experiment)  # shallow: nothing downstream mutates an experiment
     if row.family == DISTURBANCE:
         exp["disturbance"] = dict(exp["disturbance"], scale=float(level))
     elif seed is not None and level > 0:
         exp["uncertainty"] = {"kind": "random", "delta": float(level), "seed": int(seed),
-                              "perturb": [_PERTURB[row.family]]}
+                              "perturb": [{BELIEF: "plant", INPUT_GAIN: "input_gain"}[row.family]]}
     return exp
 
 
@@ -317,6 +342,7 @@ def run_study(store, options: Options = Options(), *,
         On Ctrl-C (every stored run is whole; the same call resumes).
     """
     from nhstab.store import Store
+    from reports.robustness import DISTURBANCE
 
     t0 = time.perf_counter()
     store = store if isinstance(store, Store) else Store(store)
@@ -414,7 +440,7 @@ def per_level_table(runs: pd.DataFrame) -> pd.DataFrame:
     with the margin, per level the success rate, its Clopper–Pearson 95 % bounds, the valid
     and rejected counts (:func:`reports.robustness.margin_table`), the runs it took and the
     thesis's word where the thesis has one (the case's own law; thesis §4, §5.1)."""
-    from reports.robustness import margin_table
+    from reports.robustness import DISTURBANCE, GROUP_KEYS, THESIS_WORDS, margin_table
 
     if runs.empty:
         return pd.DataFrame(columns=[*GROUP_KEYS, "margin", "thesis_word", "runs"])
@@ -514,8 +540,8 @@ def add_parser(sub, parents) -> None:
     p.add_argument("--laws", default=None, metavar="LIST",
                    help="comma-separated laws; 'own' is each case's own law (default: own, "
                         "sigma_process and every registered plug-in law)")
-    p.add_argument("--families", default=",".join(FAMILIES), metavar="LIST",
-                   help=f"comma-separated subset of {','.join(FAMILIES)} (default all)")
+    p.add_argument("--families", default=None, metavar="LIST",
+                   help="comma-separated subset of belief,input_gain,disturbance (default all)")
     p.add_argument("--deltas", default=",".join(f"{d:g}" for d in DELTAS), metavar="LIST",
                    help="the δ grid, with 0 (default 0,0.05,0.1,0.2,0.3,0.5)")
     p.add_argument("--alphas", default=",".join(f"{a:g}" for a in ALPHAS), metavar="LIST",
@@ -543,7 +569,8 @@ def cmd_robustness(args: argparse.Namespace) -> int:
 
     options = Options(cases=_names(args.cases),
                       laws=_names(args.laws) if args.laws is not None else None,
-                      families=_names(args.families), deltas=_floats(args.deltas, "deltas"),
+                      families=_names(args.families) if args.families is not None else None,
+                      deltas=_floats(args.deltas, "deltas"),
                       alphas=_floats(args.alphas, "alphas"), draws=args.draws, seed=args.seed,
                       horizon=args.horizon, overrides=tuple(args.overrides), rerun=args.rerun,
                       chunk=args.chunk)
