@@ -20,6 +20,7 @@ the config key and the value.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import dataclass, field
@@ -32,21 +33,32 @@ from nhstab.controllers.base import Controller
 from nhstab.models import FIDELITIES, MAPPINGS
 from nhstab.plants import Plant
 from nhstab.simulate import ADAPTIVE_METHODS, CONTROL_MODES, FIXED_METHODS
-from nhstab.store import EXPERIMENT_KEYS, experiment_hash, run_id
+from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, experiment_hash, run_id
+from nhstab.uncertainty import (
+    PHYSICAL,
+    TARGETS,
+    input_channels,
+    perturb,
+    plant_params,
+    unit_vector,
+)
 
 from .schema import (
     IC_KINDS,
+    UNCERTAINTY_KINDS,
     ConfigError,
     DisturbanceConfig,
     MetricsConfig,
     SimConfig,
     check_component,
     check_section,
+    resolve_target,
 )
 
 __all__ = [
     "EXPERIMENT_KEYS", "normalize_experiment", "experiment_id", "Prepared", "prepare",
-    "ic_values", "config_columns", "ConfigError",
+    "ic_values", "config_columns", "ConfigError", "Rejected", "Realized", "realize",
+    "run_kwargs",
 ]
 
 #: names of the six thesis-notation IC entries, as record columns ic_<name>
@@ -74,6 +86,24 @@ def _vector(path: str, value: Any, n: int, *, allow_none: bool) -> list[float] |
             isinstance(v, int | float) and not isinstance(v, bool) for v in value):
         return [float(v) for v in value]
     raise ConfigError(f"{path} = {value!r}: expected one number or a list of {n} numbers")
+
+
+#: the per-channel sim keys (issue 13) and their nominal value
+INPUT_KEYS = {"input_gain": 1.0, "input_bias": 0.0}
+
+
+def _channels(path: str, value: Any, names: tuple[str, ...], nominal: float) -> list[float]:
+    """An input-channel setting as one float per channel (null: the nominal value)."""
+    n = len(names)
+    if value is None:
+        return [nominal] * n
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return [float(value)] * n
+    if isinstance(value, list) and len(value) == n and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+        return [float(v) for v in value]
+    raise ConfigError(f"{path} = {value!r}: expected null, one number or a list of {n} numbers,"
+                      f" one per input channel ({', '.join(names)})")
 
 
 def _check_ic(ic: Any, fidelity: str) -> dict:
@@ -124,8 +154,9 @@ def normalize_experiment(experiment: Any) -> dict:
     dict
         A new dict: every key present, numbers coerced to the schema's types, ``_target_``
         canonical, ``ic.mapping`` resolved, ``sim.v_limit``/``force_limit``/``noise_std``
-        broadcast to lists. ``normalize_experiment(normalize_experiment(e)) ==
-        normalize_experiment(e)``.
+        broadcast to lists, ``sim.input_gain``/``input_bias`` to one float per input channel
+        of the fidelity (null: 1 and 0, so an explicit nominal value is the same run).
+        ``normalize_experiment(normalize_experiment(e)) == normalize_experiment(e)``.
 
     Raises
     ------
@@ -134,7 +165,7 @@ def normalize_experiment(experiment: Any) -> dict:
     """
     if not isinstance(experiment, dict):
         raise ConfigError(f"experiment = {experiment!r}: expected a dict")
-    unknown = sorted(set(experiment) - set(EXPERIMENT_KEYS))
+    unknown = sorted(set(experiment) - set(EXPERIMENT_KEYS) - set(OPTIONAL_KEYS))
     missing = [k for k in EXPERIMENT_KEYS if k not in experiment]
     if unknown:
         raise ConfigError(
@@ -152,7 +183,10 @@ def normalize_experiment(experiment: Any) -> dict:
     sim["v_limit"] = _vector("sim.v_limit", sim["v_limit"], 3, allow_none=True)
     sim["force_limit"] = _vector("sim.force_limit", sim["force_limit"], 2, allow_none=True)
     sim["noise_std"] = _vector("sim.noise_std", sim["noise_std"], 6, allow_none=False)
-    return {
+    channels = input_channels(fidelity, check_component("plant", experiment["plant"], Plant)[0])
+    for key, nominal in INPUT_KEYS.items():
+        sim[key] = _channels(f"sim.{key}", sim[key], channels, nominal)
+    out = {
         "plant": plant,
         "controller": controller,
         "fidelity": fidelity,
@@ -162,6 +196,82 @@ def normalize_experiment(experiment: Any) -> dict:
         "sim": sim,
         "metrics": check_section("metrics", experiment["metrics"], MetricsConfig),
     }
+    dist = out["disturbance"]
+    if not (math.isfinite(dist["scale"]) and dist["scale"] >= 0):
+        raise ConfigError(f"disturbance.scale = {dist['scale']!r}: must be a finite number >= 0")
+    if dist["scale"] == 1.0:  # as given: not part of the id, so nominal runs hash as before
+        del dist["scale"]
+    belief = _check_belief(experiment.get("belief"), plant, fidelity)
+    if belief is not None:
+        out["belief"] = belief
+    uncertainty = _check_uncertainty(experiment.get("uncertainty"), fidelity)
+    if uncertainty is not None:
+        out["uncertainty"] = uncertainty
+    return out
+
+
+def _check_belief(belief: Any, plant: dict, fidelity: str) -> dict | None:
+    """The complete belief section (the plant's keys, the believed values), or None when the
+    controller believes the plant (issue 13; docs/robustness.md)."""
+    if belief is None or belief == {}:
+        return None
+    if not isinstance(belief, dict):
+        raise ConfigError(f"belief = {belief!r}: expected a mapping of the plant's parameters "
+                          "(e.g. belief.m=1.2) or {} (the controller believes the plant)")
+    plant_cls, _ = check_component("plant", plant, Plant)
+    target = belief.get("_target_", plant["_target_"])
+    if resolve_target("belief", target, Plant) is not plant_cls:
+        raise ConfigError(f"belief._target_ = {target!r}: a belief is of the plant's class "
+                          f"(plant._target_ = {plant['_target_']}); set belief to {{}} or to "
+                          f"parameters of {plant['_target_']}")
+    _, merged = check_component("belief", {**plant, **belief, "_target_": plant["_target_"]},
+                                Plant)
+    if merged == plant:
+        return None
+    if fidelity != "physical":
+        key = next(k for k in merged if merged[k] != plant[k])
+        raise ConfigError(
+            f"belief.{key} = {merged[key]!r}: a belief has no meaning at {fidelity} fidelity "
+            f"(its loop has no plant parameters; plant.{key} = {plant[key]!r}); a belief acts "
+            "through the chart and the input map at fidelity=physical")
+    return merged
+
+
+def _check_uncertainty(unc: Any, fidelity: str) -> dict | None:
+    """The checked ``uncertainty`` section, or None when nothing is perturbed (kind ``none``,
+    or ``delta = 0``, whose draws are all the nominal run; docs/robustness.md)."""
+    if unc is None:
+        return None
+    if not isinstance(unc, dict):
+        raise ConfigError(f"uncertainty = {unc!r}: expected a mapping with a 'kind' key")
+    kind = unc.get("kind", "none")
+    schema = UNCERTAINTY_KINDS.get(kind)
+    if schema is None:
+        raise ConfigError(f"uncertainty.kind = {kind!r}: expected one of "
+                          f"{', '.join(UNCERTAINTY_KINDS)}")
+    out = check_section("uncertainty", unc, schema)
+    if kind == "none":
+        return None
+    delta = out["delta"]
+    if not (math.isfinite(delta) and 0 <= delta < 1):
+        raise ConfigError(f"uncertainty.delta = {delta!r}: must be a number in [0, 1) (the "
+                          "relative error; 1 would allow a zero parameter or gain)")
+    if out["seed"] < 0:
+        raise ConfigError(f"uncertainty.seed = {out['seed']!r}: must be an integer >= 0")
+    perturb = out["perturb"]
+    bad = [t for t in perturb if t not in TARGETS]
+    if bad or not perturb or len(set(perturb)) != len(perturb):
+        raise ConfigError(f"uncertainty.perturb = {perturb!r}: expected a non-empty list of "
+                          f"distinct entries from {', '.join(TARGETS)}")
+    if "plant" in perturb and fidelity != "physical":
+        raise ConfigError(
+            f"uncertainty.perturb = {perturb!r}: the plant's parameters have no meaning at "
+            f"{fidelity} fidelity (its loop has none); perturb them at fidelity=physical, or "
+            "set uncertainty.perturb=[input_gain]")
+    out["perturb"] = [t for t in TARGETS if t in perturb]
+    if delta == 0:
+        return None
+    return out
 
 
 def experiment_id(experiment: dict) -> str:
@@ -199,6 +309,30 @@ class Prepared:
     sim_kwargs: dict
     noise_seed: int
     batch_key: tuple = field(repr=False)
+    #: the true and believed plant sections (:func:`realize`), for the record's columns
+    realized: Realized | None = field(default=None, repr=False)
+    #: the run's input-channel gains and biases, one per channel: sim.input_gain times the
+    #: drawn gains of ``uncertainty.perturb=[input_gain]`` (:func:`realize`), sim.input_bias;
+    #: per run, like noise_seed, so that runs differing only in them share a batch
+    input_gain: tuple[float, ...] = ()
+    input_bias: tuple[float, ...] = ()
+
+
+def _applied_gains(configured: list[float], drawn: tuple[float, ...] | None
+                   ) -> tuple[float, ...]:
+    """The gains the loop applies: ``sim.input_gain`` times the drawn gains, channel by
+    channel (docs/robustness.md)."""
+    if drawn is None:
+        return tuple(configured)
+    return tuple(c * d for c, d in zip(configured, drawn, strict=True))
+
+
+def run_kwargs(batch: list[Prepared]) -> dict:
+    """The per-run keywords of :func:`nhstab.simulate` for a batch of prepared experiments
+    (the batch-wide ones are ``batch[0].sim_kwargs``)."""
+    return dict(noise_seed=[p.noise_seed for p in batch],
+                input_gain=[list(p.input_gain) for p in batch],
+                input_bias=[list(p.input_bias) for p in batch])
 
 
 def _check_sim(sim: dict, metrics: dict) -> None:
@@ -237,6 +371,15 @@ def _check_sim(sim: dict, metrics: dict) -> None:
         raise ConfigError(f"sim.noise_std = {sim['noise_std']!r}: must be finite and >= 0")
     if sim["noise_seed"] < 0:
         raise ConfigError(f"sim.noise_seed = {sim['noise_seed']!r}: must be >= 0")
+    for key in INPUT_KEYS:
+        if not all(math.isfinite(v) for v in sim[key]):
+            raise ConfigError(f"sim.{key} = {sim[key]!r}: every entry must be finite")
+    if sim["input_delay"] < 0:
+        raise ConfigError(f"sim.input_delay = {sim['input_delay']!r}: must be a whole number"
+                          " of control periods >= 0")
+    if sim["input_delay"] > 0 and sim["control"] != "sampled":
+        raise ConfigError(f"sim.input_delay = {sim['input_delay']!r}: needs sim.control ="
+                          f" sampled (a delay counts control periods), got {sim['control']!r}")
     for key in ("eps_rel", "eps_abs"):
         _finite_positive(f"metrics.{key}", metrics[key])
 
@@ -248,6 +391,92 @@ def _build(section: str, target: str, fn):
         raise
     except (ValueError, TypeError) as exc:
         raise ConfigError(f"{section} ({target}): {exc}") from None
+
+
+class Rejected(ConfigError):
+    """A random draw whose plant is invalid (docs/robustness.md): recorded as a run of status
+    ``rejected`` with the reason, never simulated and never scored as the law's failure."""
+
+    def __init__(self, message: str, realized: Realized):
+        super().__init__(message)
+        self.realized = realized
+
+    @classmethod
+    def of(cls, exp: dict, why: str, realized: Realized) -> Rejected:
+        unc = exp["uncertainty"]
+        return cls(f"uncertainty: the draw of uncertainty.seed = {unc['seed']} at "
+                   f"uncertainty.delta = {unc['delta']!r} {why}", realized)
+
+
+@dataclass(frozen=True)
+class Realized:
+    """What a normalized experiment's belief and uncertainty make of its plant (issue 13).
+
+    ``plant`` is the true plant's section (the config's, or the random draw's values);
+    ``belief`` the section the controller believes (the ``belief`` key, else the config's
+    plant: a draw lies around the belief); ``input_gain`` the drawn gains of the input
+    channels, or None; ``reason`` says why the drawn plant is invalid (None: valid).
+    """
+
+    plant: dict
+    belief: dict
+    input_gain: tuple[float, ...] | None = None
+    reason: str | None = None
+
+
+def _plant_kwargs(section: dict) -> dict:
+    return {k: v for k, v in section.items() if k != "_target_"}
+
+
+def realize(exp: dict) -> Realized:
+    """The true and believed plant sections (and drawn input gains) of a normalized
+    experiment: each perturbed physical parameter is its nominal value times ``1 + delta *
+    u_i``, ``u = nhstab.uncertainty.unit_vector(seed, k, "plant")`` (docs/robustness.md).
+
+    Raises
+    ------
+    ConfigError
+        The nominal plant cannot be built or has no declared physical parameters.
+    """
+    plant = exp["plant"]
+    belief = exp.get("belief") or plant
+    unc = exp.get("uncertainty")
+    if unc is None:
+        return Realized(plant, belief)
+    cls, _ = check_component("plant", plant, Plant)
+    gains = None
+    if "input_gain" in unc["perturb"]:  # every channel the loop applies, 1 + delta * u_i
+        unit = unit_vector(unc["seed"], len(input_channels(exp["fidelity"], cls)), "input_gain")
+        gains = tuple((1.0 + unc["delta"] * unit).tolist())
+    if "plant" not in unc["perturb"]:
+        return Realized(plant, belief, gains)
+    base = _build("plant", plant["_target_"], lambda: cls(**_plant_kwargs(plant)))
+    names = PHYSICAL.get(cls.name)
+    if names is None:
+        raise ConfigError(f"uncertainty.perturb = {unc['perturb']!r}: the plant {cls.name} "
+                          f"declares no physical parameters to perturb (known: "
+                          f"{', '.join(PHYSICAL)})")
+    unit = unit_vector(unc["seed"], len(names), "plant")
+    draws = _build("uncertainty", "random", lambda: perturb(base, unit[None, :], unc["delta"]))
+    drawn = plant_params(cls.name, dict(zip(draws.names, draws.params[0], strict=True)))
+    return Realized({**plant, **drawn}, belief, gains, draws.reasons[0])
+
+
+@functools.lru_cache(maxsize=256)
+def _pack_cached(controller: Controller, disturbance: nhstab.Disturbance) -> np.ndarray:
+    packed = np.asarray(controller.pack(disturbance))
+    packed.setflags(write=False)  # shared by every run of this law and disturbance
+    return packed
+
+
+def _pack(controller: Controller, disturbance: nhstab.Disturbance) -> np.ndarray:
+    """``controller.pack(disturbance)``, computed once per distinct law and disturbance: the
+    runs of a robustness study differ in their plant or gains only, and a law's parameters
+    can be costly to derive (sigma_process places poles)."""
+    try:
+        return _pack_cached(controller, disturbance)
+    except TypeError:  # an unhashable field (a plug-in law's list, say): no cache
+        return controller.pack(disturbance)
 
 
 def prepare(experiment: dict) -> Prepared:
@@ -265,13 +494,17 @@ def prepare(experiment: dict) -> Prepared:
     plant_cls, _ = check_component("plant", exp["plant"], Plant)
     ctrl_cls, _ = check_component("controller", exp["controller"], Controller)
     p_target, c_target = exp["plant"]["_target_"], exp["controller"]["_target_"]
-    plant = _build("plant", p_target, lambda: plant_cls(
-        **{k: v for k, v in exp["plant"].items() if k != "_target_"}))
+    real = realize(exp)
+    if real.reason is not None:
+        raise Rejected.of(exp, f"is not a valid plant: {real.reason}", real)
+    plant = _build("plant", p_target, lambda: plant_cls(**_plant_kwargs(real.plant)))
+    belief = None if real.belief == real.plant else _build(
+        "belief", p_target, lambda: plant_cls(**_plant_kwargs(real.belief)))
     controller = _build("controller", c_target, lambda: ctrl_cls.from_config(
         {k: v for k, v in exp["controller"].items() if k != "_target_"}))
     disturbance = _build("disturbance", "terms", lambda: nhstab.Disturbance.from_config(
         exp["disturbance"]))
-    model = nhstab.Model(plant, exp["fidelity"])
+    model = _build("belief", p_target, lambda: nhstab.Model(plant, exp["fidelity"], belief=belief))
     sim, metrics = exp["sim"], exp["metrics"]
     _check_sim(sim, metrics)
     if sim["method"] in ADAPTIVE_METHODS and (controller.discrete or any(sim["noise_std"])):
@@ -281,8 +514,15 @@ def prepare(experiment: dict) -> Prepared:
             f" {sim['noise_std']!r} do not qualify"
         )
     ic = ic_values(exp["ic"])
-    x0 = _build("ic", exp["ic"]["kind"], lambda: model.initial_state(ic, exp["ic"]["mapping"]))
-    packed = _build("controller", c_target, lambda: controller.pack(disturbance))
+    try:
+        x0 = _build("ic", exp["ic"]["kind"],
+                    lambda: model.initial_state(ic, exp["ic"]["mapping"]))
+    except ConfigError as exc:
+        if real.plant == exp["plant"]:
+            raise
+        # the drawn plant's chart cannot take the case's IC: the draw's fault, not the law's
+        raise Rejected.of(exp, f"cannot start from the IC: {exc}", real) from None
+    packed = _build("controller", c_target, lambda: _pack(controller, disturbance))
     kwargs = dict(
         horizon=sim["horizon"], dt=sim["dt"], method=sim["method"], control=sim["control"],
         sample_period=sim["sample_period"], output_dt=sim["output_dt"],
@@ -290,6 +530,7 @@ def prepare(experiment: dict) -> Prepared:
         divergence_bound=sim["divergence_bound"], v_limit=sim["v_limit"],
         force_limit=sim["force_limit"], noise_std=sim["noise_std"],
         store_trajectory=sim["store_trajectory"], rtol=sim["rtol"], atol=sim["atol"],
+        input_delay=sim["input_delay"],
     )
     key = (
         exp["fidelity"], plant_cls, ctrl_cls, controller.n_state, len(packed),
@@ -297,7 +538,9 @@ def prepare(experiment: dict) -> Prepared:
     )
     return Prepared(experiment=exp, run_id=rid, model=model, controller=controller,
                     disturbance=disturbance, ic=ic, x0=x0, sim_kwargs=kwargs,
-                    noise_seed=sim["noise_seed"], batch_key=key)
+                    noise_seed=sim["noise_seed"], batch_key=key, realized=real,
+                    input_gain=_applied_gains(sim["input_gain"], real.input_gain),
+                    input_bias=tuple(sim["input_bias"]))
 
 
 def _column_value(value: Any) -> Any:
@@ -306,13 +549,49 @@ def _column_value(value: Any) -> Any:
     return value
 
 
-def config_columns(experiment: dict, ic: np.ndarray | None = None) -> dict:
+def _realized_or_config(exp: dict) -> Realized | None:
+    """:func:`realize` of a normalized experiment; None where it cannot be realized (a failed
+    record's columns then show the config's values)."""
+    try:
+        return realize(exp)
+    except (ConfigError, KeyError, TypeError, ValueError):
+        return None
+
+
+def _input_columns(exp: dict) -> dict:
+    """``sim_input_gain_<channel>`` and ``sim_input_bias_<channel>`` as numbers, one per input
+    channel of the run's fidelity (``sim_input_gain_v1``, ``sim_input_bias_f_x``), so that a
+    query selects runs by one channel's gain. The channel name is lower-cased: SQL names are
+    case-insensitive, so the PPR's ``F_x`` and the free link's ``f_x`` are one column, and its
+    spelling must not depend on which run DuckDB reads first."""
+    sim = exp.get("sim") or {}
+    try:
+        plant_cls = check_component("plant", exp["plant"], Plant)[0]
+        names = input_channels(exp.get("fidelity"), plant_cls)
+    except (ConfigError, KeyError, TypeError, ValueError):
+        return {}
+    cols = {}
+    for key in INPUT_KEYS:
+        values = sim.get(key)
+        if isinstance(values, list) and len(values) == len(names):
+            cols.update({f"sim_{key}_{name.lower()}": v
+                         for name, v in zip(names, values, strict=True)})
+    return cols
+
+
+def config_columns(experiment: dict, ic: np.ndarray | None = None,
+                   realized: Realized | None = None) -> dict:
     """The flattened config columns of a run record (docs/cli.md, "The runs columns").
 
     ``plant``/``controller`` are the class's short names (``ppr``, ``asmc_bf``); gains keep
     their names (``k1``, ``c``, ``M``, ``lam``; ``switch`` becomes ``switch_kind`` and
-    ``switch_width``; list-valued gains are JSON text); plant parameters are ``plant_<name>``,
-    sim settings ``sim_<name>``, band parameters ``metrics_<name>``; the IC is ``ic_kind``,
+    ``switch_width``; list-valued gains are JSON text); plant parameters are ``plant_<name>``
+    (the **true** values: a random draw's, :func:`realize`), the believed ones ``belief_<name>``
+    (equal to ``plant_<name>`` when the controller knows the plant), the uncertainty
+    ``uncertainty_kind``, ``uncertainty_delta`` (0 when none), ``uncertainty_seed``,
+    ``uncertainty_perturb`` (JSON text) and the drawn gains ``uncertainty_gain_<channel>``,
+    sim settings ``sim_<name>`` (and the input channels' gains and biases one by one,
+    ``sim_input_gain_v1`` ...), band parameters ``metrics_<name>``; the IC is ``ic_kind``,
     ``ic_mapping``, ``seed`` (random_box) and the drawn or given values ``ic_x`` ...
     ``ic_dtheta``.
     """
@@ -339,9 +618,24 @@ def config_columns(experiment: dict, ic: np.ndarray | None = None) -> dict:
             cols["switch_width"] = v.get("width")
         else:
             cols[k] = _column_value(v)
-    for k, v in (exp.get("plant") or {}).items():
-        if k != "_target_":
-            cols[f"plant_{k}"] = _column_value(v)
+    real = realized
+    if real is None and any(k in exp for k in OPTIONAL_KEYS):
+        real = _realized_or_config(exp)
+    plant_sec = real.plant if real is not None else (exp.get("plant") or {})
+    belief_sec = real.belief if real is not None else plant_sec
+    for prefix, section in (("plant", plant_sec), ("belief", belief_sec)):
+        for k, v in section.items():
+            if k != "_target_":
+                cols[f"{prefix}_{k}"] = _column_value(v)
+    unc = exp.get("uncertainty") or {}
+    cols["uncertainty_kind"] = unc.get("kind", "none")
+    cols["uncertainty_delta"] = float(unc.get("delta", 0.0))
+    cols["uncertainty_seed"] = unc.get("seed")
+    cols["uncertainty_perturb"] = _column_value(unc["perturb"]) if "perturb" in unc else None
+    if real is not None and real.input_gain is not None and cols["plant"] is not None:
+        names = input_channels(exp["fidelity"], check_component("plant", exp["plant"], Plant)[0])
+        for name, g in zip(names, real.input_gain, strict=True):  # lower-cased like sim_input_*
+            cols[f"uncertainty_gain_{name.lower()}"] = g
     icd = exp.get("ic") or {}
     cols["ic_kind"] = icd.get("kind")
     cols["ic_mapping"] = icd.get("mapping")
@@ -352,8 +646,10 @@ def config_columns(experiment: dict, ic: np.ndarray | None = None) -> dict:
     dist = exp.get("disturbance") or {}
     cols["disturbance_terms"] = len(dist.get("terms") or ())
     cols["disturbance_bias"] = dist.get("bias")
+    cols["disturbance_scale"] = float(dist.get("scale", 1.0))
     for k, v in (exp.get("sim") or {}).items():
         cols[f"sim_{k}"] = _column_value(v)
+    cols.update(_input_columns(exp))
     for k, v in (exp.get("metrics") or {}).items():
         cols[f"metrics_{k}"] = v
     return cols

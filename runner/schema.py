@@ -32,7 +32,7 @@ __all__ = [
     "SimConfig", "MetricsConfig", "TermConfig", "DisturbanceConfig", "FixedIC", "RandomBoxIC",
     "StoreConfig", "SweepConfig", "ReportConfig", "CaseConfig", "RootConfig", "register",
     "ConfigError", "check_section", "check_component", "IC_KINDS", "check_store_root",
-    "open_store",
+    "open_store", "NoUncertainty", "RandomUncertainty", "UNCERTAINTY_KINDS",
 ]
 
 
@@ -62,6 +62,14 @@ class SimConfig:
     #: one number or six (x1..x6)
     noise_std: Any = 0.0
     noise_seed: int = 0
+    #: input-channel gain (issue 13): null (1), one number, or one per channel the loop applies
+    #: (nhstab.uncertainty.input_channels: [v1, v2, w] at thesis, [v1, v2] at chained, the two
+    #: forces at physical)
+    input_gain: Any = None
+    #: input-channel bias: null (0), one number, or one per channel (as input_gain)
+    input_bias: Any = None
+    #: actuator delay in whole control periods (needs control = sampled)
+    input_delay: int = 0
     rtol: float = 1.0e-9
     atol: float = 1.0e-11
 
@@ -93,6 +101,9 @@ class DisturbanceConfig:
 
     terms: list[TermConfig] = field(default_factory=list)
     bias: float = 0.0
+    #: every term's coefficient and the bias times this factor (thesis eq. 5.16, notes §4;
+    #: the robustness study's disturbance family; 1 = as given)
+    scale: float = 1.0
 
 
 @dataclass
@@ -116,6 +127,28 @@ class RandomBoxIC:
 
 
 IC_KINDS = {"fixed": FixedIC, "random_box": RandomBoxIC}
+
+
+@dataclass
+class NoUncertainty:
+    """``uncertainty=none``: the plant and the inputs as configured (issue 13)."""
+
+    kind: str = "none"
+
+
+@dataclass
+class RandomUncertainty:
+    """``uncertainty=random``: every perturbed quantity times ``1 + delta * u_i``, the unit
+    vector ``u`` (uniform on [-1, 1]) drawn from ``seed`` alone (docs/robustness.md)."""
+
+    kind: str = "random"
+    delta: float = 0.1
+    seed: int = 0
+    #: any of ``plant`` (physical parameters, physical fidelity) and ``input_gain``
+    perturb: list[str] = field(default_factory=lambda: ["plant"])
+
+
+UNCERTAINTY_KINDS = {"none": NoUncertainty, "random": RandomUncertainty}
 
 
 def check_store_root(root: str | os.PathLike, key: str = "store.root") -> Path:
@@ -216,6 +249,10 @@ class RootConfig:
     sweep: SweepConfig = field(default_factory=SweepConfig)
     report: ReportConfig = field(default_factory=ReportConfig)
     case: CaseConfig = field(default_factory=CaseConfig)
+    #: the plant parameters the controller believes (a partial plant mapping; {} = the plant)
+    belief: Any = None
+    #: checked by :data:`UNCERTAINTY_KINDS`
+    uncertainty: Any = None
 
 
 _GROUP_SCHEMAS = {
@@ -226,6 +263,8 @@ _GROUP_SCHEMAS = {
     ("ic", "random_box_schema"): RandomBoxIC,
     ("store", "store_schema"): StoreConfig,
     ("report", "report_schema"): ReportConfig,
+    ("uncertainty", "none_schema"): NoUncertainty,
+    ("uncertainty", "random_schema"): RandomUncertainty,
 }
 
 #: the (group, option) names of the schema nodes above: internal, not options a user picks

@@ -1,0 +1,176 @@
+"""``nhstab robustness`` and :mod:`runner.robustness`: the planned study, its frame and table,
+resume, bad options (issue 13, docs/robustness.md)."""
+
+from __future__ import annotations
+
+import signal
+
+import pytest
+from runner_util import NHSTAB, kill_then_resume, run, warm_kernel
+
+from nhstab.store import Store
+from reports.robustness import FAILS_NOMINALLY, TRIVIAL
+from runner.robustness import FRAME_COLUMNS, Options, laws_of_interest, run_study
+from runner.schema import ConfigError
+
+SMALL = Options(cases=("bs_ppr_2", "asmc_fl_2"), laws=("own", "sigma_process"),
+                deltas=(0.0, 0.1, 0.5), draws=4,
+                horizon=8.0)
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    root = tmp_path_factory.mktemp("study") / "res"
+    return root, run_study(root, SMALL)
+
+
+def test_the_frame_has_one_row_per_run_with_common_random_numbers(study):
+    root, res = study
+    runs = res.runs
+    assert tuple(runs.columns) == FRAME_COLUMNS
+    draws = runs[(runs["family"] == "belief") & (runs["delta"] > 0)]
+    # the same seeds at every level; each (row, level, seed) its own run
+    by_level = draws.groupby(["case", "law", "delta"])["seed"].apply(lambda s: sorted(s))
+    assert {tuple(v) for v in by_level} == {(0, 1, 2, 3)}
+    assert draws["run_id"].is_unique
+    # success is the store's outcome: status ok and settled (docs/robustness.md)
+    stored = Store(root).load_runs(run_ids=list(runs["run_id"])).set_index("run_id")
+    for _, r in runs.iterrows():
+        s = stored.loc[r["run_id"]]
+        assert r["success"] == (s["status"] == "ok" and bool(s["settled"]))
+        assert r["status"] == s["status"]
+    # the draws are stored with their true and believed parameters, or their gains
+    d = stored.loc[list(draws["run_id"])]
+    assert (d["uncertainty_kind"] == "random").all() and (d["plant_a1"] != d["belief_a1"]).all()
+    g = runs[(runs["family"] == "input_gain") & (runs["delta"] > 0)]
+    gs = stored.loc[list(g["run_id"])]
+    assert gs["uncertainty_gain_v1"].notna().any() and (gs["plant_a1"] == gs["belief_a1"]).all()
+
+
+def test_rows_that_fail_nominally_or_are_trivial_are_not_run_above_zero(study):
+    _, res = study
+    t = res.table.set_index(["family", "case", "law", "fidelity"])
+    # asmc_fl_2 starts at the origin with no disturbance: trivial, one run only
+    assert t.loc[("belief", "asmc_fl_2", "asmc", "physical"), "margin"] == TRIVIAL
+    assert t.loc[("belief", "asmc_fl_2", "asmc", "physical"), "runs"] == 1
+    assert "belief asmc_fl_2 asmc physical: trivial" in res.gated
+    for key, row in t.iterrows():
+        if key[0] == "disturbance":
+            continue
+        if row["margin"] in (FAILS_NOMINALLY, TRIVIAL):
+            assert row["runs"] == 1
+        else:
+            assert row["runs"] == 1 + 2 * SMALL.draws
+    # the thesis's word beside the case's own law, nothing beside the others
+    assert t.loc[("belief", "bs_ppr_2", "backstepping", "physical"), "thesis_word"] == \
+        "not robust"
+    assert t.loc[("belief", "bs_ppr_2", "sigma_process", "physical"), "thesis_word"] == ""
+    # every family at its fidelities; the nominal run of belief and input_gain at physical is
+    # one run
+    fams = res.runs.groupby("family")["fidelity"].apply(lambda f: sorted(set(f))).to_dict()
+    assert fams == {"belief": ["physical"], "input_gain": ["physical", "thesis"],
+                    "disturbance": ["thesis"]}
+    nom = res.runs[(res.runs["delta"] == 0) & (res.runs["fidelity"] == "physical")]
+    assert nom.groupby(["case", "law"])["run_id"].nunique().eq(1).all()
+    # the disturbance family: α = 0, 0.5, 1, 2, 4 at thesis fidelity, one run each
+    dist = res.runs[res.runs["family"] == "disturbance"]
+    assert set(dist["fidelity"]) == {"thesis"}
+    assert sorted(set(dist["delta"])) == [0.0, 0.5, 1.0, 2.0, 4.0]
+    assert dist.groupby(["case", "law"]).size().eq(5).all()
+
+
+def test_a_repeated_study_runs_nothing_and_gives_the_same_table(study):
+    root, res = study
+    again = run_study(root, SMALL)
+    assert again.ran == 0 and again.skipped == res.n_runs == again.n_runs
+    assert again.table.astype(str).equals(res.table.astype(str))
+
+
+def test_min_draws_is_where_all_successes_can_clear_the_threshold():
+    from reports.stats import clopper_pearson
+    from runner.robustness import min_draws
+
+    n = min_draws()
+    assert n == 72 and clopper_pearson(n, n)[0] >= 0.95 > clopper_pearson(n - 1, n - 1)[0]
+
+
+def test_laws_of_interest_are_the_cases_sigma_process_and_every_plug_in():
+    laws = laws_of_interest("asmc")
+    assert laws[:2] == ("asmc", "sigma_process") and "super_twisting" in laws
+    assert len(laws) == len(set(laws))
+
+
+@pytest.mark.parametrize(("kw", "words"), [
+    ({"draws": 0}, "draws = 0"), ({"deltas": (0.1, 0.2)}, "the nominal level 0"),
+    ({"deltas": (0.0, 1.0)}, "levels below 1"), ({"alphas": (1.0,)}, "alphas = [1.0]"),
+    ({"cases": ("bs_ppr_9",)}, "bs_ppr_9"),
+    ({"families": ("mass",)}, "families = ['mass']"), ({"seed": -1}, "seed = -1"),
+    ({"overrides": ("uncertainty.delta=0.1",)}, "override 'uncertainty.delta=0.1'"),
+])
+def test_bad_options_name_the_option(kw, words):
+    with pytest.raises(ConfigError, match=None) as info:
+        Options(**kw).check()
+    assert words in str(info.value)
+
+
+def test_the_command_refuses_bad_input_with_one_line_and_exit_2(tmp_path):
+    res = run([*NHSTAB, "robustness", "--store", str(tmp_path / "r"), "--draws", "0"], tmp_path)
+    err = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(err) == 1, res.stderr
+    assert "--draws 0: expected an integer >= 1" in err[0] and not (tmp_path / "r").exists()
+
+
+@pytest.mark.slow
+def test_ctrl_c_then_resume_and_the_outputs(tmp_path):
+    """Ctrl-C during a study: exit 130, one line, no claim held; the same command resumes,
+    runs only what is missing, and writes robustness.csv and the report."""
+    warm_kernel()
+    root, out = tmp_path / "res", tmp_path / "out"
+    cmd = [*NHSTAB, "robustness", "--store", str(root), "--out", str(out), "--cases",
+           "bs_ppr_2", "--laws", "backstepping", "--families", "belief", "--deltas",
+           "0,0.1,0.2", "--draws", "20", "--chunk", "4", "--horizon", "200"]
+    kill_then_resume(cmd, tmp_path, root, n_runs=41, kill_at=6, timeout=300,
+                     sig=signal.SIGINT, resumed="({todo} run, {done} already stored)")
+    import pandas as pd
+
+    table = pd.read_csv(out / "robustness.csv")
+    assert list(table[["family", "case", "law", "fidelity"]].iloc[0]) == [
+        "belief", "bs_ppr_2", "backstepping", "physical"]
+    assert table["runs"].iloc[0] == 41 and (out / "robustness.html").exists()
+
+
+def test_the_disturbance_margin_is_the_largest_alpha_up_to_which_every_level_succeeds(study):
+    from runner.robustness import per_level_table
+
+    _, res = study
+    runs = res.runs
+    dist = runs[runs["family"] == "disturbance"]
+    t = res.table[res.table["family"] == "disturbance"].set_index(["case", "law"])
+    for (case, law), g in dist.groupby(["case", "law"]):
+        ok = g.sort_values("delta")["success"].tolist()
+        n_ok = ok.index(False) if False in ok else len(ok)
+        want = FAILS_NOMINALLY if n_ok == 0 else sorted(g["delta"])[n_ok - 1]
+        assert t.loc[(case, law), "margin"] == want
+    # a grid without α = 0 (only the thesis's own disturbances) is a table too
+    only1 = runs[(runs["family"] != "disturbance") | (runs["delta"] == 1.0)]
+    t1 = per_level_table(only1)
+    assert set(t1.loc[t1["family"] == "disturbance", "n@1"]) == {1}
+
+
+def test_a_rows_nominal_experiment_is_the_composed_one(tmp_path):
+    """The study composes each case and law once and edits fidelity and disturbance as plain
+    data: the nominal runs have the ids `nhstab-run case=... fidelity=...` gives."""
+    from runner.compose import compose_job, experiment_from_config, hydra_context
+    from runner.experiment import experiment_id
+    from runner.robustness import plan
+
+    opts = Options(cases=("asmc_fl_1",), laws=("own", "sigma_process"), horizon=8.0)
+    rows, _ = plan(opts, tmp_path)
+    base = ["sim.horizon=8.0", "sim.store_trajectory=false", f"store.root={tmp_path}"]
+    with hydra_context():
+        for row in rows:
+            ov = [f"case={row.case}", f"fidelity={row.fidelity}", *base]
+            ov += [] if row.law == "asmc" else [f"controller={row.law}"]
+            ov += ["disturbance=thesis"] if row.family == "disturbance" else []
+            want = experiment_from_config(compose_job(ov))[0]
+            assert experiment_id(row.experiment) == experiment_id(want), row.family
