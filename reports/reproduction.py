@@ -645,7 +645,7 @@ def robustness_lines(claims: pd.DataFrame) -> list[str]:
     if len(holds):
         head += f" ({_and(list(holds['case'].astype(str)))})"
     if len(fails):
-        why = "; ".join(f"{r['case']} is called “{r['thesis_word']}”, but {_found(r)}"
+        why = "; ".join(f"{r['case']}, called “{r['thesis_word']}”: {_found(r)}"
                         for _, r in fails.iterrows())
         head += f"; {len(fails)} {'fails' if len(fails) == 1 else 'fail'} ({why})"
     return [head + "."]
@@ -659,7 +659,5 @@ def _found(row: Mapping) -> str:
         margin = f"input-gain margin {m:g}"
     except (TypeError, ValueError):
         margin = f"input-gain margin: {m}"
-    ok = _flag(row["succeeds_at_alpha_1"])
-    dist = ("succeeds" if ok else "does not succeed") + " at α = 1"
-    return f"the criterion finds it {'robust' if _flag(row['robust']) else 'not robust'}" \
-        f" ({margin}; {dist})"
+    dist = ("succeeds" if _flag(row["succeeds_at_alpha_1"]) else "fails") + " at α = 1"
+    return f"{'robust' if _flag(row['robust']) else 'not robust'}, {margin}, {dist}"

@@ -9,7 +9,12 @@ so the runs are deduplicated, resumable and queryable like any other. Where both
 the same chained state (e.g. a case that starts at the origin) the chart runs at ``thesis`` and
 ``chained`` are left out and one row stands for both. Then writes ``reproduction.csv``,
 ``reproduction.md`` and ``report.html`` (the reports layer) into ``--out``; the verdict rules
-are in :mod:`reports.reproduction`.
+are in :mod:`reports.reproduction`. With ``thesis`` among the fidelities it also judges the
+thesis's robustness words ("robust", "not robust") by the criterion of docs/robustness.md: a
+robustness study (:mod:`runner.robustness`) of each case's own law — input-gain errors with
+``--robustness-draws`` draws per level (default 200) and the thesis disturbances at α = 1 —
+whose runs are stored like the others, judged in rows of their own (``robustness_claims.csv``
+and a section of the report), apart from the settling claims.
 
 The σ-process rows use each case's IC with no disturbance: the law is a stabilizer, not a
 disturbance-rejection design (from the origin under the thesis disturbances its "already
@@ -179,10 +184,14 @@ def _run(store, jobs, sweep_id: str, command: str, rerun: bool, extra: Sequence[
 
 def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: float = 20.0,
               overrides=(), step_check: bool = False, rerun: bool = False,
-              command: str = "nhstab reproduce") -> dict:
+              command: str = "nhstab reproduce", robustness_draws: int | None = None) -> dict:
     """Run (or find stored) every reproduction run and write the table and the report.
 
-    Returns a dict with the table (DataFrame), its summary lines, the output paths and counts.
+    ``robustness_draws``: N of the judged robustness words (:func:`_robustness`; default the
+    study's 200, 0 judges none).
+
+    Returns a dict with the table (DataFrame), its summary lines, the judged robustness words
+    (``claims``, None when not judged) and their lines, the output paths and counts.
     """
     import reports
     from nhstab.store import Store
@@ -205,15 +214,53 @@ def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: 
         _, runs2 = _run(store, plan(fidelities, horizon, half_ov), sweep_id + "-half-dt",
                         command + " (half step)", rerun, half_ov)
         table = _add_step_check(table, reproduction_table(runs2), half)
+    claims, words, study = _robustness(store, fidelities, horizon, overrides, rerun, command,
+                                       robustness_draws)
     out_path = Path(out_dir)
     out_path.mkdir(parents=True, exist_ok=True)
-    csv_path, md_path = write_table(table, out_path)
+    csv_path, md_path = write_table(table, out_path, claims)
     html = reports.build_reproduction_report(store, table, ids, command=command,
-                                             out_path=out_path / "report.html")
+                                             out_path=out_path / "report.html", claims=claims)
     failed = int((runs["status"] == "failed").sum())
     return {"table": table, "summary": summary_lines(table), "csv": csv_path, "md": md_path,
             "html": html, "ran": len(out.ran), "skipped": len(out.stored), "failed": failed,
-            "sweep_id": sweep_id, "seconds": time.perf_counter() - t0}
+            "sweep_id": sweep_id, "seconds": time.perf_counter() - t0, "claims": claims,
+            "robustness": words, "study": study}
+
+
+def _robustness(store, fidelities, horizon: float, overrides: Sequence[str], rerun: bool,
+                command: str, draws: int | None):
+    """The thesis's robustness words judged (docs/robustness.md): a robustness study
+    (:func:`runner.robustness.run_study`) of each case's own law, the input-gain family with
+    ``draws`` draws per level and the thesis disturbances at α = 1, stored like every run (a
+    second reproduce finds them); judged at ``thesis`` fidelity
+    (:func:`reports.reproduction.robustness_claims`).
+
+    Returns (claims or None, their summary lines, the study or None): not judged without
+    ``thesis`` among ``fidelities``, with ``draws`` 0, or when an override changes the case (its
+    lines say why)."""
+    from reports.reproduction import robustness_claims, robustness_lines
+    from reports.robustness import DISTURBANCE, INPUT_GAIN
+
+    from . import robustness as study
+
+    draws = study.DRAWS if draws is None else draws
+    if not draws or "thesis" not in fidelities:
+        return None, [], None
+    own = (*CASE_KEYS, *study.OWN_KEYS)
+    changed = [ov for ov in overrides if _override_key(ov).split(".")[0] in own
+               or _override_key(ov) in own]
+    if changed:
+        many = len(changed) > 1
+        return None, [f"thesis robustness words: not judged (the override"
+                      f"{'s' if many else ''} {', '.join(changed)} change{'' if many else 's'}"
+                      f" what the case preset or the study sets)."], None
+    res = study.run_study(store, study.Options(
+        laws=(study.OWN_LAW,), families=(INPUT_GAIN, DISTURBANCE), alphas=(0.0, 1.0),
+        draws=draws, horizon=horizon, overrides=tuple(overrides), rerun=rerun),
+        command=f"{command} (robustness words)")
+    claims = robustness_claims(res.runs[res.runs["fidelity"] == "thesis"])
+    return claims, robustness_lines(claims), res
 
 
 def _load(store, job_ids: list[str], metas: list[dict], reasons: list[str],
@@ -268,12 +315,17 @@ def add_parser(sub, parents) -> None:
                    help="re-run at half the integrator step and add the change in settling time")
     p.add_argument("--rerun", action="store_true",
                    help="run again even the runs already stored")
+    p.add_argument("--robustness-draws", type=int, default=None, metavar="N",
+                   help="input-gain draws per level behind the judged robustness words "
+                        "(default 200, the robustness study's; 0: do not judge them)")
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
                    help="Hydra overrides passed to every run, e.g. sim.dt=0.0005")
     p.set_defaults(func=cmd_reproduce)
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
+    from reports.reproduction import ROBUSTNESS_CSV
+
     from .cli import CommandError
     from .compose import COMPOSE_ERRORS, describe_error
 
@@ -284,6 +336,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
                            f"of {', '.join(FIDELITIES)}")
     if not (math.isfinite(args.horizon) and args.horizon > 0):
         raise CommandError(f"--horizon {args.horizon!r}: expected a number of seconds > 0")
+    if args.robustness_draws is not None and args.robustness_draws < 0:
+        raise CommandError(f"--robustness-draws {args.robustness_draws!r}: expected an integer"
+                           " >= 0")
     for ov in args.overrides:
         key = _override_key(ov)
         if "=" not in ov or key.split(".")[0] in OWN_KEYS or key in OWN_KEYS:
@@ -299,7 +354,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         with deferred_interrupts():  # Ctrl-C: stop in run_and_store, not inside Hydra
             res = reproduce(args.store, args.out, fidelities=fids, horizon=args.horizon,
                             overrides=args.overrides, step_check=args.step_check,
-                            rerun=args.rerun, command=command)
+                            rerun=args.rerun, command=command,
+                            robustness_draws=args.robustness_draws)
     except COMPOSE_ERRORS as exc:
         raise CommandError(describe_error(exc)) from None
     except Interrupted as exc:
@@ -307,9 +363,15 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     table = res["table"]
     print(f"reproduce: {len(table)} rows ({res['ran']} run, {res['skipped']} already stored) "
           f"in {res['seconds']:.1f} s; store {args.store}")
-    for line in res["summary"]:  # the report's wording, ordered by fidelity
+    for line in [*res["summary"], *res["robustness"]]:  # the report's wording
         print(f"  - {line}")
-    print(f"table:  {res['csv']}\n        {res['md']}\nreport: {res['html']}")
+    if res["study"] is not None:
+        st = res["study"]
+        print(f"robustness words: {st.n_runs} runs ({st.ran} run, {st.skipped} already stored)"
+              f" in {st.seconds:.1f} s")
+    words = [] if res["claims"] is None else [res["csv"].with_name(ROBUSTNESS_CSV)]
+    print("table:  " + "\n        ".join(str(p) for p in [res["csv"], *words, res["md"]])
+          + f"\nreport: {res['html']}")
     if res["failed"]:
         print(f"reproduce: {res['failed']} run(s) failed; see the table's status column",
               file=sys.stderr)

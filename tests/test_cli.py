@@ -177,7 +177,7 @@ def test_reproduce_step_check(tmp_path, capsys):
     half-step runs' own numbers, and RK4's settling times move by well under a step."""
     store_dir, out = tmp_path / "res", tmp_path / "rep"
     assert nhstab_cli(["reproduce", "--store", str(store_dir), "--out", str(out),
-                       "--fidelity", "thesis", "--step-check"]) == 0
+                       "--fidelity", "thesis", "--step-check", "--robustness-draws", "0"]) == 0
     table = pd.read_csv(out / "reproduction.csv")
     # 8 rows from the positional IC and 4 from the chart IC where the two differ (issue 9)
     assert len(table) == 12
@@ -209,7 +209,7 @@ def test_reproduce_ctrl_c_then_resume(tmp_path):
     # a 400 s horizon spreads the 8 segments' writes over ~2 s (5 s did over 0.26 s once the
     # kernel was 5x faster, and CI saw the command finish before its Ctrl-C arrived)
     cmd = [*NHSTAB, "reproduce", "--store", str(root), "--out", str(tmp_path / "rep"),
-           "--fidelity", "thesis,chained", "--horizon", "400"]
+           "--fidelity", "thesis,chained", "--horizon", "400", "--robustness-draws", "0"]
     kill_then_resume(cmd, tmp_path, root, n_runs=30, kill_at=1, timeout=300,
                      sig=signal.SIGINT, resumed="({todo} run, {done} already stored)")
 

@@ -136,8 +136,10 @@ def test_overrides_of_the_case_make_no_claim(extra, horizon, reason):
 @pytest.mark.slow
 def test_reproduce_with_a_case_override_labels_no_claim(tmp_path, capsys):
     args = ["reproduce", "--store", str(tmp_path / "res"), "--out", str(tmp_path / "rep"),
-            "--fidelity", "thesis", "--horizon", "6"]
-    assert nhstab([*args, "sim.dt=0.002"]) == 0
+            "--fidelity", "thesis", "--horizon", "6", "--robustness-draws", "1"]
+    assert nhstab([*args, "sim.dt=0.002", "--robustness-draws", "0"]) == 0
+    assert "robustness words" not in capsys.readouterr().out
+    assert not (tmp_path / "rep" / "robustness_claims.csv").exists()
     table = pd.read_csv(tmp_path / "rep" / "reproduction.csv")
     judged = table[table.verdict != N]
     # horizon 6 s: only the claims of at most 6 s are judged
@@ -152,6 +154,15 @@ def test_reproduce_with_a_case_override_labels_no_claim(tmp_path, capsys):
     assert ("thesis: 0 of 7 thesis claims hold; 7 rows make no claim (bs_ppr_1; bs_ppr_2;"
             " bs_ppr_3; asmc_fl_1; asmc_fl_2; asmc_fl_3; asmcbf_fl_1): the override"
             " disturbance=none changes what the case preset sets.") in printed
+    # nor are the robustness words judged: the override changes the case
+    assert ("thesis robustness words: not judged (the override disturbance=none changes what"
+            " the case preset or the study sets).") in printed
+    assert not (tmp_path / "rep" / "robustness_claims.csv").exists()
+
+
+#: input-gain draws per level of the tests' judged robustness words (the command's default,
+#: 200, costs ~7,000 runs: tests/test_robustness_report.py judges planted frames of that size)
+DRAWS = 3
 
 
 @pytest.fixture(scope="module")
@@ -164,14 +175,15 @@ def reproduced(tmp_path_factory):
     store_dir, out = root / "res", root / "rep"
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        code = nhstab(["reproduce", "--store", str(store_dir), "--out", str(out)])
+        code = nhstab(["reproduce", "--store", str(store_dir), "--out", str(out),
+                       "--robustness-draws", str(DRAWS)])
     assert code == 0
     return store_dir, out, buf.getvalue()
 
 
 @pytest.mark.slow
 def test_reproduce_verdicts_and_summary_are_the_pinned_text(reproduced):
-    from reports.reproduction import summary_lines
+    from reports.reproduction import robustness_lines, summary_lines
 
     _, out, printed = reproduced
     table = pd.read_csv(out / "reproduction.csv")
@@ -182,7 +194,10 @@ def test_reproduce_verdicts_and_summary_are_the_pinned_text(reproduced):
     assert summary_lines(table) == PINNED_SUMMARY
     # the terminal prints the same lines, in the same (fidelity) order
     lines = [ln[4:] for ln in printed.splitlines() if ln.startswith("  - ")]
-    assert lines == PINNED_SUMMARY
+    assert lines[:len(PINNED_SUMMARY)] == PINNED_SUMMARY
+    # then, apart, the line of the judged robustness words
+    claims = pd.read_csv(out / "robustness_claims.csv")
+    assert lines[len(PINNED_SUMMARY):] == robustness_lines(claims)
     html = (out / "report.html").read_text()
     for line in PINNED_SUMMARY:
         assert line.replace("'", "&#39;") in html
@@ -212,9 +227,61 @@ def test_reproduce_writes_table_and_report_equal_to_the_store(reproduced, capsys
             else:
                 assert a == pytest.approx(b, rel=1e-12, abs=1e-300), (col, r.case, r.fidelity)
     # a second reproduce finds everything stored and gives the same table
-    assert nhstab(["reproduce", "--store", str(store_dir), "--out", str(out / "again")]) == 0
-    assert "0 run, 44 already stored" in capsys.readouterr().out
+    assert nhstab(["reproduce", "--store", str(store_dir), "--out", str(out / "again"),
+                   "--robustness-draws", str(DRAWS)]) == 0
+    again = capsys.readouterr().out
+    assert "0 run, 44 already stored" in again
     pd.testing.assert_frame_equal(table, pd.read_csv(out / "again" / "reproduction.csv"))
+    # the robustness words' runs are stored too: a warm reproduce re-simulates none of them
+    n = int(re.search(r"robustness words: (\d+) runs", printed).group(1))
+    assert f"robustness words: {n} runs (0 run, {n} already stored)" in again
+    pd.testing.assert_frame_equal(pd.read_csv(out / "robustness_claims.csv"),
+                                  pd.read_csv(out / "again" / "robustness_claims.csv"))
+
+
+@pytest.mark.slow
+def test_reproduce_judges_the_robustness_words_from_the_stored_study(reproduced):
+    """One judged row per case at thesis fidelity: the criterion applied to the study's stored
+    runs (the same study again finds every run stored); shown beside, not inside, the
+    settling claims."""
+    from reports.reproduction import (
+        COLUMNS,
+        ROBUSTNESS_COLUMNS,
+        robustness_claims,
+        robustness_lines,
+    )
+    from reports.robustness import THESIS_WORDS
+    from runner.robustness import OWN_LAW, Options, run_study
+
+    store_dir, out, printed = reproduced
+    claims = pd.read_csv(out / "robustness_claims.csv")
+    assert list(claims.columns) == list(ROBUSTNESS_COLUMNS)
+    assert list(claims.case) == list(CASES) and set(claims.fidelity) == {"thesis"}
+    assert list(claims.controller) == [THESIS_WORDS[c].law for c in CASES]
+    assert list(pd.read_csv(out / "reproduction.csv").columns) == list(COLUMNS)
+    study = run_study(Store(store_dir), Options(
+        laws=(OWN_LAW,), families=("input_gain", "disturbance"), alphas=(0.0, 1.0),
+        draws=DRAWS))
+    assert study.ran == 0
+    frame = study.runs[study.runs.fidelity == "thesis"]
+    want = robustness_claims(frame)
+    assert list(claims.verdict) == list(want.verdict)
+    for got, m in zip(claims.input_gain_margin.astype(str), want.input_gain_margin,
+                      strict=True):
+        assert got == m if isinstance(m, str) else float(got) == m
+    # the draws are stored runs of the case's own law at each level above 0
+    runs = Store(store_dir).load_runs(run_ids=list(frame.run_id.unique()))
+    gains = runs[runs.uncertainty_delta.fillna(0) > 0]
+    for _, r in claims.iterrows():
+        n = len(gains[(gains.case == r.case) & (gains.fidelity == "thesis")])
+        assert n == 5 * r.draws, (r.case, n)
+        assert r.draws == (0 if r.input_gain_margin in ("trivial", "fails nominally")
+                           else DRAWS)
+    assert robustness_lines(claims)[0] in printed
+    html = (out / "report.html").read_text()
+    assert 'id="robustness-table"' in html
+    assert robustness_lines(claims)[0].replace("'", "&#39;") in html
+    assert "## The thesis's robustness words" in (out / "reproduction.md").read_text()
 
 
 @pytest.mark.parametrize(("args", "words"), [
@@ -277,15 +344,26 @@ def test_readme_docs_and_screenshot_show_what_reproduce_produces_now(reproduced)
     compared, not run ids, times or the stamp. Fix: ``python tools/readme_table.py`` and
     ``python tools/screenshot.py``."""
     from reports.reproduction import readme_markdown, summary_lines, table_digest
+    from runner.robustness import DRAWS as DEFAULT_DRAWS
 
     _, out, _ = reproduced
     table = pd.read_csv(out / "reproduction.csv")
     stamp, body = _block(ROOT / "README.md", "reproduction-table").split("\n\n", 1)
     assert "nhstab source hash" in stamp
-    assert body == readme_markdown(table), "README.md differs: python tools/readme_table.py"
+    # the settling claims exactly; then the robustness words, which the README shows at the
+    # command's default N (this module judges them with DRAWS draws: their own test is above)
+    settling = readme_markdown(table)
+    assert body.startswith(settling), "README.md differs: python tools/readme_table.py"
+    words = body[len(settling):]
+    assert f"; {DEFAULT_DRAWS} input-gain draws per level)" in words, \
+        "README.md differs: python tools/readme_table.py"
+    assert all(f"\n| {c} | " in words for c in CASES)
     cli = _block(ROOT / "docs" / "cli.md", "reproduce-output")
     quoted = [ln[len("      - "):] for ln in cli.splitlines() if ln.startswith("      - ")]
-    assert quoted == summary_lines(table), "docs/cli.md differs: python tools/readme_table.py"
+    n = len(summary_lines(table))
+    assert quoted[:n] == summary_lines(table), \
+        "docs/cli.md differs: python tools/readme_table.py"
+    assert [q.split(" (")[0] for q in quoted[n:]] == ["thesis robustness words"]
     assert re.search(r"reproduce: (\d+) rows", cli).group(1) == str(len(table))
     digest = (ROOT / "docs" / "img" / "report.table-sha256").read_text().split()[0]
     assert digest == table_digest(table), "docs/img/report.png shows another table:" \

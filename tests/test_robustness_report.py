@@ -264,9 +264,8 @@ def test_the_robustness_line_names_what_holds_and_why_a_word_fails(study):
     assert robustness_lines(claims) == [
         "thesis robustness words (docs/robustness.md: robust = input-gain margin ≥ 0.2 and"
         " succeeds under the thesis disturbances at α = 1; 200 input-gain draws per level):"
-        " 3 of 4 hold (bs_ppr_1, asmc_fl_1 and asmc_fl_2); 1 fails (asmc_fl_3 is called"
-        " “robust”, but the criterion finds it not robust (input-gain margin: fails"
-        " nominally; does not succeed at α = 1))."]
+        " 3 of 4 hold (bs_ppr_1, asmc_fl_1 and asmc_fl_2); 1 fails (asmc_fl_3, called"
+        " “robust”: not robust, input-gain margin: fails nominally, fails at α = 1)."]
 
 
 @pytest.fixture(scope="module")

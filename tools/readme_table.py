@@ -42,15 +42,17 @@ def main(argv: list[str]) -> None:
     import pandas as pd
 
     import nhstab
-    from reports.reproduction import readme_markdown
+    from reports.reproduction import ROBUSTNESS_CSV, readme_markdown
 
     table = pd.read_csv(_reproduce.ROOT / out / "reproduction.csv")
+    words = _reproduce.ROOT / out / ROBUSTNESS_CSV  # the judged robustness words, if judged
+    claims = pd.read_csv(words) if words.exists() else None
     today = _dt.datetime.now(_dt.UTC).date().isoformat()
     stamp = (f"What `nhstab reproduce` produced on {today} from nhstab source hash"
              f" `{nhstab.source_hash()}` (`python tools/readme_table.py` writes this block): its"
              f" summary, then the verdict table, selected columns; all of them are in"
              f" `reproduction/reproduction.csv`:\n\n")
-    replace_block(_reproduce.ROOT / "README.md", README, stamp + readme_markdown(table))
+    replace_block(_reproduce.ROOT / "README.md", README, stamp + readme_markdown(table, claims))
     shown = "".join(f"    {line}\n" if line else "\n"
                     for line in [_reproduce.command(store, out),
                                  *printed.rstrip("\n").splitlines()])
