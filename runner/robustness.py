@@ -43,7 +43,7 @@ from .reproduce import CASES
 
 __all__ = ["FAMILIES", "FAMILY_FIDELITIES", "DELTAS", "ALPHAS", "DRAWS", "Options", "Row",
            "StudyResult", "laws_of_interest", "plan", "run_study", "per_level_table",
-           "write_outputs", "add_parser", "FRAME_COLUMNS"]
+           "write_outputs", "add_parser", "FRAME_COLUMNS", "min_draws"]
 
 #: the families of a study, in the report's order (docs/robustness.md)
 FAMILIES = (BELIEF, INPUT_GAIN, DISTURBANCE)
@@ -403,15 +403,14 @@ def per_level_table(runs: pd.DataFrame) -> pd.DataFrame:
     if runs.empty:
         return pd.DataFrame(columns=[*GROUP_KEYS, "margin", "thesis_word", "runs"])
     keys = list(GROUP_KEYS)
-    trivial = runs.groupby(keys)["trivial"].any()
-    table = margin_table(runs, keys, trivial=trivial)
-    # the disturbance family's levels are single deterministic runs (no draws, so no
-    # interval to bound): its margin is the largest α up to which every level succeeds
-    for i, r in table.iterrows():
-        if r["family"] == DISTURBANCE:
-            table.at[i, "margin"] = _alpha_margin(runs[
-                (runs["family"] == DISTURBANCE) & (runs["case"] == r["case"])
-                & (runs["law"] == r["law"]) & (runs["fidelity"] == r["fidelity"])])
+    rand = runs[runs["family"] != DISTURBANCE]
+    parts = []
+    if len(rand):
+        parts.append(margin_table(rand, keys, trivial=rand.groupby(keys)["trivial"].any()))
+    dist = runs[runs["family"] == DISTURBANCE]
+    if len(dist):
+        parts.append(_alpha_table(dist, keys))
+    table = pd.concat(parts, ignore_index=True)
     words = []
     for _, r in table.iterrows():
         w = THESIS_WORDS.get(r["case"])
@@ -421,9 +420,27 @@ def per_level_table(runs: pd.DataFrame) -> pd.DataFrame:
     return table.merge(n, on=keys, how="left")
 
 
+def _alpha_table(runs: pd.DataFrame, keys: list[str]) -> pd.DataFrame:
+    """:func:`reports.robustness.margin_table`'s columns for the disturbance family, whose
+    levels are single deterministic runs (no draws, so no interval to bound): the margin is
+    the largest α up to which every level succeeds (:func:`_alpha_margin`)."""
+    from reports.robustness import levels_of
+
+    rows = []
+    for key, g in runs.groupby(keys, sort=True):
+        row = dict(zip(keys, key, strict=True), margin=_alpha_margin(g))
+        for x in levels_of(g["delta"], g["success"], g["valid"]):
+            tag = f"{x.delta:g}"
+            row.update({f"rate@{tag}": x.rate, f"lo@{tag}": x.lo, f"hi@{tag}": x.hi,
+                        f"n@{tag}": x.n, f"rejected@{tag}": x.rejected})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def _alpha_margin(rows: pd.DataFrame) -> float | str:
     """The largest α of the grid such that the run at every α up to it succeeds;
-    ``fails nominally`` (reports.robustness.FAILS_NOMINALLY) when α = 0 already fails."""
+    ``fails nominally`` (reports.robustness.FAILS_NOMINALLY) when the smallest α already
+    fails."""
     from reports.robustness import FAILS_NOMINALLY
 
     best: float | str = FAILS_NOMINALLY
@@ -544,8 +561,22 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         print(f"  not run above δ = 0 ({len(res.gated)} rows): " + "; ".join(res.gated))
     for note in res.notes:
         print(f"  {note}")
+    if options.draws < min_draws():
+        print(f"  note: with --draws {options.draws} < {min_draws()} no level's lower bound "
+              "can reach 0.95, so every margin above 'fails nominally'/'trivial' is 0")
     print(f"table:  {paths['csv']}\n        {paths['runs']}\nreport: {paths['html']}")
     return 0
+
+
+def min_draws(threshold: float = 0.95, level: float = 0.95) -> int:
+    """The fewest draws whose all-success level has a Clopper–Pearson lower bound >=
+    ``threshold`` (72 for 0.95 at 95 %: (0.025)^(1/n) >= 0.95): below it every margin is 0."""
+    from reports.stats import clopper_pearson
+
+    n = 1
+    while clopper_pearson(n, n, level)[0] < threshold:
+        n += 1
+    return n
 
 
 def _option_message(text: str) -> str:
