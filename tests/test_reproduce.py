@@ -277,6 +277,14 @@ def test_reproduce_judges_the_robustness_words_from_the_stored_study(reproduced)
         assert n == 5 * r.draws, (r.case, n)
         assert r.draws == (0 if r.input_gain_margin in ("trivial", "fails nominally")
                            else DRAWS)
+    # the draws do perturb the loop: each of bs_ppr_1's draws has its own input energy, and
+    # its gains lie within 1 ± δ (a study whose gains were not applied judged the nominal run
+    # 5 × N times)
+    bs = gains[(gains.case == "bs_ppr_1") & (gains.fidelity == "thesis")]
+    assert (bs.groupby("uncertainty_delta").energy.nunique() == DRAWS).all()
+    for ch in ("v1", "v2", "w"):
+        off = (bs[f"uncertainty_gain_{ch}"] - 1).abs()
+        assert (off <= bs.uncertainty_delta + 1e-12).all() and (off > 0).all(), ch
     assert robustness_lines(claims)[0] in printed
     html = (out / "report.html").read_text()
     assert 'id="robustness-table"' in html
