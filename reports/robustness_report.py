@@ -67,6 +67,11 @@ _FID_STYLE = {"thesis": "-", "chained": "--", "physical": ":"}
 _QUANTILES = (0.1, 0.5, 0.9)
 
 
+def _symbol(family: str) -> str:
+    """What a family's level is called: δ, or α for the disturbance scale."""
+    return FAMILY_TEXT[family][1] if family in FAMILY_TEXT else "δ"
+
+
 def _check(runs: pd.DataFrame) -> pd.DataFrame:
     missing = [c for c in REQUIRED if c not in runs.columns]
     if missing:
@@ -156,7 +161,7 @@ def _margin_cell(m, levels, symbol: str) -> Cell:
 def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
     """The margin table of one family as cells: case, law, fidelity, the thesis's word, the
     margin, then one column per grid level (a level a row did not run: "not run")."""
-    symbol = FAMILY_TEXT.get(family, (family, "δ"))[1]
+    symbol = _symbol(family)
     rows_t = table[table["family"] == family]
     sub = df[df["family"] == family]
     grid = sorted(set(sub["delta"]))
@@ -213,17 +218,27 @@ def _law_colors(sub: pd.DataFrame) -> dict[str, str]:
     return {law: F.group_color(i) for i, law in enumerate(laws)}
 
 
-def success_figure(sub: pd.DataFrame, family: str, trivial: pd.Series | None = None,
-                   threshold: float = 0.95) -> str:
+def _panels_of(sub: pd.DataFrame, family: str):
+    """What both figures of a family share (call inside ``figures._style()``): the cases in
+    the thesis's order, one panel each, a colour per law, and on every panel the family's x
+    range and the level's symbol."""
+    symbol = _symbol(family)
+    cases = sorted(set(sub["case"]), key=_case_rank)
+    nrows, ncols = _panels(len(cases))
+    fig, axs = F._figure(nrows, ncols, height=0.7 + 2.0 * nrows)
+    for ax in axs[len(cases):]:
+        ax.set_visible(False)
+    for ax in axs[:len(cases)]:
+        ax.set_xlim(*_xlim(sub))
+        ax.set_xlabel(symbol)
+    return cases, _law_colors(sub), fig, axs
+
+
+def success_figure(sub: pd.DataFrame, family: str, threshold: float = 0.95) -> str:
     """Success rate against the level, one panel per case, one curve per (law, fidelity) with
     its Clopper–Pearson 95 % band (shaded) and the margin's ``threshold`` line."""
-    symbol = FAMILY_TEXT.get(family, (family, "δ"))[1]
-    cases = sorted(set(sub["case"]), key=_case_rank)
-    colors = _law_colors(sub)
-    xlim = _xlim(sub)
-    nrows, ncols = _panels(len(cases))
     with F._style():
-        fig, axs = F._figure(nrows, ncols, height=0.7 + 2.0 * nrows)
+        cases, colors, fig, axs = _panels_of(sub, family)
         for i, (ax, case) in enumerate(zip(axs, cases, strict=False)):
             ax.axhline(threshold, color="#555555", lw=0.8, ls="--",
                        label=f"{threshold:g} (margin)" if i == 0 else None)
@@ -246,13 +261,9 @@ def success_figure(sub: pd.DataFrame, family: str, trivial: pd.Series | None = N
                 ax.plot(d, rate, color=c, ls=ls, marker="o", ms=2.5,
                         label=f"{law} · {fid}{note}")
             ax.set_ylim(-0.03, 1.03)
-            ax.set_xlim(*xlim)
             F._title(ax, f"{F._panel_letter(i)} {case}")
-            ax.set_xlabel(symbol)
             ax.set_ylabel("success rate")
             ax.legend(loc="lower left", fontsize=6)
-        for ax in axs[len(cases):]:
-            ax.set_visible(False)
         return F.to_svg(fig)
 
 
@@ -260,13 +271,8 @@ def settling_figure(sub: pd.DataFrame, family: str) -> str:
     """Settling time of the successful runs against the level, one panel per case: median
     (line) and 10–90 % band (shaded) per (law, fidelity); a level without a success is not
     drawn."""
-    symbol = FAMILY_TEXT.get(family, (family, "δ"))[1]
-    cases = sorted(set(sub["case"]), key=_case_rank)
-    colors = _law_colors(sub)
-    xlim = _xlim(sub)
-    nrows, ncols = _panels(len(cases))
     with F._style():
-        fig, axs = F._figure(nrows, ncols, height=0.7 + 2.0 * nrows)
+        cases, colors, fig, axs = _panels_of(sub, family)
         for i, (ax, case) in enumerate(zip(axs, cases, strict=False)):
             drawn = False
             for law, fid, g in _curves(sub, case):
@@ -279,16 +285,12 @@ def settling_figure(sub: pd.DataFrame, family: str) -> str:
                         label=f"{law} · {fid}")
                 drawn = True
             F._title(ax, f"{F._panel_letter(i)} {case}")
-            ax.set_xlim(*xlim)
-            ax.set_xlabel(symbol)
             ax.set_ylabel("settling time (s)")
             if drawn:
                 ax.legend(loc="upper left", fontsize=6)
             else:
                 ax.text(0.5, 0.5, "no run succeeded", transform=ax.transAxes, ha="center",
                         va="center", fontsize=7)
-        for ax in axs[len(cases):]:
-            ax.set_visible(False)
         return F.to_svg(fig)
 
 
@@ -369,7 +371,7 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
     figs = _Figures()
     families = []
     for fam in _families(df):
-        name, symbol, what = FAMILY_TEXT.get(fam, (fam, "δ", ""))
+        name, symbol, what = FAMILY_TEXT.get(fam, (fam, _symbol(fam), ""))
         sub = df[df["family"] == fam]
         fid = ", ".join(dict.fromkeys(sub["fidelity"].astype(str)))
         n = int(sub[sub["valid"]].groupby(["case", "law", "fidelity", "delta"]).size().max()) \
