@@ -78,13 +78,13 @@ def main() -> None:
     args = ap.parse_args()
     facts = machine()
     with tempfile.TemporaryDirectory() as warm:  # compile or load every kernel first
-        study(1, Path(warm), ["--deltas", "0,0.1", "--alphas", "1", "--horizon", "0.1"])
+        study(1, Path(warm), ["--deltas", "0,0.1", "--alphas", "0,1", "--horizon", "0.1"])
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         wall, out = study(args.draws, tmp)
         ref = reference(tmp)
     ratio = wall / ref["simulate_s"]
-    line = next((ln for ln in out.splitlines() if ln.startswith("robustness: ")), "")
+    line = next((ln for ln in out.splitlines() if " rows, " in ln), "")
     print(f"nhstab robustness --draws {args.draws}: {wall:.1f} s end to end ({line})")
     print(f"nhstab.simulate of the same {ref['runs']} runs in {ref['batches']} batches: "
           f"{ref['simulate_s']:.1f} s")
