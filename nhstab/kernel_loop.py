@@ -331,10 +331,13 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
         # input-channel errors (issue 13): off unless a gain differs from 1 or a bias from 0,
         # so that the nominal run takes exactly the nominal path
         ierr = input_errors(gain[b], ibias[b])
-        # the actuator delay line: every row starts as the delivery of a zero command
+        # the actuator delay line: every row starts as the delivery of a zero command (a law
+        # without w leaves w NaN, "applies 0", unless a bias on w delivers something)
         buf = np.zeros((delay, 3))
         for i in range(3):
             c = ierr[1, i] if ierr.shape[0] > 0 else 0.0
+            if i == 2 and not has_w and (ierr.shape[0] == 0 or fid != 0):
+                c = np.nan
             c = _clip(c, fmx[i]) if physical and i < 2 else _clip(c, vmx[i])
             for j in range(delay):
                 buf[j, i] = c

@@ -329,6 +329,10 @@ def test_a_delay_of_k_periods_delivers_the_command_held_k_periods_earlier(fideli
     assert not np.allclose(got[k:], want[k:])  # it is a delay, not the current command
     got, want = delivered_and_wanted(simulate(m, law, x0, **kw))
     assert_allclose(got, want, rtol=1e-13, atol=1e-13)
+    # a law without w leaves w NaN ("applies 0", notes §1), also while the line fills
+    no_w = LinearFeedback(K=K, use_w=False)
+    res = simulate(m, no_w, x0, input_delay=k, **dict(kw, input_gain=None, input_bias=None))
+    assert np.isnan(_inputs(res, ("w",))).all()
 
 
 # --------------------------------------------------------------------------------------------
