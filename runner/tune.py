@@ -514,18 +514,57 @@ def study_dir(store_root: str | os.PathLike, name: str) -> Path:
     return Path(store_root) / "tune" / name
 
 
+def journal_backend(path: str | os.PathLike):
+    """Optuna's journal file (``JournalFileBackend``, its ``JournalFileSymlinkLock``), each
+    operation appended under the lock exactly as Optuna writes it, but made durable with one
+    ``fsync`` per :meth:`sync` (nhstab calls it once per ask-batch) instead of one per
+    operation (about ten per trial: the trial, each parameter, attributes, the tell).
+
+    A killed process loses nothing (its writes are in the OS's page cache, and on NFS the
+    ``close`` before the lock's release sends them to the server, so other hosts see them);
+    only a machine crash can lose the operations since the last :meth:`sync`, which the next
+    ``nhstab tune`` treats like a killed batch (docs/tuning.md, "Where a study lives"). The
+    file stays Optuna's format: ``JournalFileBackend`` reads and shares it.
+    """
+    from optuna.storages.journal import JournalFileBackend, JournalFileSymlinkLock
+
+    class BatchSyncedJournal(JournalFileBackend):
+        def __init__(self, file_path: str) -> None:
+            self.lock = JournalFileSymlinkLock(file_path)
+            self.path = file_path
+            super().__init__(file_path, lock_obj=self.lock)
+
+        def append_logs(self, logs: list[dict[str, Any]]) -> None:
+            data = ("\n".join(json.dumps(log, separators=(",", ":")) for log in logs)
+                    + "\n").encode("utf-8")
+            self.lock.acquire()
+            try:
+                with open(self.path, "ab") as f:
+                    f.write(data)
+            finally:
+                self.lock.release()
+
+        def sync(self) -> None:
+            """fsync the journal: every operation appended so far survives a crash."""
+            with open(self.path, "ab") as f:
+                os.fsync(f.fileno())
+
+    return BatchSyncedJournal(str(path))
+
+
 def _storage(spec: TuneSpec, store_root: str):
+    """The study's Optuna storage and a function that makes it durable (once per batch)."""
     import optuna
 
     if spec.storage is not None:
-        return spec.storage
+        return spec.storage, lambda: None  # a database commits each operation itself
     d = study_dir(store_root, spec.name).absolute()
     d.mkdir(parents=True, exist_ok=True)
     # an absolute path: Optuna's lock is a symlink to it, and it finds a killed holder's stale
     # lock (grace period 30 s) by stat()-ing through the link, which a relative target breaks
     # (the next process then waits forever)
-    return optuna.storages.JournalStorage(
-        optuna.storages.journal.JournalFileBackend(str(d / "journal.log")))
+    backend = journal_backend(d / "journal.log")
+    return optuna.storages.JournalStorage(backend), backend.sync
 
 
 def _sampler(spec: TuneSpec):
@@ -540,10 +579,12 @@ def _sampler(spec: TuneSpec):
 
 
 def _open_study(spec: TuneSpec, store_root: str):
+    """The study (created, or loaded and checked against ``spec``) and its storage's sync
+    function (:func:`journal_backend`), called once the study's settings are written."""
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    storage = _storage(spec, store_root)
+    storage, sync = _storage(spec, store_root)
     try:
         study = optuna.create_study(study_name=spec.name, storage=storage,
                                     sampler=_sampler(spec), load_if_exists=True,
@@ -560,7 +601,8 @@ def _open_study(spec: TuneSpec, store_root: str):
         raise TuneError(f"tune.study = {spec.name!r}: this study exists with another {diff} "
                         f"({old.get(diff)!r}, now {new[diff]!r}); name a new study with "
                         "tune.study=NAME")
-    return study
+    sync()
+    return study, sync
 
 
 #: seconds after which a running trial that never got its host and pid is taken as stale
@@ -631,8 +673,9 @@ def _runs_of(store, ids: Sequence[str]) -> pd.DataFrame:
 
 
 def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id: str,
-                    all_ids: list[str]) -> dict:
-    """Run one ask-batch's runs (one run_and_store call), tell Optuna, write the table."""
+                    all_ids: list[str], sync) -> dict:
+    """Run one ask-batch's runs (one run_and_store call), tell Optuna, make the journal
+    durable (``sync``: one fsync for the batch's operations), write the table."""
     from optuna.trial import TrialState
 
     from nhstab.store._fs import hostname
@@ -680,6 +723,7 @@ def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id:
             row.update({"sweep_id": sweep_id, "host": host, "pid": pid,
                         "recorded_at": _dt.datetime.now(_dt.UTC)})
             rows.append(row)
+    sync()
     t_tell = time.perf_counter() - t_tell
     _write_table(store.root, spec.name, rows)
     return {"trials": len(trials), "runs": len(exps), "distinct": len(set(out.run_ids)),
@@ -741,7 +785,7 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
     bases = compose_bases(spec)
     check_space(spec, bases)
     store = Store(store_root)
-    study = _open_study(spec, store_root)
+    study, sync = _open_study(spec, store_root)
     sweep_id = f"tune-{spec.name}-{new_sweep_id()}"  # the planner's format, named
     dists = {p.key: p.distribution() for p in spec.params}
     ids: list[str] = []
@@ -774,7 +818,7 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
                 t.set_user_attr("owner", f"{host}:{pid}")  # one journal write: each fsyncs
                 trials.append(t)
             t_ask = time.perf_counter() - t_ask
-            info = _evaluate_batch(study, spec, store, bases, trials, sweep_id, ids)
+            info = _evaluate_batch(study, spec, store, bases, trials, sweep_id, ids, sync)
             info["ask_s"] = t_ask
             batches.append(info)
             manifest("running")
@@ -783,6 +827,7 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
                      f"stored) in {info['seconds']:.1f} s; {_count(study)}/{spec.trials} "
                      f"trials; {_best_text(study, spec)}")
     finally:
+        sync()  # what was asked before an interrupt is durable too
         if ids:
             manifest("running")
     manifest("finished")

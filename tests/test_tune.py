@@ -287,6 +287,30 @@ def test_the_same_seed_gives_the_same_trials(tmp_path):
     assert pa == pb
 
 
+def test_the_journal_is_fsynced_once_per_batch_and_stays_optunas_format(tmp_path,
+                                                                         monkeypatch):
+    real, calls = os.fsync, []
+    monkeypatch.setattr(os, "fsync", lambda fd: (calls.append(fd), real(fd))[1])
+    path = tmp_path / "journal.log"
+    backend = tune.journal_backend(path)
+    study = optuna.create_study(study_name="s", storage=optuna.storages.JournalStorage(backend))
+    x = {"x": optuna.distributions.FloatDistribution(0, 1)}
+    for _ in range(3):  # a batch: ~4 journal operations per trial, none fsynced alone
+        t = study.ask(x)
+        t.set_user_attr("a", 1)
+        study.tell(t, 0.5)
+    assert calls == []
+    backend.sync()
+    assert len(calls) == 1
+    # Optuna's own backend reads it, shares its lock and writes to it; ours reads that back
+    other = optuna.load_study(study_name="s", storage=optuna.storages.JournalStorage(
+        optuna.storages.journal.JournalFileBackend(str(path))))
+    assert [t.state.name for t in other.trials] == ["COMPLETE"] * 3
+    other.tell(other.ask(x), 0.1)
+    assert len(study.trials) == 4 and study.best_value == 0.1
+    assert not (tmp_path / "journal.log.lock").exists()
+
+
 # --------------------------------------------------------------------------------------------
 # Resuming
 # --------------------------------------------------------------------------------------------
@@ -295,7 +319,7 @@ def test_trials_of_a_killed_process_are_asked_again(tmp_path):
     spec = tune.load_spec(str(preset))
     (tmp_path / "results").mkdir()
     Store(tmp_path / "results")
-    study = tune._open_study(spec, str(tmp_path / "results"))
+    study, _ = tune._open_study(spec, str(tmp_path / "results"))
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
     t = study.ask({p.key: p.distribution() for p in spec.params})
@@ -363,18 +387,23 @@ def test_a_killed_study_resumes(tmp_path, sig):
 
 @pytest.mark.slow
 def test_a_journal_lock_left_by_a_killed_process_is_taken_over(tmp_path):
-    """SIGKILL while Optuna holds the journal's lock (here: inside its fsync) leaves the lock;
-    the next ``nhstab tune`` takes it over after Optuna's grace period (30 s) instead of
-    waiting forever (it did, with a relative store path: the lock's symlink target was
-    relative and Optuna's staleness check could not stat it)."""
+    """SIGKILL while Optuna's lock on the journal is held (here: as the first operation is
+    appended) leaves the lock; the next ``nhstab tune`` takes it over after Optuna's grace
+    period (30 s) instead of waiting forever (it did, with a relative store path: the lock's
+    symlink target was relative and Optuna's staleness check could not stat it)."""
     preset = _preset(tmp_path, trials=2, batch=2)
     child = (
-        "import os, signal, sys\n"
+        "import builtins, os, signal, sys\n"
         "import optuna\n"
         "from runner import tune\n"
         "spec = tune.load_spec(sys.argv[1])\n"
-        "storage = tune._storage(spec, 'results')\n"
-        "os.fsync = lambda fd: os.kill(os.getpid(), signal.SIGKILL)\n"
+        "storage, _ = tune._storage(spec, 'results')\n"
+        "real = builtins.open\n"
+        "def append(path, mode='r', *a, **k):\n"
+        "    if str(path).endswith('journal.log') and os.path.islink(str(path) + '.lock'):\n"
+        "        os.kill(os.getpid(), signal.SIGKILL)\n"
+        "    return real(path, mode, *a, **k)\n"
+        "builtins.open = append\n"
         "optuna.create_study(study_name=spec.name, storage=storage)\n")
     (tmp_path / "results").mkdir()
     Store(tmp_path / "results")
