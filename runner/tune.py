@@ -491,14 +491,33 @@ def aggregate(values: Sequence[float], how: str) -> float:
 
 def evaluate(spec: TuneSpec, runs: pd.DataFrame) -> tuple[list[float], dict[str, float]]:
     """Objective values and constraint values (feasible <= 0) of one trial's run records."""
-    values = [aggregate(runs[o].astype(float), spec.aggregate) for o in spec.objectives]
+    return _evaluate(spec, _columns(spec, runs))
+
+
+#: the column of :func:`_columns` that says a run ended ``ok`` and settled
+_SETTLED_OK = "settled_ok"
+
+
+def _columns(spec: TuneSpec, runs: pd.DataFrame) -> dict[str, np.ndarray]:
+    """What :func:`evaluate` reads of run records, as arrays (built once per ask-batch, then
+    sliced per trial): each objective's and constraint's metric, and ``settled_ok``."""
+    names = dict.fromkeys([*spec.objectives,
+                           *(c.metric for c in spec.constraints if c.metric != "settled")])
+    cols = {m: np.asarray(runs[m], dtype=float) for m in names}
+    settled = pd.Series(runs["settled"], dtype=object).fillna(False).astype(bool).to_numpy()
+    cols[_SETTLED_OK] = (np.asarray(runs["status"], dtype=object) == "ok") & settled
+    return cols
+
+
+def _evaluate(spec: TuneSpec, cols: Mapping[str, np.ndarray]
+              ) -> tuple[list[float], dict[str, float]]:
+    values = [aggregate(cols[o], spec.aggregate) for o in spec.objectives]
     cons = {}
     for c in spec.constraints:
         if c.metric == "settled":
-            ok = (runs["status"] == "ok") & runs["settled"].fillna(False).astype(bool)
-            cons[c.key] = float((~ok).sum())  # the number of runs that did not settle
+            cons[c.key] = float((~cols[_SETTLED_OK]).sum())  # the runs that did not settle
             continue
-        v = aggregate(runs[c.metric].astype(float), spec.aggregate)
+        v = aggregate(cols[c.metric], spec.aggregate)
         if math.isnan(v):
             cons[c.key] = math.inf  # a failed run's metric: not known to hold
         else:
@@ -672,6 +691,19 @@ def _runs_of(store, ids: Sequence[str]) -> pd.DataFrame:
         "run_id")
 
 
+def _batch_records(store, out) -> pd.DataFrame:
+    """The records of an ask-batch's runs, one row per entry of ``out.run_ids``: the runs
+    this call wrote from its own records (no read of the store), the others (stored before,
+    run by another process, or not storable) from the store."""
+    mine = {r["run_id"]: r for r in out.records if out.ran.get(r["run_id"]) == r["status"]}
+    rest = [rid for rid in dict.fromkeys(out.run_ids) if rid not in mine]
+    frames = [_runs_of(store, rest)] if rest else []
+    if mine:
+        frames.append(pd.DataFrame.from_records(list(mine.values())).set_index("run_id"))
+    runs = frames[0] if len(frames) == 1 else pd.concat(frames)
+    return runs.reindex(out.run_ids)
+
+
 def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id: str,
                     all_ids: list[str], sync) -> dict:
     """Run one ask-batch's runs (one run_and_store call), tell Optuna, make the journal
@@ -696,15 +728,17 @@ def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id:
                             "held by another process are still not stored")
     sim_s = time.perf_counter() - t0
     all_ids += out.run_ids
-    runs = _runs_of(store, out.run_ids)
+    runs = _batch_records(store, out)
+    cols = _columns(spec, runs)
+    status = runs["status"].tolist()
     n_ic = len(bases)
     rows = []
     host, pid = hostname(), os.getpid()
     t_tell = time.perf_counter()
     for i, t in enumerate(trials):
-        ids = out.run_ids[i * n_ic:(i + 1) * n_ic]
-        recs = runs.loc[ids].reset_index()
-        values, cons = evaluate(spec, recs)
+        lo, hi = i * n_ic, (i + 1) * n_ic
+        ids = out.run_ids[lo:hi]
+        values, cons = _evaluate(spec, {k: v[lo:hi] for k, v in cols.items()})
         for key, v in cons.items():
             t.set_constraint(key, v)
         feasible = all(v <= 0 for v in cons.values())
@@ -716,7 +750,7 @@ def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id:
             state = "COMPLETE"
         for j, rid in enumerate(ids):
             row = {"study": spec.name, "trial": t.number, "ic": j, "run_id": rid,
-                   "state": state, "feasible": feasible, "status": recs["status"].iloc[j]}
+                   "state": state, "feasible": feasible, "status": status[lo + j]}
             row.update({f"value_{o}": v for o, v in zip(spec.objectives, values, strict=True)})
             row.update({p.column: t.params[p.key] for p in spec.params})
             row.update({f"constraint_{k}": v for k, v in cons.items()})

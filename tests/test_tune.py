@@ -238,6 +238,30 @@ def test_a_study_with_another_search_space_is_refused(quick_study):
     assert "Traceback" not in r.stderr
 
 
+def test_a_batch_is_evaluated_from_its_own_records_and_the_store_only_for_the_others(
+        tmp_path, monkeypatch):
+    from runner.execute import run_and_store
+
+    spec = tune.load_spec(str(_preset(tmp_path)), ["sim.horizon=2"])
+    bases = tune.compose_bases(spec)
+    exps = [tune.trial_experiments(bases, {"controller.k1": k})[0][0] for k in (1.0, 2.0, 3.0)]
+    store = Store(tmp_path / "results")
+    run_and_store(store, exps[:2])
+    asked = []
+    real = store.load_runs
+    monkeypatch.setattr(store, "load_runs", lambda **kw: (asked.append(kw["run_ids"]),
+                                                          real(**kw))[1])
+    out = run_and_store(store, exps[::-1] + exps[:1])  # one new run, two stored, one repeated
+    got = tune._batch_records(store, out)
+    assert asked == [[out.run_ids[1], out.run_ids[2]]]  # only the runs stored before
+    assert list(got.index) == out.run_ids
+    stored = real(run_ids=out.run_ids).set_index("run_id").loc[out.run_ids]
+    for col in ("status", "settled", "settling_s", "peak_v2", "k1"):
+        assert got[col].tolist() == stored[col].tolist(), col
+    values, cons = tune.evaluate(spec, stored.reset_index())
+    assert tune._evaluate(spec, tune._columns(spec, got)) == (values, cons)
+
+
 def test_identical_trials_are_one_run(tmp_path):
     preset = _preset(tmp_path, params={"controller.k1": "choice(1.0, 2.0)"}, trials=6,
                      batch=3, sampler="random")
