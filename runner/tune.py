@@ -551,9 +551,11 @@ def journal_backend(path: str | os.PathLike):
         def __init__(self, file_path: str) -> None:
             self.lock = JournalFileSymlinkLock(file_path)
             self.path = file_path
+            self.stats = JournalStats()
             super().__init__(file_path, lock_obj=self.lock)
 
         def append_logs(self, logs: list[dict[str, Any]]) -> None:
+            t0 = time.perf_counter()
             data = ("\n".join(json.dumps(log, separators=(",", ":")) for log in logs)
                     + "\n").encode("utf-8")
             self.lock.acquire()
@@ -562,28 +564,55 @@ def journal_backend(path: str | os.PathLike):
                     f.write(data)
             finally:
                 self.lock.release()
+            self.stats.writes += 1
+            self.stats.write_s += time.perf_counter() - t0
 
         def sync(self) -> None:
             """fsync the journal: every operation appended so far survives a crash."""
+            t0 = time.perf_counter()
             with open(self.path, "ab") as f:
                 os.fsync(f.fileno())
+            self.stats.syncs += 1
+            self.stats.sync_s += time.perf_counter() - t0
 
     return BatchSyncedJournal(str(path))
 
 
+@dataclass
+class JournalStats:
+    """What the journal cost this process: appended operations (each under the lock) and
+    fsyncs, with their seconds (the storage's share of Optuna's time, ``tune: time:``)."""
+
+    writes: int = 0
+    write_s: float = 0.0
+    syncs: int = 0
+    sync_s: float = 0.0
+
+
+class _Database:
+    """The journal's stand-in for a database storage (``tune.storage``), which commits each
+    operation itself: nothing to sync, nothing counted."""
+
+    stats = JournalStats()
+
+    def sync(self) -> None:
+        pass
+
+
 def _storage(spec: TuneSpec, store_root: str):
-    """The study's Optuna storage and a function that makes it durable (once per batch)."""
+    """The study's Optuna storage and its journal (:func:`journal_backend`; a stand-in with
+    the same ``sync`` and ``stats`` for a database)."""
     import optuna
 
     if spec.storage is not None:
-        return spec.storage, lambda: None  # a database commits each operation itself
+        return spec.storage, _Database()
     d = study_dir(store_root, spec.name).absolute()
     d.mkdir(parents=True, exist_ok=True)
     # an absolute path: Optuna's lock is a symlink to it, and it finds a killed holder's stale
     # lock (grace period 30 s) by stat()-ing through the link, which a relative target breaks
     # (the next process then waits forever)
     backend = journal_backend(d / "journal.log")
-    return optuna.storages.JournalStorage(backend), backend.sync
+    return optuna.storages.JournalStorage(backend), backend
 
 
 def _sampler(spec: TuneSpec):
@@ -598,12 +627,12 @@ def _sampler(spec: TuneSpec):
 
 
 def _open_study(spec: TuneSpec, store_root: str):
-    """The study (created, or loaded and checked against ``spec``) and its storage's sync
-    function (:func:`journal_backend`), called once the study's settings are written."""
+    """The study (created, or loaded and checked against ``spec``) and its journal
+    (:func:`_storage`), synced once the study's settings are written."""
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    storage, sync = _storage(spec, store_root)
+    storage, journal = _storage(spec, store_root)
     try:
         study = optuna.create_study(study_name=spec.name, storage=storage,
                                     sampler=_sampler(spec), load_if_exists=True,
@@ -620,8 +649,8 @@ def _open_study(spec: TuneSpec, store_root: str):
         raise TuneError(f"tune.study = {spec.name!r}: this study exists with another {diff} "
                         f"({old.get(diff)!r}, now {new[diff]!r}); name a new study with "
                         "tune.study=NAME")
-    sync()
-    return study, sync
+    journal.sync()
+    return study, journal
 
 
 #: seconds after which a running trial that never got its host and pid is taken as stale
@@ -707,62 +736,72 @@ def _batch_records(store, out) -> pd.DataFrame:
 def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id: str,
                     all_ids: list[str], sync) -> dict:
     """Run one ask-batch's runs (one run_and_store call), tell Optuna, make the journal
-    durable (``sync``: one fsync for the batch's operations), write the table."""
+    durable (``sync``: one fsync for the batch's operations), write the table. Returns the
+    batch's counts and seconds: ``seconds`` (runs: simulate + store), ``tell_s`` (Optuna's
+    constraints and tells, the sync), ``own_s`` (nhstab's: the trials' experiments, their
+    evaluation, the study table)."""
     from optuna.trial import TrialState
 
     from nhstab.store._fs import hostname
 
     from .execute import run_and_store
 
+    t_own = time.perf_counter()
     exps, metas = [], []
     for t in trials:
         e, m = trial_experiments(bases, t.params)
         exps += e
         metas += m
     t0 = time.perf_counter()
+    own_s = t0 - t_own
     out = run_and_store(store, exps, metas, sweep_id=sweep_id)
     if out.busy:
         missing, held = store.wait_for(out.busy, timeout=spec.wait_timeout)
         if missing:
             raise TuneError(f"tune.wait_timeout = {spec.wait_timeout:g}: {len(missing)} run(s) "
                             "held by another process are still not stored")
-    sim_s = time.perf_counter() - t0
+    t_own = time.perf_counter()
+    sim_s = t_own - t0
     all_ids += out.run_ids
     runs = _batch_records(store, out)
     cols = _columns(spec, runs)
     status = runs["status"].tolist()
     n_ic = len(bases)
-    rows = []
-    host, pid = hostname(), os.getpid()
+    evaluated = [_evaluate(spec, {k: v[i * n_ic:(i + 1) * n_ic] for k, v in cols.items()})
+                 for i in range(len(trials))]
     t_tell = time.perf_counter()
-    for i, t in enumerate(trials):
-        lo, hi = i * n_ic, (i + 1) * n_ic
-        ids = out.run_ids[lo:hi]
-        values, cons = _evaluate(spec, {k: v[lo:hi] for k, v in cols.items()})
+    own_s += t_tell - t_own
+    states = []
+    for t, (values, cons) in zip(trials, evaluated, strict=True):
         for key, v in cons.items():
             t.set_constraint(key, v)
-        feasible = all(v <= 0 for v in cons.values())
         if any(math.isnan(v) for v in values):
             study.tell(t, state=TrialState.FAIL)
-            state = "FAIL"
+            states.append("FAIL")
         else:
             study.tell(t, values)
-            state = "COMPLETE"
-        for j, rid in enumerate(ids):
+            states.append("COMPLETE")
+    sync()
+    t_own = time.perf_counter()
+    tell_s = t_own - t_tell
+    rows = []
+    host, pid = hostname(), os.getpid()
+    now = _dt.datetime.now(_dt.UTC)
+    for i, (t, (values, cons), state) in enumerate(zip(trials, evaluated, states, strict=True)):
+        feasible = all(v <= 0 for v in cons.values())
+        for j, rid in enumerate(out.run_ids[i * n_ic:(i + 1) * n_ic]):
             row = {"study": spec.name, "trial": t.number, "ic": j, "run_id": rid,
-                   "state": state, "feasible": feasible, "status": status[lo + j]}
+                   "state": state, "feasible": feasible, "status": status[i * n_ic + j]}
             row.update({f"value_{o}": v for o, v in zip(spec.objectives, values, strict=True)})
             row.update({p.column: t.params[p.key] for p in spec.params})
             row.update({f"constraint_{k}": v for k, v in cons.items()})
-            row.update({"sweep_id": sweep_id, "host": host, "pid": pid,
-                        "recorded_at": _dt.datetime.now(_dt.UTC)})
+            row.update({"sweep_id": sweep_id, "host": host, "pid": pid, "recorded_at": now})
             rows.append(row)
-    sync()
-    t_tell = time.perf_counter() - t_tell
     _write_table(store.root, spec.name, rows)
+    own_s += time.perf_counter() - t_own
     return {"trials": len(trials), "runs": len(exps), "distinct": len(set(out.run_ids)),
-            "ran": len(out.ran),
-            "stored": len(out.stored), "seconds": sim_s, "tell_s": t_tell}
+            "ran": len(out.ran), "stored": len(out.stored), "seconds": sim_s,
+            "tell_s": tell_s, "own_s": own_s}
 
 
 def _count(study) -> int:
@@ -819,7 +858,8 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
     bases = compose_bases(spec)
     check_space(spec, bases)
     store = Store(store_root)
-    study, sync = _open_study(spec, store_root)
+    study, journal = _open_study(spec, store_root)
+    sync = journal.sync
     sweep_id = f"tune-{spec.name}-{new_sweep_id()}"  # the planner's format, named
     dists = {p.key: p.distribution() for p in spec.params}
     ids: list[str] = []
@@ -867,6 +907,7 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
     manifest("finished")
     remove_leftovers(store, "nhstab")  # a killed process's unpublished segments (like a sweep)
     res["loop_s"] = time.perf_counter() - t_loop
+    res["journal"] = journal.stats
     res["seconds"] = time.perf_counter() - t0
     return res
 
@@ -1103,9 +1144,15 @@ def cmd_tune(args: argparse.Namespace) -> int:
     b = res["batches"]
     if b:
         n_t = sum(x["trials"] for x in b)
-        optuna_s = sum(x.get("ask_s", 0.0) + x["tell_s"] for x in b)
+        optuna_s = sum(x["ask_s"] + x["tell_s"] for x in b)
+        ask_s, tell_s = sum(x["ask_s"] for x in b), sum(x["tell_s"] for x in b)
+        js = res["journal"]
         print(f"tune: time: runs (simulate + store) {sum(x['seconds'] for x in b):.2f} s, "
-              f"Optuna ask + tell {optuna_s:.2f} s ({1000 * optuna_s / n_t:.1f} ms per trial), "
+              f"Optuna ask + tell {optuna_s:.2f} s ({1000 * optuna_s / n_t:.1f} ms per trial: "
+              f"ask {1000 * ask_s / n_t:.1f}, tell {1000 * tell_s / n_t:.1f}; the journal "
+              f"{1000 * (js.write_s + js.sync_s) / n_t:.1f} of it, {js.writes} writes and "
+              f"{js.syncs} fsyncs in {js.write_s + js.sync_s:.2f} s), nhstab's own "
+              f"{sum(x['own_s'] for x in b):.2f} s (experiments, evaluation, study table), "
               f"whole study loop {res['loop_s']:.2f} s for {n_t} trial(s)")
     print(f"tune: study {spec.name}: {len(study.trials)} trial(s) in the study, "
           f"{sum(b['runs'] for b in res['batches'])} run(s) this call "
