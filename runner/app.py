@@ -298,7 +298,7 @@ def _help() -> int:
     from hydra.core.global_hydra import GlobalHydra
     from hydra.core.object_type import ObjectType
 
-    from .schema import SCHEMA_OPTIONS
+    from .schema import SCHEMA_OPTIONS, TUNE_PRESETS
 
     lines = []
     with hydra_context():
@@ -314,7 +314,7 @@ def _help() -> int:
         for group in loader.list_groups(""):
             if group == "gains":
                 lines.append("  gains: picked from case and controller (gains/<case>_<law>.yaml)")
-            elif group != "hydra":
+            elif group not in ("hydra", TUNE_PRESETS):
                 lines.append(f"  {group}: {options(group)}")
         lines += [f"  {g} (with -m): {options(g)}" for g in ("hydra/sweeper", "hydra/launcher")]
     _say(_USAGE.format(groups="\n".join(lines)))

@@ -29,7 +29,6 @@ import math
 import os
 import platform
 import signal
-import socket
 import sys
 import time
 import traceback as _tb
@@ -41,7 +40,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 import nhstab
-from nhstab.store import FINAL_STATUSES, Store, run_id
+from nhstab.store import FINAL_STATUSES, Store, hostname, run_id
 
 from .experiment import Prepared, config_columns, normalize_experiment, prepare
 from .schema import ConfigError
@@ -184,7 +183,7 @@ def provenance() -> dict:
     return {
         "nhstab_version": nhstab.__version__, "source_hash": nhstab.source_hash(),
         "git_sha": sha, "git_dirty": dirty, "versions": _versions(),
-        "host": socket.gethostname(), "pid": os.getpid(),
+        "host": hostname(), "pid": os.getpid(),  # the store's name for it (NHSTAB_HOST)
     }
 
 

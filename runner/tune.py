@@ -157,7 +157,9 @@ class TuneSpec:
 
 
 def _presets_dir() -> Path:
-    return Path(__file__).resolve().parent / "conf" / "tune"
+    from .schema import TUNE_PRESETS
+
+    return Path(__file__).resolve().parent / "conf" / TUNE_PRESETS
 
 
 def preset_names() -> list[str]:
@@ -665,7 +667,7 @@ def _stale(study) -> list:
     (``$NHSTAB_HOST`` or the machine's name)."""
     from optuna.trial import TrialState
 
-    from nhstab.store._fs import hostname, pid_alive
+    from nhstab.store import hostname, pid_alive
 
     host = hostname()
     now = _dt.datetime.now()
@@ -696,7 +698,7 @@ def trial_table(store_root: str | os.PathLike, name: str) -> pd.DataFrame:
 
 
 def _write_table(store_root: str, name: str, rows: list[dict]) -> Path:
-    from nhstab.store._fs import hostname
+    from nhstab.store import hostname
 
     d = study_dir(store_root, name) / "trials"
     d.mkdir(parents=True, exist_ok=True)
@@ -742,7 +744,7 @@ def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id:
     evaluation, the study table)."""
     from optuna.trial import TrialState
 
-    from nhstab.store._fs import hostname
+    from nhstab.store import hostname
 
     from .execute import run_and_store
 
@@ -848,8 +850,7 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
     call), ``recovered`` (trials of a killed process evaluated again), ``batches`` (per batch:
     runs, distinct, ran, stored, seconds) and ``seconds``.
     """
-    from nhstab.store import Store
-    from nhstab.store._fs import hostname
+    from nhstab.store import Store, hostname
 
     from .execute import check_interrupt
     from .sweep import new_sweep_id, remove_leftovers
@@ -889,7 +890,7 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
             t_ask = time.perf_counter()
             for _ in range(k):
                 t = study.ask(dists)
-                t.set_user_attr("owner", f"{host}:{pid}")  # one journal write: each fsyncs
+                t.set_user_attr("owner", f"{host}:{pid}")  # one journal write (~0.2 ms, no fsync)
                 trials.append(t)
             t_ask = time.perf_counter() - t_ask
             info = _evaluate_batch(study, spec, store, bases, trials, sweep_id, ids, sync)

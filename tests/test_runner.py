@@ -235,7 +235,8 @@ def test_help_shows_user_groups_and_nhstab_options(capsys):
     shown = {line.split(":")[0].strip(): line.split(":", 1)[1] for line in out.splitlines()
              if line.startswith("  ") and ":" in line and not line.strip().startswith("-")
              and "nhstab-run" not in line}
-    groups = sorted(d.name for d in conf.iterdir() if d.is_dir() and d.name != "__pycache__")
+    groups = sorted(d.name for d in conf.iterdir() if d.is_dir() and d.name != "__pycache__"
+                    and d.name != "tune")  # nhstab tune's studies: not a group of a run
     assert sorted(g for g in shown if "/" not in g and not g.startswith("hydra")) == groups
     for g in groups:
         if g == "gains":

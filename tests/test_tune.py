@@ -120,6 +120,45 @@ def test_unknown_preset_names_the_presets(tmp_path, capsys):
     assert "'no_such'" in err and "asmc_fl_1_surface_fixed" in err
 
 
+def test_nhstab_run_help_does_not_offer_the_studies_as_a_group(capsys):
+    from runner.app import run_cli
+
+    assert run_cli(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert "  plant: " in out
+    assert "  tune:" not in out and "asmc_fl_1_surface_fixed" not in out
+
+
+def test_the_runner_uses_the_stores_public_host_helpers_only():
+    import re
+
+    import runner
+
+    root = Path(runner.__file__).resolve().parent.parent
+    private = re.compile(r"nhstab\.store\._|from \._fs|store import _fs")
+    for pkg in ("runner", "reports", "hydra_plugins"):
+        for path in (root / pkg).rglob("*.py"):
+            assert not private.search(path.read_text()), path
+    from nhstab.store import hostname, pid_alive
+
+    assert pid_alive(os.getpid()) and callable(hostname)
+
+
+def test_records_name_the_host_as_the_store_does(tmp_path, monkeypatch):
+    """docs/cluster.md: NHSTAB_HOST names the worker; the run records' ``host`` column says
+    the same name as its claims and the study table, not the machine's."""
+    from nhstab.store import HOST_ENV, hostname
+    from runner.execute import run_and_store
+
+    monkeypatch.setenv(HOST_ENV, "node-7-a")
+    assert hostname() == "node-7-a"
+    spec = tune.load_spec(str(_preset(tmp_path)), ["sim.horizon=1"])
+    exps, metas = tune.trial_experiments(tune.compose_bases(spec), {"controller.k1": 1.5})
+    store = Store(tmp_path / "results")
+    run_and_store(store, exps, metas)
+    assert store.load_runs()["host"].tolist() == ["node-7-a"]
+
+
 # --------------------------------------------------------------------------------------------
 # Aggregates and constraints
 # --------------------------------------------------------------------------------------------

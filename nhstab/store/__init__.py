@@ -6,8 +6,13 @@ Layout, formats and guarantees: docs/store.md. The public API::
     store = Store("results")
     store.write_segment(records, trajectories, sweep_id=...)
     store.load_runs("status = 'ok'"); store.load_trajectory(rid); store.query(sql)
+
+``hostname()`` is the name the store gives this process's host in claims, temporary names and
+records (``$NHSTAB_HOST`` if set, docs/cluster.md); ``pid_alive(pid)`` the test by which it
+judges a process of the same host name.
 """
 
+from ._fs import HOST_ENV, hostname, pid_alive
 from .claims import Claimed
 from .errors import QueryError, StoreFault, fault_message
 from .formats import to_csv, to_json, to_records
@@ -28,5 +33,5 @@ __all__ = [
     "StoreFault", "fault_message",
     "run_id", "experiment_hash", "canonical_json", "EXPERIMENT_KEYS",
     "STATUSES", "FINAL_STATUSES", "STORE_COLUMNS", "RESERVED_COLUMNS",
-    "to_json", "to_csv", "to_records",
+    "to_json", "to_csv", "to_records", "hostname", "pid_alive", "HOST_ENV",
 ]
