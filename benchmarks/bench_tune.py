@@ -79,10 +79,12 @@ def bench_optuna_floor(tmp: Path, trials: int, batch: int) -> dict:
     study = optuna.create_study(sampler=tune._sampler(spec))
     dists = {p.key: p.distribution() for p in spec.params}
     ask_s = tell_s = 0.0
+    per_batch = []  # ms per ask in each batch: the cost grows with the study
     for lo in range(0, len(told), batch):
         t0 = time.perf_counter()
         asked = [study.ask(dists) for _ in told[lo:lo + batch]]
         t1 = time.perf_counter()
+        per_batch.append(1000 * (t1 - t0) / len(asked))
         for t, ref in zip(asked, told[lo:lo + batch], strict=True):
             for key, value in ref.system_attrs.items():
                 if key.startswith("constraints:"):
@@ -96,7 +98,7 @@ def bench_optuna_floor(tmp: Path, trials: int, batch: int) -> dict:
     n = len(told)
     return {"trials": n, "ask_s": ask_s, "tell_s": tell_s,
             "ms_per_trial": 1000 * (ask_s + tell_s) / n, "ask_ms": 1000 * ask_s / n,
-            "tell_ms": 1000 * tell_s / n}
+            "tell_ms": 1000 * tell_s / n, "ask_ms_per_batch": per_batch}
 
 
 def bench_simulate(tmp: Path, batch: int) -> dict:
@@ -153,7 +155,8 @@ def main() -> None:
           f"{ref['calls']} calls: {ref['simulate_s']:.1f} s ({ref['per_run_ms']:.1f} ms per run)")
     print(f"Optuna alone (TPE, in-memory storage, the study's values): {floor['trials']} trials "
           f"{floor['ask_s'] + floor['tell_s']:.1f} s = {floor['ms_per_trial']:.1f} ms per trial "
-          f"(ask {floor['ask_ms']:.1f}, tell {floor['tell_ms']:.1f}) = "
+          f"(ask {floor['ask_ms']:.1f}: {floor['ask_ms_per_batch'][0]:.1f} in the first batch, "
+          f"{floor['ask_ms_per_batch'][-1]:.1f} in the last; tell {floor['tell_ms']:.1f}) = "
           f"{(floor['ask_s'] + floor['tell_s']) / ref['simulate_s']:.2f} x the simulation")
     print(f"ratio {ratio:.2f} (target <= 3)")
     if args.json:
