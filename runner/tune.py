@@ -157,7 +157,9 @@ class TuneSpec:
 
 
 def _presets_dir() -> Path:
-    return Path(__file__).resolve().parent / "conf" / "tune"
+    from .schema import TUNE_PRESETS
+
+    return Path(__file__).resolve().parent / "conf" / TUNE_PRESETS
 
 
 def preset_names() -> list[str]:
@@ -491,14 +493,33 @@ def aggregate(values: Sequence[float], how: str) -> float:
 
 def evaluate(spec: TuneSpec, runs: pd.DataFrame) -> tuple[list[float], dict[str, float]]:
     """Objective values and constraint values (feasible <= 0) of one trial's run records."""
-    values = [aggregate(runs[o].astype(float), spec.aggregate) for o in spec.objectives]
+    return _evaluate(spec, _columns(spec, runs))
+
+
+#: the column of :func:`_columns` that says a run ended ``ok`` and settled
+_SETTLED_OK = "settled_ok"
+
+
+def _columns(spec: TuneSpec, runs: pd.DataFrame) -> dict[str, np.ndarray]:
+    """What :func:`evaluate` reads of run records, as arrays (built once per ask-batch, then
+    sliced per trial): each objective's and constraint's metric, and ``settled_ok``."""
+    names = dict.fromkeys([*spec.objectives,
+                           *(c.metric for c in spec.constraints if c.metric != "settled")])
+    cols = {m: np.asarray(runs[m], dtype=float) for m in names}
+    settled = pd.Series(runs["settled"], dtype=object).fillna(False).astype(bool).to_numpy()
+    cols[_SETTLED_OK] = (np.asarray(runs["status"], dtype=object) == "ok") & settled
+    return cols
+
+
+def _evaluate(spec: TuneSpec, cols: Mapping[str, np.ndarray]
+              ) -> tuple[list[float], dict[str, float]]:
+    values = [aggregate(cols[o], spec.aggregate) for o in spec.objectives]
     cons = {}
     for c in spec.constraints:
         if c.metric == "settled":
-            ok = (runs["status"] == "ok") & runs["settled"].fillna(False).astype(bool)
-            cons[c.key] = float((~ok).sum())  # the number of runs that did not settle
+            cons[c.key] = float((~cols[_SETTLED_OK]).sum())  # the runs that did not settle
             continue
-        v = aggregate(runs[c.metric].astype(float), spec.aggregate)
+        v = aggregate(cols[c.metric], spec.aggregate)
         if math.isnan(v):
             cons[c.key] = math.inf  # a failed run's metric: not known to hold
         else:
@@ -514,18 +535,86 @@ def study_dir(store_root: str | os.PathLike, name: str) -> Path:
     return Path(store_root) / "tune" / name
 
 
+def journal_backend(path: str | os.PathLike):
+    """Optuna's journal file (``JournalFileBackend``, its ``JournalFileSymlinkLock``), each
+    operation appended under the lock exactly as Optuna writes it, but made durable with one
+    ``fsync`` per :meth:`sync` (nhstab calls it once per ask-batch) instead of one per
+    operation (about ten per trial: the trial, each parameter, attributes, the tell).
+
+    A killed process loses nothing (its writes are in the OS's page cache, and on NFS the
+    ``close`` before the lock's release sends them to the server, so other hosts see them);
+    only a machine crash can lose the operations since the last :meth:`sync`, which the next
+    ``nhstab tune`` treats like a killed batch (docs/tuning.md, "Where a study lives"). The
+    file stays Optuna's format: ``JournalFileBackend`` reads and shares it.
+    """
+    from optuna.storages.journal import JournalFileBackend, JournalFileSymlinkLock
+
+    class BatchSyncedJournal(JournalFileBackend):
+        def __init__(self, file_path: str) -> None:
+            self.lock = JournalFileSymlinkLock(file_path)
+            self.path = file_path
+            self.stats = JournalStats()
+            super().__init__(file_path, lock_obj=self.lock)
+
+        def append_logs(self, logs: list[dict[str, Any]]) -> None:
+            t0 = time.perf_counter()
+            data = ("\n".join(json.dumps(log, separators=(",", ":")) for log in logs)
+                    + "\n").encode("utf-8")
+            self.lock.acquire()
+            try:
+                with open(self.path, "ab") as f:
+                    f.write(data)
+            finally:
+                self.lock.release()
+            self.stats.writes += 1
+            self.stats.write_s += time.perf_counter() - t0
+
+        def sync(self) -> None:
+            """fsync the journal: every operation appended so far survives a crash."""
+            t0 = time.perf_counter()
+            with open(self.path, "ab") as f:
+                os.fsync(f.fileno())
+            self.stats.syncs += 1
+            self.stats.sync_s += time.perf_counter() - t0
+
+    return BatchSyncedJournal(str(path))
+
+
+@dataclass
+class JournalStats:
+    """What the journal cost this process: appended operations (each under the lock) and
+    fsyncs, with their seconds (the storage's share of Optuna's time, ``tune: time:``)."""
+
+    writes: int = 0
+    write_s: float = 0.0
+    syncs: int = 0
+    sync_s: float = 0.0
+
+
+class _Database:
+    """The journal's stand-in for a database storage (``tune.storage``), which commits each
+    operation itself: nothing to sync, nothing counted."""
+
+    stats = JournalStats()
+
+    def sync(self) -> None:
+        pass
+
+
 def _storage(spec: TuneSpec, store_root: str):
+    """The study's Optuna storage and its journal (:func:`journal_backend`; a stand-in with
+    the same ``sync`` and ``stats`` for a database)."""
     import optuna
 
     if spec.storage is not None:
-        return spec.storage
+        return spec.storage, _Database()
     d = study_dir(store_root, spec.name).absolute()
     d.mkdir(parents=True, exist_ok=True)
     # an absolute path: Optuna's lock is a symlink to it, and it finds a killed holder's stale
     # lock (grace period 30 s) by stat()-ing through the link, which a relative target breaks
     # (the next process then waits forever)
-    return optuna.storages.JournalStorage(
-        optuna.storages.journal.JournalFileBackend(str(d / "journal.log")))
+    backend = journal_backend(d / "journal.log")
+    return optuna.storages.JournalStorage(backend), backend
 
 
 def _sampler(spec: TuneSpec):
@@ -540,10 +629,12 @@ def _sampler(spec: TuneSpec):
 
 
 def _open_study(spec: TuneSpec, store_root: str):
+    """The study (created, or loaded and checked against ``spec``) and its journal
+    (:func:`_storage`), synced once the study's settings are written."""
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    storage = _storage(spec, store_root)
+    storage, journal = _storage(spec, store_root)
     try:
         study = optuna.create_study(study_name=spec.name, storage=storage,
                                     sampler=_sampler(spec), load_if_exists=True,
@@ -560,7 +651,8 @@ def _open_study(spec: TuneSpec, store_root: str):
         raise TuneError(f"tune.study = {spec.name!r}: this study exists with another {diff} "
                         f"({old.get(diff)!r}, now {new[diff]!r}); name a new study with "
                         "tune.study=NAME")
-    return study
+    journal.sync()
+    return study, journal
 
 
 #: seconds after which a running trial that never got its host and pid is taken as stale
@@ -575,7 +667,7 @@ def _stale(study) -> list:
     (``$NHSTAB_HOST`` or the machine's name)."""
     from optuna.trial import TrialState
 
-    from nhstab.store._fs import hostname, pid_alive
+    from nhstab.store import hostname, pid_alive
 
     host = hostname()
     now = _dt.datetime.now()
@@ -606,7 +698,7 @@ def trial_table(store_root: str | os.PathLike, name: str) -> pd.DataFrame:
 
 
 def _write_table(store_root: str, name: str, rows: list[dict]) -> Path:
-    from nhstab.store._fs import hostname
+    from nhstab.store import hostname
 
     d = study_dir(store_root, name) / "trials"
     d.mkdir(parents=True, exist_ok=True)
@@ -630,61 +722,88 @@ def _runs_of(store, ids: Sequence[str]) -> pd.DataFrame:
         "run_id")
 
 
+def _batch_records(store, out) -> pd.DataFrame:
+    """The records of an ask-batch's runs, one row per entry of ``out.run_ids``: the runs
+    this call wrote from its own records (no read of the store), the others (stored before,
+    run by another process, or not storable) from the store."""
+    mine = {r["run_id"]: r for r in out.records if out.ran.get(r["run_id"]) == r["status"]}
+    rest = [rid for rid in dict.fromkeys(out.run_ids) if rid not in mine]
+    frames = [_runs_of(store, rest)] if rest else []
+    if mine:
+        frames.append(pd.DataFrame.from_records(list(mine.values())).set_index("run_id"))
+    runs = frames[0] if len(frames) == 1 else pd.concat(frames)
+    return runs.reindex(out.run_ids)
+
+
 def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id: str,
-                    all_ids: list[str]) -> dict:
-    """Run one ask-batch's runs (one run_and_store call), tell Optuna, write the table."""
+                    all_ids: list[str], sync) -> dict:
+    """Run one ask-batch's runs (one run_and_store call), tell Optuna, make the journal
+    durable (``sync``: one fsync for the batch's operations), write the table. Returns the
+    batch's counts and seconds: ``seconds`` (runs: simulate + store), ``tell_s`` (Optuna's
+    constraints and tells, the sync), ``own_s`` (nhstab's: the trials' experiments, their
+    evaluation, the study table)."""
     from optuna.trial import TrialState
 
-    from nhstab.store._fs import hostname
+    from nhstab.store import hostname
 
     from .execute import run_and_store
 
+    t_own = time.perf_counter()
     exps, metas = [], []
     for t in trials:
         e, m = trial_experiments(bases, t.params)
         exps += e
         metas += m
     t0 = time.perf_counter()
+    own_s = t0 - t_own
     out = run_and_store(store, exps, metas, sweep_id=sweep_id)
     if out.busy:
         missing, held = store.wait_for(out.busy, timeout=spec.wait_timeout)
         if missing:
             raise TuneError(f"tune.wait_timeout = {spec.wait_timeout:g}: {len(missing)} run(s) "
                             "held by another process are still not stored")
-    sim_s = time.perf_counter() - t0
+    t_own = time.perf_counter()
+    sim_s = t_own - t0
     all_ids += out.run_ids
-    runs = _runs_of(store, out.run_ids)
+    runs = _batch_records(store, out)
+    cols = _columns(spec, runs)
+    status = runs["status"].tolist()
     n_ic = len(bases)
-    rows = []
-    host, pid = hostname(), os.getpid()
+    evaluated = [_evaluate(spec, {k: v[i * n_ic:(i + 1) * n_ic] for k, v in cols.items()})
+                 for i in range(len(trials))]
     t_tell = time.perf_counter()
-    for i, t in enumerate(trials):
-        ids = out.run_ids[i * n_ic:(i + 1) * n_ic]
-        recs = runs.loc[ids].reset_index()
-        values, cons = evaluate(spec, recs)
+    own_s += t_tell - t_own
+    states = []
+    for t, (values, cons) in zip(trials, evaluated, strict=True):
         for key, v in cons.items():
             t.set_constraint(key, v)
-        feasible = all(v <= 0 for v in cons.values())
         if any(math.isnan(v) for v in values):
             study.tell(t, state=TrialState.FAIL)
-            state = "FAIL"
+            states.append("FAIL")
         else:
             study.tell(t, values)
-            state = "COMPLETE"
-        for j, rid in enumerate(ids):
+            states.append("COMPLETE")
+    sync()
+    t_own = time.perf_counter()
+    tell_s = t_own - t_tell
+    rows = []
+    host, pid = hostname(), os.getpid()
+    now = _dt.datetime.now(_dt.UTC)
+    for i, (t, (values, cons), state) in enumerate(zip(trials, evaluated, states, strict=True)):
+        feasible = all(v <= 0 for v in cons.values())
+        for j, rid in enumerate(out.run_ids[i * n_ic:(i + 1) * n_ic]):
             row = {"study": spec.name, "trial": t.number, "ic": j, "run_id": rid,
-                   "state": state, "feasible": feasible, "status": recs["status"].iloc[j]}
+                   "state": state, "feasible": feasible, "status": status[i * n_ic + j]}
             row.update({f"value_{o}": v for o, v in zip(spec.objectives, values, strict=True)})
             row.update({p.column: t.params[p.key] for p in spec.params})
             row.update({f"constraint_{k}": v for k, v in cons.items()})
-            row.update({"sweep_id": sweep_id, "host": host, "pid": pid,
-                        "recorded_at": _dt.datetime.now(_dt.UTC)})
+            row.update({"sweep_id": sweep_id, "host": host, "pid": pid, "recorded_at": now})
             rows.append(row)
-    t_tell = time.perf_counter() - t_tell
     _write_table(store.root, spec.name, rows)
+    own_s += time.perf_counter() - t_own
     return {"trials": len(trials), "runs": len(exps), "distinct": len(set(out.run_ids)),
-            "ran": len(out.ran),
-            "stored": len(out.stored), "seconds": sim_s, "tell_s": t_tell}
+            "ran": len(out.ran), "stored": len(out.stored), "seconds": sim_s,
+            "tell_s": tell_s, "own_s": own_s}
 
 
 def _count(study) -> int:
@@ -731,8 +850,7 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
     call), ``recovered`` (trials of a killed process evaluated again), ``batches`` (per batch:
     runs, distinct, ran, stored, seconds) and ``seconds``.
     """
-    from nhstab.store import Store
-    from nhstab.store._fs import hostname
+    from nhstab.store import Store, hostname
 
     from .execute import check_interrupt
     from .sweep import new_sweep_id, remove_leftovers
@@ -741,7 +859,8 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
     bases = compose_bases(spec)
     check_space(spec, bases)
     store = Store(store_root)
-    study = _open_study(spec, store_root)
+    study, journal = _open_study(spec, store_root)
+    sync = journal.sync
     sweep_id = f"tune-{spec.name}-{new_sweep_id()}"  # the planner's format, named
     dists = {p.key: p.distribution() for p in spec.params}
     ids: list[str] = []
@@ -771,10 +890,10 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
             t_ask = time.perf_counter()
             for _ in range(k):
                 t = study.ask(dists)
-                t.set_user_attr("owner", f"{host}:{pid}")  # one journal write: each fsyncs
+                t.set_user_attr("owner", f"{host}:{pid}")  # one journal write (~0.2 ms, no fsync)
                 trials.append(t)
             t_ask = time.perf_counter() - t_ask
-            info = _evaluate_batch(study, spec, store, bases, trials, sweep_id, ids)
+            info = _evaluate_batch(study, spec, store, bases, trials, sweep_id, ids, sync)
             info["ask_s"] = t_ask
             batches.append(info)
             manifest("running")
@@ -783,11 +902,13 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
                      f"stored) in {info['seconds']:.1f} s; {_count(study)}/{spec.trials} "
                      f"trials; {_best_text(study, spec)}")
     finally:
+        sync()  # what was asked before an interrupt is durable too
         if ids:
             manifest("running")
     manifest("finished")
     remove_leftovers(store, "nhstab")  # a killed process's unpublished segments (like a sweep)
     res["loop_s"] = time.perf_counter() - t_loop
+    res["journal"] = journal.stats
     res["seconds"] = time.perf_counter() - t0
     return res
 
@@ -1024,9 +1145,15 @@ def cmd_tune(args: argparse.Namespace) -> int:
     b = res["batches"]
     if b:
         n_t = sum(x["trials"] for x in b)
-        optuna_s = sum(x.get("ask_s", 0.0) + x["tell_s"] for x in b)
+        optuna_s = sum(x["ask_s"] + x["tell_s"] for x in b)
+        ask_s, tell_s = sum(x["ask_s"] for x in b), sum(x["tell_s"] for x in b)
+        js = res["journal"]
         print(f"tune: time: runs (simulate + store) {sum(x['seconds'] for x in b):.2f} s, "
-              f"Optuna ask + tell {optuna_s:.2f} s ({1000 * optuna_s / n_t:.1f} ms per trial), "
+              f"Optuna ask + tell {optuna_s:.2f} s ({1000 * optuna_s / n_t:.1f} ms per trial: "
+              f"ask {1000 * ask_s / n_t:.1f}, tell {1000 * tell_s / n_t:.1f}; the journal "
+              f"{1000 * (js.write_s + js.sync_s) / n_t:.1f} of it, {js.writes} writes and "
+              f"{js.syncs} fsyncs in {js.write_s + js.sync_s:.2f} s), nhstab's own "
+              f"{sum(x['own_s'] for x in b):.2f} s (experiments, evaluation, study table), "
               f"whole study loop {res['loop_s']:.2f} s for {n_t} trial(s)")
     print(f"tune: study {spec.name}: {len(study.trials)} trial(s) in the study, "
           f"{sum(b['runs'] for b in res['batches'])} run(s) this call "

@@ -120,6 +120,45 @@ def test_unknown_preset_names_the_presets(tmp_path, capsys):
     assert "'no_such'" in err and "asmc_fl_1_surface_fixed" in err
 
 
+def test_nhstab_run_help_does_not_offer_the_studies_as_a_group(capsys):
+    from runner.app import run_cli
+
+    assert run_cli(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert "  plant: " in out
+    assert "  tune:" not in out and "asmc_fl_1_surface_fixed" not in out
+
+
+def test_the_runner_uses_the_stores_public_host_helpers_only():
+    import re
+
+    import runner
+
+    root = Path(runner.__file__).resolve().parent.parent
+    private = re.compile(r"nhstab\.store\._|from \._fs|store import _fs")
+    for pkg in ("runner", "reports", "hydra_plugins"):
+        for path in (root / pkg).rglob("*.py"):
+            assert not private.search(path.read_text()), path
+    from nhstab.store import hostname, pid_alive
+
+    assert pid_alive(os.getpid()) and callable(hostname)
+
+
+def test_records_name_the_host_as_the_store_does(tmp_path, monkeypatch):
+    """docs/cluster.md: NHSTAB_HOST names the worker; the run records' ``host`` column says
+    the same name as its claims and the study table, not the machine's."""
+    from nhstab.store import HOST_ENV, hostname
+    from runner.execute import run_and_store
+
+    monkeypatch.setenv(HOST_ENV, "node-7-a")
+    assert hostname() == "node-7-a"
+    spec = tune.load_spec(str(_preset(tmp_path)), ["sim.horizon=1"])
+    exps, metas = tune.trial_experiments(tune.compose_bases(spec), {"controller.k1": 1.5})
+    store = Store(tmp_path / "results")
+    run_and_store(store, exps, metas)
+    assert store.load_runs()["host"].tolist() == ["node-7-a"]
+
+
 # --------------------------------------------------------------------------------------------
 # Aggregates and constraints
 # --------------------------------------------------------------------------------------------
@@ -238,6 +277,30 @@ def test_a_study_with_another_search_space_is_refused(quick_study):
     assert "Traceback" not in r.stderr
 
 
+def test_a_batch_is_evaluated_from_its_own_records_and_the_store_only_for_the_others(
+        tmp_path, monkeypatch):
+    from runner.execute import run_and_store
+
+    spec = tune.load_spec(str(_preset(tmp_path)), ["sim.horizon=2"])
+    bases = tune.compose_bases(spec)
+    exps = [tune.trial_experiments(bases, {"controller.k1": k})[0][0] for k in (1.0, 2.0, 3.0)]
+    store = Store(tmp_path / "results")
+    run_and_store(store, exps[:2])
+    asked = []
+    real = store.load_runs
+    monkeypatch.setattr(store, "load_runs", lambda **kw: (asked.append(kw["run_ids"]),
+                                                          real(**kw))[1])
+    out = run_and_store(store, exps[::-1] + exps[:1])  # one new run, two stored, one repeated
+    got = tune._batch_records(store, out)
+    assert asked == [[out.run_ids[1], out.run_ids[2]]]  # only the runs stored before
+    assert list(got.index) == out.run_ids
+    stored = real(run_ids=out.run_ids).set_index("run_id").loc[out.run_ids]
+    for col in ("status", "settled", "settling_s", "peak_v2", "k1"):
+        assert got[col].tolist() == stored[col].tolist(), col
+    values, cons = tune.evaluate(spec, stored.reset_index())
+    assert tune._evaluate(spec, tune._columns(spec, got)) == (values, cons)
+
+
 def test_identical_trials_are_one_run(tmp_path):
     preset = _preset(tmp_path, params={"controller.k1": "choice(1.0, 2.0)"}, trials=6,
                      batch=3, sampler="random")
@@ -287,6 +350,30 @@ def test_the_same_seed_gives_the_same_trials(tmp_path):
     assert pa == pb
 
 
+def test_the_journal_is_fsynced_once_per_batch_and_stays_optunas_format(tmp_path,
+                                                                         monkeypatch):
+    real, calls = os.fsync, []
+    monkeypatch.setattr(os, "fsync", lambda fd: (calls.append(fd), real(fd))[1])
+    path = tmp_path / "journal.log"
+    backend = tune.journal_backend(path)
+    study = optuna.create_study(study_name="s", storage=optuna.storages.JournalStorage(backend))
+    x = {"x": optuna.distributions.FloatDistribution(0, 1)}
+    for _ in range(3):  # a batch: ~4 journal operations per trial, none fsynced alone
+        t = study.ask(x)
+        t.set_user_attr("a", 1)
+        study.tell(t, 0.5)
+    assert calls == []
+    backend.sync()
+    assert len(calls) == 1
+    # Optuna's own backend reads it, shares its lock and writes to it; ours reads that back
+    other = optuna.load_study(study_name="s", storage=optuna.storages.JournalStorage(
+        optuna.storages.journal.JournalFileBackend(str(path))))
+    assert [t.state.name for t in other.trials] == ["COMPLETE"] * 3
+    other.tell(other.ask(x), 0.1)
+    assert len(study.trials) == 4 and study.best_value == 0.1
+    assert not (tmp_path / "journal.log.lock").exists()
+
+
 # --------------------------------------------------------------------------------------------
 # Resuming
 # --------------------------------------------------------------------------------------------
@@ -295,7 +382,7 @@ def test_trials_of_a_killed_process_are_asked_again(tmp_path):
     spec = tune.load_spec(str(preset))
     (tmp_path / "results").mkdir()
     Store(tmp_path / "results")
-    study = tune._open_study(spec, str(tmp_path / "results"))
+    study, _ = tune._open_study(spec, str(tmp_path / "results"))
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
     t = study.ask({p.key: p.distribution() for p in spec.params})
@@ -363,18 +450,23 @@ def test_a_killed_study_resumes(tmp_path, sig):
 
 @pytest.mark.slow
 def test_a_journal_lock_left_by_a_killed_process_is_taken_over(tmp_path):
-    """SIGKILL while Optuna holds the journal's lock (here: inside its fsync) leaves the lock;
-    the next ``nhstab tune`` takes it over after Optuna's grace period (30 s) instead of
-    waiting forever (it did, with a relative store path: the lock's symlink target was
-    relative and Optuna's staleness check could not stat it)."""
+    """SIGKILL while Optuna's lock on the journal is held (here: as the first operation is
+    appended) leaves the lock; the next ``nhstab tune`` takes it over after Optuna's grace
+    period (30 s) instead of waiting forever (it did, with a relative store path: the lock's
+    symlink target was relative and Optuna's staleness check could not stat it)."""
     preset = _preset(tmp_path, trials=2, batch=2)
     child = (
-        "import os, signal, sys\n"
+        "import builtins, os, signal, sys\n"
         "import optuna\n"
         "from runner import tune\n"
         "spec = tune.load_spec(sys.argv[1])\n"
-        "storage = tune._storage(spec, 'results')\n"
-        "os.fsync = lambda fd: os.kill(os.getpid(), signal.SIGKILL)\n"
+        "storage, _ = tune._storage(spec, 'results')\n"
+        "real = builtins.open\n"
+        "def append(path, mode='r', *a, **k):\n"
+        "    if str(path).endswith('journal.log') and os.path.islink(str(path) + '.lock'):\n"
+        "        os.kill(os.getpid(), signal.SIGKILL)\n"
+        "    return real(path, mode, *a, **k)\n"
+        "builtins.open = append\n"
         "optuna.create_study(study_name=spec.name, storage=storage)\n")
     (tmp_path / "results").mkdir()
     Store(tmp_path / "results")
