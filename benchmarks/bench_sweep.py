@@ -26,6 +26,7 @@ Usage::
     python benchmarks/bench_sweep.py --runs 2000 --jobs 50 --json out.json
     git archive ebef11b | tar -x -C /tmp/base
     python benchmarks/bench_sweep.py --only targets12 --baseline /tmp/base --json t12.json
+    python benchmarks/bench_sweep.py --only compose60 --baseline /tmp/base   # composition only
 """
 
 from __future__ import annotations
@@ -130,23 +131,40 @@ for lo in range(0, n, 2000):
 print(json.dumps({"simulate_s": time.perf_counter() - t0}))
 """
 
-#: a per-job sweep run in process with every Hydra composition timed
+#: a per-job sweep run in process with every Hydra composition timed, and (where the code has
+#: runner.sweep.JobConfigs) the making of each job's config from a composed one: the copy and
+#: the value overrides, its own compositions counted as compositions
 _COMPOSE_COUNT = """
 import json, sys, time
 from hydra._internal.config_loader_impl import ConfigLoaderImpl
-real, spent = ConfigLoaderImpl.load_configuration, []
+real, spent, derived, inside = ConfigLoaderImpl.load_configuration, [], [], [0.0]
 def timed(self, *a, **k):
     t0 = time.perf_counter()
     try:
         return real(self, *a, **k)
     finally:
         spent.append(time.perf_counter() - t0)
+        inside[0] += spent[-1]
 ConfigLoaderImpl.load_configuration = timed
+try:
+    from runner.sweep import JobConfigs
+except ImportError:  # the code before JobConfigs: Hydra's launcher composes every job
+    JobConfigs = None
+if JobConfigs is not None:
+    real_call = JobConfigs.__call__
+    def timed_call(self, overrides):
+        inside[0], t0 = 0.0, time.perf_counter()
+        try:
+            return real_call(self, overrides)
+        finally:
+            derived.append(time.perf_counter() - t0 - inside[0])
+    JobConfigs.__call__ = timed_call
 from runner.app import run_cli
 t0 = time.perf_counter()
 code = run_cli(sys.argv[2:])
 print(json.dumps({"code": code, "wall_s": time.perf_counter() - t0, "jobs": int(sys.argv[1]),
-                  "compositions": len(spent), "compose_s": sum(spent)}))
+                  "compositions": len(spent), "compose_s": sum(spent),
+                  "derived": len(derived), "derive_s": sum(derived)}))
 """
 
 
@@ -221,13 +239,7 @@ def bench_targets12(n: int, tmp: Path, baseline: Path | None, repeat: int) -> di
                 rows = [(_run(bare, tmp)["wall_s"], _run(q, tmp)["wall_s"])
                         for _ in range(repeat)]
                 out["query"] = {"bare_s": [r[0] for r in rows], "query_s": [r[1] for r in rows]}
-    # composition in a 60-job per-job sweep
-    for code in codes:
-        root = tmp / f"c60-{_label(code)}"
-        r = _run([sys.executable, "-c", _COMPOSE_COUNT, "60", "-m", "case=bs_ppr_1",
-                  "controller.k1=range(1,61)", "sim.horizon=0.1", f"store.root={root}",
-                  f"hydra.sweep.dir={root}-m"], tmp, code)
-        out[f"compose60_{_label(code)}"] = json.loads(r["last"])
+    bench_compose60(tmp, codes, out)
     # a warm nhstab reproduce (everything stored), current and reference alternating
     for code in codes:
         cmd = [sys.executable, "-c", "from runner.cli import main; main()", "reproduce",
@@ -236,6 +248,18 @@ def bench_targets12(n: int, tmp: Path, baseline: Path | None, repeat: int) -> di
         _run(cmd, tmp, code, ok=(0, 1))  # fills the store
         out[f"reproduce_{_label(code)}_s"] = [_run(cmd, tmp, code, ok=(0, 1))["wall_s"]
                                               for _ in range(2)]
+    return out
+
+
+def bench_compose60(tmp: Path, codes: list, out: dict) -> dict:
+    """The compositions (and job configs made from them) of a 60-job per-job sweep with the
+    basic launcher, in process, for each code (current first, then the reference)."""
+    for code in codes:
+        root = tmp / f"c60-{_label(code)}"
+        r = _run([sys.executable, "-c", _COMPOSE_COUNT, "60", "-m", "case=bs_ppr_1",
+                  "controller.k1=range(1,61)", "sim.horizon=0.1", f"store.root={root}",
+                  f"hydra.sweep.dir={root}-m"], tmp, code)
+        out[f"compose60_{_label(code)}"] = json.loads(r["last"])
     return out
 
 
@@ -256,6 +280,8 @@ def _print12(r: dict) -> None:
         print(f"nhstab query over {r['runs']} runs: median {q:.2f} s vs bare import {b:.2f} s: "
               f"{q / b:.2f}x")
     for tag in ("traj", "metrics"):
+        if f"simulate_{tag}_s" not in r:
+            continue
         sim = r[f"simulate_{tag}_s"]
         for code in ("current", "reference"):
             c = r.get(f"cli_{tag}_{code}")
@@ -268,9 +294,11 @@ def _print12(r: dict) -> None:
     for code in ("current", "reference"):
         c = r.get(f"compose60_{code}")
         if c:
-            print(f"60-job per-job sweep ({code}): {c['compositions']} compositions, "
-                  f"{c['compose_s']:.1f} s in all = {c['compose_s'] / c['jobs'] * 1e3:.0f} ms "
-                  f"per job; wall {c['wall_s']:.1f} s")
+            per_job = (c["compose_s"] + c.get("derive_s", 0.0)) / c["jobs"]
+            print(f"60-job per-job sweep ({code}): {c['compositions']} compositions "
+                  f"{c['compose_s']:.2f} s, {c.get('derived', 0)} job configs from copies "
+                  f"{c.get('derive_s', 0.0):.2f} s: {per_job * 1e3:.0f} ms per job; wall "
+                  f"{c['wall_s']:.1f} s")
     for code in ("current", "reference"):
         w = r.get(f"reproduce_{code}_s")
         if w:
@@ -282,7 +310,8 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=10000)
     ap.add_argument("--jobs", type=int, default=200)
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--only", choices=("cli10k", "per_job", "single", "targets12"),
+    ap.add_argument("--only", choices=("cli10k", "per_job", "single", "targets12",
+                                       "compose60"),
                     action="append")
     ap.add_argument("--baseline", type=Path, metavar="DIR",
                     help="targets12: a checkout of the reference code (git archive REF | tar -x"
@@ -321,6 +350,11 @@ def main() -> None:
         if "targets12" in todo:
             r = results["targets12"] = bench_targets12(args.runs, tmp, args.baseline,
                                                        args.repeat)
+            _print12(r)
+        if "compose60" in todo:  # issue 12's composition target alone, beside the reference
+            r = results["compose60"] = bench_compose60(
+                tmp, [None] + ([args.baseline] if args.baseline else []),
+                _Noted(baseline=str(args.baseline) if args.baseline else None))
             _print12(r)
     results["loadavg_after"] = os.getloadavg()
     if args.json:

@@ -14,6 +14,12 @@ Hydra 1.3 has no public API for these:
   unquoted), ``Override._convert_value``, which the basic sweeper's expansion applies too.
 * :data:`LAUNCHER_LOGGERS`: the loggers of Hydra's launchers (their per-job "#N : overrides"
   lines, shown only at DEBUG by ``runner.app.ConsoleHandler``).
+* :func:`apply_value_overrides`, :func:`overrides_dirname`: the two steps of Hydra's
+  composition that follow the defaults list (``ConfigLoaderImpl._apply_overrides_to_config``,
+  ``get_overrides_dirname``), so that a job's value overrides can be applied to a copy of a
+  config composed once (:class:`runner.sweep.JobConfigs`).
+* :func:`launch_local`: Hydra's basic launcher (``BasicLauncher.launch``) with each job's
+  config taken from a function instead of a fresh composition.
 """
 
 from __future__ import annotations
@@ -22,7 +28,8 @@ import os
 from collections.abc import Callable, Sequence
 from typing import Any
 
-__all__ = ["TESTED", "args_parser", "run_once", "convert_value", "LAUNCHER_LOGGERS"]
+__all__ = ["TESTED", "args_parser", "run_once", "convert_value", "LAUNCHER_LOGGERS",
+           "apply_value_overrides", "overrides_dirname", "is_basic_launcher", "launch_local"]
 
 #: the Hydra releases this module was reviewed against (first, last): pyproject.toml's range
 TESTED = ((1, 3, 2), (1, 3, 8))
@@ -76,3 +83,61 @@ def run_once(task: Callable, config_name: str, overrides: Sequence[str],
         return ret.return_value  # re-raises what the task raised
     finally:
         GlobalHydra.instance().clear()
+
+
+def apply_value_overrides(cfg, overrides: Sequence) -> None:
+    """Apply parsed value overrides (``key=v``, ``+key=v``, ``++key=v``, ``~key``) to a
+    composed config in place, with Hydra's own rules and messages: the step of
+    ``ConfigLoaderImpl._load_configuration_impl`` after the defaults list is composed."""
+    from hydra._internal.config_loader_impl import ConfigLoaderImpl
+
+    ConfigLoaderImpl._apply_overrides_to_config(list(overrides), cfg)
+
+
+def overrides_dirname(overrides: Sequence, cfg) -> str:
+    """``hydra.job.override_dirname`` of the parsed (non-``hydra``) overrides, as Hydra's
+    composition computes it from ``hydra.job.config.override_dirname``."""
+    from hydra._internal.config_loader_impl import get_overrides_dirname
+
+    conf = cfg.hydra.job.config.override_dirname
+    return get_overrides_dirname(overrides=list(overrides), kv_sep=conf.kv_sep,
+                                 item_sep=conf.item_sep, exclude_keys=conf.exclude_keys)
+
+
+def is_basic_launcher(launcher) -> bool:
+    """Whether ``launcher`` is Hydra's local, in-process basic launcher (exactly that class:
+    another launcher, even a subclass, may compose its jobs elsewhere)."""
+    from hydra._internal.core_plugins.basic_launcher import BasicLauncher
+
+    return type(launcher) is BasicLauncher
+
+
+def launch_local(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: int,
+                 job_config: Callable[[list[str]], Any]) -> list:
+    """``BasicLauncher.launch`` of Hydra 1.3 (logging, sweep directory, job id and number,
+    ``run_job`` with the sweep's output directories), each job's config being
+    ``job_config(overrides)`` instead of ``config_loader.load_sweep_config``."""
+    import logging
+    from pathlib import Path
+
+    from hydra.core.utils import configure_log, filter_overrides, run_job, setup_globals
+    from omegaconf import open_dict
+
+    log = logging.getLogger(LAUNCHER_LOGGERS[0])  # the basic launcher's own logger
+    setup_globals()
+    config = launcher.config
+    configure_log(config.hydra.hydra_logging, config.hydra.verbose)
+    Path(str(config.hydra.sweep.dir)).mkdir(parents=True, exist_ok=True)
+    log.info(f"Launching {len(job_overrides)} jobs locally")
+    runs = []
+    for idx, overrides in enumerate(job_overrides, start=initial_job_idx):
+        log.info(f"\t#{idx} : {' '.join(filter_overrides(overrides))}")
+        sweep_config = job_config(list(overrides))
+        with open_dict(sweep_config):
+            sweep_config.hydra.job.id = idx
+            sweep_config.hydra.job.num = idx
+        runs.append(run_job(hydra_context=launcher.hydra_context,
+                            task_function=launcher.task_function, config=sweep_config,
+                            job_dir_key="hydra.sweep.dir", job_subdir_key="hydra.sweep.subdir"))
+        configure_log(config.hydra.hydra_logging, config.hydra.verbose)
+    return runs

@@ -10,8 +10,11 @@ Expansion (:class:`Expander`) uses Hydra's own override parser, so the sweep syn
 order of jobs are the basic sweeper's; it composes each distinct combination of config-group
 choices (and the sweep's single-valued overrides) once and applies the swept scalar values to
 plain copies of it, checking every distinct value once on the composed, typed config. A job is
-therefore not composed here at all: on the per-job path the launcher composes it (once), on
-the batched path nobody does.
+therefore not composed here at all: on the batched path nobody does; on the per-job path with
+Hydra's local basic launcher :class:`JobConfigs` gives each job the config Hydra's launcher
+would compose, composing once per distinct combination of config-group choices and applying
+the job's value overrides to a copy; other launchers (joblib, submitit, ray) compose each job
+in their workers, as Hydra does.
 """
 
 from __future__ import annotations
@@ -35,12 +38,12 @@ from omegaconf import DictConfig, OmegaConf
 
 from nhstab.store import FINAL_STATUSES, STATUSES, Store
 
-from ._hydra import convert_value
+from ._hydra import apply_value_overrides, convert_value, overrides_dirname
 from .compose import experiment_from_container
 from .experiment import experiment_id
 from .schema import ConfigError, open_store
 
-__all__ = ["new_sweep_id", "Expander", "Job", "Plan", "plan_sweep",
+__all__ = ["new_sweep_id", "Expander", "JobConfigs", "Job", "Plan", "plan_sweep",
            "sweep_summary", "wait_for_busy", "finish_sweep", "remove_leftovers", "SUMMARY_KEYS"]
 
 #: the counts of a sweep's summary: every record status, then the runs it did not run itself
@@ -247,6 +250,74 @@ class Expander:
                 _plain(first), OmegaConf.to_container(first.hydra.runtime.choices), [])
             jobs = [Job(exp, meta, [])]
         return jobs, first
+
+
+class JobConfigs:
+    """Each job's config exactly as Hydra's basic launcher composes it
+    (``config_loader.load_sweep_config(master, overrides)``), composing once per distinct
+    combination of composition overrides.
+
+    Hydra composes a job in two steps: the defaults list, which only config-group overrides
+    (``group=option``, ``+group=option``, ``~group``) and ``hydra.*`` overrides change, then the
+    value overrides applied in order to the struct config (``ConfigLoaderImpl``). So the first
+    step is done once per distinct tuple of composition overrides and the second on a copy for
+    each job (:func:`runner._hydra.apply_value_overrides`, Hydra's own function), and the
+    ``hydra`` fields that depend on every override (``overrides.task``,
+    ``job.override_dirname``) are set as Hydra sets them. Interpolations stay unresolved in
+    the copy and resolve against the job's values, as in Hydra's config. A value override that
+    the copy refuses is composed again by Hydra itself, which then says what is wrong (or, for
+    a key that only Hydra's search path knows to be a group, composes it right).
+
+    Parameters
+    ----------
+    loader
+        The Hydra context's config loader.
+    master
+        The sweep's primary config (the sweeper's and launcher's ``config``).
+    """
+
+    def __init__(self, loader, master: DictConfig):
+        self.loader, self.master = loader, master
+        self.parser = OverridesParser.create(config_loader=loader)
+        self.groups = _groups(loader)
+        self.bases: dict[tuple[str, ...], DictConfig] = {}
+        self._parsed: dict[str, Override] = {}
+
+    def _is_value(self, ov: Override) -> bool:
+        """Whether Hydra applies ``ov`` after the defaults list (its ``Overrides`` split)."""
+        if ov.is_hydra_override() or ov.package is not None:
+            return False
+        return isinstance(ov.value(), dict) or ov.key_or_group not in self.groups
+
+    def _parse(self, overrides: Sequence[str]) -> list[Override]:
+        new = [o for o in dict.fromkeys(overrides) if o not in self._parsed]
+        if new:
+            self._parsed.update(zip(new, self.parser.parse_overrides(new), strict=True))
+        return [self._parsed[o] for o in overrides]
+
+    def __call__(self, overrides: Sequence[str]) -> DictConfig:
+        parsed = self._parse(overrides)
+        values = [o for o in parsed if self._is_value(o)]
+        key = tuple(o.input_line for o in parsed if not self._is_value(o))
+        base = self.bases.get(key)
+        if base is None:
+            base = self.bases[key] = self.loader.load_sweep_config(self.master, list(key))
+        if not values:
+            return copy.deepcopy(base)
+        from omegaconf import open_dict
+        from omegaconf.errors import OmegaConfBaseException
+
+        cfg = copy.deepcopy(base)
+        try:
+            apply_value_overrides(cfg, values)
+        except (HydraException, OmegaConfBaseException):
+            return self.loader.load_sweep_config(self.master, list(overrides))
+        task = [o for o in parsed if not o.is_hydra_override()]
+        with open_dict(cfg.hydra):
+            cfg.hydra.overrides.task = [o.input_line for o in task]
+            cfg.hydra.job.override_dirname = overrides_dirname(task, cfg)
+        OmegaConf.copy_cache(from_config=self.master, to_config=cfg)
+        return cfg
 
 
 # --------------------------------------------------------------------------------------------

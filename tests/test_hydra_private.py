@@ -68,3 +68,29 @@ def test_quoted_values_are_unquoted_and_logger_names_are_hydras():
     (ov,) = OverridesParser.create().parse_overrides(["a='x,y',3"])
     assert [_hydra.convert_value(v) for v in ov.sweep_iterator()] == ["x,y", 3]
     importlib.import_module(_hydra.LAUNCHER_LOGGERS[0])  # the basic launcher's module
+
+
+def test_launch_local_mirrors_the_basic_launcher_and_its_composition_steps():
+    """launch_local is BasicLauncher.launch with the job's config from JobConfigs, which
+    applies value overrides with Hydra's own step of the composition: both are checked
+    against the installed Hydra's source and signatures."""
+    from hydra._internal.config_loader_impl import ConfigLoaderImpl, get_overrides_dirname
+    from hydra._internal.core_plugins.basic_launcher import BasicLauncher
+
+    src = inspect.getsource(BasicLauncher.launch)
+    for step in ("setup_globals()", "configure_log(self.config.hydra.hydra_logging",
+                 "load_sweep_config(", "sweep_config.hydra.job.id = idx",
+                 "sweep_config.hydra.job.num = idx", 'job_dir_key="hydra.sweep.dir"',
+                 'job_subdir_key="hydra.sweep.subdir"', 'log.info(f"\\t#{idx} : {lst}")'):
+        assert step in src, f"BasicLauncher.launch no longer does {step}"
+    impl = inspect.getsource(ConfigLoaderImpl._load_configuration_impl)
+    for step in ("_apply_overrides_to_config(config_overrides, cfg)",
+                 "cfg.hydra.overrides.task.append(override.input_line)",
+                 "cfg.hydra.job.override_dirname = get_overrides_dirname("):
+        assert step in impl, f"Hydra's composition no longer does {step}"
+    assert list(inspect.signature(ConfigLoaderImpl._apply_overrides_to_config).parameters) \
+        == ["overrides", "cfg"]
+    assert list(inspect.signature(get_overrides_dirname).parameters) == [
+        "overrides", "exclude_keys", "item_sep", "kv_sep"]
+    assert _hydra.is_basic_launcher(BasicLauncher())
+    assert not _hydra.is_basic_launcher(type("Sub", (BasicLauncher,), {})())

@@ -95,9 +95,132 @@ def test_a_per_job_sweep_composes_each_job_once(tmp_path, monkeypatch, capsys):
              f"store.root={tmp_path / 'res'}", f"hydra.sweep.dir={tmp_path / 'm'}"]
     assert run_cli(sweep) == 0
     assert "6 ok, 0 diverged" in capsys.readouterr().out
-    # 6 jobs; besides them: the first job and one composition while planning, and Hydra's own
-    # two of the primary config (its run mode, the sweep's config)
-    assert len(calls) <= 6 + 4, calls
+    # the first job and one composition while planning, Hydra's own two of the primary config
+    # (its run mode, the sweep's config), and one for the 6 jobs, which share their config
+    # groups (runner.sweep.JobConfigs applies each job's k1 to a copy)
+    assert len(calls) == 4 + 1, calls
     calls.clear()  # Hydra's basic sweeper composes each job once more, to validate it
     assert run_cli([*sweep, "hydra/sweeper=basic", "store.rerun=true"]) == 0
     assert len(calls) >= 2 * 6 + 2, calls
+
+
+#: a sweep mixing config-group and value overrides, an interpolation of a swept key, a
+#: ``+key=`` and a ``++key=`` (what JobConfigs must compose exactly as Hydra does)
+MIXED = [["case=bs_ppr_1", "fidelity=thesis", "sim.horizon=0.05"],
+         ["case=bs_ppr_1", "fidelity=chained", "sim.horizon=0.05"],
+         ["case=bs_ppr_2", "fidelity=thesis", "sim.horizon=0.1"],
+         ["case=bs_ppr_1", "fidelity=thesis", "sim.horizon=0.1"]]
+EXTRA = ["+note=h${sim.horizon}", "case.claimed_settling_s=${sim.horizon}",
+         "++sim.noise_seed=3"]
+
+
+def _loader_and_master(overrides):
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.types import RunMode
+
+    from runner.compose import hydra_context
+
+    ctx = hydra_context()
+    ctx.__enter__()
+    loader = GlobalHydra.instance().config_loader()
+    master = loader.load_configuration("config", overrides, run_mode=RunMode.MULTIRUN)
+    return ctx, loader, master
+
+
+def test_job_configs_equal_hydras_composition_of_each_job():
+    """runner.sweep.JobConfigs composes once per group combination and applies the values to
+    a copy; every job's config (hydra node included) equals Hydra's own composition of it."""
+    from omegaconf import OmegaConf
+
+    from runner.sweep import JobConfigs
+
+    ctx, loader, master = _loader_and_master(["hydra.sweep.dir=/tmp/x"])
+    try:
+        configs = JobConfigs(loader, master)
+        for job in MIXED:
+            ours = configs([*job, *EXTRA])
+            hydras = loader.load_sweep_config(master, [*job, *EXTRA])
+            assert OmegaConf.to_container(ours) == OmegaConf.to_container(hydras), job
+            def task(cfg):
+                return OmegaConf.to_container(
+                    OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"]), resolve=True)
+
+            assert task(ours) == task(hydras), job
+            assert ours.note == f"h{job[2].split('=')[1]}"
+            assert ours.hydra.job.override_dirname == hydras.hydra.job.override_dirname
+        assert len(configs.bases) == 3  # one composition per distinct (case, fidelity)
+    finally:
+        ctx.__exit__(None, None, None)
+
+
+@pytest.mark.parametrize("bad", ["sim.horizon=soon", "sim.nokey=1", "+sim.horizon=1",
+                                 "~sim.nokey"])
+def test_job_configs_refuse_what_hydra_refuses_with_its_message(bad):
+    from runner.compose import COMPOSE_ERRORS, describe_error
+    from runner.sweep import JobConfigs
+
+    ctx, loader, master = _loader_and_master([])
+    try:
+        configs = JobConfigs(loader, master)
+        configs(["case=bs_ppr_1", "sim.horizon=0.1"])  # the base is composed and cached
+        with pytest.raises(COMPOSE_ERRORS) as ours:
+            configs(["case=bs_ppr_1", bad])
+        with pytest.raises(COMPOSE_ERRORS) as hydras:
+            loader.load_sweep_config(master, ["case=bs_ppr_1", bad])
+        assert describe_error(ours.value) == describe_error(hydras.value)
+        assert bad.lstrip("+~").split("=")[0] in describe_error(ours.value)
+    finally:
+        ctx.__exit__(None, None, None)
+
+
+def test_a_basic_launcher_sweep_writes_what_hydras_launcher_writes(tmp_path, monkeypatch):
+    """The per_job sweeper with Hydra's basic launcher composes once per group combination;
+    the job configs, the .hydra/ files, the output directories and the HydraConfig the task
+    reads equal those of Hydra's own launcher (forced here by is_basic_launcher -> False)."""
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf
+
+    import runner.app as app
+    from runner import _hydra
+
+    seen: dict[str, list] = {}
+    real_run_job = app.run_job
+
+    from hydra._internal.config_loader_impl import ConfigLoaderImpl
+
+    composed: dict[str, int] = {}
+    real_sweep_config = ConfigLoaderImpl.load_sweep_config
+
+    def counted(self, master, overrides):
+        composed[tag] = composed.get(tag, 0) + 1
+        return real_sweep_config(self, master, overrides)
+
+    monkeypatch.setattr(ConfigLoaderImpl, "load_sweep_config", counted)
+
+    def recording(cfg):
+        hc = HydraConfig.get()
+        seen[tag].append((OmegaConf.to_container(cfg, resolve=True), hc.job.num, hc.job.id,
+                          hc.job.override_dirname, hc.mode.name, hc.runtime.output_dir,
+                          list(hc.overrides.task), dict(hc.runtime.choices)))
+        return real_run_job(cfg)
+
+    monkeypatch.setattr(app, "run_job", recording)
+    args = ["-m", "case=bs_ppr_1,bs_ppr_2", "fidelity=thesis,chained", "sim.horizon=0.05,0.1",
+            *EXTRA, f"store.root={tmp_path / 'res'}", "store.rerun=true", "sweep.id=s-fixed",
+            "hydra.sweep.subdir=${hydra.job.num}_${hydra.job.override_dirname}"]
+    for tag, local in (("ours", True), ("hydras", False)):
+        seen[tag] = []
+        if not local:
+            monkeypatch.setattr(_hydra, "is_basic_launcher", lambda launcher: False)
+        assert run_cli([*args, f"hydra.sweep.dir={tmp_path / tag}"]) == 0
+    assert len(seen["ours"]) == 8 and composed == {"ours": 4, "hydras": 8}
+
+    def files(tag):
+        root = tmp_path / tag
+        return {str(p.relative_to(root)): p.read_text().replace(str(root), "SWEEP")
+                for p in sorted(root.rglob("*")) if p.is_file() and p.suffix != ".log"}
+
+    assert files("ours") == files("hydras")
+    assert [s[:5] + s[6:] for s in seen["ours"]] == [s[:5] + s[6:] for s in seen["hydras"]]
+    assert [s[5].replace(str(tmp_path / "ours"), "") for s in seen["ours"]] == \
+        [s[5].replace(str(tmp_path / "hydras"), "") for s in seen["hydras"]]

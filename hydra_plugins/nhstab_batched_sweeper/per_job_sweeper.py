@@ -5,8 +5,12 @@ a bad job before the launcher starts) and once in the launcher. ``nhstab-run -m`
 validated every job when it planned the sweep (:mod:`runner.sweep`: each distinct config-group
 combination composed, every distinct swept value checked on the typed config, every run id
 computed), so this sweeper only expands the overrides with the same planner — the basic
-sweeper's syntax and job order — and hands them to the configured launcher (basic, joblib,
-submitit, ray), which composes each job once.
+sweeper's syntax and job order — and hands them to the configured launcher (joblib,
+submitit, ray), which composes each job once in its workers. With Hydra's local basic launcher
+it launches the jobs itself, exactly as that launcher does, but with each job's config from
+:class:`runner.sweep.JobConfigs`: one composition per distinct combination of config-group
+choices, the job's value overrides applied to a copy (what Hydra's launcher produces, without
+~90 ms of composing per job).
 """
 
 from dataclasses import dataclass
@@ -56,7 +60,8 @@ class PerJobSweeper(Sweeper):
             hydra_context=hydra_context, task_function=task_function, config=config)
 
     def sweep(self, arguments: list[str]) -> Any:
-        from runner.sweep import Expander
+        from runner import _hydra
+        from runner.sweep import Expander, JobConfigs
 
         expander = Expander(self.hydra_context.config_loader, None)
         jobs = expander.job_overrides(arguments, [f"{k}={v}" for k, v in self.params.items()])
@@ -65,8 +70,13 @@ class PerJobSweeper(Sweeper):
         OmegaConf.save(self.config, sweep_dir / "multirun.yaml")  # as the basic sweeper does
         size = self.max_batch_size or max(1, len(jobs))
         returns = []
+        local = _hydra.is_basic_launcher(self.launcher)
+        configs = JobConfigs(self.hydra_context.config_loader, self.config) if local else None
         for lo in range(0, len(jobs), size):
-            results = self.launcher.launch(jobs[lo:lo + size], initial_job_idx=lo)
+            if local:
+                results = _hydra.launch_local(self.launcher, jobs[lo:lo + size], lo, configs)
+            else:
+                results = self.launcher.launch(jobs[lo:lo + size], initial_job_idx=lo)
             for r in results:
                 _ = r.return_value  # re-raises what a job raised (nhstab's never raise)
             returns.append(results)
