@@ -33,10 +33,12 @@ import numpy as np
 from numba import njit
 
 from .layout import layout, names, pack
+from .vocabulary import SIMULATION_STATUSES
 
 FIDELITY_CODES = {"thesis": 0, "chained": 1, "physical": 2}
 METHOD_CODES = {"euler": 0, "heun": 1, "rk4": 2}
-STATUS_NAMES = ("ok", "diverged", "left_domain")
+#: the kernel's status codes by name (declared once in nhstab.vocabulary)
+STATUS_NAMES = SIMULATION_STATUSES
 
 #: channel layout of the output array: x1..x6, v1, v2, w, d1..d3, then internals and, at
 #: ``physical``, the plant's state and forces

@@ -14,7 +14,7 @@ from collections.abc import Iterable, Mapping
 
 import numpy as np
 
-__all__ = ["layout", "pack", "names"]
+__all__ = ["layout", "pack", "names", "CHAINED", "CHAINED_NAMES"]
 
 
 def layout(typename: str, slots: Iterable[str]):
@@ -51,3 +51,10 @@ def pack(lay, values: Mapping[str, float], tail: Iterable[float] = ()) -> np.nda
         raise ValueError(f"layout {type(lay).__name__}: {'; '.join(what)}")
     head = [float(values[s]) for s in lay._fields]
     return np.array(head + [float(v) for v in tail], dtype=float)
+
+
+#: the chained state x1..x6 (technical notes §1), the one declaration of the state's names:
+#: nhstab.models, the disturbance terms, the kernel's channels, the linear law's columns and
+#: the reports read them from here
+CHAINED = layout("ChainedState", ("x1", "x2", "x3", "x4", "x5", "x6"))
+CHAINED_NAMES = names(CHAINED)

@@ -19,13 +19,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .layout import CHAINED_NAMES
 from .plants import FreeLink, Plant
+from .vocabulary import FIDELITIES, MAPPINGS
 
 __all__ = ["Model", "FIDELITIES", "MAPPINGS", "CHAINED_NAMES"]
 
-FIDELITIES = ("thesis", "chained", "physical")
-MAPPINGS = ("positional", "chart")
-CHAINED_NAMES = ("x1", "x2", "x3", "x4", "x5", "x6")
 
 
 @dataclass(frozen=True)

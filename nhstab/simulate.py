@@ -25,18 +25,13 @@ from . import metrics as _metrics
 from .controllers.base import Controller
 from .disturbances import Disturbance
 from .models import Model
+from .vocabulary import OUTCOMES
 
 __all__ = ["simulate", "SimulationResult", "FIXED_METHODS", "ADAPTIVE_METHODS"]
 
 FIXED_METHODS = ("euler", "heun", "rk4")
 ADAPTIVE_METHODS = ("rk45", "rk23", "dop853", "radau", "bdf", "lsoda")
 CONTROL_MODES = ("continuous", "sampled")
-
-_STATUS_MESSAGE = {
-    "ok": "completed the horizon",
-    "diverged": "state became non-finite or exceeded the divergence bound",
-    "left_domain": "the passive angle reached the chart's edge (|angle| >= pi/2 - margin)",
-}
 
 
 def _freeze(a: np.ndarray) -> np.ndarray:
@@ -345,7 +340,7 @@ def simulate(
         t_rows = t_rows[:0]
     status_names = tuple(kernel.STATUS_NAMES[s] for s in status)
     messages = tuple(
-        _STATUS_MESSAGE[s] + ("" if s == "ok" else f" at t = {te:.4g} s")
+        OUTCOMES[s] + ("" if s == "ok" else f" at t = {te:.4g} s")
         for s, te in zip(status_names, t_event, strict=True)
     )
     metric_dict = {name: _freeze(metrics[:, i].copy()) for i, name in

@@ -43,6 +43,7 @@ from matplotlib.ticker import (
 )
 
 import nhstab
+from nhstab.layout import CHAINED_NAMES
 
 __all__ = [
     "THESIS_FIGURES", "OUTCOMES", "STATE_CHANNELS", "outcome", "outcomes", "norm_inf",
@@ -74,7 +75,7 @@ _OUTCOME_STYLE = {  # colour-blind safe (Dark2) and a distinct marker each, for 
     "failed": ("#666666", "D"),
 }
 
-STATE_CHANNELS = ("x1", "x2", "x3", "x4", "x5", "x6")
+STATE_CHANNELS = CHAINED_NAMES
 
 _SUB = str.maketrans("0123456789", "₀₁₂₃₄₅₆₇₈₉")
 _LINESTYLES = ("-", "--", ":", "-.")

@@ -38,12 +38,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from nhstab.vocabulary import FIDELITIES
+
 __all__ = ["add_parser", "plan", "reproduce", "CASES", "FIDELITIES"]
 
 #: the thesis cases of technical notes §4, in the thesis's order (``case`` config group)
 CASES = ("bs_ppr_1", "bs_ppr_2", "bs_ppr_3", "asmc_fl_1", "asmc_fl_2", "asmc_fl_3",
          "asmcbf_fl_1")
-FIDELITIES = ("thesis", "chained", "physical")
 #: the added law runs where the thesis's claim is in question (notes §5)
 ADDED_LAW = "sigma_process"
 ADDED_FIDELITIES = ("chained", "physical")

@@ -488,8 +488,8 @@ def finish_sweep(store: Store, sweep_id: str, ids: list[str], meta: Mapping | No
         wait_for_busy(store, missing, wait_timeout, prog)
     summary = sweep_summary(store, sweep_id, ids, set(skipped_before))
     c = summary["counts"]
-    _say(f"sweep {sweep_id}: {c['ok']} ok, {c['diverged']} diverged, {c['left_domain']} "
-         f"left_domain, {c['failed']} failed, {c['skipped']} skipped (already stored)"
+    _say(f"sweep {sweep_id}: " + ", ".join(f"{c[s]} {s}" for s in STATUSES)
+         + f", {c['skipped']} skipped (already stored)"
          + (f", {c['missing']} missing (not stored: a job crashed or was killed)"
             if c["missing"] else ""))
     for rid, msg in summary["failed"]:

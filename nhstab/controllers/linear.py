@@ -12,11 +12,11 @@ from typing import ClassVar
 import numpy as np
 from numba import njit
 
-from ..layout import layout
+from ..layout import CHAINED_NAMES, layout
 from .base import Controller
 
 _ROWS = ("v1", "v2", "w")
-_COLS = ("x1", "x2", "x3", "x4", "x5", "x6")
+_COLS = CHAINED_NAMES
 #: the packed parameters: K row by row (K_<input>_<state>), then use_w
 P = layout("LinearParams", [f"K_{r}_{c}" for r in _ROWS for c in _COLS] + ["use_w"])
 #: the slot of K[r][c] at position 6 r + c

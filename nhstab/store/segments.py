@@ -24,6 +24,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from ..vocabulary import FINAL_STATUSES, STATUSES
 from . import _fs
 
 __all__ = [
@@ -31,11 +32,6 @@ __all__ = [
     "MANIFEST", "RECORDS", "TRAJECTORIES", "RunChunk", "check_run_id", "read_manifest", "INT_MIN",
     "INT_MAX", "storable",
 ]
-
-#: every status a run record may carry
-STATUSES = ("ok", "diverged", "left_domain", "failed")
-#: statuses a re-run skips; ``failed`` is retried
-FINAL_STATUSES = frozenset({"ok", "diverged", "left_domain"})
 
 MANIFEST = "manifest.json"
 RECORDS = "records.parquet"
