@@ -19,7 +19,7 @@ thesis typos corrected as listed there.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
 import numpy as np
@@ -27,7 +27,7 @@ from numba import njit
 
 from .layout import layout, pack
 
-__all__ = ["FreeLink", "PPR", "Plant", "PlantFunctions", "FL", "PP"]
+__all__ = ["FreeLink", "PPR", "Plant", "PlantFunctions", "FL", "PP", "parameter"]
 
 #: the kernel's parameter vector of each plant (gamma, a5, a6 derived, notes §2–3)
 FL = layout("FreeLinkParams", ("m", "I", "d", "gamma"))
@@ -291,6 +291,21 @@ def _check_positive(name: str, value: float) -> float:
     return value
 
 
+def _check_margin(name: str, value: float) -> float:
+    m = float(value)
+    if not math.isfinite(m) or not 0.0 <= m < _HALF_PI:
+        raise ValueError(f"plant parameter {name} must be in [0, pi/2), got {m!r}")
+    return m
+
+
+def parameter(default: float, check: Any = _check_positive, doc: str = "", **kw) -> Any:
+    """Declare a plant parameter: a number (``kind``) whose value ``check(key, value)``
+    validates and normalizes. The declaration is the single source of the parameter's check
+    (run by :meth:`Plant.__post_init__`) and of its config schema (``runner/schema.py`` reads
+    the plant's fields), like a law's :func:`~nhstab.controllers.base.gain`."""
+    return field(default=default, metadata={"check": check, "kind": "number", "doc": doc}, **kw)
+
+
 def _split(arr, n: int, what: str):
     a = np.asarray(arr, dtype=float)
     if a.shape[-1:] != (n,):
@@ -307,7 +322,7 @@ class Plant:
     ``domain_margin`` (rad) is how far from the chart edge |angle| = pi/2 the arm must stay.
     """
 
-    domain_margin: float = field(default=math.radians(1.0), kw_only=True)
+    domain_margin: float = parameter(math.radians(1.0), _check_margin, kw_only=True)
 
     name: ClassVar[str] = "plant"
     #: names of (q1, q2, q3) in the trajectory table, then their rates, then the forces
@@ -324,9 +339,12 @@ class Plant:
     functions: ClassVar[PlantFunctions | None] = None
 
     def __post_init__(self) -> None:
-        m = float(self.domain_margin)
-        if not math.isfinite(m) or not 0.0 <= m < _HALF_PI:
-            raise ValueError(f"plant parameter domain_margin must be in [0, pi/2), got {m!r}")
+        """Run every declared parameter's check (:func:`parameter`), storing the normalized
+        value; a subclass adds the checks that relate several parameters."""
+        for f in fields(self):
+            check = f.metadata.get("check")
+            if check is not None:
+                object.__setattr__(self, f.name, check(f.name, getattr(self, f.name)))
 
     def kernel_params(self) -> np.ndarray:
         """The parameter vector of :attr:`params` (each slot: the attribute of that name)."""
@@ -383,20 +401,15 @@ class FreeLink(Plant):
     inertia ``I`` about its centre of mass, and ``d`` the joint-to-centre-of-mass distance.
     """
 
-    m: float = 1.0
-    I: float = 0.1  # noqa: E741 - the thesis's symbol
-    d: float = 0.5
+    m: float = parameter(1.0)
+    I: float = parameter(0.1)  # noqa: E741 - the thesis's symbol
+    d: float = parameter(0.5)
 
     name = "free_link"
     coord_names = ("x", "y", "theta", "dx", "dy", "dtheta")
     force_names = ("f_x", "f_y")
     params = FL
     functions = PlantFunctions(fl_chart, fl_chart_inv, fl_input_map, fl_dynamics, fl_angle)
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        for key in ("m", "I", "d"):
-            object.__setattr__(self, key, _check_positive(key, getattr(self, key)))
 
     @property
     def gamma(self) -> float:
@@ -454,11 +467,11 @@ class PPR(Plant):
     (F_x, F_y) act at distance ``l3`` along the third link. Defaults are *illustrative*.
     """
 
-    a1: float = 2.3
-    a2: float = 1.3
-    a3: float = 0.03
-    a4: float = 0.1
-    l3: float = 0.5
+    a1: float = parameter(2.3)
+    a2: float = parameter(1.3)
+    a3: float = parameter(0.03)
+    a4: float = parameter(0.1)
+    l3: float = parameter(0.5)
 
     name = "ppr"
     coord_names = ("q1", "q2", "q3", "dq1", "dq2", "dq3")
@@ -469,8 +482,6 @@ class PPR(Plant):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        for key in ("a1", "a2", "a3", "a4", "l3"):
-            object.__setattr__(self, key, _check_positive(key, getattr(self, key)))
         den = self.a4 - self.l3 * self.a1
         if abs(den) < 1e-12 * max(1.0, abs(self.a4)):
             raise ValueError(

@@ -232,6 +232,17 @@ def _fallback_id(experiment: Any) -> str:
         return hashlib.sha256(repr(experiment).encode()).hexdigest()[:16]
 
 
+def _checked(experiment: Any) -> Any:
+    """A plain experiment normalized (once: its id and :func:`prepare` take the result as is),
+    or as given when it is Prepared or cannot be normalized (its failed record says why)."""
+    if isinstance(experiment, Prepared) or not isinstance(experiment, dict):
+        return experiment
+    try:
+        return normalize_experiment(experiment)
+    except ConfigError:
+        return experiment
+
+
 def _identify(experiment: Any) -> str:
     """The run id of a plain experiment or a Prepared one; never raises."""
     if isinstance(experiment, Prepared):
@@ -541,6 +552,7 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
     metas = list(metas) if metas is not None else [None] * len(experiments)
     if len(metas) != len(experiments):
         raise ValueError(f"metas: {len(metas)} entries for {len(experiments)} experiments")
+    experiments = [_checked(exp) for exp in experiments]  # normalized once: id, then prepare
     ids = [_identify(exp) for exp in experiments]
     outcome = StoreOutcome(run_ids=ids)
     first: dict[str, int] = {}

@@ -108,6 +108,16 @@ def _check_ic(ic: Any, fidelity: str) -> dict:
     return out
 
 
+class Normalized(dict):
+    """A normalized experiment (:func:`normalize_experiment`'s result): a plain dict that also
+    knows the plant and law classes its ``_target_`` names, so that nothing checks it again
+    (normalizing it returns it as is; :func:`prepare` and :func:`config_columns` read the
+    classes). Like every experiment it is not mutated after it is made."""
+
+    plant_cls: type
+    controller_cls: type
+
+
 def normalize_experiment(experiment: Any) -> dict:
     """Check an experiment's structure and return its canonical plain form.
 
@@ -132,6 +142,8 @@ def normalize_experiment(experiment: Any) -> dict:
     ConfigError
         An unknown, missing or mistyped key, naming it and its value.
     """
+    if type(experiment) is Normalized:  # checked already: the same dict, not checked again
+        return experiment
     if not isinstance(experiment, dict):
         raise ConfigError(f"experiment = {experiment!r}: expected a dict")
     unknown = sorted(set(experiment) - set(EXPERIMENT_KEYS))
@@ -146,22 +158,23 @@ def normalize_experiment(experiment: Any) -> dict:
     fidelity = experiment["fidelity"]
     if fidelity not in FIDELITIES:
         raise ConfigError(f"fidelity = {fidelity!r}: expected one of {', '.join(FIDELITIES)}")
-    _, plant = check_component("plant", experiment["plant"], Plant)
-    _, controller = check_component("controller", experiment["controller"], Controller)
+    plant_cls, plant = check_component("plant", experiment["plant"], Plant)
+    ctrl_cls, controller = check_component("controller", experiment["controller"], Controller)
     sim = check_section("sim", experiment["sim"], SimConfig)
     sim["v_limit"] = _vector("sim.v_limit", sim["v_limit"], 3, allow_none=True)
     sim["force_limit"] = _vector("sim.force_limit", sim["force_limit"], 2, allow_none=True)
     sim["noise_std"] = _vector("sim.noise_std", sim["noise_std"], 6, allow_none=False)
-    return {
-        "plant": plant,
-        "controller": controller,
-        "fidelity": fidelity,
-        "disturbance": check_section("disturbance", experiment["disturbance"],
-                                     DisturbanceConfig),
-        "ic": _check_ic(experiment["ic"], fidelity),
-        "sim": sim,
-        "metrics": check_section("metrics", experiment["metrics"], MetricsConfig),
-    }
+    out = Normalized(
+        plant=plant,
+        controller=controller,
+        fidelity=fidelity,
+        disturbance=check_section("disturbance", experiment["disturbance"], DisturbanceConfig),
+        ic=_check_ic(experiment["ic"], fidelity),
+        sim=sim,
+        metrics=check_section("metrics", experiment["metrics"], MetricsConfig),
+    )
+    out.plant_cls, out.controller_cls = plant_cls, ctrl_cls
+    return out
 
 
 def experiment_id(experiment: dict) -> str:
@@ -262,8 +275,7 @@ def prepare(experiment: dict) -> Prepared:
     """
     exp = normalize_experiment(experiment)
     rid = run_id(exp)
-    plant_cls, _ = check_component("plant", exp["plant"], Plant)
-    ctrl_cls, _ = check_component("controller", exp["controller"], Controller)
+    plant_cls, ctrl_cls = exp.plant_cls, exp.controller_cls
     p_target, c_target = exp["plant"]["_target_"], exp["controller"]["_target_"]
     plant = _build("plant", p_target, lambda: plant_cls(
         **{k: v for k, v in exp["plant"].items() if k != "_target_"}))
@@ -318,16 +330,13 @@ def config_columns(experiment: dict, ic: np.ndarray | None = None) -> dict:
     """
     exp = experiment
     cols: dict[str, Any] = {"experiment_hash": experiment_hash(exp)}
-    try:
-        plant_cls, _ = check_component("plant", exp["plant"], Plant)
-        cols["plant"] = plant_cls.name
-    except (ConfigError, KeyError, TypeError):
-        cols["plant"] = None
-    try:
-        ctrl_cls, _ = check_component("controller", exp["controller"], Controller)
-        cols["controller"] = ctrl_cls.name
-    except (ConfigError, KeyError, TypeError):
-        cols["controller"] = None
+    for section, base in (("plant", Plant), ("controller", Controller)):
+        try:
+            cls = (getattr(exp, f"{section}_cls") if type(exp) is Normalized
+                   else check_component(section, exp[section], base)[0])
+            cols[section] = cls.name
+        except (ConfigError, KeyError, TypeError):
+            cols[section] = None
     cols["fidelity"] = exp.get("fidelity")
     ctrl = exp.get("controller") or {}
     cols["adaptation"] = ctrl.get("adaptation")

@@ -11,9 +11,12 @@ Two users, one source of truth:
   job), filling defaults and coercing numbers exactly as OmegaConf does, so both paths give the
   same experiment dict and therefore the same run id.
 
-``plant`` and ``controller`` have no hand-written schema: their keys and types are read from
-the nhstab dataclass that their ``_target_`` names (:func:`check_component`), so there is no
-second registry of plants or laws.
+``plant`` and ``controller`` have no hand-written schema: their keys, defaults and types are
+read from the nhstab dataclass that their ``_target_`` names (:func:`check_component`): a
+declared gain or plant parameter (``nhstab.controllers.base.gain``, ``nhstab.plants.parameter``)
+is a number, whose declared check runs once, when the law or plant is built
+(:func:`runner.experiment.prepare`); so there is no second registry of plants or laws, nor a
+second list of their keys or checks.
 """
 
 import dataclasses
@@ -427,22 +430,18 @@ def _numbers_nested(path: str, value: Any) -> Any:
 
 
 def _switch(path: str, value: Any) -> dict:
+    """A switching function (:class:`nhstab.controllers.switching.Switch`, whose fields are its
+    schema) as ``{kind, width}``: a name is its ``kind``."""
     from nhstab.controllers.switching import Switch
 
     if isinstance(value, Switch):
-        value = {"kind": value.kind, "width": value.width}
+        value = dataclasses.asdict(value)
     if isinstance(value, str):
         value = {"kind": value}
+    known = ", ".join(f.name for f in dataclasses.fields(Switch))
     if not isinstance(value, dict):
-        raise ConfigError(f"{path} = {value!r}: expected sign | sat | tanh or {{kind, width}}")
-    unknown = sorted(set(value) - {"kind", "width"})
-    if unknown:
-        raise ConfigError(f"{path}: unknown key(s) {', '.join(unknown)} (known: kind, width)")
-    default = Switch()
-    return {
-        "kind": _coerce(f"{path}.kind", value.get("kind", default.kind), str),
-        "width": _number(f"{path}.width", value.get("width", default.width)),
-    }
+        raise ConfigError(f"{path} = {value!r}: expected sign | sat | tanh or {{{known}}}")
+    return check_section(path, value, Switch)
 
 
 def component_fields(cls: type) -> dict[str, dataclasses.Field]:
@@ -482,5 +481,6 @@ def check_component(path: str, data: Any, base: type) -> tuple[type, dict]:
             value = f.default_factory()
         else:
             raise ConfigError(f"{path}.{name} is missing ({canonical_target(cls)} needs it)")
-        out[name] = _coerce_annotated(f"{path}.{name}", value, str(f.type))
+        out[name] = (_number(f"{path}.{name}", value) if f.metadata.get("kind") == "number"
+                     else _coerce_annotated(f"{path}.{name}", value, str(f.type)))
     return cls, out

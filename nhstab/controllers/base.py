@@ -63,13 +63,14 @@ def finite(owner: str, key: str, value) -> float:
 
 def gain(check: Callable[[str, str, Any], Any] = positive, default: Any = MISSING,
          doc: str = "") -> Any:
-    """Declare a gain: a dataclass field whose value ``check(law, key, value)`` validates.
+    """Declare a gain: a number (``kind``) in a dataclass field whose value
+    ``check(law, key, value)`` validates.
 
     The declaration is the single source of the gain's validation (run by
     :meth:`Controller.__post_init__`) and of the config schema (``runner/schema.py`` reads the
-    law's fields).
+    law's fields: a declared number is coerced as one, its check runs when the law is built).
     """
-    return field(default=default, metadata={"check": check, "doc": doc})
+    return field(default=default, metadata={"check": check, "kind": "number", "doc": doc})
 
 
 def _finite(owner: str, key: str, value) -> float:
