@@ -1,0 +1,100 @@
+"""A value is checked once on its way from YAML to the kernel, by its declaration (issue 12):
+a law's gains and a plant's parameters declare their checks; the config schema derives keys,
+defaults and types from those declarations; an experiment is normalized once and each
+component checked once."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+from runner_util import PLAIN_BS
+
+import nhstab
+from runner import experiment as ex
+from runner import schema
+
+
+@pytest.fixture
+def counted(monkeypatch):
+    calls = {"check_component": 0, "number": []}
+    real_cc, real_num = schema.check_component, schema._number
+
+    def cc(*a, **k):
+        calls["check_component"] += 1
+        return real_cc(*a, **k)
+
+    def num(*a, **k):
+        calls["number"].append(a[0])  # the key's path
+        return real_num(*a, **k)
+
+    monkeypatch.setattr(ex, "check_component", cc)
+    monkeypatch.setattr(schema, "_number", num)
+    return calls
+
+
+def test_a_prepared_experiment_checks_each_component_once(counted):
+    prepared = ex.prepare(PLAIN_BS)
+    assert counted["check_component"] == 2  # plant and controller, each once
+    ex.config_columns(prepared.experiment)
+    again = ex.normalize_experiment(prepared.experiment)
+    assert again is prepared.experiment and counted["check_component"] == 2
+    assert (again.plant_cls, again.controller_cls) == (nhstab.PPR, nhstab.Backstepping)
+    # 7 gains + 3 targets of the law, 5 parameters + the margin of the plant: each coerced
+    # once, as a number because it is declared one
+    gains = [f"controller.{f.name}" for f in dataclasses.fields(nhstab.Backstepping)
+             if f.metadata.get("kind") == "number"]
+    params = [f"plant.{f.name}" for f in dataclasses.fields(nhstab.PPR)
+              if f.metadata.get("kind") == "number"]
+    assert len(gains) == 10 and len(params) == 6
+    counted["number"].clear()
+    ex.normalize_experiment(dict(PLAIN_BS))
+    component = [p for p in counted["number"] if p.startswith(("plant.", "controller."))]
+    assert sorted(component) == sorted(gains + params)
+
+
+def test_run_and_store_normalizes_each_experiment_once(tmp_path, monkeypatch):
+    from runner import execute
+
+    seen = []
+    real = execute.normalize_experiment
+
+    def norm(e):
+        seen.append(type(e).__name__)
+        return real(e)
+
+    monkeypatch.setattr(execute, "normalize_experiment", norm)
+    monkeypatch.setattr(ex, "normalize_experiment", norm)
+    out = execute.run_and_store(tmp_path / "st", [dict(PLAIN_BS)])
+    assert out.ran and seen.count("dict") == 1, seen
+
+
+@pytest.mark.parametrize("plant", [nhstab.FreeLink, nhstab.PPR])
+def test_plant_parameters_are_declared_with_their_checks(plant):
+    """Every numeric parameter of nhstab's plants is declared (parameter()), so its check and
+    its schema come from one place; the messages are the ones the runner tests expect."""
+    declared = {f.name for f in dataclasses.fields(plant) if "check" in f.metadata}
+    assert declared == {f.name for f in dataclasses.fields(plant) if f.init}
+    name = sorted(declared - {"domain_margin"})[0]
+    with pytest.raises(ValueError, match=f"plant parameter {name} must be a finite number > 0, "
+                                         "got -1.0"):
+        plant(**{name: -1})
+    with pytest.raises(ValueError, match="domain_margin must be in"):
+        plant(domain_margin=2.0)
+    _, section = schema.check_component("plant", {"_target_": f"nhstab.{plant.__name__}",
+                                                  name: 2}, nhstab.plants.Plant)
+    assert section[name] == 2.0 and isinstance(section[name], float)
+    with pytest.raises(schema.ConfigError, match=f"plant.{name} = 'x': expected a number"):
+        schema.check_component("plant", {"_target_": f"nhstab.{plant.__name__}", name: "x"},
+                               nhstab.plants.Plant)
+
+
+def test_the_switch_schema_is_the_switch_declaration():
+    from nhstab.controllers.base import Controller
+
+    base = {"_target_": "nhstab.ASMC", "k1": 1, "k2": 1, "k3": 1, "k4": 1, "k5": 1}
+    _, sec = schema.check_component("controller", dict(base, switch="sat"), Controller)
+    assert sec["switch"] == {"kind": "sat", "width": 0.05}
+    with pytest.raises(schema.ConfigError,
+                       match=r"controller.switch: unknown key\(s\) phi \(known: kind, width\)"):
+        schema.check_component("controller", dict(base, switch={"phi": 1}), Controller)
