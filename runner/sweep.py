@@ -113,6 +113,14 @@ def depends(key: str, referenced: set[str]) -> bool:
                for r in referenced)
 
 
+def is_value_override(ov: Override, groups: set[str]) -> bool:
+    """Whether Hydra applies ``ov`` to the composed config after its defaults list (its
+    ``Overrides`` split: not a config group, or a dict value) rather than choosing configs."""
+    if ov.is_hydra_override() or ov.package is not None:
+        return False
+    return isinstance(ov.value(), dict) or ov.key_or_group not in groups
+
+
 @dataclass
 class _Axis:
     key: str
@@ -120,6 +128,7 @@ class _Axis:
     strings: list[str]     # override strings key=value
     values: list[Any]      # typed values (for scalar axes)
     add: bool = False      # +key / ++key: the key may be new
+    value: bool = False    # a value override (is_value_override), not a group choice
 
 
 def _plain(cfg: DictConfig) -> dict:
@@ -159,6 +168,7 @@ class Expander:
         axes = []
         for key, ov in parsed.items():
             is_group = ov.key_or_group in groups or ov.is_hydra_override()
+            value = not is_group and ov.package is None
             if ov.is_sweep_override():
                 if not ov.is_discrete_sweep():
                     raise HydraException(
@@ -169,10 +179,20 @@ class Expander:
                 strings = [f"{key}={v}" for v in ov.sweep_string_iterator()]
                 values = [convert_value(v) for v in ov.sweep_iterator()]
                 axes.append(_Axis(ov.key_or_group, is_group, strings, values,
-                                  ov.is_add() or ov.is_force_add()))
+                                  ov.is_add() or ov.is_force_add(), value))
             else:
-                axes.append(_Axis(key, True, [f"{key}={ov.get_value_element_as_str()}"], [None]))
+                axes.append(_Axis(key, True, [f"{key}={ov.get_value_element_as_str()}"], [None],
+                                  value=is_value_override(ov, groups)))
         return axes
+
+    @staticmethod
+    def _order_matters(axes: list[_Axis]) -> bool:
+        """Whether a swept value key is, contains or lies inside another value override's key
+        (``a.b={x:1},{x:2} a.b.y=3``): Hydra applies value overrides in command-line order, so
+        such a sweep's jobs are each composed by Hydra in full."""
+        keys = [a.key for a in axes if a.value]
+        return any(depends(a.key, set(keys) - {a.key}) for a in axes
+                   if a.value and not a.compose)
 
     def job_overrides(self, arguments: Sequence[str], params: Sequence[str] = ()
                       ) -> list[list[str]]:
@@ -206,8 +226,9 @@ class Expander:
         primary config sets ``hydra.sweeper.params``, they are read from it and expanded
         too (``params`` given here take their place)."""
         axes = self.axes(arguments, params)
-        comp = [i for i, a in enumerate(axes) if a.compose]
-        scal = [i for i, a in enumerate(axes) if not a.compose]
+        whole = self._order_matters(axes)
+        comp = [i for i, a in enumerate(axes) if a.compose or whole]
+        scal = [i for i, a in enumerate(axes) if not (a.compose or whole)]
         composed: dict[tuple, tuple] = {}
         jobs: list[Job] = []
         first: DictConfig | None = None
@@ -223,7 +244,9 @@ class Expander:
                 raw = OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=False)
                 referenced = _interpolated_keys(raw, set())
                 self._check_values(cfg, [axes[i] for i in scal])
-                slow = any(depends(axes[i].key, referenced) for i in scal)
+                # a dict value is merged into the composed node (Hydra's merge=True)
+                slow = any(depends(axes[i].key, referenced)
+                           or any(isinstance(v, dict) for v in axes[i].values) for i in scal)
                 choices = OmegaConf.to_container(cfg.hydra.runtime.choices, resolve=False)
                 composed[ckey] = (cfg, None if slow else _plain(cfg), choices)
                 first = first if first is not None else cfg
@@ -232,10 +255,10 @@ class Expander:
                 container = dict(plain)  # copy on write: only the dicts on a swept path
                 for i in scal:
                     set_path(container, axes[i].key, copy.deepcopy(axes[i].values[combo[i]]))
-            else:  # a swept key is interpolated elsewhere: let OmegaConf resolve per job
+            else:  # a swept key is interpolated elsewhere, or a dict: OmegaConf, per job
                 job = copy.deepcopy(cfg)
                 for i in scal:
-                    OmegaConf.update(job, axes[i].key, axes[i].values[combo[i]], merge=False,
+                    OmegaConf.update(job, axes[i].key, axes[i].values[combo[i]], merge=True,
                                      force_add=True)
                 container = _plain(job)
             overrides = [axes[i].strings[combo[i]] for i in range(len(axes))]
@@ -284,10 +307,7 @@ class JobConfigs:
         self._parsed: dict[str, Override] = {}
 
     def _is_value(self, ov: Override) -> bool:
-        """Whether Hydra applies ``ov`` after the defaults list (its ``Overrides`` split)."""
-        if ov.is_hydra_override() or ov.package is not None:
-            return False
-        return isinstance(ov.value(), dict) or ov.key_or_group not in self.groups
+        return is_value_override(ov, self.groups)
 
     def _parse(self, overrides: Sequence[str]) -> list[Override]:
         new = [o for o in dict.fromkeys(overrides) if o not in self._parsed]

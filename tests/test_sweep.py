@@ -224,3 +224,42 @@ def test_a_basic_launcher_sweep_writes_what_hydras_launcher_writes(tmp_path, mon
     assert [s[:5] + s[6:] for s in seen["ours"]] == [s[:5] + s[6:] for s in seen["hydras"]]
     assert [s[5].replace(str(tmp_path / "ours"), "") for s in seen["ours"]] == \
         [s[5].replace(str(tmp_path / "hydras"), "") for s in seen["hydras"]]
+
+
+@pytest.mark.parametrize("sweep", [
+    # a swept dict merges into the composed node, as in Hydra (the width stays 0.3)
+    ["controller=asmc_wide", "controller.switch={kind:sat},{kind:tanh}"],
+    # value overrides on overlapping keys apply in command-line order
+    ["controller=asmc", "controller.switch.width=0.2", "controller.switch={kind:sat},{kind:tanh}"],
+    ["controller=asmc", "controller.switch={kind:sat,width:0.1},{kind:tanh,width:0.1}",
+     "controller.switch.width=0.2"],
+    ["case=bs_ppr_1,bs_ppr_2", "sim.horizon=0.05,0.1", *EXTRA],
+])
+def test_the_planner_plans_the_experiments_hydra_composes(tmp_path, sweep):
+    """Each planned job's experiment (runner.sweep.Expander, composing per group combination
+    and setting values on plain copies) is the one Hydra composes for that job."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    from runner.compose import (
+        compose_job,
+        config_dir_override,
+        experiment_from_config,
+        hydra_context,
+    )
+    from runner.experiment import experiment_id
+    from runner.sweep import Expander
+
+    (tmp_path / "controller").mkdir()
+    (tmp_path / "controller" / "asmc_wide.yaml").write_text(
+        "defaults:\n  - asmc\n  - _self_\nswitch:\n  width: 0.3\n")
+    extra = config_dir_override(str(tmp_path))
+    with hydra_context():
+        expander = Expander(GlobalHydra.instance().config_loader(),
+                            lambda ov: compose_job([*extra, *ov]))
+        jobs, _ = expander.expand(sweep)
+        assert len(jobs) == 2 if len(sweep) < 4 else 4
+        for job in jobs:
+            want, _ = experiment_from_config(compose_job([*extra, *job.overrides]))
+            assert experiment_id(job.experiment) == experiment_id(want), job.overrides
+            assert job.experiment["controller"].get("switch") == want["controller"].get(
+                "switch")
