@@ -322,20 +322,20 @@ class JobConfigs:
         base = self.bases.get(key)
         if base is None:
             base = self.bases[key] = self.loader.load_sweep_config(self.master, list(key))
-        if not values:
-            return copy.deepcopy(base)
-        from omegaconf import open_dict
-        from omegaconf.errors import OmegaConfBaseException
-
         cfg = copy.deepcopy(base)
-        try:
-            apply_value_overrides(cfg, values)
-        except (HydraException, OmegaConfBaseException):
-            return self.loader.load_sweep_config(self.master, list(overrides))
-        task = [o for o in parsed if not o.is_hydra_override()]
-        with open_dict(cfg.hydra):
-            cfg.hydra.overrides.task = [o.input_line for o in task]
-            cfg.hydra.job.override_dirname = overrides_dirname(task, cfg)
+        if values:
+            from omegaconf import open_dict
+            from omegaconf.errors import OmegaConfBaseException
+
+            try:
+                apply_value_overrides(cfg, values)
+            except (HydraException, OmegaConfBaseException):
+                return self.loader.load_sweep_config(self.master, list(overrides))
+            task = [o for o in parsed if not o.is_hydra_override()]
+            with open_dict(cfg.hydra):
+                cfg.hydra.overrides.task = [o.input_line for o in task]
+                cfg.hydra.job.override_dirname = overrides_dirname(task, cfg)
+        # the sweep's resolved values (${now:...}) for every job, as load_sweep_config copies
         OmegaConf.copy_cache(from_config=self.master, to_config=cfg)
         return cfg
 
