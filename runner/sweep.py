@@ -10,8 +10,11 @@ Expansion (:class:`Expander`) uses Hydra's own override parser, so the sweep syn
 order of jobs are the basic sweeper's; it composes each distinct combination of config-group
 choices (and the sweep's single-valued overrides) once and applies the swept scalar values to
 plain copies of it, checking every distinct value once on the composed, typed config. A job is
-therefore not composed here at all: on the per-job path the launcher composes it (once), on
-the batched path nobody does.
+therefore not composed here at all: on the batched path nobody does; on the per-job path with
+Hydra's local basic launcher :class:`JobConfigs` gives each job the config Hydra's launcher
+would compose, composing once per distinct combination of config-group choices and applying
+the job's value overrides to a copy; other launchers (joblib, submitit, ray) compose each job
+in their workers, as Hydra does.
 """
 
 from __future__ import annotations
@@ -34,13 +37,14 @@ from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 
 from nhstab.store import FINAL_STATUSES, STATUSES, Store
+from nhstab.vocabulary import REJECTED
 
-from ._hydra import convert_value
+from ._hydra import apply_value_overrides, convert_value, overrides_dirname
 from .compose import experiment_from_container
 from .experiment import experiment_id
 from .schema import ConfigError, open_store
 
-__all__ = ["new_sweep_id", "Expander", "Job", "Plan", "plan_sweep",
+__all__ = ["new_sweep_id", "Expander", "JobConfigs", "Job", "Plan", "plan_sweep",
            "sweep_summary", "wait_for_busy", "finish_sweep", "remove_leftovers", "SUMMARY_KEYS"]
 
 #: the counts of a sweep's summary: every record status, then the runs it did not run itself
@@ -110,6 +114,14 @@ def depends(key: str, referenced: set[str]) -> bool:
                for r in referenced)
 
 
+def is_value_override(ov: Override, groups: set[str]) -> bool:
+    """Whether Hydra applies ``ov`` to the composed config after its defaults list (its
+    ``Overrides`` split: not a config group, or a dict value) rather than choosing configs."""
+    if ov.is_hydra_override() or ov.package is not None:
+        return False
+    return isinstance(ov.value(), dict) or ov.key_or_group not in groups
+
+
 @dataclass
 class _Axis:
     key: str
@@ -117,6 +129,7 @@ class _Axis:
     strings: list[str]     # override strings key=value
     values: list[Any]      # typed values (for scalar axes)
     add: bool = False      # +key / ++key: the key may be new
+    value: bool = False    # a value override (is_value_override), not a group choice
 
 
 def _plain(cfg: DictConfig) -> dict:
@@ -156,6 +169,7 @@ class Expander:
         axes = []
         for key, ov in parsed.items():
             is_group = ov.key_or_group in groups or ov.is_hydra_override()
+            value = not is_group and ov.package is None
             if ov.is_sweep_override():
                 if not ov.is_discrete_sweep():
                     raise HydraException(
@@ -166,10 +180,20 @@ class Expander:
                 strings = [f"{key}={v}" for v in ov.sweep_string_iterator()]
                 values = [convert_value(v) for v in ov.sweep_iterator()]
                 axes.append(_Axis(ov.key_or_group, is_group, strings, values,
-                                  ov.is_add() or ov.is_force_add()))
+                                  ov.is_add() or ov.is_force_add(), value))
             else:
-                axes.append(_Axis(key, True, [f"{key}={ov.get_value_element_as_str()}"], [None]))
+                axes.append(_Axis(key, True, [f"{key}={ov.get_value_element_as_str()}"], [None],
+                                  value=is_value_override(ov, groups)))
         return axes
+
+    @staticmethod
+    def _order_matters(axes: list[_Axis]) -> bool:
+        """Whether a swept value key is, contains or lies inside another value override's key
+        (``a.b={x:1},{x:2} a.b.y=3``): Hydra applies value overrides in command-line order, so
+        such a sweep's jobs are each composed by Hydra in full."""
+        keys = [a.key for a in axes if a.value]
+        return any(depends(a.key, set(keys) - {a.key}) for a in axes
+                   if a.value and not a.compose)
 
     def job_overrides(self, arguments: Sequence[str], params: Sequence[str] = ()
                       ) -> list[list[str]]:
@@ -203,8 +227,9 @@ class Expander:
         primary config sets ``hydra.sweeper.params``, they are read from it and expanded
         too (``params`` given here take their place)."""
         axes = self.axes(arguments, params)
-        comp = [i for i, a in enumerate(axes) if a.compose]
-        scal = [i for i, a in enumerate(axes) if not a.compose]
+        whole = self._order_matters(axes)
+        comp = [i for i, a in enumerate(axes) if a.compose or whole]
+        scal = [i for i, a in enumerate(axes) if not (a.compose or whole)]
         composed: dict[tuple, tuple] = {}
         jobs: list[Job] = []
         first: DictConfig | None = None
@@ -220,7 +245,9 @@ class Expander:
                 raw = OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=False)
                 referenced = _interpolated_keys(raw, set())
                 self._check_values(cfg, [axes[i] for i in scal])
-                slow = any(depends(axes[i].key, referenced) for i in scal)
+                # a dict value is merged into the composed node (Hydra's merge=True)
+                slow = any(depends(axes[i].key, referenced)
+                           or any(isinstance(v, dict) for v in axes[i].values) for i in scal)
                 choices = OmegaConf.to_container(cfg.hydra.runtime.choices, resolve=False)
                 composed[ckey] = (cfg, None if slow else _plain(cfg), choices)
                 first = first if first is not None else cfg
@@ -229,10 +256,10 @@ class Expander:
                 container = dict(plain)  # copy on write: only the dicts on a swept path
                 for i in scal:
                     set_path(container, axes[i].key, copy.deepcopy(axes[i].values[combo[i]]))
-            else:  # a swept key is interpolated elsewhere: let OmegaConf resolve per job
+            else:  # a swept key is interpolated elsewhere, or a dict: OmegaConf, per job
                 job = copy.deepcopy(cfg)
                 for i in scal:
-                    OmegaConf.update(job, axes[i].key, axes[i].values[combo[i]], merge=False,
+                    OmegaConf.update(job, axes[i].key, axes[i].values[combo[i]], merge=True,
                                      force_add=True)
                 container = _plain(job)
             overrides = [axes[i].strings[combo[i]] for i in range(len(axes))]
@@ -247,6 +274,71 @@ class Expander:
                 _plain(first), OmegaConf.to_container(first.hydra.runtime.choices), [])
             jobs = [Job(exp, meta, [])]
         return jobs, first
+
+
+class JobConfigs:
+    """Each job's config exactly as Hydra's basic launcher composes it
+    (``config_loader.load_sweep_config(master, overrides)``), composing once per distinct
+    combination of composition overrides.
+
+    Hydra composes a job in two steps: the defaults list, which only config-group overrides
+    (``group=option``, ``+group=option``, ``~group``) and ``hydra.*`` overrides change, then the
+    value overrides applied in order to the struct config (``ConfigLoaderImpl``). So the first
+    step is done once per distinct tuple of composition overrides and the second on a copy for
+    each job (:func:`runner._hydra.apply_value_overrides`, Hydra's own function), and the
+    ``hydra`` fields that depend on every override (``overrides.task``,
+    ``job.override_dirname``) are set as Hydra sets them. Interpolations stay unresolved in
+    the copy and resolve against the job's values, as in Hydra's config. A value override that
+    the copy refuses is composed again by Hydra itself, which then says what is wrong (or, for
+    a key that only Hydra's search path knows to be a group, composes it right).
+
+    Parameters
+    ----------
+    loader
+        The Hydra context's config loader.
+    master
+        The sweep's primary config (the sweeper's and launcher's ``config``).
+    """
+
+    def __init__(self, loader, master: DictConfig):
+        self.loader, self.master = loader, master
+        self.parser = OverridesParser.create(config_loader=loader)
+        self.groups = _groups(loader)
+        self.bases: dict[tuple[str, ...], DictConfig] = {}
+        self._parsed: dict[str, Override] = {}
+
+    def _is_value(self, ov: Override) -> bool:
+        return is_value_override(ov, self.groups)
+
+    def _parse(self, overrides: Sequence[str]) -> list[Override]:
+        new = [o for o in dict.fromkeys(overrides) if o not in self._parsed]
+        if new:
+            self._parsed.update(zip(new, self.parser.parse_overrides(new), strict=True))
+        return [self._parsed[o] for o in overrides]
+
+    def __call__(self, overrides: Sequence[str]) -> DictConfig:
+        parsed = self._parse(overrides)
+        values = [o for o in parsed if self._is_value(o)]
+        key = tuple(o.input_line for o in parsed if not self._is_value(o))
+        base = self.bases.get(key)
+        if base is None:
+            base = self.bases[key] = self.loader.load_sweep_config(self.master, list(key))
+        cfg = copy.deepcopy(base)
+        if values:
+            from omegaconf import open_dict
+            from omegaconf.errors import OmegaConfBaseException
+
+            try:
+                apply_value_overrides(cfg, values)
+            except (HydraException, OmegaConfBaseException):
+                return self.loader.load_sweep_config(self.master, list(overrides))
+            task = [o for o in parsed if not o.is_hydra_override()]
+            with open_dict(cfg.hydra):
+                cfg.hydra.overrides.task = [o.input_line for o in task]
+                cfg.hydra.job.override_dirname = overrides_dirname(task, cfg)
+        # the sweep's resolved values (${now:...}) for every job, as load_sweep_config copies
+        OmegaConf.copy_cache(from_config=self.master, to_config=cfg)
+        return cfg
 
 
 # --------------------------------------------------------------------------------------------
@@ -417,10 +509,9 @@ def finish_sweep(store: Store, sweep_id: str, ids: list[str], meta: Mapping | No
         wait_for_busy(store, missing, wait_timeout, prog)
     summary = sweep_summary(store, sweep_id, ids, set(skipped_before))
     c = summary["counts"]
-    _say(f"sweep {sweep_id}: {c['ok']} ok, {c['diverged']} diverged, {c['left_domain']} "
-         f"left_domain, {c['failed']} failed, "
-         + (f"{c['rejected']} rejected (invalid random draws), " if c["rejected"] else "")
-         + f"{c['skipped']} skipped (already stored)"
+    _say(f"sweep {sweep_id}: " + ", ".join(f"{c[s]} {s}" for s in STATUSES
+                                            if s != REJECTED or c[s])
+         + f", {c['skipped']} skipped (already stored)"
          + (f", {c['missing']} missing (not stored: a job crashed or was killed)"
             if c["missing"] else ""))
     for rid, msg in summary["failed"]:

@@ -24,6 +24,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from ..vocabulary import FINAL_STATUSES, ROWLESS_STATUSES, STATUSES
 from . import _fs
 
 __all__ = [
@@ -32,14 +33,6 @@ __all__ = [
     "MANIFEST", "RECORDS", "TRAJECTORIES", "RunChunk", "check_run_id", "read_manifest", "INT_MIN",
     "INT_MAX", "storable",
 ]
-
-#: every status a run record may carry; ``rejected``: a random draw whose plant is invalid
-#: (issue 13, docs/robustness.md), recorded with its reason and never simulated
-STATUSES = ("ok", "diverged", "left_domain", "failed", "rejected")
-#: statuses a re-run skips; ``failed`` is retried (a rejected draw is rejected again)
-FINAL_STATUSES = frozenset({"ok", "diverged", "left_domain", "rejected"})
-#: statuses of runs that were never simulated to the end, so have no trajectory rows
-ROWLESS_STATUSES = frozenset({"failed", "rejected"})
 
 MANIFEST = "manifest.json"
 RECORDS = "records.parquet"
