@@ -577,7 +577,8 @@ def _input_columns(exp: dict) -> dict:
     spelling must not depend on which run DuckDB reads first."""
     sim = exp.get("sim") or {}
     try:
-        plant_cls = check_component("plant", exp["plant"], Plant)[0]
+        plant_cls = (exp.plant_cls if type(exp) is Normalized
+                     else check_component("plant", exp["plant"], Plant)[0])
         names = input_channels(exp.get("fidelity"), plant_cls)
     except (ConfigError, KeyError, TypeError, ValueError):
         return {}
@@ -641,7 +642,9 @@ def config_columns(experiment: dict, ic: np.ndarray | None = None,
     cols["uncertainty_seed"] = unc.get("seed")
     cols["uncertainty_perturb"] = _column_value(unc["perturb"]) if "perturb" in unc else None
     if real is not None and real.input_gain is not None and cols["plant"] is not None:
-        names = input_channels(exp["fidelity"], check_component("plant", exp["plant"], Plant)[0])
+        plant_cls = (exp.plant_cls if type(exp) is Normalized
+                     else check_component("plant", exp["plant"], Plant)[0])
+        names = input_channels(exp["fidelity"], plant_cls)
         for name, g in zip(names, real.input_gain, strict=True):  # lower-cased like sim_input_*
             cols[f"uncertainty_gain_{name.lower()}"] = g
     icd = exp.get("ic") or {}
