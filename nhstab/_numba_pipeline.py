@@ -8,18 +8,21 @@ them in the kernel's loop. The closed loop inlines ``evaluate`` (19 array parame
 law (8) at every stage, so a serial kernel paid ~54 atomic operations per stage, ~5x its
 arithmetic. numba's ``parallel=True`` hides this: its parfor pass runs copy propagation
 (``numba.core.ir_utils.simplify``) on the loop body, so no copy and no reference count is left.
-:class:`KernelPipeline` runs the same copy propagation on a serial function, after type
+:class:`KernelPipeline` runs numba's copy propagation on a serial function, after type
 inference, so the kernel keeps the serial loop (a third of the compile time of ``parallel=True``)
-without the reference counts.
+without the reference counts. It propagates array copies only (the full ``simplify`` took
+3.3-3.7 s of a 17-20 s compile; restricted to arrays, 0.8 s, the per-run cost and the numbers
+unchanged: docs/benchmarks.md, "Issue 10, session 5").
 
 Private numba API used here and nowhere else: ``numba.core.compiler.CompilerBase``,
-``DefaultPassBuilder``, ``numba.core.compiler_machinery`` and ``numba.core.ir_utils.simplify``
+``DefaultPassBuilder``, ``numba.core.compiler_machinery``, ``numba.core.ir`` and
+``numba.core.ir_utils.copy_propagate`` / ``apply_copy_propagate`` / ``get_name_var_table``
 (tests/test_kernels.py checks the pipeline compiles and removes the copies).
 """
 
 from __future__ import annotations
 
-from numba.core import ir_utils
+from numba.core import ir, ir_utils, types
 from numba.core.compiler import CompilerBase, DefaultPassBuilder
 from numba.core.compiler_machinery import FunctionPass, register_pass
 from numba.core.typed_passes import NopythonRewrites
@@ -27,9 +30,48 @@ from numba.core.typed_passes import NopythonRewrites
 __all__ = ["KernelPipeline"]
 
 
+class _ArraysOnly(dict):
+    """A typemap view for numba's copy analysis in which only array copies are copies.
+
+    ``get_block_copies`` treats ``a = b`` as a copy when ``typemap[a] == typemap[b]``; every
+    other variable is given a type of its own here, so the data-flow sets hold the few array
+    copies only (the phi nodes stripped before this pass leave thousands of scalar copies, which
+    made the full analysis cost 2.7 s of a 17 s compile: docs/benchmarks.md).
+    """
+
+    def __missing__(self, name):
+        return ("not an array", name)
+
+
+def _array_typemap(typemap) -> _ArraysOnly:
+    return _ArraysOnly({k: v for k, v in typemap.items() if isinstance(v, types.Array)})
+
+
+def _drop_dead_array_copies(blocks, typemap) -> int:
+    """Remove ``a = b`` array copies whose target is read nowhere any more; how many."""
+    removed = 0
+    while True:
+        used = {v.name for blk in blocks.values() for st in blk.body
+                if not (isinstance(st, ir.Assign) and isinstance(st.value, ir.Var))
+                for v in st.list_vars()}
+        used |= {st.value.name for blk in blocks.values() for st in blk.body
+                 if isinstance(st, ir.Assign) and isinstance(st.value, ir.Var)}
+        n = removed
+        for blk in blocks.values():
+            keep = [st for st in blk.body
+                    if not (isinstance(st, ir.Assign) and isinstance(st.value, ir.Var)
+                            and isinstance(typemap.get(st.target.name), types.Array)
+                            and st.target.name not in used)]
+            removed += len(blk.body) - len(keep)
+            blk.body = keep
+        if removed == n:
+            return removed
+
+
 @register_pass(mutates_CFG=True, analysis_only=False)
 class CopyPropagation(FunctionPass):
-    """Replace variable copies by their source (and drop the dead copies), as parfors do."""
+    """Replace array copies by their source and drop the dead copies, as parfors do, with
+    numba's own copy analysis restricted to arrays (:class:`_ArraysOnly`)."""
 
     _name = "nhstab_copy_propagation"
 
@@ -37,8 +79,13 @@ class CopyPropagation(FunctionPass):
         FunctionPass.__init__(self)
 
     def run_pass(self, state):
+        blocks = state.func_ir.blocks
+        arrays = _array_typemap(state.typemap)
+        in_copies, _ = ir_utils.copy_propagate(blocks, arrays)
+        ir_utils.apply_copy_propagate(blocks, in_copies, ir_utils.get_name_var_table(blocks),
+                                      arrays, state.calltypes)
         meta = state.metadata.setdefault("nhstab_copy_propagation", {})
-        ir_utils.simplify(state.func_ir, state.typemap, state.calltypes, meta)
+        meta["removed"] = _drop_dead_array_copies(blocks, state.typemap)
         return True
 
 
