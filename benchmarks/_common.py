@@ -130,36 +130,51 @@ def side_by_side(peer: tuple[str, str], run_peer, run_nhstab, threads: list[int]
                  runs: int) -> tuple[list[dict], list[dict]]:
     """Time a peer of target 1 and ``nhstab.simulate`` alternately (so both see the same
     machine load), ``repeat`` times at each numba thread count; the ratio nhstab / peer of the
-    best times. ``peer`` = (key in the raw figures, label in the table).
+    best times. ``peer`` = (key in the raw figures, label in the table). ``run_nhstab`` is one
+    callable, or a mapping label -> callable of several nhstab variants (e.g. two metrics and
+    all 36), each timed in the same alternation and given its own ratio.
 
     Returns (table rows, raw figures).
     """
     import numba
 
     key, label = peer
+    variants = dict(run_nhstab) if isinstance(run_nhstab, dict) else {"": run_nhstab}
     rows, raw = [], []
     for t in threads:
         numba.set_num_threads(t)
-        tp, tw, lp, lw = [], [], [], []
+        tp, lp = [], []
+        tw = {v: [] for v in variants}
+        lw = {v: [] for v in variants}
         for _ in range(repeat):
             with LoadMonitor() as mon:
                 run_peer()
             tp.append(mon.result["wall_s"])
             lp.append(mon.result)
-            with LoadMonitor() as mon:
-                run_nhstab()
-            tw.append(mon.result["wall_s"])
-            lw.append(mon.result)
-        sp, sw = stats(tp, lp), stats(tw, lw)
-        ratio = sw["min_s"] / sp["min_s"]
-        raw.append({"threads": t, "runs": runs, key: sp, "nhstab": sw, "ratio": ratio})
-        for name, s, loads in ((label, sp, lp), ("nhstab.simulate", sw, lw)):
+            for v, fn in variants.items():
+                with LoadMonitor() as mon:
+                    fn()
+                tw[v].append(mon.result["wall_s"])
+                lw[v].append(mon.result)
+        sp = stats(tp, lp)
+        sw = {v: stats(tw[v], lw[v]) for v in variants}
+        ratios = {v: sw[v]["min_s"] / sp["min_s"] for v in variants}
+        if "" in variants:
+            raw.append({"threads": t, "runs": runs, key: sp, "nhstab": sw[""],
+                        "ratio": ratios[""]})
+        else:
+            raw.append({"threads": t, "runs": runs, key: sp, "nhstab": sw, "ratio": ratios})
+        table_rows = [(label, sp, lp)] + [
+            (f"nhstab.simulate{f' ({v})' if v else ''}", sw[v], lw[v]) for v in variants]
+        for name, s, loads in table_rows:
             rows.append({"path": name, "threads": t, "runs": runs, "best s": s["min_s"],
                          "median s": s["median_s"],
                          "ms/run x threads": s["min_s"] / runs * 1e3 * t,
                          "cpu s (best)": min(x["own_cpu_s"] for x in loads),
                          "others (max)": f"{s.get('others_max', float('nan')):.0%}"})
-        rows.append({"path": f"ratio nhstab / {key}", "threads": t, "best s": ratio})
+        for v in variants:
+            rows.append({"path": f"ratio nhstab{f' ({v})' if v else ''} / {key}", "threads": t,
+                         "best s": ratios[v]})
     return rows, raw
 
 

@@ -1,7 +1,7 @@
 """Issue 6, target 4: the practical limit, a hand-written numba loop of the target-1 closed loop.
 
     python benchmarks/bench_handwritten.py [--runs 10000] [--threads 2] [--repeat 3]
-                                           [--exact-trig] [--json PATH]
+                                           [--exact-trig] [--only-all] [--json PATH]
 
 The same closed loop as target 1 (asmc_bf with c = 1, k = 1.5, M = 2, leakage estimator, sign
 switching, thesis disturbances, ``thesis`` fidelity, RK4 at h = 1 ms over 10 s, random ICs of
@@ -11,6 +11,11 @@ disturbances are spelled out, the metrics are the settling time and the final no
 framework accumulates all 36 metrics of ``nhstab.METRIC_NAMES``). The time factors sin/cos of
 omega t use the kernel's scheme (angle addition, exact every 64 steps); ``--exact-trig`` calls
 sin/cos at every stage time instead, which shows what that scheme saves.
+
+Issue 10's target 1 has two ratios, both measured here in the same alternation:
+``nhstab.simulate`` computing the same two metrics as the hand-written loop
+(``metrics=("settling_s", "final_norm")``, its own kernel variant) and computing all 36
+(the default); ``--only-all`` times the second only.
 
 Checked before timing: final states, settling times and final norms agree with
 ``nhstab.simulate`` (settling times equal; states to 1e-9 absolute: both follow the same
@@ -33,6 +38,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common  # noqa: E402
 
 RESYNC = 64  # as nhstab.kernel._RESYNC
+#: the two metrics the hand-written loop computes
+TWO = ("settling_s", "final_norm")
 
 
 @njit(cache=True, inline="always")
@@ -176,6 +183,8 @@ def main() -> None:
     ap = _common.peer_arguments(__doc__.splitlines()[0])
     ap.add_argument("--exact-trig", action="store_true",
                     help="sin/cos at every stage time instead of angle addition")
+    ap.add_argument("--only-all", action="store_true",
+                    help="time nhstab with all 36 metrics only (not the two-metric variant)")
     args = ap.parse_args()
 
     import nhstab  # noqa: F401  (configures the numba cache)
@@ -188,12 +197,19 @@ def main() -> None:
     t0 = time.perf_counter()
     _common.simulate_target1(1, horizon=dt)
     t_fw_first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if not args.only_all:
+        _common.simulate_target1(1, horizon=dt, metrics=TWO)
+    t_two_first = time.perf_counter() - t0
     print(f"# first calls (compile or cache load): hand-written {t_hand_first:.2f} s,"
-          f" nhstab {t_fw_first:.2f} s")
+          f" nhstab {t_fw_first:.2f} s, nhstab with two metrics {t_two_first:.2f} s")
     chk = check(args.check_runs, args.horizon, dt, args.exact_trig)
     print(_common.agreement_line(chk, "hand"))
     _, _, x0, _ = _common.problem(args.runs)
-    framework = _common.target1(args.runs, horizon=args.horizon)
+    framework = {"36 metrics": _common.target1(args.runs, horizon=args.horizon)}
+    if not args.only_all:
+        framework = {"2 metrics": _common.target1(args.runs, horizon=args.horizon, metrics=TWO),
+                     **framework}
     rows, raw = _common.side_by_side(
         ("hand", "hand-written"), lambda: run_hand(x0, args.horizon, dt, args.exact_trig),
         framework, [int(s) for s in args.threads.split(",")], args.repeat, args.runs)
@@ -201,7 +217,8 @@ def main() -> None:
     _common.table(rows, _common.SIDE_BY_SIDE_COLUMNS)
     print("# others = share of the CPUs used by other processes during the measurement")
     _common.write_json(args.json, {"benchmark": "bench_handwritten", "args": vars(args),
-                                   "first_call_s": {"hand": t_hand_first, "nhstab": t_fw_first},
+                                   "first_call_s": {"hand": t_hand_first, "nhstab": t_fw_first,
+                                                    "nhstab_two_metrics": t_two_first},
                                    "check": chk, "timings": raw})
 
 

@@ -6,7 +6,9 @@ plant class (built-in or plug-in), a module made of the header below with every 
 followed by everything after the END-OF-HEADER marker, into a cache directory keyed by the hash
 of every file involved, and imports it. numba then compiles and caches each kernel separately:
 the law and the plant's chart, inverse chart, input map and dynamics are called directly (no
-dispatch on a law or plant code) and inlined.
+dispatch on a law or plant code) and inlined. ``_WANT`` is the parts of the metric
+accumulator the kernel computes (:data:`nhstab.metrics.PARTS`; all of them unless the caller
+selected metrics): a constant, so the compiler drops the others from the loop.
 
 The loop (technical notes §6-7): :func:`run_batch` integrates a range of the runs of a batch
 (the caller runs ranges in parallel threads), the model state and the controller's own state
@@ -44,7 +46,7 @@ from nhstab.kernel import (
     rotate_time_factors,
 )
 from nhstab.kernels import no_update as _update  # bound: update
-from nhstab.metrics import ACC, N_ACC, metrics_final, metrics_init, metrics_sample
+from nhstab.metrics import ACC, ALL_PARTS, N_ACC, metrics_final, metrics_init, metrics_sample
 from nhstab.plants import fl_angle as _angle  # bound: angle
 from nhstab.plants import fl_chart as _chart  # bound: chart
 from nhstab.plants import fl_chart_inv as _chart_inv  # bound: chart_inv
@@ -52,6 +54,7 @@ from nhstab.plants import fl_dynamics as _dynamics  # bound: dynamics
 from nhstab.plants import fl_input_map as _input_map  # bound: input_map
 
 _ANGLE = 2  # bound: angle_index
+_WANT = ALL_PARTS  # bound: metric_parts
 
 # END-OF-HEADER
 
@@ -353,7 +356,7 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                         _record(out, b, r, t, xs, u, d, aux, n_aux, physical, ya, f)
                         r += 1
                     metrics_sample(acc, k, t, h, xs, u, aux, n_surf, surfb, has_w, f, physical, th,
-                                   eps_abs)
+                                   eps_abs, _WANT)
                     if k == n_steps:
                         break
                     for i in range(na):

@@ -8,6 +8,10 @@ with the law and the plant's chart, inverse chart, input map, dynamics and angle
 ``<numba cache>/nhstab_kernels/<key>/`` and imports it; numba compiles it on first use and
 caches it beside (``cache=True``). Law and plant are called directly and inlined: no dispatch on
 a law or plant code runs per step, and only the (law, plant) pairs a run needs are compiled.
+A caller that selects metrics (``nhstab.simulate(..., metrics=...)``) gets a variant of the
+pair's kernel computing only their parts of the accumulator (``parts``,
+:func:`nhstab.metrics.metric_parts`), a file of its own beside the full kernel; the default,
+every metric, is the one kernel a sweep or ``nhstab reproduce`` compiles per pair.
 
 Why a generated file per pair: numba's cache checks a cached function against its own source
 file only (not the functions it calls in other files), and cannot cache ``exec``-generated
@@ -167,8 +171,11 @@ def _cache_root() -> Path:
     return Path(base) / "nhstab_kernels"
 
 
-def _bindings(module: str, has_update: bool, plant: type | None = None) -> dict[str, str]:
-    """The header line of every ``# bound: <role>`` of the template, for a law and a plant."""
+def _bindings(module: str, has_update: bool, plant: type | None = None,
+              parts: tuple[bool, ...] | None = None) -> dict[str, str]:
+    """The header line of every ``# bound: <role>`` of the template, for a law, a plant and the
+    metric parts computed (default all)."""
+    from .metrics import ALL_PARTS
     from .plants import PlantFunctions
 
     plant = plant or _default_plant()
@@ -179,15 +186,17 @@ def _bindings(module: str, has_update: bool, plant: type | None = None) -> dict[
         fn = getattr(plant.functions, role).py_func
         out[role] = f"from {fn.__module__} import {fn.__name__} as _{role}"
     out["angle_index"] = f"_ANGLE = {-1 if plant.angle_index is None else plant.angle_index}"
+    out["metric_parts"] = f"_WANT = {tuple(parts or ALL_PARTS)!r}"
     return out
 
 
-def _source(module: str, has_update: bool, plant: type | None = None) -> str:
+def _source(module: str, has_update: bool, plant: type | None = None,
+            parts: tuple[bool, ...] | None = None) -> str:
     text = _TEMPLATE.read_text()
     head, sep, body = text.partition(_MARK)
     if not sep:  # pragma: no cover - the template always has it
         raise RuntimeError(f"{_TEMPLATE}: no {_MARK} line")
-    bound = _bindings(module, has_update, plant)
+    bound = _bindings(module, has_update, plant, parts)
     lines = []
     for line in head.splitlines():
         code, tag, role = line.partition("  # bound: ")
@@ -197,10 +206,20 @@ def _source(module: str, has_update: bool, plant: type | None = None) -> str:
     return "\n".join(lines) + "\n" + sep + body
 
 
-def _paths(cls: type, plant: type | None = None) -> tuple[Path, str]:
+def _variant(parts: tuple[bool, ...] | None) -> str:
+    """The file-name suffix of a metric selection: none for every metric, else the parts'
+    bit mask (``_m`` + hex)."""
+    if parts is None or all(parts):
+        return ""
+    return f"_m{sum(1 << i for i, on in enumerate(parts) if on):x}"
+
+
+def _paths(cls: type, plant: type | None = None,
+           parts: tuple[bool, ...] | None = None) -> tuple[Path, str]:
     plant = plant or _default_plant()
     key = kernel_key(cls, plant)
-    stem = f"nhstab_kernel_{_label(cls, plant)}_{key}".replace("-", "_").replace(" ", "_")
+    stem = (f"nhstab_kernel_{_label(cls, plant)}_{key}{_variant(parts)}"
+            .replace("-", "_").replace(" ", "_"))
     return _cache_root() / key / f"{stem}.py", stem
 
 
@@ -217,11 +236,11 @@ def _write_atomic(path: Path, text: str) -> None:
 
 
 @cache
-def _load(cls: type, plant: type) -> ModuleType:
+def _load(cls: type, plant: type, parts: tuple[bool, ...] | None = None) -> ModuleType:
     module, has_update = _check_law(cls)
     _check_plant(plant)
-    path, stem = _paths(cls, plant)
-    text = _source(module, has_update, plant)
+    path, stem = _paths(cls, plant, parts)
+    text = _source(module, has_update, plant, parts)
     if not path.exists() or path.read_text() != text:
         _write_atomic(path, text)
     spec = importlib.util.spec_from_file_location(stem, path)
@@ -231,19 +250,27 @@ def _load(cls: type, plant: type) -> ModuleType:
     return mod
 
 
-def kernel(cls: type, plant: type | None = None) -> ModuleType:
+def kernel(cls: type, plant: type | None = None,
+           parts: tuple[bool, ...] | None = None) -> ModuleType:
     """The specialized kernel module of law class ``cls`` and plant class ``plant`` (default
-    :class:`~nhstab.FreeLink`): ``run_batch``, ``evaluate_single``, ``theta_of``."""
-    return _load(cls, plant or _default_plant())
+    :class:`~nhstab.FreeLink`) computing the metric ``parts`` (default all):
+    ``run_batch``, ``evaluate_single``, ``theta_of``."""
+    return _load(cls, plant or _default_plant(), _full_is_none(parts))
 
 
-def _marker(cls: type, plant: type | None = None) -> Path:
-    return _paths(cls, plant)[0].with_suffix(".compiled")
+def _full_is_none(parts: tuple[bool, ...] | None) -> tuple[bool, ...] | None:
+    return None if parts is None or all(parts) else tuple(bool(p) for p in parts)
 
 
-def is_compiled(cls: type, plant: type | None = None) -> bool:
+def _marker(cls: type, plant: type | None = None,
+            parts: tuple[bool, ...] | None = None) -> Path:
+    return _paths(cls, plant, parts)[0].with_suffix(".compiled")
+
+
+def is_compiled(cls: type, plant: type | None = None,
+                parts: tuple[bool, ...] | None = None) -> bool:
     """Whether the kernel is in the on-disk cache already (a start loads, not compiles)."""
-    return _marker(cls, plant).exists()
+    return _marker(cls, plant, parts).exists()
 
 
 def batch_args(mod: ModuleType, **kw) -> tuple:
@@ -268,12 +295,13 @@ def _empty_batch() -> dict:
     )
 
 
-def compile_one(cls: type, plant: type | None = None) -> float:
-    """Compile (or load from the cache) the kernel of law ``cls`` and plant class ``plant``;
-    returns the seconds it took."""
+def compile_one(cls: type, plant: type | None = None,
+                parts: tuple[bool, ...] | None = None) -> float:
+    """Compile (or load from the cache) the kernel of law ``cls`` and plant class ``plant``
+    computing the metric ``parts`` (default all); returns the seconds it took."""
     plant = plant or _default_plant()
     t0 = time.perf_counter()
-    mod = kernel(cls, plant)
+    mod = kernel(cls, plant, parts)
     try:
         mod.run_batch(*batch_args(mod, **_empty_batch()))
     except Exception as exc:  # noqa: BLE001 - any numba error: say which law, briefly
@@ -282,7 +310,7 @@ def compile_one(cls: type, plant: type | None = None) -> float:
                           f" plant {getattr(plant, 'name', plant.__name__)!r}"
                           f" ({plant.__module__}): its kernel does not compile: {first}"
                           ) from None
-    _marker(cls, plant).write_text(f"{time.perf_counter() - t0:.1f}\n")
+    _marker(cls, plant, parts).write_text(f"{time.perf_counter() - t0:.1f}\n")
     return time.perf_counter() - t0
 
 

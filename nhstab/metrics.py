@@ -21,8 +21,9 @@ from numba import njit
 
 from .layout import layout, names
 
-__all__ = ["METRIC_NAMES", "N_METRICS", "OUT", "ACC", "metrics_init", "metrics_sample",
-           "metrics_final", "metrics_from_samples"]
+__all__ = ["METRIC_NAMES", "N_METRICS", "OUT", "ACC", "PARTS", "PART", "ALL_PARTS",
+           "metric_parts", "metrics_init", "metrics_sample", "metrics_final",
+           "metrics_from_samples"]
 
 #: the metric vector (technical notes §6)
 OUT = layout("Metrics", (
@@ -55,6 +56,54 @@ ACC = layout("Accumulator", (
 ))
 N_ACC = len(ACC)
 
+#: the parts of the accumulator a caller can select metrics by: each part's per-step work
+#: computes exactly these metrics (``nhstab.simulate(..., metrics=...)``; a kernel compiled for
+#: a selection skips the other parts at every step). ``t_end`` and the sample count every
+#: settling time needs are always kept.
+PARTS = (
+    ("settling", ("settling_s", "settled")),
+    ("settling_components", tuple(f"settling_x{i}" for i in range(1, 7))),
+    ("surface_settling", ("surface_settling_s1", "surface_settling_s2", "surface_settling_s3",
+                          "surface_settling_s")),
+    ("errors", ("iae", "ise", "itae")),
+    ("effort", ("energy", "fuel", "energy_w", "fuel_w")),
+    ("peaks", ("peak_v1", "peak_v2", "peak_w")),
+    ("chattering", ("chattering_tv_v1", "chattering_tv_v2", "chattering_tv_w")),
+    ("sign_changes", ("sign_changes_s1", "sign_changes_s2", "sign_changes_s3")),
+    ("final_norm", ("final_norm",)),
+    ("theta", ("max_abs_theta_deg",)),
+    ("forces", ("peak_force_x", "peak_force_y", "peak_force", "force_energy", "force_fuel")),
+    ("t_end", ("t_end",)),
+)
+PART = layout("MetricParts", (name for name, _ in PARTS))
+#: every part computed: the default kernel's selection
+ALL_PARTS = (True,) * len(PART)
+_PART_OF = {m: i for i, (_, ms) in enumerate(PARTS) for m in ms}
+if sorted(_PART_OF) != sorted(METRIC_NAMES):  # pragma: no cover - a declaration error
+    raise RuntimeError("metrics.PARTS must name every metric of OUT exactly once")
+
+
+def metric_parts(selection=None) -> tuple[tuple[bool, ...], tuple[str, ...]]:
+    """(which parts of :data:`PARTS` to compute, the metric names in :data:`METRIC_NAMES`
+    order) for a selection of metric names; ``None`` means all.
+
+    Raises
+    ------
+    ValueError
+        An empty selection or an unknown name, naming it.
+    """
+    if selection is None:
+        return ALL_PARTS, METRIC_NAMES
+    chosen = (selection,) if isinstance(selection, str) else tuple(selection)
+    unknown = [m for m in chosen if m not in _PART_OF]
+    if unknown or not chosen:
+        raise ValueError(f"metrics: unknown metric {unknown[0]!r} (known: "
+                         f"{', '.join(METRIC_NAMES)})" if unknown else
+                         "metrics: the selection is empty (None computes every metric)")
+    want = {_PART_OF[m] for m in chosen} | {PART.t_end}
+    return (tuple(i in want for i in range(len(PART))),
+            tuple(m for m in METRIC_NAMES if m in chosen))
+
 # slots read in loops: tuples of indices, so no slot's position relative to another is assumed
 _OUT_SETTLING_X = tuple(getattr(OUT, f"settling_x{i}") for i in range(1, 7))
 _OUT_SURFACE = tuple(getattr(OUT, f"surface_settling_s{i}") for i in range(1, 4))
@@ -80,10 +129,13 @@ def metrics_init(acc, x0, eps_rel, eps_abs):
 
 
 @njit(cache=True, inline="always")
-def metrics_sample(acc, k, t, h, x, u, aux, n_surf, surf, has_w, f, physical, theta, eps_abs):
+def metrics_sample(acc, k, t, h, x, u, aux, n_surf, surf, has_w, f, physical, theta, eps_abs,
+                   want):
     """Add sample k (time t, spacing h) to the accumulator (trapezoidal integrals).
 
-    The law's surfaces are ``aux[surf[j]]``, j < n_surf.
+    The law's surfaces are ``aux[surf[j]]``, j < n_surf. ``want`` is one flag per part of
+    :data:`PARTS` (:func:`metric_parts`); the generated kernel passes a constant, so the
+    compiler drops the parts it does not compute.
 
     The inputs are read into locals before ``acc`` is written (the compiler cannot know the
     arrays are distinct, so a read after a write would be a reload).
@@ -107,26 +159,28 @@ def metrics_sample(acc, k, t, h, x, u, aux, n_surf, surf, has_w, f, physical, th
     band = acc[ACC.band]
     nrm = max(max(max(x0, x1), max(x2, x3)), max(x4, x5))
     kf = float(k)
-    if x0 > band:
-        acc[ACC.out_x1] = kf
-    if x1 > band:
-        acc[ACC.out_x2] = kf
-    if x2 > band:
-        acc[ACC.out_x3] = kf
-    if x3 > band:
-        acc[ACC.out_x4] = kf
-    if x4 > band:
-        acc[ACC.out_x5] = kf
-    if x5 > band:
-        acc[ACC.out_x6] = kf
-    if nrm > band:
+    if want[PART.settling_components]:
+        if x0 > band:
+            acc[ACC.out_x1] = kf
+        if x1 > band:
+            acc[ACC.out_x2] = kf
+        if x2 > band:
+            acc[ACC.out_x3] = kf
+        if x3 > band:
+            acc[ACC.out_x4] = kf
+        if x4 > band:
+            acc[ACC.out_x5] = kf
+        if x5 > band:
+            acc[ACC.out_x6] = kf
+    if want[PART.settling] and nrm > band:
         acc[ACC.out_norm] = kf
-    if n_surf > 0 and abs(s0) > eps_abs:
-        acc[ACC.out_s1] = kf
-    if n_surf > 1 and abs(s1) > eps_abs:
-        acc[ACC.out_s2] = kf
-    if n_surf > 2 and abs(s2) > eps_abs:
-        acc[ACC.out_s3] = kf
+    if want[PART.surface_settling]:
+        if n_surf > 0 and abs(s0) > eps_abs:
+            acc[ACC.out_s1] = kf
+        if n_surf > 1 and abs(s1) > eps_abs:
+            acc[ACC.out_s2] = kf
+        if n_surf > 2 and abs(s2) > eps_abs:
+            acc[ACC.out_s3] = kf
     e = v1 * v1 + v2 * v2
     fu = abs(v1) + abs(v2)
     tn = t * nrm
@@ -135,46 +189,60 @@ def metrics_sample(acc, k, t, h, x, u, aux, n_surf, surf, has_w, f, physical, th
         hh = 0.5 * h
         p_nrm = acc[ACC.prev_norm]
         p_w = acc[ACC.prev_w]
-        acc[ACC.iae] += hh * (p_nrm + nrm)
-        acc[ACC.ise] += hh * (p_nrm * p_nrm + nrm * nrm)
-        acc[ACC.itae] += hh * (acc[ACC.prev_tn] + tn)
-        acc[ACC.energy] += hh * (acc[ACC.prev_e] + e)
-        acc[ACC.fuel] += hh * (acc[ACC.prev_fu] + fu)
-        acc[ACC.energy_w] += hh * (p_w * p_w + w * w)
-        acc[ACC.fuel_w] += hh * (abs(p_w) + abs(w))
-        acc[ACC.force_energy] += hh * (acc[ACC.prev_fe] + fe)
-        acc[ACC.force_fuel] += hh * (acc[ACC.prev_ff] + ff)
-        acc[ACC.tv_v1] += abs(v1 - acc[ACC.prev_v1])
-        acc[ACC.tv_v2] += abs(v2 - acc[ACC.prev_v2])
-        acc[ACC.tv_w] += abs(w - p_w)
-        if n_surf > 0 and s0 * acc[ACC.prev_s1] < 0.0:
-            acc[ACC.sc_s1] += 1.0
-        if n_surf > 1 and s1 * acc[ACC.prev_s2] < 0.0:
-            acc[ACC.sc_s2] += 1.0
-        if n_surf > 2 and s2 * acc[ACC.prev_s3] < 0.0:
-            acc[ACC.sc_s3] += 1.0
-    acc[ACC.prev_norm] = nrm
-    acc[ACC.prev_tn] = tn
-    acc[ACC.prev_e] = e
-    acc[ACC.prev_fu] = fu
-    acc[ACC.prev_w] = w
-    acc[ACC.prev_fe] = fe
-    acc[ACC.prev_ff] = ff
-    acc[ACC.prev_v1] = v1
-    acc[ACC.prev_v2] = v2
+        if want[PART.errors]:
+            acc[ACC.iae] += hh * (p_nrm + nrm)
+            acc[ACC.ise] += hh * (p_nrm * p_nrm + nrm * nrm)
+            acc[ACC.itae] += hh * (acc[ACC.prev_tn] + tn)
+        if want[PART.effort]:
+            acc[ACC.energy] += hh * (acc[ACC.prev_e] + e)
+            acc[ACC.fuel] += hh * (acc[ACC.prev_fu] + fu)
+            acc[ACC.energy_w] += hh * (p_w * p_w + w * w)
+            acc[ACC.fuel_w] += hh * (abs(p_w) + abs(w))
+        if want[PART.forces]:
+            acc[ACC.force_energy] += hh * (acc[ACC.prev_fe] + fe)
+            acc[ACC.force_fuel] += hh * (acc[ACC.prev_ff] + ff)
+        if want[PART.chattering]:
+            acc[ACC.tv_v1] += abs(v1 - acc[ACC.prev_v1])
+            acc[ACC.tv_v2] += abs(v2 - acc[ACC.prev_v2])
+            acc[ACC.tv_w] += abs(w - p_w)
+        if want[PART.sign_changes]:
+            if n_surf > 0 and s0 * acc[ACC.prev_s1] < 0.0:
+                acc[ACC.sc_s1] += 1.0
+            if n_surf > 1 and s1 * acc[ACC.prev_s2] < 0.0:
+                acc[ACC.sc_s2] += 1.0
+            if n_surf > 2 and s2 * acc[ACC.prev_s3] < 0.0:
+                acc[ACC.sc_s3] += 1.0
+    if want[PART.errors]:
+        acc[ACC.prev_norm] = nrm
+        acc[ACC.prev_tn] = tn
+    if want[PART.effort]:
+        acc[ACC.prev_e] = e
+        acc[ACC.prev_fu] = fu
+    if want[PART.effort] or want[PART.chattering]:
+        acc[ACC.prev_w] = w
+    if want[PART.forces]:
+        acc[ACC.prev_fe] = fe
+        acc[ACC.prev_ff] = ff
+    if want[PART.chattering]:
+        acc[ACC.prev_v1] = v1
+        acc[ACC.prev_v2] = v2
     # last nonzero surface value, for sign changes
-    if n_surf > 0 and s0 != 0.0:
-        acc[ACC.prev_s1] = s0
-    if n_surf > 1 and s1 != 0.0:
-        acc[ACC.prev_s2] = s1
-    if n_surf > 2 and s2 != 0.0:
-        acc[ACC.prev_s3] = s2
-    acc[ACC.peak_v1] = max(acc[ACC.peak_v1], abs(v1))
-    acc[ACC.peak_v2] = max(acc[ACC.peak_v2], abs(v2))
-    acc[ACC.peak_w] = max(acc[ACC.peak_w], abs(w))
-    acc[ACC.last_norm] = nrm
-    acc[ACC.max_theta] = max(acc[ACC.max_theta], abs(theta))
-    if physical:
+    if want[PART.sign_changes]:
+        if n_surf > 0 and s0 != 0.0:
+            acc[ACC.prev_s1] = s0
+        if n_surf > 1 and s1 != 0.0:
+            acc[ACC.prev_s2] = s1
+        if n_surf > 2 and s2 != 0.0:
+            acc[ACC.prev_s3] = s2
+    if want[PART.peaks]:
+        acc[ACC.peak_v1] = max(acc[ACC.peak_v1], abs(v1))
+        acc[ACC.peak_v2] = max(acc[ACC.peak_v2], abs(v2))
+        acc[ACC.peak_w] = max(acc[ACC.peak_w], abs(w))
+    if want[PART.final_norm]:
+        acc[ACC.last_norm] = nrm
+    if want[PART.theta]:
+        acc[ACC.max_theta] = max(acc[ACC.max_theta], abs(theta))
+    if physical and want[PART.forces]:
         acc[ACC.peak_fx] = max(acc[ACC.peak_fx], f0)
         acc[ACC.peak_fy] = max(acc[ACC.peak_fy], f1)
     acc[ACC.k_last] = kf
@@ -244,6 +312,6 @@ def metrics_from_samples(t, X, U, AUX, F, TH, n_surf, surf, has_w, physical, com
     metrics_init(acc, X[0], eps_rel, eps_abs)
     for k in range(n):
         metrics_sample(acc, k, t[k], h, X[k], U[k], AUX[k], n_surf, surf, has_w, F[k],
-                       physical, TH[k], eps_abs)
+                       physical, TH[k], eps_abs, ALL_PARTS)
     metrics_final(acc, h, n_surf, has_w, physical, completed, out)
     return out

@@ -114,7 +114,8 @@ class SimulationResult:
     def metrics_frame(self) -> pd.DataFrame:
         """One row per run: status, message and every metric."""
         df = pd.DataFrame({k: np.asarray(v) for k, v in self.metrics.items()})
-        df["settled"] = df["settled"].astype(bool)
+        if "settled" in df:
+            df["settled"] = df["settled"].astype(bool)
         df.insert(0, "status", list(self.status))
         df.insert(1, "message", list(self.message))
         return df
@@ -161,6 +162,7 @@ def simulate(
     store_trajectory: bool = True,
     rtol: float = 1e-9,
     atol: float = 1e-11,
+    metrics: Sequence[str] | None = None,
 ) -> SimulationResult:
     """Integrate a batch of closed loops.
 
@@ -198,7 +200,14 @@ def simulate(
         also uses the measured angle and rate (chart inverse of the noisy x3, x4).
     store_trajectory
         False keeps metrics only (identical numbers, no rows).
+    metrics
+        Names of the metrics to compute (default None: all of ``nhstab.METRIC_NAMES``); the
+        result's ``metrics`` holds those only. The fixed-step kernel is then compiled for that
+        selection (once per law, plant class and selection; cached) and skips the rest of the
+        accumulator at every step; the selected values are identical to the full kernel's.
     """
+    # ``metrics`` becomes the metric array below: what the caller selected is kept here
+    parts, wanted = _metrics.metric_parts(metrics)
     x0 = np.asarray(x0, dtype=float)
     if x0.ndim == 1:
         x0 = x0[None, :]
@@ -310,7 +319,7 @@ def simulate(
         status = np.zeros(nb, dtype=np.int64)
         n_rows = np.zeros(nb, dtype=np.int64)
         t_event = np.zeros(nb)
-        mod = _kernel(type(c0), plant_cls)
+        mod = _kernel(type(c0), plant_cls, parts)
         args = kernels.batch_args(
             mod, fid=fid, pc=pc, pd=pd, bias=bias, cp=cp, n_aux=n_aux, n_work=c0.n_work,
             n_surf=c0.n_surfaces, surf=surf, has_w=c0.has_w, terms=terms, nterm=nterm, omega=omega,
@@ -349,7 +358,7 @@ def simulate(
         for s, te in zip(status_names, t_event, strict=True)
     )
     metric_dict = {name: _freeze(metrics[:, i].copy()) for i, name in
-                   enumerate(_metrics.METRIC_NAMES)}
+                   enumerate(_metrics.METRIC_NAMES) if name in wanted}
     return SimulationResult(
         t=_freeze(t_rows), data=_freeze(out), channels=tuple(channels), n_rows=_freeze(n_rows),
         status=status_names, message=messages, t_end=_freeze(t_event), metrics=metric_dict,
@@ -383,12 +392,12 @@ def _in_threads(fn, args: tuple, nb: int) -> None:
             fut.result()
 
 
-def _kernel(cls: type, plant: type):
-    """The compiled kernel module of a law and plant class, compiled (and marked cached) on
-    first use."""
-    if not kernels.is_compiled(cls, plant):
-        kernels.compile_one(cls, plant)
-    return kernels.kernel(cls, plant)
+def _kernel(cls: type, plant: type, parts: tuple[bool, ...] | None = None):
+    """The compiled kernel module of a law and plant class (computing the metric ``parts``,
+    default all), compiled (and marked cached) on first use."""
+    if not kernels.is_compiled(cls, plant, parts):
+        kernels.compile_one(cls, plant, parts)
+    return kernels.kernel(cls, plant, parts)
 
 
 def _limits(value, n: int, key: str) -> np.ndarray:

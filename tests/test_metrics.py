@@ -240,3 +240,55 @@ def test_integrals_are_trapezoidal_sums_over_every_step():
     assert _m(r, "peak_v2") == np.max(np.abs(v2))
     assert _m(r, "final_norm") == nrm[-1]
     assert_allclose(_m(r, "max_abs_theta_deg"), math.degrees(np.max(np.abs(r.channel("q3")))))
+
+
+# --------------------------------------------------------------------------------------------
+# Selecting metrics (issue 10): a kernel variant computing only their parts of the accumulator
+# --------------------------------------------------------------------------------------------
+def test_selected_metrics_equal_the_full_kernels_and_only_they_are_returned():
+    """The benchmark's selection (settling time and final norm) through its own kernel variant:
+    the same values as the full kernel's, bit for bit, and the same trajectories."""
+    from nhstab import ASMCBF, THESIS_DISTURBANCE, kernels
+    from nhstab.metrics import metric_parts
+
+    m = Model(FreeLink(), "thesis")
+    ctrl = ASMCBF(c=1.0, k=1.5, M=2.0)
+    rng = np.random.default_rng(3)
+    x0 = rng.uniform([-1, -1, -0.5, -0.5, -0.5, -0.5], [1, 1, 0.5, 0.5, 0.5, 0.5], (6, 6))
+    kw = dict(horizon=T, dt=H, disturbance=THESIS_DISTURBANCE, output_dt=0.5)
+    full = simulate(m, ctrl, x0, **kw)
+    chosen = ("final_norm", "settling_s")
+    sel = simulate(m, ctrl, x0, metrics=chosen, **kw)
+    assert tuple(sel.metrics) == ("settling_s", "final_norm")  # METRIC_NAMES order
+    assert np.isfinite(full.metrics["settling_s"]).sum() >= 3  # settled runs among them
+    for name in chosen:
+        assert np.array_equal(sel.metrics[name], full.metrics[name]), name
+    assert np.array_equal(sel.data, full.data, equal_nan=True)
+    assert list(sel.metrics_frame().columns) == ["status", "message", "settling_s",
+                                                 "final_norm"]
+    parts = metric_parts(chosen)[0]
+    assert not all(parts) and kernels.is_compiled(ASMCBF, FreeLink, parts)
+    assert kernels.kernel(ASMCBF, FreeLink, parts) is not kernels.kernel(ASMCBF, FreeLink)
+    src = kernels._source("nhstab.controllers.asmc_bf", False, FreeLink, parts)
+    assert f"_WANT = {parts!r}" in src
+
+
+def test_every_metric_selected_is_the_default_kernel():
+    from nhstab import kernels
+    from nhstab.metrics import ALL_PARTS, metric_parts
+
+    assert metric_parts(None) == (ALL_PARTS, METRIC_NAMES)
+    assert metric_parts(METRIC_NAMES) == (ALL_PARTS, METRIC_NAMES)
+    assert kernels._paths(ASMC, FreeLink, ALL_PARTS) == kernels._paths(ASMC, FreeLink)
+    parts, names = metric_parts("iae")
+    assert names == ("iae",) and sum(parts) == 2  # its part and t_end's
+
+
+@pytest.mark.parametrize("selection,pattern", [
+    (("settling_s", "nope"), r"metrics: unknown metric 'nope' \(known: settling_s, settled,"),
+    ((), "metrics: the selection is empty"),
+])
+def test_a_bad_metric_selection_names_it(selection, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        simulate(Model(FreeLink(), "thesis"), decay(), [1, -1, 0, 0, 0, 0], horizon=1.0, dt=H,
+                 metrics=selection)
