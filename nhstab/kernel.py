@@ -63,7 +63,7 @@ _RESYNC = 64
 # Model pieces that do not depend on the plant (the plant's are bound per kernel:
 # nhstab/kernel_loop.py, chained_state, physical_forces, model_derivative)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def int_terms(terms, nterm, iterm):
     """The integer columns (channel, state, power, j) of the kernel's term table."""
     for j in range(nterm):

@@ -72,6 +72,20 @@ def chained_state(fid, pc, y, x):
             x[i] = y[i]
 
 
+@njit(cache=True)
+def chained_state_call(fid, pc, y, x):
+    """:func:`chained_state` as a call, where it runs once per run (or per step only with a
+    belief): the chart inlined there made the loop's IR, hence its compile, larger for
+    nothing (docs/benchmarks.md, "Issue 10, session 5")."""
+    chained_state(fid, pc, y, x)
+
+
+@njit(cache=True)
+def record_call(out, b, r, t, x, u, d, aux, n_aux, physical, y, f):
+    """:func:`nhstab.kernel._record` as a call, for the one row of a run stopped at t = 0."""
+    _record(out, b, r, t, x, u, d, aux, n_aux, physical, y, f)
+
+
 @njit(cache=True, inline="always")
 def theta_arg(fid, y, x):
     """What the kernel maximizes for max |theta|: the joint angle at ``physical`` (for a plant
@@ -287,7 +301,7 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
         za = ya[6:]
         xms = xm if use_noise or believe else xs
         xma = xm if use_noise or believe else xa
-        chained_state(fid, pdb, ya, x)
+        chained_state_call(fid, pdb, ya, x)
         metrics_init(acc, x, eps_rel, eps_abs)
         st = 0
         r = 0
@@ -305,13 +319,13 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                 if record and k == 0 and n_out > 0:
                     # a run stopped at t = 0 (its IC is already past the bound or the chart's
                     # edge) keeps its initial state as its one row; inputs are not evaluated
-                    chained_state(fid, pdb, ya, x)
+                    chained_state_call(fid, pdb, ya, x)
                     for i in range(3):
                         u[i] = np.nan
                         d[i] = np.nan
                     aux[:] = np.nan
                     f[:] = np.nan
-                    _record(out, b, r, t, x, u, d, aux, n_aux, physical, ya, f)
+                    record_call(out, b, r, t, x, u, d, aux, n_aux, physical, ya, f)
                     r += 1
                 break
             if k % _RESYNC == 0:
@@ -323,7 +337,7 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                 if physical:
                     chained_state(fid, pdb, ya, x)
                 if believe:
-                    chained_state(fid, pcb, ya, xm)
+                    chained_state_call(fid, pcb, ya, xm)
                     if use_noise:
                         for i in range(6):
                             xm[i] += noise[i]
