@@ -72,7 +72,7 @@ def chained_state(fid, pc, y, x):
             x[i] = y[i]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")  # as run_batch, where it was inlined
 def chained_state_call(fid, pc, y, x):
     """:func:`chained_state` as a call, where it runs once per run (or per step only with a
     belief): the chart inlined there made the loop's IR, hence its compile, larger for
@@ -80,7 +80,7 @@ def chained_state_call(fid, pc, y, x):
     chained_state(fid, pc, y, x)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")  # as run_batch, where it was inlined
 def record_call(out, b, r, t, x, u, d, aux, n_aux, physical, y, f):
     """:func:`nhstab.kernel._record` as a call, for the one row of a run stopped at t = 0."""
     _record(out, b, r, t, x, u, d, aux, n_aux, physical, y, f)
