@@ -107,24 +107,82 @@ def _no_claim_reason(exp: dict, meta: dict, extra: Sequence[str]) -> str:
     return ""
 
 
+#: the overrides of :func:`plan` that are set on a copy of a composed config instead of
+#: composing again: ``fidelity`` (its group's options set only the top-level ``fidelity``
+#: value), the IC mapping and the adaptation; tests/test_reproduce.py checks that every job
+#: comes out as its own composition would
+PLAIN_KEYS = ("fidelity", "ic.mapping", "controller.adaptation")
+
+
+def _split(job: list[str]) -> tuple[tuple[str, ...], list[tuple[str, str]]]:
+    """A job's overrides -> (those composed, in order; the :data:`PLAIN_KEYS` ones as
+    ``(key, value)``, in order). Hydra applies value overrides after merging every config
+    group, in command-line order, so deferring these keeps Hydra's result."""
+    composed, plain = [], []
+    for ov in job:
+        key = _override_key(ov)
+        if key in PLAIN_KEYS and not ov.startswith(("+", "~")):
+            plain.append((key, ov.split("=", 1)[1]))
+        else:
+            composed.append(ov)
+    return tuple(composed), plain
+
+
+def _compose_jobs(jobs: list[list[str]]) -> list[tuple[dict, dict]]:
+    """Every job's (experiment, metadata), as :func:`runner.compose.experiment_from_config`
+    of its own composition would give, composing once per distinct combination of the other
+    overrides (14 compositions for the 54 jobs of a full reproduction instead of 54; one costs
+    ~0.1-0.2 s of Hydra): the :data:`PLAIN_KEYS` values are set on a copy of the composed,
+    typed config (so OmegaConf checks them as Hydra would) before it is resolved."""
+    import copy
+
+    from hydra.errors import HydraException
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    from .compose import compose_job, experiment_from_container
+
+    composed: dict[tuple[str, ...], tuple] = {}
+    out = []
+    for ov in jobs:
+        key, plain = _split(ov)
+        if key not in composed:
+            cfg = compose_job(list(key))
+            body = OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"])
+            OmegaConf.set_struct(body, True)  # as composed: no new keys without "+"
+            composed[key] = (body, OmegaConf.to_container(cfg.hydra.runtime.choices,
+                                                          resolve=False))
+        body, choices = composed[key]
+        if plain:
+            body = copy.deepcopy(body)
+            for k, v in plain:
+                try:
+                    OmegaConf.update(body, k, v, merge=True)
+                except OmegaConfBaseException as exc:  # as Hydra says it, naming the override
+                    raise HydraException(f"Could not override '{k}' ({k}={v}): {exc}") from None
+        container = OmegaConf.to_container(body, resolve=True, throw_on_missing=True)
+        out.append(experiment_from_container(container, choices, ov))
+    return out
+
+
 def _compose(jobs: list[list[str]]):
     """Compose and validate every job; bad input (a non-positive step, an unknown key, ...)
     stops reproduce before anything runs or is written, naming the key and value.
 
     Returns the experiments, their metadata, their initial model states and their roles
     (:func:`_role` of the normalized experiment)."""
-    from .compose import compose_job, experiment_from_config, hydra_context
+    from .compose import hydra_context
     from .experiment import prepare
 
     experiments, metas, x0s, roles = [], [], [], []
     with hydra_context():
-        for ov in jobs:
-            exp, meta = experiment_from_config(compose_job(ov))
-            prepared = prepare(exp)
-            x0s.append(prepared.x0)
-            roles.append(_role(prepared.experiment, meta))
-            experiments.append(exp)
-            metas.append(meta)
+        pairs = _compose_jobs(jobs)
+    for exp, meta in pairs:
+        prepared = prepare(exp)
+        x0s.append(prepared.x0)
+        roles.append(_role(prepared.experiment, meta))
+        experiments.append(exp)
+        metas.append(meta)
     return experiments, metas, x0s, roles
 
 

@@ -304,3 +304,31 @@ def test_the_single_run_example_of_docs_cli_is_measured(tmp_path):
     assert res.returncode == 0, res.stderr
     got = re.search(r"settling_s = ([\d.]+) s", res.stdout)
     assert got and got.group(1) == m.group(1), (res.stdout, m.group(1))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("extra", [[], ["sim.dt=0.002", "disturbance=thesis"]])
+def test_grouped_composition_equals_one_composition_per_job(extra):
+    """reproduce composes once per combination of the overrides outside PLAIN_KEYS and sets
+    those on copies: every job's experiment and metadata are what its own composition gives
+    (fails if a fidelity option sets more than ``fidelity``, or a deferred value would land
+    differently)."""
+    from runner.compose import compose_job, experiment_from_config, hydra_context
+    from runner.reproduce import _compose_jobs
+
+    jobs = plan(extra=extra)
+    with hydra_context():
+        assert _compose_jobs(jobs) == [experiment_from_config(compose_job(j)) for j in jobs]
+
+
+def test_grouped_composition_refuses_what_a_composition_refuses():
+    """A deferred value the law does not have (sigma_process has no adaptation) stops the
+    grouped composition as it stops Hydra's, with a composition error naming the key."""
+    from runner.compose import COMPOSE_ERRORS, describe_error, hydra_context
+    from runner.reproduce import _compose_jobs
+
+    job = ["case=bs_ppr_1", "controller=sigma_process", "fidelity=chained",
+           "controller.adaptation=oracle"]
+    with hydra_context(), pytest.raises(COMPOSE_ERRORS) as exc:
+        _compose_jobs([job])
+    assert "adaptation" in describe_error(exc.value)
