@@ -45,6 +45,7 @@ import nhstab
 
 from . import comparison as C
 from . import figures as F
+from .figure_cache import FigureCache
 from .reproduction import ADDED_LAWS, KEY_COLUMNS, SAME_IC, summary_lines
 from .tables import (
     SETTLING_COLUMNS,
@@ -1127,7 +1128,7 @@ def _rms_error(traj: pd.DataFrame, ch: str, lo: float, hi: float) -> float:
 
 
 def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: _Figures,
-                   max_points: int) -> list[_Section]:
+                   max_points: int, cache: FigureCache | None = None) -> list[_Section]:
     """Per case: the thesis law at each fidelity — chained also from the chart IC, the IC of
     physical (dash-dot) — overlaid with sigma_process from the same IC (dashed): ‖x‖∞, x₅ and
     v₂; a chattering v₂ as envelope and mean with a zoomed inset; where two adaptations ran,
@@ -1136,8 +1137,10 @@ def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: _Figure
 
     Kept to about 30 axes for the whole page (matplotlib spends ~0.1 s of CPU per axes,
     mostly on ticks): the other channels, surfaces and arm of each run are one
-    ``nhstab report`` away.
+    ``nhstab report`` away. With a ``cache`` a case's section is drawn only when what it
+    is drawn from changed (:mod:`reports.figure_cache`).
     """
+    cache = cache if cache is not None else FigureCache(None)
     sections = []
     rank = {f: i for i, f in enumerate(nhstab.FIDELITIES)}
     by_id = runs.drop_duplicates("run_id").set_index("run_id", drop=False)
@@ -1150,8 +1153,15 @@ def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: _Figure
             continue
         rows = by_id.loc[mine["run_id"]].reset_index(drop=True)
         rows["case"], rows["ic_mapping"] = case, mine["ic_mapping"].to_numpy()
+        key = cache.key("case-section", str(case), table[table["case"] == case], rows,
+                        max_points)
+        hit = cache.get(key)
+        if hit is not None:
+            sections.append(_replay(hit, figs))
+            continue
         sec = _Section(f"case-{re.sub(r'[^A-Za-z0-9-]', '-', str(case))}", f"Case {case}")
         sections.append(sec)
+        rec = _Recording(figs)  # what this section draws, kept for the cache
         adapt = (rows["adaptation"].fillna("").astype(str) if "adaptation" in rows.columns
                  else pd.Series("", index=rows.index))
         law_rows = rows[~rows["controller"].isin(ADDED_LAWS)]
@@ -1212,12 +1222,12 @@ def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: _Figure
                           " axis)." if still else "")
                        + " (x₁ … x₄ obey the same equations with and without w; every channel"
                        " of every run is one `nhstab report` away.)")
-            sec.figures.append(figs.make(
+            sec.figures.append(rec.make(
                 F.overlay_figure(pairs, channels, styles=styles, band=bands,
                                  max_points=max_points),
                 caption, ", ".join(r for r in refs if r) or None))
             if chatter:
-                sec.figures.append(figs.make(
+                sec.figures.append(rec.make(
                     F.envelope_figure(pairs, "v2", styles=styles),
                     f"Case {case}: the input v₂ switches faster than a line can show, so"
                     " (a) draws each run as its envelope (shaded: min–max per bin) and its"
@@ -1238,7 +1248,7 @@ def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: _Figure
                     f"{lab.split(', ')[-1]}: " + ", ".join(
                         f"{_rms_error(tr, f'd{i}', lo, t_end):.2g}" for i in (1, 2, 3))
                     for lab, tr in dp)
-                sec.figures.append(figs.make(
+                sec.figures.append(rec.make(
                     F.disturbance_figure(dp, max_points=max_points),
                     "Injected disturbances and their estimates at thesis fidelity under each"
                     " estimator (leakage: causal, counted; oracle: the thesis's literal,"
@@ -1246,11 +1256,32 @@ def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: _Figure
                     f" {lo:g}–{t_end:g} s (i = 1, 2, 3), measured from the stored trajectories:"
                     f" {rms}.",
                     F.THESIS_FIGURES.get(str(case), {}).get("disturbance")))
+        cache.put(key, {"id": sec.id, "title": sec.title, "note": sec.note,
+                        "skipped": sec.skipped, "figures": rec.made})
     return sections
 
 
+class _Recording:
+    """A :class:`_Figures` that also keeps what each figure was made from (for the cache)."""
+
+    def __init__(self, figs: _Figures) -> None:
+        self.figs, self.made = figs, []
+
+    def make(self, svg: str, caption: str, thesis: str | None = None) -> dict:
+        self.made.append({"svg": svg, "caption": caption, "thesis": thesis})
+        return self.figs.make(svg, caption, thesis)
+
+
+def _replay(part: dict, figs: _Figures) -> _Section:
+    """A cached section, its figures numbered in this page as when they were drawn."""
+    sec = _Section(part["id"], part["title"], part["note"], skipped=list(part["skipped"]))
+    sec.figures = [figs.make(f["svg"], f["caption"], f["thesis"]) for f in part["figures"]]
+    return sec
+
+
 def build_reproduction_report(store, table: pd.DataFrame, run_ids: Sequence[str], *,
-                              command: str, out_path: str | Path) -> Path:
+                              command: str, out_path: str | Path,
+                              figure_cache: str | Path | None = None) -> Path:
     """Write the reproduction report: verdict table, generated summary, per-case figures.
 
     Parameters
@@ -1265,6 +1296,10 @@ def build_reproduction_report(store, table: pd.DataFrame, run_ids: Sequence[str]
         The command that made the report.
     out_path : str or pathlib.Path
         The HTML file to write.
+    figure_cache : str or pathlib.Path, optional
+        A directory of sections drawn before (:mod:`reports.figure_cache`): a section whose
+        runs, rows and renderer are unchanged is taken from it, not drawn; entries this page
+        does not use are removed. None: draw everything.
 
     Returns
     -------
@@ -1273,7 +1308,9 @@ def build_reproduction_report(store, table: pd.DataFrame, run_ids: Sequence[str]
     """
     runs = _load_runs(store, run_ids)
     figs = _Figures()
-    sections = _case_sections(runs, store, table, figs, ReportOptions().max_points)
+    cache = FigureCache(figure_cache)
+    sections = _case_sections(runs, store, table, figs, ReportOptions().max_points, cache)
+    cache.prune()
     # the CSV's column order: the key columns first, so that they fit a laptop's width; the
     # rest scroll sideways inside the table's frame
     keys = list(table.columns)

@@ -49,6 +49,8 @@ ADDED_LAW = "sigma_process"
 ADDED_FIDELITIES = ("chained", "physical")
 #: the case whose figure (5.13) needs the non-causal estimator form
 ORACLE_CASE = "asmcbf_fl_1"
+#: beside the report in ``--out``: its sections as last drawn, reused while unchanged
+FIGURE_CACHE = ".figures"
 
 
 #: the top-level config keys a case preset sets: overriding one leaves the thesis's simulation
@@ -267,7 +269,8 @@ def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: 
     out_path.mkdir(parents=True, exist_ok=True)
     csv_path, md_path = write_table(table, out_path)
     html = reports.build_reproduction_report(store, table, ids, command=command,
-                                             out_path=out_path / "report.html")
+                                             out_path=out_path / "report.html",
+                                             figure_cache=out_path / FIGURE_CACHE)
     failed = int((runs["status"] == "failed").sum())
     return {"table": table, "summary": summary_lines(table), "csv": csv_path, "md": md_path,
             "html": html, "ran": len(out.ran), "skipped": len(out.stored), "failed": failed,

@@ -332,3 +332,33 @@ def test_grouped_composition_refuses_what_a_composition_refuses():
     with hydra_context(), pytest.raises(COMPOSE_ERRORS) as exc:
         _compose_jobs([job])
     assert "adaptation" in describe_error(exc.value)
+
+
+@pytest.mark.slow
+def test_a_warm_reproduce_draws_only_what_changed_and_writes_the_same_report(reproduced,
+                                                                             monkeypatch):
+    """The second reproduce into the same --out takes every case's section from the figure
+    cache beside the report (nothing drawn) and writes the cold report byte for byte; a
+    section whose entry is gone or unreadable is drawn again, the report still the same."""
+    from reports import figures as F
+    from runner.reproduce import FIGURE_CACHE
+
+    store_dir, out, _ = reproduced
+    cold = (out / "report.html").read_bytes()
+    entries = sorted((out / FIGURE_CACHE).glob("*.json"))
+    assert len(entries) == len(CASES)
+    drawn = []
+    for name in ("overlay_figure", "envelope_figure", "disturbance_figure"):
+        real = getattr(F, name)
+        monkeypatch.setattr(F, name, lambda *a, _r=real, _n=name, **k: drawn.append(_n)
+                            or _r(*a, **k))
+    args = ["reproduce", "--store", str(store_dir), "--out", str(out)]
+    assert nhstab(args) == 0
+    assert drawn == []
+    assert (out / "report.html").read_bytes() == cold
+    entries[0].unlink()
+    entries[1].write_text("{truncated")
+    assert nhstab(args) == 0
+    assert drawn.count("overlay_figure") == 2
+    assert (out / "report.html").read_bytes() == cold
+    assert len(list((out / FIGURE_CACHE).glob("*.json"))) == len(CASES)
