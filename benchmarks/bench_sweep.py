@@ -17,7 +17,9 @@ process tree's maximum RSS, from ``resource.getrusage(RUSAGE_CHILDREN)``):
   peak RSS) beside the in-process ``nhstab.simulate`` of its runs; a single run and ``nhstab
   query`` beside a bare ``import hydra, numba, pyarrow``; the Hydra compositions of a 60-job
   per-job sweep; a warm ``nhstab reproduce``. With ``--baseline DIR`` (a plain checkout of the
-  code before, imported through PYTHONPATH) every command also runs on that code, beside.
+  code before, imported through PYTHONPATH) every command also runs on that code, beside;
+* ``reproduce`` (not in the default set): only the warm ``nhstab reproduce`` part of
+  ``targets12``, current and ``--baseline`` interleaved ``--repeat`` times.
 
 Usage::
 
@@ -228,14 +230,26 @@ def bench_targets12(n: int, tmp: Path, baseline: Path | None, repeat: int) -> di
                   "controller.k1=range(1,61)", "sim.horizon=0.1", f"store.root={root}",
                   f"hydra.sweep.dir={root}-m"], tmp, code)
         out[f"compose60_{_label(code)}"] = json.loads(r["last"])
-    # a warm nhstab reproduce (everything stored), current and reference alternating
+    out.update(bench_reproduce(tmp, baseline, 2))
+    return out
+
+
+def bench_reproduce(tmp: Path, baseline: Path | None, repeat: int) -> dict:
+    """A warm ``nhstab reproduce`` (every run stored, the report written once before into the
+    same ``--out``), current and reference interleaved, ``repeat`` times each."""
+    out: dict = _Noted()
+    codes = [None] + ([baseline] if baseline else [])
+    cmds = {code: [sys.executable, "-c", "from runner.cli import main; main()", "reproduce",
+                   "--store", str(tmp / f"repro-{_label(code)}"), "--out",
+                   str(tmp / f"repro-out-{_label(code)}")] for code in codes}
     for code in codes:
-        cmd = [sys.executable, "-c", "from runner.cli import main; main()", "reproduce",
-               "--store", str(tmp / f"repro-{_label(code)}"), "--out",
-               str(tmp / f"repro-out-{_label(code)}")]
-        _run(cmd, tmp, code, ok=(0, 1))  # fills the store
-        out[f"reproduce_{_label(code)}_s"] = [_run(cmd, tmp, code, ok=(0, 1))["wall_s"]
-                                              for _ in range(2)]
+        _run(cmds[code], tmp, code, ok=(0, 1))  # fills the store, writes the report
+    walls: dict = {code: [] for code in codes}
+    for _ in range(repeat):
+        for code in codes:
+            walls[code].append(_run(cmds[code], tmp, code, ok=(0, 1))["wall_s"])
+    for code in codes:
+        out[f"reproduce_{_label(code)}_s"] = walls[code]
     return out
 
 
@@ -245,6 +259,10 @@ def _median(xs):
 
 
 def _print12(r: dict) -> None:
+    w = [r.get(f"reproduce_{code}_s") for code in ("current", "reference")]
+    if all(w):
+        print(f"warm nhstab reproduce: current / reference {_median(w[0]) / _median(w[1]):.2f}x"
+              " (medians)")
     for code in ("current", "reference"):
         s = r.get(f"single_{code}")
         if s:
@@ -256,6 +274,8 @@ def _print12(r: dict) -> None:
         print(f"nhstab query over {r['runs']} runs: median {q:.2f} s vs bare import {b:.2f} s: "
               f"{q / b:.2f}x")
     for tag in ("traj", "metrics"):
+        if f"simulate_{tag}_s" not in r:
+            continue
         sim = r[f"simulate_{tag}_s"]
         for code in ("current", "reference"):
             c = r.get(f"cli_{tag}_{code}")
@@ -282,7 +302,7 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=10000)
     ap.add_argument("--jobs", type=int, default=200)
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--only", choices=("cli10k", "per_job", "single", "targets12"),
+    ap.add_argument("--only", choices=("cli10k", "per_job", "single", "targets12", "reproduce"),
                     action="append")
     ap.add_argument("--baseline", type=Path, metavar="DIR",
                     help="targets12: a checkout of the reference code (git archive REF | tar -x"
@@ -318,6 +338,9 @@ def main() -> None:
             print(f"CLI sweep of {args.runs} runs: {r['first']['wall_s']:.1f} s, peak RSS "
                   f"{r['first']['peak_rss_mib']} MiB; repeat (all stored) "
                   f"{r['repeat']['wall_s']:.1f} s")
+        if "reproduce" in todo:
+            r = results["reproduce"] = bench_reproduce(tmp, args.baseline, args.repeat)
+            _print12(r)
         if "targets12" in todo:
             r = results["targets12"] = bench_targets12(args.runs, tmp, args.baseline,
                                                        args.repeat)
