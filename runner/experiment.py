@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,7 +33,7 @@ from nhstab.controllers.base import Controller
 from nhstab.models import FIDELITIES, MAPPINGS
 from nhstab.plants import Plant
 from nhstab.simulate import ADAPTIVE_METHODS, CONTROL_MODES, FIXED_METHODS
-from nhstab.store import EXPERIMENT_KEYS, experiment_hash, run_id
+from nhstab.store import EXPERIMENT_KEYS, experiment_hash, run_id, run_ids
 
 from .schema import (
     IC_KINDS,
@@ -45,7 +46,8 @@ from .schema import (
 )
 
 __all__ = [
-    "EXPERIMENT_KEYS", "normalize_experiment", "experiment_id", "Prepared", "prepare",
+    "EXPERIMENT_KEYS", "normalize_experiment", "experiment_id", "experiment_ids", "Prepared",
+    "prepare",
     "ic_values", "config_columns", "ConfigError",
 ]
 
@@ -132,6 +134,11 @@ def normalize_experiment(experiment: Any) -> dict:
     ConfigError
         An unknown, missing or mistyped key, naming it and its value.
     """
+    _check_keys(experiment)
+    return _normalized(experiment, None)
+
+
+def _check_keys(experiment: Any) -> None:
     if not isinstance(experiment, dict):
         raise ConfigError(f"experiment = {experiment!r}: expected a dict")
     unknown = sorted(set(experiment) - set(EXPERIMENT_KEYS))
@@ -143,30 +150,71 @@ def normalize_experiment(experiment: Any) -> dict:
         )
     if missing:
         raise ConfigError(f"experiment: missing key(s) {', '.join(missing)}")
+
+
+def _normalized(experiment: dict, memo: dict | None) -> dict:
+    """:func:`normalize_experiment` after its top-level checks. With a ``memo`` (a dict), a
+    section object seen before in the same call of :func:`experiment_ids` gives the same
+    normalized section object (the jobs of a sweep share every section but the swept ones)."""
     fidelity = experiment["fidelity"]
     if fidelity not in FIDELITIES:
         raise ConfigError(f"fidelity = {fidelity!r}: expected one of {', '.join(FIDELITIES)}")
-    _, plant = check_component("plant", experiment["plant"], Plant)
-    _, controller = check_component("controller", experiment["controller"], Controller)
-    sim = check_section("sim", experiment["sim"], SimConfig)
-    sim["v_limit"] = _vector("sim.v_limit", sim["v_limit"], 3, allow_none=True)
-    sim["force_limit"] = _vector("sim.force_limit", sim["force_limit"], 2, allow_none=True)
-    sim["noise_std"] = _vector("sim.noise_std", sim["noise_std"], 6, allow_none=False)
+
+    def section(key: str, check, *depends):
+        obj = experiment[key]
+        if memo is None:
+            return check(obj)
+        k = (key, id(obj), *depends)
+        hit = memo.get(k)
+        if hit is None or hit[0] is not obj:  # the memo holds obj, so its id is not reused
+            hit = memo[k] = (obj, check(obj))
+        return hit[1]
+
+    plant = section("plant", lambda v: check_component("plant", v, Plant)[1])
+    controller = section("controller", lambda v: check_component("controller", v, Controller)[1])
+    sim = section("sim", _check_sim_section)
     return {
         "plant": plant,
         "controller": controller,
         "fidelity": fidelity,
-        "disturbance": check_section("disturbance", experiment["disturbance"],
-                                     DisturbanceConfig),
-        "ic": _check_ic(experiment["ic"], fidelity),
+        "disturbance": section("disturbance",
+                               lambda v: check_section("disturbance", v, DisturbanceConfig)),
+        "ic": section("ic", lambda v: _check_ic(v, fidelity), fidelity),
         "sim": sim,
-        "metrics": check_section("metrics", experiment["metrics"], MetricsConfig),
+        "metrics": section("metrics", lambda v: check_section("metrics", v, MetricsConfig)),
     }
+
+
+def _check_sim_section(value: Any) -> dict:
+    sim = check_section("sim", value, SimConfig)
+    sim["v_limit"] = _vector("sim.v_limit", sim["v_limit"], 3, allow_none=True)
+    sim["force_limit"] = _vector("sim.force_limit", sim["force_limit"], 2, allow_none=True)
+    sim["noise_std"] = _vector("sim.noise_std", sim["noise_std"], 6, allow_none=False)
+    return sim
 
 
 def experiment_id(experiment: dict) -> str:
     """The run id of an experiment (normalized first): :func:`nhstab.store.run_id`."""
     return run_id(normalize_experiment(experiment))
+
+
+def experiment_ids(experiments: Sequence[dict]) -> list[str]:
+    """:func:`experiment_id` of each experiment, equal to it one by one, but a section object
+    that several experiments share (a sweep's jobs share every section but the swept ones,
+    runner/sweep.py) is checked and written as canonical JSON once: identifying a 10,000-run
+    sweep cost ~1 ms per job, most of it re-checking identical sections.
+
+    Raises
+    ------
+    ConfigError
+        As :func:`normalize_experiment`, for the first bad experiment.
+    """
+    memo: dict = {}
+    normalized = []
+    for exp in experiments:
+        _check_keys(exp)
+        normalized.append(_normalized(exp, memo))
+    return run_ids(normalized)
 
 
 def ic_values(ic: dict) -> np.ndarray:

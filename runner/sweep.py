@@ -37,7 +37,7 @@ from nhstab.store import FINAL_STATUSES, STATUSES, Store
 
 from ._hydra import convert_value
 from .compose import experiment_from_container
-from .experiment import experiment_id
+from .experiment import experiment_id, experiment_ids
 from .schema import ConfigError, open_store
 
 __all__ = ["new_sweep_id", "Expander", "Job", "Plan", "plan_sweep",
@@ -67,15 +67,6 @@ class Job:
 
 
 _INTERP = re.compile(r"\$\{([^${}]+)\}")
-
-
-def _groups(loader, parent: str = "") -> set[str]:
-    out: set[str] = set()
-    for g in loader.list_groups(parent):
-        full = f"{parent}/{g}" if parent else g
-        out.add(full)
-        out |= _groups(loader, full)
-    return out
 
 
 def _interpolated_keys(node: Any, acc: set[str]) -> set[str]:
@@ -152,7 +143,7 @@ class Expander:
         parsed: OrderedDict[str, Override] = OrderedDict()
         for ov in parser.parse_overrides(list(params) + list(arguments)):
             parsed[ov.get_key_element()] = ov
-        groups = _groups(self.loader)
+        groups = self._group_names({ov.key_or_group for ov in parsed.values()})
         axes = []
         for key, ov in parsed.items():
             is_group = ov.key_or_group in groups or ov.is_hydra_override()
@@ -170,6 +161,15 @@ class Expander:
             else:
                 axes.append(_Axis(key, True, [f"{key}={ov.get_value_element_as_str()}"], [None]))
         return axes
+
+    def _group_names(self, keys: set[str]) -> set[str]:
+        """Those of ``keys`` that name a config group (``a/b`` for a nested one): the loader
+        lists only the parents of these keys (listing every group took ~20 repository scans,
+        0.5-1 s of a sweep's start)."""
+        out = set()
+        for parent in {k.rpartition("/")[0] for k in keys}:
+            out |= {f"{parent}/{g}" if parent else g for g in self.loader.list_groups(parent)}
+        return out & keys
 
     def job_overrides(self, arguments: Sequence[str], params: Sequence[str] = ()
                       ) -> list[list[str]]:
@@ -191,7 +191,15 @@ class Expander:
 
         probe = copy.deepcopy(cfg)
         for ax in axes:
+            seen = set()
             for value, text in zip(ax.values, ax.strings, strict=True):
+                # OmegaConf accepts or refuses a number by its type alone (an int node takes
+                # any int, a float node any int or float): one value per type is checked, and
+                # nhstab's own validation (runner/experiment.py) checks every job's value
+                kind = type(value) if type(value) in (int, float, bool) else None
+                if kind is not None and kind in seen:
+                    continue
+                seen.add(kind)
                 try:
                     OmegaConf.update(probe, ax.key, value, merge=True, force_add=ax.add)
                 except OmegaConfBaseException as exc:
@@ -300,13 +308,16 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
         jobs that write different stores, or a store root that is a file.
     """
     t0 = time.perf_counter() if t0 is None else t0
-    ids = []
-    for i, job in enumerate(jobs):
-        try:
-            ids.append(experiment_id(job.experiment))
-        except ConfigError as exc:
-            raise ConfigError(
-                f"{exc} [job {i}: {' '.join(job.overrides) or 'no overrides'}]") from None
+    try:
+        ids = experiment_ids([job.experiment for job in jobs])
+    except ConfigError:
+        for i, job in enumerate(jobs):  # name the first bad job
+            try:
+                experiment_id(job.experiment)
+            except ConfigError as exc:
+                raise ConfigError(
+                    f"{exc} [job {i}: {' '.join(job.overrides) or 'no overrides'}]") from None
+        raise
     roots = {os.path.abspath(str(j.meta["store"]["root"])) for j in jobs}
     if len(roots) > 1:
         raise ConfigError("store.root differs between the jobs of one sweep ("

@@ -815,3 +815,25 @@ def test_json_and_csv_conventions_for_inf_and_nan(tmp_path):
     lines = to_csv(df.drop(columns="recorded_at")).splitlines()
     assert lines[0] == "run_id,settling_s,settled,peak"
     assert lines[1] == f"{rid(0)},,False," and lines[2] == f"{rid(1)},2.5,True,"
+
+
+def test_run_ids_equal_run_id_one_by_one_with_shared_sections(monkeypatch):
+    from nhstab.store import run_ids
+
+    shared = {k: v for k, v in EXPERIMENT.items()}
+    variants = [EXPERIMENT, _reorder(EXPERIMENT), shared, dict(shared), {**EXPERIMENT,
+                                                                        "case": "x"}]
+    variants += [_set(EXPERIMENT, path, _changed(value)) for path, value in _leaves(EXPERIMENT)]
+    variants += [dict(shared, ic=dict(EXPERIMENT["ic"], seed=i)) for i in range(3)]
+    variants += [{"é": [1.0, INF, -INF], "k": {"z": None, "a": True}}]
+    assert run_ids(variants) == [run_id(v) for v in variants]
+    assert len(set(run_ids(variants))) == len(variants) - 3  # the reordered/shared copies
+    monkeypatch.setattr(nhstab, "source_hash", lambda: "0" * 16)
+    assert run_ids(variants[:1]) == [run_id(EXPERIMENT)]
+    for bad, where in (({"ic": {"seed": np.int64(3)}}, "experiment['ic']['seed']"),
+                       ({"plant": {1: 2}}, "experiment['plant']"), ({1: 2}, "experiment")):
+        with pytest.raises(TypeError) as e:
+            run_ids([EXPERIMENT, bad])
+        assert where in str(e.value)
+    with pytest.raises(TypeError, match="plain dict"):
+        run_ids([[EXPERIMENT]])

@@ -40,6 +40,27 @@ def test_plan_dedupes_names_the_bad_job_and_refuses_two_stores(tmp_path):
         open_store({"root": str(tmp_path / "file")})
 
 
+def test_experiment_ids_equal_experiment_id_over_shared_sections():
+    """The planner identifies a sweep with experiment_ids, which checks a section shared by
+    several jobs once: every id equals experiment_id of that job alone, also where the
+    shared IC resolves differently per fidelity (ic.mapping null)."""
+    from runner.experiment import experiment_id, experiment_ids
+    from runner.sweep import set_path
+
+    jobs = []
+    for fid in ("thesis", "physical", "chained"):
+        base = dict(PLAIN_BS, fidelity=fid, ic=dict(PLAIN_BS["ic"], mapping=None))
+        for k1 in (1, 1.0, 2.5):
+            job = dict(base)
+            set_path(job, "controller.k1", k1)
+            jobs.append(job)
+        jobs.append(base)
+    assert experiment_ids(jobs) == [experiment_id(j) for j in jobs]
+    assert len(set(experiment_ids(jobs))) == 6  # per fidelity: k1 = 1 (= 1.0, the base), 2.5
+    with pytest.raises(ConfigError, match="fidelity = 'nope'"):
+        experiment_ids([PLAIN_BS, dict(PLAIN_BS, fidelity="nope")])
+
+
 def test_load_runs_by_id_selects_escapes_and_refuses_non_ids(tmp_path):
     store = Store(tmp_path)
     store.write_segment([{"run_id": f"r{i}", "status": "ok"} for i in range(4)])
@@ -101,3 +122,26 @@ def test_a_per_job_sweep_composes_each_job_once(tmp_path, monkeypatch, capsys):
     calls.clear()  # Hydra's basic sweeper composes each job once more, to validate it
     assert run_cli([*sweep, "hydra/sweeper=basic", "store.rerun=true"]) == 0
     assert len(calls) >= 2 * 6 + 2, calls
+
+
+def test_expander_knows_groups_and_checks_one_number_per_type():
+    """Group keys (nested ones too) are composed, scalar keys set on copies; a swept number is
+    checked once per type on the typed config, so 2.5 among int seeds is still refused, naming
+    the value."""
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException
+
+    from runner.compose import compose_job, hydra_context
+    from runner.sweep import Expander
+
+    with hydra_context():
+        ex = Expander(GlobalHydra.instance().config_loader(), compose_job)
+        axes = ex.axes(["hydra/sweeper=batched", "fidelity=thesis,chained", "ic=random_box",
+                        "ic.seed=1,2", "sim.horizon=0.1"])
+        assert [(a.key, a.compose) for a in axes] == [
+            ("hydra/sweeper", True), ("fidelity", True), ("ic", True), ("ic.seed", False),
+            ("sim.horizon", True)]
+        jobs, _ = ex.expand(["ic=random_box", "ic.seed=range(0,5)", "sim.horizon=0.1"])
+        assert [j.experiment["ic"]["seed"] for j in jobs] == [0, 1, 2, 3, 4]
+        with pytest.raises(HydraException, match=r"ic\.seed=2\.5"):
+            ex.expand(["ic=random_box", "ic.seed=0,1,2.5"])

@@ -11,7 +11,7 @@ Layout, formats and guarantees: docs/store.md. The public API::
 from .claims import Claimed
 from .errors import QueryError, StoreFault, fault_message
 from .formats import to_csv, to_json, to_records
-from .ids import EXPERIMENT_KEYS, canonical_json, experiment_hash, run_id
+from .ids import EXPERIMENT_KEYS, canonical_json, experiment_hash, run_id, run_ids
 from .maintenance import PROBLEM_KINDS, Problem
 from .segments import (
     FINAL_STATUSES,
@@ -26,7 +26,7 @@ from .store import Store
 __all__ = [
     "Store", "SegmentWriter", "RunChunk", "Claimed", "Problem", "PROBLEM_KINDS", "QueryError",
     "StoreFault", "fault_message",
-    "run_id", "experiment_hash", "canonical_json", "EXPERIMENT_KEYS",
+    "run_id", "run_ids", "experiment_hash", "canonical_json", "EXPERIMENT_KEYS",
     "STATUSES", "FINAL_STATUSES", "STORE_COLUMNS", "RESERVED_COLUMNS",
     "to_json", "to_csv", "to_records",
 ]

@@ -12,7 +12,7 @@ import json
 import math
 from typing import Any
 
-__all__ = ["EXPERIMENT_KEYS", "canonical_json", "experiment_hash", "run_id"]
+__all__ = ["EXPERIMENT_KEYS", "canonical_json", "experiment_hash", "run_id", "run_ids"]
 
 #: the top-level keys of an experiment dict (docs/architecture.md); everything else is metadata
 EXPERIMENT_KEYS = ("plant", "controller", "fidelity", "disturbance", "ic", "sim", "metrics")
@@ -112,17 +112,64 @@ def run_id(experiment: dict) -> str:
     TypeError
         As :func:`canonical_json`.
     """
+    return _digest(canonical_json(experiment), experiment)
+
+
+def _digest(text: str, experiment: dict, provenance: str | None = None) -> str:
     import nhstab  # at call time: the version and source hash are read where they are defined
     from nhstab._provenance import code_provenance
 
     h = hashlib.sha256()
-    h.update(canonical_json(experiment).encode())
+    h.update(text.encode())
     h.update(b"\0")
     h.update(str(nhstab.__version__).encode())
     h.update(b"\0")
     h.update(str(nhstab.source_hash()).encode())
-    plugins = code_provenance(experiment)
+    plugins = code_provenance(experiment) if provenance is None else provenance
     if plugins:  # a plug-in's name, version and source hash (empty for nhstab's own classes)
         h.update(b"\0")
         h.update(plugins.encode())
     return h.hexdigest()[:16]
+
+
+def _dumps(value: Any) -> str:
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=False,
+                      allow_nan=True)
+
+
+def run_ids(experiments) -> list[str]:
+    """:func:`run_id` of each experiment, equal to it one by one; the canonical JSON of a
+    top-level section object that several experiments share (the jobs of a sweep share all
+    but the swept sections) is written once, and the plug-in provenance once per pair of
+    ``_target_`` values.
+
+    Raises
+    ------
+    TypeError
+        As :func:`canonical_json`.
+    """
+    from nhstab._provenance import code_provenance
+
+    texts: dict[int, tuple[Any, str]] = {}  # id(section) -> (section, its JSON); held alive
+    provenance: dict[tuple, str] = {}
+    out = []
+    for exp in experiments:
+        if not isinstance(exp, dict):
+            canonical_json(exp)  # raises its TypeError
+        parts = []
+        for key in sorted(exp):  # what json.dumps(sort_keys=True) writes, one key at a time
+            if not isinstance(key, str):
+                canonical_json(exp)  # raises its TypeError
+            value = exp[key]
+            hit = texts.get(id(value))
+            if hit is None or hit[0] is not value:
+                hit = (value, _dumps(_normalize(value, (key,))))
+                if isinstance(value, dict | list):
+                    texts[id(value)] = hit
+            parts.append(_dumps(key) + ":" + hit[1])
+        targets = tuple(exp.get(k, {}).get("_target_") if isinstance(exp.get(k), dict)
+                        else None for k in ("controller", "plant"))
+        if targets not in provenance:
+            provenance[targets] = code_provenance(exp)
+        out.append(_digest("{" + ",".join(parts) + "}", exp, provenance[targets]))
+    return out
