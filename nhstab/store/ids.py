@@ -152,6 +152,7 @@ def run_ids(experiments) -> list[str]:
 
     texts: dict[int, tuple[Any, str]] = {}  # id(section) -> (section, its JSON); held alive
     provenance: dict[tuple, str] = {}
+    keys: dict[str, str] = {}  # a key's JSON text and colon
     out = []
     for exp in experiments:
         if not isinstance(exp, dict):
@@ -166,7 +167,10 @@ def run_ids(experiments) -> list[str]:
                 hit = (value, _dumps(_normalize(value, (key,))))
                 if isinstance(value, dict | list):
                     texts[id(value)] = hit
-            parts.append(_dumps(key) + ":" + hit[1])
+            name = keys.get(key)
+            if name is None:
+                name = keys[key] = _dumps(key) + ":"
+            parts.append(name + hit[1])
         targets = tuple(exp.get(k, {}).get("_target_") if isinstance(exp.get(k), dict)
                         else None for k in ("controller", "plant"))
         if targets not in provenance:
