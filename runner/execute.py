@@ -43,7 +43,13 @@ import numpy as np
 import nhstab
 from nhstab.store import FINAL_STATUSES, Store, run_id
 
-from .experiment import Prepared, config_columns, normalize_experiment, prepare
+from .experiment import (
+    Prepared,
+    config_columns,
+    experiment_ids,
+    normalize_experiment,
+    prepare_many,
+)
 from .schema import ConfigError
 
 if TYPE_CHECKING:
@@ -242,6 +248,17 @@ def _identify(experiment: Any) -> str:
         return _fallback_id(experiment)
 
 
+def _identify_all(experiments: Sequence[Any]) -> list[str]:
+    """:func:`_identify` of each; plain experiments in one :func:`experiment_ids` call (a
+    section the experiments share is checked and hashed once), one by one if one is bad."""
+    if all(isinstance(e, dict) for e in experiments):
+        try:
+            return experiment_ids(experiments)
+        except (ConfigError, TypeError):
+            pass
+    return [_identify(exp) for exp in experiments]
+
+
 def _failed_record(rid: str, experiment: Any, exc: BaseException, tb: str | None,
                    ic: np.ndarray | None = None) -> dict:
     cols: dict[str, Any] = {}
@@ -357,18 +374,21 @@ def _prepare_all(experiments: Sequence[Any]) -> list[Prepared | dict]:
     """Prepared experiments, or the failed record of each one that cannot be built; the
     kernels the prepared ones need are compiled (if not cached) before this returns."""
     out: list[Prepared | dict] = []
+    plain = [exp for exp in experiments if not isinstance(exp, Prepared)]
+    t0 = time.time()
+    built = iter(prepare_many(plain))  # shared sections built once (runner/experiment.py)
     for exp in experiments:
         if isinstance(exp, Prepared):
             out.append(exp)
             continue
-        t0 = time.time()
-        try:
-            out.append(prepare(exp))
-        except ConfigError as exc:
-            out.append(_timed([_failed_record(_identify(exp), exp, exc, None)], t0, t0, 1)[0])
-        except Exception as exc:  # noqa: BLE001 - a bug in building must not stop a sweep
-            rec = _failed_record(_identify(exp), exp, exc, _tb.format_exc())
-            out.append(_timed([rec], t0, t0, 1)[0])
+        item = next(built)
+        if isinstance(item, Prepared):
+            out.append(item)
+        elif isinstance(item, ConfigError):
+            out.append(_timed([_failed_record(_identify(exp), exp, item, None)], t0, t0, 1)[0])
+        else:  # a bug in building must not stop a sweep
+            tb = "".join(_tb.format_exception(item))
+            out.append(_timed([_failed_record(_identify(exp), exp, item, tb)], t0, t0, 1)[0])
     compile_kernels(it for it in out if isinstance(it, Prepared))
     return out
 
@@ -541,7 +561,7 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
     metas = list(metas) if metas is not None else [None] * len(experiments)
     if len(metas) != len(experiments):
         raise ValueError(f"metas: {len(metas)} entries for {len(experiments)} experiments")
-    ids = [_identify(exp) for exp in experiments]
+    ids = _identify_all(experiments)
     outcome = StoreOutcome(run_ids=ids)
     first: dict[str, int] = {}
     for i, rid in enumerate(ids):

@@ -47,7 +47,7 @@ from .schema import (
 
 __all__ = [
     "EXPERIMENT_KEYS", "normalize_experiment", "experiment_id", "experiment_ids", "Prepared",
-    "prepare",
+    "prepare", "prepare_many",
     "ic_values", "config_columns", "ConfigError",
 ]
 
@@ -308,29 +308,95 @@ def prepare(experiment: dict) -> Prepared:
         step or horizon, singular PPR parameters, an IC outside the chart domain, ...; the
         message names the key and the value.
     """
-    exp = normalize_experiment(experiment)
-    rid = run_id(exp)
-    plant_cls, _ = check_component("plant", exp["plant"], Plant)
-    ctrl_cls, _ = check_component("controller", exp["controller"], Controller)
-    p_target, c_target = exp["plant"]["_target_"], exp["controller"]["_target_"]
-    plant = _build("plant", p_target, lambda: plant_cls(
-        **{k: v for k, v in exp["plant"].items() if k != "_target_"}))
-    controller = _build("controller", c_target, lambda: ctrl_cls.from_config(
-        {k: v for k, v in exp["controller"].items() if k != "_target_"}))
-    disturbance = _build("disturbance", "terms", lambda: nhstab.Disturbance.from_config(
-        exp["disturbance"]))
-    model = nhstab.Model(plant, exp["fidelity"])
-    sim, metrics = exp["sim"], exp["metrics"]
-    _check_sim(sim, metrics)
-    if sim["method"] in ADAPTIVE_METHODS and (controller.discrete or any(sim["noise_std"])):
-        raise ConfigError(
-            f"sim.method = {sim['method']!r} (adaptive) needs a law without discrete state and"
-            f" no measurement noise; controller {ctrl_cls.name} / sim.noise_std ="
-            f" {sim['noise_std']!r} do not qualify"
-        )
-    ic = ic_values(exp["ic"])
-    x0 = _build("ic", exp["ic"]["kind"], lambda: model.initial_state(ic, exp["ic"]["mapping"]))
-    packed = _build("controller", c_target, lambda: controller.pack(disturbance))
+    return _Preparer(share=False).prepare(experiment)
+
+
+def prepare_many(experiments: Sequence[dict]) -> list[Prepared | Exception]:
+    """:func:`prepare` of each experiment — the :class:`Prepared` or the exception ``prepare``
+    raises for it (its traceback kept) — but a section object several experiments share (a
+    sweep's jobs share all but the swept ones) is checked, built and hashed once: preparing
+    ~1 ms per job was, beside the simulation, most of a 10,000-run sweep. The nhstab objects
+    built once are immutable (frozen dataclasses) and shared; the arrays are copied."""
+    preparer = _Preparer(share=True)
+    out: list[Prepared | Exception] = []
+    for exp in experiments:
+        try:
+            out.append(preparer.prepare(exp))
+        except Exception as exc:  # noqa: BLE001 - the caller records it as the run's failure
+            out.append(exc)
+    return out
+
+
+class _Preparer:
+    """:func:`prepare`, remembering (with ``share``) what it built from each section object."""
+
+    def __init__(self, share: bool) -> None:
+        self.share = share
+        self.memo: dict = {}   # built objects
+        self.norm: dict = {}   # normalized sections (_normalized)
+        self.ids: dict = {}    # run_ids' memo
+
+    def _once(self, key: tuple, keep: tuple, build):
+        """``build()``, or what it returned for the same ``key`` before (``keep``: the objects
+        whose ids are in ``key``, held so that the ids are not reused)."""
+        if not self.share:
+            return build()
+        hit = self.memo.get(key)
+        if hit is None or any(a is not b for a, b in zip(hit[0], keep, strict=True)):
+            hit = self.memo[key] = (keep, build())
+        return hit[1]
+
+    def prepare(self, experiment: dict) -> Prepared:
+        _check_keys(experiment)
+        exp = _normalized(experiment, self.norm if self.share else None)
+        rid = run_ids([exp], self.ids)[0]
+        plant_cls, _ = check_component("plant", exp["plant"], Plant)
+        ctrl_cls, _ = check_component("controller", exp["controller"], Controller)
+        p_target, c_target = exp["plant"]["_target_"], exp["controller"]["_target_"]
+        ps, cs, ds = exp["plant"], exp["controller"], exp["disturbance"]
+        plant = self._once(("plant", id(ps)), (ps,), lambda: _build(
+            "plant", p_target, lambda: plant_cls(**{k: v for k, v in ps.items()
+                                                    if k != "_target_"})))
+        controller = self._once(("controller", id(cs)), (cs,), lambda: _build(
+            "controller", c_target, lambda: ctrl_cls.from_config(
+                {k: v for k, v in cs.items() if k != "_target_"})))
+        disturbance = self._once(("disturbance", id(ds)), (ds,), lambda: _build(
+            "disturbance", "terms", lambda: nhstab.Disturbance.from_config(ds)))
+        model = self._once(("model", id(plant), exp["fidelity"]), (plant,),
+                           lambda: nhstab.Model(plant, exp["fidelity"]))
+        sim, metrics = exp["sim"], exp["metrics"]
+        self._once(("check_sim", id(sim), id(metrics)), (sim, metrics),
+                   lambda: _check_sim(sim, metrics))
+        if sim["method"] in ADAPTIVE_METHODS and (controller.discrete or any(sim["noise_std"])):
+            raise ConfigError(
+                f"sim.method = {sim['method']!r} (adaptive) needs a law without discrete state"
+                f" and no measurement noise; controller {ctrl_cls.name} / sim.noise_std ="
+                f" {sim['noise_std']!r} do not qualify"
+            )
+        ics = exp["ic"]
+        ic, x0 = self._once(("ic", id(ics), id(model)), (ics, model), lambda: _initial(
+            ics, model))
+        packed = self._once(("pack", id(controller), id(disturbance)), (controller, disturbance),
+                            lambda: _build("controller", c_target,
+                                           lambda: controller.pack(disturbance)))
+        kwargs, text = self._once(("sim_kwargs", id(sim), id(metrics)), (sim, metrics),
+                                  lambda: _sim_kwargs(sim, metrics))
+        key = (exp["fidelity"], plant_cls, ctrl_cls, controller.n_state, len(packed),
+               controller.n_work, text)
+        return Prepared(experiment=exp, run_id=rid, model=model, controller=controller,
+                        disturbance=disturbance, ic=ic.copy(), x0=np.array(x0, copy=True),
+                        sim_kwargs=dict(kwargs), noise_seed=sim["noise_seed"], batch_key=key)
+
+
+def _initial(ic_section: dict, model) -> tuple[np.ndarray, np.ndarray]:
+    ic = ic_values(ic_section)
+    x0 = _build("ic", ic_section["kind"],
+                lambda: model.initial_state(ic, ic_section["mapping"]))
+    return ic, x0
+
+
+def _sim_kwargs(sim: dict, metrics: dict) -> tuple[dict, str]:
+    """The ``simulate`` keywords of a run and their JSON (part of its batch key)."""
     kwargs = dict(
         horizon=sim["horizon"], dt=sim["dt"], method=sim["method"], control=sim["control"],
         sample_period=sim["sample_period"], output_dt=sim["output_dt"],
@@ -339,13 +405,7 @@ def prepare(experiment: dict) -> Prepared:
         force_limit=sim["force_limit"], noise_std=sim["noise_std"],
         store_trajectory=sim["store_trajectory"], rtol=sim["rtol"], atol=sim["atol"],
     )
-    key = (
-        exp["fidelity"], plant_cls, ctrl_cls, controller.n_state, len(packed),
-        controller.n_work, json.dumps(kwargs, sort_keys=True),
-    )
-    return Prepared(experiment=exp, run_id=rid, model=model, controller=controller,
-                    disturbance=disturbance, ic=ic, x0=x0, sim_kwargs=kwargs,
-                    noise_seed=sim["noise_seed"], batch_key=key)
+    return kwargs, json.dumps(kwargs, sort_keys=True)
 
 
 def _column_value(value: Any) -> Any:

@@ -145,3 +145,37 @@ def test_expander_knows_groups_and_checks_one_number_per_type():
         assert [j.experiment["ic"]["seed"] for j in jobs] == [0, 1, 2, 3, 4]
         with pytest.raises(HydraException, match=r"ic\.seed=2\.5"):
             ex.expand(["ic=random_box", "ic.seed=0,1,2.5"])
+
+
+def test_prepare_many_equals_prepare_one_by_one():
+    """run_and_store prepares a batch with prepare_many, which builds a section object the
+    jobs share once: every item equals prepare() of that job alone (the objects, the arrays,
+    the batch key), a bad job gives the exception prepare raises, and the arrays are the job's
+    own."""
+    import numpy as np
+
+    from runner.experiment import prepare, prepare_many
+    from runner.sweep import set_path
+
+    base = dict(PLAIN_BS, ic=dict(PLAIN_BS["ic"], mapping=None))
+    jobs = []
+    for fid in ("thesis", "physical"):
+        for k1 in (1.0, 2.5):
+            job = dict(base, fidelity=fid)
+            set_path(job, "controller.k1", k1)
+            jobs.append(job)
+    jobs.insert(2, dict(base, sim={"horizon": -1}))
+    jobs.append(dict(base, ic={"values": [0.1, 0.2, 0.3, 0, 0, 0]}))
+    got = prepare_many(jobs)
+    for job, item in zip(jobs, got, strict=True):
+        try:
+            want = prepare(job)
+        except ConfigError as exc:
+            assert isinstance(item, ConfigError) and str(item) == str(exc)
+            continue
+        for f in ("experiment", "run_id", "model", "controller", "disturbance", "sim_kwargs",
+                  "noise_seed", "batch_key"):
+            assert getattr(item, f) == getattr(want, f), f
+        np.testing.assert_array_equal(item.ic, want.ic)
+        np.testing.assert_array_equal(item.x0, want.x0)
+    assert got[0].x0 is not got[1].x0 and got[0].model is got[1].model

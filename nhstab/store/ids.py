@@ -137,11 +137,14 @@ def _dumps(value: Any) -> str:
                       allow_nan=True)
 
 
-def run_ids(experiments) -> list[str]:
+def run_ids(experiments, memo: dict | None = None) -> list[str]:
     """:func:`run_id` of each experiment, equal to it one by one; the canonical JSON of a
     top-level section object that several experiments share (the jobs of a sweep share all
     but the swept sections) is written once, and the plug-in provenance once per pair of
     ``_target_`` values.
+
+    ``memo``: a dict kept across calls (e.g. one per sweep) to share this work between them;
+    it holds the sections it has seen.
 
     Raises
     ------
@@ -150,9 +153,12 @@ def run_ids(experiments) -> list[str]:
     """
     from nhstab._provenance import code_provenance
 
-    texts: dict[int, tuple[Any, str]] = {}  # id(section) -> (section, its JSON); held alive
-    provenance: dict[tuple, str] = {}
-    keys: dict[str, str] = {}  # a key's JSON text and colon
+    memo = {} if memo is None else memo
+    # id(section) -> (section, its JSON), the section held alive; provenance per pair of
+    # targets; a key's JSON text and colon
+    texts: dict[int, tuple[Any, str]] = memo.setdefault("texts", {})
+    provenance: dict[tuple, str] = memo.setdefault("provenance", {})
+    keys: dict[str, str] = memo.setdefault("keys", {})
     out = []
     for exp in experiments:
         if not isinstance(exp, dict):
