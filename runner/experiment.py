@@ -23,6 +23,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -33,7 +34,7 @@ from nhstab.controllers.base import Controller
 from nhstab.models import FIDELITIES, MAPPINGS
 from nhstab.plants import Plant
 from nhstab.simulate import ADAPTIVE_METHODS, CONTROL_MODES, FIXED_METHODS
-from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, experiment_hash, run_id
+from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, experiment_hash, run_id, run_ids
 from nhstab.uncertainty import (
     PHYSICAL,
     TARGETS,
@@ -56,9 +57,9 @@ from .schema import (
 )
 
 __all__ = [
-    "EXPERIMENT_KEYS", "normalize_experiment", "experiment_id", "Prepared", "prepare",
-    "ic_values", "config_columns", "ConfigError", "Rejected", "Realized", "realize",
-    "run_kwargs",
+    "EXPERIMENT_KEYS", "normalize_experiment", "experiment_id", "experiment_ids", "Prepared",
+    "prepare", "prepare_many", "ic_values", "config_columns", "ConfigError", "Rejected",
+    "Realized", "realize", "run_kwargs",
 ]
 
 #: names of the six thesis-notation IC entries, as record columns ic_<name>
@@ -175,6 +176,11 @@ def normalize_experiment(experiment: Any) -> dict:
     """
     if type(experiment) is Normalized:  # checked already: the same dict, not checked again
         return experiment
+    _check_keys(experiment)
+    return _normalized(experiment, None)
+
+
+def _check_keys(experiment: Any) -> None:
     if not isinstance(experiment, dict):
         raise ConfigError(f"experiment = {experiment!r}: expected a dict")
     unknown = sorted(set(experiment) - set(EXPERIMENT_KEYS) - set(OPTIONAL_KEYS))
@@ -186,33 +192,41 @@ def normalize_experiment(experiment: Any) -> dict:
         )
     if missing:
         raise ConfigError(f"experiment: missing key(s) {', '.join(missing)}")
+
+
+def _normalized(experiment: dict, memo: dict | None) -> dict:
+    """:func:`normalize_experiment` after its top-level checks. With a ``memo`` (a dict), a
+    section object seen before in the same call of :func:`experiment_ids` gives the same
+    normalized section object (the jobs of a sweep share every section but the swept ones)."""
     fidelity = experiment["fidelity"]
     if fidelity not in FIDELITIES:
         raise ConfigError(f"fidelity = {fidelity!r}: expected one of {', '.join(FIDELITIES)}")
-    plant_cls, plant = check_component("plant", experiment["plant"], Plant)
-    ctrl_cls, controller = check_component("controller", experiment["controller"], Controller)
-    sim = check_section("sim", experiment["sim"], SimConfig)
-    sim["v_limit"] = _vector("sim.v_limit", sim["v_limit"], 3, allow_none=True)
-    sim["force_limit"] = _vector("sim.force_limit", sim["force_limit"], 2, allow_none=True)
-    sim["noise_std"] = _vector("sim.noise_std", sim["noise_std"], 6, allow_none=False)
-    channels = input_channels(fidelity, plant_cls)
-    for key, nominal in INPUT_KEYS.items():
-        sim[key] = _channels(f"sim.{key}", sim[key], channels, nominal)
+
+    def section(key: str, check, *depends):
+        obj = experiment[key]
+        if memo is None:
+            return check(obj)
+        k = (key, id(obj), *depends)
+        hit = memo.get(k)
+        if hit is None or hit[0] is not obj:  # the memo holds obj, so its id is not reused
+            hit = memo[k] = (obj, check(obj))
+        return hit[1]
+
+    plant_cls, plant = section("plant", lambda v: check_component("plant", v, Plant))
+    ctrl_cls, controller = section("controller",
+                                   lambda v: check_component("controller", v, Controller))
+    sim = section("sim", lambda v: _check_sim_section(v, fidelity, plant_cls), fidelity,
+                  plant_cls)
     out = Normalized(
         plant=plant,
         controller=controller,
         fidelity=fidelity,
-        disturbance=check_section("disturbance", experiment["disturbance"], DisturbanceConfig),
-        ic=_check_ic(experiment["ic"], fidelity),
+        disturbance=section("disturbance", _check_disturbance),
+        ic=section("ic", lambda v: _check_ic(v, fidelity), fidelity),
         sim=sim,
-        metrics=check_section("metrics", experiment["metrics"], MetricsConfig),
+        metrics=section("metrics", lambda v: check_section("metrics", v, MetricsConfig)),
     )
     out.plant_cls, out.controller_cls = plant_cls, ctrl_cls
-    dist = out["disturbance"]
-    if not (math.isfinite(dist["scale"]) and dist["scale"] >= 0):
-        raise ConfigError(f"disturbance.scale = {dist['scale']!r}: must be a finite number >= 0")
-    if dist["scale"] == 1.0:  # as given: not part of the id, so nominal runs hash as before
-        del dist["scale"]
     belief = _check_belief(experiment.get("belief"), plant, fidelity)
     if belief is not None:
         out["belief"] = belief
@@ -220,6 +234,15 @@ def normalize_experiment(experiment: Any) -> dict:
     if uncertainty is not None:
         out["uncertainty"] = uncertainty
     return out
+
+
+def _check_disturbance(value: Any) -> dict:
+    dist = check_section("disturbance", value, DisturbanceConfig)
+    if not (math.isfinite(dist["scale"]) and dist["scale"] >= 0):
+        raise ConfigError(f"disturbance.scale = {dist['scale']!r}: must be a finite number >= 0")
+    if dist["scale"] == 1.0:  # as given: not part of the id, so nominal runs hash as before
+        del dist["scale"]
+    return dist
 
 
 def _check_belief(belief: Any, plant: dict, fidelity: str) -> dict | None:
@@ -286,9 +309,39 @@ def _check_uncertainty(unc: Any, fidelity: str) -> dict | None:
     return out
 
 
+def _check_sim_section(value: Any, fidelity: str, plant_cls: type) -> dict:
+    sim = check_section("sim", value, SimConfig)
+    sim["v_limit"] = _vector("sim.v_limit", sim["v_limit"], 3, allow_none=True)
+    sim["force_limit"] = _vector("sim.force_limit", sim["force_limit"], 2, allow_none=True)
+    sim["noise_std"] = _vector("sim.noise_std", sim["noise_std"], 6, allow_none=False)
+    channels = input_channels(fidelity, plant_cls)  # the input channels the loop applies
+    for key, nominal in INPUT_KEYS.items():
+        sim[key] = _channels(f"sim.{key}", sim[key], channels, nominal)
+    return sim
+
+
 def experiment_id(experiment: dict) -> str:
     """The run id of an experiment (normalized first): :func:`nhstab.store.run_id`."""
     return run_id(normalize_experiment(experiment))
+
+
+def experiment_ids(experiments: Sequence[dict]) -> list[str]:
+    """:func:`experiment_id` of each experiment, equal to it one by one, but a section object
+    that several experiments share (a sweep's jobs share every section but the swept ones,
+    runner/sweep.py) is checked and written as canonical JSON once: identifying a 10,000-run
+    sweep cost ~1 ms per job, most of it re-checking identical sections.
+
+    Raises
+    ------
+    ConfigError
+        As :func:`normalize_experiment`, for the first bad experiment.
+    """
+    memo: dict = {}
+    normalized = []
+    for exp in experiments:
+        _check_keys(exp)
+        normalized.append(_normalized(exp, memo))
+    return run_ids(normalized)
 
 
 def ic_values(ic: dict) -> np.ndarray:
@@ -501,39 +554,119 @@ def prepare(experiment: dict) -> Prepared:
         step or horizon, singular PPR parameters, an IC outside the chart domain, ...; the
         message names the key and the value.
     """
-    exp = normalize_experiment(experiment)
-    rid = run_id(exp)
-    plant_cls, ctrl_cls = exp.plant_cls, exp.controller_cls
-    p_target, c_target = exp["plant"]["_target_"], exp["controller"]["_target_"]
-    real = realize(exp)
-    if real.reason is not None:
-        raise Rejected.of(exp, f"is not a valid plant: {real.reason}", real)
-    plant = _build("plant", p_target, lambda: plant_cls(**_plant_kwargs(real.plant)))
-    belief = None if real.belief == real.plant else _build(
-        "belief", p_target, lambda: plant_cls(**_plant_kwargs(real.belief)))
-    controller = _build("controller", c_target, lambda: ctrl_cls.from_config(
-        {k: v for k, v in exp["controller"].items() if k != "_target_"}))
-    disturbance = _build("disturbance", "terms", lambda: nhstab.Disturbance.from_config(
-        exp["disturbance"]))
-    model = _build("belief", p_target, lambda: nhstab.Model(plant, exp["fidelity"], belief=belief))
-    sim, metrics = exp["sim"], exp["metrics"]
-    _check_sim(sim, metrics)
-    if sim["method"] in ADAPTIVE_METHODS and (controller.discrete or any(sim["noise_std"])):
-        raise ConfigError(
-            f"sim.method = {sim['method']!r} (adaptive) needs a law without discrete state and"
-            f" no measurement noise; controller {ctrl_cls.name} / sim.noise_std ="
-            f" {sim['noise_std']!r} do not qualify"
-        )
-    ic = ic_values(exp["ic"])
-    try:
-        x0 = _build("ic", exp["ic"]["kind"],
-                    lambda: model.initial_state(ic, exp["ic"]["mapping"]))
-    except ConfigError as exc:
-        if real.plant == exp["plant"]:
-            raise
-        # the drawn plant's chart cannot take the case's IC: the draw's fault, not the law's
-        raise Rejected.of(exp, f"cannot start from the IC: {exc}", real) from None
-    packed = _build("controller", c_target, lambda: _pack(controller, disturbance))
+    return _Preparer(share=False).prepare(experiment)
+
+
+def prepare_many(experiments: Sequence[dict]) -> list[Prepared | Exception]:
+    """:func:`prepare` of each experiment — the :class:`Prepared` or the exception ``prepare``
+    raises for it (its traceback kept) — but a section object several experiments share (a
+    sweep's jobs share all but the swept ones) is checked, built and hashed once: preparing
+    ~1 ms per job was, beside the simulation, most of a 10,000-run sweep. The nhstab objects
+    built once are immutable (frozen dataclasses) and shared; the arrays are copied. A drawn
+    plant or belief (issue 13) is built per run."""
+    preparer = _Preparer(share=True)
+    out: list[Prepared | Exception] = []
+    for exp in experiments:
+        try:
+            out.append(preparer.prepare(exp))
+        except Exception as exc:  # noqa: BLE001 - the caller records it as the run's failure
+            out.append(exc)
+    return out
+
+
+class _Preparer:
+    """:func:`prepare`, remembering (with ``share``) what it built from each section object."""
+
+    def __init__(self, share: bool) -> None:
+        self.share = share
+        self.memo: dict = {}   # built objects
+        self.norm: dict = {}   # normalized sections (_normalized)
+        self.ids: dict = {}    # run_ids' memo
+
+    def _once(self, key: tuple, keep: tuple, build):
+        """``build()``, or what it returned for the same ``key`` before (``keep``: the objects
+        whose ids are in ``key``, held so that the ids are not reused)."""
+        if not self.share:
+            return build()
+        hit = self.memo.get(key)
+        if hit is None or any(a is not b for a, b in zip(hit[0], keep, strict=True)):
+            hit = self.memo[key] = (keep, build())
+        return hit[1]
+
+    def prepare(self, experiment: dict) -> Prepared:
+        if type(experiment) is Normalized:
+            exp = experiment
+        else:
+            _check_keys(experiment)
+            exp = _normalized(experiment, self.norm if self.share else None)
+        rid = run_ids([exp], self.ids)[0]
+        plant_cls, ctrl_cls = exp.plant_cls, exp.controller_cls
+        p_target, c_target = exp["plant"]["_target_"], exp["controller"]["_target_"]
+        real = realize(exp)
+        if real.reason is not None:
+            raise Rejected.of(exp, f"is not a valid plant: {real.reason}", real)
+        ps, cs, ds = exp["plant"], exp["controller"], exp["disturbance"]
+        if real.plant is ps:  # the configured plant, shared by the runs that name it
+            plant = self._once(("plant", id(ps)), (ps,), lambda: _build(
+                "plant", p_target, lambda: plant_cls(**_plant_kwargs(ps))))
+        else:  # a random draw's plant: its own
+            plant = _build("plant", p_target, lambda: plant_cls(**_plant_kwargs(real.plant)))
+        belief = None if real.belief == real.plant else _build(
+            "belief", p_target, lambda: plant_cls(**_plant_kwargs(real.belief)))
+        controller = self._once(("controller", id(cs)), (cs,), lambda: _build(
+            "controller", c_target, lambda: ctrl_cls.from_config(
+                {k: v for k, v in cs.items() if k != "_target_"})))
+        disturbance = self._once(("disturbance", id(ds)), (ds,), lambda: _build(
+            "disturbance", "terms", lambda: nhstab.Disturbance.from_config(ds)))
+        if belief is None:
+            model = self._once(("model", id(plant), exp["fidelity"]), (plant,),
+                               lambda: _build("belief", p_target,
+                                              lambda: nhstab.Model(plant, exp["fidelity"])))
+        else:
+            model = _build("belief", p_target,
+                           lambda: nhstab.Model(plant, exp["fidelity"], belief=belief))
+        sim, metrics = exp["sim"], exp["metrics"]
+        self._once(("check_sim", id(sim), id(metrics)), (sim, metrics),
+                   lambda: _check_sim(sim, metrics))
+        if sim["method"] in ADAPTIVE_METHODS and (controller.discrete or any(sim["noise_std"])):
+            raise ConfigError(
+                f"sim.method = {sim['method']!r} (adaptive) needs a law without discrete state"
+                f" and no measurement noise; controller {ctrl_cls.name} / sim.noise_std ="
+                f" {sim['noise_std']!r} do not qualify"
+            )
+        ics = exp["ic"]
+        try:
+            ic, x0 = self._once(("ic", id(ics), id(model)), (ics, model),
+                                lambda: _initial(ics, model))
+        except ConfigError as exc:
+            if real.plant == exp["plant"]:
+                raise
+            # the drawn plant's chart cannot take the case's IC: the draw's fault, not the law's
+            raise Rejected.of(exp, f"cannot start from the IC: {exc}", real) from None
+        packed = self._once(("pack", id(controller), id(disturbance)), (controller, disturbance),
+                            lambda: _build("controller", c_target,
+                                           lambda: _pack(controller, disturbance)))
+        kwargs, text = self._once(("sim_kwargs", id(sim), id(metrics)), (sim, metrics),
+                                  lambda: _sim_kwargs(sim, metrics))
+        key = (exp["fidelity"], plant_cls, ctrl_cls, controller.n_state, len(packed),
+               controller.n_work, text)
+        return Prepared(experiment=exp, run_id=rid, model=model, controller=controller,
+                        disturbance=disturbance, ic=ic.copy(), x0=np.array(x0, copy=True),
+                        sim_kwargs=dict(kwargs), noise_seed=sim["noise_seed"], batch_key=key,
+                        realized=real,
+                        input_gain=_applied_gains(sim["input_gain"], real.input_gain),
+                        input_bias=tuple(sim["input_bias"]))
+
+
+def _initial(ic_section: dict, model) -> tuple[np.ndarray, np.ndarray]:
+    ic = ic_values(ic_section)
+    x0 = _build("ic", ic_section["kind"],
+                lambda: model.initial_state(ic, ic_section["mapping"]))
+    return ic, x0
+
+
+def _sim_kwargs(sim: dict, metrics: dict) -> tuple[dict, str]:
+    """The ``simulate`` keywords of a run and their JSON (part of its batch key)."""
     kwargs = dict(
         horizon=sim["horizon"], dt=sim["dt"], method=sim["method"], control=sim["control"],
         sample_period=sim["sample_period"], output_dt=sim["output_dt"],
@@ -543,15 +676,7 @@ def prepare(experiment: dict) -> Prepared:
         store_trajectory=sim["store_trajectory"], rtol=sim["rtol"], atol=sim["atol"],
         input_delay=sim["input_delay"],
     )
-    key = (
-        exp["fidelity"], plant_cls, ctrl_cls, controller.n_state, len(packed),
-        controller.n_work, json.dumps(kwargs, sort_keys=True),
-    )
-    return Prepared(experiment=exp, run_id=rid, model=model, controller=controller,
-                    disturbance=disturbance, ic=ic, x0=x0, sim_kwargs=kwargs,
-                    noise_seed=sim["noise_seed"], batch_key=key, realized=real,
-                    input_gain=_applied_gains(sim["input_gain"], real.input_gain),
-                    input_bias=tuple(sim["input_bias"]))
+    return kwargs, json.dumps(kwargs, sort_keys=True)
 
 
 def _column_value(value: Any) -> Any:

@@ -390,3 +390,61 @@ def test_the_single_run_example_of_docs_cli_is_measured(tmp_path):
     assert res.returncode == 0, res.stderr
     got = re.search(r"settling_s = ([\d.]+) s", res.stdout)
     assert got and got.group(1) == m.group(1), (res.stdout, m.group(1))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("extra", [[], ["sim.dt=0.002", "disturbance=thesis"]])
+def test_grouped_composition_equals_one_composition_per_job(extra):
+    """reproduce composes once per combination of the overrides outside PLAIN_KEYS and sets
+    those on copies: every job's experiment and metadata are what its own composition gives
+    (fails if a fidelity option sets more than ``fidelity``, or a deferred value would land
+    differently)."""
+    from runner.compose import compose_job, experiment_from_config, hydra_context
+    from runner.reproduce import _compose_jobs
+
+    jobs = plan(extra=extra)
+    with hydra_context():
+        assert _compose_jobs(jobs) == [experiment_from_config(compose_job(j)) for j in jobs]
+
+
+def test_grouped_composition_refuses_what_a_composition_refuses():
+    """A deferred value the law does not have (sigma_process has no adaptation) stops the
+    grouped composition as it stops Hydra's, with a composition error naming the key."""
+    from runner.compose import COMPOSE_ERRORS, describe_error, hydra_context
+    from runner.reproduce import _compose_jobs
+
+    job = ["case=bs_ppr_1", "controller=sigma_process", "fidelity=chained",
+           "controller.adaptation=oracle"]
+    with hydra_context(), pytest.raises(COMPOSE_ERRORS) as exc:
+        _compose_jobs([job])
+    assert "adaptation" in describe_error(exc.value)
+
+
+@pytest.mark.slow
+def test_a_warm_reproduce_draws_only_what_changed_and_writes_the_same_report(reproduced,
+                                                                             monkeypatch):
+    """The second reproduce into the same --out takes every case's section from the figure
+    cache beside the report (nothing drawn) and writes the cold report byte for byte; a
+    section whose entry is gone or unreadable is drawn again, the report still the same."""
+    from reports import figures as F
+    from runner.reproduce import FIGURE_CACHE
+
+    store_dir, out, _ = reproduced
+    cold = (out / "report.html").read_bytes()
+    entries = sorted((out / FIGURE_CACHE).glob("*.json"))
+    assert len(entries) == len(CASES)
+    drawn = []
+    for name in ("overlay_figure", "envelope_figure", "disturbance_figure"):
+        real = getattr(F, name)
+        monkeypatch.setattr(F, name, lambda *a, _r=real, _n=name, **k: drawn.append(_n)
+                            or _r(*a, **k))
+    args = ["reproduce", "--store", str(store_dir), "--out", str(out)]
+    assert nhstab(args) == 0
+    assert drawn == []
+    assert (out / "report.html").read_bytes() == cold
+    entries[0].unlink()
+    entries[1].write_text("{truncated")
+    assert nhstab(args) == 0
+    assert drawn.count("overlay_figure") == 2
+    assert (out / "report.html").read_bytes() == cold
+    assert len(list((out / FIGURE_CACHE).glob("*.json"))) == len(CASES)

@@ -40,6 +40,27 @@ def test_plan_dedupes_names_the_bad_job_and_refuses_two_stores(tmp_path):
         open_store({"root": str(tmp_path / "file")})
 
 
+def test_experiment_ids_equal_experiment_id_over_shared_sections():
+    """The planner identifies a sweep with experiment_ids, which checks a section shared by
+    several jobs once: every id equals experiment_id of that job alone, also where the
+    shared IC resolves differently per fidelity (ic.mapping null)."""
+    from runner.experiment import experiment_id, experiment_ids
+    from runner.sweep import set_path
+
+    jobs = []
+    for fid in ("thesis", "physical", "chained"):
+        base = dict(PLAIN_BS, fidelity=fid, ic=dict(PLAIN_BS["ic"], mapping=None))
+        for k1 in (1, 1.0, 2.5):
+            job = dict(base)
+            set_path(job, "controller.k1", k1)
+            jobs.append(job)
+        jobs.append(base)
+    assert experiment_ids(jobs) == [experiment_id(j) for j in jobs]
+    assert len(set(experiment_ids(jobs))) == 6  # per fidelity: k1 = 1 (= 1.0, the base), 2.5
+    with pytest.raises(ConfigError, match="fidelity = 'nope'"):
+        experiment_ids([PLAIN_BS, dict(PLAIN_BS, fidelity="nope")])
+
+
 def test_load_runs_by_id_selects_escapes_and_refuses_non_ids(tmp_path):
     store = Store(tmp_path)
     store.write_segment([{"run_id": f"r{i}", "status": "ok"} for i in range(4)])
@@ -264,3 +285,60 @@ def test_the_planner_plans_the_experiments_hydra_composes(tmp_path, sweep):
             assert experiment_id(job.experiment) == experiment_id(want), job.overrides
             assert job.experiment["controller"].get("switch") == want["controller"].get(
                 "switch")
+
+
+def test_expander_knows_groups_and_checks_one_number_per_type():
+    """Group keys (nested ones too) are composed, scalar keys set on copies; a swept number is
+    checked once per type on the typed config, so 2.5 among int seeds is still refused, naming
+    the value."""
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException
+
+    from runner.compose import compose_job, hydra_context
+    from runner.sweep import Expander
+
+    with hydra_context():
+        ex = Expander(GlobalHydra.instance().config_loader(), compose_job)
+        axes = ex.axes(["hydra/sweeper=batched", "fidelity=thesis,chained", "ic=random_box",
+                        "ic.seed=1,2", "sim.horizon=0.1"])
+        assert [(a.key, a.compose) for a in axes] == [
+            ("hydra/sweeper", True), ("fidelity", True), ("ic", True), ("ic.seed", False),
+            ("sim.horizon", True)]
+        jobs, _ = ex.expand(["ic=random_box", "ic.seed=range(0,5)", "sim.horizon=0.1"])
+        assert [j.experiment["ic"]["seed"] for j in jobs] == [0, 1, 2, 3, 4]
+        with pytest.raises(HydraException, match=r"ic\.seed=2\.5"):
+            ex.expand(["ic=random_box", "ic.seed=0,1,2.5"])
+
+
+def test_prepare_many_equals_prepare_one_by_one():
+    """run_and_store prepares a batch with prepare_many, which builds a section object the
+    jobs share once: every item equals prepare() of that job alone (the objects, the arrays,
+    the batch key), a bad job gives the exception prepare raises, and the arrays are the job's
+    own."""
+    import numpy as np
+
+    from runner.experiment import prepare, prepare_many
+    from runner.sweep import set_path
+
+    base = dict(PLAIN_BS, ic=dict(PLAIN_BS["ic"], mapping=None))
+    jobs = []
+    for fid in ("thesis", "physical"):
+        for k1 in (1.0, 2.5):
+            job = dict(base, fidelity=fid)
+            set_path(job, "controller.k1", k1)
+            jobs.append(job)
+    jobs.insert(2, dict(base, sim={"horizon": -1}))
+    jobs.append(dict(base, ic={"values": [0.1, 0.2, 0.3, 0, 0, 0]}))
+    got = prepare_many(jobs)
+    for job, item in zip(jobs, got, strict=True):
+        try:
+            want = prepare(job)
+        except ConfigError as exc:
+            assert isinstance(item, ConfigError) and str(item) == str(exc)
+            continue
+        for f in ("experiment", "run_id", "model", "controller", "disturbance", "sim_kwargs",
+                  "noise_seed", "batch_key"):
+            assert getattr(item, f) == getattr(want, f), f
+        np.testing.assert_array_equal(item.ic, want.ic)
+        np.testing.assert_array_equal(item.x0, want.x0)
+    assert got[0].x0 is not got[1].x0 and got[0].model is got[1].model
