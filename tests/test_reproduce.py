@@ -438,7 +438,8 @@ def test_a_warm_reproduce_draws_only_what_changed_and_writes_the_same_report(rep
         real = getattr(F, name)
         monkeypatch.setattr(F, name, lambda *a, _r=real, _n=name, **k: drawn.append(_n)
                             or _r(*a, **k))
-    args = ["reproduce", "--store", str(store_dir), "--out", str(out)]
+    args = ["reproduce", "--store", str(store_dir), "--out", str(out), "--robustness-draws",
+            str(DRAWS)]
     assert nhstab(args) == 0
     assert drawn == []
     assert (out / "report.html").read_bytes() == cold
