@@ -318,7 +318,8 @@ def _robustness(store, fidelities, horizon: float, overrides: Sequence[str], rer
                       f"{'s' if many else ''} {', '.join(changed)} change{'' if many else 's'}"
                       f" what the case preset or the study sets)."], None
     res = study.run_study(store, study.Options(
-        laws=(study.OWN_LAW,), families=(INPUT_GAIN, DISTURBANCE), alphas=(0.0, 1.0),
+        laws=(study.OWN_LAW,), families=(INPUT_GAIN, DISTURBANCE), fidelities=("thesis",),
+        alphas=(0.0, 1.0),
         draws=draws, horizon=horizon, overrides=tuple(overrides), rerun=rerun),
         command=f"{command} (robustness words)")
     claims = robustness_claims(res.runs[res.runs["fidelity"] == "thesis"])

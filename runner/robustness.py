@@ -98,6 +98,9 @@ class Options:
     laws: tuple[str, ...] | None = None
     #: None: every family (:data:`FAMILIES`)
     families: tuple[str, ...] | None = None
+    #: None: each family at every fidelity it is defined at (``FAMILY_FIDELITIES``); else only
+    #: these (e.g. ``("thesis",)``: what ``nhstab reproduce`` judges the thesis's words at)
+    fidelities: tuple[str, ...] | None = None
     deltas: tuple[float, ...] = DELTAS
     alphas: tuple[float, ...] = ALPHAS
     draws: int = DRAWS
@@ -124,6 +127,12 @@ class Options:
         if bad or not self.families:
             raise ConfigError(f"families = {list(self.families)!r}: expected a non-empty "
                               f"subset of {', '.join(_families())}")
+        if self.fidelities is not None:
+            known = {f for fam in self.families for f in _family_fidelities()[fam]}
+            if not self.fidelities or any(f not in known for f in self.fidelities):
+                raise ConfigError(f"fidelities = {list(self.fidelities)!r}: expected a "
+                                  f"non-empty subset of {', '.join(sorted(known))} (the "
+                                  "fidelities of the chosen families)")
         for name, grid in (("deltas", self.deltas), ("alphas", self.alphas)):
             if not grid or any(not (math.isfinite(v) and v >= 0) for v in grid) \
                     or len(set(grid)) != len(grid):
@@ -240,6 +249,8 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
                 exp0 = dict(exp0, controller=_controller_section(law, exp0["controller"]))
                 for family in options.families:
                     for fid in _family_fidelities()[family]:
+                        if options.fidelities is not None and fid not in options.fidelities:
+                            continue
                         exp = dict(exp0, fidelity=fid)
                         meta = dict(meta0, overrides=[f"case={case}", f"controller={law}",
                                                       f"fidelity={fid}", *base])

@@ -86,6 +86,19 @@ def test_a_repeated_study_runs_nothing_and_gives_the_same_table(study):
     assert again.table.astype(str).equals(res.table.astype(str))
 
 
+def test_a_fidelity_option_plans_only_those_fidelities(tmp_path):
+    """``nhstab reproduce`` judges the thesis's words at thesis fidelity only: its study must
+    not run the input-gain family at physical as well."""
+    from runner.robustness import plan
+
+    both, _ = plan(Options(cases=("bs_ppr_2",), laws=("own",), families=("input_gain",)),
+                   tmp_path)
+    thesis, _ = plan(Options(cases=("bs_ppr_2",), laws=("own",), families=("input_gain",),
+                             fidelities=("thesis",)), tmp_path)
+    assert sorted(r.fidelity for r in both) == ["physical", "thesis"]
+    assert [r.fidelity for r in thesis] == ["thesis"]
+
+
 def test_min_draws_is_where_all_successes_can_clear_the_threshold():
     from reports.stats import clopper_pearson
     from runner.robustness import min_draws
@@ -106,6 +119,8 @@ def test_laws_of_interest_are_the_cases_sigma_process_and_every_plug_in():
     ({"cases": ("bs_ppr_9",)}, "bs_ppr_9"),
     ({"families": ("mass",)}, "families = ['mass']"), ({"seed": -1}, "seed = -1"),
     ({"overrides": ("uncertainty.delta=0.1",)}, "override 'uncertainty.delta=0.1'"),
+    ({"fidelities": ("chained",)}, "fidelities = ['chained']"),
+    ({"families": ("belief",), "fidelities": ("thesis",)}, "fidelities = ['thesis']"),
 ])
 def test_bad_options_name_the_option(kw, words):
     with pytest.raises(ConfigError, match=None) as info:
