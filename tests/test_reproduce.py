@@ -260,10 +260,11 @@ def test_reproduce_judges_the_robustness_words_from_the_stored_study(reproduced)
     assert list(claims.controller) == [THESIS_WORDS[c].law for c in CASES]
     assert list(pd.read_csv(out / "reproduction.csv").columns) == list(COLUMNS)
     study = run_study(Store(store_dir), Options(
-        laws=(OWN_LAW,), families=("input_gain", "disturbance"), alphas=(0.0, 1.0),
-        draws=DRAWS))
+        laws=(OWN_LAW,), families=("input_gain", "disturbance"), fidelities=("thesis",),
+        alphas=(0.0, 1.0), draws=DRAWS))
     assert study.ran == 0
-    frame = study.runs[study.runs.fidelity == "thesis"]
+    assert set(study.runs.fidelity) == {"thesis"}  # reproduce runs no physical draws
+    frame = study.runs
     want = robustness_claims(frame)
     assert list(claims.verdict) == list(want.verdict)
     for got, m in zip(claims.input_gain_margin.astype(str), want.input_gain_margin,
