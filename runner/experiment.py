@@ -149,6 +149,15 @@ class Normalized(dict):
     controller_cls: type
 
 
+def _component_class(exp: dict, section: str) -> type:
+    """The class that ``exp[section]``'s ``_target_`` names (``section``: plant or controller):
+    read from a :class:`Normalized` experiment, whose sections were checked once already, else
+    checked now (raising :class:`~runner.schema.ConfigError` naming the key)."""
+    if type(exp) is Normalized:
+        return exp.plant_cls if section == "plant" else exp.controller_cls
+    return check_component(section, exp[section], Plant if section == "plant" else Controller)[0]
+
+
 def normalize_experiment(experiment: Any) -> dict:
     """Check an experiment's structure and return its canonical plain form.
 
@@ -227,7 +236,7 @@ def _normalized(experiment: dict, memo: dict | None) -> dict:
         metrics=section("metrics", lambda v: check_section("metrics", v, MetricsConfig)),
     )
     out.plant_cls, out.controller_cls = plant_cls, ctrl_cls
-    belief = _check_belief(experiment.get("belief"), plant, fidelity)
+    belief = _check_belief(experiment.get("belief"), plant, plant_cls, fidelity)
     if belief is not None:
         out["belief"] = belief
     uncertainty = _check_uncertainty(experiment.get("uncertainty"), fidelity)
@@ -245,7 +254,7 @@ def _check_disturbance(value: Any) -> dict:
     return dist
 
 
-def _check_belief(belief: Any, plant: dict, fidelity: str) -> dict | None:
+def _check_belief(belief: Any, plant: dict, plant_cls: type, fidelity: str) -> dict | None:
     """The complete belief section (the plant's keys, the believed values), or None when the
     controller believes the plant (issue 13; docs/robustness.md)."""
     if belief is None or belief == {}:
@@ -253,7 +262,6 @@ def _check_belief(belief: Any, plant: dict, fidelity: str) -> dict | None:
     if not isinstance(belief, dict):
         raise ConfigError(f"belief = {belief!r}: expected a mapping of the plant's parameters "
                           "(e.g. belief.m=1.2) or {} (the controller believes the plant)")
-    plant_cls, _ = check_component("plant", plant, Plant)
     target = belief.get("_target_", plant["_target_"])
     if resolve_target("belief", target, Plant) is not plant_cls:
         raise ConfigError(f"belief._target_ = {target!r}: a belief is of the plant's class "
@@ -508,7 +516,7 @@ def realize(exp: dict) -> Realized:
     unc = exp.get("uncertainty")
     if unc is None:
         return Realized(plant, belief)
-    cls, _ = check_component("plant", plant, Plant)
+    cls = _component_class(exp, "plant")
     gains = None
     if "input_gain" in unc["perturb"]:  # every channel the loop applies, 1 + delta * u_i
         unit = unit_vector(unc["seed"], len(input_channels(exp["fidelity"], cls)), "input_gain")
@@ -702,9 +710,7 @@ def _input_columns(exp: dict) -> dict:
     spelling must not depend on which run DuckDB reads first."""
     sim = exp.get("sim") or {}
     try:
-        plant_cls = (exp.plant_cls if type(exp) is Normalized
-                     else check_component("plant", exp["plant"], Plant)[0])
-        names = input_channels(exp.get("fidelity"), plant_cls)
+        names = input_channels(exp.get("fidelity"), _component_class(exp, "plant"))
     except (ConfigError, KeyError, TypeError, ValueError):
         return {}
     cols = {}
@@ -734,11 +740,9 @@ def config_columns(experiment: dict, ic: np.ndarray | None = None,
     """
     exp = experiment
     cols: dict[str, Any] = {"experiment_hash": experiment_hash(exp)}
-    for section, base in (("plant", Plant), ("controller", Controller)):
+    for section in ("plant", "controller"):
         try:
-            cls = (getattr(exp, f"{section}_cls") if type(exp) is Normalized
-                   else check_component(section, exp[section], base)[0])
-            cols[section] = cls.name
+            cols[section] = _component_class(exp, section).name
         except (ConfigError, KeyError, TypeError):
             cols[section] = None
     cols["fidelity"] = exp.get("fidelity")
@@ -767,9 +771,7 @@ def config_columns(experiment: dict, ic: np.ndarray | None = None,
     cols["uncertainty_seed"] = unc.get("seed")
     cols["uncertainty_perturb"] = _column_value(unc["perturb"]) if "perturb" in unc else None
     if real is not None and real.input_gain is not None and cols["plant"] is not None:
-        plant_cls = (exp.plant_cls if type(exp) is Normalized
-                     else check_component("plant", exp["plant"], Plant)[0])
-        names = input_channels(exp["fidelity"], plant_cls)
+        names = input_channels(exp["fidelity"], _component_class(exp, "plant"))
         for name, g in zip(names, real.input_gain, strict=True):  # lower-cased like sim_input_*
             cols[f"uncertainty_gain_{name.lower()}"] = g
     icd = exp.get("ic") or {}
