@@ -73,14 +73,14 @@ class Job:
 _INTERP = re.compile(r"\$\{([^${}]+)\}")
 
 
-def _groups(loader, parent: str = "") -> set[str]:
-    """Every config group the loader knows, nested ones as ``a/b``."""
-    out: set[str] = set()
-    for g in loader.list_groups(parent):
-        full = f"{parent}/{g}" if parent else g
-        out.add(full)
-        out |= _groups(loader, full)
-    return out
+def group_names(loader, keys: set[str]) -> set[str]:
+    """Those of ``keys`` that name a config group (``a/b`` for a nested one): the loader
+    lists only the parents of these keys (listing every group took ~20 repository scans,
+    0.5-1 s of a sweep's start)."""
+    out = set()
+    for parent in {k.rpartition("/")[0] for k in keys}:
+        out |= {f"{parent}/{g}" if parent else g for g in loader.list_groups(parent)}
+    return out & keys
 
 
 def _interpolated_keys(node: Any, acc: set[str]) -> set[str]:
@@ -166,7 +166,7 @@ class Expander:
         parsed: OrderedDict[str, Override] = OrderedDict()
         for ov in parser.parse_overrides(list(params) + list(arguments)):
             parsed[ov.get_key_element()] = ov
-        groups = self._group_names({ov.key_or_group for ov in parsed.values()})
+        groups = group_names(self.loader, {ov.key_or_group for ov in parsed.values()})
         axes = []
         for key, ov in parsed.items():
             is_group = ov.key_or_group in groups or ov.is_hydra_override()
@@ -196,14 +196,6 @@ class Expander:
         return any(depends(a.key, set(keys) - {a.key}) for a in axes
                    if a.value and not a.compose)
 
-    def _group_names(self, keys: set[str]) -> set[str]:
-        """Those of ``keys`` that name a config group (``a/b`` for a nested one): the loader
-        lists only the parents of these keys (listing every group took ~20 repository scans,
-        0.5-1 s of a sweep's start)."""
-        out = set()
-        for parent in {k.rpartition("/")[0] for k in keys}:
-            out |= {f"{parent}/{g}" if parent else g for g in self.loader.list_groups(parent)}
-        return out & keys
 
     def job_overrides(self, arguments: Sequence[str], params: Sequence[str] = ()
                       ) -> list[list[str]]:
@@ -321,7 +313,7 @@ class JobConfigs:
     def __init__(self, loader, master: DictConfig):
         self.loader, self.master = loader, master
         self.parser = OverridesParser.create(config_loader=loader)
-        self.groups = _groups(loader)
+        self.groups: set[str] = set()  # of the keys parsed so far (group_names)
         self.bases: dict[tuple[str, ...], DictConfig] = {}
         self._parsed: dict[str, Override] = {}
 
@@ -331,7 +323,9 @@ class JobConfigs:
     def _parse(self, overrides: Sequence[str]) -> list[Override]:
         new = [o for o in dict.fromkeys(overrides) if o not in self._parsed]
         if new:
-            self._parsed.update(zip(new, self.parser.parse_overrides(new), strict=True))
+            parsed = self.parser.parse_overrides(new)
+            self._parsed.update(zip(new, parsed, strict=True))
+            self.groups |= group_names(self.loader, {o.key_or_group for o in parsed})
         return [self._parsed[o] for o in overrides]
 
     def __call__(self, overrides: Sequence[str]) -> DictConfig:
