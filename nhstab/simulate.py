@@ -15,10 +15,9 @@ from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 from . import kernel, kernels
 from . import metrics as _metrics
@@ -27,6 +26,9 @@ from .disturbances import Disturbance
 from .models import Model
 from .uncertainty import input_channels
 from .vocabulary import OUTCOMES
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 __all__ = ["simulate", "SimulationResult", "FIXED_METHODS", "ADAPTIVE_METHODS"]
 
@@ -98,6 +100,8 @@ class SimulationResult:
 
         With ``run=None`` all runs are stacked with a leading ``run`` column (batch index).
         """
+        import pandas as pd  # deferred: a single run imports it only if it asks for a frame
+
         if run is not None:
             n = int(self.n_rows[run])
             df = pd.DataFrame(self.data[run, :n], columns=list(self.channels))
@@ -109,6 +113,8 @@ class SimulationResult:
 
     def metrics_frame(self) -> pd.DataFrame:
         """One row per run: status, message and every metric."""
+        import pandas as pd
+
         df = pd.DataFrame({k: np.asarray(v) for k, v in self.metrics.items()})
         if "settled" in df:
             df["settled"] = df["settled"].astype(bool)

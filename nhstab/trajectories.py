@@ -20,6 +20,7 @@ from .kernel import BASE_CHANNELS
 from .models import Model
 from .simulate import SimulationResult
 from .store import RunChunk
+from .store.arrow import column
 
 __all__ = ["run_chunk", "output_shape", "trajectory_bytes"]
 
@@ -33,13 +34,13 @@ def run_chunk(result: SimulationResult, run_ids: Sequence[str]) -> RunChunk:
     n_out = result.data.shape[1]
     valid = np.arange(n_out)[None, :] < counts[:, None]  # (runs, rows): the rows to keep
     index = np.repeat(np.arange(nb, dtype=np.int32), counts)
-    names = pa.array(list(run_ids), pa.string())
+    names = column(list(run_ids), pa.string())
     columns = {
-        "run_id": pa.DictionaryArray.from_arrays(pa.array(index), names).cast(pa.string()),
-        "t": pa.array(np.broadcast_to(result.t, (nb, n_out))[valid]),
+        "run_id": pa.DictionaryArray.from_arrays(column(index), names).cast(pa.string()),
+        "t": column(np.broadcast_to(result.t, (nb, n_out))[valid]),
     }
     for c, name in enumerate(result.channels):
-        columns[name] = pa.array(result.data[:, :, c][valid])  # one contiguous copy each
+        columns[name] = column(result.data[:, :, c][valid])  # one contiguous copy each
     return RunChunk(pa.table(columns), tuple(run_ids), tuple(int(n) for n in counts))
 
 

@@ -61,3 +61,20 @@ def test_a_fresh_interpreter_knows_every_builtin_target(tmp_path):
             "assert {'nhstab.PPR', 'nhstab.FreeLink'} <= set(builtin_targets('plant'))\n"
             "assert 'nhstab.Backstepping' in builtin_targets('controller')")
     _loaded(code, tmp_path)
+
+
+def test_a_single_run_imports_no_pandas(tmp_path):
+    """``nhstab-run case=...`` stores its run without pandas (issue 12: 0.19 s of a 1.7 s
+    single run; pyarrow's ``pa.array`` imports it, :mod:`nhstab.store.arrow` does not)."""
+    argv = ["case=bs_ppr_1", "sim.horizon=0.5", f"store.root={tmp_path / 'st'}",
+            f"hydra.run.dir={tmp_path / 'out'}"]
+    code = (f"import sys\nsys.argv = ['nhstab-run', *{argv!r}]\nfrom runner.app import main\n"
+            "try:\n    main()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
+            "print('pandas' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                         text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "False", out
+    from nhstab.store import Store
+
+    runs = Store(tmp_path / "st").load_runs()
+    assert list(runs["status"]) == ["ok"] and runs["trajectory_rows"].iloc[0] > 0

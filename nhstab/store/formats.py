@@ -17,9 +17,13 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
+import sys
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 __all__ = ["to_json", "to_csv", "to_records"]
 
@@ -31,9 +35,10 @@ def _plain(value):
         value = value.item()
     if isinstance(value, float):
         return value if math.isfinite(value) else None
-    if isinstance(value, (pd.Timestamp, _dt.datetime, _dt.date)):
-        return None if pd.isna(value) else value.isoformat()
-    if value is pd.NaT or value is pd.NA:
+    if isinstance(value, (_dt.datetime, _dt.date)):  # pd.Timestamp is a datetime
+        return None if value != value else value.isoformat()  # NaT != NaT
+    pd = sys.modules.get("pandas")  # a pandas value exists only if pandas is loaded
+    if pd is not None and (value is pd.NaT or value is pd.NA):
         return None
     if isinstance(value, bytes):
         return value.hex()
@@ -62,6 +67,8 @@ def to_json(df: pd.DataFrame, *, indent: int | None = None) -> str:
 
 def to_csv(df: pd.DataFrame) -> str:
     """``df`` as CSV text with a header row; inf, -inf, NaN and missing values are empty."""
+    import pandas as pd
+
     out = df.copy()
     for c in out.columns:
         if pd.api.types.is_float_dtype(out[c].dtype):

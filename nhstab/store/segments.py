@@ -26,6 +26,7 @@ import pyarrow.parquet as pq
 
 from ..vocabulary import FINAL_STATUSES, ROWLESS_STATUSES, STATUSES
 from . import _fs
+from .arrow import column
 
 __all__ = [
     "STATUSES", "FINAL_STATUSES", "ROWLESS_STATUSES", "STORE_COLUMNS", "RESERVED_COLUMNS",
@@ -154,7 +155,7 @@ def _records_table(records: list[Mapping], sweep_id: str | None) -> pa.Table:
     for key, values in columns.items():
         want = STORE_COLUMNS.get(key)
         try:
-            arrays[key] = pa.array(values, type=want) if want is not None else pa.array(values)
+            arrays[key] = column(values, want)
         except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, OverflowError) as exc:
             for rid, v in zip(columns["run_id"], values, strict=True):
                 try:
@@ -503,7 +504,7 @@ class SegmentWriter:
                 )
         now = _utc_now()
         n = records.num_rows
-        records = records.append_column("segment", pa.array([self.segment_id] * n, pa.string()))
+        records = records.append_column("segment", column([self.segment_id] * n, pa.string()))
         ts_type = STORE_COLUMNS["recorded_at"]
         if self._keep_recorded_at and "recorded_at" in records.column_names:
             # a gc rewrite keeps the original write time, so the copy orders like the original
@@ -514,7 +515,7 @@ class SegmentWriter:
             if len(set(per_run)) > 1:  # merged from several segments (compaction)
                 self._recorded_at_runs = per_run
         else:
-            records = records.append_column("recorded_at", pa.array([now] * n, ts_type))
+            records = records.append_column("recorded_at", column([now] * n, ts_type))
             recorded_at_us = records.column("recorded_at").cast(pa.int64())[0].as_py()
         if self._keep_recorded_at:  # a gc rewrite keeps the order of the original too
             rev = (records.column("revision").cast(pa.int64())
@@ -524,7 +525,7 @@ class SegmentWriter:
         else:
             # asked as late as possible: after every earlier writer of these runs published
             seen = self._revisions(ids) if self._revisions is not None else {}
-            rev = pa.array([int(seen.get(r, 0)) + 1 for r in ids], pa.int64())
+            rev = column([int(seen.get(r, 0)) + 1 for r in ids], pa.int64())
         records = records.append_column("revision", rev)
         if self._keep_recorded_at:  # a merge or gc rewrite keeps each record's place
             seq = (records.column("sequence").cast(pa.int64())
@@ -533,11 +534,11 @@ class SegmentWriter:
                 records = records.drop_columns(["sequence"])
         else:
             top = int(self._sequence()) if self._sequence is not None else 0
-            seq = pa.array([top + 1] * n, pa.int64())
+            seq = column([top + 1] * n, pa.int64())
         records = records.append_column("sequence", seq)
         seq_max = pc.max(seq).as_py()
-        records = records.append_column("has_trajectory", pa.array([r > 0 for r in rows]))
-        records = records.append_column("trajectory_rows", pa.array(rows, pa.int64()))
+        records = records.append_column("has_trajectory", column([r > 0 for r in rows], pa.bool_()))
+        records = records.append_column("trajectory_rows", column(rows, pa.int64()))
         rec_tmp = self._tmp / _fs.tmp_name(RECORDS)
         pq.write_table(records, rec_tmp, compression="zstd")
         files[RECORDS] = self._publish_file(rec_tmp, RECORDS, n)

@@ -11,10 +11,9 @@ import time
 import warnings
 from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import duckdb
-import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
@@ -31,6 +30,9 @@ from .segments import (
     read_manifest,
     salvage_records,
 )
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 __all__ = ["Store"]
 
@@ -560,6 +562,8 @@ class Store:
             rows.append({"sweep_id": body["sweep_id"], "created": body["created"],
                          "host": body.get("host"), "n_runs": int(body["n_runs"]),
                          "meta": json.dumps(body.get("meta", {}), sort_keys=True)})
+        import pandas as pd  # deferred (issue 12: a single run does not import pandas)
+
         df = pd.DataFrame(rows, columns=["sweep_id", "created", "host", "n_runs", "meta"])
         return df.sort_values(["created", "sweep_id"], ignore_index=True)
 
