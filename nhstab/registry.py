@@ -166,7 +166,10 @@ def resolve(kind: str, target: str) -> type:
 
 
 def plugin_of(cls: type) -> Plugin | None:
-    """The plug-in that registered ``cls`` (None for nhstab's own classes)."""
+    """The plug-in that registered ``cls`` (None for nhstab's own classes, without reading
+    the installed packages' entry points: that costs ~50 ms, 3 % of a single run)."""
+    if cls.__module__ == "nhstab" or cls.__module__.startswith("nhstab."):
+        return None
     for kind in GROUPS:
         for p in plugins(kind).values():
             if p.target == f"{cls.__module__}.{cls.__qualname__}":

@@ -155,6 +155,23 @@ def test_editing_a_plugin_changes_its_kernel_key_and_run_ids_only(plugin_path):
     assert key2 != key1 and rid2 != rid1  # a new version alone changes both
 
 
+
+def test_a_builtin_laws_kernel_key_reads_no_entry_points(monkeypatch, plugin_path):
+    """nhstab's own classes are no plug-in's: their kernel key does not scan the installed
+    packages (~50 ms of a single run); a plug-in class is still found."""
+    from nhstab import ASMC, PPR
+
+    assert registry.plugin_of(registry.resolve("controller", "asmc_plugin")) is not None
+
+    def scan(**kw):
+        raise AssertionError("entry points read for a built-in class")
+
+    monkeypatch.setattr(registry.metadata, "entry_points", scan)
+    registry.plugins.cache_clear()  # (restored by the next caller: it is read again)
+    assert registry.plugin_of(ASMC) is None and registry.plugin_of(PPR) is None
+    assert kernels.kernel_key.__wrapped__(ASMC, PPR) == kernels.kernel_key(ASMC, PPR)
+
+
 CASE = {
     "plant": {"_target_": "nhstab.FreeLink"},
     "controller": {"_target_": "nhstab.ASMC", "k1": 1.3, "k2": 2, "k3": 1, "k4": 1.6,
