@@ -469,9 +469,8 @@ def sweep_summary(store: Store, sweep_id: str, run_ids: Sequence[str] | None = N
     message)`` and the missing run ids. ``run_ids`` defaults to the sweep manifest's."""
     ids = list(run_ids) if run_ids is not None else store.sweep_run_ids(sweep_id)
     status = store.stored_status(ids)
-    mine = store.query("SELECT run_id FROM runs WHERE sweep_id = "
-                       + "'" + sweep_id.replace("'", "''") + "'")
-    ran = set(mine["run_id"].astype(str)) if len(mine) else set()
+    ran = {r for (r,) in store.query("SELECT run_id FROM runs WHERE sweep_id = "
+                                     + "'" + sweep_id.replace("'", "''") + "'", rows=True)}
     counts = dict.fromkeys(SUMMARY_KEYS, 0)
     failed = []
     for rid in ids:

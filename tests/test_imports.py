@@ -78,3 +78,18 @@ def test_a_single_run_imports_no_pandas(tmp_path):
 
     runs = Store(tmp_path / "st").load_runs()
     assert list(runs["status"]) == ["ok"] and runs["trajectory_rows"].iloc[0] > 0
+
+
+def test_a_batched_sweep_and_its_repeat_import_no_pandas(tmp_path):
+    """Planning against the store, running and summarizing a sweep need no data frame
+    (issue 12: the repeat of a 10,000-run sweep spent 0.2 s of ~2 s importing pandas)."""
+    argv = ["-m", "hydra/sweeper=batched", "case=bs_ppr_1", "sim.horizon=0.2",
+            "controller.k1=1,2", f"store.root={tmp_path / 'st'}",
+            f"hydra.sweep.dir={tmp_path / 'm'}"]
+    code = (f"import sys\nsys.argv = ['nhstab-run', *{argv!r}]\nfrom runner.app import main\n"
+            "try:\n    main()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
+            "print('pandas' in sys.modules)")
+    for expect in ("0 skipped", "2 skipped"):
+        out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                             text=True, check=True).stdout
+        assert expect in out and out.strip().splitlines()[-1] == "False", out

@@ -241,6 +241,8 @@ def test_round_trip_records_and_trajectories(tmp_path):
     assert math.isnan(store.load_trajectory(rid(1))["x1"].iloc[2])
     counts = store.query("SELECT run_id, count(*) AS n FROM trajectories GROUP BY 1 ORDER BY 1")
     assert list(counts["n"]) == [7, 7, 7]
+    sql = "SELECT run_id, count(*) AS n FROM trajectories GROUP BY 1 ORDER BY 1"
+    assert store.query(sql, rows=True) == list(counts.itertuples(index=False, name=None))
     with pytest.raises(KeyError, match="status is 'failed'"):
         store.load_trajectory(rid(3))
     with pytest.raises(KeyError, match="not stored"):

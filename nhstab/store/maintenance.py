@@ -15,6 +15,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from . import _fs, claims, compaction
+from .arrow import column
 from .query import LATEST_ORDER, index_files, list_segments, parse_index, records_sql
 from .segments import (
     MANIFEST,
@@ -270,7 +271,7 @@ def _check_traj_index(store, path, pf, tix, entry, problems, deep) -> None:
             if rg not in col:
                 col[rg] = pf.read_row_group(rg, columns=["run_id"]).column("run_id")
             part = col[rg].slice(off, n)
-            if n == 0 or pc.all(pc.equal(part, rid)).as_py() is not True:
+            if n == 0 or pc.all(pc.equal(part, column([rid], pa.string())[0])).as_py() is not True:
                 bad.append(rid)
     if bad:
         problems.append(Problem("trajectory_index_mismatch", rel,
@@ -422,7 +423,7 @@ def _rewrite_segment(store: Store, seg: str, live: list[str]) -> Path:
     """Copy the live runs of a segment into a new segment (records keep their recorded_at)."""
     src = store.root / "segments" / seg
     man = read_manifest(src)
-    keep = pa.array(live, pa.string())
+    keep = column(live, pa.string())
     rec = pq.read_table(src / RECORDS)
     rec = rec.filter(pc.is_in(rec.column("run_id"), value_set=keep))
     rec = rec.drop_columns(["segment", "has_trajectory", "trajectory_rows"])

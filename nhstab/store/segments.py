@@ -290,7 +290,7 @@ def _run_blocks(table: pa.Table) -> tuple[pa.Table, list[tuple[str, int, int]]]:
     if table.num_rows == 0:
         return table, []
     col = table.column("run_id").combine_chunks()
-    change = pc.not_equal(col[1:], col[:-1]) if len(col) > 1 else pa.array([], pa.bool_())
+    change = pc.not_equal(col[1:], col[:-1]) if len(col) > 1 else column([], pa.bool_())
     starts = [0] + [int(i) + 1 for i in np.flatnonzero(change.to_numpy(zero_copy_only=False))]
     if len(starts) != len(pc.unique(col)):  # runs interleaved: group them (one copy)
         table = table.take(pc.sort_indices(table, [("run_id", "ascending")]))
@@ -298,7 +298,7 @@ def _run_blocks(table: pa.Table) -> tuple[pa.Table, list[tuple[str, int, int]]]:
         change = pc.not_equal(col[1:], col[:-1])
         starts = [0] + [int(i) + 1 for i in np.flatnonzero(change.to_numpy(zero_copy_only=False))]
     ends = starts[1:] + [table.num_rows]
-    ids = col.take(pa.array(starts)).to_pylist()
+    ids = col.take(column(np.asarray(starts, dtype=np.int64))).to_pylist()
     return table, [(rid, s, e - s) for rid, s, e in zip(ids, starts, ends, strict=True)]
 
 

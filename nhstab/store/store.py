@@ -19,6 +19,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from . import _fs, claims, compaction, maintenance, query
+from .arrow import column
 from .errors import QueryError, StoreFault
 from .segments import (
     FINAL_STATUSES,
@@ -237,7 +238,7 @@ class Store:
             part = None
             if traj is not None:
                 part = traj.filter(pc.is_in(traj.column("run_id"),
-                                            value_set=pa.array(keep, pa.string())))
+                                            value_set=column(keep, pa.string())))
             self.write_segment(group, part, sweep_id=sweep_id)
         return failed
 
@@ -274,12 +275,13 @@ class Store:
                 time.sleep(0.01 * (attempt + 1))
         raise AssertionError("unreachable")
 
-    def query(self, sql: str) -> pd.DataFrame:
+    def query(self, sql: str, *, rows: bool = False) -> pd.DataFrame | list[tuple]:
         """Run SQL in DuckDB over the views ``runs`` and ``trajectories``.
 
         ``runs`` has one row per run id (the latest record); ``trajectories`` holds the rows of
         those records only. Example: ``store.query("SELECT controller, avg(settling_s) FROM
-        runs WHERE settled GROUP BY 1")``.
+        runs WHERE settled GROUP BY 1")``. With ``rows=True`` the result is a list of tuples
+        instead of a data frame (without importing pandas, ~0.2 s).
         """
         try:
             query.read_only_statement(sql)
@@ -298,7 +300,8 @@ class Store:
                     raise
                 raise self._fault(exc) from None
             try:
-                return con.execute(sql).df()
+                res = con.execute(sql)
+                return res.fetchall() if rows else res.df()
             except duckdb.Error as exc:
                 if query.missing_file_error(exc):
                     raise
@@ -393,11 +396,12 @@ class Store:
                     if hit is not None and hit[1] not in gone:
                         offer(r, hit)
         elif snap.index is not None:
-            wanted = pa.array(ids, pa.string())
+            wanted = column(ids, pa.string())
             gone = set(snap.gone)
             for path in snap.index.file_paths():
-                t = _order_columns(pq.read_table(path, columns=_order_names(path,
-                                                                              self._traj_meta)))
+                # one file: ParquetFile, since read_table loads pyarrow.dataset, hence pandas
+                t = _order_columns(pq.ParquetFile(path).read(
+                    columns=_order_names(path, self._traj_meta)))
                 t = t.filter(pc.is_in(t.column("run_id"), value_set=wanted))
                 for r, cand in _order_rows(t):
                     if cand[1] not in gone:
@@ -848,7 +852,7 @@ def _lookup_sorted(path: Path, rid: str, cache: dict):
         if stats is not None and stats.has_min_max and not (stats.min <= rid <= stats.max):
             continue
         t = _order_columns(pf.read_row_group(i, columns=names))
-        hit = t.filter(pc.equal(t.column("run_id"), rid))
+        hit = t.filter(pc.equal(t.column("run_id"), column([rid], pa.string())[0]))
         if hit.num_rows:
             return next(_order_rows(hit))[1]
     return None
