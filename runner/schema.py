@@ -319,36 +319,57 @@ def _in_int_range(path: str, value: int) -> int:
 
 def _coerce(path: str, value: Any, typ: Any) -> Any:
     """Coerce ``value`` to the annotation ``typ`` as OmegaConf would; raise ConfigError."""
-    origin = typing.get_origin(typ)
+    return _coercer(typ)(path, value)
+
+
+@functools.cache
+def _coercer(typ: Any):
+    """The coercion function ``(path, value) -> value`` of an annotation, built once per
+    annotation (a 10,000-run sweep checks every job's ``ic`` section: reading the annotation
+    again for each value was ~0.1 ms per job)."""
     if typ is Any:
-        return plain(path, value)
+        return plain
+    origin = typing.get_origin(typ)
     if origin is typing.Union or origin is types.UnionType:
-        args = [a for a in typing.get_args(typ) if a is not type(None)]
-        if value is None:
-            return None
-        return _coerce(path, value, args[0])
+        inner = _coercer([a for a in typing.get_args(typ) if a is not type(None)][0])
+        return lambda path, value: None if value is None else inner(path, value)
     if origin is list:
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{path} = {value!r}: expected a list")
         (item,) = typing.get_args(typ)
-        return [_coerce(f"{path}[{i}]", v, item) for i, v in enumerate(value)]
+        each = _coercer(item)
+
+        def coerce_list(path: str, value: Any) -> list:
+            if not isinstance(value, list | tuple):
+                raise ConfigError(f"{path} = {value!r}: expected a list")
+            if item is float and all(v.__class__ is float or v.__class__ is int for v in value):
+                return [float(v) for v in value]  # what _number gives each, without the path
+            return [each(f"{path}[{i}]", v) for i, v in enumerate(value)]
+
+        return coerce_list
     if dataclasses.is_dataclass(typ):
-        return check_section(path, value, typ)
-    if value is None:
-        raise ConfigError(f"{path} = None: expected a value ({getattr(typ, '__name__', typ)})")
-    if typ is float:
-        return _number(path, value)
-    if typ is int:
-        return _integer(path, value)
-    if typ is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{path} = {value!r}: expected true or false")
-        return value
-    if typ is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{path} = {value!r}: expected a string")
-        return value
-    raise TypeError(f"schema type {typ!r} of {path} is not supported")  # pragma: no cover
+        return lambda path, value: check_section(path, value, typ)
+    scalar = {float: _number, int: _integer, bool: _boolean, str: _string}.get(typ)
+    if scalar is None:  # pragma: no cover
+        raise TypeError(f"schema type {typ!r} is not supported")
+    name = getattr(typ, "__name__", typ)
+
+    def coerce_scalar(path: str, value: Any) -> Any:
+        if value is None:
+            raise ConfigError(f"{path} = None: expected a value ({name})")
+        return scalar(path, value)
+
+    return coerce_scalar
+
+
+def _boolean(path: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{path} = {value!r}: expected true or false")
+    return value
+
+
+def _string(path: str, value: Any) -> str:
+    if not isinstance(value, str):
+        raise ConfigError(f"{path} = {value!r}: expected a string")
+    return value
 
 
 def plain(path: str, value: Any) -> Any:

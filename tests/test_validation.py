@@ -98,3 +98,24 @@ def test_the_switch_schema_is_the_switch_declaration():
     with pytest.raises(schema.ConfigError,
                        match=r"controller.switch: unknown key\(s\) phi \(known: kind, width\)"):
         schema.check_component("controller", dict(base, switch={"phi": 1}), Controller)
+
+
+@pytest.mark.parametrize("low, words", [
+    ([-1, -1, True, 0, 0, 0], "ic.low[2] = True: expected a number"),
+    ([-1, -1, "x", 0, 0, 0], "ic.low[2] = 'x': expected a number"),
+    ([-1, -1, None, 0, 0, 0], "ic.low[2] = None: expected a value (float)"),
+    ("abc", "ic.low = 'abc': expected a list"),
+])
+def test_a_list_entry_is_checked_and_named_like_any_value(low, words):
+    """The per-annotation coercers (runner.schema._coercer) keep the messages: the fast path
+    for plain numbers hands anything else to the entry's own check."""
+    from runner.experiment import _check_ic
+    from runner.schema import ConfigError
+
+    ic = {"kind": "random_box", "seed": 1, "low": low, "high": [1] * 6}
+    with pytest.raises(ConfigError) as info:
+        _check_ic(ic, "thesis")
+    assert str(info.value).startswith(words), str(info.value)
+    ok = _check_ic(dict(ic, low=[-1, -1.5, 0, 0, 0, 0]), "thesis")
+    assert ok["low"] == [-1.0, -1.5, 0.0, 0.0, 0.0, 0.0]
+    assert all(type(v) is float for v in ok["low"] + ok["high"])
