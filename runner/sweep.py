@@ -463,12 +463,15 @@ def wait_for_busy(store: Store, missing: list[str], timeout: float | None,
 
 
 def sweep_summary(store: Store, sweep_id: str, run_ids: Sequence[str] | None = None,
-                  skipped_before: set[str] | frozenset = frozenset()) -> dict:
+                  skipped_before: set[str] | frozenset = frozenset(),
+                  status: Mapping[str, str] | None = None) -> dict:
     """Counts of a sweep from the store (:data:`SUMMARY_KEYS`: every status, ``skipped`` =
     stored before or by another process, ``missing``), the failed runs' ``(run_id,
-    message)`` and the missing run ids. ``run_ids`` defaults to the sweep manifest's."""
+    message)`` and the missing run ids. ``run_ids`` defaults to the sweep manifest's;
+    ``status`` is ``store.stored_status(run_ids)`` when the caller has just read it."""
     ids = list(run_ids) if run_ids is not None else store.sweep_run_ids(sweep_id)
-    status = store.stored_status(ids)
+    if status is None:
+        status = store.stored_status(ids)
     ran = {r for (r,) in store.query("SELECT run_id FROM runs WHERE sweep_id = "
                                      + "'" + sweep_id.replace("'", "''") + "'", rows=True)}
     counts = dict.fromkeys(SUMMARY_KEYS, 0)
@@ -521,7 +524,8 @@ def finish_sweep(store: Store, sweep_id: str, ids: list[str], meta: Mapping | No
     missing = [r for r in ids if r not in status]
     if missing:
         wait_for_busy(store, missing, wait_timeout, prog)
-    summary = sweep_summary(store, sweep_id, ids, set(skipped_before))
+    summary = sweep_summary(store, sweep_id, ids, set(skipped_before),
+                            None if missing else status)  # else read again: runs may have come
     c = summary["counts"]
     _say(f"sweep {sweep_id}: " + ", ".join(f"{c[s]} {s}" for s in STATUSES
                                             if s != REJECTED or c[s])
