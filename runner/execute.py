@@ -40,14 +40,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 import nhstab
-from nhstab.store import FINAL_STATUSES, Store, hostname, run_id
+from nhstab.store import FINAL_STATUSES, Store, hostname, run_id, run_ids
 
 from .experiment import (
+    Normalized,
     Prepared,
     Rejected,
     config_columns,
-    experiment_ids,
     normalize_experiment,
+    normalize_many,
     prepare_many,
     run_kwargs,
 )
@@ -239,17 +240,6 @@ def _fallback_id(experiment: Any) -> str:
         return hashlib.sha256(repr(experiment).encode()).hexdigest()[:16]
 
 
-def _checked(experiment: Any) -> Any:
-    """A plain experiment normalized (once: its id and :func:`prepare` take the result as is),
-    or as given when it is Prepared or cannot be normalized (its failed record says why)."""
-    if isinstance(experiment, Prepared) or not isinstance(experiment, dict):
-        return experiment
-    try:
-        return normalize_experiment(experiment)
-    except ConfigError:
-        return experiment
-
-
 def _identify(experiment: Any) -> str:
     """The run id of a plain experiment or a Prepared one; never raises."""
     if isinstance(experiment, Prepared):
@@ -261,14 +251,18 @@ def _identify(experiment: Any) -> str:
 
 
 def _identify_all(experiments: Sequence[Any]) -> list[str]:
-    """:func:`_identify` of each; plain experiments in one :func:`experiment_ids` call (a
-    section the experiments share is checked and hashed once), one by one if one is bad."""
-    if all(isinstance(e, dict) for e in experiments):
-        try:
-            return experiment_ids(experiments)
-        except (ConfigError, TypeError):
-            pass
-    return [_identify(exp) for exp in experiments]
+    """:func:`_identify` of each; the normalized experiments (:func:`normalize_many`) in one
+    :func:`nhstab.store.run_ids` call, so a section they share is written as JSON once."""
+    normalized = [i for i, e in enumerate(experiments) if type(e) is Normalized]
+    out: list[str | None] = [None] * len(experiments)
+    try:
+        for i, rid in zip(normalized, run_ids([experiments[i] for i in normalized]),
+                          strict=True):
+            out[i] = rid
+    except TypeError:
+        pass
+    return [rid if rid is not None else _identify(exp) for rid, exp in zip(out, experiments,
+                                                                           strict=True)]
 
 
 def _failed_record(rid: str, experiment: Any, exc: BaseException, tb: str | None,
@@ -386,14 +380,18 @@ def compile_kernels(prepared: Iterable[Prepared]) -> None:
         raise ConfigError(str(exc)) from None
 
 
-def _prepare_all(experiments: Sequence[Any]) -> list[Prepared | dict]:
+def _prepare_all(experiments: Sequence[Any], ids: Sequence[str] | None = None
+                 ) -> list[Prepared | dict]:
     """Prepared experiments, or the failed record of each one that cannot be built; the
-    kernels the prepared ones need are compiled (if not cached) before this returns."""
+    kernels the prepared ones need are compiled (if not cached) before this returns.
+    ``ids``: the run id of each experiment (:func:`_identify_all`), when known already."""
     out: list[Prepared | dict] = []
-    plain = [exp for exp in experiments if not isinstance(exp, Prepared)]
+    ids = _identify_all(experiments) if ids is None else ids
+    plain = [i for i, exp in enumerate(experiments) if not isinstance(exp, Prepared)]
     t0 = time.time()
-    built = iter(prepare_many(plain))  # shared sections built once (runner/experiment.py)
-    for exp in experiments:
+    # shared sections built once, each run identified once (runner/experiment.py)
+    built = iter(prepare_many([experiments[i] for i in plain], [ids[i] for i in plain]))
+    for exp, rid in zip(experiments, ids, strict=True):
         if isinstance(exp, Prepared):
             out.append(exp)
             continue
@@ -401,10 +399,10 @@ def _prepare_all(experiments: Sequence[Any]) -> list[Prepared | dict]:
         if isinstance(item, Prepared):
             out.append(item)
         elif isinstance(item, ConfigError):
-            out.append(_timed([_failed_record(_identify(exp), exp, item, None)], t0, t0, 1)[0])
+            out.append(_timed([_failed_record(rid, exp, item, None)], t0, t0, 1)[0])
         else:  # a bug in building must not stop a sweep
             tb = "".join(_tb.format_exception(item))
-            out.append(_timed([_failed_record(_identify(exp), exp, item, tb)], t0, t0, 1)[0])
+            out.append(_timed([_failed_record(rid, exp, item, tb)], t0, t0, 1)[0])
     compile_kernels(it for it in out if isinstance(it, Prepared))
     return out
 
@@ -577,7 +575,9 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
     metas = list(metas) if metas is not None else [None] * len(experiments)
     if len(metas) != len(experiments):
         raise ValueError(f"metas: {len(metas)} entries for {len(experiments)} experiments")
-    experiments = [_checked(exp) for exp in experiments]  # normalized once: id, then prepare
+    # normalized once, a shared section checked once: then identified once, prepared as is
+    experiments = [exp if isinstance(norm, ConfigError) else norm
+                   for exp, norm in zip(experiments, normalize_many(experiments), strict=True)]
     ids = _identify_all(experiments)
     outcome = StoreOutcome(run_ids=ids)
     first: dict[str, int] = {}
@@ -598,7 +598,7 @@ def _claim_run_store(store: Store, experiments, metas, ids, first, outcome: Stor
         outcome.stored = dict(mine.stored)
         outcome.busy = list(mine.busy)
         todo = [first[rid] for rid in mine]
-        items = _prepare_all([experiments[i] for i in todo])
+        items = _prepare_all([experiments[i] for i in todo], [ids[i] for i in todo])
         meta_of = {ids[i]: metas[i] for i in todo}
         for idx in _groups(items, max_batch, budget):
             if isinstance(items[idx[0]], dict):

@@ -57,9 +57,9 @@ from .schema import (
 )
 
 __all__ = [
-    "EXPERIMENT_KEYS", "normalize_experiment", "experiment_id", "experiment_ids", "Prepared",
-    "prepare", "prepare_many", "ic_values", "config_columns", "ConfigError", "Rejected",
-    "Realized", "realize", "run_kwargs",
+    "EXPERIMENT_KEYS", "normalize_experiment", "normalize_many", "experiment_id",
+    "experiment_ids", "Prepared", "prepare", "prepare_many", "ic_values", "config_columns",
+    "ConfigError", "Rejected", "Realized", "realize", "run_kwargs",
 ]
 
 #: names of the six thesis-notation IC entries, as record columns ic_<name>
@@ -347,9 +347,32 @@ def experiment_ids(experiments: Sequence[dict]) -> list[str]:
     memo: dict = {}
     normalized = []
     for exp in experiments:
-        _check_keys(exp)
-        normalized.append(_normalized(exp, memo))
+        if type(exp) is not Normalized:  # a Normalized one is checked already
+            _check_keys(exp)
+            exp = _normalized(exp, memo)
+        normalized.append(exp)
     return run_ids(normalized)
+
+
+def normalize_many(experiments: Sequence[Any]) -> list[Any]:
+    """:func:`normalize_experiment` of each experiment — the :class:`Normalized` dict, or the
+    :class:`~runner.schema.ConfigError` it raises — with a section object several experiments
+    share checked once and its normalized section shared (as :func:`experiment_ids` does), so
+    that :func:`run_ids` and :func:`prepare_many` then write, build and hash it once too.
+    A :class:`Normalized` experiment is kept as is; anything that is not a dict is returned as
+    given (its failed record says why)."""
+    memo: dict = {}
+    out: list[Any] = []
+    for exp in experiments:
+        if type(exp) is Normalized or not isinstance(exp, dict):
+            out.append(exp)
+            continue
+        try:
+            _check_keys(exp)
+            out.append(_normalized(exp, memo))
+        except ConfigError as exc:
+            out.append(exc)
+    return out
 
 
 def ic_values(ic: dict) -> np.ndarray:
@@ -565,18 +588,22 @@ def prepare(experiment: dict) -> Prepared:
     return _Preparer(share=False).prepare(experiment)
 
 
-def prepare_many(experiments: Sequence[dict]) -> list[Prepared | Exception]:
+def prepare_many(experiments: Sequence[dict], ids: Sequence[str] | None = None
+                 ) -> list[Prepared | Exception]:
     """:func:`prepare` of each experiment — the :class:`Prepared` or the exception ``prepare``
     raises for it (its traceback kept) — but a section object several experiments share (a
     sweep's jobs share all but the swept ones) is checked, built and hashed once: preparing
     ~1 ms per job was, beside the simulation, most of a 10,000-run sweep. The nhstab objects
     built once are immutable (frozen dataclasses) and shared; the arrays are copied. A drawn
-    plant or belief (issue 13) is built per run."""
+    plant or belief (issue 13) is built per run. ``ids``: the run id of each experiment, when
+    the caller has computed them already (:func:`experiment_ids` of the same experiments)."""
     preparer = _Preparer(share=True)
     out: list[Prepared | Exception] = []
-    for exp in experiments:
+    if ids is not None and len(ids) != len(experiments):
+        raise ValueError(f"ids: {len(ids)} run ids for {len(experiments)} experiments")
+    for i, exp in enumerate(experiments):
         try:
-            out.append(preparer.prepare(exp))
+            out.append(preparer.prepare(exp, None if ids is None else ids[i]))
         except Exception as exc:  # noqa: BLE001 - the caller records it as the run's failure
             out.append(exc)
     return out
@@ -601,13 +628,14 @@ class _Preparer:
             hit = self.memo[key] = (keep, build())
         return hit[1]
 
-    def prepare(self, experiment: dict) -> Prepared:
+    def prepare(self, experiment: dict, rid: str | None = None) -> Prepared:
         if type(experiment) is Normalized:
             exp = experiment
         else:
             _check_keys(experiment)
             exp = _normalized(experiment, self.norm if self.share else None)
-        rid = run_ids([exp], self.ids)[0]
+        if rid is None:
+            rid = run_ids([exp], self.ids)[0]
         plant_cls, ctrl_cls = exp.plant_cls, exp.controller_cls
         p_target, c_target = exp["plant"]["_target_"], exp["controller"]["_target_"]
         real = realize(exp)
