@@ -45,6 +45,7 @@ from nhstab.store import FINAL_STATUSES, Store, hostname, run_id, run_ids
 from .experiment import (
     Normalized,
     Prepared,
+    RecordColumns,
     Rejected,
     config_columns,
     normalize_experiment,
@@ -250,13 +251,14 @@ def _identify(experiment: Any) -> str:
         return _fallback_id(experiment)
 
 
-def _identify_all(experiments: Sequence[Any]) -> list[str]:
+def _identify_all(experiments: Sequence[Any], memo: dict | None = None) -> list[str]:
     """:func:`_identify` of each; the normalized experiments (:func:`normalize_many`) in one
-    :func:`nhstab.store.run_ids` call, so a section they share is written as JSON once."""
+    :func:`nhstab.store.run_ids` call, so a section they share is written as JSON once
+    (``memo``: its memo, shared with the records' :class:`~runner.experiment.RecordColumns`)."""
     normalized = [i for i, e in enumerate(experiments) if type(e) is Normalized]
     out: list[str | None] = [None] * len(experiments)
     try:
-        for i, rid in zip(normalized, run_ids([experiments[i] for i in normalized]),
+        for i, rid in zip(normalized, run_ids([experiments[i] for i in normalized], memo),
                           strict=True):
             out[i] = rid
     except TypeError:
@@ -292,15 +294,22 @@ def _failed_record(rid: str, experiment: Any, exc: BaseException, tb: str | None
     return rec
 
 
-def _ok_records(batch: list[Prepared], result: nhstab.SimulationResult) -> list[dict]:
+def _ok_records(batch: list[Prepared], result: nhstab.SimulationResult,
+                cols: RecordColumns | None = None) -> list[dict]:
+    """One record per run of a simulated batch; ``cols`` makes the config columns and JSON of
+    a section the runs share once (:class:`~runner.experiment.RecordColumns`), and each metric
+    is read from the kernel's array once."""
+    cols = RecordColumns() if cols is None else cols
+    metrics = {name: ([bool(v) for v in result.metrics[name].tolist()] if name == "settled"
+                      else [float(v) for v in result.metrics[name].tolist()])
+               for name in nhstab.METRIC_NAMES}
     out = []
     for b, p in enumerate(batch):
         rec = {"run_id": p.run_id, "status": result.status[b], "message": result.message[b],
-               "traceback": None, "config": json.dumps(p.experiment, sort_keys=True)}
-        rec.update(config_columns(p.experiment, p.ic, p.realized))
-        for name in nhstab.METRIC_NAMES:
-            v = result.metrics[name][b]
-            rec[name] = bool(v) if name == "settled" else float(v)
+               "traceback": None, "config": cols.config_json(p.experiment)}
+        rec.update(cols.columns(p.experiment, p.ic, p.realized))
+        for name, values in metrics.items():
+            rec[name] = values[b]
         out.append(rec)
     return out
 
@@ -331,7 +340,8 @@ def _timed(records: list[dict], t0: float, t1: float, n: int) -> list[dict]:
     return records
 
 
-def _run_parts(batch: list[Prepared]) -> Iterator[tuple[list[dict], Any]]:
+def _run_parts(batch: list[Prepared], cols: RecordColumns | None = None
+               ) -> Iterator[tuple[list[dict], Any]]:
     """Simulate one compatible batch; yield ``(records, trajectory chunk or None)`` as each
     part is done. Normally the batch is one part. When the batch raises, it is retried in
     parts, each yielded (and written by the caller) as soon as it is done, so nothing holds
@@ -354,10 +364,10 @@ def _run_parts(batch: list[Prepared]) -> Iterator[tuple[list[dict], Any]]:
         else:
             parts = [[p] for p in batch]
         for part in parts:
-            yield from _run_parts(part)
+            yield from _run_parts(part, cols)
         return
     t1 = time.time()
-    records = _timed(_ok_records(batch, result), t0, t1, len(batch))
+    records = _timed(_ok_records(batch, result, cols), t0, t1, len(batch))
     chunk = _chunk(batch, result)
     del result  # the chunk holds the rows now: the kernel's array can go before the write
     yield records, chunk
@@ -467,8 +477,12 @@ def _groups(items: list[Prepared | dict], max_batch: int,
 
 def _finish(records: list[dict], metas: list, sweep_id: str | None) -> list[dict]:
     prov = provenance()
+    seen: dict[int, tuple[Any, dict]] = {}  # a sweep's jobs share their metadata objects
     for rec, meta in zip(records, metas, strict=True):
-        rec.update(metadata_columns(meta))
+        hit = seen.get(id(meta))
+        if hit is None:
+            hit = seen[id(meta)] = (meta, metadata_columns(meta))
+        rec.update(hit[1])
         rec.update(prov)
         rec["sweep_id"] = sweep_id
     return records
@@ -578,7 +592,9 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
     # normalized once, a shared section checked once: then identified once, prepared as is
     experiments = [exp if isinstance(norm, ConfigError) else norm
                    for exp, norm in zip(experiments, normalize_many(experiments), strict=True)]
-    ids = _identify_all(experiments)
+    memo: dict = {}
+    ids = _identify_all(experiments, memo)
+    cols = RecordColumns(memo)  # the records' columns: a shared section's made once
     outcome = StoreOutcome(run_ids=ids)
     first: dict[str, int] = {}
     for i, rid in enumerate(ids):
@@ -586,14 +602,15 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
     try:
         with interruptible():
             _claim_run_store(store, experiments, metas, ids, first, outcome, sweep_id, rerun,
-                             max_batch, budget)
+                             max_batch, budget, cols)
     except KeyboardInterrupt:
         raise Interrupted(store, list(first)) from None
     return outcome
 
 
 def _claim_run_store(store: Store, experiments, metas, ids, first, outcome: StoreOutcome,
-                     sweep_id, rerun: bool, max_batch: int, budget: int) -> None:
+                     sweep_id, rerun: bool, max_batch: int, budget: int,
+                     cols: RecordColumns) -> None:
     with store.claim(list(first), skip_stored=not rerun) as mine:
         outcome.stored = dict(mine.stored)
         outcome.busy = list(mine.busy)
@@ -604,7 +621,7 @@ def _claim_run_store(store: Store, experiments, metas, ids, first, outcome: Stor
             if isinstance(items[idx[0]], dict):
                 parts = iter([([items[i] for i in idx], None)])
             else:
-                parts = _run_parts([items[i] for i in idx])
+                parts = _run_parts([items[i] for i in idx], cols)
             for recs, chunk in parts:  # each part written as soon as it is done
                 recs = _finish(recs, [meta_of.get(r["run_id"]) for r in recs], sweep_id)
                 unstorable = store.write_salvaging(recs, chunk, sweep_id=sweep_id)

@@ -34,7 +34,7 @@ from nhstab.controllers.base import Controller
 from nhstab.models import FIDELITIES, MAPPINGS
 from nhstab.plants import Plant
 from nhstab.simulate import ADAPTIVE_METHODS, CONTROL_MODES, FIXED_METHODS
-from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, experiment_hash, run_id, run_ids
+from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, experiment_hashes, run_id, run_ids
 from nhstab.uncertainty import (
     PHYSICAL,
     TARGETS,
@@ -59,7 +59,7 @@ from .schema import (
 __all__ = [
     "EXPERIMENT_KEYS", "normalize_experiment", "normalize_many", "experiment_id",
     "experiment_ids", "Prepared", "prepare", "prepare_many", "ic_values", "config_columns",
-    "ConfigError", "Rejected", "Realized", "realize", "run_kwargs",
+    "RecordColumns", "ConfigError", "Rejected", "Realized", "realize", "run_kwargs",
 ]
 
 #: names of the six thesis-notation IC entries, as record columns ic_<name>
@@ -766,8 +766,76 @@ def config_columns(experiment: dict, ic: np.ndarray | None = None,
     ``ic_mapping``, ``seed`` (random_box) and the drawn or given values ``ic_x`` ...
     ``ic_dtheta``.
     """
-    exp = experiment
-    cols: dict[str, Any] = {"experiment_hash": experiment_hash(exp)}
+    return RecordColumns().columns(experiment, ic, realized)
+
+
+class RecordColumns:
+    """:func:`config_columns` and the ``config`` JSON text of the runs of a batch, equal to them
+    run by run, but the columns and the JSON of a section object several runs share (a sweep's
+    jobs share all but the swept sections, :func:`normalize_many`) made once; ``memo`` is a
+    :func:`nhstab.store.run_ids` memo of the same experiments (their sections' canonical JSON,
+    from which each run's ``experiment_hash`` follows)."""
+
+    def __init__(self, memo: dict | None = None) -> None:
+        self.ids_memo = {} if memo is None else memo
+        self._memo: dict = {}
+
+    def _once(self, key: tuple, keep: tuple, build):
+        hit = self._memo.get(key)
+        if hit is None or any(a is not b for a, b in zip(hit[0], keep, strict=True)):
+            hit = self._memo[key] = (keep, build())
+        return hit[1]
+
+    def config_json(self, experiment: dict) -> str:
+        """``json.dumps(experiment, sort_keys=True)``, each section object written once."""
+        parts = []
+        for key in sorted(experiment):
+            value = experiment[key]
+            text = self._once(("json", id(value)), (value,),
+                              lambda v=value: json.dumps(v, sort_keys=True))
+            parts.append(f"{json.dumps(key)}: {text}")
+        return "{" + ", ".join(parts) + "}"
+
+    def columns(self, experiment: dict, ic: np.ndarray | None = None,
+                realized: Realized | None = None) -> dict:
+        """:func:`config_columns` of one run."""
+        exp = experiment
+        cols: dict[str, Any] = {"experiment_hash": experiment_hashes([exp], self.ids_memo)[0]}
+        ps, cs, fid = exp.get("plant"), exp.get("controller"), exp.get("fidelity")
+        cols.update(self._once(("head", id(ps), id(cs), fid), (ps, cs),
+                               lambda: _head_columns(exp)))
+        real = realized
+        if real is None and any(k in exp for k in OPTIONAL_KEYS):
+            real = _realized_or_config(exp)
+        plant_sec = real.plant if real is not None else (ps or {})
+        belief_sec = real.belief if real is not None else plant_sec
+        cols.update(self._once(("plant", id(plant_sec), id(belief_sec)), (plant_sec, belief_sec),
+                               lambda: _plant_columns(plant_sec, belief_sec)))
+        unc = exp.get("uncertainty") or {}
+        cols["uncertainty_kind"] = unc.get("kind", "none")
+        cols["uncertainty_delta"] = float(unc.get("delta", 0.0))
+        cols["uncertainty_seed"] = unc.get("seed")
+        cols["uncertainty_perturb"] = _column_value(unc["perturb"]) if "perturb" in unc else None
+        if real is not None and real.input_gain is not None and cols["plant"] is not None:
+            names = input_channels(exp["fidelity"], _component_class(exp, "plant"))
+            for name, g in zip(names, real.input_gain, strict=True):  # lower-cased: sim_input_*
+                cols[f"uncertainty_gain_{name.lower()}"] = g
+        icd = exp.get("ic") or {}
+        cols["ic_kind"] = icd.get("kind")
+        cols["ic_mapping"] = icd.get("mapping")
+        cols["seed"] = icd.get("seed")
+        if ic is not None:
+            for name, v in zip(IC_NAMES, np.asarray(ic, float).tolist(), strict=True):
+                cols[f"ic_{name}"] = v
+        ds, sim, met = exp.get("disturbance"), exp.get("sim"), exp.get("metrics")
+        cols.update(self._once(("tail", id(ds), id(sim), id(met), id(ps), fid), (ds, sim, met, ps),
+                               lambda: _tail_columns(exp)))
+        return cols
+
+
+def _head_columns(exp: dict) -> dict:
+    """The class names, the fidelity and the gains of a run's columns (:func:`config_columns`)."""
+    cols: dict[str, Any] = {}
     for section in ("plant", "controller"):
         try:
             cols[section] = _component_class(exp, section).name
@@ -784,31 +852,21 @@ def config_columns(experiment: dict, ic: np.ndarray | None = None,
             cols["switch_width"] = v.get("width")
         else:
             cols[k] = _column_value(v)
-    real = realized
-    if real is None and any(k in exp for k in OPTIONAL_KEYS):
-        real = _realized_or_config(exp)
-    plant_sec = real.plant if real is not None else (exp.get("plant") or {})
-    belief_sec = real.belief if real is not None else plant_sec
+    return cols
+
+
+def _plant_columns(plant_sec: dict, belief_sec: dict) -> dict:
+    cols = {}
     for prefix, section in (("plant", plant_sec), ("belief", belief_sec)):
         for k, v in section.items():
             if k != "_target_":
                 cols[f"{prefix}_{k}"] = _column_value(v)
-    unc = exp.get("uncertainty") or {}
-    cols["uncertainty_kind"] = unc.get("kind", "none")
-    cols["uncertainty_delta"] = float(unc.get("delta", 0.0))
-    cols["uncertainty_seed"] = unc.get("seed")
-    cols["uncertainty_perturb"] = _column_value(unc["perturb"]) if "perturb" in unc else None
-    if real is not None and real.input_gain is not None and cols["plant"] is not None:
-        names = input_channels(exp["fidelity"], _component_class(exp, "plant"))
-        for name, g in zip(names, real.input_gain, strict=True):  # lower-cased like sim_input_*
-            cols[f"uncertainty_gain_{name.lower()}"] = g
-    icd = exp.get("ic") or {}
-    cols["ic_kind"] = icd.get("kind")
-    cols["ic_mapping"] = icd.get("mapping")
-    cols["seed"] = icd.get("seed")
-    if ic is not None:
-        for name, v in zip(IC_NAMES, np.asarray(ic, float).tolist(), strict=True):
-            cols[f"ic_{name}"] = v
+    return cols
+
+
+def _tail_columns(exp: dict) -> dict:
+    """The disturbance, sim and metrics columns of a run (:func:`config_columns`)."""
+    cols: dict[str, Any] = {}
     dist = exp.get("disturbance") or {}
     cols["disturbance_terms"] = len(dist.get("terms") or ())
     cols["disturbance_bias"] = dist.get("bias")

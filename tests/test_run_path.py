@@ -72,3 +72,51 @@ def test_run_and_store_bad_experiment_keeps_its_place(tmp_path):
 
 if __name__ == "__main__":
     pytest.main([__file__])
+
+
+VOLATILE = ("utc_start", "utc_end", "wall_s", "batch_size", "pid")
+
+
+def _mixed() -> list[dict]:
+    """Shared sections, a belief, random draws of the plant and of the input gains, a scaled
+    disturbance, a sampled loop and a bad gain: the records of each kind of run."""
+    fl = {"_target_": "nhstab.FreeLink"}
+    asmc = {"_target_": "nhstab.ASMC", "k1": 1.3, "k2": 2.0, "k3": 1.0, "k4": 1.6, "k5": 1.5,
+            "c1": 3.0, "c2": 3.0, "switch": {"kind": "sat", "width": 0.05}}
+    phys = dict(PLAIN_BS, plant=fl, controller=asmc, fidelity="physical",
+                ic={"values": [0.2, 0.1, 0.1, 0, 0, 0]}, sim={"horizon": 0.05})
+    out = _jobs(3)
+    out += [dict(phys, uncertainty={"kind": "random", "delta": 0.2, "seed": s,
+                                    "perturb": ["plant"]}) for s in range(3)]
+    out += [dict(phys, belief={"m": 1.3}, uncertainty={"kind": "random", "delta": 0.1,
+                                                       "seed": 4, "perturb": ["input_gain"]})]
+    out += [dict(PLAIN_BS, disturbance={"scale": 2.0})]
+    out += [dict(PLAIN_BS, controller=dict(PLAIN_BS["controller"], k1=-1.0))]
+    return out
+
+
+def test_batch_records_equal_run_by_run_records(tmp_path):
+    """The records of a batch (a shared section's columns and JSON made once, metrics read
+    column-wise) equal those of each run alone, and their config JSON and experiment hash are
+    json.dumps and experiment_hash of the normalized experiment."""
+    import json
+
+    from nhstab.store import experiment_hash
+
+    jobs = _mixed()
+    batch = run_and_store(Store(tmp_path / "batch"), jobs)
+    alone = [run_and_store(Store(tmp_path / f"one{i}"), [j]) for i, j in enumerate(jobs)]
+    by_id = {r["run_id"]: r for r in batch.records}
+    assert len(by_id) == len(jobs)
+    for one in alone:
+        (want,) = one.records
+        got = by_id[want["run_id"]]
+        assert list(got) == list(want)  # the same columns in the same order
+        for k in got:
+            if k not in VOLATILE and k != "traceback":
+                assert got[k] == want[k] or (got[k] != got[k] and want[k] != want[k]), k
+        if got["status"] != "failed":
+            exp = normalize_experiment(jobs[alone.index(one)])
+            assert got["config"] == json.dumps(exp, sort_keys=True)
+            assert got["experiment_hash"] == experiment_hash(exp)
+    assert [batch.ran[r] for r in batch.run_ids] == ["ok"] * 8 + ["failed"]

@@ -57,16 +57,15 @@ def test_run_and_store_normalizes_each_experiment_once(tmp_path, monkeypatch):
     from runner import execute
 
     seen = []
-    real = execute.normalize_experiment
+    real = ex._normalized  # what normalize_experiment and normalize_many check with
 
-    def norm(e):
+    def norm(e, memo):
         seen.append(type(e).__name__)
-        return real(e)
+        return real(e, memo)
 
-    monkeypatch.setattr(execute, "normalize_experiment", norm)
-    monkeypatch.setattr(ex, "normalize_experiment", norm)
+    monkeypatch.setattr(ex, "_normalized", norm)
     out = execute.run_and_store(tmp_path / "st", [dict(PLAIN_BS)])
-    assert out.ran and seen.count("dict") == 1, seen
+    assert out.ran and seen == ["dict"], seen
 
 
 @pytest.mark.parametrize("plant", [nhstab.FreeLink, nhstab.PPR])

@@ -21,6 +21,7 @@ from .ids import (
     OPTIONAL_KEYS,
     canonical_json,
     experiment_hash,
+    experiment_hashes,
     run_id,
     run_ids,
 )
@@ -38,7 +39,8 @@ from .store import Store
 __all__ = [
     "Store", "SegmentWriter", "RunChunk", "Claimed", "Problem", "PROBLEM_KINDS", "QueryError",
     "StoreFault", "fault_message",
-    "run_id", "run_ids", "experiment_hash", "canonical_json", "EXPERIMENT_KEYS", "OPTIONAL_KEYS",
+    "run_id", "run_ids", "experiment_hash", "experiment_hashes", "canonical_json",
+    "EXPERIMENT_KEYS", "OPTIONAL_KEYS",
     "STATUSES", "FINAL_STATUSES", "STORE_COLUMNS", "RESERVED_COLUMNS",
     "to_json", "to_csv", "to_records", "hostname", "pid_alive", "HOST_ENV",
 ]

@@ -12,8 +12,8 @@ import json
 import math
 from typing import Any
 
-__all__ = ["EXPERIMENT_KEYS", "OPTIONAL_KEYS", "canonical_json", "experiment_hash", "run_id",
-           "run_ids"]
+__all__ = ["EXPERIMENT_KEYS", "OPTIONAL_KEYS", "canonical_json", "experiment_hash",
+           "experiment_hashes", "run_id", "run_ids"]
 
 #: the top-level keys of an experiment dict (docs/architecture.md); everything else is metadata
 EXPERIMENT_KEYS = ("plant", "controller", "fidelity", "disturbance", "ic", "sim", "metrics")
@@ -142,29 +142,12 @@ def _dumps(value: Any) -> str:
                       allow_nan=True)
 
 
-def run_ids(experiments, memo: dict | None = None) -> list[str]:
-    """:func:`run_id` of each experiment, equal to it one by one; the canonical JSON of a
-    top-level section object that several experiments share (the jobs of a sweep share all
-    but the swept sections) is written once, and the plug-in provenance once per pair of
-    ``_target_`` values.
-
-    ``memo``: a dict kept across calls (e.g. one per sweep) to share this work between them;
-    it holds the sections it has seen.
-
-    Raises
-    ------
-    TypeError
-        As :func:`canonical_json`.
-    """
-    from nhstab._provenance import code_provenance
-
-    memo = {} if memo is None else memo
-    # id(section) -> (section, its JSON), the section held alive; provenance per pair of
-    # targets; a key's JSON text and colon
+def _texts(experiments, memo: dict):
+    """``(experiment, canonical_json(experiment))`` of each, a top-level section object seen
+    before (in ``memo``) written once."""
+    # id(section) -> (section, its JSON), the section held alive; a key's JSON text and colon
     texts: dict[int, tuple[Any, str]] = memo.setdefault("texts", {})
-    provenance: dict[tuple, str] = memo.setdefault("provenance", {})
     keys: dict[str, str] = memo.setdefault("keys", {})
-    out = []
     for exp in experiments:
         if not isinstance(exp, dict):
             canonical_json(exp)  # raises its TypeError
@@ -182,9 +165,41 @@ def run_ids(experiments, memo: dict | None = None) -> list[str]:
             if name is None:
                 name = keys[key] = _dumps(key) + ":"
             parts.append(name + hit[1])
+        yield exp, "{" + ",".join(parts) + "}"
+
+
+def run_ids(experiments, memo: dict | None = None) -> list[str]:
+    """:func:`run_id` of each experiment, equal to it one by one; the canonical JSON of a
+    top-level section object that several experiments share (the jobs of a sweep share all
+    but the swept sections) is written once, and the plug-in provenance once per pair of
+    ``_target_`` values.
+
+    ``memo``: a dict kept across calls (e.g. one per sweep, or shared with
+    :func:`experiment_hashes` of the same experiments) to share this work between them; it
+    holds the sections it has seen.
+
+    Raises
+    ------
+    TypeError
+        As :func:`canonical_json`.
+    """
+    from nhstab._provenance import code_provenance
+
+    memo = {} if memo is None else memo
+    provenance: dict[tuple, str] = memo.setdefault("provenance", {})  # per pair of targets
+    out = []
+    for exp, text in _texts(experiments, memo):
         targets = tuple(exp.get(k, {}).get("_target_") if isinstance(exp.get(k), dict)
                         else None for k in ("controller", "plant"))
         if targets not in provenance:
             provenance[targets] = code_provenance(exp)
-        out.append(_digest("{" + ",".join(parts) + "}", exp, provenance[targets]))
+        out.append(_digest(text, exp, provenance[targets]))
     return out
+
+
+def experiment_hashes(experiments, memo: dict | None = None) -> list[str]:
+    """:func:`experiment_hash` of each experiment, equal to it one by one, a shared section
+    written once (``memo`` as :func:`run_ids`'s)."""
+    memo = {} if memo is None else memo
+    return [hashlib.sha256(text.encode()).hexdigest()[:16]
+            for _, text in _texts(experiments, memo)]
