@@ -120,3 +120,35 @@ def test_batch_records_equal_run_by_run_records(tmp_path):
             assert got["config"] == json.dumps(exp, sort_keys=True)
             assert got["experiment_hash"] == experiment_hash(exp)
     assert [batch.ran[r] for r in batch.run_ids] == ["ok"] * 8 + ["failed"]
+
+
+def test_records_table_column_wise_equals_value_by_value(tmp_path):
+    """The store converts a batch's records column by column; the table equals the one the
+    value-by-value checks build, and records those checks must convert or refuse go to them."""
+    import datetime as dt
+
+    import numpy as np
+    import pandas as pd
+
+    from nhstab.store import segments
+
+    def same(a, b):  # NaN equals NaN (Table.equals says it does not)
+        assert a is not None and a.schema == b.schema
+        pd.testing.assert_frame_equal(a.to_pandas(), b.to_pandas(), check_exact=True)
+
+    recs = run_and_store(Store(tmp_path / "s"), _mixed(), sweep_id="s1").records
+    for sweep in ("s1", None):
+        fast = segments._plain_records_table(recs, sweep)
+        same(fast, segments._checked_records_table(recs, sweep))
+    assert fast.column_names[:4] == ["run_id", "status", "message", "traceback"]
+    base = {"run_id": "r1", "status": "ok", "when": dt.datetime(2026, 1, 1, tzinfo=dt.UTC)}
+    ok = [base, {"run_id": "r2", "status": "ok", "extra": 3}]
+    same(segments._plain_records_table(ok, None), segments._checked_records_table(ok, None))
+    for bad in ({"x": np.float64(1.0)}, {"x": 2**64}, {"config": {"a": 1}}, {"message": 3},
+                {"status": "nope"}, {"run_id": "../x"}, {"segment": "s"}, {"x": [1]},
+                {"sweep_id": "other"}):
+        assert segments._plain_records_table([dict(base, **bad)], "s1") is None, bad
+    assert segments._records_table([dict(base, x=np.float64(1.5))], None).column("x")[0].as_py() \
+        == 1.5
+    with pytest.raises(ValueError, match="'x'"):
+        segments._records_table([dict(base, x=[1])], None)

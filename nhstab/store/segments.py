@@ -10,6 +10,7 @@ nothing; a process killed at any point leaves at most a hidden ``.tmp_*`` direct
 from __future__ import annotations
 
 import datetime as _dt
+import itertools
 import json
 import os
 import re
@@ -105,8 +106,61 @@ def _scalar(value: Any, key: str, rid: str) -> Any:
     )
 
 
+#: the exact value types a record column takes as they are (anything else: the checks of
+#: :func:`_records_table` one value at a time, which convert numpy scalars or name the bad one)
+_PLAIN_TYPES = frozenset({str, bool, int, float, _dt.datetime, _dt.date, type(None)})
+_TEXT_TYPES = frozenset({str, type(None)})
+_FIRST = ("run_id", "status", "message", "traceback")
+
+
 def _records_table(records: list[Mapping], sweep_id: str | None) -> pa.Table:
     """Validate flat record dicts and turn them into one Arrow table (columns first-seen)."""
+    table = _plain_records_table(records, sweep_id)
+    return table if table is not None else _checked_records_table(records, sweep_id)
+
+
+def _plain_records_table(records: list[Mapping], sweep_id: str | None) -> pa.Table | None:
+    """:func:`_checked_records_table` of records whose every value is a plain scalar, checked
+    column by column (a batch of a sweep: thousands of records, ~100 columns); None when
+    some record needs the checks value by value (they convert, or raise naming the value)."""
+    if not all(type(rec) is dict for rec in records):
+        return None
+    keys = dict.fromkeys(itertools.chain(_FIRST, *records))
+    if not all(type(k) is str for k in keys) or not keys.keys().isdisjoint(RESERVED_COLUMNS):
+        return None
+    if sweep_id is not None and "sweep_id" in keys and any(
+            rec.get("sweep_id", sweep_id) != sweep_id for rec in records):
+        return None
+    columns = {k: [rec.get(k) for rec in records] for k in keys}
+    if not all(type(r) is str and _RUN_ID_RE.match(r) for r in columns["run_id"]):
+        return None
+    if not set(columns["status"]) <= set(STATUSES):
+        return None
+    for key, values in columns.items():
+        types = set(map(type, values))
+        if not types <= (_TEXT_TYPES if key in ("message", "traceback", "config", "sweep_id")
+                         else _PLAIN_TYPES):
+            return None
+        if int in types:
+            ints = [v for v in values if type(v) is int]
+            if min(ints) < INT_MIN or max(ints) > INT_MAX:
+                return None
+    n = len(records)
+    if sweep_id is not None:
+        columns["sweep_id"] = [sweep_id] * n
+    columns.setdefault("sweep_id", [None] * n)
+    arrays = {}
+    for key, values in columns.items():
+        want = STORE_COLUMNS.get(key)
+        try:
+            arrays[key] = pa.array(values, type=want) if want is not None else pa.array(values)
+        except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, OverflowError):
+            return None
+    return pa.table(arrays)
+
+
+def _checked_records_table(records: list[Mapping], sweep_id: str | None) -> pa.Table:
+    """:func:`_records_table`, each value checked (and a numpy scalar converted) in turn."""
     columns: dict[str, list] = {"run_id": [], "status": [], "message": [], "traceback": []}
     n = 0
     for i, rec in enumerate(records):
