@@ -152,3 +152,29 @@ def test_records_table_column_wise_equals_value_by_value(tmp_path):
         == 1.5
     with pytest.raises(ValueError, match="'x'"):
         segments._records_table([dict(base, x=[1])], None)
+
+
+def test_a_batch_of_claims_links_one_owner_file_and_releases_each_alone(tmp_path):
+    """Store.claim writes the owner record once and links every claim of the batch to it; a
+    claim held by another live process stays theirs (busy), releasing one claim removes only
+    its name, and nothing temporary is left behind."""
+    import json
+    import os
+
+    store = Store(tmp_path / "s")
+    rids = [f"r{i:03d}" for i in range(6)]
+    cdir = store.root / "claims"
+    with store.claim(rids[:1]):  # lays out the store
+        pass
+    theirs = {"host": "elsewhere", "pid": 1, "time": 0, "token": "theirs"}
+    (cdir / f"{rids[2]}.claim").write_text(json.dumps(theirs))
+    with store.claim(rids) as mine:
+        assert list(mine) == [r for r in rids if r != rids[2]] and mine.busy == [rids[2]]
+        inodes = {os.stat(cdir / f"{r}.claim").st_ino for r in mine}
+        assert len(inodes) == 1
+        assert sorted(p.name for p in cdir.iterdir()) == sorted(f"{r}.claim" for r in rids)
+        mine.release([rids[0]])
+        assert not (cdir / f"{rids[0]}.claim").exists()
+        assert json.loads((cdir / f"{rids[1]}.claim").read_text())["token"] == mine._token
+    assert [p.name for p in cdir.iterdir()] == [f"{rids[2]}.claim"]
+    assert json.loads((cdir / f"{rids[2]}.claim").read_text())["token"] == "theirs"

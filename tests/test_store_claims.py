@@ -153,11 +153,11 @@ def test_an_exception_in_the_claim_loop_releases_what_was_claimed(tmp_path, monk
     real = claims.acquire
     calls = []
 
-    def flaky(path, token, lease):
+    def flaky(path, token, lease, **kw):
         calls.append(path)
         if len(calls) == 3:
             raise KeyboardInterrupt
-        return real(path, token, lease)
+        return real(path, token, lease, **kw)
 
     monkeypatch.setattr(claims, "acquire", flaky)
     with pytest.raises(KeyboardInterrupt):

@@ -207,6 +207,11 @@ def write_bytes_atomic(path: Path, data: bytes, *, durable: bool = True) -> None
         fsync_dir(path.parent)
 
 
+#: errors of ``link`` that mean "no hard links here" (some FUSE or SMB mounts), not a failure
+NO_LINK_ERRNOS = (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.ENOSYS, errno.EXDEV,
+                  errno.EMLINK)
+
+
 def link_bytes_exclusive(path: Path, data: bytes, *, durable: bool = True) -> bool:
     """Publish ``data`` at ``path`` only if nothing is there yet; False if something is.
 
@@ -222,8 +227,7 @@ def link_bytes_exclusive(path: Path, data: bytes, *, durable: bool = True) -> bo
         except FileExistsError:
             return False
         except OSError as exc:
-            if exc.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.ENOSYS,
-                                 errno.EXDEV, errno.EMLINK):
+            if exc.errno not in NO_LINK_ERRNOS:
                 raise
             if path.exists() or not create_exclusive(excl_marker(path), data):
                 return False

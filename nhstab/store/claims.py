@@ -25,7 +25,7 @@ from pathlib import Path
 
 from . import _fs
 
-__all__ = ["Claimed", "Heartbeat", "acquire", "release", "holder", "stale_holder",
+__all__ = ["Claimed", "Heartbeat", "acquire", "body_file", "release", "holder", "stale_holder",
            "release_matching", "describe_holders"]
 
 
@@ -33,15 +33,37 @@ def _body(token: str) -> bytes:
     return json.dumps(_fs.owner_record(token)).encode()
 
 
-def _create(path: Path, body: bytes) -> bool:
+def _create(path: Path, body: bytes, body_file: Path | None = None) -> bool:
     """Create the exclusive file ``path`` complete with ``body``; False if it exists.
 
     Written to a temporary name and linked into place, so a process killed at any point
     leaves either no file or a complete one (and at most a temporary leftover that gc
     removes): an ``O_CREAT | O_EXCL`` file killed before its write would be an empty claim
-    that nobody can judge, blocking its run for ``lease`` seconds.
+    that nobody can judge, blocking its run for ``lease`` seconds. ``body_file``: that
+    temporary file written once already (:func:`body_file`), linked to every claim of a batch.
     """
+    if body_file is not None:
+        try:
+            os.link(body_file, path)
+            return True
+        except FileExistsError:
+            return False
+        except OSError as exc:
+            if exc.errno not in _fs.NO_LINK_ERRNOS:
+                raise
     return _fs.link_bytes_exclusive(path, body, durable=False)
+
+
+def body_file(directory: Path, token: str) -> Path:
+    """A temporary file in ``directory`` holding the owner record of ``token``: the one source
+    that :func:`acquire` links each claim of a batch to (so a claim costs one ``link``, not a
+    file written, linked and removed). The claims are then names of one file: a heartbeat's
+    touch of one refreshes them all, which is right, since they have one holder; releasing or
+    taking over one removes only its name. The caller deletes it when the batch is claimed
+    (a killed caller's is a temporary leftover that gc removes)."""
+    path = directory / _fs.tmp_name("claim")
+    _fs.create_exclusive(path, _body(token))
+    return path
 
 
 def holder(path: Path) -> tuple[dict | None, float | None]:
@@ -68,14 +90,15 @@ def stale_holder(info: dict | None, age: float, lease: float) -> bool:
     return _fs.is_stale(host, pid, age, lease)
 
 
-def acquire(path: Path, token: str, lease: float) -> bool:
-    """Create the exclusive file ``path`` for ``token``, taking over a stale holder.
+def acquire(path: Path, token: str, lease: float, *, body_file: Path | None = None) -> bool:
+    """Create the exclusive file ``path`` for ``token``, taking over a stale holder
+    (``body_file``: the owner record of ``token`` written once, :func:`body_file`).
 
     Returns True if this call now holds it.
     """
     body = _body(token)
     for _ in range(3):
-        if _create(path, body):
+        if _create(path, body, body_file):
             return True
         info, age = holder(path)
         if age is None:

@@ -591,16 +591,21 @@ class Store:
         got = claims.Claimed(cdir, token, [], stored, [])
         try:
             mine, busy = [], []
-            for rid in ids:  # an exception (or Ctrl-C) here releases what was claimed so far
-                if rid in stored:
-                    continue
-                path = cdir / f"{rid}.claim"
-                if claims.acquire(path, token, self.lease):
-                    got.hold(rid)
-                    beat.add([path], token)
-                    mine.append(rid)
-                else:
-                    busy.append(rid)
+            source = claims.body_file(cdir, token) if len(ids) > 1 else None
+            try:
+                for rid in ids:  # an exception (or Ctrl-C) here releases what was claimed so far
+                    if rid in stored:
+                        continue
+                    path = cdir / f"{rid}.claim"
+                    if claims.acquire(path, token, self.lease, body_file=source):
+                        got.hold(rid)
+                        mine.append(rid)
+                    else:
+                        busy.append(rid)
+            finally:
+                if source is not None:
+                    source.unlink(missing_ok=True)
+            beat.add([cdir / f"{rid}.claim" for rid in mine], token)  # one message for all
             got[:] = mine
             got.busy = busy
             if skip_stored and mine:
