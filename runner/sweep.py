@@ -36,12 +36,12 @@ from hydra.core.override_parser.types import Override
 from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 
-from nhstab.store import FINAL_STATUSES, STATUSES, Store
+from nhstab.store import FINAL_STATUSES, STATUSES, Store, run_ids
 from nhstab.vocabulary import REJECTED
 
 from ._hydra import apply_value_overrides, convert_value, overrides_dirname
 from .compose import experiment_from_container
-from .experiment import experiment_id, experiment_ids
+from .experiment import Normalized, experiment_id, experiment_ids, normalize_many
 from .schema import ConfigError, open_store
 
 __all__ = ["new_sweep_id", "Expander", "JobConfigs", "Job", "Plan", "plan_sweep",
@@ -371,6 +371,9 @@ class Plan:
     seconds: float = 0.0
     dry_run: bool = False
     jobs: list[Job] = field(default_factory=list, repr=False)
+    #: each job's experiment as identified (:func:`runner.experiment.normalize_many`: the
+    #: sections the jobs share are shared): what run_and_store takes without checking again
+    experiments: list[dict] = field(default_factory=list, repr=False)
 
     def count_line(self) -> str:
         """The line a sweep starts with (and all a dry run says besides :meth:`dry_line`)."""
@@ -404,16 +407,16 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
         jobs that write different stores, or a store root that is a file.
     """
     t0 = time.perf_counter() if t0 is None else t0
-    try:
-        ids = experiment_ids([job.experiment for job in jobs])
-    except ConfigError:
+    normalized = normalize_many([job.experiment for job in jobs])
+    if any(type(n) is not Normalized for n in normalized):
         for i, job in enumerate(jobs):  # name the first bad job
             try:
                 experiment_id(job.experiment)
             except ConfigError as exc:
                 raise ConfigError(
                     f"{exc} [job {i}: {' '.join(job.overrides) or 'no overrides'}]") from None
-        raise
+        experiment_ids([job.experiment for job in jobs])  # raises what it finds
+    ids = run_ids(normalized)
     roots = {os.path.abspath(str(j.meta["store"]["root"])) for j in jobs}
     if len(roots) > 1:
         raise ConfigError("store.root differs between the jobs of one sweep ("
@@ -427,7 +430,7 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
     gone = set(skipped)
     return Plan(sweep_id or new_sweep_id(), store, ids, distinct, skipped, retried,
                 [r for r in distinct if r not in gone], time.perf_counter() - t0, dry_run,
-                list(jobs))
+                list(jobs), normalized)
 
 
 # --------------------------------------------------------------------------------------------

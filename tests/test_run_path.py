@@ -178,3 +178,23 @@ def test_a_batch_of_claims_links_one_owner_file_and_releases_each_alone(tmp_path
         assert json.loads((cdir / f"{rids[1]}.claim").read_text())["token"] == mine._token
     assert [p.name for p in cdir.iterdir()] == [f"{rids[2]}.claim"]
     assert json.loads((cdir / f"{rids[2]}.claim").read_text())["token"] == "theirs"
+
+
+def test_the_planners_normalized_experiments_are_not_checked_again(tmp_path, monkeypatch):
+    """plan_sweep keeps each job's experiment as it identified it (sections shared); the
+    batched sweeper hands those to run_and_store, which neither checks nor normalizes them
+    again, and stores them under the planner's run ids."""
+    from runner.sweep import Job, plan_sweep
+
+    meta = {"store": {"root": str(tmp_path / "s")}}
+    jobs = [Job(e, meta, []) for e in _jobs(4)]
+    plan = plan_sweep(jobs, "sw1")
+    assert [type(e) for e in plan.experiments] == [Normalized] * 4
+    assert plan.experiments == [normalize_experiment(j.experiment) for j in jobs]
+    assert plan.experiments[0]["sim"] is plan.experiments[3]["sim"]
+    calls = []
+    real = experiment_mod._normalized
+    monkeypatch.setattr(experiment_mod, "_normalized", lambda e, m: calls.append(1) or real(e, m))
+    out = run_and_store(plan.store, plan.experiments, [meta] * 4, sweep_id=plan.sweep_id)
+    assert calls == [] and out.run_ids == plan.run_ids
+    assert set(plan.store.stored_status(plan.run_ids).values()) == {"ok"}

@@ -167,7 +167,8 @@ class BatchedSweeper(Sweeper):
         pending.sort(key=lambda i: _compat_key(jobs[i].experiment))
         chunks = [pending[i:i + self.max_batch_size]
                   for i in range(0, len(pending), self.max_batch_size)]
-        work = [([jobs[i].experiment for i in ch], [jobs[i].meta for i in ch]) for ch in chunks]
+        # the experiments as the planner identified them: normalized once, not again per chunk
+        work = [([plan.experiments[i] for i in ch], [jobs[i].meta for i in ch]) for ch in chunks]
         if work:
             rerun = any(j.meta["store"].get("rerun") for j in jobs)
             self._dispatch(plan.store, work, plan.sweep_id, rerun, first)
