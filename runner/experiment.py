@@ -524,10 +524,13 @@ def _plant_kwargs(section: dict) -> dict:
     return {k: v for k, v in section.items() if k != "_target_"}
 
 
-def realize(exp: dict) -> Realized:
+def realize(exp: dict, nominal=None) -> Realized:
     """The true and believed plant sections (and drawn input gains) of a normalized
     experiment: each perturbed physical parameter is its nominal value times ``1 + delta *
     u_i``, ``u = nhstab.uncertainty.unit_vector(seed, k, "plant")`` (docs/robustness.md).
+
+    ``nominal``: a function returning the nominal plant object built already (a batch's
+    draws share it), else it is built here.
 
     Raises
     ------
@@ -546,7 +549,8 @@ def realize(exp: dict) -> Realized:
         gains = tuple((1.0 + unc["delta"] * unit).tolist())
     if "plant" not in unc["perturb"]:
         return Realized(plant, belief, gains)
-    base = _build("plant", plant["_target_"], lambda: cls(**_plant_kwargs(plant)))
+    base = nominal() if nominal is not None else _build(
+        "plant", plant["_target_"], lambda: cls(**_plant_kwargs(plant)))
     names = PHYSICAL.get(cls.name)
     if names is None:
         raise ConfigError(f"uncertainty.perturb = {unc['perturb']!r}: the plant {cls.name} "
@@ -638,17 +642,27 @@ class _Preparer:
             rid = run_ids([exp], self.ids)[0]
         plant_cls, ctrl_cls = exp.plant_cls, exp.controller_cls
         p_target, c_target = exp["plant"]["_target_"], exp["controller"]["_target_"]
-        real = realize(exp)
+        ps, cs, ds = exp["plant"], exp["controller"], exp["disturbance"]
+
+        def configured():  # the configured plant, shared by the runs that name it
+            return self._once(("plant", id(ps)), (ps,), lambda: _build(
+                "plant", p_target, lambda: plant_cls(**_plant_kwargs(ps))))
+
+        real = realize(exp, configured)  # a draw lies around the configured plant
         if real.reason is not None:
             raise Rejected.of(exp, f"is not a valid plant: {real.reason}", real)
-        ps, cs, ds = exp["plant"], exp["controller"], exp["disturbance"]
-        if real.plant is ps:  # the configured plant, shared by the runs that name it
-            plant = self._once(("plant", id(ps)), (ps,), lambda: _build(
-                "plant", p_target, lambda: plant_cls(**_plant_kwargs(ps))))
+        if real.plant is ps:
+            plant = configured()
         else:  # a random draw's plant: its own
             plant = _build("plant", p_target, lambda: plant_cls(**_plant_kwargs(real.plant)))
-        belief = None if real.belief == real.plant else _build(
-            "belief", p_target, lambda: plant_cls(**_plant_kwargs(real.belief)))
+        bs = real.belief  # the belief section (a draw's: the configured plant), shared
+        if bs == real.plant:
+            belief = None
+        elif bs is ps:
+            belief = configured()
+        else:
+            belief = self._once(("belief", id(bs)), (bs,), lambda: _build(
+                "belief", p_target, lambda: plant_cls(**_plant_kwargs(bs))))
         controller = self._once(("controller", id(cs)), (cs,), lambda: _build(
             "controller", c_target, lambda: ctrl_cls.from_config(
                 {k: v for k, v in cs.items() if k != "_target_"})))

@@ -198,3 +198,25 @@ def test_the_planners_normalized_experiments_are_not_checked_again(tmp_path, mon
     out = run_and_store(plan.store, plan.experiments, [meta] * 4, sweep_id=plan.sweep_id)
     assert calls == [] and out.run_ids == plan.run_ids
     assert set(plan.store.stored_status(plan.run_ids).values()) == {"ok"}
+
+
+def test_a_batch_of_draws_builds_the_nominal_plant_once(monkeypatch):
+    """prepare_many of random draws of one plant builds the configured plant once (each draw
+    lies around it) and each drawn plant once."""
+    import nhstab
+    from runner.experiment import prepare_many
+
+    built = []
+    real = nhstab.FreeLink.__post_init__
+    monkeypatch.setattr(nhstab.FreeLink, "__post_init__",
+                        lambda self: built.append((self.m, self.I, self.d)) or real(self))
+    asmc = {"_target_": "nhstab.ASMC", "k1": 1.3, "k2": 2.0, "k3": 1.0, "k4": 1.6, "k5": 1.5,
+            "c1": 3.0, "c2": 3.0}
+    base = dict(PLAIN_BS, plant={"_target_": "nhstab.FreeLink"}, controller=asmc,
+                fidelity="physical", ic={"values": [0.2, 0.1, 0.1, 0, 0, 0]})
+    draws = [dict(base, uncertainty={"kind": "random", "delta": 0.2, "seed": s,
+                                     "perturb": ["plant"]}) for s in range(5)]
+    got = prepare_many(draws)
+    assert len({id(p.model.plant) for p in got}) == 5
+    nominal = nhstab.FreeLink()
+    assert built.count((nominal.m, nominal.I, nominal.d)) == 2  # here, and once for the batch

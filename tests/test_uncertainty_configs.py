@@ -110,8 +110,8 @@ def test_an_invalid_draw_is_a_rejected_run_stored_final_and_counted(hydra, tmp_p
 
     good = realize
 
-    def invalid(e):  # a draw that nhstab.uncertainty.perturb found invalid (tests of its own)
-        r = good(e)
+    def invalid(e, *nominal):  # a draw that nhstab.uncertainty.perturb found invalid
+        r = good(e, *nominal)
         return Realized(r.plant, r.belief, None, "plant parameter m must be > 0") \
             if "uncertainty" in e else r
 
