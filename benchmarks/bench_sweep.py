@@ -19,7 +19,14 @@ process tree's maximum RSS, from ``resource.getrusage(RUSAGE_CHILDREN)``):
   per-job sweep; a warm ``nhstab reproduce``. With ``--baseline DIR`` (a plain checkout of the
   code before, imported through PYTHONPATH) every command also runs on that code, beside;
 * ``reproduce`` (not in the default set): only the warm ``nhstab reproduce`` part of
-  ``targets12``, current and ``--baseline`` interleaved ``--repeat`` times.
+  ``targets12``, current and ``--baseline`` interleaved ``--repeat`` times;
+* ``sweep12`` (not in the default set): only the N-run CLI sweep part of ``targets12``
+  (``--tags traj,metrics``), current and ``--baseline``, the in-process simulate measured
+  before and after them;
+* ``run_path`` (not in the default set): the runner's per-run path in process —
+  ``run_and_store`` of N metrics-only runs (the sweep's experiments; random plant draws, as a
+  robustness study's) minus its simulate calls, per run — current and ``--baseline``
+  interleaved ``--repeat`` times.
 
 Usage::
 
@@ -220,12 +227,26 @@ def bench_targets12(n: int, tmp: Path, baseline: Path | None, repeat: int) -> di
                 for _ in range(repeat)]
         out[f"single_{_label(code)}"] = {"bare_s": [r[0] for r in rows],
                                         "single_s": [r[1] for r in rows]}
-    # the 10,000-run sweep: CLI (first, repeat) beside the in-process simulate of its runs
-    for traj in (True, False):
-        tag = "traj" if traj else "metrics"
-        ref = _run([sys.executable, "-c", _SIMULATE_REF, str(n), "1" if traj else "0",
-                    *SWEEP10K], tmp)
-        out[f"simulate_{tag}_s"] = json.loads(ref["last"])["simulate_s"]
+    bench_sweep12(n, tmp, baseline, out, query_repeat=repeat)
+    bench_compose60(tmp, codes, out)
+    out.update(bench_reproduce(tmp, baseline, 2))
+    return out
+
+
+def bench_sweep12(n: int, tmp: Path, baseline: Path | None, out: dict | None = None,
+                  tags=("traj", "metrics"), query_repeat: int = 0) -> dict:
+    """The N-run CLI sweep through the batched sweeper (first run, then the repeat with
+    everything stored) for the current code and ``baseline``, beside the in-process
+    ``nhstab.simulate`` of its runs, measured before and after them (``simulate_<tag>_s``:
+    the mean of the two; the load moves within minutes on a shared machine)."""
+    out = _Noted(runs=n, baseline=str(baseline) if baseline else None) if out is None else out
+    codes = [None] + ([baseline] if baseline else [])
+    bare = [sys.executable, "-c", "import hydra, numba, pyarrow"]
+    for tag in tags:
+        traj = tag == "traj"
+        ref_cmd = [sys.executable, "-c", _SIMULATE_REF, str(n), "1" if traj else "0",
+                   *SWEEP10K]
+        sims = [json.loads(_run(ref_cmd, tmp)["last"])["simulate_s"]]
         for code in codes:
             root = tmp / f"s10k-{tag}-{_label(code)}"
             cmd = [*RUN, "-m", "hydra/sweeper=batched", *SWEEP10K, f"ic.seed=range({n})",
@@ -234,15 +255,75 @@ def bench_targets12(n: int, tmp: Path, baseline: Path | None, repeat: int) -> di
             first = _run(cmd, tmp, code)
             again = _run(cmd, tmp, code)
             out[f"cli_{tag}_{_label(code)}"] = {"first": first, "repeat": again}
-            if traj and code is None:  # nhstab query over the 10,000-run store
+            if traj and code is None and query_repeat:  # nhstab query over the N-run store
                 q = [sys.executable, "-c", "from runner.cli import main; main()", "query",
                      "SELECT count(*) AS n, avg(settling_s) AS s FROM runs", "--store",
                      str(root)]
                 rows = [(_run(bare, tmp)["wall_s"], _run(q, tmp)["wall_s"])
-                        for _ in range(repeat)]
+                        for _ in range(query_repeat)]
                 out["query"] = {"bare_s": [r[0] for r in rows], "query_s": [r[1] for r in rows]}
-    bench_compose60(tmp, codes, out)
-    out.update(bench_reproduce(tmp, baseline, 2))
+        sims.append(json.loads(_run(ref_cmd, tmp)["last"])["simulate_s"])
+        out[f"simulate_{tag}_each_s"] = sims
+        out[f"simulate_{tag}_s"] = sum(sims) / len(sims)
+    return out
+
+
+#: the runner's per-run path in process: run_and_store of N metrics-only runs of the sweep's
+#: experiments (or of random plant draws, as a robustness study's batch) into a fresh store,
+#: minus the time inside its simulate calls; the kernel loaded from the cache before
+_RUN_PATH = """
+import json, sys, tempfile, time
+from runner.compose import compose_job, experiment_from_config, hydra_context
+import runner.execute as E
+from nhstab.store import Store
+kind, n, overrides = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
+with hydra_context():
+    exp, meta = experiment_from_config(compose_job([*overrides, "sim.store_trajectory=false"]))
+if kind == "sweep":
+    exps = [dict(exp, ic=dict(exp["ic"], seed=i)) for i in range(n)]
+else:
+    exps = [dict(exp, uncertainty={"kind": "random", "delta": 0.1, "seed": i,
+                                   "perturb": ["plant"]}) for i in range(n)]
+with tempfile.TemporaryDirectory() as d:
+    E.run_and_store(Store(d), [dict(exps[0], sim=dict(exps[0]["sim"], horizon=0.01))], [meta])
+real, inside = E._simulate, [0.0]
+def timed(batch):
+    t0 = time.perf_counter()
+    try:
+        return real(batch)
+    finally:
+        inside[0] += time.perf_counter() - t0
+E._simulate = timed
+with tempfile.TemporaryDirectory() as d:
+    t0 = time.perf_counter()
+    out = E.run_and_store(Store(d), exps, [meta] * n, sweep_id="bench")
+    wall = time.perf_counter() - t0
+assert len(out.ran) == n, out.ran
+print(json.dumps({"wall_s": wall, "simulate_s": inside[0],
+                  "per_run_ms": (wall - inside[0]) / n * 1e3}))
+"""
+
+#: the two batches of the run_path part: the 10,000-run sweep's experiments (1 s horizon:
+#: the per-run path does not depend on it) and random plant draws of asmc_fl_1 at physical
+_RUN_PATH_KINDS = {
+    "sweep": [*SWEEP10K[:5], "ic.seed=0", "sim.horizon=1", "sim.dt=0.001", "sim.method=rk4"],
+    "draws": ["case=asmc_fl_1", "fidelity=physical", "sim.horizon=1"],
+}
+
+
+def bench_run_path(n: int, tmp: Path, baseline: Path | None, repeat: int) -> dict:
+    """run_and_store's cost per run beyond its simulate calls (:data:`_RUN_PATH`), current
+    and ``baseline`` interleaved ``repeat`` times for each batch kind."""
+    out: dict = _Noted(runs=n, baseline=str(baseline) if baseline else None)
+    codes = [None] + ([baseline] if baseline else [])
+    for kind, overrides in _RUN_PATH_KINDS.items():
+        got: dict = {code: [] for code in codes}
+        for _ in range(repeat):
+            for code in codes:
+                r = _run([sys.executable, "-c", _RUN_PATH, kind, str(n), *overrides], tmp, code)
+                got[code].append(json.loads(r["last"]))
+        for code in codes:
+            out[f"run_path_{kind}_{_label(code)}"] = got[code]
     return out
 
 
@@ -309,6 +390,16 @@ def _print12(r: dict) -> None:
                       f"{f['wall_s'] / sim:.2f}x the in-process simulate ({sim:.1f} s); peak "
                       f"RSS {f['peak_rss_mib']:.0f} MiB; repeat {a['wall_s']:.2f} s = "
                       f"{a['wall_s'] / f['wall_s']:.3f}x")
+    for kind in _RUN_PATH_KINDS:
+        med = {}
+        for code in ("current", "reference"):
+            got = r.get(f"run_path_{kind}_{code}")
+            if got:
+                med[code] = _median([g["per_run_ms"] for g in got])
+                print(f"run_and_store per-run path, {kind} ({code}): median {med[code]:.3f} ms "
+                      f"per run beyond simulate ({len(got)} samples of {r['runs']} runs)")
+        if len(med) == 2:
+            print(f"  {kind}: current / reference {med['current'] / med['reference']:.2f}x")
     for code in ("current", "reference"):
         c = r.get(f"compose60_{code}")
         if c:
@@ -329,8 +420,10 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=200)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--only", choices=("cli10k", "per_job", "single", "targets12",
-                                       "compose60", "reproduce"),
+                                       "compose60", "reproduce", "sweep12", "run_path"),
                     action="append")
+    ap.add_argument("--tags", default="traj,metrics",
+                    help="sweep12: which sweeps, traj and/or metrics (comma-separated)")
     ap.add_argument("--baseline", type=Path, metavar="DIR",
                     help="targets12: a checkout of the reference code (git archive REF | tar -x"
                          " -C DIR), run beside the current one")
@@ -371,6 +464,14 @@ def main() -> None:
         if "targets12" in todo:
             r = results["targets12"] = bench_targets12(args.runs, tmp, args.baseline,
                                                        args.repeat)
+            _print12(r)
+        if "sweep12" in todo:  # issue 12's sweep targets alone, beside the reference
+            r = results["sweep12"] = bench_sweep12(args.runs, tmp, args.baseline,
+                                                   tags=tuple(args.tags.split(",")))
+            _print12(r)
+        if "run_path" in todo:  # the runner's per-run path in process (issues 12 and 13)
+            r = results["run_path"] = bench_run_path(args.runs, tmp, args.baseline,
+                                                     args.repeat)
             _print12(r)
         if "compose60" in todo:  # issue 12's composition target alone, beside the reference
             r = results["compose60"] = bench_compose60(
