@@ -145,18 +145,30 @@ def _plain_records_table(records: list[Mapping], sweep_id: str | None) -> pa.Tab
             ints = [v for v in values if type(v) is int]
             if min(ints) < INT_MIN or max(ints) > INT_MAX:
                 return None
-    n = len(records)
+    arrays = {}
+    for key, values in _with_sweep_id(columns, sweep_id, len(records)).items():
+        try:
+            arrays[key] = _arrow(key, values)
+        except _ARROW_ERRORS:
+            return None
+    return pa.table(arrays)
+
+
+_ARROW_ERRORS = (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, OverflowError)
+
+
+def _with_sweep_id(columns: dict[str, list], sweep_id: str | None, n: int) -> dict[str, list]:
+    """``columns`` with the ``sweep_id`` column: the segment's, else the records' (or null)."""
     if sweep_id is not None:
         columns["sweep_id"] = [sweep_id] * n
     columns.setdefault("sweep_id", [None] * n)
-    arrays = {}
-    for key, values in columns.items():
-        want = STORE_COLUMNS.get(key)
-        try:
-            arrays[key] = pa.array(values, type=want) if want is not None else pa.array(values)
-        except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, OverflowError):
-            return None
-    return pa.table(arrays)
+    return columns
+
+
+def _arrow(key: str, values: list) -> pa.Array:
+    """One record column as an Arrow array (the store's type for its own columns)."""
+    want = STORE_COLUMNS.get(key)
+    return pa.array(values, type=want) if want is not None else pa.array(values)
 
 
 def _checked_records_table(records: list[Mapping], sweep_id: str | None) -> pa.Table:
@@ -201,19 +213,15 @@ def _checked_records_table(records: list[Mapping], sweep_id: str | None) -> pa.T
         for col in columns.values():
             if len(col) < n:
                 col.append(None)
-    if sweep_id is not None:
-        columns["sweep_id"] = [sweep_id] * n
-    columns.setdefault("sweep_id", [None] * n)
     arrays = {}
-    for key, values in columns.items():
-        want = STORE_COLUMNS.get(key)
+    for key, values in _with_sweep_id(columns, sweep_id, n).items():
         try:
-            arrays[key] = pa.array(values, type=want) if want is not None else pa.array(values)
-        except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, OverflowError) as exc:
+            arrays[key] = _arrow(key, values)
+        except _ARROW_ERRORS as exc:
             for rid, v in zip(columns["run_id"], values, strict=True):
                 try:
-                    pa.array([v], type=want) if want is not None else pa.array([v])
-                except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, OverflowError) as one:
+                    _arrow(key, [v])
+                except _ARROW_ERRORS as one:
                     raise ValueError(f"record {rid!r}: column {key!r} = {v!r} cannot be "
                                      f"stored ({one})") from None
             kinds = sorted({type(v).__name__ for v in values if v is not None})
