@@ -40,14 +40,16 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 import nhstab
-from nhstab.store import FINAL_STATUSES, Store, hostname, run_id
+from nhstab.store import FINAL_STATUSES, Store, hostname, run_id, run_ids
 
 from .experiment import (
+    Normalized,
     Prepared,
+    RecordColumns,
     Rejected,
     config_columns,
-    experiment_ids,
     normalize_experiment,
+    normalize_many,
     prepare_many,
     run_kwargs,
 )
@@ -239,17 +241,6 @@ def _fallback_id(experiment: Any) -> str:
         return hashlib.sha256(repr(experiment).encode()).hexdigest()[:16]
 
 
-def _checked(experiment: Any) -> Any:
-    """A plain experiment normalized (once: its id and :func:`prepare` take the result as is),
-    or as given when it is Prepared or cannot be normalized (its failed record says why)."""
-    if isinstance(experiment, Prepared) or not isinstance(experiment, dict):
-        return experiment
-    try:
-        return normalize_experiment(experiment)
-    except ConfigError:
-        return experiment
-
-
 def _identify(experiment: Any) -> str:
     """The run id of a plain experiment or a Prepared one; never raises."""
     if isinstance(experiment, Prepared):
@@ -260,15 +251,20 @@ def _identify(experiment: Any) -> str:
         return _fallback_id(experiment)
 
 
-def _identify_all(experiments: Sequence[Any]) -> list[str]:
-    """:func:`_identify` of each; plain experiments in one :func:`experiment_ids` call (a
-    section the experiments share is checked and hashed once), one by one if one is bad."""
-    if all(isinstance(e, dict) for e in experiments):
-        try:
-            return experiment_ids(experiments)
-        except (ConfigError, TypeError):
-            pass
-    return [_identify(exp) for exp in experiments]
+def _identify_all(experiments: Sequence[Any], memo: dict | None = None) -> list[str]:
+    """:func:`_identify` of each; the normalized experiments (:func:`normalize_many`) in one
+    :func:`nhstab.store.run_ids` call, so a section they share is written as JSON once
+    (``memo``: its memo, shared with the records' :class:`~runner.experiment.RecordColumns`)."""
+    normalized = [i for i, e in enumerate(experiments) if type(e) is Normalized]
+    out: list[str | None] = [None] * len(experiments)
+    try:
+        for i, rid in zip(normalized, run_ids([experiments[i] for i in normalized], memo),
+                          strict=True):
+            out[i] = rid
+    except TypeError:
+        pass
+    return [rid if rid is not None else _identify(exp) for rid, exp in zip(out, experiments,
+                                                                           strict=True)]
 
 
 def _failed_record(rid: str, experiment: Any, exc: BaseException, tb: str | None,
@@ -298,15 +294,22 @@ def _failed_record(rid: str, experiment: Any, exc: BaseException, tb: str | None
     return rec
 
 
-def _ok_records(batch: list[Prepared], result: nhstab.SimulationResult) -> list[dict]:
+def _ok_records(batch: list[Prepared], result: nhstab.SimulationResult,
+                cols: RecordColumns | None = None) -> list[dict]:
+    """One record per run of a simulated batch; ``cols`` makes the config columns and JSON of
+    a section the runs share once (:class:`~runner.experiment.RecordColumns`), and each metric
+    is read from the kernel's array once."""
+    cols = RecordColumns() if cols is None else cols
+    metrics = {name: ([bool(v) for v in result.metrics[name].tolist()] if name == "settled"
+                      else [float(v) for v in result.metrics[name].tolist()])
+               for name in nhstab.METRIC_NAMES}
     out = []
     for b, p in enumerate(batch):
         rec = {"run_id": p.run_id, "status": result.status[b], "message": result.message[b],
-               "traceback": None, "config": json.dumps(p.experiment, sort_keys=True)}
-        rec.update(config_columns(p.experiment, p.ic, p.realized))
-        for name in nhstab.METRIC_NAMES:
-            v = result.metrics[name][b]
-            rec[name] = bool(v) if name == "settled" else float(v)
+               "traceback": None, "config": cols.config_json(p.experiment)}
+        rec.update(cols.columns(p.experiment, p.ic, p.realized))
+        for name, values in metrics.items():
+            rec[name] = values[b]
         out.append(rec)
     return out
 
@@ -337,7 +340,8 @@ def _timed(records: list[dict], t0: float, t1: float, n: int) -> list[dict]:
     return records
 
 
-def _run_parts(batch: list[Prepared]) -> Iterator[tuple[list[dict], Any]]:
+def _run_parts(batch: list[Prepared], cols: RecordColumns | None = None
+               ) -> Iterator[tuple[list[dict], Any]]:
     """Simulate one compatible batch; yield ``(records, trajectory chunk or None)`` as each
     part is done. Normally the batch is one part. When the batch raises, it is retried in
     parts, each yielded (and written by the caller) as soon as it is done, so nothing holds
@@ -360,10 +364,10 @@ def _run_parts(batch: list[Prepared]) -> Iterator[tuple[list[dict], Any]]:
         else:
             parts = [[p] for p in batch]
         for part in parts:
-            yield from _run_parts(part)
+            yield from _run_parts(part, cols)
         return
     t1 = time.time()
-    records = _timed(_ok_records(batch, result), t0, t1, len(batch))
+    records = _timed(_ok_records(batch, result, cols), t0, t1, len(batch))
     chunk = _chunk(batch, result)
     del result  # the chunk holds the rows now: the kernel's array can go before the write
     yield records, chunk
@@ -386,14 +390,18 @@ def compile_kernels(prepared: Iterable[Prepared]) -> None:
         raise ConfigError(str(exc)) from None
 
 
-def _prepare_all(experiments: Sequence[Any]) -> list[Prepared | dict]:
+def _prepare_all(experiments: Sequence[Any], ids: Sequence[str] | None = None
+                 ) -> list[Prepared | dict]:
     """Prepared experiments, or the failed record of each one that cannot be built; the
-    kernels the prepared ones need are compiled (if not cached) before this returns."""
+    kernels the prepared ones need are compiled (if not cached) before this returns.
+    ``ids``: the run id of each experiment (:func:`_identify_all`), when known already."""
     out: list[Prepared | dict] = []
-    plain = [exp for exp in experiments if not isinstance(exp, Prepared)]
+    ids = _identify_all(experiments) if ids is None else ids
+    plain = [i for i, exp in enumerate(experiments) if not isinstance(exp, Prepared)]
     t0 = time.time()
-    built = iter(prepare_many(plain))  # shared sections built once (runner/experiment.py)
-    for exp in experiments:
+    # shared sections built once, each run identified once (runner/experiment.py)
+    built = iter(prepare_many([experiments[i] for i in plain], [ids[i] for i in plain]))
+    for exp, rid in zip(experiments, ids, strict=True):
         if isinstance(exp, Prepared):
             out.append(exp)
             continue
@@ -401,10 +409,10 @@ def _prepare_all(experiments: Sequence[Any]) -> list[Prepared | dict]:
         if isinstance(item, Prepared):
             out.append(item)
         elif isinstance(item, ConfigError):
-            out.append(_timed([_failed_record(_identify(exp), exp, item, None)], t0, t0, 1)[0])
+            out.append(_timed([_failed_record(rid, exp, item, None)], t0, t0, 1)[0])
         else:  # a bug in building must not stop a sweep
             tb = "".join(_tb.format_exception(item))
-            out.append(_timed([_failed_record(_identify(exp), exp, item, tb)], t0, t0, 1)[0])
+            out.append(_timed([_failed_record(rid, exp, item, tb)], t0, t0, 1)[0])
     compile_kernels(it for it in out if isinstance(it, Prepared))
     return out
 
@@ -469,8 +477,12 @@ def _groups(items: list[Prepared | dict], max_batch: int,
 
 def _finish(records: list[dict], metas: list, sweep_id: str | None) -> list[dict]:
     prov = provenance()
+    seen: dict[int, tuple[Any, dict]] = {}  # a sweep's jobs share their metadata objects
     for rec, meta in zip(records, metas, strict=True):
-        rec.update(metadata_columns(meta))
+        hit = seen.get(id(meta))
+        if hit is None:
+            hit = seen[id(meta)] = (meta, metadata_columns(meta))
+        rec.update(hit[1])
         rec.update(prov)
         rec["sweep_id"] = sweep_id
     return records
@@ -577,8 +589,12 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
     metas = list(metas) if metas is not None else [None] * len(experiments)
     if len(metas) != len(experiments):
         raise ValueError(f"metas: {len(metas)} entries for {len(experiments)} experiments")
-    experiments = [_checked(exp) for exp in experiments]  # normalized once: id, then prepare
-    ids = _identify_all(experiments)
+    # normalized once, a shared section checked once: then identified once, prepared as is
+    experiments = [exp if isinstance(norm, ConfigError) else norm
+                   for exp, norm in zip(experiments, normalize_many(experiments), strict=True)]
+    memo: dict = {}
+    ids = _identify_all(experiments, memo)
+    cols = RecordColumns(memo)  # the records' columns: a shared section's made once
     outcome = StoreOutcome(run_ids=ids)
     first: dict[str, int] = {}
     for i, rid in enumerate(ids):
@@ -586,25 +602,26 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
     try:
         with interruptible():
             _claim_run_store(store, experiments, metas, ids, first, outcome, sweep_id, rerun,
-                             max_batch, budget)
+                             max_batch, budget, cols)
     except KeyboardInterrupt:
         raise Interrupted(store, list(first)) from None
     return outcome
 
 
 def _claim_run_store(store: Store, experiments, metas, ids, first, outcome: StoreOutcome,
-                     sweep_id, rerun: bool, max_batch: int, budget: int) -> None:
+                     sweep_id, rerun: bool, max_batch: int, budget: int,
+                     cols: RecordColumns) -> None:
     with store.claim(list(first), skip_stored=not rerun) as mine:
         outcome.stored = dict(mine.stored)
         outcome.busy = list(mine.busy)
         todo = [first[rid] for rid in mine]
-        items = _prepare_all([experiments[i] for i in todo])
+        items = _prepare_all([experiments[i] for i in todo], [ids[i] for i in todo])
         meta_of = {ids[i]: metas[i] for i in todo}
         for idx in _groups(items, max_batch, budget):
             if isinstance(items[idx[0]], dict):
                 parts = iter([([items[i] for i in idx], None)])
             else:
-                parts = _run_parts([items[i] for i in idx])
+                parts = _run_parts([items[i] for i in idx], cols)
             for recs, chunk in parts:  # each part written as soon as it is done
                 recs = _finish(recs, [meta_of.get(r["run_id"]) for r in recs], sweep_id)
                 unstorable = store.write_salvaging(recs, chunk, sweep_id=sweep_id)

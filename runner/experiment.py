@@ -34,7 +34,7 @@ from nhstab.controllers.base import Controller
 from nhstab.models import FIDELITIES, MAPPINGS
 from nhstab.plants import Plant
 from nhstab.simulate import ADAPTIVE_METHODS, CONTROL_MODES, FIXED_METHODS
-from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, experiment_hash, run_id, run_ids
+from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, experiment_hashes, run_id, run_ids
 from nhstab.uncertainty import (
     PHYSICAL,
     TARGETS,
@@ -57,9 +57,9 @@ from .schema import (
 )
 
 __all__ = [
-    "EXPERIMENT_KEYS", "normalize_experiment", "experiment_id", "experiment_ids", "Prepared",
-    "prepare", "prepare_many", "ic_values", "config_columns", "ConfigError", "Rejected",
-    "Realized", "realize", "run_kwargs",
+    "EXPERIMENT_KEYS", "normalize_experiment", "normalize_many", "experiment_id",
+    "experiment_ids", "Prepared", "prepare", "prepare_many", "ic_values", "config_columns",
+    "RecordColumns", "ConfigError", "Rejected", "Realized", "realize", "run_kwargs",
 ]
 
 #: names of the six thesis-notation IC entries, as record columns ic_<name>
@@ -347,9 +347,32 @@ def experiment_ids(experiments: Sequence[dict]) -> list[str]:
     memo: dict = {}
     normalized = []
     for exp in experiments:
-        _check_keys(exp)
-        normalized.append(_normalized(exp, memo))
+        if type(exp) is not Normalized:  # a Normalized one is checked already
+            _check_keys(exp)
+            exp = _normalized(exp, memo)
+        normalized.append(exp)
     return run_ids(normalized)
+
+
+def normalize_many(experiments: Sequence[Any]) -> list[Any]:
+    """:func:`normalize_experiment` of each experiment — the :class:`Normalized` dict, or the
+    :class:`~runner.schema.ConfigError` it raises — with a section object several experiments
+    share checked once and its normalized section shared (as :func:`experiment_ids` does), so
+    that :func:`run_ids` and :func:`prepare_many` then write, build and hash it once too.
+    A :class:`Normalized` experiment is kept as is; anything that is not a dict is returned as
+    given (its failed record says why)."""
+    memo: dict = {}
+    out: list[Any] = []
+    for exp in experiments:
+        if type(exp) is Normalized or not isinstance(exp, dict):
+            out.append(exp)
+            continue
+        try:
+            _check_keys(exp)
+            out.append(_normalized(exp, memo))
+        except ConfigError as exc:
+            out.append(exc)
+    return out
 
 
 def ic_values(ic: dict) -> np.ndarray:
@@ -501,10 +524,13 @@ def _plant_kwargs(section: dict) -> dict:
     return {k: v for k, v in section.items() if k != "_target_"}
 
 
-def realize(exp: dict) -> Realized:
+def realize(exp: dict, nominal=None) -> Realized:
     """The true and believed plant sections (and drawn input gains) of a normalized
     experiment: each perturbed physical parameter is its nominal value times ``1 + delta *
     u_i``, ``u = nhstab.uncertainty.unit_vector(seed, k, "plant")`` (docs/robustness.md).
+
+    ``nominal``: a function returning the nominal plant object built already (a batch's
+    draws share it), else it is built here.
 
     Raises
     ------
@@ -523,7 +549,8 @@ def realize(exp: dict) -> Realized:
         gains = tuple((1.0 + unc["delta"] * unit).tolist())
     if "plant" not in unc["perturb"]:
         return Realized(plant, belief, gains)
-    base = _build("plant", plant["_target_"], lambda: cls(**_plant_kwargs(plant)))
+    base = nominal() if nominal is not None else _build(
+        "plant", plant["_target_"], lambda: cls(**_plant_kwargs(plant)))
     names = PHYSICAL.get(cls.name)
     if names is None:
         raise ConfigError(f"uncertainty.perturb = {unc['perturb']!r}: the plant {cls.name} "
@@ -565,18 +592,22 @@ def prepare(experiment: dict) -> Prepared:
     return _Preparer(share=False).prepare(experiment)
 
 
-def prepare_many(experiments: Sequence[dict]) -> list[Prepared | Exception]:
+def prepare_many(experiments: Sequence[dict], ids: Sequence[str] | None = None
+                 ) -> list[Prepared | Exception]:
     """:func:`prepare` of each experiment — the :class:`Prepared` or the exception ``prepare``
     raises for it (its traceback kept) — but a section object several experiments share (a
     sweep's jobs share all but the swept ones) is checked, built and hashed once: preparing
     ~1 ms per job was, beside the simulation, most of a 10,000-run sweep. The nhstab objects
     built once are immutable (frozen dataclasses) and shared; the arrays are copied. A drawn
-    plant or belief (issue 13) is built per run."""
+    plant or belief (issue 13) is built per run. ``ids``: the run id of each experiment, when
+    the caller has computed them already (:func:`experiment_ids` of the same experiments)."""
     preparer = _Preparer(share=True)
     out: list[Prepared | Exception] = []
-    for exp in experiments:
+    if ids is not None and len(ids) != len(experiments):
+        raise ValueError(f"ids: {len(ids)} run ids for {len(experiments)} experiments")
+    for i, exp in enumerate(experiments):
         try:
-            out.append(preparer.prepare(exp))
+            out.append(preparer.prepare(exp, None if ids is None else ids[i]))
         except Exception as exc:  # noqa: BLE001 - the caller records it as the run's failure
             out.append(exc)
     return out
@@ -601,26 +632,37 @@ class _Preparer:
             hit = self.memo[key] = (keep, build())
         return hit[1]
 
-    def prepare(self, experiment: dict) -> Prepared:
+    def prepare(self, experiment: dict, rid: str | None = None) -> Prepared:
         if type(experiment) is Normalized:
             exp = experiment
         else:
             _check_keys(experiment)
             exp = _normalized(experiment, self.norm if self.share else None)
-        rid = run_ids([exp], self.ids)[0]
+        if rid is None:
+            rid = run_ids([exp], self.ids)[0]
         plant_cls, ctrl_cls = exp.plant_cls, exp.controller_cls
         p_target, c_target = exp["plant"]["_target_"], exp["controller"]["_target_"]
-        real = realize(exp)
+        ps, cs, ds = exp["plant"], exp["controller"], exp["disturbance"]
+
+        def configured():  # the configured plant, shared by the runs that name it
+            return self._once(("plant", id(ps)), (ps,), lambda: _build(
+                "plant", p_target, lambda: plant_cls(**_plant_kwargs(ps))))
+
+        real = realize(exp, configured)  # a draw lies around the configured plant
         if real.reason is not None:
             raise Rejected.of(exp, f"is not a valid plant: {real.reason}", real)
-        ps, cs, ds = exp["plant"], exp["controller"], exp["disturbance"]
-        if real.plant is ps:  # the configured plant, shared by the runs that name it
-            plant = self._once(("plant", id(ps)), (ps,), lambda: _build(
-                "plant", p_target, lambda: plant_cls(**_plant_kwargs(ps))))
+        if real.plant is ps:
+            plant = configured()
         else:  # a random draw's plant: its own
             plant = _build("plant", p_target, lambda: plant_cls(**_plant_kwargs(real.plant)))
-        belief = None if real.belief == real.plant else _build(
-            "belief", p_target, lambda: plant_cls(**_plant_kwargs(real.belief)))
+        bs = real.belief  # the belief section (a draw's: the configured plant), shared
+        if bs == real.plant:
+            belief = None
+        elif bs is ps:
+            belief = configured()
+        else:
+            belief = self._once(("belief", id(bs)), (bs,), lambda: _build(
+                "belief", p_target, lambda: plant_cls(**_plant_kwargs(bs))))
         controller = self._once(("controller", id(cs)), (cs,), lambda: _build(
             "controller", c_target, lambda: ctrl_cls.from_config(
                 {k: v for k, v in cs.items() if k != "_target_"})))
@@ -738,8 +780,76 @@ def config_columns(experiment: dict, ic: np.ndarray | None = None,
     ``ic_mapping``, ``seed`` (random_box) and the drawn or given values ``ic_x`` ...
     ``ic_dtheta``.
     """
-    exp = experiment
-    cols: dict[str, Any] = {"experiment_hash": experiment_hash(exp)}
+    return RecordColumns().columns(experiment, ic, realized)
+
+
+class RecordColumns:
+    """:func:`config_columns` and the ``config`` JSON text of the runs of a batch, equal to them
+    run by run, but the columns and the JSON of a section object several runs share (a sweep's
+    jobs share all but the swept sections, :func:`normalize_many`) made once; ``memo`` is a
+    :func:`nhstab.store.run_ids` memo of the same experiments (their sections' canonical JSON,
+    from which each run's ``experiment_hash`` follows)."""
+
+    def __init__(self, memo: dict | None = None) -> None:
+        self.ids_memo = {} if memo is None else memo
+        self._memo: dict = {}
+
+    def _once(self, key: tuple, keep: tuple, build):
+        hit = self._memo.get(key)
+        if hit is None or any(a is not b for a, b in zip(hit[0], keep, strict=True)):
+            hit = self._memo[key] = (keep, build())
+        return hit[1]
+
+    def config_json(self, experiment: dict) -> str:
+        """``json.dumps(experiment, sort_keys=True)``, each section object written once."""
+        parts = []
+        for key in sorted(experiment):
+            value = experiment[key]
+            text = self._once(("json", id(value)), (value,),
+                              lambda v=value: json.dumps(v, sort_keys=True))
+            parts.append(f"{json.dumps(key)}: {text}")
+        return "{" + ", ".join(parts) + "}"
+
+    def columns(self, experiment: dict, ic: np.ndarray | None = None,
+                realized: Realized | None = None) -> dict:
+        """:func:`config_columns` of one run."""
+        exp = experiment
+        cols: dict[str, Any] = {"experiment_hash": experiment_hashes([exp], self.ids_memo)[0]}
+        ps, cs, fid = exp.get("plant"), exp.get("controller"), exp.get("fidelity")
+        cols.update(self._once(("head", id(ps), id(cs), fid), (ps, cs),
+                               lambda: _head_columns(exp)))
+        real = realized
+        if real is None and any(k in exp for k in OPTIONAL_KEYS):
+            real = _realized_or_config(exp)
+        plant_sec = real.plant if real is not None else (ps or {})
+        belief_sec = real.belief if real is not None else plant_sec
+        cols.update(self._once(("plant", id(plant_sec), id(belief_sec)), (plant_sec, belief_sec),
+                               lambda: _plant_columns(plant_sec, belief_sec)))
+        unc = exp.get("uncertainty") or {}
+        cols["uncertainty_kind"] = unc.get("kind", "none")
+        cols["uncertainty_delta"] = float(unc.get("delta", 0.0))
+        cols["uncertainty_seed"] = unc.get("seed")
+        cols["uncertainty_perturb"] = _column_value(unc["perturb"]) if "perturb" in unc else None
+        if real is not None and real.input_gain is not None and cols["plant"] is not None:
+            names = input_channels(exp["fidelity"], _component_class(exp, "plant"))
+            for name, g in zip(names, real.input_gain, strict=True):  # lower-cased: sim_input_*
+                cols[f"uncertainty_gain_{name.lower()}"] = g
+        icd = exp.get("ic") or {}
+        cols["ic_kind"] = icd.get("kind")
+        cols["ic_mapping"] = icd.get("mapping")
+        cols["seed"] = icd.get("seed")
+        if ic is not None:
+            for name, v in zip(IC_NAMES, np.asarray(ic, float).tolist(), strict=True):
+                cols[f"ic_{name}"] = v
+        ds, sim, met = exp.get("disturbance"), exp.get("sim"), exp.get("metrics")
+        cols.update(self._once(("tail", id(ds), id(sim), id(met), id(ps), fid), (ds, sim, met, ps),
+                               lambda: _tail_columns(exp)))
+        return cols
+
+
+def _head_columns(exp: dict) -> dict:
+    """The class names, the fidelity and the gains of a run's columns (:func:`config_columns`)."""
+    cols: dict[str, Any] = {}
     for section in ("plant", "controller"):
         try:
             cols[section] = _component_class(exp, section).name
@@ -756,31 +866,21 @@ def config_columns(experiment: dict, ic: np.ndarray | None = None,
             cols["switch_width"] = v.get("width")
         else:
             cols[k] = _column_value(v)
-    real = realized
-    if real is None and any(k in exp for k in OPTIONAL_KEYS):
-        real = _realized_or_config(exp)
-    plant_sec = real.plant if real is not None else (exp.get("plant") or {})
-    belief_sec = real.belief if real is not None else plant_sec
+    return cols
+
+
+def _plant_columns(plant_sec: dict, belief_sec: dict) -> dict:
+    cols = {}
     for prefix, section in (("plant", plant_sec), ("belief", belief_sec)):
         for k, v in section.items():
             if k != "_target_":
                 cols[f"{prefix}_{k}"] = _column_value(v)
-    unc = exp.get("uncertainty") or {}
-    cols["uncertainty_kind"] = unc.get("kind", "none")
-    cols["uncertainty_delta"] = float(unc.get("delta", 0.0))
-    cols["uncertainty_seed"] = unc.get("seed")
-    cols["uncertainty_perturb"] = _column_value(unc["perturb"]) if "perturb" in unc else None
-    if real is not None and real.input_gain is not None and cols["plant"] is not None:
-        names = input_channels(exp["fidelity"], _component_class(exp, "plant"))
-        for name, g in zip(names, real.input_gain, strict=True):  # lower-cased like sim_input_*
-            cols[f"uncertainty_gain_{name.lower()}"] = g
-    icd = exp.get("ic") or {}
-    cols["ic_kind"] = icd.get("kind")
-    cols["ic_mapping"] = icd.get("mapping")
-    cols["seed"] = icd.get("seed")
-    if ic is not None:
-        for name, v in zip(IC_NAMES, np.asarray(ic, float).tolist(), strict=True):
-            cols[f"ic_{name}"] = v
+    return cols
+
+
+def _tail_columns(exp: dict) -> dict:
+    """The disturbance, sim and metrics columns of a run (:func:`config_columns`)."""
+    cols: dict[str, Any] = {}
     dist = exp.get("disturbance") or {}
     cols["disturbance_terms"] = len(dist.get("terms") or ())
     cols["disturbance_bias"] = dist.get("bias")

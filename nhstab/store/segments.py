@@ -10,6 +10,7 @@ nothing; a process killed at any point leaves at most a hidden ``.tmp_*`` direct
 from __future__ import annotations
 
 import datetime as _dt
+import itertools
 import json
 import os
 import re
@@ -106,8 +107,72 @@ def _scalar(value: Any, key: str, rid: str) -> Any:
     )
 
 
+#: the exact value types a record column takes as they are (anything else: the checks of
+#: :func:`_records_table` one value at a time, which convert numpy scalars or name the bad one)
+_PLAIN_TYPES = frozenset({str, bool, int, float, _dt.datetime, _dt.date, type(None)})
+_TEXT_TYPES = frozenset({str, type(None)})
+_FIRST = ("run_id", "status", "message", "traceback")
+
+
 def _records_table(records: list[Mapping], sweep_id: str | None) -> pa.Table:
     """Validate flat record dicts and turn them into one Arrow table (columns first-seen)."""
+    table = _plain_records_table(records, sweep_id)
+    return table if table is not None else _checked_records_table(records, sweep_id)
+
+
+def _plain_records_table(records: list[Mapping], sweep_id: str | None) -> pa.Table | None:
+    """:func:`_checked_records_table` of records whose every value is a plain scalar, checked
+    column by column (a batch of a sweep: thousands of records, ~100 columns); None when
+    some record needs the checks value by value (they convert, or raise naming the value)."""
+    if not all(type(rec) is dict for rec in records):
+        return None
+    keys = dict.fromkeys(itertools.chain(_FIRST, *records))
+    if not all(type(k) is str for k in keys) or not keys.keys().isdisjoint(RESERVED_COLUMNS):
+        return None
+    if sweep_id is not None and "sweep_id" in keys and any(
+            rec.get("sweep_id", sweep_id) != sweep_id for rec in records):
+        return None
+    columns = {k: [rec.get(k) for rec in records] for k in keys}
+    if not all(type(r) is str and _RUN_ID_RE.match(r) for r in columns["run_id"]):
+        return None
+    if not set(columns["status"]) <= set(STATUSES):
+        return None
+    for key, values in columns.items():
+        types = set(map(type, values))
+        if not types <= (_TEXT_TYPES if key in ("message", "traceback", "config", "sweep_id")
+                         else _PLAIN_TYPES):
+            return None
+        if int in types:
+            ints = [v for v in values if type(v) is int]
+            if min(ints) < INT_MIN or max(ints) > INT_MAX:
+                return None
+    arrays = {}
+    for key, values in _with_sweep_id(columns, sweep_id, len(records)).items():
+        try:
+            arrays[key] = _arrow(key, values)
+        except _ARROW_ERRORS:
+            return None
+    return pa.table(arrays)
+
+
+_ARROW_ERRORS = (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, OverflowError)
+
+
+def _with_sweep_id(columns: dict[str, list], sweep_id: str | None, n: int) -> dict[str, list]:
+    """``columns`` with the ``sweep_id`` column: the segment's, else the records' (or null)."""
+    if sweep_id is not None:
+        columns["sweep_id"] = [sweep_id] * n
+    columns.setdefault("sweep_id", [None] * n)
+    return columns
+
+
+def _arrow(key: str, values: list) -> pa.Array:
+    """One record column as an Arrow array (the store's type for its own columns)."""
+    return column(values, STORE_COLUMNS.get(key))  # pa.array's, without importing pandas
+
+
+def _checked_records_table(records: list[Mapping], sweep_id: str | None) -> pa.Table:
+    """:func:`_records_table`, each value checked (and a numpy scalar converted) in turn."""
     columns: dict[str, list] = {"run_id": [], "status": [], "message": [], "traceback": []}
     n = 0
     for i, rec in enumerate(records):
@@ -148,19 +213,15 @@ def _records_table(records: list[Mapping], sweep_id: str | None) -> pa.Table:
         for col in columns.values():
             if len(col) < n:
                 col.append(None)
-    if sweep_id is not None:
-        columns["sweep_id"] = [sweep_id] * n
-    columns.setdefault("sweep_id", [None] * n)
     arrays = {}
-    for key, values in columns.items():
-        want = STORE_COLUMNS.get(key)
+    for key, values in _with_sweep_id(columns, sweep_id, n).items():
         try:
-            arrays[key] = column(values, want)
-        except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, OverflowError) as exc:
+            arrays[key] = _arrow(key, values)
+        except _ARROW_ERRORS as exc:
             for rid, v in zip(columns["run_id"], values, strict=True):
                 try:
-                    pa.array([v], type=want) if want is not None else pa.array([v])
-                except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, OverflowError) as one:
+                    _arrow(key, [v])
+                except _ARROW_ERRORS as one:
                     raise ValueError(f"record {rid!r}: column {key!r} = {v!r} cannot be "
                                      f"stored ({one})") from None
             kinds = sorted({type(v).__name__ for v in values if v is not None})
