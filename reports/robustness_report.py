@@ -27,7 +27,7 @@ import numpy as np
 import pandas as pd
 
 from . import figures as F
-from .html import _env, _Figures, _Section, _write, render_provenance
+from .html import _RUN_PROVENANCE, _env, _Figures, _Section, _write, render_provenance
 from .reproduction import robustness_claims
 from .robustness import (
     BELIEF,
@@ -43,11 +43,15 @@ from .robustness import (
 from .tables import Cell, Table, frame_table
 
 __all__ = ["render", "REQUIRED", "FAMILY_TEXT", "success_figure", "settling_figure",
-           "family_table"]
+           "family_table", "PROVENANCE_COLUMNS"]
 
 #: the per-run frame's columns the report reads (``trivial`` and ``reason`` are optional)
 REQUIRED = ("run_id", "family", "case", "law", "fidelity", "delta", "valid", "success",
             "status", "settling_s")
+
+#: the stored provenance columns the report's provenance block counts (``render``'s
+#: ``provenance``: :func:`reports.html.provenance_groups` groups the runs by them)
+PROVENANCE_COLUMNS = tuple(c for c in _RUN_PROVENANCE if c != "experiment_hash")
 
 #: title, what the level means (axis label) and what the family perturbs, per family
 FAMILY_TEXT = {

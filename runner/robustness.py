@@ -297,6 +297,9 @@ class StudyResult:
     gated: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    #: the stored provenance columns of each distinct run (what the report's provenance block
+    #: counts, :func:`reports.html.provenance_groups`), read with the outcomes
+    provenance: pd.DataFrame | None = None
 
 
 def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
@@ -371,7 +374,7 @@ def run_study(store, options: Options = Options(), *,
             exps1.append(_draw(row, level, None))
             metas1.append(row.meta)
     ids1 = _execute(store, exps1, metas1, sweep_id, options, progress, counts, all_ids)
-    status = _outcomes(store, ids1)
+    status, prov1 = _outcomes(store, ids1)
     # stage 2: the draws of the rows whose nominal run succeeds and that are not trivial
     gated, keys2, exps2, metas2 = [], [], [], []
     nominal = {k[0]: rid for k, rid in zip(keys1, ids1, strict=True) if k[1] == 0.0}
@@ -393,7 +396,9 @@ def run_study(store, options: Options = Options(), *,
                 exps2.append(_draw(row, level, options.seed + i))
                 metas2.append(row.meta)
     ids2 = _execute(store, exps2, metas2, sweep_id, options, progress, counts, all_ids)
-    status.update(_outcomes(store, ids2))
+    status2, prov2 = _outcomes(store, ids2)
+    status.update(status2)
+    prov = pd.concat([prov1, prov2], ignore_index=True).drop_duplicates("run_id")
     frame = _frame(rows, keys1 + keys2, ids1 + ids2, status)
     distinct = list(dict.fromkeys(all_ids))
     store.write_sweep_manifest(sweep_id, distinct, {
@@ -406,31 +411,73 @@ def run_study(store, options: Options = Options(), *,
 
     remove_leftovers(store, "nhstab robustness")
     return StudyResult(frame, per_level_table(frame), sweep_id, len(distinct), counts["ran"],
-                       counts["skipped"], gated, notes, time.perf_counter() - t0)
+                       counts["skipped"], gated, notes, time.perf_counter() - t0,
+                       prov.reset_index(drop=True))
 
 
-def _outcomes(store, ids: Sequence[str]) -> dict[str, dict]:
+#: the stored columns a study reads back per run (docs/robustness.md, "success": status and
+#: settled; the settling time, a rejected draw's reason, the peak inputs)
+OUTCOME_COLUMNS = ("run_id", "status", "settled", "settling_s", "message", "peak_v1",
+                   "peak_v2", "peak_w", "peak_force")
+
+
+def _load_columns(store, ids: list[str], columns: Sequence[str],
+                  pattern: str | None = None) -> pd.DataFrame:
+    """The stored ``columns`` (and those matching the regex ``pattern``) of the runs ``ids``,
+    one read of only these columns, sorted by run id.
+
+    A temporary adapter (/work/wt/notes6/study.md): ``Store.load_runs(run_ids=...)`` reads
+    every column (the config JSON, the ~150 config columns), three times the time of the
+    columns the study needs; when the store's ``load_runs`` takes ``columns=``, it is used.
+    """
+    import inspect
+
+    if "columns" in inspect.signature(store.load_runs).parameters:  # pragma: no cover
+        return store.load_runs(run_ids=ids, columns=[*columns], pattern=pattern)
+    from nhstab.store.segments import check_run_id
+
+    # the selection of Store.load_runs (ids checked, so no text reaches the SQL unescaped)
+    wanted = ", ".join(f"'{check_run_id(r, 'run_ids entry')}'" for r in dict.fromkeys(ids))
+    cols = ", ".join(columns) + (f", COLUMNS('{pattern}')" if pattern else "")
+    return store.query(f"SELECT {cols} FROM runs WHERE run_id IN ({wanted or 'NULL'}) "
+                       "ORDER BY run_id")
+
+
+def _provenance_pattern() -> str:
+    """The stored provenance columns the report's provenance block groups by
+    (:func:`reports.html.provenance_groups`), as a column regex."""
+    from reports.robustness_report import PROVENANCE_COLUMNS
+
+    return "^(" + "|".join(PROVENANCE_COLUMNS) + ")$"
+
+
+def _outcomes(store, ids: Sequence[str]) -> tuple[dict[str, dict], pd.DataFrame]:
     """Per run id: status, success (docs/robustness.md: settled and status ok), settling time,
-    the rejection reason and the peak inputs, from the store."""
+    the rejection reason and the peak inputs, from the store (one read of
+    :data:`OUTCOME_COLUMNS` and the provenance columns); and those stored rows."""
     want = list(dict.fromkeys(ids))
     if not want:
-        return {}
-    df = store.load_runs(run_ids=want)
+        return {}, pd.DataFrame(columns=["run_id"])
+    df = _load_columns(store, want, OUTCOME_COLUMNS, _provenance_pattern())
+    status = df["status"].astype(str).tolist()
+    settled = df["settled"].fillna(False).astype(bool).tolist()
+    message = df["message"].tolist()
+    peaks = {k: df[k].tolist() for k in ("peak_v1", "peak_v2", "peak_w", "peak_force")}
     out = {}
-    for rec in df.to_dict("records"):
-        st = rec["status"]
-        out[str(rec["run_id"])] = {
-            "status": st, "success": bool(st == "ok" and rec.get("settled")),
-            "settling_s": rec.get("settling_s"), "valid": st != "rejected",
-            "reason": rec.get("message") if st == "rejected" else None,
-            **{k: rec.get(k) for k in ("peak_v1", "peak_v2", "peak_w", "peak_force")}}
+    for i, (rid, st, stl) in enumerate(zip(df["run_id"].astype(str), status, settled,
+                                           strict=True)):
+        out[rid] = {
+            "status": st, "success": bool(st == "ok" and stl),
+            "settling_s": df["settling_s"].iat[i], "valid": st != "rejected",
+            "reason": message[i] if st == "rejected" else None,
+            **{k: v[i] for k, v in peaks.items()}}
     missing = [r for r in want if r not in out]
     if missing:  # another process holds them, or they could not be stored
         from nhstab.store import StoreFault
 
         raise StoreFault(f"robustness: {len(missing)} run(s) of the study are not stored "
                          f"(e.g. {missing[0]}); run the same command again")
-    return out
+    return out, df.drop(columns=[c for c in OUTCOME_COLUMNS if c != "run_id"])
 
 
 def _frame(rows: list[Row], keys: list[tuple], ids: list[str], status: dict) -> pd.DataFrame:
@@ -603,10 +650,7 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         raise CommandError(describe_error(exc)) from None
     except Interrupted as exc:
         return report_interrupt("nhstab robustness", exc.store, exc.run_ids)
-    from nhstab.store import Store
-
-    stored = Store(args.store).load_runs(run_ids=list(dict.fromkeys(res.runs["run_id"])))
-    paths = write_outputs(res, args.out, command=command, provenance=stored)
+    paths = write_outputs(res, args.out, command=command, provenance=res.provenance)
     rejected = int((~res.runs["valid"].astype(bool)).sum())
     print(f"robustness: {len(res.table)} rows, {res.n_runs} distinct runs ({res.ran} run, "
           f"{res.skipped} already stored), {rejected} rejected draw(s), in "

@@ -189,3 +189,23 @@ def test_a_rows_nominal_experiment_is_the_composed_one(tmp_path):
             ov += ["disturbance=thesis"] if row.family == "disturbance" else []
             want = experiment_from_config(compose_job(ov))[0]
             assert experiment_id(row.experiment) == experiment_id(want), row.family
+
+
+def test_outcomes_and_provenance_are_read_back_as_stored(study):
+    """The study reads back only the columns it needs (runner.robustness.OUTCOME_COLUMNS and
+    the report's provenance columns) in one read: the same values as the stored rows."""
+    from reports.robustness_report import PROVENANCE_COLUMNS
+
+    root, res = study
+    ids = list(dict.fromkeys(res.runs["run_id"]))
+    stored = Store(root).load_runs(run_ids=ids)
+    cols = [c for c in PROVENANCE_COLUMNS if c in stored.columns]
+    assert cols and "source_hash" in cols
+    prov = res.provenance.sort_values("run_id").reset_index(drop=True)
+    assert list(prov["run_id"]) == sorted(ids)
+    assert prov[["run_id", *cols]].astype(str).equals(stored[["run_id", *cols]].astype(str))
+    by_id = stored.set_index("run_id")
+    for col in ("settling_s", "peak_v1", "peak_force"):
+        want = by_id.loc[list(res.runs["run_id"]), col].to_numpy()
+        got = res.runs[col].to_numpy(dtype=float)
+        assert ((got == want) | (got != got) & (want != want)).all(), col
