@@ -204,7 +204,8 @@ def _controller_section(law: str, composed: dict) -> dict:
 
 
 def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]]:
-    """The rows of a study (nominal experiments composed once per case, law and fidelity) and
+    """The rows of a study (nominal experiments: one composition per case, at most one more per
+    other law and for the thesis disturbances; the rest are plain edits) and
     the notes on what was left out (a law that cannot run a case's plant, with its reason).
 
     Raises
@@ -212,6 +213,8 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
     ConfigError, hydra.errors.HydraException
         Bad options or overrides, naming them.
     """
+    from hydra.core.global_hydra import GlobalHydra
+
     from nhstab.controllers.base import Controller
     from nhstab.registry import plugins
     from reports.robustness import DISTURBANCE
@@ -231,21 +234,39 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
         return experiment_from_config(compose_job([*overrides, *base]))
 
     with hydra_context():
+        # one composition per case, and at most one more per other conf/controller law and
+        # for the thesis disturbances: fidelities and plug-in laws are plain edits of a
+        # case's (a fidelity option sets only the top-level `fidelity`, conf/fidelity); the
+        # thesis disturbances' section (conf/disturbance/thesis.yaml and the overrides) and a
+        # law's section without a case-specific gains file (conf/gains/<case>_<law>.yaml,
+        # conf/config.yaml) do not depend on the case, so each is composed once per study
+        # and set into the other cases' compositions (tests/test_robustness_study.py checks
+        # the ids against compositions of each run)
+        owns = {case: composed([f"case={case}"]) for case in options.cases}
+        thesis_dist = None
+        if DISTURBANCE in options.families:
+            thesis_dist = next((e["disturbance"] for e, m in owns.values()
+                                if m["disturbance"] == "thesis"), None)
+            if thesis_dist is None:
+                thesis_dist = composed([f"case={options.cases[0]}",
+                                        "disturbance=thesis"])[0]["disturbance"]
+        gain_files = set(GlobalHydra.instance().config_loader().get_group_options("gains"))
+        law_sections: dict[str, dict] = {}
         for case in options.cases:
-            # three compositions per case at most (its own law, another conf/controller law,
-            # the thesis disturbances); fidelities and plug-in laws are plain edits of them:
-            # a fidelity option sets only the top-level `fidelity` (conf/fidelity)
-            own, own_meta = composed([f"case={case}"])
+            own, own_meta = owns[case]
             case_law = check_component("controller", own["controller"], Controller)[0].name
             laws = dict.fromkeys(case_law if law == OWN_LAW else law
                                  for law in (options.laws or laws_of_interest(case_law)))
-            thesis_dist = (composed([f"case={case}", "disturbance=thesis"])[0]["disturbance"]
-                           if DISTURBANCE in options.families else None)
             for law in laws:
                 if law == case_law or law in plug:
                     exp0, meta0 = own, own_meta
-                else:
+                elif f"{case}_{law}" in gain_files:
                     exp0, meta0 = composed([f"case={case}", f"controller={law}"])
+                else:
+                    if law not in law_sections:
+                        law_sections[law] = composed([f"case={case}",
+                                                      f"controller={law}"])[0]["controller"]
+                    exp0, meta0 = dict(own, controller=law_sections[law]), own_meta
                 exp0 = dict(exp0, controller=_controller_section(law, exp0["controller"]))
                 for family in options.families:
                     for fid in _family_fidelities()[family]:
@@ -302,6 +323,32 @@ class StudyResult:
     provenance: pd.DataFrame | None = None
 
 
+def _normalize_all(exps: list[dict]) -> list[dict]:
+    """The stage's experiments normalized (:func:`runner.experiment.normalize_experiment`),
+    a section object they share (every section but a draw's ``uncertainty`` or a level's
+    ``disturbance``: :func:`_draw` copies shallowly) checked once and shared by the results.
+    ``run_and_store`` takes a normalized experiment as is; given plain ones, it normalized
+    each again, section by section, and lost the sharing its identification and
+    ``prepare_many`` use (~0.4 ms per run, beside the simulation's ~2.4 ms).
+
+    A temporary adapter (/work/wt/notes6/study.md) over ``runner.experiment``'s private
+    ``_normalized``, what :func:`runner.experiment.experiment_ids` does inside; the plain
+    experiments are returned when one is bad (:func:`runner.sweep.plan_sweep` names it).
+    """
+    from .experiment import _check_keys, _normalized
+    from .schema import ConfigError
+
+    memo: dict = {}
+    try:
+        out = []
+        for exp in exps:
+            _check_keys(exp)
+            out.append(_normalized(exp, memo))
+        return out
+    except ConfigError:
+        return exps
+
+
 def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
              options: Options, progress, counts: dict, all_ids: list[str]) -> list[str]:
     """Plan (:func:`runner.sweep.plan_sweep`) and run one stage; the run id of every job."""
@@ -309,6 +356,7 @@ def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
     from .sweep import Job, plan_sweep
 
     metas = [dict(m, store=dict(m["store"], rerun=options.rerun)) for m in metas]
+    exps = _normalize_all(exps)
     jobs = [Job(e, m, []) for e, m in zip(exps, metas, strict=True)]
     p = plan_sweep(jobs, sweep_id)
     all_ids += p.distinct

@@ -209,3 +209,39 @@ def test_outcomes_and_provenance_are_read_back_as_stored(study):
         want = by_id.loc[list(res.runs["run_id"]), col].to_numpy()
         got = res.runs[col].to_numpy(dtype=float)
         assert ((got == want) | (got != got) & (want != want)).all(), col
+
+
+def test_every_planned_run_has_the_id_of_its_own_composition(tmp_path):
+    """The study composes once per case (and once more per other law and for the thesis
+    disturbances, shared by the cases), edits the rest as plain data and normalizes a stage's
+    experiments together: every run, nominal or drawn, has the id its own composition
+    (`nhstab-run case=... controller=... fidelity=... uncertainty=random ...`) gives."""
+    from reports.robustness import BELIEF, DISTURBANCE
+    from runner.compose import compose_job, experiment_from_config, hydra_context
+    from runner.experiment import experiment_id, experiment_ids
+    from runner.robustness import _draw, _normalize_all, plan
+
+    opts = Options(cases=("bs_ppr_2", "asmc_fl_3", "asmcbf_fl_1"),
+                   laws=("own", "sigma_process"), horizon=8.0)
+    rows, _ = plan(opts, tmp_path)
+    assert {(r.case, r.law) for r in rows} == {
+        ("bs_ppr_2", "backstepping"), ("bs_ppr_2", "sigma_process"), ("asmc_fl_3", "asmc"),
+        ("asmc_fl_3", "sigma_process"), ("asmcbf_fl_1", "asmc_bf"),
+        ("asmcbf_fl_1", "sigma_process")}
+    base = ["sim.horizon=8.0", "sim.store_trajectory=false", f"store.root={tmp_path}"]
+    exps, want = [], []
+    with hydra_context():
+        for row in rows:
+            ov = [f"case={row.case}", f"controller={row.law}", f"fidelity={row.fidelity}",
+                  *base]
+            if row.family == DISTURBANCE:
+                ov += ["disturbance=thesis", "disturbance.scale=2.0"]
+                exps += [_draw(row, 2.0, None)]
+            else:
+                target = "plant" if row.family == BELIEF else "input_gain"
+                ov += ["uncertainty=random", "uncertainty.delta=0.1", "uncertainty.seed=7",
+                       f"uncertainty.perturb=[{target}]"]
+                exps += [_draw(row, 0.1, 7)]
+            want.append(experiment_id(experiment_from_config(compose_job(ov))[0]))
+    assert experiment_ids(_normalize_all(exps)) == want
+    assert len(set(want)) == len(want)
