@@ -27,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from . import figures as F
+from .figure_cache import FigureCache
 from .html import _RUN_PROVENANCE, _env, _Figures, _Section, _write, render_provenance
 from .reproduction import robustness_claims
 from .robustness import (
@@ -306,6 +307,25 @@ def _settling_quantiles(g: pd.DataFrame) -> pd.DataFrame:
     return ok.groupby("delta")["settling_s"].quantile(list(_QUANTILES)).unstack()
 
 
+#: the per-run columns the figures of a family are drawn from (the key of a cached figure)
+_DRAWN = ("case", "law", "fidelity", "delta", "valid", "success", "settling_s", "trivial")
+
+
+def _drawn(cache: FigureCache, kind: str, sub: pd.DataFrame, family: str, threshold: float,
+           draw) -> str:
+    """A family's figure: the SVG cached for exactly what it is drawn from (the runs'
+    :data:`_DRAWN` columns, the family, the threshold and the reports code,
+    :mod:`reports.figure_cache`), or ``draw()``, which is then cached."""
+    key = cache.key("robustness", kind, family, threshold,
+                    sub[list(_DRAWN)].reset_index(drop=True))
+    hit = cache.get(key)
+    if hit is not None and isinstance(hit.get("svg"), str):
+        return hit["svg"]
+    svg = draw()
+    cache.put(key, {"svg": svg})
+    return svg
+
+
 def _judged(df: pd.DataFrame) -> Table | None:
     """The thesis's words judged (docs/robustness.md), where the study has both families at
     thesis fidelity for a case's own law."""
@@ -339,7 +359,8 @@ def _rejections(sub: pd.DataFrame) -> str:
 
 def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: robustness study",
            command: str = "nhstab robustness", filename: str = "robustness.html",
-           provenance: pd.DataFrame | None = None, threshold: float = 0.95) -> Path:
+           provenance: pd.DataFrame | None = None, threshold: float = 0.95,
+           figure_cache: str | Path | None = None) -> Path:
     """Write the robustness report of a study's per-run frame.
 
     Parameters
@@ -359,6 +380,11 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
         the provenance block counts; default the per-run frame itself.
     threshold : float
         The margin's lower-bound threshold (docs/robustness.md: 0.95).
+    figure_cache : str or pathlib.Path, optional
+        A directory where each figure is kept under a key of exactly what it is drawn from
+        (:mod:`reports.figure_cache`) and reused while that is unchanged (a repeated or
+        resumed study draws nothing again); entries this report did not use are removed.
+        Default: no cache, every figure drawn.
 
     Returns
     -------
@@ -373,6 +399,7 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
     df = _check(runs)
     table = _table(df)
     figs = _Figures()
+    cache = FigureCache(figure_cache)
     families = []
     for fam in _families(df):
         name, symbol, what = FAMILY_TEXT.get(fam, (fam, _symbol(fam), ""))
@@ -388,16 +415,19 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
                        note=(f"{what} {len(sub)} runs, at most {n} valid draws per level."
                              + _rejections(sub)).strip())
         sec.figures.append(figs.make(
-            success_figure(sub, fam, threshold=threshold),
+            _drawn(cache, "success", sub, fam, threshold,
+                   lambda sub=sub, fam=fam: success_figure(sub, fam, threshold=threshold)),
             f"{name}: the share of runs that succeed (settle, technical notes §6, with status"
             f" ok) against {symbol}, per law and fidelity (solid thesis, dashed chained,"
             f" dotted physical); {band}. The level {symbol} = 0 is one nominal run."))
         sec.figures.append(figs.make(
-            settling_figure(sub, fam),
+            _drawn(cache, "settling", sub, fam, threshold,
+                   lambda sub=sub, fam=fam: settling_figure(sub, fam)),
             f"{name}: settling time of the successful runs against {symbol}: median (line)"
             " and 10–90% band (shaded); levels where no run succeeded are not drawn."))
         families.append({"section": sec, "table": family_table(df, table, fam),
                          "id": f"margin-{re.sub(r'[^A-Za-z0-9_-]', '-', fam)}", "name": name})
+    cache.prune()
     prov = provenance if provenance is not None else df
     html = _env().get_template("robustness.html.j2").render(
         title=title, n_runs=len(df), families=families, judged=_judged(df),

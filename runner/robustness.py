@@ -602,7 +602,8 @@ def _alpha_margin(rows: pd.DataFrame) -> float | str:
 def write_outputs(result: StudyResult, out_dir: str | Path, *, command: str,
                   provenance: pd.DataFrame | None = None) -> dict[str, Path]:
     """``robustness.csv`` (the per-level table), ``robustness_runs.csv`` (the per-run frame)
-    and the HTML report (:func:`reports.robustness_report.render`) in ``out_dir``."""
+    and the HTML report (:func:`reports.robustness_report.render`) in ``out_dir``; its
+    figures are kept in ``out_dir/.figures`` and reused while what they draw is unchanged."""
     from reports.robustness_report import render
 
     out = Path(out_dir)
@@ -611,7 +612,8 @@ def write_outputs(result: StudyResult, out_dir: str | Path, *, command: str,
     result.table.to_csv(csv, index=False)
     runs_csv = out / "robustness_runs.csv"
     result.runs.to_csv(runs_csv, index=False)
-    html = render(result.runs, out, command=command, provenance=provenance)
+    html = render(result.runs, out, command=command, provenance=provenance,
+                  figure_cache=out / ".figures")
     return {"csv": csv, "runs": runs_csv, "html": html}
 
 

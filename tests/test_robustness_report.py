@@ -316,3 +316,29 @@ def test_the_judged_rows_are_written_and_shown_beside_the_claims(study, small_st
         small_store, table, small_store.ids, command="nhstab reproduce",
         out_path=tmp_path / "report.html").read_text(encoding="utf-8")
     assert 'id="robustness"' not in html
+
+
+def test_figures_are_reused_while_what_they_draw_is_unchanged(study, tmp_path, monkeypatch):
+    """``render(figure_cache=...)`` (what ``nhstab robustness`` passes: ``<out>/.figures``)
+    draws a figure again only when the runs it is drawn from change; the page is the same."""
+    import reports.robustness_report as rr
+
+    one = study[study["family"] == "belief"]
+    cache = tmp_path / ".figures"
+    first = render(one, tmp_path / "a", figure_cache=cache).read_text(encoding="utf-8")
+    assert len(list(cache.glob("*.json"))) == 2
+    drawn = []
+    for name in ("success_figure", "settling_figure"):
+        real = getattr(rr, name)
+        monkeypatch.setattr(rr, name, lambda *a, real=real, name=name, **k: (
+            drawn.append(name), real(*a, **k))[1])
+    again = render(one, tmp_path / "b", figure_cache=cache).read_text(encoding="utf-8")
+    assert drawn == [] and again == first
+    # one run's outcome changes: both figures of its family are drawn again, the old entries
+    # removed
+    changed = one.copy()
+    i = changed.index[(changed["delta"] == 0.3)][0]
+    changed.loc[i, "success"] = not changed.loc[i, "success"]
+    render(changed, tmp_path / "c", figure_cache=cache)
+    assert drawn == ["success_figure", "settling_figure"]
+    assert len(list(cache.glob("*.json"))) == 2
