@@ -108,8 +108,9 @@ def _table(df: pd.DataFrame) -> pd.DataFrame:
     keys = list(GROUP_KEYS)
     triv = df.groupby(keys, sort=True)["trivial"].any()
     t = margin_table(df, keys, trivial=triv)
+    families = _families(df)  # once: it reads every run (it was once per sort key)
     order = sorted(range(len(t)), key=lambda i: (
-        _families(df).index(t.at[i, "family"]), _case_rank(t.at[i, "case"]),
+        families.index(t.at[i, "family"]), _case_rank(t.at[i, "case"]),
         _word_of(t.at[i, "case"], t.at[i, "law"]) is None, t.at[i, "law"], t.at[i, "fidelity"]))
     return t.loc[order].reset_index(drop=True)
 

@@ -510,13 +510,14 @@ def _outcomes(store, ids: Sequence[str]) -> tuple[dict[str, dict], pd.DataFrame]
     status = df["status"].astype(str).tolist()
     settled = df["settled"].fillna(False).astype(bool).tolist()
     message = df["message"].tolist()
+    settling = df["settling_s"].tolist()
     peaks = {k: df[k].tolist() for k in ("peak_v1", "peak_v2", "peak_w", "peak_force")}
     out = {}
     for i, (rid, st, stl) in enumerate(zip(df["run_id"].astype(str), status, settled,
                                            strict=True)):
         out[rid] = {
             "status": st, "success": bool(st == "ok" and stl),
-            "settling_s": df["settling_s"].iat[i], "valid": st != "rejected",
+            "settling_s": settling[i], "valid": st != "rejected",
             "reason": message[i] if st == "rejected" else None,
             **{k: v[i] for k, v in peaks.items()}}
     missing = [r for r in want if r not in out]
