@@ -476,12 +476,8 @@ def _load_columns(store, ids: list[str], columns: Sequence[str],
 
     A temporary adapter (/work/wt/notes6/study.md): ``Store.load_runs(run_ids=...)`` reads
     every column (the config JSON, the ~150 config columns), three times the time of the
-    columns the study needs; when the store's ``load_runs`` takes ``columns=``, it is used.
+    columns the study needs; once it can select columns, this is that call.
     """
-    import inspect
-
-    if "columns" in inspect.signature(store.load_runs).parameters:  # pragma: no cover
-        return store.load_runs(run_ids=ids, columns=[*columns], pattern=pattern)
     from nhstab.store.segments import check_run_id
 
     # the selection of Store.load_runs (ids checked, so no text reaches the SQL unescaped)
