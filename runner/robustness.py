@@ -204,7 +204,8 @@ def _controller_section(law: str, composed: dict) -> dict:
 
 
 def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]]:
-    """The rows of a study (nominal experiments composed once per case, law and fidelity) and
+    """The rows of a study (nominal experiments: one composition per case, at most one more per
+    other law and for the thesis disturbances; the rest are plain edits) and
     the notes on what was left out (a law that cannot run a case's plant, with its reason).
 
     Raises
@@ -212,6 +213,8 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
     ConfigError, hydra.errors.HydraException
         Bad options or overrides, naming them.
     """
+    from hydra.core.global_hydra import GlobalHydra
+
     from nhstab.controllers.base import Controller
     from nhstab.registry import plugins
     from reports.robustness import DISTURBANCE
@@ -231,21 +234,39 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
         return experiment_from_config(compose_job([*overrides, *base]))
 
     with hydra_context():
+        # one composition per case, and at most one more per other conf/controller law and
+        # for the thesis disturbances: fidelities and plug-in laws are plain edits of a
+        # case's (a fidelity option sets only the top-level `fidelity`, conf/fidelity); the
+        # thesis disturbances' section (conf/disturbance/thesis.yaml and the overrides) and a
+        # law's section without a case-specific gains file (conf/gains/<case>_<law>.yaml,
+        # conf/config.yaml) do not depend on the case, so each is composed once per study
+        # and set into the other cases' compositions (tests/test_robustness_study.py checks
+        # the ids against compositions of each run)
+        owns = {case: composed([f"case={case}"]) for case in options.cases}
+        thesis_dist = None
+        if DISTURBANCE in options.families:
+            thesis_dist = next((e["disturbance"] for e, m in owns.values()
+                                if m["disturbance"] == "thesis"), None)
+            if thesis_dist is None:
+                thesis_dist = composed([f"case={options.cases[0]}",
+                                        "disturbance=thesis"])[0]["disturbance"]
+        gain_files = set(GlobalHydra.instance().config_loader().get_group_options("gains"))
+        law_sections: dict[str, dict] = {}
         for case in options.cases:
-            # three compositions per case at most (its own law, another conf/controller law,
-            # the thesis disturbances); fidelities and plug-in laws are plain edits of them:
-            # a fidelity option sets only the top-level `fidelity` (conf/fidelity)
-            own, own_meta = composed([f"case={case}"])
+            own, own_meta = owns[case]
             case_law = check_component("controller", own["controller"], Controller)[0].name
             laws = dict.fromkeys(case_law if law == OWN_LAW else law
                                  for law in (options.laws or laws_of_interest(case_law)))
-            thesis_dist = (composed([f"case={case}", "disturbance=thesis"])[0]["disturbance"]
-                           if DISTURBANCE in options.families else None)
             for law in laws:
                 if law == case_law or law in plug:
                     exp0, meta0 = own, own_meta
-                else:
+                elif f"{case}_{law}" in gain_files:
                     exp0, meta0 = composed([f"case={case}", f"controller={law}"])
+                else:
+                    if law not in law_sections:
+                        law_sections[law] = composed([f"case={case}",
+                                                      f"controller={law}"])[0]["controller"]
+                    exp0, meta0 = dict(own, controller=law_sections[law]), own_meta
                 exp0 = dict(exp0, controller=_controller_section(law, exp0["controller"]))
                 for family in options.families:
                     for fid in _family_fidelities()[family]:
@@ -297,6 +318,35 @@ class StudyResult:
     gated: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    #: the stored provenance columns of each distinct run (what the report's provenance block
+    #: counts, :func:`reports.html.provenance_groups`), read with the outcomes
+    provenance: pd.DataFrame | None = None
+
+
+def _normalize_all(exps: list[dict]) -> list[dict]:
+    """The stage's experiments normalized (:func:`runner.experiment.normalize_experiment`),
+    a section object they share (every section but a draw's ``uncertainty`` or a level's
+    ``disturbance``: :func:`_draw` copies shallowly) checked once and shared by the results.
+    ``run_and_store`` takes a normalized experiment as is; given plain ones, it normalized
+    each again, section by section, and lost the sharing its identification and
+    ``prepare_many`` use (~0.4 ms per run, beside the simulation's ~2.4 ms).
+
+    A temporary adapter (/work/wt/notes6/study.md) over ``runner.experiment``'s private
+    ``_normalized``, what :func:`runner.experiment.experiment_ids` does inside; the plain
+    experiments are returned when one is bad (:func:`runner.sweep.plan_sweep` names it).
+    """
+    from .experiment import _check_keys, _normalized
+    from .schema import ConfigError
+
+    memo: dict = {}
+    try:
+        out = []
+        for exp in exps:
+            _check_keys(exp)
+            out.append(_normalized(exp, memo))
+        return out
+    except ConfigError:
+        return exps
 
 
 def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
@@ -306,6 +356,7 @@ def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
     from .sweep import Job, plan_sweep
 
     metas = [dict(m, store=dict(m["store"], rerun=options.rerun)) for m in metas]
+    exps = _normalize_all(exps)
     jobs = [Job(e, m, []) for e, m in zip(exps, metas, strict=True)]
     p = plan_sweep(jobs, sweep_id)
     all_ids += p.distinct
@@ -371,7 +422,7 @@ def run_study(store, options: Options = Options(), *,
             exps1.append(_draw(row, level, None))
             metas1.append(row.meta)
     ids1 = _execute(store, exps1, metas1, sweep_id, options, progress, counts, all_ids)
-    status = _outcomes(store, ids1)
+    status, prov1 = _outcomes(store, ids1)
     # stage 2: the draws of the rows whose nominal run succeeds and that are not trivial
     gated, keys2, exps2, metas2 = [], [], [], []
     nominal = {k[0]: rid for k, rid in zip(keys1, ids1, strict=True) if k[1] == 0.0}
@@ -393,7 +444,9 @@ def run_study(store, options: Options = Options(), *,
                 exps2.append(_draw(row, level, options.seed + i))
                 metas2.append(row.meta)
     ids2 = _execute(store, exps2, metas2, sweep_id, options, progress, counts, all_ids)
-    status.update(_outcomes(store, ids2))
+    status2, prov2 = _outcomes(store, ids2)
+    status.update(status2)
+    prov = pd.concat([prov1, prov2], ignore_index=True).drop_duplicates("run_id")
     frame = _frame(rows, keys1 + keys2, ids1 + ids2, status)
     distinct = list(dict.fromkeys(all_ids))
     store.write_sweep_manifest(sweep_id, distinct, {
@@ -406,31 +459,70 @@ def run_study(store, options: Options = Options(), *,
 
     remove_leftovers(store, "nhstab robustness")
     return StudyResult(frame, per_level_table(frame), sweep_id, len(distinct), counts["ran"],
-                       counts["skipped"], gated, notes, time.perf_counter() - t0)
+                       counts["skipped"], gated, notes, time.perf_counter() - t0,
+                       prov.reset_index(drop=True))
 
 
-def _outcomes(store, ids: Sequence[str]) -> dict[str, dict]:
+#: the stored columns a study reads back per run (docs/robustness.md, "success": status and
+#: settled; the settling time, a rejected draw's reason, the peak inputs)
+OUTCOME_COLUMNS = ("run_id", "status", "settled", "settling_s", "message", "peak_v1",
+                   "peak_v2", "peak_w", "peak_force")
+
+
+def _load_columns(store, ids: list[str], columns: Sequence[str],
+                  pattern: str | None = None) -> pd.DataFrame:
+    """The stored ``columns`` (and those matching the regex ``pattern``) of the runs ``ids``,
+    one read of only these columns, sorted by run id.
+
+    A temporary adapter (/work/wt/notes6/study.md): ``Store.load_runs(run_ids=...)`` reads
+    every column (the config JSON, the ~150 config columns), three times the time of the
+    columns the study needs; once it can select columns, this is that call.
+    """
+    from nhstab.store.segments import check_run_id
+
+    # the selection of Store.load_runs (ids checked, so no text reaches the SQL unescaped)
+    wanted = ", ".join(f"'{check_run_id(r, 'run_ids entry')}'" for r in dict.fromkeys(ids))
+    cols = ", ".join(columns) + (f", COLUMNS('{pattern}')" if pattern else "")
+    return store.query(f"SELECT {cols} FROM runs WHERE run_id IN ({wanted or 'NULL'}) "
+                       "ORDER BY run_id")
+
+
+def _provenance_pattern() -> str:
+    """The stored provenance columns the report's provenance block groups by
+    (:func:`reports.html.provenance_groups`), as a column regex."""
+    from reports.robustness_report import PROVENANCE_COLUMNS
+
+    return "^(" + "|".join(PROVENANCE_COLUMNS) + ")$"
+
+
+def _outcomes(store, ids: Sequence[str]) -> tuple[dict[str, dict], pd.DataFrame]:
     """Per run id: status, success (docs/robustness.md: settled and status ok), settling time,
-    the rejection reason and the peak inputs, from the store."""
+    the rejection reason and the peak inputs, from the store (one read of
+    :data:`OUTCOME_COLUMNS` and the provenance columns); and those stored rows."""
     want = list(dict.fromkeys(ids))
     if not want:
-        return {}
-    df = store.load_runs(run_ids=want)
+        return {}, pd.DataFrame(columns=["run_id"])
+    df = _load_columns(store, want, OUTCOME_COLUMNS, _provenance_pattern())
+    status = df["status"].astype(str).tolist()
+    settled = df["settled"].fillna(False).astype(bool).tolist()
+    message = df["message"].tolist()
+    settling = df["settling_s"].tolist()
+    peaks = {k: df[k].tolist() for k in ("peak_v1", "peak_v2", "peak_w", "peak_force")}
     out = {}
-    for rec in df.to_dict("records"):
-        st = rec["status"]
-        out[str(rec["run_id"])] = {
-            "status": st, "success": bool(st == "ok" and rec.get("settled")),
-            "settling_s": rec.get("settling_s"), "valid": st != "rejected",
-            "reason": rec.get("message") if st == "rejected" else None,
-            **{k: rec.get(k) for k in ("peak_v1", "peak_v2", "peak_w", "peak_force")}}
+    for i, (rid, st, stl) in enumerate(zip(df["run_id"].astype(str), status, settled,
+                                           strict=True)):
+        out[rid] = {
+            "status": st, "success": bool(st == "ok" and stl),
+            "settling_s": settling[i], "valid": st != "rejected",
+            "reason": message[i] if st == "rejected" else None,
+            **{k: v[i] for k, v in peaks.items()}}
     missing = [r for r in want if r not in out]
     if missing:  # another process holds them, or they could not be stored
         from nhstab.store import StoreFault
 
         raise StoreFault(f"robustness: {len(missing)} run(s) of the study are not stored "
                          f"(e.g. {missing[0]}); run the same command again")
-    return out
+    return out, df.drop(columns=[c for c in OUTCOME_COLUMNS if c != "run_id"])
 
 
 def _frame(rows: list[Row], keys: list[tuple], ids: list[str], status: dict) -> pd.DataFrame:
@@ -507,7 +599,8 @@ def _alpha_margin(rows: pd.DataFrame) -> float | str:
 def write_outputs(result: StudyResult, out_dir: str | Path, *, command: str,
                   provenance: pd.DataFrame | None = None) -> dict[str, Path]:
     """``robustness.csv`` (the per-level table), ``robustness_runs.csv`` (the per-run frame)
-    and the HTML report (:func:`reports.robustness_report.render`) in ``out_dir``."""
+    and the HTML report (:func:`reports.robustness_report.render`) in ``out_dir``; its
+    figures are kept in ``out_dir/.figures`` and reused while what they draw is unchanged."""
     from reports.robustness_report import render
 
     out = Path(out_dir)
@@ -516,7 +609,8 @@ def write_outputs(result: StudyResult, out_dir: str | Path, *, command: str,
     result.table.to_csv(csv, index=False)
     runs_csv = out / "robustness_runs.csv"
     result.runs.to_csv(runs_csv, index=False)
-    html = render(result.runs, out, command=command, provenance=provenance)
+    html = render(result.runs, out, command=command, provenance=provenance,
+                  figure_cache=out / ".figures")
     return {"csv": csv, "runs": runs_csv, "html": html}
 
 
@@ -603,10 +697,7 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         raise CommandError(describe_error(exc)) from None
     except Interrupted as exc:
         return report_interrupt("nhstab robustness", exc.store, exc.run_ids)
-    from nhstab.store import Store
-
-    stored = Store(args.store).load_runs(run_ids=list(dict.fromkeys(res.runs["run_id"])))
-    paths = write_outputs(res, args.out, command=command, provenance=stored)
+    paths = write_outputs(res, args.out, command=command, provenance=res.provenance)
     rejected = int((~res.runs["valid"].astype(bool)).sum())
     print(f"robustness: {len(res.table)} rows, {res.n_runs} distinct runs ({res.ran} run, "
           f"{res.skipped} already stored), {rejected} rejected draw(s), in "
