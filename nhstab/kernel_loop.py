@@ -37,12 +37,12 @@ from nhstab.kernel import (
     _RESYNC,
     _clip,
     _out_of_bounds,
-    _record,
     chained_derivative,
     disturbance,
     exact_time_factors,
     gaussian_noise,
     int_terms,
+    record_row,
     rotate_time_factors,
 )
 from nhstab.kernels import no_update as _update  # bound: update
@@ -55,6 +55,14 @@ from nhstab.plants import fl_input_map as _input_map  # bound: input_map
 
 _ANGLE = 2  # bound: angle_index
 _WANT = ALL_PARTS  # bound: metric_parts
+_METHOD = 2  # bound: method
+_SAMPLED = True  # bound: sampled
+_NOISE = True  # bound: noise
+_BELIEF = True  # bound: belief
+_HAS_UPDATE = True  # bound: has_update
+#: whether the controller's measured state is needed before the stages (its discrete update,
+#: noise, a belief); otherwise the first stage's evaluate computes it
+_MEASURE = _HAS_UPDATE or _NOISE or _BELIEF
 
 # END-OF-HEADER
 
@@ -78,12 +86,6 @@ def chained_state_call(fid, pc, y, x):
     belief): the chart inlined there made the loop's IR, hence its compile, larger for
     nothing (docs/benchmarks.md, "Issue 10, session 5")."""
     chained_state(fid, pc, y, x)
-
-
-@njit(cache=True, error_model="numpy")  # as run_batch, where it was inlined
-def record_call(out, b, r, t, x, u, d, aux, n_aux, physical, y, f):
-    """:func:`nhstab.kernel._record` as a call, for the one row of a run stopped at t = 0."""
-    _record(out, b, r, t, x, u, d, aux, n_aux, physical, y, f)
 
 
 @njit(cache=True, inline="always")
@@ -130,7 +132,7 @@ def physical_forces(pc, y, xm, use_noise, u, fmax, ierr, f):
     acts on the commanded force, their limit on what they deliver (docs/simulator.md, "Input
     channels").
     """
-    if use_noise:
+    if _NOISE and use_noise:
         fx, fy = _input_map(pc, _chart_inv(pc, xm), u[0], u[1])
     else:
         fx, fy = _input_map(pc, y, u[0], u[1])
@@ -245,12 +247,12 @@ def evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, ier
     if fid == 2:
         chained_state(fid, pd, ya, x)
     if not held:
-        if believe:
+        if _BELIEF and believe:
             chained_state(fid, pc, ya, xm)
-            if use_noise:
+            if _NOISE and use_noise:
                 for i in range(6):
                     xm[i] += noise[i]
-        elif use_noise:
+        elif _NOISE and use_noise:
             for i in range(6):
                 xm[i] = x[i] + noise[i]
         _law(t, tf, xm, z, cp, u, dz, aux, work)
@@ -262,7 +264,7 @@ def evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, ier
     disturbance(terms, iterm, nterm, tf, x, d)
     if fid == 2 and not held:
         physical_forces(pc, ya, xm, use_noise, u, fmax, ierr, f)
-    if not held:
+    if _SAMPLED and not held:
         delayed_inputs(fid, buf, u, f)
     model_derivative(fid, pd, bias, ya, u, d, f, dya)
     for i in range(nz):
@@ -297,11 +299,11 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
     na = 6 + nz
     physical = fid == 2
     # explicit tableaux whose stage s uses y + h * coef[s] * k_{s-1}: Euler, Heun, classic RK4
-    if method == 0:
+    if _METHOD == 0:
         n_st = 1
         coef = np.array([0.0])
         wts = np.array([1.0])
-    elif method == 1:
+    elif _METHOD == 1:
         n_st = 2
         coef = np.array([0.0, 1.0])
         wts = np.array([0.5, 0.5])
@@ -350,14 +352,15 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
         ierr = input_errors(gain[b], ibias[b])
         # the actuator delay line: every row starts as the delivery of a zero command (a law
         # without w leaves w NaN, "applies 0", unless a bias on w delivers something)
-        buf = np.zeros((delay, 3))
-        for i in range(3):
-            c = ierr[1, i] if ierr.shape[0] > 0 else 0.0
-            if i == 2 and not has_w and (ierr.shape[0] == 0 or fid != 0):
-                c = np.nan
-            c = _clip(c, fmx[i]) if physical and i < 2 else _clip(c, vmx[i])
-            for j in range(delay):
-                buf[j, i] = c
+        buf = np.zeros((delay if _SAMPLED else 0, 3))
+        if _SAMPLED:
+            for i in range(3):
+                c = ierr[1, i] if ierr.shape[0] > 0 else 0.0
+                if i == 2 and not has_w and (ierr.shape[0] == 0 or fid != 0):
+                    c = np.nan
+                c = _clip(c, fmx[i]) if physical and i < 2 else _clip(c, vmx[i])
+                for j in range(delay):
+                    buf[j, i] = c
         # time factors: tf0 at t_k, exact every _RESYNC steps; rc/rs[s] rotate t_k to stage s's
         # time, rc/rs[n_st] by one step
         om = omega[b].copy()
@@ -372,13 +375,14 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                 rc[sg, j] = math.cos(om[j] * (cf * h))
                 rs[sg, j] = math.sin(om[j] * (cf * h))
         use_noise = False
-        for i in range(6):
-            if nstd[i] > 0.0:
-                use_noise = True
+        if _NOISE:
+            for i in range(6):
+                if nstd[i] > 0.0:
+                    use_noise = True
         # the controller's belief of the plant differs from the plant (issue 13): it measures
         # through its own chart, so its measured state needs its own array
         believe = False
-        if physical:
+        if _BELIEF and physical:
             for i in range(pcb.shape[0]):
                 if pcb[i] != pdb[i]:
                     believe = True
@@ -414,23 +418,25 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                         d[i] = np.nan
                     aux[:] = np.nan
                     f[:] = np.nan
-                    record_call(out, b, r, t, x, u, d, aux, n_aux, physical, ya, f)
+                    record_row(out, b, r, t, x, u, d, aux, n_aux, physical, ya, f)
                     r += 1
                 break
             if k % _RESYNC == 0:
                 exact_time_factors(om, nf, t, tf0)
-            evaluate_now = (not sampled) or (k % hold == 0)
+            evaluate_now = True
+            if _SAMPLED:
+                evaluate_now = (not sampled) or (k % hold == 0)
             if evaluate_now:
-                if use_noise:
+                if _NOISE and use_noise:
                     gaussian_noise(seeds[b], k, nstd, noise)
-                if physical:
+                if _MEASURE and physical:
                     chained_state(fid, pdb, ya, x)
-                if believe:
+                if _BELIEF and believe:
                     chained_state_call(fid, pcb, ya, xm)
-                    if use_noise:
+                    if _NOISE and use_noise:
                         for i in range(6):
                             xm[i] += noise[i]
-                elif use_noise:
+                elif _NOISE and use_noise:
                     for i in range(6):
                         xm[i] = xa[i] + noise[i]
                 _update(t, xma, za, cpb, k == 0)
@@ -448,14 +454,16 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                     for i in range(na):
                         ys[i] = ya[i] + h * coef[sg] * k1[i]
                     rotate_time_factors(tf0, rc, rs, sg, nf, tfs)
-                    held = sampled
+                    held = False
+                    if _SAMPLED:
+                        held = sampled
                 evaluate(fid, pcb, pdb, bias[b], cpb, tb, itb, ntb, vmx, fmx, clip_v, ierr, buf,
                          (k + coef[sg]) * h, tfs, ys, noise, use_noise, believe, held, u, dz, aux,
                          d, f, xs, xms, zs, k1, work)
                 if sg == 0:  # ys = ya here, so xs is the chained state at t
                     th = theta_arg(fid, ya, xs)  # max |th| -> max |theta| at the end
                     if record and (k % out_every == 0 or k == n_steps):
-                        _record(out, b, r, t, xs, u, d, aux, n_aux, physical, ya, f)
+                        record_row(out, b, r, t, xs, u, d, aux, n_aux, physical, ya, f)
                         r += 1
                     metrics_sample(acc, k, t, h, xs, u, aux, n_surf, surfb, has_w, f, physical, th,
                                    eps_abs, _WANT)

@@ -12,6 +12,12 @@ A caller that selects metrics (``nhstab.simulate(..., metrics=...)``) gets a var
 pair's kernel computing only their parts of the accumulator (``parts``,
 :func:`nhstab.metrics.metric_parts`), a file of its own beside the full kernel; the default,
 every metric, is the one kernel a sweep or ``nhstab reproduce`` compiles per pair.
+Likewise the run-time paths a batch uses (:class:`Features`: the integration method, sampled
+control with its actuator delay line, measurement noise, a controller belief) are constants of
+the kernel's header: a path a batch does not use is pruned by numba's dead-branch pruning before
+type inference, so it is never typed or lowered. The nominal set (:data:`NOMINAL`: RK4,
+continuous, no noise, no belief; the input-channel errors of a robustness study are always
+compiled in) is the one every ``nhstab reproduce`` batch uses.
 
 Why a generated file per pair: numba's cache checks a cached function against its own source
 file only (not the functions it calls in other files), and cannot cache ``exec``-generated
@@ -37,6 +43,7 @@ from concurrent.futures import ProcessPoolExecutor
 from functools import cache
 from pathlib import Path
 from types import ModuleType
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -44,7 +51,8 @@ from numba import njit
 from ._provenance import kernel_source_hash
 
 __all__ = ["kernel", "kernel_key", "compile_kernels", "is_compiled", "no_update",
-           "law_source_files", "COMPILE_ESTIMATE_S", "KernelError"]
+           "law_source_files", "COMPILE_ESTIMATE_S", "KernelError", "Features", "NOMINAL",
+           "features_for"]
 
 _TEMPLATE = Path(__file__).with_name("kernel_loop.py")
 _MARK = "# END-OF-HEADER"
@@ -55,6 +63,39 @@ COMPILE_ESTIMATE_S = 25
 
 class KernelError(ValueError):
     """A law or plant whose compiled functions are missing or do not compile (names it)."""
+
+
+class Features(NamedTuple):
+    """The run-time paths a kernel is compiled with; the others are pruned before typing
+    (docs/simulator.md, "Specialized kernels"). Part of the kernel's file name and cache."""
+
+    #: the fixed-step method, :data:`nhstab.kernel.METHOD_CODES` (0 Euler, 1 Heun, 2 RK4)
+    method: int = 2
+    #: sampled control (zero-order hold) and its actuator delay line
+    sampled: bool = False
+    #: measurement noise on the chained state the controller sees
+    noise: bool = False
+    #: a controller belief of the plant differing from the plant (``physical`` fidelity)
+    belief: bool = False
+
+
+#: the paths of every ``nhstab reproduce`` batch (and of most sweeps): no file-name suffix
+NOMINAL = Features()
+
+
+def features_for(models, method: str = "rk4", control: str = "continuous",
+                 noise_std=0.0) -> Features:
+    """The :class:`Features` a batch of these models with these ``simulate`` settings uses
+    (an adaptive method evaluates through the RK4 kernel's ``evaluate_single``)."""
+    from .kernel import METHOD_CODES
+
+    physical = [m for m in models if m.fidelity == "physical"]
+    belief = any(np.any(m.controller_plant.kernel_params() != m.plant.kernel_params())
+                 for m in physical)
+    return Features(method=METHOD_CODES.get(method, NOMINAL.method),
+                    sampled=control == "sampled",
+                    noise=bool(np.any(np.asarray(noise_std, dtype=float) > 0)),
+                    belief=bool(belief))
 
 
 @njit(cache=True, inline="always")
@@ -172,9 +213,10 @@ def _cache_root() -> Path:
 
 
 def _bindings(module: str, has_update: bool, plant: type | None = None,
-              parts: tuple[bool, ...] | None = None) -> dict[str, str]:
-    """The header line of every ``# bound: <role>`` of the template, for a law, a plant and the
-    metric parts computed (default all)."""
+              parts: tuple[bool, ...] | None = None,
+              features: Features = NOMINAL) -> dict[str, str]:
+    """The header line of every ``# bound: <role>`` of the template, for a law, a plant, the
+    metric parts computed (default all) and the run-time paths compiled in."""
     from .metrics import ALL_PARTS
     from .plants import PlantFunctions
 
@@ -187,16 +229,19 @@ def _bindings(module: str, has_update: bool, plant: type | None = None,
         out[role] = f"from {fn.__module__} import {fn.__name__} as _{role}"
     out["angle_index"] = f"_ANGLE = {-1 if plant.angle_index is None else plant.angle_index}"
     out["metric_parts"] = f"_WANT = {tuple(parts or ALL_PARTS)!r}"
+    out["has_update"] = f"_HAS_UPDATE = {has_update!r}"
+    for role in Features._fields:
+        out[role] = f"_{role.upper()} = {getattr(features, role)!r}"
     return out
 
 
 def _source(module: str, has_update: bool, plant: type | None = None,
-            parts: tuple[bool, ...] | None = None) -> str:
+            parts: tuple[bool, ...] | None = None, features: Features = NOMINAL) -> str:
     text = _TEMPLATE.read_text()
     head, sep, body = text.partition(_MARK)
     if not sep:  # pragma: no cover - the template always has it
         raise RuntimeError(f"{_TEMPLATE}: no {_MARK} line")
-    bound = _bindings(module, has_update, plant, parts)
+    bound = _bindings(module, has_update, plant, parts, features)
     lines = []
     for line in head.splitlines():
         code, tag, role = line.partition("  # bound: ")
@@ -206,19 +251,23 @@ def _source(module: str, has_update: bool, plant: type | None = None,
     return "\n".join(lines) + "\n" + sep + body
 
 
-def _variant(parts: tuple[bool, ...] | None) -> str:
-    """The file-name suffix of a metric selection: none for every metric, else the parts'
-    bit mask (``_m`` + hex)."""
-    if parts is None or all(parts):
-        return ""
-    return f"_m{sum(1 << i for i, on in enumerate(parts) if on):x}"
+def _variant(parts: tuple[bool, ...] | None, features: Features = NOMINAL) -> str:
+    """The file-name suffix of a metric selection and a feature set: none for every metric
+    and :data:`NOMINAL`, else the parts' bit mask (``_m`` + hex) and the features (``_f`` +
+    method code and one digit per flag)."""
+    out = ""
+    if parts is not None and not all(parts):
+        out += f"_m{sum(1 << i for i, on in enumerate(parts) if on):x}"
+    if features != NOMINAL:
+        out += "_f" + "".join(str(int(v)) for v in features)
+    return out
 
 
-def _paths(cls: type, plant: type | None = None,
-           parts: tuple[bool, ...] | None = None) -> tuple[Path, str]:
+def _paths(cls: type, plant: type | None = None, parts: tuple[bool, ...] | None = None,
+           features: Features = NOMINAL) -> tuple[Path, str]:
     plant = plant or _default_plant()
     key = kernel_key(cls, plant)
-    stem = (f"nhstab_kernel_{_label(cls, plant)}_{key}{_variant(parts)}"
+    stem = (f"nhstab_kernel_{_label(cls, plant)}_{key}{_variant(parts, features)}"
             .replace("-", "_").replace(" ", "_"))
     return _cache_root() / key / f"{stem}.py", stem
 
@@ -236,11 +285,12 @@ def _write_atomic(path: Path, text: str) -> None:
 
 
 @cache
-def _load(cls: type, plant: type, parts: tuple[bool, ...] | None = None) -> ModuleType:
+def _load(cls: type, plant: type, parts: tuple[bool, ...] | None = None,
+          features: Features = NOMINAL) -> ModuleType:
     module, has_update = _check_law(cls)
     _check_plant(plant)
-    path, stem = _paths(cls, plant, parts)
-    text = _source(module, has_update, plant, parts)
+    path, stem = _paths(cls, plant, parts, features)
+    text = _source(module, has_update, plant, parts, features)
     if not path.exists() or path.read_text() != text:
         _write_atomic(path, text)
     spec = importlib.util.spec_from_file_location(stem, path)
@@ -250,27 +300,30 @@ def _load(cls: type, plant: type, parts: tuple[bool, ...] | None = None) -> Modu
     return mod
 
 
-def kernel(cls: type, plant: type | None = None,
-           parts: tuple[bool, ...] | None = None) -> ModuleType:
+def kernel(cls: type, plant: type | None = None, parts: tuple[bool, ...] | None = None,
+           features: Features | None = None) -> ModuleType:
     """The specialized kernel module of law class ``cls`` and plant class ``plant`` (default
-    :class:`~nhstab.FreeLink`) computing the metric ``parts`` (default all):
-    ``run_batch``, ``evaluate_single``, ``theta_of``."""
-    return _load(cls, plant or _default_plant(), _full_is_none(parts))
+    :class:`~nhstab.FreeLink`) computing the metric ``parts`` (default all) with the run-time
+    paths ``features`` (default :data:`NOMINAL`): ``run_batch``, ``evaluate_single``,
+    ``theta_of``."""
+    return _load(cls, plant or _default_plant(), _full_is_none(parts),
+                 Features(*(features or NOMINAL)))
 
 
 def _full_is_none(parts: tuple[bool, ...] | None) -> tuple[bool, ...] | None:
     return None if parts is None or all(parts) else tuple(bool(p) for p in parts)
 
 
-def _marker(cls: type, plant: type | None = None,
-            parts: tuple[bool, ...] | None = None) -> Path:
-    return _paths(cls, plant, parts)[0].with_suffix(".compiled")
+def _marker(cls: type, plant: type | None = None, parts: tuple[bool, ...] | None = None,
+            features: Features | None = None) -> Path:
+    return _paths(cls, plant, _full_is_none(parts),
+                  Features(*(features or NOMINAL)))[0].with_suffix(".compiled")
 
 
-def is_compiled(cls: type, plant: type | None = None,
-                parts: tuple[bool, ...] | None = None) -> bool:
+def is_compiled(cls: type, plant: type | None = None, parts: tuple[bool, ...] | None = None,
+                features: Features | None = None) -> bool:
     """Whether the kernel is in the on-disk cache already (a start loads, not compiles)."""
-    return _marker(cls, plant, parts).exists()
+    return _marker(cls, plant, parts, features).exists()
 
 
 def batch_args(mod: ModuleType, **kw) -> tuple:
@@ -296,13 +349,14 @@ def _empty_batch() -> dict:
     )
 
 
-def compile_one(cls: type, plant: type | None = None,
-                parts: tuple[bool, ...] | None = None) -> float:
+def compile_one(cls: type, plant: type | None = None, parts: tuple[bool, ...] | None = None,
+                features: Features | None = None) -> float:
     """Compile (or load from the cache) the kernel of law ``cls`` and plant class ``plant``
-    computing the metric ``parts`` (default all); returns the seconds it took."""
+    computing the metric ``parts`` (default all) with the paths ``features`` (default
+    :data:`NOMINAL`); returns the seconds it took."""
     plant = plant or _default_plant()
     t0 = time.perf_counter()
-    mod = kernel(cls, plant, parts)
+    mod = kernel(cls, plant, parts, features)
     try:
         mod.run_batch(*batch_args(mod, **_empty_batch()))
     except Exception as exc:  # noqa: BLE001 - any numba error: say which law, briefly
@@ -311,7 +365,7 @@ def compile_one(cls: type, plant: type | None = None,
                           f" plant {getattr(plant, 'name', plant.__name__)!r}"
                           f" ({plant.__module__}): its kernel does not compile: {first}"
                           ) from None
-    _marker(cls, plant, parts).write_text(f"{time.perf_counter() - t0:.1f}\n")
+    _marker(cls, plant, parts, features).write_text(f"{time.perf_counter() - t0:.1f}\n")
     return time.perf_counter() - t0
 
 
@@ -322,30 +376,33 @@ def _by_name(module: str, qualname: str) -> type:
     return obj
 
 
-def _compile_by_name(law: tuple[str, str], plant: tuple[str, str]) -> float:
-    return compile_one(_by_name(*law), _by_name(*plant))
+def _compile_by_name(law: tuple[str, str], plant: tuple[str, str],
+                     features: tuple = NOMINAL) -> float:
+    return compile_one(_by_name(*law), _by_name(*plant), features=Features(*features))
 
 
-def compile_kernels(pairs: Iterable[tuple[type, type] | type],
+def compile_kernels(pairs: Iterable[tuple[type, type] | tuple[type, type, Features] | type],
                     progress: Callable[[str], None] | None = None) -> dict[str, float]:
-    """Compile the kernels of these (law class, plant class) pairs that are not cached yet
-    (a bare law class means the default plant); ``law-plant`` label -> seconds.
+    """Compile the kernels of these (law class, plant class[, features]) that are not cached
+    yet (a bare law class means the default plant, no features :data:`NOMINAL`); ``law-plant``
+    label (and the features' suffix) -> seconds.
 
     Several are compiled in parallel processes (one per core, at most one per kernel);
     ``progress`` receives one line before the compile (what, how long roughly) and one per
     kernel done.
     """
     todo = []
-    for pair in dict.fromkeys(p if isinstance(p, tuple) else (p, _default_plant())
-                              for p in pairs):
-        _check_law(pair[0])
-        _check_plant(pair[1])
-        if not is_compiled(*pair):
-            todo.append(pair)
+    for spec in dict.fromkeys(
+            (p + (NOMINAL,))[:3] if isinstance(p, tuple) else (p, _default_plant(), NOMINAL)
+            for p in pairs):
+        _check_law(spec[0])
+        _check_plant(spec[1])
+        if not is_compiled(spec[0], spec[1], features=spec[2]):
+            todo.append(spec)
     if not todo:
         return {}
     say = progress or (lambda line: None)
-    names = [_label(*pair) for pair in todo]
+    names = [_label(law, plant) + _variant(None, feats) for law, plant, feats in todo]
     workers = min(len(todo), os.cpu_count() or 1)
     rounds = -(-len(todo) // workers)
     say(f"compiling the simulation kernel of {', '.join(names)} (first use on this machine;"
@@ -353,8 +410,8 @@ def compile_kernels(pairs: Iterable[tuple[type, type] | type],
     done: dict[str, float] = {}
     t0 = time.perf_counter()
     if workers == 1:
-        for pair, name in zip(todo, names, strict=True):
-            done[name] = compile_one(*pair)
+        for (law, plant, feats), name in zip(todo, names, strict=True):
+            done[name] = compile_one(law, plant, features=feats)
             say(f"  compiled {name} ({len(done)}/{len(todo)}) in {done[name]:.0f} s")
         return done
     import multiprocessing
@@ -362,8 +419,8 @@ def compile_kernels(pairs: Iterable[tuple[type, type] | type],
     ctx = multiprocessing.get_context("spawn")  # numba's threads do not survive a fork
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         futs = {pool.submit(_compile_by_name, (law.__module__, law.__qualname__),
-                            (plant.__module__, plant.__qualname__)): n
-                for (law, plant), n in zip(todo, names, strict=True)}
+                            (plant.__module__, plant.__qualname__), tuple(feats)): n
+                for (law, plant, feats), n in zip(todo, names, strict=True)}
         from concurrent.futures import as_completed
 
         for fut in as_completed(futs):

@@ -325,6 +325,8 @@ def simulate(
     k_rows[-1] = min(k_rows[-1], n_steps)
     t_rows = k_rows * dt
 
+    # the run-time paths the batch uses: the kernel is compiled with those only (kernels.Features)
+    feats = kernels.features_for(models, method, control, std)
     if method in FIXED_METHODS:
         n_out = n_full if store_trajectory else 0
         out = np.full((nb, n_out, n_ch), np.nan)
@@ -332,7 +334,7 @@ def simulate(
         status = np.zeros(nb, dtype=np.int64)
         n_rows = np.zeros(nb, dtype=np.int64)
         t_event = np.zeros(nb)
-        mod = _kernel(type(c0), plant_cls, parts)
+        mod = _kernel(type(c0), plant_cls, parts, feats)
         args = kernels.batch_args(
             mod, fid=fid, pc=pc, pd=pd, bias=bias, cp=cp, n_aux=n_aux, n_work=c0.n_work,
             n_surf=c0.n_surfaces, surf=surf, has_w=c0.has_w, terms=terms, nterm=nterm, omega=omega,
@@ -354,7 +356,7 @@ def simulate(
         out, metrics, status, n_rows, t_event = _adaptive(
             method, fid, m0.plant, pc, pd, bias, c0, surf, cp, terms, nterm, omega, nfreq, vmax,
             fmax, gain, ibias, x0, z0, t_rows, n_ch, n_aux, eps_rel, eps_abs, divergence_bound,
-            margin, rtol, atol,
+            margin, rtol, atol, features=feats,
         )
         if not store_trajectory:
             out = out[:, :0]
@@ -407,12 +409,14 @@ def _in_threads(fn, args: tuple, nb: int) -> None:
             fut.result()
 
 
-def _kernel(cls: type, plant: type, parts: tuple[bool, ...] | None = None):
+def _kernel(cls: type, plant: type, parts: tuple[bool, ...] | None = None,
+            features: kernels.Features | None = None):
     """The compiled kernel module of a law and plant class (computing the metric ``parts``,
-    default all), compiled (and marked cached) on first use."""
-    if not kernels.is_compiled(cls, plant, parts):
-        kernels.compile_one(cls, plant, parts)
-    return kernels.kernel(cls, plant, parts)
+    default all, with the run-time paths ``features``), compiled (and marked cached) on first
+    use."""
+    if not kernels.is_compiled(cls, plant, parts, features):
+        kernels.compile_one(cls, plant, parts, features)
+    return kernels.kernel(cls, plant, parts, features)
 
 
 def _limits(value, n: int, key: str) -> np.ndarray:
@@ -459,7 +463,7 @@ def _delay(value, control: str) -> int:
 
 def _adaptive(method, fid, plant, pc, pd, bias, c0, surf, cp, terms, nterm, omega, nfreq, vmax,
               fmax, gain, ibias, x0, z0, t_rows, n_ch, n_aux, eps_rel, eps_abs, bound, margin,
-              rtol, atol):
+              rtol, atol, features=None):
     """Run by run through solve_ivp; rows and metrics on the output grid."""
     from scipy.integrate import solve_ivp  # imported here: it costs ~0.5 s of start-up
     nb = x0.shape[0]
@@ -469,7 +473,7 @@ def _adaptive(method, fid, plant, pc, pd, bias, c0, surf, cp, terms, nterm, omeg
     n_rows = np.zeros(nb, dtype=np.int64)
     t_event = np.zeros(nb)
     physical = fid == 2
-    mod = _kernel(type(c0), type(plant))
+    mod = _kernel(type(c0), type(plant), features=features)
     edge_at = plant.angle_index
     for b in range(nb):
         ev = (fid, pc[b], pd[b])
