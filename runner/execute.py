@@ -377,11 +377,16 @@ def compile_kernels(prepared: Iterable[Prepared]) -> None:
     """Compile the kernels these runs need that are not cached yet, saying so on stderr
     (a first start on a machine compiles; issue 9). A law whose kernel does not compile is a
     ConfigError naming it, raised before any run is stored."""
-    from nhstab.kernels import KernelError
+    from nhstab.kernels import KernelError, features_for
     from nhstab.kernels import compile_kernels as _compile
 
+    def spec(p: Prepared) -> tuple:
+        kw = p.sim_kwargs
+        return (type(p.controller), type(p.model.plant),
+                features_for([p.model], kw["method"], kw["control"], kw["noise_std"]))
+
     try:
-        _compile(((type(p.controller), type(p.model.plant)) for p in prepared), progress=_say)
+        _compile((spec(p) for p in prepared), progress=_say)
     except KernelError as exc:
         raise ConfigError(str(exc)) from None
 

@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
 import nhstab
 from nhstab import kernels
 
@@ -10,8 +17,8 @@ def test_compile_message_says_what_and_how_long_then_progress(monkeypatch):
     """A cold start is not silent: one line naming the laws and a rough duration, then one line
     per kernel compiled; a warm start says nothing."""
     compiled = set()
-    monkeypatch.setattr(kernels, "is_compiled", lambda *pair: pair in compiled)
-    monkeypatch.setattr(kernels, "compile_one", lambda *pair: compiled.add(pair) or 12.0)
+    monkeypatch.setattr(kernels, "is_compiled", lambda *pair, **kw: pair in compiled)
+    monkeypatch.setattr(kernels, "compile_one", lambda *pair, **kw: compiled.add(pair) or 12.0)
     monkeypatch.setattr(kernels.os, "cpu_count", lambda: 1)
     lines: list[str] = []
     done = kernels.compile_kernels([nhstab.ASMC, nhstab.Backstepping, nhstab.ASMC], lines.append)
@@ -82,3 +89,91 @@ def test_generated_kernels_use_the_kernel_pipeline():
     mod = kernels.kernel(nhstab.ASMC)
     for fn in (mod.run_batch, mod.evaluate_single):
         assert fn._compiler.pipeline_class is KernelPipeline
+
+
+def test_features_of_a_batch_name_the_paths_it_uses():
+    """The kernel's specialization key (issue 10, session 6): what a batch's settings use."""
+    thesis = nhstab.Model(nhstab.FreeLink(), "thesis")
+    phys = nhstab.Model(nhstab.FreeLink(), "physical")
+    believing = nhstab.Model(nhstab.FreeLink(), "physical", belief=nhstab.FreeLink(m=1.2))
+    assert kernels.features_for([thesis]) == kernels.NOMINAL == kernels.Features(2, False,
+                                                                                  False, False)
+    assert kernels.features_for([phys, phys]) == kernels.NOMINAL
+    assert kernels.features_for([thesis], "euler") == kernels.Features(method=0)
+    assert kernels.features_for([thesis], "rk45") == kernels.NOMINAL  # evaluate_single
+    assert kernels.features_for([thesis], control="sampled").sampled
+    assert kernels.features_for([thesis], noise_std=[0, 0, 0.1, 0, 0, 0]).noise
+    assert kernels.features_for([phys, believing]).belief
+    # the header binds them; the nominal kernel keeps its file name, the others get a suffix
+    head = kernels._source("nhstab.controllers.asmc", False, None, None,
+                           kernels.Features(1, True, False, True)).partition("# END-OF")[0]
+    assert {"_METHOD = 1", "_SAMPLED = True", "_NOISE = False", "_BELIEF = True",
+            "_HAS_UPDATE = False"} <= set(head.splitlines())
+    assert kernels._variant(None, kernels.NOMINAL) == ""
+    assert kernels._variant(None, kernels.Features(1, True, False, True)) == "_f1101"
+
+
+def test_simulate_compiles_the_paths_its_batch_uses():
+    """A noisy batch runs in a kernel with the noise path (not the nominal one, which would
+    ignore it), a nominal batch in the nominal kernel."""
+    model = nhstab.Model(nhstab.FreeLink(), "thesis")
+    ctrl = nhstab.ASMCBF(c=1.0, k=1.5, M=2.0)
+    x0 = model.initial_state(np.array([[0.5, 0.0, 0.3, 0.0, 0.2, 0.0]]))
+    kw = dict(horizon=0.05, dt=1e-3, store_trajectory=False)
+    nominal = nhstab.simulate(model, ctrl, x0, **kw)
+    noisy = nhstab.simulate(model, ctrl, x0, noise_std=0.05, **kw)
+    assert not np.array_equal(nominal.metrics, noisy.metrics)
+    assert kernels.kernel(nhstab.ASMCBF, nhstab.FreeLink)._NOISE is False
+    assert kernels.kernel(nhstab.ASMCBF, nhstab.FreeLink,
+                          features=kernels.Features(noise=True))._NOISE is True
+    assert kernels.is_compiled(nhstab.ASMCBF, nhstab.FreeLink,
+                               features=kernels.Features(noise=True))
+
+
+_COUNT = """
+import json, nhstab
+from nhstab import kernels
+out = {}
+for name, feats in (("nominal", kernels.NOMINAL), ("all", kernels.Features(2, True, True, True))):
+    mod = kernels.kernel(nhstab.LinearFeedback, nhstab.PPR, features=feats)
+    kernels.compile_one(nhstab.LinearFeedback, nhstab.PPR, features=feats)
+    cres = next(iter(mod.run_batch.overloads.values()))
+    body = [st for b in cres.type_annotation.blocks.values() for st in b.body]
+    out[name] = [len(body), sum("gaussian_noise" in str(st) for st in body),
+                 sum("delayed_inputs" in str(st) for st in body)]
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.slow
+def test_unused_paths_are_pruned_before_typing(tmp_path):
+    """The nominal kernel's typed IR (what numba types and lowers, hence its compile time)
+    holds no noise generator and is smaller than the kernel with every path."""
+    import os
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    proc = subprocess.run([sys.executable, "-c", _COUNT], env=env, capture_output=True,
+                          text=True, check=True)
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got["all"][1] > 0 and got["nominal"][1] == 0
+    assert got["nominal"][0] < 0.9 * got["all"][0]
+
+
+def test_the_runner_compiles_the_kernels_of_the_paths_its_runs_use(monkeypatch):
+    """Before any run, the runner compiles each batch's kernel with the paths its settings use
+    (a sampled sweep's kernel is not the nominal one, which would be compiled for nothing)."""
+    from runner import execute
+    from runner.compose import compose_job, experiment_from_config, hydra_context
+    from runner.experiment import prepare
+
+    with hydra_context():
+        prepared = [prepare(experiment_from_config(compose_job(list(o)))[0]) for o in (
+            ["case=bs_ppr_1"],
+            ["case=bs_ppr_1", "sim.control=sampled", "sim.sample_period=0.01"],
+            ["case=bs_ppr_1", "sim.noise_std=0.01", "sim.method=euler"])]
+    seen = []
+    monkeypatch.setattr(kernels, "compile_kernels", lambda specs, progress: seen.extend(specs))
+    execute.compile_kernels(prepared)
+    assert [s[2] for s in seen] == [kernels.NOMINAL, kernels.Features(sampled=True),
+                                    kernels.Features(method=0, noise=True)]
+    assert {s[:2] for s in seen} == {(nhstab.Backstepping, nhstab.PPR)}
