@@ -1,7 +1,7 @@
 """Issue 10, target 2: a cold ``nhstab reproduce``, this checkout against a reference commit.
 
     python benchmarks/bench_cold.py --base /path/to/worktree/of/f04d104 [--rounds 1]
-                                    [--json PATH]
+                                    [--robustness-draws 0,default] [--json PATH]
 
 Each round runs, one after the other (never at once), ``nhstab reproduce`` from the reference
 worktree and from this checkout, each with an empty ``NUMBA_CACHE_DIR`` (the kernel cache
@@ -9,6 +9,12 @@ emptied) and an empty store, and measures wall time, the child's CPU time and th
 load average beside it. The ratio new/base of each round is the figure (the machine's speed
 drifts within an hour; a ratio measured side by side is what is comparable). Both use this
 interpreter: the reference's packages are found first on ``PYTHONPATH``.
+
+This checkout's ``nhstab reproduce`` also judges the thesis's robustness words from a
+robustness study it runs (issue 13), which the reference does not: ``--robustness-draws 0``
+measures it without the study (the reference's work: like with like), ``default`` with the
+default study; a comma-separated list measures each, one after the other, against the same
+reference run of the round. Each run's kernel compile lines (stderr) are kept.
 
 Not a test: nothing is asserted.
 """
@@ -28,20 +34,22 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent.parent
 
 
-def one(checkout: Path) -> dict:
+def one(checkout: Path, extra: list[str] = ()) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         env = dict(os.environ, NUMBA_CACHE_DIR=f"{tmp}/numba", PYTHONPATH=str(checkout))
         r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         proc = subprocess.run(
             [sys.executable, "-c", "from runner.cli import main; main()", "reproduce",
-             "--store", f"{tmp}/res", "--out", f"{tmp}/rep"],
+             "--store", f"{tmp}/res", "--out", f"{tmp}/rep", *extra],
             cwd=checkout, env=env, capture_output=True, text=True)
         wall = time.perf_counter() - t0
         r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
         return {"checkout": str(checkout), "rc": proc.returncode, "wall_s": round(wall, 2),
                 "cpu_s": round((r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime), 2),
-                "load_avg_1m": os.getloadavg()[0], "stderr_tail": proc.stderr[-600:],
+                "load_avg_1m": os.getloadavg()[0], "args": list(extra),
+                "compile_lines": [ln for ln in proc.stderr.splitlines() if "compil" in ln],
+                "stderr_tail": proc.stderr[-600:],
                 "stdout_head": proc.stdout[:200]}
 
 
@@ -49,16 +57,28 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--base", required=True, type=Path)
     ap.add_argument("--rounds", type=int, default=1)
+    ap.add_argument("--robustness-draws", default="default",
+                    help="this checkout's reproduce: comma-separated draws per level, 0 (no"
+                         " robustness study, like the reference) and/or default")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
     out = []
+    variants = [[] if v == "default" else ["--robustness-draws", v]
+                for v in a.robustness_draws.split(",")]
     for r in range(a.rounds):
         base = one(a.base.resolve())
-        new = one(HERE)
-        row = {"round": r, "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-               "base": base, "new": new, "ratio_wall": round(new["wall_s"] / base["wall_s"], 3)}
-        print(json.dumps(row), flush=True)
-        out.append(row)
+        for extra in variants:
+            new = one(HERE, extra)
+            row = {"round": r, "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                   "new_args": extra, "base": base, "new": new,
+                   "ratio_wall": round(new["wall_s"] / base["wall_s"], 3),
+                   "ratio_cpu": round(new["cpu_s"] / base["cpu_s"], 3)}
+            print(json.dumps({k: row[k] for k in ("round", "utc", "new_args", "ratio_wall",
+                                                  "ratio_cpu")}
+                             | {f"{w}_{k}": row[w][k] for w in ("base", "new")
+                                for k in ("wall_s", "cpu_s", "rc", "load_avg_1m")}
+                             | {"new_compile_lines": new["compile_lines"]}), flush=True)
+            out.append(row)
     if a.json:
         a.json.write_text(json.dumps(out, indent=1))
 
