@@ -86,16 +86,17 @@ NOMINAL = Features()
 def features_for(models, method: str = "rk4", control: str = "continuous",
                  noise_std=0.0) -> Features:
     """The :class:`Features` a batch of these models with these ``simulate`` settings uses
-    (an adaptive method evaluates through the RK4 kernel's ``evaluate_single``)."""
+    (an adaptive method evaluates through the RK4 kernel's ``evaluate_single``). A model with a
+    belief at ``physical`` fidelity selects the belief path even if the belief equals the plant
+    (the kernel then takes the nominal branch at run time, bit for bit): an attribute test per
+    model, not a comparison of parameter vectors (0.4 s for 10,000 models)."""
     from .kernel import METHOD_CODES
 
-    physical = [m for m in models if m.fidelity == "physical"]
-    belief = any(np.any(m.controller_plant.kernel_params() != m.plant.kernel_params())
-                 for m in physical)
     return Features(method=METHOD_CODES.get(method, NOMINAL.method),
                     sampled=control == "sampled",
                     noise=bool(np.any(np.asarray(noise_std, dtype=float) > 0)),
-                    belief=bool(belief))
+                    belief=any(m.belief is not None and m.fidelity == "physical"
+                               for m in models))
 
 
 @njit(cache=True, inline="always")
