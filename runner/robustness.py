@@ -324,29 +324,17 @@ class StudyResult:
 
 
 def _normalize_all(exps: list[dict]) -> list[dict]:
-    """The stage's experiments normalized (:func:`runner.experiment.normalize_experiment`),
+    """The stage's experiments normalized together (:func:`runner.experiment.normalize_many`):
     a section object they share (every section but a draw's ``uncertainty`` or a level's
-    ``disturbance``: :func:`_draw` copies shallowly) checked once and shared by the results.
-    ``run_and_store`` takes a normalized experiment as is; given plain ones, it normalized
-    each again, section by section, and lost the sharing its identification and
-    ``prepare_many`` use (~0.4 ms per run, beside the simulation's ~2.4 ms).
+    ``disturbance``: :func:`_draw` copies shallowly) is checked once and shared by the
+    results, which ``run_and_store`` takes as they are (given plain ones, it normalized each
+    again and lost the sharing its identification and ``prepare_many`` use: ~0.4 ms per run,
+    beside the simulation's ~2.4 ms). The plain experiments are returned when one is bad
+    (:func:`runner.sweep.plan_sweep` names it)."""
+    from .experiment import normalize_many
 
-    A temporary adapter (/work/wt/notes6/study.md) over ``runner.experiment``'s private
-    ``_normalized``, what :func:`runner.experiment.experiment_ids` does inside; the plain
-    experiments are returned when one is bad (:func:`runner.sweep.plan_sweep` names it).
-    """
-    from .experiment import _check_keys, _normalized
-    from .schema import ConfigError
-
-    memo: dict = {}
-    try:
-        out = []
-        for exp in exps:
-            _check_keys(exp)
-            out.append(_normalized(exp, memo))
-        return out
-    except ConfigError:
-        return exps
+    out = normalize_many(exps)
+    return exps if any(isinstance(e, Exception) for e in out) else out
 
 
 def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
