@@ -457,24 +457,6 @@ OUTCOME_COLUMNS = ("run_id", "status", "settled", "settling_s", "message", "peak
                    "peak_v2", "peak_w", "peak_force")
 
 
-def _load_columns(store, ids: list[str], columns: Sequence[str],
-                  pattern: str | None = None) -> pd.DataFrame:
-    """The stored ``columns`` (and those matching the regex ``pattern``) of the runs ``ids``,
-    one read of only these columns, sorted by run id.
-
-    A temporary adapter (/work/wt/notes6/study.md): ``Store.load_runs(run_ids=...)`` reads
-    every column (the config JSON, the ~150 config columns), three times the time of the
-    columns the study needs; once it can select columns, this is that call.
-    """
-    from nhstab.store.segments import check_run_id
-
-    # the selection of Store.load_runs (ids checked, so no text reaches the SQL unescaped)
-    wanted = ", ".join(f"'{check_run_id(r, 'run_ids entry')}'" for r in dict.fromkeys(ids))
-    cols = ", ".join(columns) + (f", COLUMNS('{pattern}')" if pattern else "")
-    return store.query(f"SELECT {cols} FROM runs WHERE run_id IN ({wanted or 'NULL'}) "
-                       "ORDER BY run_id")
-
-
 def _provenance_pattern() -> str:
     """The stored provenance columns the report's provenance block groups by
     (:func:`reports.html.provenance_groups`), as a column regex."""
@@ -490,7 +472,8 @@ def _outcomes(store, ids: Sequence[str]) -> tuple[dict[str, dict], pd.DataFrame]
     want = list(dict.fromkeys(ids))
     if not want:
         return {}, pd.DataFrame(columns=["run_id"])
-    df = _load_columns(store, want, OUTCOME_COLUMNS, _provenance_pattern())
+    df = store.load_runs(run_ids=want, columns=OUTCOME_COLUMNS,
+                         column_pattern=_provenance_pattern())
     status = df["status"].astype(str).tolist()
     settled = df["settled"].fillna(False).astype(bool).tolist()
     message = df["message"].tolist()

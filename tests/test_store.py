@@ -249,6 +249,12 @@ def test_round_trip_records_and_trajectories(tmp_path):
         store.load_trajectory(rid(99))
     assert store.load_runs("status = 'ok' AND settling_s = 'inf'::DOUBLE")["run_id"].tolist() == [
         rid(0)]
+    few = store.load_runs(run_ids=[rid(1), rid(0), "0" * 16], columns=["run_id", "status"],
+                          column_pattern="^settl")
+    full = store.load_runs(run_ids=[rid(0), rid(1)])
+    assert list(few.columns) == ["run_id", "status"] + [c for c in full.columns
+                                                        if c.startswith("settl")]
+    pd.testing.assert_frame_equal(few, full[list(few.columns)])
     assert store.verify(deep=True) == []
 
 

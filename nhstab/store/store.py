@@ -344,7 +344,9 @@ class Store:
         return QueryError(line)
 
     def load_runs(self, where: str | None = None, *,
-                  run_ids: Iterable[str] | None = None) -> pd.DataFrame:
+                  run_ids: Iterable[str] | None = None,
+                  columns: Iterable[str] | None = None,
+                  column_pattern: str | None = None) -> pd.DataFrame:
         """The ``runs`` view as a DataFrame sorted by ``run_id``.
 
         Parameters
@@ -355,6 +357,11 @@ class Store:
             Only these runs (the one way to select runs by id; each is checked to be a run
             id, so no text reaches the SQL unescaped). Ids not stored are absent; an empty
             list selects nothing. Combined with ``where`` by AND.
+        columns, column_pattern
+            Only these columns (names) and those whose name matches the regular expression
+            (DuckDB's ``COLUMNS(regex)``); default every column. Reading the ~15 outcome
+            columns of a study's runs is about a third of reading all of them (the config
+            JSON and every config column).
         """
         conds = [f"({where})"] if where else []
         if run_ids is not None:
@@ -362,7 +369,10 @@ class Store:
             conds.append(f"run_id IN ({', '.join(map(query._sql_str, ids))})" if ids
                          else "FALSE")
         cond = f" WHERE {' AND '.join(conds)}" if conds else ""
-        return self.query(f"SELECT * FROM runs{cond} ORDER BY run_id")
+        picked = ['"' + c.replace('"', '""') + '"' for c in (columns or ())]
+        if column_pattern is not None:
+            picked.append(f"COLUMNS({query._sql_str(column_pattern)})")
+        return self.query(f"SELECT {', '.join(picked) or '*'} FROM runs{cond} ORDER BY run_id")
 
     def stored_status(self, run_ids: Iterable[str]) -> dict[str, str]:
         """The status of the latest stored record of each of ``run_ids`` that is stored.
