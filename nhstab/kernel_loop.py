@@ -8,7 +8,11 @@ of every file involved, and imports it. numba then compiles and caches each kern
 the law and the plant's chart, inverse chart, input map and dynamics are called directly (no
 dispatch on a law or plant code) and inlined. ``_WANT`` is the parts of the metric
 accumulator the kernel computes (:data:`nhstab.metrics.PARTS`; all of them unless the caller
-selected metrics): a constant, so the compiler drops the others from the loop.
+selected metrics): a constant, so the compiler drops the others from the loop. ``_METHOD``,
+``_SAMPLED``, ``_NOISE`` and ``_HAS_UPDATE`` are the run-time paths the kernel
+carries (:class:`nhstab.kernels.Features`): every site of a path tests its constant first, so
+numba's dead-branch pruning removes an unused path before type inference (docs/simulator.md,
+"Specialized kernels").
 
 The loop (technical notes §6-7): :func:`run_batch` integrates a range of the runs of a batch
 (the caller runs ranges in parallel threads), the model state and the controller's own state
@@ -58,11 +62,10 @@ _WANT = ALL_PARTS  # bound: metric_parts
 _METHOD = 2  # bound: method
 _SAMPLED = True  # bound: sampled
 _NOISE = True  # bound: noise
-_BELIEF = True  # bound: belief
 _HAS_UPDATE = True  # bound: has_update
 #: whether the controller's measured state is needed before the stages (its discrete update,
-#: noise, a belief); otherwise the first stage's evaluate computes it
-_MEASURE = _HAS_UPDATE or _NOISE or _BELIEF
+#: noise; a belief is tested at run time); otherwise the first stage's evaluate computes it
+_MEASURE = _HAS_UPDATE or _NOISE
 
 # END-OF-HEADER
 
@@ -247,7 +250,7 @@ def evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, ier
     if fid == 2:
         chained_state(fid, pd, ya, x)
     if not held:
-        if _BELIEF and believe:
+        if believe:
             chained_state(fid, pc, ya, xm)
             if _NOISE and use_noise:
                 for i in range(6):
@@ -382,7 +385,7 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
         # the controller's belief of the plant differs from the plant (issue 13): it measures
         # through its own chart, so its measured state needs its own array
         believe = False
-        if _BELIEF and physical:
+        if physical:
             for i in range(pcb.shape[0]):
                 if pcb[i] != pdb[i]:
                     believe = True
@@ -429,9 +432,9 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
             if evaluate_now:
                 if _NOISE and use_noise:
                     gaussian_noise(seeds[b], k, nstd, noise)
-                if _MEASURE and physical:
+                if physical and (_MEASURE or believe):
                     chained_state(fid, pdb, ya, x)
-                if _BELIEF and believe:
+                if believe:
                     chained_state_call(fid, pcb, ya, xm)
                     if _NOISE and use_noise:
                         for i in range(6):

@@ -13,11 +13,12 @@ pair's kernel computing only their parts of the accumulator (``parts``,
 :func:`nhstab.metrics.metric_parts`), a file of its own beside the full kernel; the default,
 every metric, is the one kernel a sweep or ``nhstab reproduce`` compiles per pair.
 Likewise the run-time paths a batch uses (:class:`Features`: the integration method, sampled
-control with its actuator delay line, measurement noise, a controller belief) are constants of
-the kernel's header: a path a batch does not use is pruned by numba's dead-branch pruning before
-type inference, so it is never typed or lowered. The nominal set (:data:`NOMINAL`: RK4,
-continuous, no noise, no belief; the input-channel errors of a robustness study are always
-compiled in) is the one every ``nhstab reproduce`` batch uses.
+control with its actuator delay line, measurement noise) are constants of the kernel's header:
+a path a batch does not use is pruned by numba's dead-branch pruning before type inference, so
+it is never typed or lowered. The nominal set (:data:`NOMINAL`: RK4, continuous, no noise) is
+the one every ``nhstab reproduce`` batch uses. The input-channel errors and a controller
+belief are always compiled in: a robustness study runs them in the same batches as its nominal
+runs, so keying them would compile a second kernel per pair.
 
 Why a generated file per pair: numba's cache checks a cached function against its own source
 file only (not the functions it calls in other files), and cannot cache ``exec``-generated
@@ -75,28 +76,22 @@ class Features(NamedTuple):
     sampled: bool = False
     #: measurement noise on the chained state the controller sees
     noise: bool = False
-    #: a controller belief of the plant differing from the plant (``physical`` fidelity)
-    belief: bool = False
 
 
-#: the paths of every ``nhstab reproduce`` batch (and of most sweeps): no file-name suffix
+#: the paths of every ``nhstab reproduce`` and robustness batch (and of most sweeps): no
+#: file-name suffix
 NOMINAL = Features()
 
 
-def features_for(models, method: str = "rk4", control: str = "continuous",
+def features_for(method: str = "rk4", control: str = "continuous",
                  noise_std=0.0) -> Features:
-    """The :class:`Features` a batch of these models with these ``simulate`` settings uses
-    (an adaptive method evaluates through the RK4 kernel's ``evaluate_single``). A model with a
-    belief at ``physical`` fidelity selects the belief path even if the belief equals the plant
-    (the kernel then takes the nominal branch at run time, bit for bit): an attribute test per
-    model, not a comparison of parameter vectors (0.4 s for 10,000 models)."""
+    """The :class:`Features` a batch with these ``simulate`` settings uses (an adaptive method
+    evaluates through the RK4 kernel's ``evaluate_single``)."""
     from .kernel import METHOD_CODES
 
     return Features(method=METHOD_CODES.get(method, NOMINAL.method),
                     sampled=control == "sampled",
-                    noise=bool(np.any(np.asarray(noise_std, dtype=float) > 0)),
-                    belief=any(m.belief is not None and m.fidelity == "physical"
-                               for m in models))
+                    noise=bool(np.any(np.asarray(noise_std, dtype=float) > 0)))
 
 
 @njit(cache=True, inline="always")

@@ -326,7 +326,7 @@ def simulate(
     t_rows = k_rows * dt
 
     # the run-time paths the batch uses: the kernel is compiled with those only (kernels.Features)
-    feats = kernels.features_for(models, method, control, std)
+    feats = kernels.features_for(method, control, std)
     if method in FIXED_METHODS:
         n_out = n_full if store_trajectory else 0
         out = np.full((nb, n_out, n_ch), np.nan)

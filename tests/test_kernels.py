@@ -93,24 +93,21 @@ def test_generated_kernels_use_the_kernel_pipeline():
 
 def test_features_of_a_batch_name_the_paths_it_uses():
     """The kernel's specialization key (issue 10, session 6): what a batch's settings use."""
-    thesis = nhstab.Model(nhstab.FreeLink(), "thesis")
-    phys = nhstab.Model(nhstab.FreeLink(), "physical")
-    believing = nhstab.Model(nhstab.FreeLink(), "physical", belief=nhstab.FreeLink(m=1.2))
-    assert kernels.features_for([thesis]) == kernels.NOMINAL == kernels.Features(2, False,
-                                                                                  False, False)
-    assert kernels.features_for([phys, phys]) == kernels.NOMINAL
-    assert kernels.features_for([thesis], "euler") == kernels.Features(method=0)
-    assert kernels.features_for([thesis], "rk45") == kernels.NOMINAL  # evaluate_single
-    assert kernels.features_for([thesis], control="sampled").sampled
-    assert kernels.features_for([thesis], noise_std=[0, 0, 0.1, 0, 0, 0]).noise
-    assert kernels.features_for([phys, believing]).belief
+    assert kernels.features_for() == kernels.NOMINAL == kernels.Features(2, False, False)
+    assert kernels.features_for("euler") == kernels.Features(method=0)
+    assert kernels.features_for("rk45") == kernels.NOMINAL  # evaluate_single
+    assert kernels.features_for(control="sampled").sampled
+    assert kernels.features_for(noise_std=[0, 0, 0.1, 0, 0, 0]).noise
+    # a belief, like the input-channel errors, is a run-time path of every kernel: a robustness
+    # study runs it in the same batches as its nominal runs
+    assert "belief" not in kernels.Features._fields
     # the header binds them; the nominal kernel keeps its file name, the others get a suffix
     head = kernels._source("nhstab.controllers.asmc", False, None, None,
-                           kernels.Features(1, True, False, True)).partition("# END-OF")[0]
-    assert {"_METHOD = 1", "_SAMPLED = True", "_NOISE = False", "_BELIEF = True",
+                           kernels.Features(1, True, False)).partition("# END-OF")[0]
+    assert {"_METHOD = 1", "_SAMPLED = True", "_NOISE = False",
             "_HAS_UPDATE = False"} <= set(head.splitlines())
     assert kernels._variant(None, kernels.NOMINAL) == ""
-    assert kernels._variant(None, kernels.Features(1, True, False, True)) == "_f1101"
+    assert kernels._variant(None, kernels.Features(1, True, False)) == "_f110"
 
 
 def test_simulate_compiles_the_paths_its_batch_uses():
@@ -134,7 +131,7 @@ _COUNT = """
 import json, nhstab
 from nhstab import kernels
 out = {}
-for name, feats in (("nominal", kernels.NOMINAL), ("all", kernels.Features(2, True, True, True))):
+for name, feats in (("nominal", kernels.NOMINAL), ("all", kernels.Features(2, True, True))):
     mod = kernels.kernel(nhstab.LinearFeedback, nhstab.PPR, features=feats)
     kernels.compile_one(nhstab.LinearFeedback, nhstab.PPR, features=feats)
     cres = next(iter(mod.run_batch.overloads.values()))
