@@ -57,9 +57,11 @@ __all__ = ["kernel", "kernel_key", "compile_kernels", "is_compiled", "no_update"
 
 _TEMPLATE = Path(__file__).with_name("kernel_loop.py")
 _MARK = "# END-OF-HEADER"
-#: cold compile time of one law's kernel measured on the 2-core reference machine (s),
-#: quoted to the user before a compile (docs/benchmarks.md, "Cold start")
-COMPILE_ESTIMATE_S = 25
+#: cold compile time of one law's kernel, one per core at a time, on the 2-core reference
+#: machine (s), quoted to the user before a compile: a cold reproduce's five kernels took 30 s
+#: in two processes, three rounds (2026-12-16 17:02 UTC, quiet; docs/benchmarks.md, "After
+#: merging session 6"; it was 25 s per kernel before the kernels were pruned per batch)
+COMPILE_ESTIMATE_S = 10
 
 
 class KernelError(ValueError):
