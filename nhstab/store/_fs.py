@@ -222,13 +222,10 @@ def link_bytes_exclusive(path: Path, data: bytes, *, durable: bool = True) -> bo
     tmp = path.with_name(tmp_name(path.name))
     try:
         _write_file(tmp, data, durable)
-        try:
-            os.link(tmp, path)
-        except FileExistsError:
+        linked = link_exclusive(tmp, path)
+        if linked is False:
             return False
-        except OSError as exc:
-            if exc.errno not in NO_LINK_ERRNOS:
-                raise
+        if linked is None:
             if path.exists() or not create_exclusive(excl_marker(path), data):
                 return False
             os.replace(tmp, path)
@@ -236,6 +233,20 @@ def link_bytes_exclusive(path: Path, data: bytes, *, durable: bool = True) -> bo
         tmp.unlink(missing_ok=True)
     if durable:
         fsync_dir(path.parent)
+    return True
+
+
+def link_exclusive(src: Path, path: Path) -> bool | None:
+    """Hard-link ``src`` at ``path`` if nothing is there: True; False if something is; None
+    where hard links are not supported (:data:`NO_LINK_ERRNOS`)."""
+    try:
+        os.link(src, path)
+    except FileExistsError:
+        return False
+    except OSError as exc:
+        if exc.errno not in NO_LINK_ERRNOS:
+            raise
+        return None
     return True
 
 

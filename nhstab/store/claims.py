@@ -43,14 +43,9 @@ def _create(path: Path, body: bytes, body_file: Path | None = None) -> bool:
     temporary file written once already (:func:`body_file`), linked to every claim of a batch.
     """
     if body_file is not None:
-        try:
-            os.link(body_file, path)
-            return True
-        except FileExistsError:
-            return False
-        except OSError as exc:
-            if exc.errno not in _fs.NO_LINK_ERRNOS:
-                raise
+        linked = _fs.link_exclusive(body_file, path)
+        if linked is not None:
+            return linked
     return _fs.link_bytes_exclusive(path, body, durable=False)
 
 
