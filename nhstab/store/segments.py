@@ -109,7 +109,7 @@ def _scalar(value: Any, key: str, rid: str) -> Any:
 
 #: the exact value types a record column takes as they are (anything else: the checks of
 #: :func:`_records_table` one value at a time, which convert numpy scalars or name the bad one)
-_PLAIN_TYPES = frozenset({str, bool, int, float, _dt.datetime, _dt.date, type(None)})
+_PLAIN_TYPES = frozenset(_SCALARS) | {type(None)}
 _TEXT_TYPES = frozenset({str, type(None)})
 _FIRST = ("run_id", "status", "message", "traceback")
 

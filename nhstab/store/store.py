@@ -410,7 +410,7 @@ class Store:
             gone = set(snap.gone)
             for path in snap.index.file_paths():
                 # one file: ParquetFile, since read_table loads pyarrow.dataset, hence pandas
-                t = _order_columns(pq.ParquetFile(path).read(
+                t = _order_columns(_parquet_file(path, self._traj_meta).read(
                     columns=_order_names(path, self._traj_meta)))
                 t = t.filter(pc.is_in(t.column("run_id"), value_set=wanted))
                 for r, cand in _order_rows(t):
