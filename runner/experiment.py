@@ -613,6 +613,15 @@ def prepare_many(experiments: Sequence[dict], ids: Sequence[str] | None = None
     return out
 
 
+def _memoized(memo: dict, key: tuple, keep: tuple, build):
+    """``build()``, or what it returned for the same ``key`` before (``keep``: the objects
+    whose ids are in ``key``, held in ``memo`` so that the ids are not reused)."""
+    hit = memo.get(key)
+    if hit is None or any(a is not b for a, b in zip(hit[0], keep, strict=True)):
+        hit = memo[key] = (keep, build())
+    return hit[1]
+
+
 class _Preparer:
     """:func:`prepare`, remembering (with ``share``) what it built from each section object."""
 
@@ -623,14 +632,8 @@ class _Preparer:
         self.ids: dict = {}    # run_ids' memo
 
     def _once(self, key: tuple, keep: tuple, build):
-        """``build()``, or what it returned for the same ``key`` before (``keep``: the objects
-        whose ids are in ``key``, held so that the ids are not reused)."""
-        if not self.share:
-            return build()
-        hit = self.memo.get(key)
-        if hit is None or any(a is not b for a, b in zip(hit[0], keep, strict=True)):
-            hit = self.memo[key] = (keep, build())
-        return hit[1]
+        """:func:`_memoized` in this preparer's memo (when it shares)."""
+        return _memoized(self.memo, key, keep, build) if self.share else build()
 
     def prepare(self, experiment: dict, rid: str | None = None) -> Prepared:
         if type(experiment) is Normalized:
@@ -795,10 +798,7 @@ class RecordColumns:
         self._memo: dict = {}
 
     def _once(self, key: tuple, keep: tuple, build):
-        hit = self._memo.get(key)
-        if hit is None or any(a is not b for a, b in zip(hit[0], keep, strict=True)):
-            hit = self._memo[key] = (keep, build())
-        return hit[1]
+        return _memoized(self._memo, key, keep, build)
 
     def config_json(self, experiment: dict) -> str:
         """``json.dumps(experiment, sort_keys=True)``, each section object written once."""
