@@ -323,20 +323,6 @@ class StudyResult:
     provenance: pd.DataFrame | None = None
 
 
-def _normalize_all(exps: list[dict]) -> list[dict]:
-    """The stage's experiments normalized together (:func:`runner.experiment.normalize_many`):
-    a section object they share (every section but a draw's ``uncertainty`` or a level's
-    ``disturbance``: :func:`_draw` copies shallowly) is checked once and shared by the
-    results, which ``run_and_store`` takes as they are (given plain ones, it normalized each
-    again and lost the sharing its identification and ``prepare_many`` use: ~0.4 ms per run,
-    beside the simulation's ~2.4 ms). The plain experiments are returned when one is bad
-    (:func:`runner.sweep.plan_sweep` names it)."""
-    from .experiment import normalize_many
-
-    out = normalize_many(exps)
-    return exps if any(isinstance(e, Exception) for e in out) else out
-
-
 def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
              options: Options, progress, counts: dict, all_ids: list[str]) -> list[str]:
     """Plan (:func:`runner.sweep.plan_sweep`) and run one stage; the run id of every job."""
@@ -344,7 +330,6 @@ def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
     from .sweep import Job, plan_sweep
 
     metas = [dict(m, store=dict(m["store"], rerun=options.rerun)) for m in metas]
-    exps = _normalize_all(exps)
     jobs = [Job(e, m, []) for e, m in zip(exps, metas, strict=True)]
     p = plan_sweep(jobs, sweep_id)
     all_ids += p.distinct
@@ -360,7 +345,10 @@ def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
     for lo in range(0, len(pending), options.chunk):
         part = pending[lo:lo + options.chunk]
         try:
-            out = run_and_store(store, [exps[i] for i in part], [metas[i] for i in part],
+            # as the planner normalized them (a shared section checked, hashed and built
+            # once; run_and_store takes them as they are)
+            out = run_and_store(store, [p.experiments[i] for i in part],
+                                [metas[i] for i in part],
                                 sweep_id=sweep_id, rerun=options.rerun)
         except Interrupted:
             raise Interrupted(store, list(dict.fromkeys(all_ids))) from None

@@ -218,8 +218,8 @@ def test_every_planned_run_has_the_id_of_its_own_composition(tmp_path):
     (`nhstab-run case=... controller=... fidelity=... uncertainty=random ...`) gives."""
     from reports.robustness import BELIEF, DISTURBANCE
     from runner.compose import compose_job, experiment_from_config, hydra_context
-    from runner.experiment import experiment_id, experiment_ids
-    from runner.robustness import _draw, _normalize_all, plan
+    from runner.experiment import experiment_id, experiment_ids, normalize_many
+    from runner.robustness import _draw, plan
 
     opts = Options(cases=("bs_ppr_2", "asmc_fl_3", "asmcbf_fl_1"),
                    laws=("own", "sigma_process"), horizon=8.0)
@@ -243,5 +243,5 @@ def test_every_planned_run_has_the_id_of_its_own_composition(tmp_path):
                        f"uncertainty.perturb=[{target}]"]
                 exps += [_draw(row, 0.1, 7)]
             want.append(experiment_id(experiment_from_config(compose_job(ov))[0]))
-    assert experiment_ids(_normalize_all(exps)) == want
+    assert experiment_ids(normalize_many(exps)) == want  # as plan_sweep normalizes a stage
     assert len(set(want)) == len(want)
