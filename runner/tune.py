@@ -735,17 +735,11 @@ def _batch_records(store, out) -> pd.DataFrame:
     return runs.reindex(out.run_ids)
 
 
-def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id: str,
-                    all_ids: list[str], sync) -> dict:
-    """Run one ask-batch's runs (one run_and_store call), tell Optuna, make the journal
-    durable (``sync``: one fsync for the batch's operations), write the table. Returns the
-    batch's counts and seconds: ``seconds`` (runs: simulate + store), ``tell_s`` (Optuna's
-    constraints and tells, the sync), ``own_s`` (nhstab's: the trials' experiments, their
-    evaluation, the study table)."""
-    from optuna.trial import TrialState
-
-    from nhstab.store import hostname
-
+def _run_trials(spec: TuneSpec, store, bases, trials: list, sweep_id: str):
+    """Run (or find stored) the runs of ``trials`` (one run_and_store call) and evaluate each
+    trial. Returns ``(out, status, evaluated, sim_s, own_s)``: run_and_store's outcome, the
+    runs' statuses, per trial ``(values, constraints)``, the seconds of the runs (simulate +
+    store) and nhstab's own seconds (the trials' experiments, their evaluation)."""
     from .execute import run_and_store
 
     t_own = time.perf_counter()
@@ -764,15 +758,50 @@ def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id:
                             "held by another process are still not stored")
     t_own = time.perf_counter()
     sim_s = t_own - t0
-    all_ids += out.run_ids
     runs = _batch_records(store, out)
     cols = _columns(spec, runs)
     status = runs["status"].tolist()
     n_ic = len(bases)
     evaluated = [_evaluate(spec, {k: v[i * n_ic:(i + 1) * n_ic] for k, v in cols.items()})
                  for i in range(len(trials))]
+    return out, status, evaluated, sim_s, own_s + time.perf_counter() - t_own
+
+
+def _write_rows(store_root: str, spec: TuneSpec, trials: list, evaluated: list,
+                states: list[str], run_ids: list[str], status: list[str], sweep_id: str) -> None:
+    """The study table's rows of ``trials`` (one per trial x IC), as one file."""
+    from nhstab.store import hostname
+
+    rows = []
+    n_ic = len(run_ids) // max(len(trials), 1)
+    host, pid = hostname(), os.getpid()
+    now = _dt.datetime.now(_dt.UTC)
+    for i, (t, (values, cons), state) in enumerate(zip(trials, evaluated, states, strict=True)):
+        feasible = all(v <= 0 for v in cons.values())
+        for j, rid in enumerate(run_ids[i * n_ic:(i + 1) * n_ic]):
+            row = {"study": spec.name, "trial": t.number, "ic": j, "run_id": rid,
+                   "state": state, "feasible": feasible, "status": status[i * n_ic + j]}
+            row.update({f"value_{o}": v for o, v in zip(spec.objectives, values, strict=True)})
+            row.update({p.column: t.params[p.key] for p in spec.params})
+            row.update({f"constraint_{k}": v for k, v in cons.items()})
+            row.update({"sweep_id": sweep_id, "host": host, "pid": pid, "recorded_at": now})
+            rows.append(row)
+    _write_table(store_root, spec.name, rows)
+
+
+def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id: str,
+                    all_ids: list[str], sync) -> dict:
+    """Run one ask-batch's runs (one run_and_store call), tell Optuna, make the journal
+    durable (``sync``: one fsync for the batch's operations), write the table. Returns the
+    batch's counts and seconds: ``seconds`` (runs: simulate + store), ``tell_s`` (Optuna's
+    constraints and tells, the sync), ``own_s`` (nhstab's: the trials' experiments, their
+    evaluation, the study table). A kill between the tells and the table leaves told trials
+    without rows: the next ``nhstab tune`` writes them (:func:`_mend_table`)."""
+    from optuna.trial import TrialState
+
+    out, status, evaluated, sim_s, own_s = _run_trials(spec, store, bases, trials, sweep_id)
+    all_ids += out.run_ids
     t_tell = time.perf_counter()
-    own_s += t_tell - t_own
     states = []
     for t, (values, cons) in zip(trials, evaluated, strict=True):
         for key, v in cons.items():
@@ -786,24 +815,41 @@ def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id:
     sync()
     t_own = time.perf_counter()
     tell_s = t_own - t_tell
-    rows = []
-    host, pid = hostname(), os.getpid()
-    now = _dt.datetime.now(_dt.UTC)
-    for i, (t, (values, cons), state) in enumerate(zip(trials, evaluated, states, strict=True)):
-        feasible = all(v <= 0 for v in cons.values())
-        for j, rid in enumerate(out.run_ids[i * n_ic:(i + 1) * n_ic]):
-            row = {"study": spec.name, "trial": t.number, "ic": j, "run_id": rid,
-                   "state": state, "feasible": feasible, "status": status[i * n_ic + j]}
-            row.update({f"value_{o}": v for o, v in zip(spec.objectives, values, strict=True)})
-            row.update({p.column: t.params[p.key] for p in spec.params})
-            row.update({f"constraint_{k}": v for k, v in cons.items()})
-            row.update({"sweep_id": sweep_id, "host": host, "pid": pid, "recorded_at": now})
-            rows.append(row)
-    _write_table(store.root, spec.name, rows)
+    _write_rows(store.root, spec, trials, evaluated, states, out.run_ids, status, sweep_id)
     own_s += time.perf_counter() - t_own
-    return {"trials": len(trials), "runs": len(exps), "distinct": len(set(out.run_ids)),
-            "ran": len(out.ran), "stored": len(out.stored), "seconds": sim_s,
-            "tell_s": tell_s, "own_s": own_s}
+    return {"trials": len(trials), "runs": len(out.run_ids),
+            "distinct": len(set(out.run_ids)), "ran": len(out.ran), "stored": len(out.stored),
+            "seconds": sim_s, "tell_s": tell_s, "own_s": own_s}
+
+
+def _mend_table(study, spec: TuneSpec, store, bases, sweep_id: str) -> int:
+    """Write the table rows of finished trials that have none: a process killed after
+    telling Optuna and before writing its table (the tells of a batch come first, so that a
+    kill never leaves rows for a trial Optuna does not hold as finished). Their runs are
+    stored (a trial is told after its runs are), so this reads them back and runs nothing;
+    trials of a live process on this host are left to it. Returns the trials mended."""
+    from optuna.trial import TrialState
+
+    from nhstab.store import hostname, pid_alive
+
+    table = trial_table(store.root, spec.name)
+    have = set(table["trial"]) if len(table) else set()
+    host = hostname()
+    todo = []
+    for t in study.get_trials(deepcopy=False,
+                              states=(TrialState.COMPLETE, TrialState.FAIL)):
+        if t.number in have or f"{_REQUEUED}{t.number}" in study.user_attrs:
+            continue  # written, or failed only because its process was killed (asked again)
+        o_host, _, o_pid = str(t.user_attrs.get("owner", "")).rpartition(":")
+        if o_host == host and o_pid.isdigit() and int(o_pid) != os.getpid() \
+                and pid_alive(int(o_pid)):
+            continue  # its process is writing it now
+        todo.append(t)
+    if todo:
+        out, status, evaluated, _, _ = _run_trials(spec, store, bases, todo, sweep_id)
+        states = [t.state.name for t in todo]
+        _write_rows(store.root, spec, todo, evaluated, states, out.run_ids, status, sweep_id)
+    return len(todo)
 
 
 def _count(study) -> int:
@@ -881,6 +927,10 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
             _requeue(study, stale)
             progress(f"tune: {spec.name}: {len(stale)} trial(s) of a killed process are asked "
                      "again (their stored runs are reused)")
+        mended = _mend_table(study, spec, store, bases, sweep_id)
+        if mended:
+            progress(f"tune: {spec.name}: the table rows of {mended} trial(s) a killed process "
+                     "had told Optuna are written from the stored runs")
         while True:
             check_interrupt()
             k = min(spec.batch, spec.trials - _count(study))

@@ -448,6 +448,42 @@ def test_a_killed_study_resumes(tmp_path, sig):
     assert set(status) == set(table["run_id"])
 
 
+def test_trials_told_but_not_tabled_by_a_killed_process_get_their_rows(tmp_path):
+    """SIGKILL after a batch's tells and before its table file (CI hit it: a trial COMPLETE
+    in Optuna had no row, and a resumed study never wrote one): the next ``nhstab tune``
+    writes the rows from the stored runs, with Optuna's states, and runs nothing again."""
+    preset = _preset(tmp_path, trials=4, batch=2)
+    child = (
+        "import os, signal, sys\n"
+        "from runner import tune\n"
+        "from nhstab.store import Store\n"
+        "real, calls = tune._write_table, []\n"
+        "def cut(*a, **k):\n"
+        "    calls.append(1)\n"
+        "    if len(calls) == 2:\n"
+        "        os.kill(os.getpid(), signal.SIGKILL)\n"
+        "    return real(*a, **k)\n"
+        "tune._write_table = cut\n"
+        "Store('results')\n"
+        "tune.run_study('results', tune.load_spec(sys.argv[1]), progress=lambda line: None)\n")
+    p = subprocess.run([sys.executable, "-c", child, str(preset)], cwd=tmp_path, env=env(),
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == -signal.SIGKILL, p.stderr
+    study = _study(tmp_path)
+    assert [t.state.name for t in study.trials] == ["COMPLETE"] * 4
+    assert set(tune.trial_table(tmp_path / "results", "study")["trial"]) == {0, 1}
+    r = _tune(tmp_path, preset, "--no-report")
+    assert r.returncode == 0, r.stderr
+    assert "the table rows of 2 trial(s) a killed process had told Optuna" in r.stderr
+    table = tune.trial_table(tmp_path / "results", "study")
+    assert list(table["trial"]) == [0, 1, 2, 3] and set(table["state"]) == {"COMPLETE"}
+    assert len(_study(tmp_path).trials) == 4
+    values = {t.number: t.values[0] for t in _study(tmp_path).trials}
+    assert all(table["value_settling_s"][i] == values[n] for i, n in enumerate(table["trial"]))
+    again = _tune(tmp_path, preset, "--no-report")
+    assert again.returncode == 0 and "table rows" not in again.stderr
+
+
 @pytest.mark.slow
 def test_a_journal_lock_left_by_a_killed_process_is_taken_over(tmp_path):
     """SIGKILL while Optuna's lock on the journal is held (here: as the first operation is
