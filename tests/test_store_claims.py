@@ -187,6 +187,38 @@ def test_release_does_not_delete_a_claim_taken_over_meanwhile(tmp_path, monkeypa
         mine._held.clear()
 
 
+def test_a_batchs_claims_are_released_by_inode_and_a_replaced_one_is_kept(tmp_path,
+                                                                         monkeypatch):
+    """A batch's claims are hard links of one body file: released by its inode
+    (claims.release_linked, no token read), except a claim that another holder replaced —
+    before our look, or between our look and our rename — which stays theirs."""
+    store = Store(tmp_path / "s")
+    cdir = store.root / "claims"
+    theirs = json.dumps({"host": "x", "pid": 1, "time": 0, "token": "new"})
+    with store.claim([rid(i) for i in range(4)]) as mine:
+        inodes = {os.stat(cdir / f"{rid(i)}.claim").st_ino for i in range(4)}
+        assert len(inodes) == 1 and mine._ident is not None
+        (cdir / f"{rid(1)}.claim").unlink()  # taken over before we look
+        (cdir / f"{rid(1)}.claim").write_text(theirs)
+        real_rename = os.rename
+
+        def taken_over_first(src, dst):
+            if Path(src).name == f"{rid(2)}.claim":  # a takeover between our look and rename
+                Path(src).unlink()
+                Path(src).write_text(theirs)
+            return real_rename(src, dst)
+
+        monkeypatch.setattr(os, "rename", taken_over_first)
+        mine.release([rid(1), rid(2), rid(3)])
+        monkeypatch.setattr(os, "rename", real_rename)
+        left = sorted(p.name for p in cdir.iterdir() if not p.name.startswith(_fs.TMP_PREFIX))
+        assert left == [f"{rid(0)}.claim", f"{rid(1)}.claim", f"{rid(2)}.claim"]
+        assert json.loads((cdir / f"{rid(2)}.claim").read_text())["token"] == "new"
+        assert mine._source is not None  # rid(0) still held: the body stays open
+    assert mine._source is None and mine._ident is None
+    assert sorted(p.name for p in cdir.iterdir()) == [f"{rid(1)}.claim", f"{rid(2)}.claim"]
+
+
 def test_no_hardlink_fallback_leaves_no_marker_and_the_run_can_be_claimed_again(
         tmp_path, monkeypatch):
     def no_link(src, dst, *a, **k):

@@ -25,8 +25,8 @@ from pathlib import Path
 
 from . import _fs
 
-__all__ = ["Claimed", "Heartbeat", "acquire", "body_file", "release", "holder", "stale_holder",
-           "release_matching", "describe_holders"]
+__all__ = ["Claimed", "Heartbeat", "acquire", "body_file", "release", "release_linked", "holder",
+           "stale_holder", "release_matching", "describe_holders"]
 
 
 def _body(token: str) -> bytes:
@@ -163,6 +163,38 @@ def release(path: Path, token: str) -> bool:
         aside.unlink(missing_ok=True)
 
 
+def release_linked(path: Path, ident: tuple[int, int]) -> bool | None:
+    """Delete ``path`` if it is a name of the file ``ident`` (``(st_dev, st_ino)`` of a
+    batch's :func:`body_file`, kept open by its holder so the inode cannot be reused): True
+    if it was; False if it is gone or changed hands; None if it is another file, to be judged
+    by its token (:func:`release`: a claim taken over, or made without a hard link).
+
+    The same protocol as :func:`release`, with the file's identity in place of reading its
+    token twice: renamed to a private name, checked there, linked back if not ours."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return False
+    if (st.st_dev, st.st_ino) != ident:
+        return None
+    aside = path.with_name(_fs.tmp_name(path.name))
+    try:
+        os.rename(path, aside)
+    except FileNotFoundError:
+        return False
+    try:
+        st = os.stat(aside)
+        if (st.st_dev, st.st_ino) != ident:
+            try:
+                os.link(aside, path)  # not ours any more: put it back
+            except OSError:
+                pass
+            return False
+        return True  # a hard link of ours: no .excl marker beside it
+    finally:
+        aside.unlink(missing_ok=True)
+
+
 def remove_stale(path: Path, lease: float) -> bool:
     """Delete ``path`` if its holder is stale (under the takeover lock); True if removed."""
     return release_matching(path, lambda info, age: stale_holder(info, age, lease))
@@ -224,6 +256,16 @@ class Claimed(list):
         self._dir = claims_dir
         self._token = token
         self._held = set(mine)
+        self._source: int | None = None  # an open descriptor of the claims' body file
+        self._ident: tuple[int, int] | None = None
+
+    def linked_to(self, source: Path) -> None:
+        """Hold ``source`` (the batch's :func:`body_file`, which its claims are hard links of)
+        open until every claim is released, so that :meth:`release` knows a claim of ours by
+        its inode (:func:`release_linked`) and the inode cannot be reused meanwhile."""
+        fd = os.open(source, os.O_RDONLY)
+        st = os.fstat(fd)
+        self._source, self._ident = fd, (st.st_dev, st.st_ino)
 
     def hold(self, run_id: str) -> None:
         """Record that this object now holds the claim of ``run_id`` (released with it)."""
@@ -234,9 +276,15 @@ class Claimed(list):
         is written. Releasing a run before its segment is visible lets another process run it
         again."""
         ids = list(self._held) if run_ids is None else [r for r in run_ids if r in self._held]
+        ident = self._ident
         for rid in ids:
-            release(self._dir / f"{rid}.claim", self._token)
+            path = self._dir / f"{rid}.claim"
+            if ident is None or release_linked(path, ident) is None:
+                release(path, self._token)
             self._held.discard(rid)
+        if not self._held and self._source is not None:
+            os.close(self._source)
+            self._source = self._ident = None
 
     def refresh(self) -> None:
         """Touch every held claim file, so a holder on another host is not judged stale by age

@@ -611,6 +611,8 @@ class Store:
             mine, busy = [], []
             source = claims.body_file(cdir, token) if len(ids) > 1 else None
             try:
+                if source is not None:
+                    got.linked_to(source)
                 for rid in ids:  # an exception (or Ctrl-C) here releases what was claimed so far
                     if rid in stored:
                         continue
