@@ -18,6 +18,8 @@ Hydra 1.3 has no public API for these:
   composition that follow the defaults list (``ConfigLoaderImpl._apply_overrides_to_config``,
   ``get_overrides_dirname``), so that a job's value overrides can be applied to a copy of a
   config composed once (:class:`runner.sweep.JobConfigs`).
+* :func:`callbacks`: the ``hydra.callbacks`` of a config (``hydra._internal.callbacks``), which
+  ``nhstab-run -m`` calls around the batched sweeper as ``Hydra.multirun`` does.
 * :func:`launch_local`: Hydra's basic launcher (``BasicLauncher.launch``) with each job's
   config taken from a function instead of a fresh composition.
 """
@@ -29,7 +31,8 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 __all__ = ["TESTED", "args_parser", "run_once", "convert_value", "LAUNCHER_LOGGERS",
-           "apply_value_overrides", "overrides_dirname", "is_basic_launcher", "launch_local"]
+           "apply_value_overrides", "overrides_dirname", "is_basic_launcher", "launch_local",
+           "callbacks"]
 
 #: the Hydra releases this module was reviewed against (first, last): pyproject.toml's range
 TESTED = ((1, 3, 2), (1, 3, 8))
@@ -102,6 +105,14 @@ def overrides_dirname(overrides: Sequence, cfg) -> str:
     conf = cfg.hydra.job.config.override_dirname
     return get_overrides_dirname(overrides=list(overrides), kv_sep=conf.kv_sep,
                                  item_sep=conf.item_sep, exclude_keys=conf.exclude_keys)
+
+
+def callbacks(cfg):
+    """The callbacks of ``cfg.hydra.callbacks`` (``on_multirun_start(config=, config_name=)``,
+    ``on_multirun_end``, ...), as ``Hydra.multirun`` makes them."""
+    from hydra._internal.callbacks import Callbacks
+
+    return Callbacks(cfg)
 
 
 def is_basic_launcher(launcher) -> bool:

@@ -61,7 +61,7 @@ from .execute import (
 )
 from .experiment import prepare
 from .schema import open_store, register
-from .sweep import Expander, Job, finish_sweep, new_sweep_id, plan_sweep
+from .sweep import Expander, finish_sweep, new_sweep_id, plan_sweep
 from .version import version_text
 
 __all__ = ["main", "hydra_app", "run_job"]
@@ -377,29 +377,14 @@ def _hydra_run(argv: list[str], overrides: list[str], config_name: str,
     return 0
 
 
-def _first(overrides: list[str], config_name: str) -> DictConfig:
-    """The first job's composed config (which sweeper, launcher, store and report apply)."""
+def _expander(config_name: str) -> Expander:
+    """The sweep's :class:`Expander` on the compose API (inside :func:`hydra_context`): it
+    composes the first job once for :func:`_multirun` (which sweeper, launcher, store and
+    report apply) and for the planner."""
     from hydra.core.global_hydra import GlobalHydra
 
-    with hydra_context():
-        expander = Expander(GlobalHydra.instance().config_loader(),
-                            lambda ov: compose_job(ov, config_name))
-        first = expander.compose(expander.first_overrides(overrides))
-        params = first.hydra.sweeper.get("params") or {}
-        if params:
-            first = expander.compose(expander.first_overrides(
-                overrides, [f"{k}={v}" for k, v in params.items()]))
-    return first
-
-
-def _expand(overrides: list[str], config_name: str) -> list[Job]:
-    """Every job of a per-job sweep, planned without composing each (:class:`Expander`)."""
-    from hydra.core.global_hydra import GlobalHydra
-
-    with hydra_context():
-        expander = Expander(GlobalHydra.instance().config_loader(),
-                            lambda ov: compose_job(ov, config_name))
-        return expander.expand(overrides)[0]
+    return Expander(GlobalHydra.instance().config_loader(),
+                    lambda ov: compose_job(ov, config_name))
 
 
 def _check_launcher(first: DictConfig) -> str | None:
@@ -425,20 +410,30 @@ def _per_job_sweeper(first: DictConfig) -> bool:
 
 def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: bool) -> int:
     t0 = time.perf_counter()
-    try:
-        first = _first(overrides, config_name)
-        open_store(first.store)
-    except COMPOSE_ERRORS as exc:
-        return _bad_input(describe_error(exc))
-    problem = _check_launcher(first)
-    if problem:
-        return _bad_input(problem)
-    sweep_id = _has_key(overrides, "sweep.id") or first.sweep.id or new_sweep_id()
+    with hydra_context():  # one context: the first job is composed once for everything here
+        expander = _expander(config_name)
+        try:
+            first = expander.first_config(overrides)
+            open_store(first.store)
+        except COMPOSE_ERRORS as exc:
+            return _bad_input(describe_error(exc))
+        problem = _check_launcher(first)
+        if problem:
+            return _bad_input(problem)
+        sweep_id = _has_key(overrides, "sweep.id") or first.sweep.id or new_sweep_id()
+        sweep_dir = str(first.hydra.sweep.dir)
+        if not _per_job_sweeper(first) and _has_key(overrides, "hydra.mode") is None:
+            return _batched(argv, overrides, config_name, first, expander, sweep_id, sweep_dir,
+                            dry_run, t0)
+        if _per_job_sweeper(first):
+            try:
+                jobs = expander.expand(overrides)[0]
+            except COMPOSE_ERRORS as exc:
+                return _bad_input(describe_error(exc))
     extra = [] if _has_key(overrides, "sweep.id") else [f"sweep.id={quote_value(sweep_id)}"]
-    sweep_dir = str(first.hydra.sweep.dir)
     if _has_key(overrides, "hydra.sweep.dir") is None:
         extra.append(f"hydra.sweep.dir={quote_value(sweep_dir)}")
-    if not _per_job_sweeper(first):  # e.g. the batched sweeper: it plans with runner.sweep
+    if not _per_job_sweeper(first):  # another sweeper, or hydra.mode set: Hydra's own path
         store = open_store(first.store)
         try:
             code = _hydra(argv + extra + (["sweep.dry_run=true"] if dry_run else []))
@@ -448,7 +443,7 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
             return code
         return _finish(store, sweep_id, first, None, code, sweep_dir)
     try:
-        plan = plan_sweep(_expand(overrides, config_name), sweep_id, dry_run=dry_run, t0=t0)
+        plan = plan_sweep(jobs, sweep_id, dry_run=dry_run, t0=t0)
     except COMPOSE_ERRORS as exc:
         return _bad_input(describe_error(exc))
     _say(plan.count_line())
@@ -473,6 +468,44 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
         _say("nothing to run: every run of the sweep is already stored")
     return _finish(store, sweep_id, first, ids, code, sweep_dir,
                    skipped_before=set(plan.skipped), meta=meta)
+
+
+def _batched(argv: list[str], overrides: list[str], config_name: str, first: DictConfig,
+             expander: Expander, sweep_id: str, sweep_dir: str, dry_run: bool,
+             t0: float) -> int:
+    """``hydra/sweeper=batched`` in this process, inside the compose context: what Hydra's
+    ``multirun`` does for a sweeper (log configuration, callbacks, the sweeper instantiated
+    and set up through Hydra's plugin API) with the first job's config composed once, where
+    Hydra's own path composes it three more times (``get_mode``, the sweep's primary config,
+    the sweeper's first job). The sweeper plans with the same expander (its first
+    combination already composed) and runs the batches; then the summary (:func:`_finish`)."""
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.plugins import Plugins
+    from hydra.core.utils import configure_log
+    from hydra.types import HydraContext
+
+    store = open_store(first.store)
+    configure_log(first.hydra.hydra_logging, first.hydra.verbose)
+    callbacks = _hydra_private.callbacks(first)
+    try:
+        callbacks.on_multirun_start(config=first, config_name=config_name)
+        sweeper = Plugins.instance().instantiate_sweeper(
+            config=first, task_function=hydra_app.__wrapped__,
+            hydra_context=HydraContext(config_loader=GlobalHydra.instance().config_loader(),
+                                       callbacks=callbacks))
+        sweeper.plan_and_run(overrides, expander=expander, sweep_id=sweep_id,
+                             dry_run=dry_run, t0=t0,
+                             command=" ".join([PROG, *argv]))
+        callbacks.on_multirun_end(config=first, config_name=config_name)
+    except COMPOSE_ERRORS as exc:
+        return _bad_input(describe_error(exc))
+    except SystemExit as exc:  # the sweeper refused bad input and said why
+        return exc.code if isinstance(exc.code, int) else 1
+    except KeyboardInterrupt:
+        return _interrupted(store, sweep_id, None, None)
+    if dry_run or first.sweep.dry_run:
+        return 0
+    return _finish(store, sweep_id, first, None, 0, sweep_dir)
 
 
 def _interrupted(store: Store, sweep_id: str, ids: list[str] | None, meta: dict | None) -> int:

@@ -131,6 +131,7 @@ class _Axis:
     values: list[Any]      # typed values (for scalar axes)
     add: bool = False      # +key / ++key: the key may be new
     value: bool = False    # a value override (is_value_override), not a group choice
+    hydra: bool = False    # a hydra.* override: Hydra's, not the job's (not in its meta)
 
 
 def _plain(cfg: DictConfig) -> dict:
@@ -149,15 +150,24 @@ class Expander:
     compose
         ``compose(overrides) -> DictConfig``: one composition with the ``hydra`` node (None
         when only :meth:`job_overrides` is needed).
+
+    A composition is kept by its overrides, so :meth:`first_config` and :meth:`expand` of one
+    sweep compose its first combination once (``nhstab-run -m`` reads the first job's config
+    to choose the sweeper, store and report, then expands the sweep with the same expander).
     """
 
     def __init__(self, loader, compose: Callable[[list[str]], DictConfig] | None):
         self.loader, self.compose = loader, compose
         self.compositions = 0
+        self._composed: dict[tuple[str, ...], DictConfig] = {}
 
     def _compose(self, overrides: list[str]) -> DictConfig:
-        self.compositions += 1
-        return self.compose(overrides)
+        key = tuple(overrides)
+        cfg = self._composed.get(key)
+        if cfg is None:
+            self.compositions += 1
+            cfg = self._composed[key] = self.compose(overrides)
+        return cfg
 
     def axes(self, arguments: Sequence[str], params: Sequence[str] = ()) -> list[_Axis]:
         """One axis per key: ``params`` (``hydra.sweeper.params``) first, then ``arguments``,
@@ -172,6 +182,9 @@ class Expander:
             is_group = ov.key_or_group in groups or ov.is_hydra_override()
             value = not is_group and ov.package is None
             if ov.is_sweep_override():
+                if ov.is_hydra_override():  # Hydra's own message (ConfigLoaderImpl)
+                    raise HydraException("Sweeping over Hydra's configuration is not "
+                                         f"supported : '{ov.input_line}'")
                 if not ov.is_discrete_sweep():
                     raise HydraException(
                         f"{key}: a sweep enumerates choice, range and glob sweeps only, not "
@@ -184,7 +197,8 @@ class Expander:
                                   ov.is_add() or ov.is_force_add(), value))
             else:
                 axes.append(_Axis(key, True, [f"{key}={ov.get_value_element_as_str()}"], [None],
-                                  value=is_value_override(ov, groups)))
+                                  value=is_value_override(ov, groups),
+                                  hydra=ov.is_hydra_override()))
         return axes
 
     @staticmethod
@@ -207,6 +221,35 @@ class Expander:
                         ) -> list[str]:
         """The overrides of the sweep's first job."""
         return [a.strings[0] for a in self.axes(arguments, params)]
+
+    def first_config(self, arguments: Sequence[str], params: Sequence[str] = ()
+                     ) -> DictConfig:
+        """The sweep's first job's config (Hydra's composition of :meth:`first_overrides`),
+        composing only what :meth:`expand` composes for it: the first combination of the
+        composition overrides, kept for :meth:`expand`, and the first swept values applied to
+        a copy with Hydra's own function, its ``hydra.overrides.task`` and
+        ``hydra.job.override_dirname`` set as Hydra sets them (:class:`JobConfigs`). A primary
+        config that sets ``hydra.sweeper.params`` is read with them, as :meth:`expand` does."""
+        axes = self.axes(arguments, params)
+        whole = self._order_matters(axes)
+        cfg = self._compose([a.strings[0] for a in axes if a.compose or whole])
+        swept = cfg.hydra.sweeper.get("params") or {}
+        if swept and not params:
+            return self.first_config(arguments, [f"{k}={v}" for k, v in swept.items()])
+        scalar = [a.strings[0] for a in axes if not (a.compose or whole)]
+        if not scalar:
+            return cfg
+        from omegaconf import open_dict
+
+        parser = OverridesParser.create(config_loader=self.loader)
+        job = copy.deepcopy(cfg)
+        apply_value_overrides(job, parser.parse_overrides(scalar))
+        task = [o for o in parser.parse_overrides([a.strings[0] for a in axes])
+                if not o.is_hydra_override()]
+        with open_dict(job.hydra):
+            job.hydra.overrides.task = [o.input_line for o in task]
+            job.hydra.job.override_dirname = overrides_dirname(task, job)
+        return job
 
     @staticmethod
     def _check_values(cfg: DictConfig, axes: list[_Axis]) -> None:
@@ -273,7 +316,10 @@ class Expander:
                                      force_add=True)
                 container = _plain(job)
             overrides = [axes[i].strings[combo[i]] for i in range(len(axes))]
-            exp, meta = experiment_from_container(container, choices, overrides)
+            # the job's own overrides (Hydra's hydra.overrides.task): not the hydra.* ones
+            exp, meta = experiment_from_container(
+                container, choices, [o for o, a in zip(overrides, axes, strict=True)
+                                     if not a.hydra])
             jobs.append(Job(exp, meta, overrides))
         if first is None:  # no overrides at all: one job, the primary config
             first = self._compose([])

@@ -6,6 +6,7 @@ from __future__ import annotations
 import inspect
 
 import hydra
+from hydra.experimental.callback import Callback
 
 from runner import _hydra
 
@@ -94,3 +95,35 @@ def test_launch_local_mirrors_the_basic_launcher_and_its_composition_steps():
         "overrides", "exclude_keys", "item_sep", "kv_sep"]
     assert _hydra.is_basic_launcher(BasicLauncher())
     assert not _hydra.is_basic_launcher(type("Sub", (BasicLauncher,), {})())
+
+
+def test_callbacks_are_those_hydras_multirun_makes_and_calls():
+    """runner.app calls the batched sweeper itself (one composition of the first job) and its
+    hydra.callbacks as Hydra.multirun does: the same class, made from the config, called
+    with the same keywords around the sweep."""
+    from hydra._internal.hydra import Hydra
+    from omegaconf import OmegaConf
+
+    src = inspect.getsource(Hydra.multirun)
+    for step in ("Callbacks(cfg)", "on_multirun_start(config=cfg, config_name=config_name)",
+                 "instantiate_sweeper(", "on_multirun_end(config=cfg, config_name=config_name)"):
+        assert step in src, f"Hydra.multirun no longer does {step}"
+    assert issubclass(_Seen, Callback)
+    _Seen.seen.clear()
+    cfg = OmegaConf.create({"hydra": {"callbacks": {"s": {"_target_": f"{__name__}._Seen"}}}})
+    cb = _hydra.callbacks(cfg)
+    cb.on_multirun_start(config=cfg, config_name="config")
+    cb.on_multirun_end(config=cfg, config_name="config")
+    assert _Seen.seen == [("start", "config"), ("end", "config")]
+
+
+class _Seen(Callback):
+    """A hydra.callbacks entry recording the calls."""
+
+    seen: list = []
+
+    def on_multirun_start(self, config, **kwargs):
+        self.seen.append(("start", kwargs["config_name"]))
+
+    def on_multirun_end(self, config, **kwargs):
+        self.seen.append(("end", kwargs["config_name"]))

@@ -7,6 +7,7 @@ import json
 import re
 import time
 
+import pandas as pd
 import pytest
 from runner_util import PLAIN_BS
 
@@ -117,13 +118,56 @@ def test_a_per_job_sweep_composes_each_job_once(tmp_path, monkeypatch, capsys):
              f"store.root={tmp_path / 'res'}", f"hydra.sweep.dir={tmp_path / 'm'}"]
     assert run_cli(sweep) == 0
     assert "6 ok, 0 diverged" in capsys.readouterr().out
-    # the first job and one composition while planning, Hydra's own two of the primary config
-    # (its run mode, the sweep's config), and one for the 6 jobs, which share their config
-    # groups (runner.sweep.JobConfigs applies each job's k1 to a copy)
-    assert len(calls) == 4 + 1, calls
+    # the first job, composed once for choosing the sweeper and for planning (one Expander),
+    # Hydra's own two of the primary config (its run mode, the sweep's config), and one for
+    # the 6 jobs, which share their config groups (runner.sweep.JobConfigs applies each job's
+    # k1 to a copy)
+    assert len(calls) == 3 + 1, calls
     calls.clear()  # Hydra's basic sweeper composes each job once more, to validate it
     assert run_cli([*sweep, "hydra/sweeper=basic", "store.rerun=true"]) == 0
     assert len(calls) >= 2 * 6 + 2, calls
+
+
+def test_a_batched_sweep_composes_its_first_job_once(tmp_path, monkeypatch, capsys):
+    """hydra/sweeper=batched: nhstab-run composes the first job once, for choosing the sweeper,
+    store and report and for the sweeper's planning (issue 12: it was four times, with
+    Hydra's get_mode and primary config and the sweeper's own); a swept config group composes
+    each of its choices once. The jobs and stored rows are those of Hydra's own path
+    (hydra.mode=MULTIRUN set: Hydra composes and calls the sweeper)."""
+    from hydra._internal.config_loader_impl import ConfigLoaderImpl
+
+    calls = []
+    real = ConfigLoaderImpl.load_configuration
+
+    def counted(self, *args, **kwargs):
+        calls.append(kwargs.get("overrides"))
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(ConfigLoaderImpl, "load_configuration", counted)
+    common = ["-m", "hydra/sweeper=batched", "case=bs_ppr_2", "controller.k1=1,2,3",
+              "sim.horizon=0.05"]
+    direct = [*common, f"store.root={tmp_path / 'a'}", f"hydra.sweep.dir={tmp_path / 'am'}"]
+    assert run_cli(direct) == 0
+    assert "3 ok, 0 diverged" in capsys.readouterr().out
+    assert len(calls) == 1, calls
+    calls.clear()
+    assert run_cli([*direct[:2], "fidelity=thesis,chained", *direct[2:]]) == 0
+    assert len(calls) == 2, calls  # one per fidelity; the thesis runs were stored already
+    assert "3 ok, 0 diverged, 0 left_domain, 0 failed, 3 skipped" in capsys.readouterr().out
+    via_hydra = [*common, "hydra.mode=MULTIRUN", f"store.root={tmp_path / 'b'}",
+                 f"hydra.sweep.dir={tmp_path / 'bm'}"]
+    assert run_cli(via_hydra) == 0
+    capsys.readouterr()
+    a = Store(tmp_path / "a").load_runs().sort_values("run_id").reset_index(drop=True)
+    b = Store(tmp_path / "b").load_runs().sort_values("run_id").reset_index(drop=True)
+    a = a[a["fidelity"] == "thesis"].reset_index(drop=True)
+    assert list(a["run_id"]) == list(b["run_id"])
+    # every column but the clock's, the sweep's and the segment's (and the store root each
+    # sweep names in its overrides)
+    skip = {"utc_start", "utc_end", "wall_s", "recorded_at", "segment", "sequence", "sweep_id"}
+    cols = [c for c in b.columns if c not in skip]
+    b["overrides"] = b["overrides"].str.replace(str(tmp_path / "b"), str(tmp_path / "a"))
+    pd.testing.assert_frame_equal(a[cols], b[cols], check_dtype=True)
 
 
 #: a sweep mixing config-group and value overrides, an interpolation of a swept key, a

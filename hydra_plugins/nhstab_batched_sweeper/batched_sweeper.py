@@ -113,23 +113,28 @@ class BatchedSweeper(Sweeper):
         self.hydra_context = hydra_context
         self.config = config
 
-    def _expand(self, arguments: Sequence[str]):
+    def _expand(self, arguments: Sequence[str], expander=None):
         """Every job (plain experiment and metadata) in the basic sweeper's order, and the
-        first composed config: :class:`runner.sweep.Expander` on Hydra's config loader."""
+        first composed config: :class:`runner.sweep.Expander` on Hydra's config loader (or
+        ``expander``, ``nhstab-run``'s, which has composed the first job already)."""
         from runner.sweep import Expander
 
-        loader = self.hydra_context.config_loader
+        if expander is None:
+            loader = self.hydra_context.config_loader
 
-        def compose(overrides: list[str]) -> DictConfig:
-            return loader.load_configuration(config_name=self.config.hydra.job.config_name,
-                                             overrides=overrides, run_mode=RunMode.RUN)
+            def compose(overrides: list[str]) -> DictConfig:
+                return loader.load_configuration(config_name=self.config.hydra.job.config_name,
+                                                 overrides=overrides, run_mode=RunMode.RUN)
 
+            expander = Expander(loader, compose)
         params = [f"{k}={v}" for k, v in self.params.items()]
-        return Expander(loader, compose).expand(arguments, params)
+        return expander.expand(arguments, params)
 
     # ---------------------------------------------------------------------------------------
     def sweep(self, arguments: list[str]) -> Any:
-        """Plan (:mod:`runner.sweep`: expand, identify, dedupe, manifest) and run the sweep.
+        """Plan (:mod:`runner.sweep`: expand, identify, dedupe, manifest) and run the sweep:
+        Hydra's entry (``nhstab-run -m`` calls :meth:`plan_and_run` itself, unless
+        ``hydra.mode`` is set).
 
         Bad input (an unknown key, a wrong type, a bad group option) is reported as one
         paragraph naming the key and value and ends the command with exit code 2 before
@@ -140,24 +145,30 @@ class BatchedSweeper(Sweeper):
         from runner.compose import COMPOSE_ERRORS, bad_input, describe_error
 
         try:
-            return self._sweep(arguments)
+            return self.plan_and_run(arguments)
         except COMPOSE_ERRORS as exc:
             raise SystemExit(bad_input(describe_error(exc))) from None
 
-    def _sweep(self, arguments: list[str]) -> Any:
+    def plan_and_run(self, arguments: Sequence[str], *, expander=None,
+                     sweep_id: str | None = None, dry_run: bool = False,
+                     t0: float | None = None, command: str | None = None) -> list:
+        """Expand (with ``expander`` if given), plan and run the sweep of ``arguments`` (the
+        job overrides); ``sweep_id`` and ``dry_run`` as ``nhstab-run`` chose them (else from
+        the jobs' ``sweep`` settings); ``command`` for the manifest. Raises what the expander
+        and planner raise for bad input."""
         from runner.sweep import plan_sweep
 
-        t0 = time.perf_counter()
-        jobs, first = self._expand(arguments)
+        t0 = time.perf_counter() if t0 is None else t0
+        jobs, first = self._expand(arguments, expander)
         sweep_cfg = jobs[0].meta.get("sweep") or {}
-        plan = plan_sweep(jobs, sweep_cfg.get("id"), dry_run=bool(sweep_cfg.get("dry_run")),
-                          t0=t0)
+        plan = plan_sweep(jobs, sweep_id or sweep_cfg.get("id"),
+                          dry_run=dry_run or bool(sweep_cfg.get("dry_run")), t0=t0)
         print(plan.count_line(), flush=True)
         if plan.dry_run:
             print(plan.dry_line(), flush=True)
             return []
         plan.write_manifest({
-            "command": " ".join(["nhstab-run", *sys.argv[1:]]),
+            "command": command or " ".join(["nhstab-run", *sys.argv[1:]]),
             "overrides": list(arguments), "n_jobs": len(jobs), "sweeper": "batched",
             "executor": self.executor, "hydra_sweep_dir": str(first.hydra.sweep.dir),
         })
