@@ -18,6 +18,8 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import nhstab
 from nhstab.store import (
@@ -845,3 +847,31 @@ def test_run_ids_equal_run_id_one_by_one_with_shared_sections(monkeypatch):
         assert where in str(e.value)
     with pytest.raises(TypeError, match="plain dict"):
         run_ids([[EXPERIMENT]])
+
+
+_SCALARS = (st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.text(max_size=6)
+            | st.floats(allow_nan=True, allow_infinity=True)
+            | st.sampled_from([0.0, -0.0, 1.0, 2.5e300, 1e16, 3.0, -7.0, 0.1]))
+_VALUES = st.recursive(_SCALARS, lambda inner: st.lists(inner, max_size=4)
+                       | st.tuples(inner, inner)
+                       | st.dictionaries(st.text(max_size=4), inner, max_size=4), max_leaves=12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(sections=st.dictionaries(st.text(max_size=5), _VALUES, min_size=1, max_size=5),
+       swept=st.lists(_VALUES, min_size=1, max_size=4), key=st.text(max_size=5))
+def test_run_ids_fast_text_equals_run_id_on_varied_experiments(sections, swept, key):
+    """run_ids writes each section's JSON itself (nhstab.store.ids._text: no normalized copy,
+    a list or dict seen before written once): the ids equal run_id's one by one, for sweeps
+    whose jobs share sections and nested objects and vary one (any plain value: unicode,
+    integral and non-finite floats, -0.0, big ints, tuples, nested dicts and lists)."""
+    from nhstab.store import experiment_hashes, run_ids
+    from nhstab.store.ids import experiment_hash
+
+    shared = list(sections.values())[0]
+    jobs = [dict(sections, **{key: value}) for value in swept]
+    jobs += [dict(sections, **{key: [value, shared]}) for value in swept]  # nested sharing
+    memo: dict = {}
+    assert run_ids(jobs, memo) == [run_id(j) for j in jobs]
+    assert run_ids(jobs, memo) == [run_id(j) for j in jobs]  # the memo's texts reused
+    assert experiment_hashes(jobs, memo) == [experiment_hash(j) for j in jobs]

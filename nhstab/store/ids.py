@@ -142,9 +142,51 @@ def _dumps(value: Any) -> str:
                       allow_nan=True)
 
 
+_encode_str = json.encoder.encode_basestring  # what json.dumps(ensure_ascii=False) writes
+
+
+def _text(value: Any, parts: tuple, seen: dict) -> str:
+    """``_dumps(_normalize(value, parts))`` written directly (the per-run part of a sweep: its
+    swept section, e.g. ``ic`` with its seed, is a new dict per job): the same text, without
+    the normalized copy and ``json.dumps``'s set-up per value. A list or dict held in
+    ``seen`` (id -> (object, text)) is written once. Anything unusual (a non-str key, an
+    unsupported type) goes to :func:`_normalize`, which raises its error."""
+    if value is None:
+        return "null"
+    if value is True:
+        return "true"
+    if value is False:
+        return "false"
+    if isinstance(value, str):
+        return _encode_str(value)
+    if isinstance(value, int) and not isinstance(value, bool):
+        return int.__repr__(int(value))
+    if isinstance(value, float):
+        v = float(value)
+        if math.isfinite(v):
+            return int.__repr__(int(v)) if v == math.floor(v) else float.__repr__(v)
+        return "NaN" if v != v else ("Infinity" if v > 0 else "-Infinity")
+    if isinstance(value, dict | list | tuple):
+        hit = seen.get(id(value))
+        if hit is not None and hit[0] is value:
+            return hit[1]
+        if isinstance(value, dict):
+            if not all(type(k) is str for k in value):
+                return _dumps(_normalize(value, parts))  # raises, or a str subclass key
+            text = "{" + ",".join(_encode_str(k) + ":" + _text(value[k], parts + (k,), seen)
+                                  for k in sorted(value)) + "}"
+        else:
+            text = "[" + ",".join(_text(v, parts + (i,), seen)
+                                  for i, v in enumerate(value)) + "]"
+        if not isinstance(value, tuple):  # a tuple may be a new object each time
+            seen[id(value)] = (value, text)
+        return text
+    return _dumps(_normalize(value, parts))  # raises its TypeError
+
+
 def _texts(experiments, memo: dict):
-    """``(experiment, canonical_json(experiment))`` of each, a top-level section object seen
-    before (in ``memo``) written once."""
+    """``(experiment, canonical_json(experiment))`` of each, a section object seen before
+    (in ``memo``, at any depth) written once."""
     # id(section) -> (section, its JSON), the section held alive; a key's JSON text and colon
     texts: dict[int, tuple[Any, str]] = memo.setdefault("texts", {})
     keys: dict[str, str] = memo.setdefault("keys", {})
@@ -158,9 +200,7 @@ def _texts(experiments, memo: dict):
             value = exp[key]
             hit = texts.get(id(value))
             if hit is None or hit[0] is not value:
-                hit = (value, _dumps(_normalize(value, (key,))))
-                if isinstance(value, dict | list):
-                    texts[id(value)] = hit
+                hit = (value, _text(value, (key,), texts))
             name = keys.get(key)
             if name is None:
                 name = keys[key] = _dumps(key) + ":"
