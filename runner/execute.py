@@ -562,7 +562,8 @@ class StoreOutcome:
 def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
                   metas: Sequence[Mapping | None] | None = None, *, sweep_id: str | None = None,
                   rerun: bool = False, max_batch: int = 4096,
-                  memory_budget_mb: float | None = None) -> StoreOutcome:
+                  memory_budget_mb: float | None = None,
+                  identified: tuple[Sequence[str], dict] | None = None) -> StoreOutcome:
     """Run the experiments not yet stored and write them to ``store`` (exactly once).
 
     Parameters
@@ -573,6 +574,12 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
         As :func:`run_experiments`. Experiments with equal run ids run once.
     rerun
         Run even the runs already stored with a final status (``store.rerun=true``).
+    identified
+        ``(run ids, memo)`` of exactly these experiments, each :class:`Normalized`, from
+        :func:`nhstab.store.run_ids` with that memo (:attr:`runner.sweep.Plan.ids_memo`: the
+        batched sweeper's chunks run in the planning process), so they are not identified a
+        second time and their ``experiment_hash`` comes from the planner's section texts.
+        Ignored unless every experiment is :class:`Normalized`.
 
     Returns
     -------
@@ -594,11 +601,16 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
     metas = list(metas) if metas is not None else [None] * len(experiments)
     if len(metas) != len(experiments):
         raise ValueError(f"metas: {len(metas)} entries for {len(experiments)} experiments")
+    trusted = (identified is not None and len(identified[0]) == len(experiments)
+               and all(type(e) is Normalized for e in experiments))
     # normalized once, a shared section checked once: then identified once, prepared as is
     experiments = [exp if isinstance(norm, ConfigError) else norm
                    for exp, norm in zip(experiments, normalize_many(experiments), strict=True)]
-    memo: dict = {}
-    ids = _identify_all(experiments, memo)
+    if trusted:
+        ids, memo = list(identified[0]), identified[1]
+    else:
+        memo = {}
+        ids = _identify_all(experiments, memo)
     cols = RecordColumns(memo)  # the records' columns: a shared section's made once
     outcome = StoreOutcome(run_ids=ids)
     first: dict[str, int] = {}

@@ -420,6 +420,10 @@ class Plan:
     #: each job's experiment as identified (:func:`runner.experiment.normalize_many`: the
     #: sections the jobs share are shared): what run_and_store takes without checking again
     experiments: list[dict] = field(default_factory=list, repr=False)
+    #: the :func:`nhstab.store.run_ids` memo of :attr:`experiments` (their sections' JSON):
+    #: run_and_store in this process takes it with the ids (``identified``) instead of
+    #: identifying the experiments again
+    ids_memo: dict = field(default_factory=dict, repr=False)
 
     def count_line(self) -> str:
         """The line a sweep starts with (and all a dry run says besides :meth:`dry_line`)."""
@@ -462,7 +466,8 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
                 raise ConfigError(
                     f"{exc} [job {i}: {' '.join(job.overrides) or 'no overrides'}]") from None
         experiment_ids([job.experiment for job in jobs])  # raises what it finds
-    ids = run_ids(normalized)
+    memo: dict = {}
+    ids = run_ids(normalized, memo)
     roots = {os.path.abspath(str(j.meta["store"]["root"])) for j in jobs}
     if len(roots) > 1:
         raise ConfigError("store.root differs between the jobs of one sweep ("
@@ -476,7 +481,7 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
     gone = set(skipped)
     return Plan(sweep_id or new_sweep_id(), store, ids, distinct, skipped, retried,
                 [r for r in distinct if r not in gone], time.perf_counter() - t0, dry_run,
-                list(jobs), normalized)
+                list(jobs), normalized, memo)
 
 
 # --------------------------------------------------------------------------------------------

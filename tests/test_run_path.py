@@ -200,6 +200,57 @@ def test_the_planners_normalized_experiments_are_not_checked_again(tmp_path, mon
     assert set(plan.store.stored_status(plan.run_ids).values()) == {"ok"}
 
 
+def test_the_planners_ids_are_not_computed_again_and_store_the_same_records(tmp_path,
+                                                                            monkeypatch):
+    """The batched sweeper's chunks in the planning process take the planner's run ids and
+    their memo (run_and_store's ``identified``): no run is hashed again, and the records
+    (ids, experiment_hash, config, metrics) equal those of a run_and_store that identifies
+    the experiments itself. Ids of other experiments (a length that does not match, or not
+    Normalized experiments) are not taken."""
+    from runner.sweep import Job, plan_sweep
+
+    meta = {"store": {"root": str(tmp_path / "s")}}
+    jobs = [Job(e, meta, []) for e in _jobs(6)]
+    plan = plan_sweep(jobs, "sw1")
+    digests = []
+    real_digest = ids_mod._digest
+    monkeypatch.setattr(ids_mod, "_digest", lambda *a, **k: digests.append(1)
+                        or real_digest(*a, **k))
+    out = run_and_store(plan.store, plan.experiments, [meta] * 6, sweep_id=plan.sweep_id,
+                        identified=(plan.run_ids, plan.ids_memo))
+    assert digests == [] and out.run_ids == plan.run_ids
+    monkeypatch.undo()
+    other = run_and_store(Store(tmp_path / "t"), plan.experiments, [meta] * 6,
+                          sweep_id=plan.sweep_id)
+    assert other.run_ids == plan.run_ids
+    cols = ["run_id", "experiment_hash", "config", "status", "settling_s", "iae", "ic_dx"]
+    a = plan.store.load_runs().sort_values("run_id")[cols].reset_index(drop=True)
+    b = Store(tmp_path / "t").load_runs().sort_values("run_id")[cols].reset_index(drop=True)
+    assert a.equals(b)
+    wrong = run_and_store(Store(tmp_path / "u"), plan.experiments[:3], [meta] * 3,
+                          identified=(["0" * 16] * 6, {}))
+    assert wrong.run_ids == plan.run_ids[:3]
+    raw = run_and_store(Store(tmp_path / "v"), [j.experiment for j in jobs[:2]], [meta] * 2,
+                        identified=(["0" * 16] * 2, {}))
+    assert raw.run_ids == plan.run_ids[:2]
+
+
+def test_a_batched_sweep_identifies_its_runs_once(tmp_path, monkeypatch, capsys):
+    """nhstab-run -m hydra/sweeper=batched: each run is hashed once, by the planner (it was
+    again per chunk in run_and_store)."""
+    from runner.app import run_cli
+
+    digests = []
+    real_digest = ids_mod._digest
+    monkeypatch.setattr(ids_mod, "_digest", lambda *a, **k: digests.append(1)
+                        or real_digest(*a, **k))
+    assert run_cli(["-m", "hydra/sweeper=batched", "hydra.sweeper.max_batch_size=2",
+                    "case=bs_ppr_2", "controller.k1=1,2,3,4,5", "sim.horizon=0.05",
+                    f"store.root={tmp_path / 's'}", f"hydra.sweep.dir={tmp_path / 'm'}"]) == 0
+    assert "5 ok, 0 diverged" in capsys.readouterr().out
+    assert len(digests) == 5
+
+
 def test_a_batch_of_draws_builds_the_nominal_plant_once(monkeypatch):
     """prepare_many of random draws of one plant builds the configured plant once (each draw
     lies around it) and each drawn plant once."""

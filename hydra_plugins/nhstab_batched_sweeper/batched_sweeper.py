@@ -182,10 +182,15 @@ class BatchedSweeper(Sweeper):
         work = [([plan.experiments[i] for i in ch], [jobs[i].meta for i in ch]) for ch in chunks]
         if work:
             rerun = any(j.meta["store"].get("rerun") for j in jobs)
-            self._dispatch(plan.store, work, plan.sweep_id, rerun, first)
+            # in this process a chunk takes the planner's ids and their memo (not identified
+            # again); workers and submitit jobs identify their chunk themselves
+            ids = [[plan.run_ids[i] for i in ch] for ch in chunks]
+            self._dispatch(plan.store, work, plan.sweep_id, rerun, first,
+                           (ids, plan.ids_memo))
         return []
 
-    def _dispatch(self, store, work, sweep_id: str, rerun: bool, first: DictConfig) -> None:
+    def _dispatch(self, store, work, sweep_id: str, rerun: bool, first: DictConfig,
+                  identified: tuple[list, dict] | None = None) -> None:
         total = sum(len(w[0]) for w in work)
         bar = _bar(total)
         try:
@@ -194,9 +199,11 @@ class BatchedSweeper(Sweeper):
             elif self.workers > 1:
                 self._pool(store, work, sweep_id, rerun, bar)
             else:
-                for exps, metas in work:
+                for k, (exps, metas) in enumerate(work):
                     run_chunk(str(store.root), exps, metas, sweep_id, rerun,
-                              self.max_batch_size, self.memory_budget_mb)
+                              self.max_batch_size, self.memory_budget_mb,
+                              identified=None if identified is None
+                              else (identified[0][k], identified[1]))
                     bar.update(len(exps))
         finally:
             bar.close()
@@ -280,16 +287,19 @@ def _worker_chunk(*args) -> dict:
 
 
 def run_chunk(store_root: str, experiments: list[dict], metas: list[dict], sweep_id: str,
-              rerun: bool, max_batch: int, memory_budget_mb: float | None = None) -> dict:
+              rerun: bool, max_batch: int, memory_budget_mb: float | None = None, *,
+              identified: tuple[list[str], dict] | None = None) -> dict:
     """Run one chunk of a batched sweep into the store (in this process, a local worker or a
     submitit job): the runner's own execution path, so ids, dedupe, claims and failure
-    isolation are exactly the per-job path's."""
+    isolation are exactly the per-job path's (``identified``: the planner's ids of the
+    chunk and their memo, in the planning process; :func:`runner.execute.run_and_store`)."""
     from runner.execute import run_and_store
     from runner.schema import open_store
 
     settings = dict(metas[0]["store"], root=store_root) if metas else {"root": store_root}
     out = run_and_store(open_store(settings), experiments, metas, sweep_id=sweep_id,
-                        rerun=rerun, max_batch=max_batch, memory_budget_mb=memory_budget_mb)
+                        rerun=rerun, max_batch=max_batch, memory_budget_mb=memory_budget_mb,
+                        identified=identified)
     return {"ran": len(out.ran), "stored": len(out.stored), "busy": len(out.busy)}
 
 
