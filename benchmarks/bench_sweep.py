@@ -21,8 +21,9 @@ process tree's maximum RSS, from ``resource.getrusage(RUSAGE_CHILDREN)``):
 * ``reproduce`` (not in the default set): only the warm ``nhstab reproduce`` part of
   ``targets12``, current and ``--baseline`` interleaved ``--repeat`` times;
 * ``sweep12`` (not in the default set): only the N-run CLI sweep part of ``targets12``
-  (``--tags traj,metrics``), current and ``--baseline``, the in-process simulate measured
-  before and after them;
+  (``--tags traj,metrics``: ``--tags metrics`` is the metrics-only sweep and its repeat),
+  current and ``--baseline`` interleaved ``--repeat`` times, the in-process simulate
+  measured before and after each round;
 * ``run_path`` (not in the default set): the runner's per-run path in process —
   ``run_and_store`` of N metrics-only runs (the sweep's experiments; random plant draws, as a
   robustness study's) minus its simulate calls, per run — current and ``--baseline``
@@ -234,11 +235,14 @@ def bench_targets12(n: int, tmp: Path, baseline: Path | None, repeat: int) -> di
 
 
 def bench_sweep12(n: int, tmp: Path, baseline: Path | None, out: dict | None = None,
-                  tags=("traj", "metrics"), query_repeat: int = 0) -> dict:
+                  tags=("traj", "metrics"), query_repeat: int = 0, rounds: int = 1) -> dict:
     """The N-run CLI sweep through the batched sweeper (first run, then the repeat with
     everything stored) for the current code and ``baseline``, beside the in-process
-    ``nhstab.simulate`` of its runs, measured before and after them (``simulate_<tag>_s``:
-    the mean of the two; the load moves within minutes on a shared machine)."""
+    ``nhstab.simulate`` of its runs, measured before, between and after them
+    (``simulate_<tag>_s``: the mean; the load moves within minutes on a shared machine).
+    ``rounds`` > 1 interleaves current and reference that many times, each into a fresh store
+    (``cli_<tag>_<code>_rounds``; ``cli_<tag>_<code>`` is the first round), with a simulate
+    measurement after each round."""
     out = _Noted(runs=n, baseline=str(baseline) if baseline else None) if out is None else out
     codes = [None] + ([baseline] if baseline else [])
     bare = [sys.executable, "-c", "import hydra, numba, pyarrow"]
@@ -247,22 +251,30 @@ def bench_sweep12(n: int, tmp: Path, baseline: Path | None, out: dict | None = N
         ref_cmd = [sys.executable, "-c", _SIMULATE_REF, str(n), "1" if traj else "0",
                    *SWEEP10K]
         sims = [json.loads(_run(ref_cmd, tmp)["last"])["simulate_s"]]
-        for code in codes:
-            root = tmp / f"s10k-{tag}-{_label(code)}"
-            cmd = [*RUN, "-m", "hydra/sweeper=batched", *SWEEP10K, f"ic.seed=range({n})",
-                   f"sim.store_trajectory={str(traj).lower()}", f"store.root={root}",
-                   f"hydra.sweep.dir={root}-m"]
-            first = _run(cmd, tmp, code)
-            again = _run(cmd, tmp, code)
-            out[f"cli_{tag}_{_label(code)}"] = {"first": first, "repeat": again}
-            if traj and code is None and query_repeat:  # nhstab query over the N-run store
-                q = [sys.executable, "-c", "from runner.cli import main; main()", "query",
-                     "SELECT count(*) AS n, avg(settling_s) AS s FROM runs", "--store",
-                     str(root)]
-                rows = [(_run(bare, tmp)["wall_s"], _run(q, tmp)["wall_s"])
-                        for _ in range(query_repeat)]
-                out["query"] = {"bare_s": [r[0] for r in rows], "query_s": [r[1] for r in rows]}
-        sims.append(json.loads(_run(ref_cmd, tmp)["last"])["simulate_s"])
+        got: dict = {code: [] for code in codes}
+        for k in range(rounds):
+            for code in codes:
+                root = tmp / f"s10k-{tag}-{_label(code)}-{k}"
+                cmd = [*RUN, "-m", "hydra/sweeper=batched", *SWEEP10K, f"ic.seed=range({n})",
+                       f"sim.store_trajectory={str(traj).lower()}", f"store.root={root}",
+                       f"hydra.sweep.dir={root}-m"]
+                first = _run(cmd, tmp, code)
+                again = _run(cmd, tmp, code)
+                got[code].append({"first": first, "repeat": again})
+                if k == 0:
+                    out[f"cli_{tag}_{_label(code)}"] = got[code][0]
+                if traj and code is None and query_repeat and k == 0:  # nhstab query
+                    q = [sys.executable, "-c", "from runner.cli import main; main()", "query",
+                         "SELECT count(*) AS n, avg(settling_s) AS s FROM runs", "--store",
+                         str(root)]
+                    rows = [(_run(bare, tmp)["wall_s"], _run(q, tmp)["wall_s"])
+                            for _ in range(query_repeat)]
+                    out["query"] = {"bare_s": [r[0] for r in rows],
+                                    "query_s": [r[1] for r in rows]}
+            sims.append(json.loads(_run(ref_cmd, tmp)["last"])["simulate_s"])
+        if rounds > 1:
+            for code in codes:
+                out[f"cli_{tag}_{_label(code)}_rounds"] = got[code]
         out[f"simulate_{tag}_each_s"] = sims
         out[f"simulate_{tag}_s"] = sum(sims) / len(sims)
     return out
@@ -383,8 +395,9 @@ def _print12(r: dict) -> None:
             continue
         sim = r[f"simulate_{tag}_s"]
         for code in ("current", "reference"):
-            c = r.get(f"cli_{tag}_{code}")
-            if c:
+            for c in r.get(f"cli_{tag}_{code}_rounds") or [r.get(f"cli_{tag}_{code}")]:
+                if not c:
+                    continue
                 f, a = c["first"], c["repeat"]
                 print(f"{r['runs']}-run CLI sweep, {tag} ({code}): {f['wall_s']:.1f} s = "
                       f"{f['wall_s'] / sim:.2f}x the in-process simulate ({sim:.1f} s); peak "
@@ -467,7 +480,8 @@ def main() -> None:
             _print12(r)
         if "sweep12" in todo:  # issue 12's sweep targets alone, beside the reference
             r = results["sweep12"] = bench_sweep12(args.runs, tmp, args.baseline,
-                                                   tags=tuple(args.tags.split(",")))
+                                                   tags=tuple(args.tags.split(",")),
+                                                   rounds=args.repeat)
             _print12(r)
         if "run_path" in todo:  # the runner's per-run path in process (issues 12 and 13)
             r = results["run_path"] = bench_run_path(args.runs, tmp, args.baseline,
