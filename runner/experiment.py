@@ -203,6 +203,26 @@ def _check_keys(experiment: Any) -> None:
         raise ConfigError(f"experiment: missing key(s) {', '.join(missing)}")
 
 
+def _shared_lists(source: dict, out: dict, memo: dict | None) -> dict:
+    """``out`` (the normalized ``source`` section) with each list value that equals the one
+    normalized before from the same source list object replaced by that object: a sweep's
+    swept section (its ``ic``, a new dict per job) shares its unswept lists (``low``,
+    ``high``), so :func:`nhstab.store.run_ids` writes their JSON once, as for a shared
+    section. ``memo``: :func:`_normalized`'s (None: nothing shared)."""
+    if memo is None:
+        return out
+    for key, value in out.items():
+        src = source.get(key)
+        if type(value) is list and type(src) is list:
+            k = ("list", id(src))
+            hit = memo.get(k)
+            if hit is not None and hit[0] is src and hit[1] == value:
+                out[key] = hit[1]
+            else:  # the memo holds src, so its id is not reused
+                memo[k] = (src, value)
+    return out
+
+
 def _normalized(experiment: dict, memo: dict | None) -> dict:
     """:func:`normalize_experiment` after its top-level checks. With a ``memo`` (a dict), a
     section object seen before in the same call of :func:`experiment_ids` gives the same
@@ -231,7 +251,7 @@ def _normalized(experiment: dict, memo: dict | None) -> dict:
         controller=controller,
         fidelity=fidelity,
         disturbance=section("disturbance", _check_disturbance),
-        ic=section("ic", lambda v: _check_ic(v, fidelity), fidelity),
+        ic=section("ic", lambda v: _shared_lists(v, _check_ic(v, fidelity), memo), fidelity),
         sim=sim,
         metrics=section("metrics", lambda v: check_section("metrics", v, MetricsConfig)),
     )

@@ -33,6 +33,25 @@ def test_normalize_many_shares_sections_and_keeps_errors_in_place():
     assert got[4] is done and got[5] == 7
 
 
+def test_normalize_many_shares_the_unswept_lists_of_a_swept_section():
+    """A sweep's swept section (ic: a new dict per job, its low/high lists the composed
+    config's objects) is normalized per job, and its lists are shared between the jobs, so
+    run_ids writes their JSON once; each job still equals its own normalization."""
+    low, high = [-1, -1.0, -0.5, -0.5, -0.5, -0.5], [1.0, 1, 0.5, 0.5, 0.5, 0.5]
+    jobs = [dict(PLAIN_BS, ic={"kind": "random_box", "seed": i, "low": low, "high": high})
+            for i in range(3)]
+    other = dict(PLAIN_BS, ic={"kind": "random_box", "seed": 9, "low": list(low),
+                               "high": [2.0] * 6})
+    got = normalize_many([*jobs, other])
+    assert got == [normalize_experiment(j) for j in [*jobs, other]]
+    assert got[0]["ic"] is not got[1]["ic"] and got[0]["ic"]["seed"] == 0
+    assert got[0]["ic"]["low"] is got[1]["ic"]["low"] is got[2]["ic"]["low"]
+    assert got[0]["ic"]["high"] is got[2]["ic"]["high"]
+    assert got[3]["ic"]["low"] is not got[0]["ic"]["low"]  # another object: its own
+    assert got[0]["ic"]["low"] == [-1.0, -1.0, -0.5, -0.5, -0.5, -0.5]
+    assert [run_id(g) for g in got] == ids_mod.run_ids(got)
+
+
 def test_run_and_store_checks_and_identifies_a_shared_section_once(tmp_path, monkeypatch):
     """A batch's shared sections are checked once and each run hashed once (it was
     normalized twice and identified twice per run: ~1 ms per run of a 10,000-run sweep)."""
