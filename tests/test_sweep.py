@@ -101,12 +101,11 @@ def test_batched_sweep_waits_for_runs_another_process_holds(tmp_path, capsys):
     assert store.stored_status(ids) == {ids[1]: "ok"}
 
 
-def test_a_per_job_sweep_composes_each_job_once(tmp_path, monkeypatch, capsys):
-    """nhstab-run plans the sweep without composing every job and the per_job sweeper does not
-    re-validate, so only the launcher composes a job (issue 12: it was three times)."""
+def _count_compositions(monkeypatch) -> list:
+    """The overrides of every Hydra composition from now on (ConfigLoaderImpl's)."""
     from hydra._internal.config_loader_impl import ConfigLoaderImpl
 
-    calls = []
+    calls: list = []
     real = ConfigLoaderImpl.load_configuration
 
     def counted(self, *args, **kwargs):
@@ -114,6 +113,13 @@ def test_a_per_job_sweep_composes_each_job_once(tmp_path, monkeypatch, capsys):
         return real(self, *args, **kwargs)
 
     monkeypatch.setattr(ConfigLoaderImpl, "load_configuration", counted)
+    return calls
+
+
+def test_a_per_job_sweep_composes_each_job_once(tmp_path, monkeypatch, capsys):
+    """nhstab-run plans the sweep without composing every job and the per_job sweeper does not
+    re-validate, so only the launcher composes a job (issue 12: it was three times)."""
+    calls = _count_compositions(monkeypatch)
     sweep = ["-m", "case=bs_ppr_2", "controller.k1=1,2,3,4,5,6", "sim.horizon=0.05",
              f"store.root={tmp_path / 'res'}", f"hydra.sweep.dir={tmp_path / 'm'}"]
     assert run_cli(sweep) == 0
@@ -134,16 +140,7 @@ def test_a_batched_sweep_composes_its_first_job_once(tmp_path, monkeypatch, caps
     Hydra's get_mode and primary config and the sweeper's own); a swept config group composes
     each of its choices once. The jobs and stored rows are those of Hydra's own path
     (hydra.mode=MULTIRUN set: Hydra composes and calls the sweeper)."""
-    from hydra._internal.config_loader_impl import ConfigLoaderImpl
-
-    calls = []
-    real = ConfigLoaderImpl.load_configuration
-
-    def counted(self, *args, **kwargs):
-        calls.append(kwargs.get("overrides"))
-        return real(self, *args, **kwargs)
-
-    monkeypatch.setattr(ConfigLoaderImpl, "load_configuration", counted)
+    calls = _count_compositions(monkeypatch)
     common = ["-m", "hydra/sweeper=batched", "case=bs_ppr_2", "controller.k1=1,2,3",
               "sim.horizon=0.05"]
     direct = [*common, f"store.root={tmp_path / 'a'}", f"hydra.sweep.dir={tmp_path / 'am'}"]
