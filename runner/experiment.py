@@ -637,8 +637,13 @@ def _memoized(memo: dict, key: tuple, keep: tuple, build):
     """``build()``, or what it returned for the same ``key`` before (``keep``: the objects
     whose ids are in ``key``, held in ``memo`` so that the ids are not reused)."""
     hit = memo.get(key)
-    if hit is None or any(a is not b for a, b in zip(hit[0], keep, strict=True)):
-        hit = memo[key] = (keep, build())
+    if hit is not None:
+        for a, b in zip(hit[0], keep, strict=True):  # a loop: ~18 lookups per prepared run
+            if a is not b:
+                break
+        else:
+            return hit[1]
+    hit = memo[key] = (keep, build())
     return hit[1]
 
 
@@ -816,6 +821,7 @@ class RecordColumns:
     def __init__(self, memo: dict | None = None) -> None:
         self.ids_memo = {} if memo is None else memo
         self._memo: dict = {}
+        self._keys: dict[str, str] = {}  # a top-level key's JSON text and separator
 
     def _once(self, key: tuple, keep: tuple, build):
         return _memoized(self._memo, key, keep, build)
@@ -827,7 +833,10 @@ class RecordColumns:
             value = experiment[key]
             text = self._once(("json", id(value)), (value,),
                               lambda v=value: json.dumps(v, sort_keys=True))
-            parts.append(f"{json.dumps(key)}: {text}")
+            name = self._keys.get(key)
+            if name is None:
+                name = self._keys[key] = json.dumps(key) + ": "
+            parts.append(name + text)
         return "{" + ", ".join(parts) + "}"
 
     def columns(self, experiment: dict, ic: np.ndarray | None = None,
