@@ -135,10 +135,11 @@ with hydra_context():
 exp, _ = experiment_from_config(cfg)
 preps = [prepare(dict(exp, ic=dict(exp["ic"], seed=i))) for i in range(n)]
 _simulate(preps[:2])  # load the kernel from numba's cache
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 for lo in range(0, n, 2000):
     _simulate(preps[lo:lo + 2000])
-print(json.dumps({"simulate_s": time.perf_counter() - t0}))
+print(json.dumps({"simulate_s": time.perf_counter() - t0,
+                  "simulate_cpu_s": time.process_time() - c0}))
 """
 
 #: a per-job sweep run in process with every Hydra composition timed, and (where the code has
@@ -189,14 +190,16 @@ def _run(cmd: list[str], cwd: Path, code_dir: Path | None = None, ok=(0,)) -> di
     """Wall time and the command's own peak RSS (GNU time's %M), the last line of stdout."""
     rss = cwd / ".rss"
     t0 = time.perf_counter()
-    res = subprocess.run(["/usr/bin/time", "-o", str(rss), "-f", "%M", *cmd], cwd=cwd,
+    res = subprocess.run(["/usr/bin/time", "-o", str(rss), "-f", "%M %U %S", *cmd], cwd=cwd,
                          capture_output=True, text=True, env=_env(code_dir))
     wall = time.perf_counter() - t0
     if res.returncode not in ok:
         raise RuntimeError(f"{' '.join(cmd)} exited {res.returncode}:\n{res.stdout[-2000:]}\n"
                            f"{res.stderr[-2000:]}")
     lines = res.stdout.strip().splitlines()
-    return {"wall_s": wall, "peak_rss_mib": int(rss.read_text().split()[-1]) / 1024,
+    rss_kib, user, system = rss.read_text().split()[-3:]
+    return {"wall_s": wall, "peak_rss_mib": int(rss_kib) / 1024,
+            "cpu_s": float(user) + float(system),  # the command's CPU time (user + system)
             "last": lines[-1] if lines else ""}
 
 
@@ -234,6 +237,13 @@ def bench_targets12(n: int, tmp: Path, baseline: Path | None, repeat: int) -> di
     return out
 
 
+def _simulate_ref(cmd: list[str], tmp: Path, walls: list, cpus: list) -> None:
+    """One :data:`_SIMULATE_REF` measurement: its wall and CPU time appended."""
+    got = json.loads(_run(cmd, tmp)["last"])
+    walls.append(got["simulate_s"])
+    cpus.append(got.get("simulate_cpu_s"))
+
+
 def bench_sweep12(n: int, tmp: Path, baseline: Path | None, out: dict | None = None,
                   tags=("traj", "metrics"), query_repeat: int = 0, rounds: int = 1) -> dict:
     """The N-run CLI sweep through the batched sweeper (first run, then the repeat with
@@ -250,7 +260,9 @@ def bench_sweep12(n: int, tmp: Path, baseline: Path | None, out: dict | None = N
         traj = tag == "traj"
         ref_cmd = [sys.executable, "-c", _SIMULATE_REF, str(n), "1" if traj else "0",
                    *SWEEP10K]
-        sims = [json.loads(_run(ref_cmd, tmp)["last"])["simulate_s"]]
+        sims: list = []
+        cpus: list = []
+        _simulate_ref(ref_cmd, tmp, sims, cpus)
         got: dict = {code: [] for code in codes}
         for k in range(rounds):
             for code in codes:
@@ -271,12 +283,15 @@ def bench_sweep12(n: int, tmp: Path, baseline: Path | None, out: dict | None = N
                             for _ in range(query_repeat)]
                     out["query"] = {"bare_s": [r[0] for r in rows],
                                     "query_s": [r[1] for r in rows]}
-            sims.append(json.loads(_run(ref_cmd, tmp)["last"])["simulate_s"])
+            _simulate_ref(ref_cmd, tmp, sims, cpus)
         if rounds > 1:
             for code in codes:
                 out[f"cli_{tag}_{_label(code)}_rounds"] = got[code]
         out[f"simulate_{tag}_each_s"] = sims
         out[f"simulate_{tag}_s"] = sum(sims) / len(sims)
+        if None not in cpus:  # the CPU time of the simulate calls: a ratio less moved by load
+            out[f"simulate_{tag}_cpu_each_s"] = cpus
+            out[f"simulate_{tag}_cpu_s"] = sum(cpus) / len(cpus)
     return out
 
 
@@ -399,10 +414,14 @@ def _print12(r: dict) -> None:
                 if not c:
                     continue
                 f, a = c["first"], c["repeat"]
+                cpu = r.get(f"simulate_{tag}_cpu_s")
                 print(f"{r['runs']}-run CLI sweep, {tag} ({code}): {f['wall_s']:.1f} s = "
                       f"{f['wall_s'] / sim:.2f}x the in-process simulate ({sim:.1f} s); peak "
                       f"RSS {f['peak_rss_mib']:.0f} MiB; repeat {a['wall_s']:.2f} s = "
-                      f"{a['wall_s'] / f['wall_s']:.3f}x")
+                      f"{a['wall_s'] / f['wall_s']:.3f}x"
+                      + (f"; CPU {f['cpu_s']:.1f} s = {f['cpu_s'] / cpu:.2f}x the simulate's "
+                         f"({cpu:.1f} s), repeat CPU {a['cpu_s']:.2f} s"
+                         if cpu and "cpu_s" in f else ""))
     for kind in _RUN_PATH_KINDS:
         med = {}
         for code in ("current", "reference"):
