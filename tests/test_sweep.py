@@ -145,8 +145,11 @@ def test_a_batched_sweep_composes_its_first_job_once(tmp_path, monkeypatch, caps
               "sim.horizon=0.05"]
     direct = [*common, f"store.root={tmp_path / 'a'}", f"hydra.sweep.dir={tmp_path / 'am'}"]
     assert run_cli(direct) == 0
-    assert "3 ok, 0 diverged" in capsys.readouterr().out
-    assert len(calls) == 1, calls
+    out = capsys.readouterr().out
+    assert "3 ok, 0 diverged" in out and len(calls) == 1, calls
+    # the manifest names the sweep directory given (Hydra's path named the default one)
+    sweep_id = re.search(r"sweep (\S+): 3 job", out).group(1)
+    assert Store(tmp_path / "a").sweep_meta(sweep_id)["hydra_sweep_dir"] == str(tmp_path / "am")
     calls.clear()
     assert run_cli([*direct[:2], "fidelity=thesis,chained", *direct[2:]]) == 0
     assert len(calls) == 2, calls  # one per fidelity; the thesis runs were stored already
