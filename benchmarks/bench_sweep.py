@@ -21,8 +21,9 @@ process tree's maximum RSS, from ``resource.getrusage(RUSAGE_CHILDREN)``):
 * ``reproduce`` (not in the default set): only the warm ``nhstab reproduce`` part of
   ``targets12``, current and ``--baseline`` interleaved ``--repeat`` times;
 * ``sweep12`` (not in the default set): only the N-run CLI sweep part of ``targets12``
-  (``--tags traj,metrics``), current and ``--baseline``, the in-process simulate measured
-  before and after them;
+  (``--tags traj,metrics``: ``--tags metrics`` is the metrics-only sweep and its repeat),
+  current and ``--baseline`` interleaved ``--repeat`` times, the in-process simulate
+  measured before and after each round;
 * ``run_path`` (not in the default set): the runner's per-run path in process —
   ``run_and_store`` of N metrics-only runs (the sweep's experiments; random plant draws, as a
   robustness study's) minus its simulate calls, per run — current and ``--baseline``
@@ -134,10 +135,11 @@ with hydra_context():
 exp, _ = experiment_from_config(cfg)
 preps = [prepare(dict(exp, ic=dict(exp["ic"], seed=i))) for i in range(n)]
 _simulate(preps[:2])  # load the kernel from numba's cache
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 for lo in range(0, n, 2000):
     _simulate(preps[lo:lo + 2000])
-print(json.dumps({"simulate_s": time.perf_counter() - t0}))
+print(json.dumps({"simulate_s": time.perf_counter() - t0,
+                  "simulate_cpu_s": time.process_time() - c0}))
 """
 
 #: a per-job sweep run in process with every Hydra composition timed, and (where the code has
@@ -188,14 +190,16 @@ def _run(cmd: list[str], cwd: Path, code_dir: Path | None = None, ok=(0,)) -> di
     """Wall time and the command's own peak RSS (GNU time's %M), the last line of stdout."""
     rss = cwd / ".rss"
     t0 = time.perf_counter()
-    res = subprocess.run(["/usr/bin/time", "-o", str(rss), "-f", "%M", *cmd], cwd=cwd,
+    res = subprocess.run(["/usr/bin/time", "-o", str(rss), "-f", "%M %U %S", *cmd], cwd=cwd,
                          capture_output=True, text=True, env=_env(code_dir))
     wall = time.perf_counter() - t0
     if res.returncode not in ok:
         raise RuntimeError(f"{' '.join(cmd)} exited {res.returncode}:\n{res.stdout[-2000:]}\n"
                            f"{res.stderr[-2000:]}")
     lines = res.stdout.strip().splitlines()
-    return {"wall_s": wall, "peak_rss_mib": int(rss.read_text().split()[-1]) / 1024,
+    rss_kib, user, system = rss.read_text().split()[-3:]
+    return {"wall_s": wall, "peak_rss_mib": int(rss_kib) / 1024,
+            "cpu_s": float(user) + float(system),  # the command's CPU time (user + system)
             "last": lines[-1] if lines else ""}
 
 
@@ -233,12 +237,22 @@ def bench_targets12(n: int, tmp: Path, baseline: Path | None, repeat: int) -> di
     return out
 
 
+def _simulate_ref(cmd: list[str], tmp: Path, walls: list, cpus: list) -> None:
+    """One :data:`_SIMULATE_REF` measurement: its wall and CPU time appended."""
+    got = json.loads(_run(cmd, tmp)["last"])
+    walls.append(got["simulate_s"])
+    cpus.append(got.get("simulate_cpu_s"))
+
+
 def bench_sweep12(n: int, tmp: Path, baseline: Path | None, out: dict | None = None,
-                  tags=("traj", "metrics"), query_repeat: int = 0) -> dict:
+                  tags=("traj", "metrics"), query_repeat: int = 0, rounds: int = 1) -> dict:
     """The N-run CLI sweep through the batched sweeper (first run, then the repeat with
     everything stored) for the current code and ``baseline``, beside the in-process
-    ``nhstab.simulate`` of its runs, measured before and after them (``simulate_<tag>_s``:
-    the mean of the two; the load moves within minutes on a shared machine)."""
+    ``nhstab.simulate`` of its runs, measured before, between and after them
+    (``simulate_<tag>_s``: the mean; the load moves within minutes on a shared machine).
+    ``rounds`` > 1 interleaves current and reference that many times, each into a fresh store
+    (``cli_<tag>_<code>_rounds``; ``cli_<tag>_<code>`` is the first round), with a simulate
+    measurement after each round."""
     out = _Noted(runs=n, baseline=str(baseline) if baseline else None) if out is None else out
     codes = [None] + ([baseline] if baseline else [])
     bare = [sys.executable, "-c", "import hydra, numba, pyarrow"]
@@ -246,25 +260,38 @@ def bench_sweep12(n: int, tmp: Path, baseline: Path | None, out: dict | None = N
         traj = tag == "traj"
         ref_cmd = [sys.executable, "-c", _SIMULATE_REF, str(n), "1" if traj else "0",
                    *SWEEP10K]
-        sims = [json.loads(_run(ref_cmd, tmp)["last"])["simulate_s"]]
-        for code in codes:
-            root = tmp / f"s10k-{tag}-{_label(code)}"
-            cmd = [*RUN, "-m", "hydra/sweeper=batched", *SWEEP10K, f"ic.seed=range({n})",
-                   f"sim.store_trajectory={str(traj).lower()}", f"store.root={root}",
-                   f"hydra.sweep.dir={root}-m"]
-            first = _run(cmd, tmp, code)
-            again = _run(cmd, tmp, code)
-            out[f"cli_{tag}_{_label(code)}"] = {"first": first, "repeat": again}
-            if traj and code is None and query_repeat:  # nhstab query over the N-run store
-                q = [sys.executable, "-c", "from runner.cli import main; main()", "query",
-                     "SELECT count(*) AS n, avg(settling_s) AS s FROM runs", "--store",
-                     str(root)]
-                rows = [(_run(bare, tmp)["wall_s"], _run(q, tmp)["wall_s"])
-                        for _ in range(query_repeat)]
-                out["query"] = {"bare_s": [r[0] for r in rows], "query_s": [r[1] for r in rows]}
-        sims.append(json.loads(_run(ref_cmd, tmp)["last"])["simulate_s"])
+        sims: list = []
+        cpus: list = []
+        _simulate_ref(ref_cmd, tmp, sims, cpus)
+        got: dict = {code: [] for code in codes}
+        for k in range(rounds):
+            for code in codes:
+                root = tmp / f"s10k-{tag}-{_label(code)}-{k}"
+                cmd = [*RUN, "-m", "hydra/sweeper=batched", *SWEEP10K, f"ic.seed=range({n})",
+                       f"sim.store_trajectory={str(traj).lower()}", f"store.root={root}",
+                       f"hydra.sweep.dir={root}-m"]
+                first = _run(cmd, tmp, code)
+                again = _run(cmd, tmp, code)
+                got[code].append({"first": first, "repeat": again})
+                if k == 0:
+                    out[f"cli_{tag}_{_label(code)}"] = got[code][0]
+                if traj and code is None and query_repeat and k == 0:  # nhstab query
+                    q = [sys.executable, "-c", "from runner.cli import main; main()", "query",
+                         "SELECT count(*) AS n, avg(settling_s) AS s FROM runs", "--store",
+                         str(root)]
+                    rows = [(_run(bare, tmp)["wall_s"], _run(q, tmp)["wall_s"])
+                            for _ in range(query_repeat)]
+                    out["query"] = {"bare_s": [r[0] for r in rows],
+                                    "query_s": [r[1] for r in rows]}
+            _simulate_ref(ref_cmd, tmp, sims, cpus)
+        if rounds > 1:
+            for code in codes:
+                out[f"cli_{tag}_{_label(code)}_rounds"] = got[code]
         out[f"simulate_{tag}_each_s"] = sims
         out[f"simulate_{tag}_s"] = sum(sims) / len(sims)
+        if None not in cpus:  # the CPU time of the simulate calls: a ratio less moved by load
+            out[f"simulate_{tag}_cpu_each_s"] = cpus
+            out[f"simulate_{tag}_cpu_s"] = sum(cpus) / len(cpus)
     return out
 
 
@@ -383,13 +410,18 @@ def _print12(r: dict) -> None:
             continue
         sim = r[f"simulate_{tag}_s"]
         for code in ("current", "reference"):
-            c = r.get(f"cli_{tag}_{code}")
-            if c:
+            for c in r.get(f"cli_{tag}_{code}_rounds") or [r.get(f"cli_{tag}_{code}")]:
+                if not c:
+                    continue
                 f, a = c["first"], c["repeat"]
+                cpu = r.get(f"simulate_{tag}_cpu_s")
                 print(f"{r['runs']}-run CLI sweep, {tag} ({code}): {f['wall_s']:.1f} s = "
                       f"{f['wall_s'] / sim:.2f}x the in-process simulate ({sim:.1f} s); peak "
                       f"RSS {f['peak_rss_mib']:.0f} MiB; repeat {a['wall_s']:.2f} s = "
-                      f"{a['wall_s'] / f['wall_s']:.3f}x")
+                      f"{a['wall_s'] / f['wall_s']:.3f}x"
+                      + (f"; CPU {f['cpu_s']:.1f} s = {f['cpu_s'] / cpu:.2f}x the simulate's "
+                         f"({cpu:.1f} s), repeat CPU {a['cpu_s']:.2f} s"
+                         if cpu and "cpu_s" in f else ""))
     for kind in _RUN_PATH_KINDS:
         med = {}
         for code in ("current", "reference"):
@@ -467,7 +499,8 @@ def main() -> None:
             _print12(r)
         if "sweep12" in todo:  # issue 12's sweep targets alone, beside the reference
             r = results["sweep12"] = bench_sweep12(args.runs, tmp, args.baseline,
-                                                   tags=tuple(args.tags.split(",")))
+                                                   tags=tuple(args.tags.split(",")),
+                                                   rounds=args.repeat)
             _print12(r)
         if "run_path" in todo:  # the runner's per-run path in process (issues 12 and 13)
             r = results["run_path"] = bench_run_path(args.runs, tmp, args.baseline,

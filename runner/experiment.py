@@ -203,6 +203,26 @@ def _check_keys(experiment: Any) -> None:
         raise ConfigError(f"experiment: missing key(s) {', '.join(missing)}")
 
 
+def _shared_lists(source: dict, out: dict, memo: dict | None) -> dict:
+    """``out`` (the normalized ``source`` section) with each list value that equals the one
+    normalized before from the same source list object replaced by that object: a sweep's
+    swept section (its ``ic``, a new dict per job) shares its unswept lists (``low``,
+    ``high``), so :func:`nhstab.store.run_ids` writes their JSON once, as for a shared
+    section. ``memo``: :func:`_normalized`'s (None: nothing shared)."""
+    if memo is None:
+        return out
+    for key, value in out.items():
+        src = source.get(key)
+        if type(value) is list and type(src) is list:
+            k = ("list", id(src))
+            hit = memo.get(k)
+            if hit is not None and hit[0] is src and hit[1] == value:
+                out[key] = hit[1]
+            else:  # the memo holds src, so its id is not reused
+                memo[k] = (src, value)
+    return out
+
+
 def _normalized(experiment: dict, memo: dict | None) -> dict:
     """:func:`normalize_experiment` after its top-level checks. With a ``memo`` (a dict), a
     section object seen before in the same call of :func:`experiment_ids` gives the same
@@ -231,7 +251,7 @@ def _normalized(experiment: dict, memo: dict | None) -> dict:
         controller=controller,
         fidelity=fidelity,
         disturbance=section("disturbance", _check_disturbance),
-        ic=section("ic", lambda v: _check_ic(v, fidelity), fidelity),
+        ic=section("ic", lambda v: _shared_lists(v, _check_ic(v, fidelity), memo), fidelity),
         sim=sim,
         metrics=section("metrics", lambda v: check_section("metrics", v, MetricsConfig)),
     )
@@ -617,8 +637,13 @@ def _memoized(memo: dict, key: tuple, keep: tuple, build):
     """``build()``, or what it returned for the same ``key`` before (``keep``: the objects
     whose ids are in ``key``, held in ``memo`` so that the ids are not reused)."""
     hit = memo.get(key)
-    if hit is None or any(a is not b for a, b in zip(hit[0], keep, strict=True)):
-        hit = memo[key] = (keep, build())
+    if hit is not None:
+        for a, b in zip(hit[0], keep, strict=True):  # a loop: ~18 lookups per prepared run
+            if a is not b:
+                break
+        else:
+            return hit[1]
+    hit = memo[key] = (keep, build())
     return hit[1]
 
 
@@ -796,6 +821,7 @@ class RecordColumns:
     def __init__(self, memo: dict | None = None) -> None:
         self.ids_memo = {} if memo is None else memo
         self._memo: dict = {}
+        self._keys: dict[str, str] = {}  # a top-level key's JSON text and separator
 
     def _once(self, key: tuple, keep: tuple, build):
         return _memoized(self._memo, key, keep, build)
@@ -807,7 +833,10 @@ class RecordColumns:
             value = experiment[key]
             text = self._once(("json", id(value)), (value,),
                               lambda v=value: json.dumps(v, sort_keys=True))
-            parts.append(f"{json.dumps(key)}: {text}")
+            name = self._keys.get(key)
+            if name is None:
+                name = self._keys[key] = json.dumps(key) + ": "
+            parts.append(name + text)
         return "{" + ", ".join(parts) + "}"
 
     def columns(self, experiment: dict, ic: np.ndarray | None = None,

@@ -33,6 +33,25 @@ def test_normalize_many_shares_sections_and_keeps_errors_in_place():
     assert got[4] is done and got[5] == 7
 
 
+def test_normalize_many_shares_the_unswept_lists_of_a_swept_section():
+    """A sweep's swept section (ic: a new dict per job, its low/high lists the composed
+    config's objects) is normalized per job, and its lists are shared between the jobs, so
+    run_ids writes their JSON once; each job still equals its own normalization."""
+    low, high = [-1, -1.0, -0.5, -0.5, -0.5, -0.5], [1.0, 1, 0.5, 0.5, 0.5, 0.5]
+    jobs = [dict(PLAIN_BS, ic={"kind": "random_box", "seed": i, "low": low, "high": high})
+            for i in range(3)]
+    other = dict(PLAIN_BS, ic={"kind": "random_box", "seed": 9, "low": list(low),
+                               "high": [2.0] * 6})
+    got = normalize_many([*jobs, other])
+    assert got == [normalize_experiment(j) for j in [*jobs, other]]
+    assert got[0]["ic"] is not got[1]["ic"] and got[0]["ic"]["seed"] == 0
+    assert got[0]["ic"]["low"] is got[1]["ic"]["low"] is got[2]["ic"]["low"]
+    assert got[0]["ic"]["high"] is got[2]["ic"]["high"]
+    assert got[3]["ic"]["low"] is not got[0]["ic"]["low"]  # another object: its own
+    assert got[0]["ic"]["low"] == [-1.0, -1.0, -0.5, -0.5, -0.5, -0.5]
+    assert [run_id(g) for g in got] == ids_mod.run_ids(got)
+
+
 def test_run_and_store_checks_and_identifies_a_shared_section_once(tmp_path, monkeypatch):
     """A batch's shared sections are checked once and each run hashed once (it was
     normalized twice and identified twice per run: ~1 ms per run of a 10,000-run sweep)."""
@@ -198,6 +217,57 @@ def test_the_planners_normalized_experiments_are_not_checked_again(tmp_path, mon
     out = run_and_store(plan.store, plan.experiments, [meta] * 4, sweep_id=plan.sweep_id)
     assert calls == [] and out.run_ids == plan.run_ids
     assert set(plan.store.stored_status(plan.run_ids).values()) == {"ok"}
+
+
+def test_the_planners_ids_are_not_computed_again_and_store_the_same_records(tmp_path,
+                                                                            monkeypatch):
+    """The batched sweeper's chunks in the planning process take the planner's run ids and
+    their memo (run_and_store's ``identified``): no run is hashed again, and the records
+    (ids, experiment_hash, config, metrics) equal those of a run_and_store that identifies
+    the experiments itself. Ids of other experiments (a length that does not match, or not
+    Normalized experiments) are not taken."""
+    from runner.sweep import Job, plan_sweep
+
+    meta = {"store": {"root": str(tmp_path / "s")}}
+    jobs = [Job(e, meta, []) for e in _jobs(6)]
+    plan = plan_sweep(jobs, "sw1")
+    digests = []
+    real_digest = ids_mod._digest
+    monkeypatch.setattr(ids_mod, "_digest", lambda *a, **k: digests.append(1)
+                        or real_digest(*a, **k))
+    out = run_and_store(plan.store, plan.experiments, [meta] * 6, sweep_id=plan.sweep_id,
+                        identified=(plan.run_ids, plan.ids_memo))
+    assert digests == [] and out.run_ids == plan.run_ids
+    monkeypatch.undo()
+    other = run_and_store(Store(tmp_path / "t"), plan.experiments, [meta] * 6,
+                          sweep_id=plan.sweep_id)
+    assert other.run_ids == plan.run_ids
+    cols = ["run_id", "experiment_hash", "config", "status", "settling_s", "iae", "ic_dx"]
+    a = plan.store.load_runs().sort_values("run_id")[cols].reset_index(drop=True)
+    b = Store(tmp_path / "t").load_runs().sort_values("run_id")[cols].reset_index(drop=True)
+    assert a.equals(b)
+    wrong = run_and_store(Store(tmp_path / "u"), plan.experiments[:3], [meta] * 3,
+                          identified=(["0" * 16] * 6, {}))
+    assert wrong.run_ids == plan.run_ids[:3]
+    raw = run_and_store(Store(tmp_path / "v"), [j.experiment for j in jobs[:2]], [meta] * 2,
+                        identified=(["0" * 16] * 2, {}))
+    assert raw.run_ids == plan.run_ids[:2]
+
+
+def test_a_batched_sweep_identifies_its_runs_once(tmp_path, monkeypatch, capsys):
+    """nhstab-run -m hydra/sweeper=batched: each run is hashed once, by the planner (it was
+    again per chunk in run_and_store)."""
+    from runner.app import run_cli
+
+    digests = []
+    real_digest = ids_mod._digest
+    monkeypatch.setattr(ids_mod, "_digest", lambda *a, **k: digests.append(1)
+                        or real_digest(*a, **k))
+    assert run_cli(["-m", "hydra/sweeper=batched", "hydra.sweeper.max_batch_size=2",
+                    "case=bs_ppr_2", "controller.k1=1,2,3,4,5", "sim.horizon=0.05",
+                    f"store.root={tmp_path / 's'}", f"hydra.sweep.dir={tmp_path / 'm'}"]) == 0
+    assert "5 ok, 0 diverged" in capsys.readouterr().out
+    assert len(digests) == 5
 
 
 def test_a_batch_of_draws_builds_the_nominal_plant_once(monkeypatch):

@@ -113,23 +113,28 @@ class BatchedSweeper(Sweeper):
         self.hydra_context = hydra_context
         self.config = config
 
-    def _expand(self, arguments: Sequence[str]):
+    def _expand(self, arguments: Sequence[str], expander=None):
         """Every job (plain experiment and metadata) in the basic sweeper's order, and the
-        first composed config: :class:`runner.sweep.Expander` on Hydra's config loader."""
+        first composed config: :class:`runner.sweep.Expander` on Hydra's config loader (or
+        ``expander``, ``nhstab-run``'s, which has composed the first job already)."""
         from runner.sweep import Expander
 
-        loader = self.hydra_context.config_loader
+        if expander is None:
+            loader = self.hydra_context.config_loader
 
-        def compose(overrides: list[str]) -> DictConfig:
-            return loader.load_configuration(config_name=self.config.hydra.job.config_name,
-                                             overrides=overrides, run_mode=RunMode.RUN)
+            def compose(overrides: list[str]) -> DictConfig:
+                return loader.load_configuration(config_name=self.config.hydra.job.config_name,
+                                                 overrides=overrides, run_mode=RunMode.RUN)
 
+            expander = Expander(loader, compose)
         params = [f"{k}={v}" for k, v in self.params.items()]
-        return Expander(loader, compose).expand(arguments, params)
+        return expander.expand(arguments, params)
 
     # ---------------------------------------------------------------------------------------
     def sweep(self, arguments: list[str]) -> Any:
-        """Plan (:mod:`runner.sweep`: expand, identify, dedupe, manifest) and run the sweep.
+        """Plan (:mod:`runner.sweep`: expand, identify, dedupe, manifest) and run the sweep:
+        Hydra's entry (``nhstab-run -m`` calls :meth:`plan_and_run` itself, unless
+        ``hydra.mode`` is set).
 
         Bad input (an unknown key, a wrong type, a bad group option) is reported as one
         paragraph naming the key and value and ends the command with exit code 2 before
@@ -140,24 +145,30 @@ class BatchedSweeper(Sweeper):
         from runner.compose import COMPOSE_ERRORS, bad_input, describe_error
 
         try:
-            return self._sweep(arguments)
+            return self.plan_and_run(arguments)
         except COMPOSE_ERRORS as exc:
             raise SystemExit(bad_input(describe_error(exc))) from None
 
-    def _sweep(self, arguments: list[str]) -> Any:
+    def plan_and_run(self, arguments: Sequence[str], *, expander=None,
+                     sweep_id: str | None = None, dry_run: bool = False,
+                     t0: float | None = None, command: str | None = None) -> list:
+        """Expand (with ``expander`` if given), plan and run the sweep of ``arguments`` (the
+        job overrides); ``sweep_id`` and ``dry_run`` as ``nhstab-run`` chose them (else from
+        the jobs' ``sweep`` settings); ``command`` for the manifest. Raises what the expander
+        and planner raise for bad input."""
         from runner.sweep import plan_sweep
 
-        t0 = time.perf_counter()
-        jobs, first = self._expand(arguments)
+        t0 = time.perf_counter() if t0 is None else t0
+        jobs, first = self._expand(arguments, expander)
         sweep_cfg = jobs[0].meta.get("sweep") or {}
-        plan = plan_sweep(jobs, sweep_cfg.get("id"), dry_run=bool(sweep_cfg.get("dry_run")),
-                          t0=t0)
+        plan = plan_sweep(jobs, sweep_id or sweep_cfg.get("id"),
+                          dry_run=dry_run or bool(sweep_cfg.get("dry_run")), t0=t0)
         print(plan.count_line(), flush=True)
         if plan.dry_run:
             print(plan.dry_line(), flush=True)
             return []
         plan.write_manifest({
-            "command": " ".join(["nhstab-run", *sys.argv[1:]]),
+            "command": command or " ".join(["nhstab-run", *sys.argv[1:]]),
             "overrides": list(arguments), "n_jobs": len(jobs), "sweeper": "batched",
             "executor": self.executor, "hydra_sweep_dir": str(first.hydra.sweep.dir),
         })
@@ -171,10 +182,15 @@ class BatchedSweeper(Sweeper):
         work = [([plan.experiments[i] for i in ch], [jobs[i].meta for i in ch]) for ch in chunks]
         if work:
             rerun = any(j.meta["store"].get("rerun") for j in jobs)
-            self._dispatch(plan.store, work, plan.sweep_id, rerun, first)
+            # in this process a chunk takes the planner's ids and their memo (not identified
+            # again); workers and submitit jobs identify their chunk themselves
+            ids = [[plan.run_ids[i] for i in ch] for ch in chunks]
+            self._dispatch(plan.store, work, plan.sweep_id, rerun, first,
+                           (ids, plan.ids_memo))
         return []
 
-    def _dispatch(self, store, work, sweep_id: str, rerun: bool, first: DictConfig) -> None:
+    def _dispatch(self, store, work, sweep_id: str, rerun: bool, first: DictConfig,
+                  identified: tuple[list, dict] | None = None) -> None:
         total = sum(len(w[0]) for w in work)
         bar = _bar(total)
         try:
@@ -183,9 +199,11 @@ class BatchedSweeper(Sweeper):
             elif self.workers > 1:
                 self._pool(store, work, sweep_id, rerun, bar)
             else:
-                for exps, metas in work:
+                for k, (exps, metas) in enumerate(work):
                     run_chunk(str(store.root), exps, metas, sweep_id, rerun,
-                              self.max_batch_size, self.memory_budget_mb)
+                              self.max_batch_size, self.memory_budget_mb,
+                              identified=None if identified is None
+                              else (identified[0][k], identified[1]))
                     bar.update(len(exps))
         finally:
             bar.close()
@@ -269,16 +287,19 @@ def _worker_chunk(*args) -> dict:
 
 
 def run_chunk(store_root: str, experiments: list[dict], metas: list[dict], sweep_id: str,
-              rerun: bool, max_batch: int, memory_budget_mb: float | None = None) -> dict:
+              rerun: bool, max_batch: int, memory_budget_mb: float | None = None, *,
+              identified: tuple[list[str], dict] | None = None) -> dict:
     """Run one chunk of a batched sweep into the store (in this process, a local worker or a
     submitit job): the runner's own execution path, so ids, dedupe, claims and failure
-    isolation are exactly the per-job path's."""
+    isolation are exactly the per-job path's (``identified``: the planner's ids of the
+    chunk and their memo, in the planning process; :func:`runner.execute.run_and_store`)."""
     from runner.execute import run_and_store
     from runner.schema import open_store
 
     settings = dict(metas[0]["store"], root=store_root) if metas else {"root": store_root}
     out = run_and_store(open_store(settings), experiments, metas, sweep_id=sweep_id,
-                        rerun=rerun, max_batch=max_batch, memory_budget_mb=memory_budget_mb)
+                        rerun=rerun, max_batch=max_batch, memory_budget_mb=memory_budget_mb,
+                        identified=identified)
     return {"ran": len(out.ran), "stored": len(out.stored), "busy": len(out.busy)}
 
 
