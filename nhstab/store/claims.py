@@ -16,11 +16,14 @@ the same mechanism on ``locks/maintenance.lock``.
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import json
 import os
 import secrets
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from . import _fs
@@ -33,20 +36,22 @@ def _body(token: str) -> bytes:
     return json.dumps(_fs.owner_record(token)).encode()
 
 
-def _create(path: Path, body: bytes, body_file: Path | None = None) -> bool:
+def _create(path: Path, body: bytes | Callable[[], bytes], body_file: Path | None = None
+            ) -> bool:
     """Create the exclusive file ``path`` complete with ``body``; False if it exists.
 
     Written to a temporary name and linked into place, so a process killed at any point
     leaves either no file or a complete one (and at most a temporary leftover that gc
     removes): an ``O_CREAT | O_EXCL`` file killed before its write would be an empty claim
     that nobody can judge, blocking its run for ``lease`` seconds. ``body_file``: that
-    temporary file written once already (:func:`body_file`), linked to every claim of a batch.
+    temporary file written once already (:func:`body_file`), linked to every claim of a batch;
+    ``body`` may then be a function, called only where the link cannot be made.
     """
     if body_file is not None:
         linked = _fs.link_exclusive(body_file, path)
         if linked is not None:
             return linked
-    return _fs.link_bytes_exclusive(path, body, durable=False)
+    return _fs.link_bytes_exclusive(path, body() if callable(body) else body, durable=False)
 
 
 def body_file(directory: Path, token: str) -> Path:
@@ -91,7 +96,7 @@ def acquire(path: Path, token: str, lease: float, *, body_file: Path | None = No
 
     Returns True if this call now holds it.
     """
-    body = _body(token)
+    body = functools.partial(_body, token)  # written only where a claim is not a link
     for _ in range(3):
         if _create(path, body, body_file):
             return True
@@ -106,7 +111,7 @@ def acquire(path: Path, token: str, lease: float, *, body_file: Path | None = No
             return True
         if not stale_holder(info, age, lease):
             return False
-        return _take_over(path, info, token, body)
+        return _take_over(path, info, token, body())
     return False
 
 
@@ -171,13 +176,18 @@ def release_linked(path: Path, ident: tuple[int, int]) -> bool | None:
 
     The same protocol as :func:`release`, with the file's identity in place of reading its
     token twice: renamed to a private name, checked there, linked back if not ours."""
+    return _release_linked(str(path), str(path.with_name(_fs.tmp_name(path.name))), ident)
+
+
+def _release_linked(path: str, aside: str, ident: tuple[int, int]) -> bool | None:
+    """:func:`release_linked` on plain strings (``aside``: a private name for ``path``), for
+    :meth:`Claimed.release`'s loop over a batch."""
     try:
         st = os.stat(path)
     except FileNotFoundError:
         return False
     if (st.st_dev, st.st_ino) != ident:
         return None
-    aside = path.with_name(_fs.tmp_name(path.name))
     try:
         os.rename(path, aside)
     except FileNotFoundError:
@@ -192,7 +202,8 @@ def release_linked(path: Path, ident: tuple[int, int]) -> bool | None:
             return False
         return True  # a hard link of ours: no .excl marker beside it
     finally:
-        aside.unlink(missing_ok=True)
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(aside)
 
 
 def remove_stale(path: Path, lease: float) -> bool:
@@ -277,10 +288,12 @@ class Claimed(list):
         again."""
         ids = list(self._held) if run_ids is None else [r for r in run_ids if r in self._held]
         ident = self._ident
+        d = str(self._dir)
+        aside = f"{d}/{_fs.tmp_name('')}"  # + each claim's name: unique within this call
         for rid in ids:
-            path = self._dir / f"{rid}.claim"
-            if ident is None or release_linked(path, ident) is None:
-                release(path, self._token)
+            path = f"{d}/{rid}.claim"
+            if ident is None or _release_linked(path, f"{aside}{rid}.claim", ident) is None:
+                release(self._dir / f"{rid}.claim", self._token)
             self._held.discard(rid)
         if not self._held and self._source is not None:
             os.close(self._source)
