@@ -217,19 +217,21 @@ def _out_of_bounds(ya, bound):
 @njit(cache=True, inline="always")
 def _record(out, b, r, t, x, u, d, aux, n_aux, physical, y, f):
     """Row r of run b: the channels :data:`BASE_CHANNELS` (:data:`CH`), then the law's
-    internals, then at ``physical`` the plant's state and its two forces."""
+    internals, then at ``physical`` the plant's state and its two forces. ``out`` is
+    channel-major, ``out[channel, run, row]``, so that each channel of a batch is one
+    contiguous block that becomes a stored column without a gather (nhstab.trajectories)."""
     for i in range(6):
-        out[b, r, _CH_X[i]] = x[i]
+        out[_CH_X[i], b, r] = x[i]
     for i in range(3):
-        out[b, r, _CH_U[i]] = u[i]
-        out[b, r, _CH_D[i]] = d[i]
+        out[_CH_U[i], b, r] = u[i]
+        out[_CH_D[i], b, r] = d[i]
     for i in range(n_aux):
-        out[b, r, _N_BASE + i] = aux[i]
+        out[_N_BASE + i, b, r] = aux[i]
     if physical:
         for i in range(6):
-            out[b, r, _N_BASE + n_aux + i] = y[i]
+            out[_N_BASE + n_aux + i, b, r] = y[i]
         for i in range(2):
-            out[b, r, _N_BASE + n_aux + 6 + i] = f[i]
+            out[_N_BASE + n_aux + 6 + i, b, r] = f[i]
 
 
 @njit(cache=True, error_model="numpy")  # as the kernels' run_batch, which call it

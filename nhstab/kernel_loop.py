@@ -289,8 +289,9 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
     parameter of the inlined ``evaluate`` and law costs two atomic reference-count updates per
     stage, which made this loop 5x slower than the parallel one (docs/benchmarks.md).
 
-    Writes, per run b: ``out[b, :n_rows[b]]`` (decimated rows, channel layout as
-    :data:`BASE_CHANNELS` + internals + plant coordinates and forces at ``physical``),
+    Writes, per run b: ``out[:, b, :n_rows[b]]`` (decimated rows; ``out`` is channel-major,
+    ``(channel, run, row)``, the channels :data:`BASE_CHANNELS` + internals + plant
+    coordinates and forces at ``physical``),
     ``metrics[b]`` (:data:`nhstab.metrics.OUT`), ``status[b]`` (index into
     :data:`STATUS_NAMES`) and ``t_event[b]`` (time of termination, or the horizon).
     ``omega[b, :nfreq[b]]`` are the frequencies of run b's time factors (:func:`time_basis`).

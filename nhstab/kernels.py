@@ -339,7 +339,7 @@ def _empty_batch() -> dict:
         terms=np.zeros((0, 1, 7)), nterm=np.zeros(0, i),
         omega=np.zeros((0, 1)), nfreq=np.zeros(0, i), y0=np.zeros((0, 6)), z0=np.zeros((0, 0)),
         method=2, sampled=False, hold=1, n_steps=1, h=0.001, out_every=1, n_out=0,
-        out=np.zeros((0, 0, 1)), noise_std=np.zeros(6), seeds=np.zeros(0, i),
+        out=np.zeros((1, 0, 0)), noise_std=np.zeros(6), seeds=np.zeros(0, i),
         vmax=np.zeros(3), fmax=np.zeros(2), gain=np.zeros((0, 3)), ibias=np.zeros((0, 3)),
         delay=0, eps_rel=0.02, eps_abs=0.01, bound=1e6,
         margin=0.01, metrics=np.zeros((0, 1)), status=np.zeros(0, i), n_rows=np.zeros(0, i),

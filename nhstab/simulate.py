@@ -43,16 +43,31 @@ def _freeze(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def _freeze_rows(a: np.ndarray) -> np.ndarray:
+    """``a`` read-only in its own memory layout: the trajectory array ``(run, row, channel)``
+    is a view of the kernel's channel-major buffer (:func:`_channel_major`), which a C-order
+    copy would turn back into the gather the store avoids."""
+    a = np.asarray(a).view()
+    a.setflags(write=False)
+    return a
+
+
+def _channel_major(nb: int, rows: int, n_ch: int) -> np.ndarray:
+    """The kernel's output buffer ``(channel, run, row)``, NaN where no row is written."""
+    return np.full((n_ch, nb, rows), np.nan)
+
+
 @dataclass(frozen=True, eq=False)
 class SimulationResult:
     """Immutable result of a batch: rows, channels, per-run status and metrics.
 
     ``data[b, r, c]`` is channel ``channels[c]`` of run ``b`` at time ``t[r]``; only the first
     ``n_rows[b]`` rows of run ``b`` are valid (a terminated run keeps its trajectory up to the
-    event; the remaining rows are NaN). ``metrics`` maps every name of
-    :data:`nhstab._metrics.METRIC_NAMES` to an array over runs; "not settled" is ``inf`` with
-    ``settled`` False. The arrays are read-only and ``metrics`` and ``settings`` are read-only
-    mappings.
+    event; the remaining rows are NaN). In memory ``data`` is channel-major, as the kernel
+    writes it: ``data[:, :, c]`` is one contiguous block (a transposed view, not C-ordered).
+    ``metrics`` maps every name of :data:`nhstab._metrics.METRIC_NAMES` to an array over runs;
+    "not settled" is ``inf`` with ``settled`` False. The arrays are read-only and ``metrics``
+    and ``settings`` are read-only mappings.
     """
 
     t: np.ndarray
@@ -68,8 +83,9 @@ class SimulationResult:
     settings: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        for key in ("t", "data", "n_rows", "t_end"):
+        for key in ("t", "n_rows", "t_end"):
             object.__setattr__(self, key, _freeze(np.asarray(getattr(self, key))))
+        object.__setattr__(self, "data", _freeze_rows(self.data))
         metrics = {k: _freeze(np.asarray(v)) for k, v in dict(self.metrics).items()}
         object.__setattr__(self, "metrics", MappingProxyType(metrics))
         object.__setattr__(self, "settings", MappingProxyType(dict(self.settings)))
@@ -335,7 +351,7 @@ def simulate(
     feats = kernels.features_for(method, control, std)
     if method in FIXED_METHODS:
         n_out = n_full if store_trajectory else 0
-        out = np.full((nb, n_out, n_ch), np.nan)
+        out = _channel_major(nb, n_out, n_ch)
         metrics = np.empty((nb, _metrics.N_METRICS))
         status = np.zeros(nb, dtype=np.int64)
         n_rows = np.zeros(nb, dtype=np.int64)
@@ -353,6 +369,7 @@ def simulate(
             n_rows=n_rows, t_event=t_event, lo=0, hi=0,
         )
         _in_threads(mod.run_batch, args[:-2], nb)
+        out = out.transpose(1, 2, 0)  # (run, row, channel), the same memory
     elif method in ADAPTIVE_METHODS:
         if control != "continuous" or c0.discrete or np.any(std > 0):
             raise ValueError(
@@ -382,7 +399,7 @@ def simulate(
     metric_dict = {name: _freeze(metrics[:, i].copy()) for i, name in
                    enumerate(_metrics.METRIC_NAMES) if name in wanted}
     return SimulationResult(
-        t=_freeze(t_rows), data=_freeze(out), channels=tuple(channels), n_rows=_freeze(n_rows),
+        t=_freeze(t_rows), data=out, channels=tuple(channels), n_rows=_freeze(n_rows),
         status=status_names, message=messages, t_end=_freeze(t_event), metrics=metric_dict,
         model=m0, controllers=tuple(ctrls),
         settings=dict(horizon=n_steps * dt, dt=dt, method=method, control=control,
@@ -473,7 +490,7 @@ def _adaptive(method, fid, plant, pc, pd, bias, c0, surf, cp, terms, nterm, omeg
     """Run by run through solve_ivp; rows and metrics on the output grid."""
     from scipy.integrate import solve_ivp  # imported here: it costs ~0.5 s of start-up
     nb = x0.shape[0]
-    out = np.full((nb, len(t_rows), n_ch), np.nan)
+    out = _channel_major(nb, len(t_rows), n_ch).transpose(1, 2, 0)  # (run, row, channel)
     metrics = np.empty((nb, _metrics.N_METRICS))
     status = np.zeros(nb, dtype=np.int64)
     n_rows = np.zeros(nb, dtype=np.int64)

@@ -26,21 +26,38 @@ __all__ = ["run_chunk", "output_shape", "trajectory_bytes"]
 
 
 def run_chunk(result: SimulationResult, run_ids: Sequence[str]) -> RunChunk:
-    """The trajectories of every run of ``result`` (run ``b`` named ``run_ids[b]``)."""
+    """The trajectories of every run of ``result`` (run ``b`` named ``run_ids[b]``).
+
+    The kernel writes channel-major (``result.data[:, :, c]`` is contiguous), so when every
+    run kept all its rows a channel's column is that block itself, shared with the result,
+    not copied; otherwise (a run stopped early) each channel's valid rows are one contiguous
+    copy. A result in another layout (e.g. unpickled, C-ordered) gives the same table.
+    """
     nb = result.batch_size
     if len(run_ids) != nb:
         raise ValueError(f"run_ids: {len(run_ids)} ids for a batch of {nb}")
     counts = np.asarray(result.n_rows, dtype=np.int64)
     n_out = result.data.shape[1]
-    valid = np.arange(n_out)[None, :] < counts[:, None]  # (runs, rows): the rows to keep
+    if np.all(counts == n_out):  # every run has every row: the planes as they are
+        def rows(plane: np.ndarray) -> np.ndarray:
+            return plane.reshape(-1)
+
+        t = np.tile(result.t, nb)
+    else:
+        valid = np.arange(n_out)[None, :] < counts[:, None]  # (runs, rows): the rows to keep
+
+        def rows(plane: np.ndarray) -> np.ndarray:
+            return plane[valid]
+
+        t = rows(np.broadcast_to(result.t, (nb, n_out)))
     index = np.repeat(np.arange(nb, dtype=np.int32), counts)
     names = column(list(run_ids), pa.string())
     columns = {
         "run_id": pa.DictionaryArray.from_arrays(column(index), names).cast(pa.string()),
-        "t": column(np.broadcast_to(result.t, (nb, n_out))[valid]),
+        "t": column(t),
     }
     for c, name in enumerate(result.channels):
-        columns[name] = column(result.data[:, :, c][valid])  # one contiguous copy each
+        columns[name] = column(rows(result.data[:, :, c]))
     return RunChunk(pa.table(columns), tuple(run_ids), tuple(int(n) for n in counts))
 
 

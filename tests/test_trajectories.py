@@ -20,23 +20,33 @@ from runner.experiment import prepare
 from runner.schema import ConfigError
 
 
-@pytest.mark.parametrize("fidelity", ["thesis", "physical"])
-def test_run_chunk_equals_the_per_run_frames(fidelity):
+def _batch(fidelity: str):
     prepared = [prepare(dict(PLAIN_BS, fidelity=fidelity, ic={"values": [v, 0.3, 0.2, 0, 0, 0]}))
                 for v in (0.5, 0.4, 0.3)]
     p0 = prepared[0]
     res = nhstab.simulate([p.model for p in prepared], [p.controller for p in prepared],
                           np.stack([p.x0 for p in prepared]), **p0.sim_kwargs)
-    # as if the second run had stopped early (an event): fewer valid rows than the others
-    res = dataclasses.replace(res, n_rows=np.array([11, 4, 11]))
-    ids = [p.run_id + str(i) for i, p in enumerate(prepared)]
-    chunk = run_chunk(res, ids)
+    return prepared, res
+
+
+def _per_run_frames(res, ids) -> pa.Table:
     frames = []
     for b, rid in enumerate(ids):
         df = res.to_frame(b)
         df.insert(0, "run_id", rid)
         frames.append(df)
-    want = pa.Table.from_pandas(pd.concat(frames, ignore_index=True), preserve_index=False)
+    return pa.Table.from_pandas(pd.concat(frames, ignore_index=True), preserve_index=False)
+
+
+@pytest.mark.parametrize("fidelity", ["thesis", "physical"])
+def test_run_chunk_equals_the_per_run_frames(fidelity):
+    prepared, res = _batch(fidelity)
+    p0 = prepared[0]
+    # as if the second run had stopped early (an event): fewer valid rows than the others
+    res = dataclasses.replace(res, n_rows=np.array([11, 4, 11]))
+    ids = [p.run_id + str(i) for i, p in enumerate(prepared)]
+    chunk = run_chunk(res, ids)
+    want = _per_run_frames(res, ids)
     assert chunk.table.equals(want.replace_schema_metadata(None).cast(chunk.table.schema))
     assert chunk.table.num_rows == 26
     assert chunk.counts == tuple(int(n) for n in res.n_rows)
@@ -44,6 +54,23 @@ def test_run_chunk_equals_the_per_run_frames(fidelity):
     assert output_shape(p0.model, p0.controller, horizon=p0.sim_kwargs["horizon"],
                         dt=p0.sim_kwargs["dt"], output_dt=p0.sim_kwargs["output_dt"]) == \
         res.data.shape[1:]
+
+
+@pytest.mark.parametrize("fidelity", ["thesis", "physical"])
+def test_full_runs_become_columns_without_a_copy_in_either_layout(fidelity):
+    """The kernel writes channel-major: with every row of every run kept, each stored column
+    is the kernel's block itself; a C-ordered (e.g. unpickled) result gives the same table."""
+    prepared, res = _batch(fidelity)
+    assert all(res.data[:, :, c].flags.c_contiguous for c in range(res.data.shape[2]))
+    ids = [p.run_id + str(i) for i, p in enumerate(prepared)]
+    chunk = run_chunk(res, ids)
+    want = _per_run_frames(res, ids)
+    assert chunk.table.equals(want.replace_schema_metadata(None).cast(chunk.table.schema))
+    for name in res.channels:
+        assert np.shares_memory(chunk.table.column(name).chunk(0).to_numpy(), res.data), name
+    ordered = dataclasses.replace(res, data=np.ascontiguousarray(res.data))
+    assert ordered.data.flags.c_contiguous
+    assert run_chunk(ordered, ids).table.equals(chunk.table)
 
 
 def test_output_shape_counts_the_last_partial_interval():
