@@ -53,7 +53,7 @@ def run_chunk(result: SimulationResult, run_ids: Sequence[str]) -> RunChunk:
     index = np.repeat(np.arange(nb, dtype=np.int32), counts)
     names = column(list(run_ids), pa.string())
     columns = {
-        "run_id": pa.DictionaryArray.from_arrays(column(index), names).cast(pa.string()),
+        "run_id": pa.DictionaryArray.from_arrays(column(index), names),
         "t": column(t),
     }
     for c, name in enumerate(result.channels):

@@ -8,6 +8,7 @@ import dataclasses
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 from runner_util import PLAIN_BS, raw_record_ids
 
@@ -29,13 +30,20 @@ def _batch(fidelity: str):
     return prepared, res
 
 
+def _plain(table: pa.Table) -> pa.Table:
+    """``table`` with ``run_id`` as plain strings (a chunk's is a dictionary array)."""
+    at = table.schema.get_field_index("run_id")
+    return table.set_column(at, "run_id", table.column(at).cast(pa.string()))
+
+
 def _per_run_frames(res, ids) -> pa.Table:
     frames = []
     for b, rid in enumerate(ids):
         df = res.to_frame(b)
         df.insert(0, "run_id", rid)
         frames.append(df)
-    return pa.Table.from_pandas(pd.concat(frames, ignore_index=True), preserve_index=False)
+    want = pa.Table.from_pandas(pd.concat(frames, ignore_index=True), preserve_index=False)
+    return _plain(want.replace_schema_metadata(None))
 
 
 @pytest.mark.parametrize("fidelity", ["thesis", "physical"])
@@ -47,7 +55,7 @@ def test_run_chunk_equals_the_per_run_frames(fidelity):
     ids = [p.run_id + str(i) for i, p in enumerate(prepared)]
     chunk = run_chunk(res, ids)
     want = _per_run_frames(res, ids)
-    assert chunk.table.equals(want.replace_schema_metadata(None).cast(chunk.table.schema))
+    assert _plain(chunk.table).equals(want)
     assert chunk.table.num_rows == 26
     assert chunk.counts == tuple(int(n) for n in res.n_rows)
     assert [b[0] for b in chunk.blocks()] == ids
@@ -65,7 +73,7 @@ def test_full_runs_become_columns_without_a_copy_in_either_layout(fidelity):
     ids = [p.run_id + str(i) for i, p in enumerate(prepared)]
     chunk = run_chunk(res, ids)
     want = _per_run_frames(res, ids)
-    assert chunk.table.equals(want.replace_schema_metadata(None).cast(chunk.table.schema))
+    assert _plain(chunk.table).equals(want)
     for name in res.channels:
         assert np.shares_memory(chunk.table.column(name).chunk(0).to_numpy(), res.data), name
     ordered = dataclasses.replace(res, data=np.ascontiguousarray(res.data))
@@ -118,3 +126,43 @@ def test_a_batch_out_of_memory_is_run_in_halves_each_written_as_it_is_done(tmp_p
     assert "ran out of memory: running it in batches of 3" in capsys.readouterr().err
     assert written == [0, 2, 3]  # each part was stored before the next one ran
     assert len(list((tmp_path / "segments").glob("[!.]*"))) == 3
+
+
+def test_a_chunk_is_stored_as_plain_strings_with_each_row_groups_own_dictionary(tmp_path):
+    """run_id reaches Parquet as a dictionary built per row group from the run boundaries
+    (no string per row): the file gives back plain strings and the same table, each row
+    group's dictionary holds only its runs, and run_id and t keep their statistics."""
+    prepared, res = _batch("thesis")
+    res = dataclasses.replace(res, n_rows=np.array([11, 4, 11]))
+    ids = [p.run_id + str(i) for i, p in enumerate(prepared)]
+    chunk = run_chunk(res, ids)
+    store = Store(tmp_path, row_group_rows=15)  # runs 0 and 1 share a row group, 2 alone
+    seg = store.write_segment([{"run_id": r, "status": "ok"} for r in ids], chunk)
+    path = seg / "trajectories.parquet"
+    back = pq.read_table(path)
+    assert back.schema.field("run_id").type == pa.string()
+    assert back.equals(_plain(chunk.table))
+    pf = pq.ParquetFile(path)
+    assert pf.metadata.num_row_groups == 2
+    coded = pq.ParquetFile(path, read_dictionary=["run_id"])
+    sizes = [len(coded.read_row_group(i, columns=["run_id"]).column(0).chunk(0).dictionary)
+             for i in range(2)]
+    assert sizes == [2, 1]
+    for i in range(2):
+        for c in (0, 1):  # run_id, t
+            assert pf.metadata.row_group(i).column(c).statistics.has_min_max
+    got = store.load_trajectory(ids[1])
+    assert got["run_id"].tolist() == [ids[1]] * 4
+    pd.testing.assert_frame_equal(got.drop(columns="run_id"), res.to_frame(1))
+
+
+def test_a_table_with_other_types_keeps_them(tmp_path):
+    """A trajectory table with a type Parquet alone does not give back (an int8) is stored
+    with its Arrow schema beside it, as before."""
+    table = pa.table({"run_id": ["a", "a", "b"], "t": [0.0, 0.1, 0.0],
+                      "k": pa.array([1, 2, 3], pa.int8())})
+    store = Store(tmp_path)
+    seg = store.write_segment([{"run_id": r, "status": "ok"} for r in ("a", "b")], table)
+    back = pq.read_table(seg / "trajectories.parquet")
+    assert back.schema.field("k").type == pa.int8()
+    assert back.equals(table)

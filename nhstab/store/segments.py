@@ -310,7 +310,11 @@ class RunChunk:
 
 
 def _as_table(obj: Any) -> pa.Table:
-    if isinstance(obj, RunChunk):
+    """``obj`` as a trajectory table: plain types, a ``run_id`` column without nulls. A
+    :class:`RunChunk`'s ``run_id`` keeps its type (the run_chunk's is a dictionary array): the
+    writer builds each row group's ``run_id`` from the chunk's run boundaries anyway."""
+    chunk = isinstance(obj, RunChunk)
+    if chunk:
         obj = obj.table
     if isinstance(obj, pa.Table):
         table = obj
@@ -335,7 +339,9 @@ def _as_table(obj: Any) -> pa.Table:
         typ = f.type
         if pa.types.is_dictionary(typ):
             typ = typ.value_type
-        if pa.types.is_large_string(typ) or f.name == "run_id":
+        if f.name == "run_id" and chunk:
+            typ = f.type
+        elif pa.types.is_large_string(typ) or f.name == "run_id":
             typ = pa.string()  # plain strings: dictionary arrays break group_by across files
         fields.append(pa.field(f.name, typ))
     schema = pa.schema(fields)
@@ -361,6 +367,28 @@ def _run_blocks(table: pa.Table) -> tuple[pa.Table, list[tuple[str, int, int]]]:
     ends = starts[1:] + [table.num_rows]
     ids = col.take(column(np.asarray(starts, dtype=np.int64))).to_pylist()
     return table, [(rid, s, e - s) for rid, s, e in zip(ids, starts, ends, strict=True)]
+
+
+#: the Arrow types a Parquet file gives back as they were written without the Arrow schema
+#: stored beside it (ParquetWriter's ``store_schema``)
+_PARQUET_EXACT = frozenset({pa.string(), pa.float64(), pa.float32(), pa.int64(), pa.int32(),
+                            pa.bool_()})
+_RUN_ID_DICTIONARY = pa.dictionary(pa.int32(), pa.string())
+
+
+def _plain_run_id(schema: pa.Schema) -> pa.Schema:
+    """``schema`` with ``run_id`` a plain string (how the file gives it back)."""
+    at = schema.get_field_index("run_id")
+    return schema.set(at, pa.field("run_id", pa.string()))
+
+
+def _run_id_dictionary(blocks: list[tuple[str, int, int]]) -> pa.DictionaryArray:
+    """The ``run_id`` column of consecutive runs ``(run_id, start, n)`` as a dictionary array:
+    each id once, then one index per row."""
+    counts = np.fromiter((n for _, _, n in blocks), dtype=np.int64, count=len(blocks))
+    index = np.repeat(np.arange(len(blocks), dtype=np.int32), counts)
+    return pa.DictionaryArray.from_arrays(column(index), column([b[0] for b in blocks],
+                                                                pa.string()))
 
 
 def _utc_now() -> _dt.datetime:
@@ -421,6 +449,7 @@ class SegmentWriter:
         self._traj_writer: pq.ParquetWriter | None = None
         self._traj_tmp = self._tmp / _fs.tmp_name(TRAJECTORIES)
         self._traj_schema: pa.Schema | None = None
+        self._dictionary_ids = False
         self._traj_index: dict[str, tuple[int, int, int]] = {}
         self._n_row_groups = 0
         self._traj_rows = 0
@@ -472,9 +501,10 @@ class SegmentWriter:
                     "rows in one chunk"
                 )
         if self._traj_schema is None:
-            self._open_traj_writer(table.schema)
-        elif table.schema != self._traj_schema:
+            self._open_traj_writer(_plain_run_id(table.schema))
+        elif _plain_run_id(table.schema) != self._traj_schema:
             table = self._conform(table)
+        at = table.schema.get_field_index("run_id")
         target = self._row_group_rows
         i = 0
         while i < len(blocks):
@@ -484,6 +514,10 @@ class SegmentWriter:
                 j += 1
             start = blocks[i][1]
             part = table.slice(start, rows)
+            if self._dictionary_ids:
+                part = part.set_column(at, "run_id", _run_id_dictionary(blocks[i:j]))
+            elif not pa.types.is_string(part.schema.field(at).type):
+                part = part.set_column(at, "run_id", part.column(at).cast(pa.string()))
             self._traj_writer.write_table(part, row_group_size=max(rows, 1))
             for rid, s, n in blocks[i:j]:
                 self._traj_index[rid] = (self._n_row_groups, s - start, n)
@@ -496,11 +530,20 @@ class SegmentWriter:
         strings = [f.name for f in schema if pa.types.is_string(f.type)]
         stats = [n for n in ("run_id", "t") if n in schema.names]
         self._traj_schema = schema
+        # run_id goes to Parquet as the dictionary it is encoded as anyway, built per row group
+        # from the run boundaries (no string per row); the file's schema then comes from its
+        # Parquet types alone, so only where those round-trip every column (docs/store.md)
+        self._dictionary_ids = all(f.type in _PARQUET_EXACT for f in schema)
+        write_schema = schema
+        if self._dictionary_ids:
+            at = schema.get_field_index("run_id")
+            write_schema = schema.set(at, pa.field("run_id", _RUN_ID_DICTIONARY))
         # byte-stream-split floats compress ~30% better and write ~3x faster than zstd on
         # dictionary-attempted doubles (measured, docs/store.md)
         self._traj_writer = pq.ParquetWriter(
-            self._traj_tmp, schema, compression="zstd", use_dictionary=strings,
+            self._traj_tmp, write_schema, compression="zstd", use_dictionary=strings,
             use_byte_stream_split=floats or False, write_statistics=stats,
+            store_schema=not self._dictionary_ids,
         )
 
     def _conform(self, table: pa.Table) -> pa.Table:
