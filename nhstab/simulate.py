@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from . import kernel, kernels
+from . import buffers, kernel, kernels
 from . import metrics as _metrics
 from .controllers.base import Controller
 from .disturbances import Disturbance
@@ -53,8 +53,9 @@ def _freeze_rows(a: np.ndarray) -> np.ndarray:
 
 
 def _channel_major(nb: int, rows: int, n_ch: int) -> np.ndarray:
-    """The kernel's output buffer ``(channel, run, row)``, NaN where no row is written."""
-    return np.full((n_ch, nb, rows), np.nan)
+    """The kernel's output buffer ``(channel, run, row)``, NaN where no row is written; in
+    ordinary pages (:mod:`nhstab.buffers`: a fresh huge-page array costs seconds to touch)."""
+    return buffers.full((n_ch, nb, rows), np.nan)
 
 
 @dataclass(frozen=True, eq=False)

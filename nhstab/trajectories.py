@@ -1,11 +1,13 @@
 """A batch's trajectories as one Arrow table, straight from the simulator's arrays.
 
-:func:`run_chunk` gathers the valid rows of every run of a :class:`~nhstab.SimulationResult`
-(``data[b, :n_rows[b]]``) column by column into Arrow arrays — one copy of the kernel's
-output, no pandas frame per run, no concatenation — and passes the row counts along to the
+:func:`run_chunk` turns the valid rows of every run of a :class:`~nhstab.SimulationResult`
+(``data[b, :n_rows[b]]``) into Arrow columns — the kernel writes channel-major, so each
+column is the kernel's own block when every run kept all its rows and one contiguous copy
+otherwise; no pandas frame per run, no concatenation — and passes the row counts along to the
 store's segment writer (:class:`nhstab.store.RunChunk`), so it does not find the run boundaries
 again. The table is the long trajectory table of docs/trajectory-schema.md with a leading
-``run_id`` column: exactly the rows and values of ``result.to_frame(b)`` for each run ``b``.
+``run_id`` column (a dictionary array: each id once, one index per row): exactly the rows and
+values of ``result.to_frame(b)`` for each run ``b``.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 import pyarrow as pa
 
+from . import buffers
 from .controllers.base import Controller
 from .kernel import BASE_CHANNELS
 from .models import Model
@@ -42,15 +45,21 @@ def run_chunk(result: SimulationResult, run_ids: Sequence[str]) -> RunChunk:
         def rows(plane: np.ndarray) -> np.ndarray:
             return plane.reshape(-1)
 
-        t = np.tile(result.t, nb)
+        t = buffers.empty((nb, n_out))
+        t[:] = result.t
+        t = t.reshape(-1)
+        index = buffers.empty((nb, n_out), np.int32)
+        index[:] = np.arange(nb, dtype=np.int32)[:, None]
+        index = index.reshape(-1)
     else:
-        valid = np.arange(n_out)[None, :] < counts[:, None]  # (runs, rows): the rows to keep
+        keep = (np.arange(n_out)[None, :] < counts[:, None]).reshape(-1)  # the valid rows
+        total = int(counts.sum())
 
         def rows(plane: np.ndarray) -> np.ndarray:
-            return plane[valid]
+            return np.compress(keep, plane.reshape(-1), out=buffers.empty(total, plane.dtype))
 
         t = rows(np.broadcast_to(result.t, (nb, n_out)))
-    index = np.repeat(np.arange(nb, dtype=np.int32), counts)
+        index = np.repeat(np.arange(nb, dtype=np.int32), counts)
     names = column(list(run_ids), pa.string())
     columns = {
         "run_id": pa.DictionaryArray.from_arrays(column(index), names),
@@ -79,5 +88,5 @@ def output_shape(model: Model, controller: Controller, *, horizon: float, dt: fl
 def trajectory_bytes(n_runs: int, rows: int, channels: int) -> int:
     """Bytes a batch's trajectories hold at most on their way to the store: the simulator's
     float64 array (runs x rows x channels) and the one copy :func:`run_chunk` makes of it
-    (with its time column)."""
+    when a run stopped early (none when every run kept its rows), with its time column."""
     return 8 * int(n_runs) * int(rows) * (2 * int(channels) + 1)
