@@ -151,6 +151,8 @@ def test_a_chunk_is_stored_as_plain_strings_with_each_row_groups_own_dictionary(
     for i in range(2):
         for c in (0, 1):  # run_id, t
             assert pf.metadata.row_group(i).column(c).statistics.has_min_max
+    assert {pf.metadata.row_group(0).column(c).compression for c in range(back.num_columns)
+            } == {"LZ4"}  # Parquet's LZ4_RAW: 0.6x zstd's write time (docs/store.md)
     got = store.load_trajectory(ids[1])
     assert got["run_id"].tolist() == [ids[1]] * 4
     pd.testing.assert_frame_equal(got.drop(columns="run_id"), res.to_frame(1))
