@@ -534,7 +534,7 @@ def run_experiments(experiments: Sequence[Any], metas: Sequence[Mapping | None] 
             for rec in recs:
                 records[next(slots)] = rec
             if chunk is not None:
-                tables.append(chunk.table)
+                tables.append(chunk.plain())
     traj = None
     if tables:
         import pyarrow as pa

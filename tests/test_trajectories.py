@@ -55,7 +55,7 @@ def test_run_chunk_equals_the_per_run_frames(fidelity):
     ids = [p.run_id + str(i) for i, p in enumerate(prepared)]
     chunk = run_chunk(res, ids)
     want = _per_run_frames(res, ids)
-    assert _plain(chunk.table).equals(want)
+    assert chunk.plain().equals(want)
     assert chunk.table.num_rows == 26
     assert chunk.counts == tuple(int(n) for n in res.n_rows)
     assert [b[0] for b in chunk.blocks()] == ids
@@ -73,7 +73,7 @@ def test_full_runs_become_columns_without_a_copy_in_either_layout(fidelity):
     ids = [p.run_id + str(i) for i, p in enumerate(prepared)]
     chunk = run_chunk(res, ids)
     want = _per_run_frames(res, ids)
-    assert _plain(chunk.table).equals(want)
+    assert chunk.plain().equals(want)
     for name in res.channels:
         assert np.shares_memory(chunk.table.column(name).chunk(0).to_numpy(), res.data), name
     ordered = dataclasses.replace(res, data=np.ascontiguousarray(res.data))
@@ -141,7 +141,7 @@ def test_a_chunk_is_stored_as_plain_strings_with_each_row_groups_own_dictionary(
     path = seg / "trajectories.parquet"
     back = pq.read_table(path)
     assert back.schema.field("run_id").type == pa.string()
-    assert back.equals(_plain(chunk.table))
+    assert back.equals(chunk.plain())
     pf = pq.ParquetFile(path)
     assert pf.metadata.num_row_groups == 2
     coded = pq.ParquetFile(path, read_dictionary=["run_id"])
@@ -168,3 +168,14 @@ def test_a_table_with_other_types_keeps_them(tmp_path):
     back = pq.read_table(seg / "trajectories.parquet")
     assert back.schema.field("k").type == pa.int8()
     assert back.equals(table)
+
+
+def test_run_experiments_gives_the_trajectories_run_ids_as_strings():
+    """run_experiments' frame has run_id as strings, not the chunks' dictionary codes (a run
+    given twice appears twice: a categorical of it would have had duplicate categories)."""
+    out = run_experiments([PLAIN_BS, PLAIN_BS])
+    traj = out.trajectories
+    assert not isinstance(traj["run_id"].dtype, pd.CategoricalDtype)
+    assert traj["run_id"].tolist() == [out.records[0]["run_id"]] * len(traj)
+    assert len(traj) % 2 == 0 and traj["t"].iloc[: len(traj) // 2].tolist() == \
+        traj["t"].iloc[len(traj) // 2:].tolist()

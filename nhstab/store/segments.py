@@ -296,6 +296,14 @@ class RunChunk:
     run_ids: tuple[str, ...]
     counts: tuple[int, ...]
 
+    def plain(self) -> pa.Table:
+        """``table`` with ``run_id`` as plain strings, as the store gives it back (a chunk of
+        :func:`nhstab.trajectories.run_chunk` holds it as a dictionary array of its runs)."""
+        at = self.table.schema.get_field_index("run_id")
+        if pa.types.is_string(self.table.schema.field(at).type):
+            return self.table
+        return self.table.set_column(at, "run_id", self.table.column(at).cast(pa.string()))
+
     def blocks(self) -> list[tuple[str, int, int]]:
         """``(run_id, start, n)`` of each run with rows."""
         out, start = [], 0
