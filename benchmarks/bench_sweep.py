@@ -22,7 +22,8 @@ process tree's maximum RSS, from ``resource.getrusage(RUSAGE_CHILDREN)``):
   ``targets12``, current and ``--baseline`` interleaved ``--repeat`` times;
 * ``sweep12`` (not in the default set): only the N-run CLI sweep part of ``targets12``
   (``--tags traj,metrics``), current and ``--baseline``, the in-process simulate measured
-  before and after them;
+  before and after them; ``--only sweep12 --tags traj`` is issue 12's trajectory target alone
+  (docs/benchmarks.md, "Issue 12, session 7 (traj)");
 * ``run_path`` (not in the default set): the runner's per-run path in process —
   ``run_and_store`` of N metrics-only runs (the sweep's experiments; random plant draws, as a
   robustness study's) minus its simulate calls, per run — current and ``--baseline``
