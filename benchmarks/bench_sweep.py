@@ -21,9 +21,9 @@ process tree's maximum RSS, from ``resource.getrusage(RUSAGE_CHILDREN)``):
 * ``reproduce`` (not in the default set): only the warm ``nhstab reproduce`` part of
   ``targets12``, current and ``--baseline`` interleaved ``--repeat`` times;
 * ``sweep12`` (not in the default set): only the N-run CLI sweep part of ``targets12``
-  (``--tags traj,metrics``: ``--tags metrics`` is the metrics-only sweep and its repeat),
-  current and ``--baseline`` interleaved ``--repeat`` times, the in-process simulate
-  measured before and after each round;
+  (``--tags traj,metrics``: ``--tags metrics`` is the metrics-only sweep and its repeat,
+  ``--tags traj`` issue 12's trajectory target alone), current and ``--baseline`` interleaved
+  ``--repeat`` times, the in-process simulate measured before and after each round;
 * ``run_path`` (not in the default set): the runner's per-run path in process —
   ``run_and_store`` of N metrics-only runs (the sweep's experiments; random plant draws, as a
   robustness study's) minus its simulate calls, per run — current and ``--baseline``
