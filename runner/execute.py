@@ -32,7 +32,7 @@ import signal
 import sys
 import time
 import traceback as _tb
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import metadata
 from typing import TYPE_CHECKING, Any
@@ -340,16 +340,27 @@ def _timed(records: list[dict], t0: float, t1: float, n: int) -> list[dict]:
     return records
 
 
-def _run_parts(batch: list[Prepared], cols: RecordColumns | None = None
+def _simulate_timed(batch: list[Prepared]) -> tuple[float, nhstab.SimulationResult, float]:
+    """``(start, result, end)`` of :func:`_simulate` (wall-clock seconds since the epoch)."""
+    t0 = time.time()
+    result = _simulate(batch)
+    return t0, result, time.time()
+
+
+def _run_parts(batch: list[Prepared], cols: RecordColumns | None = None, started=None
                ) -> Iterator[tuple[list[dict], Any]]:
     """Simulate one compatible batch; yield ``(records, trajectory chunk or None)`` as each
     part is done. Normally the batch is one part. When the batch raises, it is retried in
     parts, each yielded (and written by the caller) as soon as it is done, so nothing holds
     every run's rows: after a MemoryError in halves, after any other exception run by run, so
-    that only the run that raises is recorded failed."""
+    that only the run that raises is recorded failed. ``started``: the future of
+    :func:`_simulate_timed` of this batch, already running (:class:`_Ahead`)."""
     t0 = time.time()
     try:
-        result = _simulate(batch)
+        if started is None:
+            result = _simulate(batch)
+        else:
+            t0, result, t1 = started.result()
     except Exception as exc:  # noqa: BLE001 - isolate the failing run(s) below
         if len(batch) == 1:
             p = batch[0]
@@ -366,7 +377,8 @@ def _run_parts(batch: list[Prepared], cols: RecordColumns | None = None
         for part in parts:
             yield from _run_parts(part, cols)
         return
-    t1 = time.time()
+    if started is None:
+        t1 = time.time()
     records = _timed(_ok_records(batch, result, cols), t0, t1, len(batch))
     chunk = _chunk(batch, result)
     del result  # the chunk holds the rows now: the kernel's array can go before the write
@@ -563,7 +575,8 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
                   metas: Sequence[Mapping | None] | None = None, *, sweep_id: str | None = None,
                   rerun: bool = False, max_batch: int = 4096,
                   memory_budget_mb: float | None = None,
-                  identified: tuple[Sequence[str], dict] | None = None) -> StoreOutcome:
+                  identified: tuple[Sequence[str], dict] | None = None,
+                  progress: Callable[[int], Any] | None = None) -> StoreOutcome:
     """Run the experiments not yet stored and write them to ``store`` (exactly once).
 
     Parameters
@@ -580,6 +593,8 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
         batched sweeper's chunks run in the planning process), so they are not identified a
         second time and their ``experiment_hash`` comes from the planner's section texts.
         Ignored unless every experiment is :class:`Normalized`.
+    progress
+        Called with the number of runs of each part written (e.g. a progress bar's update).
 
     Returns
     -------
@@ -619,31 +634,90 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
     try:
         with interruptible():
             _claim_run_store(store, experiments, metas, ids, first, outcome, sweep_id, rerun,
-                             max_batch, budget, cols)
+                             max_batch, budget, cols, progress)
     except KeyboardInterrupt:
         raise Interrupted(store, list(first)) from None
     return outcome
 
 
+class _Ahead:
+    """The next batch's kernel, started in one background thread while this thread turns the
+    batch before it into records and writes its segment (the kernel releases the GIL: on two
+    cores the Python work of a batch otherwise leaves one idle). One batch ahead at most, and
+    only where two batches' trajectories fit the memory budget (:func:`_pipelined`); a
+    batch that raises is retried in parts in this thread, as without it. Leaving the block
+    (also by Ctrl-C) cancels a batch not yet started and waits for the running one, whose
+    result is dropped: nothing of it is stored."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.pool = None
+        if enabled:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="nhstab-batch")
+        self.futures: dict[int, Any] = {}
+
+    def start(self, key: int, batch: list[Prepared]) -> None:
+        if self.pool is not None and key not in self.futures:
+            self.futures[key] = self.pool.submit(_simulate_timed, batch)
+
+    def take(self, key: int):
+        return self.futures.pop(key, None)
+
+    def __enter__(self) -> _Ahead:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _pipelined(items: list[Prepared | dict], groups: list[list[int]], budget: int) -> bool:
+    """Whether to run a batch's kernel while the one before is written (:class:`_Ahead`):
+    more than one batch, and two of the largest batches' trajectories within ``budget``."""
+    sizes = [(len(idx), items[idx[0]]) for idx in groups if isinstance(items[idx[0]], Prepared)]
+    if len(sizes) < 2:
+        return False
+    need = max(n * _batch_runs(p, budget)[1] for n, p in sizes)
+    return 2 * need <= budget
+
+
 def _claim_run_store(store: Store, experiments, metas, ids, first, outcome: StoreOutcome,
                      sweep_id, rerun: bool, max_batch: int, budget: int,
-                     cols: RecordColumns) -> None:
+                     cols: RecordColumns, progress=None) -> None:
     with store.claim(list(first), skip_stored=not rerun) as mine:
         outcome.stored = dict(mine.stored)
         outcome.busy = list(mine.busy)
         todo = [first[rid] for rid in mine]
         items = _prepare_all([experiments[i] for i in todo], [ids[i] for i in todo])
         meta_of = {ids[i]: metas[i] for i in todo}
-        for idx in _groups(items, max_batch, budget):
-            if isinstance(items[idx[0]], dict):
-                parts = iter([([items[i] for i in idx], None)])
-            else:
-                parts = _run_parts([items[i] for i in idx], cols)
-            for recs, chunk in parts:  # each part written as soon as it is done
-                recs = _finish(recs, [meta_of.get(r["run_id"]) for r in recs], sweep_id)
-                unstorable = store.write_salvaging(recs, chunk, sweep_id=sweep_id)
-                mine.release([r["run_id"] for r in recs])
-                for rec in recs:
-                    outcome.ran[rec["run_id"]] = ("failed" if rec["run_id"] in unstorable
-                                                  else rec["status"])
-                outcome.records += recs
+        groups = _groups(items, max_batch, budget)
+        batches = [None if isinstance(items[idx[0]], dict) else [items[i] for i in idx]
+                   for idx in groups]
+        with _Ahead(_pipelined(items, groups, budget)) as ahead:
+            for k, idx in enumerate(groups):
+                if batches[k] is None:
+                    parts = iter([([items[i] for i in idx], None)])
+                else:
+                    ahead.start(k, batches[k])
+                    if k + 1 < len(groups) and batches[k + 1] is not None:
+                        ahead.start(k + 1, batches[k + 1])  # runs while batch k is written
+                    parts = _run_parts(batches[k], cols, ahead.take(k))
+                batches[k] = None
+                _write_parts(store, parts, meta_of, sweep_id, mine, outcome, progress)
+
+
+def _write_parts(store: Store, parts, meta_of: dict, sweep_id, mine, outcome: StoreOutcome,
+                 progress) -> None:
+    """Write each ``(records, chunk)`` of a batch as its segment, release its claims and
+    count it in ``outcome`` (``progress(n)``: after each part, with its number of runs)."""
+    for recs, chunk in parts:  # each part written as soon as it is done
+        recs = _finish(recs, [meta_of.get(r["run_id"]) for r in recs], sweep_id)
+        unstorable = store.write_salvaging(recs, chunk, sweep_id=sweep_id)
+        mine.release([r["run_id"] for r in recs])
+        for rec in recs:
+            outcome.ran[rec["run_id"]] = ("failed" if rec["run_id"] in unstorable
+                                          else rec["status"])
+        outcome.records += recs
+        if progress is not None:
+            progress(len(recs))

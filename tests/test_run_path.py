@@ -290,3 +290,77 @@ def test_a_batch_of_draws_builds_the_nominal_plant_once(monkeypatch):
     assert len({id(p.model.plant) for p in got}) == 5
     nominal = nhstab.FreeLink()
     assert built.count((nominal.m, nominal.I, nominal.d)) == 2  # here, and once for the batch
+
+
+def _traj_jobs(n: int) -> list[dict]:
+    return [dict(j, sim={"horizon": 0.1, "store_trajectory": True}) for j in _jobs(n)]
+
+
+def test_a_batchs_kernel_runs_while_the_one_before_is_written(tmp_path, monkeypatch):
+    """With more than one batch, batch k+1's kernel runs in a background thread while batch k
+    is written (runner.execute._Ahead); the records (but their timing) and trajectories equal
+    those of batches run one after the other, each batch's wall_s is its own kernel's."""
+    import threading
+
+    import runner.execute as execute_mod
+
+    where, real = [], execute_mod._simulate
+
+    def spy(batch):
+        where.append((len(batch), threading.current_thread().name))
+        return real(batch)
+
+    monkeypatch.setattr(execute_mod, "_simulate", spy)
+    jobs = _traj_jobs(7)
+    piped = run_and_store(Store(tmp_path / "piped"), jobs, max_batch=3)
+    assert [n for n, _ in where] == [3, 3, 1]
+    assert all(name.startswith("nhstab-batch") for _, name in where)
+    where.clear()
+    monkeypatch.setattr(execute_mod, "_pipelined", lambda *a: False)
+    plain = run_and_store(Store(tmp_path / "plain"), jobs, max_batch=3)
+    assert [name for _, name in where] == ["MainThread"] * 3
+    assert piped.run_ids == plain.run_ids
+    got = {r["run_id"]: r for r in piped.records}
+    for want in plain.records:
+        rec = got[want["run_id"]]
+        assert list(rec) == list(want)
+        for k in rec:
+            if k not in VOLATILE:
+                assert rec[k] == want[k] or (rec[k] != rec[k] and want[k] != want[k]), k
+        assert 0 < rec["wall_s"] < 60 and rec["utc_start"] <= rec["utc_end"]
+    for rid in piped.run_ids:
+        a = Store(tmp_path / "piped").load_trajectory(rid)
+        assert len(a) > 0 and a.equals(Store(tmp_path / "plain").load_trajectory(rid))
+
+
+def test_a_batch_that_raises_in_the_background_is_run_by_run(tmp_path, monkeypatch):
+    """A batch whose kernel raises in the background thread is retried run by run in this
+    thread, as without the pipeline: only the run that raises is recorded failed."""
+    import runner.execute as execute_mod
+
+    real = execute_mod._simulate
+    bad = 0.2 + 0.01 * 4  # the fifth job's theta: in the second batch
+
+    def boom(batch):
+        if any(abs(p.ic[2] - bad) < 1e-12 for p in batch):
+            raise RuntimeError("kernel fault")
+        return real(batch)
+
+    monkeypatch.setattr(execute_mod, "_simulate", boom)
+    out = run_and_store(Store(tmp_path / "s"), _jobs(7), max_batch=3)
+    status = [out.ran[r] for r in out.run_ids]
+    assert status == ["ok"] * 4 + ["failed"] + ["ok"] * 2
+    rec = {r["run_id"]: r for r in out.records}[out.run_ids[4]]
+    assert "kernel fault" in rec["message"]
+
+
+def test_pipelining_is_kept_within_the_memory_budget(tmp_path):
+    """Two batches in flight only where two of the largest batches' trajectories fit."""
+    from runner.execute import _batch_runs, _groups, _pipelined, _prepare_all
+
+    items = _prepare_all(_traj_jobs(4))
+    groups = _groups(items, 2, 2**40)
+    per_run = _batch_runs(items[0], 2**40)[1]
+    assert _pipelined(items, groups, 4 * per_run)
+    assert not _pipelined(items, groups, 4 * per_run - 1)
+    assert not _pipelined(items, _groups(items, 4, 2**40), 2**40)  # one batch: nothing ahead

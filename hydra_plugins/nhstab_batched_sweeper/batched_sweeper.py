@@ -198,13 +198,15 @@ class BatchedSweeper(Sweeper):
                 self._submitit(store, work, sweep_id, rerun, first, bar)
             elif self.workers > 1:
                 self._pool(store, work, sweep_id, rerun, bar)
-            else:
-                for k, (exps, metas) in enumerate(work):
-                    run_chunk(str(store.root), exps, metas, sweep_id, rerun,
-                              self.max_batch_size, self.memory_budget_mb,
-                              identified=None if identified is None
-                              else (identified[0][k], identified[1]))
-                    bar.update(len(exps))
+            else:  # in this process: one call, so that a batch's kernel runs while the one
+                # before is written (runner.execute._Ahead); the same batches as the chunks
+                exps = [e for w in work for e in w[0]]
+                metas = [m for w in work for m in w[1]]
+                run_chunk(str(store.root), exps, metas, sweep_id, rerun,
+                          self.max_batch_size, self.memory_budget_mb,
+                          identified=None if identified is None
+                          else ([r for ids in identified[0] for r in ids], identified[1]),
+                          progress=bar.update)
         finally:
             bar.close()
 
@@ -288,18 +290,19 @@ def _worker_chunk(*args) -> dict:
 
 def run_chunk(store_root: str, experiments: list[dict], metas: list[dict], sweep_id: str,
               rerun: bool, max_batch: int, memory_budget_mb: float | None = None, *,
-              identified: tuple[list[str], dict] | None = None) -> dict:
+              identified: tuple[list[str], dict] | None = None, progress=None) -> dict:
     """Run one chunk of a batched sweep into the store (in this process, a local worker or a
     submitit job): the runner's own execution path, so ids, dedupe, claims and failure
     isolation are exactly the per-job path's (``identified``: the planner's ids of the
-    chunk and their memo, in the planning process; :func:`runner.execute.run_and_store`)."""
+    chunk and their memo, in the planning process; ``progress(n)`` after each batch written;
+    :func:`runner.execute.run_and_store`)."""
     from runner.execute import run_and_store
     from runner.schema import open_store
 
     settings = dict(metas[0]["store"], root=store_root) if metas else {"root": store_root}
     out = run_and_store(open_store(settings), experiments, metas, sweep_id=sweep_id,
                         rerun=rerun, max_batch=max_batch, memory_budget_mb=memory_budget_mb,
-                        identified=identified)
+                        identified=identified, progress=progress)
     return {"ran": len(out.ran), "stored": len(out.stored), "busy": len(out.busy)}
 
 
