@@ -139,33 +139,43 @@ def _unlink(path: Path) -> None:
     _fs.excl_marker(path).unlink(missing_ok=True)
 
 
-def release(path: Path, token: str) -> bool:
-    """Delete ``path`` if ``token`` holds it; True if it was ours.
-
-    The file is first renamed to a private name and its token checked there, so a process
-    that took the claim over between our look and our delete keeps it: if the renamed file
-    is not ours it is linked back (where a new claim has been made meanwhile, that one stays).
-    """
-    info = _fs.read_json(path)
-    if info is None or info.get("token") != token:
-        return False
-    aside = path.with_name(_fs.tmp_name(path.name))
+def _delete_if_ours(path: str, aside: str, ours: Callable[[str], bool]) -> bool:
+    """Rename ``path`` to the private name ``aside``, check it there (``ours(aside)``) and
+    delete it if it is ours; else link it back (where a new claim has been made meanwhile,
+    that one stays). False if it was gone or not ours."""
     try:
         os.rename(path, aside)
     except FileNotFoundError:
         return False
     try:
-        now = _fs.read_json(aside)
-        if (now or {}).get("token") != token:
-            try:
-                os.link(aside, path)  # not ours any more: put it back
-            except OSError:
-                pass
-            return False
-        _fs.excl_marker(path).unlink(missing_ok=True)
-        return True
+        if ours(aside):
+            return True
+        try:
+            os.link(aside, path)  # not ours any more: put it back
+        except OSError:
+            pass
+        return False
     finally:
-        aside.unlink(missing_ok=True)
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(aside)
+
+
+def release(path: Path, token: str) -> bool:
+    """Delete ``path`` if ``token`` holds it; True if it was ours.
+
+    The file is first renamed to a private name and its token checked there, so a process
+    that took the claim over between our look and our delete keeps it
+    (:func:`_delete_if_ours`).
+    """
+    info = _fs.read_json(path)
+    if info is None or info.get("token") != token:
+        return False
+    aside = path.with_name(_fs.tmp_name(path.name))
+    if not _delete_if_ours(str(path), str(aside),
+                           lambda a: (_fs.read_json(a) or {}).get("token") == token):
+        return False
+    _fs.excl_marker(path).unlink(missing_ok=True)
+    return True
 
 
 def release_linked(path: Path, ident: tuple[int, int]) -> bool | None:
@@ -175,7 +185,7 @@ def release_linked(path: Path, ident: tuple[int, int]) -> bool | None:
     by its token (:func:`release`: a claim taken over, or made without a hard link).
 
     The same protocol as :func:`release`, with the file's identity in place of reading its
-    token twice: renamed to a private name, checked there, linked back if not ours."""
+    token twice (a hard link of ours: no ``.excl`` marker beside it)."""
     return _release_linked(str(path), str(path.with_name(_fs.tmp_name(path.name))), ident)
 
 
@@ -188,22 +198,12 @@ def _release_linked(path: str, aside: str, ident: tuple[int, int]) -> bool | Non
         return False
     if (st.st_dev, st.st_ino) != ident:
         return None
-    try:
-        os.rename(path, aside)
-    except FileNotFoundError:
-        return False
-    try:
-        st = os.stat(aside)
-        if (st.st_dev, st.st_ino) != ident:
-            try:
-                os.link(aside, path)  # not ours any more: put it back
-            except OSError:
-                pass
-            return False
-        return True  # a hard link of ours: no .excl marker beside it
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(aside)
+
+    def ours(a: str) -> bool:
+        st = os.stat(a)
+        return (st.st_dev, st.st_ino) == ident
+
+    return _delete_if_ours(path, aside, ours)
 
 
 def remove_stale(path: Path, lease: float) -> bool:
