@@ -51,6 +51,7 @@ from .compose import (
     plain_meta,
     quote_value,
 )
+from .entry import exit_process
 from .execute import (
     Interrupted,
     check_interrupt,
@@ -221,7 +222,7 @@ def _has_key(overrides: Sequence[str], key: str) -> str | None:
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Console entry point of ``nhstab-run``; exits with the code described in the module."""
-    sys.exit(run_cli(list(sys.argv[1:] if argv is None else argv)))
+    exit_process(run_cli(list(sys.argv[1:] if argv is None else argv)))
 
 
 def run_cli(argv: list[str]) -> int:

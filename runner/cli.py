@@ -397,7 +397,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Console entry point of ``nhstab``."""
-    sys.exit(run(argv))
+    from .entry import exit_process
+
+    exit_process(run(argv))
 
 
 def run(argv: Sequence[str] | None = None) -> int:

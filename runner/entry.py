@@ -7,10 +7,22 @@ load (the first second or two) is one line and exit code 130, as it is once the 
 
 from __future__ import annotations
 
+import gc
 import importlib
 import sys
+from typing import NoReturn
 
-__all__ = ["nhstab_run", "nhstab"]
+__all__ = ["nhstab_run", "nhstab", "exit_process"]
+
+
+def exit_process(code: int) -> NoReturn:
+    """``sys.exit(code)`` at the end of a command (its stores written, synced and closed),
+    with the objects alive now frozen (``gc.freeze``): the interpreter's last garbage
+    collections then skip the million or so objects Hydra, numba and pyarrow made, which took
+    0.3 s of a 1.5 s single run here (docs/benchmarks.md, "After merging session 7"). Files,
+    logs and child processes are still closed and flushed as on any exit."""
+    gc.freeze()
+    sys.exit(code)
 
 
 def _main(prog: str, module: str) -> None:

@@ -236,3 +236,21 @@ def test_console_scripts_report_ctrl_c_while_importing(monkeypatch, capsys):
             entry()
         assert exc.value.code == 130
         assert capsys.readouterr().err == f"{prog}: interrupted; nothing was run\n"
+
+
+def test_a_command_exits_with_its_objects_frozen_for_the_last_collections():
+    """runner.entry.exit_process: the exit code is the command's, atexit handlers still run,
+    and the objects alive at the end are frozen (gc.freeze), so the interpreter's final
+    collections do not walk them (0.3 s of a single run)."""
+    import subprocess
+    import sys
+
+    code = ("import atexit, gc\n"
+            "atexit.register(lambda: print('frozen', gc.get_freeze_count() > 1000))\n"
+            "import runner.app\n"
+            "from runner.entry import exit_process\n"
+            "exit_process(3)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 3, r.stderr
+    assert r.stdout.strip() == "frozen True"
