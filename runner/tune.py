@@ -660,6 +660,13 @@ def _open_study(spec: TuneSpec, store_root: str):
 ORPHAN_AFTER_S = 10.0
 
 
+def _owner_pid(trial, host: str) -> int | None:
+    """The pid of the process on ``host`` that asked ``trial`` (its user attribute ``owner``
+    is ``host:pid``); None if another host asked it, or it has no owner yet."""
+    o_host, _, o_pid = str(trial.user_attrs.get("owner", "")).rpartition(":")
+    return int(o_pid) if o_host == host else None
+
+
 def _stale(study) -> list:
     """Running trials whose process is gone: this host's with a dead pid (a killed ``nhstab
     tune``; the user attribute ``owner`` is ``host:pid``), and any that never got an owner
@@ -673,14 +680,13 @@ def _stale(study) -> list:
     now = _dt.datetime.now()
     out = []
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-        owner = t.user_attrs.get("owner")
-        if owner is None:
+        if t.user_attrs.get("owner") is None:
             start = t.datetime_start
             if start is not None and (now - start).total_seconds() > ORPHAN_AFTER_S:
                 out.append(t)
             continue
-        o_host, _, o_pid = str(owner).rpartition(":")
-        if o_host == host and int(o_pid) != os.getpid() and not pid_alive(int(o_pid)):
+        pid = _owner_pid(t, host)
+        if pid is not None and pid != os.getpid() and not pid_alive(pid):
             out.append(t)
     return out
 
@@ -840,9 +846,8 @@ def _mend_table(study, spec: TuneSpec, store, bases, sweep_id: str) -> int:
                               states=(TrialState.COMPLETE, TrialState.FAIL)):
         if t.number in have or f"{_REQUEUED}{t.number}" in study.user_attrs:
             continue  # written, or failed only because its process was killed (asked again)
-        o_host, _, o_pid = str(t.user_attrs.get("owner", "")).rpartition(":")
-        if o_host == host and o_pid.isdigit() and int(o_pid) != os.getpid() \
-                and pid_alive(int(o_pid)):
+        pid = _owner_pid(t, host)
+        if pid is not None and pid != os.getpid() and pid_alive(pid):
             continue  # its process is writing it now
         todo.append(t)
     if todo:
