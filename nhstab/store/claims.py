@@ -178,20 +178,16 @@ def release(path: Path, token: str) -> bool:
     return True
 
 
-def release_linked(path: Path, ident: tuple[int, int]) -> bool | None:
+def release_linked(path: str, aside: str, ident: tuple[int, int]) -> bool | None:
     """Delete ``path`` if it is a name of the file ``ident`` (``(st_dev, st_ino)`` of a
     batch's :func:`body_file`, kept open by its holder so the inode cannot be reused): True
     if it was; False if it is gone or changed hands; None if it is another file, to be judged
     by its token (:func:`release`: a claim taken over, or made without a hard link).
 
-    The same protocol as :func:`release`, with the file's identity in place of reading its
-    token twice (a hard link of ours: no ``.excl`` marker beside it)."""
-    return _release_linked(str(path), str(path.with_name(_fs.tmp_name(path.name))), ident)
-
-
-def _release_linked(path: str, aside: str, ident: tuple[int, int]) -> bool | None:
-    """:func:`release_linked` on plain strings (``aside``: a private name for ``path``), for
-    :meth:`Claimed.release`'s loop over a batch."""
+    The same protocol as :func:`release` (``aside``: a private name for ``path``), with the
+    file's identity in place of reading its token twice (a hard link of ours: no ``.excl``
+    marker beside it). Plain strings: :meth:`Claimed.release` calls it for every claim of a
+    batch."""
     try:
         st = os.stat(path)
     except FileNotFoundError:
@@ -292,7 +288,7 @@ class Claimed(list):
         aside = f"{d}/{_fs.tmp_name('')}"  # + each claim's name: unique within this call
         for rid in ids:
             path = f"{d}/{rid}.claim"
-            if ident is None or _release_linked(path, f"{aside}{rid}.claim", ident) is None:
+            if ident is None or release_linked(path, f"{aside}{rid}.claim", ident) is None:
                 release(self._dir / f"{rid}.claim", self._token)
             self._held.discard(rid)
         if not self._held and self._source is not None:
