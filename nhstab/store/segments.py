@@ -299,10 +299,7 @@ class RunChunk:
     def plain(self) -> pa.Table:
         """``table`` with ``run_id`` as plain strings, as the store gives it back (a chunk of
         :func:`nhstab.trajectories.run_chunk` holds it as a dictionary array of its runs)."""
-        at = self.table.schema.get_field_index("run_id")
-        if pa.types.is_string(self.table.schema.field(at).type):
-            return self.table
-        return self.table.set_column(at, "run_id", self.table.column(at).cast(pa.string()))
+        return _string_run_id(self.table)
 
     def blocks(self) -> list[tuple[str, int, int]]:
         """``(run_id, start, n)`` of each run with rows."""
@@ -315,6 +312,14 @@ class RunChunk:
             raise ValueError(f"trajectories: row counts add up to {start}, the chunk has "
                              f"{self.table.num_rows} rows")
         return out
+
+
+def _string_run_id(table: pa.Table) -> pa.Table:
+    """``table`` with its ``run_id`` column as plain strings (as it is, if it is already)."""
+    at = table.schema.get_field_index("run_id")
+    if pa.types.is_string(table.schema.field(at).type):
+        return table
+    return table.set_column(at, "run_id", table.column(at).cast(pa.string()))
 
 
 def _as_table(obj: Any) -> pa.Table:
@@ -524,8 +529,8 @@ class SegmentWriter:
             part = table.slice(start, rows)
             if self._dictionary_ids:
                 part = part.set_column(at, "run_id", _run_id_dictionary(blocks[i:j]))
-            elif not pa.types.is_string(part.schema.field(at).type):
-                part = part.set_column(at, "run_id", part.column(at).cast(pa.string()))
+            else:
+                part = _string_run_id(part)
             self._traj_writer.write_table(part, row_group_size=max(rows, 1))
             for rid, s, n in blocks[i:j]:
                 self._traj_index[rid] = (self._n_row_groups, s - start, n)
