@@ -355,12 +355,9 @@ def _run_parts(batch: list[Prepared], cols: RecordColumns | None = None, started
     every run's rows: after a MemoryError in halves, after any other exception run by run, so
     that only the run that raises is recorded failed. ``started``: the future of
     :func:`_simulate_timed` of this batch, already running (:class:`_Ahead`)."""
-    t0 = time.time()
+    t0 = time.time()  # the failed records' start, should the batch raise
     try:
-        if started is None:
-            result = _simulate(batch)
-        else:
-            t0, result, t1 = started.result()
+        t0, result, t1 = _simulate_timed(batch) if started is None else started.result()
     except Exception as exc:  # noqa: BLE001 - isolate the failing run(s) below
         if len(batch) == 1:
             p = batch[0]
@@ -377,8 +374,6 @@ def _run_parts(batch: list[Prepared], cols: RecordColumns | None = None, started
         for part in parts:
             yield from _run_parts(part, cols)
         return
-    if started is None:
-        t1 = time.time()
     records = _timed(_ok_records(batch, result, cols), t0, t1, len(batch))
     chunk = _chunk(batch, result)
     del result  # the chunk holds the rows now: the kernel's array can go before the write
