@@ -69,7 +69,7 @@ def bench_optuna_floor(tmp: Path, trials: int, batch: int) -> dict:
     batches; the asks and tells timed."""
     import optuna
 
-    from runner import tune
+    from runner.studies import tune
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     spec = tune.load_spec("asmc_fl_1_surface_fixed", ["tune.study=bench", f"tune.trials={trials}",
@@ -107,7 +107,7 @@ def bench_simulate(tmp: Path, batch: int) -> dict:
     import nhstab
     from nhstab.store import Store
     from runner.experiment import prepare
-    from runner.tune import trial_table
+    from runner.studies.tune import trial_table
 
     table = trial_table(tmp / "results", "bench")
     store = Store(tmp / "results")

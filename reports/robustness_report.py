@@ -1,6 +1,6 @@
 """The HTML report of a robustness study (issue 13; docs/robustness.md, "Reading the report").
 
-Input is the study's per-run frame, one row per run (``runner.robustness.run_study``):
+Input is the study's per-run frame, one row per run (``runner.studies.robustness.run_study``):
 ``run_id, family, case, law, fidelity, delta, seed, valid, reason, success, status,
 settling_s`` and optionally ``trivial``. Per family (belief errors, input-gain errors, the
 thesis disturbances scaled by α) the page shows

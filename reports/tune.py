@@ -1,4 +1,4 @@
-"""The report of a tuning study (``nhstab tune``, runner/tune.py; docs/tuning.md).
+"""The report of a tuning study (``nhstab tune``, runner/studies/tune.py; docs/tuning.md).
 
 Reads the study table (trial -> run ids, parameter, objective and constraint values; one row
 per trial x IC) and stored trajectories; never re-simulates and never imports Optuna: the
@@ -169,7 +169,7 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
     store : nhstab.store.Store
         Where the shown runs' trajectories are read.
     table : pandas.DataFrame
-        The study table (runner.tune.trial_table): one row per trial x IC.
+        The study table (runner.studies.tune.trial_table): one row per trial x IC.
     objectives, params : sequence of str
         Objective metric names (column ``value_<name>``) and parameter columns (``param_*``).
     best : sequence of int

@@ -10,10 +10,10 @@ Subcommands (each takes ``--store DIR``, default ``./results``)::
     nhstab compact
     nhstab report [--sweep ID] [--where SQL] [RUN_ID ...] [--group-by KEYS] [-o report.html]
     nhstab report --compare A B [--where SQL] [--group-by KEYS] [-o report.html]
-    nhstab tune PRESET [KEY=VALUE ...] [--out DIR]   (runner/tune.py; docs/tuning.md)
+    nhstab tune PRESET [KEY=VALUE ...] [--out DIR]   (runner/studies/tune.py; docs/tuning.md)
 
 Further subcommands plug in without touching this file's commands: a module listed in
-:data:`PLUGIN_COMMANDS` that exists (e.g. ``runner/reproduce.py`` for ``nhstab reproduce``)
+:data:`PLUGIN_COMMANDS` that exists (e.g. ``runner/studies/reproduce.py`` for ``nhstab reproduce``)
 defines ``add_parser(subparsers, parents)``, which adds its subparser and sets
 ``func=callable(args) -> int`` as its default; modules that do not exist add nothing.
 
@@ -38,8 +38,8 @@ __all__ = ["main", "build_parser", "PLUGIN_COMMANDS"]
 
 PROG = "nhstab"
 #: optional subcommand modules: name -> module that defines ``add_parser(subparsers, parents)``
-PLUGIN_COMMANDS = {"reproduce": "runner.reproduce", "tune": "runner.tune",
-                   "robustness": "runner.robustness"}
+PLUGIN_COMMANDS = {"reproduce": "runner.studies.reproduce", "tune": "runner.studies.tune",
+                   "robustness": "runner.studies.robustness"}
 FORMATS = ("table", "csv", "json", "parquet")
 #: columns ``runs list`` shows by default (those the store has)
 LIST_COLUMNS = ("run_id", "status", "case", "plant", "controller", "fidelity", "ic_mapping",

@@ -18,7 +18,7 @@ from runner_util import NHSTAB_RUN
 
 from nhstab.store import Store
 from runner.cli import run as nhstab
-from runner.reproduce import CASES, _no_claim_reason, plan
+from runner.studies.reproduce import CASES, _no_claim_reason, plan
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -251,7 +251,7 @@ def test_reproduce_judges_the_robustness_words_from_the_stored_study(reproduced)
         robustness_lines,
     )
     from reports.robustness import THESIS_WORDS
-    from runner.robustness import OWN_LAW, Options, run_study
+    from runner.studies.robustness import OWN_LAW, Options, run_study
 
     store_dir, out, printed = reproduced
     claims = pd.read_csv(out / "robustness_claims.csv")
@@ -353,7 +353,7 @@ def test_readme_docs_and_screenshot_show_what_reproduce_produces_now(reproduced)
     compared, not run ids, times or the stamp. Fix: ``python tools/readme_table.py`` and
     ``python tools/screenshot.py``."""
     from reports.reproduction import readme_markdown, summary_lines, table_digest
-    from runner.robustness import DRAWS as DEFAULT_DRAWS
+    from runner.studies.robustness import DRAWS as DEFAULT_DRAWS
 
     _, out, _ = reproduced
     table = pd.read_csv(out / "reproduction.csv")
@@ -401,7 +401,7 @@ def test_grouped_composition_equals_one_composition_per_job(extra):
     (fails if a fidelity option sets more than ``fidelity``, or a deferred value would land
     differently)."""
     from runner.compose import compose_job, experiment_from_config, hydra_context
-    from runner.reproduce import _compose_jobs
+    from runner.studies.reproduce import _compose_jobs
 
     jobs = plan(extra=extra)
     with hydra_context():
@@ -412,7 +412,7 @@ def test_grouped_composition_refuses_what_a_composition_refuses():
     """A deferred value the law does not have (sigma_process has no adaptation) stops the
     grouped composition as it stops Hydra's, with a composition error naming the key."""
     from runner.compose import COMPOSE_ERRORS, describe_error, hydra_context
-    from runner.reproduce import _compose_jobs
+    from runner.studies.reproduce import _compose_jobs
 
     job = ["case=bs_ppr_1", "controller=sigma_process", "fidelity=chained",
            "controller.adaptation=oracle"]
@@ -428,7 +428,7 @@ def test_a_warm_reproduce_draws_only_what_changed_and_writes_the_same_report(rep
     cache beside the report (nothing drawn) and writes the cold report byte for byte; a
     section whose entry is gone or unreadable is drawn again, the report still the same."""
     from reports import figures as F
-    from runner.reproduce import FIGURE_CACHE
+    from runner.studies.reproduce import FIGURE_CACHE
 
     store_dir, out, _ = reproduced
     cold = (out / "report.html").read_bytes()

@@ -1,5 +1,5 @@
-"""``nhstab robustness`` and :mod:`runner.robustness`: the planned study, its frame and table,
-resume, bad options (issue 13, docs/robustness.md)."""
+"""``nhstab robustness`` and :mod:`runner.studies.robustness`: the planned study, its frame and
+table, resume, bad options (issue 13, docs/robustness.md)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from runner_util import NHSTAB, kill_then_resume, run, warm_kernel
 
 from nhstab.store import Store
 from reports.robustness import FAILS_NOMINALLY, TRIVIAL
-from runner.robustness import FRAME_COLUMNS, Options, laws_of_interest, run_study
 from runner.schema import ConfigError
+from runner.studies.robustness import FRAME_COLUMNS, Options, laws_of_interest, run_study
 
 SMALL = Options(cases=("bs_ppr_2", "asmc_fl_2"), laws=("own", "sigma_process"),
                 deltas=(0.0, 0.1, 0.5), draws=4,
@@ -89,7 +89,7 @@ def test_a_repeated_study_runs_nothing_and_gives_the_same_table(study):
 def test_a_fidelity_option_plans_only_those_fidelities(tmp_path):
     """``nhstab reproduce`` judges the thesis's words at thesis fidelity only: its study must
     not run the input-gain family at physical as well."""
-    from runner.robustness import plan
+    from runner.studies.robustness import plan
 
     both, _ = plan(Options(cases=("bs_ppr_2",), laws=("own",), families=("input_gain",)),
                    tmp_path)
@@ -101,7 +101,7 @@ def test_a_fidelity_option_plans_only_those_fidelities(tmp_path):
 
 def test_min_draws_is_where_all_successes_can_clear_the_threshold():
     from reports.stats import clopper_pearson
-    from runner.robustness import min_draws
+    from runner.studies.robustness import min_draws
 
     n = min_draws()
     assert n == 72 and clopper_pearson(n, n)[0] >= 0.95 > clopper_pearson(n - 1, n - 1)[0]
@@ -155,7 +155,7 @@ def test_ctrl_c_then_resume_and_the_outputs(tmp_path):
 
 
 def test_the_disturbance_margin_is_the_largest_alpha_up_to_which_every_level_succeeds(study):
-    from runner.robustness import per_level_table
+    from runner.studies.robustness import per_level_table
 
     _, res = study
     runs = res.runs
@@ -177,7 +177,7 @@ def test_a_rows_nominal_experiment_is_the_composed_one(tmp_path):
     data: the nominal runs have the ids `nhstab-run case=... fidelity=...` gives."""
     from runner.compose import compose_job, experiment_from_config, hydra_context
     from runner.experiment import experiment_id
-    from runner.robustness import plan
+    from runner.studies.robustness import plan
 
     opts = Options(cases=("asmc_fl_1",), laws=("own", "sigma_process"), horizon=8.0)
     rows, _ = plan(opts, tmp_path)
@@ -192,7 +192,7 @@ def test_a_rows_nominal_experiment_is_the_composed_one(tmp_path):
 
 
 def test_outcomes_and_provenance_are_read_back_as_stored(study):
-    """The study reads back only the columns it needs (runner.robustness.OUTCOME_COLUMNS and
+    """The study reads back only the columns it needs (runner.studies.robustness.OUTCOME_COLUMNS and
     the report's provenance columns) in one read: the same values as the stored rows."""
     from reports.robustness_report import PROVENANCE_COLUMNS
 
@@ -219,7 +219,7 @@ def test_every_planned_run_has_the_id_of_its_own_composition(tmp_path):
     from reports.robustness import BELIEF, DISTURBANCE
     from runner.compose import compose_job, experiment_from_config, hydra_context
     from runner.experiment import experiment_id, experiment_ids, normalize_many
-    from runner.robustness import _draw, plan
+    from runner.studies.robustness import _draw, plan
 
     opts = Options(cases=("bs_ppr_2", "asmc_fl_3", "asmcbf_fl_1"),
                    laws=("own", "sigma_process"), horizon=8.0)

@@ -1,4 +1,4 @@
-"""``nhstab tune`` (issue 14): Optuna studies whose trials are stored runs (runner/tune.py,
+"""``nhstab tune`` (issue 14): Optuna studies whose trials are stored runs (runner/studies/tune.py,
 reports/tune.py, docs/tuning.md)."""
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ optuna = pytest.importorskip("optuna")
 from runner_util import NHSTAB, NHSTAB_RUN, env, finish, start  # noqa: E402
 
 from nhstab.store import Store  # noqa: E402
-from runner import tune  # noqa: E402
 from runner.cli import run as cli_run  # noqa: E402
+from runner.studies import tune  # noqa: E402
 
 #: a short asmc_fl_1 (the case's IC, 10 s): every trial is one quick run
 QUICK = ["case=asmc_fl_1", "sim.horizon=10"]
@@ -455,7 +455,7 @@ def test_trials_told_but_not_tabled_by_a_killed_process_get_their_rows(tmp_path)
     preset = _preset(tmp_path, trials=4, batch=2)
     child = (
         "import os, signal, sys\n"
-        "from runner import tune\n"
+        "from runner.studies import tune\n"
         "from nhstab.store import Store\n"
         "real, calls = tune._write_table, []\n"
         "def cut(*a, **k):\n"
@@ -494,7 +494,7 @@ def test_a_journal_lock_left_by_a_killed_process_is_taken_over(tmp_path):
     child = (
         "import builtins, os, signal, sys\n"
         "import optuna\n"
-        "from runner import tune\n"
+        "from runner.studies import tune\n"
         "spec = tune.load_spec(sys.argv[1])\n"
         "storage, _ = tune._storage(spec, 'results')\n"
         "real = builtins.open\n"

@@ -27,7 +27,8 @@ def test_the_names_are_the_declared_objects():
     from nhstab import kernel, models, store
     from nhstab.controllers import linear
     from reports import figures
-    from runner import reproduce, sweep
+    from runner import sweep
+    from runner.studies import reproduce
 
     assert kernel.STATUS_NAMES is vocab.SIMULATION_STATUSES
     assert store.STATUSES is vocab.STATUSES and store.FINAL_STATUSES is vocab.FINAL_STATUSES

@@ -12,7 +12,7 @@ Writes, as Parquet (style guide: golden trajectories are Parquet, never pickles)
 * ``metrics.parquet``: status, t_end, n_rows, the trajectory's column names and every metric
   of those runs, one row per label;
 * ``reproduction.parquet``: status and every metric of each ``nhstab reproduce`` job
-  (``runner.reproduce.plan()``), composed and run through the runner (no store), keyed by
+  (``runner.studies.reproduce.plan()``), composed and run through the runner (no store), keyed by
   (case, controller, fidelity, ic_mapping, adaptation);
 * ``reproduction_table.parquet``: the verdict table ``nhstab reproduce`` wrote.
 
@@ -121,7 +121,7 @@ REPRO_KEY = ["case", "controller", "fidelity", "ic_mapping", "adaptation"]
 def reproduction_metrics() -> pd.DataFrame:
     """Every ``nhstab reproduce`` job, composed and run through the runner (no store)."""
     from runner.execute import run_experiments
-    from runner.reproduce import _compose, plan
+    from runner.studies.reproduce import _compose, plan
 
     # the jobs of f04d104's plan: issue 9 added thesis/chained jobs from the chart IC
     # (``ic.mapping=chart``), which the golden capture predates

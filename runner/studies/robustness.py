@@ -36,7 +36,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from .reproduce import CASES
+from .cases import ADDED_LAW, CASES
 
 __all__ = ["DELTAS", "ALPHAS", "DRAWS", "Options", "Row",
            "StudyResult", "laws_of_interest", "plan", "run_study", "per_level_table",
@@ -73,8 +73,6 @@ DELTAS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5)
 ALPHAS = (0.0, 0.5, 1.0, 2.0, 4.0)
 #: the default number of common random draws per level
 DRAWS = 200
-#: the added law every case is also run with (notes §5)
-ADDED_LAW = "sigma_process"
 #: the law name that stands for each case's own law (``--laws own,sigma_process``)
 OWN_LAW = "own"
 #: keys the study sets itself: an override of them is refused
@@ -113,7 +111,7 @@ class Options:
 
     def check(self) -> Options:
         """Raise :class:`~runner.schema.ConfigError` naming the option and value."""
-        from .schema import ConfigError
+        from ..schema import ConfigError
 
         bad = [c for c in self.cases if c not in CASES]
         if bad or not self.cases:
@@ -186,7 +184,7 @@ def laws_of_interest(case_law: str) -> tuple[str, ...]:
 def _is_trivial(exp: dict) -> bool:
     """The IC is the origin and nothing moves the state: no disturbance term or bias (after
     its scale) and no measurement noise (docs/robustness.md, "trivial")."""
-    from .experiment import ic_values, normalize_experiment
+    from ..experiment import ic_values, normalize_experiment
 
     n = normalize_experiment(exp)
     dist = n["disturbance"]
@@ -219,9 +217,9 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
     from nhstab.registry import plugins
     from reports.robustness import DISTURBANCE
 
-    from .compose import compose_job, experiment_from_config, hydra_context
-    from .experiment import prepare
-    from .schema import ConfigError, check_component
+    from ..compose import compose_job, experiment_from_config, hydra_context
+    from ..experiment import prepare
+    from ..schema import ConfigError, check_component
 
     options.check()
     base = [f"sim.horizon={options.horizon}", "sim.store_trajectory=false",
@@ -326,8 +324,8 @@ class StudyResult:
 def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
              options: Options, progress, counts: dict, all_ids: list[str]) -> list[str]:
     """Plan (:func:`runner.sweep.plan_sweep`) and run one stage; the run id of every job."""
-    from .execute import Interrupted, run_and_store
-    from .sweep import Job, plan_sweep
+    from ..execute import Interrupted, run_and_store
+    from ..sweep import Job, plan_sweep
 
     metas = [dict(m, store=dict(m["store"], rerun=options.rerun)) for m in metas]
     jobs = [Job(e, m, []) for e, m in zip(exps, metas, strict=True)]
@@ -431,7 +429,7 @@ def run_study(store, options: Options = Options(), *,
         "options": {k: list(v) if isinstance(v, tuple) else v
                     for k, v in options.__dict__.items()},
     })
-    from .sweep import remove_leftovers
+    from ..sweep import remove_leftovers
 
     remove_leftovers(store, "nhstab robustness")
     return StudyResult(frame, per_level_table(frame), sweep_id, len(distinct), counts["ran"],
@@ -577,7 +575,7 @@ def write_outputs(result: StudyResult, out_dir: str | Path, *, command: str,
 # the `nhstab robustness` subcommand (runner/cli.py)
 # --------------------------------------------------------------------------------------------
 def _floats(text: str, what: str) -> tuple[float, ...]:
-    from .cli import CommandError
+    from ..cli import CommandError
 
     try:
         return tuple(float(v) for v in text.split(",") if v.strip())
@@ -626,10 +624,10 @@ def add_parser(sub, parents) -> None:
 
 
 def cmd_robustness(args: argparse.Namespace) -> int:
-    from .cli import CommandError
-    from .compose import COMPOSE_ERRORS, describe_error
-    from .execute import Interrupted, deferred_interrupts, report_interrupt
-    from .schema import check_store_root
+    from ..cli import CommandError
+    from ..compose import COMPOSE_ERRORS, describe_error
+    from ..execute import Interrupted, deferred_interrupts, report_interrupt
+    from ..schema import check_store_root
 
     options = Options(cases=_names(args.cases),
                       laws=_names(args.laws) if args.laws is not None else None,

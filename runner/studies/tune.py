@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .schema import ConfigError
+from ..schema import ConfigError
 
 __all__ = ["TuneSpec", "TuneError", "load_spec", "run_study", "aggregate", "add_parser",
            "study_dir", "trial_table", "SETTINGS", "AGGREGATES"]
@@ -157,7 +157,7 @@ class TuneSpec:
 
 
 def _presets_dir() -> Path:
-    from .schema import TUNE_PRESETS
+    from ..schema import TUNE_PRESETS
 
     return Path(__file__).resolve().parent / "conf" / TUNE_PRESETS
 
@@ -209,7 +209,7 @@ def load_spec(preset: str, overrides: Sequence[str] = ()) -> TuneSpec:
     TuneError
         Naming the key and value of the first bad setting.
     """
-    from .compose import COMPOSE_ERRORS, describe_error, parse_setting
+    from ..compose import COMPOSE_ERRORS, describe_error, parse_setting
 
     default_name, data = _load_file(preset)
     experiment = data.get("experiment") or []
@@ -243,7 +243,7 @@ def load_spec(preset: str, overrides: Sequence[str] = ()) -> TuneSpec:
 
 
 def _range(key: str, value: Any) -> dict:
-    from .compose import COMPOSE_ERRORS, describe_error, parse_setting
+    from ..compose import COMPOSE_ERRORS, describe_error, parse_setting
 
     if isinstance(value, str):
         try:
@@ -407,7 +407,7 @@ def compose_bases(spec: TuneSpec) -> list[Base]:
     """Compose the experiment once, then one :class:`Base` per combination of ``over``."""
     import itertools
 
-    from .compose import compose_container, hydra_context
+    from ..compose import compose_container, hydra_context
 
     with hydra_context():
         plain, choices = compose_container(list(spec.experiment))
@@ -431,7 +431,7 @@ def _params_overrides(params: Mapping[str, Any]) -> list[str]:
 def trial_experiments(bases: Sequence[Base], params: Mapping[str, Any]
                       ) -> tuple[list[dict], list[dict]]:
     """The experiments (one per IC) and their metadata of one trial's parameter values."""
-    from .compose import experiment_from_container
+    from ..compose import experiment_from_container
 
     exps, metas = [], []
     extra = _params_overrides(params)
@@ -448,7 +448,7 @@ def trial_experiments(bases: Sequence[Base], params: Mapping[str, Any]
 def check_space(spec: TuneSpec, bases: Sequence[Base]) -> None:
     """Every tuned key exists, and the law accepts each end of every range (a gain that must
     be > 0 with interval(-1, 5) stops here, naming the key and value, before anything runs)."""
-    from .experiment import prepare
+    from ..experiment import prepare
 
     ctrl = bases[0].container.get("controller") or {}
     for p in spec.params:
@@ -746,7 +746,7 @@ def _run_trials(spec: TuneSpec, store, bases, trials: list, sweep_id: str):
     trial. Returns ``(out, status, evaluated, sim_s, own_s)``: run_and_store's outcome, the
     runs' statuses, per trial ``(values, constraints)``, the seconds of the runs (simulate +
     store) and nhstab's own seconds (the trials' experiments, their evaluation)."""
-    from .execute import run_and_store
+    from ..execute import run_and_store
 
     t_own = time.perf_counter()
     exps, metas = [], []
@@ -903,8 +903,8 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
     """
     from nhstab.store import Store, hostname
 
-    from .execute import check_interrupt
-    from .sweep import new_sweep_id, remove_leftovers
+    from ..execute import check_interrupt
+    from ..sweep import new_sweep_id, remove_leftovers
 
     t0 = time.perf_counter()
     bases = compose_bases(spec)
@@ -1064,7 +1064,7 @@ def shown_runs(store, spec: TuneSpec, bases: Sequence[Base], best: list, sweep_i
     trials, each at the IC where its first objective is worst, beside the experiment's own
     gains (the thesis's for a case) at that IC. Runs stored without trajectories
     (``sim.store_trajectory=false``, the box studies) are run again with them (new run ids)."""
-    from .execute import run_and_store
+    from ..execute import run_and_store
 
     if not best:
         return []
@@ -1158,15 +1158,15 @@ def add_parser(sub, parents) -> None:
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    from .cli import CommandError
-    from .compose import COMPOSE_ERRORS, describe_error
-    from .execute import (
+    from ..cli import CommandError
+    from ..compose import COMPOSE_ERRORS, describe_error
+    from ..execute import (
         EXIT_INTERRUPTED,
         Interrupted,
         deferred_interrupts,
         report_interrupt,
     )
-    from .schema import check_store_root
+    from ..schema import check_store_root
 
     try:
         import optuna  # noqa: F401

@@ -11,7 +11,7 @@ the same chained state (e.g. a case that starts at the origin) the chart runs at
 ``reproduction.md`` and ``report.html`` (the reports layer) into ``--out``; the verdict rules
 are in :mod:`reports.reproduction`. With ``thesis`` among the fidelities it also judges the
 thesis's robustness words ("robust", "not robust") by the criterion of docs/robustness.md: a
-robustness study (:mod:`runner.robustness`) of each case's own law — input-gain errors with
+robustness study (:mod:`runner.studies.robustness`) of each case's own law — input-gain errors with
 ``--robustness-draws`` draws per level (default 200) and the thesis disturbances at α = 1 —
 whose runs are stored like the others, judged in rows of their own (``robustness_claims.csv``
 and a section of the report), apart from the settling claims.
@@ -45,16 +45,10 @@ import pandas as pd
 
 from nhstab.vocabulary import FIDELITIES
 
+from .cases import ADDED_FIDELITIES, ADDED_LAW, CASES, ORACLE_CASE
+
 __all__ = ["add_parser", "plan", "reproduce", "CASES", "FIDELITIES"]
 
-#: the thesis cases of technical notes §4, in the thesis's order (``case`` config group)
-CASES = ("bs_ppr_1", "bs_ppr_2", "bs_ppr_3", "asmc_fl_1", "asmc_fl_2", "asmc_fl_3",
-         "asmcbf_fl_1")
-#: the added law runs where the thesis's claim is in question (notes §5)
-ADDED_LAW = "sigma_process"
-ADDED_FIDELITIES = ("chained", "physical")
-#: the case whose figure (5.13) needs the non-causal estimator form
-ORACLE_CASE = "asmcbf_fl_1"
 #: beside the report in ``--out``: its sections as last drawn, reused while unchanged
 FIGURE_CACHE = ".figures"
 
@@ -101,7 +95,7 @@ def _override_key(ov: str) -> str:
 
 def _no_claim_reason(exp: dict, meta: dict, extra: Sequence[str]) -> str:
     """Why a job's row must not carry the thesis's claim ("" if it may)."""
-    from .execute import metadata_columns
+    from ..execute import metadata_columns
 
     changed = [ov for ov in extra if _override_key(ov).split(".")[0] in CASE_KEYS]
     if changed:
@@ -148,7 +142,7 @@ def _compose_jobs(jobs: list[list[str]]) -> list[tuple[dict, dict]]:
     from omegaconf import OmegaConf
     from omegaconf.errors import OmegaConfBaseException
 
-    from .compose import compose_job, experiment_from_container
+    from ..compose import compose_job, experiment_from_container
 
     composed: dict[tuple[str, ...], tuple] = {}
     out = []
@@ -179,8 +173,8 @@ def _compose(jobs: list[list[str]]):
 
     Returns the experiments, their metadata, their initial model states and their roles
     (:func:`_role` of the normalized experiment)."""
-    from .compose import hydra_context
-    from .experiment import prepare
+    from ..compose import hydra_context
+    from ..experiment import prepare
 
     experiments, metas, x0s, roles = [], [], [], []
     with hydra_context():
@@ -196,7 +190,7 @@ def _compose(jobs: list[list[str]]):
 
 def _role(exp: dict, meta: dict) -> tuple:
     """(case, law, adaptation, fidelity, mapping) of a normalized experiment."""
-    from .execute import metadata_columns
+    from ..execute import metadata_columns
 
     ctrl = exp["controller"]
     return (metadata_columns(meta)["case"], str(ctrl.get("_target_", "")),
@@ -226,7 +220,7 @@ def _merge_same_ic(roles, x0s):
 
 def _run(store, jobs, sweep_id: str, command: str, rerun: bool, extra: Sequence[str]):
     """Compose, merge the same-IC jobs, run what is not stored, record the sweep; the rows."""
-    from .execute import run_and_store
+    from ..execute import run_and_store
 
     experiments, metas, x0s, roles = _compose(jobs)
     keep, both = _merge_same_ic(roles, x0s)
@@ -293,7 +287,7 @@ def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: 
 def _robustness(store, fidelities, horizon: float, overrides: Sequence[str], rerun: bool,
                 command: str, draws: int | None):
     """The thesis's robustness words judged (docs/robustness.md): a robustness study
-    (:func:`runner.robustness.run_study`) of each case's own law, the input-gain family with
+    (:func:`runner.studies.robustness.run_study`) of each case's own law, the input-gain family with
     ``draws`` draws per level and the thesis disturbances at α = 1, stored like every run (a
     second reproduce finds them); judged at ``thesis`` fidelity
     (:func:`reports.reproduction.robustness_claims`).
@@ -334,7 +328,7 @@ def _load(store, job_ids: list[str], metas: list[dict], reasons: list[str],
     ``reasons``: why a job makes no claim (""); ``same``: the job stands for both mappings."""
     from reports.reproduction import NO_CLAIM_REASON, SAME_IC
 
-    from .execute import metadata_columns
+    from ..execute import metadata_columns
 
     ids = list(dict.fromkeys(job_ids))
     runs = store.load_runs(run_ids=ids).set_index("run_id")
@@ -389,8 +383,8 @@ def add_parser(sub, parents) -> None:
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from reports.reproduction import ROBUSTNESS_CSV
 
-    from .cli import CommandError
-    from .compose import COMPOSE_ERRORS, describe_error
+    from ..cli import CommandError
+    from ..compose import COMPOSE_ERRORS, describe_error
 
     fids = tuple(f.strip() for f in args.fidelity.split(",") if f.strip())
     bad = [f for f in fids if f not in FIDELITIES]
@@ -409,8 +403,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
                                f"({', '.join(OWN_KEYS)} are set by reproduce itself)")
     command = " ".join(["nhstab", *sys.argv[1:]]) if sys.argv[1:2] == ["reproduce"] else \
         "nhstab reproduce"
-    from .execute import Interrupted, deferred_interrupts, report_interrupt
-    from .schema import check_store_root
+    from ..execute import Interrupted, deferred_interrupts, report_interrupt
+    from ..schema import check_store_root
 
     try:
         check_store_root(args.store, "--store")
