@@ -159,7 +159,7 @@ class TuneSpec:
 def _presets_dir() -> Path:
     from ..schema import TUNE_PRESETS
 
-    return Path(__file__).resolve().parent / "conf" / TUNE_PRESETS
+    return Path(__file__).resolve().parents[1] / "conf" / TUNE_PRESETS
 
 
 def preset_names() -> list[str]:
