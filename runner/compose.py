@@ -19,7 +19,7 @@ from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS
+from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, SettingError
 
 from .schema import ConfigError, register
 
@@ -36,7 +36,7 @@ CONFIG_NAME = "config"
 #: overrides the entry point adds to every job of a sweep (not shown as the user's overrides)
 RUNNER_OVERRIDES = ("sweep.id=", "sweep.dry_run=", "hydra.sweep.dir=")
 #: what composition raises for bad input
-COMPOSE_ERRORS = (HydraException, OmegaConfBaseException, ConfigError)
+COMPOSE_ERRORS = (HydraException, OmegaConfBaseException, ConfigError, SettingError)
 
 
 def experiment_from_config(cfg: DictConfig) -> tuple[dict, dict]:

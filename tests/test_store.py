@@ -26,6 +26,7 @@ from nhstab.store import (
     Store,
     canonical_json,
     experiment_hash,
+    integrity,
     run_id,
     to_csv,
     to_json,
@@ -510,8 +511,8 @@ def test_verify_detects_corrupt_and_truncated_files(tmp_path):
     from nhstab.store._fs import file_digest
 
     size, digest = file_digest(junk)
-    man["files"]["records.parquet"].update(size=size, sha256=digest)
-    (c / "manifest.json").write_text(json.dumps(man))
+    man["files"]["records.parquet"].update(size=size, sha256=digest, footer_sha256=None)
+    (c / "manifest.json").write_bytes(integrity.seal(man))  # a manifest that agrees
     problems = {p.kind: p for p in store.verify()}
     assert set(problems) == {"checksum_mismatch", "size_mismatch", "unreadable_parquet"}
     assert problems["checksum_mismatch"].path.endswith(f"{a.name}/trajectories.parquet")
@@ -528,7 +529,7 @@ def test_verify_detects_records_missing_their_trajectories(tmp_path):
     tix = man["trajectory_index"]
     for k in tix:
         tix[k] = tix[k][:1]  # the index lost run 1
-    (seg / "manifest.json").write_text(json.dumps(man))
+    (seg / "manifest.json").write_bytes(integrity.seal(man))  # sealed: only verify can tell
     problems = store.verify()
     assert kinds(problems) == ["missing_trajectory"] and problems[0].run_ids == (rid(1),)
 

@@ -134,6 +134,7 @@ def test_a_manifest_missing_a_key_is_reported_not_raised(store):
     bad = segment_dirs(store)[0]
     man = json.loads((bad / "manifest.json").read_text())
     del man["trajectory_index"]["row_group"]
+    man.pop("checksum")  # as a writer without the seal would have written it
     (bad / "manifest.json").write_text(json.dumps(man))
     (problem,) = store.verify()
     assert problem.kind == "bad_manifest" and "'row_group' missing" in problem.detail

@@ -14,7 +14,7 @@ judges a process of the same host name.
 
 from ._fs import HOST_ENV, hostname, pid_alive
 from .claims import Claimed
-from .errors import QueryError, StoreFault, fault_message
+from .errors import QueryError, SettingError, StoreFault, fault_message
 from .formats import to_csv, to_json, to_records
 from .ids import (
     EXPERIMENT_KEYS,
@@ -38,7 +38,7 @@ from .store import Store
 
 __all__ = [
     "Store", "SegmentWriter", "RunChunk", "Claimed", "Problem", "PROBLEM_KINDS", "QueryError",
-    "StoreFault", "fault_message",
+    "StoreFault", "SettingError", "fault_message",
     "run_id", "run_ids", "experiment_hash", "experiment_hashes", "canonical_json",
     "EXPERIMENT_KEYS", "OPTIONAL_KEYS",
     "STATUSES", "FINAL_STATUSES", "STORE_COLUMNS", "RESERVED_COLUMNS",

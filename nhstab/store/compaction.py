@@ -18,14 +18,14 @@ compacted file (removed under the maintenance lock).
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from pathlib import Path
 
 import duckdb
+import pyarrow.parquet as pq
 
-from . import _fs
+from . import _fs, integrity
 from .query import (
     INDEX_FORMAT,
     INDEX_VERSION,
@@ -38,7 +38,7 @@ from .query import (
     register_gone,
     tier_sql,
 )
-from .segments import MANIFEST
+from .segments import read_manifest
 
 #: rows per row group of a compacted file: small enough that looking one run up by its
 #: run-id statistics decodes little, large enough that the footer stays small
@@ -69,10 +69,10 @@ def _records_name(gen: int) -> str:
 def _segment_info(snap: Snapshot, seg: str) -> tuple[int, int]:
     """``(records, highest sequence)`` of an uncovered segment, from its manifest (0 if
     unreadable or absent)."""
-    man = _fs.read_json(snap.segment_dir(seg) / MANIFEST) or {}
     try:
+        man = read_manifest(snap.segment_dir(seg))
         return int(man.get("n_runs") or 0), int(man.get("sequence") or 0)
-    except (TypeError, ValueError):
+    except (OSError, TypeError, ValueError):
         return 0, 0
 
 
@@ -174,7 +174,7 @@ def build_generation(snap: Snapshot, *, durable: bool = True, full: bool = False
         "disjoint": bool(disjoint),
         "max_sequence": int(max_sequence),
     }
-    data = json.dumps(body, separators=(",", ":")).encode()
+    data = integrity.seal(body)
     runs = sum(int(e["rows"]) for e in files.values())
     if not publish_index(index_dir / _index_name(gen), data, durable=durable):
         final.unlink(missing_ok=True)  # another compactor published this generation first
@@ -196,11 +196,15 @@ def _write_tier(con, snap: Snapshot, merged: list[Path], final: Path, kept_sql: 
     base = all_records_sql(snap, tiers=merged)
     tmp = final.with_name(_fs.tmp_name(final.name))
     try:
-        con.execute(
-            f"COPY (SELECT * FROM ({base}) QUALIFY row_number() OVER (PARTITION BY run_id "
-            f"ORDER BY {LATEST_ORDER}) = 1 ORDER BY run_id) TO {_sql_str(tmp)} "
-            f"(FORMAT parquet, COMPRESSION zstd, ROW_GROUP_SIZE {COMPACT_ROW_GROUP})"
-        )
+        # written by pyarrow, not DuckDB's COPY, for its page checksums (module integrity)
+        con.execute("SET TimeZone = 'UTC'")
+        reader = con.sql(
+            f"SELECT * FROM ({base}) QUALIFY row_number() OVER (PARTITION BY run_id "
+            f"ORDER BY {LATEST_ORDER}) = 1 ORDER BY run_id").to_arrow_reader(COMPACT_ROW_GROUP)
+        with pq.ParquetWriter(tmp, reader.schema, compression="zstd",
+                              **integrity.WRITE_OPTIONS) as writer:
+            for batch in reader:
+                writer.write_batch(batch, row_group_size=COMPACT_ROW_GROUP)
         per_seg = dict(con.execute(
             f"SELECT segment, count(*) FROM read_parquet({_sql_str(tmp)}) GROUP BY 1"
         ).fetchall())
@@ -211,11 +215,13 @@ def _write_tier(con, snap: Snapshot, merged: list[Path], final: Path, kept_sql: 
             with open(tmp, "rb+") as fh:
                 os.fsync(fh.fileno())
         size, digest = _fs.file_digest(tmp)
+        footer = integrity.footer_digest(tmp)
         tmp.replace(final)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    entry = {"size": size, "sha256": digest, "rows": int(sum(per_seg.values())),
+    entry = {"size": size, "sha256": digest, "footer_sha256": footer,
+             "rows": int(sum(per_seg.values())),
              "segments": {s: int(n) for s, n in sorted(per_seg.items())}}
     return entry, overlap
 

@@ -8,7 +8,7 @@ out. Both carry a one-line message.
 
 from __future__ import annotations
 
-__all__ = ["QueryError", "StoreFault", "fault_message"]
+__all__ = ["QueryError", "StoreFault", "SettingError", "fault_message"]
 
 
 class QueryError(ValueError):
@@ -17,6 +17,11 @@ class QueryError(ValueError):
 
 class StoreFault(RuntimeError):
     """A store file that cannot be read (corrupt, truncated) or written (read-only store)."""
+
+
+class SettingError(ValueError):
+    """A store setting out of range (``store.lease=0``); the message names the key and the
+    value. Bad input: the runner exits 2."""
 
 
 def fault_message(exc: BaseException) -> str | None:

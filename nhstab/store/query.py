@@ -18,7 +18,7 @@ from pathlib import Path
 
 import duckdb
 
-from . import _fs
+from . import _fs, integrity
 from .errors import QueryError
 from .segments import MANIFEST, RECORDS, STORE_COLUMNS, TRAJECTORIES
 
@@ -134,6 +134,7 @@ def parse_index(path: Path) -> Index:
         raise ValueError(f"{path}: not JSON ({exc})") from None
     if not isinstance(obj, dict) or obj.get("format") != INDEX_FORMAT:
         raise ValueError(f"{path}: not a {INDEX_FORMAT} file")
+    integrity.check_seal(obj, path)
     if obj.get("version") not in INDEX_VERSIONS:
         raise ValueError(f"{path}: index version {obj.get('version')!r} is not one of "
                          f"{INDEX_VERSIONS}")

@@ -26,7 +26,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from ..vocabulary import FINAL_STATUSES, ROWLESS_STATUSES, STATUSES
-from . import _fs
+from . import _fs, integrity
 from .arrow import column
 
 __all__ = [
@@ -557,7 +557,7 @@ class SegmentWriter:
         self._traj_writer = pq.ParquetWriter(
             self._traj_tmp, write_schema, compression="lz4", use_dictionary=strings,
             use_byte_stream_split=floats or False, write_statistics=stats,
-            store_schema=not self._dictionary_ids,
+            store_schema=not self._dictionary_ids, **integrity.WRITE_OPTIONS,
         )
 
     def _conform(self, table: pa.Table) -> pa.Table:
@@ -658,7 +658,7 @@ class SegmentWriter:
         records = records.append_column("has_trajectory", column([r > 0 for r in rows], pa.bool_()))
         records = records.append_column("trajectory_rows", column(rows, pa.int64()))
         rec_tmp = self._tmp / _fs.tmp_name(RECORDS)
-        pq.write_table(records, rec_tmp, compression="zstd")
+        pq.write_table(records, rec_tmp, compression="zstd", **integrity.WRITE_OPTIONS)
         files[RECORDS] = self._publish_file(rec_tmp, RECORDS, n)
         index = {rid: self._traj_index[rid] for rid in ids if rid in self._traj_index}
         manifest = {
@@ -686,8 +686,8 @@ class SegmentWriter:
                 "rows": [v[2] for v in index.values()],
             },
         }
-        data = json.dumps(manifest, separators=(",", ":"), allow_nan=False).encode()
-        _fs.write_bytes_atomic(self._tmp / MANIFEST, data, durable=self._durable)
+        _fs.write_bytes_atomic(self._tmp / MANIFEST, integrity.seal(manifest),
+                               durable=self._durable)
         final = self._segments_dir / self.segment_id
         self._publish_dir(final)
         self._done = True
@@ -698,8 +698,9 @@ class SegmentWriter:
             with open(tmp, "rb+") as fh:
                 os.fsync(fh.fileno())
         size, digest = _fs.file_digest(tmp)
+        footer = integrity.footer_digest(tmp)
         os.replace(tmp, self._tmp / name)
-        return {"size": size, "sha256": digest, "rows": int(rows)}
+        return {"size": size, "sha256": digest, "rows": int(rows), "footer_sha256": footer}
 
     def _publish_dir(self, final: Path) -> None:
         if self._durable:
@@ -764,6 +765,7 @@ def read_manifest(segment_dir: Path) -> dict:
         raise ValueError(f"{path}: not JSON ({exc})") from None
     if not isinstance(man, dict) or man.get("format") != SEGMENT_FORMAT:
         raise ValueError(f"{path}: not a {SEGMENT_FORMAT} manifest")
+    integrity.check_seal(man, path)
     if man.get("version") != SEGMENT_VERSION:
         raise ValueError(f"{path}: manifest version {man.get('version')!r} is not "
                          f"{SEGMENT_VERSION}")

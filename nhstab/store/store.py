@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import re
 import secrets
@@ -18,11 +19,13 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from . import _fs, claims, compaction, maintenance, query
+from . import _fs, claims, compaction, integrity, maintenance, query
 from .arrow import column
-from .errors import QueryError, StoreFault
+from .errors import QueryError, SettingError, StoreFault
 from .segments import (
     FINAL_STATUSES,
+    MANIFEST,
+    RECORDS,
     TRAJECTORIES,
     SegmentWriter,
     _as_table,
@@ -92,10 +95,11 @@ class Store:
                  lease: float = DEFAULT_LEASE, row_group_rows: int = 8192,
                  durable: bool = True, auto_compact: int | None = 64):
         self.root = Path(root).expanduser().absolute()
-        if not (float(stale_after) > 0):
-            raise ValueError(f"stale_after must be > 0 seconds, got {stale_after!r}")
-        if not (float(lease) > 0):
-            raise ValueError(f"lease must be > 0 seconds, got {lease!r}")
+        if not (0 < float(stale_after) < math.inf):
+            raise ValueError(f"stale_after must be a finite number of seconds > 0, got "
+                             f"{stale_after!r}")
+        if not (0 < float(lease) < math.inf):
+            raise ValueError(f"lease must be a finite number of seconds > 0, got {lease!r}")
         self.lease = float(lease)
         if int(row_group_rows) < 1:
             raise ValueError(f"row_group_rows must be >= 1, got {row_group_rows!r}")
@@ -114,9 +118,24 @@ class Store:
     @classmethod
     def from_settings(cls, settings) -> Store:
         """A store from the runner's plain ``store`` settings (a mapping with ``root`` and
-        optionally ``lease``, seconds; other keys are the runner's)."""
+        optionally ``lease``, seconds; other keys are the runner's).
+
+        Raises
+        ------
+        SettingError
+            A value out of range, naming its key (``store.lease = 0: ...``).
+        """
         lease = settings.get("lease")
-        return cls(settings["root"], lease=DEFAULT_LEASE if lease is None else float(lease))
+        if lease is None:
+            lease = DEFAULT_LEASE
+        try:
+            ok = not isinstance(lease, bool) and 0 < float(lease) < math.inf
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise SettingError(f"store.lease = {lease!r}: expected a finite number of seconds "
+                               "> 0 (how long a claim stays valid without a heartbeat)")
+        return cls(settings["root"], lease=float(lease))
 
     def __repr__(self) -> str:
         return f"Store({str(self.root)!r})"
@@ -293,6 +312,7 @@ class Store:
         need_traj = "trajectories" in sql.lower()
 
         def run(snap):
+            self._check_query_files(snap, need_traj)
             try:
                 con = query.connect(snap, trajectories=need_traj)
             except duckdb.Error as exc:
@@ -309,6 +329,27 @@ class Store:
             finally:
                 con.close()
         return self._read(run)
+
+    def _check_query_files(self, snap: query.Snapshot, trajectories: bool) -> None:
+        """Check every file a DuckDB query of ``snap`` may read against the sha256 its index
+        or manifest lists, once per process and file (DuckDB verifies no page checksum;
+        docs/store.md, "Integrity on read"); :class:`StoreFault` naming a file that differs."""
+        if snap.index is not None:
+            for name, entry in snap.index.files.items():
+                integrity.check_file(snap.index.path.parent / name, entry.get("size"),
+                                     entry.get("sha256"), snap.index.path)
+        for seg, name in [(s, RECORDS) for s in snap.uncovered] + (
+                [(s, TRAJECTORIES) for s in snap.traj_segments()] if trajectories else []):
+            man = self._manifest(seg)
+            mpath = snap.segment_dir(seg) / MANIFEST
+            if man is None:
+                raise integrity.fault(mpath, "not a valid segment manifest, so the files of "
+                                      "its segment cannot be checked", what="is corrupt")
+            entry = man["files"].get(name)
+            if not isinstance(entry, dict):
+                raise integrity.fault(mpath, f"it lists no {name}", what="is corrupt")
+            integrity.check_file(snap.segment_dir(seg) / name, entry.get("size"),
+                                 entry.get("sha256"), mpath)
 
     def _keyword_hint(self, sql: str) -> str:
         def run(snap):
@@ -401,17 +442,29 @@ class Store:
             # a few ids: decode only the row groups whose run-id statistics admit them
             gone = set(snap.gone)
             for path in snap.index.file_paths():
+                footer = snap.index.files[path.name].get("footer_sha256")
                 for r in ids:
-                    hit = _lookup_sorted(path, r, self._traj_meta)
+                    try:
+                        hit = _lookup_sorted(path, r, self._traj_meta, footer)
+                    except integrity.READ_ERRORS as exc:
+                        if isinstance(exc, FileNotFoundError):
+                            raise
+                        raise integrity.fault(path, exc) from None
                     if hit is not None and hit[1] not in gone:
                         offer(r, hit)
         elif snap.index is not None:
             wanted = column(ids, pa.string())
             gone = set(snap.gone)
             for path in snap.index.file_paths():
+                footer = snap.index.files[path.name].get("footer_sha256")
                 # one file: ParquetFile, since read_table loads pyarrow.dataset, hence pandas
-                t = _order_columns(_parquet_file(path, self._traj_meta).read(
-                    columns=_order_names(path, self._traj_meta)))
+                try:
+                    t = _order_columns(_parquet_file(path, self._traj_meta, footer).read(
+                        columns=_order_names(path, self._traj_meta)))
+                except integrity.READ_ERRORS as exc:
+                    if isinstance(exc, FileNotFoundError):
+                        raise
+                    raise integrity.fault(path, exc) from None
                 t = t.filter(pc.is_in(t.column("run_id"), value_set=wanted))
                 for r, cand in _order_rows(t):
                     if cand[1] not in gone:
@@ -503,8 +556,19 @@ class Store:
                                f"{seg})")
             rg, off, n = where
             path = self.root / "segments" / seg / TRAJECTORIES
-            pf = _parquet_file(path, self._traj_meta)
-            return pf.read_row_group(rg).slice(off, n).to_pandas()
+            footer = (man["files"].get(TRAJECTORIES) or {}).get("footer_sha256")
+            try:
+                pf = _parquet_file(path, self._traj_meta, footer)
+                part = pf.read_row_group(rg)
+            except integrity.READ_ERRORS as exc:
+                if isinstance(exc, FileNotFoundError):
+                    raise
+                raise integrity.fault(path, exc) from None
+            if part.num_rows < off + n:
+                raise integrity.fault(path, f"row group {rg} has {part.num_rows} rows, the "
+                                      f"manifest places run {run_id} at rows {off}..{off + n}",
+                                      what="is corrupt")
+            return part.slice(off, n).to_pandas()
         return self._read(run)
 
     # -- sweeps ---------------------------------------------------------------------------
@@ -822,15 +886,18 @@ class Store:
 _META_CACHE_MAX = 256
 
 
-def _parquet_file(path: Path, cache: dict) -> pq.ParquetFile:
+def _parquet_file(path: Path, cache: dict, footer: str | None = None) -> pq.ParquetFile:
+    """The file, its metadata read once per (path, size, mtime) and checked against ``footer``
+    (its manifest's ``footer_sha256``) then; pages are checked as they are decoded."""
     st = os.stat(path)
     key = (str(path), st.st_size, st.st_mtime_ns)
     md = cache.get(key)
     if md is None:
         if len(cache) > _META_CACHE_MAX:
             cache.clear()
+        integrity.check_footer(path, footer)
         md = cache[key] = pq.read_metadata(path)
-    return pq.ParquetFile(path, metadata=md)
+    return integrity.parquet_file(path, metadata=md)
 
 
 def _order_names(path: Path, cache: dict) -> list[str]:
@@ -857,10 +924,10 @@ def _order_rows(t: pa.Table):
         yield r, (query.latest_key(rev, u, seg), seg, st)
 
 
-def _lookup_sorted(path: Path, rid: str, cache: dict):
+def _lookup_sorted(path: Path, rid: str, cache: dict, footer: str | None = None):
     """Find ``rid`` in a compacted file sorted by run id, decoding only the row groups whose
     run-id statistics admit it: ``(order key, segment, status)`` or None."""
-    pf = _parquet_file(path, cache)
+    pf = _parquet_file(path, cache, footer)
     md = pf.metadata
     col = md.schema.to_arrow_schema().get_field_index("run_id")
     names = _order_names(path, cache)

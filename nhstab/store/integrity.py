@@ -1,0 +1,164 @@
+"""Integrity on read: no corrupt byte of a store file is read as a value (docs/store.md,
+"Integrity on read").
+
+Each kind of file is protected where it is read:
+
+* Parquet written by the store carries page checksums (CRC32 of every data and dictionary
+  page, :data:`WRITE_OPTIONS`), and pyarrow verifies them on every read
+  (:func:`parquet_file`, :func:`read_table`). The footer, which page checksums do not cover,
+  is covered by ``footer_sha256`` in the manifest or index entry of the file
+  (:func:`footer_digest`), checked when a process first reads the file's metadata.
+* DuckDB does not verify page checksums (measured: a flipped byte in a data page is read as a
+  value), so a file a DuckDB query reads is first checked whole against the sha256 its
+  manifest or index lists (:func:`check_file`), once per process and file (the check is
+  cached by the file's size, mtime and inode: rewriting a file in place changes them).
+* JSON manifests and index files carry ``checksum``, the sha256 of their canonical body
+  (:func:`seal`, :func:`check_seal`): one whose body was changed is not a valid manifest.
+
+A failed check is a :class:`~nhstab.store.errors.StoreFault` naming the file (:func:`fault`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import threading
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .errors import StoreFault
+
+__all__ = ["WRITE_OPTIONS", "READ_ERRORS", "parquet_file", "read_table", "footer_digest",
+           "check_footer", "check_file", "seal", "check_seal", "fault", "verified_files"]
+
+#: options every Parquet writer of the store passes (pyarrow): page checksums
+WRITE_OPTIONS = {"write_page_checksum": True}
+#: what reading a damaged Parquet file raises in pyarrow (a failed page checksum is an OSError)
+READ_ERRORS = (OSError, pa.ArrowException, EOFError)
+#: the key of a sealed JSON body that holds its checksum
+SEAL_KEY = "checksum"
+
+_lock = threading.Lock()
+#: path -> (size, mtime_ns, inode, sha256) of every file this process checked whole
+_verified: dict[str, tuple[int, int, int, str]] = {}
+_VERIFIED_MAX = 100_000
+
+
+def fault(path: Path | str, exc: BaseException | str, *, what: str = "cannot be read"
+          ) -> StoreFault:
+    """One line for a damaged store file: the file, what is wrong, and the way out."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return StoreFault(f"{path} {what} ({text}); `nhstab runs verify` lists every damaged "
+                      "file, `nhstab runs verify --repair` moves it aside")
+
+
+def parquet_file(path: Path | str, metadata: pq.FileMetaData | None = None) -> pq.ParquetFile:
+    """A ``ParquetFile`` that verifies page checksums as it decodes."""
+    return pq.ParquetFile(path, metadata=metadata, page_checksum_verification=True)
+
+
+def read_table(path: Path | str, columns: list[str] | None = None) -> pa.Table:
+    """The whole table of one Parquet file (page checksums verified), or a :class:`StoreFault`
+    naming the file; ``pq.read_table`` without pyarrow.dataset (which imports pandas)."""
+    try:
+        return parquet_file(path).read(columns=columns)
+    except READ_ERRORS as exc:
+        if isinstance(exc, FileNotFoundError):
+            raise
+        raise fault(path, exc) from None
+
+
+def footer_digest(path: Path | str) -> str:
+    """sha256 of a Parquet file's footer (its metadata, length and magic: the bytes page
+    checksums do not cover)."""
+    with open(path, "rb") as fh:
+        fh.seek(0, os.SEEK_END)
+        size = fh.tell()
+        if size < 12:
+            return hashlib.sha256(b"").hexdigest()
+        fh.seek(size - 8)
+        tail = fh.read(8)
+        n = int.from_bytes(tail[:4], "little")
+        n = min(n, size - 8)
+        fh.seek(size - 8 - n)
+        return hashlib.sha256(fh.read(n) + tail).hexdigest()
+
+
+def check_footer(path: Path | str, expected: str | None) -> None:
+    """Raise :class:`StoreFault` if the footer of ``path`` does not hash to ``expected``
+    (None: a file written before footers were recorded; nothing to check)."""
+    if not expected:
+        return
+    try:
+        got = footer_digest(path)
+    except FileNotFoundError:
+        raise
+    except OSError as exc:
+        raise fault(path, exc) from None
+    if got != expected:
+        raise fault(path, f"footer sha256 {got[:12]}... differs from {expected[:12]}... in "
+                          "its manifest", what="is corrupt")
+
+
+def check_file(path: Path | str, size: Any, sha256: Any, listed_in: Path | str) -> None:
+    """Check a whole file against the size and sha256 ``listed_in`` gives for it, once per
+    process (cached by size, mtime and inode); raise :class:`StoreFault` naming it if it
+    differs. A missing file raises ``FileNotFoundError`` (the store's readers retry then)."""
+    key = str(path)
+    st = os.stat(path)
+    stamp = (st.st_size, st.st_mtime_ns, st.st_ino)
+    with _lock:
+        hit = _verified.get(key)
+    if hit is not None and hit[:3] == stamp and hit[3] == sha256:
+        return
+    if not isinstance(sha256, str) or size is None:
+        raise fault(path, f"{listed_in} lists no sha256 for it", what="cannot be checked")
+    if st.st_size != int(size):
+        raise fault(path, f"{st.st_size} bytes on disk, {size} in {listed_in}",
+                    what="is corrupt")
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(8 << 20):
+            h.update(block)
+    digest = h.hexdigest()
+    if digest != sha256:
+        raise fault(path, f"sha256 {digest[:12]}... differs from {sha256[:12]}... in "
+                          f"{listed_in}", what="is corrupt")
+    with _lock:
+        if len(_verified) > _VERIFIED_MAX:
+            _verified.clear()
+        _verified[key] = (*stamp, digest)
+
+
+def verified_files() -> dict[str, tuple[int, int, int, str]]:
+    """The process's cache of files checked whole (tests clear it to read a file as a new
+    process would)."""
+    return _verified
+
+
+def _canonical(body: dict) -> bytes:
+    return json.dumps({k: v for k, v in body.items() if k != SEAL_KEY}, sort_keys=True,
+                      separators=(",", ":"), allow_nan=False).encode()
+
+
+def seal(body: dict) -> bytes:
+    """``body`` as JSON with :data:`SEAL_KEY`: the sha256 of its canonical form."""
+    sealed = dict(body)
+    sealed[SEAL_KEY] = hashlib.sha256(_canonical(body)).hexdigest()
+    return json.dumps(sealed, separators=(",", ":"), allow_nan=False).encode()
+
+
+def check_seal(body: dict, path: Path | str) -> dict:
+    """``body`` if its checksum matches (or it has none: written before seals existed);
+    ValueError naming ``path`` otherwise."""
+    want = body.get(SEAL_KEY)
+    if want is None:
+        return body
+    if hashlib.sha256(_canonical(body)).hexdigest() != want:
+        raise ValueError(f"{path}: checksum mismatch (the file was changed after it was "
+                         "written)")
+    return body
