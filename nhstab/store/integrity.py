@@ -120,11 +120,7 @@ def check_file(path: Path | str, size: Any, sha256: Any, listed_in: Path | str) 
     if st.st_size != int(size):
         raise fault(path, f"{st.st_size} bytes on disk, {size} in {listed_in}",
                     what="is corrupt")
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(8 << 20):
-            h.update(block)
-    digest = h.hexdigest()
+    digest = _digest(path)
     if digest != sha256:
         raise fault(path, f"sha256 {digest[:12]}... differs from {sha256[:12]}... in "
                           f"{listed_in}", what="is corrupt")
@@ -132,6 +128,14 @@ def check_file(path: Path | str, size: Any, sha256: Any, listed_in: Path | str) 
         if len(_verified) > _VERIFIED_MAX:
             _verified.clear()
         _verified[key] = (*stamp, digest)
+
+
+def _digest(path: Path | str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(8 << 20):
+            h.update(block)
+    return h.hexdigest()
 
 
 def verified_files() -> dict[str, tuple[int, int, int, str]]:

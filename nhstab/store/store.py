@@ -548,9 +548,12 @@ class Store:
                 raise KeyError(f"run_id {run_id!r} is not stored in {self.root}")
             _, seg, status = loc
             man = self._manifest(seg)
-            where = None if man is None else man["_traj"].get(run_id)
+            if man is None:
+                raise integrity.fault(self.root / "segments" / seg / MANIFEST, "not a valid "
+                                      "segment manifest", what="is corrupt")
+            where = man["_traj"].get(run_id)
             if where is None:
-                why = ("the segment stored metrics only" if not (man or {}).get("trajectories")
+                why = ("the segment stored metrics only" if not man.get("trajectories")
                        else f"its status is {status!r}")
                 raise KeyError(f"run_id {run_id!r} has no stored trajectory ({why}; segment "
                                f"{seg})")
