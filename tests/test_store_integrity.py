@@ -171,3 +171,118 @@ def test_a_file_is_checked_whole_once_per_process(built, monkeypatch):
     first = len(calls)
     Store(root).query("SELECT count(*) FROM runs")
     assert first > 0 and len(calls) == first
+
+
+# -- every store fault is one line naming the file (issue 24, item 6) -----------------------
+def small_store(root) -> Store:
+    store = Store(root, auto_compact=None)
+    for k in range(3):
+        ids = [rid(10 * k + i) for i in range(3)]
+        store.write_segment(records(ids), traj(ids, 50))
+    store.compact()
+    return store
+
+
+def segs(root):
+    return sorted(d for d in (root / "segments").iterdir() if not d.name.startswith("."))
+
+
+def truncate(path, n=None):
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2 if n is None else n])
+
+
+def one_line_naming(capsys, argv, path, code=1):
+    got = cli.run(argv)
+    _, err = capsys.readouterr()
+    assert got == code and len(err.strip().splitlines()) == 1 and str(path) in err, err
+    assert len(err.strip()) <= 300 + len(str(path))
+
+
+def test_a_half_truncated_index_file_is_a_fault_for_readers(tmp_path):
+    small_store(tmp_path / "s")
+    path = sorted((tmp_path / "s" / "index").glob("records-*.parquet"))[-1]
+    truncate(path)
+    for ids in ([rid(0)], [rid(i) for i in range(30)]):  # by statistics, and by a scan
+        with pytest.raises(StoreFault, match=str(path)):
+            Store(tmp_path / "s").stored_status(ids)
+
+
+def test_a_1000_byte_records_file_then_gc_is_one_line(tmp_path, capsys):
+    root = tmp_path / "s"
+    small_store(root)
+    path = segs(root)[0] / "records.parquet"
+    truncate(path, 1000)
+    one_line_naming(capsys, ["runs", "gc", "--store", str(root)], path)
+
+
+def test_a_deleted_index_and_a_truncated_segment_then_compact_is_one_line(tmp_path, capsys):
+    import shutil
+
+    root = tmp_path / "s"
+    small_store(root)
+    shutil.rmtree(root / "index")
+    path = segs(root)[0] / "records.parquet"
+    truncate(path)
+    one_line_naming(capsys, ["compact", "--store", str(root)], path)
+
+
+def test_a_truncated_trajectory_file_is_one_line_naming_it(tmp_path, capsys):
+    root = tmp_path / "s"
+    small_store(root)
+    path = segs(root)[0] / "trajectories.parquet"
+    truncate(path)
+    with pytest.raises(StoreFault, match=str(path)):
+        Store(root).load_trajectory(rid(0))
+    one_line_naming(capsys, ["report", "--store", str(root), rid(0), "-o",
+                             str(tmp_path / "r.html")], path)
+
+
+def test_a_full_disk_names_the_file(tmp_path, monkeypatch):
+    """pyarrow says "Error writing bytes to file ... No space left on device" naming no file."""
+    import pyarrow.parquet as pq
+
+    from nhstab.store import fault_message
+
+    def full(*a, **k):
+        raise OSError("Error writing bytes to file. Detail: [errno 28] No space left on device")
+
+    monkeypatch.setattr(pq.ParquetWriter, "write_table", full)
+    store = Store(tmp_path / "s", auto_compact=None)
+    with pytest.raises(OSError) as info:
+        store.write_segment(records([rid(0)]), traj([rid(0)], 5))
+    line = fault_message(info.value)
+    assert "No space left" in line and str(tmp_path / "s" / "segments") in line, line
+    assert not [p for p in (tmp_path / "s" / "segments").iterdir()]  # nothing left behind
+
+
+def test_a_full_disk_while_claiming_leaves_no_empty_temporary_file(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    from nhstab.store import _fs
+
+    store = Store(tmp_path / "s", auto_compact=None)
+    store.write_segment(records([rid(0)]))
+    real = os.write
+
+    def full(fd, data):
+        if b"token" in data:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(fd, data)
+
+    monkeypatch.setattr(_fs.os, "write", full)
+    with pytest.raises(OSError, match="No space left"):
+        with store.claim([rid(1), rid(2)]):
+            pass
+    monkeypatch.undo()
+    assert list((tmp_path / "s" / "claims").iterdir()) == []
+    assert store.verify() == []
+
+
+@pytest.mark.parametrize("lease", [0, -5, float("nan"), float("inf"), "x", True])
+def test_a_bad_store_lease_is_a_setting_error_naming_the_key(tmp_path, lease):
+    from nhstab.store import SettingError
+
+    with pytest.raises(SettingError, match=r"^store\.lease = "):
+        Store.from_settings({"root": str(tmp_path / "s"), "lease": lease})

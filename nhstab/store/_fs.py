@@ -20,6 +20,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from .errors import naming
+
 TMP_PREFIX = ".tmp_"
 TRASH_PREFIX = ".trash_"
 _HOST_RE = re.compile(r"[^A-Za-z0-9.-]")
@@ -186,8 +188,9 @@ def make_dir(path: Path, *, durable: bool = True) -> None:
 
 
 def _write_file(path: Path, data: bytes, durable: bool) -> None:
-    """Write ``data`` to a new file ``path``, flushed to disk if ``durable``."""
-    with open(path, "wb") as fh:
+    """Write ``data`` to a new file ``path``, flushed to disk if ``durable`` (an error, e.g.
+    a full disk, names ``path``)."""
+    with naming(path), open(path, "wb") as fh:
         fh.write(data)
         if durable:
             fh.flush()
@@ -263,9 +266,13 @@ def create_exclusive(path: Path, data: bytes) -> bool:
     except FileExistsError:
         return False
     try:
-        os.write(fd, data)
-    finally:
+        with naming(path):
+            os.write(fd, data)
+    except BaseException:  # e.g. a full disk: leave no empty file behind (verify reports one)
         os.close(fd)
+        path.unlink(missing_ok=True)
+        raise
+    os.close(fd)
     return True
 
 

@@ -26,6 +26,7 @@ import duckdb
 import pyarrow.parquet as pq
 
 from . import _fs, integrity
+from .errors import naming
 from .query import (
     INDEX_FORMAT,
     INDEX_VERSION,
@@ -38,7 +39,7 @@ from .query import (
     register_gone,
     tier_sql,
 )
-from .segments import read_manifest
+from .segments import MANIFEST, RECORDS, read_manifest
 
 #: rows per row group of a compacted file: small enough that looking one run up by its
 #: run-id statistics decodes little, large enough that the footer stays small
@@ -74,6 +75,29 @@ def _segment_info(snap: Snapshot, seg: str) -> tuple[int, int]:
         return int(man.get("n_runs") or 0), int(man.get("sequence") or 0)
     except (OSError, TypeError, ValueError):
         return 0, 0
+
+
+def check_segment_files(root: Path, segs, name: str = RECORDS) -> None:
+    """Check the file ``name`` of each segment of ``segs`` whole against its manifest before it
+    is read by DuckDB or copied (so a damaged file is never merged into a new one); a
+    :class:`~nhstab.store.errors.StoreFault` naming the file or manifest otherwise."""
+    for seg in segs:
+        d = root / "segments" / seg
+        try:
+            entry = read_manifest(d)["files"][name]
+        except FileNotFoundError:
+            raise
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise integrity.fault(d / MANIFEST, exc, what="is not a valid manifest") from None
+        integrity.check_file(d / name, entry.get("size"), entry.get("sha256"), d / MANIFEST)
+
+
+def check_tiers(snap: Snapshot, names) -> None:
+    """:func:`check_segment_files` for compacted files of ``snap``'s index."""
+    for name in names:
+        entry = snap.index.files[name]
+        integrity.check_file(snap.root / "index" / name, entry.get("size"), entry.get("sha256"),
+                             snap.index.path)
 
 
 def plan_merge(tiers: list[tuple[str, dict]], visible: set[str], new_rows: int) -> set[int]:
@@ -139,6 +163,9 @@ def build_generation(snap: Snapshot, *, durable: bool = True, full: bool = False
     name = _records_name(gen)
     final = index_dir / name
     rows_written = bytes_written = 0
+    check_segment_files(snap.root, snap.uncovered)  # what DuckDB reads, checked first
+    check_tiers(snap, [n for i, (n, _) in enumerate(tiers) if i in merge] + (
+        [n for n, _ in kept] if not disjoint else []))
     con = duckdb.connect(":memory:")
     try:
         if snap.gone:
@@ -201,8 +228,8 @@ def _write_tier(con, snap: Snapshot, merged: list[Path], final: Path, kept_sql: 
         reader = con.sql(
             f"SELECT * FROM ({base}) QUALIFY row_number() OVER (PARTITION BY run_id "
             f"ORDER BY {LATEST_ORDER}) = 1 ORDER BY run_id").to_arrow_reader(COMPACT_ROW_GROUP)
-        with pq.ParquetWriter(tmp, reader.schema, compression="zstd",
-                              **integrity.WRITE_OPTIONS) as writer:
+        with naming(tmp), pq.ParquetWriter(tmp, reader.schema, compression="zstd",
+                                           **integrity.WRITE_OPTIONS) as writer:
             for batch in reader:
                 writer.write_batch(batch, row_group_size=COMPACT_ROW_GROUP)
         per_seg = dict(con.execute(

@@ -8,7 +8,11 @@ out. Both carry a one-line message.
 
 from __future__ import annotations
 
-__all__ = ["QueryError", "StoreFault", "SettingError", "fault_message"]
+import contextlib
+import os
+from collections.abc import Iterator
+
+__all__ = ["QueryError", "StoreFault", "SettingError", "fault_message", "naming"]
 
 
 class QueryError(ValueError):
@@ -33,3 +37,15 @@ def fault_message(exc: BaseException) -> str | None:
         where = f": {exc.filename}" if exc.filename else ""
         return f"{exc.strerror or exc}{where}"
     return None
+
+
+@contextlib.contextmanager
+def naming(path: str | os.PathLike) -> Iterator[None]:
+    """Re-raise an ``OSError`` that names no file (a full disk as pyarrow or ``write`` reports
+    it) as one naming ``path``, so that :func:`fault_message` can say where."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.filename is not None or isinstance(exc, FileNotFoundError):
+            raise
+        raise OSError(exc.errno, exc.strerror or str(exc), os.fspath(path)) from exc

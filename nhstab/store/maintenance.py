@@ -14,7 +14,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from . import _fs, claims, compaction
+from . import _fs, claims, compaction, integrity
 from .arrow import column
 from .query import LATEST_ORDER, index_files, list_segments, parse_index, records_sql
 from .segments import (
@@ -161,7 +161,7 @@ def _check_file(store: Store, path: Path, entry: dict, problems: list, run_ids=(
 
 def _open_parquet(store: Store, path: Path, problems: list, run_ids, deep: bool):
     try:
-        pf = pq.ParquetFile(path)
+        pf = integrity.parquet_file(path)  # deep: page checksums verified as it decodes
         if deep:
             for i in range(pf.metadata.num_row_groups):
                 pf.read_row_group(i)
@@ -399,6 +399,7 @@ def _superseded(store: Store, segs: list[str]
     files = [store.root / "segments" / s / RECORDS for s in segs]
     if not files:
         return {}
+    compaction.check_segment_files(store.root, segs)  # DuckDB verifies no page checksum
     con = duckdb.connect(":memory:")
     try:
         win = f"OVER (PARTITION BY run_id ORDER BY {LATEST_ORDER})"
@@ -424,7 +425,8 @@ def _rewrite_segment(store: Store, seg: str, live: list[str]) -> Path:
     src = store.root / "segments" / seg
     man = read_manifest(src)
     keep = column(live, pa.string())
-    rec = pq.read_table(src / RECORDS)
+    compaction.check_segment_files(store.root, [seg])
+    rec = integrity.read_table(src / RECORDS)
     rec = rec.filter(pc.is_in(rec.column("run_id"), value_set=keep))
     rec = rec.drop_columns(["segment", "has_trajectory", "trajectory_rows"])
     w = SegmentWriter(store.root / "segments", sweep_id=man.get("sweep_id"),
@@ -433,7 +435,8 @@ def _rewrite_segment(store: Store, seg: str, live: list[str]) -> Path:
     try:
         w._add_record_table(rec)
         if man.get("trajectories") and (src / TRAJECTORIES).exists():
-            pf = pq.ParquetFile(src / TRAJECTORIES)
+            compaction.check_segment_files(store.root, [seg], TRAJECTORIES)
+            pf = integrity.parquet_file(src / TRAJECTORIES)
             w._traj_given = True
             for i in range(pf.metadata.num_row_groups):
                 part = pf.read_row_group(i)
@@ -502,13 +505,15 @@ def _merge(store: Store, segs: list[str], sweep_id, with_traj: bool) -> None:
     try:
         for seg in segs:
             src = store.root / "segments" / seg
-            rec = pq.read_table(src / RECORDS)
+            compaction.check_segment_files(store.root, [seg])  # never merge a damaged file
+            rec = integrity.read_table(src / RECORDS)
             rec = rec.drop_columns([c for c in ("segment", "has_trajectory", "trajectory_rows")
                                     if c in rec.column_names])
             w._add_record_table(rec)
             if with_traj:
                 w._traj_given = True
-                part = pq.read_table(src / TRAJECTORIES)
+                compaction.check_segment_files(store.root, [seg], TRAJECTORIES)
+                part = integrity.read_table(src / TRAJECTORIES)
                 if part.num_rows:
                     w._add_trajectories(part)
         w.commit()

@@ -28,6 +28,7 @@ import pyarrow.parquet as pq
 from ..vocabulary import FINAL_STATUSES, ROWLESS_STATUSES, STATUSES
 from . import _fs, integrity
 from .arrow import column
+from .errors import naming
 
 __all__ = [
     "STATUSES", "FINAL_STATUSES", "ROWLESS_STATUSES", "STORE_COLUMNS", "RESERVED_COLUMNS",
@@ -531,7 +532,8 @@ class SegmentWriter:
                 part = part.set_column(at, "run_id", _run_id_dictionary(blocks[i:j]))
             else:
                 part = _string_run_id(part)
-            self._traj_writer.write_table(part, row_group_size=max(rows, 1))
+            with naming(self._traj_tmp):  # a full disk names the file
+                self._traj_writer.write_table(part, row_group_size=max(rows, 1))
             for rid, s, n in blocks[i:j]:
                 self._traj_index[rid] = (self._n_row_groups, s - start, n)
             self._n_row_groups += 1
@@ -605,7 +607,8 @@ class SegmentWriter:
         self._record_tables = []
         files: dict[str, dict] = {}
         if self._traj_writer is not None:
-            self._traj_writer.close()
+            with naming(self._traj_tmp):
+                self._traj_writer.close()
             self._traj_writer = None
             files[TRAJECTORIES] = self._publish_file(self._traj_tmp, TRAJECTORIES,
                                                      self._traj_rows)
@@ -658,7 +661,8 @@ class SegmentWriter:
         records = records.append_column("has_trajectory", column([r > 0 for r in rows], pa.bool_()))
         records = records.append_column("trajectory_rows", column(rows, pa.int64()))
         rec_tmp = self._tmp / _fs.tmp_name(RECORDS)
-        pq.write_table(records, rec_tmp, compression="zstd", **integrity.WRITE_OPTIONS)
+        with naming(rec_tmp):
+            pq.write_table(records, rec_tmp, compression="zstd", **integrity.WRITE_OPTIONS)
         files[RECORDS] = self._publish_file(rec_tmp, RECORDS, n)
         index = {rid: self._traj_index[rid] for rid in ids if rid in self._traj_index}
         manifest = {
@@ -695,7 +699,7 @@ class SegmentWriter:
 
     def _publish_file(self, tmp: Path, name: str, rows: int) -> dict:
         if self._durable:
-            with open(tmp, "rb+") as fh:
+            with naming(tmp), open(tmp, "rb+") as fh:
                 os.fsync(fh.fileno())
         size, digest = _fs.file_digest(tmp)
         footer = integrity.footer_digest(tmp)
