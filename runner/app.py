@@ -61,6 +61,7 @@ from .execute import (
     run_and_store,
 )
 from .experiment import prepare
+from .messages import error_line
 from .schema import open_store, register
 from .sweep import Expander, finish_sweep, new_sweep_id, plan_sweep
 from .version import version_text
@@ -134,7 +135,7 @@ def run_job(cfg: DictConfig) -> dict:
     except Exception as exc:  # noqa: BLE001 - a job must never raise (see module docstring)
         log.error("job failed outside any run: %s: %s", type(exc).__name__, exc)
         if not multirun:
-            _say(f"{PROG}: error: {type(exc).__name__}: {exc}", err=True)
+            _say(error_line(PROG, f"{type(exc).__name__}: {exc}"), err=True)
             _LAST.update(code=1)
         return {"run_id": None, "status": None, "action": "error", "message": str(exc)}
 
@@ -265,7 +266,7 @@ def _run_cli(argv: list[str]) -> int:
             line = fault_message(exc)
             if line is None:
                 raise
-            _say(f"{PROG}: error: store: {line}", err=True)
+            _say(error_line(PROG, f"store: {line}"), err=True)
             return 1
     return _single(argv, overrides, config_name, dry_run, list(args.overrides), args.config_dir)
 
@@ -371,7 +372,7 @@ def _hydra_run(argv: list[str], overrides: list[str], config_name: str,
     except COMPOSE_ERRORS + (ValueError,) as exc:
         return _bad_input(describe_error(exc))
     except OSError as exc:  # e.g. Hydra cannot create the run's output directory
-        _say(f"{PROG}: error: {exc}", err=True)
+        _say(error_line(PROG, str(exc)), err=True)
         return 1
     finally:
         sys.argv = saved

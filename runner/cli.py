@@ -32,6 +32,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from . import DEFAULT_STORE
+from .messages import error_line
 from .version import VersionAction
 
 __all__ = ["main", "build_parser", "PLUGIN_COMMANDS"]
@@ -70,14 +71,56 @@ def _open_store(root: str, *, must_exist: bool = True):
         raise CommandError(f"--store {root}: {exc}") from None
 
 
-def _sql(store, sql: str):
-    """``store.query(sql)``; bad SQL is a :class:`CommandError` (a store fault propagates)."""
+def _sql(store, sql: str, **limits):
+    """``store.query(sql, **limits)``; bad SQL is a :class:`CommandError` (a store fault
+    propagates)."""
     from nhstab.store import QueryError
 
     try:
-        return store.query(sql)
+        return store.query(sql, **limits)
     except QueryError as exc:
         raise CommandError(f"query failed: {exc}") from None
+
+
+_SIZE_UNITS = {"": 1, "b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**12,
+               "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}
+
+
+def _memory_limit(text: str):
+    """``--memory-limit``: bytes from ``25%`` (of the physical memory), ``4GB``, ``512MiB`` or
+    ``none`` (DuckDB's own default); :class:`CommandError` naming the option otherwise."""
+    import math
+    import re
+
+    from nhstab.store import query
+
+    t = text.strip().lower()
+    if t == "none":
+        return None
+    m = re.fullmatch(r"([0-9]*\.?[0-9]+(?:e[0-9]+)?)\s*(%|[kmgt]i?b|b)?", t)
+    value = float(m.group(1)) if m else math.nan
+    unit = (m.group(2) or "") if m else ""
+    ram = query.physical_memory()
+    if not (m and value > 0 and math.isfinite(value)) or (unit == "%" and (
+            value > 100 or ram is None)):
+        raise CommandError(f"--memory-limit {text}: expected a size such as 25%, 4GB or 512MiB "
+                           "(or none)")
+    return int(ram * value / 100) if unit == "%" else int(value * _SIZE_UNITS[unit])
+
+
+def _timeout(text: str):
+    """``--timeout``: seconds > 0, or ``none``."""
+    import math
+
+    if text.strip().lower() == "none":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (value > 0 and math.isfinite(value)):
+        raise CommandError(f"--timeout {text}: expected a number of seconds > 0 (or none)")
+    return value
 
 
 def _table(df) -> str:
@@ -118,8 +161,9 @@ def _emit(df, fmt: str, out: str | None) -> None:
 # Subcommands
 # --------------------------------------------------------------------------------------------
 def cmd_query(args) -> int:
+    limits = {"memory_limit": _memory_limit(args.memory_limit), "timeout": _timeout(args.timeout)}
     store = _open_store(args.store)
-    _emit(_sql(store, args.sql), args.format, args.output)
+    _emit(_sql(store, args.sql, **limits), args.format, args.output)
     return 0
 
 
@@ -335,6 +379,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("query", parents=[common, fmt], help="run SQL (DuckDB) over the views "
                        "runs and trajectories")
     p.add_argument("sql", help='e.g. "SELECT controller, avg(settling_s) FROM runs GROUP BY 1"')
+    p.add_argument("--memory-limit", default="25%", metavar="SIZE",
+                   help="most memory the query and its result may take: 25%% of the memory "
+                        "(default), 4GB, 512MiB, or none")
+    p.add_argument("--timeout", default="300", metavar="SECONDS",
+                   help="stop the query after this many seconds (default 300; none: no limit)")
     p.set_defaults(func=cmd_query)
 
     runs = sub.add_parser("runs", help="list, show, verify or clean up stored runs")
@@ -409,7 +458,7 @@ def run(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except CommandError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        print(error_line(PROG, str(exc)), file=sys.stderr)
         return 2
     except BrokenPipeError:  # e.g. `nhstab query ... | head`
         return 0
@@ -422,5 +471,5 @@ def run(argv: Sequence[str] | None = None) -> int:
         line = fault_message(exc)
         if line is None:
             raise
-        print(f"{PROG}: error: {line}", file=sys.stderr)
+        print(error_line(PROG, line), file=sys.stderr)
         return 1

@@ -21,6 +21,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, SettingError
 
+from .messages import error_line
 from .schema import ConfigError, register
 
 __all__ = [
@@ -155,7 +156,7 @@ def bad_input(msg: str, prog: str = "nhstab-run") -> int:
     if "hydra/launcher/ray" in msg:
         msg += (" The ray launcher comes with the optional extra: pip install 'nhstab[ray]'"
                 " (hydra-ray-launcher).")
-    print(f"{prog}: error: {msg}", file=sys.stderr, flush=True)
+    print(error_line(prog, msg), file=sys.stderr, flush=True)
     return 2
 
 

@@ -62,7 +62,7 @@ __all__ = [
     "RunOutput", "StoreOutcome", "run_experiments", "run_and_store", "provenance",
     "metadata_columns", "Interrupted", "EXIT_INTERRUPTED",
     "report_interrupt", "deferred_interrupts", "interruptible", "check_interrupt",
-    "memory_budget", "DEFAULT_MEMORY_BUDGET_MB",
+    "memory_budget", "DEFAULT_MEMORY_BUDGET_MB", "run_memory_limit",
 ]
 
 #: exit code of a command stopped by Ctrl-C (128 + SIGINT, as a shell reports it)
@@ -442,11 +442,8 @@ def memory_budget(mb: float | None = None) -> int:
                               "MiB > 0 (or null for the default)")
         return int(mb * 2**20)
     budget = int(DEFAULT_MEMORY_BUDGET_MB * 2**20)
-    try:
-        ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        return budget
-    return min(budget, ram // 8)
+    ram = _physical_memory()
+    return budget if ram is None else min(budget, ram // 8)
 
 
 def _batch_runs(p: Prepared, budget: int) -> tuple[int, int]:
@@ -462,12 +459,51 @@ def _batch_runs(p: Prepared, budget: int) -> tuple[int, int]:
     return max(1, budget // per_run), per_run
 
 
+def _physical_memory() -> int | None:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def run_memory_limit(budget: int) -> int:
+    """The most bytes one run's trajectory may take: the batch budget, or a quarter of the
+    physical memory if that is more (a batch splits down to one run; a run is not split)."""
+    ram = _physical_memory()
+    return budget if ram is None else max(budget, ram // 4)
+
+
+def _refuse_too_big(items: list[Prepared | dict], budget: int) -> None:
+    """Replace each run whose trajectory alone cannot fit :func:`run_memory_limit` by its
+    failed record, naming the keys that size it, before anything is allocated."""
+    limit = run_memory_limit(budget)
+    seen: dict[tuple, str | None] = {}
+    for i, p in enumerate(items):
+        if not isinstance(p, Prepared) or not p.sim_kwargs["store_trajectory"]:
+            continue
+        kw = p.sim_kwargs
+        key = (p.batch_key, kw["horizon"], kw["dt"], kw["output_dt"])
+        if key not in seen:
+            per_run = _batch_runs(p, budget)[1]
+            seen[key] = None if per_run <= limit else (
+                f"sim.horizon = {kw['horizon']!r}, sim.dt = {kw['dt']!r}, sim.output_dt = "
+                f"{kw['output_dt']!r}: one run's trajectory needs {per_run / 2**20:,.0f} MiB, "
+                f"more than a run may take ({limit / 2**20:,.0f} MiB: a quarter of the memory"
+                ", or hydra.sweeper.memory_budget_mb); raise sim.output_dt, shorten "
+                "sim.horizon or set sim.store_trajectory=false")
+        if seen[key] is not None:
+            items[i] = _failed_record(p.run_id, p.experiment, ConfigError(seen[key]), None,
+                                      p.ic)
+
+
 def _groups(items: list[Prepared | dict], max_batch: int,
             budget: int | None = None) -> list[list[int]]:
     """Indices of failed records (one group), then of compatible batches of at most
     ``max_batch`` runs whose trajectories fit in ``budget`` bytes (:func:`memory_budget`);
-    a batch that had to be split for memory is said on stderr."""
+    a batch that had to be split for memory is said on stderr. A run too large on its own is
+    refused first (:func:`_refuse_too_big`: ``items`` then holds its failed record)."""
     budget = memory_budget() if budget is None else budget
+    _refuse_too_big(items, budget)
     failed = [i for i, it in enumerate(items) if isinstance(it, dict)]
     by_key: dict[tuple, list[int]] = {}
     for i, it in enumerate(items):

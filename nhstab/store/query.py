@@ -289,17 +289,42 @@ def trajectories_sql(snap: Snapshot) -> str:
     )
 
 
-def connect(snap: Snapshot, *, trajectories: bool = True) -> duckdb.DuckDBPyConnection:
+#: default limits of a query's DuckDB connection (docs/store.md, "Limits"): a fraction of the
+#: physical memory, and seconds after which the query is interrupted
+QUERY_MEMORY_FRACTION = 0.25
+QUERY_TIMEOUT = 300.0
+
+
+def physical_memory() -> int | None:
+    """Bytes of physical memory, or None where the platform does not say."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def default_memory_limit() -> int | None:
+    """:data:`QUERY_MEMORY_FRACTION` of the physical memory, in bytes."""
+    ram = physical_memory()
+    return None if ram is None else int(ram * QUERY_MEMORY_FRACTION)
+
+
+def connect(snap: Snapshot, *, trajectories: bool = True,
+            memory_limit: int | None = None) -> duckdb.DuckDBPyConnection:
     """An in-memory DuckDB connection with the view ``runs`` (and ``trajectories``), locked
     down for user text (see :func:`read_only_statement`): it reads only files under the
     store's root, installs and loads no extensions, and its configuration cannot be changed.
 
     Creating a view binds it, which reads the footer of every file it names; the metadata
     cache makes the query itself reuse those footers instead of reading them again.
+    ``memory_limit`` (bytes) is DuckDB's ``memory_limit`` (None: DuckDB's default, 80 % of
+    the memory).
     """
     con = duckdb.connect(":memory:")
     try:
         con.execute("SET TimeZone = 'UTC'")  # timestamps come back in UTC whatever the zone
+        if memory_limit is not None:
+            con.execute(f"SET memory_limit = '{int(memory_limit)}B'")
         con.execute("SET parquet_metadata_cache = true")
         if snap.gone:
             register_gone(con, snap.gone)
@@ -362,6 +387,9 @@ def read_only_statement(sql: str) -> str:
         return sql
     if stmt.type not in _READ_ONLY:
         kind = str(stmt.type).rsplit(".", 1)[-1]
+        if kind == "LOAD" and re.match(r"\s*(force\s+)?install\b", _COMMENTS_RE.sub(
+                " ", stmt.query), re.IGNORECASE):
+            kind = "INSTALL"  # DuckDB's parser types INSTALL as a LOAD statement
         raise QueryError(f"{kind} statements are not allowed: a query is read-only (one "
                          "SELECT, WITH, DESCRIBE, SHOW or EXPLAIN)")
     return sql

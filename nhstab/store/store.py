@@ -8,6 +8,7 @@ import math
 import os
 import re
 import secrets
+import threading
 import time
 import warnings
 from collections.abc import Iterable, Iterator
@@ -294,14 +295,28 @@ class Store:
                 time.sleep(0.01 * (attempt + 1))
         raise AssertionError("unreachable")
 
-    def query(self, sql: str, *, rows: bool = False) -> pd.DataFrame | list[tuple]:
+    def query(self, sql: str, *, rows: bool = False, memory_limit: int | None | str = "default",
+              timeout: float | None | str = "default") -> pd.DataFrame | list[tuple]:
         """Run SQL in DuckDB over the views ``runs`` and ``trajectories``.
 
         ``runs`` has one row per run id (the latest record); ``trajectories`` holds the rows of
         those records only. Example: ``store.query("SELECT controller, avg(settling_s) FROM
         runs WHERE settled GROUP BY 1")``. With ``rows=True`` the result is a list of tuples
         instead of a data frame (without importing pandas, ~0.2 s).
+
+        ``memory_limit`` (bytes; default a quarter of the physical memory,
+        ``query.QUERY_MEMORY_FRACTION``) and ``timeout`` (seconds; default
+        ``query.QUERY_TIMEOUT`` = 300) bound the query; None lifts a limit. A query that
+        exceeds one is a :class:`QueryError` saying which.
         """
+        if memory_limit == "default":
+            memory_limit = query.default_memory_limit()
+        if timeout == "default":
+            timeout = query.QUERY_TIMEOUT
+        if memory_limit is not None and not int(memory_limit) > 0:
+            raise ValueError(f"memory_limit must be > 0 bytes or None, got {memory_limit!r}")
+        if timeout is not None and not (float(timeout) > 0):
+            raise ValueError(f"timeout must be > 0 seconds or None, got {timeout!r}")
         try:
             query.read_only_statement(sql)
         except QueryError as exc:
@@ -314,19 +329,36 @@ class Store:
         def run(snap):
             self._check_query_files(snap, need_traj)
             try:
-                con = query.connect(snap, trajectories=need_traj)
+                con = query.connect(snap, trajectories=need_traj, memory_limit=memory_limit)
             except duckdb.Error as exc:
                 if query.missing_file_error(exc):
                     raise
                 raise self._fault(exc) from None
+            timer = None
+            if timeout is not None:
+                timer = threading.Timer(float(timeout), con.interrupt)
+                timer.daemon = True
+                timer.start()
             try:
                 res = con.execute(sql)
-                return res.fetchall() if rows else res.df()
+                return res.fetchall() if rows else _bounded_frame(res, memory_limit)
+            except duckdb.InterruptException:
+                if timer is None:  # not ours: Ctrl-C
+                    raise KeyboardInterrupt from None
+                raise QueryError(f"the query ran longer than its time-out of {timeout:g} s "
+                                 "(nhstab query --timeout SECONDS sets it)") from None
+            except duckdb.OutOfMemoryException:
+                limit = ("DuckDB's default" if memory_limit is None else
+                         f"{int(memory_limit) / 2**20:,.0f} MiB")
+                raise QueryError(f"the query needs more memory than its limit of {limit} "
+                                 "(nhstab query --memory-limit sets it)") from None
             except duckdb.Error as exc:
                 if query.missing_file_error(exc):
                     raise
                 raise self._classify(exc, con, sql) from None
             finally:
+                if timer is not None:
+                    timer.cancel()
                 con.close()
         return self._read(run)
 
@@ -887,6 +919,31 @@ class Store:
 
 
 _META_CACHE_MAX = 256
+#: DuckDB vectors (2,048 rows each) per chunk of a query's result fetched into pandas
+_FETCH_VECTORS = 64
+
+
+def _bounded_frame(res, memory_limit: int | None):
+    """The result as one data frame, fetched chunk by chunk (DuckDB streams it) and refused
+    once the frame would hold more than ``memory_limit`` bytes: DuckDB's ``memory_limit``
+    bounds its own buffers, not the frame a result becomes (a self cross join reached 6 GB)."""
+    chunks, total = [], 0
+    while True:
+        df = res.fetch_df_chunk(_FETCH_VECTORS)
+        if not chunks or len(df):
+            chunks.append(df)
+        if not len(df):
+            break
+        total += int(df.memory_usage(index=False, deep=True).sum())
+        if memory_limit is not None and total > memory_limit:
+            raise QueryError(f"the query's result needs more than its memory limit of "
+                             f"{int(memory_limit) / 2**20:,.0f} MiB (nhstab query "
+                             "--memory-limit sets it; LIMIT or an aggregate makes it smaller)")
+    if len(chunks) == 1:
+        return chunks[0]
+    import pandas as pd
+
+    return pd.concat(chunks, ignore_index=True)
 
 
 def _parquet_file(path: Path, cache: dict, footer: str | None = None) -> pq.ParquetFile:
