@@ -567,9 +567,10 @@ def run_experiments(experiments: Sequence[Any], metas: Sequence[Mapping | None] 
     if len(metas) != len(experiments):
         raise ValueError(f"metas: {len(metas)} entries for {len(experiments)} experiments")
     items = _prepare_all(experiments)
+    groups = _groups(items, max_batch, memory_budget(memory_budget_mb))  # may refuse a run
     records: list[dict | None] = [it if isinstance(it, dict) else None for it in items]
     tables = []
-    for idx in _groups(items, max_batch, memory_budget(memory_budget_mb)):
+    for idx in groups:
         if isinstance(items[idx[0]], dict):
             continue
         slots = iter(idx)  # parts come in batch order, each run's record in its slot
