@@ -43,8 +43,9 @@ READ_ERRORS = (OSError, pa.ArrowException, EOFError)
 SEAL_KEY = "checksum"
 
 _lock = threading.Lock()
-#: path -> (size, mtime_ns, inode, sha256) of every file this process checked whole
-_verified: dict[str, tuple[int, int, int, str]] = {}
+#: path (or ("footer", path)) -> (size, mtime_ns, inode, sha256) of every file (footer) this
+#: process checked
+_verified: dict = {}
 _VERIFIED_MAX = 100_000
 
 
@@ -93,6 +94,13 @@ def check_footer(path: Path | str, expected: str | None) -> None:
     (None: a file written before footers were recorded; nothing to check)."""
     if not expected:
         return
+    key = ("footer", str(path))
+    st = os.stat(path)
+    stamp = (st.st_size, st.st_mtime_ns, st.st_ino)
+    with _lock:
+        hit = _verified.get(key)
+    if hit is not None and hit[:3] == stamp and hit[3] == expected:
+        return
     try:
         got = footer_digest(path)
     except FileNotFoundError:
@@ -102,6 +110,8 @@ def check_footer(path: Path | str, expected: str | None) -> None:
     if got != expected:
         raise fault(path, f"footer sha256 {got[:12]}... differs from {expected[:12]}... in "
                           "its manifest", what="is corrupt")
+    with _lock:
+        _verified[key] = (*stamp, got)
 
 
 def check_file(path: Path | str, size: Any, sha256: Any, listed_in: Path | str) -> None:
@@ -138,8 +148,8 @@ def _digest(path: Path | str) -> str:
     return h.hexdigest()
 
 
-def verified_files() -> dict[str, tuple[int, int, int, str]]:
-    """The process's cache of files checked whole (tests clear it to read a file as a new
+def verified_files() -> dict:
+    """The process's cache of files (and footers) checked (tests clear it to read a file as a new
     process would)."""
     return _verified
 
