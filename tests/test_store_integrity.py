@@ -138,27 +138,75 @@ def test_flipped_bytes_are_a_fault_naming_the_file_never_a_value(built, kind):
         assert faults > 0
 
 
-def test_a_flipped_data_page_read_by_duckdb_is_a_fault(built, capsys):
-    """The reproduction of the issue: 16 flipped bytes in an index records file made
-    `nhstab query` print peak_v2 = 1.04e+301 (DuckDB verifies no page checksum)."""
-    root, intact = built
-    path = kinds(root)["index records"]
-    original = path.read_bytes()
+def _flip_through(path, column, width, spots, read):
+    """Flip ``width`` bytes at ``spots`` offsets spread over ``column``'s chunk of ``path``
+    (row group 0); ``read()`` after each must give the intact values or a StoreFault naming
+    the file. Returns how many flips were faults."""
     import pyarrow.parquet as pq
 
-    md = pq.read_metadata(path)
-    col = md.schema.to_arrow_schema().get_field_index("peak_v2")
-    at = md.row_group(0).column(col).data_page_offset + 40
-    data = bytearray(original)
-    data[at:at + 16] = bytes(b ^ 0x5A for b in data[at:at + 16])
+    md = pq.read_metadata(path).row_group(0)
+    col = next(md.column(i) for i in range(md.num_columns)
+               if md.column(i).path_in_schema == column)
+    lo = col.dictionary_page_offset or col.data_page_offset
+    hi = lo + col.total_compressed_size
+    original = path.read_bytes()
+    intact = read()
+    faults = 0
     try:
-        path.write_bytes(bytes(data))
-        code = cli.run(["query", "--store", str(root), "SELECT run_id, peak_v2 FROM runs"])
-        out, err = capsys.readouterr()
-        assert code == 1 and len(err.strip().splitlines()) == 1 and str(path) in err, err
-        assert "e+301" not in out and "peak_v2" not in out
+        for k in range(spots):
+            at = lo + 32 + (hi - lo - 64 - width) * k // max(spots - 1, 1)
+            data = bytearray(original)
+            data[at:at + width] = bytes(b ^ 0x5A for b in data[at:at + width])
+            path.write_bytes(bytes(data))
+            try:
+                got = read()
+            except StoreFault as exc:
+                assert str(path) in str(exc) and "\n" not in str(exc)
+                faults += 1
+                continue
+            assert same(intact, got), f"a flip at byte {at} of {path} was read as values"
     finally:
         path.write_bytes(original)
+    return faults
+
+
+def test_flipped_bytes_in_a_data_page_read_by_duckdb_are_a_fault(tmp_path, capsys):
+    """The issue's reproduction: 16 flipped bytes in an index records file made `nhstab
+    query` print peak_v2 = 1.04e+301 (DuckDB verifies no page checksum)."""
+    store = Store(tmp_path / "s", auto_compact=None)
+    rng = np.random.default_rng(7)
+    ids = [rid(i) for i in range(2000)]
+    store.write_segment([{"run_id": r, "status": "ok", "peak_v2": float(v)}
+                         for r, v in zip(ids, rng.normal(6.0, 1.0, len(ids)), strict=True)])
+    store.compact()
+    path = sorted((tmp_path / "s" / "index").glob("records-*.parquet"))[-1]
+    faults = _flip_through(path, "peak_v2", 16, 24, lambda: Store(tmp_path / "s").query(
+        "SELECT run_id, peak_v2 FROM runs ORDER BY run_id"))
+    assert faults == 24
+    data = bytearray(path.read_bytes())
+    at = len(data) // 3
+    data[at:at + 16] = bytes(b ^ 0x5A for b in data[at:at + 16])
+    path.write_bytes(bytes(data))
+    code = cli.run(["query", "--store", str(tmp_path / "s"), "SELECT run_id, peak_v2 FROM runs"])
+    out, err = capsys.readouterr()
+    assert code == 1 and len(err.strip().splitlines()) == 1 and str(path) in err, err
+    assert "peak_v2" not in out
+
+
+def test_flipped_bytes_in_trajectory_values_are_a_fault(tmp_path):
+    """The issue's second case: 64 flipped bytes in a trajectories.parquet silently changed 64
+    x4 values (lz4 keeps such values as literals: a flip decodes)."""
+    store = Store(tmp_path / "s", auto_compact=None)
+    rng = np.random.default_rng(3)
+    ids = [rid(i) for i in range(4)]
+    frame = pd.DataFrame({"run_id": np.repeat(ids, 2000), "t": np.tile(np.arange(2000) * 0.01, 4),
+                          "x4": rng.normal(size=8000)})
+    seg = store.write_segment(records(ids), frame)
+    path = seg / "trajectories.parquet"
+    for read in (lambda: Store(tmp_path / "s").load_trajectory(ids[0]),
+                 lambda: Store(tmp_path / "s").query(
+                     "SELECT * FROM trajectories ORDER BY run_id, t")):
+        assert _flip_through(path, "x4", 64, 8, read) == 8
 
 
 def test_a_file_is_checked_whole_once_per_process(built, monkeypatch):
