@@ -88,6 +88,11 @@ def measure(label: str, fn, repeat: int, clear: bool) -> dict:
                 t0 = time.perf_counter()
                 fn()
                 times[on].append(time.perf_counter() - t0)
+    return report(label, times)
+
+
+def report(label: str, times: dict[bool, list[float]]) -> dict:
+    """Print and return one row: best and median with and without the checks, and ratios."""
     row = {"read": label}
     for on, name in ((True, "with"), (False, "without")):
         row[f"{name}_best_ms"] = min(times[on]) * 1e3
@@ -139,15 +144,7 @@ def main() -> None:
                 t0 = time.perf_counter()
                 subprocess.run(cmd[on], check=True, capture_output=True)
                 times[on].append(time.perf_counter() - t0)
-        row = {"read": "nhstab query GROUP BY runs (new process)"}
-        for on, name in ((True, "with"), (False, "without")):
-            row[f"{name}_best_ms"] = min(times[on]) * 1e3
-            row[f"{name}_median_ms"] = statistics.median(times[on]) * 1e3
-        row["ratio_best"] = row["with_best_ms"] / row["without_best_ms"]
-        row["ratio_median"] = row["with_median_ms"] / row["without_median_ms"]
-        print(f"{row['read']:<58} {row['with_best_ms']:9.1f} {row['without_best_ms']:9.1f} "
-              f"{row['ratio_best']:6.3f} {row['with_median_ms']:9.1f} "
-              f"{row['without_median_ms']:9.1f} {row['ratio_median']:6.3f}", flush=True)
+        row = report("nhstab query GROUP BY runs (new process)", times)
         rows.append(row)
     write_json(args.json, {"runs": args.runs, "traj_runs": args.traj_runs,
                            "repeat": args.repeat, "rows": rows})

@@ -89,17 +89,24 @@ def footer_digest(path: Path | str) -> str:
         return hashlib.sha256(fh.read(n) + tail).hexdigest()
 
 
+def _checked(key, path: Path | str, expected: Any) -> tuple[int, int, int] | None:
+    """None if this process checked ``path`` against ``expected`` and the file is unchanged
+    since (size, mtime, inode); else its stamp, to remember once checked."""
+    st = os.stat(path)
+    stamp = (st.st_size, st.st_mtime_ns, st.st_ino)
+    with _lock:
+        hit = _verified.get(key)
+    return None if hit is not None and hit[:3] == stamp and hit[3] == expected else stamp
+
+
 def check_footer(path: Path | str, expected: str | None) -> None:
     """Raise :class:`StoreFault` if the footer of ``path`` does not hash to ``expected``
     (None: a file written before footers were recorded; nothing to check)."""
     if not expected:
         return
     key = ("footer", str(path))
-    st = os.stat(path)
-    stamp = (st.st_size, st.st_mtime_ns, st.st_ino)
-    with _lock:
-        hit = _verified.get(key)
-    if hit is not None and hit[:3] == stamp and hit[3] == expected:
+    stamp = _checked(key, path, expected)
+    if stamp is None:
         return
     try:
         got = footer_digest(path)
@@ -119,16 +126,13 @@ def check_file(path: Path | str, size: Any, sha256: Any, listed_in: Path | str) 
     process (cached by size, mtime and inode); raise :class:`StoreFault` naming it if it
     differs. A missing file raises ``FileNotFoundError`` (the store's readers retry then)."""
     key = str(path)
-    st = os.stat(path)
-    stamp = (st.st_size, st.st_mtime_ns, st.st_ino)
-    with _lock:
-        hit = _verified.get(key)
-    if hit is not None and hit[:3] == stamp and hit[3] == sha256:
+    stamp = _checked(key, path, sha256)
+    if stamp is None:
         return
     if not isinstance(sha256, str) or size is None:
         raise fault(path, f"{listed_in} lists no sha256 for it", what="cannot be checked")
-    if st.st_size != int(size):
-        raise fault(path, f"{st.st_size} bytes on disk, {size} in {listed_in}",
+    if stamp[0] != int(size):
+        raise fault(path, f"{stamp[0]} bytes on disk, {size} in {listed_in}",
                     what="is corrupt")
     digest = _digest(path)
     if digest != sha256:
