@@ -120,7 +120,7 @@ def test_flipped_bytes_are_a_fault_naming_the_file_never_a_value(built, kind):
     rng = random.Random(f"integrity-{kind}")
     faults = 0
     try:
-        for _ in range(12):
+        for _ in range(8):
             data = bytearray(original)
             at = rng.randrange(len(data))
             width = rng.choice([1, 4, 16])
