@@ -115,8 +115,8 @@ def check_footer(path: Path | str, expected: str | None) -> None:
     except OSError as exc:
         raise fault(path, exc) from None
     if got != expected:
-        raise fault(path, f"footer sha256 {got[:12]}... differs from {expected[:12]}... in "
-                          "its manifest", what="is corrupt")
+        raise fault(path, f"footer sha256 {got[:12]}... differs from {expected[:12]}... "
+                          "listed for it", what="is corrupt")
     with _lock:
         _verified[key] = (*stamp, got)
 
