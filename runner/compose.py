@@ -19,8 +19,9 @@ from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS
+from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, SettingError
 
+from .messages import error_line
 from .schema import ConfigError, register
 
 __all__ = [
@@ -36,7 +37,7 @@ CONFIG_NAME = "config"
 #: overrides the entry point adds to every job of a sweep (not shown as the user's overrides)
 RUNNER_OVERRIDES = ("sweep.id=", "sweep.dry_run=", "hydra.sweep.dir=")
 #: what composition raises for bad input
-COMPOSE_ERRORS = (HydraException, OmegaConfBaseException, ConfigError)
+COMPOSE_ERRORS = (HydraException, OmegaConfBaseException, ConfigError, SettingError)
 
 
 def experiment_from_config(cfg: DictConfig) -> tuple[dict, dict]:
@@ -155,7 +156,7 @@ def bad_input(msg: str, prog: str = "nhstab-run") -> int:
     if "hydra/launcher/ray" in msg:
         msg += (" The ray launcher comes with the optional extra: pip install 'nhstab[ray]'"
                 " (hydra-ray-launcher).")
-    print(f"{prog}: error: {msg}", file=sys.stderr, flush=True)
+    print(error_line(prog, msg), file=sys.stderr, flush=True)
     return 2
 
 
