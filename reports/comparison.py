@@ -217,10 +217,6 @@ def comparison_frame(runs: pd.DataFrame, keys: Sequence[str], *,
     return pd.DataFrame(rows)
 
 
-def _sql_str(s: str) -> str:
-    return "'" + str(s).replace("'", "''") + "'"
-
-
 def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
                      quantiles: tuple[float, float, float] = (0.1, 0.5, 0.9),
                      max_points: int = 600) -> pd.DataFrame:
@@ -257,20 +253,18 @@ def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
         return pd.DataFrame()
     width = t_max / max(int(max_points), 1)
     groups = list(dict.fromkeys(labels))
-    values = ", ".join(f"({_sql_str(r)}, {groups.index(g)})"
-                       for r, g in zip(runs["run_id"], labels, strict=True))
     norm = "greatest(" + ", ".join(f"abs({c})" for c in STATE_CHANNELS) + ")"
     names = ("q10", "q50", "q90")
     qlist = "[" + ", ".join(repr(float(q)) for q in quantiles) + "]"
     # one list-valued quantile per channel: DuckDB sorts each group's values once
     qcols = ", ".join(f"quantile_cont({ch}, {qlist}) AS {ch}_q" for ch in BAND_CHANNELS)
-    sql = (f"WITH g(run_id, grp) AS (VALUES {values}), "
+    sql = ("WITH g AS (SELECT unnest(?) AS run_id, unnest(?) AS grp), "
            f"s AS (SELECT g.grp, least(floor(tr.t / {width!r}), {int(max_points) - 1}) AS bin, "
            f"{norm} AS norm_inf, tr.v1, tr.v2 FROM trajectories tr "
            "JOIN g ON tr.run_id = g.run_id) "
            f"SELECT grp, bin, count(*) AS samples, {qcols} FROM s "
            "GROUP BY grp, bin ORDER BY grp, bin")
-    df = store.query(sql)
+    df = store.query(sql, [[str(r) for r in runs["run_id"]], [groups.index(g) for g in labels]])
     if df.empty:
         return pd.DataFrame()
     for ch in BAND_CHANNELS:

@@ -640,9 +640,8 @@ class _Progress:
         return self
 
     def _count(self) -> int:
-        sid = self.sweep_id.replace("'", "''")
-        df = self.store.query("SELECT count(DISTINCT run_id) AS n FROM runs WHERE sweep_id = "
-                              f"'{sid}'")
+        df = self.store.query("SELECT count(DISTINCT run_id) AS n FROM runs WHERE sweep_id = ?",
+                              [self.sweep_id])
         return int(df["n"].iloc[0])
 
     def _poll(self) -> None:

@@ -526,8 +526,8 @@ def sweep_summary(store: Store, sweep_id: str, run_ids: Sequence[str] | None = N
     ids = list(run_ids) if run_ids is not None else store.sweep_run_ids(sweep_id)
     if status is None:
         status = store.stored_status(ids)
-    ran = {r for (r,) in store.query("SELECT run_id FROM runs WHERE sweep_id = "
-                                     + "'" + sweep_id.replace("'", "''") + "'", rows=True)}
+    ran = {r for (r,) in store.query("SELECT run_id FROM runs WHERE sweep_id = ?", [sweep_id],
+                                     rows=True)}
     counts = dict.fromkeys(SUMMARY_KEYS, 0)
     failed = []
     for rid in ids:

@@ -72,6 +72,23 @@ def test_load_runs_by_id_selects_escapes_and_refuses_non_ids(tmp_path):
         store.load_runs(run_ids=["x' OR '1'='1"])
 
 
+def test_query_binds_parameters_and_the_summary_counts_a_sweep_id_with_a_quote(tmp_path):
+    """Store.query binds values (DuckDB's ``?`` and ``$name``), so no caller quotes one into
+    SQL text: a sweep id holding a quote selects its own runs and nothing else."""
+    from runner.sweep import sweep_summary
+
+    store = Store(tmp_path)
+    odd = "s' OR '1'='1"
+    store.write_segment([{"run_id": "r0", "status": "ok", "sweep_id": odd},
+                         {"run_id": "r1", "status": "ok", "sweep_id": "other"}])
+    assert store.query("SELECT run_id FROM runs WHERE sweep_id = ?", [odd], rows=True) == [
+        ("r0",)]
+    assert list(store.query("SELECT run_id FROM runs WHERE sweep_id = $s", {"s": "other"})
+                .run_id) == ["r1"]
+    summary = sweep_summary(store, odd, ["r0", "r1"])
+    assert summary["counts"]["ok"] == 1 and summary["counts"]["skipped"] == 1
+
+
 def test_summary_counts_every_status():
     assert SUMMARY_KEYS == ("ok", "diverged", "left_domain", "failed", "rejected", "skipped",
                             "missing")

@@ -9,7 +9,7 @@ import re
 import secrets
 import time
 import warnings
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -275,13 +275,17 @@ class Store:
                 time.sleep(0.01 * (attempt + 1))
         raise AssertionError("unreachable")
 
-    def query(self, sql: str, *, rows: bool = False) -> pd.DataFrame | list[tuple]:
+    def query(self, sql: str, params: Sequence | Mapping | None = None, *, rows: bool = False
+              ) -> pd.DataFrame | list[tuple]:
         """Run SQL in DuckDB over the views ``runs`` and ``trajectories``.
 
         ``runs`` has one row per run id (the latest record); ``trajectories`` holds the rows of
         those records only. Example: ``store.query("SELECT controller, avg(settling_s) FROM
         runs WHERE settled GROUP BY 1")``. With ``rows=True`` the result is a list of tuples
-        instead of a data frame (without importing pandas, ~0.2 s).
+        instead of a data frame (without importing pandas, ~0.2 s). ``params``: the values of
+        the statement's ``?`` (a sequence) or ``$name`` (a mapping) placeholders, bound by
+        DuckDB, never quoted into the text: ``store.query("SELECT * FROM runs WHERE sweep_id
+        = ?", [sweep_id])``.
         """
         try:
             query.read_only_statement(sql)
@@ -300,7 +304,7 @@ class Store:
                     raise
                 raise self._fault(exc) from None
             try:
-                res = con.execute(sql)
+                res = con.execute(sql, params)
                 return res.fetchall() if rows else res.df()
             except duckdb.Error as exc:
                 if query.missing_file_error(exc):
