@@ -1,8 +1,11 @@
 """Hydra's side of the runner: composing configs, expanding sweeps, turning errors into text.
 
-This is the only runner module besides :mod:`runner.app` that imports Hydra or OmegaConf.
 :func:`experiment_from_config` is where a composed ``DictConfig`` stops: it becomes a plain
-experiment dict plus plain metadata (docs/architecture.md).
+experiment dict plus plain metadata (docs/architecture.md). Hydra is imported by the modules
+that compose or expand configs: this one, :mod:`runner.app`, :mod:`runner.sweep`,
+:mod:`runner._hydra` (its private API, in one place), :mod:`runner.schema` (the ConfigStore,
+at :func:`~runner.schema.register`) and the studies; :mod:`runner.experiment` and nhstab see
+plain dicts only.
 """
 
 from __future__ import annotations
