@@ -30,7 +30,7 @@ __all__ = [
     "CONFIG_MODULE", "CONFIG_NAME", "experiment_from_config", "experiment_from_container",
     "hydra_context", "compose_job",
     "describe_error", "bad_input", "COMPOSE_ERRORS", "RUNNER_OVERRIDES",
-    "quote_value",
+    "quote_value", "PLUGIN_CONFIGS", "plugin_config_packages",
 ]
 
 #: the package holding the config groups (``runner/conf``), found by Hydra as pkg://runner.conf
@@ -38,6 +38,9 @@ CONFIG_MODULE = "runner.conf"
 CONFIG_NAME = "config"
 #: overrides the entry point adds to every job of a sweep (not shown as the user's overrides)
 RUNNER_OVERRIDES = ("sweep.id=", "sweep.dry_run=", "hydra.sweep.dir=")
+#: the entry-point group naming an installed plug-in's package of config groups (found by
+#: hydra_plugins/nhstab_plugin_configs, docs/plugins.md)
+PLUGIN_CONFIGS = "nhstab.configs"
 #: what composition raises for bad input
 COMPOSE_ERRORS = (HydraException, OmegaConfBaseException, ConfigError)
 
@@ -151,13 +154,50 @@ def describe_error(exc: BaseException) -> str:
     return text
 
 
+def plugin_config_packages() -> dict[str, str]:
+    """Entry-point name -> package of config groups, of every installed plug-in that declares
+    one (:data:`PLUGIN_CONFIGS`)."""
+    from importlib import metadata
+
+    return {ep.name: ep.value for ep in metadata.entry_points(group=PLUGIN_CONFIGS)}
+
+
+_MISSING_OPTION = re.compile(r"Could not (?:find|load) '(?:hydra/)?(\w+)/(\w+)'")
+#: a missing launcher -> the extra that installs it
+_EXTRAS = {"ray": ("ray", "hydra-ray-launcher"),
+           "submitit_slurm": ("cluster", "hydra-submitit-launcher, submitit"),
+           "submitit_local": ("cluster", "hydra-submitit-launcher, submitit"),
+           "joblib": ("cluster", "hydra-joblib-launcher")}
+
+
+def _hint(msg: str) -> str:
+    """What makes a missing config option visible: the extra that installs a launcher, or
+    the entry point of an installed plug-in law or plant whose config is not on the path."""
+    m = _MISSING_OPTION.search(msg)
+    if m is None:
+        return ""
+    group, name = m.groups()
+    if group == "launcher" and name in _EXTRAS:
+        extra, dists = _EXTRAS[name]
+        return (f" The {name} launcher comes with the optional extra: pip install "
+                f"'nhstab[{extra}]' ({dists}).")
+    if group in ("controller", "plant"):
+        from nhstab.registry import plugins
+
+        p = plugins(group).get(name)
+        if p is not None:
+            return (f" The {p.label} is installed, but no config {group}/{name}.yaml is on the "
+                    f"config search path: declare its package of config groups under the entry "
+                    f"point group {PLUGIN_CONFIGS} in {p.dist}'s pyproject.toml (docs/plugins.md)"
+                    f" and reinstall it, or pass --config-dir DIR (DIR/{group}/{name}.yaml).")
+    return ""
+
+
 def bad_input(msg: str, prog: str = "nhstab-run") -> int:
     """Print bad input as one line ``prog: error: msg`` on stderr; return its exit code, 2."""
     import sys
 
-    if "hydra/launcher/ray" in msg:
-        msg += (" The ray launcher comes with the optional extra: pip install 'nhstab[ray]'"
-                " (hydra-ray-launcher).")
+    msg += _hint(msg)
     print(f"{prog}: error: {msg}", file=sys.stderr, flush=True)
     return 2
 

@@ -1,0 +1,82 @@
+"""An installed plug-in's configs are found by installing it (hydra_plugins/nhstab_plugin_configs,
+docs/plugins.md): its ``nhstab.configs`` entry point puts its package of config groups on
+Hydra's search path, with no ``--config-dir``; a plug-in law installed without one is named
+in the error with what makes its config visible."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+from plugin_util import on_path, write_package
+
+LAW = """_target_: nhstab.ASMC
+k1: 1.5
+"""
+
+
+@pytest.fixture
+def installed(tmp_path):
+    root = write_package(tmp_path, "cfg_plugin", {}, """\
+[nhstab.controllers]
+cfg_law = nhstab.controllers.asmc:ASMC
+bare_law = nhstab.controllers.asmc:ASMC
+
+[nhstab.configs]
+cfg_plugin = cfg_plugin.conf
+""")
+    (root / "cfg_plugin" / "conf" / "controller").mkdir(parents=True)
+    (root / "cfg_plugin" / "conf" / "controller" / "cfg_law.yaml").write_text(LAW)
+    yield from on_path(root, "cfg_plugin")
+
+
+def test_an_installed_plugins_config_group_is_on_the_search_path(installed):
+    from runner.compose import compose_container, hydra_context, plugin_config_packages
+
+    assert plugin_config_packages()["cfg_plugin"] == "cfg_plugin.conf"
+    with hydra_context():
+        container, choices = compose_container(["controller=cfg_law"])
+        assert choices["controller"] == "cfg_law"
+        assert container["controller"]["k1"] == 1.5
+        # nhstab's own options come first and stay as they are
+        container, _ = compose_container(["controller=asmc"])
+        assert container["controller"]["_target_"] == "nhstab.ASMC"
+
+
+def test_a_plugin_law_without_a_config_says_how_to_make_it_visible(installed, capsys):
+    from runner.compose import (
+        COMPOSE_ERRORS,
+        bad_input,
+        compose_container,
+        describe_error,
+        hydra_context,
+    )
+
+    with hydra_context(), pytest.raises(COMPOSE_ERRORS) as err:
+        compose_container(["controller=bare_law"])
+    assert bad_input(describe_error(err.value)) == 2
+    line = capsys.readouterr().err.strip()
+    assert "\n" not in line and "Could not find 'controller/bare_law'" in line
+    assert "plug-in 'bare_law'" in line and "nhstab.configs" in line
+    assert "--config-dir DIR (DIR/controller/bare_law.yaml)" in line
+
+
+def test_an_unknown_option_that_is_no_plugin_gets_no_hint(capsys):
+    from runner.compose import bad_input
+
+    bad_input("Could not find 'controller/nope'. Available options in 'controller': asmc.")
+    assert "plug-in" not in capsys.readouterr().err
+
+
+def test_the_example_plugin_runs_by_name_after_pip_install(tmp_path):
+    """Needs the example plug-in (examples/nhstab-supertwisting) installed; CI installs it."""
+    pytest.importorskip("nhstab_supertwisting", reason="the example plug-in is not installed")
+    code = ("from runner.compose import compose_container, hydra_context\n"
+            "with hydra_context():\n"
+            "    c, _ = compose_container(['controller=super_twisting'])\n"
+            "print(c['controller']['_target_'])")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "super_twisting"
