@@ -25,6 +25,7 @@ import itertools
 import os
 import re
 import secrets
+import sys
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
@@ -44,7 +45,7 @@ from .compose import experiment_from_container
 from .experiment import Normalized, experiment_id, experiment_ids, normalize_many
 from .schema import ConfigError, open_store
 
-__all__ = ["new_sweep_id", "Expander", "JobConfigs", "Job", "Plan", "plan_sweep",
+__all__ = ["new_sweep_id", "Expander", "JobConfigs", "Job", "Plan", "plan_sweep", "launch_jobs",
            "sweep_summary", "wait_for_busy", "finish_sweep", "remove_leftovers", "SUMMARY_KEYS"]
 
 #: the counts of a sweep's summary: every record status, then the runs it did not run itself
@@ -84,11 +85,8 @@ def group_names(loader, keys: set[str]) -> set[str]:
 
 
 def _interpolated_keys(node: Any, acc: set[str]) -> set[str]:
-    if isinstance(node, dict):
-        for v in node.values():
-            _interpolated_keys(v, acc)
-    elif isinstance(node, list):
-        for v in node:
+    if isinstance(node, dict | list):
+        for v in node.values() if isinstance(node, dict) else node:
             _interpolated_keys(v, acc)
     elif isinstance(node, str):
         acc.update(m.strip() for m in _INTERP.findall(node))
@@ -100,13 +98,10 @@ def set_path(container: dict, key: str, value: Any) -> None:
     shared between the jobs of one composition: nothing downstream mutates an experiment).
     Missing levels are created; the experiment's own validation rejects them, naming them."""
     node = container
-    parts = key.split(".")
-    for p in parts[:-1]:
-        nxt = node.get(p)
-        nxt = dict(nxt) if isinstance(nxt, dict) else {}
-        node[p] = nxt
-        node = nxt
-    node[parts[-1]] = value
+    *parents, last = key.split(".")
+    for p in parents:  # node[p] is set on the parent, then node becomes the copy
+        node[p] = node = dict(node[p]) if isinstance(node.get(p), dict) else {}
+    node[last] = value
 
 
 def depends(key: str, referenced: set[str]) -> bool:
@@ -209,7 +204,6 @@ class Expander:
         keys = [a.key for a in axes if a.value]
         return any(depends(a.key, set(keys) - {a.key}) for a in axes
                    if a.value and not a.compose)
-
 
     def job_overrides(self, arguments: Sequence[str], params: Sequence[str] = ()
                       ) -> list[list[str]]:
@@ -446,6 +440,19 @@ class Plan:
                                                plain_meta(dict(meta, state=state)))
 
 
+def launch_jobs(launcher, loader, master: DictConfig
+                ) -> Callable[[Sequence[Sequence[str]], int], list]:
+    """``launch(job_overrides, initial_job_idx)`` on ``launcher``: Hydra's basic launcher's in
+    this process, each job composed by :class:`JobConfigs` (once per combination of groups);
+    any other launcher's own ``launch`` (it may compose its jobs elsewhere)."""
+    from ._hydra import is_basic_launcher, launch_local
+
+    if not is_basic_launcher(launcher):
+        return lambda jobs, idx: launcher.launch(jobs, initial_job_idx=idx)
+    configs = JobConfigs(loader, master)
+    return lambda jobs, idx: launch_local(launcher, jobs, idx, configs)
+
+
 def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: bool = False,
                t0: float | None = None) -> Plan:
     """Identify every job, check that they share one store, and dedupe against it.
@@ -488,8 +495,6 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
 # The end of a sweep
 # --------------------------------------------------------------------------------------------
 def _say(msg: str, *, err: bool = False) -> None:
-    import sys
-
     print(msg, file=sys.stderr if err else sys.stdout, flush=True)
 
 
@@ -529,18 +534,11 @@ def sweep_summary(store: Store, sweep_id: str, run_ids: Sequence[str] | None = N
     ran = {r for (r,) in store.query("SELECT run_id FROM runs WHERE sweep_id = ?", [sweep_id],
                                      rows=True)}
     counts = dict.fromkeys(SUMMARY_KEYS, 0)
-    failed = []
     for rid in ids:
-        st = status.get(rid)
-        if st is None:
-            counts["missing"] += 1
-        elif st == "failed":
-            counts["failed"] += 1
-            failed.append(rid)
-        elif rid in ran and rid not in skipped_before:
-            counts[st] += 1
-        else:
-            counts["skipped"] += 1
+        st = status.get(rid, "missing")
+        ours = st in ("missing", "failed") or (rid in ran and rid not in skipped_before)
+        counts[st if ours else "skipped"] += 1
+    failed = [r for r in ids if status.get(r) == "failed"]
     messages = []
     if failed:
         df = store.load_runs(run_ids=failed[:50])

@@ -60,8 +60,7 @@ class PerJobSweeper(Sweeper):
             hydra_context=hydra_context, task_function=task_function, config=config)
 
     def sweep(self, arguments: list[str]) -> Any:
-        from runner import _hydra
-        from runner.sweep import Expander, JobConfigs
+        from runner.sweep import Expander, launch_jobs
 
         expander = Expander(self.hydra_context.config_loader, None)
         jobs = expander.job_overrides(arguments, [f"{k}={v}" for k, v in self.params.items()])
@@ -70,13 +69,9 @@ class PerJobSweeper(Sweeper):
         OmegaConf.save(self.config, sweep_dir / "multirun.yaml")  # as the basic sweeper does
         size = self.max_batch_size or max(1, len(jobs))
         returns = []
-        local = _hydra.is_basic_launcher(self.launcher)
-        configs = JobConfigs(self.hydra_context.config_loader, self.config) if local else None
+        launch = launch_jobs(self.launcher, self.hydra_context.config_loader, self.config)
         for lo in range(0, len(jobs), size):
-            if local:
-                results = _hydra.launch_local(self.launcher, jobs[lo:lo + size], lo, configs)
-            else:
-                results = self.launcher.launch(jobs[lo:lo + size], initial_job_idx=lo)
+            results = launch(jobs[lo:lo + size], lo)
             for r in results:
                 _ = r.return_value  # re-raises what a job raised (nhstab's never raise)
             returns.append(results)
