@@ -2,7 +2,7 @@
 # To add an extra to CI (e.g. a `bench` extra with jax), add it to CI_EXTRAS and run .ci/lock.
 
 # shellcheck disable=SC2034  # used by the scripts that source this file
-CI_EXTRAS="test,bench,ray,tune"   # nhstab's extras that CI installs (comma-separated)
+CI_EXTRAS="test,bench,ray,tune,cluster"   # nhstab's extras that CI installs (comma-separated)
 CI_TOOLS="build"                   # tools CI installs beside them (python -m build)
 LOCK=requirements/lock.txt         # the exact set CI installs (.ci/lock writes it)
 MINIMUMS=requirements/minimums.txt # the lowest versions pyproject.toml allows (tested)

@@ -29,6 +29,20 @@ PLAIN_BS = {
 }
 
 
+def need_extra(module: str, extra: str) -> None:
+    """Skip the test where ``module`` (of nhstab's optional extra ``extra``) is not installed;
+    fail it in CI (``CI`` set), which installs every extra (.ci/common.sh CI_EXTRAS)."""
+    import importlib.util
+
+    import pytest
+
+    if importlib.util.find_spec(module) is None:
+        why = f"{module} is not installed (pip install 'nhstab[{extra}]')"
+        if os.environ.get("CI"):
+            pytest.fail(f"{why}, yet CI installs the {extra} extra (.ci/common.sh CI_EXTRAS)")
+        pytest.skip(why)
+
+
 def env() -> dict:
     """Environment of a subprocess: no Hydra full errors, the tests' numba cache."""
     e = dict(os.environ)

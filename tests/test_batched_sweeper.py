@@ -8,7 +8,7 @@ from collections import Counter
 import numpy as np
 import pandas as pd
 import pytest
-from runner_util import NHSTAB_RUN, kill_then_resume, raw_record_ids
+from runner_util import NHSTAB_RUN, kill_then_resume, need_extra, raw_record_ids
 
 from nhstab.store import Store
 from runner.app import run_cli
@@ -126,11 +126,15 @@ def test_local_worker_processes(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_submitit_local_executor(tmp_path, capsys):
+    """Needs the cluster extra (submitit). The chunks are one submitit batch (an array job on
+    SLURM, tests/test_slurm.py), collected as they finish."""
+    need_extra("submitit", "cluster")
     args = ["-m", "hydra/sweeper=batched", "hydra.sweeper.executor=submitit",
             "hydra.sweeper.max_batch_size=2", "plant=free_link", "controller=asmc",
             "ic=random_box", "ic.seed=range(4)", "sim.horizon=0.2", *_args(tmp_path)]
     assert run_cli(args) == 0
-    assert "4 ok" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "4 ok" in out and "2 chunk(s) submitted as one array job" in out
     segs = [p for p in (tmp_path / "res" / "segments").iterdir() if not p.name.startswith(".")]
     assert len(segs) >= 2  # one segment per submitit job
 

@@ -12,6 +12,7 @@ from runner_util import (
     PLAIN_BS,
     finish,
     kill_then_resume,
+    need_extra,
     raw_record_ids,
     run,
     run_on_terminal,
@@ -360,6 +361,7 @@ def test_concurrent_sweeps_run_each_run_once(tmp_path, warm):
 @pytest.mark.slow
 @pytest.mark.parametrize(("launcher", "n"), [("joblib", 3), ("submitit_local", 2)])
 def test_launchers_write_into_one_store(tmp_path, warm, launcher, n):
+    need_extra(f"hydra_plugins.hydra_{launcher.split('_')[0]}_launcher", "cluster")
     root = tmp_path / "res"
     extra = ["hydra.launcher.n_jobs=2"] if launcher == "joblib" else [
         "hydra.launcher.timeout_min=10"]

@@ -6,7 +6,7 @@ MariaDB, so that ``sacct`` and hence submitit see a cancelled job's state) and `
 SLURM) the test is skipped; with it, a cluster that does not answer fails the test.
 
 The sweep runs with ``hydra.sweeper.executor=submitit hydra.sweeper.submitit.cluster=slurm``,
-every job exporting its own store host name ``NHSTAB_HOST=slurm-$SLURM_JOB_ID`` (submitit's
+every job exporting its own store host name ``NHSTAB_HOST=slurm-<array>-<task>`` (submitit's
 ``setup``, ``hydra.sweeper.submitit.slurm_setup``) and the submitter another one, so that every
 claim is judged by its lease (the cross-host path), never by the dead-pid shortcut of
 processes that share a host name.
@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 from pathlib import Path
 
 import pytest
-from runner_util import NHSTAB_RUN, assert_stored_once, env, raw_record_ids, wait_for
+from runner_util import NHSTAB_RUN, assert_stored_once, env, need_extra, raw_record_ids, wait_for
 
 #: set by .ci/run once .ci/slurm-up has started the cluster
 SLURM_ENV = "NHSTAB_TEST_SLURM"
@@ -40,6 +41,7 @@ pytestmark = [
 
 def _slurm(*args: str, timeout: float = 60) -> str:
     """A SLURM command's output; fails the test (never skips) if it does not work."""
+    need_extra("submitit", "cluster")
     if shutil.which(args[0]) is None:
         pytest.fail(f"{SLURM_ENV} is set but {args[0]} is not installed: run .ci/slurm-up")
     p = subprocess.run(args, capture_output=True, text=True, timeout=timeout)
@@ -71,7 +73,8 @@ def test_batched_sweep_on_slurm_survives_scancel(tmp_path):
     cmd = [*NHSTAB_RUN, "-m", "hydra/sweeper=batched", "hydra.sweeper.executor=submitit",
            "hydra.sweeper.submitit.cluster=slurm", "hydra.sweeper.max_batch_size=2",
            "hydra.sweeper.submitit.timeout_min=10",
-           'hydra.sweeper.submitit.slurm_setup=["export NHSTAB_HOST=slurm-$SLURM_JOB_ID"]',
+           'hydra.sweeper.submitit.slurm_setup=["export NHSTAB_HOST=slurm-'
+           '$SLURM_ARRAY_JOB_ID-$SLURM_ARRAY_TASK_ID"]',
            "plant=free_link", "controller=asmc", "ic=random_box", "sim.horizon=0.2,100000",
            "ic.seed=range(2)", "sim.store_trajectory=false", f"store.lease={LEASE}",
            "store.wait_timeout=300", f"store.root={root}", f"hydra.run.dir={tmp_path / 'out'}",
@@ -90,7 +93,7 @@ def test_batched_sweep_on_slurm_survives_scancel(tmp_path):
         hosts = set(_claim_hosts(root).values())
         assert len(hosts) == 1 and next(iter(hosts)).startswith("slurm-"), hosts
         host = hosts.pop()
-        job_id = host.removeprefix("slurm-")
+        job_id = host.removeprefix("slurm-").replace("-", "_")  # the array task's id
         assert host != SUBMITTER
         _slurm("scancel", job_id)
         code = proc.wait(timeout=300)
@@ -128,6 +131,30 @@ def test_batched_sweep_on_slurm_survives_scancel(tmp_path):
     writers = {s.split("_")[1] for s in runs.segment}
     assert all(w.startswith("slurm-") for w in writers) and host not in writers, writers
     assert len(writers) == 2, writers
+
+
+def test_batched_sweep_on_slurm_submits_one_array_job(tmp_path):
+    """The batched sweeper's chunks go to SLURM as one array job (submitit's
+    ``executor.batch()``, one sbatch), a task per chunk, collected as they finish: ``sacct``
+    shows one array whose tasks all completed, and every run is stored once."""
+    _slurm("sinfo", "-h")
+    root = tmp_path / "res"
+    cmd = [*NHSTAB_RUN, "-m", "hydra/sweeper=batched", "hydra.sweeper.executor=submitit",
+           "hydra.sweeper.submitit.cluster=slurm", "hydra.sweeper.max_batch_size=1",
+           "hydra.sweeper.submitit.timeout_min=10", "plant=free_link", "controller=asmc",
+           "ic=random_box", "ic.seed=range(3)", "sim.horizon=0.2", f"store.root={root}",
+           f"hydra.run.dir={tmp_path / 'out'}", f"hydra.sweep.dir={tmp_path / 'multirun'}"]
+    p = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, env=env(),
+                       timeout=600)
+    out = p.stdout + p.stderr
+    assert p.returncode == 0, out
+    assert "3 ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped" in p.stdout, out
+    (array,) = re.findall(r"3 chunk\(s\) submitted as one array job (\d+) \(submitit, slurm\)",
+                          p.stdout)
+    tasks = dict(line.split("|") for line in
+                 _slurm("sacct", "-n", "-X", "-P", "-j", array, "-o", "JobID,State").split())
+    assert tasks == {f"{array}_{i}": "COMPLETED" for i in range(3)}, tasks
+    assert_stored_once(root, 3)
 
 
 def test_submitit_slurm_launcher_runs_a_sweep_as_one_array(tmp_path):

@@ -235,7 +235,12 @@ class BatchedSweeper(Sweeper):
                 raise
 
     def _submitit(self, store, work, sweep_id, rerun, first, bar) -> None:
-        import submitit
+        try:
+            import submitit
+            from submitit.helpers import as_completed
+        except ImportError:
+            raise HydraException("hydra.sweeper.executor=submitit needs submitit, which comes "
+                                 "with the optional extra: pip install 'nhstab[cluster]'") from None
 
         sub = self.submitit if self.submitit is not None else SubmititConf()
         if isinstance(sub, DictConfig):
@@ -253,14 +258,20 @@ class BatchedSweeper(Sweeper):
         if extra:
             params["slurm_additional_parameters"] = extra
         ex.update_parameters(**params)
-        jobs = [ex.submit(run_chunk, str(store.root), exps, metas, sweep_id, rerun,
-                          self.max_batch_size, self.memory_budget_mb) for exps, metas in work]
-        for job, (exps, _) in zip(jobs, work, strict=True):
+        with ex.batch():  # one array job (on SLURM: one sbatch), a task per chunk
+            jobs = [ex.submit(run_chunk, str(store.root), exps, metas, sweep_id, rerun,
+                              self.max_batch_size, self.memory_budget_mb)
+                    for exps, metas in work]
+        sizes = {job.job_id: len(exps) for job, (exps, _) in zip(jobs, work, strict=True)}
+        if jobs:  # an array task's id is <array>_<task>
+            print(f"batched sweep: {len(jobs)} chunk(s) submitted as one array job "
+                  f"{str(jobs[0].job_id).split('_')[0]} (submitit, {ex.cluster})", flush=True)
+        for job in as_completed(jobs, poll_frequency=2):  # as each task ends, in any order
             try:
                 job.result()
             except Exception as exc:  # noqa: BLE001 - the summary reports its runs as missing
                 print(f"batched sweep: submitit job {job.job_id} failed: {exc}", flush=True)
-            bar.update(len(exps))
+            bar.update(sizes[job.job_id])
 
 
 def _compat_key(exp: dict) -> tuple:
