@@ -10,7 +10,7 @@ Subcommands (each takes ``--store DIR``, default ``./results``)::
     nhstab compact
     nhstab report [--sweep ID] [--where SQL] [RUN_ID ...] [--group-by KEYS] [-o report.html]
     nhstab report --compare A B [--where SQL] [--group-by KEYS] [-o report.html]
-    nhstab tune PRESET [KEY=VALUE ...] [--out DIR]   (runner/studies/tune.py; docs/tuning.md)
+    nhstab tune PRESET [KEY=VALUE ...] [--out DIR]   (runner/studies/tune/; docs/tuning.md)
 
 Further subcommands plug in without touching this file's commands: a module listed in
 :data:`PLUGIN_COMMANDS` that exists (e.g. ``runner/studies/reproduce.py`` for ``nhstab reproduce``)

@@ -250,7 +250,7 @@ def plain_meta(value: Any) -> Any:
 def parse_setting(text: str) -> tuple[str, Any]:
     """One ``KEY=VALUE`` in Hydra's override grammar -> ``(key, value)`` as plain data.
 
-    A sweep value becomes a plain dict (``nhstab tune``'s search ranges, runner/studies/tune.py):
+    A sweep value becomes a plain dict (``nhstab tune``'s search ranges, runner/studies/tune/):
     ``interval(a, b)`` -> ``{"kind": "interval", "low": a, "high": b, "log": bool}``
     (``tag(log, interval(a, b))`` sets ``log``), ``range(a, b[, step])`` -> ``{"kind":
     "range", "values": [...]}`` (Hydra's range: ``b`` excluded), ``choice(...)`` or
@@ -280,7 +280,7 @@ def parse_setting(text: str) -> tuple[str, Any]:
 def compose_container(overrides: Sequence[str]) -> tuple[dict, dict]:
     """Compose one job (inside :func:`hydra_context`) -> (resolved plain container without
     ``hydra``, Hydra's runtime choices): what :func:`experiment_from_container` takes after a
-    caller set further keys on plain dicts (``nhstab tune``'s trials, runner/studies/tune.py)."""
+    caller set further keys on plain dicts (``nhstab tune``'s trials, runner/studies/tune/)."""
     cfg = compose_job(overrides)
     keys = [k for k in cfg if k != "hydra"]
     container = OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=True,

@@ -120,8 +120,6 @@ KNOWN: dict[str, str] = {
         'house (the typed experiment, issue 26 item 2)',
     'lines runner.studies.robustness':
         'robust',
-    'lines runner.studies.tune':
-        'house (the tune split)',
     'private-module runner.execute -> nhstab._provenance':
         'core (a public nhstab.git_revision), then house',
 }

@@ -1,4 +1,4 @@
-"""``nhstab tune`` (issue 14): Optuna studies whose trials are stored runs (runner/studies/tune.py,
+"""``nhstab tune`` (issue 14): Optuna studies whose trials are stored runs (runner/studies/tune/,
 reports/tune.py, docs/tuning.md)."""
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from runner_util import NHSTAB, NHSTAB_RUN, env, finish, start  # noqa: E402
 from nhstab.store import Store  # noqa: E402
 from runner.cli import run as cli_run  # noqa: E402
 from runner.studies import tune  # noqa: E402
+from runner.studies.tune import _journal, _loop, _spec  # noqa: E402
 
 #: a short asmc_fl_1 (the case's IC, 10 s): every trial is one quick run
 QUICK = ["case=asmc_fl_1", "sim.horizon=10"]
@@ -291,14 +292,14 @@ def test_a_batch_is_evaluated_from_its_own_records_and_the_store_only_for_the_ot
     monkeypatch.setattr(store, "load_runs", lambda **kw: (asked.append(kw["run_ids"]),
                                                           real(**kw))[1])
     out = run_and_store(store, exps[::-1] + exps[:1])  # one new run, two stored, one repeated
-    got = tune._batch_records(store, out)
+    got = _loop._batch_records(store, out)
     assert asked == [[out.run_ids[1], out.run_ids[2]]]  # only the runs stored before
     assert list(got.index) == out.run_ids
     stored = real(run_ids=out.run_ids).set_index("run_id").loc[out.run_ids]
     for col in ("status", "settled", "settling_s", "peak_v2", "k1"):
         assert got[col].tolist() == stored[col].tolist(), col
     values, cons = tune.evaluate(spec, stored.reset_index())
-    assert tune._evaluate(spec, tune._columns(spec, got)) == (values, cons)
+    assert _spec._evaluate(spec, _spec._columns(spec, got)) == (values, cons)
 
 
 def test_identical_trials_are_one_run(tmp_path):
@@ -329,7 +330,7 @@ def test_several_objectives_over_a_set_of_ics_give_a_pareto_set(tmp_path):
     assert t0["value_final_norm"].iloc[0] == worst  # max = the worst case over the ICs
     study = _study(tmp_path)
     spec = tune.load_spec(str(preset))
-    assert isinstance(tune._sampler(spec), optuna.samplers.NSGAIISampler)
+    assert isinstance(_journal._sampler(spec), optuna.samplers.NSGAIISampler)
     pareto = sorted(t.number for t in study.best_trials)
     files = sorted(p.name for p in (tmp_path / "out" / "gains").iterdir())
     assert files == sorted(f"study_t{n}.yaml" for n in pareto)
@@ -382,7 +383,7 @@ def test_trials_of_a_killed_process_are_asked_again(tmp_path):
     spec = tune.load_spec(str(preset))
     (tmp_path / "results").mkdir()
     Store(tmp_path / "results")
-    study, _ = tune._open_study(spec, str(tmp_path / "results"))
+    study, _ = _journal._open_study(spec, str(tmp_path / "results"))
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
     t = study.ask({p.key: p.distribution() for p in spec.params})
@@ -456,14 +457,15 @@ def test_trials_told_but_not_tabled_by_a_killed_process_get_their_rows(tmp_path)
     child = (
         "import os, signal, sys\n"
         "from runner.studies import tune\n"
+        "from runner.studies.tune import _loop\n"
         "from nhstab.store import Store\n"
-        "real, calls = tune._write_table, []\n"
+        "real, calls = _loop._write_table, []\n"
         "def cut(*a, **k):\n"
         "    calls.append(1)\n"
         "    if len(calls) == 2:\n"
         "        os.kill(os.getpid(), signal.SIGKILL)\n"
         "    return real(*a, **k)\n"
-        "tune._write_table = cut\n"
+        "_loop._write_table = cut\n"
         "Store('results')\n"
         "tune.run_study('results', tune.load_spec(sys.argv[1]), progress=lambda line: None)\n")
     p = subprocess.run([sys.executable, "-c", child, str(preset)], cwd=tmp_path, env=env(),
@@ -496,7 +498,8 @@ def test_a_journal_lock_left_by_a_killed_process_is_taken_over(tmp_path):
         "import optuna\n"
         "from runner.studies import tune\n"
         "spec = tune.load_spec(sys.argv[1])\n"
-        "storage, _ = tune._storage(spec, 'results')\n"
+        "from runner.studies.tune import _journal\n"
+        "storage, _ = _journal._storage(spec, 'results')\n"
         "real = builtins.open\n"
         "def append(path, mode='r', *a, **k):\n"
         "    if str(path).endswith('journal.log') and os.path.islink(str(path) + '.lock'):\n"

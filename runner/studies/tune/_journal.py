@@ -1,0 +1,204 @@
+"""Where a tuning study lives: Optuna's journal (or an RDB) beside the store, and the study
+table ``<store>/tune/<study>/trials/*.parquet`` (:mod:`runner.studies.tune`)."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from ._spec import TuneError, TuneSpec
+
+
+def study_dir(store_root: str | os.PathLike, name: str) -> Path:
+    """``<store>/tune/<study>``: the journal and the study table."""
+    return Path(store_root) / "tune" / name
+
+
+def journal_backend(path: str | os.PathLike):
+    """Optuna's journal file (``JournalFileBackend``, its ``JournalFileSymlinkLock``), each
+    operation appended under the lock exactly as Optuna writes it, but made durable with one
+    ``fsync`` per :meth:`sync` (nhstab calls it once per ask-batch) instead of one per
+    operation (about ten per trial: the trial, each parameter, attributes, the tell).
+
+    A killed process loses nothing (its writes are in the OS's page cache, and on NFS the
+    ``close`` before the lock's release sends them to the server, so other hosts see them);
+    only a machine crash can lose the operations since the last :meth:`sync`, which the next
+    ``nhstab tune`` treats like a killed batch (docs/tuning.md, "Where a study lives"). The
+    file stays Optuna's format: ``JournalFileBackend`` reads and shares it.
+    """
+    from optuna.storages.journal import JournalFileBackend, JournalFileSymlinkLock
+
+    class BatchSyncedJournal(JournalFileBackend):
+        def __init__(self, file_path: str) -> None:
+            self.lock = JournalFileSymlinkLock(file_path)
+            self.path = file_path
+            self.stats = JournalStats()
+            super().__init__(file_path, lock_obj=self.lock)
+
+        def append_logs(self, logs: list[dict[str, Any]]) -> None:
+            t0 = time.perf_counter()
+            data = ("\n".join(json.dumps(log, separators=(",", ":")) for log in logs)
+                    + "\n").encode("utf-8")
+            self.lock.acquire()
+            try:
+                with open(self.path, "ab") as f:
+                    f.write(data)
+            finally:
+                self.lock.release()
+            self.stats.writes += 1
+            self.stats.write_s += time.perf_counter() - t0
+
+        def sync(self) -> None:
+            """fsync the journal: every operation appended so far survives a crash."""
+            t0 = time.perf_counter()
+            with open(self.path, "ab") as f:
+                os.fsync(f.fileno())
+            self.stats.syncs += 1
+            self.stats.sync_s += time.perf_counter() - t0
+
+    return BatchSyncedJournal(str(path))
+
+
+@dataclass
+class JournalStats:
+    """What the journal cost this process: appended operations (each under the lock) and
+    fsyncs, with their seconds (the storage's share of Optuna's time, ``tune: time:``)."""
+
+    writes: int = 0
+    write_s: float = 0.0
+    syncs: int = 0
+    sync_s: float = 0.0
+
+
+class _Database:
+    """The journal's stand-in for a database storage (``tune.storage``), which commits each
+    operation itself: nothing to sync, nothing counted."""
+
+    stats = JournalStats()
+
+    def sync(self) -> None:
+        pass
+
+
+def _storage(spec: TuneSpec, store_root: str):
+    """The study's Optuna storage and its journal (:func:`journal_backend`; a stand-in with
+    the same ``sync`` and ``stats`` for a database)."""
+    import optuna
+
+    if spec.storage is not None:
+        return spec.storage, _Database()
+    d = study_dir(store_root, spec.name).absolute()
+    d.mkdir(parents=True, exist_ok=True)
+    # an absolute path: Optuna's lock is a symlink to it, and it finds a killed holder's stale
+    # lock (grace period 30 s) by stat()-ing through the link, which a relative target breaks
+    # (the next process then waits forever)
+    backend = journal_backend(d / "journal.log")
+    return optuna.storages.JournalStorage(backend), backend
+
+
+def _sampler(spec: TuneSpec):
+    import optuna
+
+    kind = spec.sampler_name()
+    if kind == "tpe":
+        return optuna.samplers.TPESampler(seed=spec.seed)
+    if kind == "nsgaii":
+        return optuna.samplers.NSGAIISampler(seed=spec.seed, population_size=max(spec.batch, 2))
+    return optuna.samplers.RandomSampler(seed=spec.seed)
+
+
+def _open_study(spec: TuneSpec, store_root: str):
+    """The study (created, or loaded and checked against ``spec``) and its journal
+    (:func:`_storage`), synced once the study's settings are written."""
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    storage, journal = _storage(spec, store_root)
+    try:
+        study = optuna.create_study(study_name=spec.name, storage=storage,
+                                    sampler=_sampler(spec), load_if_exists=True,
+                                    directions=["minimize"] * len(spec.objectives))
+    except ValueError as exc:  # e.g. stored with other directions
+        raise TuneError(f"tune.study = {spec.name!r}: {exc}") from None
+    ident = json.dumps(spec.identity(), sort_keys=True)
+    stored = study.user_attrs.get("nhstab_spec")
+    if stored is None:
+        study.set_user_attr("nhstab_spec", ident)
+    elif stored != ident:
+        old, new = json.loads(stored), spec.identity()
+        diff = next(k for k in new if old.get(k) != new[k])
+        raise TuneError(f"tune.study = {spec.name!r}: this study exists with another {diff} "
+                        f"({old.get(diff)!r}, now {new[diff]!r}); name a new study with "
+                        "tune.study=NAME")
+    journal.sync()
+    return study, journal
+
+
+#: seconds after which a running trial that never got its host and pid is taken as stale
+#: (its process was killed between Optuna's ask and the next call, milliseconds apart)
+ORPHAN_AFTER_S = 10.0
+
+
+def _owner_pid(trial, host: str) -> int | None:
+    """The pid of the process on ``host`` that asked ``trial`` (its user attribute ``owner``
+    is ``host:pid``); None if another host asked it, or it has no owner yet."""
+    o_host, _, o_pid = str(trial.user_attrs.get("owner", "")).rpartition(":")
+    return int(o_pid) if o_host == host else None
+
+
+def _stale(study) -> list:
+    """Running trials whose process is gone: this host's with a dead pid (a killed ``nhstab
+    tune``; the user attribute ``owner`` is ``host:pid``), and any that never got an owner
+    within :data:`ORPHAN_AFTER_S`. Hosts are named as the store's claims name them
+    (``$NHSTAB_HOST`` or the machine's name)."""
+    from optuna.trial import TrialState
+
+    from nhstab.store import hostname, pid_alive
+
+    host = hostname()
+    now = _dt.datetime.now()
+    out = []
+    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        if t.user_attrs.get("owner") is None:
+            start = t.datetime_start
+            if start is not None and (now - start).total_seconds() > ORPHAN_AFTER_S:
+                out.append(t)
+            continue
+        pid = _owner_pid(t, host)
+        if pid is not None and pid != os.getpid() and not pid_alive(pid):
+            out.append(t)
+    return out
+
+
+def trial_table(store_root: str | os.PathLike, name: str) -> pd.DataFrame:
+    """The study table: one row per trial x IC (``trial``, ``ic``, ``run_id``, ``state``,
+    ``feasible``, ``value_<objective>``, ``param_<gain>``, ``constraint_<key>``, ...); the
+    last row written wins for a trial that was evaluated twice (a resumed batch)."""
+    files = sorted((study_dir(store_root, name) / "trials").glob("*.parquet"))
+    if not files:
+        return pd.DataFrame()
+    df = pd.concat([pd.read_parquet(f) for f in files], ignore_index=True)
+    return df.drop_duplicates(["trial", "ic"], keep="last").sort_values(
+        ["trial", "ic"]).reset_index(drop=True)
+
+
+def _write_table(store_root: str, name: str, rows: list[dict]) -> Path:
+    from nhstab.store import hostname
+
+    d = study_dir(store_root, name) / "trials"
+    d.mkdir(parents=True, exist_ok=True)
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%S%fZ")
+    path = d / f"{stamp}-{hostname()}-{os.getpid()}.parquet"
+    tmp = d / f".{path.name}.tmp"
+    pd.DataFrame(rows).to_parquet(tmp, index=False)
+    tmp.replace(path)
+    return path
+
+

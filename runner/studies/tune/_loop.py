@@ -1,0 +1,281 @@
+"""The tuning loop: ask a batch of trials, run their experiments as one call of
+:func:`runner.execute.run_and_store`, tell Optuna the scores, write the study table
+(:mod:`runner.studies.tune`)."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import os
+import sys
+import time
+from collections.abc import Sequence
+
+import pandas as pd
+
+from ._journal import _open_study, _owner_pid, _stale, _write_table, trial_table
+from ._spec import (
+    TuneError,
+    TuneSpec,
+    _columns,
+    _evaluate,
+    check_space,
+    compose_bases,
+    trial_experiments,
+)
+
+#: the states of trials that count against the budget (others' running trials included)
+_COUNTED = ("COMPLETE", "FAIL", "RUNNING", "PRUNED")
+#: study user-attribute prefix of a trial failed because its process was killed
+_REQUEUED = "nhstab_requeued_"
+
+
+def _say(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def _runs_of(store, ids: Sequence[str]) -> pd.DataFrame:
+    return store.load_runs(run_ids=ids).drop_duplicates("run_id", keep="last").set_index(
+        "run_id")
+
+
+def _batch_records(store, out) -> pd.DataFrame:
+    """The records of an ask-batch's runs, one row per entry of ``out.run_ids``: the runs
+    this call wrote from its own records (no read of the store), the others (stored before,
+    run by another process, or not storable) from the store."""
+    mine = {r["run_id"]: r for r in out.records if out.ran.get(r["run_id"]) == r["status"]}
+    rest = [rid for rid in dict.fromkeys(out.run_ids) if rid not in mine]
+    frames = [_runs_of(store, rest)] if rest else []
+    if mine:
+        frames.append(pd.DataFrame.from_records(list(mine.values())).set_index("run_id"))
+    runs = frames[0] if len(frames) == 1 else pd.concat(frames)
+    return runs.reindex(out.run_ids)
+
+
+def _run_trials(spec: TuneSpec, store, bases, trials: list, sweep_id: str):
+    """Run (or find stored) the runs of ``trials`` (one run_and_store call) and evaluate each
+    trial. Returns ``(out, status, evaluated, sim_s, own_s)``: run_and_store's outcome, the
+    runs' statuses, per trial ``(values, constraints)``, the seconds of the runs (simulate +
+    store) and nhstab's own seconds (the trials' experiments, their evaluation)."""
+    from ...execute import run_and_store
+
+    t_own = time.perf_counter()
+    exps, metas = [], []
+    for t in trials:
+        e, m = trial_experiments(bases, t.params)
+        exps += e
+        metas += m
+    t0 = time.perf_counter()
+    own_s = t0 - t_own
+    out = run_and_store(store, exps, metas, sweep_id=sweep_id)
+    if out.busy:
+        missing, held = store.wait_for(out.busy, timeout=spec.wait_timeout)
+        if missing:
+            raise TuneError(f"tune.wait_timeout = {spec.wait_timeout:g}: {len(missing)} run(s) "
+                            "held by another process are still not stored")
+    t_own = time.perf_counter()
+    sim_s = t_own - t0
+    runs = _batch_records(store, out)
+    cols = _columns(spec, runs)
+    status = runs["status"].tolist()
+    n_ic = len(bases)
+    evaluated = [_evaluate(spec, {k: v[i * n_ic:(i + 1) * n_ic] for k, v in cols.items()})
+                 for i in range(len(trials))]
+    return out, status, evaluated, sim_s, own_s + time.perf_counter() - t_own
+
+
+def _write_rows(store_root: str, spec: TuneSpec, trials: list, evaluated: list,
+                states: list[str], run_ids: list[str], status: list[str], sweep_id: str) -> None:
+    """The study table's rows of ``trials`` (one per trial x IC), as one file."""
+    from nhstab.store import hostname
+
+    rows = []
+    n_ic = len(run_ids) // max(len(trials), 1)
+    host, pid = hostname(), os.getpid()
+    now = _dt.datetime.now(_dt.UTC)
+    for i, (t, (values, cons), state) in enumerate(zip(trials, evaluated, states, strict=True)):
+        feasible = all(v <= 0 for v in cons.values())
+        for j, rid in enumerate(run_ids[i * n_ic:(i + 1) * n_ic]):
+            row = {"study": spec.name, "trial": t.number, "ic": j, "run_id": rid,
+                   "state": state, "feasible": feasible, "status": status[i * n_ic + j]}
+            row.update({f"value_{o}": v for o, v in zip(spec.objectives, values, strict=True)})
+            row.update({p.column: t.params[p.key] for p in spec.params})
+            row.update({f"constraint_{k}": v for k, v in cons.items()})
+            row.update({"sweep_id": sweep_id, "host": host, "pid": pid, "recorded_at": now})
+            rows.append(row)
+    _write_table(store_root, spec.name, rows)
+
+
+def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id: str,
+                    all_ids: list[str], sync) -> dict:
+    """Run one ask-batch's runs (one run_and_store call), tell Optuna, make the journal
+    durable (``sync``: one fsync for the batch's operations), write the table. Returns the
+    batch's counts and seconds: ``seconds`` (runs: simulate + store), ``tell_s`` (Optuna's
+    constraints and tells, the sync), ``own_s`` (nhstab's: the trials' experiments, their
+    evaluation, the study table). A kill between the tells and the table leaves told trials
+    without rows: the next ``nhstab tune`` writes them (:func:`_mend_table`)."""
+    from optuna.trial import TrialState
+
+    out, status, evaluated, sim_s, own_s = _run_trials(spec, store, bases, trials, sweep_id)
+    all_ids += out.run_ids
+    t_tell = time.perf_counter()
+    states = []
+    for t, (values, cons) in zip(trials, evaluated, strict=True):
+        for key, v in cons.items():
+            t.set_constraint(key, v)
+        if any(math.isnan(v) for v in values):
+            study.tell(t, state=TrialState.FAIL)
+            states.append("FAIL")
+        else:
+            study.tell(t, values)
+            states.append("COMPLETE")
+    sync()
+    t_own = time.perf_counter()
+    tell_s = t_own - t_tell
+    _write_rows(store.root, spec, trials, evaluated, states, out.run_ids, status, sweep_id)
+    own_s += time.perf_counter() - t_own
+    return {"trials": len(trials), "runs": len(out.run_ids),
+            "distinct": len(set(out.run_ids)), "ran": len(out.ran), "stored": len(out.stored),
+            "seconds": sim_s, "tell_s": tell_s, "own_s": own_s}
+
+
+def _mend_table(study, spec: TuneSpec, store, bases, sweep_id: str) -> int:
+    """Write the table rows of finished trials that have none: a process killed after
+    telling Optuna and before writing its table (the tells of a batch come first, so that a
+    kill never leaves rows for a trial Optuna does not hold as finished). Their runs are
+    stored (a trial is told after its runs are), so this reads them back and runs nothing;
+    trials of a live process on this host are left to it. Returns the trials mended."""
+    from optuna.trial import TrialState
+
+    from nhstab.store import hostname, pid_alive
+
+    table = trial_table(store.root, spec.name)
+    have = set(table["trial"]) if len(table) else set()
+    host = hostname()
+    todo = []
+    for t in study.get_trials(deepcopy=False,
+                              states=(TrialState.COMPLETE, TrialState.FAIL)):
+        if t.number in have or f"{_REQUEUED}{t.number}" in study.user_attrs:
+            continue  # written, or failed only because its process was killed (asked again)
+        pid = _owner_pid(t, host)
+        if pid is not None and pid != os.getpid() and pid_alive(pid):
+            continue  # its process is writing it now
+        todo.append(t)
+    if todo:
+        out, status, evaluated, _, _ = _run_trials(spec, store, bases, todo, sweep_id)
+        states = [t.state.name for t in todo]
+        _write_rows(store.root, spec, todo, evaluated, states, out.run_ids, status, sweep_id)
+    return len(todo)
+
+
+def _count(study) -> int:
+    """Trials that count against the budget: finished or running, less those failed only
+    because their process was killed (each was asked again, :func:`_requeue`)."""
+    from optuna.trial import TrialState
+
+    states = tuple(getattr(TrialState, s) for s in _COUNTED)
+    requeued = sum(1 for k in study.user_attrs if k.startswith(_REQUEUED))
+    return len(study.get_trials(deepcopy=False, states=states)) - requeued
+
+
+def _requeue(study, stale: list) -> None:
+    """Fail the trials of a killed process and enqueue their parameters again (Optuna's
+    public API: only the process that asked a trial holds it; ``tell`` by number and
+    ``enqueue_trial`` work from any process). The next ask-batch evaluates them first; their
+    runs are found in the store, not re-run."""
+    from optuna.exceptions import UpdateFinishedTrialError
+    from optuna.trial import TrialState
+
+    for t in stale:
+        try:
+            study.tell(t.number, state=TrialState.FAIL)
+        except (UpdateFinishedTrialError, ValueError, RuntimeError):
+            continue  # another process recovered it first
+        study.set_user_attr(f"{_REQUEUED}{t.number}", True)
+        study.enqueue_trial(t.params, user_attrs={"requeued_from": t.number})
+
+
+def _best_text(study, spec: TuneSpec) -> str:
+    try:
+        if len(spec.objectives) == 1:
+            b = study.best_trial
+            return f"best {spec.objectives[0]} {b.values[0]:.4g} (trial {b.number})"
+        return f"Pareto set {len(study.best_trials)} trial(s)"
+    except ValueError:
+        return "no feasible trial yet"
+
+
+def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
+    """Run (or resume, or join) the study until it holds ``spec.trials`` trials.
+
+    Returns a dict: ``study`` (the Optuna study), ``bases``, ``sweep_id``, ``run_ids`` (of this
+    call), ``recovered`` (trials of a killed process evaluated again), ``batches`` (per batch:
+    runs, distinct, ran, stored, seconds) and ``seconds``.
+    """
+    from nhstab.store import Store, hostname
+
+    from ...execute import check_interrupt
+    from ...sweep import new_sweep_id, remove_leftovers
+
+    t0 = time.perf_counter()
+    bases = compose_bases(spec)
+    check_space(spec, bases)
+    store = Store(store_root)
+    study, journal = _open_study(spec, store_root)
+    sync = journal.sync
+    sweep_id = f"tune-{spec.name}-{new_sweep_id()}"  # the planner's format, named
+    dists = {p.key: p.distribution() for p in spec.params}
+    ids: list[str] = []
+    batches = []
+    stale = _stale(study)
+    host, pid = hostname(), os.getpid()
+    res = {"study": study, "bases": bases, "sweep_id": sweep_id, "run_ids": ids,
+           "recovered": len(stale), "batches": batches}
+
+    def manifest(state: str) -> None:
+        store.write_sweep_manifest(sweep_id, list(dict.fromkeys(ids)), {
+            "command": " ".join(["nhstab", *sys.argv[1:]]), "kind": "tune",
+            "study": spec.name, "state": state, "n_jobs": len(ids)})
+
+    t_loop = time.perf_counter()
+    try:
+        if stale:
+            _requeue(study, stale)
+            progress(f"tune: {spec.name}: {len(stale)} trial(s) of a killed process are asked "
+                     "again (their stored runs are reused)")
+        mended = _mend_table(study, spec, store, bases, sweep_id)
+        if mended:
+            progress(f"tune: {spec.name}: the table rows of {mended} trial(s) a killed process "
+                     "had told Optuna are written from the stored runs")
+        while True:
+            check_interrupt()
+            k = min(spec.batch, spec.trials - _count(study))
+            if k <= 0:
+                break
+            trials = []
+            t_ask = time.perf_counter()
+            for _ in range(k):
+                t = study.ask(dists)
+                t.set_user_attr("owner", f"{host}:{pid}")  # one journal write (~0.2 ms, no fsync)
+                trials.append(t)
+            t_ask = time.perf_counter() - t_ask
+            info = _evaluate_batch(study, spec, store, bases, trials, sweep_id, ids, sync)
+            info["ask_s"] = t_ask
+            batches.append(info)
+            manifest("running")
+            progress(f"tune: {spec.name}: trials {trials[0].number}-{trials[-1].number} "
+                     f"({info['runs']} runs, {info['ran']} ran, {info['stored']} already "
+                     f"stored) in {info['seconds']:.1f} s; {_count(study)}/{spec.trials} "
+                     f"trials; {_best_text(study, spec)}")
+    finally:
+        sync()  # what was asked before an interrupt is durable too
+        if ids:
+            manifest("running")
+    manifest("finished")
+    remove_leftovers(store, "nhstab")  # a killed process's unpublished segments (like a sweep)
+    res["loop_s"] = time.perf_counter() - t_loop
+    res["journal"] = journal.stats
+    res["seconds"] = time.perf_counter() - t0
+    return res
+
+

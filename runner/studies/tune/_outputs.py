@@ -1,0 +1,181 @@
+"""What a tuning study writes: the best gains (or the Pareto set) as ``gains/<name>.yaml``,
+the runs the report shows, and the report (:mod:`runner.studies.tune`)."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._journal import trial_table
+from ._loop import _runs_of
+from ._spec import Base, TuneSpec, _set, trial_experiments
+
+
+def best_trials(study, spec: TuneSpec) -> list:
+    """The best feasible trial (one objective) or the feasible Pareto set (by first
+    objective); [] when no trial met the constraints."""
+    try:
+        if len(spec.objectives) == 1:
+            return [study.best_trial]
+        return sorted(study.best_trials, key=lambda t: (t.values[0], t.number))
+    except ValueError:
+        return []
+
+
+def gains_name(spec: TuneSpec, trial, n_best: int) -> str:
+    """``<study>`` for the single best trial, ``<study>_t<number>`` for a Pareto member."""
+    return spec.name if n_best == 1 and len(spec.objectives) == 1 else \
+        f"{spec.name}_t{trial.number}"
+
+
+def _yaml_value(v: Any) -> str:
+    return json.dumps(v) if not isinstance(v, float) else repr(v)
+
+
+def write_gains(out_dir: Path, spec: TuneSpec, base: Base, trial, name: str) -> Path:
+    """``OUT/gains/<name>.yaml``: the whole controller section of the trial (every gain, the
+    tuned ones set), so that ``gains=<name>`` alone gives the trial's law whatever the case's
+    own gains file says; header comments say where it came from and how to run it."""
+    exps, _ = trial_experiments([base], trial.params)
+    ctrl = exps[0]["controller"]
+    overrides = " ".join(o for o in spec.experiment)
+    over = " ".join(f"'{k}={v}'" for k, v in spec.over_text)
+    vals = ", ".join(f"{o} {v:.6g}" for o, v in zip(spec.objectives, trial.values, strict=True))
+    lines = [
+        "# @package controller",
+        f"# Tuned by `nhstab tune` (study {spec.name}, trial {trial.number}): {vals}",
+        f"# ({spec.aggregate} over {len_over(spec)} run(s); constraints: "
+        f"{', '.join(c.text for c in spec.constraints) or 'none'}).",
+        f"# Run it: nhstab-run {'-m ' if spec.over else ''}--config-dir {out_dir} {overrides} "
+        f"gains={name}{(' ' + over) if over else ''}",
+    ]
+    for k, v in ctrl.items():
+        if k == "_target_":
+            continue
+        if isinstance(v, dict):
+            lines.append(f"{k}:")
+            lines += [f"  {kk}: {_yaml_value(vv)}" for kk, vv in v.items()]
+        else:
+            lines.append(f"{k}: {_yaml_value(v)}")
+    path = out_dir / "gains" / f"{name}.yaml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def len_over(spec: TuneSpec) -> int:
+    """The number of runs per trial (the product of the ``over`` value counts)."""
+    return int(np.prod([len(v) for _, v in spec.over])) if spec.over else 1
+
+
+def importances(study, spec: TuneSpec) -> dict[str, dict[str, float]]:
+    """Optuna's parameter importances per objective (its default evaluator), on the completed
+    trials; an objective it cannot rate (too few trials, one parameter value) is left out."""
+    import warnings
+
+    import optuna
+
+    out = {}
+    if len(spec.params) < 2:
+        return out
+    # PED-ANOVA says it rates importance for low values: what minimized objectives are
+    warnings.filterwarnings("ignore", message="PedAnovaImportanceEvaluator computes",
+                            category=UserWarning)
+    for i, o in enumerate(spec.objectives):
+        done = [t for t in study.get_trials(deepcopy=False)
+                if t.state == optuna.trial.TrialState.COMPLETE and math.isfinite(t.values[i])]
+        if len(done) < 2:
+            continue
+        try:
+            imp = optuna.importance.get_param_importances(
+                study, target=lambda t, i=i: t.values[i] if math.isfinite(t.values[i])
+                else math.nan)
+        except (ValueError, RuntimeError, ZeroDivisionError):
+            continue
+        out[o] = {k: float(v) for k, v in imp.items() if math.isfinite(v)}
+    return out
+
+
+def shown_runs(store, spec: TuneSpec, bases: Sequence[Base], best: list, sweep_id: str
+               ) -> list[tuple[str, str]]:
+    """(label, run id) of the runs whose trajectories the report draws: up to four of the best
+    trials, each at the IC where its first objective is worst, beside the experiment's own
+    gains (the thesis's for a case) at that IC. Runs stored without trajectories
+    (``sim.store_trajectory=false``, the box studies) are run again with them (new run ids)."""
+    from ...execute import run_and_store
+
+    if not best:
+        return []
+    table = trial_table(store.root, spec.name)
+    picks = best[:4]
+    exps, metas, labels = [], [], []
+    for t in picks:
+        rows = table[table["trial"] == t.number]
+        runs = _runs_of(store, rows["run_id"].tolist()).reindex(rows["run_id"])
+        worst = int(np.nanargmax(np.where(np.isfinite(runs[spec.objectives[0]].astype(float)),
+                                          runs[spec.objectives[0]].astype(float), np.inf)))
+        e, m = trial_experiments([bases[worst]], t.params)
+        ref, ref_m = trial_experiments([bases[worst]], {})
+        for exp, meta, label in ((e[0], m[0], f"trial {t.number}"),
+                                 (ref[0], ref_m[0], "experiment's own gains")):
+            exp = _set(exp, "sim.store_trajectory", True)
+            ic = f" (IC {worst})" if len(bases) > 1 else ""
+            exps.append(exp)
+            metas.append(meta)
+            labels.append(label + ic)
+    out = run_and_store(store, exps, metas, sweep_id=sweep_id + "-shown")
+    seen, shown = set(), []
+    for label, rid in zip(labels, out.run_ids, strict=True):
+        if rid not in seen:
+            seen.add(rid)
+            shown.append((label, rid))
+    return shown
+
+
+def write_outputs(store_root: str, spec: TuneSpec, res: dict, out_dir: str | Path,
+                  command: str) -> dict:
+    """Gains files of the best trial or the Pareto set, and the HTML report."""
+    import reports.tune
+    from nhstab.store import Store
+
+    store = Store(store_root)
+    out = Path(out_dir)
+    study, bases = res["study"], res["bases"]
+    best = best_trials(study, spec)
+    gains = [(t.number, write_gains(out, spec, bases[0], t, gains_name(spec, t, len(best))))
+             for t in best]
+    shown = shown_runs(store, spec, bases, best, res["sweep_id"])
+    table = trial_table(store_root, spec.name)
+    html = reports.tune.build_tune_report(
+        store, table, objectives=list(spec.objectives), params=[p.column for p in spec.params],
+        best=[t.number for t in best], gains={n: str(p) for n, p in gains},
+        importances=importances(study, spec), shown=shown, title=f"Tuning study {spec.name}",
+        command=command, settings=_settings_rows(spec), out_path=out / "report.html")
+    return {"best": best, "gains": gains, "report": html, "shown": shown}
+
+
+def _settings_rows(spec: TuneSpec) -> list[tuple[str, str]]:
+    sampler = spec.sampler_name()
+    return [
+        ("experiment", " ".join(spec.experiment) or "(nhstab-run's defaults)"),
+        ("runs per trial", f"{len_over(spec)}" + (
+            f" ({', '.join(f'{k}={v}' for k, v in spec.over_text)})" if spec.over else "")),
+        ("search space", "; ".join(
+            f"{p.key}: " + (f"{'log ' if p.log else ''}interval({p.low:g}, {p.high:g})"
+                            if p.kind == "interval" else f"{p.kind}{list(p.values)}")
+            for p in spec.params)),
+        ("objectives", ", ".join(f"minimize {spec.aggregate} {o}" for o in spec.objectives)),
+        ("constraints", ", ".join(c.text for c in spec.constraints) or "none"),
+        ("sampler", f"{sampler} (seed {spec.seed}"
+         + (f", population {max(spec.batch, 2)}" if sampler == "nsgaii" else "") + ")"),
+        ("budget", f"{spec.trials} trials in ask-batches of {spec.batch}"),
+    ]
+
+
