@@ -32,12 +32,10 @@ hang on the integrator.
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import math
-import secrets
 import sys
-import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -45,9 +43,10 @@ import pandas as pd
 
 from nhstab.vocabulary import FIDELITIES
 
+from ._common import Clock, StudyResult, command_line, record_sweep, study_sweep_id
 from .cases import ADDED_FIDELITIES, ADDED_LAW, CASES, ORACLE_CASE
 
-__all__ = ["add_parser", "plan", "reproduce", "CASES", "FIDELITIES"]
+__all__ = ["add_parser", "plan", "reproduce", "ReproduceResult", "CASES", "FIDELITIES"]
 
 #: beside the report in ``--out``: its sections as last drawn, reused while unchanged
 FIGURE_CACHE = ".figures"
@@ -218,6 +217,21 @@ def _merge_same_ic(roles, x0s):
     return [i for i in range(len(roles)) if i not in drop], both
 
 
+@dataclass
+class ReproduceResult(StudyResult):
+    """A finished reproduction (:class:`runner.studies._common.StudyResult`,
+    ``kind="reproduce"``): ``table`` is the verdict table, ``summary`` its lines, ``paths``
+    ``csv``, ``md`` and ``html``; ``failed`` counts the runs of status ``failed``; ``claims``
+    the judged robustness statements (None when not judged), ``robustness`` their lines and
+    ``study`` the robustness study behind them
+    (:class:`runner.studies.robustness.RobustnessResult`, or None)."""
+
+    failed: int = 0
+    claims: pd.DataFrame | None = None
+    robustness: list[str] | None = None
+    study: StudyResult | None = None
+
+
 def _run(store, jobs, sweep_id: str, command: str, rerun: bool, extra: Sequence[str]):
     """Compose, merge the same-IC jobs, run what is not stored, record the sweep; the rows."""
     from ..execute import run_and_store
@@ -229,11 +243,8 @@ def _run(store, jobs, sweep_id: str, command: str, rerun: bool, extra: Sequence[
     reasons = [_no_claim_reason(e, m, extra) for e, m in zip(experiments, metas, strict=True)]
     same = [i in both for i in keep]
     out = run_and_store(store, experiments, metas, sweep_id=sweep_id, rerun=rerun)
-    ids = list(dict.fromkeys(out.run_ids))
-    store.write_sweep_manifest(sweep_id, ids, {
-        "command": command, "kind": "reproduce", "n_jobs": len(experiments),
-        "state": "finished", "ran": len(out.ran), "skipped": len(out.stored),
-    })
+    record_sweep(store, StudyResult("reproduce", sweep_id, list(out.run_ids), len(out.ran),
+                                    len(out.stored)), command=command, n_jobs=len(experiments))
     return out, _load(store, out.run_ids, metas, reasons, same)
 
 
@@ -245,17 +256,15 @@ def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: 
     ``robustness_draws``: N of the judged robustness words (:func:`_robustness`; default the
     study's 200, 0 judges none).
 
-    Returns a dict with the table (DataFrame), its summary lines, the judged robustness words
-    (``claims``, None when not judged) and their lines, the output paths and counts.
+    Returns a :class:`ReproduceResult`.
     """
     import reports
     from nhstab.store import Store
     from reports.reproduction import reproduction_table, summary_lines, write_table
 
-    t0 = time.perf_counter()
+    clock = Clock()
     store = Store(store_root)
-    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
-    sweep_id = f"reproduce-{stamp}-{secrets.token_hex(3)}"
+    sweep_id = study_sweep_id("reproduce")
     out, runs = _run(store, plan(fidelities, horizon, overrides), sweep_id, command, rerun,
                      overrides)
     ids = list(dict.fromkeys(out.run_ids))
@@ -277,11 +286,11 @@ def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: 
     html = reports.build_reproduction_report(store, table, ids, command=command,
                                              out_path=out_path / "report.html", claims=claims,
                                              figure_cache=out_path / FIGURE_CACHE)
-    failed = int((runs["status"] == "failed").sum())
-    return {"table": table, "summary": summary_lines(table), "csv": csv_path, "md": md_path,
-            "html": html, "ran": len(out.ran), "skipped": len(out.stored), "failed": failed,
-            "sweep_id": sweep_id, "seconds": time.perf_counter() - t0, "claims": claims,
-            "robustness": words, "study": study}
+    return ReproduceResult(
+        "reproduce", sweep_id, ids, len(out.ran), len(out.stored), clock.seconds, table,
+        summary_lines(table), paths={"csv": csv_path, "md": md_path, "html": html},
+        failed=int((runs["status"] == "failed").sum()), claims=claims, robustness=words,
+        study=study)
 
 
 def _robustness(store, fidelities, horizon: float, overrides: Sequence[str], rerun: bool,
@@ -401,8 +410,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         if "=" not in ov or key.split(".")[0] in OWN_KEYS or key in OWN_KEYS:
             raise CommandError(f"override {ov!r}: expected KEY=VALUE for a run setting "
                                f"({', '.join(OWN_KEYS)} are set by reproduce itself)")
-    command = " ".join(["nhstab", *sys.argv[1:]]) if sys.argv[1:2] == ["reproduce"] else \
-        "nhstab reproduce"
+    command = command_line("reproduce")
     from ..execute import Interrupted, deferred_interrupts, report_interrupt
     from ..schema import check_store_root
 
@@ -417,20 +425,20 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         raise CommandError(describe_error(exc)) from None
     except Interrupted as exc:
         return report_interrupt("nhstab reproduce", exc.store, exc.run_ids)
-    table = res["table"]
-    print(f"reproduce: {len(table)} rows ({res['ran']} run, {res['skipped']} already stored) "
-          f"in {res['seconds']:.1f} s; store {args.store}")
-    for line in [*res["summary"], *res["robustness"]]:  # the report's wording
+    print(f"reproduce: {len(res.table)} rows ({res.ran} run, {res.skipped} already stored) "
+          f"in {res.seconds:.1f} s; store {args.store}")
+    for line in [*res.summary, *res.robustness]:  # the report's wording
         print(f"  - {line}")
-    if res["study"] is not None:
-        st = res["study"]
+    if res.study is not None:
+        st = res.study
         print(f"robustness words: {st.n_runs} runs ({st.ran} run, {st.skipped} already stored)"
               f" in {st.seconds:.1f} s")
-    words = [] if res["claims"] is None else [res["csv"].with_name(ROBUSTNESS_CSV)]
-    print("table:  " + "\n        ".join(str(p) for p in [res["csv"], *words, res["md"]])
-          + f"\nreport: {res['html']}")
-    if res["failed"]:
-        print(f"reproduce: {res['failed']} run(s) failed; see the table's status column",
+    csv = res.paths["csv"]
+    words = [] if res.claims is None else [csv.with_name(ROBUSTNESS_CSV)]
+    print("table:  " + "\n        ".join(str(p) for p in [csv, *words, res.paths["md"]])
+          + f"\nreport: {res.paths['html']}")
+    if res.failed:
+        print(f"reproduce: {res.failed} run(s) failed; see the table's status column",
               file=sys.stderr)
         return 1
     return 0

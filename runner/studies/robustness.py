@@ -25,21 +25,26 @@ stopped and a repeated one runs nothing.
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import math
-import secrets
-import sys
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import pandas as pd
 
+from ._common import (
+    Clock,
+    Progress,
+    StudyResult,
+    command_line,
+    progress_printer,
+    record_sweep,
+    study_sweep_id,
+)
 from .cases import ADDED_LAW, CASES
 
 __all__ = ["DELTAS", "ALPHAS", "DRAWS", "Options", "Row",
-           "StudyResult", "laws_of_interest", "plan", "run_study", "per_level_table",
+           "RobustnessResult", "laws_of_interest", "plan", "run_study", "per_level_table",
            "write_outputs", "add_parser", "FRAME_COLUMNS", "min_draws"]
 
 
@@ -303,21 +308,15 @@ def _draw(row: Row, level: float, seed: int | None) -> dict:
 
 
 @dataclass
-class StudyResult:
-    """A finished study: the per-run frame (:data:`FRAME_COLUMNS`), the per-level table
-    (:func:`per_level_table`), the counts and the sweep id its runs are recorded under."""
+class RobustnessResult(StudyResult):
+    """A finished study (:class:`runner.studies._common.StudyResult`, ``kind="robustness"``;
+    ``table`` is the per-level table, :func:`per_level_table`) with the per-run frame
+    (:data:`FRAME_COLUMNS`), the rows not run above δ = 0 and why (``gated``) and the stored
+    provenance columns of each distinct run (what the report's provenance block counts,
+    :func:`reports.html.provenance_groups`), read with the outcomes."""
 
-    runs: pd.DataFrame
-    table: pd.DataFrame
-    sweep_id: str
-    n_runs: int
-    ran: int
-    skipped: int
+    runs: pd.DataFrame | None = None
     gated: list[str] = field(default_factory=list)
-    notes: list[str] = field(default_factory=list)
-    seconds: float = 0.0
-    #: the stored provenance columns of each distinct run (what the report's provenance block
-    #: counts, :func:`reports.html.provenance_groups`), read with the outcomes
     provenance: pd.DataFrame | None = None
 
 
@@ -357,9 +356,8 @@ def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
     return p.run_ids
 
 
-def run_study(store, options: Options = Options(), *,
-              progress: Callable[[int, int], None] | None = None,
-              command: str = "nhstab robustness") -> StudyResult:
+def run_study(store, options: Options = Options(), *, progress: Progress | None = None,
+              command: str = "nhstab robustness") -> RobustnessResult:
     """Run (or find stored) every run of a study and return its frame and table.
 
     Parameters
@@ -380,11 +378,10 @@ def run_study(store, options: Options = Options(), *,
     from nhstab.store import Store
     from reports.robustness import DISTURBANCE
 
-    t0 = time.perf_counter()
+    clock = Clock()
     store = store if isinstance(store, Store) else Store(store)
     rows, notes = plan(options, store.root)
-    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
-    sweep_id = f"robustness-{stamp}-{secrets.token_hex(3)}"
+    sweep_id = study_sweep_id("robustness")
     counts = {"ran": 0, "skipped": 0, "done": 0, "planned": 0}
     all_ids: list[str] = []
     # stage 1: the nominal runs (δ = 0) and the deterministic disturbance levels
@@ -422,19 +419,18 @@ def run_study(store, options: Options = Options(), *,
     status.update(status2)
     prov = pd.concat([prov1, prov2], ignore_index=True).drop_duplicates("run_id")
     frame = _frame(rows, keys1 + keys2, ids1 + ids2, status)
-    distinct = list(dict.fromkeys(all_ids))
-    store.write_sweep_manifest(sweep_id, distinct, {
-        "command": command, "kind": "robustness", "n_jobs": len(keys1) + len(keys2),
-        "state": "finished", "ran": counts["ran"], "skipped": counts["skipped"],
-        "options": {k: list(v) if isinstance(v, tuple) else v
-                    for k, v in options.__dict__.items()},
-    })
+    result = RobustnessResult(
+        "robustness", sweep_id, list(dict.fromkeys(all_ids)), counts["ran"], counts["skipped"],
+        table=per_level_table(frame), notes=notes, runs=frame, gated=gated,
+        provenance=prov.reset_index(drop=True))
+    record_sweep(store, result, command=command, n_jobs=len(keys1) + len(keys2),
+                 options={k: list(v) if isinstance(v, tuple) else v
+                          for k, v in options.__dict__.items()})
     from ..sweep import remove_leftovers
 
     remove_leftovers(store, "nhstab robustness")
-    return StudyResult(frame, per_level_table(frame), sweep_id, len(distinct), counts["ran"],
-                       counts["skipped"], gated, notes, time.perf_counter() - t0,
-                       prov.reset_index(drop=True))
+    result.seconds = clock.seconds
+    return result
 
 
 #: the stored columns a study reads back per run (docs/robustness.md, "success": status and
@@ -553,7 +549,7 @@ def _alpha_margin(rows: pd.DataFrame) -> float | str:
     return best
 
 
-def write_outputs(result: StudyResult, out_dir: str | Path, *, command: str,
+def write_outputs(result: RobustnessResult, out_dir: str | Path, *, command: str,
                   provenance: pd.DataFrame | None = None) -> dict[str, Path]:
     """``robustness.csv`` (the per-level table), ``robustness_runs.csv`` (the per-run frame)
     and the HTML report (:func:`reports.robustness_report.render`) in ``out_dir``; its
@@ -636,17 +632,14 @@ def cmd_robustness(args: argparse.Namespace) -> int:
                       alphas=_floats(args.alphas, "alphas"), draws=args.draws, seed=args.seed,
                       horizon=args.horizon, overrides=tuple(args.overrides), rerun=args.rerun,
                       chunk=args.chunk)
-    command = " ".join(["nhstab", *sys.argv[1:]]) if sys.argv[1:2] == ["robustness"] else \
-        "nhstab robustness"
+    command = command_line("robustness")
     try:
         check_store_root(args.store, "--store")
         options.check()
     except COMPOSE_ERRORS as exc:
         raise CommandError(_option_message(describe_error(exc))) from None
 
-    def progress(done: int, planned: int) -> None:
-        print(f"robustness: {done} of {planned} run(s) planned so far are stored", flush=True)
-
+    progress = progress_printer("robustness")
     try:
         with deferred_interrupts():  # Ctrl-C: stop in run_and_store, not inside Hydra
             res = run_study(args.store, options, progress=progress, command=command)

@@ -1,0 +1,128 @@
+"""The pieces every study of ``runner/studies/`` shares, written once.
+
+A *study* is a command that plans many runs, hands them to the runner (planned, deduplicated
+against the store, claimed, stored) and writes tables and a report from what is stored:
+``nhstab reproduce``, ``nhstab robustness``, ``nhstab tune``. What they have in common:
+
+``study_sweep_id(kind)``
+    The sweep id its runs are recorded under: ``f"{kind}-{runner.sweep.new_sweep_id()}"``,
+    e.g. ``robustness-20261224T212200Z-1a2b3c`` (the planner's format, prefixed by the study's
+    name; ``kind`` may carry more, ``"tune-" + spec.name``). The planner's one function makes
+    the id; nothing else formats a timestamp for it.
+``command_line(name)``
+    The command as the user typed it, for the sweep manifest and the report's header:
+    ``"nhstab " + " ".join(sys.argv[1:])`` when the process runs ``nhstab NAME ...``, else
+    ``"nhstab NAME"`` (a study called from Python or a test).
+``progress_printer(name, stream=None)``
+    A ``progress(done, planned)`` callback that prints one line per stored step,
+    ``NAME: 1200 of 6020 run(s) planned so far are stored`` (``planned`` grows when a study
+    plans a later stage from an earlier one's outcomes), flushed, to ``stream`` (default
+    stdout; tune passes ``sys.stderr``). ``progress_line(name, done, planned)`` is the line.
+``record_sweep(store, result, *, command, n_jobs, **more)``
+    Write the sweep manifest of a finished study (``Store.write_sweep_manifest``): its distinct
+    run ids, ``command``, ``kind``, ``n_jobs``, ``state="finished"``, ``ran``, ``skipped`` and
+    any ``more`` (e.g. ``options``).
+``StudyResult``
+    The one result shape every study returns (a dataclass; a study subclasses it to add its own
+    fields, never renames these): ``kind``, ``sweep_id``, ``run_ids`` (the distinct stored runs
+    the study read, in first-use order), ``ran`` / ``skipped`` (runs simulated now / found
+    stored), ``seconds`` (wall time of the call), ``table`` (the study's main table, a
+    DataFrame), ``summary`` (the lines the command prints and the report repeats), ``notes``
+    (what was left out and why), ``paths`` (name -> written file). ``n_runs`` is the number of
+    distinct ``run_ids``.
+``Clock``
+    ``t = Clock(); ...; t.seconds`` (``time.perf_counter`` since construction).
+
+Nothing here imports Hydra, numba, scipy or matplotlib: ``nhstab`` builds every subcommand's
+parser on start, and ``nhstab query`` must stay light (tests/test_imports.py).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+__all__ = ["study_sweep_id", "command_line", "progress_line", "progress_printer",
+           "record_sweep", "StudyResult", "Clock", "Progress"]
+
+#: ``progress(done, planned)``: distinct runs stored so far, distinct runs planned so far
+Progress = Callable[[int, int], None]
+
+
+def study_sweep_id(kind: str) -> str:
+    """``f"{kind}-{new_sweep_id()}"``: a study's sweep id (:func:`runner.sweep.new_sweep_id`,
+    sortable by start, unique across concurrent studies)."""
+    from ..sweep import new_sweep_id
+
+    if not kind or any(c.isspace() or c == "/" for c in kind):
+        raise ValueError(f"kind = {kind!r}: expected a non-empty name without spaces or '/'")
+    return f"{kind}-{new_sweep_id()}"
+
+
+def command_line(name: str, argv: Sequence[str] | None = None) -> str:
+    """The study's command line as typed (``argv`` defaults to ``sys.argv``): ``nhstab`` and
+    the arguments when they start with ``name``, else ``nhstab NAME``."""
+    argv = list(sys.argv if argv is None else argv)
+    if argv[1:2] == [name]:
+        return " ".join(["nhstab", *argv[1:]])
+    return f"nhstab {name}"
+
+
+def progress_line(name: str, done: int, planned: int) -> str:
+    """``NAME: DONE of PLANNED run(s) planned so far are stored``."""
+    return f"{name}: {done} of {planned} run(s) planned so far are stored"
+
+
+def progress_printer(name: str, stream: IO[str] | None = None) -> Progress:
+    """A progress callback printing :func:`progress_line` to ``stream`` (default stdout,
+    looked up on each call so a redirected stdout is honoured), flushed."""
+
+    def progress(done: int, planned: int) -> None:
+        print(progress_line(name, done, planned), file=stream or sys.stdout, flush=True)
+
+    return progress
+
+
+class Clock:
+    """Wall time since construction (``time.perf_counter``)."""
+
+    def __init__(self) -> None:
+        self._t0 = time.perf_counter()
+
+    @property
+    def seconds(self) -> float:
+        return time.perf_counter() - self._t0
+
+
+@dataclass
+class StudyResult:
+    """What a study returns (module docstring). Subclasses add fields after these."""
+
+    kind: str
+    sweep_id: str
+    run_ids: list[str] = field(default_factory=list)
+    ran: int = 0
+    skipped: int = 0
+    seconds: float = 0.0
+    table: Any = None
+    summary: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    paths: dict[str, Path] = field(default_factory=dict)
+
+    @property
+    def n_runs(self) -> int:
+        """The distinct stored runs the study read."""
+        return len(dict.fromkeys(self.run_ids))
+
+
+def record_sweep(store, result: StudyResult, *, command: str, n_jobs: int,
+                 **more: Any) -> None:
+    """The finished study's sweep manifest (``store.write_sweep_manifest``), keyed by
+    ``result.sweep_id``, listing ``result.run_ids``."""
+    store.write_sweep_manifest(result.sweep_id, list(dict.fromkeys(result.run_ids)), {
+        "command": command, "kind": result.kind, "n_jobs": n_jobs, "state": "finished",
+        "ran": result.ran, "skipped": result.skipped, **more})
