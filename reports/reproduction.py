@@ -35,10 +35,11 @@ law with the causal estimator (``leakage``), from the positional IC at ``thesis`
 did not settle, never a made-up number; ``surface_settling_s`` keeps ``inf`` for surfaces that
 never settled (NaN: the law has none).
 
-The thesis's robustness words ("not robust", "robust") are verdicts of another kind and have a
-table of their own (:func:`robustness_claims`, one row per case at ``thesis`` fidelity, written
-beside the settling claims as :data:`ROBUSTNESS_CSV`): the word holds when the criterion of
-docs/robustness.md (:func:`reports.robustness.judge`) finds what it says.
+The thesis's robustness statements ("not robust", "robust") are verdicts of another kind and
+have a table of their own (:func:`robustness_claims`, one row per statement — thesis §4.2.1,
+§5.1.2, §5.1.3 — at ``thesis`` fidelity, written beside the settling claims as
+:data:`ROBUSTNESS_CSV`): the statement holds when criterion v2 of docs/robustness.md
+(:func:`reports.robustness.judge`) finds what it says.
 """
 
 from __future__ import annotations
@@ -53,7 +54,16 @@ import pandas as pd
 import nhstab
 
 from .figures import THESIS_FIGURES
-from .robustness import JUDGED_COLUMNS, ROBUST_MARGIN, judged_rows
+from .robustness import (
+    DISTURBANCE_SOURCE,
+    JUDGED_COLUMNS,
+    ROBUST_ALPHA,
+    ROBUST_MARGIN,
+    TAIL,
+    ULTIMATE_BOUND,
+    judged_rows,
+    min_draws,
+)
 from .tables import format_value
 
 __all__ = ["COLUMNS", "KEY_COLUMNS", "VERDICTS", "JUDGED", "ADDED_LAWS", "SAME_IC", "verdict",
@@ -199,18 +209,33 @@ def verdict(row: Mapping, thesis: Mapping | None = None,
     return VIRTUAL if thesis is not None and passes(thesis) else FAILS
 
 
-def _never_left(row: Mapping) -> bool:
-    """Starts at the origin and never leaves the settling band: the claim holds trivially."""
+def _stays(row: Mapping) -> bool:
+    """Starts at the origin and never leaves the settling band."""
     return (_flag(row.get("trivial_ic")) and _flag(row.get("settled"))
             and not _missing(row.get("settling_s")) and float(row.get("settling_s")) == 0.0)
 
 
-def _origin_note(row: Mapping) -> str:
-    """What happened to a run that starts at the origin (issue 9: "trivially" must be true)."""
-    if _never_left(row):
-        return "starts at the origin and never leaves the settling band"
+def _disturbed(row: Mapping) -> bool:
     dist = _text(row.get("disturbance"))
-    by = f" by the {dist} disturbance" if dist and dist != "none" else ""
+    return bool(dist) and dist != "none"
+
+
+def _never_left(row: Mapping) -> bool:
+    """Trivial: the state never moves (it starts at the origin and no disturbance acts on it),
+    so the claim holds without the law doing anything. A run from the origin that a law holds
+    in the band against a disturbance is the law working, not trivial (asmcbf_fl_1)."""
+    return _stays(row) and not _disturbed(row)
+
+
+def _origin_note(row: Mapping) -> str:
+    """What happened to a run that starts at the origin ("trivially" must be true)."""
+    dist = _text(row.get("disturbance"))
+    if _never_left(row):
+        return "starts at the origin and nothing moves it"
+    if _stays(row):
+        return (f"starts at the origin and its law holds it within the settling band against"
+                f" the {dist} disturbance")
+    by = f" by the {dist} disturbance" if _disturbed(row) else ""
     if _flag(row.get("settled")):
         return (f"starts at the origin, is pushed out of the settling band{by} and is back"
                 f" in it from {format_value('settling_s', row.get('settling_s'))} s")
@@ -456,8 +481,12 @@ def _fidelity_line(fid: str, rows: pd.DataFrame) -> str:
     trivial = [str(r["case"]) for _, r in holds.iterrows() if _never_left(r)]
     head = f"{fid}: {len(holds)} of {n} thesis claims {'holds' if len(holds) == 1 else 'hold'}"
     if trivial:
-        head += (f" ({len(trivial)} trivially, starting at the origin and never leaving the"
-                 f" settling band: {_and(trivial)})")
+        head += (f" ({len(trivial)} trivially, starting at the origin with nothing acting on"
+                 f" the state: {_and(trivial)})")
+    held = [str(r["case"]) for _, r in holds.iterrows() if _stays(r) and not _never_left(r)]
+    if held:
+        head += (f" ({_and(held)}: from the origin, held within the settling band against the"
+                 f" thesis disturbance by the law)")
     parts = [head]
     for v in VERDICTS:
         sel = rows[rows["verdict"] == v]
@@ -601,22 +630,23 @@ def table_digest(table: pd.DataFrame) -> str:
 #: columns of :func:`robustness_claims`, in order (its CSV, Markdown and the report's table)
 ROBUSTNESS_COLUMNS = tuple("verdict" if c == "holds" else c for c in JUDGED_COLUMNS)
 #: the README's columns of the robustness table (the CSV has all of them)
-ROBUSTNESS_README_COLUMNS = ("case", "controller", "thesis_word", "input_gain_margin",
-                             "succeeds_at_alpha_1", "robust", "verdict")
-#: the file :func:`write_table` writes the robustness words' table to
+ROBUSTNESS_README_COLUMNS = ("statement", "controller", "thesis_word", "input_gain_margin_shown",
+                             "disturbance_margin_shown", "robust", "verdict")
+#: the file :func:`write_table` writes the robustness statements' table to
 ROBUSTNESS_CSV = "robustness_claims.csv"
 
 
 def robustness_claims(study_runs: pd.DataFrame) -> pd.DataFrame:
-    """One judged row per case: the thesis's robustness word against docs/robustness.md's
-    criterion at ``thesis`` fidelity, verdict :data:`HOLDS` when the word says what the
-    criterion finds, else :data:`FAILS` (columns :data:`ROBUSTNESS_COLUMNS`).
+    """One judged row per thesis robustness statement (thesis §4.2.1, §5.1.2, §5.1.3): its
+    word against docs/robustness.md's criterion v2 at ``thesis`` fidelity over the statement's
+    cases and ICs, verdict :data:`HOLDS` when the word says what the criterion finds, else
+    :data:`FAILS` (columns :data:`ROBUSTNESS_COLUMNS`).
 
     Parameters
     ----------
     study_runs : pandas.DataFrame
         A robustness study's per-run frame with the input-gain family and the disturbance
-        family at α = 1 of each case's own law at ``thesis`` fidelity
+        family of each case's own law at ``thesis`` fidelity
         (:func:`reports.robustness.judge` says what it reads).
     """
     j = judged_rows(study_runs)
@@ -625,7 +655,8 @@ def robustness_claims(study_runs: pd.DataFrame) -> pd.DataFrame:
 
 
 def robustness_lines(claims: pd.DataFrame) -> list[str]:
-    """The robustness words in plain language: how many hold, and why each that fails does.
+    """The robustness statements in plain language: how many hold, what was applied, and
+    what the criterion found for each.
 
     Parameters
     ----------
@@ -635,29 +666,24 @@ def robustness_lines(claims: pd.DataFrame) -> list[str]:
     if claims.empty:
         return []
     holds = claims[claims["verdict"] == HOLDS]
-    fails = claims[claims["verdict"] != HOLDS]
     draws = sorted({int(d) for d in claims["draws"] if not _missing(d) and int(d) > 0})
     n = (f"{_and([str(d) for d in draws])} input-gain draws per level" if draws
          else "no input-gain draw above the nominal level")
-    head = (f"thesis robustness words (docs/robustness.md: robust = input-gain margin"
-            f" ≥ {ROBUST_MARGIN:g} and succeeds under the thesis disturbances at α = 1; {n}):"
-            f" {len(holds)} of {len(claims)} {'holds' if len(holds) == 1 else 'hold'}")
-    if len(holds):
-        head += f" ({_and(list(holds['case'].astype(str)))})"
-    if len(fails):
-        why = "; ".join(f"{r['case']}, called “{r['thesis_word']}”: {_found(r)}"
-                        for _, r in fails.iterrows())
-        head += f"; {len(fails)} {'fails' if len(fails) == 1 else 'fail'} ({why})"
-    return [head + "."]
-
-
-def _found(row: Mapping) -> str:
-    """What the criterion found for a failed word, in words."""
-    m = row["input_gain_margin"]
-    try:
-        m = float(m)
-        margin = f"input-gain margin {m:g}"
-    except (TypeError, ValueError):
-        margin = f"input-gain margin: {m}"
-    dist = ("succeeds" if _flag(row["succeeds_at_alpha_1"]) else "fails") + " at α = 1"
-    return f"{'robust' if _flag(row['robust']) else 'not robust'}, {margin}, {dist}"
+    if draws and min(draws) < min_draws():
+        n += (f" (below {min_draws()} draws no level's lower bound can reach 0.95, so every"
+              " input-gain margin is the grid's first step or less)")
+    ics = sorted({int(v) for v in claims["ics_per_case"] if not _missing(v)})
+    head = (f"thesis robustness statements (docs/robustness.md, criterion v2: robust = input-gain"
+            f" margin δ* ≥ {ROBUST_MARGIN:g} and disturbance margin α* ≥ {ROBUST_ALPHA:g}, a run"
+            f" succeeding when ‖x‖∞ stays within {ULTIMATE_BOUND:g} over the last"
+            f" {TAIL:.0%} of the horizon; {n}; the disturbance: {DISTURBANCE_SOURCE}; α* over"
+            f" {_and([str(i) for i in ics]) or 0} ICs per case, its own and random ones):"
+            f" {len(holds)} of {len(claims)} thesis robustness statements"
+            f" {'holds' if len(holds) == 1 else 'hold'}")
+    each = "; ".join(
+        f"{r['statement']} ({r['controller']}, {r['cases']}), “{r['thesis_word']}”:"
+        f" {'holds' if r['verdict'] == HOLDS else 'fails'},"
+        f" {'robust' if _flag(r['robust']) else 'not robust'} with δ*"
+        f" {r['input_gain_margin_shown']} and α* {r['disturbance_margin_shown']}"
+        for _, r in claims.iterrows())
+    return [f"{head} ({each})."]

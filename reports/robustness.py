@@ -19,8 +19,11 @@ import pandas as pd
 from .stats import clopper_pearson
 
 __all__ = ["FAILS_NOMINALLY", "TRIVIAL", "Level", "levels_of", "margin", "margin_table",
-           "ThesisWord", "THESIS_WORDS", "ROBUST_MARGIN", "Judgement", "judge", "judged_rows",
-           "JUDGED_COLUMNS", "GROUP_KEYS", "INPUT_GAIN", "BELIEF", "DISTURBANCE"]
+           "deterministic_margin", "censored", "margin_text", "Statement", "STATEMENTS",
+           "THESIS_WORDS", "ROBUST_MARGIN", "ROBUST_ALPHA", "ULTIMATE_BOUND", "TAIL",
+           "ABSOLUTE_EPS_REL", "DISTURBANCE_SOURCE", "OWN_IC", "succeeds", "min_draws",
+           "Judgement", "judge", "judged_rows", "JUDGED_COLUMNS", "GROUP_KEYS", "INPUT_GAIN",
+           "BELIEF", "DISTURBANCE"]
 
 #: the row's nominal run (δ = 0) does not succeed: no level above it is meaningful
 FAILS_NOMINALLY = "fails nominally"
@@ -30,34 +33,68 @@ TRIVIAL = "trivial"
 #: the families of a study (the ``family`` column of its per-run frame; docs/robustness.md)
 BELIEF, INPUT_GAIN, DISTURBANCE = "belief", "input_gain", "disturbance"
 #: what one row of a study's margin table is
-GROUP_KEYS = ("family", "case", "law", "fidelity")
+GROUP_KEYS = ("family", "case", "law", "fidelity", "ic")
 
 
 @dataclass(frozen=True)
-class ThesisWord:
-    """What the thesis says of a case's law (the closing sentence of its simulation) and
-    whether that word asserts robustness."""
+class Statement:
+    """One robustness statement of the thesis (docs/robustness.md, "Criterion v2"): the
+    sentence closing the simulations of ``section``, about ``law``, in ``cases``; ``robust``
+    whether the word asserts robustness."""
 
+    section: str
     law: str
     word: str
     robust: bool
-    source: str
+    cases: tuple[str, ...]
 
 
-_BS = ThesisWord("backstepping", "not robust", False, "thesis §4")
-_ASMC = ThesisWord("asmc", "robust", True, "thesis §5.1")
-#: the thesis's robustness word per case (docs/robustness.md, "The criterion for the thesis's
-#: words"); the case presets of technical notes §4 name the laws
-THESIS_WORDS: dict[str, ThesisWord] = {
-    "bs_ppr_1": _BS, "bs_ppr_2": _BS, "bs_ppr_3": _BS,
-    "asmc_fl_1": _ASMC, "asmc_fl_2": _ASMC, "asmc_fl_3": _ASMC,
-    "asmcbf_fl_1": ThesisWord("asmc_bf", "robust … in the presence of external disturbances",
-                              True, "thesis §5.1.3"),
-}
-#: criterion (1) of docs/robustness.md: the input-gain margin a robust law keeps
+#: the thesis's robustness statements, in the thesis's order (docs/robustness.md; thesis
+#: §4.2.1 simulations 1–3, §5.1.2 simulations 1–3, §5.1.3; the case presets of technical notes
+#: §4 name the laws)
+STATEMENTS: tuple[Statement, ...] = (
+    Statement("thesis §4.2.1", "backstepping", "not robust", False,
+              ("bs_ppr_1", "bs_ppr_2", "bs_ppr_3")),
+    Statement("thesis §5.1.2", "asmc", "robust", True, ("asmc_fl_1", "asmc_fl_2", "asmc_fl_3")),
+    Statement("thesis §5.1.3", "asmc_bf", "robust … in the presence of external disturbances",
+              True, ("asmcbf_fl_1",)),
+)
+#: the statement each case belongs to (the thesis's word beside a case's own law)
+THESIS_WORDS: dict[str, Statement] = {c: st for st in STATEMENTS for c in st.cases}
+#: criterion v2: the input-gain margin δ* and the disturbance margin α* a robust law keeps
 ROBUST_MARGIN = 0.2
-#: the disturbance scale of criterion (2): the thesis's own disturbances
-_ALPHA = 1.0
+ROBUST_ALPHA = 1.0
+#: criterion v2: a run succeeds when it ends ok and ‖x‖∞ stays within ULTIMATE_BOUND over the
+#: last TAIL of the horizon (notes §6's absolute floor ε_abs; docs/robustness.md)
+ULTIMATE_BOUND = 0.01
+TAIL = 0.5
+#: ``metrics.eps_rel`` of a study's runs: the settling band max(ε_rel‖x(0)‖∞, ε_abs) becomes
+#: ε_abs for every IC (the config refuses 0; ‖x(0)‖∞ ≤ 6 in every case)
+ABSOLUTE_EPS_REL = 1e-9
+#: where the disturbance family's disturbance comes from (the summary, the table, the report)
+DISTURBANCE_SOURCE = ("thesis §5.1.3 (eq. 5.16); the thesis applied it to asmcbf_fl_1 only;"
+                      " nhstab applies it to every law to test the word 'robust'")
+#: the frame's ``ic`` of a row from the case's own IC (random ICs: ``random_box:<seed>``)
+OWN_IC = "own"
+
+
+def succeeds(status: str, settled: bool, settling_s: float, horizon: float) -> bool:
+    """Criterion v2's success of one run from its stored outcome (the study's band is
+    absolute, :data:`ABSOLUTE_EPS_REL`): status ``ok``, settled, and settled by
+    ``(1 - TAIL)·horizon``, i.e. ‖x‖∞ ≤ :data:`ULTIMATE_BOUND` at every step of the last
+    :data:`TAIL` of the horizon."""
+    return bool(status == "ok" and settled and settling_s is not None
+                and math.isfinite(float(settling_s))
+                and float(settling_s) <= (1.0 - TAIL) * float(horizon))
+
+
+def min_draws(threshold: float = 0.95, level: float = 0.95) -> int:
+    """The fewest draws whose all-success level has a Clopper–Pearson lower bound >=
+    ``threshold`` (72 for 0.95 at 95 %: (0.025)^(1/n) >= 0.95): below it every margin is 0."""
+    n = 1
+    while clopper_pearson(n, n, level)[0] < threshold:
+        n += 1
+    return n
 
 
 @dataclass(frozen=True)
@@ -117,11 +154,52 @@ def margin(levels: Sequence[Level], *, trivial: bool = False,
     return best
 
 
+def deterministic_margin(levels: Sequence[Level]) -> float | str:
+    """The margin of a family whose levels are single deterministic runs (the disturbance
+    scale α: no draws, so no interval): :data:`FAILS_NOMINALLY` unless the smallest level (0,
+    no disturbance) succeeds, else the largest grid level such that every level up to it
+    succeeds (0.0 when the first above 0 fails)."""
+    levels = sorted(levels, key=lambda lv: lv.delta)
+    if not levels:
+        raise ValueError("robustness: a margin needs at least one level")
+    best: float | str = FAILS_NOMINALLY  # a grid without 0: the smallest level stands for it
+    for lv in levels:
+        if lv.n == 0 or lv.successes < lv.n:
+            break
+        best = lv.delta
+    return best
+
+
+def censored(m: float | str, levels: Sequence[Level]) -> bool:
+    """A margin at the top of its grid: the law may keep going beyond it, so the value is a
+    lower bound ("≥ δmax"), not the margin."""
+    top = max((lv.delta for lv in levels), default=0.0)
+    return not isinstance(m, str) and top > 0 and float(m) == top
+
+
+def margin_text(m: float | str, is_censored: bool, grid: Sequence[float],
+                symbol: str = "δ") -> str:
+    """A margin in words: "≥ 0.9" when censored, "< 0.05" when the first level above 0 fails
+    (the margin is 0), the word for :data:`FAILS_NOMINALLY` / :data:`TRIVIAL`, else the
+    number."""
+    if isinstance(m, str):
+        return m
+    if is_censored:
+        return f"≥ {float(m):g} (grid limit)"
+    above = sorted(d for d in grid if d > 0)
+    if float(m) == 0 and above:
+        return f"< {above[0]:g}"
+    return f"{float(m):g}"
+
+
 def margin_table(runs: pd.DataFrame, by: Sequence[str], *, trivial: pd.Series | None = None,
-                 threshold: float = 0.95, level: float = 0.95) -> pd.DataFrame:
-    """One row per group of ``by`` with ``margin`` and, per level, ``rate@δ``, ``lo@δ``,
-    ``hi@δ``, ``n@δ`` and ``rejected@δ`` columns. ``runs`` needs ``delta``, ``success`` and
-    optionally ``valid`` columns; ``trivial`` (indexed like the groups) marks trivial rows."""
+                 threshold: float = 0.95, level: float = 0.95,
+                 deterministic: bool = False) -> pd.DataFrame:
+    """One row per group of ``by`` with ``margin``, ``margin_censored`` (:func:`censored`)
+    and, per level, ``rate@δ``, ``lo@δ``, ``hi@δ``, ``n@δ`` and ``rejected@δ`` columns.
+    ``runs`` needs ``delta``, ``success`` and optionally ``valid`` columns; ``trivial``
+    (indexed like the groups) marks trivial rows; ``deterministic``: one run per level
+    (:func:`deterministic_margin`)."""
     rows = []
     for key, g in runs.groupby(list(by), sort=True, dropna=False):
         key = key if isinstance(key, tuple) else (key,)
@@ -129,7 +207,9 @@ def margin_table(runs: pd.DataFrame, by: Sequence[str], *, trivial: pd.Series | 
         label = key if len(key) > 1 else key[0]  # how a Series indexed by the groups names it
         triv = trivial is not None and bool(trivial.get(label, False))
         row = dict(zip(by, key, strict=True))
-        row["margin"] = margin(lv, trivial=triv, threshold=threshold)
+        row["margin"] = (deterministic_margin(lv) if deterministic else
+                         margin(lv, trivial=triv, threshold=threshold))
+        row["margin_censored"] = censored(row["margin"], lv)
         for x in lv:
             tag = f"{x.delta:g}"
             row.update({f"rate@{tag}": x.rate, f"lo@{tag}": x.lo, f"hi@{tag}": x.hi,
@@ -140,30 +220,41 @@ def margin_table(runs: pd.DataFrame, by: Sequence[str], *, trivial: pd.Series | 
 
 @dataclass(frozen=True)
 class Judgement:
-    """A thesis word judged by the criterion of docs/robustness.md at ``thesis`` fidelity.
+    """A thesis statement judged by criterion v2 (docs/robustness.md) at ``thesis`` fidelity.
 
-    ``margin`` is the input-gain margin (a grid δ, :data:`FAILS_NOMINALLY` or :data:`TRIVIAL`),
-    ``disturbed`` whether the case's law succeeds under the thesis disturbances at α = 1,
-    ``robust`` whether the criterion holds, ``holds`` whether the thesis's word agrees with it,
-    ``draws`` the valid input-gain draws per level above 0 (the N of the study) and ``reason``
-    the judgement in words."""
+    ``delta``: the input-gain margin δ* (the smallest of its non-trivial cases: a grid δ,
+    :data:`FAILS_NOMINALLY` or :data:`TRIVIAL`), ``delta_censored`` whether it is a grid limit,
+    ``delta_by`` the case that sets it; ``alpha``, ``alpha_censored``, ``alpha_by`` the same of
+    the disturbance margin α* over the cases and ICs (``case ic``); ``ics`` the ICs per case,
+    ``nominal_fails`` the (case, IC) pairs left out of α* because the law fails there without
+    disturbance; ``robust`` whether the criterion holds, ``holds`` whether the thesis's word
+    agrees; ``draws`` the valid input-gain draws per level above 0 (the N of the study);
+    ``reason`` all of it in words."""
 
-    case: str
-    law: str
-    word: str
-    margin: float | str
-    disturbed: bool
+    statement: Statement
+    delta: float | str
+    delta_censored: bool
+    delta_by: str
+    alpha: float | str
+    alpha_censored: bool
+    alpha_by: str
+    ics: int
+    nominal_fails: tuple[str, ...]
     robust: bool
     holds: bool
     draws: int
     reason: str
+    delta_text: str
+    alpha_text: str
 
 
-def _rows(runs: pd.DataFrame, family: str, case: str, law: str) -> pd.DataFrame:
-    sel = runs[(runs["family"] == family) & (runs["case"] == case) & (runs["law"] == law)
-               & (runs["fidelity"] == "thesis")]
+def _thesis_rows(runs: pd.DataFrame, family: str, cases: Sequence[str], law: str
+                 ) -> pd.DataFrame:
+    sel = runs[(runs["family"] == family) & (runs["case"].isin(list(cases)))
+               & (runs["law"] == law) & (runs["fidelity"] == "thesis")]
     if sel.empty:
-        raise ValueError(f"robustness: no {family} runs of {case} ({law}) at thesis fidelity")
+        raise ValueError(f"robustness: no {family} runs of {', '.join(cases)} ({law}) at thesis"
+                         " fidelity")
     return sel
 
 
@@ -171,83 +262,130 @@ def _trivial(rows: pd.DataFrame) -> bool:
     return "trivial" in rows and bool(rows["trivial"].fillna(False).astype(bool).any())
 
 
-def judge(runs: pd.DataFrame, case: str, *, law: str | None = None,
-          threshold: float = 0.95, level: float = 0.95) -> Judgement:
-    """Judge the thesis's word of ``case`` by the criterion of docs/robustness.md.
+def _ic(rows: pd.DataFrame) -> pd.Series:
+    return rows["ic"].astype(str) if "ic" in rows else pd.Series(OWN_IC, index=rows.index)
 
-    The case's law is **robust** when (1) its input-gain margin at ``thesis`` fidelity is at
-    least :data:`ROBUST_MARGIN` (0.2) — or is :data:`TRIVIAL`, when the word is judged by (2)
-    alone — and (2) every valid run of the disturbance family at α = 1 succeeds. The word
-    (:data:`THESIS_WORDS`) holds when it says what the criterion finds.
+
+def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
+          level: float = 0.95) -> Judgement:
+    """Judge one thesis statement by criterion v2 over its whole scope (docs/robustness.md).
+
+    The law is **robust** when (1) its input-gain margin δ* — the smallest margin of its
+    cases from their own ICs, trivial cases left out — is at least :data:`ROBUST_MARGIN`
+    (or every case is :data:`TRIVIAL`), and (2) its disturbance margin α* — the smallest
+    deterministic margin (:func:`deterministic_margin`) over its cases and every IC of the
+    frame (own and random) from which the undisturbed run succeeds — is at least
+    :data:`ROBUST_ALPHA`. The statement holds when its word says what the criterion finds.
 
     Parameters
     ----------
     runs : pandas.DataFrame
         A study's per-run frame: ``family``, ``case``, ``law``, ``fidelity``, ``delta``,
-        ``success``, optionally ``valid`` (a rejected draw is counted, not scored) and
-        ``trivial``. Rows of other cases, laws, families and fidelities are ignored.
-    case : str
-        A case of :data:`THESIS_WORDS`.
-    law : str, optional
-        The case's law (default: the one the thesis's word is about).
+        ``success``, optionally ``valid`` (a rejected draw is counted, not scored), ``trivial``
+        and ``ic`` (default: every run from the case's own IC). Rows of other cases, laws and
+        fidelities are ignored; cases of the statement absent from the frame are not judged.
 
     Raises
     ------
     ValueError
-        If the case has no thesis word, or the frame lacks its input-gain runs or its run at
-        α = 1.
+        If the frame lacks the statement's input-gain or disturbance runs.
     """
-    if case not in THESIS_WORDS:
-        raise ValueError(f"robustness: case {case!r} has no thesis word (known:"
-                         f" {', '.join(THESIS_WORDS)})")
-    word = THESIS_WORDS[case]
-    law = word.law if law is None else law
-    gains = _rows(runs, INPUT_GAIN, case, law)
-    valid = gains["valid"] if "valid" in gains else None
-    lv = levels_of(gains["delta"], gains["success"], valid, level)
-    m = margin(lv, trivial=_trivial(gains), threshold=threshold)
-    dist = _rows(runs, DISTURBANCE, case, law)
-    at1 = dist[dist["delta"].astype(float) == _ALPHA]
-    if "valid" in at1:
-        at1 = at1[at1["valid"].astype(bool)]
-    if at1.empty:
-        raise ValueError(f"robustness: no valid run of {case} ({law}) at disturbance scale"
-                         f" α = {_ALPHA:g}")
-    disturbed = bool(at1["success"].astype(bool).all())
-    first = m == TRIVIAL or (not isinstance(m, str) and m >= ROBUST_MARGIN)
-    robust = first and disturbed
-    if m == TRIVIAL:
-        one = "(1) is trivial (the state never leaves the origin): judged by (2) alone"
-    elif isinstance(m, str):
-        one = f"(1) input-gain margin: {m}"
-    else:
-        one = f"(1) input-gain margin {m:g} {'≥' if first else '<'} {ROBUST_MARGIN:g}"
-    two = (f"(2) {'succeeds' if disturbed else 'does not succeed'} under the thesis"
-           f" disturbances at α = {_ALPHA:g}")
+    st = statement
+    gains = _thesis_rows(runs, INPUT_GAIN, st.cases, st.law)
+    gains = gains[_ic(gains) == OWN_IC]
+    per_case, grid, draws = [], set(), 0
+    for case in st.cases:
+        g = gains[gains["case"] == case]
+        if g.empty:
+            continue
+        lv = levels_of(g["delta"], g["success"], g["valid"] if "valid" in g else None, level)
+        grid |= {x.delta for x in lv}
+        draws = max(draws, max((x.n for x in lv if x.delta > 0), default=0))
+        m = margin(lv, trivial=_trivial(g), threshold=threshold)
+        per_case.append((case, m, censored(m, lv)))
+    if not per_case:
+        raise ValueError(f"robustness: no input-gain runs of {st.section} from its own ICs")
+    d, d_cens, d_by = _smallest(per_case)
+    dist = _thesis_rows(runs, DISTURBANCE, st.cases, st.law)
+    per_ic, fails, agrid = [], [], set()
+    for (case, ic), g in dist.assign(_ic=_ic(dist)).groupby(["case", "_ic"], sort=False):
+        lv = levels_of(g["delta"], g["success"], g["valid"] if "valid" in g else None, level)
+        agrid |= {x.delta for x in lv}
+        m = deterministic_margin(lv)
+        if m == FAILS_NOMINALLY:
+            fails.append(f"{case} {ic}")
+            continue
+        per_ic.append((f"{case} {ic}", m, censored(m, lv)))
+    a, a_cens, a_by = _smallest(per_ic) if per_ic else (FAILS_NOMINALLY, False, "")
+    ics = int(dist.assign(_ic=_ic(dist)).groupby("case")["_ic"].nunique().max())
+    first = d == TRIVIAL or (not isinstance(d, str) and d >= ROBUST_MARGIN)
+    second = not isinstance(a, str) and a >= ROBUST_ALPHA
+    robust = first and second
+    d_text = margin_text(d, d_cens, sorted(grid))
+    a_text = margin_text(a, a_cens, sorted(agrid), "α")
+    one = (f"(1) input-gain margin δ* {d_text}"
+           + ("" if isinstance(d, str) else f" {'≥' if first else '<'} {ROBUST_MARGIN:g}")
+           + (f" (set by {d_by})" if d_by else "")
+           + ("; every case is trivial (the state never moves): judged by (2) alone"
+              if d == TRIVIAL else ""))
+    trivial_cases = [c for c, m, _ in per_case if m == TRIVIAL]
+    if trivial_cases and d != TRIVIAL:
+        one += f"; {', '.join(trivial_cases)} trivial (the state never moves), left out"
+    two = (f"(2) disturbance margin α* {a_text}"
+           + ("" if isinstance(a, str) else f" {'≥' if second else '<'} {ROBUST_ALPHA:g}")
+           + (f" (set by {a_by})" if a_by else "")
+           + f" over {ics} IC{'s' if ics != 1 else ''} per case")
+    if fails:
+        two += f"; fails without disturbance from {len(fails)} (case, IC): {', '.join(fails)}"
     found = "robust" if robust else "not robust"
-    draws = max((x.n for x in lv if x.delta > 0), default=0)
-    return Judgement(case, law, word.word, m, disturbed, robust, robust == word.robust, draws,
-                     f"{one}; {two}: {found}")
+    return Judgement(st, d, d_cens, d_by, a, a_cens, a_by, ics, tuple(fails), robust,
+                     robust == st.robust, draws, f"{one}; {two}: {found}", d_text, a_text)
+
+
+def _smallest(items: list[tuple[str, float | str, bool]]) -> tuple[float | str, bool, str]:
+    """(margin, censored, by) of the smallest of (label, margin, censored): a
+    :data:`FAILS_NOMINALLY` wins, :data:`TRIVIAL` ones are left out (all trivial: trivial)."""
+    for label, m, _ in items:
+        if m == FAILS_NOMINALLY:
+            return FAILS_NOMINALLY, False, label
+    nums = [(float(m), c, label) for label, m, c in items if not isinstance(m, str)]
+    if not nums:
+        return TRIVIAL, False, ""
+    lowest = min(v for v, _, _ in nums)
+    at = [(c, label) for v, c, label in nums if v == lowest]
+    return lowest, all(c for c, _ in at), at[0][1]
 
 
 #: columns of :func:`judged_rows`, in order
-JUDGED_COLUMNS = ("case", "controller", "fidelity", "thesis_word", "input_gain_margin",
-                  "succeeds_at_alpha_1", "robust", "holds", "draws", "reason")
+JUDGED_COLUMNS = ("statement", "controller", "cases", "fidelity", "thesis_word",
+                  "input_gain_margin", "input_gain_margin_censored", "input_gain_margin_shown",
+                  "disturbance_margin", "disturbance_margin_censored",
+                  "disturbance_margin_shown", "ics_per_case", "disturbance_source", "robust",
+                  "holds", "draws", "reason")
 
 
 def judged_rows(runs: pd.DataFrame) -> pd.DataFrame:
-    """One judged row per case of :data:`THESIS_WORDS` in ``runs`` (the thesis's order),
-    columns :data:`JUDGED_COLUMNS` (:func:`judge`; ``holds``: the thesis's word agrees with the
-    criterion). The reproduction table names the verdicts
+    """One judged row per thesis statement of :data:`STATEMENTS` with a case in ``runs``
+    (the thesis's order), columns :data:`JUDGED_COLUMNS` (:func:`judge`; ``holds``: the
+    thesis's word agrees with the criterion; ``*_shown``: the margin in words, "≥ …" when
+    censored). The reproduction table names the verdicts
     (:func:`reports.reproduction.robustness_claims`)."""
     present = set(runs["case"]) if "case" in runs else set()
     rows = []
-    for case in THESIS_WORDS:
-        if case not in present:
+    for st in STATEMENTS:
+        cases = [c for c in st.cases if c in present]
+        if not cases:
             continue
-        j = judge(runs, case)
-        rows.append({"case": case, "controller": j.law, "fidelity": "thesis",
-                     "thesis_word": j.word, "input_gain_margin": j.margin,
-                     "succeeds_at_alpha_1": j.disturbed, "robust": j.robust, "holds": j.holds,
-                     "draws": j.draws, "reason": j.reason})
+        j = judge(runs, st)
+        by_d = f" ({j.delta_by})" if j.delta_by else ""
+        by_a = f" ({j.alpha_by})" if j.alpha_by else ""
+        rows.append({"statement": st.section, "controller": st.law, "cases": " ".join(cases),
+                     "fidelity": "thesis", "thesis_word": st.word,
+                     "input_gain_margin": j.delta, "input_gain_margin_censored": j.delta_censored,
+                     "input_gain_margin_shown": j.delta_text + by_d,
+                     "disturbance_margin": j.alpha,
+                     "disturbance_margin_censored": j.alpha_censored,
+                     "disturbance_margin_shown": j.alpha_text + by_a, "ics_per_case": j.ics,
+                     "disturbance_source": DISTURBANCE_SOURCE, "robust": j.robust,
+                     "holds": j.holds, "draws": j.draws, "reason": j.reason})
     return pd.DataFrame(rows, columns=list(JUDGED_COLUMNS))

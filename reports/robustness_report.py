@@ -33,13 +33,22 @@ from .reproduction import robustness_claims
 from .robustness import (
     BELIEF,
     DISTURBANCE,
+    DISTURBANCE_SOURCE,
     FAILS_NOMINALLY,
     GROUP_KEYS,
     INPUT_GAIN,
+    OWN_IC,
+    ROBUST_ALPHA,
+    ROBUST_MARGIN,
+    STATEMENTS,
+    TAIL,
     THESIS_WORDS,
     TRIVIAL,
+    ULTIMATE_BOUND,
     levels_of,
     margin_table,
+    margin_text,
+    min_draws,
 )
 from .tables import Cell, Table, frame_table
 
@@ -65,7 +74,9 @@ FAMILY_TEXT = {
                  " 1 + δ·u, u uniform on [−1, 1] (the same u at every δ)."),
     DISTURBANCE: ("Disturbance scale", "α",
                   "The thesis disturbances d₁…d₃ (thesis eq. 5.16, technical notes §4)"
-                  " multiplied by α; nominal gains and inputs."),
+                  f" multiplied by α; nominal gains and inputs. Source: {DISTURBANCE_SOURCE}."
+                  " One deterministic run per case, law, IC and α; the ICs are each case's own"
+                  " and the common random ICs (ic=random_box)."),
 }
 _FAMILY_ORDER = (BELIEF, INPUT_GAIN, DISTURBANCE)
 _FID_STYLE = {"thesis": "-", "chained": "--", "physical": ":"}
@@ -90,6 +101,7 @@ def _check(runs: pd.DataFrame) -> pd.DataFrame:
     df["settling_s"] = pd.to_numeric(df["settling_s"], errors="coerce").astype(float)
     df["trivial"] = (df["trivial"].fillna(False).astype(bool) if "trivial" in df
                      else False)
+    df["ic"] = df["ic"].fillna(OWN_IC).astype(str) if "ic" in df else OWN_IC
     return df
 
 
@@ -104,15 +116,30 @@ def _families(df: pd.DataFrame) -> list[str]:
 
 
 def _table(df: pd.DataFrame) -> pd.DataFrame:
-    """:func:`margin_table` of every row (family, case, law, fidelity), with its trivial rows."""
+    """:func:`margin_table` of every row (family, case, law, fidelity, IC), with its trivial
+    rows; the disturbance family's levels are single deterministic runs."""
     keys = list(GROUP_KEYS)
-    triv = df.groupby(keys, sort=True)["trivial"].any()
-    t = margin_table(df, keys, trivial=triv)
+    parts = []
+    for det, sub in ((False, df[df["family"] != DISTURBANCE]),
+                     (True, df[df["family"] == DISTURBANCE])):
+        if len(sub):
+            triv = sub.groupby(keys, sort=True)["trivial"].any()
+            parts.append(margin_table(sub, keys, trivial=triv, deterministic=det))
+    t = pd.concat(parts, ignore_index=True)
     families = _families(df)  # once: it reads every run (it was once per sort key)
     order = sorted(range(len(t)), key=lambda i: (
         families.index(t.at[i, "family"]), _case_rank(t.at[i, "case"]),
-        _word_of(t.at[i, "case"], t.at[i, "law"]) is None, t.at[i, "law"], t.at[i, "fidelity"]))
+        _word_of(t.at[i, "case"], t.at[i, "law"]) is None, t.at[i, "law"], t.at[i, "fidelity"],
+        _ic_rank(t.at[i, "ic"])))
     return t.loc[order].reset_index(drop=True)
+
+
+def _ic_rank(ic: str) -> tuple:
+    """The case's own IC first, then the random ICs by seed."""
+    if ic == OWN_IC:
+        return (0, 0, "")
+    seed = ic.rpartition(":")[2]
+    return (1, int(seed), "") if seed.isdigit() else (2, 0, ic)
 
 
 def _word_of(case: str, law: str) -> str | None:
@@ -123,18 +150,6 @@ def _word_of(case: str, law: str) -> str | None:
 def _single(levels) -> bool:
     """Every level above 0 has at most one valid run (a deterministic family)."""
     return all(x.n <= 1 for x in levels if x.delta > 0)
-
-
-def _reach(levels) -> float:
-    """The largest level up to which every single run succeeds (0 if the first above 0 fails)."""
-    best = 0.0
-    for x in sorted(levels, key=lambda v: v.delta):
-        if x.delta == 0:
-            continue
-        if x.n == 0 or x.successes < x.n:
-            break
-        best = x.delta
-    return best
 
 
 def _pct(v: float) -> str:
@@ -155,13 +170,15 @@ def _level_cell(x, single: bool) -> Cell:
                 repr(float(x.rate)), "num")
 
 
-def _margin_cell(m, levels, symbol: str) -> Cell:
+def _margin_cell(m, is_censored: bool, levels, symbol: str) -> Cell:
+    """The margin in words: "≥ δmax (grid limit)" when censored, "< δ₁" when the first level
+    above 0 fails; a deterministic family's says so."""
     if m in (FAILS_NOMINALLY, TRIVIAL):
         return Cell(str(m), "", "ns")
+    text = margin_text(m, is_censored, sorted(x.delta for x in levels), symbol)
     if _single(levels):
-        r = _reach(levels)
-        return Cell(f"succeeds up to {symbol} = {r:g} (one run per level)", repr(r), "num")
-    return Cell(f"{float(m):g}", repr(float(m)), "num")
+        text = f"{symbol} {text} (one run per level)"
+    return Cell(text, repr(float(m)), "num")
 
 
 def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
@@ -171,21 +188,24 @@ def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
     rows_t = table[table["family"] == family]
     sub = df[df["family"] == family]
     grid = sorted(set(sub["delta"]))
-    keys = ["case", "law", "fidelity", "thesis_word", "margin",
+    keys = ["case", "law", "fidelity", "ic", "thesis_word", "margin", "margin_censored",
             *[f"level@{d:g}" for d in grid]]
-    labels = ["case", "law", "fidelity", "thesis's word", "margin",
+    labels = ["case", "law", "fidelity", "IC", "thesis's word", "margin", "margin censored",
               *[f"{symbol} = {d:g}" for d in grid]]
     rows = []
     for _, r in rows_t.iterrows():
         g = sub[(sub["case"] == r["case"]) & (sub["law"] == r["law"])
-                & (sub["fidelity"] == r["fidelity"])]
+                & (sub["fidelity"] == r["fidelity"]) & (sub["ic"] == r["ic"])]
         lv = {x.delta: x for x in levels_of(g["delta"], g["success"], g["valid"])}
         single = _single(lv.values())
         word = _word_of(r["case"], r["law"])
         cells = [Cell(str(r["case"]), str(r["case"])), Cell(str(r["law"]), str(r["law"])),
                  Cell(str(r["fidelity"]), str(r["fidelity"])),
+                 Cell(str(r["ic"]), str(r["ic"])),
                  Cell(f"“{word}”" if word else "—", word or "", "" if word else "na"),
-                 _margin_cell(r["margin"], lv.values(), symbol)]
+                 _margin_cell(r["margin"], bool(r["margin_censored"]), lv.values(), symbol),
+                 Cell("yes" if r["margin_censored"] else "no",
+                      "1" if r["margin_censored"] else "0", "")]
         for d in grid:
             if d in lv:
                 cells.append(_level_cell(lv[d], single))
@@ -194,7 +214,7 @@ def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
                        TRIVIAL: "not run (trivial)"}.get(r["margin"], "not run")
                 cells.append(Cell(why, "", "na"))
         rows.append(tuple(cells))
-    numeric = tuple(k == "margin" or k.startswith("level@") for k in keys)
+    numeric = tuple(k in ("margin", "margin_censored") or k.startswith("level@") for k in keys)
     return Table(tuple(keys), tuple(labels), tuple(rows), numeric)
 
 
@@ -269,8 +289,20 @@ def success_figure(sub: pd.DataFrame, family: str, threshold: float = 0.95) -> s
             ax.set_ylim(-0.03, 1.03)
             F._title(ax, f"{F._panel_letter(i)} {case}")
             ax.set_ylabel("success rate")
-            ax.legend(loc="lower left", fontsize=6)
+        _legend_below(fig, axs[:len(cases)])
         return F.to_svg(fig)
+
+
+def _legend_below(fig, axs) -> None:
+    """One legend for every panel, below them (outside every axes: it covers no curve, band or
+    point); each label once, in the order first drawn."""
+    seen: dict[str, object] = {}
+    for ax in axs:
+        for h, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            seen.setdefault(label, h)
+    if seen:
+        fig.legend(list(seen.values()), list(seen.keys()), loc="outside lower center",
+                   ncols=min(len(seen), 3), fontsize=6, frameon=False)
 
 
 def settling_figure(sub: pd.DataFrame, family: str) -> str:
@@ -292,11 +324,10 @@ def settling_figure(sub: pd.DataFrame, family: str) -> str:
                 drawn = True
             F._title(ax, f"{F._panel_letter(i)} {case}")
             ax.set_ylabel("settling time (s)")
-            if drawn:
-                ax.legend(loc="upper left", fontsize=6)
-            else:
+            if not drawn:
                 ax.text(0.5, 0.5, "no run succeeded", transform=ax.transAxes, ha="center",
                         va="center", fontsize=7)
+        _legend_below(fig, axs[:len(cases)])
         return F.to_svg(fig)
 
 
@@ -327,22 +358,36 @@ def _drawn(cache: FigureCache, kind: str, sub: pd.DataFrame, family: str, thresh
     return svg
 
 
+#: criterion v2 in one paragraph (docs/robustness.md), above the judged statements
+CRITERION_TEXT = (
+    f"At thesis fidelity, each statement's law over all of its cases: a run succeeds when it ends"
+    f" ok and ‖x‖∞ stays within {ULTIMATE_BOUND:g} over the last {TAIL:.0%} of the horizon (the"
+    f" same absolute bound from every IC). Robust when (1) the input-gain margin δ* (the"
+    f" smallest of the cases' margins from their own ICs; trivial cases, whose state never"
+    f" moves, left out) is at least {ROBUST_MARGIN:g} and (2) the disturbance margin α* (the"
+    f" smallest over the cases and their own and common random ICs) is at least"
+    f" {ROBUST_ALPHA:g}. A margin at the top of its grid is a lower bound: “≥ …”. The"
+    f" disturbance: {DISTURBANCE_SOURCE}. The statement holds when its word says what the"
+    f" criterion finds (docs/robustness.md, criterion v2, fixed before it was measured).")
+
+
 def _judged(df: pd.DataFrame) -> Table | None:
-    """The thesis's words judged (docs/robustness.md), where the study has both families at
-    thesis fidelity for a case's own law."""
+    """The thesis's robustness statements judged (docs/robustness.md, criterion v2), those
+    whose cases the study has in both families at thesis fidelity for their own law."""
     ok = []
-    for case, w in THESIS_WORDS.items():
-        have = df[(df["case"] == case) & (df["law"] == w.law) & (df["fidelity"] == "thesis")]
-        if {INPUT_GAIN, DISTURBANCE} <= set(have["family"]) and (
-                (have["family"] == DISTURBANCE) & (have["delta"] == 1.0)).any():
-            ok.append(case)
+    for st in STATEMENTS:
+        for case in st.cases:
+            have = df[(df["case"] == case) & (df["law"] == st.law)
+                      & (df["fidelity"] == "thesis")]
+            if {INPUT_GAIN, DISTURBANCE} <= set(have["family"]):
+                ok.append(case)
     if not ok:
         return None
     j = robustness_claims(df[df["case"].isin(ok)])
-    keys = ["case", "controller", "thesis_word", "input_gain_margin", "succeeds_at_alpha_1",
-            "robust", "verdict", "reason"]
-    labels = ["case", "law", "thesis's word", "input-gain margin", "succeeds at α = 1",
-              "robust by the criterion", "verdict", "why"]
+    keys = ["statement", "controller", "cases", "thesis_word", "input_gain_margin_shown",
+            "disturbance_margin_shown", "robust", "verdict", "reason"]
+    labels = ["statement", "law", "cases", "thesis's word", "input-gain margin δ*",
+              "disturbance margin α*", "robust by the criterion", "verdict", "why"]
     return frame_table(j, keys, labels=labels)
 
 
@@ -356,6 +401,15 @@ def _rejections(sub: pd.DataFrame) -> str:
     text = "; ".join(f"{n} × {why}" for why, n in counts.items())
     return (f" {len(bad)} draw{'s were' if len(bad) != 1 else ' was'} rejected (an invalid"
             f" plant, counted and not scored): {text}.")
+
+
+def _few_draws(n: int, family: str) -> str:
+    """The CLI's note: below :func:`~reports.robustness.min_draws` draws no level's lower
+    bound can reach 0.95, so every margin is 0 (a family of single runs has no interval)."""
+    if family == DISTURBANCE or n <= 1 or n >= min_draws():
+        return ""
+    return (f" With {n} draws per level (< {min_draws()}) no level's lower bound can reach"
+            " 0.95, so every margin above “fails nominally”/“trivial” is 0.")
 
 
 def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: robustness study",
@@ -406,21 +460,26 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
         name, symbol, what = FAMILY_TEXT.get(fam, (fam, _symbol(fam), ""))
         sub = df[df["family"] == fam]
         fid = ", ".join(dict.fromkeys(sub["fidelity"].astype(str)))
-        n = int(sub[sub["valid"]].groupby(["case", "law", "fidelity", "delta"]).size().max()) \
-            if sub["valid"].any() else 0
+        n = int(sub[sub["valid"]].groupby(["case", "law", "fidelity", "ic", "delta"]).size()
+                .max()) if sub["valid"].any() else 0
+        n_ics = int(sub.groupby(["case", "law", "fidelity"])["ic"].nunique().max())
         band = (f"one run per level: no interval; dashed grey: {threshold:g}" if n <= 1 else
                 f"shaded: the exact (Clopper–Pearson) 95% interval of each level of more than"
                 f" one run; dashed grey: {threshold:g}, which every level's lower bound must"
                 f" reach up to the margin")
         sec = _Section(f"family-{re.sub(r'[^A-Za-z0-9_-]', '-', fam)}", f"{name} ({fid})",
-                       note=(f"{what} {len(sub)} runs, at most {n} valid draws per level."
-                             + _rejections(sub)).strip())
+                       note=(f"{what} {len(sub)} runs, at most {n} valid"
+                             f" draw{'s' if n != 1 else ''} per level and IC."
+                             + _few_draws(n, fam) + _rejections(sub)).strip())
         sec.figures.append(figs.make(
             _drawn(cache, "success", sub, fam, threshold,
                    lambda sub=sub, fam=fam: success_figure(sub, fam, threshold=threshold)),
-            f"{name}: the share of runs that succeed (settle, technical notes §6, with status"
-            f" ok) against {symbol}, per law and fidelity (solid thesis, dashed chained,"
-            f" dotted physical); {band}. The level {symbol} = 0 is one nominal run."))
+            f"{name}: the share of runs that succeed (status ok and ‖x‖∞ within"
+            f" {ULTIMATE_BOUND:g} over the last {TAIL:.0%} of the horizon) against {symbol},"
+            f" per law and fidelity (solid thesis, dashed chained, dotted physical)"
+            + (f", over the {n_ics} ICs of each case" if n_ics > 1 else "")
+            + f"; {band}. The level {symbol} = 0 is the nominal run"
+            + (" of each IC." if n_ics > 1 else ".")))
         sec.figures.append(figs.make(
             _drawn(cache, "settling", sub, fam, threshold,
                    lambda sub=sub, fam=fam: settling_figure(sub, fam)),
@@ -431,7 +490,8 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
     cache.prune()
     prov = provenance if provenance is not None else df
     html = _env().get_template("robustness.html.j2").render(
-        title=title, n_runs=len(df), families=families, judged=_judged(df),
+        title=title, n_runs=int(df["run_id"].nunique()), families=families,
+        judged=_judged(df), criterion=CRITERION_TEXT,
         threshold=threshold, provenance=render_provenance(command, prov, grouped=True))
     return _write(Path(out_dir) / filename, html)
 

@@ -777,7 +777,7 @@ def test_reproduction_verdicts_compare_like_with_like():
     assert set(t.loc[t.case != "c_over", "no_claim_reason"].fillna("")) == {""}
     assert notes[("c_same", "thesis", "positional = chart")] == (
         "both IC mappings give this chained state: one row for both; starts at the origin and"
-        " never leaves the settling band")
+        " its law holds it within the settling band against the thesis disturbance")
     assert notes[("c_same", "chained", "positional = chart")] == (
         "both IC mappings give this chained state: one row for both; starts at the origin and"
         " is pushed out of the settling band by the thesis disturbance")
@@ -812,8 +812,8 @@ def test_reproduction_summary_counts_cases_in_plain_words():
     ])
     t = R.reproduction_table(df)
     assert R.summary_lines(t) == [
-        "thesis: 2 of 2 thesis claims hold (1 trivially, starting at the origin and never"
-        " leaving the settling band: b).",
+        "thesis: 2 of 2 thesis claims hold (b: from the origin, held within the settling band"
+        " against the thesis disturbance by the law).",
         "chained: 0 of 2 thesis claims hold; 2 claims hold only with the virtual input (a; b,"
         " which starts at the origin and is pushed out of the settling band by the thesis"
         " disturbance).",

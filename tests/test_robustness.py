@@ -4,7 +4,17 @@ docs/robustness.md)."""
 import pandas as pd
 import pytest
 
-from reports.robustness import FAILS_NOMINALLY, TRIVIAL, levels_of, margin, margin_table
+from reports.robustness import (
+    FAILS_NOMINALLY,
+    TRIVIAL,
+    censored,
+    deterministic_margin,
+    levels_of,
+    margin,
+    margin_table,
+    margin_text,
+    succeeds,
+)
 from reports.stats import clopper_pearson
 
 GRID = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5)
@@ -41,7 +51,10 @@ def test_the_nominal_level_is_one_run_judged_by_itself():
     assert margin(levels({0: 1, 0.05: 150, 0.1: 0, 0.2: 0, 0.3: 0, 0.5: 0})) == 0.0
     every = {d: 200 for d in GRID[1:]}
     assert margin(levels({0: 0, **every})) == FAILS_NOMINALLY
-    assert margin(levels({0: 1, **every})) == 0.5
+    top = levels({0: 1, **every})
+    # every level passes: 0.5 is the grid's limit, a lower bound of the margin, not the margin
+    assert margin(top) == 0.5 and censored(margin(top), top)
+    assert margin_text(margin(top), True, GRID) == "≥ 0.5 (grid limit)"
     assert margin([], trivial=True) == TRIVIAL
     with pytest.raises(ValueError, match="nominal level"):
         margin(levels_of([0.1], [True]))
@@ -61,3 +74,36 @@ def test_a_table_has_one_row_per_group_and_marks_trivial_rows():
     b = study({0: 1, 0.05: 200, 0.1: 200, 0.2: 200, 0.3: 200, 0.5: 200}).assign(case="b")
     t = margin_table(pd.concat([a, b]), ["case"], trivial=pd.Series({"b": True}))
     assert list(t["case"]) == ["a", "b"] and list(t["margin"]) == [0.5, TRIVIAL]
+
+
+def test_a_censored_margin_is_flagged_and_written_as_a_lower_bound():
+    every = {d: 200 for d in GRID[1:]}
+    runs = study({0: 1, **every}).assign(case="a")
+    broken = study({0: 1, **every, 0.5: 196}).assign(case="b")
+    t = margin_table(pd.concat([runs, broken]), ["case"]).set_index("case")
+    assert (t.loc["a", "margin"], bool(t.loc["a", "margin_censored"])) == (0.5, True)
+    assert (t.loc["b", "margin"], bool(t.loc["b", "margin_censored"])) == (0.3, False)
+    lv = levels_of(broken.delta, broken.success, broken.valid)
+    assert margin_text(0.3, censored(0.3, lv), GRID) == "0.3"
+    assert margin_text(0.0, False, GRID) == "< 0.05"  # the first level above 0 fails
+    assert not censored(FAILS_NOMINALLY, lv) and not censored(TRIVIAL, lv)
+
+
+def test_a_deterministic_family_has_no_interval_only_the_last_success():
+    grid = (0.0, 0.1, 0.5, 1.0)
+    lv = levels_of(grid, [True, True, False, True])
+    assert deterministic_margin(lv) == 0.1 and not censored(0.1, lv)
+    lv = levels_of(grid, [True] * 4)
+    assert deterministic_margin(lv) == 1.0 and censored(1.0, lv)
+    assert deterministic_margin(levels_of(grid, [False, True, True, True])) == FAILS_NOMINALLY
+    assert deterministic_margin(levels_of(grid, [True, False, True, True])) == 0.0
+
+
+def test_success_is_an_absolute_ultimate_bound_over_the_second_half():
+    """Criterion v2: status ok and settled into the absolute band by T/2 (docs/robustness.md);
+    nothing of it reads the IC."""
+    assert succeeds("ok", True, 10.0, 20.0) and succeeds("ok", True, 0.0, 20.0)
+    assert not succeeds("ok", True, 10.001, 20.0)
+    assert not succeeds("ok", False, 3.0, 20.0)
+    assert not succeeds("diverged", True, 3.0, 20.0)
+    assert not succeeds("ok", True, float("inf"), 20.0)

@@ -9,13 +9,27 @@ import pytest
 from runner_util import NHSTAB, kill_then_resume, run, warm_kernel
 
 from nhstab.store import Store
-from reports.robustness import FAILS_NOMINALLY, TRIVIAL
+from reports.robustness import (
+    ABSOLUTE_EPS_REL,
+    FAILS_NOMINALLY,
+    TRIVIAL,
+    ULTIMATE_BOUND,
+    succeeds,
+)
 from runner.schema import ConfigError
-from runner.studies.robustness import FRAME_COLUMNS, Options, laws_of_interest, run_study
+from runner.studies.robustness import (
+    ALPHAS,
+    FRAME_COLUMNS,
+    Options,
+    laws_of_interest,
+    run_study,
+)
 
 SMALL = Options(cases=("bs_ppr_2", "asmc_fl_2"), laws=("own", "sigma_process"),
-                deltas=(0.0, 0.1, 0.5), draws=4,
+                deltas=(0.0, 0.1, 0.5), draws=4, random_ics=1,
                 horizon=8.0)
+#: what the study adds to every run's overrides (criterion v2's absolute band)
+V2 = [f"metrics.eps_rel={ABSOLUTE_EPS_REL!r}", f"metrics.eps_abs={ULTIMATE_BOUND!r}"]
 
 
 @pytest.fixture(scope="module")
@@ -33,11 +47,17 @@ def test_the_frame_has_one_row_per_run_with_common_random_numbers(study):
     by_level = draws.groupby(["case", "law", "delta"])["seed"].apply(lambda s: sorted(s))
     assert {tuple(v) for v in by_level} == {(0, 1, 2, 3)}
     assert draws["run_id"].is_unique
-    # success is the store's outcome: status ok and settled (docs/robustness.md)
+    # success is the store's outcome: status ok and settled in the absolute band by T/2
+    # (docs/robustness.md, criterion v2)
     stored = Store(root).load_runs(run_ids=list(runs["run_id"])).set_index("run_id")
+    assert (stored["metrics_eps_rel"] == ABSOLUTE_EPS_REL).all() if "metrics_eps_rel" in \
+        stored else True
     for _, r in runs.iterrows():
         s = stored.loc[r["run_id"]]
-        assert r["success"] == (s["status"] == "ok" and bool(s["settled"]))
+        assert r["success"] == (s["status"] == "ok" and bool(s["settled"])
+                                and s["settling_s"] <= SMALL.horizon / 2)
+        assert r["success"] == succeeds(s["status"], bool(s["settled"]), s["settling_s"],
+                                        SMALL.horizon)
         assert r["status"] == s["status"]
     # the draws are stored with their true and believed parameters, or their gains
     d = stored.loc[list(draws["run_id"])]
@@ -49,11 +69,12 @@ def test_the_frame_has_one_row_per_run_with_common_random_numbers(study):
 
 def test_rows_that_fail_nominally_or_are_trivial_are_not_run_above_zero(study):
     _, res = study
-    t = res.table.set_index(["family", "case", "law", "fidelity"])
+    t = res.table[res.table["ic"] == "own"].set_index(["family", "case", "law", "fidelity"])
     # asmc_fl_2 starts at the origin with no disturbance: trivial, one run only
     assert t.loc[("belief", "asmc_fl_2", "asmc", "physical"), "margin"] == TRIVIAL
     assert t.loc[("belief", "asmc_fl_2", "asmc", "physical"), "runs"] == 1
-    assert "belief asmc_fl_2 asmc physical: trivial" in res.gated
+    assert "belief asmc_fl_2 asmc physical own: trivial" in res.gated
+    assert res.table["margin_censored"].dtype == bool
     for key, row in t.iterrows():
         if key[0] == "disturbance":
             continue
@@ -72,11 +93,14 @@ def test_rows_that_fail_nominally_or_are_trivial_are_not_run_above_zero(study):
                     "disturbance": ["thesis"]}
     nom = res.runs[(res.runs["delta"] == 0) & (res.runs["fidelity"] == "physical")]
     assert nom.groupby(["case", "law"])["run_id"].nunique().eq(1).all()
-    # the disturbance family: α = 0, 0.5, 1, 2, 4 at thesis fidelity, one run each
+    # the disturbance family: the α grid at thesis fidelity, one run each, from the case's own
+    # IC and the common random ones; the other families from the own IC only
     dist = res.runs[res.runs["family"] == "disturbance"]
     assert set(dist["fidelity"]) == {"thesis"}
-    assert sorted(set(dist["delta"])) == [0.0, 0.5, 1.0, 2.0, 4.0]
-    assert dist.groupby(["case", "law"]).size().eq(5).all()
+    assert sorted(set(dist["delta"])) == list(ALPHAS)
+    assert dist.groupby(["case", "law", "ic"]).size().eq(len(ALPHAS)).all()
+    assert set(dist["ic"]) == {"own", "random_box:0"}
+    assert set(res.runs.loc[res.runs["family"] != "disturbance", "ic"]) == {"own"}
 
 
 def test_a_repeated_study_runs_nothing_and_gives_the_same_table(study):
@@ -100,8 +124,8 @@ def test_a_fidelity_option_plans_only_those_fidelities(tmp_path):
 
 
 def test_min_draws_is_where_all_successes_can_clear_the_threshold():
+    from reports.robustness import min_draws
     from reports.stats import clopper_pearson
-    from runner.studies.robustness import min_draws
 
     n = min_draws()
     assert n == 72 and clopper_pearson(n, n)[0] >= 0.95 > clopper_pearson(n - 1, n - 1)[0]
@@ -160,12 +184,13 @@ def test_the_disturbance_margin_is_the_largest_alpha_up_to_which_every_level_suc
     _, res = study
     runs = res.runs
     dist = runs[runs["family"] == "disturbance"]
-    t = res.table[res.table["family"] == "disturbance"].set_index(["case", "law"])
-    for (case, law), g in dist.groupby(["case", "law"]):
+    t = res.table[res.table["family"] == "disturbance"].set_index(["case", "law", "ic"])
+    for (case, law, ic), g in dist.groupby(["case", "law", "ic"]):
         ok = g.sort_values("delta")["success"].tolist()
         n_ok = ok.index(False) if False in ok else len(ok)
         want = FAILS_NOMINALLY if n_ok == 0 else sorted(g["delta"])[n_ok - 1]
-        assert t.loc[(case, law), "margin"] == want
+        assert t.loc[(case, law, ic), "margin"] == want
+        assert t.loc[(case, law, ic), "margin_censored"] == (n_ok == len(ok))
     # a grid without α = 0 (only the thesis's own disturbances) is a table too
     only1 = runs[(runs["family"] != "disturbance") | (runs["delta"] == 1.0)]
     t1 = per_level_table(only1)
@@ -179,11 +204,23 @@ def test_a_rows_nominal_experiment_is_the_composed_one(tmp_path):
     from runner.experiment import experiment_id
     from runner.studies.robustness import plan
 
-    opts = Options(cases=("asmc_fl_1",), laws=("own", "sigma_process"), horizon=8.0)
+    opts = Options(cases=("asmc_fl_1",), laws=("own", "sigma_process"), horizon=8.0,
+                   random_ics=2)
     rows, _ = plan(opts, tmp_path)
-    base = ["sim.horizon=8.0", "sim.store_trajectory=false", f"store.root={tmp_path}"]
+    base = ["sim.horizon=8.0", "sim.store_trajectory=false", *V2, f"store.root={tmp_path}"]
     with hydra_context():
+        # a random IC's row is its own IC's row with the ic section of `ic=random_box ic.seed=k`
+        own = {(r.family, r.law, r.fidelity): r for r in rows if r.ic == "own"}
+        randoms = [r for r in rows if r.ic != "own"]
+        assert [r.ic for r in randoms] == ["random_box:0", "random_box:1"] * 2
+        for r in randoms:
+            k = int(r.ic.split(":")[1])
+            ic = experiment_from_config(compose_job(["ic=random_box", f"ic.seed={k}",
+                                                     *base]))[0]["ic"]
+            assert r.experiment == dict(own[(r.family, r.law, r.fidelity)].experiment, ic=ic)
         for row in rows:
+            if row.ic != "own":
+                continue
             ov = [f"case={row.case}", f"fidelity={row.fidelity}", *base]
             ov += [] if row.law == "asmc" else [f"controller={row.law}"]
             ov += ["disturbance=thesis"] if row.family == "disturbance" else []
@@ -222,13 +259,13 @@ def test_every_planned_run_has_the_id_of_its_own_composition(tmp_path):
     from runner.studies.robustness import _draw, plan
 
     opts = Options(cases=("bs_ppr_2", "asmc_fl_3", "asmcbf_fl_1"),
-                   laws=("own", "sigma_process"), horizon=8.0)
+                   laws=("own", "sigma_process"), horizon=8.0, random_ics=0)
     rows, _ = plan(opts, tmp_path)
     assert {(r.case, r.law) for r in rows} == {
         ("bs_ppr_2", "backstepping"), ("bs_ppr_2", "sigma_process"), ("asmc_fl_3", "asmc"),
         ("asmc_fl_3", "sigma_process"), ("asmcbf_fl_1", "asmc_bf"),
         ("asmcbf_fl_1", "sigma_process")}
-    base = ["sim.horizon=8.0", "sim.store_trajectory=false", f"store.root={tmp_path}"]
+    base = ["sim.horizon=8.0", "sim.store_trajectory=false", *V2, f"store.root={tmp_path}"]
     exps, want = [], []
     with hydra_context():
         for row in rows:
@@ -245,3 +282,23 @@ def test_every_planned_run_has_the_id_of_its_own_composition(tmp_path):
             want.append(experiment_id(experiment_from_config(compose_job(ov))[0]))
     assert experiment_ids(normalize_many(exps)) == want  # as plan_sweep normalizes a stage
     assert len(set(want)) == len(want)
+
+
+def test_two_cases_whose_law_leaves_the_same_residual_get_the_same_verdict(tmp_path):
+    """Backstepping under the thesis disturbances keeps ‖x‖∞ at about 0.06 from bs_ppr_1's and
+    bs_ppr_2's ICs alike; v1's band relative to ‖x(0)‖∞ (0.063 and 0.010) judged it robust from
+    one and not from the other. v2's absolute bound gives both the same outcome and margin."""
+    res = run_study(tmp_path / "res", Options(
+        cases=("bs_ppr_1", "bs_ppr_2"), laws=("own",), families=("disturbance",),
+        alphas=(0.0, 1.0), random_ics=0))
+    runs = res.runs.set_index(["case", "delta"])
+    stored = Store(tmp_path / "res").load_runs(run_ids=list(res.runs["run_id"])).set_index(
+        "run_id")
+    final = {c: float(stored.loc[runs.loc[(c, 1.0), "run_id"], "final_norm"])
+             for c in ("bs_ppr_1", "bs_ppr_2")}
+    # the same residual (within 20 %), well above the bound in both
+    assert abs(final["bs_ppr_1"] - final["bs_ppr_2"]) < 0.2 * final["bs_ppr_2"]
+    assert min(final.values()) > ULTIMATE_BOUND
+    assert runs.loc[("bs_ppr_1", 1.0), "success"] == runs.loc[("bs_ppr_2", 1.0), "success"]
+    t = res.table.set_index("case")["margin"]
+    assert t["bs_ppr_1"] == t["bs_ppr_2"] == 0.0

@@ -12,9 +12,10 @@ the same chained state (e.g. a case that starts at the origin) the chart runs at
 are in :mod:`reports.reproduction`. With ``thesis`` among the fidelities it also judges the
 thesis's robustness words ("robust", "not robust") by the criterion of docs/robustness.md: a
 robustness study (:mod:`runner.studies.robustness`) of each case's own law — input-gain errors with
-``--robustness-draws`` draws per level (default 200) and the thesis disturbances at α = 1 —
-whose runs are stored like the others, judged in rows of their own (``robustness_claims.csv``
-and a section of the report), apart from the settling claims.
+``--robustness-draws`` draws per level (default 200) and the thesis disturbances scaled by α from
+each case's IC and 10 common random ICs — whose runs are stored like the others, judged once per
+thesis statement (criterion v2) in rows of their own (``robustness_claims.csv`` and a section of
+the report), apart from the settling claims.
 
 The σ-process rows use each case's IC with no disturbance: the law is a stabilizer, not a
 disturbance-rejection design (from the origin under the thesis disturbances its "already
@@ -297,9 +298,9 @@ def _robustness(store, fidelities, horizon: float, overrides: Sequence[str], rer
                 command: str, draws: int | None):
     """The thesis's robustness words judged (docs/robustness.md): a robustness study
     (:func:`runner.studies.robustness.run_study`) of each case's own law, the input-gain family with
-    ``draws`` draws per level and the thesis disturbances at α = 1, stored like every run (a
-    second reproduce finds them); judged at ``thesis`` fidelity
-    (:func:`reports.reproduction.robustness_claims`).
+    ``draws`` draws per level and the disturbance family over the study's α grid and random
+    ICs, stored like every run (a second reproduce finds them); judged once per thesis
+    statement at ``thesis`` fidelity (:func:`reports.reproduction.robustness_claims`).
 
     Returns (claims or None, their summary lines, the study or None): not judged without
     ``thesis`` among ``fidelities``, with ``draws`` 0, or when an override changes the case (its
@@ -322,7 +323,6 @@ def _robustness(store, fidelities, horizon: float, overrides: Sequence[str], rer
                       f" what the case preset or the study sets)."], None
     res = study.run_study(store, study.Options(
         laws=(study.OWN_LAW,), families=(INPUT_GAIN, DISTURBANCE), fidelities=("thesis",),
-        alphas=(0.0, 1.0),
         draws=draws, horizon=horizon, overrides=tuple(overrides), rerun=rerun),
         command=f"{command} (robustness words)")
     claims = robustness_claims(res.runs[res.runs["fidelity"] == "thesis"])

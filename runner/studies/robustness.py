@@ -45,7 +45,7 @@ from .cases import ADDED_LAW, CASES
 
 __all__ = ["DELTAS", "ALPHAS", "DRAWS", "Options", "Row",
            "RobustnessResult", "laws_of_interest", "plan", "run_study", "per_level_table",
-           "write_outputs", "add_parser", "FRAME_COLUMNS", "min_draws"]
+           "write_outputs", "add_parser", "FRAME_COLUMNS", "RANDOM_ICS"]
 
 
 
@@ -74,18 +74,20 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 #: the default δ grid and the disturbance scales α (docs/robustness.md)
-DELTAS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5)
-ALPHAS = (0.0, 0.5, 1.0, 2.0, 4.0)
+DELTAS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
+ALPHAS = (0.0, 0.1, 0.2, 0.5, 1.0, 2.0, 4.0)
+#: the common random ICs of the disturbance family: ``ic=random_box ic.seed=0..K-1``
+RANDOM_ICS = 10
 #: the default number of common random draws per level
 DRAWS = 200
 #: the law name that stands for each case's own law (``--laws own,sigma_process``)
 OWN_LAW = "own"
 #: keys the study sets itself: an override of them is refused
 OWN_KEYS = ("case", "controller", "fidelity", "uncertainty", "belief", "store", "hydra",
-            "sim.store_trajectory")
+            "sim.store_trajectory", "metrics")
 
 #: columns of the per-run frame, in order (``delta`` holds α in the disturbance family)
-FRAME_COLUMNS = ("run_id", "family", "case", "law", "fidelity", "delta", "seed", "valid",
+FRAME_COLUMNS = ("run_id", "family", "case", "law", "fidelity", "ic", "delta", "seed", "valid",
                  "reason", "success", "status", "settling_s", "trivial", "peak_v1", "peak_v2",
                  "peak_w", "peak_force")
 
@@ -109,6 +111,9 @@ class Options:
     draws: int = DRAWS
     seed: int = 0
     horizon: float = 20.0
+    #: K: the disturbance family also runs from ``ic=random_box ic.seed=0..K-1`` (0: only
+    #: from each case's own IC)
+    random_ics: int = RANDOM_ICS
     overrides: tuple[str, ...] = ()
     rerun: bool = False
     #: runs per call of run_and_store (one progress step, one claim, a few segments)
@@ -151,6 +156,9 @@ class Options:
             raise ConfigError(f"draws = {self.draws!r}: expected an integer >= 1")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"seed = {self.seed!r}: expected an integer >= 0")
+        if isinstance(self.random_ics, bool) or not isinstance(self.random_ics, int) \
+                or self.random_ics < 0:
+            raise ConfigError(f"random_ics = {self.random_ics!r}: expected an integer >= 0")
         if isinstance(self.chunk, bool) or not isinstance(self.chunk, int) or self.chunk < 1:
             raise ConfigError(f"chunk = {self.chunk!r}: expected an integer >= 1")
         if not (math.isfinite(self.horizon) and self.horizon > 0):
@@ -175,6 +183,8 @@ class Row:
     experiment: dict
     meta: dict
     trivial: bool = False
+    #: the IC: each case's own (:data:`reports.robustness.OWN_IC`) or ``random_box:<seed>``
+    ic: str = "own"
 
 
 def laws_of_interest(case_law: str) -> tuple[str, ...]:
@@ -220,14 +230,16 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
 
     from nhstab.controllers.base import Controller
     from nhstab.registry import plugins
-    from reports.robustness import DISTURBANCE
+    from reports.robustness import ABSOLUTE_EPS_REL, DISTURBANCE, OWN_IC, ULTIMATE_BOUND
 
     from ..compose import compose_job, experiment_from_config, hydra_context
     from ..experiment import prepare
     from ..schema import ConfigError, check_component
 
     options.check()
+    # criterion v2's success (docs/robustness.md): the settling band made absolute, ε_u
     base = [f"sim.horizon={options.horizon}", "sim.store_trajectory=false",
+            f"metrics.eps_rel={ABSOLUTE_EPS_REL!r}", f"metrics.eps_abs={ULTIMATE_BOUND!r}",
             f"store.root={store_root}", *options.overrides]
     rows: list[Row] = []
     notes: list[str] = []
@@ -253,6 +265,9 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
             if thesis_dist is None:
                 thesis_dist = composed([f"case={options.cases[0]}",
                                         "disturbance=thesis"])[0]["disturbance"]
+        random_ic = None
+        if DISTURBANCE in options.families and options.random_ics:
+            random_ic = composed(["ic=random_box"])[0]["ic"]  # no case: it sets ic.values
         gain_files = set(GlobalHydra.instance().config_loader().get_group_options("gains"))
         law_sections: dict[str, dict] = {}
         for case in options.cases:
@@ -289,7 +304,13 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
                             notes.append(f"{case} {law} at {fid}: left out ({exc})")
                             continue
                         trivial = family != DISTURBANCE and _is_trivial(exp)
-                        rows.append(Row(family, case, law, fid, exp, meta, trivial))
+                        rows.append(Row(family, case, law, fid, exp, meta, trivial, OWN_IC))
+                        if family != DISTURBANCE or random_ic is None:
+                            continue
+                        for k in range(options.random_ics):  # the common random ICs
+                            rows.append(Row(family, case, law, fid,
+                                            dict(exp, ic=dict(random_ic, seed=k)),
+                                            meta, False, f"random_box:{k}"))
     return rows, notes
 
 
@@ -326,6 +347,8 @@ def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
     from ..execute import Interrupted, run_and_store
     from ..sweep import Job, plan_sweep
 
+    if not exps:  # e.g. a disturbance-only study has no draws: nothing to plan
+        return []
     metas = [dict(m, store=dict(m["store"], rerun=options.rerun)) for m in metas]
     jobs = [Job(e, m, []) for e, m in zip(exps, metas, strict=True)]
     p = plan_sweep(jobs, sweep_id)
@@ -393,14 +416,14 @@ def run_study(store, options: Options = Options(), *, progress: Progress | None 
             exps1.append(_draw(row, level, None))
             metas1.append(row.meta)
     ids1 = _execute(store, exps1, metas1, sweep_id, options, progress, counts, all_ids)
-    status, prov1 = _outcomes(store, ids1)
+    status, prov1 = _outcomes(store, ids1, options.horizon)
     # stage 2: the draws of the rows whose nominal run succeeds and that are not trivial
     gated, keys2, exps2, metas2 = [], [], [], []
     nominal = {k[0]: rid for k, rid in zip(keys1, ids1, strict=True) if k[1] == 0.0}
     for r, row in enumerate(rows):
         if row.family == DISTURBANCE:
             continue
-        label = f"{row.family} {row.case} {row.law} {row.fidelity}"
+        label = f"{row.family} {row.case} {row.law} {row.fidelity} {row.ic}"
         if row.trivial:
             gated.append(f"{label}: trivial")
             continue
@@ -415,7 +438,7 @@ def run_study(store, options: Options = Options(), *, progress: Progress | None 
                 exps2.append(_draw(row, level, options.seed + i))
                 metas2.append(row.meta)
     ids2 = _execute(store, exps2, metas2, sweep_id, options, progress, counts, all_ids)
-    status2, prov2 = _outcomes(store, ids2)
+    status2, prov2 = _outcomes(store, ids2, options.horizon)
     status.update(status2)
     prov = pd.concat([prov1, prov2], ignore_index=True).drop_duplicates("run_id")
     frame = _frame(rows, keys1 + keys2, ids1 + ids2, status)
@@ -447,10 +470,13 @@ def _provenance_pattern() -> str:
     return "^(" + "|".join(PROVENANCE_COLUMNS) + ")$"
 
 
-def _outcomes(store, ids: Sequence[str]) -> tuple[dict[str, dict], pd.DataFrame]:
-    """Per run id: status, success (docs/robustness.md: settled and status ok), settling time,
+def _outcomes(store, ids: Sequence[str], horizon: float) -> tuple[dict[str, dict], pd.DataFrame]:
+    """Per run id: status, success (docs/robustness.md, criterion v2:
+    :func:`reports.robustness.succeeds`), settling time,
     the rejection reason and the peak inputs, from the store (one read of
     :data:`OUTCOME_COLUMNS` and the provenance columns); and those stored rows."""
+    from reports.robustness import succeeds
+
     want = list(dict.fromkeys(ids))
     if not want:
         return {}, pd.DataFrame(columns=["run_id"])
@@ -465,7 +491,7 @@ def _outcomes(store, ids: Sequence[str]) -> tuple[dict[str, dict], pd.DataFrame]
     for i, (rid, st, stl) in enumerate(zip(df["run_id"].astype(str), status, settled,
                                            strict=True)):
         out[rid] = {
-            "status": st, "success": bool(st == "ok" and stl),
+            "status": st, "success": succeeds(st, stl, settling[i], horizon),
             "settling_s": settling[i], "valid": st != "rejected",
             "reason": message[i] if st == "rejected" else None,
             **{k: v[i] for k, v in peaks.items()}}
@@ -483,7 +509,7 @@ def _frame(rows: list[Row], keys: list[tuple], ids: list[str], status: dict) -> 
     for (r, level, seed), rid in zip(keys, ids, strict=True):
         row, st = rows[r], status[rid]
         recs.append({"run_id": rid, "family": row.family, "case": row.case, "law": row.law,
-                     "fidelity": row.fidelity, "delta": level, "seed": seed,
+                     "fidelity": row.fidelity, "ic": row.ic, "delta": level, "seed": seed,
                      "valid": st["valid"], "reason": st["reason"], "success": st["success"],
                      "status": st["status"], "settling_s": st["settling_s"],
                      "trivial": row.trivial,
@@ -492,61 +518,38 @@ def _frame(rows: list[Row], keys: list[tuple], ids: list[str], status: dict) -> 
 
 
 def per_level_table(runs: pd.DataFrame) -> pd.DataFrame:
-    """The per-level table of a per-run frame: one row per family, case, law and fidelity
-    with the margin, per level the success rate, its Clopper–Pearson 95 % bounds, the valid
-    and rejected counts (:func:`reports.robustness.margin_table`), the runs it took and the
-    thesis's word where the thesis has one (the case's own law; thesis §4, §5.1)."""
+    """The per-level table of a per-run frame: one row per family, case, law, fidelity and IC
+    with the margin, ``margin_censored`` (a margin at the top of the grid: "≥ δmax"), per
+    level the success rate, its Clopper–Pearson 95 % bounds, the valid and rejected counts
+    (:func:`reports.robustness.margin_table`; the disturbance family's levels are single
+    deterministic runs, :func:`reports.robustness.deterministic_margin`), the runs it took
+    and the thesis's word where the thesis has one (the case's own law; thesis §4.2.1,
+    §5.1.2, §5.1.3) with the statement's section."""
     from reports.robustness import DISTURBANCE, GROUP_KEYS, THESIS_WORDS, margin_table
 
-    if runs.empty:
-        return pd.DataFrame(columns=[*GROUP_KEYS, "margin", "thesis_word", "runs"])
     keys = list(GROUP_KEYS)
+    if runs.empty:
+        return pd.DataFrame(columns=[*keys, "margin", "margin_censored", "thesis_word",
+                                     "statement", "runs"])
     rand = runs[runs["family"] != DISTURBANCE]
     parts = []
     if len(rand):
         parts.append(margin_table(rand, keys, trivial=rand.groupby(keys)["trivial"].any()))
     dist = runs[runs["family"] == DISTURBANCE]
     if len(dist):
-        parts.append(_alpha_table(dist, keys))
+        parts.append(margin_table(dist, keys, deterministic=True))
     table = pd.concat(parts, ignore_index=True)
-    words = []
+    words, sections = [], []
     for _, r in table.iterrows():
         w = THESIS_WORDS.get(r["case"])
-        words.append(w.word if w is not None and w.law == r["law"] else "")
-    table.insert(len(keys) + 1, "thesis_word", words)
+        mine = w is not None and w.law == r["law"]
+        words.append(w.word if mine else "")
+        sections.append(w.section if mine else "")
+    at = table.columns.get_loc("margin_censored") + 1
+    table.insert(at, "thesis_word", words)
+    table.insert(at + 1, "statement", sections)
     n = runs.groupby(keys).size().rename("runs").reset_index()
     return table.merge(n, on=keys, how="left")
-
-
-def _alpha_table(runs: pd.DataFrame, keys: list[str]) -> pd.DataFrame:
-    """:func:`reports.robustness.margin_table`'s columns for the disturbance family, whose
-    levels are single deterministic runs (no draws, so no interval to bound): the margin is
-    the largest α up to which every level succeeds (:func:`_alpha_margin`)."""
-    from reports.robustness import levels_of
-
-    rows = []
-    for key, g in runs.groupby(keys, sort=True):
-        row = dict(zip(keys, key, strict=True), margin=_alpha_margin(g))
-        for x in levels_of(g["delta"], g["success"], g["valid"]):
-            tag = f"{x.delta:g}"
-            row.update({f"rate@{tag}": x.rate, f"lo@{tag}": x.lo, f"hi@{tag}": x.hi,
-                        f"n@{tag}": x.n, f"rejected@{tag}": x.rejected})
-        rows.append(row)
-    return pd.DataFrame(rows)
-
-
-def _alpha_margin(rows: pd.DataFrame) -> float | str:
-    """The largest α of the grid such that the run at every α up to it succeeds;
-    ``fails nominally`` (reports.robustness.FAILS_NOMINALLY) when the smallest α already
-    fails."""
-    from reports.robustness import FAILS_NOMINALLY
-
-    best: float | str = FAILS_NOMINALLY
-    for alpha, g in rows.groupby("delta", sort=True):
-        if not g.loc[g["valid"].astype(bool), "success"].astype(bool).all():
-            break
-        best = float(alpha)
-    return best
 
 
 def write_outputs(result: RobustnessResult, out_dir: str | Path, *, command: str,
@@ -601,9 +604,12 @@ def add_parser(sub, parents) -> None:
     p.add_argument("--families", default=None, metavar="LIST",
                    help="comma-separated subset of belief,input_gain,disturbance (default all)")
     p.add_argument("--deltas", default=",".join(f"{d:g}" for d in DELTAS), metavar="LIST",
-                   help="the δ grid, with 0 (default 0,0.05,0.1,0.2,0.3,0.5)")
+                   help=f"the δ grid, with 0 (default {','.join(f'{d:g}' for d in DELTAS)})")
     p.add_argument("--alphas", default=",".join(f"{a:g}" for a in ALPHAS), metavar="LIST",
-                   help="the disturbance scales α (default 0,0.5,1,2,4)")
+                   help=f"the disturbance scales α (default {','.join(f'{a:g}' for a in ALPHAS)})")
+    p.add_argument("--random-ics", type=int, default=RANDOM_ICS, metavar="K",
+                   help="the disturbance family also runs from the common random ICs ic=random_box"
+                        f" ic.seed=0..K-1 (default {RANDOM_ICS}; 0: each case's own IC only)")
     p.add_argument("--draws", type=int, default=DRAWS, metavar="N",
                    help=f"common random draws per level (default {DRAWS})")
     p.add_argument("--seed", type=int, default=0, metavar="S",
@@ -630,7 +636,8 @@ def cmd_robustness(args: argparse.Namespace) -> int:
                       families=_names(args.families) if args.families is not None else None,
                       deltas=_floats(args.deltas, "deltas"),
                       alphas=_floats(args.alphas, "alphas"), draws=args.draws, seed=args.seed,
-                      horizon=args.horizon, overrides=tuple(args.overrides), rerun=args.rerun,
+                      horizon=args.horizon, random_ics=args.random_ics,
+                      overrides=tuple(args.overrides), rerun=args.rerun,
                       chunk=args.chunk)
     command = command_line("robustness")
     try:
@@ -656,28 +663,23 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         print(f"  not run above δ = 0 ({len(res.gated)} rows): " + "; ".join(res.gated))
     for note in res.notes:
         print(f"  {note}")
+    from reports.robustness import min_draws
+
     if options.draws < min_draws():
         print(f"  note: with --draws {options.draws} < {min_draws()} no level's lower bound "
               "can reach 0.95, so every margin above 'fails nominally'/'trivial' is 0")
+    cens = res.table[res.table["margin_censored"].astype(bool)]
+    if len(cens):
+        print(f"  {len(cens)} of {len(res.table)} margins are at the top of their grid (a lower"
+              " bound, '≥ δmax' in the table: margin_censored)")
     print(f"table:  {paths['csv']}\n        {paths['runs']}\nreport: {paths['html']}")
     return 0
-
-
-def min_draws(threshold: float = 0.95, level: float = 0.95) -> int:
-    """The fewest draws whose all-success level has a Clopper–Pearson lower bound >=
-    ``threshold`` (72 for 0.95 at 95 %: (0.025)^(1/n) >= 0.95): below it every margin is 0."""
-    from reports.stats import clopper_pearson
-
-    n = 1
-    while clopper_pearson(n, n, level)[0] < threshold:
-        n += 1
-    return n
 
 
 def _option_message(text: str) -> str:
     """A ConfigError of :meth:`Options.check` in the command's words (``--draws 0``)."""
     for name in ("cases", "laws", "families", "deltas", "alphas", "draws", "seed", "horizon",
-                 "chunk"):
+                 "random_ics", "chunk"):
         if text.startswith(f"{name} = "):
-            return f"--{name}" + text[len(name) + 2:]
+            return f"--{name.replace('_', '-')}" + text[len(name) + 2:]
     return text
