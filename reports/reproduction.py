@@ -480,13 +480,14 @@ def _fidelity_line(fid: str, rows: pd.DataFrame) -> str:
     holds = rows[rows["verdict"] == HOLDS]
     trivial = [str(r["case"]) for _, r in holds.iterrows() if _never_left(r)]
     head = f"{fid}: {len(holds)} of {n} thesis claims {'holds' if len(holds) == 1 else 'hold'}"
+    notes = []
     if trivial:
-        head += (f" ({len(trivial)} trivially, starting at the origin with nothing acting on"
-                 f" the state: {_and(trivial)})")
-    held = [str(r["case"]) for _, r in holds.iterrows() if _stays(r) and not _never_left(r)]
-    if held:
-        head += (f" ({_and(held)}: from the origin, held within the settling band against the"
-                 f" thesis disturbance by the law)")
+        notes.append(f"{len(trivial)} trivially, starting at the origin with nothing acting on"
+                     f" the state: {_and(trivial)}")
+    notes += [f"{r['case']} {_origin_note(r)}" for _, r in holds.iterrows()
+              if _stays(r) and not _never_left(r)]
+    if notes:
+        head += f" ({'; '.join(notes)})"
     parts = [head]
     for v in VERDICTS:
         sel = rows[rows["verdict"] == v]

@@ -323,16 +323,22 @@ def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
     robust = first and second
     d_text = margin_text(d, d_cens, sorted(grid))
     a_text = margin_text(a, a_cens, sorted(agrid), "α")
-    one = (f"(1) input-gain margin δ* {d_text}"
-           + ("" if isinstance(d, str) else f" {'≥' if first else '<'} {ROBUST_MARGIN:g}")
+    def vs(text: str, ok: bool, bound: float) -> str:
+        """The comparison with the bound, where the text is a bare number."""
+        bare = text.replace(".", "", 1).isdigit()
+        return f" {'≥' if ok else '<'} {bound:g}" if bare else ""
+
+    one = (f"(1) input-gain margin δ* {d_text}" + vs(d_text, first, ROBUST_MARGIN)
            + (f" (set by {d_by})" if d_by else "")
            + ("; every case is trivial (the state never moves): judged by (2) alone"
               if d == TRIVIAL else ""))
     trivial_cases = [c for c, m, _ in per_case if m == TRIVIAL]
     if trivial_cases and d != TRIVIAL:
         one += f"; {', '.join(trivial_cases)} trivial (the state never moves), left out"
-    two = (f"(2) disturbance margin α* {a_text}"
-           + ("" if isinstance(a, str) else f" {'≥' if second else '<'} {ROBUST_ALPHA:g}")
+    if len(per_case) > 1:  # where each case's law breaks
+        one += "; per case: " + ", ".join(f"{c} {margin_text(m, cen, sorted(grid))}"
+                                          for c, m, cen in per_case)
+    two = (f"(2) disturbance margin α* {a_text}" + vs(a_text, second, ROBUST_ALPHA)
            + (f" (set by {a_by})" if a_by else "")
            + f" over {ics} IC{'s' if ics != 1 else ''} per case")
     if fails:

@@ -812,8 +812,8 @@ def test_reproduction_summary_counts_cases_in_plain_words():
     ])
     t = R.reproduction_table(df)
     assert R.summary_lines(t) == [
-        "thesis: 2 of 2 thesis claims hold (b: from the origin, held within the settling band"
-        " against the thesis disturbance by the law).",
+        "thesis: 2 of 2 thesis claims hold (b starts at the origin and its law holds it within"
+        " the settling band against the thesis disturbance).",
         "chained: 0 of 2 thesis claims hold; 2 claims hold only with the virtual input (a; b,"
         " which starts at the origin and is pushed out of the settling band by the thesis"
         " disturbance).",

@@ -76,14 +76,15 @@ PINNED_ROWS = [
 ]
 
 PINNED_SUMMARY = [
-    "thesis: 6 of 7 thesis claims hold (2 trivially, starting at the origin and never leaving"
-    " the settling band: asmc_fl_2 and asmcbf_fl_1); 1 claim fails (asmc_fl_1).",
-    "chained: 2 of 7 thesis claims hold (1 trivially, starting at the origin and never leaving"
-    " the settling band: asmc_fl_2); 4 claims hold only with the virtual input (bs_ppr_1;"
+    "thesis: 6 of 7 thesis claims hold (1 trivially, starting at the origin with nothing acting"
+    " on the state: asmc_fl_2; asmcbf_fl_1 starts at the origin and its law holds it within the"
+    " settling band against the thesis disturbance); 1 claim fails (asmc_fl_1).",
+    "chained: 2 of 7 thesis claims hold (1 trivially, starting at the origin with nothing acting"
+    " on the state: asmc_fl_2); 4 claims hold only with the virtual input (bs_ppr_1;"
     " bs_ppr_3; asmc_fl_3; asmcbf_fl_1, which starts at the origin and is pushed out of the"
     " settling band by the thesis disturbance); 1 claim fails (asmc_fl_1).",
-    "physical: 2 of 7 thesis claims hold (1 trivially, starting at the origin and never leaving"
-    " the settling band: asmc_fl_2); 3 claims hold only with the virtual input (bs_ppr_1;"
+    "physical: 2 of 7 thesis claims hold (1 trivially, starting at the origin with nothing"
+    " acting on the state: asmc_fl_2); 3 claims hold only with the virtual input (bs_ppr_1;"
     " bs_ppr_3; asmcbf_fl_1, which starts at the origin and is pushed out of the settling band"
     " by the thesis disturbance); 2 claims fail (asmc_fl_1; asmc_fl_3).",
     "Not counted: from the chart IC (the IC of physical) the thesis form meets the claim in 2"
@@ -240,57 +241,165 @@ def test_reproduce_writes_table_and_report_equal_to_the_store(reproduced, capsys
 
 
 @pytest.mark.slow
-def test_reproduce_judges_the_robustness_words_from_the_stored_study(reproduced):
-    """One judged row per case at thesis fidelity: the criterion applied to the study's stored
-    runs (the same study again finds every run stored); shown beside, not inside, the
-    settling claims."""
+def test_reproduce_judges_the_robustness_statements_from_the_stored_study(reproduced):
+    """One judged row per thesis statement at thesis fidelity: the criterion applied to the
+    study's stored runs (the same study again finds every run stored); shown beside, not
+    inside, the settling claims."""
     from reports.reproduction import (
         COLUMNS,
         ROBUSTNESS_COLUMNS,
         robustness_claims,
         robustness_lines,
     )
-    from reports.robustness import THESIS_WORDS
-    from runner.studies.robustness import OWN_LAW, Options, run_study
+    from reports.robustness import STATEMENTS
+    from runner.studies.robustness import DELTAS, OWN_LAW, Options, run_study
 
     store_dir, out, printed = reproduced
     claims = pd.read_csv(out / "robustness_claims.csv")
     assert list(claims.columns) == list(ROBUSTNESS_COLUMNS)
-    assert list(claims.case) == list(CASES) and set(claims.fidelity) == {"thesis"}
-    assert list(claims.controller) == [THESIS_WORDS[c].law for c in CASES]
+    assert list(claims.statement) == [st.section for st in STATEMENTS]
+    assert set(claims.fidelity) == {"thesis"}
+    assert list(claims.controller) == [st.law for st in STATEMENTS]
     assert list(pd.read_csv(out / "reproduction.csv").columns) == list(COLUMNS)
     study = run_study(Store(store_dir), Options(
         laws=(OWN_LAW,), families=("input_gain", "disturbance"), fidelities=("thesis",),
-        alphas=(0.0, 1.0), draws=DRAWS))
+        draws=DRAWS))
     assert study.ran == 0
     assert set(study.runs.fidelity) == {"thesis"}  # reproduce runs no physical draws
     frame = study.runs
     want = robustness_claims(frame)
     assert list(claims.verdict) == list(want.verdict)
-    for got, m in zip(claims.input_gain_margin.astype(str), want.input_gain_margin,
-                      strict=True):
-        assert got == m if isinstance(m, str) else float(got) == m
+    assert list(claims.input_gain_margin_shown) == list(want.input_gain_margin_shown)
+    assert list(claims.disturbance_margin_censored) == list(want.disturbance_margin_censored)
     # the draws are stored runs of the case's own law at each level above 0
     runs = Store(store_dir).load_runs(run_ids=list(frame.run_id.unique()))
     gains = runs[runs.uncertainty_delta.fillna(0) > 0]
+    levels = len(DELTAS) - 1
     for _, r in claims.iterrows():
-        n = len(gains[(gains.case == r.case) & (gains.fidelity == "thesis")])
-        assert n == 5 * r.draws, (r.case, n)
-        assert r.draws == (0 if r.input_gain_margin in ("trivial", "fails nominally")
-                           else DRAWS)
-    # the draws do perturb the loop: each of bs_ppr_1's draws has its own input energy, and
+        n = len(gains[gains.case.isin(r.cases.split()) & (gains.fidelity == "thesis")])
+        assert n % (levels * DRAWS) == 0 and (n > 0) == (r.draws == DRAWS), (r.statement, n)
+    # the draws do perturb the loop: each of bs_ppr_2's draws has its own input energy, and
     # its gains lie within 1 ± δ (a study whose gains were not applied judged the nominal run
-    # 5 × N times)
-    bs = gains[(gains.case == "bs_ppr_1") & (gains.fidelity == "thesis")]
+    # N times per level)
+    bs = gains[(gains.case == "bs_ppr_2") & (gains.fidelity == "thesis")]
     assert (bs.groupby("uncertainty_delta").energy.nunique() == DRAWS).all()
     for ch in ("v1", "v2", "w"):
         off = (bs[f"uncertainty_gain_{ch}"] - 1).abs()
         assert (off <= bs.uncertainty_delta + 1e-12).all() and (off > 0).all(), ch
+    # the random ICs of the disturbance family are stored with their seeds
+    rand = runs[runs.ic_kind == "random_box"]
+    assert sorted(set(rand.seed.astype(int))) == list(range(10))
     assert robustness_lines(claims)[0] in printed
     html = (out / "report.html").read_text()
     assert 'id="robustness-table"' in html
     assert robustness_lines(claims)[0].replace("'", "&#39;") in html
-    assert "## The thesis's robustness words" in (out / "reproduction.md").read_text()
+    assert "## The thesis's robustness" in (out / "reproduction.md").read_text()
+
+
+# --------------------------------------------------------------------------------------------
+# The robustness verdicts at the default N, against a reference computed from the stored runs
+# without reports/robustness.py (docs/robustness.md, criterion v2)
+# --------------------------------------------------------------------------------------------
+#: statement -> (its cases, whether the word asserts robustness); thesis §4.2.1, §5.1.2, §5.1.3
+REFERENCE_STATEMENTS = {
+    "thesis §4.2.1": (("bs_ppr_1", "bs_ppr_2", "bs_ppr_3"), False),
+    "thesis §5.1.2": (("asmc_fl_1", "asmc_fl_2", "asmc_fl_3"), True),
+    "thesis §5.1.3": (("asmcbf_fl_1",), True),
+}
+#: what reproduce's study measured at the default N (200 draws per level; docs/robustness.md)
+PINNED_ROBUSTNESS = {
+    "thesis §4.2.1": "claim holds", "thesis §5.1.2": "claim fails",
+    "thesis §5.1.3": "claim holds",
+}
+
+
+def _reference_claims(store_dir) -> dict[str, dict]:
+    """Criterion v2 from the stored runs alone: success = ok, settled into the absolute band
+    (eps_rel 1e-9, eps_abs 0.01) by T/2; input-gain margin from exact binomial bounds
+    (scipy.stats.binomtest); disturbance margin per IC; the smallest over each scope."""
+    from scipy.stats import binomtest
+
+    runs = Store(store_dir).load_runs()
+    runs = runs[(runs.metrics_eps_rel < 1e-6) & (runs.fidelity == "thesis")].copy()
+    assert (runs.metrics_eps_abs == 0.01).all()
+    runs["ok"] = ((runs.status == "ok") & runs.settled.fillna(False).astype(bool)
+                  & (runs.settling_s <= runs.sim_horizon / 2))
+    drawn = runs.uncertainty_kind.fillna("none") == "random"
+    fixed = runs.ic_kind == "fixed"
+    out = {}
+    for section, (cases, word_robust) in REFERENCE_STATEMENTS.items():
+        gains, alphas = [], []
+        for case in cases:
+            mine = runs[runs.case == case]
+            own_dist = "thesis" if case == "asmcbf_fl_1" else "none"
+            nominal = mine[fixed[mine.index] & ~drawn[mine.index]
+                           & (mine.disturbance == own_dist) & (mine.disturbance_scale == 1.0)]
+            assert len(nominal) == 1, (case, len(nominal))
+            nom = nominal.iloc[0]
+            at_origin = all(nom[f"ic_{k}"] == 0 for k in ("x", "y", "theta", "dx", "dy",
+                                                         "dtheta"))
+            if at_origin and own_dist == "none":
+                continue  # trivial: the state never moves
+            if not nom.ok:
+                gains.append(-1.0)  # fails nominally
+            else:
+                m = 0.0
+                draws = mine[drawn[mine.index] & (mine.status != "rejected")]
+                for delta, g in sorted(draws.groupby("uncertainty_delta")):
+                    lo = binomtest(int(g.ok.sum()), len(g)).proportion_ci(
+                        confidence_level=0.95, method="exact").low
+                    if lo < 0.95:
+                        break
+                    m = float(delta)
+                gains.append(m)
+            dist = mine[(mine.disturbance == "thesis") & ~drawn[mine.index]]
+            for _, g in dist.groupby(["ic_kind", dist.seed.fillna(-1)]):
+                ok = g.sort_values("disturbance_scale")
+                if not ok.ok.iloc[0]:
+                    continue  # fails without disturbance from this IC: left out
+                a = 0.0
+                for scale, good in zip(ok.disturbance_scale, ok.ok, strict=True):
+                    if not good:
+                        break
+                    a = float(scale)
+                alphas.append(a)
+        delta = -1.0 if -1.0 in gains else min(gains)
+        robust = delta >= 0.2 and min(alphas) >= 1.0
+        out[section] = {"delta": delta, "alpha": min(alphas),
+                        "verdict": "claim holds" if robust == word_robust else "claim fails"}
+    return out
+
+
+@pytest.fixture(scope="module")
+def reproduced_default_n(tmp_path_factory):
+    """``nhstab reproduce --fidelity thesis`` at the default number of draws (200): 7,545
+    study runs, a few minutes."""
+    import contextlib
+    import io
+
+    root = tmp_path_factory.mktemp("reproduce-default-n")
+    store_dir, out = root / "res", root / "rep"
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert nhstab(["reproduce", "--store", str(store_dir), "--out", str(out),
+                       "--fidelity", "thesis"]) == 0
+    return store_dir, out
+
+
+@pytest.mark.slow
+def test_robustness_verdicts_at_the_default_n_match_an_independent_reference(
+        reproduced_default_n):
+    store_dir, out = reproduced_default_n
+    claims = pd.read_csv(out / "robustness_claims.csv").set_index("statement")
+    ref = _reference_claims(store_dir)
+    assert set(claims.index) == set(ref) == set(PINNED_ROBUSTNESS)
+    for section, want in ref.items():
+        row = claims.loc[section]
+        assert row.verdict == want["verdict"] == PINNED_ROBUSTNESS[section], section
+        got = row.input_gain_margin
+        assert (got == "fails nominally") if want["delta"] < 0 else \
+            float(got) == want["delta"], (section, got, want)
+        assert float(row.disturbance_margin) == want["alpha"], section
+        assert int(row.draws) == 200 or want["delta"] < 0
 
 
 @pytest.mark.parametrize(("args", "words"), [
