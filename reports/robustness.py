@@ -4,8 +4,11 @@ A study runs, per row (case × law × family), N draws at every level δ of a gr
 turns the stored outcome of each run into the table the report shows: per level the success
 rate with its Clopper–Pearson 95 % interval (:func:`reports.stats.clopper_pearson`), and the
 row's **margin** — the largest grid level up to which every level's lower bound is at least
-``threshold`` (0.95) — or one of the two values that are not numbers, :data:`FAILS_NOMINALLY`
-and :data:`TRIVIAL`.
+``threshold`` (0.95), a lower bound when it is the grid's top (:func:`censored`) — or one of
+the two values that are not numbers, :data:`FAILS_NOMINALLY` and :data:`TRIVIAL`. It also holds
+criterion v2 (docs/robustness.md): what a run's success is (:func:`succeeds`), the thesis's
+robustness statements (:data:`STATEMENTS`) and their judgement over each statement's cases and
+ICs (:func:`judge`, :func:`judged_rows`).
 """
 
 from __future__ import annotations

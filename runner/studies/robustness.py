@@ -10,9 +10,15 @@ registered plug-in law, each with its default gains — three families, each its
 * ``input_gain`` at ``thesis`` and ``physical``: every input channel times ``1 + δ·u``
   (``uncertainty.perturb=[input_gain]``);
 * ``disturbance`` at ``thesis``: the thesis disturbances d1..d3 (thesis eq. 5.16, notes §4)
-  times α (``disturbance=thesis disturbance.scale=α``); the per-run frame's ``delta`` holds α.
+  times α (``disturbance=thesis disturbance.scale=α``), from each case's own IC and the common
+  random ICs ``ic=random_box ic.seed=0..K-1`` (:data:`RANDOM_ICS`); the per-run frame's
+  ``delta`` holds α and ``ic`` the IC.
 
-The δ grid (default 0, 0.05, 0.1, 0.2, 0.3, 0.5) uses common random numbers: draw ``i`` of
+A run succeeds by criterion v2 (:func:`reports.robustness.succeeds`): every run is stored with
+the settling band made absolute (``metrics.eps_rel`` tiny, ``metrics.eps_abs`` = 0.01), and
+succeeds when it ends ``ok`` and settled by half the horizon. The δ grid (default 0, 0.05, 0.1,
+0.2, 0.3, 0.5, 0.7, 0.9: toward 1, where the factors 1 + δu stay in (0, 2)) uses common random
+numbers: draw ``i`` of
 every level is ``uncertainty.seed = seed + i`` (:func:`nhstab.uncertainty.unit_vector`), so
 only δ changes between levels. At δ = 0 every draw is the nominal run, which runs first; a row
 whose nominal run does not succeed, or that is trivial (the IC is the origin and nothing moves
