@@ -215,7 +215,8 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
     from nhstab.store import Store, hostname
 
     from ...execute import check_interrupt
-    from ...sweep import new_sweep_id, remove_leftovers
+    from ...sweep import remove_leftovers
+    from .._common import command_line, study_sweep_id
 
     t0 = time.perf_counter()
     bases = compose_bases(spec)
@@ -223,7 +224,7 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
     store = Store(store_root)
     study, journal = _open_study(spec, store_root)
     sync = journal.sync
-    sweep_id = f"tune-{spec.name}-{new_sweep_id()}"  # the planner's format, named
+    sweep_id = study_sweep_id(f"tune-{spec.name}")
     dists = {p.key: p.distribution() for p in spec.params}
     ids: list[str] = []
     batches = []
@@ -234,7 +235,7 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
 
     def manifest(state: str) -> None:
         store.write_sweep_manifest(sweep_id, list(dict.fromkeys(ids)), {
-            "command": " ".join(["nhstab", *sys.argv[1:]]), "kind": "tune",
+            "command": command_line("tune"), "kind": "tune",
             "study": spec.name, "state": state, "n_jobs": len(ids)})
 
     t_loop = time.perf_counter()
