@@ -223,9 +223,11 @@ def test_store_root_that_is_a_file(tmp_path, capsys, mode, root):
 
 def test_help_shows_user_groups_and_nhstab_options(capsys):
     """The groups and options are those of the YAML files in runner/conf, no schema node."""
+    from importlib import resources
     from pathlib import Path
 
     import runner
+    from runner.compose import plugin_config_packages
 
     assert run_cli(["--help"]) == 0
     out = capsys.readouterr().out
@@ -239,11 +241,17 @@ def test_help_shows_user_groups_and_nhstab_options(capsys):
     groups = sorted(d.name for d in conf.iterdir() if d.is_dir() and d.name != "__pycache__"
                     and d.name != "tune")  # nhstab tune's studies: not a group of a run
     assert sorted(g for g in shown if "/" not in g and not g.startswith("hydra")) == groups
+    plugin: dict[str, set[str]] = {}  # the options of installed plug-ins' config packages
+    for package in plugin_config_packages().values():
+        for d in (d for d in resources.files(package).iterdir() if d.is_dir()):
+            plugin.setdefault(d.name, set()).update(
+                f.name.removesuffix(".yaml") for f in d.iterdir() if f.name.endswith(".yaml"))
     for g in groups:
         if g == "gains":
             continue
         names = sorted(n.strip().strip("[]") for n in shown[g].split(","))
-        assert names == sorted(f.stem for f in (conf / g).glob("*.yaml")), g
+        own = {f.stem for f in (conf / g).glob("*.yaml")}
+        assert names == sorted(own | plugin.get(g, set())), g
     assert "  plant: free_link, [ppr]" in out and "batched" in shown["hydra/sweeper (with -m)"]
 
 
