@@ -1,8 +1,11 @@
 """Hydra's side of the runner: composing configs, expanding sweeps, turning errors into text.
 
-This is the only runner module besides :mod:`runner.app` that imports Hydra or OmegaConf.
 :func:`experiment_from_config` is where a composed ``DictConfig`` stops: it becomes a plain
-experiment dict plus plain metadata (docs/architecture.md).
+experiment dict plus plain metadata (docs/architecture.md). Hydra is imported by the modules
+that compose or expand configs: this one, :mod:`runner.app`, :mod:`runner.sweep`,
+:mod:`runner._hydra` (its private API, in one place), :mod:`runner.schema` (the ConfigStore,
+at :func:`~runner.schema.register`) and the studies; :mod:`runner.experiment` and nhstab see
+plain dicts only.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ __all__ = [
     "CONFIG_MODULE", "CONFIG_NAME", "experiment_from_config", "experiment_from_container",
     "hydra_context", "compose_job",
     "describe_error", "bad_input", "COMPOSE_ERRORS", "RUNNER_OVERRIDES",
-    "quote_value",
+    "quote_value", "PLUGIN_CONFIGS", "plugin_config_packages",
 ]
 
 #: the package holding the config groups (``runner/conf``), found by Hydra as pkg://runner.conf
@@ -36,6 +39,9 @@ CONFIG_MODULE = "runner.conf"
 CONFIG_NAME = "config"
 #: overrides the entry point adds to every job of a sweep (not shown as the user's overrides)
 RUNNER_OVERRIDES = ("sweep.id=", "sweep.dry_run=", "hydra.sweep.dir=")
+#: the entry-point group naming an installed plug-in's package of config groups (found by
+#: hydra_plugins/nhstab_plugin_configs, docs/plugins.md)
+PLUGIN_CONFIGS = "nhstab.configs"
 #: what composition raises for bad input
 COMPOSE_ERRORS = (HydraException, OmegaConfBaseException, ConfigError, SettingError)
 
@@ -149,13 +155,50 @@ def describe_error(exc: BaseException) -> str:
     return text
 
 
+def plugin_config_packages() -> dict[str, str]:
+    """Entry-point name -> package of config groups, of every installed plug-in that declares
+    one (:data:`PLUGIN_CONFIGS`)."""
+    from importlib import metadata
+
+    return {ep.name: ep.value for ep in metadata.entry_points(group=PLUGIN_CONFIGS)}
+
+
+_MISSING_OPTION = re.compile(r"Could not (?:find|load) '(?:hydra/)?(\w+)/(\w+)'")
+#: a missing launcher -> the extra that installs it
+_EXTRAS = {"ray": ("ray", "hydra-ray-launcher"),
+           "submitit_slurm": ("cluster", "hydra-submitit-launcher, submitit"),
+           "submitit_local": ("cluster", "hydra-submitit-launcher, submitit"),
+           "joblib": ("cluster", "hydra-joblib-launcher")}
+
+
+def _hint(msg: str) -> str:
+    """What makes a missing config option visible: the extra that installs a launcher, or
+    the entry point of an installed plug-in law or plant whose config is not on the path."""
+    m = _MISSING_OPTION.search(msg)
+    if m is None:
+        return ""
+    group, name = m.groups()
+    if group == "launcher" and name in _EXTRAS:
+        extra, dists = _EXTRAS[name]
+        return (f" The {name} launcher comes with the optional extra: pip install "
+                f"'nhstab[{extra}]' ({dists}).")
+    if group in ("controller", "plant"):
+        from nhstab.registry import plugins
+
+        p = plugins(group).get(name)
+        if p is not None:
+            return (f" The {p.label} is installed, but no config {group}/{name}.yaml is on the "
+                    f"config search path: declare its package of config groups under the entry "
+                    f"point group {PLUGIN_CONFIGS} in {p.dist}'s pyproject.toml (docs/plugins.md)"
+                    f" and reinstall it, or pass --config-dir DIR (DIR/{group}/{name}.yaml).")
+    return ""
+
+
 def bad_input(msg: str, prog: str = "nhstab-run") -> int:
     """Print bad input as one line ``prog: error: msg`` on stderr; return its exit code, 2."""
     import sys
 
-    if "hydra/launcher/ray" in msg:
-        msg += (" The ray launcher comes with the optional extra: pip install 'nhstab[ray]'"
-                " (hydra-ray-launcher).")
+    msg += _hint(msg)
     print(error_line(prog, msg), file=sys.stderr, flush=True)
     return 2
 
@@ -208,7 +251,7 @@ def plain_meta(value: Any) -> Any:
 def parse_setting(text: str) -> tuple[str, Any]:
     """One ``KEY=VALUE`` in Hydra's override grammar -> ``(key, value)`` as plain data.
 
-    A sweep value becomes a plain dict (``nhstab tune``'s search ranges, runner/studies/tune.py):
+    A sweep value becomes a plain dict (``nhstab tune``'s search ranges, runner/studies/tune/):
     ``interval(a, b)`` -> ``{"kind": "interval", "low": a, "high": b, "log": bool}``
     (``tag(log, interval(a, b))`` sets ``log``), ``range(a, b[, step])`` -> ``{"kind":
     "range", "values": [...]}`` (Hydra's range: ``b`` excluded), ``choice(...)`` or
@@ -238,7 +281,7 @@ def parse_setting(text: str) -> tuple[str, Any]:
 def compose_container(overrides: Sequence[str]) -> tuple[dict, dict]:
     """Compose one job (inside :func:`hydra_context`) -> (resolved plain container without
     ``hydra``, Hydra's runtime choices): what :func:`experiment_from_container` takes after a
-    caller set further keys on plain dicts (``nhstab tune``'s trials, runner/studies/tune.py)."""
+    caller set further keys on plain dicts (``nhstab tune``'s trials, runner/studies/tune/)."""
     cfg = compose_job(overrides)
     keys = [k for k in cfg if k != "hydra"]
     container = OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=True,

@@ -11,7 +11,7 @@ import secrets
 import threading
 import time
 import warnings
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -295,8 +295,9 @@ class Store:
                 time.sleep(0.01 * (attempt + 1))
         raise AssertionError("unreachable")
 
-    def query(self, sql: str, *, rows: bool = False, memory_limit: int | None | str = "default",
-              timeout: float | None | str = "default") -> pd.DataFrame | list[tuple]:
+    def query(self, sql: str, params: Sequence | Mapping | None = None, *, rows: bool = False,
+              memory_limit: int | None | str = "default", timeout: float | None | str = "default"
+              ) -> pd.DataFrame | list[tuple]:
         """Run SQL in DuckDB over the views ``runs`` and ``trajectories``.
 
         ``runs`` has one row per run id (the latest record); ``trajectories`` holds the rows of
@@ -308,6 +309,10 @@ class Store:
         ``query.QUERY_MEMORY_FRACTION``) and ``timeout`` (seconds; default
         ``query.QUERY_TIMEOUT`` = 300) bound the query; None lifts a limit. A query that
         exceeds one is a :class:`QueryError` saying which.
+
+        ``params``: the values of the statement's ``?`` (a sequence) or ``$name`` (a mapping)
+        placeholders, bound by DuckDB, never quoted into the text: ``store.query("SELECT *
+        FROM runs WHERE sweep_id = ?", [sweep_id])``.
         """
         if memory_limit == "default":
             memory_limit = query.default_memory_limit()
@@ -340,7 +345,7 @@ class Store:
                 timer.daemon = True
                 timer.start()
             try:
-                res = con.execute(sql)
+                res = con.execute(sql, params)
                 return res.fetchall() if rows else _bounded_frame(res, memory_limit)
             except duckdb.InterruptException:
                 if timer is None:  # not ours: Ctrl-C
