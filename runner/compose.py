@@ -187,10 +187,9 @@ def _hint(msg: str) -> str:
 
         p = plugins(group).get(name)
         if p is not None:
-            return (f" The {p.label} is installed, but no config {group}/{name}.yaml is on the "
-                    f"config search path: declare its package of config groups under the entry "
-                    f"point group {PLUGIN_CONFIGS} in {p.dist}'s pyproject.toml (docs/plugins.md)"
-                    f" and reinstall it, or pass --config-dir DIR (DIR/{group}/{name}.yaml).")
+            return (f" The {p.label} is installed, but no {group}/{name}.yaml is on the "
+                    f"search path: list its configs under {PLUGIN_CONFIGS} (docs/plugins.md), "
+                    f"or pass --config-dir DIR (DIR/{group}/{name}.yaml).")
     return ""
 
 
@@ -198,8 +197,10 @@ def bad_input(msg: str, prog: str = "nhstab-run") -> int:
     """Print bad input as one line ``prog: error: msg`` on stderr; return its exit code, 2."""
     import sys
 
-    msg += _hint(msg)
-    print(error_line(prog, msg), file=sys.stderr, flush=True)
+    hint = _hint(msg)
+    if hint and " is installed, but " in hint:  # the plug-in, not the other options, is news
+        msg = msg.split(" Available options", 1)[0]
+    print(error_line(prog, msg + hint), file=sys.stderr, flush=True)
     return 2
 
 

@@ -289,9 +289,10 @@ def _validate(s: dict, experiment: list[str], default_name: str) -> TuneSpec:
         raise TuneError(f"tune.objectives = {objectives!r}: expected a list of metric names")
     for o in objectives:
         if o not in nhstab.METRIC_NAMES or o == "settled":
-            raise TuneError(f"tune.objectives: unknown objective {o!r} (a metric to minimize: "
-                            f"{', '.join(n for n in nhstab.METRIC_NAMES if n != 'settled')}; "
-                            "'settled' is a constraint)")
+            why = " ('settled' is a constraint)" if o == "settled" else ""
+            names = ", ".join(n for n in nhstab.METRIC_NAMES if n != "settled")
+            raise TuneError(f"tune.objectives: unknown objective {o!r}{why}; a metric to "
+                            f"minimize is one of {names}")
     if len(set(objectives)) != len(objectives):
         raise TuneError(f"tune.objectives = {objectives!r}: an objective is listed twice")
     agg = str(s.get("aggregate", "max"))
