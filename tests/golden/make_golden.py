@@ -16,20 +16,33 @@ Writes, as Parquet (style guide: golden trajectories are Parquet, never pickles)
   (case, controller, fidelity, ic_mapping, adaptation);
 * ``reproduction_table.parquet``: the verdict table ``nhstab reproduce`` wrote.
 
+Each file's Parquet key-value metadata ``nhstab.golden`` (JSON, :func:`machine`) names the
+machine that wrote the values: CPU model, the CPU numba compiled for, the OpenBLAS kernels in
+use, and the numpy, numba, llvmlite and scipy versions; ``tests/test_golden.py`` prints it beside
+this machine's when a comparison fails. ``python tests/golden/make_golden.py --metadata-only
+FILE.json`` rewrites only that metadata from FILE.json and checks that every value stayed
+the same.
+
 ``tests/test_golden.py`` reads them. Regenerate only from a commit whose numerics are the
 reference (the first capture: f04d104), and say so in the commit message.
 """
 
 from __future__ import annotations
 
+import ctypes
+import json
 import math
+import platform
 import subprocess
 import sys
 import tempfile
+from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
@@ -140,20 +153,99 @@ def reproduction_metrics() -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+#: the golden files, and the key of their Parquet metadata that names the capturing machine
+FILES = ("trajectories", "metrics", "reproduction", "reproduction_table")
+META_KEY = b"nhstab.golden"
+
+
+def _openblas() -> dict[str, str]:
+    """Every OpenBLAS loaded in this process (numpy's and scipy's): its build configuration
+    and the kernel set it chose for this CPU at run time (DYNAMIC_ARCH builds)."""
+    import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS)
+
+    out = {}
+    with open("/proc/self/maps") as maps:
+        paths = sorted({line.split()[-1] for line in maps
+                        if "openblas" in line.split()[-1].lower()})
+    for path in paths:
+        lib = ctypes.CDLL(path)
+        for suffix in ("", "64_"):
+            for prefix in ("scipy_openblas_", "openblas_"):
+                try:
+                    config, core = (getattr(lib, f"{prefix}get_{f}{suffix}")
+                                    for f in ("config", "corename"))
+                except AttributeError:
+                    continue
+                config.restype = core.restype = ctypes.c_char_p
+                out[Path(path).name] = f"{config().decode()}; kernels: {core().decode()}"
+    return out
+
+
+def machine() -> dict:
+    """What decides the last bits here: the CPU (numba compiles for the host CPU; OpenBLAS
+    picks its kernels per CPU, and sigma_process's gains come from scipy's place_poles) and the
+    versions of the libraries that compile and compute."""
+    import llvmlite.binding as llvm
+
+    cpu = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f
+                       if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": cpu, "numba_target_cpu": llvm.get_host_cpu_name(),
+            "python": platform.python_version(),
+            **{name: version(name) for name in ("numpy", "numba", "llvmlite", "scipy")},
+            "openblas": _openblas()}
+
+
+def stored_machine(path: Path) -> dict:
+    """The ``nhstab.golden`` metadata of a golden file ({} when it has none)."""
+    meta = pq.read_schema(path).metadata or {}
+    return json.loads(meta[META_KEY]) if META_KEY in meta else {}
+
+
+def _write(df: pd.DataFrame, path: Path, meta: dict) -> None:
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    table = table.replace_schema_metadata({**(table.schema.metadata or {}),
+                                           META_KEY: json.dumps(meta, sort_keys=True)})
+    pq.write_table(table, path)
+
+
+def rewrite_metadata(meta: dict) -> None:
+    """Set every golden file's ``nhstab.golden`` metadata to ``meta``; the values must not
+    change (checked after writing: the same table, column by column, bit for bit)."""
+    for name in FILES:
+        path = HERE / f"{name}.parquet"
+        before = pq.read_table(path)
+        _write(pd.read_parquet(path), path, meta)
+        after = pq.read_table(path)
+        if not after.equals(before, check_metadata=False):
+            raise SystemExit(f"{path}: the values changed while rewriting the metadata")
+
+
 def main() -> None:
+    if sys.argv[1:2] == ["--metadata-only"]:
+        rewrite_metadata(json.loads(Path(sys.argv[2]).read_text()))
+        print(f"rewrote the metadata of {len(FILES)} golden files; their values are unchanged")
+        return
+    meta = {"commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE,
+                                     capture_output=True, text=True).stdout.strip(),
+            **machine()}
     frames, rows = [], []
     for label in RUNS:
         df, row = trajectory_and_metrics(label)
         frames.append(df)
         rows.append(row)
-    pd.concat(frames, ignore_index=True).to_parquet(HERE / "trajectories.parquet", index=False)
-    pd.DataFrame(rows).to_parquet(HERE / "metrics.parquet", index=False)
-    reproduction_metrics().to_parquet(HERE / "reproduction.parquet", index=False)
+    _write(pd.concat(frames, ignore_index=True), HERE / "trajectories.parquet", meta)
+    _write(pd.DataFrame(rows), HERE / "metrics.parquet", meta)
+    _write(reproduction_metrics(), HERE / "reproduction.parquet", meta)
     with tempfile.TemporaryDirectory() as tmp:
         subprocess.run([sys.executable, "-c", "from runner.cli import main; main()",
                         "reproduce", "--store", f"{tmp}/res", "--out", f"{tmp}/rep"], check=True)
         table = pd.read_csv(f"{tmp}/rep/reproduction.csv")
-    table.to_parquet(HERE / "reproduction_table.parquet", index=False)
+    _write(table, HERE / "reproduction_table.parquet", meta)
     print(f"wrote {len(RUNS)} golden runs and {len(table)} reproduction rows to {HERE}")
 
 
