@@ -14,6 +14,7 @@ import subprocess
 import sys
 import tomllib
 import zipfile
+from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as dist_version
 from pathlib import Path
 
@@ -112,9 +113,27 @@ def test_lock_pins_every_dependency_inside_its_range():
     assert lock[canonicalize_name(backend.name)] in backend.specifier
 
 
-def test_this_environment_satisfies_the_ranges():
-    for req in _direct():
+@pytest.mark.parametrize("extra", ["", *CI_EXTRAS])
+def test_this_environment_satisfies_the_ranges(extra):
+    """The dependencies, then each extra CI installs: the README's install has only ``test``,
+    so another extra that is absent skips, saying how to install it (CI refuses the skip)."""
+    reqs = _requirements(*([extra] if extra else []))
+    if extra:
+        reqs = [r for r in reqs if r not in _requirements()]
+        missing = [r.name for r in reqs if not _installed(r.name)]
+        if missing and extra != "test":
+            pytest.skip(f"the {extra} extra is not installed ({', '.join(missing)}): "
+                        f"pip install -e '.[{extra}]'")
+    for req in reqs:
         assert Version(dist_version(req.name)) in req.specifier, req
+
+
+def _installed(name: str) -> bool:
+    try:
+        dist_version(name)
+    except PackageNotFoundError:
+        return False
+    return True
 
 
 # --------------------------------------------------------------------------------------------

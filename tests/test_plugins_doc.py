@@ -111,6 +111,8 @@ def test_super_twisting_comparison_is_what_its_script_gives(tmp_path):
     a fresh store: the installed example plug-in runs every thesis ASMC case at all three
     fidelities through a sweep and the store; a report renders the sweep; a page whose numbers
     drift fails the check."""
+    pytest.importorskip("nhstab_supertwisting", reason="needs the example plug-in: "
+                        "pip install -e examples/nhstab-supertwisting")
     res = tmp_path / "res"
     script = [sys.executable, str(ROOT / "tools" / "sta_table.py"), "--store", str(res)]
     proc = subprocess.run([*script, "--check"], cwd=tmp_path, capture_output=True, text=True,

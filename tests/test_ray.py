@@ -3,13 +3,12 @@
 The launcher is hydra-ray-launcher, nhstab's optional extra ``ray`` (CI installs it:
 CI_EXTRAS in .ci/common.sh). ``hydra.launcher.ray.init.address`` stays null, so the sweep
 starts a local Ray instance on this machine and stops it when it ends. Without the extra the
-test is skipped on a developer's machine and fails in CI (``CI`` set), where it must run.
+test is skipped, saying what to install; CI refuses the skip (tests/conftest.py).
 """
 
 from __future__ import annotations
 
 import importlib.util
-import os
 import subprocess
 
 import pytest
@@ -20,10 +19,7 @@ pytestmark = pytest.mark.slow
 
 def _need_ray() -> None:
     if importlib.util.find_spec("hydra_plugins.hydra_ray_launcher") is None:
-        why = "hydra-ray-launcher is not installed (pip install 'nhstab[ray]')"
-        if os.environ.get("CI"):
-            pytest.fail(f"{why}, yet CI installs the ray extra (.ci/common.sh CI_EXTRAS)")
-        pytest.skip(why)
+        pytest.skip("needs the ray extra (hydra-ray-launcher): pip install -e '.[ray]'")
 
 
 def test_ray_launcher_runs_a_sweep_on_a_local_ray(tmp_path):

@@ -108,6 +108,8 @@ def test_min_draws_is_where_all_successes_can_clear_the_threshold():
 
 
 def test_laws_of_interest_are_the_cases_sigma_process_and_every_plug_in():
+    pytest.importorskip("nhstab_supertwisting", reason="needs the example plug-in: "
+                        "pip install -e examples/nhstab-supertwisting")
     laws = laws_of_interest("asmc")
     assert laws[:2] == ("asmc", "sigma_process") and "super_twisting" in laws
     assert len(laws) == len(set(laws))

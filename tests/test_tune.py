@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-optuna = pytest.importorskip("optuna")
+optuna = pytest.importorskip("optuna", reason="needs the tune extra: pip install -e '.[tune]'")
 
 from runner_util import NHSTAB, NHSTAB_RUN, env, finish, start  # noqa: E402
 
