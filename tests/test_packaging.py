@@ -188,14 +188,31 @@ def _quick_start() -> str:
     return text.split("## Quick start", 1)[1].split("\n## ", 1)[0]
 
 
+def _ci_lines(word: str) -> list[str]:
+    return [line.strip() for line in (ROOT / ".ci/run").read_text().splitlines()
+            if word in line and not line.lstrip().startswith("#")]
+
+
 def test_readme_and_ci_run_the_same_test_command():
+    """CI runs the README's test command as it stands (skips refused through the environment),
+    then the slow tests it leaves out."""
     block = _quick_start().split("```bash", 1)[1].split("```", 1)[0]
     (readme_cmd,) = [line.split("#", 1)[0].strip() for line in block.splitlines()
                      if "pytest" in line]
-    ci = [line.strip() for line in (ROOT / ".ci/run").read_text().splitlines()
-          if "pytest" in line and not line.lstrip().startswith("#")]
-    assert ci == [f'step "tests" {readme_cmd}'], (readme_cmd, ci)
+    assert _ci_lines("pytest") == [f'step "tests" {readme_cmd}',
+                                   f'step "slow tests" {readme_cmd} -m slow'], readme_cmd
     assert shlex.split(readme_cmd)[:3] == ["python", "-m", "pytest"]
+    assert "export NHSTAB_REQUIRE_ALL=1" in _ci_lines("NHSTAB_REQUIRE_ALL")
+    assert "-m slow" in _quick_start()  # the README says how to run the slow tests
+
+
+def test_ci_runs_the_readme_commands_on_a_tested_python():
+    """.ci/readme-check runs the Quick start's commands (read from README.md) in a fresh venv
+    without the lock, on one of CI_PYTHONS."""
+    (line,) = _ci_lines(".ci/readme-check")
+    assert 'ci_python "${CI_PYTHONS##* }"' in line, line
+    script = (ROOT / ".ci/readme-check").read_text()
+    assert "README.md" in script and "$LOCK" not in script and "lock.txt" not in script
 
 
 def test_python_versions_readme_requires_python_and_ci_agree():
