@@ -174,6 +174,7 @@ def test_the_disturbance_margin_is_the_largest_alpha_up_to_which_every_level_suc
     assert set(t1.loc[t1["family"] == "disturbance", "n@1"]) == {1}
 
 
+@pytest.mark.slow
 def test_a_rows_nominal_experiment_is_the_composed_one(tmp_path):
     """The study composes each case and law once and edits fidelity and disturbance as plain
     data: the nominal runs have the ids `nhstab-run case=... fidelity=...` gives."""
@@ -213,6 +214,7 @@ def test_outcomes_and_provenance_are_read_back_as_stored(study):
         assert ((got == want) | (got != got) & (want != want)).all(), col
 
 
+@pytest.mark.slow
 def test_every_planned_run_has_the_id_of_its_own_composition(tmp_path):
     """The study composes once per case (and once more per other law and for the thesis
     disturbances, shared by the cases), edits the rest as plain data and normalizes a stage's

@@ -92,6 +92,7 @@ def test_single_run_then_dedupe_in_process(tmp_path, capsys):
     assert runs["overrides"].iloc[0].startswith('["case=bs_ppr_2"')
 
 
+@pytest.mark.slow
 def test_sweep_dry_run_dedupe_and_summary(tmp_path, capsys):
     args = ["-m", "case=bs_ppr_1", "fidelity=thesis,chained,physical", "sim.horizon=0.1",
             *_store_args(tmp_path)]
@@ -246,6 +247,7 @@ def test_help_shows_user_groups_and_nhstab_options(capsys):
     assert "  plant: free_link, [ppr]" in out and "batched" in shown["hydra/sweeper (with -m)"]
 
 
+@pytest.mark.slow
 def test_sweep_writes_its_report_when_enabled(tmp_path, capsys):
     args = ["-m", "ic=random_box", "ic.seed=0,1", "sim.horizon=0.1", "report.enabled=true",
             *_store_args(tmp_path)]
@@ -259,6 +261,7 @@ def test_sweep_writes_its_report_when_enabled(tmp_path, capsys):
     assert sid in html and all(r in html for r in store.sweep_run_ids(sid))
 
 
+@pytest.mark.slow
 def test_failure_isolation_in_a_sweep(tmp_path, capsys):
     args = ["-m", "plant=free_link", "controller=asmc", "plant.m=1,-1,2", "sim.horizon=0.1",
             *_store_args(tmp_path)]

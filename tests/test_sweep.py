@@ -116,6 +116,7 @@ def _count_compositions(monkeypatch) -> list:
     return calls
 
 
+@pytest.mark.slow
 def test_a_per_job_sweep_composes_each_job_once(tmp_path, monkeypatch, capsys):
     """nhstab-run plans the sweep without composing every job and the per_job sweeper does not
     re-validate, so only the launcher composes a job (issue 12: it was three times)."""
@@ -239,6 +240,7 @@ def test_job_configs_refuse_what_hydra_refuses_with_its_message(bad):
         ctx.__exit__(None, None, None)
 
 
+@pytest.mark.slow
 def test_a_basic_launcher_sweep_writes_what_hydras_launcher_writes(tmp_path, monkeypatch):
     """The per_job sweeper with Hydra's basic launcher composes once per group combination;
     the job configs, the .hydra/ files, the output directories and the HydraConfig the task

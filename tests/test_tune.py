@@ -259,6 +259,7 @@ def test_the_report_is_self_contained_with_history_and_trajectories(quick_study)
     assert "http://" not in html and "https://" not in html and "<script src" not in html
 
 
+@pytest.mark.slow
 def test_rerunning_a_finished_study_runs_nothing_and_a_bigger_budget_continues(quick_study):
     tmp, preset, _ = quick_study
     r = _tune(tmp, preset, "tune.trials=8", "--no-report")
@@ -313,6 +314,7 @@ def test_identical_trials_are_one_run(tmp_path):
     assert len(Store(tmp_path / "results").load_runs()) == table["run_id"].nunique()
 
 
+@pytest.mark.slow
 def test_several_objectives_over_a_set_of_ics_give_a_pareto_set(tmp_path):
     preset = _preset(
         tmp_path, experiment=["plant=free_link", "controller=asmc", "ic=random_box",
@@ -340,6 +342,7 @@ def test_several_objectives_over_a_set_of_ics_give_a_pareto_set(tmp_path):
     assert len(shown) >= 2 and (shown["sim_store_trajectory"] == True).all()  # noqa: E712
 
 
+@pytest.mark.slow
 def test_the_same_seed_gives_the_same_trials(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     for d in (a, b):
@@ -448,6 +451,7 @@ def test_a_killed_study_resumes(tmp_path, sig):
     assert set(status) == set(table["run_id"])
 
 
+@pytest.mark.slow
 def test_trials_told_but_not_tabled_by_a_killed_process_get_their_rows(tmp_path):
     """SIGKILL after a batch's tells and before its table file (CI hit it: a trial COMPLETE
     in Optuna had no row, and a resumed study never wrote one): the next ``nhstab tune``
