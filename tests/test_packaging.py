@@ -14,6 +14,7 @@ import subprocess
 import sys
 import tomllib
 import zipfile
+from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as dist_version
 from pathlib import Path
 
@@ -112,9 +113,27 @@ def test_lock_pins_every_dependency_inside_its_range():
     assert lock[canonicalize_name(backend.name)] in backend.specifier
 
 
-def test_this_environment_satisfies_the_ranges():
-    for req in _direct():
+@pytest.mark.parametrize("extra", ["", *CI_EXTRAS])
+def test_this_environment_satisfies_the_ranges(extra):
+    """The dependencies, then each extra CI installs: the README's install has only ``test``,
+    so another extra that is absent skips, saying how to install it (CI refuses the skip)."""
+    reqs = _requirements(*([extra] if extra else []))
+    if extra:
+        reqs = [r for r in reqs if r not in _requirements()]
+        missing = [r.name for r in reqs if not _installed(r.name)]
+        if missing and extra != "test":
+            pytest.skip(f"the {extra} extra is not installed ({', '.join(missing)}): "
+                        f"pip install -e '.[{extra}]'")
+    for req in reqs:
         assert Version(dist_version(req.name)) in req.specifier, req
+
+
+def _installed(name: str) -> bool:
+    try:
+        dist_version(name)
+    except PackageNotFoundError:
+        return False
+    return True
 
 
 # --------------------------------------------------------------------------------------------
@@ -169,14 +188,31 @@ def _quick_start() -> str:
     return text.split("## Quick start", 1)[1].split("\n## ", 1)[0]
 
 
+def _ci_lines(word: str) -> list[str]:
+    return [line.strip() for line in (ROOT / ".ci/run").read_text().splitlines()
+            if word in line and not line.lstrip().startswith("#")]
+
+
 def test_readme_and_ci_run_the_same_test_command():
+    """CI runs the README's test command as it stands (skips refused through the environment),
+    then the slow tests it leaves out."""
     block = _quick_start().split("```bash", 1)[1].split("```", 1)[0]
     (readme_cmd,) = [line.split("#", 1)[0].strip() for line in block.splitlines()
                      if "pytest" in line]
-    ci = [line.strip() for line in (ROOT / ".ci/run").read_text().splitlines()
-          if "pytest" in line and not line.lstrip().startswith("#")]
-    assert ci == [f'step "tests" {readme_cmd}'], (readme_cmd, ci)
+    assert _ci_lines("pytest") == [f'step "tests" {readme_cmd}',
+                                   f'step "slow tests" {readme_cmd} -m slow'], readme_cmd
     assert shlex.split(readme_cmd)[:3] == ["python", "-m", "pytest"]
+    assert "export NHSTAB_REQUIRE_ALL=1" in _ci_lines("NHSTAB_REQUIRE_ALL")
+    assert "-m slow" in _quick_start()  # the README says how to run the slow tests
+
+
+def test_ci_runs_the_readme_commands_on_a_tested_python():
+    """.ci/readme-check runs the Quick start's commands (read from README.md) in a fresh venv
+    without the lock, on one of CI_PYTHONS."""
+    (line,) = _ci_lines(".ci/readme-check")
+    assert 'ci_python "${CI_PYTHONS##* }"' in line, line
+    script = (ROOT / ".ci/readme-check").read_text()
+    assert "README.md" in script and "$LOCK" not in script and "lock.txt" not in script
 
 
 def test_python_versions_readme_requires_python_and_ci_agree():
