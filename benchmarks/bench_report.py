@@ -49,22 +49,23 @@ def _figures(store, sweep: str):
     """A function that draws the report's figures of the sweep from precomputed inputs."""
     import reports
     from reports import comparison as C
-    from reports import figures as F
-    from reports.html import ReportOptions, _auto_roa, _grouped
+    from reports import sweep_figures as S
+    from reports._groups import auto_roa, grouped
+    from reports.sweep_report import ReportOptions
 
     ids = reports.select_runs(store, sweep=sweep)
     runs = store.load_runs(f"sweep_id = '{sweep}'").set_index("run_id").loc[ids].reset_index()
-    g = _grouped(runs, ReportOptions())
+    g = grouped(runs, ReportOptions())
     bands = C.trajectory_bands(store, runs, g.labels)
-    axes = _auto_roa(runs)
+    axes = auto_roa(runs)
     settling = g.settling()
 
     def draw() -> int:
-        svgs = [F.settling_ecdf(settling), F.success_interval_figure(g.frame)]
+        svgs = [S.settling_ecdf(settling), S.success_interval_figure(g.frame)]
         if axes:
-            svgs.append(F.roa_panels(runs, g.labels, *axes, order=g.order))
+            svgs.append(S.roa_panels(runs, g.labels, *axes, order=g.order))
         if not bands.empty:
-            svgs.append(F.band_figure(bands, order=g.order))
+            svgs.append(S.band_figure(bands, order=g.order))
         return sum(len(s) for s in svgs)
 
     return draw, len(runs), len(g.frame)

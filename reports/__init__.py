@@ -14,17 +14,15 @@ Public API (the ``nhstab report`` and ``nhstab reproduce`` commands call these):
 - :mod:`reports.reproduction`: :func:`~reports.reproduction.verdict`,
   :func:`~reports.reproduction.reproduction_table`, :func:`~reports.reproduction.write_table`
 - :func:`build_reproduction_report` (store, table, run_ids, *, command, out_path) -> Path
-- :mod:`reports.figures`: the SVG figure functions
+- :mod:`reports.figures` (trajectories) and :mod:`reports.sweep_figures` (runs tables): SVG
+  figures
+- :mod:`reports.page`: what every report's page is built with (template environment,
+  figures, sections, provenance)
 """
 
-from . import comparison, figures, reproduction, stats
-from .html import (
-    ReportOptions,
-    build_compare_report,
-    build_report,
-    build_reproduction_report,
-    select_runs,
-)
+from . import comparison, figures, reproduction, stats, sweep_figures
+from .reproduction_report import build_reproduction_report
+from .sweep_report import ReportOptions, build_compare_report, build_report, select_runs
 
 __all__ = ["build_report", "build_compare_report", "build_reproduction_report", "select_runs",
-           "ReportOptions", "figures", "reproduction", "comparison", "stats"]
+           "ReportOptions", "figures", "sweep_figures", "reproduction", "comparison", "stats"]

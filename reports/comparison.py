@@ -21,8 +21,9 @@ import pandas as pd
 
 import nhstab
 
-from .figures import OUTCOMES, STATE_CHANNELS, outcomes
+from ._plot import STATE_CHANNELS
 from .stats import clopper_pearson
+from .sweep_figures import OUTCOMES, outcomes
 from .tables import IDENTITY, format_value, varying_columns
 
 __all__ = ["MAX_GROUP_VALUES", "GROUP_METRICS", "group_keys", "group_labels", "group_order",

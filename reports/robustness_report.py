@@ -26,9 +26,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from . import _plot as P
 from . import figures as F
 from .figure_cache import FigureCache
-from .html import _RUN_PROVENANCE, _env, _Figures, _Section, _write, render_provenance
+from .page import RUN_PROVENANCE, Figures, Section, env, render_provenance, write_page
 from .reproduction import robustness_claims
 from .robustness import (
     BELIEF,
@@ -41,6 +42,7 @@ from .robustness import (
     levels_of,
     margin_table,
 )
+from .sweep_figures import group_color
 from .tables import Cell, Table, frame_table
 
 __all__ = ["render", "REQUIRED", "FAMILY_TEXT", "success_figure", "settling_figure",
@@ -52,7 +54,7 @@ REQUIRED = ("run_id", "family", "case", "law", "fidelity", "delta", "valid", "su
 
 #: the stored provenance columns the report's provenance block counts (``render``'s
 #: ``provenance``: :func:`reports.html.provenance_groups` groups the runs by them)
-PROVENANCE_COLUMNS = tuple(c for c in _RUN_PROVENANCE if c != "experiment_hash")
+PROVENANCE_COLUMNS = tuple(c for c in RUN_PROVENANCE if c != "experiment_hash")
 
 #: title, what the level means (axis label) and what the family perturbs, per family
 FAMILY_TEXT = {
@@ -221,17 +223,17 @@ def _xlim(sub: pd.DataFrame) -> tuple[float, float]:
 def _law_colors(sub: pd.DataFrame) -> dict[str, str]:
     words = {w.law for w in THESIS_WORDS.values()}
     laws = sorted(set(sub["law"].astype(str)), key=lambda law: (law not in words, law))
-    return {law: F.group_color(i) for i, law in enumerate(laws)}
+    return {law: group_color(i) for i, law in enumerate(laws)}
 
 
 def _panels_of(sub: pd.DataFrame, family: str):
-    """What both figures of a family share (call inside ``figures._style()``): the cases in
+    """What both figures of a family share (call inside ``P.style()``): the cases in
     the thesis's order, one panel each, a colour per law, and on every panel the family's x
     range and the level's symbol."""
     symbol = _symbol(family)
     cases = sorted(set(sub["case"]), key=_case_rank)
     nrows, ncols = _panels(len(cases))
-    fig, axs = F._figure(nrows, ncols, height=0.7 + 2.0 * nrows)
+    fig, axs = P.grid_figure(nrows, ncols, height=0.7 + 2.0 * nrows)
     for ax in axs[len(cases):]:
         ax.set_visible(False)
     for ax in axs[:len(cases)]:
@@ -243,7 +245,7 @@ def _panels_of(sub: pd.DataFrame, family: str):
 def success_figure(sub: pd.DataFrame, family: str, threshold: float = 0.95) -> str:
     """Success rate against the level, one panel per case, one curve per (law, fidelity) with
     its Clopper–Pearson 95 % band (shaded) and the margin's ``threshold`` line."""
-    with F._style():
+    with P.style():
         cases, colors, fig, axs = _panels_of(sub, family)
         for i, (ax, case) in enumerate(zip(axs, cases, strict=False)):
             ax.axhline(threshold, color="#555555", lw=0.8, ls="--",
@@ -267,17 +269,17 @@ def success_figure(sub: pd.DataFrame, family: str, threshold: float = 0.95) -> s
                 ax.plot(d, rate, color=c, ls=ls, marker="o", ms=2.5,
                         label=f"{law} · {fid}{note}")
             ax.set_ylim(-0.03, 1.03)
-            F._title(ax, f"{F._panel_letter(i)} {case}")
+            P.axes_title(ax, f"{P.panel_letter(i)} {case}")
             ax.set_ylabel("success rate")
             ax.legend(loc="lower left", fontsize=6)
-        return F.to_svg(fig)
+        return P.to_svg(fig)
 
 
 def settling_figure(sub: pd.DataFrame, family: str) -> str:
     """Settling time of the successful runs against the level, one panel per case: median
     (line) and 10–90 % band (shaded) per (law, fidelity); a level without a success is not
     drawn."""
-    with F._style():
+    with P.style():
         cases, colors, fig, axs = _panels_of(sub, family)
         for i, (ax, case) in enumerate(zip(axs, cases, strict=False)):
             drawn = False
@@ -290,14 +292,14 @@ def settling_figure(sub: pd.DataFrame, family: str) -> str:
                 ax.plot(q.index, q[0.5], color=c, ls=ls, marker="o", ms=2.5,
                         label=f"{law} · {fid}")
                 drawn = True
-            F._title(ax, f"{F._panel_letter(i)} {case}")
+            P.axes_title(ax, f"{P.panel_letter(i)} {case}")
             ax.set_ylabel("settling time (s)")
             if drawn:
                 ax.legend(loc="upper left", fontsize=6)
             else:
                 ax.text(0.5, 0.5, "no run succeeded", transform=ax.transAxes, ha="center",
                         va="center", fontsize=7)
-        return F.to_svg(fig)
+        return P.to_svg(fig)
 
 
 def _settling_quantiles(g: pd.DataFrame) -> pd.DataFrame:
@@ -399,7 +401,7 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
     """
     df = _check(runs)
     table = _table(df)
-    figs = _Figures()
+    figs = Figures()
     cache = FigureCache(figure_cache)
     families = []
     for fam in _families(df):
@@ -412,7 +414,7 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
                 f"shaded: the exact (Clopper–Pearson) 95% interval of each level of more than"
                 f" one run; dashed grey: {threshold:g}, which every level's lower bound must"
                 f" reach up to the margin")
-        sec = _Section(f"family-{re.sub(r'[^A-Za-z0-9_-]', '-', fam)}", f"{name} ({fid})",
+        sec = Section(f"family-{re.sub(r'[^A-Za-z0-9_-]', '-', fam)}", f"{name} ({fid})",
                        note=(f"{what} {len(sub)} runs, at most {n} valid draws per level."
                              + _rejections(sub)).strip())
         sec.figures.append(figs.make(
@@ -430,8 +432,8 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
                          "id": f"margin-{re.sub(r'[^A-Za-z0-9_-]', '-', fam)}", "name": name})
     cache.prune()
     prov = provenance if provenance is not None else df
-    html = _env().get_template("robustness.html.j2").render(
+    html = env().get_template("robustness.html.j2").render(
         title=title, n_runs=len(df), families=families, judged=_judged(df),
         threshold=threshold, provenance=render_provenance(command, prov, grouped=True))
-    return _write(Path(out_dir) / filename, html)
+    return write_page(Path(out_dir) / filename, html)
 

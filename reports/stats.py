@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import math
 
-from scipy import special
-
 __all__ = ["clopper_pearson"]
 
 
@@ -55,6 +53,8 @@ def clopper_pearson(successes: int, n: int, level: float = 0.95) -> tuple[float,
     if n == 0:
         return math.nan, math.nan
     alpha = 1.0 - level
+    from scipy import special  # imported on use: `import reports` stays light
+
     lo = 0.0 if k == 0 else float(special.betaincinv(k, n - k + 1, alpha / 2))
     hi = 1.0 if k == n else float(special.betaincinv(k + 1, n - k, 1 - alpha / 2))
     return lo, hi

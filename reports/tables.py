@@ -16,12 +16,11 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-import nhstab
 from nhstab.store import STORE_COLUMNS
 
 __all__ = ["Cell", "Table", "format_value", "cell", "varying_columns", "config_columns",
            "summary_table", "summary_keys", "frame_table", "label", "KEY_METRICS", "NOT_CONFIG",
-           "SETTLING_COLUMNS"]
+           "is_settling"]
 
 #: metrics shown in a comparison report's summary table (when recorded for some run)
 KEY_METRICS = ("settling_s", "surface_settling_s", "final_norm", "max_abs_theta_deg",
@@ -42,13 +41,12 @@ NOT_CONFIG = frozenset({
 })
 _NOT_CONFIG_PREFIXES = ("prov_", "provenance", "meta_", "_")
 
-#: columns whose infinite value means "did not settle"
-_SETTLING = frozenset({"settling_s", "surface_settling_s"} |
-                      {m for m in nhstab.METRIC_NAMES if m.startswith(("settling_x",
-                                                                       "surface_settling"))})
+def is_settling(key: str) -> bool:
+    """True for a column whose infinite value means "did not settle" (``settling_s``,
+    ``surface_settling_s`` and the per-state ``settling_x*``)."""
+    return key in ("settling_s", "surface_settling_s") or key.startswith(("settling_x",
+                                                                          "surface_settling"))
 
-#: columns whose infinite value means "did not settle" (public name for the other modules)
-SETTLING_COLUMNS = _SETTLING
 
 _LABELS = {
     "settling_s": "settling (s)", "surface_settling_s": "surfaces settle (s)",
@@ -101,7 +99,7 @@ def format_value(key: str, v) -> str:
     if isinstance(v, float | np.floating):
         f = float(v)
         if math.isinf(f):
-            return "not settled" if key in _SETTLING and f > 0 else ("∞" if f > 0 else "−∞")
+            return "not settled" if is_settling(key) and f > 0 else ("∞" if f > 0 else "−∞")
         if f == 0:
             return "0"
         return f"{f:.4g}"
@@ -126,13 +124,15 @@ def cell(key: str, v, *, not_settled: bool = False) -> Cell:
     if isinstance(v, float | np.floating):
         f = float(v)
         if math.isinf(f):
-            return Cell(text, "", "ns" if key in _SETTLING else "num")
+            return Cell(text, "", "ns" if is_settling(key) else "num")
         return Cell(text, repr(f), "num")
     return Cell(text, str(v), "")
 
 
 def config_columns(runs: pd.DataFrame) -> list[str]:
     """Columns of a runs table that describe configuration (not metrics or bookkeeping)."""
+    import nhstab  # the metric names live beside the compiled metrics (numba): read on use
+
     metrics = set(nhstab.METRIC_NAMES)
     return [c for c in runs.columns if c not in metrics and c not in NOT_CONFIG
             and not c.startswith(_NOT_CONFIG_PREFIXES)]

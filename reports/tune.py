@@ -19,8 +19,9 @@ import numpy as np
 import pandas as pd
 from markupsafe import Markup
 
+from . import _plot as P
 from . import figures
-from .html import _env, _Figures, _load_runs, _Section, _trajectory, _write, render_provenance
+from .page import Figures, Section, env, load_runs, render_provenance, run_trajectory, write_page
 from .tables import frame_table
 
 __all__ = ["build_tune_report", "history_figure", "pareto_figure", "importance_figure",
@@ -86,8 +87,8 @@ def history_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Sequ
     """Each objective against the trial number (feasible blue, infeasible grey, best red) and,
     for one objective, the best feasible value so far."""
     done = trials[trials["state"] == "COMPLETE"]
-    with figures._style():
-        fig, axs = figures._figure(len(objectives), 1, height=0.6 + 1.9 * len(objectives))
+    with P.style():
+        fig, axs = P.grid_figure(len(objectives), 1, height=0.6 + 1.9 * len(objectives))
         groups = {}
         for i, (ax, o) in enumerate(zip(axs, objectives, strict=True)):
             y = done[f"value_{o}"].astype(float)
@@ -107,10 +108,10 @@ def history_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Sequ
                     ax.legend(loc="upper right")
             ax.set_ylabel(o)
             n_inf = int((~finite).sum())
-            figures._title(ax, f"{figures._panel_letter(i)} {o}" + (
+            P.axes_title(ax, f"{P.panel_letter(i)} {o}" + (
                 f" ({n_inf} trial(s) with inf not drawn)" if n_inf else ""))
         axs[-1].set_xlabel("trial")
-        return _with_titles(figures.to_svg(fig), groups)
+        return _with_titles(P.to_svg(fig), groups)
 
 
 def pareto_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Sequence[str],
@@ -119,9 +120,9 @@ def pareto_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Seque
     infeasible grey, the Pareto set red; hover a point for its trial."""
     done = trials[trials["state"] == "COMPLETE"]
     pairs = [(a, b) for i, a in enumerate(objectives) for b in objectives[i + 1:]]
-    with figures._style():
+    with P.style():
         ncols = min(len(pairs), 3)
-        fig, axs = figures._figure(int(np.ceil(len(pairs) / ncols)), ncols,
+        fig, axs = P.grid_figure(int(np.ceil(len(pairs) / ncols)), ncols,
                                    height=3.0 if len(pairs) > 1 else 3.6)
         groups = {}
         for i, (ax, (a, b)) in enumerate(zip(axs, pairs, strict=False)):
@@ -136,25 +137,25 @@ def pareto_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Seque
                                             for _, r in d.iterrows()], f"pareto{i}", size=16)
             ax.set_xlabel(a)
             ax.set_ylabel(b)
-            figures._title(ax, f"{figures._panel_letter(i)} {b} vs {a}")
+            P.axes_title(ax, f"{P.panel_letter(i)} {b} vs {a}")
         for ax in axs[len(pairs):]:
             ax.set_visible(False)
-        return _with_titles(figures.to_svg(fig), groups)
+        return _with_titles(P.to_svg(fig), groups)
 
 
 def importance_figure(importances: Mapping[str, Mapping[str, float]]) -> str:
     """Optuna's parameter importances, one panel per objective (horizontal bars)."""
-    with figures._style():
+    with P.style():
         n = len(importances)
-        fig, axs = figures._figure(1, n, height=0.9 + 0.3 * max(len(v) for v in
+        fig, axs = P.grid_figure(1, n, height=0.9 + 0.3 * max(len(v) for v in
                                                                importances.values()))
         for i, (ax, (o, imp)) in enumerate(zip(axs, importances.items(), strict=True)):
             names = list(imp)[::-1]
             ax.barh(names, [imp[k] for k in names], color=_FEASIBLE)
             ax.set_xlim(0, 1)
             ax.set_xlabel("importance (sums to 1)")
-            figures._title(ax, f"{figures._panel_letter(i)} {o}")
-        return figures.to_svg(fig)
+            P.axes_title(ax, f"{P.panel_letter(i)} {o}")
+        return P.to_svg(fig)
 
 
 def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
@@ -188,22 +189,22 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
         The HTML file (written atomically).
     """
     trials = trials_frame(table, objectives)
-    figs = _Figures()
+    figs = Figures()
     sections = []
     if len(trials):
-        sections.append(_Section("history", "Optimization history", note=(
+        sections.append(Section("history", "Optimization history", note=(
             "Each objective per trial; blue feasible, grey infeasible (a constraint not met), "
             "red the best trial or the Pareto set. Rest the pointer on a point for its trial."),
             figures=[figs.make(history_figure(trials, objectives, params, best),
                                "Objectives against the trial number")]))
     if len(objectives) > 1 and len(trials):
-        sections.append(_Section("pareto", "Pareto front", note=(
+        sections.append(Section("pareto", "Pareto front", note=(
             "Objectives pairwise; red: the feasible Pareto set (no feasible trial is better in "
             "every objective). Rest the pointer on a point for its trial and gains."),
             figures=[figs.make(pareto_figure(trials, objectives, params, best),
                                "Pareto front, objectives pairwise")]))
     imp = {o: v for o, v in importances.items() if v}
-    sec = _Section("importance", "Parameter importances", note=(
+    sec = Section("importance", "Parameter importances", note=(
         "Optuna's own (optuna.importance.get_param_importances, its default evaluator) on the "
         "completed trials, per objective."))
     if imp:
@@ -212,16 +213,16 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
         sec.skipped.append("Not available: fewer than two tuned parameters or completed "
                            "trials with finite objective values.")
     sections.append(sec)
-    runs = _load_runs(store, [rid for _, rid in shown]) if shown else pd.DataFrame()
-    sec = _Section("trajectories", "Trajectories of the best trials", note=(
+    runs = load_runs(store, [rid for _, rid in shown]) if shown else pd.DataFrame()
+    sec = Section("trajectories", "Trajectories of the best trials", note=(
         "Each shown trial at the IC where its first objective is worst, beside the "
         "experiment's own gains (the thesis's, for a thesis case) from the same IC; read from "
         "the store."))
-    trajs = [(label, _trajectory(store, rid)) for label, rid in shown]
+    trajs = [(label, run_trajectory(store, rid)) for label, rid in shown]
     trajs = [(lab, t) for lab, t in trajs if t is not None]
     if trajs:
         channels = [c for c in ("norm_inf", "x5", "v1", "v2", "force_x", "force_y")
-                    if c == "norm_inf" or any(figures._has(t, c) for _, t in trajs)]
+                    if c == "norm_inf" or any(P.has_channel(t, c) for _, t in trajs)]
         sec.figures.append(figs.make(figures.overlay_figure(trajs, channels),
                                      "Best trials beside the experiment's own gains"))
     else:
@@ -242,7 +243,7 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
     n = {"trials": len(trials),
          "complete": int((trials["state"] == "COMPLETE").sum()) if len(trials) else 0,
          "feasible": int(trials["feasible"].astype(bool).sum()) if len(trials) else 0}
-    prov_runs = _load_runs(store, list(dict.fromkeys(table["run_id"]))[:2000]) \
+    prov_runs = load_runs(store, list(dict.fromkeys(table["run_id"]))[:2000]) \
         if len(table) else runs
     ctx = {
         "title": title, "settings": settings, "n": n, "sections": sections,
@@ -252,5 +253,5 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
         "provenance": render_provenance(command, prov_runs, grouped=True),
         "svg_note": Markup(""),
     }
-    html = _env().get_template("tune.html.j2").render(**ctx)
-    return _write(out_path, html)
+    html = env().get_template("tune.html.j2").render(**ctx)
+    return write_page(out_path, html)

@@ -29,11 +29,14 @@ from reports_store import (
 
 import reports
 from nhstab.store import Store
+from reports import _plot
 from reports import figures as F
 from reports import reproduction as R
+from reports import sweep_figures as S
 from reports.comparison import comparison_frame, group_keys, group_labels, trajectory_bands
-from reports.html import ReportOptions, inline_svg
+from reports.page import inline_svg
 from reports.stats import clopper_pearson
+from reports.sweep_report import ReportOptions
 from reports.tables import format_value
 
 EVIL = "<script>alert(1)</script>"
@@ -103,9 +106,9 @@ def _figure_calls(store):
                                             ["norm_inf", "x5", "v2", "w"], band=[0.05, 0.05]),
         "arm_free_link": lambda: F.arm_figure(fl_phys, plant="free_link", link_length=1.0),
         "arm_ppr": lambda: F.arm_figure(ppr_phys, plant="ppr", link_length=0.5),
-        "histogram": lambda: F.settling_histogram(sweep),
-        "success": lambda: F.success_rate_figure(sweep, "fidelity"),
-        "roa": lambda: F.roa_scatter(sweep, "ic_x", "ic_theta"),
+        "histogram": lambda: S.settling_histogram(sweep),
+        "success": lambda: S.success_rate_figure(sweep, "fidelity"),
+        "roa": lambda: S.roa_scatter(sweep, "ic_x", "ic_theta"),
     }
 
 
@@ -126,7 +129,7 @@ def test_figures_refuse_what_the_run_lacks(store):
     with pytest.raises(ValueError, match="plant coordinates"):
         F.arm_figure(bs, plant="ppr", link_length=0.5)
     with pytest.raises(ValueError, match="no column"):
-        F.roa_scatter(store.load_runs(), "ic_x", "nope")
+        S.roa_scatter(store.load_runs(), "ic_x", "nope")
 
 
 def test_histogram_counts_not_settled_apart(store):
@@ -134,7 +137,7 @@ def test_histogram_counts_not_settled_apart(store):
     n_settled = int((sweep["status"].eq("ok") & sweep["settled"]).sum())
     n_not = int((sweep["status"].eq("ok") & ~sweep["settled"]).sum())
     assert n_settled and n_not, "the test sweep should have both outcomes"
-    svg = F.settling_histogram(sweep)
+    svg = S.settling_histogram(sweep)
     # matplotlib writes each text as a comment beside its glyph paths
     assert f"of the {n_settled} settled runs" in svg
     assert f"Outcomes of all {len(sweep)} runs" in svg
@@ -145,7 +148,7 @@ def test_decimation_keeps_the_envelope():
     t = np.linspace(0, 10, 10_001)
     y = np.sign(np.sin(400 * t)) * (1 + t)  # chattering with a growing envelope
     y[5000] = 50.0
-    td, yd = F._decimate(t, y, 600)
+    td, yd = _plot.decimate(t, y, 600)
     assert len(td) <= 602
     assert yd.max() == 50.0 and yd.min() == y.min()
     assert td[0] == t[0] and td[-1] == t[-1]
@@ -156,19 +159,19 @@ def test_decimation_keeps_the_envelope():
 
 
 def test_tick_text_has_no_mathtext():
-    assert F._tick_text(1e-3) == "10⁻³"
-    assert F._tick_text(0.01) == "0.01"
-    assert F._tick_text(-1000) == "−10³"
-    assert F._tick_text(0) == "0"
+    assert _plot.tick_text(1e-3) == "10⁻³"
+    assert _plot.tick_text(0.01) == "0.01"
+    assert _plot.tick_text(-1000) == "−10³"
+    assert _plot.tick_text(0) == "0"
 
 
 def test_outcome_order_and_statuses():
-    assert F.outcome("failed", True) == "failed"
-    assert F.outcome("diverged", False) == "diverged"
-    assert F.outcome("left_domain", False) == "left domain"
-    assert F.outcome("ok", True) == "settled"
-    assert F.outcome("ok", False) == "not settled"
-    assert F.outcome("ok", float("nan")) == "not settled"
+    assert S.outcome("failed", True) == "failed"
+    assert S.outcome("diverged", False) == "diverged"
+    assert S.outcome("left_domain", False) == "left domain"
+    assert S.outcome("ok", True) == "settled"
+    assert S.outcome("ok", False) == "not settled"
+    assert S.outcome("ok", float("nan")) == "not settled"
 
 
 # --------------------------------------------------------------------------------------------
@@ -340,7 +343,7 @@ def test_sweep_report_groups_compares_and_embeds_the_runs(store, runs, tmp_path)
 
 
 def test_runs_download_reads_back_exactly_with_mixed_columns():
-    from reports.html import _runs_download
+    from reports._groups import runs_download
 
     df = pd.DataFrame({"run_id": ["a", "b", "c", "d"],
                        "mixed": [1, "x,y", None, 2.5],
@@ -348,14 +351,14 @@ def test_runs_download_reads_back_exactly_with_mixed_columns():
                        "flag": [True, None, False, True],
                        "settling_s": [0.1 + 0.2, math.inf, math.nan, 1e-300],
                        "settled": [True, False, False, True]})
-    d = _runs_download(df, list(df.columns), "t")
+    d = runs_download(df, list(df.columns), "t")
     back = _read_exact(gzip.decompress(base64.b64decode(d["href"].split(",")[1])))
     assert list(back["mixed"].fillna("")) == ["1", "x,y", "", "2.5"]
     assert back["poles"][0] == "[-2.0, -2.5]" and pd.isna(back["poles"][1])
     assert [None if pd.isna(v) else bool(v) for v in back["flag"]] == [True, None, False, True]
     np.testing.assert_array_equal(back["settling_s"].to_numpy(), df["settling_s"].to_numpy())
     assert list(back["settled"]) == [True, False, False, True]
-    assert d["rows"] == 4 and _runs_download(df, list(df.columns), "t") == d
+    assert d["rows"] == 4 and runs_download(df, list(df.columns), "t") == d
 
 
 def test_group_by_option_and_one_group(store, tmp_path):
@@ -442,13 +445,13 @@ def test_group_keys_leave_out_the_monte_carlo_axis_and_dependent_keys():
 def test_roa_panels_draw_each_group_on_its_own():
     runs = _two_law_runs()
     labels = group_labels(runs, ["controller"])
-    svg = F.roa_panels(runs, labels, "ic_x", "ic_theta", order=["backstepping", "sigma_process"])
+    svg = S.roa_panels(runs, labels, "ic_x", "ic_theta", order=["backstepping", "sigma_process"])
     _check_svg(svg)
-    assert svg == F.roa_panels(runs, labels, "ic_x", "ic_theta",
+    assert svg == S.roa_panels(runs, labels, "ic_x", "ic_theta",
                                order=["backstepping", "sigma_process"])
     # one panel (axes) per group: matplotlib names each axes' group "axes_<n>"
     assert len(re.findall(r'<g id="axes_\d+"', svg)) == 2
-    pooled = F.roa_scatter(runs, "ic_x", "ic_theta")
+    pooled = S.roa_scatter(runs, "ic_x", "ic_theta")
     assert len(re.findall(r'<g id="axes_\d+"', pooled)) == 1
 
 
@@ -507,10 +510,10 @@ def test_roa_panels_draw_thousands_of_markers_as_one_image():
                          "ic_x": rng.uniform(-1, 1, n), "ic_theta": rng.uniform(-1, 1, n),
                          "controller": np.where(np.arange(n) % 2, "a", "b")})
     labels = group_labels(runs, ["controller"])
-    big = F.roa_panels(runs, labels, "ic_x", "ic_theta")
+    big = S.roa_panels(runs, labels, "ic_x", "ic_theta")
     assert big.count("<image") == 2 and len(big) < 400_000  # one raster per panel
-    assert big == F.roa_panels(runs, labels, "ic_x", "ic_theta")  # still deterministic
-    small = F.roa_panels(runs.iloc[:200], labels.iloc[:200], "ic_x", "ic_theta")
+    assert big == S.roa_panels(runs, labels, "ic_x", "ic_theta")  # still deterministic
+    small = S.roa_panels(runs.iloc[:200], labels.iloc[:200], "ic_x", "ic_theta")
     assert "<image" not in small
 
 
@@ -968,7 +971,7 @@ def test_reports_imports_nhstab_only():
     import subprocess
     import sys
 
-    code = ("import sys, reports, reports.html, reports.figures, reports.reproduction;"
+    code = ("import sys, reports, reports.tune, reports.robustness_report, reports.figures;"
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in"
             " ('runner', 'hydra', 'omegaconf', 'hydra_plugins'));"
             "print(','.join(bad))")
@@ -989,7 +992,7 @@ def test_reproduction_figures_say_what_they_draw(store, repro):
     """Issue 9: coinciding curves are one legend entry naming them all; the chained run from
     the chart IC is drawn (dash-dot); a case that stays at 0 gets no log axis; a chattering
     input is drawn as envelope and mean; fig. 5.13 names each curve's estimator."""
-    from reports import html as H
+    from reports import reproduction_report as H
 
     _, table, _, _, html_path, _ = repro
     rows = {}
@@ -1033,3 +1036,42 @@ def test_readme_markdown_shows_the_settling_time_of_a_settled_row():
     i = header.index("settling_s")
     assert lines[2].strip("|").split("|")[i].strip() == "1.968"
     assert lines[3].strip("|").split("|")[i].strip() == "not settled"
+
+
+def test_import_reports_loads_no_numba_nor_matplotlib():
+    """Issue 26: ``import reports`` loads neither numba nor matplotlib; a figure does."""
+    import subprocess
+    import sys
+
+    code = ("import sys, reports, reports.tune, reports.robustness_report\n"
+            "print(sorted(m for m in ('numba', 'matplotlib', 'scipy') if m in sys.modules))\n"
+            "from reports import sweep_figures\n"
+            "sweep_figures.settling_ecdf([('a', [1.0], 1)])\n"
+            "print('matplotlib' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=120).stdout.split()
+    assert out == ["[]", "True"], out
+
+
+def test_reports_modules_import_no_private_name_of_a_public_module():
+    """Issue 26: a ``_name`` stays in its module; helpers shared in reports/ live in a
+    ``_module`` (public names there); no module of reports/ is over 600 lines."""
+    import ast
+    from pathlib import Path
+
+    root = Path(reports.__file__).parent
+    bad = []
+    for path in sorted(root.glob("*.py")):
+        text = path.read_text()
+        if path.name != "reproduction.py":  # 663 lines: its split is still to do
+            assert len(text.splitlines()) <= 600, f"{path.name}: {len(text.splitlines())} lines"
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.ImportFrom) and node.module not in (None, "__future__"):
+                mod = (node.module or "").split(".")[-1]
+                bad += [f"{path.name}: {mod}.{a.name}" for a in node.names
+                        if a.name.startswith("_") and not mod.startswith("_")]
+            if (isinstance(node, ast.Attribute) and node.attr.startswith("_")
+                    and not node.attr.startswith("__") and isinstance(node.value, ast.Name)
+                    and node.value.id in ("F", "S", "P", "C", "figures", "html")):
+                bad.append(f"{path.name}: {node.value.id}.{node.attr}")
+    assert not bad, bad

@@ -1,0 +1,273 @@
+"""A sweep's runs split into groups (issue 16): the comparison table, the figures by group,
+the runs' download and the paged per-run table, shared by the sweep report and the side-by-side
+comparison (:mod:`reports.sweep_report`)."""
+
+from __future__ import annotations
+
+import base64
+import gzip
+import io
+import json
+import math
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.csv as pa_csv
+
+from . import comparison as C
+from . import sweep_figures as S
+from .page import Figures, Section
+from .tables import (
+    Cell,
+    Table,
+    cell,
+    config_columns,
+    format_value,
+    is_settling,
+    label,
+    varying_columns,
+)
+
+if TYPE_CHECKING:
+    from .sweep_report import ReportOptions
+
+_IC_COLUMNS = ("ic_x", "ic_y", "ic_theta", "ic_dx", "ic_dy", "ic_dtheta")
+
+
+def auto_roa(runs: pd.DataFrame) -> tuple[str, str] | None:
+    cand = [(runs[c].nunique(), -i, c) for i, c in enumerate(_IC_COLUMNS)
+            if c in runs.columns and runs[c].nunique() > 1]
+    cand.sort(reverse=True)
+    return (cand[0][2], cand[1][2]) if len(cand) >= 2 else None
+
+
+@dataclass
+class Grouped:
+    """One selection split into groups: keys, each run's label, the comparison rows."""
+
+    runs: pd.DataFrame
+    keys: list[str]
+    labels: pd.Series
+    frame: pd.DataFrame
+
+    @property
+    def order(self) -> list[str]:
+        return list(self.frame["group"])
+
+    def settling(self) -> list[tuple[str, np.ndarray, int]]:
+        ok = (S.outcomes(self.runs) == "settled").to_numpy()
+        st = self.runs["settling_s"].to_numpy(dtype=float)
+        out = []
+        for g in self.order:
+            sel = (self.labels == g).to_numpy()
+            v = st[sel & ok]
+            out.append((g, v[np.isfinite(v)], int(sel.sum())))
+        return out
+
+
+def grouped(runs: pd.DataFrame, opts: ReportOptions) -> Grouped:
+    keys = C.group_keys(runs, opts.group_by)
+    return Grouped(runs, keys, C.group_labels(runs, keys), C.comparison_frame(runs, keys))
+
+
+def pct(v: float) -> str:
+    return "—" if not np.isfinite(v) else f"{100 * v:.1f}%"
+
+
+#: comparison-table columns after the group keys: (frame column, header)
+_COMPARISON_COLUMNS = (
+    ("n", "n"), ("settled", "settled"), ("success_rate", "success rate"),
+    ("ci", "95% interval"), ("settling_median", "settling median (s)"),
+    ("settling_iqr", "settling IQR (s)"), ("settling_p95", "settling p95 (s)"),
+    ("max_abs_theta_deg_median", "max |θ| median (deg)"),
+    ("max_abs_theta_deg_max", "max |θ| worst (deg)"), ("peak_v1_median", "peak |v₁| median"),
+    ("peak_v2_median", "peak |v₂| median"), ("peak_force_median", "peak force median (N)"),
+    ("peak_force_max", "peak force worst (N)"), ("chattering_tv_v2_median", "TV(v₂) median"),
+)
+
+
+def _comparison_table(frame: pd.DataFrame, keys: Sequence[str], *,
+                      highlight: Mapping[tuple[str, str], str] | None = None) -> Table:
+    """The comparison table's cells: group keys, counts, success rate with its interval,
+    settling statistics, per-run peaks (columns that are NaN for every group left out; an
+    outcome other than settled / not settled shown when some run had it)."""
+    cols = [(k, label(k)) for k in keys] if keys else [("group", "group")]
+    for name, head in _COMPARISON_COLUMNS:
+        if name == "settled":
+            cols.append((name, head))
+            cols += [(o, o) for o in S.OUTCOMES[1:] if o in frame and
+                     (o == "not settled" or frame[o].sum() > 0)]
+            continue
+        if name == "ci" or name in frame.columns and frame[name].notna().any():
+            cols.append((name, head))
+    rows = []
+    hl = highlight or {}
+    for _, r in frame.iterrows():
+        cells = []
+        for name, _head in cols:
+            if name == "success_rate":
+                c = Cell(pct(r[name]), repr(float(r[name])), "num")
+            elif name == "ci":
+                c = Cell(f"{pct(r['ci_low'])} – {pct(r['ci_high'])}",
+                         repr(float(r["ci_low"])), "num")
+            elif name.startswith("settling_") and not np.isfinite(r[name]):
+                c = Cell("none settled", "", "ns")
+            else:
+                c = cell(name, r[name])
+            cls = hl.get((str(r["group"]), name))
+            if cls:
+                c = Cell(c.text, c.value, f"{c.cls} {cls}".strip())
+            cells.append(c)
+        rows.append(tuple(cells))
+    numeric = tuple(n not in (*keys, "group") for n, _ in cols)
+    return Table(tuple(n for n, _ in cols), tuple(h for _, h in cols), tuple(rows), numeric)
+
+
+def group_sections(g: Grouped, store, opts: ReportOptions, figs: Figures, *,
+                    suffix: str = "", xlim=None, roa_lims=None) -> list[Section]:
+    """Figures of a grouped selection: settling ECDFs, success rates with intervals, region
+    of attraction per group, and (where trajectories are stored) bands per group."""
+    by = ", ".join(g.keys) if g.keys else "nothing (one group of all runs)"
+    sec = Section(f"groups{suffix}", "Figures by group",
+                   note=f"Runs grouped by {by}; every figure shows each group on its own, on"
+                   " shared axes, in the colours of the comparison table's order. A run that"
+                   " did not settle has no settling time: it keeps its group's curve below"
+                   " 100%, never as a number.")
+    sec.figures.append(figs.make(S.settling_ecdf(g.settling(), xlim=xlim),
+                                 "Share of each group's runs settled by time t (settling time"
+                                 " as in technical notes §6); each curve ends at the group's"
+                                 " success rate."))
+    sec.figures.append(figs.make(S.success_interval_figure(g.frame),
+                                 "Success rate per group with its exact (Clopper–Pearson) 95%"
+                                 " interval."))
+    axes = opts.roa_axes or auto_roa(g.runs)
+    if axes is not None:
+        for a in axes:
+            if a not in g.runs.columns:
+                raise ValueError(f"report option roa_axes: no column {a!r} in the runs")
+        sec.figures.append(figs.make(
+            S.roa_panels(g.runs, g.labels, *axes, order=g.order, lims=roa_lims),
+            f"Region of attraction per group: outcome of each run by its initial {axes[0]}"
+            f" and {axes[1]} (thesis notation [x, y, θ, x', y', θ']; the other coordinates"
+            " may vary too), one panel per group on the same axes."))
+    else:
+        sec.skipped.append("region of attraction: fewer than two initial-condition coordinates"
+                           " vary.")
+    bands = C.trajectory_bands(store, g.runs, g.labels, max_points=opts.max_points)
+    if not bands.empty:
+        sec.figures.append(figs.make(
+            S.band_figure(bands, order=g.order),
+            "Median (line) and 10–90% band of ‖x‖∞ (log scale) and of the inputs v₁, v₂ per"
+            " group against time, over the group's runs with a stored trajectory (quantiles"
+            " computed by DuckDB in the store; a run that stopped early counts up to its last"
+            " sample)."))
+    else:
+        sec.skipped.append("bands of ‖x‖∞ and of the inputs: no run of the selection has a"
+                           " stored trajectory (sim.store_trajectory=false).")
+    return [sec]
+
+
+def sweep_context(g: Grouped, keys: Sequence[str], name: str, opts: ReportOptions, *,
+                   highlight=None, suffix: str = "") -> dict:
+    """Template context of one grouped selection: comparison table, group keys, the other
+    keys one could group by, the runs' download and the paged per-run table."""
+    others = C.other_group_keys(g.runs, g.keys)
+    config = set(config_columns(g.runs))
+    fixed = C.per_group_constants(g.runs, g.keys, [k for k in keys if k in config])
+    keys = [k for k in keys if k not in fixed]
+    return {"comparison": _comparison_table(g.frame, g.keys, highlight=highlight),
+            "group_keys": g.keys, "other_keys": others, "n_groups": len(g.frame),
+            "group_config": _group_config(g, fixed),
+            "download": runs_download(g.runs, keys, slug(name) + "-runs"),
+            "paged": _paged_table(g.runs, keys), "page_size": opts.page_size,
+            "suffix": suffix}
+
+
+def _group_config(g: Grouped, columns: Sequence[str]) -> list[tuple[str, str]]:
+    """Per group, the configuration that follows from it (one value in the group; missing
+    values left out): ``[(group, "k1 = 1; k2 = 2.1"), ...]``."""
+    out = []
+    for lab in g.order:
+        rows = g.runs.loc[(g.labels == lab).to_numpy()]
+        parts = [f"{c} = {format_value(c, rows[c].iloc[0])}" for c in columns
+                 if len(rows) and not _missing(rows[c].iloc[0])]
+        if parts:
+            out.append((lab, "; ".join(parts)))
+    return out
+
+
+def _missing(v) -> bool:
+    if isinstance(v, list | dict | np.ndarray):
+        return False
+    return v is None or bool(pd.isna(v))
+
+
+def slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9]+", "-", str(text)).strip("-").lower()[:60] or "runs"
+
+
+def runs_download(runs: pd.DataFrame, keys: Sequence[str], name: str) -> dict:
+    """The selection's runs table (the per-run table's columns and ``settled``) as gzip CSV in
+    a data URI: embedded once, the download link and the paged table's source.
+
+    Floats are written at full precision (the shortest text that reads back exactly),
+    ``inf`` as ``inf`` (a run that did not settle), NaN and missing values as empty fields,
+    booleans as ``true``/``false``. Gzip with mtime 0: the same runs give the same bytes.
+    """
+    cols = list(dict.fromkeys([*keys, *(["settled"] if "settled" in runs.columns else [])]))
+    df = runs[cols].copy()
+    for c in df.columns:
+        if df[c].dtype == object:  # mixed Python values: one text column Arrow can write
+            df[c] = df[c].map(_csv_text).astype("string")
+    buf = io.BytesIO()  # Arrow's writer: shortest round-trip floats, ~10x pandas' to_csv
+    pa_csv.write_csv(pa.Table.from_pandas(df, preserve_index=False), buf,
+                     pa_csv.WriteOptions(quoting_style="needed"))
+    data = gzip.compress(buf.getvalue(), compresslevel=6, mtime=0)
+    return {"href": "data:application/gzip;base64," + base64.b64encode(data).decode("ascii"),
+            "filename": f"{name}.csv.gz", "bytes": len(data), "rows": len(df)}
+
+
+def _csv_text(v) -> str | None:
+    """A value of a mixed (object) column as CSV text: lists and dicts as JSON, booleans as
+    ``true``/``false`` like Arrow's bool columns, numbers exactly, missing as empty."""
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if isinstance(v, list | dict):
+        return json.dumps(v)
+    if _missing(v):
+        return None
+    if isinstance(v, bool | np.bool_):
+        return "true" if v else "false"
+    if isinstance(v, float | np.floating):
+        return repr(float(v))
+    return str(v)
+
+
+def _paged_table(runs: pd.DataFrame, keys: Sequence[str]) -> dict:
+    """Header of a per-run table that the page fills, sorts, filters and pages from its
+    embedded download (``paged.js.j2``)."""
+    numeric = [bool(len(runs)) and pd.api.types.is_numeric_dtype(runs[k].dtype)
+               and not pd.api.types.is_bool_dtype(runs[k].dtype) for k in keys]
+    settling = [is_settling(k) for k in keys]
+    return {"columns": list(keys), "labels": [label(k) for k in keys], "numeric": numeric,
+            "settling": settling, "n": len(runs)}
+
+
+def constant_config(runs: pd.DataFrame) -> list[tuple[str, str]]:
+    vary = set(varying_columns(runs))
+    out = []
+    for c in config_columns(runs):
+        if c in vary or c == "run_id":
+            continue
+        v = runs[c].iloc[0]
+        if isinstance(v, float) and math.isnan(v):
+            continue
+        if v is None:
+            continue
+        out.append((c, format_value(c, v)))
+    return out

@@ -1,0 +1,238 @@
+"""The figures' shared plumbing: rc settings, figure and axes helpers, channel names and units,
+thinning of long lines, SVG output (:mod:`reports.figures`, :mod:`reports.sweep_figures` and the
+study reports draw with these).
+
+matplotlib is imported on the first figure drawn, not with :mod:`reports` (``import reports``
+stays light for commands that only read the store).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import re
+from collections.abc import Sequence
+from functools import lru_cache
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pandas as pd
+
+from nhstab.layout import CHAINED_NAMES
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+STATE_CHANNELS = CHAINED_NAMES
+
+
+@lru_cache(maxsize=1)
+def mpl():
+    """matplotlib, imported on first use."""
+    import matplotlib
+    import matplotlib.figure
+    import matplotlib.ticker
+
+    return matplotlib
+
+
+def ticker():
+    """matplotlib.ticker, imported on first use."""
+    return mpl().ticker
+
+
+_SUB = str.maketrans("0123456789", "₀₁₂₃₄₅₆₇₈₉")
+LINESTYLES = ("-", "--", ":", "-.")
+COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
+          "#7f7f7f", "#bcbd22", "#17becf")
+
+_RC = {
+    "svg.hashsalt": "fixed",
+    "svg.fonttype": "path",
+    "font.size": 8.0,
+    "axes.titlesize": 8.5,
+    "axes.labelsize": 8.0,
+    "legend.fontsize": 7.0,
+    "xtick.labelsize": 7.5,
+    "ytick.labelsize": 7.5,
+    "axes.grid": True,
+    "grid.alpha": 0.3,
+    "grid.linewidth": 0.5,
+    "lines.linewidth": 1.1,
+    "axes.spines.top": False,
+    "axes.spines.right": False,
+    "legend.frameon": False,
+    "path.simplify": True,
+}
+
+WIDTH = 7.2  # inches: a laptop column and an A4 page both fit it
+
+
+def grid_figure(nrows: int, ncols: int, *, height: float | None = None, width: float = WIDTH,
+                sharex: bool = False):
+    fig = new_figure(width, height if height is not None else 0.4 + 2.1 * nrows)
+    axs = np.atleast_1d(fig.subplots(nrows, ncols, sharex=sharex, squeeze=False)).ravel()
+    for ax in axs:  # few ticks: tick artists are most of matplotlib's rendering time
+        ax.xaxis.set_major_locator(ticker().MaxNLocator(4))
+        ax.yaxis.set_major_locator(ticker().MaxNLocator(4))
+    return fig, axs
+
+
+def new_figure(width: float, height: float) -> Figure:
+    fig = mpl().figure.Figure(figsize=(width, height), layout="constrained")
+    fig.get_layout_engine().set(w_pad=0.06, h_pad=0.05)  # inches; room for edge glyphs
+    return fig
+
+
+def to_svg(fig: Figure) -> str:
+    """Render a figure to a deterministic standalone SVG document.
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        The figure (built inside :func:`style`, so the rc settings apply).
+
+    Returns
+    -------
+    str
+        The SVG text: fixed hash salt for element ids, no date in the metadata.
+    """
+    buf = io.StringIO()
+    with mpl().rc_context(_RC):
+        fig.savefig(buf, format="svg", metadata={"Date": None})
+    return buf.getvalue()
+
+
+def style():
+    return mpl().rc_context(_RC)
+
+
+def channel_label(ch: str) -> str:
+    """``x1`` -> ``x₁``, ``d2_hat`` -> ``d̂₂`` (unicode, no mathtext: cheaper and deterministic)."""
+    if ch.endswith("_hat"):
+        base = ch[:-4]
+        return base[0] + "\u0302" + base[1:].translate(_SUB)
+    if ch == "norm_inf":
+        return "‖x‖∞"
+    m = re.fullmatch(r"([a-zA-Z]+)(\d+)", ch)
+    if m:
+        return m.group(1) + m.group(2).translate(_SUB)
+    return {"theta": "θ", "dtheta": "θ'", "dx": "x'", "dy": "y'", "f_x": "f_x", "f_y": "f_y",
+            "w_hat": "ŵ", "force_x": "force along x", "force_y": "force along y"}.get(ch, ch)
+
+
+UNITS = {
+    "x1": "chained units", "x3": "chained units", "x5": "chained units",
+    "x2": "chained units/s", "x4": "chained units/s", "x6": "chained units/s",
+    "v1": "chained units/s²", "v2": "chained units/s²", "w": "chained units/s²",
+    "d1": "chained units/s²", "d2": "chained units/s²", "d3": "chained units/s²",
+    "s1": "chained units", "s2": "chained units", "s3": "chained units",
+    "norm_inf": "log scale",
+    "x": "m", "y": "m", "theta": "rad", "dx": "m/s", "dy": "m/s", "dtheta": "rad/s",
+    "q1": "m", "q2": "m", "q3": "rad", "dq1": "m/s", "dq2": "m/s", "dq3": "rad/s",
+    "f_x": "N", "f_y": "N", "F_x": "N", "F_y": "N", "force_x": "N", "force_y": "N",
+}
+
+
+def channel_ylabel(ch: str) -> str:
+    unit = UNITS.get(ch.removesuffix("_hat"))
+    return f"{channel_label(ch)} ({unit})" if unit else channel_label(ch)
+
+
+def decimate(t: np.ndarray, y: np.ndarray, max_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Keep the first, last, and each bucket's min and max sample (envelope-preserving)."""
+    n = len(t)
+    if n <= max_points or max_points < 4:
+        return t, y
+    n_buckets = max_points // 2
+    size = math.ceil(n / n_buckets)
+    pad = n_buckets * size - n
+    finite = np.isfinite(y)
+    lo = np.concatenate([np.where(finite, y, np.inf), np.full(pad, np.inf)]).reshape(-1, size)
+    hi = np.concatenate([np.where(finite, y, -np.inf), np.full(pad, -np.inf)]).reshape(-1, size)
+    base = np.arange(n_buckets) * size
+    idx = np.concatenate([base + lo.argmin(axis=1), base + hi.argmax(axis=1), [0, n - 1]])
+    idx = np.unique(np.clip(idx, 0, n - 1))
+    return t[idx], y[idx]
+
+
+def has_channel(traj: pd.DataFrame, ch: str) -> bool:
+    if ch in FORCE_ALIASES:
+        return any(has_channel(traj, c) for c in FORCE_ALIASES[ch])
+    return ch in traj.columns and bool(np.isfinite(traj[ch].to_numpy(dtype=float)).any())
+
+
+def norm_inf(traj: pd.DataFrame) -> np.ndarray:
+    """‖x(t)‖∞ over the six chained states (the quantity settling is defined on, notes §6)."""
+    return np.abs(traj[list(STATE_CHANNELS)].to_numpy(dtype=float)).max(axis=1)
+
+
+#: plant-independent names of the force channels (free link f_x/f_y, PPR F_x/F_y)
+FORCE_ALIASES = {"force_x": ("f_x", "F_x"), "force_y": ("f_y", "F_y")}
+
+
+def series(traj: pd.DataFrame, ch: str) -> np.ndarray:
+    if ch == "norm_inf":
+        return norm_inf(traj)
+    for name in FORCE_ALIASES.get(ch, ()):
+        if name in traj.columns:
+            return traj[name].to_numpy(dtype=float)
+    return traj[ch].to_numpy(dtype=float)
+
+
+def plot_channel(ax, traj: pd.DataFrame, ch: str, max_points: int, **kw) -> None:
+    t, y = decimate(traj["t"].to_numpy(dtype=float), series(traj, ch), max_points)
+    if ch == "norm_inf":
+        y = np.where(y > 0, y, np.nan)  # log axis
+    ax.plot(t, y, **kw)
+
+
+def finish(axs, fig: Figure, title: str | None) -> str:
+    # time label under each column's lowest used panel (a hidden panel may sit below one)
+    n = len(axs)
+    for ax in axs:
+        ss = ax.get_subplotspec()
+        if ss.num1 + ss.get_gridspec().ncols >= n:
+            ax.set_xlabel("t (s)")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    return to_svg(fig)
+
+
+_SUP = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+
+
+def tick_text(v: float, _pos=None) -> str:
+    """Tick label without mathtext (matplotlib's log formatter parses TeX for every label,
+    which was half the cost of a log-scale figure): 10⁻², 0.5, 100, −10³."""
+    if v == 0 or not math.isfinite(v):
+        return "0" if v == 0 else ""
+    e = math.log10(abs(v))
+    if abs(e - round(e)) < 1e-9 and abs(round(e)) >= 3:
+        return ("−" if v < 0 else "") + "10" + str(int(round(e))).translate(_SUP)
+    return f"{v:g}".replace("-", "−")
+
+
+def log_axis(ax, kind: str, **kw) -> None:
+    # no minor ticks: each is a full Tick artist, and a log axis over ten decades has ~80
+    ax.set_yscale(kind, **kw)
+    if kind == "log":
+        ax.yaxis.set_major_locator(ticker().LogLocator(numticks=6))
+    ax.yaxis.set_minor_locator(ticker().NullLocator())
+    ax.yaxis.set_major_formatter(ticker().FuncFormatter(tick_text))
+
+
+def axes_title(ax, text: str) -> None:
+    # an explicit y turns off matplotlib's automatic title placement, which measures every
+    # tick label of the axes (a fifth of a figure's rendering time); y = 1 is where it ends up
+    ax.set_title(text, y=1.0)
+
+
+def panel_letter(i: int) -> str:
+    return f"({chr(ord('a') + i)})"
+
+
+def legend_cols(labels: Sequence[str], width_chars: int = 120) -> int:
+    """Legend columns that fit the figure's width (~120 characters of 7 pt text)."""
+    longest = max((len(lab) for lab in labels), default=1)
+    return max(1, min(len(labels), width_chars // (longest + 8)))

@@ -1,0 +1,302 @@
+"""The page API every report uses: the template environment, a page's figures and sections,
+the provenance block, and what a report reads of a run (its row, trajectory, config).
+
+A report is one file: inline SVG figures, inline CSS, a tiny inline script, and nothing else:
+no request to the network or to any other file. Templates are Jinja2 with autoescape on, so
+config values and run names are escaped. Reports read the store (``Store.load_runs``,
+``Store.load_trajectory``) and never simulate.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import jinja2
+import pandas as pd
+from markupsafe import Markup
+
+import nhstab
+
+from ._plot import norm_inf
+from .tables import Table, frame_table, label
+
+__all__ = ["RUN_PROVENANCE", "env", "write_page", "Section", "Figures", "inline_svg",
+           "render_provenance", "provenance_groups", "load_runs", "run_trajectory",
+           "settling_band", "link_length"]
+
+#: provenance columns of a run, shown in the report when the store has them
+RUN_PROVENANCE = ("nhstab_version", "version", "source_hash", "git_sha", "git_dirty",
+                   "experiment_hash")
+
+
+@lru_cache(maxsize=1)
+def env() -> jinja2.Environment:
+    return jinja2.Environment(
+        loader=jinja2.PackageLoader("reports", "templates"),
+        autoescape=True,
+        undefined=jinja2.StrictUndefined,
+        trim_blocks=True,
+        lstrip_blocks=True,
+        keep_trailing_newline=True,
+    )
+
+
+def write_page(out_path: str | Path, html: str) -> Path:
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    tmp.write_text(html, encoding="utf-8")
+    tmp.replace(out)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Runs
+# --------------------------------------------------------------------------------------------
+
+def load_runs(store, run_ids: Sequence[str]) -> pd.DataFrame:
+    """Rows of ``store.load_runs`` for ``run_ids``, in that order; unknown ids are an error."""
+    run_ids = list(dict.fromkeys(str(r) for r in run_ids))
+    if not run_ids:
+        raise ValueError("no runs selected (the selection is empty)")
+    runs = store.load_runs(run_ids=run_ids)
+    runs = runs.drop_duplicates("run_id", keep="last").set_index("run_id", drop=False)
+    missing = [r for r in run_ids if r not in runs.index]
+    if missing:
+        raise ValueError(f"run id(s) not in the store: {', '.join(missing[:10])}"
+                         + (f" and {len(missing) - 10} more" if len(missing) > 10 else ""))
+    return runs.loc[run_ids].reset_index(drop=True)
+
+
+def run_trajectory(store, run_id: str) -> pd.DataFrame | None:
+    try:
+        traj = store.load_trajectory(run_id)
+    except (KeyError, LookupError, FileNotFoundError):
+        return None
+    if traj is None or len(traj) == 0 or "t" not in traj.columns:
+        return None
+    return traj.sort_values("t", kind="stable").reset_index(drop=True)
+
+
+def _band(row) -> tuple[float, float]:
+    """(eps_rel, eps_abs) of the run's settling band, from its stored config (notes §6;
+    the simulator's defaults 0.02 and 0.01 when the record has neither)."""
+    cfg = _config(row)
+    metrics = cfg.get("metrics", {}) if isinstance(cfg.get("metrics"), dict) else {}
+    eps_rel = _num(metrics.get("eps_rel", row.get("metrics_eps_rel")), 0.02)
+    eps_abs = _num(metrics.get("eps_abs", row.get("metrics_eps_abs")), 0.01)
+    return eps_rel, eps_abs
+
+
+def _num(v, default: float) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return default
+    return f if math.isfinite(f) else default
+
+
+def _config(row) -> dict:
+    cfg = row.get("config") if hasattr(row, "get") else None
+    if isinstance(cfg, dict):
+        return cfg
+    if isinstance(cfg, str) and cfg:
+        try:
+            out = json.loads(cfg)
+        except ValueError:
+            return {}
+        return out if isinstance(out, dict) else {}
+    return {}
+
+
+def settling_band(row, traj: pd.DataFrame) -> float:
+    eps_rel, eps_abs = _band(row)
+    x0 = float(norm_inf(traj.iloc[:1])[0]) if len(traj) else 0.0
+    return max(eps_rel * x0, eps_abs)
+
+
+def _plant_param(row, name: str) -> float | None:
+    cfg = _config(row)
+    plant = cfg.get("plant") if isinstance(cfg.get("plant"), dict) else {}
+    for v in (plant.get(name), plant.get("params", {}).get(name)
+              if isinstance(plant.get("params"), dict) else None,
+              row.get(f"plant_{name}"), row.get(f"plant.{name}"), row.get(name)):
+        f = _num(v, math.nan)
+        if math.isfinite(f):
+            return f
+    return None
+
+
+def link_length(row) -> tuple[float, str]:
+    """Drawn passive-link length: 2d (free link) or l3 (PPR), from the run's config."""
+    plant = str(row.get("plant"))
+    if plant == "free_link":
+        d = _plant_param(row, "d")
+        if d is not None:
+            return 2 * d, f"link length 2d = {2 * d:.3g} m"
+        d = nhstab.FreeLink().d
+        return 2 * d, f"link length 2d = {2 * d:.3g} m (illustrative default; not in the record)"
+    l3 = _plant_param(row, "l3")
+    if l3 is not None:
+        return l3, f"link length l3 = {l3:.3g} m"
+    l3 = nhstab.PPR().l3
+    return l3, f"link length l3 = {l3:.3g} m (illustrative default; not in the record)"
+
+
+# --------------------------------------------------------------------------------------------
+# Provenance
+# --------------------------------------------------------------------------------------------
+def _git_sha() -> str:
+    """HEAD of the checkout holding nhstab (``+dirty`` with tracked changes)."""
+    from nhstab._provenance import git_revision
+
+    sha, dirty = git_revision()
+    return sha + ("+dirty" if dirty else "") if sha else "unknown (not a git checkout)"
+
+
+def provenance_groups(runs: pd.DataFrame) -> Table:
+    """Each distinct stored provenance (version, source hash, git SHA, dirty flag) of the
+    runs with its run count, most runs first (the per-run ids are in the runs table)."""
+    cols = [c for c in RUN_PROVENANCE if c in runs.columns and c != "experiment_hash"]
+    if not cols:
+        df = pd.DataFrame({"runs": [len(runs)]})
+    else:
+        keyed = runs[cols].astype(object).where(runs[cols].notna(), "—").astype(str)
+        df = (keyed.groupby(cols, sort=True, dropna=False).size().rename("runs")
+              .reset_index().sort_values("runs", ascending=False, kind="stable"))
+    keys = [*cols, "runs"]
+    return frame_table(df.reset_index(drop=True), keys, labels=[label(k) for k in keys])
+
+
+def render_provenance(command: str, runs: pd.DataFrame, *, sweep_id: str | None = None,
+                      extra: Sequence[str] = (), grouped: bool = False) -> dict[str, Any]:
+    """The provenance block: package version, source hash, git SHA, command, runs' ids.
+
+    Parameters
+    ----------
+    command : str
+        The command line that made the report.
+    runs : pandas.DataFrame
+        The selected runs; their ids and stored provenance columns are listed.
+    sweep_id : str, optional
+        The sweep the runs come from.
+    extra : sequence of str
+        Further columns to list beside each id (e.g. case, fidelity).
+    grouped : bool
+        List each distinct stored provenance once with its run count
+        (:func:`provenance_groups`) instead of one row per run.
+
+    Returns
+    -------
+    dict
+        Template context.
+    """
+    out = {
+        "nhstab_version": nhstab.__version__,
+        "source_hash": nhstab.source_hash(),
+        "git_sha": _git_sha(),
+        "command": command,
+        "sweep_id": sweep_id,
+        "n_runs": len(runs),
+    }
+    if grouped:
+        return {**out, "runs": provenance_groups(runs),
+                "caption": "Code that produced the runs: each distinct stored provenance and"
+                " its number of runs",
+                "note": "The code the runs were stored with, each distinct version, source hash"
+                " and git SHA once with its number of runs (each run's id is in the runs table"
+                " and its download):"}
+    cols = [c for c in extra if c in runs.columns]
+    cols += [c for c in RUN_PROVENANCE if c in runs.columns and c not in cols]
+    keys = ["run_id", *cols]
+    return {**out, "runs": frame_table(runs, keys, labels=[label(k) for k in keys]),
+            "caption": "Stored runs and their provenance",
+            "note": "Each run's id and the code that produced it, as stored with the run:"}
+
+
+# --------------------------------------------------------------------------------------------
+# Figures and sections
+# --------------------------------------------------------------------------------------------
+_ROOT_SVG = re.compile(r"<svg\b[^>]*>")
+
+
+def inline_svg(svg: str, prefix: str, *, label: str = "") -> Markup:
+    """A standalone matplotlib SVG made safe to inline in an HTML page.
+
+    Drops the XML prolog, DOCTYPE, metadata, comments and namespace declarations (the HTML
+    parser knows SVG; the namespace URIs would be the page's only ``http://`` strings), drops
+    the global ``<style>`` (the page's CSS scopes it to figures), prefixes every element id with
+    ``prefix`` so several figures never share one, and keeps the size and ``viewBox`` (the
+    figure shows at its natural size and shrinks with the page).
+
+    Parameters
+    ----------
+    svg : str
+        Output of a :mod:`reports.figures` function.
+    prefix : str
+        Unique per figure on the page (``[A-Za-z][A-Za-z0-9-]*``).
+    label : str
+        Accessible name of the figure (escaped).
+
+    Returns
+    -------
+    markupsafe.Markup
+    """
+    if not re.fullmatch(r"[A-Za-z][A-Za-z0-9-]*", prefix):
+        raise ValueError(f"inline_svg: bad id prefix {prefix!r}")
+    start = svg.find("<svg")
+    if start < 0:
+        raise ValueError("inline_svg: not an SVG document")
+    s = svg[start:]
+    s = re.sub(r"<metadata>.*?</metadata>\s*", "", s, flags=re.S)
+    s = re.sub(r"<!--.*?-->\s*", "", s, flags=re.S)
+    s = re.sub(r"<style[^>]*>.*?</style>\s*", "", s, flags=re.S)
+    s = re.sub(r"<defs>\s*</defs>\s*", "", s)
+    root = _ROOT_SVG.match(s)
+    if root is None:  # pragma: no cover - find() above found it
+        raise ValueError("inline_svg: not an SVG document")
+    attrs = ""
+    for name in ("width", "height", "viewBox"):
+        m = re.search(rf'\s{name}="([^"]+)"', root.group(0))
+        if m:
+            attrs += f' {name}="{m.group(1)}"'
+    w = re.search(r'\swidth="([\d.]+)pt"', root.group(0))
+    if w:  # shown at 1.25x its natural size (8 pt text reads as 10 pt), shrinking with the page
+        attrs += f' style="width: {float(w.group(1)) * 4 / 3 * 1.25:.0f}px"'
+    aria = str(Markup.escape(label))
+    s = f'<svg{attrs} role="img" aria-label="{aria}">' + s[root.end():]
+    s = re.sub(r'\bid="([^"]+)"', lambda m: f'id="{prefix}-{m.group(1)}"', s)
+    s = re.sub(r'((?:xlink:)?href)="#([^"]+)"', lambda m: f'{m.group(1)}="#{prefix}-{m.group(2)}"',
+               s)
+    s = re.sub(r"url\(#([^)]+)\)", lambda m: f"url(#{prefix}-{m.group(1)})", s)
+    return Markup(s.strip())
+
+
+@dataclass
+class Section:
+    id: str
+    title: str
+    note: str = ""
+    figures: list[dict] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+
+
+class Figures:
+    """Numbers figure ids across a page and inlines their SVG."""
+
+    def __init__(self) -> None:
+        self.n = 0
+
+    def make(self, svg: str, caption: str, thesis: str | None = None) -> dict:
+        self.n += 1
+        fid = f"fig{self.n}"
+        return {"id": fid, "svg": inline_svg(svg, fid, label=caption), "caption": caption,
+                "thesis": thesis}

@@ -1,0 +1,441 @@
+"""SVG figures of a sweep's runs table: outcomes, settling times, success rates, regions of
+attraction and per-group bands (issue 16: every group on its own, on shared axes, in the colours
+of :func:`group_color`). Nothing here reads the store or simulates; plumbing in
+:mod:`reports._plot`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import pandas as pd
+
+from ._plot import (
+    COLORS,
+    LINESTYLES,
+    WIDTH,
+    axes_title,
+    channel_label,
+    channel_ylabel,
+    finish,
+    grid_figure,
+    legend_cols,
+    log_axis,
+    new_figure,
+    panel_letter,
+    style,
+    ticker,
+    to_svg,
+)
+
+__all__ = ["OUTCOMES", "outcome", "outcomes", "settling_histogram", "success_rate_figure",
+           "roa_scatter", "group_color", "settling_ecdf", "success_interval_figure", "roa_panels",
+           "band_figure", "RASTER_MARKERS"]
+
+#: outcome of a run, in display order; a run that did not settle is an outcome, not a number
+OUTCOMES = ("settled", "not settled", "diverged", "left domain", "failed")
+_OUTCOME_STYLE = {  # colour-blind safe (Dark2) and a distinct marker each, for print
+    "settled": ("#1b9e77", "o"),
+    "not settled": ("#d95f02", "X"),
+    "diverged": ("#7570b3", "^"),
+    "left domain": ("#e7298a", "s"),
+    "failed": ("#666666", "D"),
+}
+
+
+def outcome(status: str, settled) -> str:
+    """Outcome of one run: its status when it did not complete, else settled / not settled."""
+    if status == "failed":
+        return "failed"
+    if status == "diverged":
+        return "diverged"
+    if status == "left_domain":
+        return "left domain"
+    return "settled" if _truthy(settled) else "not settled"
+
+
+def _truthy(v) -> bool:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return False
+    if isinstance(v, str):
+        return v.strip().lower() in ("true", "1", "yes")
+    try:
+        return bool(v) and not pd.isna(v)
+    except (TypeError, ValueError):
+        return bool(v)
+
+
+def outcomes(runs: pd.DataFrame) -> pd.Series:
+    """:func:`outcome` of every row of a runs table (columns ``status``, ``settled``)."""
+    return pd.Series([outcome(s, v) for s, v in zip(runs["status"], runs["settled"],
+                                                    strict=True)], index=runs.index)
+
+
+def settling_histogram(runs: pd.DataFrame, *, bins: int = 20, title: str | None = None) -> str:
+    """Histogram of settling times of the settled runs; every other outcome counted beside it.
+
+    A run that did not settle has no settling time: it is counted in the outcome panel, never
+    binned as a number.
+
+    Parameters
+    ----------
+    runs : pandas.DataFrame
+        Runs table (``status``, ``settled``, ``settling_s``).
+    bins : int
+        Histogram bins.
+    title : str, optional
+        Figure title.
+
+    Returns
+    -------
+    str
+        SVG document.
+    """
+    out = outcomes(runs)
+    settled = runs.loc[out == "settled", "settling_s"].to_numpy(dtype=float)
+    counts = [int((out == o).sum()) for o in OUTCOMES]
+    with style():
+        fig = new_figure(WIDTH, 2.6)
+        ax_h, ax_c = fig.subplots(1, 2, width_ratios=(2, 1))
+        if len(settled):
+            ax_h.hist(settled, bins=bins, color=_OUTCOME_STYLE["settled"][0], edgecolor="white",
+                      linewidth=0.5)
+        else:
+            ax_h.text(0.5, 0.5, "no run settled", ha="center", va="center",
+                      transform=ax_h.transAxes)
+        ax_h.set_xlabel("settling time (s)")
+        ax_h.set_ylabel("runs")
+        axes_title(ax_h, f"(a) Settling time of the {len(settled)} settled runs")
+        ax_h.yaxis.set_major_locator(ticker().MaxNLocator(5, integer=True))
+        y = np.arange(len(OUTCOMES))
+        ax_c.barh(y, counts, color=[_OUTCOME_STYLE[o][0] for o in OUTCOMES])
+        ax_c.set_yticks(y, OUTCOMES)
+        ax_c.invert_yaxis()
+        for yi, c in zip(y, counts, strict=True):
+            ax_c.annotate(str(c), (c, yi), xytext=(3, 0), textcoords="offset points",
+                          va="center", fontsize=7)
+        ax_c.set_xlabel("runs")
+        axes_title(ax_c, f"(b) Outcomes of all {len(runs)} runs")
+        ax_c.xaxis.set_major_locator(ticker().MaxNLocator(4, integer=True))
+        ax_c.margins(x=0.2)
+        if title:
+            fig.suptitle(title, fontsize=9)
+        return to_svg(fig)
+
+
+def success_rate_figure(runs: pd.DataFrame, by: str, *, title: str | None = None) -> str:
+    """Share of runs that settled, per value of one column (e.g. controller or fidelity).
+
+    Parameters
+    ----------
+    runs : pandas.DataFrame
+        Runs table (``status``, ``settled`` and ``by``).
+    by : str
+        Column to group on.
+    title : str, optional
+        Figure title.
+
+    Returns
+    -------
+    str
+        SVG document.
+    """
+    if by not in runs.columns:
+        raise ValueError(f"success_rate_figure: no column {by!r} in the runs table")
+    ok = (outcomes(runs) == "settled").to_numpy()
+    keys = runs[by].astype(str).to_numpy()
+    groups = sorted(set(keys))
+    rate = np.array([ok[keys == g].mean() for g in groups])
+    n = np.array([(keys == g).sum() for g in groups])
+    with style():
+        fig = new_figure(WIDTH, 0.9 + 0.28 * len(groups))
+        ax = fig.subplots()
+        y = np.arange(len(groups))
+        ax.barh(y, 100 * rate, color=_OUTCOME_STYLE["settled"][0])
+        ax.set_yticks(y, groups)
+        ax.invert_yaxis()
+        for yi, r, k in zip(y, rate, n, strict=True):
+            ax.annotate(f"{100 * r:.0f}% of {k}", (100 * r, yi), xytext=(3, 0),
+                        textcoords="offset points", va="center", fontsize=7)
+        ax.set_xlim(0, 118)
+        ax.set_xlabel("runs that settled (%)")
+        ax.set_ylabel(by)
+        axes_title(ax, f"Success rate by {by}")
+        ax.grid(axis="y", visible=False)
+        if title:
+            fig.suptitle(title, fontsize=9)
+        return to_svg(fig)
+
+
+def roa_scatter(runs: pd.DataFrame, x: str, y: str, *, title: str | None = None) -> str:
+    """Region of attraction: two initial-condition coordinates, each run marked by its outcome.
+
+    Parameters
+    ----------
+    runs : pandas.DataFrame
+        Runs table (``status``, ``settled``, ``x``, ``y``).
+    x, y : str
+        Columns of the runs table (e.g. ``ic_x`` and ``ic_theta``).
+    title : str, optional
+        Figure title.
+
+    Returns
+    -------
+    str
+        SVG document.
+    """
+    _require(runs, (x, y), "roa_scatter")
+    out = outcomes(runs)
+    with style():
+        fig = new_figure(WIDTH * 0.75, 3.8)
+        ax = fig.subplots()
+        for o in OUTCOMES:
+            sel = (out == o).to_numpy()
+            if sel.any():
+                col, mk = _OUTCOME_STYLE[o]
+                ax.scatter(runs.loc[sel, x].to_numpy(dtype=float),
+                           runs.loc[sel, y].to_numpy(dtype=float), s=16, c=col, marker=mk,
+                           label=f"{o} ({int(sel.sum())})", linewidths=0.4)
+        ax.set_xlabel(_ic_label(x))
+        ax.set_ylabel(_ic_label(y))
+        axes_title(ax, "Region of attraction: outcome by initial condition")
+        fig.legend(loc="outside right upper")
+        if title:
+            fig.suptitle(title, fontsize=9)
+        return to_svg(fig)
+
+
+def _require(runs: pd.DataFrame, cols: Sequence[str], fn: str) -> None:
+    for c in cols:
+        if c not in runs.columns:
+            raise ValueError(f"{fn}: no column {c!r} in the runs table")
+
+
+_IC_UNITS = {"x": "m", "y": "m", "theta": "rad", "dx": "m/s", "dy": "m/s", "dtheta": "rad/s"}
+
+
+def _ic_label(col: str) -> str:
+    name = col.removeprefix("ic_")
+    unit = _IC_UNITS.get(name)
+    return f"initial {channel_label(name)} ({unit})" if col.startswith("ic_") and unit else col
+
+
+# --------------------------------------------------------------------------------------------
+# Sweeps split by group (issue 16): every group on its own, on shared axes
+# --------------------------------------------------------------------------------------------
+def group_color(i: int) -> str:
+    """The colour of the i-th group, the same in every figure of a page."""
+    return COLORS[i % len(COLORS)]
+
+
+def settling_ecdf(groups: Sequence[tuple[str, np.ndarray, int]], *,
+                  xlim: tuple[float, float] | None = None, title: str | None = None) -> str:
+    """Empirical distribution of settling times per group, on shared axes.
+
+    For a group of n runs with settling times t₍₁₎ ≤ … ≤ t₍ₖ₎ of its k settled runs, the step
+    curve is F(t) = #{i : t₍ᵢ₎ ≤ t} / n: the share of *all* the group's runs settled by time t
+    (settling time as in technical notes §6). A run that did not settle has no time; it keeps the
+    curve below 1, which ends at the group's success rate k / n.
+
+    Parameters
+    ----------
+    groups : sequence of (label, settling times of the settled runs, n)
+        One entry per group, in display order.
+    xlim : (float, float), optional
+        Time axis (shared by several figures); default 0 to the largest time.
+    title : str, optional
+
+    Returns
+    -------
+    str
+        SVG document.
+    """
+    if not groups:
+        raise ValueError("settling_ecdf: no groups given")
+    with style():
+        fig = new_figure(WIDTH, 2.9)
+        ax = fig.subplots()
+        t_max = max((float(np.max(s)) for _, s, _ in groups if len(s)), default=1.0)
+        hi = xlim[1] if xlim else max(t_max * 1.05, 1e-9)
+        for i, (lab, st, n) in enumerate(groups):
+            st = np.sort(np.asarray(st, dtype=float))
+            k = len(st)
+            xs = np.concatenate([[0.0], st, [hi]])
+            ys = np.concatenate([[0.0], np.arange(1, k + 1) / max(n, 1), [k / max(n, 1)]])
+            ax.step(xs, 100 * ys, where="post", color=group_color(i),
+                    ls=LINESTYLES[i // len(COLORS) % 4],
+                    label=f"{lab}: {k} of {n} settled")
+        ax.set_xlim(*(xlim or (0.0, hi)))
+        ax.set_ylim(0, 102)
+        ax.set_xlabel("settling time t (s)")
+        ax.set_ylabel("runs settled by t (%)")
+        axes_title(ax, "Settling time by group: share of each group's runs settled by t")
+        fig.legend(loc="outside lower center", ncols=legend_cols([g[0] + " 00 of 000 settled"
+                                                                  for g in groups]))
+        if title:
+            fig.suptitle(title, fontsize=9)
+        return to_svg(fig)
+
+
+def success_interval_figure(frame: pd.DataFrame, *, title: str | None = None) -> str:
+    """Success rate per group with its 95 % interval (columns of
+    :func:`reports.comparison.comparison_frame`: ``group``, ``settled``, ``n``,
+    ``success_rate``, ``ci_low``, ``ci_high``; Clopper–Pearson, :mod:`reports.stats`).
+
+    Returns
+    -------
+    str
+        SVG document.
+    """
+    if frame.empty:
+        raise ValueError("success_interval_figure: no groups given")
+    labels = [str(g) for g in frame["group"]]
+    rate = 100 * frame["success_rate"].to_numpy(dtype=float)
+    lo = 100 * frame["ci_low"].to_numpy(dtype=float)
+    hi = 100 * frame["ci_high"].to_numpy(dtype=float)
+    with style():
+        fig = new_figure(WIDTH, 0.9 + 0.3 * len(labels))
+        ax = fig.subplots()
+        y = np.arange(len(labels))
+        ax.barh(y, rate, color=[group_color(i) for i in range(len(labels))], alpha=0.55)
+        ax.errorbar(rate, y, xerr=[rate - lo, hi - rate], fmt="none", ecolor="#222222",
+                    elinewidth=1.0, capsize=3)
+        ax.set_yticks(y, labels)
+        ax.invert_yaxis()
+        for yi, r, a, b, k, n in zip(y, rate, lo, hi, frame["settled"], frame["n"],
+                                     strict=True):
+            ax.annotate(f"{r:.0f}% ({k} of {n}; 95% CI {a:.0f}–{b:.0f}%)", (b, yi),
+                        xytext=(4, 0), textcoords="offset points", va="center", fontsize=7)
+        ax.set_xlim(0, 160)
+        ax.xaxis.set_major_locator(ticker().FixedLocator([0, 25, 50, 75, 100]))
+        ax.set_xlabel("runs that settled (%), with the exact (Clopper–Pearson) 95% interval")
+        axes_title(ax, "Success rate by group")
+        ax.grid(axis="y", visible=False)
+        if title:
+            fig.suptitle(title, fontsize=9)
+        return to_svg(fig)
+
+
+#: above this many runs the region-of-attraction markers are one embedded image per panel
+RASTER_MARKERS = 2000
+
+
+def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
+               order: Sequence[str] | None = None, ncols: int = 3,
+               lims: tuple[tuple[float, float], tuple[float, float]] | None = None,
+               title: str | None = None) -> str:
+    """Region of attraction per group: one panel per group on the same axes, each run marked by
+    its outcome, so two laws from the same initial conditions never hide each other.
+
+    Parameters
+    ----------
+    runs : pandas.DataFrame
+        Runs table (``status``, ``settled``, ``x``, ``y``).
+    labels : pandas.Series
+        Each run's group label, aligned with ``runs``.
+    x, y : str
+        Initial-condition columns (e.g. ``ic_x``, ``ic_theta``).
+    order : sequence of str, optional
+        Groups in panel order (default: first appearance).
+    ncols : int
+        Panels per row.
+    lims : ((x0, x1), (y0, y1)), optional
+        Axis limits (shared by several figures); default the runs' range.
+    title : str, optional
+
+    Returns
+    -------
+    str
+        SVG document.
+    """
+    _require(runs, (x, y), "roa_panels")
+    order = list(order) if order is not None else list(dict.fromkeys(labels))
+    out = outcomes(runs)
+    xs_all = runs[x].to_numpy(dtype=float)
+    ys_all = runs[y].to_numpy(dtype=float)
+    if lims is None:
+        pad = lambda a: (0.05 * (np.nanmax(a) - np.nanmin(a)) or 0.5)  # noqa: E731
+        lims = ((np.nanmin(xs_all) - pad(xs_all), np.nanmax(xs_all) + pad(xs_all)),
+                (np.nanmin(ys_all) - pad(ys_all), np.nanmax(ys_all) + pad(ys_all)))
+    ncols = max(1, min(ncols, len(order)))
+    nrows = math.ceil(len(order) / ncols)
+    width = WIDTH if ncols > 1 else WIDTH * 0.6
+    # thousands of markers as SVG elements weigh ~140 bytes each: draw them as one embedded
+    # image instead (axes, ticks and text stay vector)
+    raster = len(runs) > RASTER_MARKERS
+    with style():
+        fig = new_figure(width, 0.5 + 2.3 * nrows)
+        if raster:
+            fig.set_dpi(150)
+        axs = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False, sharex=True,
+                                         sharey=True)).ravel()
+        seen = set()
+        for i, (ax, g) in enumerate(zip(axs, order, strict=False)):
+            in_g = (labels == g).to_numpy()
+            for o in OUTCOMES:
+                sel = in_g & (out == o).to_numpy()
+                if sel.any():
+                    col, mk = _OUTCOME_STYLE[o]
+                    ax.scatter(xs_all[sel], ys_all[sel], s=10 if not raster else 5, c=col,
+                               marker=mk, linewidths=0.3, rasterized=raster,
+                               label=o if o not in seen else None)
+                    seen.add(o)
+            k = int((in_g & (out == "settled").to_numpy()).sum())
+            axes_title(ax, f"{panel_letter(i)} {g}: {k} of {int(in_g.sum())} settled")
+            ax.set_xlim(*lims[0])
+            ax.set_ylim(*lims[1])
+            ax.xaxis.set_major_locator(ticker().MaxNLocator(4))
+            ax.yaxis.set_major_locator(ticker().MaxNLocator(4))
+        for ax in axs[len(order):]:
+            ax.set_visible(False)
+        for k, ax in enumerate(axs[: len(order)]):
+            if k % ncols == 0:
+                ax.set_ylabel(_ic_label(y))
+            if k + ncols >= len(order):
+                ax.set_xlabel(_ic_label(x))
+        fig.legend(loc="outside lower center", ncols=len(OUTCOMES))
+        if title:
+            fig.suptitle(title, fontsize=9)
+        return to_svg(fig)
+
+
+def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None,
+                channels: Sequence[str] = ("norm_inf", "v1", "v2"),
+                title: str | None = None) -> str:
+    """Median and 10–90 % band per group against time, one panel per channel.
+
+    ``bands`` is :func:`reports.comparison.trajectory_bands`: per group and time bin the
+    quantiles ``<channel>_q10``, ``_q50``, ``_q90`` over the group's runs (computed in the
+    store by DuckDB). ‖x‖∞ (notes §6) is drawn on a log scale.
+
+    Returns
+    -------
+    str
+        SVG document.
+    """
+    if bands.empty:
+        raise ValueError("band_figure: no bands given")
+    order = list(order) if order is not None else list(dict.fromkeys(bands["group"]))
+    channels = [c for c in channels if f"{c}_q50" in bands.columns]
+    with style():
+        fig, axs = grid_figure(1, len(channels), height=2.7)
+        for j, (ax, ch) in enumerate(zip(axs, channels, strict=True)):
+            for i, g in enumerate(order):
+                b = bands[bands["group"] == g]
+                if b.empty:
+                    continue
+                t = b["t"].to_numpy(dtype=float)
+                lo, med, hi = (b[f"{ch}_{q}"].to_numpy(dtype=float)
+                               for q in ("q10", "q50", "q90"))
+                if ch == "norm_inf":
+                    lo, med, hi = (np.where(a > 0, a, np.nan) for a in (lo, med, hi))
+                ax.fill_between(t, lo, hi, color=group_color(i), alpha=0.18, linewidth=0)
+                ax.plot(t, med, color=group_color(i), lw=1.1, label=g if j == 0 else None)
+            if ch == "norm_inf":
+                log_axis(ax, "log")
+            axes_title(ax, f"{panel_letter(j)} {channel_label(ch)}: median, 10–90%")
+            ax.set_ylabel(channel_ylabel(ch))
+        fig.legend(loc="outside lower center", ncols=legend_cols(order))
+        return finish(axs, fig, title)

@@ -1,0 +1,541 @@
+"""The sweep report of stored runs (``nhstab report``, issue 5) and two selections side by
+side (``nhstab report --compare``); pages built with :mod:`reports.page`.
+
+Which figures a comparison report shows depends on what the runs have
+(:class:`ReportOptions` holds the thresholds):
+
+* fewer runs than ``sweep_threshold``: overlays of all runs on shared axes (‖x‖∞, positions,
+  inputs; surfaces when a run has them; disturbance estimates when a run has them), and, for a
+  selection of at most ``detail_runs`` runs, the thesis-style figures of each run (positions and
+  velocities, inputs and forces, sliding surfaces for sliding-mode laws, disturbance against
+  estimate, and the arm's motion at ``physical`` fidelity);
+* ``sweep_threshold`` runs or more: sweep statistics from the runs table alone (settling-time
+  histogram with the other outcomes counted beside it, success rate by group, and a
+  region-of-attraction scatter over two initial-condition coordinates).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+import nhstab
+
+from . import comparison as C
+from . import figures as F
+from ._groups import (
+    Grouped,
+    auto_roa,
+    constant_config,
+    group_sections,
+    grouped,
+    pct,
+    sweep_context,
+)
+from ._plot import has_channel
+from .page import (
+    Figures,
+    Section,
+    env,
+    link_length,
+    load_runs,
+    render_provenance,
+    run_trajectory,
+    settling_band,
+    write_page,
+)
+from .reproduction import ADDED_LAWS
+from .tables import Cell, Table, cell, format_value, summary_keys, summary_table, varying_columns
+
+__all__ = ["ReportOptions", "select_runs", "build_report", "build_compare_report",
+           "DIFFERENCE_RTOL"]
+
+# --------------------------------------------------------------------------------------------
+# Options
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ReportOptions:
+    """What a comparison report shows; pass as a mapping ``options={"sweep_threshold": 50}``.
+
+    Attributes
+    ----------
+    sweep_threshold : int
+        From this many runs on, the report shows sweep statistics instead of trajectories
+        (default 12).
+    detail_runs : int
+        Per-run thesis-style figures when the selection has at most this many runs (default 2).
+    max_points : int
+        Samples kept per plotted line (min/max per bucket; default 600).
+    arm_instants : int
+        Instants drawn in the arm sketch (default 5).
+    histogram_bins : int
+        Bins of the settling-time histogram (default 20).
+    group_by : sequence of str, str or None
+        Columns the sweep statistics group the runs by (``"controller,fidelity"`` or a list;
+        ``[]``: one group of all runs). Default: the keys the selection varies other than
+        initial conditions and seeds (:func:`reports.comparison.group_keys`).
+    roa_axes : (str, str) or None
+        Two columns for the region-of-attraction panels (default: the two ``ic_*`` columns
+        with the most distinct values).
+    page_size : int
+        Rows per page of a sweep's per-run table (default 50).
+    """
+
+    sweep_threshold: int = 12
+    detail_runs: int = 2
+    max_points: int = 600
+    arm_instants: int = 5
+    histogram_bins: int = 20
+    group_by: tuple[str, ...] | None = None
+    roa_axes: tuple[str, str] | None = None
+    page_size: int = 50
+
+    @classmethod
+    def from_mapping(cls, options: Mapping | ReportOptions | None) -> ReportOptions:
+        """Validate a plain mapping of options (unknown keys and bad values are errors)."""
+        if options is None:
+            return cls()
+        if isinstance(options, ReportOptions):
+            return options
+        if not isinstance(options, Mapping):
+            raise ValueError(f"report options must be a mapping, got {options!r}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ValueError(f"unknown report option(s) {', '.join(unknown)}"
+                             f" (known: {', '.join(sorted(known))})")
+        kw = dict(options)
+        for key in ("sweep_threshold", "detail_runs", "max_points", "arm_instants",
+                    "histogram_bins", "page_size"):
+            if key in kw:
+                v = kw[key]
+                if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
+                    raise ValueError(f"report option {key} must be an integer >= 0, got {v!r}")
+                kw[key] = int(v)
+        if kw.get("group_by") is not None:
+            kw["group_by"] = _group_by(kw["group_by"])
+        if kw.get("page_size", 1) < 1:
+            raise ValueError(f"report option page_size must be >= 1, got {kw['page_size']!r}")
+        if kw.get("roa_axes") is not None:
+            ax = kw["roa_axes"]
+            if (isinstance(ax, str) or not isinstance(ax, Sequence) or len(ax) != 2
+                    or not all(isinstance(a, str) for a in ax)):
+                raise ValueError(f"report option roa_axes must be two column names, got {ax!r}")
+            kw["roa_axes"] = (ax[0], ax[1])
+        return cls(**kw)
+
+
+def _group_by(v) -> tuple[str, ...]:
+    """``"controller, fidelity"`` or ``["controller", "fidelity"]`` -> a tuple of names."""
+    if isinstance(v, str):
+        return tuple(p.strip() for p in v.split(",") if p.strip())
+    if isinstance(v, Sequence) and all(isinstance(p, str) and p.strip() for p in v):
+        return tuple(p.strip() for p in v)
+    raise ValueError(f"report option group_by must be column names (a list, or one string"
+                     f" separated by commas), got {v!r}")
+
+
+# --------------------------------------------------------------------------------------------
+# Selection
+# --------------------------------------------------------------------------------------------
+def _ordered(runs: pd.DataFrame) -> pd.DataFrame:
+    """Runs sorted by case, law, fidelity (thesis, chained, physical), mapping, adaptation, id."""
+    fid = {f: i for i, f in enumerate(nhstab.FIDELITIES)}
+    keys = pd.DataFrame({
+        "case": runs["case"].fillna("").astype(str) if "case" in runs else "",
+        "added": runs["controller"].isin(ADDED_LAWS) if "controller" in runs else False,
+        "controller": runs["controller"].fillna("").astype(str) if "controller" in runs else "",
+        "fidelity": runs["fidelity"].map(fid).fillna(9) if "fidelity" in runs else 0,
+        "ic_mapping": runs["ic_mapping"].fillna("").astype(str) if "ic_mapping" in runs else "",
+        "adaptation": runs["adaptation"].fillna("").astype(str) if "adaptation" in runs else "",
+        "run_id": runs["run_id"].astype(str),
+    }, index=runs.index)
+    order = keys.sort_values(list(keys.columns), kind="stable").index
+    return runs.loc[order]
+
+
+_ORDER_COLUMNS = ("run_id", "case", "controller", "fidelity", "ic_mapping", "adaptation")
+
+
+def _order_columns(store, where: str | None) -> pd.DataFrame:
+    """The runs meeting ``where``, with only the columns :func:`_ordered` sorts by (a sweep of
+    10,000 runs has ~100 columns; reading them all cost more than the rest of the selection)."""
+    have = set(store.query("SELECT * FROM runs LIMIT 0").columns)
+    cols = ", ".join(f'"{c}"' for c in _ORDER_COLUMNS if c in have)
+    cond = f" WHERE ({where})" if where else ""
+    return store.query(f"SELECT {cols} FROM runs{cond} ORDER BY run_id")
+
+
+def select_runs(store, *, sweep: str | None = None, where: str | None = None,
+                run_ids: Sequence[str] | None = None) -> list[str]:
+    """Run ids of a selection: a sweep, an SQL condition on the ``runs`` view, explicit ids.
+
+    Criteria combine (a run must meet all that are given); none selects every stored run.
+
+    Parameters
+    ----------
+    store : nhstab.store.Store
+        The results store.
+    sweep : str, optional
+        A sweep id (``store.sweep_run_ids``); its order is kept.
+    where : str, optional
+        SQL condition on the ``runs`` view, e.g. ``"fidelity = 'physical' AND settled"``.
+    run_ids : sequence of str, optional
+        Explicit ids; their order is kept. An id not in the store is an error.
+
+    Returns
+    -------
+    list of str
+        The selected ids (order: ``run_ids``, else the sweep's, else by case, law, fidelity,
+        IC mapping, adaptation and run id).
+
+    Raises
+    ------
+    ValueError
+        If an explicit id is not stored.
+    """
+    runs = _order_columns(store, where)
+    ids = list(dict.fromkeys(_ordered(runs)["run_id"].astype(str)))
+    if sweep is not None:
+        allowed = set(ids)
+        ids = [r for r in dict.fromkeys(map(str, store.sweep_run_ids(sweep))) if r in allowed]
+    if run_ids is not None:
+        run_ids = list(dict.fromkeys(map(str, run_ids)))
+        if where is None and sweep is None:
+            missing = [r for r in run_ids if r not in set(ids)]
+            if missing:
+                raise ValueError(f"run id(s) not in the store: {', '.join(missing[:10])}")
+        allowed = set(ids)
+        ids = [r for r in run_ids if r in allowed]
+    return ids
+
+
+# --------------------------------------------------------------------------------------------
+# A few runs: overlays and per-run figures
+# --------------------------------------------------------------------------------------------
+_LABEL_PREFERENCE = ("case", "controller", "fidelity", "plant", "adaptation", "ic_mapping")
+
+
+def _run_labels(runs: pd.DataFrame, vary: Sequence[str] | None = None) -> list[str]:
+    """A legend label per run: up to three config values that differ within ``runs``.
+
+    Identity columns (case, controller, fidelity, ...) come first; a value the run does not
+    have (a gain of another law) is left out of its label.
+    """
+    vary = list(varying_columns(runs) if vary is None else vary)
+    vary = ([c for c in _LABEL_PREFERENCE if c in vary]
+            + [c for c in vary if c not in _LABEL_PREFERENCE])
+    labels = []
+    for _, r in runs.iterrows():
+        parts = [f"{c}={format_value(c, r[c])}" for c in vary
+                 if not isinstance(r[c], list | dict | np.ndarray) and not pd.isna(r[c])][:3]
+        text = ", ".join(parts) if parts else str(r["run_id"])[:10]
+        labels.append(text if len(text) <= 70 else text[:67] + "…")
+    if len(set(labels)) < len(labels):  # still ambiguous: say which run
+        labels = [f"{lab} [{str(r)[:8]}]" for lab, r in zip(labels, runs["run_id"], strict=True)]
+    return labels
+
+
+def _thesis_ref(runs: pd.DataFrame, kind: str) -> str | None:
+    if "case" not in runs.columns:
+        return None
+    refs = [F.THESIS_FIGURES.get(str(c), {}).get(kind) for c in dict.fromkeys(runs["case"])]
+    refs = [r for r in refs if r]
+    return ", ".join(refs) if refs else None
+
+
+def _overlay_sections(runs, trajs, opts, figs) -> list[Section]:
+    have = [i for i, tr in enumerate(trajs) if tr is not None]
+    sec = Section("overlays", "Runs overlaid",
+                   note="All selected runs on shared axes; the legend names what differs.")
+    if len(have) < 2:
+        return []
+    sub = runs.iloc[have].reset_index(drop=True)
+    labs = _run_labels(sub)
+    pairs = [(lab, trajs[i]) for lab, i in zip(labs, have, strict=True)]
+    bands = [settling_band(sub.iloc[k], trajs[i]) for k, i in enumerate(have)]
+    mp = opts.max_points
+    sec.figures.append(figs.make(
+        F.overlay_figure(pairs, ["norm_inf", "x1", "x3", "x5"], ncols=2, band=bands,
+                         max_points=mp),
+        "‖x‖∞ (log scale; dotted: each run's settling band) and the positions x₁, x₃, x₅.",
+        _thesis_ref(sub, "states")))
+    chans = ["v1", "v2"] + (["w"] if any(has_channel(trajs[i], "w") for i in have) else [])
+    sec.figures.append(figs.make(
+        F.overlay_figure(pairs, chans, max_points=mp),
+        "Control inputs (w: the virtual third input, applied only at thesis fidelity).",
+        _thesis_ref(sub, "inputs")))
+    surf = [c for c in ("s1", "s2", "s3") if any(has_channel(trajs[i], c) for i in have)]
+    if surf:
+        sp = [p for p, i in zip(pairs, have, strict=True) if has_channel(trajs[i], "s1")]
+        sec.figures.append(figs.make(F.overlay_figure(sp, surf, max_points=mp),
+                                     "Sliding surfaces of the sliding-mode runs.",
+                                     _thesis_ref(sub, "surfaces")))
+    fp = [p for p, i in zip(pairs, have, strict=True)
+          if any(has_channel(trajs[i], c) for c in ("f_x", "F_x"))]
+    if fp:
+        sec.figures.append(figs.make(
+            F.overlay_figure(fp, ["force_x", "force_y"], max_points=mp),
+            "Actuator forces of the physical-fidelity runs (free link: f_x, f_y on the prismatic"
+            " joints; PPR: F_x, F_y at the end effector)."))
+    dist = [p for p, i in zip(pairs, have, strict=True) if has_channel(trajs[i], "d1_hat")]
+    if dist and any(has_channel(tr, "d1") for _, tr in dist):
+        sec.figures.append(figs.make(
+            F.disturbance_figure(dist, max_points=mp),
+            "Injected disturbances (from the first run) and each run's estimate.",
+            _thesis_ref(sub, "disturbance")))
+    return [sec]
+
+
+def _detail_sections(runs, trajs, opts, figs) -> list[Section]:
+    out = []
+    mp = opts.max_points
+    for k, (_, row) in enumerate(runs.iterrows()):
+        traj = trajs[k]
+        rid = str(row["run_id"])
+        name = ", ".join(f"{c} {row[c]}" for c in ("case", "controller", "fidelity")
+                         if c in row.index and not pd.isna(row[c]))
+        sec = Section(f"run-{k + 1}", f"Run {k + 1}: {name or rid}",
+                       note=f"Run id {rid}; status {row.get('status')}"
+                       + (f" ({row.get('message')})" if row.get("message") else "") + ".")
+        out.append(sec)
+        if traj is None:
+            sec.skipped.append("no trajectory is stored for this run (a metrics-only run).")
+            continue
+        one = runs.iloc[[k]]
+        fid = row.get("fidelity")
+        sec.figures.append(figs.make(F.states_figure(traj, max_points=mp),
+                                     "(a) Positions x₁, x₃, x₅ and (b) velocities x₂, x₄, x₆"
+                                     " of the chained state.", _thesis_ref(one, "states")))
+        sec.figures.append(figs.make(
+            F.inputs_figure(traj, w_applied=(fid == "thesis"), max_points=mp),
+            "Control inputs u₁ = v₁, u₂ = v₂ (chained), the virtual input w where the law"
+            " computes it, and the actuator forces at physical fidelity.",
+            _thesis_ref(one, "inputs")))
+        if has_channel(traj, "s1"):
+            sec.figures.append(figs.make(F.surfaces_figure(traj, max_points=mp),
+                                         "Sliding surfaces.", _thesis_ref(one, "surfaces")))
+        if has_channel(traj, "d1_hat") and has_channel(traj, "d1"):
+            sec.figures.append(figs.make(
+                F.disturbance_figure([(f"{row.get('adaptation', '')}".strip() or "estimate",
+                                       traj)], max_points=mp),
+                "Injected disturbances d₁, d₂, d₃ and the law's estimates.",
+                _thesis_ref(one, "disturbance")))
+        plant = str(row.get("plant"))
+        coords = nhstab.FreeLink.coord_names if plant == "free_link" else nhstab.PPR.coord_names
+        if plant in ("free_link", "ppr") and all(has_channel(traj, c) for c in coords):
+            length, note = link_length(row)
+            sec.figures.append(figs.make(
+                F.arm_figure(traj, plant=plant, link_length=length, instants=opts.arm_instants,
+                             max_points=mp),
+                f"The arm's motion: joint coordinates against time and the arm at"
+                f" {opts.arm_instants} instants ({note}; later instants darker)."))
+    return out
+
+
+def build_report(store, run_ids: Sequence[str], *, title: str, command: str,
+                 out_path: str | Path, sweep_id: str | None = None,
+                 options: Mapping | ReportOptions | None = None) -> Path:
+    """Write a self-contained comparison report of stored runs.
+
+    Parameters
+    ----------
+    store : nhstab.store.Store
+        The results store the runs are read from (never re-simulated).
+    run_ids : sequence of str
+        The runs, in display order (see :func:`select_runs`).
+    title : str
+        Page title (escaped).
+    command : str
+        The command that made the report, shown in the provenance block.
+    out_path : str or pathlib.Path
+        The HTML file to write (parent directories are created; written atomically).
+    sweep_id : str, optional
+        The sweep the runs belong to, for the provenance block.
+    options : mapping or ReportOptions, optional
+        See :class:`ReportOptions` (e.g. ``{"sweep_threshold": 50, "roa_axes": ["ic_x",
+        "ic_theta"]}``).
+
+    Returns
+    -------
+    pathlib.Path
+        ``out_path``.
+
+    Raises
+    ------
+    ValueError
+        If the selection is empty, an id is not stored, or an option is invalid.
+    """
+    opts = ReportOptions.from_mapping(options)
+    runs = load_runs(store, run_ids)
+    figs = Figures()
+    n = len(runs)
+    extra = [c for c in ("case",) if c in runs.columns and runs[c].notna().any()]
+    ctx: dict[str, Any] = {"title": title, "n_runs": n, "constant": constant_config(runs),
+                           "provenance": render_provenance(command, runs, sweep_id=sweep_id,
+                                                           grouped=True)}
+    if n >= max(opts.sweep_threshold, 1):
+        g = grouped(runs, opts)
+        keys = summary_keys(runs, extra=extra)
+        ctx.update(sweep=sweep_context(g, keys, title, opts),
+                   sections=group_sections(g, store, opts, figs), summary=None)
+    else:
+        trajs = [run_trajectory(store, str(r)) for r in runs["run_id"]]
+        sections = _overlay_sections(runs, trajs, opts, figs)
+        if n <= opts.detail_runs:
+            sections += _detail_sections(runs, trajs, opts, figs)
+        ctx.update(sweep=None, sections=sections, summary=summary_table(runs, extra=extra))
+    html = env().get_template("report.html.j2").render(**ctx)
+    return write_page(out_path, html)
+
+
+# --------------------------------------------------------------------------------------------
+# Two selections side by side
+# --------------------------------------------------------------------------------------------
+#: a relative difference of a statistic beyond which the side-by-side view highlights it
+DIFFERENCE_RTOL = 0.10
+
+
+#: statistics compared between two selections: (frame column, header)
+_DIFF_COLUMNS = (("success_rate", "success rate"), ("settling_median", "settling median (s)"),
+                 ("settling_p95", "settling p95 (s)"),
+                 ("max_abs_theta_deg_max", "max |θ| worst (deg)"),
+                 ("peak_v2_median", "peak |v₂| median"),
+                 ("peak_force_median", "peak force median (N)"))
+
+
+def _differences(fa: pd.DataFrame, fb: pd.DataFrame, names: tuple[str, str]):
+    """Table of the groups both selections have: each statistic in A, in B and B − A.
+
+    A success rate differs when the two 95 % intervals are disjoint; another statistic when
+    it changed by more than :data:`DIFFERENCE_RTOL` of the larger magnitude (or one side has
+    it and the other not). Returns the table and the cells to highlight on each side.
+    """
+    a = fa.set_index("group")
+    b = fb.set_index("group")
+    common = [gr for gr in a.index if gr in b.index]
+    cols = [(c, h) for c, h in _DIFF_COLUMNS if c in a.columns and c in b.columns
+            and (a.loc[common, c].notna().any() or b.loc[common, c].notna().any())]
+    keys = ["group"]
+    labels = ["group"]
+    for c, h in cols:
+        keys += [f"{c}_a", f"{c}_b", f"{c}_delta"]
+        labels += [f"{h}: {names[0]}", f"{h}: {names[1]}", f"{h}: change"]
+    rows, hl = [], {}
+    for gr in common:
+        ra, rb = a.loc[gr], b.loc[gr]
+        cells = [Cell(str(gr), str(gr))]
+        for c, _h in cols:
+            va, vb = float(ra[c]), float(rb[c])
+            if c == "success_rate":
+                differs = ra["ci_high"] < rb["ci_low"] or rb["ci_high"] < ra["ci_low"]
+                ta, tb = Cell(pct(va), repr(va), "num"), Cell(pct(vb), repr(vb), "num")
+                d = vb - va
+                td = Cell(f"{100 * d:+.1f} pp", repr(d), "num")
+            else:
+                fa_, fb_ = np.isfinite(va), np.isfinite(vb)
+                big = max(abs(va) if fa_ else 0.0, abs(vb) if fb_ else 0.0)
+                differs = (fa_ != fb_) or (fa_ and fb_ and abs(vb - va) > DIFFERENCE_RTOL * big)
+                ta = cell(c, va) if fa_ else Cell("none", "", "na")
+                tb = cell(c, vb) if fb_ else Cell("none", "", "na")
+                td = (Cell(f"{vb - va:+.4g}", repr(vb - va), "num") if fa_ and fb_
+                      else Cell("—", "", "na"))
+            if differs:
+                td = Cell(td.text, td.value, f"{td.cls} differs")
+                hl[(str(gr), c)] = "differs"
+            cells += [ta, tb, td]
+        rows.append(tuple(cells))
+    numeric = tuple(k != "group" for k in keys)
+    only = ([f"{names[0]} only: {gr}" for gr in a.index if gr not in b.index]
+            + [f"{names[1]} only: {gr}" for gr in b.index if gr not in a.index])
+    return Table(tuple(keys), tuple(labels), tuple(rows), numeric), hl, only
+
+
+def build_compare_report(store, selections: Sequence[tuple[str, Sequence[str]]], *,
+                         title: str, command: str, out_path: str | Path,
+                         options: Mapping | ReportOptions | None = None) -> Path:
+    """Write a report of two selections side by side, differences highlighted.
+
+    Both selections are grouped by the same keys (``group_by``, else the union of the keys
+    each varies, :func:`reports.comparison.group_keys`); a table of the groups they share
+    lists each statistic in both and its change; then each selection's comparison table and
+    figures stand next to each other on shared axes (settling time, region of attraction).
+
+    Parameters
+    ----------
+    store : nhstab.store.Store
+    selections : two (name, run ids) pairs
+        E.g. ``[("sweep A", ids_a), ("fidelity = 'physical'", ids_b)]``.
+    title, command, out_path, options
+        As :func:`build_report`.
+
+    Returns
+    -------
+    pathlib.Path
+        ``out_path``.
+
+    Raises
+    ------
+    ValueError
+        Not two selections, an empty selection, an id not stored, or a bad option.
+    """
+    if len(selections) != 2:
+        raise ValueError(f"compare: need two selections, got {len(selections)}")
+    opts = ReportOptions.from_mapping(options)
+    names = (str(selections[0][0]), str(selections[1][0]))
+    if names[0] == names[1]:
+        names = (names[0] + " (A)", names[1] + " (B)")
+    loaded = []
+    for nm, ids in selections:
+        try:
+            loaded.append(load_runs(store, ids))
+        except ValueError as exc:
+            raise ValueError(f"selection {nm}: {exc}") from None
+    if opts.group_by is not None:
+        keys = list(opts.group_by)
+    else:
+        keys = list(dict.fromkeys(k for r in loaded for k in C.group_keys(r)))
+    grouped = []
+    for r in loaded:
+        ks = C.group_keys(r, keys)
+        grouped.append(Grouped(r, ks, C.group_labels(r, ks), C.comparison_frame(r, ks)))
+    both = pd.concat(loaded, ignore_index=True)
+    st = [v for g in grouped for _, v, _ in g.settling() if len(v)]
+    t_max = max((float(np.max(v)) for v in st), default=1.0)
+    xlim = (0.0, t_max * 1.05)
+    axes = opts.roa_axes or auto_roa(both)
+    roa_lims = None
+    if axes is not None and all(a in both.columns for a in axes):
+        roa_lims = tuple(_padded(both[a].to_numpy(dtype=float)) for a in axes)
+        opts = ReportOptions(**{**{f.name: getattr(opts, f.name) for f in fields(opts)},
+                                "roa_axes": axes})
+    diff, hl, only = _differences(grouped[0].frame, grouped[1].frame, names)
+    figs = Figures()
+    sides = []
+    for i, (nm, g) in enumerate(zip(names, grouped, strict=True)):
+        extra = [c for c in ("case",) if c in g.runs.columns and g.runs[c].notna().any()]
+        sk = summary_keys(g.runs, extra=extra)
+        suffix = "-" + "ab"[i]
+        sides.append({"name": nm, "n_runs": len(g.runs),
+                      "sweep": sweep_context(g, sk, f"{title} {nm}", opts, highlight=hl,
+                                              suffix=suffix),
+                      "sections": group_sections(g, store, opts, figs, suffix=suffix,
+                                                  xlim=xlim, roa_lims=roa_lims)})
+    html = env().get_template("compare.html.j2").render(
+        title=title, n_runs=len(both), names=names, sides=sides, diff=diff, only=only,
+        group_keys=keys, rtol=DIFFERENCE_RTOL,
+        provenance=render_provenance(command, both.drop_duplicates("run_id"), grouped=True))
+    return write_page(out_path, html)
+
+
+def _padded(a: np.ndarray) -> tuple[float, float]:
+    a = a[np.isfinite(a)]
+    if not len(a):
+        return (-1.0, 1.0)
+    pad = 0.05 * (a.max() - a.min()) or 0.5
+    return (float(a.min() - pad), float(a.max() + pad))
