@@ -250,6 +250,8 @@ def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
         ``<channel>_q50``, ``<channel>_q90`` for each of :data:`BAND_CHANNELS`; empty when no
         run of the selection has a stored trajectory.
     """
+    if "t" not in store.query("SELECT * FROM trajectories LIMIT 0").columns:
+        return pd.DataFrame()  # no trajectory stored at all (sim.store_trajectory=false)
     if "t_end" in runs.columns and np.isfinite(runs["t_end"].to_numpy(dtype=float)).any():
         t_max = float(np.nanmax(runs["t_end"].to_numpy(dtype=float)))
     else:

@@ -1075,3 +1075,24 @@ def test_reports_modules_import_no_private_name_of_a_public_module():
                     and node.value.id in ("F", "S", "P", "C", "figures", "html")):
                 bad.append(f"{path.name}: {node.value.id}.{node.attr}")
     assert not bad, bad
+
+
+def test_every_report_kind_on_a_store_without_trajectories(tmp_path):
+    """Issue 25: a sweep stored with ``sim.store_trajectory=false`` (no trajectory segment in
+    the store at all) gave ``Binder Error: Values list "tr" does not have a column named "t"``.
+    The sweep report, the side-by-side comparison, a few runs' report and the reproduction
+    report say what is missing instead."""
+    st = Store(tmp_path / "st")
+    ids = simulate_into(st, sweep_specs(N_SWEEP), trajectories=False, sweep_id=SWEEP)
+    st.write_sweep_manifest(SWEEP, ids, {"command": "test"})
+    repro_ids = simulate_into(st, reproduction_specs(["bs_ppr_1"]), trajectories=False)
+    out = reports.build_report(st, ids, title="t", command="c", out_path=tmp_path / "s.html")
+    assert "sim.store_trajectory=false" in out.read_text()
+    reports.build_compare_report(st, [("a", ids[:8]), ("b", ids[8:])], title="t", command="c",
+                                 out_path=tmp_path / "c.html")
+    few = reports.build_report(st, ids[:2], title="t", command="c", out_path=tmp_path / "f.html")
+    assert "no trajectory is stored" in few.read_text()
+    table = R.reproduction_table(st.load_runs(run_ids=repro_ids))
+    rep = reports.build_reproduction_report(st, table, repro_ids, command="c",
+                                            out_path=tmp_path / "r.html")
+    assert "no stored trajectory" in rep.read_text()
