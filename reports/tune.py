@@ -151,7 +151,8 @@ def importance_figure(importances: Mapping[str, Mapping[str, float]]) -> str:
                                                                importances.values()))
         for i, (ax, (o, imp)) in enumerate(zip(axs, importances.items(), strict=True)):
             names = list(imp)[::-1]
-            ax.barh(names, [imp[k] for k in names], color=_FEASIBLE)
+            ax.barh(range(len(names)), [imp[k] for k in names], color=_FEASIBLE)
+            ax.set_yticks(range(len(names)), names)  # every bar named (not the 4-tick locator)
             ax.set_xlim(0, 1)
             ax.set_xlabel("importance (sums to 1)")
             P.axes_title(ax, f"{P.panel_letter(i)} {o}")

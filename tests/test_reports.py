@@ -1096,3 +1096,15 @@ def test_every_report_kind_on_a_store_without_trajectories(tmp_path):
     rep = reports.build_reproduction_report(st, table, repro_ids, command="c",
                                             out_path=tmp_path / "r.html")
     assert "no stored trajectory" in rep.read_text()
+
+
+def test_tune_importance_chart_labels_every_bar():
+    """Issue 25: 5 bars and 4 tick labels (the axes' 4-tick locator thinned the categories),
+    so a bar could be read as another gain's."""
+    from reports.tune import importance_figure
+
+    imp = {"settling_s": {"controller.k1": 0.4, "controller.k2": 0.25, "controller.k3": 0.2,
+                          "controller.k4": 0.1, "controller.k5": 0.05}}
+    svg = importance_figure(imp)
+    assert len(re.findall(r'<g id="ytick_\d+"', svg)) == 5
+    assert len(re.findall(r'<g id="xtick_\d+"', svg)) >= 2
