@@ -70,6 +70,19 @@ class Grouped:
         return out
 
 
+def within(runs: pd.DataFrame) -> str:
+    """``within 10 s``: the horizon the runs' ``settled`` flag refers to (``sim_horizon``,
+    else the latest ``t_end``)."""
+    col = next((c for c in ("sim_horizon", "t_end") if c in runs.columns), None)
+    v = runs[col].to_numpy(dtype=float) if col else np.array([])
+    v = v[np.isfinite(v)]
+    if not len(v):
+        return "within the horizon"
+    if col == "sim_horizon" and len(set(v)) > 1:
+        return f"within their horizons ({v.min():g} to {v.max():g} s)"
+    return f"within {v.max():g} s"
+
+
 def grouped(runs: pd.DataFrame, opts: ReportOptions) -> Grouped:
     keys = C.group_keys(runs, opts.group_by)
     return Grouped(runs, keys, C.group_labels(runs, keys), C.comparison_frame(runs, keys))
@@ -152,12 +165,14 @@ def group_sections(g: Grouped, store, opts: ReportOptions, figs: Figures, *,
                 raise ValueError(f"report option roa_axes: no column {a!r} in the runs")
         sec.figures.append(figs.make(
             S.roa_panels(g.runs, g.labels, *axes, order=g.order, lims=roa_lims),
-            f"Region of attraction per group: outcome of each run by its initial {axes[0]}"
-            f" and {axes[1]} (thesis notation [x, y, θ, x', y', θ']; the other coordinates"
-            " may vary too), one panel per group on the same axes."))
+            f"Runs that settled {within(g.runs)}, per group, by their initial {axes[0]} and"
+            f" {axes[1]} (thesis notation [x, y, θ, x', y', θ']; the other coordinates may vary"
+            " too), one panel per group on the same axes. Not a measured region of"
+            " attraction: a run that had not settled when the horizon ended may still"
+            " converge."))
     else:
-        sec.skipped.append("region of attraction: fewer than two initial-condition coordinates"
-                           " vary.")
+        sec.skipped.append("settled by initial condition: fewer than two initial-condition"
+                           " coordinates vary.")
     bands = C.trajectory_bands(store, g.runs, g.labels, max_points=opts.max_points)
     if not bands.empty:
         sec.figures.append(figs.make(

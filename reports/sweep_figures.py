@@ -170,7 +170,8 @@ def success_rate_figure(runs: pd.DataFrame, by: str, *, title: str | None = None
 
 
 def roa_scatter(runs: pd.DataFrame, x: str, y: str, *, title: str | None = None) -> str:
-    """Region of attraction: two initial-condition coordinates, each run marked by its outcome.
+    """Outcome by initial condition: two initial-condition coordinates, each run marked by its
+    outcome (settled within the horizon or not: not a measured region of attraction).
 
     Parameters
     ----------
@@ -200,7 +201,7 @@ def roa_scatter(runs: pd.DataFrame, x: str, y: str, *, title: str | None = None)
                            label=f"{o} ({int(sel.sum())})", linewidths=0.4)
         ax.set_xlabel(_ic_label(x))
         ax.set_ylabel(_ic_label(y))
-        axes_title(ax, "Region of attraction: outcome by initial condition")
+        axes_title(ax, "Outcome by initial condition")
         fig.legend(loc="outside right upper")
         if title:
             fig.suptitle(title, fontsize=9)
@@ -326,8 +327,8 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
                order: Sequence[str] | None = None, ncols: int = 3,
                lims: tuple[tuple[float, float], tuple[float, float]] | None = None,
                title: str | None = None) -> str:
-    """Region of attraction per group: one panel per group on the same axes, each run marked by
-    its outcome, so two laws from the same initial conditions never hide each other.
+    """Outcome by initial condition per group: one panel per group on the same axes, each run
+    marked by its outcome, so two laws from the same initial conditions never hide each other.
 
     Parameters
     ----------

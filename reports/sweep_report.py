@@ -11,7 +11,7 @@ Which figures a comparison report shows depends on what the runs have
   estimate, and the arm's motion at ``physical`` fidelity);
 * ``sweep_threshold`` runs or more: sweep statistics from the runs table alone (settling-time
   histogram with the other outcomes counted beside it, success rate by group, and a
-  region-of-attraction scatter over two initial-condition coordinates).
+  the outcome of each run over two initial-condition coordinates).
 """
 
 from __future__ import annotations
@@ -464,7 +464,7 @@ def build_compare_report(store, selections: Sequence[tuple[str, Sequence[str]]],
     Both selections are grouped by the same keys (``group_by``, else the union of the keys
     each varies, :func:`reports.comparison.group_keys`); a table of the groups they share
     lists each statistic in both and its change; then each selection's comparison table and
-    figures stand next to each other on shared axes (settling time, region of attraction).
+    figures stand next to each other on shared axes (settling time, outcome by initial condition).
 
     Parameters
     ----------

@@ -304,6 +304,8 @@ def test_sweep_report_groups_compares_and_embeds_the_runs(store, runs, tmp_path)
     # (this sweep stored no trajectory), and the page says so
     assert html.count("<figure") == 3
     assert "no run of the selection has a stored trajectory" in html
+    # issue 25: the runs settled within the horizon, not a region of attraction
+    assert "Region of attraction" not in html and "settled within 10 s" in html
     # it opens with the comparison: one row per group (the sweep varies the fidelity; the ICs
     # are its Monte Carlo axis), numbers equal to comparison_frame of the stored runs
     assert html.index('id="comparison"') < html.index('id="groups"') < html.index('id="runs"')
