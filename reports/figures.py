@@ -194,7 +194,7 @@ def surfaces_figure(traj: pd.DataFrame, *, title: str | None = None,
 
 def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *, title: str | None = None,
                        window: tuple[float, float] | None = None,
-                       max_points: int = 600) -> str:
+                       styles: Sequence[Mapping] | None = None, max_points: int = 600) -> str:
     """Injected disturbances d1, d2, d3 against their estimates (thesis fig. 5.13).
 
     The injected signal is taken from the first run; each run adds its estimate
@@ -208,6 +208,8 @@ def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *, title: str |
         Figure title.
     window : (float, float), optional
         Time window shown (default: the whole run).
+    styles : sequence of mappings, optional
+        Line properties of each run's estimate (default: colour and line style cycle).
     max_points : int
         Samples kept per line.
 
@@ -218,6 +220,9 @@ def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *, title: str |
     """
     if not runs:
         raise ValueError("disturbance_figure: no runs given")
+    if styles is None:
+        styles = [dict(color=COLORS[(j + 1) % 10], ls=LINESTYLES[(j + 1) % 4])
+                  for j in range(len(runs))]
     for label, traj in runs:
         if not has_channel(traj, "d1_hat"):
             raise ValueError(f"disturbance_figure: run {label!r} records no estimate d1_hat")
@@ -228,9 +233,9 @@ def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *, title: str |
             ch = f"d{i + 1}"
             plot_channel(ax, runs[0][1], ch, max_points, color="#444444", lw=1.4,
                          label="injected dᵢ")
-            for j, (lab, traj) in enumerate(runs):
-                plot_channel(ax, traj, f"{ch}_hat", max_points, color=COLORS[(j + 1) % 10],
-                             ls=LINESTYLES[(j + 1) % 4], label=f"estimate d̂ᵢ ({lab})")
+            for (lab, traj), st in zip(runs, styles, strict=True):
+                plot_channel(ax, traj, f"{ch}_hat", max_points, label=f"estimate d̂ᵢ ({lab})",
+                             **st)
             ax.set_ylabel(channel_ylabel(ch))
             axes_title(ax, f"{panel_letter(i)} {channel_label(ch)} and its estimate")
         labels = axs[0].get_legend_handles_labels()

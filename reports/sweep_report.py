@@ -37,7 +37,7 @@ from ._groups import (
     pct,
     sweep_context,
 )
-from ._plot import has_channel
+from ._plot import COLORS, LINESTYLES, has_channel
 from .page import (
     Figures,
     Section,
@@ -258,35 +258,40 @@ def _overlay_sections(runs, trajs, opts, figs) -> list[Section]:
     sub = runs.iloc[have].reset_index(drop=True)
     labs = _run_labels(sub)
     pairs = [(lab, trajs[i]) for lab, i in zip(labs, have, strict=True)]
+    styles = [dict(color=COLORS[k % 10], ls=LINESTYLES[k // 10 % 4]) for k in range(len(have))]
     bands = [settling_band(sub.iloc[k], trajs[i]) for k, i in enumerate(have)]
     mp = opts.max_points
+
+    def having(*channels: str) -> dict:  # the runs with a channel, each in its page colour
+        ks = [k for k, i in enumerate(have) if any(has_channel(trajs[i], c) for c in channels)]
+        return {"runs": [pairs[k] for k in ks], "styles": [styles[k] for k in ks]}
+
     sec.figures.append(figs.make(
         F.overlay_figure(pairs, ["norm_inf", "x1", "x3", "x5"], ncols=2, band=bands,
-                         max_points=mp),
+                         styles=styles, max_points=mp),
         "‖x‖∞ (log scale; dotted: each run's settling band) and the positions x₁, x₃, x₅.",
         _thesis_ref(sub, "states")))
-    chans = ["v1", "v2"] + (["w"] if any(has_channel(trajs[i], "w") for i in have) else [])
+    chans = ["v1", "v2"] + (["w"] if having("w")["runs"] else [])
     sec.figures.append(figs.make(
-        F.overlay_figure(pairs, chans, max_points=mp),
+        F.overlay_figure(pairs, chans, styles=styles, max_points=mp),
         "Control inputs (w: the virtual third input, applied only at thesis fidelity).",
         _thesis_ref(sub, "inputs")))
-    surf = [c for c in ("s1", "s2", "s3") if any(has_channel(trajs[i], c) for i in have)]
+    surf = [c for c in ("s1", "s2", "s3") if having(c)["runs"]]
     if surf:
-        sp = [p for p, i in zip(pairs, have, strict=True) if has_channel(trajs[i], "s1")]
-        sec.figures.append(figs.make(F.overlay_figure(sp, surf, max_points=mp),
+        sec.figures.append(figs.make(F.overlay_figure(channels=surf, max_points=mp,
+                                                      **having("s1")),
                                      "Sliding surfaces of the sliding-mode runs.",
                                      _thesis_ref(sub, "surfaces")))
-    fp = [p for p, i in zip(pairs, have, strict=True)
-          if any(has_channel(trajs[i], c) for c in ("f_x", "F_x"))]
-    if fp:
+    if having("f_x", "F_x")["runs"]:
         sec.figures.append(figs.make(
-            F.overlay_figure(fp, ["force_x", "force_y"], max_points=mp),
+            F.overlay_figure(channels=["force_x", "force_y"], max_points=mp,
+                             **having("f_x", "F_x")),
             "Actuator forces of the physical-fidelity runs (free link: f_x, f_y on the prismatic"
             " joints; PPR: F_x, F_y at the end effector)."))
-    dist = [p for p, i in zip(pairs, have, strict=True) if has_channel(trajs[i], "d1_hat")]
-    if dist and any(has_channel(tr, "d1") for _, tr in dist):
+    dist = having("d1_hat")
+    if dist["runs"] and any(has_channel(tr, "d1") for _, tr in dist["runs"]):
         sec.figures.append(figs.make(
-            F.disturbance_figure(dist, max_points=mp),
+            F.disturbance_figure(max_points=mp, **dist),
             "Injected disturbances (from the first run) and each run's estimate.",
             _thesis_ref(sub, "disturbance")))
     return [sec]

@@ -1110,3 +1110,31 @@ def test_tune_importance_chart_labels_every_bar():
     svg = importance_figure(imp)
     assert len(re.findall(r'<g id="ytick_\d+"', svg)) == 5
     assert len(re.findall(r'<g id="xtick_\d+"', svg)) >= 2
+
+
+def _figures_of(html: str) -> dict[str, str]:
+    """Each figure's caption -> its inline SVG."""
+    out = {}
+    for part in html.split("<figure")[1:]:
+        cap = re.search(r"<figcaption[^>]*>(.*?)</figcaption>", part, re.S)
+        out[re.sub(r"<[^>]+>", "", cap.group(1)).strip() if cap else str(len(out))] = part
+    return out
+
+
+def _stroke_colours(svg: str) -> set[str]:
+    return set(re.findall(r"stroke: (#[0-9a-f]{6})", svg)) - {"#000000", "#b0b0b0", "#ffffff",
+                                                              "#444444"}
+
+
+def test_one_run_has_one_colour_across_a_pages_figures(store, tmp_path):
+    """Issue 25: the force figure coloured its runs by their place among the runs that have
+    forces (the physical run drawn blue), every other figure by their place on the page."""
+    ids = [_one(store, case="bs_ppr_1", controller="backstepping", fidelity=f)
+           for f in ("thesis", "chained", "physical")]
+    html = reports.build_report(store, ids, title="t", command="c",
+                                out_path=tmp_path / "c.html").read_text()
+    figs = _figures_of(html)
+    states = next(v for k, v in figs.items() if k.startswith("‖x‖∞"))
+    forces = next(v for k, v in figs.items() if k.startswith("Actuator forces"))
+    assert {"#1f77b4", "#ff7f0e", "#2ca02c"} <= _stroke_colours(states)
+    assert _stroke_colours(forces) == {"#2ca02c"}  # the physical run's colour, as elsewhere
