@@ -70,8 +70,10 @@ _CASE_CHANNELS = ("norm_inf", "x5", "v2")
 
 
 def _same_curves(a: pd.DataFrame, b: pd.DataFrame) -> bool:
-    """The plotted channels agree to 1e-9 of their scale (e.g. bs_ppr_2: w stays 0, so thesis,
-    chained and physical give one trajectory)."""
+    """The plotted channels agree to drawing precision, 1e-4 of their scale (a hundredth of a
+    pixel of a 150 px panel) and ‖x‖∞, on its log axis, also to 1e-4 of its value: e.g. bs_ppr_2
+    (w stays 0, so thesis, chained and physical give one trajectory), or asmc_fl_1's chained
+    run from the chart IC and its physical run (3e-7 of the scale apart)."""
     if len(a) != len(b) or not np.array_equal(a["t"].to_numpy(), b["t"].to_numpy()):
         return False
     for ch in _CASE_CHANNELS:
@@ -82,7 +84,9 @@ def _same_curves(a: pd.DataFrame, b: pd.DataFrame) -> bool:
         else:
             return False
         scale = max(1.0, float(np.nanmax(np.abs(ya))) if np.isfinite(ya).any() else 1.0)
-        if not np.allclose(ya, yb, rtol=0, atol=1e-9 * scale, equal_nan=True):
+        log = ch == "norm_inf"
+        if not np.allclose(ya, yb, rtol=1e-4 if log else 0.0, atol=(1e-9 if log else 1e-4) * scale,
+                           equal_nan=True):
             return False
     return True
 
@@ -196,8 +200,10 @@ def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: Figures
                        + " at each fidelity, sigma_process beside the thesis law."
                        + (" Every run stays at the origin (‖x‖∞ = 0 throughout: no log"
                           " axis)." if still else "")
+                       + "".join(f" Drawn once: {_merged_label(g[0])}." for g in groups
+                                 if len(g[0]) > 1)
                        + " (x₁ … x₄ obey the same equations with and without w; every channel"
-                       " of every run is one `nhstab report` away.)")
+                       " of every run is one nhstab report away.)")
             sec.figures.append(rec.make(
                 F.overlay_figure(pairs, channels, styles=styles, band=bands,
                                  max_points=max_points),

@@ -1138,3 +1138,14 @@ def test_one_run_has_one_colour_across_a_pages_figures(store, tmp_path):
     forces = next(v for k, v in figs.items() if k.startswith("Actuator forces"))
     assert {"#1f77b4", "#ff7f0e", "#2ca02c"} <= _stroke_colours(states)
     assert _stroke_colours(forces) == {"#2ca02c"}  # the physical run's colour, as elsewhere
+
+
+@pytest.mark.parametrize("case", ["asmc_fl_1", "asmc_fl_3"])
+def test_curves_that_coincide_on_the_page_say_so(store, repro, case):
+    """Issue 25: asmc's chained run from the chart IC and its physical run end 3e-7 of the
+    scale apart; the dash-dot line was hidden under the solid one without the "(curves
+    coincide)" note bs_ppr_1 has."""
+    page = repro[4].read_text()
+    section = re.search(rf'<section id="case-{case.replace("_", "-")}" class="figs">(.*?)'
+                        "</section>", page, flags=re.S).group(1)
+    assert "asmc · chained (chart IC) = physical (curves coincide)" in section
