@@ -378,6 +378,8 @@ def build_report(store, run_ids: Sequence[str], *, title: str, command: str,
     """
     opts = ReportOptions.from_mapping(options)
     runs = load_runs(store, run_ids)
+    if opts.group_by:  # a misspelled key is an error whatever the page shows
+        C.group_keys(runs, opts.group_by)
     figs = Figures()
     n = len(runs)
     extra = [c for c in ("case",) if c in runs.columns and runs[c].notna().any()]

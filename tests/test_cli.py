@@ -136,6 +136,14 @@ def test_report_command_writes_html(store_dir, tmp_path, capsys):
     assert "empty" in capsys.readouterr().err
 
 
+def test_report_group_by_typo_is_exit_2_at_every_sweep_size(store_dir, tmp_path, capsys):
+    """Issue 25: below the sweep threshold a misspelled --group-by was ignored (exit 0)."""
+    out = tmp_path / "y.html"
+    assert run(["report", "--sweep", "demo-sweep", "--group-by", "contrller", "-o", str(out),
+                "--store", str(store_dir)]) == 2
+    assert "no column 'contrller'" in capsys.readouterr().err and not out.exists()
+
+
 def test_python_api(store_dir):
     runs = load_runs("status = 'ok'", store=store_dir)
     assert len(runs) == 2 and set(runs.case) == {"demo"}
