@@ -474,16 +474,19 @@ def _groups(items: list[Prepared | dict], max_batch: int,
         if isinstance(it, Prepared):
             by_key.setdefault(it.batch_key, []).append(i)
     out = [failed] if failed else []
+    split = [0, 0, 0, 0, 0]  # runs, bytes, requested batch, batches, runs per batch
     for idx in by_key.values():
         fit, per_run = _batch_runs(items[idx[0]], budget)
         size = min(max_batch, fit)
         if size < min(max_batch, len(idx)):
-            n = -(-len(idx) // size)
-            _say(f"{len(idx)} runs need {len(idx) * per_run / 2**20:.0f} MiB of trajectories "
-                 f"in batches of {min(max_batch, len(idx))}: run as {n} batch(es) of <= {size} "
-                 f"runs to stay within the memory budget of {budget / 2**20:.0f} MiB "
-                 "(hydra.sweeper.memory_budget_mb)")
+            split = [split[0] + len(idx), split[1] + len(idx) * per_run,
+                     max(split[2], min(max_batch, len(idx))),
+                     split[3] + -(-len(idx) // size), max(split[4], size)]
         out += [idx[lo:lo + size] for lo in range(0, len(idx), size)]
+    if split[0]:  # one line for the whole call, however many laws and plants it batches
+        _say(f"{split[0]} runs need {split[1] / 2**20:.0f} MiB of trajectories in batches of "
+             f"{split[2]}: run as {split[3]} batch(es) of <= {split[4]} runs to stay within the "
+             f"memory budget of {budget / 2**20:.3g} MiB (hydra.sweeper.memory_budget_mb)")
     return out
 
 
