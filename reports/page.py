@@ -235,7 +235,7 @@ def inline_svg(svg: str, prefix: str, *, label: str = "") -> Markup:
     parser knows SVG; the namespace URIs would be the page's only ``http://`` strings), drops
     the global ``<style>`` (the page's CSS scopes it to figures), prefixes every element id with
     ``prefix`` so several figures never share one, and keeps the size and ``viewBox`` (the
-    figure shows at its natural size and shrinks with the page).
+    page's CSS shows it at the width of its column).
 
     Parameters
     ----------
@@ -268,9 +268,6 @@ def inline_svg(svg: str, prefix: str, *, label: str = "") -> Markup:
         m = re.search(rf'\s{name}="([^"]+)"', root.group(0))
         if m:
             attrs += f' {name}="{m.group(1)}"'
-    w = re.search(r'\swidth="([\d.]+)pt"', root.group(0))
-    if w:  # shown at 1.25x its natural size (8 pt text reads as 10 pt), shrinking with the page
-        attrs += f' style="width: {float(w.group(1)) * 4 / 3 * 1.25:.0f}px"'
     aria = str(Markup.escape(label))
     s = f'<svg{attrs} role="img" aria-label="{aria}">' + s[root.end():]
     s = re.sub(r'\bid="([^"]+)"', lambda m: f'id="{prefix}-{m.group(1)}"', s)

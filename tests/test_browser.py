@@ -277,10 +277,63 @@ def test_compare_report_in_chromium(grouped, browser):
     ctx, page, errors, foreign, _ = _open(browser, path)
     page.wait_for_function("document.querySelectorAll('div.paged[data-ready]').length === 2")
     assert page.locator("#difference-table tbody tr").count() == 2  # thesis, chained
-    # the two sides stand next to each other
+    # at 1280 px one side above the other (a comparison table needs ~1000 px, issue 25); on a
+    # wider screen the two sides stand next to each other
+    a = page.locator(".side").nth(0).bounding_box()
+    b = page.locator(".side").nth(1).bounding_box()
+    assert a["y"] + a["height"] <= b["y"] and abs(a["x"] - b["x"]) < 1
+    page.set_viewport_size({"width": 1700, "height": 900})
     a = page.locator(".side").nth(0).bounding_box()
     b = page.locator(".side").nth(1).bounding_box()
     assert a["x"] + a["width"] <= b["x"] and abs(a["y"] - b["y"]) < 1
     assert page.locator(".side figure.fig svg").count() == 8
     assert errors == [] and foreign == []
     ctx.close()
+
+
+#: the per-run data tables: many columns by design, they scroll inside their frame (the key
+#: columns first); every other table fits the page at 1280 px
+DATA_TABLES = ("runs-table", "summary-table", "verdict-table")
+
+
+@pytest.fixture(scope="module")
+def every_kind(page_file, grouped, tmp_path_factory):
+    """A page of each report kind: reproduction, sweep, side by side, a few runs, robustness."""
+    from test_robustness_report import planted_study
+
+    from reports.robustness_report import render
+
+    st, ids, sweep, cmp = grouped
+    out = tmp_path_factory.mktemp("kinds")
+    few = reports.build_report(st, ids[:3], title="few", command="c", out_path=out / "f.html")
+    rob = render(planted_study(), out / "rob", command="nhstab robustness")
+    return {"reproduction": page_file[0], "sweep": sweep, "compare": cmp, "few": few,
+            "robustness": rob}
+
+
+@pytest.mark.parametrize("kind", ["reproduction", "sweep", "compare", "few", "robustness"])
+def test_no_report_overflows_at_1280_px(every_kind, browser, kind):
+    """Issue 25: at 1280 px tables were cut on the right (the comparison table's "max |θ|
+    median", the side-by-side tables), figures used two thirds of the width with small text,
+    and captions showed literal backticks."""
+    ctx, page, errors, foreign, _ = _open(browser, every_kind[kind], ready=None)
+    got = page.evaluate("""() => {
+      const cut = [];
+      for (const w of document.querySelectorAll('.table-wrap')) {
+        const t = w.querySelector('table');
+        if (w.scrollWidth > w.clientWidth + 1) cut.push(t ? t.id : w.className);
+      }
+      const figs = [...document.querySelectorAll('figure.fig svg')].map(s => {
+        const vb = s.viewBox.baseVal, r = s.getBoundingClientRect();
+        return [r.width / s.closest('figure').getBoundingClientRect().width, r.width / vb.width];
+      });
+      const caps = [...document.querySelectorAll('figcaption')].map(c => c.textContent);
+      return {page: document.documentElement.scrollWidth, cut, figs, caps};
+    }""")
+    ctx.close()
+    assert got["page"] <= 1280
+    assert [t for t in got["cut"] if not t.startswith(DATA_TABLES)] == []
+    assert got["figs"] and all(share > 0.95 for share, _ in got["figs"]), got["figs"]
+    # 7 pt legend text (reports/_plot.py) at >= 1.6 px per pt: >= 11 px on the screen
+    assert all(px_per_pt >= 1.6 for _, px_per_pt in got["figs"]), got["figs"]
+    assert not [c for c in got["caps"] if "`" in c]
