@@ -284,6 +284,7 @@ options:
   --cfg job             print the composed config and exit (--cfg hydra: Hydra's part)
   --info                Hydra's information about the config search path and defaults
   --hydra-help          Hydra's own options and flags
+  --version             nhstab's version and source hash
   -h, --help            this help
 
 config groups (group=option; [default]):
@@ -292,7 +293,18 @@ config groups (group=option; [default]):
 Any key of the composed config is an override too (key=value; --cfg job lists them), e.g.
   {PROG} case=bs_ppr_1 fidelity=physical
   {PROG} -m controller=asmc controller.k1=0.5,1,2 ic=random_box 'ic.seed=range(20)'
-Exit codes: 0 every run stored, 1 a run failed or is missing, 2 bad input, 130 interrupted."""
+
+keys set most (one example each):
+  sim.store_trajectory=false       metrics only, no trajectory (a big sweep's store stays small)
+  store.root=DIR                   the results store (default ./results)
+  sweep.id=NAME                    name a sweep (then: nhstab report --sweep NAME)
+  hydra/sweeper=batched            the batched sweeper (runs in batches, no job directories):
+    hydra.sweeper.max_batch_size=500     most runs per simulate call and store segment
+    hydra.sweeper.memory_budget_mb=256   most MiB of one batch's trajectories
+    hydra.sweeper.workers=2              local worker processes
+    hydra.sweeper.executor=submitit      batches as SLURM jobs (hydra.sweeper.submitit.*)
+
+exit codes: 0 every run stored, 1 a run failed or is missing, 2 bad input, 130 interrupted."""
 
 
 def _help() -> int:

@@ -367,7 +367,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_compact)
 
     p = sub.add_parser("report", parents=[common], help="self-contained HTML comparison report "
-                       "of stored runs")
+                       "of stored runs", formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.format_help = lambda p=p: _report_help(p)  # the epilog imports reports: only for --help
     p.add_argument("run_ids", nargs="*", metavar="RUN_ID", help="runs to include")
     p.add_argument("--sweep", metavar="ID", help="the runs of a sweep (its manifest)")
     p.add_argument("--where", metavar="SQL", help="condition on runs")
@@ -393,6 +394,24 @@ def build_parser() -> argparse.ArgumentParser:
         mod.add_parser(sub, [common])
         assert name in sub.choices, f"{module}.add_parser did not add {name!r}"
     return parser
+
+
+def _report_help(parser: argparse.ArgumentParser) -> str:
+    """``nhstab report --help`` ending with an example, the --options keys, the exit codes."""
+    import dataclasses
+    import textwrap
+
+    from reports.sweep_report import ReportOptions
+
+    keys = ", ".join(f.name for f in dataclasses.fields(ReportOptions))
+    parser.epilog = "\n\n".join([
+        f"examples:\n  {PROG} report --sweep ID --group-by controller -o sweep.html\n"
+        f"  {PROG} report --compare ID_A ID_B --options '{{\"roa_axes\": [\"ic_x\","
+        ' "ic_theta"]}\'',
+        textwrap.fill(f"--options keys (a JSON object; docs/reports.md): {keys}", 88),
+        textwrap.fill("exit codes: 0 written, 2 bad input (an empty selection, an unknown"
+                      " option, key or column), 130 interrupted.", 88)])
+    return argparse.ArgumentParser.format_help(parser)
 
 
 def main(argv: Sequence[str] | None = None) -> None:

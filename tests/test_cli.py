@@ -144,6 +144,27 @@ def test_report_group_by_typo_is_exit_2_at_every_sweep_size(store_dir, tmp_path,
     assert "no column 'contrller'" in capsys.readouterr().err and not out.exists()
 
 
+def test_help_texts_list_what_a_user_sets_most(capsys):
+    """Issue 25: nhstab-run --help omitted --version, sim.store_trajectory, store.root,
+    sweep.id and the batched sweeper's options; nhstab report --help had no example and did
+    not list the --options keys; no help named exit codes."""
+    import dataclasses
+
+    from reports.sweep_report import ReportOptions
+    from runner.app import _USAGE
+
+    for key in ("--version", "sim.store_trajectory=false", "store.root=", "sweep.id=",
+                "hydra.sweeper.max_batch_size=", "hydra.sweeper.memory_budget_mb=",
+                "hydra.sweeper.workers=", "hydra.sweeper.executor=", "exit codes: 0"):
+        assert key in _USAGE, key
+    with pytest.raises(SystemExit) as exc:
+        run(["report", "--help"])
+    assert exc.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "nhstab report --sweep ID" in text and "exit codes: 0 written, 2 bad input" in text
+    assert all(f.name in text for f in dataclasses.fields(ReportOptions))
+
+
 def test_python_api(store_dir):
     runs = load_runs("status = 'ok'", store=store_dir)
     assert len(runs) == 2 and set(runs.case) == {"demo"}
