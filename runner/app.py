@@ -185,7 +185,10 @@ def _report_single(rid: str, action: str, status: str | None, rec: dict | None,
         settle = rec.get("settling_s") if rec else None
         extra = (f"settling_s = {settle:.4g} s" if settle is not None and settle != float("inf")
                  else "not settled")
-        _say(f"run {rid}: {status} ({extra}); stored in {root}")
+        fid = rec.get("fidelity") if rec else None  # "settled" means little without it
+        at = (" at fidelity thesis (the virtual input w applied)" if fid == "thesis"
+              else f" at fidelity {fid}" if fid else "")
+        _say(f"run {rid}: {status}{at} ({extra}); stored in {root}")
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name=CONFIG_NAME)

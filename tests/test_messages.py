@@ -23,3 +23,18 @@ def test_memory_budget_split_is_said_once_for_all_laws(tmp_path, capsys):
     lines = [ln for ln in capsys.readouterr().err.splitlines() if "memory budget" in ln]
     assert len(lines) == 1, lines
     assert lines[0].startswith("24 runs need") and "of 0.05 MiB" in lines[0]
+
+
+def test_a_runs_summary_line_names_its_fidelity(tmp_path):
+    """Issue 25: "ok (settling_s = 2 s)" read as real stabilization at fidelity thesis, where
+    the virtual input w is applied."""
+    import subprocess
+
+    from runner_util import NHSTAB_RUN, env
+
+    out = subprocess.run([*NHSTAB_RUN, "case=bs_ppr_1", "sim.horizon=0.2",
+                          f"store.root={tmp_path / 'st'}", f"hydra.run.dir={tmp_path / 'o'}"],
+                         cwd=tmp_path, capture_output=True, text=True, env=env(), timeout=300)
+    assert out.returncode == 0, out.stderr
+    line = [ln for ln in (out.stdout + out.stderr).splitlines() if ln.startswith("run ")][-1]
+    assert ": ok at fidelity thesis (the virtual input w applied) (" in line
