@@ -78,9 +78,6 @@ THESIS_FIGURES: dict[str, dict[str, str]] = {
 }
 
 
-# --------------------------------------------------------------------------------------------
-# One run, thesis-style
-# --------------------------------------------------------------------------------------------
 def states_figure(traj: pd.DataFrame, *, title: str | None = None,
                   max_points: int = 600) -> str:
     """Positions x1, x3, x5 and velocities x2, x4, x6 of one run (thesis figs 4.2, 5.2, ...).
@@ -251,9 +248,6 @@ def _window(traj: pd.DataFrame, window: tuple[float, float] | None) -> pd.DataFr
     return traj[(t >= lo) & (t <= hi)]
 
 
-# --------------------------------------------------------------------------------------------
-# Several runs
-# --------------------------------------------------------------------------------------------
 def overlay_figure(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[str], *,
                    title: str | None = None, ncols: int | None = None,
                    styles: Sequence[Mapping] | None = None, band: Sequence[float] | None = None,
@@ -442,9 +436,6 @@ def _wide_range(peaks: Sequence[float]) -> bool:
     return len(pos) > 1 and max(pos) > 50 * min(pos)
 
 
-# --------------------------------------------------------------------------------------------
-# The physical arm
-# --------------------------------------------------------------------------------------------
 def arm_figure(traj: pd.DataFrame, *, plant: str, link_length: float, instants: int = 5,
                title: str | None = None, max_points: int = 600) -> str:
     """Joint coordinates against time and an x–y sketch of the arm at a few instants.
@@ -540,6 +531,3 @@ def arm_figure(traj: pd.DataFrame, *, plant: str, link_length: float, instants: 
         return to_svg(fig)
 
 
-# --------------------------------------------------------------------------------------------
-# Sweeps
-# --------------------------------------------------------------------------------------------

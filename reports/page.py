@@ -58,10 +58,6 @@ def write_page(out_path: str | Path, html: str) -> Path:
     return out
 
 
-# --------------------------------------------------------------------------------------------
-# Runs
-# --------------------------------------------------------------------------------------------
-
 def load_runs(store, run_ids: Sequence[str]) -> pd.DataFrame:
     """Rows of ``store.load_runs`` for ``run_ids``, in that order; unknown ids are an error."""
     run_ids = list(dict.fromkeys(str(r) for r in run_ids))
@@ -151,9 +147,6 @@ def link_length(row) -> tuple[float, str]:
     return l3, f"link length l3 = {l3:.3g} m (illustrative default; not in the record)"
 
 
-# --------------------------------------------------------------------------------------------
-# Provenance
-# --------------------------------------------------------------------------------------------
 def _git_sha() -> str:
     """HEAD of the checkout holding nhstab (``+dirty`` with tracked changes)."""
     from nhstab._provenance import git_revision
@@ -222,9 +215,6 @@ def render_provenance(command: str, runs: pd.DataFrame, *, sweep_id: str | None 
             "note": "Each run's id and the code that produced it, as stored with the run:"}
 
 
-# --------------------------------------------------------------------------------------------
-# Figures and sections
-# --------------------------------------------------------------------------------------------
 _ROOT_SVG = re.compile(r"<svg\b[^>]*>")
 
 

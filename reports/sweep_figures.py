@@ -223,9 +223,6 @@ def _ic_label(col: str) -> str:
     return f"initial {channel_label(name)} ({unit})" if col.startswith("ic_") and unit else col
 
 
-# --------------------------------------------------------------------------------------------
-# Sweeps split by group (issue 16): every group on its own, on shared axes
-# --------------------------------------------------------------------------------------------
 def group_color(i: int) -> str:
     """The colour of the i-th group, the same in every figure of a page."""
     return COLORS[i % len(COLORS)]

@@ -55,9 +55,8 @@ from .tables import Cell, Table, cell, format_value, summary_keys, summary_table
 __all__ = ["ReportOptions", "select_runs", "build_report", "build_compare_report",
            "DIFFERENCE_RTOL"]
 
-# --------------------------------------------------------------------------------------------
-# Options
-# --------------------------------------------------------------------------------------------
+
+
 @dataclass(frozen=True)
 class ReportOptions:
     """What a comparison report shows; pass as a mapping ``options={"sweep_threshold": 50}``.
@@ -140,9 +139,6 @@ def _group_by(v) -> tuple[str, ...]:
                      f" separated by commas), got {v!r}")
 
 
-# --------------------------------------------------------------------------------------------
-# Selection
-# --------------------------------------------------------------------------------------------
 def _ordered(runs: pd.DataFrame) -> pd.DataFrame:
     """Runs sorted by case, law, fidelity (thesis, chained, physical), mapping, adaptation, id."""
     fid = {f: i for i, f in enumerate(nhstab.FIDELITIES)}
@@ -215,9 +211,6 @@ def select_runs(store, *, sweep: str | None = None, where: str | None = None,
     return ids
 
 
-# --------------------------------------------------------------------------------------------
-# A few runs: overlays and per-run figures
-# --------------------------------------------------------------------------------------------
 _LABEL_PREFERENCE = ("case", "controller", "fidelity", "plant", "adaptation", "ic_mapping")
 
 
@@ -401,9 +394,6 @@ def build_report(store, run_ids: Sequence[str], *, title: str, command: str,
     return write_page(out_path, html)
 
 
-# --------------------------------------------------------------------------------------------
-# Two selections side by side
-# --------------------------------------------------------------------------------------------
 #: a relative difference of a statistic beyond which the side-by-side view highlights it
 DIFFERENCE_RTOL = 0.10
 
