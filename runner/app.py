@@ -384,13 +384,40 @@ def _hydra_run(argv: list[str], overrides: list[str], config_name: str,
     try:
         _hydra_private.run_once(hydra_app.__wrapped__, config_name, overrides, config_dir)
     except COMPOSE_ERRORS + (ValueError,) as exc:
-        return _bad_input(describe_error(exc))
+        return _bad_input(_unknown_key(exc, overrides, config_name) or describe_error(exc))
     except OSError as exc:  # e.g. Hydra cannot create the run's output directory
         _say(f"{PROG}: error: {exc}", err=True)
         return 1
     finally:
         sys.argv = saved
     return 0
+
+
+def _unknown_key(exc: BaseException, overrides: list[str], config_name: str) -> str | None:
+    """``controller.kk1: unknown key (known: k1, ...)`` for Hydra's "Could not override
+    'controller.kk1'. To append to your config use +controller.kk1=2", whose advice leads
+    into a second error (nhstab's schema refuses the key); None for any other error."""
+    import re
+
+    from omegaconf import OmegaConf
+
+    m = re.search(r"Could not override '([\w.]+)'\.\s+To append to your config use", str(exc))
+    if m is None:
+        return None
+    key = m.group(1)
+    parent, _, name = key.rpartition(".")
+    mine = [o.split("=", 1)[0].lstrip("+~") == key for o in overrides]
+    rest = [o for o, bad in zip(overrides, mine, strict=True) if not bad]
+    try:
+        with hydra_context():
+            node = OmegaConf.select(compose_job(rest, config_name), parent) if parent else None
+    except Exception:  # noqa: BLE001 - the hint is a courtesy: without it, Hydra's message
+        return None
+    if not isinstance(node, DictConfig):
+        return None
+    known = ", ".join(k for k in node if not str(k).startswith("_"))
+    given = next((o for o, bad in zip(overrides, mine, strict=True) if bad), key)
+    return f"{given}: {parent} has no key {name!r} (known: {known})"
 
 
 def _expander(config_name: str) -> Expander:
@@ -432,7 +459,7 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
             first = expander.first_config(overrides)
             open_store(first.store)
         except COMPOSE_ERRORS as exc:
-            return _bad_input(describe_error(exc))
+            return _bad_input(_unknown_key(exc, overrides, config_name) or describe_error(exc))
         problem = _check_launcher(first)
         if problem:
             return _bad_input(problem)

@@ -38,3 +38,22 @@ def test_a_runs_summary_line_names_its_fidelity(tmp_path):
     assert out.returncode == 0, out.stderr
     line = [ln for ln in (out.stdout + out.stderr).splitlines() if ln.startswith("run ")][-1]
     assert ": ok at fidelity thesis (the virtual input w applied) (" in line
+
+
+def test_a_misspelled_key_names_the_known_keys_at_the_first_error(tmp_path):
+    """Issue 25: ``controller.kk1=2`` got Hydra's hint "use +controller.kk1=2", which then
+    failed with "unknown key(s) kk1 for nhstab.ASMC": a second error for one typo."""
+    import subprocess
+
+    from runner_util import NHSTAB_RUN, env
+
+    for sweep in ([], ["-m"]):
+        out = subprocess.run([*NHSTAB_RUN, *sweep, "controller=asmc", "controller.kk1=2",
+                              f"store.root={tmp_path / 'st'}", f"hydra.run.dir={tmp_path / 'o'}",
+                              f"hydra.sweep.dir={tmp_path / 'm'}"], cwd=tmp_path,
+                             capture_output=True, text=True, env=env(), timeout=300)
+        assert out.returncode == 2, out.stderr
+        assert out.stderr.strip().splitlines() == [
+            "nhstab-run: error: controller.kk1=2: controller has no key 'kk1' (known: k1, k2,"
+            " k3, k4, k5, c1, c2, switch, adaptation)"], out.stderr
+        assert not (tmp_path / "st").exists()
