@@ -383,8 +383,8 @@ def test_readme_docs_and_screenshot_show_what_reproduce_produces_now(reproduced)
 def test_the_single_run_example_of_docs_cli_is_measured(tmp_path):
     """docs/cli.md quotes ``nhstab-run case=bs_ppr_2``'s settling time: run it."""
     cli = (ROOT / "docs" / "cli.md").read_text(encoding="utf-8")
-    m = re.search(r"\$ nhstab-run case=bs_ppr_2\n\s+run \S+: ok \(settling_s = ([\d.]+) s\)",
-                  cli)
+    m = re.search(r"\$ nhstab-run case=bs_ppr_2\n\s+run \S+: ok at fidelity thesis \(the virtual"
+                  r" input w applied\) \(settling_s = ([\d.]+) s\)", cli)
     assert m, "docs/cli.md: the nhstab-run case=bs_ppr_2 example is gone"
     res = subprocess.run([*NHSTAB_RUN, "case=bs_ppr_2", f"store.root={tmp_path / 'res'}"],
                          cwd=tmp_path, capture_output=True, text=True, timeout=600)
