@@ -186,7 +186,10 @@ def _report_single(rid: str, action: str, status: str | None, rec: dict | None,
         settle = rec.get("settling_s") if rec else None
         extra = (f"settling_s = {settle:.4g} s" if settle is not None and settle != float("inf")
                  else "not settled")
-        _say(f"run {rid}: {status} ({extra}); stored in {root}")
+        fid = rec.get("fidelity") if rec else None  # "settled" means little without it
+        at = (" at fidelity thesis (the virtual input w applied)" if fid == "thesis"
+              else f" at fidelity {fid}" if fid else "")
+        _say(f"run {rid}: {status}{at} ({extra}); stored in {root}")
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name=CONFIG_NAME)
@@ -285,6 +288,7 @@ options:
   --cfg job             print the composed config and exit (--cfg hydra: Hydra's part)
   --info                Hydra's information about the config search path and defaults
   --hydra-help          Hydra's own options and flags
+  --version             nhstab's version and source hash
   -h, --help            this help
 
 config groups (group=option; [default]):
@@ -293,7 +297,18 @@ config groups (group=option; [default]):
 Any key of the composed config is an override too (key=value; --cfg job lists them), e.g.
   {PROG} case=bs_ppr_1 fidelity=physical
   {PROG} -m controller=asmc controller.k1=0.5,1,2 ic=random_box 'ic.seed=range(20)'
-Exit codes: 0 every run stored, 1 a run failed or is missing, 2 bad input, 130 interrupted."""
+
+keys set most (one example each):
+  sim.store_trajectory=false       metrics only, no trajectory (a big sweep's store stays small)
+  store.root=DIR                   the results store (default ./results)
+  sweep.id=NAME                    name a sweep (then: nhstab report --sweep NAME)
+  hydra/sweeper=batched            the batched sweeper (runs in batches, no job directories):
+    hydra.sweeper.max_batch_size=500     most runs per simulate call and store segment
+    hydra.sweeper.memory_budget_mb=256   most MiB of one batch's trajectories
+    hydra.sweeper.workers=2              local worker processes
+    hydra.sweeper.executor=submitit      batches as SLURM jobs (hydra.sweeper.submitit.*)
+
+exit codes: 0 every run stored, 1 a run failed or is missing, 2 bad input, 130 interrupted."""
 
 
 def _help() -> int:
@@ -370,13 +385,40 @@ def _hydra_run(argv: list[str], overrides: list[str], config_name: str,
     try:
         _hydra_private.run_once(hydra_app.__wrapped__, config_name, overrides, config_dir)
     except COMPOSE_ERRORS + (ValueError,) as exc:
-        return _bad_input(describe_error(exc))
+        return _bad_input(_unknown_key(exc, overrides, config_name) or describe_error(exc))
     except OSError as exc:  # e.g. Hydra cannot create the run's output directory
         _say(error_line(PROG, str(exc)), err=True)
         return 1
     finally:
         sys.argv = saved
     return 0
+
+
+def _unknown_key(exc: BaseException, overrides: list[str], config_name: str) -> str | None:
+    """``controller.kk1: unknown key (known: k1, ...)`` for Hydra's "Could not override
+    'controller.kk1'. To append to your config use +controller.kk1=2", whose advice leads
+    into a second error (nhstab's schema refuses the key); None for any other error."""
+    import re
+
+    from omegaconf import OmegaConf
+
+    m = re.search(r"Could not override '([\w.]+)'\.\s+To append to your config use", str(exc))
+    if m is None:
+        return None
+    key = m.group(1)
+    parent, _, name = key.rpartition(".")
+    mine = [o.split("=", 1)[0].lstrip("+~") == key for o in overrides]
+    rest = [o for o, bad in zip(overrides, mine, strict=True) if not bad]
+    try:
+        with hydra_context():
+            node = OmegaConf.select(compose_job(rest, config_name), parent) if parent else None
+    except Exception:  # noqa: BLE001 - the hint is a courtesy: without it, Hydra's message
+        return None
+    if not isinstance(node, DictConfig):
+        return None
+    known = ", ".join(k for k in node if not str(k).startswith("_"))
+    given = next((o for o, bad in zip(overrides, mine, strict=True) if bad), key)
+    return f"{given}: {parent} has no key {name!r} (known: {known})"
 
 
 def _expander(config_name: str) -> Expander:
@@ -418,7 +460,7 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
             first = expander.first_config(overrides)
             open_store(first.store)
         except COMPOSE_ERRORS as exc:
-            return _bad_input(describe_error(exc))
+            return _bad_input(_unknown_key(exc, overrides, config_name) or describe_error(exc))
         problem = _check_launcher(first)
         if problem:
             return _bad_input(problem)
