@@ -70,48 +70,6 @@ KNOWN: dict[str, str] = {
         'claims/integrity',
     'private-attr nhstab.store.maintenance -> nhstab.store.store._manifest':
         'claims/integrity',
-    'private-module reports.html -> nhstab._provenance':
-        'ux',
-    'private-name reports.robustness_report -> reports.figures._figure':
-        'ux',
-    'private-name reports.robustness_report -> reports.figures._panel_letter':
-        'ux',
-    'private-name reports.robustness_report -> reports.figures._style':
-        'ux',
-    'private-name reports.robustness_report -> reports.figures._title':
-        'ux',
-    'private-name reports.robustness_report -> reports.html._Figures':
-        'ux',
-    'private-name reports.robustness_report -> reports.html._RUN_PROVENANCE':
-        'ux',
-    'private-name reports.robustness_report -> reports.html._Section':
-        'ux',
-    'private-name reports.robustness_report -> reports.html._env':
-        'ux',
-    'private-name reports.robustness_report -> reports.html._write':
-        'ux',
-    'private-name reports.tune -> reports.figures._figure':
-        'ux',
-    'private-name reports.tune -> reports.figures._has':
-        'ux',
-    'private-name reports.tune -> reports.figures._panel_letter':
-        'ux',
-    'private-name reports.tune -> reports.figures._style':
-        'ux',
-    'private-name reports.tune -> reports.figures._title':
-        'ux',
-    'private-name reports.tune -> reports.html._Figures':
-        'ux',
-    'private-name reports.tune -> reports.html._Section':
-        'ux',
-    'private-name reports.tune -> reports.html._env':
-        'ux',
-    'private-name reports.tune -> reports.html._load_runs':
-        'ux',
-    'private-name reports.tune -> reports.html._trajectory':
-        'ux',
-    'private-name reports.tune -> reports.html._write':
-        'ux',
     'lines runner.app':
         'house (app.py; claims, integrity and ux edit it too)',
     'lines runner.execute':
