@@ -105,18 +105,24 @@ def test_a_killed_holder_stops_its_heartbeat_and_its_lease_expires(tmp_path):
         assert list(mine) == [rid(2)]
 
 
-def test_gc_releases_the_claims_of_a_named_dead_host_at_once(tmp_path):
-    store = Store(tmp_path / "s")  # lease 10 min: the claims below are fresh
-    fake_claim(store, rid(1), "dead-node")
-    fake_claim(store, rid(2), "dead-node", age=120)
+def test_gc_releases_a_named_hosts_claims_once_they_stop_beating(tmp_path):
+    """``--release-host`` and ``--release-older-than`` free only claims whose heartbeat has
+    missed two beats (half the lease): a live job on the named host, or a live holder whose
+    last beat is older than the given age but due, keeps its runs (issue 24)."""
+    store = Store(tmp_path / "s")  # lease 10 min: a beat every 150 s
+    fake_claim(store, rid(1), "dead-node", age=310)
+    fake_claim(store, rid(2), "dead-node", age=400)
+    fake_claim(store, rid(5), "dead-node", age=10)  # another job on that node, beating
     fake_claim(store, rid(3), "live-node")
-    fake_claim(store, rid(4), "live-node", age=300)
-    assert store.gc()["claims_removed"] == 0  # fresh leases: the plain rule keeps them
+    fake_claim(store, rid(4), "live-node", age=350)
+    assert store.gc()["claims_removed"] == 0  # within the lease: the plain rule keeps them
     assert store.gc(release_host="dead-node")["claims_removed"] == 2
     assert sorted(p.name for p in (store.root / "claims").iterdir()) == [
-        f"{rid(3)}.claim", f"{rid(4)}.claim"]
+        f"{rid(3)}.claim", f"{rid(4)}.claim", f"{rid(5)}.claim"]
     assert store.gc(release_older_than=200)["claims_removed"] == 1
-    assert [p.name for p in (store.root / "claims").iterdir()] == [f"{rid(3)}.claim"]
+    assert store.gc(release_older_than=0)["claims_removed"] == 0
+    assert sorted(p.name for p in (store.root / "claims").iterdir()) == [
+        f"{rid(3)}.claim", f"{rid(5)}.claim"]
     with store.claim([rid(1), rid(2), rid(3)]) as mine:
         assert list(mine) == [rid(1), rid(2)] and mine.busy == [rid(3)]
 
@@ -131,8 +137,8 @@ def test_gc_release_host_never_frees_a_live_process_of_this_host(tmp_path):
 
 def test_waiting_for_a_dead_hosts_claims_times_out_naming_them(tmp_path):
     store = Store(tmp_path / "s")
-    fake_claim(store, rid(1), "dead-node", pid=77)
-    fake_claim(store, rid(2), "dead-node", pid=77)
+    fake_claim(store, rid(1), "dead-node", pid=77, age=400)  # silent: missed two beats
+    fake_claim(store, rid(2), "dead-node", pid=77, age=400)
     store.write_segment([{"run_id": rid(3), "status": "ok"}])
     seen = []
     t0 = time.monotonic()
@@ -253,7 +259,7 @@ def test_cli_gc_release_host(tmp_path, capsys):
 
     store = Store(tmp_path / "s")
     store.write_segment([{"run_id": rid(9), "status": "ok"}])
-    fake_claim(store, rid(1), "dead-node")
+    fake_claim(store, rid(1), "dead-node", age=400)
     assert cli.run(["runs", "gc", "--store", str(store.root), "--release-host",
                     "dead-node"]) == 0
     assert "claims removed 1" in capsys.readouterr().out
@@ -274,7 +280,8 @@ def test_a_sweep_waiting_on_a_dead_hosts_claim_times_out_and_says_what_to_do(tmp
     assert run_cli(args(tmp_path / "first")) == 0  # only to learn the sweep's run ids
     ids = sorted(Store(tmp_path / "first").query("SELECT run_id FROM runs")["run_id"])
     store = Store(tmp_path / "res")
-    fake_claim(store, ids[0], "dead-node", pid=31337)  # a job scancel'ed on another node
+    # a job killed on another node (SIGKILL: no release), its heartbeat silent for 400 s
+    fake_claim(store, ids[0], "dead-node", pid=31337, age=400)
     capsys.readouterr()
     t0 = time.monotonic()
     assert run_cli([*args(store.root), "store.wait_timeout=0.5"]) == 1
@@ -304,7 +311,9 @@ def test_lease_ages_are_judged_by_the_file_systems_clock_not_the_observers(
     monkeypatch.setattr(time, "time", lambda: real() + skew_h * 3600)
     _fs._clock_probes.clear()
     assert set(store.claim_holders([rid(1), rid(2)])) == {rid(1)}
-    assert [p.kind for p in store.verify()] == ["stale_claim"]
+    # an observer behind by hours sees the holder's stamps in its future: skew, reported
+    assert sorted(p.kind for p in store.verify()) == (
+        ["clock_skew", "stale_claim"] if skew_h < 0 else ["stale_claim"])
     with store.claim([rid(1), rid(2)]) as mine:
         assert list(mine) == [rid(2)] and mine.busy == [rid(1)]
     assert writing.exists() and store.remove_leftovers() == 0

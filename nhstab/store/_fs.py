@@ -89,6 +89,63 @@ def pid_alive(pid: int) -> bool:
         return True
 
 
+_BOOT_ID: list[str] = []
+
+
+def _boot_id() -> str:
+    """This machine's boot id (Linux), '' where unknown: a start time is only comparable
+    within one boot."""
+    if not _BOOT_ID:
+        try:
+            with open("/proc/sys/kernel/random/boot_id") as fh:
+                _BOOT_ID.append(fh.read().strip())
+        except OSError:
+            _BOOT_ID.append("")
+    return _BOOT_ID[0]
+
+
+def process_start(pid: int) -> str | None:
+    """``"<boot id>:<start time in clock ticks>"`` of process ``pid`` (Linux ``/proc``), or
+    None where it cannot be read: with the pid, it names one process for the life of the
+    machine (a pid is reused, its start time is not)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            stat = fh.read()
+        return f"{_boot_id()}:{int(stat[stat.rindex(b')') + 2:].split()[19])}"
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+_OWN_START: dict[int, str | None] = {}
+
+
+def own_start() -> str | None:
+    """:func:`process_start` of this process (read once per process)."""
+    pid = os.getpid()
+    if pid not in _OWN_START:
+        _OWN_START[pid] = process_start(pid)
+    return _OWN_START[pid]
+
+
+def holder_alive(host: str, pid: int, start: str | None) -> bool | None:
+    """Whether the process that wrote an owner record (``host``, ``pid``, ``start``: its
+    :func:`process_start`, None if not recorded) still runs: True or False where this process
+    can tell (same host name), None where it cannot (another host).
+
+    False when the pid is gone, a zombie, or another process now (its start time differs)."""
+    if host != hostname():
+        return None
+    if pid == os.getpid():
+        return start is None or start == own_start()
+    if pid <= 0 or not pid_alive(pid):
+        return False
+    if start is not None:
+        now = process_start(pid)
+        if now is not None and now != start:
+            return False
+    return True
+
+
 def is_stale(host: str, pid: int, age: float, stale_after: float) -> bool:
     """The staleness rule for temporary entries, claims and locks.
 
@@ -269,9 +326,15 @@ def create_exclusive(path: Path, data: bytes) -> bool:
     return True
 
 
-def owner_record(token: str) -> dict:
-    """The JSON body of a claim or lock file: host, pid, time and a unique token."""
-    return {"host": hostname(), "pid": os.getpid(), "time": time.time(), "token": token}
+def owner_record(token: str, lease: float | None = None) -> dict:
+    """The JSON body of a claim or lock file: host, pid, the process's start
+    (:func:`own_start`), time (this host's clock), a unique token and, where given, the lease
+    in seconds the holder keeps it alive for (docs/store.md, "Claims")."""
+    rec = {"host": hostname(), "pid": os.getpid(), "start": own_start(), "time": time.time(),
+           "token": token}
+    if lease is not None:
+        rec["lease"] = float(lease)
+    return rec
 
 
 def read_json(path: Path) -> dict | None:

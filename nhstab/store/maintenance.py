@@ -44,6 +44,7 @@ PROBLEM_KINDS = (
     "trajectory_index_mismatch",  # the manifest's row-group index disagrees with the file
     "bad_index",            # a compaction index file that cannot be used
     "stale_claim",          # a claim or lock of a dead or timed-out process
+    "clock_skew",           # a claim or lock stamped in the future (clocks disagree, or touched)
 )
 
 
@@ -133,8 +134,8 @@ def _newest_mtime(entry: os.DirEntry) -> float:
 
 
 def _maintenance_live(store: Store) -> bool:
-    info, age = claims.holder(store.root / "locks" / "maintenance.lock")
-    return age is not None and not claims.stale_holder(info, age, store.lease)
+    h = claims.holder(store.root / "locks" / "maintenance.lock")
+    return h is not None and not h.stale(store.lease)
 
 
 def _check_file(store: Store, path: Path, entry: dict, problems: list, run_ids=()) -> bool:
@@ -304,12 +305,18 @@ def verify_index(store: Store) -> list[Problem]:
 
 
 def stale_claims(store: Store) -> list[Path]:
-    """Claim, takeover and lock files whose holders are stale."""
+    """Claim, takeover, lock and lease files whose holders are stale."""
+    return [p for p, h in _holders(store) if h.stale(store.lease)]
+
+
+def _holders(store: Store) -> list[tuple[Path, claims.Holder]]:
+    """Every claim, takeover, lock and lease file with its :class:`~claims.Holder`."""
+    cache: dict = {}
     out = []
     for p in claim_files(store):
-        info, age = claims.holder(p)
-        if age is not None and claims.stale_holder(info, age, store.lease):
-            out.append(p)
+        h = claims.holder(p, cache)
+        if h is not None:
+            out.append((p, h))
     return out
 
 
@@ -322,9 +329,28 @@ def verify(store: Store, deep: bool = False) -> list[Problem]:
     for seg in list_segments(store.root):
         problems.extend(verify_segment(store, store.root / "segments" / seg, deep))
     problems.extend(verify_index(store))
-    for p in stale_claims(store):
-        problems.append(Problem("stale_claim", _rel(store, p),
-                                "claim or lock of a dead or timed-out process; gc() removes it"))
+    problems.extend(verify_claims(store))
+    return problems
+
+
+def verify_claims(store: Store) -> list[Problem]:
+    """Stale claims, locks and leases, and those stamped in the future (clock skew)."""
+    problems = []
+    for p, h in _holders(store):
+        if h.stale(store.lease):
+            skew = f" ({'; '.join(h.skew)})" if h.skew else ""
+            problems.append(Problem("stale_claim", _rel(store, p),
+                                    f"claim or lock of a dead or timed-out process{skew}; "
+                                    "gc() removes it"))
+        elif h.skew:
+            info = h.info or {}
+            fix = (f"gc() frees it once its holder (host {info.get('host')} pid "
+                   f"{info.get('pid')}) is known dead or silent on the other clock for the "
+                   "lease" if h.age is not None else
+                   "no clock can date its heartbeat: check the hosts' clocks, or free it with "
+                   f"`nhstab runs gc --release-host {info.get('host')}` if that host is gone")
+            problems.append(Problem("clock_skew", _rel(store, p),
+                                    f"{'; '.join(h.skew)}; {fix}"))
     return problems
 
 
@@ -548,32 +574,16 @@ def _remove_temp(store: Store, own: bool = False) -> int:
 
 
 def _remove_stale_claims(store: Store) -> int:
-    judge = release_judge(store)
-    return sum(claims.release_matching(p, judge) for p in stale_claims(store))
+    return _release_claims(store, lambda h: h.stale(store.lease))
 
 
-def release_judge(store: Store, host: str | None = None, older_than: float | None = None):
-    """The rule ``gc`` removes a claim by: stale, or held by ``host`` (except by a live
-    process of this host under this name), or untouched for more than ``older_than`` s."""
-    me = _fs.hostname()
-
-    def judge(info: dict | None, age: float) -> bool:
-        if claims.stale_holder(info, age, store.lease):
-            return True
-        if older_than is not None and age > older_than:
-            return True
-        if host is not None and info is not None and str(info.get("host")) == host:
-            try:
-                pid = int(info.get("pid", -1))
-            except (TypeError, ValueError):
-                pid = -1
-            return not (host == me and (pid == os.getpid() or _fs.pid_alive(pid)))
-        return False
-    return judge
+def _release_claims(store: Store, judge) -> int:
+    cache: dict = {}
+    return sum(claims.release_matching(p, judge, cache) for p in claim_files(store))
 
 
 def claim_files(store: Store) -> list[Path]:
-    """Every claim, takeover and lock file (not hidden temporary names)."""
+    """Every claim, takeover, lock and lease file (not hidden temporary names)."""
     out = []
     for d in (store.root / "claims", store.root / "locks"):
         try:
@@ -590,10 +600,8 @@ def gc(store: Store, *, release_host: str | None = None,
     t0 = time.perf_counter()
     summary = {"temp_removed": 0, "claims_removed": 0, "segments_removed": 0,
                "segments_rewritten": 0, "records_removed": 0, "left_alone": []}
-    judge = release_judge(store, release_host, release_older_than)
-    for p in claim_files(store):
-        if claims.release_matching(p, judge):
-            summary["claims_removed"] += 1
+    summary["claims_removed"] += _release_claims(
+        store, lambda h: h.releasable(store.lease, release_host, release_older_than))
     summary["temp_removed"] += _remove_temp(store)
     segs = [s for s in list_segments(store.root)
             if (store.root / "segments" / s / MANIFEST).exists()]

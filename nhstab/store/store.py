@@ -589,15 +589,16 @@ class Store:
 
         A run is left out if it is stored with a final status (ok, diverged, left_domain;
         unless ``skip_stored`` is False, e.g. for ``store.rerun``) or claimed by another live
-        process. Stale claims (dead process on this host, or untouched for ``stale_after``
-        seconds) are taken over. Claims are released when the block ends; write each batch's
-        segment *inside* the block, so a run is visible before its claim goes.
+        process. Stale claims (holder known dead, or no heartbeat for the lease on either
+        clock; ``nhstab.store.claims``) are taken over. Claims are released when the block
+        ends; write each batch's segment *inside* the block, so a run is visible before its
+        claim goes.
 
         Yields
         ------
         Claimed
             A list of run ids, with ``.stored`` (id -> status of the skipped stored runs),
-            ``.busy`` (ids held elsewhere), ``.release(ids)`` and ``.refresh()``.
+            ``.busy`` (ids held elsewhere) and ``.release(ids)``.
         """
         ids = [check_run_id(r, "run_ids entry") for r in dict.fromkeys(run_ids)]
         self._ensure_layout()
@@ -609,7 +610,7 @@ class Store:
         got = claims.Claimed(cdir, token, [], stored, [])
         try:
             mine, busy = [], []
-            source = claims.body_file(cdir, token) if len(ids) > 1 else None
+            source = claims.body_file(cdir, token, self.lease) if len(ids) > 1 else None
             try:
                 if source is not None:
                     got.linked_to(source)
@@ -625,7 +626,8 @@ class Store:
             finally:
                 if source is not None:
                     source.unlink(missing_ok=True)
-            beat.add([cdir / f"{rid}.claim" for rid in mine], token)  # one message for all
+            if mine:  # one lease file for all: the holder's heartbeat
+                beat.add(claims.lease_path(cdir, token), _fs.owner_record(token, self.lease))
             got[:] = mine
             got.busy = busy
             if skip_stored and mine:
@@ -648,14 +650,16 @@ class Store:
         path = self.root / "locks" / "maintenance.lock"
         token = secrets.token_hex(8)
         ok = claims.acquire(path, token, self.lease)
+        beat = claims.Heartbeat(self.lease / 4)
         try:
-            with claims.Heartbeat(self.lease / 4) as beat:
-                if ok:
-                    beat.add([path], token)
-                yield ok
+            if ok:
+                beat.add(claims.lease_path(path.parent, token),
+                         _fs.owner_record(token, self.lease))
+            yield ok
         finally:
             if ok:
                 claims.release(path, token)
+            beat.close()  # after the release: the lock never outlives its heartbeat
 
     def _compact_locked(self, full: bool = False) -> dict:
         for attempt in range(_RETRIES):
@@ -781,12 +785,14 @@ class Store:
     def claim_holders(self, run_ids: Iterable[str]) -> dict[str, dict]:
         """The live claims among ``run_ids``: ``run_id -> {host, pid, age_s}`` (age of the
         last heartbeat); runs nobody holds, or whose claim is stale, are absent."""
-        out = {}
+        out: dict[str, dict] = {}
+        cache: dict = {}  # the runs of one holder share its lease file
         for rid in dict.fromkeys(run_ids):
-            info, age = claims.holder(self.root / "claims" / f"{check_run_id(rid)}.claim")
-            if age is not None and not claims.stale_holder(info, age, self.lease):
-                info = info or {}
-                out[rid] = {"host": info.get("host"), "pid": info.get("pid"), "age_s": age}
+            h = claims.holder(self.root / "claims" / f"{check_run_id(rid)}.claim", cache)
+            if h is not None and not h.stale(self.lease):
+                info = h.info or {}
+                out[rid] = {"host": info.get("host"), "pid": info.get("pid"),
+                            "age_s": h.age or 0.0}
         return out
 
     def wait_for(self, run_ids: Iterable[str], *, timeout: float | None,
