@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -188,27 +189,35 @@ def cmd_runs_show(args) -> int:
     return 0
 
 
+def _ids_phrase(ids) -> str:
+    return (f" ({len(ids)} run(s): {', '.join(ids[:5])}{', ...' if len(ids) > 5 else ''})"
+            if ids else "")
+
+
 def cmd_runs_verify(args) -> int:
     store = _open_store(args.store)
     if args.repair:
         summary = store.repair(deep=args.deep)
         for q in summary["quarantined"]:
-            ids = q["run_ids"]
-            runs = (f" ({len(ids)} run(s): {', '.join(ids[:5])}{', ...' if len(ids) > 5 else ''})"
-                    if ids else "")
-            print(f"quarantined {q['from']} -> {q['path']}{runs}")
+            print(f"quarantined {q['from']} -> {q['path']}{_ids_phrase(q['run_ids'])}")
+        for q in summary["lost"]:
+            print(f"lost {q['path']} (gone; the index no longer covers it)"
+                  f"{_ids_phrase(q['run_ids'])}")
         for item in summary["left_alone"]:
             print(f"left alone: {item}")
         if summary["runs"]:
-            print(f"{len(summary['runs'])} run(s) were in quarantined segments and are no "
-                  "longer stored: re-run their sweeps to run them again")
+            print(f"{len(summary['runs'])} run(s) were in quarantined or lost segments and are "
+                  "no longer stored: re-run their sweeps to run them again")
     problems = store.verify(deep=args.deep)
-    for p in problems:
-        print(p)
     if problems:
-        print(f"{len(problems)} problem(s) found in {store.root} (`nhstab runs verify --repair` "
-              "moves corrupt segments aside; `nhstab runs gc` removes leftovers and stale "
-              "claims)")
+        try:  # the exit code says it even where the reader stops early (`... | head -1`)
+            for p in problems:
+                print(p)
+            print(f"{len(problems)} problem(s) found in {store.root} (`nhstab runs verify "
+                  "--repair` moves corrupt segments aside; `nhstab runs gc` removes leftovers "
+                  "and stale claims)", flush=True)
+        except BrokenPipeError:
+            _stdout_closed()
         return 1
     n = int(_sql(store, "SELECT count(*) AS n FROM runs")["n"].iloc[0])
     print(f"store {store.root}: no problem found ({n} runs{', deep check' if args.deep else ''})")
@@ -395,6 +404,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _stdout_closed() -> None:
+    """The reader of stdout went away: send what is left to /dev/null, so that the exit code
+    is the command's, not the interpreter's failure to flush at exit (120)."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """Console entry point of ``nhstab``."""
     from .entry import exit_process
@@ -412,6 +429,7 @@ def run(argv: Sequence[str] | None = None) -> int:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # e.g. `nhstab query ... | head`
+        _stdout_closed()
         return 0
     except KeyboardInterrupt:  # queries and reports write nothing into the store
         print(f"{PROG}: interrupted", file=sys.stderr)

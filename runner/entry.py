@@ -2,17 +2,68 @@
 
 They import their command's module only here, so that Ctrl-C while Hydra, numpy and numba
 load (the first second or two) is one line and exit code 130, as it is once the command runs
-(:func:`runner.execute.report_interrupt`), not a traceback of the import.
+(:func:`runner.execute.report_interrupt`), not a traceback of the import. SIGTERM is handled as
+Ctrl-C is, with exit code 143 (:func:`sigterm_as_interrupt`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import importlib
+import os
+import signal
 import sys
+import threading
+from collections.abc import Iterator
 from typing import NoReturn
 
-__all__ = ["nhstab_run", "nhstab", "exit_process"]
+__all__ = ["nhstab_run", "nhstab", "exit_process", "sigterm_as_interrupt", "terminated",
+           "EXIT_TERMINATED"]
+
+#: exit code of a command stopped by SIGTERM (128 + 15): what SLURM sends on ``scancel``, a
+#: time limit or preemption, and ``kill`` by default
+EXIT_TERMINATED = 128 + signal.SIGTERM
+_EXIT_INTERRUPTED = 128 + signal.SIGINT
+_TERM = threading.Event()
+
+
+def _on_sigterm(signum, frame) -> None:
+    """SIGTERM does what Ctrl-C does at this moment: whatever the SIGINT handler installed now
+    does (raise KeyboardInterrupt, be held back by ``runner.execute.deferred_interrupts``, be
+    ignored while an interrupted command cleans up); KeyboardInterrupt where SIGINT has no
+    Python handler."""
+    _TERM.set()
+    handler = signal.getsignal(signal.SIGINT)
+    if handler is signal.SIG_IGN:
+        return
+    if callable(handler):
+        handler(signal.SIGINT, frame)
+        return
+    raise KeyboardInterrupt
+
+
+def terminated() -> bool:
+    """Whether this process received SIGTERM (handled by :func:`sigterm_as_interrupt`)."""
+    return _TERM.is_set()
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """Inside this block SIGTERM is handled as Ctrl-C is (:func:`_on_sigterm`): the claims of
+    a run cut short are released, one line is said, and the command exits 143. The console
+    scripts set it for the whole command; :func:`runner.execute.run_and_store` for the runs
+    it stores, which also covers processes that are not a console script (a submitit job, a
+    local worker). Main thread only (elsewhere a no-op)."""
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGTERM) is _on_sigterm):
+        yield
+        return
+    saved = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, saved)
 
 
 def exit_process(code: int) -> NoReturn:
@@ -20,17 +71,31 @@ def exit_process(code: int) -> NoReturn:
     with the objects alive now frozen (``gc.freeze``): the interpreter's last garbage
     collections then skip the million or so objects Hydra, numba and pyarrow made, which took
     0.3 s of a 1.5 s single run here (docs/benchmarks.md, "After merging session 7"). Files,
-    logs and child processes are still closed and flushed as on any exit."""
+    logs and child processes are still closed and flushed as on any exit.
+
+    An interrupted command (130) exits 143 if it was SIGTERM that stopped it. It then exits at
+    once even while the kernel of its batch still computes in its thread (the result is
+    dropped and the claims were released: waiting would only let SLURM's SIGKILL end it)."""
+    if code == _EXIT_INTERRUPTED and terminated():
+        code = EXIT_TERMINATED
     gc.freeze()
+    if code in (_EXIT_INTERRUPTED, EXIT_TERMINATED) and any(
+            t.is_alive() and not t.daemon for t in threading.enumerate()
+            if t is not threading.main_thread()):
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        os._exit(code)
     sys.exit(code)
 
 
 def _main(prog: str, module: str) -> None:
+    signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         main = importlib.import_module(module).main
     except KeyboardInterrupt:
         print(f"{prog}: interrupted; nothing was run", file=sys.stderr, flush=True)
-        sys.exit(130)
+        sys.exit(EXIT_TERMINATED if terminated() else _EXIT_INTERRUPTED)
     main()
 
 

@@ -42,6 +42,7 @@ import numpy as np
 import nhstab
 from nhstab.store import FINAL_STATUSES, Store, hostname, run_id, run_ids
 
+from .entry import EXIT_TERMINATED, sigterm_as_interrupt, terminated
 from .experiment import (
     Normalized,
     Prepared,
@@ -83,7 +84,8 @@ class Interrupted(KeyboardInterrupt):
 
 def report_interrupt(prog: str, store: Store | None, run_ids: Sequence[str] | None,
                      what: str = "") -> int:
-    """Say in one line what an interrupted command left in the store; return 130.
+    """Say in one line what an interrupted command left in the store; return 130 (143 if
+    SIGTERM interrupted it).
 
     A run is either stored whole or not at all: a segment becomes visible only when its
     manifest is written, and the claims of the runs cut short are released by
@@ -95,9 +97,10 @@ def report_interrupt(prog: str, store: Store | None, run_ids: Sequence[str] | No
     if main is not None:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
+        code = EXIT_TERMINATED if terminated() else EXIT_INTERRUPTED
         if store is None or not run_ids:
             print(f"{prog}: interrupted; nothing was stored", file=sys.stderr, flush=True)
-            return EXIT_INTERRUPTED
+            return code
         ids = list(dict.fromkeys(run_ids))
         try:
             done = sum(1 for st in store.stored_status(ids).values() if st in FINAL_STATUSES)
@@ -108,7 +111,7 @@ def report_interrupt(prog: str, store: Store | None, run_ids: Sequence[str] | No
         print(f"{prog}: interrupted: {told} run(s){what} are stored in {store.root}, each one "
               "whole; run the same command again to resume (it skips the stored runs)",
               file=sys.stderr, flush=True)
-        return EXIT_INTERRUPTED
+        return code
     finally:
         if main is not None:
             signal.signal(signal.SIGINT, main)
@@ -134,7 +137,9 @@ def deferred_interrupts() -> Iterator[None]:
     code (nhstab's own: running and storing runs, waiting for workers); elsewhere (Hydra and
     OmegaConf composing a job, which turn an exception raised inside them into an unrelated
     error) it is remembered and raised by the next :func:`check_interrupt` or
-    :func:`interruptible`. A second Ctrl-C raises at once. Main thread only."""
+    :func:`interruptible`. A second Ctrl-C raises at once. SIGTERM is handled the same way
+    (:func:`runner.entry.sigterm_as_interrupt`; the command then exits 143). Main thread
+    only."""
     if not _main_thread():
         yield
         return
@@ -146,7 +151,8 @@ def deferred_interrupts() -> Iterator[None]:
 
     saved = signal.signal(signal.SIGINT, handler)
     try:
-        yield
+        with sigterm_as_interrupt():  # SIGTERM the same
+            yield
     finally:
         signal.signal(signal.SIGINT, saved)
         _Gate.requested = _Gate.open = False
@@ -627,7 +633,7 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
     for i, rid in enumerate(ids):
         first.setdefault(rid, i)
     try:
-        with interruptible():
+        with interruptible(), sigterm_as_interrupt():  # SIGTERM: scancel, a time limit
             _claim_run_store(store, experiments, metas, ids, first, outcome, sweep_id, rerun,
                              max_batch, budget, cols, progress)
     except KeyboardInterrupt:
@@ -636,24 +642,26 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
 
 
 class _Ahead:
-    """The next batch's kernel, started in one background thread while this thread turns the
-    batch before it into records and writes its segment (the kernel releases the GIL: on two
-    cores the Python work of a batch otherwise leaves one idle). One batch ahead at most, and
-    only where two batches' trajectories fit the memory budget (:func:`_pipelined`); a
-    batch that raises is retried in parts in this thread, as without it. Leaving the block
-    (also by Ctrl-C) cancels a batch not yet started and waits for the running one, whose
-    result is dropped: nothing of it is stored."""
+    """Each batch's kernel runs in one background thread, so that this thread, waiting for
+    it, takes Ctrl-C and SIGTERM at once (a kernel in this thread would hold them back until
+    its batch is over: past SLURM's SIGKILL, with the claims still held). With ``pipelined``
+    the next batch's kernel starts while this thread turns the batch before it into records
+    and writes its segment (the kernel releases the GIL: on two cores the Python work of a
+    batch otherwise leaves one idle): one batch ahead at most, and only where two batches'
+    trajectories fit the memory budget (:func:`_pipelined`). A batch that raises is retried
+    in parts in this thread. Leaving the block cancels a batch not yet started and waits for
+    the running one, except on an interrupt (Ctrl-C, SIGTERM): its result is dropped either
+    way, nothing of it is stored, and the claims are released without waiting for it."""
 
-    def __init__(self, enabled: bool) -> None:
-        self.pool = None
-        if enabled:
-            from concurrent.futures import ThreadPoolExecutor
+    def __init__(self, pipelined: bool) -> None:
+        from concurrent.futures import ThreadPoolExecutor
 
-            self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="nhstab-batch")
+        self.pipelined = pipelined
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="nhstab-batch")
         self.futures: dict[int, Any] = {}
 
-    def start(self, key: int, batch: list[Prepared]) -> None:
-        if self.pool is not None and key not in self.futures:
+    def start(self, key: int, batch: list[Prepared], *, ahead: bool = False) -> None:
+        if (self.pipelined or not ahead) and key not in self.futures:
             self.futures[key] = self.pool.submit(_simulate_timed, batch)
 
     def take(self, key: int):
@@ -662,9 +670,9 @@ class _Ahead:
     def __enter__(self) -> _Ahead:
         return self
 
-    def __exit__(self, *exc) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
+    def __exit__(self, kind, *exc) -> None:
+        interrupted = kind is not None and issubclass(kind, KeyboardInterrupt)
+        self.pool.shutdown(wait=not interrupted, cancel_futures=True)
 
 
 def _pipelined(items: list[Prepared | dict], groups: list[list[int]], budget: int) -> bool:
@@ -696,7 +704,7 @@ def _claim_run_store(store: Store, experiments, metas, ids, first, outcome: Stor
                 else:
                     ahead.start(k, batches[k])
                     if k + 1 < len(groups) and batches[k + 1] is not None:
-                        ahead.start(k + 1, batches[k + 1])  # runs while batch k is written
+                        ahead.start(k + 1, batches[k + 1], ahead=True)  # while k is written
                     parts = _run_parts(batches[k], cols, ahead.take(k))
                 batches[k] = None
                 _write_parts(store, parts, meta_of, sweep_id, mine, outcome, progress)

@@ -128,17 +128,18 @@ def kill_then_resume(cmd: list[str], cwd: Path, root: Path, n_runs: int, kill_at
                      timeout: float, resume_timeout: float = 600, sig: int = signal.SIGKILL,
                      resumed: str = "{done} already stored (skipped), {todo} to run",
                      ) -> subprocess.CompletedProcess:
-    """Send ``sig`` (SIGKILL, or SIGINT as Ctrl-C on a terminal does) to the sweep ``cmd``
-    (its whole process group) once ``kill_at`` runs are in the store ``root``, run the same
-    command again, and check the guarantees of a resume: it says it skips exactly what was
-    stored (``resumed``, formatted with ``done`` and ``todo``), stores every one of the
-    ``n_runs`` runs exactly once, and leaves a store that verifies clean with every run
-    ``ok``. After SIGINT the command must also exit 130 with one line on stderr saying how
-    many runs are stored and that a re-run resumes, and hold no claim. Returns the resumed
-    run."""
+    """Send ``sig`` (SIGKILL; SIGINT as Ctrl-C on a terminal does; SIGTERM as SLURM's
+    ``scancel`` and time limits do) to the sweep ``cmd`` (its whole process group) once
+    ``kill_at`` runs are in the store ``root``, run the same command again, and check the
+    guarantees of a resume: it says it skips exactly what was stored (``resumed``, formatted
+    with ``done`` and ``todo``), stores every one of the ``n_runs`` runs exactly once, and
+    leaves a store that verifies clean with every run ``ok``. After SIGINT or SIGTERM the
+    command must also exit 130 or 143 with one line on stderr saying how many runs are stored
+    and that a re-run resumes, and hold no claim. Returns the resumed run."""
     from nhstab.store import Store
 
-    out = subprocess.PIPE if sig == signal.SIGINT else subprocess.DEVNULL
+    asked = sig in (signal.SIGINT, signal.SIGTERM)  # handled: one line, exit 128 + sig
+    out = subprocess.PIPE if asked else subprocess.DEVNULL
     proc = subprocess.Popen(cmd, cwd=cwd, stdout=out, stderr=out, text=True, env=env(),
                             start_new_session=True)
     try:
@@ -152,9 +153,9 @@ def kill_then_resume(cmd: list[str], cwd: Path, root: Path, n_runs: int, kill_at
             proc.wait()
     done = len(raw_record_ids(root))
     assert done < n_runs, "the sweep finished before it could be stopped"
-    if sig == signal.SIGINT:
+    if asked:
         lines = err.strip().splitlines()
-        assert proc.returncode == 130 and len(lines) == 1, (proc.returncode, err)
+        assert proc.returncode == 128 + sig and len(lines) == 1, (proc.returncode, err)
         assert f"interrupted: {done} of {n_runs} run(s)" in lines[0], lines[0]
         assert "run the same command again to resume" in lines[0]
         assert not list((root / "claims").iterdir()), "a claim was left behind"

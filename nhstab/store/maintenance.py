@@ -43,6 +43,7 @@ PROBLEM_KINDS = (
     "missing_trajectory",   # a non-failed run without trajectory rows in a segment with them
     "trajectory_index_mismatch",  # the manifest's row-group index disagrees with the file
     "bad_index",            # a compaction index file that cannot be used
+    "missing_segment",      # a segment the index covers is gone, with runs stored nowhere else
     "stale_claim",          # a claim or lock of a dead or timed-out process
     "clock_skew",           # a claim or lock stamped in the future (clocks disagree, or touched)
 )
@@ -134,8 +135,9 @@ def _newest_mtime(entry: os.DirEntry) -> float:
 
 
 def _maintenance_live(store: Store) -> bool:
+    """Whether another process holds the maintenance lock (compacting, gc, repair)."""
     h = claims.holder(store.root / "locks" / "maintenance.lock")
-    return h is not None and not h.stale(store.lease)
+    return h is not None and not h.ours and not h.stale(store.lease)
 
 
 def _check_file(store: Store, path: Path, entry: dict, problems: list, run_ids=()) -> bool:
@@ -329,8 +331,43 @@ def verify(store: Store, deep: bool = False) -> list[Problem]:
     for seg in list_segments(store.root):
         problems.extend(verify_segment(store, store.root / "segments" / seg, deep))
     problems.extend(verify_index(store))
+    problems.extend(verify_coverage(store))
     problems.extend(verify_claims(store))
     return problems
+
+
+def verify_coverage(store: Store) -> list[Problem]:
+    """Segments the current index covers that are gone while some of their runs are stored
+    nowhere else: queries silently drop those runs (the index's rows of a segment no longer
+    visible are filtered out, as gc's removals must be). gc and merging remove a segment only
+    once its every run has a record in another visible segment; so does this check, and it is
+    skipped while a maintenance process (which removes before it recompacts) is at work."""
+    snap = store.snapshot()
+    if snap.index is None:
+        return []
+    gone = sorted(snap.index.segments - set(list_segments(store.root)))
+    if not gone or _maintenance_live(store):
+        return []
+    files = snap.index.file_paths()
+    files += [snap.segment_dir(s) / RECORDS for s in snap.uncovered]
+    con = duckdb.connect(":memory:")
+    try:
+        rows = con.execute(
+            f"WITH r AS (SELECT run_id, segment FROM ({records_sql(files)})) "
+            "SELECT segment, list(DISTINCT run_id ORDER BY run_id) FROM r "
+            "WHERE list_contains($1, segment) AND run_id NOT IN "
+            "(SELECT run_id FROM r WHERE NOT list_contains($1, segment)) "
+            "GROUP BY segment ORDER BY segment", [gone]).fetchall()
+    except (duckdb.Error, OSError):
+        return []  # an unreadable compacted file: verify_index reports it
+    finally:
+        con.close()
+    name = _rel(store, snap.index.path)
+    return [Problem("missing_segment", f"segments/{seg}",
+                    f"covered by {name} but gone: {len(ids)} run(s) stored nowhere else are "
+                    "missing from queries (restore the directory, or `--repair` and re-run "
+                    "their sweeps)", tuple(ids))
+            for seg, ids in rows]
 
 
 def verify_claims(store: Store) -> list[Problem]:
@@ -376,7 +413,7 @@ def _quarantine_dest(store: Store, name: str) -> Path:
 
 def repair(store: Store, deep: bool = False) -> dict:
     """See :meth:`nhstab.store.Store.repair`."""
-    summary: dict = {"quarantined": [], "runs": [], "left_alone": []}
+    summary: dict = {"quarantined": [], "lost": [], "runs": [], "left_alone": []}
     with store._maintenance_lock() as locked:
         if not locked:
             summary["left_alone"].append("another process holds the maintenance lock; try "
@@ -410,8 +447,15 @@ def repair(store: Store, deep: bool = False) -> dict:
                 os.rename(src, dest)
                 summary["quarantined"].append({"path": _rel(store, dest),
                                                "from": f"index/{name}", "run_ids": []})
-        if bad_segs or bad_index:
-            summary["compaction"] = store._compact_locked()
+        lost = [p for p in problems if p.kind == "missing_segment"]
+        for prob in lost:  # nothing to move: the runs are reported, the index rebuilt
+            summary["lost"].append({"path": prob.path, "run_ids": list(prob.run_ids)})
+            summary["runs"].extend(prob.run_ids)
+        if bad_segs or bad_index or lost:
+            summary["compaction"] = store._compact_locked(full=bool(lost))
+        # the compacted files of the generations moved aside: no index lists them any more
+        for p in compaction.orphan_files(store.root):
+            p.unlink(missing_ok=True)
     summary["temp_removed"] = _remove_temp(store)
     summary["claims_removed"] = _remove_stale_claims(store)
     summary["runs"] = sorted(set(summary["runs"]))
