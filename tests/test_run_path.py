@@ -3,6 +3,8 @@ stored at the batch level, and what it stores is what the one-by-one path stored
 
 from __future__ import annotations
 
+import time
+
 import pytest
 from runner_util import PLAIN_BS
 
@@ -304,11 +306,15 @@ def test_a_batchs_kernel_runs_while_the_one_before_is_written(tmp_path, monkeypa
 
     import runner.execute as execute_mod
 
-    where, real = [], execute_mod._simulate
+    where, spans, real = [], [], execute_mod._simulate
 
     def spy(batch):
         where.append((len(batch), threading.current_thread().name))
-        return real(batch)
+        t0 = time.monotonic()
+        try:
+            return real(batch)
+        finally:
+            spans.append((t0, time.monotonic()))
 
     monkeypatch.setattr(execute_mod, "_simulate", spy)
     jobs = _traj_jobs(7)
@@ -316,9 +322,13 @@ def test_a_batchs_kernel_runs_while_the_one_before_is_written(tmp_path, monkeypa
     assert [n for n, _ in where] == [3, 3, 1]
     assert all(name.startswith("nhstab-batch") for _, name in where)
     where.clear()
+    spans.clear()
     monkeypatch.setattr(execute_mod, "_pipelined", lambda *a: False)
     plain = run_and_store(Store(tmp_path / "plain"), jobs, max_batch=3)
-    assert [name for _, name in where] == ["MainThread"] * 3
+    # without the pipeline each kernel still runs in the thread (the main thread takes
+    # Ctrl-C and SIGTERM meanwhile), one after the other
+    assert all(name.startswith("nhstab-batch") for _, name in where) and len(where) == 3
+    assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:], strict=False))
     assert piped.run_ids == plain.run_ids
     got = {r["run_id"]: r for r in piped.records}
     for want in plain.records:

@@ -18,6 +18,7 @@ import json
 import os
 import shutil
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -47,6 +48,17 @@ def _slurm(*args: str, timeout: float = 60) -> str:
         pytest.fail(f"{SLURM_ENV} is set but `{' '.join(args)}` failed "
                     f"(exit {p.returncode}): {p.stderr.strip()}; run .ci/slurm-up")
     return p.stdout
+
+
+def _holder_hosts(root: Path) -> set[str]:
+    """The host names in every claim and lease file present now."""
+    out = set()
+    for p in [*(root / "claims").glob("*.claim"), *(root / "claims").glob("*.lease")]:
+        try:
+            out.add(str(json.loads(p.read_text())["host"]))
+        except (OSError, ValueError, KeyError):
+            pass
+    return out
 
 
 def _claim_hosts(root: Path) -> dict[str, str]:
@@ -93,17 +105,23 @@ def test_batched_sweep_on_slurm_survives_scancel(tmp_path):
         job_id = host.removeprefix("slurm-")
         assert host != SUBMITTER
         _slurm("scancel", job_id)
+        # SIGTERM, mid-kernel: the job releases its claims (and its heartbeat's lease) itself
+        # before SLURM's SIGKILL (KillWait=2 s), well within their lease
+        cancelled = time.monotonic()
+        wait_for(lambda: host not in _holder_hosts(root), timeout=LEASE - 2,
+                 what="the cancelled job's claims released", interval=0.1)
+        released = time.monotonic() - cancelled
         code = proc.wait(timeout=300)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, 9)
             proc.wait()
+    assert released < LEASE, released
     out1 = log1.read_text()
     assert len(raw_record_ids(root)) == 2, "the cancelled job's runs were stored: it finished " \
                                            "before it could be cancelled\n" + out1
     # submitit read the job's fate from the accounting (sacct); the submitter, another host
-    # name, could free the dead job's claims only by their lease (waiting for them if it
-    # noticed the cancel within it), then counted the two runs missing
+    # name, found the cancelled job's claims released and counted the two runs missing
     acct = _slurm("sacct", "-n", "-X", "-P", "-j", job_id, "-o", "State").split()
     assert acct and acct[0].startswith("CANCELLED"), acct
     assert code == 1, out1
@@ -112,8 +130,8 @@ def test_batched_sweep_on_slurm_survives_scancel(tmp_path):
     assert "2 ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped (already stored), 2 missing" \
         in out1, out1
 
-    # the same command again: the stored pair is skipped, a new job (another host name) takes
-    # the expired claims over and runs the rest
+    # the same command again: the stored pair is skipped, a new job (another host name) runs
+    # the rest
     rerun = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, env=sub_env,
                            timeout=600)
     out2 = rerun.stdout + rerun.stderr
@@ -128,6 +146,45 @@ def test_batched_sweep_on_slurm_survives_scancel(tmp_path):
     writers = {s.split("_")[1] for s in runs.segment}
     assert all(w.startswith("slurm-") for w in writers) and host not in writers, writers
     assert len(writers) == 2, writers
+
+
+def test_submitit_slurm_launcher_task_cancelled_releases_its_claim(tmp_path):
+    """The per-job path (``hydra/launcher=submitit_slurm``) under ``scancel``: the cancelled
+    task (SIGTERM mid-kernel) releases its claim itself, the sweep counts its run missing
+    (exit 1), and the same command runs it (issue 24)."""
+    _slurm("sinfo", "-h")
+    root = tmp_path / "res"
+    cmd = [*NHSTAB_RUN, "-m", "hydra/launcher=submitit_slurm", "hydra.launcher.timeout_min=10",
+           'hydra.launcher.setup=["export NHSTAB_HOST=slurm-$SLURM_JOB_ID"]',
+           "plant=free_link", "controller=asmc", "ic=random_box", "ic.seed=range(1)",
+           "sim.horizon=0.2,100000", "sim.store_trajectory=false", f"store.lease={LEASE}",
+           "store.wait_timeout=300", f"store.root={root}", f"hydra.run.dir={tmp_path / 'out'}",
+           f"hydra.sweep.dir={tmp_path / 'multirun'}"]
+    sub_env = dict(env(), NHSTAB_HOST=SUBMITTER)
+    log = tmp_path / "sweep.log"
+    with open(log, "w") as fh:
+        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=fh, stderr=subprocess.STDOUT,
+                                text=True, env=sub_env, start_new_session=True)
+    try:
+        wait_for(lambda: len(raw_record_ids(root)) >= 1 and len(_claim_hosts(root)) == 1
+                 if (root / "segments").exists() else False,
+                 timeout=240, what="the short task's run stored and the long task's claim")
+        (host,) = set(_claim_hosts(root).values())
+        assert host.startswith("slurm-"), host
+        _slurm("scancel", host.removeprefix("slurm-"))
+        wait_for(lambda: host not in _holder_hosts(root), timeout=LEASE - 2,
+                 what="the cancelled task's claim released", interval=0.1)
+        code = proc.wait(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, 9)
+            proc.wait()
+    out = log.read_text()
+    assert code == 1 and len(raw_record_ids(root)) == 1, out
+    again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, env=sub_env,
+                           timeout=600)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert_stored_once(root, 2)
 
 
 def test_submitit_slurm_launcher_runs_a_sweep_as_one_array(tmp_path):

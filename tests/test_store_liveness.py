@@ -85,6 +85,10 @@ def finish(p: subprocess.Popen, stop: Path) -> None:
     assert p.returncode == 0 and "done" in out, err
 
 
+def leases(root: Path) -> list[Path]:
+    return [p for p in (root / "claims").glob("*.lease") if not p.name.startswith(".")]
+
+
 def stored_once(root: Path, ids: list[str]) -> None:
     import pyarrow.parquet as pq
 
@@ -103,13 +107,13 @@ def test_gc_with_a_short_release_age_never_frees_a_live_beating_holder(tmp_path,
     stored once. Before: the claims' mtime was their age, 20 of 20 runs ran twice."""
     root, stop = tmp_path / "s", tmp_path / "stop"
     ids = [rid(i) for i in range(20)]
-    lease = 1.6  # a beat every 0.4 s; 0.3 s is the documented example's proportion
+    lease = 4.0  # a beat every 1 s; 0.8 s is the documented example's proportion (120 / 150)
     p = holder(root, lease, stop, ids, host)
     try:
         removed = 0
         t0 = time.monotonic()
-        while time.monotonic() - t0 < 3 * lease:
-            removed += Store(root, lease=lease).gc(release_older_than=0.3)["claims_removed"]
+        while time.monotonic() - t0 < 2 * lease:
+            removed += Store(root, lease=lease).gc(release_older_than=0.8)["claims_removed"]
             if host is not None:
                 removed += Store(root, lease=lease).gc(release_host=host)["claims_removed"]
             time.sleep(0.05)
@@ -261,15 +265,15 @@ def test_a_killed_holders_lease_is_removed_by_its_heartbeat_and_its_claims_judge
     p = holder(root, 0.8, stop, [rid(1), rid(2)], "worker-a")
     try:
         time.sleep(0.6)  # past the first beat
-        assert len(list((root / "claims").glob("*.lease"))) == 1
+        assert len(leases(root)) == 1
         assert sorted(Store(root, lease=0.8).claim_holders([rid(1), rid(2)])) == [rid(1), rid(2)]
     finally:
         p.kill()
         p.wait()
     t0 = time.monotonic()
-    while list((root / "claims").glob("*.lease")) and time.monotonic() - t0 < 10:
+    while leases(root) and time.monotonic() - t0 < 10:
         time.sleep(0.05)
-    assert not list((root / "claims").glob("*.lease"))
+    assert not leases(root) and not list((root / "claims").glob(".tmp_*"))
     time.sleep(0.8)
     with Store(root, lease=0.8).claim([rid(1), rid(2)]) as mine:
         assert list(mine) == [rid(1), rid(2)]

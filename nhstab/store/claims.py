@@ -444,7 +444,7 @@ signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C, SIGTERM: the parent rel
 signal.signal(signal.SIGTERM, signal.SIG_IGN)  # closes our input
 interval = float(sys.argv[1])
 leases, written, buf, fd = {}, set(), b"", sys.stdin.fileno()
-deadline = time.monotonic() + interval
+deadline = float(sys.argv[2]) + interval  # from the parent's start (a slow start beats at once)
 while True:
     ready, _, _ = select.select([fd], [], [], max(0.0, deadline - time.monotonic()))
     if ready:
@@ -502,11 +502,12 @@ class Heartbeat:
         msg = json.dumps({"path": str(path), "tmp": str(path.with_name(_fs.tmp_name(path.name))),
                           "record": record}) + "\n"
         if self._proc is None:
+            self._since = time.monotonic()  # one clock for both processes (CLOCK_MONOTONIC)
             self._proc = subprocess.Popen(
-                [sys.executable, "-I", "-S", "-c", _HEARTBEAT_CODE, repr(self.interval)],
+                [sys.executable, "-I", "-S", "-c", _HEARTBEAT_CODE, repr(self.interval),
+                 repr(self._since)],
                 stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                 close_fds=True)
-            self._since = time.monotonic()
         self._leases.append(path)
         try:
             self._proc.stdin.write(msg.encode())
@@ -517,7 +518,8 @@ class Heartbeat:
     def close(self) -> None:
         """Stop the heartbeat: the child exits when it reads the end of its input.
 
-        Waited for only once it may have written a lease file (an interval after it started),
+        Waited for only once it may have written a lease file (an interval after this
+        object started it: the child's first beat is due then, by the same monotonic clock),
         then the files are removed; a shorter block does not wait (the child's interpreter may
         still be starting, ~tens of ms that a per-job sweep would pay per job), and its child
         writes nothing after the end of input.

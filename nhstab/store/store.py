@@ -68,8 +68,8 @@ class Store:
         Claims taken by :meth:`claim` and the maintenance lock are refreshed every
         ``lease / 4`` seconds while held (:class:`~nhstab.store.claims.Heartbeat`), so a
         batch may run longer than the lease; the claims of a host that dies expire ``lease``
-        seconds after its last heartbeat (``nhstab runs gc --release-host`` frees them at
-        once).
+        seconds after its last heartbeat (``nhstab runs gc --release-host`` frees them after
+        half of it).
     row_group_rows
         Target rows per trajectory row group (whole runs per group); ``load_trajectory``
         decodes one row group.
@@ -768,13 +768,16 @@ class Store:
         Parameters
         ----------
         release_host
-            Also remove every claim and lock held under this host name (see
-            :func:`nhstab.store._fs.hostname`), whatever its age: for a job killed on
-            another host (``scancel``, time limit, preemption) that you know is gone. Live
-            processes of *this* host under this name are never released.
+            Also remove the claims and locks held under this host name (see
+            :func:`nhstab.store._fs.hostname`) that are not beating: for a job killed on
+            another host that you know is gone.
         release_older_than
             Also remove claims and locks whose last heartbeat is older than this many
             seconds (shorter than the lease, e.g. after a cluster-wide outage).
+
+        Neither ever removes a claim whose holder is alive and beating
+        (:meth:`nhstab.store.claims.Holder.beating`: a live process of this host, or a
+        heartbeat younger than half the lease).
         """
         if release_older_than is not None and not (float(release_older_than) >= 0):
             raise ValueError(f"release_older_than must be >= 0 seconds, got "
