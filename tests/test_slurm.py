@@ -202,9 +202,16 @@ def test_submitit_slurm_launcher_runs_a_sweep_as_one_array(tmp_path):
     assert "3 ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped" in first.stdout, first.stdout
     (array,) = [p.name for p in (tmp_path / "multirun" / ".submitit").iterdir()
                 if p.name.isdigit()]
-    tasks = dict(line.split("|") for line in
-                 _slurm("sacct", "-n", "-X", "-P", "-j", array, "-o", "JobID,State").split())
-    assert tasks == {f"{array}_{i}": "COMPLETED" for i in range(3)}, tasks
+    want = {f"{array}_{i}": "COMPLETED" for i in range(3)}
+
+    def tasks() -> dict:
+        return dict(line.split("|") for line in
+                    _slurm("sacct", "-n", "-X", "-P", "-j", array, "-o", "JobID,State").split())
+    # a task's result is read before its process has exited: the accounting may say RUNNING
+    # for a moment (seen at load 18)
+    wait_for(lambda: tasks() == want or "RUNNING" not in tasks().values(), timeout=60,
+             what="the array's tasks to end in the accounting", interval=0.5)
+    assert tasks() == want, tasks()
     again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, env=env(),
                            timeout=600)
     assert again.returncode == 0 and "3 already stored (skipped), 0 to run" in again.stdout, \
