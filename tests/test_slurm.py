@@ -72,6 +72,49 @@ def _claim_hosts(root: Path) -> dict[str, str]:
     return out
 
 
+def _short_and_long(tmp_path: Path, root: Path) -> list[str]:
+    """The overrides of a sweep of short (0.2 s) and long (100,000 s: seconds of kernel) runs
+    into ``root``, with this test's lease."""
+    return ["plant=free_link", "controller=asmc", "ic=random_box", "sim.horizon=0.2,100000",
+            "sim.store_trajectory=false", f"store.lease={LEASE}", "store.wait_timeout=300",
+            f"store.root={root}", f"hydra.run.dir={tmp_path / 'out'}",
+            f"hydra.sweep.dir={tmp_path / 'multirun'}"]
+
+
+def _cancel_the_holder(cmd, cwd: Path, root: Path, log: Path, sub_env: dict, stored: int,
+                       held: int) -> tuple[int, str]:
+    """Run the sweep ``cmd``; once ``stored`` runs are stored and one SLURM job (host name
+    ``slurm-<job id>``) holds ``held`` claims, ``scancel`` it in the middle of its batch and
+    check that it releases its claims and its heartbeat's lease itself (SIGTERM, mid-kernel)
+    before SLURM's SIGKILL (KillWait=2 s), well within their lease. Returns (the sweep's exit
+    code, the cancelled job's host name)."""
+    with open(log, "w") as fh:
+        proc = subprocess.Popen(cmd, cwd=cwd, stdout=fh, stderr=subprocess.STDOUT,
+                                text=True, env=sub_env, start_new_session=True)
+    try:
+        def waiting() -> dict[str, str]:  # claims on runs not stored (a job that has stored
+            done = set(raw_record_ids(root))  # its runs may not have released them yet)
+            return {r: h for r, h in _claim_hosts(root).items() if r not in done}
+
+        wait_for(lambda: len(raw_record_ids(root)) >= stored and len(waiting()) == held
+                 if (root / "segments").exists() else False,
+                 timeout=240, what=f"{stored} run(s) stored and {held} claim(s) of one job")
+        hosts = set(waiting().values())
+        assert len(hosts) == 1 and next(iter(hosts)).startswith("slurm-"), hosts
+        host = hosts.pop()
+        assert host != SUBMITTER
+        _slurm("scancel", host.removeprefix("slurm-"))
+        cancelled = time.monotonic()
+        wait_for(lambda: host not in _holder_hosts(root), timeout=LEASE - 2,
+                 what="the cancelled job's claims released", interval=0.1)
+        assert time.monotonic() - cancelled < LEASE
+        return proc.wait(timeout=300), host
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, 9)
+            proc.wait()
+
+
 def test_batched_sweep_on_slurm_survives_scancel(tmp_path):
     states = _slurm("sinfo", "-h", "-o", "%t").split()
     assert any(s in ("idle", "mix", "alloc") for s in states), f"no usable node: {states}"
@@ -84,39 +127,13 @@ def test_batched_sweep_on_slurm_survives_scancel(tmp_path):
            "hydra.sweeper.submitit.cluster=slurm", "hydra.sweeper.max_batch_size=2",
            "hydra.sweeper.submitit.timeout_min=10",
            'hydra.sweeper.submitit.slurm_setup=["export NHSTAB_HOST=slurm-$SLURM_JOB_ID"]',
-           "plant=free_link", "controller=asmc", "ic=random_box", "sim.horizon=0.2,100000",
-           "ic.seed=range(2)", "sim.store_trajectory=false", f"store.lease={LEASE}",
-           "store.wait_timeout=300", f"store.root={root}", f"hydra.run.dir={tmp_path / 'out'}",
-           f"hydra.sweep.dir={tmp_path / 'multirun'}"]
+           "ic.seed=range(2)", *_short_and_long(tmp_path, root)]
     sub_env = dict(env(), NHSTAB_HOST=SUBMITTER)
 
     log1 = tmp_path / "sweep1.log"
-    with open(log1, "w") as fh:
-        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=fh, stderr=subprocess.STDOUT,
-                                text=True, env=sub_env, start_new_session=True)
-    try:
-        # the short job has stored its pair and the long job holds claims on the other two
-        wait_for(lambda: len(raw_record_ids(root)) >= 2 and len(_claim_hosts(root)) == 2
-                 if (root / "segments").exists() else False,
-                 timeout=240, what="the short job's runs stored and the long job's claims")
-        hosts = set(_claim_hosts(root).values())
-        assert len(hosts) == 1 and next(iter(hosts)).startswith("slurm-"), hosts
-        host = hosts.pop()
-        job_id = host.removeprefix("slurm-")
-        assert host != SUBMITTER
-        _slurm("scancel", job_id)
-        # SIGTERM, mid-kernel: the job releases its claims (and its heartbeat's lease) itself
-        # before SLURM's SIGKILL (KillWait=2 s), well within their lease
-        cancelled = time.monotonic()
-        wait_for(lambda: host not in _holder_hosts(root), timeout=LEASE - 2,
-                 what="the cancelled job's claims released", interval=0.1)
-        released = time.monotonic() - cancelled
-        code = proc.wait(timeout=300)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, 9)
-            proc.wait()
-    assert released < LEASE, released
+    # the short job has stored its pair and the long job holds claims on the other two
+    code, host = _cancel_the_holder(cmd, tmp_path, root, log1, sub_env, stored=2, held=2)
+    job_id = host.removeprefix("slurm-")
     out1 = log1.read_text()
     assert len(raw_record_ids(root)) == 2, "the cancelled job's runs were stored: it finished " \
                                            "before it could be cancelled\n" + out1
@@ -156,29 +173,10 @@ def test_submitit_slurm_launcher_task_cancelled_releases_its_claim(tmp_path):
     root = tmp_path / "res"
     cmd = [*NHSTAB_RUN, "-m", "hydra/launcher=submitit_slurm", "hydra.launcher.timeout_min=10",
            'hydra.launcher.setup=["export NHSTAB_HOST=slurm-$SLURM_JOB_ID"]',
-           "plant=free_link", "controller=asmc", "ic=random_box", "ic.seed=range(1)",
-           "sim.horizon=0.2,100000", "sim.store_trajectory=false", f"store.lease={LEASE}",
-           "store.wait_timeout=300", f"store.root={root}", f"hydra.run.dir={tmp_path / 'out'}",
-           f"hydra.sweep.dir={tmp_path / 'multirun'}"]
+           "ic.seed=range(1)", *_short_and_long(tmp_path, root)]
     sub_env = dict(env(), NHSTAB_HOST=SUBMITTER)
     log = tmp_path / "sweep.log"
-    with open(log, "w") as fh:
-        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=fh, stderr=subprocess.STDOUT,
-                                text=True, env=sub_env, start_new_session=True)
-    try:
-        wait_for(lambda: len(raw_record_ids(root)) >= 1 and len(_claim_hosts(root)) == 1
-                 if (root / "segments").exists() else False,
-                 timeout=240, what="the short task's run stored and the long task's claim")
-        (host,) = set(_claim_hosts(root).values())
-        assert host.startswith("slurm-"), host
-        _slurm("scancel", host.removeprefix("slurm-"))
-        wait_for(lambda: host not in _holder_hosts(root), timeout=LEASE - 2,
-                 what="the cancelled task's claim released", interval=0.1)
-        code = proc.wait(timeout=300)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, 9)
-            proc.wait()
+    code, _ = _cancel_the_holder(cmd, tmp_path, root, log, sub_env, stored=1, held=1)
     out = log.read_text()
     assert code == 1 and len(raw_record_ids(root)) == 1, out
     again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, env=sub_env,
