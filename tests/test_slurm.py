@@ -54,6 +54,8 @@ def _holder_hosts(root: Path) -> set[str]:
     """The host names in every claim and lease file present now."""
     out = set()
     for p in [*(root / "claims").glob("*.claim"), *(root / "claims").glob("*.lease")]:
+        if p.name.startswith("."):
+            continue  # a temporary name (pathlib's glob matches hidden files)
         try:
             out.add(str(json.loads(p.read_text())["host"]))
         except (OSError, ValueError, KeyError):
@@ -65,6 +67,8 @@ def _claim_hosts(root: Path) -> dict[str, str]:
     """run id -> the host name in its claim file, for every claim held now."""
     out = {}
     for p in (root / "claims").glob("*.claim"):
+        if p.name.startswith("."):  # a claim being released, renamed aside (hidden), not held
+            continue
         try:
             out[p.stem] = str(json.loads(p.read_text())["host"])
         except (OSError, ValueError, KeyError):
@@ -73,9 +77,10 @@ def _claim_hosts(root: Path) -> dict[str, str]:
 
 
 def _short_and_long(tmp_path: Path, root: Path) -> list[str]:
-    """The overrides of a sweep of short (0.2 s) and long (100,000 s: seconds of kernel) runs
-    into ``root``, with this test's lease."""
-    return ["plant=free_link", "controller=asmc", "ic=random_box", "sim.horizon=0.2,100000",
+    """The overrides of the sweeps of short (0.2 s) and long (100,000 s: seconds of kernel)
+    runs into ``root``, with this test's lease (``sim.horizon=0.2,100000`` goes before the
+    seeds: the batched sweeper's chunks follow the sweep's order, a pair of each)."""
+    return ["plant=free_link", "controller=asmc", "ic=random_box",
             "sim.store_trajectory=false", f"store.lease={LEASE}", "store.wait_timeout=300",
             f"store.root={root}", f"hydra.run.dir={tmp_path / 'out'}",
             f"hydra.sweep.dir={tmp_path / 'multirun'}"]
@@ -127,7 +132,7 @@ def test_batched_sweep_on_slurm_survives_scancel(tmp_path):
            "hydra.sweeper.submitit.cluster=slurm", "hydra.sweeper.max_batch_size=2",
            "hydra.sweeper.submitit.timeout_min=10",
            'hydra.sweeper.submitit.slurm_setup=["export NHSTAB_HOST=slurm-$SLURM_JOB_ID"]',
-           "ic.seed=range(2)", *_short_and_long(tmp_path, root)]
+           "sim.horizon=0.2,100000", "ic.seed=range(2)", *_short_and_long(tmp_path, root)]
     sub_env = dict(env(), NHSTAB_HOST=SUBMITTER)
 
     log1 = tmp_path / "sweep1.log"
@@ -173,7 +178,7 @@ def test_submitit_slurm_launcher_task_cancelled_releases_its_claim(tmp_path):
     root = tmp_path / "res"
     cmd = [*NHSTAB_RUN, "-m", "hydra/launcher=submitit_slurm", "hydra.launcher.timeout_min=10",
            'hydra.launcher.setup=["export NHSTAB_HOST=slurm-$SLURM_JOB_ID"]',
-           "ic.seed=range(1)", *_short_and_long(tmp_path, root)]
+           "sim.horizon=0.2,100000", "ic.seed=range(1)", *_short_and_long(tmp_path, root)]
     sub_env = dict(env(), NHSTAB_HOST=SUBMITTER)
     log = tmp_path / "sweep.log"
     code, _ = _cancel_the_holder(cmd, tmp_path, root, log, sub_env, stored=1, held=1)
