@@ -19,6 +19,7 @@ import os
 import re
 import shutil
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -51,15 +52,74 @@ def _slurm(*args: str, timeout: float = 60) -> str:
     return p.stdout
 
 
+def _holder_hosts(root: Path) -> set[str]:
+    """The host names in every claim and lease file present now."""
+    out = set()
+    for p in [*(root / "claims").glob("*.claim"), *(root / "claims").glob("*.lease")]:
+        if p.name.startswith("."):
+            continue  # a temporary name (pathlib's glob matches hidden files)
+        try:
+            out.add(str(json.loads(p.read_text())["host"]))
+        except (OSError, ValueError, KeyError):
+            pass
+    return out
+
+
 def _claim_hosts(root: Path) -> dict[str, str]:
     """run id -> the host name in its claim file, for every claim held now."""
     out = {}
     for p in (root / "claims").glob("*.claim"):
+        if p.name.startswith("."):  # a claim being released, renamed aside (hidden), not held
+            continue
         try:
             out[p.stem] = str(json.loads(p.read_text())["host"])
         except (OSError, ValueError, KeyError):
             pass  # released (or being written) while we looked
     return out
+
+
+def _short_and_long(tmp_path: Path, root: Path) -> list[str]:
+    """The overrides of the sweeps of short (0.2 s) and long (100,000 s: seconds of kernel)
+    runs into ``root``, with this test's lease (``sim.horizon=0.2,100000`` goes before the
+    seeds: the batched sweeper's chunks follow the sweep's order, a pair of each)."""
+    return ["plant=free_link", "controller=asmc", "ic=random_box",
+            "sim.store_trajectory=false", f"store.lease={LEASE}", "store.wait_timeout=300",
+            f"store.root={root}", f"hydra.run.dir={tmp_path / 'out'}",
+            f"hydra.sweep.dir={tmp_path / 'multirun'}"]
+
+
+def _cancel_the_holder(cmd, cwd: Path, root: Path, log: Path, sub_env: dict, stored: int,
+                       held: int) -> tuple[int, str]:
+    """Run the sweep ``cmd``; once ``stored`` runs are stored and one SLURM job (host name
+    ``slurm-<job id>``) holds ``held`` claims, ``scancel`` it in the middle of its batch and
+    check that it releases its claims and its heartbeat's lease itself (SIGTERM, mid-kernel)
+    before SLURM's SIGKILL (KillWait=2 s), well within their lease. Returns (the sweep's exit
+    code, the cancelled job's host name)."""
+    with open(log, "w") as fh:
+        proc = subprocess.Popen(cmd, cwd=cwd, stdout=fh, stderr=subprocess.STDOUT,
+                                text=True, env=sub_env, start_new_session=True)
+    try:
+        def waiting() -> dict[str, str]:  # claims on runs not stored (a job that has stored
+            done = set(raw_record_ids(root))  # its runs may not have released them yet)
+            return {r: h for r, h in _claim_hosts(root).items() if r not in done}
+
+        wait_for(lambda: len(raw_record_ids(root)) >= stored and len(waiting()) == held
+                 if (root / "segments").exists() else False,
+                 timeout=240, what=f"{stored} run(s) stored and {held} claim(s) of one job")
+        hosts = set(waiting().values())
+        assert len(hosts) == 1 and next(iter(hosts)).startswith("slurm-"), hosts
+        host = hosts.pop()
+        assert host != SUBMITTER
+        _slurm("scancel", host.removeprefix("slurm-").replace("-", "_"))  # an array task: a_t
+        cancelled = time.monotonic()
+        wait_for(lambda: host not in _holder_hosts(root), timeout=LEASE - 2,
+                 what="the cancelled job's claims released", interval=0.1)
+        assert time.monotonic() - cancelled < LEASE
+        return proc.wait(timeout=300), host
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, 9)
+            proc.wait()
 
 
 def test_batched_sweep_on_slurm_survives_scancel(tmp_path):
@@ -75,38 +135,18 @@ def test_batched_sweep_on_slurm_survives_scancel(tmp_path):
            "hydra.sweeper.submitit.timeout_min=10",
            'hydra.sweeper.submitit.slurm_setup=["export NHSTAB_HOST=slurm-'
            '$SLURM_ARRAY_JOB_ID-$SLURM_ARRAY_TASK_ID"]',
-           "plant=free_link", "controller=asmc", "ic=random_box", "sim.horizon=0.2,100000",
-           "ic.seed=range(2)", "sim.store_trajectory=false", f"store.lease={LEASE}",
-           "store.wait_timeout=300", f"store.root={root}", f"hydra.run.dir={tmp_path / 'out'}",
-           f"hydra.sweep.dir={tmp_path / 'multirun'}"]
+           "sim.horizon=0.2,100000", "ic.seed=range(2)", *_short_and_long(tmp_path, root)]
     sub_env = dict(env(), NHSTAB_HOST=SUBMITTER)
 
     log1 = tmp_path / "sweep1.log"
-    with open(log1, "w") as fh:
-        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=fh, stderr=subprocess.STDOUT,
-                                text=True, env=sub_env, start_new_session=True)
-    try:
-        # the short job has stored its pair and the long job holds claims on the other two
-        wait_for(lambda: len(raw_record_ids(root)) >= 2 and len(_claim_hosts(root)) == 2
-                 if (root / "segments").exists() else False,
-                 timeout=240, what="the short job's runs stored and the long job's claims")
-        hosts = set(_claim_hosts(root).values())
-        assert len(hosts) == 1 and next(iter(hosts)).startswith("slurm-"), hosts
-        host = hosts.pop()
-        job_id = host.removeprefix("slurm-").replace("-", "_")  # the array task's id
-        assert host != SUBMITTER
-        _slurm("scancel", job_id)
-        code = proc.wait(timeout=300)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, 9)
-            proc.wait()
+    # the short job has stored its pair and the long job holds claims on the other two
+    code, host = _cancel_the_holder(cmd, tmp_path, root, log1, sub_env, stored=2, held=2)
+    job_id = host.removeprefix("slurm-").replace("-", "_")  # the array task's id
     out1 = log1.read_text()
     assert len(raw_record_ids(root)) == 2, "the cancelled job's runs were stored: it finished " \
                                            "before it could be cancelled\n" + out1
     # submitit read the job's fate from the accounting (sacct); the submitter, another host
-    # name, could free the dead job's claims only by their lease (waiting for them if it
-    # noticed the cancel within it), then counted the two runs missing
+    # name, found the cancelled job's claims released and counted the two runs missing
     acct = _slurm("sacct", "-n", "-X", "-P", "-j", job_id, "-o", "State").split()
     assert acct and acct[0].startswith("CANCELLED"), acct
     assert code == 1, out1
@@ -115,8 +155,8 @@ def test_batched_sweep_on_slurm_survives_scancel(tmp_path):
     assert "2 ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped (already stored), 2 missing" \
         in out1, out1
 
-    # the same command again: the stored pair is skipped, a new job (another host name) takes
-    # the expired claims over and runs the rest
+    # the same command again: the stored pair is skipped, a new job (another host name) runs
+    # the rest
     rerun = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, env=sub_env,
                            timeout=600)
     out2 = rerun.stdout + rerun.stderr
@@ -157,6 +197,26 @@ def test_batched_sweep_on_slurm_submits_one_array_job(tmp_path):
     assert_stored_once(root, 3)
 
 
+def test_submitit_slurm_launcher_task_cancelled_releases_its_claim(tmp_path):
+    """The per-job path (``hydra/launcher=submitit_slurm``) under ``scancel``: the cancelled
+    task (SIGTERM mid-kernel) releases its claim itself, the sweep counts its run missing
+    (exit 1), and the same command runs it (issue 24)."""
+    _slurm("sinfo", "-h")
+    root = tmp_path / "res"
+    cmd = [*NHSTAB_RUN, "-m", "hydra/launcher=submitit_slurm", "hydra.launcher.timeout_min=10",
+           'hydra.launcher.setup=["export NHSTAB_HOST=slurm-$SLURM_JOB_ID"]',
+           "sim.horizon=0.2,100000", "ic.seed=range(1)", *_short_and_long(tmp_path, root)]
+    sub_env = dict(env(), NHSTAB_HOST=SUBMITTER)
+    log = tmp_path / "sweep.log"
+    code, _ = _cancel_the_holder(cmd, tmp_path, root, log, sub_env, stored=1, held=1)
+    out = log.read_text()
+    assert code == 1 and len(raw_record_ids(root)) == 1, out
+    again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, env=sub_env,
+                           timeout=600)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert_stored_once(root, 2)
+
+
 def test_submitit_slurm_launcher_runs_a_sweep_as_one_array(tmp_path):
     """The per-job path on the cluster (``hydra/launcher=submitit_slurm``, docs/cluster.md
     "SLURM"): one SLURM array, a task per run, every run stored once; a re-run skips them."""
@@ -172,9 +232,16 @@ def test_submitit_slurm_launcher_runs_a_sweep_as_one_array(tmp_path):
     assert "3 ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped" in first.stdout, first.stdout
     (array,) = [p.name for p in (tmp_path / "multirun" / ".submitit").iterdir()
                 if p.name.isdigit()]
-    tasks = dict(line.split("|") for line in
-                 _slurm("sacct", "-n", "-X", "-P", "-j", array, "-o", "JobID,State").split())
-    assert tasks == {f"{array}_{i}": "COMPLETED" for i in range(3)}, tasks
+    want = {f"{array}_{i}": "COMPLETED" for i in range(3)}
+
+    def tasks() -> dict:
+        return dict(line.split("|") for line in
+                    _slurm("sacct", "-n", "-X", "-P", "-j", array, "-o", "JobID,State").split())
+    # a task's result is read before its process has exited: the accounting may say RUNNING
+    # for a moment (seen at load 18)
+    wait_for(lambda: tasks() == want or "RUNNING" not in tasks().values(), timeout=60,
+             what="the array's tasks to end in the accounting", interval=0.5)
+    assert tasks() == want, tasks()
     again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, env=env(),
                            timeout=600)
     assert again.returncode == 0 and "3 already stored (skipped), 0 to run" in again.stdout, \

@@ -43,7 +43,9 @@ PROBLEM_KINDS = (
     "missing_trajectory",   # a non-failed run without trajectory rows in a segment with them
     "trajectory_index_mismatch",  # the manifest's row-group index disagrees with the file
     "bad_index",            # a compaction index file that cannot be used
+    "missing_segment",      # a segment the index covers is gone, with runs stored nowhere else
     "stale_claim",          # a claim or lock of a dead or timed-out process
+    "clock_skew",           # a claim or lock stamped in the future (clocks disagree, or touched)
 )
 
 
@@ -133,8 +135,9 @@ def _newest_mtime(entry: os.DirEntry) -> float:
 
 
 def _maintenance_live(store: Store) -> bool:
-    info, age = claims.holder(store.root / "locks" / "maintenance.lock")
-    return age is not None and not claims.stale_holder(info, age, store.lease)
+    """Whether another process holds the maintenance lock (compacting, gc, repair)."""
+    h = claims.holder(store.root / "locks" / "maintenance.lock")
+    return h is not None and not h.ours and not h.stale(store.lease)
 
 
 def _check_file(store: Store, path: Path, entry: dict, problems: list, run_ids=()) -> bool:
@@ -304,12 +307,18 @@ def verify_index(store: Store) -> list[Problem]:
 
 
 def stale_claims(store: Store) -> list[Path]:
-    """Claim, takeover and lock files whose holders are stale."""
+    """Claim, takeover, lock and lease files whose holders are stale."""
+    return [p for p, h in _holders(store) if h.stale(store.lease)]
+
+
+def _holders(store: Store) -> list[tuple[Path, claims.Holder]]:
+    """Every claim, takeover, lock and lease file with its :class:`~claims.Holder`."""
+    cache: dict = {}
     out = []
     for p in claim_files(store):
-        info, age = claims.holder(p)
-        if age is not None and claims.stale_holder(info, age, store.lease):
-            out.append(p)
+        h = claims.holder(p, cache)
+        if h is not None:
+            out.append((p, h))
     return out
 
 
@@ -322,9 +331,63 @@ def verify(store: Store, deep: bool = False) -> list[Problem]:
     for seg in list_segments(store.root):
         problems.extend(verify_segment(store, store.root / "segments" / seg, deep))
     problems.extend(verify_index(store))
-    for p in stale_claims(store):
-        problems.append(Problem("stale_claim", _rel(store, p),
-                                "claim or lock of a dead or timed-out process; gc() removes it"))
+    problems.extend(verify_coverage(store))
+    problems.extend(verify_claims(store))
+    return problems
+
+
+def verify_coverage(store: Store) -> list[Problem]:
+    """Segments the current index covers that are gone while some of their runs are stored
+    nowhere else: queries silently drop those runs (the index's rows of a segment no longer
+    visible are filtered out, as gc's removals must be). gc and merging remove a segment only
+    once its every run has a record in another visible segment; so does this check, and it is
+    skipped while a maintenance process (which removes before it recompacts) is at work."""
+    snap = store.snapshot()
+    if snap.index is None:
+        return []
+    gone = sorted(snap.index.segments - set(list_segments(store.root)))
+    if not gone or _maintenance_live(store):
+        return []
+    files = snap.index.file_paths()
+    files += [snap.segment_dir(s) / RECORDS for s in snap.uncovered]
+    con = duckdb.connect(":memory:")
+    try:
+        rows = con.execute(
+            f"WITH r AS (SELECT run_id, segment FROM ({records_sql(files)})) "
+            "SELECT segment, list(DISTINCT run_id ORDER BY run_id) FROM r "
+            "WHERE list_contains($1, segment) AND run_id NOT IN "
+            "(SELECT run_id FROM r WHERE NOT list_contains($1, segment)) "
+            "GROUP BY segment ORDER BY segment", [gone]).fetchall()
+    except (duckdb.Error, OSError):
+        return []  # an unreadable compacted file: verify_index reports it
+    finally:
+        con.close()
+    name = _rel(store, snap.index.path)
+    return [Problem("missing_segment", f"segments/{seg}",
+                    f"covered by {name} but gone: {len(ids)} run(s) stored nowhere else are "
+                    "missing from queries (restore the directory, or `--repair` and re-run "
+                    "their sweeps)", tuple(ids))
+            for seg, ids in rows]
+
+
+def verify_claims(store: Store) -> list[Problem]:
+    """Stale claims, locks and leases, and those stamped in the future (clock skew)."""
+    problems = []
+    for p, h in _holders(store):
+        if h.stale(store.lease):
+            skew = f" ({'; '.join(h.skew)})" if h.skew else ""
+            problems.append(Problem("stale_claim", _rel(store, p),
+                                    f"claim or lock of a dead or timed-out process{skew}; "
+                                    "gc() removes it"))
+        elif h.skew:
+            info = h.info or {}
+            fix = (f"gc() frees it once its holder (host {info.get('host')} pid "
+                   f"{info.get('pid')}) is known dead or silent on the other clock for the "
+                   "lease" if h.age is not None else
+                   "no clock can date its heartbeat: check the hosts' clocks, or free it with "
+                   f"`nhstab runs gc --release-host {info.get('host')}` if that host is gone")
+            problems.append(Problem("clock_skew", _rel(store, p),
+                                    f"{'; '.join(h.skew)}; {fix}"))
     return problems
 
 
@@ -350,7 +413,7 @@ def _quarantine_dest(store: Store, name: str) -> Path:
 
 def repair(store: Store, deep: bool = False) -> dict:
     """See :meth:`nhstab.store.Store.repair`."""
-    summary: dict = {"quarantined": [], "runs": [], "left_alone": []}
+    summary: dict = {"quarantined": [], "lost": [], "runs": [], "left_alone": []}
     with store._maintenance_lock() as locked:
         if not locked:
             summary["left_alone"].append("another process holds the maintenance lock; try "
@@ -384,8 +447,15 @@ def repair(store: Store, deep: bool = False) -> dict:
                 os.rename(src, dest)
                 summary["quarantined"].append({"path": _rel(store, dest),
                                                "from": f"index/{name}", "run_ids": []})
-        if bad_segs or bad_index:
-            summary["compaction"] = store._compact_locked()
+        lost = [p for p in problems if p.kind == "missing_segment"]
+        for prob in lost:  # nothing to move: the runs are reported, the index rebuilt
+            summary["lost"].append({"path": prob.path, "run_ids": list(prob.run_ids)})
+            summary["runs"].extend(prob.run_ids)
+        if bad_segs or bad_index or lost:
+            summary["compaction"] = store._compact_locked(full=bool(lost))
+        # the compacted files of the generations moved aside: no index lists them any more
+        for p in compaction.orphan_files(store.root):
+            p.unlink(missing_ok=True)
     summary["temp_removed"] = _remove_temp(store)
     summary["claims_removed"] = _remove_stale_claims(store)
     summary["runs"] = sorted(set(summary["runs"]))
@@ -553,32 +623,16 @@ def _remove_temp(store: Store, own: bool = False) -> int:
 
 
 def _remove_stale_claims(store: Store) -> int:
-    judge = release_judge(store)
-    return sum(claims.release_matching(p, judge) for p in stale_claims(store))
+    return _release_claims(store, lambda h: h.stale(store.lease))
 
 
-def release_judge(store: Store, host: str | None = None, older_than: float | None = None):
-    """The rule ``gc`` removes a claim by: stale, or held by ``host`` (except by a live
-    process of this host under this name), or untouched for more than ``older_than`` s."""
-    me = _fs.hostname()
-
-    def judge(info: dict | None, age: float) -> bool:
-        if claims.stale_holder(info, age, store.lease):
-            return True
-        if older_than is not None and age > older_than:
-            return True
-        if host is not None and info is not None and str(info.get("host")) == host:
-            try:
-                pid = int(info.get("pid", -1))
-            except (TypeError, ValueError):
-                pid = -1
-            return not (host == me and (pid == os.getpid() or _fs.pid_alive(pid)))
-        return False
-    return judge
+def _release_claims(store: Store, judge) -> int:
+    cache: dict = {}
+    return sum(claims.release_matching(p, judge, cache) for p in claim_files(store))
 
 
 def claim_files(store: Store) -> list[Path]:
-    """Every claim, takeover and lock file (not hidden temporary names)."""
+    """Every claim, takeover, lock and lease file (not hidden temporary names)."""
     out = []
     for d in (store.root / "claims", store.root / "locks"):
         try:
@@ -595,10 +649,8 @@ def gc(store: Store, *, release_host: str | None = None,
     t0 = time.perf_counter()
     summary = {"temp_removed": 0, "claims_removed": 0, "segments_removed": 0,
                "segments_rewritten": 0, "records_removed": 0, "left_alone": []}
-    judge = release_judge(store, release_host, release_older_than)
-    for p in claim_files(store):
-        if claims.release_matching(p, judge):
-            summary["claims_removed"] += 1
+    summary["claims_removed"] += _release_claims(
+        store, lambda h: h.releasable(store.lease, release_host, release_older_than))
     summary["temp_removed"] += _remove_temp(store)
     segs = [s for s in list_segments(store.root)
             if (store.root / "segments" / s / MANIFEST).exists()]
