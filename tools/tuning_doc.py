@@ -149,7 +149,7 @@ def figures(store: Path) -> dict:
     from nhstab.store import Store
 
     s = Store(store)
-    runs = s.query("SELECT run_id, case, sim_horizon, k1, k2, k3, k4, k5, c1, c2, settling_s, "
+    runs = s.query("SELECT run_id, \"case\", sim_horizon, k1, k2, k3, k4, k5, c1, c2, settling_s, "
                    "peak_v1, peak_v2, peak_w FROM runs")
     thesis = runs[(runs["case"] == "asmc_fl_1") & (runs["sim_horizon"] == 20.0)]
     out: dict = {}
