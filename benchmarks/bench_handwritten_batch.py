@@ -59,7 +59,9 @@ def _sel_sign(s):
 @njit(cache=True, inline="always")
 def _f(y0, y1, y2, y3, y4, y5, y6, y7, y8, y9, y10, y11, y12, tf, c, k, M):
     """d/dt of the 13 states, as ``bench_handwritten._f`` (the same operations in the same
-    order) with the sign as a select; tf = sin/cos of (10, 20, 30, 50, 2) rad/s times t."""
+    order) with the sign as a select and the states as scalars; tf = sin/cos of (10, 20, 30,
+    50, 2) rad/s times t. ``bench_handwritten._f`` itself (a tuple, the sign a ternary) in the
+    same run loop compiles to scalar code only."""
     s10, c10, s20, c20, s30, c30, s50, c50, s2, c2 = tf
     s1 = y0 + c * y1
     s2_ = y2 + c * y3
@@ -201,7 +203,15 @@ def check_against_hand(n: int, horizon: float, dt: float = 1e-3, chunk: int = CH
 
 def asm_counts() -> dict:
     """Packed and scalar double-precision operations in the compiled run loop (x86 only)."""
-    asm = next(iter(_rk4_runs.inspect_asm().values()))
+    from numba import njit as _njit
+
+    # a fresh, uncached compile: numba cannot inspect code loaded from its cache
+    fresh = _njit(error_model="numpy")(_rk4_runs.py_func)
+    g = _common.GAINS
+    m = 8
+    fresh(np.zeros((N_STATE, m)), np.ones(m), np.zeros(m), 0.0, (0.0,) * 10, (0.0,) * 10,
+          (0.0,) * 10, g["c"], g["k"], g["M"], 1e-3)
+    asm = next(iter(fresh.inspect_asm().values()))
     ops = re.findall(r"^\s*(v?[a-z0-9]+)\s+([^\n]*)$", asm, flags=re.M)
     packed = sum(1 for op, args in ops if op.endswith("pd") and "%ymm" in args)
     packed_x = sum(1 for op, args in ops if op.endswith("pd") and "%xmm" in args
