@@ -8,7 +8,7 @@ the page open in headless chromium (Debian's /usr/bin/chromium through Playwrigh
 3 s, "open" meaning the load event *and* the per-run table filled from its embedded download.
 
 Measured side by side in one run of this script, interleaved per repeat (this VM's speed drifts
-up to 2x within an hour, and other engineers load it): each repeat times
+up to 2x within an hour, and other processes load it): each repeat times
 
 1. ``nhstab query "SELECT * FROM runs WHERE sweep_id = 'ID'" --format csv -o FILE`` (a process,
    like the report),
