@@ -406,8 +406,9 @@ def _selected(only: list[str] | None) -> list[Job]:
     names = {j.name for j in JOBS} | {g for j in JOBS for g in j.groups}
     bad = [o for o in only if o not in names]
     if bad:
-        sys.exit(f"run_all.py: --only {bad[0]!r} is not a job or group (one of: "
-                 f"{', '.join(sorted(names))})")
+        print(f"run_all.py: --only {bad[0]!r} is not a job or group (one of: "
+              f"{', '.join(sorted(names))})", file=sys.stderr)
+        sys.exit(2)
     return [j for j in JOBS if j.name in only or set(j.groups) & set(only)]
 
 
@@ -435,7 +436,9 @@ def main() -> None:
                     default=env("NHSTAB_REF12", str(ROOT.parent / f"baseline-{REF12_COMMIT}")),
                     help=f"a plain checkout of {REF12_COMMIT} (created if absent; default "
                          f"$NHSTAB_REF12 or ../baseline-{REF12_COMMIT})")
-    ap.add_argument("--raw", type=Path, default=RAW)
+    ap.add_argument("--raw", type=Path, default=RAW,
+                    help="the raw JSON (default docs/benchmarks-raw/run_all.json; another path"
+                         " leaves docs/benchmarks.md alone)")
     ap.add_argument("--no-doc", action="store_true", help="do not rewrite docs/benchmarks.md")
     ap.add_argument("--render", action="store_true",
                     help="only rewrite docs/benchmarks.md's table from --raw")
