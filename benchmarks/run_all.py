@@ -493,4 +493,9 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except KeyboardInterrupt:  # the jobs measured so far are in --raw already
+        print("run_all.py: interrupted; the rows of the jobs that finished are kept",
+              file=sys.stderr)
+        sys.exit(130)
