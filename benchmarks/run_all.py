@@ -347,6 +347,8 @@ def _fmt_limit(row: dict) -> str:
 
 
 def _fmt_met(row: dict) -> str:
+    if row.get("trial_scale") is not None:
+        return f"not judged (a trial run, `--scale {row['trial_scale']:g}`)"
     if row["met"] is None:
         return f"not measured at size ({row['size']:,} of {row['full_size']:,} {row['unit']})"
     return "**yes**" if row["met"] else "**no**"
@@ -382,7 +384,10 @@ def render_table(raw: dict) -> str:
               f". Rounds per job: {', '.join(sorted({str(j['rounds']) for j in jobs.values()}))}"
               ". Ratios are current / reference of the best (or, where the row says, median) "
               "of the rounds; raw figures: [benchmarks-raw/run_all.json](benchmarks-raw/"
-              "run_all.json) and one JSON per job beside it.", "", END]
+              "run_all.json) and one JSON per job beside it."
+              + ("" if all(j["scale"] >= 1 for j in jobs.values()) else
+                 " **Some rows come from a trial run at a fraction of the sizes (`--scale`): they"
+                 " show that the job runs, and judge nothing.**"), "", END]
     return "\n".join(lines)
 
 
@@ -476,6 +481,9 @@ def main() -> None:
                 continue
             got = json.loads(out.read_text())
             rows = job.rows(got, ctx)
+            if args.scale < 1:  # a trial run: no row is judged, whatever its size
+                for row in rows:
+                    row.update(met=None, trial_scale=args.scale)
             keep = args.raw.parent / f"run_all-{job.name}.json"
             keep.parent.mkdir(parents=True, exist_ok=True)
             keep.write_text(json.dumps(got, indent=1, default=str) + "\n")

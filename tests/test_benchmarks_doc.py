@@ -38,6 +38,13 @@ def test_a_row_below_its_target_size_is_not_judged():
                         size=10000, full=10000)["met"] is True
 
 
+def test_a_trial_run_is_not_judged():
+    row = run_all._row("t", "12", reference="r", measured="m", ratio=2.0, limit=3.0, size=1,
+                       full=1)
+    row.update(met=None, trial_scale=0.02)
+    assert run_all._fmt_met(row).startswith("not judged")
+
+
 def test_write_doc_replaces_only_the_generated_block(tmp_path):
     doc = tmp_path / "b.md"
     doc.write_text(f"# T\n\n{run_all.BEGIN}\nSTALE TABLE\n{run_all.END}\n\nrest\n")
