@@ -254,13 +254,13 @@ def main(argv: list[str] | None = None) -> int:
         new = replace_block(new, sigma, SIGMA_MARKERS)
     if args.check:
         if new != text:
-            print(f"{DOC}: its asmc_fl_1 figures differ from what the studies give now; run "
+            print(f"{DOC}: its study figures differ from what the studies give now; run "
                   "python tools/tuning_doc.py", file=sys.stderr)
             return 1
-        print(f"{DOC}: the asmc_fl_1 figures are what the studies give")
+        print(f"{DOC}: the study figures are what the studies give")
         return 0
     DOC.write_text(new, encoding="utf-8")
-    print(f"{DOC}: asmc_fl_1 figures written")
+    print(f"{DOC}: study figures written")
     return 0
 
 
