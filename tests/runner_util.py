@@ -30,17 +30,14 @@ PLAIN_BS = {
 
 
 def need_extra(module: str, extra: str) -> None:
-    """Skip the test where ``module`` (of nhstab's optional extra ``extra``) is not installed;
-    fail it in CI (``CI`` set), which installs every extra (.ci/common.sh CI_EXTRAS)."""
+    """Skip the test where ``module`` (of nhstab's optional extra ``extra``) is not installed,
+    naming the install (CI, which installs every extra, refuses the skip: tests/conftest.py)."""
     import importlib.util
 
     import pytest
 
     if importlib.util.find_spec(module) is None:
-        why = f"{module} is not installed (pip install 'nhstab[{extra}]')"
-        if os.environ.get("CI"):
-            pytest.fail(f"{why}, yet CI installs the {extra} extra (.ci/common.sh CI_EXTRAS)")
-        pytest.skip(why)
+        pytest.skip(f"{module} is not installed (pip install -e '.[{extra}]')")
 
 
 def env() -> dict:
