@@ -1,4 +1,5 @@
-"""The one place nhstab uses numba internals: a compiler pipeline with copy propagation.
+"""The one place nhstab uses numba internals: a compiler pipeline with copy propagation, and
+a reference-count-free column view for the batch-major kernel (:func:`column`).
 
 Why (docs/benchmarks.md, "Issue 10: the 5x regression"): a function compiled with
 ``inline="always"`` is inlined at numba's IR level, where each of its parameters becomes a copy
@@ -17,17 +18,21 @@ unchanged: docs/benchmarks.md, "Issue 10, session 5").
 Private numba API used here and nowhere else: ``numba.core.compiler.CompilerBase``,
 ``DefaultPassBuilder``, ``numba.core.compiler_machinery``, ``numba.core.ir`` and
 ``numba.core.ir_utils.copy_propagate`` / ``apply_copy_propagate`` / ``get_name_var_table``
-(tests/test_kernels.py checks the pipeline compiles and removes the copies).
+(tests/test_kernels.py checks the pipeline compiles and removes the copies); for
+:func:`column`, ``numba.core.cgutils`` and ``numba.np.arrayobj.make_array`` /
+``populate_array``.
 """
 
 from __future__ import annotations
 
-from numba.core import ir, ir_utils, types
+from numba.core import cgutils, ir, ir_utils, types
 from numba.core.compiler import CompilerBase, DefaultPassBuilder
 from numba.core.compiler_machinery import FunctionPass, register_pass
 from numba.core.typed_passes import NopythonRewrites
+from numba.extending import intrinsic
+from numba.np.arrayobj import make_array, populate_array
 
-__all__ = ["KernelPipeline"]
+__all__ = ["KernelPipeline", "column"]
 
 
 class _ArraysOnly(dict):
@@ -97,3 +102,38 @@ class KernelPipeline(CompilerBase):
         pm.add_pass_after(CopyPropagation, NopythonRewrites)
         pm.finalize()
         return [pm]
+
+
+@intrinsic
+def column(typingctx, arr, b):
+    """``arr[..., b]`` as an array of one dimension less, with no reference count.
+
+    The batch-major kernel (:mod:`nhstab.kernel_loop`, ``run_chunk``) keeps a chunk's state as
+    ``[channel, run]`` arrays and hands each run's column to a law written for one run. A numba
+    slice ``arr[:, b]`` would carry the parent's reference count (two atomic operations per
+    view per stage, which also stop LLVM from vectorizing the loop over runs); this view has
+    no meminfo (it borrows ``arr``, which outlives it), and its data pointer is a GEP from
+    ``arr``'s, so LLVM's loop vectorizer sees that consecutive runs read consecutive addresses.
+    """
+    if not isinstance(arr, types.Array) or arr.ndim < 2:
+        return None
+    rettype = types.Array(arr.dtype, arr.ndim - 1, "A")
+    sig = rettype(arr, types.intp)
+
+    def codegen(context, builder, signature, args):
+        src = make_array(signature.args[0])(context, builder, args[0])
+        shapes = cgutils.unpack_tuple(builder, src.shape)
+        strides = cgutils.unpack_tuple(builder, src.strides)
+        if signature.args[0].layout == "C":
+            data = builder.gep(src.data, [args[1]], inbounds=True)
+        else:
+            raw = builder.bitcast(src.data, cgutils.voidptr_t)
+            data = builder.bitcast(builder.gep(raw, [builder.mul(args[1], strides[-1])]),
+                                   src.data.type)
+        out = make_array(rettype)(context, builder)
+        populate_array(out, data=data, shape=cgutils.pack_array(builder, shapes[:-1]),
+                       strides=cgutils.pack_array(builder, strides[:-1]),
+                       itemsize=src.itemsize, meminfo=None)
+        return out._getvalue()
+
+    return sig, codegen

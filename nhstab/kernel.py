@@ -13,7 +13,7 @@ serves the adaptive ``solve_ivp`` path, so each formula is written once.
 
 Time factors: the sines and cosines of omega t that the disturbance terms and a law's basis need
 (:func:`time_basis`) are computed once per stage time and shared. The fixed-step loop evaluates
-them exactly (``math.sin``/``math.cos``) every :data:`_RESYNC` steps and advances them in
+them exactly (``math.sin``/``math.cos``) every :data:`RESYNC` steps and advances them in
 between by angle addition with the exact sin/cos of omega c_s h; they agree with a direct
 evaluation to the rounding of omega t itself (a few 1e-14 at omega t ~ 500).
 
@@ -56,9 +56,12 @@ TERM = layout("KernelTerm", ("channel", "coef", "state", "power", "freq", "alpha
 ITERM = layout("KernelTermInt", ("channel", "state", "power", "freq"))
 
 
-_HALF_PI = 0.5 * math.pi
+HALF_PI = 0.5 * math.pi
 #: steps between exact evaluations of the time factors (angle addition in between)
-_RESYNC = 64
+RESYNC = 64
+#: the most runs a batch-major chunk holds (``run_chunk``: the width of its arena; its state,
+#: stage derivatives and accumulators, ~200 rows of 8 bytes per run, stay in the L2 cache)
+CHUNK = 128
 
 
 # --------------------------------------------------------------------------------------------
@@ -152,7 +155,7 @@ def rotate_time_factors(src, rc, rs, r, nf, dst):
 
 
 @njit(cache=True, inline="always")
-def _clip(v, lim):
+def clip(v, lim):
     if math.isfinite(lim) and not math.isnan(v):
         if v > lim:
             return lim
@@ -207,7 +210,7 @@ def gaussian_noise(seed, k, std, out):
 # The batch loop
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, inline="always")
-def _out_of_bounds(ya, bound):
+def out_of_bounds(ya, bound):
     for i in range(ya.shape[0]):
         if not abs(ya[i]) <= bound:  # true for NaN too
             return True

@@ -17,8 +17,10 @@ numba's dead-branch pruning removes an unused path before type inference (docs/s
 The loop (technical notes §6-7): :func:`run_batch` integrates a range of the runs of a batch
 (the caller runs ranges in parallel threads), the model state and the controller's own state
 together, with fixed-step Euler, Heun or RK4; :func:`evaluate` is one evaluation of the
-closed loop, shared with the adaptive path (:func:`evaluate_single`). See
-:mod:`nhstab.kernel` for the plant-independent pieces.
+closed loop, shared with the adaptive path (:func:`evaluate_single`). :func:`run_chunk` is
+the same loop batch-major (the step loop outside, a chunk of runs per pass, the same numbers
+bit for bit; docs/simulator.md, "Batch-major loop"); :data:`nhstab.kernels.LOOP` says which
+one the fixed-step methods run. See :mod:`nhstab.kernel` for the plant-independent pieces.
 
 Plant parameters come as two vectors: ``pc`` is what the controller believes (its chart,
 inverse chart and input map), ``pd`` the plant's true parameters (its dynamics, and the chained
@@ -34,18 +36,21 @@ import math
 import numpy as np
 from numba import njit
 
-from nhstab._numba_pipeline import KernelPipeline
+from nhstab._numba_pipeline import KernelPipeline, column
 from nhstab.controllers.linear import law as _law  # bound: law
 from nhstab.kernel import (
-    _HALF_PI,
-    _RESYNC,
-    _clip,
-    _out_of_bounds,
+    CHUNK,
+    HALF_PI,
+    ITERM,
+    RESYNC,
+    TERM,
     chained_derivative,
+    clip,
     disturbance,
     exact_time_factors,
     gaussian_noise,
     int_terms,
+    out_of_bounds,
     record_row,
     rotate_time_factors,
 )
@@ -121,7 +126,7 @@ def theta_of(fid, pc, y, x):
 def left_domain(physical, y, margin):
     """Whether the arm reached the chart's edge |angle| >= pi/2 - margin (``physical``; a
     plant without a passive joint angle, ``angle_index`` None, has no edge)."""
-    return physical and _ANGLE >= 0 and abs(y[_ANGLE]) >= _HALF_PI - margin
+    return physical and _ANGLE >= 0 and abs(y[_ANGLE]) >= HALF_PI - margin
 
 
 @njit(cache=True, inline="always")
@@ -142,8 +147,8 @@ def physical_forces(pc, y, xm, use_noise, u, fmax, ierr, f):
     if ierr.shape[0] > 0:
         fx = ierr[0, 0] * fx + ierr[1, 0]
         fy = ierr[0, 1] * fy + ierr[1, 1]
-    f[0] = _clip(fx, fmax[0])
-    f[1] = _clip(fy, fmax[1])
+    f[0] = clip(fx, fmax[0])
+    f[1] = clip(fy, fmax[1])
 
 
 @njit(cache=True, inline="always")
@@ -263,7 +268,7 @@ def evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, ier
             chained_inputs(fid, ierr, u)
         if clip_v:
             for i in range(3):
-                u[i] = _clip(u[i], vmax[i])
+                u[i] = clip(u[i], vmax[i])
     disturbance(terms, iterm, nterm, tf, x, d)
     if fid == 2 and not held:
         physical_forces(pc, ya, xm, use_noise, u, fmax, ierr, f)
@@ -362,10 +367,10 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                 c = ierr[1, i] if ierr.shape[0] > 0 else 0.0
                 if i == 2 and not has_w and (ierr.shape[0] == 0 or fid != 0):
                     c = np.nan
-                c = _clip(c, fmx[i]) if physical and i < 2 else _clip(c, vmx[i])
+                c = clip(c, fmx[i]) if physical and i < 2 else clip(c, vmx[i])
                 for j in range(delay):
                     buf[j, i] = c
-        # time factors: tf0 at t_k, exact every _RESYNC steps; rc/rs[s] rotate t_k to stage s's
+        # time factors: tf0 at t_k, exact every RESYNC steps; rc/rs[s] rotate t_k to stage s's
         # time, rc/rs[n_st] by one step
         om = omega[b].copy()
         nf = nfreq[b]
@@ -406,7 +411,7 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
         completed = True
         for k in range(n_steps + 1):
             t = k * h
-            if _out_of_bounds(ya, bound):
+            if out_of_bounds(ya, bound):
                 st = 1
             elif left_domain(physical, ya, margin):
                 st = 2
@@ -425,7 +430,7 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                     record_row(out, b, r, t, x, u, d, aux, n_aux, physical, ya, f)
                     r += 1
                 break
-            if k % _RESYNC == 0:
+            if k % RESYNC == 0:
                 exact_time_factors(om, nf, t, tf0)
             evaluate_now = True
             if _SAMPLED:
@@ -489,6 +494,418 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
         status[b] = st
         n_rows[b] = r
         t_event[b] = t_end
+
+
+@njit(cache=True, inline="always")
+def law_inputs(fid, t, tf, xm, z, cp, u, dz, aux, work, ierr, clip_v, vmax):
+    """The law at the measured state and the inputs as delivered (:func:`evaluate`'s law
+    step), for one run of a chunk."""
+    _law(t, tf, xm, z, cp, u, dz, aux, work)
+    if fid != 2:
+        chained_inputs(fid, ierr, u)
+    if clip_v:
+        for i in range(3):
+            u[i] = clip(u[i], vmax[i])
+
+
+@njit(cache=True, inline="always")
+def disturbance_chunk(tb, nt, pwm, ntm, tf, xc, d, val, n):
+    """:func:`~nhstab.kernel.disturbance` of every run of a chunk, term by term (each term one
+    loop over the runs, the same operations per run in the same order): ``tb[j, :, b]`` is
+    term j of run b (its integer columns read as floats: every array the loops read lives in
+    the chunk's arena, see :func:`run_chunk`), ``nt[b]`` run b's number of terms, ``pwm[j]``
+    the largest power of term j in the chunk, ``xc[:6, b]`` run b's chained state, ``val``
+    scratch."""
+    for i in range(3):
+        for b in range(n):
+            d[i, b] = 0.0
+    for j in range(ntm):
+        for b in range(n):
+            v = tb[j, TERM.coef, b]
+            fj = int(tb[j, TERM.freq, b])
+            q = max(fj, 0)
+            fac = tb[j, TERM.alpha, b] * tf[2 * q, b] + tb[j, TERM.beta, b] * tf[2 * q + 1, b]
+            val[b] = v * fac if fj >= 0 else v
+        for p in range(pwm[j]):
+            for b in range(n):
+                si = int(tb[j, TERM.state, b])
+                xs = xc[max(si, 0), b]
+                on = si >= 0 and p < tb[j, TERM.power, b]
+                val[b] = val[b] * xs if on else val[b]
+        for b in range(n):
+            ch = tb[j, TERM.channel, b]
+            on = j < nt[b]
+            d0 = d[0, b]
+            d1 = d[1, b]
+            d2 = d[2, b]
+            d[0, b] = d0 + val[b] if on and ch == 0.0 else d0
+            d[1, b] = d1 + val[b] if on and ch == 1.0 else d1
+            d[2, b] = d2 + val[b] if on and ch != 0.0 and ch != 1.0 else d2
+
+@njit(cache=True, error_model="numpy", nogil=True, pipeline_class=KernelPipeline)
+def run_chunk(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, nterm,
+              omega, nfreq, y0, z0, method, sampled, hold, n_steps, h, out_every, n_out, out,
+              noise_std, seeds, vmax, fmax, gain, ibias, delay, eps_rel, eps_abs, bound, margin,
+              metrics, status, n_rows, t_event, lo, hi):
+    """:func:`run_batch` batch-major: the runs ``lo`` to ``hi - 1`` (a chunk) advance together.
+
+    The step loop is outside; each run's augmented state, stage derivative, inputs, internals,
+    disturbance, forces, parameters, time factors and metric accumulator are columns of
+    ``[channel, run]`` arrays, and each stage is one pass over the chunk in which the closed
+    loop (:func:`evaluate`, the law written for one run) reads and writes run ``b``'s columns
+    (:func:`~nhstab._numba_pipeline.column`, views without a reference count). What the stage
+    needs of time alone (the rotation of the time factors, the stage state ``y + h c k``) is a
+    loop of its own over the chunk; the run loop of a stage has no branch on a run's status: a
+    stopped run (diverged, left the chart's domain) is still evaluated, but its state is frozen
+    and its samples are not recorded (``act``). The operations of each run are those of
+    :func:`run_batch`, in the same order, so the results are the same bit for bit.
+
+    The caller cuts chunks where the input-channel errors switch between nominal and not
+    (a chunk applies them to all its runs or none; :func:`input_errors`).
+    """
+    n = hi - lo
+    if n <= 0:
+        return
+    if n > CHUNK:
+        raise ValueError("run_chunk: a chunk holds at most CHUNK runs")
+    nz = z0.shape[1]
+    na = 6 + nz
+    physical = fid == 2
+    if _METHOD == 0:
+        n_st = 1
+        coef = np.array([0.0])
+        wts = np.array([1.0])
+    elif _METHOD == 1:
+        n_st = 2
+        coef = np.array([0.0, 1.0])
+        wts = np.array([0.5, 0.5])
+    else:
+        n_st = 4
+        coef = np.array([0.0, 0.5, 0.5, 1.0])
+        wts = np.array([1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 6.0])
+    record = n_out > 0
+    nfm = omega.shape[1]
+    ntm = 0
+    for b in range(n):
+        ntm = max(ntm, nterm[lo + b])
+    # every per-run channel is a row block of one arena of CHUNK columns: a constant row
+    # stride from one allocation lets LLVM prove that the rows do not overlap, so the loops
+    # over the runs vectorize without run-time alias checks (docs/simulator.md)
+    ntb = max(ntm, 1)
+    nierr = 0
+    for b in range(n):
+        for i in range(3):
+            if gain[lo + b, i] != 1.0 or ibias[lo + b, i] != 0.0:
+                nierr = 2
+    nbuf = delay if _SAMPLED else 0
+    sizes = (na, na, na, na, 3, nz, max(n_aux, 1), 3, 2, 6, 6, 6, N_ACC, n_work, pc.shape[1],
+             pd.shape[1], cp.shape[1], ntb * 7, nfm, 2 * nfm, 2 * nfm, (n_st + 1) * nfm,
+             (n_st + 1) * nfm, nierr * 3, nbuf * 3, 1, 1)
+    total = 0
+    for sz in sizes:
+        total += sz
+    arena = np.zeros((total, CHUNK))
+    o = 0
+    YA = arena[o:o + na]
+    o += na
+    YS = arena[o:o + na]
+    o += na
+    K1 = arena[o:o + na]
+    o += na
+    KACC = arena[o:o + na]
+    o += na
+    U = arena[o:o + 3]
+    o += 3
+    DZ = arena[o:o + nz]
+    o += nz
+    AUX = arena[o:o + max(n_aux, 1)]
+    o += max(n_aux, 1)
+    D = arena[o:o + 3]
+    o += 3
+    F = arena[o:o + 2]
+    o += 2
+    X = arena[o:o + 6]
+    o += 6
+    XM = arena[o:o + 6]
+    o += 6
+    NOISE = arena[o:o + 6]
+    o += 6
+    MACC = arena[o:o + N_ACC]
+    o += N_ACC
+    WORK = arena[o:o + n_work]
+    WORK[:, :] = np.nan
+    o += n_work
+    PC = arena[o:o + pc.shape[1]]
+    o += pc.shape[1]
+    PD = arena[o:o + pd.shape[1]]
+    o += pd.shape[1]
+    CP = arena[o:o + cp.shape[1]]
+    o += cp.shape[1]
+    TB = arena[o:o + ntb * 7].reshape((ntb, 7, CHUNK))
+    o += ntb * 7
+    OM = arena[o:o + nfm]
+    o += nfm
+    TF0 = arena[o:o + 2 * nfm]
+    o += 2 * nfm
+    TFS = arena[o:o + 2 * nfm]
+    o += 2 * nfm
+    RC = arena[o:o + (n_st + 1) * nfm].reshape((n_st + 1, nfm, CHUNK))
+    o += (n_st + 1) * nfm
+    RS = arena[o:o + (n_st + 1) * nfm].reshape((n_st + 1, nfm, CHUNK))
+    o += (n_st + 1) * nfm
+    IERR = arena[o:o + nierr * 3].reshape((nierr, 3, CHUNK))
+    o += nierr * 3
+    BUF = arena[o:o + nbuf * 3].reshape((nbuf, 3, CHUNK))
+    o += nbuf * 3
+    V = arena[o]
+    o += 1
+    NT = arena[o]  # each run's number of terms
+    ITB = np.zeros((ntb, 4, CHUNK), dtype=np.int64)
+    SAVED = np.empty((N_ACC, n))  # the accumulator of a run as it stopped
+    PWM = np.zeros(ntb, dtype=np.int64)  # per term, its largest power in the chunk
+    R = np.zeros(n, dtype=np.int64)
+    ST = np.zeros(n, dtype=np.int64)
+    TEND = np.full(n, n_steps * h)
+    act = np.ones(n, dtype=np.bool_)
+    vmx = vmax.copy()
+    clip_v = False
+    for i in range(3):
+        if math.isfinite(vmx[i]):
+            clip_v = True
+    fmx = fmax.copy()
+    # a tuple, not an array: a read from memory outside the arena would need run-time alias
+    # checks against every row the metrics write, and LLVM gives up vectorizing
+    surft = (surf[0], surf[1], surf[2])
+    nstd = noise_std.copy()
+    use_noise = False
+    if _NOISE:
+        for i in range(6):
+            if nstd[i] > 0.0:
+                use_noise = True
+    # input-channel errors: the chunk's runs are all nominal or all not (see the docstring)
+    nominal = nierr == 0
+    believe = False
+    for b in range(n):
+        g = lo + b
+        for i in range(pc.shape[1]):
+            PC[i, b] = pc[g, i]
+            if physical and pc[g, i] != pd[g, i]:
+                believe = True
+        for i in range(pd.shape[1]):
+            PD[i, b] = pd[g, i]
+        for i in range(cp.shape[1]):
+            CP[i, b] = cp[g, i]
+        for i in range(6):
+            YA[i, b] = y0[g, i]
+        for i in range(nz):
+            YA[6 + i, b] = z0[g, i]
+        for j in range(nterm[g]):
+            for c in range(7):
+                TB[j, c, b] = terms[g, j, c]
+        int_terms(terms[g], nterm[g], column(ITB, b))
+        NT[b] = nterm[g]
+        for j in range(nterm[g]):
+            if ITB[j, ITERM.state, b] >= 0:
+                PWM[j] = max(PWM[j], ITB[j, ITERM.power, b])
+        if not nominal:
+            for i in range(3):
+                IERR[0, i, b] = gain[g, i]
+                IERR[1, i, b] = ibias[g, i]
+        if _SAMPLED:
+            for i in range(3):
+                c = IERR[1, i, b] if not nominal else 0.0
+                if i == 2 and not has_w and (nominal or fid != 0):
+                    c = np.nan
+                c = clip(c, fmx[i]) if physical and i < 2 else clip(c, vmx[i])
+                for j in range(delay):
+                    BUF[j, i, b] = c
+        for j in range(nfreq[g]):
+            OM[j, b] = omega[g, j]
+        for sg in range(n_st + 1):
+            cf = coef[sg] if sg < n_st else 1.0
+            for j in range(nfm):
+                RC[sg, j, b] = math.cos(OM[j, b] * (cf * h))
+                RS[sg, j, b] = math.sin(OM[j, b] * (cf * h))
+        chained_state_call(fid, column(PD, b), column(YA, b), column(X, b))
+        metrics_init(column(MACC, b), column(X, b), eps_rel, eps_abs)
+    # rows 0..5 of the stage and step states, the chained and controller parts (views once)
+    YS6 = X if physical else YS[:6]
+    YA6 = X if physical else YA[:6]
+    YZ = YS[6:]
+    XC = X if physical else YS  # rows 0..5: the chained state the disturbance reads
+    measured = use_noise or believe
+    for k in range(n_steps + 1):
+        t = k * h
+        alive = 0
+        for b in range(n):
+            if act[b]:
+                ya = column(YA, b)
+                st = 0
+                if out_of_bounds(ya, bound):
+                    st = 1
+                elif left_domain(physical, ya, margin):
+                    st = 2
+                if st != 0:
+                    act[b] = False
+                    ST[b] = st
+                    TEND[b] = t
+                    for i in range(N_ACC):
+                        SAVED[i, b] = MACC[i, b]
+                    if record and k == 0:
+                        x = column(X, b)
+                        u = column(U, b)
+                        d = column(D, b)
+                        aux = column(AUX, b)
+                        f = column(F, b)
+                        chained_state_call(fid, column(PD, b), ya, x)
+                        for i in range(3):
+                            u[i] = np.nan
+                            d[i] = np.nan
+                        for i in range(aux.shape[0]):
+                            aux[i] = np.nan
+                        f[0] = np.nan
+                        f[1] = np.nan
+                        record_row(out, lo + b, R[b], t, x, u, d, aux, n_aux, physical, ya, f)
+                        R[b] += 1
+                else:
+                    alive += 1
+        if alive == 0:
+            break
+        if k % RESYNC == 0:
+            for b in range(n):
+                exact_time_factors(column(OM, b), nfm, t, column(TF0, b))
+        evaluate_now = True
+        if _SAMPLED:
+            evaluate_now = (not sampled) or (k % hold == 0)
+        if evaluate_now and (_MEASURE or believe):
+            for b in range(n):
+                if not act[b]:
+                    continue
+                ya = column(YA, b)
+                xa = column(YA6, b)
+                xm = column(XM, b)
+                noise = column(NOISE, b)
+                if _NOISE and use_noise:
+                    gaussian_noise(seeds[lo + b], k, nstd, noise)
+                if physical:
+                    chained_state(fid, column(PD, b), ya, xa)
+                if believe:
+                    chained_state_call(fid, column(PC, b), ya, xm)
+                    if _NOISE and use_noise:
+                        for i in range(6):
+                            xm[i] += noise[i]
+                elif _NOISE and use_noise:
+                    for i in range(6):
+                        xm[i] = xa[i] + noise[i]
+                _update(t, xm if measured else xa, ya[6:], column(CP, b), k == 0)
+        for sg in range(n_st):
+            # the stage's state and time factors: loops over the chunk of their own
+            if sg == 0:
+                for i in range(na):
+                    for b in range(n):
+                        YS[i, b] = YA[i, b]
+                for i in range(2 * nfm):
+                    for b in range(n):
+                        TFS[i, b] = TF0[i, b]
+                held = not evaluate_now
+            else:
+                hc = h * coef[sg]
+                for i in range(na):
+                    for b in range(n):
+                        YS[i, b] = YA[i, b] + hc * K1[i, b]
+                for j in range(nfm):
+                    for b in range(n):
+                        sn = TF0[2 * j, b]
+                        cs = TF0[2 * j + 1, b]
+                        TFS[2 * j, b] = sn * RC[sg, j, b] + cs * RS[sg, j, b]
+                        TFS[2 * j + 1, b] = cs * RC[sg, j, b] - sn * RS[sg, j, b]
+                held = False
+                if _SAMPLED:
+                    held = sampled
+            ts = (k + coef[sg]) * h
+            # the closed loop of the chunk (evaluate, piece by piece): each piece one loop over
+            # the runs, with no branch on a run's status
+            if physical:
+                for b in range(n):
+                    chained_state(fid, column(PD, b), column(YS, b), column(X, b))
+            if not held:
+                if measured:
+                    for b in range(n):
+                        xm = column(XM, b)
+                        if believe:
+                            chained_state(fid, column(PC, b), column(YS, b), xm)
+                            if _NOISE and use_noise:
+                                for i in range(6):
+                                    xm[i] += NOISE[i, b]
+                        elif _NOISE and use_noise:
+                            for i in range(6):
+                                xm[i] = YS6[i, b] + NOISE[i, b]
+                for b in range(n):
+                    law_inputs(fid, ts, column(TFS, b), column(XM if measured else YS6, b),
+                               column(YZ, b), column(CP, b), column(U, b), column(DZ, b),
+                               column(AUX, b), column(WORK, b), column(IERR, b), clip_v, vmx)
+            disturbance_chunk(TB, NT, PWM, ntm, TFS, XC, D, V, n)
+            if physical and not held:
+                for b in range(n):
+                    physical_forces(column(PC, b), column(YS, b), column(XM, b), use_noise,
+                                    column(U, b), fmx, column(IERR, b), column(F, b))
+            if _SAMPLED and not held:
+                for b in range(n):
+                    delayed_inputs(fid, column(BUF, b), column(U, b), column(F, b))
+            for b in range(n):
+                model_derivative(fid, column(PD, b), bias[lo + b], column(YS, b), column(U, b),
+                                 column(D, b), column(F, b), column(K1, b))
+            for i in range(nz):
+                for b in range(n):
+                    K1[6 + i, b] = DZ[i, b]
+            if sg == 0:  # YS = YA here: the sample fed to the metrics and recorded
+                # every run's accumulator takes the sample (a stopped run's was set aside when
+                # it stopped and is put back at the end)
+                for b in range(n):
+                    xs = column(YS6, b)
+                    metrics_sample(column(MACC, b), k, t, h, xs, column(U, b), column(AUX, b),
+                                   n_surf, surft, has_w, column(F, b), physical,
+                                   theta_arg(fid, column(YA, b), xs), eps_abs, _WANT)
+                if record and (k % out_every == 0 or k == n_steps):
+                    for b in range(n):
+                        if act[b]:
+                            record_row(out, lo + b, R[b], t, column(YS6, b), column(U, b),
+                                       column(D, b), column(AUX, b), n_aux, physical,
+                                       column(YA, b), column(F, b))
+                            R[b] += 1
+                if k == n_steps:
+                    break
+                for i in range(na):
+                    for b in range(n):
+                        KACC[i, b] = 0.0
+            wt = wts[sg]
+            for i in range(na):
+                for b in range(n):
+                    KACC[i, b] += wt * K1[i, b]
+        if k == n_steps:
+            break
+        # a stopped run's state is frozen
+        for i in range(na):
+            for b in range(n):
+                YA[i, b] = YA[i, b] + h * KACC[i, b] if act[b] else YA[i, b]
+        for j in range(nfm):
+            for b in range(n):
+                sn = TF0[2 * j, b]
+                cs = TF0[2 * j + 1, b]
+                TF0[2 * j, b] = sn * RC[n_st, j, b] + cs * RS[n_st, j, b]
+                TF0[2 * j + 1, b] = cs * RC[n_st, j, b] - sn * RS[n_st, j, b]
+    for b in range(n):
+        g = lo + b
+        acc = column(MACC, b)
+        if ST[b] != 0:
+            for i in range(N_ACC):
+                acc[i] = SAVED[i, b]
+        acc[ACC.max_theta] = theta_from_arg(fid, column(PD, b), acc[ACC.max_theta])
+        metrics_final(acc, h, n_surf, has_w, physical, ST[b] == 0, metrics[g])
+        status[g] = ST[b]
+        n_rows[g] = R[b]
+        t_event[g] = TEND[b]
+
 
 
 @njit(cache=True, pipeline_class=KernelPipeline)

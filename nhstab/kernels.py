@@ -49,9 +49,11 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from ._checks import KernelError, check_law, check_plant, law_module
 from ._provenance import kernel_source_hash
+from .registry import plugin_of
 
-__all__ = ["kernel", "kernel_key", "compile_kernels", "is_compiled", "no_update",
+__all__ = ["LOOP", "kernel", "kernel_key", "compile_kernels", "is_compiled", "no_update",
            "law_source_files", "COMPILE_ESTIMATE_S", "KernelError", "Features", "NOMINAL",
            "features_for"]
 
@@ -62,10 +64,11 @@ _MARK = "# END-OF-HEADER"
 #: in two processes, three rounds (2026-12-16 17:02 UTC, quiet; docs/benchmarks.md, "After
 #: merging session 6"; it was 25 s per kernel before the kernels were pruned per batch)
 COMPILE_ESTIMATE_S = 10
-
-
-class KernelError(ValueError):
-    """A law or plant whose compiled functions are missing or do not compile (names it)."""
+#: the kernel's loop the fixed-step methods run: ``run_batch`` (run by run, each run's whole
+#: horizon in registers) or ``run_chunk`` (batch-major: the step loop outside, a chunk of runs
+#: per pass; the same numbers bit for bit). ``run_batch`` stays the default while it is the
+#: faster one (docs/simulator.md, "Batch-major loop"); only this one is compiled ahead.
+LOOP = "run_batch"
 
 
 class Features(NamedTuple):
@@ -102,70 +105,11 @@ def no_update(t, x, z, p, first):
     return None
 
 
-def _law_module(cls: type) -> ModuleType:
-    mod = sys.modules.get(cls.__module__)
-    if mod is None:  # pragma: no cover - a class always has its module imported
-        raise KernelError(f"law {cls.__name__}: module {cls.__module__} is not imported")
-    return mod
-
-
-def _check_law(cls: type) -> tuple[str, bool]:
-    """(module name, has update) of a law class; a missing compiled function is an error."""
-    mod = _law_module(cls)
-    name = getattr(cls, "name", cls.__name__)
-    law = getattr(mod, "law", None)
-    if law is None or not hasattr(law, "py_func"):
-        raise KernelError(
-            f"law {name!r} ({cls.__module__}.{cls.__qualname__}): its module must define a"
-            " numba-compiled function law(t, tf, x, z, p, u, dz, aux, work) (@njit)"
-        )
-    update = getattr(mod, "update", None)
-    if getattr(cls, "discrete", False) and (update is None or not hasattr(update, "py_func")):
-        raise KernelError(
-            f"law {name!r} ({cls.__module__}): declares discrete state but its module defines"
-            " no numba-compiled update(t, x, z, p, first)"
-        )
-    return mod.__name__, bool(getattr(cls, "discrete", False))
-
-
-def _check_plant(cls: type) -> None:
-    """A plant class's kernel declaration: layout and five compiled functions, or an error."""
-    from .plants import Plant, PlantFunctions
-
-    name = getattr(cls, "name", cls.__name__)
-    where = f"plant {name!r} ({cls.__module__}.{cls.__qualname__})"
-    if not (isinstance(cls, type) and issubclass(cls, Plant)) or cls is Plant:
-        raise KernelError(f"{where}: is not a subclass of nhstab.Plant")
-    if getattr(cls.params, "_fields", None) is None:
-        raise KernelError(f"{where}: declares no parameter layout"
-                          " (params = nhstab.layout.layout(...))")
-    fns = cls.functions
-    if not isinstance(fns, PlantFunctions):
-        raise KernelError(f"{where}: declares no compiled functions"
-                          " (functions = nhstab.PlantFunctions(chart, chart_inv, input_map,"
-                          " dynamics, angle))")
-    for role in PlantFunctions.ROLES:
-        fn = getattr(fns, role)
-        if not hasattr(fn, "py_func"):
-            raise KernelError(f"{where}: functions.{role} = {fn!r} is not a numba-compiled"
-                              " function (@njit)")
-        if sys.modules.get(fn.py_func.__module__) is None or getattr(
-                sys.modules[fn.py_func.__module__], fn.py_func.__name__, None) is not fn:
-            raise KernelError(f"{where}: functions.{role} ({fn.py_func.__name__}) must be a"
-                              " module-level function of an importable module")
-    if len(cls.coord_names) != 6 or len(cls.force_names) != 2:
-        raise KernelError(f"{where}: coord_names must name 6 state entries and force_names"
-                          f" 2 forces, got {cls.coord_names!r} and {cls.force_names!r}")
-    if cls.angle_index not in (0, 1, 2, None) or isinstance(cls.angle_index, bool):
-        raise KernelError(f"{where}: angle_index must be 0, 1, 2 or None, got"
-                          f" {cls.angle_index!r}")
-
-
 def law_source_files(cls: type) -> list[Path]:
     """The source files of the law's (or plant's) package (its module alone for a top-level
     module); none for nhstab's own classes, which
     :func:`~nhstab._provenance.kernel_source_hash` covers."""
-    mod = _law_module(cls)
+    mod = law_module(cls)
     if mod.__name__.startswith("nhstab."):
         return []
     path = Path(inspect.getfile(mod)).resolve()
@@ -186,8 +130,6 @@ def _default_plant() -> type:
 def kernel_key(cls: type, plant: type | None = None) -> str:
     """Hash of everything the kernel of law ``cls`` and plant class ``plant`` (default
     :class:`~nhstab.FreeLink`) is compiled from (16 hex digits)."""
-    from .registry import plugin_of
-
     plant = plant or _default_plant()
     h = hashlib.sha256()
     h.update(kernel_source_hash().encode())
@@ -285,8 +227,8 @@ def _write_atomic(path: Path, text: str) -> None:
 @cache
 def _load(cls: type, plant: type, parts: tuple[bool, ...] | None = None,
           features: Features = NOMINAL) -> ModuleType:
-    module, has_update = _check_law(cls)
-    _check_plant(plant)
+    module, has_update = check_law(cls)
+    check_plant(plant)
     path, stem = _paths(cls, plant, parts, features)
     text = _source(module, has_update, plant, parts, features)
     if not path.exists() or path.read_text() != text:
@@ -356,7 +298,7 @@ def compile_one(cls: type, plant: type | None = None, parts: tuple[bool, ...] | 
     t0 = time.perf_counter()
     mod = kernel(cls, plant, parts, features)
     try:
-        mod.run_batch(*batch_args(mod, **_empty_batch()))
+        getattr(mod, LOOP)(*batch_args(mod, **_empty_batch()))
     except Exception as exc:  # noqa: BLE001 - any numba error: say which law, briefly
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise KernelError(f"law {getattr(cls, 'name', cls.__name__)!r} ({cls.__module__}) on"
@@ -393,8 +335,8 @@ def compile_kernels(pairs: Iterable[tuple[type, type] | tuple[type, type, Featur
     for spec in dict.fromkeys(
             (p + (NOMINAL,))[:3] if isinstance(p, tuple) else (p, _default_plant(), NOMINAL)
             for p in pairs):
-        _check_law(spec[0])
-        _check_plant(spec[1])
+        check_law(spec[0])
+        check_plant(spec[1])
         if not is_compiled(spec[0], spec[1], features=spec[2]):
             todo.append(spec)
     if not todo:

@@ -159,28 +159,24 @@ def metrics_sample(acc, k, t, h, x, u, aux, n_surf, surf, has_w, f, physical, th
     band = acc[ACC.band]
     nrm = max(max(max(x0, x1), max(x2, x3)), max(x4, x5))
     kf = float(k)
+    # every update is a select, not a branch, so that a loop over runs vectorizes
+    # (the batch-major kernel, docs/simulator.md): the same values as the branches
     if want[PART.settling_components]:
-        if x0 > band:
-            acc[ACC.out_x1] = kf
-        if x1 > band:
-            acc[ACC.out_x2] = kf
-        if x2 > band:
-            acc[ACC.out_x3] = kf
-        if x3 > band:
-            acc[ACC.out_x4] = kf
-        if x4 > band:
-            acc[ACC.out_x5] = kf
-        if x5 > band:
-            acc[ACC.out_x6] = kf
-    if want[PART.settling] and nrm > band:
-        acc[ACC.out_norm] = kf
+        acc[ACC.out_x1] = kf if x0 > band else acc[ACC.out_x1]
+        acc[ACC.out_x2] = kf if x1 > band else acc[ACC.out_x2]
+        acc[ACC.out_x3] = kf if x2 > band else acc[ACC.out_x3]
+        acc[ACC.out_x4] = kf if x3 > band else acc[ACC.out_x4]
+        acc[ACC.out_x5] = kf if x4 > band else acc[ACC.out_x5]
+        acc[ACC.out_x6] = kf if x5 > band else acc[ACC.out_x6]
+    if want[PART.settling]:
+        acc[ACC.out_norm] = kf if nrm > band else acc[ACC.out_norm]
     if want[PART.surface_settling]:
-        if n_surf > 0 and abs(s0) > eps_abs:
-            acc[ACC.out_s1] = kf
-        if n_surf > 1 and abs(s1) > eps_abs:
-            acc[ACC.out_s2] = kf
-        if n_surf > 2 and abs(s2) > eps_abs:
-            acc[ACC.out_s3] = kf
+        if n_surf > 0:
+            acc[ACC.out_s1] = kf if abs(s0) > eps_abs else acc[ACC.out_s1]
+        if n_surf > 1:
+            acc[ACC.out_s2] = kf if abs(s1) > eps_abs else acc[ACC.out_s2]
+        if n_surf > 2:
+            acc[ACC.out_s3] = kf if abs(s2) > eps_abs else acc[ACC.out_s3]
     e = v1 * v1 + v2 * v2
     fu = abs(v1) + abs(v2)
     tn = t * nrm
@@ -206,12 +202,12 @@ def metrics_sample(acc, k, t, h, x, u, aux, n_surf, surf, has_w, f, physical, th
             acc[ACC.tv_v2] += abs(v2 - acc[ACC.prev_v2])
             acc[ACC.tv_w] += abs(w - p_w)
         if want[PART.sign_changes]:
-            if n_surf > 0 and s0 * acc[ACC.prev_s1] < 0.0:
-                acc[ACC.sc_s1] += 1.0
-            if n_surf > 1 and s1 * acc[ACC.prev_s2] < 0.0:
-                acc[ACC.sc_s2] += 1.0
-            if n_surf > 2 and s2 * acc[ACC.prev_s3] < 0.0:
-                acc[ACC.sc_s3] += 1.0
+            if n_surf > 0:
+                acc[ACC.sc_s1] += 1.0 if s0 * acc[ACC.prev_s1] < 0.0 else 0.0
+            if n_surf > 1:
+                acc[ACC.sc_s2] += 1.0 if s1 * acc[ACC.prev_s2] < 0.0 else 0.0
+            if n_surf > 2:
+                acc[ACC.sc_s3] += 1.0 if s2 * acc[ACC.prev_s3] < 0.0 else 0.0
     if want[PART.errors]:
         acc[ACC.prev_norm] = nrm
         acc[ACC.prev_tn] = tn
@@ -228,12 +224,12 @@ def metrics_sample(acc, k, t, h, x, u, aux, n_surf, surf, has_w, f, physical, th
         acc[ACC.prev_v2] = v2
     # last nonzero surface value, for sign changes
     if want[PART.sign_changes]:
-        if n_surf > 0 and s0 != 0.0:
-            acc[ACC.prev_s1] = s0
-        if n_surf > 1 and s1 != 0.0:
-            acc[ACC.prev_s2] = s1
-        if n_surf > 2 and s2 != 0.0:
-            acc[ACC.prev_s3] = s2
+        if n_surf > 0:
+            acc[ACC.prev_s1] = s0 if s0 != 0.0 else acc[ACC.prev_s1]
+        if n_surf > 1:
+            acc[ACC.prev_s2] = s1 if s1 != 0.0 else acc[ACC.prev_s2]
+        if n_surf > 2:
+            acc[ACC.prev_s3] = s2 if s2 != 0.0 else acc[ACC.prev_s3]
     if want[PART.peaks]:
         acc[ACC.peak_v1] = max(acc[ACC.peak_v1], abs(v1))
         acc[ACC.peak_v2] = max(acc[ACC.peak_v2], abs(v2))

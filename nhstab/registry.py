@@ -32,6 +32,9 @@ from functools import cache
 from importlib import metadata
 from pathlib import Path
 
+from . import _checks
+from ._checks import KernelError
+
 __all__ = ["GROUPS", "PluginError", "Plugin", "resolve", "plugins", "builtin_targets",
            "check_controller", "check_plant", "plugin_provenance", "plugin_of"]
 
@@ -100,7 +103,6 @@ def plugins(kind: str) -> dict[str, Plugin]:
 def check_controller(cls: type, label: str) -> None:
     """Check a law's declaration; :class:`PluginError` names ``label`` and the problem."""
     from .controllers.base import Controller
-    from .kernels import KernelError, _check_law
 
     def bad(problem: str):
         return PluginError(f"{label}: {problem}")
@@ -116,17 +118,15 @@ def check_controller(cls: type, label: str) -> None:
     if len(surfaces) > 3 or any(s not in internals for s in surfaces):
         raise bad(f"surfaces = {surfaces!r}: at most 3, each one of its internals")
     try:
-        _check_law(cls)
+        _checks.check_law(cls)
     except KernelError as exc:
         raise bad(str(exc)) from None
 
 
 def check_plant(cls: type, label: str) -> None:
     """Check a plant's declaration; :class:`PluginError` names ``label`` and the problem."""
-    from .kernels import KernelError, _check_plant
-
     try:
-        _check_plant(cls)
+        _checks.check_plant(cls)
     except KernelError as exc:
         raise PluginError(f"{label}: {exc}") from None
 

@@ -369,7 +369,7 @@ def simulate(
             bound=float(divergence_bound), margin=margin, metrics=metrics, status=status,
             n_rows=n_rows, t_event=t_event, lo=0, hi=0,
         )
-        _in_threads(mod.run_batch, args[:-2], nb)
+        _in_threads(getattr(mod, kernels.LOOP), args[:-2], _chunks(gain, ibias, CHUNK))
         out = out.transpose(1, 2, 0)  # (run, row, channel), the same memory
     elif method in ADAPTIVE_METHODS:
         if control != "continuous" or c0.discrete or np.any(std > 0):
@@ -418,18 +418,33 @@ def n_threads() -> int:
     return max(1, int(numba.get_num_threads()))
 
 
-def _in_threads(fn, args: tuple, nb: int) -> None:
-    """``fn(*args, lo, hi)`` over disjoint ranges of the nb runs, in parallel threads (the
-    kernel releases the GIL). Ranges are handed out in order, several per thread, so runs
-    that stop early do not leave a thread idle."""
-    nt = min(n_threads(), nb)
+#: runs a batch-major chunk advances together (``run_chunk``; at most nhstab.kernel.CHUNK)
+CHUNK = kernel.CHUNK
+
+
+def _chunks(gain: np.ndarray, ibias: np.ndarray, size: int) -> list[tuple[int, int]]:
+    """Consecutive ranges of at most ``size`` runs, cut where the runs' input-channel errors
+    switch between nominal (gain 1, bias 0) and not: a chunk applies them to all its runs or
+    none (``run_chunk``)."""
+    nominal = np.all(gain == 1.0, axis=1) & np.all(ibias == 0.0, axis=1)
+    cuts = [0, *(np.flatnonzero(nominal[1:] != nominal[:-1]) + 1).tolist(), len(nominal)]
+    out = []
+    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        out += [(lo, min(lo + size, b)) for lo in range(a, b, size)]
+    return out
+
+
+def _in_threads(fn, args: tuple, ranges: list[tuple[int, int]]) -> None:
+    """``fn(*args, lo, hi)`` over the disjoint ranges of runs, in parallel threads (the kernel
+    releases the GIL), handed out in order so that chunks that stop early leave no thread
+    idle."""
+    nt = min(n_threads(), len(ranges))
     if nt <= 1:
-        fn(*args, 0, nb)
+        for lo, hi in ranges:
+            fn(*args, lo, hi)
         return
-    step = max(1, -(-nb // (4 * nt)))
     with ThreadPoolExecutor(max_workers=nt) as pool:
-        for fut in [pool.submit(fn, *args, lo, min(lo + step, nb))
-                    for lo in range(0, nb, step)]:
+        for fut in [pool.submit(fn, *args, lo, hi) for lo, hi in ranges]:
             fut.result()
 
 

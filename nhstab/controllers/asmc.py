@@ -21,7 +21,7 @@ from numba import njit
 
 from ..layout import layout
 from .base import Controller, gain
-from .switching import Switch, _sgn, as_switch
+from .switching import Switch, as_switch, sgn
 
 #: the packed parameters, the state and the exported internals, by name
 P = layout("ASMCParams", ("k1", "k2", "k3", "k4", "k5", "c1", "c2", "switch_kind",
@@ -68,8 +68,8 @@ def law(t, tf, x, z, p, u, dz, aux, work):
     s2 = x[4] + x[5]
     w_hat = z[Z.w_hat]
     u[0] = x[2]
-    u[1] = -x[1] - c1 * x[2] - c2 * x[3] - k1 * s1 - k2 * _sgn(s1, sk, sw)
-    u[2] = -x[5] - x[2] * x[2] + w_hat - k3 * s2 - k4 * _sgn(s2, sk, sw)
+    u[1] = -x[1] - c1 * x[2] - c2 * x[3] - k1 * s1 - k2 * sgn(s1, sk, sw)
+    u[2] = -x[5] - x[2] * x[2] + w_hat - k3 * s2 - k4 * sgn(s2, sk, sw)
     if p[P.oracle] != 0.0:
         dz[Z.w_hat] = -s2 + k5 * (p[P.bias] - w_hat)
     else:

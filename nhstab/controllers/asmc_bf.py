@@ -31,7 +31,7 @@ from numba import njit
 
 from ..layout import layout
 from .base import Controller, gain, positive
-from .switching import Switch, _sgn, as_switch
+from .switching import Switch, as_switch, sgn
 
 #: the packed parameters: these slots, then the frequency table (one omega per basis pair,
 #: channel by channel) and, for the oracle, the true weights (a, b) of each pair
@@ -138,10 +138,10 @@ def law(t, tf, x, z, p, u, dz, aux, work):
         else:
             dhat2 = acc
     w_hat = z[Z.w_hat]
-    v1 = -(x[1] + k * s0 + k * _sgn(s0, sk, sw)) / c - dhat0
+    v1 = -(x[1] + k * s0 + k * sgn(s0, sk, sw)) / c - dhat0
     u[0] = v1
-    u[1] = -(x[3] + k * s1 + k * _sgn(s1, sk, sw)) / c - dhat1
-    u[2] = -(x[5] + k * s2 + k * _sgn(s2, sk, sw)) / c - x[2] * v1 - dhat2 + w_hat
+    u[1] = -(x[3] + k * s1 + k * sgn(s1, sk, sw)) / c - dhat1
+    u[2] = -(x[5] + k * s2 + k * sgn(s2, sk, sw)) / c - x[2] * v1 - dhat2 + w_hat
     if oracle != 0.0:
         dz[Z.w_hat] = -s2 + k * (bias - w_hat)
     else:

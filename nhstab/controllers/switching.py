@@ -36,7 +36,7 @@ class Switch:
         return [float(SWITCH_KINDS.index(self.kind)), self.width]
 
     def __call__(self, s):
-        return _sgn.py_func(np.asarray(s, dtype=float), self.pack()[0], self.width)
+        return sgn.py_func(np.asarray(s, dtype=float), self.pack()[0], self.width)
 
 
 def as_switch(value) -> Switch:
@@ -53,7 +53,7 @@ def as_switch(value) -> Switch:
 
 
 @njit(cache=True)
-def _sgn(s, kind, width):
+def sgn(s, kind, width):
     """sgn(s): kind 0 = sign (sign(0) = 0), 1 = sat(s/width), 2 = tanh(s/width)."""
     if kind == 0.0:
         return np.sign(s)

@@ -1,0 +1,95 @@
+"""The batch-major loop (``run_chunk``) against the run-by-run loop (``run_batch``).
+
+Both integrate the same closed loop with the same operations in the same order per run
+(nhstab/kernel_loop.py), so every trajectory, metric, status and row count must be equal bit
+for bit: on every built-in law x plant x fidelity x fixed-step method, and on a batch whose
+runs stop at different steps (divergence, leaving the chart's domain) and mix nominal and
+perturbed input channels across several chunks.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import numpy as np
+import pytest
+from cases import case, make_controller
+
+import nhstab
+from nhstab import kernels
+
+sim = importlib.import_module("nhstab.simulate")  # the module (nhstab.simulate is the function)
+
+_GAINS = dict(c=1.0, k=1.5, M=2.0)
+_LAWS = {
+    "asmc_bf": lambda: nhstab.ASMCBF(**_GAINS),
+    "asmc": lambda: make_controller(case("asmc_fl_1")),
+    "backstepping": lambda: make_controller(case("bs_ppr_1")),
+    "linear": lambda: nhstab.LinearFeedback(K=((1.0, 2.0, 0, 0, 0, 0), (0, 0, 1.0, 2.0, 0, 0),
+                                               (0, 0, 0, 0, 1.0, 2.0))),
+    "sigma_process": lambda: nhstab.SigmaProcess(),
+}
+_PLANTS = {"free_link": nhstab.FreeLink, "ppr": nhstab.PPR}
+
+
+def _both(monkeypatch, *args, **kw):
+    out = {}
+    for loop in ("run_chunk", "run_batch"):
+        monkeypatch.setattr(kernels, "LOOP", loop)
+        out[loop] = nhstab.simulate(*args, **kw)
+    return out["run_chunk"], out["run_batch"]
+
+
+def _assert_same(a, b):
+    assert a.status == b.status
+    assert np.array_equal(a.n_rows, b.n_rows)
+    assert np.array_equal(a.t_end, b.t_end)
+    assert np.array_equal(np.asarray(a.data), np.asarray(b.data), equal_nan=True)
+    assert a.metrics.keys() == b.metrics.keys()
+    for name in a.metrics:
+        assert np.array_equal(a.metrics[name], b.metrics[name], equal_nan=True), name
+
+
+def _ics(model, n, seed=0):
+    rng = np.random.default_rng(seed)
+    ic = rng.uniform(-0.5, 0.5, size=(n, 6))
+    return model.initial_state(ic)
+
+
+def test_runs_that_stop_and_mixed_input_channels_across_chunks(monkeypatch):
+    """Chunks of 3 runs; runs diverge at different steps (a low divergence bound) and the
+    input-channel errors switch on and off between runs (chunks are cut there)."""
+    monkeypatch.setattr(sim, "CHUNK", 3)
+    model = nhstab.Model(nhstab.FreeLink(), "thesis")
+    x0 = _ics(model, 11)
+    x0[4] *= 8.0
+    x0[0] = 0.0  # at the origin: settles at once
+    gain = np.ones((11, 3))
+    gain[[2, 3, 7]] = (1.1, 0.9, 1.0)
+    a, b = _both(monkeypatch, model, nhstab.ASMCBF(**_GAINS), x0, horizon=0.3, dt=1e-3,
+                 disturbance=nhstab.THESIS_DISTURBANCE, divergence_bound=2.5, input_gain=gain,
+                 output_dt=0.01)
+    assert "diverged" in a.status and "ok" in a.status
+    _assert_same(a, b)
+    assert sim._chunks(gain, np.zeros((11, 3)), 3) == [(0, 2), (2, 4), (4, 7), (7, 8),
+                                                        (8, 11)]
+
+
+def _matrix():
+    for law in _LAWS:
+        for plant in _PLANTS:
+            for fid in ("thesis", "chained", "physical"):
+                for method in sim.FIXED_METHODS:
+                    yield pytest.param(law, plant, fid, method, id=f"{law}-{plant}-{fid}-{method}",
+                                       marks=pytest.mark.slow)
+
+
+@pytest.mark.parametrize("law, plant, fid, method", list(_matrix()))
+def test_every_law_plant_fidelity_and_method_runs_batch_major(monkeypatch, law, plant, fid,
+                                                              method):
+    monkeypatch.setattr(sim, "CHUNK", 4)
+    model = nhstab.Model(_PLANTS[plant](), fid)
+    x0 = _ics(model, 6, seed=1)
+    a, b = _both(monkeypatch, model, _LAWS[law](), x0, horizon=0.2, dt=1e-3, method=method,
+                 disturbance=nhstab.THESIS_DISTURBANCE, output_dt=0.01)
+    _assert_same(a, b)
