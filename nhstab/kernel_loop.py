@@ -280,6 +280,29 @@ def evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, ier
 
 
 
+@njit(cache=True, inline="always")
+def tableau():
+    """(stages, coef, weights) of the explicit method ``_METHOD``, whose stage s uses
+    ``y + h * coef[s] * k_{s-1}``: Euler, Heun, classic RK4."""
+    if _METHOD == 0:
+        return 1, np.array([0.0]), np.array([1.0])
+    if _METHOD == 1:
+        return 2, np.array([0.0, 1.0]), np.array([0.5, 0.5])
+    return 4, np.array([0.0, 0.5, 0.5, 1.0]), np.array([1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0,
+                                                        1.0 / 6.0])
+
+
+@njit(cache=True, inline="always")
+def zero_delivery(i, bias_i, nominal, has_w, fid, fmax, vmax):
+    """What input channel i delivers for a zero command (its bias, saturated): the initial
+    rows of the actuator delay line. A law without w leaves w NaN ("applies 0") unless a bias
+    on w delivers something (at ``thesis``)."""
+    c = bias_i
+    if i == 2 and not has_w and (nominal or fid != 0):
+        c = np.nan
+    return clip(c, fmax[i]) if fid == 2 and i < 2 else clip(c, vmax[i])
+
+
 @njit(cache=True, error_model="numpy", nogil=True, pipeline_class=KernelPipeline)
 def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, nterm,
               omega, nfreq, y0, z0, method, sampled, hold, n_steps, h, out_every, n_out, out,
@@ -307,19 +330,7 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
     nz = z0.shape[1]
     na = 6 + nz
     physical = fid == 2
-    # explicit tableaux whose stage s uses y + h * coef[s] * k_{s-1}: Euler, Heun, classic RK4
-    if _METHOD == 0:
-        n_st = 1
-        coef = np.array([0.0])
-        wts = np.array([1.0])
-    elif _METHOD == 1:
-        n_st = 2
-        coef = np.array([0.0, 1.0])
-        wts = np.array([0.5, 0.5])
-    else:
-        n_st = 4
-        coef = np.array([0.0, 0.5, 0.5, 1.0])
-        wts = np.array([1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 6.0])
+    n_st, coef, wts = tableau()
     record = n_out > 0
     nfm = omega.shape[1]
     for b in range(lo, hi):
@@ -364,10 +375,8 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
         buf = np.zeros((delay if _SAMPLED else 0, 3))
         if _SAMPLED:
             for i in range(3):
-                c = ierr[1, i] if ierr.shape[0] > 0 else 0.0
-                if i == 2 and not has_w and (ierr.shape[0] == 0 or fid != 0):
-                    c = np.nan
-                c = clip(c, fmx[i]) if physical and i < 2 else clip(c, vmx[i])
+                c = zero_delivery(i, ierr[1, i] if ierr.shape[0] > 0 else 0.0,
+                                  ierr.shape[0] == 0, has_w, fid, fmx, vmx)
                 for j in range(delay):
                     buf[j, i] = c
         # time factors: tf0 at t_k, exact every RESYNC steps; rc/rs[s] rotate t_k to stage s's
@@ -571,18 +580,7 @@ def run_chunk(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
     nz = z0.shape[1]
     na = 6 + nz
     physical = fid == 2
-    if _METHOD == 0:
-        n_st = 1
-        coef = np.array([0.0])
-        wts = np.array([1.0])
-    elif _METHOD == 1:
-        n_st = 2
-        coef = np.array([0.0, 1.0])
-        wts = np.array([0.5, 0.5])
-    else:
-        n_st = 4
-        coef = np.array([0.0, 0.5, 0.5, 1.0])
-        wts = np.array([1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 6.0])
+    n_st, coef, wts = tableau()
     record = n_out > 0
     nfm = omega.shape[1]
     ntm = 0
@@ -713,10 +711,8 @@ def run_chunk(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                 IERR[1, i, b] = ibias[g, i]
         if _SAMPLED:
             for i in range(3):
-                c = IERR[1, i, b] if not nominal else 0.0
-                if i == 2 and not has_w and (nominal or fid != 0):
-                    c = np.nan
-                c = clip(c, fmx[i]) if physical and i < 2 else clip(c, vmx[i])
+                c = zero_delivery(i, IERR[1, i, b] if not nominal else 0.0, nominal, has_w, fid,
+                                  fmx, vmx)
                 for j in range(delay):
                     BUF[j, i, b] = c
         for j in range(nfreq[g]):
