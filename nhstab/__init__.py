@@ -14,7 +14,7 @@ import sys
 import types
 from typing import TYPE_CHECKING
 
-from ._provenance import __version__, configure_numba_cache, source_hash
+from ._provenance import __version__, configure_numba_cache, git_revision, source_hash
 
 configure_numba_cache()
 
@@ -34,7 +34,8 @@ _LAZY = {
 }
 
 __all__ = [
-    "__version__", "source_hash", "simulate", "SimulationResult", "Model", "FIDELITIES",
+    "__version__", "source_hash", "git_revision",
+    "simulate", "SimulationResult", "Model", "FIDELITIES",
     "FreeLink", "PPR", "Plant", "PlantFunctions", "Controller", "Backstepping", "ASMC",
     "ASMCBF", "SigmaProcess", "LinearFeedback", "Switch", "Disturbance", "Term",
     "THESIS_DISTURBANCE", "METRIC_NAMES",

@@ -56,26 +56,6 @@ def configure_numba_cache() -> None:
         config.reload_config()
 
 
-def code_provenance(experiment: dict) -> str:
-    """The plug-ins an experiment runs on, as ``name version hash`` (notes: issue 10).
-
-    Part of the run id (:func:`nhstab.store.run_id`) beside :func:`source_hash`: editing a
-    plug-in's source, or upgrading it, gives its runs new ids. Empty for nhstab's own laws and
-    plants, so their run ids are unchanged.
-    """
-    from .registry import plugin_provenance
-
-    out = []
-    for kind in ("controller", "plant"):
-        section = experiment.get(kind)
-        target = section.get("_target_") if isinstance(section, dict) else None
-        if isinstance(target, str):
-            prov = plugin_provenance(kind, target)
-            if prov:
-                out.append(f"{kind}={prov}")
-    return ";".join(out)
-
-
 @lru_cache(maxsize=1)
 def git_revision() -> tuple[str | None, bool | None]:
     """(HEAD sha, dirty: tracked files changed) of the git checkout nhstab runs from; (None,

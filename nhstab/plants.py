@@ -27,7 +27,8 @@ from numba import njit
 
 from .layout import layout, pack
 
-__all__ = ["FreeLink", "PPR", "Plant", "PlantFunctions", "FL", "PP", "parameter"]
+__all__ = ["FreeLink", "PPR", "Plant", "PlantFunctions", "FL", "PP", "parameter",
+           "check_positive"]
 
 #: the kernel's parameter vector of each plant (gamma, a5, a6 derived, notes §2–3)
 FL = layout("FreeLinkParams", ("m", "I", "d", "gamma"))
@@ -284,7 +285,7 @@ def ppr_angle(p, x3):
 # --------------------------------------------------------------------------------------------
 # Public classes
 # --------------------------------------------------------------------------------------------
-def _check_positive(name: str, value: float) -> float:
+def check_positive(name: str, value: float) -> float:
     value = float(value)
     if not math.isfinite(value) or value <= 0.0:
         raise ValueError(f"plant parameter {name} must be a finite number > 0, got {value!r}")
@@ -298,7 +299,7 @@ def _check_margin(name: str, value: float) -> float:
     return m
 
 
-def parameter(default: float, check: Any = _check_positive, doc: str = "", **kw) -> Any:
+def parameter(default: float, check: Any = check_positive, doc: str = "", **kw) -> Any:
     """Declare a plant parameter: a number (``kind``) whose value ``check(key, value)``
     validates and normalizes. The declaration is the single source of the parameter's check
     (run by :meth:`Plant.__post_init__`) and of its config schema (``runner/schema.py`` reads

@@ -14,7 +14,7 @@ any module is imported (a YAML file can never name an arbitrary callable).
 A plug-in's declaration is checked when it is first resolved (:func:`check_controller`); a
 broken one raises :class:`PluginError` naming the plug-in and the problem. Its name, version
 and source hash (:func:`plugin_provenance`) enter the kernel cache key
-(:mod:`nhstab.kernels`) and the run id (:func:`nhstab._provenance.code_provenance`).
+(:mod:`nhstab.kernels`) and the run id (:func:`code_provenance`).
 
 A plug-in plant is a :class:`~nhstab.plants.Plant` subclass registered under
 ``nhstab.plants`` the same way; it declares its parameter layout and its compiled chart,
@@ -36,7 +36,8 @@ from . import _checks
 from ._checks import KernelError
 
 __all__ = ["GROUPS", "PluginError", "Plugin", "resolve", "plugins", "builtin_targets",
-           "check_controller", "check_plant", "plugin_provenance", "plugin_of"]
+           "check_controller", "check_plant", "plugin_provenance", "plugin_of",
+           "code_provenance"]
 
 #: the entry-point group of each kind of component
 GROUPS = {"controller": "nhstab.controllers", "plant": "nhstab.plants"}
@@ -199,3 +200,21 @@ def plugin_provenance(kind: str, target: str) -> str:
         h.update(path.read_bytes())
         h.update(b"\0")
     return f"{p.dist} {p.version} {h.hexdigest()[:16]}"
+
+
+def code_provenance(experiment: dict) -> str:
+    """The plug-ins an experiment runs on, as ``name version hash`` (notes: issue 10).
+
+    Part of the run id (:func:`nhstab.store.run_id`) beside :func:`source_hash`: editing a
+    plug-in's source, or upgrading it, gives its runs new ids. Empty for nhstab's own laws and
+    plants, so their run ids are unchanged.
+    """
+    out = []
+    for kind in ("controller", "plant"):
+        section = experiment.get(kind)
+        target = section.get("_target_") if isinstance(section, dict) else None
+        if isinstance(target, str):
+            prov = plugin_provenance(kind, target)
+            if prov:
+                out.append(f"{kind}={prov}")
+    return ";".join(out)

@@ -28,7 +28,7 @@ import numpy as np
 
 from .kernel import BASE_CHANNELS, CH
 from .models import FIDELITIES
-from .plants import PPR, FreeLink, Plant, _check_positive
+from .plants import PPR, FreeLink, Plant, check_positive
 
 __all__ = ["PHYSICAL", "Draws", "unit_draws", "physical_of", "plant_from_physical", "perturb",
            "PPR_D3", "TARGETS", "unit_vector", "plant_params", "input_channels"]
@@ -115,7 +115,7 @@ def plant_from_physical(name: str, params: Mapping[str, float], **kw) -> Plant:
         return FreeLink(**plant_params(name, params), **kw)
     # the masses and inertia must be positive themselves, not only the a1..a4 they sum to
     for k in ("m1", "m2", "m3", "d3", "I3"):
-        _check_positive(k, params[k])
+        check_positive(k, params[k])
     return PPR(**plant_params(name, params), **kw)
 
 

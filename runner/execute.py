@@ -193,7 +193,7 @@ def provenance() -> dict:
     runs from; null for an installed copy), ``versions`` (JSON: python and key packages),
     ``host``, ``pid``.
     """
-    from nhstab._provenance import git_revision
+    from nhstab import git_revision
 
     sha, dirty = git_revision()
     return {

@@ -30,26 +30,6 @@ LIMITED = ("runner",)
 
 #: breaches fixed on other branches: rule id -> owner (remove an entry when it passes)
 KNOWN: dict[str, str] = {
-    'cycle nhstab._provenance <-> nhstab.kernels <-> nhstab.registry':
-        'core',
-    'private-name nhstab.registry -> nhstab.kernels._check_law':
-        'core',
-    'private-name nhstab.registry -> nhstab.kernels._check_plant':
-        'core',
-    'private-name nhstab.controllers.asmc -> nhstab.controllers.switching._sgn':
-        'core',
-    'private-name nhstab.controllers.asmc_bf -> nhstab.controllers.switching._sgn':
-        'core',
-    'private-name nhstab.kernel_loop -> nhstab.kernel._HALF_PI':
-        'core',
-    'private-name nhstab.kernel_loop -> nhstab.kernel._RESYNC':
-        'core',
-    'private-name nhstab.kernel_loop -> nhstab.kernel._clip':
-        'core',
-    'private-name nhstab.kernel_loop -> nhstab.kernel._out_of_bounds':
-        'core',
-    'private-name nhstab.uncertainty -> nhstab.plants._check_positive':
-        'core',
     'private-name nhstab.store.compaction -> nhstab.store.query._sql_str':
         'claims/integrity',
     'private-name nhstab.store.store -> nhstab.store.query._IndexCache':
@@ -78,8 +58,6 @@ KNOWN: dict[str, str] = {
         'house (the typed experiment, issue 26 item 2)',
     'lines runner.studies.robustness':
         'robust',
-    'private-module runner.execute -> nhstab._provenance':
-        'core (a public nhstab.git_revision), then house',
 }
 
 

@@ -102,7 +102,7 @@ def run_id(experiment: dict) -> str:
 
     ``sha256(canonical_json(experiment) + "\\0" + nhstab.__version__ + "\\0" +
     nhstab.source_hash() [+ "\\0" + plug-ins])``, first 16 hex digits (the plug-ins part,
-    :func:`nhstab._provenance.code_provenance`, only for a run on a plug-in law or plant).
+    :func:`nhstab.registry.code_provenance`, only for a run on a plug-in law or plant).
     Key order and ``1`` vs ``1.0`` do not change it; any value, the package version, any byte
     of the ``nhstab/`` source or of a plug-in's package does.
 
@@ -122,7 +122,7 @@ def run_id(experiment: dict) -> str:
 
 def _digest(text: str, experiment: dict, provenance: str | None = None) -> str:
     import nhstab  # at call time: the version and source hash are read where they are defined
-    from nhstab._provenance import code_provenance
+    from nhstab.registry import code_provenance
 
     h = hashlib.sha256()
     h.update(text.encode())
@@ -223,7 +223,7 @@ def run_ids(experiments, memo: dict | None = None) -> list[str]:
     TypeError
         As :func:`canonical_json`.
     """
-    from nhstab._provenance import code_provenance
+    from nhstab.registry import code_provenance
 
     memo = {} if memo is None else memo
     provenance: dict[tuple, str] = memo.setdefault("provenance", {})  # per pair of targets
