@@ -13,7 +13,7 @@ arithmetic. numba's ``parallel=True`` hides this: its parfor pass runs copy prop
 inference, so the kernel keeps the serial loop (a third of the compile time of ``parallel=True``)
 without the reference counts. It propagates array copies only (the full ``simplify`` took
 3.3-3.7 s of a 17-20 s compile; restricted to arrays, 0.8 s, the per-run cost and the numbers
-unchanged: docs/benchmarks.md, "Issue 10, session 5").
+unchanged: docs/benchmarks.md, "Copy propagation: the 5x regression").
 
 Private numba API used here and nowhere else: ``numba.core.compiler.CompilerBase``,
 ``DefaultPassBuilder``, ``numba.core.compiler_machinery``, ``numba.core.ir`` and

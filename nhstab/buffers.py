@@ -6,7 +6,8 @@ numpy advises the kernel to back every array of 4 MiB or more with transparent h
 default of many distributions, and this project's VM), a first touch of such an array makes
 the kernel compact memory to find free 2 MiB pages; on a machine whose memory is fragmented
 by its page cache that costs seconds: a fresh 290 MiB ``np.full`` took 1.8-2.3 s here,
-against 0.1 s in ordinary pages (docs/benchmarks.md, "Issue 12, session 7"), and a batch's
+against 0.1 s in ordinary pages (docs/benchmarks.md, "The trajectory path of a sweep"),
+and a batch's
 trajectory buffer is always fresh (freed and unmapped after its segment is written).
 :func:`empty` maps such arrays anonymously with :mod:`mmap` (public API; the mapping is
 released with the last array that uses it), which the advice does not reach; small arrays

@@ -240,6 +240,6 @@ def _record(out, b, r, t, x, u, d, aux, n_aux, physical, y, f):
 @njit(cache=True, error_model="numpy")  # as the kernels' run_batch, which call it
 def record_row(out, b, r, t, x, u, d, aux, n_aux, physical, y, f):
     """:func:`_record` as a call: one compile shared by every kernel (its argument types are
-    the same in all), instead of its IR inlined into each (docs/benchmarks.md, "Issue 10,
-    session 6"). It runs once per recorded row, not per stage."""
+    the same in all), instead of its IR inlined into each (docs/benchmarks.md, "Kernel
+    compile time"). It runs once per recorded row, not per stage."""
     _record(out, b, r, t, x, u, d, aux, n_aux, physical, y, f)

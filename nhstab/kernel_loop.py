@@ -92,7 +92,7 @@ def chained_state(fid, pc, y, x):
 def chained_state_call(fid, pc, y, x):
     """:func:`chained_state` as a call, where it runs once per run (or per step only with a
     belief): the chart inlined there made the loop's IR, hence its compile, larger for
-    nothing (docs/benchmarks.md, "Issue 10, session 5")."""
+    nothing (docs/benchmarks.md, "Kernel compile time")."""
     chained_state(fid, pc, y, x)
 
 

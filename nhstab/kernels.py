@@ -61,8 +61,8 @@ _TEMPLATE = Path(__file__).with_name("kernel_loop.py")
 _MARK = "# END-OF-HEADER"
 #: cold compile time of one law's kernel, one per core at a time, on the 2-core reference
 #: machine (s), quoted to the user before a compile: a cold reproduce's five kernels took 30 s
-#: in two processes, three rounds (2026-12-16 17:02 UTC, quiet; docs/benchmarks.md, "After
-#: merging session 6"; it was 25 s per kernel before the kernels were pruned per batch)
+#: in two processes, three rounds (2026-12-16 17:02 UTC, quiet; docs/benchmarks.md,
+#: "Kernel compile time"; it was 25 s per kernel before the kernels were pruned per batch)
 COMPILE_ESTIMATE_S = 10
 #: the kernel's loop the fixed-step methods run: ``run_batch`` (run by run, each run's whole
 #: horizon in registers) or ``run_chunk`` (batch-major: the step loop outside, a chunk of runs

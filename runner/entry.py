@@ -70,7 +70,8 @@ def exit_process(code: int) -> NoReturn:
     """``sys.exit(code)`` at the end of a command (its stores written, synced and closed),
     with the objects alive now frozen (``gc.freeze``): the interpreter's last garbage
     collections then skip the million or so objects Hydra, numba and pyarrow made, which took
-    0.3 s of a 1.5 s single run here (docs/benchmarks.md, "After merging session 7"). Files,
+    0.3 s of a 1.5 s single run here (docs/benchmarks.md, "Start-up and exit of a single
+    run"). Files,
     logs and child processes are still closed and flushed as on any exit.
 
     An interrupted command (130) exits 143 if it was SIGTERM that stopped it. It then exits at

@@ -1,5 +1,5 @@
 """nhstab.buffers: a batch's large arrays in ordinary pages, out of numpy's huge-page advice
-(issue 12, session 7: a fresh huge-page array cost seconds to touch on this VM)."""
+(issue 12: a fresh huge-page array cost seconds to touch on this VM)."""
 
 from __future__ import annotations
 

@@ -92,7 +92,7 @@ def test_generated_kernels_use_the_kernel_pipeline():
 
 
 def test_features_of_a_batch_name_the_paths_it_uses():
-    """The kernel's specialization key (issue 10, session 6): what a batch's settings use."""
+    """The kernel's specialization key (issue 10): what a batch's settings use."""
     assert kernels.features_for() == kernels.NOMINAL == kernels.Features(2, False, False)
     assert kernels.features_for("euler") == kernels.Features(method=0)
     assert kernels.features_for("rk45") == kernels.NOMINAL  # evaluate_single

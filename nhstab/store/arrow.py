@@ -2,13 +2,13 @@
 
 Every conversion of Python objects or numpy arrays through ``pa.array`` (and ``pa.scalar``)
 first asks pyarrow's pandas shim whether the input is a pandas object, and the shim imports
-pandas to answer: 0.19 s, an eighth of a single run (docs/benchmarks.md, "Issue 12, session
-6"), for a run that never touches a data frame. :func:`column` builds the same array from
-its buffers with ``pa.Array.from_buffers`` (public, zero-copy for a contiguous numpy array)
-for the kinds the store writes — float64, int64, int32, bool, string and microsecond
-timestamps of aware datetimes, with ``None`` as null — and hands anything else (other
-types, values of another kind, a mix pyarrow would reject) to ``pa.array`` itself, so that
-what is stored and every error message are pyarrow's.
+pandas to answer: 0.19 s, an eighth of a single run (docs/benchmarks.md, "Start-up and exit of
+a single run"), for a run that never touches a data frame. :func:`column` builds the same array
+from its buffers with ``pa.Array.from_buffers`` (public, zero-copy for a contiguous numpy
+array) for the kinds the store writes — float64, int64, int32, bool, string and microsecond
+timestamps of aware datetimes, with ``None`` as null — and hands anything else (other types,
+values of another kind, a mix pyarrow would reject) to ``pa.array`` itself, so that what is
+stored and every error message are pyarrow's.
 ``tests/test_store_arrow.py`` checks ``column(v, t).equals(pa.array(v, t))`` on generated
 inputs.
 """

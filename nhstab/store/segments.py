@@ -555,7 +555,7 @@ class SegmentWriter:
             write_schema = schema.set(at, pa.field("run_id", _RUN_ID_DICTIONARY))
         # byte-stream-split floats compress ~30% better and write ~3x faster than zstd on
         # dictionary-attempted doubles; lz4 writes them in 0.6x zstd's time for 2% more bytes
-        # (measured, docs/store.md and docs/benchmarks.md, "Issue 12, session 7")
+        # (measured, docs/store.md and docs/benchmarks.md, "The trajectory path of a sweep")
         self._traj_writer = pq.ParquetWriter(
             self._traj_tmp, write_schema, compression="lz4", use_dictionary=strings,
             use_byte_stream_split=floats or False, write_statistics=stats,
