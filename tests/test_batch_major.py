@@ -2,9 +2,9 @@
 
 Both integrate the same closed loop with the same operations in the same order per run
 (nhstab/kernel_loop.py), so every trajectory, metric, status and row count must be equal bit
-for bit: on every built-in law x plant x fidelity x fixed-step method, and on a batch whose
-runs stop at different steps (divergence, leaving the chart's domain) and mix nominal and
-perturbed input channels across several chunks.
+for bit: on every built-in law x plant x fidelity (RK4) and every fixed-step method, and on a
+batch whose runs stop at different steps (divergence, leaving the chart's domain) and mix
+nominal and perturbed input channels across several chunks.
 """
 
 from __future__ import annotations
@@ -76,12 +76,18 @@ def test_runs_that_stop_and_mixed_input_channels_across_chunks(monkeypatch):
 
 
 def _matrix():
+    """Every law x plant x fidelity with RK4 (the fidelity is chosen inside a kernel), and
+    every fixed-step method on one pair: a method is a kernel of its own (both loops compiled
+    for each), so the full product would cost CI tens of minutes of compiling."""
     for law in _LAWS:
         for plant in _PLANTS:
             for fid in ("thesis", "chained", "physical"):
-                for method in sim.FIXED_METHODS:
-                    yield pytest.param(law, plant, fid, method, id=f"{law}-{plant}-{fid}-{method}",
-                                       marks=pytest.mark.slow)
+                yield pytest.param(law, plant, fid, "rk4", id=f"{law}-{plant}-{fid}-rk4",
+                                   marks=pytest.mark.slow)
+    for method in sim.FIXED_METHODS:
+        if method != "rk4":
+            yield pytest.param("asmc", "free_link", "physical", method,
+                               id=f"asmc-free_link-physical-{method}", marks=pytest.mark.slow)
 
 
 @pytest.mark.parametrize("law, plant, fid, method", list(_matrix()))
