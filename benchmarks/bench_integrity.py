@@ -4,9 +4,9 @@ the checks and without them, side by side, alternating, in one script run.
     python benchmarks/bench_integrity.py [--runs 20000] [--traj-runs 200] [--repeat 7]
                                          [--root DIR] [--json PATH]
 
-"Without" is the same code with the checks replaced by no-ops (``integrity.check_file``,
-``check_footer``, and ``parquet_file`` without page checksum verification): the read path as
-it was before the checks existed. Rows:
+"Without" is the same code with the checks replaced by no-ops (``integrity.Checks``,
+``check_file``, ``read_metadata`` without the footer digest, and ``parquet_file`` without page
+checksum verification): the read path as it was before the checks existed. Rows:
 
 * ``Store.query`` of a ``GROUP BY`` over ``runs``, a new ``Store`` each time, with the
   process's cache of checked files kept (a long-lived process: reports, sweeps, notebooks)
@@ -31,20 +31,30 @@ import tempfile
 import time
 from pathlib import Path
 
-import pyarrow.parquet as pq
 from _common import header, write_json
 from bench_store import record, trajectories
 
 from nhstab.store import Store, integrity
 
+#: the integrity checks as no-ops: ``Checks``, ``check_file``, ``read_metadata`` and
+#: ``parquet_file`` of nhstab.store.integrity (executed here and in the command-line process)
+_NO_CHECKS = """
+class _NoChecks:
+    def __init__(self, items): pass
+    def failure(self): return None
+    def wait(self): pass
+NO_CHECKS = (_NoChecks, lambda *a, **k: None,
+             lambda path, expected: integrity.pq.read_metadata(path),
+             lambda path, metadata=None: integrity.pq.ParquetFile(path, metadata=metadata))
+"""
 #: the command-line query, run as a new process with the checks on or off
 _CLI = """
 import sys
 from nhstab.store import integrity
 if sys.argv[1] == "off":
-    integrity.check_file = integrity.check_footer = lambda *a, **k: None
-    integrity.parquet_file = lambda path, metadata=None: integrity.pq.ParquetFile(
-        path, metadata=metadata)
+    """ + _NO_CHECKS.replace("\n", "\n    ") + """
+    integrity.Checks, integrity.check_file, integrity.read_metadata, integrity.parquet_file = (
+        NO_CHECKS)
 from runner import cli
 sys.exit(cli.run(["query", "--store", sys.argv[2], "--format", "csv", sys.argv[3]]))
 """
@@ -57,13 +67,16 @@ def checks(on: bool):
     if on:
         yield
         return
-    saved = integrity.check_file, integrity.check_footer, integrity.parquet_file
-    integrity.check_file = integrity.check_footer = lambda *a, **k: None
-    integrity.parquet_file = lambda path, metadata=None: pq.ParquetFile(path, metadata=metadata)
+    scope = {"integrity": integrity}
+    exec(_NO_CHECKS, scope)
+    saved = integrity.Checks, integrity.check_file, integrity.read_metadata, integrity.parquet_file
+    integrity.Checks, integrity.check_file, integrity.read_metadata, integrity.parquet_file = (
+        scope["NO_CHECKS"])
     try:
         yield
     finally:
-        integrity.check_file, integrity.check_footer, integrity.parquet_file = saved
+        integrity.Checks, integrity.check_file, integrity.read_metadata, integrity.parquet_file = (
+            saved)
 
 
 def build(root: Path, runs: int, traj_runs: int) -> list[str]:

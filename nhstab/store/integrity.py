@@ -7,11 +7,12 @@ Each kind of file is protected where it is read:
   page, :data:`WRITE_OPTIONS`), and pyarrow verifies them on every read
   (:func:`parquet_file`, :func:`read_table`). The footer, which page checksums do not cover,
   is covered by ``footer_sha256`` in the manifest or index entry of the file
-  (:func:`footer_digest`), checked when a process first reads the file's metadata.
+  (:func:`footer_digest`), checked whenever the metadata are read (:func:`read_metadata`).
 * DuckDB does not verify page checksums (measured: a flipped byte in a data page is read as a
-  value), so a file a DuckDB query reads is first checked whole against the sha256 its
-  manifest or index lists (:func:`check_file`), once per process and file (the check is
-  cached by the file's size, mtime and inode: rewriting a file in place changes them).
+  value), so a file a DuckDB query reads is checked whole against the sha256 its manifest or
+  index lists (:func:`check_file`), once per process and file (the check is cached by the
+  file's size, mtime and inode: rewriting a file in place changes them), in background
+  threads while DuckDB runs (:class:`Checks`): no result is returned before its files passed.
 * JSON manifests and index files carry ``checksum``, the sha256 of their canonical body
   (:func:`seal`, :func:`check_seal`): one whose body was changed is not a valid manifest.
 
@@ -24,6 +25,7 @@ import hashlib
 import json
 import os
 import threading
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +35,8 @@ import pyarrow.parquet as pq
 from .errors import StoreFault
 
 __all__ = ["WRITE_OPTIONS", "READ_ERRORS", "parquet_file", "read_table", "footer_digest",
-           "check_footer", "check_file", "seal", "check_seal", "fault", "verified_files"]
+           "read_metadata", "check_file", "Checks", "seal", "check_seal", "fault",
+           "verified_files"]
 
 #: options every Parquet writer of the store passes (pyarrow): page checksums
 WRITE_OPTIONS = {"write_page_checksum": True}
@@ -43,8 +46,7 @@ READ_ERRORS = (OSError, pa.ArrowException, EOFError)
 SEAL_KEY = "checksum"
 
 _lock = threading.Lock()
-#: path (or ("footer", path)) -> (size, mtime_ns, inode, sha256) of every file (footer) this
-#: process checked
+#: path -> (size, mtime_ns, inode, sha256) of every file this process checked whole
 _verified: dict = {}
 _VERIFIED_MAX = 100_000
 
@@ -73,20 +75,25 @@ def read_table(path: Path | str, columns: list[str] | None = None) -> pa.Table:
         raise fault(path, exc) from None
 
 
-def footer_digest(path: Path | str) -> str:
-    """sha256 of a Parquet file's footer (its metadata, length and magic: the bytes page
-    checksums do not cover)."""
+def _footer(path: Path | str) -> bytes:
+    """The bytes of a Parquet file's footer: its metadata, their length and the magic (what
+    page checksums do not cover)."""
     with open(path, "rb") as fh:
         fh.seek(0, os.SEEK_END)
         size = fh.tell()
         if size < 12:
-            return hashlib.sha256(b"").hexdigest()
+            return b""
         fh.seek(size - 8)
         tail = fh.read(8)
-        n = int.from_bytes(tail[:4], "little")
-        n = min(n, size - 8)
+        n = min(int.from_bytes(tail[:4], "little"), size - 8)
         fh.seek(size - 8 - n)
-        return hashlib.sha256(fh.read(n) + tail).hexdigest()
+        return fh.read(n) + tail
+
+
+def footer_digest(path: Path | str) -> str:
+    """sha256 of a Parquet file's footer (its metadata, length and magic: the bytes page
+    checksums do not cover)."""
+    return hashlib.sha256(_footer(path)).hexdigest()
 
 
 def _checked(key, path: Path | str, expected: Any) -> tuple[int, int, int] | None:
@@ -99,26 +106,26 @@ def _checked(key, path: Path | str, expected: Any) -> tuple[int, int, int] | Non
     return None if hit is not None and hit[:3] == stamp and hit[3] == expected else stamp
 
 
-def check_footer(path: Path | str, expected: str | None) -> None:
-    """Raise :class:`StoreFault` if the footer of ``path`` does not hash to ``expected``
-    (None: a file written before footers were recorded; nothing to check)."""
-    if not expected:
-        return
-    key = ("footer", str(path))
-    stamp = _checked(key, path, expected)
-    if stamp is None:
-        return
+def read_metadata(path: Path | str, expected: str | None) -> pq.FileMetaData:
+    """The metadata of a Parquet file, parsed from footer bytes that hash to ``expected``
+    (its manifest's ``footer_sha256``; None: a file written before footers were recorded,
+    nothing to check): one read of the footer both checks and parses it. A
+    :class:`StoreFault` naming the file if they differ or do not parse."""
     try:
-        got = footer_digest(path)
+        raw = _footer(path)
     except FileNotFoundError:
         raise
     except OSError as exc:
         raise fault(path, exc) from None
-    if got != expected:
-        raise fault(path, f"footer sha256 {got[:12]}... differs from {expected[:12]}... "
-                          "listed for it", what="is corrupt")
-    with _lock:
-        _verified[key] = (*stamp, got)
+    if expected:
+        got = hashlib.sha256(raw).hexdigest()
+        if got != expected:
+            raise fault(path, f"footer sha256 {got[:12]}... differs from {expected[:12]}... "
+                              "listed for it", what="is corrupt")
+    try:
+        return pq.read_metadata(pa.BufferReader(raw))
+    except READ_ERRORS as exc:
+        raise fault(path, exc) from None
 
 
 def check_file(path: Path | str, size: Any, sha256: Any, listed_in: Path | str) -> None:
@@ -142,6 +149,55 @@ def check_file(path: Path | str, size: Any, sha256: Any, listed_in: Path | str) 
         if len(_verified) > _VERIFIED_MAX:
             _verified.clear()
         _verified[key] = (*stamp, digest)
+
+
+class Checks:
+    """:func:`check_file` of several files in background threads (hashlib and file reads
+    release the GIL), so the hashing overlaps the work of the caller, a DuckDB query
+    (docs/store.md, "Integrity on read"). The caller must not hand on what it read before
+    :meth:`wait` returned: that is what keeps a corrupt byte from becoming a value.
+
+    Files this process checked already (unchanged since) are not submitted again.
+    """
+
+    def __init__(self, items) -> None:
+        self._futures: list[Future] = []
+        for path, size, sha256, listed_in in items:
+            if _checked(str(path), path, sha256) is None:
+                continue
+            self._futures.append(_pool().submit(check_file, path, size, sha256, listed_in))
+
+    def failure(self) -> BaseException | None:
+        """Wait for every check; the first one's exception (a :class:`StoreFault`, or
+        ``FileNotFoundError`` for a file gone since the snapshot), or None."""
+        first = None
+        for fut in self._futures:
+            exc = fut.exception()
+            if exc is not None and first is None:
+                first = exc
+        return first
+
+    def wait(self) -> None:
+        """Wait for every check; raise the first one's exception."""
+        exc = self.failure()
+        if exc is not None:
+            raise exc
+
+    def cancel(self) -> None:
+        for fut in self._futures:
+            fut.cancel()
+
+
+_executor: ThreadPoolExecutor | None = None
+
+
+def _pool() -> ThreadPoolExecutor:
+    global _executor
+    with _lock:
+        if _executor is None:
+            _executor = ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1),
+                                           thread_name_prefix="nhstab-integrity")
+        return _executor
 
 
 def _digest(path: Path | str) -> str:

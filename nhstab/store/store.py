@@ -327,7 +327,19 @@ class Store:
         need_traj = "trajectories" in sql.lower()
 
         def run(snap):
-            self._check_query_files(snap, need_traj)
+            # the files are hashed while DuckDB plans and runs the query; nothing it read is
+            # returned before every check passed, and a failed check outranks DuckDB's error
+            checks = integrity.Checks(self._query_files(snap, need_traj))
+            try:
+                result = execute(snap)
+            except BaseException:
+                if (exc := checks.failure()) is not None:
+                    raise exc from None
+                raise
+            checks.wait()
+            return result
+
+        def execute(snap):
             try:
                 con = query.connect(snap, trajectories=need_traj, memory_limit=memory_limit)
             except duckdb.Error as exc:
@@ -362,14 +374,15 @@ class Store:
                 con.close()
         return self._read(run)
 
-    def _check_query_files(self, snap: query.Snapshot, trajectories: bool) -> None:
-        """Check every file a DuckDB query of ``snap`` may read against the sha256 its index
-        or manifest lists, once per process and file (DuckDB verifies no page checksum;
-        docs/store.md, "Integrity on read"); :class:`StoreFault` naming a file that differs."""
+    def _query_files(self, snap: query.Snapshot, trajectories: bool) -> list[tuple]:
+        """(path, size, sha256, listed in) of every file a DuckDB query of ``snap`` may read,
+        for :func:`integrity.check_file` (DuckDB verifies no page checksum; docs/store.md,
+        "Integrity on read"); :class:`StoreFault` naming a manifest that cannot list them."""
+        items = []
         if snap.index is not None:
             for name, entry in snap.index.files.items():
-                integrity.check_file(snap.index.path.parent / name, entry.get("size"),
-                                     entry.get("sha256"), snap.index.path)
+                items.append((snap.index.path.parent / name, entry.get("size"),
+                              entry.get("sha256"), snap.index.path))
         for seg, name in [(s, RECORDS) for s in snap.uncovered] + (
                 [(s, TRAJECTORIES) for s in snap.traj_segments()] if trajectories else []):
             man = self._manifest(seg)
@@ -380,8 +393,9 @@ class Store:
             entry = man["files"].get(name)
             if not isinstance(entry, dict):
                 raise integrity.fault(mpath, f"it lists no {name}", what="is corrupt")
-            integrity.check_file(snap.segment_dir(seg) / name, entry.get("size"),
-                                 entry.get("sha256"), mpath)
+            items.append((snap.segment_dir(seg) / name, entry.get("size"),
+                          entry.get("sha256"), mpath))
+        return items
 
     def _keyword_hint(self, sql: str) -> str:
         def run(snap):
@@ -955,8 +969,7 @@ def _parquet_file(path: Path, cache: dict, footer: str | None = None) -> pq.Parq
     if md is None:
         if len(cache) > _META_CACHE_MAX:
             cache.clear()
-        integrity.check_footer(path, footer)
-        md = cache[key] = pq.read_metadata(path)
+        md = cache[key] = integrity.read_metadata(path, footer)
     return integrity.parquet_file(path, metadata=md)
 
 
