@@ -4,6 +4,8 @@ the values as written, never other values (docs/store.md, "Integrity on read")."
 
 from __future__ import annotations
 
+import hashlib
+import os
 import random
 
 import numpy as np
@@ -334,3 +336,25 @@ def test_a_bad_store_lease_is_a_setting_error_naming_the_key(tmp_path, lease):
 
     with pytest.raises(SettingError, match=r"^store\.lease = "):
         Store.from_settings({"root": str(tmp_path / "s"), "lease": lease})
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="fork is POSIX only")
+def test_checks_run_in_a_forked_child(tmp_path):
+    """The background checks of a query work in a child forked after the parent used them
+    (a fork has none of its parent's threads), and a mismatch is the fault naming the file."""
+    f = tmp_path / "x.parquet"
+    f.write_bytes(b"a" * 10_000)
+    good = hashlib.sha256(f.read_bytes()).hexdigest()
+    integrity.Checks([(f, 10_000, good, tmp_path / "m")]).wait()
+    integrity.verified_files().clear()
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover - the child's exit code is the verdict
+        try:
+            integrity.Checks([(f, 10_000, "0" * 64, tmp_path / "m")]).wait()
+        except StoreFault as exc:
+            os._exit(0 if str(f) in str(exc) else 2)
+        except BaseException:
+            os._exit(3)
+        os._exit(4)
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0

@@ -188,16 +188,17 @@ class Checks:
             fut.cancel()
 
 
-_executor: ThreadPoolExecutor | None = None
+#: (pid, pool): a forked child has none of its parent's threads, so it makes its own
+_executor: tuple[int, ThreadPoolExecutor] | None = None
 
 
 def _pool() -> ThreadPoolExecutor:
     global _executor
     with _lock:
-        if _executor is None:
-            _executor = ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1),
-                                           thread_name_prefix="nhstab-integrity")
-        return _executor
+        if _executor is None or _executor[0] != os.getpid():
+            _executor = (os.getpid(), ThreadPoolExecutor(
+                max_workers=min(4, os.cpu_count() or 1), thread_name_prefix="nhstab-integrity"))
+        return _executor[1]
 
 
 def _digest(path: Path | str) -> str:

@@ -332,6 +332,9 @@ class Store:
             checks = integrity.Checks(self._query_files(snap, need_traj))
             try:
                 result = execute(snap)
+            except KeyboardInterrupt:
+                checks.cancel()
+                raise
             except BaseException:
                 if (exc := checks.failure()) is not None:
                     raise exc from None
