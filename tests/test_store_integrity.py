@@ -216,7 +216,7 @@ def test_a_file_is_checked_whole_once_per_process(built, monkeypatch):
     integrity.verified_files().clear()
     calls = []
     real = integrity._digest
-    monkeypatch.setattr(integrity, "_digest", lambda p: calls.append(p) or real(p))
+    monkeypatch.setattr(integrity, "_digest", lambda p, kind: calls.append(p) or real(p, kind))
     Store(root).query("SELECT count(*) FROM runs")
     first = len(calls)
     Store(root).query("SELECT count(*) FROM runs")
@@ -345,12 +345,12 @@ def test_checks_run_in_a_forked_child(tmp_path):
     f = tmp_path / "x.parquet"
     f.write_bytes(b"a" * 10_000)
     good = hashlib.sha256(f.read_bytes()).hexdigest()
-    integrity.Checks([(f, 10_000, good, tmp_path / "m")]).wait()
+    integrity.Checks([(f, 10_000, good, tmp_path / "m", None)]).wait()
     integrity.verified_files().clear()
     pid = os.fork()
     if pid == 0:  # pragma: no cover - the child's exit code is the verdict
         try:
-            integrity.Checks([(f, 10_000, "0" * 64, tmp_path / "m")]).wait()
+            integrity.Checks([(f, 10_000, "0" * 64, tmp_path / "m", None)]).wait()
         except StoreFault as exc:
             os._exit(0 if str(f) in str(exc) else 2)
         except BaseException:

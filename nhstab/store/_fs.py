@@ -17,6 +17,7 @@ import secrets
 import shutil
 import socket
 import time
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -293,7 +294,15 @@ def read_json(path: Path) -> dict | None:
 
 def file_digest(path: Path) -> tuple[int, str]:
     """``(size in bytes, sha256 hex)`` of a file, read in 8 MiB blocks."""
+    size, sha, _ = file_digests(path, crc=False)
+    return size, sha
+
+
+def file_digests(path: Path, *, crc: bool = True) -> tuple[int, str, str | None]:
+    """``(size in bytes, sha256 hex, CRC32 as 8 hex digits)`` of a file, read once in 8 MiB
+    blocks (the CRC32 is what a query checks, docs/store.md "Integrity on read")."""
     h = hashlib.sha256()
+    c = 0
     size = 0
     with open(path, "rb") as fh:
         while True:
@@ -302,7 +311,9 @@ def file_digest(path: Path) -> tuple[int, str]:
                 break
             size += len(block)
             h.update(block)
-    return size, h.hexdigest()
+            if crc:
+                c = zlib.crc32(block, c)
+    return size, h.hexdigest(), f"{c:08x}" if crc else None
 
 
 def remove_tree(path: Path) -> None:

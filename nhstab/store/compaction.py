@@ -89,7 +89,8 @@ def check_segment_files(root: Path, segs, name: str = RECORDS) -> None:
             raise
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise integrity.fault(d / MANIFEST, exc, what="is not a valid manifest") from None
-        integrity.check_file(d / name, entry.get("size"), entry.get("sha256"), d / MANIFEST)
+        integrity.check_file(d / name, entry.get("size"), entry.get("sha256"), d / MANIFEST,
+                             crc32=entry.get("crc32"))
 
 
 def check_tiers(snap: Snapshot, names) -> None:
@@ -97,7 +98,7 @@ def check_tiers(snap: Snapshot, names) -> None:
     for name in names:
         entry = snap.index.files[name]
         integrity.check_file(snap.root / "index" / name, entry.get("size"), entry.get("sha256"),
-                             snap.index.path)
+                             snap.index.path, crc32=entry.get("crc32"))
 
 
 def plan_merge(tiers: list[tuple[str, dict]], visible: set[str], new_rows: int) -> set[int]:
@@ -241,13 +242,13 @@ def _write_tier(con, snap: Snapshot, merged: list[Path], final: Path, kept_sql: 
         if durable:
             with open(tmp, "rb+") as fh:
                 os.fsync(fh.fileno())
-        size, digest = _fs.file_digest(tmp)
+        size, digest, crc = _fs.file_digests(tmp)
         footer = integrity.footer_digest(tmp)
         tmp.replace(final)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    entry = {"size": size, "sha256": digest, "footer_sha256": footer,
+    entry = {"size": size, "sha256": digest, "crc32": crc, "footer_sha256": footer,
              "rows": int(sum(per_seg.values())),
              "segments": {s: int(n) for s, n in sorted(per_seg.items())}}
     return entry, overlap

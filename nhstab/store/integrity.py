@@ -9,10 +9,11 @@ Each kind of file is protected where it is read:
   is covered by ``footer_sha256`` in the manifest or index entry of the file
   (:func:`footer_digest`), checked whenever the metadata are read (:func:`read_metadata`).
 * DuckDB does not verify page checksums (measured: a flipped byte in a data page is read as a
-  value), so a file a DuckDB query reads is checked whole against the sha256 its manifest or
-  index lists (:func:`check_file`), once per process and file (the check is cached by the
-  file's size, mtime and inode: rewriting a file in place changes them), in background
-  threads while DuckDB runs (:class:`Checks`): no result is returned before its files passed.
+  value), so a file a DuckDB query reads is checked whole against the CRC32 (or, for a file
+  written without one, the sha256) its manifest or index lists (:func:`check_file`), once
+  per process and file (the check is cached by the file's size, mtime and inode: rewriting a
+  file in place changes them), in background threads while DuckDB runs (:class:`Checks`):
+  no result is returned before its files passed.
 * JSON manifests and index files carry ``checksum``, the sha256 of their canonical body
   (:func:`seal`, :func:`check_seal`): one whose body was changed is not a valid manifest.
 
@@ -25,6 +26,7 @@ import hashlib
 import json
 import os
 import threading
+import zlib
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -128,22 +130,30 @@ def read_metadata(path: Path | str, expected: str | None) -> pq.FileMetaData:
         raise fault(path, exc) from None
 
 
-def check_file(path: Path | str, size: Any, sha256: Any, listed_in: Path | str) -> None:
-    """Check a whole file against the size and sha256 ``listed_in`` gives for it, once per
+def check_file(path: Path | str, size: Any, sha256: Any, listed_in: Path | str, *,
+               crc32: Any = None) -> None:
+    """Check a whole file against the size and digest ``listed_in`` gives for it, once per
     process (cached by size, mtime and inode); raise :class:`StoreFault` naming it if it
-    differs. A missing file raises ``FileNotFoundError`` (the store's readers retry then)."""
+    differs. The digest is ``crc32`` (8 hex digits) when the file's entry has one, else
+    ``sha256``. A missing file raises ``FileNotFoundError`` (the store's readers retry then).
+
+    CRC32 (zlib, ~1.6x the speed of sha256 here) detects accidental damage: every burst of up
+    to 32 flipped bits, and any other change but with probability 2**-32. It is no defence
+    against a deliberate forgery; ``nhstab runs verify`` compares sha256."""
     key = str(path)
-    stamp = _checked(key, path, sha256)
+    expected = crc32 if isinstance(crc32, str) else sha256
+    stamp = _checked(key, path, expected)
     if stamp is None:
         return
-    if not isinstance(sha256, str) or size is None:
+    if not isinstance(expected, str) or size is None:
         raise fault(path, f"{listed_in} lists no sha256 for it", what="cannot be checked")
     if stamp[0] != int(size):
         raise fault(path, f"{stamp[0]} bytes on disk, {size} in {listed_in}",
                     what="is corrupt")
-    digest = _digest(path)
-    if digest != sha256:
-        raise fault(path, f"sha256 {digest[:12]}... differs from {sha256[:12]}... in "
+    kind = "crc32" if expected is crc32 else "sha256"
+    digest = _digest(path, kind)
+    if digest != expected:
+        raise fault(path, f"{kind} {digest[:12]}... differs from {expected[:12]}... in "
                           f"{listed_in}", what="is corrupt")
     with _lock:
         if len(_verified) > _VERIFIED_MAX:
@@ -162,10 +172,11 @@ class Checks:
 
     def __init__(self, items) -> None:
         self._futures: list[Future] = []
-        for path, size, sha256, listed_in in items:
-            if _checked(str(path), path, sha256) is None:
+        for path, size, sha256, listed_in, crc32 in items:
+            if _checked(str(path), path, crc32 if isinstance(crc32, str) else sha256) is None:
                 continue
-            self._futures.append(_pool().submit(check_file, path, size, sha256, listed_in))
+            self._futures.append(_pool().submit(check_file, path, size, sha256, listed_in,
+                                                crc32=crc32))
 
     def failure(self) -> BaseException | None:
         """Wait for every check; the first one's exception (a :class:`StoreFault`, or
@@ -201,7 +212,13 @@ def _pool() -> ThreadPoolExecutor:
         return _executor[1]
 
 
-def _digest(path: Path | str) -> str:
+def _digest(path: Path | str, kind: str) -> str:
+    if kind == "crc32":
+        c = 0
+        with open(path, "rb") as fh:
+            while block := fh.read(8 << 20):
+                c = zlib.crc32(block, c)
+        return f"{c:08x}"
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         while block := fh.read(8 << 20):

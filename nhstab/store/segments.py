@@ -701,10 +701,11 @@ class SegmentWriter:
         if self._durable:
             with naming(tmp), open(tmp, "rb+") as fh:
                 os.fsync(fh.fileno())
-        size, digest = _fs.file_digest(tmp)
+        size, digest, crc = _fs.file_digests(tmp)
         footer = integrity.footer_digest(tmp)
         os.replace(tmp, self._tmp / name)
-        return {"size": size, "sha256": digest, "rows": int(rows), "footer_sha256": footer}
+        return {"size": size, "sha256": digest, "crc32": crc, "rows": int(rows),
+                "footer_sha256": footer}
 
     def _publish_dir(self, final: Path) -> None:
         if self._durable:

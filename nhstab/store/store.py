@@ -378,14 +378,14 @@ class Store:
         return self._read(run)
 
     def _query_files(self, snap: query.Snapshot, trajectories: bool) -> list[tuple]:
-        """(path, size, sha256, listed in) of every file a DuckDB query of ``snap`` may read,
+        """(path, size, sha256, listed in, crc32) of every file a DuckDB query of ``snap`` may read,
         for :func:`integrity.check_file` (DuckDB verifies no page checksum; docs/store.md,
         "Integrity on read"); :class:`StoreFault` naming a manifest that cannot list them."""
         items = []
         if snap.index is not None:
             for name, entry in snap.index.files.items():
                 items.append((snap.index.path.parent / name, entry.get("size"),
-                              entry.get("sha256"), snap.index.path))
+                              entry.get("sha256"), snap.index.path, entry.get("crc32")))
         for seg, name in [(s, RECORDS) for s in snap.uncovered] + (
                 [(s, TRAJECTORIES) for s in snap.traj_segments()] if trajectories else []):
             man = self._manifest(seg)
@@ -397,7 +397,7 @@ class Store:
             if not isinstance(entry, dict):
                 raise integrity.fault(mpath, f"it lists no {name}", what="is corrupt")
             items.append((snap.segment_dir(seg) / name, entry.get("size"),
-                          entry.get("sha256"), mpath))
+                          entry.get("sha256"), mpath, entry.get("crc32")))
         return items
 
     def _keyword_hint(self, sql: str) -> str:
