@@ -50,26 +50,6 @@ KNOWN: dict[str, str] = {
         'core',
     'private-name nhstab.uncertainty -> nhstab.plants._check_positive':
         'core',
-    'private-name nhstab.store.compaction -> nhstab.store.query._sql_str':
-        'claims/integrity',
-    'private-name nhstab.store.store -> nhstab.store.query._IndexCache':
-        'claims/integrity',
-    'private-name nhstab.store.store -> nhstab.store.query._first_line':
-        'claims/integrity',
-    'private-name nhstab.store.store -> nhstab.store.query._sql_str':
-        'claims/integrity',
-    'private-name nhstab.store.store -> nhstab.store.segments._as_table':
-        'claims/integrity',
-    'private-attr nhstab.store.maintenance -> nhstab.store.segments._add_record_table':
-        'claims/integrity',
-    'private-attr nhstab.store.maintenance -> nhstab.store.segments._add_trajectories':
-        'claims/integrity',
-    'private-attr nhstab.store.maintenance -> nhstab.store.store._compact_locked':
-        'claims/integrity',
-    'private-attr nhstab.store.maintenance -> nhstab.store.store._maintenance_lock':
-        'claims/integrity',
-    'private-attr nhstab.store.maintenance -> nhstab.store.store._manifest':
-        'claims/integrity',
     'lines runner.app':
         'house (app.py; claims, integrity and ux edit it too)',
     'lines runner.execute':

@@ -26,13 +26,13 @@ import duckdb
 import pyarrow.parquet as pq
 
 from . import _fs, integrity
+from ._sql import sql_str
 from .errors import naming
 from .query import (
     INDEX_FORMAT,
     INDEX_VERSION,
     LATEST_ORDER,
     Snapshot,
-    _sql_str,
     all_records_sql,
     index_files,
     parse_index,
@@ -233,10 +233,10 @@ def _write_tier(con, snap: Snapshot, merged: list[Path], final: Path, kept_sql: 
             for batch in reader:
                 writer.write_batch(batch, row_group_size=COMPACT_ROW_GROUP)
         per_seg = dict(con.execute(
-            f"SELECT segment, count(*) FROM read_parquet({_sql_str(tmp)}) GROUP BY 1"
+            f"SELECT segment, count(*) FROM read_parquet({sql_str(tmp)}) GROUP BY 1"
         ).fetchall())
         overlap = bool(kept_sql) and con.execute(
-            f"SELECT count(*) FROM read_parquet({_sql_str(tmp)}) WHERE run_id IN "
+            f"SELECT count(*) FROM read_parquet({sql_str(tmp)}) WHERE run_id IN "
             f"(SELECT run_id FROM ({kept_sql}))").fetchone()[0] > 0
         if durable:
             with open(tmp, "rb+") as fh:

@@ -414,7 +414,7 @@ def _quarantine_dest(store: Store, name: str) -> Path:
 def repair(store: Store, deep: bool = False) -> dict:
     """See :meth:`nhstab.store.Store.repair`."""
     summary: dict = {"quarantined": [], "lost": [], "runs": [], "left_alone": []}
-    with store._maintenance_lock() as locked:
+    with store.maintenance_lock() as locked:
         if not locked:
             summary["left_alone"].append("another process holds the maintenance lock; try "
                                          "again when its compaction or gc has finished")
@@ -452,7 +452,7 @@ def repair(store: Store, deep: bool = False) -> dict:
             summary["lost"].append({"path": prob.path, "run_ids": list(prob.run_ids)})
             summary["runs"].extend(prob.run_ids)
         if bad_segs or bad_index or lost:
-            summary["compaction"] = store._compact_locked(full=bool(lost))
+            summary["compaction"] = store.compact_locked(full=bool(lost))
         # the compacted files of the generations moved aside: no index lists them any more
         for p in compaction.orphan_files(store.root):
             p.unlink(missing_ok=True)
@@ -503,7 +503,7 @@ def _rewrite_segment(store: Store, seg: str, live: list[str]) -> Path:
                       row_group_rows=store.row_group_rows, durable=store.durable,
                       _keep_recorded_at=True)
     try:
-        w._add_record_table(rec)
+        w.add_record_table(rec)
         if man.get("trajectories") and (src / TRAJECTORIES).exists():
             compaction.check_segment_files(store.root, [seg], TRAJECTORIES)
             pf = integrity.parquet_file(src / TRAJECTORIES)
@@ -512,7 +512,7 @@ def _rewrite_segment(store: Store, seg: str, live: list[str]) -> Path:
                 part = pf.read_row_group(i)
                 part = part.filter(pc.is_in(part.column("run_id"), value_set=keep))
                 if part.num_rows:
-                    w._add_trajectories(part)
+                    w.add_trajectories(part)
         return w.commit()
     except BaseException:
         w.abort()
@@ -537,7 +537,7 @@ def merge_small_segments(store: Store) -> int:
     for seg in snap.segments:
         if seg not in snap.index.segments:
             continue
-        man = store._manifest(seg)
+        man = store.manifest(seg)
         if man is None or len(man["run_ids"]) > SMALL_RUNS:
             continue
         d = store.root / "segments" / seg
@@ -579,13 +579,13 @@ def _merge(store: Store, segs: list[str], sweep_id, with_traj: bool) -> None:
             rec = integrity.read_table(src / RECORDS)
             rec = rec.drop_columns([c for c in ("segment", "has_trajectory", "trajectory_rows")
                                     if c in rec.column_names])
-            w._add_record_table(rec)
+            w.add_record_table(rec)
             if with_traj:
                 w._traj_given = True
                 compaction.check_segment_files(store.root, [seg], TRAJECTORIES)
                 part = integrity.read_table(src / TRAJECTORIES)
                 if part.num_rows:
-                    w._add_trajectories(part)
+                    w.add_trajectories(part)
         w.commit()
     except BaseException:
         w.abort()
@@ -659,7 +659,7 @@ def gc(store: Store, *, release_host: str | None = None,
         summary["left_alone"].append(
             f"segments/{s}: no manifest (not made by this store's writer, or being copied in); "
             "readers ignore it; remove it by hand if it is garbage")
-    with store._maintenance_lock() as locked:
+    with store.maintenance_lock() as locked:
         if not locked:
             summary["left_alone"].append(
                 "superseded records: another process holds the maintenance lock")
@@ -688,6 +688,6 @@ def gc(store: Store, *, release_host: str | None = None,
                 summary["records_removed"] += len(dead)
                 changed = True
             if changed or index_files(store.root):
-                summary["compaction"] = store._compact_locked()
+                summary["compaction"] = store.compact_locked()
     summary["seconds"] = time.perf_counter() - t0
     return summary

@@ -19,6 +19,7 @@ from pathlib import Path
 import duckdb
 
 from . import _fs, integrity
+from ._sql import first_line, sql_list, sql_str
 from .errors import QueryError
 from .segments import MANIFEST, RECORDS, STORE_COLUMNS, TRAJECTORIES
 
@@ -149,7 +150,7 @@ def parse_index(path: Path) -> Index:
                  max_sequence=int(obj.get("max_sequence") or 0))
 
 
-class _IndexCache:
+class IndexCache:
     """Parsed index files by path (an index file never changes once published).
 
     Holds only generations that are still published (at most :data:`CACHE_GENERATIONS`): an
@@ -183,7 +184,7 @@ class _IndexCache:
         return None
 
 
-def take_snapshot(root: Path, cache: _IndexCache) -> Snapshot:
+def take_snapshot(root: Path, cache: IndexCache) -> Snapshot:
     """List what a reader may read now (see module docstring)."""
     # the index first: a segment listed after it is either covered or read on its own
     index = cache.current(root)
@@ -208,14 +209,6 @@ def take_snapshot(root: Path, cache: _IndexCache) -> Snapshot:
                     gone=gone, uncovered_traj=uncovered_traj)
 
 
-def _sql_str(s: str | Path) -> str:
-    return "'" + str(s).replace("'", "''") + "'"
-
-
-def _sql_list(items) -> str:
-    return "[" + ", ".join(_sql_str(x) for x in items) + "]"
-
-
 def _empty_runs_sql() -> str:
     cols = ", ".join(f"CAST(NULL AS {t}) AS {c}" for c, t in _DUCK_TYPES.items())
     return f"SELECT {cols} WHERE false"
@@ -231,7 +224,7 @@ def register_gone(con: duckdb.DuckDBPyConnection, gone) -> None:
 def tier_sql(files, gone: bool) -> str:
     """SQL of the rows of compacted files ``files``, without those of gone segments (the
     connection has :data:`GONE_TABLE` when ``gone``)."""
-    q = f"SELECT * FROM read_parquet({_sql_list(files)}, union_by_name = true)"
+    q = f"SELECT * FROM read_parquet({sql_list(files)}, union_by_name = true)"
     if gone:
         q += f" WHERE segment NOT IN (SELECT segment FROM {GONE_TABLE})"
     return q
@@ -247,7 +240,7 @@ def all_records_sql(snap: Snapshot, tiers=None) -> str | None:
         if files:
             parts.append(tier_sql(files, bool(snap.gone)))
     if snap.uncovered:
-        files = _sql_list(snap.segment_dir(s) / RECORDS for s in snap.uncovered)
+        files = sql_list(snap.segment_dir(s) / RECORDS for s in snap.uncovered)
         parts.append(f"SELECT * FROM read_parquet({files}, union_by_name = true)")
     if not parts:
         return None
@@ -259,7 +252,7 @@ def all_records_sql(snap: Snapshot, tiers=None) -> str | None:
 
 def records_sql(files) -> str:
     """SQL of every record in the records files ``files``, with every store column typed."""
-    return (f"(SELECT * FROM read_parquet({_sql_list(files)}, union_by_name = true)) "
+    return (f"(SELECT * FROM read_parquet({sql_list(files)}, union_by_name = true)) "
             f"UNION ALL BY NAME ({_empty_runs_sql()})")
 
 
@@ -279,7 +272,7 @@ def trajectories_sql(snap: Snapshot) -> str:
     segs = snap.traj_segments()
     if not segs:
         return "SELECT CAST(NULL AS VARCHAR) AS run_id WHERE false"
-    files = _sql_list(snap.segment_dir(s) / TRAJECTORIES for s in segs)
+    files = sql_list(snap.segment_dir(s) / TRAJECTORIES for s in segs)
     # a superseded run's old rows stay on disk until gc: keep the rows whose segment is the one
     # of the run's latest record
     return (
@@ -332,7 +325,7 @@ def connect(snap: Snapshot, *, trajectories: bool = True,
         if trajectories:
             con.execute(f"CREATE VIEW trajectories AS {trajectories_sql(snap)}")
         root = str(snap.root).rstrip("/\\") + os.sep
-        con.execute(f"SET allowed_directories = [{_sql_str(root)}]")
+        con.execute(f"SET allowed_directories = [{sql_str(root)}]")
         con.execute("SET enable_external_access = false")
         con.execute("SET autoinstall_known_extensions = false")
         con.execute("SET autoload_known_extensions = false")
@@ -363,7 +356,7 @@ def read_only_statement(sql: str) -> str:
     try:
         stmts = duckdb.extract_statements(sql)
     except duckdb.Error as exc:
-        err = QueryError(_first_line(exc))
+        err = QueryError(first_line(exc))
         err.parse_error = True  # the caller may add keyword_hint()
         raise err from None
     if len(stmts) != 1:
@@ -381,7 +374,7 @@ def read_only_statement(sql: str) -> str:
         try:
             inner = duckdb.extract_statements(rest) if rest else []
         except duckdb.Error as exc:
-            raise QueryError(_first_line(exc)) from None
+            raise QueryError(first_line(exc)) from None
         if len(inner) != 1 or inner[0].type not in _READ_ONLY:
             raise QueryError("EXPLAIN is accepted only of a SELECT (a query is read-only)")
         return sql
@@ -393,11 +386,6 @@ def read_only_statement(sql: str) -> str:
         raise QueryError(f"{kind} statements are not allowed: a query is read-only (one "
                          "SELECT, WITH, DESCRIBE, SHOW or EXPLAIN)")
     return sql
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def keyword_hint(con: duckdb.DuckDBPyConnection, sql: str) -> str:

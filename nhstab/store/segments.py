@@ -34,7 +34,7 @@ __all__ = [
     "STATUSES", "FINAL_STATUSES", "ROWLESS_STATUSES", "STORE_COLUMNS", "RESERVED_COLUMNS",
     "SegmentWriter",
     "MANIFEST", "RECORDS", "TRAJECTORIES", "RunChunk", "check_run_id", "read_manifest", "INT_MIN",
-    "INT_MAX", "storable",
+    "INT_MAX", "storable", "as_table",
 ]
 
 MANIFEST = "manifest.json"
@@ -323,7 +323,7 @@ def _string_run_id(table: pa.Table) -> pa.Table:
     return table.set_column(at, "run_id", table.column(at).cast(pa.string()))
 
 
-def _as_table(obj: Any) -> pa.Table:
+def as_table(obj: Any) -> pa.Table:
     """``obj`` as a trajectory table: plain types, a ``run_id`` column without nulls. A
     :class:`RunChunk`'s ``run_id`` keeps its type (the run_chunk's is a dictionary array): the
     writer builds each row group's ``run_id`` from the chunk's run boundaries anyway."""
@@ -485,12 +485,14 @@ class SegmentWriter:
         """
         self._check_open()
         if records:
-            self._add_record_table(_records_table(list(records), self.sweep_id))
+            self.add_record_table(_records_table(list(records), self.sweep_id))
         if trajectories is not None:
             blocks = trajectories.blocks() if isinstance(trajectories, RunChunk) else None
-            self._add_trajectories(_as_table(trajectories), blocks)
+            self.add_trajectories(as_table(trajectories), blocks)
 
-    def _add_record_table(self, table: pa.Table) -> None:
+    def add_record_table(self, table: pa.Table) -> None:
+        """Add run records already in the store's record schema (a ``records.parquet`` read
+        back, as repair and merge rewrite segments); a run id given twice is refused."""
         ids = table.column("run_id").to_pylist()
         seen = self._record_ids
         for rid in ids:
@@ -499,8 +501,11 @@ class SegmentWriter:
             seen[rid] = None
         self._record_tables.append(table)
 
-    def _add_trajectories(self, table: pa.Table,
-                          blocks: list[tuple[str, int, int]] | None = None) -> None:
+    def add_trajectories(self, table: pa.Table,
+                         blocks: list[tuple[str, int, int]] | None = None) -> None:
+        """Add a trajectory table (see :func:`as_table`) whose runs already have records in
+        this segment, each run's rows in one piece; ``blocks`` (run id, start, rows) spares
+        finding the run boundaries again."""
         self._traj_given = True
         if blocks is None:
             table, blocks = _run_blocks(table)

@@ -21,6 +21,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from . import _fs, claims, compaction, integrity, maintenance, query
+from ._sql import first_line, sql_str
 from .arrow import column
 from .errors import QueryError, SettingError, StoreFault
 from .segments import (
@@ -29,7 +30,7 @@ from .segments import (
     RECORDS,
     TRAJECTORIES,
     SegmentWriter,
-    _as_table,
+    as_table,
     check_run_id,
     iter_chunks,
     read_manifest,
@@ -110,7 +111,7 @@ class Store:
         if auto_compact is not None and int(auto_compact) < 0:
             raise ValueError(f"auto_compact must be >= 0 or None, got {auto_compact!r}")
         self.auto_compact = int(auto_compact or 0)
-        self._indexes = query._IndexCache()
+        self._indexes = query.IndexCache()
         self._manifests: dict[str, dict] = {}  # segment id -> manifest (immutable once visible)
         self._manifest_runs = 0
         self._traj_meta: dict[tuple, Any] = {}
@@ -252,7 +253,7 @@ class Store:
         chunks = list(iter_chunks(trajectories))
         traj = None
         if chunks:
-            traj = pa.concat_tables([_as_table(c) for c in chunks], promote_options="permissive")
+            traj = pa.concat_tables([as_table(c) for c in chunks], promote_options="permissive")
         for group in groups:
             keep = [r["run_id"] for r in group if r["run_id"] not in failed]
             part = None
@@ -377,7 +378,7 @@ class Store:
                                      entry.get("sha256"), snap.index.path)
         for seg, name in [(s, RECORDS) for s in snap.uncovered] + (
                 [(s, TRAJECTORIES) for s in snap.traj_segments()] if trajectories else []):
-            man = self._manifest(seg)
+            man = self.manifest(seg)
             mpath = snap.segment_dir(seg) / MANIFEST
             if man is None:
                 raise integrity.fault(mpath, "not a valid segment manifest, so the files of "
@@ -401,7 +402,7 @@ class Store:
             return ""
 
     def _fault(self, exc: BaseException) -> StoreFault:
-        line = query._first_line(exc)
+        line = first_line(exc)
         return StoreFault(f"a file of the store {self.root} cannot be read ({line}); "
                           "`nhstab runs verify` names it, `nhstab runs verify --repair` moves "
                           "it aside")
@@ -409,7 +410,7 @@ class Store:
     def _classify(self, exc: duckdb.Error, con, sql: str) -> Exception:
         """A failed user query as :class:`QueryError` (the SQL's fault) or :class:`StoreFault`
         (a store file's)."""
-        line = query._first_line(exc)
+        line = first_line(exc)
         if isinstance(exc, duckdb.ParserException):
             return QueryError(line + query.keyword_hint(con, sql))
         if isinstance(exc, duckdb.PermissionException):
@@ -444,12 +445,12 @@ class Store:
         conds = [f"({where})"] if where else []
         if run_ids is not None:
             ids = [check_run_id(r, "run_ids entry") for r in dict.fromkeys(run_ids)]
-            conds.append(f"run_id IN ({', '.join(map(query._sql_str, ids))})" if ids
+            conds.append(f"run_id IN ({', '.join(map(sql_str, ids))})" if ids
                          else "FALSE")
         cond = f" WHERE {' AND '.join(conds)}" if conds else ""
         picked = ['"' + c.replace('"', '""') + '"' for c in (columns or ())]
         if column_pattern is not None:
-            picked.append(f"COLUMNS({query._sql_str(column_pattern)})")
+            picked.append(f"COLUMNS({sql_str(column_pattern)})")
         return self.query(f"SELECT {', '.join(picked) or '*'} FROM runs{cond} ORDER BY run_id")
 
     def stored_status(self, run_ids: Iterable[str]) -> dict[str, str]:
@@ -508,7 +509,7 @@ class Store:
                         offer(r, cand)
         want = set(ids)
         for seg in snap.uncovered:
-            man = self._manifest(seg)
+            man = self.manifest(seg)
             if man is None:
                 continue  # unreadable manifest: readers skip the segment (verify reports it)
             pos = man["_pos"]
@@ -535,13 +536,13 @@ class Store:
         def run(snap):
             best = snap.index.max_sequence if snap.index is not None else 0
             for seg in snap.uncovered:
-                man = self._manifest(seg)
+                man = self.manifest(seg)
                 if man is not None:
                     best = max(best, int(man.get("sequence") or 0))
             return best
         return self._read(run)
 
-    def _manifest(self, seg: str) -> dict | None:
+    def manifest(self, seg: str) -> dict | None:
         """The parsed manifest of a visible segment, or None if it is not a valid one (the
         segment is then skipped by readers, reported by verify and moved aside by
         ``verify(repair=True)``)."""
@@ -584,7 +585,7 @@ class Store:
             if loc is None:
                 raise KeyError(f"run_id {run_id!r} is not stored in {self.root}")
             _, seg, status = loc
-            man = self._manifest(seg)
+            man = self.manifest(seg)
             if man is None:
                 raise integrity.fault(self.root / "segments" / seg / MANIFEST, "not a valid "
                                       "segment manifest", what="is corrupt")
@@ -749,7 +750,10 @@ class Store:
 
     # -- maintenance ----------------------------------------------------------------------
     @contextlib.contextmanager
-    def _maintenance_lock(self) -> Iterator[bool]:
+    def maintenance_lock(self) -> Iterator[bool]:
+        """Hold the store's maintenance lock (``locks/maintenance.lock``, heartbeated) for the
+        ``with`` block; yields False, holding nothing, when another process holds it. What
+        compacts, merges, repairs or collects the store runs inside it."""
         self._ensure_layout()
         path = self.root / "locks" / "maintenance.lock"
         token = secrets.token_hex(8)
@@ -765,7 +769,9 @@ class Store:
                 claims.release(path, token)
             beat.close()  # after the release: the lock never outlives its heartbeat
 
-    def _compact_locked(self, full: bool = False) -> dict:
+    def compact_locked(self, full: bool = False) -> dict:
+        """:meth:`compact`'s new generation, for a caller already inside
+        :meth:`maintenance_lock` (retried when a concurrent gc removed a file it read)."""
         for attempt in range(_RETRIES):
             try:
                 return compaction.build_generation(self.snapshot(), durable=self.durable,
@@ -798,14 +804,14 @@ class Store:
             ``changed``, ``generation``, ``segments``, ``runs``, ``seconds``,
             ``rows_written``, ``tiers`` and, when skipped, ``skipped``.
         """
-        with self._maintenance_lock() as locked:
+        with self.maintenance_lock() as locked:
             if not locked:
                 return {"changed": False, "skipped": "another process holds "
                         f"{self.root / 'locks' / 'maintenance.lock'}"}
-            info = self._compact_locked()
+            info = self.compact_locked()
             merged = maintenance.merge_small_segments(self)
             if merged or full:
-                info = dict(self._compact_locked(full=full),
+                info = dict(self.compact_locked(full=full),
                             **({"merged_segments": merged} if merged else {}))
             return info
 
