@@ -52,15 +52,15 @@ from .compose import (
     quote_value,
 )
 from .entry import exit_process
-from .execute import (
+from .execute import run_and_store
+from .experiment import prepare
+from .interrupts import (
     Interrupted,
     check_interrupt,
     deferred_interrupts,
     interruptible,
     report_interrupt,
-    run_and_store,
 )
-from .experiment import prepare
 from .messages import error_line
 from .schema import open_store, register
 from .sweep import Expander, finish_sweep, new_sweep_id, plan_sweep

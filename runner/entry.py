@@ -2,7 +2,7 @@
 
 They import their command's module only here, so that Ctrl-C while Hydra, numpy and numba
 load (the first second or two) is one line and exit code 130, as it is once the command runs
-(:func:`runner.execute.report_interrupt`), not a traceback of the import. SIGTERM is handled as
+(:func:`runner.interrupts.report_interrupt`), not a traceback of the import. SIGTERM is handled as
 Ctrl-C is, with exit code 143 (:func:`sigterm_as_interrupt`).
 """
 
@@ -30,7 +30,7 @@ _TERM = threading.Event()
 
 def _on_sigterm(signum, frame) -> None:
     """SIGTERM does what Ctrl-C does at this moment: whatever the SIGINT handler installed now
-    does (raise KeyboardInterrupt, be held back by ``runner.execute.deferred_interrupts``, be
+    does (raise KeyboardInterrupt, be held back by ``runner.interrupts.deferred_interrupts``, be
     ignored while an interrupted command cleans up); KeyboardInterrupt where SIGINT has no
     Python handler."""
     _TERM.set()

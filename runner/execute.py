@@ -20,15 +20,10 @@ metadata (``case``, ``claimed_settling_s``, ``claimed_surface_s``, ``trivial_ic`
 
 from __future__ import annotations
 
-import contextlib
-import datetime as _dt
 import functools
-import hashlib
 import json
-import math
 import os
 import platform
-import signal
 import sys
 import time
 import traceback as _tb
@@ -40,20 +35,20 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 import nhstab
-from nhstab.store import FINAL_STATUSES, Store, hostname, run_id, run_ids
+from nhstab.store import Store, hostname
 
-from .entry import EXIT_TERMINATED, sigterm_as_interrupt, terminated
+from ._records import _chunk, _failed_record, _identify_all, _ok_records, _timed
+from .entry import sigterm_as_interrupt
 from .experiment import (
     Normalized,
     Prepared,
     RecordColumns,
-    Rejected,
-    config_columns,
-    normalize_experiment,
     normalize_many,
     prepare_many,
     run_kwargs,
 )
+from .interrupts import Interrupted, interruptible
+from .memory import memory_budget, run_memory_limit
 from .schema import ConfigError
 
 if TYPE_CHECKING:
@@ -61,118 +56,11 @@ if TYPE_CHECKING:
 
 __all__ = [
     "RunOutput", "StoreOutcome", "run_experiments", "run_and_store", "provenance",
-    "metadata_columns", "Interrupted", "EXIT_INTERRUPTED",
-    "report_interrupt", "deferred_interrupts", "interruptible", "check_interrupt",
-    "memory_budget", "DEFAULT_MEMORY_BUDGET_MB", "run_memory_limit",
+    "metadata_columns",
 ]
-
-#: exit code of a command stopped by Ctrl-C (128 + SIGINT, as a shell reports it)
-EXIT_INTERRUPTED = 128 + signal.SIGINT
 
 _PACKAGES = ("numpy", "scipy", "numba", "pandas", "pyarrow", "duckdb", "hydra-core",
              "omegaconf")
-
-
-class Interrupted(KeyboardInterrupt):
-    """Ctrl-C inside :func:`run_and_store`, after its claims were released; ``run_ids`` are
-    the distinct runs it was asked for (some of them may be stored in ``store``)."""
-
-    def __init__(self, store: Store, run_ids: Sequence[str]):
-        super().__init__()
-        self.store, self.run_ids = store, list(run_ids)
-
-
-def report_interrupt(prog: str, store: Store | None, run_ids: Sequence[str] | None,
-                     what: str = "") -> int:
-    """Say in one line what an interrupted command left in the store; return 130 (143 if
-    SIGTERM interrupted it).
-
-    A run is either stored whole or not at all: a segment becomes visible only when its
-    manifest is written, and the claims of the runs cut short are released by
-    :func:`run_and_store` (a killed process's claims go stale and are taken over), so the same
-    command run again resumes. Temporary entries of this process are removed here; a second
-    Ctrl-C while this runs is ignored.
-    """
-    main = signal.getsignal(signal.SIGINT) if _main_thread() else None
-    if main is not None:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        code = EXIT_TERMINATED if terminated() else EXIT_INTERRUPTED
-        if store is None or not run_ids:
-            print(f"{prog}: interrupted; nothing was stored", file=sys.stderr, flush=True)
-            return code
-        ids = list(dict.fromkeys(run_ids))
-        try:
-            done = sum(1 for st in store.stored_status(ids).values() if st in FINAL_STATUSES)
-            store.remove_leftovers(own=True)
-        except OSError:
-            done = None
-        told = f"{done} of {len(ids)}" if done is not None else f"? of {len(ids)}"
-        print(f"{prog}: interrupted: {told} run(s){what} are stored in {store.root}, each one "
-              "whole; run the same command again to resume (it skips the stored runs)",
-              file=sys.stderr, flush=True)
-        return code
-    finally:
-        if main is not None:
-            signal.signal(signal.SIGINT, main)
-
-
-def _main_thread() -> bool:
-    import threading
-
-    return threading.current_thread() is threading.main_thread()
-
-
-class _Gate:
-    """State of :func:`deferred_interrupts`: ``open`` inside :func:`interruptible` code,
-    ``requested`` once Ctrl-C came while it was closed."""
-
-    open = False
-    requested = False
-
-
-@contextlib.contextmanager
-def deferred_interrupts() -> Iterator[None]:
-    """Ctrl-C inside this block raises KeyboardInterrupt at once only in :func:`interruptible`
-    code (nhstab's own: running and storing runs, waiting for workers); elsewhere (Hydra and
-    OmegaConf composing a job, which turn an exception raised inside them into an unrelated
-    error) it is remembered and raised by the next :func:`check_interrupt` or
-    :func:`interruptible`. A second Ctrl-C raises at once. SIGTERM is handled the same way
-    (:func:`runner.entry.sigterm_as_interrupt`; the command then exits 143). Main thread
-    only."""
-    if not _main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        if _Gate.open or _Gate.requested:
-            raise KeyboardInterrupt
-        _Gate.requested = True
-
-    saved = signal.signal(signal.SIGINT, handler)
-    try:
-        with sigterm_as_interrupt():  # SIGTERM the same
-            yield
-    finally:
-        signal.signal(signal.SIGINT, saved)
-        _Gate.requested = _Gate.open = False
-
-
-def check_interrupt() -> None:
-    """Raise the KeyboardInterrupt that :func:`deferred_interrupts` held back, if any."""
-    if _Gate.requested:
-        raise KeyboardInterrupt
-
-
-@contextlib.contextmanager
-def interruptible() -> Iterator[None]:
-    """Code that Ctrl-C may stop at any point (see :func:`deferred_interrupts`)."""
-    check_interrupt()
-    was, _Gate.open = _Gate.open, True
-    try:
-        yield
-    finally:
-        _Gate.open = was
 
 
 @functools.lru_cache(maxsize=1)
@@ -225,10 +113,6 @@ def metadata_columns(meta: Mapping | None) -> dict:
     }
 
 
-def _utc(ts: float) -> _dt.datetime:
-    return _dt.datetime.fromtimestamp(ts, _dt.UTC)
-
-
 @dataclass
 class RunOutput:
     """What :func:`run_experiments` returns: one record per experiment, in input order, and
@@ -239,97 +123,6 @@ class RunOutput:
     trajectories: pd.DataFrame | None
 
 
-def _fallback_id(experiment: Any) -> str:
-    """Id of an experiment that cannot be normalized (its failed record needs one)."""
-    try:
-        return run_id(experiment)
-    except (TypeError, ValueError):
-        return hashlib.sha256(repr(experiment).encode()).hexdigest()[:16]
-
-
-def _identify(experiment: Any) -> str:
-    """The run id of a plain experiment or a Prepared one; never raises."""
-    if isinstance(experiment, Prepared):
-        return experiment.run_id
-    try:
-        return run_id(normalize_experiment(experiment))
-    except ConfigError:
-        return _fallback_id(experiment)
-
-
-def _identify_all(experiments: Sequence[Any], memo: dict | None = None) -> list[str]:
-    """:func:`_identify` of each; the normalized experiments (:func:`normalize_many`) in one
-    :func:`nhstab.store.run_ids` call, so a section they share is written as JSON once
-    (``memo``: its memo, shared with the records' :class:`~runner.experiment.RecordColumns`)."""
-    normalized = [i for i, e in enumerate(experiments) if type(e) is Normalized]
-    out: list[str | None] = [None] * len(experiments)
-    try:
-        for i, rid in zip(normalized, run_ids([experiments[i] for i in normalized], memo),
-                          strict=True):
-            out[i] = rid
-    except TypeError:
-        pass
-    return [rid if rid is not None else _identify(exp) for rid, exp in zip(out, experiments,
-                                                                           strict=True)]
-
-
-def _failed_record(rid: str, experiment: Any, exc: BaseException, tb: str | None,
-                   ic: np.ndarray | None = None) -> dict:
-    """The record of a run that was not simulated: ``failed`` with the error, or ``rejected``
-    (a random draw whose plant is invalid, :class:`~runner.experiment.Rejected`) with the
-    reason and the drawn values as its ``plant_*`` columns."""
-    cols: dict[str, Any] = {}
-    cfg = None
-    rejected = isinstance(exc, Rejected)
-    if isinstance(experiment, dict):
-        try:
-            exp = normalize_experiment(experiment)
-        except ConfigError:
-            exp = experiment
-        try:
-            cols = config_columns(exp, ic, exc.realized if rejected else None)
-            cfg = json.dumps(exp, sort_keys=True, allow_nan=True, default=repr)
-        except (TypeError, ValueError, AttributeError):
-            cols, cfg = {}, None
-    message = str(exc) if isinstance(exc, ConfigError) else f"{type(exc).__name__}: {exc}"
-    rec = {"run_id": rid, "status": "rejected" if rejected else "failed", "message": message,
-           "traceback": tb, "config": cfg}
-    rec.update(cols)
-    for name in nhstab.METRIC_NAMES:
-        rec[name] = False if name == "settled" else float("nan")
-    return rec
-
-
-def _ok_records(batch: list[Prepared], result: nhstab.SimulationResult,
-                cols: RecordColumns | None = None) -> list[dict]:
-    """One record per run of a simulated batch; ``cols`` makes the config columns and JSON of
-    a section the runs share once (:class:`~runner.experiment.RecordColumns`), and each metric
-    is read from the kernel's array once."""
-    cols = RecordColumns() if cols is None else cols
-    metrics = {name: ([bool(v) for v in result.metrics[name].tolist()] if name == "settled"
-                      else [float(v) for v in result.metrics[name].tolist()])
-               for name in nhstab.METRIC_NAMES}
-    out = []
-    for b, p in enumerate(batch):
-        rec = {"run_id": p.run_id, "status": result.status[b], "message": result.message[b],
-               "traceback": None, "config": cols.config_json(p.experiment)}
-        rec.update(cols.columns(p.experiment, p.ic, p.realized))
-        for name, values in metrics.items():
-            rec[name] = values[b]
-        out.append(rec)
-    return out
-
-
-def _chunk(batch: list[Prepared], result: nhstab.SimulationResult):
-    """The batch's trajectories as one Arrow chunk with its run boundaries (None: metrics
-    only): :func:`nhstab.trajectories.run_chunk`."""
-    if not batch[0].sim_kwargs["store_trajectory"]:
-        return None
-    from nhstab.trajectories import run_chunk
-
-    return run_chunk(result, [p.run_id for p in batch])
-
-
 def _simulate(batch: list[Prepared]) -> nhstab.SimulationResult:
     p0 = batch[0]
     return nhstab.simulate(
@@ -337,13 +130,6 @@ def _simulate(batch: list[Prepared]) -> nhstab.SimulationResult:
         np.stack([p.x0 for p in batch]), disturbance=[p.disturbance for p in batch],
         **run_kwargs(batch), **p0.sim_kwargs,
     )
-
-
-def _timed(records: list[dict], t0: float, t1: float, n: int) -> list[dict]:
-    for rec in records:
-        rec.update({"utc_start": _utc(t0), "utc_end": _utc(t1), "wall_s": t1 - t0,
-                    "batch_size": n})
-    return records
 
 
 def _simulate_timed(batch: list[Prepared]) -> tuple[float, nhstab.SimulationResult, float]:
@@ -435,23 +221,6 @@ def _prepare_all(experiments: Sequence[Any], ids: Sequence[str] | None = None
     return out
 
 
-#: default memory budget of one batch's trajectories (MiB; at most 1/8 of the machine's RAM)
-DEFAULT_MEMORY_BUDGET_MB = 512.0
-
-
-def memory_budget(mb: float | None = None) -> int:
-    """The memory budget in bytes: ``mb`` MiB, or the default (:data:`DEFAULT_MEMORY_BUDGET_MB`,
-    at most an eighth of the physical memory)."""
-    if mb is not None:
-        if not (isinstance(mb, int | float) and math.isfinite(mb) and mb > 0):
-            raise ConfigError(f"hydra.sweeper.memory_budget_mb = {mb!r}: expected a number of "
-                              "MiB > 0 (or null for the default)")
-        return int(mb * 2**20)
-    budget = int(DEFAULT_MEMORY_BUDGET_MB * 2**20)
-    ram = _physical_memory()
-    return budget if ram is None else min(budget, ram // 8)
-
-
 def _batch_runs(p: Prepared, budget: int) -> tuple[int, int]:
     """(runs per batch within ``budget``, bytes per run) for batches like ``p``."""
     if not p.sim_kwargs["store_trajectory"]:
@@ -463,20 +232,6 @@ def _batch_runs(p: Prepared, budget: int) -> tuple[int, int]:
                                   output_dt=kw["output_dt"])
     per_run = trajectory_bytes(1, rows, channels)
     return max(1, budget // per_run), per_run
-
-
-def _physical_memory() -> int | None:
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        return None
-
-
-def run_memory_limit(budget: int) -> int:
-    """The most bytes one run's trajectory may take: the batch budget, or a quarter of the
-    physical memory if that is more (a batch splits down to one run; a run is not split)."""
-    ram = _physical_memory()
-    return budget if ram is None else max(budget, ram // 4)
 
 
 def _refuse_too_big(items: list[Prepared | dict], budget: int) -> None:

@@ -52,8 +52,6 @@ KNOWN: dict[str, str] = {
         'core',
     'lines runner.app':
         'house (app.py; claims, integrity and ux edit it too)',
-    'lines runner.execute':
-        'house (execute.py; claims and integrity edit it too)',
     'lines runner.experiment':
         'house (the typed experiment, issue 26 item 2)',
     'lines runner.studies.robustness':

@@ -426,7 +426,7 @@ def test_an_interrupted_command_removes_its_own_unpublished_segment(tmp_path, ca
     the next process too (CI failure: a ``temp_leftover`` after ``nhstab reproduce`` +
     Ctrl-C)."""
     from nhstab.store import _fs
-    from runner.execute import report_interrupt
+    from runner.interrupts import report_interrupt
 
     store = Store(tmp_path / "res")
     store.write_segment([record(0)], None)

@@ -93,7 +93,7 @@ class BatchedSweeper(Sweeper):
         if int(workers) < 1:
             raise HydraException(f"hydra.sweeper.workers = {workers!r}: expected >= 1")
         self.max_batch_size = int(max_batch_size)
-        from runner.execute import memory_budget
+        from runner.memory import memory_budget
         from runner.schema import ConfigError
 
         try:
@@ -214,7 +214,7 @@ class BatchedSweeper(Sweeper):
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        from runner.execute import interruptible
+        from runner.interrupts import interruptible
 
         threads = max(1, (os.cpu_count() or 1) // self.workers)
         with ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),

@@ -411,7 +411,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             raise CommandError(f"override {ov!r}: expected KEY=VALUE for a run setting "
                                f"({', '.join(OWN_KEYS)} are set by reproduce itself)")
     command = command_line("reproduce")
-    from ..execute import Interrupted, deferred_interrupts, report_interrupt
+    from ..interrupts import Interrupted, deferred_interrupts, report_interrupt
     from ..schema import check_store_root
 
     try:

@@ -350,7 +350,8 @@ class RobustnessResult(StudyResult):
 def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
              options: Options, progress, counts: dict, all_ids: list[str]) -> list[str]:
     """Plan (:func:`runner.sweep.plan_sweep`) and run one stage; the run id of every job."""
-    from ..execute import Interrupted, run_and_store
+    from ..execute import run_and_store
+    from ..interrupts import Interrupted
     from ..sweep import Job, plan_sweep
 
     if not exps:  # e.g. a disturbance-only study has no draws: nothing to plan
@@ -401,7 +402,7 @@ def run_study(store, options: Options = Options(), *, progress: Progress | None 
 
     Raises
     ------
-    runner.execute.Interrupted
+    runner.interrupts.Interrupted
         On Ctrl-C (every stored run is whole; the same call resumes).
     """
     from nhstab.store import Store
@@ -634,7 +635,7 @@ def add_parser(sub, parents) -> None:
 def cmd_robustness(args: argparse.Namespace) -> int:
     from ..cli import CommandError
     from ..compose import COMPOSE_ERRORS, describe_error
-    from ..execute import Interrupted, deferred_interrupts, report_interrupt
+    from ..interrupts import Interrupted, deferred_interrupts, report_interrupt
     from ..schema import check_store_root
 
     options = Options(cases=_names(args.cases),

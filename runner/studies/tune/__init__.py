@@ -79,7 +79,7 @@ def add_parser(sub, parents) -> None:
 def cmd_tune(args: argparse.Namespace) -> int:
     from ...cli import CommandError
     from ...compose import COMPOSE_ERRORS, describe_error
-    from ...execute import (
+    from ...interrupts import (
         EXIT_INTERRUPTED,
         Interrupted,
         deferred_interrupts,

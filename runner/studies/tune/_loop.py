@@ -214,7 +214,7 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
     """
     from nhstab.store import Store, hostname
 
-    from ...execute import check_interrupt
+    from ...interrupts import check_interrupt
     from ...sweep import remove_leftovers
     from .._common import command_line, study_sweep_id
 
