@@ -31,7 +31,6 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from typing import Any
 
 import hydra
 from omegaconf import DictConfig
@@ -39,158 +38,41 @@ from omegaconf import DictConfig
 from nhstab.store import FINAL_STATUSES, Store
 
 from . import _hydra as _hydra_private
+from ._job import _LAST, JOB_LOGGER, PROG, _bad_input, _say, run_job
+from ._multirun import (
+    _check_launcher,
+    _expander,
+    _finish,
+    _interrupted,
+    _per_job_sweeper,
+    _sweep_meta,
+)
 from .compose import (
     COMPOSE_ERRORS,
     CONFIG_NAME,
-    bad_input,
     compose_job,
     config_dir_override,
     describe_error,
     experiment_from_config,
     hydra_context,
-    plain_meta,
     quote_value,
 )
 from .entry import exit_process
-from .execute import run_and_store
 from .experiment import prepare
 from .interrupts import (
     Interrupted,
-    check_interrupt,
     deferred_interrupts,
     interruptible,
     report_interrupt,
 )
 from .messages import error_line
 from .schema import open_store, register
-from .sweep import Expander, finish_sweep, new_sweep_id, plan_sweep
+from .sweep import Expander, new_sweep_id, plan_sweep
 from .version import version_text
 
 __all__ = ["main", "hydra_app", "run_job"]
 
-log = logging.getLogger("nhstab")
-#: the logger of the one line each job of a sweep logs (see :class:`ConsoleHandler`)
-JOB_LOGGER = "nhstab.job"
 register()
-
-PROG = "nhstab-run"
-#: outcome of the last single (non -m) run in this process, read by :func:`main`
-_LAST: dict[str, Any] = {}
-
-
-def _say(msg: str, *, err: bool = False) -> None:
-    print(msg, file=sys.stderr if err else sys.stdout, flush=True)
-
-
-def _bad_input(msg: str) -> int:
-    return bad_input(msg, PROG)
-
-
-# --------------------------------------------------------------------------------------------
-# The task function: one job, never raises
-# --------------------------------------------------------------------------------------------
-def run_job(cfg: DictConfig) -> dict:
-    """Run one composed job into the store; return ``{run_id, status, action}``, never raise.
-
-    In a sweep (``-m``) every problem is recorded in the store (a ``failed`` record) or, if the
-    store itself cannot be written, logged; :func:`main` finds the run missing and exits 1.
-    In a single run, bad input is printed and nothing is stored (exit code 2).
-    """
-    from hydra.core.hydra_config import HydraConfig
-    from hydra.types import RunMode
-
-    multirun = HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
-    check_interrupt()  # Ctrl-C while Hydra composed this job: stop before it runs
-    try:
-        if not multirun:  # bad input is refused before anything is stored (exit code 2)
-            try:
-                experiment, meta = experiment_from_config(cfg)
-                experiment = prepare(experiment)  # built once: run_and_store takes it as is
-                store = open_store(meta["store"])
-            except COMPOSE_ERRORS as exc:
-                _LAST.update(code=_bad_input(describe_error(exc)))
-                _remove_run_dir(HydraConfig.get())
-                return {"run_id": None, "status": None, "action": "bad_input"}
-        else:  # in a sweep a bad experiment becomes a failed record (run_and_store)
-            experiment, meta = experiment_from_config(cfg)
-            store = open_store(meta["store"])
-        outcome = run_and_store(store, [experiment], [meta],
-                                sweep_id=meta["sweep"]["id"] if multirun else None,
-                                rerun=bool(meta["store"]["rerun"]))
-        rid = outcome.run_ids[0]
-        if rid in outcome.ran:
-            status, action = outcome.ran[rid], "ran"
-        elif rid in outcome.stored:
-            status, action = outcome.stored[rid], "skipped"
-        else:
-            status, action = None, "busy"
-        rec = next((r for r in outcome.records if r["run_id"] == rid), None)
-        if multirun:
-            logging.getLogger(JOB_LOGGER).info("run %s: %s%s", rid, action,
-                                               f" ({status})" if status else "")
-        else:
-            _report_single(rid, action, status, rec, meta["store"]["root"])
-            _LAST.update(code=1 if status in (None, "failed") else 0)
-        return {"run_id": rid, "status": status, "action": action}
-    except Exception as exc:  # noqa: BLE001 - a job must never raise (see module docstring)
-        log.error("job failed outside any run: %s: %s", type(exc).__name__, exc)
-        if not multirun:
-            _say(error_line(PROG, f"{type(exc).__name__}: {exc}"), err=True)
-            _LAST.update(code=1)
-        return {"run_id": None, "status": None, "action": "error", "message": str(exc)}
-
-
-#: what Hydra writes into a single run's output directory before the task runs (and the
-#: job's log, ``<hydra.job.name>.log``)
-_HYDRA_FILES = (".hydra/config.yaml", ".hydra/hydra.yaml", ".hydra/overrides.yaml")
-
-
-def _remove_run_dir(hydra_cfg) -> None:
-    """Remove the output directory Hydra made for a single run that is refused as bad input:
-    the files Hydra wrote there (``.hydra/``, the job's log), the directory, and its parents
-    that are left empty below the working directory (``outputs/<date>/``, ``outputs/``).
-    Anything else in them (another run's files) is left alone."""
-    from pathlib import Path
-
-    out = Path(hydra_cfg.runtime.output_dir)
-    cwd = Path(hydra_cfg.runtime.cwd).resolve()  # where nhstab-run started (hydra.job.chdir)
-    try:
-        for name in (*_HYDRA_FILES, f"{hydra_cfg.job.name}.log"):
-            (out / name).unlink(missing_ok=True)
-        if (out / ".hydra").is_dir():
-            (out / ".hydra").rmdir()
-        out.rmdir()
-    except OSError:  # something else is in there
-        return
-    for d in out.parents:
-        if cwd not in d.resolve().parents:  # the working directory and above stay
-            break
-        try:
-            d.rmdir()
-        except OSError:  # not empty
-            break
-
-
-def _report_single(rid: str, action: str, status: str | None, rec: dict | None,
-                   root: str) -> None:
-    if action == "skipped":
-        _say(f"run {rid}: already stored ({status}) in {root}; skipped "
-             "(store.rerun=true runs it again)")
-    elif action == "busy":
-        _say(f"run {rid}: being run by another process right now; skipped")
-    elif status == "failed":
-        _say(f"run {rid}: failed: {rec['message'] if rec else ''}", err=True)
-    elif status == "rejected":  # a random draw whose plant is invalid: a result, not an error
-        _say(f"run {rid}: rejected ({rec['message'] if rec else ''}); stored in {root}")
-    else:
-        settle = rec.get("settling_s") if rec else None
-        extra = (f"settling_s = {settle:.4g} s" if settle is not None and settle != float("inf")
-                 else "not settled")
-        fid = rec.get("fidelity") if rec else None  # "settled" means little without it
-        at = (" at fidelity thesis (the virtual input w applied)" if fid == "thesis"
-              else f" at fidelity {fid}" if fid else "")
-        _say(f"run {rid}: {status}{at} ({extra}); stored in {root}")
-
 
 @hydra.main(version_base="1.3", config_path="conf", config_name=CONFIG_NAME)
 def hydra_app(cfg: DictConfig) -> dict:
@@ -421,37 +303,6 @@ def _unknown_key(exc: BaseException, overrides: list[str], config_name: str) -> 
     return f"{given}: {parent} has no key {name!r} (known: {known})"
 
 
-def _expander(config_name: str) -> Expander:
-    """The sweep's :class:`Expander` on the compose API (inside :func:`hydra_context`): it
-    composes the first job once for :func:`_multirun` (which sweeper, launcher, store and
-    report apply) and for the planner."""
-    from hydra.core.global_hydra import GlobalHydra
-
-    return Expander(GlobalHydra.instance().config_loader(),
-                    lambda ov: compose_job(ov, config_name))
-
-
-def _check_launcher(first: DictConfig) -> str | None:
-    target = str(first.hydra.launcher.get("_target_", ""))
-    module, _, name = target.rpartition(".")
-    try:
-        import importlib
-
-        getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError, ValueError):
-        choice = first.hydra.runtime.choices.get("hydra/launcher")
-        return (f"hydra/launcher={choice}: its launcher class {target!r} cannot be imported;"
-                " install its plugin or choose basic, joblib, submitit_local or submitit_slurm")
-    return None
-
-
-def _per_job_sweeper(first: DictConfig) -> bool:
-    """Whether the sweeper launches one Hydra job per run (then nhstab-run plans the sweep);
-    the batched sweeper plans it itself, with the same planner."""
-    return str(first.hydra.sweeper.get("_target_", "")).endswith(("BasicSweeper",
-                                                                  "PerJobSweeper"))
-
-
 def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: bool) -> int:
     t0 = time.perf_counter()
     with hydra_context():  # one context: the first job is composed once for everything here
@@ -550,76 +401,6 @@ def _batched(argv: list[str], overrides: list[str], config_name: str, first: Dic
     if dry_run or first.sweep.dry_run:
         return 0
     return _finish(store, sweep_id, first, None, 0, sweep_dir)
-
-
-def _interrupted(store: Store, sweep_id: str, ids: list[str] | None, meta: dict | None) -> int:
-    """Ctrl-C during a sweep: mark its manifest ``interrupted``, say what is stored, 130."""
-    import signal
-
-    saved = signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut this
-    try:
-        if ids is None:  # the sweeper wrote the manifest (or was stopped before it did)
-            try:
-                ids, meta = store.sweep_run_ids(sweep_id), store.sweep_meta(sweep_id)
-            except KeyError:
-                ids = None
-        if ids is not None:
-            store.write_sweep_manifest(sweep_id, ids, plain_meta(dict(meta or {},
-                                                                      state="interrupted")))
-    finally:
-        signal.signal(signal.SIGINT, saved)
-    return report_interrupt(PROG, store, ids, f" of sweep {sweep_id}")
-
-
-def _sweep_meta(argv: list[str], overrides: list[str], first: DictConfig, n_jobs: int) -> dict:
-    return {
-        "command": " ".join([PROG, *argv]),
-        "overrides": list(overrides),
-        "n_jobs": n_jobs,
-        "launcher": str(first.hydra.runtime.choices.get("hydra/launcher")),
-        "sweeper": str(first.hydra.runtime.choices.get("hydra/sweeper")),
-        "hydra_sweep_dir": str(first.hydra.sweep.dir),
-    }
-
-
-def _finish(store: Store, sweep_id: str, first: DictConfig, ids: list[str] | None,
-            hydra_code: int, sweep_dir: str, *, skipped_before=frozenset(),
-            meta: dict | None = None) -> int:
-    """:func:`runner.sweep.finish_sweep`, then the sweep's report if ``report.enabled``;
-    ``ids is None``: the sweeper wrote the manifest (read it)."""
-    try:
-        if ids is None:
-            ids = store.sweep_run_ids(sweep_id)
-            meta = store.sweep_meta(sweep_id)
-    except KeyError:
-        _say(f"{PROG}: the sweeper wrote no manifest for sweep {sweep_id}", err=True)
-        return hydra_code or 1
-    code = finish_sweep(store, sweep_id, ids, meta, hydra_code, first.store.get("wait_timeout"),
-                        skipped_before=skipped_before, prog=PROG)
-    if first.report.enabled:
-        code = max(code, _sweep_report(store, sweep_id, ids, first, sweep_dir))
-    return code
-
-
-def _sweep_report(store: Store, sweep_id: str, ids: list[str], first: DictConfig,
-                  sweep_dir: str) -> int:
-    from omegaconf import OmegaConf
-
-    import reports
-
-    out = first.report.output or os.path.join(sweep_dir, "report.html")
-    status = store.stored_status(ids)
-    stored = [r for r in ids if r in status]
-    try:
-        path = reports.build_report(
-            store, stored, title=f"Sweep {sweep_id}", command=" ".join([PROG, *sys.argv[1:]]),
-            out_path=out, sweep_id=sweep_id,
-            options=OmegaConf.to_container(first.report.options, resolve=True))
-    except ValueError as exc:
-        _say(f"{PROG}: report not written: {exc}", err=True)
-        return 1
-    _say(f"report: {path}")
-    return 0
 
 
 class ConsoleHandler(logging.StreamHandler):

@@ -50,8 +50,6 @@ KNOWN: dict[str, str] = {
         'core',
     'private-name nhstab.uncertainty -> nhstab.plants._check_positive':
         'core',
-    'lines runner.app':
-        'house (app.py; claims, integrity and ux edit it too)',
     'lines runner.experiment':
         'house (the typed experiment, issue 26 item 2)',
     'lines runner.studies.robustness':

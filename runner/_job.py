@@ -1,0 +1,143 @@
+"""One job of ``nhstab-run`` (the body of the task function :func:`runner.app.hydra_app`):
+run one composed config into the store and say what happened, never raising; shared by the
+modules of the command (the program name, its output lines, the last single run's exit
+code)."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from typing import Any
+
+from omegaconf import DictConfig
+
+from .compose import COMPOSE_ERRORS, bad_input, describe_error, experiment_from_config
+from .execute import run_and_store
+from .experiment import prepare
+from .interrupts import check_interrupt
+from .messages import error_line
+from .schema import open_store
+
+__all__ = ["run_job", "PROG", "JOB_LOGGER"]
+
+log = logging.getLogger("nhstab")
+#: the logger of the one line each job of a sweep logs (see :class:`runner.app.ConsoleHandler`)
+JOB_LOGGER = "nhstab.job"
+
+PROG = "nhstab-run"
+#: outcome of the last single (non -m) run in this process, read by :func:`runner.app.main`
+_LAST: dict[str, Any] = {}
+
+
+def _say(msg: str, *, err: bool = False) -> None:
+    print(msg, file=sys.stderr if err else sys.stdout, flush=True)
+
+
+def _bad_input(msg: str) -> int:
+    return bad_input(msg, PROG)
+
+
+# --------------------------------------------------------------------------------------------
+# The task function's body: one job, never raises
+# --------------------------------------------------------------------------------------------
+def run_job(cfg: DictConfig) -> dict:
+    """Run one composed job into the store; return ``{run_id, status, action}``, never raise.
+
+    In a sweep (``-m``) every problem is recorded in the store (a ``failed`` record) or, if the
+    store itself cannot be written, logged; :func:`main` finds the run missing and exits 1.
+    In a single run, bad input is printed and nothing is stored (exit code 2).
+    """
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    multirun = HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
+    check_interrupt()  # Ctrl-C while Hydra composed this job: stop before it runs
+    try:
+        if not multirun:  # bad input is refused before anything is stored (exit code 2)
+            try:
+                experiment, meta = experiment_from_config(cfg)
+                experiment = prepare(experiment)  # built once: run_and_store takes it as is
+                store = open_store(meta["store"])
+            except COMPOSE_ERRORS as exc:
+                _LAST.update(code=_bad_input(describe_error(exc)))
+                _remove_run_dir(HydraConfig.get())
+                return {"run_id": None, "status": None, "action": "bad_input"}
+        else:  # in a sweep a bad experiment becomes a failed record (run_and_store)
+            experiment, meta = experiment_from_config(cfg)
+            store = open_store(meta["store"])
+        outcome = run_and_store(store, [experiment], [meta],
+                                sweep_id=meta["sweep"]["id"] if multirun else None,
+                                rerun=bool(meta["store"]["rerun"]))
+        rid = outcome.run_ids[0]
+        if rid in outcome.ran:
+            status, action = outcome.ran[rid], "ran"
+        elif rid in outcome.stored:
+            status, action = outcome.stored[rid], "skipped"
+        else:
+            status, action = None, "busy"
+        rec = next((r for r in outcome.records if r["run_id"] == rid), None)
+        if multirun:
+            logging.getLogger(JOB_LOGGER).info("run %s: %s%s", rid, action,
+                                               f" ({status})" if status else "")
+        else:
+            _report_single(rid, action, status, rec, meta["store"]["root"])
+            _LAST.update(code=1 if status in (None, "failed") else 0)
+        return {"run_id": rid, "status": status, "action": action}
+    except Exception as exc:  # noqa: BLE001 - a job must never raise (see module docstring)
+        log.error("job failed outside any run: %s: %s", type(exc).__name__, exc)
+        if not multirun:
+            _say(error_line(PROG, f"{type(exc).__name__}: {exc}"), err=True)
+            _LAST.update(code=1)
+        return {"run_id": None, "status": None, "action": "error", "message": str(exc)}
+
+
+#: what Hydra writes into a single run's output directory before the task runs (and the
+#: job's log, ``<hydra.job.name>.log``)
+_HYDRA_FILES = (".hydra/config.yaml", ".hydra/hydra.yaml", ".hydra/overrides.yaml")
+
+
+def _remove_run_dir(hydra_cfg) -> None:
+    """Remove the output directory Hydra made for a single run that is refused as bad input:
+    the files Hydra wrote there (``.hydra/``, the job's log), the directory, and its parents
+    that are left empty below the working directory (``outputs/<date>/``, ``outputs/``).
+    Anything else in them (another run's files) is left alone."""
+    from pathlib import Path
+
+    out = Path(hydra_cfg.runtime.output_dir)
+    cwd = Path(hydra_cfg.runtime.cwd).resolve()  # where nhstab-run started (hydra.job.chdir)
+    try:
+        for name in (*_HYDRA_FILES, f"{hydra_cfg.job.name}.log"):
+            (out / name).unlink(missing_ok=True)
+        if (out / ".hydra").is_dir():
+            (out / ".hydra").rmdir()
+        out.rmdir()
+    except OSError:  # something else is in there
+        return
+    for d in out.parents:
+        if cwd not in d.resolve().parents:  # the working directory and above stay
+            break
+        try:
+            d.rmdir()
+        except OSError:  # not empty
+            break
+
+
+def _report_single(rid: str, action: str, status: str | None, rec: dict | None,
+                   root: str) -> None:
+    if action == "skipped":
+        _say(f"run {rid}: already stored ({status}) in {root}; skipped "
+             "(store.rerun=true runs it again)")
+    elif action == "busy":
+        _say(f"run {rid}: being run by another process right now; skipped")
+    elif status == "failed":
+        _say(f"run {rid}: failed: {rec['message'] if rec else ''}", err=True)
+    elif status == "rejected":  # a random draw whose plant is invalid: a result, not an error
+        _say(f"run {rid}: rejected ({rec['message'] if rec else ''}); stored in {root}")
+    else:
+        settle = rec.get("settling_s") if rec else None
+        extra = (f"settling_s = {settle:.4g} s" if settle is not None and settle != float("inf")
+                 else "not settled")
+        fid = rec.get("fidelity") if rec else None  # "settled" means little without it
+        at = (" at fidelity thesis (the virtual input w applied)" if fid == "thesis"
+              else f" at fidelity {fid}" if fid else "")
+        _say(f"run {rid}: {status}{at} ({extra}); stored in {root}")

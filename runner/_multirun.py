@@ -1,0 +1,118 @@
+"""The pieces of ``nhstab-run -m`` around the launch (:func:`runner.app.main`): the job
+expander, the launcher check, the sweep's metadata, and after the launch its summary, its
+report and the line an interrupted sweep prints."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from omegaconf import DictConfig
+
+from nhstab.store import Store
+
+from ._job import PROG, _say
+from .compose import compose_job, plain_meta
+from .interrupts import report_interrupt
+from .sweep import Expander, finish_sweep
+
+
+def _expander(config_name: str) -> Expander:
+    """The sweep's :class:`Expander` on the compose API (inside :func:`hydra_context`): it
+    composes the first job once for :func:`_multirun` (which sweeper, launcher, store and
+    report apply) and for the planner."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    return Expander(GlobalHydra.instance().config_loader(),
+                    lambda ov: compose_job(ov, config_name))
+
+
+def _check_launcher(first: DictConfig) -> str | None:
+    target = str(first.hydra.launcher.get("_target_", ""))
+    module, _, name = target.rpartition(".")
+    try:
+        import importlib
+
+        getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError, ValueError):
+        choice = first.hydra.runtime.choices.get("hydra/launcher")
+        return (f"hydra/launcher={choice}: its launcher class {target!r} cannot be imported;"
+                " install its plugin or choose basic, joblib, submitit_local or submitit_slurm")
+    return None
+
+
+def _per_job_sweeper(first: DictConfig) -> bool:
+    """Whether the sweeper launches one Hydra job per run (then nhstab-run plans the sweep);
+    the batched sweeper plans it itself, with the same planner."""
+    return str(first.hydra.sweeper.get("_target_", "")).endswith(("BasicSweeper",
+                                                                  "PerJobSweeper"))
+
+
+def _interrupted(store: Store, sweep_id: str, ids: list[str] | None, meta: dict | None) -> int:
+    """Ctrl-C during a sweep: mark its manifest ``interrupted``, say what is stored, 130."""
+    import signal
+
+    saved = signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut this
+    try:
+        if ids is None:  # the sweeper wrote the manifest (or was stopped before it did)
+            try:
+                ids, meta = store.sweep_run_ids(sweep_id), store.sweep_meta(sweep_id)
+            except KeyError:
+                ids = None
+        if ids is not None:
+            store.write_sweep_manifest(sweep_id, ids, plain_meta(dict(meta or {},
+                                                                      state="interrupted")))
+    finally:
+        signal.signal(signal.SIGINT, saved)
+    return report_interrupt(PROG, store, ids, f" of sweep {sweep_id}")
+
+
+def _sweep_meta(argv: list[str], overrides: list[str], first: DictConfig, n_jobs: int) -> dict:
+    return {
+        "command": " ".join([PROG, *argv]),
+        "overrides": list(overrides),
+        "n_jobs": n_jobs,
+        "launcher": str(first.hydra.runtime.choices.get("hydra/launcher")),
+        "sweeper": str(first.hydra.runtime.choices.get("hydra/sweeper")),
+        "hydra_sweep_dir": str(first.hydra.sweep.dir),
+    }
+
+
+def _finish(store: Store, sweep_id: str, first: DictConfig, ids: list[str] | None,
+            hydra_code: int, sweep_dir: str, *, skipped_before=frozenset(),
+            meta: dict | None = None) -> int:
+    """:func:`runner.sweep.finish_sweep`, then the sweep's report if ``report.enabled``;
+    ``ids is None``: the sweeper wrote the manifest (read it)."""
+    try:
+        if ids is None:
+            ids = store.sweep_run_ids(sweep_id)
+            meta = store.sweep_meta(sweep_id)
+    except KeyError:
+        _say(f"{PROG}: the sweeper wrote no manifest for sweep {sweep_id}", err=True)
+        return hydra_code or 1
+    code = finish_sweep(store, sweep_id, ids, meta, hydra_code, first.store.get("wait_timeout"),
+                        skipped_before=skipped_before, prog=PROG)
+    if first.report.enabled:
+        code = max(code, _sweep_report(store, sweep_id, ids, first, sweep_dir))
+    return code
+
+
+def _sweep_report(store: Store, sweep_id: str, ids: list[str], first: DictConfig,
+                  sweep_dir: str) -> int:
+    from omegaconf import OmegaConf
+
+    import reports
+
+    out = first.report.output or os.path.join(sweep_dir, "report.html")
+    status = store.stored_status(ids)
+    stored = [r for r in ids if r in status]
+    try:
+        path = reports.build_report(
+            store, stored, title=f"Sweep {sweep_id}", command=" ".join([PROG, *sys.argv[1:]]),
+            out_path=out, sweep_id=sweep_id,
+            options=OmegaConf.to_container(first.report.options, resolve=True))
+    except ValueError as exc:
+        _say(f"{PROG}: report not written: {exc}", err=True)
+        return 1
+    _say(f"report: {path}")
+    return 0
