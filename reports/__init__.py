@@ -12,7 +12,8 @@ Public API (the ``nhstab report`` and ``nhstab reproduce`` commands call these):
 - :mod:`reports.comparison`: groups of a sweep and their comparison rows;
   :func:`reports.stats.clopper_pearson`: the interval of a success rate
 - :mod:`reports.reproduction`: :func:`~reports.reproduction.verdict`,
-  :func:`~reports.reproduction.reproduction_table`, :func:`~reports.reproduction.write_table`
+  :func:`~reports.reproduction.reproduction_table`;
+  :func:`reports.reproduction_files.write_table`
 - :func:`build_reproduction_report` (store, table, run_ids, *, command, out_path) -> Path
 - :mod:`reports.figures` (trajectories) and :mod:`reports.sweep_figures` (runs tables): SVG
   figures

@@ -46,13 +46,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 import nhstab
 
+from ._cells import _flag, _missing, _text
 from .figures import THESIS_FIGURES
 from .robustness import (
     DISTURBANCE_SOURCE,
@@ -67,9 +67,8 @@ from .robustness import (
 from .tables import format_value
 
 __all__ = ["COLUMNS", "KEY_COLUMNS", "VERDICTS", "JUDGED", "ADDED_LAWS", "SAME_IC", "verdict",
-           "passes", "reproduction_table", "write_table", "verdict_counts", "summary_lines",
-           "to_markdown", "README_COLUMNS", "readme_markdown", "table_digest",
-           "ROBUSTNESS_COLUMNS", "ROBUSTNESS_CSV", "robustness_claims", "robustness_lines"]
+           "passes", "reproduction_table", "verdict_counts", "summary_lines", "ROBUSTNESS_COLUMNS",
+           "ROBUSTNESS_CSV", "robustness_claims", "robustness_lines"]
 
 #: the columns a reader needs first (case, law, fidelity, IC mapping, claim, measurement,
 #: verdict), then what tells rows apart and why; then every other measurement
@@ -118,27 +117,6 @@ _PHRASES = {
     "left domain": ("run left the chart domain", "runs left the chart domain"),
     "failed": ("run failed", "runs failed"),
 }
-
-
-def _missing(v) -> bool:
-    if v is None:
-        return True
-    try:
-        return bool(pd.isna(v))
-    except (TypeError, ValueError):
-        return False
-
-
-def _flag(v) -> bool:
-    if _missing(v):
-        return False
-    if isinstance(v, str):
-        return v.strip().lower() in ("true", "1", "yes")
-    return bool(v)
-
-
-def _text(v) -> str:
-    return "" if _missing(v) else str(v)
 
 
 def passes(row: Mapping) -> bool:
@@ -370,85 +348,6 @@ def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
     return df.loc[order, list(COLUMNS)].reset_index(drop=True)
 
 
-def _csv_frame(table: pd.DataFrame) -> pd.DataFrame:
-    out = table.copy()
-    for c in out.columns:
-        if pd.api.types.is_float_dtype(out[c].dtype):
-            out[c] = out[c].where(np.isfinite(out[c]), np.nan)
-    return out
-
-
-def to_markdown(table: pd.DataFrame, columns: Sequence[str] | None = None) -> str:
-    """The table as a GitHub Markdown pipe table (4 significant digits, "not settled", "—").
-
-    ``columns`` selects the columns shown (default: all); "not settled" is decided from the
-    row's ``settled`` and ``status`` whether or not they are shown.
-    """
-    cols = list(table.columns if columns is None else columns)
-    lines = ["| " + " | ".join(cols) + " |",
-             "|" + "|".join("---:" if pd.api.types.is_numeric_dtype(table[c].dtype)
-                            and not pd.api.types.is_bool_dtype(table[c].dtype) else "---"
-                            for c in cols) + "|"]
-    for _, r in table.iterrows():
-        cells = []
-        for c in cols:
-            v = r[c]
-            if c == "settling_s" and not _flag(r.get("settled")) and r.get("status") != "failed":
-                text = "not settled"
-            else:
-                text = format_value(c, v)
-            cells.append(text.replace("|", "\\|"))
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def write_table(table: pd.DataFrame, out_dir: str | Path,
-                claims: pd.DataFrame | None = None) -> tuple[Path, Path]:
-    """Write ``reproduction.csv`` and ``reproduction.md`` into ``out_dir`` (with ``claims``,
-    also :data:`ROBUSTNESS_CSV`, and its table below the other in the Markdown).
-
-    CSV: every value at full precision (a float round-trips exactly), an empty cell for a
-    run that did not settle and for NaN or infinite values (notes §6); ``settled``,
-    ``counted`` and ``trivial_ic`` as ``True``/``False``. Markdown: the same rows for reading.
-
-    Parameters
-    ----------
-    table : pandas.DataFrame
-        A :func:`reproduction_table`.
-    out_dir : str or pathlib.Path
-        Directory (created if absent).
-    claims : pandas.DataFrame, optional
-        :func:`robustness_claims`; without it a stale :data:`ROBUSTNESS_CSV` is removed.
-
-    Returns
-    -------
-    (pathlib.Path, pathlib.Path)
-        The CSV and Markdown paths.
-    """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    csv_path, md_path = out / "reproduction.csv", out / "reproduction.md"
-    _atomic_write(csv_path, _csv_frame(table).to_csv(index=False, na_rep="",
-                                                     lineterminator="\n"))
-    md = to_markdown(table)
-    if claims is not None and len(claims):
-        _atomic_write(out / ROBUSTNESS_CSV, claims.to_csv(index=False, na_rep="",
-                                                          lineterminator="\n"))
-        md += ("\n## The thesis's robustness words (docs/robustness.md)\n\n"
-               + "".join(f"- {line}\n" for line in robustness_lines(claims)) + "\n"
-               + to_markdown(claims))
-    else:
-        (out / ROBUSTNESS_CSV).unlink(missing_ok=True)
-    _atomic_write(md_path, md)
-    return csv_path, md_path
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(path)
-
-
 def _counted_rows(table: pd.DataFrame) -> pd.DataFrame:
     return table[[_flag(v) for v in table["counted"]]]
 
@@ -592,39 +491,6 @@ def summary_lines(table: pd.DataFrame) -> list[str]:
     return lines
 
 
-#: the columns the README's copy of the table shows (all of them are in the CSV)
-README_COLUMNS = (*KEY_COLUMNS, "adaptation", "disturbance", "counted", "final_norm",
-                  "max_abs_theta_deg", "peak_force")
-
-
-def readme_markdown(table: pd.DataFrame, claims: pd.DataFrame | None = None) -> str:
-    """What the README shows of a reproduction: the summary as a list, then the table's
-    :data:`README_COLUMNS` (``tools/readme_table.py`` writes it; a test compares it with what
-    ``nhstab reproduce`` produces now); with ``claims``, then the robustness words' lines and
-    table.
-
-    Parameters
-    ----------
-    table : pandas.DataFrame
-        A :func:`reproduction_table`, or ``reproduction.csv`` read back with pandas.
-    claims : pandas.DataFrame, optional
-        :func:`robustness_claims`, or :data:`ROBUSTNESS_CSV` read back with pandas.
-    """
-    summary = "\n".join(f"- {line}" for line in summary_lines(table))
-    out = f"{summary}\n\n{to_markdown(table, README_COLUMNS)}"
-    if claims is not None and len(claims):
-        words = "\n".join(f"- {line}" for line in robustness_lines(claims))
-        out += f"\n{words}\n\n{to_markdown(claims, ROBUSTNESS_README_COLUMNS)}"
-    return out
-
-
-def table_digest(table: pd.DataFrame) -> str:
-    """sha256 of :func:`readme_markdown`: names the table a screenshot was rendered from."""
-    import hashlib
-
-    return hashlib.sha256(readme_markdown(table).encode("utf-8")).hexdigest()
-
-
 # --------------------------------------------------------------------------------------------
 # The thesis's robustness words (docs/robustness.md)
 # --------------------------------------------------------------------------------------------
@@ -633,7 +499,8 @@ ROBUSTNESS_COLUMNS = tuple("verdict" if c == "holds" else c for c in JUDGED_COLU
 #: the README's columns of the robustness table (the CSV has all of them)
 ROBUSTNESS_README_COLUMNS = ("statement", "controller", "thesis_word", "input_gain_margin_shown",
                              "disturbance_margin_shown", "robust", "verdict")
-#: the file :func:`write_table` writes the robustness statements' table to
+#: the file the robustness statements' table is written to
+#: (:func:`reports.reproduction_files.write_table`)
 ROBUSTNESS_CSV = "robustness_claims.csv"
 
 

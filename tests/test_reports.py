@@ -32,6 +32,7 @@ from nhstab.store import Store
 from reports import _plot
 from reports import figures as F
 from reports import reproduction as R
+from reports import reproduction_files as RF
 from reports import sweep_figures as S
 from reports.comparison import comparison_frame, group_keys, group_labels, trajectory_bands
 from reports.page import inline_svg
@@ -861,7 +862,7 @@ def repro(store, tmp_path_factory):
     runs = store.load_runs(where="run_id IN (" + ", ".join(f"'{r}'" for r in store.ids) + ")")
     table = R.reproduction_table(runs)
     out = tmp_path_factory.mktemp("repro")
-    csv_path, md_path = R.write_table(table, out)
+    csv_path, md_path = RF.write_table(table, out)
     t0, c0 = time.perf_counter(), time.process_time()
     html_path = reports.build_reproduction_report(store, table, store.ids,
                                                   command="nhstab reproduce",
@@ -1027,11 +1028,11 @@ def test_reproduction_figures_say_what_they_draw(store, repro):
 
 def test_readme_markdown_shows_the_settling_time_of_a_settled_row():
     """The README's column subset leaves ``settled`` out; a settled row still shows its time."""
-    row = {c: None for c in R.README_COLUMNS}
+    row = {c: None for c in RF.README_COLUMNS}
     settled = {**row, "case": "bs_ppr_2", "settling_s": 1.968, "settled": True, "status": "ok"}
     unsettled = {**row, "case": "bs_ppr_1", "settling_s": np.nan, "settled": False,
                  "status": "ok"}
-    md = R.to_markdown(pd.DataFrame([settled, unsettled]), R.README_COLUMNS)
+    md = RF.to_markdown(pd.DataFrame([settled, unsettled]), RF.README_COLUMNS)
     lines = md.splitlines()
     header = [c.strip() for c in lines[0].strip("|").split("|")]
     assert "settled" not in header
@@ -1065,8 +1066,7 @@ def test_reports_modules_import_no_private_name_of_a_public_module():
     bad = []
     for path in sorted(root.glob("*.py")):
         text = path.read_text()
-        if path.name != "reproduction.py":  # 663 lines: its split is still to do
-            assert len(text.splitlines()) <= 600, f"{path.name}: {len(text.splitlines())} lines"
+        assert len(text.splitlines()) <= 600, f"{path.name}: {len(text.splitlines())} lines"
         for node in ast.walk(ast.parse(text)):
             if isinstance(node, ast.ImportFrom) and node.module not in (None, "__future__"):
                 mod = (node.module or "").split(".")[-1]

@@ -461,7 +461,8 @@ def test_readme_docs_and_screenshot_show_what_reproduce_produces_now(reproduced)
     screenshot's table digest are what ``nhstab reproduce`` produces on this code. Values are
     compared, not run ids, times or the stamp. Fix: ``python tools/readme_table.py`` and
     ``python tools/screenshot.py``."""
-    from reports.reproduction import readme_markdown, summary_lines, table_digest
+    from reports.reproduction import summary_lines
+    from reports.reproduction_files import readme_markdown, table_digest
     from runner.studies.robustness import DRAWS as DEFAULT_DRAWS
 
     _, out, _ = reproduced

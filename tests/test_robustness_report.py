@@ -398,11 +398,12 @@ def small_store(tmp_path_factory):
 def test_the_judged_rows_are_written_and_shown_beside_the_claims(study, small_store, tmp_path):
     import reports
     from reports import reproduction as R
+    from reports import reproduction_files as RF
 
     runs = small_store.load_runs(run_ids=small_store.ids)
     table = R.reproduction_table(runs)
     claims = robustness_claims(study)
-    csv_path, md_path = R.write_table(table, tmp_path, claims)
+    csv_path, md_path = RF.write_table(table, tmp_path, claims)
     back = pd.read_csv(tmp_path / R.ROBUSTNESS_CSV)
     assert list(back["statement"]) == list(claims["statement"])
     assert list(back["verdict"]) == list(claims["verdict"])
@@ -410,9 +411,9 @@ def test_the_judged_rows_are_written_and_shown_beside_the_claims(study, small_st
     assert list(back["disturbance_margin_censored"]) == [False, False, True]
     assert R.robustness_lines(back) == R.robustness_lines(claims)  # the CSV reads back
     md = md_path.read_text(encoding="utf-8")
-    assert md.startswith(R.to_markdown(table)) and R.robustness_lines(claims)[0] in md
-    readme = R.readme_markdown(table, back)
-    assert readme.startswith(R.readme_markdown(table))
+    assert md.startswith(RF.to_markdown(table)) and R.robustness_lines(claims)[0] in md
+    readme = RF.readme_markdown(table, back)
+    assert readme.startswith(RF.readme_markdown(table))
     assert ("| thesis §5.1.3 | asmc_bf | robust … in the presence of external disturbances |"
             " fails nominally (asmcbf_fl_1) | ≥ 4 (grid limit) (asmcbf_fl_1 own) | no |"
             " claim fails |") in readme
@@ -428,7 +429,7 @@ def test_the_judged_rows_are_written_and_shown_beside_the_claims(study, small_st
     assert [r[0][1] for r in shown["rows"]] == list(claims["statement"])
     assert 'href="#robustness"' in html
     # without judged rows: no section, and a stale CSV of an earlier run is removed
-    R.write_table(table, tmp_path)
+    RF.write_table(table, tmp_path)
     assert not (tmp_path / R.ROBUSTNESS_CSV).exists()
     html = reports.build_reproduction_report(
         small_store, table, small_store.ids, command="nhstab reproduce",

@@ -5,7 +5,7 @@ Usage: ``python tools/readme_table.py [--store DIR] [--out DIR]`` (defaults ``re
 
 * README.md between ``<!-- reproduction-table:start -->`` and ``…:end -->``: a line stamped
   with nhstab's source hash and the date, the command's summary, the table's README columns
-  (``reports.reproduction.readme_markdown``);
+  (``reports.reproduction_files.readme_markdown``);
 * docs/cli.md between ``<!-- reproduce-output:start -->`` and ``…:end -->``: what the command
   printed.
 
@@ -42,7 +42,8 @@ def main(argv: list[str]) -> None:
     import pandas as pd
 
     import nhstab
-    from reports.reproduction import ROBUSTNESS_CSV, readme_markdown
+    from reports.reproduction import ROBUSTNESS_CSV
+    from reports.reproduction_files import readme_markdown
 
     table = pd.read_csv(_reproduce.ROOT / out / "reproduction.csv")
     words = _reproduce.ROOT / out / ROBUSTNESS_CSV  # the judged robustness words, if judged

@@ -5,7 +5,7 @@ Usage: ``python tools/screenshot.py [--store DIR] [--out DIR]`` (defaults ``./re
 ``report.html`` in headless chromium (/usr/bin/chromium through Playwright; never
 ``playwright install``) at 1280 × 1200 px, and writes the top of the page to
 docs/img/report.png and, beside it, docs/img/report.table-sha256: the sha256 of the table it
-shows (``reports.reproduction.table_digest``). tests/test_reproduce.py checks that digest
+shows (``reports.reproduction_files.table_digest``). tests/test_reproduce.py checks that digest
 against the table the command produces now.
 """
 
@@ -52,7 +52,7 @@ def main(argv: list[str]) -> None:
 
     import pandas as pd
 
-    from reports.reproduction import table_digest
+    from reports.reproduction_files import table_digest
 
     out_dir = _reproduce.ROOT / out
     png = screenshot(out_dir / "report.html")

@@ -142,7 +142,7 @@ def summary(runs) -> list[str]:
 
 def block(store: Path) -> str:
     """The page's generated block from the stored runs of both sweeps."""
-    from reports.reproduction import to_markdown
+    from reports.reproduction_files import to_markdown
 
     parts = [f"Written by `python tools/sta_table.py` from the stored runs of the sweeps"
              f" {', '.join(f'`{s}`' for s in SWEEPS)} ({len(CASES)} cases × {len(FIDELITIES)}"

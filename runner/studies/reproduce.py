@@ -261,7 +261,8 @@ def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: 
     """
     import reports
     from nhstab.store import Store
-    from reports.reproduction import reproduction_table, summary_lines, write_table
+    from reports.reproduction import reproduction_table, summary_lines
+    from reports.reproduction_files import write_table
 
     clock = Clock()
     store = Store(store_root)

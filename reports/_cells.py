@@ -1,0 +1,27 @@
+"""Reading a reproduction table's cells, whether the table is fresh or its CSV read back
+(an empty cell, ``"True"`` for a flag): shared by the reproduction modules."""
+
+from __future__ import annotations
+
+import pandas as pd
+
+
+def _missing(v) -> bool:
+    if v is None:
+        return True
+    try:
+        return bool(pd.isna(v))
+    except (TypeError, ValueError):
+        return False
+
+
+def _flag(v) -> bool:
+    if _missing(v):
+        return False
+    if isinstance(v, str):
+        return v.strip().lower() in ("true", "1", "yes")
+    return bool(v)
+
+
+def _text(v) -> str:
+    return "" if _missing(v) else str(v)

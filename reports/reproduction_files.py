@@ -1,0 +1,135 @@
+"""The reproduction table's files (:mod:`reports.reproduction`): ``reproduction.csv`` and
+``reproduction.md`` (with the thesis's robustness words, :data:`ROBUSTNESS_CSV`), the
+Markdown the README shows and the digest that names it."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ._cells import _flag
+from .reproduction import (
+    KEY_COLUMNS,
+    ROBUSTNESS_CSV,
+    ROBUSTNESS_README_COLUMNS,
+    robustness_lines,
+    summary_lines,
+)
+from .tables import format_value
+
+__all__ = ["to_markdown", "write_table", "README_COLUMNS", "readme_markdown", "table_digest"]
+
+
+def _csv_frame(table: pd.DataFrame) -> pd.DataFrame:
+    out = table.copy()
+    for c in out.columns:
+        if pd.api.types.is_float_dtype(out[c].dtype):
+            out[c] = out[c].where(np.isfinite(out[c]), np.nan)
+    return out
+
+
+def to_markdown(table: pd.DataFrame, columns: Sequence[str] | None = None) -> str:
+    """The table as a GitHub Markdown pipe table (4 significant digits, "not settled", "—").
+
+    ``columns`` selects the columns shown (default: all); "not settled" is decided from the
+    row's ``settled`` and ``status`` whether or not they are shown.
+    """
+    cols = list(table.columns if columns is None else columns)
+    lines = ["| " + " | ".join(cols) + " |",
+             "|" + "|".join("---:" if pd.api.types.is_numeric_dtype(table[c].dtype)
+                            and not pd.api.types.is_bool_dtype(table[c].dtype) else "---"
+                            for c in cols) + "|"]
+    for _, r in table.iterrows():
+        cells = []
+        for c in cols:
+            v = r[c]
+            if c == "settling_s" and not _flag(r.get("settled")) and r.get("status") != "failed":
+                text = "not settled"
+            else:
+                text = format_value(c, v)
+            cells.append(text.replace("|", "\\|"))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_table(table: pd.DataFrame, out_dir: str | Path,
+                claims: pd.DataFrame | None = None) -> tuple[Path, Path]:
+    """Write ``reproduction.csv`` and ``reproduction.md`` into ``out_dir`` (with ``claims``,
+    also :data:`ROBUSTNESS_CSV`, and its table below the other in the Markdown).
+
+    CSV: every value at full precision (a float round-trips exactly), an empty cell for a
+    run that did not settle and for NaN or infinite values (notes §6); ``settled``,
+    ``counted`` and ``trivial_ic`` as ``True``/``False``. Markdown: the same rows for reading.
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        A :func:`reproduction_table`.
+    out_dir : str or pathlib.Path
+        Directory (created if absent).
+    claims : pandas.DataFrame, optional
+        :func:`robustness_claims`; without it a stale :data:`ROBUSTNESS_CSV` is removed.
+
+    Returns
+    -------
+    (pathlib.Path, pathlib.Path)
+        The CSV and Markdown paths.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    csv_path, md_path = out / "reproduction.csv", out / "reproduction.md"
+    _atomic_write(csv_path, _csv_frame(table).to_csv(index=False, na_rep="",
+                                                     lineterminator="\n"))
+    md = to_markdown(table)
+    if claims is not None and len(claims):
+        _atomic_write(out / ROBUSTNESS_CSV, claims.to_csv(index=False, na_rep="",
+                                                          lineterminator="\n"))
+        md += ("\n## The thesis's robustness words (docs/robustness.md)\n\n"
+               + "".join(f"- {line}\n" for line in robustness_lines(claims)) + "\n"
+               + to_markdown(claims))
+    else:
+        (out / ROBUSTNESS_CSV).unlink(missing_ok=True)
+    _atomic_write(md_path, md)
+    return csv_path, md_path
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(path)
+
+
+#: the columns the README's copy of the table shows (all of them are in the CSV)
+README_COLUMNS = (*KEY_COLUMNS, "adaptation", "disturbance", "counted", "final_norm",
+                  "max_abs_theta_deg", "peak_force")
+
+
+def readme_markdown(table: pd.DataFrame, claims: pd.DataFrame | None = None) -> str:
+    """What the README shows of a reproduction: the summary as a list, then the table's
+    :data:`README_COLUMNS` (``tools/readme_table.py`` writes it; a test compares it with what
+    ``nhstab reproduce`` produces now); with ``claims``, then the robustness words' lines and
+    table.
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        A :func:`reproduction_table`, or ``reproduction.csv`` read back with pandas.
+    claims : pandas.DataFrame, optional
+        :func:`robustness_claims`, or :data:`ROBUSTNESS_CSV` read back with pandas.
+    """
+    summary = "\n".join(f"- {line}" for line in summary_lines(table))
+    out = f"{summary}\n\n{to_markdown(table, README_COLUMNS)}"
+    if claims is not None and len(claims):
+        words = "\n".join(f"- {line}" for line in robustness_lines(claims))
+        out += f"\n{words}\n\n{to_markdown(claims, ROBUSTNESS_README_COLUMNS)}"
+    return out
+
+
+def table_digest(table: pd.DataFrame) -> str:
+    """sha256 of :func:`readme_markdown`: names the table a screenshot was rendered from."""
+    import hashlib
+
+    return hashlib.sha256(readme_markdown(table).encode("utf-8")).hexdigest()
