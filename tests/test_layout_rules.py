@@ -18,6 +18,7 @@ failure (strict: once it passes, remove the entry). Never widen a rule to let co
 from __future__ import annotations
 
 import ast
+import sys
 from pathlib import Path
 
 import pytest
@@ -30,30 +31,6 @@ LIMITED = ("runner",)
 
 #: breaches fixed on other branches: rule id -> owner (remove an entry when it passes)
 KNOWN: dict[str, str] = {
-    'private-name nhstab.store.compaction -> nhstab.store.query._sql_str':
-        'claims/integrity',
-    'private-name nhstab.store.store -> nhstab.store.query._IndexCache':
-        'claims/integrity',
-    'private-name nhstab.store.store -> nhstab.store.query._first_line':
-        'claims/integrity',
-    'private-name nhstab.store.store -> nhstab.store.query._sql_str':
-        'claims/integrity',
-    'private-name nhstab.store.store -> nhstab.store.segments._as_table':
-        'claims/integrity',
-    'private-attr nhstab.store.maintenance -> nhstab.store.segments._add_record_table':
-        'claims/integrity',
-    'private-attr nhstab.store.maintenance -> nhstab.store.segments._add_trajectories':
-        'claims/integrity',
-    'private-attr nhstab.store.maintenance -> nhstab.store.store._compact_locked':
-        'claims/integrity',
-    'private-attr nhstab.store.maintenance -> nhstab.store.store._maintenance_lock':
-        'claims/integrity',
-    'private-attr nhstab.store.maintenance -> nhstab.store.store._manifest':
-        'claims/integrity',
-    'lines runner.app':
-        'house (app.py; claims, integrity and ux edit it too)',
-    'lines runner.execute':
-        'house (execute.py; claims and integrity edit it too)',
     'lines runner.experiment':
         'house (the typed experiment, issue 26 item 2)',
     'lines runner.studies.robustness':
@@ -301,4 +278,17 @@ def test_the_rules_see_the_code():
     assert "runner.schema" in graph["runner.experiment"]  # a relative import, resolved
     assert "nhstab.store" in graph["runner.sweep"]
     assert _cycles({"a": {"b"}, "b": {"a"}, "c": set()}) == [["a", "b"]]
-    assert any(k.startswith("private-") for k in breaches)  # the known ones are seen
+
+    # a planted breach of each kind is seen (the project itself may have none left)
+    pkg = ROOT / "tests" / "data" / "layout_rules" / "pkg"
+    planted = {"pkg": pkg / "__init__.py", "pkg.a": pkg / "a.py", "pkg.b": pkg / "b.py"}
+    mp = pytest.MonkeyPatch()
+    mp.setattr(sys.modules[__name__], "MODULES", planted)
+    mp.setattr(sys.modules[__name__], "PACKAGES", ("pkg",))
+    try:
+        seen, planted_graph = _scan()
+    finally:
+        mp.undo()
+    assert "private-name pkg.b -> pkg.a._helper" in seen, seen
+    assert "private-attr pkg.b -> pkg.a._method" in seen, seen
+    assert _cycles(planted_graph) == [["pkg.a", "pkg.b"]], planted_graph

@@ -261,7 +261,8 @@ def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: 
     """
     import reports
     from nhstab.store import Store
-    from reports.reproduction import reproduction_table, summary_lines, write_table
+    from reports.reproduction import reproduction_table, summary_lines
+    from reports.reproduction_files import write_table
 
     clock = Clock()
     store = Store(store_root)
@@ -411,7 +412,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             raise CommandError(f"override {ov!r}: expected KEY=VALUE for a run setting "
                                f"({', '.join(OWN_KEYS)} are set by reproduce itself)")
     command = command_line("reproduce")
-    from ..execute import Interrupted, deferred_interrupts, report_interrupt
+    from ..interrupts import Interrupted, deferred_interrupts, report_interrupt
     from ..schema import check_store_root
 
     try:

@@ -1,0 +1,1 @@
+"""A planted package for tests/test_layout_rules.py: b breaks each rule against a."""
