@@ -293,7 +293,9 @@ def test_compare_report_in_chromium(grouped, browser):
 
 #: the per-run data tables: many columns by design, they scroll inside their frame (the key
 #: columns first); every other table fits the page at 1280 px
-DATA_TABLES = ("runs-table", "summary-table", "verdict-table")
+#: tables of data that scroll inside their frame by design: a row per run, or (the robustness
+#: report's "margin-<family>" tables) a column per level of the grid
+DATA_TABLES = ("runs-table", "summary-table", "verdict-table", "margin-")
 
 
 @pytest.fixture(scope="module")

@@ -740,7 +740,8 @@ def test_reproduction_verdicts_compare_like_with_like():
         _trow("c_fails", "chained", "chart", inf, 6.0),
         _trow("c_fails", "physical", "chart", inf, 6.0),
         # one row for both mappings is the reference of either; a diverged physical run
-        _trow("c_same", "thesis", "positional = chart", 0.0, 5.0, trivial_ic=True),
+        _trow("c_same", "thesis", "positional = chart", 0.0, 5.0, trivial_ic=True,
+             disturbance="thesis"),
         _trow("c_same", "chained", "positional = chart", inf, 5.0, trivial_ic=True,
              disturbance="thesis"),
         _trow("c_same", "physical", "chart", inf, 5.0, status="diverged", trivial_ic=True),
