@@ -25,17 +25,27 @@ from .simulate import SimulationResult
 from .store import RunChunk
 from .store.arrow import column
 
-__all__ = ["run_chunk", "output_shape", "trajectory_bytes"]
+__all__ = ["run_chunk", "output_shape", "trajectory_bytes", "TRAJECTORY_DTYPES",
+           "output_rows", "output_columns", "stored_bytes"]
+
+#: the precisions a trajectory's channels can be stored at (``sim.trajectory_dtype``,
+#: docs/trajectory-schema.md) and their bytes per value before compression; ``t`` and
+#: ``run_id`` are stored as they are at either (time stays exact to float64)
+TRAJECTORY_DTYPES = {"float64": 8, "float32": 4}
 
 
-def run_chunk(result: SimulationResult, run_ids: Sequence[str]) -> RunChunk:
-    """The trajectories of every run of ``result`` (run ``b`` named ``run_ids[b]``).
+def run_chunk(result: SimulationResult, run_ids: Sequence[str],
+              dtype: str = "float64") -> RunChunk:
+    """The trajectories of every run of ``result`` (run ``b`` named ``run_ids[b]``), its
+    channels at ``dtype`` (:data:`TRAJECTORY_DTYPES`; ``t`` stays float64).
 
     The kernel writes channel-major (``result.data[:, :, c]`` is contiguous), so when every
     run kept all its rows a channel's column is that block itself, shared with the result,
     not copied; otherwise (a run stopped early) each channel's valid rows are one contiguous
     copy. A result in another layout (e.g. unpickled, C-ordered) gives the same table.
     """
+    if dtype not in TRAJECTORY_DTYPES:
+        raise ValueError(f"dtype = {dtype!r}: one of {', '.join(TRAJECTORY_DTYPES)}")
     nb = result.batch_size
     if len(run_ids) != nb:
         raise ValueError(f"run_ids: {len(run_ids)} ids for a batch of {nb}")
@@ -66,7 +76,10 @@ def run_chunk(result: SimulationResult, run_ids: Sequence[str]) -> RunChunk:
         "t": column(t),
     }
     for c, name in enumerate(result.channels):
-        columns[name] = column(rows(result.data[:, :, c]))
+        values = rows(result.data[:, :, c])
+        if dtype != "float64":  # rounded to nearest (IEEE 754), one copy per channel
+            values = values.astype(dtype)
+        columns[name] = column(values)
     return RunChunk(pa.table(columns), tuple(run_ids), tuple(int(n) for n in counts))
 
 
@@ -76,13 +89,32 @@ def output_shape(model: Model, controller: Controller, *, horizon: float, dt: fl
     output grid: every ``output_dt`` from 0 and the horizon itself; its channels: the base
     channels, the law's internals and, at physical fidelity, the plant's coordinates and
     forces; docs/trajectory-schema.md)."""
+    rows = output_rows(horizon=horizon, dt=dt, output_dt=output_dt)
+    return rows, output_columns(type(model.plant), type(controller), model.fidelity) - 1
+
+
+def output_rows(*, horizon: float, dt: float, output_dt: float | None) -> int:
+    """Rows of one run's trajectory (a run that stops early keeps fewer): every
+    ``output_dt`` from 0 and the horizon itself."""
     n_steps = round(horizon / dt)
     every = 1 if output_dt is None else max(1, round(output_dt / dt))
-    rows = n_steps // every + 1 + (1 if n_steps % every else 0)
-    channels = len(BASE_CHANNELS) + len(controller.internals)
-    if model.physical:
-        channels += len(model.plant.coord_names) + len(model.plant.force_names)
-    return rows, channels
+    return n_steps // every + 1 + (1 if n_steps % every else 0)
+
+
+def output_columns(plant_cls: type, controller_cls: type, fidelity: str) -> int:
+    """Value columns of a stored trajectory (``t`` and every channel; ``run_id`` aside):
+    the base channels, the law's internals and, at physical fidelity, the plant's coordinates
+    and forces (docs/trajectory-schema.md)."""
+    channels = len(BASE_CHANNELS) + len(controller_cls.internals)
+    if fidelity == "physical":
+        channels += len(plant_cls.coord_names) + len(plant_cls.force_names)
+    return 1 + channels
+
+
+def stored_bytes(rows: int, columns: int, dtype: str = "float64") -> int:
+    """Bytes of one run's trajectory values as the store receives them, before compression:
+    ``t`` at float64, the other ``columns - 1`` at ``dtype`` (:data:`TRAJECTORY_DTYPES`)."""
+    return int(rows) * (8 + (int(columns) - 1) * TRAJECTORY_DTYPES[dtype])
 
 
 def trajectory_bytes(n_runs: int, rows: int, channels: int) -> int:

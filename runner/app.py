@@ -63,7 +63,7 @@ from .execute import (
 from .experiment import prepare
 from .messages import error_line
 from .schema import open_store, register
-from .sweep import Expander, finish_sweep, new_sweep_id, plan_sweep
+from .sweep import Expander, finish_sweep, new_sweep_id, plan_sweep, say_trajectories
 from .version import version_text
 
 __all__ = ["main", "hydra_app", "run_job"]
@@ -491,6 +491,7 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
     except COMPOSE_ERRORS as exc:
         return _bad_input(describe_error(exc))
     _say(plan.count_line())
+    say_trajectories(plan)
     if dry_run:
         _say(plan.dry_line())
         return 0

@@ -327,7 +327,9 @@ def _chunk(batch: list[Prepared], result: nhstab.SimulationResult):
         return None
     from nhstab.trajectories import run_chunk
 
-    return run_chunk(result, [p.run_id for p in batch])
+    from .experiment import trajectory_dtype
+
+    return run_chunk(result, [p.run_id for p in batch], trajectory_dtype(batch[0].experiment))
 
 
 def _simulate(batch: list[Prepared]) -> nhstab.SimulationResult:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import functools
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -35,6 +35,7 @@ from nhstab.models import FIDELITIES, MAPPINGS
 from nhstab.plants import Plant
 from nhstab.simulate import ADAPTIVE_METHODS, CONTROL_MODES, FIXED_METHODS
 from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, experiment_hashes, run_id, run_ids
+from nhstab.trajectories import TRAJECTORY_DTYPES
 from nhstab.uncertainty import (
     PHYSICAL,
     TARGETS,
@@ -345,6 +346,11 @@ def _check_sim_section(value: Any, fidelity: str, plant_cls: type) -> dict:
     channels = input_channels(fidelity, plant_cls)  # the input channels the loop applies
     for key, nominal in INPUT_KEYS.items():
         sim[key] = _channels(f"sim.{key}", sim[key], channels, nominal)
+    if sim["trajectory_dtype"] not in TRAJECTORY_DTYPES:
+        raise ConfigError(f"sim.trajectory_dtype = {sim['trajectory_dtype']!r}: one of "
+                          + ", ".join(TRAJECTORY_DTYPES))
+    if sim["trajectory_dtype"] == "float64":  # the default: not part of the id (ids as before)
+        del sim["trajectory_dtype"]
     return sim
 
 
@@ -727,13 +733,19 @@ class _Preparer:
         kwargs, text = self._once(("sim_kwargs", id(sim), id(metrics)), (sim, metrics),
                                   lambda: _sim_kwargs(sim, metrics))
         key = (exp["fidelity"], plant_cls, ctrl_cls, controller.n_state, len(packed),
-               controller.n_work, text)
+               controller.n_work, text, trajectory_dtype(exp))
         return Prepared(experiment=exp, run_id=rid, model=model, controller=controller,
                         disturbance=disturbance, ic=ic.copy(), x0=np.array(x0, copy=True),
                         sim_kwargs=dict(kwargs), noise_seed=sim["noise_seed"], batch_key=key,
                         realized=real,
                         input_gain=_applied_gains(sim["input_gain"], real.input_gain),
                         input_bias=tuple(sim["input_bias"]))
+
+
+def trajectory_dtype(exp: Mapping) -> str:
+    """The stored precision of a normalized experiment's trajectory (``sim.trajectory_dtype``;
+    the default float64 is not kept in the normalized section)."""
+    return (exp.get("sim") or {}).get("trajectory_dtype", "float64")
 
 
 def _initial(ic_section: dict, model) -> tuple[np.ndarray, np.ndarray]:

@@ -58,6 +58,10 @@ class SimConfig:
     output_dt: float | None = 0.01
     divergence_bound: float = 1.0e6
     store_trajectory: bool = True
+    #: precision of the stored trajectory's channels: float64, or float32 (half the bytes per
+    #: value, ~7 significant digits; docs/trajectory-schema.md). Part of the run id at
+    #: float32: a float32 trajectory never stands in for a float64 one
+    trajectory_dtype: str = "float64"
     #: null, one number, or [v1, v2, w]
     v_limit: Any = None
     #: null, one number, or [f_x, f_y]
@@ -196,6 +200,17 @@ def open_store(settings, key: str = "store.root"):
     return Store.from_settings(settings)
 
 
+def check_warn_trajectory_bytes(value: Any, key: str = "store.warn_trajectory_bytes"
+                                ) -> float | None:
+    """``store.warn_trajectory_bytes``: null or a number of bytes >= 0."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not value >= 0:
+        raise ConfigError(f"{key} = {value!r}: expected a number of bytes >= 0 (e.g. 2e9) "
+                          "or null (never warn)")
+    return float(value)
+
+
 @dataclass
 class StoreConfig:
     """``store``: where runs go, whether stored runs are run again, and how long claims last
@@ -207,6 +222,9 @@ class StoreConfig:
     lease: float = 600.0
     #: seconds a sweep waits at its end for runs other processes hold (null: no limit)
     wait_timeout: float | None = 3600.0
+    #: a sweep warns before it runs when the trajectory bytes it is about to write (before
+    #: compression) exceed this (null: never; :func:`check_warn_trajectory_bytes`)
+    warn_trajectory_bytes: float | None = 1.0e9
 
 
 @dataclass

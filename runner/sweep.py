@@ -42,11 +42,18 @@ from nhstab.vocabulary import REJECTED
 
 from ._hydra import apply_value_overrides, convert_value, overrides_dirname
 from .compose import experiment_from_container
-from .experiment import Normalized, experiment_id, experiment_ids, normalize_many
-from .schema import ConfigError, open_store
+from .experiment import (
+    Normalized,
+    experiment_id,
+    experiment_ids,
+    normalize_many,
+    trajectory_dtype,
+)
+from .schema import ConfigError, check_warn_trajectory_bytes, open_store
 
 __all__ = ["new_sweep_id", "Expander", "JobConfigs", "Job", "Plan", "plan_sweep", "launch_jobs",
-           "sweep_summary", "wait_for_busy", "finish_sweep", "remove_leftovers", "SUMMARY_KEYS"]
+           "sweep_summary", "say_trajectories", "wait_for_busy", "finish_sweep",
+           "remove_leftovers", "SUMMARY_KEYS"]
 
 #: the counts of a sweep's summary: every record status, then the runs it did not run itself
 SUMMARY_KEYS = (*STATUSES, "skipped", "missing")
@@ -418,6 +425,8 @@ class Plan:
     #: run_and_store in this process takes it with the ids (``identified``) instead of
     #: identifying the experiments again
     ids_memo: dict = field(default_factory=dict, repr=False)
+    #: ``store.warn_trajectory_bytes`` (checked): :meth:`trajectory_lines` warns past it
+    warn_trajectory_bytes: float | None = None
 
     def count_line(self) -> str:
         """The line a sweep starts with (and all a dry run says besides :meth:`dry_line`)."""
@@ -429,6 +438,46 @@ class Plan:
                 + (f"; store {self.store.root}" if not self.dry_run else "")
                 + f" (planned in {self.seconds:.2f} s)")
 
+    def trajectory_bytes(self) -> tuple[int, int]:
+        """``(runs, bytes)``: the runs to run that store a trajectory and the bytes of their
+        values the store will write before compression, each run at most its full output
+        grid (a run that stops early writes fewer): rows x columns x bytes per value
+        (:func:`nhstab.trajectories.stored_bytes`; ``sim.trajectory_dtype``)."""
+        from nhstab.trajectories import output_columns, output_rows, stored_bytes
+
+        todo = set(self.todo)
+        n = total = 0
+        seen: set[str] = set()
+        for rid, exp in zip(self.run_ids, self.experiments, strict=True):
+            if rid not in todo or rid in seen or type(exp) is not Normalized:
+                continue
+            seen.add(rid)
+            sim = exp["sim"]
+            if not sim["store_trajectory"]:
+                continue
+            rows = output_rows(horizon=sim["horizon"], dt=sim["dt"], output_dt=sim["output_dt"])
+            cols = output_columns(exp.plant_cls, exp.controller_cls, exp["fidelity"])
+            n += 1
+            total += stored_bytes(rows, cols, trajectory_dtype(exp))
+        return n, total
+
+    def trajectory_lines(self) -> list[tuple[str, bool]]:
+        """``(line, is_warning)``: what the sweep is about to write as trajectories, and a
+        warning past ``store.warn_trajectory_bytes`` (null: never)."""
+        limit = self.warn_trajectory_bytes
+        n, total = self.trajectory_bytes()
+        if not n:
+            return []
+        lines = [(f"trajectories: {n} run(s) to write, at most {_size(total)} of "
+                  "values before compression (sim.store_trajectory=false stores metrics only; "
+                  "sim.trajectory_dtype=float32 halves the channels' bytes)", False)]
+        if limit is not None and total > limit:
+            lines.append((f"warning: this sweep's trajectories ({_size(total)} before "
+                          f"compression) exceed store.warn_trajectory_bytes = {limit:g}; set "
+                          "sim.store_trajectory=false or sim.trajectory_dtype=float32 to write "
+                          "less, or raise store.warn_trajectory_bytes", True))
+        return lines
+
     def dry_line(self) -> str:
         return (f"dry run: nothing was run ({len(self.distinct)} runs in the sweep, "
                 f"{len(self.skipped)} stored, {len(self.todo)} would run)")
@@ -438,6 +487,14 @@ class Plan:
 
         return self.store.write_sweep_manifest(self.sweep_id, list(self.distinct),
                                                plain_meta(dict(meta, state=state)))
+
+
+def _size(n: int) -> str:
+    """Bytes in decimal units, three significant digits (1.23 GB)."""
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.3g} {unit}"
+    return f"{n} bytes"
 
 
 def launch_jobs(launcher, loader, master: DictConfig
@@ -480,6 +537,7 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
         raise ConfigError("store.root differs between the jobs of one sweep ("
                           + ", ".join(sorted(roots)) + "); a sweep writes one store")
     store = open_store(jobs[0].meta["store"])
+    warn = check_warn_trajectory_bytes(jobs[0].meta["store"].get("warn_trajectory_bytes"))
     distinct = list(dict.fromkeys(ids))
     rerun = {r for r, j in zip(ids, jobs, strict=True) if j.meta["store"].get("rerun")}
     before = store.stored_status(distinct)
@@ -488,7 +546,7 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
     gone = set(skipped)
     return Plan(sweep_id or new_sweep_id(), store, ids, distinct, skipped, retried,
                 [r for r in distinct if r not in gone], time.perf_counter() - t0, dry_run,
-                list(jobs), normalized, memo)
+                list(jobs), normalized, memo, warn)
 
 
 # --------------------------------------------------------------------------------------------
@@ -496,6 +554,12 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
 # --------------------------------------------------------------------------------------------
 def _say(msg: str, *, err: bool = False) -> None:
     print(msg, file=sys.stderr if err else sys.stdout, flush=True)
+
+
+def say_trajectories(plan: Plan, prog: str = "nhstab-run") -> None:
+    """Print :meth:`Plan.trajectory_lines` (a warning to stderr, named by ``prog``)."""
+    for line, warning in plan.trajectory_lines():
+        _say(f"{prog}: {line}" if warning else line, err=warning)
 
 
 def wait_for_busy(store: Store, missing: list[str], timeout: float | None,

@@ -156,7 +156,7 @@ class BatchedSweeper(Sweeper):
         job overrides); ``sweep_id`` and ``dry_run`` as ``nhstab-run`` chose them (else from
         the jobs' ``sweep`` settings); ``command`` for the manifest. Raises what the expander
         and planner raise for bad input."""
-        from runner.sweep import plan_sweep
+        from runner.sweep import plan_sweep, say_trajectories
 
         t0 = time.perf_counter() if t0 is None else t0
         jobs, first = self._expand(arguments, expander)
@@ -164,6 +164,7 @@ class BatchedSweeper(Sweeper):
         plan = plan_sweep(jobs, sweep_id or sweep_cfg.get("id"),
                           dry_run=dry_run or bool(sweep_cfg.get("dry_run")), t0=t0)
         print(plan.count_line(), flush=True)
+        say_trajectories(plan)
         if plan.dry_run:
             print(plan.dry_line(), flush=True)
             return []
