@@ -194,3 +194,33 @@ def test_end_of_sweep_wait_ends_after_the_sweeps_own_lease(tmp_path, capsys):
     assert run_cli([*sweep, *_args(tmp_path)]) == 0
     assert "2 ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped" in capsys.readouterr().out
     assert sorted(_runs(root).run_id) == ids
+
+
+@pytest.mark.parametrize("sweeper", ["batched", "per_job"])
+def test_a_sweep_states_its_trajectory_bytes_and_warns_past_the_setting(tmp_path, capsys,
+                                                                        sweeper):
+    """Before it runs, a sweep says how many bytes of trajectory values it will hand the
+    store (rows x columns x bytes per value: the stored runs' own shapes, float32 channels at
+    4 bytes) and warns past store.warn_trajectory_bytes (issue 25); a bad setting is one line."""
+    from runner.sweep import _size
+
+    args = ["-m", f"hydra/sweeper={sweeper}", "controller=asmc", "plant=free_link",
+            "ic=random_box", "ic.seed=range(2)", "sim.horizon=0.2",
+            "sim.trajectory_dtype=float64,float32", *_args(tmp_path)]
+    assert run_cli([*args, "store.warn_trajectory_bytes=1000"]) == 0
+    got = capsys.readouterr()
+    store = Store(tmp_path / "res")
+    total = 0
+    for rid in store.load_runs().run_id:
+        df = store.load_trajectory(rid).drop(columns="run_id")
+        total += sum(len(df) * df[c].dtype.itemsize for c in df.columns)
+    assert (f"trajectories: 4 run(s) to write, at most {_size(total)} of values before "
+            "compression") in got.out
+    assert (f"nhstab-run: warning: this sweep's trajectories ({_size(total)} before "
+            "compression) exceed store.warn_trajectory_bytes = 1000") in got.err
+    assert run_cli([*args[:-3], "ic.seed=range(3)", *args[-3:]]) == 0  # default: 1e9
+    got = capsys.readouterr()
+    assert "trajectories: 2 run(s) to write" in got.out and "warning" not in got.err
+    assert run_cli([*args, "store.warn_trajectory_bytes=-1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "store.warn_trajectory_bytes = -1.0: expected a number" in err[0]

@@ -179,3 +179,56 @@ def test_run_experiments_gives_the_trajectories_run_ids_as_strings():
     assert traj["run_id"].tolist() == [out.records[0]["run_id"]] * len(traj)
     assert len(traj) % 2 == 0 and traj["t"].iloc[: len(traj) // 2].tolist() == \
         traj["t"].iloc[len(traj) // 2:].tolist()
+
+
+def _channel_bytes_per_value(segment) -> float:
+    """Compressed bytes per stored value of a segment's channels (every float column but t),
+    from the Parquet footer's column chunks."""
+    md = pq.ParquetFile(segment / "trajectories.parquet").metadata
+    size = values = 0
+    for g in range(md.num_row_groups):
+        rg = md.row_group(g)
+        for c in range(rg.num_columns):
+            col = rg.column(c)
+            if col.path_in_schema not in ("run_id", "t"):
+                size += col.total_compressed_size
+                values += col.num_values
+    return size / values
+
+
+def test_float32_trajectories_store_at_most_0_6_of_the_bytes_readers_unchanged(tmp_path):
+    """sim.trajectory_dtype=float32 (issue 25): the same runs' channels take <= 0.6x the
+    compressed bytes per value of float64 on a real segment, written through the segment
+    writer (verify still passes: page checksums, footer digest); load_trajectory and the
+    trajectories view give the same columns, the values float64's rounded to float32; the
+    run ids differ (a float32 trajectory is not a float64 run's) and float64's are as before."""
+    def exps(dtype):
+        sim = {"horizon": 4.0} if dtype is None else {"horizon": 4.0, "trajectory_dtype": dtype}
+        return [dict(PLAIN_BS, sim=sim, ic={"values": [0.05 * i, 0.3, 0.2, 0, 0, 0]})
+                for i in range(12)]
+
+    wide = run_and_store(tmp_path / "f64", exps(None))
+    narrow = run_and_store(tmp_path / "f32", exps("float32"))
+    assert [r["run_id"] for r in run_and_store(tmp_path / "f64b", exps("float64")).records] \
+        == [r["run_id"] for r in wide.records]  # float64 spelled out: the default's ids
+    ids64 = [r["run_id"] for r in wide.records]
+    ids32 = [r["run_id"] for r in narrow.records]
+    assert not set(ids64) & set(ids32)
+    (seg64,) = (tmp_path / "f64" / "segments").glob("[!.]*")
+    (seg32,) = (tmp_path / "f32" / "segments").glob("[!.]*")
+    ratio = _channel_bytes_per_value(seg32) / _channel_bytes_per_value(seg64)
+    print(f"bytes per value: float32 / float64 = {ratio:.3f}")
+    assert ratio <= 0.6, ratio
+    s64, s32 = Store(tmp_path / "f64"), Store(tmp_path / "f32")
+    assert s32.verify() == []
+    a, b = s64.load_trajectory(ids64[3]), s32.load_trajectory(ids32[3])
+    assert list(a.columns) == list(b.columns)
+    assert b["t"].dtype == np.float64 and b["x1"].dtype == np.float32
+    np.testing.assert_array_equal(b["t"], a["t"])
+    for name in a.columns[2:]:
+        np.testing.assert_array_equal(b[name].to_numpy(), a[name].to_numpy().astype(np.float32))
+    view = s32.query("SELECT * FROM trajectories WHERE run_id = ? ORDER BY t", [ids32[3]])
+    assert list(view.columns) == list(a.columns)
+    np.testing.assert_array_equal(view["x1"].to_numpy(np.float32), b["x1"].to_numpy())
+    with pytest.raises(ValueError, match="dtype = 'float16'"):
+        run_chunk(_batch("thesis")[1], ["a", "b", "c"], "float16")
