@@ -300,6 +300,7 @@ Any key of the composed config is an override too (key=value; --cfg job lists th
 
 keys set most (one example each):
   sim.store_trajectory=false       metrics only, no trajectory (a big sweep's store stays small)
+  sim.trajectory_dtype=float32     channels stored at float32, ~half the bytes (another run id)
   store.root=DIR                   the results store (default ./results)
   sweep.id=NAME                    name a sweep (then: nhstab report --sweep NAME)
   hydra/sweeper=batched            the batched sweeper (runs in batches, no job directories):
