@@ -238,7 +238,8 @@ def test_help_shows_user_groups_and_nhstab_options(capsys):
     conf = Path(runner.__file__).parent / "conf"
     shown = {line.split(":")[0].strip(): line.split(":", 1)[1] for line in out.splitlines()
              if line.startswith("  ") and ":" in line and not line.strip().startswith("-")
-             and "nhstab-run" not in line}
+             and "nhstab-run" not in line
+             and "=" not in line.split(":")[0]}  # the "keys set most" lines are no groups
     groups = sorted(d.name for d in conf.iterdir() if d.is_dir() and d.name != "__pycache__"
                     and d.name != "tune")  # nhstab tune's studies: not a group of a run
     assert sorted(g for g in shown if "/" not in g and not g.startswith("hydra")) == groups
