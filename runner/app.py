@@ -61,7 +61,7 @@ from .execute import (
     run_and_store,
 )
 from .experiment import prepare
-from .messages import error_line
+from .messages import error_line, fidelity_note
 from .schema import open_store, register
 from .sweep import Expander, finish_sweep, new_sweep_id, plan_sweep, say_trajectories
 from .version import version_text
@@ -187,8 +187,7 @@ def _report_single(rid: str, action: str, status: str | None, rec: dict | None,
         extra = (f"settling_s = {settle:.4g} s" if settle is not None and settle != float("inf")
                  else "not settled")
         fid = rec.get("fidelity") if rec else None  # "settled" means little without it
-        at = (" at fidelity thesis (the virtual input w applied)" if fid == "thesis"
-              else f" at fidelity {fid}" if fid else "")
+        at = fidelity_note([fid])
         _say(f"run {rid}: {status}{at} ({extra}); stored in {root}")
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["LINE_LIMIT", "error_line", "elide"]
+__all__ = ["LINE_LIMIT", "error_line", "elide", "fidelity_note"]
 
 #: the most characters an error line has
 LINE_LIMIT = 300
@@ -43,3 +43,16 @@ def error_line(prog: str, message: str) -> str:
     """``prog: error: message`` as one line of at most :data:`LINE_LIMIT` characters."""
     prefix = f"{prog}: error: "
     return prefix + elide(message, LINE_LIMIT - len(prefix))
+
+
+def fidelity_note(fidelities) -> str:
+    """`` at fidelity F`` for a run's or a sweep's result line ("settled" means little without
+    it), and at thesis that the virtual input w is applied (docs/architecture.md); ``""`` for
+    none known. ``fidelities``: one name or several (a sweep over fidelities)."""
+    names = sorted({fidelities} if isinstance(fidelities, str) else
+                   {f for f in fidelities if f})
+    if not names:
+        return ""
+    w = " (the virtual input w applied)" if names == ["thesis"] else (
+        " (at thesis the virtual input w applied)" if "thesis" in names else "")
+    return (f" at fidelit{'y' if len(names) == 1 else 'ies'} {', '.join(names)}") + w

@@ -556,6 +556,15 @@ def _say(msg: str, *, err: bool = False) -> None:
     print(msg, file=sys.stderr if err else sys.stdout, flush=True)
 
 
+def _fidelity_note(store: Store, ids: Sequence[str]) -> str:
+    """:func:`runner.messages.fidelity_note` of the sweep's stored runs."""
+    from .messages import fidelity_note
+
+    rows = store.query("SELECT DISTINCT fidelity FROM runs WHERE list_contains(?, run_id)",
+                       [list(ids)], rows=True) if ids else []
+    return fidelity_note([f for (f,) in rows])
+
+
 def say_trajectories(plan: Plan, prog: str = "nhstab-run") -> None:
     """Print :meth:`Plan.trajectory_lines` (a warning to stderr, named by ``prog``)."""
     for line, warning in plan.trajectory_lines():
@@ -647,7 +656,7 @@ def finish_sweep(store: Store, sweep_id: str, ids: list[str], meta: Mapping | No
                                             if s != REJECTED or c[s])
          + f", {c['skipped']} skipped (already stored)"
          + (f", {c['missing']} missing (not stored: a job crashed or was killed)"
-            if c["missing"] else ""))
+            if c["missing"] else "") + (";" + note if (note := _fidelity_note(store, ids)) else ""))
     for rid, msg in summary["failed"]:
         _say(f"  failed {rid}: {msg}")
     for rid in summary["missing"][:20]:

@@ -224,3 +224,20 @@ def test_a_sweep_states_its_trajectory_bytes_and_warns_past_the_setting(tmp_path
     assert run_cli([*args, "store.warn_trajectory_bytes=-1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "store.warn_trajectory_bytes = -1.0: expected a number" in err[0]
+
+
+@pytest.mark.parametrize("sweeper", ["batched", "per_job"])
+def test_a_sweeps_summary_names_its_fidelity(tmp_path, capsys, sweeper):
+    """"asmc 4/4 ok" reads as real stabilization unless the line says the fidelity; at thesis
+    that the virtual input w is applied (issue 25), as a single run's line does."""
+    base = ["-m", f"hydra/sweeper={sweeper}", "controller=asmc", "plant=free_link",
+            "ic=random_box", "ic.seed=range(2)", "sim.horizon=0.2", *_args(tmp_path)]
+    assert run_cli([*base, "fidelity=thesis"]) == 0
+    assert "0 skipped (already stored); at fidelity thesis (the virtual input w applied)\n" \
+        in capsys.readouterr().out
+    assert run_cli([*base, "fidelity=chained,thesis"]) == 0
+    assert ("2 ok, 0 diverged, 0 left_domain, 0 failed, 2 skipped (already stored); at "
+            "fidelities chained, thesis (at thesis the virtual input w applied)\n"
+            ) in capsys.readouterr().out
+    assert run_cli([*base, "fidelity=physical"]) == 0
+    assert "(already stored); at fidelity physical\n" in capsys.readouterr().out
