@@ -123,11 +123,14 @@ def is_basic_launcher(launcher) -> bool:
     return type(launcher) is BasicLauncher
 
 
-def launch_local(launcher, job_overrides: Sequence[Sequence[str]], initial_job_idx: int,
+def launch_local(launcher, job_overrides: Sequence[Sequence[str]],
+                 initial_job_idx: int | Sequence[int],
                  job_config: Callable[[list[str]], Any]) -> list:
     """``BasicLauncher.launch`` of Hydra 1.3 (logging, sweep directory, job id and number,
     ``run_job`` with the sweep's output directories), each job's config being
-    ``job_config(overrides)`` instead of ``config_loader.load_sweep_config``."""
+    ``job_config(overrides)`` instead of ``config_loader.load_sweep_config``. The job
+    numbers count from ``initial_job_idx``, or are those given, one per job (a resume's jobs
+    left keep their numbers)."""
     import logging
     from pathlib import Path
 
@@ -141,7 +144,9 @@ def launch_local(launcher, job_overrides: Sequence[Sequence[str]], initial_job_i
     Path(str(config.hydra.sweep.dir)).mkdir(parents=True, exist_ok=True)
     log.info(f"Launching {len(job_overrides)} jobs locally")
     runs = []
-    for idx, overrides in enumerate(job_overrides, start=initial_job_idx):
+    numbers = (range(initial_job_idx, initial_job_idx + len(job_overrides))
+               if isinstance(initial_job_idx, int) else initial_job_idx)
+    for idx, overrides in zip(numbers, job_overrides, strict=True):
         log.info(f"\t#{idx} : {' '.join(filter_overrides(overrides))}")
         sweep_config = job_config(list(overrides))
         with open_dict(sweep_config):

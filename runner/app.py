@@ -63,7 +63,14 @@ from .execute import (
 from .experiment import prepare
 from .messages import error_line, fidelity_note
 from .schema import open_store, register
-from .sweep import Expander, finish_sweep, new_sweep_id, plan_sweep, say_trajectories
+from .sweep import (
+    Expander,
+    finish_sweep,
+    new_sweep_id,
+    plan_sweep,
+    say_trajectories,
+    set_jobs_left,
+)
 from .version import version_text
 
 __all__ = ["main", "hydra_app", "run_job"]
@@ -506,7 +513,11 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
         try:
             with _Progress(store, sweep_id, len(plan.todo)), \
                     interruptible() if other else contextlib.nullcontext():
-                code = _hydra(argv + extra)
+                set_jobs_left(plan)  # the per-job sweeper launches only these
+                try:
+                    code = _hydra(argv + extra)
+                finally:
+                    set_jobs_left(None)
         except KeyboardInterrupt:
             return _interrupted(store, sweep_id, ids, meta)
     else:

@@ -52,8 +52,8 @@ from .experiment import (
 from .schema import ConfigError, check_warn_trajectory_bytes, open_store
 
 __all__ = ["new_sweep_id", "Expander", "JobConfigs", "Job", "Plan", "plan_sweep", "launch_jobs",
-           "sweep_summary", "say_trajectories", "wait_for_busy", "finish_sweep",
-           "remove_leftovers", "SUMMARY_KEYS"]
+           "sweep_summary", "say_trajectories", "set_jobs_left", "jobs_left", "wait_for_busy",
+           "finish_sweep", "remove_leftovers", "SUMMARY_KEYS"]
 
 #: the counts of a sweep's summary: every record status, then the runs it did not run itself
 SUMMARY_KEYS = (*STATUSES, "skipped", "missing")
@@ -497,17 +497,52 @@ def _size(n: int) -> str:
     return f"{n} bytes"
 
 
+#: the indices of a per-job sweep's jobs still to run, set by ``nhstab-run -m`` from its plan
+#: before Hydra starts the sweep in the same process (:func:`jobs_left`); None: all of them
+_JOBS_LEFT: tuple[int, list[int]] | None = None
+
+
+def set_jobs_left(plan: Plan | None) -> None:
+    """Record which jobs of ``plan`` are left to run (those whose run is in ``plan.todo``)
+    for the per-job sweeper that Hydra starts next in this process; None forgets it."""
+    global _JOBS_LEFT
+    if plan is None:
+        _JOBS_LEFT = None
+        return
+    todo = set(plan.todo)
+    _JOBS_LEFT = (len(plan.run_ids), [i for i, rid in enumerate(plan.run_ids) if rid in todo])
+
+
+def jobs_left(n_jobs: int) -> list[int]:
+    """The indices of the jobs to launch of a per-job sweep of ``n_jobs`` jobs: those
+    :func:`set_jobs_left` recorded (a resume launches only the jobs left, each with its own
+    job number), or all of them when nothing was recorded or the count differs (the sweep
+    was expanded otherwise)."""
+    if _JOBS_LEFT is None or _JOBS_LEFT[0] != n_jobs:
+        return list(range(n_jobs))
+    return list(_JOBS_LEFT[1])
+
+
 def launch_jobs(launcher, loader, master: DictConfig
-                ) -> Callable[[Sequence[Sequence[str]], int], list]:
-    """``launch(job_overrides, initial_job_idx)`` on ``launcher``: Hydra's basic launcher's in
-    this process, each job composed by :class:`JobConfigs` (once per combination of groups);
-    any other launcher's own ``launch`` (it may compose its jobs elsewhere)."""
+                ) -> Callable[[Sequence[Sequence[str]], Sequence[int]], list]:
+    """``launch(job_overrides, job_numbers)`` on ``launcher``: Hydra's basic launcher's in
+    this process (one launch), each job composed by :class:`JobConfigs` (once per combination
+    of groups); any other launcher's own ``launch`` (it may compose its jobs elsewhere), once
+    per run of consecutive job numbers (its ``initial_job_idx`` numbers the rest)."""
     from ._hydra import is_basic_launcher, launch_local
 
     if not is_basic_launcher(launcher):
-        return lambda jobs, idx: launcher.launch(jobs, initial_job_idx=idx)
+        def launch(jobs: Sequence[Sequence[str]], numbers: Sequence[int]) -> list:
+            out, lo = [], 0
+            for hi in range(1, len(numbers) + 1):
+                if hi == len(numbers) or numbers[hi] != numbers[hi - 1] + 1:
+                    out += launcher.launch(jobs[lo:hi], initial_job_idx=numbers[lo])
+                    lo = hi
+            return out
+
+        return launch
     configs = JobConfigs(loader, master)
-    return lambda jobs, idx: launch_local(launcher, jobs, idx, configs)
+    return lambda jobs, numbers: launch_local(launcher, jobs, list(numbers), configs)
 
 
 def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: bool = False,

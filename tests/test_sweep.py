@@ -405,3 +405,23 @@ def test_prepare_many_equals_prepare_one_by_one():
         np.testing.assert_array_equal(item.ic, want.ic)
         np.testing.assert_array_equal(item.x0, want.x0)
     assert got[0].x0 is not got[1].x0 and got[0].model is got[1].model
+
+
+def test_a_per_job_resume_launches_only_the_jobs_left_under_their_own_numbers(tmp_path,
+                                                                              capsys):
+    """Resuming 2 of 5 stored jobs launches 3 and says 3 (it said 5, issue 25): each keeps its
+    job number (its job directory), and the two stored have none made again."""
+    base = ["-m", "hydra/sweeper=per_job", "controller=asmc", "plant=free_link",
+            "ic=random_box", "sim.horizon=0.2", f"store.root={tmp_path / 'res'}",
+            "hydra.verbose=nhstab.job"]
+    assert run_cli([*base, "ic.seed=1,3", f"hydra.sweep.dir={tmp_path / 'first'}"]) == 0
+    capsys.readouterr()
+    assert run_cli([*base, "ic.seed=range(5)", f"hydra.sweep.dir={tmp_path / 'again'}"]) == 0
+    got = capsys.readouterr()
+    text = got.out + got.err
+    assert "2 already stored (skipped), 3 to run" in text
+    assert re.findall(r"Launching (\d+) jobs locally", text) == ["3"]
+    assert re.findall(r"\t#(\d+) : ", text) == ["0", "2", "4"]
+    assert sorted(p.name for p in (tmp_path / "again").iterdir() if p.is_dir()) == \
+        ["0", "2", "4"]
+    assert "3 ok, 0 diverged, 0 left_domain, 0 failed, 2 skipped (already stored)" in text

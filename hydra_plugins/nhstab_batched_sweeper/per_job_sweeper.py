@@ -60,7 +60,7 @@ class PerJobSweeper(Sweeper):
             hydra_context=hydra_context, task_function=task_function, config=config)
 
     def sweep(self, arguments: list[str]) -> Any:
-        from runner.sweep import Expander, launch_jobs
+        from runner.sweep import Expander, jobs_left, launch_jobs
 
         expander = Expander(self.hydra_context.config_loader, None)
         jobs = expander.job_overrides(arguments, [f"{k}={v}" for k, v in self.params.items()])
@@ -70,9 +70,14 @@ class PerJobSweeper(Sweeper):
         size = self.max_batch_size or max(1, len(jobs))
         returns = []
         launch = launch_jobs(self.launcher, self.hydra_context.config_loader, self.config)
-        for lo in range(0, len(jobs), size):
-            results = launch(jobs[lo:lo + size], lo)
+        # a resume launches only the jobs left (nhstab-run's plan), each under its own job
+        # number, at most max_batch_size at a time
+        left = jobs_left(len(jobs))
+        for lo in range(0, len(left), size):
+            numbers = left[lo:lo + size]
+            results = launch([jobs[i] for i in numbers], numbers)
             for r in results:
                 _ = r.return_value  # re-raises what a job raised (nhstab's never raise)
             returns.append(results)
         return returns
+
