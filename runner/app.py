@@ -452,6 +452,21 @@ def _check_launcher(first: DictConfig) -> str | None:
     return None
 
 
+#: the override that makes a sweep one Hydra job per run (conf/config.yaml's default is
+#: the batched sweeper)
+PER_JOB = "hydra/sweeper=per_job"
+
+
+def _launcher_needs_per_job(first: DictConfig) -> str | None:
+    """The error of a Hydra launcher under the batched sweeper, which does not use it."""
+    launcher = str(first.hydra.runtime.choices.get("hydra/launcher"))
+    if launcher == "basic" or _per_job_sweeper(first):
+        return None
+    return (f"hydra/launcher={launcher}: the batched sweeper dispatches its own batches "
+            "(hydra.sweeper.executor=local|submitit) and does not use a Hydra launcher; add "
+            f"{PER_JOB} to launch one Hydra job per run through it")
+
+
 def _per_job_sweeper(first: DictConfig) -> bool:
     """Whether the sweeper launches one Hydra job per run (then nhstab-run plans the sweep);
     the batched sweeper plans it itself, with the same planner."""
@@ -461,6 +476,11 @@ def _per_job_sweeper(first: DictConfig) -> bool:
 
 def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: bool) -> int:
     t0 = time.perf_counter()
+    if _has_key(overrides, "hydra/launcher") not in (None, "basic") \
+            and _has_key(overrides, "hydra/sweeper") is None:
+        # a Hydra launcher launches Hydra jobs: the per-job sweeper's (the default batched
+        # sweeper dispatches its own batches, hydra.sweeper.executor; docs/cli.md)
+        argv, overrides = [*argv, PER_JOB], [*overrides, PER_JOB]
     with hydra_context():  # one context: the first job is composed once for everything here
         expander = _expander(config_name)
         try:
@@ -468,7 +488,7 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
             open_store(first.store)
         except COMPOSE_ERRORS as exc:
             return _bad_input(_unknown_key(exc, overrides, config_name) or describe_error(exc))
-        problem = _check_launcher(first)
+        problem = _check_launcher(first) or _launcher_needs_per_job(first)
         if problem:
             return _bad_input(problem)
         sweep_id = _has_key(overrides, "sweep.id") or first.sweep.id or new_sweep_id()

@@ -21,9 +21,10 @@ defaults:
   # specializing config: gains that depend on the case *and* the law (gains/<case>_<law>.yaml);
   # a law without a file for the chosen case keeps its own defaults (controller/<law>.yaml)
   - optional gains: ${case}_${controller}
-  # one Hydra job per run, composed once (hydra_plugins/.../per_job_sweeper.py): nhstab-run
-  # has validated every job while planning the sweep; hydra/sweeper=batched for big sweeps
-  - override hydra/sweeper: per_job
+  # the batched sweeper (hydra_plugins/.../batched_sweeper.py): runs in vectorized batches,
+  # no job directories; hydra/sweeper=per_job for one Hydra job per run (and a Hydra
+  # launcher: nhstab-run picks per_job itself for hydra/launcher=joblib|submitit_*|ray)
+  - override hydra/sweeper: batched
   - _self_
 
 sweep:
