@@ -327,8 +327,8 @@ def test_sweep_console_on_a_terminal(tmp_path, warm):
     hydra.verbose=nhstab.job the lines are shown, each on its own line above the bar."""
     import re
 
-    cmd = [*NHSTAB_RUN, "-m", "ic=random_box", "ic.seed=range(3)", "sim.horizon=0.2",
-           *_store_args(tmp_path)]
+    cmd = [*NHSTAB_RUN, "-m", "hydra/sweeper=per_job", "ic=random_box", "ic.seed=range(3)",
+           "sim.horizon=0.2", *_store_args(tmp_path)]
     code, screen = run_on_terminal(cmd, tmp_path)
     assert code == 0, screen
     pieces = re.split(r"[\r\n]+", screen)

@@ -22,8 +22,8 @@ def _args(tmp_path):
 
 
 def test_sigterm_per_job_sweep_then_resume(tmp_path):
-    cmd = [*NHSTAB_RUN, "-m", "ic=random_box", "ic.seed=range(8)", "sim.horizon=0.5",
-           *_args(tmp_path)]
+    cmd = [*NHSTAB_RUN, "-m", "hydra/sweeper=per_job", "ic=random_box", "ic.seed=range(8)",
+           "sim.horizon=0.5", *_args(tmp_path)]
     kill_then_resume(cmd, tmp_path, tmp_path / "res", n_runs=8, kill_at=2, timeout=240,
                      sig=signal.SIGTERM)
 

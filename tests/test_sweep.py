@@ -138,7 +138,8 @@ def test_a_per_job_sweep_composes_each_job_once(tmp_path, monkeypatch, capsys):
     """nhstab-run plans the sweep without composing every job and the per_job sweeper does not
     re-validate, so only the launcher composes a job (issue 12: it was three times)."""
     calls = _count_compositions(monkeypatch)
-    sweep = ["-m", "case=bs_ppr_2", "controller.k1=1,2,3,4,5,6", "sim.horizon=0.05",
+    sweep = ["-m", "hydra/sweeper=per_job", "case=bs_ppr_2", "controller.k1=1,2,3,4,5,6",
+             "sim.horizon=0.05",
              f"store.root={tmp_path / 'res'}", f"hydra.sweep.dir={tmp_path / 'm'}"]
     assert run_cli(sweep) == 0
     assert "6 ok, 0 diverged" in capsys.readouterr().out
@@ -290,7 +291,8 @@ def test_a_basic_launcher_sweep_writes_what_hydras_launcher_writes(tmp_path, mon
         return real_run_job(cfg)
 
     monkeypatch.setattr(app, "run_job", recording)
-    args = ["-m", "case=bs_ppr_1,bs_ppr_2", "fidelity=thesis,chained", "sim.horizon=0.05,0.1",
+    args = ["-m", "hydra/sweeper=per_job", "case=bs_ppr_1,bs_ppr_2", "fidelity=thesis,chained",
+            "sim.horizon=0.05,0.1",
             *EXTRA, f"store.root={tmp_path / 'res'}", "store.rerun=true", "sweep.id=s-fixed",
             "hydra.sweep.subdir=${hydra.job.num}_${hydra.job.override_dirname}"]
     for tag, local in (("ours", True), ("hydras", False)):
