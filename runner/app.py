@@ -541,7 +541,7 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
         except KeyboardInterrupt:
             return _interrupted(store, sweep_id, ids, meta)
     else:
-        _say("nothing to run: every run of the sweep is already stored")
+        _say(plan.nothing_line())
     return _finish(store, sweep_id, first, ids, code, sweep_dir,
                    skipped_before=set(plan.skipped), meta=meta)
 

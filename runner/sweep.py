@@ -478,6 +478,11 @@ class Plan:
                           "less, or raise store.warn_trajectory_bytes", True))
         return lines
 
+    @staticmethod
+    def nothing_line() -> str:
+        """What a sweep says instead of running when every run is stored."""
+        return "nothing to run: every run of the sweep is already stored"
+
     def dry_line(self) -> str:
         return (f"dry run: nothing was run ({len(self.distinct)} runs in the sweep, "
                 f"{len(self.skipped)} stored, {len(self.todo)} would run)")

@@ -301,8 +301,8 @@ def warm():
 @pytest.mark.slow
 def test_resume_after_sigkill(tmp_path, warm):
     root = tmp_path / "res"
-    cmd = [*NHSTAB_RUN, "-m", "ic=random_box", "ic.seed=range(6)", "sim.horizon=0.5",
-           *_store_args(tmp_path)]
+    cmd = [*NHSTAB_RUN, "-m", "hydra/sweeper=per_job", "ic=random_box", "ic.seed=range(6)",
+           "sim.horizon=0.5", *_store_args(tmp_path)]  # the per-job path's (batched: its tests)
     kill_then_resume(cmd, tmp_path, root, n_runs=6, kill_at=2, timeout=240)
 
 
@@ -312,8 +312,8 @@ def test_ctrl_c_then_resume(tmp_path, warm):
     import signal
 
     root = tmp_path / "res"
-    cmd = [*NHSTAB_RUN, "-m", "ic=random_box", "ic.seed=range(8)", "sim.horizon=0.5",
-           *_store_args(tmp_path)]
+    cmd = [*NHSTAB_RUN, "-m", "hydra/sweeper=per_job", "ic=random_box", "ic.seed=range(8)",
+           "sim.horizon=0.5", *_store_args(tmp_path)]  # the per-job path's (batched: its tests)
     kill_then_resume(cmd, tmp_path, root, n_runs=8, kill_at=2, timeout=240, sig=signal.SIGINT)
     store = Store(root)
     assert sorted(store.sweep_meta(s)["state"] for s in store.sweeps().sweep_id) == [

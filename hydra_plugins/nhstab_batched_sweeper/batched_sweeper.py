@@ -188,6 +188,8 @@ class BatchedSweeper(Sweeper):
             ids = [[plan.run_ids[i] for i in ch] for ch in chunks]
             self._dispatch(plan.store, work, plan.sweep_id, rerun, first,
                            (ids, plan.ids_memo))
+        else:
+            print(plan.nothing_line(), flush=True)
         return []
 
     def _dispatch(self, store, work, sweep_id: str, rerun: bool, first: DictConfig,
