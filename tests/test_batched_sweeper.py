@@ -241,3 +241,33 @@ def test_a_sweeps_summary_names_its_fidelity(tmp_path, capsys, sweeper):
             ) in capsys.readouterr().out
     assert run_cli([*base, "fidelity=physical"]) == 0
     assert "(already stored); at fidelity physical\n" in capsys.readouterr().out
+
+
+def test_the_batched_sweeper_is_the_default_and_per_job_one_override_away(tmp_path, capsys):
+    """nhstab-run -m runs batched (no job directories; issue 25);
+    hydra/sweeper=per_job makes one Hydra job (directory) per run; a Hydra launcher under an
+    explicit batched sweeper is one line saying to add hydra/sweeper=per_job."""
+    sweep = ["-m", "controller=asmc", "plant=free_link", "ic=random_box", "sim.horizon=0.2",
+             f"store.root={tmp_path / 'res'}"]
+    assert run_cli([*sweep, "ic.seed=range(2)", f"hydra.sweep.dir={tmp_path / 'a'}"]) == 0
+    out = capsys.readouterr().out
+    assert "2 ok, 0 diverged" in out and not (tmp_path / "a").exists()
+    assert run_cli([*sweep, "ic.seed=range(3)", "hydra/sweeper=per_job",
+                    f"hydra.sweep.dir={tmp_path / 'b'}"]) == 0
+    assert "1 ok, 0 diverged, 0 left_domain, 0 failed, 2 skipped" in capsys.readouterr().out
+    assert sorted(p.name for p in (tmp_path / "b").iterdir() if p.is_dir()) == ["2"]
+    assert run_cli([*sweep, "ic.seed=range(2)", "hydra/sweeper=batched",
+                    "hydra/launcher=joblib"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("nhstab-run: error: hydra/launcher=joblib: the "
+                                               "batched sweeper dispatches its own batches")
+    assert err[0].endswith("add hydra/sweeper=per_job to launch one Hydra job per run through it")
+
+
+def test_a_hydra_launcher_on_the_command_line_picks_the_per_job_sweeper(tmp_path, capsys):
+    need_extra("hydra_plugins.hydra_joblib_launcher", "cluster")
+    assert run_cli(["-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "controller=asmc",
+                    "plant=free_link", "ic=random_box", "ic.seed=range(2)", "sim.horizon=0.2",
+                    f"store.root={tmp_path / 'res'}", f"hydra.sweep.dir={tmp_path / 'j'}"]) == 0
+    assert "2 ok, 0 diverged" in capsys.readouterr().out
+    assert sorted(p.name for p in (tmp_path / "j").iterdir() if p.is_dir()) == ["0", "1"]
