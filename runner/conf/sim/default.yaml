@@ -10,6 +10,7 @@ sample_period: null      # s, a multiple of dt; needed when control = sampled
 output_dt: 0.01          # spacing of stored trajectory rows (decimation; metrics use every step)
 divergence_bound: 1.0e6  # |state| above this stops the run with status diverged
 store_trajectory: true   # false: metrics only (identical numbers, no rows)
+trajectory_dtype: float64  # float32: the stored channels rounded to float32 (another run id)
 v_limit: null            # saturation of (v1, v2, w): null, one number, or [v1, v2, w]
 force_limit: null        # saturation of the physical forces: null, one number, or [f_x, f_y]
 noise_std: 0.0           # measurement noise std on x1..x6: one number or six
