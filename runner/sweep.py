@@ -37,7 +37,7 @@ from hydra.core.override_parser.types import Override
 from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 
-from nhstab.store import FINAL_STATUSES, STATUSES, Store, run_ids
+from nhstab.store import FINAL_STATUSES, STATUSES, QueryError, Store, run_ids
 from nhstab.vocabulary import REJECTED
 
 from ._hydra import apply_value_overrides, convert_value, overrides_dirname
@@ -600,8 +600,13 @@ def _fidelity_note(store: Store, ids: Sequence[str]) -> str:
     """:func:`runner.messages.fidelity_note` of the sweep's stored runs."""
     from .messages import fidelity_note
 
-    rows = store.query("SELECT DISTINCT fidelity FROM runs WHERE list_contains(?, run_id)",
-                       [list(ids)], rows=True) if ids else []
+    if not ids:
+        return ""
+    try:
+        rows = store.query("SELECT DISTINCT fidelity FROM runs WHERE list_contains(?, run_id)",
+                           [list(ids)], rows=True)
+    except QueryError:  # records written without a fidelity (not by the runner): none to name
+        return ""
     return fidelity_note([f for (f,) in rows])
 
 
