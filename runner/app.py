@@ -309,7 +309,8 @@ keys set most (one example each):
   sim.trajectory_dtype=float32     channels stored at float32, ~half the bytes (another run id)
   store.root=DIR                   the results store (default ./results)
   sweep.id=NAME                    name a sweep (then: nhstab report --sweep NAME)
-  hydra/sweeper=batched            the batched sweeper (runs in batches, no job directories):
+  hydra/sweeper=per_job            one Hydra job (directory) per run; a hydra/launcher picks it
+  hydra/sweeper=batched            the default sweeper (runs in batches, no job directories):
     hydra.sweeper.max_batch_size=500     most runs per simulate call and store segment
     hydra.sweeper.memory_budget_mb=256   most MiB of one batch's trajectories
     hydra.sweeper.workers=2              local worker processes
