@@ -15,7 +15,7 @@ from .compose import COMPOSE_ERRORS, bad_input, describe_error, experiment_from_
 from .execute import run_and_store
 from .experiment import prepare
 from .interrupts import check_interrupt
-from .messages import error_line
+from .messages import error_line, fidelity_note
 from .schema import open_store
 
 __all__ = ["run_job", "PROG", "JOB_LOGGER"]
@@ -138,6 +138,5 @@ def _report_single(rid: str, action: str, status: str | None, rec: dict | None,
         extra = (f"settling_s = {settle:.4g} s" if settle is not None and settle != float("inf")
                  else "not settled")
         fid = rec.get("fidelity") if rec else None  # "settled" means little without it
-        at = (" at fidelity thesis (the virtual input w applied)" if fid == "thesis"
-              else f" at fidelity {fid}" if fid else "")
+        at = fidelity_note([fid])
         _say(f"run {rid}: {status}{at} ({extra}); stored in {root}")

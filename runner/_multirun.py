@@ -41,6 +41,21 @@ def _check_launcher(first: DictConfig) -> str | None:
     return None
 
 
+#: the override that makes a sweep one Hydra job per run (conf/config.yaml's default is
+#: the batched sweeper)
+PER_JOB = "hydra/sweeper=per_job"
+
+
+def _launcher_needs_per_job(first: DictConfig) -> str | None:
+    """The error of a Hydra launcher under the batched sweeper, which does not use it."""
+    launcher = str(first.hydra.runtime.choices.get("hydra/launcher"))
+    if launcher == "basic" or _per_job_sweeper(first):
+        return None
+    return (f"hydra/launcher={launcher}: the batched sweeper dispatches its own batches "
+            "(hydra.sweeper.executor=local|submitit) and does not use a Hydra launcher; add "
+            f"{PER_JOB} to launch one Hydra job per run through it")
+
+
 def _per_job_sweeper(first: DictConfig) -> bool:
     """Whether the sweeper launches one Hydra job per run (then nhstab-run plans the sweep);
     the batched sweeper plans it itself, with the same planner."""

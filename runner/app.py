@@ -40,10 +40,12 @@ from nhstab.store import FINAL_STATUSES, Store
 from . import _hydra as _hydra_private
 from ._job import _LAST, JOB_LOGGER, PROG, _bad_input, _say, run_job
 from ._multirun import (
+    PER_JOB,
     _check_launcher,
     _expander,
     _finish,
     _interrupted,
+    _launcher_needs_per_job,
     _per_job_sweeper,
     _sweep_meta,
 )
@@ -67,7 +69,7 @@ from .interrupts import (
 )
 from .messages import error_line
 from .schema import open_store, register
-from .sweep import Expander, new_sweep_id, plan_sweep
+from .sweep import Expander, new_sweep_id, plan_sweep, say_trajectories, set_jobs_left
 from .version import version_text
 
 __all__ = ["main", "hydra_app", "run_job"]
@@ -182,9 +184,11 @@ Any key of the composed config is an override too (key=value; --cfg job lists th
 
 keys set most (one example each):
   sim.store_trajectory=false       metrics only, no trajectory (a big sweep's store stays small)
+  sim.trajectory_dtype=float32     channels stored at float32, ~half the bytes (another run id)
   store.root=DIR                   the results store (default ./results)
   sweep.id=NAME                    name a sweep (then: nhstab report --sweep NAME)
-  hydra/sweeper=batched            the batched sweeper (runs in batches, no job directories):
+  hydra/sweeper=per_job            one Hydra job (directory) per run; a hydra/launcher picks it
+  hydra/sweeper=batched            the default sweeper (runs in batches, no job directories):
     hydra.sweeper.max_batch_size=500     most runs per simulate call and store segment
     hydra.sweeper.memory_budget_mb=256   most MiB of one batch's trajectories
     hydra.sweeper.workers=2              local worker processes
@@ -305,6 +309,11 @@ def _unknown_key(exc: BaseException, overrides: list[str], config_name: str) -> 
 
 def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: bool) -> int:
     t0 = time.perf_counter()
+    if _has_key(overrides, "hydra/launcher") not in (None, "basic") \
+            and _has_key(overrides, "hydra/sweeper") is None:
+        # a Hydra launcher launches Hydra jobs: the per-job sweeper's (the default batched
+        # sweeper dispatches its own batches, hydra.sweeper.executor; docs/cli.md)
+        argv, overrides = [*argv, PER_JOB], [*overrides, PER_JOB]
     with hydra_context():  # one context: the first job is composed once for everything here
         expander = _expander(config_name)
         try:
@@ -312,7 +321,7 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
             open_store(first.store)
         except COMPOSE_ERRORS as exc:
             return _bad_input(_unknown_key(exc, overrides, config_name) or describe_error(exc))
-        problem = _check_launcher(first)
+        problem = _check_launcher(first) or _launcher_needs_per_job(first)
         if problem:
             return _bad_input(problem)
         sweep_id = _has_key(overrides, "sweep.id") or first.sweep.id or new_sweep_id()
@@ -342,6 +351,7 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
     except COMPOSE_ERRORS as exc:
         return _bad_input(describe_error(exc))
     _say(plan.count_line())
+    say_trajectories(plan)
     if dry_run:
         _say(plan.dry_line())
         return 0
@@ -356,11 +366,15 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
         try:
             with _Progress(store, sweep_id, len(plan.todo)), \
                     interruptible() if other else contextlib.nullcontext():
-                code = _hydra(argv + extra)
+                set_jobs_left(plan)  # the per-job sweeper launches only these
+                try:
+                    code = _hydra(argv + extra)
+                finally:
+                    set_jobs_left(None)
         except KeyboardInterrupt:
             return _interrupted(store, sweep_id, ids, meta)
     else:
-        _say("nothing to run: every run of the sweep is already stored")
+        _say(plan.nothing_line())
     return _finish(store, sweep_id, first, ids, code, sweep_dir,
                    skipped_before=set(plan.skipped), meta=meta)
 

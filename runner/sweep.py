@@ -37,16 +37,23 @@ from hydra.core.override_parser.types import Override
 from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 
-from nhstab.store import FINAL_STATUSES, STATUSES, Store, run_ids
+from nhstab.store import FINAL_STATUSES, STATUSES, QueryError, Store, run_ids
 from nhstab.vocabulary import REJECTED
 
 from ._hydra import apply_value_overrides, convert_value, overrides_dirname
 from .compose import experiment_from_container
-from .experiment import Normalized, experiment_id, experiment_ids, normalize_many
-from .schema import ConfigError, open_store
+from .experiment import (
+    Normalized,
+    experiment_id,
+    experiment_ids,
+    normalize_many,
+    trajectory_dtype,
+)
+from .schema import ConfigError, check_warn_trajectory_bytes, open_store
 
 __all__ = ["new_sweep_id", "Expander", "JobConfigs", "Job", "Plan", "plan_sweep", "launch_jobs",
-           "sweep_summary", "wait_for_busy", "finish_sweep", "remove_leftovers", "SUMMARY_KEYS"]
+           "sweep_summary", "say_trajectories", "set_jobs_left", "jobs_left", "wait_for_busy",
+           "finish_sweep", "remove_leftovers", "SUMMARY_KEYS"]
 
 #: the counts of a sweep's summary: every record status, then the runs it did not run itself
 SUMMARY_KEYS = (*STATUSES, "skipped", "missing")
@@ -418,6 +425,8 @@ class Plan:
     #: run_and_store in this process takes it with the ids (``identified``) instead of
     #: identifying the experiments again
     ids_memo: dict = field(default_factory=dict, repr=False)
+    #: ``store.warn_trajectory_bytes`` (checked): :meth:`trajectory_lines` warns past it
+    warn_trajectory_bytes: float | None = None
 
     def count_line(self) -> str:
         """The line a sweep starts with (and all a dry run says besides :meth:`dry_line`)."""
@@ -428,6 +437,51 @@ class Plan:
                 + (f" ({len(self.retried)} failed before, retried)" if self.retried else "")
                 + (f"; store {self.store.root}" if not self.dry_run else "")
                 + f" (planned in {self.seconds:.2f} s)")
+
+    def trajectory_bytes(self) -> tuple[int, int]:
+        """``(runs, bytes)``: the runs to run that store a trajectory and the bytes of their
+        values the store will write before compression, each run at most its full output
+        grid (a run that stops early writes fewer): rows x columns x bytes per value
+        (:func:`nhstab.trajectories.stored_bytes`; ``sim.trajectory_dtype``)."""
+        from nhstab.trajectories import output_columns, output_rows, stored_bytes
+
+        todo = set(self.todo)
+        n = total = 0
+        seen: set[str] = set()
+        for rid, exp in zip(self.run_ids, self.experiments, strict=True):
+            if rid not in todo or rid in seen or type(exp) is not Normalized:
+                continue
+            seen.add(rid)
+            sim = exp["sim"]
+            if not sim["store_trajectory"]:
+                continue
+            rows = output_rows(horizon=sim["horizon"], dt=sim["dt"], output_dt=sim["output_dt"])
+            cols = output_columns(exp.plant_cls, exp.controller_cls, exp["fidelity"])
+            n += 1
+            total += stored_bytes(rows, cols, trajectory_dtype(exp))
+        return n, total
+
+    def trajectory_lines(self) -> list[tuple[str, bool]]:
+        """``(line, is_warning)``: what the sweep is about to write as trajectories, and a
+        warning past ``store.warn_trajectory_bytes`` (null: never)."""
+        limit = self.warn_trajectory_bytes
+        n, total = self.trajectory_bytes()
+        if not n:
+            return []
+        lines = [(f"trajectories: {n} run(s) to write, at most {_size(total)} of "
+                  "values before compression (sim.store_trajectory=false stores metrics only; "
+                  "sim.trajectory_dtype=float32 halves the channels' bytes)", False)]
+        if limit is not None and total > limit:
+            lines.append((f"warning: this sweep's trajectories ({_size(total)} before "
+                          f"compression) exceed store.warn_trajectory_bytes = {limit:g}; set "
+                          "sim.store_trajectory=false or sim.trajectory_dtype=float32 to write "
+                          "less, or raise store.warn_trajectory_bytes", True))
+        return lines
+
+    @staticmethod
+    def nothing_line() -> str:
+        """What a sweep says instead of running when every run is stored."""
+        return "nothing to run: every run of the sweep is already stored"
 
     def dry_line(self) -> str:
         return (f"dry run: nothing was run ({len(self.distinct)} runs in the sweep, "
@@ -440,17 +494,60 @@ class Plan:
                                                plain_meta(dict(meta, state=state)))
 
 
+def _size(n: int) -> str:
+    """Bytes in decimal units, three significant digits (1.23 GB)."""
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.3g} {unit}"
+    return f"{n} bytes"
+
+
+#: the indices of a per-job sweep's jobs still to run, set by ``nhstab-run -m`` from its plan
+#: before Hydra starts the sweep in the same process (:func:`jobs_left`); None: all of them
+_JOBS_LEFT: tuple[int, list[int]] | None = None
+
+
+def set_jobs_left(plan: Plan | None) -> None:
+    """Record which jobs of ``plan`` are left to run (those whose run is in ``plan.todo``)
+    for the per-job sweeper that Hydra starts next in this process; None forgets it."""
+    global _JOBS_LEFT
+    if plan is None:
+        _JOBS_LEFT = None
+        return
+    todo = set(plan.todo)
+    _JOBS_LEFT = (len(plan.run_ids), [i for i, rid in enumerate(plan.run_ids) if rid in todo])
+
+
+def jobs_left(n_jobs: int) -> list[int]:
+    """The indices of the jobs to launch of a per-job sweep of ``n_jobs`` jobs: those
+    :func:`set_jobs_left` recorded (a resume launches only the jobs left, each with its own
+    job number), or all of them when nothing was recorded or the count differs (the sweep
+    was expanded otherwise)."""
+    if _JOBS_LEFT is None or _JOBS_LEFT[0] != n_jobs:
+        return list(range(n_jobs))
+    return list(_JOBS_LEFT[1])
+
+
 def launch_jobs(launcher, loader, master: DictConfig
-                ) -> Callable[[Sequence[Sequence[str]], int], list]:
-    """``launch(job_overrides, initial_job_idx)`` on ``launcher``: Hydra's basic launcher's in
-    this process, each job composed by :class:`JobConfigs` (once per combination of groups);
-    any other launcher's own ``launch`` (it may compose its jobs elsewhere)."""
+                ) -> Callable[[Sequence[Sequence[str]], Sequence[int]], list]:
+    """``launch(job_overrides, job_numbers)`` on ``launcher``: Hydra's basic launcher's in
+    this process (one launch), each job composed by :class:`JobConfigs` (once per combination
+    of groups); any other launcher's own ``launch`` (it may compose its jobs elsewhere), once
+    per run of consecutive job numbers (its ``initial_job_idx`` numbers the rest)."""
     from ._hydra import is_basic_launcher, launch_local
 
     if not is_basic_launcher(launcher):
-        return lambda jobs, idx: launcher.launch(jobs, initial_job_idx=idx)
+        def launch(jobs: Sequence[Sequence[str]], numbers: Sequence[int]) -> list:
+            out, lo = [], 0
+            for hi in range(1, len(numbers) + 1):
+                if hi == len(numbers) or numbers[hi] != numbers[hi - 1] + 1:
+                    out += launcher.launch(jobs[lo:hi], initial_job_idx=numbers[lo])
+                    lo = hi
+            return out
+
+        return launch
     configs = JobConfigs(loader, master)
-    return lambda jobs, idx: launch_local(launcher, jobs, idx, configs)
+    return lambda jobs, numbers: launch_local(launcher, jobs, list(numbers), configs)
 
 
 def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: bool = False,
@@ -480,6 +577,7 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
         raise ConfigError("store.root differs between the jobs of one sweep ("
                           + ", ".join(sorted(roots)) + "); a sweep writes one store")
     store = open_store(jobs[0].meta["store"])
+    warn = check_warn_trajectory_bytes(jobs[0].meta["store"].get("warn_trajectory_bytes"))
     distinct = list(dict.fromkeys(ids))
     rerun = {r for r, j in zip(ids, jobs, strict=True) if j.meta["store"].get("rerun")}
     before = store.stored_status(distinct)
@@ -488,7 +586,7 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
     gone = set(skipped)
     return Plan(sweep_id or new_sweep_id(), store, ids, distinct, skipped, retried,
                 [r for r in distinct if r not in gone], time.perf_counter() - t0, dry_run,
-                list(jobs), normalized, memo)
+                list(jobs), normalized, memo, warn)
 
 
 # --------------------------------------------------------------------------------------------
@@ -496,6 +594,26 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
 # --------------------------------------------------------------------------------------------
 def _say(msg: str, *, err: bool = False) -> None:
     print(msg, file=sys.stderr if err else sys.stdout, flush=True)
+
+
+def _fidelity_note(store: Store, ids: Sequence[str]) -> str:
+    """:func:`runner.messages.fidelity_note` of the sweep's stored runs."""
+    from .messages import fidelity_note
+
+    if not ids:
+        return ""
+    try:
+        rows = store.query("SELECT DISTINCT fidelity FROM runs WHERE list_contains(?, run_id)",
+                           [list(ids)], rows=True)
+    except QueryError:  # records written without a fidelity (not by the runner): none to name
+        return ""
+    return fidelity_note([f for (f,) in rows])
+
+
+def say_trajectories(plan: Plan, prog: str = "nhstab-run") -> None:
+    """Print :meth:`Plan.trajectory_lines` (a warning to stderr, named by ``prog``)."""
+    for line, warning in plan.trajectory_lines():
+        _say(f"{prog}: {line}" if warning else line, err=warning)
 
 
 def wait_for_busy(store: Store, missing: list[str], timeout: float | None,
@@ -583,7 +701,7 @@ def finish_sweep(store: Store, sweep_id: str, ids: list[str], meta: Mapping | No
                                             if s != REJECTED or c[s])
          + f", {c['skipped']} skipped (already stored)"
          + (f", {c['missing']} missing (not stored: a job crashed or was killed)"
-            if c["missing"] else ""))
+            if c["missing"] else "") + (";" + note if (note := _fidelity_note(store, ids)) else ""))
     for rid, msg in summary["failed"]:
         _say(f"  failed {rid}: {msg}")
     for rid in summary["missing"][:20]:

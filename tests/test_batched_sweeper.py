@@ -194,3 +194,80 @@ def test_end_of_sweep_wait_ends_after_the_sweeps_own_lease(tmp_path, capsys):
     assert run_cli([*sweep, *_args(tmp_path)]) == 0
     assert "2 ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped" in capsys.readouterr().out
     assert sorted(_runs(root).run_id) == ids
+
+
+@pytest.mark.parametrize("sweeper", ["batched", "per_job"])
+def test_a_sweep_states_its_trajectory_bytes_and_warns_past_the_setting(tmp_path, capsys,
+                                                                        sweeper):
+    """Before it runs, a sweep says how many bytes of trajectory values it will hand the
+    store (rows x columns x bytes per value: the stored runs' own shapes, float32 channels at
+    4 bytes) and warns past store.warn_trajectory_bytes (issue 25); a bad setting is one line."""
+    from runner.sweep import _size
+
+    args = ["-m", f"hydra/sweeper={sweeper}", "controller=asmc", "plant=free_link",
+            "ic=random_box", "ic.seed=range(2)", "sim.horizon=0.2",
+            "sim.trajectory_dtype=float64,float32", *_args(tmp_path)]
+    assert run_cli([*args, "store.warn_trajectory_bytes=1000"]) == 0
+    got = capsys.readouterr()
+    store = Store(tmp_path / "res")
+    total = 0
+    for rid in store.load_runs().run_id:
+        df = store.load_trajectory(rid).drop(columns="run_id")
+        total += sum(len(df) * df[c].dtype.itemsize for c in df.columns)
+    assert (f"trajectories: 4 run(s) to write, at most {_size(total)} of values before "
+            "compression") in got.out
+    assert (f"nhstab-run: warning: this sweep's trajectories ({_size(total)} before "
+            "compression) exceed store.warn_trajectory_bytes = 1000") in got.err
+    assert run_cli([*args[:-3], "ic.seed=range(3)", *args[-3:]]) == 0  # default: 1e9
+    got = capsys.readouterr()
+    assert "trajectories: 2 run(s) to write" in got.out and "warning" not in got.err
+    assert run_cli([*args, "store.warn_trajectory_bytes=-1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "store.warn_trajectory_bytes = -1.0: expected a number" in err[0]
+
+
+@pytest.mark.parametrize("sweeper", ["batched", "per_job"])
+def test_a_sweeps_summary_names_its_fidelity(tmp_path, capsys, sweeper):
+    """"asmc 4/4 ok" reads as real stabilization unless the line says the fidelity; at thesis
+    that the virtual input w is applied (issue 25), as a single run's line does."""
+    base = ["-m", f"hydra/sweeper={sweeper}", "controller=asmc", "plant=free_link",
+            "ic=random_box", "ic.seed=range(2)", "sim.horizon=0.2", *_args(tmp_path)]
+    assert run_cli([*base, "fidelity=thesis"]) == 0
+    assert "0 skipped (already stored); at fidelity thesis (the virtual input w applied)\n" \
+        in capsys.readouterr().out
+    assert run_cli([*base, "fidelity=chained,thesis"]) == 0
+    assert ("2 ok, 0 diverged, 0 left_domain, 0 failed, 2 skipped (already stored); at "
+            "fidelities chained, thesis (at thesis the virtual input w applied)\n"
+            ) in capsys.readouterr().out
+    assert run_cli([*base, "fidelity=physical"]) == 0
+    assert "(already stored); at fidelity physical\n" in capsys.readouterr().out
+
+
+def test_the_batched_sweeper_is_the_default_and_per_job_one_override_away(tmp_path, capsys):
+    """nhstab-run -m runs batched (no job directories; issue 25);
+    hydra/sweeper=per_job makes one Hydra job (directory) per run; a Hydra launcher under an
+    explicit batched sweeper is one line saying to add hydra/sweeper=per_job."""
+    sweep = ["-m", "controller=asmc", "plant=free_link", "ic=random_box", "sim.horizon=0.2",
+             f"store.root={tmp_path / 'res'}"]
+    assert run_cli([*sweep, "ic.seed=range(2)", f"hydra.sweep.dir={tmp_path / 'a'}"]) == 0
+    out = capsys.readouterr().out
+    assert "2 ok, 0 diverged" in out and not (tmp_path / "a").exists()
+    assert run_cli([*sweep, "ic.seed=range(3)", "hydra/sweeper=per_job",
+                    f"hydra.sweep.dir={tmp_path / 'b'}"]) == 0
+    assert "1 ok, 0 diverged, 0 left_domain, 0 failed, 2 skipped" in capsys.readouterr().out
+    assert sorted(p.name for p in (tmp_path / "b").iterdir() if p.is_dir()) == ["2"]
+    assert run_cli([*sweep, "ic.seed=range(2)", "hydra/sweeper=batched",
+                    "hydra/launcher=joblib"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("nhstab-run: error: hydra/launcher=joblib: the "
+                                               "batched sweeper dispatches its own batches")
+    assert err[0].endswith("add hydra/sweeper=per_job to launch one Hydra job per run through it")
+
+
+def test_a_hydra_launcher_on_the_command_line_picks_the_per_job_sweeper(tmp_path, capsys):
+    need_extra("hydra_plugins.hydra_joblib_launcher", "cluster")
+    assert run_cli(["-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "controller=asmc",
+                    "plant=free_link", "ic=random_box", "ic.seed=range(2)", "sim.horizon=0.2",
+                    f"store.root={tmp_path / 'res'}", f"hydra.sweep.dir={tmp_path / 'j'}"]) == 0
+    assert "2 ok, 0 diverged" in capsys.readouterr().out
+    assert sorted(p.name for p in (tmp_path / "j").iterdir() if p.is_dir()) == ["0", "1"]

@@ -238,7 +238,8 @@ def test_help_shows_user_groups_and_nhstab_options(capsys):
     conf = Path(runner.__file__).parent / "conf"
     shown = {line.split(":")[0].strip(): line.split(":", 1)[1] for line in out.splitlines()
              if line.startswith("  ") and ":" in line and not line.strip().startswith("-")
-             and "nhstab-run" not in line}
+             and "nhstab-run" not in line
+             and "=" not in line.split(":")[0]}  # the "keys set most" lines are no groups
     groups = sorted(d.name for d in conf.iterdir() if d.is_dir() and d.name != "__pycache__"
                     and d.name != "tune")  # nhstab tune's studies: not a group of a run
     assert sorted(g for g in shown if "/" not in g and not g.startswith("hydra")) == groups
@@ -300,8 +301,8 @@ def warm():
 @pytest.mark.slow
 def test_resume_after_sigkill(tmp_path, warm):
     root = tmp_path / "res"
-    cmd = [*NHSTAB_RUN, "-m", "ic=random_box", "ic.seed=range(6)", "sim.horizon=0.5",
-           *_store_args(tmp_path)]
+    cmd = [*NHSTAB_RUN, "-m", "hydra/sweeper=per_job", "ic=random_box", "ic.seed=range(6)",
+           "sim.horizon=0.5", *_store_args(tmp_path)]  # the per-job path's (batched: its tests)
     kill_then_resume(cmd, tmp_path, root, n_runs=6, kill_at=2, timeout=240)
 
 
@@ -311,8 +312,8 @@ def test_ctrl_c_then_resume(tmp_path, warm):
     import signal
 
     root = tmp_path / "res"
-    cmd = [*NHSTAB_RUN, "-m", "ic=random_box", "ic.seed=range(8)", "sim.horizon=0.5",
-           *_store_args(tmp_path)]
+    cmd = [*NHSTAB_RUN, "-m", "hydra/sweeper=per_job", "ic=random_box", "ic.seed=range(8)",
+           "sim.horizon=0.5", *_store_args(tmp_path)]  # the per-job path's (batched: its tests)
     kill_then_resume(cmd, tmp_path, root, n_runs=8, kill_at=2, timeout=240, sig=signal.SIGINT)
     store = Store(root)
     assert sorted(store.sweep_meta(s)["state"] for s in store.sweeps().sweep_id) == [
@@ -326,8 +327,8 @@ def test_sweep_console_on_a_terminal(tmp_path, warm):
     hydra.verbose=nhstab.job the lines are shown, each on its own line above the bar."""
     import re
 
-    cmd = [*NHSTAB_RUN, "-m", "ic=random_box", "ic.seed=range(3)", "sim.horizon=0.2",
-           *_store_args(tmp_path)]
+    cmd = [*NHSTAB_RUN, "-m", "hydra/sweeper=per_job", "ic=random_box", "ic.seed=range(3)",
+           "sim.horizon=0.2", *_store_args(tmp_path)]
     code, screen = run_on_terminal(cmd, tmp_path)
     assert code == 0, screen
     pieces = re.split(r"[\r\n]+", screen)

@@ -138,7 +138,8 @@ def test_a_per_job_sweep_composes_each_job_once(tmp_path, monkeypatch, capsys):
     """nhstab-run plans the sweep without composing every job and the per_job sweeper does not
     re-validate, so only the launcher composes a job (issue 12: it was three times)."""
     calls = _count_compositions(monkeypatch)
-    sweep = ["-m", "case=bs_ppr_2", "controller.k1=1,2,3,4,5,6", "sim.horizon=0.05",
+    sweep = ["-m", "hydra/sweeper=per_job", "case=bs_ppr_2", "controller.k1=1,2,3,4,5,6",
+             "sim.horizon=0.05",
              f"store.root={tmp_path / 'res'}", f"hydra.sweep.dir={tmp_path / 'm'}"]
     assert run_cli(sweep) == 0
     assert "6 ok, 0 diverged" in capsys.readouterr().out
@@ -290,7 +291,8 @@ def test_a_basic_launcher_sweep_writes_what_hydras_launcher_writes(tmp_path, mon
         return real_run_job(cfg)
 
     monkeypatch.setattr(app, "run_job", recording)
-    args = ["-m", "case=bs_ppr_1,bs_ppr_2", "fidelity=thesis,chained", "sim.horizon=0.05,0.1",
+    args = ["-m", "hydra/sweeper=per_job", "case=bs_ppr_1,bs_ppr_2", "fidelity=thesis,chained",
+            "sim.horizon=0.05,0.1",
             *EXTRA, f"store.root={tmp_path / 'res'}", "store.rerun=true", "sweep.id=s-fixed",
             "hydra.sweep.subdir=${hydra.job.num}_${hydra.job.override_dirname}"]
     for tag, local in (("ours", True), ("hydras", False)):
@@ -405,3 +407,23 @@ def test_prepare_many_equals_prepare_one_by_one():
         np.testing.assert_array_equal(item.ic, want.ic)
         np.testing.assert_array_equal(item.x0, want.x0)
     assert got[0].x0 is not got[1].x0 and got[0].model is got[1].model
+
+
+def test_a_per_job_resume_launches_only_the_jobs_left_under_their_own_numbers(tmp_path,
+                                                                              capsys):
+    """Resuming 2 of 5 stored jobs launches 3 and says 3 (it said 5, issue 25): each keeps its
+    job number (its job directory), and the two stored have none made again."""
+    base = ["-m", "hydra/sweeper=per_job", "controller=asmc", "plant=free_link",
+            "ic=random_box", "sim.horizon=0.2", f"store.root={tmp_path / 'res'}",
+            "hydra.verbose=nhstab.job"]
+    assert run_cli([*base, "ic.seed=1,3", f"hydra.sweep.dir={tmp_path / 'first'}"]) == 0
+    capsys.readouterr()
+    assert run_cli([*base, "ic.seed=range(5)", f"hydra.sweep.dir={tmp_path / 'again'}"]) == 0
+    got = capsys.readouterr()
+    text = got.out + got.err
+    assert "2 already stored (skipped), 3 to run" in text
+    assert re.findall(r"Launching (\d+) jobs locally", text) == ["3"]
+    assert re.findall(r"\t#(\d+) : ", text) == ["0", "2", "4"]
+    assert sorted(p.name for p in (tmp_path / "again").iterdir() if p.is_dir()) == \
+        ["0", "2", "4"]
+    assert "3 ok, 0 diverged, 0 left_domain, 0 failed, 2 skipped (already stored)" in text
