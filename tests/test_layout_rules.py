@@ -35,6 +35,9 @@ KNOWN: dict[str, str] = {
         'house (the typed experiment, issue 26 item 2)',
     'lines runner.studies.robustness':
         'robust',
+    'lines runner.sweep':
+        'open (issue 26): the sweep's trajectory-bytes statement and jobs-left hand-over took '
+        'it past 600 lines',
 }
 
 
