@@ -36,7 +36,7 @@ KNOWN: dict[str, str] = {
     'lines runner.studies.robustness':
         'robust',
     'lines runner.sweep':
-        'open (issue 26): the sweep's trajectory-bytes statement and jobs-left hand-over took '
+        'open (issue 26): the trajectory-bytes statement and jobs-left hand-over took '
         'it past 600 lines',
 }
 
