@@ -11,7 +11,7 @@
 * No module of runner/ over :data:`MAX_LINES` lines.
 
 Every rule is checked over nhstab/, runner/, reports/ and hydra_plugins/. A breach that is
-being fixed elsewhere is listed in :data:`KNOWN` with who owns it: its test is an expected
+still open is listed in :data:`KNOWN` with the issue that owns it: its test is an expected
 failure (strict: once it passes, remove the entry). Never widen a rule to let code pass.
 """
 
@@ -29,15 +29,15 @@ MAX_LINES = 600
 #: the directories whose modules have the line limit
 LIMITED = ("runner",)
 
-#: breaches fixed on other branches: rule id -> owner (remove an entry when it passes)
+#: breaches still open: rule id -> the issue that owns them (remove an entry when it passes)
 KNOWN: dict[str, str] = {
     'lines runner.experiment':
-        'house (the typed experiment, issue 26 item 2)',
+        'issue 26 item 2: the typed experiment is still a dict checked in experiment.py',
     'lines runner.studies.robustness':
-        'robust',
+        'issue 26 item 1: the robustness study is one module of about 700 lines',
     'lines runner.sweep':
-        'open (issue 26): the trajectory-bytes statement and jobs-left hand-over took '
-        'it past 600 lines',
+        'issue 26 item 1: the trajectory-bytes statement and jobs-left hand-over took it past '
+        '600 lines',
 }
 
 
@@ -263,7 +263,7 @@ BREACHES = _breaches()
 def _params():
     for rule in sorted(set(BREACHES) | set(KNOWN)):
         owner = KNOWN.get(rule)
-        marks = [pytest.mark.xfail(strict=True, reason=f"owned by {owner}")] if owner else []
+        marks = [pytest.mark.xfail(strict=True, reason=owner)] if owner else []
         yield pytest.param(rule, marks=marks, id=rule)
 
 
