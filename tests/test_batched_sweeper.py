@@ -245,8 +245,7 @@ def test_a_sweeps_summary_names_its_fidelity(tmp_path, capsys, sweeper):
 
 def test_the_batched_sweeper_is_the_default_and_per_job_one_override_away(tmp_path, capsys):
     """nhstab-run -m runs batched (no job directories; issue 25);
-    hydra/sweeper=per_job makes one Hydra job (directory) per run; a Hydra launcher under an
-    explicit batched sweeper is one line saying to add hydra/sweeper=per_job."""
+    hydra/sweeper=per_job makes one Hydra job (directory) per run."""
     sweep = ["-m", "controller=asmc", "plant=free_link", "ic=random_box", "sim.horizon=0.2",
              f"store.root={tmp_path / 'res'}"]
     assert run_cli([*sweep, "ic.seed=range(2)", f"hydra.sweep.dir={tmp_path / 'a'}"]) == 0
@@ -256,6 +255,14 @@ def test_the_batched_sweeper_is_the_default_and_per_job_one_override_away(tmp_pa
                     f"hydra.sweep.dir={tmp_path / 'b'}"]) == 0
     assert "1 ok, 0 diverged, 0 left_domain, 0 failed, 2 skipped" in capsys.readouterr().out
     assert sorted(p.name for p in (tmp_path / "b").iterdir() if p.is_dir()) == ["2"]
+
+
+def test_a_hydra_launcher_under_an_explicit_batched_sweeper_is_one_line(tmp_path, capsys):
+    """A Hydra launcher under an explicit batched sweeper is one line saying to add
+    hydra/sweeper=per_job (the launcher must be installed to get this far)."""
+    need_extra("hydra_plugins.hydra_joblib_launcher", "cluster")
+    sweep = ["-m", "controller=asmc", "plant=free_link", "ic=random_box", "sim.horizon=0.2",
+             f"store.root={tmp_path / 'res'}"]
     assert run_cli([*sweep, "ic.seed=range(2)", "hydra/sweeper=batched",
                     "hydra/launcher=joblib"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
