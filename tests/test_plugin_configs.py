@@ -71,7 +71,8 @@ def test_an_unknown_option_that_is_no_plugin_gets_no_hint(capsys):
 
 def test_the_example_plugin_runs_by_name_after_pip_install(tmp_path):
     """Needs the example plug-in (examples/nhstab-supertwisting) installed; CI installs it."""
-    pytest.importorskip("nhstab_supertwisting", reason="the example plug-in is not installed")
+    pytest.importorskip("nhstab_supertwisting", reason="needs the example plug-in: pip install -e "
+                        "examples/nhstab-supertwisting")
     code = ("from runner.compose import compose_container, hydra_context\n"
             "with hydra_context():\n"
             "    c, _ = compose_container(['controller=super_twisting'])\n"

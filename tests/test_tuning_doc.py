@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tools"))
 import tuning_doc  # noqa: E402
 
-pytest.importorskip("optuna")
+pytest.importorskip("optuna", reason="needs the tune extra: pip install -e '.[tune]'")
 
 
 def test_the_page_has_one_generated_block_per_study_family():
