@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from markupsafe import escape
 from runner_util import NHSTAB_RUN
 
 from nhstab.store import Store
@@ -292,7 +293,7 @@ def test_reproduce_judges_the_robustness_statements_from_the_stored_study(reprod
     assert robustness_lines(claims)[0] in printed
     html = (out / "report.html").read_text()
     assert 'id="robustness-table"' in html
-    assert robustness_lines(claims)[0].replace("'", "&#39;") in html
+    assert str(escape(robustness_lines(claims)[0])) in html  # as Jinja escapes it
     assert "## The thesis's robustness" in (out / "reproduction.md").read_text()
 
 
@@ -463,6 +464,7 @@ def test_readme_docs_and_screenshot_show_what_reproduce_produces_now(reproduced)
     ``python tools/screenshot.py``."""
     from reports.reproduction import summary_lines
     from reports.reproduction_files import readme_markdown, table_digest
+    from reports.robustness import STATEMENTS
     from runner.studies.robustness import DRAWS as DEFAULT_DRAWS
 
     _, out, _ = reproduced
@@ -474,15 +476,16 @@ def test_readme_docs_and_screenshot_show_what_reproduce_produces_now(reproduced)
     settling = readme_markdown(table)
     assert body.startswith(settling), "README.md differs: python tools/readme_table.py"
     words = body[len(settling):]
-    assert f"; {DEFAULT_DRAWS} input-gain draws per level)" in words, \
+    assert f"; {DEFAULT_DRAWS} input-gain draws per level;" in words, \
         "README.md differs: python tools/readme_table.py"
-    assert all(f"\n| {c} | " in words for c in CASES)
+    assert all(f"\n| {st.section} | {st.law} | " in words for st in STATEMENTS), \
+        "README.md differs: python tools/readme_table.py"
     cli = _block(ROOT / "docs" / "cli.md", "reproduce-output")
     quoted = [ln[len("      - "):] for ln in cli.splitlines() if ln.startswith("      - ")]
     n = len(summary_lines(table))
     assert quoted[:n] == summary_lines(table), \
         "docs/cli.md differs: python tools/readme_table.py"
-    assert [q.split(" (")[0] for q in quoted[n:]] == ["thesis robustness words"]
+    assert [q.split(" (")[0] for q in quoted[n:]] == ["thesis robustness statements"]
     assert re.search(r"reproduce: (\d+) rows", cli).group(1) == str(len(table))
     digest = (ROOT / "docs" / "img" / "report.table-sha256").read_text().split()[0]
     assert digest == table_digest(table), "docs/img/report.png shows another table:" \
