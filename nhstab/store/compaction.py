@@ -59,6 +59,16 @@ TIER_RATIO = 2
 DEAD_FRACTION = 0.25
 
 
+
+def _arrow_reader(rel, rows: int):
+    """A relation's result as a pyarrow RecordBatchReader of ``rows``-row batches: DuckDB 2.0
+    calls it ``to_arrow_reader`` (and deprecates ``fetch_arrow_reader``), 1.2 has only the
+    latter (pyproject.toml allows duckdb >= 1.2; CI's lower-bounds step runs 1.2)."""
+    try:
+        return rel.to_arrow_reader(rows)
+    except AttributeError:  # DuckDB 1.2 (a relation's unknown attribute is a column lookup)
+        return rel.fetch_arrow_reader(rows)
+
 def _index_name(gen: int) -> str:
     return f"index-{gen:010d}.json"
 
@@ -226,9 +236,9 @@ def _write_tier(con, snap: Snapshot, merged: list[Path], final: Path, kept_sql: 
     try:
         # written by pyarrow, not DuckDB's COPY, for its page checksums (module integrity)
         con.execute("SET TimeZone = 'UTC'")
-        reader = con.sql(
+        reader = _arrow_reader(con.sql(
             f"SELECT * FROM ({base}) QUALIFY row_number() OVER (PARTITION BY run_id "
-            f"ORDER BY {LATEST_ORDER}) = 1 ORDER BY run_id").to_arrow_reader(COMPACT_ROW_GROUP)
+            f"ORDER BY {LATEST_ORDER}) = 1 ORDER BY run_id"), COMPACT_ROW_GROUP)
         with naming(tmp), pq.ParquetWriter(tmp, reader.schema, compression="zstd",
                                            **integrity.WRITE_OPTIONS) as writer:
             for batch in reader:
