@@ -272,6 +272,40 @@ def test_grouped_sweep_report_in_chromium(grouped, browser, tmp_path):
     ctx.close()
 
 
+#: run ids that read as numbers: 16 hex digits can be all digits, or digits around one "e"
+NUMBER_LIKE_IDS = ("89001e0656215850", "1234567890123456", "0000000000000e01")
+
+
+def test_run_ids_that_look_like_numbers_stay_text(grouped, browser, tmp_path):
+    """A run id is text in every cell and sort, whatever its digits (the paged table once
+    showed "89001e0656215850" as Infinity: its script parsed every number-like text)."""
+    import base64
+    import gzip
+    import re
+
+    _, ids, path, _ = grouped
+    html = path.read_text(encoding="utf-8")
+    m = re.search(r"data:application/gzip;base64,([A-Za-z0-9+/=]+)", html)
+    csv = gzip.decompress(base64.b64decode(m.group(1))).decode()
+    for old, new in zip(ids, NUMBER_LIKE_IDS, strict=False):
+        assert csv.count(old) == 1
+        csv = csv.replace(old, new)
+    planted = base64.b64encode(gzip.compress(csv.encode(), mtime=0)).decode()
+    out = tmp_path / "planted.html"
+    out.write_text(html.replace(m.group(1), planted), encoding="utf-8")
+    ctx, page, errors, foreign, _ = _open(browser, out)
+    page.locator("details.runs > summary").click()
+    shown = lambda: page.eval_on_selector(  # noqa: E731
+        "#runs-table", "t => [...t.tBodies[0].rows].map(r => [...r.cells].filter((c, i) =>"
+        " t.tHead.rows[0].cells[i].dataset.key === 'run_id').map(c => c.textContent)[0])")
+    assert shown()[:3] == list(NUMBER_LIKE_IDS)
+    page.locator('#runs-table th[data-key="run_id"]').click()  # text order, not by value
+    every = sorted([*NUMBER_LIKE_IDS, *ids[3:]])
+    assert shown() == every[:PAGE]
+    assert errors == [] and foreign == []
+    ctx.close()
+
+
 def test_compare_report_in_chromium(grouped, browser):
     _, _, _, path = grouped
     ctx, page, errors, foreign, _ = _open(browser, path)
