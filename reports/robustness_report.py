@@ -172,13 +172,11 @@ def _level_cell(x, single: bool) -> Cell:
 
 def _margin_cell(m, is_censored: bool, levels, symbol: str) -> Cell:
     """The margin in words: "≥ δmax (grid limit)" when censored, "< δ₁" when the first level
-    above 0 fails; a deterministic family's says so."""
+    above 0 fails (a deterministic family's section says that each level is one run)."""
     if m in (FAILS_NOMINALLY, TRIVIAL):
         return Cell(str(m), "", "ns")
-    text = margin_text(m, is_censored, sorted(x.delta for x in levels), symbol)
-    if _single(levels):
-        text = f"{symbol} {text} (one run per level)"
-    return Cell(text, repr(float(m)), "num")
+    return Cell(margin_text(m, is_censored, sorted(x.delta for x in levels), symbol),
+                repr(float(m)), "num")
 
 
 def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
@@ -274,9 +272,11 @@ def success_figure(sub: pd.DataFrame, family: str, threshold: float = 0.95) -> s
                 d = np.array([x.delta for x in lv])
                 rate = np.array([x.rate for x in lv])
                 # an interval of one run (the nominal level; a deterministic family) says
-                # nothing: no band there
-                lo = np.array([x.lo if x.n > 1 else np.nan for x in lv])
-                hi = np.array([x.hi if x.n > 1 else np.nan for x in lv])
+                # nothing: no band there; nor over the ICs of the disturbance family (its own
+                # IC is no random draw)
+                banded = family != DISTURBANCE
+                lo = np.array([x.lo if x.n > 1 and banded else np.nan for x in lv])
+                hi = np.array([x.hi if x.n > 1 and banded else np.nan for x in lv])
                 note = ""
                 if bool(g["trivial"].any()):
                     note = f" ({TRIVIAL})"
@@ -371,9 +371,10 @@ CRITERION_TEXT = (
     f" criterion finds (docs/robustness.md, criterion v2, fixed before it was measured).")
 
 
-def _judged(df: pd.DataFrame) -> Table | None:
+def _judged(df: pd.DataFrame) -> tuple[Table, list[str]] | None:
     """The thesis's robustness statements judged (docs/robustness.md, criterion v2), those
-    whose cases the study has in both families at thesis fidelity for their own law."""
+    whose cases the study has in both families at thesis fidelity for their own law: the
+    table and, per statement, why (a list below it: a long text column would not fit)."""
     ok = []
     for st in STATEMENTS:
         for case in st.cases:
@@ -385,10 +386,11 @@ def _judged(df: pd.DataFrame) -> Table | None:
         return None
     j = robustness_claims(df[df["case"].isin(ok)])
     keys = ["statement", "controller", "cases", "thesis_word", "input_gain_margin_shown",
-            "disturbance_margin_shown", "robust", "verdict", "reason"]
+            "disturbance_margin_shown", "robust", "verdict"]
     labels = ["statement", "law", "cases", "thesis's word", "input-gain margin δ*",
-              "disturbance margin α*", "robust by the criterion", "verdict", "why"]
-    return frame_table(j, keys, labels=labels)
+              "disturbance margin α*", "robust by the criterion", "verdict"]
+    why = [f"{r['statement']}: {r['reason']}" for _, r in j.iterrows()]
+    return frame_table(j, keys, labels=labels), why
 
 
 def _rejections(sub: pd.DataFrame) -> str:
@@ -463,7 +465,8 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
         n = int(sub[sub["valid"]].groupby(["case", "law", "fidelity", "ic", "delta"]).size()
                 .max()) if sub["valid"].any() else 0
         n_ics = int(sub.groupby(["case", "law", "fidelity"])["ic"].nunique().max())
-        band = (f"one run per level: no interval; dashed grey: {threshold:g}" if n <= 1 else
+        band = (f"one run per level and IC: no interval; dashed grey: {threshold:g}"
+                if n <= 1 or fam == DISTURBANCE else
                 f"shaded: the exact (Clopper–Pearson) 95% interval of each level of more than"
                 f" one run; dashed grey: {threshold:g}, which every level's lower bound must"
                 f" reach up to the margin")
@@ -488,10 +491,12 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
         families.append({"section": sec, "table": family_table(df, table, fam),
                          "id": f"margin-{re.sub(r'[^A-Za-z0-9_-]', '-', fam)}", "name": name})
     cache.prune()
+    judged = _judged(df)
     prov = provenance if provenance is not None else df
     html = _env().get_template("robustness.html.j2").render(
         title=title, n_runs=int(df["run_id"].nunique()), families=families,
-        judged=_judged(df), criterion=CRITERION_TEXT,
+        judged=judged[0] if judged else None, why=judged[1] if judged else [],
+        criterion=CRITERION_TEXT,
         threshold=threshold, provenance=render_provenance(command, prov, grouped=True))
     return _write(Path(out_dir) / filename, html)
 

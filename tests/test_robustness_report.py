@@ -187,8 +187,9 @@ def test_words_not_numbers_for_fails_nominally_trivial_censored_and_rejections(p
     # the deterministic family: each level one run, judged in words, no interval; one row
     # per IC
     dist = {(c[0][1], c[3][1]): c for c in tables["margin-disturbance"]["rows"]}
-    assert dist[("asmc_fl_1", "own")][5][1] == "α 2 (one run per level)"
-    assert dist[("asmc_fl_1", "random_box:0")][5][1] == "α ≥ 4 (grid limit) (one run per level)"
+    assert dist[("asmc_fl_1", "own")][5][1] == "2"
+    assert dist[("asmc_fl_1", "random_box:0")][5][1] == "≥ 4 (grid limit)"
+    assert dist[("bs_ppr_2", "own")][5][1] == "0.5"
     assert dist[("bs_ppr_1", "random_box:0")][5][1] == FAILS_NOMINALLY
     assert [c[1] for c in dist[("bs_ppr_1", "own")][7:]] == ["succeeds"] * 4 + ["fails"] * 3
     assert "%" not in "".join(c[1] for r in dist.values() for c in r[7:])
@@ -266,6 +267,9 @@ def test_the_judged_statements_on_the_page_follow_the_criterion(page):
         "thesis §5.1.2": ("0.2 (asmc_fl_1)", "2 (asmc_fl_1 own)", "claim holds"),
         "thesis §5.1.3": (f"{FAILS_NOMINALLY} (asmcbf_fl_1)", "≥ 4 (grid limit) (asmcbf_fl_1 own)",
                           "claim fails")}
+    # why, per statement, below the table
+    assert "<li>thesis §4.2.1: (1) input-gain margin δ* 0.05 ≥ 0.2" not in page
+    assert "<li>thesis §4.2.1: (1) input-gain margin δ* 0.05 &lt; 0.2 (set by bs_ppr_1)" in page
 
 
 def test_a_report_of_one_family_only(study, tmp_path):
