@@ -434,7 +434,7 @@ def write_table(table: pd.DataFrame, out_dir: str | Path,
     if claims is not None and len(claims):
         _atomic_write(out / ROBUSTNESS_CSV, claims.to_csv(index=False, na_rep="",
                                                           lineterminator="\n"))
-        md += ("\n## The thesis's robustness words (docs/robustness.md)\n\n"
+        md += ("\n## The thesis's robustness statements (docs/robustness.md, criterion v2)\n\n"
                + "".join(f"- {line}\n" for line in robustness_lines(claims)) + "\n"
                + to_markdown(claims))
     else:

@@ -292,7 +292,9 @@ def test_reproduce_judges_the_robustness_statements_from_the_stored_study(reprod
     assert robustness_lines(claims)[0] in printed
     html = (out / "report.html").read_text()
     assert 'id="robustness-table"' in html
-    assert robustness_lines(claims)[0].replace("'", "&#39;") in html
+    from markupsafe import escape
+
+    assert str(escape(robustness_lines(claims)[0])) in html  # as the template escapes it
     assert "## The thesis's robustness" in (out / "reproduction.md").read_text()
 
 
