@@ -464,3 +464,18 @@ def test_figures_are_reused_while_what_they_draw_is_unchanged(study, tmp_path, m
     render(changed, tmp_path / "c", figure_cache=cache)
     assert drawn == ["success_figure", "settling_figure"]
     assert len(list(cache.glob("*.json"))) == 2
+
+
+def test_the_verdict_follows_from_the_two_numbers_in_the_table(study):
+    """A reader predicts "robust" from the table alone: δ* ≥ 0.2 (or trivial) and α* ≥ 1."""
+    from reports.robustness import ROBUST_ALPHA, ROBUST_MARGIN
+
+    for claims in (robustness_claims(study),
+                   robustness_claims(study[study["case"] != "asmc_fl_1"])):
+        for _, r in claims.iterrows():
+            d, a = r["input_gain_margin"], r["disturbance_margin"]
+            first = d == TRIVIAL or (not isinstance(d, str) and d >= ROBUST_MARGIN)
+            second = not isinstance(a, str) and a >= ROBUST_ALPHA
+            assert r["robust"] == (first and second), r["statement"]
+            word = {st.section: st.robust for st in STATEMENTS}[r["statement"]]
+            assert (r["verdict"] == "claim holds") == (r["robust"] == word)
