@@ -1,5 +1,5 @@
 """The reproduction table's files (:mod:`reports.reproduction`): ``reproduction.csv`` and
-``reproduction.md`` (with the thesis's robustness words, :data:`ROBUSTNESS_CSV`), the
+``reproduction.md`` (with the thesis's robustness statements, :data:`ROBUSTNESS_CSV`), the
 Markdown the README shows and the digest that names it."""
 
 from __future__ import annotations
@@ -87,7 +87,7 @@ def write_table(table: pd.DataFrame, out_dir: str | Path,
     if claims is not None and len(claims):
         _atomic_write(out / ROBUSTNESS_CSV, claims.to_csv(index=False, na_rep="",
                                                           lineterminator="\n"))
-        md += ("\n## The thesis's robustness words (docs/robustness.md)\n\n"
+        md += ("\n## The thesis's robustness statements (docs/robustness.md, criterion v2)\n\n"
                + "".join(f"- {line}\n" for line in robustness_lines(claims)) + "\n"
                + to_markdown(claims))
     else:
@@ -110,7 +110,7 @@ README_COLUMNS = (*KEY_COLUMNS, "adaptation", "disturbance", "counted", "final_n
 def readme_markdown(table: pd.DataFrame, claims: pd.DataFrame | None = None) -> str:
     """What the README shows of a reproduction: the summary as a list, then the table's
     :data:`README_COLUMNS` (``tools/readme_table.py`` writes it; a test compares it with what
-    ``nhstab reproduce`` produces now); with ``claims``, then the robustness words' lines and
+    ``nhstab reproduce`` produces now); with ``claims``, then the robustness statements' lines and
     table.
 
     Parameters

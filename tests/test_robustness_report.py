@@ -187,8 +187,9 @@ def test_words_not_numbers_for_fails_nominally_trivial_censored_and_rejections(p
     # the deterministic family: each level one run, judged in words, no interval; one row
     # per IC
     dist = {(c[0][1], c[3][1]): c for c in tables["margin-disturbance"]["rows"]}
-    assert dist[("asmc_fl_1", "own")][5][1] == "α 2 (one run per level)"
-    assert dist[("asmc_fl_1", "random_box:0")][5][1] == "α ≥ 4 (grid limit) (one run per level)"
+    assert dist[("asmc_fl_1", "own")][5][1] == "2"
+    assert dist[("asmc_fl_1", "random_box:0")][5][1] == "≥ 4 (grid limit)"
+    assert dist[("bs_ppr_2", "own")][5][1] == "0.5"
     assert dist[("bs_ppr_1", "random_box:0")][5][1] == FAILS_NOMINALLY
     assert [c[1] for c in dist[("bs_ppr_1", "own")][7:]] == ["succeeds"] * 4 + ["fails"] * 3
     assert "%" not in "".join(c[1] for r in dist.values() for c in r[7:])
@@ -266,6 +267,9 @@ def test_the_judged_statements_on_the_page_follow_the_criterion(page):
         "thesis §5.1.2": ("0.2 (asmc_fl_1)", "2 (asmc_fl_1 own)", "claim holds"),
         "thesis §5.1.3": (f"{FAILS_NOMINALLY} (asmcbf_fl_1)", "≥ 4 (grid limit) (asmcbf_fl_1 own)",
                           "claim fails")}
+    # why, per statement, below the table
+    assert "<li>thesis §4.2.1: (1) input-gain margin δ* 0.05 ≥ 0.2" not in page
+    assert "<li>thesis §4.2.1: (1) input-gain margin δ* 0.05 &lt; 0.2 (set by bs_ppr_1)" in page
 
 
 def test_a_report_of_one_family_only(study, tmp_path):
@@ -461,3 +465,18 @@ def test_figures_are_reused_while_what_they_draw_is_unchanged(study, tmp_path, m
     render(changed, tmp_path / "c", figure_cache=cache)
     assert drawn == ["success_figure", "settling_figure"]
     assert len(list(cache.glob("*.json"))) == 2
+
+
+def test_the_verdict_follows_from_the_two_numbers_in_the_table(study):
+    """A reader predicts "robust" from the table alone: δ* ≥ 0.2 (or trivial) and α* ≥ 1."""
+    from reports.robustness import ROBUST_ALPHA, ROBUST_MARGIN
+
+    for claims in (robustness_claims(study),
+                   robustness_claims(study[study["case"] != "asmc_fl_1"])):
+        for _, r in claims.iterrows():
+            d, a = r["input_gain_margin"], r["disturbance_margin"]
+            first = d == TRIVIAL or (not isinstance(d, str) and d >= ROBUST_MARGIN)
+            second = not isinstance(a, str) and a >= ROBUST_ALPHA
+            assert r["robust"] == (first and second), r["statement"]
+            word = {st.section: st.robust for st in STATEMENTS}[r["statement"]]
+            assert (r["verdict"] == "claim holds") == (r["robust"] == word)
