@@ -17,7 +17,7 @@ import nhstab
 from nhstab.store import run_id, run_ids
 
 from .experiment import (
-    Normalized,
+    Experiment,
     Prepared,
     RecordColumns,
     Rejected,
@@ -44,7 +44,7 @@ def _identify(experiment: Any) -> str:
     if isinstance(experiment, Prepared):
         return experiment.run_id
     try:
-        return run_id(normalize_experiment(experiment))
+        return run_id(normalize_experiment(experiment).config)
     except ConfigError:
         return _fallback_id(experiment)
 
@@ -53,10 +53,10 @@ def _identify_all(experiments: Sequence[Any], memo: dict | None = None) -> list[
     """:func:`_identify` of each; the normalized experiments (:func:`normalize_many`) in one
     :func:`nhstab.store.run_ids` call, so a section they share is written as JSON once
     (``memo``: its memo, shared with the records' :class:`~runner.experiment.RecordColumns`)."""
-    normalized = [i for i, e in enumerate(experiments) if type(e) is Normalized]
+    normalized = [i for i, e in enumerate(experiments) if type(e) is Experiment]
     out: list[str | None] = [None] * len(experiments)
     try:
-        for i, rid in zip(normalized, run_ids([experiments[i] for i in normalized], memo),
+        for i, rid in zip(normalized, run_ids([experiments[i].config for i in normalized], memo),
                           strict=True):
             out[i] = rid
     except TypeError:
@@ -73,16 +73,15 @@ def _failed_record(rid: str, experiment: Any, exc: BaseException, tb: str | None
     cols: dict[str, Any] = {}
     cfg = None
     rejected = isinstance(exc, Rejected)
-    if isinstance(experiment, dict):
+    try:
+        exp = normalize_experiment(experiment)
+        cols = config_columns(exp, ic, exc.realized if rejected else None)
+        cfg = json.dumps(exp.config, sort_keys=True, allow_nan=True)
+    except ConfigError:  # not an experiment: its config as given, no columns
         try:
-            exp = normalize_experiment(experiment)
-        except ConfigError:
-            exp = experiment
-        try:
-            cols = config_columns(exp, ic, exc.realized if rejected else None)
-            cfg = json.dumps(exp, sort_keys=True, allow_nan=True, default=repr)
-        except (TypeError, ValueError, AttributeError):
-            cols, cfg = {}, None
+            cfg = json.dumps(experiment, sort_keys=True, allow_nan=True, default=repr)
+        except (TypeError, ValueError):
+            cfg = None
     message = str(exc) if isinstance(exc, ConfigError) else f"{type(exc).__name__}: {exc}"
     rec = {"run_id": rid, "status": "rejected" if rejected else "failed", "message": message,
            "traceback": tb, "config": cfg}
@@ -119,9 +118,7 @@ def _chunk(batch: list[Prepared], result: nhstab.SimulationResult):
         return None
     from nhstab.trajectories import run_chunk
 
-    from .experiment import trajectory_dtype
-
-    return run_chunk(result, [p.run_id for p in batch], trajectory_dtype(batch[0].experiment))
+    return run_chunk(result, [p.run_id for p in batch], batch[0].experiment.trajectory_dtype)
 
 
 def _timed(records: list[dict], t0: float, t1: float, n: int) -> list[dict]:

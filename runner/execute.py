@@ -40,7 +40,7 @@ from nhstab.store import Store, hostname
 from ._records import _chunk, _failed_record, _identify_all, _ok_records, _timed
 from .entry import sigterm_as_interrupt
 from .experiment import (
-    Normalized,
+    Experiment,
     Prepared,
     RecordColumns,
     normalize_many,
@@ -384,11 +384,11 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
     rerun
         Run even the runs already stored with a final status (``store.rerun=true``).
     identified
-        ``(run ids, memo)`` of exactly these experiments, each :class:`Normalized`, from
+        ``(run ids, memo)`` of exactly these experiments, each an :class:`Experiment`, from
         :func:`nhstab.store.run_ids` with that memo (:attr:`runner.sweep.Plan.ids_memo`: the
         batched sweeper's chunks run in the planning process), so they are not identified a
         second time and their ``experiment_hash`` comes from the planner's section texts.
-        Ignored unless every experiment is :class:`Normalized`.
+        Ignored unless every experiment is an :class:`Experiment`.
     progress
         Called with the number of runs of each part written (e.g. a progress bar's update).
 
@@ -413,7 +413,7 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
     if len(metas) != len(experiments):
         raise ValueError(f"metas: {len(metas)} entries for {len(experiments)} experiments")
     trusted = (identified is not None and len(identified[0]) == len(experiments)
-               and all(type(e) is Normalized for e in experiments))
+               and all(type(e) is Experiment for e in experiments))
     # normalized once, a shared section checked once: then identified once, prepared as is
     experiments = [exp if isinstance(norm, ConfigError) else norm
                    for exp, norm in zip(experiments, normalize_many(experiments), strict=True)]

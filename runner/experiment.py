@@ -1,21 +1,23 @@
-"""The experiment: a plain dict in, validated nhstab objects out (docs/architecture.md).
+"""The experiment: a composed config parsed once into a frozen, typed :class:`Experiment`
+(docs/architecture.md, "The experiment").
 
-An *experiment* is a plain dict with exactly the keys ``plant, controller, fidelity,
-disturbance, ic, sim, metrics`` (:data:`nhstab.store.EXPERIMENT_KEYS`); its run id hashes
-exactly that. Everything else (case, store, sweep, report, Hydra) is metadata kept beside the
-run. Nothing here imports Hydra or OmegaConf: the batched sweeper and ``nhstab reproduce`` call
-it with plain dicts and get the same experiments, hence the same ids, as the Hydra app.
+An experiment's plain form has exactly the keys ``plant, controller, fidelity, disturbance,
+ic, sim, metrics`` (:data:`nhstab.store.EXPERIMENT_KEYS`), plus ``belief`` and ``uncertainty``
+when set; its run id hashes exactly that. Everything else (case, store, sweep, report, Hydra)
+is metadata kept beside the run. Nothing here imports Hydra or OmegaConf: the batched sweeper
+and the studies call it with plain dicts and get the same experiments, hence the same ids.
 
-Two steps, two kinds of error:
+* :func:`normalize_experiment` parses a plain dict into an :class:`Experiment`: the plant and
+  law classes its ``_target_`` names, every section complete and coerced by its declaration
+  (the plant's and the law's dataclass fields, :mod:`runner.schema`'s ``SimConfig`` ...), the
+  ``ic.mapping`` resolved (notes §1). Parsing an :class:`Experiment` returns it.
+* Everything else is derived from that value: its id (:func:`experiment_id`), the true and
+  believed plants (:func:`realize`), the nhstab objects, packing and arrays (:func:`prepare`),
+  the record columns (:class:`RecordColumns`). Building an object checks its values (positive
+  masses and gains, a non-singular PPR, an IC inside the chart domain, ...).
 
-* :func:`normalize_experiment` checks structure (keys and types; :mod:`runner.schema`),
-  fills defaults, coerces numbers and resolves ``ic.mapping: null`` to the fidelity's default
-  (notes §1). It is idempotent, and it is what the run id is computed from.
-* :func:`prepare` builds the nhstab objects (which check values: positive masses and gains,
-  a non-singular PPR, an IC inside the chart domain, ...) and the ``simulate`` keywords.
-
-Both raise :class:`~runner.schema.ConfigError`, a ``ValueError`` whose one-line message names
-the config key and the value.
+Both steps raise :class:`~runner.schema.ConfigError`, a ``ValueError`` whose one-line message
+names the config key and the value.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from __future__ import annotations
 import functools
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -34,16 +36,9 @@ from nhstab.controllers.base import Controller
 from nhstab.models import FIDELITIES, MAPPINGS
 from nhstab.plants import Plant
 from nhstab.simulate import ADAPTIVE_METHODS, CONTROL_MODES, FIXED_METHODS
-from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, experiment_hashes, run_id, run_ids
+from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, experiment_hashes, run_ids
 from nhstab.trajectories import TRAJECTORY_DTYPES
-from nhstab.uncertainty import (
-    PHYSICAL,
-    TARGETS,
-    input_channels,
-    perturb,
-    plant_params,
-    unit_vector,
-)
+from nhstab.uncertainty import PHYSICAL, TARGETS, input_channels, perturb, plant_params, unit_vector
 
 from .schema import (
     IC_KINDS,
@@ -58,54 +53,85 @@ from .schema import (
 )
 
 __all__ = [
-    "EXPERIMENT_KEYS", "normalize_experiment", "normalize_many", "experiment_id",
+    "EXPERIMENT_KEYS", "Experiment", "normalize_experiment", "normalize_many", "experiment_id",
     "experiment_ids", "Prepared", "prepare", "prepare_many", "ic_values", "config_columns",
     "RecordColumns", "ConfigError", "Rejected", "Realized", "realize", "run_kwargs",
 ]
 
 #: names of the six thesis-notation IC entries, as record columns ic_<name>
 IC_NAMES = ("x", "y", "theta", "dx", "dy", "dtheta")
-
-
-def _finite_positive(path: str, value: float | None, *, allow_none: bool = False) -> None:
-    if value is None and allow_none:
-        return
-    if value is None or not math.isfinite(value) or value <= 0:
-        raise ConfigError(f"{path} = {value!r}: must be a finite number > 0")
-
-
-def _vector(path: str, value: Any, n: int, *, allow_none: bool) -> list[float] | None:
-    """A scalar broadcast to ``n`` floats, or a list of ``n`` floats (None if allowed)."""
-    if value is None:
-        if allow_none:
-            return None
-        raise ConfigError(f"{path} = None: expected one number or {n}")
-    if isinstance(value, bool):
-        raise ConfigError(f"{path} = {value!r}: expected one number or a list of {n}")
-    if isinstance(value, int | float):
-        return [float(value)] * n
-    if isinstance(value, list) and len(value) == n and all(
-            isinstance(v, int | float) and not isinstance(v, bool) for v in value):
-        return [float(v) for v in value]
-    raise ConfigError(f"{path} = {value!r}: expected one number or a list of {n} numbers")
-
-
 #: the per-channel sim keys (issue 13) and their nominal value
 INPUT_KEYS = {"input_gain": 1.0, "input_bias": 0.0}
 
 
-def _channels(path: str, value: Any, names: tuple[str, ...], nominal: float) -> list[float]:
-    """An input-channel setting as one float per channel (null: the nominal value)."""
-    n = len(names)
-    if value is None:
-        return [nominal] * n
+@dataclass(frozen=True, eq=False)
+class Experiment(Mapping):
+    """A parsed experiment (:func:`normalize_experiment`): the classes its targets name, the
+    fidelity and the checked sections, never mutated. As a mapping it is its plain form
+    (:attr:`config`, what the run id hashes and a record's ``config`` JSON holds); a section
+    several experiments share (a sweep's unswept ones) is one object, so what is derived from
+    it is made once per batch (:func:`prepare_many`, :class:`RecordColumns`)."""
+
+    plant_cls: type[Plant]
+    controller_cls: type[Controller]
+    fidelity: str
+    plant: dict
+    controller: dict
+    disturbance: dict
+    ic: dict
+    sim: dict
+    metrics: dict
+    #: the believed plant's complete section, or None: the controller believes the plant
+    belief: dict | None = None
+    #: the ``uncertainty=random`` section, or None: nothing is perturbed
+    uncertainty: dict | None = None
+
+    @functools.cached_property
+    def config(self) -> dict:
+        """The plain form: :data:`EXPERIMENT_KEYS`, and ``belief``/``uncertainty`` when set."""
+        out = {k: getattr(self, k) for k in EXPERIMENT_KEYS}
+        out.update({k: getattr(self, k) for k in OPTIONAL_KEYS if getattr(self, k) is not None})
+        return out
+
+    def __getitem__(self, key: str) -> Any:
+        return self.config[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.config)
+
+    def __len__(self) -> int:
+        return len(self.config)
+
+    @functools.cached_property
+    def channels(self) -> tuple[str, ...]:
+        """The input channels the loop applies (:func:`nhstab.uncertainty.input_channels`)."""
+        return input_channels(self.fidelity, self.plant_cls)
+
+    @property
+    def trajectory_dtype(self) -> str:
+        """The stored trajectory's precision (the default float64 is left out of ``sim``)."""
+        return self.sim.get("trajectory_dtype", "float64")
+
+
+# --------------------------------------------------------------------------------------------
+# Parsing: a plain dict -> Experiment
+# --------------------------------------------------------------------------------------------
+def _finite_positive(path: str, value: float | None) -> None:
+    if value is None or not math.isfinite(value) or value <= 0:
+        raise ConfigError(f"{path} = {value!r}: must be a finite number > 0")
+
+
+def _floats(path: str, value: Any, n: int, *, none: Any, words: str) -> Any:
+    """One number broadcast to ``n`` floats or a list of ``n`` numbers; ``None`` is ``none``
+    (a ValueError: refused with ``words``' message)."""
+    if value is None and none is not ValueError:
+        return none
     if isinstance(value, int | float) and not isinstance(value, bool):
         return [float(value)] * n
     if isinstance(value, list) and len(value) == n and all(
             isinstance(v, int | float) and not isinstance(v, bool) for v in value):
         return [float(v) for v in value]
-    raise ConfigError(f"{path} = {value!r}: expected null, one number or a list of {n} numbers,"
-                      f" one per input channel ({', '.join(names)})")
+    raise ConfigError(f"{path} = {value!r}: {words}")
 
 
 def _check_ic(ic: Any, fidelity: str) -> dict:
@@ -119,8 +145,7 @@ def _check_ic(ic: Any, fidelity: str) -> dict:
     for key in ("values", "low", "high"):
         if key in out and len(out[key]) != 6:
             raise ConfigError(
-                f"ic.{key} = {out[key]!r}: expected 6 entries [x, y, theta, x', y', theta']"
-            )
+                f"ic.{key} = {out[key]!r}: expected 6 entries [x, y, theta, x', y', theta']")
     if kind == "random_box":
         if out["seed"] < 0:
             raise ConfigError(f"ic.seed = {out['seed']!r}: must be an integer >= 0")
@@ -128,141 +153,12 @@ def _check_ic(ic: Any, fidelity: str) -> dict:
         if bad:
             raise ConfigError(
                 f"ic.low = {out['low']!r}, ic.high = {out['high']!r}: low must not exceed high"
-                f" (entry {IC_NAMES[bad[0]]})"
-            )
-    mapping = out["mapping"]
-    if mapping is None:
-        mapping = "chart" if fidelity == "physical" else "positional"
-    if mapping not in MAPPINGS:
-        raise ConfigError(f"ic.mapping = {mapping!r}: expected one of {', '.join(MAPPINGS)}"
-                          " or null (the fidelity's default)")
-    out["mapping"] = mapping
-    return out
-
-
-class Normalized(dict):
-    """A normalized experiment (:func:`normalize_experiment`'s result): a plain dict that also
-    knows the plant and law classes its ``_target_`` names, so that nothing checks it again
-    (normalizing it returns it as is; :func:`prepare` and :func:`config_columns` read the
-    classes). Like every experiment it is not mutated after it is made."""
-
-    plant_cls: type
-    controller_cls: type
-
-
-def _component_class(exp: dict, section: str) -> type:
-    """The class that ``exp[section]``'s ``_target_`` names (``section``: plant or controller):
-    read from a :class:`Normalized` experiment, whose sections were checked once already, else
-    checked now (raising :class:`~runner.schema.ConfigError` naming the key)."""
-    if type(exp) is Normalized:
-        return exp.plant_cls if section == "plant" else exp.controller_cls
-    return check_component(section, exp[section], Plant if section == "plant" else Controller)[0]
-
-
-def normalize_experiment(experiment: Any) -> dict:
-    """Check an experiment's structure and return its canonical plain form.
-
-    Parameters
-    ----------
-    experiment
-        A plain dict with exactly the keys :data:`EXPERIMENT_KEYS`. Sections may omit keys
-        that have defaults (``sim: {}`` is the default ``sim``); ``plant`` and ``controller``
-        need ``_target_`` (e.g. ``nhstab.PPR``) and, for controllers, every gain without a
-        default.
-
-    Returns
-    -------
-    dict
-        A new dict: every key present, numbers coerced to the schema's types, ``_target_``
-        canonical, ``ic.mapping`` resolved, ``sim.v_limit``/``force_limit``/``noise_std``
-        broadcast to lists, ``sim.input_gain``/``input_bias`` to one float per input channel
-        of the fidelity (null: 1 and 0, so an explicit nominal value is the same run).
-        ``normalize_experiment(normalize_experiment(e)) == normalize_experiment(e)``.
-
-    Raises
-    ------
-    ConfigError
-        An unknown, missing or mistyped key, naming it and its value.
-    """
-    if type(experiment) is Normalized:  # checked already: the same dict, not checked again
-        return experiment
-    _check_keys(experiment)
-    return _normalized(experiment, None)
-
-
-def _check_keys(experiment: Any) -> None:
-    if not isinstance(experiment, dict):
-        raise ConfigError(f"experiment = {experiment!r}: expected a dict")
-    unknown = sorted(set(experiment) - set(EXPERIMENT_KEYS) - set(OPTIONAL_KEYS))
-    missing = [k for k in EXPERIMENT_KEYS if k not in experiment]
-    if unknown:
-        raise ConfigError(
-            f"experiment: unknown key(s) {', '.join(unknown)} (an experiment has exactly "
-            f"{', '.join(EXPERIMENT_KEYS)}; metadata such as case or store goes beside it)"
-        )
-    if missing:
-        raise ConfigError(f"experiment: missing key(s) {', '.join(missing)}")
-
-
-def _shared_lists(source: dict, out: dict, memo: dict | None) -> dict:
-    """``out`` (the normalized ``source`` section) with each list value that equals the one
-    normalized before from the same source list object replaced by that object: a sweep's
-    swept section (its ``ic``, a new dict per job) shares its unswept lists (``low``,
-    ``high``), so :func:`nhstab.store.run_ids` writes their JSON once, as for a shared
-    section. ``memo``: :func:`_normalized`'s (None: nothing shared)."""
-    if memo is None:
-        return out
-    for key, value in out.items():
-        src = source.get(key)
-        if type(value) is list and type(src) is list:
-            k = ("list", id(src))
-            hit = memo.get(k)
-            if hit is not None and hit[0] is src and hit[1] == value:
-                out[key] = hit[1]
-            else:  # the memo holds src, so its id is not reused
-                memo[k] = (src, value)
-    return out
-
-
-def _normalized(experiment: dict, memo: dict | None) -> dict:
-    """:func:`normalize_experiment` after its top-level checks. With a ``memo`` (a dict), a
-    section object seen before in the same call of :func:`experiment_ids` gives the same
-    normalized section object (the jobs of a sweep share every section but the swept ones)."""
-    fidelity = experiment["fidelity"]
-    if fidelity not in FIDELITIES:
-        raise ConfigError(f"fidelity = {fidelity!r}: expected one of {', '.join(FIDELITIES)}")
-
-    def section(key: str, check, *depends):
-        obj = experiment[key]
-        if memo is None:
-            return check(obj)
-        k = (key, id(obj), *depends)
-        hit = memo.get(k)
-        if hit is None or hit[0] is not obj:  # the memo holds obj, so its id is not reused
-            hit = memo[k] = (obj, check(obj))
-        return hit[1]
-
-    plant_cls, plant = section("plant", lambda v: check_component("plant", v, Plant))
-    ctrl_cls, controller = section("controller",
-                                   lambda v: check_component("controller", v, Controller))
-    sim = section("sim", lambda v: _check_sim_section(v, fidelity, plant_cls), fidelity,
-                  plant_cls)
-    out = Normalized(
-        plant=plant,
-        controller=controller,
-        fidelity=fidelity,
-        disturbance=section("disturbance", _check_disturbance),
-        ic=section("ic", lambda v: _shared_lists(v, _check_ic(v, fidelity), memo), fidelity),
-        sim=sim,
-        metrics=section("metrics", lambda v: check_section("metrics", v, MetricsConfig)),
-    )
-    out.plant_cls, out.controller_cls = plant_cls, ctrl_cls
-    belief = _check_belief(experiment.get("belief"), plant, plant_cls, fidelity)
-    if belief is not None:
-        out["belief"] = belief
-    uncertainty = _check_uncertainty(experiment.get("uncertainty"), fidelity)
-    if uncertainty is not None:
-        out["uncertainty"] = uncertainty
+                f" (entry {IC_NAMES[bad[0]]})")
+    if out["mapping"] is None:
+        out["mapping"] = "chart" if fidelity == "physical" else "positional"
+    if out["mapping"] not in MAPPINGS:
+        raise ConfigError(f"ic.mapping = {out['mapping']!r}: expected one of "
+                          f"{', '.join(MAPPINGS)} or null (the fidelity's default)")
     return out
 
 
@@ -273,6 +169,27 @@ def _check_disturbance(value: Any) -> dict:
     if dist["scale"] == 1.0:  # as given: not part of the id, so nominal runs hash as before
         del dist["scale"]
     return dist
+
+
+def _check_sim_section(value: Any, fidelity: str, plant_cls: type) -> dict:
+    sim = check_section("sim", value, SimConfig)
+    for key, n, none in (("v_limit", 3, None), ("force_limit", 2, None),
+                         ("noise_std", 6, ValueError)):
+        sim[key] = _floats(f"sim.{key}", sim[key], n, none=none, words=(
+            f"expected one number or {n}" if sim[key] is None else
+            f"expected one number or a list of {n}" if isinstance(sim[key], bool) else
+            f"expected one number or a list of {n} numbers"))
+    names = input_channels(fidelity, plant_cls)  # the input channels the loop applies
+    for key, nominal in INPUT_KEYS.items():
+        sim[key] = _floats(f"sim.{key}", sim[key], len(names), none=[nominal] * len(names),
+                           words=f"expected null, one number or a list of {len(names)} numbers,"
+                                 f" one per input channel ({', '.join(names)})")
+    if sim["trajectory_dtype"] not in TRAJECTORY_DTYPES:
+        raise ConfigError(f"sim.trajectory_dtype = {sim['trajectory_dtype']!r}: one of "
+                          + ", ".join(TRAJECTORY_DTYPES))
+    if sim["trajectory_dtype"] == "float64":  # the default: not part of the id (ids as before)
+        del sim["trajectory_dtype"]
+    return sim
 
 
 def _check_belief(belief: Any, plant: dict, plant_cls: type, fidelity: str) -> dict | None:
@@ -309,88 +226,122 @@ def _check_uncertainty(unc: Any, fidelity: str) -> dict | None:
     if not isinstance(unc, dict):
         raise ConfigError(f"uncertainty = {unc!r}: expected a mapping with a 'kind' key")
     kind = unc.get("kind", "none")
-    schema = UNCERTAINTY_KINDS.get(kind)
-    if schema is None:
+    if kind not in UNCERTAINTY_KINDS:
         raise ConfigError(f"uncertainty.kind = {kind!r}: expected one of "
                           f"{', '.join(UNCERTAINTY_KINDS)}")
-    out = check_section("uncertainty", unc, schema)
+    out = check_section("uncertainty", unc, UNCERTAINTY_KINDS[kind])
     if kind == "none":
         return None
-    delta = out["delta"]
+    delta, chosen = out["delta"], out["perturb"]
     if not (math.isfinite(delta) and 0 <= delta < 1):
         raise ConfigError(f"uncertainty.delta = {delta!r}: must be a number in [0, 1) (the "
                           "relative error; 1 would allow a zero parameter or gain)")
     if out["seed"] < 0:
         raise ConfigError(f"uncertainty.seed = {out['seed']!r}: must be an integer >= 0")
-    perturb = out["perturb"]
-    bad = [t for t in perturb if t not in TARGETS]
-    if bad or not perturb or len(set(perturb)) != len(perturb):
-        raise ConfigError(f"uncertainty.perturb = {perturb!r}: expected a non-empty list of "
+    if any(t not in TARGETS for t in chosen) or not chosen or len(set(chosen)) != len(chosen):
+        raise ConfigError(f"uncertainty.perturb = {chosen!r}: expected a non-empty list of "
                           f"distinct entries from {', '.join(TARGETS)}")
-    if "plant" in perturb and fidelity != "physical":
+    if "plant" in chosen and fidelity != "physical":
         raise ConfigError(
-            f"uncertainty.perturb = {perturb!r}: the plant's parameters have no meaning at "
+            f"uncertainty.perturb = {chosen!r}: the plant's parameters have no meaning at "
             f"{fidelity} fidelity (its loop has none); perturb them at fidelity=physical, or "
             "set uncertainty.perturb=[input_gain]")
-    out["perturb"] = [t for t in TARGETS if t in perturb]
-    if delta == 0:
-        return None
+    out["perturb"] = [t for t in TARGETS if t in chosen]
+    return None if delta == 0 else out
+
+
+def _check_keys(experiment: Any) -> None:
+    if not isinstance(experiment, dict):
+        raise ConfigError(f"experiment = {experiment!r}: expected a dict")
+    unknown = sorted(set(experiment) - set(EXPERIMENT_KEYS) - set(OPTIONAL_KEYS))
+    missing = [k for k in EXPERIMENT_KEYS if k not in experiment]
+    if unknown:
+        raise ConfigError(
+            f"experiment: unknown key(s) {', '.join(unknown)} (an experiment has exactly "
+            f"{', '.join(EXPERIMENT_KEYS)}; metadata such as case or store goes beside it)")
+    if missing:
+        raise ConfigError(f"experiment: missing key(s) {', '.join(missing)}")
+
+
+def _shared_lists(source: dict, out: dict, memo: dict | None) -> dict:
+    """``out`` (the parsed ``source`` section) with each list equal to the one parsed before
+    from the same source list object replaced by that object: a sweep's swept section (its
+    ``ic``, a new dict per job) shares its unswept lists (``low``, ``high``), so
+    :func:`nhstab.store.run_ids` writes their JSON once. ``memo``: :func:`_normalized`'s."""
+    for key, value in out.items() if memo is not None else ():
+        src = source.get(key)
+        if type(value) is list and type(src) is list:
+            hit = memo.get(("list", id(src)))
+            if hit is not None and hit[0] is src and hit[1] == value:
+                out[key] = hit[1]
+            else:  # the memo holds src, so its id is not reused
+                memo[("list", id(src))] = (src, value)
     return out
 
 
-def _check_sim_section(value: Any, fidelity: str, plant_cls: type) -> dict:
-    sim = check_section("sim", value, SimConfig)
-    sim["v_limit"] = _vector("sim.v_limit", sim["v_limit"], 3, allow_none=True)
-    sim["force_limit"] = _vector("sim.force_limit", sim["force_limit"], 2, allow_none=True)
-    sim["noise_std"] = _vector("sim.noise_std", sim["noise_std"], 6, allow_none=False)
-    channels = input_channels(fidelity, plant_cls)  # the input channels the loop applies
-    for key, nominal in INPUT_KEYS.items():
-        sim[key] = _channels(f"sim.{key}", sim[key], channels, nominal)
-    if sim["trajectory_dtype"] not in TRAJECTORY_DTYPES:
-        raise ConfigError(f"sim.trajectory_dtype = {sim['trajectory_dtype']!r}: one of "
-                          + ", ".join(TRAJECTORY_DTYPES))
-    if sim["trajectory_dtype"] == "float64":  # the default: not part of the id (ids as before)
-        del sim["trajectory_dtype"]
-    return sim
+def _normalized(experiment: dict, memo: dict | None) -> Experiment:
+    """:func:`normalize_experiment` after its top-level checks. With a ``memo`` (a dict), a
+    section object seen before gives the same parsed section object (the jobs of a sweep
+    share every section but the swept ones)."""
+    fidelity = experiment["fidelity"]
+    if fidelity not in FIDELITIES:
+        raise ConfigError(f"fidelity = {fidelity!r}: expected one of {', '.join(FIDELITIES)}")
+
+    def section(key: str, check, *depends):
+        obj = experiment[key]
+        if memo is None:
+            return check(obj)
+        k = (key, id(obj), *depends)
+        hit = memo.get(k)
+        if hit is None or hit[0] is not obj:  # the memo holds obj, so its id is not reused
+            hit = memo[k] = (obj, check(obj))
+        return hit[1]
+
+    plant_cls, plant = section("plant", lambda v: check_component("plant", v, Plant))
+    ctrl_cls, controller = section("controller",
+                                   lambda v: check_component("controller", v, Controller))
+    sim = section("sim", lambda v: _check_sim_section(v, fidelity, plant_cls), fidelity,
+                  plant_cls)
+    disturbance = section("disturbance", _check_disturbance)
+    ic = section("ic", lambda v: _shared_lists(v, _check_ic(v, fidelity), memo), fidelity)
+    metrics = section("metrics", lambda v: check_section("metrics", v, MetricsConfig))
+    return Experiment(plant_cls, ctrl_cls, fidelity, plant, controller, disturbance, ic, sim,
+                      metrics, _check_belief(experiment.get("belief"), plant, plant_cls, fidelity),
+                      _check_uncertainty(experiment.get("uncertainty"), fidelity))
 
 
-def experiment_id(experiment: dict) -> str:
-    """The run id of an experiment (normalized first): :func:`nhstab.store.run_id`."""
-    return run_id(normalize_experiment(experiment))
+def normalize_experiment(experiment: Any) -> Experiment:
+    """Parse an experiment: check its structure and return the :class:`Experiment`.
 
-
-def experiment_ids(experiments: Sequence[dict]) -> list[str]:
-    """:func:`experiment_id` of each experiment, equal to it one by one, but a section object
-    that several experiments share (a sweep's jobs share every section but the swept ones,
-    runner/sweep.py) is checked and written as canonical JSON once: identifying a 10,000-run
-    sweep cost ~1 ms per job, most of it re-checking identical sections.
+    ``experiment``: a plain dict with the keys :data:`EXPERIMENT_KEYS` (sections may omit keys
+    that have defaults; ``plant`` and ``controller`` need ``_target_``, e.g. ``nhstab.PPR``,
+    and every gain without a default), or an :class:`Experiment`, returned as it is. The result
+    has every key present, numbers coerced to the declared types, ``_target_`` canonical,
+    ``ic.mapping`` resolved, ``sim.v_limit``/``force_limit``/``noise_std`` broadcast to lists,
+    ``sim.input_gain``/``input_bias`` to one float per input channel (null: 1 and 0, so an
+    explicit nominal value is the same run).
 
     Raises
     ------
     ConfigError
-        As :func:`normalize_experiment`, for the first bad experiment.
+        An unknown, missing or mistyped key, naming it and its value.
     """
-    memo: dict = {}
-    normalized = []
-    for exp in experiments:
-        if type(exp) is not Normalized:  # a Normalized one is checked already
-            _check_keys(exp)
-            exp = _normalized(exp, memo)
-        normalized.append(exp)
-    return run_ids(normalized)
+    if type(experiment) is Experiment:
+        return experiment
+    _check_keys(experiment)
+    return _normalized(experiment, None)
 
 
 def normalize_many(experiments: Sequence[Any]) -> list[Any]:
-    """:func:`normalize_experiment` of each experiment — the :class:`Normalized` dict, or the
-    :class:`~runner.schema.ConfigError` it raises — with a section object several experiments
-    share checked once and its normalized section shared (as :func:`experiment_ids` does), so
-    that :func:`run_ids` and :func:`prepare_many` then write, build and hash it once too.
-    A :class:`Normalized` experiment is kept as is; anything that is not a dict is returned as
-    given (its failed record says why)."""
+    """:func:`normalize_experiment` of each experiment — the :class:`Experiment`, or the
+    :class:`~runner.schema.ConfigError` it raises — a section object several experiments share
+    checked once and its parsed section shared, so that :func:`nhstab.store.run_ids` and
+    :func:`prepare_many` write, build and hash it once too. Anything that is not a dict is
+    returned as given (its failed record says why)."""
     memo: dict = {}
     out: list[Any] = []
     for exp in experiments:
-        if type(exp) is Normalized or not isinstance(exp, dict):
+        if not isinstance(exp, dict):
             out.append(exp)
             continue
         try:
@@ -401,8 +352,30 @@ def normalize_many(experiments: Sequence[Any]) -> list[Any]:
     return out
 
 
-def ic_values(ic: dict) -> np.ndarray:
-    """The thesis-notation IC [x, y, theta, x', y', theta'] of a normalized ``ic`` section.
+def experiment_id(experiment: Any) -> str:
+    """The run id of an experiment (parsed first): :func:`nhstab.store.run_id`."""
+    return experiment_ids([experiment])[0]
+
+
+def experiment_ids(experiments: Sequence[Any], memo: dict | None = None) -> list[str]:
+    """:func:`experiment_id` of each experiment, a section several share checked and written
+    as canonical JSON once (``memo``: :func:`nhstab.store.run_ids`'s, kept by the caller).
+
+    Raises
+    ------
+    ConfigError
+        As :func:`normalize_experiment`, for the first bad experiment.
+    """
+    parsed = normalize_many(experiments)
+    for exp, p in zip(experiments, parsed, strict=True):
+        if type(p) is not Experiment:
+            raise p if isinstance(p, ConfigError) else ConfigError(
+                f"experiment = {exp!r}: expected a dict")
+    return run_ids([p.config for p in parsed], memo)
+
+
+def ic_values(ic: Mapping) -> np.ndarray:
+    """The thesis-notation IC [x, y, theta, x', y', theta'] of a parsed ``ic`` section.
 
     ``random_box`` draws ``numpy.random.default_rng(seed).uniform(low, high)``: the same seed
     and bounds give the same IC on every machine and in every process.
@@ -413,6 +386,93 @@ def ic_values(ic: dict) -> np.ndarray:
     return np.asarray(ic["values"], dtype=float)
 
 
+# --------------------------------------------------------------------------------------------
+# Realizing: the true and believed plants
+# --------------------------------------------------------------------------------------------
+def _build(section: str, target: str, fn):
+    try:
+        return fn()
+    except ConfigError:
+        raise
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"{section} ({target}): {exc}") from None
+
+
+@dataclass(frozen=True)
+class Realized:
+    """What an experiment's belief and uncertainty make of its plant (issue 13).
+
+    ``plant`` is the true plant's section (the config's, or the random draw's values);
+    ``belief`` the section the controller believes (the ``belief`` key, else the config's
+    plant: a draw lies around the belief); ``input_gain`` the drawn gains of the input
+    channels, or None; ``reason`` says why the drawn plant is invalid (None: valid).
+    """
+
+    plant: dict
+    belief: dict
+    input_gain: tuple[float, ...] | None = None
+    reason: str | None = None
+
+
+class Rejected(ConfigError):
+    """A random draw whose plant is invalid (docs/robustness.md): recorded as a run of status
+    ``rejected`` with the reason, never simulated and never scored as the law's failure."""
+
+    def __init__(self, message: str, realized: Realized):
+        super().__init__(message)
+        self.realized = realized
+
+    @classmethod
+    def of(cls, exp: Experiment, why: str, realized: Realized) -> Rejected:
+        unc = exp.uncertainty
+        return cls(f"uncertainty: the draw of uncertainty.seed = {unc['seed']} at "
+                   f"uncertainty.delta = {unc['delta']!r} {why}", realized)
+
+
+def _make(cls: type, section: dict, what: str = "plant"):
+    """The plant (or belief) object of a complete plant section."""
+    return _build(what, section["_target_"],
+                  lambda: cls(**{k: v for k, v in section.items() if k != "_target_"}))
+
+
+def realize(exp: Experiment, nominal=None) -> Realized:
+    """The true and believed plant sections (and drawn input gains) of an experiment: each
+    perturbed physical parameter is its nominal value times ``1 + delta * u_i``, ``u =
+    nhstab.uncertainty.unit_vector(seed, k, "plant")`` (docs/robustness.md).
+
+    ``nominal``: a function returning the nominal plant object built already (a batch's
+    draws share it), else it is built here.
+
+    Raises
+    ------
+    ConfigError
+        The nominal plant cannot be built or has no declared physical parameters.
+    """
+    plant, unc, cls = exp.plant, exp.uncertainty, exp.plant_cls
+    belief = exp.belief or plant
+    if unc is None:
+        return Realized(plant, belief)
+    gains = None
+    if "input_gain" in unc["perturb"]:  # every channel the loop applies, 1 + delta * u_i
+        unit = unit_vector(unc["seed"], len(exp.channels), "input_gain")
+        gains = tuple((1.0 + unc["delta"] * unit).tolist())
+    if "plant" not in unc["perturb"]:
+        return Realized(plant, belief, gains)
+    base = nominal() if nominal is not None else _make(cls, plant)
+    names = PHYSICAL.get(cls.name)
+    if names is None:
+        raise ConfigError(f"uncertainty.perturb = {unc['perturb']!r}: the plant {cls.name} "
+                          f"declares no physical parameters to perturb (known: "
+                          f"{', '.join(PHYSICAL)})")
+    unit = unit_vector(unc["seed"], len(names), "plant")
+    draws = _build("uncertainty", "random", lambda: perturb(base, unit[None, :], unc["delta"]))
+    drawn = plant_params(cls.name, dict(zip(draws.names, draws.params[0], strict=True)))
+    return Realized({**plant, **drawn}, belief, gains, draws.reasons[0])
+
+
+# --------------------------------------------------------------------------------------------
+# Preparing: the nhstab objects, the packed parameters and the arrays of a run
+# --------------------------------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
 class Prepared:
     """An experiment ready to simulate: its id, the nhstab objects and the ``simulate`` keywords.
@@ -421,7 +481,7 @@ class Prepared:
     (same fidelity, plant class, law and parameter layout, and identical batch-wide settings).
     """
 
-    experiment: dict
+    experiment: Experiment
     run_id: str
     model: nhstab.Model
     controller: Controller
@@ -440,15 +500,6 @@ class Prepared:
     input_bias: tuple[float, ...] = ()
 
 
-def _applied_gains(configured: list[float], drawn: tuple[float, ...] | None
-                   ) -> tuple[float, ...]:
-    """The gains the loop applies: ``sim.input_gain`` times the drawn gains, channel by
-    channel (docs/robustness.md)."""
-    if drawn is None:
-        return tuple(configured)
-    return tuple(c * d for c, d in zip(configured, drawn, strict=True))
-
-
 def run_kwargs(batch: list[Prepared]) -> dict:
     """The per-run keywords of :func:`nhstab.simulate` for a batch of prepared experiments
     (the batch-wide ones are ``batch[0].sim_kwargs``)."""
@@ -460,13 +511,9 @@ def run_kwargs(batch: list[Prepared]) -> dict:
 def _check_sim(sim: dict, metrics: dict) -> None:
     """Range checks of ``sim`` and ``metrics`` with config-key names (what simulate would say
     later, said before any job runs)."""
-    methods = FIXED_METHODS + ADAPTIVE_METHODS
-    if sim["method"] not in methods:
-        raise ConfigError(f"sim.method = {sim['method']!r}: expected one of {', '.join(methods)}")
-    if sim["control"] not in CONTROL_MODES:
-        raise ConfigError(
-            f"sim.control = {sim['control']!r}: expected one of {', '.join(CONTROL_MODES)}"
-        )
+    for key, known in (("method", FIXED_METHODS + ADAPTIVE_METHODS), ("control", CONTROL_MODES)):
+        if sim[key] not in known:
+            raise ConfigError(f"sim.{key} = {sim[key]!r}: expected one of {', '.join(known)}")
     _finite_positive("sim.dt", sim["dt"])
     dt = sim["dt"]
     for key in ("horizon", "output_dt", "sample_period"):
@@ -480,10 +527,8 @@ def _check_sim(sim: dict, metrics: dict) -> None:
     if sim["control"] == "sampled" and sim["sample_period"] is None:
         raise ConfigError("sim.sample_period = None: sim.control = sampled needs a sample period")
     if sim["method"] in ADAPTIVE_METHODS and sim["control"] != "continuous":
-        raise ConfigError(
-            f"sim.method = {sim['method']!r} (adaptive) needs sim.control = continuous, got "
-            f"{sim['control']!r}"
-        )
+        raise ConfigError(f"sim.method = {sim['method']!r} (adaptive) needs sim.control = "
+                          f"continuous, got {sim['control']!r}")
     for key in ("divergence_bound", "rtol", "atol"):
         _finite_positive(f"sim.{key}", sim[key])
     for key in ("v_limit", "force_limit"):
@@ -506,86 +551,19 @@ def _check_sim(sim: dict, metrics: dict) -> None:
         _finite_positive(f"metrics.{key}", metrics[key])
 
 
-def _build(section: str, target: str, fn):
-    try:
-        return fn()
-    except ConfigError:
-        raise
-    except (ValueError, TypeError) as exc:
-        raise ConfigError(f"{section} ({target}): {exc}") from None
+#: the ``simulate`` keywords a run's sim and metrics sections give, batch-wide
+_SIM_KWARGS = ("horizon", "dt", "method", "control", "sample_period", "output_dt",
+               "divergence_bound", "v_limit", "force_limit", "noise_std", "store_trajectory",
+               "rtol", "atol", "input_delay")
 
 
-class Rejected(ConfigError):
-    """A random draw whose plant is invalid (docs/robustness.md): recorded as a run of status
-    ``rejected`` with the reason, never simulated and never scored as the law's failure."""
-
-    def __init__(self, message: str, realized: Realized):
-        super().__init__(message)
-        self.realized = realized
-
-    @classmethod
-    def of(cls, exp: dict, why: str, realized: Realized) -> Rejected:
-        unc = exp["uncertainty"]
-        return cls(f"uncertainty: the draw of uncertainty.seed = {unc['seed']} at "
-                   f"uncertainty.delta = {unc['delta']!r} {why}", realized)
-
-
-@dataclass(frozen=True)
-class Realized:
-    """What a normalized experiment's belief and uncertainty make of its plant (issue 13).
-
-    ``plant`` is the true plant's section (the config's, or the random draw's values);
-    ``belief`` the section the controller believes (the ``belief`` key, else the config's
-    plant: a draw lies around the belief); ``input_gain`` the drawn gains of the input
-    channels, or None; ``reason`` says why the drawn plant is invalid (None: valid).
-    """
-
-    plant: dict
-    belief: dict
-    input_gain: tuple[float, ...] | None = None
-    reason: str | None = None
-
-
-def _plant_kwargs(section: dict) -> dict:
-    return {k: v for k, v in section.items() if k != "_target_"}
-
-
-def realize(exp: dict, nominal=None) -> Realized:
-    """The true and believed plant sections (and drawn input gains) of a normalized
-    experiment: each perturbed physical parameter is its nominal value times ``1 + delta *
-    u_i``, ``u = nhstab.uncertainty.unit_vector(seed, k, "plant")`` (docs/robustness.md).
-
-    ``nominal``: a function returning the nominal plant object built already (a batch's
-    draws share it), else it is built here.
-
-    Raises
-    ------
-    ConfigError
-        The nominal plant cannot be built or has no declared physical parameters.
-    """
-    plant = exp["plant"]
-    belief = exp.get("belief") or plant
-    unc = exp.get("uncertainty")
-    if unc is None:
-        return Realized(plant, belief)
-    cls = _component_class(exp, "plant")
-    gains = None
-    if "input_gain" in unc["perturb"]:  # every channel the loop applies, 1 + delta * u_i
-        unit = unit_vector(unc["seed"], len(input_channels(exp["fidelity"], cls)), "input_gain")
-        gains = tuple((1.0 + unc["delta"] * unit).tolist())
-    if "plant" not in unc["perturb"]:
-        return Realized(plant, belief, gains)
-    base = nominal() if nominal is not None else _build(
-        "plant", plant["_target_"], lambda: cls(**_plant_kwargs(plant)))
-    names = PHYSICAL.get(cls.name)
-    if names is None:
-        raise ConfigError(f"uncertainty.perturb = {unc['perturb']!r}: the plant {cls.name} "
-                          f"declares no physical parameters to perturb (known: "
-                          f"{', '.join(PHYSICAL)})")
-    unit = unit_vector(unc["seed"], len(names), "plant")
-    draws = _build("uncertainty", "random", lambda: perturb(base, unit[None, :], unc["delta"]))
-    drawn = plant_params(cls.name, dict(zip(draws.names, draws.params[0], strict=True)))
-    return Realized({**plant, **drawn}, belief, gains, draws.reasons[0])
+def _sim_kwargs(sim: dict, metrics: dict) -> tuple[dict, str]:
+    """The ``simulate`` keywords of a run and their JSON (part of its batch key), after the
+    range checks (:func:`_check_sim`)."""
+    _check_sim(sim, metrics)
+    kwargs = {k: sim[k] for k in _SIM_KWARGS}
+    kwargs.update(eps_rel=metrics["eps_rel"], eps_abs=metrics["eps_abs"])
+    return kwargs, json.dumps(kwargs, sort_keys=True)
 
 
 @functools.lru_cache(maxsize=256)
@@ -605,43 +583,12 @@ def _pack(controller: Controller, disturbance: nhstab.Disturbance) -> np.ndarray
         return controller.pack(disturbance)
 
 
-def prepare(experiment: dict) -> Prepared:
-    """Normalize an experiment and build what :func:`nhstab.simulate` needs.
-
-    Raises
-    ------
-    ConfigError
-        Bad structure (see :func:`normalize_experiment`) or a bad value: a non-positive mass,
-        step or horizon, singular PPR parameters, an IC outside the chart domain, ...; the
-        message names the key and the value.
-    """
-    return _Preparer(share=False).prepare(experiment)
-
-
-def prepare_many(experiments: Sequence[dict], ids: Sequence[str] | None = None
-                 ) -> list[Prepared | Exception]:
-    """:func:`prepare` of each experiment — the :class:`Prepared` or the exception ``prepare``
-    raises for it (its traceback kept) — but a section object several experiments share (a
-    sweep's jobs share all but the swept ones) is checked, built and hashed once: preparing
-    ~1 ms per job was, beside the simulation, most of a 10,000-run sweep. The nhstab objects
-    built once are immutable (frozen dataclasses) and shared; the arrays are copied. A drawn
-    plant or belief (issue 13) is built per run. ``ids``: the run id of each experiment, when
-    the caller has computed them already (:func:`experiment_ids` of the same experiments)."""
-    preparer = _Preparer(share=True)
-    out: list[Prepared | Exception] = []
-    if ids is not None and len(ids) != len(experiments):
-        raise ValueError(f"ids: {len(ids)} run ids for {len(experiments)} experiments")
-    for i, exp in enumerate(experiments):
-        try:
-            out.append(preparer.prepare(exp, None if ids is None else ids[i]))
-        except Exception as exc:  # noqa: BLE001 - the caller records it as the run's failure
-            out.append(exc)
-    return out
-
-
-def _memoized(memo: dict, key: tuple, keep: tuple, build):
+def _memoized(memo: dict | None, key: tuple, keep: tuple, build):
     """``build()``, or what it returned for the same ``key`` before (``keep``: the objects
-    whose ids are in ``key``, held in ``memo`` so that the ids are not reused)."""
+    whose ids are in ``key``, held in ``memo`` so that the ids are not reused; None: no
+    memo)."""
+    if memo is None:
+        return build()
     hit = memo.get(key)
     if hit is not None:
         for a, b in zip(hit[0], keep, strict=True):  # a loop: ~18 lookups per prepared run
@@ -657,154 +604,120 @@ class _Preparer:
     """:func:`prepare`, remembering (with ``share``) what it built from each section object."""
 
     def __init__(self, share: bool) -> None:
-        self.share = share
-        self.memo: dict = {}   # built objects
-        self.norm: dict = {}   # normalized sections (_normalized)
-        self.ids: dict = {}    # run_ids' memo
+        self.memo: dict | None = {} if share else None  # built objects
+        self.norm: dict | None = {} if share else None  # parsed sections (_normalized)
+        self.ids: dict = {}                             # run_ids' memo
 
-    def _once(self, key: tuple, keep: tuple, build):
-        """:func:`_memoized` in this preparer's memo (when it shares)."""
-        return _memoized(self.memo, key, keep, build) if self.share else build()
-
-    def prepare(self, experiment: dict, rid: str | None = None) -> Prepared:
-        if type(experiment) is Normalized:
+    def prepare(self, experiment: Any, rid: str | None = None) -> Prepared:
+        if type(experiment) is Experiment:
             exp = experiment
         else:
             _check_keys(experiment)
-            exp = _normalized(experiment, self.norm if self.share else None)
+            exp = _normalized(experiment, self.norm)
         if rid is None:
-            rid = run_ids([exp], self.ids)[0]
-        plant_cls, ctrl_cls = exp.plant_cls, exp.controller_cls
-        p_target, c_target = exp["plant"]["_target_"], exp["controller"]["_target_"]
-        ps, cs, ds = exp["plant"], exp["controller"], exp["disturbance"]
+            rid = run_ids([exp.config], self.ids)[0]
+        memo, ps, cs, ds, fid = self.memo, exp.plant, exp.controller, exp.disturbance, exp.fidelity
+        ctrl_cls, c_target = exp.controller_cls, cs["_target_"]
 
         def configured():  # the configured plant, shared by the runs that name it
-            return self._once(("plant", id(ps)), (ps,), lambda: _build(
-                "plant", p_target, lambda: plant_cls(**_plant_kwargs(ps))))
+            return _memoized(memo, ("plant", id(ps)), (ps,), lambda: _make(exp.plant_cls, ps))
 
         real = realize(exp, configured)  # a draw lies around the configured plant
         if real.reason is not None:
             raise Rejected.of(exp, f"is not a valid plant: {real.reason}", real)
-        if real.plant is ps:
-            plant = configured()
-        else:  # a random draw's plant: its own
-            plant = _build("plant", p_target, lambda: plant_cls(**_plant_kwargs(real.plant)))
-        bs = real.belief  # the belief section (a draw's: the configured plant), shared
-        if bs == real.plant:
-            belief = None
-        elif bs is ps:
-            belief = configured()
-        else:
-            belief = self._once(("belief", id(bs)), (bs,), lambda: _build(
-                "belief", p_target, lambda: plant_cls(**_plant_kwargs(bs))))
-        controller = self._once(("controller", id(cs)), (cs,), lambda: _build(
+        # a random draw's plant is its own; the belief (a draw's: the configured plant) shared
+        plant = configured() if real.plant is ps else _make(exp.plant_cls, real.plant)
+        bs = real.belief
+        belief = None if bs == real.plant else configured() if bs is ps else _memoized(
+            memo, ("belief", id(bs)), (bs,), lambda: _make(exp.plant_cls, bs, "belief"))
+        controller = _memoized(memo, ("controller", id(cs)), (cs,), lambda: _build(
             "controller", c_target, lambda: ctrl_cls.from_config(
                 {k: v for k, v in cs.items() if k != "_target_"})))
-        disturbance = self._once(("disturbance", id(ds)), (ds,), lambda: _build(
+        disturbance = _memoized(memo, ("disturbance", id(ds)), (ds,), lambda: _build(
             "disturbance", "terms", lambda: nhstab.Disturbance.from_config(ds)))
-        if belief is None:
-            model = self._once(("model", id(plant), exp["fidelity"]), (plant,),
-                               lambda: _build("belief", p_target,
-                                              lambda: nhstab.Model(plant, exp["fidelity"])))
-        else:
-            model = _build("belief", p_target,
-                           lambda: nhstab.Model(plant, exp["fidelity"], belief=belief))
-        sim, metrics = exp["sim"], exp["metrics"]
-        self._once(("check_sim", id(sim), id(metrics)), (sim, metrics),
-                   lambda: _check_sim(sim, metrics))
+        model = _memoized(
+            memo if belief is None else None, ("model", id(plant), fid), (plant,),
+            lambda: _build("belief", ps["_target_"], lambda: nhstab.Model(plant, fid,
+                                                                          belief=belief)))
+        sim, metrics = exp.sim, exp.metrics
+        kwargs, text = _memoized(memo, ("sim_kwargs", id(sim), id(metrics)), (sim, metrics),
+                                 lambda: _sim_kwargs(sim, metrics))
         if sim["method"] in ADAPTIVE_METHODS and (controller.discrete or any(sim["noise_std"])):
             raise ConfigError(
                 f"sim.method = {sim['method']!r} (adaptive) needs a law without discrete state"
                 f" and no measurement noise; controller {ctrl_cls.name} / sim.noise_std ="
-                f" {sim['noise_std']!r} do not qualify"
-            )
-        ics = exp["ic"]
+                f" {sim['noise_std']!r} do not qualify")
+        ics = exp.ic
         try:
-            ic, x0 = self._once(("ic", id(ics), id(model)), (ics, model),
-                                lambda: _initial(ics, model))
+            ic, x0 = _memoized(memo, ("ic", id(ics), id(model)), (ics, model),
+                               lambda: _initial(ics, model))
         except ConfigError as exc:
-            if real.plant == exp["plant"]:
+            if real.plant == ps:
                 raise
             # the drawn plant's chart cannot take the case's IC: the draw's fault, not the law's
             raise Rejected.of(exp, f"cannot start from the IC: {exc}", real) from None
-        packed = self._once(("pack", id(controller), id(disturbance)), (controller, disturbance),
-                            lambda: _build("controller", c_target,
-                                           lambda: _pack(controller, disturbance)))
-        kwargs, text = self._once(("sim_kwargs", id(sim), id(metrics)), (sim, metrics),
-                                  lambda: _sim_kwargs(sim, metrics))
-        key = (exp["fidelity"], plant_cls, ctrl_cls, controller.n_state, len(packed),
-               controller.n_work, text, trajectory_dtype(exp))
+        packed = _memoized(memo, ("pack", id(controller), id(disturbance)),
+                           (controller, disturbance), lambda: _build(
+                               "controller", c_target, lambda: _pack(controller, disturbance)))
+        key = (fid, exp.plant_cls, ctrl_cls, controller.n_state, len(packed),
+               controller.n_work, text, exp.trajectory_dtype)
+        drawn = real.input_gain  # the loop applies sim.input_gain times the drawn gains
+        gains = sim["input_gain"] if drawn is None else [
+            c * d for c, d in zip(sim["input_gain"], drawn, strict=True)]
         return Prepared(experiment=exp, run_id=rid, model=model, controller=controller,
                         disturbance=disturbance, ic=ic.copy(), x0=np.array(x0, copy=True),
                         sim_kwargs=dict(kwargs), noise_seed=sim["noise_seed"], batch_key=key,
-                        realized=real,
-                        input_gain=_applied_gains(sim["input_gain"], real.input_gain),
+                        realized=real, input_gain=tuple(gains),
                         input_bias=tuple(sim["input_bias"]))
 
 
-def trajectory_dtype(exp: Mapping) -> str:
-    """The stored precision of a normalized experiment's trajectory (``sim.trajectory_dtype``;
-    the default float64 is not kept in the normalized section)."""
-    return (exp.get("sim") or {}).get("trajectory_dtype", "float64")
+def _initial(ics: dict, model: nhstab.Model) -> tuple[np.ndarray, np.ndarray]:
+    ic = ic_values(ics)
+    return ic, _build("ic", ics["kind"], lambda: model.initial_state(ic, ics["mapping"]))
 
 
-def _initial(ic_section: dict, model) -> tuple[np.ndarray, np.ndarray]:
-    ic = ic_values(ic_section)
-    x0 = _build("ic", ic_section["kind"],
-                lambda: model.initial_state(ic, ic_section["mapping"]))
-    return ic, x0
+def prepare(experiment: Any) -> Prepared:
+    """Parse an experiment and build what :func:`nhstab.simulate` needs.
+
+    Raises
+    ------
+    ConfigError
+        Bad structure (see :func:`normalize_experiment`) or a bad value: a non-positive mass,
+        step or horizon, singular PPR parameters, an IC outside the chart domain, ...; the
+        message names the key and the value.
+    """
+    return _Preparer(share=False).prepare(experiment)
 
 
-def _sim_kwargs(sim: dict, metrics: dict) -> tuple[dict, str]:
-    """The ``simulate`` keywords of a run and their JSON (part of its batch key)."""
-    kwargs = dict(
-        horizon=sim["horizon"], dt=sim["dt"], method=sim["method"], control=sim["control"],
-        sample_period=sim["sample_period"], output_dt=sim["output_dt"],
-        eps_rel=metrics["eps_rel"], eps_abs=metrics["eps_abs"],
-        divergence_bound=sim["divergence_bound"], v_limit=sim["v_limit"],
-        force_limit=sim["force_limit"], noise_std=sim["noise_std"],
-        store_trajectory=sim["store_trajectory"], rtol=sim["rtol"], atol=sim["atol"],
-        input_delay=sim["input_delay"],
-    )
-    return kwargs, json.dumps(kwargs, sort_keys=True)
+def prepare_many(experiments: Sequence[Any], ids: Sequence[str] | None = None
+                 ) -> list[Prepared | Exception]:
+    """:func:`prepare` of each experiment — the :class:`Prepared` or the exception ``prepare``
+    raises for it (its traceback kept) — but a section object several experiments share (a
+    sweep's jobs share all but the swept ones) is checked, built and hashed once: preparing
+    ~1 ms per job was, beside the simulation, most of a 10,000-run sweep. The nhstab objects
+    built once are immutable (frozen dataclasses) and shared; the arrays are copied. A drawn
+    plant or belief (issue 13) is built per run. ``ids``: the run id of each experiment, when
+    the caller has computed them already (:func:`experiment_ids` of the same experiments)."""
+    preparer = _Preparer(share=True)
+    if ids is not None and len(ids) != len(experiments):
+        raise ValueError(f"ids: {len(ids)} run ids for {len(experiments)} experiments")
+    out: list[Prepared | Exception] = []
+    for i, exp in enumerate(experiments):
+        try:
+            out.append(preparer.prepare(exp, None if ids is None else ids[i]))
+        except Exception as exc:  # noqa: BLE001 - the caller records it as the run's failure
+            out.append(exc)
+    return out
 
 
+# --------------------------------------------------------------------------------------------
+# Record columns
+# --------------------------------------------------------------------------------------------
 def _column_value(value: Any) -> Any:
-    if isinstance(value, list | dict):
-        return json.dumps(value)
-    return value
+    return json.dumps(value) if isinstance(value, list | dict) else value
 
 
-def _realized_or_config(exp: dict) -> Realized | None:
-    """:func:`realize` of a normalized experiment; None where it cannot be realized (a failed
-    record's columns then show the config's values)."""
-    try:
-        return realize(exp)
-    except (ConfigError, KeyError, TypeError, ValueError):
-        return None
-
-
-def _input_columns(exp: dict) -> dict:
-    """``sim_input_gain_<channel>`` and ``sim_input_bias_<channel>`` as numbers, one per input
-    channel of the run's fidelity (``sim_input_gain_v1``, ``sim_input_bias_f_x``), so that a
-    query selects runs by one channel's gain. The channel name is lower-cased: SQL names are
-    case-insensitive, so the PPR's ``F_x`` and the free link's ``f_x`` are one column, and its
-    spelling must not depend on which run DuckDB reads first."""
-    sim = exp.get("sim") or {}
-    try:
-        names = input_channels(exp.get("fidelity"), _component_class(exp, "plant"))
-    except (ConfigError, KeyError, TypeError, ValueError):
-        return {}
-    cols = {}
-    for key in INPUT_KEYS:
-        values = sim.get(key)
-        if isinstance(values, list) and len(values) == len(names):
-            cols.update({f"sim_{key}_{name.lower()}": v
-                         for name, v in zip(names, values, strict=True)})
-    return cols
-
-
-def config_columns(experiment: dict, ic: np.ndarray | None = None,
+def config_columns(experiment: Any, ic: np.ndarray | None = None,
                    realized: Realized | None = None) -> dict:
     """The flattened config columns of a run record (docs/cli.md, "The runs columns").
 
@@ -818,9 +731,10 @@ def config_columns(experiment: dict, ic: np.ndarray | None = None,
     sim settings ``sim_<name>`` (and the input channels' gains and biases one by one,
     ``sim_input_gain_v1`` ...), band parameters ``metrics_<name>``; the IC is ``ic_kind``,
     ``ic_mapping``, ``seed`` (random_box) and the drawn or given values ``ic_x`` ...
-    ``ic_dtheta``.
+    ``ic_dtheta``. A channel's name is lower-cased: SQL names are case-insensitive, so the
+    PPR's ``F_x`` and the free link's ``f_x`` are one column.
     """
-    return RecordColumns().columns(experiment, ic, realized)
+    return RecordColumns().columns(normalize_experiment(experiment), ic, realized)
 
 
 class RecordColumns:
@@ -835,100 +749,83 @@ class RecordColumns:
         self._memo: dict = {}
         self._keys: dict[str, str] = {}  # a top-level key's JSON text and separator
 
-    def _once(self, key: tuple, keep: tuple, build):
-        return _memoized(self._memo, key, keep, build)
-
-    def config_json(self, experiment: dict) -> str:
-        """``json.dumps(experiment, sort_keys=True)``, each section object written once."""
+    def config_json(self, exp: Experiment) -> str:
+        """``json.dumps(exp.config, sort_keys=True)``, each section object written once."""
         parts = []
-        for key in sorted(experiment):
-            value = experiment[key]
-            text = self._once(("json", id(value)), (value,),
-                              lambda v=value: json.dumps(v, sort_keys=True))
+        for key in sorted(exp.config):
+            value = exp.config[key]
+            text = _memoized(self._memo, ("json", id(value)), (value,),
+                             lambda v=value: json.dumps(v, sort_keys=True))
             name = self._keys.get(key)
             if name is None:
                 name = self._keys[key] = json.dumps(key) + ": "
             parts.append(name + text)
         return "{" + ", ".join(parts) + "}"
 
-    def columns(self, experiment: dict, ic: np.ndarray | None = None,
+    def columns(self, exp: Experiment, ic: np.ndarray | None = None,
                 realized: Realized | None = None) -> dict:
         """:func:`config_columns` of one run."""
-        exp = experiment
-        cols: dict[str, Any] = {"experiment_hash": experiment_hashes([exp], self.ids_memo)[0]}
-        ps, cs, fid = exp.get("plant"), exp.get("controller"), exp.get("fidelity")
-        cols.update(self._once(("head", id(ps), id(cs), fid), (ps, cs),
-                               lambda: _head_columns(exp)))
+        cols: dict[str, Any] = {"experiment_hash": experiment_hashes([exp.config],
+                                                                     self.ids_memo)[0]}
+        ps, cs = exp.plant, exp.controller
+        cols.update(_memoized(self._memo, ("head", id(ps), id(cs), exp.fidelity), (ps, cs),
+                              lambda: _head_columns(exp)))
         real = realized
-        if real is None and any(k in exp for k in OPTIONAL_KEYS):
-            real = _realized_or_config(exp)
-        plant_sec = real.plant if real is not None else (ps or {})
-        belief_sec = real.belief if real is not None else plant_sec
-        cols.update(self._once(("plant", id(plant_sec), id(belief_sec)), (plant_sec, belief_sec),
-                               lambda: _plant_columns(plant_sec, belief_sec)))
-        unc = exp.get("uncertainty") or {}
+        if real is None and (exp.belief is not None or exp.uncertainty is not None):
+            try:
+                real = realize(exp)
+            except ConfigError:  # cannot be realized: the config's values
+                pass
+        plant_sec = ps if real is None else real.plant
+        belief_sec = plant_sec if real is None else real.belief
+        cols.update(_memoized(self._memo, ("plant", id(plant_sec), id(belief_sec)),
+                              (plant_sec, belief_sec), lambda: {
+            f"{prefix}_{k}": _column_value(v) for prefix, section in (
+                ("plant", plant_sec), ("belief", belief_sec))
+            for k, v in section.items() if k != "_target_"}))
+        unc = exp.uncertainty or {}
         cols["uncertainty_kind"] = unc.get("kind", "none")
         cols["uncertainty_delta"] = float(unc.get("delta", 0.0))
         cols["uncertainty_seed"] = unc.get("seed")
-        cols["uncertainty_perturb"] = _column_value(unc["perturb"]) if "perturb" in unc else None
-        if real is not None and real.input_gain is not None and cols["plant"] is not None:
-            names = input_channels(exp["fidelity"], _component_class(exp, "plant"))
-            for name, g in zip(names, real.input_gain, strict=True):  # lower-cased: sim_input_*
+        cols["uncertainty_perturb"] = _column_value(unc["perturb"]) if unc else None
+        if real is not None and real.input_gain is not None:
+            for name, g in zip(exp.channels, real.input_gain, strict=True):
                 cols[f"uncertainty_gain_{name.lower()}"] = g
-        icd = exp.get("ic") or {}
-        cols["ic_kind"] = icd.get("kind")
-        cols["ic_mapping"] = icd.get("mapping")
-        cols["seed"] = icd.get("seed")
+        cols.update(ic_kind=exp.ic["kind"], ic_mapping=exp.ic["mapping"],
+                    seed=exp.ic.get("seed"))
         if ic is not None:
             for name, v in zip(IC_NAMES, np.asarray(ic, float).tolist(), strict=True):
                 cols[f"ic_{name}"] = v
-        ds, sim, met = exp.get("disturbance"), exp.get("sim"), exp.get("metrics")
-        cols.update(self._once(("tail", id(ds), id(sim), id(met), id(ps), fid), (ds, sim, met, ps),
-                               lambda: _tail_columns(exp)))
+        ds, sim, met = exp.disturbance, exp.sim, exp.metrics
+        cols.update(_memoized(self._memo, ("tail", id(ds), id(sim), id(met), id(ps), exp.fidelity),
+                              (ds, sim, met, ps), lambda: _tail_columns(exp)))
         return cols
 
 
-def _head_columns(exp: dict) -> dict:
+def _head_columns(exp: Experiment) -> dict:
     """The class names, the fidelity and the gains of a run's columns (:func:`config_columns`)."""
-    cols: dict[str, Any] = {}
-    for section in ("plant", "controller"):
-        try:
-            cols[section] = _component_class(exp, section).name
-        except (ConfigError, KeyError, TypeError):
-            cols[section] = None
-    cols["fidelity"] = exp.get("fidelity")
-    ctrl = exp.get("controller") or {}
-    cols["adaptation"] = ctrl.get("adaptation")
-    for k, v in ctrl.items():
+    cols: dict[str, Any] = {"plant": exp.plant_cls.name, "controller": exp.controller_cls.name,
+                            "fidelity": exp.fidelity,
+                            "adaptation": exp.controller.get("adaptation")}
+    for k, v in exp.controller.items():
         if k in ("_target_", "adaptation"):
             continue
         if k == "switch" and isinstance(v, dict):
-            cols["switch_kind"] = v.get("kind")
-            cols["switch_width"] = v.get("width")
+            cols["switch_kind"], cols["switch_width"] = v.get("kind"), v.get("width")
         else:
             cols[k] = _column_value(v)
     return cols
 
 
-def _plant_columns(plant_sec: dict, belief_sec: dict) -> dict:
-    cols = {}
-    for prefix, section in (("plant", plant_sec), ("belief", belief_sec)):
-        for k, v in section.items():
-            if k != "_target_":
-                cols[f"{prefix}_{k}"] = _column_value(v)
-    return cols
-
-
-def _tail_columns(exp: dict) -> dict:
+def _tail_columns(exp: Experiment) -> dict:
     """The disturbance, sim and metrics columns of a run (:func:`config_columns`)."""
-    cols: dict[str, Any] = {}
-    dist = exp.get("disturbance") or {}
-    cols["disturbance_terms"] = len(dist.get("terms") or ())
-    cols["disturbance_bias"] = dist.get("bias")
-    cols["disturbance_scale"] = float(dist.get("scale", 1.0))
-    for k, v in (exp.get("sim") or {}).items():
-        cols[f"sim_{k}"] = _column_value(v)
-    cols.update(_input_columns(exp))
-    for k, v in (exp.get("metrics") or {}).items():
-        cols[f"metrics_{k}"] = v
+    dist = exp.disturbance
+    cols: dict[str, Any] = {"disturbance_terms": len(dist["terms"]),
+                            "disturbance_bias": dist["bias"],
+                            "disturbance_scale": float(dist.get("scale", 1.0))}
+    cols.update({f"sim_{k}": _column_value(v) for k, v in exp.sim.items()})
+    for key in INPUT_KEYS:  # one number per channel, so that a query selects by one
+        cols.update({f"sim_{key}_{name.lower()}": v
+                     for name, v in zip(exp.channels, exp.sim[key], strict=True)})
+    cols.update({f"metrics_{k}": v for k, v in exp.metrics.items()})
     return cols

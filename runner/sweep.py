@@ -43,11 +43,10 @@ from nhstab.vocabulary import REJECTED
 from ._hydra import apply_value_overrides, convert_value, overrides_dirname
 from .compose import experiment_from_container
 from .experiment import (
-    Normalized,
+    Experiment,
     experiment_id,
     experiment_ids,
     normalize_many,
-    trajectory_dtype,
 )
 from .schema import ConfigError, check_warn_trajectory_bytes, open_store
 
@@ -449,7 +448,7 @@ class Plan:
         n = total = 0
         seen: set[str] = set()
         for rid, exp in zip(self.run_ids, self.experiments, strict=True):
-            if rid not in todo or rid in seen or type(exp) is not Normalized:
+            if rid not in todo or rid in seen or type(exp) is not Experiment:
                 continue
             seen.add(rid)
             sim = exp["sim"]
@@ -458,7 +457,7 @@ class Plan:
             rows = output_rows(horizon=sim["horizon"], dt=sim["dt"], output_dt=sim["output_dt"])
             cols = output_columns(exp.plant_cls, exp.controller_cls, exp["fidelity"])
             n += 1
-            total += stored_bytes(rows, cols, trajectory_dtype(exp))
+            total += stored_bytes(rows, cols, exp.trajectory_dtype)
         return n, total
 
     def trajectory_lines(self) -> list[tuple[str, bool]]:
@@ -562,7 +561,7 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
     """
     t0 = time.perf_counter() if t0 is None else t0
     normalized = normalize_many([job.experiment for job in jobs])
-    if any(type(n) is not Normalized for n in normalized):
+    if any(type(n) is not Experiment for n in normalized):
         for i, job in enumerate(jobs):  # name the first bad job
             try:
                 experiment_id(job.experiment)
@@ -571,7 +570,7 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
                     f"{exc} [job {i}: {' '.join(job.overrides) or 'no overrides'}]") from None
         experiment_ids([job.experiment for job in jobs])  # raises what it finds
     memo: dict = {}
-    ids = run_ids(normalized, memo)
+    ids = run_ids([n.config for n in normalized], memo)
     roots = {os.path.abspath(str(j.meta["store"]["root"])) for j in jobs}
     if len(roots) > 1:
         raise ConfigError("store.root differs between the jobs of one sweep ("

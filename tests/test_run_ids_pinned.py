@@ -112,7 +112,7 @@ def _compute():
             exps[name] = experiment_from_container(container, choices, overrides)[0]
         base = experiment_from_container(*compose_container(SWEEP_BASE), SWEEP_BASE)[0]
     prepared = dict(zip(exps, prepare_many(list(exps.values())), strict=True))
-    ids = dict(zip(exps, experiment_hashes([p.experiment for p in prepared.values()]),
+    ids = dict(zip(exps, experiment_hashes([p.experiment.config for p in prepared.values()]),
                    strict=True))
     columns = {}
     for name, p in prepared.items():
@@ -131,7 +131,7 @@ def _compute():
     from runner.experiment import experiment_id
 
     assert sweep_ids == [experiment_id(j) for j in jobs]
-    sweep = experiment_hashes([prepare_many([j])[0].experiment for j in jobs])
+    sweep = experiment_hashes([prepare_many([j])[0].experiment.config for j in jobs])
     return ids, columns, sweep
 
 

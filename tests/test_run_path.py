@@ -12,7 +12,7 @@ import nhstab.store.ids as ids_mod
 import runner.experiment as experiment_mod
 from nhstab.store import Store, run_id
 from runner.execute import run_and_store
-from runner.experiment import Normalized, normalize_experiment, normalize_many
+from runner.experiment import Experiment, normalize_experiment, normalize_many
 from runner.schema import ConfigError
 
 
@@ -27,7 +27,7 @@ def test_normalize_many_shares_sections_and_keeps_errors_in_place():
     bad = dict(PLAIN_BS, sim={"horizon": "soon"})
     done = normalize_experiment(jobs[0])
     got = normalize_many([*jobs, bad, done, 7])
-    assert all(type(g) is Normalized for g in got[:3])
+    assert all(type(g) is Experiment for g in got[:3])
     assert got[:3] == [normalize_experiment(j) for j in jobs]
     assert got[0]["plant"] is got[1]["plant"] is got[2]["plant"]  # one normalized section
     assert got[0]["controller"] is got[2]["controller"] and got[0]["ic"] is not got[1]["ic"]
@@ -51,7 +51,7 @@ def test_normalize_many_shares_the_unswept_lists_of_a_swept_section():
     assert got[0]["ic"]["high"] is got[2]["ic"]["high"]
     assert got[3]["ic"]["low"] is not got[0]["ic"]["low"]  # another object: its own
     assert got[0]["ic"]["low"] == [-1.0, -1.0, -0.5, -0.5, -0.5, -0.5]
-    assert [run_id(g) for g in got] == ids_mod.run_ids(got)
+    assert [run_id(g.config) for g in got] == ids_mod.run_ids([g.config for g in got])
 
 
 def test_run_and_store_checks_and_identifies_a_shared_section_once(tmp_path, monkeypatch):
@@ -75,7 +75,7 @@ def test_run_and_store_checks_and_identifies_a_shared_section_once(tmp_path, mon
     assert sorted(checks) == ["controller", "plant"]
     assert len(digests) == 12
     monkeypatch.undo()
-    assert out.run_ids == [run_id(normalize_experiment(j)) for j in jobs]
+    assert out.run_ids == [run_id(normalize_experiment(j).config) for j in jobs]
     assert set(out.ran.values()) == {"ok"}
 
 
@@ -85,7 +85,7 @@ def test_run_and_store_bad_experiment_keeps_its_place(tmp_path):
     jobs.insert(2, dict(PLAIN_BS, nonsense=1))
     out = run_and_store(Store(tmp_path / "s"), jobs)
     assert [out.ran[r] for r in out.run_ids] == ["ok", "failed", "failed", "ok", "ok"]
-    assert out.run_ids[0] == run_id(normalize_experiment(jobs[0]))
+    assert out.run_ids[0] == run_id(normalize_experiment(jobs[0]).config)
     recs = {r["run_id"]: r for r in out.records}
     assert "sim.horizon" in recs[out.run_ids[1]]["message"]
     assert "nonsense" in recs[out.run_ids[2]]["message"]
@@ -137,7 +137,7 @@ def test_batch_records_equal_run_by_run_records(tmp_path):
             if k not in VOLATILE and k != "traceback":
                 assert got[k] == want[k] or (got[k] != got[k] and want[k] != want[k]), k
         if got["status"] != "failed":
-            exp = normalize_experiment(jobs[alone.index(one)])
+            exp = normalize_experiment(jobs[alone.index(one)]).config
             assert got["config"] == json.dumps(exp, sort_keys=True)
             assert got["experiment_hash"] == experiment_hash(exp)
     assert [batch.ran[r] for r in batch.run_ids] == ["ok"] * 8 + ["failed"]
@@ -210,7 +210,7 @@ def test_the_planners_normalized_experiments_are_not_checked_again(tmp_path, mon
     meta = {"store": {"root": str(tmp_path / "s")}}
     jobs = [Job(e, meta, []) for e in _jobs(4)]
     plan = plan_sweep(jobs, "sw1")
-    assert [type(e) for e in plan.experiments] == [Normalized] * 4
+    assert [type(e) for e in plan.experiments] == [Experiment] * 4
     assert plan.experiments == [normalize_experiment(j.experiment) for j in jobs]
     assert plan.experiments[0]["sim"] is plan.experiments[3]["sim"]
     calls = []
@@ -227,7 +227,7 @@ def test_the_planners_ids_are_not_computed_again_and_store_the_same_records(tmp_
     their memo (run_and_store's ``identified``): no run is hashed again, and the records
     (ids, experiment_hash, config, metrics) equal those of a run_and_store that identifies
     the experiments itself. Ids of other experiments (a length that does not match, or not
-    Normalized experiments) are not taken."""
+    parsed experiments) are not taken."""
     from runner.sweep import Job, plan_sweep
 
     meta = {"store": {"root": str(tmp_path / "s")}}
