@@ -16,12 +16,11 @@ import numpy as np
 import nhstab
 from nhstab.store import run_id, run_ids
 
+from .columns import RecordColumns, config_columns
 from .experiment import (
     Experiment,
     Prepared,
-    RecordColumns,
     Rejected,
-    config_columns,
     normalize_experiment,
 )
 from .schema import ConfigError
@@ -52,7 +51,7 @@ def _identify(experiment: Any) -> str:
 def _identify_all(experiments: Sequence[Any], memo: dict | None = None) -> list[str]:
     """:func:`_identify` of each; the normalized experiments (:func:`normalize_many`) in one
     :func:`nhstab.store.run_ids` call, so a section they share is written as JSON once
-    (``memo``: its memo, shared with the records' :class:`~runner.experiment.RecordColumns`)."""
+    (``memo``: its memo, shared with the records' :class:`~runner.columns.RecordColumns`)."""
     normalized = [i for i, e in enumerate(experiments) if type(e) is Experiment]
     out: list[str | None] = [None] * len(experiments)
     try:
@@ -94,7 +93,7 @@ def _failed_record(rid: str, experiment: Any, exc: BaseException, tb: str | None
 def _ok_records(batch: list[Prepared], result: nhstab.SimulationResult,
                 cols: RecordColumns | None = None) -> list[dict]:
     """One record per run of a simulated batch; ``cols`` makes the config columns and JSON of
-    a section the runs share once (:class:`~runner.experiment.RecordColumns`), and each metric
+    a section the runs share once (:class:`~runner.columns.RecordColumns`), and each metric
     is read from the kernel's array once."""
     cols = RecordColumns() if cols is None else cols
     metrics = {name: ([bool(v) for v in result.metrics[name].tolist()] if name == "settled"

@@ -13,7 +13,7 @@ concurrent sweeps), and writes each batch as one segment inside its claim.
 
 Record columns (docs/cli.md, "The runs columns"): ``run_id``, ``status``, ``message``,
 ``traceback``, ``config`` (the experiment as JSON), the flattened config
-(:func:`runner.experiment.config_columns`), every metric of :data:`nhstab.METRIC_NAMES`,
+(:func:`runner.columns.config_columns`), every metric of :data:`nhstab.METRIC_NAMES`,
 metadata (``case``, ``claimed_settling_s``, ``claimed_surface_s``, ``trivial_ic``,
 ``disturbance``, ``overrides``, ``sweep_id``) and provenance (:func:`provenance`).
 """
@@ -38,11 +38,11 @@ import nhstab
 from nhstab.store import Store, hostname
 
 from ._records import _chunk, _failed_record, _identify_all, _ok_records, _timed
+from .columns import RecordColumns
 from .entry import sigterm_as_interrupt
 from .experiment import (
     Experiment,
     Prepared,
-    RecordColumns,
     normalize_many,
     prepare_many,
     run_kwargs,

@@ -31,8 +31,6 @@ LIMITED = ("runner",)
 
 #: breaches still open: rule id -> the issue that owns them (remove an entry when it passes)
 KNOWN: dict[str, str] = {
-    'lines runner.experiment':
-        'issue 26 item 2: the typed experiment is still a dict checked in experiment.py',
     'lines runner.studies.robustness':
         'issue 26 item 1: the robustness study is one module of about 700 lines',
     'lines runner.sweep':

@@ -101,8 +101,9 @@ PINNED_SWEEP = [
 
 def _compute():
     from nhstab.store import experiment_hashes
+    from runner.columns import config_columns
     from runner.compose import compose_container, experiment_from_container, hydra_context
-    from runner.experiment import config_columns, experiment_ids, prepare_many
+    from runner.experiment import experiment_ids, prepare_many
     from runner.sweep import set_path
 
     exps = {}

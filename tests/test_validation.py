@@ -11,8 +11,8 @@ import pytest
 from runner_util import PLAIN_BS
 
 import nhstab
+from runner import columns, schema
 from runner import experiment as ex
-from runner import schema
 
 
 @pytest.fixture
@@ -36,7 +36,7 @@ def counted(monkeypatch):
 def test_a_prepared_experiment_checks_each_component_once(counted):
     prepared = ex.prepare(PLAIN_BS)
     assert counted["check_component"] == 2  # plant and controller, each once
-    ex.config_columns(prepared.experiment)
+    columns.config_columns(prepared.experiment)
     again = ex.normalize_experiment(prepared.experiment)
     assert again is prepared.experiment and counted["check_component"] == 2
     assert (again.plant_cls, again.controller_cls) == (nhstab.PPR, nhstab.Backstepping)
@@ -108,13 +108,13 @@ def test_the_switch_schema_is_the_switch_declaration():
 def test_a_list_entry_is_checked_and_named_like_any_value(low, words):
     """The per-annotation coercers (runner.schema._coercer) keep the messages: the fast path
     for plain numbers hands anything else to the entry's own check."""
-    from runner.experiment import _check_ic
     from runner.schema import ConfigError
+    from runner.sections import check_ic
 
     ic = {"kind": "random_box", "seed": 1, "low": low, "high": [1] * 6}
     with pytest.raises(ConfigError) as info:
-        _check_ic(ic, "thesis")
+        check_ic(ic, "thesis")
     assert str(info.value).startswith(words), str(info.value)
-    ok = _check_ic(dict(ic, low=[-1, -1.5, 0, 0, 0, 0]), "thesis")
+    ok = check_ic(dict(ic, low=[-1, -1.5, 0, 0, 0, 0]), "thesis")
     assert ok["low"] == [-1.0, -1.5, 0.0, 0.0, 0.0, 0.0]
     assert all(type(v) is float for v in ok["low"] + ok["high"])

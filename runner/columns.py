@@ -1,0 +1,134 @@
+"""The config columns of a run record (docs/cli.md, "The runs columns"): derived from its
+:class:`~runner.experiment.Experiment`, a section the runs of a batch share made once."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+
+from nhstab.store import experiment_hashes
+
+from .experiment import ConfigError, Experiment, Memo, Realized, normalize_experiment, realize
+from .sections import IC_NAMES, INPUT_KEYS
+
+__all__ = ["config_columns", "RecordColumns"]
+
+
+def _column_value(value: Any) -> Any:
+    return json.dumps(value) if isinstance(value, list | dict) else value
+
+
+def config_columns(experiment: Any, ic: np.ndarray | None = None,
+                   realized: Realized | None = None) -> dict:
+    """The flattened config columns of a run record (docs/cli.md, "The runs columns").
+
+    ``plant``/``controller`` are the class's short names (``ppr``, ``asmc_bf``); gains keep
+    their names (``k1``, ``c``, ``M``, ``lam``; ``switch`` becomes ``switch_kind`` and
+    ``switch_width``; list-valued gains are JSON text); plant parameters are ``plant_<name>``
+    (the **true** values: a random draw's, :func:`realize`), the believed ones ``belief_<name>``
+    (equal to ``plant_<name>`` when the controller knows the plant), the uncertainty
+    ``uncertainty_kind``, ``uncertainty_delta`` (0 when none), ``uncertainty_seed``,
+    ``uncertainty_perturb`` (JSON text) and the drawn gains ``uncertainty_gain_<channel>``,
+    sim settings ``sim_<name>`` (and the input channels' gains and biases one by one,
+    ``sim_input_gain_v1`` ...), band parameters ``metrics_<name>``; the IC is ``ic_kind``,
+    ``ic_mapping``, ``seed`` (random_box) and the drawn or given values ``ic_x`` ...
+    ``ic_dtheta``. A channel's name is lower-cased: SQL names are case-insensitive, so the
+    PPR's ``F_x`` and the free link's ``f_x`` are one column.
+    """
+    return RecordColumns().columns(normalize_experiment(experiment), ic, realized)
+
+
+class RecordColumns:
+    """:func:`config_columns` and the ``config`` JSON text of the runs of a batch, equal to them
+    run by run, but the columns and the JSON of a section object several runs share (a sweep's
+    jobs share all but the swept sections, :func:`normalize_many`) made once; ``memo`` is a
+    :func:`nhstab.store.run_ids` memo of the same experiments (their sections' canonical JSON,
+    from which each run's ``experiment_hash`` follows)."""
+
+    def __init__(self, memo: dict | None = None) -> None:
+        self.ids_memo = {} if memo is None else memo
+        self._memo = Memo()
+        self._keys: dict[str, str] = {}  # a top-level key's JSON text and separator
+
+    def config_json(self, exp: Experiment) -> str:
+        """``json.dumps(exp.config, sort_keys=True)``, each section object written once."""
+        parts = []
+        for key in sorted(exp.config):
+            value = exp.config[key]
+            text = self._memo.once(("json", id(value)), (value,),
+                             lambda v=value: json.dumps(v, sort_keys=True))
+            name = self._keys.get(key)
+            if name is None:
+                name = self._keys[key] = json.dumps(key) + ": "
+            parts.append(name + text)
+        return "{" + ", ".join(parts) + "}"
+
+    def columns(self, exp: Experiment, ic: np.ndarray | None = None,
+                realized: Realized | None = None) -> dict:
+        """:func:`config_columns` of one run."""
+        cols: dict[str, Any] = {"experiment_hash": experiment_hashes([exp.config],
+                                                                     self.ids_memo)[0]}
+        ps, cs = exp.plant, exp.controller
+        cols.update(self._memo.once(("head", id(ps), id(cs), exp.fidelity), (ps, cs),
+                              lambda: _head_columns(exp)))
+        real = realized
+        if real is None and (exp.belief is not None or exp.uncertainty is not None):
+            try:
+                real = realize(exp)
+            except ConfigError:  # cannot be realized: the config's values
+                pass
+        plant_sec = ps if real is None else real.plant
+        belief_sec = plant_sec if real is None else real.belief
+        cols.update(self._memo.once(("plant", id(plant_sec), id(belief_sec)),
+                              (plant_sec, belief_sec), lambda: {
+            f"{prefix}_{k}": _column_value(v) for prefix, section in (
+                ("plant", plant_sec), ("belief", belief_sec))
+            for k, v in section.items() if k != "_target_"}))
+        unc = exp.uncertainty or {}
+        cols["uncertainty_kind"] = unc.get("kind", "none")
+        cols["uncertainty_delta"] = float(unc.get("delta", 0.0))
+        cols["uncertainty_seed"] = unc.get("seed")
+        cols["uncertainty_perturb"] = _column_value(unc["perturb"]) if unc else None
+        if real is not None and real.input_gain is not None:
+            for name, g in zip(exp.channels, real.input_gain, strict=True):
+                cols[f"uncertainty_gain_{name.lower()}"] = g
+        cols.update(ic_kind=exp.ic["kind"], ic_mapping=exp.ic["mapping"],
+                    seed=exp.ic.get("seed"))
+        if ic is not None:
+            for name, v in zip(IC_NAMES, np.asarray(ic, float).tolist(), strict=True):
+                cols[f"ic_{name}"] = v
+        ds, sim, met = exp.disturbance, exp.sim, exp.metrics
+        cols.update(self._memo.once(("tail", id(ds), id(sim), id(met), id(ps), exp.fidelity),
+                              (ds, sim, met, ps), lambda: _tail_columns(exp)))
+        return cols
+
+
+def _head_columns(exp: Experiment) -> dict:
+    """The class names, the fidelity and the gains of a run's columns (:func:`config_columns`)."""
+    cols: dict[str, Any] = {"plant": exp.plant_cls.name, "controller": exp.controller_cls.name,
+                            "fidelity": exp.fidelity,
+                            "adaptation": exp.controller.get("adaptation")}
+    for k, v in exp.controller.items():
+        if k in ("_target_", "adaptation"):
+            continue
+        if k == "switch" and isinstance(v, dict):
+            cols["switch_kind"], cols["switch_width"] = v.get("kind"), v.get("width")
+        else:
+            cols[k] = _column_value(v)
+    return cols
+
+
+def _tail_columns(exp: Experiment) -> dict:
+    """The disturbance, sim and metrics columns of a run (:func:`config_columns`)."""
+    dist = exp.disturbance
+    cols: dict[str, Any] = {"disturbance_terms": len(dist["terms"]),
+                            "disturbance_bias": dist["bias"],
+                            "disturbance_scale": float(dist.get("scale", 1.0))}
+    cols.update({f"sim_{k}": _column_value(v) for k, v in exp.sim.items()})
+    for key in INPUT_KEYS:  # one number per channel, so that a query selects by one
+        cols.update({f"sim_{key}_{name.lower()}": v
+                     for name, v in zip(exp.channels, exp.sim[key], strict=True)})
+    cols.update({f"metrics_{k}": v for k, v in exp.metrics.items()})
+    return cols

@@ -1,0 +1,214 @@
+"""The checks of an experiment's sections beyond their declarations (:mod:`runner.schema`):
+each takes the plain section, checks it with its declaration and then what the declaration
+cannot say (an IC's six entries, a belief of the plant's class, the relative error of an
+uncertainty, ...), and returns the section complete and canonical, or raises
+:class:`~runner.schema.ConfigError` naming the key and the value. :func:`check_sim_values`
+runs when a run is prepared (:func:`runner.experiment.prepare`), the others when an
+experiment is parsed."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from nhstab.models import MAPPINGS
+from nhstab.plants import Plant
+from nhstab.simulate import ADAPTIVE_METHODS, CONTROL_MODES, FIXED_METHODS
+from nhstab.trajectories import TRAJECTORY_DTYPES
+from nhstab.uncertainty import TARGETS, input_channels
+
+from .schema import (
+    IC_KINDS,
+    UNCERTAINTY_KINDS,
+    ConfigError,
+    DisturbanceConfig,
+    SimConfig,
+    check_component,
+    check_section,
+    resolve_target,
+)
+
+__all__ = ["IC_NAMES", "INPUT_KEYS", "check_ic", "check_disturbance", "check_sim",
+           "check_belief", "check_uncertainty", "check_sim_values"]
+
+#: names of the six thesis-notation IC entries, as record columns ic_<name>
+IC_NAMES = ("x", "y", "theta", "dx", "dy", "dtheta")
+#: the per-channel sim keys (issue 13) and their nominal value
+INPUT_KEYS = {"input_gain": 1.0, "input_bias": 0.0}
+
+
+def _finite_positive(path: str, value: float | None) -> None:
+    if value is None or not math.isfinite(value) or value <= 0:
+        raise ConfigError(f"{path} = {value!r}: must be a finite number > 0")
+
+
+def _floats(path: str, value: Any, n: int, *, none: Any, words: str) -> Any:
+    """One number broadcast to ``n`` floats or a list of ``n`` numbers; ``None`` is ``none``
+    (a ValueError: refused with ``words``' message)."""
+    if value is None and none is not ValueError:
+        return none
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return [float(value)] * n
+    if isinstance(value, list) and len(value) == n and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+        return [float(v) for v in value]
+    raise ConfigError(f"{path} = {value!r}: {words}")
+
+
+def check_ic(ic: Any, fidelity: str) -> dict:
+    if not isinstance(ic, dict):
+        raise ConfigError(f"ic = {ic!r}: expected a mapping with a 'kind' key")
+    kind = ic.get("kind", "fixed")
+    schema = IC_KINDS.get(kind)
+    if schema is None:
+        raise ConfigError(f"ic.kind = {kind!r}: expected one of {', '.join(IC_KINDS)}")
+    out = check_section("ic", ic, schema)
+    for key in ("values", "low", "high"):
+        if key in out and len(out[key]) != 6:
+            raise ConfigError(
+                f"ic.{key} = {out[key]!r}: expected 6 entries [x, y, theta, x', y', theta']")
+    if kind == "random_box":
+        if out["seed"] < 0:
+            raise ConfigError(f"ic.seed = {out['seed']!r}: must be an integer >= 0")
+        bad = [i for i in range(6) if not out["low"][i] <= out["high"][i]]
+        if bad:
+            raise ConfigError(
+                f"ic.low = {out['low']!r}, ic.high = {out['high']!r}: low must not exceed high"
+                f" (entry {IC_NAMES[bad[0]]})")
+    if out["mapping"] is None:
+        out["mapping"] = "chart" if fidelity == "physical" else "positional"
+    if out["mapping"] not in MAPPINGS:
+        raise ConfigError(f"ic.mapping = {out['mapping']!r}: expected one of "
+                          f"{', '.join(MAPPINGS)} or null (the fidelity's default)")
+    return out
+
+
+def check_disturbance(value: Any) -> dict:
+    dist = check_section("disturbance", value, DisturbanceConfig)
+    if not (math.isfinite(dist["scale"]) and dist["scale"] >= 0):
+        raise ConfigError(f"disturbance.scale = {dist['scale']!r}: must be a finite number >= 0")
+    if dist["scale"] == 1.0:  # as given: not part of the id, so nominal runs hash as before
+        del dist["scale"]
+    return dist
+
+
+def check_sim(value: Any, fidelity: str, plant_cls: type) -> dict:
+    sim = check_section("sim", value, SimConfig)
+    for key, n, none in (("v_limit", 3, None), ("force_limit", 2, None),
+                         ("noise_std", 6, ValueError)):
+        sim[key] = _floats(f"sim.{key}", sim[key], n, none=none, words=(
+            f"expected one number or {n}" if sim[key] is None else
+            f"expected one number or a list of {n}" if isinstance(sim[key], bool) else
+            f"expected one number or a list of {n} numbers"))
+    names = input_channels(fidelity, plant_cls)  # the input channels the loop applies
+    for key, nominal in INPUT_KEYS.items():
+        sim[key] = _floats(f"sim.{key}", sim[key], len(names), none=[nominal] * len(names),
+                           words=f"expected null, one number or a list of {len(names)} numbers,"
+                                 f" one per input channel ({', '.join(names)})")
+    if sim["trajectory_dtype"] not in TRAJECTORY_DTYPES:
+        raise ConfigError(f"sim.trajectory_dtype = {sim['trajectory_dtype']!r}: one of "
+                          + ", ".join(TRAJECTORY_DTYPES))
+    if sim["trajectory_dtype"] == "float64":  # the default: not part of the id (ids as before)
+        del sim["trajectory_dtype"]
+    return sim
+
+
+def check_belief(belief: Any, plant: dict, plant_cls: type, fidelity: str) -> dict | None:
+    """The complete belief section (the plant's keys, the believed values), or None when the
+    controller believes the plant (issue 13; docs/robustness.md)."""
+    if belief is None or belief == {}:
+        return None
+    if not isinstance(belief, dict):
+        raise ConfigError(f"belief = {belief!r}: expected a mapping of the plant's parameters "
+                          "(e.g. belief.m=1.2) or {} (the controller believes the plant)")
+    target = belief.get("_target_", plant["_target_"])
+    if resolve_target("belief", target, Plant) is not plant_cls:
+        raise ConfigError(f"belief._target_ = {target!r}: a belief is of the plant's class "
+                          f"(plant._target_ = {plant['_target_']}); set belief to {{}} or to "
+                          f"parameters of {plant['_target_']}")
+    _, merged = check_component("belief", {**plant, **belief, "_target_": plant["_target_"]},
+                                Plant)
+    if merged == plant:
+        return None
+    if fidelity != "physical":
+        key = next(k for k in merged if merged[k] != plant[k])
+        raise ConfigError(
+            f"belief.{key} = {merged[key]!r}: a belief has no meaning at {fidelity} fidelity "
+            f"(its loop has no plant parameters; plant.{key} = {plant[key]!r}); a belief acts "
+            "through the chart and the input map at fidelity=physical")
+    return merged
+
+
+def check_uncertainty(unc: Any, fidelity: str) -> dict | None:
+    """The checked ``uncertainty`` section, or None when nothing is perturbed (kind ``none``,
+    or ``delta = 0``, whose draws are all the nominal run; docs/robustness.md)."""
+    if unc is None:
+        return None
+    if not isinstance(unc, dict):
+        raise ConfigError(f"uncertainty = {unc!r}: expected a mapping with a 'kind' key")
+    kind = unc.get("kind", "none")
+    if kind not in UNCERTAINTY_KINDS:
+        raise ConfigError(f"uncertainty.kind = {kind!r}: expected one of "
+                          f"{', '.join(UNCERTAINTY_KINDS)}")
+    out = check_section("uncertainty", unc, UNCERTAINTY_KINDS[kind])
+    if kind == "none":
+        return None
+    delta, chosen = out["delta"], out["perturb"]
+    if not (math.isfinite(delta) and 0 <= delta < 1):
+        raise ConfigError(f"uncertainty.delta = {delta!r}: must be a number in [0, 1) (the "
+                          "relative error; 1 would allow a zero parameter or gain)")
+    if out["seed"] < 0:
+        raise ConfigError(f"uncertainty.seed = {out['seed']!r}: must be an integer >= 0")
+    if any(t not in TARGETS for t in chosen) or not chosen or len(set(chosen)) != len(chosen):
+        raise ConfigError(f"uncertainty.perturb = {chosen!r}: expected a non-empty list of "
+                          f"distinct entries from {', '.join(TARGETS)}")
+    if "plant" in chosen and fidelity != "physical":
+        raise ConfigError(
+            f"uncertainty.perturb = {chosen!r}: the plant's parameters have no meaning at "
+            f"{fidelity} fidelity (its loop has none); perturb them at fidelity=physical, or "
+            "set uncertainty.perturb=[input_gain]")
+    out["perturb"] = [t for t in TARGETS if t in chosen]
+    return None if delta == 0 else out
+
+
+def check_sim_values(sim: dict, metrics: dict) -> None:
+    """Range checks of ``sim`` and ``metrics`` with config-key names (what simulate would say
+    later, said before any job runs)."""
+    for key, known in (("method", FIXED_METHODS + ADAPTIVE_METHODS), ("control", CONTROL_MODES)):
+        if sim[key] not in known:
+            raise ConfigError(f"sim.{key} = {sim[key]!r}: expected one of {', '.join(known)}")
+    _finite_positive("sim.dt", sim["dt"])
+    dt = sim["dt"]
+    for key in ("horizon", "output_dt", "sample_period"):
+        value = sim[key]
+        if value is None and key != "horizon":
+            continue
+        _finite_positive(f"sim.{key}", value)
+        n = round(value / dt)
+        if n < 1 or abs(n * dt - value) > 1e-9 * max(1.0, value):
+            raise ConfigError(f"sim.{key} = {value!r}: must be a whole multiple of sim.dt = {dt!r}")
+    if sim["control"] == "sampled" and sim["sample_period"] is None:
+        raise ConfigError("sim.sample_period = None: sim.control = sampled needs a sample period")
+    if sim["method"] in ADAPTIVE_METHODS and sim["control"] != "continuous":
+        raise ConfigError(f"sim.method = {sim['method']!r} (adaptive) needs sim.control = "
+                          f"continuous, got {sim['control']!r}")
+    for key in ("divergence_bound", "rtol", "atol"):
+        _finite_positive(f"sim.{key}", sim[key])
+    for key in ("v_limit", "force_limit"):
+        if sim[key] is not None and any(not v > 0 for v in sim[key]):
+            raise ConfigError(f"sim.{key} = {sim[key]!r}: every limit must be > 0 (or null)")
+    if any(not (math.isfinite(v) and v >= 0) for v in sim["noise_std"]):
+        raise ConfigError(f"sim.noise_std = {sim['noise_std']!r}: must be finite and >= 0")
+    if sim["noise_seed"] < 0:
+        raise ConfigError(f"sim.noise_seed = {sim['noise_seed']!r}: must be >= 0")
+    for key in INPUT_KEYS:
+        if not all(math.isfinite(v) for v in sim[key]):
+            raise ConfigError(f"sim.{key} = {sim[key]!r}: every entry must be finite")
+    if sim["input_delay"] < 0:
+        raise ConfigError(f"sim.input_delay = {sim['input_delay']!r}: must be a whole number"
+                          " of control periods >= 0")
+    if sim["input_delay"] > 0 and sim["control"] != "sampled":
+        raise ConfigError(f"sim.input_delay = {sim['input_delay']!r}: needs sim.control ="
+                          f" sampled (a delay counts control periods), got {sim['control']!r}")
+    for key in ("eps_rel", "eps_abs"):
+        _finite_positive(f"metrics.{key}", metrics[key])
