@@ -143,7 +143,7 @@ print(json.dumps({"simulate_s": time.perf_counter() - t0,
 """
 
 #: a per-job sweep run in process with every Hydra composition timed, and (where the code has
-#: runner.sweep.JobConfigs) the making of each job's config from a composed one: the copy and
+#: runner.expand.JobConfigs) the making of each job's config from a composed one: the copy and
 #: the value overrides, its own compositions counted as compositions
 _COMPOSE_COUNT = """
 import json, sys, time
@@ -158,7 +158,7 @@ def timed(self, *a, **k):
         inside[0] += spent[-1]
 ConfigLoaderImpl.load_configuration = timed
 try:
-    from runner.sweep import JobConfigs
+    from runner.expand import JobConfigs
 except ImportError:  # the code before JobConfigs: Hydra's launcher composes every job
     JobConfigs = None
 if JobConfigs is not None:

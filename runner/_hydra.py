@@ -17,7 +17,7 @@ Hydra 1.3 has no public API for these:
 * :func:`apply_value_overrides`, :func:`overrides_dirname`: the two steps of Hydra's
   composition that follow the defaults list (``ConfigLoaderImpl._apply_overrides_to_config``,
   ``get_overrides_dirname``), so that a job's value overrides can be applied to a copy of a
-  config composed once (:class:`runner.sweep.JobConfigs`).
+  config composed once (:class:`runner.expand.JobConfigs`).
 * :func:`callbacks`: the ``hydra.callbacks`` of a config (``hydra._internal.callbacks``), which
   ``nhstab-run -m`` calls around the batched sweeper as ``Hydra.multirun`` does.
 * :func:`launch_local`: Hydra's basic launcher (``BasicLauncher.launch``) with each job's

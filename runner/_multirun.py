@@ -13,8 +13,9 @@ from nhstab.store import Store
 
 from ._job import PROG, _say
 from .compose import compose_job, plain_meta
+from .expand import Expander
 from .interrupts import report_interrupt
-from .sweep import Expander, finish_sweep
+from .sweep import finish_sweep
 
 
 def _expander(config_name: str) -> Expander:

@@ -60,6 +60,7 @@ from .compose import (
     quote_value,
 )
 from .entry import exit_process
+from .expand import Expander
 from .experiment import prepare
 from .interrupts import (
     Interrupted,
@@ -69,7 +70,7 @@ from .interrupts import (
 )
 from .messages import error_line
 from .schema import open_store, register
-from .sweep import Expander, new_sweep_id, plan_sweep, say_trajectories, set_jobs_left
+from .sweep import new_sweep_id, plan_sweep, say_trajectories, set_jobs_left
 from .version import version_text
 
 __all__ = ["main", "hydra_app", "run_job"]

@@ -2,7 +2,7 @@
 
 :func:`experiment_from_config` is where a composed ``DictConfig`` stops: it becomes a plain
 experiment dict plus plain metadata (docs/architecture.md). Hydra is imported by the modules
-that compose or expand configs: this one, :mod:`runner.app`, :mod:`runner.sweep`,
+that compose or expand configs: this one, :mod:`runner.app`, :mod:`runner.expand`,
 :mod:`runner._hydra` (its private API, in one place), :mod:`runner.schema` (the ConfigStore,
 at :func:`~runner.schema.register`) and the studies; :mod:`runner.experiment` and nhstab see
 plain dicts only.

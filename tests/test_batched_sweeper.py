@@ -12,8 +12,8 @@ from runner_util import NHSTAB_RUN, kill_then_resume, need_extra, raw_record_ids
 
 from nhstab.store import Store
 from runner.app import run_cli
-from runner.sweep import depends as _depends
-from runner.sweep import set_path as _set_path
+from runner.expand import depends as _depends
+from runner.expand import set_path as _set_path
 
 
 def _args(tmp_path, name="res"):

@@ -33,9 +33,6 @@ LIMITED = ("runner",)
 KNOWN: dict[str, str] = {
     'lines runner.studies.robustness':
         'issue 26 item 1: the robustness study is one module of about 700 lines',
-    'lines runner.sweep':
-        'issue 26 item 1: the trajectory-bytes statement and jobs-left hand-over took it past '
-        '600 lines',
 }
 
 

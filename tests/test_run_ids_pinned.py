@@ -103,8 +103,8 @@ def _compute():
     from nhstab.store import experiment_hashes
     from runner.columns import config_columns
     from runner.compose import compose_container, experiment_from_container, hydra_context
+    from runner.expand import set_path
     from runner.experiment import experiment_ids, prepare_many
-    from runner.sweep import set_path
 
     exps = {}
     with hydra_context():

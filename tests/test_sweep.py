@@ -45,8 +45,8 @@ def test_experiment_ids_equal_experiment_id_over_shared_sections():
     """The planner identifies a sweep with experiment_ids, which checks a section shared by
     several jobs once: every id equals experiment_id of that job alone, also where the
     shared IC resolves differently per fidelity (ic.mapping null)."""
+    from runner.expand import set_path
     from runner.experiment import experiment_id, experiment_ids
-    from runner.sweep import set_path
 
     jobs = []
     for fid in ("thesis", "physical", "chained"):
@@ -145,7 +145,7 @@ def test_a_per_job_sweep_composes_each_job_once(tmp_path, monkeypatch, capsys):
     assert "6 ok, 0 diverged" in capsys.readouterr().out
     # the first job, composed once for choosing the sweeper and for planning (one Expander),
     # Hydra's own two of the primary config (its run mode, the sweep's config), and one for
-    # the 6 jobs, which share their config groups (runner.sweep.JobConfigs applies each job's
+    # the 6 jobs, which share their config groups (runner.expand.JobConfigs applies each job's
     # k1 to a copy)
     assert len(calls) == 3 + 1, calls
     calls.clear()  # Hydra's basic sweeper composes each job once more, to validate it
@@ -213,11 +213,11 @@ def _loader_and_master(overrides):
 
 
 def test_job_configs_equal_hydras_composition_of_each_job():
-    """runner.sweep.JobConfigs composes once per group combination and applies the values to
+    """runner.expand.JobConfigs composes once per group combination and applies the values to
     a copy; every job's config (hydra node included) equals Hydra's own composition of it."""
     from omegaconf import OmegaConf
 
-    from runner.sweep import JobConfigs
+    from runner.expand import JobConfigs
 
     ctx, loader, master = _loader_and_master(["hydra.sweep.dir=/tmp/x"])
     try:
@@ -242,7 +242,7 @@ def test_job_configs_equal_hydras_composition_of_each_job():
                                  "~sim.nokey"])
 def test_job_configs_refuse_what_hydra_refuses_with_its_message(bad):
     from runner.compose import COMPOSE_ERRORS, describe_error
-    from runner.sweep import JobConfigs
+    from runner.expand import JobConfigs
 
     ctx, loader, master = _loader_and_master([])
     try:
@@ -323,7 +323,7 @@ def test_a_basic_launcher_sweep_writes_what_hydras_launcher_writes(tmp_path, mon
     ["case=bs_ppr_1,bs_ppr_2", "sim.horizon=0.05,0.1", *EXTRA],
 ])
 def test_the_planner_plans_the_experiments_hydra_composes(tmp_path, sweep):
-    """Each planned job's experiment (runner.sweep.Expander, composing per group combination
+    """Each planned job's experiment (runner.expand.Expander, composing per group combination
     and setting values on plain copies) is the one Hydra composes for that job."""
     from hydra.core.global_hydra import GlobalHydra
 
@@ -333,8 +333,8 @@ def test_the_planner_plans_the_experiments_hydra_composes(tmp_path, sweep):
         experiment_from_config,
         hydra_context,
     )
+    from runner.expand import Expander
     from runner.experiment import experiment_id
-    from runner.sweep import Expander
 
     (tmp_path / "controller").mkdir()
     (tmp_path / "controller" / "asmc_wide.yaml").write_text(
@@ -360,7 +360,7 @@ def test_expander_knows_groups_and_checks_one_number_per_type():
     from hydra.errors import HydraException
 
     from runner.compose import compose_job, hydra_context
-    from runner.sweep import Expander
+    from runner.expand import Expander
 
     with hydra_context():
         ex = Expander(GlobalHydra.instance().config_loader(), compose_job)
@@ -382,8 +382,8 @@ def test_prepare_many_equals_prepare_one_by_one():
     own."""
     import numpy as np
 
+    from runner.expand import set_path
     from runner.experiment import prepare, prepare_many
-    from runner.sweep import set_path
 
     base = dict(PLAIN_BS, ic=dict(PLAIN_BS["ic"], mapping=None))
     jobs = []

@@ -115,9 +115,9 @@ class BatchedSweeper(Sweeper):
 
     def _expand(self, arguments: Sequence[str], expander=None):
         """Every job (plain experiment and metadata) in the basic sweeper's order, and the
-        first composed config: :class:`runner.sweep.Expander` on Hydra's config loader (or
+        first composed config: :class:`runner.expand.Expander` on Hydra's config loader (or
         ``expander``, ``nhstab-run``'s, which has composed the first job already)."""
-        from runner.sweep import Expander
+        from runner.expand import Expander
 
         if expander is None:
             loader = self.hydra_context.config_loader

@@ -8,7 +8,7 @@ computed), so this sweeper only expands the overrides with the same planner — 
 sweeper's syntax and job order — and hands them to the configured launcher (joblib,
 submitit, ray), which composes each job once in its workers. With Hydra's local basic launcher
 it launches the jobs itself, exactly as that launcher does, but with each job's config from
-:class:`runner.sweep.JobConfigs`: one composition per distinct combination of config-group
+:class:`runner.expand.JobConfigs`: one composition per distinct combination of config-group
 choices, the job's value overrides applied to a copy (what Hydra's launcher produces, without
 ~90 ms of composing per job).
 """
@@ -60,7 +60,8 @@ class PerJobSweeper(Sweeper):
             hydra_context=hydra_context, task_function=task_function, config=config)
 
     def sweep(self, arguments: list[str]) -> Any:
-        from runner.sweep import Expander, jobs_left, launch_jobs
+        from runner.expand import Expander, launch_jobs
+        from runner.sweep import jobs_left
 
         expander = Expander(self.hydra_context.config_loader, None)
         jobs = expander.job_overrides(arguments, [f"{k}={v}" for k, v in self.params.items()])

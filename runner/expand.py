@@ -1,0 +1,380 @@
+"""Expanding a ``-m`` sweep into jobs (docs/architecture.md, "Sweeps"): the one place that
+reads a sweep's overrides.
+
+Expansion (:class:`Expander`) uses Hydra's own override parser, so the sweep syntax and the
+order of jobs are the basic sweeper's; it composes each distinct combination of config-group
+choices (and the sweep's single-valued overrides) once and applies the swept scalar values to
+plain copies of it, checking every distinct value once on the composed, typed config. A job is
+therefore not composed here at all: on the batched path nobody does; on the per-job path with
+Hydra's local basic launcher :class:`JobConfigs` gives each job the config Hydra's launcher
+would compose, composing once per distinct combination of config-group choices and applying
+the job's value overrides to a copy (:func:`launch_jobs`); other launchers (joblib, submitit,
+ray) compose each job in their workers, as Hydra does. The jobs are planned by
+:func:`runner.sweep.plan_sweep`.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import re
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.core.override_parser.types import Override
+from hydra.errors import HydraException
+from omegaconf import DictConfig, OmegaConf
+
+from ._hydra import apply_value_overrides, convert_value, overrides_dirname
+from .compose import experiment_from_container
+from .sweep import Job
+
+__all__ = ["Expander", "JobConfigs", "launch_jobs", "group_names", "set_path", "depends",
+           "is_value_override"]
+
+
+_INTERP = re.compile(r"\$\{([^${}]+)\}")
+
+
+def group_names(loader, keys: set[str]) -> set[str]:
+    """Those of ``keys`` that name a config group (``a/b`` for a nested one): the loader
+    lists only the parents of these keys (listing every group took ~20 repository scans,
+    0.5-1 s of a sweep's start)."""
+    out = set()
+    for parent in {k.rpartition("/")[0] for k in keys}:
+        out |= {f"{parent}/{g}" if parent else g for g in loader.list_groups(parent)}
+    return out & keys
+
+
+def _interpolated_keys(node: Any, acc: set[str]) -> set[str]:
+    if isinstance(node, dict | list):
+        for v in node.values() if isinstance(node, dict) else node:
+            _interpolated_keys(v, acc)
+    elif isinstance(node, str):
+        acc.update(m.strip() for m in _INTERP.findall(node))
+    return acc
+
+
+def set_path(container: dict, key: str, value: Any) -> None:
+    """Set a dotted key in a plain dict, copying each dict on the path first (the rest stays
+    shared between the jobs of one composition: nothing downstream mutates an experiment).
+    Missing levels are created; the experiment's own validation rejects them, naming them."""
+    node = container
+    *parents, last = key.split(".")
+    for p in parents:  # node[p] is set on the parent, then node becomes the copy
+        node[p] = node = dict(node[p]) if isinstance(node.get(p), dict) else {}
+    node[last] = value
+
+
+def depends(key: str, referenced: set[str]) -> bool:
+    """Whether ``key`` is, contains or lies inside one of the ``referenced`` keys."""
+    return any(r == key or r.startswith(key + ".") or key.startswith(r + ".")
+               for r in referenced)
+
+
+def is_value_override(ov: Override, groups: set[str]) -> bool:
+    """Whether Hydra applies ``ov`` to the composed config after its defaults list (its
+    ``Overrides`` split: not a config group, or a dict value) rather than choosing configs."""
+    if ov.is_hydra_override() or ov.package is not None:
+        return False
+    return isinstance(ov.value(), dict) or ov.key_or_group not in groups
+
+
+@dataclass
+class _Axis:
+    key: str
+    compose: bool          # applied at composition (group choice or single-valued override)
+    strings: list[str]     # override strings key=value
+    values: list[Any]      # typed values (for scalar axes)
+    add: bool = False      # +key / ++key: the key may be new
+    value: bool = False    # a value override (is_value_override), not a group choice
+    hydra: bool = False    # a hydra.* override: Hydra's, not the job's (not in its meta)
+
+
+def _plain(cfg: DictConfig) -> dict:
+    keys = [k for k in cfg if k != "hydra"]
+    return OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=True,
+                                  throw_on_missing=True)
+
+
+class Expander:
+    """Expand a sweep's overrides into plain jobs (see the module docstring).
+
+    Parameters
+    ----------
+    loader
+        Hydra's config loader (for the override parser and the list of config groups).
+    compose
+        ``compose(overrides) -> DictConfig``: one composition with the ``hydra`` node (None
+        when only :meth:`job_overrides` is needed).
+
+    A composition is kept by its overrides, so :meth:`first_config` and :meth:`expand` of one
+    sweep compose its first combination once (``nhstab-run -m`` reads the first job's config
+    to choose the sweeper, store and report, then expands the sweep with the same expander).
+    """
+
+    def __init__(self, loader, compose: Callable[[list[str]], DictConfig] | None):
+        self.loader, self.compose = loader, compose
+        self.compositions = 0
+        self._composed: dict[tuple[str, ...], DictConfig] = {}
+
+    def _compose(self, overrides: list[str]) -> DictConfig:
+        key = tuple(overrides)
+        cfg = self._composed.get(key)
+        if cfg is None:
+            self.compositions += 1
+            cfg = self._composed[key] = self.compose(overrides)
+        return cfg
+
+    def axes(self, arguments: Sequence[str], params: Sequence[str] = ()) -> list[_Axis]:
+        """One axis per key: ``params`` (``hydra.sweeper.params``) first, then ``arguments``,
+        a later key replacing an earlier one (the basic sweeper's ``split_arguments``)."""
+        parser = OverridesParser.create(config_loader=self.loader)
+        parsed: OrderedDict[str, Override] = OrderedDict()
+        for ov in parser.parse_overrides(list(params) + list(arguments)):
+            parsed[ov.get_key_element()] = ov
+        groups = group_names(self.loader, {ov.key_or_group for ov in parsed.values()})
+        axes = []
+        for key, ov in parsed.items():
+            is_group = ov.key_or_group in groups or ov.is_hydra_override()
+            value = not is_group and ov.package is None
+            if ov.is_sweep_override():
+                if ov.is_hydra_override():  # Hydra's own message (ConfigLoaderImpl)
+                    raise HydraException("Sweeping over Hydra's configuration is not "
+                                         f"supported : '{ov.input_line}'")
+                if not ov.is_discrete_sweep():
+                    raise HydraException(
+                        f"{key}: a sweep enumerates choice, range and glob sweeps only, not "
+                        f"{ov.value_type.name}")
+                if ov.is_delete():
+                    raise HydraException(f"{key}: a deletion cannot be swept")
+                strings = [f"{key}={v}" for v in ov.sweep_string_iterator()]
+                values = [convert_value(v) for v in ov.sweep_iterator()]
+                axes.append(_Axis(ov.key_or_group, is_group, strings, values,
+                                  ov.is_add() or ov.is_force_add(), value))
+            else:
+                axes.append(_Axis(key, True, [f"{key}={ov.get_value_element_as_str()}"], [None],
+                                  value=is_value_override(ov, groups),
+                                  hydra=ov.is_hydra_override()))
+        return axes
+
+    @staticmethod
+    def _order_matters(axes: list[_Axis]) -> bool:
+        """Whether a swept value key is, contains or lies inside another value override's key
+        (``a.b={x:1},{x:2} a.b.y=3``): Hydra applies value overrides in command-line order, so
+        such a sweep's jobs are each composed by Hydra in full."""
+        keys = [a.key for a in axes if a.value]
+        return any(depends(a.key, set(keys) - {a.key}) for a in axes
+                   if a.value and not a.compose)
+
+    def job_overrides(self, arguments: Sequence[str], params: Sequence[str] = ()
+                      ) -> list[list[str]]:
+        """Every job's overrides, in the basic sweeper's order, without composing."""
+        return [list(c) for c in itertools.product(*(a.strings
+                                                     for a in self.axes(arguments, params)))]
+
+    def first_overrides(self, arguments: Sequence[str], params: Sequence[str] = ()
+                        ) -> list[str]:
+        """The overrides of the sweep's first job."""
+        return [a.strings[0] for a in self.axes(arguments, params)]
+
+    def first_config(self, arguments: Sequence[str], params: Sequence[str] = ()
+                     ) -> DictConfig:
+        """The sweep's first job's config (Hydra's composition of :meth:`first_overrides`),
+        composing only what :meth:`expand` composes for it: the first combination of the
+        composition overrides, kept for :meth:`expand`, and the first swept values applied to
+        a copy with Hydra's own function, its ``hydra.overrides.task`` and
+        ``hydra.job.override_dirname`` set as Hydra sets them (:class:`JobConfigs`). A primary
+        config that sets ``hydra.sweeper.params`` is read with them, as :meth:`expand` does."""
+        axes = self.axes(arguments, params)
+        whole = self._order_matters(axes)
+        cfg = self._compose([a.strings[0] for a in axes if a.compose or whole])
+        swept = cfg.hydra.sweeper.get("params") or {}
+        if swept and not params:
+            return self.first_config(arguments, [f"{k}={v}" for k, v in swept.items()])
+        scalar = [a.strings[0] for a in axes if not (a.compose or whole)]
+        if not scalar:
+            return cfg
+        from omegaconf import open_dict
+
+        parser = OverridesParser.create(config_loader=self.loader)
+        job = copy.deepcopy(cfg)
+        apply_value_overrides(job, parser.parse_overrides(scalar))
+        task = [o for o in parser.parse_overrides([a.strings[0] for a in axes])
+                if not o.is_hydra_override()]
+        with open_dict(job.hydra):
+            job.hydra.overrides.task = [o.input_line for o in task]
+            job.hydra.job.override_dirname = overrides_dirname(task, job)
+        return job
+
+    @staticmethod
+    def _check_values(cfg: DictConfig, axes: list[_Axis]) -> None:
+        """Every distinct value of every swept scalar key, set on the composed (typed,
+        struct) config: unknown keys and wrong types stop the sweep before any job runs, with
+        OmegaConf's own message naming the key and value."""
+        from omegaconf.errors import OmegaConfBaseException
+
+        probe = copy.deepcopy(cfg)
+        for ax in axes:
+            seen = set()
+            for value, text in zip(ax.values, ax.strings, strict=True):
+                # OmegaConf accepts or refuses a number by its type alone (an int node takes
+                # any int, a float node any int or float): one value per type is checked, and
+                # nhstab's own validation (runner/experiment.py) checks every job's value
+                kind = type(value) if type(value) in (int, float, bool) else None
+                if kind is not None and kind in seen:
+                    continue
+                seen.add(kind)
+                try:
+                    OmegaConf.update(probe, ax.key, value, merge=True, force_add=ax.add)
+                except OmegaConfBaseException as exc:
+                    raise HydraException(f"{text}: {exc}") from None
+
+    def expand(self, arguments: Sequence[str], params: Sequence[str] = ()
+               ) -> tuple[list[Job], DictConfig]:
+        """Every job, in the basic sweeper's order, and the first composed config. When the
+        primary config sets ``hydra.sweeper.params``, they are read from it and expanded
+        too (``params`` given here take their place)."""
+        axes = self.axes(arguments, params)
+        whole = self._order_matters(axes)
+        comp = [i for i, a in enumerate(axes) if a.compose or whole]
+        scal = [i for i, a in enumerate(axes) if not (a.compose or whole)]
+        composed: dict[tuple, tuple] = {}
+        jobs: list[Job] = []
+        first: DictConfig | None = None
+        for combo in itertools.product(*(range(len(a.strings)) for a in axes)):
+            ckey = tuple(combo[i] for i in comp)
+            if ckey not in composed:
+                cfg = self._compose([axes[i].strings[combo[i]] for i in comp])
+                if first is None and not params:
+                    swept = cfg.hydra.sweeper.get("params") or {}
+                    if swept:  # the config's own sweep: expand again with it
+                        return self.expand(arguments, [f"{k}={v}" for k, v in swept.items()])
+                keys = [k for k in cfg if k != "hydra"]
+                raw = OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=False)
+                referenced = _interpolated_keys(raw, set())
+                self._check_values(cfg, [axes[i] for i in scal])
+                # a dict value is merged into the composed node (Hydra's merge=True)
+                slow = any(depends(axes[i].key, referenced)
+                           or any(isinstance(v, dict) for v in axes[i].values) for i in scal)
+                choices = OmegaConf.to_container(cfg.hydra.runtime.choices, resolve=False)
+                composed[ckey] = (cfg, None if slow else _plain(cfg), choices)
+                first = first if first is not None else cfg
+            cfg, plain, choices = composed[ckey]
+            if plain is not None:
+                container = dict(plain)  # copy on write: only the dicts on a swept path
+                for i in scal:
+                    set_path(container, axes[i].key, copy.deepcopy(axes[i].values[combo[i]]))
+            else:  # a swept key is interpolated elsewhere, or a dict: OmegaConf, per job
+                job = copy.deepcopy(cfg)
+                for i in scal:
+                    OmegaConf.update(job, axes[i].key, axes[i].values[combo[i]], merge=True,
+                                     force_add=True)
+                container = _plain(job)
+            overrides = [axes[i].strings[combo[i]] for i in range(len(axes))]
+            # the job's own overrides (Hydra's hydra.overrides.task): not the hydra.* ones
+            exp, meta = experiment_from_container(
+                container, choices, [o for o, a in zip(overrides, axes, strict=True)
+                                     if not a.hydra])
+            jobs.append(Job(exp, meta, overrides))
+        if first is None:  # no overrides at all: one job, the primary config
+            first = self._compose([])
+            swept = first.hydra.sweeper.get("params") or {}
+            if swept and not params:
+                return self.expand(arguments, [f"{k}={v}" for k, v in swept.items()])
+            exp, meta = experiment_from_container(
+                _plain(first), OmegaConf.to_container(first.hydra.runtime.choices), [])
+            jobs = [Job(exp, meta, [])]
+        return jobs, first
+
+
+class JobConfigs:
+    """Each job's config exactly as Hydra's basic launcher composes it
+    (``config_loader.load_sweep_config(master, overrides)``), composing once per distinct
+    combination of composition overrides.
+
+    Hydra composes a job in two steps: the defaults list, which only config-group overrides
+    (``group=option``, ``+group=option``, ``~group``) and ``hydra.*`` overrides change, then the
+    value overrides applied in order to the struct config (``ConfigLoaderImpl``). So the first
+    step is done once per distinct tuple of composition overrides and the second on a copy for
+    each job (:func:`runner._hydra.apply_value_overrides`, Hydra's own function), and the
+    ``hydra`` fields that depend on every override (``overrides.task``,
+    ``job.override_dirname``) are set as Hydra sets them. Interpolations stay unresolved in
+    the copy and resolve against the job's values, as in Hydra's config. A value override that
+    the copy refuses is composed again by Hydra itself, which then says what is wrong (or, for
+    a key that only Hydra's search path knows to be a group, composes it right).
+
+    Parameters
+    ----------
+    loader
+        The Hydra context's config loader.
+    master
+        The sweep's primary config (the sweeper's and launcher's ``config``).
+    """
+
+    def __init__(self, loader, master: DictConfig):
+        self.loader, self.master = loader, master
+        self.parser = OverridesParser.create(config_loader=loader)
+        self.groups: set[str] = set()  # of the keys parsed so far (group_names)
+        self.bases: dict[tuple[str, ...], DictConfig] = {}
+        self._parsed: dict[str, Override] = {}
+
+    def _is_value(self, ov: Override) -> bool:
+        return is_value_override(ov, self.groups)
+
+    def _parse(self, overrides: Sequence[str]) -> list[Override]:
+        new = [o for o in dict.fromkeys(overrides) if o not in self._parsed]
+        if new:
+            parsed = self.parser.parse_overrides(new)
+            self._parsed.update(zip(new, parsed, strict=True))
+            self.groups |= group_names(self.loader, {o.key_or_group for o in parsed})
+        return [self._parsed[o] for o in overrides]
+
+    def __call__(self, overrides: Sequence[str]) -> DictConfig:
+        parsed = self._parse(overrides)
+        values = [o for o in parsed if self._is_value(o)]
+        key = tuple(o.input_line for o in parsed if not self._is_value(o))
+        base = self.bases.get(key)
+        if base is None:
+            base = self.bases[key] = self.loader.load_sweep_config(self.master, list(key))
+        cfg = copy.deepcopy(base)
+        if values:
+            from omegaconf import open_dict
+            from omegaconf.errors import OmegaConfBaseException
+
+            try:
+                apply_value_overrides(cfg, values)
+            except (HydraException, OmegaConfBaseException):
+                return self.loader.load_sweep_config(self.master, list(overrides))
+            task = [o for o in parsed if not o.is_hydra_override()]
+            with open_dict(cfg.hydra):
+                cfg.hydra.overrides.task = [o.input_line for o in task]
+                cfg.hydra.job.override_dirname = overrides_dirname(task, cfg)
+        # the sweep's resolved values (${now:...}) for every job, as load_sweep_config copies
+        OmegaConf.copy_cache(from_config=self.master, to_config=cfg)
+        return cfg
+
+
+def launch_jobs(launcher, loader, master: DictConfig
+                ) -> Callable[[Sequence[Sequence[str]], Sequence[int]], list]:
+    """``launch(job_overrides, job_numbers)`` on ``launcher``: Hydra's basic launcher's in
+    this process (one launch), each job composed by :class:`JobConfigs` (once per combination
+    of groups); any other launcher's own ``launch`` (it may compose its jobs elsewhere), once
+    per run of consecutive job numbers (its ``initial_job_idx`` numbers the rest)."""
+    from ._hydra import is_basic_launcher, launch_local
+
+    if not is_basic_launcher(launcher):
+        def launch(jobs: Sequence[Sequence[str]], numbers: Sequence[int]) -> list:
+            out, lo = [], 0
+            for hi in range(1, len(numbers) + 1):
+                if hi == len(numbers) or numbers[hi] != numbers[hi - 1] + 1:
+                    out += launcher.launch(jobs[lo:hi], initial_job_idx=numbers[lo])
+                    lo = hi
+            return out
+
+        return launch
+    configs = JobConfigs(loader, master)
+    return lambda jobs, numbers: launch_local(launcher, jobs, list(numbers), configs)
