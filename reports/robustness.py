@@ -26,7 +26,7 @@ __all__ = ["FAILS_NOMINALLY", "TRIVIAL", "Level", "levels_of", "margin", "margin
            "THESIS_WORDS", "ROBUST_MARGIN", "ROBUST_ALPHA", "ULTIMATE_BOUND", "TAIL",
            "ABSOLUTE_EPS_REL", "DISTURBANCE_SOURCE", "OWN_IC", "succeeds", "min_draws",
            "Judgement", "judge", "judged_rows", "JUDGED_COLUMNS", "GROUP_KEYS", "INPUT_GAIN",
-           "BELIEF", "DISTURBANCE"]
+           "BELIEF", "DISTURBANCE", "per_level_table"]
 
 #: the row's nominal run (δ = 0) does not succeed: no level above it is meaningful
 FAILS_NOMINALLY = "fails nominally"
@@ -398,3 +398,36 @@ def judged_rows(runs: pd.DataFrame) -> pd.DataFrame:
                      "disturbance_source": DISTURBANCE_SOURCE, "robust": j.robust,
                      "holds": j.holds, "draws": j.draws, "reason": j.reason})
     return pd.DataFrame(rows, columns=list(JUDGED_COLUMNS))
+
+
+def per_level_table(runs: pd.DataFrame) -> pd.DataFrame:
+    """The per-level table of a per-run frame: one row per family, case, law, fidelity and IC
+    with the margin, ``margin_censored`` (a margin at the top of the grid: "≥ δmax"), per
+    level the success rate, its Clopper–Pearson 95 % bounds, the valid and rejected counts
+    (:func:`reports.robustness.margin_table`; the disturbance family's levels are single
+    deterministic runs, :func:`reports.robustness.deterministic_margin`), the runs it took
+    and the thesis's word where the thesis has one (the case's own law; thesis §4.2.1,
+    §5.1.2, §5.1.3) with the statement's section."""
+    keys = list(GROUP_KEYS)
+    if runs.empty:
+        return pd.DataFrame(columns=[*keys, "margin", "margin_censored", "thesis_word",
+                                     "statement", "runs"])
+    rand = runs[runs["family"] != DISTURBANCE]
+    parts = []
+    if len(rand):
+        parts.append(margin_table(rand, keys, trivial=rand.groupby(keys)["trivial"].any()))
+    dist = runs[runs["family"] == DISTURBANCE]
+    if len(dist):
+        parts.append(margin_table(dist, keys, deterministic=True))
+    table = pd.concat(parts, ignore_index=True)
+    words, sections = [], []
+    for _, r in table.iterrows():
+        w = THESIS_WORDS.get(r["case"])
+        mine = w is not None and w.law == r["law"]
+        words.append(w.word if mine else "")
+        sections.append(w.section if mine else "")
+    at = table.columns.get_loc("margin_censored") + 1
+    table.insert(at, "thesis_word", words)
+    table.insert(at + 1, "statement", sections)
+    n = runs.groupby(keys).size().rename("runs").reset_index()
+    return table.merge(n, on=keys, how="left")

@@ -30,10 +30,7 @@ MAX_LINES = 600
 LIMITED = ("runner",)
 
 #: breaches still open: rule id -> the issue that owns them (remove an entry when it passes)
-KNOWN: dict[str, str] = {
-    'lines runner.studies.robustness':
-        'issue 26 item 1: the robustness study is one module of about 700 lines',
-}
+KNOWN: dict[str, str] = {}
 
 
 def _private(name: str) -> bool:

@@ -181,7 +181,7 @@ def test_ctrl_c_then_resume_and_the_outputs(tmp_path):
 
 
 def test_the_disturbance_margin_is_the_largest_alpha_up_to_which_every_level_succeeds(study):
-    from runner.studies.robustness import per_level_table
+    from reports.robustness import per_level_table
 
     _, res = study
     runs = res.runs

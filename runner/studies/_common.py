@@ -32,6 +32,10 @@ against the store, claimed, stored) and writes tables and a report from what is 
     distinct ``run_ids``.
 ``Clock``
     ``t = Clock(); ...; t.seconds`` (``time.perf_counter`` since construction).
+``comma_list(text, option, kind=str)``
+    A comma-separated option's entries (``--cases bs_ppr_1,asmc_fl``; None stays None), each
+    ``kind``; an entry ``kind`` refuses is a :class:`runner.cli.CommandError` naming the
+    option.
 
 Nothing here imports Hydra, numba, scipy or matplotlib: ``nhstab`` builds every subcommand's
 parser on start, and ``nhstab query`` must stay light (tests/test_imports.py).
@@ -47,7 +51,7 @@ from pathlib import Path
 from typing import IO, Any
 
 __all__ = ["study_sweep_id", "command_line", "progress_line", "progress_printer",
-           "record_sweep", "StudyResult", "Clock", "Progress"]
+           "record_sweep", "StudyResult", "Clock", "Progress", "comma_list"]
 
 #: ``progress(done, planned)``: distinct runs stored so far, distinct runs planned so far
 Progress = Callable[[int, int], None]
@@ -126,3 +130,16 @@ def record_sweep(store, result: StudyResult, *, command: str, n_jobs: int,
     store.write_sweep_manifest(result.sweep_id, list(dict.fromkeys(result.run_ids)), {
         "command": command, "kind": result.kind, "n_jobs": n_jobs, "state": "finished",
         "ran": result.ran, "skipped": result.skipped, **more})
+
+
+def comma_list(text: str | None, option: str, kind: type = str) -> tuple | None:
+    """The entries of a comma-separated option, each ``kind`` (None: the option's default)."""
+    if text is None:
+        return None
+    try:
+        return tuple(kind(v.strip()) for v in text.split(",") if v.strip())
+    except ValueError:
+        from ..cli import CommandError
+
+        raise CommandError(f"--{option} {text!r}: expected comma-separated "
+                           f"{'numbers' if kind is float else 'names'}") from None

@@ -44,7 +44,7 @@ import pandas as pd
 
 from nhstab.vocabulary import FIDELITIES
 
-from ._common import Clock, StudyResult, command_line, record_sweep, study_sweep_id
+from ._common import Clock, StudyResult, comma_list, command_line, record_sweep, study_sweep_id
 from .cases import ADDED_FIDELITIES, ADDED_LAW, CASES, ORACLE_CASE
 
 __all__ = ["add_parser", "plan", "reproduce", "ReproduceResult", "CASES", "FIDELITIES"]
@@ -396,7 +396,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from ..cli import CommandError
     from ..compose import COMPOSE_ERRORS, describe_error
 
-    fids = tuple(f.strip() for f in args.fidelity.split(",") if f.strip())
+    fids = comma_list(args.fidelity, "fidelity")
     bad = [f for f in fids if f not in FIDELITIES]
     if bad or not fids:
         raise CommandError(f"--fidelity {args.fidelity!r}: expected a comma-separated subset "

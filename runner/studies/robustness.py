@@ -33,7 +33,7 @@ from __future__ import annotations
 import argparse
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import pandas as pd
@@ -42,6 +42,7 @@ from ._common import (
     Clock,
     Progress,
     StudyResult,
+    comma_list,
     command_line,
     progress_printer,
     record_sweep,
@@ -50,7 +51,7 @@ from ._common import (
 from .cases import ADDED_LAW, CASES
 
 __all__ = ["DELTAS", "ALPHAS", "DRAWS", "Options", "Row",
-           "RobustnessResult", "laws_of_interest", "plan", "run_study", "per_level_table",
+           "RobustnessResult", "laws_of_interest", "plan", "run_study",
            "write_outputs", "add_parser", "FRAME_COLUMNS", "RANDOM_ICS"]
 
 
@@ -71,15 +72,6 @@ def _family_fidelities() -> dict[str, tuple[str, ...]]:
             disturbance: ("thesis",)}
 
 
-def __getattr__(name: str):
-    """``FAMILIES`` and ``FAMILY_FIDELITIES``, computed on use (:func:`_families`)."""
-    if name == "FAMILIES":
-        return _families()
-    if name == "FAMILY_FIDELITIES":
-        return _family_fidelities()
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-#: the default δ grid and the disturbance scales α (docs/robustness.md)
 DELTAS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
 ALPHAS = (0.0, 0.1, 0.2, 0.5, 1.0, 2.0, 4.0)
 #: the common random ICs of the disturbance family: ``ic=random_box ic.seed=0..K-1``
@@ -158,15 +150,10 @@ class Options:
         if 0.0 not in self.deltas or any(d >= 1 for d in self.deltas):
             raise ConfigError(f"deltas = {list(self.deltas)!r}: the grid needs the nominal "
                               "level 0 and levels below 1 (uncertainty.delta)")
-        if isinstance(self.draws, bool) or not isinstance(self.draws, int) or self.draws < 1:
-            raise ConfigError(f"draws = {self.draws!r}: expected an integer >= 1")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ConfigError(f"seed = {self.seed!r}: expected an integer >= 0")
-        if isinstance(self.random_ics, bool) or not isinstance(self.random_ics, int) \
-                or self.random_ics < 0:
-            raise ConfigError(f"random_ics = {self.random_ics!r}: expected an integer >= 0")
-        if isinstance(self.chunk, bool) or not isinstance(self.chunk, int) or self.chunk < 1:
-            raise ConfigError(f"chunk = {self.chunk!r}: expected an integer >= 1")
+        for name, low in (("draws", 1), ("seed", 0), ("random_ics", 0), ("chunk", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ConfigError(f"{name} = {v!r}: expected an integer >= {low}")
         if not (math.isfinite(self.horizon) and self.horizon > 0):
             raise ConfigError(f"horizon = {self.horizon!r}: expected seconds > 0")
         for ov in self.overrides:
@@ -208,18 +195,9 @@ def _is_trivial(exp: dict) -> bool:
     from ..experiment import ic_values, normalize_experiment
 
     n = normalize_experiment(exp)
-    dist = n["disturbance"]
+    dist = n.disturbance
     moved = (dist["terms"] or dist["bias"]) and dist.get("scale", 1.0) != 0
-    return bool(not ic_values(n["ic"]).any() and not moved and not any(n["sim"]["noise_std"]))
-
-
-def _controller_section(law: str, composed: dict) -> dict:
-    """A plug-in law's section: its entry-point name and its declared default gains."""
-    from nhstab.registry import plugins
-
-    if law in plugins("controller"):
-        return {"_target_": law}
-    return composed
+    return bool(not ic_values(n.ic).any() and not moved and not any(n.sim["noise_std"]))
 
 
 def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]]:
@@ -255,13 +233,10 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
         return experiment_from_config(compose_job([*overrides, *base]))
 
     with hydra_context():
-        # one composition per case, and at most one more per other conf/controller law and
-        # for the thesis disturbances: fidelities and plug-in laws are plain edits of a
-        # case's (a fidelity option sets only the top-level `fidelity`, conf/fidelity); the
-        # thesis disturbances' section (conf/disturbance/thesis.yaml and the overrides) and a
-        # law's section without a case-specific gains file (conf/gains/<case>_<law>.yaml,
-        # conf/config.yaml) do not depend on the case, so each is composed once per study
-        # and set into the other cases' compositions (tests/test_robustness_study.py checks
+        # fidelities and plug-in laws are plain edits of a case's composition (a fidelity
+        # option sets only `fidelity`); the thesis disturbances' section and a law's section
+        # without a case-specific gains file (conf/gains/<case>_<law>.yaml) do not depend on
+        # the case, so each is composed once per study (tests/test_robustness_study.py checks
         # the ids against compositions of each run)
         owns = {case: composed([f"case={case}"]) for case in options.cases}
         thesis_dist = None
@@ -291,7 +266,9 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
                         law_sections[law] = composed([f"case={case}",
                                                       f"controller={law}"])[0]["controller"]
                     exp0, meta0 = dict(own, controller=law_sections[law]), own_meta
-                exp0 = dict(exp0, controller=_controller_section(law, exp0["controller"]))
+                # a plug-in law's section: its entry-point name and its declared default gains
+                exp0 = dict(exp0, controller={"_target_": law} if law in plug
+                            else exp0["controller"])
                 for family in options.families:
                     for fid in _family_fidelities()[family]:
                         if options.fidelities is not None and fid not in options.fidelities:
@@ -337,7 +314,7 @@ def _draw(row: Row, level: float, seed: int | None) -> dict:
 @dataclass
 class RobustnessResult(StudyResult):
     """A finished study (:class:`runner.studies._common.StudyResult`, ``kind="robustness"``;
-    ``table`` is the per-level table, :func:`per_level_table`) with the per-run frame
+    ``table``: :func:`reports.robustness.per_level_table`) with the per-run frame
     (:data:`FRAME_COLUMNS`), the rows not run above δ = 0 and why (``gated``) and the stored
     provenance columns of each distinct run (what the report's provenance block counts,
     :func:`reports.html.provenance_groups`), read with the outcomes."""
@@ -363,12 +340,10 @@ def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
     counts["skipped"] += len(p.skipped)
     counts["planned"] += len(p.distinct)
     counts["done"] += len(p.skipped)
-    todo = set(p.todo)
-    first = {}
+    first: dict[str, int] = {}
     for i, rid in enumerate(p.run_ids):
-        if rid in todo:
-            first.setdefault(rid, i)
-    pending = list(first.values())
+        first.setdefault(rid, i)
+    pending = [first[rid] for rid in p.todo]
     for lo in range(0, len(pending), options.chunk):
         part = pending[lo:lo + options.chunk]
         try:
@@ -406,7 +381,7 @@ def run_study(store, options: Options = Options(), *, progress: Progress | None 
         On Ctrl-C (every stored run is whole; the same call resumes).
     """
     from nhstab.store import Store
-    from reports.robustness import DISTURBANCE
+    from reports.robustness import DISTURBANCE, per_level_table
 
     clock = Clock()
     store = store if isinstance(store, Store) else Store(store)
@@ -414,18 +389,19 @@ def run_study(store, options: Options = Options(), *, progress: Progress | None 
     sweep_id = study_sweep_id("robustness")
     counts = {"ran": 0, "skipped": 0, "done": 0, "planned": 0}
     all_ids: list[str] = []
+    def stage(keys: list[tuple]) -> tuple[list[str], dict, pd.DataFrame]:
+        """Run (or find stored) the runs ``(row, level, seed)``: ids, outcomes, provenance."""
+        ids = _execute(store, [_draw(rows[r], level, seed) for r, level, seed in keys],
+                       [rows[r].meta for r, _, _ in keys], sweep_id, options, progress, counts,
+                       all_ids)
+        return ids, *_outcomes(store, ids, options.horizon)
+
     # stage 1: the nominal runs (δ = 0) and the deterministic disturbance levels
-    keys1, exps1, metas1 = [], [], []
-    for r, row in enumerate(rows):
-        levels = options.alphas if row.family == DISTURBANCE else (0.0,)
-        for level in levels:
-            keys1.append((r, float(level), None))
-            exps1.append(_draw(row, level, None))
-            metas1.append(row.meta)
-    ids1 = _execute(store, exps1, metas1, sweep_id, options, progress, counts, all_ids)
-    status, prov1 = _outcomes(store, ids1, options.horizon)
+    keys1 = [(r, float(level), None) for r, row in enumerate(rows)
+             for level in (options.alphas if row.family == DISTURBANCE else (0.0,))]
+    ids1, status, prov1 = stage(keys1)
     # stage 2: the draws of the rows whose nominal run succeeds and that are not trivial
-    gated, keys2, exps2, metas2 = [], [], [], []
+    gated, keys2 = [], []
     nominal = {k[0]: rid for k, rid in zip(keys1, ids1, strict=True) if k[1] == 0.0}
     for r, row in enumerate(rows):
         if row.family == DISTURBANCE:
@@ -433,19 +409,12 @@ def run_study(store, options: Options = Options(), *, progress: Progress | None 
         label = f"{row.family} {row.case} {row.law} {row.fidelity} {row.ic}"
         if row.trivial:
             gated.append(f"{label}: trivial")
-            continue
-        if not status[nominal[r]]["success"]:
+        elif not status[nominal[r]]["success"]:
             gated.append(f"{label}: fails nominally")
-            continue
-        for level in options.deltas:
-            if level == 0:
-                continue
-            for i in range(options.draws):
-                keys2.append((r, float(level), options.seed + i))
-                exps2.append(_draw(row, level, options.seed + i))
-                metas2.append(row.meta)
-    ids2 = _execute(store, exps2, metas2, sweep_id, options, progress, counts, all_ids)
-    status2, prov2 = _outcomes(store, ids2, options.horizon)
+        else:
+            keys2 += [(r, float(level), options.seed + i) for level in options.deltas
+                      if level != 0 for i in range(options.draws)]
+    ids2, status2, prov2 = stage(keys2)
     status.update(status2)
     prov = pd.concat([prov1, prov2], ignore_index=True).drop_duplicates("run_id")
     frame = _frame(rows, keys1 + keys2, ids1 + ids2, status)
@@ -469,39 +438,28 @@ OUTCOME_COLUMNS = ("run_id", "status", "settled", "settling_s", "message", "peak
                    "peak_v2", "peak_w", "peak_force")
 
 
-def _provenance_pattern() -> str:
-    """The stored provenance columns the report's provenance block groups by
-    (:func:`reports.html.provenance_groups`), as a column regex."""
-    from reports.robustness_report import PROVENANCE_COLUMNS
-
-    return "^(" + "|".join(PROVENANCE_COLUMNS) + ")$"
-
-
 def _outcomes(store, ids: Sequence[str], horizon: float) -> tuple[dict[str, dict], pd.DataFrame]:
     """Per run id: status, success (docs/robustness.md, criterion v2:
     :func:`reports.robustness.succeeds`), settling time,
     the rejection reason and the peak inputs, from the store (one read of
     :data:`OUTCOME_COLUMNS` and the provenance columns); and those stored rows."""
     from reports.robustness import succeeds
+    from reports.robustness_report import PROVENANCE_COLUMNS
 
     want = list(dict.fromkeys(ids))
     if not want:
         return {}, pd.DataFrame(columns=["run_id"])
     df = store.load_runs(run_ids=want, columns=OUTCOME_COLUMNS,
-                         column_pattern=_provenance_pattern())
-    status = df["status"].astype(str).tolist()
-    settled = df["settled"].fillna(False).astype(bool).tolist()
-    message = df["message"].tolist()
-    settling = df["settling_s"].tolist()
-    peaks = {k: df[k].tolist() for k in ("peak_v1", "peak_v2", "peak_w", "peak_force")}
+                         column_pattern="^(" + "|".join(PROVENANCE_COLUMNS) + ")$")
     out = {}
-    for i, (rid, st, stl) in enumerate(zip(df["run_id"].astype(str), status, settled,
-                                           strict=True)):
-        out[rid] = {
-            "status": st, "success": succeeds(st, stl, settling[i], horizon),
-            "settling_s": settling[i], "valid": st != "rejected",
-            "reason": message[i] if st == "rejected" else None,
-            **{k: v[i] for k, v in peaks.items()}}
+    for r in df.assign(run_id=df["run_id"].astype(str), status=df["status"].astype(str),
+                       settled=df["settled"].fillna(False).astype(bool)).to_dict("records"):
+        st = r["status"]
+        out[r["run_id"]] = {
+            "status": st, "success": succeeds(st, r["settled"], r["settling_s"], horizon),
+            "settling_s": r["settling_s"], "valid": st != "rejected",
+            "reason": r["message"] if st == "rejected" else None,
+            **{k: r[k] for k in ("peak_v1", "peak_v2", "peak_w", "peak_force")}}
     missing = [r for r in want if r not in out]
     if missing:  # another process holds them, or they could not be stored
         from nhstab.store import StoreFault
@@ -522,41 +480,6 @@ def _frame(rows: list[Row], keys: list[tuple], ids: list[str], status: dict) -> 
                      "trivial": row.trivial,
                      **{k: st[k] for k in ("peak_v1", "peak_v2", "peak_w", "peak_force")}})
     return pd.DataFrame(recs, columns=list(FRAME_COLUMNS))
-
-
-def per_level_table(runs: pd.DataFrame) -> pd.DataFrame:
-    """The per-level table of a per-run frame: one row per family, case, law, fidelity and IC
-    with the margin, ``margin_censored`` (a margin at the top of the grid: "≥ δmax"), per
-    level the success rate, its Clopper–Pearson 95 % bounds, the valid and rejected counts
-    (:func:`reports.robustness.margin_table`; the disturbance family's levels are single
-    deterministic runs, :func:`reports.robustness.deterministic_margin`), the runs it took
-    and the thesis's word where the thesis has one (the case's own law; thesis §4.2.1,
-    §5.1.2, §5.1.3) with the statement's section."""
-    from reports.robustness import DISTURBANCE, GROUP_KEYS, THESIS_WORDS, margin_table
-
-    keys = list(GROUP_KEYS)
-    if runs.empty:
-        return pd.DataFrame(columns=[*keys, "margin", "margin_censored", "thesis_word",
-                                     "statement", "runs"])
-    rand = runs[runs["family"] != DISTURBANCE]
-    parts = []
-    if len(rand):
-        parts.append(margin_table(rand, keys, trivial=rand.groupby(keys)["trivial"].any()))
-    dist = runs[runs["family"] == DISTURBANCE]
-    if len(dist):
-        parts.append(margin_table(dist, keys, deterministic=True))
-    table = pd.concat(parts, ignore_index=True)
-    words, sections = [], []
-    for _, r in table.iterrows():
-        w = THESIS_WORDS.get(r["case"])
-        mine = w is not None and w.law == r["law"]
-        words.append(w.word if mine else "")
-        sections.append(w.section if mine else "")
-    at = table.columns.get_loc("margin_censored") + 1
-    table.insert(at, "thesis_word", words)
-    table.insert(at + 1, "statement", sections)
-    n = runs.groupby(keys).size().rename("runs").reset_index()
-    return table.merge(n, on=keys, how="left")
 
 
 def write_outputs(result: RobustnessResult, out_dir: str | Path, *, command: str,
@@ -580,19 +503,6 @@ def write_outputs(result: RobustnessResult, out_dir: str | Path, *, command: str
 # --------------------------------------------------------------------------------------------
 # the `nhstab robustness` subcommand (runner/cli.py)
 # --------------------------------------------------------------------------------------------
-def _floats(text: str, what: str) -> tuple[float, ...]:
-    from ..cli import CommandError
-
-    try:
-        return tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise CommandError(f"--{what} {text!r}: expected comma-separated numbers") from None
-
-
-def _names(text: str) -> tuple[str, ...]:
-    return tuple(v.strip() for v in text.split(",") if v.strip())
-
-
 def add_parser(sub, parents) -> None:
     """The ``robustness`` subcommand of ``nhstab`` (runner/cli.py)."""
     p = sub.add_parser(
@@ -638,14 +548,13 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     from ..interrupts import Interrupted, deferred_interrupts, report_interrupt
     from ..schema import check_store_root
 
-    options = Options(cases=_names(args.cases),
-                      laws=_names(args.laws) if args.laws is not None else None,
-                      families=_names(args.families) if args.families is not None else None,
-                      deltas=_floats(args.deltas, "deltas"),
-                      alphas=_floats(args.alphas, "alphas"), draws=args.draws, seed=args.seed,
-                      horizon=args.horizon, random_ics=args.random_ics,
-                      overrides=tuple(args.overrides), rerun=args.rerun,
-                      chunk=args.chunk)
+    options = Options(cases=comma_list(args.cases, "cases"),
+                      laws=comma_list(args.laws, "laws"),
+                      families=comma_list(args.families, "families"),
+                      deltas=comma_list(args.deltas, "deltas", float),
+                      alphas=comma_list(args.alphas, "alphas", float), draws=args.draws,
+                      seed=args.seed, horizon=args.horizon, random_ics=args.random_ics,
+                      overrides=tuple(args.overrides), rerun=args.rerun, chunk=args.chunk)
     command = command_line("robustness")
     try:
         check_store_root(args.store, "--store")
@@ -685,8 +594,7 @@ def cmd_robustness(args: argparse.Namespace) -> int:
 
 def _option_message(text: str) -> str:
     """A ConfigError of :meth:`Options.check` in the command's words (``--draws 0``)."""
-    for name in ("cases", "laws", "families", "deltas", "alphas", "draws", "seed", "horizon",
-                 "random_ics", "chunk"):
+    for name in (f.name for f in fields(Options)):  # each option is a field of Options
         if text.startswith(f"{name} = "):
             return f"--{name.replace('_', '-')}" + text[len(name) + 2:]
     return text
