@@ -8,7 +8,7 @@ interval, settling-time median / IQR / p95 over the settled runs, and per-run pe
 of ‖x‖∞ and of the inputs per group (:func:`trajectory_bands`) are quantiles computed by DuckDB
 in the store, never by loading the trajectories into memory.
 
-Nothing here draws or renders; :mod:`reports.html` and :mod:`reports.figures` do.
+Nothing here draws or renders; :mod:`reports.sweep_report` and :mod:`reports.figures` do.
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ thesis disturbances scaled by α) the page shows
 "fails nominally", "trivial", levels not run and rejected draws are shown in words, never as
 rates. A level with a single run (the nominal level, and every level of a deterministic family
 such as the disturbance scale) says "succeeds" or "fails": an interval of one run says nothing.
-One self-contained file like every report (:mod:`reports.html`); nothing is re-simulated.
+One self-contained file like every report (:mod:`reports.page`); nothing is re-simulated.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ REQUIRED = ("run_id", "family", "case", "law", "fidelity", "delta", "valid", "su
             "status", "settling_s")
 
 #: the stored provenance columns the report's provenance block counts (``render``'s
-#: ``provenance``: :func:`reports.html.provenance_groups` groups the runs by them)
+#: ``provenance``: :func:`reports.page.provenance_groups` groups the runs by them)
 PROVENANCE_COLUMNS = tuple(c for c in RUN_PROVENANCE if c != "experiment_hash")
 
 #: title, what the level means (axis label) and what the family perturbs, per family

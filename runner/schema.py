@@ -335,16 +335,11 @@ def _in_int_range(path: str, value: int) -> int:
     return value
 
 
-def _coerce(path: str, value: Any, typ: Any) -> Any:
-    """Coerce ``value`` to the annotation ``typ`` as OmegaConf would; raise ConfigError."""
-    return _coercer(typ)(path, value)
-
-
 @functools.cache
 def _coercer(typ: Any):
-    """The coercion function ``(path, value) -> value`` of an annotation, built once per
-    annotation (a 10,000-run sweep checks every job's ``ic`` section: reading the annotation
-    again for each value was ~0.1 ms per job)."""
+    """The coercion function ``(path, value) -> value`` of an annotation, as OmegaConf
+    coerces (raising ConfigError), built once per annotation (a 10,000-run sweep checks every
+    job's ``ic`` section: reading the annotation again for each value was ~0.1 ms per job)."""
     if typ is Any:
         return plain
     origin = typing.get_origin(typ)
@@ -442,11 +437,11 @@ def check_section(path: str, data: Any, schema: type) -> dict:
     out = {}
     for name, f in fields.items():
         if name in data:
-            out[name] = _coerce(f"{path}.{name}", data[name], hints[name])
+            out[name] = _coercer(hints[name])(f"{path}.{name}", data[name])
         elif f.default is not dataclasses.MISSING:
             out[name] = plain(f"{path}.{name}", f.default)
         else:
-            out[name] = _coerce(f"{path}.{name}", f.default_factory(), hints[name])
+            out[name] = _coercer(hints[name])(f"{path}.{name}", f.default_factory())
     return out
 
 
@@ -491,13 +486,15 @@ def canonical_target(cls: type) -> str:
     return f"{cls.__module__}.{cls.__qualname__}"
 
 
+#: the field annotations of nhstab's dataclasses (written as strings) that are plain types
+_ANNOTATIONS = {"float": float, "int": int, "bool": bool, "str": str, "float|None": float | None}
+
+
 def _coerce_annotated(path: str, value: Any, annotation: str) -> Any:
     """Coerce a value to an nhstab field annotation (nhstab writes them as strings)."""
     ann = annotation.replace(" ", "")
-    if ann in ("float", "int", "bool", "str"):
-        return _coerce(path, value, {"float": float, "int": int, "bool": bool, "str": str}[ann])
-    if ann in ("float|None", "float | None"):
-        return None if value is None else _number(path, value)
+    if ann in _ANNOTATIONS:
+        return _coercer(_ANNOTATIONS[ann])(path, value)
     if "Switch" in ann:
         return _switch(path, value)
     if ann == "tuple":

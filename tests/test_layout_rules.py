@@ -11,8 +11,8 @@
 * No module of runner/ over :data:`MAX_LINES` lines.
 
 Every rule is checked over nhstab/, runner/, reports/ and hydra_plugins/. A breach that is
-still open is listed in :data:`KNOWN` with the issue that owns it: its test is an expected
-failure (strict: once it passes, remove the entry). Never widen a rule to let code pass.
+still open is listed in :data:`KNOWN` with the issue that owns it: :func:`test_rules` lets it
+be, and fails once it is fixed until the entry is removed. Never widen a rule to let code pass.
 """
 
 from __future__ import annotations
@@ -252,16 +252,13 @@ def _breaches() -> dict[str, str]:
 BREACHES = _breaches()
 
 
-def _params():
-    for rule in sorted(set(BREACHES) | set(KNOWN)):
-        owner = KNOWN.get(rule)
-        marks = [pytest.mark.xfail(strict=True, reason=owner)] if owner else []
-        yield pytest.param(rule, marks=marks, id=rule)
-
-
-@pytest.mark.parametrize("rule", list(_params()))
-def test_rule(rule):
-    assert rule not in BREACHES, BREACHES[rule]
+def test_rules():
+    """No breach outside :data:`KNOWN`, and every entry of it still a breach (a fixed one is
+    removed: the list says what is still open)."""
+    new = sorted(set(BREACHES) - set(KNOWN))
+    fixed = sorted(set(KNOWN) - set(BREACHES))
+    assert not new, "; ".join(BREACHES[r] for r in new)
+    assert not fixed, "fixed, remove from KNOWN: " + ", ".join(fixed)
 
 
 def test_the_rules_see_the_code():

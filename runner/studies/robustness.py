@@ -317,7 +317,7 @@ class RobustnessResult(StudyResult):
     ``table``: :func:`reports.robustness.per_level_table`) with the per-run frame
     (:data:`FRAME_COLUMNS`), the rows not run above δ = 0 and why (``gated``) and the stored
     provenance columns of each distinct run (what the report's provenance block counts,
-    :func:`reports.html.provenance_groups`), read with the outcomes."""
+    :func:`reports.page.provenance_groups`), read with the outcomes."""
 
     runs: pd.DataFrame | None = None
     gated: list[str] = field(default_factory=list)
