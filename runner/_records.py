@@ -22,6 +22,7 @@ from .experiment import (
     Prepared,
     Rejected,
     normalize_experiment,
+    normalize_many,
 )
 from .schema import ConfigError
 
@@ -31,37 +32,28 @@ def _utc(ts: float) -> _dt.datetime:
 
 
 def _fallback_id(experiment: Any) -> str:
-    """Id of an experiment that cannot be normalized (its failed record needs one)."""
+    """Id of an experiment that cannot be parsed (its failed record needs one)."""
     try:
         return run_id(experiment)
     except (TypeError, ValueError):
         return hashlib.sha256(repr(experiment).encode()).hexdigest()[:16]
 
 
-def _identify(experiment: Any) -> str:
-    """The run id of a plain experiment or a Prepared one; never raises."""
-    if isinstance(experiment, Prepared):
-        return experiment.run_id
-    try:
-        return run_id(normalize_experiment(experiment).config)
-    except ConfigError:
-        return _fallback_id(experiment)
+def _parse_all(experiments: Sequence[Any]) -> list[Any]:
+    """Each experiment parsed (:func:`~runner.experiment.normalize_many`: a shared section
+    checked once), or as given where it cannot be (its preparation then raises why)."""
+    return [exp if isinstance(parsed, ConfigError) else parsed
+            for exp, parsed in zip(experiments, normalize_many(experiments), strict=True)]
 
 
 def _identify_all(experiments: Sequence[Any], memo: dict | None = None) -> list[str]:
-    """:func:`_identify` of each; the normalized experiments (:func:`normalize_many`) in one
-    :func:`nhstab.store.run_ids` call, so a section they share is written as JSON once
-    (``memo``: its memo, shared with the records' :class:`~runner.columns.RecordColumns`)."""
-    normalized = [i for i, e in enumerate(experiments) if type(e) is Experiment]
-    out: list[str | None] = [None] * len(experiments)
-    try:
-        for i, rid in zip(normalized, run_ids([experiments[i].config for i in normalized], memo),
-                          strict=True):
-            out[i] = rid
-    except TypeError:
-        pass
-    return [rid if rid is not None else _identify(exp) for rid, exp in zip(out, experiments,
-                                                                           strict=True)]
+    """The run id of each item of :func:`_parse_all`, never raising: an :class:`Experiment`'s
+    (all in one :func:`nhstab.store.run_ids` call, so a section they share is written as JSON
+    once; ``memo``: its memo, shared with the records' :class:`~runner.columns.RecordColumns`),
+    a :class:`Prepared` one's, else :func:`_fallback_id`."""
+    ids = iter(run_ids([e.config for e in experiments if type(e) is Experiment], memo))
+    return [next(ids) if type(e) is Experiment else e.run_id if isinstance(e, Prepared)
+            else _fallback_id(e) for e in experiments]
 
 
 def _failed_record(rid: str, experiment: Any, exc: BaseException, tb: str | None,

@@ -37,13 +37,12 @@ import numpy as np
 import nhstab
 from nhstab.store import Store, hostname
 
-from ._records import _chunk, _failed_record, _identify_all, _ok_records, _timed
+from ._records import _chunk, _failed_record, _identify_all, _ok_records, _parse_all, _timed
 from .columns import RecordColumns
 from .entry import sigterm_as_interrupt
 from .experiment import (
     Experiment,
     Prepared,
-    normalize_many,
     prepare_many,
     run_kwargs,
 )
@@ -200,7 +199,9 @@ def _prepare_all(experiments: Sequence[Any], ids: Sequence[str] | None = None
     kernels the prepared ones need are compiled (if not cached) before this returns.
     ``ids``: the run id of each experiment (:func:`_identify_all`), when known already."""
     out: list[Prepared | dict] = []
-    ids = _identify_all(experiments) if ids is None else ids
+    if ids is None:
+        experiments = _parse_all(experiments)
+        ids = _identify_all(experiments)
     plain = [i for i, exp in enumerate(experiments) if not isinstance(exp, Prepared)]
     t0 = time.time()
     # shared sections built once, each run identified once (runner/experiment.py)
@@ -414,9 +415,7 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
         raise ValueError(f"metas: {len(metas)} entries for {len(experiments)} experiments")
     trusted = (identified is not None and len(identified[0]) == len(experiments)
                and all(type(e) is Experiment for e in experiments))
-    # normalized once, a shared section checked once: then identified once, prepared as is
-    experiments = [exp if isinstance(norm, ConfigError) else norm
-                   for exp, norm in zip(experiments, normalize_many(experiments), strict=True)]
+    experiments = _parse_all(experiments)  # parsed once: then identified once, prepared as is
     if trusted:
         ids, memo = list(identified[0]), identified[1]
     else:
