@@ -21,12 +21,7 @@ from dataclasses import dataclass, field
 from nhstab.store import FINAL_STATUSES, STATUSES, QueryError, Store, run_ids
 from nhstab.vocabulary import REJECTED
 
-from .experiment import (
-    Experiment,
-    experiment_id,
-    experiment_ids,
-    normalize_many,
-)
+from .experiment import Experiment, normalize_many
 from .schema import ConfigError, check_warn_trajectory_bytes, open_store
 
 __all__ = ["new_sweep_id", "Job", "Plan", "plan_sweep", "sweep_summary", "say_trajectories",
@@ -196,14 +191,11 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
     """
     t0 = time.perf_counter() if t0 is None else t0
     normalized = normalize_many([job.experiment for job in jobs])
-    if any(type(n) is not Experiment for n in normalized):
-        for i, job in enumerate(jobs):  # name the first bad job
-            try:
-                experiment_id(job.experiment)
-            except ConfigError as exc:
-                raise ConfigError(
-                    f"{exc} [job {i}: {' '.join(job.overrides) or 'no overrides'}]") from None
-        experiment_ids([job.experiment for job in jobs])  # raises what it finds
+    for i, (job, n) in enumerate(zip(jobs, normalized, strict=True)):
+        if type(n) is not Experiment:  # the first bad job, named
+            why = n if isinstance(n, ConfigError) else f"experiment = {n!r}: expected a dict"
+            raise ConfigError(
+                f"{why} [job {i}: {' '.join(job.overrides) or 'no overrides'}]") from None
     memo: dict = {}
     ids = run_ids([n.config for n in normalized], memo)
     roots = {os.path.abspath(str(j.meta["store"]["root"])) for j in jobs}
