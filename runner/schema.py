@@ -319,7 +319,7 @@ def _integer(path: str, value: Any) -> int:
     if isinstance(value, bool):
         raise ConfigError(f"{path} = {value!r}: expected an integer")
     if isinstance(value, float) and math.isfinite(value) and value == int(value):
-        return int(value)
+        value = int(value)  # an integral float is that integer, in the store's range too
     if not isinstance(value, int):
         raise ConfigError(f"{path} = {value!r}: expected an integer")
     return _in_int_range(path, value)

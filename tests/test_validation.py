@@ -118,3 +118,13 @@ def test_a_list_entry_is_checked_and_named_like_any_value(low, words):
     ok = check_ic(dict(ic, low=[-1, -1.5, 0, 0, 0, 0]), "thesis")
     assert ok["low"] == [-1.0, -1.5, 0.0, 0.0, 0.0, 0.0]
     assert all(type(v) is float for v in ok["low"] + ok["high"])
+
+
+def test_an_integral_float_is_an_integer_in_the_stores_range():
+    """``ic.seed = 3.0`` is the integer 3, and ``1e30`` (integral, too) is out of the store's
+    64-bit range like the integer it equals: it was taken as is and failed at the write."""
+    section = {"kind": "random_box", "seed": 3.0}
+    assert schema.check_section("ic", section, schema.RandomBoxIC)["seed"] == 3
+    with pytest.raises(schema.ConfigError, match=r"ic.seed = 1000000000000000019884624838656: "
+                                                 r"out of range"):
+        schema.check_section("ic", dict(section, seed=1e30), schema.RandomBoxIC)
