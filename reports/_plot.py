@@ -180,6 +180,40 @@ def series(traj: pd.DataFrame, ch: str) -> np.ndarray:
     return traj[ch].to_numpy(dtype=float)
 
 
+def same_curves(a: pd.DataFrame, b: pd.DataFrame, channels: Sequence[str]) -> bool:
+    """Two runs' curves of ``channels`` agree to drawing precision: on the same time samples,
+    within 1e-4 of the larger peak (a hundredth of a pixel of a 150 px panel; ‖x‖∞, on its log
+    axis, within 1e-4 of its value). A channel one run draws and the other does not differs.
+    Compared on every stored sample, so the thinned lines as drawn coincide too."""
+    if len(a) != len(b) or not np.array_equal(a["t"].to_numpy(), b["t"].to_numpy()):
+        return False
+    for ch in channels:
+        has_a, has_b = (ch == "norm_inf" or has_channel(x, ch) for x in (a, b))
+        if has_a != has_b:
+            return False
+        if not has_a:
+            continue
+        ya, yb = series(a, ch), series(b, ch)
+        peak = np.abs(np.concatenate([ya, yb]))
+        scale = max(1.0, float(np.nanmax(peak)) if np.isfinite(peak).any() else 1.0)
+        log = ch == "norm_inf"
+        if not np.allclose(ya, yb, rtol=1e-4 if log else 0.0, atol=(1e-9 if log else 1e-4) * scale,
+                           equal_nan=True):
+            return False
+    return True
+
+
+def coinciding(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[str]) -> dict:
+    """``{label: earlier label}`` of each run whose curves are an earlier run's (drawn over
+    them, so hidden): the first such earlier run, by :func:`same_curves` on ``channels``."""
+    out = {}
+    for k, (lab, traj) in enumerate(runs):
+        same = next((a for a, tr in runs[:k] if same_curves(tr, traj, channels)), None)
+        if same is not None:
+            out[lab] = out.get(same, same)
+    return out
+
+
 def plot_channel(ax, traj: pd.DataFrame, ch: str, max_points: int, **kw) -> None:
     t, y = decimate(traj["t"].to_numpy(dtype=float), series(traj, ch), max_points)
     if ch == "norm_inf":

@@ -42,6 +42,7 @@ from ._plot import (
     axes_title,
     channel_label,
     channel_ylabel,
+    coinciding,
     decimate,
     finish,
     grid_figure,
@@ -257,7 +258,9 @@ def overlay_figure(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[
     Parameters
     ----------
     runs : sequence of (label, trajectory)
-        The runs; ``label`` names what varies between them (e.g. ``fidelity=chained``).
+        The runs; ``label`` names what varies between them (e.g. ``fidelity=chained``). A run
+        whose curves equal an earlier run's on every channel (``_plot.coinciding``: hidden
+        under it) is named "``label`` (coincides with ``earlier label``)".
     channels : sequence of str
         Trajectory columns, one panel each; ``norm_inf`` is ‖x‖∞ on a log axis, ``force_x``
         and ``force_y`` the actuator forces of either plant (f_x or F_x, ...). A channel a
@@ -289,11 +292,13 @@ def overlay_figure(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[
     if styles is None:
         styles = [dict(color=COLORS[i % 10], ls=LINESTYLES[i // 10 % 4])
                   for i in range(len(runs))]
+    same = coinciding(runs, channels)  # a run drawn over an earlier one's curves says so
+    labels = [f"{lab} (coincides with {same[lab]})" if lab in same else lab for lab, _ in runs]
     with style():
         fig, axs = grid_figure(nrows, ncols)
         for i, (ax, ch) in enumerate(zip(axs, channels, strict=False)):
             peaks = []
-            for (lab, traj), st in zip(runs, styles, strict=True):
+            for lab, (_, traj), st in zip(labels, runs, styles, strict=True):
                 if ch != "norm_inf" and not has_channel(traj, ch):
                     continue
                 plot_channel(ax, traj, ch, max_points, label=lab, **st)

@@ -16,7 +16,7 @@ import pandas as pd
 import nhstab
 
 from . import figures as F
-from ._plot import has_channel
+from ._plot import has_channel, same_curves
 from .figure_cache import FigureCache
 from .page import (
     Figures,
@@ -67,28 +67,6 @@ def _repro_label(row, with_adaptation: bool = False) -> str:
 
 #: the channels of a case's overlay; two runs whose curves agree on all of them are one curve
 _CASE_CHANNELS = ("norm_inf", "x5", "v2")
-
-
-def _same_curves(a: pd.DataFrame, b: pd.DataFrame) -> bool:
-    """The plotted channels agree to drawing precision, 1e-4 of their scale (a hundredth of a
-    pixel of a 150 px panel) and ‖x‖∞, on its log axis, also to 1e-4 of its value: e.g. bs_ppr_2
-    (w stays 0, so thesis, chained and physical give one trajectory), or asmc_fl_1's chained
-    run from the chart IC and its physical run (3e-7 of the scale apart)."""
-    if len(a) != len(b) or not np.array_equal(a["t"].to_numpy(), b["t"].to_numpy()):
-        return False
-    for ch in _CASE_CHANNELS:
-        if ch == "norm_inf":
-            ya, yb = F.norm_inf(a), F.norm_inf(b)
-        elif ch in a.columns and ch in b.columns:
-            ya, yb = a[ch].to_numpy(dtype=float), b[ch].to_numpy(dtype=float)
-        else:
-            return False
-        scale = max(1.0, float(np.nanmax(np.abs(ya))) if np.isfinite(ya).any() else 1.0)
-        log = ch == "norm_inf"
-        if not np.allclose(ya, yb, rtol=1e-4 if log else 0.0, atol=(1e-9 if log else 1e-4) * scale,
-                           equal_nan=True):
-            return False
-    return True
 
 
 def _merged_label(members: list) -> str:
@@ -161,7 +139,7 @@ def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: Figures
                 sec.skipped.append(f"{_repro_label(r)}: no stored trajectory.")
                 continue
             for g in groups:
-                if _same_curves(g[1], tr):
+                if same_curves(g[1], tr, _CASE_CHANNELS):
                     g[0].append(r)
                     break
             else:

@@ -37,7 +37,7 @@ from ._groups import (
     pct,
     sweep_context,
 )
-from ._plot import COLORS, LINESTYLES, has_channel
+from ._plot import COLORS, LINESTYLES, coinciding, has_channel
 from .page import (
     Figures,
     Section,
@@ -259,28 +259,27 @@ def _overlay_sections(runs, trajs, opts, figs) -> list[Section]:
         ks = [k for k, i in enumerate(have) if any(has_channel(trajs[i], c) for c in channels)]
         return {"runs": [pairs[k] for k in ks], "styles": [styles[k] for k in ks]}
 
-    sec.figures.append(figs.make(
-        F.overlay_figure(pairs, ["norm_inf", "x1", "x3", "x5"], ncols=2, band=bands,
-                         styles=styles, max_points=mp),
-        "‖x‖∞ (log scale; dotted: each run's settling band) and the positions x₁, x₃, x₅.",
-        _thesis_ref(sub, "states")))
-    chans = ["v1", "v2"] + (["w"] if having("w")["runs"] else [])
-    sec.figures.append(figs.make(
-        F.overlay_figure(pairs, chans, styles=styles, max_points=mp),
-        "Control inputs (w: the virtual third input, applied only at thesis fidelity).",
-        _thesis_ref(sub, "inputs")))
+    def overlay(channels, caption, thesis=None, chosen=None, **kw) -> None:
+        chosen = chosen or {"runs": pairs, "styles": styles}
+        hidden = coinciding(chosen["runs"], channels)  # the legend says so too
+        caption += "".join(f" {a} coincides with {b} (drawn over it)." for a, b in hidden.items())
+        sec.figures.append(figs.make(
+            F.overlay_figure(channels=channels, max_points=mp, **chosen, **kw), caption, thesis))
+
+    overlay(["norm_inf", "x1", "x3", "x5"],
+            "‖x‖∞ (log scale; dotted: each run's settling band) and the positions x₁, x₃, x₅.",
+            _thesis_ref(sub, "states"), ncols=2, band=bands)
+    overlay(["v1", "v2"] + (["w"] if having("w")["runs"] else []),
+            "Control inputs (w: the virtual third input, applied only at thesis fidelity).",
+            _thesis_ref(sub, "inputs"))
     surf = [c for c in ("s1", "s2", "s3") if having(c)["runs"]]
     if surf:
-        sec.figures.append(figs.make(F.overlay_figure(channels=surf, max_points=mp,
-                                                      **having("s1")),
-                                     "Sliding surfaces of the sliding-mode runs.",
-                                     _thesis_ref(sub, "surfaces")))
+        overlay(surf, "Sliding surfaces of the sliding-mode runs.", _thesis_ref(sub, "surfaces"),
+                having("s1"))
     if having("f_x", "F_x")["runs"]:
-        sec.figures.append(figs.make(
-            F.overlay_figure(channels=["force_x", "force_y"], max_points=mp,
-                             **having("f_x", "F_x")),
-            "Actuator forces of the physical-fidelity runs (free link: f_x, f_y on the prismatic"
-            " joints; PPR: F_x, F_y at the end effector)."))
+        overlay(["force_x", "force_y"], "Actuator forces of the physical-fidelity runs (free"
+                " link: f_x, f_y on the prismatic joints; PPR: F_x, F_y at the end effector).",
+                None, having("f_x", "F_x"))
     dist = having("d1_hat")
     if dist["runs"] and any(has_channel(tr, "d1") for _, tr in dist["runs"]):
         sec.figures.append(figs.make(

@@ -1004,12 +1004,13 @@ def test_reproduction_figures_say_what_they_draw(store, repro):
                    ("chained", "chart")):
         rows[fid, m] = _repro_traj(store, table, "bs_ppr_2", "backstepping", fid, m)
     (r0, t0), (r1, t1) = rows["thesis", "positional"], rows["physical", "chart"]
-    assert H._same_curves(t0, t1)  # bs_ppr_2: w stays 0, the plant follows the chained form
+    # bs_ppr_2: w stays 0, the plant follows the chained form
+    assert _plot.same_curves(t0, t1, H._CASE_CHANNELS)
     assert H._merged_label([r0, rows["chained", "chart"][0], r1]) == (
         "backstepping · thesis = chained (chart IC) = physical (curves coincide)")
     (_, a), (rc, b) = (_repro_traj(store, table, "bs_ppr_1", "backstepping", f, m)
                        for f, m in (("thesis", "positional"), ("chained", "chart")))
-    assert not H._same_curves(a, b)
+    assert not _plot.same_curves(a, b, H._CASE_CHANNELS)
     assert H._repro_style(rc)["ls"] == "-." and H._repro_label(rc) == (
         "backstepping · chained (chart IC)")
     _, v = _repro_traj(store, table, "asmcbf_fl_1", "asmc_bf", "physical", "chart")
@@ -1150,3 +1151,26 @@ def test_curves_that_coincide_on_the_page_say_so(store, repro, case):
     section = re.search(rf'<section id="case-{case.replace("_", "-")}" class="figs">(.*?)'
                         "</section>", page, flags=re.S).group(1)
     assert "asmc · chained (chart IC) = physical (curves coincide)" in section
+
+
+def test_a_few_runs_report_says_which_curves_coincide(store, tmp_path):
+    """Issue 25: asmc_fl_1's chained run from the chart IC and its physical run give equal
+    curves; the overlays drew one over the other with nothing to say the hidden one is there.
+    Runs whose curves differ (thesis) get no such note."""
+    ids = [_one(store, case="asmc_fl_1", controller="asmc", fidelity="chained",
+                ic_mapping="chart"),
+           _one(store, case="asmc_fl_1", controller="asmc", fidelity="physical"),
+           _one(store, case="asmc_fl_1", controller="asmc", fidelity="thesis",
+                ic_mapping="chart")]
+    html = reports.build_report(store, ids, title="t", command="c",
+                                out_path=tmp_path / "c.html").read_text()
+    hidden = "fidelity=physical coincides with fidelity=chained (drawn over it)."
+    caps = [k for k in _figures_of(html) if "coincides" in k]
+    assert [c.split(" ")[0] for c in caps] == ["‖x‖∞", "Control", "Sliding"]
+    assert all(hidden in c for c in caps)  # not the thesis run, not the forces (one run)
+    trajs = [store.load_trajectory(r) for r in ids]
+    svg = F.overlay_figure([("a", trajs[0]), ("b", trajs[1]), ("c", trajs[2])], ["x5", "v2"])
+    assert "<!-- b (coincides with a) -->" in svg and "<!-- c -->" in svg  # the legend
+    assert _plot.same_curves(trajs[0], trajs[1], ["norm_inf", "x5", "v2", "force_x"]) is False
+    assert _plot.same_curves(trajs[0], trajs[1], ["norm_inf", "x1", "x3", "x5", "v1", "v2"])
+    assert not _plot.same_curves(trajs[0], trajs[2], ["norm_inf", "x5"])
