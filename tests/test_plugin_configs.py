@@ -70,14 +70,18 @@ def test_an_unknown_option_that_is_no_plugin_gets_no_hint(capsys):
 
 
 def test_the_example_plugin_runs_by_name_after_pip_install(tmp_path):
-    """Needs the example plug-in (examples/nhstab-supertwisting) installed; CI installs it."""
+    """Needs the example plug-in (examples/nhstab-supertwisting) installed; CI installs it.
+    With a ``--config-dir`` too, Hydra checks every source: a plug-in's config groups without
+    an ``__init__.py`` warned "provider=nhstab-plugin:nhstab_supertwisting ... is not
+    available" (here an error)."""
     pytest.importorskip("nhstab_supertwisting", reason="needs the example plug-in: pip install -e "
                         "examples/nhstab-supertwisting")
-    code = ("from runner.compose import compose_container, hydra_context\n"
+    code = ("from runner.compose import compose_container, config_dir_override, hydra_context\n"
             "with hydra_context():\n"
-            "    c, _ = compose_container(['controller=super_twisting'])\n"
+            "    c, _ = compose_container(['controller=super_twisting',"
+            " *config_dir_override('.')])\n"
             "print(c['controller']['_target_'])")
-    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
-                          text=True, timeout=300)
+    proc = subprocess.run([sys.executable, "-W", "error:provider=nhstab-plugin:UserWarning",
+                           "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "super_twisting"

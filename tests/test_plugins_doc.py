@@ -40,6 +40,7 @@ def test_the_page_has_the_files_and_commands_it_promises():
     files, commands = blocks(DOC.read_text())
     assert {"nhstab-supertwisting/pyproject.toml",
             "nhstab-supertwisting/nhstab_supertwisting/__init__.py",
+            "nhstab-supertwisting/nhstab_supertwisting/conf/__init__.py",
             "nhstab-supertwisting/nhstab_supertwisting/conf/controller/super_twisting.yaml",
             "nhstab-supertwisting/test_super_twisting.py",
             "nhstab-supertwisting/bench_super_twisting.py"} <= set(files)
