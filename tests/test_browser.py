@@ -12,11 +12,12 @@ Never runs ``playwright install``: it uses /usr/bin/chromium (``.ci/run`` instal
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 
 import numpy as np
 import pytest
 from playwright import sync_api
-from reports_store import reproduction_specs, simulate_into
+from reports_store import reproduction_specs, simulate_into, sweep_specs
 
 import reports
 from nhstab.store import Store
@@ -164,8 +165,6 @@ PAGE = 10
 
 @pytest.fixture(scope="module")
 def grouped(tmp_path_factory):
-    from reports_store import sweep_specs
-
     st = Store(tmp_path_factory.mktemp("grouped-store"))
     ids = simulate_into(st, sweep_specs(N_GROUPED, seed=5), sweep_id="g")
     st.write_sweep_manifest("g", ids, {"command": "test"})
@@ -343,11 +342,20 @@ def every_kind(page_file, grouped, tmp_path_factory):
     out = tmp_path_factory.mktemp("kinds")
     few = reports.build_report(st, ids[:3], title="few", command="c", out_path=out / "f.html")
     rob = render(planted_study(), out / "rob", command="nhstab robustness")
+    # two laws at physical fidelity (docs/reports.md's example): the widest comparison table,
+    # with the force columns and an outcome column of its own
+    phys = [replace(s, fidelity="physical", law=law, adaptation=None if law == "sigma_process"
+                    else s.adaptation) for s in sweep_specs(8, seed=3)
+            for law in ("sigma_process", s.law)]
+    phys_ids = simulate_into(Store(out / "phys"), phys, trajectories=False, sweep_id="p")
+    physical = reports.build_report(Store(out / "phys"), phys_ids, title="physical",
+                                    command="c", out_path=out / "p.html")
     return {"reproduction": page_file[0], "sweep": sweep, "compare": cmp, "few": few,
-            "robustness": rob}
+            "robustness": rob, "sweep-physical": physical}
 
 
-@pytest.mark.parametrize("kind", ["reproduction", "sweep", "compare", "few", "robustness"])
+@pytest.mark.parametrize("kind", ["reproduction", "sweep", "compare", "few", "robustness",
+                                  "sweep-physical"])
 def test_no_report_overflows_at_1280_px(every_kind, browser, kind):
     """Issue 25: at 1280 px tables were cut on the right (the comparison table's "max |θ|
     median", the side-by-side tables), figures used two thirds of the width with small text,
