@@ -12,8 +12,11 @@ import gzip
 import io
 import math
 import re
+import subprocess
+import sys
 import time
 import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -1174,3 +1177,16 @@ def test_a_few_runs_report_says_which_curves_coincide(store, tmp_path):
     assert _plot.same_curves(trajs[0], trajs[1], ["norm_inf", "x5", "v2", "force_x"]) is False
     assert _plot.same_curves(trajs[0], trajs[1], ["norm_inf", "x1", "x3", "x5", "v1", "v2"])
     assert not _plot.same_curves(trajs[0], trajs[2], ["norm_inf", "x5"])
+
+
+@pytest.mark.slow
+def test_the_sweep_example_of_docs_reports_is_what_the_command_gives(tmp_path):
+    """docs/reports.md's 400-run example (its paragraph) and the table of its screenshot
+    (docs/img/sweep_report.png's digest) are what the command gives now: the tool runs it into
+    a temporary store and writes nothing tracked. Fix: ``python tools/sweep_screenshot.py``."""
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.run([sys.executable, str(root / "tools" / "sweep_screenshot.py"), "--check",
+                           "--store", str(tmp_path / "res")], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=1800)
+    assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-3000:])
+    assert len(Store(tmp_path / "res").load_runs()) == 400

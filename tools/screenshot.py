@@ -25,8 +25,9 @@ DIGEST = _reproduce.ROOT / "docs" / "img" / "report.table-sha256"
 WIDTH, HEIGHT = 1280, 1200
 
 
-def screenshot(html_path) -> bytes:
-    """PNG of the top WIDTH × HEIGHT px of a page, quantized to 64 colours (small in git)."""
+def screenshot(html_path, until: str | None = None) -> bytes:
+    """PNG of the top WIDTH × HEIGHT px of a page (with ``until``, a CSS selector: from its top
+    to the end of that element), quantized to 64 colours (small in git)."""
     from PIL import Image  # pillow comes with matplotlib
     from playwright import sync_api
 
@@ -37,7 +38,9 @@ def screenshot(html_path) -> bytes:
                                       offline=True)
             page = ctx.new_page()
             page.goto(html_path.resolve().as_uri(), wait_until="load")
-            png = page.screenshot(full_page=False)
+            box = page.locator(until).bounding_box() if until else None
+            png = page.screenshot(full_page=box is not None, clip=box and {
+                "x": 0, "y": 0, "width": WIDTH, "height": box["y"] + box["height"]})
         finally:
             browser.close()
     img = Image.open(io.BytesIO(png)).convert("RGB").quantize(colors=64, dither=Image.NONE)
