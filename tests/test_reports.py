@@ -1145,15 +1145,18 @@ def test_one_run_has_one_colour_across_a_pages_figures(store, tmp_path):
     assert _stroke_colours(forces) == {"#2ca02c"}  # the physical run's colour, as elsewhere
 
 
-@pytest.mark.parametrize("case", ["asmc_fl_1", "asmc_fl_3"])
-def test_curves_that_coincide_on_the_page_say_so(store, repro, case):
+@pytest.mark.parametrize("case, merged", [
+    ("asmc_fl_1", "asmc · chained (chart IC) = physical"),
+    ("asmc_fl_3", "asmc · chained (chart IC) = physical"),
+    ("asmcbf_fl_1", "asmc_bf · chained = chained (chart IC) = physical")])
+def test_curves_that_coincide_on_the_page_say_so(store, repro, case, merged):
     """Issue 25: asmc's chained run from the chart IC and its physical run end 3e-7 of the
     scale apart; the dash-dot line was hidden under the solid one without the "(curves
-    coincide)" note bs_ppr_1 has."""
+    coincide)" note bs_ppr_1 has (asmcbf_fl_1 starts at the origin: both ICs are one)."""
     page = repro[4].read_text()
     section = re.search(rf'<section id="case-{case.replace("_", "-")}" class="figs">(.*?)'
                         "</section>", page, flags=re.S).group(1)
-    assert "asmc · chained (chart IC) = physical (curves coincide)" in section
+    assert f"Drawn once: {merged} (curves coincide)." in section
 
 
 def test_a_few_runs_report_says_which_curves_coincide(store, tmp_path):
