@@ -473,8 +473,8 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
                 f" one run; dashed grey: {threshold:g}, which every level's lower bound must"
                 f" reach up to the margin")
         sec = Section(f"family-{re.sub(r'[^A-Za-z0-9_-]', '-', fam)}", f"{name} ({fid})",
-                       note=(f"{what} {len(sub)} runs, at most {n} valid"
-                             f" draw{'s' if n != 1 else ''} per level and IC."
+                       note=(f"{what} {len(sub)} run{'s' * (len(sub) != 1)}, at most {n} valid"
+                             f" draw{'s' * (n != 1)} per level and IC."
                              + _few_draws(n, fam) + _rejections(sub)).strip())
         sec.figures.append(figs.make(
             _drawn(cache, "success", sub, fam, threshold,

@@ -480,3 +480,10 @@ def test_the_verdict_follows_from_the_two_numbers_in_the_table(study):
             assert r["robust"] == (first and second), r["statement"]
             word = {st.section: st.robust for st in STATEMENTS}[r["statement"]]
             assert (r["verdict"] == "claim holds") == (r["robust"] == word)
+
+
+def test_one_run_is_one_run(tmp_path):
+    """A family of one run (a law that fails nominally is not run above δ = 0) said "1 runs"."""
+    one = pd.DataFrame(row_runs("input_gain", "asmc_fl_1", "asmc", "thesis", {0: 0}))
+    html = render(one, tmp_path).read_text(encoding="utf-8")
+    assert " 1 run, at most 1 valid draw per level and IC." in html and "1 runs" not in html
