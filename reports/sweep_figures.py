@@ -1,6 +1,6 @@
-"""SVG figures of a sweep's runs table: outcomes, settling times, success rates, regions of
-attraction and per-group bands (issue 16: every group on its own, on shared axes, in the colours
-of :func:`group_color`). Nothing here reads the store or simulates; plumbing in
+"""SVG figures of a sweep's groups: settling-time ECDFs, success rates with their intervals,
+outcomes by initial condition and trajectory bands (every group on its own, on shared axes, in
+the colours of :func:`group_color`). Nothing here reads the store or simulates; plumbing in
 :mod:`reports._plot`.
 """
 
@@ -30,9 +30,8 @@ from ._plot import (
     to_svg,
 )
 
-__all__ = ["OUTCOMES", "outcome", "outcomes", "settling_histogram", "success_rate_figure",
-           "roa_scatter", "group_color", "settling_ecdf", "success_interval_figure", "roa_panels",
-           "band_figure", "RASTER_MARKERS"]
+__all__ = ["OUTCOMES", "outcome", "outcomes", "group_color", "settling_ecdf",
+           "success_interval_figure", "roa_panels", "band_figure", "RASTER_MARKERS"]
 
 #: outcome of a run, in display order; a run that did not settle is an outcome, not a number
 OUTCOMES = ("settled", "not settled", "diverged", "left domain", "failed")
@@ -71,141 +70,6 @@ def outcomes(runs: pd.DataFrame) -> pd.Series:
     """:func:`outcome` of every row of a runs table (columns ``status``, ``settled``)."""
     return pd.Series([outcome(s, v) for s, v in zip(runs["status"], runs["settled"],
                                                     strict=True)], index=runs.index)
-
-
-def settling_histogram(runs: pd.DataFrame, *, bins: int = 20, title: str | None = None) -> str:
-    """Histogram of settling times of the settled runs; every other outcome counted beside it.
-
-    A run that did not settle has no settling time: it is counted in the outcome panel, never
-    binned as a number.
-
-    Parameters
-    ----------
-    runs : pandas.DataFrame
-        Runs table (``status``, ``settled``, ``settling_s``).
-    bins : int
-        Histogram bins.
-    title : str, optional
-        Figure title.
-
-    Returns
-    -------
-    str
-        SVG document.
-    """
-    out = outcomes(runs)
-    settled = runs.loc[out == "settled", "settling_s"].to_numpy(dtype=float)
-    counts = [int((out == o).sum()) for o in OUTCOMES]
-    with style():
-        fig = new_figure(WIDTH, 2.6)
-        ax_h, ax_c = fig.subplots(1, 2, width_ratios=(2, 1))
-        if len(settled):
-            ax_h.hist(settled, bins=bins, color=_OUTCOME_STYLE["settled"][0], edgecolor="white",
-                      linewidth=0.5)
-        else:
-            ax_h.text(0.5, 0.5, "no run settled", ha="center", va="center",
-                      transform=ax_h.transAxes)
-        ax_h.set_xlabel("settling time (s)")
-        ax_h.set_ylabel("runs")
-        axes_title(ax_h, f"(a) Settling time of the {len(settled)} settled runs")
-        ax_h.yaxis.set_major_locator(ticker().MaxNLocator(5, integer=True))
-        y = np.arange(len(OUTCOMES))
-        ax_c.barh(y, counts, color=[_OUTCOME_STYLE[o][0] for o in OUTCOMES])
-        ax_c.set_yticks(y, OUTCOMES)
-        ax_c.invert_yaxis()
-        for yi, c in zip(y, counts, strict=True):
-            ax_c.annotate(str(c), (c, yi), xytext=(3, 0), textcoords="offset points",
-                          va="center", fontsize=7)
-        ax_c.set_xlabel("runs")
-        axes_title(ax_c, f"(b) Outcomes of all {len(runs)} runs")
-        ax_c.xaxis.set_major_locator(ticker().MaxNLocator(4, integer=True))
-        ax_c.margins(x=0.2)
-        if title:
-            fig.suptitle(title, fontsize=9)
-        return to_svg(fig)
-
-
-def success_rate_figure(runs: pd.DataFrame, by: str, *, title: str | None = None) -> str:
-    """Share of runs that settled, per value of one column (e.g. controller or fidelity).
-
-    Parameters
-    ----------
-    runs : pandas.DataFrame
-        Runs table (``status``, ``settled`` and ``by``).
-    by : str
-        Column to group on.
-    title : str, optional
-        Figure title.
-
-    Returns
-    -------
-    str
-        SVG document.
-    """
-    if by not in runs.columns:
-        raise ValueError(f"success_rate_figure: no column {by!r} in the runs table")
-    ok = (outcomes(runs) == "settled").to_numpy()
-    keys = runs[by].astype(str).to_numpy()
-    groups = sorted(set(keys))
-    rate = np.array([ok[keys == g].mean() for g in groups])
-    n = np.array([(keys == g).sum() for g in groups])
-    with style():
-        fig = new_figure(WIDTH, 0.9 + 0.28 * len(groups))
-        ax = fig.subplots()
-        y = np.arange(len(groups))
-        ax.barh(y, 100 * rate, color=_OUTCOME_STYLE["settled"][0])
-        ax.set_yticks(y, groups)
-        ax.invert_yaxis()
-        for yi, r, k in zip(y, rate, n, strict=True):
-            ax.annotate(f"{100 * r:.0f}% of {k}", (100 * r, yi), xytext=(3, 0),
-                        textcoords="offset points", va="center", fontsize=7)
-        ax.set_xlim(0, 118)
-        ax.set_xlabel("runs that settled (%)")
-        ax.set_ylabel(by)
-        axes_title(ax, f"Success rate by {by}")
-        ax.grid(axis="y", visible=False)
-        if title:
-            fig.suptitle(title, fontsize=9)
-        return to_svg(fig)
-
-
-def roa_scatter(runs: pd.DataFrame, x: str, y: str, *, title: str | None = None) -> str:
-    """Outcome by initial condition: two initial-condition coordinates, each run marked by its
-    outcome (settled within the horizon or not: not a measured region of attraction).
-
-    Parameters
-    ----------
-    runs : pandas.DataFrame
-        Runs table (``status``, ``settled``, ``x``, ``y``).
-    x, y : str
-        Columns of the runs table (e.g. ``ic_x`` and ``ic_theta``).
-    title : str, optional
-        Figure title.
-
-    Returns
-    -------
-    str
-        SVG document.
-    """
-    _require(runs, (x, y), "roa_scatter")
-    out = outcomes(runs)
-    with style():
-        fig = new_figure(WIDTH * 0.75, 3.8)
-        ax = fig.subplots()
-        for o in OUTCOMES:
-            sel = (out == o).to_numpy()
-            if sel.any():
-                col, mk = _OUTCOME_STYLE[o]
-                ax.scatter(runs.loc[sel, x].to_numpy(dtype=float),
-                           runs.loc[sel, y].to_numpy(dtype=float), s=16, c=col, marker=mk,
-                           label=f"{o} ({int(sel.sum())})", linewidths=0.4)
-        ax.set_xlabel(_ic_label(x))
-        ax.set_ylabel(_ic_label(y))
-        axes_title(ax, "Outcome by initial condition")
-        fig.legend(loc="outside right upper")
-        if title:
-            fig.suptitle(title, fontsize=9)
-        return to_svg(fig)
 
 
 def _require(runs: pd.DataFrame, cols: Sequence[str], fn: str) -> None:

@@ -9,15 +9,15 @@ Which figures a comparison report shows depends on what the runs have
   selection of at most ``detail_runs`` runs, the thesis-style figures of each run (positions and
   velocities, inputs and forces, sliding surfaces for sliding-mode laws, disturbance against
   estimate, and the arm's motion at ``physical`` fidelity);
-* ``sweep_threshold`` runs or more: sweep statistics from the runs table alone (settling-time
-  histogram with the other outcomes counted beside it, success rate by group, and a
-  the outcome of each run over two initial-condition coordinates).
+* ``sweep_threshold`` runs or more: the runs in groups (:mod:`reports._groups`): the comparison
+  table, settling-time ECDFs, success rates with their intervals, the outcome of each run over
+  two initial-condition coordinates per group, and trajectory bands where they are stored.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -72,8 +72,6 @@ class ReportOptions:
         Samples kept per plotted line (min/max per bucket; default 600).
     arm_instants : int
         Instants drawn in the arm sketch (default 5).
-    histogram_bins : int
-        Bins of the settling-time histogram (default 20).
     group_by : sequence of str, str or None
         Columns the sweep statistics group the runs by (``"controller,fidelity"`` or a list;
         ``[]``: one group of all runs). Default: the keys the selection varies other than
@@ -89,7 +87,6 @@ class ReportOptions:
     detail_runs: int = 2
     max_points: int = 600
     arm_instants: int = 5
-    histogram_bins: int = 20
     group_by: tuple[str, ...] | None = None
     roa_axes: tuple[str, str] | None = None
     page_size: int = 50
@@ -109,8 +106,7 @@ class ReportOptions:
             raise ValueError(f"unknown report option(s) {', '.join(unknown)}"
                              f" (known: {', '.join(sorted(known))})")
         kw = dict(options)
-        for key in ("sweep_threshold", "detail_runs", "max_points", "arm_instants",
-                    "histogram_bins", "page_size"):
+        for key in ("sweep_threshold", "detail_runs", "max_points", "arm_instants", "page_size"):
             if key in kw:
                 v = kw[key]
                 if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
@@ -214,15 +210,17 @@ def select_runs(store, *, sweep: str | None = None, where: str | None = None,
 _LABEL_PREFERENCE = ("case", "controller", "fidelity", "plant", "adaptation", "ic_mapping")
 
 
-def _run_labels(runs: pd.DataFrame, vary: Sequence[str] | None = None) -> list[str]:
+def _run_labels(runs: pd.DataFrame) -> list[str]:
     """A legend label per run: up to three config values that differ within ``runs``.
 
     Identity columns (case, controller, fidelity, ...) come first; a value the run does not
-    have (a gain of another law) is left out of its label.
+    have (a gain of another law) is left out of its label, and a column whose values differ
+    only that way (the input gains of each fidelity's channels) names no run.
     """
-    vary = list(varying_columns(runs) if vary is None else vary)
+    vary = varying_columns(runs)
     vary = ([c for c in _LABEL_PREFERENCE if c in vary]
-            + [c for c in vary if c not in _LABEL_PREFERENCE])
+            + [c for c in vary if c not in _LABEL_PREFERENCE
+               and runs[c].dropna().astype(str).nunique() > 1])
     labels = []
     for _, r in runs.iterrows():
         parts = [f"{c}={format_value(c, r[c])}" for c in vary
@@ -406,7 +404,8 @@ _DIFF_COLUMNS = (("success_rate", "success rate"), ("settling_median", "settling
 
 
 def _differences(fa: pd.DataFrame, fb: pd.DataFrame, names: tuple[str, str]):
-    """Table of the groups both selections have: each statistic in A, in B and B − A.
+    """Table of the groups both selections have: a row per group and statistic, its value in
+    A, in B and B − A (five columns, whatever the selections' names and the statistics).
 
     A success rate differs when the two 95 % intervals are disjoint; another statistic when
     it changed by more than :data:`DIFFERENCE_RTOL` of the larger magnitude (or one side has
@@ -417,16 +416,10 @@ def _differences(fa: pd.DataFrame, fb: pd.DataFrame, names: tuple[str, str]):
     common = [gr for gr in a.index if gr in b.index]
     cols = [(c, h) for c, h in _DIFF_COLUMNS if c in a.columns and c in b.columns
             and (a.loc[common, c].notna().any() or b.loc[common, c].notna().any())]
-    keys = ["group"]
-    labels = ["group"]
-    for c, h in cols:
-        keys += [f"{c}_a", f"{c}_b", f"{c}_delta"]
-        labels += [f"{h}: {names[0]}", f"{h}: {names[1]}", f"{h}: change"]
     rows, hl = [], {}
     for gr in common:
         ra, rb = a.loc[gr], b.loc[gr]
-        cells = [Cell(str(gr), str(gr))]
-        for c, _h in cols:
+        for c, h in cols:
             va, vb = float(ra[c]), float(rb[c])
             if c == "success_rate":
                 differs = ra["ci_high"] < rb["ci_low"] or rb["ci_high"] < ra["ci_low"]
@@ -444,12 +437,12 @@ def _differences(fa: pd.DataFrame, fb: pd.DataFrame, names: tuple[str, str]):
             if differs:
                 td = Cell(td.text, td.value, f"{td.cls} differs")
                 hl[(str(gr), c)] = "differs"
-            cells += [ta, tb, td]
-        rows.append(tuple(cells))
-    numeric = tuple(k != "group" for k in keys)
+            rows.append((Cell(str(gr), str(gr)), Cell(h, c), ta, tb, td))
     only = ([f"{names[0]} only: {gr}" for gr in a.index if gr not in b.index]
             + [f"{names[1]} only: {gr}" for gr in b.index if gr not in a.index])
-    return Table(tuple(keys), tuple(labels), tuple(rows), numeric), hl, only
+    return Table(("group", "statistic", "a", "b", "delta"),
+                 ("group", "statistic", "A", "B", "B − A"), tuple(rows),
+                 (False, False, True, True, True)), hl, only
 
 
 def build_compare_report(store, selections: Sequence[tuple[str, Sequence[str]]], *,
@@ -508,8 +501,7 @@ def build_compare_report(store, selections: Sequence[tuple[str, Sequence[str]]],
     roa_lims = None
     if axes is not None and all(a in both.columns for a in axes):
         roa_lims = tuple(_padded(both[a].to_numpy(dtype=float)) for a in axes)
-        opts = ReportOptions(**{**{f.name: getattr(opts, f.name) for f in fields(opts)},
-                                "roa_axes": axes})
+        opts = replace(opts, roa_axes=axes)
     diff, hl, only = _differences(grouped[0].frame, grouped[1].frame, names)
     figs = Figures()
     sides = []

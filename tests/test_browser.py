@@ -173,8 +173,11 @@ def grouped(tmp_path_factory):
                                 out_path=out_dir / "g.html", sweep_id="g",
                                 options={"page_size": PAGE, "roa_axes": ["ic_x", "ic_theta"]})
     half = len(ids) // 2
-    cmp = reports.build_compare_report(st, [("first half", ids[:half]),
-                                            ("second half", ids[half:])], title="halves",
+    # selections named as a user names them (SQL conditions): the names are no headers
+    cmp = reports.build_compare_report(st, [("ic_seed < 100 AND sweep_id = 'g' (first half)",
+                                             ids[:half]),
+                                            ("ic_seed >= 100 AND sweep_id = 'g' (second half)",
+                                             ids[half:])], title="halves",
                                        command="c", out_path=out_dir / "c.html",
                                        options={"page_size": PAGE})
     return st, ids, page, cmp
@@ -309,7 +312,9 @@ def test_compare_report_in_chromium(grouped, browser):
     _, _, _, path = grouped
     ctx, page, errors, foreign, _ = _open(browser, path)
     page.wait_for_function("document.querySelectorAll('div.paged[data-ready]').length === 2")
-    assert page.locator("#difference-table tbody tr").count() == 2  # thesis, chained
+    groups = page.eval_on_selector_all("#difference-table tbody tr td:first-child",
+                                       "cs => [...new Set(cs.map(c => c.textContent))]")
+    assert len(groups) == 2  # thesis, chained
     # at 1280 px one side above the other (a comparison table needs ~1000 px, issue 25); on a
     # wider screen the two sides stand next to each other
     a = page.locator(".side").nth(0).bounding_box()

@@ -37,6 +37,7 @@ from reports import figures as F
 from reports import reproduction as R
 from reports import reproduction_files as RF
 from reports import sweep_figures as S
+from reports._groups import grouped
 from reports.comparison import comparison_frame, group_keys, group_labels, trajectory_bands
 from reports.page import inline_svg
 from reports.stats import clopper_pearson
@@ -101,6 +102,7 @@ def _figure_calls(store):
     ppr_phys = _traj(store, case="bs_ppr_1", controller="backstepping", fidelity="physical")
     bs = _traj(store, case="bs_ppr_1", controller="backstepping", fidelity="thesis")
     sweep = store.load_runs(f"sweep_id = '{SWEEP}'")
+    by_fidelity = grouped(sweep, ReportOptions.from_mapping({"group_by": ["fidelity"]}))
     return {
         "states": lambda: F.states_figure(bs),
         "inputs": lambda: F.inputs_figure(fl_phys, w_applied=False),
@@ -110,9 +112,9 @@ def _figure_calls(store):
                                             ["norm_inf", "x5", "v2", "w"], band=[0.05, 0.05]),
         "arm_free_link": lambda: F.arm_figure(fl_phys, plant="free_link", link_length=1.0),
         "arm_ppr": lambda: F.arm_figure(ppr_phys, plant="ppr", link_length=0.5),
-        "histogram": lambda: S.settling_histogram(sweep),
-        "success": lambda: S.success_rate_figure(sweep, "fidelity"),
-        "roa": lambda: S.roa_scatter(sweep, "ic_x", "ic_theta"),
+        "ecdf": lambda: S.settling_ecdf(by_fidelity.settling()),
+        "success": lambda: S.success_interval_figure(by_fidelity.frame),
+        "roa": lambda: S.roa_panels(sweep, by_fidelity.labels, "ic_x", "ic_theta"),
     }
 
 
@@ -132,20 +134,20 @@ def test_figures_refuse_what_the_run_lacks(store):
         F.disturbance_figure([("bs", bs)])
     with pytest.raises(ValueError, match="plant coordinates"):
         F.arm_figure(bs, plant="ppr", link_length=0.5)
+    runs = store.load_runs()
     with pytest.raises(ValueError, match="no column"):
-        S.roa_scatter(store.load_runs(), "ic_x", "nope")
+        S.roa_panels(runs, pd.Series("all", index=runs.index), "ic_x", "nope")
 
 
-def test_histogram_counts_not_settled_apart(store):
+def test_the_settling_ecdf_counts_not_settled_runs_in_n_never_as_a_time(store):
     sweep = store.load_runs(f"sweep_id = '{SWEEP}'")
-    n_settled = int((sweep["status"].eq("ok") & sweep["settled"]).sum())
-    n_not = int((sweep["status"].eq("ok") & ~sweep["settled"]).sum())
-    assert n_settled and n_not, "the test sweep should have both outcomes"
-    svg = S.settling_histogram(sweep)
-    # matplotlib writes each text as a comment beside its glyph paths
-    assert f"of the {n_settled} settled runs" in svg
-    assert f"Outcomes of all {len(sweep)} runs" in svg
-    assert f"<!-- {n_not} -->" in svg
+    g = grouped(sweep, ReportOptions.from_mapping({"group_by": ["fidelity"]}))
+    svg = S.settling_ecdf(g.settling())
+    assert not sweep["settled"].all(), "the test sweep should have both outcomes"
+    for fid, part in sweep.groupby("fidelity"):
+        n_settled = int((part["status"].eq("ok") & part["settled"]).sum())
+        # matplotlib writes each text as a comment beside its glyph paths
+        assert f"<!-- {fid}: {n_settled} of {len(part)} settled -->" in svg
 
 
 def test_decimation_keeps_the_envelope():
@@ -457,8 +459,6 @@ def test_roa_panels_draw_each_group_on_its_own():
                                order=["backstepping", "sigma_process"])
     # one panel (axes) per group: matplotlib names each axes' group "axes_<n>"
     assert len(re.findall(r'<g id="axes_\d+"', svg)) == 2
-    pooled = S.roa_scatter(runs, "ic_x", "ic_theta")
-    assert len(re.findall(r'<g id="axes_\d+"', pooled)) == 1
 
 
 def test_trajectory_bands_equal_quantiles_of_the_stored_trajectories(store, runs):
@@ -533,18 +533,20 @@ def test_compare_report_puts_two_selections_side_by_side(store, tmp_path):
     _assert_self_contained(html)
     tables = parse_tables(html)
     assert {"difference-table", "comparison-table-a", "comparison-table-b"} <= set(tables)
-    diff = tables["difference-table"]
-    assert [r[0][1] for r in diff["rows"]] == ["asmc", "asmc_bf", "backstepping"]
+    diff = tables["difference-table"]  # a row per group and statistic: five columns
+    assert diff["keys"] == ["group", "statistic", "a", "b", "delta"]
+    rates = [dict(zip(diff["keys"], row, strict=True)) for row in diff["rows"]
+             if row[1][0] == "success_rate"]
+    assert [r["group"][1] for r in rates] == ["asmc", "asmc_bf", "backstepping"]
     runs = store.load_runs().set_index("run_id")
-    for row in diff["rows"]:
-        cells = dict(zip(diff["keys"], row, strict=True))
+    for cells in rates:
         law = cells["group"][1]
         ra = runs.loc[[r for r in a if runs.loc[r, "controller"] == law]]
         rb = runs.loc[[r for r in b if runs.loc[r, "controller"] == law]]
         sa, sb = ra["settled"].mean(), rb["settled"].mean()
-        assert float(cells["success_rate_a"][0]) == sa
-        assert float(cells["success_rate_b"][0]) == sb
-        assert float(cells["success_rate_delta"][0]) == sb - sa
+        assert float(cells["a"][0]) == sa
+        assert float(cells["b"][0]) == sb
+        assert float(cells["delta"][0]) == sb - sa
     # sigma_process ran at chained and physical only: it is on one side, and the page says so
     assert "physical only: sigma_process" in html
     # a change is highlighted in the difference table and in the side's comparison table
@@ -1193,3 +1195,15 @@ def test_the_sweep_example_of_docs_reports_is_what_the_command_gives(tmp_path):
                           text=True, timeout=1800)
     assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-3000:])
     assert len(Store(tmp_path / "res").load_runs()) == 400
+
+
+def test_run_labels_name_what_differs_not_which_channels_a_fidelity_has():
+    """A chained and a physical run have input gains on different channels (one is NaN where
+    the other has 1): the legend named them all ("fidelity=physical, sim_input_gain_f_x=1,
+    sim_input_gain_f_y=1") though only the fidelity and k1 differ."""
+    from reports.sweep_report import _run_labels
+
+    runs = pd.DataFrame({"run_id": ["a", "b"], "fidelity": ["chained", "physical"],
+                         "sim_input_gain_v1": [1.0, np.nan], "sim_input_gain_f_x": [np.nan, 1.0],
+                         "k1": [1.0, 2.0]})
+    assert _run_labels(runs) == ["fidelity=chained, k1=1", "fidelity=physical, k1=2"]
