@@ -204,8 +204,8 @@ def same_curves(a: pd.DataFrame, b: pd.DataFrame, channels: Sequence[str]) -> bo
 
 
 def coinciding(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[str]) -> dict:
-    """``{label: earlier label}`` of each run whose curves are an earlier run's (drawn over
-    them, so hidden): the first such earlier run, by :func:`same_curves` on ``channels``."""
+    """``{label: earlier label}`` of each run whose curves are an earlier run's (drawn later,
+    it hides them): the first such earlier run, by :func:`same_curves` on ``channels``."""
     out = {}
     for k, (lab, traj) in enumerate(runs):
         same = next((a for a, tr in runs[:k] if same_curves(tr, traj, channels)), None)

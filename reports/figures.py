@@ -259,8 +259,8 @@ def overlay_figure(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[
     ----------
     runs : sequence of (label, trajectory)
         The runs; ``label`` names what varies between them (e.g. ``fidelity=chained``). A run
-        whose curves equal an earlier run's on every channel (``_plot.coinciding``: hidden
-        under it) is named "``label`` (coincides with ``earlier label``)".
+        whose curves equal an earlier run's on every channel (``_plot.coinciding``: drawn over
+        it, hiding it) is named "``label`` (coincides with ``earlier label``)".
     channels : sequence of str
         Trajectory columns, one panel each; ``norm_inf`` is ‖x‖∞ on a log axis, ``force_x``
         and ``force_y`` the actuator forces of either plant (f_x or F_x, ...). A channel a
