@@ -366,7 +366,7 @@ def test_no_report_overflows_at_1280_px(every_kind, browser, kind):
     median", the side-by-side tables), figures used two thirds of the width with small text,
     and captions showed literal backticks."""
     ctx, page, errors, foreign, _ = _open(browser, every_kind[kind], ready=None)
-    got = page.evaluate("""() => {
+    got = page.evaluate(r"""() => {
       const cut = [];
       for (const w of document.querySelectorAll('.table-wrap')) {
         const t = w.querySelector('table');
@@ -377,7 +377,17 @@ def test_no_report_overflows_at_1280_px(every_kind, browser, kind):
         return [r.width / s.closest('figure').getBoundingClientRect().width, r.width / vb.width];
       });
       const caps = [...document.querySelectorAll('figcaption')].map(c => c.textContent);
-      return {page: document.documentElement.scrollWidth, cut, figs, caps};
+      const split = [];  // a header's |θ|, |v₂| on two lines
+      for (const th of document.querySelectorAll('th')) {
+        const node = th.firstChild;
+        for (const m of node && node.nodeType === 3 ? node.data.matchAll(/\|[^|\s]+\|/g) : []) {
+          const r = document.createRange();
+          r.setStart(node, m.index);
+          r.setEnd(node, m.index + m[0].length);
+          if (r.getClientRects().length > 1) split.push(node.data);
+        }
+      }
+      return {page: document.documentElement.scrollWidth, cut, figs, caps, split};
     }""")
     ctx.close()
     assert got["page"] <= 1280
@@ -386,3 +396,4 @@ def test_no_report_overflows_at_1280_px(every_kind, browser, kind):
     # 7 pt legend text (reports/_plot.py) at >= 1.6 px per pt: >= 11 px on the screen
     assert all(px_per_pt >= 1.6 for _, px_per_pt in got["figs"]), got["figs"]
     assert not [c for c in got["caps"] if "`" in c]
+    assert got["split"] == []
