@@ -43,7 +43,10 @@ def screenshot(html_path, until: str | None = None) -> bytes:
                 "x": 0, "y": 0, "width": WIDTH, "height": box["y"] + box["height"]})
         finally:
             browser.close()
-    img = Image.open(io.BytesIO(png)).convert("RGB").quantize(colors=64, dither=Image.NONE)
+    # octree keeps a colour a few pixels use (median cut merged the pink "left domain"
+    # markers into the orange "not settled" ones)
+    img = Image.open(io.BytesIO(png)).convert("RGB").quantize(
+        colors=64, method=Image.Quantize.FASTOCTREE, dither=Image.NONE)
     buf = io.BytesIO()
     img.save(buf, format="PNG", optimize=True)
     return buf.getvalue()
