@@ -12,11 +12,12 @@ Never runs ``playwright install``: it uses /usr/bin/chromium (``.ci/run`` instal
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 
 import numpy as np
 import pytest
 from playwright import sync_api
-from reports_store import reproduction_specs, simulate_into
+from reports_store import reproduction_specs, simulate_into, sweep_specs
 
 import reports
 from nhstab.store import Store
@@ -164,8 +165,6 @@ PAGE = 10
 
 @pytest.fixture(scope="module")
 def grouped(tmp_path_factory):
-    from reports_store import sweep_specs
-
     st = Store(tmp_path_factory.mktemp("grouped-store"))
     ids = simulate_into(st, sweep_specs(N_GROUPED, seed=5), sweep_id="g")
     st.write_sweep_manifest("g", ids, {"command": "test"})
@@ -174,8 +173,11 @@ def grouped(tmp_path_factory):
                                 out_path=out_dir / "g.html", sweep_id="g",
                                 options={"page_size": PAGE, "roa_axes": ["ic_x", "ic_theta"]})
     half = len(ids) // 2
-    cmp = reports.build_compare_report(st, [("first half", ids[:half]),
-                                            ("second half", ids[half:])], title="halves",
+    # selections named as a user names them (SQL conditions): the names are no headers
+    cmp = reports.build_compare_report(st, [("ic_seed < 100 AND sweep_id = 'g' (first half)",
+                                             ids[:half]),
+                                            ("ic_seed >= 100 AND sweep_id = 'g' (second half)",
+                                             ids[half:])], title="halves",
                                        command="c", out_path=out_dir / "c.html",
                                        options={"page_size": PAGE})
     return st, ids, page, cmp
@@ -310,7 +312,9 @@ def test_compare_report_in_chromium(grouped, browser):
     _, _, _, path = grouped
     ctx, page, errors, foreign, _ = _open(browser, path)
     page.wait_for_function("document.querySelectorAll('div.paged[data-ready]').length === 2")
-    assert page.locator("#difference-table tbody tr").count() == 2  # thesis, chained
+    groups = page.eval_on_selector_all("#difference-table tbody tr td:first-child",
+                                       "cs => [...new Set(cs.map(c => c.textContent))]")
+    assert len(groups) == 2  # thesis, chained
     # at 1280 px one side above the other (a comparison table needs ~1000 px, issue 25); on a
     # wider screen the two sides stand next to each other
     a = page.locator(".side").nth(0).bounding_box()
@@ -343,17 +347,26 @@ def every_kind(page_file, grouped, tmp_path_factory):
     out = tmp_path_factory.mktemp("kinds")
     few = reports.build_report(st, ids[:3], title="few", command="c", out_path=out / "f.html")
     rob = render(planted_study(), out / "rob", command="nhstab robustness")
+    # two laws at physical fidelity (docs/reports.md's example): the widest comparison table,
+    # with the force columns and an outcome column of its own
+    phys = [replace(s, fidelity="physical", law=law, adaptation=None if law == "sigma_process"
+                    else s.adaptation) for s in sweep_specs(8, seed=3)
+            for law in ("sigma_process", s.law)]
+    phys_ids = simulate_into(Store(out / "phys"), phys, trajectories=False, sweep_id="p")
+    physical = reports.build_report(Store(out / "phys"), phys_ids, title="physical",
+                                    command="c", out_path=out / "p.html")
     return {"reproduction": page_file[0], "sweep": sweep, "compare": cmp, "few": few,
-            "robustness": rob}
+            "robustness": rob, "sweep-physical": physical}
 
 
-@pytest.mark.parametrize("kind", ["reproduction", "sweep", "compare", "few", "robustness"])
+@pytest.mark.parametrize("kind", ["reproduction", "sweep", "compare", "few", "robustness",
+                                  "sweep-physical"])
 def test_no_report_overflows_at_1280_px(every_kind, browser, kind):
     """Issue 25: at 1280 px tables were cut on the right (the comparison table's "max |θ|
     median", the side-by-side tables), figures used two thirds of the width with small text,
     and captions showed literal backticks."""
     ctx, page, errors, foreign, _ = _open(browser, every_kind[kind], ready=None)
-    got = page.evaluate("""() => {
+    got = page.evaluate(r"""() => {
       const cut = [];
       for (const w of document.querySelectorAll('.table-wrap')) {
         const t = w.querySelector('table');
@@ -364,7 +377,17 @@ def test_no_report_overflows_at_1280_px(every_kind, browser, kind):
         return [r.width / s.closest('figure').getBoundingClientRect().width, r.width / vb.width];
       });
       const caps = [...document.querySelectorAll('figcaption')].map(c => c.textContent);
-      return {page: document.documentElement.scrollWidth, cut, figs, caps};
+      const split = [];  // a header's |θ|, |v₂| on two lines
+      for (const th of document.querySelectorAll('th')) {
+        const node = th.firstChild;
+        for (const m of node && node.nodeType === 3 ? node.data.matchAll(/\|[^|\s]+\|/g) : []) {
+          const r = document.createRange();
+          r.setStart(node, m.index);
+          r.setEnd(node, m.index + m[0].length);
+          if (r.getClientRects().length > 1) split.push(node.data);
+        }
+      }
+      return {page: document.documentElement.scrollWidth, cut, figs, caps, split};
     }""")
     ctx.close()
     assert got["page"] <= 1280
@@ -373,3 +396,4 @@ def test_no_report_overflows_at_1280_px(every_kind, browser, kind):
     # 7 pt legend text (reports/_plot.py) at >= 1.6 px per pt: >= 11 px on the screen
     assert all(px_per_pt >= 1.6 for _, px_per_pt in got["figs"]), got["figs"]
     assert not [c for c in got["caps"] if "`" in c]
+    assert got["split"] == []

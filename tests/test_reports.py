@@ -12,8 +12,11 @@ import gzip
 import io
 import math
 import re
+import subprocess
+import sys
 import time
 import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -34,6 +37,7 @@ from reports import figures as F
 from reports import reproduction as R
 from reports import reproduction_files as RF
 from reports import sweep_figures as S
+from reports._groups import grouped
 from reports.comparison import comparison_frame, group_keys, group_labels, trajectory_bands
 from reports.page import inline_svg
 from reports.stats import clopper_pearson
@@ -98,6 +102,7 @@ def _figure_calls(store):
     ppr_phys = _traj(store, case="bs_ppr_1", controller="backstepping", fidelity="physical")
     bs = _traj(store, case="bs_ppr_1", controller="backstepping", fidelity="thesis")
     sweep = store.load_runs(f"sweep_id = '{SWEEP}'")
+    by_fidelity = grouped(sweep, ReportOptions.from_mapping({"group_by": ["fidelity"]}))
     return {
         "states": lambda: F.states_figure(bs),
         "inputs": lambda: F.inputs_figure(fl_phys, w_applied=False),
@@ -107,9 +112,9 @@ def _figure_calls(store):
                                             ["norm_inf", "x5", "v2", "w"], band=[0.05, 0.05]),
         "arm_free_link": lambda: F.arm_figure(fl_phys, plant="free_link", link_length=1.0),
         "arm_ppr": lambda: F.arm_figure(ppr_phys, plant="ppr", link_length=0.5),
-        "histogram": lambda: S.settling_histogram(sweep),
-        "success": lambda: S.success_rate_figure(sweep, "fidelity"),
-        "roa": lambda: S.roa_scatter(sweep, "ic_x", "ic_theta"),
+        "ecdf": lambda: S.settling_ecdf(by_fidelity.settling()),
+        "success": lambda: S.success_interval_figure(by_fidelity.frame),
+        "roa": lambda: S.roa_panels(sweep, by_fidelity.labels, "ic_x", "ic_theta"),
     }
 
 
@@ -129,20 +134,20 @@ def test_figures_refuse_what_the_run_lacks(store):
         F.disturbance_figure([("bs", bs)])
     with pytest.raises(ValueError, match="plant coordinates"):
         F.arm_figure(bs, plant="ppr", link_length=0.5)
+    runs = store.load_runs()
     with pytest.raises(ValueError, match="no column"):
-        S.roa_scatter(store.load_runs(), "ic_x", "nope")
+        S.roa_panels(runs, pd.Series("all", index=runs.index), "ic_x", "nope")
 
 
-def test_histogram_counts_not_settled_apart(store):
+def test_the_settling_ecdf_counts_not_settled_runs_in_n_never_as_a_time(store):
     sweep = store.load_runs(f"sweep_id = '{SWEEP}'")
-    n_settled = int((sweep["status"].eq("ok") & sweep["settled"]).sum())
-    n_not = int((sweep["status"].eq("ok") & ~sweep["settled"]).sum())
-    assert n_settled and n_not, "the test sweep should have both outcomes"
-    svg = S.settling_histogram(sweep)
-    # matplotlib writes each text as a comment beside its glyph paths
-    assert f"of the {n_settled} settled runs" in svg
-    assert f"Outcomes of all {len(sweep)} runs" in svg
-    assert f"<!-- {n_not} -->" in svg
+    g = grouped(sweep, ReportOptions.from_mapping({"group_by": ["fidelity"]}))
+    svg = S.settling_ecdf(g.settling())
+    assert not sweep["settled"].all(), "the test sweep should have both outcomes"
+    for fid, part in sweep.groupby("fidelity"):
+        n_settled = int((part["status"].eq("ok") & part["settled"]).sum())
+        # matplotlib writes each text as a comment beside its glyph paths
+        assert f"<!-- {fid}: {n_settled} of {len(part)} settled -->" in svg
 
 
 def test_decimation_keeps_the_envelope():
@@ -454,8 +459,6 @@ def test_roa_panels_draw_each_group_on_its_own():
                                order=["backstepping", "sigma_process"])
     # one panel (axes) per group: matplotlib names each axes' group "axes_<n>"
     assert len(re.findall(r'<g id="axes_\d+"', svg)) == 2
-    pooled = S.roa_scatter(runs, "ic_x", "ic_theta")
-    assert len(re.findall(r'<g id="axes_\d+"', pooled)) == 1
 
 
 def test_trajectory_bands_equal_quantiles_of_the_stored_trajectories(store, runs):
@@ -530,18 +533,20 @@ def test_compare_report_puts_two_selections_side_by_side(store, tmp_path):
     _assert_self_contained(html)
     tables = parse_tables(html)
     assert {"difference-table", "comparison-table-a", "comparison-table-b"} <= set(tables)
-    diff = tables["difference-table"]
-    assert [r[0][1] for r in diff["rows"]] == ["asmc", "asmc_bf", "backstepping"]
+    diff = tables["difference-table"]  # a row per group and statistic: five columns
+    assert diff["keys"] == ["group", "statistic", "a", "b", "delta"]
+    rates = [dict(zip(diff["keys"], row, strict=True)) for row in diff["rows"]
+             if row[1][0] == "success_rate"]
+    assert [r["group"][1] for r in rates] == ["asmc", "asmc_bf", "backstepping"]
     runs = store.load_runs().set_index("run_id")
-    for row in diff["rows"]:
-        cells = dict(zip(diff["keys"], row, strict=True))
+    for cells in rates:
         law = cells["group"][1]
         ra = runs.loc[[r for r in a if runs.loc[r, "controller"] == law]]
         rb = runs.loc[[r for r in b if runs.loc[r, "controller"] == law]]
         sa, sb = ra["settled"].mean(), rb["settled"].mean()
-        assert float(cells["success_rate_a"][0]) == sa
-        assert float(cells["success_rate_b"][0]) == sb
-        assert float(cells["success_rate_delta"][0]) == sb - sa
+        assert float(cells["a"][0]) == sa
+        assert float(cells["b"][0]) == sb
+        assert float(cells["delta"][0]) == sb - sa
     # sigma_process ran at chained and physical only: it is on one side, and the page says so
     assert "physical only: sigma_process" in html
     # a change is highlighted in the difference table and in the side's comparison table
@@ -1004,12 +1009,13 @@ def test_reproduction_figures_say_what_they_draw(store, repro):
                    ("chained", "chart")):
         rows[fid, m] = _repro_traj(store, table, "bs_ppr_2", "backstepping", fid, m)
     (r0, t0), (r1, t1) = rows["thesis", "positional"], rows["physical", "chart"]
-    assert H._same_curves(t0, t1)  # bs_ppr_2: w stays 0, the plant follows the chained form
+    # bs_ppr_2: w stays 0, the plant follows the chained form
+    assert _plot.same_curves(t0, t1, H._CASE_CHANNELS)
     assert H._merged_label([r0, rows["chained", "chart"][0], r1]) == (
         "backstepping · thesis = chained (chart IC) = physical (curves coincide)")
     (_, a), (rc, b) = (_repro_traj(store, table, "bs_ppr_1", "backstepping", f, m)
                        for f, m in (("thesis", "positional"), ("chained", "chart")))
-    assert not H._same_curves(a, b)
+    assert not _plot.same_curves(a, b, H._CASE_CHANNELS)
     assert H._repro_style(rc)["ls"] == "-." and H._repro_label(rc) == (
         "backstepping · chained (chart IC)")
     _, v = _repro_traj(store, table, "asmcbf_fl_1", "asmc_bf", "physical", "chart")
@@ -1141,12 +1147,63 @@ def test_one_run_has_one_colour_across_a_pages_figures(store, tmp_path):
     assert _stroke_colours(forces) == {"#2ca02c"}  # the physical run's colour, as elsewhere
 
 
-@pytest.mark.parametrize("case", ["asmc_fl_1", "asmc_fl_3"])
-def test_curves_that_coincide_on_the_page_say_so(store, repro, case):
+@pytest.mark.parametrize("case, merged", [
+    ("asmc_fl_1", "asmc · chained (chart IC) = physical"),
+    ("asmc_fl_3", "asmc · chained (chart IC) = physical"),
+    ("asmcbf_fl_1", "asmc_bf · chained = chained (chart IC) = physical")])
+def test_curves_that_coincide_on_the_page_say_so(store, repro, case, merged):
     """Issue 25: asmc's chained run from the chart IC and its physical run end 3e-7 of the
     scale apart; the dash-dot line was hidden under the solid one without the "(curves
-    coincide)" note bs_ppr_1 has."""
+    coincide)" note bs_ppr_1 has (asmcbf_fl_1 starts at the origin: both ICs are one)."""
     page = repro[4].read_text()
     section = re.search(rf'<section id="case-{case.replace("_", "-")}" class="figs">(.*?)'
                         "</section>", page, flags=re.S).group(1)
-    assert "asmc · chained (chart IC) = physical (curves coincide)" in section
+    assert f"Drawn once: {merged} (curves coincide)." in section
+
+
+def test_a_few_runs_report_says_which_curves_coincide(store, tmp_path):
+    """Issue 25: asmc_fl_1's chained run from the chart IC and its physical run give equal
+    curves; the overlays drew one over the other with nothing to say the hidden one is there.
+    Runs whose curves differ (thesis) get no such note."""
+    ids = [_one(store, case="asmc_fl_1", controller="asmc", fidelity="chained",
+                ic_mapping="chart"),
+           _one(store, case="asmc_fl_1", controller="asmc", fidelity="physical"),
+           _one(store, case="asmc_fl_1", controller="asmc", fidelity="thesis",
+                ic_mapping="chart")]
+    html = reports.build_report(store, ids, title="t", command="c",
+                                out_path=tmp_path / "c.html").read_text()
+    hidden = "fidelity=physical coincides with fidelity=chained (drawn over it)."
+    caps = [k for k in _figures_of(html) if "coincides" in k]
+    assert [c.split(" ")[0] for c in caps] == ["‖x‖∞", "Control", "Sliding"]
+    assert all(hidden in c for c in caps)  # not the thesis run, not the forces (one run)
+    trajs = [store.load_trajectory(r) for r in ids]
+    svg = F.overlay_figure([("a", trajs[0]), ("b", trajs[1]), ("c", trajs[2])], ["x5", "v2"])
+    assert "<!-- b (coincides with a) -->" in svg and "<!-- c -->" in svg  # the legend
+    assert _plot.same_curves(trajs[0], trajs[1], ["norm_inf", "x5", "v2", "force_x"]) is False
+    assert _plot.same_curves(trajs[0], trajs[1], ["norm_inf", "x1", "x3", "x5", "v1", "v2"])
+    assert not _plot.same_curves(trajs[0], trajs[2], ["norm_inf", "x5"])
+
+
+@pytest.mark.slow
+def test_the_sweep_example_of_docs_reports_is_what_the_command_gives(tmp_path):
+    """docs/reports.md's 400-run example (its paragraph) and the table of its screenshot
+    (docs/img/sweep_report.png's digest) are what the command gives now: the tool runs it into
+    a temporary store and writes nothing tracked. Fix: ``python tools/sweep_screenshot.py``."""
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.run([sys.executable, str(root / "tools" / "sweep_screenshot.py"), "--check",
+                           "--store", str(tmp_path / "res")], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=1800)
+    assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-3000:])
+    assert len(Store(tmp_path / "res").load_runs()) == 400
+
+
+def test_run_labels_name_what_differs_not_which_channels_a_fidelity_has():
+    """A chained and a physical run have input gains on different channels (one is NaN where
+    the other has 1): the legend named them all ("fidelity=physical, sim_input_gain_f_x=1,
+    sim_input_gain_f_y=1") though only the fidelity and k1 differ."""
+    from reports.sweep_report import _run_labels
+
+    runs = pd.DataFrame({"run_id": ["a", "b"], "fidelity": ["chained", "physical"],
+                         "sim_input_gain_v1": [1.0, np.nan], "sim_input_gain_f_x": [np.nan, 1.0],
+                         "k1": [1.0, 2.0]})
+    assert _run_labels(runs) == ["fidelity=chained, k1=1", "fidelity=physical, k1=2"]
