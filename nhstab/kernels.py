@@ -39,7 +39,7 @@ import inspect
 import os
 import sys
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from functools import cache
 from pathlib import Path
@@ -54,16 +54,22 @@ from ._provenance import kernel_source_hash
 from .registry import plugin_of
 
 __all__ = ["LOOP", "kernel", "kernel_key", "compile_kernels", "is_compiled", "no_update",
-           "law_source_files", "COMPILE_ESTIMATE_S", "KernelError", "Features", "NOMINAL",
+           "law_source_files", "compile_estimate", "recorded_costs",
+           "DEFAULT_KERNEL_CPU_S", "WORKER_START_S", "KernelError", "Features", "NOMINAL",
            "features_for"]
 
 _TEMPLATE = Path(__file__).with_name("kernel_loop.py")
 _MARK = "# END-OF-HEADER"
-#: cold compile time of one law's kernel, one per core at a time, on the 2-core reference
-#: machine (s), quoted to the user before a compile: a cold reproduce's five kernels took 30 s
-#: in two processes, three rounds (2026-12-16 17:02 UTC, quiet; docs/benchmarks.md,
-#: "Kernel compile time"; it was 25 s per kernel before the kernels were pruned per batch)
-COMPILE_ESTIMATE_S = 10
+#: CPU seconds one kernel's cold compile is expected to take on a machine that has recorded
+#: none yet (afterwards each compile records its own: :func:`recorded_costs`): the mean of the
+#: five kernels of a cold ``nhstab reproduce`` on the 2-core reference machine, 20.9-29.6 s each
+#: at load 7-10 (``python benchmarks/bench_announce.py --scenarios reproduce``, which prints
+#: the figure; docs/simulator.md, "The compile announcement")
+DEFAULT_KERNEL_CPU_S = 25.0
+#: CPU seconds a compile worker process takes to start, before its first compile (spawn,
+#: import numba and nhstab): ``python -c "import nhstab, nhstab.kernels, nhstab.plants,
+#: nhstab.controllers"`` took 0.72-0.75 s of CPU (user + system, GNU time, three runs)
+WORKER_START_S = 0.75
 #: the kernel's loop the fixed-step methods run: ``run_batch`` (run by run, each run's whole
 #: horizon in registers) or ``run_chunk`` (batch-major: the step loop outside, a chunk of runs
 #: per pass; the same numbers bit for bit). ``run_batch`` stays the default while it is the
@@ -295,7 +301,7 @@ def compile_one(cls: type, plant: type | None = None, parts: tuple[bool, ...] | 
     computing the metric ``parts`` (default all) with the paths ``features`` (default
     :data:`NOMINAL`); returns the seconds it took."""
     plant = plant or _default_plant()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     mod = kernel(cls, plant, parts, features)
     try:
         getattr(mod, LOOP)(*batch_args(mod, **_empty_batch()))
@@ -305,8 +311,61 @@ def compile_one(cls: type, plant: type | None = None, parts: tuple[bool, ...] | 
                           f" plant {getattr(plant, 'name', plant.__name__)!r}"
                           f" ({plant.__module__}): its kernel does not compile: {first}"
                           ) from None
-    _marker(cls, plant, parts, features).write_text(f"{time.perf_counter() - t0:.1f}\n")
+    _write_atomic(_marker(cls, plant, parts, features), f"{time.perf_counter() - t0:.1f}\n")
+    feats = Features(*(features or NOMINAL))
+    _record_cost(_label(cls, plant) + _variant(_full_is_none(parts), feats),
+                 time.process_time() - c0)
     return time.perf_counter() - t0
+
+
+def _costs_dir() -> Path:
+    return _cache_root() / "compile_costs"
+
+
+def _record_cost(name: str, cpu_s: float) -> None:
+    """Keep what the compile of kernel ``name`` cost on this machine, for the next estimate."""
+    _write_atomic(_costs_dir() / f"{name}.cpu_s", f"{cpu_s:.2f}\n")
+
+
+def recorded_costs() -> dict[str, float]:
+    """Kernel name (``law-plant`` and its variant suffix) -> CPU seconds its latest compile took
+    on this machine (``<numba cache>/nhstab_kernels/compile_costs/``; a compile of a law's
+    edited source replaces its figure)."""
+    out = {}
+    for path in sorted(_costs_dir().glob("*.cpu_s")):
+        try:
+            out[path.stem] = float(path.read_text())
+        except (OSError, ValueError):  # a file being replaced, or not ours
+            continue
+    return out
+
+
+def _kernel_cost(name: str, recorded: dict[str, float]) -> float:
+    """CPU seconds kernel ``name`` is expected to take: its own last compile here, else the mean
+    of this machine's recorded compiles, else :data:`DEFAULT_KERNEL_CPU_S`."""
+    if name in recorded:
+        return recorded[name]
+    if recorded:
+        return sum(recorded.values()) / len(recorded)
+    return DEFAULT_KERNEL_CPU_S
+
+
+def compile_estimate(names: Sequence[str], workers: int, load: float | None = None,
+                     cores: int | None = None) -> float:
+    """Seconds (wall) that compiling kernels ``names`` in ``workers`` processes should take, as
+    announced before a compile: each kernel's expected CPU (:func:`_kernel_cost`) handed in
+    order to the first free worker (as :func:`compile_kernels`' pool does), each worker
+    starting after :data:`WORKER_START_S` when there are several, and the whole stretched by
+    ``load / cores`` when the machine has more runnable processes than cores (``load``: the
+    1-minute load average, ``os.getloadavg``; docs/simulator.md, "The compile announcement")."""
+    recorded = recorded_costs()
+    finish = [WORKER_START_S if workers > 1 else 0.0] * workers
+    for name in names:
+        i = finish.index(min(finish))
+        finish[i] += _kernel_cost(name, recorded)
+    cores = cores or os.cpu_count() or 1
+    load = os.getloadavg()[0] if load is None else load
+    return max(finish) * max(1.0, load / cores)
 
 
 def _by_name(module: str, qualname: str) -> type:
@@ -344,9 +403,9 @@ def compile_kernels(pairs: Iterable[tuple[type, type] | tuple[type, type, Featur
     say = progress or (lambda line: None)
     names = [_label(law, plant) + _variant(None, feats) for law, plant, feats in todo]
     workers = min(len(todo), os.cpu_count() or 1)
-    rounds = -(-len(todo) // workers)
     say(f"compiling the simulation kernel of {', '.join(names)} (first use on this machine;"
-        f" about {COMPILE_ESTIMATE_S * rounds} s on {workers} core(s), cached afterwards)")
+        f" about {compile_estimate(names, workers):.0f} s on {workers} core(s), cached"
+        " afterwards)")
     done: dict[str, float] = {}
     t0 = time.perf_counter()
     if workers == 1:

@@ -13,24 +13,77 @@ import nhstab
 from nhstab import kernels
 
 
-def test_compile_message_says_what_and_how_long_then_progress(monkeypatch):
-    """A cold start is not silent: one line naming the laws and a rough duration, then one line
-    per kernel compiled; a warm start says nothing."""
+def test_compile_message_says_what_and_how_long_then_progress(monkeypatch, tmp_path):
+    """A cold start is not silent: one line naming the laws and the estimated duration, then
+    one line per kernel compiled; a warm start says nothing."""
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
     compiled = set()
     monkeypatch.setattr(kernels, "is_compiled", lambda *pair, **kw: pair in compiled)
     monkeypatch.setattr(kernels, "compile_one", lambda *pair, **kw: compiled.add(pair) or 12.0)
     monkeypatch.setattr(kernels.os, "cpu_count", lambda: 1)
+    monkeypatch.setattr(kernels.os, "getloadavg", lambda: (0.0, 0.0, 0.0))
     lines: list[str] = []
     done = kernels.compile_kernels([nhstab.ASMC, nhstab.Backstepping, nhstab.ASMC], lines.append)
     assert done == {"asmc-free_link": 12.0, "backstepping-free_link": 12.0}
     assert lines[0].startswith(
         "compiling the simulation kernel of asmc-free_link, backstepping-free_link")
-    assert f"about {2 * kernels.COMPILE_ESTIMATE_S} s" in lines[0]
+    # nothing recorded on this machine: the default per kernel, one after the other
+    assert f"about {2 * kernels.DEFAULT_KERNEL_CPU_S:.0f} s on 1 core(s)" in lines[0]
     assert lines[1:] == ["  compiled asmc-free_link (1/2) in 12 s",
                          "  compiled backstepping-free_link (2/2) in 12 s"]
     lines.clear()
     assert kernels.compile_kernels([nhstab.ASMC], lines.append) == {}
     assert lines == []
+
+
+def _record(**costs) -> None:
+    """Compile costs as :func:`nhstab.kernels.compile_one` records them."""
+    for name, cpu_s in costs.items():
+        kernels._record_cost(name.replace("__", "-"), cpu_s)
+
+
+def test_compile_estimate_is_the_recorded_costs_scheduled_on_the_workers(monkeypatch, tmp_path):
+    """The announced duration (docs/simulator.md, "The compile announcement"): each kernel's
+    recorded CPU (else the mean of the recorded ones, else the default), handed in order to
+    the first free worker after its start-up, stretched by a load above the core count."""
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    est = kernels.compile_estimate
+    assert est(["a", "b"], 1, load=0.0, cores=2) == 2 * kernels.DEFAULT_KERNEL_CPU_S
+    _record(a=10.0, b=20.0)
+    assert kernels.recorded_costs() == {"a": 10.0, "b": 20.0}
+    start = kernels.WORKER_START_S
+    # a -> worker 0, b -> worker 1, c (unrecorded: the mean, 15) -> worker 0, free first
+    assert est(["a", "b", "c"], 2, load=0.0, cores=2) == max(start + 10 + 15, start + 20)
+    assert est(["b"], 1, load=1.9, cores=2) == 20.0  # a load within the cores: no stretch
+    assert est(["b"], 1, load=6.0, cores=2) == 20.0 * 3.0
+    _record(a=12.5)  # a later compile of the same kernel replaces its figure
+    assert kernels.recorded_costs()["a"] == 12.5
+
+
+def test_the_announcement_prints_the_estimate_and_a_compile_records_its_cost(monkeypatch,
+                                                                           tmp_path):
+    """What is printed is :func:`nhstab.kernels.compile_estimate` of the kernels to compile on
+    the workers used, and :func:`nhstab.kernels.compile_one` records the CPU it took under
+    the kernel's name for the next estimate."""
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(kernels.os, "cpu_count", lambda: 1)
+    monkeypatch.setattr(kernels.os, "getloadavg", lambda: (3.0, 0.0, 0.0))
+    _record(**{"asmc__free_link": 7.0, "backstepping__ppr": 31.0})
+
+    def run_batch():
+        sum(i * i for i in range(200_000))  # some CPU, recorded as the compile's
+
+    run_batch.py_func = lambda: None  # no arguments (kernels.batch_args)
+    fake = type("Kernel", (), {kernels.LOOP: staticmethod(run_batch)})
+    monkeypatch.setattr(kernels, "kernel", lambda *a, **kw: fake)
+    lines: list[str] = []
+    kernels.compile_kernels([nhstab.ASMC, (nhstab.Backstepping, nhstab.PPR), nhstab.ASMCBF],
+                            lines.append)
+    # asmc 7 + backstepping 31 + asmc_bf (the mean, 19) in one worker, at load 3 on 1 core
+    assert f"about {(7.0 + 31.0 + 19.0) * 3.0:.0f} s on 1 core(s)" in lines[0]
+    costs = kernels.recorded_costs()
+    assert set(costs) == {"asmc-free_link", "backstepping-ppr", "asmc_bf-free_link"}
+    assert 0.0 < costs["asmc_bf-free_link"] < 7.0  # this compile's own CPU, not the estimate
 
 
 def test_kernel_key_differs_per_law_and_the_source_names_the_law():
