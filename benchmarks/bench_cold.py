@@ -1,14 +1,15 @@
 """Issue 10, target 2: a cold ``nhstab reproduce``, this checkout against a reference commit.
 
-    python benchmarks/bench_cold.py --base /path/to/worktree/of/f04d104 [--rounds 1]
-                                    [--robustness-draws 0,default] [--json PATH]
+    python benchmarks/bench_cold.py --base /path/to/worktree/of/f04d104 [--base-python PY]
+                                    [--rounds 1] [--robustness-draws 0,default] [--json PATH]
 
 Each round runs, one after the other (never at once), ``nhstab reproduce`` from the reference
 worktree and from this checkout, each with an empty ``NUMBA_CACHE_DIR`` (the kernel cache
 emptied) and an empty store, and measures wall time, the child's CPU time and the machine's
 load average beside it. The ratio new/base of each round is the figure (the machine's speed
 drifts within an hour; a ratio measured side by side is what is comparable). Both use this
-interpreter: the reference's packages are found first on ``PYTHONPATH``.
+interpreter, the reference's packages found first on ``PYTHONPATH``, unless
+``--base-python`` names the reference's own (e.g. its virtual environment's).
 
 This checkout's ``nhstab reproduce`` also judges the thesis's robustness words from a
 robustness study it runs (issue 13), which the reference does not: ``--robustness-draws 0``
@@ -34,13 +35,13 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent.parent
 
 
-def one(checkout: Path, extra: list[str] = ()) -> dict:
+def one(checkout: Path, extra: list[str] = (), python: str = sys.executable) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         env = dict(os.environ, NUMBA_CACHE_DIR=f"{tmp}/numba", PYTHONPATH=str(checkout))
         r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         proc = subprocess.run(
-            [sys.executable, "-c", "from runner.cli import main; main()", "reproduce",
+            [python, "-c", "from runner.cli import main; main()", "reproduce",
              "--store", f"{tmp}/res", "--out", f"{tmp}/rep", *extra],
             cwd=checkout, env=env, capture_output=True, text=True)
         wall = time.perf_counter() - t0
@@ -56,6 +57,9 @@ def one(checkout: Path, extra: list[str] = ()) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--base", required=True, type=Path)
+    ap.add_argument("--base-python", default=sys.executable,
+                    help="the reference's interpreter (default this one, the reference's"
+                         " packages first on PYTHONPATH)")
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--robustness-draws", default="default",
                     help="this checkout's reproduce: comma-separated draws per level, 0 (no"
@@ -66,7 +70,7 @@ def main() -> None:
     variants = [[] if v == "default" else ["--robustness-draws", v]
                 for v in a.robustness_draws.split(",")]
     for r in range(a.rounds):
-        base = one(a.base.resolve())
+        base = one(a.base.resolve(), python=a.base_python)
         for extra in variants:
             new = one(HERE, extra)
             row = {"round": r, "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
