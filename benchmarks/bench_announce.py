@@ -86,7 +86,7 @@ def run(cmd: list[str], cwd: Path, cache: Path) -> dict:
     out.update(announced_s=int(m.group(2)), workers=int(m.group(3)),
                actual_s=None if actual is None else round(actual, 1),
                ratio=None if actual is None else round(actual / int(m.group(2)), 2),
-               kernels={n: {"announced_cpu_s": round(kernels._kernel_cost(n, before), 1),
+               kernels={n: {"announced_cpu_s": round(kernels.kernel_cost(n, before), 1),
                             "actual_cpu_s": after.get(n)} for n in names},
                load_avg_1m_after=os.getloadavg()[0])
     return out

@@ -54,7 +54,7 @@ from ._provenance import kernel_source_hash
 from .registry import plugin_of
 
 __all__ = ["LOOP", "kernel", "kernel_key", "compile_kernels", "is_compiled", "no_update",
-           "law_source_files", "compile_estimate", "recorded_costs",
+           "law_source_files", "compile_estimate", "kernel_cost", "recorded_costs",
            "DEFAULT_KERNEL_CPU_S", "WORKER_START_S", "KernelError", "Features", "NOMINAL",
            "features_for"]
 
@@ -340,7 +340,7 @@ def recorded_costs() -> dict[str, float]:
     return out
 
 
-def _kernel_cost(name: str, recorded: dict[str, float]) -> float:
+def kernel_cost(name: str, recorded: dict[str, float]) -> float:
     """CPU seconds kernel ``name`` is expected to take: its own last compile here, else the mean
     of this machine's recorded compiles, else :data:`DEFAULT_KERNEL_CPU_S`."""
     if name in recorded:
@@ -353,7 +353,7 @@ def _kernel_cost(name: str, recorded: dict[str, float]) -> float:
 def compile_estimate(names: Sequence[str], workers: int, load: float | None = None,
                      cores: int | None = None) -> float:
     """Seconds (wall) that compiling kernels ``names`` in ``workers`` processes should take, as
-    announced before a compile: each kernel's expected CPU (:func:`_kernel_cost`) handed in
+    announced before a compile: each kernel's expected CPU (:func:`kernel_cost`) handed in
     order to the first free worker (as :func:`compile_kernels`' pool does), each worker
     starting after :data:`WORKER_START_S` when there are several, and the whole stretched by
     ``load / cores`` when the machine has more runnable processes than cores (``load``: the
@@ -362,7 +362,7 @@ def compile_estimate(names: Sequence[str], workers: int, load: float | None = No
     finish = [WORKER_START_S if workers > 1 else 0.0] * workers
     for name in names:
         i = finish.index(min(finish))
-        finish[i] += _kernel_cost(name, recorded)
+        finish[i] += kernel_cost(name, recorded)
     cores = cores or os.cpu_count() or 1
     load = os.getloadavg()[0] if load is None else load
     return max(finish) * max(1.0, load / cores)
