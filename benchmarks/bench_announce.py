@@ -114,6 +114,11 @@ def main() -> None:
             print(f"{row['scenario']}/{row['command']}: announced {row['announced_s']} s,"
                   f" took {row['actual_s']} s ({row['ratio']}x, {'within' if ok else 'outside'}"
                   f" ±30 %) on {row['workers']} core(s), load {row['load_avg_1m']:.1f}")
+            taken = [k["actual_cpu_s"] for k in row["kernels"].values()
+                     if k["actual_cpu_s"] is not None]
+            if row["scenario"] == "reproduce" and taken:
+                print(f"  mean CPU per kernel {sum(taken) / len(taken):.1f} s"
+                      f" (nhstab.kernels.DEFAULT_KERNEL_CPU_S's measure)")
     if a.json:
         a.json.write_text(json.dumps({"machine": _common.machine(), "rows": rows}, indent=1))
 
