@@ -414,8 +414,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = rsub.add_parser("gc", parents=[common], help="remove leftovers of killed writers, stale "
                         "claims and superseded records")
     p.add_argument("--release-host", metavar="HOST",
-                   help="also free every claim held under this host name (a job killed there "
-                        "by scancel, a time limit or preemption), whatever its lease")
+                   help="also free the claims held under this host name that are not beating "
+                        "(a job killed there), those stamped in the future (clock skew) too")
     p.add_argument("--release-older-than", type=float, metavar="SECONDS",
                    help="also free claims whose last heartbeat is older than this")
     p.set_defaults(func=cmd_runs_gc)

@@ -227,6 +227,40 @@ def test_a_live_holders_claim_stamped_in_the_future_is_kept_and_reported(tmp_pat
         assert list(mine) == [] and mine.busy == [rid(1), rid(2)]
 
 
+def test_release_host_frees_a_named_hosts_claims_whatever_their_stamps(tmp_path, capsys):
+    """Claims and the maintenance lock of a gone host whose every stamp is a day ahead (its
+    record's time and its files' mtimes: no clock can date its heartbeat): verify reports
+    them as clock skew naming ``gc --release-host``, and that command frees them (another
+    host's skewed claims and a live process of this machine are kept). Before: plain gc and
+    ``--release-host`` both removed 0, so the command verify named could not free them."""
+    from runner import cli
+
+    root = tmp_path / "s"
+    gone = [rid(i) for i in range(3)]
+    for r in gone:
+        touch(fake_claim(root, f"{r}.claim", "gone-node", age=-DAY), DAY)
+    touch(fake_claim(root, "maintenance.lock", "gone-node", age=-DAY, where="locks"), DAY)
+    touch(fake_claim(root, f"{rid(7)}.claim", "other-node", age=-DAY), DAY)
+    store = Store(root, lease=60)
+    problems = store.verify()
+    assert sorted(p.kind for p in problems) == ["clock_skew"] * 5
+    named = [p for p in problems if p.path != f"claims/{rid(7)}.claim"]
+    assert all("--release-host gone-node" in p.detail for p in named), named
+    assert store.gc(release_older_than=0)["claims_removed"] == 0
+    with store.claim([rid(8)]) as mine:  # a live holder on this host, named too
+        assert cli.run(["runs", "gc", "--store", str(root), "--release-host",
+                        _fs.hostname()]) == 0
+        assert mine.held == {rid(8)}
+        assert cli.run(["runs", "gc", "--store", str(root), "--release-host",
+                        "gone-node"]) == 0
+        assert "claims removed 4" in capsys.readouterr().out
+        assert mine.held == {rid(8)}
+    assert sorted(p.name for p in (root / "claims").glob("*.claim")) == [f"{rid(7)}.claim"]
+    assert not (root / "locks" / "maintenance.lock").exists()
+    with store.claim(gone) as mine:
+        assert list(mine) == gone
+
+
 def test_a_dead_hosts_maintenance_lock_stamped_in_the_future_blocks_nothing(tmp_path,
                                                                            capsys):
     """``locks/maintenance.lock`` of a dead host, silent past the lease and stamped a day

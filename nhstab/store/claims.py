@@ -150,14 +150,20 @@ class Holder:
     def releasable(self, lease: float, host: str | None = None,
                    older_than: float | None = None) -> bool:
         """The rule ``gc`` frees a claim by: stale; or, not beating (:meth:`beating`), held
-        under host name ``host`` or silent for more than ``older_than`` seconds."""
+        under host name ``host`` or silent for more than ``older_than`` seconds. A claim of
+        ``host`` whose every stamp is in the future (``age`` None: no clock can date it) is
+        freed too, unless its holder is known alive: the operator named the host as gone."""
         if self.stale(lease):
+            return True
+        named = (host is not None and self.info is not None
+                 and str(self.info.get("host")) == host)
+        if named and self.age is None and not (self.alive or self.ours):
             return True
         if self.beating(lease):
             return False
         if older_than is not None and self.age > older_than:
             return True
-        return host is not None and self.info is not None and str(self.info.get("host")) == host
+        return named
 
 
 def _lease_of(directory: Path, token, cache: dict | None) -> tuple[dict | None, float | None]:

@@ -896,8 +896,9 @@ class Store:
         ----------
         release_host
             Also remove the claims and locks held under this host name (see
-            :func:`nhstab.store._fs.hostname`) that are not beating: for a job killed on
-            another host that you know is gone.
+            :func:`nhstab.store._fs.hostname`) that are not beating, and those whose every
+            stamp is in the future (clock skew: nothing dates them), unless held by a live
+            process of this machine: for a job killed on another host that you know is gone.
         release_older_than
             Also remove claims and locks whose last heartbeat is older than this many
             seconds (shorter than the lease, e.g. after a cluster-wide outage).
