@@ -16,6 +16,13 @@ from nhstab.store import Store, StoreFault, integrity
 from runner import cli
 
 
+@pytest.fixture(autouse=True)
+def column_checks(monkeypatch):
+    """Queries check the columns they read whatever the size of the files (in a store, only
+    where more than ``integrity.COLUMN_CHECK_BYTES`` are unchecked): the test files are small."""
+    monkeypatch.setattr(integrity, "COLUMN_CHECK_BYTES", 0)
+
+
 def rid(i: int) -> str:
     return f"{i:016x}"
 
@@ -45,11 +52,16 @@ def built(tmp_path_factory):
     return root, read_all(Store(root))
 
 
+#: a query that reads some columns only (a query checks the columns it reads)
+X4 = "SELECT run_id, max(x4) AS m FROM trajectories WHERE t > 1 GROUP BY 1 ORDER BY 1"
+
+
 def read_all(store: Store) -> dict:
     ids = sorted(store.query("SELECT run_id FROM runs")["run_id"])
     return {
         "runs": store.query("SELECT * EXCLUDE (recorded_at) FROM runs ORDER BY run_id"),
         "traj": store.query("SELECT * FROM trajectories ORDER BY run_id, t"),
+        "x4": store.query(X4),
         "status": store.stored_status(ids),
         "one": {r: store.load_trajectory(r) for r in ids},
     }
@@ -87,6 +99,7 @@ def checked_reads(store: Store, intact: dict, path) -> list[str]:
     reads = {
         "runs": lambda: store.query("SELECT * EXCLUDE (recorded_at) FROM runs ORDER BY run_id"),
         "traj": lambda: store.query("SELECT * FROM trajectories ORDER BY run_id, t"),
+        "x4": lambda: store.query(X4),
         "status": lambda: store.stored_status(ids),
         "one": lambda: {r: store.load_trajectory(r) for r in ids},
     }
@@ -211,16 +224,77 @@ def test_flipped_bytes_in_trajectory_values_are_a_fault(tmp_path):
         assert _flip_through(path, "x4", 64, 8, read) == 8
 
 
-def test_a_file_is_checked_whole_once_per_process(built, monkeypatch):
+def test_a_file_is_checked_once_per_process(built, monkeypatch):
     root, intact = built
     integrity.verified_files().clear()
     calls = []
-    real = integrity._digest
-    monkeypatch.setattr(integrity, "_digest", lambda p, kind: calls.append(p) or real(p, kind))
-    Store(root).query("SELECT count(*) FROM runs")
-    first = len(calls)
-    Store(root).query("SELECT count(*) FROM runs")
-    assert first > 0 and len(calls) == first
+    for name in ("_digest", "read_metadata"):
+        real = getattr(integrity, name)
+        monkeypatch.setattr(integrity, name, lambda *a, real=real: calls.append(a) or real(*a))
+    for sql in ("SELECT max(peak_v2) FROM runs", "SELECT * FROM trajectories"):
+        Store(root).query(sql)
+        first = len(calls)
+        Store(root).query(sql)
+        assert first > 0 and len(calls) == first
+
+
+def _chunk(path, column):
+    import pyarrow.parquet as pq
+
+    md = pq.read_metadata(path).row_group(0)
+    col = next(md.column(i) for i in range(md.num_columns)
+               if md.column(i).path_in_schema == column)
+    lo = col.dictionary_page_offset or col.data_page_offset
+    return lo, lo + col.total_compressed_size
+
+
+def test_a_query_checks_the_columns_it_reads_and_every_byte_outside_columns(tmp_path):
+    """A query hashes only the chunks of the columns its plan reads (and the bytes outside any
+    column chunk: magic, footer): a flip in a column it does not read leaves its values
+    intact, a flip in one it reads, or outside the chunks, is the fault naming the file."""
+    store = Store(tmp_path / "s", auto_compact=None)
+    ids = [rid(i) for i in range(4)]
+    seg = store.write_segment(records(ids), traj(ids, 500))
+    path = seg / "trajectories.parquet"
+    entry = store.manifest(seg.name)["files"]["trajectories.parquet"]
+    assert sorted(entry["column_crc32"]) == ["run_id", "t", "v2", "x4"]
+    x4 = "SELECT max(x4) AS m FROM trajectories WHERE t > 1"
+    v2 = "SELECT sum(v2) AS m FROM trajectories"
+    intact = {sql: Store(store.root).query(sql, rows=True) for sql in (x4, v2)}
+    original = path.read_bytes()
+    lo, hi = _chunk(path, "v2")
+    outside = len(original) - 20  # in the footer
+    try:
+        for at, faults in ((lo + (hi - lo) // 2, {v2}), (outside, {x4, v2})):
+            data = bytearray(original)
+            data[at:at + 4] = bytes(b ^ 0x5A for b in data[at:at + 4])
+            path.write_bytes(bytes(data))
+            for sql in (x4, v2):
+                integrity.verified_files().clear()
+                if sql in faults:
+                    with pytest.raises(StoreFault, match=str(path)):
+                        Store(store.root).query(sql, rows=True)
+                else:
+                    assert Store(store.root).query(sql, rows=True) == intact[sql]
+    finally:
+        path.write_bytes(original)
+
+
+def test_the_columns_a_query_reads_come_from_its_plan(built):
+    """``query.read_columns``: the projections and filters of the plan's Parquet scans (a
+    column used only in a filter included), None where the plan cannot tell."""
+    from nhstab.store import query
+
+    root, _ = built
+    snap = Store(root).snapshot()
+    con = query.connect(snap)
+    try:
+        text = query.read_columns(con, "SELECT max(x4) FROM trajectories WHERE t > ?", [1.0])
+        assert "x4" in text and "t" in text and "v2" not in text
+        assert "v2" in query.read_columns(con, "SELECT tr FROM trajectories tr LIMIT 1")
+        assert query.read_columns(con, "EXPLAIN SELECT 1") is None
+    finally:
+        con.close()
 
 
 # -- every store fault is one line naming the file (issue 24, item 6) -----------------------

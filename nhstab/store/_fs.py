@@ -17,7 +17,6 @@ import secrets
 import shutil
 import socket
 import time
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -357,26 +356,13 @@ def read_json(path: Path) -> dict | None:
 
 def file_digest(path: Path) -> tuple[int, str]:
     """``(size in bytes, sha256 hex)`` of a file, read in 8 MiB blocks."""
-    size, sha, _ = file_digests(path, crc=False)
-    return size, sha
-
-
-def file_digests(path: Path, *, crc: bool = True) -> tuple[int, str, str | None]:
-    """``(size in bytes, sha256 hex, CRC32 as 8 hex digits)`` of a file, read once in 8 MiB
-    blocks (the CRC32 is what a query checks, docs/store.md "Integrity on read")."""
     h = hashlib.sha256()
-    c = 0
     size = 0
     with open(path, "rb") as fh:
-        while True:
-            block = fh.read(8 << 20)
-            if not block:
-                break
+        while block := fh.read(8 << 20):
             size += len(block)
             h.update(block)
-            if crc:
-                c = zlib.crc32(block, c)
-    return size, h.hexdigest(), f"{c:08x}" if crc else None
+    return size, h.hexdigest()
 
 
 def remove_tree(path: Path) -> None:

@@ -252,14 +252,12 @@ def _write_tier(con, snap: Snapshot, merged: list[Path], final: Path, kept_sql: 
         if durable:
             with open(tmp, "rb+") as fh:
                 os.fsync(fh.fileno())
-        size, digest, crc = _fs.file_digests(tmp)
-        footer = integrity.footer_digest(tmp)
+        digests = integrity.parquet_digests(tmp)
         tmp.replace(final)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    entry = {"size": size, "sha256": digest, "crc32": crc, "footer_sha256": footer,
-             "rows": int(sum(per_seg.values())),
+    entry = {**digests, "rows": int(sum(per_seg.values())),
              "segments": {s: int(n) for s, n in sorted(per_seg.items())}}
     return entry, overlap
 

@@ -7,7 +7,7 @@ Each kind of file is protected where it is read:
   page, :data:`WRITE_OPTIONS`), and pyarrow verifies them on every read
   (:func:`parquet_file`, :func:`read_table`). The footer, which page checksums do not cover,
   is covered by ``footer_sha256`` in the manifest or index entry of the file
-  (:func:`footer_digest`), checked whenever the metadata are read (:func:`read_metadata`).
+  (:func:`parquet_digests`), checked whenever the metadata are read (:func:`read_metadata`).
 * DuckDB does not verify page checksums (measured: a flipped byte in a data page is read as a
   value), so a file a DuckDB query reads is checked whole against the CRC32 (or, for a file
   written without one, the sha256) its manifest or index lists (:func:`check_file`), once
@@ -36,14 +36,17 @@ import pyarrow.parquet as pq
 
 from .errors import StoreFault
 
-__all__ = ["WRITE_OPTIONS", "READ_ERRORS", "parquet_file", "read_table", "footer_digest",
-           "read_metadata", "check_file", "Checks", "seal", "check_seal", "fault",
-           "verified_files"]
+__all__ = ["WRITE_OPTIONS", "READ_ERRORS", "COLUMN_CHECK_BYTES", "parquet_file", "read_table",
+           "read_metadata", "parquet_digests", "check_file", "check_columns", "unchecked_bytes",
+           "Checks", "seal", "check_seal", "fault", "verified_files"]
 
 #: options every Parquet writer of the store passes (pyarrow): page checksums
 WRITE_OPTIONS = {"write_page_checksum": True}
 #: what reading a damaged Parquet file raises in pyarrow (a failed page checksum is an OSError)
 READ_ERRORS = (OSError, pa.ArrowException, EOFError)
+#: below this many bytes left to check, a query checks its files whole rather than planning
+#: which columns it reads (:func:`nhstab.store.query.read_columns` plans it a second time)
+COLUMN_CHECK_BYTES = 64 << 20
 #: the key of a sealed JSON body that holds its checksum
 SEAL_KEY = "checksum"
 
@@ -92,12 +95,6 @@ def _footer(path: Path | str) -> bytes:
         return fh.read(n) + tail
 
 
-def footer_digest(path: Path | str) -> str:
-    """sha256 of a Parquet file's footer (its metadata, length and magic: the bytes page
-    checksums do not cover)."""
-    return hashlib.sha256(_footer(path)).hexdigest()
-
-
 def _checked(key, path: Path | str, expected: Any) -> tuple[int, int, int] | None:
     """None if this process checked ``path`` against ``expected`` and the file is unchanged
     since (size, mtime, inode); else its stamp, to remember once checked."""
@@ -128,6 +125,70 @@ def read_metadata(path: Path | str, expected: str | None) -> pq.FileMetaData:
         return pq.read_metadata(pa.BufferReader(raw))
     except READ_ERRORS as exc:
         raise fault(path, exc) from None
+
+
+def _spans(md: pq.FileMetaData, size: int) -> list[tuple[int, int, str | None]] | None:
+    """The file cut into consecutive byte ranges ``(start, end, column)``: each column chunk
+    (its pages and their headers) named by its column's path, and the bytes between and
+    around them (the magic, the footer) as ``None``; None if the chunks overlap or leave the
+    file (then a reader checks the file whole)."""
+    chunks = []
+    for r in range(md.num_row_groups):
+        rg = md.row_group(r)
+        for i in range(rg.num_columns):
+            c = rg.column(i)
+            start = c.data_page_offset
+            if c.has_dictionary_page and c.dictionary_page_offset:
+                start = min(start, c.dictionary_page_offset)
+            chunks.append((start, start + c.total_compressed_size, c.path_in_schema))
+    out: list[tuple[int, int, str | None]] = []
+    pos = 0
+    for start, end, name in sorted(chunks):
+        if start < pos or end > size or end <= start:
+            return None
+        if start > pos:
+            out.append((pos, start, None))
+        out.append((start, end, name))
+        pos = end
+    if pos < size:
+        out.append((pos, size, None))
+    return out
+
+
+def parquet_digests(path: Path | str) -> dict:
+    """What a manifest or index lists for a Parquet file the store wrote, from one read of
+    it: ``size``, ``sha256``, ``crc32`` (of the whole file), ``footer_sha256``, and
+    ``column_crc32`` (per column: the CRC32 of its chunks, pages and page headers, in file
+    order) with ``rest_crc32`` (every other byte: magic, footer), so that a query checks only
+    the columns it reads (:func:`check_columns`)."""
+    raw = _footer(path)
+    size = os.path.getsize(path)
+    try:
+        spans = _spans(pq.read_metadata(pa.BufferReader(raw)), size)
+    except READ_ERRORS:
+        spans = None
+    sha, whole = hashlib.sha256(), 0
+    parts: dict[str | None, int] = {}
+    j, pos = 0, 0
+    with open(path, "rb") as fh:
+        while block := fh.read(8 << 20):
+            sha.update(block)
+            whole = zlib.crc32(block, whole)
+            lo, hi = pos, pos + len(block)
+            while spans is not None and j < len(spans) and spans[j][0] < hi:
+                start, end, name = spans[j]
+                a, b = max(start, lo), min(end, hi)
+                parts[name] = zlib.crc32(block[a - lo:b - lo], parts.get(name, 0))
+                if end > hi:
+                    break
+                j += 1
+            pos = hi
+    out = {"size": pos, "sha256": sha.hexdigest(), "crc32": f"{whole:08x}",
+           "footer_sha256": hashlib.sha256(raw).hexdigest()}
+    if spans is not None and pos == size:
+        out["column_crc32"] = {k: f"{v:08x}" for k, v in parts.items() if k is not None}
+        out["rest_crc32"] = f"{parts.get(None, 0):08x}"
+    return out
 
 
 def check_file(path: Path | str, size: Any, sha256: Any, listed_in: Path | str, *,
@@ -161,22 +222,94 @@ def check_file(path: Path | str, size: Any, sha256: Any, listed_in: Path | str, 
         _verified[key] = (*stamp, digest)
 
 
+def _wanted(name: str, columns) -> bool:
+    return name in columns or name.split(".", 1)[0] in columns
+
+
+def check_columns(path: Path | str, size: Any, sha256: Any, listed_in: Path | str, *,
+                  crc32: Any = None, parts: Any = None, columns=None) -> None:
+    """:func:`check_file` of only the bytes a reader of ``columns`` (names) uses: the chunks
+    of those columns against ``parts[0]`` (``column_crc32`` of the file's entry) and every
+    byte outside any column chunk (magic, footer) against ``parts[1]`` (``rest_crc32``), the
+    chunks located by the footer once it is checked against ``parts[2]``
+    (``footer_sha256``). Checked once per process and part (cached like whole files). The
+    whole file is checked instead where ``columns`` is None, the entry has no such digests,
+    or the footer does not describe the file as they do."""
+    col_crc, rest_crc, footer = parts if isinstance(parts, tuple | list) else (None,) * 3
+    if columns is None or not (isinstance(col_crc, dict) and isinstance(rest_crc, str)
+                               and isinstance(footer, str)):
+        return check_file(path, size, sha256, listed_in, crc32=crc32)
+    whole = crc32 if isinstance(crc32, str) else sha256
+    stamp = _checked(str(path), path, whole)
+    if stamp is None:
+        return  # checked whole already
+    if size is None or stamp[0] != int(size):
+        raise fault(path, f"{stamp[0]} bytes on disk, {size} in {listed_in}",
+                    what="is corrupt")
+    todo = [(name, want) for name, want in [*sorted(col_crc.items()), (None, rest_crc)]
+            if (name is None or _wanted(name, columns))
+            and _checked(f"{path}\0{name or ''}", path, want) is not None]
+    if not todo:
+        return
+    md = read_metadata(path, footer)
+    spans = _spans(md, stamp[0])
+    if spans is None or {n for _, _, n in spans if n is not None} != set(col_crc):
+        return check_file(path, size, sha256, listed_in, crc32=crc32)
+    with open(path, "rb") as fh:
+        for name, want in todo:
+            c = 0
+            for start, end, _ in (sp for sp in spans if sp[2] == name):
+                fh.seek(start)
+                while start < end:
+                    block = fh.read(min(end - start, 8 << 20))
+                    if not block:
+                        raise fault(path, f"ends at byte {start}", what="is corrupt")
+                    c = zlib.crc32(block, c)
+                    start += len(block)
+            got = f"{c:08x}"
+            if got != want:
+                part = f"column {name}" if name is not None else "the bytes outside its columns"
+                raise fault(path, f"crc32 of {part} {got} differs from {want} in {listed_in}",
+                            what="is corrupt")
+            with _lock:
+                if len(_verified) > _VERIFIED_MAX:
+                    _verified.clear()
+                _verified[f"{path}\0{name or ''}"] = (*stamp, got)
+    # every part checked (they cover the file): the file is checked whole
+    if all(_checked(f"{path}\0{n or ''}", path, w) is None
+           for n, w in [*col_crc.items(), (None, rest_crc)]):
+        with _lock:
+            _verified[str(path)] = (*stamp, whole)
+
+
+def unchecked_bytes(items) -> int:
+    """Bytes of the files of ``items`` (as for :class:`Checks`) this process has not checked
+    whole (unchanged since)."""
+    return sum(int(size or 0) for path, size, sha256, _, crc32, *_ in items
+               if _checked(str(path), path, crc32 if isinstance(crc32, str) else sha256)
+               is not None)
+
+
 class Checks:
-    """:func:`check_file` of several files in background threads (hashlib and file reads
+    """:func:`check_columns` of several files in background threads (zlib and file reads
     release the GIL), so the hashing overlaps the work of the caller, a DuckDB query
     (docs/store.md, "Integrity on read"). The caller must not hand on what it read before
     :meth:`wait` returned: that is what keeps a corrupt byte from becoming a value.
 
-    Files this process checked already (unchanged since) are not submitted again.
+    ``items``: ``(path, size, sha256, listed in, crc32[, parts])`` per file (``parts``: see
+    :func:`check_columns`); ``columns``: the names of the columns the caller reads (None:
+    every byte of every file). Files this process checked already (unchanged since) are not
+    submitted again.
     """
 
-    def __init__(self, items) -> None:
+    def __init__(self, items, columns=None) -> None:
         self._futures: list[Future] = []
-        for path, size, sha256, listed_in, crc32 in items:
+        for path, size, sha256, listed_in, crc32, *parts in items:
             if _checked(str(path), path, crc32 if isinstance(crc32, str) else sha256) is None:
                 continue
-            self._futures.append(_pool().submit(check_file, path, size, sha256, listed_in,
-                                                crc32=crc32))
+            self._futures.append(_pool().submit(
+                check_columns, path, size, sha256, listed_in, crc32=crc32,
+                parts=parts[0] if parts else None, columns=columns))
 
     def failure(self) -> BaseException | None:
         """Wait for every check; the first one's exception (a :class:`StoreFault`, or

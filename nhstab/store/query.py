@@ -336,6 +336,34 @@ def connect(snap: Snapshot, *, trajectories: bool = True,
     return con
 
 
+def read_columns(con: duckdb.DuckDBPyConnection, sql: str, params=None) -> str | None:
+    """What the Parquet scans of ``sql``'s plan read, as text: the projections and filters of
+    every scan (``EXPLAIN (FORMAT JSON)``, planned only), so that a column whose name is not
+    in it is read by no scan (a superset: a name seen anywhere counts). None where the plan
+    cannot tell (no plan, a scan without its projections): every column may be read."""
+    try:
+        plan = json.loads(con.execute(f"EXPLAIN (FORMAT JSON) {sql}", params).fetchall()[0][1])
+    except (duckdb.Error, ValueError, IndexError, TypeError):
+        return None
+    texts: list[str] = []
+    todo = list(plan) if isinstance(plan, list) else [plan]
+    while todo:
+        node = todo.pop()
+        if not isinstance(node, dict):
+            return None
+        todo.extend(node.get("children") or ())
+        info = node.get("extra_info")
+        fn = info.get("Function", "") if isinstance(info, dict) else str(info or "")
+        if "PARQUET" not in f"{node.get('name', '')} {fn}".upper():
+            continue
+        if not isinstance(info, dict) or "Projections" not in info:
+            return None
+        for key, value in info.items():
+            if key not in ("Function", "Estimated Cardinality"):
+                texts.extend(map(str, value) if isinstance(value, list) else [str(value)])
+    return "\n".join(texts)
+
+
 #: statement types a query may be (DuckDB's parser classifies SHOW, DESCRIBE and SUMMARIZE as
 #: SELECT); EXPLAIN only of a SELECT and never EXPLAIN ANALYZE, which executes its statement
 _READ_ONLY = (duckdb.StatementType.SELECT,)

@@ -706,11 +706,9 @@ class SegmentWriter:
         if self._durable:
             with naming(tmp), open(tmp, "rb+") as fh:
                 os.fsync(fh.fileno())
-        size, digest, crc = _fs.file_digests(tmp)
-        footer = integrity.footer_digest(tmp)
+        entry = integrity.parquet_digests(tmp)
         os.replace(tmp, self._tmp / name)
-        return {"size": size, "sha256": digest, "crc32": crc, "rows": int(rows),
-                "footer_sha256": footer}
+        return {**entry, "rows": int(rows)}
 
     def _publish_dir(self, final: Path) -> None:
         if self._durable:

@@ -333,28 +333,41 @@ class Store:
         need_traj = "trajectories" in sql.lower()
 
         def run(snap):
-            # the files are hashed while DuckDB plans and runs the query; nothing it read is
-            # returned before every check passed, and a failed check outranks DuckDB's error
-            checks = integrity.Checks(self._query_files(snap, need_traj))
+            checks = []
             try:
-                result = execute(snap)
+                result = execute(snap, checks)
             except KeyboardInterrupt:
-                checks.cancel()
+                for c in checks:
+                    c.cancel()
                 raise
             except BaseException:
-                if (exc := checks.failure()) is not None:
-                    raise exc from None
+                for c in checks:
+                    if (exc := c.failure()) is not None:
+                        raise exc from None
                 raise
-            checks.wait()
+            for c in checks:
+                c.wait()
             return result
 
-        def execute(snap):
+        def execute(snap, checks: list):
             try:
                 con = query.connect(snap, trajectories=need_traj, memory_limit=memory_limit)
             except duckdb.Error as exc:
+                checks.append(integrity.Checks(self._query_files(snap, need_traj)))
                 if query.missing_file_error(exc):
                     raise
                 raise self._fault(exc) from None
+            # the bytes of the columns the plan reads are hashed while DuckDB runs the query;
+            # nothing it read is returned before every check passed, and a failed check
+            # outranks DuckDB's error (docs/store.md, "Integrity on read")
+            try:
+                items = self._query_files(snap, need_traj)
+                big = integrity.unchecked_bytes(items) > integrity.COLUMN_CHECK_BYTES
+                checks.append(integrity.Checks(
+                    items, query.read_columns(con, sql, params) if big else None))
+            except BaseException:
+                con.close()
+                raise
             timer = None
             if timeout is not None:
                 timer = threading.Timer(float(timeout), con.interrupt)
@@ -384,14 +397,16 @@ class Store:
         return self._read(run)
 
     def _query_files(self, snap: query.Snapshot, trajectories: bool) -> list[tuple]:
-        """(path, size, sha256, listed in, crc32) of every file a DuckDB query of ``snap`` may read,
-        for :func:`integrity.check_file` (DuckDB verifies no page checksum; docs/store.md,
-        "Integrity on read"); :class:`StoreFault` naming a manifest that cannot list them."""
+        """(path, size, sha256, listed in, crc32, parts) of every file a DuckDB query of
+        ``snap`` may read, for :func:`integrity.check_columns` (DuckDB verifies no page
+        checksum; docs/store.md, "Integrity on read"); :class:`StoreFault` naming a manifest
+        that cannot list them."""
         items = []
         if snap.index is not None:
             for name, entry in snap.index.files.items():
                 items.append((snap.index.path.parent / name, entry.get("size"),
-                              entry.get("sha256"), snap.index.path, entry.get("crc32")))
+                              entry.get("sha256"), snap.index.path, entry.get("crc32"),
+                              _parts(entry)))
         for seg, name in [(s, RECORDS) for s in snap.uncovered] + (
                 [(s, TRAJECTORIES) for s in snap.traj_segments()] if trajectories else []):
             man = self.manifest(seg)
@@ -403,7 +418,7 @@ class Store:
             if not isinstance(entry, dict):
                 raise integrity.fault(mpath, f"it lists no {name}", what="is corrupt")
             items.append((snap.segment_dir(seg) / name, entry.get("size"),
-                          entry.get("sha256"), mpath, entry.get("crc32")))
+                          entry.get("sha256"), mpath, entry.get("crc32"), _parts(entry)))
         return items
 
     def _keyword_hint(self, sql: str) -> str:
@@ -959,6 +974,12 @@ class Store:
 _META_CACHE_MAX = 256
 #: DuckDB vectors (2,048 rows each) per chunk of a query's result fetched into pandas
 _FETCH_VECTORS = 64
+
+
+def _parts(entry: dict) -> tuple:
+    """The per-column digests of a file's manifest or index entry, for
+    :func:`integrity.check_columns`."""
+    return entry.get("column_crc32"), entry.get("rest_crc32"), entry.get("footer_sha256")
 
 
 def _bounded_frame(res, memory_limit: int | None):
