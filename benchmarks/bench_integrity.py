@@ -6,12 +6,13 @@ the checks and without them, side by side, alternating, in one script run.
 
 "Without" is the same code with the checks replaced by no-ops (``integrity.Checks``,
 ``check_file``, ``read_metadata`` without the footer digest, and ``parquet_file`` without page
-checksum verification): the read path as it was before the checks existed. Rows:
+checksum verification, ``unchecked_bytes`` 0 so that no query plans which columns it reads):
+the read path as it was before the checks existed. Rows:
 
 * ``Store.query`` of a ``GROUP BY`` over ``runs``, a new ``Store`` each time, with the
   process's cache of checked files kept (a long-lived process: reports, sweeps, notebooks)
   and cleared before each query (what every new process pays once per file);
-* a ``trajectories`` query of one run, cache cleared (every trajectory file is hashed);
+* a ``trajectories`` query of one run, cache cleared (the columns it reads are hashed);
 * ``load_trajectory`` of one run, a new ``Store`` each time (page checksums, footer digest);
 * ``nhstab query`` as a new process, the whole command (imports included).
 
@@ -40,12 +41,14 @@ from nhstab.store import Store, integrity
 #: ``parquet_file`` of nhstab.store.integrity (executed here and in the command-line process)
 _NO_CHECKS = """
 class _NoChecks:
-    def __init__(self, items): pass
+    def __init__(self, items, columns=None): pass
     def failure(self): return None
     def wait(self): pass
 NO_CHECKS = (_NoChecks, lambda *a, **k: None,
              lambda path, expected: integrity.pq.read_metadata(path),
-             lambda path, metadata=None: integrity.pq.ParquetFile(path, metadata=metadata))
+             lambda path, metadata=None: integrity.pq.ParquetFile(path, metadata=metadata),
+             lambda items: 0)
+PATCHED = ("Checks", "check_file", "read_metadata", "parquet_file", "unchecked_bytes")
 """
 #: the command-line query, run as a new process with the checks on or off
 _CLI = """
@@ -53,8 +56,8 @@ import sys
 from nhstab.store import integrity
 if sys.argv[1] == "off":
     """ + _NO_CHECKS.replace("\n", "\n    ") + """
-    integrity.Checks, integrity.check_file, integrity.read_metadata, integrity.parquet_file = (
-        NO_CHECKS)
+    for name, fn in zip(PATCHED, NO_CHECKS):
+        setattr(integrity, name, fn)
 from runner import cli
 sys.exit(cli.run(["query", "--store", sys.argv[2], "--format", "csv", sys.argv[3]]))
 """
@@ -69,14 +72,14 @@ def checks(on: bool):
         return
     scope = {"integrity": integrity}
     exec(_NO_CHECKS, scope)
-    saved = integrity.Checks, integrity.check_file, integrity.read_metadata, integrity.parquet_file
-    integrity.Checks, integrity.check_file, integrity.read_metadata, integrity.parquet_file = (
-        scope["NO_CHECKS"])
+    saved = [getattr(integrity, name) for name in scope["PATCHED"]]
+    for name, fn in zip(scope["PATCHED"], scope["NO_CHECKS"], strict=True):
+        setattr(integrity, name, fn)
     try:
         yield
     finally:
-        integrity.Checks, integrity.check_file, integrity.read_metadata, integrity.parquet_file = (
-            saved)
+        for name, fn in zip(scope["PATCHED"], saved, strict=True):
+            setattr(integrity, name, fn)
 
 
 def build(root: Path, runs: int, traj_runs: int) -> list[str]:

@@ -31,12 +31,16 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_sweep import RUN, SWEEP10K, _run  # noqa: E402
 
-#: the queries timed, by name: the runs view (metadata and metrics), a group-by over it, and a
-#: trajectory read (the largest files of the store)
+#: the queries timed, by name: the runs view (metadata and metrics), a group-by over it, and
+#: trajectory reads (the largest files of the store): one column of every run, and one run
+#: (through ``nhstab query`` the costly case of the checks: a new process reads little of
+#: the files it checks)
 QUERIES = {
     "runs_count": "SELECT count(*) AS n, avg(settling_s) AS s FROM runs",
     "runs_group": "SELECT controller, settled, count(*), max(peak_v2) FROM runs GROUP BY 1, 2",
     "trajectory_max": "SELECT max(abs(x4)) AS m FROM trajectories",
+    "trajectory_one": "SELECT max(abs(x4)) AS m FROM trajectories WHERE run_id = "
+                      "(SELECT min(run_id) FROM runs)",
 }
 
 _CLI = [sys.executable, "-c", "from runner.cli import main; main()", "query"]

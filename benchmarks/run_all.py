@@ -166,7 +166,7 @@ def _sweep21_rows(raw: dict, ctx: Context) -> list[dict]:
 def _query_rows(raw: dict, ctx: Context) -> list[dict]:
     out = []
     for path, what in (("cli", "`nhstab query`"), ("store", "`Store.query`")):
-        out.append(_row(f"{what} over a 10,000-run store (3 queries) ≤ 1.1× "
+        out.append(_row(f"{what} over a 10,000-run store ({len(raw['queries'])} queries) ≤ 1.1× "
                         f"{BASELINE_COMMIT}'s, same store", "24",
                         reference=f"{BASELINE_COMMIT} {_s(raw[f'{path}_reference_s'])}",
                         measured=_s(raw[f"{path}_current_s"]), ratio=raw[f"{path}_ratio"],
