@@ -238,6 +238,30 @@ def test_a_file_is_checked_once_per_process(built, monkeypatch):
         assert first > 0 and len(calls) == first
 
 
+def test_a_file_rewritten_in_place_with_its_mtime_restored_is_checked_again(tmp_path):
+    """The process's cache of checked files is keyed by size, mtime, inode and ctime: a flip
+    written in place, size kept and mtime put back (``touch -d``), still changes the ctime."""
+    store = Store(tmp_path / "s", auto_compact=None)
+    ids = [rid(i) for i in range(4)]
+    seg = store.write_segment(records(ids), traj(ids, 500))
+    path = seg / "trajectories.parquet"
+    sql = "SELECT max(x4) AS m FROM trajectories"
+    intact = store.query(sql, rows=True)
+    st = os.stat(path)
+    lo, hi = _chunk(path, "x4")
+    original = path.read_bytes()
+    data = bytearray(original)
+    data[(lo + hi) // 2] ^= 0x5A
+    with open(path, "r+b") as fh:
+        fh.write(bytes(data))
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert (os.stat(path).st_size, os.stat(path).st_mtime_ns) == (st.st_size, st.st_mtime_ns)
+    with pytest.raises(StoreFault, match=str(path)):
+        store.query(sql, rows=True)
+    path.write_bytes(original)
+    assert store.query(sql, rows=True) == intact
+
+
 def _chunk(path, column):
     import pyarrow.parquet as pq
 

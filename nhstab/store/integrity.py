@@ -9,11 +9,12 @@ Each kind of file is protected where it is read:
   is covered by ``footer_sha256`` in the manifest or index entry of the file
   (:func:`parquet_digests`), checked whenever the metadata are read (:func:`read_metadata`).
 * DuckDB does not verify page checksums (measured: a flipped byte in a data page is read as a
-  value), so a file a DuckDB query reads is checked whole against the CRC32 (or, for a file
-  written without one, the sha256) its manifest or index lists (:func:`check_file`), once
-  per process and file (the check is cached by the file's size, mtime and inode: rewriting a
-  file in place changes them), in background threads while DuckDB runs (:class:`Checks`):
-  no result is returned before its files passed.
+  value), so the bytes a DuckDB query reads are checked against the CRC32s the manifest or
+  index lists for the file: the chunks of each column the query's plan reads, and every byte
+  outside column chunks (:func:`check_columns`), or the whole file (:func:`check_file`; the
+  sha256 for a file written without CRC32s), once per process and part (cached by the file's
+  size, mtime, inode and ctime: rewriting a file in place changes its ctime), in background
+  threads while DuckDB runs (:class:`Checks`): no result is returned before its files passed.
 * JSON manifests and index files carry ``checksum``, the sha256 of their canonical body
   (:func:`seal`, :func:`check_seal`): one whose body was changed is not a valid manifest.
 
@@ -95,14 +96,16 @@ def _footer(path: Path | str) -> bytes:
         return fh.read(n) + tail
 
 
-def _checked(key, path: Path | str, expected: Any) -> tuple[int, int, int] | None:
+def _checked(key, path: Path | str, expected: Any) -> tuple[int, int, int, int] | None:
     """None if this process checked ``path`` against ``expected`` and the file is unchanged
-    since (size, mtime, inode); else its stamp, to remember once checked."""
+    since (size, mtime, inode, ctime: a write or ``utime`` sets the ctime to the kernel's
+    clock, so a file rewritten in place with its size and mtime restored counts as changed);
+    else its stamp, to remember once checked."""
     st = os.stat(path)
-    stamp = (st.st_size, st.st_mtime_ns, st.st_ino)
+    stamp = (st.st_size, st.st_mtime_ns, st.st_ino, st.st_ctime_ns)
     with _lock:
         hit = _verified.get(key)
-    return None if hit is not None and hit[:3] == stamp and hit[3] == expected else stamp
+    return None if hit is not None and hit[:-1] == stamp and hit[-1] == expected else stamp
 
 
 def read_metadata(path: Path | str, expected: str | None) -> pq.FileMetaData:
@@ -194,7 +197,7 @@ def parquet_digests(path: Path | str) -> dict:
 def check_file(path: Path | str, size: Any, sha256: Any, listed_in: Path | str, *,
                crc32: Any = None) -> None:
     """Check a whole file against the size and digest ``listed_in`` gives for it, once per
-    process (cached by size, mtime and inode); raise :class:`StoreFault` naming it if it
+    process (cached by size, mtime, inode and ctime); raise :class:`StoreFault` naming it if it
     differs. The digest is ``crc32`` (8 hex digits) when the file's entry has one, else
     ``sha256``. A missing file raises ``FileNotFoundError`` (the store's readers retry then).
 
