@@ -49,6 +49,8 @@ _SWEEP_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._=+-]{0,199}$")
 _RETRIES = 5
 #: the manifest cache is cleared when it holds more run ids than this (bounds its memory)
 _MANIFEST_CACHE_RUNS = 2_000_000
+#: the plans (columns read) of this many queries are remembered (``Store._read_columns``)
+_PLANS_KEPT = 256
 #: default lease of claims and locks, seconds (a heartbeat refreshes them every quarter)
 DEFAULT_LEASE = 600.0
 #: up to this many ids are looked up in a compacted file by row-group statistics, more by a scan
@@ -115,6 +117,7 @@ class Store:
         self._manifests: dict[str, dict] = {}  # segment id -> manifest (immutable once visible)
         self._manifest_runs = 0
         self._traj_meta: dict[tuple, Any] = {}
+        self._plans: dict[tuple, str | None] = {}  # query and its files -> columns it reads
         self._check_format()
 
     @classmethod
@@ -364,7 +367,7 @@ class Store:
                 items = self._query_files(snap, need_traj)
                 big = integrity.unchecked_bytes(items) > integrity.COLUMN_CHECK_BYTES
                 checks.append(integrity.Checks(
-                    items, query.read_columns(con, sql, params) if big else None))
+                    items, self._read_columns(con, snap, sql, params) if big else None))
             except BaseException:
                 con.close()
                 raise
@@ -395,6 +398,17 @@ class Store:
                     timer.cancel()
                 con.close()
         return self._read(run)
+
+    def _read_columns(self, con, snap: query.Snapshot, sql: str, params) -> str | None:
+        """:func:`query.read_columns`, remembered for the same query, parameters and files
+        (the same plan: planning a trajectories query again costs ~10 % of running it)."""
+        key = (sql, repr(params), snap.index.path if snap.index is not None else None,
+               tuple(snap.uncovered), tuple(snap.uncovered_traj), tuple(snap.gone))
+        if key not in self._plans:
+            if len(self._plans) >= _PLANS_KEPT:
+                self._plans.clear()
+            self._plans[key] = query.read_columns(con, sql, params)
+        return self._plans[key]
 
     def _query_files(self, snap: query.Snapshot, trajectories: bool) -> list[tuple]:
         """(path, size, sha256, listed in, crc32, parts) of every file a DuckDB query of
