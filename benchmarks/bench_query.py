@@ -14,7 +14,9 @@ reference checkout, on the same store, interleaved in rounds.
    store, the checks a first read makes, the query) and through ``Store.query`` in one process
    (the store opened once, each query timed after one untimed warm-up call).
 
-The figure is current / reference of the summed best-of-rounds times, for each path. Integrity
+The figure is current / reference of the summed best-of-rounds times, for each path; beside it
+the same of CPU time (user + system of the command; ``time.process_time`` of the calls in
+process: every thread's), which a loaded machine stretches less than wall time. Integrity
 checks on the read path should add their cost here: any query they make slower belongs in
 :data:`QUERIES`. Not a test: nothing is asserted.
 """
@@ -56,12 +58,13 @@ opened = time.perf_counter() - t0
 out = {"open_s": opened}
 for name, sql in queries.items():
     store.query(sql)
-    ts = []
+    ts, cs = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         store.query(sql)
         ts.append(time.perf_counter() - t0)
-    out[name] = min(ts)
+        cs.append(time.process_time() - c0)
+    out[name], out[name + "_cpu"] = min(ts), min(cs)
 print(json.dumps(out))
 """
 
@@ -76,14 +79,15 @@ def fill(root: Path, n: int, tmp: Path, code: Path | None) -> dict:
 def measure(root: Path, tmp: Path, baseline: Path, rounds: int, repeat: int = 3) -> dict:
     """Each round: every query through the CLI, then Store.query in process; current first."""
     codes = {"current": None, "reference": baseline}
-    got: dict = {label: {"cli": [], "store": []} for label in codes}
+    got: dict = {label: {"cli": [], "cli_cpu": [], "store": []} for label in codes}
     for code in codes.values():  # untimed: bytecode, the OS file cache, DuckDB's extensions
         _run([*_CLI, QUERIES["runs_count"], "--store", str(root)], tmp, code)
     for _ in range(rounds):
         for label, code in codes.items():
-            got[label]["cli"].append({
-                name: _run([*_CLI, sql, "--store", str(root)], tmp, code)["wall_s"]
-                for name, sql in QUERIES.items()})
+            cli = {name: _run([*_CLI, sql, "--store", str(root)], tmp, code)
+                   for name, sql in QUERIES.items()}
+            got[label]["cli"].append({name: r["wall_s"] for name, r in cli.items()})
+            got[label]["cli_cpu"].append({name: r["cpu_s"] for name, r in cli.items()})
             r = _run([sys.executable, "-c", _IN_PROCESS, str(root), json.dumps(QUERIES),
                       str(repeat)], tmp, code)
             got[label]["store"].append(json.loads(r["last"]))
@@ -94,6 +98,14 @@ def measure(root: Path, tmp: Path, baseline: Path, rounds: int, repeat: int = 3)
         out[f"{path}_current_s"] = best["current"]
         out[f"{path}_reference_s"] = best["reference"]
         out[f"{path}_ratio"] = best["current"] / best["reference"]
+        # the CPU time of the same (all threads; a loaded machine stretches wall time more)
+        rounds = {label: got[label]["cli_cpu" if path == "cli" else "store"] for label in codes}
+        key = "" if path == "cli" else "_cpu"
+        cpu = {label: sum(min(rnd[name + key] for rnd in rounds[label]) for name in QUERIES)
+               for label in codes}
+        out[f"{path}_cpu_current_s"] = cpu["current"]
+        out[f"{path}_cpu_reference_s"] = cpu["reference"]
+        out[f"{path}_cpu_ratio"] = cpu["current"] / cpu["reference"]
     return out
 
 
@@ -117,7 +129,9 @@ def main() -> None:
     for path in ("cli", "store"):
         print(f"{path}: current {out[f'{path}_current_s']:.3f} s, reference "
               f"{out[f'{path}_reference_s']:.3f} s (sum of best of {args.rounds} rounds over "
-              f"{len(QUERIES)} queries): {out[f'{path}_ratio']:.2f}x")
+              f"{len(QUERIES)} queries): {out[f'{path}_ratio']:.2f}x; CPU time "
+              f"{out[f'{path}_cpu_current_s']:.3f} s against "
+              f"{out[f'{path}_cpu_reference_s']:.3f} s: {out[f'{path}_cpu_ratio']:.2f}x")
     if args.json:
         args.json.write_text(json.dumps(out, indent=1) + "\n")
 
