@@ -52,7 +52,8 @@ COLUMN_CHECK_BYTES = 64 << 20
 SEAL_KEY = "checksum"
 
 _lock = threading.Lock()
-#: path -> (size, mtime_ns, inode, sha256) of every file this process checked whole
+#: path (or path, NUL, column name: a part, :func:`check_columns`) -> (size, mtime_ns, inode,
+#: ctime_ns, digest) of every file or part this process checked
 _verified: dict = {}
 _VERIFIED_MAX = 100_000
 
@@ -130,32 +131,42 @@ def read_metadata(path: Path | str, expected: str | None) -> pq.FileMetaData:
         raise fault(path, exc) from None
 
 
-def _spans(md: pq.FileMetaData, size: int) -> list[tuple[int, int, str | None]] | None:
-    """The file cut into consecutive byte ranges ``(start, end, column)``: each column chunk
-    (its pages and their headers) named by its column's path, and the bytes between and
-    around them (the magic, the footer) as ``None``; None if the chunks overlap or leave the
-    file (then a reader checks the file whole)."""
-    chunks = []
+def _chunks(md: pq.FileMetaData, columns=None) -> list[tuple[int, int, str]]:
+    """``(start, end, column)`` of the column chunks (pages and their headers) of the columns
+    ``columns`` (all: None), in file order."""
+    leaves = [(i, md.schema.column(i).path) for i in range(md.num_columns)]
+    leaves = [(i, name) for i, name in leaves if columns is None or name in columns]
+    out = []
     for r in range(md.num_row_groups):
         rg = md.row_group(r)
-        for i in range(rg.num_columns):
+        for i, name in leaves:
             c = rg.column(i)
             start = c.data_page_offset
             if c.has_dictionary_page and c.dictionary_page_offset:
                 start = min(start, c.dictionary_page_offset)
-            chunks.append((start, start + c.total_compressed_size, c.path_in_schema))
-    out: list[tuple[int, int, str | None]] = []
-    pos = 0
-    for start, end, name in sorted(chunks):
-        if start < pos or end > size or end <= start:
+            out.append((start, start + c.total_compressed_size, name))
+    return sorted(out)
+
+
+def _rest(size: int, md: pq.FileMetaData) -> list[tuple[int, int, None]]:
+    """The bytes outside the column chunks of a file laid out as the store writes it: the
+    leading magic, and the footer (metadata, their length, the magic)."""
+    return [(0, 4, None), (size - md.serialized_size - 8, size, None)]
+
+
+def _spans(md: pq.FileMetaData, size: int) -> list[tuple[int, int, str | None]] | None:
+    """The file cut into consecutive byte ranges ``(start, end, column)``: the column chunks
+    named by their column, and the magic and footer as ``None``; None unless the chunks fill
+    the file from the magic to the footer without a gap or an overlap (then a reader checks
+    the file whole)."""
+    spans = _chunks(md)
+    head, foot = _rest(size, md)
+    pos = head[1]
+    for start, end, _ in spans:
+        if start != pos or end <= start:
             return None
-        if start > pos:
-            out.append((pos, start, None))
-        out.append((start, end, name))
         pos = end
-    if pos < size:
-        out.append((pos, size, None))
-    return out
+    return [head, *spans, foot] if pos == foot[0] else None
 
 
 def parquet_digests(path: Path | str) -> dict:
@@ -166,12 +177,15 @@ def parquet_digests(path: Path | str) -> dict:
     the columns it reads (:func:`check_columns`)."""
     raw = _footer(path)
     size = os.path.getsize(path)
+    parts: dict[str | None, int] = {}
     try:
-        spans = _spans(pq.read_metadata(pa.BufferReader(raw)), size)
+        md = pq.read_metadata(pa.BufferReader(raw))
+        spans = _spans(md, size)
     except READ_ERRORS:
         spans = None
+    if spans is not None:  # a column without chunks (no row groups) has the CRC32 of nothing
+        parts = {md.schema.column(i).path: 0 for i in range(md.num_columns)}
     sha, whole = hashlib.sha256(), 0
-    parts: dict[str | None, int] = {}
     j, pos = 0, 0
     with open(path, "rb") as fh:
         while block := fh.read(8 << 20):
@@ -254,10 +268,12 @@ def check_columns(path: Path | str, size: Any, sha256: Any, listed_in: Path | st
             and _checked(f"{path}\0{name or ''}", path, want) is not None]
     if not todo:
         return
+    # the footer is the writer's (its sha256), so the chunks lie as the writer found them:
+    # filling the file from the magic to the footer (else it recorded no column digests)
     md = read_metadata(path, footer)
-    spans = _spans(md, stamp[0])
-    if spans is None or {n for _, _, n in spans if n is not None} != set(col_crc):
+    if {md.schema.column(i).path for i in range(md.num_columns)} != set(col_crc):
         return check_file(path, size, sha256, listed_in, crc32=crc32)
+    spans = [*_chunks(md, {n for n, _ in todo}), *_rest(stamp[0], md)]
     with open(path, "rb") as fh:
         for name, want in todo:
             c = 0
