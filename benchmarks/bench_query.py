@@ -90,7 +90,8 @@ def measure(root: Path, tmp: Path, baseline: Path, rounds: int, repeat: int = 3)
             got[label]["cli_cpu"].append({name: r["cpu_s"] for name, r in cli.items()})
             r = _run([sys.executable, "-c", _IN_PROCESS, str(root), json.dumps(QUERIES),
                       str(repeat)], tmp, code)
-            got[label]["store"].append(json.loads(r["last"]))
+            # the last line, after any progress bar DuckDB drew (the reference code's queries)
+            got[label]["store"].append(json.loads(r["last"][r["last"].rindex("{"):]))
     out: dict = {"rounds": got}
     for path in ("cli", "store"):
         best = {label: sum(min(rnd[name] for rnd in got[label][path]) for name in QUERIES)

@@ -37,6 +37,22 @@ def test_a_query_past_its_time_out_is_stopped_with_one_line(store, capsys):
     assert "time-out of 0.5 s" in err and "--timeout" in err
 
 
+def test_a_long_query_draws_no_progress_bar_into_its_output(store):
+    """DuckDB draws a progress bar on file descriptor 1 for a query past 2 s once it has made
+    1 % of progress, piped or not: it landed in ``nhstab query --format csv > file``. (Under
+    pytest DuckDB draws none: the command runs as its own process.)"""
+    import subprocess
+    import sys
+
+    sql = "SELECT sum(hash(i)) AS s FROM range(10000000000) t(i)"
+    p = subprocess.run([sys.executable, "-c", "from runner import cli; raise SystemExit(cli.run("
+                        f"['query', '--store', {str(store.root)!r}, '--timeout', '4', "
+                        f"'--format', 'csv', {sql!r}]))"],
+                       capture_output=True, text=True, timeout=120)
+    assert "%" not in p.stdout and "\r" not in p.stdout, p.stdout[:200]
+    assert p.returncode in (0, 2), p.stderr
+
+
 def test_a_self_cross_join_is_stopped_by_the_memory_limit(store, capsys):
     """The issue's cross join reached 16 GB RSS in 60 s; 4 million rows of 200 characters
     here would be ~1.5 GB as a frame."""

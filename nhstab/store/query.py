@@ -319,6 +319,9 @@ def connect(snap: Snapshot, *, trajectories: bool = True,
         if memory_limit is not None:
             con.execute(f"SET memory_limit = '{int(memory_limit)}B'")
         con.execute("SET parquet_metadata_cache = true")
+        # DuckDB draws a progress bar on stdout for a query past 2 s: it would end up in the
+        # query's output (``nhstab query --format csv > file``)
+        con.execute("SET enable_progress_bar = false")
         if snap.gone:
             register_gone(con, snap.gone)
         con.execute(f"CREATE VIEW runs AS {runs_sql(snap)}")
