@@ -49,6 +49,8 @@ _SWEEP_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._=+-]{0,199}$")
 _RETRIES = 5
 #: the manifest cache is cleared when it holds more run ids than this (bounds its memory)
 _MANIFEST_CACHE_RUNS = 2_000_000
+#: the plans (columns read) of this many queries are remembered (``Store._read_columns``)
+_PLANS_KEPT = 256
 #: default lease of claims and locks, seconds (a heartbeat refreshes them every quarter)
 DEFAULT_LEASE = 600.0
 #: up to this many ids are looked up in a compacted file by row-group statistics, more by a scan
@@ -115,6 +117,7 @@ class Store:
         self._manifests: dict[str, dict] = {}  # segment id -> manifest (immutable once visible)
         self._manifest_runs = 0
         self._traj_meta: dict[tuple, Any] = {}
+        self._plans: dict[tuple, str | None] = {}  # query and its files -> columns it reads
         self._check_format()
 
     @classmethod
@@ -333,28 +336,41 @@ class Store:
         need_traj = "trajectories" in sql.lower()
 
         def run(snap):
-            # the files are hashed while DuckDB plans and runs the query; nothing it read is
-            # returned before every check passed, and a failed check outranks DuckDB's error
-            checks = integrity.Checks(self._query_files(snap, need_traj))
+            checks = []
             try:
-                result = execute(snap)
+                result = execute(snap, checks)
             except KeyboardInterrupt:
-                checks.cancel()
+                for c in checks:
+                    c.cancel()
                 raise
             except BaseException:
-                if (exc := checks.failure()) is not None:
-                    raise exc from None
+                for c in checks:
+                    if (exc := c.failure()) is not None:
+                        raise exc from None
                 raise
-            checks.wait()
+            for c in checks:
+                c.wait()
             return result
 
-        def execute(snap):
+        def execute(snap, checks: list):
             try:
                 con = query.connect(snap, trajectories=need_traj, memory_limit=memory_limit)
             except duckdb.Error as exc:
+                checks.append(integrity.Checks(self._query_files(snap, need_traj)))
                 if query.missing_file_error(exc):
                     raise
                 raise self._fault(exc) from None
+            # the bytes of the columns the plan reads are hashed while DuckDB runs the query;
+            # nothing it read is returned before every check passed, and a failed check
+            # outranks DuckDB's error (docs/store.md, "Integrity on read")
+            try:
+                items = self._query_files(snap, need_traj)
+                big = integrity.unchecked_bytes(items) > integrity.COLUMN_CHECK_BYTES
+                checks.append(integrity.Checks(
+                    items, self._read_columns(con, snap, sql, params) if big else None))
+            except BaseException:
+                con.close()
+                raise
             timer = None
             if timeout is not None:
                 timer = threading.Timer(float(timeout), con.interrupt)
@@ -383,15 +399,28 @@ class Store:
                 con.close()
         return self._read(run)
 
+    def _read_columns(self, con, snap: query.Snapshot, sql: str, params) -> str | None:
+        """:func:`query.read_columns`, remembered for the same query, parameters and files
+        (the same plan: planning a trajectories query again costs ~10 % of running it)."""
+        key = (sql, repr(params), snap.index.path if snap.index is not None else None,
+               tuple(snap.uncovered), tuple(snap.uncovered_traj), tuple(snap.gone))
+        if key not in self._plans:
+            if len(self._plans) >= _PLANS_KEPT:
+                self._plans.clear()
+            self._plans[key] = query.read_columns(con, sql, params)
+        return self._plans[key]
+
     def _query_files(self, snap: query.Snapshot, trajectories: bool) -> list[tuple]:
-        """(path, size, sha256, listed in, crc32) of every file a DuckDB query of ``snap`` may read,
-        for :func:`integrity.check_file` (DuckDB verifies no page checksum; docs/store.md,
-        "Integrity on read"); :class:`StoreFault` naming a manifest that cannot list them."""
+        """(path, size, sha256, listed in, crc32, parts) of every file a DuckDB query of
+        ``snap`` may read, for :func:`integrity.check_columns` (DuckDB verifies no page
+        checksum; docs/store.md, "Integrity on read"); :class:`StoreFault` naming a manifest
+        that cannot list them."""
         items = []
         if snap.index is not None:
             for name, entry in snap.index.files.items():
                 items.append((snap.index.path.parent / name, entry.get("size"),
-                              entry.get("sha256"), snap.index.path, entry.get("crc32")))
+                              entry.get("sha256"), snap.index.path, entry.get("crc32"),
+                              _parts(entry)))
         for seg, name in [(s, RECORDS) for s in snap.uncovered] + (
                 [(s, TRAJECTORIES) for s in snap.traj_segments()] if trajectories else []):
             man = self.manifest(seg)
@@ -403,7 +432,7 @@ class Store:
             if not isinstance(entry, dict):
                 raise integrity.fault(mpath, f"it lists no {name}", what="is corrupt")
             items.append((snap.segment_dir(seg) / name, entry.get("size"),
-                          entry.get("sha256"), mpath, entry.get("crc32")))
+                          entry.get("sha256"), mpath, entry.get("crc32"), _parts(entry)))
         return items
 
     def _keyword_hint(self, sql: str) -> str:
@@ -896,8 +925,9 @@ class Store:
         ----------
         release_host
             Also remove the claims and locks held under this host name (see
-            :func:`nhstab.store._fs.hostname`) that are not beating: for a job killed on
-            another host that you know is gone.
+            :func:`nhstab.store._fs.hostname`) that are not beating, and those whose every
+            stamp is in the future (clock skew: nothing dates them), unless held by a live
+            process of this machine: for a job killed on another host that you know is gone.
         release_older_than
             Also remove claims and locks whose last heartbeat is older than this many
             seconds (shorter than the lease, e.g. after a cluster-wide outage).
@@ -958,6 +988,12 @@ class Store:
 _META_CACHE_MAX = 256
 #: DuckDB vectors (2,048 rows each) per chunk of a query's result fetched into pandas
 _FETCH_VECTORS = 64
+
+
+def _parts(entry: dict) -> tuple:
+    """The per-column digests of a file's manifest or index entry, for
+    :func:`integrity.check_columns`."""
+    return entry.get("column_crc32"), entry.get("rest_crc32"), entry.get("footer_sha256")
 
 
 def _bounded_frame(res, memory_limit: int | None):
