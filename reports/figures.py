@@ -8,7 +8,8 @@ Output is deterministic (technical notes, ecosystem notes "HTML and browser test
 ``svg.hashsalt``, no date in the metadata, ``layout="constrained"``, text drawn as paths (so a
 page looks the same without any font installed). Long trajectories are thinned by keeping the
 minimum and the maximum of each bucket of samples, so a chattering input keeps its envelope and
-an SVG stays near 100 kB.
+an SVG stays near 100 kB. The keywords every function shares: ``title`` (optional), the figure
+title; ``max_points``, the samples kept per line (min/max per bucket).
 
 Thesis figures and the functions that match them (:data:`THESIS_FIGURES` maps each case):
 
@@ -87,23 +88,12 @@ def states_figure(traj: pd.DataFrame, *, title: str | None = None,
     ----------
     traj : pandas.DataFrame
         The run's trajectory table (``t``, ``x1`` ... ``x6``).
-    title : str, optional
-        Figure title.
-    max_points : int
-        Samples kept per line (min/max per bucket).
-
-    Returns
-    -------
-    str
-        SVG document.
     """
     with style():
         fig, axs = grid_figure(1, 2)
         for ax, chans, name in ((axs[0], ("x1", "x3", "x5"), "positions"),
                                 (axs[1], ("x2", "x4", "x6"), "velocities")):
-            for i, ch in enumerate(chans):
-                plot_channel(ax, traj, ch, max_points, color=COLORS[i], ls=LINESTYLES[i],
-                             label=channel_label(ch))
+            _plot_channels(ax, traj, chans, max_points)
             unit = UNITS[chans[0]]
             ax.set_ylabel(f"{name} ({unit})")
             axes_title(ax, f"{panel_letter(int(name == 'velocities'))} {name.capitalize()}")
@@ -124,17 +114,8 @@ def inputs_figure(traj: pd.DataFrame, *, title: str | None = None, w_applied: bo
     ----------
     traj : pandas.DataFrame
         The run's trajectory table.
-    title : str, optional
-        Figure title.
     w_applied : bool
         Whether ``w`` acted on the model (only at ``thesis`` fidelity).
-    max_points : int
-        Samples kept per line.
-
-    Returns
-    -------
-    str
-        SVG document.
     """
     panels: list[tuple[tuple[str, ...], str]] = [(("v1",), "u₁ = v₁"), (("v2",), "u₂ = v₂")]
     if has_channel(traj, "w"):
@@ -148,9 +129,7 @@ def inputs_figure(traj: pd.DataFrame, *, title: str | None = None, w_applied: bo
     with style():
         fig, axs = grid_figure(nrows, ncols)
         for i, (ax, (chans, name)) in enumerate(zip(axs, panels, strict=False)):
-            for j, ch in enumerate(chans):
-                plot_channel(ax, traj, ch, max_points, color=COLORS[j], ls=LINESTYLES[j],
-                             label=channel_label(ch))
+            _plot_channels(ax, traj, chans, max_points)
             axes_title(ax, f"{panel_letter(i)} {name}")
             ax.set_ylabel("force (N)" if chans == forces else channel_ylabel(chans[0]))
             if len(chans) > 1:
@@ -168,15 +147,6 @@ def surfaces_figure(traj: pd.DataFrame, *, title: str | None = None,
     ----------
     traj : pandas.DataFrame
         The run's trajectory table with columns ``s1``, ``s2`` [, ``s3``].
-    title : str, optional
-        Figure title.
-    max_points : int
-        Samples kept per line.
-
-    Returns
-    -------
-    str
-        SVG document.
     """
     chans = [c for c in ("s1", "s2", "s3") if has_channel(traj, c)]
     if not chans:
@@ -202,19 +172,10 @@ def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *, title: str |
     ----------
     runs : sequence of (label, trajectory)
         Runs of a law that records ``d1_hat`` ... ``d3_hat`` (ASMC-BF).
-    title : str, optional
-        Figure title.
     window : (float, float), optional
         Time window shown (default: the whole run).
     styles : sequence of mappings, optional
         Line properties of each run's estimate (default: colour and line style cycle).
-    max_points : int
-        Samples kept per line.
-
-    Returns
-    -------
-    str
-        SVG document.
     """
     if not runs:
         raise ValueError("disturbance_figure: no runs given")
@@ -236,8 +197,7 @@ def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *, title: str |
                              **st)
             ax.set_ylabel(channel_ylabel(ch))
             axes_title(ax, f"{panel_letter(i)} {channel_label(ch)} and its estimate")
-        labels = axs[0].get_legend_handles_labels()
-        fig.legend(*labels, loc="outside lower center", ncols=legend_cols(labels[1]))
+        _legend_below(fig, *axs[0].get_legend_handles_labels())
         return finish(axs, fig, title)
 
 
@@ -266,21 +226,12 @@ def overlay_figure(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[
         and ``force_y`` the actuator forces of either plant (f_x or F_x, ...). A channel a
         run does not record (or records as NaN only, like ``w`` of sigma_process) is skipped
         for that run.
-    title : str, optional
-        Figure title.
     ncols : int, optional
         Panels per row (default: up to 3).
     styles : sequence of mappings, optional
         Matplotlib line properties per run (default: colour and line style cycle).
     band : sequence of float, optional
         Per-run settling band drawn on the ``norm_inf`` panel (notes §6).
-    max_points : int
-        Samples kept per line.
-
-    Returns
-    -------
-    str
-        SVG document.
     """
     if not runs:
         raise ValueError("overlay_figure: no runs given")
@@ -313,10 +264,8 @@ def overlay_figure(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[
                     if finite:  # below a hundredth of the band nothing is left to see
                         lo, hi = ax.get_ylim()
                         ax.set_ylim(max(lo, 0.01 * min(finite)), hi)
-            elif _wide_range(peaks):
-                lin = max(min(p for p in peaks if p > 0), 1e-6)
-                log_axis(ax, "symlog", linthresh=lin)
-                _symlog_ticks(ax, lin)
+            else:
+                _symlog_if_wide((ax,), peaks)
             axes_title(ax, f"{panel_letter(i)} {channel_label(ch)}")
             ax.set_ylabel(channel_ylabel(ch))
         for ax in axs[n:]:
@@ -327,7 +276,7 @@ def overlay_figure(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[
                 if lab not in labels:
                     handles.append(h)
                     labels.append(lab)
-        fig.legend(handles, labels, loc="outside lower center", ncols=legend_cols(labels))
+        _legend_below(fig, handles, labels)
         return finish(axs[:n], fig, title)
 
 
@@ -375,13 +324,6 @@ def envelope_figure(runs: Sequence[tuple[str, pd.DataFrame]], channel: str, *,
         Time window of the zoomed panel (default: 0.5 s from a tenth of the horizon).
     bins : int
         Time bins of the envelope.
-    title : str, optional
-        Figure title.
-
-    Returns
-    -------
-    str
-        SVG document.
     """
     runs = [(lab, tr) for lab, tr in runs if has_channel(tr, channel)]
     if not runs:
@@ -405,17 +347,12 @@ def envelope_figure(runs: Sequence[tuple[str, pd.DataFrame]], channel: str, *,
             sel = (t >= zoom[0]) & (t <= zoom[1])
             zax.plot(t[sel], y[sel], color=color, ls=st.get("ls", "-"), lw=0.8)
             peaks.append(float(np.nanmax(np.abs(y))))
-        if _wide_range(peaks):
-            lin = max(min(p for p in peaks if p > 0), 1e-6)
-            for a in (ax, zax):
-                log_axis(a, "symlog", linthresh=lin)
-                _symlog_ticks(a, lin)
+        _symlog_if_wide((ax, zax), peaks)
         ax.axvspan(*zoom, color="#888888", alpha=0.15, lw=0)
         axes_title(ax, f"(a) {channel_label(channel)}: envelope and mean per {t_end / bins:.2g} s")
         axes_title(zax, f"(b) stored samples, {zoom[0]:g}–{zoom[1]:g} s (shaded in a)")
         ax.set_ylabel(channel_ylabel(channel))
-        handles, labels = ax.get_legend_handles_labels()
-        fig.legend(handles, labels, loc="outside lower center", ncols=legend_cols(labels))
+        _legend_below(fig, *ax.get_legend_handles_labels())
         return finish(axs, fig, title)
 
 
@@ -435,10 +372,28 @@ def _symlog_ticks(ax, linthresh: float) -> None:
     ax.yaxis.set_major_locator(ticker().FixedLocator(sorted(ticks)))
 
 
-def _wide_range(peaks: Sequence[float]) -> bool:
-    """True when one line's peak is > 50x another's (e.g. sigma_process's v2, notes §5)."""
+def _symlog_if_wide(axes, peaks: Sequence[float]) -> None:
+    """A symlog scale on ``axes`` when one line's peak is > 50x another's (e.g. sigma_process's
+    v2, notes §5), linear up to the smallest peak."""
     pos = [p for p in peaks if p > 0 and np.isfinite(p)]
-    return len(pos) > 1 and max(pos) > 50 * min(pos)
+    if not (len(pos) > 1 and max(pos) > 50 * min(pos)):
+        return
+    lin = max(min(p for p in peaks if p > 0), 1e-6)
+    for ax in axes:
+        log_axis(ax, "symlog", linthresh=lin)
+        _symlog_ticks(ax, lin)
+
+
+def _plot_channels(ax, traj: pd.DataFrame, chans: Sequence[str], max_points: int) -> None:
+    """One line per channel in the colour and line-style cycle, labelled by its name."""
+    for j, ch in enumerate(chans):
+        plot_channel(ax, traj, ch, max_points, color=COLORS[j], ls=LINESTYLES[j],
+                     label=channel_label(ch))
+
+
+def _legend_below(fig, handles, labels) -> None:
+    """The figure's legend below its panels, as many columns as fit."""
+    fig.legend(handles, labels, loc="outside lower center", ncols=legend_cols(labels))
 
 
 def arm_figure(traj: pd.DataFrame, *, plant: str, link_length: float, instants: int = 5,
@@ -461,15 +416,6 @@ def arm_figure(traj: pd.DataFrame, *, plant: str, link_length: float, instants: 
         Drawn length of the passive link.
     instants : int
         Number of sketched instants, evenly spaced over the run.
-    title : str, optional
-        Figure title.
-    max_points : int
-        Samples kept per line.
-
-    Returns
-    -------
-    str
-        SVG document.
     """
     if plant == "free_link":
         names = nhstab.FreeLink.coord_names
@@ -496,9 +442,7 @@ def arm_figure(traj: pd.DataFrame, *, plant: str, link_length: float, instants: 
         for ax in (ax_q, ax_a, ax_s):
             ax.xaxis.set_major_locator(ticker().MaxNLocator(5))
             ax.yaxis.set_major_locator(ticker().MaxNLocator(5))
-        for j, c in enumerate(names[:2]):
-            plot_channel(ax_q, traj, c, max_points, color=COLORS[j], ls=LINESTYLES[j],
-                         label=channel_label(c))
+        _plot_channels(ax_q, traj, names[:2], max_points)
         ax_q.set_ylabel("prismatic joints (m)")
         axes_title(ax_q, "(a) Prismatic joints")
         ax_q.legend(loc="best", ncols=2)
