@@ -64,6 +64,7 @@ from .robustness import (
     judged_rows,
     min_draws,
 )
+from .sweep_figures import STATUS_OUTCOME
 from .tables import format_value
 
 __all__ = ["COLUMNS", "KEY_COLUMNS", "VERDICTS", "JUDGED", "ADDED_LAWS", "SAME_IC", "verdict",
@@ -99,7 +100,6 @@ ADDED_LAWS = frozenset({"sigma_process"})
 #: ``ic_mapping`` of a row that stands for both mappings (they give the same chained state)
 SAME_IC = "positional = chart"
 
-_STATUS_VERDICT = {"failed": "failed", "diverged": "diverged", "left_domain": "left domain"}
 _MAPPING_ORDER = ("positional", SAME_IC, "chart")
 #: the causal estimator first (counted); ``oracle`` is non-causal, shown beside (notes §4)
 _ADAPTATION_ORDER = ("leakage", "oracle")
@@ -168,8 +168,8 @@ def verdict(row: Mapping, thesis: Mapping | None = None,
         If ``fidelity`` is not one of ``nhstab.FIDELITIES``.
     """
     status = row.get("status")
-    if status in _STATUS_VERDICT:
-        return _STATUS_VERDICT[status]
+    if status in STATUS_OUTCOME:
+        return STATUS_OUTCOME[status]
     if row.get("controller") in ADDED_LAWS:
         return NO_CLAIM
     fidelity = row.get("fidelity")

@@ -1,7 +1,8 @@
 """SVG figures of a sweep's groups: settling-time ECDFs, success rates with their intervals,
 outcomes by initial condition and trajectory bands (every group on its own, on shared axes, in
-the colours of :func:`group_color`). Nothing here reads the store or simulates; plumbing in
-:mod:`reports._plot`.
+the colours of :func:`group_color`). Each figure function returns one standalone SVG document
+as a string; ``title`` (optional) is the figure title. Nothing here reads the store or simulates;
+plumbing in :mod:`reports._plot`.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from ._plot import (
     to_svg,
 )
 
-__all__ = ["OUTCOMES", "outcome", "outcomes", "group_color", "settling_ecdf",
+__all__ = ["OUTCOMES", "STATUS_OUTCOME", "outcome", "outcomes", "group_color", "settling_ecdf",
            "success_interval_figure", "roa_panels", "band_figure", "RASTER_MARKERS"]
 
 #: outcome of a run, in display order; a run that did not settle is an outcome, not a number
@@ -44,14 +45,14 @@ _OUTCOME_STYLE = {  # colour-blind safe (Dark2) and a distinct marker each, for 
 }
 
 
+#: the outcome of a run whose status says it did not complete
+STATUS_OUTCOME = {"failed": "failed", "diverged": "diverged", "left_domain": "left domain"}
+
+
 def outcome(status: str, settled) -> str:
     """Outcome of one run: its status when it did not complete, else settled / not settled."""
-    if status == "failed":
-        return "failed"
-    if status == "diverged":
-        return "diverged"
-    if status == "left_domain":
-        return "left domain"
+    if status in STATUS_OUTCOME:
+        return STATUS_OUTCOME[status]
     return "settled" if _truthy(settled) else "not settled"
 
 
@@ -107,12 +108,6 @@ def settling_ecdf(groups: Sequence[tuple[str, np.ndarray, int]], *,
         One entry per group, in display order.
     xlim : (float, float), optional
         Time axis (shared by several figures); default 0 to the largest time.
-    title : str, optional
-
-    Returns
-    -------
-    str
-        SVG document.
     """
     if not groups:
         raise ValueError("settling_ecdf: no groups given")
@@ -145,11 +140,6 @@ def success_interval_figure(frame: pd.DataFrame, *, title: str | None = None) ->
     """Success rate per group with its 95 % interval (columns of
     :func:`reports.comparison.comparison_frame`: ``group``, ``settled``, ``n``,
     ``success_rate``, ``ci_low``, ``ci_high``; Clopper–Pearson, :mod:`reports.stats`).
-
-    Returns
-    -------
-    str
-        SVG document.
     """
     if frame.empty:
         raise ValueError("success_interval_figure: no groups given")
@@ -205,12 +195,6 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
         Panels per row.
     lims : ((x0, x1), (y0, y1)), optional
         Axis limits (shared by several figures); default the runs' range.
-    title : str, optional
-
-    Returns
-    -------
-    str
-        SVG document.
     """
     _require(runs, (x, y), "roa_panels")
     order = list(order) if order is not None else list(dict.fromkeys(labels))
@@ -271,11 +255,6 @@ def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None,
     ``bands`` is :func:`reports.comparison.trajectory_bands`: per group and time bin the
     quantiles ``<channel>_q10``, ``_q50``, ``_q90`` over the group's runs (computed in the
     store by DuckDB). ‖x‖∞ (notes §6) is drawn on a log scale.
-
-    Returns
-    -------
-    str
-        SVG document.
     """
     if bands.empty:
         raise ValueError("band_figure: no bands given")
