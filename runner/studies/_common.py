@@ -2,40 +2,10 @@
 
 A *study* is a command that plans many runs, hands them to the runner (planned, deduplicated
 against the store, claimed, stored) and writes tables and a report from what is stored:
-``nhstab reproduce``, ``nhstab robustness``, ``nhstab tune``. What they have in common:
-
-``study_sweep_id(kind)``
-    The sweep id its runs are recorded under: ``f"{kind}-{runner.sweep.new_sweep_id()}"``,
-    e.g. ``robustness-20261224T212200Z-1a2b3c`` (the planner's format, prefixed by the study's
-    name; ``kind`` may carry more, ``"tune-" + spec.name``). The planner's one function makes
-    the id; nothing else formats a timestamp for it.
-``command_line(name)``
-    The command as the user typed it, for the sweep manifest and the report's header:
-    ``"nhstab " + " ".join(sys.argv[1:])`` when the process runs ``nhstab NAME ...``, else
-    ``"nhstab NAME"`` (a study called from Python or a test).
-``progress_printer(name, stream=None)``
-    A ``progress(done, planned)`` callback that prints one line per stored step,
-    ``NAME: 1200 of 6020 run(s) planned so far are stored`` (``planned`` grows when a study
-    plans a later stage from an earlier one's outcomes), flushed, to ``stream`` (default
-    stdout; tune passes ``sys.stderr``). ``progress_line(name, done, planned)`` is the line.
-``record_sweep(store, result, *, command, n_jobs, **more)``
-    Write the sweep manifest of a finished study (``Store.write_sweep_manifest``): its distinct
-    run ids, ``command``, ``kind``, ``n_jobs``, ``state="finished"``, ``ran``, ``skipped`` and
-    any ``more`` (e.g. ``options``).
-``StudyResult``
-    The one result shape every study returns (a dataclass; a study subclasses it to add its own
-    fields, never renames these): ``kind``, ``sweep_id``, ``run_ids`` (the distinct stored runs
-    the study read, in first-use order), ``ran`` / ``skipped`` (runs simulated now / found
-    stored), ``seconds`` (wall time of the call), ``table`` (the study's main table, a
-    DataFrame), ``summary`` (the lines the command prints and the report repeats), ``notes``
-    (what was left out and why), ``paths`` (name -> written file). ``n_runs`` is the number of
-    distinct ``run_ids``.
-``Clock``
-    ``t = Clock(); ...; t.seconds`` (``time.perf_counter`` since construction).
-``comma_list(text, option, kind=str)``
-    A comma-separated option's entries (``--cases bs_ppr_1,asmc_fl``; None stays None), each
-    ``kind``; an entry ``kind`` refuses is a :class:`runner.cli.CommandError` naming the
-    option.
+``nhstab reproduce``, ``nhstab robustness``, ``nhstab tune``. Each takes from here its sweep
+id (:func:`study_sweep_id`), its command line as typed (:func:`command_line`), its progress lines
+(:func:`progress_printer`), its sweep manifest (:func:`record_sweep`), its result shape
+(:class:`StudyResult`) and its comma-separated options (:func:`comma_list`).
 
 Nothing here imports Hydra, numba, scipy or matplotlib: ``nhstab`` builds every subcommand's
 parser on start, and ``nhstab query`` must stay light (tests/test_imports.py).
@@ -59,7 +29,9 @@ Progress = Callable[[int, int], None]
 
 def study_sweep_id(kind: str) -> str:
     """``f"{kind}-{new_sweep_id()}"``: a study's sweep id (:func:`runner.sweep.new_sweep_id`,
-    sortable by start, unique across concurrent studies)."""
+    sortable by start, unique across concurrent studies), e.g.
+    ``robustness-20261224T212200Z-1a2b3c``; ``kind`` may carry more (``"tune-" + spec.name``).
+    Nothing else formats a timestamp for it."""
     from ..sweep import new_sweep_id
 
     if not kind or any(c.isspace() or c == "/" for c in kind):
@@ -68,8 +40,9 @@ def study_sweep_id(kind: str) -> str:
 
 
 def command_line(name: str, argv: Sequence[str] | None = None) -> str:
-    """The study's command line as typed (``argv`` defaults to ``sys.argv``): ``nhstab`` and
-    the arguments when they start with ``name``, else ``nhstab NAME``."""
+    """The study's command line as typed (``argv`` defaults to ``sys.argv``), for the sweep
+    manifest and the report's header: ``nhstab`` and the arguments when they start with
+    ``name``, else ``nhstab NAME`` (a study called from Python or a test)."""
     argv = list(sys.argv if argv is None else argv)
     if argv[1:2] == [name]:
         return " ".join(["nhstab", *argv[1:]])
@@ -77,13 +50,15 @@ def command_line(name: str, argv: Sequence[str] | None = None) -> str:
 
 
 def progress_line(name: str, done: int, planned: int) -> str:
-    """``NAME: DONE of PLANNED run(s) planned so far are stored``."""
+    """``NAME: DONE of PLANNED run(s) planned so far are stored`` (``planned`` grows when a
+    study plans a later stage from an earlier one's outcomes)."""
     return f"{name}: {done} of {planned} run(s) planned so far are stored"
 
 
 def progress_printer(name: str, stream: IO[str] | None = None) -> Progress:
     """A progress callback printing :func:`progress_line` to ``stream`` (default stdout,
-    looked up on each call so a redirected stdout is honoured), flushed."""
+    looked up on each call so a redirected stdout is honoured; tune passes ``sys.stderr``),
+    flushed."""
 
     def progress(done: int, planned: int) -> None:
         print(progress_line(name, done, planned), file=stream or sys.stdout, flush=True)
@@ -104,7 +79,12 @@ class Clock:
 
 @dataclass
 class StudyResult:
-    """What a study returns (module docstring). Subclasses add fields after these."""
+    """The one result shape every study returns; a study subclasses it to add its own fields
+    after these, never renames them. ``run_ids``: the distinct stored runs the study read, in
+    first-use order; ``ran`` / ``skipped``: runs simulated now / found stored; ``seconds``: wall
+    time of the call; ``table``: the study's main table (a DataFrame); ``summary``: the lines
+    the command prints and the report repeats; ``notes``: what was left out and why;
+    ``paths``: name -> written file."""
 
     kind: str
     sweep_id: str
@@ -126,14 +106,17 @@ class StudyResult:
 def record_sweep(store, result: StudyResult, *, command: str, n_jobs: int,
                  **more: Any) -> None:
     """The finished study's sweep manifest (``store.write_sweep_manifest``), keyed by
-    ``result.sweep_id``, listing ``result.run_ids``."""
+    ``result.sweep_id``, listing ``result.run_ids``, with ``state="finished"`` and any ``more``
+    (e.g. ``options``)."""
     store.write_sweep_manifest(result.sweep_id, list(dict.fromkeys(result.run_ids)), {
         "command": command, "kind": result.kind, "n_jobs": n_jobs, "state": "finished",
         "ran": result.ran, "skipped": result.skipped, **more})
 
 
 def comma_list(text: str | None, option: str, kind: type = str) -> tuple | None:
-    """The entries of a comma-separated option, each ``kind`` (None: the option's default)."""
+    """The entries of a comma-separated option (``--cases bs_ppr_1,asmc_fl``), each ``kind``
+    (None: the option's default); an entry ``kind`` refuses is a
+    :class:`runner.cli.CommandError` naming the option."""
     if text is None:
         return None
     try:
