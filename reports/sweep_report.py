@@ -106,7 +106,7 @@ class ReportOptions:
             raise ValueError(f"unknown report option(s) {', '.join(unknown)}"
                              f" (known: {', '.join(sorted(known))})")
         kw = dict(options)
-        for key in ("sweep_threshold", "detail_runs", "max_points", "arm_instants", "page_size"):
+        for key in (f.name for f in fields(cls) if f.type == "int"):  # the integer options
             if key in kw:
                 v = kw[key]
                 if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
