@@ -68,6 +68,9 @@ _METHOD = 2  # bound: method
 _SAMPLED = True  # bound: sampled
 _NOISE = True  # bound: noise
 _HAS_UPDATE = True  # bound: has_update
+#: the installed plug-in metrics (:func:`nhstab.metrics.kernel_binding`: with any, the metric
+#: functions above become wrappers that also run theirs, and N_ACC counts their slots)
+_PLUGIN_METRICS = ()  # bound: plugin_metrics
 #: whether the controller's measured state is needed before the stages (its discrete update,
 #: noise; a belief is tested at run time); otherwise the first stage's evaluate computes it
 _MEASURE = _HAS_UPDATE or _NOISE

@@ -24,8 +24,9 @@ Why a generated file per pair: numba's cache checks a cached function against it
 file only (not the functions it calls in other files), and cannot cache ``exec``-generated
 code. The key is a hash of the template, of nhstab's kernel sources
 (:func:`nhstab._provenance.kernel_source_hash`) and, for a plug-in law or plant, of its
-name and version and every source file of its package, so editing any of them makes a new
-file, hence a fresh compile.
+name and version and every source file of its package, and of every installed plug-in metric
+(they are bound into every kernel), so editing or installing any of them makes a new file,
+hence a fresh compile.
 
 :func:`compile_kernels` compiles the kernels a set of (law, plant) pairs needs, in parallel
 processes when there are several, reporting progress through a callback (the runner prints it).
@@ -51,7 +52,8 @@ from numba import njit
 
 from ._checks import KernelError, check_law, check_plant, law_module
 from ._provenance import kernel_source_hash
-from .registry import plugin_of
+from .metrics import plugin_metrics
+from .registry import plugin_of, plugin_provenance
 
 __all__ = ["LOOP", "kernel", "kernel_key", "compile_kernels", "is_compiled", "no_update",
            "law_source_files", "COMPILE_ESTIMATE_S", "KernelError", "Features", "NOMINAL",
@@ -142,6 +144,8 @@ def kernel_key(cls: type, plant: type | None = None) -> str:
         for path in law_source_files(part):
             h.update(str(path.name).encode())
             h.update(path.read_bytes())
+    for m in plugin_metrics():  # bound into every kernel (metrics.kernel_binding)
+        h.update(f"metric {m.name} {plugin_provenance('metric', m.name)}".encode())
     return h.hexdigest()[:16]
 
 
@@ -157,7 +161,7 @@ def _bindings(module: str, has_update: bool, plant: type | None = None,
               features: Features = NOMINAL) -> dict[str, str]:
     """The header line of every ``# bound: <role>`` of the template, for a law, a plant, the
     metric parts computed (default all) and the run-time paths compiled in."""
-    from .metrics import ALL_PARTS
+    from .metrics import ALL_PARTS, kernel_binding
     from .plants import PlantFunctions
 
     plant = plant or _default_plant()
@@ -169,6 +173,7 @@ def _bindings(module: str, has_update: bool, plant: type | None = None,
         out[role] = f"from {fn.__module__} import {fn.__name__} as _{role}"
     out["angle_index"] = f"_ANGLE = {-1 if plant.angle_index is None else plant.angle_index}"
     out["metric_parts"] = f"_WANT = {tuple(parts or ALL_PARTS)!r}"
+    out["plugin_metrics"] = kernel_binding(parts)
     out["has_update"] = f"_HAS_UPDATE = {has_update!r}"
     for role in Features._fields:
         out[role] = f"_{role.upper()} = {getattr(features, role)!r}"

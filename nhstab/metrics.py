@@ -1,8 +1,11 @@
 """Metrics of a closed-loop run (technical notes §6), accumulated sample by sample.
 
-The metric vector is the layout :data:`OUT` (its names are :data:`METRIC_NAMES`, the run
-table's metric columns); the running accumulator is the layout :data:`ACC`. Both are declared
-here once, by name (:mod:`nhstab.layout`); the compiled functions read the slots by name.
+Every metric is one :class:`Metric` declaration: nhstab's own in :data:`BUILTIN`, a plug-in's
+under the entry-point group ``nhstab.metrics``. The metric vector :data:`OUT`, the parts
+:data:`PARTS` a caller selects by, :data:`METRIC_NAMES` (the run table's metric columns: the
+built-in ones, then the plug-ins'), the reports' headers and summary columns derive from them.
+The running accumulator is the layout :data:`ACC` (:mod:`nhstab.layout`); the compiled
+functions read the slots by name.
 
 Definitions (notes §6): settling time = first time after which the state stays in the band
 max(eps_rel ||x(0)||_inf, eps_abs) to the end of the horizon (per component and for the
@@ -15,31 +18,107 @@ fuel at ``physical``; t_end, the time of the last sample.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 from numba import njit
 
 from .layout import layout, names
 
-__all__ = ["METRIC_NAMES", "N_METRICS", "OUT", "ACC", "PARTS", "PART", "ALL_PARTS",
-           "metric_parts", "metrics_init", "metrics_sample", "metrics_final",
-           "metrics_from_samples"]
+__all__ = [  # noqa: F822 - METRIC_NAMES is the module's __getattr__ (plug-ins load on use)
+    "Metric", "BUILTIN", "BUILTIN_NAMES", "METRIC_NAMES", "N_METRICS", "OUT", "ACC", "PARTS",
+    "PART", "ALL_PARTS", "GROUP", "plugin_metrics", "declared", "metric_names", "kernel_binding",
+    "plugin_references", "metric_parts", "metrics_init", "metrics_sample", "metrics_final",
+    "metrics_from_samples"]
 
-#: the metric vector (technical notes §6)
-OUT = layout("Metrics", (
-    "settling_s", "settled",
-    "settling_x1", "settling_x2", "settling_x3", "settling_x4", "settling_x5", "settling_x6",
-    "surface_settling_s1", "surface_settling_s2", "surface_settling_s3", "surface_settling_s",
-    "iae", "ise", "itae",
-    "energy", "fuel", "energy_w", "fuel_w",
-    "peak_v1", "peak_v2", "peak_w",
-    "chattering_tv_v1", "chattering_tv_v2", "chattering_tv_w",
-    "sign_changes_s1", "sign_changes_s2", "sign_changes_s3",
-    "final_norm", "max_abs_theta_deg",
-    "peak_force_x", "peak_force_y", "peak_force", "force_energy", "force_fuel",
-    "t_end",
-))
-METRIC_NAMES = names(OUT)
+@dataclass(frozen=True)
+class Metric:
+    """One metric, declared once: everything else (the metric vector :data:`OUT`, the parts
+    :data:`PARTS`, :data:`METRIC_NAMES`, the run table's columns, the reports' headers and
+    summary columns) is derived from the declarations (:func:`declared`).
+
+    A built-in metric names the ``part`` of the accumulator whose per-step work computes it
+    (:func:`metrics_sample`, :func:`metrics_final`). A plug-in metric (registered under the
+    entry-point group ``nhstab.metrics``, docs/plugins.md) brings its own compiled functions,
+    written for one run and wrapped in the chunk loop by the kernel generator
+    (:func:`kernel_binding`): ``init(acc, x0)``, ``sample(acc, k, t, h, x, u, aux)`` (sample
+    k at time t, spacing h; x the chained state, u = (v1, v2, w), aux the law's internals),
+    ``final(acc, h, completed) -> float``, on its own ``n_acc`` accumulator slots, and its
+    plain-numpy ``reference(t, X, U, AUX) -> float`` from the samples (the adaptive path uses
+    it; tests compare it with the compiled value).
+    """
+
+    name: str
+    #: the reports' header (without the unit)
+    label: str
+    #: "" for a quantity of the chained coordinates, which have no physical unit
+    unit: str = ""
+    part: str = ""
+    #: shown in the reports' summary tables (per run)
+    summary: bool = False
+    #: statistics over a group's runs in the sweep report's comparison table
+    group: tuple[str, ...] = ()
+    n_acc: int = 0
+    init: Callable | None = None
+    sample: Callable | None = None
+    final: Callable | None = None
+    reference: Callable | None = None
+
+    @property
+    def header(self) -> str:
+        """The column header: the label and, if any, the unit."""
+        return f"{self.label} ({self.unit})" if self.unit else self.label
+
+    def group_header(self, stat: str) -> str:
+        """The comparison table's header of a statistic over a group (max: the worst run)."""
+        word = {"max": "worst"}.get(stat, stat)
+        return f"{self.label} {word} ({self.unit})" if self.unit else f"{self.label} {word}"
+
+
+def _each(part: str, names_: Iterable[str], label: str, unit: str = "") -> tuple[Metric, ...]:
+    return tuple(Metric(n, label.format(n.rpartition("_")[2]), unit, part) for n in names_)
+
+
+#: nhstab's own metrics (technical notes §6; docs/simulator.md, "Metrics"), in the order of
+#: the metric vector; each part's metrics consecutive
+BUILTIN: tuple[Metric, ...] = (
+    Metric("settling_s", "settling", "s", "settling", summary=True),
+    Metric("settled", "settled", "", "settling"),
+    *_each("settling_components", (f"settling_x{i}" for i in range(1, 7)), "{} settles", "s"),
+    *_each("surface_settling", (f"surface_settling_s{i}" for i in range(1, 4)), "{} settles",
+           "s"),
+    Metric("surface_settling_s", "surfaces settle", "s", "surface_settling", summary=True),
+    Metric("iae", "IAE", "", "errors"),
+    Metric("ise", "ISE", "", "errors"),
+    Metric("itae", "ITAE", "", "errors"),
+    Metric("energy", "input energy", "", "effort", summary=True),
+    Metric("fuel", "input fuel", "", "effort"),
+    Metric("energy_w", "energy of w", "", "effort"),
+    Metric("fuel_w", "fuel of w", "", "effort"),
+    Metric("peak_v1", "peak |v₁|", "", "peaks", summary=True, group=("median",)),
+    Metric("peak_v2", "peak |v₂|", "", "peaks", summary=True, group=("median",)),
+    Metric("peak_w", "peak |w|", "", "peaks"),
+    Metric("chattering_tv_v1", "TV(v₁)", "", "chattering"),
+    Metric("chattering_tv_v2", "TV(v₂)", "", "chattering", summary=True, group=("median",)),
+    Metric("chattering_tv_w", "TV(w)", "", "chattering"),
+    *_each("sign_changes", (f"sign_changes_s{i}" for i in range(1, 4)), "sign changes of {}"),
+    Metric("final_norm", "final ‖x‖∞", "", "final_norm", summary=True),
+    Metric("max_abs_theta_deg", "max |θ|", "deg", "theta", summary=True,
+           group=("median", "max")),
+    Metric("peak_force_x", "peak |f_x|", "N", "forces"),
+    Metric("peak_force_y", "peak |f_y|", "N", "forces"),
+    Metric("peak_force", "peak force", "N", "forces", summary=True, group=("median", "max")),
+    Metric("force_energy", "force energy", "N²·s", "forces", summary=True),
+    Metric("force_fuel", "force fuel", "N·s", "forces"),
+    Metric("t_end", "end time", "s", "t_end"),
+)
+
+#: the metric vector of the compiled kernel (its built-in part; the plug-in metrics follow)
+OUT = layout("Metrics", (m.name for m in BUILTIN))
+#: the built-in metrics' names (what the golden outputs hold)
+BUILTIN_NAMES = names(OUT)
 N_METRICS = len(OUT)
 
 #: the accumulator: ``out_*`` = index of the last sample outside the band (-1: none), the
@@ -60,49 +139,144 @@ N_ACC = len(ACC)
 #: computes exactly these metrics (``nhstab.simulate(..., metrics=...)``; a kernel compiled for
 #: a selection skips the other parts at every step). ``t_end`` and the sample count every
 #: settling time needs are always kept.
-PARTS = (
-    ("settling", ("settling_s", "settled")),
-    ("settling_components", tuple(f"settling_x{i}" for i in range(1, 7))),
-    ("surface_settling", ("surface_settling_s1", "surface_settling_s2", "surface_settling_s3",
-                          "surface_settling_s")),
-    ("errors", ("iae", "ise", "itae")),
-    ("effort", ("energy", "fuel", "energy_w", "fuel_w")),
-    ("peaks", ("peak_v1", "peak_v2", "peak_w")),
-    ("chattering", ("chattering_tv_v1", "chattering_tv_v2", "chattering_tv_w")),
-    ("sign_changes", ("sign_changes_s1", "sign_changes_s2", "sign_changes_s3")),
-    ("final_norm", ("final_norm",)),
-    ("theta", ("max_abs_theta_deg",)),
-    ("forces", ("peak_force_x", "peak_force_y", "peak_force", "force_energy", "force_fuel")),
-    ("t_end", ("t_end",)),
-)
+PARTS = tuple((p, tuple(m.name for m in BUILTIN if m.part == p))
+              for p in dict.fromkeys(m.part for m in BUILTIN))
 PART = layout("MetricParts", (name for name, _ in PARTS))
 #: every part computed: the default kernel's selection
 ALL_PARTS = (True,) * len(PART)
 _PART_OF = {m: i for i, (_, ms) in enumerate(PARTS) for m in ms}
-if sorted(_PART_OF) != sorted(METRIC_NAMES):  # pragma: no cover - a declaration error
-    raise RuntimeError("metrics.PARTS must name every metric of OUT exactly once")
+
+#: the entry-point group of plug-in metrics (docs/plugins.md, "A metric of your own")
+GROUP = "nhstab.metrics"
+_HOOKS = ("init", "sample", "final")
+
+
+@cache
+def plugin_metrics() -> tuple[Metric, ...]:
+    """The installed plug-in metrics, by name (their kernel slots and columns follow the
+    built-in ones in this order).
+
+    Raises
+    ------
+    nhstab.registry.PluginError
+        A registered metric that cannot be used; the message names it and the problem.
+    """
+    from .registry import PluginError, load_plugin, plugins
+
+    out = {}
+    for p in sorted({p.name: p for p in plugins("metric").values()}.values(),
+                    key=lambda p: p.name):
+        m = load_plugin(p)
+        if not isinstance(m, Metric):
+            raise PluginError(f"{p.label}: is not a nhstab.metrics.Metric")
+        if m.name != p.name or not m.name.isidentifier() or m.name in OUT._fields:
+            raise PluginError(f"{p.label}: its name {m.name!r} must be the entry point's, a"
+                              " Python identifier, and not a built-in metric's")
+        if not (isinstance(m.n_acc, int) and m.n_acc >= 1):
+            raise PluginError(f"{p.label}: n_acc = {m.n_acc!r} must be an int >= 1")
+        for role in _HOOKS:
+            if not hasattr(getattr(m, role), "py_func"):
+                raise PluginError(f"{p.label}: {role} must be a numba.njit function")
+        if not callable(m.reference):
+            raise PluginError(f"{p.label}: reference must be a function of the samples")
+        out[m.name] = m
+    return tuple(out.values())
+
+
+def declared() -> tuple[Metric, ...]:
+    """Every metric a run reports: the built-in ones, then the installed plug-ins'."""
+    return BUILTIN + plugin_metrics()
+
+
+def metric_names() -> tuple[str, ...]:
+    """:data:`METRIC_NAMES`: the names of :func:`declared`, in order."""
+    return tuple(m.name for m in declared())
+
+
+def __getattr__(name: str):
+    # METRIC_NAMES includes the plug-in metrics, which load on first use (PEP 562)
+    if name == "METRIC_NAMES":
+        return metric_names()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def metric_parts(selection=None) -> tuple[tuple[bool, ...], tuple[str, ...]]:
-    """(which parts of :data:`PARTS` to compute, the metric names in :data:`METRIC_NAMES`
-    order) for a selection of metric names; ``None`` means all.
+    """(which parts of :data:`PARTS` to compute, then one flag per plug-in metric; the metric
+    names in :data:`METRIC_NAMES` order) for a selection of metric names; ``None`` means all.
 
     Raises
     ------
     ValueError
         An empty selection or an unknown name, naming it.
     """
+    known = metric_names()
     if selection is None:
-        return ALL_PARTS, METRIC_NAMES
+        return (True,) * (len(PART) + len(plugin_metrics())), known
     chosen = (selection,) if isinstance(selection, str) else tuple(selection)
-    unknown = [m for m in chosen if m not in _PART_OF]
+    unknown = [m for m in chosen if m not in known]
     if unknown or not chosen:
         raise ValueError(f"metrics: unknown metric {unknown[0]!r} (known: "
-                         f"{', '.join(METRIC_NAMES)})" if unknown else
+                         f"{', '.join(known)})" if unknown else
                          "metrics: the selection is empty (None computes every metric)")
-    want = {_PART_OF[m] for m in chosen} | {PART.t_end}
-    return (tuple(i in want for i in range(len(PART))),
-            tuple(m for m in METRIC_NAMES if m in chosen))
+    plug = [m.name for m in plugin_metrics()]
+    want = {_PART_OF.get(m, len(PART) + plug.index(m) if m in plug else 0) for m in chosen}
+    want |= {PART.t_end}
+    return (tuple(i in want for i in range(len(PART) + len(plug))),
+            tuple(m for m in known if m in chosen))
+
+
+def kernel_binding(parts: tuple[bool, ...] | None = None) -> str:
+    """The generated kernel's ``# bound: plugin_metrics`` text (:mod:`nhstab.kernels`).
+
+    Without plug-in metrics, the template's line. With them, ``metrics_init``,
+    ``metrics_sample`` and ``metrics_final`` become wrappers that call the built-in ones and
+    then each selected plug-in metric's function on its own slots ``acc[N_ACC + ...]`` (its
+    value at ``out[N_METRICS + j]``; NaN when not selected), and ``N_ACC`` grows by their
+    slots: the kernel's loops take it from there, unchanged.
+    """
+    plug = plugin_metrics()
+    if not plug:
+        return "_PLUGIN_METRICS = ()"
+    on = parts[len(PART):] if parts is not None else (True,) * len(plug)
+    lines = [f"_PLUGIN_METRICS = {tuple(m.name for m in plug)!r}"]
+    init, sample, final = [], [], []
+    o = N_ACC
+    for j, (m, want) in enumerate(zip(plug, on, strict=True)):
+        for role in _HOOKS:
+            fn = getattr(m, role).py_func
+            lines.append(f"from {fn.__module__} import {fn.__name__} as _m{j}_{role}")
+        s = f"acc[{o}:{o + m.n_acc}]"
+        o += m.n_acc
+        init.append(f"    _m{j}_init({s}, x0)" if want else "    pass")
+        sample.append(f"    _m{j}_sample({s}, k, t, h, x, u, aux)" if want else "    pass")
+        final.append(f"    out[{N_METRICS + j}] = _m{j}_final({s}, h, completed)" if want
+                     else f"    out[{N_METRICS + j}] = np.nan")
+    sig = "acc, k, t, h, x, u, aux, n_surf, surf, has_w, f, physical, theta, eps_abs, want"
+    lines += [
+        "_builtin_init, _builtin_sample, _builtin_final = (metrics_init, metrics_sample,"
+        " metrics_final)",
+        f"N_ACC = {o}",
+        "", "",
+        "@njit(cache=True)",
+        "def metrics_init(acc, x0, eps_rel, eps_abs):",
+        "    _builtin_init(acc, x0, eps_rel, eps_abs)", *init,
+        "", "",
+        '@njit(cache=True, inline="always")',
+        f"def metrics_sample({sig}):",
+        f"    _builtin_sample({sig})", *sample,
+        "", "",
+        "@njit(cache=True)",
+        "def metrics_final(acc, h, n_surf, has_w, physical, completed, out):",
+        "    _builtin_final(acc, h, n_surf, has_w, physical, completed, out)", *final,
+    ]
+    return "\n".join(lines)
+
+
+def plugin_references(t, X, U, AUX) -> np.ndarray:
+    """The plug-in metrics' values from one run's samples, by their numpy references (the
+    adaptive path, which has no compiled accumulator)."""
+    return np.array([float(m.reference(t, X, U, AUX)) for m in plugin_metrics()])
+
 
 # slots read in loops: tuples of indices, so no slot's position relative to another is assumed
 _OUT_SETTLING_X = tuple(getattr(OUT, f"settling_x{i}") for i in range(1, 7))

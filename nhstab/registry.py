@@ -20,6 +20,10 @@ A plug-in plant is a :class:`~nhstab.plants.Plant` subclass registered under
 ``nhstab.plants`` the same way; it declares its parameter layout and its compiled chart,
 inverse chart, input map, dynamics and angle (:class:`~nhstab.plants.PlantFunctions`), which
 the kernel generator binds into the compiled loop as it binds a law (:func:`check_plant`).
+
+A plug-in metric is a :class:`~nhstab.metrics.Metric` registered under ``nhstab.metrics``
+(checked by :func:`nhstab.metrics.plugin_metrics`); every installed one is a metric of every
+run, and their names, versions and sources enter every kernel's cache key.
 """
 
 from __future__ import annotations
@@ -36,11 +40,12 @@ from . import _checks
 from ._checks import KernelError
 
 __all__ = ["GROUPS", "PluginError", "Plugin", "resolve", "plugins", "builtin_targets",
-           "check_controller", "check_plant", "plugin_provenance", "plugin_of",
+           "check_controller", "check_plant", "plugin_provenance", "plugin_of", "load_plugin",
            "code_provenance"]
 
 #: the entry-point group of each kind of component
-GROUPS = {"controller": "nhstab.controllers", "plant": "nhstab.plants"}
+GROUPS = {"controller": "nhstab.controllers", "plant": "nhstab.plants",
+          "metric": "nhstab.metrics"}
 
 
 class PluginError(ValueError):
@@ -65,9 +70,10 @@ class Plugin:
 
 def _bases():
     from .controllers.base import Controller
+    from .metrics import Metric
     from .plants import Plant
 
-    return {"controller": Controller, "plant": Plant}
+    return {"controller": Controller, "plant": Plant, "metric": Metric}
 
 
 @cache
@@ -132,13 +138,18 @@ def check_plant(cls: type, label: str) -> None:
         raise PluginError(f"{label}: {exc}") from None
 
 
-def _load(p: Plugin) -> type:
+def load_plugin(p: Plugin):
+    """What the entry point names, imported; :class:`PluginError` if its import fails."""
     try:
-        cls = p.entry_point.load()
+        return p.entry_point.load()
     except AttributeError as exc:  # a gain read but not declared: P.<name> at import
         raise PluginError(f"{p.label}: fails to import: {exc}") from None
     except Exception as exc:  # noqa: BLE001 - any import error of user code: one line
         raise PluginError(f"{p.label}: fails to import: {type(exc).__name__}: {exc}") from None
+
+
+def _load(p: Plugin) -> type:
+    cls = load_plugin(p)
     (check_plant if p.kind == "plant" else check_controller)(cls, p.label)
     return cls
 

@@ -66,7 +66,7 @@ class SimulationResult:
     ``n_rows[b]`` rows of run ``b`` are valid (a terminated run keeps its trajectory up to the
     event; the remaining rows are NaN). In memory ``data`` is channel-major, as the kernel
     writes it: ``data[:, :, c]`` is one contiguous block (a transposed view, not C-ordered).
-    ``metrics`` maps every name of :data:`nhstab._metrics.METRIC_NAMES` to an array over runs;
+    ``metrics`` maps every name of :data:`nhstab.METRIC_NAMES` to an array over runs;
     "not settled" is ``inf`` with ``settled`` False. The arrays are read-only and ``metrics``
     and ``settings`` are read-only mappings.
     """
@@ -353,7 +353,7 @@ def simulate(
     if method in FIXED_METHODS:
         n_out = n_full if store_trajectory else 0
         out = _channel_major(nb, n_out, n_ch)
-        metrics = np.empty((nb, _metrics.N_METRICS))
+        metrics = np.empty((nb, len(_metrics.metric_names())))
         status = np.zeros(nb, dtype=np.int64)
         n_rows = np.zeros(nb, dtype=np.int64)
         t_event = np.zeros(nb)
@@ -398,7 +398,7 @@ def simulate(
         for s, te in zip(status_names, t_event, strict=True)
     )
     metric_dict = {name: _freeze(metrics[:, i].copy()) for i, name in
-                   enumerate(_metrics.METRIC_NAMES) if name in wanted}
+                   enumerate(_metrics.metric_names()) if name in wanted}
     return SimulationResult(
         t=_freeze(t_rows), data=out, channels=tuple(channels), n_rows=_freeze(n_rows),
         status=status_names, message=messages, t_end=_freeze(t_event), metrics=metric_dict,
@@ -507,7 +507,7 @@ def _adaptive(method, fid, plant, pc, pd, bias, c0, surf, cp, terms, nterm, omeg
     from scipy.integrate import solve_ivp  # imported here: it costs ~0.5 s of start-up
     nb = x0.shape[0]
     out = _channel_major(nb, len(t_rows), n_ch).transpose(1, 2, 0)  # (run, row, channel)
-    metrics = np.empty((nb, _metrics.N_METRICS))
+    metrics = np.empty((nb, len(_metrics.metric_names())))
     status = np.zeros(nb, dtype=np.int64)
     n_rows = np.zeros(nb, dtype=np.int64)
     t_event = np.zeros(nb)
@@ -557,9 +557,10 @@ def _adaptive(method, fid, plant, pc, pd, bias, c0, surf, cp, terms, nterm, omeg
                 row = np.concatenate([row, ya[:6], f])
             out[b, r] = row
         if n:
-            metrics[b] = _metrics.metrics_from_samples(
+            metrics[b, :_metrics.N_METRICS] = _metrics.metrics_from_samples(
                 sol.t, X, U, AUX, F, TH, c0.n_surfaces, surf, c0.has_w, physical, st == 0,
                 float(eps_rel), float(eps_abs))
+            metrics[b, _metrics.N_METRICS:] = _metrics.plugin_references(sol.t, X, U, AUX)
         else:  # pragma: no cover - solve_ivp always returns t0
             metrics[b] = np.nan
         status[b] = st

@@ -275,10 +275,11 @@ def test_selected_metrics_equal_the_full_kernels_and_only_they_are_returned():
 
 def test_every_metric_selected_is_the_default_kernel():
     from nhstab import kernels
-    from nhstab.metrics import ALL_PARTS, metric_parts
+    from nhstab.metrics import ALL_PARTS, metric_parts, plugin_metrics
 
-    assert metric_parts(None) == (ALL_PARTS, METRIC_NAMES)
-    assert metric_parts(METRIC_NAMES) == (ALL_PARTS, METRIC_NAMES)
+    every = (True,) * (len(ALL_PARTS) + len(plugin_metrics()))  # a flag per plug-in metric
+    assert metric_parts(None) == (every, METRIC_NAMES)
+    assert metric_parts(METRIC_NAMES) == (every, METRIC_NAMES)
     assert kernels._paths(ASMC, FreeLink, ALL_PARTS) == kernels._paths(ASMC, FreeLink)
     parts, names = metric_parts("iae")
     assert names == ("iae",) and sum(parts) == 2  # its part and t_end's
