@@ -97,11 +97,7 @@ _COMPARISON_COLUMNS = (
     ("n", "n"), ("settled", "settled"), ("success_rate", "success rate"),
     ("ci", "95% interval"), ("settling_median", "settling median (s)"),
     ("settling_iqr", "settling IQR (s)"), ("settling_p95", "settling p95 (s)"),
-    ("max_abs_theta_deg_median", "max |θ| median (deg)"),
-    ("max_abs_theta_deg_max", "max |θ| worst (deg)"), ("peak_v1_median", "peak |v₁| median"),
-    ("peak_v2_median", "peak |v₂| median"), ("peak_force_median", "peak force median (N)"),
-    ("peak_force_max", "peak force worst (N)"), ("chattering_tv_v2_median", "TV(v₂) median"),
-)
+)  # then the declared per-group metrics (comparison.group_metrics)
 
 
 def _comparison_table(frame: pd.DataFrame, keys: Sequence[str], *,
@@ -110,7 +106,8 @@ def _comparison_table(frame: pd.DataFrame, keys: Sequence[str], *,
     settling statistics, per-run peaks (columns that are NaN for every group left out; an
     outcome other than settled / not settled shown when some run had it)."""
     cols = [(k, label(k)) for k in keys] if keys else [("group", "group")]
-    for name, head in _COMPARISON_COLUMNS:
+    for name, head in (*_COMPARISON_COLUMNS,
+                       *((f"{c}_{stat}", h) for c, stat, h in C.group_metrics())):
         if name == "settled":
             cols.append((name, head))
             cols += [(o, o) for o in S.OUTCOMES[1:] if o in frame and

@@ -26,17 +26,20 @@ from .stats import clopper_pearson
 from .sweep_figures import OUTCOMES, outcomes
 from .tables import IDENTITY, format_value, varying_columns
 
-__all__ = ["MAX_GROUP_VALUES", "GROUP_METRICS", "group_keys", "group_labels", "group_order",
+__all__ = ["MAX_GROUP_VALUES", "group_metrics", "group_keys", "group_labels", "group_order",
            "comparison_frame", "trajectory_bands", "is_monte_carlo_axis", "BAND_CHANNELS",
            "other_group_keys", "per_group_constants"]
 
 #: a key with more distinct values than this is a continuous axis, not a comparison
 MAX_GROUP_VALUES = 20
 
-#: per-run metrics summarised per group: (column, statistic over the group's runs)
-GROUP_METRICS = (("max_abs_theta_deg", "median"), ("max_abs_theta_deg", "max"),
-                 ("peak_v1", "median"), ("peak_v2", "median"), ("peak_force", "median"),
-                 ("peak_force", "max"), ("chattering_tv_v2", "median"))
+
+def group_metrics() -> list[tuple[str, str, str]]:
+    """Per-run metrics summarised per group, as declared (``nhstab.metrics.Metric.group``, a
+    plug-in metric's too): (column, statistic over the group's runs, its header)."""
+    from nhstab.metrics import declared  # beside the compiled metrics (numba): read on use
+
+    return [(m.name, stat, m.group_header(stat)) for m in declared() for stat in m.group]
 
 #: trajectory channels of the per-group bands (``norm_inf`` is ‖x‖∞, notes §6)
 BAND_CHANNELS = ("norm_inf", "v1", "v2")
@@ -185,7 +188,7 @@ def comparison_frame(runs: pd.DataFrame, keys: Sequence[str], *,
     ``settling_iqr`` (q75 − q25), ``settling_p95`` over the group's *settled* runs (settling
     time as defined in technical notes §6; a run that did not settle has none; quantiles by
     linear interpolation, numpy's default), then ``<metric>_<stat>`` for each of
-    :data:`GROUP_METRICS` present in the runs (NaN-skipping: forces exist at ``physical``
+    :func:`group_metrics` present in the runs (NaN-skipping: forces exist at ``physical``
     only).
     """
     keys = list(keys)
@@ -207,7 +210,7 @@ def comparison_frame(runs: pd.DataFrame, keys: Sequence[str], *,
         row.update(success_rate=k / n if n else math.nan, ci_low=lo, ci_high=hi,
                    settling_median=_q(st, 0.5), settling_iqr=_q(st, 0.75) - _q(st, 0.25),
                    settling_p95=_q(st, 0.95))
-        for col, stat in GROUP_METRICS:
+        for col, stat, _ in group_metrics():
             if col not in runs.columns:
                 continue
             v = g[col].to_numpy(dtype=float)

@@ -19,12 +19,16 @@ import pandas as pd
 from nhstab.store import STORE_COLUMNS
 
 __all__ = ["Cell", "Table", "format_value", "cell", "varying_columns", "config_columns",
-           "summary_table", "summary_keys", "frame_table", "label", "KEY_METRICS", "NOT_CONFIG",
+           "summary_table", "summary_keys", "frame_table", "label", "key_metrics", "NOT_CONFIG",
            "is_settling"]
 
-#: metrics shown in a comparison report's summary table (when recorded for some run)
-KEY_METRICS = ("settling_s", "surface_settling_s", "final_norm", "max_abs_theta_deg",
-               "peak_v1", "peak_v2", "peak_force", "force_energy", "energy", "chattering_tv_v2")
+
+def key_metrics() -> tuple[str, ...]:
+    """Metrics shown in a report's summary table (when recorded for some run): those declared
+    ``summary`` (:class:`nhstab.metrics.Metric`; a plug-in metric's too)."""
+    from nhstab.metrics import declared  # beside the compiled metrics (numba): read on use
+
+    return tuple(m.name for m in declared() if m.summary)
 
 #: configuration columns shown first (before status and metrics; other varying config after)
 IDENTITY = ("case", "plant", "controller", "fidelity", "ic_mapping", "adaptation", "disturbance")
@@ -48,14 +52,9 @@ def is_settling(key: str) -> bool:
                                                                           "surface_settling"))
 
 
-_LABELS = {
-    "settling_s": "settling (s)", "surface_settling_s": "surfaces settle (s)",
-    "final_norm": "final ‖x‖∞", "max_abs_theta_deg": "max |θ| (deg)", "peak_v1": "peak |v₁|",
-    "peak_v2": "peak |v₂|", "peak_force": "peak force (N)", "force_energy": "force energy",
-    "energy": "input energy", "chattering_tv_v2": "TV(v₂)", "run_id": "run id",
-    "ic_mapping": "IC mapping", "claimed_settling_s": "claimed (s)",
-    "claimed_surface_s": "claimed surfaces (s)", "trivial_ic": "IC at origin",
-}
+#: headers of the columns that are not metrics (a metric's is its declaration's)
+_LABELS = {"run_id": "run id", "ic_mapping": "IC mapping", "claimed_settling_s": "claimed (s)",
+           "claimed_surface_s": "claimed surfaces (s)", "trivial_ic": "IC at origin"}
 
 
 @dataclass(frozen=True)
@@ -185,7 +184,7 @@ def frame_table(df: pd.DataFrame, keys: Sequence[str], *, labels: Sequence[str] 
     return Table(keys, labels, tuple(rows), numeric)
 
 
-def summary_table(runs: pd.DataFrame, *, metrics: Sequence[str] = KEY_METRICS,
+def summary_table(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None,
                   extra: Sequence[str] = ()) -> Table:
     """The comparison report's summary: varying identity columns (case, plant, law, fidelity,
     ...), status, key metrics, the other varying config (gains, IC, ...), run id.
@@ -194,9 +193,9 @@ def summary_table(runs: pd.DataFrame, *, metrics: Sequence[str] = KEY_METRICS,
     ----------
     runs : pandas.DataFrame
         Runs table (``Store.load_runs`` rows of the selection).
-    metrics : sequence of str
-        Metric columns to show; one that is NaN for every run (e.g. forces without a
-        ``physical`` run) is left out.
+    metrics : sequence of str, optional
+        Metric columns to show (default :func:`key_metrics`); one that is NaN for every run
+        (e.g. forces without a ``physical`` run) is left out.
     extra : sequence of str
         Further columns shown after the varying ones (e.g. ``case``).
 
@@ -205,22 +204,24 @@ def summary_table(runs: pd.DataFrame, *, metrics: Sequence[str] = KEY_METRICS,
     Table
     """
     keys = summary_keys(runs, metrics=metrics, extra=extra)
-    labels = [_LABELS.get(k, k) for k in keys]
+    labels = [label(k) for k in keys]
     return frame_table(runs, keys, labels=labels, settled=_settled_flags(runs))
 
 
-def summary_keys(runs: pd.DataFrame, *, metrics: Sequence[str] = KEY_METRICS,
+def summary_keys(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None,
                  extra: Sequence[str] = ()) -> list[str]:
     """The columns of :func:`summary_table`, in its order (without building any cell)."""
     vary = [c for c in varying_columns(runs) if c not in extra]
     ident = [c for c in IDENTITY if c in vary]
     rest = [c for c in vary if c not in ident]
-    shown_metrics = [m for m in metrics if m in runs.columns
-                     and runs[m].notna().any()]
+    shown_metrics = [m for m in (key_metrics() if metrics is None else metrics)
+                     if m in runs.columns and runs[m].notna().any()]
     return [*[c for c in extra if c in runs.columns], *ident, "status", *shown_metrics, *rest,
             "run_id"]
 
 
 def label(key: str) -> str:
-    """Human header of a column (falls back to the column name)."""
-    return _LABELS.get(key, key)
+    """Human header of a column: a metric's declared header, else the column name."""
+    from nhstab.metrics import declared
+
+    return _LABELS.get(key) or next((m.header for m in declared() if m.name == key), key)
