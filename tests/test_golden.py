@@ -50,6 +50,7 @@ import pytest
 
 import nhstab
 from nhstab.controllers.switching import as_switch
+from nhstab.metrics import BUILTIN_NAMES  # the golden outputs hold nhstab's own metrics
 
 GOLDEN = Path(__file__).resolve().parent / "golden"
 sys.path.insert(0, str(GOLDEN))
@@ -57,7 +58,7 @@ sys.path.insert(0, str(GOLDEN))
 import make_golden  # noqa: E402
 
 EPS = float(np.finfo(float).eps)
-SETTLING = [m for m in nhstab.METRIC_NAMES if m.startswith(("settling", "surface_settling"))]
+SETTLING = [m for m in BUILTIN_NAMES if m.startswith(("settling", "surface_settling"))]
 #: the horizon (s) of every ``nhstab reproduce`` job (runner.studies.reproduce.plan)
 REPRO_HORIZON = 20.0
 #: the integrator step (s) of the reproduce jobs (conf/sim/default.yaml's sim.dt)
@@ -151,7 +152,7 @@ def check_metrics(label: str, got: dict, want: pd.Series, dt: float, tol: float 
     assert got["status"] == want["status"], (label, got["status"], want["status"], where)
     if "n_rows" in want:
         assert got["n_rows"] == want["n_rows"], (label, got["n_rows"], want["n_rows"], where)
-    for name in nhstab.METRIC_NAMES:
+    for name in BUILTIN_NAMES:
         a, b = float(got[name]), float(want[name])
         if name in SETTLING:
             assert _same_settling(a, b, dt), (label, name, a, b, where)
@@ -176,7 +177,7 @@ def check_columns(label: str, got: pd.DataFrame, want: pd.DataFrame, tol: float,
 
 
 def _metric_scales(table: pd.DataFrame) -> dict[str, float]:
-    return {name: _scale(table[name]) for name in nhstab.METRIC_NAMES}
+    return {name: _scale(table[name]) for name in BUILTIN_NAMES}
 
 
 GOLDEN_RTOL = rtol(make_golden.HORIZON, make_golden.DT)
@@ -188,7 +189,7 @@ def test_golden_run(label, golden_traj, golden_metrics, machines):
     df, row = make_golden.trajectory_and_metrics(label)
     df2, row2 = make_golden.trajectory_and_metrics(label)
     pd.testing.assert_frame_equal(df, df2, check_exact=True)
-    assert all(_same(float(row[m]), float(row2[m])) for m in nhstab.METRIC_NAMES), label
+    assert all(_same(float(row[m]), float(row2[m])) for m in BUILTIN_NAMES), label
     law = make_golden.RUNS[label][0]
     tol = None if SWITCHING[law] else GOLDEN_RTOL
     check_metrics(label, row, golden_metrics.loc[label], make_golden.DT, tol,
@@ -299,13 +300,13 @@ lay.layout = lambda typename, slots: orig(typename, tuple(reversed(tuple(slots))
 sys.modules["nhstab.layout"] = lay
 sys.path.insert(0, sys.argv[2])
 import make_golden
-import nhstab
 from nhstab.controllers.asmc import P
+from nhstab.metrics import BUILTIN_NAMES
 assert P.k1 == len(P) - 1, "not permuted"
 out = {}
 for label in sys.argv[3:]:
     df, row = make_golden.trajectory_and_metrics(label)
-    out[label] = {"metrics": {k: row[k] for k in nhstab.METRIC_NAMES},
+    out[label] = {"metrics": {k: row[k] for k in BUILTIN_NAMES},
                   "traj": {c: df[c].tolist() for c in df.columns if c != "label"}}
 print(json.dumps(out))
 """

@@ -50,6 +50,7 @@ sys.path.insert(0, str(HERE.parent))
 from cases import case, make_controller  # noqa: E402
 
 import nhstab  # noqa: E402
+from nhstab.metrics import BUILTIN_NAMES  # noqa: E402 - the golden files hold these
 
 #: the IC of every golden run (thesis notation; inside both plants' charts, not the origin)
 IC = (0.3, -0.4, 0.5, -0.2, 0.6, -0.3)
@@ -124,7 +125,7 @@ def trajectory_and_metrics(label: str) -> tuple[pd.DataFrame, dict]:
     df.insert(0, "label", label)
     row = {"label": label, "status": res.status[0], "t_end": float(res.t_end[0]),
            "n_rows": int(res.n_rows[0]), "columns": ",".join(df.columns[1:])}
-    row.update({k: float(v[0]) for k, v in res.metrics.items()})
+    row.update({k: float(res.metrics[k][0]) for k in BUILTIN_NAMES})
     return df, row
 
 
@@ -148,7 +149,7 @@ def reproduction_metrics() -> pd.DataFrame:
             isinstance(row["adaptation"], float) and math.isnan(row["adaptation"])) \
             else str(row["adaptation"])
         row["status"] = rec["status"]
-        row.update({k: float(rec[k]) for k in nhstab.METRIC_NAMES})
+        row.update({k: float(rec[k]) for k in BUILTIN_NAMES})
         rows.append(row)
     return pd.DataFrame(rows)
 
