@@ -35,11 +35,11 @@ MAX_GROUP_VALUES = 20
 
 
 def group_metrics() -> list[tuple[str, str, str]]:
-    """Per-run metrics summarised per group, as declared (``nhstab.metrics.Metric.group``, a
-    plug-in metric's too): (column, statistic over the group's runs, its header)."""
+    """(column, statistic over a group's runs, header) of each one declared (``Metric.group``)."""
     from nhstab.metrics import declared  # beside the compiled metrics (numba): read on use
 
     return [(m.name, stat, m.group_header(stat)) for m in declared() for stat in m.group]
+
 
 #: trajectory channels of the per-group bands (``norm_inf`` is ‖x‖∞, notes §6)
 BAND_CHANNELS = ("norm_inf", "v1", "v2")

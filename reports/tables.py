@@ -24,8 +24,7 @@ __all__ = ["Cell", "Table", "format_value", "cell", "varying_columns", "config_c
 
 
 def key_metrics() -> tuple[str, ...]:
-    """Metrics shown in a report's summary table (when recorded for some run): those declared
-    ``summary`` (:class:`nhstab.metrics.Metric`; a plug-in metric's too)."""
+    """Metrics a summary table shows (if recorded for some run): those declared ``summary``."""
     from nhstab.metrics import declared  # beside the compiled metrics (numba): read on use
 
     return tuple(m.name for m in declared() if m.summary)
@@ -130,9 +129,9 @@ def cell(key: str, v, *, not_settled: bool = False) -> Cell:
 
 def config_columns(runs: pd.DataFrame) -> list[str]:
     """Columns of a runs table that describe configuration (not metrics or bookkeeping)."""
-    import nhstab  # the metric names live beside the compiled metrics (numba): read on use
+    from nhstab.metrics import metric_names  # beside the compiled metrics (numba): on use
 
-    metrics = set(nhstab.METRIC_NAMES)
+    metrics = set(metric_names())
     return [c for c in runs.columns if c not in metrics and c not in NOT_CONFIG
             and not c.startswith(_NOT_CONFIG_PREFIXES)]
 

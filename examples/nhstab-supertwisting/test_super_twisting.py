@@ -2,6 +2,7 @@ import math
 
 import numpy as np
 from nhstab_supertwisting import SuperTwisting
+from nhstab_supertwisting.metrics import ISE_X
 
 import nhstab
 
@@ -27,3 +28,12 @@ def test_the_compiled_law_is_the_reference_and_it_settles():
     recorded = [res.channel(c)[0] for c in ("v1", "v2", "w", "s1", "s2")]
     np.testing.assert_allclose(recorded, [*u, *aux[:2]], rtol=1e-12)
     assert res.status[0] == "ok" and res.metrics["settling_s"][0] < 6.0
+
+
+def test_the_metric_is_its_numpy_reference_over_every_step():
+    model = nhstab.Model(nhstab.FreeLink(), "thesis")
+    x0 = model.initial_state(np.array([0, 0.01, 0.6, 0, 1.2, -0.25]))
+    res = nhstab.simulate(model, SuperTwisting(), x0, horizon=2.0, dt=1e-3, output_dt=1e-3)
+    X = np.stack([res.channel(f"x{i}") for i in range(1, 7)], axis=-1)
+    want = ISE_X.reference(res.t, X, None, None)
+    assert math.isclose(res.metrics["ise_x"][0], want, rel_tol=1e-12) and want > 0
