@@ -237,7 +237,9 @@ def kernel_binding(parts: tuple[bool, ...] | None = None) -> str:
     plug = plugin_metrics()
     if not plug:
         return "_PLUGIN_METRICS = ()"
-    on = parts[len(PART):] if parts is not None else (True,) * len(plug)
+    # a selection made without the plug-ins (built-in parts only) computes them
+    on = tuple(parts[len(PART):]) if parts is not None and len(parts) > len(PART) else ()
+    on = on or (True,) * len(plug)
     lines = [f"_PLUGIN_METRICS = {tuple(m.name for m in plug)!r}"]
     init, sample, final = [], [], []
     o = N_ACC

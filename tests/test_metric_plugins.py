@@ -110,3 +110,34 @@ def test_a_sweep_stores_it_query_reads_it_reports_show_it(ise_x, tmp_path):
             for r in rows:
                 assert f"{r['ise_x']:.4g}" in html
     assert np.isfinite([r["ise_x"] for r in rows]).all()
+
+
+def test_the_builtin_metrics_are_those_of_a_kernel_without_it_and_both_loops_agree(
+        ise_x, monkeypatch):
+    """Bit for bit: the plug-in's slots follow the built-in accumulator, which it never
+    touches; the batch-major loop (``run_chunk``) gives the run-by-run loop's values."""
+    model = nhstab.Model(nhstab.FreeLink(), "thesis")
+    law = nhstab.LinearFeedback(K=((1.0, 2.0, 0, 0, 0, 0), (0, 0, 1.0, 2.0, 0, 0),
+                                   (0, 0, 0, 0, 1.0, 2.0)))
+    x0 = model.initial_state(np.random.default_rng(1).uniform(-0.5, 0.5, (5, 6)))
+    kw = dict(horizon=1.0, dt=1e-3, store_trajectory=False)
+    full = nhstab.simulate(model, law, x0, **kw)
+    monkeypatch.setattr(kernels, "LOOP", "run_chunk")
+    chunk = nhstab.simulate(model, law, x0, **kw)
+    monkeypatch.undo()
+    assert full.metrics.keys() == chunk.metrics.keys() and "ise_x" in full.metrics
+    for name in full.metrics:
+        assert np.array_equal(full.metrics[name], chunk.metrics[name], equal_nan=True), name
+    for where in (metrics, kernels):
+        monkeypatch.setattr(where, "plugin_metrics", lambda: ())
+    for fn in (kernels.kernel_key, kernels._load):
+        fn.cache_clear()
+    try:
+        bare = nhstab.simulate(model, law, x0, **kw)
+    finally:
+        monkeypatch.undo()
+        for fn in (kernels.kernel_key, kernels._load):
+            fn.cache_clear()
+    assert tuple(bare.metrics) == metrics.BUILTIN_NAMES
+    for name in metrics.BUILTIN_NAMES:
+        assert np.array_equal(full.metrics[name], bare.metrics[name], equal_nan=True), name
