@@ -189,8 +189,9 @@ def declared() -> tuple[Metric, ...]:
 
 
 def metric_names() -> tuple[str, ...]:
-    """:data:`METRIC_NAMES`: the names of :func:`declared`, in order."""
-    return tuple(m.name for m in declared())
+    """:data:`METRIC_NAMES`: the built-in metrics in their slots' order (:data:`OUT`), then
+    the plug-ins' (their slots follow)."""
+    return BUILTIN_NAMES + tuple(m.name for m in plugin_metrics())
 
 
 def __getattr__(name: str):
