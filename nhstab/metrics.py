@@ -33,6 +33,7 @@ __all__ = [  # noqa: F822 - METRIC_NAMES is the module's __getattr__ (plug-ins l
     "plugin_references", "metric_parts", "metrics_init", "metrics_sample", "metrics_final",
     "metrics_from_samples"]
 
+
 @dataclass(frozen=True)
 class Metric:
     """One metric, declared once: everything else (the metric vector :data:`OUT`, the parts
