@@ -52,8 +52,8 @@ from numba import njit
 
 from ._checks import KernelError, check_law, check_plant, law_module
 from ._provenance import kernel_source_hash
-from .metrics import plugin_metrics
-from .registry import plugin_of, plugin_provenance
+from .metrics import plugin_key
+from .registry import plugin_of
 
 __all__ = ["LOOP", "kernel", "kernel_key", "compile_kernels", "is_compiled", "no_update",
            "law_source_files", "COMPILE_ESTIMATE_S", "KernelError", "Features", "NOMINAL",
@@ -144,8 +144,7 @@ def kernel_key(cls: type, plant: type | None = None) -> str:
         for path in law_source_files(part):
             h.update(str(path.name).encode())
             h.update(path.read_bytes())
-    for m in plugin_metrics():  # bound into every kernel (metrics.kernel_binding)
-        h.update(f"metric {m.name} {plugin_provenance('metric', m.name)}".encode())
+    h.update(plugin_key().encode())  # bound into every kernel (metrics.kernel_binding)
     return h.hexdigest()[:16]
 
 

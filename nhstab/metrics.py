@@ -29,9 +29,9 @@ from .layout import layout, names
 
 __all__ = [  # noqa: F822 - METRIC_NAMES is the module's __getattr__ (plug-ins load on use)
     "Metric", "BUILTIN", "BUILTIN_NAMES", "METRIC_NAMES", "N_METRICS", "OUT", "ACC", "PARTS",
-    "PART", "ALL_PARTS", "GROUP", "plugin_metrics", "declared", "metric_names", "kernel_binding",
-    "plugin_references", "metric_parts", "metrics_init", "metrics_sample", "metrics_final",
-    "metrics_from_samples"]
+    "PART", "ALL_PARTS", "GROUP", "plugin_metrics", "plugin_key", "declared", "metric_names",
+    "kernel_binding", "plugin_references", "metric_parts", "metrics_init", "metrics_sample",
+    "metrics_final", "metrics_from_samples"]
 
 
 @dataclass(frozen=True)
@@ -182,6 +182,16 @@ def plugin_metrics() -> tuple[Metric, ...]:
             raise PluginError(f"{p.label}: reference must be a function of the samples")
         out[m.name] = m
     return tuple(out.values())
+
+
+@cache
+def plugin_key() -> str:
+    """The installed plug-in metrics' names, versions and source hashes ("" without any):
+    part of every kernel's cache key, since they are bound into every kernel."""
+    from .registry import plugin_provenance
+
+    return ";".join(f"metric {m.name} {plugin_provenance('metric', m.name)}"
+                    for m in plugin_metrics())
 
 
 def declared() -> tuple[Metric, ...]:

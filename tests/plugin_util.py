@@ -11,7 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from nhstab import kernels, registry
+from nhstab import kernels, metrics, registry
 
 
 def write_package(root: Path, pkg: str, modules: dict[str, str], entry_points: str,
@@ -32,7 +32,7 @@ def write_package(root: Path, pkg: str, modules: dict[str, str], entry_points: s
 
 def clear_caches() -> None:
     for fn in (registry.plugins, registry._resolve_plugin, registry.plugin_provenance,
-               kernels.kernel_key):
+               metrics.plugin_metrics, metrics.plugin_key, kernels.kernel_key):
         fn.cache_clear()
 
 

@@ -52,7 +52,7 @@ def test_the_plugin_metric_is_in_every_place_the_names_reach(ise_x, monkeypatch)
     from nhstab import ASMC
 
     with_plugin = kernels.kernel_key(ASMC)
-    monkeypatch.setattr(kernels, "plugin_metrics", lambda: ())
+    monkeypatch.setattr(kernels, "plugin_key", lambda: "")
     kernels.kernel_key.cache_clear()
     try:
         assert kernels.kernel_key(ASMC) != with_plugin
@@ -128,8 +128,8 @@ def test_the_builtin_metrics_are_those_of_a_kernel_without_it_and_both_loops_agr
     assert full.metrics.keys() == chunk.metrics.keys() and "ise_x" in full.metrics
     for name in full.metrics:
         assert np.array_equal(full.metrics[name], chunk.metrics[name], equal_nan=True), name
-    for where in (metrics, kernels):
-        monkeypatch.setattr(where, "plugin_metrics", lambda: ())
+    monkeypatch.setattr(metrics, "plugin_metrics", lambda: ())
+    monkeypatch.setattr(kernels, "plugin_key", lambda: "")
     for fn in (kernels.kernel_key, kernels._load):
         fn.cache_clear()
     try:

@@ -158,10 +158,12 @@ def test_editing_a_plugin_changes_its_kernel_key_and_run_ids_only(plugin_path):
 
 def test_a_builtin_laws_kernel_key_reads_no_entry_points(monkeypatch, plugin_path):
     """nhstab's own classes are no plug-in's: their kernel key does not scan the installed
-    packages (~50 ms of a single run); a plug-in class is still found."""
-    from nhstab import ASMC, PPR
+    packages (~50 ms of a single run); a plug-in class is still found. (The plug-in metrics,
+    bound into every kernel, are read once per process.)"""
+    from nhstab import ASMC, PPR, metrics
 
     assert registry.plugin_of(registry.resolve("controller", "asmc_plugin")) is not None
+    metrics.plugin_key()
 
     def scan(**kw):
         raise AssertionError("entry points read for a built-in class")
