@@ -70,10 +70,9 @@ class Plugin:
 
 def _bases():
     from .controllers.base import Controller
-    from .metrics import Metric
     from .plants import Plant
 
-    return {"controller": Controller, "plant": Plant, "metric": Metric}
+    return {"controller": Controller, "plant": Plant}
 
 
 @cache
@@ -82,7 +81,9 @@ def builtin_targets(kind: str) -> dict[str, type]:
     for every class nhstab exports of that kind."""
     import nhstab
 
-    base = _bases()[kind]
+    base = _bases().get(kind)
+    if base is None:  # a metric: nhstab's own are declarations, not classes (nhstab.metrics)
+        return {}
     out = {}
     for n in nhstab.__all__:  # the public names load on first use (nhstab/__init__.py)
         obj = getattr(nhstab, n)
