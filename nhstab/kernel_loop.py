@@ -156,14 +156,17 @@ def chained_inputs(fid, ierr, u):
     """The chained inputs as the actuators deliver them (``thesis``: v1, v2, w; ``chained``:
     v1, v2, w not being applied): ``gain * u + bias`` per channel, ``ierr`` holding the gains
     (row 0) and biases (row 1), or no rows for the nominal inputs (untouched, bit for bit). A
-    law without w commands 0 on it (notes §1), so at ``thesis`` a bias on w acts alone."""
+    law without w commands 0 on it (notes §1), so at ``thesis`` a bias on w acts alone. (A
+    loop of three with a test, not a loop of 2 or 3: a trip count known when compiling is
+    unrolled, and an inner loop left in ``run_chunk``'s loop over the runs keeps that loop
+    from vectorizing.)"""
     if ierr.shape[0] > 0:
-        n = 3 if fid == 0 else 2
-        for i in range(n):
-            c = u[i]
-            if math.isnan(c) and i == 2:
-                c = 0.0
-            u[i] = ierr[0, i] * c + ierr[1, i]
+        for i in range(3):
+            if i < 2 or fid == 0:
+                c = u[i]
+                if math.isnan(c) and i == 2:
+                    c = 0.0
+                u[i] = ierr[0, i] * c + ierr[1, i]
 
 
 @njit(cache=True, inline="always")
@@ -518,17 +521,39 @@ def law_inputs(fid, t, tf, xm, z, cp, u, dz, aux, work, ierr, clip_v, vmax):
 
 
 @njit(cache=True, inline="always")
-def disturbance_chunk(tb, nt, pwm, ntm, tf, xc, d, val, n):
+def disturbance_chunk(tb, nt, pwm, ntm, tu, tf, xc, d, val, n):
     """:func:`~nhstab.kernel.disturbance` of every run of a chunk, term by term (each term one
     loop over the runs, the same operations per run in the same order): ``tb[j, :, b]`` is
     term j of run b (its integer columns read as floats: every array the loops read lives in
     the chunk's arena, see :func:`run_chunk`), ``nt[b]`` run b's number of terms, ``pwm[j]``
     the largest power of term j in the chunk, ``xc[:6, b]`` run b's chained state, ``val``
-    scratch."""
+    scratch. ``tu[j]`` is term j's (channel, state, power, freq) when every run of the chunk
+    has it with the same ones (a disturbance shared by the batch), else its channel is -1:
+    a uniform term reads one row of the time factors and of the state for every run, so its
+    loops over the runs have no select and vectorize; the others take the general loops."""
     for i in range(3):
         for b in range(n):
             d[i, b] = 0.0
     for j in range(ntm):
+        if tu[j, ITERM.channel] >= 0:
+            ch = tu[j, ITERM.channel]
+            si = tu[j, ITERM.state]
+            q = tu[j, ITERM.freq]
+            if q >= 0:
+                for b in range(n):
+                    val[b] = tb[j, TERM.coef, b] * (tb[j, TERM.alpha, b] * tf[2 * q, b]
+                                                    + tb[j, TERM.beta, b] * tf[2 * q + 1, b])
+            else:
+                for b in range(n):
+                    val[b] = tb[j, TERM.coef, b]
+            if si >= 0:
+                for _ in range(tu[j, ITERM.power]):
+                    for b in range(n):
+                        val[b] = val[b] * xc[si, b]
+            r = min(ch, 2)
+            for b in range(n):
+                d[r, b] = d[r, b] + val[b]
+            continue
         for b in range(n):
             v = tb[j, TERM.coef, b]
             fj = int(tb[j, TERM.freq, b])
@@ -550,6 +575,7 @@ def disturbance_chunk(tb, nt, pwm, ntm, tf, xc, d, val, n):
             d[0, b] = d0 + val[b] if on and ch == 0.0 else d0
             d[1, b] = d1 + val[b] if on and ch == 1.0 else d1
             d[2, b] = d2 + val[b] if on and ch != 0.0 and ch != 1.0 else d2
+
 
 @njit(cache=True, error_model="numpy", nogil=True, pipeline_class=KernelPipeline)
 def run_chunk(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, nterm,
@@ -661,6 +687,7 @@ def run_chunk(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
     ITB = np.zeros((ntb, 4, CHUNK), dtype=np.int64)
     SAVED = np.empty((N_ACC, n))  # the accumulator of a run as it stopped
     PWM = np.zeros(ntb, dtype=np.int64)  # per term, its largest power in the chunk
+    TU = np.zeros((ntb, 4), dtype=np.int64)  # per term, its integer columns if uniform
     R = np.zeros(n, dtype=np.int64)
     ST = np.zeros(n, dtype=np.int64)
     TEND = np.full(n, n_steps * h)
@@ -724,6 +751,16 @@ def run_chunk(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                 RS[sg, j, b] = math.sin(OM[j, b] * (cf * h))
         chained_state_call(fid, column(PD, b), column(YA, b), column(X, b))
         metrics_init(column(MACC, b), column(X, b), eps_rel, eps_abs)
+    # terms every run of the chunk has with the same integer columns (disturbance_chunk)
+    for j in range(ntm):
+        for c in range(4):
+            TU[j, c] = ITB[j, c, 0]
+        for b in range(n):
+            same = j < nterm[lo + b]
+            for c in range(4):
+                same = same and ITB[j, c, b] == TU[j, c]
+            if not same:
+                TU[j, ITERM.channel] = -1
     # rows 0..5 of the stage and step states, the chained and controller parts (views once)
     YS6 = X if physical else YS[:6]
     YA6 = X if physical else YA[:6]
@@ -840,7 +877,7 @@ def run_chunk(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                     law_inputs(fid, ts, column(TFS, b), column(XM if measured else YS6, b),
                                column(YZ, b), column(CP, b), column(U, b), column(DZ, b),
                                column(AUX, b), column(WORK, b), column(IERR, b), clip_v, vmx)
-            disturbance_chunk(TB, NT, PWM, ntm, TFS, XC, D, V, n)
+            disturbance_chunk(TB, NT, PWM, ntm, TU, TFS, XC, D, V, n)
             if physical and not held:
                 for b in range(n):
                     physical_forces(column(PC, b), column(YS, b), column(XM, b), use_noise,

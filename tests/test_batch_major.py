@@ -75,6 +75,25 @@ def test_runs_that_stop_and_mixed_input_channels_across_chunks(monkeypatch):
                                                         (8, 11)]
 
 
+def test_runs_with_different_disturbances_in_one_chunk(monkeypatch):
+    """A chunk whose runs have different disturbance terms (their number, channel, state,
+    power, frequency): the terms the runs share take the uniform loops of
+    ``disturbance_chunk``, the others its general ones; both equal ``run_batch`` bit for bit."""
+    from nhstab.disturbances import Disturbance, Term
+
+    monkeypatch.setattr(sim, "CHUNK", 5)
+    model = nhstab.Model(nhstab.FreeLink(), "thesis")
+    x0 = _ics(model, 7, seed=2)
+    other = Disturbance(terms=(Term("d2", 0.3, "cos", 20.0, 0.4, "x1", 1),
+                               Term("d1", 0.2, "sin", 7.0, 0.0, "x3", 2),
+                               Term("d3", -0.1)))
+    dists = [nhstab.THESIS_DISTURBANCE, other, Disturbance(), nhstab.THESIS_DISTURBANCE,
+             other, nhstab.THESIS_DISTURBANCE, nhstab.THESIS_DISTURBANCE]
+    a, b = _both(monkeypatch, model, nhstab.ASMCBF(**_GAINS), x0, horizon=0.2, dt=1e-3,
+                 disturbance=dists, output_dt=0.01)
+    _assert_same(a, b)
+
+
 def _matrix():
     """Every law x plant x fidelity with RK4 (the fidelity is chosen inside a kernel), and
     every fixed-step method on one pair: a method is a kernel of its own (both loops compiled
