@@ -521,6 +521,19 @@ def law_inputs(fid, t, tf, xm, z, cp, u, dz, aux, work, ierr, clip_v, vmax):
 
 
 @njit(cache=True, inline="always")
+def rotate_chunk(tf0, rc, rs, sg, nfm, n, tfs):
+    """:func:`~nhstab.kernel.rotate_time_factors` of every run of a chunk: ``tfs`` = the time
+    factors ``tf0`` rotated by stage ``sg``'s angles (``rc``, ``rs``). One loop over the runs
+    per output row: a loop writing the sine and the cosine row together kept to its scalar
+    copy (its run-time overlap check failed), one row per loop vectorizes (3.3x faster alone)."""
+    for j in range(nfm):
+        for b in range(n):
+            tfs[2 * j, b] = tf0[2 * j, b] * rc[sg, j, b] + tf0[2 * j + 1, b] * rs[sg, j, b]
+        for b in range(n):
+            tfs[2 * j + 1, b] = tf0[2 * j + 1, b] * rc[sg, j, b] - tf0[2 * j, b] * rs[sg, j, b]
+
+
+@njit(cache=True, inline="always")
 def disturbance_chunk(tb, nt, pwm, ntm, tu, tf, xc, d, val, n):
     """:func:`~nhstab.kernel.disturbance` of every run of a chunk, term by term (each term one
     loop over the runs, the same operations per run in the same order): ``tb[j, :, b]`` is
@@ -846,12 +859,7 @@ def run_chunk(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                 for i in range(na):
                     for b in range(n):
                         YS[i, b] = YA[i, b] + hc * K1[i, b]
-                for j in range(nfm):
-                    for b in range(n):
-                        sn = TF0[2 * j, b]
-                        cs = TF0[2 * j + 1, b]
-                        TFS[2 * j, b] = sn * RC[sg, j, b] + cs * RS[sg, j, b]
-                        TFS[2 * j + 1, b] = cs * RC[sg, j, b] - sn * RS[sg, j, b]
+                rotate_chunk(TF0, RC, RS, sg, nfm, n, TFS)
                 held = False
                 if _SAMPLED:
                     held = sampled
@@ -921,12 +929,11 @@ def run_chunk(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
         for i in range(na):
             for b in range(n):
                 YA[i, b] = YA[i, b] + h * KACC[i, b] if act[b] else YA[i, b]
-        for j in range(nfm):
+        # the time factors at the next step: rotated into TFS, then copied back
+        rotate_chunk(TF0, RC, RS, n_st, nfm, n, TFS)
+        for i in range(2 * nfm):
             for b in range(n):
-                sn = TF0[2 * j, b]
-                cs = TF0[2 * j + 1, b]
-                TF0[2 * j, b] = sn * RC[n_st, j, b] + cs * RS[n_st, j, b]
-                TF0[2 * j + 1, b] = cs * RC[n_st, j, b] - sn * RS[n_st, j, b]
+                TF0[i, b] = TFS[i, b]
     for b in range(n):
         g = lo + b
         acc = column(MACC, b)
