@@ -247,3 +247,74 @@ def test_submitit_slurm_launcher_runs_a_sweep_as_one_array(tmp_path):
     assert again.returncode == 0 and "3 already stored (skipped), 0 to run" in again.stdout, \
         again.stdout + again.stderr
     assert_stored_once(root, 3)
+
+
+def test_the_documented_gc_commands_never_free_a_live_slurm_jobs_claims(tmp_path, capsys,
+                                                                        monkeypatch):
+    """docs/cluster.md's gc examples, run again and again from the submitting host while a
+    batched sweep's array tasks simulate on SLURM (each task its own host name, so every claim
+    is judged by its heartbeat, never by a pid): ``--release-older-than 120``,
+    ``--release-host`` of another host, ``--release-host`` of the very task that holds the
+    claims, and ``--release-older-than 1``, each after the claim and lease files were stamped
+    two hours old (``touch -d '2 hours ago'``: the age the mtime alone would give). None frees
+    a live task's claim: a claim of this host on the held runs gets only runs that are
+    already stored, and at the end every run is stored once and the sweep exits 0 (issue 24:
+    ``--release-older-than 120`` 122 s into a sweep freed its claims, and a second sweep ran
+    the same runs again)."""
+    from nhstab.store import Store
+    from nhstab.store._fs import HOST_ENV
+    from runner import cli
+
+    _slurm("sinfo", "-h")
+    root = tmp_path / "res"
+    # three tasks of one long run each (100,000 s horizon, seconds of kernel), two at once on
+    # the CI node's two CPUs: claims are held for a while, and held by more than one task
+    cmd = [*NHSTAB_RUN, "-m", "hydra/sweeper=batched", "hydra.sweeper.executor=submitit",
+           "hydra.sweeper.submitit.cluster=slurm", "hydra.sweeper.max_batch_size=1",
+           "hydra.sweeper.submitit.timeout_min=10",
+           'hydra.sweeper.submitit.slurm_setup=["export NHSTAB_HOST=slurm-'
+           '$SLURM_ARRAY_JOB_ID-$SLURM_ARRAY_TASK_ID"]',
+           "sim.horizon=100000", "ic.seed=range(3)", *_short_and_long(tmp_path, root)]
+    monkeypatch.setenv(HOST_ENV, SUBMITTER)  # gc and the probing claim: the submitter's name
+    log = tmp_path / "sweep.log"
+    with open(log, "w") as fh:
+        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=fh, stderr=subprocess.STDOUT,
+                                text=True, env=dict(env(), NHSTAB_HOST=SUBMITTER),
+                                start_new_session=True)
+    rounds = 0  # gc rounds that met claims of live tasks
+    try:
+        while proc.poll() is None:
+            stored = set(raw_record_ids(root)) if (root / "segments").exists() else set()
+            held = {r: h for r, h in _claim_hosts(root).items() if r not in stored}
+            if not held:
+                time.sleep(0.2)
+                continue
+            now = time.time()
+            for p in (root / "claims").iterdir():  # two hours old by their mtime
+                try:
+                    os.utime(p, (now - 7200, now - 7200))
+                except FileNotFoundError:
+                    pass  # released meanwhile
+            for extra in (["--release-older-than", "120"], ["--release-host", "node042"],
+                          *(["--release-host", h] for h in sorted(set(held.values()))),
+                          ["--release-older-than", "1"]):
+                assert cli.run(["runs", "gc", "--store", str(root), *extra]) == 0
+                out = capsys.readouterr().out
+                assert "claims removed 0" in out, (extra, held, out)
+            # a claim gc had freed would be the submitter's to take (and to run twice)
+            with Store(root).claim(sorted(held)) as mine:
+                taken = list(mine)
+            twice = set(taken) - set(raw_record_ids(root))
+            assert not twice, f"claims of live tasks were free after gc: {twice} ({held})"
+            rounds += 1
+            time.sleep(0.5)  # two cores shared with the tasks
+        code = proc.wait(timeout=600)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, 9)
+            proc.wait()
+    out = log.read_text()
+    assert code == 0, out
+    assert "3 ok, 0 diverged, 0 left_domain, 0 failed, 0 skipped" in out, out
+    assert rounds >= 2, f"only {rounds} gc round(s) met a live task's claims\n{out}"
+    assert_stored_once(root, 3)
