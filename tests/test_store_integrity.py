@@ -11,9 +11,11 @@ import random
 import numpy as np
 import pandas as pd
 import pytest
+from runner_util import raw_record_ids
 
 from nhstab.store import Store, StoreFault, integrity
 from runner import cli
+from runner.app import run_cli
 
 
 @pytest.fixture(autouse=True)
@@ -456,3 +458,32 @@ def test_checks_run_in_a_forked_child(tmp_path):
         os._exit(4)
     _, status = os.waitpid(pid, 0)
     assert os.waitstatus_to_exitcode(status) == 0
+
+
+@pytest.mark.parametrize("sweeper", ["batched", "per_job"])
+def test_a_half_truncated_index_file_then_a_sweep_is_one_line_and_loses_nothing(
+        tmp_path, capsys, sweeper):
+    """A sweep into a store whose newest index records file was cut in half: one line naming
+    the file, exit 1, no traceback (before: 51 lines ending in ArrowInvalid, on both paths);
+    every stored run is still in its segment, and after ``runs verify --repair`` the same
+    sweep skips them and runs the rest."""
+    root = tmp_path / "res"
+    sweep = ["-m", f"hydra/sweeper={sweeper}", "controller=asmc", "plant=free_link",
+             "ic=random_box", "sim.horizon=0.2", f"store.root={root}",
+             f"hydra.run.dir={tmp_path / 'out'}", f"hydra.sweep.dir={tmp_path / 'multirun'}"]
+    assert run_cli([*sweep, "ic.seed=range(3)"]) == 0
+    assert cli.run(["compact", "--store", str(root)]) == 0
+    stored = sorted(raw_record_ids(root))
+    path = sorted((root / "index").glob("records-*.parquet"))[-1]
+    truncate(path)
+    capsys.readouterr()
+    code = run_cli([*sweep, "ic.seed=range(4)"])
+    err = capsys.readouterr().err
+    assert code == 1 and len(err.strip().splitlines()) == 1 and str(path) in err, err
+    assert "Traceback" not in err and len(err.strip()) <= 300 + len(str(path)), err
+    assert sorted(raw_record_ids(root)) == stored
+    assert cli.run(["runs", "verify", "--repair", "--store", str(root)]) == 0
+    capsys.readouterr()
+    assert run_cli([*sweep, "ic.seed=range(4)"]) == 0
+    assert "1 ok, 0 diverged, 0 left_domain, 0 failed, 3 skipped" in capsys.readouterr().out
+    assert sorted(Store(root).load_runs().run_id) == sorted({*stored, *raw_record_ids(root)})
