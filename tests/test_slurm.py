@@ -88,6 +88,16 @@ def _short_and_long(tmp_path: Path, root: Path) -> list[str]:
             f"hydra.sweep.dir={tmp_path / 'multirun'}"]
 
 
+def _batched_on_slurm(batch: int, *overrides: str) -> list[str]:
+    """The command of a batched sweep on SLURM, ``batch`` runs per array task, each task under
+    its own store host name ``slurm-<array>-<task>``."""
+    return [*NHSTAB_RUN, "-m", "hydra/sweeper=batched", "hydra.sweeper.executor=submitit",
+            "hydra.sweeper.submitit.cluster=slurm", f"hydra.sweeper.max_batch_size={batch}",
+            "hydra.sweeper.submitit.timeout_min=10",
+            'hydra.sweeper.submitit.slurm_setup=["export NHSTAB_HOST=slurm-'
+            '$SLURM_ARRAY_JOB_ID-$SLURM_ARRAY_TASK_ID"]', *overrides]
+
+
 def _cancel_the_holder(cmd, cwd: Path, root: Path, log: Path, sub_env: dict, stored: int,
                        held: int) -> tuple[int, str]:
     """Run the sweep ``cmd``; once ``stored`` runs are stored and one SLURM job (host name
@@ -130,12 +140,8 @@ def test_batched_sweep_on_slurm_survives_scancel(tmp_path):
     # 100,000 s horizon (10^8 RK4 steps, ~10 s at the kernel's ~100 ns per step) keeps its job
     # simulating long enough to scancel it there (3,000 s was enough only while the kernel
     # was 5x slower: CI then saw the long job finish before the cancel)
-    cmd = [*NHSTAB_RUN, "-m", "hydra/sweeper=batched", "hydra.sweeper.executor=submitit",
-           "hydra.sweeper.submitit.cluster=slurm", "hydra.sweeper.max_batch_size=2",
-           "hydra.sweeper.submitit.timeout_min=10",
-           'hydra.sweeper.submitit.slurm_setup=["export NHSTAB_HOST=slurm-'
-           '$SLURM_ARRAY_JOB_ID-$SLURM_ARRAY_TASK_ID"]',
-           "sim.horizon=0.2,100000", "ic.seed=range(2)", *_short_and_long(tmp_path, root)]
+    cmd = _batched_on_slurm(2, "sim.horizon=0.2,100000", "ic.seed=range(2)",
+                            *_short_and_long(tmp_path, root))
     sub_env = dict(env(), NHSTAB_HOST=SUBMITTER)
 
     log1 = tmp_path / "sweep1.log"
@@ -269,12 +275,8 @@ def test_the_documented_gc_commands_never_free_a_live_slurm_jobs_claims(tmp_path
     root = tmp_path / "res"
     # three tasks of one long run each (100,000 s horizon, seconds of kernel), two at once on
     # the CI node's two CPUs: claims are held for a while, and held by more than one task
-    cmd = [*NHSTAB_RUN, "-m", "hydra/sweeper=batched", "hydra.sweeper.executor=submitit",
-           "hydra.sweeper.submitit.cluster=slurm", "hydra.sweeper.max_batch_size=1",
-           "hydra.sweeper.submitit.timeout_min=10",
-           'hydra.sweeper.submitit.slurm_setup=["export NHSTAB_HOST=slurm-'
-           '$SLURM_ARRAY_JOB_ID-$SLURM_ARRAY_TASK_ID"]',
-           "sim.horizon=100000", "ic.seed=range(3)", *_short_and_long(tmp_path, root)]
+    cmd = _batched_on_slurm(1, "sim.horizon=100000", "ic.seed=range(3)",
+                            *_short_and_long(tmp_path, root))
     monkeypatch.setenv(HOST_ENV, SUBMITTER)  # gc and the probing claim: the submitter's name
     log = tmp_path / "sweep.log"
     with open(log, "w") as fh:
