@@ -25,6 +25,9 @@ Private numba API used here and nowhere else: ``numba.core.compiler.CompilerBase
 
 from __future__ import annotations
 
+import types as _pytypes
+
+from numba import njit
 from numba.core import cgutils, ir, ir_utils, types
 from numba.core.compiler import CompilerBase, DefaultPassBuilder
 from numba.core.compiler_machinery import FunctionPass, register_pass
@@ -32,7 +35,7 @@ from numba.core.typed_passes import NopythonRewrites
 from numba.extending import intrinsic
 from numba.np.arrayobj import make_array, populate_array
 
-__all__ = ["KernelPipeline", "column"]
+__all__ = ["KernelPipeline", "column", "with_constants"]
 
 
 class _ArraysOnly(dict):
@@ -137,3 +140,21 @@ def column(typingctx, arr, b):
         return out._getvalue()
 
     return sig, codegen
+
+
+def with_constants(disp, constants: tuple):
+    """The IR-inlined law ``disp`` (``inline="always"``) with module globals of its own
+    replaced by ``constants`` ((name, value) pairs), as a kernel binds them: numba reads the
+    globals of an inlined function from its Python function, so a copy of the function over a
+    copy of its globals is the same law with those names constant for LLVM (a switch kind, a
+    loop's trip count). No constants: ``disp`` itself. Not cached on its own: it is only
+    inlined into the kernel, whose file holds the constants."""
+    if not constants:
+        return disp
+    fn = disp.py_func
+    glb = dict(fn.__globals__)
+    glb.update(dict(constants))
+    copy = _pytypes.FunctionType(fn.__code__, glb, fn.__name__, fn.__defaults__, fn.__closure__)
+    copy.__qualname__ = fn.__qualname__
+    opts = {k: v for k, v in disp.targetoptions.items() if k not in ("cache", "nopython")}
+    return njit(**opts)(copy)

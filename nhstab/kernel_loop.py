@@ -12,7 +12,10 @@ selected metrics): a constant, so the compiler drops the others from the loop. `
 ``_SAMPLED``, ``_NOISE`` and ``_HAS_UPDATE`` are the run-time paths the kernel
 carries (:class:`nhstab.kernels.Features`): every site of a path tests its constant first, so
 numba's dead-branch pruning removes an unused path before type inference (docs/simulator.md,
-"Specialized kernels").
+"Specialized kernels"). ``_LAW_CONSTANTS`` are module globals of the law bound as constants
+(:attr:`nhstab.kernels.Features.constants`: its switch kind, its loop bounds), so that LLVM
+drops the code of the other values; the law is then a copy of itself over those globals
+(:func:`~nhstab._numba_pipeline.with_constants`).
 
 The loop (technical notes §6-7): :func:`run_batch` integrates a range of the runs of a batch
 (the caller runs ranges in parallel threads), the model state and the controller's own state
@@ -36,7 +39,7 @@ import math
 import numpy as np
 from numba import njit
 
-from nhstab._numba_pipeline import KernelPipeline, column
+from nhstab._numba_pipeline import KernelPipeline, column, with_constants
 from nhstab.controllers.linear import law as _law  # bound: law
 from nhstab.kernel import (
     CHUNK,
@@ -74,6 +77,10 @@ _PLUGIN_METRICS = ()  # bound: plugin_metrics
 #: whether the controller's measured state is needed before the stages (its discrete update,
 #: noise; a belief is tested at run time); otherwise the first stage's evaluate computes it
 _MEASURE = _HAS_UPDATE or _NOISE
+#: the law's module globals this kernel binds as constants (its switch kind, its loop bounds:
+#: the law's ``kernel_constants``), so that LLVM prunes the other paths
+_LAW_CONSTANTS = ()  # bound: law_constants
+_law = with_constants(_law, _LAW_CONSTANTS)
 
 # END-OF-HEADER
 
@@ -523,6 +530,64 @@ def law_inputs(fid, t, tf, xm, z, cp, u, dz, aux, work, ierr, clip_v, vmax):
             u[i] = clip(u[i], vmax[i])
 
 
+@njit(cache=True, error_model="numpy", nogil=True, pipeline_class=KernelPipeline)
+def law_chunk(fid, ts, arena, o_tf, n_tf, o_x, o_z, nz, o_cp, n_cp, o_u, o_dz, o_aux, n_aux,
+              o_work, n_work, o_ierr, nierr, clip_v, vmax, n):
+    """The law and the delivered inputs (:func:`law_inputs`) of every run of a chunk, a
+    function of its own (docs/simulator.md,
+    "Where run_chunk's time goes"): the law inlined into :func:`run_chunk` at numba's IR level
+    left its locals as the kernel's variables, and LLVM refused the loop ("value ... used
+    outside the loop"). What the law reads it takes from the ONE arena of :func:`run_chunk`
+    (row offsets, views made here: views passed as separate arguments would each need a
+    run-time overlap check, and LLVM gives up); what it writes (inputs, controller state
+    derivative, internals, its scratch) goes to arrays allocated here, which LLVM knows overlap
+    nothing, so the loop over the runs needs no run-time overlap check; they are copied into
+    the arena after it."""
+    TF = arena[o_tf:o_tf + n_tf]
+    XL = arena[o_x:o_x + 6]
+    ZL = arena[o_z:o_z + nz]
+    CPL = arena[o_cp:o_cp + n_cp]
+    IE = arena[o_ierr:o_ierr + nierr * 3].reshape((nierr, 3, CHUNK))
+    UL = np.empty((3, CHUNK))
+    DZL = np.empty((nz, CHUNK))
+    AUXL = np.empty((n_aux, CHUNK))
+    WL = np.empty((n_work, CHUNK))
+    for i in range(n_work):
+        for b in range(n):
+            WL[i, b] = arena[o_work + i, b]
+    for i in range(n_aux):
+        for b in range(n):
+            AUXL[i, b] = arena[o_aux + i, b]
+    for i in range(nz):
+        for b in range(n):
+            DZL[i, b] = arena[o_dz + i, b]
+    # law_inputs in three loops, each run's operations in the same order: LLVM does not
+    # unswitch the input-error and clip branches out of one loop, and a loop holding them
+    # does not vectorize
+    for b in range(n):
+        _law(ts, column(TF, b), column(XL, b), column(ZL, b), column(CPL, b), column(UL, b),
+             column(DZL, b), column(AUXL, b), column(WL, b))
+    if fid != 2 and nierr > 0:
+        for b in range(n):
+            chained_inputs(fid, column(IE, b), column(UL, b))
+    if clip_v:
+        for i in range(3):
+            for b in range(n):
+                UL[i, b] = clip(UL[i, b], vmax[i])
+    for i in range(3):
+        for b in range(n):
+            arena[o_u + i, b] = UL[i, b]
+    for i in range(nz):
+        for b in range(n):
+            arena[o_dz + i, b] = DZL[i, b]
+    for i in range(n_aux):
+        for b in range(n):
+            arena[o_aux + i, b] = AUXL[i, b]
+    for i in range(n_work):
+        for b in range(n):
+            arena[o_work + i, b] = WL[i, b]
+
+
 @njit(cache=True, inline="always")
 def rotate_chunk(tf0, rc, rs, sg, nfm, n, tfs):
     """:func:`~nhstab.kernel.rotate_time_factors` of every run of a chunk: ``tfs`` = the time
@@ -648,30 +713,37 @@ def run_chunk(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
     o = 0
     YA = arena[o:o + na]
     o += na
+    o_ys = o
     YS = arena[o:o + na]
     o += na
     K1 = arena[o:o + na]
     o += na
     KACC = arena[o:o + na]
     o += na
+    o_u = o
     U = arena[o:o + 3]
     o += 3
+    o_dz = o
     DZ = arena[o:o + nz]
     o += nz
+    o_aux = o
     AUX = arena[o:o + max(n_aux, 1)]
     o += max(n_aux, 1)
     D = arena[o:o + 3]
     o += 3
     F = arena[o:o + 2]
     o += 2
+    o_x = o
     X = arena[o:o + 6]
     o += 6
+    o_xm = o
     XM = arena[o:o + 6]
     o += 6
     NOISE = arena[o:o + 6]
     o += 6
     MACC = arena[o:o + N_ACC]
     o += N_ACC
+    o_work = o
     WORK = arena[o:o + n_work]
     WORK[:, :] = np.nan
     o += n_work
@@ -679,6 +751,7 @@ def run_chunk(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
     o += pc.shape[1]
     PD = arena[o:o + pd.shape[1]]
     o += pd.shape[1]
+    o_cp = o
     CP = arena[o:o + cp.shape[1]]
     o += cp.shape[1]
     TB = arena[o:o + ntb * 7].reshape((ntb, 7, CHUNK))
@@ -687,12 +760,14 @@ def run_chunk(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
     o += nfm
     TF0 = arena[o:o + 2 * nfm]
     o += 2 * nfm
+    o_tfs = o
     TFS = arena[o:o + 2 * nfm]
     o += 2 * nfm
     RC = arena[o:o + (n_st + 1) * nfm].reshape((n_st + 1, nfm, CHUNK))
     o += (n_st + 1) * nfm
     RS = arena[o:o + (n_st + 1) * nfm].reshape((n_st + 1, nfm, CHUNK))
     o += (n_st + 1) * nfm
+    o_ierr = o
     IERR = arena[o:o + nierr * 3].reshape((nierr, 3, CHUNK))
     o += nierr * 3
     BUF = arena[o:o + nbuf * 3].reshape((nbuf, 3, CHUNK))
@@ -779,8 +854,8 @@ def run_chunk(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                 TU[j, ITERM.channel] = -1
     # rows 0..5 of the stage and step states, the chained and controller parts (views once)
     YS6 = X if physical else YS[:6]
+    o_ys6 = o_x if physical else o_ys
     YA6 = X if physical else YA[:6]
-    YZ = YS[6:]
     XC = X if physical else YS  # rows 0..5: the chained state the disturbance reads
     measured = use_noise or believe
     for k in range(n_steps + 1):
@@ -884,10 +959,9 @@ def run_chunk(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                         elif _NOISE and use_noise:
                             for i in range(6):
                                 xm[i] = YS6[i, b] + NOISE[i, b]
-                for b in range(n):
-                    law_inputs(fid, ts, column(TFS, b), column(XM if measured else YS6, b),
-                               column(YZ, b), column(CP, b), column(U, b), column(DZ, b),
-                               column(AUX, b), column(WORK, b), column(IERR, b), clip_v, vmx)
+                law_chunk(fid, ts, arena, o_tfs, 2 * nfm, o_xm if measured else o_ys6, o_ys + 6,
+                          nz, o_cp, cp.shape[1], o_u, o_dz, o_aux, max(n_aux, 1), o_work,
+                          n_work, o_ierr, nierr, clip_v, vmx, n)
             disturbance_chunk(TB, NT, PWM, ntm, TU, TFS, XC, D, V, n)
             if physical and not held:
                 for b in range(n):

@@ -89,6 +89,11 @@ class Features(NamedTuple):
     sampled: bool = False
     #: measurement noise on the chained state the controller sees
     noise: bool = False
+    #: the law's module globals bound as constants ((name, value) pairs, the controller's
+    #: :meth:`~nhstab.controllers.Controller.kernel_constants`: its switch kind, its loop
+    #: bounds), so that LLVM drops the other switch kinds and unrolls the loops
+    #: (docs/simulator.md, "Where run_chunk's time goes"); none: read at run time
+    constants: tuple = ()
 
 
 #: the paths of every ``nhstab reproduce`` and robustness batch (and of most sweeps): no
@@ -97,14 +102,16 @@ NOMINAL = Features()
 
 
 def features_for(method: str = "rk4", control: str = "continuous",
-                 noise_std=0.0) -> Features:
-    """The :class:`Features` a batch with these ``simulate`` settings uses (an adaptive method
-    evaluates through the RK4 kernel's ``evaluate_single``)."""
+                 noise_std=0.0, controller=None) -> Features:
+    """The :class:`Features` a batch with these ``simulate`` settings (and the constants of
+    ``controller``, if given) uses (an adaptive method evaluates through the RK4 kernel's
+    ``evaluate_single``)."""
     from .kernel import METHOD_CODES
 
     return Features(method=METHOD_CODES.get(method, NOMINAL.method),
                     sampled=control == "sampled",
-                    noise=bool(np.any(np.asarray(noise_std, dtype=float) > 0)))
+                    noise=bool(np.any(np.asarray(noise_std, dtype=float) > 0)),
+                    constants=() if controller is None else controller.kernel_constants())
 
 
 @njit(cache=True, inline="always")
@@ -180,7 +187,8 @@ def _bindings(module: str, has_update: bool, plant: type | None = None,
     out["metric_parts"] = f"_WANT = {tuple(parts or ALL_PARTS)!r}"
     out["plugin_metrics"] = kernel_binding(parts)
     out["has_update"] = f"_HAS_UPDATE = {has_update!r}"
-    for role in Features._fields:
+    out["law_constants"] = f"_LAW_CONSTANTS = {features.constants!r}"
+    for role in Features._fields[:3]:
         out[role] = f"_{role.upper()} = {getattr(features, role)!r}"
     return out
 
@@ -203,13 +211,15 @@ def _source(module: str, has_update: bool, plant: type | None = None,
 
 def _variant(parts: tuple[bool, ...] | None, features: Features = NOMINAL) -> str:
     """The file-name suffix of a metric selection and a feature set: none for every metric
-    and :data:`NOMINAL`, else the parts' bit mask (``_m`` + hex) and the features (``_f`` +
-    method code and one digit per flag)."""
+    and :data:`NOMINAL`, else the parts' bit mask (``_m`` + hex), the features (``_f`` +
+    method code and one digit per flag) and the law's constants (``_k`` + their hash)."""
     out = ""
     if parts is not None and not all(parts):
         out += f"_m{sum(1 << i for i, on in enumerate(parts) if on):x}"
-    if features != NOMINAL:
-        out += "_f" + "".join(str(int(v)) for v in features)
+    if features[:3] != NOMINAL[:3]:
+        out += "_f" + "".join(str(int(v)) for v in features[:3])
+    if features.constants:
+        out += "_k" + hashlib.sha256(repr(features.constants).encode()).hexdigest()[:8]
     return out
 
 

@@ -298,6 +298,7 @@ def simulate(
     # them (kernel.time_basis); computed once per distinct (controller, disturbance) pair, as
     # a batch usually repeats the same objects
     memo: dict = {}
+    memo_consts: dict = {}
 
     def per_pair(c, d):
         key = (id(c), id(d))
@@ -357,7 +358,13 @@ def simulate(
         status = np.zeros(nb, dtype=np.int64)
         n_rows = np.zeros(nb, dtype=np.int64)
         t_event = np.zeros(nb)
-        mod = _kernel(type(c0), plant_cls, parts, feats)
+        # one kernel per distinct set of the law's constants (its switch kind, ...: kernels.
+        # Features.constants), the runs cut into ranges where it changes
+        consts = [memo_consts.setdefault(id(c), c.kernel_constants()) for c in ctrls]
+        kinds = list(dict.fromkeys(consts))
+        mods = [_kernel(type(c0), plant_cls, parts, feats._replace(constants=k)) for k in kinds]
+        group = np.array([kinds.index(k) for k in consts])
+        mod = mods[0]
         args = kernels.batch_args(
             mod, fid=fid, pc=pc, pd=pd, bias=bias, cp=cp, n_aux=n_aux, n_work=c0.n_work,
             n_surf=c0.n_surfaces, surf=surf, has_w=c0.has_w, terms=terms, nterm=nterm, omega=omega,
@@ -369,7 +376,8 @@ def simulate(
             bound=float(divergence_bound), margin=margin, metrics=metrics, status=status,
             n_rows=n_rows, t_event=t_event, lo=0, hi=0,
         )
-        _in_threads(getattr(mod, kernels.LOOP), args[:-2], _chunks(gain, ibias, CHUNK))
+        _in_threads([(getattr(mods[group[lo]], kernels.LOOP), lo, hi)
+                     for lo, hi in _chunks(gain, ibias, CHUNK, group)], args[:-2])
         out = out.transpose(1, 2, 0)  # (run, row, channel), the same memory
     elif method in ADAPTIVE_METHODS:
         if control != "continuous" or c0.discrete or np.any(std > 0):
@@ -422,29 +430,33 @@ def n_threads() -> int:
 CHUNK = kernel.CHUNK
 
 
-def _chunks(gain: np.ndarray, ibias: np.ndarray, size: int) -> list[tuple[int, int]]:
+def _chunks(gain: np.ndarray, ibias: np.ndarray, size: int,
+            group: np.ndarray | None = None) -> list[tuple[int, int]]:
     """Consecutive ranges of at most ``size`` runs, cut where the runs' input-channel errors
     switch between nominal (gain 1, bias 0) and not: a chunk applies them to all its runs or
-    none (``run_chunk``)."""
+    none (``run_chunk``); and where ``group`` (a kernel per run) changes."""
     nominal = np.all(gain == 1.0, axis=1) & np.all(ibias == 0.0, axis=1)
-    cuts = [0, *(np.flatnonzero(nominal[1:] != nominal[:-1]) + 1).tolist(), len(nominal)]
+    change = nominal[1:] != nominal[:-1]
+    if group is not None:
+        change |= group[1:] != group[:-1]
+    cuts = [0, *(np.flatnonzero(change) + 1).tolist(), len(nominal)]
     out = []
     for a, b in zip(cuts[:-1], cuts[1:], strict=True):
         out += [(lo, min(lo + size, b)) for lo in range(a, b, size)]
     return out
 
 
-def _in_threads(fn, args: tuple, ranges: list[tuple[int, int]]) -> None:
-    """``fn(*args, lo, hi)`` over the disjoint ranges of runs, in parallel threads (the kernel
-    releases the GIL), handed out in order so that chunks that stop early leave no thread
-    idle."""
-    nt = min(n_threads(), len(ranges))
+def _in_threads(calls: list[tuple], args: tuple) -> None:
+    """``fn(*args, lo, hi)`` for each ``(fn, lo, hi)`` (disjoint ranges of runs), in parallel
+    threads (the kernel releases the GIL), handed out in order so that chunks that stop early
+    leave no thread idle."""
+    nt = min(n_threads(), len(calls))
     if nt <= 1:
-        for lo, hi in ranges:
+        for fn, lo, hi in calls:
             fn(*args, lo, hi)
         return
     with ThreadPoolExecutor(max_workers=nt) as pool:
-        for fut in [pool.submit(fn, *args, lo, hi) for lo, hi in ranges]:
+        for fut in [pool.submit(fn, *args, lo, hi) for fn, lo, hi in calls]:
             fut.result()
 
 

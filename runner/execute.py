@@ -185,7 +185,7 @@ def compile_kernels(prepared: Iterable[Prepared]) -> None:
     def spec(p: Prepared) -> tuple:
         kw = p.sim_kwargs
         return (type(p.controller), type(p.model.plant),
-                features_for(kw["method"], kw["control"], kw["noise_std"]))
+                features_for(kw["method"], kw["control"], kw["noise_std"], p.controller))
 
     try:
         _compile((spec(p) for p in prepared), progress=_say)

@@ -118,3 +118,29 @@ def test_every_law_plant_fidelity_and_method_runs_batch_major(monkeypatch, law, 
     a, b = _both(monkeypatch, model, _LAWS[law](), x0, horizon=0.2, dt=1e-3, method=method,
                  disturbance=nhstab.THESIS_DISTURBANCE, output_dt=0.01)
     _assert_same(a, b)
+
+
+def test_a_law_s_constants_bound_in_its_kernels_change_no_number(monkeypatch):
+    """A batch mixing switch kinds runs one kernel per kind (the kind and the basis pairs
+    bound as constants: Controller.kernel_constants), cut into chunks where the kind changes;
+    every number equals the kernel that reads them from the packed parameters at run time."""
+    import dataclasses
+
+    from nhstab.controllers.asmc_bf import ASMCBF
+    from nhstab.controllers.base import Controller
+
+    monkeypatch.setattr(sim, "CHUNK", 3)
+    model = nhstab.Model(nhstab.FreeLink(), "thesis")
+    x0 = _ics(model, 7, seed=3)
+    base = nhstab.ASMCBF(**_GAINS)
+    kinds = ("sign", "sign", "tanh", "tanh", "tanh", "sign", "sign")
+    ctrls = [dataclasses.replace(base, switch=k) for k in kinds]
+    assert ctrls[0].kernel_constants() == (("SWITCH_KIND", 0.0), ("PAIRS", (1, 1, 1)))
+    kw = dict(horizon=0.2, dt=1e-3, disturbance=nhstab.THESIS_DISTURBANCE, output_dt=0.01)
+    bound = nhstab.simulate(model, ctrls, x0, **kw)
+    monkeypatch.setattr(Controller, "kernel_constants", lambda self: ())
+    monkeypatch.setattr(ASMCBF, "kernel_constants", lambda self: ())
+    _assert_same(bound, nhstab.simulate(model, ctrls, x0, **kw))
+    group = np.array([0, 0, 1, 1, 1, 0, 0])
+    assert sim._chunks(np.ones((7, 3)), np.zeros((7, 3)), 3, group) == [
+        (0, 2), (2, 5), (5, 7)]

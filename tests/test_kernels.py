@@ -176,8 +176,10 @@ def test_simulate_compiles_the_paths_its_batch_uses():
     assert kernels.kernel(nhstab.ASMCBF, nhstab.FreeLink)._NOISE is False
     assert kernels.kernel(nhstab.ASMCBF, nhstab.FreeLink,
                           features=kernels.Features(noise=True))._NOISE is True
+    # the law's constants (its switch kind, its basis pairs) are part of the kernel too
     assert kernels.is_compiled(nhstab.ASMCBF, nhstab.FreeLink,
-                               features=kernels.Features(noise=True))
+                               features=kernels.features_for(noise_std=0.05, controller=ctrl))
+    assert kernels.features_for(controller=ctrl).constants == ctrl.kernel_constants() != ()
 
 
 _COUNT = """

@@ -59,21 +59,24 @@ class ASMC(Controller):
         return Z._fields
 
 
+#: the switch kind when a kernel binds it (Controller.kernel_constants), else -1: from ``p``
+SWITCH_KIND = -1.0
+
+
 @njit(cache=True, inline="always")
 def law(t, tf, x, z, p, u, dz, aux, work):
     k1, k2, k3, k4, k5 = p[P.k1], p[P.k2], p[P.k3], p[P.k4], p[P.k5]
     c1, c2 = p[P.c1], p[P.c2]
-    sk, sw = p[P.switch_kind], p[P.switch_width]
+    sk = p[P.switch_kind] if SWITCH_KIND < 0.0 else SWITCH_KIND
+    sw = p[P.switch_width]
     s1 = x[0] + c1 * x[1] + c2 * x[2] + x[3]
     s2 = x[4] + x[5]
     w_hat = z[Z.w_hat]
     u[0] = x[2]
     u[1] = -x[1] - c1 * x[2] - c2 * x[3] - k1 * s1 - k2 * sgn(s1, sk, sw)
     u[2] = -x[5] - x[2] * x[2] + w_hat - k3 * s2 - k4 * sgn(s2, sk, sw)
-    if p[P.oracle] != 0.0:
-        dz[Z.w_hat] = -s2 + k5 * (p[P.bias] - w_hat)
-    else:
-        dz[Z.w_hat] = -s2 - k5 * w_hat
+    # a select, not a branch (x - y is x + (-y) exactly): a loop over runs stays branch-free
+    dz[Z.w_hat] = -s2 + (k5 * (p[P.bias] - w_hat) if p[P.oracle] != 0.0 else -(k5 * w_hat))
     aux[A.s1] = s1
     aux[A.s2] = s2
     aux[A.w_hat] = w_hat

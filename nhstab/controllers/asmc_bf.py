@@ -88,6 +88,11 @@ class ASMCBF(Controller):
                 names += [f"a{i}{j + 1}", f"b{i}{j + 1}"]
         return tuple(names)
 
+    def kernel_constants(self) -> tuple:
+        # the basis pairs per channel: the basis loops' trip counts, unrolled in the kernel
+        return super().kernel_constants() + (
+            ("PAIRS", tuple(len(ch) for ch in self.frequencies)),)
+
     def param_value(self, slot: str, disturbance) -> float:
         if slot in ("n1", "n2", "n3"):  # basis pairs of channel i
             return float(len(self.frequencies[int(slot[1]) - 1]))
@@ -101,51 +106,56 @@ class ASMCBF(Controller):
         return list(self.time_frequencies()) + true
 
 
+#: constants a kernel may bind (nhstab._numba_pipeline.with_constants): the switch kind and
+#: the basis pairs per channel; the defaults (-1) read them from ``p`` at run time
+SWITCH_KIND = -1.0
+PAIRS = (-1, -1, -1)
+
+
+@njit(cache=True, inline="always")
+def _basis(si, idx, n, ntot, tf, z, p, dz, c, M, oracle):
+    """d_hat_i = sum_j a_ij sin(w_ij t) + b_ij cos(w_ij t) of channel i's ``n`` pairs from
+    pair ``idx`` on, and their estimator derivatives (notes §4 B3)."""
+    acc = 0.0
+    for _ in range(n):
+        sn = tf[2 * idx]  # sin(w_ij t) of time_frequencies()[idx]
+        cs = tf[2 * idx + 1]
+        a = z[_Z0 + 2 * idx]
+        b = z[_Z0 + 1 + 2 * idx]
+        acc += a * sn + b * cs
+        # the two forms as selects (x - y is x + (-y) exactly), so that a loop over runs has
+        # no branch: the true weights are always packed (param_tail)
+        a_true = p[_P0 + ntot + 2 * idx]
+        b_true = p[_P0 + ntot + 2 * idx + 1]
+        ea = M * (a_true - a) if oracle != 0.0 else -(M * a)
+        eb = M * (b_true - b) if oracle != 0.0 else -(M * b)
+        dz[_Z0 + 2 * idx] = c * si * sn + ea
+        dz[_Z0 + 1 + 2 * idx] = c * si * cs + eb
+        idx += 1
+    return acc
+
+
 @njit(cache=True, inline="always")
 def law(t, tf, x, z, p, u, dz, aux, work):
     c, k, M = p[P.c], p[P.k], p[P.M]
-    sk, sw, oracle, bias = p[P.switch_kind], p[P.switch_width], p[P.oracle], p[P.bias]
+    sk = p[P.switch_kind] if SWITCH_KIND < 0.0 else SWITCH_KIND
+    sw, oracle, bias = p[P.switch_width], p[P.oracle], p[P.bias]
     s0 = x[0] + c * x[1]
     s1 = x[2] + c * x[3]
     s2 = x[4] + c * x[5]
-    ntot = int(p[P.n1] + p[P.n2] + p[P.n3])
-    dhat0 = 0.0
-    dhat1 = 0.0
-    dhat2 = 0.0
-    idx = 0
-    for i in range(3):
-        si = s0 if i == 0 else (s1 if i == 1 else s2)
-        acc = 0.0
-        for _ in range(int(p[_N[i]])):
-            sn = tf[2 * idx]  # sin(w_ij t) of time_frequencies()[idx]
-            cs = tf[2 * idx + 1]
-            a = z[_Z0 + 2 * idx]
-            b = z[_Z0 + 1 + 2 * idx]
-            acc += a * sn + b * cs
-            if oracle != 0.0:
-                a_true = p[_P0 + ntot + 2 * idx]
-                b_true = p[_P0 + ntot + 2 * idx + 1]
-                dz[_Z0 + 2 * idx] = c * si * sn + M * (a_true - a)
-                dz[_Z0 + 1 + 2 * idx] = c * si * cs + M * (b_true - b)
-            else:
-                dz[_Z0 + 2 * idx] = c * si * sn - M * a
-                dz[_Z0 + 1 + 2 * idx] = c * si * cs - M * b
-            idx += 1
-        if i == 0:
-            dhat0 = acc
-        elif i == 1:
-            dhat1 = acc
-        else:
-            dhat2 = acc
+    n0 = int(p[P.n1]) if PAIRS[0] < 0 else PAIRS[0]
+    n1 = int(p[P.n2]) if PAIRS[0] < 0 else PAIRS[1]
+    n2 = int(p[P.n3]) if PAIRS[0] < 0 else PAIRS[2]
+    ntot = int(p[P.n1] + p[P.n2] + p[P.n3]) if PAIRS[0] < 0 else n0 + n1 + n2
+    dhat0 = _basis(s0, 0, n0, ntot, tf, z, p, dz, c, M, oracle)
+    dhat1 = _basis(s1, n0, n1, ntot, tf, z, p, dz, c, M, oracle)
+    dhat2 = _basis(s2, n0 + n1, n2, ntot, tf, z, p, dz, c, M, oracle)
     w_hat = z[Z.w_hat]
     v1 = -(x[1] + k * s0 + k * sgn(s0, sk, sw)) / c - dhat0
     u[0] = v1
     u[1] = -(x[3] + k * s1 + k * sgn(s1, sk, sw)) / c - dhat1
     u[2] = -(x[5] + k * s2 + k * sgn(s2, sk, sw)) / c - x[2] * v1 - dhat2 + w_hat
-    if oracle != 0.0:
-        dz[Z.w_hat] = -s2 + k * (bias - w_hat)
-    else:
-        dz[Z.w_hat] = -s2 - k * w_hat
+    dz[Z.w_hat] = -s2 + (k * (bias - w_hat) if oracle != 0.0 else -(k * w_hat))
     aux[A.s1] = s0
     aux[A.s2] = s1
     aux[A.s3] = s2

@@ -192,6 +192,19 @@ class Controller:
         """A value for every slot of :attr:`params` (``disturbance`` feeds the oracle only)."""
         return {slot: self.param_value(slot, disturbance) for slot in self.params._fields}
 
+    def kernel_constants(self) -> tuple:
+        """Module globals of the law's module that its kernel binds as constants, as (name,
+        value) pairs (:func:`nhstab._numba_pipeline.with_constants`; part of the kernel's
+        file name, so a batch is run per distinct value): ``SWITCH_KIND`` (the index into
+        ``SWITCH_KINDS``) for a law with a ``switch``. A law reads such a global in place of
+        its run-time parameter when it is set (``p[P.switch_kind] if SWITCH_KIND < 0.0 else
+        SWITCH_KIND``), so that LLVM drops the other kinds' code and the loop over a chunk's
+        runs vectorizes (docs/simulator.md, "Where run_chunk's time goes")."""
+        switch = getattr(self, "switch", None)
+        if switch is None or not hasattr(switch, "pack"):
+            return ()
+        return (("SWITCH_KIND", switch.pack()[0]),)
+
     def param_value(self, slot: str, disturbance: Disturbance) -> float:
         """The value of one parameter slot: the attribute of that name by default, and
         ``switch_kind``, ``switch_width``, ``oracle`` and ``bias`` from the switch, the
