@@ -1,5 +1,6 @@
-"""The one place nhstab uses numba internals: a compiler pipeline with copy propagation, and
-a reference-count-free column view for the batch-major kernel (:func:`column`).
+"""The one place nhstab uses numba internals: a compiler pipeline with copy propagation, a
+reference-count-free column view for the batch-major kernel (:func:`column`), and a select
+that stays one (:func:`select`).
 
 Why (docs/benchmarks.md, "Issue 10: the 5x regression"): a function compiled with
 ``inline="always"`` is inlined at numba's IR level, where each of its parameters becomes a copy
@@ -32,7 +33,7 @@ from numba.core.typed_passes import NopythonRewrites
 from numba.extending import intrinsic
 from numba.np.arrayobj import make_array, populate_array
 
-__all__ = ["KernelPipeline", "column"]
+__all__ = ["KernelPipeline", "column", "select"]
 
 
 class _ArraysOnly(dict):
@@ -137,3 +138,27 @@ def column(typingctx, arr, b):
         return out._getvalue()
 
     return sig, codegen
+
+
+@intrinsic
+def select(typingctx, cond, a, b):
+    """``a if cond else b`` with both values already computed: one LLVM ``select``.
+
+    A conditional expression compiles to a branch, which LLVM turns back into a ``select``
+    only when the work on the branch is small (it sinks a value computed before the branch
+    into it, then keeps the branch): a loop over runs with a branch in its body does not
+    vectorize. A ``select`` stays one, so the loop's body is straight-line code
+    (:func:`nhstab.metrics.metrics_sample`; docs/simulator.md, "Batch-major loop").
+    """
+    if not isinstance(cond, types.Boolean):
+        return None
+    ty = typingctx.unify_types(a, b)
+    if ty is None:
+        return None
+
+    def codegen(context, builder, signature, args):
+        c, x, y = args
+        return builder.select(c, context.cast(builder, x, signature.args[1], ty),
+                              context.cast(builder, y, signature.args[2], ty))
+
+    return ty(cond, a, b), codegen

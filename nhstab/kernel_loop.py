@@ -55,7 +55,15 @@ from nhstab.kernel import (
     rotate_time_factors,
 )
 from nhstab.kernels import no_update as _update  # bound: update
-from nhstab.metrics import ACC, ALL_PARTS, N_ACC, metrics_final, metrics_init, metrics_sample
+from nhstab.metrics import (
+    ACC,
+    ALL_PARTS,
+    N_ACC,
+    metrics_final,
+    metrics_init,
+    metrics_sample,
+    metrics_surfaces,
+)
 from nhstab.plants import fl_angle as _angle  # bound: angle
 from nhstab.plants import fl_chart as _chart  # bound: chart
 from nhstab.plants import fl_chart_inv as _chart_inv  # bound: chart_inv
@@ -489,7 +497,8 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                     if record and (k % out_every == 0 or k == n_steps):
                         record_row(out, b, r, t, xs, u, d, aux, n_aux, physical, ya, f)
                         r += 1
-                    metrics_sample(acc, k, t, h, xs, u, aux, n_surf, surfb, has_w, f, physical, th,
+                    metrics_surfaces(acc, aux, surfb)
+                    metrics_sample(acc, k, t, h, xs, u, aux, n_surf, has_w, f, physical, th,
                                    eps_abs, _WANT)
                     if k == n_steps:
                         break
@@ -904,11 +913,20 @@ def run_chunk(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                     K1[6 + i, b] = DZ[i, b]
             if sg == 0:  # YS = YA here: the sample fed to the metrics and recorded
                 # every run's accumulator takes the sample (a stopped run's was set aside when
-                # it stopped and is put back at the end)
+                # it stopped and is put back at the end). The metric loop reads rows of fixed
+                # place in the arena only, so that it vectorizes (nhstab.metrics.metrics_sample):
+                # the surfaces gathered into the accumulator first, the chained state from X
+                # (at thesis fidelity a copy of YS's rows, X being unused there)
                 for b in range(n):
-                    xs = column(YS6, b)
+                    metrics_surfaces(column(MACC, b), column(AUX, b), surft)
+                if not physical:
+                    for i in range(6):
+                        for b in range(n):
+                            X[i, b] = YS[i, b]
+                for b in range(n):
+                    xs = column(X, b)
                     metrics_sample(column(MACC, b), k, t, h, xs, column(U, b), column(AUX, b),
-                                   n_surf, surft, has_w, column(F, b), physical,
+                                   n_surf, has_w, column(F, b), physical,
                                    theta_arg(fid, column(YA, b), xs), eps_abs, _WANT)
                 if record and (k % out_every == 0 or k == n_steps):
                     for b in range(n):

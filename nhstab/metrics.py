@@ -25,13 +25,14 @@ from functools import cache
 import numpy as np
 from numba import njit
 
+from ._numba_pipeline import select
 from .layout import layout, names
 
 __all__ = [  # noqa: F822 - METRIC_NAMES is the module's __getattr__ (plug-ins load on use)
     "Metric", "BUILTIN", "BUILTIN_NAMES", "METRIC_NAMES", "N_METRICS", "OUT", "ACC", "PARTS",
     "PART", "ALL_PARTS", "GROUP", "plugin_metrics", "plugin_key", "declared", "metric_names",
-    "kernel_binding", "plugin_references", "metric_parts", "metrics_init", "metrics_sample",
-    "metrics_final", "metrics_from_samples"]
+    "kernel_binding", "plugin_references", "metric_parts", "metrics_init", "metrics_surfaces",
+    "metrics_sample", "metrics_final", "metrics_from_samples"]
 
 
 @dataclass(frozen=True)
@@ -123,7 +124,8 @@ BUILTIN_NAMES = names(OUT)
 N_METRICS = len(OUT)
 
 #: the accumulator: ``out_*`` = index of the last sample outside the band (-1: none), the
-#: running integrals, sums and peaks, and ``prev_*`` = the previous sample's integrands
+#: running integrals, sums and peaks, ``prev_*`` = the previous sample's integrands, and
+#: ``s*`` = the sample's surface values (:func:`metrics_surfaces`)
 ACC = layout("Accumulator", (
     "band", "out_norm", "out_x1", "out_x2", "out_x3", "out_x4", "out_x5", "out_x6",
     "out_s1", "out_s2", "out_s3",
@@ -133,6 +135,7 @@ ACC = layout("Accumulator", (
     "force_energy", "force_fuel", "k_last",
     "prev_v1", "prev_v2", "prev_s1", "prev_s2", "prev_s3",
     "prev_norm", "prev_tn", "prev_e", "prev_fu", "prev_w", "prev_fe", "prev_ff", "t_last",
+    "s1", "s2", "s3",
 ))
 N_ACC = len(ACC)
 
@@ -265,7 +268,7 @@ def kernel_binding(parts: tuple[bool, ...] | None = None) -> str:
         sample.append(f"    _m{j}_sample({s}, k, t, h, x, u, aux)" if want else "    pass")
         final.append(f"    out[{N_METRICS + j}] = _m{j}_final({s}, h, completed)" if want
                      else f"    out[{N_METRICS + j}] = np.nan")
-    sig = "acc, k, t, h, x, u, aux, n_surf, surf, has_w, f, physical, theta, eps_abs, want"
+    sig = "acc, k, t, h, x, u, aux, n_surf, has_w, f, physical, theta, eps_abs, want"
     lines += [
         "_builtin_init, _builtin_sample, _builtin_final = (metrics_init, metrics_sample,"
         " metrics_final)",
@@ -317,118 +320,143 @@ def metrics_init(acc, x0, eps_rel, eps_abs):
 
 
 @njit(cache=True, inline="always")
-def metrics_sample(acc, k, t, h, x, u, aux, n_surf, surf, has_w, f, physical, theta, eps_abs,
-                   want):
+def metrics_surfaces(acc, aux, surf):
+    """Put the sample's surface values ``aux[surf[j]]`` into the accumulator's ``s*`` slots,
+    before :func:`metrics_sample` (``surf`` padded with 0, a valid index of ``aux``; slots past
+    the law's surfaces are masked there).
+
+    A loop of its own in the batch-major kernel: ``surf`` is only known at run time, so a read
+    ``aux[surf[j]]`` in the metric loop could be any row of the chunk's arena, and LLVM would
+    need a run-time overlap check against every accumulator row written there (too many: the
+    loop stays scalar). Read from the ``s*`` rows, every address of the metric loop is a
+    constant row of the arena.
+    """
+    acc[ACC.s1] = aux[surf[0]]
+    acc[ACC.s2] = aux[surf[1]]
+    acc[ACC.s3] = aux[surf[2]]
+
+
+@njit(cache=True, inline="always")
+def metrics_sample(acc, k, t, h, x, u, aux, n_surf, has_w, f, physical, theta, eps_abs, want):
     """Add sample k (time t, spacing h) to the accumulator (trapezoidal integrals).
 
-    The law's surfaces are ``aux[surf[j]]``, j < n_surf. ``want`` is one flag per part of
-    :data:`PARTS` (:func:`metric_parts`); the generated kernel passes a constant, so the
-    compiler drops the parts it does not compute.
+    The law's surfaces are the accumulator's ``s*`` slots (:func:`metrics_surfaces`), the
+    first ``n_surf`` of them; ``aux`` (the law's internals) is for the plug-in metrics.
+    ``want`` is one flag per part of :data:`PARTS` (:func:`metric_parts`); the generated
+    kernel passes a constant, so the compiler drops the parts it does not compute.
 
-    The inputs are read into locals before ``acc`` is written (the compiler cannot know the
-    arrays are distinct, so a read after a write would be a reload).
+    Branch-free, so that the batch-major kernel's loop over a chunk's runs vectorizes
+    (docs/simulator.md, "Batch-major loop"): every input and every slot is loaded first, every
+    new value computed, and each update is a :func:`~nhstab._numba_pipeline.select` between
+    computed values (a conditional expression would be a branch: LLVM sinks the work into it).
+    The values are those of the updates written as branches, bit for bit: a select keeps the
+    old value where the branch did not update it. ``want``, ``n_surf``, ``has_w``,
+    ``physical`` and ``k > 0`` are the same for every run of a call.
     """
+    # the sample
     x0, x1, x2, x3, x4, x5 = abs(x[0]), abs(x[1]), abs(x[2]), abs(x[3]), abs(x[4]), abs(x[5])
     v1 = u[0]
     v2 = u[1]
-    w = u[2] if has_w else 0.0
-    s0 = aux[surf[0]] if n_surf > 0 else 0.0
-    s1 = aux[surf[1]] if n_surf > 1 else 0.0
-    s2 = aux[surf[2]] if n_surf > 2 else 0.0
-    fe = 0.0
-    ff = 0.0
-    f0 = 0.0
-    f1 = 0.0
-    if physical:
-        f0 = abs(f[0])
-        f1 = abs(f[1])
-        fe = f0 * f0 + f1 * f1
-        ff = f0 + f1
-    band = acc[ACC.band]
+    w = select(has_w, u[2], 0.0)
+    q1 = n_surf > 0
+    q2 = n_surf > 1
+    q3 = n_surf > 2
+    s0 = select(q1, acc[ACC.s1], 0.0)
+    s1 = select(q2, acc[ACC.s2], 0.0)
+    s2 = select(q3, acc[ACC.s3], 0.0)
+    fa = abs(f[0])
+    fb = abs(f[1])
+    f0 = select(physical, fa, 0.0)
+    f1 = select(physical, fb, 0.0)
+    fe = select(physical, fa * fa + fb * fb, 0.0)
+    ff = select(physical, fa + fb, 0.0)
     nrm = max(max(max(x0, x1), max(x2, x3)), max(x4, x5))
-    kf = float(k)
-    # every update is a select, not a branch, so that a loop over runs vectorizes
-    # (the batch-major kernel, docs/simulator.md): the same values as the branches
-    if want[PART.settling_components]:
-        acc[ACC.out_x1] = kf if x0 > band else acc[ACC.out_x1]
-        acc[ACC.out_x2] = kf if x1 > band else acc[ACC.out_x2]
-        acc[ACC.out_x3] = kf if x2 > band else acc[ACC.out_x3]
-        acc[ACC.out_x4] = kf if x3 > band else acc[ACC.out_x4]
-        acc[ACC.out_x5] = kf if x4 > band else acc[ACC.out_x5]
-        acc[ACC.out_x6] = kf if x5 > band else acc[ACC.out_x6]
-    if want[PART.settling]:
-        acc[ACC.out_norm] = kf if nrm > band else acc[ACC.out_norm]
-    if want[PART.surface_settling]:
-        if n_surf > 0:
-            acc[ACC.out_s1] = kf if abs(s0) > eps_abs else acc[ACC.out_s1]
-        if n_surf > 1:
-            acc[ACC.out_s2] = kf if abs(s1) > eps_abs else acc[ACC.out_s2]
-        if n_surf > 2:
-            acc[ACC.out_s3] = kf if abs(s2) > eps_abs else acc[ACC.out_s3]
     e = v1 * v1 + v2 * v2
     fu = abs(v1) + abs(v2)
     tn = t * nrm
-    if k > 0:
-        # trapezoid: 0.5 h (g_{k-1} + g_k)
-        hh = 0.5 * h
-        p_nrm = acc[ACC.prev_norm]
-        p_w = acc[ACC.prev_w]
-        if want[PART.errors]:
-            acc[ACC.iae] += hh * (p_nrm + nrm)
-            acc[ACC.ise] += hh * (p_nrm * p_nrm + nrm * nrm)
-            acc[ACC.itae] += hh * (acc[ACC.prev_tn] + tn)
-        if want[PART.effort]:
-            acc[ACC.energy] += hh * (acc[ACC.prev_e] + e)
-            acc[ACC.fuel] += hh * (acc[ACC.prev_fu] + fu)
-            acc[ACC.energy_w] += hh * (p_w * p_w + w * w)
-            acc[ACC.fuel_w] += hh * (abs(p_w) + abs(w))
-        if want[PART.forces]:
-            acc[ACC.force_energy] += hh * (acc[ACC.prev_fe] + fe)
-            acc[ACC.force_fuel] += hh * (acc[ACC.prev_ff] + ff)
-        if want[PART.chattering]:
-            acc[ACC.tv_v1] += abs(v1 - acc[ACC.prev_v1])
-            acc[ACC.tv_v2] += abs(v2 - acc[ACC.prev_v2])
-            acc[ACC.tv_w] += abs(w - p_w)
-        if want[PART.sign_changes]:
-            if n_surf > 0:
-                acc[ACC.sc_s1] += 1.0 if s0 * acc[ACC.prev_s1] < 0.0 else 0.0
-            if n_surf > 1:
-                acc[ACC.sc_s2] += 1.0 if s1 * acc[ACC.prev_s2] < 0.0 else 0.0
-            if n_surf > 2:
-                acc[ACC.sc_s3] += 1.0 if s2 * acc[ACC.prev_s3] < 0.0 else 0.0
+    aw = abs(w)
+    kf = float(k)
+    # the trapezoid 0.5 h (g_{k-1} + g_k), from the second sample on
+    on = k > 0
+    hh = 0.5 * h
+    # the accumulator as it was
+    band = acc[ACC.band]
+    p_nrm = acc[ACC.prev_norm]
+    p_w = acc[ACC.prev_w]
+    if want[PART.settling_components]:
+        o1, o2, o3 = acc[ACC.out_x1], acc[ACC.out_x2], acc[ACC.out_x3]
+        o4, o5, o6 = acc[ACC.out_x4], acc[ACC.out_x5], acc[ACC.out_x6]
+        acc[ACC.out_x1] = select(x0 > band, kf, o1)
+        acc[ACC.out_x2] = select(x1 > band, kf, o2)
+        acc[ACC.out_x3] = select(x2 > band, kf, o3)
+        acc[ACC.out_x4] = select(x3 > band, kf, o4)
+        acc[ACC.out_x5] = select(x4 > band, kf, o5)
+        acc[ACC.out_x6] = select(x5 > band, kf, o6)
+    if want[PART.settling]:
+        o1 = acc[ACC.out_norm]
+        acc[ACC.out_norm] = select(nrm > band, kf, o1)
+    if want[PART.surface_settling]:
+        o1, o2, o3 = acc[ACC.out_s1], acc[ACC.out_s2], acc[ACC.out_s3]
+        acc[ACC.out_s1] = select(q1 & (abs(s0) > eps_abs), kf, o1)
+        acc[ACC.out_s2] = select(q2 & (abs(s1) > eps_abs), kf, o2)
+        acc[ACC.out_s3] = select(q3 & (abs(s2) > eps_abs), kf, o3)
     if want[PART.errors]:
+        a, b, c, p_tn = acc[ACC.iae], acc[ACC.ise], acc[ACC.itae], acc[ACC.prev_tn]
+        acc[ACC.iae] = select(on, a + hh * (p_nrm + nrm), a)
+        acc[ACC.ise] = select(on, b + hh * (p_nrm * p_nrm + nrm * nrm), b)
+        acc[ACC.itae] = select(on, c + hh * (p_tn + tn), c)
         acc[ACC.prev_norm] = nrm
         acc[ACC.prev_tn] = tn
     if want[PART.effort]:
+        a, b, c, d = acc[ACC.energy], acc[ACC.fuel], acc[ACC.energy_w], acc[ACC.fuel_w]
+        p_e, p_fu = acc[ACC.prev_e], acc[ACC.prev_fu]
+        acc[ACC.energy] = select(on, a + hh * (p_e + e), a)
+        acc[ACC.fuel] = select(on, b + hh * (p_fu + fu), b)
+        acc[ACC.energy_w] = select(on, c + hh * (p_w * p_w + w * w), c)
+        acc[ACC.fuel_w] = select(on, d + hh * (abs(p_w) + aw), d)
         acc[ACC.prev_e] = e
         acc[ACC.prev_fu] = fu
-    if want[PART.effort] or want[PART.chattering]:
-        acc[ACC.prev_w] = w
     if want[PART.forces]:
+        a, b, p_fe, p_ff = (acc[ACC.force_energy], acc[ACC.force_fuel], acc[ACC.prev_fe],
+                            acc[ACC.prev_ff])
+        c, d = acc[ACC.peak_fx], acc[ACC.peak_fy]
+        acc[ACC.force_energy] = select(on, a + hh * (p_fe + fe), a)
+        acc[ACC.force_fuel] = select(on, b + hh * (p_ff + ff), b)
         acc[ACC.prev_fe] = fe
         acc[ACC.prev_ff] = ff
+        # 0 off ``physical``, as the peaks start
+        acc[ACC.peak_fx] = max(c, f0)
+        acc[ACC.peak_fy] = max(d, f1)
     if want[PART.chattering]:
+        a, b, c = acc[ACC.tv_v1], acc[ACC.tv_v2], acc[ACC.tv_w]
+        p_v1, p_v2 = acc[ACC.prev_v1], acc[ACC.prev_v2]
+        acc[ACC.tv_v1] = select(on, a + abs(v1 - p_v1), a)
+        acc[ACC.tv_v2] = select(on, b + abs(v2 - p_v2), b)
+        acc[ACC.tv_w] = select(on, c + abs(w - p_w), c)
         acc[ACC.prev_v1] = v1
         acc[ACC.prev_v2] = v2
-    # last nonzero surface value, for sign changes
+    if want[PART.effort] or want[PART.chattering]:
+        acc[ACC.prev_w] = w
     if want[PART.sign_changes]:
-        if n_surf > 0:
-            acc[ACC.prev_s1] = s0 if s0 != 0.0 else acc[ACC.prev_s1]
-        if n_surf > 1:
-            acc[ACC.prev_s2] = s1 if s1 != 0.0 else acc[ACC.prev_s2]
-        if n_surf > 2:
-            acc[ACC.prev_s3] = s2 if s2 != 0.0 else acc[ACC.prev_s3]
+        a, b, c = acc[ACC.sc_s1], acc[ACC.sc_s2], acc[ACC.sc_s3]
+        p1, p2, p3 = acc[ACC.prev_s1], acc[ACC.prev_s2], acc[ACC.prev_s3]
+        acc[ACC.sc_s1] = select(on & q1 & (s0 * p1 < 0.0), a + 1.0, a)
+        acc[ACC.sc_s2] = select(on & q2 & (s1 * p2 < 0.0), b + 1.0, b)
+        acc[ACC.sc_s3] = select(on & q3 & (s2 * p3 < 0.0), c + 1.0, c)
+        # the last nonzero surface value
+        acc[ACC.prev_s1] = select(q1 & (s0 != 0.0), s0, p1)
+        acc[ACC.prev_s2] = select(q2 & (s1 != 0.0), s1, p2)
+        acc[ACC.prev_s3] = select(q3 & (s2 != 0.0), s2, p3)
     if want[PART.peaks]:
-        acc[ACC.peak_v1] = max(acc[ACC.peak_v1], abs(v1))
-        acc[ACC.peak_v2] = max(acc[ACC.peak_v2], abs(v2))
-        acc[ACC.peak_w] = max(acc[ACC.peak_w], abs(w))
+        a, b, c = acc[ACC.peak_v1], acc[ACC.peak_v2], acc[ACC.peak_w]
+        acc[ACC.peak_v1] = max(a, abs(v1))
+        acc[ACC.peak_v2] = max(b, abs(v2))
+        acc[ACC.peak_w] = max(c, aw)
     if want[PART.final_norm]:
         acc[ACC.last_norm] = nrm
     if want[PART.theta]:
-        acc[ACC.max_theta] = max(acc[ACC.max_theta], abs(theta))
-    if physical and want[PART.forces]:
-        acc[ACC.peak_fx] = max(acc[ACC.peak_fx], f0)
-        acc[ACC.peak_fy] = max(acc[ACC.peak_fy], f1)
+        a = acc[ACC.max_theta]
+        acc[ACC.max_theta] = max(a, abs(theta))
     acc[ACC.k_last] = kf
     acc[ACC.t_last] = t
 
@@ -495,7 +523,8 @@ def metrics_from_samples(t, X, U, AUX, F, TH, n_surf, surf, has_w, physical, com
     h = t[1] - t[0] if n > 1 else 0.0
     metrics_init(acc, X[0], eps_rel, eps_abs)
     for k in range(n):
-        metrics_sample(acc, k, t[k], h, X[k], U[k], AUX[k], n_surf, surf, has_w, F[k],
-                       physical, TH[k], eps_abs, ALL_PARTS)
+        metrics_surfaces(acc, AUX[k], surf)
+        metrics_sample(acc, k, t[k], h, X[k], U[k], AUX[k], n_surf, has_w, F[k], physical,
+                       TH[k], eps_abs, ALL_PARTS)
     metrics_final(acc, h, n_surf, has_w, physical, completed, out)
     return out
