@@ -33,7 +33,7 @@ from numba.core.typed_passes import NopythonRewrites
 from numba.extending import intrinsic
 from numba.np.arrayobj import make_array, populate_array
 
-__all__ = ["KernelPipeline", "column", "select"]
+__all__ = ["KernelPipeline", "column", "rows", "select"]
 
 
 class _ArraysOnly(dict):
@@ -162,3 +162,31 @@ def select(typingctx, cond, a, b):
                               context.cast(builder, y, signature.args[2], ty))
 
     return ty(cond, a, b), codegen
+
+
+@intrinsic
+def rows(typingctx, arr, start, n):
+    """``arr[start:start + n]`` of a one-dimensional array, as a view with no reference count
+    and no clamping of the bounds (the caller keeps them inside ``arr``).
+
+    numba's slice clamps its bounds to the array's length, a run-time value in the
+    batch-major kernel, so LLVM cannot tell where the view begins; this view's data pointer is
+    ``arr``'s plus ``start`` strides, so a view of the same accumulator column at constant
+    slots is at a constant distance from the column (:func:`nhstab.metrics.metrics_sample`).
+    """
+    if not isinstance(arr, types.Array) or arr.ndim != 1:
+        return None
+    rettype = types.Array(arr.dtype, 1, "A")
+
+    def codegen(context, builder, signature, args):
+        src = make_array(signature.args[0])(context, builder, args[0])
+        stride = cgutils.unpack_tuple(builder, src.strides)[0]
+        raw = builder.bitcast(src.data, cgutils.voidptr_t)
+        data = builder.bitcast(builder.gep(raw, [builder.mul(args[1], stride)]), src.data.type)
+        out = make_array(rettype)(context, builder)
+        populate_array(out, data=data, shape=cgutils.pack_array(builder, [args[2]]),
+                       strides=cgutils.pack_array(builder, [stride]), itemsize=src.itemsize,
+                       meminfo=None)
+        return out._getvalue()
+
+    return rettype(arr, types.intp, types.intp), codegen

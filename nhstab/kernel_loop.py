@@ -36,7 +36,7 @@ import math
 import numpy as np
 from numba import njit
 
-from nhstab._numba_pipeline import KernelPipeline, column
+from nhstab._numba_pipeline import KernelPipeline, column, rows
 from nhstab.controllers.linear import law as _law  # bound: law
 from nhstab.kernel import (
     CHUNK,
@@ -57,6 +57,9 @@ from nhstab.kernel import (
 from nhstab.kernels import no_update as _update  # bound: update
 from nhstab.metrics import (
     ACC,
+    ACC_IN_F,
+    ACC_IN_U,
+    ACC_IN_X,
     ALL_PARTS,
     N_ACC,
     metrics_final,
@@ -913,21 +916,31 @@ def run_chunk(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                     K1[6 + i, b] = DZ[i, b]
             if sg == 0:  # YS = YA here: the sample fed to the metrics and recorded
                 # every run's accumulator takes the sample (a stopped run's was set aside when
-                # it stopped and is put back at the end). The metric loop reads rows of fixed
-                # place in the arena only, so that it vectorizes (nhstab.metrics.metrics_sample):
-                # the surfaces gathered into the accumulator first, the chained state from X
-                # (at thesis fidelity a copy of YS's rows, X being unused there)
+                # it stopped and is put back at the end). The sample is copied into the
+                # accumulator's in_* rows first, one loop per row, so that the metric loop
+                # reads rows at constant distances only and vectorizes (nhstab.metrics.ACC_IN_X)
                 for b in range(n):
                     metrics_surfaces(column(MACC, b), column(AUX, b), surft)
-                if not physical:
-                    for i in range(6):
-                        for b in range(n):
-                            X[i, b] = YS[i, b]
+                for i in range(6):
+                    r = ACC_IN_X + i
+                    for b in range(n):
+                        MACC[r, b] = YS6[i, b]
+                for i in range(3):
+                    r = ACC_IN_U + i
+                    for b in range(n):
+                        MACC[r, b] = U[i, b]
+                for i in range(2):
+                    r = ACC_IN_F + i
+                    for b in range(n):
+                        MACC[r, b] = F[i, b]
                 for b in range(n):
-                    xs = column(X, b)
-                    metrics_sample(column(MACC, b), k, t, h, xs, column(U, b), column(AUX, b),
-                                   n_surf, has_w, column(F, b), physical,
-                                   theta_arg(fid, column(YA, b), xs), eps_abs, _WANT)
+                    MACC[ACC.in_theta, b] = theta_arg(fid, column(YA, b), column(YS6, b))
+                for b in range(n):
+                    acc = column(MACC, b)
+                    metrics_sample(acc, k, t, h, rows(acc, ACC_IN_X, 6),
+                                   rows(acc, ACC_IN_U, 3), column(AUX, b), n_surf, has_w,
+                                   rows(acc, ACC_IN_F, 2), physical, acc[ACC.in_theta],
+                                   eps_abs, _WANT)
                 if record and (k % out_every == 0 or k == n_steps):
                     for b in range(n):
                         if act[b]:

@@ -30,7 +30,8 @@ from .layout import layout, names
 
 __all__ = [  # noqa: F822 - METRIC_NAMES is the module's __getattr__ (plug-ins load on use)
     "Metric", "BUILTIN", "BUILTIN_NAMES", "METRIC_NAMES", "N_METRICS", "OUT", "ACC", "PARTS",
-    "PART", "ALL_PARTS", "GROUP", "plugin_metrics", "plugin_key", "declared", "metric_names",
+    "PART", "ALL_PARTS", "ACC_IN_X", "ACC_IN_U", "ACC_IN_F", "GROUP", "plugin_metrics",
+    "plugin_key", "declared", "metric_names",
     "kernel_binding", "plugin_references", "metric_parts", "metrics_init", "metrics_surfaces",
     "metrics_sample", "metrics_final", "metrics_from_samples"]
 
@@ -125,7 +126,8 @@ N_METRICS = len(OUT)
 
 #: the accumulator: ``out_*`` = index of the last sample outside the band (-1: none), the
 #: running integrals, sums and peaks, ``prev_*`` = the previous sample's integrands, and
-#: ``s*`` = the sample's surface values (:func:`metrics_surfaces`)
+#: ``s*`` = the sample's surface values (:func:`metrics_surfaces`); ``in_*`` = the sample
+#: itself, where the batch-major loop gathers it (:data:`ACC_IN_X`)
 ACC = layout("Accumulator", (
     "band", "out_norm", "out_x1", "out_x2", "out_x3", "out_x4", "out_x5", "out_x6",
     "out_s1", "out_s2", "out_s3",
@@ -136,8 +138,19 @@ ACC = layout("Accumulator", (
     "prev_v1", "prev_v2", "prev_s1", "prev_s2", "prev_s3",
     "prev_norm", "prev_tn", "prev_e", "prev_fu", "prev_w", "prev_fe", "prev_ff", "t_last",
     "s1", "s2", "s3",
+    "in_x1", "in_x2", "in_x3", "in_x4", "in_x5", "in_x6", "in_v1", "in_v2", "in_w", "in_f1",
+    "in_f2", "in_theta",
 ))
 N_ACC = len(ACC)
+#: the first ``in_*`` slot of x, of u = (v1, v2, w) and of f, each block consecutive (6, 3
+#: and 2 slots): the batch-major loop copies the sample there and hands
+#: :func:`metrics_sample` views of them, so that its loop over a chunk reads and writes rows
+#: at constant distances only (the arena's other blocks sit at distances known at run time
+#: only, and LLVM would need an overlap check per pair of rows: docs/simulator.md,
+#: "Batch-major loop")
+ACC_IN_X, ACC_IN_U, ACC_IN_F = ACC.in_x1, ACC.in_v1, ACC.in_f1
+if (ACC.in_x6 - ACC_IN_X, ACC.in_w - ACC_IN_U, ACC.in_f2 - ACC_IN_F) != (5, 2, 1):
+    raise ImportError("nhstab.metrics: ACC's in_x*, in_v1..in_w, in_f* must be consecutive")
 
 #: the parts of the accumulator a caller can select metrics by: each part's per-step work
 #: computes exactly these metrics (``nhstab.simulate(..., metrics=...)``; a kernel compiled for
@@ -255,14 +268,17 @@ def kernel_binding(parts: tuple[bool, ...] | None = None) -> str:
     # a selection made without the plug-ins (built-in parts only) computes them
     on = tuple(parts[len(PART):]) if parts is not None and len(parts) > len(PART) else ()
     on = on or (True,) * len(plug)
-    lines = [f"_PLUGIN_METRICS = {tuple(m.name for m in plug)!r}"]
+    # the plug-in's slots as a view at a constant distance from the column (a numba slice
+    # clamps its bounds at run time, and the batch-major metric loop would not vectorize)
+    lines = [f"_PLUGIN_METRICS = {tuple(m.name for m in plug)!r}",
+             "from nhstab._numba_pipeline import rows as _rows"]
     init, sample, final = [], [], []
     o = N_ACC
     for j, (m, want) in enumerate(zip(plug, on, strict=True)):
         for role in _HOOKS:
             fn = getattr(m, role).py_func
             lines.append(f"from {fn.__module__} import {fn.__name__} as _m{j}_{role}")
-        s = f"acc[{o}:{o + m.n_acc}]"
+        s = f"_rows(acc, {o}, {m.n_acc})"
         o += m.n_acc
         init.append(f"    _m{j}_init({s}, x0)" if want else "    pass")
         sample.append(f"    _m{j}_sample({s}, k, t, h, x, u, aux)" if want else "    pass")
