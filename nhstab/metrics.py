@@ -31,9 +31,9 @@ from .layout import layout, names
 __all__ = [  # noqa: F822 - METRIC_NAMES is the module's __getattr__ (plug-ins load on use)
     "Metric", "BUILTIN", "BUILTIN_NAMES", "METRIC_NAMES", "N_METRICS", "OUT", "ACC", "PARTS",
     "PART", "ALL_PARTS", "ACC_IN_X", "ACC_IN_U", "ACC_IN_F", "GROUP", "plugin_metrics",
-    "plugin_key", "declared", "metric_names",
-    "kernel_binding", "plugin_references", "metric_parts", "metrics_init", "metrics_surfaces",
-    "metrics_sample", "metrics_final", "metrics_from_samples"]
+    "plugin_key", "declared", "metric_names", "kernel_binding", "plugin_references",
+    "metric_parts", "metrics_init", "metrics_surfaces", "metrics_sample", "metrics_final",
+    "metrics_from_samples"]
 
 
 @dataclass(frozen=True)
@@ -344,8 +344,8 @@ def metrics_surfaces(acc, aux, surf):
     A loop of its own in the batch-major kernel: ``surf`` is only known at run time, so a read
     ``aux[surf[j]]`` in the metric loop could be any row of the chunk's arena, and LLVM would
     need a run-time overlap check against every accumulator row written there (too many: the
-    loop stays scalar). Read from the ``s*`` rows, every address of the metric loop is a
-    constant row of the arena.
+    loop stays scalar). Read from the ``s*`` rows, the metric loop's addresses are at constant
+    distances from its accumulator column (with the ``in_*`` rows, :data:`ACC_IN_X`).
     """
     acc[ACC.s1] = aux[surf[0]]
     acc[ACC.s2] = aux[surf[1]]
