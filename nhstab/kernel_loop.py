@@ -39,7 +39,7 @@ import math
 import numpy as np
 from numba import njit
 
-from nhstab._numba_pipeline import KernelPipeline, column, with_constants
+from nhstab._numba_pipeline import KernelPipeline, column, rows, with_constants
 from nhstab.controllers.linear import law as _law  # bound: law
 from nhstab.kernel import (
     CHUNK,
@@ -58,7 +58,18 @@ from nhstab.kernel import (
     rotate_time_factors,
 )
 from nhstab.kernels import no_update as _update  # bound: update
-from nhstab.metrics import ACC, ALL_PARTS, N_ACC, metrics_final, metrics_init, metrics_sample
+from nhstab.metrics import (
+    ACC,
+    ACC_IN_F,
+    ACC_IN_U,
+    ACC_IN_X,
+    ALL_PARTS,
+    N_ACC,
+    metrics_final,
+    metrics_init,
+    metrics_sample,
+    metrics_surfaces,
+)
 from nhstab.plants import fl_angle as _angle  # bound: angle
 from nhstab.plants import fl_chart as _chart  # bound: chart
 from nhstab.plants import fl_chart_inv as _chart_inv  # bound: chart_inv
@@ -496,7 +507,8 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                     if record and (k % out_every == 0 or k == n_steps):
                         record_row(out, b, r, t, xs, u, d, aux, n_aux, physical, ya, f)
                         r += 1
-                    metrics_sample(acc, k, t, h, xs, u, aux, n_surf, surfb, has_w, f, physical, th,
+                    metrics_surfaces(acc, aux, surfb)
+                    metrics_sample(acc, k, t, h, xs, u, aux, n_surf, has_w, f, physical, th,
                                    eps_abs, _WANT)
                     if k == n_steps:
                         break
@@ -978,12 +990,31 @@ def run_chunk(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
                     K1[6 + i, b] = DZ[i, b]
             if sg == 0:  # YS = YA here: the sample fed to the metrics and recorded
                 # every run's accumulator takes the sample (a stopped run's was set aside when
-                # it stopped and is put back at the end)
+                # it stopped and is put back at the end). The sample is copied into the
+                # accumulator's in_* rows first, one loop per row, so that the metric loop
+                # reads rows at constant distances only and vectorizes (nhstab.metrics.ACC_IN_X)
                 for b in range(n):
-                    xs = column(YS6, b)
-                    metrics_sample(column(MACC, b), k, t, h, xs, column(U, b), column(AUX, b),
-                                   n_surf, surft, has_w, column(F, b), physical,
-                                   theta_arg(fid, column(YA, b), xs), eps_abs, _WANT)
+                    metrics_surfaces(column(MACC, b), column(AUX, b), surft)
+                for i in range(6):
+                    r = ACC_IN_X + i
+                    for b in range(n):
+                        MACC[r, b] = YS6[i, b]
+                for i in range(3):
+                    r = ACC_IN_U + i
+                    for b in range(n):
+                        MACC[r, b] = U[i, b]
+                for i in range(2):
+                    r = ACC_IN_F + i
+                    for b in range(n):
+                        MACC[r, b] = F[i, b]
+                for b in range(n):
+                    MACC[ACC.in_theta, b] = theta_arg(fid, column(YA, b), column(YS6, b))
+                for b in range(n):
+                    acc = column(MACC, b)
+                    metrics_sample(acc, k, t, h, rows(acc, ACC_IN_X, 6),
+                                   rows(acc, ACC_IN_U, 3), column(AUX, b), n_surf, has_w,
+                                   rows(acc, ACC_IN_F, 2), physical, acc[ACC.in_theta],
+                                   eps_abs, _WANT)
                 if record and (k % out_every == 0 or k == n_steps):
                     for b in range(n):
                         if act[b]:
