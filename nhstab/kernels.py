@@ -74,9 +74,11 @@ DEFAULT_KERNEL_CPU_S = 25.0
 WORKER_START_S = 0.75
 #: the kernel's loop the fixed-step methods run: ``run_batch`` (run by run, each run's whole
 #: horizon in registers) or ``run_chunk`` (batch-major: the step loop outside, a chunk of runs
-#: per pass; the same numbers bit for bit). ``run_batch`` stays the default while it is the
-#: faster one (docs/simulator.md, "Batch-major loop"); only this one is compiled ahead.
-LOOP = "run_batch"
+#: per pass; the same numbers bit for bit). ``run_chunk`` is the default: with the law's and
+#: the metric sample's loops vectorized it is the faster one on target 1 and backstepping and
+#: level at physical fidelity (docs/simulator.md, "Batch-major loop"); only this one is
+#: compiled ahead.
+LOOP = "run_chunk"
 
 
 class Features(NamedTuple):
