@@ -289,8 +289,9 @@ def is_compiled(cls: type, plant: type | None = None, parts: tuple[bool, ...] | 
 
 
 def batch_args(mod: ModuleType, **kw) -> tuple:
-    """The positional arguments of ``run_batch`` in order, from keywords (one place)."""
-    names = inspect.signature(mod.run_batch.py_func).parameters
+    """The positional arguments of the loop (:data:`LOOP`; ``run_batch`` and ``run_chunk`` take
+    the same) in order, from keywords (one place)."""
+    names = inspect.signature(getattr(mod, LOOP).py_func).parameters
     return tuple(kw[n] for n in names)
 
 

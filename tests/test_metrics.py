@@ -267,8 +267,10 @@ def test_selected_metrics_equal_the_full_kernels_and_only_they_are_returned():
     assert list(sel.metrics_frame().columns) == ["status", "message", "settling_s",
                                                  "final_norm"]
     parts = metric_parts(chosen)[0]
-    assert not all(parts) and kernels.is_compiled(ASMCBF, FreeLink, parts)
-    assert kernels.kernel(ASMCBF, FreeLink, parts) is not kernels.kernel(ASMCBF, FreeLink)
+    feats = kernels.features_for(controller=ctrl)  # the law's constants, as simulate compiles
+    assert not all(parts) and kernels.is_compiled(ASMCBF, FreeLink, parts, feats)
+    assert (kernels.kernel(ASMCBF, FreeLink, parts, feats)
+            is not kernels.kernel(ASMCBF, FreeLink, None, feats))
     src = kernels._source("nhstab.controllers.asmc_bf", False, FreeLink, parts)
     assert f"_WANT = {parts!r}" in src
 
