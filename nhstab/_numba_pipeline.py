@@ -1,5 +1,6 @@
-"""The one place nhstab uses numba internals: a compiler pipeline with copy propagation, and
-a reference-count-free column view for the batch-major kernel (:func:`column`).
+"""The one place nhstab uses numba internals: a compiler pipeline with copy propagation, a
+reference-count-free column view for the batch-major kernel (:func:`column`), and a select
+that stays one (:func:`select`).
 
 Why (docs/benchmarks.md, "Issue 10: the 5x regression"): a function compiled with
 ``inline="always"`` is inlined at numba's IR level, where each of its parameters becomes a copy
@@ -25,6 +26,9 @@ Private numba API used here and nowhere else: ``numba.core.compiler.CompilerBase
 
 from __future__ import annotations
 
+import types as _pytypes
+
+from numba import njit
 from numba.core import cgutils, ir, ir_utils, types
 from numba.core.compiler import CompilerBase, DefaultPassBuilder
 from numba.core.compiler_machinery import FunctionPass, register_pass
@@ -32,7 +36,7 @@ from numba.core.typed_passes import NopythonRewrites
 from numba.extending import intrinsic
 from numba.np.arrayobj import make_array, populate_array
 
-__all__ = ["KernelPipeline", "column"]
+__all__ = ["KernelPipeline", "column", "rows", "select", "with_constants"]
 
 
 class _ArraysOnly(dict):
@@ -137,3 +141,73 @@ def column(typingctx, arr, b):
         return out._getvalue()
 
     return sig, codegen
+
+
+def with_constants(disp, constants: tuple):
+    """The IR-inlined law ``disp`` (``inline="always"``) with module globals of its own
+    replaced by ``constants`` ((name, value) pairs), as a kernel binds them: numba reads the
+    globals of an inlined function from its Python function, so a copy of the function over a
+    copy of its globals is the same law with those names constant for LLVM (a switch kind, a
+    loop's trip count). No constants: ``disp`` itself. Not cached on its own: it is only
+    inlined into the kernel, whose file holds the constants."""
+    if not constants:
+        return disp
+    fn = disp.py_func
+    glb = dict(fn.__globals__)
+    glb.update(dict(constants))
+    copy = _pytypes.FunctionType(fn.__code__, glb, fn.__name__, fn.__defaults__, fn.__closure__)
+    copy.__qualname__ = fn.__qualname__
+    opts = {k: v for k, v in disp.targetoptions.items() if k not in ("cache", "nopython")}
+    return njit(**opts)(copy)
+
+
+@intrinsic
+def select(typingctx, cond, a, b):
+    """``a if cond else b`` with both values already computed: one LLVM ``select``.
+
+    A conditional expression compiles to a branch, which LLVM turns back into a ``select``
+    only when the work on the branch is small (it sinks a value computed before the branch
+    into it, then keeps the branch): a loop over runs with a branch in its body does not
+    vectorize. A ``select`` stays one, so the loop's body is straight-line code
+    (:func:`nhstab.metrics.metrics_sample`; docs/simulator.md, "Batch-major loop").
+    """
+    if not isinstance(cond, types.Boolean):
+        return None
+    ty = typingctx.unify_types(a, b)
+    if ty is None:
+        return None
+
+    def codegen(context, builder, signature, args):
+        c, x, y = args
+        return builder.select(c, context.cast(builder, x, signature.args[1], ty),
+                              context.cast(builder, y, signature.args[2], ty))
+
+    return ty(cond, a, b), codegen
+
+
+@intrinsic
+def rows(typingctx, arr, start, n):
+    """``arr[start:start + n]`` of a one-dimensional array, as a view with no reference count
+    and no clamping of the bounds (the caller keeps them inside ``arr``).
+
+    numba's slice clamps its bounds to the array's length, a run-time value in the
+    batch-major kernel, so LLVM cannot tell where the view begins; this view's data pointer is
+    ``arr``'s plus ``start`` strides, so a view of the same accumulator column at constant
+    slots is at a constant distance from the column (:func:`nhstab.metrics.metrics_sample`).
+    """
+    if not isinstance(arr, types.Array) or arr.ndim != 1:
+        return None
+    rettype = types.Array(arr.dtype, 1, "A")
+
+    def codegen(context, builder, signature, args):
+        src = make_array(signature.args[0])(context, builder, args[0])
+        stride = cgutils.unpack_tuple(builder, src.strides)[0]
+        raw = builder.bitcast(src.data, cgutils.voidptr_t)
+        data = builder.bitcast(builder.gep(raw, [builder.mul(args[1], stride)]), src.data.type)
+        out = make_array(rettype)(context, builder)
+        populate_array(out, data=data, shape=cgutils.pack_array(builder, [args[2]]),
+                       strides=cgutils.pack_array(builder, [stride]), itemsize=src.itemsize,
+                       meminfo=None)
+        return out._getvalue()
+
+    return rettype(arr, types.intp, types.intp), codegen
