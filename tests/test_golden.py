@@ -296,7 +296,15 @@ spec = importlib.util.spec_from_file_location("nhstab.layout", sys.argv[1])
 lay = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(lay)
 orig = lay.layout
-lay.layout = lambda typename, slots: orig(typename, tuple(reversed(tuple(slots))))
+def reversed_units(slots):  # the in_* sample block (nhstab.metrics.ACC) is one unit: a vector
+    units = []                # copied whole, its slots consecutive by an import-time check
+    for s in slots:
+        if s.startswith("in_") and units and units[-1][0].startswith("in_"):
+            units[-1].append(s)
+        else:
+            units.append([s])
+    return tuple(s for u in reversed(units) for s in u)
+lay.layout = lambda typename, slots: orig(typename, reversed_units(tuple(slots)))
 sys.modules["nhstab.layout"] = lay
 sys.path.insert(0, sys.argv[2])
 import make_golden
@@ -316,7 +324,8 @@ print(json.dumps(out))
 def test_permuted_declarations_reproduce_the_same_bits(tmp_path):
     """Every layout declared in reverse order (a fresh kernel cache) gives bitwise the same
     trajectories and metrics as the declared order on this machine: nothing reads a slot by
-    its position."""
+    its position. The accumulator's ``in_*`` sample block moves as one unit: it is a vector
+    the batch-major loop copies whole (nhstab.metrics checks its slots are consecutive)."""
     import os
     import subprocess
 
