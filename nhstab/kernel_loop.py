@@ -287,12 +287,7 @@ def evaluate(fid, pc, pd, bias, cp, terms, iterm, nterm, vmax, fmax, clip_v, ier
         elif _NOISE and use_noise:
             for i in range(6):
                 xm[i] = x[i] + noise[i]
-        _law(t, tf, xm, z, cp, u, dz, aux, work)
-        if fid != 2:
-            chained_inputs(fid, ierr, u)
-        if clip_v:
-            for i in range(3):
-                u[i] = clip(u[i], vmax[i])
+        law_inputs(fid, t, tf, xm, z, cp, u, dz, aux, work, ierr, clip_v, vmax)
     disturbance(terms, iterm, nterm, tf, x, d)
     if fid == 2 and not held:
         physical_forces(pc, ya, xm, use_noise, u, fmax, ierr, f)
@@ -532,8 +527,8 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
 
 @njit(cache=True, inline="always")
 def law_inputs(fid, t, tf, xm, z, cp, u, dz, aux, work, ierr, clip_v, vmax):
-    """The law at the measured state and the inputs as delivered (:func:`evaluate`'s law
-    step), for one run of a chunk."""
+    """The law at the measured state and the inputs as delivered, for one run (:func:`evaluate`'s
+    law step; :func:`law_chunk` does the same per chunk in three loops)."""
     _law(t, tf, xm, z, cp, u, dz, aux, work)
     if fid != 2:
         chained_inputs(fid, ierr, u)
