@@ -189,7 +189,7 @@ out = {}
 for name, feats in (("nominal", kernels.NOMINAL), ("all", kernels.Features(2, True, True))):
     mod = kernels.kernel(nhstab.LinearFeedback, nhstab.PPR, features=feats)
     kernels.compile_one(nhstab.LinearFeedback, nhstab.PPR, features=feats)
-    cres = next(iter(mod.run_batch.overloads.values()))
+    cres = next(iter(getattr(mod, kernels.LOOP).overloads.values()))
     body = [st for b in cres.type_annotation.blocks.values() for st in b.body]
     out[name] = [len(body), sum("gaussian_noise" in str(st) for st in body),
                  sum("delayed_inputs" in str(st) for st in body)]

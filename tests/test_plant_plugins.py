@@ -190,7 +190,7 @@ def test_physical_on_the_chained_plant_equals_chained(plugin_path):
             continue
         a, b = ch.metrics[name], ph.metrics[name]
         assert np.allclose(a, b, rtol=1e-12, atol=1e-12, equal_nan=True), name
-    assert kernels.is_compiled(nhstab.ASMC, cls)
+    assert kernels.is_compiled(nhstab.ASMC, cls, features=kernels.features_for(controller=ctrl))
 
 
 PROBE = f"""

@@ -132,8 +132,9 @@ exp = {{"plant": {{"_target_": "nhstab.FreeLink"}},
        "controller": {{"_target_": "{PKG}.asmc_plugin.AsmcPlugin", "k1": 1}},
        "fidelity": "thesis", "disturbance": {{}}, "ic": {{}}, "sim": {{}}, "metrics": {{}}}}
 builtin = dict(exp, controller={{"_target_": "nhstab.ASMC", "k1": 1}})
+feats = kernels.features_for(controller=cls(k1=1.3, k2=2, k3=1, k4=1.6, k5=1.5))
 print(json.dumps([kernels.kernel_key(cls), run_id(exp), run_id(builtin),
-                  kernels.is_compiled(cls)]))
+                  kernels.is_compiled(cls, features=feats)]))
 """
 
 
@@ -196,7 +197,10 @@ def test_a_plugin_law_runs_like_the_builtin_and_an_edit_recompiles(plugin_path):
     for name in ("settling_s", "iae", "energy", "peak_v2", "chattering_tv_v2", "peak_force"):
         assert a[name] == b[name] or (math.isnan(a[name]) and math.isnan(b[name])), name
     cls = registry.resolve("controller", "asmc_plugin")
-    assert kernels.is_compiled(cls)
+    # the kernel the run compiled: the law's constants (its switch kind) are part of it
+    ctrl = cls(**{k: v for k, v in CASE["controller"].items() if k != "_target_"})
+    assert kernels.is_compiled(cls, features=kernels.features_for(controller=ctrl))
+    assert _probe(plugin_path)[3] is True  # another process finds it cached
     mod = plugin_path / PKG / "asmc_plugin.py"
     mod.write_text(mod.read_text() + "\n# an edit\n")
     assert _probe(plugin_path)[3] is False  # the edited plug-in's kernel is not cached yet
