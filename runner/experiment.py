@@ -45,6 +45,7 @@ from .schema import (
     check_section,
 )
 from .sections import (
+    INPUT_KEYS,
     check_belief,
     check_disturbance,
     check_ic,
@@ -165,9 +166,10 @@ def _shared_lists(source: dict, out: dict, memo: Memo) -> dict:
 
 
 def _normalized(experiment: Any, memo: Memo) -> Experiment:
-    """:func:`normalize_experiment` of a dict; a section object seen before by ``memo`` gives
-    the same parsed section object (the jobs of a sweep share every section but the swept
-    ones)."""
+    """:func:`normalize_experiment`; a section object seen before by ``memo`` gives the same
+    parsed section object (the jobs of a sweep share every section but the swept ones)."""
+    if type(experiment) is Experiment:
+        return experiment
     _check_keys(experiment)
     fidelity = experiment["fidelity"]
     if fidelity not in FIDELITIES:
@@ -205,8 +207,6 @@ def normalize_experiment(experiment: Any) -> Experiment:
     ConfigError
         An unknown, missing or mistyped key, naming it and its value.
     """
-    if type(experiment) is Experiment:
-        return experiment
     return _normalized(experiment, Memo(False))
 
 
@@ -243,12 +243,8 @@ def experiment_ids(experiments: Sequence[Any], memo: dict | None = None) -> list
     ConfigError
         As :func:`normalize_experiment`, for the first bad experiment.
     """
-    parsed = normalize_many(experiments)
-    for exp, p in zip(experiments, parsed, strict=True):
-        if type(p) is not Experiment:
-            raise p if isinstance(p, ConfigError) else ConfigError(
-                f"experiment = {exp!r}: expected a dict")
-    return run_ids([p.config for p in parsed], memo)
+    norm = Memo()
+    return run_ids([_normalized(exp, norm).config for exp in experiments], memo)
 
 
 def ic_values(ic: Mapping) -> np.ndarray:
@@ -266,13 +262,14 @@ def ic_values(ic: Mapping) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # Realizing: the true and believed plants
 # --------------------------------------------------------------------------------------------
-def _build(section: str, target: str, fn):
+def _build(where: str, fn, *args, **kwargs):
+    """``fn(*args, **kwargs)``; its ValueError or TypeError a ConfigError naming ``where``."""
     try:
-        return fn()
+        return fn(*args, **kwargs)
     except ConfigError:
         raise
     except (ValueError, TypeError) as exc:
-        raise ConfigError(f"{section} ({target}): {exc}") from None
+        raise ConfigError(f"{where}: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -308,8 +305,8 @@ class Rejected(ConfigError):
 
 def _make(cls: type, section: dict, what: str = "plant"):
     """The plant (or belief) object of a complete plant section."""
-    return _build(what, section["_target_"],
-                  lambda: cls(**{k: v for k, v in section.items() if k != "_target_"}))
+    return _build(f"{what} ({section['_target_']})", cls,
+                  **{k: v for k, v in section.items() if k != "_target_"})
 
 
 def realize(exp: Experiment, nominal=None) -> Realized:
@@ -342,7 +339,7 @@ def realize(exp: Experiment, nominal=None) -> Realized:
                           f"declares no physical parameters to perturb (known: "
                           f"{', '.join(PHYSICAL)})")
     unit = unit_vector(unc["seed"], len(names), "plant")
-    draws = _build("uncertainty", "random", lambda: perturb(base, unit[None, :], unc["delta"]))
+    draws = _build("uncertainty (random)", perturb, base, unit[None, :], unc["delta"])
     drawn = plant_params(cls.name, dict(zip(draws.names, draws.params[0], strict=True)))
     return Realized({**plant, **drawn}, belief, gains, draws.reasons[0])
 
@@ -385,17 +382,16 @@ def run_kwargs(batch: list[Prepared]) -> dict:
                 input_bias=[list(p.input_bias) for p in batch])
 
 
-#: the ``simulate`` keywords a run's sim and metrics sections give, batch-wide
-_SIM_KWARGS = ("horizon", "dt", "method", "control", "sample_period", "output_dt",
-               "divergence_bound", "v_limit", "force_limit", "noise_std", "store_trajectory",
-               "rtol", "atol", "input_delay")
+#: the sim keys that are not batch-wide ``simulate`` keywords: per run (:func:`run_kwargs`),
+#: or part of the batch key on their own
+_NOT_BATCH_WIDE = ("noise_seed", *INPUT_KEYS, "trajectory_dtype")
 
 
 def _sim_kwargs(sim: dict, metrics: dict) -> tuple[dict, str]:
     """The ``simulate`` keywords of a run and their JSON (part of its batch key), after the
     range checks (:func:`_check_sim`)."""
     check_sim_values(sim, metrics)
-    kwargs = {k: sim[k] for k in _SIM_KWARGS}
+    kwargs = {k: v for k, v in sim.items() if k not in _NOT_BATCH_WIDE}
     kwargs.update(eps_rel=metrics["eps_rel"], eps_abs=metrics["eps_abs"])
     return kwargs, json.dumps(kwargs, sort_keys=True)
 
@@ -430,10 +426,13 @@ class _Preparer:
         if rid is None:
             rid = run_ids([exp.config], self.ids)[0]
         memo, ps, cs, ds, fid = self.memo, exp.plant, exp.controller, exp.disturbance, exp.fidelity
-        ctrl_cls, c_target = exp.controller_cls, cs["_target_"]
+        ctrl_cls, c_where = exp.controller_cls, f"controller ({cs['_target_']})"
+
+        def once(kind: str, section: dict, build):  # built once per section object
+            return memo.once((kind, id(section)), (section,), build)
 
         def configured():  # the configured plant, shared by the runs that name it
-            return memo.once(("plant", id(ps)), (ps,), lambda: _make(exp.plant_cls, ps))
+            return once("plant", ps, lambda: _make(exp.plant_cls, ps))
 
         real = realize(exp, configured)  # a draw lies around the configured plant
         if real.reason is not None:
@@ -441,16 +440,14 @@ class _Preparer:
         # a random draw's plant is its own; the belief (a draw's: the configured plant) shared
         plant = configured() if real.plant is ps else _make(exp.plant_cls, real.plant)
         bs = real.belief
-        belief = None if bs == real.plant else configured() if bs is ps else memo.once(
-            ("belief", id(bs)), (bs,), lambda: _make(exp.plant_cls, bs, "belief"))
-        controller = memo.once(("controller", id(cs)), (cs,), lambda: _build(
-            "controller", c_target, lambda: ctrl_cls.from_config(
-                {k: v for k, v in cs.items() if k != "_target_"})))
-        disturbance = memo.once(("disturbance", id(ds)), (ds,), lambda: _build(
-            "disturbance", "terms", lambda: nhstab.Disturbance.from_config(ds)))
+        belief = None if bs == real.plant else configured() if bs is ps else once(
+            "belief", bs, lambda: _make(exp.plant_cls, bs, "belief"))
+        controller = once("controller", cs, lambda: _build(c_where, ctrl_cls.from_config, {
+            k: v for k, v in cs.items() if k != "_target_"}))
+        disturbance = once("disturbance", ds, lambda: _build(
+            "disturbance (terms)", nhstab.Disturbance.from_config, ds))
         model = (memo if belief is None else Memo(False)).once(("model", id(plant), fid), (plant,),
-            lambda: _build("belief", ps["_target_"], lambda: nhstab.Model(plant, fid,
-                                                                          belief=belief)))
+            lambda: _build(f"belief ({ps['_target_']})", nhstab.Model, plant, fid, belief=belief))
         sim, metrics = exp.sim, exp.metrics
         kwargs, text = memo.once(("sim_kwargs", id(sim), id(metrics)), (sim, metrics),
                                  lambda: _sim_kwargs(sim, metrics))
@@ -468,9 +465,8 @@ class _Preparer:
                 raise
             # the drawn plant's chart cannot take the case's IC: the draw's fault, not the law's
             raise Rejected.of(exp, f"cannot start from the IC: {exc}", real) from None
-        packed = memo.once(("pack", id(controller), id(disturbance)),
-                           (controller, disturbance), lambda: _build(
-                               "controller", c_target, lambda: _pack(controller, disturbance)))
+        packed = memo.once(("pack", id(controller), id(disturbance)), (controller, disturbance),
+                           lambda: _build(c_where, _pack, controller, disturbance))
         key = (fid, exp.plant_cls, ctrl_cls, controller.n_state, len(packed),
                controller.n_work, text, exp.trajectory_dtype)
         drawn = real.input_gain  # the loop applies sim.input_gain times the drawn gains
@@ -485,7 +481,7 @@ class _Preparer:
 
 def _initial(ics: dict, model: nhstab.Model) -> tuple[np.ndarray, np.ndarray]:
     ic = ic_values(ics)
-    return ic, _build("ic", ics["kind"], lambda: model.initial_state(ic, ics["mapping"]))
+    return ic, _build(f"ic ({ics['kind']})", model.initial_state, ic, ics["mapping"])
 
 
 def prepare(experiment: Any) -> Prepared:

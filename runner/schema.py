@@ -276,17 +276,13 @@ class RootConfig:
     uncertainty: Any = None
 
 
-_GROUP_SCHEMAS = {
-    ("sim", "sim_schema"): SimConfig,
-    ("metrics", "metrics_schema"): MetricsConfig,
-    ("disturbance", "disturbance_schema"): DisturbanceConfig,
-    ("ic", "fixed_schema"): FixedIC,
-    ("ic", "random_box_schema"): RandomBoxIC,
-    ("store", "store_schema"): StoreConfig,
-    ("report", "report_schema"): ReportConfig,
-    ("uncertainty", "none_schema"): NoUncertainty,
-    ("uncertainty", "random_schema"): RandomUncertainty,
-}
+#: each schema node by (group, option ``<name>_schema``): the fixed-shape groups by their own
+#: name, ``ic`` and ``uncertainty`` one per kind (:data:`IC_KINDS`, :data:`UNCERTAINTY_KINDS`)
+_GROUP_SCHEMAS = {(group, f"{name}_schema"): node for group, kinds in (
+    ("sim", {"sim": SimConfig}), ("metrics", {"metrics": MetricsConfig}),
+    ("disturbance", {"disturbance": DisturbanceConfig}), ("ic", IC_KINDS),
+    ("store", {"store": StoreConfig}), ("report", {"report": ReportConfig}),
+    ("uncertainty", UNCERTAINTY_KINDS)) for name, node in kinds.items()}
 
 #: the (group, option) names of the schema nodes above: internal, not options a user picks
 SCHEMA_OPTIONS = frozenset(_GROUP_SCHEMAS)
@@ -360,7 +356,8 @@ def _coercer(typ: Any):
         return coerce_list
     if dataclasses.is_dataclass(typ):
         return lambda path, value: check_section(path, value, typ)
-    scalar = {float: _number, int: _integer, bool: _boolean, str: _string}.get(typ)
+    scalar = {float: _number, int: _integer, bool: _instance(bool, "true or false"),
+              str: _instance(str, "a string")}.get(typ)
     if scalar is None:  # pragma: no cover
         raise TypeError(f"schema type {typ!r} is not supported")
     name = getattr(typ, "__name__", typ)
@@ -373,16 +370,15 @@ def _coercer(typ: Any):
     return coerce_scalar
 
 
-def _boolean(path: str, value: Any) -> bool:
-    if not isinstance(value, bool):
-        raise ConfigError(f"{path} = {value!r}: expected true or false")
-    return value
+def _instance(typ: type, words: str):
+    """The check ``(path, value) -> value`` that ``value`` is a ``typ`` (else: ``words``)."""
 
+    def check(path: str, value: Any) -> Any:
+        if not isinstance(value, typ):
+            raise ConfigError(f"{path} = {value!r}: expected {words}")
+        return value
 
-def _string(path: str, value: Any) -> str:
-    if not isinstance(value, str):
-        raise ConfigError(f"{path} = {value!r}: expected a string")
-    return value
+    return check
 
 
 def plain(path: str, value: Any) -> Any:
@@ -523,11 +519,6 @@ def _switch(path: str, value: Any) -> dict:
     return check_section(path, value, Switch)
 
 
-def component_fields(cls: type) -> dict[str, dataclasses.Field]:
-    """The constructor fields of an nhstab plant or controller dataclass."""
-    return {f.name: f for f in dataclasses.fields(cls) if f.init}
-
-
 def check_component(path: str, data: Any, base: type) -> tuple[type, dict]:
     """Check ``plant`` or ``controller`` against the nhstab class its ``_target_`` names.
 
@@ -543,7 +534,7 @@ def check_component(path: str, data: Any, base: type) -> tuple[type, dict]:
     if not isinstance(data, dict):
         raise ConfigError(f"{path} = {data!r}: expected a mapping with a _target_ key")
     cls = resolve_target(path, data.get("_target_"), base)
-    fields = component_fields(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}  # the constructor's
     unknown = sorted(set(data) - set(fields) - {"_target_"})
     if unknown:
         raise ConfigError(
