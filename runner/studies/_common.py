@@ -5,7 +5,8 @@ against the store, claimed, stored) and writes tables and a report from what is 
 ``nhstab reproduce``, ``nhstab robustness``, ``nhstab tune``. Each takes from here its sweep
 id (:func:`study_sweep_id`), its command line as typed (:func:`command_line`), its progress lines
 (:func:`progress_printer`), its sweep manifest (:func:`record_sweep`), its result shape
-(:class:`StudyResult`) and its comma-separated options (:func:`comma_list`).
+(:class:`StudyResult`), its comma-separated options (:func:`comma_list`) and its command's
+error handling (:func:`command_errors`).
 
 Nothing here imports Hydra, numba, scipy or matplotlib: ``nhstab`` builds every subcommand's
 parser on start, and ``nhstab query`` must stay light (tests/test_imports.py).
@@ -13,15 +14,17 @@ parser on start, and ``nhstab query`` must stay light (tests/test_imports.py).
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
 __all__ = ["study_sweep_id", "command_line", "progress_line", "progress_printer",
-           "record_sweep", "StudyResult", "Clock", "Progress", "comma_list"]
+           "record_sweep", "StudyResult", "Clock", "Progress", "comma_list", "Stopped",
+           "command_errors"]
 
 #: ``progress(done, planned)``: distinct runs stored so far, distinct runs planned so far
 Progress = Callable[[int, int], None]
@@ -126,3 +129,46 @@ def comma_list(text: str | None, option: str, kind: type = str) -> tuple | None:
 
         raise CommandError(f"--{option} {text!r}: expected comma-separated "
                            f"{'numbers' if kind is float else 'names'}") from None
+
+
+@dataclass
+class Stopped:
+    """:func:`command_errors`' exit code once Ctrl-C or SIGTERM stopped its block (None: not)."""
+
+    code: int | None = None
+
+
+@contextlib.contextmanager
+def command_errors(name: str, store: str | None = None, *, own: tuple[type, ...] = (),
+                   words: Callable[[str], str] = str, resume: str | None = None
+                   ) -> Iterator[Stopped]:
+    """The error handling of a study's command ``nhstab NAME`` around its block: ``--store``
+    checked first (:func:`runner.schema.check_store_root`); a config or Hydra error (reworded
+    by ``words``) or one of ``own`` a one-line :class:`runner.cli.CommandError`; Ctrl-C in
+    ``run_and_store`` reported (:func:`runner.interrupts.report_interrupt`) into ``code``. With
+    ``resume``, any other Ctrl-C is "between batches" and ``resume`` follows either report;
+    without, it propagates."""
+    from ..cli import CommandError
+    from ..compose import COMPOSE_ERRORS, describe_error
+    from ..interrupts import EXIT_INTERRUPTED, Interrupted, report_interrupt
+    from ..schema import check_store_root
+
+    prog, stopped = f"nhstab {name}", Stopped()
+    try:
+        if store is not None:
+            check_store_root(store, "--store")
+        yield stopped
+    except own as exc:
+        raise CommandError(str(exc)) from None
+    except COMPOSE_ERRORS as exc:
+        raise CommandError(words(describe_error(exc))) from None
+    except KeyboardInterrupt as exc:
+        if isinstance(exc, Interrupted):
+            stopped.code = report_interrupt(prog, exc.store, exc.run_ids)
+        elif resume is None:
+            raise
+        else:
+            print(f"{prog}: interrupted between batches", file=sys.stderr)
+            stopped.code = EXIT_INTERRUPTED
+        if resume is not None:
+            print(f"{prog}: {resume}", file=sys.stderr)

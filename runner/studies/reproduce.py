@@ -394,7 +394,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from reports.reproduction import ROBUSTNESS_CSV
 
     from ..cli import CommandError
-    from ..compose import COMPOSE_ERRORS, describe_error
+    from ..interrupts import deferred_interrupts
+    from ._common import command_errors
 
     fids = comma_list(args.fidelity, "fidelity")
     bad = [f for f in fids if f not in FIDELITIES]
@@ -412,20 +413,14 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             raise CommandError(f"override {ov!r}: expected KEY=VALUE for a run setting "
                                f"({', '.join(OWN_KEYS)} are set by reproduce itself)")
     command = command_line("reproduce")
-    from ..interrupts import Interrupted, deferred_interrupts, report_interrupt
-    from ..schema import check_store_root
-
-    try:
-        check_store_root(args.store, "--store")
-        with deferred_interrupts():  # Ctrl-C: stop in run_and_store, not inside Hydra
-            res = reproduce(args.store, args.out, fidelities=fids, horizon=args.horizon,
-                            overrides=args.overrides, step_check=args.step_check,
-                            rerun=args.rerun, command=command,
-                            robustness_draws=args.robustness_draws)
-    except COMPOSE_ERRORS as exc:
-        raise CommandError(describe_error(exc)) from None
-    except Interrupted as exc:
-        return report_interrupt("nhstab reproduce", exc.store, exc.run_ids)
+    # Ctrl-C: stop in run_and_store, not inside Hydra
+    with command_errors("reproduce", args.store) as stopped, deferred_interrupts():
+        res = reproduce(args.store, args.out, fidelities=fids, horizon=args.horizon,
+                        overrides=args.overrides, step_check=args.step_check,
+                        rerun=args.rerun, command=command,
+                        robustness_draws=args.robustness_draws)
+    if stopped.code is not None:
+        return stopped.code
     print(f"reproduce: {len(res.table)} rows ({res.ran} run, {res.skipped} already stored) "
           f"in {res.seconds:.1f} s; store {args.store}")
     for line in [*res.summary, *res.robustness]:  # the report's wording

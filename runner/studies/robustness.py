@@ -43,6 +43,7 @@ from ._common import (
     Progress,
     StudyResult,
     comma_list,
+    command_errors,
     command_line,
     progress_printer,
     record_sweep,
@@ -543,10 +544,7 @@ def add_parser(sub, parents) -> None:
 
 
 def cmd_robustness(args: argparse.Namespace) -> int:
-    from ..cli import CommandError
-    from ..compose import COMPOSE_ERRORS, describe_error
-    from ..interrupts import Interrupted, deferred_interrupts, report_interrupt
-    from ..schema import check_store_root
+    from ..interrupts import deferred_interrupts
 
     options = Options(cases=comma_list(args.cases, "cases"),
                       laws=comma_list(args.laws, "laws"),
@@ -556,20 +554,14 @@ def cmd_robustness(args: argparse.Namespace) -> int:
                       seed=args.seed, horizon=args.horizon, random_ics=args.random_ics,
                       overrides=tuple(args.overrides), rerun=args.rerun, chunk=args.chunk)
     command = command_line("robustness")
-    try:
-        check_store_root(args.store, "--store")
+    with command_errors("robustness", args.store, words=_option_message):
         options.check()
-    except COMPOSE_ERRORS as exc:
-        raise CommandError(_option_message(describe_error(exc))) from None
-
     progress = progress_printer("robustness")
-    try:
-        with deferred_interrupts():  # Ctrl-C: stop in run_and_store, not inside Hydra
-            res = run_study(args.store, options, progress=progress, command=command)
-    except COMPOSE_ERRORS as exc:
-        raise CommandError(describe_error(exc)) from None
-    except Interrupted as exc:
-        return report_interrupt("nhstab robustness", exc.store, exc.run_ids)
+    # Ctrl-C: stop in run_and_store, not inside Hydra
+    with command_errors("robustness") as stopped, deferred_interrupts():
+        res = run_study(args.store, options, progress=progress, command=command)
+    if stopped.code is not None:
+        return stopped.code
     paths = write_outputs(res, args.out, command=command, provenance=res.provenance)
     rejected = int((~res.runs["valid"].astype(bool)).sum())
     print(f"robustness: {len(res.table)} rows, {res.n_runs} distinct runs ({res.ran} run, "

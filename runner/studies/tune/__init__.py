@@ -77,15 +77,8 @@ def add_parser(sub, parents) -> None:
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    from ...cli import CommandError
-    from ...compose import COMPOSE_ERRORS, describe_error
-    from ...interrupts import (
-        EXIT_INTERRUPTED,
-        Interrupted,
-        deferred_interrupts,
-        report_interrupt,
-    )
-    from ...schema import check_store_root
+    from ...interrupts import deferred_interrupts
+    from .._common import command_errors
 
     try:
         import optuna  # noqa: F401
@@ -95,26 +88,16 @@ def cmd_tune(args: argparse.Namespace) -> int:
         return 1
     command = " ".join(["nhstab", *sys.argv[1:]]) if sys.argv[1:2] == ["tune"] else \
         "nhstab tune " + " ".join([args.preset, *args.overrides])
-    try:
-        check_store_root(args.store, "--store")
+    with command_errors("tune", args.store, own=(TuneError,), resume=(
+            "the study is kept (every finished batch is stored and told); run the same "
+            "command again to resume it")) as stopped:
         spec = load_spec(args.preset, args.overrides)
         with deferred_interrupts():
             res = run_study(args.store, spec)
             out = None if args.no_report else write_outputs(
                 args.store, spec, res, args.out or f"./tune/{spec.name}", command)
-    except TuneError as exc:
-        raise CommandError(str(exc)) from None
-    except COMPOSE_ERRORS as exc:
-        raise CommandError(describe_error(exc)) from None
-    except KeyboardInterrupt as exc:  # Interrupted inside run_and_store, else between batches
-        if isinstance(exc, Interrupted):
-            code = report_interrupt("nhstab tune", exc.store, exc.run_ids)
-        else:
-            print("nhstab tune: interrupted between batches", file=sys.stderr)
-            code = EXIT_INTERRUPTED
-        print("nhstab tune: the study is kept (every finished batch is stored and told); run "
-              "the same command again to resume it", file=sys.stderr)
-        return code
+    if stopped.code is not None:
+        return stopped.code
     study = res["study"]
     b = res["batches"]
     if b:
