@@ -36,7 +36,7 @@ from . import DEFAULT_STORE
 from .messages import error_line
 from .version import VersionAction
 
-__all__ = ["main", "build_parser", "PLUGIN_COMMANDS"]
+__all__ = ["main", "build_parser", "PLUGIN_COMMANDS", "CommandError", "CommandExit"]
 
 PROG = "nhstab"
 #: optional subcommand modules: name -> module that defines ``add_parser(subparsers, parents)``
@@ -51,6 +51,11 @@ LIST_COLUMNS = ("run_id", "status", "case", "plant", "controller", "fidelity", "
 
 class CommandError(Exception):
     """Bad input to a subcommand; printed as one line, exit code 2."""
+
+
+class CommandExit(Exception):
+    """A subcommand that has said why it stops (an interrupted study: what is stored); its exit
+    code is ``args[0]``."""
 
 
 def _open_store(root: str, *, must_exist: bool = True):
@@ -496,6 +501,8 @@ def run(argv: Sequence[str] | None = None) -> int:
     except CommandError as exc:
         print(error_line(PROG, str(exc)), file=sys.stderr)
         return 2
+    except CommandExit as exc:
+        return exc.args[0]
     except BrokenPipeError:  # e.g. `nhstab query ... | head`
         _stdout_closed()
         return 0

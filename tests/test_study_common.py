@@ -9,6 +9,7 @@ import pytest
 
 from runner.studies._common import (
     StudyResult,
+    command_errors,
     command_line,
     progress_line,
     progress_printer,
@@ -54,3 +55,35 @@ def test_record_sweep_writes_the_finished_manifest_with_distinct_ids():
         "command": "nhstab reproduce", "kind": "reproduce", "n_jobs": 3, "state": "finished",
         "ran": 1, "skipped": 2, "options": {"k": 1}}}
     assert res.n_runs == 2
+
+
+def test_command_errors_turn_a_studys_failures_into_its_exit(tmp_path, capsys):
+    """One block for every study: bad input is a CommandError (exit 2), Ctrl-C in
+    run_and_store is reported and a CommandExit with its code; any other Ctrl-C propagates,
+    or with ``resume`` is "between batches" and followed by the resume line."""
+    from runner.cli import CommandError, CommandExit
+    from runner.interrupts import Interrupted
+    from runner.schema import ConfigError
+
+    def outcome(exc: BaseException, **kw) -> BaseException:
+        with pytest.raises(BaseException) as info, command_errors("demo", **kw):
+            raise exc
+        return info.value
+
+    got = outcome(ConfigError("sim.dt = 0: bad"), words=lambda t: "--" + t)
+    assert type(got) is CommandError and str(got).startswith("--sim.dt = 0: bad")
+    assert type(outcome(ValueError("x"), own=(ValueError,))) is CommandError
+    assert type(outcome(TypeError("x"))) is TypeError  # not a study's error: as it is
+    assert type(outcome(KeyboardInterrupt())) is KeyboardInterrupt
+    capsys.readouterr()
+    got = outcome(KeyboardInterrupt(), resume="run it again")
+    assert type(got) is CommandExit and got.args == (130,)
+    assert capsys.readouterr().err.splitlines() == ["nhstab demo: interrupted between batches",
+                                                    "nhstab demo: run it again"]
+    got = outcome(Interrupted(None, []))
+    assert type(got) is CommandExit and got.args == (130,)
+    assert "nhstab demo: interrupted; nothing was stored" in capsys.readouterr().err
+    (tmp_path / "file").write_text("")
+    with pytest.raises(CommandError, match="--store .*existing file"), command_errors(
+            "demo", str(tmp_path / "file")):
+        raise AssertionError("the block runs after the store is checked")

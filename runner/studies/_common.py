@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import IO, Any
 
 __all__ = ["study_sweep_id", "command_line", "progress_line", "progress_printer",
-           "record_sweep", "StudyResult", "Clock", "Progress", "comma_list", "Stopped",
+           "record_sweep", "StudyResult", "Clock", "Progress", "comma_list",
            "command_errors"]
 
 #: ``progress(done, planned)``: distinct runs stored so far, distinct runs planned so far
@@ -131,44 +131,38 @@ def comma_list(text: str | None, option: str, kind: type = str) -> tuple | None:
                            f"{'numbers' if kind is float else 'names'}") from None
 
 
-@dataclass
-class Stopped:
-    """:func:`command_errors`' exit code once Ctrl-C or SIGTERM stopped its block (None: not)."""
-
-    code: int | None = None
-
-
 @contextlib.contextmanager
 def command_errors(name: str, store: str | None = None, *, own: tuple[type, ...] = (),
                    words: Callable[[str], str] = str, resume: str | None = None
-                   ) -> Iterator[Stopped]:
+                   ) -> Iterator[None]:
     """The error handling of a study's command ``nhstab NAME`` around its block: ``--store``
     checked first (:func:`runner.schema.check_store_root`); a config or Hydra error (reworded
     by ``words``) or one of ``own`` a one-line :class:`runner.cli.CommandError`; Ctrl-C in
-    ``run_and_store`` reported (:func:`runner.interrupts.report_interrupt`) into ``code``. With
-    ``resume``, any other Ctrl-C is "between batches" and ``resume`` follows either report;
-    without, it propagates."""
-    from ..cli import CommandError
+    ``run_and_store`` reported (:func:`runner.interrupts.report_interrupt`), then a
+    :class:`runner.cli.CommandExit` with its code. With ``resume``, any other Ctrl-C is
+    "between batches" and ``resume`` follows either report; without, it propagates."""
+    from ..cli import CommandError, CommandExit
     from ..compose import COMPOSE_ERRORS, describe_error
     from ..interrupts import EXIT_INTERRUPTED, Interrupted, report_interrupt
     from ..schema import check_store_root
 
-    prog, stopped = f"nhstab {name}", Stopped()
+    prog = f"nhstab {name}"
     try:
         if store is not None:
             check_store_root(store, "--store")
-        yield stopped
+        yield
     except own as exc:
         raise CommandError(str(exc)) from None
     except COMPOSE_ERRORS as exc:
         raise CommandError(words(describe_error(exc))) from None
     except KeyboardInterrupt as exc:
         if isinstance(exc, Interrupted):
-            stopped.code = report_interrupt(prog, exc.store, exc.run_ids)
+            code = report_interrupt(prog, exc.store, exc.run_ids)
         elif resume is None:
             raise
         else:
             print(f"{prog}: interrupted between batches", file=sys.stderr)
-            stopped.code = EXIT_INTERRUPTED
+            code = EXIT_INTERRUPTED
         if resume is not None:
             print(f"{prog}: {resume}", file=sys.stderr)
+        raise CommandExit(code) from None

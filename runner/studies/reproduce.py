@@ -414,13 +414,11 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
                                f"({', '.join(OWN_KEYS)} are set by reproduce itself)")
     command = command_line("reproduce")
     # Ctrl-C: stop in run_and_store, not inside Hydra
-    with command_errors("reproduce", args.store) as stopped, deferred_interrupts():
+    with command_errors("reproduce", args.store), deferred_interrupts():
         res = reproduce(args.store, args.out, fidelities=fids, horizon=args.horizon,
                         overrides=args.overrides, step_check=args.step_check,
                         rerun=args.rerun, command=command,
                         robustness_draws=args.robustness_draws)
-    if stopped.code is not None:
-        return stopped.code
     print(f"reproduce: {len(res.table)} rows ({res.ran} run, {res.skipped} already stored) "
           f"in {res.seconds:.1f} s; store {args.store}")
     for line in [*res.summary, *res.robustness]:  # the report's wording

@@ -558,10 +558,8 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         options.check()
     progress = progress_printer("robustness")
     # Ctrl-C: stop in run_and_store, not inside Hydra
-    with command_errors("robustness") as stopped, deferred_interrupts():
+    with command_errors("robustness"), deferred_interrupts():
         res = run_study(args.store, options, progress=progress, command=command)
-    if stopped.code is not None:
-        return stopped.code
     paths = write_outputs(res, args.out, command=command, provenance=res.provenance)
     rejected = int((~res.runs["valid"].astype(bool)).sum())
     print(f"robustness: {len(res.table)} rows, {res.n_runs} distinct runs ({res.ran} run, "

@@ -90,14 +90,12 @@ def cmd_tune(args: argparse.Namespace) -> int:
         "nhstab tune " + " ".join([args.preset, *args.overrides])
     with command_errors("tune", args.store, own=(TuneError,), resume=(
             "the study is kept (every finished batch is stored and told); run the same "
-            "command again to resume it")) as stopped:
+            "command again to resume it")):
         spec = load_spec(args.preset, args.overrides)
         with deferred_interrupts():
             res = run_study(args.store, spec)
             out = None if args.no_report else write_outputs(
                 args.store, spec, res, args.out or f"./tune/{spec.name}", command)
-    if stopped.code is not None:
-        return stopped.code
     study = res["study"]
     b = res["batches"]
     if b:
