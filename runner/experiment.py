@@ -389,7 +389,7 @@ _NOT_BATCH_WIDE = ("noise_seed", *INPUT_KEYS, "trajectory_dtype")
 
 def _sim_kwargs(sim: dict, metrics: dict) -> tuple[dict, str]:
     """The ``simulate`` keywords of a run and their JSON (part of its batch key), after the
-    range checks (:func:`_check_sim`)."""
+    range checks (:func:`runner.sections.check_sim_values`)."""
     check_sim_values(sim, metrics)
     kwargs = {k: v for k, v in sim.items() if k not in _NOT_BATCH_WIDE}
     kwargs.update(eps_rel=metrics["eps_rel"], eps_abs=metrics["eps_abs"])

@@ -414,8 +414,9 @@ def _schema_fields(schema: type) -> tuple[dict, dict]:
 def check_section(path: str, data: Any, schema: type) -> dict:
     """Check a plain mapping against a schema dataclass; return it complete and coerced.
 
-    Unknown keys are an error naming them; missing keys take the schema's defaults; numbers
-    are coerced as OmegaConf coerces them (``1`` -> ``1.0`` for a float field).
+    Unknown keys are an error naming them; missing keys take the schema's defaults (coerced
+    like a given value); numbers are coerced as OmegaConf coerces them (``1`` -> ``1.0`` for a
+    float field).
 
     Raises
     ------
@@ -430,15 +431,9 @@ def check_section(path: str, data: Any, schema: type) -> dict:
         raise ConfigError(
             f"{path}: unknown key(s) {', '.join(unknown)} (known: {', '.join(fields)})"
         )
-    out = {}
-    for name, f in fields.items():
-        if name in data:
-            out[name] = _coercer(hints[name])(f"{path}.{name}", data[name])
-        elif f.default is not dataclasses.MISSING:
-            out[name] = plain(f"{path}.{name}", f.default)
-        else:
-            out[name] = _coercer(hints[name])(f"{path}.{name}", f.default_factory())
-    return out
+    return {name: _coercer(hints[name])(f"{path}.{name}", data[name] if name in data else
+                                        f.default_factory() if f.default is dataclasses.MISSING
+                                        else f.default) for name, f in fields.items()}
 
 
 # --------------------------------------------------------------------------------------------
