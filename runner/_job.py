@@ -6,7 +6,6 @@ code)."""
 from __future__ import annotations
 
 import logging
-import sys
 from typing import Any
 
 from omegaconf import DictConfig
@@ -15,7 +14,7 @@ from .compose import COMPOSE_ERRORS, bad_input, describe_error, experiment_from_
 from .execute import run_and_store
 from .experiment import prepare
 from .interrupts import check_interrupt
-from .messages import error_line, fidelity_note
+from .messages import error_line, fidelity_note, say
 from .schema import open_store
 
 __all__ = ["run_job", "PROG", "JOB_LOGGER"]
@@ -27,10 +26,6 @@ JOB_LOGGER = "nhstab.job"
 PROG = "nhstab-run"
 #: outcome of the last single (non -m) run in this process, read by :func:`runner.app.main`
 _LAST: dict[str, Any] = {}
-
-
-def _say(msg: str, *, err: bool = False) -> None:
-    print(msg, file=sys.stderr if err else sys.stdout, flush=True)
 
 
 def _bad_input(msg: str) -> int:
@@ -86,7 +81,7 @@ def run_job(cfg: DictConfig) -> dict:
     except Exception as exc:  # noqa: BLE001 - a job must never raise (see module docstring)
         log.error("job failed outside any run: %s: %s", type(exc).__name__, exc)
         if not multirun:
-            _say(error_line(PROG, f"{type(exc).__name__}: {exc}"), err=True)
+            say(error_line(PROG, f"{type(exc).__name__}: {exc}"), err=True)
             _LAST.update(code=1)
         return {"run_id": None, "status": None, "action": "error", "message": str(exc)}
 
@@ -125,18 +120,18 @@ def _remove_run_dir(hydra_cfg) -> None:
 def _report_single(rid: str, action: str, status: str | None, rec: dict | None,
                    root: str) -> None:
     if action == "skipped":
-        _say(f"run {rid}: already stored ({status}) in {root}; skipped "
-             "(store.rerun=true runs it again)")
+        say(f"run {rid}: already stored ({status}) in {root}; skipped "
+            "(store.rerun=true runs it again)")
     elif action == "busy":
-        _say(f"run {rid}: being run by another process right now; skipped")
+        say(f"run {rid}: being run by another process right now; skipped")
     elif status == "failed":
-        _say(f"run {rid}: failed: {rec['message'] if rec else ''}", err=True)
+        say(f"run {rid}: failed: {rec['message'] if rec else ''}", err=True)
     elif status == "rejected":  # a random draw whose plant is invalid: a result, not an error
-        _say(f"run {rid}: rejected ({rec['message'] if rec else ''}); stored in {root}")
+        say(f"run {rid}: rejected ({rec['message'] if rec else ''}); stored in {root}")
     else:
         settle = rec.get("settling_s") if rec else None
         extra = (f"settling_s = {settle:.4g} s" if settle is not None and settle != float("inf")
                  else "not settled")
         fid = rec.get("fidelity") if rec else None  # "settled" means little without it
         at = fidelity_note([fid])
-        _say(f"run {rid}: {status}{at} ({extra}); stored in {root}")
+        say(f"run {rid}: {status}{at} ({extra}); stored in {root}")

@@ -11,10 +11,11 @@ from omegaconf import DictConfig
 
 from nhstab.store import Store
 
-from ._job import PROG, _say
+from ._job import PROG
 from .compose import compose_job, plain_meta
 from .expand import Expander
 from .interrupts import report_interrupt
+from .messages import say
 from .sweep import finish_sweep
 
 
@@ -104,7 +105,7 @@ def _finish(store: Store, sweep_id: str, first: DictConfig, ids: list[str] | Non
             ids = store.sweep_run_ids(sweep_id)
             meta = store.sweep_meta(sweep_id)
     except KeyError:
-        _say(f"{PROG}: the sweeper wrote no manifest for sweep {sweep_id}", err=True)
+        say(f"{PROG}: the sweeper wrote no manifest for sweep {sweep_id}", err=True)
         return hydra_code or 1
     code = finish_sweep(store, sweep_id, ids, meta, hydra_code, first.store.get("wait_timeout"),
                         skipped_before=skipped_before, prog=PROG)
@@ -128,7 +129,7 @@ def _sweep_report(store: Store, sweep_id: str, ids: list[str], first: DictConfig
             out_path=out, sweep_id=sweep_id,
             options=OmegaConf.to_container(first.report.options, resolve=True))
     except ValueError as exc:
-        _say(f"{PROG}: report not written: {exc}", err=True)
+        say(f"{PROG}: report not written: {exc}", err=True)
         return 1
-    _say(f"report: {path}")
+    say(f"report: {path}")
     return 0

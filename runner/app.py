@@ -38,7 +38,7 @@ from omegaconf import DictConfig
 from nhstab.store import FINAL_STATUSES, Store
 
 from . import _hydra as _hydra_private
-from ._job import _LAST, JOB_LOGGER, PROG, _bad_input, _say, run_job
+from ._job import _LAST, JOB_LOGGER, PROG, _bad_input, run_job
 from ._multirun import (
     PER_JOB,
     _check_launcher,
@@ -68,7 +68,7 @@ from .interrupts import (
     interruptible,
     report_interrupt,
 )
-from .messages import error_line
+from .messages import error_line, say
 from .schema import open_store, register
 from .sweep import new_sweep_id, plan_sweep, say_trajectories, set_jobs_left
 from .version import version_text
@@ -154,7 +154,7 @@ def _run_cli(argv: list[str]) -> int:
             line = fault_message(exc)
             if line is None:
                 raise
-            _say(error_line(PROG, f"store: {line}"), err=True)
+            say(error_line(PROG, f"store: {line}"), err=True)
             return 1
     return _single(argv, overrides, config_name, dry_run, list(args.overrides), args.config_dir)
 
@@ -223,7 +223,7 @@ def _help() -> int:
             elif group not in ("hydra", TUNE_PRESETS):
                 lines.append(f"  {group}: {options(group)}")
         lines += [f"  {g} (with -m): {options(g)}" for g in ("hydra/sweeper", "hydra/launcher")]
-    _say(_USAGE.format(groups="\n".join(lines)))
+    say(_USAGE.format(groups="\n".join(lines)))
     return 0
 
 
@@ -247,8 +247,8 @@ def _single_dry_run(overrides: list[str], config_name: str) -> int:
         return _bad_input(describe_error(exc))
     status = store.stored_status([prepared.run_id]).get(prepared.run_id)
     runs = 0 if status in FINAL_STATUSES and not meta["store"]["rerun"] else 1
-    _say(f"1 run ({prepared.run_id}): {'stored as ' + status if status else 'not stored'};"
-         f" {runs} would run (dry run: nothing was run)")
+    say(f"1 run ({prepared.run_id}): {'stored as ' + status if status else 'not stored'};"
+        f" {runs} would run (dry run: nothing was run)")
     return 0
 
 
@@ -274,7 +274,7 @@ def _hydra_run(argv: list[str], overrides: list[str], config_name: str,
     except COMPOSE_ERRORS + (ValueError,) as exc:
         return _bad_input(_unknown_key(exc, overrides, config_name) or describe_error(exc))
     except OSError as exc:  # e.g. Hydra cannot create the run's output directory
-        _say(error_line(PROG, str(exc)), err=True)
+        say(error_line(PROG, str(exc)), err=True)
         return 1
     finally:
         sys.argv = saved
@@ -351,10 +351,10 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
         plan = plan_sweep(jobs, sweep_id, dry_run=dry_run, t0=t0)
     except COMPOSE_ERRORS as exc:
         return _bad_input(describe_error(exc))
-    _say(plan.count_line())
+    say(plan.count_line())
     say_trajectories(plan)
     if dry_run:
-        _say(plan.dry_line())
+        say(plan.dry_line())
         return 0
     store, ids = plan.store, plan.distinct
     meta = _sweep_meta(argv, overrides, first, len(plan.run_ids))
@@ -375,7 +375,7 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
         except KeyboardInterrupt:
             return _interrupted(store, sweep_id, ids, meta)
     else:
-        _say(plan.nothing_line())
+        say(plan.nothing_line())
     return _finish(store, sweep_id, first, ids, code, sweep_dir,
                    skipped_before=set(plan.skipped), meta=meta)
 

@@ -24,7 +24,6 @@ import functools
 import json
 import os
 import platform
-import sys
 import time
 import traceback as _tb
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
@@ -48,6 +47,7 @@ from .experiment import (
 )
 from .interrupts import Interrupted, interruptible
 from .memory import memory_budget, run_memory_limit
+from .messages import say
 from .schema import ConfigError
 
 if TYPE_CHECKING:
@@ -157,8 +157,8 @@ def _run_parts(batch: list[Prepared], cols: RecordColumns | None = None, started
             return
         if isinstance(exc, MemoryError):
             half = (len(batch) + 1) // 2
-            _say(f"a batch of {len(batch)} runs ran out of memory: running it in batches of "
-                 f"{half} (hydra.sweeper.memory_budget_mb sets the batch memory)")
+            say(f"a batch of {len(batch)} runs ran out of memory: running it in batches of "
+                f"{half} (hydra.sweeper.memory_budget_mb sets the batch memory)", err=True)
             parts = [batch[:half], batch[half:]]
         else:
             parts = [[p] for p in batch]
@@ -169,10 +169,6 @@ def _run_parts(batch: list[Prepared], cols: RecordColumns | None = None, started
     chunk = _chunk(batch, result)
     del result  # the chunk holds the rows now: the kernel's array can go before the write
     yield records, chunk
-
-
-def _say(line: str) -> None:
-    print(line, file=sys.stderr, flush=True)
 
 
 def compile_kernels(prepared: Iterable[Prepared]) -> None:
@@ -188,7 +184,7 @@ def compile_kernels(prepared: Iterable[Prepared]) -> None:
                 features_for(kw["method"], kw["control"], kw["noise_std"], p.controller))
 
     try:
-        _compile((spec(p) for p in prepared), progress=_say)
+        _compile((spec(p) for p in prepared), progress=functools.partial(say, err=True))
     except KernelError as exc:
         raise ConfigError(str(exc)) from None
 
@@ -282,9 +278,9 @@ def _groups(items: list[Prepared | dict], max_batch: int,
                      split[3] + -(-len(idx) // size), max(split[4], size)]
         out += [idx[lo:lo + size] for lo in range(0, len(idx), size)]
     if split[0]:  # one line for the whole call, however many laws and plants it batches
-        _say(f"{split[0]} runs need {split[1] / 2**20:.0f} MiB of trajectories in batches of "
-             f"{split[2]}: run as {split[3]} batch(es) of <= {split[4]} runs to stay within the "
-             f"memory budget of {budget / 2**20:.3g} MiB (hydra.sweeper.memory_budget_mb)")
+        say(f"{split[0]} runs need {split[1] / 2**20:.0f} MiB of trajectories in batches of "
+            f"{split[2]}: run as {split[3]} batch(es) of <= {split[4]} runs to stay within the "
+            f"memory budget of {budget / 2**20:.3g} MiB (hydra.sweeper.memory_budget_mb)", err=True)
     return out
 
 

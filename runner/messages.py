@@ -5,8 +5,9 @@ and errors"). Both console scripts print their errors through :func:`error_line`
 from __future__ import annotations
 
 import re
+import sys
 
-__all__ = ["LINE_LIMIT", "error_line", "elide", "fidelity_note"]
+__all__ = ["LINE_LIMIT", "error_line", "elide", "fidelity_note", "say"]
 
 #: the most characters an error line has
 LINE_LIMIT = 300
@@ -37,6 +38,11 @@ def elide(message: str, limit: int = LINE_LIMIT) -> str:
         return text
     head = (limit - 5) * 2 // 3
     return f"{text[:head]} … {text[-(limit - 5 - head):]}"
+
+
+def say(line: str, *, err: bool = False) -> None:
+    """Print one line of a command's output, flushed: on stderr with ``err``, else stdout."""
+    print(line, file=sys.stderr if err else sys.stdout, flush=True)
 
 
 def error_line(prog: str, message: str) -> str:

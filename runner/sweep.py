@@ -13,7 +13,6 @@ from __future__ import annotations
 import datetime as _dt
 import os
 import secrets
-import sys
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -22,6 +21,7 @@ from nhstab.store import FINAL_STATUSES, STATUSES, QueryError, Store, run_ids
 from nhstab.vocabulary import REJECTED
 
 from .experiment import Experiment, normalize_many
+from .messages import say
 from .schema import ConfigError, check_warn_trajectory_bytes, open_store
 
 __all__ = ["new_sweep_id", "Job", "Plan", "plan_sweep", "sweep_summary", "say_trajectories",
@@ -218,10 +218,6 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
 # --------------------------------------------------------------------------------------------
 # The end of a sweep
 # --------------------------------------------------------------------------------------------
-def _say(msg: str, *, err: bool = False) -> None:
-    print(msg, file=sys.stderr if err else sys.stdout, flush=True)
-
-
 def _fidelity_note(store: Store, ids: Sequence[str]) -> str:
     """:func:`runner.messages.fidelity_note` of the sweep's stored runs."""
     from .messages import fidelity_note
@@ -239,7 +235,7 @@ def _fidelity_note(store: Store, ids: Sequence[str]) -> str:
 def say_trajectories(plan: Plan, prog: str = "nhstab-run") -> None:
     """Print :meth:`Plan.trajectory_lines` (a warning to stderr, named by ``prog``)."""
     for line, warning in plan.trajectory_lines():
-        _say(f"{prog}: {line}" if warning else line, err=warning)
+        say(f"{prog}: {line}" if warning else line, err=warning)
 
 
 def wait_for_busy(store: Store, missing: list[str], timeout: float | None,
@@ -250,19 +246,19 @@ def wait_for_busy(store: Store, missing: list[str], timeout: float | None,
     from nhstab.store.claims import describe_holders
 
     def started(held):
-        _say(f"waiting for {len(held)} run(s) of this sweep that another process is running "
-             f"({describe_holders(held)})" + (f"; at most {timeout:g} s (store.wait_timeout)"
+        say(f"waiting for {len(held)} run(s) of this sweep that another process is running "
+            f"({describe_holders(held)})" + (f"; at most {timeout:g} s (store.wait_timeout)"
                                               if timeout is not None else ""))
 
     _, held = store.wait_for(missing, timeout=timeout, on_wait=started)
     if held:
         hosts = sorted({str(h["host"]) for h in held.values()})
-        _say(f"{prog}: gave up waiting after {timeout:g} s (store.wait_timeout) for "
-             f"{len(held)} run(s) claimed by other processes: {describe_holders(held)}. If "
-             "those jobs are still running, re-run this sweep later to pick their runs up; if "
-             "they are dead (scancel, time limit, preemption), free their claims with "
-             f"`nhstab runs gc --store {store.root} --release-host "
-             f"{hosts[0] if len(hosts) == 1 else 'HOST'}` and re-run", err=True)
+        say(f"{prog}: gave up waiting after {timeout:g} s (store.wait_timeout) for "
+            f"{len(held)} run(s) claimed by other processes: {describe_holders(held)}. If "
+            "those jobs are still running, re-run this sweep later to pick their runs up; if "
+            "they are dead (scancel, time limit, preemption), free their claims with "
+            f"`nhstab runs gc --store {store.root} --release-host "
+            f"{hosts[0] if len(hosts) == 1 else 'HOST'}` and re-run", err=True)
 
 
 def sweep_summary(store: Store, sweep_id: str, run_ids: Sequence[str] | None = None,
@@ -299,12 +295,12 @@ def remove_leftovers(store: Store, prog: str) -> int:
     try:
         removed = store.remove_leftovers()
     except OSError as exc:
-        _say(f"{prog}: warning: could not remove temporary leftovers ({exc}); run "
-             "`nhstab runs gc` later", err=True)
+        say(f"{prog}: warning: could not remove temporary leftovers ({exc}); run "
+            "`nhstab runs gc` later", err=True)
         return 0
     if removed:
-        _say(f"removed {removed} temporary entr{'y' if removed == 1 else 'ies'} left by killed "
-             "writers")
+        say(f"removed {removed} temporary entr{'y' if removed == 1 else 'ies'} left by killed "
+            "writers")
     return removed
 
 
@@ -323,22 +319,22 @@ def finish_sweep(store: Store, sweep_id: str, ids: list[str], meta: Mapping | No
     summary = sweep_summary(store, sweep_id, ids, set(skipped_before),
                             None if missing else status)  # else read again: runs may have come
     c = summary["counts"]
-    _say(f"sweep {sweep_id}: " + ", ".join(f"{c[s]} {s}" for s in STATUSES
+    say(f"sweep {sweep_id}: " + ", ".join(f"{c[s]} {s}" for s in STATUSES
                                             if s != REJECTED or c[s])
          + f", {c['skipped']} skipped (already stored)"
          + (f", {c['missing']} missing (not stored: a job crashed or was killed)"
             if c["missing"] else "") + (";" + note if (note := _fidelity_note(store, ids)) else ""))
     for rid, msg in summary["failed"]:
-        _say(f"  failed {rid}: {msg}")
+        say(f"  failed {rid}: {msg}")
     for rid in summary["missing"][:20]:
-        _say(f"  missing {rid}")
+        say(f"  missing {rid}")
     meta = dict(meta or {}, state="finished", counts=c, hydra_exit_code=hydra_code)
     path = store.write_sweep_manifest(sweep_id, list(ids), plain_meta(meta))
-    _say(f"sweep manifest: {path}")
+    say(f"sweep manifest: {path}")
     remove_leftovers(store, prog)
     try:
         store.compact()
     except Exception as exc:  # noqa: BLE001 - compaction is an optimization, runs are stored
-        _say(f"{prog}: warning: compaction failed ({type(exc).__name__}: {exc}); run "
-             "`nhstab compact` later", err=True)
+        say(f"{prog}: warning: compaction failed ({type(exc).__name__}: {exc}); run "
+            "`nhstab compact` later", err=True)
     return 1 if (c["failed"] or c["missing"] or hydra_code) else 0

@@ -5,14 +5,15 @@
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import math
 import os
-import sys
 import time
 from collections.abc import Sequence
 
 import pandas as pd
 
+from ...messages import say
 from ._journal import _open_study, _owner_pid, _stale, _write_table, trial_table
 from ._spec import (
     TuneError,
@@ -28,10 +29,8 @@ from ._spec import (
 _COUNTED = ("COMPLETE", "FAIL", "RUNNING", "PRUNED")
 #: study user-attribute prefix of a trial failed because its process was killed
 _REQUEUED = "nhstab_requeued_"
-
-
-def _say(line: str) -> None:
-    print(line, file=sys.stderr, flush=True)
+#: the default progress of :func:`run_study`: each line on stderr
+_on_stderr = functools.partial(say, err=True)
 
 
 def _runs_of(store, ids: Sequence[str]) -> pd.DataFrame:
@@ -205,7 +204,7 @@ def _best_text(study, spec: TuneSpec) -> str:
         return "no feasible trial yet"
 
 
-def run_study(store_root: str, spec: TuneSpec, *, progress=_say) -> dict:
+def run_study(store_root: str, spec: TuneSpec, *, progress=_on_stderr) -> dict:
     """Run (or resume, or join) the study until it holds ``spec.trials`` trials.
 
     Returns a dict: ``study`` (the Optuna study), ``bases``, ``sweep_id``, ``run_ids`` (of this
