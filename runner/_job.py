@@ -28,10 +28,6 @@ PROG = "nhstab-run"
 _LAST: dict[str, Any] = {}
 
 
-def _bad_input(msg: str) -> int:
-    return bad_input(msg, PROG)
-
-
 # --------------------------------------------------------------------------------------------
 # The task function's body: one job, never raises
 # --------------------------------------------------------------------------------------------
@@ -54,7 +50,7 @@ def run_job(cfg: DictConfig) -> dict:
                 experiment = prepare(experiment)  # built once: run_and_store takes it as is
                 store = open_store(meta["store"])
             except COMPOSE_ERRORS as exc:
-                _LAST.update(code=_bad_input(describe_error(exc)))
+                _LAST.update(code=bad_input(describe_error(exc)))
                 _remove_run_dir(HydraConfig.get())
                 return {"run_id": None, "status": None, "action": "bad_input"}
         else:  # in a sweep a bad experiment becomes a failed record (run_and_store)

@@ -38,7 +38,7 @@ from omegaconf import DictConfig
 from nhstab.store import FINAL_STATUSES, Store
 
 from . import _hydra as _hydra_private
-from ._job import _LAST, JOB_LOGGER, PROG, _bad_input, run_job
+from ._job import _LAST, JOB_LOGGER, PROG, run_job
 from ._multirun import (
     PER_JOB,
     _check_launcher,
@@ -52,6 +52,7 @@ from ._multirun import (
 from .compose import (
     COMPOSE_ERRORS,
     CONFIG_NAME,
+    bad_input,
     compose_job,
     config_dir_override,
     describe_error,
@@ -95,7 +96,7 @@ def _hydra(argv: Sequence[str]) -> int:
     except SystemExit as exc:
         return exc.code if isinstance(exc.code, int) else 1
     except COMPOSE_ERRORS + (ValueError,) as exc:  # e.g. Hydra refusing a flag combination
-        return _bad_input(describe_error(exc))
+        return bad_input(describe_error(exc))
     finally:
         sys.argv = saved
     return 0
@@ -141,8 +142,8 @@ def _run_cli(argv: list[str]) -> int:
             or args.experimental_rerun):
         return _hydra(argv)  # Hydra's own informational modes
     if args.config_path is not None:
-        return _bad_input("--config-path is not supported by nhstab-run; use --config-dir DIR "
-                          "to add a directory of configs and --config-name NAME to pick one")
+        return bad_input("--config-path is not supported by nhstab-run; use --config-dir DIR "
+                         "to add a directory of configs and --config-name NAME to pick one")
     config_name = args.config_name or CONFIG_NAME
     overrides = list(args.overrides) + config_dir_override(args.config_dir)
     if args.multirun:
@@ -244,7 +245,7 @@ def _single_dry_run(overrides: list[str], config_name: str) -> int:
         prepared = prepare(experiment)
         store = open_store(meta["store"])
     except COMPOSE_ERRORS as exc:
-        return _bad_input(describe_error(exc))
+        return bad_input(describe_error(exc))
     status = store.stored_status([prepared.run_id]).get(prepared.run_id)
     runs = 0 if status in FINAL_STATUSES and not meta["store"]["rerun"] else 1
     say(f"1 run ({prepared.run_id}): {'stored as ' + status if status else 'not stored'};"
@@ -265,14 +266,14 @@ def _hydra_run(argv: list[str], overrides: list[str], config_name: str,
     if _has_key(overrides, "hydra.mode") is not None:
         return _hydra(argv)
     if config_dir is not None and not os.path.isdir(config_dir):
-        return _bad_input(f"--config-dir {config_dir}: no such directory "
-                          f"({os.path.abspath(config_dir)})")
+        return bad_input(f"--config-dir {config_dir}: no such directory "
+                         f"({os.path.abspath(config_dir)})")
     saved = sys.argv
     sys.argv = [PROG, *argv]
     try:
         _hydra_private.run_once(hydra_app.__wrapped__, config_name, overrides, config_dir)
     except COMPOSE_ERRORS + (ValueError,) as exc:
-        return _bad_input(_unknown_key(exc, overrides, config_name) or describe_error(exc))
+        return bad_input(_unknown_key(exc, overrides, config_name) or describe_error(exc))
     except OSError as exc:  # e.g. Hydra cannot create the run's output directory
         say(error_line(PROG, str(exc)), err=True)
         return 1
@@ -321,10 +322,10 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
             first = expander.first_config(overrides)
             open_store(first.store)
         except COMPOSE_ERRORS as exc:
-            return _bad_input(_unknown_key(exc, overrides, config_name) or describe_error(exc))
+            return bad_input(_unknown_key(exc, overrides, config_name) or describe_error(exc))
         problem = _check_launcher(first) or _launcher_needs_per_job(first)
         if problem:
-            return _bad_input(problem)
+            return bad_input(problem)
         sweep_id = _has_key(overrides, "sweep.id") or first.sweep.id or new_sweep_id()
         sweep_dir = str(first.hydra.sweep.dir)
         if not _per_job_sweeper(first) and _has_key(overrides, "hydra.mode") is None:
@@ -334,7 +335,7 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
             try:
                 jobs = expander.expand(overrides)[0]
             except COMPOSE_ERRORS as exc:
-                return _bad_input(describe_error(exc))
+                return bad_input(describe_error(exc))
     extra = [] if _has_key(overrides, "sweep.id") else [f"sweep.id={quote_value(sweep_id)}"]
     if _has_key(overrides, "hydra.sweep.dir") is None:
         extra.append(f"hydra.sweep.dir={quote_value(sweep_dir)}")
@@ -350,7 +351,7 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
     try:
         plan = plan_sweep(jobs, sweep_id, dry_run=dry_run, t0=t0)
     except COMPOSE_ERRORS as exc:
-        return _bad_input(describe_error(exc))
+        return bad_input(describe_error(exc))
     say(plan.count_line())
     say_trajectories(plan)
     if dry_run:
@@ -408,7 +409,7 @@ def _batched(argv: list[str], overrides: list[str], config_name: str, first: Dic
                              command=" ".join([PROG, *argv]))
         callbacks.on_multirun_end(config=first, config_name=config_name)
     except COMPOSE_ERRORS as exc:
-        return _bad_input(describe_error(exc))
+        return bad_input(describe_error(exc))
     except SystemExit as exc:  # the sweeper refused bad input and said why
         return exc.code if isinstance(exc.code, int) else 1
     except KeyboardInterrupt:
