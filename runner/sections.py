@@ -55,14 +55,19 @@ def _floats(path: str, value: Any, n: int, *, none: Any, words: str) -> Any:
     raise ConfigError(f"{path} = {value!r}: {words}")
 
 
+def _of_kind(key: str, value: Any, kinds: dict, default: str) -> tuple[str, dict]:
+    """The ``kind`` of a section (``default`` when absent) and the section checked by that
+    kind's schema (``kinds[kind]``)."""
+    if not isinstance(value, dict):
+        raise ConfigError(f"{key} = {value!r}: expected a mapping with a 'kind' key")
+    kind = value.get("kind", default)
+    if kind not in kinds:
+        raise ConfigError(f"{key}.kind = {kind!r}: expected one of {', '.join(kinds)}")
+    return kind, check_section(key, value, kinds[kind])
+
+
 def check_ic(ic: Any, fidelity: str) -> dict:
-    if not isinstance(ic, dict):
-        raise ConfigError(f"ic = {ic!r}: expected a mapping with a 'kind' key")
-    kind = ic.get("kind", "fixed")
-    schema = IC_KINDS.get(kind)
-    if schema is None:
-        raise ConfigError(f"ic.kind = {kind!r}: expected one of {', '.join(IC_KINDS)}")
-    out = check_section("ic", ic, schema)
+    kind, out = _of_kind("ic", ic, IC_KINDS, "fixed")
     for key in ("values", "low", "high"):
         if key in out and len(out[key]) != 6:
             raise ConfigError(
@@ -144,13 +149,7 @@ def check_uncertainty(unc: Any, fidelity: str) -> dict | None:
     or ``delta = 0``, whose draws are all the nominal run; docs/robustness.md)."""
     if unc is None:
         return None
-    if not isinstance(unc, dict):
-        raise ConfigError(f"uncertainty = {unc!r}: expected a mapping with a 'kind' key")
-    kind = unc.get("kind", "none")
-    if kind not in UNCERTAINTY_KINDS:
-        raise ConfigError(f"uncertainty.kind = {kind!r}: expected one of "
-                          f"{', '.join(UNCERTAINTY_KINDS)}")
-    out = check_section("uncertainty", unc, UNCERTAINTY_KINDS[kind])
+    kind, out = _of_kind("uncertainty", unc, UNCERTAINTY_KINDS, "none")
     if kind == "none":
         return None
     delta, chosen = out["delta"], out["perturb"]
