@@ -77,13 +77,13 @@ def _open_store(root: str, *, must_exist: bool = True):
         raise CommandError(f"--store {root}: {exc}") from None
 
 
-def _sql(store, sql: str, **limits):
-    """``store.query(sql, **limits)``; bad SQL is a :class:`CommandError` (a store fault
-    propagates)."""
+def _sql(store, sql: str, params=None, **limits):
+    """``store.query(sql, params, **limits)``; bad SQL is a :class:`CommandError` (a store
+    fault propagates)."""
     from nhstab.store import QueryError
 
     try:
-        return store.query(sql, **limits)
+        return store.query(sql, params, **limits)
     except QueryError as exc:
         raise CommandError(f"query failed: {exc}") from None
 
@@ -200,7 +200,7 @@ def _resolve_id(store, prefix: str) -> str:
         check_run_id(prefix, "RUN_ID")
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    df = _sql(store, f"SELECT run_id FROM runs WHERE starts_with(run_id, '{prefix}')")
+    df = _sql(store, "SELECT run_id FROM runs WHERE starts_with(run_id, ?)", [prefix])
     ids = sorted(set(df["run_id"].astype(str)))
     if not ids:
         raise CommandError(f"RUN_ID {prefix!r}: no stored run has this id (or prefix)")
@@ -214,7 +214,7 @@ def _resolve_id(store, prefix: str) -> str:
 def cmd_runs_show(args) -> int:
     store = _open_store(args.store)
     rid = _resolve_id(store, args.run_id)
-    df = _sql(store, f"SELECT * FROM runs WHERE run_id = '{rid}'")
+    df = _sql(store, "SELECT * FROM runs WHERE run_id = ?", [rid])
     if args.format != "table":
         _emit(df, args.format, args.output)
         return 0
