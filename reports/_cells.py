@@ -1,14 +1,18 @@
-"""Reading a reproduction table's cells, whether the table is fresh or its CSV read back
-(an empty cell, ``"True"`` for a flag): shared by the reproduction modules."""
+"""Reading a table's cells, whether the table is fresh or its CSV read back (an empty cell,
+``"True"`` for a flag): shared by the reports modules."""
 
 from __future__ import annotations
 
+import numpy as np
 import pandas as pd
 
 
 def _missing(v) -> bool:
+    """None, NaN, NA or NaT; a list, dict or array is a value, never missing."""
     if v is None:
         return True
+    if isinstance(v, list | dict | np.ndarray):
+        return False
     try:
         return bool(pd.isna(v))
     except (TypeError, ValueError):

@@ -8,7 +8,6 @@ import base64
 import gzip
 import io
 import json
-import math
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ import pyarrow.csv as pa_csv
 
 from . import comparison as C
 from . import sweep_figures as S
+from ._cells import _missing
 from .page import Figures, Section
 from .tables import (
     Cell,
@@ -30,6 +30,7 @@ from .tables import (
     format_value,
     is_settling,
     label,
+    numeric_column,
     varying_columns,
 )
 
@@ -213,12 +214,6 @@ def _group_config(g: Grouped, columns: Sequence[str]) -> list[tuple[str, str]]:
     return out
 
 
-def _missing(v) -> bool:
-    if isinstance(v, list | dict | np.ndarray):
-        return False
-    return v is None or bool(pd.isna(v))
-
-
 def slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9]+", "-", str(text)).strip("-").lower()[:60] or "runs"
 
@@ -263,23 +258,13 @@ def _csv_text(v) -> str | None:
 def _paged_table(runs: pd.DataFrame, keys: Sequence[str]) -> dict:
     """Header of a per-run table that the page fills, sorts, filters and pages from its
     embedded download (``paged.js.j2``)."""
-    numeric = [bool(len(runs)) and pd.api.types.is_numeric_dtype(runs[k].dtype)
-               and not pd.api.types.is_bool_dtype(runs[k].dtype) for k in keys]
-    settling = [is_settling(k) for k in keys]
-    return {"columns": list(keys), "labels": [label(k) for k in keys], "numeric": numeric,
-            "settling": settling, "n": len(runs)}
+    return {"columns": list(keys), "labels": [label(k) for k in keys],
+            "numeric": [numeric_column(runs, k) for k in keys],
+            "settling": [is_settling(k) for k in keys], "n": len(runs)}
 
 
 def constant_config(runs: pd.DataFrame) -> list[tuple[str, str]]:
+    """``(column, value)`` of each configuration column with one value in every run."""
     vary = set(varying_columns(runs))
-    out = []
-    for c in config_columns(runs):
-        if c in vary or c == "run_id":
-            continue
-        v = runs[c].iloc[0]
-        if isinstance(v, float) and math.isnan(v):
-            continue
-        if v is None:
-            continue
-        out.append((c, format_value(c, v)))
-    return out
+    return [(c, format_value(c, runs[c].iloc[0])) for c in config_columns(runs)
+            if c not in vary and c != "run_id" and not _missing(runs[c].iloc[0])]

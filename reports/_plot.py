@@ -69,13 +69,30 @@ WIDTH = 7.2  # inches: a laptop column and an A4 page both fit it
 
 
 def grid_figure(nrows: int, ncols: int, *, height: float | None = None, width: float = WIDTH,
-                sharex: bool = False):
-    fig = new_figure(width, height if height is not None else 0.4 + 2.1 * nrows)
+                sharex: bool = False, base: float = 0.4, per_row: float = 2.1):
+    """A figure of ``nrows`` x ``ncols`` axes, ``base + per_row * nrows`` inches high unless
+    ``height`` is given."""
+    fig = new_figure(width, height if height is not None else base + per_row * nrows)
     axs = np.atleast_1d(fig.subplots(nrows, ncols, sharex=sharex, squeeze=False)).ravel()
     for ax in axs:  # few ticks: tick artists are most of matplotlib's rendering time
         ax.xaxis.set_major_locator(ticker().MaxNLocator(4))
         ax.yaxis.set_major_locator(ticker().MaxNLocator(4))
     return fig, axs
+
+
+def panel_grid(n: int, ncols: int = 3, **kw):
+    """``n`` panels, at most ``ncols`` a row (:func:`grid_figure`'s keywords): the figure and
+    the ``n`` axes, the grid's axes after them hidden."""
+    ncols = max(1, min(n, ncols))
+    fig, axs = grid_figure(math.ceil(n / ncols), ncols, **kw)
+    for ax in axs[n:]:
+        ax.set_visible(False)
+    return fig, axs[:n]
+
+
+def line_styles(n: int) -> list[dict]:
+    """Line properties of ``n`` runs: ten colours, then the next line style."""
+    return [dict(color=COLORS[i % 10], ls=LINESTYLES[i // 10 % 4]) for i in range(n)]
 
 
 def new_figure(width: float, height: float) -> Figure:
@@ -84,19 +101,23 @@ def new_figure(width: float, height: float) -> Figure:
     return fig
 
 
-def to_svg(fig: Figure) -> str:
+def to_svg(fig: Figure, title: str | None = None) -> str:
     """Render a figure to a deterministic standalone SVG document.
 
     Parameters
     ----------
     fig : matplotlib.figure.Figure
         The figure (built inside :func:`style`, so the rc settings apply).
+    title : str, optional
+        The figure's title, above its panels.
 
     Returns
     -------
     str
         The SVG text: fixed hash salt for element ids, no date in the metadata.
     """
+    if title:
+        fig.suptitle(title, fontsize=9)
     buf = io.StringIO()
     with mpl().rc_context(_RC):
         fig.savefig(buf, format="svg", metadata={"Date": None})
@@ -228,9 +249,7 @@ def finish(axs, fig: Figure, title: str | None) -> str:
         ss = ax.get_subplotspec()
         if ss.num1 + ss.get_gridspec().ncols >= n:
             ax.set_xlabel("t (s)")
-    if title:
-        fig.suptitle(title, fontsize=9)
-    return to_svg(fig)
+    return to_svg(fig, title)
 
 
 _SUP = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
@@ -264,6 +283,19 @@ def axes_title(ax, text: str) -> None:
 
 def panel_letter(i: int) -> str:
     return f"({chr(ord('a') + i)})"
+
+
+def legend_below(fig: Figure, axs, max_cols: int | None = None, **kw) -> None:
+    """One legend for the panels ``axs``, below them (outside every axes: it covers no curve,
+    band or point); each label once, in the order first drawn; as many columns as fit
+    (:func:`legend_cols`), at most ``max_cols``. ``kw``: further ``Figure.legend`` keywords."""
+    seen: dict[str, object] = {}
+    for ax in axs:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            seen.setdefault(lab, h)
+    if seen:
+        ncols = min(len(seen), max_cols) if max_cols else legend_cols(list(seen))
+        fig.legend(list(seen.values()), list(seen), loc="outside lower center", ncols=ncols, **kw)
 
 
 def legend_cols(labels: Sequence[str], width_chars: int = 120) -> int:

@@ -26,7 +26,7 @@ from .stats import clopper_pearson
 from .sweep_figures import OUTCOMES, outcomes
 from .tables import IDENTITY, format_value, varying_columns
 
-__all__ = ["MAX_GROUP_VALUES", "group_metrics", "group_keys", "group_labels", "group_order",
+__all__ = ["MAX_GROUP_VALUES", "group_metrics", "group_keys", "group_labels",
            "comparison_frame", "trajectory_bands", "is_monte_carlo_axis", "BAND_CHANNELS",
            "other_group_keys", "per_group_constants"]
 
@@ -160,12 +160,6 @@ def _groups(runs: pd.DataFrame, keys: Sequence[str]) -> tuple[np.ndarray, list[t
     if len(set(labels)) < len(labels):
         labels = [" · ".join(str(v) for v in t) for t in values]
     return rank[codes], values, labels
-
-
-def group_order(runs: pd.DataFrame, keys: Sequence[str]) -> list[tuple]:
-    """Distinct value tuples of ``keys`` in display order (fidelities thesis, chained,
-    physical; numbers ascending; text alphabetically)."""
-    return _groups(runs, keys)[1]
 
 
 def group_labels(runs: pd.DataFrame, keys: Sequence[str]) -> pd.Series:

@@ -20,6 +20,8 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+from .page import write_page
+
 __all__ = ["FigureCache", "renderer_hash"]
 
 _HERE = Path(__file__).resolve().parent
@@ -77,10 +79,7 @@ class FigureCache:
             return
         self.used.add(key)
         try:
-            self.dir.mkdir(parents=True, exist_ok=True)
-            tmp = self.dir / f".{key}.{os.getpid()}.tmp"
-            tmp.write_text(json.dumps(dict(value, key=key)), encoding="utf-8")
-            tmp.replace(self.dir / f"{key}.json")
+            write_page(self.dir / f"{key}.json", json.dumps(dict(value, key=key)))
         except OSError:  # a cache that cannot be written only costs the next build time
             pass
 

@@ -48,11 +48,13 @@ from ._plot import (
     finish,
     grid_figure,
     has_channel,
-    legend_cols,
+    legend_below,
+    line_styles,
     log_axis,
     mpl,
     new_figure,
     norm_inf,
+    panel_grid,
     panel_letter,
     plot_channel,
     series,
@@ -124,19 +126,15 @@ def inputs_figure(traj: pd.DataFrame, *, title: str | None = None, w_applied: bo
     forces = tuple(f for f in ("f_x", "f_y", "F_x", "F_y") if has_channel(traj, f))
     if forces:
         panels.append((forces, "actuator forces"))
-    ncols = 2 if len(panels) > 2 else len(panels)
-    nrows = math.ceil(len(panels) / ncols)
     with style():
-        fig, axs = grid_figure(nrows, ncols)
-        for i, (ax, (chans, name)) in enumerate(zip(axs, panels, strict=False)):
+        fig, axs = panel_grid(len(panels), 2)
+        for i, (ax, (chans, name)) in enumerate(zip(axs, panels, strict=True)):
             _plot_channels(ax, traj, chans, max_points)
             axes_title(ax, f"{panel_letter(i)} {name}")
             ax.set_ylabel("force (N)" if chans == forces else channel_ylabel(chans[0]))
             if len(chans) > 1:
                 ax.legend(loc="best", ncols=len(chans))
-        for ax in axs[len(panels):]:
-            ax.set_visible(False)
-        return finish(axs[: len(panels)], fig, title)
+        return finish(axs, fig, title)
 
 
 def surfaces_figure(traj: pd.DataFrame, *, title: str | None = None,
@@ -197,7 +195,7 @@ def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *, title: str |
                              **st)
             ax.set_ylabel(channel_ylabel(ch))
             axes_title(ax, f"{panel_letter(i)} {channel_label(ch)} and its estimate")
-        _legend_below(fig, *axs[0].get_legend_handles_labels())
+        legend_below(fig, axs[:1])
         return finish(axs, fig, title)
 
 
@@ -237,17 +235,12 @@ def overlay_figure(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[
         raise ValueError("overlay_figure: no runs given")
     if not channels:
         raise ValueError("overlay_figure: no channels given")
-    n = len(channels)
-    ncols = ncols or min(n, 3)
-    nrows = math.ceil(n / ncols)
-    if styles is None:
-        styles = [dict(color=COLORS[i % 10], ls=LINESTYLES[i // 10 % 4])
-                  for i in range(len(runs))]
+    styles = line_styles(len(runs)) if styles is None else styles
     same = coinciding(runs, channels)  # a run drawn over an earlier one's curves says so
     labels = [f"{lab} (coincides with {same[lab]})" if lab in same else lab for lab, _ in runs]
     with style():
-        fig, axs = grid_figure(nrows, ncols)
-        for i, (ax, ch) in enumerate(zip(axs, channels, strict=False)):
+        fig, axs = panel_grid(len(channels), ncols or 3)
+        for i, (ax, ch) in enumerate(zip(axs, channels, strict=True)):
             peaks = []
             for lab, (_, traj), st in zip(labels, runs, styles, strict=True):
                 if ch != "norm_inf" and not has_channel(traj, ch):
@@ -268,16 +261,8 @@ def overlay_figure(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[
                 _symlog_if_wide((ax,), peaks)
             axes_title(ax, f"{panel_letter(i)} {channel_label(ch)}")
             ax.set_ylabel(channel_ylabel(ch))
-        for ax in axs[n:]:
-            ax.set_visible(False)
-        handles, labels = axs[0].get_legend_handles_labels()
-        for ax in axs[1:n]:  # a run may miss from the first panel (e.g. no w)
-            for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
-                if lab not in labels:
-                    handles.append(h)
-                    labels.append(lab)
-        _legend_below(fig, handles, labels)
-        return finish(axs[:n], fig, title)
+        legend_below(fig, axs)  # every panel's runs: one may miss from the first (e.g. no w)
+        return finish(axs, fig, title)
 
 
 def chatters(traj: pd.DataFrame, ch: str, *, share: float = 0.3) -> bool:
@@ -352,7 +337,7 @@ def envelope_figure(runs: Sequence[tuple[str, pd.DataFrame]], channel: str, *,
         axes_title(ax, f"(a) {channel_label(channel)}: envelope and mean per {t_end / bins:.2g} s")
         axes_title(zax, f"(b) stored samples, {zoom[0]:g}–{zoom[1]:g} s (shaded in a)")
         ax.set_ylabel(channel_ylabel(channel))
-        _legend_below(fig, *ax.get_legend_handles_labels())
+        legend_below(fig, [ax])
         return finish(axs, fig, title)
 
 
@@ -389,11 +374,6 @@ def _plot_channels(ax, traj: pd.DataFrame, chans: Sequence[str], max_points: int
     for j, ch in enumerate(chans):
         plot_channel(ax, traj, ch, max_points, color=COLORS[j], ls=LINESTYLES[j],
                      label=channel_label(ch))
-
-
-def _legend_below(fig, handles, labels) -> None:
-    """The figure's legend below its panels, as many columns as fit."""
-    fig.legend(handles, labels, loc="outside lower center", ncols=legend_cols(labels))
 
 
 def arm_figure(traj: pd.DataFrame, *, plant: str, link_length: float, instants: int = 5,
@@ -475,8 +455,6 @@ def arm_figure(traj: pd.DataFrame, *, plant: str, link_length: float, instants: 
         ax_s.set_xlabel(f"{channel_label(xc)} (m)")
         ax_s.set_ylabel(f"{channel_label(yc)} (m)")
         axes_title(ax_s, "(c) Arm at a few instants")
-        if title:
-            fig.suptitle(title, fontsize=9)
-        return to_svg(fig)
+        return to_svg(fig, title)
 
 

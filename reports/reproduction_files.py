@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 
 from ._cells import _flag
+from .page import write_page
 from .reproduction import (
     KEY_COLUMNS,
     ROBUSTNESS_CSV,
@@ -18,7 +19,7 @@ from .reproduction import (
     robustness_lines,
     summary_lines,
 )
-from .tables import format_value
+from .tables import format_value, numeric_column
 
 __all__ = ["to_markdown", "write_table", "README_COLUMNS", "readme_markdown", "table_digest"]
 
@@ -39,9 +40,7 @@ def to_markdown(table: pd.DataFrame, columns: Sequence[str] | None = None) -> st
     """
     cols = list(table.columns if columns is None else columns)
     lines = ["| " + " | ".join(cols) + " |",
-             "|" + "|".join("---:" if pd.api.types.is_numeric_dtype(table[c].dtype)
-                            and not pd.api.types.is_bool_dtype(table[c].dtype) else "---"
-                            for c in cols) + "|"]
+             "|" + "|".join("---:" if numeric_column(table, c) else "---" for c in cols) + "|"]
     for _, r in table.iterrows():
         cells = []
         for c in cols:
@@ -81,25 +80,19 @@ def write_table(table: pd.DataFrame, out_dir: str | Path,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     csv_path, md_path = out / "reproduction.csv", out / "reproduction.md"
-    _atomic_write(csv_path, _csv_frame(table).to_csv(index=False, na_rep="",
+    write_page(csv_path, _csv_frame(table).to_csv(index=False, na_rep="",
                                                      lineterminator="\n"))
     md = to_markdown(table)
     if claims is not None and len(claims):
-        _atomic_write(out / ROBUSTNESS_CSV, claims.to_csv(index=False, na_rep="",
+        write_page(out / ROBUSTNESS_CSV, claims.to_csv(index=False, na_rep="",
                                                           lineterminator="\n"))
         md += ("\n## The thesis's robustness statements (docs/robustness.md, criterion v2)\n\n"
                + "".join(f"- {line}\n" for line in robustness_lines(claims)) + "\n"
                + to_markdown(claims))
     else:
         (out / ROBUSTNESS_CSV).unlink(missing_ok=True)
-    _atomic_write(md_path, md)
+    write_page(md_path, md)
     return csv_path, md_path
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(path)
 
 
 #: the columns the README's copy of the table shows (all of them are in the CSV)

@@ -19,7 +19,6 @@ One self-contained file like every report (:mod:`reports.page`); nothing is re-s
 
 from __future__ import annotations
 
-import math
 import re
 from pathlib import Path
 
@@ -218,11 +217,6 @@ def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
     return Table(tuple(keys), tuple(labels), tuple(rows), numeric)
 
 
-def _panels(n: int) -> tuple[int, int]:
-    ncols = min(n, 3)
-    return math.ceil(n / ncols), ncols
-
-
 def _curves(sub: pd.DataFrame, case: str):
     """(law, fidelity, rows) of one case in a family, the thesis's law first."""
     g = sub[sub["case"] == case]
@@ -250,11 +244,8 @@ def _panels_of(sub: pd.DataFrame, family: str):
     range and the level's symbol."""
     symbol = _symbol(family)
     cases = sorted(set(sub["case"]), key=_case_rank)
-    nrows, ncols = _panels(len(cases))
-    fig, axs = P.grid_figure(nrows, ncols, height=0.7 + 2.0 * nrows)
-    for ax in axs[len(cases):]:
-        ax.set_visible(False)
-    for ax in axs[:len(cases)]:
+    fig, axs = P.panel_grid(len(cases), base=0.7, per_row=2.0)
+    for ax in axs:
         ax.set_xlim(*_xlim(sub))
         ax.set_xlabel(symbol)
     return cases, _law_colors(sub), fig, axs
@@ -265,7 +256,7 @@ def success_figure(sub: pd.DataFrame, family: str, threshold: float = 0.95) -> s
     its Clopper–Pearson 95 % band (shaded) and the margin's ``threshold`` line."""
     with P.style():
         cases, colors, fig, axs = _panels_of(sub, family)
-        for i, (ax, case) in enumerate(zip(axs, cases, strict=False)):
+        for i, (ax, case) in enumerate(zip(axs, cases, strict=True)):
             ax.axhline(threshold, color="#555555", lw=0.8, ls="--",
                        label=f"{threshold:g} (margin)" if i == 0 else None)
             for law, fid, g in _curves(sub, case):
@@ -291,20 +282,8 @@ def success_figure(sub: pd.DataFrame, family: str, threshold: float = 0.95) -> s
             ax.set_ylim(-0.03, 1.03)
             P.axes_title(ax, f"{P.panel_letter(i)} {case}")
             ax.set_ylabel("success rate")
-        _legend_below(fig, axs[:len(cases)])
+        P.legend_below(fig, axs, max_cols=3, fontsize=6, frameon=False)
         return P.to_svg(fig)
-
-
-def _legend_below(fig, axs) -> None:
-    """One legend for every panel, below them (outside every axes: it covers no curve, band or
-    point); each label once, in the order first drawn."""
-    seen: dict[str, object] = {}
-    for ax in axs:
-        for h, label in zip(*ax.get_legend_handles_labels(), strict=True):
-            seen.setdefault(label, h)
-    if seen:
-        fig.legend(list(seen.values()), list(seen.keys()), loc="outside lower center",
-                   ncols=min(len(seen), 3), fontsize=6, frameon=False)
 
 
 def settling_figure(sub: pd.DataFrame, family: str) -> str:
@@ -313,7 +292,7 @@ def settling_figure(sub: pd.DataFrame, family: str) -> str:
     drawn."""
     with P.style():
         cases, colors, fig, axs = _panels_of(sub, family)
-        for i, (ax, case) in enumerate(zip(axs, cases, strict=False)):
+        for i, (ax, case) in enumerate(zip(axs, cases, strict=True)):
             drawn = False
             for law, fid, g in _curves(sub, case):
                 q = _settling_quantiles(g)
@@ -329,7 +308,7 @@ def settling_figure(sub: pd.DataFrame, family: str) -> str:
             if not drawn:
                 ax.text(0.5, 0.5, "no run succeeded", transform=ax.transAxes, ha="center",
                         va="center", fontsize=7)
-        _legend_below(fig, axs[:len(cases)])
+        P.legend_below(fig, axs, max_cols=3, fontsize=6, frameon=False)
         return P.to_svg(fig)
 
 

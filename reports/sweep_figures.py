@@ -13,6 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
+from ._cells import _flag
 from ._plot import (
     COLORS,
     LINESTYLES,
@@ -53,18 +54,7 @@ def outcome(status: str, settled) -> str:
     """Outcome of one run: its status when it did not complete, else settled / not settled."""
     if status in STATUS_OUTCOME:
         return STATUS_OUTCOME[status]
-    return "settled" if _truthy(settled) else "not settled"
-
-
-def _truthy(v) -> bool:
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return False
-    if isinstance(v, str):
-        return v.strip().lower() in ("true", "1", "yes")
-    try:
-        return bool(v) and not pd.isna(v)
-    except (TypeError, ValueError):
-        return bool(v)
+    return "settled" if _flag(settled) else "not settled"
 
 
 def outcomes(runs: pd.DataFrame) -> pd.Series:
@@ -131,9 +121,7 @@ def settling_ecdf(groups: Sequence[tuple[str, np.ndarray, int]], *,
         axes_title(ax, "Settling time by group: share of each group's runs settled by t")
         fig.legend(loc="outside lower center", ncols=legend_cols([g[0] + " 00 of 000 settled"
                                                                   for g in groups]))
-        if title:
-            fig.suptitle(title, fontsize=9)
-        return to_svg(fig)
+        return to_svg(fig, title)
 
 
 def success_interval_figure(frame: pd.DataFrame, *, title: str | None = None) -> str:
@@ -165,9 +153,7 @@ def success_interval_figure(frame: pd.DataFrame, *, title: str | None = None) ->
         ax.set_xlabel("runs that settled (%), with the exact (Clopper–Pearson) 95% interval")
         axes_title(ax, "Success rate by group")
         ax.grid(axis="y", visible=False)
-        if title:
-            fig.suptitle(title, fontsize=9)
-        return to_svg(fig)
+        return to_svg(fig, title)
 
 
 #: above this many runs the region-of-attraction markers are one embedded image per panel
@@ -242,9 +228,7 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
             if k + ncols >= len(order):
                 ax.set_xlabel(_ic_label(x))
         fig.legend(loc="outside lower center", ncols=len(OUTCOMES))
-        if title:
-            fig.suptitle(title, fontsize=9)
-        return to_svg(fig)
+        return to_svg(fig, title)
 
 
 def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None,

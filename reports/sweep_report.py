@@ -37,7 +37,7 @@ from ._groups import (
     pct,
     sweep_context,
 )
-from ._plot import COLORS, LINESTYLES, coinciding, has_channel
+from ._plot import coinciding, has_channel, line_styles
 from .page import (
     Figures,
     Section,
@@ -249,7 +249,7 @@ def _overlay_sections(runs, trajs, opts, figs) -> list[Section]:
     sub = runs.iloc[have].reset_index(drop=True)
     labs = _run_labels(sub)
     pairs = [(lab, trajs[i]) for lab, i in zip(labs, have, strict=True)]
-    styles = [dict(color=COLORS[k % 10], ls=LINESTYLES[k // 10 % 4]) for k in range(len(have))]
+    styles = line_styles(len(have))
     bands = [settling_band(sub.iloc[k], trajs[i]) for k, i in enumerate(have)]
     mp = opts.max_points
 

@@ -18,9 +18,11 @@ import pandas as pd
 
 from nhstab.store import STORE_COLUMNS
 
+from ._cells import _missing
+
 __all__ = ["Cell", "Table", "format_value", "cell", "varying_columns", "config_columns",
-           "summary_table", "summary_keys", "frame_table", "label", "key_metrics", "NOT_CONFIG",
-           "is_settling"]
+           "summary_table", "summary_keys", "frame_table", "numeric_column", "label", "key_metrics",
+           "NOT_CONFIG", "is_settling"]
 
 
 def key_metrics() -> tuple[str, ...]:
@@ -75,20 +77,9 @@ class Table:
     numeric: tuple[bool, ...]
 
 
-def _is_missing(v) -> bool:
-    if v is None:
-        return True
-    if isinstance(v, float | np.floating):
-        return math.isnan(float(v))
-    try:
-        return bool(pd.isna(v))
-    except (TypeError, ValueError):
-        return False
-
-
 def format_value(key: str, v) -> str:
     """Display text of one value of column ``key`` (see the module docstring)."""
-    if _is_missing(v):
+    if _missing(v):
         return "—"
     if isinstance(v, bool | np.bool_):
         return "yes" if v else "no"
@@ -113,7 +104,7 @@ def cell(key: str, v, *, not_settled: bool = False) -> Cell:
     if not_settled:
         return Cell("not settled", "", "ns")
     text = format_value(key, v)
-    if _is_missing(v):
+    if _missing(v):
         return Cell(text, "", "na")
     if isinstance(v, bool | np.bool_):
         return Cell(text, "1" if v else "0", "num")
@@ -137,7 +128,7 @@ def config_columns(runs: pd.DataFrame) -> list[str]:
 
 
 def _hashable(v):
-    if _is_missing(v):
+    if _missing(v):
         return ("<missing>",)
     if isinstance(v, list | dict | np.ndarray):
         return repr(v)
@@ -161,7 +152,7 @@ def _varies(col: pd.Series) -> bool:
 def _settled_flags(runs: pd.DataFrame) -> list[bool]:
     if "settled" not in runs.columns:
         return [bool(np.isfinite(v)) for v in runs["settling_s"].to_numpy(dtype=float)]
-    return [bool(v) if not _is_missing(v) else False for v in runs["settled"]]
+    return [bool(v) if not _missing(v) else False for v in runs["settled"]]
 
 
 def frame_table(df: pd.DataFrame, keys: Sequence[str], *, labels: Sequence[str] | None = None,
@@ -178,9 +169,13 @@ def frame_table(df: pd.DataFrame, keys: Sequence[str], *, labels: Sequence[str] 
         ns = not ok and r.get("status") != "failed"
         rows.append(tuple(cell(k, r[k], not_settled=(k == "settling_s" and ns))
                           for k in keys))
-    numeric = tuple(bool(len(df)) and pd.api.types.is_numeric_dtype(df[k].dtype)
-                    and not pd.api.types.is_bool_dtype(df[k].dtype) for k in keys)
-    return Table(keys, labels, tuple(rows), numeric)
+    return Table(keys, labels, tuple(rows), tuple(numeric_column(df, k) for k in keys))
+
+
+def numeric_column(df: pd.DataFrame, key: str) -> bool:
+    """A column of numbers (not flags) of a non-empty table: right-aligned, sorted as numbers."""
+    return (bool(len(df)) and pd.api.types.is_numeric_dtype(df[key].dtype)
+            and not pd.api.types.is_bool_dtype(df[key].dtype))
 
 
 def summary_table(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None,

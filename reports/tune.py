@@ -121,11 +121,9 @@ def pareto_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Seque
     done = trials[trials["state"] == "COMPLETE"]
     pairs = [(a, b) for i, a in enumerate(objectives) for b in objectives[i + 1:]]
     with P.style():
-        ncols = min(len(pairs), 3)
-        fig, axs = P.grid_figure(int(np.ceil(len(pairs) / ncols)), ncols,
-                                   height=3.0 if len(pairs) > 1 else 3.6)
+        fig, axs = P.panel_grid(len(pairs), height=3.0 if len(pairs) > 1 else 3.6)
         groups = {}
-        for i, (ax, (a, b)) in enumerate(zip(axs, pairs, strict=False)):
+        for i, (ax, (a, b)) in enumerate(zip(axs, pairs, strict=True)):
             x, y = done[f"value_{a}"].astype(float), done[f"value_{b}"].astype(float)
             ok = np.isfinite(x) & np.isfinite(y)
             d = done[ok].assign(_best=done[ok]["trial"].isin(list(best)))
@@ -138,8 +136,6 @@ def pareto_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Seque
             ax.set_xlabel(a)
             ax.set_ylabel(b)
             P.axes_title(ax, f"{P.panel_letter(i)} {b} vs {a}")
-        for ax in axs[len(pairs):]:
-            ax.set_visible(False)
         return _with_titles(P.to_svg(fig), groups)
 
 
