@@ -285,6 +285,17 @@ def panel_letter(i: int) -> str:
     return f"({chr(ord('a') + i)})"
 
 
+def padded_range(a, share: float = 0.05, least: float = 0.5) -> tuple[float, float]:
+    """The finite values' range widened by ``share`` of it on each side (``least`` when every
+    value is the same); (-1, 1) without a finite value."""
+    a = np.asarray(a, dtype=float)
+    a = a[np.isfinite(a)]
+    if not len(a):
+        return (-1.0, 1.0)
+    pad = share * (a.max() - a.min()) or least
+    return (float(a.min() - pad), float(a.max() + pad))
+
+
 def legend_below(fig: Figure, axs, max_cols: int | None = None, **kw) -> None:
     """One legend for the panels ``axs``, below them (outside every axes: it covers no curve,
     band or point); each label once, in the order first drawn; as many columns as fit

@@ -66,7 +66,7 @@ from ._plot import (
 __all__ = [
     "THESIS_FIGURES", "STATE_CHANNELS", "norm_inf", "to_svg", "states_figure", "inputs_figure",
     "surfaces_figure", "disturbance_figure", "overlay_figure", "arm_figure", "chatters",
-    "envelope_figure",
+    "envelope_figure", "ARMS",
 ]
 
 #: thesis figure numbers per case preset (technical notes §4) and figure kind
@@ -80,6 +80,12 @@ THESIS_FIGURES: dict[str, dict[str, str]] = {
     "asmcbf_fl_1": {"states": "5.11", "surfaces": "5.12", "disturbance": "5.13",
                     "inputs": "5.14"},
 }
+
+#: per arm (notes §2, §3): the plant's class in :mod:`nhstab` (named: read on use, ``import
+#: reports`` loads no numba), the sketch's carriage x and y and link angle coordinates, and the
+#: drawn passive link (plant parameter, factor: 2d for the free link, l3 for the PPR)
+ARMS = {"free_link": ("FreeLink", ("x", "y", "theta"), ("d", 2)),
+        "ppr": ("PPR", ("q2", "q1", "q3"), ("l3", 1))}
 
 
 def states_figure(traj: pd.DataFrame, *, title: str | None = None,
@@ -159,7 +165,6 @@ def surfaces_figure(traj: pd.DataFrame, *, title: str | None = None,
 
 
 def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *, title: str | None = None,
-                       window: tuple[float, float] | None = None,
                        styles: Sequence[Mapping] | None = None, max_points: int = 600) -> str:
     """Injected disturbances d1, d2, d3 against their estimates (thesis fig. 5.13).
 
@@ -170,8 +175,6 @@ def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *, title: str |
     ----------
     runs : sequence of (label, trajectory)
         Runs of a law that records ``d1_hat`` ... ``d3_hat`` (ASMC-BF).
-    window : (float, float), optional
-        Time window shown (default: the whole run).
     styles : sequence of mappings, optional
         Line properties of each run's estimate (default: colour and line style cycle).
     """
@@ -183,7 +186,6 @@ def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *, title: str |
     for label, traj in runs:
         if not has_channel(traj, "d1_hat"):
             raise ValueError(f"disturbance_figure: run {label!r} records no estimate d1_hat")
-    runs = [(lab, _window(tr, window)) for lab, tr in runs]
     with style():
         fig, axs = grid_figure(3, 1, height=5.6)
         for i, ax in enumerate(axs):
@@ -197,14 +199,6 @@ def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *, title: str |
             axes_title(ax, f"{panel_letter(i)} {channel_label(ch)} and its estimate")
         legend_below(fig, axs[:1])
         return finish(axs, fig, title)
-
-
-def _window(traj: pd.DataFrame, window: tuple[float, float] | None) -> pd.DataFrame:
-    if window is None:
-        return traj
-    lo, hi = window
-    t = traj["t"].to_numpy(dtype=float)
-    return traj[(t >= lo) & (t <= hi)]
 
 
 def overlay_figure(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[str], *,
@@ -397,14 +391,9 @@ def arm_figure(traj: pd.DataFrame, *, plant: str, link_length: float, instants: 
     instants : int
         Number of sketched instants, evenly spaced over the run.
     """
-    if plant == "free_link":
-        names = nhstab.FreeLink.coord_names
-        xc, yc, ac = "x", "y", "theta"
-    elif plant == "ppr":
-        names = nhstab.PPR.coord_names
-        xc, yc, ac = "q2", "q1", "q3"
-    else:
+    if plant not in ARMS:
         raise ValueError(f"arm_figure: plant must be 'free_link' or 'ppr', got {plant!r}")
+    names, (xc, yc, ac) = getattr(nhstab, ARMS[plant][0]).coord_names, ARMS[plant][1]
     missing = [c for c in names if c not in traj.columns]
     if missing:
         raise ValueError(f"arm_figure: trajectory lacks the plant coordinates {missing}"

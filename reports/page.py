@@ -26,7 +26,8 @@ from markupsafe import Markup
 import nhstab
 
 from ._plot import norm_inf
-from .tables import Table, frame_table, label
+from .figures import ARMS
+from .tables import Table, frame_table
 
 __all__ = ["RUN_PROVENANCE", "env", "write_page", "Section", "Figures", "inline_svg",
            "render_provenance", "provenance_groups", "load_runs", "run_trajectory",
@@ -133,18 +134,14 @@ def _plant_param(row, name: str) -> float | None:
 
 def link_length(row) -> tuple[float, str]:
     """Drawn passive-link length: 2d (free link) or l3 (PPR), from the run's config."""
-    plant = str(row.get("plant"))
-    if plant == "free_link":
-        d = _plant_param(row, "d")
-        if d is not None:
-            return 2 * d, f"link length 2d = {2 * d:.3g} m"
-        d = nhstab.FreeLink().d
-        return 2 * d, f"link length 2d = {2 * d:.3g} m (illustrative default; not in the record)"
-    l3 = _plant_param(row, "l3")
-    if l3 is not None:
-        return l3, f"link length l3 = {l3:.3g} m"
-    l3 = nhstab.PPR().l3
-    return l3, f"link length l3 = {l3:.3g} m (illustrative default; not in the record)"
+    plant = "free_link" if str(row.get("plant")) == "free_link" else "ppr"
+    cls, _, (name, factor) = ARMS[plant]
+    v, note = _plant_param(row, name), ""
+    if v is None:  # the plant's default
+        v = getattr(getattr(nhstab, cls)(), name)
+        note = " (illustrative default; not in the record)"
+    shown = f"{factor}{name}" if factor != 1 else name
+    return factor * v, f"link length {shown} = {factor * v:.3g} m{note}"
 
 
 def _git_sha() -> str:
@@ -166,7 +163,7 @@ def provenance_groups(runs: pd.DataFrame) -> Table:
         df = (keyed.groupby(cols, sort=True, dropna=False).size().rename("runs")
               .reset_index().sort_values("runs", ascending=False, kind="stable"))
     keys = [*cols, "runs"]
-    return frame_table(df.reset_index(drop=True), keys, labels=[label(k) for k in keys])
+    return frame_table(df.reset_index(drop=True), keys)
 
 
 def render_provenance(command: str, runs: pd.DataFrame, *, sweep_id: str | None = None,
@@ -210,7 +207,7 @@ def render_provenance(command: str, runs: pd.DataFrame, *, sweep_id: str | None 
     cols = [c for c in extra if c in runs.columns]
     cols += [c for c in RUN_PROVENANCE if c in runs.columns and c not in cols]
     keys = ["run_id", *cols]
-    return {**out, "runs": frame_table(runs, keys, labels=[label(k) for k in keys]),
+    return {**out, "runs": frame_table(runs, keys),
             "caption": "Stored runs and their provenance",
             "note": "Each run's id and the code that produced it, as stored with the run:"}
 

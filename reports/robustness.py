@@ -23,8 +23,8 @@ from .stats import clopper_pearson
 
 __all__ = ["FAILS_NOMINALLY", "TRIVIAL", "Level", "levels_of", "margin", "margin_table",
            "deterministic_margin", "censored", "margin_text", "Statement", "STATEMENTS",
-           "THESIS_WORDS", "ROBUST_MARGIN", "ROBUST_ALPHA", "ULTIMATE_BOUND", "TAIL",
-           "ABSOLUTE_EPS_REL", "DISTURBANCE_SOURCE", "OWN_IC", "succeeds", "min_draws",
+           "THESIS_WORDS", "statement_of", "ROBUST_MARGIN", "ROBUST_ALPHA", "ULTIMATE_BOUND",
+           "TAIL", "ABSOLUTE_EPS_REL", "DISTURBANCE_SOURCE", "OWN_IC", "succeeds", "min_draws",
            "Judgement", "judge", "judged_rows", "JUDGED_COLUMNS", "GROUP_KEYS", "INPUT_GAIN",
            "BELIEF", "DISTURBANCE", "per_level_table"]
 
@@ -64,6 +64,14 @@ STATEMENTS: tuple[Statement, ...] = (
 )
 #: the statement each case belongs to (the thesis's word beside a case's own law)
 THESIS_WORDS: dict[str, Statement] = {c: st for st in STATEMENTS for c in st.cases}
+
+
+def statement_of(case: str, law: str) -> Statement | None:
+    """The thesis's statement about ``law`` in ``case`` (None: the thesis says nothing of it)."""
+    st = THESIS_WORDS.get(case)
+    return st if st is not None and st.law == law else None
+
+
 #: criterion v2: the input-gain margin δ* and the disturbance margin α* a robust law keeps
 ROBUST_MARGIN = 0.2
 ROBUST_ALPHA = 1.0
@@ -420,14 +428,9 @@ def per_level_table(runs: pd.DataFrame) -> pd.DataFrame:
     if len(dist):
         parts.append(margin_table(dist, keys, deterministic=True))
     table = pd.concat(parts, ignore_index=True)
-    words, sections = [], []
-    for _, r in table.iterrows():
-        w = THESIS_WORDS.get(r["case"])
-        mine = w is not None and w.law == r["law"]
-        words.append(w.word if mine else "")
-        sections.append(w.section if mine else "")
+    stated = [statement_of(c, law) for c, law in zip(table["case"], table["law"], strict=True)]
     at = table.columns.get_loc("margin_censored") + 1
-    table.insert(at, "thesis_word", words)
-    table.insert(at + 1, "statement", sections)
+    table.insert(at, "thesis_word", [st.word if st else "" for st in stated])
+    table.insert(at + 1, "statement", [st.section if st else "" for st in stated])
     n = runs.groupby(keys).size().rename("runs").reset_index()
     return table.merge(n, on=keys, how="left")

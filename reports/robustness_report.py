@@ -35,7 +35,6 @@ from .robustness import (
     DISTURBANCE,
     DISTURBANCE_SOURCE,
     FAILS_NOMINALLY,
-    GROUP_KEYS,
     INPUT_GAIN,
     OWN_IC,
     ROBUST_ALPHA,
@@ -46,9 +45,10 @@ from .robustness import (
     TRIVIAL,
     ULTIMATE_BOUND,
     levels_of,
-    margin_table,
     margin_text,
     min_draws,
+    per_level_table,
+    statement_of,
 )
 from .sweep_figures import group_color
 from .tables import Cell, Table, frame_table
@@ -117,20 +117,13 @@ def _families(df: pd.DataFrame) -> list[str]:
 
 
 def _table(df: pd.DataFrame) -> pd.DataFrame:
-    """:func:`margin_table` of every row (family, case, law, fidelity, IC), with its trivial
-    rows; the disturbance family's levels are single deterministic runs."""
-    keys = list(GROUP_KEYS)
-    parts = []
-    for det, sub in ((False, df[df["family"] != DISTURBANCE]),
-                     (True, df[df["family"] == DISTURBANCE])):
-        if len(sub):
-            triv = sub.groupby(keys, sort=True)["trivial"].any()
-            parts.append(margin_table(sub, keys, trivial=triv, deterministic=det))
-    t = pd.concat(parts, ignore_index=True)
+    """:func:`per_level_table` of every row (family, case, law, fidelity, IC), in the page's
+    order: family, case, the thesis's own law first, law, fidelity, IC."""
+    t = per_level_table(df)
     families = _families(df)  # once: it reads every run (it was once per sort key)
     order = sorted(range(len(t)), key=lambda i: (
         families.index(t.at[i, "family"]), _case_rank(t.at[i, "case"]),
-        _word_of(t.at[i, "case"], t.at[i, "law"]) is None, t.at[i, "law"], t.at[i, "fidelity"],
+        not t.at[i, "thesis_word"], t.at[i, "law"], t.at[i, "fidelity"],
         _ic_rank(t.at[i, "ic"])))
     return t.loc[order].reset_index(drop=True)
 
@@ -141,11 +134,6 @@ def _ic_rank(ic: str) -> tuple:
         return (0, 0, "")
     seed = ic.rpartition(":")[2]
     return (1, int(seed), "") if seed.isdigit() else (2, 0, ic)
-
-
-def _word_of(case: str, law: str) -> str | None:
-    w = THESIS_WORDS.get(case)
-    return w.word if w is not None and w.law == law else None
 
 
 def _single(levels) -> bool:
@@ -197,7 +185,7 @@ def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
                 & (sub["fidelity"] == r["fidelity"]) & (sub["ic"] == r["ic"])]
         lv = {x.delta: x for x in levels_of(g["delta"], g["success"], g["valid"])}
         single = _single(lv.values())
-        word = _word_of(r["case"], r["law"])
+        word = r["thesis_word"]
         cells = [Cell(str(r["case"]), str(r["case"])), Cell(str(r["law"]), str(r["law"])),
                  Cell(str(r["fidelity"]), str(r["fidelity"])),
                  Cell(str(r["ic"]), str(r["ic"])),
@@ -221,15 +209,8 @@ def _curves(sub: pd.DataFrame, case: str):
     """(law, fidelity, rows) of one case in a family, the thesis's law first."""
     g = sub[sub["case"] == case]
     pairs = list(dict.fromkeys(zip(g["law"], g["fidelity"], strict=True)))
-    pairs.sort(key=lambda p: (_word_of(case, p[0]) is None, p[0], p[1]))
+    pairs.sort(key=lambda p: (statement_of(case, p[0]) is None, p[0], p[1]))
     return [(law, fid, g[(g["law"] == law) & (g["fidelity"] == fid)]) for law, fid in pairs]
-
-
-def _xlim(sub: pd.DataFrame) -> tuple[float, float]:
-    """The family's grid, the same on every panel (a row run at level 0 only included)."""
-    lo, hi = float(sub["delta"].min()), float(sub["delta"].max())
-    pad = 0.04 * (hi - lo) or 0.05
-    return lo - pad, hi + pad
 
 
 def _law_colors(sub: pd.DataFrame) -> dict[str, str]:
@@ -238,24 +219,32 @@ def _law_colors(sub: pd.DataFrame) -> dict[str, str]:
     return {law: group_color(i) for i, law in enumerate(laws)}
 
 
-def _panels_of(sub: pd.DataFrame, family: str):
+def _panels_of(sub: pd.DataFrame, family: str, ylabel: str):
     """What both figures of a family share (call inside ``P.style()``): the cases in
-    the thesis's order, one panel each, a colour per law, and on every panel the family's x
-    range and the level's symbol."""
-    symbol = _symbol(family)
+    the thesis's order, one panel each, a colour per law, and on every panel the case, the
+    family's grid (a row run at level 0 only included), the level's symbol and ``ylabel``."""
     cases = sorted(set(sub["case"]), key=_case_rank)
     fig, axs = P.panel_grid(len(cases), base=0.7, per_row=2.0)
-    for ax in axs:
-        ax.set_xlim(*_xlim(sub))
-        ax.set_xlabel(symbol)
+    for i, (ax, case) in enumerate(zip(axs, cases, strict=True)):
+        ax.set_xlim(*P.padded_range(sub["delta"], 0.04, 0.05))
+        ax.set_xlabel(_symbol(family))
+        P.axes_title(ax, f"{P.panel_letter(i)} {case}")
+        ax.set_ylabel(ylabel)
     return cases, _law_colors(sub), fig, axs
+
+
+def _curve(ax, color: str, fidelity, x, lo, mid, hi, label: str) -> None:
+    """A (law, fidelity) of a panel: its band shaded, its line in the fidelity's style."""
+    ax.fill_between(x, lo, hi, color=color, alpha=0.15, lw=0)
+    ax.plot(x, mid, color=color, ls=_FID_STYLE.get(str(fidelity), "-."), marker="o", ms=2.5,
+            label=label)
 
 
 def success_figure(sub: pd.DataFrame, family: str, threshold: float = 0.95) -> str:
     """Success rate against the level, one panel per case, one curve per (law, fidelity) with
     its Clopper–Pearson 95 % band (shaded) and the margin's ``threshold`` line."""
     with P.style():
-        cases, colors, fig, axs = _panels_of(sub, family)
+        cases, colors, fig, axs = _panels_of(sub, family, "success rate")
         for i, (ax, case) in enumerate(zip(axs, cases, strict=True)):
             ax.axhline(threshold, color="#555555", lw=0.8, ls="--",
                        label=f"{threshold:g} (margin)" if i == 0 else None)
@@ -275,13 +264,8 @@ def success_figure(sub: pd.DataFrame, family: str, threshold: float = 0.95) -> s
                     note = f" ({TRIVIAL})"
                 elif len(lv) == 1 and lv[0].delta == 0 and lv[0].successes < lv[0].n:
                     note = f" ({FAILS_NOMINALLY})"
-                c, ls = colors[str(law)], _FID_STYLE.get(str(fid), "-.")
-                ax.fill_between(d, lo, hi, color=c, alpha=0.15, lw=0)
-                ax.plot(d, rate, color=c, ls=ls, marker="o", ms=2.5,
-                        label=f"{law} · {fid}{note}")
+                _curve(ax, colors[str(law)], fid, d, lo, rate, hi, f"{law} · {fid}{note}")
             ax.set_ylim(-0.03, 1.03)
-            P.axes_title(ax, f"{P.panel_letter(i)} {case}")
-            ax.set_ylabel("success rate")
         P.legend_below(fig, axs, max_cols=3, fontsize=6, frameon=False)
         return P.to_svg(fig)
 
@@ -291,20 +275,15 @@ def settling_figure(sub: pd.DataFrame, family: str) -> str:
     (line) and 10–90 % band (shaded) per (law, fidelity); a level without a success is not
     drawn."""
     with P.style():
-        cases, colors, fig, axs = _panels_of(sub, family)
-        for i, (ax, case) in enumerate(zip(axs, cases, strict=True)):
+        cases, colors, fig, axs = _panels_of(sub, family, "settling time (s)")
+        for ax, case in zip(axs, cases, strict=True):
             drawn = False
             for law, fid, g in _curves(sub, case):
                 q = _settling_quantiles(g)
                 if q.empty:
                     continue
-                c, ls = colors[str(law)], _FID_STYLE.get(str(fid), "-.")
-                ax.fill_between(q.index, q[0.1], q[0.9], color=c, alpha=0.15, lw=0)
-                ax.plot(q.index, q[0.5], color=c, ls=ls, marker="o", ms=2.5,
-                        label=f"{law} · {fid}")
+                _curve(ax, colors[str(law)], fid, q.index, q[0.1], q[0.5], q[0.9], f"{law} · {fid}")
                 drawn = True
-            P.axes_title(ax, f"{P.panel_letter(i)} {case}")
-            ax.set_ylabel("settling time (s)")
             if not drawn:
                 ax.text(0.5, 0.5, "no run succeeded", transform=ax.transAxes, ha="center",
                         va="center", fontsize=7)

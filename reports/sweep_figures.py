@@ -17,6 +17,7 @@ from ._cells import _flag
 from ._plot import (
     COLORS,
     LINESTYLES,
+    UNITS,
     WIDTH,
     axes_title,
     channel_label,
@@ -26,6 +27,7 @@ from ._plot import (
     legend_cols,
     log_axis,
     new_figure,
+    padded_range,
     panel_letter,
     style,
     ticker,
@@ -69,12 +71,9 @@ def _require(runs: pd.DataFrame, cols: Sequence[str], fn: str) -> None:
             raise ValueError(f"{fn}: no column {c!r} in the runs table")
 
 
-_IC_UNITS = {"x": "m", "y": "m", "theta": "rad", "dx": "m/s", "dy": "m/s", "dtheta": "rad/s"}
-
-
 def _ic_label(col: str) -> str:
     name = col.removeprefix("ic_")
-    unit = _IC_UNITS.get(name)
+    unit = UNITS.get(name)
     return f"initial {channel_label(name)} ({unit})" if col.startswith("ic_") and unit else col
 
 
@@ -187,10 +186,7 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
     out = outcomes(runs)
     xs_all = runs[x].to_numpy(dtype=float)
     ys_all = runs[y].to_numpy(dtype=float)
-    if lims is None:
-        pad = lambda a: (0.05 * (np.nanmax(a) - np.nanmin(a)) or 0.5)  # noqa: E731
-        lims = ((np.nanmin(xs_all) - pad(xs_all), np.nanmax(xs_all) + pad(xs_all)),
-                (np.nanmin(ys_all) - pad(ys_all), np.nanmax(ys_all) + pad(ys_all)))
+    lims = lims or (padded_range(xs_all), padded_range(ys_all))
     ncols = max(1, min(ncols, len(order)))
     nrows = math.ceil(len(order) / ncols)
     width = WIDTH if ncols > 1 else WIDTH * 0.6

@@ -29,7 +29,6 @@ import nhstab
 from . import comparison as C
 from . import figures as F
 from ._groups import (
-    Grouped,
     auto_roa,
     constant_config,
     group_sections,
@@ -37,7 +36,7 @@ from ._groups import (
     pct,
     sweep_context,
 )
-from ._plot import coinciding, has_channel, line_styles
+from ._plot import coinciding, has_channel, line_styles, padded_range
 from .page import (
     Figures,
     Section,
@@ -322,8 +321,8 @@ def _detail_sections(runs, trajs, opts, figs) -> list[Section]:
                 "Injected disturbances d₁, d₂, d₃ and the law's estimates.",
                 _thesis_ref(one, "disturbance")))
         plant = str(row.get("plant"))
-        coords = nhstab.FreeLink.coord_names if plant == "free_link" else nhstab.PPR.coord_names
-        if plant in ("free_link", "ppr") and all(has_channel(traj, c) for c in coords):
+        coords = getattr(nhstab, F.ARMS[plant][0]).coord_names if plant in F.ARMS else ()
+        if coords and all(has_channel(traj, c) for c in coords):
             length, note = link_length(row)
             sec.figures.append(figs.make(
                 F.arm_figure(traj, plant=plant, link_length=length, instants=opts.arm_instants,
@@ -485,27 +484,22 @@ def build_compare_report(store, selections: Sequence[tuple[str, Sequence[str]]],
             loaded.append(load_runs(store, ids))
         except ValueError as exc:
             raise ValueError(f"selection {nm}: {exc}") from None
-    if opts.group_by is not None:
-        keys = list(opts.group_by)
-    else:
-        keys = list(dict.fromkeys(k for r in loaded for k in C.group_keys(r)))
-    grouped = []
-    for r in loaded:
-        ks = C.group_keys(r, keys)
-        grouped.append(Grouped(r, ks, C.group_labels(r, ks), C.comparison_frame(r, ks)))
+    keys = list(opts.group_by if opts.group_by is not None
+                else dict.fromkeys(k for r in loaded for k in C.group_keys(r)))
+    sides_g = [grouped(r, replace(opts, group_by=tuple(keys))) for r in loaded]
     both = pd.concat(loaded, ignore_index=True)
-    st = [v for g in grouped for _, v, _ in g.settling() if len(v)]
+    st = [v for g in sides_g for _, v, _ in g.settling() if len(v)]
     t_max = max((float(np.max(v)) for v in st), default=1.0)
     xlim = (0.0, t_max * 1.05)
     axes = opts.roa_axes or auto_roa(both)
     roa_lims = None
     if axes is not None and all(a in both.columns for a in axes):
-        roa_lims = tuple(_padded(both[a].to_numpy(dtype=float)) for a in axes)
+        roa_lims = tuple(padded_range(both[a]) for a in axes)
         opts = replace(opts, roa_axes=axes)
-    diff, hl, only = _differences(grouped[0].frame, grouped[1].frame, names)
+    diff, hl, only = _differences(sides_g[0].frame, sides_g[1].frame, names)
     figs = Figures()
     sides = []
-    for i, (nm, g) in enumerate(zip(names, grouped, strict=True)):
+    for i, (nm, g) in enumerate(zip(names, sides_g, strict=True)):
         extra = [c for c in ("case",) if c in g.runs.columns and g.runs[c].notna().any()]
         sk = summary_keys(g.runs, extra=extra)
         suffix = "-" + "ab"[i]
@@ -519,11 +513,3 @@ def build_compare_report(store, selections: Sequence[tuple[str, Sequence[str]]],
         group_keys=keys, rtol=DIFFERENCE_RTOL,
         provenance=render_provenance(command, both.drop_duplicates("run_id"), grouped=True))
     return write_page(out_path, html)
-
-
-def _padded(a: np.ndarray) -> tuple[float, float]:
-    a = a[np.isfinite(a)]
-    if not len(a):
-        return (-1.0, 1.0)
-    pad = 0.05 * (a.max() - a.min()) or 0.5
-    return (float(a.min() - pad), float(a.max() + pad))

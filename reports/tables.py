@@ -157,12 +157,13 @@ def _settled_flags(runs: pd.DataFrame) -> list[bool]:
 
 def frame_table(df: pd.DataFrame, keys: Sequence[str], *, labels: Sequence[str] | None = None,
                 settled: Sequence[bool] | None = None) -> Table:
-    """Cells of the columns ``keys`` of ``df``; ``settled`` marks rows whose settling is real.
+    """Cells of the columns ``keys`` of ``df`` (headers ``labels``, default :func:`label` of
+    each); ``settled`` marks rows whose settling is real.
 
     ``settling_s`` of a row with ``settled`` False is "not settled" whatever is stored.
     """
     keys = tuple(keys)
-    labels = tuple(labels) if labels is not None else keys
+    labels = tuple(labels) if labels is not None else tuple(label(k) for k in keys)
     rows = []
     flags = list(settled) if settled is not None else [True] * len(df)
     for (_, r), ok in zip(df.iterrows(), flags, strict=True):
@@ -197,9 +198,8 @@ def summary_table(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None,
     -------
     Table
     """
-    keys = summary_keys(runs, metrics=metrics, extra=extra)
-    labels = [label(k) for k in keys]
-    return frame_table(runs, keys, labels=labels, settled=_settled_flags(runs))
+    return frame_table(runs, summary_keys(runs, metrics=metrics, extra=extra),
+                       settled=_settled_flags(runs))
 
 
 def summary_keys(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None,

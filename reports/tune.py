@@ -42,10 +42,14 @@ def trials_frame(table: pd.DataFrame, objectives: Sequence[str]) -> pd.DataFrame
     return out.reset_index()
 
 
-def _points(ax, x, y, colors, titles: Sequence[str], gid: str, size: float = 14):
-    coll = ax.scatter(x, y, s=size, c=colors, linewidths=0)
-    coll.set_gid(gid)
-    return titles
+def _points(ax, d: pd.DataFrame, x, y, best: Sequence[int], objectives: Sequence[str],
+            params: Sequence[str], gid: str, size: float = 14) -> list[str]:
+    """The trials ``d`` as one scatter collection ``gid`` (best red, feasible blue, infeasible
+    grey); returns each point's title (:func:`_with_titles`)."""
+    colors = [_BEST if t in best else (_FEASIBLE if f else _INFEASIBLE)
+              for t, f in zip(d["trial"], d["feasible"], strict=True)]
+    ax.scatter(x, y, s=size, c=colors, linewidths=0).set_gid(gid)
+    return [_title_of(r, objectives, params) for _, r in d.iterrows()]
 
 
 def _with_titles(svg: str, groups: Mapping[str, Sequence[str]]) -> str:
@@ -94,11 +98,8 @@ def history_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Sequ
             y = done[f"value_{o}"].astype(float)
             finite = np.isfinite(y)
             d = done[finite]
-            colors = [_BEST if t in best else (_FEASIBLE if f else _INFEASIBLE)
-                      for t, f in zip(d["trial"], d["feasible"], strict=True)]
-            groups[f"hist{i}"] = _points(ax, d["trial"], y[finite], colors,
-                                         [_title_of(r, objectives, params)
-                                          for _, r in d.iterrows()], f"hist{i}")
+            groups[f"hist{i}"] = _points(ax, d, d["trial"], y[finite], best, objectives, params,
+                                         f"hist{i}")
             if len(objectives) == 1:
                 feas = done[done["feasible"].astype(bool)].sort_values("trial")
                 if len(feas):
@@ -128,11 +129,8 @@ def pareto_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Seque
             ok = np.isfinite(x) & np.isfinite(y)
             d = done[ok].assign(_best=done[ok]["trial"].isin(list(best)))
             d = d.sort_values("_best", kind="stable")  # the Pareto set drawn on top
-            colors = [_BEST if bb else (_FEASIBLE if f else _INFEASIBLE)
-                      for bb, f in zip(d["_best"], d["feasible"], strict=True)]
-            groups[f"pareto{i}"] = _points(ax, d[f"value_{a}"], d[f"value_{b}"], colors,
-                                           [_title_of(r, objectives, params)
-                                            for _, r in d.iterrows()], f"pareto{i}", size=16)
+            groups[f"pareto{i}"] = _points(ax, d, d[f"value_{a}"], d[f"value_{b}"], best,
+                                           objectives, params, f"pareto{i}", size=16)
             ax.set_xlabel(a)
             ax.set_ylabel(b)
             P.axes_title(ax, f"{P.panel_letter(i)} {b} vs {a}")
@@ -153,6 +151,12 @@ def importance_figure(importances: Mapping[str, Mapping[str, float]]) -> str:
             ax.set_xlabel("importance (sums to 1)")
             P.axes_title(ax, f"{P.panel_letter(i)} {o}")
         return P.to_svg(fig)
+
+
+def _trial_table(rows: pd.DataFrame, keys: Sequence[str]):
+    """Cells of trials, headed by objective and parameter names (no ``value_``/``param_``)."""
+    return frame_table(rows, keys, labels=[k.removeprefix("value_").removeprefix("param_")
+                                           for k in keys])
 
 
 def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
@@ -229,8 +233,7 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
     if len(best_rows):
         best_rows["gains"] = [Path(gains.get(int(t), "")).name for t in best_rows["trial"]]
         keys = ["trial", *[f"value_{o}" for o in objectives], *params, "gains"]
-        best_table = frame_table(best_rows, keys, labels=[k.removeprefix("value_").removeprefix(
-            "param_") for k in keys])
+        best_table = _trial_table(best_rows, keys)
     else:
         best_table = None
     top = trials[trials["state"] == "COMPLETE"].sort_values(
@@ -245,8 +248,7 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
     ctx = {
         "title": title, "settings": settings, "n": n, "sections": sections,
         "best": best_table, "multi": len(objectives) > 1,
-        "top": frame_table(top, tkeys, labels=[k.removeprefix("value_").removeprefix("param_")
-                                               for k in tkeys]) if len(top) else None,
+        "top": _trial_table(top, tkeys) if len(top) else None,
         "provenance": render_provenance(command, prov_runs, grouped=True),
         "svg_note": Markup(""),
     }
