@@ -69,11 +69,13 @@ WIDTH = 7.2  # inches: a laptop column and an A4 page both fit it
 
 
 def grid_figure(nrows: int, ncols: int, *, height: float | None = None, width: float = WIDTH,
-                sharex: bool = False, base: float = 0.4, per_row: float = 2.1):
+                sharex: bool = False, sharey: bool = False, base: float = 0.4,
+                per_row: float = 2.1):
     """A figure of ``nrows`` x ``ncols`` axes, ``base + per_row * nrows`` inches high unless
     ``height`` is given."""
     fig = new_figure(width, height if height is not None else base + per_row * nrows)
-    axs = np.atleast_1d(fig.subplots(nrows, ncols, sharex=sharex, squeeze=False)).ravel()
+    axs = np.atleast_1d(fig.subplots(nrows, ncols, sharex=sharex, sharey=sharey,
+                                     squeeze=False)).ravel()
     for ax in axs:  # few ticks: tick artists are most of matplotlib's rendering time
         ax.xaxis.set_major_locator(ticker().MaxNLocator(4))
         ax.yaxis.set_major_locator(ticker().MaxNLocator(4))

@@ -27,16 +27,11 @@ import nhstab
 
 from ._plot import norm_inf
 from .figures import ARMS
-from .tables import Table, frame_table
+from .tables import RUN_PROVENANCE, Table, frame_table
 
 __all__ = ["RUN_PROVENANCE", "env", "write_page", "Section", "Figures", "inline_svg",
            "render_provenance", "provenance_groups", "load_runs", "run_trajectory",
            "settling_band", "link_length"]
-
-#: provenance columns of a run, shown in the report when the store has them
-RUN_PROVENANCE = ("nhstab_version", "version", "source_hash", "git_sha", "git_dirty",
-                   "experiment_hash")
-
 
 @lru_cache(maxsize=1)
 def env() -> jinja2.Environment:

@@ -24,12 +24,13 @@ from .tables import format_value, numeric_column
 __all__ = ["to_markdown", "write_table", "README_COLUMNS", "readme_markdown", "table_digest"]
 
 
-def _csv_frame(table: pd.DataFrame) -> pd.DataFrame:
+def _csv(table: pd.DataFrame) -> str:
+    """The CSV text of a table: floats at full precision, NaN and infinite values empty."""
     out = table.copy()
     for c in out.columns:
         if pd.api.types.is_float_dtype(out[c].dtype):
             out[c] = out[c].where(np.isfinite(out[c]), np.nan)
-    return out
+    return out.to_csv(index=False, na_rep="", lineterminator="\n")
 
 
 def to_markdown(table: pd.DataFrame, columns: Sequence[str] | None = None) -> str:
@@ -80,12 +81,10 @@ def write_table(table: pd.DataFrame, out_dir: str | Path,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     csv_path, md_path = out / "reproduction.csv", out / "reproduction.md"
-    write_page(csv_path, _csv_frame(table).to_csv(index=False, na_rep="",
-                                                     lineterminator="\n"))
+    write_page(csv_path, _csv(table))
     md = to_markdown(table)
     if claims is not None and len(claims):
-        write_page(out / ROBUSTNESS_CSV, claims.to_csv(index=False, na_rep="",
-                                                          lineterminator="\n"))
+        write_page(out / ROBUSTNESS_CSV, _csv(claims))
         md += ("\n## The thesis's robustness statements (docs/robustness.md, criterion v2)\n\n"
                + "".join(f"- {line}\n" for line in robustness_lines(claims)) + "\n"
                + to_markdown(claims))

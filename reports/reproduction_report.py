@@ -58,11 +58,8 @@ def _repro_fidelity(row) -> str:
     return fid
 
 
-def _repro_label(row, with_adaptation: bool = False) -> str:
-    lab = f"{row.get('controller')} · {_repro_fidelity(row)}"
-    if with_adaptation and not pd.isna(row.get("adaptation")):
-        lab += f", {row.get('adaptation')} estimator"
-    return lab
+def _repro_label(row) -> str:
+    return f"{row.get('controller')} · {_repro_fidelity(row)}"
 
 
 #: the channels of a case's overlay; two runs whose curves agree on all of them are one curve

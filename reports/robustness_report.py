@@ -27,6 +27,7 @@ import pandas as pd
 
 from . import _plot as P
 from . import figures as F
+from ._groups import pct
 from .figure_cache import FigureCache
 from .page import RUN_PROVENANCE, Figures, Section, env, render_provenance, write_page
 from .reproduction import robustness_claims
@@ -141,10 +142,6 @@ def _single(levels) -> bool:
     return all(x.n <= 1 for x in levels if x.delta > 0)
 
 
-def _pct(v: float) -> str:
-    return f"{100 * v:.1f}%"
-
-
 def _level_cell(x, single: bool) -> Cell:
     """One level of a row: ``k of n (95% CI lo–hi)``; one run: succeeds / fails; rejected
     draws named as such."""
@@ -155,7 +152,7 @@ def _level_cell(x, single: bool) -> Cell:
         ok = x.successes == x.n
         n = f" ({x.n} identical draws)" if x.n > 1 and x.delta == 0 else ""
         return Cell(("succeeds" if ok else "fails") + n + rej, "1" if ok else "0", "")
-    return Cell(f"{x.successes} of {x.n} · {_pct(x.rate)} ({_pct(x.lo)}–{_pct(x.hi)})" + rej,
+    return Cell(f"{x.successes} of {x.n} · {pct(x.rate)} ({pct(x.lo)}–{pct(x.hi)})" + rej,
                 repr(float(x.rate)), "num")
 
 
@@ -186,9 +183,7 @@ def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
         lv = {x.delta: x for x in levels_of(g["delta"], g["success"], g["valid"])}
         single = _single(lv.values())
         word = r["thesis_word"]
-        cells = [Cell(str(r["case"]), str(r["case"])), Cell(str(r["law"]), str(r["law"])),
-                 Cell(str(r["fidelity"]), str(r["fidelity"])),
-                 Cell(str(r["ic"]), str(r["ic"])),
+        cells = [*(Cell(str(r[k]), str(r[k])) for k in keys[:4]),
                  Cell(f"“{word}”" if word else "—", word or "", "" if word else "na"),
                  _margin_cell(r["margin"], bool(r["margin_censored"]), lv.values(), symbol),
                  Cell("yes" if r["margin_censored"] else "no",

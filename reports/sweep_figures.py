@@ -7,7 +7,6 @@ plumbing in :mod:`reports._plot`.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -28,6 +27,7 @@ from ._plot import (
     log_axis,
     new_figure,
     padded_range,
+    panel_grid,
     panel_letter,
     style,
     ticker,
@@ -188,19 +188,16 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
     ys_all = runs[y].to_numpy(dtype=float)
     lims = lims or (padded_range(xs_all), padded_range(ys_all))
     ncols = max(1, min(ncols, len(order)))
-    nrows = math.ceil(len(order) / ncols)
-    width = WIDTH if ncols > 1 else WIDTH * 0.6
     # thousands of markers as SVG elements weigh ~140 bytes each: draw them as one embedded
     # image instead (axes, ticks and text stay vector)
     raster = len(runs) > RASTER_MARKERS
     with style():
-        fig = new_figure(width, 0.5 + 2.3 * nrows)
+        fig, axs = panel_grid(len(order), ncols, width=WIDTH if ncols > 1 else WIDTH * 0.6,
+                              base=0.5, per_row=2.3, sharex=True, sharey=True)
         if raster:
             fig.set_dpi(150)
-        axs = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False, sharex=True,
-                                         sharey=True)).ravel()
         seen = set()
-        for i, (ax, g) in enumerate(zip(axs, order, strict=False)):
+        for i, (ax, g) in enumerate(zip(axs, order, strict=True)):
             in_g = (labels == g).to_numpy()
             for o in OUTCOMES:
                 sel = in_g & (out == o).to_numpy()
@@ -214,11 +211,7 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
             axes_title(ax, f"{panel_letter(i)} {g}: {k} of {int(in_g.sum())} settled")
             ax.set_xlim(*lims[0])
             ax.set_ylim(*lims[1])
-            ax.xaxis.set_major_locator(ticker().MaxNLocator(4))
-            ax.yaxis.set_major_locator(ticker().MaxNLocator(4))
-        for ax in axs[len(order):]:
-            ax.set_visible(False)
-        for k, ax in enumerate(axs[: len(order)]):
+        for k, ax in enumerate(axs):
             if k % ncols == 0:
                 ax.set_ylabel(_ic_label(y))
             if k + ncols >= len(order):

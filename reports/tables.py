@@ -22,7 +22,7 @@ from ._cells import _missing
 
 __all__ = ["Cell", "Table", "format_value", "cell", "varying_columns", "config_columns",
            "summary_table", "summary_keys", "frame_table", "numeric_column", "label", "key_metrics",
-           "NOT_CONFIG", "is_settling"]
+           "NOT_CONFIG", "is_settling", "RUN_PROVENANCE"]
 
 
 def key_metrics() -> tuple[str, ...]:
@@ -34,15 +34,18 @@ def key_metrics() -> tuple[str, ...]:
 #: configuration columns shown first (before status and metrics; other varying config after)
 IDENTITY = ("case", "plant", "controller", "fidelity", "ic_mapping", "adaptation", "disturbance")
 
+#: provenance columns of a run, shown in the report when the store has them
+RUN_PROVENANCE = ("nhstab_version", "version", "source_hash", "git_sha", "git_dirty",
+                  "experiment_hash")
+
 #: columns of the runs table that are never configuration (bookkeeping, metadata of claims)
 NOT_CONFIG = frozenset({
-    "run_id", "status", "message", "traceback", "config", "settled", "experiment_hash",
+    "run_id", "status", "message", "traceback", "config", "settled", *RUN_PROVENANCE,
     *STORE_COLUMNS,
     "claimed_settling_s", "claimed_surface_s", "trivial_ic", "sweep_id", "overrides",
     "created", "created_at", "finished_at", "started_at", "wall_s", "elapsed_s", "host",
-    "nhstab_version", "version", "source_hash", "git_sha", "git_dirty", "command",
-    "python_version", "numba_version", "numpy_version", "hostname", "user", "schema_version",
-    "versions", "pid", "utc_start", "utc_end", "batch_size",
+    "command", "python_version", "numba_version", "numpy_version", "hostname", "user",
+    "schema_version", "versions", "pid", "utc_start", "utc_end", "batch_size",
 })
 _NOT_CONFIG_PREFIXES = ("prov_", "provenance", "meta_", "_")
 
