@@ -65,9 +65,8 @@ class FigureCache:
         self.used.add(key)
         try:
             value = json.loads((self.dir / f"{key}.json").read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            self.misses += 1
-            return None
+        except (OSError, ValueError):  # absent or unreadable: drawn again
+            value = None
         if not isinstance(value, dict) or value.get("key") != key:
             self.misses += 1
             return None

@@ -303,14 +303,11 @@ def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
     df = runs[need].copy().reset_index(drop=True)
     df[NO_CLAIM_REASON] = (runs[NO_CLAIM_REASON].map(_text).to_numpy()
                            if NO_CLAIM_REASON in runs.columns else "")
-    seen: set[tuple] = set()
-    for _, r in df.iterrows():
-        k = _key(r)
-        if k in seen:
-            raise ValueError(
-                "reproduction_table: two runs for one row (case, controller, fidelity,"
-                f" ic_mapping, adaptation) = {k}: select one run per row")
-        seen.add(k)
+    keys = [_key(r) for _, r in df.iterrows()]  # the row keys: none of them changes below
+    if len(set(keys)) < len(keys):
+        raise ValueError(
+            "reproduction_table: two runs for one row (case, controller, fidelity, ic_mapping,"
+            f" adaptation) = {next(k for k in keys if keys.count(k) > 1)}: select one run per row")
     df["settled"] = [_flag(v) for v in df["settled"]]
     df["trivial_ic"] = [_flag(v) for v in df["trivial_ic"]]
     for c in _FLOATS:
@@ -320,13 +317,11 @@ def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
     # the reference rows by (case, law, adaptation, fidelity, mapping); one row for both
     # mappings is the reference of either
     ref: dict[tuple, Mapping] = {}
-    for _, r in df.iterrows():
-        k = _key(r)
+    for k, (_, r) in zip(keys, df.iterrows(), strict=True):
         for m in (("positional", "chart") if k[3] == SAME_IC else (k[3],)):
             ref[(k[0], k[1], k[4], k[2], m)] = r
     verdicts = []
-    for _, r in df.iterrows():
-        k = _key(r)
+    for k, (_, r) in zip(keys, df.iterrows(), strict=True):
         if r["fidelity"] == "physical":
             th, ch = ref.get((k[0], k[1], k[4], "thesis", "chart")), ref.get(
                 (k[0], k[1], k[4], "chained", "chart"))

@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from markupsafe import Markup
 
 from . import _plot as P
 from . import figures
@@ -250,7 +249,6 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
         "best": best_table, "multi": len(objectives) > 1,
         "top": _trial_table(top, tkeys) if len(top) else None,
         "provenance": render_provenance(command, prov_runs, grouped=True),
-        "svg_note": Markup(""),
     }
     html = env().get_template("tune.html.j2").render(**ctx)
     return write_page(out_path, html)
