@@ -29,3 +29,9 @@ def _flag(v) -> bool:
 
 def _text(v) -> str:
     return "" if _missing(v) else str(v)
+
+
+def _rank(value, order) -> tuple:
+    """Sort key of a value by its place in ``order``; others after, alphabetically."""
+    value = _text(value)
+    return (order.index(value), "") if value in order else (len(order), value)

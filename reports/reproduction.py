@@ -52,7 +52,7 @@ import pandas as pd
 
 import nhstab
 
-from ._cells import _flag, _missing, _text
+from ._cells import _flag, _missing, _rank, _text
 from .figures import THESIS_FIGURES
 from .robustness import (
     DISTURBANCE_SOURCE,
@@ -255,11 +255,6 @@ def _note(row: Mapping) -> str:
 def _key(row: Mapping) -> tuple:
     return tuple(_text(row.get(k)) for k in ("case", "controller", "fidelity", "ic_mapping",
                                               "adaptation"))
-
-
-def _rank(value, order) -> tuple:
-    value = _text(value)
-    return (order.index(value), "") if value in order else (len(order), value)
 
 
 #: columns the table derives (the rest come from the runs)

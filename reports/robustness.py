@@ -188,8 +188,7 @@ def censored(m: float | str, levels: Sequence[Level]) -> bool:
     return not isinstance(m, str) and top > 0 and float(m) == top
 
 
-def margin_text(m: float | str, is_censored: bool, grid: Sequence[float],
-                symbol: str = "δ") -> str:
+def margin_text(m: float | str, is_censored: bool, grid: Sequence[float]) -> str:
     """A margin in words: "≥ 0.9" when censored, "< 0.05" when the first level above 0 fails
     (the margin is 0), the word for :data:`FAILS_NOMINALLY` / :data:`TRIVIAL`, else the
     number."""
@@ -333,7 +332,7 @@ def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
     second = not isinstance(a, str) and a >= ROBUST_ALPHA
     robust = first and second
     d_text = margin_text(d, d_cens, sorted(grid))
-    a_text = margin_text(a, a_cens, sorted(agrid), "α")
+    a_text = margin_text(a, a_cens, sorted(agrid))
     def vs(text: str, ok: bool, bound: float) -> str:
         """The comparison with the bound, where the text is a bare number."""
         bare = text.replace(".", "", 1).isdigit()

@@ -27,6 +27,7 @@ import pandas as pd
 
 from . import _plot as P
 from . import figures as F
+from ._cells import _rank
 from ._groups import pct
 from .figure_cache import FigureCache
 from .page import RUN_PROVENANCE, Figures, Section, env, render_provenance, write_page
@@ -81,6 +82,7 @@ FAMILY_TEXT = {
                   " and the common random ICs (ic=random_box)."),
 }
 _FAMILY_ORDER = (BELIEF, INPUT_GAIN, DISTURBANCE)
+_CASES = tuple(F.THESIS_FIGURES)  # the thesis's order
 _FID_STYLE = {"thesis": "-", "chained": "--", "physical": ":"}
 _QUANTILES = (0.1, 0.5, 0.9)
 
@@ -107,11 +109,6 @@ def _check(runs: pd.DataFrame) -> pd.DataFrame:
     return df
 
 
-def _case_rank(case: str) -> tuple:
-    cases = list(F.THESIS_FIGURES)
-    return (cases.index(case), "") if case in cases else (len(cases), case)
-
-
 def _families(df: pd.DataFrame) -> list[str]:
     have = list(dict.fromkeys(df["family"].astype(str)))
     return [f for f in _FAMILY_ORDER if f in have] + [f for f in have if f not in _FAMILY_ORDER]
@@ -123,7 +120,7 @@ def _table(df: pd.DataFrame) -> pd.DataFrame:
     t = per_level_table(df)
     families = _families(df)  # once: it reads every run (it was once per sort key)
     order = sorted(range(len(t)), key=lambda i: (
-        families.index(t.at[i, "family"]), _case_rank(t.at[i, "case"]),
+        families.index(t.at[i, "family"]), _rank(t.at[i, "case"], _CASES),
         not t.at[i, "thesis_word"], t.at[i, "law"], t.at[i, "fidelity"],
         _ic_rank(t.at[i, "ic"])))
     return t.loc[order].reset_index(drop=True)
@@ -156,12 +153,12 @@ def _level_cell(x, single: bool) -> Cell:
                 repr(float(x.rate)), "num")
 
 
-def _margin_cell(m, is_censored: bool, levels, symbol: str) -> Cell:
+def _margin_cell(m, is_censored: bool, levels) -> Cell:
     """The margin in words: "≥ δmax (grid limit)" when censored, "< δ₁" when the first level
     above 0 fails (a deterministic family's section says that each level is one run)."""
     if m in (FAILS_NOMINALLY, TRIVIAL):
         return Cell(str(m), "", "ns")
-    return Cell(margin_text(m, is_censored, sorted(x.delta for x in levels), symbol),
+    return Cell(margin_text(m, is_censored, sorted(x.delta for x in levels)),
                 repr(float(m)), "num")
 
 
@@ -185,7 +182,7 @@ def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
         word = r["thesis_word"]
         cells = [*(Cell(str(r[k]), str(r[k])) for k in keys[:4]),
                  Cell(f"“{word}”" if word else "—", word or "", "" if word else "na"),
-                 _margin_cell(r["margin"], bool(r["margin_censored"]), lv.values(), symbol),
+                 _margin_cell(r["margin"], bool(r["margin_censored"]), lv.values()),
                  Cell("yes" if r["margin_censored"] else "no",
                       "1" if r["margin_censored"] else "0", "")]
         for d in grid:
@@ -218,7 +215,7 @@ def _panels_of(sub: pd.DataFrame, family: str, ylabel: str):
     """What both figures of a family share (call inside ``P.style()``): the cases in
     the thesis's order, one panel each, a colour per law, and on every panel the case, the
     family's grid (a row run at level 0 only included), the level's symbol and ``ylabel``."""
-    cases = sorted(set(sub["case"]), key=_case_rank)
+    cases = sorted(set(sub["case"]), key=lambda c: _rank(c, _CASES))
     fig, axs = P.panel_grid(len(cases), base=0.7, per_row=2.0)
     for i, (ax, case) in enumerate(zip(axs, cases, strict=True)):
         ax.set_xlim(*P.padded_range(sub["delta"], 0.04, 0.05))

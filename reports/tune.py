@@ -29,7 +29,7 @@ __all__ = ["build_tune_report", "history_figure", "pareto_figure", "importance_f
 _FEASIBLE, _INFEASIBLE, _BEST = "#1f77b4", "#bbbbbb", "#d62728"
 
 
-def trials_frame(table: pd.DataFrame, objectives: Sequence[str]) -> pd.DataFrame:
+def trials_frame(table: pd.DataFrame) -> pd.DataFrame:
     """One row per trial (the study table has one per trial x IC): trial, state, feasible,
     the objective values, the parameter and constraint columns, the number of runs."""
     if table.empty:
@@ -188,7 +188,7 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
     out_path : str or pathlib.Path
         The HTML file (written atomically).
     """
-    trials = trials_frame(table, objectives)
+    trials = trials_frame(table)
     figs = Figures()
     sections = []
     if len(trials):
