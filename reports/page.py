@@ -78,16 +78,6 @@ def run_trajectory(store, run_id: str) -> pd.DataFrame | None:
     return traj.sort_values("t", kind="stable").reset_index(drop=True)
 
 
-def _band(row) -> tuple[float, float]:
-    """(eps_rel, eps_abs) of the run's settling band, from its stored config (notes §6;
-    the simulator's defaults 0.02 and 0.01 when the record has neither)."""
-    cfg = _config(row)
-    metrics = cfg.get("metrics", {}) if isinstance(cfg.get("metrics"), dict) else {}
-    eps_rel = _num(metrics.get("eps_rel", row.get("metrics_eps_rel")), 0.02)
-    eps_abs = _num(metrics.get("eps_abs", row.get("metrics_eps_abs")), 0.01)
-    return eps_rel, eps_abs
-
-
 def _num(v, default: float) -> float:
     try:
         f = float(v)
@@ -110,7 +100,13 @@ def _config(row) -> dict:
 
 
 def settling_band(row, traj: pd.DataFrame) -> float:
-    eps_rel, eps_abs = _band(row)
+    """max(eps_rel·‖x(0)‖∞, eps_abs), the run's settling band, with eps_rel and eps_abs from its
+    stored config (notes §6; the simulator's defaults 0.02 and 0.01 when the record has
+    neither)."""
+    cfg = _config(row)
+    metrics = cfg.get("metrics", {}) if isinstance(cfg.get("metrics"), dict) else {}
+    eps_rel = _num(metrics.get("eps_rel", row.get("metrics_eps_rel")), 0.02)
+    eps_abs = _num(metrics.get("eps_abs", row.get("metrics_eps_abs")), 0.01)
     x0 = float(norm_inf(traj.iloc[:1])[0]) if len(traj) else 0.0
     return max(eps_rel * x0, eps_abs)
 

@@ -354,11 +354,6 @@ def verdict_counts(table: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(data, index=pd.Index(fids, name="fidelity"))
 
 
-def _phrase(n: int, v: str) -> str:
-    one, many = _PHRASES[v]
-    return f"{n} {one if n == 1 else many}"
-
-
 def _and(items: Sequence[str]) -> str:
     items = list(items)
     return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
@@ -385,7 +380,8 @@ def _fidelity_line(fid: str, rows: pd.DataFrame) -> str:
         cases = [str(r["case"]) + (f", which {_origin_note(r)}"
                                    if _flag(r["trivial_ic"]) and v in JUDGED else "")
                  for _, r in sel.iterrows()]
-        text = f"{_phrase(len(sel), v)} ({'; '.join(cases)})"
+        one, many = _PHRASES[v]
+        text = f"{len(sel)} {one if len(sel) == 1 else many} ({'; '.join(cases)})"
         if v == NO_CLAIM:
             reasons = [_text(r.get(NO_CLAIM_REASON)) for _, r in sel.iterrows()]
             reasons = [x for x in dict.fromkeys(reasons) if x]

@@ -268,10 +268,6 @@ def _thesis_rows(runs: pd.DataFrame, family: str, cases: Sequence[str], law: str
     return sel
 
 
-def _trivial(rows: pd.DataFrame) -> bool:
-    return "trivial" in rows and bool(rows["trivial"].fillna(False).astype(bool).any())
-
-
 def _ic(rows: pd.DataFrame) -> pd.Series:
     return rows["ic"].astype(str) if "ic" in rows else pd.Series(OWN_IC, index=rows.index)
 
@@ -311,7 +307,8 @@ def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
         lv = levels_of(g["delta"], g["success"], g["valid"] if "valid" in g else None, level)
         grid |= {x.delta for x in lv}
         draws = max(draws, max((x.n for x in lv if x.delta > 0), default=0))
-        m = margin(lv, trivial=_trivial(g), threshold=threshold)
+        trivial = "trivial" in g and bool(g["trivial"].fillna(False).astype(bool).any())
+        m = margin(lv, trivial=trivial, threshold=threshold)
         per_case.append((case, m, censored(m, lv)))
     if not per_case:
         raise ValueError(f"robustness: no input-gain runs of {st.section} from its own ICs")

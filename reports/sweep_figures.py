@@ -65,12 +65,6 @@ def outcomes(runs: pd.DataFrame) -> pd.Series:
                                                     strict=True)], index=runs.index)
 
 
-def _require(runs: pd.DataFrame, cols: Sequence[str], fn: str) -> None:
-    for c in cols:
-        if c not in runs.columns:
-            raise ValueError(f"{fn}: no column {c!r} in the runs table")
-
-
 def _ic_label(col: str) -> str:
     name = col.removeprefix("ic_")
     unit = UNITS.get(name)
@@ -181,7 +175,9 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
     lims : ((x0, x1), (y0, y1)), optional
         Axis limits (shared by several figures); default the runs' range.
     """
-    _require(runs, (x, y), "roa_panels")
+    for c in (x, y):
+        if c not in runs.columns:
+            raise ValueError(f"roa_panels: no column {c!r} in the runs table")
     order = list(order) if order is not None else list(dict.fromkeys(labels))
     out = outcomes(runs)
     xs_all = runs[x].to_numpy(dtype=float)
