@@ -20,6 +20,8 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+from .page import write_page
+
 __all__ = ["FigureCache", "renderer_hash"]
 
 _HERE = Path(__file__).resolve().parent
@@ -63,9 +65,8 @@ class FigureCache:
         self.used.add(key)
         try:
             value = json.loads((self.dir / f"{key}.json").read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            self.misses += 1
-            return None
+        except (OSError, ValueError):  # absent or unreadable: drawn again
+            value = None
         if not isinstance(value, dict) or value.get("key") != key:
             self.misses += 1
             return None
@@ -77,10 +78,7 @@ class FigureCache:
             return
         self.used.add(key)
         try:
-            self.dir.mkdir(parents=True, exist_ok=True)
-            tmp = self.dir / f".{key}.{os.getpid()}.tmp"
-            tmp.write_text(json.dumps(dict(value, key=key)), encoding="utf-8")
-            tmp.replace(self.dir / f"{key}.json")
+            write_page(self.dir / f"{key}.json", json.dumps(dict(value, key=key)))
         except OSError:  # a cache that cannot be written only costs the next build time
             pass
 

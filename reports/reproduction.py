@@ -52,7 +52,7 @@ import pandas as pd
 
 import nhstab
 
-from ._cells import _flag, _missing, _text
+from ._cells import _flag, _missing, _rank, _text
 from .figures import THESIS_FIGURES
 from .robustness import (
     DISTURBANCE_SOURCE,
@@ -257,11 +257,6 @@ def _key(row: Mapping) -> tuple:
                                               "adaptation"))
 
 
-def _rank(value, order) -> tuple:
-    value = _text(value)
-    return (order.index(value), "") if value in order else (len(order), value)
-
-
 #: columns the table derives (the rest come from the runs)
 _DERIVED = ("verdict", "counted", "note", NO_CLAIM_REASON)
 _FLOATS = ("claimed_settling_s", "settling_s", "claimed_surface_s", "surface_settling_s",
@@ -303,14 +298,11 @@ def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
     df = runs[need].copy().reset_index(drop=True)
     df[NO_CLAIM_REASON] = (runs[NO_CLAIM_REASON].map(_text).to_numpy()
                            if NO_CLAIM_REASON in runs.columns else "")
-    seen: set[tuple] = set()
-    for _, r in df.iterrows():
-        k = _key(r)
-        if k in seen:
-            raise ValueError(
-                "reproduction_table: two runs for one row (case, controller, fidelity,"
-                f" ic_mapping, adaptation) = {k}: select one run per row")
-        seen.add(k)
+    keys = [_key(r) for _, r in df.iterrows()]  # the row keys: none of them changes below
+    if len(set(keys)) < len(keys):
+        raise ValueError(
+            "reproduction_table: two runs for one row (case, controller, fidelity, ic_mapping,"
+            f" adaptation) = {next(k for k in keys if keys.count(k) > 1)}: select one run per row")
     df["settled"] = [_flag(v) for v in df["settled"]]
     df["trivial_ic"] = [_flag(v) for v in df["trivial_ic"]]
     for c in _FLOATS:
@@ -320,13 +312,11 @@ def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
     # the reference rows by (case, law, adaptation, fidelity, mapping); one row for both
     # mappings is the reference of either
     ref: dict[tuple, Mapping] = {}
-    for _, r in df.iterrows():
-        k = _key(r)
+    for k, (_, r) in zip(keys, df.iterrows(), strict=True):
         for m in (("positional", "chart") if k[3] == SAME_IC else (k[3],)):
             ref[(k[0], k[1], k[4], k[2], m)] = r
     verdicts = []
-    for _, r in df.iterrows():
-        k = _key(r)
+    for k, (_, r) in zip(keys, df.iterrows(), strict=True):
         if r["fidelity"] == "physical":
             th, ch = ref.get((k[0], k[1], k[4], "thesis", "chart")), ref.get(
                 (k[0], k[1], k[4], "chained", "chart"))
@@ -364,11 +354,6 @@ def verdict_counts(table: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(data, index=pd.Index(fids, name="fidelity"))
 
 
-def _phrase(n: int, v: str) -> str:
-    one, many = _PHRASES[v]
-    return f"{n} {one if n == 1 else many}"
-
-
 def _and(items: Sequence[str]) -> str:
     items = list(items)
     return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
@@ -395,7 +380,8 @@ def _fidelity_line(fid: str, rows: pd.DataFrame) -> str:
         cases = [str(r["case"]) + (f", which {_origin_note(r)}"
                                    if _flag(r["trivial_ic"]) and v in JUDGED else "")
                  for _, r in sel.iterrows()]
-        text = f"{_phrase(len(sel), v)} ({'; '.join(cases)})"
+        one, many = _PHRASES[v]
+        text = f"{len(sel)} {one if len(sel) == 1 else many} ({'; '.join(cases)})"
         if v == NO_CLAIM:
             reasons = [_text(r.get(NO_CLAIM_REASON)) for _, r in sel.iterrows()]
             reasons = [x for x in dict.fromkeys(reasons) if x]

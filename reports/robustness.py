@@ -23,8 +23,8 @@ from .stats import clopper_pearson
 
 __all__ = ["FAILS_NOMINALLY", "TRIVIAL", "Level", "levels_of", "margin", "margin_table",
            "deterministic_margin", "censored", "margin_text", "Statement", "STATEMENTS",
-           "THESIS_WORDS", "ROBUST_MARGIN", "ROBUST_ALPHA", "ULTIMATE_BOUND", "TAIL",
-           "ABSOLUTE_EPS_REL", "DISTURBANCE_SOURCE", "OWN_IC", "succeeds", "min_draws",
+           "THESIS_WORDS", "statement_of", "ROBUST_MARGIN", "ROBUST_ALPHA", "ULTIMATE_BOUND",
+           "TAIL", "ABSOLUTE_EPS_REL", "DISTURBANCE_SOURCE", "OWN_IC", "succeeds", "min_draws",
            "Judgement", "judge", "judged_rows", "JUDGED_COLUMNS", "GROUP_KEYS", "INPUT_GAIN",
            "BELIEF", "DISTURBANCE", "per_level_table"]
 
@@ -64,6 +64,14 @@ STATEMENTS: tuple[Statement, ...] = (
 )
 #: the statement each case belongs to (the thesis's word beside a case's own law)
 THESIS_WORDS: dict[str, Statement] = {c: st for st in STATEMENTS for c in st.cases}
+
+
+def statement_of(case: str, law: str) -> Statement | None:
+    """The thesis's statement about ``law`` in ``case`` (None: the thesis says nothing of it)."""
+    st = THESIS_WORDS.get(case)
+    return st if st is not None and st.law == law else None
+
+
 #: criterion v2: the input-gain margin δ* and the disturbance margin α* a robust law keeps
 ROBUST_MARGIN = 0.2
 ROBUST_ALPHA = 1.0
@@ -180,8 +188,7 @@ def censored(m: float | str, levels: Sequence[Level]) -> bool:
     return not isinstance(m, str) and top > 0 and float(m) == top
 
 
-def margin_text(m: float | str, is_censored: bool, grid: Sequence[float],
-                symbol: str = "δ") -> str:
+def margin_text(m: float | str, is_censored: bool, grid: Sequence[float]) -> str:
     """A margin in words: "≥ 0.9" when censored, "< 0.05" when the first level above 0 fails
     (the margin is 0), the word for :data:`FAILS_NOMINALLY` / :data:`TRIVIAL`, else the
     number."""
@@ -261,10 +268,6 @@ def _thesis_rows(runs: pd.DataFrame, family: str, cases: Sequence[str], law: str
     return sel
 
 
-def _trivial(rows: pd.DataFrame) -> bool:
-    return "trivial" in rows and bool(rows["trivial"].fillna(False).astype(bool).any())
-
-
 def _ic(rows: pd.DataFrame) -> pd.Series:
     return rows["ic"].astype(str) if "ic" in rows else pd.Series(OWN_IC, index=rows.index)
 
@@ -304,7 +307,8 @@ def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
         lv = levels_of(g["delta"], g["success"], g["valid"] if "valid" in g else None, level)
         grid |= {x.delta for x in lv}
         draws = max(draws, max((x.n for x in lv if x.delta > 0), default=0))
-        m = margin(lv, trivial=_trivial(g), threshold=threshold)
+        trivial = "trivial" in g and bool(g["trivial"].fillna(False).astype(bool).any())
+        m = margin(lv, trivial=trivial, threshold=threshold)
         per_case.append((case, m, censored(m, lv)))
     if not per_case:
         raise ValueError(f"robustness: no input-gain runs of {st.section} from its own ICs")
@@ -325,7 +329,7 @@ def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
     second = not isinstance(a, str) and a >= ROBUST_ALPHA
     robust = first and second
     d_text = margin_text(d, d_cens, sorted(grid))
-    a_text = margin_text(a, a_cens, sorted(agrid), "α")
+    a_text = margin_text(a, a_cens, sorted(agrid))
     def vs(text: str, ok: bool, bound: float) -> str:
         """The comparison with the bound, where the text is a bare number."""
         bare = text.replace(".", "", 1).isdigit()
@@ -420,14 +424,9 @@ def per_level_table(runs: pd.DataFrame) -> pd.DataFrame:
     if len(dist):
         parts.append(margin_table(dist, keys, deterministic=True))
     table = pd.concat(parts, ignore_index=True)
-    words, sections = [], []
-    for _, r in table.iterrows():
-        w = THESIS_WORDS.get(r["case"])
-        mine = w is not None and w.law == r["law"]
-        words.append(w.word if mine else "")
-        sections.append(w.section if mine else "")
+    stated = [statement_of(c, law) for c, law in zip(table["case"], table["law"], strict=True)]
     at = table.columns.get_loc("margin_censored") + 1
-    table.insert(at, "thesis_word", words)
-    table.insert(at + 1, "statement", sections)
+    table.insert(at, "thesis_word", [st.word if st else "" for st in stated])
+    table.insert(at + 1, "statement", [st.section if st else "" for st in stated])
     n = runs.groupby(keys).size().rename("runs").reset_index()
     return table.merge(n, on=keys, how="left")

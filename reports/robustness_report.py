@@ -19,7 +19,6 @@ One self-contained file like every report (:mod:`reports.page`); nothing is re-s
 
 from __future__ import annotations
 
-import math
 import re
 from pathlib import Path
 
@@ -28,6 +27,8 @@ import pandas as pd
 
 from . import _plot as P
 from . import figures as F
+from ._cells import _rank
+from ._groups import pct
 from .figure_cache import FigureCache
 from .page import RUN_PROVENANCE, Figures, Section, env, render_provenance, write_page
 from .reproduction import robustness_claims
@@ -36,7 +37,6 @@ from .robustness import (
     DISTURBANCE,
     DISTURBANCE_SOURCE,
     FAILS_NOMINALLY,
-    GROUP_KEYS,
     INPUT_GAIN,
     OWN_IC,
     ROBUST_ALPHA,
@@ -47,9 +47,10 @@ from .robustness import (
     TRIVIAL,
     ULTIMATE_BOUND,
     levels_of,
-    margin_table,
     margin_text,
     min_draws,
+    per_level_table,
+    statement_of,
 )
 from .sweep_figures import group_color
 from .tables import Cell, Table, frame_table
@@ -81,6 +82,7 @@ FAMILY_TEXT = {
                   " and the common random ICs (ic=random_box)."),
 }
 _FAMILY_ORDER = (BELIEF, INPUT_GAIN, DISTURBANCE)
+_CASES = tuple(F.THESIS_FIGURES)  # the thesis's order
 _FID_STYLE = {"thesis": "-", "chained": "--", "physical": ":"}
 _QUANTILES = (0.1, 0.5, 0.9)
 
@@ -107,31 +109,19 @@ def _check(runs: pd.DataFrame) -> pd.DataFrame:
     return df
 
 
-def _case_rank(case: str) -> tuple:
-    cases = list(F.THESIS_FIGURES)
-    return (cases.index(case), "") if case in cases else (len(cases), case)
-
-
 def _families(df: pd.DataFrame) -> list[str]:
     have = list(dict.fromkeys(df["family"].astype(str)))
     return [f for f in _FAMILY_ORDER if f in have] + [f for f in have if f not in _FAMILY_ORDER]
 
 
 def _table(df: pd.DataFrame) -> pd.DataFrame:
-    """:func:`margin_table` of every row (family, case, law, fidelity, IC), with its trivial
-    rows; the disturbance family's levels are single deterministic runs."""
-    keys = list(GROUP_KEYS)
-    parts = []
-    for det, sub in ((False, df[df["family"] != DISTURBANCE]),
-                     (True, df[df["family"] == DISTURBANCE])):
-        if len(sub):
-            triv = sub.groupby(keys, sort=True)["trivial"].any()
-            parts.append(margin_table(sub, keys, trivial=triv, deterministic=det))
-    t = pd.concat(parts, ignore_index=True)
+    """:func:`per_level_table` of every row (family, case, law, fidelity, IC), in the page's
+    order: family, case, the thesis's own law first, law, fidelity, IC."""
+    t = per_level_table(df)
     families = _families(df)  # once: it reads every run (it was once per sort key)
     order = sorted(range(len(t)), key=lambda i: (
-        families.index(t.at[i, "family"]), _case_rank(t.at[i, "case"]),
-        _word_of(t.at[i, "case"], t.at[i, "law"]) is None, t.at[i, "law"], t.at[i, "fidelity"],
+        families.index(t.at[i, "family"]), _rank(t.at[i, "case"], _CASES),
+        not t.at[i, "thesis_word"], t.at[i, "law"], t.at[i, "fidelity"],
         _ic_rank(t.at[i, "ic"])))
     return t.loc[order].reset_index(drop=True)
 
@@ -144,18 +134,9 @@ def _ic_rank(ic: str) -> tuple:
     return (1, int(seed), "") if seed.isdigit() else (2, 0, ic)
 
 
-def _word_of(case: str, law: str) -> str | None:
-    w = THESIS_WORDS.get(case)
-    return w.word if w is not None and w.law == law else None
-
-
 def _single(levels) -> bool:
     """Every level above 0 has at most one valid run (a deterministic family)."""
     return all(x.n <= 1 for x in levels if x.delta > 0)
-
-
-def _pct(v: float) -> str:
-    return f"{100 * v:.1f}%"
 
 
 def _level_cell(x, single: bool) -> Cell:
@@ -168,16 +149,16 @@ def _level_cell(x, single: bool) -> Cell:
         ok = x.successes == x.n
         n = f" ({x.n} identical draws)" if x.n > 1 and x.delta == 0 else ""
         return Cell(("succeeds" if ok else "fails") + n + rej, "1" if ok else "0", "")
-    return Cell(f"{x.successes} of {x.n} · {_pct(x.rate)} ({_pct(x.lo)}–{_pct(x.hi)})" + rej,
+    return Cell(f"{x.successes} of {x.n} · {pct(x.rate)} ({pct(x.lo)}–{pct(x.hi)})" + rej,
                 repr(float(x.rate)), "num")
 
 
-def _margin_cell(m, is_censored: bool, levels, symbol: str) -> Cell:
+def _margin_cell(m, is_censored: bool, levels) -> Cell:
     """The margin in words: "≥ δmax (grid limit)" when censored, "< δ₁" when the first level
     above 0 fails (a deterministic family's section says that each level is one run)."""
     if m in (FAILS_NOMINALLY, TRIVIAL):
         return Cell(str(m), "", "ns")
-    return Cell(margin_text(m, is_censored, sorted(x.delta for x in levels), symbol),
+    return Cell(margin_text(m, is_censored, sorted(x.delta for x in levels)),
                 repr(float(m)), "num")
 
 
@@ -198,12 +179,10 @@ def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
                 & (sub["fidelity"] == r["fidelity"]) & (sub["ic"] == r["ic"])]
         lv = {x.delta: x for x in levels_of(g["delta"], g["success"], g["valid"])}
         single = _single(lv.values())
-        word = _word_of(r["case"], r["law"])
-        cells = [Cell(str(r["case"]), str(r["case"])), Cell(str(r["law"]), str(r["law"])),
-                 Cell(str(r["fidelity"]), str(r["fidelity"])),
-                 Cell(str(r["ic"]), str(r["ic"])),
+        word = r["thesis_word"]
+        cells = [*(Cell(str(r[k]), str(r[k])) for k in keys[:4]),
                  Cell(f"“{word}”" if word else "—", word or "", "" if word else "na"),
-                 _margin_cell(r["margin"], bool(r["margin_censored"]), lv.values(), symbol),
+                 _margin_cell(r["margin"], bool(r["margin_censored"]), lv.values()),
                  Cell("yes" if r["margin_censored"] else "no",
                       "1" if r["margin_censored"] else "0", "")]
         for d in grid:
@@ -218,24 +197,12 @@ def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
     return Table(tuple(keys), tuple(labels), tuple(rows), numeric)
 
 
-def _panels(n: int) -> tuple[int, int]:
-    ncols = min(n, 3)
-    return math.ceil(n / ncols), ncols
-
-
 def _curves(sub: pd.DataFrame, case: str):
     """(law, fidelity, rows) of one case in a family, the thesis's law first."""
     g = sub[sub["case"] == case]
     pairs = list(dict.fromkeys(zip(g["law"], g["fidelity"], strict=True)))
-    pairs.sort(key=lambda p: (_word_of(case, p[0]) is None, p[0], p[1]))
+    pairs.sort(key=lambda p: (statement_of(case, p[0]) is None, p[0], p[1]))
     return [(law, fid, g[(g["law"] == law) & (g["fidelity"] == fid)]) for law, fid in pairs]
-
-
-def _xlim(sub: pd.DataFrame) -> tuple[float, float]:
-    """The family's grid, the same on every panel (a row run at level 0 only included)."""
-    lo, hi = float(sub["delta"].min()), float(sub["delta"].max())
-    pad = 0.04 * (hi - lo) or 0.05
-    return lo - pad, hi + pad
 
 
 def _law_colors(sub: pd.DataFrame) -> dict[str, str]:
@@ -244,28 +211,33 @@ def _law_colors(sub: pd.DataFrame) -> dict[str, str]:
     return {law: group_color(i) for i, law in enumerate(laws)}
 
 
-def _panels_of(sub: pd.DataFrame, family: str):
+def _panels_of(sub: pd.DataFrame, family: str, ylabel: str):
     """What both figures of a family share (call inside ``P.style()``): the cases in
-    the thesis's order, one panel each, a colour per law, and on every panel the family's x
-    range and the level's symbol."""
-    symbol = _symbol(family)
-    cases = sorted(set(sub["case"]), key=_case_rank)
-    nrows, ncols = _panels(len(cases))
-    fig, axs = P.grid_figure(nrows, ncols, height=0.7 + 2.0 * nrows)
-    for ax in axs[len(cases):]:
-        ax.set_visible(False)
-    for ax in axs[:len(cases)]:
-        ax.set_xlim(*_xlim(sub))
-        ax.set_xlabel(symbol)
+    the thesis's order, one panel each, a colour per law, and on every panel the case, the
+    family's grid (a row run at level 0 only included), the level's symbol and ``ylabel``."""
+    cases = sorted(set(sub["case"]), key=lambda c: _rank(c, _CASES))
+    fig, axs = P.panel_grid(len(cases), base=0.7, per_row=2.0)
+    for i, (ax, case) in enumerate(zip(axs, cases, strict=True)):
+        ax.set_xlim(*P.padded_range(sub["delta"], 0.04, 0.05))
+        ax.set_xlabel(_symbol(family))
+        P.axes_title(ax, f"{P.panel_letter(i)} {case}")
+        ax.set_ylabel(ylabel)
     return cases, _law_colors(sub), fig, axs
+
+
+def _curve(ax, color: str, fidelity, x, lo, mid, hi, label: str) -> None:
+    """A (law, fidelity) of a panel: its band shaded, its line in the fidelity's style."""
+    ax.fill_between(x, lo, hi, color=color, alpha=0.15, lw=0)
+    ax.plot(x, mid, color=color, ls=_FID_STYLE.get(str(fidelity), "-."), marker="o", ms=2.5,
+            label=label)
 
 
 def success_figure(sub: pd.DataFrame, family: str, threshold: float = 0.95) -> str:
     """Success rate against the level, one panel per case, one curve per (law, fidelity) with
     its Clopper–Pearson 95 % band (shaded) and the margin's ``threshold`` line."""
     with P.style():
-        cases, colors, fig, axs = _panels_of(sub, family)
-        for i, (ax, case) in enumerate(zip(axs, cases, strict=False)):
+        cases, colors, fig, axs = _panels_of(sub, family, "success rate")
+        for i, (ax, case) in enumerate(zip(axs, cases, strict=True)):
             ax.axhline(threshold, color="#555555", lw=0.8, ls="--",
                        label=f"{threshold:g} (margin)" if i == 0 else None)
             for law, fid, g in _curves(sub, case):
@@ -284,27 +256,10 @@ def success_figure(sub: pd.DataFrame, family: str, threshold: float = 0.95) -> s
                     note = f" ({TRIVIAL})"
                 elif len(lv) == 1 and lv[0].delta == 0 and lv[0].successes < lv[0].n:
                     note = f" ({FAILS_NOMINALLY})"
-                c, ls = colors[str(law)], _FID_STYLE.get(str(fid), "-.")
-                ax.fill_between(d, lo, hi, color=c, alpha=0.15, lw=0)
-                ax.plot(d, rate, color=c, ls=ls, marker="o", ms=2.5,
-                        label=f"{law} · {fid}{note}")
+                _curve(ax, colors[str(law)], fid, d, lo, rate, hi, f"{law} · {fid}{note}")
             ax.set_ylim(-0.03, 1.03)
-            P.axes_title(ax, f"{P.panel_letter(i)} {case}")
-            ax.set_ylabel("success rate")
-        _legend_below(fig, axs[:len(cases)])
+        P.legend_below(fig, axs, max_cols=3, fontsize=6, frameon=False)
         return P.to_svg(fig)
-
-
-def _legend_below(fig, axs) -> None:
-    """One legend for every panel, below them (outside every axes: it covers no curve, band or
-    point); each label once, in the order first drawn."""
-    seen: dict[str, object] = {}
-    for ax in axs:
-        for h, label in zip(*ax.get_legend_handles_labels(), strict=True):
-            seen.setdefault(label, h)
-    if seen:
-        fig.legend(list(seen.values()), list(seen.keys()), loc="outside lower center",
-                   ncols=min(len(seen), 3), fontsize=6, frameon=False)
 
 
 def settling_figure(sub: pd.DataFrame, family: str) -> str:
@@ -312,24 +267,19 @@ def settling_figure(sub: pd.DataFrame, family: str) -> str:
     (line) and 10–90 % band (shaded) per (law, fidelity); a level without a success is not
     drawn."""
     with P.style():
-        cases, colors, fig, axs = _panels_of(sub, family)
-        for i, (ax, case) in enumerate(zip(axs, cases, strict=False)):
+        cases, colors, fig, axs = _panels_of(sub, family, "settling time (s)")
+        for ax, case in zip(axs, cases, strict=True):
             drawn = False
             for law, fid, g in _curves(sub, case):
                 q = _settling_quantiles(g)
                 if q.empty:
                     continue
-                c, ls = colors[str(law)], _FID_STYLE.get(str(fid), "-.")
-                ax.fill_between(q.index, q[0.1], q[0.9], color=c, alpha=0.15, lw=0)
-                ax.plot(q.index, q[0.5], color=c, ls=ls, marker="o", ms=2.5,
-                        label=f"{law} · {fid}")
+                _curve(ax, colors[str(law)], fid, q.index, q[0.1], q[0.5], q[0.9], f"{law} · {fid}")
                 drawn = True
-            P.axes_title(ax, f"{P.panel_letter(i)} {case}")
-            ax.set_ylabel("settling time (s)")
             if not drawn:
                 ax.text(0.5, 0.5, "no run succeeded", transform=ax.transAxes, ha="center",
                         va="center", fontsize=7)
-        _legend_below(fig, axs[:len(cases)])
+        P.legend_below(fig, axs, max_cols=3, fontsize=6, frameon=False)
         return P.to_svg(fig)
 
 

@@ -7,15 +7,16 @@ plumbing in :mod:`reports._plot`.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import numpy as np
 import pandas as pd
 
+from ._cells import _flag
 from ._plot import (
     COLORS,
     LINESTYLES,
+    UNITS,
     WIDTH,
     axes_title,
     channel_label,
@@ -25,6 +26,8 @@ from ._plot import (
     legend_cols,
     log_axis,
     new_figure,
+    padded_range,
+    panel_grid,
     panel_letter,
     style,
     ticker,
@@ -53,18 +56,7 @@ def outcome(status: str, settled) -> str:
     """Outcome of one run: its status when it did not complete, else settled / not settled."""
     if status in STATUS_OUTCOME:
         return STATUS_OUTCOME[status]
-    return "settled" if _truthy(settled) else "not settled"
-
-
-def _truthy(v) -> bool:
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return False
-    if isinstance(v, str):
-        return v.strip().lower() in ("true", "1", "yes")
-    try:
-        return bool(v) and not pd.isna(v)
-    except (TypeError, ValueError):
-        return bool(v)
+    return "settled" if _flag(settled) else "not settled"
 
 
 def outcomes(runs: pd.DataFrame) -> pd.Series:
@@ -73,18 +65,9 @@ def outcomes(runs: pd.DataFrame) -> pd.Series:
                                                     strict=True)], index=runs.index)
 
 
-def _require(runs: pd.DataFrame, cols: Sequence[str], fn: str) -> None:
-    for c in cols:
-        if c not in runs.columns:
-            raise ValueError(f"{fn}: no column {c!r} in the runs table")
-
-
-_IC_UNITS = {"x": "m", "y": "m", "theta": "rad", "dx": "m/s", "dy": "m/s", "dtheta": "rad/s"}
-
-
 def _ic_label(col: str) -> str:
     name = col.removeprefix("ic_")
-    unit = _IC_UNITS.get(name)
+    unit = UNITS.get(name)
     return f"initial {channel_label(name)} ({unit})" if col.startswith("ic_") and unit else col
 
 
@@ -131,9 +114,7 @@ def settling_ecdf(groups: Sequence[tuple[str, np.ndarray, int]], *,
         axes_title(ax, "Settling time by group: share of each group's runs settled by t")
         fig.legend(loc="outside lower center", ncols=legend_cols([g[0] + " 00 of 000 settled"
                                                                   for g in groups]))
-        if title:
-            fig.suptitle(title, fontsize=9)
-        return to_svg(fig)
+        return to_svg(fig, title)
 
 
 def success_interval_figure(frame: pd.DataFrame, *, title: str | None = None) -> str:
@@ -165,9 +146,7 @@ def success_interval_figure(frame: pd.DataFrame, *, title: str | None = None) ->
         ax.set_xlabel("runs that settled (%), with the exact (Clopper–Pearson) 95% interval")
         axes_title(ax, "Success rate by group")
         ax.grid(axis="y", visible=False)
-        if title:
-            fig.suptitle(title, fontsize=9)
-        return to_svg(fig)
+        return to_svg(fig, title)
 
 
 #: above this many runs the region-of-attraction markers are one embedded image per panel
@@ -196,29 +175,25 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
     lims : ((x0, x1), (y0, y1)), optional
         Axis limits (shared by several figures); default the runs' range.
     """
-    _require(runs, (x, y), "roa_panels")
+    for c in (x, y):
+        if c not in runs.columns:
+            raise ValueError(f"roa_panels: no column {c!r} in the runs table")
     order = list(order) if order is not None else list(dict.fromkeys(labels))
     out = outcomes(runs)
     xs_all = runs[x].to_numpy(dtype=float)
     ys_all = runs[y].to_numpy(dtype=float)
-    if lims is None:
-        pad = lambda a: (0.05 * (np.nanmax(a) - np.nanmin(a)) or 0.5)  # noqa: E731
-        lims = ((np.nanmin(xs_all) - pad(xs_all), np.nanmax(xs_all) + pad(xs_all)),
-                (np.nanmin(ys_all) - pad(ys_all), np.nanmax(ys_all) + pad(ys_all)))
+    lims = lims or (padded_range(xs_all), padded_range(ys_all))
     ncols = max(1, min(ncols, len(order)))
-    nrows = math.ceil(len(order) / ncols)
-    width = WIDTH if ncols > 1 else WIDTH * 0.6
     # thousands of markers as SVG elements weigh ~140 bytes each: draw them as one embedded
     # image instead (axes, ticks and text stay vector)
     raster = len(runs) > RASTER_MARKERS
     with style():
-        fig = new_figure(width, 0.5 + 2.3 * nrows)
+        fig, axs = panel_grid(len(order), ncols, width=WIDTH if ncols > 1 else WIDTH * 0.6,
+                              base=0.5, per_row=2.3, sharex=True, sharey=True)
         if raster:
             fig.set_dpi(150)
-        axs = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False, sharex=True,
-                                         sharey=True)).ravel()
         seen = set()
-        for i, (ax, g) in enumerate(zip(axs, order, strict=False)):
+        for i, (ax, g) in enumerate(zip(axs, order, strict=True)):
             in_g = (labels == g).to_numpy()
             for o in OUTCOMES:
                 sel = in_g & (out == o).to_numpy()
@@ -232,19 +207,13 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
             axes_title(ax, f"{panel_letter(i)} {g}: {k} of {int(in_g.sum())} settled")
             ax.set_xlim(*lims[0])
             ax.set_ylim(*lims[1])
-            ax.xaxis.set_major_locator(ticker().MaxNLocator(4))
-            ax.yaxis.set_major_locator(ticker().MaxNLocator(4))
-        for ax in axs[len(order):]:
-            ax.set_visible(False)
-        for k, ax in enumerate(axs[: len(order)]):
+        for k, ax in enumerate(axs):
             if k % ncols == 0:
                 ax.set_ylabel(_ic_label(y))
             if k + ncols >= len(order):
                 ax.set_xlabel(_ic_label(x))
         fig.legend(loc="outside lower center", ncols=len(OUTCOMES))
-        if title:
-            fig.suptitle(title, fontsize=9)
-        return to_svg(fig)
+        return to_svg(fig, title)
 
 
 def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None,
