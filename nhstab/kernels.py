@@ -40,8 +40,9 @@ import inspect
 import os
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from functools import cache
 from pathlib import Path
 from types import ModuleType
@@ -316,23 +317,55 @@ def compile_one(cls: type, plant: type | None = None, parts: tuple[bool, ...] | 
                 features: Features | None = None) -> float:
     """Compile (or load from the cache) the kernel of law ``cls`` and plant class ``plant``
     computing the metric ``parts`` (default all) with the paths ``features`` (default
-    :data:`NOMINAL`); returns the seconds it took."""
+    :data:`NOMINAL`); returns the seconds it took.
+
+    One process at a time compiles a kernel (:func:`_one_compiler`): another that needs it
+    meanwhile (a second test worker, a parallel sweep, a local launcher's job) waits, then
+    loads what the first wrote to the cache instead of compiling it a second time."""
     plant = plant or _default_plant()
     t0, c0 = time.perf_counter(), time.process_time()
     mod = kernel(cls, plant, parts, features)
-    try:
-        getattr(mod, LOOP)(*batch_args(mod, **_empty_batch()))
-    except Exception as exc:  # noqa: BLE001 - any numba error: say which law, briefly
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise KernelError(f"law {getattr(cls, 'name', cls.__name__)!r} ({cls.__module__}) on"
-                          f" plant {getattr(plant, 'name', plant.__name__)!r}"
-                          f" ({plant.__module__}): its kernel does not compile: {first}"
-                          ) from None
-    _write_atomic(_marker(cls, plant, parts, features), f"{time.perf_counter() - t0:.1f}\n")
-    feats = Features(*(features or NOMINAL))
-    _record_cost(_label(cls, plant) + _variant(_full_is_none(parts), feats),
-                 time.process_time() - c0)
+    marker = _marker(cls, plant, parts, features)
+    with _one_compiler(marker.with_suffix(".lock")):
+        compiled_here = not marker.exists()  # else another process compiled it meanwhile
+        try:
+            getattr(mod, LOOP)(*batch_args(mod, **_empty_batch()))
+        except Exception as exc:  # noqa: BLE001 - any numba error: say which law, briefly
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise KernelError(f"law {getattr(cls, 'name', cls.__name__)!r} ({cls.__module__})"
+                              f" on plant {getattr(plant, 'name', plant.__name__)!r}"
+                              f" ({plant.__module__}): its kernel does not compile: {first}"
+                              ) from None
+        if compiled_here:
+            _write_atomic(marker, f"{time.perf_counter() - t0:.1f}\n")
+            feats = Features(*(features or NOMINAL))
+            _record_cost(_label(cls, plant) + _variant(_full_is_none(parts), feats),
+                         time.process_time() - c0)
     return time.perf_counter() - t0
+
+
+@contextmanager
+def _one_compiler(path: Path) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``path`` (created if absent) while inside. The kernel
+    released when its holder exits, it cannot outlive a killed compile. Where ``flock`` is
+    missing or does not exclude (Windows, some network file systems), every process
+    compiles as without the lock: the cost of a duplicate compile, never a wrong kernel
+    (numba writes its cache files atomically)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError:  # pragma: no cover - a file system without locks
+            pass
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def _costs_dir() -> Path:

@@ -211,6 +211,41 @@ def test_unused_paths_are_pruned_before_typing(tmp_path):
     assert got["nominal"][0] < 0.9 * got["all"][0]
 
 
+_COMPILER = """
+import json, os, sys, time
+import nhstab
+from nhstab import kernels
+print("ready", flush=True)
+while not os.path.exists(sys.argv[1]):  # both start the compile together
+    time.sleep(0.01)
+kernels.compile_one(nhstab.LinearFeedback, nhstab.PPR)
+st = getattr(kernels.kernel(nhstab.LinearFeedback, nhstab.PPR), kernels.LOOP).stats
+print(json.dumps([sum(st.cache_misses.values()), sum(st.cache_hits.values())]))
+"""
+
+
+@pytest.mark.slow
+def test_two_processes_needing_one_kernel_compile_it_once(tmp_path):
+    """Two processes that need the same uncached kernel at once (two test workers, parallel
+    sweeps, a launcher's jobs): one compiles it, the other waits and loads it from the cache
+    (a cache hit), instead of both compiling it."""
+    import os
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    go = tmp_path / "go"
+    procs = [subprocess.Popen([sys.executable, "-c", _COMPILER, str(go)], env=env,
+                              stdout=subprocess.PIPE, text=True) for _ in range(2)]
+    for p in procs:
+        assert p.stdout.readline().strip() == "ready"
+    go.touch()
+    got = []
+    for p in procs:
+        out, _ = p.communicate(timeout=900)
+        assert p.returncode == 0
+        got.append(tuple(json.loads(out.strip().splitlines()[-1])))
+    assert sorted(got) == [(0, 1), (1, 0)], got  # one compile (a miss), one load (a hit)
+
+
 def test_the_runner_compiles_the_kernels_of_the_paths_its_runs_use(monkeypatch):
     """Before any run, the runner compiles each batch's kernel with the paths its settings use
     (a sampled sweep's kernel is not the nominal one, which would be compiled for nothing)."""
