@@ -85,3 +85,26 @@ def test_the_example_plugin_runs_by_name_after_pip_install(tmp_path):
                            "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "super_twisting"
+
+
+def test_a_runner_without_plugin_configs_first_on_the_path_breaks_no_hydra_app(tmp_path):
+    """The search-path plug-in runs for every Hydra app in the environment. With another
+    ``runner`` first on the path (an older nhstab, as the benchmarks' reference checkout is,
+    or another project's package of that name) it adds nothing, and the app composes."""
+    (tmp_path / "runner").mkdir()
+    (tmp_path / "runner" / "__init__.py").write_text("")
+    (tmp_path / "runner" / "compose.py").write_text("# no plugin_config_packages here\n")
+    (tmp_path / "conf").mkdir()
+    (tmp_path / "conf" / "config.yaml").write_text("a: 1\n")
+    code = ("from hydra import compose, initialize_config_dir\n"
+            f"with initialize_config_dir(config_dir={str(tmp_path / 'conf')!r},"
+            " version_base='1.3'):\n"
+            "    print(compose('config').a)\n")
+    import os
+
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(tmp_path)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env,
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip() == "1"

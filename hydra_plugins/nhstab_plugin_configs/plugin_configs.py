@@ -10,6 +10,11 @@ and Hydra (every ``nhstab-run``, the compose API, the sweepers) then finds
 ``controller=super_twisting`` in it after ``pip install``, with no ``--config-dir``: this is
 Hydra's ``SearchPathPlugin`` convention. nhstab's own configs come first, so a plug-in cannot
 shadow them.
+
+Hydra runs every installed ``SearchPathPlugin`` for every app in the environment, whichever
+``runner`` comes first on the path (another checkout of nhstab, an older release, none at
+all): where that one has no plug-in configs to give, this adds nothing instead of failing
+every Hydra app.
 """
 
 from __future__ import annotations
@@ -22,7 +27,10 @@ class NhstabPluginConfigs(SearchPathPlugin):
     """Append ``pkg://<package>`` of every ``nhstab.configs`` entry point."""
 
     def manipulate_search_path(self, search_path: ConfigSearchPath) -> None:
-        from runner.compose import plugin_config_packages
+        try:
+            from runner.compose import plugin_config_packages
+        except ImportError:  # another runner first on the path (or none): nothing to add
+            return
 
         for name, package in plugin_config_packages().items():
             search_path.append(provider=f"nhstab-plugin:{name}", path=f"pkg://{package}")
