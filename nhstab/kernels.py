@@ -346,11 +346,11 @@ def compile_one(cls: type, plant: type | None = None, parts: tuple[bool, ...] | 
 
 @contextmanager
 def _one_compiler(path: Path) -> Iterator[None]:
-    """Hold an exclusive ``flock`` on ``path`` (created if absent) while inside. The kernel
-    released when its holder exits, it cannot outlive a killed compile. Where ``flock`` is
-    missing or does not exclude (Windows, some network file systems), every process
-    compiles as without the lock: the cost of a duplicate compile, never a wrong kernel
-    (numba writes its cache files atomically)."""
+    """Hold an exclusive ``flock`` on ``path`` (created if absent) while inside. The operating
+    system releases it when its holder exits, so a killed compile leaves no lock held. Where
+    ``flock`` is missing or does not exclude (Windows, some network file systems), every
+    process compiles as without the lock: the cost of a duplicate compile, never a wrong
+    kernel (numba writes its cache files atomically)."""
     try:
         import fcntl
     except ImportError:  # pragma: no cover - not POSIX
