@@ -36,7 +36,8 @@ def source_hash() -> str:
 @lru_cache(maxsize=1)
 def kernel_source_hash() -> str:
     """Hash of the files whose functions are compiled into the kernel (numba cache key)."""
-    files = [_ROOT / name for name in ("kernel.py", "kernel_loop.py", "kernels.py", "metrics.py",
+    files = [_ROOT / name for name in ("kernel.py", "kernel_loop.py", "chunk_loop.py",
+                                       "law_part.py", "plant_part.py", "kernels.py", "metrics.py",
                                        "layout.py", "plants.py", "_numba_pipeline.py")]
     files += list((_ROOT / "controllers").glob("*.py"))
     return _hash_files(files)

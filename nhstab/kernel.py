@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 
 from .layout import layout, names, pack
 from .vocabulary import SIMULATION_STATUSES
@@ -243,3 +243,125 @@ def record_row(out, b, r, t, x, u, d, aux, n_aux, physical, y, f):
     the same in all), instead of its IR inlined into each (docs/benchmarks.md, "Kernel
     compile time"). It runs once per recorded row, not per stage."""
     _record(out, b, r, t, x, u, d, aux, n_aux, physical, y, f)
+
+
+# --------------------------------------------------------------------------------------------
+# Pieces of both loops that do not depend on the law or the plant
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, inline="always")
+def chained_inputs(fid, ierr, u):
+    """The chained inputs as the actuators deliver them (``thesis``: v1, v2, w; ``chained``:
+    v1, v2, w not being applied): ``gain * u + bias`` per channel, ``ierr`` holding the gains
+    (row 0) and biases (row 1), or no rows for the nominal inputs (untouched, bit for bit). A
+    law without w commands 0 on it (notes §1), so at ``thesis`` a bias on w acts alone. (A
+    loop of three with a test, not a loop of 2 or 3: a trip count known when compiling is
+    unrolled, and an inner loop left in a loop over the runs keeps that loop from
+    vectorizing.)"""
+    if ierr.shape[0] > 0:
+        for i in range(3):
+            if i < 2 or fid == 0:
+                c = u[i]
+                if math.isnan(c) and i == 2:
+                    c = 0.0
+                u[i] = ierr[0, i] * c + ierr[1, i]
+
+
+@njit(cache=True, inline="always")
+def delayed_inputs(fid, buf, u, f):
+    """Actuator delay of ``buf.shape[0]`` control periods (sampled control; called once per
+    sampling instant): the inputs delivered now (``f`` at ``physical``, else ``u``) join the
+    delay line ``buf`` (oldest first; at the start every row is the delivery of a zero
+    command) and its oldest row, the delivery of that many periods earlier, takes their
+    place. A line of no rows is no delay."""
+    nd = buf.shape[0]
+    if nd == 0:
+        return
+    n = 2 if fid == 2 else 3
+    for i in range(n):
+        now = f[i] if fid == 2 else u[i]
+        old = buf[0, i]
+        for j in range(nd - 1):
+            buf[j, i] = buf[j + 1, i]
+        buf[nd - 1, i] = now
+        if fid == 2:
+            f[i] = old
+        else:
+            u[i] = old
+
+
+@njit(cache=True, inline="always")
+def input_errors(gain, ibias):
+    """The input-channel errors as the loops read them: rows (gains, biases), or no rows when
+    every gain is 1 and every bias 0 (the nominal path, bit for bit)."""
+    nominal = True
+    for i in range(3):
+        if gain[i] != 1.0 or ibias[i] != 0.0:
+            nominal = False
+    out = np.empty((0 if nominal else 2, 3))
+    if not nominal:
+        for i in range(3):
+            out[0, i] = gain[i]
+            out[1, i] = ibias[i]
+    return out
+
+
+@njit(cache=True, inline="always")
+def tableau(method):
+    """(stages, coef, weights) of the explicit method ``method`` (:data:`METHOD_CODES`), whose
+    stage s uses ``y + h * coef[s] * k_{s-1}``: Euler, Heun, classic RK4 (notes §7)."""
+    if method == 0:
+        return 1, np.array([0.0]), np.array([1.0])
+    if method == 1:
+        return 2, np.array([0.0, 1.0]), np.array([0.5, 0.5])
+    return 4, np.array([0.0, 0.5, 0.5, 1.0]), np.array([1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0,
+                                                        1.0 / 6.0])
+
+
+@njit(cache=True, inline="always")
+def zero_delivery(i, bias_i, nominal, has_w, fid, fmax, vmax):
+    """What input channel i delivers for a zero command (its bias, saturated): the initial
+    rows of the actuator delay line. A law without w leaves w NaN ("applies 0") unless a bias
+    on w delivers something (at ``thesis``)."""
+    c = bias_i
+    if i == 2 and not has_w and (nominal or fid != 0):
+        c = np.nan
+    return clip(c, fmax[i]) if fid == 2 and i < 2 else clip(c, vmax[i])
+
+
+@njit(cache=True, inline="always")
+def left_domain(physical, ai, y, margin):
+    """Whether the arm reached the chart's edge |angle| >= pi/2 - margin (``physical``; the
+    angle is joint ``ai`` of the plant's state, and a plant without a passive joint angle,
+    ``angle_index`` None, passed as -1, has no edge)."""
+    return physical and ai >= 0 and abs(y[max(ai, 0)]) >= HALF_PI - margin
+
+
+@njit(cache=True, inline="always")
+def theta_arg(fid, ai, y, x):
+    """What the loops maximize for max |theta|: the joint angle ``y[ai]`` at ``physical`` (for
+    a plant whose q holds it, ``ai`` >= 0), else x3. theta is the plant part's
+    ``theta_from_arg`` of its maximum modulus (the plant's ``angle`` is monotone in x3), so a
+    loop takes one arctangent per run instead of one per step."""
+    if fid == 2 and ai >= 0:
+        return y[ai]
+    return x[2]
+
+
+# --------------------------------------------------------------------------------------------
+# The parts of the batch-major loop (docs/simulator.md, "Compile once per part")
+# --------------------------------------------------------------------------------------------
+#: what a part reads of the loop's arena (``off``, an int64 vector): the first row of each
+#: block and the blocks' sizes, by name. ``p``/``n_p``, ``src`` and ``dst`` are the chart's
+#: parameters, source state and destination, set by the loop before each call of it
+SLOT = layout("PartSlot", (
+    "tf", "n_tf", "x", "z", "nz", "cp", "n_cp", "u", "dz", "aux", "n_aux", "work", "n_work",
+    "ierr", "nierr", "clip_v", "p", "n_p", "src", "dst", "ys", "xm", "use_noise", "d", "f",
+    "k1", "bias", "act", "first", "macc", "pd", "n_pd", "pc", "n_pc"))
+#: what a part reads of the loop's float vector (``fv``): the input limits
+FV = layout("PartFloat", ("vmax0", "vmax1", "vmax2", "fmax0", "fmax1"))
+_A2 = types.float64[:, ::1]
+#: the signature of every part: ``part(fid, t, arena, off, fv, n)`` over the first ``n``
+#: columns (runs) of the arena, compiled once per law or plant and called by the loop
+#: through numba's first-class function type
+PART_SIG = types.none(types.int64, types.float64, _A2, types.int64[::1], types.float64[::1],
+                      types.int64)

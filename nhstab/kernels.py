@@ -62,6 +62,9 @@ __all__ = ["LOOP", "kernel", "kernel_key", "compile_kernels", "is_compiled", "no
            "features_for"]
 
 _TEMPLATE = Path(__file__).with_name("kernel_loop.py")
+_LOOP_TEMPLATE = Path(__file__).with_name("chunk_loop.py")
+_LAW_TEMPLATE = Path(__file__).with_name("law_part.py")
+_PLANT_TEMPLATE = Path(__file__).with_name("plant_part.py")
 _MARK = "# END-OF-HEADER"
 #: CPU seconds one kernel's cold compile is expected to take on a machine that has recorded
 #: none yet (afterwards each compile records its own: :func:`recorded_costs`): the mean of the
@@ -171,38 +174,12 @@ def _cache_root() -> Path:
     return Path(base) / "nhstab_kernels"
 
 
-def _bindings(module: str, has_update: bool, plant: type | None = None,
-              parts: tuple[bool, ...] | None = None,
-              features: Features = NOMINAL) -> dict[str, str]:
-    """The header line of every ``# bound: <role>`` of the template, for a law, a plant, the
-    metric parts computed (default all) and the run-time paths compiled in."""
-    from .metrics import ALL_PARTS, kernel_binding
-    from .plants import PlantFunctions
-
-    plant = plant or _default_plant()
-    out = {"law": f"from {module} import law as _law",
-           "update": (f"from {module} import update as _update" if has_update
-                      else "from nhstab.kernels import no_update as _update")}
-    for role in PlantFunctions.ROLES:
-        fn = getattr(plant.functions, role).py_func
-        out[role] = f"from {fn.__module__} import {fn.__name__} as _{role}"
-    out["angle_index"] = f"_ANGLE = {-1 if plant.angle_index is None else plant.angle_index}"
-    out["metric_parts"] = f"_WANT = {tuple(parts or ALL_PARTS)!r}"
-    out["plugin_metrics"] = kernel_binding(parts)
-    out["has_update"] = f"_HAS_UPDATE = {has_update!r}"
-    out["law_constants"] = f"_LAW_CONSTANTS = {features.constants!r}"
-    for role in Features._fields[:3]:
-        out[role] = f"_{role.upper()} = {getattr(features, role)!r}"
-    return out
-
-
-def _source(module: str, has_update: bool, plant: type | None = None,
-            parts: tuple[bool, ...] | None = None, features: Features = NOMINAL) -> str:
-    text = _TEMPLATE.read_text()
+def _generate(template: Path, bound: dict[str, str]) -> str:
+    """``template``'s text with every ``# bound: <role>`` line of its header replaced."""
+    text = template.read_text()
     head, sep, body = text.partition(_MARK)
-    if not sep:  # pragma: no cover - the template always has it
-        raise RuntimeError(f"{_TEMPLATE}: no {_MARK} line")
-    bound = _bindings(module, has_update, plant, parts, features)
+    if not sep:  # pragma: no cover - the templates always have it
+        raise RuntimeError(f"{template}: no {_MARK} line")
     lines = []
     for line in head.splitlines():
         code, tag, role = line.partition("  # bound: ")
@@ -210,6 +187,46 @@ def _source(module: str, has_update: bool, plant: type | None = None,
             line = bound[role.strip()]
         lines.append(line)
     return "\n".join(lines) + "\n" + sep + body
+
+
+def _plant_bindings(plant: type) -> dict[str, str]:
+    from .plants import PlantFunctions
+
+    out = {}
+    for role in PlantFunctions.ROLES:
+        fn = getattr(plant.functions, role).py_func
+        out[role] = f"from {fn.__module__} import {fn.__name__} as _{role}"
+    out["angle_index"] = f"_ANGLE = {-1 if plant.angle_index is None else plant.angle_index}"
+    return out
+
+
+def _law_bindings(module: str, has_update: bool, constants: tuple) -> dict[str, str]:
+    return {"law": f"from {module} import law as _law",
+            "update": (f"from {module} import update as _update" if has_update
+                       else "from nhstab.kernels import no_update as _update"),
+            "law_constants": f"_LAW_CONSTANTS = {constants!r}"}
+
+
+def _path_bindings(parts: tuple[bool, ...] | None, features: Features) -> dict[str, str]:
+    from .metrics import ALL_PARTS, kernel_binding
+
+    out = {"metric_parts": f"_WANT = {tuple(parts or ALL_PARTS)!r}",
+           "plugin_metrics": kernel_binding(parts)}
+    for role in Features._fields[:3]:
+        out[role] = f"_{role.upper()} = {getattr(features, role)!r}"
+    return out
+
+
+def _source(module: str, has_update: bool, plant: type | None = None,
+            parts: tuple[bool, ...] | None = None, features: Features = NOMINAL) -> str:
+    """The per-pair kernel's text (:mod:`nhstab.kernel_loop`)."""
+    plant = plant or _default_plant()
+    bound = {**_law_bindings(module, has_update, features.constants),
+             **_path_bindings(parts, features),
+             "plant_part": f"import {_plant_part(plant).stem} as _plant",
+             "angle_index": _plant_bindings(plant)["angle_index"],
+             "has_update": f"_HAS_UPDATE = {has_update!r}"}
+    return _generate(_TEMPLATE, bound)
 
 
 def _variant(parts: tuple[bool, ...] | None, features: Features = NOMINAL) -> str:
@@ -247,13 +264,8 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-@cache
-def _load(cls: type, plant: type, parts: tuple[bool, ...] | None = None,
-          features: Features = NOMINAL) -> ModuleType:
-    module, has_update = check_law(cls)
-    check_plant(plant)
-    path, stem = _paths(cls, plant, parts, features)
-    text = _source(module, has_update, plant, parts, features)
+def _import(path: Path, stem: str, text: str) -> ModuleType:
+    """Write ``text`` to ``path`` (unless it holds it already) and import it as ``stem``."""
     if not path.exists() or path.read_text() != text:
         _write_atomic(path, text)
     spec = importlib.util.spec_from_file_location(stem, path)
@@ -263,37 +275,203 @@ def _load(cls: type, plant: type, parts: tuple[bool, ...] | None = None,
     return mod
 
 
+@cache
+def _load(cls: type, plant: type, parts: tuple[bool, ...] | None = None,
+          features: Features = NOMINAL) -> ModuleType:
+    module, has_update = check_law(cls)
+    check_plant(plant)
+    _plant_part(plant).module()  # the per-pair kernel imports it
+    path, stem = _paths(cls, plant, parts, features)
+    return _import(path, stem, _source(module, has_update, plant, parts, features))
+
+
+# --------------------------------------------------------------------------------------------
+# The parts of the batch-major loop, each compiled once (docs/simulator.md, "Compile once per
+# part"): the loop per set of paths, a law's part per law (and constants), a plant's per plant
+# --------------------------------------------------------------------------------------------
+class Part(NamedTuple):
+    """One separately compiled part: its kind (``loop``, ``law``, ``plant``), the name its
+    compile cost is recorded under, its generated file and module name, and what to bind."""
+
+    kind: str
+    label: str
+    path: Path
+    stem: str
+    bound: tuple[tuple[str, str], ...]
+    #: how to rebuild it in a compile worker: (kind, picklable arguments)
+    spec: tuple
+
+    def module(self) -> ModuleType:
+        return _import_part(self)
+
+    @property
+    def marker(self) -> Path:
+        return self.path.with_suffix(".compiled")
+
+    def is_compiled(self) -> bool:
+        return self.marker.exists()
+
+
+@cache
+def _import_part(part: Part) -> ModuleType:
+    template = {"loop": _LOOP_TEMPLATE, "law": _LAW_TEMPLATE, "plant": _PLANT_TEMPLATE}
+    return _import(part.path, part.stem, _generate(template[part.kind], dict(part.bound)))
+
+
+def _key(template: Path, *classes: type) -> str:
+    """Hash of a part's template, nhstab's kernel sources and the classes' sources."""
+    h = hashlib.sha256()
+    h.update(kernel_source_hash().encode())
+    h.update(template.read_bytes())
+    for part in classes:
+        h.update(f"{part.__module__}:{part.__qualname__}".encode())
+        plugin = plugin_of(part)
+        if plugin is not None:
+            h.update(f"{plugin.dist} {plugin.version}".encode())
+        for path in law_source_files(part):
+            h.update(str(path.name).encode())
+            h.update(path.read_bytes())
+    if template == _LOOP_TEMPLATE:
+        h.update(plugin_key().encode())  # bound into the loop (metrics.kernel_binding)
+    return h.hexdigest()[:16]
+
+
+def _part(kind: str, name: str, key: str, variant: str, bound: dict, spec: tuple) -> Part:
+    stem = f"nhstab_{kind}_{name}_{key}{variant}".replace("-", "_").replace(" ", "_")
+    label = kind if kind == "loop" else f"{kind}-{name}"
+    return Part(kind, label + variant, _cache_root() / "parts" / key / f"{stem}.py", stem,
+                tuple(sorted(bound.items())), spec)
+
+
+@cache
+def _loop_part(parts: tuple[bool, ...] | None, features: Features) -> Part:
+    paths = features._replace(constants=())
+    return _part("loop", "chunk", _key(_LOOP_TEMPLATE), _variant(parts, paths),
+                 _path_bindings(parts, paths), ("loop", parts, tuple(paths)))
+
+
+@cache
+def _law_part(cls: type, constants: tuple = ()) -> Part:
+    module, has_update = check_law(cls)
+    return _part("law", getattr(cls, "name", cls.__name__), _key(_LAW_TEMPLATE, cls),
+                 _variant(None, NOMINAL._replace(constants=constants)),
+                 _law_bindings(module, has_update, constants),
+                 ("law", (cls.__module__, cls.__qualname__), constants))
+
+
+@cache
+def _plant_part(plant: type) -> Part:
+    check_plant(plant)
+    return _part("plant", getattr(plant, "name", plant.__name__), _key(_PLANT_TEMPLATE, plant),
+                 "", _plant_bindings(plant), ("plant", (plant.__module__, plant.__qualname__)))
+
+
+def kernel_parts(cls: type, plant: type | None = None, parts: tuple[bool, ...] | None = None,
+                 features: Features | None = None) -> tuple[Part, ...]:
+    """The separately compiled parts the kernel of law ``cls`` and plant ``plant`` is made of:
+    the loop of its paths and metric parts, the law's part, the plant's part (and, when
+    :data:`LOOP` is ``run_batch``, the per-pair kernel)."""
+    plant = plant or _default_plant()
+    feats = Features(*(features or NOMINAL))
+    parts = _full_is_none(parts)
+    out = (_loop_part(parts, feats), _law_part(cls, feats.constants), _plant_part(plant))
+    if LOOP == "run_batch":
+        path, stem = _paths(cls, plant, parts, feats)
+        out += (Part("pair", _label(cls, plant) + _variant(parts, feats), path, stem, (),
+                     ("pair", (cls.__module__, cls.__qualname__),
+                      (plant.__module__, plant.__qualname__), parts, tuple(feats))),)
+    return out
+
+
+def _loop_signature(args: tuple) -> tuple:
+    """The batch-major loop's numba signature for these arguments (after the parts)."""
+    import numba
+    from numba import types
+
+    from .kernel import PART_SIG
+
+    fn = types.FunctionType(PART_SIG)
+    return (fn,) * 6 + (types.int64, types.boolean) + tuple(numba.typeof(a) for a in args)
+
+
+def _fingerprint(args: tuple) -> tuple:
+    return tuple((a.dtype.str, a.ndim, a.flags.c_contiguous, a.flags.writeable)
+                 if isinstance(a, np.ndarray) else type(a) for a in args)
+
+
+class Kernel:
+    """The kernel of a law and a plant class: the batch-major loop of its paths with the law's
+    and the plant's parts (:meth:`run_chunk`), and the per-pair module (``run_batch``,
+    ``evaluate_single``, ``theta_of``, generated on first use of one of them)."""
+
+    def __init__(self, cls: type, plant: type, parts: tuple[bool, ...] | None,
+                 features: Features):
+        _, has_update = check_law(cls)
+        self._pair_args = (cls, plant, parts, features)
+        loop, law, plant_part = (p.module() for p in kernel_parts(cls, plant, parts,
+                                                                  features)[:3])
+        self.loop = loop.run_chunk
+        self._head = (law.law_chunk, law.update_chunk, plant_part.chart_chunk,
+                      plant_part.forces_chunk, plant_part.derivative_chunk,
+                      plant_part.theta_final_chunk,
+                      -1 if plant.angle_index is None else plant.angle_index, has_update)
+        self._entries: dict[tuple, Callable] = {}
+        #: the loop's arguments after the parts, in order (:func:`batch_args`)
+        self.parameters = tuple(inspect.signature(self.loop.py_func).parameters)[8:]
+
+    def entry(self, args: tuple) -> Callable:
+        """The compiled loop for these arguments (compiled, or loaded from numba's cache, on
+        the first call with their types)."""
+        fp = _fingerprint(args)
+        fn = self._entries.get(fp)
+        if fn is None:
+            sig = _loop_signature(args)
+            self.loop.compile(sig)
+            fn = self._entries[fp] = self.loop.overloads[sig].entry_point
+        return fn
+
+    def run_chunk(self, *args) -> None:
+        """The runs ``lo`` to ``hi - 1`` of the batch (``args``: :func:`batch_args`, then
+        ``lo``, ``hi``) through the batch-major loop."""
+        self.entry(args)(*self._head, *args)
+
+    def __getattr__(self, name: str):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(_load(*self._pair_args), name)
+
+
+@cache
+def _kernel(cls: type, plant: type, parts: tuple[bool, ...] | None,
+            features: Features) -> Kernel:
+    return Kernel(cls, plant, parts, features)
+
+
 def kernel(cls: type, plant: type | None = None, parts: tuple[bool, ...] | None = None,
-           features: Features | None = None) -> ModuleType:
-    """The specialized kernel module of law class ``cls`` and plant class ``plant`` (default
+           features: Features | None = None) -> Kernel:
+    """The kernel of law class ``cls`` and plant class ``plant`` (default
     :class:`~nhstab.FreeLink`) computing the metric ``parts`` (default all) with the run-time
-    paths ``features`` (default :data:`NOMINAL`): ``run_batch``, ``evaluate_single``,
-    ``theta_of``."""
-    return _load(cls, plant or _default_plant(), _full_is_none(parts),
-                 Features(*(features or NOMINAL)))
+    paths ``features`` (default :data:`NOMINAL`): ``run_chunk``, and ``run_batch``,
+    ``evaluate_single``, ``theta_of`` of the per-pair module."""
+    return _kernel(cls, plant or _default_plant(), _full_is_none(parts),
+                   Features(*(features or NOMINAL)))
 
 
 def _full_is_none(parts: tuple[bool, ...] | None) -> tuple[bool, ...] | None:
     return None if parts is None or all(parts) else tuple(bool(p) for p in parts)
 
 
-def _marker(cls: type, plant: type | None = None, parts: tuple[bool, ...] | None = None,
-            features: Features | None = None) -> Path:
-    return _paths(cls, plant, _full_is_none(parts),
-                  Features(*(features or NOMINAL)))[0].with_suffix(".compiled")
-
-
 def is_compiled(cls: type, plant: type | None = None, parts: tuple[bool, ...] | None = None,
                 features: Features | None = None) -> bool:
-    """Whether the kernel is in the on-disk cache already (a start loads, not compiles)."""
-    return _marker(cls, plant, parts, features).exists()
+    """Whether every part of the kernel is in the on-disk cache already (a start loads, not
+    compiles)."""
+    return all(p.is_compiled() for p in kernel_parts(cls, plant, parts, features))
 
 
-def batch_args(mod: ModuleType, **kw) -> tuple:
+def batch_args(mod: Kernel, **kw) -> tuple:
     """The positional arguments of the loop (:data:`LOOP`; ``run_batch`` and ``run_chunk`` take
     the same) in order, from keywords (one place)."""
-    names = inspect.signature(getattr(mod, LOOP).py_func).parameters
-    return tuple(kw[n] for n in names)
+    return tuple(kw[n] for n in mod.parameters)
 
 
 def _empty_batch() -> dict:
@@ -313,34 +491,65 @@ def _empty_batch() -> dict:
     )
 
 
-def compile_one(cls: type, plant: type | None = None, parts: tuple[bool, ...] | None = None,
-                features: Features | None = None) -> float:
-    """Compile (or load from the cache) the kernel of law ``cls`` and plant class ``plant``
-    computing the metric ``parts`` (default all) with the paths ``features`` (default
-    :data:`NOMINAL`); returns the seconds it took.
+def _compile(part: Part) -> None:
+    """Compile (or load from numba's cache) what ``part`` holds."""
+    from .kernel import PART_SIG
 
-    One process at a time compiles a kernel (:func:`_one_compiler`): another that needs it
-    meanwhile (a second test worker, a parallel sweep, a local launcher's job) waits, then
-    loads what the first wrote to the cache instead of compiling it a second time."""
-    plant = plant or _default_plant()
+    if part.kind == "pair":
+        mod = _load(_by_name(*part.spec[1]), _by_name(*part.spec[2]), part.spec[3],
+                    Features(*part.spec[4]))
+        empty = _empty_batch()
+        mod.run_batch(*(empty[n] for n in inspect.signature(mod.run_batch.py_func).parameters))
+        return
+    mod = part.module()
+    if part.kind == "loop":
+        empty = _empty_batch()
+        mod.run_chunk.compile(_loop_signature(tuple(empty[n] for n in tuple(
+            inspect.signature(mod.run_chunk.py_func).parameters)[8:])))
+        return
+    names = ("law_chunk", "update_chunk") if part.kind == "law" else (
+        "chart_chunk", "forces_chunk", "derivative_chunk", "theta_final_chunk")
+    for name in names:
+        getattr(mod, name).compile(PART_SIG)
+
+
+def compile_part(part: Part) -> float:
+    """Compile (or load from the cache) one part; the seconds it took. One process at a time
+    compiles a part (:func:`_one_compiler`): another that needs it meanwhile (a second test
+    worker, a parallel sweep, a local launcher's job) waits, then loads what the first wrote
+    to the cache instead of compiling it a second time."""
     t0, c0 = time.perf_counter(), time.process_time()
-    mod = kernel(cls, plant, parts, features)
-    marker = _marker(cls, plant, parts, features)
-    with _one_compiler(marker.with_suffix(".lock")):
-        compiled_here = not marker.exists()  # else another process compiled it meanwhile
+    with _one_compiler(part.marker.with_suffix(".lock")):
+        compiled_here = not part.marker.exists()  # else another process compiled it meanwhile
         try:
-            getattr(mod, LOOP)(*batch_args(mod, **_empty_batch()))
-        except Exception as exc:  # noqa: BLE001 - any numba error: say which law, briefly
+            _compile(part)
+        except Exception as exc:  # noqa: BLE001 - any numba error: say which part, briefly
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise KernelError(f"law {getattr(cls, 'name', cls.__name__)!r} ({cls.__module__})"
-                              f" on plant {getattr(plant, 'name', plant.__name__)!r}"
-                              f" ({plant.__module__}): its kernel does not compile: {first}"
+            raise KernelError(f"{_what(part)}: its kernel part does not compile: {first}"
                               ) from None
         if compiled_here:
-            _write_atomic(marker, f"{time.perf_counter() - t0:.1f}\n")
-            feats = Features(*(features or NOMINAL))
-            _record_cost(_label(cls, plant) + _variant(_full_is_none(parts), feats),
-                         time.process_time() - c0)
+            _write_atomic(part.marker, f"{time.perf_counter() - t0:.1f}\n")
+            _record_cost(part.label, time.process_time() - c0)
+    return time.perf_counter() - t0
+
+
+def _what(part: Part) -> str:
+    if part.kind in ("law", "plant"):
+        module, qualname = part.spec[1]
+        return f"{part.kind} {part.label.split('-', 1)[1]!r} ({module})"
+    return part.label
+
+
+def compile_one(cls: type, plant: type | None = None, parts: tuple[bool, ...] | None = None,
+                features: Features | None = None) -> float:
+    """Compile (or load from the cache) every part of the kernel of law ``cls`` and plant class
+    ``plant`` computing the metric ``parts`` (default all) with the paths ``features`` (default
+    :data:`NOMINAL`) that is not compiled yet (:func:`compile_part`); returns the seconds it
+    took."""
+    t0 = time.perf_counter()
+    for part in kernel_parts(cls, plant, parts, features):
+        if not part.is_compiled():
+            compile_part(part)
     return time.perf_counter() - t0
 
 
@@ -425,56 +634,71 @@ def _by_name(module: str, qualname: str) -> type:
     return obj
 
 
-def _compile_by_name(law: tuple[str, str], plant: tuple[str, str],
-                     features: tuple = NOMINAL) -> float:
-    return compile_one(_by_name(*law), _by_name(*plant), features=Features(*features))
+def _part_of(spec: tuple) -> Part:
+    """The part a compile worker rebuilds from :attr:`Part.spec`."""
+    kind = spec[0]
+    if kind == "loop":
+        return _loop_part(spec[1], Features(*spec[2]))
+    if kind == "law":
+        return _law_part(_by_name(*spec[1]), spec[2])
+    if kind == "plant":
+        return _plant_part(_by_name(*spec[1]))
+    law, plant, parts, feats = spec[1:]
+    return kernel_parts(_by_name(*law), _by_name(*plant), parts, Features(*feats))[-1]
+
+
+def _compile_spec(spec: tuple) -> float:
+    return compile_part(_part_of(spec))
 
 
 def compile_kernels(pairs: Iterable[tuple[type, type] | tuple[type, type, Features] | type],
                     progress: Callable[[str], None] | None = None) -> dict[str, float]:
-    """Compile the kernels of these (law class, plant class[, features]) that are not cached
-    yet (a bare law class means the default plant, no features :data:`NOMINAL`); ``law-plant``
-    label (and the features' suffix) -> seconds.
+    """Compile the parts of the kernels of these (law class, plant class[, features]) that are
+    not cached yet (a bare law class means the default plant, no features :data:`NOMINAL`);
+    part name (:attr:`Part.label`) -> seconds.
 
-    Several are compiled in parallel processes (one per core, at most one per kernel);
+    Several parts are compiled in parallel processes (one per core, at most one per part);
     ``progress`` receives one line before the compile (what, how long roughly) and one per
-    kernel done.
+    part done.
     """
-    todo = []
+    todo: dict[Path, Part] = {}
     for spec in dict.fromkeys(
             (p + (NOMINAL,))[:3] if isinstance(p, tuple) else (p, _default_plant(), NOMINAL)
             for p in pairs):
         check_law(spec[0])
         check_plant(spec[1])
-        if not is_compiled(spec[0], spec[1], features=spec[2]):
-            todo.append(spec)
+        for part in kernel_parts(spec[0], spec[1], features=spec[2]):
+            if not part.is_compiled():
+                todo.setdefault(part.path, part)
     if not todo:
         return {}
     say = progress or (lambda line: None)
-    names = [_label(law, plant) + _variant(None, feats) for law, plant, feats in todo]
-    workers = min(len(todo), os.cpu_count() or 1)
-    say(f"compiling the simulation kernel of {', '.join(names)} (first use on this machine;"
-        f" about {compile_estimate(names, workers):.0f} s on {workers} core(s), cached"
-        " afterwards)")
+    # the longest first, so that the last worker to finish is not the one that took the loop
+    recorded = recorded_costs()
+    parts = sorted(todo.values(), key=lambda p: -kernel_cost(p.label, recorded))
+    names = [p.label for p in parts]
+    workers = min(len(parts), os.cpu_count() or 1)
+    say(f"compiling the simulation kernel's parts {', '.join(names)} (first use on this"
+        f" machine; about {compile_estimate(names, workers):.0f} s on {workers} core(s),"
+        " cached afterwards)")
     done: dict[str, float] = {}
     t0 = time.perf_counter()
     if workers == 1:
-        for (law, plant, feats), name in zip(todo, names, strict=True):
-            done[name] = compile_one(law, plant, features=feats)
-            say(f"  compiled {name} ({len(done)}/{len(todo)}) in {done[name]:.0f} s")
+        for part in parts:
+            done[part.label] = compile_part(part)
+            say(f"  compiled {part.label} ({len(done)}/{len(parts)}) in"
+                f" {done[part.label]:.0f} s")
         return done
     import multiprocessing
 
     ctx = multiprocessing.get_context("spawn")  # numba's threads do not survive a fork
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        futs = {pool.submit(_compile_by_name, (law.__module__, law.__qualname__),
-                            (plant.__module__, plant.__qualname__), tuple(feats)): n
-                for (law, plant, feats), n in zip(todo, names, strict=True)}
+        futs = {pool.submit(_compile_spec, part.spec): part.label for part in parts}
         from concurrent.futures import as_completed
 
         for fut in as_completed(futs):
             name = futs[fut]
             done[name] = fut.result()
-            say(f"  compiled {name} ({len(done)}/{len(todo)}) after"
+            say(f"  compiled {name} ({len(done)}/{len(parts)}) after"
                 f" {time.perf_counter() - t0:.0f} s")
     return done
