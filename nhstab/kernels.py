@@ -58,20 +58,20 @@ from .registry import plugin_of
 
 __all__ = ["LOOP", "kernel", "kernel_key", "compile_kernels", "is_compiled", "no_update",
            "law_source_files", "compile_estimate", "kernel_cost", "recorded_costs",
-           "DEFAULT_KERNEL_CPU_S", "WORKER_START_S", "KernelError", "Features", "NOMINAL",
-           "features_for"]
+           "DEFAULT_PART_CPU_S", "WORKER_START_S", "KernelError", "Features", "NOMINAL",
+           "features_for", "Kernel", "Part", "kernel_parts", "compile_part", "clear_caches"]
 
 _TEMPLATE = Path(__file__).with_name("kernel_loop.py")
 _LOOP_TEMPLATE = Path(__file__).with_name("chunk_loop.py")
 _LAW_TEMPLATE = Path(__file__).with_name("law_part.py")
 _PLANT_TEMPLATE = Path(__file__).with_name("plant_part.py")
 _MARK = "# END-OF-HEADER"
-#: CPU seconds one kernel's cold compile is expected to take on a machine that has recorded
-#: none yet (afterwards each compile records its own: :func:`recorded_costs`): the mean of the
-#: five kernels of a cold ``nhstab reproduce`` on the 2-core reference machine, 20.9-29.6 s each
-#: at load 7-10 (``python benchmarks/bench_announce.py --scenarios reproduce``, which prints
-#: the figure; docs/simulator.md, "The compile announcement")
-DEFAULT_KERNEL_CPU_S = 25.0
+#: CPU seconds a part's cold compile is expected to take, by kind, on a machine that has recorded
+#: none of that kind yet (afterwards each compile records its own: :func:`recorded_costs`):
+#: the loop, a law's part, a plant's part, and the per-pair kernel of the run-by-run loop,
+#: as measured on the 2-core reference machine (``python benchmarks/bench_announce.py``,
+#: which prints the figures; docs/simulator.md, "The compile announcement")
+DEFAULT_PART_CPU_S = {"loop": 17.0, "law": 3.0, "plant": 3.0, "pair": 25.0}
 #: CPU seconds a compile worker process takes to start, before its first compile (spawn,
 #: import numba and nhstab): ``python -c "import nhstab, nhstab.kernels, nhstab.plants,
 #: nhstab.controllers"`` took 0.72-0.75 s of CPU (user + system, GNU time, three runs)
@@ -301,6 +301,16 @@ class Part(NamedTuple):
     #: how to rebuild it in a compile worker: (kind, picklable arguments)
     spec: tuple
 
+    def source(self) -> str:
+        """The generated file's text."""
+        if self.kind == "pair":
+            law, plant, parts, feats = self.spec[1:]
+            cls = _by_name(*law)
+            return _source(check_law(cls)[0], check_law(cls)[1], _by_name(*plant), parts,
+                           Features(*feats))
+        template = {"loop": _LOOP_TEMPLATE, "law": _LAW_TEMPLATE, "plant": _PLANT_TEMPLATE}
+        return _generate(template[self.kind], dict(self.bound))
+
     def module(self) -> ModuleType:
         return _import_part(self)
 
@@ -314,8 +324,7 @@ class Part(NamedTuple):
 
 @cache
 def _import_part(part: Part) -> ModuleType:
-    template = {"loop": _LOOP_TEMPLATE, "law": _LAW_TEMPLATE, "plant": _PLANT_TEMPLATE}
-    return _import(part.path, part.stem, _generate(template[part.kind], dict(part.bound)))
+    return _import(part.path, part.stem, part.source())
 
 
 def _key(template: Path, *classes: type) -> str:
@@ -377,7 +386,7 @@ def kernel_parts(cls: type, plant: type | None = None, parts: tuple[bool, ...] |
     out = (_loop_part(parts, feats), _law_part(cls, feats.constants), _plant_part(plant))
     if LOOP == "run_batch":
         path, stem = _paths(cls, plant, parts, feats)
-        out += (Part("pair", _label(cls, plant) + _variant(parts, feats), path, stem, (),
+        out += (Part("pair", "pair-" + _label(cls, plant) + _variant(parts, feats), path, stem, (),
                      ("pair", (cls.__module__, cls.__qualname__),
                       (plant.__module__, plant.__qualname__), parts, tuple(feats))),)
     return out
@@ -455,6 +464,13 @@ def kernel(cls: type, plant: type | None = None, parts: tuple[bool, ...] | None 
     ``evaluate_single``, ``theta_of`` of the per-pair module."""
     return _kernel(cls, plant or _default_plant(), _full_is_none(parts),
                    Features(*(features or NOMINAL)))
+
+
+def clear_caches() -> None:
+    """Forget the kernels and parts made in this process (after the installed plug-ins
+    changed: their keys change with them)."""
+    for fn in (kernel_key, _load, _loop_part, _law_part, _plant_part, _import_part, _kernel):
+        fn.cache_clear()
 
 
 def _full_is_none(parts: tuple[bool, ...] | None) -> tuple[bool, ...] | None:
@@ -599,14 +615,22 @@ def recorded_costs() -> dict[str, float]:
     return out
 
 
+def part_kind(name: str) -> str:
+    """The kind of the part named ``name`` (:attr:`Part.label`): ``loop``, ``law``, ``plant``
+    or ``pair``."""
+    return name.split("-")[0].split("_")[0]
+
+
 def kernel_cost(name: str, recorded: dict[str, float]) -> float:
-    """CPU seconds kernel ``name`` is expected to take: its own last compile here, else the mean
-    of this machine's recorded compiles, else :data:`DEFAULT_KERNEL_CPU_S`."""
+    """CPU seconds part ``name`` is expected to take: its own last compile here, else the mean
+    of this machine's recorded compiles of its kind, else :data:`DEFAULT_PART_CPU_S`."""
     if name in recorded:
         return recorded[name]
-    if recorded:
-        return sum(recorded.values()) / len(recorded)
-    return DEFAULT_KERNEL_CPU_S
+    kind = part_kind(name)
+    same = [v for k, v in recorded.items() if part_kind(k) == kind]
+    if same:
+        return sum(same) / len(same)
+    return DEFAULT_PART_CPU_S.get(kind, DEFAULT_PART_CPU_S["pair"])
 
 
 def compile_estimate(names: Sequence[str], workers: int, load: float | None = None,

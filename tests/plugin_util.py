@@ -32,8 +32,9 @@ def write_package(root: Path, pkg: str, modules: dict[str, str], entry_points: s
 
 def clear_caches() -> None:
     for fn in (registry.plugins, registry._resolve_plugin, registry.plugin_provenance,
-               metrics.plugin_metrics, metrics.plugin_key, kernels.kernel_key):
+               metrics.plugin_metrics, metrics.plugin_key):
         fn.cache_clear()
+    kernels.clear_caches()
 
 
 def on_path(root: Path, pkg: str):

@@ -14,26 +14,33 @@ from nhstab import kernels
 
 
 def test_compile_message_says_what_and_how_long_then_progress(monkeypatch, tmp_path):
-    """A cold start is not silent: one line naming the laws and the estimated duration, then
-    one line per kernel compiled; a warm start says nothing."""
+    """A cold start is not silent: one line naming the parts to compile and the estimated
+    duration, then one line per part compiled; a warm start says nothing. Two laws on one
+    plant share the loop and the plant's part: each part is compiled once."""
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
-    compiled = set()
-    monkeypatch.setattr(kernels, "is_compiled", lambda *pair, **kw: pair in compiled)
-    monkeypatch.setattr(kernels, "compile_one", lambda *pair, **kw: compiled.add(pair) or 12.0)
+    kernels.clear_caches()
+
+    def compile_part(part):
+        part.marker.parent.mkdir(parents=True, exist_ok=True)
+        part.marker.touch()
+        return 6.0
+
+    monkeypatch.setattr(kernels, "compile_part", compile_part)
     monkeypatch.setattr(kernels.os, "cpu_count", lambda: 1)
     monkeypatch.setattr(kernels.os, "getloadavg", lambda: (0.0, 0.0, 0.0))
     lines: list[str] = []
     done = kernels.compile_kernels([nhstab.ASMC, nhstab.Backstepping, nhstab.ASMC], lines.append)
-    assert done == {"asmc-free_link": 12.0, "backstepping-free_link": 12.0}
-    assert lines[0].startswith(
-        "compiling the simulation kernel of asmc-free_link, backstepping-free_link")
-    # nothing recorded on this machine: the default per kernel, one after the other
-    assert f"about {2 * kernels.DEFAULT_KERNEL_CPU_S:.0f} s on 1 core(s)" in lines[0]
-    assert lines[1:] == ["  compiled asmc-free_link (1/2) in 12 s",
-                         "  compiled backstepping-free_link (2/2) in 12 s"]
+    assert set(done) == {"loop", "law-asmc", "plant-free_link", "law-backstepping"}
+    assert lines[0].startswith("compiling the simulation kernel's parts loop, ")
+    # nothing recorded on this machine: the default per kind, one after the other
+    expect = sum(kernels.DEFAULT_PART_CPU_S[k] for k in ("loop", "law", "law", "plant"))
+    assert f"about {expect:.0f} s on 1 core(s)" in lines[0]
+    assert lines[1] == "  compiled loop (1/4) in 6 s"
+    assert len(lines) == 5 and all(" in 6 s" in line for line in lines[1:])
     lines.clear()
     assert kernels.compile_kernels([nhstab.ASMC], lines.append) == {}
     assert lines == []
+    kernels.clear_caches()
 
 
 def _record(**costs) -> None:
@@ -48,42 +55,42 @@ def test_compile_estimate_is_the_recorded_costs_scheduled_on_the_workers(monkeyp
     the first free worker after its start-up, stretched by a load above the core count."""
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
     est = kernels.compile_estimate
-    assert est(["a", "b"], 1, load=0.0, cores=2) == 2 * kernels.DEFAULT_KERNEL_CPU_S
-    _record(a=10.0, b=20.0)
-    assert kernels.recorded_costs() == {"a": 10.0, "b": 20.0}
+    default = kernels.DEFAULT_PART_CPU_S
+    assert est(["loop", "law-a"], 1, load=0.0, cores=2) == default["loop"] + default["law"]
+    _record(**{"law__a": 10.0, "law__b": 20.0, "loop": 16.0})
+    assert kernels.recorded_costs() == {"law-a": 10.0, "law-b": 20.0, "loop": 16.0}
     start = kernels.WORKER_START_S
-    # a -> worker 0, b -> worker 1, c (unrecorded: the mean, 15) -> worker 0, free first
-    assert est(["a", "b", "c"], 2, load=0.0, cores=2) == max(start + 10 + 15, start + 20)
-    assert est(["b"], 1, load=1.9, cores=2) == 20.0  # a load within the cores: no stretch
-    assert est(["b"], 1, load=6.0, cores=2) == 20.0 * 3.0
-    _record(a=12.5)  # a later compile of the same kernel replaces its figure
-    assert kernels.recorded_costs()["a"] == 12.5
+    # a -> worker 0, b -> worker 1, c (unrecorded: the mean of the laws, 15) -> worker 0;
+    # an unrecorded loop variant costs the recorded loop's figure
+    assert est(["law-a", "law-b", "law-c"], 2, load=0.0, cores=2) == max(start + 10 + 15,
+                                                                         start + 20)
+    assert est(["loop_f001"], 1, load=0.0, cores=2) == 16.0
+    assert est(["plant-p"], 1, load=0.0, cores=2) == default["plant"]
+    assert est(["law-b"], 1, load=1.9, cores=2) == 20.0  # a load within the cores: no stretch
+    assert est(["law-b"], 1, load=6.0, cores=2) == 20.0 * 3.0
+    _record(**{"law__a": 12.5})  # a later compile of the same part replaces its figure
+    assert kernels.recorded_costs()["law-a"] == 12.5
 
 
 def test_the_announcement_prints_the_estimate_and_a_compile_records_its_cost(monkeypatch,
                                                                            tmp_path):
-    """What is printed is :func:`nhstab.kernels.compile_estimate` of the kernels to compile on
-    the workers used, and :func:`nhstab.kernels.compile_one` records the CPU it took under
-    the kernel's name for the next estimate."""
+    """What is printed is :func:`nhstab.kernels.compile_estimate` of the parts to compile on
+    the workers used, and :func:`nhstab.kernels.compile_part` records the CPU it took under
+    the part's name for the next estimate."""
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    kernels.clear_caches()
     monkeypatch.setattr(kernels.os, "cpu_count", lambda: 1)
     monkeypatch.setattr(kernels.os, "getloadavg", lambda: (3.0, 0.0, 0.0))
-    _record(**{"asmc__free_link": 7.0, "backstepping__ppr": 31.0})
-
-    def run_batch():
-        sum(i * i for i in range(200_000))  # some CPU, recorded as the compile's
-
-    run_batch.py_func = lambda: None  # no arguments (kernels.batch_args)
-    fake = type("Kernel", (), {kernels.LOOP: staticmethod(run_batch)})
-    monkeypatch.setattr(kernels, "kernel", lambda *a, **kw: fake)
+    _record(**{"loop": 7.0, "law__asmc": 2.0, "plant__free_link": 4.0})
+    monkeypatch.setattr(kernels, "_compile", lambda part: sum(i * i for i in range(200_000)))
     lines: list[str] = []
-    kernels.compile_kernels([nhstab.ASMC, (nhstab.Backstepping, nhstab.PPR), nhstab.ASMCBF],
-                            lines.append)
-    # asmc 7 + backstepping 31 + asmc_bf (the mean, 19) in one worker, at load 3 on 1 core
-    assert f"about {(7.0 + 31.0 + 19.0) * 3.0:.0f} s on 1 core(s)" in lines[0]
+    kernels.compile_kernels([nhstab.ASMC, nhstab.ASMCBF], lines.append)
+    # loop 7 + asmc 2 + asmc_bf (the laws' mean, 2) + free link 4 in one worker, at load 3
+    assert f"about {(7.0 + 2.0 + 2.0 + 4.0) * 3.0:.0f} s on 1 core(s)" in lines[0]
     costs = kernels.recorded_costs()
-    assert set(costs) == {"asmc-free_link", "backstepping-ppr", "asmc_bf-free_link"}
-    assert 0.0 < costs["asmc_bf-free_link"] < 7.0  # this compile's own CPU, not the estimate
+    assert set(costs) == {"loop", "law-asmc", "law-asmc_bf", "plant-free_link"}
+    assert 0.0 < costs["law-asmc_bf"] < 2.0  # this compile's own CPU, not the estimate
+    kernels.clear_caches()
 
 
 def test_kernel_key_differs_per_law_and_the_source_names_the_law():
@@ -92,11 +99,20 @@ def test_kernel_key_differs_per_law_and_the_source_names_the_law():
     src = kernels._source("nhstab.controllers.asmc", False, nhstab.PPR)
     assert "from nhstab.controllers.asmc import law as _law" in src
     assert "from nhstab.kernels import no_update as _update" in src
-    assert "from nhstab.plants import ppr_dynamics as _dynamics" in src
-    assert not [line for line in src.partition("# END-OF-HEADER")[0].splitlines()
-                if "  # bound: " in line]
+    assert f"import {kernels._plant_part(nhstab.PPR).stem} as _plant" in src
+    sources = [src] + [part.source() for part in kernels.kernel_parts(nhstab.ASMC, nhstab.PPR)]
+    assert "from nhstab.plants import ppr_dynamics as _dynamics" in sources[3]
+    assert "from nhstab.controllers.asmc import law as _law" in sources[2]
+    for text in sources:
+        assert not [line for line in text.partition("# END-OF-HEADER")[0].splitlines()
+                    if "  # bound: " in line]
     src = kernels._source("nhstab.controllers.sigma_process", True)
     assert "from nhstab.controllers.sigma_process import update as _update" in src
+    # the loop is one for every law and plant; a law's part is its own
+    loop, law, plant = kernels.kernel_parts(nhstab.ASMCBF)
+    assert loop == kernels.kernel_parts(nhstab.ASMC, nhstab.PPR)[0]
+    assert law != kernels.kernel_parts(nhstab.ASMC)[1]
+    assert plant == kernels.kernel_parts(nhstab.ASMC)[2]
 
 
 def _array_copies(dispatcher) -> list[str]:
@@ -140,7 +156,10 @@ def test_generated_kernels_use_the_kernel_pipeline():
     from nhstab._numba_pipeline import KernelPipeline
 
     mod = kernels.kernel(nhstab.ASMC)
-    for fn in (mod.run_batch, mod.evaluate_single):
+    law, plant = (p.module() for p in kernels.kernel_parts(nhstab.ASMC)[1:])
+    for fn in (mod.run_batch, mod.evaluate_single, mod.loop, law.law_chunk, law.update_chunk,
+               plant.chart_chunk, plant.forces_chunk, plant.derivative_chunk,
+               plant.theta_final_chunk):
         assert fn._compiler.pipeline_class is KernelPipeline
 
 
@@ -189,7 +208,7 @@ out = {}
 for name, feats in (("nominal", kernels.NOMINAL), ("all", kernels.Features(2, True, True))):
     mod = kernels.kernel(nhstab.LinearFeedback, nhstab.PPR, features=feats)
     kernels.compile_one(nhstab.LinearFeedback, nhstab.PPR, features=feats)
-    cres = next(iter(getattr(mod, kernels.LOOP).overloads.values()))
+    cres = next(iter(mod.loop.overloads.values()))
     body = [st for b in cres.type_annotation.blocks.values() for st in b.body]
     out[name] = [len(body), sum("gaussian_noise" in str(st) for st in body),
                  sum("delayed_inputs" in str(st) for st in body)]
@@ -219,7 +238,7 @@ print("ready", flush=True)
 while not os.path.exists(sys.argv[1]):  # both start the compile together
     time.sleep(0.01)
 kernels.compile_one(nhstab.LinearFeedback, nhstab.PPR)
-st = getattr(kernels.kernel(nhstab.LinearFeedback, nhstab.PPR), kernels.LOOP).stats
+st = kernels.kernel(nhstab.LinearFeedback, nhstab.PPR).loop.stats
 print(json.dumps([sum(st.cache_misses.values()), sum(st.cache_hits.values())]))
 """
 

@@ -51,14 +51,17 @@ def test_the_plugin_metric_is_in_every_place_the_names_reach(ise_x, monkeypatch)
     # a kernel compiled before the metric was installed is not the one used now
     from nhstab import ASMC
 
-    with_plugin = kernels.kernel_key(ASMC)
+    with_plugin = kernels.kernel_key(ASMC), kernels.kernel_parts(ASMC)
     monkeypatch.setattr(kernels, "plugin_key", lambda: "")
-    kernels.kernel_key.cache_clear()
+    kernels.clear_caches()
     try:
-        assert kernels.kernel_key(ASMC) != with_plugin
+        assert kernels.kernel_key(ASMC) != with_plugin[0]
+        # the loop binds the plug-in metrics; the law's and the plant's parts do not
+        loop, law, plant = kernels.kernel_parts(ASMC)
+        assert loop != with_plugin[1][0] and (law, plant) == with_plugin[1][1:]
     finally:
         monkeypatch.undo()
-        kernels.kernel_key.cache_clear()
+        kernels.clear_caches()
 
 
 BROKEN = {
@@ -130,14 +133,12 @@ def test_the_builtin_metrics_are_those_of_a_kernel_without_it_and_both_loops_agr
         assert np.array_equal(full.metrics[name], chunk.metrics[name], equal_nan=True), name
     monkeypatch.setattr(metrics, "plugin_metrics", lambda: ())
     monkeypatch.setattr(kernels, "plugin_key", lambda: "")
-    for fn in (kernels.kernel_key, kernels._load):
-        fn.cache_clear()
+    kernels.clear_caches()
     try:
         bare = nhstab.simulate(model, law, x0, **kw)
     finally:
         monkeypatch.undo()
-        for fn in (kernels.kernel_key, kernels._load):
-            fn.cache_clear()
+        kernels.clear_caches()
     assert tuple(bare.metrics) == metrics.BUILTIN_NAMES
     for name in metrics.BUILTIN_NAMES:
         assert np.array_equal(full.metrics[name], bare.metrics[name], equal_nan=True), name

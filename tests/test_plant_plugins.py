@@ -154,8 +154,7 @@ def test_a_broken_plant_is_one_clear_error_naming_it(plugin_path, target, words)
 
 def test_the_kernel_binds_the_plants_functions(plugin_path):
     cls = registry.resolve("plant", "chained_plant")
-    src = kernels._source("nhstab.controllers.asmc", False, cls)
-    head = src.partition("# END-OF-HEADER")[0]
+    head = kernels.kernel_parts(nhstab.ASMC, cls)[2].source().partition("# END-OF-HEADER")[0]
     for role in ("chart", "chart_inv", "input_map", "dynamics", "angle"):
         assert f"from {PKG}.chained import {role} as _{role}" in head
     assert "_ANGLE = -1" in head
