@@ -1,29 +1,29 @@
-"""Template of the compiled closed loop: one copy is generated per law and plant class.
+"""Template of the per-pair kernel: the run-by-run loop and the adaptive path, one copy per law
+and plant class.
 
 Never imported as it stands: :mod:`nhstab.kernels` writes, per law (built-in or plug-in) and
 plant class (built-in or plug-in), a module made of the header below with every line tagged
-``# bound: <role>`` replaced by that law's and that plant's compiled functions and constants,
-followed by everything after the END-OF-HEADER marker, into a cache directory keyed by the hash
-of every file involved, and imports it. numba then compiles and caches each kernel separately:
-the law and the plant's chart, inverse chart, input map and dynamics are called directly (no
-dispatch on a law or plant code) and inlined. ``_WANT`` is the parts of the metric
-accumulator the kernel computes (:data:`nhstab.metrics.PARTS`; all of them unless the caller
-selected metrics): a constant, so the compiler drops the others from the loop. ``_METHOD``,
-``_SAMPLED``, ``_NOISE`` and ``_HAS_UPDATE`` are the run-time paths the kernel
-carries (:class:`nhstab.kernels.Features`): every site of a path tests its constant first, so
-numba's dead-branch pruning removes an unused path before type inference (docs/simulator.md,
-"Specialized kernels"). ``_LAW_CONSTANTS`` are module globals of the law bound as constants
-(:attr:`nhstab.kernels.Features.constants`: its switch kind, its loop bounds), so that LLVM
-drops the code of the other values; the law is then a copy of itself over those globals
+``# bound: <role>`` replaced by that law's compiled functions and constants and the plant's
+part (:mod:`nhstab.plant_part`, whose one-run pieces are inlined here), followed by everything
+after the END-OF-HEADER marker, into a cache directory keyed by the hash of every file
+involved, and imports it. ``_WANT`` is the parts of the metric accumulator the kernel computes
+(:data:`nhstab.metrics.PARTS`; all of them unless the caller selected metrics). ``_METHOD``,
+``_SAMPLED``, ``_NOISE`` and ``_HAS_UPDATE`` are the run-time paths the kernel carries
+(:class:`nhstab.kernels.Features`): every site of a path tests its constant first, so numba's
+dead-branch pruning removes an unused path before type inference (docs/simulator.md,
+"Specialized kernels"). ``_LAW_CONSTANTS`` are module globals of the law bound as constants,
+the law then a copy of itself over those globals
 (:func:`~nhstab._numba_pipeline.with_constants`).
 
 The loop (technical notes §6-7): :func:`run_batch` integrates a range of the runs of a batch
 (the caller runs ranges in parallel threads), the model state and the controller's own state
-together, with fixed-step Euler, Heun or RK4; :func:`evaluate` is one evaluation of the
-closed loop, shared with the adaptive path (:func:`evaluate_single`). :func:`run_chunk` is
-the same loop batch-major (the step loop outside, a chunk of runs per pass, the same numbers
-bit for bit; docs/simulator.md, "Batch-major loop"); :data:`nhstab.kernels.LOOP` says which
-one the fixed-step methods run. See :mod:`nhstab.kernel` for the plant-independent pieces.
+together, with fixed-step Euler, Heun or RK4, each run's whole horizon in turn;
+:func:`evaluate` is one evaluation of the closed loop, shared with the adaptive path
+(:func:`evaluate_single`). The fixed-step methods run the batch-major loop of
+:mod:`nhstab.chunk_loop` by default (:data:`nhstab.kernels.LOOP`), which is compiled once
+for every law and plant and gives the same numbers bit for bit; this kernel is compiled only
+when a batch uses an adaptive method or ``LOOP`` is ``run_batch``. See :mod:`nhstab.kernel`
+for the plant-independent pieces.
 
 Plant parameters come as two vectors: ``pc`` is what the controller believes (its chart,
 inverse chart and input map), ``pd`` the plant's true parameters (its dynamics, and the chained

@@ -1,35 +1,40 @@
-"""Specialized compiled kernels: the closed loop compiled once per law and plant, cached on disk.
+"""Compiled kernels: a law's and a plant's parts and the loop, each compiled once, cached on disk.
 
-:mod:`nhstab.kernel_loop` is a template. For a law (a :class:`~nhstab.controllers.Controller`
-subclass whose module defines a compiled ``law`` and, for a law with discrete state,
-``update``) and a plant class (a :class:`~nhstab.plants.Plant` subclass declaring its
-compiled functions, :class:`~nhstab.plants.PlantFunctions`), :func:`kernel` writes the template
-with the law and the plant's chart, inverse chart, input map, dynamics and angle bound into
-``<numba cache>/nhstab_kernels/<key>/`` and imports it; numba compiles it on first use and
-caches it beside (``cache=True``). Law and plant are called directly and inlined: no dispatch on
-a law or plant code runs per step, and only the (law, plant) pairs a run needs are compiled.
-A caller that selects metrics (``nhstab.simulate(..., metrics=...)``) gets a variant of the
-pair's kernel computing only their parts of the accumulator (``parts``,
-:func:`nhstab.metrics.metric_parts`), a file of its own beside the full kernel; the default,
-every metric, is the one kernel a sweep or ``nhstab reproduce`` compiles per pair.
-Likewise the run-time paths a batch uses (:class:`Features`: the integration method, sampled
-control with its actuator delay line, measurement noise) are constants of the kernel's header:
-a path a batch does not use is pruned by numba's dead-branch pruning before type inference, so
-it is never typed or lowered. The nominal set (:data:`NOMINAL`: RK4, continuous, no noise) is
-the one every ``nhstab reproduce`` batch uses. The input-channel errors and a controller
-belief are always compiled in: a robustness study runs them in the same batches as its nominal
-runs, so keying them would compile a second kernel per pair.
+A kernel of a law (a :class:`~nhstab.controllers.Controller` subclass whose module defines a
+compiled ``law`` and, for a law with discrete state, ``update``) and a plant class (a
+:class:`~nhstab.plants.Plant` subclass declaring its compiled functions,
+:class:`~nhstab.plants.PlantFunctions`) is made of separately compiled parts
+(:func:`kernel_parts`, docs/simulator.md, "Compile once per part"):
 
-Why a generated file per pair: numba's cache checks a cached function against its own source
-file only (not the functions it calls in other files), and cannot cache ``exec``-generated
-code. The key is a hash of the template, of nhstab's kernel sources
-(:func:`nhstab._provenance.kernel_source_hash`) and, for a plug-in law or plant, of its
-name and version and every source file of its package, and of every installed plug-in metric
-(they are bound into every kernel), so editing or installing any of them makes a new file,
+- the batch-major loop (:mod:`nhstab.chunk_loop`), one for every law and plant, per set of
+  run-time paths (:class:`Features`: the integration method, sampled control with its actuator
+  delay line, measurement noise) and of metric parts (``parts``,
+  :func:`nhstab.metrics.metric_parts`; a caller that selects metrics gets a loop computing only
+  theirs). A path a batch does not use is pruned by numba's dead-branch pruning before type
+  inference. The nominal set (:data:`NOMINAL`: RK4, continuous, no noise, every metric) is the
+  one every ``nhstab reproduce`` batch uses. The input-channel errors and a controller belief
+  are always compiled in: a robustness study runs them in the same batches as its nominal runs;
+- the law's part (:mod:`nhstab.law_part`), per law and set of its constants;
+- the plant's part (:mod:`nhstab.plant_part`), per plant class.
+
+The loop takes the parts as arguments of numba's first-class function type, so numba's cache
+of the loop serves every law and plant, and a new law compiles its part only. Each part is a
+template written with its bindings into ``<numba cache>/nhstab_kernels/parts/<key>/`` and
+imported; numba compiles it on first use and caches it beside (``cache=True``). The per-pair
+kernel of :mod:`nhstab.kernel_loop` (the run-by-run loop, the adaptive path) is generated the
+same way per (law, plant) when a batch needs it.
+
+Why generated files: numba's cache checks a cached function against its own source file only
+(not the functions it calls in other files), and cannot cache ``exec``-generated code. A key
+is a hash of the part's template, of nhstab's kernel sources
+(:func:`nhstab._provenance.kernel_source_hash`) and, for a plug-in law or plant, of its name
+and version and every source file of its package, and, for the loop, of every installed
+plug-in metric (the loop binds them), so editing or installing any of them makes a new file,
 hence a fresh compile.
 
-:func:`compile_kernels` compiles the kernels a set of (law, plant) pairs needs, in parallel
-processes when there are several, reporting progress through a callback (the runner prints it).
+:func:`compile_kernels` compiles the parts a set of (law, plant) pairs needs that are not
+cached, each once, in parallel processes when there are several, reporting progress through
+a callback (the runner prints it).
 """
 
 from __future__ import annotations
@@ -675,6 +680,17 @@ def _compile_spec(spec: tuple) -> float:
     return compile_part(_part_of(spec))
 
 
+def _may_spawn() -> bool:
+    """Whether this process may start a pool of compile processes: not inside a worker of a
+    process pool (a launcher's job: its siblings share the cores already), whose start method
+    a spawned child could not set (loky's, joblib's launcher)."""
+    import multiprocessing
+
+    return (multiprocessing.parent_process() is None
+            and multiprocessing.get_start_method(allow_none=True) in (
+                None, *multiprocessing.get_all_start_methods()))
+
+
 def compile_kernels(pairs: Iterable[tuple[type, type] | tuple[type, type, Features] | type],
                     progress: Callable[[str], None] | None = None) -> dict[str, float]:
     """Compile the parts of the kernels of these (law class, plant class[, features]) that are
@@ -701,7 +717,7 @@ def compile_kernels(pairs: Iterable[tuple[type, type] | tuple[type, type, Featur
     recorded = recorded_costs()
     parts = sorted(todo.values(), key=lambda p: -kernel_cost(p.label, recorded))
     names = [p.label for p in parts]
-    workers = min(len(parts), os.cpu_count() or 1)
+    workers = min(len(parts), os.cpu_count() or 1) if _may_spawn() else 1
     say(f"compiling the simulation kernel's parts {', '.join(names)} (first use on this"
         f" machine; about {compile_estimate(names, workers):.0f} s on {workers} core(s),"
         " cached afterwards)")
