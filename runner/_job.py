@@ -15,7 +15,7 @@ from .execute import run_and_store
 from .experiment import prepare
 from .interrupts import check_interrupt
 from .messages import error_line, fidelity_note, say
-from .schema import open_store
+from .stores import open_store
 
 __all__ = ["run_job", "PROG", "JOB_LOGGER"]
 

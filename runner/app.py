@@ -52,6 +52,7 @@ from ._multirun import (
 from .compose import (
     COMPOSE_ERRORS,
     CONFIG_NAME,
+    TUNE_PRESETS,
     bad_input,
     compose_job,
     config_dir_override,
@@ -70,7 +71,8 @@ from .interrupts import (
     report_interrupt,
 )
 from .messages import error_line, say
-from .schema import open_store, register
+from .schema import register
+from .stores import open_store
 from .sweep import new_sweep_id, plan_sweep, say_trajectories, set_jobs_left
 from .version import version_text
 
@@ -205,7 +207,7 @@ def _help() -> int:
     from hydra.core.global_hydra import GlobalHydra
     from hydra.core.object_type import ObjectType
 
-    from .schema import SCHEMA_OPTIONS, TUNE_PRESETS
+    from .schema import SCHEMA_OPTIONS
 
     lines = []
     with hydra_context():

@@ -61,7 +61,8 @@ class CommandExit(Exception):
 def _open_store(root: str, *, must_exist: bool = True):
     from nhstab.store import Store
 
-    from .schema import ConfigError, check_store_root
+    from .schema import ConfigError
+    from .stores import check_store_root
 
     try:
         check_store_root(root, "--store")

@@ -52,14 +52,14 @@ from .sections import (
     check_sim,
     check_sim_values,
     check_uncertainty,
+    ic_values,
 )
 
 __all__ = [
     "EXPERIMENT_KEYS", "Experiment", "normalize_experiment", "normalize_many", "experiment_id",
-    "experiment_ids", "Prepared", "prepare", "prepare_many", "ic_values", "Memo",
+    "experiment_ids", "Prepared", "prepare", "prepare_many", "Memo",
     "ConfigError", "Rejected", "Realized", "realize", "run_kwargs",
 ]
-
 
 
 @dataclass(frozen=True, eq=False)
@@ -245,18 +245,6 @@ def experiment_ids(experiments: Sequence[Any], memo: dict | None = None) -> list
     """
     norm = Memo()
     return run_ids([_normalized(exp, norm).config for exp in experiments], memo)
-
-
-def ic_values(ic: Mapping) -> np.ndarray:
-    """The thesis-notation IC [x, y, theta, x', y', theta'] of a parsed ``ic`` section.
-
-    ``random_box`` draws ``numpy.random.default_rng(seed).uniform(low, high)``: the same seed
-    and bounds give the same IC on every machine and in every process.
-    """
-    if ic["kind"] == "random_box":
-        rng = np.random.default_rng(ic["seed"])
-        return rng.uniform(np.asarray(ic["low"], float), np.asarray(ic["high"], float))
-    return np.asarray(ic["values"], dtype=float)
 
 
 # --------------------------------------------------------------------------------------------

@@ -22,11 +22,9 @@ second list of their keys or checks.
 import dataclasses
 import functools
 import math
-import os
 import types
 import typing
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from . import DEFAULT_STORE
@@ -34,8 +32,8 @@ from . import DEFAULT_STORE
 __all__ = [
     "SimConfig", "MetricsConfig", "TermConfig", "DisturbanceConfig", "FixedIC", "RandomBoxIC",
     "StoreConfig", "SweepConfig", "ReportConfig", "CaseConfig", "RootConfig", "register",
-    "ConfigError", "check_section", "check_component", "IC_KINDS", "check_store_root",
-    "open_store", "NoUncertainty", "RandomUncertainty", "UNCERTAINTY_KINDS",
+    "ConfigError", "check_section", "check_component", "IC_KINDS", "NoUncertainty",
+    "RandomUncertainty", "UNCERTAINTY_KINDS",
 ]
 
 
@@ -158,59 +156,6 @@ class RandomUncertainty:
 UNCERTAINTY_KINDS = {"none": NoUncertainty, "random": RandomUncertainty}
 
 
-def check_store_root(root: str | os.PathLike, key: str = "store.root") -> Path:
-    """The absolute path of a results-store root, after checking that a store can live there.
-
-    Every command that opens a store calls this first (``nhstab-run`` single runs and sweeps,
-    the batched sweeper, ``nhstab reproduce`` and the ``nhstab`` subcommands), so that a root
-    that is an existing file, or lies under one, is one line naming ``key`` and the value
-    (exit code 2), before anything is run or written.
-
-    Raises
-    ------
-    ConfigError
-        If ``root`` or one of its parents is an existing file.
-    """
-    path = Path(root).expanduser().absolute()
-    for parent in (path, *path.parents):
-        if not parent.exists():
-            continue
-        if not parent.is_dir():
-            where = "is an existing file" if parent == path else f"lies under the file {parent}"
-            named = f"{key} {root}" if key.startswith("--") else f"{key}={root}"
-            raise ConfigError(f"{named}: {where}, not a directory; a results store is a "
-                              f"directory (choose another {key}).")
-        break
-    return path
-
-
-def open_store(settings, key: str = "store.root"):
-    """The store of the runner's plain ``store`` settings (a mapping with ``root`` and
-    optionally ``lease``; conf/store), after :func:`check_store_root`: the one way the runner
-    opens the store a config names.
-
-    Raises
-    ------
-    ConfigError
-        If the root is, or lies under, an existing file (naming ``key`` and the value).
-    """
-    from nhstab.store import Store
-
-    check_store_root(settings["root"], key)
-    return Store.from_settings(settings)
-
-
-def check_warn_trajectory_bytes(value: Any, key: str = "store.warn_trajectory_bytes"
-                                ) -> float | None:
-    """``store.warn_trajectory_bytes``: null or a number of bytes >= 0."""
-    if value is None:
-        return None
-    if isinstance(value, bool) or not isinstance(value, int | float) or not value >= 0:
-        raise ConfigError(f"{key} = {value!r}: expected a number of bytes >= 0 (e.g. 2e9) "
-                          "or null (never warn)")
-    return float(value)
-
-
 @dataclass
 class StoreConfig:
     """``store``: where runs go, whether stored runs are run again, and how long claims last
@@ -223,7 +168,8 @@ class StoreConfig:
     #: seconds a sweep waits at its end for runs other processes hold (null: no limit)
     wait_timeout: float | None = 3600.0
     #: a sweep warns before it runs when the trajectory bytes it is about to write (before
-    #: compression) exceed this (null: never; :func:`check_warn_trajectory_bytes`)
+    #: compression) exceed this (null: never; :func:`runner.stores.check_warn_trajectory_bytes`
+    #: checks it)
     warn_trajectory_bytes: float | None = 1.0e9
 
 
@@ -286,10 +232,6 @@ _GROUP_SCHEMAS = {(group, f"{name}_schema"): node for group, kinds in (
 
 #: the (group, option) names of the schema nodes above: internal, not options a user picks
 SCHEMA_OPTIONS = frozenset(_GROUP_SCHEMAS)
-
-#: the folder of runner/conf that holds ``nhstab tune``'s studies (runner/studies/tune/): not a
-#: config group of a run, so ``nhstab-run --help`` does not offer it (docs/configs.md)
-TUNE_PRESETS = "tune"
 
 
 def register() -> None:

@@ -4,12 +4,15 @@ cannot say (an IC's six entries, a belief of the plant's class, the relative err
 uncertainty, ...), and returns the section complete and canonical, or raises
 :class:`~runner.schema.ConfigError` naming the key and the value. :func:`check_sim_values`
 runs when a run is prepared (:func:`runner.experiment.prepare`), the others when an
-experiment is parsed."""
+experiment is parsed; :func:`ic_values` draws a parsed ``ic`` section's IC."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any
+
+import numpy as np
 
 from nhstab.models import MAPPINGS
 from nhstab.plants import Plant
@@ -28,7 +31,7 @@ from .schema import (
     resolve_target,
 )
 
-__all__ = ["IC_NAMES", "INPUT_KEYS", "check_ic", "check_disturbance", "check_sim",
+__all__ = ["IC_NAMES", "INPUT_KEYS", "check_ic", "ic_values", "check_disturbance", "check_sim",
            "check_belief", "check_uncertainty", "check_sim_values"]
 
 #: names of the six thesis-notation IC entries, as record columns ic_<name>
@@ -86,6 +89,18 @@ def check_ic(ic: Any, fidelity: str) -> dict:
         raise ConfigError(f"ic.mapping = {out['mapping']!r}: expected one of "
                           f"{', '.join(MAPPINGS)} or null (the fidelity's default)")
     return out
+
+
+def ic_values(ic: Mapping) -> np.ndarray:
+    """The thesis-notation IC [x, y, theta, x', y', theta'] of a parsed ``ic`` section.
+
+    ``random_box`` draws ``numpy.random.default_rng(seed).uniform(low, high)``: the same seed
+    and bounds give the same IC on every machine and in every process.
+    """
+    if ic["kind"] == "random_box":
+        rng = np.random.default_rng(ic["seed"])
+        return rng.uniform(np.asarray(ic["low"], float), np.asarray(ic["high"], float))
+    return np.asarray(ic["values"], dtype=float)
 
 
 def check_disturbance(value: Any) -> dict:

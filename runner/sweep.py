@@ -22,7 +22,8 @@ from nhstab.vocabulary import REJECTED
 
 from .experiment import Experiment, normalize_many
 from .messages import say
-from .schema import ConfigError, check_warn_trajectory_bytes, open_store
+from .schema import ConfigError
+from .stores import check_warn_trajectory_bytes, open_store
 
 __all__ = ["new_sweep_id", "Job", "Plan", "plan_sweep", "sweep_summary", "say_trajectories",
            "set_jobs_left", "jobs_left", "wait_for_busy", "finish_sweep", "remove_leftovers",

@@ -22,8 +22,9 @@ from runner_util import PLAIN_BS
 import nhstab
 from runner.compose import compose_job, describe_error, experiment_from_config, hydra_context
 from runner.execute import run_experiments
-from runner.experiment import experiment_id, ic_values, normalize_experiment, prepare
+from runner.experiment import experiment_id, normalize_experiment, prepare
 from runner.schema import ConfigError
+from runner.sections import ic_values
 
 CONF = resources.files("runner.conf")
 GROUPS = ("plant", "controller", "fidelity", "disturbance", "ic", "sim", "metrics", "store",

@@ -13,7 +13,8 @@ from runner_util import PLAIN_BS
 
 from nhstab.store import Store
 from runner.app import run_cli
-from runner.schema import ConfigError, open_store
+from runner.schema import ConfigError
+from runner.stores import open_store
 from runner.sweep import SUMMARY_KEYS, Job, new_sweep_id, plan_sweep
 
 

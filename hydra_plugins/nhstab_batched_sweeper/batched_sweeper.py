@@ -311,7 +311,7 @@ def run_chunk(store_root: str, experiments: list[dict], metas: list[dict], sweep
     chunk and their memo, in the planning process; ``progress(n)`` after each batch written;
     :func:`runner.execute.run_and_store`)."""
     from runner.execute import run_and_store
-    from runner.schema import open_store
+    from runner.stores import open_store
 
     settings = dict(metas[0]["store"], root=store_root) if metas else {"root": store_root}
     out = run_and_store(open_store(settings), experiments, metas, sweep_id=sweep_id,

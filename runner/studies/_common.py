@@ -136,7 +136,7 @@ def command_errors(name: str, store: str | None = None, *, own: tuple[type, ...]
                    words: Callable[[str], str] = str, resume: str | None = None
                    ) -> Iterator[None]:
     """The error handling of a study's command ``nhstab NAME`` around its block: ``--store``
-    checked first (:func:`runner.schema.check_store_root`); a config or Hydra error (reworded
+    checked first (:func:`runner.stores.check_store_root`); a config or Hydra error (reworded
     by ``words``) or one of ``own`` a one-line :class:`runner.cli.CommandError`; Ctrl-C in
     ``run_and_store`` reported (:func:`runner.interrupts.report_interrupt`), then a
     :class:`runner.cli.CommandExit` with its code. With ``resume``, any other Ctrl-C is
@@ -144,7 +144,7 @@ def command_errors(name: str, store: str | None = None, *, own: tuple[type, ...]
     from ..cli import CommandError, CommandExit
     from ..compose import COMPOSE_ERRORS, describe_error
     from ..interrupts import EXIT_INTERRUPTED, Interrupted, report_interrupt
-    from ..schema import check_store_root
+    from ..stores import check_store_root
 
     prog = f"nhstab {name}"
     try:

@@ -193,7 +193,8 @@ def laws_of_interest(case_law: str) -> tuple[str, ...]:
 def _is_trivial(exp: dict) -> bool:
     """The IC is the origin and nothing moves the state: no disturbance term or bias (after
     its scale) and no measurement noise (docs/robustness.md, "trivial")."""
-    from ..experiment import ic_values, normalize_experiment
+    from ..experiment import normalize_experiment
+    from ..sections import ic_values
 
     n = normalize_experiment(exp)
     dist = n.disturbance

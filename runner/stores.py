@@ -1,0 +1,66 @@
+"""Opening the results store a command names (:func:`open_store`, after
+:func:`check_store_root`), and the checks of the ``store`` settings beyond their schema
+(:class:`runner.schema.StoreConfig`)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from .schema import ConfigError
+
+__all__ = ["check_store_root", "open_store", "check_warn_trajectory_bytes"]
+
+
+def check_store_root(root: str | os.PathLike, key: str = "store.root") -> Path:
+    """The absolute path of a results-store root, after checking that a store can live there.
+
+    Every command that opens a store calls this first (``nhstab-run`` single runs and sweeps,
+    the batched sweeper, ``nhstab reproduce`` and the ``nhstab`` subcommands), so that a root
+    that is an existing file, or lies under one, is one line naming ``key`` and the value
+    (exit code 2), before anything is run or written.
+
+    Raises
+    ------
+    ConfigError
+        If ``root`` or one of its parents is an existing file.
+    """
+    path = Path(root).expanduser().absolute()
+    for parent in (path, *path.parents):
+        if not parent.exists():
+            continue
+        if not parent.is_dir():
+            where = "is an existing file" if parent == path else f"lies under the file {parent}"
+            named = f"{key} {root}" if key.startswith("--") else f"{key}={root}"
+            raise ConfigError(f"{named}: {where}, not a directory; a results store is a "
+                              f"directory (choose another {key}).")
+        break
+    return path
+
+
+def open_store(settings, key: str = "store.root"):
+    """The store of the runner's plain ``store`` settings (a mapping with ``root`` and
+    optionally ``lease``; conf/store), after :func:`check_store_root`: the one way the runner
+    opens the store a config names.
+
+    Raises
+    ------
+    ConfigError
+        If the root is, or lies under, an existing file (naming ``key`` and the value).
+    """
+    from nhstab.store import Store
+
+    check_store_root(settings["root"], key)
+    return Store.from_settings(settings)
+
+
+def check_warn_trajectory_bytes(value: Any, key: str = "store.warn_trajectory_bytes"
+                                ) -> float | None:
+    """``store.warn_trajectory_bytes``: null or a number of bytes >= 0."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not value >= 0:
+        raise ConfigError(f"{key} = {value!r}: expected a number of bytes >= 0 (e.g. 2e9) "
+                          "or null (never warn)")
+    return float(value)
