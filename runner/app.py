@@ -52,7 +52,6 @@ from ._multirun import (
 from .compose import (
     COMPOSE_ERRORS,
     CONFIG_NAME,
-    TUNE_PRESETS,
     bad_input,
     compose_job,
     config_dir_override,
@@ -207,7 +206,7 @@ def _help() -> int:
     from hydra.core.global_hydra import GlobalHydra
     from hydra.core.object_type import ObjectType
 
-    from .schema import SCHEMA_OPTIONS
+    from .schema import SCHEMA_OPTIONS, TUNE_PRESETS
 
     lines = []
     with hydra_context():

@@ -10,7 +10,8 @@ import numpy as np
 
 from nhstab.store import experiment_hashes
 
-from .experiment import ConfigError, Experiment, Memo, Realized, normalize_experiment, realize
+from ._memo import Memo
+from .experiment import ConfigError, Experiment, Realized, normalize_experiment, realize
 from .sections import IC_NAMES, INPUT_KEYS
 
 __all__ = ["config_columns", "RecordColumns"]

@@ -28,8 +28,8 @@ from .messages import error_line
 from .schema import ConfigError, register
 
 __all__ = [
-    "CONFIG_MODULE", "CONFIG_NAME", "TUNE_PRESETS", "experiment_from_config",
-    "experiment_from_container", "hydra_context", "compose_job",
+    "CONFIG_MODULE", "CONFIG_NAME", "experiment_from_config", "experiment_from_container",
+    "hydra_context", "compose_job",
     "describe_error", "bad_input", "COMPOSE_ERRORS", "RUNNER_OVERRIDES",
     "quote_value", "PLUGIN_CONFIGS", "plugin_config_packages",
 ]
@@ -37,9 +37,6 @@ __all__ = [
 #: the package holding the config groups (``runner/conf``), found by Hydra as pkg://runner.conf
 CONFIG_MODULE = "runner.conf"
 CONFIG_NAME = "config"
-#: the folder of runner/conf that holds ``nhstab tune``'s studies (runner/studies/tune/): not a
-#: config group of a run, so ``nhstab-run --help`` does not offer it (docs/configs.md)
-TUNE_PRESETS = "tune"
 #: overrides the entry point adds to every job of a sweep (not shown as the user's overrides)
 RUNNER_OVERRIDES = ("sweep.id=", "sweep.dry_run=", "hydra.sweep.dir=")
 #: the entry-point group naming an installed plug-in's package of config groups (found by

@@ -38,6 +38,7 @@ from nhstab.simulate import ADAPTIVE_METHODS
 from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, run_ids
 from nhstab.uncertainty import PHYSICAL, input_channels, perturb, plant_params, unit_vector
 
+from ._memo import Memo
 from .schema import (
     ConfigError,
     MetricsConfig,
@@ -57,7 +58,7 @@ from .sections import (
 
 __all__ = [
     "EXPERIMENT_KEYS", "Experiment", "normalize_experiment", "normalize_many", "experiment_id",
-    "experiment_ids", "Prepared", "prepare", "prepare_many", "Memo",
+    "experiment_ids", "Prepared", "prepare", "prepare_many",
     "ConfigError", "Rejected", "Realized", "realize", "run_kwargs",
 ]
 
@@ -109,31 +110,6 @@ class Experiment(Mapping):
     def trajectory_dtype(self) -> str:
         """The stored trajectory's precision (the default float64 is left out of ``sim``)."""
         return self.sim.get("trajectory_dtype", "float64")
-
-
-class Memo:
-    """What was built from section objects, by their ids: a sweep's jobs share every section
-    but the swept ones, so what is built from a section is built once per batch. The objects
-    are held with what was built, so that their ids are not reused (``share=False``: nothing
-    is kept)."""
-
-    def __init__(self, share: bool = True) -> None:
-        self._hits: dict | None = {} if share else None
-
-    def once(self, key: tuple, keep: tuple, build):
-        """``build()``, or what it returned for the same ``key`` (``keep``: the objects whose
-        ids are in ``key``)."""
-        if self._hits is None:
-            return build()
-        hit = self._hits.get(key)
-        if hit is not None:
-            for a, b in zip(hit[0], keep, strict=True):  # a loop: ~18 lookups a prepared run
-                if a is not b:
-                    break
-            else:
-                return hit[1]
-        hit = self._hits[key] = (keep, build())
-        return hit[1]
 
 
 # --------------------------------------------------------------------------------------------

@@ -233,6 +233,10 @@ _GROUP_SCHEMAS = {(group, f"{name}_schema"): node for group, kinds in (
 #: the (group, option) names of the schema nodes above: internal, not options a user picks
 SCHEMA_OPTIONS = frozenset(_GROUP_SCHEMAS)
 
+#: the folder of runner/conf that holds ``nhstab tune``'s studies (runner/studies/tune/): not a
+#: config group of a run, so ``nhstab-run --help`` does not offer it (docs/configs.md)
+TUNE_PRESETS = "tune"
+
 
 def register() -> None:
     """Store the schemas in Hydra's ConfigStore (idempotent). Only the Hydra path calls this."""

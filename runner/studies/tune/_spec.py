@@ -121,7 +121,7 @@ class TuneSpec:
 
 
 def _presets_dir() -> Path:
-    from ...compose import TUNE_PRESETS
+    from ...schema import TUNE_PRESETS
 
     return Path(__file__).resolve().parents[2] / "conf" / TUNE_PRESETS  # runner/conf/tune
 

@@ -1,0 +1,31 @@
+"""What a batch builds once per section object: shared by the parsing and preparing of
+:mod:`runner.experiment` and the record columns of :mod:`runner.columns`."""
+
+from __future__ import annotations
+
+__all__ = ["Memo"]
+
+
+class Memo:
+    """What was built from section objects, by their ids: a sweep's jobs share every section
+    but the swept ones, so what is built from a section is built once per batch. The objects
+    are held with what was built, so that their ids are not reused (``share=False``: nothing
+    is kept)."""
+
+    def __init__(self, share: bool = True) -> None:
+        self._hits: dict | None = {} if share else None
+
+    def once(self, key: tuple, keep: tuple, build):
+        """``build()``, or what it returned for the same ``key`` (``keep``: the objects whose
+        ids are in ``key``)."""
+        if self._hits is None:
+            return build()
+        hit = self._hits.get(key)
+        if hit is not None:
+            for a, b in zip(hit[0], keep, strict=True):  # a loop: ~18 lookups a prepared run
+                if a is not b:
+                    break
+            else:
+                return hit[1]
+        hit = self._hits[key] = (keep, build())
+        return hit[1]
