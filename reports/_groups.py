@@ -98,7 +98,13 @@ _COMPARISON_COLUMNS = (
     ("n", "n"), ("settled", "settled"), ("success_rate", "success rate"),
     ("ci", "95% interval"), ("settling_median", "settling median (s)"),
     ("settling_iqr", "settling IQR (s)"), ("settling_p95", "settling p95 (s)"),
-)  # then the declared per-group metrics (comparison.group_metrics)
+)
+
+
+def comparison_columns() -> tuple[tuple[str, str], ...]:
+    """(frame column, header) of the comparison table after the group keys: its counts and
+    settling statistics, then each declared per-group metric (:func:`C.group_metrics`)."""
+    return (*_COMPARISON_COLUMNS, *((f"{c}_{stat}", h) for c, stat, h in C.group_metrics()))
 
 
 def _comparison_table(frame: pd.DataFrame, keys: Sequence[str], *,
@@ -107,8 +113,7 @@ def _comparison_table(frame: pd.DataFrame, keys: Sequence[str], *,
     settling statistics, per-run peaks (columns that are NaN for every group left out; an
     outcome other than settled / not settled shown when some run had it)."""
     cols = [(k, label(k)) for k in keys] if keys else [("group", "group")]
-    for name, head in (*_COMPARISON_COLUMNS,
-                       *((f"{c}_{stat}", h) for c, stat, h in C.group_metrics())):
+    for name, head in comparison_columns():
         if name == "settled":
             cols.append((name, head))
             cols += [(o, o) for o in S.OUTCOMES[1:] if o in frame and

@@ -65,7 +65,7 @@ from .robustness import (
     min_draws,
 )
 from .sweep_figures import STATUS_OUTCOME
-from .tables import format_value
+from .tables import format_value, key_metrics
 
 __all__ = ["COLUMNS", "KEY_COLUMNS", "VERDICTS", "JUDGED", "ADDED_LAWS", "SAME_IC", "verdict",
            "passes", "reproduction_table", "verdict_counts", "summary_lines", "ROBUSTNESS_COLUMNS",
@@ -75,7 +75,8 @@ __all__ = ["COLUMNS", "KEY_COLUMNS", "VERDICTS", "JUDGED", "ADDED_LAWS", "SAME_I
 #: verdict), then what tells rows apart and why; then every other measurement
 KEY_COLUMNS = ("case", "controller", "fidelity", "ic_mapping", "claimed_settling_s",
                "settling_s", "verdict")
-#: columns of the reproduction table, in order (CSV, Markdown and the report's table)
+#: columns of the reproduction table, in order (CSV, Markdown and the report's table); its
+#: measurements are the metrics declared ``summary`` (nhstab.metrics), in the order compared
 COLUMNS = (
     *KEY_COLUMNS, "adaptation", "disturbance", "counted", "trivial_ic", "note",
     "no_claim_reason",
@@ -259,9 +260,6 @@ def _key(row: Mapping) -> tuple:
 
 #: columns the table derives (the rest come from the runs)
 _DERIVED = ("verdict", "counted", "note", NO_CLAIM_REASON)
-_FLOATS = ("claimed_settling_s", "settling_s", "claimed_surface_s", "surface_settling_s",
-           "final_norm", "max_abs_theta_deg", "peak_v1", "peak_v2", "peak_force",
-           "force_energy", "energy", "chattering_tv_v2")
 
 
 def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
@@ -305,7 +303,8 @@ def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
             f" adaptation) = {next(k for k in keys if keys.count(k) > 1)}: select one run per row")
     df["settled"] = [_flag(v) for v in df["settled"]]
     df["trivial_ic"] = [_flag(v) for v in df["trivial_ic"]]
-    for c in _FLOATS:
+    summary = key_metrics()  # the measurements: declared numbers, as the claimed times
+    for c in (c for c in need if c.startswith("claimed_") or c in summary):
         df[c] = pd.to_numeric(df[c], errors="coerce").astype(float)
     # not settled: empty, never a number (issue 5)
     df.loc[~df["settled"], "settling_s"] = np.nan

@@ -30,6 +30,7 @@ from . import comparison as C
 from . import figures as F
 from ._groups import (
     auto_roa,
+    comparison_columns,
     constant_config,
     group_sections,
     grouped,
@@ -394,12 +395,9 @@ def build_report(store, run_ids: Sequence[str], *, title: str, command: str,
 DIFFERENCE_RTOL = 0.10
 
 
-#: statistics compared between two selections: (frame column, header)
-_DIFF_COLUMNS = (("success_rate", "success rate"), ("settling_median", "settling median (s)"),
-                 ("settling_p95", "settling p95 (s)"),
-                 ("max_abs_theta_deg_max", "max |θ| worst (deg)"),
-                 ("peak_v2_median", "peak |v₂| median"),
-                 ("peak_force_median", "peak force median (N)"))
+#: the comparison-table columns compared between two selections (headers: the table's)
+_DIFF_COLUMNS = ("success_rate", "settling_median", "settling_p95", "max_abs_theta_deg_max",
+                 "peak_v2_median", "peak_force_median")
 
 
 def _differences(fa: pd.DataFrame, fb: pd.DataFrame, names: tuple[str, str]):
@@ -413,7 +411,8 @@ def _differences(fa: pd.DataFrame, fb: pd.DataFrame, names: tuple[str, str]):
     a = fa.set_index("group")
     b = fb.set_index("group")
     common = [gr for gr in a.index if gr in b.index]
-    cols = [(c, h) for c, h in _DIFF_COLUMNS if c in a.columns and c in b.columns
+    heads = dict(comparison_columns())
+    cols = [(c, heads[c]) for c in _DIFF_COLUMNS if c in a.columns and c in b.columns
             and (a.loc[common, c].notna().any() or b.loc[common, c].notna().any())]
     rows, hl = [], {}
     for gr in common:
