@@ -97,7 +97,6 @@ def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: Figures
     """
     cache = cache if cache is not None else FigureCache(None)
     sections = []
-    rank = {f: i for i, f in enumerate(nhstab.FIDELITIES)}
     by_id = runs.drop_duplicates("run_id").set_index("run_id", drop=False)
     for case in dict.fromkeys(table["case"]):
         # the table's rows, not the store's: a run shared by two cases (sigma_process from the
@@ -108,114 +107,151 @@ def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: Figures
             continue
         rows = by_id.loc[mine["run_id"]].reset_index(drop=True)
         rows["case"], rows["ic_mapping"] = case, mine["ic_mapping"].to_numpy()
-        key = cache.key("case-section", str(case), table[table["case"] == case], rows,
-                        max_points)
+        summary = table[table["case"] == case]
+        key = cache.key("case-section", str(case), summary, rows, max_points)
         hit = cache.get(key)
         if hit is not None:
             sections.append(_replay(hit, figs))
             continue
-        sec = Section(f"case-{re.sub(r'[^A-Za-z0-9-]', '-', str(case))}", f"Case {case}")
-        sections.append(sec)
         rec = _Recording(figs)  # what this section draws, kept for the cache
-        adapt = (rows["adaptation"].fillna("").astype(str) if "adaptation" in rows.columns
-                 else pd.Series("", index=rows.index))
-        law_rows = rows[~rows["controller"].isin(ADDED_LAWS)]
-        several = adapt[law_rows.index].nunique() > 1
-        main = law_rows[adapt[law_rows.index].isin(["", "leakage"])]
-        if main.empty:
-            main = law_rows
-        main = main[~((main["fidelity"] == "thesis") & (main["ic_mapping"] == "chart"))]
-        shown = pd.concat([main, rows[rows["controller"].isin(ADDED_LAWS)]])
-        shown = shown.iloc[np.argsort([2 * rank.get(f, 9) + (m == "chart") for f, m in
-                                       zip(shown["fidelity"], shown["ic_mapping"],
-                                           strict=True)], kind="stable")]
-        groups: list[list] = []  # [[rows...], trajectory, style, band]
-        for _, r in shown.iterrows():
-            tr = run_trajectory(store, str(r["run_id"]))
-            if tr is None:
-                sec.skipped.append(f"{_repro_label(r)}: no stored trajectory.")
-                continue
-            for g in groups:
-                if same_curves(g[1], tr, _CASE_CHANNELS):
-                    g[0].append(r)
-                    break
-            else:
-                groups.append([[r], tr, _repro_style(r), settling_band(r, tr)])
-        pairs = [(_merged_label(g[0]) + (", leakage estimator" if several and g[0][0].get(
-            "controller") not in ADDED_LAWS else ""), g[1]) for g in groups]
-        styles, bands = [g[2] for g in groups], [g[3] for g in groups]
-        laws = ", ".join(dict.fromkeys(law_rows["controller"].astype(str))) or "the thesis law"
-        summary = table[table["case"] == case]
-        judged = summary[summary["counted"].astype(bool)]
-        verdicts = "; ".join(f"{r.fidelity}: {r.verdict}" for r in judged.itertuples())
-        note = (f"{laws} at each fidelity (solid; dash-dot: the chained form from the chart IC,"
-                " the IC of physical) and sigma_process from the same initial condition"
-                " (dashed); the thesis form from the chart IC is in the table.")
-        if verdicts:
-            note += f" Counted verdicts: {verdicts}."
-        claimed = judged["claimed_surface_s"].dropna()
-        if len(claimed):
-            measured = ", ".join(
-                f"{r.fidelity} {format_value('surface_settling_s', r.surface_settling_s)}"
-                + (" s" if np.isfinite(r.surface_settling_s) else "")
-                for r in judged.itertuples() if not pd.isna(r.surface_settling_s))
-            note += (f" The thesis says the sliding surfaces reach 0 in about"
-                     f" {claimed.iloc[0]:g} s (shown, not judged); measured: {measured}.")
-        sec.note = note
-        if pairs:
-            refs = [F.THESIS_FIGURES.get(str(case), {}).get(k) for k in ("states", "inputs")]
-            still = all(not np.any(F.norm_inf(tr)) for _, tr in pairs)
-            chatter = [i for i, (_, tr) in enumerate(pairs) if F.chatters(tr, "v2")]
-            channels = [c for c in _CASE_CHANNELS if not (c == "norm_inf" and still)
-                        and not (c == "v2" and chatter)]
-            caption = (f"Case {case}: " + ("‖x‖∞ (log scale; dotted: each run's settling"
-                                            " band), " if not still else "")
-                       + "the position x₅ that only the virtual input w regulates"
-                       + (", and the input v₂," if "v2" in channels else ",")
-                       + " at each fidelity, sigma_process beside the thesis law."
-                       + (" Every run stays at the origin (‖x‖∞ = 0 throughout: no log"
-                          " axis)." if still else "")
-                       + "".join(f" Drawn once: {_merged_label(g[0])}." for g in groups
-                                 if len(g[0]) > 1)
-                       + " (x₁ … x₄ obey the same equations with and without w; every channel"
-                       " of every run is one nhstab report away.)")
-            sec.figures.append(rec.make(
-                F.overlay_figure(pairs, channels, styles=styles, band=bands,
-                                 max_points=max_points),
-                caption, ", ".join(r for r in refs if r) or None))
-            if chatter:
-                sec.figures.append(rec.make(
-                    F.envelope_figure(pairs, "v2", styles=styles),
-                    f"Case {case}: the input v₂ switches faster than a line can show, so"
-                    " (a) draws each run as its envelope (shaded: min–max per bin) and its"
-                    " mean (line), and (b) the stored samples of a short window.",
-                    F.THESIS_FIGURES.get(str(case), {}).get("inputs")))
-        # fig. 5.13: the estimates under each adaptation, at thesis fidelity (notes §4)
-        est = law_rows[(law_rows["fidelity"] == "thesis") & (law_rows["ic_mapping"] != "chart")]
-        if adapt[est.index].nunique() > 1:
-            dp = []
-            for _, r in est.sort_values("adaptation").iterrows():
-                tr = run_trajectory(store, str(r["run_id"]))
-                if tr is not None and has_channel(tr, "d1_hat") and has_channel(tr, "d1"):
-                    dp.append((f"{r['controller']} · thesis, {r['adaptation']} estimator", tr))
-            if dp:
-                t_end = float(dp[0][1]["t"].iloc[-1])
-                lo = t_end / 2
-                rms = "; ".join(
-                    f"{lab.split(', ')[-1]}: " + ", ".join(
-                        f"{_rms_error(tr, f'd{i}', lo, t_end):.2g}" for i in (1, 2, 3))
-                    for lab, tr in dp)
-                sec.figures.append(rec.make(
-                    F.disturbance_figure(dp, max_points=max_points),
-                    "Injected disturbances and their estimates at thesis fidelity under each"
-                    " estimator (leakage: causal, counted; oracle: the thesis's literal,"
-                    " non-causal error dynamics; technical notes §4). RMS of d̂ᵢ − dᵢ over"
-                    f" {lo:g}–{t_end:g} s (i = 1, 2, 3), measured from the stored trajectories:"
-                    f" {rms}.",
-                    F.THESIS_FIGURES.get(str(case), {}).get("disturbance")))
+        sec = _case_section(case, rows, summary, store, rec, max_points)
+        sections.append(sec)
         cache.put(key, {"id": sec.id, "title": sec.title, "note": sec.note,
                         "skipped": sec.skipped, "figures": rec.made})
     return sections
+
+
+def _case_section(case, rows: pd.DataFrame, summary: pd.DataFrame, store, rec: _Recording,
+                  max_points: int) -> Section:
+    """One case's section (:func:`_case_sections`) from its runs and its table rows."""
+    sec = Section(f"case-{re.sub(r'[^A-Za-z0-9-]', '-', str(case))}", f"Case {case}")
+    adapt = (rows["adaptation"].fillna("").astype(str) if "adaptation" in rows.columns
+             else pd.Series("", index=rows.index))
+    law_rows = rows[~rows["controller"].isin(ADDED_LAWS)]
+    several = adapt[law_rows.index].nunique() > 1
+    groups = _curve_groups(_shown_rows(rows, law_rows, adapt), store, sec)
+    sec.note = _case_note(law_rows, summary)
+    if groups:
+        sec.figures += _overlay_figures(case, groups, several, rec, max_points)
+    sec.figures += _estimate_figures(case, law_rows, adapt, store, rec, max_points)
+    return sec
+
+
+def _shown_rows(rows: pd.DataFrame, law_rows: pd.DataFrame, adapt: pd.Series) -> pd.DataFrame:
+    """The rows drawn, by fidelity and the chart IC last: the thesis law's (the leakage
+    estimator's where two ran; not the thesis form from the chart IC), then the added law's."""
+    rank = {f: i for i, f in enumerate(nhstab.FIDELITIES)}
+    main = law_rows[adapt[law_rows.index].isin(["", "leakage"])]
+    if main.empty:
+        main = law_rows
+    main = main[~((main["fidelity"] == "thesis") & (main["ic_mapping"] == "chart"))]
+    shown = pd.concat([main, rows[rows["controller"].isin(ADDED_LAWS)]])
+    return shown.iloc[np.argsort([2 * rank.get(f, 9) + (m == "chart") for f, m in
+                                  zip(shown["fidelity"], shown["ic_mapping"], strict=True)],
+                                 kind="stable")]
+
+
+def _curve_groups(shown: pd.DataFrame, store, sec: Section) -> list[list]:
+    """``[[rows...], trajectory, style, band]`` per curve: runs whose curves coincide on
+    :data:`_CASE_CHANNELS` are one group; a run without a trajectory is listed as skipped."""
+    groups: list[list] = []
+    for _, r in shown.iterrows():
+        tr = run_trajectory(store, str(r["run_id"]))
+        if tr is None:
+            sec.skipped.append(f"{_repro_label(r)}: no stored trajectory.")
+            continue
+        for g in groups:
+            if same_curves(g[1], tr, _CASE_CHANNELS):
+                g[0].append(r)
+                break
+        else:
+            groups.append([[r], tr, _repro_style(r), settling_band(r, tr)])
+    return groups
+
+
+def _case_note(law_rows: pd.DataFrame, summary: pd.DataFrame) -> str:
+    """The section's note: what is drawn, the counted verdicts, the surface claim beside what
+    was measured."""
+    laws = ", ".join(dict.fromkeys(law_rows["controller"].astype(str))) or "the thesis law"
+    judged = summary[summary["counted"].astype(bool)]
+    verdicts = "; ".join(f"{r.fidelity}: {r.verdict}" for r in judged.itertuples())
+    note = (f"{laws} at each fidelity (solid; dash-dot: the chained form from the chart IC,"
+            " the IC of physical) and sigma_process from the same initial condition"
+            " (dashed); the thesis form from the chart IC is in the table.")
+    if verdicts:
+        note += f" Counted verdicts: {verdicts}."
+    claimed = judged["claimed_surface_s"].dropna()
+    if len(claimed):
+        measured = ", ".join(
+            f"{r.fidelity} {format_value('surface_settling_s', r.surface_settling_s)}"
+            + (" s" if np.isfinite(r.surface_settling_s) else "")
+            for r in judged.itertuples() if not pd.isna(r.surface_settling_s))
+        note += (f" The thesis says the sliding surfaces reach 0 in about"
+                 f" {claimed.iloc[0]:g} s (shown, not judged); measured: {measured}.")
+    return note
+
+
+def _overlay_figures(case, groups: list[list], several: bool, rec: _Recording,
+                     max_points: int) -> list:
+    """The overlay of ‖x‖∞, x₅ and v₂, and a chattering v₂'s envelope figure."""
+    pairs = [(_merged_label(g[0]) + (", leakage estimator" if several and g[0][0].get(
+        "controller") not in ADDED_LAWS else ""), g[1]) for g in groups]
+    styles, bands = [g[2] for g in groups], [g[3] for g in groups]
+    refs = [F.THESIS_FIGURES.get(str(case), {}).get(k) for k in ("states", "inputs")]
+    still = all(not np.any(F.norm_inf(tr)) for _, tr in pairs)
+    chatter = [i for i, (_, tr) in enumerate(pairs) if F.chatters(tr, "v2")]
+    channels = [c for c in _CASE_CHANNELS if not (c == "norm_inf" and still)
+                and not (c == "v2" and chatter)]
+    caption = (f"Case {case}: " + ("‖x‖∞ (log scale; dotted: each run's settling"
+                                    " band), " if not still else "")
+               + "the position x₅ that only the virtual input w regulates"
+               + (", and the input v₂," if "v2" in channels else ",")
+               + " at each fidelity, sigma_process beside the thesis law."
+               + (" Every run stays at the origin (‖x‖∞ = 0 throughout: no log"
+                  " axis)." if still else "")
+               + "".join(f" Drawn once: {_merged_label(g[0])}." for g in groups
+                         if len(g[0]) > 1)
+               + " (x₁ … x₄ obey the same equations with and without w; every channel"
+               " of every run is one nhstab report away.)")
+    out = [rec.make(F.overlay_figure(pairs, channels, styles=styles, band=bands,
+                                     max_points=max_points),
+                    caption, ", ".join(r for r in refs if r) or None)]
+    if chatter:
+        out.append(rec.make(
+            F.envelope_figure(pairs, "v2", styles=styles),
+            f"Case {case}: the input v₂ switches faster than a line can show, so"
+            " (a) draws each run as its envelope (shaded: min–max per bin) and its"
+            " mean (line), and (b) the stored samples of a short window.",
+            F.THESIS_FIGURES.get(str(case), {}).get("inputs")))
+    return out
+
+
+def _estimate_figures(case, law_rows: pd.DataFrame, adapt: pd.Series, store,
+                      rec: _Recording, max_points: int) -> list:
+    """Fig. 5.13: the estimates under each adaptation, at thesis fidelity (notes §4), where
+    two adaptations ran."""
+    est = law_rows[(law_rows["fidelity"] == "thesis") & (law_rows["ic_mapping"] != "chart")]
+    if adapt[est.index].nunique() <= 1:
+        return []
+    dp = []
+    for _, r in est.sort_values("adaptation").iterrows():
+        tr = run_trajectory(store, str(r["run_id"]))
+        if tr is not None and has_channel(tr, "d1_hat") and has_channel(tr, "d1"):
+            dp.append((f"{r['controller']} · thesis, {r['adaptation']} estimator", tr))
+    if not dp:
+        return []
+    t_end = float(dp[0][1]["t"].iloc[-1])
+    lo = t_end / 2
+    rms = "; ".join(f"{lab.split(', ')[-1]}: " + ", ".join(
+        f"{_rms_error(tr, f'd{i}', lo, t_end):.2g}" for i in (1, 2, 3)) for lab, tr in dp)
+    return [rec.make(
+        F.disturbance_figure(dp, max_points=max_points),
+        "Injected disturbances and their estimates at thesis fidelity under each"
+        " estimator (leakage: causal, counted; oracle: the thesis's literal,"
+        " non-causal error dynamics; technical notes §4). RMS of d̂ᵢ − dᵢ over"
+        f" {lo:g}–{t_end:g} s (i = 1, 2, 3), measured from the stored trajectories:"
+        f" {rms}.",
+        F.THESIS_FIGURES.get(str(case), {}).get("disturbance"))]
 
 
 class _Recording:
