@@ -85,10 +85,11 @@ OWN_LAW = "own"
 OWN_KEYS = ("case", "controller", "fidelity", "uncertainty", "belief", "store", "hydra",
             "sim.store_trajectory", "metrics")
 
+#: the peak inputs a study reads back per run and keeps in its per-run frame
+_PEAKS = ("peak_v1", "peak_v2", "peak_w", "peak_force")
 #: columns of the per-run frame, in order (``delta`` holds α in the disturbance family)
 FRAME_COLUMNS = ("run_id", "family", "case", "law", "fidelity", "ic", "delta", "seed", "valid",
-                 "reason", "success", "status", "settling_s", "trivial", "peak_v1", "peak_v2",
-                 "peak_w", "peak_force")
+                 "reason", "success", "status", "settling_s", "trivial", *_PEAKS)
 
 
 @dataclass(frozen=True)
@@ -436,8 +437,7 @@ def run_study(store, options: Options = Options(), *, progress: Progress | None 
 
 #: the stored columns a study reads back per run (docs/robustness.md, "success": status and
 #: settled; the settling time, a rejected draw's reason, the peak inputs)
-OUTCOME_COLUMNS = ("run_id", "status", "settled", "settling_s", "message", "peak_v1",
-                   "peak_v2", "peak_w", "peak_force")
+OUTCOME_COLUMNS = ("run_id", "status", "settled", "settling_s", "message", *_PEAKS)
 
 
 def _outcomes(store, ids: Sequence[str], horizon: float) -> tuple[dict[str, dict], pd.DataFrame]:
@@ -461,7 +461,7 @@ def _outcomes(store, ids: Sequence[str], horizon: float) -> tuple[dict[str, dict
             "status": st, "success": succeeds(st, r["settled"], r["settling_s"], horizon),
             "settling_s": r["settling_s"], "valid": st != "rejected",
             "reason": r["message"] if st == "rejected" else None,
-            **{k: r[k] for k in ("peak_v1", "peak_v2", "peak_w", "peak_force")}}
+            **{k: r[k] for k in _PEAKS}}
     missing = [r for r in want if r not in out]
     if missing:  # another process holds them, or they could not be stored
         from nhstab.store import StoreFault
@@ -479,8 +479,7 @@ def _frame(rows: list[Row], keys: list[tuple], ids: list[str], status: dict) -> 
                      "fidelity": row.fidelity, "ic": row.ic, "delta": level, "seed": seed,
                      "valid": st["valid"], "reason": st["reason"], "success": st["success"],
                      "status": st["status"], "settling_s": st["settling_s"],
-                     "trivial": row.trivial,
-                     **{k: st[k] for k in ("peak_v1", "peak_v2", "peak_w", "peak_force")}})
+                     "trivial": row.trivial, **{k: st[k] for k in _PEAKS}})
     return pd.DataFrame(recs, columns=list(FRAME_COLUMNS))
 
 
