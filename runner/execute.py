@@ -27,7 +27,7 @@ import platform
 import time
 import traceback as _tb
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from importlib import metadata
 from typing import TYPE_CHECKING, Any
 
@@ -48,7 +48,7 @@ from .experiment import (
 from .interrupts import Interrupted, interruptible
 from .memory import memory_budget, run_memory_limit
 from .messages import say
-from .schema import ConfigError
+from .schema import CaseConfig, ConfigError
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -93,8 +93,8 @@ def provenance() -> dict:
 def metadata_columns(meta: Mapping | None) -> dict:
     """Record columns from an experiment's metadata (``case``, ``disturbance``, ``overrides``).
 
-    ``meta`` may hold ``case`` (a dict with ``name``, ``claimed_settling_s``,
-    ``claimed_surface_s``, ``trivial_ic``, or just the name), ``disturbance`` (the label of the
+    ``meta`` may hold ``case`` (a dict of :class:`runner.schema.CaseConfig`'s fields, or just
+    the name: column ``case``, the others by their names), ``disturbance`` (the label of the
     disturbance preset) and ``overrides`` (list of command-line overrides).
     """
     meta = dict(meta or {})
@@ -102,14 +102,10 @@ def metadata_columns(meta: Mapping | None) -> dict:
     if not isinstance(case, Mapping):
         case = {"name": case}
     overrides = meta.get("overrides")
-    return {
-        "case": case.get("name"),
-        "claimed_settling_s": case.get("claimed_settling_s"),
-        "claimed_surface_s": case.get("claimed_surface_s"),
-        "trivial_ic": case.get("trivial_ic"),
-        "disturbance": meta.get("disturbance"),
-        "overrides": None if overrides is None else json.dumps(list(overrides)),
-    }
+    return {**{"case" if f.name == "name" else f.name: case.get(f.name)
+               for f in fields(CaseConfig)},
+            "disturbance": meta.get("disturbance"),
+            "overrides": None if overrides is None else json.dumps(list(overrides))}
 
 
 @dataclass
