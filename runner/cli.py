@@ -58,7 +58,7 @@ class CommandExit(Exception):
     code is ``args[0]``."""
 
 
-def _open_store(root: str, *, must_exist: bool = True):
+def _open_store(root: str):
     from nhstab.store import Store
 
     from .schema import ConfigError
@@ -69,7 +69,7 @@ def _open_store(root: str, *, must_exist: bool = True):
     except ConfigError as exc:
         raise CommandError(str(exc)) from None
     path = Path(root)
-    if must_exist and not (path / "STORE.json").exists():
+    if not (path / "STORE.json").exists():
         raise CommandError(f"--store {root}: no results store there (run nhstab-run first, or "
                            "pass --store DIR)")
     try:
