@@ -103,7 +103,8 @@ _COMPARISON_COLUMNS = (
 
 def comparison_columns() -> tuple[tuple[str, str], ...]:
     """(frame column, header) of the comparison table after the group keys: its counts and
-    settling statistics, then each declared per-group metric (:func:`C.group_metrics`)."""
+    settling statistics, then each declared per-group metric
+    (:func:`reports.comparison.group_metrics`)."""
     return (*_COMPARISON_COLUMNS, *((f"{c}_{stat}", h) for c, stat, h in C.group_metrics()))
 
 
