@@ -70,7 +70,8 @@ from .interrupts import (
     report_interrupt,
 )
 from .messages import error_line, say
-from .schema import open_store, register
+from .schema import register
+from .stores import open_store
 from .sweep import new_sweep_id, plan_sweep, say_trajectories, set_jobs_left
 from .version import version_text
 

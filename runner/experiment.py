@@ -38,6 +38,7 @@ from nhstab.simulate import ADAPTIVE_METHODS
 from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, run_ids
 from nhstab.uncertainty import PHYSICAL, input_channels, perturb, plant_params, unit_vector
 
+from ._memo import Memo
 from .schema import (
     ConfigError,
     MetricsConfig,
@@ -52,14 +53,14 @@ from .sections import (
     check_sim,
     check_sim_values,
     check_uncertainty,
+    ic_values,
 )
 
 __all__ = [
     "EXPERIMENT_KEYS", "Experiment", "normalize_experiment", "normalize_many", "experiment_id",
-    "experiment_ids", "Prepared", "prepare", "prepare_many", "ic_values", "Memo",
+    "experiment_ids", "Prepared", "prepare", "prepare_many",
     "ConfigError", "Rejected", "Realized", "realize", "run_kwargs",
 ]
-
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,31 +110,6 @@ class Experiment(Mapping):
     def trajectory_dtype(self) -> str:
         """The stored trajectory's precision (the default float64 is left out of ``sim``)."""
         return self.sim.get("trajectory_dtype", "float64")
-
-
-class Memo:
-    """What was built from section objects, by their ids: a sweep's jobs share every section
-    but the swept ones, so what is built from a section is built once per batch. The objects
-    are held with what was built, so that their ids are not reused (``share=False``: nothing
-    is kept)."""
-
-    def __init__(self, share: bool = True) -> None:
-        self._hits: dict | None = {} if share else None
-
-    def once(self, key: tuple, keep: tuple, build):
-        """``build()``, or what it returned for the same ``key`` (``keep``: the objects whose
-        ids are in ``key``)."""
-        if self._hits is None:
-            return build()
-        hit = self._hits.get(key)
-        if hit is not None:
-            for a, b in zip(hit[0], keep, strict=True):  # a loop: ~18 lookups a prepared run
-                if a is not b:
-                    break
-            else:
-                return hit[1]
-        hit = self._hits[key] = (keep, build())
-        return hit[1]
 
 
 # --------------------------------------------------------------------------------------------
@@ -245,18 +221,6 @@ def experiment_ids(experiments: Sequence[Any], memo: dict | None = None) -> list
     """
     norm = Memo()
     return run_ids([_normalized(exp, norm).config for exp in experiments], memo)
-
-
-def ic_values(ic: Mapping) -> np.ndarray:
-    """The thesis-notation IC [x, y, theta, x', y', theta'] of a parsed ``ic`` section.
-
-    ``random_box`` draws ``numpy.random.default_rng(seed).uniform(low, high)``: the same seed
-    and bounds give the same IC on every machine and in every process.
-    """
-    if ic["kind"] == "random_box":
-        rng = np.random.default_rng(ic["seed"])
-        return rng.uniform(np.asarray(ic["low"], float), np.asarray(ic["high"], float))
-    return np.asarray(ic["values"], dtype=float)
 
 
 # --------------------------------------------------------------------------------------------
