@@ -14,8 +14,8 @@ recorded compile costs) and runs real commands, their stderr time-stamped line b
 
 For each command that compiles: the announced seconds (``about N s``) against the wall seconds
 from the announcement line to the last ``compiled`` line (the target: within ±30 %), and per
-kernel the CPU seconds its estimate assumed (``nhstab.kernels`` before the command) against
-the CPU seconds it took (recorded by the compile). The 1-minute load average is printed beside:
+part (the loop, a law's, a plant's) the CPU seconds its estimate assumed (``nhstab.kernels``
+before the command) against the CPU seconds it took (recorded by the compile). The 1-minute load average is printed beside:
 on a loaded machine the wall time follows the load. Not a test: nothing is asserted.
 """
 
@@ -43,8 +43,8 @@ SCENARIOS = {
                       "sim.horizon=0.05", "store.root=res"])
                for law in ("asmc", "super_twisting")],
 }
-_ANNOUNCED = re.compile(r"compiling the simulation kernel of (.*) \(first use.* about (\d+) s"
-                        r" on (\d+) core")
+_ANNOUNCED = re.compile(r"compiling the simulation kernel's parts (.*) \(first use.* about"
+                        r" (\d+) s on (\d+) core")
 
 
 def _costs(cache: Path) -> dict[str, float]:
@@ -117,8 +117,14 @@ def main() -> None:
             taken = [k["actual_cpu_s"] for k in row["kernels"].values()
                      if k["actual_cpu_s"] is not None]
             if row["scenario"] == "reproduce" and taken:
-                print(f"  mean CPU per kernel {sum(taken) / len(taken):.1f} s"
-                      f" (nhstab.kernels.DEFAULT_KERNEL_CPU_S's measure)")
+                from nhstab.kernels import part_kind
+
+                for kind in ("loop", "law", "plant"):
+                    cpu = [k["actual_cpu_s"] for n, k in row["kernels"].items()
+                           if part_kind(n) == kind and k["actual_cpu_s"] is not None]
+                    if cpu:
+                        print(f"  mean CPU per {kind} part {sum(cpu) / len(cpu):.1f} s"
+                              f" (nhstab.kernels.DEFAULT_PART_CPU_S[{kind!r}]'s measure)")
     if a.json:
         a.json.write_text(json.dumps({"machine": _common.machine(), "rows": rows}, indent=1))
 
