@@ -15,8 +15,8 @@ recorded compile costs) and runs real commands, their stderr time-stamped line b
 For each command that compiles: the announced seconds (``about N s``) against the wall seconds
 from the announcement line to the last ``compiled`` line (the target: within ±30 %), and per
 part (the loop, a law's, a plant's) the CPU seconds its estimate assumed (``nhstab.kernels``
-before the command) against the CPU seconds it took (recorded by the compile). The 1-minute load average is printed beside:
-on a loaded machine the wall time follows the load. Not a test: nothing is asserted.
+before the command) against the CPU seconds it took (recorded by the compile). The 1-minute
+load average is printed beside: on a loaded machine the wall time follows the load. Not a test: nothing is asserted.
 """
 
 from __future__ import annotations
