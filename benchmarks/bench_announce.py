@@ -16,7 +16,8 @@ For each command that compiles: the announced seconds (``about N s``) against th
 from the announcement line to the last ``compiled`` line (the target: within ±30 %), and per
 part (the loop, a law's, a plant's) the CPU seconds its estimate assumed (``nhstab.kernels``
 before the command) against the CPU seconds it took (recorded by the compile). The 1-minute
-load average is printed beside: on a loaded machine the wall time follows the load. Not a test: nothing is asserted.
+load average is printed beside: on a loaded machine the wall time follows the load. Not a
+test: nothing is asserted.
 """
 
 from __future__ import annotations
