@@ -73,10 +73,12 @@ _PLANT_TEMPLATE = Path(__file__).with_name("plant_part.py")
 _MARK = "# END-OF-HEADER"
 #: CPU seconds a part's cold compile is expected to take, by kind, on a machine that has recorded
 #: none of that kind yet (afterwards each compile records its own: :func:`recorded_costs`):
-#: the loop, a law's part, a plant's part, and the per-pair kernel of the run-by-run loop,
-#: as measured on the 2-core reference machine (``python benchmarks/bench_announce.py``,
-#: which prints the figures; docs/simulator.md, "The compile announcement")
-DEFAULT_PART_CPU_S = {"loop": 17.0, "law": 3.0, "plant": 3.0, "pair": 25.0}
+#: the loop, a law's part, a plant's part: the means of a cold ``nhstab reproduce`` and a cold
+#: ``nhstab-run`` on the 2-core reference machine at load 1.6 (loop 20.4 and 17.7 s, law's
+#: parts 1.9-3.1 s, plant's 2.7-3.2 s: ``python benchmarks/bench_announce.py``, which prints
+#: them; docs/simulator.md, "The compile announcement"); the per-pair kernel of the run-by-run
+#: loop, 25 s, as measured when it was the only kernel (20.9-29.6 s at load 7-10)
+DEFAULT_PART_CPU_S = {"loop": 19.0, "law": 2.5, "plant": 3.0, "pair": 25.0}
 #: CPU seconds a compile worker process takes to start, before its first compile (spawn,
 #: import numba and nhstab): ``python -c "import nhstab, nhstab.kernels, nhstab.plants,
 #: nhstab.controllers"`` took 0.72-0.75 s of CPU (user + system, GNU time, three runs)

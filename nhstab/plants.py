@@ -8,9 +8,10 @@ batch-vectorized methods of :class:`FreeLink` and :class:`PPR` call the very sam
 What the kernel needs from a plant is declared once per plant class (:class:`PlantFunctions`,
 ``Plant.functions``, and the parameter layout ``Plant.params``): five compiled functions with
 uniform signatures that read the plant's parameter vector by slot name. The kernel generator
-(:mod:`nhstab.kernels`) binds them into the compiled loop, one kernel per law and plant class,
-exactly as it binds a law, so a plant plug-in (entry-point group ``nhstab.plants``) is compiled
-the same way as nhstab's two plants and nothing in the kernel branches on which plant it is.
+(:mod:`nhstab.kernels`) binds them into the plant's part of the loop (:mod:`nhstab.plant_part`),
+compiled once per plant class, so a plant plug-in (entry-point group ``nhstab.plants``) is
+compiled the same way as nhstab's two plants and nothing in the loop branches on which plant
+it is.
 
 Sources: technical notes §2 (plant A, thesis §3.4) and §3 (plant B, thesis §3.5), with the
 thesis typos corrected as listed there.
