@@ -29,6 +29,7 @@ from nhstab._numba_pipeline import KernelPipeline, column, rows
 from nhstab.kernel import (
     CHUNK,
     FV,
+    HALF_PI,
     ITERM,
     RESYNC,
     SLOT,
@@ -37,8 +38,6 @@ from nhstab.kernel import (
     exact_time_factors,
     gaussian_noise,
     int_terms,
-    left_domain,
-    out_of_bounds,
     record_row,
     tableau,
     theta_arg,
@@ -286,6 +285,7 @@ def run_chunk(law_chunk, update_chunk, chart_chunk, forces_chunk, derivative_chu
     ST = np.zeros(n, dtype=np.int64)
     TEND = np.full(n, n_steps * h)
     act = np.ones(n, dtype=np.bool_)
+    STOP = np.zeros(n)  # per step: 0 running, 1 out of bounds, 2 left the chart's domain
     vmx = vmax.copy()
     clip_v = False
     for i in range(3):
@@ -402,15 +402,22 @@ def run_chunk(law_chunk, update_chunk, chart_chunk, forces_chunk, derivative_chu
     measured = use_noise or believe
     for k in range(n_steps + 1):
         t = k * h
+        # the status test of every run as row loops of selects (each vectorizes), then one
+        # pass over the runs whose test failed: out_of_bounds and left_domain of each column
+        for b in range(n):
+            STOP[b] = 0.0
+        for i in range(na):
+            for b in range(n):
+                STOP[b] = STOP[b] if abs(YA[i, b]) <= bound else 1.0  # NaN fails too
+        if physical and angle_index >= 0:
+            edge = HALF_PI - margin
+            for b in range(n):
+                STOP[b] = 2.0 if STOP[b] == 0.0 and abs(YA[angle_index, b]) >= edge else STOP[b]
         alive = 0
         for b in range(n):
             if act[b]:
                 ya = column(YA, b)
-                st = 0
-                if out_of_bounds(ya, bound):
-                    st = 1
-                elif left_domain(physical, angle_index, ya, margin):
-                    st = 2
+                st = int(STOP[b])
                 if st != 0:
                     act[b] = False
                     ACT[b] = 0.0
