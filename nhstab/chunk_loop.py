@@ -458,16 +458,8 @@ def run_chunk(law_chunk, update_chunk, chart_chunk, forces_chunk, derivative_chu
                         gaussian_noise(seeds[lo + b], k, nstd, column(NOISE, b))
             if physical:
                 _chart(chart_chunk, fid, arena, off, fv, o_pd, pd.shape[1], 0, o_x, n)
-            if believe:
-                _chart(chart_chunk, fid, arena, off, fv, o_pc, pc.shape[1], 0, o_xm, n)
-                if _NOISE and use_noise:
-                    for i in range(6):
-                        for b in range(n):
-                            XM[i, b] += NOISE[i, b]
-            elif _NOISE and use_noise:
-                for i in range(6):
-                    for b in range(n):
-                        XM[i, b] = YA6[i, b] + NOISE[i, b]
+            _measured(chart_chunk, fid, arena, off, fv, o_pc, pc.shape[1], 0, o_xm, XM, NOISE,
+                      YA6, believe, use_noise, n)
             off[SLOT.src] = o_xm if measured else o_ya6
             off[SLOT.first] = 1 if k == 0 else 0
             off[SLOT.z] = 6  # YA's controller rows
@@ -498,17 +490,8 @@ def run_chunk(law_chunk, update_chunk, chart_chunk, forces_chunk, derivative_chu
                 _chart(chart_chunk, fid, arena, off, fv, o_pd, pd.shape[1], o_ys, o_x, n)
             if not held:
                 if measured:
-                    if believe:
-                        _chart(chart_chunk, fid, arena, off, fv, o_pc, pc.shape[1], o_ys, o_xm,
-                               n)
-                        if _NOISE and use_noise:
-                            for i in range(6):
-                                for b in range(n):
-                                    XM[i, b] += NOISE[i, b]
-                    elif _NOISE and use_noise:
-                        for i in range(6):
-                            for b in range(n):
-                                XM[i, b] = YS6[i, b] + NOISE[i, b]
+                    _measured(chart_chunk, fid, arena, off, fv, o_pc, pc.shape[1], o_ys, o_xm,
+                              XM, NOISE, YS6, believe, use_noise, n)
                 off[SLOT.x] = o_xm if measured else o_ys6
                 off[SLOT.z] = o_ys + 6  # YS's controller rows
                 law_chunk(fid, ts, arena, off, fv, n)
@@ -600,3 +583,20 @@ def _chart(chart_chunk, fid, arena, off, fv, o_p, n_p, o_src, o_dst, n):
     off[SLOT.src] = o_src
     off[SLOT.dst] = o_dst
     chart_chunk(fid, 0.0, arena, off, fv, n)
+
+
+@njit(cache=True, inline="always")
+def _measured(chart_chunk, fid, arena, off, fv, o_pc, n_pc, o_src, o_xm, XM, NOISE, X6, believe,
+              use_noise, n):
+    """``XM`` = the state the controller measures: the chart of its belief ``o_pc`` of the
+    state rows ``o_src`` with ``believe``, else the chained state ``X6``, plus the noise."""
+    if believe:
+        _chart(chart_chunk, fid, arena, off, fv, o_pc, n_pc, o_src, o_xm, n)
+        if _NOISE and use_noise:
+            for i in range(6):
+                for b in range(n):
+                    XM[i, b] += NOISE[i, b]
+    elif _NOISE and use_noise:
+        for i in range(6):
+            for b in range(n):
+                XM[i, b] = X6[i, b] + NOISE[i, b]

@@ -158,20 +158,7 @@ def _default_plant() -> type:
 def kernel_key(cls: type, plant: type | None = None) -> str:
     """Hash of everything the kernel of law ``cls`` and plant class ``plant`` (default
     :class:`~nhstab.FreeLink`) is compiled from (16 hex digits)."""
-    plant = plant or _default_plant()
-    h = hashlib.sha256()
-    h.update(kernel_source_hash().encode())
-    h.update(_TEMPLATE.read_bytes())
-    for part in (cls, plant):
-        h.update(f"{part.__module__}:{part.__qualname__}".encode())
-        plugin = plugin_of(part)
-        if plugin is not None:
-            h.update(f"{plugin.dist} {plugin.version}".encode())
-        for path in law_source_files(part):
-            h.update(str(path.name).encode())
-            h.update(path.read_bytes())
-    h.update(plugin_key().encode())  # bound into every kernel (metrics.kernel_binding)
-    return h.hexdigest()[:16]
+    return _key(_TEMPLATE, cls, plant or _default_plant(), metrics=True)
 
 
 def _cache_root() -> Path:
@@ -334,8 +321,10 @@ def _import_part(part: Part) -> ModuleType:
     return _import(part.path, part.stem, part.source())
 
 
-def _key(template: Path, *classes: type) -> str:
-    """Hash of a part's template, nhstab's kernel sources and the classes' sources."""
+def _key(template: Path, *classes: type, metrics: bool = False) -> str:
+    """Hash of a part's template, nhstab's kernel sources, the classes' sources and, with
+    ``metrics``, the installed plug-in metrics (bound into the loops:
+    :func:`nhstab.metrics.kernel_binding`)."""
     h = hashlib.sha256()
     h.update(kernel_source_hash().encode())
     h.update(template.read_bytes())
@@ -347,8 +336,8 @@ def _key(template: Path, *classes: type) -> str:
         for path in law_source_files(part):
             h.update(str(path.name).encode())
             h.update(path.read_bytes())
-    if template == _LOOP_TEMPLATE:
-        h.update(plugin_key().encode())  # bound into the loop (metrics.kernel_binding)
+    if metrics:
+        h.update(plugin_key().encode())
     return h.hexdigest()[:16]
 
 
@@ -362,7 +351,7 @@ def _part(kind: str, name: str, key: str, variant: str, bound: dict, spec: tuple
 @cache
 def _loop_part(parts: tuple[bool, ...] | None, features: Features) -> Part:
     paths = features._replace(constants=())
-    return _part("loop", "chunk", _key(_LOOP_TEMPLATE), _variant(parts, paths),
+    return _part("loop", "chunk", _key(_LOOP_TEMPLATE, metrics=True), _variant(parts, paths),
                  _path_bindings(parts, paths), ("loop", parts, tuple(paths)))
 
 
