@@ -289,8 +289,10 @@ def simulate(
     # the plant's parameters as the controller believes them (its chart and input map) and the
     # true ones (the dynamics, the metrics): the same unless a model has a belief (issue 13;
     # nhstab.kernel_loop, "pc"/"pd")
-    pd = np.stack([m.plant.kernel_params() for m in models])
-    pc = np.stack([m.controller_plant.kernel_params() for m in models])
+    # (once per distinct plant object: a batch usually shares one; plants are frozen)
+    packed: dict = {}
+    pd = np.stack([_packed(m.plant, packed) for m in models])
+    pc = np.stack([_packed(m.controller_plant, packed) for m in models])
     bias = np.array([d.bias if m0.fidelity == "thesis" else 0.0 for d in dists])
     # per run: the packed gains (the oracle adaptation reads the true bias; it is only applied
     # at thesis fidelity), the initial controller state, the frequencies of the shared time
@@ -468,6 +470,14 @@ def _kernel(cls: type, plant: type, parts: tuple[bool, ...] | None = None,
     if not kernels.is_compiled(cls, plant, parts, features):
         kernels.compile_one(cls, plant, parts, features)
     return kernels.kernel(cls, plant, parts, features)
+
+
+def _packed(plant, memo: dict) -> np.ndarray:
+    """``plant.kernel_params()``, packed once per plant object of a batch."""
+    out = memo.get(id(plant))
+    if out is None:
+        out = memo[id(plant)] = plant.kernel_params()
+    return out
 
 
 def _limits(value, n: int, key: str) -> np.ndarray:
