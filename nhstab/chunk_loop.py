@@ -158,7 +158,7 @@ def run_chunk(law_chunk, update_chunk, chart_chunk, forces_chunk, derivative_chu
     The step loop is outside; each run's augmented state, stage derivative, inputs, internals,
     disturbance, forces, parameters, time factors and metric accumulator are columns of
     ``[channel, run]`` arrays, and each stage is one pass over the chunk in which the closed
-    loop (:func:`evaluate`, the law written for one run) reads and writes run ``b``'s columns
+    loop (the parts, each over the chunk's runs) reads and writes run ``b``'s columns
     (:func:`~nhstab._numba_pipeline.column`, views without a reference count). What the stage
     needs of time alone (the rotation of the time factors, the stage state ``y + h c k``) is a
     loop of its own over the chunk; the run loop of a stage has no branch on a run's status: a
@@ -193,90 +193,67 @@ def run_chunk(law_chunk, update_chunk, chart_chunk, forces_chunk, derivative_chu
             if gain[lo + b, i] != 1.0 or ibias[lo + b, i] != 0.0:
                 nierr = 2
     nbuf = delay if _SAMPLED else 0
-    sizes = (na, na, na, na, 3, nz, max(n_aux, 1), 3, 2, 6, 6, 6, N_ACC, n_work, pc.shape[1],
-             pd.shape[1], cp.shape[1], ntb * 7, nfm, 2 * nfm, 2 * nfm, (n_st + 1) * nfm,
-             (n_st + 1) * nfm, nierr * 3, nbuf * 3, 1, 1, 1, 1)
-    total = 0
-    for sz in sizes:
-        total += sz
-    arena = np.zeros((total, CHUNK))
-    o = 0
-    YA = arena[o:o + na]
-    o += na
-    o_ys = o
-    YS = arena[o:o + na]
-    o += na
-    o_k1 = o
-    K1 = arena[o:o + na]
-    o += na
-    KACC = arena[o:o + na]
-    o += na
-    o_u = o
-    U = arena[o:o + 3]
-    o += 3
-    o_dz = o
-    DZ = arena[o:o + nz]
-    o += nz
-    o_aux = o
-    AUX = arena[o:o + max(n_aux, 1)]
-    o += max(n_aux, 1)
-    o_d = o
-    D = arena[o:o + 3]
-    o += 3
-    o_f = o
-    F = arena[o:o + 2]
-    o += 2
-    o_x = o
-    X = arena[o:o + 6]
-    o += 6
-    o_xm = o
-    XM = arena[o:o + 6]
-    o += 6
-    NOISE = arena[o:o + 6]
-    o += 6
-    o_macc = o
-    MACC = arena[o:o + N_ACC]
-    o += N_ACC
-    o_work = o
-    WORK = arena[o:o + n_work]
+    # the first row of each block, in the arena's order, then the arena and its views
+    o_ya = 0
+    o_ys = o_ya + na
+    o_k1 = o_ys + na
+    o_kacc = o_k1 + na
+    o_u = o_kacc + na
+    o_dz = o_u + 3
+    o_aux = o_dz + nz
+    o_d = o_aux + max(n_aux, 1)
+    o_f = o_d + 3
+    o_x = o_f + 2
+    o_xm = o_x + 6
+    o_noise = o_xm + 6
+    o_macc = o_noise + 6
+    o_work = o_macc + N_ACC
+    o_pc = o_work + n_work
+    o_pd = o_pc + pc.shape[1]
+    o_cp = o_pd + pd.shape[1]
+    o_tb = o_cp + cp.shape[1]
+    o_om = o_tb + ntb * 7
+    o_tf0 = o_om + nfm
+    o_tfs = o_tf0 + 2 * nfm
+    o_rc = o_tfs + 2 * nfm
+    o_rs = o_rc + (n_st + 1) * nfm
+    o_ierr = o_rs + (n_st + 1) * nfm
+    o_buf = o_ierr + nierr * 3
+    o_v = o_buf + nbuf * 3
+    o_nt = o_v + 1
+    o_bias = o_nt + 1
+    o_act = o_bias + 1
+    arena = np.zeros((o_act + 1, CHUNK))
+    YA = arena[o_ya:o_ys]
+    YS = arena[o_ys:o_k1]
+    K1 = arena[o_k1:o_kacc]
+    KACC = arena[o_kacc:o_u]
+    U = arena[o_u:o_dz]
+    DZ = arena[o_dz:o_aux]
+    AUX = arena[o_aux:o_d]
+    D = arena[o_d:o_f]
+    F = arena[o_f:o_x]
+    X = arena[o_x:o_xm]
+    XM = arena[o_xm:o_noise]
+    NOISE = arena[o_noise:o_macc]
+    MACC = arena[o_macc:o_work]
+    WORK = arena[o_work:o_pc]
     WORK[:, :] = np.nan
-    o += n_work
-    o_pc = o
-    PC = arena[o:o + pc.shape[1]]
-    o += pc.shape[1]
-    o_pd = o
-    PD = arena[o:o + pd.shape[1]]
-    o += pd.shape[1]
-    o_cp = o
-    CP = arena[o:o + cp.shape[1]]
-    o += cp.shape[1]
-    TB = arena[o:o + ntb * 7].reshape((ntb, 7, CHUNK))
-    o += ntb * 7
-    OM = arena[o:o + nfm]
-    o += nfm
-    TF0 = arena[o:o + 2 * nfm]
-    o += 2 * nfm
-    o_tfs = o
-    TFS = arena[o:o + 2 * nfm]
-    o += 2 * nfm
-    RC = arena[o:o + (n_st + 1) * nfm].reshape((n_st + 1, nfm, CHUNK))
-    o += (n_st + 1) * nfm
-    RS = arena[o:o + (n_st + 1) * nfm].reshape((n_st + 1, nfm, CHUNK))
-    o += (n_st + 1) * nfm
-    o_ierr = o
-    IERR = arena[o:o + nierr * 3].reshape((nierr, 3, CHUNK))
-    o += nierr * 3
-    BUF = arena[o:o + nbuf * 3].reshape((nbuf, 3, CHUNK))
-    o += nbuf * 3
-    V = arena[o]
-    o += 1
-    NT = arena[o]  # each run's number of terms
-    o += 1
-    o_bias = o
-    BIAS = arena[o]  # each run's bias b (the plant's derivative part reads it)
-    o += 1
-    o_act = o
-    ACT = arena[o]  # 1 while a run runs (the law's update part reads it)
+    PC = arena[o_pc:o_pd]
+    PD = arena[o_pd:o_cp]
+    CP = arena[o_cp:o_tb]
+    TB = arena[o_tb:o_om].reshape((ntb, 7, CHUNK))
+    OM = arena[o_om:o_tf0]
+    TF0 = arena[o_tf0:o_tfs]
+    TFS = arena[o_tfs:o_rc]
+    RC = arena[o_rc:o_rs].reshape((n_st + 1, nfm, CHUNK))
+    RS = arena[o_rs:o_ierr].reshape((n_st + 1, nfm, CHUNK))
+    IERR = arena[o_ierr:o_buf].reshape((nierr, 3, CHUNK))
+    BUF = arena[o_buf:o_v].reshape((nbuf, 3, CHUNK))
+    V = arena[o_v]
+    NT = arena[o_nt]  # each run's number of terms
+    BIAS = arena[o_bias]  # each run's bias b (the plant's derivative part reads it)
+    ACT = arena[o_act]  # 1 while a run runs (the law's update part reads it)
     ITB = np.zeros((ntb, 4, CHUNK), dtype=np.int64)
     SAVED = np.empty((N_ACC, n))  # the accumulator of a run as it stopped
     PWM = np.zeros(ntb, dtype=np.int64)  # per term, its largest power in the chunk
@@ -484,8 +461,8 @@ def run_chunk(law_chunk, update_chunk, chart_chunk, forces_chunk, derivative_chu
                 if _SAMPLED:
                     held = sampled
             ts = (k + coef[sg]) * h
-            # the closed loop of the chunk (evaluate, piece by piece): each piece one loop over
-            # the runs, with no branch on a run's status
+            # the closed loop of the chunk piece by piece (kernel_loop's evaluate): each piece one
+            # loop over the runs, with no branch on a run's status
             if physical:
                 _chart(chart_chunk, fid, arena, off, fv, o_pd, pd.shape[1], o_ys, o_x, n)
             if not held:
