@@ -357,7 +357,8 @@ def run_batch(fid, pc, pd, bias, cp, n_aux, n_work, n_surf, surf, has_w, terms, 
 @njit(cache=True, inline="always")
 def law_inputs(fid, t, tf, xm, z, cp, u, dz, aux, work, ierr, clip_v, vmax):
     """The law at the measured state and the inputs as delivered, for one run (:func:`evaluate`'s
-    law step; :func:`law_chunk` does the same per chunk in three loops)."""
+    law step; a law's part, ``nhstab.law_part.law_chunk``, does the same per chunk in three
+    loops)."""
     _law(t, tf, xm, z, cp, u, dz, aux, work)
     if fid != 2:
         chained_inputs(fid, ierr, u)

@@ -64,13 +64,22 @@ from .registry import plugin_of
 __all__ = ["LOOP", "kernel", "kernel_key", "compile_kernels", "is_compiled", "no_update",
            "law_source_files", "compile_estimate", "kernel_cost", "recorded_costs",
            "DEFAULT_PART_CPU_S", "WORKER_START_S", "KernelError", "Features", "NOMINAL",
-           "features_for", "Kernel", "Part", "kernel_parts", "compile_part", "clear_caches"]
+           "features_for", "Kernel", "Part", "kernel_parts", "compile_part", "clear_caches",
+           "PART_FUNCTIONS"]
 
 _TEMPLATE = Path(__file__).with_name("kernel_loop.py")
 _LOOP_TEMPLATE = Path(__file__).with_name("chunk_loop.py")
 _LAW_TEMPLATE = Path(__file__).with_name("law_part.py")
 _PLANT_TEMPLATE = Path(__file__).with_name("plant_part.py")
 _MARK = "# END-OF-HEADER"
+#: the compiled functions of a law's and a plant's parts (:data:`nhstab.kernel.PART_SIG`
+#: each), in the order the loop takes them, then the plant's angle index and whether the law
+#: has discrete state: the loop's first arguments (:func:`nhstab.chunk_loop.run_chunk`)
+PART_FUNCTIONS = {"law": ("law_chunk", "update_chunk"),
+                  "plant": ("chart_chunk", "forces_chunk", "derivative_chunk",
+                            "theta_final_chunk")}
+_N_PARTS = sum(len(names) for names in PART_FUNCTIONS.values())
+_N_HEAD = _N_PARTS + 2
 #: CPU seconds a part's cold compile is expected to take, by kind, on a machine that has recorded
 #: none of that kind yet (afterwards each compile records its own: :func:`recorded_costs`):
 #: the loop, a law's part, a plant's part: the means of a cold ``nhstab reproduce`` and a cold
@@ -299,9 +308,8 @@ class Part(NamedTuple):
         """The generated file's text."""
         if self.kind == "pair":
             law, plant, parts, feats = self.spec[1:]
-            cls = _by_name(*law)
-            return _source(check_law(cls)[0], check_law(cls)[1], _by_name(*plant), parts,
-                           Features(*feats))
+            module, has_update = check_law(_by_name(*law))
+            return _source(module, has_update, _by_name(*plant), parts, Features(*feats))
         template = {"loop": _LOOP_TEMPLATE, "law": _LAW_TEMPLATE, "plant": _PLANT_TEMPLATE}
         return _generate(template[self.kind], dict(self.bound))
 
@@ -396,11 +404,19 @@ def _loop_signature(args: tuple) -> tuple:
     from .kernel import PART_SIG
 
     fn = types.FunctionType(PART_SIG)
-    return (fn,) * 6 + (types.int64, types.boolean) + tuple(numba.typeof(a) for a in args)
+    return ((fn,) * _N_PARTS + (types.int64, types.boolean)
+            + tuple(numba.typeof(a) for a in args))
+
+
+def _loop_parameters(loop) -> tuple[str, ...]:
+    """The loop's arguments after the parts' (:data:`PART_FUNCTIONS`), in order."""
+    return tuple(inspect.signature(loop.py_func).parameters)[_N_HEAD:]
 
 
 def _fingerprint(args: tuple) -> tuple:
-    return tuple((a.dtype.str, a.ndim, a.flags.c_contiguous, a.flags.writeable)
+    """What of the arguments decides their numba types (:func:`_loop_signature`), cheaply."""
+    return tuple((a.dtype.str, a.ndim, a.flags.c_contiguous, a.flags.f_contiguous,
+                  a.flags.aligned, a.flags.writeable)
                  if isinstance(a, np.ndarray) else type(a) for a in args)
 
 
@@ -416,13 +432,13 @@ class Kernel:
         loop, law, plant_part = (p.module() for p in kernel_parts(cls, plant, parts,
                                                                   features)[:3])
         self.loop = loop.run_chunk
-        self._head = (law.law_chunk, law.update_chunk, plant_part.chart_chunk,
-                      plant_part.forces_chunk, plant_part.derivative_chunk,
-                      plant_part.theta_final_chunk,
+        mods = {"law": law, "plant": plant_part}
+        self._head = (*(getattr(mods[kind], name) for kind, names in PART_FUNCTIONS.items()
+                        for name in names),
                       -1 if plant.angle_index is None else plant.angle_index, has_update)
         self._entries: dict[tuple, Callable] = {}
         #: the loop's arguments after the parts, in order (:func:`batch_args`)
-        self.parameters = tuple(inspect.signature(self.loop.py_func).parameters)[8:]
+        self.parameters = _loop_parameters(self.loop)
 
     def entry(self, args: tuple) -> Callable:
         """The compiled loop for these arguments (compiled, or loaded from numba's cache, on
@@ -516,12 +532,10 @@ def _compile(part: Part) -> None:
     mod = part.module()
     if part.kind == "loop":
         empty = _empty_batch()
-        mod.run_chunk.compile(_loop_signature(tuple(empty[n] for n in tuple(
-            inspect.signature(mod.run_chunk.py_func).parameters)[8:])))
+        mod.run_chunk.compile(_loop_signature(tuple(
+            empty[n] for n in _loop_parameters(mod.run_chunk))))
         return
-    names = ("law_chunk", "update_chunk") if part.kind == "law" else (
-        "chart_chunk", "forces_chunk", "derivative_chunk", "theta_final_chunk")
-    for name in names:
+    for name in PART_FUNCTIONS[part.kind]:
         getattr(mod, name).compile(PART_SIG)
 
 
@@ -546,9 +560,8 @@ def compile_part(part: Part) -> float:
 
 
 def _what(part: Part) -> str:
-    if part.kind in ("law", "plant"):
-        module, qualname = part.spec[1]
-        return f"{part.kind} {part.label.split('-', 1)[1]!r} ({module})"
+    if part.kind in PART_FUNCTIONS:
+        return f"{part.kind} {part.label.split('-', 1)[1]!r} ({part.spec[1][0]})"
     return part.label
 
 

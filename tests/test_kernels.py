@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import json
 import subprocess
 import sys
@@ -161,6 +162,12 @@ def test_generated_kernels_use_the_kernel_pipeline():
                plant.chart_chunk, plant.forces_chunk, plant.derivative_chunk,
                plant.theta_final_chunk):
         assert fn._compiler.pipeline_class is KernelPipeline
+    # the loop's first arguments are the parts' functions as kernels declares them
+    head = tuple(inspect.signature(mod.loop.py_func).parameters)[:len(mod._head)]
+    assert head == (*kernels.PART_FUNCTIONS["law"],
+                    *kernels.PART_FUNCTIONS["plant"], "angle_index", "has_update")
+    assert all(hasattr(m, name) for m, kind in ((law, "law"), (plant, "plant"))
+               for name in kernels.PART_FUNCTIONS[kind])
 
 
 def test_features_of_a_batch_name_the_paths_it_uses():
