@@ -1,25 +1,13 @@
 """``nhstab tune``: gain tuning with Optuna at batch speed (docs/tuning.md).
 
 A *study* searches a law's gains (``controller.*`` keys) for an experiment composed like any
-``nhstab-run`` job, optionally over a set of ICs (``tune.over``, e.g. ``ic.seed: range(100)``
-with ``ic=random_box``: the 100-IC box). It uses Optuna's ask/tell interface: every *ask-batch*
-of ``tune.batch`` trials x ICs is one call of :func:`runner.execute.run_and_store`, which runs
-the new runs in compatible batches of the compiled kernel and stores every run like any other
-(identical trials are one run id, run once). The objectives are metrics aggregated over the
-ICs (``max`` = worst case, ``mean``, ``median`` or a quantile ``q90``); constraints
-(``settled``, ``METRIC <= VALUE``, ``METRIC >= VALUE``) are Optuna constraints
-(``Trial.set_constraint``, the successor of ``constraints_func`` since Optuna 5.0), never a
-penalty added to an objective. TPE for one objective, NSGA-II (one generation per batch) for
-several; seeded.
-
-The study lives with the store: ``<store>/tune/<study>/journal.log`` (Optuna's journal
-storage; ``tune.storage`` may name an RDB URL instead, e.g. PostgreSQL on a cluster), and the
-study table ``<store>/tune/<study>/trials/*.parquet`` (one file per batch: trial -> run ids,
-params, objective and constraint values) that ``nhstab query`` reads beside ``runs``. A killed
-``nhstab tune`` resumes where it stopped (the trials it had asked are evaluated again; their
-stored runs are found, not re-run); several processes share one study. Outputs: the best gains
-(one objective) or the Pareto set as ``gains/<name>.yaml`` files that ``nhstab-run --config-dir
-OUT ... gains=<name>`` accepts as they are, and an HTML report (:mod:`reports.tune`).
+``nhstab-run`` job, optionally over a set of ICs (``tune.over``). Every *ask-batch* of
+``tune.batch`` trials x ICs is one call of :func:`runner.execute.run_and_store`; every run is
+stored like any other. The objectives are metrics aggregated over the ICs; constraints are
+Optuna constraints (``Trial.set_constraint``), never a penalty added to an objective. The
+study lives with the store (``<store>/tune/<study>/``: Optuna's journal and the study table)
+and resumes where a killed process stopped. Outputs: the best gains or the Pareto set as
+``gains/<name>.yaml`` files for ``nhstab-run``, and an HTML report (:mod:`reports.tune`).
 
 The package, by concern: :mod:`._spec` (the settings, a trial's experiments, the objectives
 and constraints), :mod:`._journal` (the journal and the study table), :mod:`._loop` (ask, run,
@@ -31,12 +19,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ._journal import ORPHAN_AFTER_S, journal_backend, study_dir, trial_table
-from ._loop import _best_text, run_study
+from ._journal import ORPHAN_AFTER_S, journal_backend, trial_table
+from ._loop import best_text, run_study
 from ._outputs import len_over, write_outputs
 from ._spec import (
-    AGGREGATES,
-    SETTINGS,
     TuneError,
     TuneSpec,
     aggregate,
@@ -48,14 +34,10 @@ from ._spec import (
 )
 
 __all__ = ["TuneSpec", "TuneError", "load_spec", "run_study", "aggregate", "add_parser",
-           "study_dir", "trial_table", "SETTINGS", "AGGREGATES", "compose_bases",
-           "trial_experiments", "evaluate", "len_over", "preset_names", "journal_backend",
-           "ORPHAN_AFTER_S"]
+           "trial_table", "compose_bases", "trial_experiments", "evaluate", "len_over",
+           "preset_names", "journal_backend", "ORPHAN_AFTER_S"]
 
 
-# --------------------------------------------------------------------------------------------
-# Command line
-# --------------------------------------------------------------------------------------------
 def add_parser(sub, parents) -> None:
     """The ``tune`` subcommand of ``nhstab`` (runner/cli.py)."""
     p = sub.add_parser(
@@ -78,7 +60,7 @@ def add_parser(sub, parents) -> None:
 
 def cmd_tune(args: argparse.Namespace) -> int:
     from ...interrupts import deferred_interrupts
-    from .._common import command_errors
+    from .._common import command_errors, command_line
 
     try:
         import optuna  # noqa: F401
@@ -86,8 +68,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
         print("nhstab: error: nhstab tune needs Optuna: pip install 'nhstab[tune]'",
               file=sys.stderr)
         return 1
-    command = " ".join(["nhstab", *sys.argv[1:]]) if sys.argv[1:2] == ["tune"] else \
-        "nhstab tune " + " ".join([args.preset, *args.overrides])
+    command = command_line("tune", sys.argv if sys.argv[1:2] == ["tune"] else
+                           ["nhstab", "tune", args.preset, *args.overrides])
     with command_errors("tune", args.store, own=(TuneError,), resume=(
             "the study is kept (every finished batch is stored and told); run the same "
             "command again to resume it")):
@@ -96,24 +78,21 @@ def cmd_tune(args: argparse.Namespace) -> int:
             res = run_study(args.store, spec)
             out = None if args.no_report else write_outputs(
                 args.store, spec, res, args.out or f"./tune/{spec.name}", command)
-    study = res["study"]
-    b = res["batches"]
-    if b:
-        n_t = sum(x["trials"] for x in b)
-        optuna_s = sum(x["ask_s"] + x["tell_s"] for x in b)
-        ask_s, tell_s = sum(x["ask_s"] for x in b), sum(x["tell_s"] for x in b)
+    tot = {k: sum(b[k] for b in res["batches"])
+           for k in ("trials", "runs", "ran", "seconds", "ask_s", "tell_s", "own_s")}
+    if n_t := tot["trials"]:
+        optuna_s = tot["ask_s"] + tot["tell_s"]
         js = res["journal"]
-        print(f"tune: time: runs (simulate + store) {sum(x['seconds'] for x in b):.2f} s, "
+        print(f"tune: time: runs (simulate + store) {tot['seconds']:.2f} s, "
               f"Optuna ask + tell {optuna_s:.2f} s ({1000 * optuna_s / n_t:.1f} ms per trial: "
-              f"ask {1000 * ask_s / n_t:.1f}, tell {1000 * tell_s / n_t:.1f}; the journal "
-              f"{1000 * (js.write_s + js.sync_s) / n_t:.1f} of it, {js.writes} writes and "
-              f"{js.syncs} fsyncs in {js.write_s + js.sync_s:.2f} s), nhstab's own "
-              f"{sum(x['own_s'] for x in b):.2f} s (experiments, evaluation, study table), "
+              f"ask {1000 * tot['ask_s'] / n_t:.1f}, tell {1000 * tot['tell_s'] / n_t:.1f}; "
+              f"the journal {1000 * (js.write_s + js.sync_s) / n_t:.1f} of it, {js.writes} "
+              f"writes and {js.syncs} fsyncs in {js.write_s + js.sync_s:.2f} s), nhstab's own "
+              f"{tot['own_s']:.2f} s (experiments, evaluation, study table), "
               f"whole study loop {res['loop_s']:.2f} s for {n_t} trial(s)")
-    print(f"tune: study {spec.name}: {len(study.trials)} trial(s) in the study, "
-          f"{sum(b['runs'] for b in res['batches'])} run(s) this call "
-          f"({sum(b['ran'] for b in res['batches'])} ran) in {res['seconds']:.1f} s; "
-          f"{_best_text(study, spec)}; store {args.store}")
+    print(f"tune: study {spec.name}: {len(res['study'].trials)} trial(s) in the study, "
+          f"{tot['runs']} run(s) this call ({tot['ran']} ran) in {res['seconds']:.1f} s; "
+          f"{best_text(res['study'], spec)}; store {args.store}")
     if out is not None:
         if not out["best"]:
             print("tune: no trial met the constraints: no gains file written")

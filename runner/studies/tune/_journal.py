@@ -9,6 +9,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import pandas as pd
@@ -24,15 +25,8 @@ def study_dir(store_root: str | os.PathLike, name: str) -> Path:
 def journal_backend(path: str | os.PathLike):
     """Optuna's journal file (``JournalFileBackend``, its ``JournalFileSymlinkLock``), each
     operation appended under the lock exactly as Optuna writes it, but made durable with one
-    ``fsync`` per :meth:`sync` (nhstab calls it once per ask-batch) instead of one per
-    operation (about ten per trial: the trial, each parameter, attributes, the tell).
-
-    A killed process loses nothing (its writes are in the OS's page cache, and on NFS the
-    ``close`` before the lock's release sends them to the server, so other hosts see them);
-    only a machine crash can lose the operations since the last :meth:`sync`, which the next
-    ``nhstab tune`` treats like a killed batch (docs/tuning.md, "Where a study lives"). The
-    file stays Optuna's format: ``JournalFileBackend`` reads and shares it.
-    """
+    ``fsync`` per :meth:`sync` (once per ask-batch) instead of one per operation; why a kill
+    loses nothing by it: docs/tuning.md, "Where a study lives"."""
     from optuna.storages.journal import JournalFileBackend, JournalFileSymlinkLock
 
     class BatchSyncedJournal(JournalFileBackend):
@@ -77,23 +71,13 @@ class JournalStats:
     sync_s: float = 0.0
 
 
-class _Database:
-    """The journal's stand-in for a database storage (``tune.storage``), which commits each
-    operation itself: nothing to sync, nothing counted."""
-
-    stats = JournalStats()
-
-    def sync(self) -> None:
-        pass
-
-
 def _storage(spec: TuneSpec, store_root: str):
     """The study's Optuna storage and its journal (:func:`journal_backend`; a stand-in with
     the same ``sync`` and ``stats`` for a database)."""
     import optuna
 
-    if spec.storage is not None:
-        return spec.storage, _Database()
+    if spec.storage is not None:  # a database commits each operation: nothing to sync or count
+        return spec.storage, SimpleNamespace(sync=lambda: None, stats=JournalStats())
     d = study_dir(store_root, spec.name).absolute()
     d.mkdir(parents=True, exist_ok=True)
     # an absolute path: Optuna's lock is a symlink to it, and it finds a killed holder's stale
@@ -146,33 +130,31 @@ def _open_study(spec: TuneSpec, store_root: str):
 ORPHAN_AFTER_S = 10.0
 
 
-def _owner_pid(trial, host: str) -> int | None:
-    """The pid of the process on ``host`` that asked ``trial`` (its user attribute ``owner``
-    is ``host:pid``); None if another host asked it, or it has no owner yet."""
-    o_host, _, o_pid = str(trial.user_attrs.get("owner", "")).rpartition(":")
-    return int(o_pid) if o_host == host else None
+def _owner_alive(trial) -> bool | None:
+    """Whether the other process on this host that asked ``trial`` (its user attribute
+    ``owner`` is ``host:pid``, the host named as the store's claims name it) is alive; None
+    when this process, another host or nobody yet owns it."""
+    from nhstab.store import hostname, pid_alive
+
+    host, _, pid = str(trial.user_attrs.get("owner", "")).rpartition(":")
+    if host != hostname() or int(pid) == os.getpid():
+        return None
+    return pid_alive(int(pid))
 
 
 def _stale(study) -> list:
     """Running trials whose process is gone: this host's with a dead pid (a killed ``nhstab
-    tune``; the user attribute ``owner`` is ``host:pid``), and any that never got an owner
-    within :data:`ORPHAN_AFTER_S`. Hosts are named as the store's claims name them
-    (``$NHSTAB_HOST`` or the machine's name)."""
+    tune``), and any that never got an owner within :data:`ORPHAN_AFTER_S`."""
     from optuna.trial import TrialState
 
-    from nhstab.store import hostname, pid_alive
-
-    host = hostname()
     now = _dt.datetime.now()
     out = []
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        start = t.datetime_start
         if t.user_attrs.get("owner") is None:
-            start = t.datetime_start
             if start is not None and (now - start).total_seconds() > ORPHAN_AFTER_S:
                 out.append(t)
-            continue
-        pid = _owner_pid(t, host)
-        if pid is not None and pid != os.getpid() and not pid_alive(pid):
+        elif _owner_alive(t) is False:
             out.append(t)
     return out
 

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 import pandas as pd
 
 from ...messages import say
-from ._journal import _open_study, _owner_pid, _stale, _write_table, trial_table
+from ._journal import _open_study, _owner_alive, _stale, _write_table, trial_table
 from ._spec import (
     TuneError,
     TuneSpec,
@@ -25,8 +25,6 @@ from ._spec import (
     trial_experiments,
 )
 
-#: the states of trials that count against the budget (others' running trials included)
-_COUNTED = ("COMPLETE", "FAIL", "RUNNING", "PRUNED")
 #: study user-attribute prefix of a trial failed because its process was killed
 _REQUEUED = "nhstab_requeued_"
 #: the default progress of :func:`run_study`: each line on stderr
@@ -47,40 +45,7 @@ def _batch_records(store, out) -> pd.DataFrame:
     frames = [_runs_of(store, rest)] if rest else []
     if mine:
         frames.append(pd.DataFrame.from_records(list(mine.values())).set_index("run_id"))
-    runs = frames[0] if len(frames) == 1 else pd.concat(frames)
-    return runs.reindex(out.run_ids)
-
-
-def _run_trials(spec: TuneSpec, store, bases, trials: list, sweep_id: str):
-    """Run (or find stored) the runs of ``trials`` (one run_and_store call) and evaluate each
-    trial. Returns ``(out, status, evaluated, sim_s, own_s)``: run_and_store's outcome, the
-    runs' statuses, per trial ``(values, constraints)``, the seconds of the runs (simulate +
-    store) and nhstab's own seconds (the trials' experiments, their evaluation)."""
-    from ...execute import run_and_store
-
-    t_own = time.perf_counter()
-    exps, metas = [], []
-    for t in trials:
-        e, m = trial_experiments(bases, t.params)
-        exps += e
-        metas += m
-    t0 = time.perf_counter()
-    own_s = t0 - t_own
-    out = run_and_store(store, exps, metas, sweep_id=sweep_id)
-    if out.busy:
-        missing, held = store.wait_for(out.busy, timeout=spec.wait_timeout)
-        if missing:
-            raise TuneError(f"tune.wait_timeout = {spec.wait_timeout:g}: {len(missing)} run(s) "
-                            "held by another process are still not stored")
-    t_own = time.perf_counter()
-    sim_s = t_own - t0
-    runs = _batch_records(store, out)
-    cols = _columns(spec, runs)
-    status = runs["status"].tolist()
-    n_ic = len(bases)
-    evaluated = [_evaluate(spec, {k: v[i * n_ic:(i + 1) * n_ic] for k, v in cols.items()})
-                 for i in range(len(trials))]
-    return out, status, evaluated, sim_s, own_s + time.perf_counter() - t_own
+    return pd.concat(frames).reindex(out.run_ids)
 
 
 def _write_rows(store_root: str, spec: TuneSpec, trials: list, evaluated: list,
@@ -88,54 +53,78 @@ def _write_rows(store_root: str, spec: TuneSpec, trials: list, evaluated: list,
     """The study table's rows of ``trials`` (one per trial x IC), as one file."""
     from nhstab.store import hostname
 
-    rows = []
     n_ic = len(run_ids) // max(len(trials), 1)
-    host, pid = hostname(), os.getpid()
-    now = _dt.datetime.now(_dt.UTC)
+    tail = {"sweep_id": sweep_id, "host": hostname(), "pid": os.getpid(),
+            "recorded_at": _dt.datetime.now(_dt.UTC)}
+    rows = []
     for i, (t, (values, cons), state) in enumerate(zip(trials, evaluated, states, strict=True)):
+        scores = {**{f"value_{o}": v for o, v in zip(spec.objectives, values, strict=True)},
+                  **{p.column: t.params[p.key] for p in spec.params},
+                  **{f"constraint_{k}": v for k, v in cons.items()}}
         feasible = all(v <= 0 for v in cons.values())
-        for j, rid in enumerate(run_ids[i * n_ic:(i + 1) * n_ic]):
-            row = {"study": spec.name, "trial": t.number, "ic": j, "run_id": rid,
-                   "state": state, "feasible": feasible, "status": status[i * n_ic + j]}
-            row.update({f"value_{o}": v for o, v in zip(spec.objectives, values, strict=True)})
-            row.update({p.column: t.params[p.key] for p in spec.params})
-            row.update({f"constraint_{k}": v for k, v in cons.items()})
-            row.update({"sweep_id": sweep_id, "host": host, "pid": pid, "recorded_at": now})
-            rows.append(row)
+        rows += [{"study": spec.name, "trial": t.number, "ic": j, "run_id": run_ids[i * n_ic + j],
+                  "state": state, "feasible": feasible, "status": status[i * n_ic + j],
+                  **scores, **tail} for j in range(n_ic)]
     _write_table(store_root, spec.name, rows)
 
 
-def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id: str,
-                    all_ids: list[str], sync) -> dict:
-    """Run one ask-batch's runs (one run_and_store call), tell Optuna, make the journal
-    durable (``sync``: one fsync for the batch's operations), write the table. Returns the
-    batch's counts and seconds: ``seconds`` (runs: simulate + store), ``tell_s`` (Optuna's
-    constraints and tells, the sync), ``own_s`` (nhstab's: the trials' experiments, their
-    evaluation, the study table). A kill between the tells and the table leaves told trials
-    without rows: the next ``nhstab tune`` writes them (:func:`_mend_table`)."""
+def _tell(study, trial, values: list[float], cons: dict[str, float]) -> str:
+    """Tell Optuna a trial's constraints and objective values (FAIL when one is NaN); returns
+    the trial's state."""
     from optuna.trial import TrialState
 
-    out, status, evaluated, sim_s, own_s = _run_trials(spec, store, bases, trials, sweep_id)
+    for key, v in cons.items():
+        trial.set_constraint(key, v)
+    if any(math.isnan(v) for v in values):
+        study.tell(trial, state=TrialState.FAIL)
+        return "FAIL"
+    study.tell(trial, values)
+    return "COMPLETE"
+
+
+def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id: str,
+                    all_ids: list[str], sync=None) -> dict:
+    """Run (or find stored) the runs of ``trials`` (one run_and_store call), tell Optuna, make
+    the journal durable (``sync``: one fsync for the batch's operations), write the table;
+    ``sync=None``: the trials were told before (:func:`_mend_table`), only their rows are
+    written. Returns the batch's counts and seconds: ``seconds`` (runs: simulate + store),
+    ``tell_s`` (Optuna's constraints and tells, the sync), ``own_s`` (nhstab's: the trials'
+    experiments, their evaluation, the study table). A kill between the tells and the table
+    leaves told trials without rows: the next ``nhstab tune`` writes them."""
+    from ...execute import run_and_store
+
+    t_start = time.perf_counter()
+    exps, metas = [], []
+    for t in trials:
+        e, m = trial_experiments(bases, t.params)
+        exps += e
+        metas += m
+    t_run = time.perf_counter()
+    out = run_and_store(store, exps, metas, sweep_id=sweep_id)
+    if out.busy:
+        missing, _ = store.wait_for(out.busy, timeout=spec.wait_timeout)
+        if missing:
+            raise TuneError(f"tune.wait_timeout = {spec.wait_timeout:g}: {len(missing)} run(s) "
+                            "held by another process are still not stored")
+    sim_s = time.perf_counter() - t_run
     all_ids += out.run_ids
+    runs = _batch_records(store, out)
+    cols = _columns(spec, runs)
+    n_ic = len(bases)
+    evaluated = [_evaluate(spec, {k: v[i * n_ic:(i + 1) * n_ic] for k, v in cols.items()})
+                 for i in range(len(trials))]
     t_tell = time.perf_counter()
-    states = []
-    for t, (values, cons) in zip(trials, evaluated, strict=True):
-        for key, v in cons.items():
-            t.set_constraint(key, v)
-        if any(math.isnan(v) for v in values):
-            study.tell(t, state=TrialState.FAIL)
-            states.append("FAIL")
-        else:
-            study.tell(t, values)
-            states.append("COMPLETE")
-    sync()
-    t_own = time.perf_counter()
-    tell_s = t_own - t_tell
-    _write_rows(store.root, spec, trials, evaluated, states, out.run_ids, status, sweep_id)
-    own_s += time.perf_counter() - t_own
-    return {"trials": len(trials), "runs": len(out.run_ids),
-            "distinct": len(set(out.run_ids)), "ran": len(out.ran), "stored": len(out.stored),
-            "seconds": sim_s, "tell_s": tell_s, "own_s": own_s}
+    if sync is None:
+        states = [t.state.name for t in trials]
+    else:
+        states = [_tell(study, t, *e) for t, e in zip(trials, evaluated, strict=True)]
+        sync()
+    tell_s = time.perf_counter() - t_tell
+    _write_rows(store.root, spec, trials, evaluated, states, out.run_ids,
+                runs["status"].tolist(), sweep_id)
+    return {"trials": len(trials), "runs": len(out.run_ids), "ran": len(out.ran),
+            "stored": len(out.stored), "seconds": sim_s, "tell_s": tell_s,
+            "own_s": time.perf_counter() - t_start - sim_s - tell_s}
 
 
 def _mend_table(study, spec: TuneSpec, store, bases, sweep_id: str) -> int:
@@ -146,24 +135,17 @@ def _mend_table(study, spec: TuneSpec, store, bases, sweep_id: str) -> int:
     trials of a live process on this host are left to it. Returns the trials mended."""
     from optuna.trial import TrialState
 
-    from nhstab.store import hostname, pid_alive
-
     table = trial_table(store.root, spec.name)
     have = set(table["trial"]) if len(table) else set()
-    host = hostname()
     todo = []
     for t in study.get_trials(deepcopy=False,
                               states=(TrialState.COMPLETE, TrialState.FAIL)):
         if t.number in have or f"{_REQUEUED}{t.number}" in study.user_attrs:
             continue  # written, or failed only because its process was killed (asked again)
-        pid = _owner_pid(t, host)
-        if pid is not None and pid != os.getpid() and pid_alive(pid):
-            continue  # its process is writing it now
-        todo.append(t)
+        if not _owner_alive(t):  # a live owner on this host is writing it now
+            todo.append(t)
     if todo:
-        out, status, evaluated, _, _ = _run_trials(spec, store, bases, todo, sweep_id)
-        states = [t.state.name for t in todo]
-        _write_rows(store.root, spec, todo, evaluated, states, out.run_ids, status, sweep_id)
+        _evaluate_batch(study, spec, store, bases, todo, sweep_id, [])
     return len(todo)
 
 
@@ -172,7 +154,7 @@ def _count(study) -> int:
     because their process was killed (each was asked again, :func:`_requeue`)."""
     from optuna.trial import TrialState
 
-    states = tuple(getattr(TrialState, s) for s in _COUNTED)
+    states = (TrialState.COMPLETE, TrialState.FAIL, TrialState.RUNNING, TrialState.PRUNED)
     requeued = sum(1 for k in study.user_attrs if k.startswith(_REQUEUED))
     return len(study.get_trials(deepcopy=False, states=states)) - requeued
 
@@ -194,22 +176,33 @@ def _requeue(study, stale: list) -> None:
         study.enqueue_trial(t.params, user_attrs={"requeued_from": t.number})
 
 
-def _best_text(study, spec: TuneSpec) -> str:
+def best_trials(study, spec: TuneSpec) -> list:
+    """The best feasible trial (one objective) or the feasible Pareto set (by first
+    objective); [] when no trial met the constraints."""
     try:
         if len(spec.objectives) == 1:
-            b = study.best_trial
-            return f"best {spec.objectives[0]} {b.values[0]:.4g} (trial {b.number})"
-        return f"Pareto set {len(study.best_trials)} trial(s)"
+            return [study.best_trial]
+        return sorted(study.best_trials, key=lambda t: (t.values[0], t.number))
     except ValueError:
+        return []
+
+
+def best_text(study, spec: TuneSpec) -> str:
+    """The study's best so far, as the progress and summary lines say it."""
+    best = best_trials(study, spec)
+    if len(spec.objectives) > 1:
+        return f"Pareto set {len(best)} trial(s)"
+    if not best:
         return "no feasible trial yet"
+    return f"best {spec.objectives[0]} {best[0].values[0]:.4g} (trial {best[0].number})"
 
 
 def run_study(store_root: str, spec: TuneSpec, *, progress=_on_stderr) -> dict:
     """Run (or resume, or join) the study until it holds ``spec.trials`` trials.
 
-    Returns a dict: ``study`` (the Optuna study), ``bases``, ``sweep_id``, ``run_ids`` (of this
-    call), ``recovered`` (trials of a killed process evaluated again), ``batches`` (per batch:
-    runs, distinct, ran, stored, seconds) and ``seconds``.
+    Returns a dict: ``study`` (the Optuna study), ``bases``, ``sweep_id``, ``batches`` (per
+    batch: trials, runs, ran, stored and the seconds of :func:`_evaluate_batch`, ``ask_s``),
+    ``journal`` (its :class:`JournalStats`), ``loop_s`` and ``seconds``.
     """
     from nhstab.store import Store, hostname
 
@@ -222,15 +215,12 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_on_stderr) -> dict:
     check_space(spec, bases)
     store = Store(store_root)
     study, journal = _open_study(spec, store_root)
-    sync = journal.sync
     sweep_id = study_sweep_id(f"tune-{spec.name}")
     dists = {p.key: p.distribution() for p in spec.params}
     ids: list[str] = []
     batches = []
     stale = _stale(study)
-    host, pid = hostname(), os.getpid()
-    res = {"study": study, "bases": bases, "sweep_id": sweep_id, "run_ids": ids,
-           "recovered": len(stale), "batches": batches}
+    owner = f"{hostname()}:{os.getpid()}"
 
     def manifest(state: str) -> None:
         store.write_sweep_manifest(sweep_id, list(dict.fromkeys(ids)), {
@@ -255,27 +245,22 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_on_stderr) -> dict:
             trials = []
             t_ask = time.perf_counter()
             for _ in range(k):
-                t = study.ask(dists)
-                t.set_user_attr("owner", f"{host}:{pid}")  # one journal write (~0.2 ms, no fsync)
-                trials.append(t)
+                trials.append(study.ask(dists))
+                trials[-1].set_user_attr("owner", owner)  # one journal write (no fsync)
             t_ask = time.perf_counter() - t_ask
-            info = _evaluate_batch(study, spec, store, bases, trials, sweep_id, ids, sync)
-            info["ask_s"] = t_ask
-            batches.append(info)
+            info = _evaluate_batch(study, spec, store, bases, trials, sweep_id, ids, journal.sync)
+            batches.append({**info, "ask_s": t_ask})
             manifest("running")
             progress(f"tune: {spec.name}: trials {trials[0].number}-{trials[-1].number} "
                      f"({info['runs']} runs, {info['ran']} ran, {info['stored']} already "
                      f"stored) in {info['seconds']:.1f} s; {_count(study)}/{spec.trials} "
-                     f"trials; {_best_text(study, spec)}")
+                     f"trials; {best_text(study, spec)}")
     finally:
-        sync()  # what was asked before an interrupt is durable too
+        journal.sync()  # what was asked before an interrupt is durable too
         if ids:
             manifest("running")
     manifest("finished")
     remove_leftovers(store, "nhstab")  # a killed process's unpublished segments (like a sweep)
-    res["loop_s"] = time.perf_counter() - t_loop
-    res["journal"] = journal.stats
-    res["seconds"] = time.perf_counter() - t0
-    return res
-
-
+    return {"study": study, "bases": bases, "sweep_id": sweep_id, "batches": batches,
+            "journal": journal.stats, "loop_s": time.perf_counter() - t_loop,
+            "seconds": time.perf_counter() - t0}

@@ -12,38 +12,23 @@ from typing import Any
 import numpy as np
 
 from ._journal import trial_table
-from ._loop import _runs_of
+from ._loop import _runs_of, best_trials
 from ._spec import Base, TuneSpec, _set, trial_experiments
-
-
-def best_trials(study, spec: TuneSpec) -> list:
-    """The best feasible trial (one objective) or the feasible Pareto set (by first
-    objective); [] when no trial met the constraints."""
-    try:
-        if len(spec.objectives) == 1:
-            return [study.best_trial]
-        return sorted(study.best_trials, key=lambda t: (t.values[0], t.number))
-    except ValueError:
-        return []
-
-
-def gains_name(spec: TuneSpec, trial, n_best: int) -> str:
-    """``<study>`` for the single best trial, ``<study>_t<number>`` for a Pareto member."""
-    return spec.name if n_best == 1 and len(spec.objectives) == 1 else \
-        f"{spec.name}_t{trial.number}"
 
 
 def _yaml_value(v: Any) -> str:
     return json.dumps(v) if not isinstance(v, float) else repr(v)
 
 
-def write_gains(out_dir: Path, spec: TuneSpec, base: Base, trial, name: str) -> Path:
-    """``OUT/gains/<name>.yaml``: the whole controller section of the trial (every gain, the
-    tuned ones set), so that ``gains=<name>`` alone gives the trial's law whatever the case's
-    own gains file says; header comments say where it came from and how to run it."""
+def write_gains(out_dir: Path, spec: TuneSpec, base: Base, trial) -> Path:
+    """``OUT/gains/<name>.yaml`` (``<study>`` for the best trial, ``<study>_t<number>`` for a
+    Pareto member): the whole controller section of the trial (every gain, the tuned ones
+    set), so that ``gains=<name>`` alone gives the trial's law whatever the case's own gains
+    file says; header comments say where it came from and how to run it."""
+    name = spec.name if len(spec.objectives) == 1 else f"{spec.name}_t{trial.number}"
     exps, _ = trial_experiments([base], trial.params)
     ctrl = exps[0]["controller"]
-    overrides = " ".join(o for o in spec.experiment)
+    overrides = " ".join(spec.experiment)
     over = " ".join(f"'{k}={v}'" for k, v in spec.over_text)
     vals = ", ".join(f"{o} {v:.6g}" for o, v in zip(spec.objectives, trial.values, strict=True))
     lines = [
@@ -72,7 +57,7 @@ def write_gains(out_dir: Path, spec: TuneSpec, base: Base, trial, name: str) -> 
 
 def len_over(spec: TuneSpec) -> int:
     """The number of runs per trial (the product of the ``over`` value counts)."""
-    return int(np.prod([len(v) for _, v in spec.over])) if spec.over else 1
+    return math.prod(len(v) for _, v in spec.over)
 
 
 def importances(study, spec: TuneSpec) -> dict[str, dict[str, float]]:
@@ -114,29 +99,23 @@ def shown_runs(store, spec: TuneSpec, bases: Sequence[Base], best: list, sweep_i
     if not best:
         return []
     table = trial_table(store.root, spec.name)
-    picks = best[:4]
     exps, metas, labels = [], [], []
-    for t in picks:
+    for t in best[:4]:
         rows = table[table["trial"] == t.number]
         runs = _runs_of(store, rows["run_id"].tolist()).reindex(rows["run_id"])
-        worst = int(np.nanargmax(np.where(np.isfinite(runs[spec.objectives[0]].astype(float)),
-                                          runs[spec.objectives[0]].astype(float), np.inf)))
-        e, m = trial_experiments([bases[worst]], t.params)
-        ref, ref_m = trial_experiments([bases[worst]], {})
-        for exp, meta, label in ((e[0], m[0], f"trial {t.number}"),
-                                 (ref[0], ref_m[0], "experiment's own gains")):
-            exp = _set(exp, "sim.store_trajectory", True)
-            ic = f" (IC {worst})" if len(bases) > 1 else ""
-            exps.append(exp)
-            metas.append(meta)
+        first = runs[spec.objectives[0]].to_numpy(dtype=float)
+        worst = int(np.argmax(np.where(np.isfinite(first), first, np.inf)))
+        ic = f" (IC {worst})" if len(bases) > 1 else ""
+        for params, label in ((t.params, f"trial {t.number}"), ({}, "experiment's own gains")):
+            e, m = trial_experiments([bases[worst]], params)
+            exps.append(_set(e[0], {"sim.store_trajectory": True}))
+            metas += m
             labels.append(label + ic)
     out = run_and_store(store, exps, metas, sweep_id=sweep_id + "-shown")
-    seen, shown = set(), []
+    shown: dict[str, str] = {}  # a trial with the experiment's own gains: its run once
     for label, rid in zip(labels, out.run_ids, strict=True):
-        if rid not in seen:
-            seen.add(rid)
-            shown.append((label, rid))
-    return shown
+        shown.setdefault(rid, label)
+    return [(label, rid) for rid, label in shown.items()]
 
 
 def write_outputs(store_root: str, spec: TuneSpec, res: dict, out_dir: str | Path,
@@ -149,8 +128,7 @@ def write_outputs(store_root: str, spec: TuneSpec, res: dict, out_dir: str | Pat
     out = Path(out_dir)
     study, bases = res["study"], res["bases"]
     best = best_trials(study, spec)
-    gains = [(t.number, write_gains(out, spec, bases[0], t, gains_name(spec, t, len(best))))
-             for t in best]
+    gains = [(t.number, write_gains(out, spec, bases[0], t)) for t in best]
     shown = shown_runs(store, spec, bases, best, res["sweep_id"])
     table = trial_table(store_root, spec.name)
     html = reports.tune.build_tune_report(

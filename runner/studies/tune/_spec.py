@@ -21,7 +21,8 @@ from ...schema import ConfigError
 SETTINGS = ("study", "params", "over", "objectives", "aggregate", "constraints", "trials",
             "batch", "seed", "sampler", "storage", "wait_timeout")
 SAMPLERS = ("auto", "tpe", "nsgaii", "random")
-AGGREGATES = ("max", "mean", "median", "qNN (a quantile in percent, e.g. q90)")
+_AGGREGATES = {"max": np.max, "mean": np.mean, "median": np.median}
+AGGREGATES = (*_AGGREGATES, "qNN (a quantile in percent, e.g. q90)")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 _CONSTRAINT = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(<=|>=)\s*(\S+)\s*$")
 _QUANTILE = re.compile(r"^q(\d+(?:\.\d+)?)$")
@@ -59,12 +60,6 @@ class Param:
             return optuna.distributions.IntDistribution(vals[0], vals[-1], step=step,
                                                         log=self.log and step == 1)
         return optuna.distributions.CategoricalDistribution(vals)
-
-    def extremes(self) -> list:
-        """The values that bound the range (checked against the law before anything runs)."""
-        if self.kind == "interval":
-            return [self.low, self.high]
-        return list(self.values)
 
 
 @dataclass(frozen=True)
@@ -166,12 +161,8 @@ def load_spec(preset: str, overrides: Sequence[str] = ()) -> TuneSpec:
 
     ``overrides`` starting with ``tune.`` change the study's settings (``tune.trials=200``,
     ``tune.params.controller.k2=interval(0.5,5)``, ``tune.objectives=[settling_s,peak_v2]``);
-    the others are appended to the experiment's Hydra overrides.
-
-    Raises
-    ------
-    TuneError
-        Naming the key and value of the first bad setting.
+    the others are appended to the experiment's Hydra overrides. A bad setting is a
+    :class:`TuneError` naming its key and value.
     """
     from ...compose import COMPOSE_ERRORS, describe_error, parse_setting
 
@@ -270,6 +261,11 @@ def _int(key: str, value: Any, low: int) -> int:
     return value
 
 
+def _listed(value: Any) -> Any:
+    """A setting that takes a list or one entry (``tune.objectives=settling_s``) as a list."""
+    return [value] if isinstance(value, str) else value or []
+
+
 def _validate(s: dict, experiment: list[str], default_name: str) -> TuneSpec:
     import nhstab
     import nhstab.store
@@ -282,9 +278,7 @@ def _validate(s: dict, experiment: list[str], default_name: str) -> TuneSpec:
         raise TuneError("tune.params = {}: nothing to tune (e.g. "
                         "tune.params.controller.k1=interval(0.1,20))")
     params = tuple(_param(k, v) for k, v in s["params"].items())
-    objectives = s.get("objectives") or []
-    if isinstance(objectives, str):
-        objectives = [objectives]
+    objectives = _listed(s.get("objectives"))
     if not isinstance(objectives, list) or not objectives:
         raise TuneError(f"tune.objectives = {objectives!r}: expected a list of metric names")
     for o in objectives:
@@ -297,14 +291,10 @@ def _validate(s: dict, experiment: list[str], default_name: str) -> TuneSpec:
         raise TuneError(f"tune.objectives = {objectives!r}: an objective is listed twice")
     agg = str(s.get("aggregate", "max"))
     q = _QUANTILE.match(agg)
-    if agg not in ("max", "mean", "median") and not (q and 0 <= float(q.group(1)) <= 100):
+    if agg not in _AGGREGATES and not (q and 0 <= float(q.group(1)) <= 100):
         raise TuneError(f"tune.aggregate = {agg!r}: expected one of {', '.join(AGGREGATES)}")
-    cons = s.get("constraints") or []
-    if isinstance(cons, str):
-        cons = [cons]
-    constraints = tuple(_constraint(c) for c in cons)
-    over = []
-    over_text = []
+    constraints = tuple(_constraint(c) for c in _listed(s.get("constraints")))
+    over = {}
     for key, value in s["over"].items():
         r = _range(f"tune.over.{key}", value)
         if r["kind"] == "interval":
@@ -314,8 +304,7 @@ def _validate(s: dict, experiment: list[str], default_name: str) -> TuneSpec:
                 "controller."):
             raise TuneError(f"tune.over.{key}: expected an experiment key outside controller "
                             "(e.g. ic.seed)")
-        over.append((key, tuple(r["values"])))
-        over_text.append((key, str(value)))
+        over[key] = tuple(r["values"])
     sampler = s.get("sampler", "auto")
     if sampler not in SAMPLERS:
         raise TuneError(f"tune.sampler = {sampler!r}: expected one of {', '.join(SAMPLERS)}")
@@ -328,10 +317,10 @@ def _validate(s: dict, experiment: list[str], default_name: str) -> TuneSpec:
         raise TuneError(f"tune.wait_timeout = {wait!r}: expected seconds >= 0")
     return TuneSpec(
         name=name, experiment=tuple(experiment), params=params, objectives=tuple(objectives),
-        aggregate=agg, constraints=constraints, over=tuple(over),
+        aggregate=agg, constraints=constraints, over=tuple(over.items()),
         trials=_int("trials", s.get("trials", 100), 1), batch=_int("batch", s.get("batch", 32), 1),
         seed=_int("seed", s.get("seed", 0), 0), sampler=sampler, storage=storage,
-        wait_timeout=float(wait), over_text=tuple(over_text))
+        wait_timeout=float(wait), over_text=tuple((k, str(v)) for k, v in s["over"].items()))
 
 
 @dataclass
@@ -343,16 +332,17 @@ class Base:
     overrides: list[str]
 
 
-def _set(container: dict, key: str, value: Any) -> dict:
-    """A copy of ``container`` with the dotted ``key`` set (only the dicts on its path are
-    copied; nothing downstream mutates an experiment)."""
+def _set(container: dict, values: Mapping[str, Any]) -> dict:
+    """A copy of ``container`` with the dotted keys of ``values`` set (only the dicts on their
+    paths are copied; nothing downstream mutates an experiment)."""
     out = dict(container)
-    node = out
-    parts = key.split(".")
-    for p in parts[:-1]:
-        node[p] = dict(node.get(p) or {})
-        node = node[p]
-    node[parts[-1]] = value
+    for key, value in values.items():
+        node = out
+        *path, last = key.split(".")
+        for p in path:
+            node[p] = dict(node.get(p) or {})
+            node = node[p]
+        node[last] = value
     return out
 
 
@@ -373,21 +363,15 @@ def compose_bases(spec: TuneSpec) -> list[Base]:
 
     with hydra_context():
         plain, choices = compose_container(list(spec.experiment))
+    for key, _ in spec.over:
+        if not _has(plain, key):
+            raise TuneError(f"tune.over.{key}: no such key in the composed experiment")
     bases = []
     for combo in itertools.product(*(vals for _, vals in spec.over)):
-        container = plain
-        ovs = list(spec.experiment)
-        for (key, _), value in zip(spec.over, combo, strict=True):
-            if not _has(plain, key):
-                raise TuneError(f"tune.over.{key}: no such key in the composed experiment")
-            container = _set(container, key, copy.deepcopy(value))
-            ovs.append(f"{key}={value}")
-        bases.append(Base(container, choices, ovs))
+        values = dict(zip((key for key, _ in spec.over), combo, strict=True))
+        bases.append(Base(_set(plain, copy.deepcopy(values)), choices,
+                          [*spec.experiment, *(f"{k}={v}" for k, v in values.items())]))
     return bases
-
-
-def _params_overrides(params: Mapping[str, Any]) -> list[str]:
-    return [f"{k}={v!r}" if isinstance(v, float) else f"{k}={v}" for k, v in params.items()]
 
 
 def trial_experiments(bases: Sequence[Base], params: Mapping[str, Any]
@@ -395,16 +379,10 @@ def trial_experiments(bases: Sequence[Base], params: Mapping[str, Any]
     """The experiments (one per IC) and their metadata of one trial's parameter values."""
     from ...compose import experiment_from_container
 
-    exps, metas = [], []
-    extra = _params_overrides(params)
-    for b in bases:
-        container = b.container
-        for key, value in params.items():
-            container = _set(container, key, value)
-        exp, meta = experiment_from_container(container, b.choices, b.overrides + extra)
-        exps.append(exp)
-        metas.append(meta)
-    return exps, metas
+    extra = [f"{k}={v!r}" if isinstance(v, float) else f"{k}={v}" for k, v in params.items()]
+    pairs = [experiment_from_container(_set(b.container, params), b.choices, b.overrides + extra)
+             for b in bases]
+    return [exp for exp, _ in pairs], [meta for _, meta in pairs]
 
 
 def check_space(spec: TuneSpec, bases: Sequence[Base]) -> None:
@@ -418,20 +396,18 @@ def check_space(spec: TuneSpec, bases: Sequence[Base]) -> None:
             gains = ", ".join(k for k in ctrl if k != "_target_")
             raise TuneError(f"tune.params.{p.key}: no such key in the composed experiment "
                             f"(the law {ctrl.get('_target_')} has {gains})")
-    mid = {p.key: (p.low if p.kind == "interval" else p.values[0]) for p in spec.params}
-    exps, _ = trial_experiments(bases[:1], {})  # the experiment as composed
-    try:
-        prepare(exps[0])
-    except ConfigError as exc:
-        raise TuneError(f"experiment: {exc}") from None
-    for p in spec.params:
-        for v in p.extremes():
-            exps, _ = trial_experiments(bases[:1], {**mid, p.key: v})
-            try:
-                prepare(exps[0])
-            except ConfigError as exc:
-                raise TuneError(f"tune.params.{p.key}: the range reaches {v!r}, which the "
-                                f"experiment rejects: {exc}") from None
+    ends = {p.key: [p.low, p.high] if p.kind == "interval" else list(p.values)
+            for p in spec.params}
+    low = {key: values[0] for key, values in ends.items()}
+    checks = [({}, "experiment: ")] + [  # the experiment as composed, then each range's ends
+        ({**low, key: v}, f"tune.params.{key}: the range reaches {v!r}, which the experiment "
+                          "rejects: ") for key, values in ends.items() for v in values]
+    for params, what in checks:
+        exps, _ = trial_experiments(bases[:1], params)
+        try:
+            prepare(exps[0])
+        except ConfigError as exc:
+            raise TuneError(f"{what}{exc}") from None
 
 
 def aggregate(values: Sequence[float], how: str) -> float:
@@ -441,12 +417,8 @@ def aggregate(values: Sequence[float], how: str) -> float:
     a = np.asarray(values, dtype=float)
     if a.size == 0 or np.isnan(a).any():
         return math.nan
-    if how == "max":
-        return float(a.max())
-    if how == "mean":
-        return float(a.mean())
-    if how == "median":
-        return float(np.median(a))
+    if how in _AGGREGATES:
+        return float(_AGGREGATES[how](a))
     return float(np.quantile(a, float(how[1:]) / 100.0))
 
 
@@ -455,18 +427,15 @@ def evaluate(spec: TuneSpec, runs: pd.DataFrame) -> tuple[list[float], dict[str,
     return _evaluate(spec, _columns(spec, runs))
 
 
-#: the column of :func:`_columns` that says a run ended ``ok`` and settled
-_SETTLED_OK = "settled_ok"
-
-
 def _columns(spec: TuneSpec, runs: pd.DataFrame) -> dict[str, np.ndarray]:
     """What :func:`evaluate` reads of run records, as arrays (built once per ask-batch, then
-    sliced per trial): each objective's and constraint's metric, and ``settled_ok``."""
+    sliced per trial): each objective's and constraint's metric, and ``settled``: the run
+    ended ``ok`` and settled."""
     names = dict.fromkeys([*spec.objectives,
                            *(c.metric for c in spec.constraints if c.metric != "settled")])
     cols = {m: np.asarray(runs[m], dtype=float) for m in names}
     settled = pd.Series(runs["settled"], dtype=object).fillna(False).astype(bool).to_numpy()
-    cols[_SETTLED_OK] = (np.asarray(runs["status"], dtype=object) == "ok") & settled
+    cols["settled"] = (np.asarray(runs["status"], dtype=object) == "ok") & settled
     return cols
 
 
@@ -476,7 +445,7 @@ def _evaluate(spec: TuneSpec, cols: Mapping[str, np.ndarray]
     cons = {}
     for c in spec.constraints:
         if c.metric == "settled":
-            cons[c.key] = float((~cols[_SETTLED_OK]).sum())  # the runs that did not settle
+            cons[c.key] = float((~cols["settled"]).sum())  # the runs that did not settle
             continue
         v = aggregate(cols[c.metric], spec.aggregate)
         if math.isnan(v):
