@@ -1,12 +1,6 @@
-"""The report of a tuning study (``nhstab tune``, runner/studies/tune.py; docs/tuning.md).
-
-Reads the study table (trial -> run ids, parameter, objective and constraint values; one row
-per trial x IC) and stored trajectories; never re-simulates and never imports Optuna: the
-runner passes Optuna's parameter importances in as plain numbers. One self-contained HTML page:
-settings, the best trial or the Pareto set (with the gains files written), the optimization
-history, the Pareto front (each point's SVG ``<title>`` names its trial, shown on hover),
-parameter importances, and the shown trials' trajectories beside the experiment's own gains.
-"""
+"""The report of a tuning study (``nhstab tune``, runner/studies/tune/; docs/tuning.md): one
+self-contained HTML page from the study table and stored trajectories. It never re-simulates
+and never imports Optuna: the runner passes Optuna's parameter importances in as numbers."""
 
 from __future__ import annotations
 
@@ -33,7 +27,7 @@ def trials_frame(table: pd.DataFrame) -> pd.DataFrame:
     """One row per trial (the study table has one per trial x IC): trial, state, feasible,
     the objective values, the parameter and constraint columns, the number of runs."""
     if table.empty:
-        return table
+        return pd.DataFrame(columns=["trial", "state", "feasible", "runs"])
     keep = [c for c in table.columns if c.startswith(("value_", "param_", "constraint_"))]
     g = table.groupby("trial", sort=True)
     out = g[["state", "feasible", *keep]].first()
@@ -42,38 +36,28 @@ def trials_frame(table: pd.DataFrame) -> pd.DataFrame:
 
 
 def _points(ax, d: pd.DataFrame, x, y, best: Sequence[int], objectives: Sequence[str],
-            params: Sequence[str], gid: str, size: float = 14) -> list[str]:
+            params: Sequence[str], groups: dict, gid: str, size: float = 14) -> None:
     """The trials ``d`` as one scatter collection ``gid`` (best red, feasible blue, infeasible
-    grey); returns each point's title (:func:`_with_titles`)."""
+    grey); each point's title goes to ``groups[gid]`` (:func:`_with_titles`)."""
     colors = [_BEST if t in best else (_FEASIBLE if f else _INFEASIBLE)
               for t, f in zip(d["trial"], d["feasible"], strict=True)]
     ax.scatter(x, y, s=size, c=colors, linewidths=0).set_gid(gid)
-    return [_title_of(r, objectives, params) for _, r in d.iterrows()]
+    groups[gid] = [_title_of(r, objectives, params) for _, r in d.iterrows()]
 
 
 def _with_titles(svg: str, groups: Mapping[str, Sequence[str]]) -> str:
     """Give each marker of the scatter collections ``groups`` (gid -> one title per point, in
     order) an SVG ``<title>`` child: a browser shows it when the pointer rests on the point.
-    Matplotlib writes one ``<use>`` per marker inside the collection's ``<g id=gid>``."""
+    Matplotlib writes the collection's ``<g id=gid>``, then one ``<use>`` per marker in order,
+    so the first ``len(titles)`` ``<use>`` after the group's start are its markers."""
     for gid, titles in groups.items():
         start = svg.find(f'<g id="{gid}">')
-        if start < 0:
+        if start < 0 or not titles:
             continue
-        depth, end = 0, -1
-        for tok in re.finditer(r"<g\b|</g>", svg[start:]):  # the group's own closing tag
-            depth += 1 if tok.group(0) == "<g" else -1
-            if depth == 0:
-                end = start + tok.end()
-                break
         it = iter(titles)
-
-        def add(u, it=it):
-            t = next(it, None)
-            if t is None:
-                return u.group(0)
-            return u.group(0)[:-2].rstrip() + f"><title>{escape(t)}</title></use>"
-
-        svg = svg[:start] + re.sub(r"<use\b[^>]*/>", add, svg[start:end]) + svg[end:]
+        svg = svg[:start] + re.sub(
+            r"<use\b[^>]*/>", lambda u, it=it: u.group(0)[:-2].rstrip()
+            + f"><title>{escape(next(it))}</title></use>", svg[start:], count=len(titles))
     return svg
 
 
@@ -97,8 +81,7 @@ def history_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Sequ
             y = done[f"value_{o}"].astype(float)
             finite = np.isfinite(y)
             d = done[finite]
-            groups[f"hist{i}"] = _points(ax, d, d["trial"], y[finite], best, objectives, params,
-                                         f"hist{i}")
+            _points(ax, d, d["trial"], y[finite], best, objectives, params, groups, f"hist{i}")
             if len(objectives) == 1:
                 feas = done[done["feasible"].astype(bool)].sort_values("trial")
                 if len(feas):
@@ -128,8 +111,8 @@ def pareto_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Seque
             ok = np.isfinite(x) & np.isfinite(y)
             d = done[ok].assign(_best=done[ok]["trial"].isin(list(best)))
             d = d.sort_values("_best", kind="stable")  # the Pareto set drawn on top
-            groups[f"pareto{i}"] = _points(ax, d, d[f"value_{a}"], d[f"value_{b}"], best,
-                                           objectives, params, f"pareto{i}", size=16)
+            _points(ax, d, d[f"value_{a}"], d[f"value_{b}"], best, objectives, params, groups,
+                    f"pareto{i}", size=16)
             ax.set_xlabel(a)
             ax.set_ylabel(b)
             P.axes_title(ax, f"{P.panel_letter(i)} {b} vs {a}")
@@ -163,30 +146,14 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
                       importances: Mapping[str, Mapping[str, float]],
                       shown: Sequence[tuple[str, str]], title: str, command: str,
                       settings: Sequence[tuple[str, str]], out_path: str | Path) -> Path:
-    """Write the study's self-contained HTML report.
+    """Write the study's self-contained HTML report to ``out_path`` (atomically).
 
-    Parameters
-    ----------
-    store : nhstab.store.Store
-        Where the shown runs' trajectories are read.
-    table : pandas.DataFrame
-        The study table (runner.studies.tune.trial_table): one row per trial x IC.
-    objectives, params : sequence of str
-        Objective metric names (column ``value_<name>``) and parameter columns (``param_*``).
-    best : sequence of int
-        The best trial's number, or the Pareto set's (feasible only).
-    gains : mapping
-        Trial number -> the gains file written for it.
-    importances : mapping
-        Objective -> {parameter: importance} (Optuna's, computed by the runner).
-    shown : sequence of (label, run_id)
-        Runs whose trajectories are drawn (best trials beside the experiment's own gains).
-    title, command : str
-        Page title; the command, for the provenance block.
-    settings : sequence of (name, text)
-        The study's settings, listed at the top.
-    out_path : str or pathlib.Path
-        The HTML file (written atomically).
+    ``table`` is the study table (``runner.studies.tune.trial_table``); ``objectives`` its
+    ``value_<name>`` metrics and ``params`` its ``param_*`` columns; ``best`` the best trial's
+    number or the feasible Pareto set's, ``gains`` trial number -> its gains file;
+    ``importances`` objective -> {parameter: importance} (Optuna's, computed by the runner);
+    ``shown`` (label, run id) of the runs whose trajectories are drawn, read from ``store``;
+    ``settings`` (name, text) rows listed at the top; ``command`` for the provenance block.
     """
     trials = trials_frame(table)
     figs = Figures()
@@ -213,7 +180,6 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
         sec.skipped.append("Not available: fewer than two tuned parameters or completed "
                            "trials with finite objective values.")
     sections.append(sec)
-    runs = load_runs(store, [rid for _, rid in shown]) if shown else pd.DataFrame()
     sec = Section("trajectories", "Trajectories of the best trials", note=(
         "Each shown trial at the IC where its first objective is worst, beside the "
         "experiment's own gains (the thesis's, for a thesis case) from the same IC; read from "
@@ -228,27 +194,24 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
     else:
         sec.skipped.append("No trajectory stored for the shown trials (no feasible trial).")
     sections.append(sec)
-    best_rows = trials[trials["trial"].isin(list(best))].copy() if len(trials) else trials
-    if len(best_rows):
-        best_rows["gains"] = [Path(gains.get(int(t), "")).name for t in best_rows["trial"]]
-        keys = ["trial", *[f"value_{o}" for o in objectives], *params, "gains"]
-        best_table = _trial_table(best_rows, keys)
-    else:
-        best_table = None
-    top = trials[trials["state"] == "COMPLETE"].sort_values(
-        [f"value_{objectives[0]}", "trial"]).head(20) if len(trials) else trials
-    tkeys = ["trial", "feasible", *[f"value_{o}" for o in objectives], *params,
+    values = [f"value_{o}" for o in objectives]
+    best_rows = trials[trials["trial"].isin(list(best))].copy()
+    best_rows["gains"] = [Path(gains.get(int(t), "")).name for t in best_rows["trial"]]
+    bkeys = ["trial", *values, *params, "gains"]
+    done = trials[trials["state"] == "COMPLETE"]
+    top = done.sort_values([values[0], "trial"]).head(20) if len(done) else done
+    tkeys = ["trial", "feasible", *values, *params,
              *[c for c in trials.columns if c.startswith("constraint_")], "runs"]
-    n = {"trials": len(trials),
-         "complete": int((trials["state"] == "COMPLETE").sum()) if len(trials) else 0,
-         "feasible": int(trials["feasible"].astype(bool).sum()) if len(trials) else 0}
-    prov_runs = load_runs(store, list(dict.fromkeys(table["run_id"]))[:2000]) \
-        if len(table) else runs
+    n = {"trials": len(trials), "complete": len(done),
+         "feasible": int(trials["feasible"].astype(bool).sum())}
+    ids = list(dict.fromkeys(table["run_id"]))[:2000] if len(table) else [r for _, r in shown]
     ctx = {
         "title": title, "settings": settings, "n": n, "sections": sections,
-        "best": best_table, "multi": len(objectives) > 1,
+        "best": _trial_table(best_rows, bkeys) if len(best_rows) else None,
+        "multi": len(objectives) > 1,
         "top": _trial_table(top, tkeys) if len(top) else None,
-        "provenance": render_provenance(command, prov_runs, grouped=True),
+        "provenance": render_provenance(command, load_runs(store, ids) if ids else
+                                        pd.DataFrame(), grouped=True),
     }
     html = env().get_template("tune.html.j2").render(**ctx)
     return write_page(out_path, html)
