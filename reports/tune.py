@@ -184,8 +184,7 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
         "Each shown trial at the IC where its first objective is worst, beside the "
         "experiment's own gains (the thesis's, for a thesis case) from the same IC; read from "
         "the store."))
-    trajs = [(label, run_trajectory(store, rid)) for label, rid in shown]
-    trajs = [(lab, t) for lab, t in trajs if t is not None]
+    trajs = [(label, t) for label, rid in shown if (t := run_trajectory(store, rid)) is not None]
     if trajs:
         channels = [c for c in ("norm_inf", "x5", "v1", "v2", "force_x", "force_y")
                     if c == "norm_inf" or any(P.has_channel(t, c) for _, t in trajs)]

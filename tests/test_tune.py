@@ -463,13 +463,13 @@ def test_trials_told_but_not_tabled_by_a_killed_process_get_their_rows(tmp_path)
         "from runner.studies import tune\n"
         "from runner.studies.tune import _loop\n"
         "from nhstab.store import Store\n"
-        "real, calls = _loop._write_table, []\n"
+        "real, calls = _loop._write_rows, []\n"
         "def cut(*a, **k):\n"
         "    calls.append(1)\n"
         "    if len(calls) == 2:\n"
         "        os.kill(os.getpid(), signal.SIGKILL)\n"
         "    return real(*a, **k)\n"
-        "_loop._write_table = cut\n"
+        "_loop._write_rows = cut\n"
         "Store('results')\n"
         "tune.run_study('results', tune.load_spec(sys.argv[1]), progress=lambda line: None)\n")
     p = subprocess.run([sys.executable, "-c", child, str(preset)], cwd=tmp_path, env=env(),

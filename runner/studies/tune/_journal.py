@@ -91,11 +91,10 @@ def _sampler(spec: TuneSpec):
     import optuna
 
     kind = spec.sampler_name()
-    if kind == "tpe":
-        return optuna.samplers.TPESampler(seed=spec.seed)
-    if kind == "nsgaii":
+    if kind == "nsgaii":  # a generation per ask-batch
         return optuna.samplers.NSGAIISampler(seed=spec.seed, population_size=max(spec.batch, 2))
-    return optuna.samplers.RandomSampler(seed=spec.seed)
+    return {"tpe": optuna.samplers.TPESampler,
+            "random": optuna.samplers.RandomSampler}[kind](seed=spec.seed)
 
 
 def _open_study(spec: TuneSpec, store_root: str):
@@ -171,16 +170,27 @@ def trial_table(store_root: str | os.PathLike, name: str) -> pd.DataFrame:
         ["trial", "ic"]).reset_index(drop=True)
 
 
-def _write_table(store_root: str, name: str, rows: list[dict]) -> Path:
+def _write_rows(store_root: str, spec: TuneSpec, trials: list, evaluated: list,
+                states: list[str], run_ids: list[str], status: list[str], sweep_id: str) -> None:
+    """The study table's rows of ``trials`` (one per trial x IC, with their ``(values,
+    constraints)`` and states) as one new file ``trials/<stamp>-<host>-<pid>.parquet``."""
     from nhstab.store import hostname
 
-    d = study_dir(store_root, name) / "trials"
+    now = _dt.datetime.now(_dt.UTC)
+    n_ic = len(run_ids) // max(len(trials), 1)
+    tail = {"sweep_id": sweep_id, "host": hostname(), "pid": os.getpid(), "recorded_at": now}
+    rows = []
+    for i, (t, (values, cons), state) in enumerate(zip(trials, evaluated, states, strict=True)):
+        scores = {**{f"value_{o}": v for o, v in zip(spec.objectives, values, strict=True)},
+                  **{p.column: t.params[p.key] for p in spec.params},
+                  **{f"constraint_{k}": v for k, v in cons.items()}}
+        feasible = all(v <= 0 for v in cons.values())
+        rows += [{"study": spec.name, "trial": t.number, "ic": j, "run_id": run_ids[i * n_ic + j],
+                  "state": state, "feasible": feasible, "status": status[i * n_ic + j],
+                  **scores, **tail} for j in range(n_ic)]
+    d = study_dir(store_root, spec.name) / "trials"
     d.mkdir(parents=True, exist_ok=True)
-    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%S%fZ")
-    path = d / f"{stamp}-{hostname()}-{os.getpid()}.parquet"
+    path = d / f"{now.strftime('%Y%m%dT%H%M%S%fZ')}-{tail['host']}-{tail['pid']}.parquet"
     tmp = d / f".{path.name}.tmp"
     pd.DataFrame(rows).to_parquet(tmp, index=False)
     tmp.replace(path)
-    return path
-
-

@@ -4,7 +4,6 @@
 
 from __future__ import annotations
 
-import datetime as _dt
 import functools
 import math
 import os
@@ -14,7 +13,7 @@ from collections.abc import Sequence
 import pandas as pd
 
 from ...messages import say
-from ._journal import _open_study, _owner_alive, _stale, _write_table, trial_table
+from ._journal import _open_study, _owner_alive, _stale, _write_rows, trial_table
 from ._spec import (
     TuneError,
     TuneSpec,
@@ -48,26 +47,6 @@ def _batch_records(store, out) -> pd.DataFrame:
     return pd.concat(frames).reindex(out.run_ids)
 
 
-def _write_rows(store_root: str, spec: TuneSpec, trials: list, evaluated: list,
-                states: list[str], run_ids: list[str], status: list[str], sweep_id: str) -> None:
-    """The study table's rows of ``trials`` (one per trial x IC), as one file."""
-    from nhstab.store import hostname
-
-    n_ic = len(run_ids) // max(len(trials), 1)
-    tail = {"sweep_id": sweep_id, "host": hostname(), "pid": os.getpid(),
-            "recorded_at": _dt.datetime.now(_dt.UTC)}
-    rows = []
-    for i, (t, (values, cons), state) in enumerate(zip(trials, evaluated, states, strict=True)):
-        scores = {**{f"value_{o}": v for o, v in zip(spec.objectives, values, strict=True)},
-                  **{p.column: t.params[p.key] for p in spec.params},
-                  **{f"constraint_{k}": v for k, v in cons.items()}}
-        feasible = all(v <= 0 for v in cons.values())
-        rows += [{"study": spec.name, "trial": t.number, "ic": j, "run_id": run_ids[i * n_ic + j],
-                  "state": state, "feasible": feasible, "status": status[i * n_ic + j],
-                  **scores, **tail} for j in range(n_ic)]
-    _write_table(store_root, spec.name, rows)
-
-
 def _tell(study, trial, values: list[float], cons: dict[str, float]) -> str:
     """Tell Optuna a trial's constraints and objective values (FAIL when one is NaN); returns
     the trial's state."""
@@ -84,13 +63,10 @@ def _tell(study, trial, values: list[float], cons: dict[str, float]) -> str:
 
 def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id: str,
                     all_ids: list[str], sync=None) -> dict:
-    """Run (or find stored) the runs of ``trials`` (one run_and_store call), tell Optuna, make
-    the journal durable (``sync``: one fsync for the batch's operations), write the table;
-    ``sync=None``: the trials were told before (:func:`_mend_table`), only their rows are
-    written. Returns the batch's counts and seconds: ``seconds`` (runs: simulate + store),
-    ``tell_s`` (Optuna's constraints and tells, the sync), ``own_s`` (nhstab's: the trials'
-    experiments, their evaluation, the study table). A kill between the tells and the table
-    leaves told trials without rows: the next ``nhstab tune`` writes them."""
+    """Run (or find stored) the runs of ``trials`` in one run_and_store call, tell Optuna, make
+    the journal durable (``sync``, one fsync), then write the table (``sync=None``: told
+    before, rows only). Returns the batch's counts and seconds: ``seconds`` (simulate +
+    store), ``tell_s`` (tells and sync), ``own_s`` (experiments, evaluation, table)."""
     from ...execute import run_and_store
 
     t_start = time.perf_counter()
@@ -128,11 +104,9 @@ def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id:
 
 
 def _mend_table(study, spec: TuneSpec, store, bases, sweep_id: str) -> int:
-    """Write the table rows of finished trials that have none: a process killed after
-    telling Optuna and before writing its table (the tells of a batch come first, so that a
-    kill never leaves rows for a trial Optuna does not hold as finished). Their runs are
-    stored (a trial is told after its runs are), so this reads them back and runs nothing;
-    trials of a live process on this host are left to it. Returns the trials mended."""
+    """Write the table rows of finished trials that have none (a process killed between a
+    batch's tells and its table) from their stored runs, running nothing; trials of a live
+    process on this host are left to it. Returns the trials mended."""
     from optuna.trial import TrialState
 
     table = trial_table(store.root, spec.name)
@@ -160,10 +134,9 @@ def _count(study) -> int:
 
 
 def _requeue(study, stale: list) -> None:
-    """Fail the trials of a killed process and enqueue their parameters again (Optuna's
-    public API: only the process that asked a trial holds it; ``tell`` by number and
-    ``enqueue_trial`` work from any process). The next ask-batch evaluates them first; their
-    runs are found in the store, not re-run."""
+    """Fail the trials of a killed process and enqueue their parameters again (``tell`` by
+    number and ``enqueue_trial`` work from any process): the next ask-batch evaluates them
+    first, finding their runs in the store."""
     from optuna.exceptions import UpdateFinishedTrialError
     from optuna.trial import TrialState
 
@@ -198,12 +171,10 @@ def best_text(study, spec: TuneSpec) -> str:
 
 
 def run_study(store_root: str, spec: TuneSpec, *, progress=_on_stderr) -> dict:
-    """Run (or resume, or join) the study until it holds ``spec.trials`` trials.
-
-    Returns a dict: ``study`` (the Optuna study), ``bases``, ``sweep_id``, ``batches`` (per
-    batch: trials, runs, ran, stored and the seconds of :func:`_evaluate_batch`, ``ask_s``),
-    ``journal`` (its :class:`JournalStats`), ``loop_s`` and ``seconds``.
-    """
+    """Run (or resume, or join) the study until it holds ``spec.trials`` trials. Returns a
+    dict: ``study`` (Optuna's), ``bases``, ``sweep_id``, ``batches`` (per batch: what
+    :func:`_evaluate_batch` returns and ``ask_s``), ``journal`` (its stats), ``loop_s`` and
+    ``seconds``."""
     from nhstab.store import Store, hostname
 
     from ...interrupts import check_interrupt

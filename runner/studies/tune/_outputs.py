@@ -25,6 +25,8 @@ def write_gains(out_dir: Path, spec: TuneSpec, base: Base, trial) -> Path:
     Pareto member): the whole controller section of the trial (every gain, the tuned ones
     set), so that ``gains=<name>`` alone gives the trial's law whatever the case's own gains
     file says; header comments say where it came from and how to run it."""
+    from reports.page import write_page
+
     name = spec.name if len(spec.objectives) == 1 else f"{spec.name}_t{trial.number}"
     exps, _ = trial_experiments([base], trial.params)
     ctrl = exps[0]["controller"]
@@ -47,12 +49,7 @@ def write_gains(out_dir: Path, spec: TuneSpec, base: Base, trial) -> Path:
             lines += [f"  {kk}: {_yaml_value(vv)}" for kk, vv in v.items()]
         else:
             lines.append(f"{k}: {_yaml_value(v)}")
-    path = out_dir / "gains" / f"{name}.yaml"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(path)
-    return path
+    return write_page(out_dir / "gains" / f"{name}.yaml", "\n".join(lines) + "\n")
 
 
 def len_over(spec: TuneSpec) -> int:
@@ -88,7 +85,7 @@ def importances(study, spec: TuneSpec) -> dict[str, dict[str, float]]:
     return out
 
 
-def shown_runs(store, spec: TuneSpec, bases: Sequence[Base], best: list, sweep_id: str
+def shown_runs(store, spec: TuneSpec, table, bases: Sequence[Base], best: list, sweep_id: str
                ) -> list[tuple[str, str]]:
     """(label, run id) of the runs whose trajectories the report draws: up to four of the best
     trials, each at the IC where its first objective is worst, beside the experiment's own
@@ -98,7 +95,6 @@ def shown_runs(store, spec: TuneSpec, bases: Sequence[Base], best: list, sweep_i
 
     if not best:
         return []
-    table = trial_table(store.root, spec.name)
     exps, metas, labels = [], [], []
     for t in best[:4]:
         rows = table[table["trial"] == t.number]
@@ -129,14 +125,14 @@ def write_outputs(store_root: str, spec: TuneSpec, res: dict, out_dir: str | Pat
     study, bases = res["study"], res["bases"]
     best = best_trials(study, spec)
     gains = [(t.number, write_gains(out, spec, bases[0], t)) for t in best]
-    shown = shown_runs(store, spec, bases, best, res["sweep_id"])
     table = trial_table(store_root, spec.name)
+    shown = shown_runs(store, spec, table, bases, best, res["sweep_id"])
     html = reports.tune.build_tune_report(
         store, table, objectives=list(spec.objectives), params=[p.column for p in spec.params],
         best=[t.number for t in best], gains={n: str(p) for n, p in gains},
         importances=importances(study, spec), shown=shown, title=f"Tuning study {spec.name}",
         command=command, settings=_settings_rows(spec), out_path=out / "report.html")
-    return {"best": best, "gains": gains, "report": html, "shown": shown}
+    return {"best": best, "gains": gains, "report": html}
 
 
 def _settings_rows(spec: TuneSpec) -> list[tuple[str, str]]:

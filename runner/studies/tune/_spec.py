@@ -173,7 +173,6 @@ def load_spec(preset: str, overrides: Sequence[str] = ()) -> TuneSpec:
     settings = dict(data.get("tune") or {})
     settings["params"] = _flatten("", settings.get("params") or {})
     settings["over"] = _flatten("", settings.get("over") or {})
-    experiment = list(experiment)
     for ov in overrides:
         if not ov.startswith("tune."):
             experiment.append(ov)
