@@ -122,9 +122,8 @@ def pareto_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Seque
 def importance_figure(importances: Mapping[str, Mapping[str, float]]) -> str:
     """Optuna's parameter importances, one panel per objective (horizontal bars)."""
     with P.style():
-        n = len(importances)
-        fig, axs = P.grid_figure(1, n, height=0.9 + 0.3 * max(len(v) for v in
-                                                               importances.values()))
+        fig, axs = P.grid_figure(1, len(importances),
+                                 height=0.9 + 0.3 * max(map(len, importances.values())))
         for i, (ax, (o, imp)) in enumerate(zip(axs, importances.items(), strict=True)):
             names = list(imp)[::-1]
             ax.barh(range(len(names)), [imp[k] for k in names], color=_FEASIBLE)
@@ -136,9 +135,10 @@ def importance_figure(importances: Mapping[str, Mapping[str, float]]) -> str:
 
 
 def _trial_table(rows: pd.DataFrame, keys: Sequence[str]):
-    """Cells of trials, headed by objective and parameter names (no ``value_``/``param_``)."""
+    """Cells of trials, headed by objective and parameter names (no ``value_``/``param_``);
+    None for no trial."""
     return frame_table(rows, keys, labels=[k.removeprefix("value_").removeprefix("param_")
-                                           for k in keys])
+                                           for k in keys]) if len(rows) else None
 
 
 def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
@@ -196,21 +196,16 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
     values = [f"value_{o}" for o in objectives]
     best_rows = trials[trials["trial"].isin(list(best))].copy()
     best_rows["gains"] = [Path(gains.get(int(t), "")).name for t in best_rows["trial"]]
-    bkeys = ["trial", *values, *params, "gains"]
     done = trials[trials["state"] == "COMPLETE"]
     top = done.sort_values([values[0], "trial"]).head(20) if len(done) else done
-    tkeys = ["trial", "feasible", *values, *params,
-             *[c for c in trials.columns if c.startswith("constraint_")], "runs"]
-    n = {"trials": len(trials), "complete": len(done),
-         "feasible": int(trials["feasible"].astype(bool).sum())}
+    constraints = [c for c in trials.columns if c.startswith("constraint_")]
     ids = list(dict.fromkeys(table["run_id"]))[:2000] if len(table) else [r for _, r in shown]
-    ctx = {
-        "title": title, "settings": settings, "n": n, "sections": sections,
-        "best": _trial_table(best_rows, bkeys) if len(best_rows) else None,
-        "multi": len(objectives) > 1,
-        "top": _trial_table(top, tkeys) if len(top) else None,
-        "provenance": render_provenance(command, load_runs(store, ids) if ids else
-                                        pd.DataFrame(), grouped=True),
-    }
-    html = env().get_template("tune.html.j2").render(**ctx)
+    html = env().get_template("tune.html.j2").render(
+        title=title, settings=settings, sections=sections, multi=len(objectives) > 1,
+        n={"trials": len(trials), "complete": len(done),
+           "feasible": int(trials["feasible"].astype(bool).sum())},
+        best=_trial_table(best_rows, ["trial", *values, *params, "gains"]),
+        top=_trial_table(top, ["trial", "feasible", *values, *params, *constraints, "runs"]),
+        provenance=render_provenance(command, load_runs(store, ids) if ids else pd.DataFrame(),
+                                     grouped=True))
     return write_page(out_path, html)

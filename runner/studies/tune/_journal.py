@@ -110,12 +110,13 @@ def _open_study(spec: TuneSpec, store_root: str):
                                     directions=["minimize"] * len(spec.objectives))
     except ValueError as exc:  # e.g. stored with other directions
         raise TuneError(f"tune.study = {spec.name!r}: {exc}") from None
-    ident = json.dumps(spec.identity(), sort_keys=True)
+    new = spec.identity()
+    ident = json.dumps(new, sort_keys=True)
     stored = study.user_attrs.get("nhstab_spec")
     if stored is None:
         study.set_user_attr("nhstab_spec", ident)
     elif stored != ident:
-        old, new = json.loads(stored), spec.identity()
+        old = json.loads(stored)
         diff = next(k for k in new if old.get(k) != new[k])
         raise TuneError(f"tune.study = {spec.name!r}: this study exists with another {diff} "
                         f"({old.get(diff)!r}, now {new[diff]!r}); name a new study with "
@@ -147,15 +148,10 @@ def _stale(study) -> list:
     from optuna.trial import TrialState
 
     now = _dt.datetime.now()
-    out = []
-    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-        start = t.datetime_start
-        if t.user_attrs.get("owner") is None:
-            if start is not None and (now - start).total_seconds() > ORPHAN_AFTER_S:
-                out.append(t)
-        elif _owner_alive(t) is False:
-            out.append(t)
-    return out
+    running = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
+    return [t for t in running if _owner_alive(t) is False or (
+        "owner" not in t.user_attrs and t.datetime_start is not None
+        and (now - t.datetime_start).total_seconds() > ORPHAN_AFTER_S)]
 
 
 def trial_table(store_root: str | os.PathLike, name: str) -> pd.DataFrame:

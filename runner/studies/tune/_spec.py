@@ -333,15 +333,12 @@ class Base:
 
 def _set(container: dict, values: Mapping[str, Any]) -> dict:
     """A copy of ``container`` with the dotted keys of ``values`` set (only the dicts on their
-    paths are copied; nothing downstream mutates an experiment)."""
+    paths are copied: :func:`runner.expand.set_path`)."""
+    from ...expand import set_path
+
     out = dict(container)
     for key, value in values.items():
-        node = out
-        *path, last = key.split(".")
-        for p in path:
-            node[p] = dict(node.get(p) or {})
-            node = node[p]
-        node[last] = value
+        set_path(out, key, value)
     return out
 
 
@@ -427,9 +424,8 @@ def evaluate(spec: TuneSpec, runs: pd.DataFrame) -> tuple[list[float], dict[str,
 
 
 def _columns(spec: TuneSpec, runs: pd.DataFrame) -> dict[str, np.ndarray]:
-    """What :func:`evaluate` reads of run records, as arrays (built once per ask-batch, then
-    sliced per trial): each objective's and constraint's metric, and ``settled``: the run
-    ended ``ok`` and settled."""
+    """What :func:`evaluate` reads of run records as arrays (built once per ask-batch, sliced
+    per trial): each objective's and constraint's metric, ``settled`` (``ok`` and settled)."""
     names = dict.fromkeys([*spec.objectives,
                            *(c.metric for c in spec.constraints if c.metric != "settled")])
     cols = {m: np.asarray(runs[m], dtype=float) for m in names}
@@ -445,9 +441,7 @@ def _evaluate(spec: TuneSpec, cols: Mapping[str, np.ndarray]
     for c in spec.constraints:
         if c.metric == "settled":
             cons[c.key] = float((~cols["settled"]).sum())  # the runs that did not settle
-            continue
-        v = aggregate(cols[c.metric], spec.aggregate)
-        if math.isnan(v):
+        elif math.isnan(v := aggregate(cols[c.metric], spec.aggregate)):
             cons[c.key] = math.inf  # a failed run's metric: not known to hold
         else:
             cons[c.key] = v - c.bound if c.op == "<=" else c.bound - v
