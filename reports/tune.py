@@ -48,8 +48,7 @@ def _points(ax, d: pd.DataFrame, x, y, best: Sequence[int], objectives: Sequence
 def _with_titles(svg: str, groups: Mapping[str, Sequence[str]]) -> str:
     """Give each marker of the scatter collections ``groups`` (gid -> one title per point, in
     order) an SVG ``<title>`` child: a browser shows it when the pointer rests on the point.
-    Matplotlib writes the collection's ``<g id=gid>``, then one ``<use>`` per marker in order,
-    so the first ``len(titles)`` ``<use>`` after the group's start are its markers."""
+    Matplotlib writes a collection's ``<g id=gid>``, then its markers: one ``<use>`` each."""
     for gid, titles in groups.items():
         start = svg.find(f'<g id="{gid}">')
         if start < 0 or not titles:
@@ -146,15 +145,11 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
                       importances: Mapping[str, Mapping[str, float]],
                       shown: Sequence[tuple[str, str]], title: str, command: str,
                       settings: Sequence[tuple[str, str]], out_path: str | Path) -> Path:
-    """Write the study's self-contained HTML report to ``out_path`` (atomically).
-
-    ``table`` is the study table (``runner.studies.tune.trial_table``); ``objectives`` its
-    ``value_<name>`` metrics and ``params`` its ``param_*`` columns; ``best`` the best trial's
-    number or the feasible Pareto set's, ``gains`` trial number -> its gains file;
-    ``importances`` objective -> {parameter: importance} (Optuna's, computed by the runner);
-    ``shown`` (label, run id) of the runs whose trajectories are drawn, read from ``store``;
-    ``settings`` (name, text) rows listed at the top; ``command`` for the provenance block.
-    """
+    """Write the study's HTML report to ``out_path``. ``table``: the study table (``value_``
+    + ``objectives``, ``params`` its ``param_*`` columns); ``best``: the best trial's number or
+    the Pareto set's; ``gains``: trial -> its gains file; ``importances``: objective ->
+    {parameter: importance}; ``shown``: (label, run id) of the trajectories drawn; ``settings``:
+    (name, text) rows at the top; ``command``: for the provenance block."""
     trials = trials_frame(table)
     figs = Figures()
     sections = []

@@ -1,13 +1,7 @@
-"""``nhstab tune``: gain tuning with Optuna at batch speed (docs/tuning.md).
-
-A *study* searches a law's gains (``controller.*`` keys) for an experiment composed like any
-``nhstab-run`` job, optionally over a set of ICs (``tune.over``). Every *ask-batch* of
-``tune.batch`` trials x ICs is one call of :func:`runner.execute.run_and_store`; every run is
-stored like any other. The objectives are metrics aggregated over the ICs; constraints are
-Optuna constraints (``Trial.set_constraint``), never a penalty added to an objective. The
-study lives with the store (``<store>/tune/<study>/``: Optuna's journal and the study table)
-and resumes where a killed process stopped. Outputs: the best gains or the Pareto set as
-``gains/<name>.yaml`` files for ``nhstab-run``, and an HTML report (:mod:`reports.tune`).
+"""``nhstab tune``: gain tuning with Optuna at batch speed (docs/tuning.md: what a study is,
+where it lives, how it resumes). Every ask-batch of ``tune.batch`` trials x ICs is one call of
+:func:`runner.execute.run_and_store`; constraints are Optuna's (``Trial.set_constraint``),
+never a penalty on an objective.
 
 The package, by concern: :mod:`._spec` (the settings, a trial's experiments, the objectives
 and constraints), :mod:`._journal` (the journal and the study table), :mod:`._loop` (ask, run,

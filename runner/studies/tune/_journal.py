@@ -7,7 +7,6 @@ import datetime as _dt
 import json
 import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -23,17 +22,17 @@ def study_dir(store_root: str | os.PathLike, name: str) -> Path:
 
 
 def journal_backend(path: str | os.PathLike):
-    """Optuna's journal file (``JournalFileBackend``, its ``JournalFileSymlinkLock``), each
-    operation appended under the lock exactly as Optuna writes it, but made durable with one
-    ``fsync`` per :meth:`sync` (once per ask-batch) instead of one per operation; why a kill
-    loses nothing by it: docs/tuning.md, "Where a study lives"."""
+    """Optuna's journal file and lock, each operation appended as Optuna writes it but made
+    durable by one ``fsync`` per :meth:`sync` (once per ask-batch; docs/tuning.md, "Where a
+    study lives"). It counts its ``writes`` and ``syncs`` and their seconds (``tune: time:``)."""
     from optuna.storages.journal import JournalFileBackend, JournalFileSymlinkLock
 
     class BatchSyncedJournal(JournalFileBackend):
         def __init__(self, file_path: str) -> None:
             self.lock = JournalFileSymlinkLock(file_path)
             self.path = file_path
-            self.stats = JournalStats()
+            self.writes = self.syncs = 0
+            self.write_s = self.sync_s = 0.0
             super().__init__(file_path, lock_obj=self.lock)
 
         def append_logs(self, logs: list[dict[str, Any]]) -> None:
@@ -46,38 +45,28 @@ def journal_backend(path: str | os.PathLike):
                     f.write(data)
             finally:
                 self.lock.release()
-            self.stats.writes += 1
-            self.stats.write_s += time.perf_counter() - t0
+            self.writes += 1
+            self.write_s += time.perf_counter() - t0
 
         def sync(self) -> None:
             """fsync the journal: every operation appended so far survives a crash."""
             t0 = time.perf_counter()
             with open(self.path, "ab") as f:
                 os.fsync(f.fileno())
-            self.stats.syncs += 1
-            self.stats.sync_s += time.perf_counter() - t0
+            self.syncs += 1
+            self.sync_s += time.perf_counter() - t0
 
     return BatchSyncedJournal(str(path))
 
 
-@dataclass
-class JournalStats:
-    """What the journal cost this process: appended operations (each under the lock) and
-    fsyncs, with their seconds (the storage's share of Optuna's time, ``tune: time:``)."""
-
-    writes: int = 0
-    write_s: float = 0.0
-    syncs: int = 0
-    sync_s: float = 0.0
-
-
 def _storage(spec: TuneSpec, store_root: str):
     """The study's Optuna storage and its journal (:func:`journal_backend`; a stand-in with
-    the same ``sync`` and ``stats`` for a database)."""
+    the same ``sync`` and counts for a database)."""
     import optuna
 
     if spec.storage is not None:  # a database commits each operation: nothing to sync or count
-        return spec.storage, SimpleNamespace(sync=lambda: None, stats=JournalStats())
+        return spec.storage, SimpleNamespace(sync=lambda: None, writes=0, syncs=0, write_s=0.0,
+                                             sync_s=0.0)
     d = study_dir(store_root, spec.name).absolute()
     d.mkdir(parents=True, exist_ok=True)
     # an absolute path: Optuna's lock is a symlink to it, and it finds a killed holder's stale

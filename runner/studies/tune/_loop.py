@@ -173,7 +173,7 @@ def best_text(study, spec: TuneSpec) -> str:
 def run_study(store_root: str, spec: TuneSpec, *, progress=_on_stderr) -> dict:
     """Run (or resume, or join) the study until it holds ``spec.trials`` trials. Returns a
     dict: ``study`` (Optuna's), ``bases``, ``sweep_id``, ``batches`` (per batch: what
-    :func:`_evaluate_batch` returns and ``ask_s``), ``journal`` (its stats), ``loop_s`` and
+    :func:`_evaluate_batch` returns and ``ask_s``), ``journal`` (its counts), ``loop_s`` and
     ``seconds``."""
     from nhstab.store import Store, hostname
 
@@ -233,5 +233,5 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_on_stderr) -> dict:
     manifest("finished")
     remove_leftovers(store, "nhstab")  # a killed process's unpublished segments (like a sweep)
     return {"study": study, "bases": bases, "sweep_id": sweep_id, "batches": batches,
-            "journal": journal.stats, "loop_s": time.perf_counter() - t_loop,
+            "journal": journal, "loop_s": time.perf_counter() - t_loop,
             "seconds": time.perf_counter() - t0}

@@ -21,10 +21,9 @@ def _yaml_value(v: Any) -> str:
 
 
 def write_gains(out_dir: Path, spec: TuneSpec, base: Base, trial) -> Path:
-    """``OUT/gains/<name>.yaml`` (``<study>`` for the best trial, ``<study>_t<number>`` for a
-    Pareto member): the whole controller section of the trial (every gain, the tuned ones
-    set), so that ``gains=<name>`` alone gives the trial's law whatever the case's own gains
-    file says; header comments say where it came from and how to run it."""
+    """``OUT/gains/<study>.yaml`` (a Pareto member's ``<study>_t<number>.yaml``): the trial's
+    whole controller section, so that ``gains=<name>`` alone gives its law whatever the case's
+    own gains file says; header comments say where it came from and how to run it."""
     from reports.page import write_page
 
     name = spec.name if len(spec.objectives) == 1 else f"{spec.name}_t{trial.number}"
@@ -64,16 +63,15 @@ def importances(study, spec: TuneSpec) -> dict[str, dict[str, float]]:
 
     import optuna
 
-    out = {}
     if len(spec.params) < 2:
-        return out
+        return {}
     # PED-ANOVA says it rates importance for low values: what minimized objectives are
     warnings.filterwarnings("ignore", message="PedAnovaImportanceEvaluator computes",
                             category=UserWarning)
+    out = {}
+    done = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
     for i, o in enumerate(spec.objectives):
-        done = [t for t in study.get_trials(deepcopy=False)
-                if t.state == optuna.trial.TrialState.COMPLETE and math.isfinite(t.values[i])]
-        if len(done) < 2:
+        if sum(math.isfinite(t.values[i]) for t in done) < 2:
             continue
         try:
             imp = optuna.importance.get_param_importances(

@@ -150,10 +150,8 @@ def _flatten(prefix: str, node: Any) -> dict:
     """``{controller: {k1: r}}`` and ``{controller.k1: r}`` both -> ``{"controller.k1": r}``."""
     if not isinstance(node, Mapping):
         return {prefix: node}
-    out = {}
-    for k, v in node.items():
-        out.update(_flatten(f"{prefix}.{k}" if prefix else str(k), v))
-    return out
+    return {key: v for k, sub in node.items()
+            for key, v in _flatten(f"{prefix}.{k}" if prefix else str(k), sub).items()}
 
 
 def load_spec(preset: str, overrides: Sequence[str] = ()) -> TuneSpec:
