@@ -27,36 +27,35 @@ def journal_backend(path: str | os.PathLike):
     study lives"). It counts its ``writes`` and ``syncs`` and their seconds (``tune: time:``)."""
     from optuna.storages.journal import JournalFileBackend, JournalFileSymlinkLock
 
+    path = str(path)
+    lock = JournalFileSymlinkLock(path)
+
     class BatchSyncedJournal(JournalFileBackend):
-        def __init__(self, file_path: str) -> None:
-            self.lock = JournalFileSymlinkLock(file_path)
-            self.path = file_path
-            self.writes = self.syncs = 0
-            self.write_s = self.sync_s = 0.0
-            super().__init__(file_path, lock_obj=self.lock)
+        writes = syncs = 0
+        write_s = sync_s = 0.0
 
         def append_logs(self, logs: list[dict[str, Any]]) -> None:
             t0 = time.perf_counter()
             data = ("\n".join(json.dumps(log, separators=(",", ":")) for log in logs)
                     + "\n").encode("utf-8")
-            self.lock.acquire()
+            lock.acquire()
             try:
-                with open(self.path, "ab") as f:
+                with open(path, "ab") as f:
                     f.write(data)
             finally:
-                self.lock.release()
+                lock.release()
             self.writes += 1
             self.write_s += time.perf_counter() - t0
 
         def sync(self) -> None:
             """fsync the journal: every operation appended so far survives a crash."""
             t0 = time.perf_counter()
-            with open(self.path, "ab") as f:
+            with open(path, "ab") as f:
                 os.fsync(f.fileno())
             self.syncs += 1
             self.sync_s += time.perf_counter() - t0
 
-    return BatchSyncedJournal(str(path))
+    return BatchSyncedJournal(path, lock_obj=lock)
 
 
 def _storage(spec: TuneSpec, store_root: str):
@@ -120,9 +119,8 @@ ORPHAN_AFTER_S = 10.0
 
 
 def _owner_alive(trial) -> bool | None:
-    """Whether the other process on this host that asked ``trial`` (its user attribute
-    ``owner`` is ``host:pid``, the host named as the store's claims name it) is alive; None
-    when this process, another host or nobody yet owns it."""
+    """Whether the other process on this host that asked ``trial`` (user attribute ``owner``,
+    ``host:pid`` as the store's claims name hosts) is alive; None if none such owns it."""
     from nhstab.store import hostname, pid_alive
 
     host, _, pid = str(trial.user_attrs.get("owner", "")).rpartition(":")
@@ -144,9 +142,8 @@ def _stale(study) -> list:
 
 
 def trial_table(store_root: str | os.PathLike, name: str) -> pd.DataFrame:
-    """The study table: one row per trial x IC (``trial``, ``ic``, ``run_id``, ``state``,
-    ``feasible``, ``value_<objective>``, ``param_<gain>``, ``constraint_<key>``, ...); the
-    last row written wins for a trial that was evaluated twice (a resumed batch)."""
+    """The study table, one row per trial x IC (columns: docs/tuning.md); the last row written
+    wins for a trial that was evaluated twice (a resumed batch)."""
     files = sorted((study_dir(store_root, name) / "trials").glob("*.parquet"))
     if not files:
         return pd.DataFrame()

@@ -1,6 +1,5 @@
-"""The tuning loop: ask a batch of trials, run their experiments as one call of
-:func:`runner.execute.run_and_store`, tell Optuna the scores, write the study table
-(:mod:`runner.studies.tune`)."""
+"""The tuning loop: ask a batch of trials, run their experiments in one run_and_store call,
+tell Optuna the scores, write the study table (:mod:`runner.studies.tune`)."""
 
 from __future__ import annotations
 
@@ -14,15 +13,7 @@ import pandas as pd
 
 from ...messages import say
 from ._journal import _open_study, _owner_alive, _stale, _write_rows, trial_table
-from ._spec import (
-    TuneError,
-    TuneSpec,
-    _columns,
-    _evaluate,
-    check_space,
-    compose_bases,
-    trial_experiments,
-)
+from ._spec import TuneError, TuneSpec, _columns, _evaluate, compose_bases, trial_experiments
 
 #: study user-attribute prefix of a trial failed because its process was killed
 _REQUEUED = "nhstab_requeued_"
@@ -109,15 +100,11 @@ def _mend_table(study, spec: TuneSpec, store, bases, sweep_id: str) -> int:
     process on this host are left to it. Returns the trials mended."""
     from optuna.trial import TrialState
 
-    table = trial_table(store.root, spec.name)
-    have = set(table["trial"]) if len(table) else set()
-    todo = []
-    for t in study.get_trials(deepcopy=False,
-                              states=(TrialState.COMPLETE, TrialState.FAIL)):
-        if t.number in have or f"{_REQUEUED}{t.number}" in study.user_attrs:
-            continue  # written, or failed only because its process was killed (asked again)
-        if not _owner_alive(t):  # a live owner on this host is writing it now
-            todo.append(t)
+    have = set(trial_table(store.root, spec.name).get("trial", []))
+    finished = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.FAIL))
+    # not written, not failed because its process was killed (asked again), not being written
+    todo = [t for t in finished if t.number not in have
+            and f"{_REQUEUED}{t.number}" not in study.user_attrs and not _owner_alive(t)]
     if todo:
         _evaluate_batch(study, spec, store, bases, todo, sweep_id, [])
     return len(todo)
@@ -183,7 +170,6 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_on_stderr) -> dict:
 
     t0 = time.perf_counter()
     bases = compose_bases(spec)
-    check_space(spec, bases)
     store = Store(store_root)
     study, journal = _open_study(spec, store_root)
     sweep_id = study_sweep_id(f"tune-{spec.name}")

@@ -85,10 +85,9 @@ def importances(study, spec: TuneSpec) -> dict[str, dict[str, float]]:
 
 def shown_runs(store, spec: TuneSpec, table, bases: Sequence[Base], best: list, sweep_id: str
                ) -> list[tuple[str, str]]:
-    """(label, run id) of the runs whose trajectories the report draws: up to four of the best
-    trials, each at the IC where its first objective is worst, beside the experiment's own
-    gains (the thesis's for a case) at that IC. Runs stored without trajectories
-    (``sim.store_trajectory=false``, the box studies) are run again with them (new run ids)."""
+    """(label, run id) of the runs the report draws: up to four best trials, each at the IC
+    where its first objective is worst, beside the experiment's own gains there; runs stored
+    without trajectories (``sim.store_trajectory=false``) are run again with them."""
     from ...execute import run_and_store
 
     if not best:

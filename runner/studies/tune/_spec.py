@@ -350,7 +350,7 @@ def _has(container: dict, key: str) -> bool:
 
 
 def compose_bases(spec: TuneSpec) -> list[Base]:
-    """Compose the experiment once, then one :class:`Base` per combination of ``over``."""
+    """The experiment composed once, one :class:`Base` per combination of ``over``, checked."""
     import itertools
 
     from ...compose import compose_container, hydra_context
@@ -365,6 +365,7 @@ def compose_bases(spec: TuneSpec) -> list[Base]:
         values = dict(zip((key for key, _ in spec.over), combo, strict=True))
         bases.append(Base(_set(plain, copy.deepcopy(values)), choices,
                           [*spec.experiment, *(f"{k}={v}" for k, v in values.items())]))
+    check_space(spec, bases)
     return bases
 
 
