@@ -30,9 +30,7 @@ def trials_frame(table: pd.DataFrame) -> pd.DataFrame:
         return pd.DataFrame(columns=["trial", "state", "feasible", "runs"])
     keep = [c for c in table.columns if c.startswith(("value_", "param_", "constraint_"))]
     g = table.groupby("trial", sort=True)
-    out = g[["state", "feasible", *keep]].first()
-    out["runs"] = g.size()
-    return out.reset_index()
+    return g[["state", "feasible", *keep]].first().assign(runs=g.size()).reset_index()
 
 
 def _points(ax, d: pd.DataFrame, x, y, best: Sequence[int], objectives: Sequence[str],
@@ -77,10 +75,9 @@ def history_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Sequ
         fig, axs = P.grid_figure(len(objectives), 1, height=0.6 + 1.9 * len(objectives))
         groups = {}
         for i, (ax, o) in enumerate(zip(axs, objectives, strict=True)):
-            y = done[f"value_{o}"].astype(float)
-            finite = np.isfinite(y)
-            d = done[finite]
-            _points(ax, d, d["trial"], y[finite], best, objectives, params, groups, f"hist{i}")
+            d = done[np.isfinite(done[f"value_{o}"].astype(float))]
+            _points(ax, d, d["trial"], d[f"value_{o}"].astype(float), best, objectives, params,
+                    groups, f"hist{i}")
             if len(objectives) == 1:
                 feas = done[done["feasible"].astype(bool)].sort_values("trial")
                 if len(feas):
@@ -89,7 +86,7 @@ def history_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Sequ
                             label="best feasible so far")
                     ax.legend(loc="upper right")
             ax.set_ylabel(o)
-            n_inf = int((~finite).sum())
+            n_inf = len(done) - len(d)
             P.axes_title(ax, f"{P.panel_letter(i)} {o}" + (
                 f" ({n_inf} trial(s) with inf not drawn)" if n_inf else ""))
         axs[-1].set_xlabel("trial")

@@ -13,8 +13,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ._journal import ORPHAN_AFTER_S, journal_backend, trial_table
-from ._loop import best_text, run_study
+from ._journal import journal_backend, trial_table
+from ._loop import ORPHAN_AFTER_S, best_text, run_study
 from ._outputs import len_over, write_outputs
 from ._spec import (
     TuneError,

@@ -113,34 +113,6 @@ def _open_study(spec: TuneSpec, store_root: str):
     return study, journal
 
 
-#: seconds after which a running trial that never got its host and pid is taken as stale
-#: (its process was killed between Optuna's ask and the next call, milliseconds apart)
-ORPHAN_AFTER_S = 10.0
-
-
-def _owner_alive(trial) -> bool | None:
-    """Whether the other process on this host that asked ``trial`` (user attribute ``owner``,
-    ``host:pid`` as the store's claims name hosts) is alive; None if none such owns it."""
-    from nhstab.store import hostname, pid_alive
-
-    host, _, pid = str(trial.user_attrs.get("owner", "")).rpartition(":")
-    if host != hostname() or int(pid) == os.getpid():
-        return None
-    return pid_alive(int(pid))
-
-
-def _stale(study) -> list:
-    """Running trials whose process is gone: this host's with a dead pid (a killed ``nhstab
-    tune``), and any that never got an owner within :data:`ORPHAN_AFTER_S`."""
-    from optuna.trial import TrialState
-
-    now = _dt.datetime.now()
-    running = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
-    return [t for t in running if _owner_alive(t) is False or (
-        "owner" not in t.user_attrs and t.datetime_start is not None
-        and (now - t.datetime_start).total_seconds() > ORPHAN_AFTER_S)]
-
-
 def trial_table(store_root: str | os.PathLike, name: str) -> pd.DataFrame:
     """The study table, one row per trial x IC (columns: docs/tuning.md); the last row written
     wins for a trial that was evaluated twice (a resumed batch)."""

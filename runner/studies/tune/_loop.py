@@ -3,6 +3,7 @@ tell Optuna the scores, write the study table (:mod:`runner.studies.tune`)."""
 
 from __future__ import annotations
 
+import datetime as _dt
 import functools
 import math
 import os
@@ -12,13 +13,27 @@ from collections.abc import Sequence
 import pandas as pd
 
 from ...messages import say
-from ._journal import _open_study, _owner_alive, _stale, _write_rows, trial_table
+from ._journal import _open_study, _write_rows, trial_table
 from ._spec import TuneError, TuneSpec, _columns, _evaluate, compose_bases, trial_experiments
 
+#: seconds after which a running trial that never got its host and pid is taken as stale
+#: (its process was killed between Optuna's ask and the next call, milliseconds apart)
+ORPHAN_AFTER_S = 10.0
 #: study user-attribute prefix of a trial failed because its process was killed
 _REQUEUED = "nhstab_requeued_"
 #: the default progress of :func:`run_study`: each line on stderr
 _on_stderr = functools.partial(say, err=True)
+
+
+def _owner_alive(trial) -> bool | None:
+    """Whether the other process on this host that asked ``trial`` (user attribute ``owner``,
+    ``host:pid`` as the store's claims name hosts) is alive; None if none such owns it."""
+    from nhstab.store import hostname, pid_alive
+
+    host, _, pid = str(trial.user_attrs.get("owner", "")).rpartition(":")
+    if host != hostname() or int(pid) == os.getpid():
+        return None
+    return pid_alive(int(pid))
 
 
 def _runs_of(store, ids: Sequence[str]) -> pd.DataFrame:
@@ -27,9 +42,8 @@ def _runs_of(store, ids: Sequence[str]) -> pd.DataFrame:
 
 
 def _batch_records(store, out) -> pd.DataFrame:
-    """The records of an ask-batch's runs, one row per entry of ``out.run_ids``: the runs
-    this call wrote from its own records (no read of the store), the others (stored before,
-    run by another process, or not storable) from the store."""
+    """An ask-batch's run records, one row per ``out.run_ids`` entry: this call's own records,
+    the others (stored before, by another process, not storable) read from the store."""
     mine = {r["run_id"]: r for r in out.records if out.ran.get(r["run_id"]) == r["status"]}
     rest = [rid for rid in dict.fromkeys(out.run_ids) if rid not in mine]
     frames = [_runs_of(store, rest)] if rest else []
@@ -61,11 +75,8 @@ def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id:
     from ...execute import run_and_store
 
     t_start = time.perf_counter()
-    exps, metas = [], []
-    for t in trials:
-        e, m = trial_experiments(bases, t.params)
-        exps += e
-        metas += m
+    made = [trial_experiments(bases, t.params) for t in trials]
+    exps, metas = [e for es, _ in made for e in es], [m for _, ms in made for m in ms]
     t_run = time.perf_counter()
     out = run_and_store(store, exps, metas, sweep_id=sweep_id)
     if out.busy:
@@ -112,7 +123,7 @@ def _mend_table(study, spec: TuneSpec, store, bases, sweep_id: str) -> int:
 
 def _count(study) -> int:
     """Trials that count against the budget: finished or running, less those failed only
-    because their process was killed (each was asked again, :func:`_requeue`)."""
+    because their process was killed (each was asked again, :func:`_requeue_stale`)."""
     from optuna.trial import TrialState
 
     states = (TrialState.COMPLETE, TrialState.FAIL, TrialState.RUNNING, TrialState.PRUNED)
@@ -120,13 +131,19 @@ def _count(study) -> int:
     return len(study.get_trials(deepcopy=False, states=states)) - requeued
 
 
-def _requeue(study, stale: list) -> None:
-    """Fail the trials of a killed process and enqueue their parameters again (``tell`` by
-    number and ``enqueue_trial`` work from any process): the next ask-batch evaluates them
-    first, finding their runs in the store."""
+def _requeue_stale(study) -> int:
+    """Fail the running trials whose process is gone (this host's with a dead pid, and any
+    that never got an owner within :data:`ORPHAN_AFTER_S`) and enqueue their parameters again
+    (``tell`` by number and ``enqueue_trial`` work from any process): the next ask-batch
+    evaluates them first, finding their runs in the store. Returns how many there were."""
     from optuna.exceptions import UpdateFinishedTrialError
     from optuna.trial import TrialState
 
+    now = _dt.datetime.now()
+    running = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
+    stale = [t for t in running if _owner_alive(t) is False or (
+        "owner" not in t.user_attrs and t.datetime_start is not None
+        and (now - t.datetime_start).total_seconds() > ORPHAN_AFTER_S)]
     for t in stale:
         try:
             study.tell(t.number, state=TrialState.FAIL)
@@ -134,6 +151,7 @@ def _requeue(study, stale: list) -> None:
             continue  # another process recovered it first
         study.set_user_attr(f"{_REQUEUED}{t.number}", True)
         study.enqueue_trial(t.params, user_attrs={"requeued_from": t.number})
+    return len(stale)
 
 
 def best_trials(study, spec: TuneSpec) -> list:
@@ -176,7 +194,6 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_on_stderr) -> dict:
     dists = {p.key: p.distribution() for p in spec.params}
     ids: list[str] = []
     batches = []
-    stale = _stale(study)
     owner = f"{hostname()}:{os.getpid()}"
 
     def manifest(state: str) -> None:
@@ -186,9 +203,8 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_on_stderr) -> dict:
 
     t_loop = time.perf_counter()
     try:
-        if stale:
-            _requeue(study, stale)
-            progress(f"tune: {spec.name}: {len(stale)} trial(s) of a killed process are asked "
+        if stale := _requeue_stale(study):
+            progress(f"tune: {spec.name}: {stale} trial(s) of a killed process are asked "
                      "again (their stored runs are reused)")
         mended = _mend_table(study, spec, store, bases, sweep_id)
         if mended:

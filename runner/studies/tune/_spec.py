@@ -171,10 +171,8 @@ def load_spec(preset: str, overrides: Sequence[str] = ()) -> TuneSpec:
     settings = dict(data.get("tune") or {})
     settings["params"] = _flatten("", settings.get("params") or {})
     settings["over"] = _flatten("", settings.get("over") or {})
-    for ov in overrides:
-        if not ov.startswith("tune."):
-            experiment.append(ov)
-            continue
+    experiment = [*experiment, *(ov for ov in overrides if not ov.startswith("tune."))]
+    for ov in (ov for ov in overrides if ov.startswith("tune.")):
         try:
             key, value = parse_setting(ov)
         except COMPOSE_ERRORS as exc:
