@@ -109,8 +109,7 @@ def pareto_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Seque
             d = d.sort_values("_best", kind="stable")  # the Pareto set drawn on top
             _points(ax, d, d[f"value_{a}"], d[f"value_{b}"], best, objectives, params, groups,
                     f"pareto{i}", size=16)
-            ax.set_xlabel(a)
-            ax.set_ylabel(b)
+            ax.set(xlabel=a, ylabel=b)
             P.axes_title(ax, f"{P.panel_letter(i)} {b} vs {a}")
         return _with_titles(P.to_svg(fig), groups)
 
@@ -124,8 +123,7 @@ def importance_figure(importances: Mapping[str, Mapping[str, float]]) -> str:
             names = list(imp)[::-1]
             ax.barh(range(len(names)), [imp[k] for k in names], color=_FEASIBLE)
             ax.set_yticks(range(len(names)), names)  # every bar named (not the 4-tick locator)
-            ax.set_xlim(0, 1)
-            ax.set_xlabel("importance (sums to 1)")
+            ax.set(xlim=(0, 1), xlabel="importance (sums to 1)")
             P.axes_title(ax, f"{P.panel_letter(i)} {o}")
         return P.to_svg(fig)
 
@@ -142,11 +140,10 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
                       importances: Mapping[str, Mapping[str, float]],
                       shown: Sequence[tuple[str, str]], title: str, command: str,
                       settings: Sequence[tuple[str, str]], out_path: str | Path) -> Path:
-    """Write the study's HTML report to ``out_path``. ``table``: the study table (``value_``
-    + ``objectives``, ``params`` its ``param_*`` columns); ``best``: the best trial's number or
-    the Pareto set's; ``gains``: trial -> its gains file; ``importances``: objective ->
-    {parameter: importance}; ``shown``: (label, run id) of the trajectories drawn; ``settings``:
-    (name, text) rows at the top; ``command``: for the provenance block."""
+    """Write the study's HTML report to ``out_path``. ``table``: the study table (``value_`` +
+    ``objectives``, ``params`` its ``param_*`` columns); ``best``: the best or Pareto trials;
+    ``gains``: trial -> gains file; ``importances``: objective -> {parameter: importance};
+    ``shown``: (label, run id) of the trajectories drawn; ``settings``: (name, text) rows."""
     trials = trials_frame(table)
     figs = Figures()
     sections = []

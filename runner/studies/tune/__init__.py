@@ -11,6 +11,7 @@ tell), :mod:`._outputs` (gains files, the shown runs, the report); the command l
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import sys
 
 from ._journal import journal_backend, trial_table
@@ -56,9 +57,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from ...interrupts import deferred_interrupts
     from .._common import command_errors, command_line
 
-    try:
-        import optuna  # noqa: F401
-    except ModuleNotFoundError:
+    if importlib.util.find_spec("optuna") is None:
         print("nhstab: error: nhstab tune needs Optuna: pip install 'nhstab[tune]'",
               file=sys.stderr)
         return 1

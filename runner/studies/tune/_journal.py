@@ -68,9 +68,8 @@ def _storage(spec: TuneSpec, store_root: str):
                                              sync_s=0.0)
     d = study_dir(store_root, spec.name).absolute()
     d.mkdir(parents=True, exist_ok=True)
-    # an absolute path: Optuna's lock is a symlink to it, and it finds a killed holder's stale
-    # lock (grace period 30 s) by stat()-ing through the link, which a relative target breaks
-    # (the next process then waits forever)
+    # absolute: Optuna's lock is a symlink to it, and finds a killed holder's stale lock (30 s)
+    # by stat()-ing through the link, which a relative target breaks (the next one waits forever)
     backend = journal_backend(d / "journal.log")
     return optuna.storages.JournalStorage(backend), backend
 

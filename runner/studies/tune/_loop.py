@@ -68,10 +68,9 @@ def _tell(study, trial, values: list[float], cons: dict[str, float]) -> str:
 
 def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id: str,
                     all_ids: list[str], sync=None) -> dict:
-    """Run (or find stored) the runs of ``trials`` in one run_and_store call, tell Optuna, make
-    the journal durable (``sync``, one fsync), then write the table (``sync=None``: told
-    before, rows only). Returns the batch's counts and seconds: ``seconds`` (simulate +
-    store), ``tell_s`` (tells and sync), ``own_s`` (experiments, evaluation, table)."""
+    """Run ``trials``' runs in one run_and_store call, tell Optuna, ``sync`` the journal, write
+    the table (``sync=None``: told before, rows only). Returns counts and seconds: ``seconds``
+    (simulate + store), ``tell_s`` (tells and sync), ``own_s`` (experiments, evaluation, table)."""
     from ...execute import run_and_store
 
     t_start = time.perf_counter()
@@ -132,10 +131,9 @@ def _count(study) -> int:
 
 
 def _requeue_stale(study) -> int:
-    """Fail the running trials whose process is gone (this host's with a dead pid, and any
-    that never got an owner within :data:`ORPHAN_AFTER_S`) and enqueue their parameters again
-    (``tell`` by number and ``enqueue_trial`` work from any process): the next ask-batch
-    evaluates them first, finding their runs in the store. Returns how many there were."""
+    """Fail the running trials whose process is gone (this host's with a dead pid, any without
+    an owner after :data:`ORPHAN_AFTER_S`) and enqueue their parameters again, for the next
+    ask-batch to evaluate first from their stored runs. Returns how many there were."""
     from optuna.exceptions import UpdateFinishedTrialError
     from optuna.trial import TrialState
 
@@ -176,10 +174,9 @@ def best_text(study, spec: TuneSpec) -> str:
 
 
 def run_study(store_root: str, spec: TuneSpec, *, progress=_on_stderr) -> dict:
-    """Run (or resume, or join) the study until it holds ``spec.trials`` trials. Returns a
-    dict: ``study`` (Optuna's), ``bases``, ``sweep_id``, ``batches`` (per batch: what
-    :func:`_evaluate_batch` returns and ``ask_s``), ``journal`` (its counts), ``loop_s`` and
-    ``seconds``."""
+    """Run (or resume, or join) the study until it holds ``spec.trials`` trials: ``study``,
+    ``bases``, ``sweep_id``, ``batches`` (:func:`_evaluate_batch`'s and ``ask_s``), ``journal``
+    (its counts), ``loop_s`` and ``seconds``."""
     from nhstab.store import Store, hostname
 
     from ...interrupts import check_interrupt

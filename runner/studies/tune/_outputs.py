@@ -27,8 +27,7 @@ def write_gains(out_dir: Path, spec: TuneSpec, base: Base, trial) -> Path:
     from reports.page import write_page
 
     name = spec.name if len(spec.objectives) == 1 else f"{spec.name}_t{trial.number}"
-    exps, _ = trial_experiments([base], trial.params)
-    ctrl = exps[0]["controller"]
+    ctrl = trial_experiments([base], trial.params)[0][0]["controller"]
     overrides = " ".join(spec.experiment)
     over = " ".join(f"'{k}={v}'" for k, v in spec.over_text)
     vals = ", ".join(f"{o} {v:.6g}" for o, v in zip(spec.objectives, trial.values, strict=True))

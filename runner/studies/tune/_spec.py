@@ -10,7 +10,7 @@ import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -101,8 +101,7 @@ class TuneSpec:
     over_text: tuple[tuple[str, str], ...] = field(default=(), compare=False)
 
     def identity(self) -> dict:
-        """What a study is (a resumed or shared study must match it): search space, objectives,
-        constraints and the experiment; budget, batch and seed may change between runs."""
+        """What a resumed or shared study must match (budget, batch and seed may change)."""
         return {"experiment": list(self.experiment), "over": [[k, list(v)] for k, v in self.over],
                 "params": [[p.key, p.kind, p.low, p.high, p.log, list(p.values)]
                            for p in self.params],
@@ -155,13 +154,9 @@ def _flatten(prefix: str, node: Any) -> dict:
 
 
 def load_spec(preset: str, overrides: Sequence[str] = ()) -> TuneSpec:
-    """The study of a preset (a name in ``conf/tune/`` or a YAML file) and the command line.
-
-    ``overrides`` starting with ``tune.`` change the study's settings (``tune.trials=200``,
-    ``tune.params.controller.k2=interval(0.5,5)``, ``tune.objectives=[settling_s,peak_v2]``);
-    the others are appended to the experiment's Hydra overrides. A bad setting is a
-    :class:`TuneError` naming its key and value.
-    """
+    """The study of a preset (a name in ``conf/tune/`` or a YAML file) and the command line:
+    ``tune.<setting>=VALUE`` overrides change the study (docs/tuning.md), the others are
+    appended to the experiment's; a bad setting is a :class:`TuneError` naming key and value."""
     from ...compose import COMPOSE_ERRORS, describe_error, parse_setting
 
     default_name, data = _load_file(preset)
@@ -185,8 +180,7 @@ def load_spec(preset: str, overrides: Sequence[str] = ()) -> TuneSpec:
         else:
             raise TuneError(f"{ov}: unknown setting {key!r} (tune.<setting> with <setting> one "
                             f"of {', '.join(SETTINGS)})")
-    unknown = sorted(set(settings) - set(SETTINGS))
-    if unknown:
+    if unknown := sorted(set(settings) - set(SETTINGS)):
         raise TuneError(f"tune.{unknown[0]} = {settings[unknown[0]]!r}: unknown setting "
                         f"(expected one of {', '.join(SETTINGS)})")
     return _validate(settings, experiment, default_name)
@@ -318,8 +312,7 @@ def _validate(s: dict, experiment: list[str], default_name: str) -> TuneSpec:
         wait_timeout=float(wait), over_text=tuple((k, str(v)) for k, v in s["over"].items()))
 
 
-@dataclass
-class Base:
+class Base(NamedTuple):
     """The composed experiment of one IC of the study (``tune.over``), as plain containers."""
 
     container: dict
