@@ -308,6 +308,10 @@ def test_identical_trials_are_one_run(tmp_path):
                      batch=3, sampler="random")
     r = _tune(tmp_path, preset, "--no-report")
     assert r.returncode == 0, r.stderr
+    # --no-report writes the gains file and says so, but no report (docs/tuning.md, Outputs)
+    assert (tmp_path / "out" / "gains" / "study.yaml").is_file()
+    assert "gains:  out/gains/study.yaml" in r.stdout, r.stdout
+    assert "report:" not in r.stdout and not (tmp_path / "out" / "report.html").exists()
     table = tune.trial_table(tmp_path / "results", "study")
     assert len(table) == 6 and table["run_id"].nunique() <= 2
     by_value = table.groupby("param_k1")["run_id"].nunique()

@@ -69,8 +69,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
         spec = load_spec(args.preset, args.overrides)
         with deferred_interrupts():
             res = run_study(args.store, spec)
-            out = None if args.no_report else write_outputs(
-                args.store, spec, res, args.out or f"./tune/{spec.name}", command)
+            out = write_outputs(args.store, spec, res, args.out or f"./tune/{spec.name}",
+                                command, report=not args.no_report)
     tot = {k: sum(b[k] for b in res["batches"])
            for k in ("trials", "runs", "ran", "seconds", "ask_s", "tell_s", "own_s")}
     if n_t := tot["trials"]:
@@ -86,10 +86,10 @@ def cmd_tune(args: argparse.Namespace) -> int:
     print(f"tune: study {spec.name}: {len(res['study'].trials)} trial(s) in the study, "
           f"{tot['runs']} run(s) this call ({tot['ran']} ran) in {res['seconds']:.1f} s; "
           f"{best_text(res['study'], spec)}; store {args.store}")
-    if out is not None:
-        if not out["best"]:
-            print("tune: no trial met the constraints: no gains file written")
-        for number, path in out["gains"]:
-            print(f"gains:  {path} (trial {number})")
+    if not out["best"]:
+        print("tune: no trial met the constraints: no gains file written")
+    for number, path in out["gains"]:
+        print(f"gains:  {path} (trial {number})")
+    if out["report"] is not None:
         print(f"report: {out['report']}")
     return 0

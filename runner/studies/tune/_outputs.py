@@ -111,8 +111,8 @@ def shown_runs(store, spec: TuneSpec, table, bases: Sequence[Base], best: list, 
 
 
 def write_outputs(store_root: str, spec: TuneSpec, res: dict, out_dir: str | Path,
-                  command: str) -> dict:
-    """Gains files of the best trial or the Pareto set, and the HTML report."""
+                  command: str, report: bool = True) -> dict:
+    """Gains files of the best trial or the Pareto set, and (``report``) the HTML report."""
     import reports.tune
     from nhstab.store import Store
 
@@ -121,6 +121,8 @@ def write_outputs(store_root: str, spec: TuneSpec, res: dict, out_dir: str | Pat
     study, bases = res["study"], res["bases"]
     best = best_trials(study, spec)
     gains = [(t.number, write_gains(out, spec, bases[0], t)) for t in best]
+    if not report:
+        return {"best": best, "gains": gains, "report": None}
     table = trial_table(store_root, spec.name)
     shown = shown_runs(store, spec, table, bases, best, res["sweep_id"])
     html = reports.tune.build_tune_report(
