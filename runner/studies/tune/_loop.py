@@ -59,11 +59,9 @@ def _tell(study, trial, values: list[float], cons: dict[str, float]) -> str:
 
     for key, v in cons.items():
         trial.set_constraint(key, v)
-    if any(math.isnan(v) for v in values):
-        study.tell(trial, state=TrialState.FAIL)
-        return "FAIL"
-    study.tell(trial, values)
-    return "COMPLETE"
+    failed = any(math.isnan(v) for v in values)
+    return study.tell(trial, None if failed else values,
+                      TrialState.FAIL if failed else None).state.name
 
 
 def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id: str,
@@ -203,8 +201,7 @@ def run_study(store_root: str, spec: TuneSpec, *, progress=_on_stderr) -> dict:
         if stale := _requeue_stale(study):
             progress(f"tune: {spec.name}: {stale} trial(s) of a killed process are asked "
                      "again (their stored runs are reused)")
-        mended = _mend_table(study, spec, store, bases, sweep_id)
-        if mended:
+        if mended := _mend_table(study, spec, store, bases, sweep_id):
             progress(f"tune: {spec.name}: the table rows of {mended} trial(s) a killed process "
                      "had told Optuna are written from the stored runs")
         while True:

@@ -164,8 +164,7 @@ def load_spec(preset: str, overrides: Sequence[str] = ()) -> TuneSpec:
     if not isinstance(experiment, list) or not all(isinstance(o, str) for o in experiment):
         raise TuneError(f"experiment = {experiment!r}: expected a list of Hydra overrides")
     settings = dict(data.get("tune") or {})
-    settings["params"] = _flatten("", settings.get("params") or {})
-    settings["over"] = _flatten("", settings.get("over") or {})
+    settings.update({k: _flatten("", settings.get(k) or {}) for k in ("params", "over")})
     experiment = [*experiment, *(ov for ov in overrides if not ov.startswith("tune."))]
     for ov in (ov for ov in overrides if ov.startswith("tune.")):
         try:
