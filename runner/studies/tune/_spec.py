@@ -340,47 +340,30 @@ def _has(container: dict, key: str) -> bool:
 
 
 def compose_bases(spec: TuneSpec) -> list[Base]:
-    """The experiment composed once, one :class:`Base` per combination of ``over``, checked."""
+    """The experiment composed once, one :class:`Base` per combination of ``over``, checked:
+    every key exists, and the law accepts each end of every range (a gain that must be > 0
+    with interval(-1, 5) stops here, naming the key and value, before anything runs)."""
     import itertools
 
     from ...compose import compose_container, hydra_context
+    from ...experiment import prepare
 
     with hydra_context():
         plain, choices = compose_container(list(spec.experiment))
     for key, _ in spec.over:
         if not _has(plain, key):
             raise TuneError(f"tune.over.{key}: no such key in the composed experiment")
+    ctrl = plain.get("controller") or {}
+    for p in spec.params:
+        if not _has(plain, p.key):
+            gains = ", ".join(k for k in ctrl if k != "_target_")
+            raise TuneError(f"tune.params.{p.key}: no such key in the composed experiment "
+                            f"(the law {ctrl.get('_target_')} has {gains})")
     bases = []
     for combo in itertools.product(*(vals for _, vals in spec.over)):
         values = dict(zip((key for key, _ in spec.over), combo, strict=True))
         bases.append(Base(_set(plain, copy.deepcopy(values)), choices,
                           [*spec.experiment, *(f"{k}={v}" for k, v in values.items())]))
-    check_space(spec, bases)
-    return bases
-
-
-def trial_experiments(bases: Sequence[Base], params: Mapping[str, Any]
-                      ) -> tuple[list[dict], list[dict]]:
-    """The experiments (one per IC) and their metadata of one trial's parameter values."""
-    from ...compose import experiment_from_container
-
-    extra = [f"{k}={v!r}" if isinstance(v, float) else f"{k}={v}" for k, v in params.items()]
-    pairs = [experiment_from_container(_set(b.container, params), b.choices, b.overrides + extra)
-             for b in bases]
-    return [exp for exp, _ in pairs], [meta for _, meta in pairs]
-
-
-def check_space(spec: TuneSpec, bases: Sequence[Base]) -> None:
-    """Every tuned key exists, and the law accepts each end of every range (a gain that must
-    be > 0 with interval(-1, 5) stops here, naming the key and value, before anything runs)."""
-    from ...experiment import prepare
-
-    ctrl = bases[0].container.get("controller") or {}
-    for p in spec.params:
-        if not _has(bases[0].container, p.key):
-            gains = ", ".join(k for k in ctrl if k != "_target_")
-            raise TuneError(f"tune.params.{p.key}: no such key in the composed experiment "
-                            f"(the law {ctrl.get('_target_')} has {gains})")
     ends = {p.key: [p.low, p.high] if p.kind == "interval" else list(p.values)
             for p in spec.params}
     low = {key: values[0] for key, values in ends.items()}
@@ -393,6 +376,18 @@ def check_space(spec: TuneSpec, bases: Sequence[Base]) -> None:
             prepare(exps[0])
         except ConfigError as exc:
             raise TuneError(f"{what}{exc}") from None
+    return bases
+
+
+def trial_experiments(bases: Sequence[Base], params: Mapping[str, Any]
+                      ) -> tuple[list[dict], list[dict]]:
+    """The experiments (one per IC) and their metadata of one trial's parameter values."""
+    from ...compose import experiment_from_container
+
+    extra = [f"{k}={v!r}" if isinstance(v, float) else f"{k}={v}" for k, v in params.items()]
+    pairs = [experiment_from_container(_set(b.container, params), b.choices, b.overrides + extra)
+             for b in bases]
+    return [exp for exp, _ in pairs], [meta for _, meta in pairs]
 
 
 def aggregate(values: Sequence[float], how: str) -> float:
