@@ -36,11 +36,6 @@ def mpl():
     return matplotlib
 
 
-def ticker():
-    """matplotlib.ticker, imported on first use."""
-    return mpl().ticker
-
-
 _SUB = str.maketrans("0123456789", "₀₁₂₃₄₅₆₇₈₉")
 LINESTYLES = ("-", "--", ":", "-.")
 COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
@@ -74,11 +69,10 @@ def grid_figure(nrows: int, ncols: int, *, height: float | None = None, width: f
     """A figure of ``nrows`` x ``ncols`` axes, ``base + per_row * nrows`` inches high unless
     ``height`` is given."""
     fig = new_figure(width, height if height is not None else base + per_row * nrows)
-    axs = np.atleast_1d(fig.subplots(nrows, ncols, sharex=sharex, sharey=sharey,
-                                     squeeze=False)).ravel()
+    axs = fig.subplots(nrows, ncols, sharex=sharex, sharey=sharey, squeeze=False).ravel()
     for ax in axs:  # few ticks: tick artists are most of matplotlib's rendering time
-        ax.xaxis.set_major_locator(ticker().MaxNLocator(4))
-        ax.yaxis.set_major_locator(ticker().MaxNLocator(4))
+        ax.xaxis.set_major_locator(mpl().ticker.MaxNLocator(4))
+        ax.yaxis.set_major_locator(mpl().ticker.MaxNLocator(4))
     return fig, axs
 
 
@@ -103,31 +97,20 @@ def new_figure(width: float, height: float) -> Figure:
     return fig
 
 
+def style():
+    """The figures' rc settings, as a context manager: build a figure inside it."""
+    return mpl().rc_context(_RC)
+
+
 def to_svg(fig: Figure, title: str | None = None) -> str:
-    """Render a figure to a deterministic standalone SVG document.
-
-    Parameters
-    ----------
-    fig : matplotlib.figure.Figure
-        The figure (built inside :func:`style`, so the rc settings apply).
-    title : str, optional
-        The figure's title, above its panels.
-
-    Returns
-    -------
-    str
-        The SVG text: fixed hash salt for element ids, no date in the metadata.
-    """
+    """A figure (built inside :func:`style`) with its ``title`` above its panels, as a
+    deterministic standalone SVG document: fixed hash salt for element ids, no date."""
     if title:
         fig.suptitle(title, fontsize=9)
     buf = io.StringIO()
-    with mpl().rc_context(_RC):
+    with style():
         fig.savefig(buf, format="svg", metadata={"Date": None})
     return buf.getvalue()
-
-
-def style():
-    return mpl().rc_context(_RC)
 
 
 def channel_label(ch: str) -> str:
@@ -272,9 +255,9 @@ def log_axis(ax, kind: str, **kw) -> None:
     # no minor ticks: each is a full Tick artist, and a log axis over ten decades has ~80
     ax.set_yscale(kind, **kw)
     if kind == "log":
-        ax.yaxis.set_major_locator(ticker().LogLocator(numticks=6))
-    ax.yaxis.set_minor_locator(ticker().NullLocator())
-    ax.yaxis.set_major_formatter(ticker().FuncFormatter(tick_text))
+        ax.yaxis.set_major_locator(mpl().ticker.LogLocator(numticks=6))
+    ax.yaxis.set_minor_locator(mpl().ticker.NullLocator())
+    ax.yaxis.set_major_formatter(mpl().ticker.FuncFormatter(tick_text))
 
 
 def axes_title(ax, text: str) -> None:

@@ -34,34 +34,8 @@ import pandas as pd
 
 import nhstab
 
-from ._plot import (
-    COLORS,
-    LINESTYLES,
-    STATE_CHANNELS,
-    UNITS,
-    WIDTH,
-    axes_title,
-    channel_label,
-    channel_ylabel,
-    coinciding,
-    decimate,
-    finish,
-    grid_figure,
-    has_channel,
-    legend_below,
-    line_styles,
-    log_axis,
-    mpl,
-    new_figure,
-    norm_inf,
-    panel_grid,
-    panel_letter,
-    plot_channel,
-    series,
-    style,
-    ticker,
-    to_svg,
-)
+from . import _plot as P
+from ._plot import STATE_CHANNELS, norm_inf, to_svg
 
 __all__ = [
     "THESIS_FIGURES", "STATE_CHANNELS", "norm_inf", "to_svg", "states_figure", "inputs_figure",
@@ -90,23 +64,17 @@ ARMS = {"free_link": ("FreeLink", ("x", "y", "theta"), ("d", 2)),
 
 def states_figure(traj: pd.DataFrame, *, title: str | None = None,
                   max_points: int = 600) -> str:
-    """Positions x1, x3, x5 and velocities x2, x4, x6 of one run (thesis figs 4.2, 5.2, ...).
-
-    Parameters
-    ----------
-    traj : pandas.DataFrame
-        The run's trajectory table (``t``, ``x1`` ... ``x6``).
-    """
-    with style():
-        fig, axs = grid_figure(1, 2)
-        for ax, chans, name in ((axs[0], ("x1", "x3", "x5"), "positions"),
-                                (axs[1], ("x2", "x4", "x6"), "velocities")):
+    """Positions x1, x3, x5 and velocities x2, x4, x6 of one run's trajectory table (thesis
+    figs 4.2, 5.2, ...)."""
+    with P.style():
+        fig, axs = P.grid_figure(1, 2)
+        for i, (ax, chans, name) in enumerate(((axs[0], ("x1", "x3", "x5"), "positions"),
+                                               (axs[1], ("x2", "x4", "x6"), "velocities"))):
             _plot_channels(ax, traj, chans, max_points)
-            unit = UNITS[chans[0]]
-            ax.set_ylabel(f"{name} ({unit})")
-            axes_title(ax, f"{panel_letter(int(name == 'velocities'))} {name.capitalize()}")
+            ax.set_ylabel(f"{name} ({P.UNITS[chans[0]]})")
+            P.axes_title(ax, f"{P.panel_letter(i)} {name.capitalize()}")
             ax.legend(loc="best", ncols=3)
-        return finish(axs, fig, title)
+        return P.finish(axs, fig, title)
 
 
 def inputs_figure(traj: pd.DataFrame, *, title: str | None = None, w_applied: bool = True,
@@ -117,51 +85,39 @@ def inputs_figure(traj: pd.DataFrame, *, title: str | None = None, w_applied: bo
     §1) gets its own panel when it is finite somewhere; at ``chained``/``physical`` fidelity it
     was computed but not applied, which the panel title says (``w_applied=False``). At
     ``physical`` fidelity the actuator forces (f_x, f_y or F_x, F_y) get a panel too.
-
-    Parameters
-    ----------
-    traj : pandas.DataFrame
-        The run's trajectory table.
-    w_applied : bool
-        Whether ``w`` acted on the model (only at ``thesis`` fidelity).
     """
     panels: list[tuple[tuple[str, ...], str]] = [(("v1",), "u₁ = v₁"), (("v2",), "u₂ = v₂")]
-    if has_channel(traj, "w"):
+    if P.has_channel(traj, "w"):
         panels.append((("w",), "w (virtual input)" if w_applied
                        else "w (computed, not applied)"))
-    forces = tuple(f for f in ("f_x", "f_y", "F_x", "F_y") if has_channel(traj, f))
+    forces = tuple(f for f in ("f_x", "f_y", "F_x", "F_y") if P.has_channel(traj, f))
     if forces:
         panels.append((forces, "actuator forces"))
-    with style():
-        fig, axs = panel_grid(len(panels), 2)
+    with P.style():
+        fig, axs = P.panel_grid(len(panels), 2)
         for i, (ax, (chans, name)) in enumerate(zip(axs, panels, strict=True)):
             _plot_channels(ax, traj, chans, max_points)
-            axes_title(ax, f"{panel_letter(i)} {name}")
-            ax.set_ylabel("force (N)" if chans == forces else channel_ylabel(chans[0]))
+            P.axes_title(ax, f"{P.panel_letter(i)} {name}")
+            ax.set_ylabel("force (N)" if chans == forces else P.channel_ylabel(chans[0]))
             if len(chans) > 1:
                 ax.legend(loc="best", ncols=len(chans))
-        return finish(axs, fig, title)
+        return P.finish(axs, fig, title)
 
 
 def surfaces_figure(traj: pd.DataFrame, *, title: str | None = None,
                     max_points: int = 600) -> str:
     """Sliding surfaces s1, s2 (and s3 for ASMC-BF) of one run (thesis figs 5.3, 5.6, 5.9, 5.12).
-
-    Parameters
-    ----------
-    traj : pandas.DataFrame
-        The run's trajectory table with columns ``s1``, ``s2`` [, ``s3``].
     """
-    chans = [c for c in ("s1", "s2", "s3") if has_channel(traj, c)]
+    chans = [c for c in ("s1", "s2", "s3") if P.has_channel(traj, c)]
     if not chans:
         raise ValueError("surfaces_figure: the trajectory has no sliding surface (s1, s2, s3)")
-    with style():
-        fig, axs = grid_figure(1, len(chans), height=2.4)
+    with P.style():
+        fig, axs = P.grid_figure(1, len(chans), height=2.4)
         for i, (ax, ch) in enumerate(zip(axs, chans, strict=True)):
-            plot_channel(ax, traj, ch, max_points, color=COLORS[i])
-            axes_title(ax, f"{panel_letter(i)} Sliding surface {channel_label(ch)}")
-            ax.set_ylabel(channel_ylabel(ch))
-        return finish(axs, fig, title)
+            P.plot_channel(ax, traj, ch, max_points, color=P.COLORS[i])
+            P.axes_title(ax, f"{P.panel_letter(i)} Sliding surface {P.channel_label(ch)}")
+            ax.set_ylabel(P.channel_ylabel(ch))
+        return P.finish(axs, fig, title)
 
 
 def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *, title: str | None = None,
@@ -169,36 +125,31 @@ def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *, title: str |
     """Injected disturbances d1, d2, d3 against their estimates (thesis fig. 5.13).
 
     The injected signal is taken from the first run; each run adds its estimate
-    ``d_i_hat`` (e.g. the ``leakage`` and the ``oracle`` adaptation, technical notes §4).
-
-    Parameters
-    ----------
-    runs : sequence of (label, trajectory)
-        Runs of a law that records ``d1_hat`` ... ``d3_hat`` (ASMC-BF).
-    styles : sequence of mappings, optional
-        Line properties of each run's estimate (default: colour and line style cycle).
+    ``d_i_hat`` (e.g. the ``leakage`` and the ``oracle`` adaptation, technical notes §4);
+    ``runs`` are (label, trajectory) pairs of a law that records them (ASMC-BF), ``styles``
+    the line properties of each run's estimate (default: colour and line style cycle).
     """
     if not runs:
         raise ValueError("disturbance_figure: no runs given")
     if styles is None:
-        styles = [dict(color=COLORS[(j + 1) % 10], ls=LINESTYLES[(j + 1) % 4])
+        styles = [dict(color=P.COLORS[(j + 1) % 10], ls=P.LINESTYLES[(j + 1) % 4])
                   for j in range(len(runs))]
     for label, traj in runs:
-        if not has_channel(traj, "d1_hat"):
+        if not P.has_channel(traj, "d1_hat"):
             raise ValueError(f"disturbance_figure: run {label!r} records no estimate d1_hat")
-    with style():
-        fig, axs = grid_figure(3, 1, height=5.6)
+    with P.style():
+        fig, axs = P.grid_figure(3, 1, height=5.6)
         for i, ax in enumerate(axs):
             ch = f"d{i + 1}"
-            plot_channel(ax, runs[0][1], ch, max_points, color="#444444", lw=1.4,
-                         label="injected dᵢ")
+            P.plot_channel(ax, runs[0][1], ch, max_points, color="#444444", lw=1.4,
+                           label="injected dᵢ")
             for (lab, traj), st in zip(runs, styles, strict=True):
-                plot_channel(ax, traj, f"{ch}_hat", max_points, label=f"estimate d̂ᵢ ({lab})",
-                             **st)
-            ax.set_ylabel(channel_ylabel(ch))
-            axes_title(ax, f"{panel_letter(i)} {channel_label(ch)} and its estimate")
-        legend_below(fig, axs[:1])
-        return finish(axs, fig, title)
+                P.plot_channel(ax, traj, f"{ch}_hat", max_points, label=f"estimate d̂ᵢ ({lab})",
+                               **st)
+            ax.set_ylabel(P.channel_ylabel(ch))
+            P.axes_title(ax, f"{P.panel_letter(i)} {P.channel_label(ch)} and its estimate")
+        P.legend_below(fig, axs[:1])
+        return P.finish(axs, fig, title)
 
 
 def overlay_figure(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[str], *,
@@ -229,42 +180,41 @@ def overlay_figure(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[
         raise ValueError("overlay_figure: no runs given")
     if not channels:
         raise ValueError("overlay_figure: no channels given")
-    styles = line_styles(len(runs)) if styles is None else styles
-    same = coinciding(runs, channels)  # a run drawn over an earlier one's curves says so
+    styles = P.line_styles(len(runs)) if styles is None else styles
+    same = P.coinciding(runs, channels)  # a run drawn over an earlier one's curves says so
     labels = [f"{lab} (coincides with {same[lab]})" if lab in same else lab for lab, _ in runs]
-    with style():
-        fig, axs = panel_grid(len(channels), ncols or 3)
+    with P.style():
+        fig, axs = P.panel_grid(len(channels), ncols or 3)
         for i, (ax, ch) in enumerate(zip(axs, channels, strict=True)):
             peaks = []
             for lab, (_, traj), st in zip(labels, runs, styles, strict=True):
-                if ch != "norm_inf" and not has_channel(traj, ch):
+                if ch != "norm_inf" and not P.has_channel(traj, ch):
                     continue
-                plot_channel(ax, traj, ch, max_points, label=lab, **st)
-                peaks.append(float(np.nanmax(np.abs(series(traj, ch)))))
+                P.plot_channel(ax, traj, ch, max_points, label=lab, **st)
+                peaks.append(float(np.nanmax(np.abs(P.series(traj, ch)))))
             if ch == "norm_inf":
-                log_axis(ax, "log")
-                if band is not None:
-                    finite = [b for b in band if b and np.isfinite(b)]
-                    for b, st in zip(band, styles, strict=True):
-                        if b and np.isfinite(b):
-                            ax.axhline(b, color=st.get("color", "#444444"), lw=0.6, ls=":")
-                    if finite:  # below a hundredth of the band nothing is left to see
-                        lo, hi = ax.get_ylim()
-                        ax.set_ylim(max(lo, 0.01 * min(finite)), hi)
+                P.log_axis(ax, "log")
+                drawn = [] if band is None else [
+                    (b, st) for b, st in zip(band, styles, strict=True) if b and np.isfinite(b)]
+                for b, st in drawn:
+                    ax.axhline(b, color=st.get("color", "#444444"), lw=0.6, ls=":")
+                if drawn:  # below a hundredth of the band nothing is left to see
+                    lo, hi = ax.get_ylim()
+                    ax.set_ylim(max(lo, 0.01 * min(b for b, _ in drawn)), hi)
             else:
                 _symlog_if_wide((ax,), peaks)
-            axes_title(ax, f"{panel_letter(i)} {channel_label(ch)}")
-            ax.set_ylabel(channel_ylabel(ch))
-        legend_below(fig, axs)  # every panel's runs: one may miss from the first (e.g. no w)
-        return finish(axs, fig, title)
+            P.axes_title(ax, f"{P.panel_letter(i)} {P.channel_label(ch)}")
+            ax.set_ylabel(P.channel_ylabel(ch))
+        P.legend_below(fig, axs)  # every panel's runs: one may miss from the first (e.g. no w)
+        return P.finish(axs, fig, title)
 
 
 def chatters(traj: pd.DataFrame, ch: str, *, share: float = 0.3) -> bool:
     """True when ``ch`` reverses direction at more than ``share`` of its stored samples (a
     switching law's input, drawn as a line, fills a solid block)."""
-    if not has_channel(traj, ch):
+    if not P.has_channel(traj, ch):
         return False
-    y = series(traj, ch)
+    y = P.series(traj, ch)
     d = np.sign(np.diff(y[np.isfinite(y)]))
     d = d[d != 0]
     return len(d) > 10 and float(np.mean(d[1:] != d[:-1])) > share
@@ -289,35 +239,25 @@ def envelope_figure(runs: Sequence[tuple[str, pd.DataFrame]], channel: str, *,
                     zoom: tuple[float, float] | None = None, bins: int = 40,
                     title: str | None = None) -> str:
     """An input that chatters: per run its envelope (min–max per time bin, shaded) and its
-    bin mean (line), beside a panel of the stored samples over ``zoom``.
-
-    Parameters
-    ----------
-    runs : sequence of (label, trajectory)
-        The runs; one that does not record ``channel`` is skipped.
-    channel : str
-        The input, e.g. ``v2``.
-    styles : sequence of mappings, optional
-        Line properties per run (``color``, ``ls``, ``lw``).
-    zoom : (float, float), optional
-        Time window of the zoomed panel (default: 0.5 s from a tenth of the horizon).
-    bins : int
-        Time bins of the envelope.
+    bin mean (line) over ``bins`` time bins, beside a panel of the stored samples over
+    ``zoom`` (default: 0.5 s from a tenth of the horizon). A run of ``runs`` ((label,
+    trajectory) pairs) that does not record ``channel`` (e.g. ``v2``) is skipped; ``styles``:
+    line properties per run (``color``, ``ls``, ``lw``).
     """
-    runs = [(lab, tr) for lab, tr in runs if has_channel(tr, channel)]
+    runs = [(lab, tr) for lab, tr in runs if P.has_channel(tr, channel)]
     if not runs:
         raise ValueError(f"envelope_figure: no run records {channel!r}")
     if styles is None:
-        styles = [dict(color=COLORS[i % 10]) for i in range(len(runs))]
+        styles = [dict(color=P.COLORS[i % 10]) for i in range(len(runs))]
     t_end = max(float(tr["t"].iloc[-1]) for _, tr in runs)
     if zoom is None:
         zoom = (0.1 * t_end, 0.1 * t_end + min(0.5, 0.1 * t_end))
-    with style():
-        fig, axs = grid_figure(1, 2, height=2.9)
+    with P.style():
+        fig, axs = P.grid_figure(1, 2, height=2.9)
         ax, zax = axs
         peaks = []
         for (lab, tr), st in zip(runs, styles, strict=False):
-            t, y = tr["t"].to_numpy(dtype=float), series(tr, channel)
+            t, y = tr["t"].to_numpy(dtype=float), P.series(tr, channel)
             c, lo, hi, mean = _bins(t, y, bins)
             color = st.get("color", "#444444")
             ax.fill_between(c, lo, hi, color=color, alpha=0.18, lw=0)
@@ -328,11 +268,12 @@ def envelope_figure(runs: Sequence[tuple[str, pd.DataFrame]], channel: str, *,
             peaks.append(float(np.nanmax(np.abs(y))))
         _symlog_if_wide((ax, zax), peaks)
         ax.axvspan(*zoom, color="#888888", alpha=0.15, lw=0)
-        axes_title(ax, f"(a) {channel_label(channel)}: envelope and mean per {t_end / bins:.2g} s")
-        axes_title(zax, f"(b) stored samples, {zoom[0]:g}–{zoom[1]:g} s (shaded in a)")
-        ax.set_ylabel(channel_ylabel(channel))
-        legend_below(fig, [ax])
-        return finish(axs, fig, title)
+        per = f"{t_end / bins:.2g} s"
+        P.axes_title(ax, f"(a) {P.channel_label(channel)}: envelope and mean per {per}")
+        P.axes_title(zax, f"(b) stored samples, {zoom[0]:g}–{zoom[1]:g} s (shaded in a)")
+        ax.set_ylabel(P.channel_ylabel(channel))
+        P.legend_below(fig, [ax])
+        return P.finish(axs, fig, title)
 
 
 def _symlog_ticks(ax, linthresh: float) -> None:
@@ -348,7 +289,7 @@ def _symlog_ticks(ax, linthresh: float) -> None:
     ks = list(range(k1, k0 - 1, -step))
     ticks = [0.0] + [10.0**k for k in ks if 10.0**k <= hi] + [-(10.0**k) for k in ks
                                                              if -(10.0**k) >= lo]
-    ax.yaxis.set_major_locator(ticker().FixedLocator(sorted(ticks)))
+    ax.yaxis.set_major_locator(P.mpl().ticker.FixedLocator(sorted(ticks)))
 
 
 def _symlog_if_wide(axes, peaks: Sequence[float]) -> None:
@@ -359,15 +300,15 @@ def _symlog_if_wide(axes, peaks: Sequence[float]) -> None:
         return
     lin = max(min(p for p in peaks if p > 0), 1e-6)
     for ax in axes:
-        log_axis(ax, "symlog", linthresh=lin)
+        P.log_axis(ax, "symlog", linthresh=lin)
         _symlog_ticks(ax, lin)
 
 
 def _plot_channels(ax, traj: pd.DataFrame, chans: Sequence[str], max_points: int) -> None:
     """One line per channel in the colour and line-style cycle, labelled by its name."""
     for j, ch in enumerate(chans):
-        plot_channel(ax, traj, ch, max_points, color=COLORS[j], ls=LINESTYLES[j],
-                     label=channel_label(ch))
+        P.plot_channel(ax, traj, ch, max_points, color=P.COLORS[j], ls=P.LINESTYLES[j],
+                       label=P.channel_label(ch))
 
 
 def arm_figure(traj: pd.DataFrame, *, plant: str, link_length: float, instants: int = 5,
@@ -378,18 +319,9 @@ def arm_figure(traj: pd.DataFrame, *, plant: str, link_length: float, instants: 
     of length ``link_length`` (2d for a uniform link) at angle θ. PPR (notes §3): the carriage at
     (q2, q1) (x ↔ q2, y ↔ q1), the third link of length ``link_length`` (l3) at angle q3. The
     sketch draws the vertical rail of the y-joint, the x-slide from it to the carriage, and the
-    link; later instants are darker.
-
-    Parameters
-    ----------
-    traj : pandas.DataFrame
-        A ``physical``-fidelity trajectory (plant coordinates recorded).
-    plant : {"free_link", "ppr"}
-        Which manipulator.
-    link_length : float
-        Drawn length of the passive link.
-    instants : int
-        Number of sketched instants, evenly spaced over the run.
+    link at ``instants`` instants evenly spaced over the run, later ones darker. ``traj``: a
+    ``physical``-fidelity trajectory (plant coordinates recorded); ``plant``: ``"free_link"``
+    or ``"ppr"``.
     """
     if plant not in ARMS:
         raise ValueError(f"arm_figure: plant must be 'free_link' or 'ppr', got {plant!r}")
@@ -402,48 +334,44 @@ def arm_figure(traj: pd.DataFrame, *, plant: str, link_length: float, instants: 
         raise ValueError(f"arm_figure: link_length must be > 0, got {link_length!r}")
     t = traj["t"].to_numpy(dtype=float)
     X, Y, A = (traj[c].to_numpy(dtype=float) for c in (xc, yc, ac))
-    with style():
-        fig = new_figure(WIDTH, 2.7)
+    with P.style():
+        fig = P.new_figure(P.WIDTH, 2.7)
         gs = fig.add_gridspec(1, 3, width_ratios=(1, 1, 1.15))
-        ax_q = fig.add_subplot(gs[0])
-        ax_a = fig.add_subplot(gs[1])
-        ax_s = fig.add_subplot(gs[2])
+        ax_q, ax_a, ax_s = (fig.add_subplot(gs[i]) for i in range(3))
         for ax in (ax_q, ax_a, ax_s):
-            ax.xaxis.set_major_locator(ticker().MaxNLocator(5))
-            ax.yaxis.set_major_locator(ticker().MaxNLocator(5))
+            ax.xaxis.set_major_locator(P.mpl().ticker.MaxNLocator(5))
+            ax.yaxis.set_major_locator(P.mpl().ticker.MaxNLocator(5))
         _plot_channels(ax_q, traj, names[:2], max_points)
         ax_q.set_ylabel("prismatic joints (m)")
-        axes_title(ax_q, "(a) Prismatic joints")
+        P.axes_title(ax_q, "(a) Prismatic joints")
         ax_q.legend(loc="best", ncols=2)
-        plot_channel(ax_a, traj, names[2], max_points, color=COLORS[2],
-                     label=channel_label(names[2]))
-        ax_a.set_ylabel(f"passive angle {channel_label(names[2])} (rad)")
-        axes_title(ax_a, "(b) Passive joint")
+        P.plot_channel(ax_a, traj, names[2], max_points, color=P.COLORS[2],
+                       label=P.channel_label(names[2]))
+        ax_a.set_ylabel(f"passive angle {P.channel_label(names[2])} (rad)")
+        P.axes_title(ax_a, "(b) Passive joint")
         for ax in (ax_q, ax_a):
             ax.set_xlabel("t (s)")
-        # sketch
-        n = len(t)
-        picks = np.unique(np.linspace(0, n - 1, max(2, instants)).round().astype(int))
+        # the sketch
+        picks = np.unique(np.linspace(0, len(t) - 1, max(2, instants)).round().astype(int))
         ex, ey = X + link_length * np.cos(A), Y + link_length * np.sin(A)
         xs = np.concatenate([X[picks], ex[picks]])
         ys = np.concatenate([Y[picks], ey[picks]])
         span = max(np.ptp(xs), np.ptp(ys), link_length)
         rail_x = float(np.min(xs)) - 0.15 * span
         ax_s.axvline(rail_x, color="#999999", lw=2.0)
-        tx, ty = decimate(t, X, max_points)[1], decimate(t, Y, max_points)[1]
+        tx, ty = P.decimate(t, X, max_points)[1], P.decimate(t, Y, max_points)[1]
         ax_s.plot(tx, ty, color="#bbbbbb", lw=0.8, ls="--", label="carriage path")
-        shades = np.linspace(0.35, 1.0, len(picks))
-        for k, s in zip(picks, shades, strict=True):
-            col = mpl().colormaps["Blues"](s)
+        for k, s in zip(picks, np.linspace(0.35, 1.0, len(picks)), strict=True):
+            col = P.mpl().colormaps["Blues"](s)
             ax_s.plot([rail_x, X[k]], [Y[k], Y[k]], color=col, lw=1.0)
             ax_s.plot([X[k], ex[k]], [Y[k], ey[k]], color=col, lw=2.4, solid_capstyle="round")
             ax_s.plot([X[k]], [Y[k]], marker="s", ms=5, color=col)
             ax_s.annotate(f"{t[k]:.3g} s", (ex[k], ey[k]), fontsize=6.5, xytext=(2, 2),
                           textcoords="offset points")
         ax_s.set_aspect("equal", adjustable="datalim")
-        ax_s.set_xlabel(f"{channel_label(xc)} (m)")
-        ax_s.set_ylabel(f"{channel_label(yc)} (m)")
-        axes_title(ax_s, "(c) Arm at a few instants")
+        ax_s.set_xlabel(f"{P.channel_label(xc)} (m)")
+        ax_s.set_ylabel(f"{P.channel_label(yc)} (m)")
+        P.axes_title(ax_s, "(c) Arm at a few instants")
         return to_svg(fig, title)
 
 

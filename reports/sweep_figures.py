@@ -12,41 +12,22 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
+from . import _plot as P
 from ._cells import _flag
-from ._plot import (
-    COLORS,
-    LINESTYLES,
-    UNITS,
-    WIDTH,
-    axes_title,
-    channel_label,
-    channel_ylabel,
-    finish,
-    grid_figure,
-    legend_cols,
-    log_axis,
-    new_figure,
-    padded_range,
-    panel_grid,
-    panel_letter,
-    style,
-    ticker,
-    to_svg,
-)
 
 __all__ = ["OUTCOMES", "STATUS_OUTCOME", "outcome", "outcomes", "group_color", "settling_ecdf",
            "success_interval_figure", "roa_panels", "band_figure", "RASTER_MARKERS"]
 
-#: outcome of a run, in display order; a run that did not settle is an outcome, not a number
-OUTCOMES = ("settled", "not settled", "diverged", "left domain", "failed")
-_OUTCOME_STYLE = {  # colour-blind safe (Dark2) and a distinct marker each, for print
+#: the outcomes of a run in display order (a run that did not settle is an outcome, not a
+#: number), each with a colour (colour-blind safe, Dark2) and a distinct marker, for print
+_OUTCOME_STYLE = {
     "settled": ("#1b9e77", "o"),
     "not settled": ("#d95f02", "X"),
     "diverged": ("#7570b3", "^"),
     "left domain": ("#e7298a", "s"),
     "failed": ("#666666", "D"),
 }
-
+OUTCOMES = tuple(_OUTCOME_STYLE)
 
 #: the outcome of a run whose status says it did not complete
 STATUS_OUTCOME = {"failed": "failed", "diverged": "diverged", "left_domain": "left domain"}
@@ -67,13 +48,13 @@ def outcomes(runs: pd.DataFrame) -> pd.Series:
 
 def _ic_label(col: str) -> str:
     name = col.removeprefix("ic_")
-    unit = UNITS.get(name)
-    return f"initial {channel_label(name)} ({unit})" if col.startswith("ic_") and unit else col
+    unit = P.UNITS.get(name)
+    return f"initial {P.channel_label(name)} ({unit})" if col.startswith("ic_") and unit else col
 
 
 def group_color(i: int) -> str:
     """The colour of the i-th group, the same in every figure of a page."""
-    return COLORS[i % len(COLORS)]
+    return P.COLORS[i % len(P.COLORS)]
 
 
 def settling_ecdf(groups: Sequence[tuple[str, np.ndarray, int]], *,
@@ -94,8 +75,8 @@ def settling_ecdf(groups: Sequence[tuple[str, np.ndarray, int]], *,
     """
     if not groups:
         raise ValueError("settling_ecdf: no groups given")
-    with style():
-        fig = new_figure(WIDTH, 2.9)
+    with P.style():
+        fig = P.new_figure(P.WIDTH, 2.9)
         ax = fig.subplots()
         t_max = max((float(np.max(s)) for _, s, _ in groups if len(s)), default=1.0)
         hi = xlim[1] if xlim else max(t_max * 1.05, 1e-9)
@@ -105,16 +86,16 @@ def settling_ecdf(groups: Sequence[tuple[str, np.ndarray, int]], *,
             xs = np.concatenate([[0.0], st, [hi]])
             ys = np.concatenate([[0.0], np.arange(1, k + 1) / max(n, 1), [k / max(n, 1)]])
             ax.step(xs, 100 * ys, where="post", color=group_color(i),
-                    ls=LINESTYLES[i // len(COLORS) % 4],
+                    ls=P.LINESTYLES[i // len(P.COLORS) % 4],
                     label=f"{lab}: {k} of {n} settled")
         ax.set_xlim(*(xlim or (0.0, hi)))
         ax.set_ylim(0, 102)
         ax.set_xlabel("settling time t (s)")
         ax.set_ylabel("runs settled by t (%)")
-        axes_title(ax, "Settling time by group: share of each group's runs settled by t")
-        fig.legend(loc="outside lower center", ncols=legend_cols([g[0] + " 00 of 000 settled"
-                                                                  for g in groups]))
-        return to_svg(fig, title)
+        P.axes_title(ax, "Settling time by group: share of each group's runs settled by t")
+        fig.legend(loc="outside lower center",
+                   ncols=P.legend_cols([g[0] + " 00 of 000 settled" for g in groups]))
+        return P.to_svg(fig, title)
 
 
 def success_interval_figure(frame: pd.DataFrame, *, title: str | None = None) -> str:
@@ -128,8 +109,8 @@ def success_interval_figure(frame: pd.DataFrame, *, title: str | None = None) ->
     rate = 100 * frame["success_rate"].to_numpy(dtype=float)
     lo = 100 * frame["ci_low"].to_numpy(dtype=float)
     hi = 100 * frame["ci_high"].to_numpy(dtype=float)
-    with style():
-        fig = new_figure(WIDTH, 0.9 + 0.3 * len(labels))
+    with P.style():
+        fig = P.new_figure(P.WIDTH, 0.9 + 0.3 * len(labels))
         ax = fig.subplots()
         y = np.arange(len(labels))
         ax.barh(y, rate, color=[group_color(i) for i in range(len(labels))], alpha=0.55)
@@ -142,11 +123,11 @@ def success_interval_figure(frame: pd.DataFrame, *, title: str | None = None) ->
             ax.annotate(f"{r:.0f}% ({k} of {n}; 95% CI {a:.0f}–{b:.0f}%)", (b, yi),
                         xytext=(4, 0), textcoords="offset points", va="center", fontsize=7)
         ax.set_xlim(0, 160)
-        ax.xaxis.set_major_locator(ticker().FixedLocator([0, 25, 50, 75, 100]))
+        ax.xaxis.set_major_locator(P.mpl().ticker.FixedLocator([0, 25, 50, 75, 100]))
         ax.set_xlabel("runs that settled (%), with the exact (Clopper–Pearson) 95% interval")
-        axes_title(ax, "Success rate by group")
+        P.axes_title(ax, "Success rate by group")
         ax.grid(axis="y", visible=False)
-        return to_svg(fig, title)
+        return P.to_svg(fig, title)
 
 
 #: above this many runs the region-of-attraction markers are one embedded image per panel
@@ -160,20 +141,10 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
     """Outcome by initial condition per group: one panel per group on the same axes, each run
     marked by its outcome, so two laws from the same initial conditions never hide each other.
 
-    Parameters
-    ----------
-    runs : pandas.DataFrame
-        Runs table (``status``, ``settled``, ``x``, ``y``).
-    labels : pandas.Series
-        Each run's group label, aligned with ``runs``.
-    x, y : str
-        Initial-condition columns (e.g. ``ic_x``, ``ic_theta``).
-    order : sequence of str, optional
-        Groups in panel order (default: first appearance).
-    ncols : int
-        Panels per row.
-    lims : ((x0, x1), (y0, y1)), optional
-        Axis limits (shared by several figures); default the runs' range.
+    ``runs`` has ``status``, ``settled`` and the initial-condition columns ``x``, ``y`` (e.g.
+    ``ic_x``, ``ic_theta``); ``labels`` is each run's group label, aligned with it; ``order``
+    the groups in panel order (default: first appearance), ``ncols`` per row; ``lims`` the axis
+    limits ((x0, x1), (y0, y1)), shared by several figures (default: the runs' range).
     """
     for c in (x, y):
         if c not in runs.columns:
@@ -182,14 +153,14 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
     out = outcomes(runs)
     xs_all = runs[x].to_numpy(dtype=float)
     ys_all = runs[y].to_numpy(dtype=float)
-    lims = lims or (padded_range(xs_all), padded_range(ys_all))
+    lims = lims or (P.padded_range(xs_all), P.padded_range(ys_all))
     ncols = max(1, min(ncols, len(order)))
     # thousands of markers as SVG elements weigh ~140 bytes each: draw them as one embedded
     # image instead (axes, ticks and text stay vector)
     raster = len(runs) > RASTER_MARKERS
-    with style():
-        fig, axs = panel_grid(len(order), ncols, width=WIDTH if ncols > 1 else WIDTH * 0.6,
-                              base=0.5, per_row=2.3, sharex=True, sharey=True)
+    with P.style():
+        fig, axs = P.panel_grid(len(order), ncols, width=P.WIDTH * (1 if ncols > 1 else 0.6),
+                                base=0.5, per_row=2.3, sharex=True, sharey=True)
         if raster:
             fig.set_dpi(150)
         seen = set()
@@ -204,16 +175,15 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
                                label=o if o not in seen else None)
                     seen.add(o)
             k = int((in_g & (out == "settled").to_numpy()).sum())
-            axes_title(ax, f"{panel_letter(i)} {g}: {k} of {int(in_g.sum())} settled")
+            P.axes_title(ax, f"{P.panel_letter(i)} {g}: {k} of {int(in_g.sum())} settled")
             ax.set_xlim(*lims[0])
             ax.set_ylim(*lims[1])
-        for k, ax in enumerate(axs):
-            if k % ncols == 0:
+            if i % ncols == 0:
                 ax.set_ylabel(_ic_label(y))
-            if k + ncols >= len(order):
+            if i + ncols >= len(order):
                 ax.set_xlabel(_ic_label(x))
         fig.legend(loc="outside lower center", ncols=len(OUTCOMES))
-        return to_svg(fig, title)
+        return P.to_svg(fig, title)
 
 
 def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None,
@@ -229,8 +199,8 @@ def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None,
         raise ValueError("band_figure: no bands given")
     order = list(order) if order is not None else list(dict.fromkeys(bands["group"]))
     channels = [c for c in channels if f"{c}_q50" in bands.columns]
-    with style():
-        fig, axs = grid_figure(1, len(channels), height=2.7)
+    with P.style():
+        fig, axs = P.grid_figure(1, len(channels), height=2.7)
         for j, (ax, ch) in enumerate(zip(axs, channels, strict=True)):
             for i, g in enumerate(order):
                 b = bands[bands["group"] == g]
@@ -244,8 +214,8 @@ def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None,
                 ax.fill_between(t, lo, hi, color=group_color(i), alpha=0.18, linewidth=0)
                 ax.plot(t, med, color=group_color(i), lw=1.1, label=g if j == 0 else None)
             if ch == "norm_inf":
-                log_axis(ax, "log")
-            axes_title(ax, f"{panel_letter(j)} {channel_label(ch)}: median, 10–90%")
-            ax.set_ylabel(channel_ylabel(ch))
-        fig.legend(loc="outside lower center", ncols=legend_cols(order))
-        return finish(axs, fig, title)
+                P.log_axis(ax, "log")
+            P.axes_title(ax, f"{P.panel_letter(j)} {P.channel_label(ch)}: median, 10–90%")
+            ax.set_ylabel(P.channel_ylabel(ch))
+        fig.legend(loc="outside lower center", ncols=P.legend_cols(order))
+        return P.finish(axs, fig, title)
