@@ -87,16 +87,14 @@ def _num(v, default: float) -> float:
 
 
 def _config(row) -> dict:
-    cfg = row.get("config") if hasattr(row, "get") else None
-    if isinstance(cfg, dict):
-        return cfg
-    if isinstance(cfg, str) and cfg:
+    """The run's stored config (a dict or its JSON text); {} when there is none readable."""
+    cfg = row.get("config")
+    if isinstance(cfg, str):
         try:
-            out = json.loads(cfg)
+            cfg = json.loads(cfg)
         except ValueError:
             return {}
-        return out if isinstance(out, dict) else {}
-    return {}
+    return cfg if isinstance(cfg, dict) else {}
 
 
 def settling_band(row, traj: pd.DataFrame) -> float:
@@ -104,7 +102,7 @@ def settling_band(row, traj: pd.DataFrame) -> float:
     stored config (notes §6; the simulator's defaults 0.02 and 0.01 when the record has
     neither)."""
     cfg = _config(row)
-    metrics = cfg.get("metrics", {}) if isinstance(cfg.get("metrics"), dict) else {}
+    metrics = cfg["metrics"] if isinstance(cfg.get("metrics"), dict) else {}
     eps_rel = _num(metrics.get("eps_rel", row.get("metrics_eps_rel")), 0.02)
     eps_abs = _num(metrics.get("eps_abs", row.get("metrics_eps_abs")), 0.01)
     x0 = float(norm_inf(traj.iloc[:1])[0]) if len(traj) else 0.0
@@ -153,33 +151,16 @@ def provenance_groups(runs: pd.DataFrame) -> Table:
         keyed = runs[cols].astype(object).where(runs[cols].notna(), "—").astype(str)
         df = (keyed.groupby(cols, sort=True, dropna=False).size().rename("runs")
               .reset_index().sort_values("runs", ascending=False, kind="stable"))
-    keys = [*cols, "runs"]
-    return frame_table(df.reset_index(drop=True), keys)
+    return frame_table(df.reset_index(drop=True), [*cols, "runs"])
 
 
 def render_provenance(command: str, runs: pd.DataFrame, *, sweep_id: str | None = None,
                       extra: Sequence[str] = (), grouped: bool = False) -> dict[str, Any]:
-    """The provenance block: package version, source hash, git SHA, command, runs' ids.
-
-    Parameters
-    ----------
-    command : str
-        The command line that made the report.
-    runs : pandas.DataFrame
-        The selected runs; their ids and stored provenance columns are listed.
-    sweep_id : str, optional
-        The sweep the runs come from.
-    extra : sequence of str
-        Further columns to list beside each id (e.g. case, fidelity).
-    grouped : bool
-        List each distinct stored provenance once with its run count
-        (:func:`provenance_groups`) instead of one row per run.
-
-    Returns
-    -------
-    dict
-        Template context.
-    """
+    """The provenance block's template context: package version, source hash, git SHA, the
+    ``command`` that made the report, the ``sweep_id`` the runs come from, and each run's id
+    and stored provenance, with the ``extra`` columns beside it (e.g. case, fidelity); or, when
+    ``grouped``, each distinct stored provenance once with its run count
+    (:func:`provenance_groups`)."""
     out = {
         "nhstab_version": nhstab.__version__,
         "source_hash": nhstab.source_hash(),
@@ -195,10 +176,8 @@ def render_provenance(command: str, runs: pd.DataFrame, *, sweep_id: str | None 
                 "note": "The code the runs were stored with, each distinct version, source hash"
                 " and git SHA once with its number of runs (each run's id is in the runs table"
                 " and its download):"}
-    cols = [c for c in extra if c in runs.columns]
-    cols += [c for c in RUN_PROVENANCE if c in runs.columns and c not in cols]
-    keys = ["run_id", *cols]
-    return {**out, "runs": frame_table(runs, keys),
+    cols = [c for c in dict.fromkeys([*extra, *RUN_PROVENANCE]) if c in runs.columns]
+    return {**out, "runs": frame_table(runs, ["run_id", *cols]),
             "caption": "Stored runs and their provenance",
             "note": "Each run's id and the code that produced it, as stored with the run:"}
 
@@ -230,24 +209,17 @@ def inline_svg(svg: str, prefix: str, *, label: str = "") -> Markup:
     """
     if not re.fullmatch(r"[A-Za-z][A-Za-z0-9-]*", prefix):
         raise ValueError(f"inline_svg: bad id prefix {prefix!r}")
-    start = svg.find("<svg")
-    if start < 0:
+    root = _ROOT_SVG.search(svg)
+    if root is None:
         raise ValueError("inline_svg: not an SVG document")
-    s = svg[start:]
+    s = svg[root.end():]
     s = re.sub(r"<metadata>.*?</metadata>\s*", "", s, flags=re.S)
     s = re.sub(r"<!--.*?-->\s*", "", s, flags=re.S)
     s = re.sub(r"<style[^>]*>.*?</style>\s*", "", s, flags=re.S)
     s = re.sub(r"<defs>\s*</defs>\s*", "", s)
-    root = _ROOT_SVG.match(s)
-    if root is None:  # pragma: no cover - find() above found it
-        raise ValueError("inline_svg: not an SVG document")
-    attrs = ""
-    for name in ("width", "height", "viewBox"):
-        m = re.search(rf'\s{name}="([^"]+)"', root.group(0))
-        if m:
-            attrs += f' {name}="{m.group(1)}"'
-    aria = str(Markup.escape(label))
-    s = f'<svg{attrs} role="img" aria-label="{aria}">' + s[root.end():]
+    attrs = "".join(f' {m.group(1)}="{m.group(2)}"' for m in re.finditer(
+        r'\s(width|height|viewBox)="([^"]+)"', root.group(0)))
+    s = f'<svg{attrs} role="img" aria-label="{Markup.escape(label)}">' + s
     s = re.sub(r'\bid="([^"]+)"', lambda m: f'id="{prefix}-{m.group(1)}"', s)
     s = re.sub(r'((?:xlink:)?href)="#([^"]+)"', lambda m: f'{m.group(1)}="#{prefix}-{m.group(2)}"',
                s)
