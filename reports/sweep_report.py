@@ -135,23 +135,19 @@ def _group_by(v) -> tuple[str, ...]:
                      f" separated by commas), got {v!r}")
 
 
+#: the columns a selection is ordered by, in that order (the thesis's laws before the added)
+_ORDER_COLUMNS = ("case", "controller", "fidelity", "ic_mapping", "adaptation", "run_id")
+
+
 def _ordered(runs: pd.DataFrame) -> pd.DataFrame:
-    """Runs sorted by case, law, fidelity (thesis, chained, physical), mapping, adaptation, id."""
+    """Runs sorted by :data:`_ORDER_COLUMNS`, fidelity as thesis, chained, physical."""
     fid = {f: i for i, f in enumerate(nhstab.FIDELITIES)}
-    keys = pd.DataFrame({
-        "case": runs["case"].fillna("").astype(str) if "case" in runs else "",
-        "added": runs["controller"].isin(ADDED_LAWS) if "controller" in runs else False,
-        "controller": runs["controller"].fillna("").astype(str) if "controller" in runs else "",
-        "fidelity": runs["fidelity"].map(fid).fillna(9) if "fidelity" in runs else 0,
-        "ic_mapping": runs["ic_mapping"].fillna("").astype(str) if "ic_mapping" in runs else "",
-        "adaptation": runs["adaptation"].fillna("").astype(str) if "adaptation" in runs else "",
-        "run_id": runs["run_id"].astype(str),
-    }, index=runs.index)
-    order = keys.sort_values(list(keys.columns), kind="stable").index
-    return runs.loc[order]
-
-
-_ORDER_COLUMNS = ("run_id", "case", "controller", "fidelity", "ic_mapping", "adaptation")
+    keys = pd.DataFrame(index=runs.index)
+    for c in (c for c in _ORDER_COLUMNS if c in runs):
+        if c == "controller":
+            keys["added"] = runs[c].isin(ADDED_LAWS)
+        keys[c] = runs[c].map(fid).fillna(9) if c == "fidelity" else runs[c].fillna("").astype(str)
+    return runs.loc[keys.sort_values(list(keys.columns), kind="stable").index]
 
 
 def _order_columns(store, where: str | None) -> pd.DataFrame:
@@ -165,44 +161,23 @@ def _order_columns(store, where: str | None) -> pd.DataFrame:
 
 def select_runs(store, *, sweep: str | None = None, where: str | None = None,
                 run_ids: Sequence[str] | None = None) -> list[str]:
-    """Run ids of a selection: a sweep, an SQL condition on the ``runs`` view, explicit ids.
+    """Run ids of a selection: a ``sweep`` id, a ``where`` SQL condition on the ``runs`` view
+    (e.g. ``"fidelity = 'physical' AND settled"``), explicit ``run_ids``.
 
-    Criteria combine (a run must meet all that are given); none selects every stored run.
-
-    Parameters
-    ----------
-    store : nhstab.store.Store
-        The results store.
-    sweep : str, optional
-        A sweep id (``store.sweep_run_ids``); its order is kept.
-    where : str, optional
-        SQL condition on the ``runs`` view, e.g. ``"fidelity = 'physical' AND settled"``.
-    run_ids : sequence of str, optional
-        Explicit ids; their order is kept. An id not in the store is an error.
-
-    Returns
-    -------
-    list of str
-        The selected ids (order: ``run_ids``, else the sweep's, else by case, law, fidelity,
-        IC mapping, adaptation and run id).
-
-    Raises
-    ------
-    ValueError
-        If an explicit id is not stored.
+    Criteria combine (a run must meet all that are given); none selects every stored run. The
+    order is that of ``run_ids``, else the sweep's, else by case, law, fidelity, IC mapping,
+    adaptation and run id. An explicit id not in the store is a ValueError.
     """
-    runs = _order_columns(store, where)
-    ids = list(dict.fromkeys(_ordered(runs)["run_id"].astype(str)))
+    ids = list(dict.fromkeys(_ordered(_order_columns(store, where))["run_id"].astype(str)))
     if sweep is not None:
         allowed = set(ids)
         ids = [r for r in dict.fromkeys(map(str, store.sweep_run_ids(sweep))) if r in allowed]
     if run_ids is not None:
         run_ids = list(dict.fromkeys(map(str, run_ids)))
-        if where is None and sweep is None:
-            missing = [r for r in run_ids if r not in set(ids)]
-            if missing:
-                raise ValueError(f"run id(s) not in the store: {', '.join(missing[:10])}")
         allowed = set(ids)
+        missing = [r for r in run_ids if r not in allowed]
+        if missing and where is None and sweep is None:
+            raise ValueError(f"run id(s) not in the store: {', '.join(missing[:10])}")
         ids = [r for r in run_ids if r in allowed]
     return ids
 
@@ -242,10 +217,10 @@ def _thesis_ref(runs: pd.DataFrame, kind: str) -> str | None:
 
 def _overlay_sections(runs, trajs, opts, figs) -> list[Section]:
     have = [i for i, tr in enumerate(trajs) if tr is not None]
-    sec = Section("overlays", "Runs overlaid",
-                   note="All selected runs on shared axes; the legend names what differs.")
     if len(have) < 2:
         return []
+    sec = Section("overlays", "Runs overlaid",
+                  note="All selected runs on shared axes; the legend names what differs.")
     sub = runs.iloc[have].reset_index(drop=True)
     labs = _run_labels(sub)
     pairs = [(lab, trajs[i]) for lab, i in zip(labs, have, strict=True)]
@@ -296,8 +271,8 @@ def _detail_sections(runs, trajs, opts, figs) -> list[Section]:
         name = ", ".join(f"{c} {row[c]}" for c in ("case", "controller", "fidelity")
                          if c in row.index and not pd.isna(row[c]))
         sec = Section(f"run-{k + 1}", f"Run {k + 1}: {name or rid}",
-                       note=f"Run id {rid}; status {row.get('status')}"
-                       + (f" ({row.get('message')})" if row.get("message") else "") + ".")
+                      note=f"Run id {rid}; status {row.get('status')}"
+                      + (f" ({row.get('message')})" if row.get("message") else "") + ".")
         out.append(sec)
         if traj is None:
             sec.skipped.append("no trajectory is stored for this run (a metrics-only run).")
@@ -333,38 +308,22 @@ def _detail_sections(runs, trajs, opts, figs) -> list[Section]:
     return out
 
 
+def _extra(runs: pd.DataFrame) -> list[str]:
+    """The columns the runs table shows first: ``case`` where a run has one."""
+    return [c for c in ("case",) if c in runs.columns and runs[c].notna().any()]
+
+
 def build_report(store, run_ids: Sequence[str], *, title: str, command: str,
                  out_path: str | Path, sweep_id: str | None = None,
                  options: Mapping | ReportOptions | None = None) -> Path:
-    """Write a self-contained comparison report of stored runs.
+    """Write a self-contained comparison report of the stored runs ``run_ids`` (in display
+    order, :func:`select_runs`; never re-simulated) to ``out_path`` (written atomically) and
+    return that path.
 
-    Parameters
-    ----------
-    store : nhstab.store.Store
-        The results store the runs are read from (never re-simulated).
-    run_ids : sequence of str
-        The runs, in display order (see :func:`select_runs`).
-    title : str
-        Page title (escaped).
-    command : str
-        The command that made the report, shown in the provenance block.
-    out_path : str or pathlib.Path
-        The HTML file to write (parent directories are created; written atomically).
-    sweep_id : str, optional
-        The sweep the runs belong to, for the provenance block.
-    options : mapping or ReportOptions, optional
-        See :class:`ReportOptions` (e.g. ``{"sweep_threshold": 50, "roa_axes": ["ic_x",
-        "ic_theta"]}``).
-
-    Returns
-    -------
-    pathlib.Path
-        ``out_path``.
-
-    Raises
-    ------
-    ValueError
-        If the selection is empty, an id is not stored, or an option is invalid.
+    ``title`` is the page title, ``command`` and ``sweep_id`` are shown in the provenance
+    block; ``options``: see :class:`ReportOptions` (e.g. ``{"sweep_threshold": 50,
+    "roa_axes": ["ic_x", "ic_theta"]}``). An empty selection, an id not stored or an invalid
+    option is a ValueError.
     """
     opts = ReportOptions.from_mapping(options)
     runs = load_runs(store, run_ids)
@@ -372,7 +331,7 @@ def build_report(store, run_ids: Sequence[str], *, title: str, command: str,
         C.group_keys(runs, opts.group_by)
     figs = Figures()
     n = len(runs)
-    extra = [c for c in ("case",) if c in runs.columns and runs[c].notna().any()]
+    extra = _extra(runs)
     ctx: dict[str, Any] = {"title": title, "n_runs": n, "constant": constant_config(runs),
                            "provenance": render_provenance(command, runs, sweep_id=sweep_id,
                                                            grouped=True)}
@@ -453,23 +412,9 @@ def build_compare_report(store, selections: Sequence[tuple[str, Sequence[str]]],
     lists each statistic in both and its change; then each selection's comparison table and
     figures stand next to each other on shared axes (settling time, outcome by initial condition).
 
-    Parameters
-    ----------
-    store : nhstab.store.Store
-    selections : two (name, run ids) pairs
-        E.g. ``[("sweep A", ids_a), ("fidelity = 'physical'", ids_b)]``.
-    title, command, out_path, options
-        As :func:`build_report`.
-
-    Returns
-    -------
-    pathlib.Path
-        ``out_path``.
-
-    Raises
-    ------
-    ValueError
-        Not two selections, an empty selection, an id not stored, or a bad option.
+    ``selections`` are two (name, run ids) pairs, e.g. ``[("sweep A", ids_a), ("fidelity =
+    'physical'", ids_b)]``; the rest as :func:`build_report`, and so are the errors (and not
+    two selections).
     """
     if len(selections) != 2:
         raise ValueError(f"compare: need two selections, got {len(selections)}")
@@ -499,8 +444,7 @@ def build_compare_report(store, selections: Sequence[tuple[str, Sequence[str]]],
     figs = Figures()
     sides = []
     for i, (nm, g) in enumerate(zip(names, sides_g, strict=True)):
-        extra = [c for c in ("case",) if c in g.runs.columns and g.runs[c].notna().any()]
-        sk = summary_keys(g.runs, extra=extra)
+        sk = summary_keys(g.runs, extra=_extra(g.runs))
         suffix = "-" + "ab"[i]
         sides.append({"name": nm, "n_runs": len(g.runs),
                       "sweep": sweep_context(g, sk, f"{title} {nm}", opts, highlight=hl,
