@@ -57,12 +57,8 @@ def group_keys(runs: pd.DataFrame, group_by: Sequence[str] | None = None) -> lis
     other than initial conditions and seeds (:func:`is_monte_carlo_axis`) and keys with more
     than :data:`MAX_GROUP_VALUES` values; identity keys (case, plant, law, fidelity, ...) first;
     a key whose value follows from the keys already chosen (a gain of one law, NaN for the
-    other; the IC mapping that follows the fidelity) adds no group and is left out.
-
-    Raises
-    ------
-    ValueError
-        If a ``group_by`` column is not in the runs table.
+    other; the IC mapping that follows the fidelity) adds no group and is left out. A
+    ``group_by`` column not in the runs table is a ValueError.
     """
     if group_by is not None:
         keys = [str(k) for k in group_by]
@@ -98,17 +94,12 @@ def per_group_constants(runs: pd.DataFrame, keys: Sequence[str],
                         columns: Sequence[str]) -> list[str]:
     """Those of ``columns`` (other than ``keys``) that have one value within every group of
     ``keys``: they follow from the group (a law's gains) and need no per-run column."""
-    if not keys:
+    cols = [c for c in columns if c not in keys and c in runs.columns]
+    if not keys or not cols:
         return []
-    h = _hashed(runs[[*keys, *[c for c in columns if c not in keys]]])
-    grouped = h.groupby(list(keys), dropna=False, sort=False)
-    out = []
-    for c in columns:
-        if c in keys or c not in runs.columns:
-            continue
-        if (grouped[c].nunique(dropna=False) <= 1).all():
-            out.append(c)
-    return out
+    counts = (_hashed(runs[[*keys, *cols]]).groupby(list(keys), dropna=False, sort=False)[cols]
+              .nunique(dropna=False))
+    return [c for c in cols if (counts[c] <= 1).all()]
 
 
 def other_group_keys(runs: pd.DataFrame, keys: Sequence[str]) -> list[str]:
@@ -198,9 +189,8 @@ def comparison_frame(runs: pd.DataFrame, keys: Sequence[str], *,
         lo, hi = clopper_pearson(k, n, level)
         st = g.loc[oc == "settled", "settling_s"].to_numpy(dtype=float)
         st = st[np.isfinite(st)]
-        row = {**dict(zip(keys, values, strict=True)), "group": lab, "n": n}
-        for o in OUTCOMES:
-            row[o] = int((oc == o).sum())
+        row = {**dict(zip(keys, values, strict=True)), "group": lab, "n": n,
+               **{o: int((oc == o).sum()) for o in OUTCOMES}}
         row.update(success_rate=k / n if n else math.nan, ci_low=lo, ci_high=hi,
                    settling_median=_q(st, 0.5), settling_iqr=_q(st, 0.75) - _q(st, 0.25),
                    settling_p95=_q(st, 0.95))
@@ -227,21 +217,12 @@ def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
     sample per run and bin when the output step is at least the bin width). A run that stopped
     early (diverged, left the domain) contributes up to its last sample; ``samples`` says how
     many samples a bin holds (counting distinct runs instead cost DuckDB a third more).
+    ``runs``' ``t_end`` sizes the bins when present; ``labels`` is each run's group label
+    (:func:`group_labels`), aligned with ``runs``.
 
-    Parameters
-    ----------
-    store : nhstab.store.Store
-    runs : pandas.DataFrame
-        The selection (``run_id``; ``t_end`` sizes the bins when present).
-    labels : pandas.Series
-        Each run's group label (:func:`group_labels`), aligned with ``runs``.
-
-    Returns
-    -------
-    pandas.DataFrame
-        Columns ``group``, ``t`` (bin centre), ``samples`` and ``<channel>_q10``,
-        ``<channel>_q50``, ``<channel>_q90`` for each of :data:`BAND_CHANNELS`; empty when no
-        run of the selection has a stored trajectory.
+    Returns columns ``group``, ``t`` (bin centre), ``samples`` and ``<channel>_q10``,
+    ``_q50``, ``_q90`` for each of :data:`BAND_CHANNELS`; empty when no run of the selection
+    has a stored trajectory.
     """
     if "t" not in store.query("SELECT * FROM trajectories LIMIT 0").columns:
         return pd.DataFrame()  # no trajectory stored at all (sim.store_trajectory=false)
@@ -268,11 +249,10 @@ def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
     if df.empty:
         return pd.DataFrame()
     for ch in BAND_CHANNELS:
-        q = np.array([list(v) if v is not None else [np.nan] * 3 for v in df[f"{ch}_q"]],
+        q = np.array([list(v) if v is not None else [np.nan] * 3 for v in df.pop(f"{ch}_q")],
                      dtype=float).reshape(len(df), 3)
         for j, name in enumerate(names):
             df[f"{ch}_{name}"] = q[:, j]
-        df = df.drop(columns=[f"{ch}_q"])
     df.insert(0, "group", [groups[int(i)] for i in df["grp"]])
     df.insert(1, "t", (df["bin"].to_numpy(dtype=float) + 0.5) * width)
     return df.drop(columns=["grp", "bin"]).reset_index(drop=True)

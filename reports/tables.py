@@ -109,15 +109,12 @@ def cell(key: str, v, *, not_settled: bool = False) -> Cell:
     text = format_value(key, v)
     if _missing(v):
         return Cell(text, "", "na")
-    if isinstance(v, bool | np.bool_):
-        return Cell(text, "1" if v else "0", "num")
-    if isinstance(v, int | np.integer):
+    if isinstance(v, bool | np.bool_ | int | np.integer):
         return Cell(text, str(int(v)), "num")
     if isinstance(v, float | np.floating):
-        f = float(v)
-        if math.isinf(f):
+        if math.isinf(v):
             return Cell(text, "", "ns" if is_settling(key) else "num")
-        return Cell(text, repr(f), "num")
+        return Cell(text, repr(float(v)), "num")
     return Cell(text, str(v), "")
 
 
@@ -184,23 +181,10 @@ def numeric_column(df: pd.DataFrame, key: str) -> bool:
 
 def summary_table(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None,
                   extra: Sequence[str] = ()) -> Table:
-    """The comparison report's summary: varying identity columns (case, plant, law, fidelity,
-    ...), status, key metrics, the other varying config (gains, IC, ...), run id.
-
-    Parameters
-    ----------
-    runs : pandas.DataFrame
-        Runs table (``Store.load_runs`` rows of the selection).
-    metrics : sequence of str, optional
-        Metric columns to show (default :func:`key_metrics`); one that is NaN for every run
-        (e.g. forces without a ``physical`` run) is left out.
-    extra : sequence of str
-        Further columns shown after the varying ones (e.g. ``case``).
-
-    Returns
-    -------
-    Table
-    """
+    """The comparison report's summary of a runs table: the ``extra`` columns (e.g. ``case``),
+    varying identity columns (case, plant, law, fidelity, ...), status, the ``metrics``
+    (default :func:`key_metrics`; one that is NaN for every run, e.g. forces without a
+    ``physical`` run, left out), the other varying config (gains, IC, ...), run id."""
     return frame_table(runs, summary_keys(runs, metrics=metrics, extra=extra),
                        settled=_settled_flags(runs))
 
