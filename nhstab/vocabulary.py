@@ -1,6 +1,6 @@
-"""The names of nhstab's concepts, each declared once: fidelities, IC mappings and run statuses
-(the chained state's names are a layout, :data:`nhstab.layout.CHAINED_NAMES`). No numerics
-here: the store, the CLI and the reports read them without loading numba.
+"""The names of nhstab's concepts, each declared once: fidelities, IC mappings and entries, run
+statuses (the chained state's names are a layout, :data:`nhstab.layout.CHAINED_NAMES`). No
+numerics here: the store, the CLI and the reports read them without loading numba.
 
 Fidelities and IC mappings (technical notes §1): a law runs at ``thesis`` (chained form with the
 virtual input w applied), ``chained`` (w computed, not applied) or ``physical`` (the plant's
@@ -18,11 +18,14 @@ rejected again).
 
 from __future__ import annotations
 
-__all__ = ["FIDELITIES", "MAPPINGS", "OUTCOMES", "SIMULATION_STATUSES", "FAILED", "REJECTED",
-           "STATUSES", "FINAL_STATUSES", "ROWLESS_STATUSES"]
+__all__ = ["FIDELITIES", "MAPPINGS", "IC_NAMES", "OUTCOMES", "SIMULATION_STATUSES", "FAILED",
+           "REJECTED", "STATUSES", "FINAL_STATUSES", "ROWLESS_STATUSES"]
 
 FIDELITIES = ("thesis", "chained", "physical")
 MAPPINGS = ("positional", "chart")
+#: the six entries of an initial condition, thesis notation [x, y, θ, x', y', θ'] (notes §1);
+#: a run record's columns ic_<name>
+IC_NAMES = ("x", "y", "theta", "dx", "dy", "dtheta")
 
 #: what a simulation ends in, in the kernel's code order, and what each means
 OUTCOMES = {

@@ -18,26 +18,18 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.csv as pa_csv
 
+from nhstab.vocabulary import IC_NAMES
+
 from . import comparison as C
 from . import sweep_figures as S
+from . import tables as T
 from ._cells import _missing
 from .page import Figures, Section
-from .tables import (
-    Cell,
-    Table,
-    cell,
-    config_columns,
-    format_value,
-    is_settling,
-    label,
-    numeric_column,
-    varying_columns,
-)
 
 if TYPE_CHECKING:
     from .sweep_report import ReportOptions
 
-_IC_COLUMNS = ("ic_x", "ic_y", "ic_theta", "ic_dx", "ic_dy", "ic_dtheta")
+_IC_COLUMNS = tuple(f"ic_{name}" for name in IC_NAMES)
 
 
 def auto_roa(runs: pd.DataFrame) -> tuple[str, str] | None:
@@ -109,11 +101,11 @@ def comparison_columns() -> tuple[tuple[str, str], ...]:
 
 
 def _comparison_table(frame: pd.DataFrame, keys: Sequence[str], *,
-                      highlight: Mapping[tuple[str, str], str] | None = None) -> Table:
+                      highlight: Mapping[tuple[str, str], str] | None = None) -> T.Table:
     """The comparison table's cells: group keys, counts, success rate with its interval,
     settling statistics, per-run peaks (columns that are NaN for every group left out; an
     outcome other than settled / not settled shown when some run had it)."""
-    cols = [(k, label(k)) for k in keys] if keys else [("group", "group")]
+    cols = [(k, T.label(k)) for k in keys] if keys else [("group", "group")]
     for name, head in comparison_columns():
         if name == "settled":
             cols.append((name, head))
@@ -128,21 +120,21 @@ def _comparison_table(frame: pd.DataFrame, keys: Sequence[str], *,
         cells = []
         for name, _head in cols:
             if name == "success_rate":
-                c = Cell(pct(r[name]), repr(float(r[name])), "num")
+                c = T.Cell(pct(r[name]), repr(float(r[name])), "num")
             elif name == "ci":
-                c = Cell(f"{pct(r['ci_low'])} – {pct(r['ci_high'])}",
+                c = T.Cell(f"{pct(r['ci_low'])} – {pct(r['ci_high'])}",
                          repr(float(r["ci_low"])), "num")
             elif name.startswith("settling_") and not np.isfinite(r[name]):
-                c = Cell("none settled", "", "ns")
+                c = T.Cell("none settled", "", "ns")
             else:
-                c = cell(name, r[name])
+                c = T.cell(name, r[name])
             cls = hl.get((str(r["group"]), name))
             if cls:
-                c = Cell(c.text, c.value, f"{c.cls} {cls}".strip())
+                c = T.Cell(c.text, c.value, f"{c.cls} {cls}".strip())
             cells.append(c)
         rows.append(tuple(cells))
     numeric = tuple(n not in (*keys, "group") for n, _ in cols)
-    return Table(tuple(n for n, _ in cols), tuple(h for _, h in cols), tuple(rows), numeric)
+    return T.Table(tuple(n for n, _ in cols), tuple(h for _, h in cols), tuple(rows), numeric)
 
 
 def group_sections(g: Grouped, store, opts: ReportOptions, figs: Figures, *,
@@ -196,7 +188,7 @@ def sweep_context(g: Grouped, keys: Sequence[str], name: str, opts: ReportOption
     """Template context of one grouped selection: comparison table, group keys, the other
     keys one could group by, the runs' download and the paged per-run table."""
     others = C.other_group_keys(g.runs, g.keys)
-    config = set(config_columns(g.runs))
+    config = set(T.config_columns(g.runs))
     fixed = C.per_group_constants(g.runs, g.keys, [k for k in keys if k in config])
     keys = [k for k in keys if k not in fixed]
     return {"comparison": _comparison_table(g.frame, g.keys, highlight=highlight),
@@ -213,7 +205,7 @@ def _group_config(g: Grouped, columns: Sequence[str]) -> list[tuple[str, str]]:
     out = []
     for lab in g.order:
         rows = g.runs.loc[(g.labels == lab).to_numpy()]
-        parts = [f"{c} = {format_value(c, rows[c].iloc[0])}" for c in columns
+        parts = [f"{c} = {T.format_value(c, rows[c].iloc[0])}" for c in columns
                  if len(rows) and not _missing(rows[c].iloc[0])]
         if parts:
             out.append((lab, "; ".join(parts)))
@@ -264,13 +256,13 @@ def _csv_text(v) -> str | None:
 def _paged_table(runs: pd.DataFrame, keys: Sequence[str]) -> dict:
     """Header of a per-run table that the page fills, sorts, filters and pages from its
     embedded download (``paged.js.j2``)."""
-    return {"columns": list(keys), "labels": [label(k) for k in keys],
-            "numeric": [numeric_column(runs, k) for k in keys],
-            "settling": [is_settling(k) for k in keys], "n": len(runs)}
+    return {"columns": list(keys), "labels": [T.label(k) for k in keys],
+            "numeric": [T.numeric_column(runs, k) for k in keys],
+            "settling": [T.is_settling(k) for k in keys], "n": len(runs)}
 
 
 def constant_config(runs: pd.DataFrame) -> list[tuple[str, str]]:
     """``(column, value)`` of each configuration column with one value in every run."""
-    vary = set(varying_columns(runs))
-    return [(c, format_value(c, runs[c].iloc[0])) for c in config_columns(runs)
+    vary = set(T.varying_columns(runs))
+    return [(c, T.format_value(c, runs[c].iloc[0])) for c in T.config_columns(runs)
             if c not in vary and c != "run_id" and not _missing(runs[c].iloc[0])]

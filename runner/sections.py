@@ -19,6 +19,7 @@ from nhstab.plants import Plant
 from nhstab.simulate import ADAPTIVE_METHODS, CONTROL_MODES, FIXED_METHODS
 from nhstab.trajectories import TRAJECTORY_DTYPES
 from nhstab.uncertainty import TARGETS, input_channels
+from nhstab.vocabulary import IC_NAMES
 
 from .schema import (
     IC_KINDS,
@@ -34,8 +35,6 @@ from .schema import (
 __all__ = ["IC_NAMES", "INPUT_KEYS", "check_ic", "ic_values", "check_disturbance", "check_sim",
            "check_belief", "check_uncertainty", "check_sim_values"]
 
-#: names of the six thesis-notation IC entries, as record columns ic_<name>
-IC_NAMES = ("x", "y", "theta", "dx", "dy", "dtheta")
 #: the per-channel sim keys (issue 13) and their nominal value
 INPUT_KEYS = {"input_gain": 1.0, "input_bias": 0.0}
 
