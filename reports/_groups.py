@@ -33,6 +33,7 @@ _IC_COLUMNS = tuple(f"ic_{name}" for name in IC_NAMES)
 
 
 def auto_roa(runs: pd.DataFrame) -> tuple[str, str] | None:
+    """The two ``ic_*`` columns with the most distinct values (None: fewer than two vary)."""
     cand = [(runs[c].nunique(), -i, c) for i, c in enumerate(_IC_COLUMNS)
             if c in runs.columns and runs[c].nunique() > 1]
     cand.sort(reverse=True)
@@ -123,7 +124,7 @@ def _comparison_table(frame: pd.DataFrame, keys: Sequence[str], *,
                 c = T.Cell(pct(r[name]), repr(float(r[name])), "num")
             elif name == "ci":
                 c = T.Cell(f"{pct(r['ci_low'])} – {pct(r['ci_high'])}",
-                         repr(float(r["ci_low"])), "num")
+                           repr(float(r["ci_low"])), "num")
             elif name.startswith("settling_") and not np.isfinite(r[name]):
                 c = T.Cell("none settled", "", "ns")
             else:

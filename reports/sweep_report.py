@@ -1,17 +1,8 @@
 """The sweep report of stored runs (``nhstab report``, issue 5) and two selections side by
-side (``nhstab report --compare``); pages built with :mod:`reports.page`.
-
-Which figures a comparison report shows depends on what the runs have
-(:class:`ReportOptions` holds the thresholds):
-
-* fewer runs than ``sweep_threshold``: overlays of all runs on shared axes (‖x‖∞, positions,
-  inputs; surfaces when a run has them; disturbance estimates when a run has them), and, for a
-  selection of at most ``detail_runs`` runs, the thesis-style figures of each run (positions and
-  velocities, inputs and forces, sliding surfaces for sliding-mode laws, disturbance against
-  estimate, and the arm's motion at ``physical`` fidelity);
-* ``sweep_threshold`` runs or more: the runs in groups (:mod:`reports._groups`): the comparison
-  table, settling-time ECDFs, success rates with their intervals, the outcome of each run over
-  two initial-condition coordinates per group, and trajectory bands where they are stored.
+side (``nhstab report --compare``); pages built with :mod:`reports.page`. Which figures a page
+shows follows what the runs have and :class:`ReportOptions`' thresholds (docs/reports.md):
+overlays and per-run figures for a few runs, the runs in groups (:mod:`reports._groups`) from
+``sweep_threshold`` runs on.
 """
 
 from __future__ import annotations
@@ -26,35 +17,16 @@ import pandas as pd
 
 import nhstab
 
+from . import _groups as G
 from . import comparison as C
 from . import figures as F
-from ._groups import (
-    auto_roa,
-    comparison_columns,
-    constant_config,
-    group_sections,
-    grouped,
-    pct,
-    sweep_context,
-)
+from . import page
 from ._plot import coinciding, has_channel, line_styles, padded_range
-from .page import (
-    Figures,
-    Section,
-    env,
-    link_length,
-    load_runs,
-    render_provenance,
-    run_trajectory,
-    settling_band,
-    write_page,
-)
 from .reproduction import ADDED_LAWS
 from .tables import Cell, Table, cell, format_value, summary_keys, summary_table, varying_columns
 
 __all__ = ["ReportOptions", "select_runs", "build_report", "build_compare_report",
            "DIFFERENCE_RTOL"]
-
 
 
 @dataclass(frozen=True)
@@ -208,24 +180,23 @@ def _run_labels(runs: pd.DataFrame) -> list[str]:
 
 
 def _thesis_ref(runs: pd.DataFrame, kind: str) -> str | None:
-    if "case" not in runs.columns:
-        return None
-    refs = [F.THESIS_FIGURES.get(str(c), {}).get(kind) for c in dict.fromkeys(runs["case"])]
-    refs = [r for r in refs if r]
-    return ", ".join(refs) if refs else None
+    """The thesis figures of ``kind`` of the runs' cases (``figures.THESIS_FIGURES``)."""
+    cases = dict.fromkeys(runs["case"]) if "case" in runs.columns else ()
+    refs = [F.THESIS_FIGURES.get(str(c), {}).get(kind) for c in cases]
+    return ", ".join(r for r in refs if r) or None
 
 
-def _overlay_sections(runs, trajs, opts, figs) -> list[Section]:
+def _overlay_sections(runs, trajs, opts, figs) -> list[page.Section]:
     have = [i for i, tr in enumerate(trajs) if tr is not None]
     if len(have) < 2:
         return []
-    sec = Section("overlays", "Runs overlaid",
-                  note="All selected runs on shared axes; the legend names what differs.")
+    sec = page.Section("overlays", "Runs overlaid",
+                       note="All selected runs on shared axes; the legend names what differs.")
     sub = runs.iloc[have].reset_index(drop=True)
     labs = _run_labels(sub)
     pairs = [(lab, trajs[i]) for lab, i in zip(labs, have, strict=True)]
     styles = line_styles(len(have))
-    bands = [settling_band(sub.iloc[k], trajs[i]) for k, i in enumerate(have)]
+    bands = [page.settling_band(sub.iloc[k], trajs[i]) for k, i in enumerate(have)]
     mp = opts.max_points
 
     def having(*channels: str) -> dict:  # the runs with a channel, each in its page colour
@@ -262,28 +233,26 @@ def _overlay_sections(runs, trajs, opts, figs) -> list[Section]:
     return [sec]
 
 
-def _detail_sections(runs, trajs, opts, figs) -> list[Section]:
+def _detail_sections(runs, trajs, opts, figs) -> list[page.Section]:
     out = []
     mp = opts.max_points
-    for k, (_, row) in enumerate(runs.iterrows()):
-        traj = trajs[k]
+    for k, ((_, row), traj) in enumerate(zip(runs.iterrows(), trajs, strict=True)):
         rid = str(row["run_id"])
         name = ", ".join(f"{c} {row[c]}" for c in ("case", "controller", "fidelity")
                          if c in row.index and not pd.isna(row[c]))
-        sec = Section(f"run-{k + 1}", f"Run {k + 1}: {name or rid}",
-                      note=f"Run id {rid}; status {row.get('status')}"
-                      + (f" ({row.get('message')})" if row.get("message") else "") + ".")
+        sec = page.Section(f"run-{k + 1}", f"Run {k + 1}: {name or rid}",
+                           note=f"Run id {rid}; status {row.get('status')}"
+                           + (f" ({row.get('message')})" if row.get("message") else "") + ".")
         out.append(sec)
         if traj is None:
             sec.skipped.append("no trajectory is stored for this run (a metrics-only run).")
             continue
         one = runs.iloc[[k]]
-        fid = row.get("fidelity")
         sec.figures.append(figs.make(F.states_figure(traj, max_points=mp),
                                      "(a) Positions x₁, x₃, x₅ and (b) velocities x₂, x₄, x₆"
                                      " of the chained state.", _thesis_ref(one, "states")))
         sec.figures.append(figs.make(
-            F.inputs_figure(traj, w_applied=(fid == "thesis"), max_points=mp),
+            F.inputs_figure(traj, w_applied=(row.get("fidelity") == "thesis"), max_points=mp),
             "Control inputs u₁ = v₁, u₂ = v₂ (chained), the virtual input w where the law"
             " computes it, and the actuator forces at physical fidelity.",
             _thesis_ref(one, "inputs")))
@@ -299,7 +268,7 @@ def _detail_sections(runs, trajs, opts, figs) -> list[Section]:
         plant = str(row.get("plant"))
         coords = getattr(nhstab, F.ARMS[plant][0]).coord_names if plant in F.ARMS else ()
         if coords and all(has_channel(traj, c) for c in coords):
-            length, note = link_length(row)
+            length, note = page.link_length(row)
             sec.figures.append(figs.make(
                 F.arm_figure(traj, plant=plant, link_length=length, instants=opts.arm_instants,
                              max_points=mp),
@@ -326,28 +295,28 @@ def build_report(store, run_ids: Sequence[str], *, title: str, command: str,
     option is a ValueError.
     """
     opts = ReportOptions.from_mapping(options)
-    runs = load_runs(store, run_ids)
+    runs = page.load_runs(store, run_ids)
     if opts.group_by:  # a misspelled key is an error whatever the page shows
         C.group_keys(runs, opts.group_by)
-    figs = Figures()
+    figs = page.Figures()
     n = len(runs)
     extra = _extra(runs)
-    ctx: dict[str, Any] = {"title": title, "n_runs": n, "constant": constant_config(runs),
-                           "provenance": render_provenance(command, runs, sweep_id=sweep_id,
-                                                           grouped=True)}
+    ctx: dict[str, Any] = {"title": title, "n_runs": n, "constant": G.constant_config(runs),
+                           "provenance": page.render_provenance(command, runs,
+                                                                sweep_id=sweep_id, grouped=True)}
     if n >= max(opts.sweep_threshold, 1):
-        g = grouped(runs, opts)
+        g = G.grouped(runs, opts)
         keys = summary_keys(runs, extra=extra)
-        ctx.update(sweep=sweep_context(g, keys, title, opts),
-                   sections=group_sections(g, store, opts, figs), summary=None)
+        ctx.update(sweep=G.sweep_context(g, keys, title, opts),
+                   sections=G.group_sections(g, store, opts, figs), summary=None)
     else:
-        trajs = [run_trajectory(store, str(r)) for r in runs["run_id"]]
+        trajs = [page.run_trajectory(store, str(r)) for r in runs["run_id"]]
         sections = _overlay_sections(runs, trajs, opts, figs)
         if n <= opts.detail_runs:
             sections += _detail_sections(runs, trajs, opts, figs)
         ctx.update(sweep=None, sections=sections, summary=summary_table(runs, extra=extra))
-    html = env().get_template("report.html.j2").render(**ctx)
-    return write_page(out_path, html)
+    html = page.env().get_template("report.html.j2").render(**ctx)
+    return page.write_page(out_path, html)
 
 
 #: a relative difference of a statistic beyond which the side-by-side view highlights it
@@ -370,7 +339,7 @@ def _differences(fa: pd.DataFrame, fb: pd.DataFrame, names: tuple[str, str]):
     a = fa.set_index("group")
     b = fb.set_index("group")
     common = [gr for gr in a.index if gr in b.index]
-    heads = dict(comparison_columns())
+    heads = dict(G.comparison_columns())
     cols = [(c, heads[c]) for c in _DIFF_COLUMNS if c in a.columns and c in b.columns
             and (a.loc[common, c].notna().any() or b.loc[common, c].notna().any())]
     rows, hl = [], {}
@@ -380,15 +349,14 @@ def _differences(fa: pd.DataFrame, fb: pd.DataFrame, names: tuple[str, str]):
             va, vb = float(ra[c]), float(rb[c])
             if c == "success_rate":
                 differs = ra["ci_high"] < rb["ci_low"] or rb["ci_high"] < ra["ci_low"]
-                ta, tb = Cell(pct(va), repr(va), "num"), Cell(pct(vb), repr(vb), "num")
-                d = vb - va
-                td = Cell(f"{100 * d:+.1f} pp", repr(d), "num")
+                ta, tb = (Cell(G.pct(v), repr(v), "num") for v in (va, vb))
+                td = Cell(f"{100 * (vb - va):+.1f} pp", repr(vb - va), "num")
             else:
                 fa_, fb_ = np.isfinite(va), np.isfinite(vb)
-                big = max(abs(va) if fa_ else 0.0, abs(vb) if fb_ else 0.0)
+                big = max((abs(v) for v in (va, vb) if np.isfinite(v)), default=0.0)
                 differs = (fa_ != fb_) or (fa_ and fb_ and abs(vb - va) > DIFFERENCE_RTOL * big)
-                ta = cell(c, va) if fa_ else Cell("none", "", "na")
-                tb = cell(c, vb) if fb_ else Cell("none", "", "na")
+                ta, tb = (cell(c, v) if np.isfinite(v) else Cell("none", "", "na")
+                          for v in (va, vb))
                 td = (Cell(f"{vb - va:+.4g}", repr(vb - va), "num") if fa_ and fb_
                       else Cell("—", "", "na"))
             if differs:
@@ -425,34 +393,34 @@ def build_compare_report(store, selections: Sequence[tuple[str, Sequence[str]]],
     loaded = []
     for nm, ids in selections:
         try:
-            loaded.append(load_runs(store, ids))
+            loaded.append(page.load_runs(store, ids))
         except ValueError as exc:
             raise ValueError(f"selection {nm}: {exc}") from None
     keys = list(opts.group_by if opts.group_by is not None
                 else dict.fromkeys(k for r in loaded for k in C.group_keys(r)))
-    sides_g = [grouped(r, replace(opts, group_by=tuple(keys))) for r in loaded]
+    sides_g = [G.grouped(r, replace(opts, group_by=tuple(keys))) for r in loaded]
     both = pd.concat(loaded, ignore_index=True)
     st = [v for g in sides_g for _, v, _ in g.settling() if len(v)]
     t_max = max((float(np.max(v)) for v in st), default=1.0)
     xlim = (0.0, t_max * 1.05)
-    axes = opts.roa_axes or auto_roa(both)
+    axes = opts.roa_axes or G.auto_roa(both)
     roa_lims = None
     if axes is not None and all(a in both.columns for a in axes):
         roa_lims = tuple(padded_range(both[a]) for a in axes)
         opts = replace(opts, roa_axes=axes)
     diff, hl, only = _differences(sides_g[0].frame, sides_g[1].frame, names)
-    figs = Figures()
+    figs = page.Figures()
     sides = []
     for i, (nm, g) in enumerate(zip(names, sides_g, strict=True)):
         sk = summary_keys(g.runs, extra=_extra(g.runs))
         suffix = "-" + "ab"[i]
         sides.append({"name": nm, "n_runs": len(g.runs),
-                      "sweep": sweep_context(g, sk, f"{title} {nm}", opts, highlight=hl,
-                                              suffix=suffix),
-                      "sections": group_sections(g, store, opts, figs, suffix=suffix,
-                                                  xlim=xlim, roa_lims=roa_lims)})
-    html = env().get_template("compare.html.j2").render(
+                      "sweep": G.sweep_context(g, sk, f"{title} {nm}", opts, highlight=hl,
+                                               suffix=suffix),
+                      "sections": G.group_sections(g, store, opts, figs, suffix=suffix,
+                                                   xlim=xlim, roa_lims=roa_lims)})
+    html = page.env().get_template("compare.html.j2").render(
         title=title, n_runs=len(both), names=names, sides=sides, diff=diff, only=only,
         group_keys=keys, rtol=DIFFERENCE_RTOL,
-        provenance=render_provenance(command, both.drop_duplicates("run_id"), grouped=True))
-    return write_page(out_path, html)
+        provenance=page.render_provenance(command, both.drop_duplicates("run_id"), grouped=True))
+    return page.write_page(out_path, html)
