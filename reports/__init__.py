@@ -1,24 +1,15 @@
-"""reports: stored runs -> tables, SVG figures and self-contained HTML (issue 5).
-
-Imports :mod:`nhstab` only (never the runner, never Hydra) and never re-simulates: every
-number and curve comes from the results store.
+"""reports: stored runs -> tables, SVG figures and self-contained HTML (issue 5). Imports
+:mod:`nhstab` only (never the runner, never Hydra) and never re-simulates: every number and
+curve comes from the results store.
 
 Public API (the ``nhstab report`` and ``nhstab reproduce`` commands call these):
-
-- :func:`select_runs` (store, *, sweep, where, run_ids) -> list of run ids
-- :func:`build_report` (store, run_ids, *, title, command, out_path, sweep_id, options) -> Path
-- :func:`build_compare_report` (store, [(name, run_ids), (name, run_ids)], *, title, command,
-  out_path, options) -> Path: two selections side by side
-- :mod:`reports.comparison`: groups of a sweep and their comparison rows;
-  :func:`reports.stats.clopper_pearson`: the interval of a success rate
-- :mod:`reports.reproduction`: :func:`~reports.reproduction.verdict`,
-  :func:`~reports.reproduction.reproduction_table`;
-  :func:`reports.reproduction_files.write_table`
-- :func:`build_reproduction_report` (store, table, run_ids, *, command, out_path) -> Path
-- :mod:`reports.figures` (trajectories) and :mod:`reports.sweep_figures` (runs tables): SVG
-  figures
-- :mod:`reports.page`: what every report's page is built with (template environment,
-  figures, sections, provenance)
+:func:`select_runs`, :func:`build_report`, :func:`build_compare_report` (two selections side by
+side), :func:`build_reproduction_report`; :mod:`reports.comparison` (groups of a sweep and
+their comparison rows), :func:`reports.stats.clopper_pearson` (the interval of a success
+rate), :mod:`reports.reproduction` (verdicts, the reproduction table),
+:func:`reports.reproduction_files.write_table`; :mod:`reports.figures` (trajectories) and
+:mod:`reports.sweep_figures` (runs tables): SVG figures; :mod:`reports.page`: what every
+report's page is built with (template environment, figures, sections, provenance).
 """
 
 from . import comparison, figures, reproduction, stats, sweep_figures

@@ -11,17 +11,8 @@ minimum and the maximum of each bucket of samples, so a chattering input keeps i
 an SVG stays near 100 kB. The keywords every function shares: ``title`` (optional), the figure
 title; ``max_points``, the samples kept per line (min/max per bucket).
 
-Thesis figures and the functions that match them (:data:`THESIS_FIGURES` maps each case):
-
-============================  ======================================================
-function                      thesis figures
-============================  ======================================================
-:func:`states_figure`         positions and velocities: 4.2, 4.4, 4.6, 5.2, 5.5, 5.8, 5.11
-:func:`inputs_figure`         control inputs u1 = v1, u2 = v2: 4.3, 4.5, 4.7, 5.4, 5.7, 5.10,
-                              5.14
-:func:`surfaces_figure`       sliding surfaces: 5.3, 5.6, 5.9, 5.12
-:func:`disturbance_figure`    injected disturbance and its estimate: 5.13
-============================  ======================================================
+The thesis figures each function matches: docs/reports.md, "Thesis figures and how to
+reproduce each"; :data:`THESIS_FIGURES` maps each case's figures.
 """
 
 from __future__ import annotations
@@ -158,23 +149,15 @@ def overlay_figure(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[
                    max_points: int = 600) -> str:
     """Several runs on shared axes, one panel per channel, a legend naming each run.
 
-    Parameters
-    ----------
-    runs : sequence of (label, trajectory)
-        The runs; ``label`` names what varies between them (e.g. ``fidelity=chained``). A run
-        whose curves equal an earlier run's on every channel (``_plot.coinciding``: drawn over
-        it, hiding it) is named "``label`` (coincides with ``earlier label``)".
-    channels : sequence of str
-        Trajectory columns, one panel each; ``norm_inf`` is ‖x‖∞ on a log axis, ``force_x``
-        and ``force_y`` the actuator forces of either plant (f_x or F_x, ...). A channel a
-        run does not record (or records as NaN only, like ``w`` of sigma_process) is skipped
-        for that run.
-    ncols : int, optional
-        Panels per row (default: up to 3).
-    styles : sequence of mappings, optional
-        Matplotlib line properties per run (default: colour and line style cycle).
-    band : sequence of float, optional
-        Per-run settling band drawn on the ``norm_inf`` panel (notes §6).
+    ``runs`` are (label, trajectory) pairs, the label naming what varies between them (e.g.
+    ``fidelity=chained``); a run whose curves equal an earlier run's on every channel
+    (``_plot.coinciding``: drawn over it, hiding it) is named "``label`` (coincides with
+    ``earlier label``)". ``channels`` are trajectory columns, one panel each (``ncols`` a row,
+    default up to 3): ``norm_inf`` is ‖x‖∞ on a log axis, ``force_x`` and ``force_y`` the
+    actuator forces of either plant (f_x or F_x, ...); a channel a run does not record (or
+    records as NaN only, like ``w`` of sigma_process) is skipped for that run. ``styles``:
+    line properties per run (default: colour and line style cycle); ``band``: each run's
+    settling band, drawn on the ``norm_inf`` panel (notes §6).
     """
     if not runs:
         raise ValueError("overlay_figure: no runs given")

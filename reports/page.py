@@ -192,20 +192,8 @@ def inline_svg(svg: str, prefix: str, *, label: str = "") -> Markup:
     parser knows SVG; the namespace URIs would be the page's only ``http://`` strings), drops
     the global ``<style>`` (the page's CSS scopes it to figures), prefixes every element id with
     ``prefix`` so several figures never share one, and keeps the size and ``viewBox`` (the
-    page's CSS shows it at the width of its column).
-
-    Parameters
-    ----------
-    svg : str
-        Output of a :mod:`reports.figures` function.
-    prefix : str
-        Unique per figure on the page (``[A-Za-z][A-Za-z0-9-]*``).
-    label : str
-        Accessible name of the figure (escaped).
-
-    Returns
-    -------
-    markupsafe.Markup
+    page's CSS shows it at the width of its column). ``prefix`` is unique per figure on the
+    page (``[A-Za-z][A-Za-z0-9-]*``); ``label`` is the figure's accessible name (escaped).
     """
     if not re.fullmatch(r"[A-Za-z][A-Za-z0-9-]*", prefix):
         raise ValueError(f"inline_svg: bad id prefix {prefix!r}")

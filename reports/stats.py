@@ -26,24 +26,8 @@ def clopper_pearson(successes: int, n: int, level: float = 0.95) -> tuple[float,
     about a second to import). It never leaves [0, 1] and covers the true rate with
     probability at least ``level`` for every n, which matters for the small groups of a sweep.
 
-    Parameters
-    ----------
-    successes : int
-        Number of successes ``k`` (0 <= k <= n).
-    n : int
-        Number of trials; 0 gives ``(nan, nan)`` (no information).
-    level : float
-        Confidence level in (0, 1), default 0.95.
-
-    Returns
-    -------
-    (float, float)
-        Lower and upper bound of the rate.
-
-    Raises
-    ------
-    ValueError
-        If ``successes`` is not in [0, n], ``n`` is negative or ``level`` not in (0, 1).
+    Returns (lower, upper) of the rate; ``n = 0`` gives ``(nan, nan)`` (no information). A
+    ``successes`` not in [0, n], a negative ``n`` or a ``level`` not in (0, 1) is a ValueError.
     """
     k, n = int(successes), int(n)
     if n < 0 or not 0 <= k <= max(n, 0):

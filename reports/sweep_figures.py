@@ -66,12 +66,8 @@ def settling_ecdf(groups: Sequence[tuple[str, np.ndarray, int]], *,
     (settling time as in technical notes §6). A run that did not settle has no time; it keeps the
     curve below 1, which ends at the group's success rate k / n.
 
-    Parameters
-    ----------
-    groups : sequence of (label, settling times of the settled runs, n)
-        One entry per group, in display order.
-    xlim : (float, float), optional
-        Time axis (shared by several figures); default 0 to the largest time.
+    ``groups``: (label, settling times of the settled runs, n) per group, in display order;
+    ``xlim``: the time axis, shared by several figures (default 0 to the largest time).
     """
     if not groups:
         raise ValueError("settling_ecdf: no groups given")
