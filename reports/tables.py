@@ -82,20 +82,7 @@ class Table:
 
 def format_value(key: str, v) -> str:
     """Display text of one value of column ``key`` (see the module docstring)."""
-    if _missing(v):
-        return "—"
-    if isinstance(v, bool | np.bool_):
-        return "yes" if v else "no"
-    if isinstance(v, int | np.integer):
-        return str(int(v))
-    if isinstance(v, float | np.floating):
-        f = float(v)
-        if math.isinf(f):
-            return "not settled" if is_settling(key) and f > 0 else ("∞" if f > 0 else "−∞")
-        if f == 0:
-            return "0"
-        return f"{f:.4g}"
-    return str(v)
+    return cell(key, v).text
 
 
 def cell(key: str, v, *, not_settled: bool = False) -> Cell:
@@ -106,16 +93,19 @@ def cell(key: str, v, *, not_settled: bool = False) -> Cell:
     """
     if not_settled:
         return Cell("not settled", "", "ns")
-    text = format_value(key, v)
     if _missing(v):
-        return Cell(text, "", "na")
-    if isinstance(v, bool | np.bool_ | int | np.integer):
-        return Cell(text, str(int(v)), "num")
+        return Cell("—", "", "na")
+    if isinstance(v, bool | np.bool_):
+        return Cell("yes" if v else "no", str(int(v)), "num")
+    if isinstance(v, int | np.integer):
+        return Cell(str(int(v)), str(int(v)), "num")
     if isinstance(v, float | np.floating):
-        if math.isinf(v):
+        f = float(v)
+        if math.isinf(f):
+            text = "not settled" if is_settling(key) and f > 0 else ("∞" if f > 0 else "−∞")
             return Cell(text, "", "ns" if is_settling(key) else "num")
-        return Cell(text, repr(float(v)), "num")
-    return Cell(text, str(v), "")
+        return Cell(f"{f:.4g}" if f else "0", repr(f), "num")
+    return Cell(str(v), str(v), "")
 
 
 def config_columns(runs: pd.DataFrame) -> list[str]:
