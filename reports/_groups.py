@@ -54,14 +54,11 @@ class Grouped:
         return list(self.frame["group"])
 
     def settling(self) -> list[tuple[str, np.ndarray, int]]:
+        """Per group: its label, the settling times of its settled runs, its number of runs."""
         ok = (S.outcomes(self.runs) == "settled").to_numpy()
-        st = self.runs["settling_s"].to_numpy(dtype=float)
-        out = []
-        for g in self.order:
-            sel = (self.labels == g).to_numpy()
-            v = st[sel & ok]
-            out.append((g, v[np.isfinite(v)], int(sel.sum())))
-        return out
+        st = np.where(ok, self.runs["settling_s"].to_numpy(dtype=float), np.nan)
+        sel = [(g, (self.labels == g).to_numpy()) for g in self.order]
+        return [(g, st[s][np.isfinite(st[s])], int(s.sum())) for g, s in sel]
 
 
 def within(runs: pd.DataFrame) -> str:
@@ -144,10 +141,10 @@ def group_sections(g: Grouped, store, opts: ReportOptions, figs: Figures, *,
     of attraction per group, and (where trajectories are stored) bands per group."""
     by = ", ".join(g.keys) if g.keys else "nothing (one group of all runs)"
     sec = Section(f"groups{suffix}", "Figures by group",
-                   note=f"Runs grouped by {by}; every figure shows each group on its own, on"
-                   " shared axes, in the colours of the comparison table's order. A run that"
-                   " did not settle has no settling time: it keeps its group's curve below"
-                   " 100%, never as a number.")
+                  note=f"Runs grouped by {by}; every figure shows each group on its own, on"
+                  " shared axes, in the colours of the comparison table's order. A run that"
+                  " did not settle has no settling time: it keeps its group's curve below"
+                  " 100%, never as a number.")
     sec.figures.append(figs.make(S.settling_ecdf(g.settling(), xlim=xlim),
                                  "Share of each group's runs settled by time t (settling time"
                                  " as in technical notes §6); each curve ends at the group's"

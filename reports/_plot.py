@@ -123,20 +123,19 @@ def channel_label(ch: str) -> str:
     m = re.fullmatch(r"([a-zA-Z]+)(\d+)", ch)
     if m:
         return m.group(1) + m.group(2).translate(_SUB)
-    return {"theta": "θ", "dtheta": "θ'", "dx": "x'", "dy": "y'", "f_x": "f_x", "f_y": "f_y",
-            "w_hat": "ŵ", "force_x": "force along x", "force_y": "force along y"}.get(ch, ch)
+    return {"theta": "θ", "dtheta": "θ'", "dx": "x'", "dy": "y'", "force_x": "force along x",
+            "force_y": "force along y"}.get(ch, ch)
 
 
+#: each channel's unit (the chained state's positions and velocities from its layout)
 UNITS = {
-    "x1": "chained units", "x3": "chained units", "x5": "chained units",
-    "x2": "chained units/s", "x4": "chained units/s", "x6": "chained units/s",
-    "v1": "chained units/s²", "v2": "chained units/s²", "w": "chained units/s²",
-    "d1": "chained units/s²", "d2": "chained units/s²", "d3": "chained units/s²",
-    "s1": "chained units", "s2": "chained units", "s3": "chained units",
+    **dict.fromkeys((*CHAINED_NAMES[::2], "s1", "s2", "s3"), "chained units"),
+    **dict.fromkeys(CHAINED_NAMES[1::2], "chained units/s"),
+    **dict.fromkeys(("v1", "v2", "w", "d1", "d2", "d3"), "chained units/s²"),
     "norm_inf": "log scale",
-    "x": "m", "y": "m", "theta": "rad", "dx": "m/s", "dy": "m/s", "dtheta": "rad/s",
-    "q1": "m", "q2": "m", "q3": "rad", "dq1": "m/s", "dq2": "m/s", "dq3": "rad/s",
-    "f_x": "N", "f_y": "N", "F_x": "N", "F_y": "N", "force_x": "N", "force_y": "N",
+    **dict.fromkeys(("x", "y", "q1", "q2"), "m"), **dict.fromkeys(("theta", "q3"), "rad"),
+    **dict.fromkeys(("dx", "dy", "dq1", "dq2"), "m/s"), "dtheta": "rad/s", "dq3": "rad/s",
+    **dict.fromkeys(("f_x", "f_y", "F_x", "F_y", "force_x", "force_y"), "N"),
 }
 
 

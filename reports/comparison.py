@@ -143,8 +143,7 @@ def _groups(runs: pd.DataFrame, keys: Sequence[str]) -> tuple[np.ndarray, list[t
     values = [tuple(runs[k].iloc[i] for k in keys) for i in first]
     order = sorted(range(len(values)), key=lambda j: [
         _sort_key(k, v) for k, v in zip(keys, values[j], strict=True)])
-    rank = np.empty(len(order), dtype=int)
-    rank[order] = np.arange(len(order))
+    rank = np.argsort(order)  # the inverse permutation: each group's place in the display
     values = [values[j] for j in order]
     labels = [" · ".join(format_value(k, v) for k, v in zip(keys, t, strict=True))
               for t in values]
@@ -168,7 +167,7 @@ def comparison_frame(runs: pd.DataFrame, keys: Sequence[str], *,
     """One row per group: the numbers a reader compares.
 
     Columns: the group keys, ``group`` (label), ``n``, one count per outcome
-    (:data:`reports.figures.OUTCOMES`), ``success_rate`` (settled / n), ``ci_low``,
+    (:data:`reports.sweep_figures.OUTCOMES`), ``success_rate`` (settled / n), ``ci_low``,
     ``ci_high`` (Clopper–Pearson, :func:`reports.stats.clopper_pearson`), ``settling_median``,
     ``settling_iqr`` (q75 − q25), ``settling_p95`` over the group's *settled* runs (settling
     time as defined in technical notes §6; a run that did not settle has none; quantiles by
