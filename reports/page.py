@@ -110,11 +110,9 @@ def settling_band(row, traj: pd.DataFrame) -> float:
 
 
 def _plant_param(row, name: str) -> float | None:
-    cfg = _config(row)
-    plant = cfg.get("plant") if isinstance(cfg.get("plant"), dict) else {}
-    for v in (plant.get(name), plant.get("params", {}).get(name)
-              if isinstance(plant.get("params"), dict) else None,
-              row.get(f"plant_{name}"), row.get(f"plant.{name}"), row.get(name)):
+    """Plant parameter ``name`` from the stored config, else the record's ``plant_<name>``."""
+    plant = _config(row).get("plant")
+    for v in (plant.get(name) if isinstance(plant, dict) else None, row.get(f"plant_{name}")):
         f = _num(v, math.nan)
         if math.isfinite(f):
             return f
