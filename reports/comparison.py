@@ -162,8 +162,7 @@ def _q(x: np.ndarray, q: float) -> float:
     return float(np.quantile(x, q)) if len(x) else math.nan
 
 
-def comparison_frame(runs: pd.DataFrame, keys: Sequence[str], *,
-                     level: float = 0.95) -> pd.DataFrame:
+def comparison_frame(runs: pd.DataFrame, keys: Sequence[str]) -> pd.DataFrame:
     """One row per group: the numbers a reader compares.
 
     Columns: the group keys, ``group`` (label), ``n``, one count per outcome
@@ -185,7 +184,7 @@ def comparison_frame(runs: pd.DataFrame, keys: Sequence[str], *,
         oc = out_all[sel]
         n = int(sel.sum())
         k = int((oc == "settled").sum())
-        lo, hi = clopper_pearson(k, n, level)
+        lo, hi = clopper_pearson(k, n)
         st = g.loc[oc == "settled", "settling_s"].to_numpy(dtype=float)
         st = st[np.isfinite(st)]
         row = {**dict(zip(keys, values, strict=True)), "group": lab, "n": n,
@@ -205,7 +204,6 @@ def comparison_frame(runs: pd.DataFrame, keys: Sequence[str], *,
 
 
 def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
-                     quantiles: tuple[float, float, float] = (0.1, 0.5, 0.9),
                      max_points: int = 600) -> pd.DataFrame:
     """Per group and time bin, the 10 %, 50 % and 90 % quantiles of ‖x‖∞ and of v₁, v₂.
 
@@ -234,10 +232,8 @@ def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
     width = t_max / max(int(max_points), 1)
     groups = list(dict.fromkeys(labels))
     norm = "greatest(" + ", ".join(f"abs({c})" for c in STATE_CHANNELS) + ")"
-    names = ("q10", "q50", "q90")
-    qlist = "[" + ", ".join(repr(float(q)) for q in quantiles) + "]"
     # one list-valued quantile per channel: DuckDB sorts each group's values once
-    qcols = ", ".join(f"quantile_cont({ch}, {qlist}) AS {ch}_q" for ch in BAND_CHANNELS)
+    qcols = ", ".join(f"quantile_cont({ch}, [0.1, 0.5, 0.9]) AS {ch}_q" for ch in BAND_CHANNELS)
     sql = ("WITH g AS (SELECT unnest(?) AS run_id, unnest(?) AS grp), "
            f"s AS (SELECT g.grp, least(floor(tr.t / {width!r}), {int(max_points) - 1}) AS bin, "
            f"{norm} AS norm_inf, tr.v1, tr.v2 FROM trajectories tr "
@@ -250,7 +246,7 @@ def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
     for ch in BAND_CHANNELS:
         q = np.array([list(v) if v is not None else [np.nan] * 3 for v in df.pop(f"{ch}_q")],
                      dtype=float).reshape(len(df), 3)
-        for j, name in enumerate(names):
+        for j, name in enumerate(("q10", "q50", "q90")):
             df[f"{ch}_{name}"] = q[:, j]
     df.insert(0, "group", [groups[int(i)] for i in df["grp"]])
     df.insert(1, "t", (df["bin"].to_numpy(dtype=float) + 0.5) * width)

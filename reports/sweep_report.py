@@ -277,11 +277,6 @@ def _detail_sections(runs, trajs, opts, figs) -> list[page.Section]:
     return out
 
 
-def _extra(runs: pd.DataFrame) -> list[str]:
-    """The columns the runs table shows first: ``case`` where a run has one."""
-    return [c for c in ("case",) if c in runs.columns and runs[c].notna().any()]
-
-
 def build_report(store, run_ids: Sequence[str], *, title: str, command: str,
                  out_path: str | Path, sweep_id: str | None = None,
                  options: Mapping | ReportOptions | None = None) -> Path:
@@ -300,13 +295,12 @@ def build_report(store, run_ids: Sequence[str], *, title: str, command: str,
         C.group_keys(runs, opts.group_by)
     figs = page.Figures()
     n = len(runs)
-    extra = _extra(runs)
     ctx: dict[str, Any] = {"title": title, "n_runs": n, "constant": G.constant_config(runs),
                            "provenance": page.render_provenance(command, runs,
                                                                 sweep_id=sweep_id, grouped=True)}
     if n >= max(opts.sweep_threshold, 1):
         g = G.grouped(runs, opts)
-        keys = summary_keys(runs, extra=extra)
+        keys = summary_keys(runs)
         ctx.update(sweep=G.sweep_context(g, keys, title, opts),
                    sections=G.group_sections(g, store, opts, figs), summary=None)
     else:
@@ -314,7 +308,7 @@ def build_report(store, run_ids: Sequence[str], *, title: str, command: str,
         sections = _overlay_sections(runs, trajs, opts, figs)
         if n <= opts.detail_runs:
             sections += _detail_sections(runs, trajs, opts, figs)
-        ctx.update(sweep=None, sections=sections, summary=summary_table(runs, extra=extra))
+        ctx.update(sweep=None, sections=sections, summary=summary_table(runs))
     html = page.env().get_template("report.html.j2").render(**ctx)
     return page.write_page(out_path, html)
 
@@ -412,7 +406,7 @@ def build_compare_report(store, selections: Sequence[tuple[str, Sequence[str]]],
     figs = page.Figures()
     sides = []
     for i, (nm, g) in enumerate(zip(names, sides_g, strict=True)):
-        sk = summary_keys(g.runs, extra=_extra(g.runs))
+        sk = summary_keys(g.runs)
         suffix = "-" + "ab"[i]
         sides.append({"name": nm, "n_runs": len(g.runs),
                       "sweep": G.sweep_context(g, sk, f"{title} {nm}", opts, highlight=hl,

@@ -169,26 +169,22 @@ def numeric_column(df: pd.DataFrame, key: str) -> bool:
             and not pd.api.types.is_bool_dtype(df[key].dtype))
 
 
-def summary_table(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None,
-                  extra: Sequence[str] = ()) -> Table:
-    """The comparison report's summary of a runs table: the ``extra`` columns (e.g. ``case``),
-    varying identity columns (case, plant, law, fidelity, ...), status, the ``metrics``
-    (default :func:`key_metrics`; one that is NaN for every run, e.g. forces without a
-    ``physical`` run, left out), the other varying config (gains, IC, ...), run id."""
-    return frame_table(runs, summary_keys(runs, metrics=metrics, extra=extra),
-                       settled=_settled_flags(runs))
+def summary_table(runs: pd.DataFrame) -> Table:
+    """The comparison report's summary of a runs table: ``case`` where a run has one, varying
+    identity columns (case, plant, law, fidelity, ...), status, the :func:`key_metrics` (one
+    that is NaN for every run, e.g. forces without a ``physical`` run, left out), the other
+    varying config (gains, IC, ...), run id."""
+    return frame_table(runs, summary_keys(runs), settled=_settled_flags(runs))
 
 
-def summary_keys(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None,
-                 extra: Sequence[str] = ()) -> list[str]:
+def summary_keys(runs: pd.DataFrame) -> list[str]:
     """The columns of :func:`summary_table`, in its order (without building any cell)."""
+    extra = [c for c in ("case",) if c in runs.columns and runs[c].notna().any()]
     vary = [c for c in varying_columns(runs) if c not in extra]
     ident = [c for c in IDENTITY if c in vary]
     rest = [c for c in vary if c not in ident]
-    shown_metrics = [m for m in (key_metrics() if metrics is None else metrics)
-                     if m in runs.columns and runs[m].notna().any()]
-    return [*[c for c in extra if c in runs.columns], *ident, "status", *shown_metrics, *rest,
-            "run_id"]
+    shown_metrics = [m for m in key_metrics() if m in runs.columns and runs[m].notna().any()]
+    return [*extra, *ident, "status", *shown_metrics, *rest, "run_id"]
 
 
 def label(key: str) -> str:
