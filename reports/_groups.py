@@ -105,13 +105,10 @@ def _comparison_table(frame: pd.DataFrame, keys: Sequence[str], *,
     outcome other than settled / not settled shown when some run had it)."""
     cols = [(k, T.label(k)) for k in keys] if keys else [("group", "group")]
     for name, head in comparison_columns():
-        if name == "settled":
-            cols.append((name, head))
-            cols += [(o, o) for o in S.OUTCOMES[1:] if o in frame and
-                     (o == "not settled" or frame[o].sum() > 0)]
-            continue
         if name == "ci" or name in frame.columns and frame[name].notna().any():
             cols.append((name, head))
+        if name == "settled":  # every outcome is a column of the frame
+            cols += [(o, o) for o in S.OUTCOMES[1:] if o == "not settled" or frame[o].sum() > 0]
     rows = []
     hl = highlight or {}
     for _, r in frame.iterrows():

@@ -78,14 +78,6 @@ def run_trajectory(store, run_id: str) -> pd.DataFrame | None:
     return traj.sort_values("t", kind="stable").reset_index(drop=True)
 
 
-def _num(v, default: float) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        return default
-    return f if math.isfinite(f) else default
-
-
 def _config(row) -> dict:
     """The run's stored config (a dict or its JSON text); {} when there is none readable."""
     cfg = row.get("config")
@@ -101,30 +93,31 @@ def settling_band(row, traj: pd.DataFrame) -> float:
     """max(eps_rel·‖x(0)‖∞, eps_abs), the run's settling band, with eps_rel and eps_abs from its
     stored config (notes §6; the simulator's defaults 0.02 and 0.01 when the record has
     neither)."""
-    cfg = _config(row)
-    metrics = cfg["metrics"] if isinstance(cfg.get("metrics"), dict) else {}
-    eps_rel = _num(metrics.get("eps_rel", row.get("metrics_eps_rel")), 0.02)
-    eps_abs = _num(metrics.get("eps_abs", row.get("metrics_eps_abs")), 0.01)
     x0 = float(norm_inf(traj.iloc[:1])[0]) if len(traj) else 0.0
-    return max(eps_rel * x0, eps_abs)
+    return max(_stored(row, "metrics", "eps_rel", 0.02) * x0,
+               _stored(row, "metrics", "eps_abs", 0.01))
 
 
-def _plant_param(row, name: str) -> float | None:
-    """Plant parameter ``name`` from the stored config, else the record's ``plant_<name>``."""
-    plant = _config(row).get("plant")
-    for v in (plant.get(name) if isinstance(plant, dict) else None, row.get(f"plant_{name}")):
-        f = _num(v, math.nan)
+def _stored(row, section: str, key: str, default: float) -> float:
+    """``key`` of the stored config's ``section``, else the record's ``<section>_<key>``;
+    ``default`` when neither is a finite number."""
+    sec = _config(row).get(section)
+    for v in (sec.get(key) if isinstance(sec, dict) else None, row.get(f"{section}_{key}")):
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            continue
         if math.isfinite(f):
             return f
-    return None
+    return default
 
 
 def link_length(row) -> tuple[float, str]:
     """Drawn passive-link length: 2d (free link) or l3 (PPR), from the run's config."""
     plant = "free_link" if str(row.get("plant")) == "free_link" else "ppr"
     cls, _, (name, factor) = ARMS[plant]
-    v, note = _plant_param(row, name), ""
-    if v is None:  # the plant's default
+    v, note = _stored(row, "plant", name, math.nan), ""
+    if math.isnan(v):  # the plant's default
         v = getattr(getattr(nhstab, cls)(), name)
         note = " (illustrative default; not in the record)"
     shown = f"{factor}{name}" if factor != 1 else name

@@ -1,8 +1,7 @@
 """SVG figures of a sweep's groups: settling-time ECDFs, success rates with their intervals,
 outcomes by initial condition and trajectory bands (every group on its own, on shared axes, in
 the colours of :func:`group_color`). Each figure function returns one standalone SVG document
-as a string; ``title`` (optional) is the figure title. Nothing here reads the store or simulates;
-plumbing in :mod:`reports._plot`.
+as a string. Nothing here reads the store or simulates; plumbing in :mod:`reports._plot`.
 """
 
 from __future__ import annotations
@@ -58,7 +57,7 @@ def group_color(i: int) -> str:
 
 
 def settling_ecdf(groups: Sequence[tuple[str, np.ndarray, int]], *,
-                  xlim: tuple[float, float] | None = None, title: str | None = None) -> str:
+                  xlim: tuple[float, float] | None = None) -> str:
     """Empirical distribution of settling times per group, on shared axes.
 
     For a group of n runs with settling times t₍₁₎ ≤ … ≤ t₍ₖ₎ of its k settled runs, the step
@@ -91,10 +90,10 @@ def settling_ecdf(groups: Sequence[tuple[str, np.ndarray, int]], *,
         P.axes_title(ax, "Settling time by group: share of each group's runs settled by t")
         fig.legend(loc="outside lower center",
                    ncols=P.legend_cols([g[0] + " 00 of 000 settled" for g in groups]))
-        return P.to_svg(fig, title)
+        return P.to_svg(fig)
 
 
-def success_interval_figure(frame: pd.DataFrame, *, title: str | None = None) -> str:
+def success_interval_figure(frame: pd.DataFrame) -> str:
     """Success rate per group with its 95 % interval (columns of
     :func:`reports.comparison.comparison_frame`: ``group``, ``settled``, ``n``,
     ``success_rate``, ``ci_low``, ``ci_high``; Clopper–Pearson, :mod:`reports.stats`).
@@ -123,7 +122,7 @@ def success_interval_figure(frame: pd.DataFrame, *, title: str | None = None) ->
         ax.set_xlabel("runs that settled (%), with the exact (Clopper–Pearson) 95% interval")
         P.axes_title(ax, "Success rate by group")
         ax.grid(axis="y", visible=False)
-        return P.to_svg(fig, title)
+        return P.to_svg(fig)
 
 
 #: above this many runs the region-of-attraction markers are one embedded image per panel
@@ -131,15 +130,14 @@ RASTER_MARKERS = 2000
 
 
 def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
-               order: Sequence[str] | None = None, ncols: int = 3,
-               lims: tuple[tuple[float, float], tuple[float, float]] | None = None,
-               title: str | None = None) -> str:
+               order: Sequence[str] | None = None,
+               lims: tuple[tuple[float, float], tuple[float, float]] | None = None) -> str:
     """Outcome by initial condition per group: one panel per group on the same axes, each run
     marked by its outcome, so two laws from the same initial conditions never hide each other.
 
     ``runs`` has ``status``, ``settled`` and the initial-condition columns ``x``, ``y`` (e.g.
     ``ic_x``, ``ic_theta``); ``labels`` is each run's group label, aligned with it; ``order``
-    the groups in panel order (default: first appearance), ``ncols`` per row; ``lims`` the axis
+    the groups in panel order (default: first appearance), three per row; ``lims`` the axis
     limits ((x0, x1), (y0, y1)), shared by several figures (default: the runs' range).
     """
     for c in (x, y):
@@ -150,7 +148,7 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
     xs_all = runs[x].to_numpy(dtype=float)
     ys_all = runs[y].to_numpy(dtype=float)
     lims = lims or (P.padded_range(xs_all), P.padded_range(ys_all))
-    ncols = max(1, min(ncols, len(order)))
+    ncols = max(1, min(3, len(order)))
     # thousands of markers as SVG elements weigh ~140 bytes each: draw them as one embedded
     # image instead (axes, ticks and text stay vector)
     raster = len(runs) > RASTER_MARKERS
@@ -179,12 +177,10 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
             if i + ncols >= len(order):
                 ax.set_xlabel(_ic_label(x))
         fig.legend(loc="outside lower center", ncols=len(OUTCOMES))
-        return P.to_svg(fig, title)
+        return P.to_svg(fig)
 
 
-def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None,
-                channels: Sequence[str] = ("norm_inf", "v1", "v2"),
-                title: str | None = None) -> str:
+def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None) -> str:
     """Median and 10–90 % band per group against time, one panel per channel.
 
     ``bands`` is :func:`reports.comparison.trajectory_bands`: per group and time bin the
@@ -194,7 +190,7 @@ def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None,
     if bands.empty:
         raise ValueError("band_figure: no bands given")
     order = list(order) if order is not None else list(dict.fromkeys(bands["group"]))
-    channels = [c for c in channels if f"{c}_q50" in bands.columns]
+    channels = [c for c in ("norm_inf", "v1", "v2") if f"{c}_q50" in bands.columns]
     with P.style():
         fig, axs = P.grid_figure(1, len(channels), height=2.7)
         for j, (ax, ch) in enumerate(zip(axs, channels, strict=True)):
@@ -214,4 +210,4 @@ def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None,
             P.axes_title(ax, f"{P.panel_letter(j)} {P.channel_label(ch)}: median, 10–90%")
             ax.set_ylabel(P.channel_ylabel(ch))
         fig.legend(loc="outside lower center", ncols=P.legend_cols(order))
-        return P.finish(axs, fig, title)
+        return P.finish(axs, fig, None)

@@ -347,7 +347,7 @@ def _differences(fa: pd.DataFrame, fb: pd.DataFrame, names: tuple[str, str]):
                 td = Cell(f"{100 * (vb - va):+.1f} pp", repr(vb - va), "num")
             else:
                 fa_, fb_ = np.isfinite(va), np.isfinite(vb)
-                big = max((abs(v) for v in (va, vb) if np.isfinite(v)), default=0.0)
+                big = max(abs(va), abs(vb))  # used only where both are finite
                 differs = (fa_ != fb_) or (fa_ and fb_ and abs(vb - va) > DIFFERENCE_RTOL * big)
                 ta, tb = (cell(c, v) if np.isfinite(v) else Cell("none", "", "na")
                           for v in (va, vb))
@@ -394,8 +394,8 @@ def build_compare_report(store, selections: Sequence[tuple[str, Sequence[str]]],
                 else dict.fromkeys(k for r in loaded for k in C.group_keys(r)))
     sides_g = [G.grouped(r, replace(opts, group_by=tuple(keys))) for r in loaded]
     both = pd.concat(loaded, ignore_index=True)
-    st = [v for g in sides_g for _, v, _ in g.settling() if len(v)]
-    t_max = max((float(np.max(v)) for v in st), default=1.0)
+    t_max = max((float(np.max(v)) for g in sides_g for _, v, _ in g.settling() if len(v)),
+                default=1.0)
     xlim = (0.0, t_max * 1.05)
     axes = opts.roa_axes or G.auto_roa(both)
     roa_lims = None
