@@ -178,17 +178,16 @@ def group_sections(g: Grouped, store, opts: ReportOptions, figs: Figures, *,
     return [sec]
 
 
-def sweep_context(g: Grouped, keys: Sequence[str], name: str, opts: ReportOptions, *,
-                   highlight=None, suffix: str = "") -> dict:
+def sweep_context(g: Grouped, name: str, opts: ReportOptions, *, highlight=None,
+                  suffix: str = "") -> dict:
     """Template context of one grouped selection: comparison table, group keys, the other
     keys one could group by, the runs' download and the paged per-run table."""
-    others = C.other_group_keys(g.runs, g.keys)
-    config = set(T.config_columns(g.runs))
+    keys, config = T.summary_keys(g.runs), set(T.config_columns(g.runs))
     fixed = C.per_group_constants(g.runs, g.keys, [k for k in keys if k in config])
     keys = [k for k in keys if k not in fixed]
     return {"comparison": _comparison_table(g.frame, g.keys, highlight=highlight),
-            "group_keys": g.keys, "other_keys": others, "n_groups": len(g.frame),
-            "group_config": _group_config(g, fixed),
+            "group_keys": g.keys, "other_keys": C.other_group_keys(g.runs, g.keys),
+            "n_groups": len(g.frame), "group_config": _group_config(g, fixed),
             "download": runs_download(g.runs, keys, slug(name) + "-runs"),
             "paged": _paged_table(g.runs, keys), "page_size": opts.page_size,
             "suffix": suffix}

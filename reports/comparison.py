@@ -81,8 +81,6 @@ def _independent(runs: pd.DataFrame, candidates: Sequence[str], keys: list[str])
     keys = list(keys)
     n_groups = _hashed(runs[keys]).drop_duplicates().shape[0] if keys else 1
     for c in candidates:
-        if c in keys:
-            continue
         n = _hashed(runs[[*keys, c]]).drop_duplicates().shape[0]
         if n > n_groups:
             keys.append(c)

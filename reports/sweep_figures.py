@@ -34,9 +34,7 @@ STATUS_OUTCOME = {"failed": "failed", "diverged": "diverged", "left_domain": "le
 
 def outcome(status: str, settled) -> str:
     """Outcome of one run: its status when it did not complete, else settled / not settled."""
-    if status in STATUS_OUTCOME:
-        return STATUS_OUTCOME[status]
-    return "settled" if _flag(settled) else "not settled"
+    return STATUS_OUTCOME.get(status) or ("settled" if _flag(settled) else "not settled")
 
 
 def outcomes(runs: pd.DataFrame) -> pd.Series:

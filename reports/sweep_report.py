@@ -23,7 +23,7 @@ from . import figures as F
 from . import page
 from ._plot import coinciding, has_channel, line_styles, padded_range
 from .reproduction import ADDED_LAWS
-from .tables import Cell, Table, cell, format_value, summary_keys, summary_table, varying_columns
+from .tables import Cell, Table, cell, format_value, summary_table, varying_columns
 
 __all__ = ["ReportOptions", "select_runs", "build_report", "build_compare_report",
            "DIFFERENCE_RTOL"]
@@ -78,12 +78,11 @@ class ReportOptions:
             raise ValueError(f"unknown report option(s) {', '.join(unknown)}"
                              f" (known: {', '.join(sorted(known))})")
         kw = dict(options)
-        for key in (f.name for f in fields(cls) if f.type == "int"):  # the integer options
-            if key in kw:
-                v = kw[key]
-                if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
-                    raise ValueError(f"report option {key} must be an integer >= 0, got {v!r}")
-                kw[key] = int(v)
+        for key in (f.name for f in fields(cls) if f.type == "int" and f.name in kw):
+            v = kw[key]
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
+                raise ValueError(f"report option {key} must be an integer >= 0, got {v!r}")
+            kw[key] = int(v)
         if kw.get("group_by") is not None:
             kw["group_by"] = _group_by(kw["group_by"])
         if kw.get("page_size", 1) < 1:
@@ -300,8 +299,7 @@ def build_report(store, run_ids: Sequence[str], *, title: str, command: str,
                                                                 sweep_id=sweep_id, grouped=True)}
     if n >= max(opts.sweep_threshold, 1):
         g = G.grouped(runs, opts)
-        keys = summary_keys(runs)
-        ctx.update(sweep=G.sweep_context(g, keys, title, opts),
+        ctx.update(sweep=G.sweep_context(g, title, opts),
                    sections=G.group_sections(g, store, opts, figs), summary=None)
     else:
         trajs = [page.run_trajectory(store, str(r)) for r in runs["run_id"]]
@@ -406,10 +404,9 @@ def build_compare_report(store, selections: Sequence[tuple[str, Sequence[str]]],
     figs = page.Figures()
     sides = []
     for i, (nm, g) in enumerate(zip(names, sides_g, strict=True)):
-        sk = summary_keys(g.runs)
         suffix = "-" + "ab"[i]
         sides.append({"name": nm, "n_runs": len(g.runs),
-                      "sweep": G.sweep_context(g, sk, f"{title} {nm}", opts, highlight=hl,
+                      "sweep": G.sweep_context(g, f"{title} {nm}", opts, highlight=hl,
                                                suffix=suffix),
                       "sections": G.group_sections(g, store, opts, figs, suffix=suffix,
                                                    xlim=xlim, roa_lims=roa_lims)})

@@ -10,7 +10,7 @@ sort script reads ``value``; empty values sort last.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -125,11 +125,9 @@ def _hashable(v):
     return v
 
 
-def varying_columns(runs: pd.DataFrame, candidates: Iterable[str] | None = None) -> list[str]:
+def varying_columns(runs: pd.DataFrame) -> list[str]:
     """Configuration columns whose value is not the same for every run of ``runs``."""
-    cols = config_columns(runs) if candidates is None else [c for c in candidates
-                                                            if c in runs.columns]
-    return [c for c in cols if _varies(runs[c])]
+    return [c for c in config_columns(runs) if _varies(runs[c])]
 
 
 def _varies(col: pd.Series) -> bool:
