@@ -34,9 +34,8 @@ _IC_COLUMNS = tuple(f"ic_{name}" for name in IC_NAMES)
 
 def auto_roa(runs: pd.DataFrame) -> tuple[str, str] | None:
     """The two ``ic_*`` columns with the most distinct values (None: fewer than two vary)."""
-    cand = [(runs[c].nunique(), -i, c) for i, c in enumerate(_IC_COLUMNS)
-            if c in runs.columns and runs[c].nunique() > 1]
-    cand.sort(reverse=True)
+    cand = sorted(((runs[c].nunique(), -i, c) for i, c in enumerate(_IC_COLUMNS)
+                   if c in runs.columns and runs[c].nunique() > 1), reverse=True)
     return (cand[0][2], cand[1][2]) if len(cand) >= 2 else None
 
 

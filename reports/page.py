@@ -126,9 +126,7 @@ def link_length(row) -> tuple[float, str]:
 
 def _git_sha() -> str:
     """HEAD of the checkout holding nhstab (``+dirty`` with tracked changes)."""
-    from nhstab import git_revision
-
-    sha, dirty = git_revision()
+    sha, dirty = nhstab.git_revision()
     return sha + ("+dirty" if dirty else "") if sha else "unknown (not a git checkout)"
 
 

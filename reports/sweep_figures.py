@@ -45,8 +45,7 @@ def outcomes(runs: pd.DataFrame) -> pd.Series:
 
 def _ic_label(col: str) -> str:
     name = col.removeprefix("ic_")
-    unit = P.UNITS.get(name)
-    return f"initial {P.channel_label(name)} ({unit})" if col.startswith("ic_") and unit else col
+    return f"initial {P.channel_ylabel(name)}" if name != col and name in P.UNITS else col
 
 
 def group_color(i: int) -> str:

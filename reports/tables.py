@@ -18,7 +18,7 @@ import pandas as pd
 
 from nhstab.store import STORE_COLUMNS
 
-from ._cells import _missing
+from ._cells import _flag, _missing
 
 __all__ = ["Cell", "Table", "format_value", "cell", "varying_columns", "config_columns",
            "summary_table", "summary_keys", "frame_table", "numeric_column", "label", "key_metrics",
@@ -137,12 +137,6 @@ def _varies(col: pd.Series) -> bool:
     return len({_hashable(v) for v in col}) > 1
 
 
-def _settled_flags(runs: pd.DataFrame) -> list[bool]:
-    if "settled" not in runs.columns:
-        return [bool(np.isfinite(v)) for v in runs["settling_s"].to_numpy(dtype=float)]
-    return [bool(v) if not _missing(v) else False for v in runs["settled"]]
-
-
 def frame_table(df: pd.DataFrame, keys: Sequence[str], *, labels: Sequence[str] | None = None,
                 settled: Sequence[bool] | None = None) -> Table:
     """Cells of the columns ``keys`` of ``df`` (headers ``labels``, default :func:`label` of
@@ -172,7 +166,7 @@ def summary_table(runs: pd.DataFrame) -> Table:
     identity columns (case, plant, law, fidelity, ...), status, the :func:`key_metrics` (one
     that is NaN for every run, e.g. forces without a ``physical`` run, left out), the other
     varying config (gains, IC, ...), run id."""
-    return frame_table(runs, summary_keys(runs), settled=_settled_flags(runs))
+    return frame_table(runs, summary_keys(runs), settled=[_flag(v) for v in runs["settled"]])
 
 
 def summary_keys(runs: pd.DataFrame) -> list[str]:
