@@ -36,11 +36,6 @@ def mpl():
     return matplotlib
 
 
-def ticker():
-    """matplotlib.ticker, imported on first use."""
-    return mpl().ticker
-
-
 _SUB = str.maketrans("0123456789", "₀₁₂₃₄₅₆₇₈₉")
 LINESTYLES = ("-", "--", ":", "-.")
 COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
@@ -74,11 +69,10 @@ def grid_figure(nrows: int, ncols: int, *, height: float | None = None, width: f
     """A figure of ``nrows`` x ``ncols`` axes, ``base + per_row * nrows`` inches high unless
     ``height`` is given."""
     fig = new_figure(width, height if height is not None else base + per_row * nrows)
-    axs = np.atleast_1d(fig.subplots(nrows, ncols, sharex=sharex, sharey=sharey,
-                                     squeeze=False)).ravel()
+    axs = fig.subplots(nrows, ncols, sharex=sharex, sharey=sharey, squeeze=False).ravel()
     for ax in axs:  # few ticks: tick artists are most of matplotlib's rendering time
-        ax.xaxis.set_major_locator(ticker().MaxNLocator(4))
-        ax.yaxis.set_major_locator(ticker().MaxNLocator(4))
+        ax.xaxis.set_major_locator(mpl().ticker.MaxNLocator(4))
+        ax.yaxis.set_major_locator(mpl().ticker.MaxNLocator(4))
     return fig, axs
 
 
@@ -103,31 +97,20 @@ def new_figure(width: float, height: float) -> Figure:
     return fig
 
 
+def style():
+    """The figures' rc settings, as a context manager: build a figure inside it."""
+    return mpl().rc_context(_RC)
+
+
 def to_svg(fig: Figure, title: str | None = None) -> str:
-    """Render a figure to a deterministic standalone SVG document.
-
-    Parameters
-    ----------
-    fig : matplotlib.figure.Figure
-        The figure (built inside :func:`style`, so the rc settings apply).
-    title : str, optional
-        The figure's title, above its panels.
-
-    Returns
-    -------
-    str
-        The SVG text: fixed hash salt for element ids, no date in the metadata.
-    """
+    """A figure (built inside :func:`style`) with its ``title`` above its panels, as a
+    deterministic standalone SVG document: fixed hash salt for element ids, no date."""
     if title:
         fig.suptitle(title, fontsize=9)
     buf = io.StringIO()
-    with mpl().rc_context(_RC):
+    with style():
         fig.savefig(buf, format="svg", metadata={"Date": None})
     return buf.getvalue()
-
-
-def style():
-    return mpl().rc_context(_RC)
 
 
 def channel_label(ch: str) -> str:
@@ -140,20 +123,19 @@ def channel_label(ch: str) -> str:
     m = re.fullmatch(r"([a-zA-Z]+)(\d+)", ch)
     if m:
         return m.group(1) + m.group(2).translate(_SUB)
-    return {"theta": "θ", "dtheta": "θ'", "dx": "x'", "dy": "y'", "f_x": "f_x", "f_y": "f_y",
-            "w_hat": "ŵ", "force_x": "force along x", "force_y": "force along y"}.get(ch, ch)
+    return {"theta": "θ", "dtheta": "θ'", "dx": "x'", "dy": "y'", "force_x": "force along x",
+            "force_y": "force along y"}.get(ch, ch)
 
 
+#: each channel's unit (the chained state's positions and velocities from its layout)
 UNITS = {
-    "x1": "chained units", "x3": "chained units", "x5": "chained units",
-    "x2": "chained units/s", "x4": "chained units/s", "x6": "chained units/s",
-    "v1": "chained units/s²", "v2": "chained units/s²", "w": "chained units/s²",
-    "d1": "chained units/s²", "d2": "chained units/s²", "d3": "chained units/s²",
-    "s1": "chained units", "s2": "chained units", "s3": "chained units",
+    **dict.fromkeys((*CHAINED_NAMES[::2], "s1", "s2", "s3"), "chained units"),
+    **dict.fromkeys(CHAINED_NAMES[1::2], "chained units/s"),
+    **dict.fromkeys(("v1", "v2", "w", "d1", "d2", "d3"), "chained units/s²"),
     "norm_inf": "log scale",
-    "x": "m", "y": "m", "theta": "rad", "dx": "m/s", "dy": "m/s", "dtheta": "rad/s",
-    "q1": "m", "q2": "m", "q3": "rad", "dq1": "m/s", "dq2": "m/s", "dq3": "rad/s",
-    "f_x": "N", "f_y": "N", "F_x": "N", "F_y": "N", "force_x": "N", "force_y": "N",
+    **dict.fromkeys(("x", "y", "q1", "q2"), "m"), **dict.fromkeys(("theta", "q3"), "rad"),
+    **dict.fromkeys(("dx", "dy", "dq1", "dq2"), "m/s"), "dtheta": "rad/s", "dq3": "rad/s",
+    **dict.fromkeys(("f_x", "f_y", "F_x", "F_y", "force_x", "force_y"), "N"),
 }
 
 
@@ -272,9 +254,9 @@ def log_axis(ax, kind: str, **kw) -> None:
     # no minor ticks: each is a full Tick artist, and a log axis over ten decades has ~80
     ax.set_yscale(kind, **kw)
     if kind == "log":
-        ax.yaxis.set_major_locator(ticker().LogLocator(numticks=6))
-    ax.yaxis.set_minor_locator(ticker().NullLocator())
-    ax.yaxis.set_major_formatter(ticker().FuncFormatter(tick_text))
+        ax.yaxis.set_major_locator(mpl().ticker.LogLocator(numticks=6))
+    ax.yaxis.set_minor_locator(mpl().ticker.NullLocator())
+    ax.yaxis.set_major_formatter(mpl().ticker.FuncFormatter(tick_text))
 
 
 def axes_title(ax, text: str) -> None:

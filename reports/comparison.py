@@ -57,12 +57,8 @@ def group_keys(runs: pd.DataFrame, group_by: Sequence[str] | None = None) -> lis
     other than initial conditions and seeds (:func:`is_monte_carlo_axis`) and keys with more
     than :data:`MAX_GROUP_VALUES` values; identity keys (case, plant, law, fidelity, ...) first;
     a key whose value follows from the keys already chosen (a gain of one law, NaN for the
-    other; the IC mapping that follows the fidelity) adds no group and is left out.
-
-    Raises
-    ------
-    ValueError
-        If a ``group_by`` column is not in the runs table.
+    other; the IC mapping that follows the fidelity) adds no group and is left out. A
+    ``group_by`` column not in the runs table is a ValueError.
     """
     if group_by is not None:
         keys = [str(k) for k in group_by]
@@ -85,8 +81,6 @@ def _independent(runs: pd.DataFrame, candidates: Sequence[str], keys: list[str])
     keys = list(keys)
     n_groups = _hashed(runs[keys]).drop_duplicates().shape[0] if keys else 1
     for c in candidates:
-        if c in keys:
-            continue
         n = _hashed(runs[[*keys, c]]).drop_duplicates().shape[0]
         if n > n_groups:
             keys.append(c)
@@ -98,17 +92,12 @@ def per_group_constants(runs: pd.DataFrame, keys: Sequence[str],
                         columns: Sequence[str]) -> list[str]:
     """Those of ``columns`` (other than ``keys``) that have one value within every group of
     ``keys``: they follow from the group (a law's gains) and need no per-run column."""
-    if not keys:
+    cols = [c for c in columns if c not in keys and c in runs.columns]
+    if not keys or not cols:
         return []
-    h = _hashed(runs[[*keys, *[c for c in columns if c not in keys]]])
-    grouped = h.groupby(list(keys), dropna=False, sort=False)
-    out = []
-    for c in columns:
-        if c in keys or c not in runs.columns:
-            continue
-        if (grouped[c].nunique(dropna=False) <= 1).all():
-            out.append(c)
-    return out
+    counts = (_hashed(runs[[*keys, *cols]]).groupby(list(keys), dropna=False, sort=False)[cols]
+              .nunique(dropna=False))
+    return [c for c in cols if (counts[c] <= 1).all()]
 
 
 def other_group_keys(runs: pd.DataFrame, keys: Sequence[str]) -> list[str]:
@@ -152,8 +141,7 @@ def _groups(runs: pd.DataFrame, keys: Sequence[str]) -> tuple[np.ndarray, list[t
     values = [tuple(runs[k].iloc[i] for k in keys) for i in first]
     order = sorted(range(len(values)), key=lambda j: [
         _sort_key(k, v) for k, v in zip(keys, values[j], strict=True)])
-    rank = np.empty(len(order), dtype=int)
-    rank[order] = np.arange(len(order))
+    rank = np.argsort(order)  # the inverse permutation: each group's place in the display
     values = [values[j] for j in order]
     labels = [" · ".join(format_value(k, v) for k, v in zip(keys, t, strict=True))
               for t in values]
@@ -172,12 +160,11 @@ def _q(x: np.ndarray, q: float) -> float:
     return float(np.quantile(x, q)) if len(x) else math.nan
 
 
-def comparison_frame(runs: pd.DataFrame, keys: Sequence[str], *,
-                     level: float = 0.95) -> pd.DataFrame:
+def comparison_frame(runs: pd.DataFrame, keys: Sequence[str]) -> pd.DataFrame:
     """One row per group: the numbers a reader compares.
 
     Columns: the group keys, ``group`` (label), ``n``, one count per outcome
-    (:data:`reports.figures.OUTCOMES`), ``success_rate`` (settled / n), ``ci_low``,
+    (:data:`reports.sweep_figures.OUTCOMES`), ``success_rate`` (settled / n), ``ci_low``,
     ``ci_high`` (Clopper–Pearson, :func:`reports.stats.clopper_pearson`), ``settling_median``,
     ``settling_iqr`` (q75 − q25), ``settling_p95`` over the group's *settled* runs (settling
     time as defined in technical notes §6; a run that did not settle has none; quantiles by
@@ -195,12 +182,11 @@ def comparison_frame(runs: pd.DataFrame, keys: Sequence[str], *,
         oc = out_all[sel]
         n = int(sel.sum())
         k = int((oc == "settled").sum())
-        lo, hi = clopper_pearson(k, n, level)
+        lo, hi = clopper_pearson(k, n)
         st = g.loc[oc == "settled", "settling_s"].to_numpy(dtype=float)
         st = st[np.isfinite(st)]
-        row = {**dict(zip(keys, values, strict=True)), "group": lab, "n": n}
-        for o in OUTCOMES:
-            row[o] = int((oc == o).sum())
+        row = {**dict(zip(keys, values, strict=True)), "group": lab, "n": n,
+               **{o: int((oc == o).sum()) for o in OUTCOMES}}
         row.update(success_rate=k / n if n else math.nan, ci_low=lo, ci_high=hi,
                    settling_median=_q(st, 0.5), settling_iqr=_q(st, 0.75) - _q(st, 0.25),
                    settling_p95=_q(st, 0.95))
@@ -216,7 +202,6 @@ def comparison_frame(runs: pd.DataFrame, keys: Sequence[str], *,
 
 
 def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
-                     quantiles: tuple[float, float, float] = (0.1, 0.5, 0.9),
                      max_points: int = 600) -> pd.DataFrame:
     """Per group and time bin, the 10 %, 50 % and 90 % quantiles of ‖x‖∞ and of v₁, v₂.
 
@@ -227,21 +212,12 @@ def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
     sample per run and bin when the output step is at least the bin width). A run that stopped
     early (diverged, left the domain) contributes up to its last sample; ``samples`` says how
     many samples a bin holds (counting distinct runs instead cost DuckDB a third more).
+    ``runs``' ``t_end`` sizes the bins when present; ``labels`` is each run's group label
+    (:func:`group_labels`), aligned with ``runs``.
 
-    Parameters
-    ----------
-    store : nhstab.store.Store
-    runs : pandas.DataFrame
-        The selection (``run_id``; ``t_end`` sizes the bins when present).
-    labels : pandas.Series
-        Each run's group label (:func:`group_labels`), aligned with ``runs``.
-
-    Returns
-    -------
-    pandas.DataFrame
-        Columns ``group``, ``t`` (bin centre), ``samples`` and ``<channel>_q10``,
-        ``<channel>_q50``, ``<channel>_q90`` for each of :data:`BAND_CHANNELS`; empty when no
-        run of the selection has a stored trajectory.
+    Returns columns ``group``, ``t`` (bin centre), ``samples`` and ``<channel>_q10``,
+    ``_q50``, ``_q90`` for each of :data:`BAND_CHANNELS`; empty when no run of the selection
+    has a stored trajectory.
     """
     if "t" not in store.query("SELECT * FROM trajectories LIMIT 0").columns:
         return pd.DataFrame()  # no trajectory stored at all (sim.store_trajectory=false)
@@ -254,10 +230,8 @@ def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
     width = t_max / max(int(max_points), 1)
     groups = list(dict.fromkeys(labels))
     norm = "greatest(" + ", ".join(f"abs({c})" for c in STATE_CHANNELS) + ")"
-    names = ("q10", "q50", "q90")
-    qlist = "[" + ", ".join(repr(float(q)) for q in quantiles) + "]"
     # one list-valued quantile per channel: DuckDB sorts each group's values once
-    qcols = ", ".join(f"quantile_cont({ch}, {qlist}) AS {ch}_q" for ch in BAND_CHANNELS)
+    qcols = ", ".join(f"quantile_cont({ch}, [0.1, 0.5, 0.9]) AS {ch}_q" for ch in BAND_CHANNELS)
     sql = ("WITH g AS (SELECT unnest(?) AS run_id, unnest(?) AS grp), "
            f"s AS (SELECT g.grp, least(floor(tr.t / {width!r}), {int(max_points) - 1}) AS bin, "
            f"{norm} AS norm_inf, tr.v1, tr.v2 FROM trajectories tr "
@@ -268,11 +242,10 @@ def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
     if df.empty:
         return pd.DataFrame()
     for ch in BAND_CHANNELS:
-        q = np.array([list(v) if v is not None else [np.nan] * 3 for v in df[f"{ch}_q"]],
+        q = np.array([list(v) if v is not None else [np.nan] * 3 for v in df.pop(f"{ch}_q")],
                      dtype=float).reshape(len(df), 3)
-        for j, name in enumerate(names):
+        for j, name in enumerate(("q10", "q50", "q90")):
             df[f"{ch}_{name}"] = q[:, j]
-        df = df.drop(columns=[f"{ch}_q"])
     df.insert(0, "group", [groups[int(i)] for i in df["grp"]])
     df.insert(1, "t", (df["bin"].to_numpy(dtype=float) + 0.5) * width)
     return df.drop(columns=["grp", "bin"]).reset_index(drop=True)

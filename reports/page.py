@@ -78,57 +78,46 @@ def run_trajectory(store, run_id: str) -> pd.DataFrame | None:
     return traj.sort_values("t", kind="stable").reset_index(drop=True)
 
 
-def _num(v, default: float) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        return default
-    return f if math.isfinite(f) else default
-
-
 def _config(row) -> dict:
-    cfg = row.get("config") if hasattr(row, "get") else None
-    if isinstance(cfg, dict):
-        return cfg
-    if isinstance(cfg, str) and cfg:
+    """The run's stored config (a dict or its JSON text); {} when there is none readable."""
+    cfg = row.get("config")
+    if isinstance(cfg, str):
         try:
-            out = json.loads(cfg)
+            cfg = json.loads(cfg)
         except ValueError:
             return {}
-        return out if isinstance(out, dict) else {}
-    return {}
+    return cfg if isinstance(cfg, dict) else {}
 
 
 def settling_band(row, traj: pd.DataFrame) -> float:
     """max(eps_rel·‖x(0)‖∞, eps_abs), the run's settling band, with eps_rel and eps_abs from its
     stored config (notes §6; the simulator's defaults 0.02 and 0.01 when the record has
     neither)."""
-    cfg = _config(row)
-    metrics = cfg.get("metrics", {}) if isinstance(cfg.get("metrics"), dict) else {}
-    eps_rel = _num(metrics.get("eps_rel", row.get("metrics_eps_rel")), 0.02)
-    eps_abs = _num(metrics.get("eps_abs", row.get("metrics_eps_abs")), 0.01)
     x0 = float(norm_inf(traj.iloc[:1])[0]) if len(traj) else 0.0
-    return max(eps_rel * x0, eps_abs)
+    return max(_stored(row, "metrics", "eps_rel", 0.02) * x0,
+               _stored(row, "metrics", "eps_abs", 0.01))
 
 
-def _plant_param(row, name: str) -> float | None:
-    cfg = _config(row)
-    plant = cfg.get("plant") if isinstance(cfg.get("plant"), dict) else {}
-    for v in (plant.get(name), plant.get("params", {}).get(name)
-              if isinstance(plant.get("params"), dict) else None,
-              row.get(f"plant_{name}"), row.get(f"plant.{name}"), row.get(name)):
-        f = _num(v, math.nan)
+def _stored(row, section: str, key: str, default: float) -> float:
+    """``key`` of the stored config's ``section``, else the record's ``<section>_<key>``;
+    ``default`` when neither is a finite number."""
+    sec = _config(row).get(section)
+    for v in (sec.get(key) if isinstance(sec, dict) else None, row.get(f"{section}_{key}")):
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            continue
         if math.isfinite(f):
             return f
-    return None
+    return default
 
 
 def link_length(row) -> tuple[float, str]:
     """Drawn passive-link length: 2d (free link) or l3 (PPR), from the run's config."""
     plant = "free_link" if str(row.get("plant")) == "free_link" else "ppr"
     cls, _, (name, factor) = ARMS[plant]
-    v, note = _plant_param(row, name), ""
-    if v is None:  # the plant's default
+    v, note = _stored(row, "plant", name, math.nan), ""
+    if math.isnan(v):  # the plant's default
         v = getattr(getattr(nhstab, cls)(), name)
         note = " (illustrative default; not in the record)"
     shown = f"{factor}{name}" if factor != 1 else name
@@ -137,9 +126,7 @@ def link_length(row) -> tuple[float, str]:
 
 def _git_sha() -> str:
     """HEAD of the checkout holding nhstab (``+dirty`` with tracked changes)."""
-    from nhstab import git_revision
-
-    sha, dirty = git_revision()
+    sha, dirty = nhstab.git_revision()
     return sha + ("+dirty" if dirty else "") if sha else "unknown (not a git checkout)"
 
 
@@ -153,33 +140,16 @@ def provenance_groups(runs: pd.DataFrame) -> Table:
         keyed = runs[cols].astype(object).where(runs[cols].notna(), "—").astype(str)
         df = (keyed.groupby(cols, sort=True, dropna=False).size().rename("runs")
               .reset_index().sort_values("runs", ascending=False, kind="stable"))
-    keys = [*cols, "runs"]
-    return frame_table(df.reset_index(drop=True), keys)
+    return frame_table(df.reset_index(drop=True), [*cols, "runs"])
 
 
 def render_provenance(command: str, runs: pd.DataFrame, *, sweep_id: str | None = None,
                       extra: Sequence[str] = (), grouped: bool = False) -> dict[str, Any]:
-    """The provenance block: package version, source hash, git SHA, command, runs' ids.
-
-    Parameters
-    ----------
-    command : str
-        The command line that made the report.
-    runs : pandas.DataFrame
-        The selected runs; their ids and stored provenance columns are listed.
-    sweep_id : str, optional
-        The sweep the runs come from.
-    extra : sequence of str
-        Further columns to list beside each id (e.g. case, fidelity).
-    grouped : bool
-        List each distinct stored provenance once with its run count
-        (:func:`provenance_groups`) instead of one row per run.
-
-    Returns
-    -------
-    dict
-        Template context.
-    """
+    """The provenance block's template context: package version, source hash, git SHA, the
+    ``command`` that made the report, the ``sweep_id`` the runs come from, and each run's id
+    and stored provenance, with the ``extra`` columns beside it (e.g. case, fidelity); or, when
+    ``grouped``, each distinct stored provenance once with its run count
+    (:func:`provenance_groups`)."""
     out = {
         "nhstab_version": nhstab.__version__,
         "source_hash": nhstab.source_hash(),
@@ -195,10 +165,8 @@ def render_provenance(command: str, runs: pd.DataFrame, *, sweep_id: str | None 
                 "note": "The code the runs were stored with, each distinct version, source hash"
                 " and git SHA once with its number of runs (each run's id is in the runs table"
                 " and its download):"}
-    cols = [c for c in extra if c in runs.columns]
-    cols += [c for c in RUN_PROVENANCE if c in runs.columns and c not in cols]
-    keys = ["run_id", *cols]
-    return {**out, "runs": frame_table(runs, keys),
+    cols = [c for c in dict.fromkeys([*extra, *RUN_PROVENANCE]) if c in runs.columns]
+    return {**out, "runs": frame_table(runs, ["run_id", *cols]),
             "caption": "Stored runs and their provenance",
             "note": "Each run's id and the code that produced it, as stored with the run:"}
 
@@ -213,41 +181,22 @@ def inline_svg(svg: str, prefix: str, *, label: str = "") -> Markup:
     parser knows SVG; the namespace URIs would be the page's only ``http://`` strings), drops
     the global ``<style>`` (the page's CSS scopes it to figures), prefixes every element id with
     ``prefix`` so several figures never share one, and keeps the size and ``viewBox`` (the
-    page's CSS shows it at the width of its column).
-
-    Parameters
-    ----------
-    svg : str
-        Output of a :mod:`reports.figures` function.
-    prefix : str
-        Unique per figure on the page (``[A-Za-z][A-Za-z0-9-]*``).
-    label : str
-        Accessible name of the figure (escaped).
-
-    Returns
-    -------
-    markupsafe.Markup
+    page's CSS shows it at the width of its column). ``prefix`` is unique per figure on the
+    page (``[A-Za-z][A-Za-z0-9-]*``); ``label`` is the figure's accessible name (escaped).
     """
     if not re.fullmatch(r"[A-Za-z][A-Za-z0-9-]*", prefix):
         raise ValueError(f"inline_svg: bad id prefix {prefix!r}")
-    start = svg.find("<svg")
-    if start < 0:
+    root = _ROOT_SVG.search(svg)
+    if root is None:
         raise ValueError("inline_svg: not an SVG document")
-    s = svg[start:]
+    s = svg[root.end():]
     s = re.sub(r"<metadata>.*?</metadata>\s*", "", s, flags=re.S)
     s = re.sub(r"<!--.*?-->\s*", "", s, flags=re.S)
     s = re.sub(r"<style[^>]*>.*?</style>\s*", "", s, flags=re.S)
     s = re.sub(r"<defs>\s*</defs>\s*", "", s)
-    root = _ROOT_SVG.match(s)
-    if root is None:  # pragma: no cover - find() above found it
-        raise ValueError("inline_svg: not an SVG document")
-    attrs = ""
-    for name in ("width", "height", "viewBox"):
-        m = re.search(rf'\s{name}="([^"]+)"', root.group(0))
-        if m:
-            attrs += f' {name}="{m.group(1)}"'
-    aria = str(Markup.escape(label))
-    s = f'<svg{attrs} role="img" aria-label="{aria}">' + s[root.end():]
+    attrs = "".join(f' {m.group(1)}="{m.group(2)}"' for m in re.finditer(
+        r'\s(width|height|viewBox)="([^"]+)"', root.group(0)))
+    s = f'<svg{attrs} role="img" aria-label="{Markup.escape(label)}">' + s
     s = re.sub(r'\bid="([^"]+)"', lambda m: f'id="{prefix}-{m.group(1)}"', s)
     s = re.sub(r'((?:xlink:)?href)="#([^"]+)"', lambda m: f'{m.group(1)}="#{prefix}-{m.group(2)}"',
                s)

@@ -1,8 +1,7 @@
 """SVG figures of a sweep's groups: settling-time ECDFs, success rates with their intervals,
 outcomes by initial condition and trajectory bands (every group on its own, on shared axes, in
 the colours of :func:`group_color`). Each figure function returns one standalone SVG document
-as a string; ``title`` (optional) is the figure title. Nothing here reads the store or simulates;
-plumbing in :mod:`reports._plot`.
+as a string. Nothing here reads the store or simulates; plumbing in :mod:`reports._plot`.
 """
 
 from __future__ import annotations
@@ -12,41 +11,22 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
+from . import _plot as P
 from ._cells import _flag
-from ._plot import (
-    COLORS,
-    LINESTYLES,
-    UNITS,
-    WIDTH,
-    axes_title,
-    channel_label,
-    channel_ylabel,
-    finish,
-    grid_figure,
-    legend_cols,
-    log_axis,
-    new_figure,
-    padded_range,
-    panel_grid,
-    panel_letter,
-    style,
-    ticker,
-    to_svg,
-)
 
 __all__ = ["OUTCOMES", "STATUS_OUTCOME", "outcome", "outcomes", "group_color", "settling_ecdf",
            "success_interval_figure", "roa_panels", "band_figure", "RASTER_MARKERS"]
 
-#: outcome of a run, in display order; a run that did not settle is an outcome, not a number
-OUTCOMES = ("settled", "not settled", "diverged", "left domain", "failed")
-_OUTCOME_STYLE = {  # colour-blind safe (Dark2) and a distinct marker each, for print
+#: the outcomes of a run in display order (a run that did not settle is an outcome, not a
+#: number), each with a colour (colour-blind safe, Dark2) and a distinct marker, for print
+_OUTCOME_STYLE = {
     "settled": ("#1b9e77", "o"),
     "not settled": ("#d95f02", "X"),
     "diverged": ("#7570b3", "^"),
     "left domain": ("#e7298a", "s"),
     "failed": ("#666666", "D"),
 }
-
+OUTCOMES = tuple(_OUTCOME_STYLE)
 
 #: the outcome of a run whose status says it did not complete
 STATUS_OUTCOME = {"failed": "failed", "diverged": "diverged", "left_domain": "left domain"}
@@ -54,9 +34,7 @@ STATUS_OUTCOME = {"failed": "failed", "diverged": "diverged", "left_domain": "le
 
 def outcome(status: str, settled) -> str:
     """Outcome of one run: its status when it did not complete, else settled / not settled."""
-    if status in STATUS_OUTCOME:
-        return STATUS_OUTCOME[status]
-    return "settled" if _flag(settled) else "not settled"
+    return STATUS_OUTCOME.get(status) or ("settled" if _flag(settled) else "not settled")
 
 
 def outcomes(runs: pd.DataFrame) -> pd.Series:
@@ -67,17 +45,16 @@ def outcomes(runs: pd.DataFrame) -> pd.Series:
 
 def _ic_label(col: str) -> str:
     name = col.removeprefix("ic_")
-    unit = UNITS.get(name)
-    return f"initial {channel_label(name)} ({unit})" if col.startswith("ic_") and unit else col
+    return f"initial {P.channel_ylabel(name)}" if name != col and name in P.UNITS else col
 
 
 def group_color(i: int) -> str:
     """The colour of the i-th group, the same in every figure of a page."""
-    return COLORS[i % len(COLORS)]
+    return P.COLORS[i % len(P.COLORS)]
 
 
 def settling_ecdf(groups: Sequence[tuple[str, np.ndarray, int]], *,
-                  xlim: tuple[float, float] | None = None, title: str | None = None) -> str:
+                  xlim: tuple[float, float] | None = None) -> str:
     """Empirical distribution of settling times per group, on shared axes.
 
     For a group of n runs with settling times t₍₁₎ ≤ … ≤ t₍ₖ₎ of its k settled runs, the step
@@ -85,17 +62,13 @@ def settling_ecdf(groups: Sequence[tuple[str, np.ndarray, int]], *,
     (settling time as in technical notes §6). A run that did not settle has no time; it keeps the
     curve below 1, which ends at the group's success rate k / n.
 
-    Parameters
-    ----------
-    groups : sequence of (label, settling times of the settled runs, n)
-        One entry per group, in display order.
-    xlim : (float, float), optional
-        Time axis (shared by several figures); default 0 to the largest time.
+    ``groups``: (label, settling times of the settled runs, n) per group, in display order;
+    ``xlim``: the time axis, shared by several figures (default 0 to the largest time).
     """
     if not groups:
         raise ValueError("settling_ecdf: no groups given")
-    with style():
-        fig = new_figure(WIDTH, 2.9)
+    with P.style():
+        fig = P.new_figure(P.WIDTH, 2.9)
         ax = fig.subplots()
         t_max = max((float(np.max(s)) for _, s, _ in groups if len(s)), default=1.0)
         hi = xlim[1] if xlim else max(t_max * 1.05, 1e-9)
@@ -105,19 +78,19 @@ def settling_ecdf(groups: Sequence[tuple[str, np.ndarray, int]], *,
             xs = np.concatenate([[0.0], st, [hi]])
             ys = np.concatenate([[0.0], np.arange(1, k + 1) / max(n, 1), [k / max(n, 1)]])
             ax.step(xs, 100 * ys, where="post", color=group_color(i),
-                    ls=LINESTYLES[i // len(COLORS) % 4],
+                    ls=P.LINESTYLES[i // len(P.COLORS) % 4],
                     label=f"{lab}: {k} of {n} settled")
         ax.set_xlim(*(xlim or (0.0, hi)))
         ax.set_ylim(0, 102)
         ax.set_xlabel("settling time t (s)")
         ax.set_ylabel("runs settled by t (%)")
-        axes_title(ax, "Settling time by group: share of each group's runs settled by t")
-        fig.legend(loc="outside lower center", ncols=legend_cols([g[0] + " 00 of 000 settled"
-                                                                  for g in groups]))
-        return to_svg(fig, title)
+        P.axes_title(ax, "Settling time by group: share of each group's runs settled by t")
+        fig.legend(loc="outside lower center",
+                   ncols=P.legend_cols([g[0] + " 00 of 000 settled" for g in groups]))
+        return P.to_svg(fig)
 
 
-def success_interval_figure(frame: pd.DataFrame, *, title: str | None = None) -> str:
+def success_interval_figure(frame: pd.DataFrame) -> str:
     """Success rate per group with its 95 % interval (columns of
     :func:`reports.comparison.comparison_frame`: ``group``, ``settled``, ``n``,
     ``success_rate``, ``ci_low``, ``ci_high``; Clopper–Pearson, :mod:`reports.stats`).
@@ -128,8 +101,8 @@ def success_interval_figure(frame: pd.DataFrame, *, title: str | None = None) ->
     rate = 100 * frame["success_rate"].to_numpy(dtype=float)
     lo = 100 * frame["ci_low"].to_numpy(dtype=float)
     hi = 100 * frame["ci_high"].to_numpy(dtype=float)
-    with style():
-        fig = new_figure(WIDTH, 0.9 + 0.3 * len(labels))
+    with P.style():
+        fig = P.new_figure(P.WIDTH, 0.9 + 0.3 * len(labels))
         ax = fig.subplots()
         y = np.arange(len(labels))
         ax.barh(y, rate, color=[group_color(i) for i in range(len(labels))], alpha=0.55)
@@ -142,11 +115,11 @@ def success_interval_figure(frame: pd.DataFrame, *, title: str | None = None) ->
             ax.annotate(f"{r:.0f}% ({k} of {n}; 95% CI {a:.0f}–{b:.0f}%)", (b, yi),
                         xytext=(4, 0), textcoords="offset points", va="center", fontsize=7)
         ax.set_xlim(0, 160)
-        ax.xaxis.set_major_locator(ticker().FixedLocator([0, 25, 50, 75, 100]))
+        ax.xaxis.set_major_locator(P.mpl().ticker.FixedLocator([0, 25, 50, 75, 100]))
         ax.set_xlabel("runs that settled (%), with the exact (Clopper–Pearson) 95% interval")
-        axes_title(ax, "Success rate by group")
+        P.axes_title(ax, "Success rate by group")
         ax.grid(axis="y", visible=False)
-        return to_svg(fig, title)
+        return P.to_svg(fig)
 
 
 #: above this many runs the region-of-attraction markers are one embedded image per panel
@@ -154,26 +127,15 @@ RASTER_MARKERS = 2000
 
 
 def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
-               order: Sequence[str] | None = None, ncols: int = 3,
-               lims: tuple[tuple[float, float], tuple[float, float]] | None = None,
-               title: str | None = None) -> str:
+               order: Sequence[str] | None = None,
+               lims: tuple[tuple[float, float], tuple[float, float]] | None = None) -> str:
     """Outcome by initial condition per group: one panel per group on the same axes, each run
     marked by its outcome, so two laws from the same initial conditions never hide each other.
 
-    Parameters
-    ----------
-    runs : pandas.DataFrame
-        Runs table (``status``, ``settled``, ``x``, ``y``).
-    labels : pandas.Series
-        Each run's group label, aligned with ``runs``.
-    x, y : str
-        Initial-condition columns (e.g. ``ic_x``, ``ic_theta``).
-    order : sequence of str, optional
-        Groups in panel order (default: first appearance).
-    ncols : int
-        Panels per row.
-    lims : ((x0, x1), (y0, y1)), optional
-        Axis limits (shared by several figures); default the runs' range.
+    ``runs`` has ``status``, ``settled`` and the initial-condition columns ``x``, ``y`` (e.g.
+    ``ic_x``, ``ic_theta``); ``labels`` is each run's group label, aligned with it; ``order``
+    the groups in panel order (default: first appearance), three per row; ``lims`` the axis
+    limits ((x0, x1), (y0, y1)), shared by several figures (default: the runs' range).
     """
     for c in (x, y):
         if c not in runs.columns:
@@ -182,14 +144,14 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
     out = outcomes(runs)
     xs_all = runs[x].to_numpy(dtype=float)
     ys_all = runs[y].to_numpy(dtype=float)
-    lims = lims or (padded_range(xs_all), padded_range(ys_all))
-    ncols = max(1, min(ncols, len(order)))
+    lims = lims or (P.padded_range(xs_all), P.padded_range(ys_all))
+    ncols = max(1, min(3, len(order)))
     # thousands of markers as SVG elements weigh ~140 bytes each: draw them as one embedded
     # image instead (axes, ticks and text stay vector)
     raster = len(runs) > RASTER_MARKERS
-    with style():
-        fig, axs = panel_grid(len(order), ncols, width=WIDTH if ncols > 1 else WIDTH * 0.6,
-                              base=0.5, per_row=2.3, sharex=True, sharey=True)
+    with P.style():
+        fig, axs = P.panel_grid(len(order), ncols, width=P.WIDTH * (1 if ncols > 1 else 0.6),
+                                base=0.5, per_row=2.3, sharex=True, sharey=True)
         if raster:
             fig.set_dpi(150)
         seen = set()
@@ -204,21 +166,18 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
                                label=o if o not in seen else None)
                     seen.add(o)
             k = int((in_g & (out == "settled").to_numpy()).sum())
-            axes_title(ax, f"{panel_letter(i)} {g}: {k} of {int(in_g.sum())} settled")
+            P.axes_title(ax, f"{P.panel_letter(i)} {g}: {k} of {int(in_g.sum())} settled")
             ax.set_xlim(*lims[0])
             ax.set_ylim(*lims[1])
-        for k, ax in enumerate(axs):
-            if k % ncols == 0:
+            if i % ncols == 0:
                 ax.set_ylabel(_ic_label(y))
-            if k + ncols >= len(order):
+            if i + ncols >= len(order):
                 ax.set_xlabel(_ic_label(x))
         fig.legend(loc="outside lower center", ncols=len(OUTCOMES))
-        return to_svg(fig, title)
+        return P.to_svg(fig)
 
 
-def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None,
-                channels: Sequence[str] = ("norm_inf", "v1", "v2"),
-                title: str | None = None) -> str:
+def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None) -> str:
     """Median and 10–90 % band per group against time, one panel per channel.
 
     ``bands`` is :func:`reports.comparison.trajectory_bands`: per group and time bin the
@@ -228,9 +187,9 @@ def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None,
     if bands.empty:
         raise ValueError("band_figure: no bands given")
     order = list(order) if order is not None else list(dict.fromkeys(bands["group"]))
-    channels = [c for c in channels if f"{c}_q50" in bands.columns]
-    with style():
-        fig, axs = grid_figure(1, len(channels), height=2.7)
+    channels = [c for c in ("norm_inf", "v1", "v2") if f"{c}_q50" in bands.columns]
+    with P.style():
+        fig, axs = P.grid_figure(1, len(channels), height=2.7)
         for j, (ax, ch) in enumerate(zip(axs, channels, strict=True)):
             for i, g in enumerate(order):
                 b = bands[bands["group"] == g]
@@ -244,8 +203,8 @@ def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None,
                 ax.fill_between(t, lo, hi, color=group_color(i), alpha=0.18, linewidth=0)
                 ax.plot(t, med, color=group_color(i), lw=1.1, label=g if j == 0 else None)
             if ch == "norm_inf":
-                log_axis(ax, "log")
-            axes_title(ax, f"{panel_letter(j)} {channel_label(ch)}: median, 10–90%")
-            ax.set_ylabel(channel_ylabel(ch))
-        fig.legend(loc="outside lower center", ncols=legend_cols(order))
-        return finish(axs, fig, title)
+                P.log_axis(ax, "log")
+            P.axes_title(ax, f"{P.panel_letter(j)} {P.channel_label(ch)}: median, 10–90%")
+            ax.set_ylabel(P.channel_ylabel(ch))
+        fig.legend(loc="outside lower center", ncols=P.legend_cols(order))
+        return P.finish(axs, fig, None)

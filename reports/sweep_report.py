@@ -1,17 +1,8 @@
 """The sweep report of stored runs (``nhstab report``, issue 5) and two selections side by
-side (``nhstab report --compare``); pages built with :mod:`reports.page`.
-
-Which figures a comparison report shows depends on what the runs have
-(:class:`ReportOptions` holds the thresholds):
-
-* fewer runs than ``sweep_threshold``: overlays of all runs on shared axes (‖x‖∞, positions,
-  inputs; surfaces when a run has them; disturbance estimates when a run has them), and, for a
-  selection of at most ``detail_runs`` runs, the thesis-style figures of each run (positions and
-  velocities, inputs and forces, sliding surfaces for sliding-mode laws, disturbance against
-  estimate, and the arm's motion at ``physical`` fidelity);
-* ``sweep_threshold`` runs or more: the runs in groups (:mod:`reports._groups`): the comparison
-  table, settling-time ECDFs, success rates with their intervals, the outcome of each run over
-  two initial-condition coordinates per group, and trajectory bands where they are stored.
+side (``nhstab report --compare``); pages built with :mod:`reports.page`. Which figures a page
+shows follows what the runs have and :class:`ReportOptions`' thresholds (docs/reports.md):
+overlays and per-run figures for a few runs, the runs in groups (:mod:`reports._groups`) from
+``sweep_threshold`` runs on.
 """
 
 from __future__ import annotations
@@ -26,35 +17,16 @@ import pandas as pd
 
 import nhstab
 
+from . import _groups as G
 from . import comparison as C
 from . import figures as F
-from ._groups import (
-    auto_roa,
-    comparison_columns,
-    constant_config,
-    group_sections,
-    grouped,
-    pct,
-    sweep_context,
-)
+from . import page
 from ._plot import coinciding, has_channel, line_styles, padded_range
-from .page import (
-    Figures,
-    Section,
-    env,
-    link_length,
-    load_runs,
-    render_provenance,
-    run_trajectory,
-    settling_band,
-    write_page,
-)
 from .reproduction import ADDED_LAWS
-from .tables import Cell, Table, cell, format_value, summary_keys, summary_table, varying_columns
+from .tables import Cell, Table, cell, format_value, summary_table, varying_columns
 
 __all__ = ["ReportOptions", "select_runs", "build_report", "build_compare_report",
            "DIFFERENCE_RTOL"]
-
 
 
 @dataclass(frozen=True)
@@ -106,12 +78,11 @@ class ReportOptions:
             raise ValueError(f"unknown report option(s) {', '.join(unknown)}"
                              f" (known: {', '.join(sorted(known))})")
         kw = dict(options)
-        for key in (f.name for f in fields(cls) if f.type == "int"):  # the integer options
-            if key in kw:
-                v = kw[key]
-                if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
-                    raise ValueError(f"report option {key} must be an integer >= 0, got {v!r}")
-                kw[key] = int(v)
+        for key in (f.name for f in fields(cls) if f.type == "int" and f.name in kw):
+            v = kw[key]
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
+                raise ValueError(f"report option {key} must be an integer >= 0, got {v!r}")
+            kw[key] = int(v)
         if kw.get("group_by") is not None:
             kw["group_by"] = _group_by(kw["group_by"])
         if kw.get("page_size", 1) < 1:
@@ -135,23 +106,19 @@ def _group_by(v) -> tuple[str, ...]:
                      f" separated by commas), got {v!r}")
 
 
+#: the columns a selection is ordered by, in that order (the thesis's laws before the added)
+_ORDER_COLUMNS = ("case", "controller", "fidelity", "ic_mapping", "adaptation", "run_id")
+
+
 def _ordered(runs: pd.DataFrame) -> pd.DataFrame:
-    """Runs sorted by case, law, fidelity (thesis, chained, physical), mapping, adaptation, id."""
+    """Runs sorted by :data:`_ORDER_COLUMNS`, fidelity as thesis, chained, physical."""
     fid = {f: i for i, f in enumerate(nhstab.FIDELITIES)}
-    keys = pd.DataFrame({
-        "case": runs["case"].fillna("").astype(str) if "case" in runs else "",
-        "added": runs["controller"].isin(ADDED_LAWS) if "controller" in runs else False,
-        "controller": runs["controller"].fillna("").astype(str) if "controller" in runs else "",
-        "fidelity": runs["fidelity"].map(fid).fillna(9) if "fidelity" in runs else 0,
-        "ic_mapping": runs["ic_mapping"].fillna("").astype(str) if "ic_mapping" in runs else "",
-        "adaptation": runs["adaptation"].fillna("").astype(str) if "adaptation" in runs else "",
-        "run_id": runs["run_id"].astype(str),
-    }, index=runs.index)
-    order = keys.sort_values(list(keys.columns), kind="stable").index
-    return runs.loc[order]
-
-
-_ORDER_COLUMNS = ("run_id", "case", "controller", "fidelity", "ic_mapping", "adaptation")
+    keys = pd.DataFrame(index=runs.index)
+    for c in (c for c in _ORDER_COLUMNS if c in runs):
+        if c == "controller":
+            keys["added"] = runs[c].isin(ADDED_LAWS)
+        keys[c] = runs[c].map(fid).fillna(9) if c == "fidelity" else runs[c].fillna("").astype(str)
+    return runs.loc[keys.sort_values(list(keys.columns), kind="stable").index]
 
 
 def _order_columns(store, where: str | None) -> pd.DataFrame:
@@ -165,44 +132,23 @@ def _order_columns(store, where: str | None) -> pd.DataFrame:
 
 def select_runs(store, *, sweep: str | None = None, where: str | None = None,
                 run_ids: Sequence[str] | None = None) -> list[str]:
-    """Run ids of a selection: a sweep, an SQL condition on the ``runs`` view, explicit ids.
+    """Run ids of a selection: a ``sweep`` id, a ``where`` SQL condition on the ``runs`` view
+    (e.g. ``"fidelity = 'physical' AND settled"``), explicit ``run_ids``.
 
-    Criteria combine (a run must meet all that are given); none selects every stored run.
-
-    Parameters
-    ----------
-    store : nhstab.store.Store
-        The results store.
-    sweep : str, optional
-        A sweep id (``store.sweep_run_ids``); its order is kept.
-    where : str, optional
-        SQL condition on the ``runs`` view, e.g. ``"fidelity = 'physical' AND settled"``.
-    run_ids : sequence of str, optional
-        Explicit ids; their order is kept. An id not in the store is an error.
-
-    Returns
-    -------
-    list of str
-        The selected ids (order: ``run_ids``, else the sweep's, else by case, law, fidelity,
-        IC mapping, adaptation and run id).
-
-    Raises
-    ------
-    ValueError
-        If an explicit id is not stored.
+    Criteria combine (a run must meet all that are given); none selects every stored run. The
+    order is that of ``run_ids``, else the sweep's, else by case, law, fidelity, IC mapping,
+    adaptation and run id. An explicit id not in the store is a ValueError.
     """
-    runs = _order_columns(store, where)
-    ids = list(dict.fromkeys(_ordered(runs)["run_id"].astype(str)))
+    ids = list(dict.fromkeys(_ordered(_order_columns(store, where))["run_id"].astype(str)))
     if sweep is not None:
         allowed = set(ids)
         ids = [r for r in dict.fromkeys(map(str, store.sweep_run_ids(sweep))) if r in allowed]
     if run_ids is not None:
         run_ids = list(dict.fromkeys(map(str, run_ids)))
-        if where is None and sweep is None:
-            missing = [r for r in run_ids if r not in set(ids)]
-            if missing:
-                raise ValueError(f"run id(s) not in the store: {', '.join(missing[:10])}")
         allowed = set(ids)
+        missing = [r for r in run_ids if r not in allowed]
+        if missing and where is None and sweep is None:
+            raise ValueError(f"run id(s) not in the store: {', '.join(missing[:10])}")
         ids = [r for r in run_ids if r in allowed]
     return ids
 
@@ -233,24 +179,23 @@ def _run_labels(runs: pd.DataFrame) -> list[str]:
 
 
 def _thesis_ref(runs: pd.DataFrame, kind: str) -> str | None:
-    if "case" not in runs.columns:
-        return None
-    refs = [F.THESIS_FIGURES.get(str(c), {}).get(kind) for c in dict.fromkeys(runs["case"])]
-    refs = [r for r in refs if r]
-    return ", ".join(refs) if refs else None
+    """The thesis figures of ``kind`` of the runs' cases (``figures.THESIS_FIGURES``)."""
+    cases = dict.fromkeys(runs["case"]) if "case" in runs.columns else ()
+    refs = [F.THESIS_FIGURES.get(str(c), {}).get(kind) for c in cases]
+    return ", ".join(r for r in refs if r) or None
 
 
-def _overlay_sections(runs, trajs, opts, figs) -> list[Section]:
+def _overlay_sections(runs, trajs, opts, figs) -> list[page.Section]:
     have = [i for i, tr in enumerate(trajs) if tr is not None]
-    sec = Section("overlays", "Runs overlaid",
-                   note="All selected runs on shared axes; the legend names what differs.")
     if len(have) < 2:
         return []
+    sec = page.Section("overlays", "Runs overlaid",
+                       note="All selected runs on shared axes; the legend names what differs.")
     sub = runs.iloc[have].reset_index(drop=True)
     labs = _run_labels(sub)
     pairs = [(lab, trajs[i]) for lab, i in zip(labs, have, strict=True)]
     styles = line_styles(len(have))
-    bands = [settling_band(sub.iloc[k], trajs[i]) for k, i in enumerate(have)]
+    bands = [page.settling_band(sub.iloc[k], trajs[i]) for k, i in enumerate(have)]
     mp = opts.max_points
 
     def having(*channels: str) -> dict:  # the runs with a channel, each in its page colour
@@ -287,28 +232,26 @@ def _overlay_sections(runs, trajs, opts, figs) -> list[Section]:
     return [sec]
 
 
-def _detail_sections(runs, trajs, opts, figs) -> list[Section]:
+def _detail_sections(runs, trajs, opts, figs) -> list[page.Section]:
     out = []
     mp = opts.max_points
-    for k, (_, row) in enumerate(runs.iterrows()):
-        traj = trajs[k]
+    for k, ((_, row), traj) in enumerate(zip(runs.iterrows(), trajs, strict=True)):
         rid = str(row["run_id"])
         name = ", ".join(f"{c} {row[c]}" for c in ("case", "controller", "fidelity")
                          if c in row.index and not pd.isna(row[c]))
-        sec = Section(f"run-{k + 1}", f"Run {k + 1}: {name or rid}",
-                       note=f"Run id {rid}; status {row.get('status')}"
-                       + (f" ({row.get('message')})" if row.get("message") else "") + ".")
+        sec = page.Section(f"run-{k + 1}", f"Run {k + 1}: {name or rid}",
+                           note=f"Run id {rid}; status {row.get('status')}"
+                           + (f" ({row.get('message')})" if row.get("message") else "") + ".")
         out.append(sec)
         if traj is None:
             sec.skipped.append("no trajectory is stored for this run (a metrics-only run).")
             continue
         one = runs.iloc[[k]]
-        fid = row.get("fidelity")
         sec.figures.append(figs.make(F.states_figure(traj, max_points=mp),
                                      "(a) Positions x₁, x₃, x₅ and (b) velocities x₂, x₄, x₆"
                                      " of the chained state.", _thesis_ref(one, "states")))
         sec.figures.append(figs.make(
-            F.inputs_figure(traj, w_applied=(fid == "thesis"), max_points=mp),
+            F.inputs_figure(traj, w_applied=(row.get("fidelity") == "thesis"), max_points=mp),
             "Control inputs u₁ = v₁, u₂ = v₂ (chained), the virtual input w where the law"
             " computes it, and the actuator forces at physical fidelity.",
             _thesis_ref(one, "inputs")))
@@ -324,7 +267,7 @@ def _detail_sections(runs, trajs, opts, figs) -> list[Section]:
         plant = str(row.get("plant"))
         coords = getattr(nhstab, F.ARMS[plant][0]).coord_names if plant in F.ARMS else ()
         if coords and all(has_channel(traj, c) for c in coords):
-            length, note = link_length(row)
+            length, note = page.link_length(row)
             sec.figures.append(figs.make(
                 F.arm_figure(traj, plant=plant, link_length=length, instants=opts.arm_instants,
                              max_points=mp),
@@ -336,59 +279,36 @@ def _detail_sections(runs, trajs, opts, figs) -> list[Section]:
 def build_report(store, run_ids: Sequence[str], *, title: str, command: str,
                  out_path: str | Path, sweep_id: str | None = None,
                  options: Mapping | ReportOptions | None = None) -> Path:
-    """Write a self-contained comparison report of stored runs.
+    """Write a self-contained comparison report of the stored runs ``run_ids`` (in display
+    order, :func:`select_runs`; never re-simulated) to ``out_path`` (written atomically) and
+    return that path.
 
-    Parameters
-    ----------
-    store : nhstab.store.Store
-        The results store the runs are read from (never re-simulated).
-    run_ids : sequence of str
-        The runs, in display order (see :func:`select_runs`).
-    title : str
-        Page title (escaped).
-    command : str
-        The command that made the report, shown in the provenance block.
-    out_path : str or pathlib.Path
-        The HTML file to write (parent directories are created; written atomically).
-    sweep_id : str, optional
-        The sweep the runs belong to, for the provenance block.
-    options : mapping or ReportOptions, optional
-        See :class:`ReportOptions` (e.g. ``{"sweep_threshold": 50, "roa_axes": ["ic_x",
-        "ic_theta"]}``).
-
-    Returns
-    -------
-    pathlib.Path
-        ``out_path``.
-
-    Raises
-    ------
-    ValueError
-        If the selection is empty, an id is not stored, or an option is invalid.
+    ``title`` is the page title, ``command`` and ``sweep_id`` are shown in the provenance
+    block; ``options``: see :class:`ReportOptions` (e.g. ``{"sweep_threshold": 50,
+    "roa_axes": ["ic_x", "ic_theta"]}``). An empty selection, an id not stored or an invalid
+    option is a ValueError.
     """
     opts = ReportOptions.from_mapping(options)
-    runs = load_runs(store, run_ids)
+    runs = page.load_runs(store, run_ids)
     if opts.group_by:  # a misspelled key is an error whatever the page shows
         C.group_keys(runs, opts.group_by)
-    figs = Figures()
+    figs = page.Figures()
     n = len(runs)
-    extra = [c for c in ("case",) if c in runs.columns and runs[c].notna().any()]
-    ctx: dict[str, Any] = {"title": title, "n_runs": n, "constant": constant_config(runs),
-                           "provenance": render_provenance(command, runs, sweep_id=sweep_id,
-                                                           grouped=True)}
+    ctx: dict[str, Any] = {"title": title, "n_runs": n, "constant": G.constant_config(runs),
+                           "provenance": page.render_provenance(command, runs,
+                                                                sweep_id=sweep_id, grouped=True)}
     if n >= max(opts.sweep_threshold, 1):
-        g = grouped(runs, opts)
-        keys = summary_keys(runs, extra=extra)
-        ctx.update(sweep=sweep_context(g, keys, title, opts),
-                   sections=group_sections(g, store, opts, figs), summary=None)
+        g = G.grouped(runs, opts)
+        ctx.update(sweep=G.sweep_context(g, title, opts),
+                   sections=G.group_sections(g, store, opts, figs), summary=None)
     else:
-        trajs = [run_trajectory(store, str(r)) for r in runs["run_id"]]
+        trajs = [page.run_trajectory(store, str(r)) for r in runs["run_id"]]
         sections = _overlay_sections(runs, trajs, opts, figs)
         if n <= opts.detail_runs:
             sections += _detail_sections(runs, trajs, opts, figs)
-        ctx.update(sweep=None, sections=sections, summary=summary_table(runs, extra=extra))
-    html = env().get_template("report.html.j2").render(**ctx)
-    return write_page(out_path, html)
+        ctx.update(sweep=None, sections=sections, summary=summary_table(runs))
+    html = page.env().get_template("report.html.j2").render(**ctx)
+    return page.write_page(out_path, html)
 
 
 #: a relative difference of a statistic beyond which the side-by-side view highlights it
@@ -411,7 +331,7 @@ def _differences(fa: pd.DataFrame, fb: pd.DataFrame, names: tuple[str, str]):
     a = fa.set_index("group")
     b = fb.set_index("group")
     common = [gr for gr in a.index if gr in b.index]
-    heads = dict(comparison_columns())
+    heads = dict(G.comparison_columns())
     cols = [(c, heads[c]) for c in _DIFF_COLUMNS if c in a.columns and c in b.columns
             and (a.loc[common, c].notna().any() or b.loc[common, c].notna().any())]
     rows, hl = [], {}
@@ -421,15 +341,14 @@ def _differences(fa: pd.DataFrame, fb: pd.DataFrame, names: tuple[str, str]):
             va, vb = float(ra[c]), float(rb[c])
             if c == "success_rate":
                 differs = ra["ci_high"] < rb["ci_low"] or rb["ci_high"] < ra["ci_low"]
-                ta, tb = Cell(pct(va), repr(va), "num"), Cell(pct(vb), repr(vb), "num")
-                d = vb - va
-                td = Cell(f"{100 * d:+.1f} pp", repr(d), "num")
+                ta, tb = (Cell(G.pct(v), repr(v), "num") for v in (va, vb))
+                td = Cell(f"{100 * (vb - va):+.1f} pp", repr(vb - va), "num")
             else:
                 fa_, fb_ = np.isfinite(va), np.isfinite(vb)
-                big = max(abs(va) if fa_ else 0.0, abs(vb) if fb_ else 0.0)
+                big = max(abs(va), abs(vb))  # used only where both are finite
                 differs = (fa_ != fb_) or (fa_ and fb_ and abs(vb - va) > DIFFERENCE_RTOL * big)
-                ta = cell(c, va) if fa_ else Cell("none", "", "na")
-                tb = cell(c, vb) if fb_ else Cell("none", "", "na")
+                ta, tb = (cell(c, v) if np.isfinite(v) else Cell("none", "", "na")
+                          for v in (va, vb))
                 td = (Cell(f"{vb - va:+.4g}", repr(vb - va), "num") if fa_ and fb_
                       else Cell("—", "", "na"))
             if differs:
@@ -453,23 +372,9 @@ def build_compare_report(store, selections: Sequence[tuple[str, Sequence[str]]],
     lists each statistic in both and its change; then each selection's comparison table and
     figures stand next to each other on shared axes (settling time, outcome by initial condition).
 
-    Parameters
-    ----------
-    store : nhstab.store.Store
-    selections : two (name, run ids) pairs
-        E.g. ``[("sweep A", ids_a), ("fidelity = 'physical'", ids_b)]``.
-    title, command, out_path, options
-        As :func:`build_report`.
-
-    Returns
-    -------
-    pathlib.Path
-        ``out_path``.
-
-    Raises
-    ------
-    ValueError
-        Not two selections, an empty selection, an id not stored, or a bad option.
+    ``selections`` are two (name, run ids) pairs, e.g. ``[("sweep A", ids_a), ("fidelity =
+    'physical'", ids_b)]``; the rest as :func:`build_report`, and so are the errors (and not
+    two selections).
     """
     if len(selections) != 2:
         raise ValueError(f"compare: need two selections, got {len(selections)}")
@@ -480,35 +385,33 @@ def build_compare_report(store, selections: Sequence[tuple[str, Sequence[str]]],
     loaded = []
     for nm, ids in selections:
         try:
-            loaded.append(load_runs(store, ids))
+            loaded.append(page.load_runs(store, ids))
         except ValueError as exc:
             raise ValueError(f"selection {nm}: {exc}") from None
     keys = list(opts.group_by if opts.group_by is not None
                 else dict.fromkeys(k for r in loaded for k in C.group_keys(r)))
-    sides_g = [grouped(r, replace(opts, group_by=tuple(keys))) for r in loaded]
+    sides_g = [G.grouped(r, replace(opts, group_by=tuple(keys))) for r in loaded]
     both = pd.concat(loaded, ignore_index=True)
-    st = [v for g in sides_g for _, v, _ in g.settling() if len(v)]
-    t_max = max((float(np.max(v)) for v in st), default=1.0)
+    t_max = max((float(np.max(v)) for g in sides_g for _, v, _ in g.settling() if len(v)),
+                default=1.0)
     xlim = (0.0, t_max * 1.05)
-    axes = opts.roa_axes or auto_roa(both)
+    axes = opts.roa_axes or G.auto_roa(both)
     roa_lims = None
     if axes is not None and all(a in both.columns for a in axes):
         roa_lims = tuple(padded_range(both[a]) for a in axes)
         opts = replace(opts, roa_axes=axes)
     diff, hl, only = _differences(sides_g[0].frame, sides_g[1].frame, names)
-    figs = Figures()
+    figs = page.Figures()
     sides = []
     for i, (nm, g) in enumerate(zip(names, sides_g, strict=True)):
-        extra = [c for c in ("case",) if c in g.runs.columns and g.runs[c].notna().any()]
-        sk = summary_keys(g.runs, extra=extra)
         suffix = "-" + "ab"[i]
         sides.append({"name": nm, "n_runs": len(g.runs),
-                      "sweep": sweep_context(g, sk, f"{title} {nm}", opts, highlight=hl,
-                                              suffix=suffix),
-                      "sections": group_sections(g, store, opts, figs, suffix=suffix,
-                                                  xlim=xlim, roa_lims=roa_lims)})
-    html = env().get_template("compare.html.j2").render(
+                      "sweep": G.sweep_context(g, f"{title} {nm}", opts, highlight=hl,
+                                               suffix=suffix),
+                      "sections": G.group_sections(g, store, opts, figs, suffix=suffix,
+                                                   xlim=xlim, roa_lims=roa_lims)})
+    html = page.env().get_template("compare.html.j2").render(
         title=title, n_runs=len(both), names=names, sides=sides, diff=diff, only=only,
         group_keys=keys, rtol=DIFFERENCE_RTOL,
-        provenance=render_provenance(command, both.drop_duplicates("run_id"), grouped=True))
-    return write_page(out_path, html)
+        provenance=page.render_provenance(command, both.drop_duplicates("run_id"), grouped=True))
+    return page.write_page(out_path, html)

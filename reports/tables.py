@@ -10,7 +10,7 @@ sort script reads ``value``; empty values sort last.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,7 +18,7 @@ import pandas as pd
 
 from nhstab.store import STORE_COLUMNS
 
-from ._cells import _missing
+from ._cells import _flag, _missing
 
 __all__ = ["Cell", "Table", "format_value", "cell", "varying_columns", "config_columns",
            "summary_table", "summary_keys", "frame_table", "numeric_column", "label", "key_metrics",
@@ -82,20 +82,7 @@ class Table:
 
 def format_value(key: str, v) -> str:
     """Display text of one value of column ``key`` (see the module docstring)."""
-    if _missing(v):
-        return "—"
-    if isinstance(v, bool | np.bool_):
-        return "yes" if v else "no"
-    if isinstance(v, int | np.integer):
-        return str(int(v))
-    if isinstance(v, float | np.floating):
-        f = float(v)
-        if math.isinf(f):
-            return "not settled" if is_settling(key) and f > 0 else ("∞" if f > 0 else "−∞")
-        if f == 0:
-            return "0"
-        return f"{f:.4g}"
-    return str(v)
+    return cell(key, v).text
 
 
 def cell(key: str, v, *, not_settled: bool = False) -> Cell:
@@ -106,19 +93,19 @@ def cell(key: str, v, *, not_settled: bool = False) -> Cell:
     """
     if not_settled:
         return Cell("not settled", "", "ns")
-    text = format_value(key, v)
     if _missing(v):
-        return Cell(text, "", "na")
+        return Cell("—", "", "na")
     if isinstance(v, bool | np.bool_):
-        return Cell(text, "1" if v else "0", "num")
+        return Cell("yes" if v else "no", str(int(v)), "num")
     if isinstance(v, int | np.integer):
-        return Cell(text, str(int(v)), "num")
+        return Cell(str(int(v)), str(int(v)), "num")
     if isinstance(v, float | np.floating):
         f = float(v)
         if math.isinf(f):
+            text = "not settled" if is_settling(key) and f > 0 else ("∞" if f > 0 else "−∞")
             return Cell(text, "", "ns" if is_settling(key) else "num")
-        return Cell(text, repr(f), "num")
-    return Cell(text, str(v), "")
+        return Cell(f"{f:.4g}" if f else "0", repr(f), "num")
+    return Cell(str(v), str(v), "")
 
 
 def config_columns(runs: pd.DataFrame) -> list[str]:
@@ -138,11 +125,9 @@ def _hashable(v):
     return v
 
 
-def varying_columns(runs: pd.DataFrame, candidates: Iterable[str] | None = None) -> list[str]:
+def varying_columns(runs: pd.DataFrame) -> list[str]:
     """Configuration columns whose value is not the same for every run of ``runs``."""
-    cols = config_columns(runs) if candidates is None else [c for c in candidates
-                                                            if c in runs.columns]
-    return [c for c in cols if _varies(runs[c])]
+    return [c for c in config_columns(runs) if _varies(runs[c])]
 
 
 def _varies(col: pd.Series) -> bool:
@@ -150,12 +135,6 @@ def _varies(col: pd.Series) -> bool:
     if col.dtype != object:  # hashable scalars: pandas counts them (NaN as one value) in C
         return col.nunique(dropna=False) > 1
     return len({_hashable(v) for v in col}) > 1
-
-
-def _settled_flags(runs: pd.DataFrame) -> list[bool]:
-    if "settled" not in runs.columns:
-        return [bool(np.isfinite(v)) for v in runs["settling_s"].to_numpy(dtype=float)]
-    return [bool(v) if not _missing(v) else False for v in runs["settled"]]
 
 
 def frame_table(df: pd.DataFrame, keys: Sequence[str], *, labels: Sequence[str] | None = None,
@@ -182,39 +161,22 @@ def numeric_column(df: pd.DataFrame, key: str) -> bool:
             and not pd.api.types.is_bool_dtype(df[key].dtype))
 
 
-def summary_table(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None,
-                  extra: Sequence[str] = ()) -> Table:
-    """The comparison report's summary: varying identity columns (case, plant, law, fidelity,
-    ...), status, key metrics, the other varying config (gains, IC, ...), run id.
-
-    Parameters
-    ----------
-    runs : pandas.DataFrame
-        Runs table (``Store.load_runs`` rows of the selection).
-    metrics : sequence of str, optional
-        Metric columns to show (default :func:`key_metrics`); one that is NaN for every run
-        (e.g. forces without a ``physical`` run) is left out.
-    extra : sequence of str
-        Further columns shown after the varying ones (e.g. ``case``).
-
-    Returns
-    -------
-    Table
-    """
-    return frame_table(runs, summary_keys(runs, metrics=metrics, extra=extra),
-                       settled=_settled_flags(runs))
+def summary_table(runs: pd.DataFrame) -> Table:
+    """The comparison report's summary of a runs table: ``case`` where a run has one, varying
+    identity columns (case, plant, law, fidelity, ...), status, the :func:`key_metrics` (one
+    that is NaN for every run, e.g. forces without a ``physical`` run, left out), the other
+    varying config (gains, IC, ...), run id."""
+    return frame_table(runs, summary_keys(runs), settled=[_flag(v) for v in runs["settled"]])
 
 
-def summary_keys(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None,
-                 extra: Sequence[str] = ()) -> list[str]:
+def summary_keys(runs: pd.DataFrame) -> list[str]:
     """The columns of :func:`summary_table`, in its order (without building any cell)."""
+    extra = [c for c in ("case",) if c in runs.columns and runs[c].notna().any()]
     vary = [c for c in varying_columns(runs) if c not in extra]
     ident = [c for c in IDENTITY if c in vary]
     rest = [c for c in vary if c not in ident]
-    shown_metrics = [m for m in (key_metrics() if metrics is None else metrics)
-                     if m in runs.columns and runs[m].notna().any()]
-    return [*[c for c in extra if c in runs.columns], *ident, "status", *shown_metrics, *rest,
-            "run_id"]
+    shown_metrics = [m for m in key_metrics() if m in runs.columns and runs[m].notna().any()]
+    return [*extra, *ident, "status", *shown_metrics, *rest, "run_id"]
 
 
 def label(key: str) -> str:
