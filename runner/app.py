@@ -1,22 +1,11 @@
 """``nhstab-run``: the Hydra app. One run, or a sweep with ``-m`` (docs/cli.md).
 
-The task function (:func:`hydra_app`, decorated with ``@hydra.main``) runs one job and never
-raises: Hydra skips the later batches of a sweep after a job that raises, and does not call
-``on_multirun_end`` (docs ecosystem notes). A job that fails to build or simulate becomes a
-``failed`` record; the entry point (:func:`main`) then sets the exit code from the sweep's
-manifest and the stored statuses.
-
-:func:`main` wraps Hydra:
-
-1. it composes every job first (Hydra's compose API, the basic sweeper's own expansion), so a
-   bad config (unknown group option or key, wrong type, bad value) is one paragraph naming the
-   key and value, exit code 2, before anything is launched or written; a single run is composed
-   once, by Hydra's own ``run`` (:func:`_hydra_run`), and checked by the task before it runs;
-2. it computes every run id and prints how many runs the sweep has, how many are already
-   stored, how many would run (``--dry-run`` stops here); it writes the sweep manifest;
-3. it launches Hydra (any launcher: basic, joblib, submitit, ray) with a progress bar fed from
-   the store, then prints the summary, rewrites the manifest with the counts, compacts the
-   store, writes a report if ``report.enabled``, and exits 1 when any run failed or is missing.
+The task function (:func:`hydra_app`) runs one job and never raises: Hydra skips a sweep's
+later batches after a job that raises (docs ecosystem notes); a job that fails becomes a
+``failed`` record. :func:`main` composes every job first, so bad input is one line and exit
+code 2 before anything is written; it then counts the runs (``--dry-run`` stops there), writes
+the sweep manifest, launches Hydra with a progress bar fed from the store, and ends with the
+summary, the compacted store and the report.
 
 Exit codes: 0 all runs stored (ok, diverged or left_domain are results, not errors); 1 a run
 failed or was not stored; 2 bad input (config or command line).
@@ -72,7 +61,7 @@ from .interrupts import (
 from .messages import error_line, say
 from .schema import register
 from .stores import open_store
-from .sweep import new_sweep_id, plan_sweep, say_trajectories, set_jobs_left
+from .sweep import new_sweep_id, plan_sweep, set_jobs_left
 from .version import version_text
 
 __all__ = ["main", "hydra_app", "run_job"]
@@ -85,21 +74,25 @@ def hydra_app(cfg: DictConfig) -> dict:
     return run_job(cfg)
 
 
-# --------------------------------------------------------------------------------------------
-# The entry point
-# --------------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def _argv(argv: Sequence[str]):
+    """``sys.argv`` as Hydra reads it for ``nhstab-run ARGV``, restored on leaving."""
+    saved, sys.argv = sys.argv, [PROG, *argv]
+    try:
+        yield
+    finally:
+        sys.argv = saved
+
+
 def _hydra(argv: Sequence[str]) -> int:
     """Run the Hydra app on ``argv``; Hydra's own exit code (0 if it returned)."""
-    saved = sys.argv
-    sys.argv = [PROG, *argv]
     try:
-        hydra_app()
+        with _argv(argv):
+            hydra_app()
     except SystemExit as exc:
         return exc.code if isinstance(exc.code, int) else 1
     except COMPOSE_ERRORS + (ValueError,) as exc:  # e.g. Hydra refusing a flag combination
         return bad_input(describe_error(exc))
-    finally:
-        sys.argv = saved
     return 0
 
 
@@ -201,8 +194,7 @@ exit codes: 0 every run stored, 1 a run failed or is missing, 2 bad input, 130 i
 
 
 def _help() -> int:
-    """``nhstab-run --help``: nhstab's own options and the config groups a user picks from
-    (the schema nodes of runner/schema.py are internal and left out)."""
+    """``nhstab-run --help``: nhstab's options and the config groups a user picks from."""
     from hydra.core.global_hydra import GlobalHydra
     from hydra.core.object_type import ObjectType
 
@@ -256,30 +248,23 @@ def _single_dry_run(overrides: list[str], config_name: str) -> int:
 
 def _hydra_run(argv: list[str], overrides: list[str], config_name: str,
                config_dir: str | None) -> int:
-    """One run through Hydra's own ``Hydra.run`` (output directory, ``.hydra/`` files, job
-    logging and callbacks exactly as ``@hydra.main`` sets them up), composing the config once.
-
-    ``@hydra.main`` composes it twice (once only to read ``hydra.mode``) and reports a bad
-    config itself with exit code 1; here Hydra's exceptions reach us, so a bad config is one
-    line and exit code 2 (:func:`runner._hydra.run_once`, Hydra's private API); a run that
-    sets ``hydra.mode`` takes ``@hydra.main``'s own path.
-    """
+    """One run through Hydra's own ``Hydra.run``, composing the config once (``@hydra.main``
+    composes it twice and reports a bad config with exit code 1; here it is one line and exit
+    code 2, :func:`runner._hydra.run_once`); a run that sets ``hydra.mode`` takes
+    ``@hydra.main``'s own path."""
     if _has_key(overrides, "hydra.mode") is not None:
         return _hydra(argv)
     if config_dir is not None and not os.path.isdir(config_dir):
         return bad_input(f"--config-dir {config_dir}: no such directory "
                          f"({os.path.abspath(config_dir)})")
-    saved = sys.argv
-    sys.argv = [PROG, *argv]
     try:
-        _hydra_private.run_once(hydra_app.__wrapped__, config_name, overrides, config_dir)
+        with _argv(argv):
+            _hydra_private.run_once(hydra_app.__wrapped__, config_name, overrides, config_dir)
     except COMPOSE_ERRORS + (ValueError,) as exc:
         return bad_input(_unknown_key(exc, overrides, config_name) or describe_error(exc))
     except OSError as exc:  # e.g. Hydra cannot create the run's output directory
         say(error_line(PROG, str(exc)), err=True)
         return 1
-    finally:
-        sys.argv = saved
     return 0
 
 
@@ -329,18 +314,20 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
             return bad_input(problem)
         sweep_id = _has_key(overrides, "sweep.id") or first.sweep.id or new_sweep_id()
         sweep_dir = str(first.hydra.sweep.dir)
-        if not _per_job_sweeper(first) and _has_key(overrides, "hydra.mode") is None:
+        per_job = _per_job_sweeper(first)
+        if not per_job and _has_key(overrides, "hydra.mode") is None:
             return _batched(argv, overrides, config_name, first, expander, sweep_id, sweep_dir,
                             dry_run, t0)
-        if _per_job_sweeper(first):
+        if per_job:
             try:
-                jobs = expander.expand(overrides)[0]
+                plan = plan_sweep(expander.expand(overrides)[0], sweep_id, dry_run=dry_run,
+                                  t0=t0)
             except COMPOSE_ERRORS as exc:
                 return bad_input(describe_error(exc))
     extra = [] if _has_key(overrides, "sweep.id") else [f"sweep.id={quote_value(sweep_id)}"]
     if _has_key(overrides, "hydra.sweep.dir") is None:
         extra.append(f"hydra.sweep.dir={quote_value(sweep_dir)}")
-    if not _per_job_sweeper(first):  # another sweeper, or hydra.mode set: Hydra's own path
+    if not per_job:  # another sweeper, or hydra.mode set: Hydra's own path
         store = open_store(first.store)
         try:
             code = _hydra(argv + extra + (["sweep.dry_run=true"] if dry_run else []))
@@ -349,14 +336,8 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
         if dry_run or code == 2:  # 2: the sweeper refused bad input and said why
             return code
         return _finish(store, sweep_id, first, None, code, sweep_dir)
-    try:
-        plan = plan_sweep(jobs, sweep_id, dry_run=dry_run, t0=t0)
-    except COMPOSE_ERRORS as exc:
-        return bad_input(describe_error(exc))
-    say(plan.count_line())
-    say_trajectories(plan)
+    plan.announce()
     if dry_run:
-        say(plan.dry_line())
         return 0
     store, ids = plan.store, plan.distinct
     meta = _sweep_meta(argv, overrides, first, len(plan.run_ids))
@@ -376,8 +357,6 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
                     set_jobs_left(None)
         except KeyboardInterrupt:
             return _interrupted(store, sweep_id, ids, meta)
-    else:
-        say(plan.nothing_line())
     return _finish(store, sweep_id, first, ids, code, sweep_dir,
                    skipped_before=set(plan.skipped), meta=meta)
 
@@ -385,12 +364,9 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
 def _batched(argv: list[str], overrides: list[str], config_name: str, first: DictConfig,
              expander: Expander, sweep_id: str, sweep_dir: str, dry_run: bool,
              t0: float) -> int:
-    """``hydra/sweeper=batched`` in this process, inside the compose context: what Hydra's
-    ``multirun`` does for a sweeper (log configuration, callbacks, the sweeper instantiated
-    and set up through Hydra's plugin API) with the first job's config composed once, where
-    Hydra's own path composes it three more times (``get_mode``, the sweep's primary config,
-    the sweeper's first job). The sweeper plans with the same expander (its first
-    combination already composed) and runs the batches; then the summary (:func:`_finish`)."""
+    """``hydra/sweeper=batched`` in this process: what Hydra's ``multirun`` does for a sweeper
+    (logging, callbacks, the sweeper through Hydra's plugin API), with the first job composed
+    once where Hydra's own path composes it three more times; then the summary."""
     from hydra.core.global_hydra import GlobalHydra
     from hydra.core.plugins import Plugins
     from hydra.core.utils import configure_log
@@ -421,17 +397,10 @@ def _batched(argv: list[str], overrides: list[str], config_name: str, first: Dic
 
 
 class ConsoleHandler(logging.StreamHandler):
-    """The console handler of ``nhstab-run``'s logging (conf/config.yaml sets it in Hydra's
-    ``job_logging`` and ``hydra_logging``).
-
-    * While a sweep's progress bar is on the terminal, a log line is written with
-      ``tqdm.write``, which clears the bar, writes the line and redraws the bar below it: a log
-      line never glues onto the bar.
-    * The per-job lines of a sweep (``nhstab.job``: "run <id>: ran (ok)"; Hydra's launcher:
-      "#N : overrides") are console DEBUG: shown only when that logger is at DEBUG
-      (``hydra.verbose=nhstab.job`` or ``hydra.verbose=true``). The job's log file, a plain
-      FileHandler at INFO, keeps them.
-    """
+    """The console handler of ``nhstab-run``'s logging (conf/config.yaml). While a progress bar
+    is on the terminal a line goes through ``tqdm.write`` (never glued onto the bar); a
+    sweep's per-job lines (``nhstab.job``, Hydra's launcher's "#N : overrides") show only at
+    DEBUG (``hydra.verbose=nhstab.job``); the job's log file keeps them."""
 
     def filter(self, record: logging.LogRecord) -> bool:
         per_job = record.name == JOB_LOGGER or (
@@ -480,31 +449,27 @@ class _Progress:
         self._thread.start()
         return self
 
-    def _count(self) -> int:
-        df = self.store.query("SELECT count(DISTINCT run_id) AS n FROM runs WHERE sweep_id = ?",
-                              [self.sweep_id])
-        return int(df["n"].iloc[0])
+    def _update(self) -> None:
+        """Move the bar to the sweep's stored runs (a store error leaves it where it is: a
+        progress bar must never break a sweep)."""
+        with contextlib.suppress(Exception):
+            df = self.store.query("SELECT count(DISTINCT run_id) AS n FROM runs "
+                                  "WHERE sweep_id = ?", [self.sweep_id])
+            self._bar.update(max(0, min(int(df["n"].iloc[0]), self.total) - self._bar.n))
 
     def _poll(self) -> None:
         interval = 0.5
         while not self._stop.wait(interval):
             t0 = time.time()
-            try:
-                n = self._count()
-            except Exception:  # noqa: BLE001 - a progress bar must never break a sweep
-                continue
+            self._update()
             interval = max(0.5, 5 * (time.time() - t0))
-            self._bar.update(max(0, min(n, self.total) - self._bar.n))
 
     def __exit__(self, *exc):
         if self._bar is None:
             return False
         self._stop.set()
         self._thread.join(timeout=5)
-        try:
-            self._bar.update(max(0, min(self._count(), self.total) - self._bar.n))
-        except Exception:  # noqa: BLE001
-            pass
+        self._update()
         _Progress.active = None
         self._bar.close()
         return False

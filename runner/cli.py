@@ -12,14 +12,12 @@ Subcommands (each takes ``--store DIR``, default ``./results``)::
     nhstab report --compare A B [--where SQL] [--group-by KEYS] [-o report.html]
     nhstab tune PRESET [KEY=VALUE ...] [--out DIR]   (runner/studies/tune/; docs/tuning.md)
 
-Further subcommands plug in without touching this file's commands: a module listed in
-:data:`PLUGIN_COMMANDS` that exists (e.g. ``runner/studies/reproduce.py`` for ``nhstab reproduce``)
-defines ``add_parser(subparsers, parents)``, which adds its subparser and sets
-``func=callable(args) -> int`` as its default; modules that do not exist add nothing.
+A module of :data:`PLUGIN_COMMANDS` that exists adds its subcommand with
+``add_parser(subparsers, parents)``, setting ``func(args) -> int`` as its default.
 
-Exit codes: 0 success, 1 the command found a problem (``runs verify``) or failed (a store file
-that cannot be read, a store that cannot be written), 2 bad input (bad or non-read-only SQL,
-unknown run id, missing store). Every error is one line on stderr.
+Exit codes: 0 success, 1 the command found a problem (``runs verify``) or failed (a store that
+cannot be read or written), 2 bad input (bad SQL, unknown run id, missing store). Every error
+is one line on stderr.
 """
 
 from __future__ import annotations
@@ -157,11 +155,12 @@ def _emit(df, fmt: str, out: str | None) -> None:
         print(f"wrote {len(df)} row(s) to {out}")
         return
     text = {"table": _table, "csv": to_csv, "json": lambda d: to_json(d, indent=1)}[fmt](df)
+    text += "" if text.endswith("\n") else "\n"
     if out:
-        Path(out).write_text(text if text.endswith("\n") else text + "\n")
+        Path(out).write_text(text)
         print(f"wrote {len(df)} row(s) to {out}")
     else:
-        sys.stdout.write(text if text.endswith("\n") else text + "\n")
+        sys.stdout.write(text)
 
 
 # --------------------------------------------------------------------------------------------
@@ -304,6 +303,8 @@ def cmd_compact(args) -> int:
 
 
 def cmd_report(args) -> int:
+    import duckdb
+
     import reports
     from nhstab.store import QueryError
 
@@ -357,17 +358,11 @@ def cmd_report(args) -> int:
         raise CommandError(f"query failed: {exc}") from None
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    except _duckdb_error() as exc:
+    except duckdb.Error as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise CommandError(f"query failed: {first}") from None
     print(f"report: {path} ({n} runs)")
     return 0
-
-
-def _duckdb_error():
-    import duckdb
-
-    return duckdb.Error
 
 
 # --------------------------------------------------------------------------------------------
@@ -479,8 +474,8 @@ def _report_help(parser: argparse.ArgumentParser) -> str:
 
 
 def _stdout_closed() -> None:
-    """The reader of stdout went away: send what is left to /dev/null, so that the exit code
-    is the command's, not the interpreter's failure to flush at exit (120)."""
+    """The reader of stdout went away: what is left goes to /dev/null, so that the exit code is
+    the command's, not the interpreter's failure to flush at exit (120)."""
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, sys.stdout.fileno())
     os.close(devnull)

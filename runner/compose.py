@@ -1,11 +1,8 @@
-"""Hydra's side of the runner: composing configs, expanding sweeps, turning errors into text.
+"""Hydra's side of the runner: composing configs and turning Hydra's errors into one line.
 
 :func:`experiment_from_config` is where a composed ``DictConfig`` stops: it becomes a plain
-experiment dict plus plain metadata (docs/architecture.md). Hydra is imported by the modules
-that compose or expand configs: this one, :mod:`runner.app`, :mod:`runner.expand`,
-:mod:`runner._hydra` (its private API, in one place), :mod:`runner.schema` (the ConfigStore,
-at :func:`~runner.schema.register`) and the studies; :mod:`runner.experiment` and nhstab see
-plain dicts only.
+experiment dict plus plain metadata (docs/architecture.md); :mod:`runner.experiment` and
+nhstab see plain dicts only.
 """
 
 from __future__ import annotations
@@ -13,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import os
 import re
+import sys
 from collections.abc import Iterator, Sequence
 from typing import Any
 
@@ -29,7 +27,7 @@ from .schema import ConfigError, register
 
 __all__ = [
     "CONFIG_MODULE", "CONFIG_NAME", "experiment_from_config", "experiment_from_container",
-    "hydra_context", "compose_job",
+    "plain_config", "hydra_context", "compose_job",
     "describe_error", "bad_input", "COMPOSE_ERRORS", "RUNNER_OVERRIDES",
     "quote_value", "PLUGIN_CONFIGS", "plugin_config_packages",
 ]
@@ -49,19 +47,12 @@ COMPOSE_ERRORS = (HydraException, OmegaConfBaseException, ConfigError, SettingEr
 def experiment_from_config(cfg: DictConfig) -> tuple[dict, dict]:
     """A composed config -> (plain experiment dict, plain metadata dict).
 
-    The experiment holds exactly :data:`nhstab.store.EXPERIMENT_KEYS`, as composed (normalize
-    it with :func:`runner.experiment.normalize_experiment`). The metadata holds ``case``,
-    ``store``, ``sweep``, ``report``, ``disturbance`` (the preset's name) and ``overrides``
-    (the job's command-line overrides).
-
-    Raises
-    ------
-    omegaconf.errors.OmegaConfBaseException
-        If an interpolation cannot be resolved or a value is missing.
+    The experiment holds :data:`nhstab.store.EXPERIMENT_KEYS` (and the optional ones), as
+    composed; the metadata ``case``, ``store``, ``sweep``, ``report``, ``disturbance`` (the
+    preset's name) and ``overrides`` (the job's). An interpolation that cannot be resolved or
+    a missing value raises OmegaConf's error.
     """
-    keys = [k for k in cfg if k != "hydra"]
-    container = OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=True,
-                                       throw_on_missing=True)
+    container = plain_config(cfg)
     if "hydra" in cfg:
         hydra_node = OmegaConf.to_container(cfg.hydra, resolve=False)
     else:
@@ -89,6 +80,14 @@ def experiment_from_container(container: dict, choices: dict, overrides: Sequenc
         "overrides": [o for o in overrides if not str(o).startswith(RUNNER_OVERRIDES)],
     }
     return experiment, meta
+
+
+def plain_config(cfg: DictConfig, resolve: bool = True) -> dict:
+    """A composed config without its ``hydra`` node as plain data (resolved: a missing value
+    raises)."""
+    keys = [k for k in cfg if k != "hydra"]
+    return OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=resolve,
+                                  throw_on_missing=resolve)
 
 
 @contextlib.contextmanager
@@ -141,14 +140,12 @@ def _lines(text: str) -> list[str]:
 def describe_error(exc: BaseException) -> str:
     """One paragraph from a composition or validation error and its causes (no traceback)."""
     seen: list[str] = []
-    e: BaseException | None = exc
-    while e is not None:
+    for e in _chain(exc):
         for line in _lines(str(e)):
             line = line.rstrip(".")
             if line and "$VALUE" not in line and not any(line in s for s in seen):
                 seen.append(line)
-        e = _next(e)
-    full_key = _full_key(exc)
+    full_key = next((str(k) for e in _chain(exc) if (k := getattr(e, "full_key", None))), None)
     text = ". ".join(seen) + "."
     if full_key and full_key not in text:
         text += f" (key: {full_key})"
@@ -195,8 +192,6 @@ def _hint(msg: str) -> str:
 
 def bad_input(msg: str, prog: str = "nhstab-run") -> int:
     """Print bad input as one line ``prog: error: msg`` on stderr; return its exit code, 2."""
-    import sys
-
     hint = _hint(msg)
     if hint and " is installed, but " in hint:  # the plug-in, not the other options, is news
         msg = msg.split(" Available options", 1)[0]
@@ -204,21 +199,13 @@ def bad_input(msg: str, prog: str = "nhstab-run") -> int:
     return 2
 
 
-def _next(e: BaseException) -> BaseException | None:
-    """The exception ``e`` was raised from (``raise ... from None`` ends the chain)."""
-    if e.__cause__ is not None:
-        return e.__cause__
-    return None if e.__suppress_context__ else e.__context__
-
-
-def _full_key(exc: BaseException) -> str | None:
+def _chain(exc: BaseException) -> Iterator[BaseException]:
+    """``exc`` and the exceptions it was raised from (``raise ... from None`` ends it)."""
     e: BaseException | None = exc
     while e is not None:
-        key = getattr(e, "full_key", None)
-        if key:
-            return str(key)
-        e = _next(e)
-    return None
+        yield e
+        e = e.__cause__ if e.__cause__ is not None else (
+            None if e.__suppress_context__ else e.__context__)
 
 
 _SAFE = re.compile(r"^[A-Za-z0-9_./:+-]*$")
@@ -284,7 +271,4 @@ def compose_container(overrides: Sequence[str]) -> tuple[dict, dict]:
     ``hydra``, Hydra's runtime choices): what :func:`experiment_from_container` takes after a
     caller set further keys on plain dicts (``nhstab tune``'s trials, runner/studies/tune/)."""
     cfg = compose_job(overrides)
-    keys = [k for k in cfg if k != "hydra"]
-    container = OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=True,
-                                       throw_on_missing=True)
-    return container, OmegaConf.to_container(cfg.hydra.runtime.choices, resolve=False)
+    return plain_config(cfg), OmegaConf.to_container(cfg.hydra.runtime.choices, resolve=False)

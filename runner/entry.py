@@ -1,9 +1,6 @@
-"""The console scripts ``nhstab-run`` and ``nhstab`` (pyproject.toml).
-
-They import their command's module only here, so that Ctrl-C while Hydra, numpy and numba
-load (the first second or two) is one line and exit code 130, as it is once the command runs
-(:func:`runner.interrupts.report_interrupt`), not a traceback of the import. SIGTERM is handled as
-Ctrl-C is, with exit code 143 (:func:`sigterm_as_interrupt`).
+"""The console scripts ``nhstab-run`` and ``nhstab`` (pyproject.toml). They import their
+command's module only here, so that Ctrl-C while Hydra, numpy and numba load is one line and
+exit code 130, not a traceback of the import; SIGTERM is handled as Ctrl-C is (exit 143).
 """
 
 from __future__ import annotations
@@ -29,10 +26,8 @@ _TERM = threading.Event()
 
 
 def _on_sigterm(signum, frame) -> None:
-    """SIGTERM does what Ctrl-C does at this moment: whatever the SIGINT handler installed now
-    does (raise KeyboardInterrupt, be held back by ``runner.interrupts.deferred_interrupts``, be
-    ignored while an interrupted command cleans up); KeyboardInterrupt where SIGINT has no
-    Python handler."""
+    """SIGTERM does what Ctrl-C does at this moment (the SIGINT handler installed now);
+    KeyboardInterrupt where SIGINT has no Python handler."""
     _TERM.set()
     handler = signal.getsignal(signal.SIGINT)
     if handler is signal.SIG_IGN:
@@ -50,11 +45,9 @@ def terminated() -> bool:
 
 @contextlib.contextmanager
 def sigterm_as_interrupt() -> Iterator[None]:
-    """Inside this block SIGTERM is handled as Ctrl-C is (:func:`_on_sigterm`): the claims of
-    a run cut short are released, one line is said, and the command exits 143. The console
-    scripts set it for the whole command; :func:`runner.execute.run_and_store` for the runs
-    it stores, which also covers processes that are not a console script (a submitit job, a
-    local worker). Main thread only (elsewhere a no-op)."""
+    """Inside this block SIGTERM is handled as Ctrl-C is (:func:`_on_sigterm`): the console
+    scripts set it for the whole command, :func:`runner.execute.run_and_store` for the runs it
+    stores (also in a submitit job or a local worker). Main thread only (elsewhere a no-op)."""
     if (threading.current_thread() is not threading.main_thread()
             or signal.getsignal(signal.SIGTERM) is _on_sigterm):
         yield
@@ -67,16 +60,12 @@ def sigterm_as_interrupt() -> Iterator[None]:
 
 
 def exit_process(code: int) -> NoReturn:
-    """``sys.exit(code)`` at the end of a command (its stores written, synced and closed),
-    with the objects alive now frozen (``gc.freeze``): the interpreter's last garbage
-    collections then skip the million or so objects Hydra, numba and pyarrow made, which took
-    0.3 s of a 1.5 s single run here (docs/benchmarks.md, "Start-up and exit of a single
-    run"). Files,
-    logs and child processes are still closed and flushed as on any exit.
+    """``sys.exit(code)`` at the end of a command with the objects alive now frozen
+    (``gc.freeze``), so that the last garbage collections skip the objects Hydra, numba and
+    pyarrow made (docs/benchmarks.md, "Start-up and exit of a single run").
 
-    An interrupted command (130) exits 143 if it was SIGTERM that stopped it. It then exits at
-    once even while the kernel of its batch still computes in its thread (the result is
-    dropped and the claims were released: waiting would only let SLURM's SIGKILL end it)."""
+    An interrupted command (130) exits 143 if SIGTERM stopped it, and at once even while its
+    batch's kernel still computes in its thread (its claims are released already)."""
     if code == _EXIT_INTERRUPTED and terminated():
         code = EXIT_TERMINATED
     gc.freeze()

@@ -1,21 +1,11 @@
 """Run experiments and write them to the store: the one execution path of every sweeper.
 
-:func:`run_experiments` takes plain experiment dicts (docs/architecture.md), groups the valid
-ones into batches that :func:`nhstab.simulate` can run together, and returns one flat record
-per experiment plus the long trajectory table. It never raises for a bad experiment: an
-experiment that fails to build (invalid parameters, singular chart, IC outside the chart
-domain) or whose batch raises while simulating becomes a ``failed`` record carrying its message
-and traceback, and the others are unaffected.
-
-:func:`run_and_store` adds the store: it skips runs already stored with a final status
-(``ok``, ``diverged``, ``left_domain``) unless ``rerun``, claims the rest (exactly once under
-concurrent sweeps), and writes each batch as one segment inside its claim.
-
-Record columns (docs/cli.md, "The runs columns"): ``run_id``, ``status``, ``message``,
-``traceback``, ``config`` (the experiment as JSON), the flattened config
-(:func:`runner.columns.config_columns`), every metric of :data:`nhstab.METRIC_NAMES`,
-metadata (``case``, ``claimed_settling_s``, ``claimed_surface_s``, ``trivial_ic``,
-``disturbance``, ``overrides``, ``sweep_id``) and provenance (:func:`provenance`).
+:func:`run_experiments` groups plain experiment dicts into batches that :func:`nhstab.simulate`
+runs together and returns one record per experiment and the trajectories; it never raises for
+a bad experiment (one that fails to build or whose batch raises becomes a ``failed`` record).
+:func:`run_and_store` adds the store: it skips runs stored with a final status unless
+``rerun``, claims the rest (exactly once under concurrent sweeps) and writes each batch as one
+segment inside its claim. The record columns: docs/cli.md, "The runs columns".
 """
 
 from __future__ import annotations
@@ -74,12 +64,9 @@ def _versions() -> str:
 
 
 def provenance() -> dict:
-    """Provenance columns shared by every record of this process (metadata, never in the id).
-
-    ``nhstab_version``, ``source_hash``, ``git_sha`` and ``git_dirty`` (of the checkout nhstab
-    runs from; null for an installed copy), ``versions`` (JSON: python and key packages),
-    ``host``, ``pid``.
-    """
+    """Provenance columns shared by every record of this process (never in the id):
+    ``nhstab_version``, ``source_hash``, ``git_sha`` and ``git_dirty`` (null for an installed
+    copy), ``versions`` (JSON: python and key packages), ``host``, ``pid``."""
     from nhstab import git_revision
 
     sha, dirty = git_revision()
@@ -91,12 +78,9 @@ def provenance() -> dict:
 
 
 def metadata_columns(meta: Mapping | None) -> dict:
-    """Record columns from an experiment's metadata (``case``, ``disturbance``, ``overrides``).
-
-    ``meta`` may hold ``case`` (a dict of :class:`runner.schema.CaseConfig`'s fields, or just
-    the name: column ``case``, the others by their names), ``disturbance`` (the label of the
-    disturbance preset) and ``overrides`` (list of command-line overrides).
-    """
+    """Record columns from an experiment's metadata: ``case`` (a dict of
+    :class:`runner.schema.CaseConfig`'s fields, or just its name), ``disturbance`` (the preset's
+    label) and ``overrides`` (the command-line overrides)."""
     meta = dict(meta or {})
     case = meta.get("case")
     if not isinstance(case, Mapping):
@@ -106,6 +90,14 @@ def metadata_columns(meta: Mapping | None) -> dict:
                for f in fields(CaseConfig)},
             "disturbance": meta.get("disturbance"),
             "overrides": None if overrides is None else json.dumps(list(overrides))}
+
+
+def _metas(metas: Sequence[Mapping | None] | None, n: int) -> list:
+    """Each of ``n`` experiments' metadata (None: none)."""
+    metas = list(metas) if metas is not None else [None] * n
+    if len(metas) != n:
+        raise ValueError(f"metas: {len(metas)} entries for {n} experiments")
+    return metas
 
 
 @dataclass
@@ -137,11 +129,9 @@ def _simulate_timed(batch: list[Prepared]) -> tuple[float, nhstab.SimulationResu
 def _run_parts(batch: list[Prepared], cols: RecordColumns | None = None, started=None
                ) -> Iterator[tuple[list[dict], Any]]:
     """Simulate one compatible batch; yield ``(records, trajectory chunk or None)`` as each
-    part is done. Normally the batch is one part. When the batch raises, it is retried in
-    parts, each yielded (and written by the caller) as soon as it is done, so nothing holds
-    every run's rows: after a MemoryError in halves, after any other exception run by run, so
-    that only the run that raises is recorded failed. ``started``: the future of
-    :func:`_simulate_timed` of this batch, already running (:class:`_Ahead`)."""
+    part is done. A batch that raises is retried in parts, each yielded as soon as it is done:
+    in halves after a MemoryError, else run by run, so that only the run that raises is
+    recorded failed. ``started``: this batch's :func:`_simulate_timed`, running."""
     t0 = time.time()  # the failed records' start, should the batch raise
     try:
         t0, result, t1 = _simulate_timed(batch) if started is None else started.result()
@@ -168,9 +158,8 @@ def _run_parts(batch: list[Prepared], cols: RecordColumns | None = None, started
 
 
 def compile_kernels(prepared: Iterable[Prepared]) -> None:
-    """Compile the kernels these runs need that are not cached yet, saying so on stderr
-    (a first start on a machine compiles; issue 9). A law whose kernel does not compile is a
-    ConfigError naming it, raised before any run is stored."""
+    """Compile the kernels these runs need that are not cached yet, saying so on stderr; a
+    law whose kernel does not compile is a ConfigError naming it, before any run is stored."""
     from nhstab.kernels import KernelError, features_for
     from nhstab.kernels import compile_kernels as _compile
 
@@ -187,9 +176,8 @@ def compile_kernels(prepared: Iterable[Prepared]) -> None:
 
 def _prepare_all(experiments: Sequence[Any], ids: Sequence[str] | None = None
                  ) -> list[Prepared | dict]:
-    """Prepared experiments, or the failed record of each one that cannot be built; the
-    kernels the prepared ones need are compiled (if not cached) before this returns.
-    ``ids``: the run id of each experiment (:func:`_identify_all`), when known already."""
+    """Prepared experiments, or the failed record of each one that cannot be built, their
+    kernels compiled. ``ids``: each experiment's run id, when known already."""
     out: list[Prepared | dict] = []
     if ids is None:
         experiments = _parse_all(experiments)
@@ -205,10 +193,8 @@ def _prepare_all(experiments: Sequence[Any], ids: Sequence[str] | None = None
         item = next(built)
         if isinstance(item, Prepared):
             out.append(item)
-        elif isinstance(item, ConfigError):
-            out.append(_timed([_failed_record(rid, exp, item, None)], t0, t0, 1)[0])
-        else:  # a bug in building must not stop a sweep
-            tb = "".join(_tb.format_exception(item))
+        else:  # a ConfigError, or a bug in building (which must not stop a sweep)
+            tb = None if isinstance(item, ConfigError) else "".join(_tb.format_exception(item))
             out.append(_timed([_failed_record(rid, exp, item, tb)], t0, t0, 1)[0])
     compile_kernels(it for it in out if isinstance(it, Prepared))
     return out
@@ -228,8 +214,8 @@ def _batch_runs(p: Prepared, budget: int) -> tuple[int, int]:
 
 
 def _refuse_too_big(items: list[Prepared | dict], budget: int) -> None:
-    """Replace each run whose trajectory alone cannot fit :func:`run_memory_limit` by its
-    failed record, naming the keys that size it, before anything is allocated."""
+    """Replace each run whose trajectory alone exceeds :func:`run_memory_limit` by its failed
+    record naming the keys that size it, before anything is allocated."""
     limit = run_memory_limit(budget)
     seen: dict[tuple, str | None] = {}
     for i, p in enumerate(items):
@@ -250,13 +236,10 @@ def _refuse_too_big(items: list[Prepared | dict], budget: int) -> None:
                                       p.ic)
 
 
-def _groups(items: list[Prepared | dict], max_batch: int,
-            budget: int | None = None) -> list[list[int]]:
+def _groups(items: list[Prepared | dict], max_batch: int, budget: int) -> list[list[int]]:
     """Indices of failed records (one group), then of compatible batches of at most
-    ``max_batch`` runs whose trajectories fit in ``budget`` bytes (:func:`memory_budget`);
-    a batch that had to be split for memory is said on stderr. A run too large on its own is
-    refused first (:func:`_refuse_too_big`: ``items`` then holds its failed record)."""
-    budget = memory_budget() if budget is None else budget
+    ``max_batch`` runs whose trajectories fit in ``budget`` bytes (a split said on stderr),
+    after :func:`_refuse_too_big`."""
     _refuse_too_big(items, budget)
     failed = [i for i, it in enumerate(items) if isinstance(it, dict)]
     by_key: dict[tuple, list[int]] = {}
@@ -296,33 +279,16 @@ def _finish(records: list[dict], metas: list, sweep_id: str | None) -> list[dict
 def run_experiments(experiments: Sequence[Any], metas: Sequence[Mapping | None] | None = None,
                     *, sweep_id: str | None = None, max_batch: int = 4096,
                     memory_budget_mb: float | None = None) -> RunOutput:
-    """Run experiments (plain dicts) in compatible batches; never raises for a bad one.
+    """Run experiments (plain dicts, or :class:`~runner.experiment.Prepared` objects) in
+    compatible batches; never raises for a bad one.
 
-    Parameters
-    ----------
-    experiments
-        Plain experiment dicts (docs/architecture.md), or :class:`~runner.experiment.Prepared`
-        objects already built by :func:`~runner.experiment.prepare`.
-    metas
-        Per-experiment metadata for :func:`metadata_columns` (``case``, ``disturbance``,
-        ``overrides``), or None.
-    sweep_id
-        Written to every record's ``sweep_id`` column.
-    max_batch
-        Largest number of runs simulated in one call of :func:`nhstab.simulate`.
-    memory_budget_mb
-        Most MiB a batch's trajectories may take (:func:`memory_budget`; default 512, at most
-        an eighth of the RAM): larger batches are split, and the split is said on stderr.
-
-    Returns
-    -------
-    RunOutput
-        Records in the order of ``experiments``. ``utc_start``, ``utc_end`` and ``wall_s`` are
-        those of the simulate call a run was part of, ``batch_size`` the size of that call.
+    ``metas``: each experiment's metadata for :func:`metadata_columns`; ``sweep_id``: every
+    record's ``sweep_id``; ``max_batch``: most runs in one :func:`nhstab.simulate` call;
+    ``memory_budget_mb``: most MiB a batch's trajectories may take (:func:`memory_budget`),
+    larger batches split. The records come in input order; ``utc_start``, ``utc_end``,
+    ``wall_s`` and ``batch_size`` are those of the simulate call a run was part of.
     """
-    metas = list(metas) if metas is not None else [None] * len(experiments)
-    if len(metas) != len(experiments):
-        raise ValueError(f"metas: {len(metas)} entries for {len(experiments)} experiments")
+    metas = _metas(metas, len(experiments))
     items = _prepare_all(experiments)
     groups = _groups(items, max_batch, memory_budget(memory_budget_mb))  # may refuse a run
     records: list[dict | None] = [it if isinstance(it, dict) else None for it in items]
@@ -366,45 +332,21 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
                   memory_budget_mb: float | None = None,
                   identified: tuple[Sequence[str], dict] | None = None,
                   progress: Callable[[int], Any] | None = None) -> StoreOutcome:
-    """Run the experiments not yet stored and write them to ``store`` (exactly once).
+    """Run the experiments not yet stored and write them to ``store`` (a Store or its root),
+    exactly once; equal run ids run once, and ``failed`` runs are retried.
 
-    Parameters
-    ----------
-    store
-        A :class:`nhstab.store.Store` or its root directory.
-    experiments, metas, sweep_id, max_batch, memory_budget_mb
-        As :func:`run_experiments`. Experiments with equal run ids run once.
-    rerun
-        Run even the runs already stored with a final status (``store.rerun=true``).
-    identified
-        ``(run ids, memo)`` of exactly these experiments, each an :class:`Experiment`, from
-        :func:`nhstab.store.run_ids` with that memo (:attr:`runner.sweep.Plan.ids_memo`: the
-        batched sweeper's chunks run in the planning process), so they are not identified a
-        second time and their ``experiment_hash`` comes from the planner's section texts.
-        Ignored unless every experiment is an :class:`Experiment`.
-    progress
-        Called with the number of runs of each part written (e.g. a progress bar's update).
-
-    Returns
-    -------
-    StoreOutcome
-        ``run_ids`` in input order (one per experiment; an experiment that cannot be
-        normalized gets the id of its failed record).
-
-    Notes
-    -----
-    Runs already stored as ``failed`` are retried. Each batch's segment is written while its
-    runs are claimed (a batch retried in parts writes a segment per part, as each is done),
-    so a concurrent sweep over the same runs skips them (``busy``) or finds them stored; a
-    process killed midway leaves no partial segment and a stale claim that the next sweep
-    takes over.
+    The other arguments are :func:`run_experiments`'s, and ``rerun`` (``store.rerun=true``:
+    run even runs stored with a final status), ``identified`` (``(run ids, memo)`` of exactly
+    these :class:`Experiment` objects from the planner, :attr:`runner.sweep.Plan.ids_memo`,
+    so they are not identified again), ``progress`` (called with each written part's number
+    of runs). Each part's segment is written while its runs are claimed, so a concurrent
+    sweep skips them (``busy``) or finds them stored, and a killed process leaves no partial
+    segment, only a stale claim the next sweep takes over.
     """
     if not isinstance(store, Store):
         store = Store(store)
     budget = memory_budget(memory_budget_mb)
-    metas = list(metas) if metas is not None else [None] * len(experiments)
-    if len(metas) != len(experiments):
-        raise ValueError(f"metas: {len(metas)} entries for {len(experiments)} experiments")
+    metas = _metas(metas, len(experiments))
     trusted = (identified is not None and len(identified[0]) == len(experiments)
                and all(type(e) is Experiment for e in experiments))
     experiments = _parse_all(experiments)  # parsed once: then identified once, prepared as is
@@ -428,16 +370,12 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
 
 
 class _Ahead:
-    """Each batch's kernel runs in one background thread, so that this thread, waiting for
-    it, takes Ctrl-C and SIGTERM at once (a kernel in this thread would hold them back until
-    its batch is over: past SLURM's SIGKILL, with the claims still held). With ``pipelined``
-    the next batch's kernel starts while this thread turns the batch before it into records
-    and writes its segment (the kernel releases the GIL: on two cores the Python work of a
-    batch otherwise leaves one idle): one batch ahead at most, and only where two batches'
-    trajectories fit the memory budget (:func:`_pipelined`). A batch that raises is retried
-    in parts in this thread. Leaving the block cancels a batch not yet started and waits for
-    the running one, except on an interrupt (Ctrl-C, SIGTERM): its result is dropped either
-    way, nothing of it is stored, and the claims are released without waiting for it."""
+    """Each batch's kernel runs in a background thread, so that this thread takes Ctrl-C and
+    SIGTERM at once (not after the batch: past SLURM's SIGKILL, claims held). With
+    ``pipelined`` the next batch's kernel (which releases the GIL) runs while this thread
+    writes the one before (:func:`_pipelined`). Leaving the block cancels a batch not yet
+    started and waits for the running one, except on an interrupt: its result is dropped and
+    the claims are released without waiting."""
 
     def __init__(self, pipelined: bool) -> None:
         from concurrent.futures import ThreadPoolExecutor

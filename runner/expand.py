@@ -1,16 +1,11 @@
 """Expanding a ``-m`` sweep into jobs (docs/architecture.md, "Sweeps"): the one place that
 reads a sweep's overrides.
 
-Expansion (:class:`Expander`) uses Hydra's own override parser, so the sweep syntax and the
-order of jobs are the basic sweeper's; it composes each distinct combination of config-group
-choices (and the sweep's single-valued overrides) once and applies the swept scalar values to
-plain copies of it, checking every distinct value once on the composed, typed config. A job is
-therefore not composed here at all: on the batched path nobody does; on the per-job path with
-Hydra's local basic launcher :class:`JobConfigs` gives each job the config Hydra's launcher
-would compose, composing once per distinct combination of config-group choices and applying
-the job's value overrides to a copy (:func:`launch_jobs`); other launchers (joblib, submitit,
-ray) compose each job in their workers, as Hydra does. The jobs are planned by
-:func:`runner.sweep.plan_sweep`.
+:class:`Expander` parses them with Hydra's own parser (the basic sweeper's syntax and job
+order), composes each distinct combination of config-group choices once and sets the swept
+scalar values on plain copies, each distinct value checked once on the typed config. On the
+per-job path with Hydra's basic launcher, :class:`JobConfigs` gives each job the config Hydra
+would compose, composing once per combination of config-group choices.
 """
 
 from __future__ import annotations
@@ -26,10 +21,10 @@ from typing import Any
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import Override
 from hydra.errors import HydraException
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from ._hydra import apply_value_overrides, convert_value, overrides_dirname
-from .compose import experiment_from_container
+from .compose import experiment_from_container, plain_config
 from .sweep import Job
 
 __all__ = ["Expander", "JobConfigs", "launch_jobs", "group_names", "set_path", "depends",
@@ -56,6 +51,15 @@ def _interpolated_keys(node: Any, acc: set[str]) -> set[str]:
     elif isinstance(node, str):
         acc.update(m.strip() for m in _INTERP.findall(node))
     return acc
+
+
+def _set_task(job: DictConfig, parsed: Sequence[Override]) -> None:
+    """``hydra.overrides.task`` and ``hydra.job.override_dirname`` of a job with the overrides
+    ``parsed``, as Hydra sets them."""
+    task = [o for o in parsed if not o.is_hydra_override()]
+    with open_dict(job.hydra):
+        job.hydra.overrides.task = [o.input_line for o in task]
+        job.hydra.job.override_dirname = overrides_dirname(task, job)
 
 
 def set_path(container: dict, key: str, value: Any) -> None:
@@ -94,38 +98,21 @@ class _Axis:
     hydra: bool = False    # a hydra.* override: Hydra's, not the job's (not in its meta)
 
 
-def _plain(cfg: DictConfig) -> dict:
-    keys = [k for k in cfg if k != "hydra"]
-    return OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=True,
-                                  throw_on_missing=True)
-
-
 class Expander:
-    """Expand a sweep's overrides into plain jobs (see the module docstring).
-
-    Parameters
-    ----------
-    loader
-        Hydra's config loader (for the override parser and the list of config groups).
-    compose
-        ``compose(overrides) -> DictConfig``: one composition with the ``hydra`` node (None
-        when only :meth:`job_overrides` is needed).
-
-    A composition is kept by its overrides, so :meth:`first_config` and :meth:`expand` of one
-    sweep compose its first combination once (``nhstab-run -m`` reads the first job's config
-    to choose the sweeper, store and report, then expands the sweep with the same expander).
+    """Expand a sweep's overrides into plain jobs (see the module docstring), on Hydra's
+    config ``loader``; ``compose(overrides)`` composes one config with its ``hydra`` node (None
+    when only :meth:`job_overrides` is needed). A composition is kept by its overrides, so
+    :meth:`first_config` and :meth:`expand` of one sweep compose its first combination once.
     """
 
     def __init__(self, loader, compose: Callable[[list[str]], DictConfig] | None):
         self.loader, self.compose = loader, compose
-        self.compositions = 0
         self._composed: dict[tuple[str, ...], DictConfig] = {}
 
     def _compose(self, overrides: list[str]) -> DictConfig:
         key = tuple(overrides)
         cfg = self._composed.get(key)
         if cfg is None:
-            self.compositions += 1
             cfg = self._composed[key] = self.compose(overrides)
         return cfg
 
@@ -152,6 +139,8 @@ class Expander:
                 if ov.is_delete():
                     raise HydraException(f"{key}: a deletion cannot be swept")
                 strings = [f"{key}={v}" for v in ov.sweep_string_iterator()]
+                if not strings:
+                    raise HydraException(f"{ov.input_line}: the sweep selects no value")
                 values = [convert_value(v) for v in ov.sweep_iterator()]
                 axes.append(_Axis(ov.key_or_group, is_group, strings, values,
                                   ov.is_add() or ov.is_force_add(), value))
@@ -176,19 +165,12 @@ class Expander:
         return [list(c) for c in itertools.product(*(a.strings
                                                      for a in self.axes(arguments, params)))]
 
-    def first_overrides(self, arguments: Sequence[str], params: Sequence[str] = ()
-                        ) -> list[str]:
-        """The overrides of the sweep's first job."""
-        return [a.strings[0] for a in self.axes(arguments, params)]
-
     def first_config(self, arguments: Sequence[str], params: Sequence[str] = ()
                      ) -> DictConfig:
-        """The sweep's first job's config (Hydra's composition of :meth:`first_overrides`),
-        composing only what :meth:`expand` composes for it: the first combination of the
-        composition overrides, kept for :meth:`expand`, and the first swept values applied to
-        a copy with Hydra's own function, its ``hydra.overrides.task`` and
-        ``hydra.job.override_dirname`` set as Hydra sets them (:class:`JobConfigs`). A primary
-        config that sets ``hydra.sweeper.params`` is read with them, as :meth:`expand` does."""
+        """The sweep's first job's config as Hydra composes it, composing only what
+        :meth:`expand` composes for it (kept for it); the first swept values are applied to a
+        copy with Hydra's own function. ``hydra.sweeper.params`` are read as :meth:`expand`
+        reads them."""
         axes = self.axes(arguments, params)
         whole = self._order_matters(axes)
         cfg = self._compose([a.strings[0] for a in axes if a.compose or whole])
@@ -198,16 +180,10 @@ class Expander:
         scalar = [a.strings[0] for a in axes if not (a.compose or whole)]
         if not scalar:
             return cfg
-        from omegaconf import open_dict
-
         parser = OverridesParser.create(config_loader=self.loader)
         job = copy.deepcopy(cfg)
         apply_value_overrides(job, parser.parse_overrides(scalar))
-        task = [o for o in parser.parse_overrides([a.strings[0] for a in axes])
-                if not o.is_hydra_override()]
-        with open_dict(job.hydra):
-            job.hydra.overrides.task = [o.input_line for o in task]
-            job.hydra.job.override_dirname = overrides_dirname(task, job)
+        _set_task(job, parser.parse_overrides([a.strings[0] for a in axes]))
         return job
 
     @staticmethod
@@ -253,15 +229,13 @@ class Expander:
                     swept = cfg.hydra.sweeper.get("params") or {}
                     if swept:  # the config's own sweep: expand again with it
                         return self.expand(arguments, [f"{k}={v}" for k, v in swept.items()])
-                keys = [k for k in cfg if k != "hydra"]
-                raw = OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=False)
-                referenced = _interpolated_keys(raw, set())
+                referenced = _interpolated_keys(plain_config(cfg, resolve=False), set())
                 self._check_values(cfg, [axes[i] for i in scal])
                 # a dict value is merged into the composed node (Hydra's merge=True)
                 slow = any(depends(axes[i].key, referenced)
                            or any(isinstance(v, dict) for v in axes[i].values) for i in scal)
                 choices = OmegaConf.to_container(cfg.hydra.runtime.choices, resolve=False)
-                composed[ckey] = (cfg, None if slow else _plain(cfg), choices)
+                composed[ckey] = (cfg, None if slow else plain_config(cfg), choices)
                 first = first if first is not None else cfg
             cfg, plain, choices = composed[ckey]
             if plain is not None:
@@ -273,46 +247,27 @@ class Expander:
                 for i in scal:
                     OmegaConf.update(job, axes[i].key, axes[i].values[combo[i]], merge=True,
                                      force_add=True)
-                container = _plain(job)
+                container = plain_config(job)
             overrides = [axes[i].strings[combo[i]] for i in range(len(axes))]
             # the job's own overrides (Hydra's hydra.overrides.task): not the hydra.* ones
             exp, meta = experiment_from_container(
                 container, choices, [o for o, a in zip(overrides, axes, strict=True)
                                      if not a.hydra])
             jobs.append(Job(exp, meta, overrides))
-        if first is None:  # no overrides at all: one job, the primary config
-            first = self._compose([])
-            swept = first.hydra.sweeper.get("params") or {}
-            if swept and not params:
-                return self.expand(arguments, [f"{k}={v}" for k, v in swept.items()])
-            exp, meta = experiment_from_container(
-                _plain(first), OmegaConf.to_container(first.hydra.runtime.choices), [])
-            jobs = [Job(exp, meta, [])]
         return jobs, first
 
 
 class JobConfigs:
     """Each job's config exactly as Hydra's basic launcher composes it
-    (``config_loader.load_sweep_config(master, overrides)``), composing once per distinct
-    combination of composition overrides.
+    (``loader.load_sweep_config(master, overrides)``: ``master`` is the sweep's primary config).
 
-    Hydra composes a job in two steps: the defaults list, which only config-group overrides
-    (``group=option``, ``+group=option``, ``~group``) and ``hydra.*`` overrides change, then the
-    value overrides applied in order to the struct config (``ConfigLoaderImpl``). So the first
-    step is done once per distinct tuple of composition overrides and the second on a copy for
-    each job (:func:`runner._hydra.apply_value_overrides`, Hydra's own function), and the
-    ``hydra`` fields that depend on every override (``overrides.task``,
-    ``job.override_dirname``) are set as Hydra sets them. Interpolations stay unresolved in
-    the copy and resolve against the job's values, as in Hydra's config. A value override that
-    the copy refuses is composed again by Hydra itself, which then says what is wrong (or, for
-    a key that only Hydra's search path knows to be a group, composes it right).
-
-    Parameters
-    ----------
-    loader
-        The Hydra context's config loader.
-    master
-        The sweep's primary config (the sweeper's and launcher's ``config``).
+    Hydra composes a job in two steps: the defaults list, which only config-group and
+    ``hydra.*`` overrides change, then the value overrides applied in order
+    (``ConfigLoaderImpl``). The first step is done once per distinct tuple of composition
+    overrides, the second on a copy for each job with Hydra's own function; interpolations
+    resolve against the job's values. A value override the copy refuses is composed again by
+    Hydra itself, which then says what is wrong (or composes a group only its search path
+    knows right).
     """
 
     def __init__(self, loader, master: DictConfig):
@@ -342,17 +297,13 @@ class JobConfigs:
             base = self.bases[key] = self.loader.load_sweep_config(self.master, list(key))
         cfg = copy.deepcopy(base)
         if values:
-            from omegaconf import open_dict
             from omegaconf.errors import OmegaConfBaseException
 
             try:
                 apply_value_overrides(cfg, values)
             except (HydraException, OmegaConfBaseException):
                 return self.loader.load_sweep_config(self.master, list(overrides))
-            task = [o for o in parsed if not o.is_hydra_override()]
-            with open_dict(cfg.hydra):
-                cfg.hydra.overrides.task = [o.input_line for o in task]
-                cfg.hydra.job.override_dirname = overrides_dirname(task, cfg)
+            _set_task(cfg, parsed)
         # the sweep's resolved values (${now:...}) for every job, as load_sweep_config copies
         OmegaConf.copy_cache(from_config=self.master, to_config=cfg)
         return cfg

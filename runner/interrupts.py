@@ -1,10 +1,7 @@
-"""Ctrl-C (and SIGTERM) in a command that runs and stores experiments: what is held back,
-what stops at once, and the one line that says what the store kept.
-
-Hydra and OmegaConf turn an exception raised while they compose a job into an unrelated
-error, so a command holds Ctrl-C back (:func:`deferred_interrupts`) except in nhstab's own
-:func:`interruptible` code; :func:`report_interrupt` then says what is stored. A run is
-stored whole or not at all (:func:`runner.execute.run_and_store`).
+"""Ctrl-C (and SIGTERM) in a command that runs and stores experiments: held back while Hydra
+composes (:func:`deferred_interrupts`; Hydra turns an exception raised inside it into an
+unrelated error), at once in nhstab's own :func:`interruptible` code, and one line that says
+what the store kept (:func:`report_interrupt`).
 """
 
 from __future__ import annotations
@@ -12,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import signal
 import sys
+import threading
 from collections.abc import Iterator, Sequence
 
 from nhstab.store import FINAL_STATUSES, Store
@@ -37,15 +35,9 @@ class Interrupted(KeyboardInterrupt):
 
 def report_interrupt(prog: str, store: Store | None, run_ids: Sequence[str] | None,
                      what: str = "") -> int:
-    """Say in one line what an interrupted command left in the store; return 130 (143 if
-    SIGTERM interrupted it).
-
-    A run is either stored whole or not at all: a segment becomes visible only when its
-    manifest is written, and the claims of the runs cut short are released by
-    :func:`run_and_store` (a killed process's claims go stale and are taken over), so the same
-    command run again resumes. Temporary entries of this process are removed here; a second
-    Ctrl-C while this runs is ignored.
-    """
+    """Say in one line what an interrupted command left in the store (each run whole or not
+    at all: the same command resumes), remove this process's temporary entries; return 130
+    (143 after SIGTERM). A second Ctrl-C meanwhile is ignored."""
     main = signal.getsignal(signal.SIGINT) if _main_thread() else None
     if main is not None:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -71,8 +63,6 @@ def report_interrupt(prog: str, store: Store | None, run_ids: Sequence[str] | No
 
 
 def _main_thread() -> bool:
-    import threading
-
     return threading.current_thread() is threading.main_thread()
 
 
@@ -86,13 +76,9 @@ class _Gate:
 
 @contextlib.contextmanager
 def deferred_interrupts() -> Iterator[None]:
-    """Ctrl-C inside this block raises KeyboardInterrupt at once only in :func:`interruptible`
-    code (nhstab's own: running and storing runs, waiting for workers); elsewhere (Hydra and
-    OmegaConf composing a job, which turn an exception raised inside them into an unrelated
-    error) it is remembered and raised by the next :func:`check_interrupt` or
-    :func:`interruptible`. A second Ctrl-C raises at once. SIGTERM is handled the same way
-    (:func:`runner.entry.sigterm_as_interrupt`; the command then exits 143). Main thread
-    only."""
+    """Ctrl-C inside this block raises at once only in :func:`interruptible` code; elsewhere it
+    is remembered and raised by the next :func:`check_interrupt` or :func:`interruptible` (a
+    second Ctrl-C raises at once). SIGTERM the same (exit 143). Main thread only."""
     if not _main_thread():
         yield
         return

@@ -4,7 +4,8 @@ most one run may take: what :func:`runner.execute.run_experiments` splits batche
 from __future__ import annotations
 
 import math
-import os
+
+from nhstab.store.query import physical_memory
 
 from .schema import ConfigError
 
@@ -24,19 +25,12 @@ def memory_budget(mb: float | None = None) -> int:
                               "MiB > 0 (or null for the default)")
         return int(mb * 2**20)
     budget = int(DEFAULT_MEMORY_BUDGET_MB * 2**20)
-    ram = _physical_memory()
+    ram = physical_memory()
     return budget if ram is None else min(budget, ram // 8)
-
-
-def _physical_memory() -> int | None:
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        return None
 
 
 def run_memory_limit(budget: int) -> int:
     """The most bytes one run's trajectory may take: the batch budget, or a quarter of the
     physical memory if that is more (a batch splits down to one run; a run is not split)."""
-    ram = _physical_memory()
+    ram = physical_memory()
     return budget if ram is None else max(budget, ram // 4)

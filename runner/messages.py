@@ -52,9 +52,8 @@ def error_line(prog: str, message: str) -> str:
 
 
 def fidelity_note(fidelities) -> str:
-    """`` at fidelity F`` for a run's or a sweep's result line ("settled" means little without
-    it), and at thesis that the virtual input w is applied (docs/architecture.md); ``""`` for
-    none known. ``fidelities``: one name or several (a sweep over fidelities)."""
+    """`` at fidelity F`` (one name or several) for a result line, and at thesis that the
+    virtual input w is applied (docs/architecture.md); ``""`` for none known."""
     names = sorted({fidelities} if isinstance(fidelities, str) else
                    {f for f in fidelities if f})
     if not names:

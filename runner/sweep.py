@@ -1,11 +1,7 @@
 """Sweep planning: the one place where a ``-m`` sweep's jobs (:mod:`runner.expand`) are
-identified, deduplicated against the store, recorded in its manifest and summed up
+identified, deduplicated against the store, recorded in its manifest and summed up, for both
+``-m`` paths: ``nhstab-run -m`` with any Hydra launcher and ``hydra/sweeper=batched``
 (docs/architecture.md, "Sweeps").
-
-Both ``-m`` paths use it: ``nhstab-run -m`` with any Hydra launcher (:mod:`runner.app`) and
-``hydra/sweeper=batched`` (:mod:`hydra_plugins.nhstab_batched_sweeper`). So the job count
-line, the dry run, the one-store rule, the sweep id, the manifest and the closing summary
-(including the wait for runs that another live process is running) are written once.
 """
 
 from __future__ import annotations
@@ -25,9 +21,8 @@ from .messages import say
 from .schema import ConfigError
 from .stores import check_warn_trajectory_bytes, open_store
 
-__all__ = ["new_sweep_id", "Job", "Plan", "plan_sweep", "sweep_summary", "say_trajectories",
-           "set_jobs_left", "jobs_left", "wait_for_busy", "finish_sweep", "remove_leftovers",
-           "SUMMARY_KEYS"]
+__all__ = ["new_sweep_id", "Job", "Plan", "plan_sweep", "sweep_summary", "set_jobs_left",
+           "jobs_left", "wait_for_busy", "finish_sweep", "remove_leftovers", "SUMMARY_KEYS"]
 
 #: the counts of a sweep's summary: every record status, then the runs it did not run itself
 SUMMARY_KEYS = (*STATUSES, "skipped", "missing")
@@ -39,9 +34,6 @@ def new_sweep_id() -> str:
     return _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ") + "-" + secrets.token_hex(3)
 
 
-# --------------------------------------------------------------------------------------------
-# Expansion
-# --------------------------------------------------------------------------------------------
 @dataclass
 class Job:
     """One job of a sweep: its plain experiment and metadata (:mod:`runner.compose`) and its
@@ -52,9 +44,6 @@ class Job:
     overrides: list[str]
 
 
-# --------------------------------------------------------------------------------------------
-# Identify and dedupe
-# --------------------------------------------------------------------------------------------
 @dataclass
 class Plan:
     """A sweep identified against its store: every job's run id, the distinct runs, those
@@ -69,19 +58,16 @@ class Plan:
     todo: list[str]
     seconds: float = 0.0
     dry_run: bool = False
-    jobs: list[Job] = field(default_factory=list, repr=False)
-    #: each job's experiment as identified (:func:`runner.experiment.normalize_many`: the
-    #: sections the jobs share are shared): what run_and_store takes without checking again
+    #: each job's experiment as identified (:func:`runner.experiment.normalize_many`)
     experiments: list[dict] = field(default_factory=list, repr=False)
-    #: the :func:`nhstab.store.run_ids` memo of :attr:`experiments` (their sections' JSON):
-    #: run_and_store in this process takes it with the ids (``identified``) instead of
-    #: identifying the experiments again
+    #: the :func:`nhstab.store.run_ids` memo of :attr:`experiments`, which run_and_store in
+    #: this process takes with the ids (``identified``) instead of identifying them again
     ids_memo: dict = field(default_factory=dict, repr=False)
     #: ``store.warn_trajectory_bytes`` (checked): :meth:`trajectory_lines` warns past it
     warn_trajectory_bytes: float | None = None
 
     def count_line(self) -> str:
-        """The line a sweep starts with (and all a dry run says besides :meth:`dry_line`)."""
+        """The line a sweep starts with."""
         dup = len(self.run_ids) - len(self.distinct)
         return (f"sweep {self.sweep_id}: {len(self.run_ids)} job(s), {len(self.distinct)} "
                 "distinct run(s)" + (f" ({dup} job(s) repeat another's experiment)" if dup else "")
@@ -90,10 +76,32 @@ class Plan:
                 + (f"; store {self.store.root}" if not self.dry_run else "")
                 + f" (planned in {self.seconds:.2f} s)")
 
-    def trajectory_bytes(self) -> tuple[int, int]:
-        """``(runs, bytes)``: the runs to run that store a trajectory and the bytes of their
-        values the store will write before compression, each run at most its full output
-        grid (a run that stops early writes fewer): rows x columns x bytes per value
+    def announce(self, prog: str = "nhstab-run") -> bool:
+        """Print the count line, what the sweep will write as trajectories (a warning on
+        stderr past ``store.warn_trajectory_bytes``) and, in a dry run, the dry-run line or,
+        when every run is stored, that there is nothing to run. Whether anything is to run."""
+        say(self.count_line())
+        n, total = self._trajectory_bytes()
+        limit = self.warn_trajectory_bytes
+        if n:
+            say(f"trajectories: {n} run(s) to write, at most {_size(total)} of values before "
+                "compression (sim.store_trajectory=false stores metrics only; "
+                "sim.trajectory_dtype=float32 halves the channels' bytes)")
+        if n and limit is not None and total > limit:
+            say(f"{prog}: warning: this sweep's trajectories ({_size(total)} before "
+                f"compression) exceed store.warn_trajectory_bytes = {limit:g}; set "
+                "sim.store_trajectory=false or sim.trajectory_dtype=float32 to write less, or "
+                "raise store.warn_trajectory_bytes", err=True)
+        if self.dry_run:
+            say(f"dry run: nothing was run ({len(self.distinct)} runs in the sweep, "
+                f"{len(self.skipped)} stored, {len(self.todo)} would run)")
+        elif not self.todo:
+            say("nothing to run: every run of the sweep is already stored")
+        return bool(self.todo) and not self.dry_run
+
+    def _trajectory_bytes(self) -> tuple[int, int]:
+        """``(runs, bytes)``: the runs to run that store a trajectory and their values' bytes
+        before compression, each at most its full output grid
         (:func:`nhstab.trajectories.stored_bytes`; ``sim.trajectory_dtype``)."""
         from nhstab.trajectories import output_columns, output_rows, stored_bytes
 
@@ -113,37 +121,12 @@ class Plan:
             total += stored_bytes(rows, cols, exp.trajectory_dtype)
         return n, total
 
-    def trajectory_lines(self) -> list[tuple[str, bool]]:
-        """``(line, is_warning)``: what the sweep is about to write as trajectories, and a
-        warning past ``store.warn_trajectory_bytes`` (null: never)."""
-        limit = self.warn_trajectory_bytes
-        n, total = self.trajectory_bytes()
-        if not n:
-            return []
-        lines = [(f"trajectories: {n} run(s) to write, at most {_size(total)} of "
-                  "values before compression (sim.store_trajectory=false stores metrics only; "
-                  "sim.trajectory_dtype=float32 halves the channels' bytes)", False)]
-        if limit is not None and total > limit:
-            lines.append((f"warning: this sweep's trajectories ({_size(total)} before "
-                          f"compression) exceed store.warn_trajectory_bytes = {limit:g}; set "
-                          "sim.store_trajectory=false or sim.trajectory_dtype=float32 to write "
-                          "less, or raise store.warn_trajectory_bytes", True))
-        return lines
-
-    @staticmethod
-    def nothing_line() -> str:
-        """What a sweep says instead of running when every run is stored."""
-        return "nothing to run: every run of the sweep is already stored"
-
-    def dry_line(self) -> str:
-        return (f"dry run: nothing was run ({len(self.distinct)} runs in the sweep, "
-                f"{len(self.skipped)} stored, {len(self.todo)} would run)")
-
-    def write_manifest(self, meta: Mapping, state: str = "running"):
+    def write_manifest(self, meta: Mapping):
+        """Write the sweep manifest: the distinct run ids and ``meta``, state ``running``."""
         from .compose import plain_meta
 
         return self.store.write_sweep_manifest(self.sweep_id, list(self.distinct),
-                                               plain_meta(dict(meta, state=state)))
+                                               plain_meta(dict(meta, state="running")))
 
 
 def _size(n: int) -> str:
@@ -154,14 +137,14 @@ def _size(n: int) -> str:
     return f"{n} bytes"
 
 
-#: the indices of a per-job sweep's jobs still to run, set by ``nhstab-run -m`` from its plan
-#: before Hydra starts the sweep in the same process (:func:`jobs_left`); None: all of them
+#: ``(number of jobs, indices of those to run)`` of a per-job sweep, set by ``nhstab-run -m``
+#: before Hydra starts it in this process (:func:`jobs_left`); None: all of them
 _JOBS_LEFT: tuple[int, list[int]] | None = None
 
 
 def set_jobs_left(plan: Plan | None) -> None:
-    """Record which jobs of ``plan`` are left to run (those whose run is in ``plan.todo``)
-    for the per-job sweeper that Hydra starts next in this process; None forgets it."""
+    """Record which jobs of ``plan`` are left to run for the per-job sweeper that Hydra starts
+    next in this process; None forgets it."""
     global _JOBS_LEFT
     if plan is None:
         _JOBS_LEFT = None
@@ -172,9 +155,8 @@ def set_jobs_left(plan: Plan | None) -> None:
 
 def jobs_left(n_jobs: int) -> list[int]:
     """The indices of the jobs to launch of a per-job sweep of ``n_jobs`` jobs: those
-    :func:`set_jobs_left` recorded (a resume launches only the jobs left, each with its own
-    job number), or all of them when nothing was recorded or the count differs (the sweep
-    was expanded otherwise)."""
+    :func:`set_jobs_left` recorded (a resume launches only the jobs left), or all of them when
+    nothing was recorded or the count differs."""
     if _JOBS_LEFT is None or _JOBS_LEFT[0] != n_jobs:
         return list(range(n_jobs))
     return list(_JOBS_LEFT[1])
@@ -182,14 +164,8 @@ def jobs_left(n_jobs: int) -> list[int]:
 
 def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: bool = False,
                t0: float | None = None) -> Plan:
-    """Identify every job, check that they share one store, and dedupe against it.
-
-    Raises
-    ------
-    ConfigError
-        A job whose experiment is structurally bad (naming the job and its overrides), or
-        jobs that write different stores, or a store root that is a file.
-    """
+    """Identify every job, check that they share one store, and dedupe against it. A
+    ConfigError names the first bad job and its overrides, or the jobs' different stores."""
     t0 = time.perf_counter() if t0 is None else t0
     normalized = normalize_many([job.experiment for job in jobs])
     for i, (job, n) in enumerate(zip(jobs, normalized, strict=True)):
@@ -213,12 +189,9 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
     gone = set(skipped)
     return Plan(sweep_id or new_sweep_id(), store, ids, distinct, skipped, retried,
                 [r for r in distinct if r not in gone], time.perf_counter() - t0, dry_run,
-                list(jobs), normalized, memo, warn)
+                normalized, memo, warn)
 
 
-# --------------------------------------------------------------------------------------------
-# The end of a sweep
-# --------------------------------------------------------------------------------------------
 def _fidelity_note(store: Store, ids: Sequence[str]) -> str:
     """:func:`runner.messages.fidelity_note` of the sweep's stored runs."""
     from .messages import fidelity_note
@@ -233,17 +206,10 @@ def _fidelity_note(store: Store, ids: Sequence[str]) -> str:
     return fidelity_note([f for (f,) in rows])
 
 
-def say_trajectories(plan: Plan, prog: str = "nhstab-run") -> None:
-    """Print :meth:`Plan.trajectory_lines` (a warning to stderr, named by ``prog``)."""
-    for line, warning in plan.trajectory_lines():
-        say(f"{prog}: {line}" if warning else line, err=warning)
-
-
 def wait_for_busy(store: Store, missing: list[str], timeout: float | None,
                   prog: str = "nhstab-run") -> None:
     """Wait (at most ``timeout`` s, ``store.wait_timeout``) while other live processes hold
-    runs of this sweep; on time-out say which runs, whose claims, and what to do (the runs
-    are then missing)."""
+    runs of this sweep; on time-out say whose claims and what to do."""
     from nhstab.store.claims import describe_holders
 
     def started(held):
@@ -265,10 +231,9 @@ def wait_for_busy(store: Store, missing: list[str], timeout: float | None,
 def sweep_summary(store: Store, sweep_id: str, run_ids: Sequence[str] | None = None,
                   skipped_before: set[str] | frozenset = frozenset(),
                   status: Mapping[str, str] | None = None) -> dict:
-    """Counts of a sweep from the store (:data:`SUMMARY_KEYS`: every status, ``skipped`` =
-    stored before or by another process, ``missing``), the failed runs' ``(run_id,
-    message)`` and the missing run ids. ``run_ids`` defaults to the sweep manifest's;
-    ``status`` is ``store.stored_status(run_ids)`` when the caller has just read it."""
+    """A sweep's ``counts`` (:data:`SUMMARY_KEYS`; ``skipped``: stored before or by another
+    process), its ``failed`` runs' ``(run_id, message)`` and its ``missing`` run ids.
+    ``run_ids`` defaults to the manifest's; ``status``: their stored status, if just read."""
     ids = list(run_ids) if run_ids is not None else store.sweep_run_ids(sweep_id)
     if status is None:
         status = store.stored_status(ids)
@@ -290,9 +255,8 @@ def sweep_summary(store: Store, sweep_id: str, run_ids: Sequence[str] | None = N
 
 
 def remove_leftovers(store: Store, prog: str) -> int:
-    """What every command that ran runs does when it ends: remove the temporary entries and
-    stale claims of killed writers (``Store.remove_leftovers``), saying how many; a store
-    fault is a warning (the runs are stored), not an error."""
+    """Remove killed writers' temporary entries and stale claims at the end of a command,
+    saying how many; a store fault is a warning (the runs are stored), not an error."""
     try:
         removed = store.remove_leftovers()
     except OSError as exc:
@@ -308,9 +272,9 @@ def remove_leftovers(store: Store, prog: str) -> int:
 def finish_sweep(store: Store, sweep_id: str, ids: list[str], meta: Mapping | None,
                  hydra_code: int, wait_timeout: float | None, *,
                  skipped_before=frozenset(), prog: str = "nhstab-run") -> int:
-    """The end of every sweep: wait for runs other live processes hold, print the summary,
-    rewrite the manifest with the counts, remove temporary leftovers, compact. Returns 1 when
-    a run failed or is missing (or ``hydra_code`` is non-zero), else 0."""
+    """The end of every sweep: wait for runs other processes hold, print the summary, rewrite
+    the manifest with the counts, remove leftovers, compact. 1 when a run failed or is
+    missing (or ``hydra_code`` is non-zero), else 0."""
     from .compose import plain_meta
 
     status = store.stored_status(ids)  # once: it reads the store

@@ -1,8 +1,5 @@
-"""The ``--version`` line of ``nhstab`` and ``nhstab-run`` (one text for both commands).
-
-It names what a run id hashes (``nhstab.__version__`` and ``nhstab.source_hash()``,
-docs/architecture.md), the Python and Hydra it runs on, and where the package was imported
-from, so a bug report says which installation produced it (a wheel or a source checkout).
+"""The ``--version`` line of ``nhstab`` and ``nhstab-run``: what a run id hashes (version and
+source hash), the Python and Hydra it runs on, and where nhstab was imported from.
 """
 
 from __future__ import annotations

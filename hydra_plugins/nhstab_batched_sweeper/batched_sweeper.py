@@ -1,28 +1,15 @@
 """``hydra/sweeper=batched``: Hydra sweeps at the speed of the batched simulator (issue 6).
 
-Hydra's basic sweeper composes every job twice (once to validate the batch, once in the
-launcher) and then launches one task per job: ~0.25 s of overhead per job before anything is
-simulated. This sweeper accepts the same sweep syntax (``a=1,2,3``, ``range(...)``,
-``choice(...)``, globs over config groups, ``hydra.sweeper.params``) and
-
-1. expands it once (Hydra's own override parser, so the syntax and the order of jobs are the
-   basic sweeper's);
-2. composes each distinct combination of *config-group* choices (and the sweep's single-valued
-   overrides) once, with Hydra's config loader: full validation, specializing configs and
-   interpolations resolved;
-3. applies the remaining swept *scalar* overrides (``controller.k1=0.5,1,2``,
-   ``ic.seed=range(10000)``) to plain copies of that composed config — falling back to a
-   per-job OmegaConf update only when another value interpolates a swept key;
-4. hands the plain experiments to :func:`runner.execute.run_and_store`, which computes each
-   run's id exactly as the per-job path does, skips runs already stored, claims the rest and
-   simulates compatible runs as vectorized batches, one store segment per batch.
-
-Batches are dispatched by this sweeper's own ``executor`` setting — ``local`` (this process,
-or ``workers`` local processes) or ``submitit`` (``submitit.cluster: local`` or ``slurm``) —
-so ``hydra/launcher`` does not apply to it.
+Hydra's basic sweeper composes every job twice and launches one task per job (~0.25 s per
+job). This sweeper takes the same sweep syntax, expands it once with
+:class:`runner.expand.Expander` (each distinct combination of config-group choices composed
+once, the swept scalar values set on plain copies), plans it with :mod:`runner.sweep` and
+hands chunks of plain experiments to :func:`runner.execute.run_and_store`, which simulates
+compatible runs as vectorized batches, one store segment per batch. Its own ``executor``
+dispatches the chunks — ``local`` (this process, or ``workers`` local processes) or
+``submitit`` (local or SLURM) — so ``hydra/launcher`` does not apply to it.
 """
 
-import logging
 import os
 import signal
 import sys
@@ -36,8 +23,6 @@ from hydra.errors import HydraException
 from hydra.plugins.sweeper import Sweeper
 from hydra.types import HydraContext, RunMode, TaskFunction
 from omegaconf import DictConfig, OmegaConf
-
-log = logging.getLogger(__name__)
 
 EXECUTORS = ("local", "submitit")
 
@@ -77,6 +62,7 @@ class BatchedSweeperConf:
 ConfigStore.instance().store(group="hydra/sweeper", name="batched", node=BatchedSweeperConf,
                              provider="nhstab")
 
+
 class BatchedSweeper(Sweeper):
     """See the module docstring."""
 
@@ -114,9 +100,8 @@ class BatchedSweeper(Sweeper):
         self.config = config
 
     def _expand(self, arguments: Sequence[str], expander=None):
-        """Every job (plain experiment and metadata) in the basic sweeper's order, and the
-        first composed config: :class:`runner.expand.Expander` on Hydra's config loader (or
-        ``expander``, ``nhstab-run``'s, which has composed the first job already)."""
+        """Every job in the basic sweeper's order and the first composed config, by
+        ``expander`` (``nhstab-run``'s) or an :class:`runner.expand.Expander` of our own."""
         from runner.expand import Expander
 
         if expander is None:
@@ -130,18 +115,9 @@ class BatchedSweeper(Sweeper):
         params = [f"{k}={v}" for k, v in self.params.items()]
         return expander.expand(arguments, params)
 
-    # ---------------------------------------------------------------------------------------
     def sweep(self, arguments: list[str]) -> Any:
-        """Plan (:mod:`runner.sweep`: expand, identify, dedupe, manifest) and run the sweep:
-        Hydra's entry (``nhstab-run -m`` calls :meth:`plan_and_run` itself, unless
-        ``hydra.mode`` is set).
-
-        Bad input (an unknown key, a wrong type, a bad group option) is reported as one
-        paragraph naming the key and value and ends the command with exit code 2 before
-        anything is run or written, exactly as on the per-job path. The summary at the end
-        (after waiting for runs another live process holds) is ``nhstab-run``'s, the same
-        planner's as on the per-job path.
-        """
+        """Hydra's entry (``nhstab-run -m`` calls :meth:`plan_and_run` itself unless
+        ``hydra.mode`` is set): bad input is one line and exit code 2 before anything runs."""
         from runner.compose import COMPOSE_ERRORS, bad_input, describe_error
 
         try:
@@ -156,17 +132,15 @@ class BatchedSweeper(Sweeper):
         job overrides); ``sweep_id`` and ``dry_run`` as ``nhstab-run`` chose them (else from
         the jobs' ``sweep`` settings); ``command`` for the manifest. Raises what the expander
         and planner raise for bad input."""
-        from runner.sweep import plan_sweep, say_trajectories
+        from runner.sweep import plan_sweep
 
         t0 = time.perf_counter() if t0 is None else t0
         jobs, first = self._expand(arguments, expander)
         sweep_cfg = jobs[0].meta.get("sweep") or {}
         plan = plan_sweep(jobs, sweep_id or sweep_cfg.get("id"),
                           dry_run=dry_run or bool(sweep_cfg.get("dry_run")), t0=t0)
-        print(plan.count_line(), flush=True)
-        say_trajectories(plan)
+        plan.announce()
         if plan.dry_run:
-            print(plan.dry_line(), flush=True)
             return []
         plan.write_manifest({
             "command": command or " ".join(["nhstab-run", *sys.argv[1:]]),
@@ -174,42 +148,37 @@ class BatchedSweeper(Sweeper):
             "executor": self.executor, "hydra_sweep_dir": str(first.hydra.sweep.dir),
         })
         todo = set(plan.todo)
-        pending = [i for i, r in enumerate(plan.run_ids) if r in todo]
-        # keep compatible runs together so each chunk is few simulate calls
-        pending.sort(key=lambda i: _compat_key(jobs[i].experiment))
-        chunks = [pending[i:i + self.max_batch_size]
-                  for i in range(0, len(pending), self.max_batch_size)]
-        # the experiments as the planner identified them: normalized once, not again per chunk
-        work = [([plan.experiments[i] for i in ch], [jobs[i].meta for i in ch]) for ch in chunks]
-        if work:
-            rerun = any(j.meta["store"].get("rerun") for j in jobs)
-            # in this process a chunk takes the planner's ids and their memo (not identified
-            # again); workers and submitit jobs identify their chunk themselves
-            ids = [[plan.run_ids[i] for i in ch] for ch in chunks]
-            self._dispatch(plan.store, work, plan.sweep_id, rerun, first,
-                           (ids, plan.ids_memo))
-        else:
-            print(plan.nothing_line(), flush=True)
+        # compatible runs together, so that each chunk is few simulate calls
+        pending = sorted((i for i, r in enumerate(plan.run_ids) if r in todo),
+                         key=lambda i: _compat_key(jobs[i].experiment))
+        if pending:
+            self._dispatch(plan, [j.meta for j in jobs], pending,
+                           any(j.meta["store"].get("rerun") for j in jobs))
         return []
 
-    def _dispatch(self, store, work, sweep_id: str, rerun: bool, first: DictConfig,
-                  identified: tuple[list, dict] | None = None) -> None:
-        total = sum(len(w[0]) for w in work)
-        bar = _bar(total)
+    def _dispatch(self, plan, metas: list[dict], pending: list[int], rerun: bool) -> None:
+        """Run the jobs ``pending`` in chunks of at most ``max_batch_size``, each with the
+        experiment as the planner identified it (not normalized again)."""
+        from tqdm import tqdm
+
+        size = self.max_batch_size
+        chunks = [pending[i:i + size] for i in range(0, len(pending), size)]
+        work = [([plan.experiments[i] for i in ch], [metas[i] for i in ch]) for ch in chunks]
+        store, sweep_id = plan.store, plan.sweep_id
+        bar = tqdm(total=len(pending), unit="run", desc="batched sweep", dynamic_ncols=True,
+                   file=sys.stderr, disable=not sys.stderr.isatty())
         try:
             if self.executor == "submitit":
-                self._submitit(store, work, sweep_id, rerun, first, bar)
+                self._submitit(store, work, sweep_id, rerun, bar)
             elif self.workers > 1:
                 self._pool(store, work, sweep_id, rerun, bar)
-            else:  # in this process: one call, so that a batch's kernel runs while the one
-                # before is written (runner.execute._Ahead); the same batches as the chunks
-                exps = [e for w in work for e in w[0]]
-                metas = [m for w in work for m in w[1]]
-                run_chunk(str(store.root), exps, metas, sweep_id, rerun,
-                          self.max_batch_size, self.memory_budget_mb,
-                          identified=None if identified is None
-                          else ([r for ids in identified[0] for r in ids], identified[1]),
-                          progress=bar.update)
+            else:  # one call, so that a batch's kernel runs while the one before is written
+                # (runner.execute._Ahead), with the planner's ids and memo (not identified
+                # again); workers and submitit jobs identify their chunk themselves
+                run_chunk(str(store.root), [plan.experiments[i] for i in pending],
+                          [metas[i] for i in pending], sweep_id, rerun, size,
+                          self.memory_budget_mb, progress=bar.update,
+                          identified=([plan.run_ids[i] for i in pending], plan.ids_memo))
         finally:
             bar.close()
 
@@ -237,7 +206,7 @@ class BatchedSweeper(Sweeper):
                 pool.shutdown(wait=True, cancel_futures=True)
                 raise
 
-    def _submitit(self, store, work, sweep_id, rerun, first, bar) -> None:
+    def _submitit(self, store, work, sweep_id, rerun, bar) -> None:
         try:
             import submitit
             from submitit.helpers import as_completed
@@ -246,12 +215,8 @@ class BatchedSweeper(Sweeper):
                                  "with the optional extra: pip install 'nhstab[cluster]'") from None
 
         sub = self.submitit if self.submitit is not None else SubmititConf()
-        if isinstance(sub, DictConfig):
-            conf = OmegaConf.to_container(sub, resolve=True)
-        elif isinstance(sub, SubmititConf):
-            conf = dict(sub.__dict__)
-        else:
-            conf = dict(sub)
+        conf = (OmegaConf.to_container(sub, resolve=True) if isinstance(sub, DictConfig)
+                else dict(vars(sub) if isinstance(sub, SubmititConf) else sub))
         folder = str(conf.pop("folder"))
         if "${" in folder:
             folder = os.path.join(str(self.config.hydra.sweep.dir), ".submitit")
@@ -318,20 +283,3 @@ def run_chunk(store_root: str, experiments: list[dict], metas: list[dict], sweep
                         rerun=rerun, max_batch=max_batch, memory_budget_mb=memory_budget_mb,
                         identified=identified, progress=progress)
     return {"ran": len(out.ran), "stored": len(out.stored), "busy": len(out.busy)}
-
-
-class _NoBar:
-    def update(self, n: int) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
-def _bar(total: int):
-    if not sys.stderr.isatty():
-        return _NoBar()
-    from tqdm import tqdm
-
-    return tqdm(total=total, unit="run", desc="batched sweep", dynamic_ncols=True,
-                file=sys.stderr)

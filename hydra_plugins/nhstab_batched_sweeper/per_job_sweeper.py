@@ -1,16 +1,11 @@
-"""``hydra/sweeper=per_job`` (nhstab-run's default): one Hydra job per run, composed once.
+"""``hydra/sweeper=per_job``: one Hydra job per run, composed once.
 
-Hydra's basic sweeper composes every job twice: once in ``validate_batch_is_legal`` (to find
-a bad job before the launcher starts) and once in the launcher. ``nhstab-run -m`` has already
-validated every job when it planned the sweep (:mod:`runner.sweep`: each distinct config-group
-combination composed, every distinct swept value checked on the typed config, every run id
-computed), so this sweeper only expands the overrides with the same planner — the basic
-sweeper's syntax and job order — and hands them to the configured launcher (joblib,
-submitit, ray), which composes each job once in its workers. With Hydra's local basic launcher
-it launches the jobs itself, exactly as that launcher does, but with each job's config from
-:class:`runner.expand.JobConfigs`: one composition per distinct combination of config-group
-choices, the job's value overrides applied to a copy (what Hydra's launcher produces, without
-~90 ms of composing per job).
+Hydra's basic sweeper composes every job twice (``validate_batch_is_legal``, then the
+launcher); ``nhstab-run -m`` has validated every job when it planned the sweep, so this
+sweeper only expands the overrides (:class:`runner.expand.Expander`: the basic sweeper's
+syntax and order) and hands them to the launcher. With Hydra's basic launcher each job's
+config comes from :class:`runner.expand.JobConfigs` (one composition per combination of
+config-group choices, not ~90 ms of composing per job).
 """
 
 from dataclasses import dataclass
@@ -71,9 +66,7 @@ class PerJobSweeper(Sweeper):
         size = self.max_batch_size or max(1, len(jobs))
         returns = []
         launch = launch_jobs(self.launcher, self.hydra_context.config_loader, self.config)
-        # a resume launches only the jobs left (nhstab-run's plan), each under its own job
-        # number, at most max_batch_size at a time
-        left = jobs_left(len(jobs))
+        left = jobs_left(len(jobs))  # a resume: only those, each under its own job number
         for lo in range(0, len(left), size):
             numbers = left[lo:lo + size]
             results = launch([jobs[i] for i in numbers], numbers)
@@ -81,4 +74,3 @@ class PerJobSweeper(Sweeper):
                 _ = r.return_value  # re-raises what a job raised (nhstab's never raise)
             returns.append(results)
         return returns
-

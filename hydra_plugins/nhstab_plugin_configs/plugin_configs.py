@@ -6,15 +6,10 @@ A plug-in package names the package holding its config groups under the entry-po
     [project.entry-points."nhstab.configs"]
     nhstab_supertwisting = "nhstab_supertwisting.conf"
 
-and Hydra (every ``nhstab-run``, the compose API, the sweepers) then finds
-``controller=super_twisting`` in it after ``pip install``, with no ``--config-dir``: this is
-Hydra's ``SearchPathPlugin`` convention. nhstab's own configs come first, so a plug-in cannot
-shadow them.
-
-Hydra runs every installed ``SearchPathPlugin`` for every app in the environment, whichever
-``runner`` comes first on the path (another checkout of nhstab, an older release, none at
-all): where that one has no plug-in configs to give, this adds nothing instead of failing
-every Hydra app.
+and Hydra then finds ``controller=super_twisting`` after ``pip install``, with no
+``--config-dir`` (Hydra's ``SearchPathPlugin`` convention); nhstab's own configs come first,
+so a plug-in cannot shadow them. Hydra runs this for every app in the environment: where the
+``runner`` first on the path has no plug-in configs to give, it adds nothing.
 """
 
 from __future__ import annotations
