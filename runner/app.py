@@ -434,19 +434,16 @@ class _Progress:
     def __init__(self, store: Store, sweep_id: str, total: int):
         self.store, self.sweep_id, self.total = store, sweep_id, total
         self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._thread = threading.Thread(target=self._poll, daemon=True)
         self._bar = None
 
     def __enter__(self):
-        if not sys.stderr.isatty():
-            return self
-        from tqdm import tqdm
+        if sys.stderr.isatty():
+            from tqdm import tqdm
 
-        self._bar = tqdm(total=self.total, unit="run", desc="sweep", dynamic_ncols=True,
-                         file=sys.stderr)
-        _Progress.active = self._bar
-        self._thread = threading.Thread(target=self._poll, daemon=True)
-        self._thread.start()
+            self._bar = _Progress.active = tqdm(total=self.total, unit="run", desc="sweep",
+                                                dynamic_ncols=True, file=sys.stderr)
+            self._thread.start()
         return self
 
     def _update(self) -> None:

@@ -12,7 +12,7 @@ Subcommands (each takes ``--store DIR``, default ``./results``)::
     nhstab report --compare A B [--where SQL] [--group-by KEYS] [-o report.html]
     nhstab tune PRESET [KEY=VALUE ...] [--out DIR]   (runner/studies/tune/; docs/tuning.md)
 
-A module of :data:`PLUGIN_COMMANDS` that exists adds its subcommand with
+Each module of :data:`PLUGIN_COMMANDS` (the studies) adds its subcommand with
 ``add_parser(subparsers, parents)``, setting ``func(args) -> int`` as its default.
 
 Exit codes: 0 success, 1 the command found a problem (``runs verify``) or failed (a store that
@@ -37,7 +37,7 @@ from .version import VersionAction
 __all__ = ["main", "build_parser", "PLUGIN_COMMANDS", "CommandError", "CommandExit"]
 
 PROG = "nhstab"
-#: optional subcommand modules: name -> module that defines ``add_parser(subparsers, parents)``
+#: subcommand modules: name -> module that defines ``add_parser(subparsers, parents)``
 PLUGIN_COMMANDS = {"reproduce": "runner.studies.reproduce", "tune": "runner.studies.tune",
                    "robustness": "runner.studies.robustness"}
 FORMATS = ("table", "csv", "json", "parquet")
@@ -444,13 +444,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_report)
 
     for name, module in PLUGIN_COMMANDS.items():
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            if exc.name != module:
-                raise
-            continue
-        mod.add_parser(sub, [common])
+        importlib.import_module(module).add_parser(sub, [common])
         assert name in sub.choices, f"{module}.add_parser did not add {name!r}"
     return parser
 

@@ -265,12 +265,11 @@ def _groups(items: list[Prepared | dict], max_batch: int, budget: int) -> list[l
 
 def _finish(records: list[dict], metas: list, sweep_id: str | None) -> list[dict]:
     prov = provenance()
-    seen: dict[int, tuple[Any, dict]] = {}  # a sweep's jobs share their metadata objects
+    seen: dict[int, dict] = {}  # a sweep's jobs share their metadata objects (alive in metas)
     for rec, meta in zip(records, metas, strict=True):
-        hit = seen.get(id(meta))
-        if hit is None:
-            hit = seen[id(meta)] = (meta, metadata_columns(meta))
-        rec.update(hit[1])
+        if id(meta) not in seen:
+            seen[id(meta)] = metadata_columns(meta)
+        rec.update(seen[id(meta)])
         rec.update(prov)
         rec["sweep_id"] = sweep_id
     return records
@@ -290,18 +289,19 @@ def run_experiments(experiments: Sequence[Any], metas: Sequence[Mapping | None] 
     """
     metas = _metas(metas, len(experiments))
     items = _prepare_all(experiments)
-    groups = _groups(items, max_batch, memory_budget(memory_budget_mb))  # may refuse a run
-    records: list[dict | None] = [it if isinstance(it, dict) else None for it in items]
+    budget = memory_budget(memory_budget_mb)
+    groups = _groups(items, max_batch, budget)  # may refuse a run
+    slots = iter([i for idx in groups for i in idx])  # the order the parts' records come in
+    records: list[dict | None] = [None] * len(items)
     tables = []
-    for idx in groups:
-        if isinstance(items[idx[0]], dict):
-            continue
-        slots = iter(idx)  # parts come in batch order, each run's record in its slot
-        for recs, chunk in _run_parts([items[i] for i in idx]):
-            for rec in recs:
-                records[next(slots)] = rec
-            if chunk is not None:
-                tables.append(chunk.plain())
+
+    def keep(recs: list[dict], chunk) -> None:
+        for rec in recs:
+            records[next(slots)] = rec
+        if chunk is not None:
+            tables.append(chunk.plain())
+
+    _run_groups(items, groups, budget, None, keep)
     traj = None
     if tables:
         import pyarrow as pa
@@ -418,33 +418,38 @@ def _claim_run_store(store: Store, experiments, metas, ids, first, outcome: Stor
         todo = [first[rid] for rid in mine]
         items = _prepare_all([experiments[i] for i in todo], [ids[i] for i in todo])
         meta_of = {ids[i]: metas[i] for i in todo}
-        groups = _groups(items, max_batch, budget)
-        batches = [None if isinstance(items[idx[0]], dict) else [items[i] for i in idx]
-                   for idx in groups]
-        with _Ahead(_pipelined(items, groups, budget)) as ahead:
-            for k, idx in enumerate(groups):
-                if batches[k] is None:
-                    parts = iter([([items[i] for i in idx], None)])
-                else:
-                    ahead.start(k, batches[k])
-                    if k + 1 < len(groups) and batches[k + 1] is not None:
-                        ahead.start(k + 1, batches[k + 1], ahead=True)  # while k is written
-                    parts = _run_parts(batches[k], cols, ahead.take(k))
-                batches[k] = None
-                _write_parts(store, parts, meta_of, sweep_id, mine, outcome, progress)
+
+        def write(recs: list[dict], chunk) -> None:
+            """Write a part as its segment, release its claims, count it in ``outcome``."""
+            recs = _finish(recs, [meta_of.get(r["run_id"]) for r in recs], sweep_id)
+            unstorable = store.write_salvaging(recs, chunk, sweep_id=sweep_id)
+            mine.release([r["run_id"] for r in recs])
+            for rec in recs:
+                outcome.ran[rec["run_id"]] = ("failed" if rec["run_id"] in unstorable
+                                              else rec["status"])
+            outcome.records += recs
+            if progress is not None:
+                progress(len(recs))
+
+        _run_groups(items, _groups(items, max_batch, budget), budget, cols, write)
 
 
-def _write_parts(store: Store, parts, meta_of: dict, sweep_id, mine, outcome: StoreOutcome,
-                 progress) -> None:
-    """Write each ``(records, chunk)`` of a batch as its segment, release its claims and
-    count it in ``outcome`` (``progress(n)``: after each part, with its number of runs)."""
-    for recs, chunk in parts:  # each part written as soon as it is done
-        recs = _finish(recs, [meta_of.get(r["run_id"]) for r in recs], sweep_id)
-        unstorable = store.write_salvaging(recs, chunk, sweep_id=sweep_id)
-        mine.release([r["run_id"] for r in recs])
-        for rec in recs:
-            outcome.ran[rec["run_id"]] = ("failed" if rec["run_id"] in unstorable
-                                          else rec["status"])
-        outcome.records += recs
-        if progress is not None:
-            progress(len(recs))
+def _run_groups(items: list[Prepared | dict], groups: list[list[int]], budget: int,
+                cols: RecordColumns | None, write: Callable[[list[dict], Any], None]) -> None:
+    """``write(records, chunk)`` of each part of ``groups`` as soon as it is done, in order:
+    a group of failed records as it is, each batch as :func:`_run_parts` simulates it, with
+    the next batch's kernel running meanwhile where :func:`_pipelined` (:class:`_Ahead`)."""
+    batches = [None if isinstance(items[idx[0]], dict) else [items[i] for i in idx]
+               for idx in groups]
+    with _Ahead(_pipelined(items, groups, budget)) as ahead:
+        for k, idx in enumerate(groups):
+            if batches[k] is None:
+                parts = iter([([items[i] for i in idx], None)])
+            else:
+                ahead.start(k, batches[k])
+                if k + 1 < len(groups) and batches[k + 1] is not None:
+                    ahead.start(k + 1, batches[k + 1], ahead=True)  # while k is written
+                parts = _run_parts(batches[k], cols, ahead.take(k))
+            batches[k] = None
+            for recs, chunk in parts:
+                write(recs, chunk)

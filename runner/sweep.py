@@ -76,10 +76,10 @@ class Plan:
                 + (f"; store {self.store.root}" if not self.dry_run else "")
                 + f" (planned in {self.seconds:.2f} s)")
 
-    def announce(self, prog: str = "nhstab-run") -> bool:
+    def announce(self, prog: str = "nhstab-run") -> None:
         """Print the count line, what the sweep will write as trajectories (a warning on
-        stderr past ``store.warn_trajectory_bytes``) and, in a dry run, the dry-run line or,
-        when every run is stored, that there is nothing to run. Whether anything is to run."""
+        stderr past ``store.warn_trajectory_bytes``), and the dry-run line or, when every run
+        is stored, that there is nothing to run."""
         say(self.count_line())
         n, total = self._trajectory_bytes()
         limit = self.warn_trajectory_bytes
@@ -97,7 +97,6 @@ class Plan:
                 f"{len(self.skipped)} stored, {len(self.todo)} would run)")
         elif not self.todo:
             say("nothing to run: every run of the sweep is already stored")
-        return bool(self.todo) and not self.dry_run
 
     def _trajectory_bytes(self) -> tuple[int, int]:
         """``(runs, bytes)``: the runs to run that store a trajectory and their values' bytes
@@ -105,14 +104,11 @@ class Plan:
         (:func:`nhstab.trajectories.stored_bytes`; ``sim.trajectory_dtype``)."""
         from nhstab.trajectories import output_columns, output_rows, stored_bytes
 
-        todo = set(self.todo)
+        experiment = dict(zip(self.run_ids, self.experiments, strict=True))
         n = total = 0
-        seen: set[str] = set()
-        for rid, exp in zip(self.run_ids, self.experiments, strict=True):
-            if rid not in todo or rid in seen or type(exp) is not Experiment:
-                continue
-            seen.add(rid)
-            sim = exp["sim"]
+        for rid in self.todo:  # each an Experiment (plan_sweep checks)
+            exp = experiment[rid]
+            sim = exp.sim
             if not sim["store_trajectory"]:
                 continue
             rows = output_rows(horizon=sim["horizon"], dt=sim["dt"], output_dt=sim["output_dt"])

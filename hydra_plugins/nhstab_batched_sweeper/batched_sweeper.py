@@ -99,22 +99,6 @@ class BatchedSweeper(Sweeper):
         self.hydra_context = hydra_context
         self.config = config
 
-    def _expand(self, arguments: Sequence[str], expander=None):
-        """Every job in the basic sweeper's order and the first composed config, by
-        ``expander`` (``nhstab-run``'s) or an :class:`runner.expand.Expander` of our own."""
-        from runner.expand import Expander
-
-        if expander is None:
-            loader = self.hydra_context.config_loader
-
-            def compose(overrides: list[str]) -> DictConfig:
-                return loader.load_configuration(config_name=self.config.hydra.job.config_name,
-                                                 overrides=overrides, run_mode=RunMode.RUN)
-
-            expander = Expander(loader, compose)
-        params = [f"{k}={v}" for k, v in self.params.items()]
-        return expander.expand(arguments, params)
-
     def sweep(self, arguments: list[str]) -> Any:
         """Hydra's entry (``nhstab-run -m`` calls :meth:`plan_and_run` itself unless
         ``hydra.mode`` is set): bad input is one line and exit code 2 before anything runs."""
@@ -132,10 +116,19 @@ class BatchedSweeper(Sweeper):
         job overrides); ``sweep_id`` and ``dry_run`` as ``nhstab-run`` chose them (else from
         the jobs' ``sweep`` settings); ``command`` for the manifest. Raises what the expander
         and planner raise for bad input."""
+        from runner.expand import Expander
         from runner.sweep import plan_sweep
 
         t0 = time.perf_counter() if t0 is None else t0
-        jobs, first = self._expand(arguments, expander)
+        if expander is None:  # Hydra's entry: an expander on Hydra's config loader
+            loader = self.hydra_context.config_loader
+
+            def compose(overrides: list[str]) -> DictConfig:
+                return loader.load_configuration(config_name=self.config.hydra.job.config_name,
+                                                 overrides=overrides, run_mode=RunMode.RUN)
+
+            expander = Expander(loader, compose)
+        jobs, first = expander.expand(arguments, [f"{k}={v}" for k, v in self.params.items()])
         sweep_cfg = jobs[0].meta.get("sweep") or {}
         plan = plan_sweep(jobs, sweep_id or sweep_cfg.get("id"),
                           dry_run=dry_run or bool(sweep_cfg.get("dry_run")), t0=t0)
@@ -221,11 +214,7 @@ class BatchedSweeper(Sweeper):
         if "${" in folder:
             folder = os.path.join(str(self.config.hydra.sweep.dir), ".submitit")
         ex = submitit.AutoExecutor(folder=folder, cluster=conf.pop("cluster"))
-        extra = conf.pop("slurm_additional_parameters") or {}
-        params = {k: v for k, v in conf.items() if v is not None}
-        if extra:
-            params["slurm_additional_parameters"] = extra
-        ex.update_parameters(**params)
+        ex.update_parameters(**{k: v for k, v in conf.items() if v not in (None, {})})
         with ex.batch():  # one array job (on SLURM: one sbatch), a task per chunk
             jobs = [ex.submit(run_chunk, str(store.root), exps, metas, sweep_id, rerun,
                               self.max_batch_size, self.memory_budget_mb)
