@@ -16,13 +16,15 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import re
 import sys
 import threading
 import time
 from collections.abc import Sequence
 
 import hydra
-from omegaconf import DictConfig
+from hydra.core.global_hydra import GlobalHydra
+from omegaconf import DictConfig, OmegaConf
 
 from nhstab.store import FINAL_STATUSES, Store
 
@@ -195,7 +197,6 @@ exit codes: 0 every run stored, 1 a run failed or is missing, 2 bad input, 130 i
 
 def _help() -> int:
     """``nhstab-run --help``: nhstab's options and the config groups a user picks from."""
-    from hydra.core.global_hydra import GlobalHydra
     from hydra.core.object_type import ObjectType
 
     from .schema import SCHEMA_OPTIONS, TUNE_PRESETS
@@ -272,10 +273,6 @@ def _unknown_key(exc: BaseException, overrides: list[str], config_name: str) -> 
     """``controller.kk1: unknown key (known: k1, ...)`` for Hydra's "Could not override
     'controller.kk1'. To append to your config use +controller.kk1=2", whose advice leads
     into a second error (nhstab's schema refuses the key); None for any other error."""
-    import re
-
-    from omegaconf import OmegaConf
-
     m = re.search(r"Could not override '([\w.]+)'\.\s+To append to your config use", str(exc))
     if m is None:
         return None
@@ -367,7 +364,6 @@ def _batched(argv: list[str], overrides: list[str], config_name: str, first: Dic
     """``hydra/sweeper=batched`` in this process: what Hydra's ``multirun`` does for a sweeper
     (logging, callbacks, the sweeper through Hydra's plugin API), with the first job composed
     once where Hydra's own path composes it three more times; then the summary."""
-    from hydra.core.global_hydra import GlobalHydra
     from hydra.core.plugins import Plugins
     from hydra.core.utils import configure_log
     from hydra.types import HydraContext

@@ -25,7 +25,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import math
 import os
+import re
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -94,9 +96,6 @@ _SIZE_UNITS = {"": 1, "b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**1
 def _memory_limit(text: str):
     """``--memory-limit``: bytes from ``25%`` (of the physical memory), ``4GB``, ``512MiB`` or
     ``none`` (DuckDB's own default); :class:`CommandError` naming the option otherwise."""
-    import math
-    import re
-
     from nhstab.store import query
 
     t = text.strip().lower()
@@ -115,8 +114,6 @@ def _memory_limit(text: str):
 
 def _timeout(text: str):
     """``--timeout``: seconds > 0, or ``none``."""
-    import math
-
     if text.strip().lower() == "none":
         return None
     try:

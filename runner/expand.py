@@ -22,6 +22,7 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import Override
 from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf.errors import OmegaConfBaseException
 
 from ._hydra import apply_value_overrides, convert_value, overrides_dirname
 from .compose import experiment_from_container, plain_config
@@ -191,8 +192,6 @@ class Expander:
         """Every distinct value of every swept scalar key, set on the composed (typed,
         struct) config: unknown keys and wrong types stop the sweep before any job runs, with
         OmegaConf's own message naming the key and value."""
-        from omegaconf.errors import OmegaConfBaseException
-
         probe = copy.deepcopy(cfg)
         for ax in axes:
             seen = set()
@@ -297,8 +296,6 @@ class JobConfigs:
             base = self.bases[key] = self.loader.load_sweep_config(self.master, list(key))
         cfg = copy.deepcopy(base)
         if values:
-            from omegaconf.errors import OmegaConfBaseException
-
             try:
                 apply_value_overrides(cfg, values)
             except (HydraException, OmegaConfBaseException):

@@ -51,11 +51,10 @@ def report_interrupt(prog: str, store: Store | None, run_ids: Sequence[str] | No
             done = sum(1 for st in store.stored_status(ids).values() if st in FINAL_STATUSES)
             store.remove_leftovers(own=True)
         except OSError:
-            done = None
-        told = f"{done} of {len(ids)}" if done is not None else f"? of {len(ids)}"
-        print(f"{prog}: interrupted: {told} run(s){what} are stored in {store.root}, each one "
-              "whole; run the same command again to resume (it skips the stored runs)",
-              file=sys.stderr, flush=True)
+            done = "?"
+        print(f"{prog}: interrupted: {done} of {len(ids)} run(s){what} are stored in "
+              f"{store.root}, each one whole; run the same command again to resume (it skips "
+              "the stored runs)", file=sys.stderr, flush=True)
         return code
     finally:
         if main is not None:

@@ -16,8 +16,9 @@ from dataclasses import dataclass, field
 from nhstab.store import FINAL_STATUSES, STATUSES, QueryError, Store, run_ids
 from nhstab.vocabulary import REJECTED
 
+from .compose import plain_meta
 from .experiment import Experiment, normalize_many
-from .messages import say
+from .messages import fidelity_note, say
 from .schema import ConfigError
 from .stores import check_warn_trajectory_bytes, open_store
 
@@ -119,8 +120,6 @@ class Plan:
 
     def write_manifest(self, meta: Mapping):
         """Write the sweep manifest: the distinct run ids and ``meta``, state ``running``."""
-        from .compose import plain_meta
-
         return self.store.write_sweep_manifest(self.sweep_id, list(self.distinct),
                                                plain_meta(dict(meta, state="running")))
 
@@ -190,8 +189,6 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
 
 def _fidelity_note(store: Store, ids: Sequence[str]) -> str:
     """:func:`runner.messages.fidelity_note` of the sweep's stored runs."""
-    from .messages import fidelity_note
-
     if not ids:
         return ""
     try:
@@ -271,8 +268,6 @@ def finish_sweep(store: Store, sweep_id: str, ids: list[str], meta: Mapping | No
     """The end of every sweep: wait for runs other processes hold, print the summary, rewrite
     the manifest with the counts, remove leftovers, compact. 1 when a run failed or is
     missing (or ``hydra_code`` is non-zero), else 0."""
-    from .compose import plain_meta
-
     status = store.stored_status(ids)  # once: it reads the store
     missing = [r for r in ids if r not in status]
     if missing:
