@@ -55,11 +55,7 @@ _PACKAGES = ("numpy", "scipy", "numba", "pandas", "pyarrow", "duckdb", "hydra-co
 @functools.lru_cache(maxsize=1)
 def _versions() -> str:
     out = {"python": platform.python_version(), "nhstab": nhstab.__version__}
-    for name in _PACKAGES:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
+    out.update({name: metadata.version(name) for name in _PACKAGES})  # nhstab's dependencies
     return json.dumps(out, sort_keys=True)
 
 
@@ -187,10 +183,7 @@ def _prepare_all(experiments: Sequence[Any], ids: Sequence[str] | None = None
     # shared sections built once, each run identified once (runner/experiment.py)
     built = iter(prepare_many([experiments[i] for i in plain], [ids[i] for i in plain]))
     for exp, rid in zip(experiments, ids, strict=True):
-        if isinstance(exp, Prepared):
-            out.append(exp)
-            continue
-        item = next(built)
+        item = exp if isinstance(exp, Prepared) else next(built)
         if isinstance(item, Prepared):
             out.append(item)
         else:  # a ConfigError, or a bug in building (which must not stop a sweep)

@@ -276,9 +276,6 @@ class JobConfigs:
         self.bases: dict[tuple[str, ...], DictConfig] = {}
         self._parsed: dict[str, Override] = {}
 
-    def _is_value(self, ov: Override) -> bool:
-        return is_value_override(ov, self.groups)
-
     def _parse(self, overrides: Sequence[str]) -> list[Override]:
         new = [o for o in dict.fromkeys(overrides) if o not in self._parsed]
         if new:
@@ -289,8 +286,8 @@ class JobConfigs:
 
     def __call__(self, overrides: Sequence[str]) -> DictConfig:
         parsed = self._parse(overrides)
-        values = [o for o in parsed if self._is_value(o)]
-        key = tuple(o.input_line for o in parsed if not self._is_value(o))
+        values = [o for o in parsed if is_value_override(o, self.groups)]
+        key = tuple(o.input_line for o in parsed if not is_value_override(o, self.groups))
         base = self.bases.get(key)
         if base is None:
             base = self.bases[key] = self.loader.load_sweep_config(self.master, list(key))
