@@ -33,6 +33,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from . import DEFAULT_STORE
+from .entry import exit_process
 from .messages import error_line
 from .version import VersionAction
 
@@ -474,8 +475,6 @@ def _stdout_closed() -> None:
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Console entry point of ``nhstab``."""
-    from .entry import exit_process
-
     exit_process(run(argv))
 
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 import copy
 import itertools
 import re
-from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -112,16 +111,15 @@ class Expander:
 
     def _compose(self, overrides: list[str]) -> DictConfig:
         key = tuple(overrides)
-        cfg = self._composed.get(key)
-        if cfg is None:
-            cfg = self._composed[key] = self.compose(overrides)
-        return cfg
+        if key not in self._composed:
+            self._composed[key] = self.compose(overrides)
+        return self._composed[key]
 
     def axes(self, arguments: Sequence[str], params: Sequence[str] = ()) -> list[_Axis]:
         """One axis per key: ``params`` (``hydra.sweeper.params``) first, then ``arguments``,
         a later key replacing an earlier one (the basic sweeper's ``split_arguments``)."""
         parser = OverridesParser.create(config_loader=self.loader)
-        parsed: OrderedDict[str, Override] = OrderedDict()
+        parsed: dict[str, Override] = {}  # a key set again keeps its first place
         for ov in parser.parse_overrides(list(params) + list(arguments)):
             parsed[ov.get_key_element()] = ov
         groups = group_names(self.loader, {ov.key_or_group for ov in parsed.values()})

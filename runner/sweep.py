@@ -247,7 +247,7 @@ def sweep_summary(store: Store, sweep_id: str, run_ids: Sequence[str] | None = N
             "missing": [r for r in ids if r not in status]}
 
 
-def remove_leftovers(store: Store, prog: str) -> int:
+def remove_leftovers(store: Store, prog: str) -> None:
     """Remove killed writers' temporary entries and stale claims at the end of a command,
     saying how many; a store fault is a warning (the runs are stored), not an error."""
     try:
@@ -255,11 +255,10 @@ def remove_leftovers(store: Store, prog: str) -> int:
     except OSError as exc:
         say(f"{prog}: warning: could not remove temporary leftovers ({exc}); run "
             "`nhstab runs gc` later", err=True)
-        return 0
+        return
     if removed:
         say(f"removed {removed} temporary entr{'y' if removed == 1 else 'ies'} left by killed "
             "writers")
-    return removed
 
 
 def finish_sweep(store: Store, sweep_id: str, ids: list[str], meta: Mapping | None,
