@@ -343,20 +343,34 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
     trusted = (identified is not None and len(identified[0]) == len(experiments)
                and all(type(e) is Experiment for e in experiments))
     experiments = _parse_all(experiments)  # parsed once: then identified once, prepared as is
-    if trusted:
-        ids, memo = list(identified[0]), identified[1]
-    else:
-        memo = {}
-        ids = _identify_all(experiments, memo)
+    memo = identified[1] if trusted else {}
+    ids = list(identified[0]) if trusted else _identify_all(experiments, memo)
     cols = RecordColumns(memo)  # the records' columns: a shared section's made once
     outcome = StoreOutcome(run_ids=ids)
     first: dict[str, int] = {}
     for i, rid in enumerate(ids):
         first.setdefault(rid, i)
-    try:
-        with interruptible(), sigterm_as_interrupt():  # SIGTERM: scancel, a time limit
-            _claim_run_store(store, experiments, metas, ids, first, outcome, sweep_id, rerun,
-                             max_batch, budget, cols, progress)
+    try:  # SIGTERM: scancel, a time limit
+        with interruptible(), sigterm_as_interrupt(), \
+                store.claim(list(first), skip_stored=not rerun) as mine:
+            outcome.stored, outcome.busy = dict(mine.stored), list(mine.busy)
+            todo = [first[rid] for rid in mine]
+            items = _prepare_all([experiments[i] for i in todo], [ids[i] for i in todo])
+            meta_of = {ids[i]: metas[i] for i in todo}
+
+            def write(recs: list[dict], chunk) -> None:
+                """Write a part as its segment, release its claims, count it in ``outcome``."""
+                recs = _finish(recs, [meta_of.get(r["run_id"]) for r in recs], sweep_id)
+                unstorable = store.write_salvaging(recs, chunk, sweep_id=sweep_id)
+                mine.release([r["run_id"] for r in recs])
+                for rec in recs:
+                    outcome.ran[rec["run_id"]] = ("failed" if rec["run_id"] in unstorable
+                                                  else rec["status"])
+                outcome.records += recs
+                if progress is not None:
+                    progress(len(recs))
+
+            _run_groups(items, _groups(items, max_batch, budget), budget, cols, write)
     except KeyboardInterrupt:
         raise Interrupted(store, list(first)) from None
     return outcome
@@ -400,31 +414,6 @@ def _pipelined(items: list[Prepared | dict], groups: list[list[int]], budget: in
         return False
     need = max(n * _batch_runs(p, budget)[1] for n, p in sizes)
     return 2 * need <= budget
-
-
-def _claim_run_store(store: Store, experiments, metas, ids, first, outcome: StoreOutcome,
-                     sweep_id, rerun: bool, max_batch: int, budget: int,
-                     cols: RecordColumns, progress=None) -> None:
-    with store.claim(list(first), skip_stored=not rerun) as mine:
-        outcome.stored = dict(mine.stored)
-        outcome.busy = list(mine.busy)
-        todo = [first[rid] for rid in mine]
-        items = _prepare_all([experiments[i] for i in todo], [ids[i] for i in todo])
-        meta_of = {ids[i]: metas[i] for i in todo}
-
-        def write(recs: list[dict], chunk) -> None:
-            """Write a part as its segment, release its claims, count it in ``outcome``."""
-            recs = _finish(recs, [meta_of.get(r["run_id"]) for r in recs], sweep_id)
-            unstorable = store.write_salvaging(recs, chunk, sweep_id=sweep_id)
-            mine.release([r["run_id"] for r in recs])
-            for rec in recs:
-                outcome.ran[rec["run_id"]] = ("failed" if rec["run_id"] in unstorable
-                                              else rec["status"])
-            outcome.records += recs
-            if progress is not None:
-                progress(len(recs))
-
-        _run_groups(items, _groups(items, max_batch, budget), budget, cols, write)
 
 
 def _run_groups(items: list[Prepared | dict], groups: list[list[int]], budget: int,

@@ -8,6 +8,7 @@ hands chunks of plain experiments to :func:`runner.execute.run_and_store`, which
 compatible runs as vectorized batches, one store segment per batch. Its own ``executor``
 dispatches the chunks — ``local`` (this process, or ``workers`` local processes) or
 ``submitit`` (local or SLURM) — so ``hydra/launcher`` does not apply to it.
+``hydra/sweeper=per_job`` (:class:`PerJobSweeper`) launches one Hydra job per run instead.
 """
 
 import os
@@ -16,9 +17,11 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Dict, List, Optional  # noqa: UP035 - OmegaConf structured configs
 
 from hydra.core.config_store import ConfigStore
+from hydra.core.plugins import Plugins
 from hydra.errors import HydraException
 from hydra.plugins.sweeper import Sweeper
 from hydra.types import HydraContext, RunMode, TaskFunction
@@ -59,26 +62,97 @@ class BatchedSweeperConf:
     params: Optional[Dict[str, str]] = None  # noqa: UP006, UP045
 
 
+@dataclass
+class PerJobSweeperConf:
+    _target_: str = "hydra_plugins.nhstab_batched_sweeper.batched_sweeper.PerJobSweeper"
+    #: jobs handed to the launcher at a time (null: all of them)
+    max_batch_size: Optional[int] = None  # noqa: UP045
+    params: Optional[Dict[str, str]] = None  # noqa: UP006, UP045
+
+
 ConfigStore.instance().store(group="hydra/sweeper", name="batched", node=BatchedSweeperConf,
+                             provider="nhstab")
+ConfigStore.instance().store(group="hydra/sweeper", name="per_job", node=PerJobSweeperConf,
                              provider="nhstab")
 
 
-class BatchedSweeper(Sweeper):
-    """See the module docstring."""
+class _NhstabSweeper(Sweeper):
+    """What both sweepers share: ``max_batch_size`` checked (``nullable``: null means all
+    jobs), ``params`` (``hydra.sweeper.params``) as override strings, Hydra's context and
+    config kept by :meth:`setup`."""
+
+    def __init__(self, max_batch_size: int | None, params: dict[str, str] | None,
+                 nullable: bool) -> None:
+        super().__init__()
+        if (max_batch_size is not None or not nullable) and int(max_batch_size) < 1:
+            raise HydraException(f"hydra.sweeper.max_batch_size = {max_batch_size!r}: expected "
+                                 "an integer >= 1" + (" or null" if nullable else ""))
+        self.max_batch_size = None if max_batch_size is None else int(max_batch_size)
+        self.params = [f"{k}={v}" for k, v in (params or {}).items()]
+        self.hydra_context: HydraContext | None = None
+        self.config: DictConfig | None = None
+
+    def setup(self, *, hydra_context: HydraContext, task_function: TaskFunction,
+              config: DictConfig) -> None:
+        self.hydra_context, self.config = hydra_context, config
+
+
+class PerJobSweeper(_NhstabSweeper):
+    """``hydra/sweeper=per_job``: one Hydra job per run, composed once.
+
+    Hydra's basic sweeper composes every job twice (``validate_batch_is_legal``, then the
+    launcher); ``nhstab-run -m`` has validated every job when it planned the sweep, so this
+    sweeper only expands the overrides (:class:`runner.expand.Expander`: the basic sweeper's
+    syntax and order) and hands them to the launcher. With Hydra's basic launcher each job's
+    config comes from :class:`runner.expand.JobConfigs` (one composition per combination of
+    config-group choices, not ~90 ms of composing per job).
+    """
+
+    def __init__(self, max_batch_size: int | None = None,
+                 params: dict[str, str] | None = None) -> None:
+        super().__init__(max_batch_size, params, nullable=True)
+        self.launcher = None
+
+    def setup(self, *, hydra_context: HydraContext, task_function: TaskFunction,
+              config: DictConfig) -> None:
+        super().setup(hydra_context=hydra_context, task_function=task_function, config=config)
+        self.launcher = Plugins.instance().instantiate_launcher(
+            hydra_context=hydra_context, task_function=task_function, config=config)
+
+    def sweep(self, arguments: list[str]) -> Any:
+        from runner.expand import Expander, launch_jobs
+        from runner.sweep import jobs_left
+
+        expander = Expander(self.hydra_context.config_loader, None)
+        jobs = expander.job_overrides(arguments, self.params)
+        sweep_dir = Path(self.config.hydra.sweep.dir)
+        sweep_dir.mkdir(parents=True, exist_ok=True)
+        OmegaConf.save(self.config, sweep_dir / "multirun.yaml")  # as the basic sweeper does
+        size = self.max_batch_size or max(1, len(jobs))
+        returns = []
+        launch = launch_jobs(self.launcher, self.hydra_context.config_loader, self.config)
+        left = jobs_left(len(jobs))  # a resume: only those, each under its own job number
+        for lo in range(0, len(left), size):
+            numbers = left[lo:lo + size]
+            results = launch([jobs[i] for i in numbers], numbers)
+            for r in results:
+                _ = r.return_value  # re-raises what a job raised (nhstab's never raise)
+            returns.append(results)
+        return returns
+
+
+class BatchedSweeper(_NhstabSweeper):
+    """``hydra/sweeper=batched``: see the module docstring."""
 
     def __init__(self, max_batch_size: int = 2000, executor: str = "local", workers: int = 1,
                  submitit: Any = None, params: dict[str, str] | None = None,
                  memory_budget_mb: float | None = None) -> None:
-        super().__init__()
         if executor not in EXECUTORS:
             raise HydraException(
                 f"hydra.sweeper.executor = {executor!r}: expected one of {', '.join(EXECUTORS)}")
-        if int(max_batch_size) < 1:
-            raise HydraException(
-                f"hydra.sweeper.max_batch_size = {max_batch_size!r}: expected an integer >= 1")
+        super().__init__(max_batch_size, params, nullable=False)
         if int(workers) < 1:
             raise HydraException(f"hydra.sweeper.workers = {workers!r}: expected >= 1")
-        self.max_batch_size = int(max_batch_size)
         from runner.memory import memory_budget
         from runner.schema import ConfigError
 
@@ -90,14 +164,6 @@ class BatchedSweeper(Sweeper):
         self.executor = executor
         self.workers = int(workers)
         self.submitit = submitit
-        self.params = dict(params or {})
-        self.hydra_context: HydraContext | None = None
-        self.config: DictConfig | None = None
-
-    def setup(self, *, hydra_context: HydraContext, task_function: TaskFunction,
-              config: DictConfig) -> None:
-        self.hydra_context = hydra_context
-        self.config = config
 
     def sweep(self, arguments: list[str]) -> Any:
         """Hydra's entry (``nhstab-run -m`` calls :meth:`plan_and_run` itself unless
@@ -128,7 +194,7 @@ class BatchedSweeper(Sweeper):
                                                  overrides=overrides, run_mode=RunMode.RUN)
 
             expander = Expander(loader, compose)
-        jobs, first = expander.expand(arguments, [f"{k}={v}" for k, v in self.params.items()])
+        jobs, first = expander.expand(arguments, self.params)
         sweep_cfg = jobs[0].meta.get("sweep") or {}
         plan = plan_sweep(jobs, sweep_id or sweep_cfg.get("id"),
                           dry_run=dry_run or bool(sweep_cfg.get("dry_run")), t0=t0)
