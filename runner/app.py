@@ -153,7 +153,11 @@ def _run_cli(argv: list[str]) -> int:
                 raise
             say(error_line(PROG, f"store: {line}"), err=True)
             return 1
-    return _single(argv, overrides, config_name, dry_run, list(args.overrides), args.config_dir)
+    if dry_run:
+        return _single_dry_run(overrides, config_name)
+    _LAST.clear()  # run_job validates the composed config (exit 2 on bad input) and reports
+    code = _hydra_run(argv, list(args.overrides), config_name, args.config_dir)
+    return _LAST.get("code", code or 1)
 
 
 _USAGE = f"""usage: {PROG} [OVERRIDE ...]                one run into the results store
@@ -220,15 +224,6 @@ def _help() -> int:
         lines += [f"  {g} (with -m): {options(g)}" for g in ("hydra/sweeper", "hydra/launcher")]
     say(_USAGE.format(groups="\n".join(lines)))
     return 0
-
-
-def _single(argv: list[str], overrides: list[str], config_name: str, dry_run: bool,
-            cli_overrides: list[str], config_dir: str | None) -> int:
-    if dry_run:
-        return _single_dry_run(overrides, config_name)
-    _LAST.clear()  # run_job validates the composed config (exit 2 on bad input) and reports
-    code = _hydra_run(argv, cli_overrides, config_name, config_dir)
-    return _LAST.get("code", code or 1)
 
 
 def _single_dry_run(overrides: list[str], config_name: str) -> int:
@@ -345,7 +340,7 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
         # anywhere (it only waits)
         other = str(first.hydra.runtime.choices.get("hydra/launcher")) != "basic"
         try:
-            with _Progress(store, sweep_id, len(plan.todo)), \
+            with _progress(store, sweep_id, len(plan.todo)), \
                     interruptible() if other else contextlib.nullcontext():
                 set_jobs_left(plan)  # the per-job sweeper launches only these
                 try:
@@ -408,7 +403,7 @@ class ConsoleHandler(logging.StreamHandler):
         return bool(super().filter(record))
 
     def emit(self, record: logging.LogRecord) -> None:
-        if _Progress.active is None:
+        if not _BAR_SHOWN.is_set():
             super().emit(record)
             return
         try:
@@ -420,52 +415,48 @@ class ConsoleHandler(logging.StreamHandler):
             self.handleError(record)
 
 
-class _Progress:
+#: set while a progress bar is on the terminal (read by :class:`ConsoleHandler`)
+_BAR_SHOWN = threading.Event()
+
+
+@contextlib.contextmanager
+def _progress(store: Store, sweep_id: str, total: int):
     """A tqdm bar (rate, ETA) fed by polling the store for this sweep's records, so it works
     for every launcher, including workers on other machines. Only on a terminal."""
+    if not sys.stderr.isatty():
+        yield
+        return
+    from tqdm import tqdm
 
-    #: the bar on the terminal right now (read by :class:`ConsoleHandler`), or None
-    active = None
+    bar = tqdm(total=total, unit="run", desc="sweep", dynamic_ncols=True, file=sys.stderr)
+    stop = threading.Event()
 
-    def __init__(self, store: Store, sweep_id: str, total: int):
-        self.store, self.sweep_id, self.total = store, sweep_id, total
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._poll, daemon=True)
-        self._bar = None
-
-    def __enter__(self):
-        if sys.stderr.isatty():
-            from tqdm import tqdm
-
-            self._bar = _Progress.active = tqdm(total=self.total, unit="run", desc="sweep",
-                                                dynamic_ncols=True, file=sys.stderr)
-            self._thread.start()
-        return self
-
-    def _update(self) -> None:
+    def update() -> None:
         """Move the bar to the sweep's stored runs (a store error leaves it where it is: a
         progress bar must never break a sweep)."""
         with contextlib.suppress(Exception):
-            df = self.store.query("SELECT count(DISTINCT run_id) AS n FROM runs "
-                                  "WHERE sweep_id = ?", [self.sweep_id])
-            self._bar.update(max(0, min(int(df["n"].iloc[0]), self.total) - self._bar.n))
+            df = store.query("SELECT count(DISTINCT run_id) AS n FROM runs WHERE sweep_id = ?",
+                             [sweep_id])
+            bar.update(max(0, min(int(df["n"].iloc[0]), total) - bar.n))
 
-    def _poll(self) -> None:
+    def poll() -> None:
         interval = 0.5
-        while not self._stop.wait(interval):
+        while not stop.wait(interval):
             t0 = time.time()
-            self._update()
+            update()
             interval = max(0.5, 5 * (time.time() - t0))
 
-    def __exit__(self, *exc):
-        if self._bar is None:
-            return False
-        self._stop.set()
-        self._thread.join(timeout=5)
-        self._update()
-        _Progress.active = None
-        self._bar.close()
-        return False
+    thread = threading.Thread(target=poll, daemon=True)
+    _BAR_SHOWN.set()
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        update()
+        _BAR_SHOWN.clear()
+        bar.close()
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -150,15 +150,14 @@ def _emit(df, fmt: str, out: str | None) -> None:
         if not out:
             raise CommandError("--format parquet needs -o FILE")
         df.to_parquet(out, index=False)
-        print(f"wrote {len(df)} row(s) to {out}")
-        return
-    text = {"table": _table, "csv": to_csv, "json": lambda d: to_json(d, indent=1)}[fmt](df)
-    text += "" if text.endswith("\n") else "\n"
-    if out:
-        Path(out).write_text(text)
-        print(f"wrote {len(df)} row(s) to {out}")
     else:
-        sys.stdout.write(text)
+        text = {"table": _table, "csv": to_csv, "json": lambda d: to_json(d, indent=1)}[fmt](df)
+        text += "" if text.endswith("\n") else "\n"
+        if not out:
+            sys.stdout.write(text)
+            return
+        Path(out).write_text(text)
+    print(f"wrote {len(df)} row(s) to {out}")
 
 
 # --------------------------------------------------------------------------------------------

@@ -16,12 +16,13 @@ from collections.abc import Iterator
 from typing import NoReturn
 
 __all__ = ["nhstab_run", "nhstab", "exit_process", "sigterm_as_interrupt", "terminated",
-           "EXIT_TERMINATED"]
+           "EXIT_TERMINATED", "EXIT_INTERRUPTED"]
 
 #: exit code of a command stopped by SIGTERM (128 + 15): what SLURM sends on ``scancel``, a
 #: time limit or preemption, and ``kill`` by default
 EXIT_TERMINATED = 128 + signal.SIGTERM
-_EXIT_INTERRUPTED = 128 + signal.SIGINT
+#: exit code of a command stopped by Ctrl-C (128 + SIGINT, as a shell reports it)
+EXIT_INTERRUPTED = 128 + signal.SIGINT
 _TERM = threading.Event()
 
 
@@ -66,10 +67,10 @@ def exit_process(code: int) -> NoReturn:
 
     An interrupted command (130) exits 143 if SIGTERM stopped it, and at once even while its
     batch's kernel still computes in its thread (its claims are released already)."""
-    if code == _EXIT_INTERRUPTED and terminated():
+    if code == EXIT_INTERRUPTED and terminated():
         code = EXIT_TERMINATED
     gc.freeze()
-    if code in (_EXIT_INTERRUPTED, EXIT_TERMINATED) and any(
+    if code in (EXIT_INTERRUPTED, EXIT_TERMINATED) and any(
             t.is_alive() and not t.daemon for t in threading.enumerate()
             if t is not threading.main_thread()):
         for stream in (sys.stdout, sys.stderr):
@@ -85,7 +86,7 @@ def _main(prog: str, module: str) -> None:
         main = importlib.import_module(module).main
     except KeyboardInterrupt:
         print(f"{prog}: interrupted; nothing was run", file=sys.stderr, flush=True)
-        sys.exit(EXIT_TERMINATED if terminated() else _EXIT_INTERRUPTED)
+        sys.exit(EXIT_TERMINATED if terminated() else EXIT_INTERRUPTED)
     main()
 
 

@@ -14,14 +14,11 @@ from collections.abc import Iterator, Sequence
 
 from nhstab.store import FINAL_STATUSES, Store
 
-from .entry import EXIT_TERMINATED, sigterm_as_interrupt, terminated
+from .entry import EXIT_INTERRUPTED, EXIT_TERMINATED, sigterm_as_interrupt, terminated
 
 __all__ = ["EXIT_INTERRUPTED", "Interrupted", "report_interrupt", "deferred_interrupts",
            "check_interrupt", "interruptible"]
 
-
-#: exit code of a command stopped by Ctrl-C (128 + SIGINT, as a shell reports it)
-EXIT_INTERRUPTED = 128 + signal.SIGINT
 
 
 class Interrupted(KeyboardInterrupt):
