@@ -376,38 +376,8 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
     return outcome
 
 
-class _Ahead:
-    """Each batch's kernel runs in a background thread, so that this thread takes Ctrl-C and
-    SIGTERM at once (not after the batch: past SLURM's SIGKILL, claims held). With
-    ``pipelined`` the next batch's kernel (which releases the GIL) runs while this thread
-    writes the one before (:func:`_pipelined`). Leaving the block cancels a batch not yet
-    started and waits for the running one, except on an interrupt: its result is dropped and
-    the claims are released without waiting."""
-
-    def __init__(self, pipelined: bool) -> None:
-        from concurrent.futures import ThreadPoolExecutor
-
-        self.pipelined = pipelined
-        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="nhstab-batch")
-        self.futures: dict[int, Any] = {}
-
-    def start(self, key: int, batch: list[Prepared], *, ahead: bool = False) -> None:
-        if (self.pipelined or not ahead) and key not in self.futures:
-            self.futures[key] = self.pool.submit(_simulate_timed, batch)
-
-    def take(self, key: int):
-        return self.futures.pop(key, None)
-
-    def __enter__(self) -> _Ahead:
-        return self
-
-    def __exit__(self, kind, *exc) -> None:
-        interrupted = kind is not None and issubclass(kind, KeyboardInterrupt)
-        self.pool.shutdown(wait=not interrupted, cancel_futures=True)
-
-
 def _pipelined(items: list[Prepared | dict], groups: list[list[int]], budget: int) -> bool:
-    """Whether to run a batch's kernel while the one before is written (:class:`_Ahead`):
+    """Whether to run a batch's kernel while the one before is written (:func:`_run_groups`):
     more than one batch, and two of the largest batches' trajectories within ``budget``."""
     sizes = [(len(idx), items[idx[0]]) for idx in groups if isinstance(items[idx[0]], Prepared)]
     if len(sizes) < 2:
@@ -419,19 +389,37 @@ def _pipelined(items: list[Prepared | dict], groups: list[list[int]], budget: in
 def _run_groups(items: list[Prepared | dict], groups: list[list[int]], budget: int,
                 cols: RecordColumns | None, write: Callable[[list[dict], Any], None]) -> None:
     """``write(records, chunk)`` of each part of ``groups`` as soon as it is done, in order:
-    a group of failed records as it is, each batch as :func:`_run_parts` simulates it, with
-    the next batch's kernel running meanwhile where :func:`_pipelined` (:class:`_Ahead`)."""
+    a group of failed records as it is, each batch as :func:`_run_parts` simulates it.
+
+    Each batch's kernel runs in a background thread, so that this thread takes Ctrl-C and
+    SIGTERM at once (not after the batch: past SLURM's SIGKILL, claims held); where
+    :func:`_pipelined`, the next batch's kernel (which releases the GIL) runs while this thread
+    writes the one before. At the end a batch not yet started is cancelled and the running one
+    waited for, except on an interrupt: its result is dropped and the claims are released
+    without waiting."""
+    from concurrent.futures import ThreadPoolExecutor
+
     batches = [None if isinstance(items[idx[0]], dict) else [items[i] for i in idx]
                for idx in groups]
-    with _Ahead(_pipelined(items, groups, budget)) as ahead:
+    pipelined = _pipelined(items, groups, budget)
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="nhstab-batch")
+    running: dict[int, Any] = {}
+    interrupted = False
+    try:
         for k, idx in enumerate(groups):
             if batches[k] is None:
                 parts = iter([([items[i] for i in idx], None)])
             else:
-                ahead.start(k, batches[k])
-                if k + 1 < len(groups) and batches[k + 1] is not None:
-                    ahead.start(k + 1, batches[k + 1], ahead=True)  # while k is written
-                parts = _run_parts(batches[k], cols, ahead.take(k))
+                if k not in running:
+                    running[k] = pool.submit(_simulate_timed, batches[k])
+                if pipelined and k + 1 < len(groups) and batches[k + 1] is not None:
+                    running[k + 1] = pool.submit(_simulate_timed, batches[k + 1])  # meanwhile
+                parts = _run_parts(batches[k], cols, running.pop(k))
             batches[k] = None
             for recs, chunk in parts:
                 write(recs, chunk)
+    except KeyboardInterrupt:
+        interrupted = True
+        raise
+    finally:
+        pool.shutdown(wait=not interrupted, cancel_futures=True)

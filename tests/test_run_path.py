@@ -300,7 +300,7 @@ def _traj_jobs(n: int) -> list[dict]:
 
 def test_a_batchs_kernel_runs_while_the_one_before_is_written(tmp_path, monkeypatch):
     """With more than one batch, batch k+1's kernel runs in a background thread while batch k
-    is written (runner.execute._Ahead); the records (but their timing) and trajectories equal
+    is written (runner.execute._run_groups); the records (but their timing) and trajectories equal
     those of batches run one after the other, each batch's wall_s is its own kernel's."""
     import threading
 

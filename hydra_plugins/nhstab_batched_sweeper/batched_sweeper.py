@@ -232,7 +232,7 @@ class BatchedSweeper(_NhstabSweeper):
             elif self.workers > 1:
                 self._pool(store, work, sweep_id, rerun, bar)
             else:  # one call, so that a batch's kernel runs while the one before is written
-                # (runner.execute._Ahead), with the planner's ids and memo (not identified
+                # (runner.execute._run_groups), with the planner's ids and memo (not identified
                 # again); workers and submitit jobs identify their chunk themselves
                 run_chunk(str(store.root), [plan.experiments[i] for i in pending],
                           [metas[i] for i in pending], sweep_id, rerun, size,
