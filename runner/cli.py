@@ -322,17 +322,14 @@ def cmd_report(args) -> int:
                                    " --sweep or run ids (--where applies to both)")
             known = set(store.sweeps()["sweep_id"].astype(str))
             selections = []
-            for sel in args.compare:
-                if sel in known:
-                    ids, name = reports.select_runs(store, sweep=sel, where=args.where), \
-                        f"sweep {sel}"
-                else:
-                    where = f"({sel}) AND ({args.where})" if args.where else sel
-                    ids, name = reports.select_runs(store, where=where), sel
+            for sel in args.compare:  # a sweep id, or a condition (and --where) on runs
+                where = f"({sel}) AND ({args.where})" if args.where else sel
+                ids = (reports.select_runs(store, sweep=sel, where=args.where) if sel in known
+                       else reports.select_runs(store, where=where))
                 if not ids:
                     raise CommandError(f"--compare {sel}: selects no run (a sweep id or an SQL"
                                        " condition on runs)")
-                selections.append((name, ids))
+                selections.append((f"sweep {sel}" if sel in known else sel, ids))
             title = args.title or f"{selections[0][0]} against {selections[1][0]}"
             path = reports.build_compare_report(store, selections, title=title,
                                                 command=command, out_path=args.output,
