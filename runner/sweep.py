@@ -106,17 +106,13 @@ class Plan:
         from nhstab.trajectories import output_columns, output_rows, stored_bytes
 
         experiment = dict(zip(self.run_ids, self.experiments, strict=True))
-        n = total = 0
-        for rid in self.todo:  # each an Experiment (plan_sweep checks)
-            exp = experiment[rid]
-            sim = exp.sim
-            if not sim["store_trajectory"]:
-                continue
-            rows = output_rows(horizon=sim["horizon"], dt=sim["dt"], output_dt=sim["output_dt"])
-            cols = output_columns(exp.plant_cls, exp.controller_cls, exp["fidelity"])
-            n += 1
-            total += stored_bytes(rows, cols, exp.trajectory_dtype)
-        return n, total
+        # each an Experiment (plan_sweep checks)
+        stored = [e for e in map(experiment.get, self.todo) if e.sim["store_trajectory"]]
+        return len(stored), sum(
+            stored_bytes(output_rows(horizon=e.sim["horizon"], dt=e.sim["dt"],
+                                     output_dt=e.sim["output_dt"]),
+                         output_columns(e.plant_cls, e.controller_cls, e["fidelity"]),
+                         e.trajectory_dtype) for e in stored)
 
     def write_manifest(self, meta: Mapping):
         """Write the sweep manifest: the distinct run ids and ``meta``, state ``running``."""
