@@ -12,14 +12,12 @@ Subcommands (each takes ``--store DIR``, default ``./results``)::
     nhstab report --compare A B [--where SQL] [--group-by KEYS] [-o report.html]
     nhstab tune PRESET [KEY=VALUE ...] [--out DIR]   (runner/studies/tune/; docs/tuning.md)
 
-Further subcommands plug in without touching this file's commands: a module listed in
-:data:`PLUGIN_COMMANDS` that exists (e.g. ``runner/studies/reproduce.py`` for ``nhstab reproduce``)
-defines ``add_parser(subparsers, parents)``, which adds its subparser and sets
-``func=callable(args) -> int`` as its default; modules that do not exist add nothing.
+Each module of :data:`PLUGIN_COMMANDS` (the studies) adds its subcommand with
+``add_parser(subparsers, parents)``, setting ``func(args) -> int`` as its default.
 
-Exit codes: 0 success, 1 the command found a problem (``runs verify``) or failed (a store file
-that cannot be read, a store that cannot be written), 2 bad input (bad or non-read-only SQL,
-unknown run id, missing store). Every error is one line on stderr.
+Exit codes: 0 success, 1 the command found a problem (``runs verify``) or failed (a store that
+cannot be read or written), 2 bad input (bad SQL, unknown run id, missing store). Every error
+is one line on stderr.
 """
 
 from __future__ import annotations
@@ -27,19 +25,22 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import math
 import os
+import re
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from . import DEFAULT_STORE
+from .entry import exit_process
 from .messages import error_line
 from .version import VersionAction
 
 __all__ = ["main", "build_parser", "PLUGIN_COMMANDS", "CommandError", "CommandExit"]
 
 PROG = "nhstab"
-#: optional subcommand modules: name -> module that defines ``add_parser(subparsers, parents)``
+#: subcommand modules: name -> module that defines ``add_parser(subparsers, parents)``
 PLUGIN_COMMANDS = {"reproduce": "runner.studies.reproduce", "tune": "runner.studies.tune",
                    "robustness": "runner.studies.robustness"}
 FORMATS = ("table", "csv", "json", "parquet")
@@ -96,9 +97,6 @@ _SIZE_UNITS = {"": 1, "b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**1
 def _memory_limit(text: str):
     """``--memory-limit``: bytes from ``25%`` (of the physical memory), ``4GB``, ``512MiB`` or
     ``none`` (DuckDB's own default); :class:`CommandError` naming the option otherwise."""
-    import math
-    import re
-
     from nhstab.store import query
 
     t = text.strip().lower()
@@ -117,8 +115,6 @@ def _memory_limit(text: str):
 
 def _timeout(text: str):
     """``--timeout``: seconds > 0, or ``none``."""
-    import math
-
     if text.strip().lower() == "none":
         return None
     try:
@@ -154,14 +150,14 @@ def _emit(df, fmt: str, out: str | None) -> None:
         if not out:
             raise CommandError("--format parquet needs -o FILE")
         df.to_parquet(out, index=False)
-        print(f"wrote {len(df)} row(s) to {out}")
-        return
-    text = {"table": _table, "csv": to_csv, "json": lambda d: to_json(d, indent=1)}[fmt](df)
-    if out:
-        Path(out).write_text(text if text.endswith("\n") else text + "\n")
-        print(f"wrote {len(df)} row(s) to {out}")
     else:
-        sys.stdout.write(text if text.endswith("\n") else text + "\n")
+        text = {"table": _table, "csv": to_csv, "json": lambda d: to_json(d, indent=1)}[fmt](df)
+        text += "" if text.endswith("\n") else "\n"
+        if not out:
+            sys.stdout.write(text)
+            return
+        Path(out).write_text(text)
+    print(f"wrote {len(df)} row(s) to {out}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -304,6 +300,8 @@ def cmd_compact(args) -> int:
 
 
 def cmd_report(args) -> int:
+    import duckdb
+
     import reports
     from nhstab.store import QueryError
 
@@ -324,17 +322,14 @@ def cmd_report(args) -> int:
                                    " --sweep or run ids (--where applies to both)")
             known = set(store.sweeps()["sweep_id"].astype(str))
             selections = []
-            for sel in args.compare:
-                if sel in known:
-                    ids, name = reports.select_runs(store, sweep=sel, where=args.where), \
-                        f"sweep {sel}"
-                else:
-                    where = f"({sel}) AND ({args.where})" if args.where else sel
-                    ids, name = reports.select_runs(store, where=where), sel
+            for sel in args.compare:  # a sweep id, or a condition (and --where) on runs
+                where = f"({sel}) AND ({args.where})" if args.where else sel
+                ids = (reports.select_runs(store, sweep=sel, where=args.where) if sel in known
+                       else reports.select_runs(store, where=where))
                 if not ids:
                     raise CommandError(f"--compare {sel}: selects no run (a sweep id or an SQL"
                                        " condition on runs)")
-                selections.append((name, ids))
+                selections.append((f"sweep {sel}" if sel in known else sel, ids))
             title = args.title or f"{selections[0][0]} against {selections[1][0]}"
             path = reports.build_compare_report(store, selections, title=title,
                                                 command=command, out_path=args.output,
@@ -357,17 +352,11 @@ def cmd_report(args) -> int:
         raise CommandError(f"query failed: {exc}") from None
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    except _duckdb_error() as exc:
+    except duckdb.Error as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise CommandError(f"query failed: {first}") from None
     print(f"report: {path} ({n} runs)")
     return 0
-
-
-def _duckdb_error():
-    import duckdb
-
-    return duckdb.Error
 
 
 # --------------------------------------------------------------------------------------------
@@ -449,13 +438,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_report)
 
     for name, module in PLUGIN_COMMANDS.items():
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            if exc.name != module:
-                raise
-            continue
-        mod.add_parser(sub, [common])
+        importlib.import_module(module).add_parser(sub, [common])
         assert name in sub.choices, f"{module}.add_parser did not add {name!r}"
     return parser
 
@@ -479,8 +462,8 @@ def _report_help(parser: argparse.ArgumentParser) -> str:
 
 
 def _stdout_closed() -> None:
-    """The reader of stdout went away: send what is left to /dev/null, so that the exit code
-    is the command's, not the interpreter's failure to flush at exit (120)."""
+    """The reader of stdout went away: what is left goes to /dev/null, so that the exit code is
+    the command's, not the interpreter's failure to flush at exit (120)."""
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, sys.stdout.fileno())
     os.close(devnull)
@@ -488,8 +471,6 @@ def _stdout_closed() -> None:
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Console entry point of ``nhstab``."""
-    from .entry import exit_process
-
     exit_process(run(argv))
 
 
