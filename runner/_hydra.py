@@ -1,28 +1,6 @@
-"""The private parts of Hydra nhstab uses, all here (tests/test_hydra_private.py checks each
-against the installed Hydra and fails, naming this module, on a Hydra release it was not
-reviewed for).
-
-Hydra 1.3 has no public API for these:
-
-* :func:`args_parser`: ``nhstab-run``'s command line is Hydra's (``-m``, ``--cfg``,
-  ``--config-dir``, ...); the parser is ``hydra._internal.utils.get_args_parser``.
-* :func:`run_once`: one run through Hydra's own ``Hydra.run`` (output directory, ``.hydra/``
-  files, job logging, callbacks) composing the config once, where ``@hydra.main`` composes it
-  twice and turns a bad config into exit code 1 with its own message. It mirrors
-  ``hydra._internal.utils._run_hydra`` of Hydra 1.3.
-* :func:`convert_value`: a parsed override value as a plain Python value (quoted strings
-  unquoted), ``Override._convert_value``, which the basic sweeper's expansion applies too.
-* :data:`LAUNCHER_LOGGERS`: the loggers of Hydra's launchers (their per-job "#N : overrides"
-  lines, shown only at DEBUG by ``runner.app.ConsoleHandler``).
-* :func:`apply_value_overrides`, :func:`overrides_dirname`: the two steps of Hydra's
-  composition that follow the defaults list (``ConfigLoaderImpl._apply_overrides_to_config``,
-  ``get_overrides_dirname``), so that a job's value overrides can be applied to a copy of a
-  config composed once (:class:`runner.expand.JobConfigs`).
-* :func:`callbacks`: the ``hydra.callbacks`` of a config (``hydra._internal.callbacks``), which
-  ``nhstab-run -m`` calls around the batched sweeper as ``Hydra.multirun`` does.
-* :func:`launch_local`: Hydra's basic launcher (``BasicLauncher.launch``) with each job's
-  config taken from a function instead of a fresh composition.
-"""
+"""Every use of Hydra's private API (Hydra 1.3 has no public one for these), each function
+naming what it mirrors; tests/test_hydra_private.py checks each against the installed Hydra
+and fails, naming this module, on a Hydra release it was not reviewed for."""
 
 from __future__ import annotations
 
@@ -37,6 +15,8 @@ __all__ = ["TESTED", "args_parser", "run_once", "convert_value", "LAUNCHER_LOGGE
 #: the Hydra releases this module was reviewed against (first, last): pyproject.toml's range
 TESTED = ((1, 3, 2), (1, 3, 8))
 
+#: the loggers of Hydra's launchers (their per-job "#N : overrides" lines, shown only at DEBUG
+#: by ``runner.app.ConsoleHandler``)
 LAUNCHER_LOGGERS = ("hydra._internal.core_plugins.basic_launcher",
                     "hydra_plugins.hydra_joblib_launcher._core",
                     "hydra_plugins.hydra_submitit_launcher.submitit_launcher")
@@ -58,11 +38,11 @@ def convert_value(value: Any) -> Any:
 
 def run_once(task: Callable, config_name: str, overrides: Sequence[str],
              config_dir: str | None) -> Any:
-    """Run ``task`` (the undecorated task function of a ``@hydra.main`` app whose configs
-    are in ``conf`` beside it) once, as ``@hydra.main`` would in ``hydra.mode=RUN``, composing
-    the config once; returns the task's return value and lets Hydra's and the task's
-    exceptions through. ``config_dir`` (``--config-dir``) is searched before the app's configs.
-    """
+    """Run ``task`` (the undecorated task function of an app whose configs are in ``conf``
+    beside it) once through ``Hydra.run``, as ``hydra._internal.utils._run_hydra`` does in
+    ``hydra.mode=RUN`` but composing the config once (``@hydra.main`` composes it twice and
+    turns a bad config into exit code 1); returns the task's return value and lets Hydra's and
+    the task's exceptions through. ``config_dir`` (``--config-dir``) is searched first."""
     from hydra._internal.hydra import Hydra
     from hydra._internal.utils import (
         create_automatic_config_search_path,

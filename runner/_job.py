@@ -28,9 +28,6 @@ PROG = "nhstab-run"
 _LAST: dict[str, Any] = {}
 
 
-# --------------------------------------------------------------------------------------------
-# The task function's body: one job, never raises
-# --------------------------------------------------------------------------------------------
 def run_job(cfg: DictConfig) -> dict:
     """Run one composed job into the store; return ``{run_id, status, action}``, never raise.
 
@@ -44,18 +41,17 @@ def run_job(cfg: DictConfig) -> dict:
     multirun = HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
     check_interrupt()  # Ctrl-C while Hydra composed this job: stop before it runs
     try:
-        if not multirun:  # bad input is refused before anything is stored (exit code 2)
-            try:
-                experiment, meta = experiment_from_config(cfg)
-                experiment = prepare(experiment)  # built once: run_and_store takes it as is
-                store = open_store(meta["store"])
-            except COMPOSE_ERRORS as exc:
-                _LAST.update(code=bad_input(describe_error(exc)))
-                _remove_run_dir(HydraConfig.get())
-                return {"run_id": None, "status": None, "action": "bad_input"}
-        else:  # in a sweep a bad experiment becomes a failed record (run_and_store)
+        try:
             experiment, meta = experiment_from_config(cfg)
+            if not multirun:  # in a sweep a bad experiment becomes a failed record instead
+                experiment = prepare(experiment)  # built once: run_and_store takes it as is
             store = open_store(meta["store"])
+        except COMPOSE_ERRORS as exc:
+            if multirun:
+                raise
+            _LAST.update(code=bad_input(describe_error(exc)))
+            _remove_run_dir(HydraConfig.get())
+            return {"run_id": None, "status": None, "action": "bad_input"}
         outcome = run_and_store(store, [experiment], [meta],
                                 sweep_id=meta["sweep"]["id"] if multirun else None,
                                 rerun=bool(meta["store"]["rerun"]))

@@ -17,18 +17,8 @@ import nhstab
 from nhstab.store import run_id, run_ids
 
 from .columns import RecordColumns, config_columns
-from .experiment import (
-    Experiment,
-    Prepared,
-    Rejected,
-    normalize_experiment,
-    normalize_many,
-)
+from .experiment import Experiment, Prepared, Rejected, normalize_experiment, normalize_many
 from .schema import ConfigError
-
-
-def _utc(ts: float) -> _dt.datetime:
-    return _dt.datetime.fromtimestamp(ts, _dt.UTC)
 
 
 def _fallback_id(experiment: Any) -> str:
@@ -113,7 +103,8 @@ def _chunk(batch: list[Prepared], result: nhstab.SimulationResult):
 
 
 def _timed(records: list[dict], t0: float, t1: float, n: int) -> list[dict]:
+    """``records`` with the timing columns of the simulate call of ``n`` runs they were in."""
+    start, end = (_dt.datetime.fromtimestamp(t, _dt.UTC) for t in (t0, t1))
     for rec in records:
-        rec.update({"utc_start": _utc(t0), "utc_end": _utc(t1), "wall_s": t1 - t0,
-                    "batch_size": n})
+        rec.update({"utc_start": start, "utc_end": end, "wall_s": t1 - t0, "batch_size": n})
     return records

@@ -23,21 +23,10 @@ def _column_value(value: Any) -> Any:
 
 def config_columns(experiment: Any, ic: np.ndarray | None = None,
                    realized: Realized | None = None) -> dict:
-    """The flattened config columns of a run record (docs/cli.md, "The runs columns").
-
-    ``plant``/``controller`` are the class's short names (``ppr``, ``asmc_bf``); gains keep
-    their names (``k1``, ``c``, ``M``, ``lam``; ``switch`` becomes ``switch_kind`` and
-    ``switch_width``; list-valued gains are JSON text); plant parameters are ``plant_<name>``
-    (the **true** values: a random draw's, :func:`realize`), the believed ones ``belief_<name>``
-    (equal to ``plant_<name>`` when the controller knows the plant), the uncertainty
-    ``uncertainty_kind``, ``uncertainty_delta`` (0 when none), ``uncertainty_seed``,
-    ``uncertainty_perturb`` (JSON text) and the drawn gains ``uncertainty_gain_<channel>``,
-    sim settings ``sim_<name>`` (and the input channels' gains and biases one by one,
-    ``sim_input_gain_v1`` ...), band parameters ``metrics_<name>``; the IC is ``ic_kind``,
-    ``ic_mapping``, ``seed`` (random_box) and the drawn or given values ``ic_x`` ...
-    ``ic_dtheta``. A channel's name is lower-cased: SQL names are case-insensitive, so the
-    PPR's ``F_x`` and the free link's ``f_x`` are one column.
-    """
+    """The flattened config columns of a run record (docs/cli.md, "The runs columns"): the
+    ``plant_<name>`` ones hold the true plant (``realized``, else :func:`realize`'s), the
+    ``ic_<name>`` ones ``ic``. A channel's name is lower-cased: SQL names are case-insensitive,
+    so the PPR's ``F_x`` and the free link's ``f_x`` are one column."""
     return RecordColumns().columns(normalize_experiment(experiment), ic, realized)
 
 
@@ -51,20 +40,12 @@ class RecordColumns:
     def __init__(self, memo: dict | None = None) -> None:
         self.ids_memo = {} if memo is None else memo
         self._memo = Memo()
-        self._keys: dict[str, str] = {}  # a top-level key's JSON text and separator
 
     def config_json(self, exp: Experiment) -> str:
         """``json.dumps(exp.config, sort_keys=True)``, each section object written once."""
-        parts = []
-        for key in sorted(exp.config):
-            value = exp.config[key]
-            text = self._memo.once(("json", id(value)), (value,),
-                             lambda v=value: json.dumps(v, sort_keys=True))
-            name = self._keys.get(key)
-            if name is None:
-                name = self._keys[key] = json.dumps(key) + ": "
-            parts.append(name + text)
-        return "{" + ", ".join(parts) + "}"
+        return "{" + ", ".join(f'"{key}": ' + self._memo.once(  # the keys are identifiers
+            ("json", id(value)), (value,), lambda v=value: json.dumps(v, sort_keys=True))
+            for key, value in sorted(exp.config.items())) + "}"
 
     def columns(self, exp: Experiment, ic: np.ndarray | None = None,
                 realized: Realized | None = None) -> dict:
@@ -93,13 +74,13 @@ class RecordColumns:
         cols["uncertainty_seed"] = unc.get("seed")
         cols["uncertainty_perturb"] = _column_value(unc["perturb"]) if unc else None
         if real is not None and real.input_gain is not None:
-            for name, g in zip(exp.channels, real.input_gain, strict=True):
-                cols[f"uncertainty_gain_{name.lower()}"] = g
+            cols.update({f"uncertainty_gain_{name.lower()}": g
+                         for name, g in zip(exp.channels, real.input_gain, strict=True)})
         cols.update(ic_kind=exp.ic["kind"], ic_mapping=exp.ic["mapping"],
                     seed=exp.ic.get("seed"))
         if ic is not None:
-            for name, v in zip(IC_NAMES, np.asarray(ic, float).tolist(), strict=True):
-                cols[f"ic_{name}"] = v
+            cols.update({f"ic_{name}": v
+                         for name, v in zip(IC_NAMES, np.asarray(ic, float).tolist(), strict=True)})
         ds, sim, met = exp.disturbance, exp.sim, exp.metrics
         cols.update(self._memo.once(("tail", id(ds), id(sim), id(met), id(ps), exp.fidelity),
                               (ds, sim, met, ps), lambda: _tail_columns(exp)))

@@ -1,23 +1,9 @@
 """The experiment: a composed config parsed once into a frozen, typed :class:`Experiment`
-(docs/architecture.md, "The experiment").
-
-An experiment's plain form has exactly the keys ``plant, controller, fidelity, disturbance,
-ic, sim, metrics`` (:data:`nhstab.store.EXPERIMENT_KEYS`), plus ``belief`` and ``uncertainty``
-when set; its run id hashes exactly that. Everything else (case, store, sweep, report, Hydra)
-is metadata kept beside the run. Nothing here imports Hydra or OmegaConf: the batched sweeper
-and the studies call it with plain dicts and get the same experiments, hence the same ids.
-
-* :func:`normalize_experiment` parses a plain dict into an :class:`Experiment`: the plant and
-  law classes its ``_target_`` names, every section complete and coerced by its declaration
-  (the plant's and the law's dataclass fields, :mod:`runner.schema`'s ``SimConfig`` ...), the
-  ``ic.mapping`` resolved (notes §1). Parsing an :class:`Experiment` returns it.
-* Everything else is derived from that value: its id (:func:`experiment_id`), the true and
-  believed plants (:func:`realize`), the nhstab objects, packing and arrays (:func:`prepare`),
-  the record columns (:mod:`runner.columns`). Building an object checks its values (positive
-  masses and gains, a non-singular PPR, an IC inside the chart domain, ...).
-
-Both steps raise :class:`~runner.schema.ConfigError`, a ``ValueError`` whose one-line message
-names the config key and the value.
+(docs/architecture.md, "The experiment"), and what is derived from it: its run id, its true
+and believed plants (:func:`realize`) and the nhstab objects and arrays of a run
+(:func:`prepare`). No Hydra or OmegaConf here: the batched sweeper and the studies pass plain
+dicts and get the same experiments, hence the same ids. Every error is a
+:class:`~runner.schema.ConfigError` whose one-line message names the config key and value.
 """
 
 from __future__ import annotations
@@ -39,12 +25,7 @@ from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, run_ids
 from nhstab.uncertainty import PHYSICAL, input_channels, perturb, plant_params, unit_vector
 
 from ._memo import Memo
-from .schema import (
-    ConfigError,
-    MetricsConfig,
-    check_component,
-    check_section,
-)
+from .schema import ConfigError, MetricsConfig, check_component, check_section
 from .sections import (
     INPUT_KEYS,
     check_belief,
@@ -112,9 +93,7 @@ class Experiment(Mapping):
         return self.sim.get("trajectory_dtype", "float64")
 
 
-# --------------------------------------------------------------------------------------------
 # Parsing: a plain dict -> Experiment
-# --------------------------------------------------------------------------------------------
 def _check_keys(experiment: Any) -> None:
     if not isinstance(experiment, dict):
         raise ConfigError(f"experiment = {experiment!r}: expected a dict")
@@ -168,41 +147,34 @@ def _normalized(experiment: Any, memo: Memo) -> Experiment:
 
 
 def normalize_experiment(experiment: Any) -> Experiment:
-    """Parse an experiment: check its structure and return the :class:`Experiment`.
-
-    ``experiment``: a plain dict with the keys :data:`EXPERIMENT_KEYS` (sections may omit keys
-    that have defaults; ``plant`` and ``controller`` need ``_target_``, e.g. ``nhstab.PPR``,
-    and every gain without a default), or an :class:`Experiment`, returned as it is. The result
-    has every key present, numbers coerced to the declared types, ``_target_`` canonical,
-    ``ic.mapping`` resolved, ``sim.v_limit``/``force_limit``/``noise_std`` broadcast to lists,
-    ``sim.input_gain``/``input_bias`` to one float per input channel (null: 1 and 0, so an
-    explicit nominal value is the same run).
-
-    Raises
-    ------
-    ConfigError
-        An unknown, missing or mistyped key, naming it and its value.
-    """
+    """Parse a plain dict with the keys :data:`EXPERIMENT_KEYS` (sections may omit keys with
+    defaults; ``plant`` and ``controller`` need ``_target_``) into its :class:`Experiment`
+    (an :class:`Experiment` is returned as it is): every key present, numbers coerced to the
+    declared types, ``_target_`` canonical, ``ic.mapping`` resolved, the per-channel ``sim``
+    keys broadcast to lists (``input_gain``/``input_bias`` null: 1 and 0, so an explicit
+    nominal value is the same run). Raises :class:`ConfigError` naming a bad key and value."""
     return _normalized(experiment, Memo(False))
 
 
-def normalize_many(experiments: Sequence[Any]) -> list[Any]:
-    """:func:`normalize_experiment` of each experiment — the :class:`Experiment`, or the
-    :class:`~runner.schema.ConfigError` it raises — a section object several experiments share
-    checked once and its parsed section shared, so that :func:`nhstab.store.run_ids` and
-    :func:`prepare_many` write, build and hash it once too. Anything that is not a dict is
-    returned as given (its failed record says why)."""
-    memo = Memo()
+def _each(fn, items: Sequence[Any], errors: type[BaseException]) -> list[Any]:
+    """``fn(item)`` of each item, or the exception of type ``errors`` it raised."""
     out: list[Any] = []
-    for exp in experiments:
-        if not isinstance(exp, dict):
-            out.append(exp)
-            continue
+    for item in items:
         try:
-            out.append(_normalized(exp, memo))
-        except ConfigError as exc:
+            out.append(fn(item))
+        except errors as exc:
             out.append(exc)
     return out
+
+
+def normalize_many(experiments: Sequence[Any]) -> list[Any]:
+    """:func:`normalize_experiment` of each experiment (or the :class:`ConfigError` it
+    raises), a section object several share parsed once into one shared section, so that
+    :func:`nhstab.store.run_ids` and :func:`prepare_many` write, build and hash it once too.
+    Anything that is not a dict is returned as given (its failed record says why)."""
+    memo = Memo()
+    return _each(lambda e: _normalized(e, memo) if isinstance(e, dict) else e, experiments,
+                 ConfigError)
 
 
 def experiment_id(experiment: Any) -> str:
@@ -210,22 +182,14 @@ def experiment_id(experiment: Any) -> str:
     return experiment_ids([experiment])[0]
 
 
-def experiment_ids(experiments: Sequence[Any], memo: dict | None = None) -> list[str]:
+def experiment_ids(experiments: Sequence[Any]) -> list[str]:
     """:func:`experiment_id` of each experiment, a section several share checked and written
-    as canonical JSON once (``memo``: :func:`nhstab.store.run_ids`'s, kept by the caller).
-
-    Raises
-    ------
-    ConfigError
-        As :func:`normalize_experiment`, for the first bad experiment.
-    """
+    as canonical JSON once; raises as :func:`normalize_experiment`, for the first bad one."""
     norm = Memo()
-    return run_ids([_normalized(exp, norm).config for exp in experiments], memo)
+    return run_ids([_normalized(exp, norm).config for exp in experiments])
 
 
-# --------------------------------------------------------------------------------------------
 # Realizing: the true and believed plants
-# --------------------------------------------------------------------------------------------
 def _build(where: str, fn, *args, **kwargs):
     """``fn(*args, **kwargs)``; its ValueError or TypeError a ConfigError naming ``where``."""
     try:
@@ -308,9 +272,7 @@ def realize(exp: Experiment, nominal=None) -> Realized:
     return Realized({**plant, **drawn}, belief, gains, draws.reasons[0])
 
 
-# --------------------------------------------------------------------------------------------
 # Preparing: the nhstab objects, the packed parameters and the arrays of a run
-# --------------------------------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
 class Prepared:
     """An experiment ready to simulate: its id, the nhstab objects and the ``simulate`` keywords.
@@ -449,15 +411,10 @@ def _initial(ics: dict, model: nhstab.Model) -> tuple[np.ndarray, np.ndarray]:
 
 
 def prepare(experiment: Any) -> Prepared:
-    """Parse an experiment and build what :func:`nhstab.simulate` needs.
-
-    Raises
-    ------
-    ConfigError
-        Bad structure (see :func:`normalize_experiment`) or a bad value: a non-positive mass,
-        step or horizon, singular PPR parameters, an IC outside the chart domain, ...; the
-        message names the key and the value.
-    """
+    """Parse an experiment and build what :func:`nhstab.simulate` needs; raises
+    :class:`ConfigError` for bad structure (:func:`normalize_experiment`) or a bad value (a
+    non-positive mass, step or horizon, singular PPR parameters, an IC outside the chart
+    domain, ...), naming the key and the value."""
     return _Preparer(share=False).prepare(experiment)
 
 
@@ -471,12 +428,6 @@ def prepare_many(experiments: Sequence[Any], ids: Sequence[str] | None = None
     plant or belief (issue 13) is built per run. ``ids``: the run id of each experiment, when
     the caller has computed them already (:func:`experiment_ids` of the same experiments)."""
     preparer = _Preparer(share=True)
-    if ids is not None and len(ids) != len(experiments):
-        raise ValueError(f"ids: {len(ids)} run ids for {len(experiments)} experiments")
-    out: list[Prepared | Exception] = []
-    for i, exp in enumerate(experiments):
-        try:
-            out.append(preparer.prepare(exp, None if ids is None else ids[i]))
-        except Exception as exc:  # noqa: BLE001 - the caller records it as the run's failure
-            out.append(exc)
-    return out
+    pairs = zip(experiments, [None] * len(experiments) if ids is None else ids, strict=True)
+    # any exception: the caller records it as the run's failure
+    return _each(lambda pair: preparer.prepare(*pair), list(pairs), Exception)

@@ -1,22 +1,11 @@
-"""The structured schema of ``nhstab-run``'s config, and the same checks on plain dicts.
+"""The schema of ``nhstab-run``'s config, and the same checks on plain dicts
+(docs/configs.md, "What is checked, and when").
 
-Two users, one source of truth:
-
-* Hydra: :func:`register` stores the dataclasses below in Hydra's ConfigStore; every YAML file
-  of a fixed-shape group names its schema in its defaults list (``- sim_schema``), and the
-  primary config starts from ``nhstab_schema``. A wrong type or an unknown key then fails at
-  composition, naming the key (``sim.dt``), before any job runs.
-* Plain dicts (the batched sweeper, ``nhstab reproduce``, tests): :func:`check_section`
-  applies the same dataclasses without Hydra or OmegaConf (an OmegaConf pass costs ~1.5 ms per
-  job), filling defaults and coercing numbers exactly as OmegaConf does, so both paths give the
-  same experiment dict and therefore the same run id.
-
-``plant`` and ``controller`` have no hand-written schema: their keys, defaults and types are
-read from the nhstab dataclass that their ``_target_`` names (:func:`check_component`): a
-declared gain or plant parameter (``nhstab.controllers.base.gain``, ``nhstab.plants.parameter``)
-is a number, whose declared check runs once, when the law or plant is built
-(:func:`runner.experiment.prepare`); so there is no second registry of plants or laws, nor a
-second list of their keys or checks.
+:func:`register` stores the dataclasses below in Hydra's ConfigStore (each fixed-shape group's
+YAML names its schema, ``- sim_schema``); :func:`check_section` applies them to plain dicts
+without OmegaConf (~1.5 ms a job), coercing as OmegaConf does, so both give the same run id.
+``plant`` and ``controller`` are checked against the nhstab dataclass their ``_target_`` names
+(:func:`check_component`): no second registry of plants or laws, nor of their keys.
 """
 
 import dataclasses
@@ -41,9 +30,7 @@ class ConfigError(ValueError):
     """Bad input in a config or experiment dict; the message names the key and the value."""
 
 
-# --------------------------------------------------------------------------------------------
 # Fixed-shape groups
-# --------------------------------------------------------------------------------------------
 @dataclass
 class SimConfig:
     """``sim``: integration settings handed to :func:`nhstab.simulate` (notes §7)."""
@@ -248,9 +235,7 @@ def register() -> None:
         cs.store(group=group, name=name, node=node)
 
 
-# --------------------------------------------------------------------------------------------
 # The same checks on plain dicts (no Hydra, no OmegaConf)
-# --------------------------------------------------------------------------------------------
 def _number(path: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ConfigError(f"{path} = {value!r}: expected a number")
@@ -258,11 +243,9 @@ def _number(path: str, value: Any) -> float:
 
 
 def _integer(path: str, value: Any) -> int:
-    if isinstance(value, bool):
-        raise ConfigError(f"{path} = {value!r}: expected an integer")
     if isinstance(value, float) and math.isfinite(value) and value == int(value):
         value = int(value)  # an integral float is that integer, in the store's range too
-    if not isinstance(value, int):
+    if isinstance(value, bool) or not isinstance(value, int):
         raise ConfigError(f"{path} = {value!r}: expected an integer")
     return _in_int_range(path, value)
 
@@ -302,29 +285,21 @@ def _coercer(typ: Any):
         return coerce_list
     if dataclasses.is_dataclass(typ):
         return lambda path, value: check_section(path, value, typ)
-    scalar = {float: _number, int: _integer, bool: _instance(bool, "true or false"),
-              str: _instance(str, "a string")}.get(typ)
-    if scalar is None:  # pragma: no cover
+    scalar = {float: _number, int: _integer}.get(typ)
+    words = {bool: "true or false", str: "a string"}.get(typ)
+    if scalar is None and words is None:  # pragma: no cover
         raise TypeError(f"schema type {typ!r} is not supported")
-    name = getattr(typ, "__name__", typ)
 
     def coerce_scalar(path: str, value: Any) -> Any:
         if value is None:
-            raise ConfigError(f"{path} = None: expected a value ({name})")
-        return scalar(path, value)
-
-    return coerce_scalar
-
-
-def _instance(typ: type, words: str):
-    """The check ``(path, value) -> value`` that ``value`` is a ``typ`` (else: ``words``)."""
-
-    def check(path: str, value: Any) -> Any:
+            raise ConfigError(f"{path} = None: expected a value ({typ.__name__})")
+        if scalar is not None:
+            return scalar(path, value)
         if not isinstance(value, typ):
             raise ConfigError(f"{path} = {value!r}: expected {words}")
         return value
 
-    return check
+    return coerce_scalar
 
 
 def plain(path: str, value: Any) -> Any:
@@ -357,6 +332,11 @@ def _schema_fields(schema: type) -> tuple[dict, dict]:
     return typing.get_type_hints(schema), {f.name: f for f in dataclasses.fields(schema)}
 
 
+def _default(f: dataclasses.Field) -> Any:
+    """A field's default (``dataclasses.MISSING`` when it has none)."""
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+
+
 def check_section(path: str, data: Any, schema: type) -> dict:
     """Check a plain mapping against a schema dataclass; return it complete and coerced.
 
@@ -378,13 +358,10 @@ def check_section(path: str, data: Any, schema: type) -> dict:
             f"{path}: unknown key(s) {', '.join(unknown)} (known: {', '.join(fields)})"
         )
     return {name: _coercer(hints[name])(f"{path}.{name}", data[name] if name in data else
-                                        f.default_factory() if f.default is dataclasses.MISSING
-                                        else f.default) for name, f in fields.items()}
+                                        _default(f)) for name, f in fields.items()}
 
 
-# --------------------------------------------------------------------------------------------
 # plant and controller: the schema is the nhstab dataclass named by _target_
-# --------------------------------------------------------------------------------------------
 def resolve_target(path: str, target: Any, base: type) -> type:
     """The class named by ``path._target_``: one of nhstab's (e.g. ``nhstab.PPR``) or a
     registered plug-in (its dotted path or entry-point name, :mod:`nhstab.registry`).
@@ -484,13 +461,8 @@ def check_component(path: str, data: Any, base: type) -> tuple[type, dict]:
         )
     out: dict[str, Any] = {"_target_": canonical_target(cls)}
     for name, f in fields.items():
-        if name in data:
-            value = data[name]
-        elif f.default is not dataclasses.MISSING:
-            value = f.default
-        elif f.default_factory is not dataclasses.MISSING:
-            value = f.default_factory()
-        else:
+        value = data[name] if name in data else _default(f)
+        if value is dataclasses.MISSING:
             raise ConfigError(f"{path}.{name} is missing ({canonical_target(cls)} needs it)")
         out[name] = (_number(f"{path}.{name}", value) if f.metadata.get("kind") == "number"
                      else _coerce_annotated(f"{path}.{name}", value, str(f.type)))

@@ -14,18 +14,10 @@ __all__ = ["check_store_root", "open_store", "check_warn_trajectory_bytes"]
 
 
 def check_store_root(root: str | os.PathLike, key: str = "store.root") -> Path:
-    """The absolute path of a results-store root, after checking that a store can live there.
-
-    Every command that opens a store calls this first (``nhstab-run`` single runs and sweeps,
-    the batched sweeper, ``nhstab reproduce`` and the ``nhstab`` subcommands), so that a root
-    that is an existing file, or lies under one, is one line naming ``key`` and the value
-    (exit code 2), before anything is run or written.
-
-    Raises
-    ------
-    ConfigError
-        If ``root`` or one of its parents is an existing file.
-    """
+    """The absolute path of a results-store root, after checking that a store can live there:
+    every command that opens a store calls this first, so that a root that is an existing file,
+    or lies under one, is a :class:`ConfigError` naming ``key`` and the value before anything
+    is run or written."""
     path = Path(root).expanduser().absolute()
     for parent in (path, *path.parents):
         if not parent.exists():
@@ -41,14 +33,8 @@ def check_store_root(root: str | os.PathLike, key: str = "store.root") -> Path:
 
 def open_store(settings, key: str = "store.root"):
     """The store of the runner's plain ``store`` settings (a mapping with ``root`` and
-    optionally ``lease``; conf/store), after :func:`check_store_root`: the one way the runner
-    opens the store a config names.
-
-    Raises
-    ------
-    ConfigError
-        If the root is, or lies under, an existing file (naming ``key`` and the value).
-    """
+    optionally ``lease``; conf/store) after :func:`check_store_root`: the one way the runner
+    opens the store a config names."""
     from nhstab.store import Store
 
     check_store_root(settings["root"], key)
