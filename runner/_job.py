@@ -124,6 +124,5 @@ def _report_single(rid: str, action: str, status: str | None, rec: dict | None,
         settle = rec.get("settling_s") if rec else None
         extra = (f"settling_s = {settle:.4g} s" if settle is not None and settle != float("inf")
                  else "not settled")
-        fid = rec.get("fidelity") if rec else None  # "settled" means little without it
-        at = fidelity_note([fid])
+        at = fidelity_note([rec.get("fidelity") if rec else None])  # "settled" needs it
         say(f"run {rid}: {status}{at} ({extra}); stored in {root}")

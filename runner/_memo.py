@@ -20,12 +20,7 @@ class Memo:
         ids are in ``key``)."""
         if self._hits is None:
             return build()
-        hit = self._hits.get(key)
-        if hit is not None:
-            for a, b in zip(hit[0], keep, strict=True):  # a loop: ~18 lookups a prepared run
-                if a is not b:
-                    break
-            else:
-                return hit[1]
-        hit = self._hits[key] = (keep, build())
+        hit = self._hits.get(key)  # while kept, an object's id is its own: no other has it
+        if hit is None:
+            hit = self._hits[key] = (keep, build())
         return hit[1]

@@ -5,6 +5,7 @@ report and the line an interrupted sweep prints."""
 from __future__ import annotations
 
 import os
+import pkgutil
 import sys
 
 from omegaconf import DictConfig
@@ -31,11 +32,8 @@ def _expander(config_name: str) -> Expander:
 
 def _check_launcher(first: DictConfig) -> str | None:
     target = str(first.hydra.launcher.get("_target_", ""))
-    module, _, name = target.rpartition(".")
     try:
-        import importlib
-
-        getattr(importlib.import_module(module), name)
+        pkgutil.resolve_name(target)
     except (ImportError, AttributeError, ValueError):
         choice = first.hydra.runtime.choices.get("hydra/launcher")
         return (f"hydra/launcher={choice}: its launcher class {target!r} cannot be imported;"
@@ -65,6 +63,14 @@ def _per_job_sweeper(first: DictConfig) -> bool:
                                                                   "PerJobSweeper"))
 
 
+def _manifest(store: Store, sweep_id: str) -> tuple[list[str] | None, dict | None]:
+    """The run ids and metadata of the manifest the sweeper wrote (None: it wrote none)."""
+    try:
+        return store.sweep_run_ids(sweep_id), store.sweep_meta(sweep_id)
+    except KeyError:
+        return None, None
+
+
 def _interrupted(store: Store, sweep_id: str, ids: list[str] | None, meta: dict | None) -> int:
     """Ctrl-C during a sweep: mark its manifest ``interrupted``, say what is stored, 130."""
     import signal
@@ -72,10 +78,7 @@ def _interrupted(store: Store, sweep_id: str, ids: list[str] | None, meta: dict 
     saved = signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut this
     try:
         if ids is None:  # the sweeper wrote the manifest (or was stopped before it did)
-            try:
-                ids, meta = store.sweep_run_ids(sweep_id), store.sweep_meta(sweep_id)
-            except KeyError:
-                ids = None
+            ids, meta = _manifest(store, sweep_id)
         if ids is not None:
             store.write_sweep_manifest(sweep_id, ids, plain_meta(dict(meta or {},
                                                                       state="interrupted")))
@@ -85,14 +88,11 @@ def _interrupted(store: Store, sweep_id: str, ids: list[str] | None, meta: dict 
 
 
 def _sweep_meta(argv: list[str], overrides: list[str], first: DictConfig, n_jobs: int) -> dict:
-    return {
-        "command": " ".join([PROG, *argv]),
-        "overrides": list(overrides),
-        "n_jobs": n_jobs,
-        "launcher": str(first.hydra.runtime.choices.get("hydra/launcher")),
-        "sweeper": str(first.hydra.runtime.choices.get("hydra/sweeper")),
-        "hydra_sweep_dir": str(first.hydra.sweep.dir),
-    }
+    choices = first.hydra.runtime.choices
+    return {"command": " ".join([PROG, *argv]), "overrides": list(overrides), "n_jobs": n_jobs,
+            "launcher": str(choices.get("hydra/launcher")),
+            "sweeper": str(choices.get("hydra/sweeper")),
+            "hydra_sweep_dir": str(first.hydra.sweep.dir)}
 
 
 def _finish(store: Store, sweep_id: str, first: DictConfig, ids: list[str] | None,
@@ -100,36 +100,28 @@ def _finish(store: Store, sweep_id: str, first: DictConfig, ids: list[str] | Non
             meta: dict | None = None) -> int:
     """:func:`runner.sweep.finish_sweep`, then the sweep's report if ``report.enabled``;
     ``ids is None``: the sweeper wrote the manifest (read it)."""
-    try:
+    if ids is None:
+        ids, meta = _manifest(store, sweep_id)
         if ids is None:
-            ids = store.sweep_run_ids(sweep_id)
-            meta = store.sweep_meta(sweep_id)
-    except KeyError:
-        say(f"{PROG}: the sweeper wrote no manifest for sweep {sweep_id}", err=True)
-        return hydra_code or 1
+            say(f"{PROG}: the sweeper wrote no manifest for sweep {sweep_id}", err=True)
+            return hydra_code or 1
     code = finish_sweep(store, sweep_id, ids, meta, hydra_code, first.store.get("wait_timeout"),
                         skipped_before=skipped_before, prog=PROG)
-    if first.report.enabled:
-        code = max(code, _sweep_report(store, sweep_id, ids, first, sweep_dir))
-    return code
-
-
-def _sweep_report(store: Store, sweep_id: str, ids: list[str], first: DictConfig,
-                  sweep_dir: str) -> int:
+    if not first.report.enabled:
+        return code
     from omegaconf import OmegaConf
 
     import reports
 
-    out = first.report.output or os.path.join(sweep_dir, "report.html")
     status = store.stored_status(ids)
-    stored = [r for r in ids if r in status]
     try:
         path = reports.build_report(
-            store, stored, title=f"Sweep {sweep_id}", command=" ".join([PROG, *sys.argv[1:]]),
-            out_path=out, sweep_id=sweep_id,
-            options=OmegaConf.to_container(first.report.options, resolve=True))
+            store, [r for r in ids if r in status], title=f"Sweep {sweep_id}",
+            command=" ".join([PROG, *sys.argv[1:]]),
+            out_path=first.report.output or os.path.join(sweep_dir, "report.html"),
+            sweep_id=sweep_id, options=OmegaConf.to_container(first.report.options, resolve=True))
     except ValueError as exc:
         say(f"{PROG}: report not written: {exc}", err=True)
-        return 1
+        return max(code, 1)
     say(f"report: {path}")
-    return 0
+    return code

@@ -52,7 +52,6 @@ def _failed_record(rid: str, experiment: Any, exc: BaseException, tb: str | None
     (a random draw whose plant is invalid, :class:`~runner.experiment.Rejected`) with the
     reason and the drawn values as its ``plant_*`` columns."""
     cols: dict[str, Any] = {}
-    cfg = None
     rejected = isinstance(exc, Rejected)
     try:
         exp = normalize_experiment(experiment)
@@ -64,12 +63,9 @@ def _failed_record(rid: str, experiment: Any, exc: BaseException, tb: str | None
         except (TypeError, ValueError):
             cfg = None
     message = str(exc) if isinstance(exc, ConfigError) else f"{type(exc).__name__}: {exc}"
-    rec = {"run_id": rid, "status": "rejected" if rejected else "failed", "message": message,
-           "traceback": tb, "config": cfg}
-    rec.update(cols)
-    for name in nhstab.METRIC_NAMES:
-        rec[name] = False if name == "settled" else float("nan")
-    return rec
+    return {"run_id": rid, "status": "rejected" if rejected else "failed", "message": message,
+            "traceback": tb, "config": cfg, **cols,
+            **{name: False if name == "settled" else float("nan") for name in nhstab.METRIC_NAMES}}
 
 
 def _ok_records(batch: list[Prepared], result: nhstab.SimulationResult,
@@ -86,8 +82,7 @@ def _ok_records(batch: list[Prepared], result: nhstab.SimulationResult,
         rec = {"run_id": p.run_id, "status": result.status[b], "message": result.message[b],
                "traceback": None, "config": cols.config_json(p.experiment)}
         rec.update(cols.columns(p.experiment, p.ic, p.realized))
-        for name, values in metrics.items():
-            rec[name] = values[b]
+        rec.update({name: values[b] for name, values in metrics.items()})
         out.append(rec)
     return out
 

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 from typing import Any
 
@@ -57,10 +58,8 @@ class RecordColumns:
                               lambda: _head_columns(exp)))
         real = realized
         if real is None and (exp.belief is not None or exp.uncertainty is not None):
-            try:
+            with contextlib.suppress(ConfigError):  # cannot be realized: the config's values
                 real = realize(exp)
-            except ConfigError:  # cannot be realized: the config's values
-                pass
         plant_sec = ps if real is None else real.plant
         belief_sec = plant_sec if real is None else real.belief
         cols.update(self._memo.once(("plant", id(plant_sec), id(belief_sec)),

@@ -69,9 +69,8 @@ class Experiment(Mapping):
     @functools.cached_property
     def config(self) -> dict:
         """The plain form: :data:`EXPERIMENT_KEYS`, and ``belief``/``uncertainty`` when set."""
-        out = {k: getattr(self, k) for k in EXPERIMENT_KEYS}
-        out.update({k: getattr(self, k) for k in OPTIONAL_KEYS if getattr(self, k) is not None})
-        return out
+        return {k: getattr(self, k) for k in (*EXPERIMENT_KEYS, *OPTIONAL_KEYS)
+                if getattr(self, k) is not None}  # only the optional ones can be None
 
     def __getitem__(self, key: str) -> Any:
         return self.config[key]
@@ -202,13 +201,11 @@ def _build(where: str, fn, *args, **kwargs):
 
 @dataclass(frozen=True)
 class Realized:
-    """What an experiment's belief and uncertainty make of its plant (issue 13).
-
-    ``plant`` is the true plant's section (the config's, or the random draw's values);
-    ``belief`` the section the controller believes (the ``belief`` key, else the config's
-    plant: a draw lies around the belief); ``input_gain`` the drawn gains of the input
-    channels, or None; ``reason`` says why the drawn plant is invalid (None: valid).
-    """
+    """What an experiment's belief and uncertainty make of its plant (issue 13): ``plant`` the
+    true plant's section (the config's, or the random draw's values); ``belief`` the one the
+    controller believes (the ``belief`` key, else the config's plant: a draw lies around it);
+    ``input_gain`` the drawn input-channel gains, or None; ``reason`` why the drawn plant is
+    invalid (None: valid)."""
 
     plant: dict
     belief: dict
@@ -220,15 +217,11 @@ class Rejected(ConfigError):
     """A random draw whose plant is invalid (docs/robustness.md): recorded as a run of status
     ``rejected`` with the reason, never simulated and never scored as the law's failure."""
 
-    def __init__(self, message: str, realized: Realized):
-        super().__init__(message)
-        self.realized = realized
-
-    @classmethod
-    def of(cls, exp: Experiment, why: str, realized: Realized) -> Rejected:
+    def __init__(self, exp: Experiment, why: str, realized: Realized):
         unc = exp.uncertainty
-        return cls(f"uncertainty: the draw of uncertainty.seed = {unc['seed']} at "
-                   f"uncertainty.delta = {unc['delta']!r} {why}", realized)
+        super().__init__(f"uncertainty: the draw of uncertainty.seed = {unc['seed']} at "
+                         f"uncertainty.delta = {unc['delta']!r} {why}")
+        self.realized = realized
 
 
 def _make(cls: type, section: dict, what: str = "plant"):
@@ -240,16 +233,10 @@ def _make(cls: type, section: dict, what: str = "plant"):
 def realize(exp: Experiment, nominal=None) -> Realized:
     """The true and believed plant sections (and drawn input gains) of an experiment: each
     perturbed physical parameter is its nominal value times ``1 + delta * u_i``, ``u =
-    nhstab.uncertainty.unit_vector(seed, k, "plant")`` (docs/robustness.md).
-
-    ``nominal``: a function returning the nominal plant object built already (a batch's
-    draws share it), else it is built here.
-
-    Raises
-    ------
-    ConfigError
-        The nominal plant cannot be built or has no declared physical parameters.
-    """
+    nhstab.uncertainty.unit_vector(seed, k, "plant")`` (docs/robustness.md). ``nominal``: a
+    function returning the nominal plant object (a batch's draws share it), else it is built
+    here. Raises :class:`ConfigError` if that plant cannot be built or has no declared
+    physical parameters."""
     plant, unc, cls = exp.plant, exp.uncertainty, exp.plant_cls
     belief = exp.belief or plant
     if unc is None:
@@ -275,11 +262,9 @@ def realize(exp: Experiment, nominal=None) -> Realized:
 # Preparing: the nhstab objects, the packed parameters and the arrays of a run
 @dataclass(frozen=True, eq=False)
 class Prepared:
-    """An experiment ready to simulate: its id, the nhstab objects and the ``simulate`` keywords.
-
-    ``batch_key`` is equal for experiments that :func:`nhstab.simulate` can run as one batch
-    (same fidelity, plant class, law and parameter layout, and identical batch-wide settings).
-    """
+    """An experiment ready to simulate: its id, the nhstab objects and the ``simulate``
+    keywords; ``batch_key`` is equal for experiments :func:`nhstab.simulate` can run as one
+    batch (same fidelity, plant class, law and parameter layout, batch-wide settings)."""
 
     experiment: Experiment
     run_id: str
@@ -339,19 +324,16 @@ def _pack(controller: Controller, disturbance: nhstab.Disturbance) -> np.ndarray
         return controller.pack(disturbance)
 
 
-class _Preparer:
-    """:func:`prepare`, remembering (with ``share``) what it built from each section object."""
+def _preparer(share: bool):
+    """:func:`prepare` of ``(experiment, run id or None)``, remembering (with ``share``) what
+    it built from each section object."""
+    memo, norm, ids = Memo(share), Memo(share), {}  # built objects, parsed sections, run_ids'
 
-    def __init__(self, share: bool) -> None:
-        self.memo, self.norm = Memo(share), Memo(share)  # built objects, parsed sections
-        self.ids: dict = {}                              # run_ids' memo
-
-    def prepare(self, experiment: Any, rid: str | None = None) -> Prepared:
-        exp = experiment if type(experiment) is Experiment else _normalized(experiment,
-                                                                              self.norm)
+    def prepare_one(experiment: Any, rid: str | None = None) -> Prepared:
+        exp = experiment if type(experiment) is Experiment else _normalized(experiment, norm)
         if rid is None:
-            rid = run_ids([exp.config], self.ids)[0]
-        memo, ps, cs, ds, fid = self.memo, exp.plant, exp.controller, exp.disturbance, exp.fidelity
+            rid = run_ids([exp.config], ids)[0]
+        ps, cs, ds, fid = exp.plant, exp.controller, exp.disturbance, exp.fidelity
         ctrl_cls, c_where = exp.controller_cls, f"controller ({cs['_target_']})"
 
         def once(kind: str, section: dict, build):  # built once per section object
@@ -362,7 +344,7 @@ class _Preparer:
 
         real = realize(exp, configured)  # a draw lies around the configured plant
         if real.reason is not None:
-            raise Rejected.of(exp, f"is not a valid plant: {real.reason}", real)
+            raise Rejected(exp, f"is not a valid plant: {real.reason}", real)
         # a random draw's plant is its own; the belief (a draw's: the configured plant) shared
         plant = configured() if real.plant is ps else _make(exp.plant_cls, real.plant)
         bs = real.belief
@@ -390,7 +372,7 @@ class _Preparer:
             if real.plant == ps:
                 raise
             # the drawn plant's chart cannot take the case's IC: the draw's fault, not the law's
-            raise Rejected.of(exp, f"cannot start from the IC: {exc}", real) from None
+            raise Rejected(exp, f"cannot start from the IC: {exc}", real) from None
         packed = memo.once(("pack", id(controller), id(disturbance)), (controller, disturbance),
                            lambda: _build(c_where, _pack, controller, disturbance))
         key = (fid, exp.plant_cls, ctrl_cls, controller.n_state, len(packed),
@@ -404,6 +386,8 @@ class _Preparer:
                         realized=real, input_gain=tuple(gains),
                         input_bias=tuple(sim["input_bias"]))
 
+    return prepare_one
+
 
 def _initial(ics: dict, model: nhstab.Model) -> tuple[np.ndarray, np.ndarray]:
     ic = ic_values(ics)
@@ -415,7 +399,7 @@ def prepare(experiment: Any) -> Prepared:
     :class:`ConfigError` for bad structure (:func:`normalize_experiment`) or a bad value (a
     non-positive mass, step or horizon, singular PPR parameters, an IC outside the chart
     domain, ...), naming the key and the value."""
-    return _Preparer(share=False).prepare(experiment)
+    return _preparer(share=False)(experiment)
 
 
 def prepare_many(experiments: Sequence[Any], ids: Sequence[str] | None = None
@@ -427,7 +411,7 @@ def prepare_many(experiments: Sequence[Any], ids: Sequence[str] | None = None
     built once are immutable (frozen dataclasses) and shared; the arrays are copied. A drawn
     plant or belief (issue 13) is built per run. ``ids``: the run id of each experiment, when
     the caller has computed them already (:func:`experiment_ids` of the same experiments)."""
-    preparer = _Preparer(share=True)
+    one = _preparer(share=True)
     pairs = zip(experiments, [None] * len(experiments) if ids is None else ids, strict=True)
     # any exception: the caller records it as the run's failure
-    return _each(lambda pair: preparer.prepare(*pair), list(pairs), Exception)
+    return _each(lambda pair: one(*pair), list(pairs), Exception)

@@ -33,7 +33,9 @@ class ConfigError(ValueError):
 # Fixed-shape groups
 @dataclass
 class SimConfig:
-    """``sim``: integration settings handed to :func:`nhstab.simulate` (notes §7)."""
+    """``sim``: integration settings handed to :func:`nhstab.simulate` (notes §7); each key's
+    meaning and allowed values: docs/configs.md, "sim". The lists (``Any``) are broadcast and
+    checked by :func:`runner.sections.check_sim`."""
 
     horizon: float = 10.0
     dt: float = 0.001
@@ -43,24 +45,13 @@ class SimConfig:
     output_dt: float | None = 0.01
     divergence_bound: float = 1.0e6
     store_trajectory: bool = True
-    #: precision of the stored trajectory's channels: float64, or float32 (half the bytes per
-    #: value, ~7 significant digits; docs/trajectory-schema.md). Part of the run id at
-    #: float32: a float32 trajectory never stands in for a float64 one
     trajectory_dtype: str = "float64"
-    #: null, one number, or [v1, v2, w]
     v_limit: Any = None
-    #: null, one number, or [f_x, f_y]
     force_limit: Any = None
-    #: one number or six (x1..x6)
     noise_std: Any = 0.0
     noise_seed: int = 0
-    #: input-channel gain (issue 13): null (1), one number, or one per channel the loop applies
-    #: (nhstab.uncertainty.input_channels: [v1, v2, w] at thesis, [v1, v2] at chained, the two
-    #: forces at physical)
     input_gain: Any = None
-    #: input-channel bias: null (0), one number, or one per channel (as input_gain)
     input_bias: Any = None
-    #: actuator delay in whole control periods (needs control = sampled)
     input_delay: int = 0
     rtol: float = 1.0e-9
     atol: float = 1.0e-11
@@ -154,9 +145,7 @@ class StoreConfig:
     lease: float = 600.0
     #: seconds a sweep waits at its end for runs other processes hold (null: no limit)
     wait_timeout: float | None = 3600.0
-    #: a sweep warns before it runs when the trajectory bytes it is about to write (before
-    #: compression) exceed this (null: never; :func:`runner.stores.check_warn_trajectory_bytes`
-    #: checks it)
+    #: a sweep warns before it runs past this many trajectory bytes to write (null: never)
     warn_trajectory_bytes: float | None = 1.0e9
 
 
@@ -319,10 +308,8 @@ def plain(path: str, value: Any) -> Any:
         return out
     if hasattr(value, "item") and getattr(value, "ndim", None) == 0:  # numpy scalar
         return plain(path, value.item())
-    raise ConfigError(
-        f"{path} = {value!r}: {type(value).__name__} is not plain data (dict, list, str, number,"
-        " bool or null)"
-    )
+    raise ConfigError(f"{path} = {value!r}: {type(value).__name__} is not plain data (dict, list,"
+                      " str, number, bool or null)")
 
 
 @functools.cache
@@ -354,9 +341,8 @@ def check_section(path: str, data: Any, schema: type) -> dict:
     hints, fields = _schema_fields(schema)
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ConfigError(
-            f"{path}: unknown key(s) {', '.join(unknown)} (known: {', '.join(fields)})"
-        )
+        raise ConfigError(f"{path}: unknown key(s) {', '.join(unknown)} (known: "
+                          f"{', '.join(fields)})")
     return {name: _coercer(hints[name])(f"{path}.{name}", data[name] if name in data else
                                         _default(f)) for name, f in fields.items()}
 
@@ -372,12 +358,10 @@ def resolve_target(path: str, target: Any, base: type) -> type:
     from nhstab.registry import PluginError, builtin_targets, plugins, resolve
 
     what = base.__name__.lower()
-    example = "nhstab.PPR" if what == "plant" else "nhstab.Backstepping"
     if not isinstance(target, str) or not target:
-        raise ConfigError(
-            f"{path}._target_ = {target!r}: expected the dotted name of a nhstab {what} class,"
-            f" e.g. {example}, or a registered plug-in"
-        )
+        example = "nhstab.PPR" if what == "plant" else "nhstab.Backstepping"
+        raise ConfigError(f"{path}._target_ = {target!r}: expected the dotted name of a nhstab"
+                          f" {what} class, e.g. {example}, or a registered plug-in")
     try:
         return resolve(what, target)
     except PluginError as exc:
@@ -385,10 +369,9 @@ def resolve_target(path: str, target: Any, base: type) -> type:
     except KeyError:
         known = sorted(t for t in builtin_targets(what) if t.count(".") == 1) + sorted(
             {p.name for p in plugins(what).values()})
-        raise ConfigError(
-            f"{path}._target_ = {target!r}: not a nhstab {what} class nor a registered plug-in"
-            f" (entry-point group nhstab.{what}s); known: {', '.join(known)}"
-        ) from None
+        raise ConfigError(f"{path}._target_ = {target!r}: not a nhstab {what} class nor a "
+                          f"registered plug-in (entry-point group nhstab.{what}s); known: "
+                          f"{', '.join(known)}") from None
 
 
 def canonical_target(cls: type) -> str:
@@ -455,10 +438,8 @@ def check_component(path: str, data: Any, base: type) -> tuple[type, dict]:
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}  # the constructor's
     unknown = sorted(set(data) - set(fields) - {"_target_"})
     if unknown:
-        raise ConfigError(
-            f"{path}: unknown key(s) {', '.join(unknown)} for {canonical_target(cls)}"
-            f" (known: {', '.join(fields)})"
-        )
+        raise ConfigError(f"{path}: unknown key(s) {', '.join(unknown)} for "
+                          f"{canonical_target(cls)} (known: {', '.join(fields)})")
     out: dict[str, Any] = {"_target_": canonical_target(cls)}
     for name, f in fields.items():
         value = data[name] if name in data else _default(f)

@@ -45,16 +45,19 @@ def _finite_positive(path: str, value: float | None) -> None:
         raise ConfigError(f"{path} = {value!r}: must be a finite number > 0")
 
 
-def _floats(path: str, value: Any, n: int, *, none: Any, words: str) -> Any:
-    """One number broadcast to ``n`` floats or a list of ``n`` numbers; ``None`` is ``none``
-    (a ValueError: refused with ``words``' message)."""
-    if value is None and none is not ValueError:
-        return none
+def _floats(path: str, value: Any, n: int, *, null: bool = True, words: str = "") -> Any:
+    """One number broadcast to ``n`` floats or a list of ``n`` numbers; ``None`` as it is
+    (``null``) or refused; ``words``: what the error says is expected."""
+    if value is None and null:
+        return None
     if isinstance(value, int | float) and not isinstance(value, bool):
         return [float(value)] * n
     if isinstance(value, list) and len(value) == n and all(
             isinstance(v, int | float) and not isinstance(v, bool) for v in value):
         return [float(v) for v in value]
+    words = words or (f"expected one number or {n}" if value is None else
+                      f"expected one number or a list of {n}"
+                      + ("" if isinstance(value, bool) else " numbers"))
     raise ConfigError(f"{path} = {value!r}: {words}")
 
 
@@ -114,17 +117,13 @@ def check_disturbance(value: Any) -> dict:
 
 def check_sim(value: Any, fidelity: str, plant_cls: type) -> dict:
     sim = check_section("sim", value, SimConfig)
-    for key, n, none in (("v_limit", 3, None), ("force_limit", 2, None),
-                         ("noise_std", 6, ValueError)):
-        sim[key] = _floats(f"sim.{key}", sim[key], n, none=none, words=(
-            f"expected one number or {n}" if sim[key] is None else
-            f"expected one number or a list of {n}" if isinstance(sim[key], bool) else
-            f"expected one number or a list of {n} numbers"))
+    for key, n in (("v_limit", 3), ("force_limit", 2), ("noise_std", 6)):
+        sim[key] = _floats(f"sim.{key}", sim[key], n, null=key != "noise_std")
     names = input_channels(fidelity, plant_cls)  # the input channels the loop applies
     for key, nominal in INPUT_KEYS.items():
-        sim[key] = _floats(f"sim.{key}", sim[key], len(names), none=[nominal] * len(names),
-                           words=f"expected null, one number or a list of {len(names)} numbers,"
-                                 f" one per input channel ({', '.join(names)})")
+        sim[key] = _floats(f"sim.{key}", sim[key], len(names), words=(
+            f"expected null, one number or a list of {len(names)} numbers, one per input "
+            f"channel ({', '.join(names)})")) or [nominal] * len(names)
     if sim["trajectory_dtype"] not in TRAJECTORY_DTYPES:
         raise ConfigError(f"sim.trajectory_dtype = {sim['trajectory_dtype']!r}: one of "
                           + ", ".join(TRAJECTORY_DTYPES))

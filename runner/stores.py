@@ -19,34 +19,30 @@ def check_store_root(root: str | os.PathLike, key: str = "store.root") -> Path:
     or lies under one, is a :class:`ConfigError` naming ``key`` and the value before anything
     is run or written."""
     path = Path(root).expanduser().absolute()
-    for parent in (path, *path.parents):
-        if not parent.exists():
-            continue
-        if not parent.is_dir():
-            where = "is an existing file" if parent == path else f"lies under the file {parent}"
-            named = f"{key} {root}" if key.startswith("--") else f"{key}={root}"
-            raise ConfigError(f"{named}: {where}, not a directory; a results store is a "
-                              f"directory (choose another {key}).")
-        break
+    parent = next(p for p in (path, *path.parents) if p.exists())  # "/" exists
+    if not parent.is_dir():
+        where = "is an existing file" if parent == path else f"lies under the file {parent}"
+        named = f"{key} {root}" if key.startswith("--") else f"{key}={root}"
+        raise ConfigError(f"{named}: {where}, not a directory; a results store is a "
+                          f"directory (choose another {key}).")
     return path
 
 
-def open_store(settings, key: str = "store.root"):
+def open_store(settings):
     """The store of the runner's plain ``store`` settings (a mapping with ``root`` and
     optionally ``lease``; conf/store) after :func:`check_store_root`: the one way the runner
     opens the store a config names."""
     from nhstab.store import Store
 
-    check_store_root(settings["root"], key)
+    check_store_root(settings["root"])
     return Store.from_settings(settings)
 
 
-def check_warn_trajectory_bytes(value: Any, key: str = "store.warn_trajectory_bytes"
-                                ) -> float | None:
+def check_warn_trajectory_bytes(value: Any) -> float | None:
     """``store.warn_trajectory_bytes``: null or a number of bytes >= 0."""
     if value is None:
         return None
     if isinstance(value, bool) or not isinstance(value, int | float) or not value >= 0:
-        raise ConfigError(f"{key} = {value!r}: expected a number of bytes >= 0 (e.g. 2e9) "
-                          "or null (never warn)")
+        raise ConfigError(f"store.warn_trajectory_bytes = {value!r}: expected a number of bytes"
+                          " >= 0 (e.g. 2e9) or null (never warn)")
     return float(value)
