@@ -4,8 +4,10 @@ and fails, naming this module, on a Hydra release it was not reviewed for."""
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 __all__ = ["TESTED", "args_parser", "run_once", "convert_value", "LAUNCHER_LOGGERS",
@@ -49,13 +51,12 @@ def run_once(task: Callable, config_name: str, overrides: Sequence[str],
         detect_calling_file_or_module_from_task_function,
         detect_task_name,
     )
+    from hydra.core.config_search_path import SearchPathQuery
     from hydra.core.global_hydra import GlobalHydra
 
     calling_file, calling_module = detect_calling_file_or_module_from_task_function(task)
     search_path = create_automatic_config_search_path(calling_file, calling_module, "conf")
     if config_dir is not None:
-        from hydra.core.config_search_path import SearchPathQuery
-
         search_path.prepend(provider="command-line", path=f"file://{os.path.abspath(config_dir)}",
                             anchor=SearchPathQuery(provider="schema"))
     try:
@@ -108,12 +109,8 @@ def launch_local(launcher, job_overrides: Sequence[Sequence[str]],
                  job_config: Callable[[list[str]], Any]) -> list:
     """``BasicLauncher.launch`` of Hydra 1.3 (logging, sweep directory, job id and number,
     ``run_job`` with the sweep's output directories), each job's config being
-    ``job_config(overrides)`` instead of ``config_loader.load_sweep_config``. The job
-    numbers count from ``initial_job_idx``, or are those given, one per job (a resume's jobs
-    left keep their numbers)."""
-    import logging
-    from pathlib import Path
-
+    ``job_config(overrides)``, not ``config_loader.load_sweep_config``; the job numbers count
+    from ``initial_job_idx``, or are those given (a resume's jobs keep their numbers)."""
     from hydra.core.utils import configure_log, filter_overrides, run_job, setup_globals
     from omegaconf import open_dict
 

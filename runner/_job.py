@@ -6,8 +6,11 @@ code)."""
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 from typing import Any
 
+from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig
 
 from .compose import COMPOSE_ERRORS, bad_input, describe_error, experiment_from_config
@@ -30,14 +33,9 @@ _LAST: dict[str, Any] = {}
 
 def run_job(cfg: DictConfig) -> dict:
     """Run one composed job into the store; return ``{run_id, status, action}``, never raise.
-
-    In a sweep (``-m``) every problem is recorded in the store (a ``failed`` record) or, if the
-    store itself cannot be written, logged; :func:`main` finds the run missing and exits 1.
-    In a single run, bad input is printed and nothing is stored (exit code 2).
-    """
-    from hydra.core.hydra_config import HydraConfig
-    from hydra.types import RunMode
-
+    In a sweep (``-m``) a problem is a ``failed`` record, or logged if the store cannot be
+    written (:func:`runner.app.main` then exits 1); a single run's bad input is printed and
+    nothing is stored (exit code 2)."""
     multirun = HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
     check_interrupt()  # Ctrl-C while Hydra composed this job: stop before it runs
     try:
@@ -88,8 +86,6 @@ def _remove_run_dir(hydra_cfg) -> None:
     the files Hydra wrote there (``.hydra/``, the job's log), the directory, and its parents
     that are left empty below the working directory (``outputs/<date>/``, ``outputs/``).
     Anything else in them (another run's files) is left alone."""
-    from pathlib import Path
-
     out = Path(hydra_cfg.runtime.output_dir)
     cwd = Path(hydra_cfg.runtime.cwd).resolve()  # where nhstab-run started (hydra.job.chdir)
     try:

@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import os
 import pkgutil
+import signal
 import sys
 
-from omegaconf import DictConfig
+from hydra.core.global_hydra import GlobalHydra
+from omegaconf import DictConfig, OmegaConf
 
 from nhstab.store import Store
 
@@ -24,8 +26,6 @@ def _expander(config_name: str) -> Expander:
     """The sweep's :class:`Expander` on the compose API (inside :func:`hydra_context`): it
     composes the first job once for :func:`_multirun` (which sweeper, launcher, store and
     report apply) and for the planner."""
-    from hydra.core.global_hydra import GlobalHydra
-
     return Expander(GlobalHydra.instance().config_loader(),
                     lambda ov: compose_job(ov, config_name))
 
@@ -73,8 +73,6 @@ def _manifest(store: Store, sweep_id: str) -> tuple[list[str] | None, dict | Non
 
 def _interrupted(store: Store, sweep_id: str, ids: list[str] | None, meta: dict | None) -> int:
     """Ctrl-C during a sweep: mark its manifest ``interrupted``, say what is stored, 130."""
-    import signal
-
     saved = signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut this
     try:
         if ids is None:  # the sweeper wrote the manifest (or was stopped before it did)
@@ -109,9 +107,7 @@ def _finish(store: Store, sweep_id: str, first: DictConfig, ids: list[str] | Non
                         skipped_before=skipped_before, prog=PROG)
     if not first.report.enabled:
         return code
-    from omegaconf import OmegaConf
-
-    import reports
+    import reports  # the reports layer, only when a report is asked for
 
     status = store.stored_status(ids)
     try:

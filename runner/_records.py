@@ -1,7 +1,6 @@
-"""The records of runs, shared by runner's execution modules: the run id of any experiment
-(never raising), the ``failed``/``rejected`` record of a run not simulated, the records and
-trajectory chunk of a simulated batch, and their timing columns (docs/cli.md, "The runs
-columns")."""
+"""The records of runs (docs/cli.md, "The runs columns") for runner's execution modules: run
+ids never raising, the record of a run not simulated, the records and trajectory chunk of a
+simulated batch."""
 
 from __future__ import annotations
 

@@ -32,11 +32,9 @@ def config_columns(experiment: Any, ic: np.ndarray | None = None,
 
 
 class RecordColumns:
-    """:func:`config_columns` and the ``config`` JSON text of the runs of a batch, equal to them
-    run by run, but the columns and the JSON of a section object several runs share (a sweep's
-    jobs share all but the swept sections, :func:`normalize_many`) made once; ``memo`` is a
-    :func:`nhstab.store.run_ids` memo of the same experiments (their sections' canonical JSON,
-    from which each run's ``experiment_hash`` follows)."""
+    """:func:`config_columns` and the ``config`` JSON text of a batch's runs, those of a section
+    object several runs share made once; ``memo``: a :func:`nhstab.store.run_ids` memo of the
+    same experiments (each run's ``experiment_hash`` follows from it)."""
 
     def __init__(self, memo: dict | None = None) -> None:
         self.ids_memo = {} if memo is None else memo

@@ -404,13 +404,10 @@ def prepare(experiment: Any) -> Prepared:
 
 def prepare_many(experiments: Sequence[Any], ids: Sequence[str] | None = None
                  ) -> list[Prepared | Exception]:
-    """:func:`prepare` of each experiment — the :class:`Prepared` or the exception ``prepare``
-    raises for it (its traceback kept) — but a section object several experiments share (a
-    sweep's jobs share all but the swept ones) is checked, built and hashed once: preparing
-    ~1 ms per job was, beside the simulation, most of a 10,000-run sweep. The nhstab objects
-    built once are immutable (frozen dataclasses) and shared; the arrays are copied. A drawn
-    plant or belief (issue 13) is built per run. ``ids``: the run id of each experiment, when
-    the caller has computed them already (:func:`experiment_ids` of the same experiments)."""
+    """:func:`prepare` of each experiment (or the exception it raises, its traceback kept), a
+    section object several share checked, built and hashed once (~1 ms a job was most of a
+    10,000-run sweep); the built nhstab objects are frozen and shared, the arrays copied, a
+    drawn plant built per run. ``ids``: the experiments' run ids, if computed already."""
     one = _preparer(share=True)
     pairs = zip(experiments, [None] * len(experiments) if ids is None else ids, strict=True)
     # any exception: the caller records it as the run's failure

@@ -325,17 +325,9 @@ def _default(f: dataclasses.Field) -> Any:
 
 
 def check_section(path: str, data: Any, schema: type) -> dict:
-    """Check a plain mapping against a schema dataclass; return it complete and coerced.
-
-    Unknown keys are an error naming them; missing keys take the schema's defaults (coerced
-    like a given value); numbers are coerced as OmegaConf coerces them (``1`` -> ``1.0`` for a
-    float field).
-
-    Raises
-    ------
-    ConfigError
-        Naming ``path.key`` and the offending value.
-    """
+    """Check a plain mapping against a schema dataclass; return it complete (missing keys
+    take the defaults) and coerced as OmegaConf coerces (``1`` -> ``1.0`` for a float field).
+    Raises :class:`ConfigError` naming ``path.key`` and the value, or the unknown keys."""
     if not isinstance(data, dict):
         raise ConfigError(f"{path} = {data!r}: expected a mapping of keys to values")
     hints, fields = _schema_fields(schema)
@@ -350,11 +342,8 @@ def check_section(path: str, data: Any, schema: type) -> dict:
 # plant and controller: the schema is the nhstab dataclass named by _target_
 def resolve_target(path: str, target: Any, base: type) -> type:
     """The class named by ``path._target_``: one of nhstab's (e.g. ``nhstab.PPR``) or a
-    registered plug-in (its dotted path or entry-point name, :mod:`nhstab.registry`).
-
-    Nothing else is instantiable, and nothing is imported to find out: a ``_target_`` that is
-    not registered is refused by name.
-    """
+    registered plug-in (its dotted path or entry-point name, :mod:`nhstab.registry`); nothing
+    else is instantiable, and nothing is imported to find out."""
     from nhstab.registry import PluginError, builtin_targets, plugins, resolve
 
     what = base.__name__.lower()
@@ -421,17 +410,10 @@ def _switch(path: str, value: Any) -> dict:
 
 
 def check_component(path: str, data: Any, base: type) -> tuple[type, dict]:
-    """Check ``plant`` or ``controller`` against the nhstab class its ``_target_`` names.
-
-    Returns the class and the complete, coerced section (``_target_`` canonical, every field
-    present: missing optional ones take the class's defaults). Values are not range-checked
-    here; constructing the object does that.
-
-    Raises
-    ------
-    ConfigError
-        Unknown key, missing required key or wrong type, naming ``path.key`` and the value.
-    """
+    """Check ``plant`` or ``controller`` against the nhstab class its ``_target_`` names;
+    return the class and the complete, coerced section (``_target_`` canonical, missing
+    optional fields the class's defaults). Values are range-checked when the object is built.
+    Raises :class:`ConfigError` naming ``path.key`` and the value."""
     if not isinstance(data, dict):
         raise ConfigError(f"{path} = {data!r}: expected a mapping with a _target_ key")
     cls = resolve_target(path, data.get("_target_"), base)

@@ -1,10 +1,8 @@
 """The checks of an experiment's sections beyond their declarations (:mod:`runner.schema`):
-each takes the plain section, checks it with its declaration and then what the declaration
-cannot say (an IC's six entries, a belief of the plant's class, the relative error of an
-uncertainty, ...), and returns the section complete and canonical, or raises
-:class:`~runner.schema.ConfigError` naming the key and the value. :func:`check_sim_values`
-runs when a run is prepared (:func:`runner.experiment.prepare`), the others when an
-experiment is parsed; :func:`ic_values` draws a parsed ``ic`` section's IC."""
+each checks the plain section with its declaration, then what that cannot say (six IC
+entries, a belief of the plant's class, ...), and returns it complete and canonical or raises
+a :class:`~runner.schema.ConfigError` naming the key and value. :func:`check_sim_values` runs
+when a run is prepared, the others when an experiment is parsed."""
 
 from __future__ import annotations
 
@@ -95,11 +93,9 @@ def check_ic(ic: Any, fidelity: str) -> dict:
 
 
 def ic_values(ic: Mapping) -> np.ndarray:
-    """The thesis-notation IC [x, y, theta, x', y', theta'] of a parsed ``ic`` section.
-
-    ``random_box`` draws ``numpy.random.default_rng(seed).uniform(low, high)``: the same seed
-    and bounds give the same IC on every machine and in every process.
-    """
+    """The thesis-notation IC [x, y, theta, x', y', theta'] of a parsed ``ic`` section;
+    ``random_box`` draws ``numpy.random.default_rng(seed).uniform(low, high)``, the same on
+    every machine and in every process."""
     if ic["kind"] == "random_box":
         rng = np.random.default_rng(ic["seed"])
         return rng.uniform(np.asarray(ic["low"], float), np.asarray(ic["high"], float))
