@@ -1,7 +1,5 @@
-"""One job of ``nhstab-run`` (the body of the task function :func:`runner.app.hydra_app`):
-run one composed config into the store and say what happened, never raising; shared by the
-modules of the command (the program name, its output lines, the last single run's exit
-code)."""
+"""One job of ``nhstab-run`` (the body of its task function, :func:`runner.app.hydra_app`),
+and what the command's modules share: its program name, logger and last single run's code."""
 
 from __future__ import annotations
 
@@ -19,8 +17,6 @@ from .experiment import prepare
 from .interrupts import check_interrupt
 from .messages import error_line, fidelity_note, say
 from .stores import open_store
-
-__all__ = ["run_job", "PROG", "JOB_LOGGER"]
 
 log = logging.getLogger("nhstab")
 #: the logger of the one line each job of a sweep logs (see :class:`runner.app.ConsoleHandler`)
@@ -76,8 +72,7 @@ def run_job(cfg: DictConfig) -> dict:
         return {"run_id": None, "status": None, "action": "error", "message": str(exc)}
 
 
-#: what Hydra writes into a single run's output directory before the task runs (and the
-#: job's log, ``<hydra.job.name>.log``)
+#: what Hydra writes into a single run's output directory before the task runs (and its log)
 _HYDRA_FILES = (".hydra/config.yaml", ".hydra/hydra.yaml", ".hydra/overrides.yaml")
 
 

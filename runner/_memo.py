@@ -3,8 +3,6 @@
 
 from __future__ import annotations
 
-__all__ = ["Memo"]
-
 
 class Memo:
     """What was built from section objects, by their ids: a sweep's jobs share every section

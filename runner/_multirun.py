@@ -41,8 +41,7 @@ def _check_launcher(first: DictConfig) -> str | None:
     return None
 
 
-#: the override that makes a sweep one Hydra job per run (conf/config.yaml's default is
-#: the batched sweeper)
+#: the override that makes a sweep one Hydra job per run (the default sweeper is batched)
 PER_JOB = "hydra/sweeper=per_job"
 
 

@@ -73,9 +73,8 @@ def _ok_records(batch: list[Prepared], result: nhstab.SimulationResult,
     a section the runs share once (:class:`~runner.columns.RecordColumns`), and each metric
     is read from the kernel's array once."""
     cols = RecordColumns() if cols is None else cols
-    metrics = {name: ([bool(v) for v in result.metrics[name].tolist()] if name == "settled"
-                      else [float(v) for v in result.metrics[name].tolist()])
-               for name in nhstab.METRIC_NAMES}
+    metrics = {name: list(map(bool if name == "settled" else float,
+                              result.metrics[name].tolist())) for name in nhstab.METRIC_NAMES}
     out = []
     for b, p in enumerate(batch):
         rec = {"run_id": p.run_id, "status": result.status[b], "message": result.message[b],

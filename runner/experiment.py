@@ -47,10 +47,9 @@ __all__ = [
 @dataclass(frozen=True, eq=False)
 class Experiment(Mapping):
     """A parsed experiment (:func:`normalize_experiment`): the classes its targets name, the
-    fidelity and the checked sections, never mutated. As a mapping it is its plain form
-    (:attr:`config`, what the run id hashes and a record's ``config`` JSON holds); a section
-    several experiments share (a sweep's unswept ones) is one object, so what is derived from
-    it is made once per batch (:func:`prepare_many`, :class:`runner.columns.RecordColumns`)."""
+    fidelity and the checked sections, never mutated; as a mapping, its plain form
+    (:attr:`config`). A section several experiments share is one object (docs/architecture.md,
+    "The experiment")."""
 
     plant_cls: type[Plant]
     controller_cls: type[Controller]
@@ -278,9 +277,8 @@ class Prepared:
     batch_key: tuple = field(repr=False)
     #: the true and believed plant sections (:func:`realize`), for the record's columns
     realized: Realized | None = field(default=None, repr=False)
-    #: the run's input-channel gains and biases, one per channel: sim.input_gain times the
-    #: drawn gains of ``uncertainty.perturb=[input_gain]`` (:func:`realize`), sim.input_bias;
-    #: per run, like noise_seed, so that runs differing only in them share a batch
+    #: one per input channel: sim.input_gain times the drawn gains (:func:`realize`), and
+    #: sim.input_bias; per run like noise_seed, so runs differing only in them share a batch
     input_gain: tuple[float, ...] = ()
     input_bias: tuple[float, ...] = ()
 
