@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Hashable
+
 
 class Memo:
     """What was built from section objects, by their ids: a sweep's jobs share every section
@@ -13,12 +15,13 @@ class Memo:
     def __init__(self, share: bool = True) -> None:
         self._hits: dict | None = {} if share else None
 
-    def once(self, key: tuple, keep: tuple, build):
-        """``build()``, or what it returned for the same ``key`` (``keep``: the objects whose
-        ids are in ``key``)."""
+    def once(self, kind: Hashable, objs: tuple, build):
+        """``build()``, or what it returned for the same ``kind`` (what is built, with any
+        value it depends on beside ``objs``) and the same objects ``objs``."""
         if self._hits is None:
             return build()
-        hit = self._hits.get(key)  # while kept, an object's id is its own: no other has it
+        key = (kind, *map(id, objs))  # while kept, an object's id is its own: no other has it
+        hit = self._hits.get(key)
         if hit is None:
-            hit = self._hits[key] = (keep, build())
+            hit = self._hits[key] = (objs, build())
         return hit[1]

@@ -75,14 +75,11 @@ def _ok_records(batch: list[Prepared], result: nhstab.SimulationResult,
     cols = RecordColumns() if cols is None else cols
     metrics = {name: list(map(bool if name == "settled" else float,
                               result.metrics[name].tolist())) for name in nhstab.METRIC_NAMES}
-    out = []
-    for b, p in enumerate(batch):
-        rec = {"run_id": p.run_id, "status": result.status[b], "message": result.message[b],
-               "traceback": None, "config": cols.config_json(p.experiment)}
-        rec.update(cols.columns(p.experiment, p.ic, p.realized))
-        rec.update({name: values[b] for name, values in metrics.items()})
-        out.append(rec)
-    return out
+    return [{"run_id": p.run_id, "status": result.status[b], "message": result.message[b],
+             "traceback": None, "config": cols.config_json(p.experiment),
+             **cols.columns(p.experiment, p.ic, p.realized),
+             **{name: values[b] for name, values in metrics.items()}}
+            for b, p in enumerate(batch)]
 
 
 def _chunk(batch: list[Prepared], result: nhstab.SimulationResult):

@@ -43,7 +43,7 @@ class RecordColumns:
     def config_json(self, exp: Experiment) -> str:
         """``json.dumps(exp.config, sort_keys=True)``, each section object written once."""
         return "{" + ", ".join(f'"{key}": ' + self._memo.once(  # the keys are identifiers
-            ("json", id(value)), (value,), lambda v=value: json.dumps(v, sort_keys=True))
+            "json", (value,), lambda v=value: json.dumps(v, sort_keys=True))
             for key, value in sorted(exp.config.items())) + "}"
 
     def columns(self, exp: Experiment, ic: np.ndarray | None = None,
@@ -52,16 +52,14 @@ class RecordColumns:
         cols: dict[str, Any] = {"experiment_hash": experiment_hashes([exp.config],
                                                                      self.ids_memo)[0]}
         ps, cs = exp.plant, exp.controller
-        cols.update(self._memo.once(("head", id(ps), id(cs), exp.fidelity), (ps, cs),
-                              lambda: _head_columns(exp)))
+        cols.update(self._memo.once(("head", exp.fidelity), (ps, cs), lambda: _head_columns(exp)))
         real = realized
         if real is None and (exp.belief is not None or exp.uncertainty is not None):
             with contextlib.suppress(ConfigError):  # cannot be realized: the config's values
                 real = realize(exp)
         plant_sec = ps if real is None else real.plant
         belief_sec = plant_sec if real is None else real.belief
-        cols.update(self._memo.once(("plant", id(plant_sec), id(belief_sec)),
-                              (plant_sec, belief_sec), lambda: {
+        cols.update(self._memo.once("plant", (plant_sec, belief_sec), lambda: {
             f"{prefix}_{k}": _column_value(v) for prefix, section in (
                 ("plant", plant_sec), ("belief", belief_sec))
             for k, v in section.items() if k != "_target_"}))
@@ -79,8 +77,8 @@ class RecordColumns:
             cols.update({f"ic_{name}": v
                          for name, v in zip(IC_NAMES, np.asarray(ic, float).tolist(), strict=True)})
         ds, sim, met = exp.disturbance, exp.sim, exp.metrics
-        cols.update(self._memo.once(("tail", id(ds), id(sim), id(met), id(ps), exp.fidelity),
-                              (ds, sim, met, ps), lambda: _tail_columns(exp)))
+        cols.update(self._memo.once(("tail", exp.fidelity), (ds, sim, met, ps),
+                                    lambda: _tail_columns(exp)))
         return cols
 
 

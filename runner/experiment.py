@@ -113,7 +113,7 @@ def _shared_lists(source: dict, out: dict, memo: Memo) -> dict:
     for key, value in out.items():
         src = source.get(key)
         if type(value) is list and type(src) is list:
-            shared = memo.once(("list", id(src)), (src,), lambda v=value: v)
+            shared = memo.once("list", (src,), lambda v=value: v)
             out[key] = shared if shared == value else value
     return out
 
@@ -130,7 +130,7 @@ def _normalized(experiment: Any, memo: Memo) -> Experiment:
 
     def section(key: str, check, *depends):
         obj = experiment[key]
-        return memo.once((key, id(obj), *depends), (obj,), lambda: check(obj))
+        return memo.once((key, *depends), (obj,), lambda: check(obj))
 
     plant_cls, plant = section("plant", lambda v: check_component("plant", v, Plant))
     ctrl_cls, controller = section("controller",
@@ -334,11 +334,8 @@ def _preparer(share: bool):
         ps, cs, ds, fid = exp.plant, exp.controller, exp.disturbance, exp.fidelity
         ctrl_cls, c_where = exp.controller_cls, f"controller ({cs['_target_']})"
 
-        def once(kind: str, section: dict, build):  # built once per section object
-            return memo.once((kind, id(section)), (section,), build)
-
         def configured():  # the configured plant, shared by the runs that name it
-            return once("plant", ps, lambda: _make(exp.plant_cls, ps))
+            return memo.once("plant", (ps,), lambda: _make(exp.plant_cls, ps))
 
         real = realize(exp, configured)  # a draw lies around the configured plant
         if real.reason is not None:
@@ -346,17 +343,16 @@ def _preparer(share: bool):
         # a random draw's plant is its own; the belief (a draw's: the configured plant) shared
         plant = configured() if real.plant is ps else _make(exp.plant_cls, real.plant)
         bs = real.belief
-        belief = None if bs == real.plant else configured() if bs is ps else once(
-            "belief", bs, lambda: _make(exp.plant_cls, bs, "belief"))
-        controller = once("controller", cs, lambda: _build(c_where, ctrl_cls.from_config, {
-            k: v for k, v in cs.items() if k != "_target_"}))
-        disturbance = once("disturbance", ds, lambda: _build(
+        belief = None if bs == real.plant else configured() if bs is ps else memo.once(
+            "belief", (bs,), lambda: _make(exp.plant_cls, bs, "belief"))
+        controller = memo.once("controller", (cs,), lambda: _build(
+            c_where, ctrl_cls.from_config, {k: v for k, v in cs.items() if k != "_target_"}))
+        disturbance = memo.once("disturbance", (ds,), lambda: _build(
             "disturbance (terms)", nhstab.Disturbance.from_config, ds))
-        model = (memo if belief is None else Memo(False)).once(("model", id(plant), fid), (plant,),
-            lambda: _build(f"belief ({ps['_target_']})", nhstab.Model, plant, fid, belief=belief))
+        model = (memo if belief is None else Memo(False)).once(("model", fid), (plant,), lambda:
+            _build(f"belief ({ps['_target_']})", nhstab.Model, plant, fid, belief=belief))
         sim, metrics = exp.sim, exp.metrics
-        kwargs, text = memo.once(("sim_kwargs", id(sim), id(metrics)), (sim, metrics),
-                                 lambda: _sim_kwargs(sim, metrics))
+        kwargs, text = memo.once("sim_kwargs", (sim, metrics), lambda: _sim_kwargs(sim, metrics))
         if sim["method"] in ADAPTIVE_METHODS and (controller.discrete or any(sim["noise_std"])):
             raise ConfigError(
                 f"sim.method = {sim['method']!r} (adaptive) needs a law without discrete state"
@@ -364,14 +360,13 @@ def _preparer(share: bool):
                 f" {sim['noise_std']!r} do not qualify")
         ics = exp.ic
         try:
-            ic, x0 = memo.once(("ic", id(ics), id(model)), (ics, model),
-                               lambda: _initial(ics, model))
+            ic, x0 = memo.once("ic", (ics, model), lambda: _initial(ics, model))
         except ConfigError as exc:
             if real.plant == ps:
                 raise
             # the drawn plant's chart cannot take the case's IC: the draw's fault, not the law's
             raise Rejected(exp, f"cannot start from the IC: {exc}", real) from None
-        packed = memo.once(("pack", id(controller), id(disturbance)), (controller, disturbance),
+        packed = memo.once("pack", (controller, disturbance),
                            lambda: _build(c_where, _pack, controller, disturbance))
         key = (fid, exp.plant_cls, ctrl_cls, controller.n_state, len(packed),
                controller.n_work, text, exp.trajectory_dtype)
