@@ -104,13 +104,12 @@ def is_basic_launcher(launcher) -> bool:
     return type(launcher) is BasicLauncher
 
 
-def launch_local(launcher, job_overrides: Sequence[Sequence[str]],
-                 initial_job_idx: int | Sequence[int],
+def launch_local(launcher, job_overrides: Sequence[Sequence[str]], job_numbers: Sequence[int],
                  job_config: Callable[[list[str]], Any]) -> list:
     """``BasicLauncher.launch`` of Hydra 1.3 (logging, sweep directory, job id and number,
     ``run_job`` with the sweep's output directories), each job's config being
-    ``job_config(overrides)``, not ``config_loader.load_sweep_config``; the job numbers count
-    from ``initial_job_idx``, or are those given (a resume's jobs keep their numbers)."""
+    ``job_config(overrides)``, not ``config_loader.load_sweep_config``, and its number the one
+    given (a resume's jobs keep their numbers), not counted from ``initial_job_idx``."""
     from hydra.core.utils import configure_log, filter_overrides, run_job, setup_globals
     from omegaconf import open_dict
 
@@ -121,9 +120,7 @@ def launch_local(launcher, job_overrides: Sequence[Sequence[str]],
     Path(str(config.hydra.sweep.dir)).mkdir(parents=True, exist_ok=True)
     log.info(f"Launching {len(job_overrides)} jobs locally")
     runs = []
-    numbers = (range(initial_job_idx, initial_job_idx + len(job_overrides))
-               if isinstance(initial_job_idx, int) else initial_job_idx)
-    for idx, overrides in zip(numbers, job_overrides, strict=True):
+    for idx, overrides in zip(job_numbers, job_overrides, strict=True):
         log.info(f"\t#{idx} : {' '.join(filter_overrides(overrides))}")
         sweep_config = job_config(list(overrides))
         with open_dict(sweep_config):

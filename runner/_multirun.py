@@ -23,9 +23,8 @@ from .sweep import finish_sweep
 
 
 def _expander(config_name: str) -> Expander:
-    """The sweep's :class:`Expander` on the compose API (inside :func:`hydra_context`): it
-    composes the first job once for :func:`_multirun` (which sweeper, launcher, store and
-    report apply) and for the planner."""
+    """The sweep's :class:`Expander` on the compose API (inside :func:`hydra_context`), which
+    composes the first job once for both ``runner.app._multirun`` and the planner."""
     return Expander(GlobalHydra.instance().config_loader(),
                     lambda ov: compose_job(ov, config_name))
 

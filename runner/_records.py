@@ -36,10 +36,9 @@ def _parse_all(experiments: Sequence[Any]) -> list[Any]:
 
 
 def _identify_all(experiments: Sequence[Any], memo: dict | None = None) -> list[str]:
-    """The run id of each item of :func:`_parse_all`, never raising: an :class:`Experiment`'s
-    (all in one :func:`nhstab.store.run_ids` call, so a section they share is written as JSON
-    once; ``memo``: its memo, shared with the records' :class:`~runner.columns.RecordColumns`),
-    a :class:`Prepared` one's, else :func:`_fallback_id`."""
+    """The run id of each item of :func:`_parse_all`, never raising: each :class:`Experiment`'s
+    from one :func:`nhstab.store.run_ids` call (``memo``: its memo, shared with the records'
+    :class:`~runner.columns.RecordColumns`), a :class:`Prepared` one's, else a fallback."""
     ids = iter(run_ids([e.config for e in experiments if type(e) is Experiment], memo))
     return [next(ids) if type(e) is Experiment else e.run_id if isinstance(e, Prepared)
             else _fallback_id(e) for e in experiments]

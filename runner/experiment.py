@@ -1,10 +1,7 @@
-"""The experiment: a composed config parsed once into a frozen, typed :class:`Experiment`
-(docs/architecture.md, "The experiment"), and what is derived from it: its run id, its true
-and believed plants (:func:`realize`) and the nhstab objects and arrays of a run
-(:func:`prepare`). No Hydra or OmegaConf here: the batched sweeper and the studies pass plain
-dicts and get the same experiments, hence the same ids. Every error is a
-:class:`~runner.schema.ConfigError` whose one-line message names the config key and value.
-"""
+"""The experiment: a composed config parsed once into a frozen :class:`Experiment`, and what
+is derived from it: its run id, its true and believed plants (:func:`realize`), the nhstab
+objects and arrays of a run (:func:`prepare`); docs/architecture.md, "The experiment". No
+Hydra here: plain dicts give the same experiments, hence the same ids."""
 
 from __future__ import annotations
 
