@@ -3,6 +3,7 @@ and what the command's modules share: its program name, logger and last single r
 
 from __future__ import annotations
 
+import itertools
 import logging
 from pathlib import Path
 from typing import Any
@@ -83,21 +84,16 @@ def _remove_run_dir(hydra_cfg) -> None:
     Anything else in them (another run's files) is left alone."""
     out = Path(hydra_cfg.runtime.output_dir)
     cwd = Path(hydra_cfg.runtime.cwd).resolve()  # where nhstab-run started (hydra.job.chdir)
+    dirs = [out, *itertools.takewhile(lambda d: cwd in d.resolve().parents, out.parents)]
+    if (out / ".hydra").is_dir():
+        dirs.insert(0, out / ".hydra")
     try:
         for name in (*_HYDRA_FILES, f"{hydra_cfg.job.name}.log"):
             (out / name).unlink(missing_ok=True)
-        if (out / ".hydra").is_dir():
-            (out / ".hydra").rmdir()
-        out.rmdir()
-    except OSError:  # something else is in there
-        return
-    for d in out.parents:
-        if cwd not in d.resolve().parents:  # the working directory and above stay
-            break
-        try:
+        for d in dirs:  # innermost first, up to the first one that is not left empty
             d.rmdir()
-        except OSError:  # not empty
-            break
+    except OSError:  # something else is in there: it and its parents stay
+        pass
 
 
 def _report_single(rid: str, action: str, status: str | None, rec: dict | None,
