@@ -51,12 +51,8 @@ def run_job(cfg: DictConfig) -> dict:
                                 sweep_id=meta["sweep"]["id"] if multirun else None,
                                 rerun=bool(meta["store"]["rerun"]))
         rid = outcome.run_ids[0]
-        if rid in outcome.ran:
-            status, action = outcome.ran[rid], "ran"
-        elif rid in outcome.stored:
-            status, action = outcome.stored[rid], "skipped"
-        else:
-            status, action = None, "busy"
+        action = "ran" if rid in outcome.ran else "skipped" if rid in outcome.stored else "busy"
+        status = outcome.ran.get(rid, outcome.stored.get(rid))
         rec = next((r for r in outcome.records if r["run_id"] == rid), None)
         if multirun:
             logging.getLogger(JOB_LOGGER).info("run %s: %s%s", rid, action,

@@ -29,24 +29,20 @@ def _expander(config_name: str) -> Expander:
                     lambda ov: compose_job(ov, config_name))
 
 
-def _check_launcher(first: DictConfig) -> str | None:
-    target = str(first.hydra.launcher.get("_target_", ""))
-    try:
-        pkgutil.resolve_name(target)
-    except (ImportError, AttributeError, ValueError):
-        choice = first.hydra.runtime.choices.get("hydra/launcher")
-        return (f"hydra/launcher={choice}: its launcher class {target!r} cannot be imported;"
-                " install its plugin or choose basic, joblib, submitit_local or submitit_slurm")
-    return None
-
-
 #: the override that makes a sweep one Hydra job per run (the default sweeper is batched)
 PER_JOB = "hydra/sweeper=per_job"
 
 
-def _launcher_needs_per_job(first: DictConfig) -> str | None:
-    """The error of a Hydra launcher under the batched sweeper, which does not use it."""
+def _launcher_problem(first: DictConfig) -> str | None:
+    """Why the sweep's Hydra launcher cannot run it (None: it can): its class cannot be
+    imported, or the batched sweeper, which does not use a Hydra launcher, would ignore it."""
+    target = str(first.hydra.launcher.get("_target_", ""))
     launcher = str(first.hydra.runtime.choices.get("hydra/launcher"))
+    try:
+        pkgutil.resolve_name(target)
+    except (ImportError, AttributeError, ValueError):
+        return (f"hydra/launcher={launcher}: its launcher class {target!r} cannot be imported;"
+                " install its plugin or choose basic, joblib, submitit_local or submitit_slurm")
     if launcher == "basic" or _per_job_sweeper(first):
         return None
     return (f"hydra/launcher={launcher}: the batched sweeper dispatches its own batches "

@@ -41,11 +41,10 @@ from . import _hydra as _hydra_private
 from ._job import _LAST, JOB_LOGGER, PROG, run_job
 from ._multirun import (
     PER_JOB,
-    _check_launcher,
     _expander,
     _finish,
     _interrupted,
-    _launcher_needs_per_job,
+    _launcher_problem,
     _per_job_sweeper,
     _sweep_meta,
 )
@@ -324,7 +323,7 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
             open_store(first.store)
         except COMPOSE_ERRORS as exc:
             return bad_input(_unknown_key(exc, overrides, config_name) or describe_error(exc))
-        problem = _check_launcher(first) or _launcher_needs_per_job(first)
+        problem = _launcher_problem(first)
         if problem:
             return bad_input(problem)
         sweep_id = _has_key(overrides, "sweep.id") or first.sweep.id or new_sweep_id()

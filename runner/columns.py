@@ -54,11 +54,10 @@ class RecordColumns:
         ps, cs = exp.plant, exp.controller
         cols.update(self._memo.once(("head", exp.fidelity), (ps, cs), lambda: _head_columns(exp)))
         real = realized
-        if real is None and (exp.belief is not None or exp.uncertainty is not None):
+        if real is None:
             with contextlib.suppress(ConfigError):  # cannot be realized: the config's values
                 real = realize(exp)
-        plant_sec = ps if real is None else real.plant
-        belief_sec = plant_sec if real is None else real.belief
+        plant_sec, belief_sec = (ps, ps) if real is None else (real.plant, real.belief)
         cols.update(self._memo.once("plant", (plant_sec, belief_sec), lambda: {
             f"{prefix}_{k}": _column_value(v) for prefix, section in (
                 ("plant", plant_sec), ("belief", belief_sec))

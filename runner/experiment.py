@@ -148,7 +148,7 @@ def normalize_experiment(experiment: Any) -> Experiment:
     declared types, ``_target_`` canonical, ``ic.mapping`` resolved, the per-channel ``sim``
     keys broadcast to lists (``input_gain``/``input_bias`` null: 1 and 0, so an explicit
     nominal value is the same run). Raises :class:`ConfigError` naming a bad key and value."""
-    return _normalized(experiment, Memo(False))
+    return _normalized(experiment, Memo())
 
 
 def _each(fn, items: Sequence[Any], errors: type[BaseException]) -> list[Any]:
@@ -319,10 +319,10 @@ def _pack(controller: Controller, disturbance: nhstab.Disturbance) -> np.ndarray
         return controller.pack(disturbance)
 
 
-def _preparer(share: bool):
-    """:func:`prepare` of ``(experiment, run id or None)``, remembering (with ``share``) what
-    it built from each section object."""
-    memo, norm, ids = Memo(share), Memo(share), {}  # built objects, parsed sections, run_ids'
+def _preparer():
+    """:func:`prepare` of ``(experiment, run id or None)``, remembering what it built from each
+    section object."""
+    memo, norm, ids = Memo(), Memo(), {}  # built objects, parsed sections, run_ids'
 
     def prepare_one(experiment: Any, rid: str | None = None) -> Prepared:
         exp = experiment if type(experiment) is Experiment else _normalized(experiment, norm)
@@ -346,8 +346,8 @@ def _preparer(share: bool):
             c_where, ctrl_cls.from_config, {k: v for k, v in cs.items() if k != "_target_"}))
         disturbance = memo.once("disturbance", (ds,), lambda: _build(
             "disturbance (terms)", nhstab.Disturbance.from_config, ds))
-        model = (memo if belief is None else Memo(False)).once(("model", fid), (plant,), lambda:
-            _build(f"belief ({ps['_target_']})", nhstab.Model, plant, fid, belief=belief))
+        model = memo.once(("model", fid), (plant, belief), lambda: _build(
+            f"belief ({ps['_target_']})", nhstab.Model, plant, fid, belief=belief))
         sim, metrics = exp.sim, exp.metrics
         kwargs, text = memo.once("sim_kwargs", (sim, metrics), lambda: _sim_kwargs(sim, metrics))
         if sim["method"] in ADAPTIVE_METHODS and (controller.discrete or any(sim["noise_std"])):
@@ -389,7 +389,7 @@ def prepare(experiment: Any) -> Prepared:
     :class:`ConfigError` for bad structure (:func:`normalize_experiment`) or a bad value (a
     non-positive mass, step or horizon, singular PPR parameters, an IC outside the chart
     domain, ...), naming the key and the value."""
-    return _preparer(share=False)(experiment)
+    return _preparer()(experiment)
 
 
 def prepare_many(experiments: Sequence[Any], ids: Sequence[str] | None = None
@@ -398,7 +398,7 @@ def prepare_many(experiments: Sequence[Any], ids: Sequence[str] | None = None
     section object several share checked, built and hashed once (~1 ms a job was most of a
     10,000-run sweep); the built nhstab objects are frozen and shared, the arrays copied, a
     drawn plant built per run. ``ids``: the experiments' run ids, if computed already."""
-    one = _preparer(share=True)
+    one = _preparer()
     pairs = zip(experiments, [None] * len(experiments) if ids is None else ids, strict=True)
     # any exception: the caller records it as the run's failure
     return _each(lambda pair: one(*pair), list(pairs), Exception)

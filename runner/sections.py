@@ -38,8 +38,8 @@ IC_NAMES = ("x", "y", "theta", "dx", "dy", "dtheta")
 INPUT_KEYS = {"input_gain": 1.0, "input_bias": 0.0}
 
 
-def _finite_positive(path: str, value: float | None) -> None:
-    if value is None or not math.isfinite(value) or value <= 0:
+def _finite_positive(path: str, value: float) -> None:
+    if not math.isfinite(value) or value <= 0:
         raise ConfigError(f"{path} = {value!r}: must be a finite number > 0")
 
 
@@ -185,11 +185,10 @@ def check_sim_values(sim: dict, metrics: dict) -> None:
     for key, known in (("method", FIXED_METHODS + ADAPTIVE_METHODS), ("control", CONTROL_MODES)):
         if sim[key] not in known:
             raise ConfigError(f"sim.{key} = {sim[key]!r}: expected one of {', '.join(known)}")
-    _finite_positive("sim.dt", sim["dt"])
     dt = sim["dt"]
-    for key in ("horizon", "output_dt", "sample_period"):
+    for key in ("dt", "horizon", "output_dt", "sample_period"):
         value = sim[key]
-        if value is None and key != "horizon":
+        if value is None:  # output_dt, sample_period unset (the schema makes dt, horizon floats)
             continue
         _finite_positive(f"sim.{key}", value)
         n = round(value / dt)
