@@ -69,10 +69,6 @@ def run_job(cfg: DictConfig) -> dict:
         return {"run_id": None, "status": None, "action": "error", "message": str(exc)}
 
 
-#: what Hydra writes into a single run's output directory before the task runs (and its log)
-_HYDRA_FILES = (".hydra/config.yaml", ".hydra/hydra.yaml", ".hydra/overrides.yaml")
-
-
 def _remove_run_dir(hydra_cfg) -> None:
     """Remove the output directory Hydra made for a single run that is refused as bad input:
     the files Hydra wrote there (``.hydra/``, the job's log), the directory, and its parents
@@ -84,7 +80,8 @@ def _remove_run_dir(hydra_cfg) -> None:
     if (out / ".hydra").is_dir():
         dirs.insert(0, out / ".hydra")
     try:
-        for name in (*_HYDRA_FILES, f"{hydra_cfg.job.name}.log"):
+        for name in (".hydra/config.yaml", ".hydra/hydra.yaml", ".hydra/overrides.yaml",
+                     f"{hydra_cfg.job.name}.log"):  # what Hydra wrote before the task ran
             (out / name).unlink(missing_ok=True)
         for d in dirs:  # innermost first, up to the first one that is not left empty
             d.rmdir()

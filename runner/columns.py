@@ -63,10 +63,9 @@ class RecordColumns:
                 ("plant", plant_sec), ("belief", belief_sec))
             for k, v in section.items() if k != "_target_"}))
         unc = exp.uncertainty or {}
-        cols["uncertainty_kind"] = unc.get("kind", "none")
-        cols["uncertainty_delta"] = float(unc.get("delta", 0.0))
-        cols["uncertainty_seed"] = unc.get("seed")
-        cols["uncertainty_perturb"] = _column_value(unc["perturb"]) if unc else None
+        cols.update(uncertainty_kind=unc.get("kind", "none"),
+                    uncertainty_delta=unc.get("delta", 0.0), uncertainty_seed=unc.get("seed"),
+                    uncertainty_perturb=_column_value(unc["perturb"]) if unc else None)
         if real is not None and real.input_gain is not None:
             cols.update({f"uncertainty_gain_{name.lower()}": g
                          for name, g in zip(exp.channels, real.input_gain, strict=True)})

@@ -274,16 +274,14 @@ def _coercer(typ: Any):
         return coerce_list
     if dataclasses.is_dataclass(typ):
         return lambda path, value: check_section(path, value, typ)
-    scalar = {float: _number, int: _integer}.get(typ)
-    words = {bool: "true or false", str: "a string"}.get(typ)
-    if scalar is None and words is None:  # pragma: no cover
-        raise TypeError(f"schema type {typ!r} is not supported")
+    # a number is checked by _number or _integer, a bool or str by its type (KeyError: no other)
+    words = {float: None, int: None, bool: "true or false", str: "a string"}[typ]
 
     def coerce_scalar(path: str, value: Any) -> Any:
         if value is None:
             raise ConfigError(f"{path} = None: expected a value ({typ.__name__})")
-        if scalar is not None:
-            return scalar(path, value)
+        if words is None:
+            return (_number if typ is float else _integer)(path, value)
         if not isinstance(value, typ):
             raise ConfigError(f"{path} = {value!r}: expected {words}")
         return value
