@@ -377,13 +377,11 @@ _ANNOTATIONS = {"float": float, "int": int, "bool": bool, "str": str, "float|Non
 def _coerce_annotated(path: str, value: Any, annotation: str) -> Any:
     """Coerce a value to an nhstab field annotation (nhstab writes them as strings)."""
     ann = annotation.replace(" ", "")
-    if ann in _ANNOTATIONS:
-        return _coercer(_ANNOTATIONS[ann])(path, value)
     if "Switch" in ann:
         return _switch(path, value)
     if ann == "tuple":
         return _numbers_nested(path, value)
-    return plain(path, value)
+    return _coercer(_ANNOTATIONS.get(ann, Any))(path, value)  # any other: plain data
 
 
 def _numbers_nested(path: str, value: Any) -> Any:

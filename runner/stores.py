@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
 
 from .schema import ConfigError
 
@@ -38,11 +37,9 @@ def open_store(settings):
     return Store.from_settings(settings)
 
 
-def check_warn_trajectory_bytes(value: Any) -> float | None:
-    """``store.warn_trajectory_bytes``: null or a number of bytes >= 0."""
-    if value is None:
-        return None
-    if isinstance(value, bool) or not isinstance(value, int | float) or not value >= 0:
+def check_warn_trajectory_bytes(value: float | None) -> float | None:
+    """``store.warn_trajectory_bytes`` (null or a float: the schema's) if it is null or >= 0."""
+    if value is not None and not value >= 0:
         raise ConfigError(f"store.warn_trajectory_bytes = {value!r}: expected a number of bytes"
                           " >= 0 (e.g. 2e9) or null (never warn)")
-    return float(value)
+    return value
