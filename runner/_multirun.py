@@ -98,7 +98,7 @@ def _finish(store: Store, sweep_id: str, first: DictConfig, ids: list[str] | Non
             say(f"{PROG}: the sweeper wrote no manifest for sweep {sweep_id}", err=True)
             return hydra_code or 1
     code = finish_sweep(store, sweep_id, ids, meta, hydra_code, first.store.get("wait_timeout"),
-                        skipped_before=skipped_before, prog=PROG)
+                        skipped_before=skipped_before)
     if not first.report.enabled:
         return code
     import reports  # the reports layer, only when a report is asked for

@@ -108,9 +108,8 @@ def _shared_lists(source: dict, out: dict, memo: Memo) -> dict:
     ``ic``, a new dict per job) shares its unswept lists (``low``, ``high``), so
     :func:`nhstab.store.run_ids` writes their JSON once."""
     for key, value in out.items():
-        src = source.get(key)
-        if type(value) is list and type(src) is list:
-            shared = memo.once("list", (src,), lambda v=value: v)
+        if type(value) is list and type(source.get(key)) is list:
+            shared = memo.once("list", (source[key],), lambda v=value: v)
             out[key] = shared if shared == value else value
     return out
 
