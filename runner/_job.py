@@ -1,13 +1,15 @@
-"""One job of ``nhstab-run`` (the body of the task function :func:`runner.app.hydra_app`):
-run one composed config into the store and say what happened, never raising; shared by the
-modules of the command (the program name, its output lines, the last single run's exit
-code)."""
+"""One job of ``nhstab-run`` (the body of its task function, :func:`runner.app.hydra_app`),
+and what the command's modules share: its program name, logger and last single run's code."""
 
 from __future__ import annotations
 
+import itertools
 import logging
+from pathlib import Path
 from typing import Any
 
+from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig
 
 from .compose import COMPOSE_ERRORS, bad_input, describe_error, experiment_from_config
@@ -16,8 +18,6 @@ from .experiment import prepare
 from .interrupts import check_interrupt
 from .messages import error_line, fidelity_note, say
 from .stores import open_store
-
-__all__ = ["run_job", "PROG", "JOB_LOGGER"]
 
 log = logging.getLogger("nhstab")
 #: the logger of the one line each job of a sweep logs (see :class:`runner.app.ConsoleHandler`)
@@ -28,44 +28,31 @@ PROG = "nhstab-run"
 _LAST: dict[str, Any] = {}
 
 
-# --------------------------------------------------------------------------------------------
-# The task function's body: one job, never raises
-# --------------------------------------------------------------------------------------------
 def run_job(cfg: DictConfig) -> dict:
     """Run one composed job into the store; return ``{run_id, status, action}``, never raise.
-
-    In a sweep (``-m``) every problem is recorded in the store (a ``failed`` record) or, if the
-    store itself cannot be written, logged; :func:`main` finds the run missing and exits 1.
-    In a single run, bad input is printed and nothing is stored (exit code 2).
-    """
-    from hydra.core.hydra_config import HydraConfig
-    from hydra.types import RunMode
-
+    In a sweep (``-m``) a problem is a ``failed`` record, or logged if the store cannot be
+    written (:func:`runner.app.main` then exits 1); a single run's bad input is printed and
+    nothing is stored (exit code 2)."""
     multirun = HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
     check_interrupt()  # Ctrl-C while Hydra composed this job: stop before it runs
     try:
-        if not multirun:  # bad input is refused before anything is stored (exit code 2)
-            try:
-                experiment, meta = experiment_from_config(cfg)
-                experiment = prepare(experiment)  # built once: run_and_store takes it as is
-                store = open_store(meta["store"])
-            except COMPOSE_ERRORS as exc:
-                _LAST.update(code=bad_input(describe_error(exc)))
-                _remove_run_dir(HydraConfig.get())
-                return {"run_id": None, "status": None, "action": "bad_input"}
-        else:  # in a sweep a bad experiment becomes a failed record (run_and_store)
+        try:
             experiment, meta = experiment_from_config(cfg)
+            if not multirun:  # in a sweep a bad experiment becomes a failed record instead
+                experiment = prepare(experiment)  # built once: run_and_store takes it as is
             store = open_store(meta["store"])
+        except COMPOSE_ERRORS as exc:
+            if multirun:
+                raise
+            _LAST.update(code=bad_input(describe_error(exc)))
+            _remove_run_dir(HydraConfig.get())
+            return {"run_id": None, "status": None, "action": "bad_input"}
         outcome = run_and_store(store, [experiment], [meta],
                                 sweep_id=meta["sweep"]["id"] if multirun else None,
                                 rerun=bool(meta["store"]["rerun"]))
         rid = outcome.run_ids[0]
-        if rid in outcome.ran:
-            status, action = outcome.ran[rid], "ran"
-        elif rid in outcome.stored:
-            status, action = outcome.stored[rid], "skipped"
-        else:
-            status, action = None, "busy"
+        action = "ran" if rid in outcome.ran else "skipped" if rid in outcome.stored else "busy"
+        status = outcome.ran.get(rid, outcome.stored.get(rid))
         rec = next((r for r in outcome.records if r["run_id"] == rid), None)
         if multirun:
             logging.getLogger(JOB_LOGGER).info("run %s: %s%s", rid, action,
@@ -82,35 +69,24 @@ def run_job(cfg: DictConfig) -> dict:
         return {"run_id": None, "status": None, "action": "error", "message": str(exc)}
 
 
-#: what Hydra writes into a single run's output directory before the task runs (and the
-#: job's log, ``<hydra.job.name>.log``)
-_HYDRA_FILES = (".hydra/config.yaml", ".hydra/hydra.yaml", ".hydra/overrides.yaml")
-
-
 def _remove_run_dir(hydra_cfg) -> None:
     """Remove the output directory Hydra made for a single run that is refused as bad input:
     the files Hydra wrote there (``.hydra/``, the job's log), the directory, and its parents
     that are left empty below the working directory (``outputs/<date>/``, ``outputs/``).
     Anything else in them (another run's files) is left alone."""
-    from pathlib import Path
-
     out = Path(hydra_cfg.runtime.output_dir)
     cwd = Path(hydra_cfg.runtime.cwd).resolve()  # where nhstab-run started (hydra.job.chdir)
+    dirs = [out, *itertools.takewhile(lambda d: cwd in d.resolve().parents, out.parents)]
+    if (out / ".hydra").is_dir():
+        dirs.insert(0, out / ".hydra")
     try:
-        for name in (*_HYDRA_FILES, f"{hydra_cfg.job.name}.log"):
+        for name in (".hydra/config.yaml", ".hydra/hydra.yaml", ".hydra/overrides.yaml",
+                     f"{hydra_cfg.job.name}.log"):  # what Hydra wrote before the task ran
             (out / name).unlink(missing_ok=True)
-        if (out / ".hydra").is_dir():
-            (out / ".hydra").rmdir()
-        out.rmdir()
-    except OSError:  # something else is in there
-        return
-    for d in out.parents:
-        if cwd not in d.resolve().parents:  # the working directory and above stay
-            break
-        try:
+        for d in dirs:  # innermost first, up to the first one that is not left empty
             d.rmdir()
-        except OSError:  # not empty
-            break
+    except OSError:  # something else is in there: it and its parents stay
+        pass
 
 
 def _report_single(rid: str, action: str, status: str | None, rec: dict | None,
@@ -128,6 +104,5 @@ def _report_single(rid: str, action: str, status: str | None, rec: dict | None,
         settle = rec.get("settling_s") if rec else None
         extra = (f"settling_s = {settle:.4g} s" if settle is not None and settle != float("inf")
                  else "not settled")
-        fid = rec.get("fidelity") if rec else None  # "settled" means little without it
-        at = fidelity_note([fid])
+        at = fidelity_note([rec.get("fidelity") if rec else None])  # "settled" needs it
         say(f"run {rid}: {status}{at} ({extra}); stored in {root}")

@@ -3,29 +3,22 @@
 
 from __future__ import annotations
 
-__all__ = ["Memo"]
+from collections.abc import Hashable
 
 
 class Memo:
     """What was built from section objects, by their ids: a sweep's jobs share every section
     but the swept ones, so what is built from a section is built once per batch. The objects
-    are held with what was built, so that their ids are not reused (``share=False``: nothing
-    is kept)."""
+    are held with what was built, so that their ids are not reused."""
 
-    def __init__(self, share: bool = True) -> None:
-        self._hits: dict | None = {} if share else None
+    def __init__(self) -> None:
+        self._hits: dict = {}
 
-    def once(self, key: tuple, keep: tuple, build):
-        """``build()``, or what it returned for the same ``key`` (``keep``: the objects whose
-        ids are in ``key``)."""
-        if self._hits is None:
-            return build()
+    def once(self, kind: Hashable, objs: tuple, build):
+        """``build()``, or what it returned for the same ``kind`` (what is built, with any
+        value it depends on beside ``objs``) and the same objects ``objs``."""
+        key = (kind, *map(id, objs))  # while kept, an object's id is its own: no other has it
         hit = self._hits.get(key)
-        if hit is not None:
-            for a, b in zip(hit[0], keep, strict=True):  # a loop: ~18 lookups a prepared run
-                if a is not b:
-                    break
-            else:
-                return hit[1]
-        hit = self._hits[key] = (keep, build())
+        if hit is None:
+            hit = self._hits[key] = (objs, build())
         return hit[1]

@@ -1,7 +1,6 @@
-"""The records of runs, shared by runner's execution modules: the run id of any experiment
-(never raising), the ``failed``/``rejected`` record of a run not simulated, the records and
-trajectory chunk of a simulated batch, and their timing columns (docs/cli.md, "The runs
-columns")."""
+"""The records of runs (docs/cli.md, "The runs columns") for runner's execution modules: run
+ids never raising, the record of a run not simulated, the records and trajectory chunk of a
+simulated batch."""
 
 from __future__ import annotations
 
@@ -17,18 +16,8 @@ import nhstab
 from nhstab.store import run_id, run_ids
 
 from .columns import RecordColumns, config_columns
-from .experiment import (
-    Experiment,
-    Prepared,
-    Rejected,
-    normalize_experiment,
-    normalize_many,
-)
+from .experiment import Experiment, Prepared, Rejected, normalize_experiment, normalize_many
 from .schema import ConfigError
-
-
-def _utc(ts: float) -> _dt.datetime:
-    return _dt.datetime.fromtimestamp(ts, _dt.UTC)
 
 
 def _fallback_id(experiment: Any) -> str:
@@ -47,10 +36,9 @@ def _parse_all(experiments: Sequence[Any]) -> list[Any]:
 
 
 def _identify_all(experiments: Sequence[Any], memo: dict | None = None) -> list[str]:
-    """The run id of each item of :func:`_parse_all`, never raising: an :class:`Experiment`'s
-    (all in one :func:`nhstab.store.run_ids` call, so a section they share is written as JSON
-    once; ``memo``: its memo, shared with the records' :class:`~runner.columns.RecordColumns`),
-    a :class:`Prepared` one's, else :func:`_fallback_id`."""
+    """The run id of each item of :func:`_parse_all`, never raising: each :class:`Experiment`'s
+    from one :func:`nhstab.store.run_ids` call (``memo``: its memo, shared with the records'
+    :class:`~runner.columns.RecordColumns`), a :class:`Prepared` one's, else a fallback."""
     ids = iter(run_ids([e.config for e in experiments if type(e) is Experiment], memo))
     return [next(ids) if type(e) is Experiment else e.run_id if isinstance(e, Prepared)
             else _fallback_id(e) for e in experiments]
@@ -62,7 +50,6 @@ def _failed_record(rid: str, experiment: Any, exc: BaseException, tb: str | None
     (a random draw whose plant is invalid, :class:`~runner.experiment.Rejected`) with the
     reason and the drawn values as its ``plant_*`` columns."""
     cols: dict[str, Any] = {}
-    cfg = None
     rejected = isinstance(exc, Rejected)
     try:
         exp = normalize_experiment(experiment)
@@ -74,12 +61,9 @@ def _failed_record(rid: str, experiment: Any, exc: BaseException, tb: str | None
         except (TypeError, ValueError):
             cfg = None
     message = str(exc) if isinstance(exc, ConfigError) else f"{type(exc).__name__}: {exc}"
-    rec = {"run_id": rid, "status": "rejected" if rejected else "failed", "message": message,
-           "traceback": tb, "config": cfg}
-    rec.update(cols)
-    for name in nhstab.METRIC_NAMES:
-        rec[name] = False if name == "settled" else float("nan")
-    return rec
+    return {"run_id": rid, "status": "rejected" if rejected else "failed", "message": message,
+            "traceback": tb, "config": cfg, **cols,
+            **{name: False if name == "settled" else float("nan") for name in nhstab.METRIC_NAMES}}
 
 
 def _ok_records(batch: list[Prepared], result: nhstab.SimulationResult,
@@ -88,18 +72,13 @@ def _ok_records(batch: list[Prepared], result: nhstab.SimulationResult,
     a section the runs share once (:class:`~runner.columns.RecordColumns`), and each metric
     is read from the kernel's array once."""
     cols = RecordColumns() if cols is None else cols
-    metrics = {name: ([bool(v) for v in result.metrics[name].tolist()] if name == "settled"
-                      else [float(v) for v in result.metrics[name].tolist()])
-               for name in nhstab.METRIC_NAMES}
-    out = []
-    for b, p in enumerate(batch):
-        rec = {"run_id": p.run_id, "status": result.status[b], "message": result.message[b],
-               "traceback": None, "config": cols.config_json(p.experiment)}
-        rec.update(cols.columns(p.experiment, p.ic, p.realized))
-        for name, values in metrics.items():
-            rec[name] = values[b]
-        out.append(rec)
-    return out
+    metrics = {name: list(map(bool if name == "settled" else float,
+                              result.metrics[name].tolist())) for name in nhstab.METRIC_NAMES}
+    return [{"run_id": p.run_id, "status": result.status[b], "message": result.message[b],
+             "traceback": None, "config": cols.config_json(p.experiment),
+             **cols.columns(p.experiment, p.ic, p.realized),
+             **{name: values[b] for name, values in metrics.items()}}
+            for b, p in enumerate(batch)]
 
 
 def _chunk(batch: list[Prepared], result: nhstab.SimulationResult):
@@ -113,7 +92,8 @@ def _chunk(batch: list[Prepared], result: nhstab.SimulationResult):
 
 
 def _timed(records: list[dict], t0: float, t1: float, n: int) -> list[dict]:
+    """``records`` with the timing columns of the simulate call of ``n`` runs they were in."""
+    start, end = (_dt.datetime.fromtimestamp(t, _dt.UTC) for t in (t0, t1))
     for rec in records:
-        rec.update({"utc_start": _utc(t0), "utc_end": _utc(t1), "wall_s": t1 - t0,
-                    "batch_size": n})
+        rec.update({"utc_start": start, "utc_end": end, "wall_s": t1 - t0, "batch_size": n})
     return records

@@ -1,24 +1,7 @@
-"""The experiment: a composed config parsed once into a frozen, typed :class:`Experiment`
-(docs/architecture.md, "The experiment").
-
-An experiment's plain form has exactly the keys ``plant, controller, fidelity, disturbance,
-ic, sim, metrics`` (:data:`nhstab.store.EXPERIMENT_KEYS`), plus ``belief`` and ``uncertainty``
-when set; its run id hashes exactly that. Everything else (case, store, sweep, report, Hydra)
-is metadata kept beside the run. Nothing here imports Hydra or OmegaConf: the batched sweeper
-and the studies call it with plain dicts and get the same experiments, hence the same ids.
-
-* :func:`normalize_experiment` parses a plain dict into an :class:`Experiment`: the plant and
-  law classes its ``_target_`` names, every section complete and coerced by its declaration
-  (the plant's and the law's dataclass fields, :mod:`runner.schema`'s ``SimConfig`` ...), the
-  ``ic.mapping`` resolved (notes §1). Parsing an :class:`Experiment` returns it.
-* Everything else is derived from that value: its id (:func:`experiment_id`), the true and
-  believed plants (:func:`realize`), the nhstab objects, packing and arrays (:func:`prepare`),
-  the record columns (:mod:`runner.columns`). Building an object checks its values (positive
-  masses and gains, a non-singular PPR, an IC inside the chart domain, ...).
-
-Both steps raise :class:`~runner.schema.ConfigError`, a ``ValueError`` whose one-line message
-names the config key and the value.
-"""
+"""The experiment: a composed config parsed once into a frozen :class:`Experiment`, and what
+is derived from it: its run id, its true and believed plants (:func:`realize`), the nhstab
+objects and arrays of a run (:func:`prepare`); docs/architecture.md, "The experiment". No
+Hydra here: plain dicts give the same experiments, hence the same ids."""
 
 from __future__ import annotations
 
@@ -39,12 +22,7 @@ from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, run_ids
 from nhstab.uncertainty import PHYSICAL, input_channels, perturb, plant_params, unit_vector
 
 from ._memo import Memo
-from .schema import (
-    ConfigError,
-    MetricsConfig,
-    check_component,
-    check_section,
-)
+from .schema import ConfigError, MetricsConfig, check_component, check_section
 from .sections import (
     INPUT_KEYS,
     check_belief,
@@ -66,10 +44,9 @@ __all__ = [
 @dataclass(frozen=True, eq=False)
 class Experiment(Mapping):
     """A parsed experiment (:func:`normalize_experiment`): the classes its targets name, the
-    fidelity and the checked sections, never mutated. As a mapping it is its plain form
-    (:attr:`config`, what the run id hashes and a record's ``config`` JSON holds); a section
-    several experiments share (a sweep's unswept ones) is one object, so what is derived from
-    it is made once per batch (:func:`prepare_many`, :class:`runner.columns.RecordColumns`)."""
+    fidelity and the checked sections, never mutated; as a mapping, its plain form
+    (:attr:`config`). A section several experiments share is one object (docs/architecture.md,
+    "The experiment")."""
 
     plant_cls: type[Plant]
     controller_cls: type[Controller]
@@ -88,9 +65,8 @@ class Experiment(Mapping):
     @functools.cached_property
     def config(self) -> dict:
         """The plain form: :data:`EXPERIMENT_KEYS`, and ``belief``/``uncertainty`` when set."""
-        out = {k: getattr(self, k) for k in EXPERIMENT_KEYS}
-        out.update({k: getattr(self, k) for k in OPTIONAL_KEYS if getattr(self, k) is not None})
-        return out
+        return {k: getattr(self, k) for k in (*EXPERIMENT_KEYS, *OPTIONAL_KEYS)
+                if getattr(self, k) is not None}  # only the optional ones can be None
 
     def __getitem__(self, key: str) -> Any:
         return self.config[key]
@@ -112,9 +88,7 @@ class Experiment(Mapping):
         return self.sim.get("trajectory_dtype", "float64")
 
 
-# --------------------------------------------------------------------------------------------
 # Parsing: a plain dict -> Experiment
-# --------------------------------------------------------------------------------------------
 def _check_keys(experiment: Any) -> None:
     if not isinstance(experiment, dict):
         raise ConfigError(f"experiment = {experiment!r}: expected a dict")
@@ -134,9 +108,8 @@ def _shared_lists(source: dict, out: dict, memo: Memo) -> dict:
     ``ic``, a new dict per job) shares its unswept lists (``low``, ``high``), so
     :func:`nhstab.store.run_ids` writes their JSON once."""
     for key, value in out.items():
-        src = source.get(key)
-        if type(value) is list and type(src) is list:
-            shared = memo.once(("list", id(src)), (src,), lambda v=value: v)
+        if type(value) is list and type(source.get(key)) is list:
+            shared = memo.once("list", (source[key],), lambda v=value: v)
             out[key] = shared if shared == value else value
     return out
 
@@ -153,7 +126,7 @@ def _normalized(experiment: Any, memo: Memo) -> Experiment:
 
     def section(key: str, check, *depends):
         obj = experiment[key]
-        return memo.once((key, id(obj), *depends), (obj,), lambda: check(obj))
+        return memo.once((key, *depends), (obj,), lambda: check(obj))
 
     plant_cls, plant = section("plant", lambda v: check_component("plant", v, Plant))
     ctrl_cls, controller = section("controller",
@@ -168,41 +141,34 @@ def _normalized(experiment: Any, memo: Memo) -> Experiment:
 
 
 def normalize_experiment(experiment: Any) -> Experiment:
-    """Parse an experiment: check its structure and return the :class:`Experiment`.
+    """Parse a plain dict with the keys :data:`EXPERIMENT_KEYS` (sections may omit keys with
+    defaults; ``plant`` and ``controller`` need ``_target_``) into its :class:`Experiment`
+    (an :class:`Experiment` is returned as it is): every key present, numbers coerced to the
+    declared types, ``_target_`` canonical, ``ic.mapping`` resolved, the per-channel ``sim``
+    keys broadcast to lists (``input_gain``/``input_bias`` null: 1 and 0, so an explicit
+    nominal value is the same run). Raises :class:`ConfigError` naming a bad key and value."""
+    return _normalized(experiment, Memo())
 
-    ``experiment``: a plain dict with the keys :data:`EXPERIMENT_KEYS` (sections may omit keys
-    that have defaults; ``plant`` and ``controller`` need ``_target_``, e.g. ``nhstab.PPR``,
-    and every gain without a default), or an :class:`Experiment`, returned as it is. The result
-    has every key present, numbers coerced to the declared types, ``_target_`` canonical,
-    ``ic.mapping`` resolved, ``sim.v_limit``/``force_limit``/``noise_std`` broadcast to lists,
-    ``sim.input_gain``/``input_bias`` to one float per input channel (null: 1 and 0, so an
-    explicit nominal value is the same run).
 
-    Raises
-    ------
-    ConfigError
-        An unknown, missing or mistyped key, naming it and its value.
-    """
-    return _normalized(experiment, Memo(False))
+def _each(fn, items: Sequence[Any], errors: type[BaseException]) -> list[Any]:
+    """``fn(item)`` of each item, or the exception of type ``errors`` it raised."""
+    out: list[Any] = []
+    for item in items:
+        try:
+            out.append(fn(item))
+        except errors as exc:
+            out.append(exc)
+    return out
 
 
 def normalize_many(experiments: Sequence[Any]) -> list[Any]:
-    """:func:`normalize_experiment` of each experiment — the :class:`Experiment`, or the
-    :class:`~runner.schema.ConfigError` it raises — a section object several experiments share
-    checked once and its parsed section shared, so that :func:`nhstab.store.run_ids` and
-    :func:`prepare_many` write, build and hash it once too. Anything that is not a dict is
-    returned as given (its failed record says why)."""
+    """:func:`normalize_experiment` of each experiment (or the :class:`ConfigError` it
+    raises), a section object several share parsed once into one shared section, so that
+    :func:`nhstab.store.run_ids` and :func:`prepare_many` write, build and hash it once too.
+    Anything that is not a dict is returned as given (its failed record says why)."""
     memo = Memo()
-    out: list[Any] = []
-    for exp in experiments:
-        if not isinstance(exp, dict):
-            out.append(exp)
-            continue
-        try:
-            out.append(_normalized(exp, memo))
-        except ConfigError as exc:
-            out.append(exc)
-    return out
+    return _each(lambda e: _normalized(e, memo) if isinstance(e, dict) else e, experiments,
+                 ConfigError)
 
 
 def experiment_id(experiment: Any) -> str:
@@ -210,22 +176,14 @@ def experiment_id(experiment: Any) -> str:
     return experiment_ids([experiment])[0]
 
 
-def experiment_ids(experiments: Sequence[Any], memo: dict | None = None) -> list[str]:
+def experiment_ids(experiments: Sequence[Any]) -> list[str]:
     """:func:`experiment_id` of each experiment, a section several share checked and written
-    as canonical JSON once (``memo``: :func:`nhstab.store.run_ids`'s, kept by the caller).
-
-    Raises
-    ------
-    ConfigError
-        As :func:`normalize_experiment`, for the first bad experiment.
-    """
+    as canonical JSON once; raises as :func:`normalize_experiment`, for the first bad one."""
     norm = Memo()
-    return run_ids([_normalized(exp, norm).config for exp in experiments], memo)
+    return run_ids([_normalized(exp, norm).config for exp in experiments])
 
 
-# --------------------------------------------------------------------------------------------
 # Realizing: the true and believed plants
-# --------------------------------------------------------------------------------------------
 def _build(where: str, fn, *args, **kwargs):
     """``fn(*args, **kwargs)``; its ValueError or TypeError a ConfigError naming ``where``."""
     try:
@@ -238,13 +196,11 @@ def _build(where: str, fn, *args, **kwargs):
 
 @dataclass(frozen=True)
 class Realized:
-    """What an experiment's belief and uncertainty make of its plant (issue 13).
-
-    ``plant`` is the true plant's section (the config's, or the random draw's values);
-    ``belief`` the section the controller believes (the ``belief`` key, else the config's
-    plant: a draw lies around the belief); ``input_gain`` the drawn gains of the input
-    channels, or None; ``reason`` says why the drawn plant is invalid (None: valid).
-    """
+    """What an experiment's belief and uncertainty make of its plant (issue 13): ``plant`` the
+    true plant's section (the config's, or the random draw's values); ``belief`` the one the
+    controller believes (the ``belief`` key, else the config's plant: a draw lies around it);
+    ``input_gain`` the drawn input-channel gains, or None; ``reason`` why the drawn plant is
+    invalid (None: valid)."""
 
     plant: dict
     belief: dict
@@ -256,15 +212,11 @@ class Rejected(ConfigError):
     """A random draw whose plant is invalid (docs/robustness.md): recorded as a run of status
     ``rejected`` with the reason, never simulated and never scored as the law's failure."""
 
-    def __init__(self, message: str, realized: Realized):
-        super().__init__(message)
-        self.realized = realized
-
-    @classmethod
-    def of(cls, exp: Experiment, why: str, realized: Realized) -> Rejected:
+    def __init__(self, exp: Experiment, why: str, realized: Realized):
         unc = exp.uncertainty
-        return cls(f"uncertainty: the draw of uncertainty.seed = {unc['seed']} at "
-                   f"uncertainty.delta = {unc['delta']!r} {why}", realized)
+        super().__init__(f"uncertainty: the draw of uncertainty.seed = {unc['seed']} at "
+                         f"uncertainty.delta = {unc['delta']!r} {why}")
+        self.realized = realized
 
 
 def _make(cls: type, section: dict, what: str = "plant"):
@@ -276,16 +228,10 @@ def _make(cls: type, section: dict, what: str = "plant"):
 def realize(exp: Experiment, nominal=None) -> Realized:
     """The true and believed plant sections (and drawn input gains) of an experiment: each
     perturbed physical parameter is its nominal value times ``1 + delta * u_i``, ``u =
-    nhstab.uncertainty.unit_vector(seed, k, "plant")`` (docs/robustness.md).
-
-    ``nominal``: a function returning the nominal plant object built already (a batch's
-    draws share it), else it is built here.
-
-    Raises
-    ------
-    ConfigError
-        The nominal plant cannot be built or has no declared physical parameters.
-    """
+    nhstab.uncertainty.unit_vector(seed, k, "plant")`` (docs/robustness.md). ``nominal``: a
+    function returning the nominal plant object (a batch's draws share it), else it is built
+    here. Raises :class:`ConfigError` if that plant cannot be built or has no declared
+    physical parameters."""
     plant, unc, cls = exp.plant, exp.uncertainty, exp.plant_cls
     belief = exp.belief or plant
     if unc is None:
@@ -308,16 +254,12 @@ def realize(exp: Experiment, nominal=None) -> Realized:
     return Realized({**plant, **drawn}, belief, gains, draws.reasons[0])
 
 
-# --------------------------------------------------------------------------------------------
 # Preparing: the nhstab objects, the packed parameters and the arrays of a run
-# --------------------------------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
 class Prepared:
-    """An experiment ready to simulate: its id, the nhstab objects and the ``simulate`` keywords.
-
-    ``batch_key`` is equal for experiments that :func:`nhstab.simulate` can run as one batch
-    (same fidelity, plant class, law and parameter layout, and identical batch-wide settings).
-    """
+    """An experiment ready to simulate: its id, the nhstab objects and the ``simulate``
+    keywords; ``batch_key`` is equal for experiments :func:`nhstab.simulate` can run as one
+    batch (same fidelity, plant class, law and parameter layout, batch-wide settings)."""
 
     experiment: Experiment
     run_id: str
@@ -331,9 +273,8 @@ class Prepared:
     batch_key: tuple = field(repr=False)
     #: the true and believed plant sections (:func:`realize`), for the record's columns
     realized: Realized | None = field(default=None, repr=False)
-    #: the run's input-channel gains and biases, one per channel: sim.input_gain times the
-    #: drawn gains of ``uncertainty.perturb=[input_gain]`` (:func:`realize`), sim.input_bias;
-    #: per run, like noise_seed, so that runs differing only in them share a batch
+    #: one per input channel: sim.input_gain times the drawn gains (:func:`realize`), and
+    #: sim.input_bias; per run like noise_seed, so runs differing only in them share a batch
     input_gain: tuple[float, ...] = ()
     input_bias: tuple[float, ...] = ()
 
@@ -377,44 +318,37 @@ def _pack(controller: Controller, disturbance: nhstab.Disturbance) -> np.ndarray
         return controller.pack(disturbance)
 
 
-class _Preparer:
-    """:func:`prepare`, remembering (with ``share``) what it built from each section object."""
+def _preparer():
+    """:func:`prepare` of ``(experiment, run id or None)``, remembering what it built from each
+    section object."""
+    memo, norm, ids = Memo(), Memo(), {}  # built objects, parsed sections, run_ids'
 
-    def __init__(self, share: bool) -> None:
-        self.memo, self.norm = Memo(share), Memo(share)  # built objects, parsed sections
-        self.ids: dict = {}                              # run_ids' memo
-
-    def prepare(self, experiment: Any, rid: str | None = None) -> Prepared:
-        exp = experiment if type(experiment) is Experiment else _normalized(experiment,
-                                                                              self.norm)
+    def prepare_one(experiment: Any, rid: str | None = None) -> Prepared:
+        exp = experiment if type(experiment) is Experiment else _normalized(experiment, norm)
         if rid is None:
-            rid = run_ids([exp.config], self.ids)[0]
-        memo, ps, cs, ds, fid = self.memo, exp.plant, exp.controller, exp.disturbance, exp.fidelity
+            rid = run_ids([exp.config], ids)[0]
+        ps, cs, ds, fid = exp.plant, exp.controller, exp.disturbance, exp.fidelity
         ctrl_cls, c_where = exp.controller_cls, f"controller ({cs['_target_']})"
 
-        def once(kind: str, section: dict, build):  # built once per section object
-            return memo.once((kind, id(section)), (section,), build)
-
         def configured():  # the configured plant, shared by the runs that name it
-            return once("plant", ps, lambda: _make(exp.plant_cls, ps))
+            return memo.once("plant", (ps,), lambda: _make(exp.plant_cls, ps))
 
         real = realize(exp, configured)  # a draw lies around the configured plant
         if real.reason is not None:
-            raise Rejected.of(exp, f"is not a valid plant: {real.reason}", real)
+            raise Rejected(exp, f"is not a valid plant: {real.reason}", real)
         # a random draw's plant is its own; the belief (a draw's: the configured plant) shared
         plant = configured() if real.plant is ps else _make(exp.plant_cls, real.plant)
         bs = real.belief
-        belief = None if bs == real.plant else configured() if bs is ps else once(
-            "belief", bs, lambda: _make(exp.plant_cls, bs, "belief"))
-        controller = once("controller", cs, lambda: _build(c_where, ctrl_cls.from_config, {
-            k: v for k, v in cs.items() if k != "_target_"}))
-        disturbance = once("disturbance", ds, lambda: _build(
+        belief = None if bs == real.plant else configured() if bs is ps else memo.once(
+            "belief", (bs,), lambda: _make(exp.plant_cls, bs, "belief"))
+        controller = memo.once("controller", (cs,), lambda: _build(
+            c_where, ctrl_cls.from_config, {k: v for k, v in cs.items() if k != "_target_"}))
+        disturbance = memo.once("disturbance", (ds,), lambda: _build(
             "disturbance (terms)", nhstab.Disturbance.from_config, ds))
-        model = (memo if belief is None else Memo(False)).once(("model", id(plant), fid), (plant,),
-            lambda: _build(f"belief ({ps['_target_']})", nhstab.Model, plant, fid, belief=belief))
+        model = memo.once(("model", fid), (plant, belief), lambda: _build(
+            f"belief ({ps['_target_']})", nhstab.Model, plant, fid, belief=belief))
         sim, metrics = exp.sim, exp.metrics
-        kwargs, text = memo.once(("sim_kwargs", id(sim), id(metrics)), (sim, metrics),
-                                 lambda: _sim_kwargs(sim, metrics))
+        kwargs, text = memo.once("sim_kwargs", (sim, metrics), lambda: _sim_kwargs(sim, metrics))
         if sim["method"] in ADAPTIVE_METHODS and (controller.discrete or any(sim["noise_std"])):
             raise ConfigError(
                 f"sim.method = {sim['method']!r} (adaptive) needs a law without discrete state"
@@ -422,14 +356,13 @@ class _Preparer:
                 f" {sim['noise_std']!r} do not qualify")
         ics = exp.ic
         try:
-            ic, x0 = memo.once(("ic", id(ics), id(model)), (ics, model),
-                               lambda: _initial(ics, model))
+            ic, x0 = memo.once("ic", (ics, model), lambda: _initial(ics, model))
         except ConfigError as exc:
             if real.plant == ps:
                 raise
             # the drawn plant's chart cannot take the case's IC: the draw's fault, not the law's
-            raise Rejected.of(exp, f"cannot start from the IC: {exc}", real) from None
-        packed = memo.once(("pack", id(controller), id(disturbance)), (controller, disturbance),
+            raise Rejected(exp, f"cannot start from the IC: {exc}", real) from None
+        packed = memo.once("pack", (controller, disturbance),
                            lambda: _build(c_where, _pack, controller, disturbance))
         key = (fid, exp.plant_cls, ctrl_cls, controller.n_state, len(packed),
                controller.n_work, text, exp.trajectory_dtype)
@@ -442,6 +375,8 @@ class _Preparer:
                         realized=real, input_gain=tuple(gains),
                         input_bias=tuple(sim["input_bias"]))
 
+    return prepare_one
+
 
 def _initial(ics: dict, model: nhstab.Model) -> tuple[np.ndarray, np.ndarray]:
     ic = ic_values(ics)
@@ -449,34 +384,20 @@ def _initial(ics: dict, model: nhstab.Model) -> tuple[np.ndarray, np.ndarray]:
 
 
 def prepare(experiment: Any) -> Prepared:
-    """Parse an experiment and build what :func:`nhstab.simulate` needs.
-
-    Raises
-    ------
-    ConfigError
-        Bad structure (see :func:`normalize_experiment`) or a bad value: a non-positive mass,
-        step or horizon, singular PPR parameters, an IC outside the chart domain, ...; the
-        message names the key and the value.
-    """
-    return _Preparer(share=False).prepare(experiment)
+    """Parse an experiment and build what :func:`nhstab.simulate` needs; raises
+    :class:`ConfigError` for bad structure (:func:`normalize_experiment`) or a bad value (a
+    non-positive mass, step or horizon, singular PPR parameters, an IC outside the chart
+    domain, ...), naming the key and the value."""
+    return _preparer()(experiment)
 
 
 def prepare_many(experiments: Sequence[Any], ids: Sequence[str] | None = None
                  ) -> list[Prepared | Exception]:
-    """:func:`prepare` of each experiment — the :class:`Prepared` or the exception ``prepare``
-    raises for it (its traceback kept) — but a section object several experiments share (a
-    sweep's jobs share all but the swept ones) is checked, built and hashed once: preparing
-    ~1 ms per job was, beside the simulation, most of a 10,000-run sweep. The nhstab objects
-    built once are immutable (frozen dataclasses) and shared; the arrays are copied. A drawn
-    plant or belief (issue 13) is built per run. ``ids``: the run id of each experiment, when
-    the caller has computed them already (:func:`experiment_ids` of the same experiments)."""
-    preparer = _Preparer(share=True)
-    if ids is not None and len(ids) != len(experiments):
-        raise ValueError(f"ids: {len(ids)} run ids for {len(experiments)} experiments")
-    out: list[Prepared | Exception] = []
-    for i, exp in enumerate(experiments):
-        try:
-            out.append(preparer.prepare(exp, None if ids is None else ids[i]))
-        except Exception as exc:  # noqa: BLE001 - the caller records it as the run's failure
-            out.append(exc)
-    return out
+    """:func:`prepare` of each experiment (or the exception it raises, its traceback kept), a
+    section object several share checked, built and hashed once (~1 ms a job was most of a
+    10,000-run sweep); the built nhstab objects are frozen and shared, the arrays copied, a
+    drawn plant built per run. ``ids``: the experiments' run ids, if computed already."""
+    one = _preparer()
+    pairs = zip(experiments, [None] * len(experiments) if ids is None else ids, strict=True)
+    # any exception: the caller records it as the run's failure
+    return _each(lambda pair: one(*pair), list(pairs), Exception)

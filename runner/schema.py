@@ -1,22 +1,11 @@
-"""The structured schema of ``nhstab-run``'s config, and the same checks on plain dicts.
+"""The schema of ``nhstab-run``'s config, and the same checks on plain dicts
+(docs/configs.md, "What is checked, and when").
 
-Two users, one source of truth:
-
-* Hydra: :func:`register` stores the dataclasses below in Hydra's ConfigStore; every YAML file
-  of a fixed-shape group names its schema in its defaults list (``- sim_schema``), and the
-  primary config starts from ``nhstab_schema``. A wrong type or an unknown key then fails at
-  composition, naming the key (``sim.dt``), before any job runs.
-* Plain dicts (the batched sweeper, ``nhstab reproduce``, tests): :func:`check_section`
-  applies the same dataclasses without Hydra or OmegaConf (an OmegaConf pass costs ~1.5 ms per
-  job), filling defaults and coercing numbers exactly as OmegaConf does, so both paths give the
-  same experiment dict and therefore the same run id.
-
-``plant`` and ``controller`` have no hand-written schema: their keys, defaults and types are
-read from the nhstab dataclass that their ``_target_`` names (:func:`check_component`): a
-declared gain or plant parameter (``nhstab.controllers.base.gain``, ``nhstab.plants.parameter``)
-is a number, whose declared check runs once, when the law or plant is built
-(:func:`runner.experiment.prepare`); so there is no second registry of plants or laws, nor a
-second list of their keys or checks.
+:func:`register` stores the dataclasses below in Hydra's ConfigStore (each fixed-shape group's
+YAML names its schema, ``- sim_schema``); :func:`check_section` applies them to plain dicts
+without OmegaConf (~1.5 ms a job), coercing as OmegaConf does, so both give the same run id.
+``plant`` and ``controller`` are checked against the nhstab dataclass their ``_target_`` names
+(:func:`check_component`): no second registry of plants or laws, nor of their keys.
 """
 
 import dataclasses
@@ -41,12 +30,12 @@ class ConfigError(ValueError):
     """Bad input in a config or experiment dict; the message names the key and the value."""
 
 
-# --------------------------------------------------------------------------------------------
 # Fixed-shape groups
-# --------------------------------------------------------------------------------------------
 @dataclass
 class SimConfig:
-    """``sim``: integration settings handed to :func:`nhstab.simulate` (notes §7)."""
+    """``sim``: integration settings handed to :func:`nhstab.simulate` (notes §7); each key's
+    meaning and allowed values: docs/configs.md, "sim". The lists (``Any``) are broadcast and
+    checked by :func:`runner.sections.check_sim`."""
 
     horizon: float = 10.0
     dt: float = 0.001
@@ -56,24 +45,13 @@ class SimConfig:
     output_dt: float | None = 0.01
     divergence_bound: float = 1.0e6
     store_trajectory: bool = True
-    #: precision of the stored trajectory's channels: float64, or float32 (half the bytes per
-    #: value, ~7 significant digits; docs/trajectory-schema.md). Part of the run id at
-    #: float32: a float32 trajectory never stands in for a float64 one
     trajectory_dtype: str = "float64"
-    #: null, one number, or [v1, v2, w]
     v_limit: Any = None
-    #: null, one number, or [f_x, f_y]
     force_limit: Any = None
-    #: one number or six (x1..x6)
     noise_std: Any = 0.0
     noise_seed: int = 0
-    #: input-channel gain (issue 13): null (1), one number, or one per channel the loop applies
-    #: (nhstab.uncertainty.input_channels: [v1, v2, w] at thesis, [v1, v2] at chained, the two
-    #: forces at physical)
     input_gain: Any = None
-    #: input-channel bias: null (0), one number, or one per channel (as input_gain)
     input_bias: Any = None
-    #: actuator delay in whole control periods (needs control = sampled)
     input_delay: int = 0
     rtol: float = 1.0e-9
     atol: float = 1.0e-11
@@ -167,9 +145,7 @@ class StoreConfig:
     lease: float = 600.0
     #: seconds a sweep waits at its end for runs other processes hold (null: no limit)
     wait_timeout: float | None = 3600.0
-    #: a sweep warns before it runs when the trajectory bytes it is about to write (before
-    #: compression) exceed this (null: never; :func:`runner.stores.check_warn_trajectory_bytes`
-    #: checks it)
+    #: a sweep warns before it runs past this many trajectory bytes to write (null: never)
     warn_trajectory_bytes: float | None = 1.0e9
 
 
@@ -248,9 +224,7 @@ def register() -> None:
         cs.store(group=group, name=name, node=node)
 
 
-# --------------------------------------------------------------------------------------------
 # The same checks on plain dicts (no Hydra, no OmegaConf)
-# --------------------------------------------------------------------------------------------
 def _number(path: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ConfigError(f"{path} = {value!r}: expected a number")
@@ -258,11 +232,9 @@ def _number(path: str, value: Any) -> float:
 
 
 def _integer(path: str, value: Any) -> int:
-    if isinstance(value, bool):
-        raise ConfigError(f"{path} = {value!r}: expected an integer")
     if isinstance(value, float) and math.isfinite(value) and value == int(value):
         value = int(value)  # an integral float is that integer, in the store's range too
-    if not isinstance(value, int):
+    if isinstance(value, bool) or not isinstance(value, int):
         raise ConfigError(f"{path} = {value!r}: expected an integer")
     return _in_int_range(path, value)
 
@@ -302,29 +274,19 @@ def _coercer(typ: Any):
         return coerce_list
     if dataclasses.is_dataclass(typ):
         return lambda path, value: check_section(path, value, typ)
-    scalar = {float: _number, int: _integer, bool: _instance(bool, "true or false"),
-              str: _instance(str, "a string")}.get(typ)
-    if scalar is None:  # pragma: no cover
-        raise TypeError(f"schema type {typ!r} is not supported")
-    name = getattr(typ, "__name__", typ)
+    # a number is checked by _number or _integer, a bool or str by its type (KeyError: no other)
+    words = {float: None, int: None, bool: "true or false", str: "a string"}[typ]
 
     def coerce_scalar(path: str, value: Any) -> Any:
         if value is None:
-            raise ConfigError(f"{path} = None: expected a value ({name})")
-        return scalar(path, value)
-
-    return coerce_scalar
-
-
-def _instance(typ: type, words: str):
-    """The check ``(path, value) -> value`` that ``value`` is a ``typ`` (else: ``words``)."""
-
-    def check(path: str, value: Any) -> Any:
+            raise ConfigError(f"{path} = None: expected a value ({typ.__name__})")
+        if words is None:
+            return (_number if typ is float else _integer)(path, value)
         if not isinstance(value, typ):
             raise ConfigError(f"{path} = {value!r}: expected {words}")
         return value
 
-    return check
+    return coerce_scalar
 
 
 def plain(path: str, value: Any) -> Any:
@@ -344,10 +306,8 @@ def plain(path: str, value: Any) -> Any:
         return out
     if hasattr(value, "item") and getattr(value, "ndim", None) == 0:  # numpy scalar
         return plain(path, value.item())
-    raise ConfigError(
-        f"{path} = {value!r}: {type(value).__name__} is not plain data (dict, list, str, number,"
-        " bool or null)"
-    )
+    raise ConfigError(f"{path} = {value!r}: {type(value).__name__} is not plain data (dict, list,"
+                      " str, number, bool or null)")
 
 
 @functools.cache
@@ -357,50 +317,38 @@ def _schema_fields(schema: type) -> tuple[dict, dict]:
     return typing.get_type_hints(schema), {f.name: f for f in dataclasses.fields(schema)}
 
 
+def _default(f: dataclasses.Field) -> Any:
+    """A field's default (``dataclasses.MISSING`` when it has none)."""
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+
+
 def check_section(path: str, data: Any, schema: type) -> dict:
-    """Check a plain mapping against a schema dataclass; return it complete and coerced.
-
-    Unknown keys are an error naming them; missing keys take the schema's defaults (coerced
-    like a given value); numbers are coerced as OmegaConf coerces them (``1`` -> ``1.0`` for a
-    float field).
-
-    Raises
-    ------
-    ConfigError
-        Naming ``path.key`` and the offending value.
-    """
+    """Check a plain mapping against a schema dataclass; return it complete (missing keys
+    take the defaults) and coerced as OmegaConf coerces (``1`` -> ``1.0`` for a float field).
+    Raises :class:`ConfigError` naming ``path.key`` and the value, or the unknown keys."""
     if not isinstance(data, dict):
         raise ConfigError(f"{path} = {data!r}: expected a mapping of keys to values")
     hints, fields = _schema_fields(schema)
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ConfigError(
-            f"{path}: unknown key(s) {', '.join(unknown)} (known: {', '.join(fields)})"
-        )
+        raise ConfigError(f"{path}: unknown key(s) {', '.join(unknown)} (known: "
+                          f"{', '.join(fields)})")
     return {name: _coercer(hints[name])(f"{path}.{name}", data[name] if name in data else
-                                        f.default_factory() if f.default is dataclasses.MISSING
-                                        else f.default) for name, f in fields.items()}
+                                        _default(f)) for name, f in fields.items()}
 
 
-# --------------------------------------------------------------------------------------------
 # plant and controller: the schema is the nhstab dataclass named by _target_
-# --------------------------------------------------------------------------------------------
 def resolve_target(path: str, target: Any, base: type) -> type:
     """The class named by ``path._target_``: one of nhstab's (e.g. ``nhstab.PPR``) or a
-    registered plug-in (its dotted path or entry-point name, :mod:`nhstab.registry`).
-
-    Nothing else is instantiable, and nothing is imported to find out: a ``_target_`` that is
-    not registered is refused by name.
-    """
+    registered plug-in (its dotted path or entry-point name, :mod:`nhstab.registry`); nothing
+    else is instantiable, and nothing is imported to find out."""
     from nhstab.registry import PluginError, builtin_targets, plugins, resolve
 
     what = base.__name__.lower()
-    example = "nhstab.PPR" if what == "plant" else "nhstab.Backstepping"
     if not isinstance(target, str) or not target:
-        raise ConfigError(
-            f"{path}._target_ = {target!r}: expected the dotted name of a nhstab {what} class,"
-            f" e.g. {example}, or a registered plug-in"
-        )
+        example = "nhstab.PPR" if what == "plant" else "nhstab.Backstepping"
+        raise ConfigError(f"{path}._target_ = {target!r}: expected the dotted name of a nhstab"
+                          f" {what} class, e.g. {example}, or a registered plug-in")
     try:
         return resolve(what, target)
     except PluginError as exc:
@@ -408,10 +356,9 @@ def resolve_target(path: str, target: Any, base: type) -> type:
     except KeyError:
         known = sorted(t for t in builtin_targets(what) if t.count(".") == 1) + sorted(
             {p.name for p in plugins(what).values()})
-        raise ConfigError(
-            f"{path}._target_ = {target!r}: not a nhstab {what} class nor a registered plug-in"
-            f" (entry-point group nhstab.{what}s); known: {', '.join(known)}"
-        ) from None
+        raise ConfigError(f"{path}._target_ = {target!r}: not a nhstab {what} class nor a "
+                          f"registered plug-in (entry-point group nhstab.{what}s); known: "
+                          f"{', '.join(known)}") from None
 
 
 def canonical_target(cls: type) -> str:
@@ -430,13 +377,11 @@ _ANNOTATIONS = {"float": float, "int": int, "bool": bool, "str": str, "float|Non
 def _coerce_annotated(path: str, value: Any, annotation: str) -> Any:
     """Coerce a value to an nhstab field annotation (nhstab writes them as strings)."""
     ann = annotation.replace(" ", "")
-    if ann in _ANNOTATIONS:
-        return _coercer(_ANNOTATIONS[ann])(path, value)
     if "Switch" in ann:
         return _switch(path, value)
     if ann == "tuple":
         return _numbers_nested(path, value)
-    return plain(path, value)
+    return _coercer(_ANNOTATIONS.get(ann, Any))(path, value)  # any other: plain data
 
 
 def _numbers_nested(path: str, value: Any) -> Any:
@@ -461,36 +406,22 @@ def _switch(path: str, value: Any) -> dict:
 
 
 def check_component(path: str, data: Any, base: type) -> tuple[type, dict]:
-    """Check ``plant`` or ``controller`` against the nhstab class its ``_target_`` names.
-
-    Returns the class and the complete, coerced section (``_target_`` canonical, every field
-    present: missing optional ones take the class's defaults). Values are not range-checked
-    here; constructing the object does that.
-
-    Raises
-    ------
-    ConfigError
-        Unknown key, missing required key or wrong type, naming ``path.key`` and the value.
-    """
+    """Check ``plant`` or ``controller`` against the nhstab class its ``_target_`` names;
+    return the class and the complete, coerced section (``_target_`` canonical, missing
+    optional fields the class's defaults). Values are range-checked when the object is built.
+    Raises :class:`ConfigError` naming ``path.key`` and the value."""
     if not isinstance(data, dict):
         raise ConfigError(f"{path} = {data!r}: expected a mapping with a _target_ key")
     cls = resolve_target(path, data.get("_target_"), base)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}  # the constructor's
     unknown = sorted(set(data) - set(fields) - {"_target_"})
     if unknown:
-        raise ConfigError(
-            f"{path}: unknown key(s) {', '.join(unknown)} for {canonical_target(cls)}"
-            f" (known: {', '.join(fields)})"
-        )
+        raise ConfigError(f"{path}: unknown key(s) {', '.join(unknown)} for "
+                          f"{canonical_target(cls)} (known: {', '.join(fields)})")
     out: dict[str, Any] = {"_target_": canonical_target(cls)}
     for name, f in fields.items():
-        if name in data:
-            value = data[name]
-        elif f.default is not dataclasses.MISSING:
-            value = f.default
-        elif f.default_factory is not dataclasses.MISSING:
-            value = f.default_factory()
-        else:
+        value = data[name] if name in data else _default(f)
+        if value is dataclasses.MISSING:
             raise ConfigError(f"{path}.{name} is missing ({canonical_target(cls)} needs it)")
         out[name] = (_number(f"{path}.{name}", value) if f.metadata.get("kind") == "number"
                      else _coerce_annotated(f"{path}.{name}", value, str(f.type)))

@@ -1,10 +1,8 @@
 """The checks of an experiment's sections beyond their declarations (:mod:`runner.schema`):
-each takes the plain section, checks it with its declaration and then what the declaration
-cannot say (an IC's six entries, a belief of the plant's class, the relative error of an
-uncertainty, ...), and returns the section complete and canonical, or raises
-:class:`~runner.schema.ConfigError` naming the key and the value. :func:`check_sim_values`
-runs when a run is prepared (:func:`runner.experiment.prepare`), the others when an
-experiment is parsed; :func:`ic_values` draws a parsed ``ic`` section's IC."""
+each checks the plain section with its declaration, then what that cannot say (six IC
+entries, a belief of the plant's class, ...), and returns it complete and canonical or raises
+a :class:`~runner.schema.ConfigError` naming the key and value. :func:`check_sim_values` runs
+when a run is prepared, the others when an experiment is parsed."""
 
 from __future__ import annotations
 
@@ -39,33 +37,39 @@ __all__ = ["IC_NAMES", "INPUT_KEYS", "check_ic", "ic_values", "check_disturbance
 INPUT_KEYS = {"input_gain": 1.0, "input_bias": 0.0}
 
 
-def _finite_positive(path: str, value: float | None) -> None:
-    if value is None or not math.isfinite(value) or value <= 0:
+def _finite_positive(path: str, value: float) -> None:
+    if not math.isfinite(value) or value <= 0:
         raise ConfigError(f"{path} = {value!r}: must be a finite number > 0")
 
 
-def _floats(path: str, value: Any, n: int, *, none: Any, words: str) -> Any:
-    """One number broadcast to ``n`` floats or a list of ``n`` numbers; ``None`` is ``none``
-    (a ValueError: refused with ``words``' message)."""
-    if value is None and none is not ValueError:
-        return none
+def _floats(path: str, value: Any, n: int, *, null: bool = True, words: str = "") -> Any:
+    """One number broadcast to ``n`` floats or a list of ``n`` numbers; ``None`` as it is
+    (``null``) or refused; ``words``: what the error says is expected."""
+    if value is None and null:
+        return None
     if isinstance(value, int | float) and not isinstance(value, bool):
         return [float(value)] * n
     if isinstance(value, list) and len(value) == n and all(
             isinstance(v, int | float) and not isinstance(v, bool) for v in value):
         return [float(v) for v in value]
+    words = words or (f"expected one number or {n}" if value is None else
+                      f"expected one number or a list of {n}"
+                      + ("" if isinstance(value, bool) else " numbers"))
     raise ConfigError(f"{path} = {value!r}: {words}")
 
 
 def _of_kind(key: str, value: Any, kinds: dict, default: str) -> tuple[str, dict]:
     """The ``kind`` of a section (``default`` when absent) and the section checked by that
-    kind's schema (``kinds[kind]``)."""
+    kind's schema (``kinds[kind]``), its ``seed`` (if the kind has one) >= 0."""
     if not isinstance(value, dict):
         raise ConfigError(f"{key} = {value!r}: expected a mapping with a 'kind' key")
     kind = value.get("kind", default)
     if kind not in kinds:
         raise ConfigError(f"{key}.kind = {kind!r}: expected one of {', '.join(kinds)}")
-    return kind, check_section(key, value, kinds[kind])
+    out = check_section(key, value, kinds[kind])
+    if out.get("seed", 0) < 0:
+        raise ConfigError(f"{key}.seed = {out['seed']!r}: must be an integer >= 0")
+    return kind, out
 
 
 def check_ic(ic: Any, fidelity: str) -> dict:
@@ -75,8 +79,6 @@ def check_ic(ic: Any, fidelity: str) -> dict:
             raise ConfigError(
                 f"ic.{key} = {out[key]!r}: expected 6 entries [x, y, theta, x', y', theta']")
     if kind == "random_box":
-        if out["seed"] < 0:
-            raise ConfigError(f"ic.seed = {out['seed']!r}: must be an integer >= 0")
         bad = [i for i in range(6) if not out["low"][i] <= out["high"][i]]
         if bad:
             raise ConfigError(
@@ -91,11 +93,9 @@ def check_ic(ic: Any, fidelity: str) -> dict:
 
 
 def ic_values(ic: Mapping) -> np.ndarray:
-    """The thesis-notation IC [x, y, theta, x', y', theta'] of a parsed ``ic`` section.
-
-    ``random_box`` draws ``numpy.random.default_rng(seed).uniform(low, high)``: the same seed
-    and bounds give the same IC on every machine and in every process.
-    """
+    """The thesis-notation IC [x, y, theta, x', y', theta'] of a parsed ``ic`` section;
+    ``random_box`` draws ``numpy.random.default_rng(seed).uniform(low, high)``, the same on
+    every machine and in every process."""
     if ic["kind"] == "random_box":
         rng = np.random.default_rng(ic["seed"])
         return rng.uniform(np.asarray(ic["low"], float), np.asarray(ic["high"], float))
@@ -113,17 +113,13 @@ def check_disturbance(value: Any) -> dict:
 
 def check_sim(value: Any, fidelity: str, plant_cls: type) -> dict:
     sim = check_section("sim", value, SimConfig)
-    for key, n, none in (("v_limit", 3, None), ("force_limit", 2, None),
-                         ("noise_std", 6, ValueError)):
-        sim[key] = _floats(f"sim.{key}", sim[key], n, none=none, words=(
-            f"expected one number or {n}" if sim[key] is None else
-            f"expected one number or a list of {n}" if isinstance(sim[key], bool) else
-            f"expected one number or a list of {n} numbers"))
+    for key, n in (("v_limit", 3), ("force_limit", 2), ("noise_std", 6)):
+        sim[key] = _floats(f"sim.{key}", sim[key], n, null=key != "noise_std")
     names = input_channels(fidelity, plant_cls)  # the input channels the loop applies
     for key, nominal in INPUT_KEYS.items():
-        sim[key] = _floats(f"sim.{key}", sim[key], len(names), none=[nominal] * len(names),
-                           words=f"expected null, one number or a list of {len(names)} numbers,"
-                                 f" one per input channel ({', '.join(names)})")
+        sim[key] = _floats(f"sim.{key}", sim[key], len(names), words=(
+            f"expected null, one number or a list of {len(names)} numbers, one per input "
+            f"channel ({', '.join(names)})")) or [nominal] * len(names)
     if sim["trajectory_dtype"] not in TRAJECTORY_DTYPES:
         raise ConfigError(f"sim.trajectory_dtype = {sim['trajectory_dtype']!r}: one of "
                           + ", ".join(TRAJECTORY_DTYPES))
@@ -170,8 +166,6 @@ def check_uncertainty(unc: Any, fidelity: str) -> dict | None:
     if not (math.isfinite(delta) and 0 <= delta < 1):
         raise ConfigError(f"uncertainty.delta = {delta!r}: must be a number in [0, 1) (the "
                           "relative error; 1 would allow a zero parameter or gain)")
-    if out["seed"] < 0:
-        raise ConfigError(f"uncertainty.seed = {out['seed']!r}: must be an integer >= 0")
     if any(t not in TARGETS for t in chosen) or not chosen or len(set(chosen)) != len(chosen):
         raise ConfigError(f"uncertainty.perturb = {chosen!r}: expected a non-empty list of "
                           f"distinct entries from {', '.join(TARGETS)}")
@@ -190,11 +184,10 @@ def check_sim_values(sim: dict, metrics: dict) -> None:
     for key, known in (("method", FIXED_METHODS + ADAPTIVE_METHODS), ("control", CONTROL_MODES)):
         if sim[key] not in known:
             raise ConfigError(f"sim.{key} = {sim[key]!r}: expected one of {', '.join(known)}")
-    _finite_positive("sim.dt", sim["dt"])
     dt = sim["dt"]
-    for key in ("horizon", "output_dt", "sample_period"):
+    for key in ("dt", "horizon", "output_dt", "sample_period"):
         value = sim[key]
-        if value is None and key != "horizon":
+        if value is None:  # output_dt, sample_period unset (the schema makes dt, horizon floats)
             continue
         _finite_positive(f"sim.{key}", value)
         n = round(value / dt)
