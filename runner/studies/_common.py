@@ -1,12 +1,6 @@
-"""The pieces every study of ``runner/studies/`` shares, written once.
-
-A *study* is a command that plans many runs, hands them to the runner (planned, deduplicated
-against the store, claimed, stored) and writes tables and a report from what is stored:
-``nhstab reproduce``, ``nhstab robustness``, ``nhstab tune``. Each takes from here its sweep
-id (:func:`study_sweep_id`), its command line as typed (:func:`command_line`), its progress lines
-(:func:`progress_printer`), its sweep manifest (:func:`record_sweep`), its result shape
-(:class:`StudyResult`), its comma-separated options (:func:`comma_list`) and its command's
-error handling (:func:`command_errors`).
+"""The pieces every study of ``runner/studies/`` shares, written once: a *study* is a command
+that plans many runs, hands them to the runner and writes tables and a report from what is
+stored (``nhstab reproduce``, ``nhstab robustness``, ``nhstab tune``).
 
 Nothing here imports Hydra, numba, scipy or matplotlib: ``nhstab`` builds every subcommand's
 parser on start, and ``nhstab query`` must stay light (tests/test_imports.py).
@@ -16,15 +10,13 @@ from __future__ import annotations
 
 import contextlib
 import sys
-import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
 __all__ = ["study_sweep_id", "command_line", "progress_line", "progress_printer",
-           "record_sweep", "StudyResult", "Clock", "Progress", "comma_list",
-           "command_errors"]
+           "record_sweep", "StudyResult", "Progress", "comma_list", "command_errors"]
 
 #: ``progress(done, planned)``: distinct runs stored so far, distinct runs planned so far
 Progress = Callable[[int, int], None]
@@ -59,25 +51,13 @@ def progress_line(name: str, done: int, planned: int) -> str:
 
 
 def progress_printer(name: str, stream: IO[str] | None = None) -> Progress:
-    """A progress callback printing :func:`progress_line` to ``stream`` (default stdout,
-    looked up on each call so a redirected stdout is honoured; tune passes ``sys.stderr``),
-    flushed."""
+    """A progress callback printing :func:`progress_line` to ``stream``, flushed (default
+    stdout, looked up on each call so a redirected stdout is honoured)."""
 
     def progress(done: int, planned: int) -> None:
         print(progress_line(name, done, planned), file=stream or sys.stdout, flush=True)
 
     return progress
-
-
-class Clock:
-    """Wall time since construction (``time.perf_counter``)."""
-
-    def __init__(self) -> None:
-        self._t0 = time.perf_counter()
-
-    @property
-    def seconds(self) -> float:
-        return time.perf_counter() - self._t0
 
 
 @dataclass

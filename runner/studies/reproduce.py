@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,15 +45,20 @@ import pandas as pd
 
 from nhstab.vocabulary import FIDELITIES
 
-from ._common import Clock, StudyResult, comma_list, command_line, record_sweep, study_sweep_id
+from ._common import (
+    StudyResult,
+    comma_list,
+    command_errors,
+    command_line,
+    record_sweep,
+    study_sweep_id,
+)
 from .cases import ADDED_FIDELITIES, ADDED_LAW, CASES, ORACLE_CASE
 
 __all__ = ["add_parser", "plan", "reproduce", "ReproduceResult", "CASES", "FIDELITIES"]
 
 #: beside the report in ``--out``: its sections as last drawn, reused while unchanged
 FIGURE_CACHE = ".figures"
-
-
 #: the top-level config keys a case preset sets: overriding one leaves the thesis's simulation
 CASE_KEYS = ("ic", "plant", "controller", "gains", "disturbance")
 #: keys reproduce sets itself (``--fidelity``, ``--store``; both IC mappings are run)
@@ -73,15 +79,12 @@ def plan(fidelities=FIDELITIES, horizon: float = 20.0, extra=()) -> list[list[st
     for case in CASES:
         variants = [[]] + ([["controller.adaptation=oracle"]] if case == ORACLE_CASE else [])
         for v in variants:
-            for mapping in ("positional", "chart"):
+            for chart in (False, True):  # physical: from the chart IC only, its only meaning
                 for fid in fidelities:
-                    if fid == "physical" and mapping == "positional":
+                    if fid == "physical" and not chart:
                         continue
-                    if fid == "physical" or mapping == "positional":
-                        jobs.append([f"case={case}", f"fidelity={fid}", *v, *base])
-                    else:
-                        jobs.append([f"case={case}", f"fidelity={fid}", "ic.mapping=chart", *v,
-                                     *base])
+                    ic = ["ic.mapping=chart"] if chart and fid != "physical" else []
+                    jobs.append([f"case={case}", f"fidelity={fid}", *ic, *v, *base])
         for fid in ADDED_FIDELITIES:
             if fid in fidelities:
                 jobs.append([f"case={case}", f"controller={ADDED_LAW}", "disturbance=none",
@@ -93,15 +96,23 @@ def _override_key(ov: str) -> str:
     return ov.split("=", 1)[0].lstrip("+~")
 
 
+def _changing(overrides: Sequence[str], keys: Sequence[str]) -> str:
+    """``the override(s) A, B change(s)`` for the overrides of ``keys`` (or of their top-level
+    key), "" if none is."""
+    changed = [ov for ov in overrides if _override_key(ov) in keys
+               or _override_key(ov).split(".")[0] in keys]
+    many = len(changed) > 1
+    return (f"the override{'s' if many else ''} {', '.join(changed)} change{'' if many else 's'}"
+            if changed else "")
+
+
 def _no_claim_reason(exp: dict, meta: dict, extra: Sequence[str]) -> str:
     """Why a job's row must not carry the thesis's claim ("" if it may)."""
     from ..execute import metadata_columns
 
-    changed = [ov for ov in extra if _override_key(ov).split(".")[0] in CASE_KEYS]
+    changed = _changing(extra, CASE_KEYS)
     if changed:
-        many = len(changed) > 1
-        return (f"the override{'s' if many else ''} {', '.join(changed)}"
-                f" change{'' if many else 's'} what the case preset sets")
+        return f"{changed} what the case preset sets"
     claimed = metadata_columns(meta)["claimed_settling_s"]
     horizon = float(exp["sim"]["horizon"])
     if claimed is not None and horizon < float(claimed):
@@ -176,16 +187,11 @@ def _compose(jobs: list[list[str]]):
     from ..compose import hydra_context
     from ..experiment import prepare
 
-    experiments, metas, x0s, roles = [], [], [], []
     with hydra_context():
         pairs = _compose_jobs(jobs)
-    for exp, meta in pairs:
-        prepared = prepare(exp)
-        x0s.append(prepared.x0)
-        roles.append(_role(prepared.experiment, meta))
-        experiments.append(exp)
-        metas.append(meta)
-    return experiments, metas, x0s, roles
+    prepared = [prepare(exp) for exp, _ in pairs]
+    return ([exp for exp, _ in pairs], [meta for _, meta in pairs], [p.x0 for p in prepared],
+            [_role(p.experiment, meta) for p, (_, meta) in zip(prepared, pairs, strict=True)])
 
 
 def _role(exp: dict, meta: dict) -> tuple:
@@ -264,7 +270,7 @@ def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: 
     from reports.reproduction import reproduction_table, summary_lines
     from reports.reproduction_files import write_table
 
-    clock = Clock()
+    t0 = time.perf_counter()
     store = Store(store_root)
     sweep_id = study_sweep_id("reproduce")
     out, runs = _run(store, plan(fidelities, horizon, overrides), sweep_id, command, rerun,
@@ -289,8 +295,8 @@ def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: 
                                              out_path=out_path / "report.html", claims=claims,
                                              figure_cache=out_path / FIGURE_CACHE)
     return ReproduceResult(
-        "reproduce", sweep_id, ids, len(out.ran), len(out.stored), clock.seconds, table,
-        summary_lines(table), paths={"csv": csv_path, "md": md_path, "html": html},
+        "reproduce", sweep_id, ids, len(out.ran), len(out.stored), time.perf_counter() - t0,
+        table, summary_lines(table), paths={"csv": csv_path, "md": md_path, "html": html},
         failed=int((runs["status"] == "failed").sum()), claims=claims, robustness=words,
         study=study)
 
@@ -314,14 +320,10 @@ def _robustness(store, fidelities, horizon: float, overrides: Sequence[str], rer
     draws = study.DRAWS if draws is None else draws
     if not draws or "thesis" not in fidelities:
         return None, [], None
-    own = (*CASE_KEYS, *study.OWN_KEYS)
-    changed = [ov for ov in overrides if _override_key(ov).split(".")[0] in own
-               or _override_key(ov) in own]
+    changed = _changing(overrides, (*CASE_KEYS, *study.OWN_KEYS))
     if changed:
-        many = len(changed) > 1
-        return None, [f"thesis robustness words: not judged (the override"
-                      f"{'s' if many else ''} {', '.join(changed)} change{'' if many else 's'}"
-                      f" what the case preset or the study sets)."], None
+        return None, [f"thesis robustness words: not judged ({changed} what the case preset"
+                      " or the study sets)."], None
     res = study.run_study(store, study.Options(
         laws=(study.OWN_LAW,), families=(INPUT_GAIN, DISTURBANCE), fidelities=("thesis",),
         draws=draws, horizon=horizon, overrides=tuple(overrides), rerun=rerun),
@@ -395,7 +397,6 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
     from ..cli import CommandError
     from ..interrupts import deferred_interrupts
-    from ._common import command_errors
 
     fids = comma_list(args.fidelity, "fidelity")
     bad = [f for f in fids if f not in FIDELITIES]

@@ -1,9 +1,8 @@
 """``nhstab robustness``: how wrong may the model be before a law stops stabilizing?
 
 A robustness study (issue 13; the uncertainty model, the success criterion and the margin are
-fixed in docs/robustness.md) runs, for each thesis case (technical notes §4; the ``case``
-config group) and each law of interest — the case's own law, ``sigma_process`` and every
-registered plug-in law, each with its default gains — three families, each its own table:
+fixed in docs/robustness.md) runs, for each thesis case (technical notes §4) and each law of
+interest (:func:`laws_of_interest`, each with its default gains) three families:
 
 * ``belief`` at ``physical`` fidelity: the true plant's physical parameters are the belief's
   times ``1 + δ·u`` (``uncertainty=random``, ``uncertainty.perturb=[plant]``);
@@ -14,24 +13,21 @@ registered plug-in law, each with its default gains — three families, each its
   random ICs ``ic=random_box ic.seed=0..K-1`` (:data:`RANDOM_ICS`); the per-run frame's
   ``delta`` holds α and ``ic`` the IC.
 
-A run succeeds by criterion v2 (:func:`reports.robustness.succeeds`): every run is stored with
-the settling band made absolute (``metrics.eps_rel`` tiny, ``metrics.eps_abs`` = 0.01), and
-succeeds when it ends ``ok`` and settled by half the horizon. The δ grid (default 0, 0.05, 0.1,
-0.2, 0.3, 0.5, 0.7, 0.9: toward 1, where the factors 1 + δu stay in (0, 2)) uses common random
-numbers: draw ``i`` of
-every level is ``uncertainty.seed = seed + i`` (:func:`nhstab.uncertainty.unit_vector`), so
-only δ changes between levels. At δ = 0 every draw is the nominal run, which runs first; a row
-whose nominal run does not succeed, or that is trivial (the IC is the origin and nothing moves
-it), is not run at δ > 0. Every run goes through the runner's sweep planner
-(:func:`runner.sweep.plan_sweep`: identified, deduplicated against the store) and
-:func:`runner.execute.run_and_store` (claimed, stored), so a killed study resumes where it
-stopped and a repeated one runs nothing.
+A run succeeds by criterion v2 (:func:`reports.robustness.succeeds`; its settling band made
+absolute). The δ grid (toward 1, where the factors 1 + δu stay in (0, 2)) uses common random
+numbers: draw ``i`` of every level is ``uncertainty.seed = seed + i``
+(:func:`nhstab.uncertainty.unit_vector`), so only δ changes between levels. The nominal runs
+(δ = 0) run first; a row whose nominal run does not succeed, or that is trivial, is not run at
+δ > 0. Every run goes through :func:`runner.sweep.plan_sweep` and
+:func:`runner.execute.run_and_store`, so a killed study resumes where it stopped and a
+repeated one runs nothing.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -39,7 +35,6 @@ from pathlib import Path
 import pandas as pd
 
 from ._common import (
-    Clock,
     Progress,
     StudyResult,
     comma_list,
@@ -56,21 +51,13 @@ __all__ = ["DELTAS", "ALPHAS", "DRAWS", "Options", "Row",
            "write_outputs", "add_parser", "FRAME_COLUMNS", "RANDOM_ICS"]
 
 
-
-def _families() -> tuple[str, ...]:
-    """The families of a study, in the report's order (docs/robustness.md; named in
-    :mod:`reports.robustness`, imported on use: ``nhstab`` builds every subcommand's parser,
-    and ``nhstab query`` must load neither scipy nor matplotlib, tests/test_imports.py)."""
+def _family_fidelities() -> dict[str, tuple[str, ...]]:
+    """The families of a study in the report's order (docs/robustness.md), each with where it
+    is measured. Imported on use: ``nhstab query`` must load neither scipy nor matplotlib
+    (tests/test_imports.py)."""
     from reports.robustness import BELIEF, DISTURBANCE, INPUT_GAIN
 
-    return (BELIEF, INPUT_GAIN, DISTURBANCE)
-
-
-def _family_fidelities() -> dict[str, tuple[str, ...]]:
-    """Where each family is measured."""
-    belief, input_gain, disturbance = _families()
-    return {belief: ("physical",), input_gain: ("thesis", "physical"),
-            disturbance: ("thesis",)}
+    return {BELIEF: ("physical",), INPUT_GAIN: ("thesis", "physical"), DISTURBANCE: ("thesis",)}
 
 
 DELTAS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
@@ -101,9 +88,9 @@ class Options:
 
     cases: tuple[str, ...] = CASES
     laws: tuple[str, ...] | None = None
-    #: None: every family (:data:`FAMILIES`)
+    #: None: every family
     families: tuple[str, ...] | None = None
-    #: None: each family at every fidelity it is defined at (``FAMILY_FIDELITIES``); else only
+    #: None: each family at every fidelity it is defined at; else only
     #: these (e.g. ``("thesis",)``: what ``nhstab reproduce`` judges the thesis's words at)
     fidelities: tuple[str, ...] | None = None
     deltas: tuple[float, ...] = DELTAS
@@ -129,14 +116,15 @@ class Options:
                               f"{', '.join(CASES)}")
         from reports.robustness import DISTURBANCE
 
+        where = _family_fidelities()
         if self.families is None:
-            object.__setattr__(self, "families", _families())
-        bad = [f for f in self.families if f not in _families()]
+            object.__setattr__(self, "families", tuple(where))
+        bad = [f for f in self.families if f not in where]
         if bad or not self.families:
             raise ConfigError(f"families = {list(self.families)!r}: expected a non-empty "
-                              f"subset of {', '.join(_families())}")
+                              f"subset of {', '.join(where)}")
         if self.fidelities is not None:
-            known = {f for fam in self.families for f in _family_fidelities()[fam]}
+            known = {f for fam in self.families for f in where[fam]}
             if not self.fidelities or any(f not in known for f in self.fidelities):
                 raise ConfigError(f"fidelities = {list(self.fidelities)!r}: expected a "
                                   f"non-empty subset of {', '.join(sorted(known))} (the "
@@ -242,18 +230,17 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
         # the case, so each is composed once per study (tests/test_robustness_study.py checks
         # the ids against compositions of each run)
         owns = {case: composed([f"case={case}"]) for case in options.cases}
-        thesis_dist = None
-        if DISTURBANCE in options.families:
-            thesis_dist = next((e["disturbance"] for e, m in owns.values()
-                                if m["disturbance"] == "thesis"), None)
-            if thesis_dist is None:
-                thesis_dist = composed([f"case={options.cases[0]}",
-                                        "disturbance=thesis"])[0]["disturbance"]
+        thesis_dist = next((e["disturbance"] for e, m in owns.values()
+                            if m["disturbance"] == "thesis"), None)
+        if thesis_dist is None and DISTURBANCE in options.families:
+            thesis_dist = composed([f"case={options.cases[0]}",
+                                    "disturbance=thesis"])[0]["disturbance"]
         random_ic = None
         if DISTURBANCE in options.families and options.random_ics:
             random_ic = composed(["ic=random_box"])[0]["ic"]  # no case: it sets ic.values
         gain_files = set(GlobalHydra.instance().config_loader().get_group_options("gains"))
         law_sections: dict[str, dict] = {}
+        where = _family_fidelities()
         for case in options.cases:
             own, own_meta = owns[case]
             case_law = check_component("controller", own["controller"], Controller)[0].name
@@ -273,7 +260,7 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
                 exp0 = dict(exp0, controller={"_target_": law} if law in plug
                             else exp0["controller"])
                 for family in options.families:
-                    for fid in _family_fidelities()[family]:
+                    for fid in where[family]:
                         if options.fidelities is not None and fid not in options.fidelities:
                             continue
                         exp = dict(exp0, fidelity=fid)
@@ -291,12 +278,10 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
                             continue
                         trivial = family != DISTURBANCE and _is_trivial(exp)
                         rows.append(Row(family, case, law, fid, exp, meta, trivial, OWN_IC))
-                        if family != DISTURBANCE or random_ic is None:
-                            continue
-                        for k in range(options.random_ics):  # the common random ICs
-                            rows.append(Row(family, case, law, fid,
-                                            dict(exp, ic=dict(random_ic, seed=k)),
-                                            meta, False, f"random_box:{k}"))
+                        if family == DISTURBANCE:  # and from the common random ICs
+                            rows += [Row(family, case, law, fid,
+                                         dict(exp, ic=dict(random_ic, seed=k)), meta, False,
+                                         f"random_box:{k}") for k in range(options.random_ics)]
     return rows, notes
 
 
@@ -343,9 +328,7 @@ def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
     counts["skipped"] += len(p.skipped)
     counts["planned"] += len(p.distinct)
     counts["done"] += len(p.skipped)
-    first: dict[str, int] = {}
-    for i, rid in enumerate(p.run_ids):
-        first.setdefault(rid, i)
+    first = {rid: i for i, rid in reversed(list(enumerate(p.run_ids)))}  # each id's first job
     pending = [first[rid] for rid in p.todo]
     for lo in range(0, len(pending), options.chunk):
         part = pending[lo:lo + options.chunk]
@@ -386,7 +369,7 @@ def run_study(store, options: Options = Options(), *, progress: Progress | None 
     from nhstab.store import Store
     from reports.robustness import DISTURBANCE, per_level_table
 
-    clock = Clock()
+    t0 = time.perf_counter()
     store = store if isinstance(store, Store) else Store(store)
     rows, notes = plan(options, store.root)
     sweep_id = study_sweep_id("robustness")
@@ -431,7 +414,7 @@ def run_study(store, options: Options = Options(), *, progress: Progress | None 
     from ..sweep import remove_leftovers
 
     remove_leftovers(store, "nhstab robustness")
-    result.seconds = clock.seconds
+    result.seconds = time.perf_counter() - t0
     return result
 
 
@@ -472,14 +455,11 @@ def _outcomes(store, ids: Sequence[str], horizon: float) -> tuple[dict[str, dict
 
 
 def _frame(rows: list[Row], keys: list[tuple], ids: list[str], status: dict) -> pd.DataFrame:
-    recs = []
-    for (r, level, seed), rid in zip(keys, ids, strict=True):
-        row, st = rows[r], status[rid]
-        recs.append({"run_id": rid, "family": row.family, "case": row.case, "law": row.law,
-                     "fidelity": row.fidelity, "ic": row.ic, "delta": level, "seed": seed,
-                     "valid": st["valid"], "reason": st["reason"], "success": st["success"],
-                     "status": st["status"], "settling_s": st["settling_s"],
-                     "trivial": row.trivial, **{k: st[k] for k in _PEAKS}})
+    """The per-run frame (:data:`FRAME_COLUMNS`): each run's row, level, seed and outcome."""
+    recs = [{"run_id": rid, "family": rows[r].family, "case": rows[r].case, "law": rows[r].law,
+             "fidelity": rows[r].fidelity, "ic": rows[r].ic, "delta": level, "seed": seed,
+             "trivial": rows[r].trivial, **status[rid]}
+            for (r, level, seed), rid in zip(keys, ids, strict=True)]
     return pd.DataFrame(recs, columns=list(FRAME_COLUMNS))
 
 
