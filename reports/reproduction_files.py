@@ -7,8 +7,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
+
+from nhstab.store import to_csv
 
 from ._cells import _flag
 from .page import write_page
@@ -24,15 +25,6 @@ from .tables import format_value, numeric_column
 __all__ = ["to_markdown", "write_table", "README_COLUMNS", "readme_markdown", "table_digest"]
 
 
-def _csv(table: pd.DataFrame) -> str:
-    """The CSV text of a table: floats at full precision, NaN and infinite values empty."""
-    out = table.copy()
-    for c in out.columns:
-        if pd.api.types.is_float_dtype(out[c].dtype):
-            out[c] = out[c].where(np.isfinite(out[c]), np.nan)
-    return out.to_csv(index=False, na_rep="", lineterminator="\n")
-
-
 def to_markdown(table: pd.DataFrame, columns: Sequence[str] | None = None) -> str:
     """The table as a GitHub Markdown pipe table (4 significant digits, "not settled", "—").
 
@@ -42,49 +34,33 @@ def to_markdown(table: pd.DataFrame, columns: Sequence[str] | None = None) -> st
     cols = list(table.columns if columns is None else columns)
     lines = ["| " + " | ".join(cols) + " |",
              "|" + "|".join("---:" if numeric_column(table, c) else "---" for c in cols) + "|"]
-    for _, r in table.iterrows():
-        cells = []
-        for c in cols:
-            v = r[c]
-            if c == "settling_s" and not _flag(r.get("settled")) and r.get("status") != "failed":
-                text = "not settled"
-            else:
-                text = format_value(c, v)
-            cells.append(text.replace("|", "\\|"))
-        lines.append("| " + " | ".join(cells) + " |")
+
+    def cell(r, c: str) -> str:
+        unsettled = c == "settling_s" and not _flag(r.get("settled")) \
+            and r.get("status") != "failed"
+        return ("not settled" if unsettled else format_value(c, r[c])).replace("|", "\\|")
+
+    lines += ["| " + " | ".join(cell(r, c) for c in cols) + " |" for _, r in table.iterrows()]
     return "\n".join(lines) + "\n"
 
 
 def write_table(table: pd.DataFrame, out_dir: str | Path,
                 claims: pd.DataFrame | None = None) -> tuple[Path, Path]:
-    """Write ``reproduction.csv`` and ``reproduction.md`` into ``out_dir`` (with ``claims``,
-    also :data:`ROBUSTNESS_CSV`, and its table below the other in the Markdown).
+    """Write ``reproduction.csv`` and ``reproduction.md`` of a :func:`reproduction_table` into
+    ``out_dir`` (created if absent) and return their paths; with ``claims``
+    (:func:`robustness_claims`) also :data:`ROBUSTNESS_CSV` and its table below the other in
+    the Markdown, without them a stale :data:`ROBUSTNESS_CSV` is removed.
 
-    CSV: every value at full precision (a float round-trips exactly), an empty cell for a
-    run that did not settle and for NaN or infinite values (notes §6); ``settled``,
-    ``counted`` and ``trivial_ic`` as ``True``/``False``. Markdown: the same rows for reading.
-
-    Parameters
-    ----------
-    table : pandas.DataFrame
-        A :func:`reproduction_table`.
-    out_dir : str or pathlib.Path
-        Directory (created if absent).
-    claims : pandas.DataFrame, optional
-        :func:`robustness_claims`; without it a stale :data:`ROBUSTNESS_CSV` is removed.
-
-    Returns
-    -------
-    (pathlib.Path, pathlib.Path)
-        The CSV and Markdown paths.
-    """
+    CSV (:func:`nhstab.store.to_csv`): every value at full precision (a float round-trips
+    exactly), an empty cell for a run that did not settle and for NaN or infinite values
+    (notes §6); booleans as ``True``/``False``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     csv_path, md_path = out / "reproduction.csv", out / "reproduction.md"
-    write_page(csv_path, _csv(table))
+    write_page(csv_path, to_csv(table))
     md = to_markdown(table)
     if claims is not None and len(claims):
-        write_page(out / ROBUSTNESS_CSV, _csv(claims))
+        write_page(out / ROBUSTNESS_CSV, to_csv(claims))
         md += ("\n## The thesis's robustness statements (docs/robustness.md, criterion v2)\n\n"
                + "".join(f"- {line}\n" for line in robustness_lines(claims)) + "\n"
                + to_markdown(claims))
@@ -100,18 +76,11 @@ README_COLUMNS = (*KEY_COLUMNS, "adaptation", "disturbance", "counted", "final_n
 
 
 def readme_markdown(table: pd.DataFrame, claims: pd.DataFrame | None = None) -> str:
-    """What the README shows of a reproduction: the summary as a list, then the table's
-    :data:`README_COLUMNS` (``tools/readme_table.py`` writes it; a test compares it with what
-    ``nhstab reproduce`` produces now); with ``claims``, then the robustness statements' lines and
-    table.
-
-    Parameters
-    ----------
-    table : pandas.DataFrame
-        A :func:`reproduction_table`, or ``reproduction.csv`` read back with pandas.
-    claims : pandas.DataFrame, optional
-        :func:`robustness_claims`, or :data:`ROBUSTNESS_CSV` read back with pandas.
-    """
+    """What the README shows of a reproduction (a :func:`reproduction_table` or its CSV read
+    back): the summary as a list, then the table's :data:`README_COLUMNS`
+    (``tools/readme_table.py`` writes it; a test compares it with what ``nhstab reproduce``
+    produces now); with ``claims`` (:func:`robustness_claims` or its CSV), then the robustness
+    statements' lines and table."""
     summary = "\n".join(f"- {line}" for line in summary_lines(table))
     out = f"{summary}\n\n{to_markdown(table, README_COLUMNS)}"
     if claims is not None and len(claims):

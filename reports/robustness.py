@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from itertools import takewhile
 
 import pandas as pd
 
@@ -26,7 +27,7 @@ __all__ = ["FAILS_NOMINALLY", "TRIVIAL", "Level", "levels_of", "margin", "margin
            "THESIS_WORDS", "statement_of", "ROBUST_MARGIN", "ROBUST_ALPHA", "ULTIMATE_BOUND",
            "TAIL", "ABSOLUTE_EPS_REL", "DISTURBANCE_SOURCE", "OWN_IC", "succeeds", "min_draws",
            "Judgement", "judge", "judged_rows", "JUDGED_COLUMNS", "GROUP_KEYS", "INPUT_GAIN",
-           "BELIEF", "DISTURBANCE", "per_level_table"]
+           "BELIEF", "DISTURBANCE", "FAMILIES", "per_level_table"]
 
 #: the row's nominal run (δ = 0) does not succeed: no level above it is meaningful
 FAILS_NOMINALLY = "fails nominally"
@@ -35,6 +36,8 @@ TRIVIAL = "trivial"
 
 #: the families of a study (the ``family`` column of its per-run frame; docs/robustness.md)
 BELIEF, INPUT_GAIN, DISTURBANCE = "belief", "input_gain", "disturbance"
+#: the families in the report's order
+FAMILIES = (BELIEF, INPUT_GAIN, DISTURBANCE)
 #: what one row of a study's margin table is
 GROUP_KEYS = ("family", "case", "law", "fidelity", "ic")
 
@@ -157,12 +160,8 @@ def margin(levels: Sequence[Level], *, trivial: bool = False,
     nominal = levels[0]
     if nominal.n == 0 or nominal.successes < nominal.n:
         return FAILS_NOMINALLY
-    best = 0.0
-    for lv in levels[1:]:
-        if lv.n == 0 or not lv.lo >= threshold:
-            break
-        best = lv.delta
-    return best
+    kept = list(takewhile(lambda lv: lv.n > 0 and lv.lo >= threshold, levels[1:]))
+    return kept[-1].delta if kept else 0.0
 
 
 def deterministic_margin(levels: Sequence[Level]) -> float | str:
@@ -173,12 +172,9 @@ def deterministic_margin(levels: Sequence[Level]) -> float | str:
     levels = sorted(levels, key=lambda lv: lv.delta)
     if not levels:
         raise ValueError("robustness: a margin needs at least one level")
-    best: float | str = FAILS_NOMINALLY  # a grid without 0: the smallest level stands for it
-    for lv in levels:
-        if lv.n == 0 or lv.successes < lv.n:
-            break
-        best = lv.delta
-    return best
+    # a grid without 0: the smallest level stands for it
+    kept = list(takewhile(lambda lv: lv.n > 0 and lv.successes == lv.n, levels))
+    return kept[-1].delta if kept else FAILS_NOMINALLY
 
 
 def censored(m: float | str, levels: Sequence[Level]) -> bool:
@@ -213,7 +209,7 @@ def margin_table(runs: pd.DataFrame, by: Sequence[str], *, trivial: pd.Series | 
     rows = []
     for key, g in runs.groupby(list(by), sort=True, dropna=False):
         key = key if isinstance(key, tuple) else (key,)
-        lv = levels_of(g["delta"], g["success"], g["valid"] if "valid" in g else None, level)
+        lv = levels_of(g["delta"], g["success"], g.get("valid"), level)
         label = key if len(key) > 1 else key[0]  # how a Series indexed by the groups names it
         triv = trivial is not None and bool(trivial.get(label, False))
         row = dict(zip(by, key, strict=True))
@@ -283,18 +279,10 @@ def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
     frame (own and random) from which the undisturbed run succeeds — is at least
     :data:`ROBUST_ALPHA`. The statement holds when its word says what the criterion finds.
 
-    Parameters
-    ----------
-    runs : pandas.DataFrame
-        A study's per-run frame: ``family``, ``case``, ``law``, ``fidelity``, ``delta``,
-        ``success``, optionally ``valid`` (a rejected draw is counted, not scored), ``trivial``
-        and ``ic`` (default: every run from the case's own IC). Rows of other cases, laws and
-        fidelities are ignored; cases of the statement absent from the frame are not judged.
-
-    Raises
-    ------
-    ValueError
-        If the frame lacks the statement's input-gain or disturbance runs.
+    ``runs``: a study's per-run frame (``family``, ``case``, ``law``, ``fidelity``, ``delta``,
+    ``success``, optionally ``valid``, ``trivial`` and ``ic``); rows of other cases, laws and
+    fidelities are ignored, cases absent from it are not judged. A ValueError if it lacks the
+    statement's input-gain or disturbance runs.
     """
     st = statement
     gains = _thesis_rows(runs, INPUT_GAIN, st.cases, st.law)
@@ -304,7 +292,7 @@ def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
         g = gains[gains["case"] == case]
         if g.empty:
             continue
-        lv = levels_of(g["delta"], g["success"], g["valid"] if "valid" in g else None, level)
+        lv = levels_of(g["delta"], g["success"], g.get("valid"), level)
         grid |= {x.delta for x in lv}
         draws = max(draws, max((x.n for x in lv if x.delta > 0), default=0))
         trivial = "trivial" in g and bool(g["trivial"].fillna(False).astype(bool).any())
@@ -316,7 +304,7 @@ def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
     dist = _thesis_rows(runs, DISTURBANCE, st.cases, st.law)
     per_ic, fails, agrid = [], [], set()
     for (case, ic), g in dist.assign(_ic=_ic(dist)).groupby(["case", "_ic"], sort=False):
-        lv = levels_of(g["delta"], g["success"], g["valid"] if "valid" in g else None, level)
+        lv = levels_of(g["delta"], g["success"], g.get("valid"), level)
         agrid |= {x.delta for x in lv}
         m = deterministic_margin(lv)
         if m == FAILS_NOMINALLY:
@@ -405,13 +393,10 @@ def judged_rows(runs: pd.DataFrame) -> pd.DataFrame:
 
 
 def per_level_table(runs: pd.DataFrame) -> pd.DataFrame:
-    """The per-level table of a per-run frame: one row per family, case, law, fidelity and IC
-    with the margin, ``margin_censored`` (a margin at the top of the grid: "≥ δmax"), per
-    level the success rate, its Clopper–Pearson 95 % bounds, the valid and rejected counts
-    (:func:`reports.robustness.margin_table`; the disturbance family's levels are single
-    deterministic runs, :func:`reports.robustness.deterministic_margin`), the runs it took
-    and the thesis's word where the thesis has one (the case's own law; thesis §4.2.1,
-    §5.1.2, §5.1.3) with the statement's section."""
+    """The per-level table of a per-run frame: :func:`margin_table` per :data:`GROUP_KEYS`
+    (the disturbance family's by :func:`deterministic_margin`), the runs it took and the
+    thesis's word where the thesis has one (:func:`statement_of`) with the statement's
+    section."""
     keys = list(GROUP_KEYS)
     if runs.empty:
         return pd.DataFrame(columns=[*keys, "margin", "margin_censored", "thesis_word",

@@ -37,6 +37,7 @@ from .robustness import (
     DISTURBANCE,
     DISTURBANCE_SOURCE,
     FAILS_NOMINALLY,
+    FAMILIES,
     INPUT_GAIN,
     OWN_IC,
     ROBUST_ALPHA,
@@ -81,7 +82,6 @@ FAMILY_TEXT = {
                   " One deterministic run per case, law, IC and α; the ICs are each case's own"
                   " and the common random ICs (ic=random_box)."),
 }
-_FAMILY_ORDER = (BELIEF, INPUT_GAIN, DISTURBANCE)
 _CASES = tuple(F.THESIS_FIGURES)  # the thesis's order
 _FID_STYLE = {"thesis": "-", "chained": "--", "physical": ":"}
 _QUANTILES = (0.1, 0.5, 0.9)
@@ -111,7 +111,7 @@ def _check(runs: pd.DataFrame) -> pd.DataFrame:
 
 def _families(df: pd.DataFrame) -> list[str]:
     have = list(dict.fromkeys(df["family"].astype(str)))
-    return [f for f in _FAMILY_ORDER if f in have] + [f for f in have if f not in _FAMILY_ORDER]
+    return [f for f in FAMILIES if f in have] + [f for f in have if f not in FAMILIES]
 
 
 def _table(df: pd.DataFrame) -> pd.DataFrame:
@@ -370,40 +370,16 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
            command: str = "nhstab robustness", filename: str = "robustness.html",
            provenance: pd.DataFrame | None = None, threshold: float = 0.95,
            figure_cache: str | Path | None = None) -> Path:
-    """Write the robustness report of a study's per-run frame.
+    """Write the robustness report of a study's per-run frame ``runs`` (the columns
+    :data:`REQUIRED`, optionally ``trivial`` and ``reason``) as ``out_dir/filename`` and return
+    its path; a ValueError if a required column is missing or ``runs`` is empty.
 
-    Parameters
-    ----------
-    runs : pandas.DataFrame
-        One row per run with the columns :data:`REQUIRED` (``run_study``'s frame); a
-        ``trivial`` column marks the rows whose IC is the origin and that nothing moves; a
-        ``reason`` column says why a draw was rejected (``valid`` False).
-    out_dir : str or pathlib.Path
-        Directory of the report (created if absent).
-    title, command : str
-        Page title; the command that made the study, for the provenance block.
-    filename : str
-        The HTML file's name in ``out_dir`` (default ``robustness.html``).
-    provenance : pandas.DataFrame, optional
-        The runs' stored rows (``Store.load_runs``), whose version, source hash and git SHA
-        the provenance block counts; default the per-run frame itself.
-    threshold : float
-        The margin's lower-bound threshold (docs/robustness.md: 0.95).
-    figure_cache : str or pathlib.Path, optional
-        A directory where each figure is kept under a key of exactly what it is drawn from
-        (:mod:`reports.figure_cache`) and reused while that is unchanged (a repeated or
-        resumed study draws nothing again); entries this report did not use are removed.
-        Default: no cache, every figure drawn.
-
-    Returns
-    -------
-    pathlib.Path
-        The report's path.
-
-    Raises
-    ------
-    ValueError
-        If a required column is missing or ``runs`` is empty.
+    ``command`` goes in the provenance block, which counts the version, source hash and git
+    SHA of ``provenance`` (the runs' stored rows; default ``runs``). ``threshold``: the
+    margin's lower-bound threshold (docs/robustness.md: 0.95). ``figure_cache``: a directory
+    where each figure is kept under a key of exactly what it is drawn from
+    (:mod:`reports.figure_cache`) and reused while that is unchanged; entries this report did
+    not use are removed (None: every figure drawn).
     """
     df = _check(runs)
     table = _table(df)
@@ -412,6 +388,7 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
     families = []
     for fam in _families(df):
         name, symbol, what = FAMILY_TEXT.get(fam, (fam, _symbol(fam), ""))
+        slug = re.sub(r"[^A-Za-z0-9_-]", "-", fam)
         sub = df[df["family"] == fam]
         fid = ", ".join(dict.fromkeys(sub["fidelity"].astype(str)))
         n = int(sub[sub["valid"]].groupby(["case", "law", "fidelity", "ic", "delta"]).size()
@@ -422,7 +399,7 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
                 f"shaded: the exact (Clopper–Pearson) 95% interval of each level of more than"
                 f" one run; dashed grey: {threshold:g}, which every level's lower bound must"
                 f" reach up to the margin")
-        sec = Section(f"family-{re.sub(r'[^A-Za-z0-9_-]', '-', fam)}", f"{name} ({fid})",
+        sec = Section(f"family-{slug}", f"{name} ({fid})",
                        note=(f"{what} {len(sub)} run{'s' * (len(sub) != 1)}, at most {n} valid"
                              f" draw{'s' * (n != 1)} per level and IC."
                              + _few_draws(n, fam) + _rejections(sub)).strip())
@@ -441,7 +418,7 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
             f"{name}: settling time of the successful runs against {symbol}: median (line)"
             " and 10–90% band (shaded); levels where no run succeeded are not drawn."))
         families.append({"section": sec, "table": family_table(df, table, fam),
-                         "id": f"margin-{re.sub(r'[^A-Za-z0-9_-]', '-', fam)}", "name": name})
+                         "id": f"margin-{slug}", "name": name})
     cache.prune()
     judged = _judged(df)
     prov = provenance if provenance is not None else df
