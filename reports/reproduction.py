@@ -121,18 +121,8 @@ _PHRASES = {
 
 
 def passes(row: Mapping) -> bool:
-    """The claim test: the run settled and ``settling_s <= claimed_settling_s``.
-
-    Parameters
-    ----------
-    row : mapping
-        Needs ``settled``, ``settling_s`` and ``claimed_settling_s``.
-
-    Returns
-    -------
-    bool
-        False when the run did not settle or either time is missing.
-    """
+    """The claim test of a row (``settled``, ``settling_s``, ``claimed_settling_s``): the run
+    settled and ``settling_s <= claimed_settling_s`` (False when either time is missing)."""
     if not _flag(row.get("settled")):
         return False
     s, c = row.get("settling_s"), row.get("claimed_settling_s")
@@ -144,29 +134,14 @@ def passes(row: Mapping) -> bool:
 
 def verdict(row: Mapping, thesis: Mapping | None = None,
             chained: Mapping | None = None) -> str:
-    """The verdict of one row by the rules of the module docstring, in their order.
+    """The verdict of one row (one of :data:`VERDICTS`) by the rules of the module docstring,
+    in their order; a ValueError if its ``fidelity`` is not one of ``nhstab.FIDELITIES``.
 
-    Parameters
-    ----------
-    row : mapping
-        A run's values: ``status``, ``controller``, ``fidelity``, ``settled``, ``settling_s``,
-        ``claimed_settling_s`` and optionally ``no_claim_reason`` (a pandas Series or a dict).
-    thesis : mapping, optional
-        The same case's, law's and adaptation's ``thesis`` row from the same IC mapping as
-        ``row`` (for a ``physical`` row: from the chart IC). Read for ``chained`` and
-        ``physical`` rows; None when there is no such row.
-    chained : mapping, optional
-        For a ``physical`` row: the ``chained`` row from the chart IC. None when there is none.
-
-    Returns
-    -------
-    str
-        One of :data:`VERDICTS`.
-
-    Raises
-    ------
-    ValueError
-        If ``fidelity`` is not one of ``nhstab.FIDELITIES``.
+    ``row``: a run's ``status``, ``controller``, ``fidelity``, ``settled``, ``settling_s``,
+    ``claimed_settling_s`` and optionally ``no_claim_reason``. ``thesis``: the same case's,
+    law's and adaptation's ``thesis`` row from the same IC mapping (for a ``physical`` row:
+    from the chart IC); ``chained``: for a ``physical`` row, the ``chained`` row from the chart
+    IC (None: there is no such row).
     """
     status = row.get("status")
     if status in STATUS_OUTCOME:
@@ -263,28 +238,14 @@ _DERIVED = ("verdict", "counted", "note", NO_CLAIM_REASON)
 
 
 def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
-    """The reproduction table (columns :data:`COLUMNS`) of a set of stored runs.
+    """The reproduction table (columns :data:`COLUMNS`) of ``runs``, one row per reproduction
+    job (``Store.load_runs`` rows holding every column of :data:`COLUMNS` but the derived
+    ones; ``no_claim_reason`` optional; ``ic_mapping`` may be :data:`SAME_IC`).
 
-    Parameters
-    ----------
-    runs : pandas.DataFrame
-        One row per reproduction job (``Store.load_runs`` rows; two jobs may be one stored
-        run): the thesis cases at each fidelity and IC mapping and the added law from the same
-        ICs. Must hold every column of :data:`COLUMNS` but ``verdict``, ``counted`` and
-        ``note``; may hold ``no_claim_reason`` (text; empty where the claim applies).
-        ``ic_mapping`` may be :data:`SAME_IC`.
-
-    Returns
-    -------
-    pandas.DataFrame
-        One row per (case, controller, fidelity, ic_mapping, adaptation), ordered by case (the
-        thesis's order), law (thesis law first), adaptation, mapping (positional, both,
-        chart) and fidelity, so that each compared pair is adjacent.
-
-    Raises
-    ------
-    ValueError
-        If a column is missing or two runs share one row's key.
+    One row per (case, controller, fidelity, ic_mapping, adaptation), ordered by case (the
+    thesis's order), law (thesis law first), adaptation, mapping (positional, both, chart) and
+    fidelity, so that each compared pair is adjacent. A ValueError if a column is missing or
+    two runs share one row's key.
     """
     need = [c for c in COLUMNS if c not in _DERIVED]
     missing = [c for c in need if c not in runs.columns]
@@ -316,13 +277,11 @@ def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
             ref[(k[0], k[1], k[4], k[2], m)] = r
     verdicts = []
     for k, (_, r) in zip(keys, df.iterrows(), strict=True):
-        if r["fidelity"] == "physical":
-            th, ch = ref.get((k[0], k[1], k[4], "thesis", "chart")), ref.get(
-                (k[0], k[1], k[4], "chained", "chart"))
-        else:
-            m = "positional" if k[3] == SAME_IC else k[3]
-            th, ch = ref.get((k[0], k[1], k[4], "thesis", m)), None
-        verdicts.append(verdict(r, th, ch))
+        physical = r["fidelity"] == "physical"
+        m = "chart" if physical else "positional" if k[3] == SAME_IC else k[3]
+        verdicts.append(verdict(r, ref.get((k[0], k[1], k[4], "thesis", m)),
+                                ref.get((k[0], k[1], k[4], "chained", "chart")) if physical
+                                else None))
     df["verdict"] = verdicts
     df["counted"] = [_counted(r) for _, r in df.iterrows()]
     df["note"] = [_note(r) for _, r in df.iterrows()]
@@ -450,22 +409,10 @@ def _added_law_line(law: str, rows: pd.DataFrame) -> str:
 
 
 def summary_lines(table: pd.DataFrame) -> list[str]:
-    """The summary of a reproduction table in plain language, ordered by fidelity.
-
-    Counts *cases* (the counted rows, one per case and fidelity), names the cases behind each
-    verdict, says what happened to runs that start at the origin, then the uncounted rows and
-    the added law (distinct runs counted once).
-
-    Parameters
-    ----------
-    table : pandas.DataFrame
-        A :func:`reproduction_table` (or its CSV read back).
-
-    Returns
-    -------
-    list of str
-        One sentence per fidelity level, then the uncounted rows, then one per added law.
-    """
+    """The summary of a :func:`reproduction_table` (or its CSV read back) in plain language:
+    one sentence per fidelity counting *cases* (the counted rows), naming the cases behind each
+    verdict and what happened to runs that start at the origin; then the uncounted rows; then
+    one per added law (distinct runs counted once)."""
     counted = _counted_rows(table)
     lines = [_fidelity_line(fid, counted[counted["fidelity"] == fid])
              for fid in nhstab.FIDELITIES if (counted["fidelity"] == fid).any()]
@@ -490,32 +437,18 @@ ROBUSTNESS_CSV = "robustness_claims.csv"
 
 
 def robustness_claims(study_runs: pd.DataFrame) -> pd.DataFrame:
-    """One judged row per thesis robustness statement (thesis §4.2.1, §5.1.2, §5.1.3): its
-    word against docs/robustness.md's criterion v2 at ``thesis`` fidelity over the statement's
-    cases and ICs, verdict :data:`HOLDS` when the word says what the criterion finds, else
-    :data:`FAILS` (columns :data:`ROBUSTNESS_COLUMNS`).
-
-    Parameters
-    ----------
-    study_runs : pandas.DataFrame
-        A robustness study's per-run frame with the input-gain family and the disturbance
-        family of each case's own law at ``thesis`` fidelity
-        (:func:`reports.robustness.judge` says what it reads).
-    """
+    """One judged row per thesis robustness statement (thesis §4.2.1, §5.1.2, §5.1.3) of a
+    robustness study's per-run frame (:func:`reports.robustness.judge` says what it reads):
+    verdict :data:`HOLDS` when the word says what criterion v2 finds, else :data:`FAILS`
+    (columns :data:`ROBUSTNESS_COLUMNS`)."""
     j = judged_rows(study_runs)
     j["holds"] = [HOLDS if h else FAILS for h in j["holds"]]
     return j.rename(columns={"holds": "verdict"})[list(ROBUSTNESS_COLUMNS)]
 
 
 def robustness_lines(claims: pd.DataFrame) -> list[str]:
-    """The robustness statements in plain language: how many hold, what was applied, and
-    what the criterion found for each.
-
-    Parameters
-    ----------
-    claims : pandas.DataFrame
-        :func:`robustness_claims` (or its CSV read back).
-    """
+    """:func:`robustness_claims` (or its CSV read back) in plain language: how many hold,
+    what was applied, and what the criterion found for each."""
     if claims.empty:
         return []
     holds = claims[claims["verdict"] == HOLDS]

@@ -5,6 +5,7 @@ what it is drawn from is unchanged."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 from collections.abc import Sequence
@@ -109,21 +110,18 @@ def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: Figures
         rows["case"], rows["ic_mapping"] = case, mine["ic_mapping"].to_numpy()
         summary = table[table["case"] == case]
         key = cache.key("case-section", str(case), summary, rows, max_points)
-        hit = cache.get(key)
-        if hit is not None:
-            sections.append(_replay(hit, figs))
-            continue
-        rec = _Recording(figs)  # what this section draws, kept for the cache
-        sec = _case_section(case, rows, summary, store, rec, max_points)
-        sections.append(sec)
-        cache.put(key, {"id": sec.id, "title": sec.title, "note": sec.note,
-                        "skipped": sec.skipped, "figures": rec.made})
+        part = cache.get(key)
+        if part is None:
+            part = _case_section(case, rows, summary, store, max_points)
+            cache.put(key, part)
+        sections.append(_replay(part, figs))
     return sections
 
 
-def _case_section(case, rows: pd.DataFrame, summary: pd.DataFrame, store, rec: _Recording,
-                  max_points: int) -> Section:
-    """One case's section (:func:`_case_sections`) from its runs and its table rows."""
+def _case_section(case, rows: pd.DataFrame, summary: pd.DataFrame, store,
+                  max_points: int) -> dict:
+    """One case's section (:func:`_case_sections`) from its runs and its table rows, as the
+    cache keeps it: its figures' SVG, caption and thesis figure, not yet numbered."""
     sec = Section(f"case-{re.sub(r'[^A-Za-z0-9-]', '-', str(case))}", f"Case {case}")
     adapt = (rows["adaptation"].fillna("").astype(str) if "adaptation" in rows.columns
              else pd.Series("", index=rows.index))
@@ -132,9 +130,9 @@ def _case_section(case, rows: pd.DataFrame, summary: pd.DataFrame, store, rec: _
     groups = _curve_groups(_shown_rows(rows, law_rows, adapt), store, sec)
     sec.note = _case_note(law_rows, summary)
     if groups:
-        sec.figures += _overlay_figures(case, groups, several, rec, max_points)
-    sec.figures += _estimate_figures(case, law_rows, adapt, store, rec, max_points)
-    return sec
+        sec.figures += _overlay_figures(case, groups, several, max_points)
+    sec.figures += _estimate_figures(case, law_rows, adapt, store, max_points)
+    return dataclasses.asdict(sec)
 
 
 def _shown_rows(rows: pd.DataFrame, law_rows: pd.DataFrame, adapt: pd.Series) -> pd.DataFrame:
@@ -191,8 +189,7 @@ def _case_note(law_rows: pd.DataFrame, summary: pd.DataFrame) -> str:
     return note
 
 
-def _overlay_figures(case, groups: list[list], several: bool, rec: _Recording,
-                     max_points: int) -> list:
+def _overlay_figures(case, groups: list[list], several: bool, max_points: int) -> list:
     """The overlay of ‖x‖∞, x₅ and v₂, and a chattering v₂'s envelope figure."""
     pairs = [(_merged_label(g[0]) + (", leakage estimator" if several and g[0][0].get(
         "controller") not in ADDED_LAWS else ""), g[1]) for g in groups]
@@ -213,11 +210,11 @@ def _overlay_figures(case, groups: list[list], several: bool, rec: _Recording,
                          if len(g[0]) > 1)
                + " (x₁ … x₄ obey the same equations with and without w; every channel"
                " of every run is one nhstab report away.)")
-    out = [rec.make(F.overlay_figure(pairs, channels, styles=styles, band=bands,
-                                     max_points=max_points),
-                    caption, ", ".join(r for r in refs if r) or None)]
+    out = [_figure(F.overlay_figure(pairs, channels, styles=styles, band=bands,
+                                    max_points=max_points),
+                   caption, ", ".join(r for r in refs if r) or None)]
     if chatter:
-        out.append(rec.make(
+        out.append(_figure(
             F.envelope_figure(pairs, "v2", styles=styles),
             f"Case {case}: the input v₂ switches faster than a line can show, so"
             " (a) draws each run as its envelope (shaded: min–max per bin) and its"
@@ -227,7 +224,7 @@ def _overlay_figures(case, groups: list[list], several: bool, rec: _Recording,
 
 
 def _estimate_figures(case, law_rows: pd.DataFrame, adapt: pd.Series, store,
-                      rec: _Recording, max_points: int) -> list:
+                      max_points: int) -> list:
     """Fig. 5.13: the estimates under each adaptation, at thesis fidelity (notes §4), where
     two adaptations ran."""
     est = law_rows[(law_rows["fidelity"] == "thesis") & (law_rows["ic_mapping"] != "chart")]
@@ -244,7 +241,7 @@ def _estimate_figures(case, law_rows: pd.DataFrame, adapt: pd.Series, store,
     lo = t_end / 2
     rms = "; ".join(f"{lab.split(', ')[-1]}: " + ", ".join(
         f"{_rms_error(tr, f'd{i}', lo, t_end):.2g}" for i in (1, 2, 3)) for lab, tr in dp)
-    return [rec.make(
+    return [_figure(
         F.disturbance_figure(dp, max_points=max_points),
         "Injected disturbances and their estimates at thesis fidelity under each"
         " estimator (leakage: causal, counted; oracle: the thesis's literal,"
@@ -254,15 +251,9 @@ def _estimate_figures(case, law_rows: pd.DataFrame, adapt: pd.Series, store,
         F.THESIS_FIGURES.get(str(case), {}).get("disturbance"))]
 
 
-class _Recording:
-    """A :class:`Figures` that also keeps what each figure was made from (for the cache)."""
-
-    def __init__(self, figs: Figures) -> None:
-        self.figs, self.made = figs, []
-
-    def make(self, svg: str, caption: str, thesis: str | None = None) -> dict:
-        self.made.append({"svg": svg, "caption": caption, "thesis": thesis})
-        return self.figs.make(svg, caption, thesis)
+def _figure(svg: str, caption: str, thesis: str | None = None) -> dict:
+    """A figure as drawn, numbered by :func:`_replay` (and kept so by the cache)."""
+    return {"svg": svg, "caption": caption, "thesis": thesis}
 
 
 def _replay(part: dict, figs: Figures) -> Section:
@@ -276,32 +267,14 @@ def build_reproduction_report(store, table: pd.DataFrame, run_ids: Sequence[str]
                               command: str, out_path: str | Path,
                               claims: pd.DataFrame | None = None,
                               figure_cache: str | Path | None = None) -> Path:
-    """Write the reproduction report: verdict table, generated summary, per-case figures.
+    """Write the reproduction report to ``out_path`` and return it: the verdict table
+    (:func:`reports.reproduction.reproduction_table` of the stored runs ``run_ids``), the
+    generated summary, the per-case figures and, with ``claims``
+    (:func:`reports.reproduction.robustness_claims`), the judged robustness words.
 
-    Parameters
-    ----------
-    store : nhstab.store.Store
-        The results store holding the runs (read only).
-    table : pandas.DataFrame
-        :func:`reports.reproduction.reproduction_table` of those runs.
-    run_ids : sequence of str
-        The runs the table was made from (figures and provenance).
-    command : str
-        The command that made the report.
-    out_path : str or pathlib.Path
-        The HTML file to write.
-    claims : pandas.DataFrame, optional
-        :func:`reports.reproduction.robustness_claims`: the thesis's robustness words,
-        judged, shown in a table of their own.
-    figure_cache : str or pathlib.Path, optional
-        A directory of sections drawn before (:mod:`reports.figure_cache`): a section whose
-        runs, rows and renderer are unchanged is taken from it, not drawn; entries this page
-        does not use are removed. None: draw everything.
-
-    Returns
-    -------
-    pathlib.Path
-        ``out_path``.
+    ``figure_cache``: a directory of sections drawn before (:mod:`reports.figure_cache`): a
+    section whose runs, rows and renderer are unchanged is taken from it, not drawn; entries
+    this page does not use are removed (None: draw everything).
     """
     runs = load_runs(store, run_ids)
     figs = Figures()
