@@ -196,12 +196,14 @@ def _origin_note(row: Mapping) -> str:
     return f"starts at the origin and is pushed out of the settling band{by}"
 
 
+def _causal(row: Mapping) -> bool:
+    """The row's law runs without an estimator or with the causal one (notes §4)."""
+    return _text(row.get("adaptation")) in ("", _ADAPTATION_ORDER[0])
+
+
 def _counted(row: Mapping) -> bool:
     """The row the summary counts for its case at its fidelity (module docstring)."""
-    if row.get("controller") in ADDED_LAWS:
-        return False
-    adaptation = _text(row.get("adaptation"))
-    if adaptation not in ("", _ADAPTATION_ORDER[0]):
+    if row.get("controller") in ADDED_LAWS or not _causal(row):
         return False
     mapping = _text(row.get("ic_mapping"))
     return mapping == "chart" if row.get("fidelity") == "physical" else mapping in (
@@ -219,7 +221,7 @@ def _note(row: Mapping) -> str:
         parts.append("reference for chained and physical from the chart IC")
     elif mapping == "chart" and fidelity == "chained":
         parts.append("same IC and inputs as physical")
-    if _text(row.get("adaptation")) not in ("", _ADAPTATION_ORDER[0]):
+    if not _causal(row):
         parts.append(f"{row.get('adaptation')} estimator (non-causal, notes §4)")
     if _flag(row.get("trivial_ic")):
         parts.append(_origin_note(row))
@@ -350,13 +352,14 @@ def _fidelity_line(fid: str, rows: pd.DataFrame) -> str:
 
 
 def _reference_lines(table: pd.DataFrame) -> list[str]:
-    law = table[~table["controller"].isin(ADDED_LAWS) & ~table["counted"].astype(bool)]
+    """The uncounted rows of the thesis law: the chart IC's references, the rows standing for
+    both mappings and each non-causal estimator's rows."""
+    law = ~table["controller"].isin(ADDED_LAWS)
+    causal = table["adaptation"].fillna("").isin(["", _ADAPTATION_ORDER[0]])
+    at_thesis = law & causal & (table["fidelity"] == "thesis")
+    ref = table[at_thesis & (table["ic_mapping"] == "chart") & ~table["counted"].astype(bool)]
+    same = table[at_thesis & (table["ic_mapping"] == SAME_IC)]
     lines = []
-    ref = law[(law["fidelity"] == "thesis") & (law["ic_mapping"] == "chart")
-              & law["adaptation"].fillna("").isin(["", _ADAPTATION_ORDER[0]])]
-    same = table[(table["ic_mapping"] == SAME_IC) & (table["fidelity"] == "thesis")
-                 & ~table["controller"].isin(ADDED_LAWS)
-                 & table["adaptation"].fillna("").isin(["", _ADAPTATION_ORDER[0]])]
     if len(ref) or len(same):
         parts = []
         ref = ref[ref["verdict"].isin(JUDGED)]
@@ -372,8 +375,8 @@ def _reference_lines(table: pd.DataFrame) -> list[str]:
             parts.append(f"in {_and(cases)} both IC mappings give the same chained state, so"
                          f" one row stands for both")
         lines.append("Not counted: " + "; ".join(parts) + ".")
-    other = law[~law["adaptation"].fillna("").isin(["", _ADAPTATION_ORDER[0]])]
-    for (case, adaptation), rows in other.groupby(["case", "adaptation"], sort=False):
+    for (case, adaptation), rows in table[law & ~causal].groupby(["case", "adaptation"],
+                                                                  sort=False):
         per = "; ".join(f"{r['fidelity']}" + (f" ({r['ic_mapping']} IC)"
                                               if r["fidelity"] != "physical" else "")
                         + f": {r['verdict']}" for _, r in rows.iterrows())

@@ -84,7 +84,7 @@ def _rms_error(traj: pd.DataFrame, ch: str, lo: float, hi: float) -> float:
 
 
 def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: Figures,
-                   max_points: int, cache: FigureCache | None = None) -> list[Section]:
+                   max_points: int, cache: FigureCache) -> list[Section]:
     """Per case: the thesis law at each fidelity — chained also from the chart IC, the IC of
     physical (dash-dot) — overlaid with sigma_process from the same IC (dashed): ‖x‖∞, x₅ and
     v₂; a chattering v₂ as envelope and mean with a zoomed inset; where two adaptations ran,
@@ -93,10 +93,9 @@ def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: Figures
 
     Kept to about 30 axes for the whole page (matplotlib spends ~0.1 s of CPU per axes,
     mostly on ticks): the other channels, surfaces and arm of each run are one
-    ``nhstab report`` away. With a ``cache`` a case's section is drawn only when what it
-    is drawn from changed (:mod:`reports.figure_cache`).
+    ``nhstab report`` away. A case's section is drawn only when what it is drawn from changed
+    (:mod:`reports.figure_cache`).
     """
-    cache = cache if cache is not None else FigureCache(None)
     sections = []
     by_id = runs.drop_duplicates("run_id").set_index("run_id", drop=False)
     for case in dict.fromkeys(table["case"]):

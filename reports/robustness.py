@@ -302,8 +302,9 @@ def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
         raise ValueError(f"robustness: no input-gain runs of {st.section} from its own ICs")
     d, d_cens, d_by = _smallest(per_case)
     dist = _thesis_rows(runs, DISTURBANCE, st.cases, st.law)
+    dist = dist.assign(_ic=_ic(dist))
     per_ic, fails, agrid = [], [], set()
-    for (case, ic), g in dist.assign(_ic=_ic(dist)).groupby(["case", "_ic"], sort=False):
+    for (case, ic), g in dist.groupby(["case", "_ic"], sort=False):
         lv = levels_of(g["delta"], g["success"], g.get("valid"), level)
         agrid |= {x.delta for x in lv}
         m = deterministic_margin(lv)
@@ -312,7 +313,7 @@ def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
             continue
         per_ic.append((f"{case} {ic}", m, censored(m, lv)))
     a, a_cens, a_by = _smallest(per_ic) if per_ic else (FAILS_NOMINALLY, False, "")
-    ics = int(dist.assign(_ic=_ic(dist)).groupby("case")["_ic"].nunique().max())
+    ics = int(dist.groupby("case")["_ic"].nunique().max())
     first = d == TRIVIAL or (not isinstance(d, str) and d >= ROBUST_MARGIN)
     second = not isinstance(a, str) and a >= ROBUST_ALPHA
     robust = first and second

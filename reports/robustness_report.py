@@ -134,11 +134,6 @@ def _ic_rank(ic: str) -> tuple:
     return (1, int(seed), "") if seed.isdigit() else (2, 0, ic)
 
 
-def _single(levels) -> bool:
-    """Every level above 0 has at most one valid run (a deterministic family)."""
-    return all(x.n <= 1 for x in levels if x.delta > 0)
-
-
 def _level_cell(x, single: bool) -> Cell:
     """One level of a row: ``k of n (95% CI lo–hi)``; one run: succeeds / fails; rejected
     draws named as such."""
@@ -178,7 +173,7 @@ def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
         g = sub[(sub["case"] == r["case"]) & (sub["law"] == r["law"])
                 & (sub["fidelity"] == r["fidelity"]) & (sub["ic"] == r["ic"])]
         lv = {x.delta: x for x in levels_of(g["delta"], g["success"], g["valid"])}
-        single = _single(lv.values())
+        single = all(x.n <= 1 for x in lv.values() if x.delta > 0)  # a deterministic family
         word = r["thesis_word"]
         cells = [*(Cell(str(r[k]), str(r[k])) for k in keys[:4]),
                  Cell(f"“{word}”" if word else "—", word or "", "" if word else "na"),
@@ -205,24 +200,21 @@ def _curves(sub: pd.DataFrame, case: str):
     return [(law, fid, g[(g["law"] == law) & (g["fidelity"] == fid)]) for law, fid in pairs]
 
 
-def _law_colors(sub: pd.DataFrame) -> dict[str, str]:
-    words = {w.law for w in THESIS_WORDS.values()}
-    laws = sorted(set(sub["law"].astype(str)), key=lambda law: (law not in words, law))
-    return {law: group_color(i) for i, law in enumerate(laws)}
-
-
 def _panels_of(sub: pd.DataFrame, family: str, ylabel: str):
     """What both figures of a family share (call inside ``P.style()``): the cases in
-    the thesis's order, one panel each, a colour per law, and on every panel the case, the
-    family's grid (a row run at level 0 only included), the level's symbol and ``ylabel``."""
+    the thesis's order, one panel each, a colour per law (the thesis's laws first), and on
+    every panel the case, the family's grid (a row run at level 0 only included), the level's
+    symbol and ``ylabel``."""
     cases = sorted(set(sub["case"]), key=lambda c: _rank(c, _CASES))
+    words = {w.law for w in THESIS_WORDS.values()}
+    laws = sorted(set(sub["law"].astype(str)), key=lambda law: (law not in words, law))
     fig, axs = P.panel_grid(len(cases), base=0.7, per_row=2.0)
     for i, (ax, case) in enumerate(zip(axs, cases, strict=True)):
         ax.set_xlim(*P.padded_range(sub["delta"], 0.04, 0.05))
         ax.set_xlabel(_symbol(family))
         P.axes_title(ax, f"{P.panel_letter(i)} {case}")
         ax.set_ylabel(ylabel)
-    return cases, _law_colors(sub), fig, axs
+    return cases, {law: group_color(i) for i, law in enumerate(laws)}, fig, axs
 
 
 def _curve(ax, color: str, fidelity, x, lo, mid, hi, label: str) -> None:

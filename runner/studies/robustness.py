@@ -472,13 +472,12 @@ def write_outputs(result: RobustnessResult, out_dir: str | Path, *, command: str
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    csv = out / "robustness.csv"
-    result.table.to_csv(csv, index=False)
-    runs_csv = out / "robustness_runs.csv"
-    result.runs.to_csv(runs_csv, index=False)
-    html = render(result.runs, out, command=command, provenance=provenance,
-                  figure_cache=out / ".figures")
-    return {"csv": csv, "runs": runs_csv, "html": html}
+    paths = {"csv": out / "robustness.csv", "runs": out / "robustness_runs.csv"}
+    result.table.to_csv(paths["csv"], index=False)
+    result.runs.to_csv(paths["runs"], index=False)
+    paths["html"] = render(result.runs, out, command=command, provenance=provenance,
+                           figure_cache=out / ".figures")
+    return paths
 
 
 # --------------------------------------------------------------------------------------------
@@ -526,13 +525,11 @@ def add_parser(sub, parents) -> None:
 def cmd_robustness(args: argparse.Namespace) -> int:
     from ..interrupts import deferred_interrupts
 
-    options = Options(cases=comma_list(args.cases, "cases"),
-                      laws=comma_list(args.laws, "laws"),
-                      families=comma_list(args.families, "families"),
-                      deltas=comma_list(args.deltas, "deltas", float),
-                      alphas=comma_list(args.alphas, "alphas", float), draws=args.draws,
-                      seed=args.seed, horizon=args.horizon, random_ics=args.random_ics,
-                      overrides=tuple(args.overrides), rerun=args.rerun, chunk=args.chunk)
+    names = {n: comma_list(getattr(args, n), n) for n in ("cases", "laws", "families")}
+    grids = {n: comma_list(getattr(args, n), n, float) for n in ("deltas", "alphas")}
+    options = Options(**names, **grids, draws=args.draws, seed=args.seed, horizon=args.horizon,
+                      random_ics=args.random_ics, overrides=tuple(args.overrides),
+                      rerun=args.rerun, chunk=args.chunk)
     command = command_line("robustness")
     with command_errors("robustness", args.store, words=_option_message):
         options.check()
