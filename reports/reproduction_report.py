@@ -122,8 +122,7 @@ def _case_section(case, rows: pd.DataFrame, summary: pd.DataFrame, store,
     """One case's section (:func:`_case_sections`) from its runs and its table rows, as the
     cache keeps it: its figures' SVG, caption and thesis figure, not yet numbered."""
     sec = Section(f"case-{re.sub(r'[^A-Za-z0-9-]', '-', str(case))}", f"Case {case}")
-    adapt = (rows["adaptation"].fillna("").astype(str) if "adaptation" in rows.columns
-             else pd.Series("", index=rows.index))
+    adapt = rows.get("adaptation", pd.Series("", index=rows.index)).fillna("").astype(str)
     law_rows = rows[~rows["controller"].isin(ADDED_LAWS)]
     several = adapt[law_rows.index].nunique() > 1
     groups = _curve_groups(_shown_rows(rows, law_rows, adapt), store, sec)

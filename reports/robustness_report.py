@@ -180,13 +180,9 @@ def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
                  _margin_cell(r["margin"], bool(r["margin_censored"]), lv.values()),
                  Cell("yes" if r["margin_censored"] else "no",
                       "1" if r["margin_censored"] else "0", "")]
-        for d in grid:
-            if d in lv:
-                cells.append(_level_cell(lv[d], single))
-            else:
-                why = {FAILS_NOMINALLY: "not run (fails nominally)",
-                       TRIVIAL: "not run (trivial)"}.get(r["margin"], "not run")
-                cells.append(Cell(why, "", "na"))
+        why = {FAILS_NOMINALLY: "not run (fails nominally)",
+               TRIVIAL: "not run (trivial)"}.get(r["margin"], "not run")
+        cells += [_level_cell(lv[d], single) if d in lv else Cell(why, "", "na") for d in grid]
         rows.append(tuple(cells))
     numeric = tuple(k in ("margin", "margin_censored") or k.startswith("level@") for k in keys)
     return Table(tuple(keys), tuple(labels), tuple(rows), numeric)

@@ -257,13 +257,12 @@ def _run(store, jobs, sweep_id: str, command: str, rerun: bool, extra: Sequence[
 
 def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: float = 20.0,
               overrides=(), step_check: bool = False, rerun: bool = False,
-              command: str = "nhstab reproduce", robustness_draws: int | None = None) -> dict:
+              command: str = "nhstab reproduce", robustness_draws: int | None = None
+              ) -> ReproduceResult:
     """Run (or find stored) every reproduction run and write the table and the report.
 
     ``robustness_draws``: N of the judged robustness words (:func:`_robustness`; default the
-    study's 200, 0 judges none).
-
-    Returns a :class:`ReproduceResult`.
+    study's 200, 0 judges none); returns a :class:`ReproduceResult`.
     """
     import reports
     from nhstab.store import Store
@@ -278,7 +277,7 @@ def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: 
     ids = list(dict.fromkeys(out.run_ids))
     table = reproduction_table(runs)
     if step_check:
-        dts = {float(r["sim_dt"]) for _, r in runs.iterrows()}
+        dts = set(runs["sim_dt"].astype(float))
         if len(dts) != 1:
             raise ValueError(f"--step-check needs one sim.dt across the runs, got {sorted(dts)}")
         half = dts.pop() / 2
@@ -289,8 +288,7 @@ def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: 
     claims, words, study = _robustness(store, fidelities, horizon, overrides, rerun, command,
                                        robustness_draws)
     out_path = Path(out_dir)
-    out_path.mkdir(parents=True, exist_ok=True)
-    csv_path, md_path = write_table(table, out_path, claims)
+    csv_path, md_path = write_table(table, out_path, claims)  # creates out_path
     html = reports.build_reproduction_report(store, table, ids, command=command,
                                              out_path=out_path / "report.html", claims=claims,
                                              figure_cache=out_path / FIGURE_CACHE)

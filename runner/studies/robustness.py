@@ -247,7 +247,9 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
             laws = dict.fromkeys(case_law if law == OWN_LAW else law
                                  for law in (options.laws or laws_of_interest(case_law)))
             for law in laws:
-                if law == case_law or law in plug:
+                if law in plug:  # its entry-point name and its declared default gains
+                    exp0, meta0 = dict(own, controller={"_target_": law}), own_meta
+                elif law == case_law:
                     exp0, meta0 = own, own_meta
                 elif f"{case}_{law}" in gain_files:
                     exp0, meta0 = composed([f"case={case}", f"controller={law}"])
@@ -256,9 +258,6 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
                         law_sections[law] = composed([f"case={case}",
                                                       f"controller={law}"])[0]["controller"]
                     exp0, meta0 = dict(own, controller=law_sections[law]), own_meta
-                # a plug-in law's section: its entry-point name and its declared default gains
-                exp0 = dict(exp0, controller={"_target_": law} if law in plug
-                            else exp0["controller"])
                 for family in options.families:
                     for fid in where[family]:
                         if options.fidelities is not None and fid not in options.fidelities:
