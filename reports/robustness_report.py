@@ -103,8 +103,7 @@ def _check(runs: pd.DataFrame) -> pd.DataFrame:
     df["valid"] = df["valid"].fillna(False).astype(bool)
     df["success"] = df["success"].fillna(False).astype(bool) & df["valid"]
     df["settling_s"] = pd.to_numeric(df["settling_s"], errors="coerce").astype(float)
-    df["trivial"] = (df["trivial"].fillna(False).astype(bool) if "trivial" in df
-                     else False)
+    df["trivial"] = df["trivial"].fillna(False).astype(bool) if "trivial" in df else False
     df["ic"] = df["ic"].fillna(OWN_IC).astype(str) if "ic" in df else OWN_IC
     return df
 
@@ -315,13 +314,9 @@ def _judged(df: pd.DataFrame) -> tuple[Table, list[str]] | None:
     """The thesis's robustness statements judged (docs/robustness.md, criterion v2), those
     whose cases the study has in both families at thesis fidelity for their own law: the
     table and, per statement, why (a list below it: a long text column would not fit)."""
-    ok = []
-    for st in STATEMENTS:
-        for case in st.cases:
-            have = df[(df["case"] == case) & (df["law"] == st.law)
-                      & (df["fidelity"] == "thesis")]
-            if {INPUT_GAIN, DISTURBANCE} <= set(have["family"]):
-                ok.append(case)
+    have = df[df["fidelity"] == "thesis"].groupby(["case", "law"])["family"].agg(set)
+    ok = [case for st in STATEMENTS for case in st.cases
+          if {INPUT_GAIN, DISTURBANCE} <= have.get((case, st.law), set())]
     if not ok:
         return None
     j = robustness_claims(df[df["case"].isin(ok)])
@@ -337,8 +332,7 @@ def _rejections(sub: pd.DataFrame) -> str:
     bad = sub[~sub["valid"]]
     if bad.empty:
         return ""
-    reasons = bad["reason"].fillna("").astype(str) if "reason" in bad else pd.Series(
-        "", index=bad.index)
+    reasons = bad.get("reason", pd.Series("", index=bad.index)).fillna("").astype(str)
     counts = reasons.replace("", "no reason recorded").value_counts()
     text = "; ".join(f"{n} × {why}" for why, n in counts.items())
     return (f" {len(bad)} draw{'s were' if len(bad) != 1 else ' was'} rejected (an invalid"
