@@ -397,8 +397,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from ..interrupts import deferred_interrupts
 
     fids = comma_list(args.fidelity, "fidelity")
-    bad = [f for f in fids if f not in FIDELITIES]
-    if bad or not fids:
+    if not fids or not set(fids) <= set(FIDELITIES):
         raise CommandError(f"--fidelity {args.fidelity!r}: expected a comma-separated subset "
                            f"of {', '.join(FIDELITIES)}")
     if not (math.isfinite(args.horizon) and args.horizon > 0):

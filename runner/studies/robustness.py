@@ -110,8 +110,7 @@ class Options:
         """Raise :class:`~runner.schema.ConfigError` naming the option and value."""
         from ..schema import ConfigError
 
-        bad = [c for c in self.cases if c not in CASES]
-        if bad or not self.cases:
+        if not self.cases or not set(self.cases) <= set(CASES):
             raise ConfigError(f"cases = {list(self.cases)!r}: expected a non-empty subset of "
                               f"{', '.join(CASES)}")
         from reports.robustness import DISTURBANCE
@@ -119,13 +118,12 @@ class Options:
         where = _family_fidelities()
         if self.families is None:
             object.__setattr__(self, "families", tuple(where))
-        bad = [f for f in self.families if f not in where]
-        if bad or not self.families:
+        if not self.families or not set(self.families) <= set(where):
             raise ConfigError(f"families = {list(self.families)!r}: expected a non-empty "
                               f"subset of {', '.join(where)}")
         if self.fidelities is not None:
             known = {f for fam in self.families for f in where[fam]}
-            if not self.fidelities or any(f not in known for f in self.fidelities):
+            if not self.fidelities or not set(self.fidelities) <= known:
                 raise ConfigError(f"fidelities = {list(self.fidelities)!r}: expected a "
                                   f"non-empty subset of {', '.join(sorted(known))} (the "
                                   "fidelities of the chosen families)")
