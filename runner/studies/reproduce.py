@@ -211,9 +211,8 @@ def _merge_same_ic(roles, x0s):
     at = {r: i for i, r in enumerate(roles)}
     drop, both = set(), set()
     for i, (case, law, adapt, fid, mapping) in enumerate(roles):
-        if mapping != "chart" or fid == "physical":
-            continue
-        j = at.get((case, law, adapt, fid, "positional"))
+        chart = mapping == "chart" and fid != "physical"
+        j = at.get((case, law, adapt, fid, "positional")) if chart else None
         if j is None:
             continue
         a, b = np.asarray(x0s[i], dtype=float), np.asarray(x0s[j], dtype=float)

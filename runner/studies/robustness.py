@@ -30,6 +30,7 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
+from functools import partial
 from pathlib import Path
 
 import pandas as pd
@@ -309,17 +310,20 @@ class RobustnessResult(StudyResult):
     provenance: pd.DataFrame | None = None
 
 
-def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
-             options: Options, progress, counts: dict, all_ids: list[str]) -> list[str]:
-    """Plan (:func:`runner.sweep.plan_sweep`) and run one stage; the run id of every job."""
+def _execute(store, rows: list[Row], sweep_id: str, options: Options, progress, counts: dict,
+             all_ids: list[str], keys: list[tuple]) -> tuple[list[str], dict, pd.DataFrame]:
+    """Plan (:func:`runner.sweep.plan_sweep`) and run (or find stored) one stage's runs
+    ``(row, level, seed)``: the run id of every job, and :func:`_outcomes`."""
     from ..execute import run_and_store
     from ..interrupts import Interrupted
     from ..sweep import Job, plan_sweep
 
-    if not exps:  # e.g. a disturbance-only study has no draws: nothing to plan
-        return []
-    metas = [dict(m, store=dict(m["store"], rerun=options.rerun)) for m in metas]
-    jobs = [Job(e, m, []) for e, m in zip(exps, metas, strict=True)]
+    if not keys:  # e.g. a disturbance-only study has no draws: nothing to plan
+        return [], *_outcomes(store, [], options.horizon)
+    metas = [dict(rows[r].meta, store=dict(rows[r].meta["store"], rerun=options.rerun))
+             for r, _, _ in keys]
+    jobs = [Job(_draw(rows[r], level, seed), m, [])
+            for (r, level, seed), m in zip(keys, metas, strict=True)]
     p = plan_sweep(jobs, sweep_id)
     all_ids += p.distinct
     counts["skipped"] += len(p.skipped)
@@ -341,7 +345,7 @@ def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
         counts["done"] += len(part)
         if progress is not None:
             progress(counts["done"], counts["planned"])
-    return p.run_ids
+    return p.run_ids, *_outcomes(store, p.run_ids, options.horizon)
 
 
 def run_study(store, options: Options = Options(), *, progress: Progress | None = None,
@@ -372,13 +376,7 @@ def run_study(store, options: Options = Options(), *, progress: Progress | None 
     sweep_id = study_sweep_id("robustness")
     counts = {"ran": 0, "skipped": 0, "done": 0, "planned": 0}
     all_ids: list[str] = []
-    def stage(keys: list[tuple]) -> tuple[list[str], dict, pd.DataFrame]:
-        """Run (or find stored) the runs ``(row, level, seed)``: ids, outcomes, provenance."""
-        ids = _execute(store, [_draw(rows[r], level, seed) for r, level, seed in keys],
-                       [rows[r].meta for r, _, _ in keys], sweep_id, options, progress, counts,
-                       all_ids)
-        return ids, *_outcomes(store, ids, options.horizon)
-
+    stage = partial(_execute, store, rows, sweep_id, options, progress, counts, all_ids)
     # stage 1: the nominal runs (δ = 0) and the deterministic disturbance levels
     keys1 = [(r, float(level), None) for r, row in enumerate(rows)
              for level in (options.alphas if row.family == DISTURBANCE else (0.0,))]
