@@ -319,13 +319,15 @@ def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
     robust = first and second
     d_text = margin_text(d, d_cens, sorted(grid))
     a_text = margin_text(a, a_cens, sorted(agrid))
-    def vs(text: str, ok: bool, bound: float) -> str:
-        """The comparison with the bound, where the text is a bare number."""
-        bare = text.replace(".", "", 1).isdigit()
-        return f" {'≥' if ok else '<'} {bound:g}" if bare else ""
 
-    one = (f"(1) input-gain margin δ* {d_text}" + vs(d_text, first, ROBUST_MARGIN)
-           + (f" (set by {d_by})" if d_by else "")
+    def said(head: str, text: str, ok: bool, bound: float, by: str) -> str:
+        """The margin in words, compared with the bound where it is a bare number, and the
+        case (and IC) that sets it."""
+        bare = text.replace(".", "", 1).isdigit()
+        return (f"{head} {text}" + (f" {'≥' if ok else '<'} {bound:g}" if bare else "")
+                + (f" (set by {by})" if by else ""))
+
+    one = (said("(1) input-gain margin δ*", d_text, first, ROBUST_MARGIN, d_by)
            + ("; every case is trivial (the state never moves): judged by (2) alone"
               if d == TRIVIAL else ""))
     trivial_cases = [c for c, m, _ in per_case if m == TRIVIAL]
@@ -334,8 +336,7 @@ def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
     if len(per_case) > 1:  # where each case's law breaks
         one += "; per case: " + ", ".join(f"{c} {margin_text(m, cen, sorted(grid))}"
                                           for c, m, cen in per_case)
-    two = (f"(2) disturbance margin α* {a_text}" + vs(a_text, second, ROBUST_ALPHA)
-           + (f" (set by {a_by})" if a_by else "")
+    two = (said("(2) disturbance margin α*", a_text, second, ROBUST_ALPHA, a_by)
            + f" over {ics} IC{'s' if ics != 1 else ''} per case")
     if fails:
         two += f"; fails without disturbance from {len(fails)} (case, IC): {', '.join(fails)}"
