@@ -131,14 +131,9 @@ def _split(job: list[str]) -> tuple[tuple[str, ...], list[tuple[str, str]]]:
     """A job's overrides -> (those composed, in order; the :data:`PLAIN_KEYS` ones as
     ``(key, value)``, in order). Hydra applies value overrides after merging every config
     group, in command-line order, so deferring these keeps Hydra's result."""
-    composed, plain = [], []
-    for ov in job:
-        key = _override_key(ov)
-        if key in PLAIN_KEYS and not ov.startswith(("+", "~")):
-            plain.append((key, ov.split("=", 1)[1]))
-        else:
-            composed.append(ov)
-    return tuple(composed), plain
+    plain = [_override_key(ov) in PLAIN_KEYS and not ov.startswith(("+", "~")) for ov in job]
+    return (tuple(ov for ov, p in zip(job, plain, strict=True) if not p),
+            [tuple(ov.split("=", 1)) for ov, p in zip(job, plain, strict=True) if p])
 
 
 def _compose_jobs(jobs: list[list[str]]) -> list[tuple[dict, dict]]:
