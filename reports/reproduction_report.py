@@ -289,16 +289,10 @@ def build_reproduction_report(store, table: pd.DataFrame, run_ids: Sequence[str]
     html = env().get_template("reproduction.html.j2").render(
         title="nhstab: reproduction of the thesis's simulations", n_runs=len(runs),
         summary=summary_lines(table), verdicts=verdicts, sections=sections,
-        robustness=_robustness_context(claims),
+        robustness=None if claims is None or claims.empty else {
+            "lines": robustness_lines(claims),
+            "table": frame_table(claims, list(claims.columns),
+                                 labels=[k.replace("_", " ") for k in claims.columns])},
         n_key=len([c for c in KEY_COLUMNS if c in keys]),
         provenance=render_provenance(command, runs, extra=extra))
     return write_page(out_path, html)
-
-
-def _robustness_context(claims: pd.DataFrame | None) -> dict | None:
-    """The robustness words' section of the reproduction report (None: not judged)."""
-    if claims is None or claims.empty:
-        return None
-    keys = list(claims.columns)
-    return {"lines": robustness_lines(claims),
-            "table": frame_table(claims, keys, labels=[k.replace("_", " ") for k in keys])}
