@@ -258,9 +258,10 @@ def settling_figure(sub: pd.DataFrame, family: str) -> str:
         for ax, case in zip(axs, cases, strict=True):
             drawn = False
             for law, fid, g in _curves(sub, case):
-                q = _settling_quantiles(g)
-                if q.empty:
+                ok = g[g["success"] & np.isfinite(g["settling_s"])]
+                if ok.empty:
                     continue
+                q = ok.groupby("delta")["settling_s"].quantile(list(_QUANTILES)).unstack()
                 _curve(ax, colors[str(law)], fid, q.index, q[0.1], q[0.5], q[0.9], f"{law} · {fid}")
                 drawn = True
             if not drawn:
@@ -268,14 +269,6 @@ def settling_figure(sub: pd.DataFrame, family: str) -> str:
                         va="center", fontsize=7)
         P.legend_below(fig, axs, max_cols=3, fontsize=6, frameon=False)
         return P.to_svg(fig)
-
-
-def _settling_quantiles(g: pd.DataFrame) -> pd.DataFrame:
-    """Per level: the 10 %, 50 % and 90 % quantiles of the successful runs' settling times."""
-    ok = g[g["success"] & np.isfinite(g["settling_s"])]
-    if ok.empty:
-        return pd.DataFrame(columns=list(_QUANTILES))
-    return ok.groupby("delta")["settling_s"].quantile(list(_QUANTILES)).unstack()
 
 
 #: the per-run columns the figures of a family are drawn from (the key of a cached figure)
