@@ -324,10 +324,8 @@ def _fidelity_line(fid: str, rows: pd.DataFrame) -> str:
     holds = rows[rows["verdict"] == HOLDS]
     trivial = [str(r["case"]) for _, r in holds.iterrows() if _never_left(r)]
     head = f"{fid}: {len(holds)} of {n} thesis claims {'holds' if len(holds) == 1 else 'hold'}"
-    notes = []
-    if trivial:
-        notes.append(f"{len(trivial)} trivially, starting at the origin with nothing acting on"
-                     f" the state: {_and(trivial)}")
+    notes = [f"{len(trivial)} trivially, starting at the origin with nothing acting on the"
+             f" state: {_and(trivial)}"] if trivial else []
     notes += [f"{r['case']} {_origin_note(r)}" for _, r in holds.iterrows()
               if _stays(r) and not _never_left(r)]
     if notes:
