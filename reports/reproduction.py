@@ -429,9 +429,6 @@ def summary_lines(table: pd.DataFrame) -> list[str]:
 # --------------------------------------------------------------------------------------------
 #: columns of :func:`robustness_claims`, in order (its CSV, Markdown and the report's table)
 ROBUSTNESS_COLUMNS = tuple("verdict" if c == "holds" else c for c in JUDGED_COLUMNS)
-#: the README's columns of the robustness table (the CSV has all of them)
-ROBUSTNESS_README_COLUMNS = ("statement", "controller", "thesis_word", "input_gain_margin_shown",
-                             "disturbance_margin_shown", "robust", "verdict")
 #: the file the robustness statements' table is written to
 #: (:func:`reports.reproduction_files.write_table`)
 ROBUSTNESS_CSV = "robustness_claims.csv"

@@ -16,7 +16,6 @@ from .page import write_page
 from .reproduction import (
     KEY_COLUMNS,
     ROBUSTNESS_CSV,
-    ROBUSTNESS_README_COLUMNS,
     robustness_lines,
     summary_lines,
 )
@@ -73,6 +72,9 @@ def write_table(table: pd.DataFrame, out_dir: str | Path,
 #: the columns the README's copy of the table shows (all of them are in the CSV)
 README_COLUMNS = (*KEY_COLUMNS, "adaptation", "disturbance", "counted", "final_norm",
                   "max_abs_theta_deg", "peak_force")
+#: the README's columns of the robustness statements' table (the CSV has all of them)
+ROBUSTNESS_README_COLUMNS = ("statement", "controller", "thesis_word", "input_gain_margin_shown",
+                             "disturbance_margin_shown", "robust", "verdict")
 
 
 def readme_markdown(table: pd.DataFrame, claims: pd.DataFrame | None = None) -> str:
