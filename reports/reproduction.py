@@ -1,45 +1,14 @@
 """The reproduction table: each thesis claim against the measurement, with a verdict (issue 9).
 
 One row per (case, law, fidelity, IC mapping, adaptation) of the stored runs. The claim values
-(``claimed_settling_s``, ``claimed_surface_s``, ``trivial_ic``) are metadata columns the runner
-stores beside each run, from the case presets of technical notes §4; nothing here knows the
-thesis's numbers.
-
-Like is compared with like (technical notes §1: thesis → chained isolates dropping ``w``,
-chained(chart) → physical isolates the plant). "Meets the claim" (:func:`passes`) means the run
-settled no later than the claimed time. The verdict rules, applied in this order:
-
-1. status ``failed`` → ``failed``; ``diverged`` → ``diverged``; ``left_domain`` →
-   ``left domain``;
-2. the added law (``sigma_process``, notes §5), a row the runner marked with a
-   ``no_claim_reason`` (an override changed what the case preset sets, or the horizon is
-   shorter than the claim) and a row without a claimed time → ``no claim``;
-3. ``thesis``(M), for IC mapping M = positional or chart → ``claim holds`` if it meets the
-   claim, else ``claim fails``;
-4. ``chained``(M) → ``claim holds`` if it meets the claim; ``holds only with the virtual input``
-   if ``thesis``(M) meets it; else ``claim fails``;
-5. ``physical`` (always from the chart IC) → ``claim holds`` if it meets the claim; ``fails on
-   the plant`` if ``chained``(chart) meets it (same IC, same two inputs: only the plant
-   differs); ``holds only with the virtual input`` if ``thesis``(chart) meets it; else
-   ``claim fails``.
-
-Where both mappings give the same chained state (the runner checks; e.g. a case that starts at
-the origin) one row stands for both: its ``ic_mapping`` is :data:`SAME_IC` and it is the
-reference of either mapping.
-
-*Counted* rows (column ``counted``) make the summary: per fidelity, one row per case — the thesis
-law with the causal estimator (``leakage``), from the positional IC at ``thesis`` and
-``chained``, from the chart IC at ``physical``. ``thesis``(chart), ``chained``(chart) and the
-``oracle`` estimator's rows are shown beside them, uncounted. The surface claims ("s → 0 in
-≈ 5 s") are shown beside the measurement, not judged. ``settling_s`` is empty (NaN) when the run
-did not settle, never a made-up number; ``surface_settling_s`` keeps ``inf`` for surfaces that
-never settled (NaN: the law has none).
-
-The thesis's robustness statements ("not robust", "robust") are verdicts of another kind and
-have a table of their own (:func:`robustness_claims`, one row per statement — thesis §4.2.1,
-§5.1.2, §5.1.3 — at ``thesis`` fidelity, written beside the settling claims as
-:data:`ROBUSTNESS_CSV`): the statement holds when criterion v2 of docs/robustness.md
-(:func:`reports.robustness.judge`) finds what it says.
+(``claimed_settling_s``, ``claimed_surface_s``, ``trivial_ic``) are metadata the runner stores
+beside each run, from the case presets of technical notes §4; nothing here knows the thesis's
+numbers. Like is compared with like (technical notes §1); the verdict rules (:func:`verdict`),
+the counted rows and "no claim" are docs/reports.md, "Verdict rules" and "No claim"; the added
+law makes no claim (notes §5), the ``oracle`` estimator is non-causal (notes §4). The thesis's
+robustness statements (thesis §4.2.1, §5.1.2, §5.1.3) have a table of their own
+(:func:`robustness_claims`, :data:`ROBUSTNESS_CSV`), judged by criterion v2 of
+docs/robustness.md (:func:`reports.robustness.judge`).
 """
 
 from __future__ import annotations
@@ -134,8 +103,8 @@ def passes(row: Mapping) -> bool:
 
 def verdict(row: Mapping, thesis: Mapping | None = None,
             chained: Mapping | None = None) -> str:
-    """The verdict of one row (one of :data:`VERDICTS`) by the rules of the module docstring,
-    in their order; a ValueError if its ``fidelity`` is not one of ``nhstab.FIDELITIES``.
+    """The verdict of one row (one of :data:`VERDICTS`) by docs/reports.md's "Verdict rules", in
+    their order; a ValueError if its ``fidelity`` is not one of ``nhstab.FIDELITIES``.
 
     ``row``: a run's ``status``, ``controller``, ``fidelity``, ``settled``, ``settling_s``,
     ``claimed_settling_s`` and optionally ``no_claim_reason``. ``thesis``: the same case's,
@@ -202,7 +171,8 @@ def _causal(row: Mapping) -> bool:
 
 
 def _counted(row: Mapping) -> bool:
-    """The row the summary counts for its case at its fidelity (module docstring)."""
+    """The row the summary counts for its case at its fidelity (docs/reports.md, "Verdict
+    rules")."""
     if row.get("controller") in ADDED_LAWS or not _causal(row):
         return False
     mapping = _text(row.get("ic_mapping"))

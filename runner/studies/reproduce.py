@@ -1,33 +1,14 @@
 """``nhstab reproduce``: the thesis's seven simulations at every fidelity, claims vs measurements.
 
-Runs every thesis case (technical notes §4; the ``case`` config group) at ``thesis`` and
-``chained`` fidelity from both IC mappings (positional, the thesis's reading, and the plant's
-chart, the IC of ``physical``; notes §1) and at ``physical`` fidelity, asmcbf_fl_1 also with
-``adaptation=oracle`` (what thesis fig. 5.13 needs), and the added law ``sigma_process`` from
-the same seven ICs at ``chained`` and ``physical`` fidelity — through the runner and the store,
-so the runs are deduplicated, resumable and queryable like any other. Where both mappings give
-the same chained state (e.g. a case that starts at the origin) the chart runs at ``thesis`` and
-``chained`` are left out and one row stands for both. Then writes ``reproduction.csv``,
-``reproduction.md`` and ``report.html`` (the reports layer) into ``--out``; the verdict rules
-are in :mod:`reports.reproduction`. With ``thesis`` among the fidelities it also judges the
-thesis's robustness words ("robust", "not robust") by the criterion of docs/robustness.md: a
-robustness study (:mod:`runner.studies.robustness`) of each case's own law — input-gain errors with
-``--robustness-draws`` draws per level (default 200) and the thesis disturbances scaled by α from
-each case's IC and 10 common random ICs — whose runs are stored like the others, judged once per
-thesis statement (criterion v2) in rows of their own (``robustness_claims.csv`` and a section of
-the report), apart from the settling claims.
-
-The σ-process rows use each case's IC with no disturbance: the law is a stabilizer, not a
-disturbance-rejection design (from the origin under the thesis disturbances its "already
-home" rule keeps it at 0 and the run drifts away; docs/laws/sigma_process.md).
-
-Every extra argument is a Hydra override passed to every run (e.g. ``sim.dt=0.0005``). An
-override of a key a case preset sets (``ic.*``, ``plant.*``, ``controller.*``, ``gains``,
-``disturbance``) or a horizon shorter than a claim makes the rows ``no claim``, saying why:
-they no longer reproduce the thesis's simulation. Numerics-only overrides (``sim.dt``,
-``sim.method``, ...) keep the claims. ``--step-check`` re-runs everything at half the step
-and adds, per row, the change in settling time, so a reader sees that the verdicts do not
-hang on the integrator.
+Runs every thesis case (technical notes §4; the ``case`` config group) at each fidelity from
+both IC mappings (notes §1; :func:`plan`), asmcbf_fl_1 also with ``adaptation=oracle`` (thesis
+fig. 5.13), and the added law ``sigma_process`` from each case's IC without disturbance (a
+stabilizer, not a disturbance-rejection design: docs/laws/sigma_process.md), through the runner
+and the store; then writes ``reproduction.csv``, ``reproduction.md`` and ``report.html`` into
+``--out`` (the verdicts: :mod:`reports.reproduction`). With ``thesis`` among the fidelities it
+also judges the thesis's robustness words by a robustness study (:func:`_robustness`). Which
+overrides make a row ``no claim`` and what ``--step-check`` adds: docs/reports.md, "No claim",
+and docs/cli.md.
 """
 
 from __future__ import annotations
