@@ -4,7 +4,7 @@ A study runs, per row (case × law × family), N draws at every level δ of a gr
 turns the stored outcome of each run into the table the report shows: per level the success
 rate with its Clopper–Pearson 95 % interval (:func:`reports.stats.clopper_pearson`), and the
 row's **margin** — the largest grid level up to which every level's lower bound is at least
-``threshold`` (0.95), a lower bound when it is the grid's top (:func:`censored`) — or one of
+:data:`THRESHOLD`, a lower bound when it is the grid's top (:func:`censored`) — or one of
 the two values that are not numbers, :data:`FAILS_NOMINALLY` and :data:`TRIVIAL`. It also holds
 criterion v2 (docs/robustness.md): what a run's success is (:func:`succeeds`), the thesis's
 robustness statements (:data:`STATEMENTS`) and their judgement over each statement's cases and
@@ -27,13 +27,15 @@ __all__ = ["FAILS_NOMINALLY", "TRIVIAL", "Level", "levels_of", "margin", "margin
            "THESIS_WORDS", "statement_of", "ROBUST_MARGIN", "ROBUST_ALPHA", "ULTIMATE_BOUND",
            "TAIL", "ABSOLUTE_EPS_REL", "DISTURBANCE_SOURCE", "OWN_IC", "succeeds", "min_draws",
            "Judgement", "judge", "judged_rows", "JUDGED_COLUMNS", "GROUP_KEYS", "INPUT_GAIN",
-           "BELIEF", "DISTURBANCE", "FAMILIES", "per_level_table"]
+           "BELIEF", "DISTURBANCE", "FAMILIES", "per_level_table", "THRESHOLD"]
 
 #: the row's nominal run (δ = 0) does not succeed: no level above it is meaningful
 FAILS_NOMINALLY = "fails nominally"
 #: the IC is the origin and nothing moves the state: every run "succeeds" without the law
 TRIVIAL = "trivial"
 
+#: the lower bound (Clopper–Pearson 95 %) every level up to the margin reaches
+THRESHOLD = 0.95
 #: the families of a study (the ``family`` column of its per-run frame; docs/robustness.md)
 BELIEF, INPUT_GAIN, DISTURBANCE = "belief", "input_gain", "disturbance"
 #: the families in the report's order
@@ -102,11 +104,11 @@ def succeeds(status: str, settled: bool, settling_s: float, horizon: float) -> b
                 and float(settling_s) <= (1.0 - TAIL) * float(horizon))
 
 
-def min_draws(threshold: float = 0.95, level: float = 0.95) -> int:
-    """The fewest draws whose all-success level has a Clopper–Pearson lower bound >=
-    ``threshold`` (72 for 0.95 at 95 %: (0.025)^(1/n) >= 0.95): below it every margin is 0."""
+def min_draws() -> int:
+    """The fewest draws whose all-success level has a Clopper–Pearson 95 % lower bound >=
+    :data:`THRESHOLD` (72: (0.025)^(1/n) >= 0.95): below it every margin is 0."""
     n = 1
-    while clopper_pearson(n, n, level)[0] < threshold:
+    while clopper_pearson(n, n)[0] < THRESHOLD:
         n += 1
     return n
 
@@ -129,8 +131,9 @@ class Level:
 
 
 def levels_of(delta: Sequence[float], success: Sequence[bool],
-              valid: Sequence[bool] | None = None, level: float = 0.95) -> list[Level]:
-    """Group runs by ``delta`` (sorted): count valid draws, successes and rejected draws."""
+              valid: Sequence[bool] | None = None) -> list[Level]:
+    """Group runs by ``delta`` (sorted): count valid draws, successes and rejected draws, and
+    bound the rate (Clopper–Pearson 95 %)."""
     df = pd.DataFrame({"delta": list(delta), "success": list(success)})
     df["valid"] = True if valid is None else list(valid)
     if df["delta"].isna().any():
@@ -139,18 +142,17 @@ def levels_of(delta: Sequence[float], success: Sequence[bool],
     for d, g in df.groupby("delta", sort=True):
         ok = g[g["valid"]]
         k, n = int(ok["success"].astype(bool).sum()), len(ok)
-        lo, hi = clopper_pearson(k, n, level)
+        lo, hi = clopper_pearson(k, n)
         out.append(Level(float(d), n, k, int((~g["valid"]).sum()), lo, hi))
     return out
 
 
-def margin(levels: Sequence[Level], *, trivial: bool = False,
-           threshold: float = 0.95) -> float | str:
+def margin(levels: Sequence[Level], *, trivial: bool = False) -> float | str:
     """The row's margin (docs/robustness.md): :data:`TRIVIAL` if ``trivial``;
     :data:`FAILS_NOMINALLY` unless every run of the level δ = 0 succeeds (every draw is the
     belief there, so the level is one deterministic run however many draws it stands for);
     else the largest grid δ > 0 such that every level from the first above 0 up to and
-    including it has a lower bound >= ``threshold``, or 0.0 when the first already has not (a
+    including it has a lower bound >= :data:`THRESHOLD`, or 0.0 when the first already has not (a
     level with no valid draw ends the levels counted)."""
     if trivial:
         return TRIVIAL
@@ -160,7 +162,7 @@ def margin(levels: Sequence[Level], *, trivial: bool = False,
     nominal = levels[0]
     if nominal.n == 0 or nominal.successes < nominal.n:
         return FAILS_NOMINALLY
-    kept = list(takewhile(lambda lv: lv.n > 0 and lv.lo >= threshold, levels[1:]))
+    kept = list(takewhile(lambda lv: lv.n > 0 and lv.lo >= THRESHOLD, levels[1:]))
     return kept[-1].delta if kept else 0.0
 
 
@@ -199,7 +201,6 @@ def margin_text(m: float | str, is_censored: bool, grid: Sequence[float]) -> str
 
 
 def margin_table(runs: pd.DataFrame, by: Sequence[str], *, trivial: pd.Series | None = None,
-                 threshold: float = 0.95, level: float = 0.95,
                  deterministic: bool = False) -> pd.DataFrame:
     """One row per group of ``by`` with ``margin``, ``margin_censored`` (:func:`censored`)
     and, per level, ``rate@δ``, ``lo@δ``, ``hi@δ``, ``n@δ`` and ``rejected@δ`` columns.
@@ -209,12 +210,11 @@ def margin_table(runs: pd.DataFrame, by: Sequence[str], *, trivial: pd.Series | 
     rows = []
     for key, g in runs.groupby(list(by), sort=True, dropna=False):
         key = key if isinstance(key, tuple) else (key,)
-        lv = levels_of(g["delta"], g["success"], g.get("valid"), level)
+        lv = levels_of(g["delta"], g["success"], g.get("valid"))
         label = key if len(key) > 1 else key[0]  # how a Series indexed by the groups names it
         triv = trivial is not None and bool(trivial.get(label, False))
         row = dict(zip(by, key, strict=True))
-        row["margin"] = (deterministic_margin(lv) if deterministic else
-                         margin(lv, trivial=triv, threshold=threshold))
+        row["margin"] = deterministic_margin(lv) if deterministic else margin(lv, trivial=triv)
         row["margin_censored"] = censored(row["margin"], lv)
         for x in lv:
             tag = f"{x.delta:g}"
@@ -268,8 +268,7 @@ def _ic(rows: pd.DataFrame) -> pd.Series:
     return rows["ic"].astype(str) if "ic" in rows else pd.Series(OWN_IC, index=rows.index)
 
 
-def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
-          level: float = 0.95) -> Judgement:
+def judge(runs: pd.DataFrame, statement: Statement) -> Judgement:
     """Judge one thesis statement by criterion v2 over its whole scope (docs/robustness.md).
 
     The law is **robust** when (1) its input-gain margin δ* — the smallest margin of its
@@ -292,11 +291,11 @@ def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
         g = gains[gains["case"] == case]
         if g.empty:
             continue
-        lv = levels_of(g["delta"], g["success"], g.get("valid"), level)
+        lv = levels_of(g["delta"], g["success"], g.get("valid"))
         grid |= {x.delta for x in lv}
         draws = max(draws, max((x.n for x in lv if x.delta > 0), default=0))
         trivial = "trivial" in g and bool(g["trivial"].fillna(False).astype(bool).any())
-        m = margin(lv, trivial=trivial, threshold=threshold)
+        m = margin(lv, trivial=trivial)
         per_case.append((case, m, censored(m, lv)))
     if not per_case:
         raise ValueError(f"robustness: no input-gain runs of {st.section} from its own ICs")
@@ -305,7 +304,7 @@ def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
     dist = dist.assign(_ic=_ic(dist))
     per_ic, fails, agrid = [], [], set()
     for (case, ic), g in dist.groupby(["case", "_ic"], sort=False):
-        lv = levels_of(g["delta"], g["success"], g.get("valid"), level)
+        lv = levels_of(g["delta"], g["success"], g.get("valid"))
         agrid |= {x.delta for x in lv}
         m = deterministic_margin(lv)
         if m == FAILS_NOMINALLY:

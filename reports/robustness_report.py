@@ -45,6 +45,7 @@ from .robustness import (
     STATEMENTS,
     TAIL,
     THESIS_WORDS,
+    THRESHOLD,
     TRIVIAL,
     ULTIMATE_BOUND,
     levels_of,
@@ -219,14 +220,14 @@ def _curve(ax, color: str, fidelity, x, lo, mid, hi, label: str) -> None:
             label=label)
 
 
-def success_figure(sub: pd.DataFrame, family: str, threshold: float = 0.95) -> str:
+def success_figure(sub: pd.DataFrame, family: str) -> str:
     """Success rate against the level, one panel per case, one curve per (law, fidelity) with
-    its Clopper–Pearson 95 % band (shaded) and the margin's ``threshold`` line."""
+    its Clopper–Pearson 95 % band (shaded) and the margin's :data:`THRESHOLD` line."""
     with P.style():
         cases, colors, fig, axs = _panels_of(sub, family, "success rate")
         for i, (ax, case) in enumerate(zip(axs, cases, strict=True)):
-            ax.axhline(threshold, color="#555555", lw=0.8, ls="--",
-                       label=f"{threshold:g} (margin)" if i == 0 else None)
+            ax.axhline(THRESHOLD, color="#555555", lw=0.8, ls="--",
+                       label=f"{THRESHOLD:g} (margin)" if i == 0 else None)
             for law, fid, g in _curves(sub, case):
                 lv = levels_of(g["delta"], g["success"], g["valid"])
                 lv = [x for x in lv if x.n]
@@ -275,17 +276,16 @@ def settling_figure(sub: pd.DataFrame, family: str) -> str:
 _DRAWN = ("case", "law", "fidelity", "delta", "valid", "success", "settling_s", "trivial")
 
 
-def _drawn(cache: FigureCache, kind: str, sub: pd.DataFrame, family: str, threshold: float,
-           draw) -> str:
-    """A family's figure: the SVG cached for exactly what it is drawn from (the runs'
-    :data:`_DRAWN` columns, the family, the threshold and the reports code,
-    :mod:`reports.figure_cache`), or ``draw()``, which is then cached."""
-    key = cache.key("robustness", kind, family, threshold,
+def _drawn(cache: FigureCache, kind: str, sub: pd.DataFrame, family: str) -> str:
+    """A family's ``kind`` figure (``success`` or ``settling``): the SVG cached for exactly
+    what it is drawn from (the runs' :data:`_DRAWN` columns, the family, the threshold and the
+    reports code, :mod:`reports.figure_cache`), or drawn now and cached."""
+    key = cache.key("robustness", kind, family, THRESHOLD,
                     sub[list(_DRAWN)].reset_index(drop=True))
     hit = cache.get(key)
     if hit is not None and isinstance(hit.get("svg"), str):
         return hit["svg"]
-    svg = draw()
+    svg = {"success": success_figure, "settling": settling_figure}[kind](sub, family)
     cache.put(key, {"svg": svg})
     return svg
 
@@ -341,17 +341,15 @@ def _few_draws(n: int, family: str) -> str:
             " 0.95, so every margin above “fails nominally”/“trivial” is 0.")
 
 
-def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: robustness study",
-           command: str = "nhstab robustness", filename: str = "robustness.html",
-           provenance: pd.DataFrame | None = None, threshold: float = 0.95,
+def render(runs: pd.DataFrame, out_dir: str | Path, *, command: str = "nhstab robustness",
+           provenance: pd.DataFrame | None = None,
            figure_cache: str | Path | None = None) -> Path:
     """Write the robustness report of a study's per-run frame ``runs`` (the columns
-    :data:`REQUIRED`, optionally ``trivial`` and ``reason``) as ``out_dir/filename`` and return
-    its path; a ValueError if a required column is missing or ``runs`` is empty.
+    :data:`REQUIRED`, optionally ``trivial`` and ``reason``) as ``out_dir/robustness.html`` and
+    return its path; a ValueError if a required column is missing or ``runs`` is empty.
 
     ``command`` goes in the provenance block, which counts the version, source hash and git
-    SHA of ``provenance`` (the runs' stored rows; default ``runs``). ``threshold``: the
-    margin's lower-bound threshold (docs/robustness.md: 0.95). ``figure_cache``: a directory
+    SHA of ``provenance`` (the runs' stored rows; default ``runs``). ``figure_cache``: a directory
     where each figure is kept under a key of exactly what it is drawn from
     (:mod:`reports.figure_cache`) and reused while that is unchanged; entries this report did
     not use are removed (None: every figure drawn).
@@ -369,18 +367,17 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
         n = int(sub[sub["valid"]].groupby(["case", "law", "fidelity", "ic", "delta"]).size()
                 .max()) if sub["valid"].any() else 0
         n_ics = int(sub.groupby(["case", "law", "fidelity"])["ic"].nunique().max())
-        band = (f"one run per level and IC: no interval; dashed grey: {threshold:g}"
+        band = (f"one run per level and IC: no interval; dashed grey: {THRESHOLD:g}"
                 if n <= 1 or fam == DISTURBANCE else
                 f"shaded: the exact (Clopper–Pearson) 95% interval of each level of more than"
-                f" one run; dashed grey: {threshold:g}, which every level's lower bound must"
+                f" one run; dashed grey: {THRESHOLD:g}, which every level's lower bound must"
                 f" reach up to the margin")
         sec = Section(f"family-{slug}", f"{name} ({fid})",
                        note=(f"{what} {len(sub)} run{'s' * (len(sub) != 1)}, at most {n} valid"
                              f" draw{'s' * (n != 1)} per level and IC."
                              + _few_draws(n, fam) + _rejections(sub)).strip())
         sec.figures.append(figs.make(
-            _drawn(cache, "success", sub, fam, threshold,
-                   lambda sub=sub, fam=fam: success_figure(sub, fam, threshold=threshold)),
+            _drawn(cache, "success", sub, fam),
             f"{name}: the share of runs that succeed (status ok and ‖x‖∞ within"
             f" {ULTIMATE_BOUND:g} over the last {TAIL:.0%} of the horizon) against {symbol},"
             f" per law and fidelity (solid thesis, dashed chained, dotted physical)"
@@ -388,8 +385,7 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
             + f"; {band}. The level {symbol} = 0 is the nominal run"
             + (" of each IC." if n_ics > 1 else ".")))
         sec.figures.append(figs.make(
-            _drawn(cache, "settling", sub, fam, threshold,
-                   lambda sub=sub, fam=fam: settling_figure(sub, fam)),
+            _drawn(cache, "settling", sub, fam),
             f"{name}: settling time of the successful runs against {symbol}: median (line)"
             " and 10–90% band (shaded); levels where no run succeeded are not drawn."))
         families.append({"section": sec, "table": family_table(df, table, fam),
@@ -398,9 +394,9 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
     judged = _judged(df)
     prov = provenance if provenance is not None else df
     html = env().get_template("robustness.html.j2").render(
-        title=title, n_runs=int(df["run_id"].nunique()), families=families,
+        title="nhstab: robustness study", n_runs=int(df["run_id"].nunique()), families=families,
         judged=judged[0] if judged else None, why=judged[1] if judged else [],
         criterion=CRITERION_TEXT,
-        threshold=threshold, provenance=render_provenance(command, prov, grouped=True))
-    return write_page(Path(out_dir) / filename, html)
+        threshold=THRESHOLD, provenance=render_provenance(command, prov, grouped=True))
+    return write_page(Path(out_dir) / "robustness.html", html)
 

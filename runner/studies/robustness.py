@@ -458,8 +458,8 @@ def _frame(rows: list[Row], keys: list[tuple], ids: list[str], status: dict) -> 
     return pd.DataFrame(recs, columns=list(FRAME_COLUMNS))
 
 
-def write_outputs(result: RobustnessResult, out_dir: str | Path, *, command: str,
-                  provenance: pd.DataFrame | None = None) -> dict[str, Path]:
+def write_outputs(result: RobustnessResult, out_dir: str | Path, *, command: str
+                  ) -> dict[str, Path]:
     """``robustness.csv`` (the per-level table), ``robustness_runs.csv`` (the per-run frame)
     and the HTML report (:func:`reports.robustness_report.render`) in ``out_dir``; its
     figures are kept in ``out_dir/.figures`` and reused while what they draw is unchanged."""
@@ -470,7 +470,7 @@ def write_outputs(result: RobustnessResult, out_dir: str | Path, *, command: str
     paths = {"csv": out / "robustness.csv", "runs": out / "robustness_runs.csv"}
     result.table.to_csv(paths["csv"], index=False)
     result.runs.to_csv(paths["runs"], index=False)
-    paths["html"] = render(result.runs, out, command=command, provenance=provenance,
+    paths["html"] = render(result.runs, out, command=command, provenance=result.provenance,
                            figure_cache=out / ".figures")
     return paths
 
@@ -532,7 +532,7 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     # Ctrl-C: stop in run_and_store, not inside Hydra
     with command_errors("robustness"), deferred_interrupts():
         res = run_study(args.store, options, progress=progress, command=command)
-    paths = write_outputs(res, args.out, command=command, provenance=res.provenance)
+    paths = write_outputs(res, args.out, command=command)
     rejected = int((~res.runs["valid"].astype(bool)).sum())
     print(f"robustness: {len(res.table)} rows, {res.n_runs} distinct runs ({res.ran} run, "
           f"{res.skipped} already stored), {rejected} rejected draw(s), in "
