@@ -92,13 +92,9 @@ _PHRASES = {
 def passes(row: Mapping) -> bool:
     """The claim test of a row (``settled``, ``settling_s``, ``claimed_settling_s``): the run
     settled and ``settling_s <= claimed_settling_s`` (False when either time is missing)."""
-    if not _flag(row.get("settled")):
-        return False
     s, c = row.get("settling_s"), row.get("claimed_settling_s")
-    if _missing(s) or _missing(c):
-        return False
-    s, c = float(s), float(c)
-    return math.isfinite(s) and s <= c
+    return (_flag(row.get("settled")) and not _missing(s) and not _missing(c)
+            and math.isfinite(float(s)) and float(s) <= float(c))
 
 
 def verdict(row: Mapping, thesis: Mapping | None = None,

@@ -59,10 +59,6 @@ def _repro_fidelity(row) -> str:
     return fid
 
 
-def _repro_label(row) -> str:
-    return f"{row.get('controller')} · {_repro_fidelity(row)}"
-
-
 #: the channels of a case's overlay; two runs whose curves agree on all of them are one curve
 _CASE_CHANNELS = ("norm_inf", "x5", "v2")
 
@@ -154,7 +150,7 @@ def _curve_groups(shown: pd.DataFrame, store, sec: Section) -> list[list]:
     for _, r in shown.iterrows():
         tr = run_trajectory(store, str(r["run_id"]))
         if tr is None:
-            sec.skipped.append(f"{_repro_label(r)}: no stored trajectory.")
+            sec.skipped.append(f"{r['controller']} · {_repro_fidelity(r)}: no stored trajectory.")
             continue
         for g in groups:
             if same_curves(g[1], tr, _CASE_CHANNELS):

@@ -59,17 +59,13 @@ def plan(fidelities=FIDELITIES, horizon: float = 20.0, extra=()) -> list[list[st
     jobs = []
     for case in CASES:
         variants = [[]] + ([["controller.adaptation=oracle"]] if case == ORACLE_CASE else [])
-        for v in variants:
-            for chart in (False, True):  # physical: from the chart IC only, its only meaning
-                for fid in fidelities:
-                    if fid == "physical" and not chart:
-                        continue
-                    ic = ["ic.mapping=chart"] if chart and fid != "physical" else []
-                    jobs.append([f"case={case}", f"fidelity={fid}", *ic, *v, *base])
-        for fid in ADDED_FIDELITIES:
-            if fid in fidelities:
-                jobs.append([f"case={case}", f"controller={ADDED_LAW}", "disturbance=none",
-                             f"fidelity={fid}", *base])
+        # physical: from the chart IC only, its only meaning
+        jobs += [[f"case={case}", f"fidelity={fid}",
+                  *(["ic.mapping=chart"] if chart and fid != "physical" else []), *v, *base]
+                 for v in variants for chart in (False, True) for fid in fidelities
+                 if chart or fid != "physical"]
+        jobs += [[f"case={case}", f"controller={ADDED_LAW}", "disturbance=none",
+                  f"fidelity={fid}", *base] for fid in ADDED_FIDELITIES if fid in fidelities]
     return jobs
 
 

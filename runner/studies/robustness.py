@@ -109,13 +109,13 @@ class Options:
 
     def check(self) -> Options:
         """Raise :class:`~runner.schema.ConfigError` naming the option and value."""
+        from reports.robustness import DISTURBANCE
+
         from ..schema import ConfigError
 
         if not self.cases or not set(self.cases) <= set(CASES):
             raise ConfigError(f"cases = {list(self.cases)!r}: expected a non-empty subset of "
                               f"{', '.join(CASES)}")
-        from reports.robustness import DISTURBANCE
-
         where = _family_fidelities()
         if self.families is None:
             object.__setattr__(self, "families", tuple(where))
@@ -239,7 +239,8 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
             random_ic = composed(["ic=random_box"])[0]["ic"]  # no case: it sets ic.values
         gain_files = set(GlobalHydra.instance().config_loader().get_group_options("gains"))
         law_sections: dict[str, dict] = {}
-        where = _family_fidelities()
+        where = {fam: [f for f in fids if options.fidelities is None or f in options.fidelities]
+                 for fam, fids in _family_fidelities().items()}
         for case in options.cases:
             own, own_meta = owns[case]
             case_law = check_component("controller", own["controller"], Controller)[0].name
@@ -259,8 +260,6 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
                     exp0, meta0 = dict(own, controller=law_sections[law]), own_meta
                 for family in options.families:
                     for fid in where[family]:
-                        if options.fidelities is not None and fid not in options.fidelities:
-                            continue
                         exp = dict(exp0, fidelity=fid)
                         meta = dict(meta0, overrides=[f"case={case}", f"controller={law}",
                                                       f"fidelity={fid}", *base])
