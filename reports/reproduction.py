@@ -196,11 +196,8 @@ def _note(row: Mapping) -> str:
     return "; ".join(parts)
 
 
-def _key(row: Mapping) -> tuple:
-    return tuple(_text(row.get(k)) for k in ("case", "controller", "fidelity", "ic_mapping",
-                                              "adaptation"))
-
-
+#: what tells the table's rows apart
+_ROW_KEY = ("case", "controller", "fidelity", "ic_mapping", "adaptation")
 #: columns the table derives (the rest come from the runs)
 _DERIVED = ("verdict", "counted", "note", NO_CLAIM_REASON)
 
@@ -225,11 +222,11 @@ def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
     df = runs[need].copy().reset_index(drop=True)
     df[NO_CLAIM_REASON] = (runs[NO_CLAIM_REASON].map(_text).to_numpy()
                            if NO_CLAIM_REASON in runs.columns else "")
-    keys = [_key(r) for _, r in df.iterrows()]  # the row keys: none of them changes below
+    keys = [tuple(map(_text, k)) for k in df[list(_ROW_KEY)].itertuples(index=False)]
     if len(set(keys)) < len(keys):
         raise ValueError(
-            "reproduction_table: two runs for one row (case, controller, fidelity, ic_mapping,"
-            f" adaptation) = {next(k for k in keys if keys.count(k) > 1)}: select one run per row")
+            f"reproduction_table: two runs for one row ({', '.join(_ROW_KEY)})"
+            f" = {next(k for k in keys if keys.count(k) > 1)}: select one run per row")
     df["settled"] = [_flag(v) for v in df["settled"]]
     df["trivial_ic"] = [_flag(v) for v in df["trivial_ic"]]
     summary = key_metrics()  # the measurements: declared numbers, as the claimed times
@@ -323,22 +320,18 @@ def _reference_lines(table: pd.DataFrame) -> list[str]:
     at_thesis = law & causal & (table["fidelity"] == "thesis")
     ref = table[at_thesis & (table["ic_mapping"] == "chart") & ~table["counted"].astype(bool)]
     same = table[at_thesis & (table["ic_mapping"] == SAME_IC)]
-    lines = []
-    if len(ref) or len(same):
-        parts = []
-        ref = ref[ref["verdict"].isin(JUDGED)]
-        if len(ref):
-            fails = [str(r["case"]) for _, r in ref.iterrows() if not passes(r)]
-            n = len(ref)
-            parts.append(f"from the chart IC (the IC of physical) the thesis form meets the"
-                         f" claim in {n - len(fails)} of {n} case{'' if n == 1 else 's'}"
-                         f" where it differs from the positional IC"
-                         + (f" (not in {_and(fails)})" if fails else ""))
-        if len(same):
-            cases = list(dict.fromkeys(same["case"].astype(str)))
-            parts.append(f"in {_and(cases)} both IC mappings give the same chained state, so"
-                         f" one row stands for both")
-        lines.append("Not counted: " + "; ".join(parts) + ".")
+    parts = []
+    judged = ref[ref["verdict"].isin(JUDGED)]
+    if n := len(judged):
+        fails = [str(r["case"]) for _, r in judged.iterrows() if not passes(r)]
+        parts.append(f"from the chart IC (the IC of physical) the thesis form meets the"
+                     f" claim in {n - len(fails)} of {n} case{'' if n == 1 else 's'}"
+                     f" where it differs from the positional IC"
+                     + (f" (not in {_and(fails)})" if fails else ""))
+    if len(same):
+        parts.append(f"in {_and(list(dict.fromkeys(same['case'].astype(str))))} both IC"
+                     f" mappings give the same chained state, so one row stands for both")
+    lines = ["Not counted: " + "; ".join(parts) + "."] if len(ref) or len(same) else []
     for (case, adaptation), rows in table[law & ~causal].groupby(["case", "adaptation"],
                                                                   sort=False):
         per = "; ".join(f"{r['fidelity']}" + (f" ({r['ic_mapping']} IC)"

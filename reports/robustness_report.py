@@ -229,8 +229,7 @@ def success_figure(sub: pd.DataFrame, family: str) -> str:
             ax.axhline(THRESHOLD, color="#555555", lw=0.8, ls="--",
                        label=f"{THRESHOLD:g} (margin)" if i == 0 else None)
             for law, fid, g in _curves(sub, case):
-                lv = levels_of(g["delta"], g["success"], g["valid"])
-                lv = [x for x in lv if x.n]
+                lv = [x for x in levels_of(g["delta"], g["success"], g["valid"]) if x.n]
                 d = np.array([x.delta for x in lv])
                 rate = np.array([x.rate for x in lv])
                 # an interval of one run (the nominal level; a deterministic family) says
@@ -239,11 +238,9 @@ def success_figure(sub: pd.DataFrame, family: str) -> str:
                 banded = family != DISTURBANCE
                 lo = np.array([x.lo if x.n > 1 and banded else np.nan for x in lv])
                 hi = np.array([x.hi if x.n > 1 and banded else np.nan for x in lv])
-                note = ""
-                if bool(g["trivial"].any()):
-                    note = f" ({TRIVIAL})"
-                elif len(lv) == 1 and lv[0].delta == 0 and lv[0].successes < lv[0].n:
-                    note = f" ({FAILS_NOMINALLY})"
+                fails = len(lv) == 1 and lv[0].delta == 0 and lv[0].successes < lv[0].n
+                note = (f" ({TRIVIAL})" if bool(g["trivial"].any())
+                        else f" ({FAILS_NOMINALLY})" if fails else "")
                 _curve(ax, colors[str(law)], fid, d, lo, rate, hi, f"{law} · {fid}{note}")
             ax.set_ylim(-0.03, 1.03)
         P.legend_below(fig, axs, max_cols=3, fontsize=6, frameon=False)

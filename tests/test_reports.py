@@ -1016,7 +1016,7 @@ def test_reproduction_figures_say_what_they_draw(store, repro):
     (_, a), (rc, b) = (_repro_traj(store, table, "bs_ppr_1", "backstepping", f, m)
                        for f, m in (("thesis", "positional"), ("chained", "chart")))
     assert not _plot.same_curves(a, b, H._CASE_CHANNELS)
-    assert H._repro_style(rc)["ls"] == "-." and H._repro_label(rc) == (
+    assert H._repro_style(rc)["ls"] == "-." and H._merged_label([rc]) == (
         "backstepping · chained (chart IC)")
     _, v = _repro_traj(store, table, "asmcbf_fl_1", "asmc_bf", "physical", "chart")
     assert F.chatters(v, "v2") and not F.chatters(a, "v2")

@@ -104,15 +104,6 @@ def _no_claim_reason(exp: dict, meta: dict, extra: Sequence[str]) -> str:
 PLAIN_KEYS = ("fidelity", "ic.mapping", "controller.adaptation")
 
 
-def _split(job: list[str]) -> tuple[tuple[str, ...], list[tuple[str, str]]]:
-    """A job's overrides -> (those composed, in order; the :data:`PLAIN_KEYS` ones as
-    ``(key, value)``, in order). Hydra applies value overrides after merging every config
-    group, in command-line order, so deferring these keeps Hydra's result."""
-    plain = [_override_key(ov) in PLAIN_KEYS and not ov.startswith(("+", "~")) for ov in job]
-    return (tuple(ov for ov, p in zip(job, plain, strict=True) if not p),
-            [tuple(ov.split("=", 1)) for ov, p in zip(job, plain, strict=True) if p])
-
-
 def _compose_jobs(jobs: list[list[str]]) -> list[tuple[dict, dict]]:
     """Every job's (experiment, metadata), as :func:`runner.compose.experiment_from_config`
     of its own composition would give, composing once per distinct combination of the other
@@ -130,7 +121,11 @@ def _compose_jobs(jobs: list[list[str]]) -> list[tuple[dict, dict]]:
     composed: dict[tuple[str, ...], tuple] = {}
     out = []
     for ov in jobs:
-        key, plain = _split(ov)
+        # Hydra applies value overrides after merging every config group, in command-line
+        # order, so deferring the PLAIN_KEYS ones keeps Hydra's result
+        is_plain = [_override_key(o) in PLAIN_KEYS and not o.startswith(("+", "~")) for o in ov]
+        key = tuple(o for o, p in zip(ov, is_plain, strict=True) if not p)
+        plain = [o.split("=", 1) for o, p in zip(ov, is_plain, strict=True) if p]
         if key not in composed:
             cfg = compose_job(list(key))
             body = OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"])

@@ -369,6 +369,8 @@ def run_study(store, options: Options = Options(), *, progress: Progress | None 
     from nhstab.store import Store
     from reports.robustness import DISTURBANCE, per_level_table
 
+    from ..sweep import remove_leftovers
+
     t0 = time.perf_counter()
     store = store if isinstance(store, Store) else Store(store)
     rows, notes = plan(options, store.root)
@@ -405,8 +407,6 @@ def run_study(store, options: Options = Options(), *, progress: Progress | None 
     record_sweep(store, result, command=command, n_jobs=len(keys1) + len(keys2),
                  options={k: list(v) if isinstance(v, tuple) else v
                           for k, v in options.__dict__.items()})
-    from ..sweep import remove_leftovers
-
     remove_leftovers(store, "nhstab robustness")
     result.seconds = time.perf_counter() - t0
     return result
@@ -422,6 +422,7 @@ def _outcomes(store, ids: Sequence[str], horizon: float) -> tuple[dict[str, dict
     :func:`reports.robustness.succeeds`), settling time,
     the rejection reason and the peak inputs, from the store (one read of
     :data:`OUTCOME_COLUMNS` and the provenance columns); and those stored rows."""
+    from nhstab.store import StoreFault
     from reports.robustness import succeeds
     from reports.robustness_report import PROVENANCE_COLUMNS
 
@@ -441,8 +442,6 @@ def _outcomes(store, ids: Sequence[str], horizon: float) -> tuple[dict[str, dict
             **{k: r[k] for k in _PEAKS}}
     missing = [r for r in want if r not in out]
     if missing:  # another process holds them, or they could not be stored
-        from nhstab.store import StoreFault
-
         raise StoreFault(f"robustness: {len(missing)} run(s) of the study are not stored "
                          f"(e.g. {missing[0]}); run the same command again")
     return out, df.drop(columns=[c for c in OUTCOME_COLUMNS if c != "run_id"])
@@ -517,6 +516,8 @@ def add_parser(sub, parents) -> None:
 
 
 def cmd_robustness(args: argparse.Namespace) -> int:
+    from reports.robustness import min_draws
+
     from ..interrupts import deferred_interrupts
 
     names = {n: comma_list(getattr(args, n), n) for n in ("cases", "laws", "families")}
@@ -540,8 +541,6 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         print(f"  not run above δ = 0 ({len(res.gated)} rows): " + "; ".join(res.gated))
     for note in res.notes:
         print(f"  {note}")
-    from reports.robustness import min_draws
-
     if options.draws < min_draws():
         print(f"  note: with --draws {options.draws} < {min_draws()} no level's lower bound "
               "can reach 0.95, so every margin above 'fails nominally'/'trivial' is 0")
