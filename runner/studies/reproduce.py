@@ -145,22 +145,6 @@ def _compose_jobs(jobs: list[list[str]]) -> list[tuple[dict, dict]]:
     return out
 
 
-def _compose(jobs: list[list[str]]):
-    """Compose and validate every job; bad input (a non-positive step, an unknown key, ...)
-    stops reproduce before anything runs or is written, naming the key and value.
-
-    Returns the experiments, their metadata, their initial model states and their roles
-    (:func:`_role` of the normalized experiment)."""
-    from ..compose import hydra_context
-    from ..experiment import prepare
-
-    with hydra_context():
-        pairs = _compose_jobs(jobs)
-    prepared = [prepare(exp) for exp, _ in pairs]
-    return ([exp for exp, _ in pairs], [meta for _, meta in pairs], [p.x0 for p in prepared],
-            [_role(p.experiment, meta) for p, (_, meta) in zip(prepared, pairs, strict=True)])
-
-
 def _role(exp: dict, meta: dict) -> tuple:
     """(case, law, adaptation, fidelity, mapping) of a normalized experiment."""
     from ..execute import metadata_columns
@@ -206,13 +190,21 @@ class ReproduceResult(StudyResult):
 
 
 def _run(store, jobs, sweep_id: str, command: str, rerun: bool, extra: Sequence[str]):
-    """Compose, merge the same-IC jobs, run what is not stored, record the sweep; the rows."""
+    """Compose and validate every job (bad input, e.g. a non-positive step or an unknown key,
+    stops reproduce before anything runs or is written, naming the key and value), merge the
+    same-IC jobs, run what is not stored, record the sweep; the rows."""
+    from ..compose import hydra_context
     from ..execute import run_and_store
+    from ..experiment import prepare
 
-    experiments, metas, x0s, roles = _compose(jobs)
-    keep, both = _merge_same_ic(roles, x0s)
-    experiments = [experiments[i] for i in keep]
-    metas = [metas[i] for i in keep]
+    with hydra_context():
+        pairs = _compose_jobs(jobs)
+    prepared = [prepare(exp) for exp, _ in pairs]
+    keep, both = _merge_same_ic(
+        [_role(p.experiment, meta) for p, (_, meta) in zip(prepared, pairs, strict=True)],
+        [p.x0 for p in prepared])
+    experiments = [pairs[i][0] for i in keep]
+    metas = [pairs[i][1] for i in keep]
     reasons = [_no_claim_reason(e, m, extra) for e, m in zip(experiments, metas, strict=True)]
     same = [i in both for i in keep]
     out = run_and_store(store, experiments, metas, sweep_id=sweep_id, rerun=rerun)

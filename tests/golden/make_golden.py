@@ -134,13 +134,16 @@ REPRO_KEY = ["case", "controller", "fidelity", "ic_mapping", "adaptation"]
 
 def reproduction_metrics() -> pd.DataFrame:
     """Every ``nhstab reproduce`` job, composed and run through the runner (no store)."""
+    from runner.compose import hydra_context
     from runner.execute import run_experiments
-    from runner.studies.reproduce import _compose, plan
+    from runner.studies.reproduce import _compose_jobs, plan
 
     # the jobs of f04d104's plan: issue 9 added thesis/chained jobs from the chart IC
     # (``ic.mapping=chart``), which the golden capture predates
     jobs = [j for j in plan() if "ic.mapping=chart" not in j]
-    experiments, metas, _, _ = _compose(jobs)
+    with hydra_context():
+        pairs = _compose_jobs(jobs)
+    experiments, metas = [exp for exp, _ in pairs], [meta for _, meta in pairs]
     out = run_experiments(experiments, metas)
     rows = []
     for rec in out.records:
