@@ -272,9 +272,8 @@ def verdict_counts(table: pd.DataFrame) -> pd.DataFrame:
     """
     counted = _counted_rows(table)
     fids = [f for f in nhstab.FIDELITIES if (counted["fidelity"] == f).any()]
-    data = {v: [int(((counted["fidelity"] == f) & (counted["verdict"] == v)).sum())
-                for f in fids] for v in VERDICTS}
-    return pd.DataFrame(data, index=pd.Index(fids, name="fidelity"))
+    return pd.crosstab(counted["fidelity"], counted["verdict"]).reindex(
+        index=fids, columns=list(VERDICTS), fill_value=0).rename_axis(columns=None)
 
 
 def _and(items: Sequence[str]) -> str:
@@ -346,7 +345,7 @@ def _added_law_line(law: str, rows: pd.DataFrame) -> str:
     dists = [d for d in dict.fromkeys(rows["disturbance"].map(_text)) if d]
     run_with = ("without disturbance" if dists == ["none"]
                 else "with disturbance " + ", ".join(dists) if dists else "")
-    per_fid, origin = [], {}
+    per_fid, groups = [], []
     for fid in nhstab.FIDELITIES:
         r = rows[rows["fidelity"] == fid]
         if r.empty:
@@ -354,12 +353,12 @@ def _added_law_line(law: str, rows: pd.DataFrame) -> str:
         distinct = r.drop_duplicates("run_id")
         per_fid.append(f"{int(distinct['settled'].sum())} of {len(distinct)} distinct runs"
                        f" at {fid}")
-        for _rid, grp in r[[_flag(v) for v in r["trivial_ic"]]].groupby("run_id", sort=False):
-            origin.setdefault(fid, []).append(list(grp["case"].astype(str)))
+        # the runs from the origin, as the first fidelity that has one groups them
+        groups = groups or [list(grp["case"].astype(str)) for _, grp in
+                            r[[_flag(v) for v in r["trivial_ic"]]].groupby("run_id", sort=False)]
     text = f"{law} (added law, no thesis claim; run {run_with}) settled in " + ", ".join(
         per_fid)
-    if origin:
-        groups = next(iter(origin.values()))
+    if groups:
         desc = "; ".join(_and(g) + (" share one run" if len(g) > 1 else "") for g in groups)
         n = len(groups)
         each = "at each fidelity " if len(per_fid) > 1 else ""
