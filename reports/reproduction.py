@@ -1,45 +1,14 @@
 """The reproduction table: each thesis claim against the measurement, with a verdict (issue 9).
 
 One row per (case, law, fidelity, IC mapping, adaptation) of the stored runs. The claim values
-(``claimed_settling_s``, ``claimed_surface_s``, ``trivial_ic``) are metadata columns the runner
-stores beside each run, from the case presets of technical notes §4; nothing here knows the
-thesis's numbers.
-
-Like is compared with like (technical notes §1: thesis → chained isolates dropping ``w``,
-chained(chart) → physical isolates the plant). "Meets the claim" (:func:`passes`) means the run
-settled no later than the claimed time. The verdict rules, applied in this order:
-
-1. status ``failed`` → ``failed``; ``diverged`` → ``diverged``; ``left_domain`` →
-   ``left domain``;
-2. the added law (``sigma_process``, notes §5), a row the runner marked with a
-   ``no_claim_reason`` (an override changed what the case preset sets, or the horizon is
-   shorter than the claim) and a row without a claimed time → ``no claim``;
-3. ``thesis``(M), for IC mapping M = positional or chart → ``claim holds`` if it meets the
-   claim, else ``claim fails``;
-4. ``chained``(M) → ``claim holds`` if it meets the claim; ``holds only with the virtual input``
-   if ``thesis``(M) meets it; else ``claim fails``;
-5. ``physical`` (always from the chart IC) → ``claim holds`` if it meets the claim; ``fails on
-   the plant`` if ``chained``(chart) meets it (same IC, same two inputs: only the plant
-   differs); ``holds only with the virtual input`` if ``thesis``(chart) meets it; else
-   ``claim fails``.
-
-Where both mappings give the same chained state (the runner checks; e.g. a case that starts at
-the origin) one row stands for both: its ``ic_mapping`` is :data:`SAME_IC` and it is the
-reference of either mapping.
-
-*Counted* rows (column ``counted``) make the summary: per fidelity, one row per case — the thesis
-law with the causal estimator (``leakage``), from the positional IC at ``thesis`` and
-``chained``, from the chart IC at ``physical``. ``thesis``(chart), ``chained``(chart) and the
-``oracle`` estimator's rows are shown beside them, uncounted. The surface claims ("s → 0 in
-≈ 5 s") are shown beside the measurement, not judged. ``settling_s`` is empty (NaN) when the run
-did not settle, never a made-up number; ``surface_settling_s`` keeps ``inf`` for surfaces that
-never settled (NaN: the law has none).
-
-The thesis's robustness statements ("not robust", "robust") are verdicts of another kind and
-have a table of their own (:func:`robustness_claims`, one row per statement — thesis §4.2.1,
-§5.1.2, §5.1.3 — at ``thesis`` fidelity, written beside the settling claims as
-:data:`ROBUSTNESS_CSV`): the statement holds when criterion v2 of docs/robustness.md
-(:func:`reports.robustness.judge`) finds what it says.
+(``claimed_settling_s``, ``claimed_surface_s``, ``trivial_ic``) are metadata the runner stores
+beside each run, from the case presets of technical notes §4; nothing here knows the thesis's
+numbers. Like is compared with like (technical notes §1); the verdict rules (:func:`verdict`),
+the counted rows and "no claim" are docs/reports.md, "Verdict rules" and "No claim"; the added
+law makes no claim (notes §5), the ``oracle`` estimator is non-causal (notes §4). The thesis's
+robustness statements (thesis §4.2.1, §5.1.2, §5.1.3) have a table of their own
+(:func:`robustness_claims`, :data:`ROBUSTNESS_CSV`), judged by criterion v2 of
+docs/robustness.md (:func:`reports.robustness.judge`).
 """
 
 from __future__ import annotations
@@ -121,52 +90,23 @@ _PHRASES = {
 
 
 def passes(row: Mapping) -> bool:
-    """The claim test: the run settled and ``settling_s <= claimed_settling_s``.
-
-    Parameters
-    ----------
-    row : mapping
-        Needs ``settled``, ``settling_s`` and ``claimed_settling_s``.
-
-    Returns
-    -------
-    bool
-        False when the run did not settle or either time is missing.
-    """
-    if not _flag(row.get("settled")):
-        return False
+    """The claim test of a row (``settled``, ``settling_s``, ``claimed_settling_s``): the run
+    settled and ``settling_s <= claimed_settling_s`` (False when either time is missing)."""
     s, c = row.get("settling_s"), row.get("claimed_settling_s")
-    if _missing(s) or _missing(c):
-        return False
-    s, c = float(s), float(c)
-    return math.isfinite(s) and s <= c
+    return (_flag(row.get("settled")) and not _missing(s) and not _missing(c)
+            and math.isfinite(float(s)) and float(s) <= float(c))
 
 
 def verdict(row: Mapping, thesis: Mapping | None = None,
             chained: Mapping | None = None) -> str:
-    """The verdict of one row by the rules of the module docstring, in their order.
+    """The verdict of one row (one of :data:`VERDICTS`) by docs/reports.md's "Verdict rules", in
+    their order; a ValueError if its ``fidelity`` is not one of ``nhstab.FIDELITIES``.
 
-    Parameters
-    ----------
-    row : mapping
-        A run's values: ``status``, ``controller``, ``fidelity``, ``settled``, ``settling_s``,
-        ``claimed_settling_s`` and optionally ``no_claim_reason`` (a pandas Series or a dict).
-    thesis : mapping, optional
-        The same case's, law's and adaptation's ``thesis`` row from the same IC mapping as
-        ``row`` (for a ``physical`` row: from the chart IC). Read for ``chained`` and
-        ``physical`` rows; None when there is no such row.
-    chained : mapping, optional
-        For a ``physical`` row: the ``chained`` row from the chart IC. None when there is none.
-
-    Returns
-    -------
-    str
-        One of :data:`VERDICTS`.
-
-    Raises
-    ------
-    ValueError
-        If ``fidelity`` is not one of ``nhstab.FIDELITIES``.
+    ``row``: a run's ``status``, ``controller``, ``fidelity``, ``settled``, ``settling_s``,
+    ``claimed_settling_s`` and optionally ``no_claim_reason``. ``thesis``: the same case's,
+    law's and adaptation's ``thesis`` row from the same IC mapping (for a ``physical`` row:
+    from the chart IC); ``chained``: for a ``physical`` row, the ``chained`` row from the chart
+    IC (None: there is no such row).
     """
     status = row.get("status")
     if status in STATUS_OUTCOME:
@@ -221,12 +161,15 @@ def _origin_note(row: Mapping) -> str:
     return f"starts at the origin and is pushed out of the settling band{by}"
 
 
+def _causal(row: Mapping) -> bool:
+    """The row's law runs without an estimator or with the causal one (notes §4)."""
+    return _text(row.get("adaptation")) in ("", _ADAPTATION_ORDER[0])
+
+
 def _counted(row: Mapping) -> bool:
-    """The row the summary counts for its case at its fidelity (module docstring)."""
-    if row.get("controller") in ADDED_LAWS:
-        return False
-    adaptation = _text(row.get("adaptation"))
-    if adaptation not in ("", _ADAPTATION_ORDER[0]):
+    """The row the summary counts for its case at its fidelity (docs/reports.md, "Verdict
+    rules")."""
+    if row.get("controller") in ADDED_LAWS or not _causal(row):
         return False
     mapping = _text(row.get("ic_mapping"))
     return mapping == "chart" if row.get("fidelity") == "physical" else mapping in (
@@ -244,7 +187,7 @@ def _note(row: Mapping) -> str:
         parts.append("reference for chained and physical from the chart IC")
     elif mapping == "chart" and fidelity == "chained":
         parts.append("same IC and inputs as physical")
-    if _text(row.get("adaptation")) not in ("", _ADAPTATION_ORDER[0]):
+    if not _causal(row):
         parts.append(f"{row.get('adaptation')} estimator (non-causal, notes §4)")
     if _flag(row.get("trivial_ic")):
         parts.append(_origin_note(row))
@@ -253,38 +196,21 @@ def _note(row: Mapping) -> str:
     return "; ".join(parts)
 
 
-def _key(row: Mapping) -> tuple:
-    return tuple(_text(row.get(k)) for k in ("case", "controller", "fidelity", "ic_mapping",
-                                              "adaptation"))
-
-
+#: what tells the table's rows apart
+_ROW_KEY = ("case", "controller", "fidelity", "ic_mapping", "adaptation")
 #: columns the table derives (the rest come from the runs)
 _DERIVED = ("verdict", "counted", "note", NO_CLAIM_REASON)
 
 
 def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
-    """The reproduction table (columns :data:`COLUMNS`) of a set of stored runs.
+    """The reproduction table (columns :data:`COLUMNS`) of ``runs``, one row per reproduction
+    job (``Store.load_runs`` rows holding every column of :data:`COLUMNS` but the derived
+    ones; ``no_claim_reason`` optional; ``ic_mapping`` may be :data:`SAME_IC`).
 
-    Parameters
-    ----------
-    runs : pandas.DataFrame
-        One row per reproduction job (``Store.load_runs`` rows; two jobs may be one stored
-        run): the thesis cases at each fidelity and IC mapping and the added law from the same
-        ICs. Must hold every column of :data:`COLUMNS` but ``verdict``, ``counted`` and
-        ``note``; may hold ``no_claim_reason`` (text; empty where the claim applies).
-        ``ic_mapping`` may be :data:`SAME_IC`.
-
-    Returns
-    -------
-    pandas.DataFrame
-        One row per (case, controller, fidelity, ic_mapping, adaptation), ordered by case (the
-        thesis's order), law (thesis law first), adaptation, mapping (positional, both,
-        chart) and fidelity, so that each compared pair is adjacent.
-
-    Raises
-    ------
-    ValueError
-        If a column is missing or two runs share one row's key.
+    One row per (case, controller, fidelity, ic_mapping, adaptation), ordered by case (the
+    thesis's order), law (thesis law first), adaptation, mapping (positional, both, chart) and
+    fidelity, so that each compared pair is adjacent. A ValueError if a column is missing or
+    two runs share one row's key.
     """
     need = [c for c in COLUMNS if c not in _DERIVED]
     missing = [c for c in need if c not in runs.columns]
@@ -296,11 +222,11 @@ def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
     df = runs[need].copy().reset_index(drop=True)
     df[NO_CLAIM_REASON] = (runs[NO_CLAIM_REASON].map(_text).to_numpy()
                            if NO_CLAIM_REASON in runs.columns else "")
-    keys = [_key(r) for _, r in df.iterrows()]  # the row keys: none of them changes below
+    keys = [tuple(map(_text, k)) for k in df[list(_ROW_KEY)].itertuples(index=False)]
     if len(set(keys)) < len(keys):
         raise ValueError(
-            "reproduction_table: two runs for one row (case, controller, fidelity, ic_mapping,"
-            f" adaptation) = {next(k for k in keys if keys.count(k) > 1)}: select one run per row")
+            f"reproduction_table: two runs for one row ({', '.join(_ROW_KEY)})"
+            f" = {next(k for k in keys if keys.count(k) > 1)}: select one run per row")
     df["settled"] = [_flag(v) for v in df["settled"]]
     df["trivial_ic"] = [_flag(v) for v in df["trivial_ic"]]
     summary = key_metrics()  # the measurements: declared numbers, as the claimed times
@@ -316,13 +242,11 @@ def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
             ref[(k[0], k[1], k[4], k[2], m)] = r
     verdicts = []
     for k, (_, r) in zip(keys, df.iterrows(), strict=True):
-        if r["fidelity"] == "physical":
-            th, ch = ref.get((k[0], k[1], k[4], "thesis", "chart")), ref.get(
-                (k[0], k[1], k[4], "chained", "chart"))
-        else:
-            m = "positional" if k[3] == SAME_IC else k[3]
-            th, ch = ref.get((k[0], k[1], k[4], "thesis", m)), None
-        verdicts.append(verdict(r, th, ch))
+        physical = r["fidelity"] == "physical"
+        m = "chart" if physical else "positional" if k[3] == SAME_IC else k[3]
+        verdicts.append(verdict(r, ref.get((k[0], k[1], k[4], "thesis", m)),
+                                ref.get((k[0], k[1], k[4], "chained", "chart")) if physical
+                                else None))
     df["verdict"] = verdicts
     df["counted"] = [_counted(r) for _, r in df.iterrows()]
     df["note"] = [_note(r) for _, r in df.iterrows()]
@@ -348,9 +272,8 @@ def verdict_counts(table: pd.DataFrame) -> pd.DataFrame:
     """
     counted = _counted_rows(table)
     fids = [f for f in nhstab.FIDELITIES if (counted["fidelity"] == f).any()]
-    data = {v: [int(((counted["fidelity"] == f) & (counted["verdict"] == v)).sum())
-                for f in fids] for v in VERDICTS}
-    return pd.DataFrame(data, index=pd.Index(fids, name="fidelity"))
+    return pd.crosstab(counted["fidelity"], counted["verdict"]).reindex(
+        index=fids, columns=list(VERDICTS), fill_value=0).rename_axis(columns=None)
 
 
 def _and(items: Sequence[str]) -> str:
@@ -363,10 +286,8 @@ def _fidelity_line(fid: str, rows: pd.DataFrame) -> str:
     holds = rows[rows["verdict"] == HOLDS]
     trivial = [str(r["case"]) for _, r in holds.iterrows() if _never_left(r)]
     head = f"{fid}: {len(holds)} of {n} thesis claims {'holds' if len(holds) == 1 else 'hold'}"
-    notes = []
-    if trivial:
-        notes.append(f"{len(trivial)} trivially, starting at the origin with nothing acting on"
-                     f" the state: {_and(trivial)}")
+    notes = [f"{len(trivial)} trivially, starting at the origin with nothing acting on the"
+             f" state: {_and(trivial)}"] if trivial else []
     notes += [f"{r['case']} {_origin_note(r)}" for _, r in holds.iterrows()
               if _stays(r) and not _never_left(r)]
     if notes:
@@ -391,30 +312,27 @@ def _fidelity_line(fid: str, rows: pd.DataFrame) -> str:
 
 
 def _reference_lines(table: pd.DataFrame) -> list[str]:
-    law = table[~table["controller"].isin(ADDED_LAWS) & ~table["counted"].astype(bool)]
-    lines = []
-    ref = law[(law["fidelity"] == "thesis") & (law["ic_mapping"] == "chart")
-              & law["adaptation"].fillna("").isin(["", _ADAPTATION_ORDER[0]])]
-    same = table[(table["ic_mapping"] == SAME_IC) & (table["fidelity"] == "thesis")
-                 & ~table["controller"].isin(ADDED_LAWS)
-                 & table["adaptation"].fillna("").isin(["", _ADAPTATION_ORDER[0]])]
-    if len(ref) or len(same):
-        parts = []
-        ref = ref[ref["verdict"].isin(JUDGED)]
-        if len(ref):
-            fails = [str(r["case"]) for _, r in ref.iterrows() if not passes(r)]
-            n = len(ref)
-            parts.append(f"from the chart IC (the IC of physical) the thesis form meets the"
-                         f" claim in {n - len(fails)} of {n} case{'' if n == 1 else 's'}"
-                         f" where it differs from the positional IC"
-                         + (f" (not in {_and(fails)})" if fails else ""))
-        if len(same):
-            cases = list(dict.fromkeys(same["case"].astype(str)))
-            parts.append(f"in {_and(cases)} both IC mappings give the same chained state, so"
-                         f" one row stands for both")
-        lines.append("Not counted: " + "; ".join(parts) + ".")
-    other = law[~law["adaptation"].fillna("").isin(["", _ADAPTATION_ORDER[0]])]
-    for (case, adaptation), rows in other.groupby(["case", "adaptation"], sort=False):
+    """The uncounted rows of the thesis law: the chart IC's references, the rows standing for
+    both mappings and each non-causal estimator's rows."""
+    law = ~table["controller"].isin(ADDED_LAWS)
+    causal = table["adaptation"].fillna("").isin(["", _ADAPTATION_ORDER[0]])
+    at_thesis = law & causal & (table["fidelity"] == "thesis")
+    ref = table[at_thesis & (table["ic_mapping"] == "chart") & ~table["counted"].astype(bool)]
+    same = table[at_thesis & (table["ic_mapping"] == SAME_IC)]
+    parts = []
+    judged = ref[ref["verdict"].isin(JUDGED)]
+    if n := len(judged):
+        fails = [str(r["case"]) for _, r in judged.iterrows() if not passes(r)]
+        parts.append(f"from the chart IC (the IC of physical) the thesis form meets the"
+                     f" claim in {n - len(fails)} of {n} case{'' if n == 1 else 's'}"
+                     f" where it differs from the positional IC"
+                     + (f" (not in {_and(fails)})" if fails else ""))
+    if len(same):
+        parts.append(f"in {_and(list(dict.fromkeys(same['case'].astype(str))))} both IC"
+                     f" mappings give the same chained state, so one row stands for both")
+    lines = ["Not counted: " + "; ".join(parts) + "."] if len(ref) or len(same) else []
+    for (case, adaptation), rows in table[law & ~causal].groupby(["case", "adaptation"],
+                                                                  sort=False):
         per = "; ".join(f"{r['fidelity']}" + (f" ({r['ic_mapping']} IC)"
                                               if r["fidelity"] != "physical" else "")
                         + f": {r['verdict']}" for _, r in rows.iterrows())
@@ -427,7 +345,7 @@ def _added_law_line(law: str, rows: pd.DataFrame) -> str:
     dists = [d for d in dict.fromkeys(rows["disturbance"].map(_text)) if d]
     run_with = ("without disturbance" if dists == ["none"]
                 else "with disturbance " + ", ".join(dists) if dists else "")
-    per_fid, origin = [], {}
+    per_fid, groups = [], []
     for fid in nhstab.FIDELITIES:
         r = rows[rows["fidelity"] == fid]
         if r.empty:
@@ -435,12 +353,12 @@ def _added_law_line(law: str, rows: pd.DataFrame) -> str:
         distinct = r.drop_duplicates("run_id")
         per_fid.append(f"{int(distinct['settled'].sum())} of {len(distinct)} distinct runs"
                        f" at {fid}")
-        for _rid, grp in r[[_flag(v) for v in r["trivial_ic"]]].groupby("run_id", sort=False):
-            origin.setdefault(fid, []).append(list(grp["case"].astype(str)))
+        # the runs from the origin, as the first fidelity that has one groups them
+        groups = groups or [list(grp["case"].astype(str)) for _, grp in
+                            r[[_flag(v) for v in r["trivial_ic"]]].groupby("run_id", sort=False)]
     text = f"{law} (added law, no thesis claim; run {run_with}) settled in " + ", ".join(
         per_fid)
-    if origin:
-        groups = next(iter(origin.values()))
+    if groups:
         desc = "; ".join(_and(g) + (" share one run" if len(g) > 1 else "") for g in groups)
         n = len(groups)
         each = "at each fidelity " if len(per_fid) > 1 else ""
@@ -450,22 +368,10 @@ def _added_law_line(law: str, rows: pd.DataFrame) -> str:
 
 
 def summary_lines(table: pd.DataFrame) -> list[str]:
-    """The summary of a reproduction table in plain language, ordered by fidelity.
-
-    Counts *cases* (the counted rows, one per case and fidelity), names the cases behind each
-    verdict, says what happened to runs that start at the origin, then the uncounted rows and
-    the added law (distinct runs counted once).
-
-    Parameters
-    ----------
-    table : pandas.DataFrame
-        A :func:`reproduction_table` (or its CSV read back).
-
-    Returns
-    -------
-    list of str
-        One sentence per fidelity level, then the uncounted rows, then one per added law.
-    """
+    """The summary of a :func:`reproduction_table` (or its CSV read back) in plain language:
+    one sentence per fidelity counting *cases* (the counted rows), naming the cases behind each
+    verdict and what happened to runs that start at the origin; then the uncounted rows; then
+    one per added law (distinct runs counted once)."""
     counted = _counted_rows(table)
     lines = [_fidelity_line(fid, counted[counted["fidelity"] == fid])
              for fid in nhstab.FIDELITIES if (counted["fidelity"] == fid).any()]
@@ -481,41 +387,24 @@ def summary_lines(table: pd.DataFrame) -> list[str]:
 # --------------------------------------------------------------------------------------------
 #: columns of :func:`robustness_claims`, in order (its CSV, Markdown and the report's table)
 ROBUSTNESS_COLUMNS = tuple("verdict" if c == "holds" else c for c in JUDGED_COLUMNS)
-#: the README's columns of the robustness table (the CSV has all of them)
-ROBUSTNESS_README_COLUMNS = ("statement", "controller", "thesis_word", "input_gain_margin_shown",
-                             "disturbance_margin_shown", "robust", "verdict")
 #: the file the robustness statements' table is written to
 #: (:func:`reports.reproduction_files.write_table`)
 ROBUSTNESS_CSV = "robustness_claims.csv"
 
 
 def robustness_claims(study_runs: pd.DataFrame) -> pd.DataFrame:
-    """One judged row per thesis robustness statement (thesis §4.2.1, §5.1.2, §5.1.3): its
-    word against docs/robustness.md's criterion v2 at ``thesis`` fidelity over the statement's
-    cases and ICs, verdict :data:`HOLDS` when the word says what the criterion finds, else
-    :data:`FAILS` (columns :data:`ROBUSTNESS_COLUMNS`).
-
-    Parameters
-    ----------
-    study_runs : pandas.DataFrame
-        A robustness study's per-run frame with the input-gain family and the disturbance
-        family of each case's own law at ``thesis`` fidelity
-        (:func:`reports.robustness.judge` says what it reads).
-    """
+    """One judged row per thesis robustness statement (thesis §4.2.1, §5.1.2, §5.1.3) of a
+    robustness study's per-run frame (:func:`reports.robustness.judge` says what it reads):
+    verdict :data:`HOLDS` when the word says what criterion v2 finds, else :data:`FAILS`
+    (columns :data:`ROBUSTNESS_COLUMNS`)."""
     j = judged_rows(study_runs)
     j["holds"] = [HOLDS if h else FAILS for h in j["holds"]]
     return j.rename(columns={"holds": "verdict"})[list(ROBUSTNESS_COLUMNS)]
 
 
 def robustness_lines(claims: pd.DataFrame) -> list[str]:
-    """The robustness statements in plain language: how many hold, what was applied, and
-    what the criterion found for each.
-
-    Parameters
-    ----------
-    claims : pandas.DataFrame
-        :func:`robustness_claims` (or its CSV read back).
-    """
+    """:func:`robustness_claims` (or its CSV read back) in plain language: how many hold,
+    what was applied, and what the criterion found for each."""
     if claims.empty:
         return []
     holds = claims[claims["verdict"] == HOLDS]

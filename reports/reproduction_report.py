@@ -5,6 +5,7 @@ what it is drawn from is unchanged."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 from collections.abc import Sequence
@@ -58,10 +59,6 @@ def _repro_fidelity(row) -> str:
     return fid
 
 
-def _repro_label(row) -> str:
-    return f"{row.get('controller')} · {_repro_fidelity(row)}"
-
-
 #: the channels of a case's overlay; two runs whose curves agree on all of them are one curve
 _CASE_CHANNELS = ("norm_inf", "x5", "v2")
 
@@ -83,7 +80,7 @@ def _rms_error(traj: pd.DataFrame, ch: str, lo: float, hi: float) -> float:
 
 
 def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: Figures,
-                   max_points: int, cache: FigureCache | None = None) -> list[Section]:
+                   max_points: int, cache: FigureCache) -> list[Section]:
     """Per case: the thesis law at each fidelity — chained also from the chart IC, the IC of
     physical (dash-dot) — overlaid with sigma_process from the same IC (dashed): ‖x‖∞, x₅ and
     v₂; a chattering v₂ as envelope and mean with a zoomed inset; where two adaptations ran,
@@ -92,10 +89,9 @@ def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: Figures
 
     Kept to about 30 axes for the whole page (matplotlib spends ~0.1 s of CPU per axes,
     mostly on ticks): the other channels, surfaces and arm of each run are one
-    ``nhstab report`` away. With a ``cache`` a case's section is drawn only when what it
-    is drawn from changed (:mod:`reports.figure_cache`).
+    ``nhstab report`` away. A case's section is drawn only when what it is drawn from changed
+    (:mod:`reports.figure_cache`).
     """
-    cache = cache if cache is not None else FigureCache(None)
     sections = []
     by_id = runs.drop_duplicates("run_id").set_index("run_id", drop=False)
     for case in dict.fromkeys(table["case"]):
@@ -109,32 +105,28 @@ def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: Figures
         rows["case"], rows["ic_mapping"] = case, mine["ic_mapping"].to_numpy()
         summary = table[table["case"] == case]
         key = cache.key("case-section", str(case), summary, rows, max_points)
-        hit = cache.get(key)
-        if hit is not None:
-            sections.append(_replay(hit, figs))
-            continue
-        rec = _Recording(figs)  # what this section draws, kept for the cache
-        sec = _case_section(case, rows, summary, store, rec, max_points)
-        sections.append(sec)
-        cache.put(key, {"id": sec.id, "title": sec.title, "note": sec.note,
-                        "skipped": sec.skipped, "figures": rec.made})
+        part = cache.get(key)
+        if part is None:
+            part = _case_section(case, rows, summary, store, max_points)
+            cache.put(key, part)
+        sections.append(_replay(part, figs))
     return sections
 
 
-def _case_section(case, rows: pd.DataFrame, summary: pd.DataFrame, store, rec: _Recording,
-                  max_points: int) -> Section:
-    """One case's section (:func:`_case_sections`) from its runs and its table rows."""
+def _case_section(case, rows: pd.DataFrame, summary: pd.DataFrame, store,
+                  max_points: int) -> dict:
+    """One case's section (:func:`_case_sections`) from its runs and its table rows, as the
+    cache keeps it: its figures' SVG, caption and thesis figure, not yet numbered."""
     sec = Section(f"case-{re.sub(r'[^A-Za-z0-9-]', '-', str(case))}", f"Case {case}")
-    adapt = (rows["adaptation"].fillna("").astype(str) if "adaptation" in rows.columns
-             else pd.Series("", index=rows.index))
+    adapt = rows.get("adaptation", pd.Series("", index=rows.index)).fillna("").astype(str)
     law_rows = rows[~rows["controller"].isin(ADDED_LAWS)]
     several = adapt[law_rows.index].nunique() > 1
     groups = _curve_groups(_shown_rows(rows, law_rows, adapt), store, sec)
     sec.note = _case_note(law_rows, summary)
     if groups:
-        sec.figures += _overlay_figures(case, groups, several, rec, max_points)
-    sec.figures += _estimate_figures(case, law_rows, adapt, store, rec, max_points)
-    return sec
+        sec.figures += _overlay_figures(case, groups, several, max_points)
+    sec.figures += _estimate_figures(case, law_rows, adapt, store, max_points)
+    return dataclasses.asdict(sec)
 
 
 def _shown_rows(rows: pd.DataFrame, law_rows: pd.DataFrame, adapt: pd.Series) -> pd.DataFrame:
@@ -158,7 +150,7 @@ def _curve_groups(shown: pd.DataFrame, store, sec: Section) -> list[list]:
     for _, r in shown.iterrows():
         tr = run_trajectory(store, str(r["run_id"]))
         if tr is None:
-            sec.skipped.append(f"{_repro_label(r)}: no stored trajectory.")
+            sec.skipped.append(f"{r['controller']} · {_repro_fidelity(r)}: no stored trajectory.")
             continue
         for g in groups:
             if same_curves(g[1], tr, _CASE_CHANNELS):
@@ -191,8 +183,7 @@ def _case_note(law_rows: pd.DataFrame, summary: pd.DataFrame) -> str:
     return note
 
 
-def _overlay_figures(case, groups: list[list], several: bool, rec: _Recording,
-                     max_points: int) -> list:
+def _overlay_figures(case, groups: list[list], several: bool, max_points: int) -> list:
     """The overlay of ‖x‖∞, x₅ and v₂, and a chattering v₂'s envelope figure."""
     pairs = [(_merged_label(g[0]) + (", leakage estimator" if several and g[0][0].get(
         "controller") not in ADDED_LAWS else ""), g[1]) for g in groups]
@@ -213,11 +204,11 @@ def _overlay_figures(case, groups: list[list], several: bool, rec: _Recording,
                          if len(g[0]) > 1)
                + " (x₁ … x₄ obey the same equations with and without w; every channel"
                " of every run is one nhstab report away.)")
-    out = [rec.make(F.overlay_figure(pairs, channels, styles=styles, band=bands,
-                                     max_points=max_points),
-                    caption, ", ".join(r for r in refs if r) or None)]
+    out = [_figure(F.overlay_figure(pairs, channels, styles=styles, band=bands,
+                                    max_points=max_points),
+                   caption, ", ".join(r for r in refs if r) or None)]
     if chatter:
-        out.append(rec.make(
+        out.append(_figure(
             F.envelope_figure(pairs, "v2", styles=styles),
             f"Case {case}: the input v₂ switches faster than a line can show, so"
             " (a) draws each run as its envelope (shaded: min–max per bin) and its"
@@ -227,7 +218,7 @@ def _overlay_figures(case, groups: list[list], several: bool, rec: _Recording,
 
 
 def _estimate_figures(case, law_rows: pd.DataFrame, adapt: pd.Series, store,
-                      rec: _Recording, max_points: int) -> list:
+                      max_points: int) -> list:
     """Fig. 5.13: the estimates under each adaptation, at thesis fidelity (notes §4), where
     two adaptations ran."""
     est = law_rows[(law_rows["fidelity"] == "thesis") & (law_rows["ic_mapping"] != "chart")]
@@ -244,7 +235,7 @@ def _estimate_figures(case, law_rows: pd.DataFrame, adapt: pd.Series, store,
     lo = t_end / 2
     rms = "; ".join(f"{lab.split(', ')[-1]}: " + ", ".join(
         f"{_rms_error(tr, f'd{i}', lo, t_end):.2g}" for i in (1, 2, 3)) for lab, tr in dp)
-    return [rec.make(
+    return [_figure(
         F.disturbance_figure(dp, max_points=max_points),
         "Injected disturbances and their estimates at thesis fidelity under each"
         " estimator (leakage: causal, counted; oracle: the thesis's literal,"
@@ -254,15 +245,9 @@ def _estimate_figures(case, law_rows: pd.DataFrame, adapt: pd.Series, store,
         F.THESIS_FIGURES.get(str(case), {}).get("disturbance"))]
 
 
-class _Recording:
-    """A :class:`Figures` that also keeps what each figure was made from (for the cache)."""
-
-    def __init__(self, figs: Figures) -> None:
-        self.figs, self.made = figs, []
-
-    def make(self, svg: str, caption: str, thesis: str | None = None) -> dict:
-        self.made.append({"svg": svg, "caption": caption, "thesis": thesis})
-        return self.figs.make(svg, caption, thesis)
+def _figure(svg: str, caption: str, thesis: str | None = None) -> dict:
+    """A figure as drawn, numbered by :func:`_replay` (and kept so by the cache)."""
+    return {"svg": svg, "caption": caption, "thesis": thesis}
 
 
 def _replay(part: dict, figs: Figures) -> Section:
@@ -276,32 +261,14 @@ def build_reproduction_report(store, table: pd.DataFrame, run_ids: Sequence[str]
                               command: str, out_path: str | Path,
                               claims: pd.DataFrame | None = None,
                               figure_cache: str | Path | None = None) -> Path:
-    """Write the reproduction report: verdict table, generated summary, per-case figures.
+    """Write the reproduction report to ``out_path`` and return it: the verdict table
+    (:func:`reports.reproduction.reproduction_table` of the stored runs ``run_ids``), the
+    generated summary, the per-case figures and, with ``claims``
+    (:func:`reports.reproduction.robustness_claims`), the judged robustness words.
 
-    Parameters
-    ----------
-    store : nhstab.store.Store
-        The results store holding the runs (read only).
-    table : pandas.DataFrame
-        :func:`reports.reproduction.reproduction_table` of those runs.
-    run_ids : sequence of str
-        The runs the table was made from (figures and provenance).
-    command : str
-        The command that made the report.
-    out_path : str or pathlib.Path
-        The HTML file to write.
-    claims : pandas.DataFrame, optional
-        :func:`reports.reproduction.robustness_claims`: the thesis's robustness words,
-        judged, shown in a table of their own.
-    figure_cache : str or pathlib.Path, optional
-        A directory of sections drawn before (:mod:`reports.figure_cache`): a section whose
-        runs, rows and renderer are unchanged is taken from it, not drawn; entries this page
-        does not use are removed. None: draw everything.
-
-    Returns
-    -------
-    pathlib.Path
-        ``out_path``.
+    ``figure_cache``: a directory of sections drawn before (:mod:`reports.figure_cache`): a
+    section whose runs, rows and renderer are unchanged is taken from it, not drawn; entries
+    this page does not use are removed (None: draw everything).
     """
     runs = load_runs(store, run_ids)
     figs = Figures()
@@ -318,16 +285,10 @@ def build_reproduction_report(store, table: pd.DataFrame, run_ids: Sequence[str]
     html = env().get_template("reproduction.html.j2").render(
         title="nhstab: reproduction of the thesis's simulations", n_runs=len(runs),
         summary=summary_lines(table), verdicts=verdicts, sections=sections,
-        robustness=_robustness_context(claims),
+        robustness=None if claims is None or claims.empty else {
+            "lines": robustness_lines(claims),
+            "table": frame_table(claims, list(claims.columns),
+                                 labels=[k.replace("_", " ") for k in claims.columns])},
         n_key=len([c for c in KEY_COLUMNS if c in keys]),
         provenance=render_provenance(command, runs, extra=extra))
     return write_page(out_path, html)
-
-
-def _robustness_context(claims: pd.DataFrame | None) -> dict | None:
-    """The robustness words' section of the reproduction report (None: not judged)."""
-    if claims is None or claims.empty:
-        return None
-    keys = list(claims.columns)
-    return {"lines": robustness_lines(claims),
-            "table": frame_table(claims, keys, labels=[k.replace("_", " ") for k in keys])}

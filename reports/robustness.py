@@ -4,7 +4,7 @@ A study runs, per row (case × law × family), N draws at every level δ of a gr
 turns the stored outcome of each run into the table the report shows: per level the success
 rate with its Clopper–Pearson 95 % interval (:func:`reports.stats.clopper_pearson`), and the
 row's **margin** — the largest grid level up to which every level's lower bound is at least
-``threshold`` (0.95), a lower bound when it is the grid's top (:func:`censored`) — or one of
+:data:`THRESHOLD`, a lower bound when it is the grid's top (:func:`censored`) — or one of
 the two values that are not numbers, :data:`FAILS_NOMINALLY` and :data:`TRIVIAL`. It also holds
 criterion v2 (docs/robustness.md): what a run's success is (:func:`succeeds`), the thesis's
 robustness statements (:data:`STATEMENTS`) and their judgement over each statement's cases and
@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from itertools import takewhile
 
 import pandas as pd
 
@@ -26,15 +27,19 @@ __all__ = ["FAILS_NOMINALLY", "TRIVIAL", "Level", "levels_of", "margin", "margin
            "THESIS_WORDS", "statement_of", "ROBUST_MARGIN", "ROBUST_ALPHA", "ULTIMATE_BOUND",
            "TAIL", "ABSOLUTE_EPS_REL", "DISTURBANCE_SOURCE", "OWN_IC", "succeeds", "min_draws",
            "Judgement", "judge", "judged_rows", "JUDGED_COLUMNS", "GROUP_KEYS", "INPUT_GAIN",
-           "BELIEF", "DISTURBANCE", "per_level_table"]
+           "BELIEF", "DISTURBANCE", "FAMILIES", "per_level_table", "THRESHOLD"]
 
 #: the row's nominal run (δ = 0) does not succeed: no level above it is meaningful
 FAILS_NOMINALLY = "fails nominally"
 #: the IC is the origin and nothing moves the state: every run "succeeds" without the law
 TRIVIAL = "trivial"
 
+#: the lower bound (Clopper–Pearson 95 %) every level up to the margin reaches
+THRESHOLD = 0.95
 #: the families of a study (the ``family`` column of its per-run frame; docs/robustness.md)
 BELIEF, INPUT_GAIN, DISTURBANCE = "belief", "input_gain", "disturbance"
+#: the families in the report's order
+FAMILIES = (BELIEF, INPUT_GAIN, DISTURBANCE)
 #: what one row of a study's margin table is
 GROUP_KEYS = ("family", "case", "law", "fidelity", "ic")
 
@@ -99,11 +104,11 @@ def succeeds(status: str, settled: bool, settling_s: float, horizon: float) -> b
                 and float(settling_s) <= (1.0 - TAIL) * float(horizon))
 
 
-def min_draws(threshold: float = 0.95, level: float = 0.95) -> int:
-    """The fewest draws whose all-success level has a Clopper–Pearson lower bound >=
-    ``threshold`` (72 for 0.95 at 95 %: (0.025)^(1/n) >= 0.95): below it every margin is 0."""
+def min_draws() -> int:
+    """The fewest draws whose all-success level has a Clopper–Pearson 95 % lower bound >=
+    :data:`THRESHOLD` (72: (0.025)^(1/n) >= 0.95): below it every margin is 0."""
     n = 1
-    while clopper_pearson(n, n, level)[0] < threshold:
+    while clopper_pearson(n, n)[0] < THRESHOLD:
         n += 1
     return n
 
@@ -126,8 +131,9 @@ class Level:
 
 
 def levels_of(delta: Sequence[float], success: Sequence[bool],
-              valid: Sequence[bool] | None = None, level: float = 0.95) -> list[Level]:
-    """Group runs by ``delta`` (sorted): count valid draws, successes and rejected draws."""
+              valid: Sequence[bool] | None = None) -> list[Level]:
+    """Group runs by ``delta`` (sorted): count valid draws, successes and rejected draws, and
+    bound the rate (Clopper–Pearson 95 %)."""
     df = pd.DataFrame({"delta": list(delta), "success": list(success)})
     df["valid"] = True if valid is None else list(valid)
     if df["delta"].isna().any():
@@ -136,18 +142,17 @@ def levels_of(delta: Sequence[float], success: Sequence[bool],
     for d, g in df.groupby("delta", sort=True):
         ok = g[g["valid"]]
         k, n = int(ok["success"].astype(bool).sum()), len(ok)
-        lo, hi = clopper_pearson(k, n, level)
+        lo, hi = clopper_pearson(k, n)
         out.append(Level(float(d), n, k, int((~g["valid"]).sum()), lo, hi))
     return out
 
 
-def margin(levels: Sequence[Level], *, trivial: bool = False,
-           threshold: float = 0.95) -> float | str:
+def margin(levels: Sequence[Level], *, trivial: bool = False) -> float | str:
     """The row's margin (docs/robustness.md): :data:`TRIVIAL` if ``trivial``;
     :data:`FAILS_NOMINALLY` unless every run of the level δ = 0 succeeds (every draw is the
     belief there, so the level is one deterministic run however many draws it stands for);
     else the largest grid δ > 0 such that every level from the first above 0 up to and
-    including it has a lower bound >= ``threshold``, or 0.0 when the first already has not (a
+    including it has a lower bound >= :data:`THRESHOLD`, or 0.0 when the first already has not (a
     level with no valid draw ends the levels counted)."""
     if trivial:
         return TRIVIAL
@@ -157,12 +162,8 @@ def margin(levels: Sequence[Level], *, trivial: bool = False,
     nominal = levels[0]
     if nominal.n == 0 or nominal.successes < nominal.n:
         return FAILS_NOMINALLY
-    best = 0.0
-    for lv in levels[1:]:
-        if lv.n == 0 or not lv.lo >= threshold:
-            break
-        best = lv.delta
-    return best
+    kept = list(takewhile(lambda lv: lv.n > 0 and lv.lo >= THRESHOLD, levels[1:]))
+    return kept[-1].delta if kept else 0.0
 
 
 def deterministic_margin(levels: Sequence[Level]) -> float | str:
@@ -173,12 +174,9 @@ def deterministic_margin(levels: Sequence[Level]) -> float | str:
     levels = sorted(levels, key=lambda lv: lv.delta)
     if not levels:
         raise ValueError("robustness: a margin needs at least one level")
-    best: float | str = FAILS_NOMINALLY  # a grid without 0: the smallest level stands for it
-    for lv in levels:
-        if lv.n == 0 or lv.successes < lv.n:
-            break
-        best = lv.delta
-    return best
+    # a grid without 0: the smallest level stands for it
+    kept = list(takewhile(lambda lv: lv.n > 0 and lv.successes == lv.n, levels))
+    return kept[-1].delta if kept else FAILS_NOMINALLY
 
 
 def censored(m: float | str, levels: Sequence[Level]) -> bool:
@@ -203,7 +201,6 @@ def margin_text(m: float | str, is_censored: bool, grid: Sequence[float]) -> str
 
 
 def margin_table(runs: pd.DataFrame, by: Sequence[str], *, trivial: pd.Series | None = None,
-                 threshold: float = 0.95, level: float = 0.95,
                  deterministic: bool = False) -> pd.DataFrame:
     """One row per group of ``by`` with ``margin``, ``margin_censored`` (:func:`censored`)
     and, per level, ``rate@δ``, ``lo@δ``, ``hi@δ``, ``n@δ`` and ``rejected@δ`` columns.
@@ -213,12 +210,11 @@ def margin_table(runs: pd.DataFrame, by: Sequence[str], *, trivial: pd.Series | 
     rows = []
     for key, g in runs.groupby(list(by), sort=True, dropna=False):
         key = key if isinstance(key, tuple) else (key,)
-        lv = levels_of(g["delta"], g["success"], g["valid"] if "valid" in g else None, level)
+        lv = levels_of(g["delta"], g["success"], g.get("valid"))
         label = key if len(key) > 1 else key[0]  # how a Series indexed by the groups names it
         triv = trivial is not None and bool(trivial.get(label, False))
         row = dict(zip(by, key, strict=True))
-        row["margin"] = (deterministic_margin(lv) if deterministic else
-                         margin(lv, trivial=triv, threshold=threshold))
+        row["margin"] = deterministic_margin(lv) if deterministic else margin(lv, trivial=triv)
         row["margin_censored"] = censored(row["margin"], lv)
         for x in lv:
             tag = f"{x.delta:g}"
@@ -272,8 +268,7 @@ def _ic(rows: pd.DataFrame) -> pd.Series:
     return rows["ic"].astype(str) if "ic" in rows else pd.Series(OWN_IC, index=rows.index)
 
 
-def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
-          level: float = 0.95) -> Judgement:
+def judge(runs: pd.DataFrame, statement: Statement) -> Judgement:
     """Judge one thesis statement by criterion v2 over its whole scope (docs/robustness.md).
 
     The law is **robust** when (1) its input-gain margin δ* — the smallest margin of its
@@ -283,18 +278,10 @@ def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
     frame (own and random) from which the undisturbed run succeeds — is at least
     :data:`ROBUST_ALPHA`. The statement holds when its word says what the criterion finds.
 
-    Parameters
-    ----------
-    runs : pandas.DataFrame
-        A study's per-run frame: ``family``, ``case``, ``law``, ``fidelity``, ``delta``,
-        ``success``, optionally ``valid`` (a rejected draw is counted, not scored), ``trivial``
-        and ``ic`` (default: every run from the case's own IC). Rows of other cases, laws and
-        fidelities are ignored; cases of the statement absent from the frame are not judged.
-
-    Raises
-    ------
-    ValueError
-        If the frame lacks the statement's input-gain or disturbance runs.
+    ``runs``: a study's per-run frame (``family``, ``case``, ``law``, ``fidelity``, ``delta``,
+    ``success``, optionally ``valid``, ``trivial`` and ``ic``); rows of other cases, laws and
+    fidelities are ignored, cases absent from it are not judged. A ValueError if it lacks the
+    statement's input-gain or disturbance runs.
     """
     st = statement
     gains = _thesis_rows(runs, INPUT_GAIN, st.cases, st.law)
@@ -304,19 +291,20 @@ def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
         g = gains[gains["case"] == case]
         if g.empty:
             continue
-        lv = levels_of(g["delta"], g["success"], g["valid"] if "valid" in g else None, level)
+        lv = levels_of(g["delta"], g["success"], g.get("valid"))
         grid |= {x.delta for x in lv}
         draws = max(draws, max((x.n for x in lv if x.delta > 0), default=0))
         trivial = "trivial" in g and bool(g["trivial"].fillna(False).astype(bool).any())
-        m = margin(lv, trivial=trivial, threshold=threshold)
+        m = margin(lv, trivial=trivial)
         per_case.append((case, m, censored(m, lv)))
     if not per_case:
         raise ValueError(f"robustness: no input-gain runs of {st.section} from its own ICs")
     d, d_cens, d_by = _smallest(per_case)
     dist = _thesis_rows(runs, DISTURBANCE, st.cases, st.law)
+    dist = dist.assign(_ic=_ic(dist))
     per_ic, fails, agrid = [], [], set()
-    for (case, ic), g in dist.assign(_ic=_ic(dist)).groupby(["case", "_ic"], sort=False):
-        lv = levels_of(g["delta"], g["success"], g["valid"] if "valid" in g else None, level)
+    for (case, ic), g in dist.groupby(["case", "_ic"], sort=False):
+        lv = levels_of(g["delta"], g["success"], g.get("valid"))
         agrid |= {x.delta for x in lv}
         m = deterministic_margin(lv)
         if m == FAILS_NOMINALLY:
@@ -324,19 +312,21 @@ def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
             continue
         per_ic.append((f"{case} {ic}", m, censored(m, lv)))
     a, a_cens, a_by = _smallest(per_ic) if per_ic else (FAILS_NOMINALLY, False, "")
-    ics = int(dist.assign(_ic=_ic(dist)).groupby("case")["_ic"].nunique().max())
+    ics = int(dist.groupby("case")["_ic"].nunique().max())
     first = d == TRIVIAL or (not isinstance(d, str) and d >= ROBUST_MARGIN)
     second = not isinstance(a, str) and a >= ROBUST_ALPHA
     robust = first and second
     d_text = margin_text(d, d_cens, sorted(grid))
     a_text = margin_text(a, a_cens, sorted(agrid))
-    def vs(text: str, ok: bool, bound: float) -> str:
-        """The comparison with the bound, where the text is a bare number."""
-        bare = text.replace(".", "", 1).isdigit()
-        return f" {'≥' if ok else '<'} {bound:g}" if bare else ""
 
-    one = (f"(1) input-gain margin δ* {d_text}" + vs(d_text, first, ROBUST_MARGIN)
-           + (f" (set by {d_by})" if d_by else "")
+    def said(head: str, text: str, ok: bool, bound: float, by: str) -> str:
+        """The margin in words, compared with the bound where it is a bare number, and the
+        case (and IC) that sets it."""
+        bare = text.replace(".", "", 1).isdigit()
+        return (f"{head} {text}" + (f" {'≥' if ok else '<'} {bound:g}" if bare else "")
+                + (f" (set by {by})" if by else ""))
+
+    one = (said("(1) input-gain margin δ*", d_text, first, ROBUST_MARGIN, d_by)
            + ("; every case is trivial (the state never moves): judged by (2) alone"
               if d == TRIVIAL else ""))
     trivial_cases = [c for c, m, _ in per_case if m == TRIVIAL]
@@ -345,8 +335,7 @@ def judge(runs: pd.DataFrame, statement: Statement, *, threshold: float = 0.95,
     if len(per_case) > 1:  # where each case's law breaks
         one += "; per case: " + ", ".join(f"{c} {margin_text(m, cen, sorted(grid))}"
                                           for c, m, cen in per_case)
-    two = (f"(2) disturbance margin α* {a_text}" + vs(a_text, second, ROBUST_ALPHA)
-           + (f" (set by {a_by})" if a_by else "")
+    two = (said("(2) disturbance margin α*", a_text, second, ROBUST_ALPHA, a_by)
            + f" over {ics} IC{'s' if ics != 1 else ''} per case")
     if fails:
         two += f"; fails without disturbance from {len(fails)} (case, IC): {', '.join(fails)}"
@@ -405,13 +394,10 @@ def judged_rows(runs: pd.DataFrame) -> pd.DataFrame:
 
 
 def per_level_table(runs: pd.DataFrame) -> pd.DataFrame:
-    """The per-level table of a per-run frame: one row per family, case, law, fidelity and IC
-    with the margin, ``margin_censored`` (a margin at the top of the grid: "≥ δmax"), per
-    level the success rate, its Clopper–Pearson 95 % bounds, the valid and rejected counts
-    (:func:`reports.robustness.margin_table`; the disturbance family's levels are single
-    deterministic runs, :func:`reports.robustness.deterministic_margin`), the runs it took
-    and the thesis's word where the thesis has one (the case's own law; thesis §4.2.1,
-    §5.1.2, §5.1.3) with the statement's section."""
+    """The per-level table of a per-run frame: :func:`margin_table` per :data:`GROUP_KEYS`
+    (the disturbance family's by :func:`deterministic_margin`), the runs it took and the
+    thesis's word where the thesis has one (:func:`statement_of`) with the statement's
+    section."""
     keys = list(GROUP_KEYS)
     if runs.empty:
         return pd.DataFrame(columns=[*keys, "margin", "margin_censored", "thesis_word",

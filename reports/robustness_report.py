@@ -37,6 +37,7 @@ from .robustness import (
     DISTURBANCE,
     DISTURBANCE_SOURCE,
     FAILS_NOMINALLY,
+    FAMILIES,
     INPUT_GAIN,
     OWN_IC,
     ROBUST_ALPHA,
@@ -44,6 +45,7 @@ from .robustness import (
     STATEMENTS,
     TAIL,
     THESIS_WORDS,
+    THRESHOLD,
     TRIVIAL,
     ULTIMATE_BOUND,
     levels_of,
@@ -81,7 +83,6 @@ FAMILY_TEXT = {
                   " One deterministic run per case, law, IC and α; the ICs are each case's own"
                   " and the common random ICs (ic=random_box)."),
 }
-_FAMILY_ORDER = (BELIEF, INPUT_GAIN, DISTURBANCE)
 _CASES = tuple(F.THESIS_FIGURES)  # the thesis's order
 _FID_STYLE = {"thesis": "-", "chained": "--", "physical": ":"}
 _QUANTILES = (0.1, 0.5, 0.9)
@@ -103,15 +104,14 @@ def _check(runs: pd.DataFrame) -> pd.DataFrame:
     df["valid"] = df["valid"].fillna(False).astype(bool)
     df["success"] = df["success"].fillna(False).astype(bool) & df["valid"]
     df["settling_s"] = pd.to_numeric(df["settling_s"], errors="coerce").astype(float)
-    df["trivial"] = (df["trivial"].fillna(False).astype(bool) if "trivial" in df
-                     else False)
+    df["trivial"] = df["trivial"].fillna(False).astype(bool) if "trivial" in df else False
     df["ic"] = df["ic"].fillna(OWN_IC).astype(str) if "ic" in df else OWN_IC
     return df
 
 
 def _families(df: pd.DataFrame) -> list[str]:
     have = list(dict.fromkeys(df["family"].astype(str)))
-    return [f for f in _FAMILY_ORDER if f in have] + [f for f in have if f not in _FAMILY_ORDER]
+    return [f for f in FAMILIES if f in have] + [f for f in have if f not in FAMILIES]
 
 
 def _table(df: pd.DataFrame) -> pd.DataFrame:
@@ -132,11 +132,6 @@ def _ic_rank(ic: str) -> tuple:
         return (0, 0, "")
     seed = ic.rpartition(":")[2]
     return (1, int(seed), "") if seed.isdigit() else (2, 0, ic)
-
-
-def _single(levels) -> bool:
-    """Every level above 0 has at most one valid run (a deterministic family)."""
-    return all(x.n <= 1 for x in levels if x.delta > 0)
 
 
 def _level_cell(x, single: bool) -> Cell:
@@ -178,20 +173,16 @@ def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
         g = sub[(sub["case"] == r["case"]) & (sub["law"] == r["law"])
                 & (sub["fidelity"] == r["fidelity"]) & (sub["ic"] == r["ic"])]
         lv = {x.delta: x for x in levels_of(g["delta"], g["success"], g["valid"])}
-        single = _single(lv.values())
+        single = all(x.n <= 1 for x in lv.values() if x.delta > 0)  # a deterministic family
         word = r["thesis_word"]
         cells = [*(Cell(str(r[k]), str(r[k])) for k in keys[:4]),
                  Cell(f"“{word}”" if word else "—", word or "", "" if word else "na"),
                  _margin_cell(r["margin"], bool(r["margin_censored"]), lv.values()),
                  Cell("yes" if r["margin_censored"] else "no",
                       "1" if r["margin_censored"] else "0", "")]
-        for d in grid:
-            if d in lv:
-                cells.append(_level_cell(lv[d], single))
-            else:
-                why = {FAILS_NOMINALLY: "not run (fails nominally)",
-                       TRIVIAL: "not run (trivial)"}.get(r["margin"], "not run")
-                cells.append(Cell(why, "", "na"))
+        why = {FAILS_NOMINALLY: "not run (fails nominally)",
+               TRIVIAL: "not run (trivial)"}.get(r["margin"], "not run")
+        cells += [_level_cell(lv[d], single) if d in lv else Cell(why, "", "na") for d in grid]
         rows.append(tuple(cells))
     numeric = tuple(k in ("margin", "margin_censored") or k.startswith("level@") for k in keys)
     return Table(tuple(keys), tuple(labels), tuple(rows), numeric)
@@ -205,24 +196,21 @@ def _curves(sub: pd.DataFrame, case: str):
     return [(law, fid, g[(g["law"] == law) & (g["fidelity"] == fid)]) for law, fid in pairs]
 
 
-def _law_colors(sub: pd.DataFrame) -> dict[str, str]:
-    words = {w.law for w in THESIS_WORDS.values()}
-    laws = sorted(set(sub["law"].astype(str)), key=lambda law: (law not in words, law))
-    return {law: group_color(i) for i, law in enumerate(laws)}
-
-
 def _panels_of(sub: pd.DataFrame, family: str, ylabel: str):
     """What both figures of a family share (call inside ``P.style()``): the cases in
-    the thesis's order, one panel each, a colour per law, and on every panel the case, the
-    family's grid (a row run at level 0 only included), the level's symbol and ``ylabel``."""
+    the thesis's order, one panel each, a colour per law (the thesis's laws first), and on
+    every panel the case, the family's grid (a row run at level 0 only included), the level's
+    symbol and ``ylabel``."""
     cases = sorted(set(sub["case"]), key=lambda c: _rank(c, _CASES))
+    words = {w.law for w in THESIS_WORDS.values()}
+    laws = sorted(set(sub["law"].astype(str)), key=lambda law: (law not in words, law))
     fig, axs = P.panel_grid(len(cases), base=0.7, per_row=2.0)
     for i, (ax, case) in enumerate(zip(axs, cases, strict=True)):
         ax.set_xlim(*P.padded_range(sub["delta"], 0.04, 0.05))
         ax.set_xlabel(_symbol(family))
         P.axes_title(ax, f"{P.panel_letter(i)} {case}")
         ax.set_ylabel(ylabel)
-    return cases, _law_colors(sub), fig, axs
+    return cases, {law: group_color(i) for i, law in enumerate(laws)}, fig, axs
 
 
 def _curve(ax, color: str, fidelity, x, lo, mid, hi, label: str) -> None:
@@ -232,17 +220,16 @@ def _curve(ax, color: str, fidelity, x, lo, mid, hi, label: str) -> None:
             label=label)
 
 
-def success_figure(sub: pd.DataFrame, family: str, threshold: float = 0.95) -> str:
+def success_figure(sub: pd.DataFrame, family: str) -> str:
     """Success rate against the level, one panel per case, one curve per (law, fidelity) with
-    its Clopper–Pearson 95 % band (shaded) and the margin's ``threshold`` line."""
+    its Clopper–Pearson 95 % band (shaded) and the margin's :data:`THRESHOLD` line."""
     with P.style():
         cases, colors, fig, axs = _panels_of(sub, family, "success rate")
         for i, (ax, case) in enumerate(zip(axs, cases, strict=True)):
-            ax.axhline(threshold, color="#555555", lw=0.8, ls="--",
-                       label=f"{threshold:g} (margin)" if i == 0 else None)
+            ax.axhline(THRESHOLD, color="#555555", lw=0.8, ls="--",
+                       label=f"{THRESHOLD:g} (margin)" if i == 0 else None)
             for law, fid, g in _curves(sub, case):
-                lv = levels_of(g["delta"], g["success"], g["valid"])
-                lv = [x for x in lv if x.n]
+                lv = [x for x in levels_of(g["delta"], g["success"], g["valid"]) if x.n]
                 d = np.array([x.delta for x in lv])
                 rate = np.array([x.rate for x in lv])
                 # an interval of one run (the nominal level; a deterministic family) says
@@ -251,11 +238,9 @@ def success_figure(sub: pd.DataFrame, family: str, threshold: float = 0.95) -> s
                 banded = family != DISTURBANCE
                 lo = np.array([x.lo if x.n > 1 and banded else np.nan for x in lv])
                 hi = np.array([x.hi if x.n > 1 and banded else np.nan for x in lv])
-                note = ""
-                if bool(g["trivial"].any()):
-                    note = f" ({TRIVIAL})"
-                elif len(lv) == 1 and lv[0].delta == 0 and lv[0].successes < lv[0].n:
-                    note = f" ({FAILS_NOMINALLY})"
+                fails = len(lv) == 1 and lv[0].delta == 0 and lv[0].successes < lv[0].n
+                note = (f" ({TRIVIAL})" if bool(g["trivial"].any())
+                        else f" ({FAILS_NOMINALLY})" if fails else "")
                 _curve(ax, colors[str(law)], fid, d, lo, rate, hi, f"{law} · {fid}{note}")
             ax.set_ylim(-0.03, 1.03)
         P.legend_below(fig, axs, max_cols=3, fontsize=6, frameon=False)
@@ -271,9 +256,10 @@ def settling_figure(sub: pd.DataFrame, family: str) -> str:
         for ax, case in zip(axs, cases, strict=True):
             drawn = False
             for law, fid, g in _curves(sub, case):
-                q = _settling_quantiles(g)
-                if q.empty:
+                ok = g[g["success"] & np.isfinite(g["settling_s"])]
+                if ok.empty:
                     continue
+                q = ok.groupby("delta")["settling_s"].quantile(list(_QUANTILES)).unstack()
                 _curve(ax, colors[str(law)], fid, q.index, q[0.1], q[0.5], q[0.9], f"{law} · {fid}")
                 drawn = True
             if not drawn:
@@ -283,29 +269,20 @@ def settling_figure(sub: pd.DataFrame, family: str) -> str:
         return P.to_svg(fig)
 
 
-def _settling_quantiles(g: pd.DataFrame) -> pd.DataFrame:
-    """Per level: the 10 %, 50 % and 90 % quantiles of the successful runs' settling times."""
-    ok = g[g["success"] & np.isfinite(g["settling_s"])]
-    if ok.empty:
-        return pd.DataFrame(columns=list(_QUANTILES))
-    return ok.groupby("delta")["settling_s"].quantile(list(_QUANTILES)).unstack()
-
-
 #: the per-run columns the figures of a family are drawn from (the key of a cached figure)
 _DRAWN = ("case", "law", "fidelity", "delta", "valid", "success", "settling_s", "trivial")
 
 
-def _drawn(cache: FigureCache, kind: str, sub: pd.DataFrame, family: str, threshold: float,
-           draw) -> str:
-    """A family's figure: the SVG cached for exactly what it is drawn from (the runs'
-    :data:`_DRAWN` columns, the family, the threshold and the reports code,
-    :mod:`reports.figure_cache`), or ``draw()``, which is then cached."""
-    key = cache.key("robustness", kind, family, threshold,
+def _drawn(cache: FigureCache, kind: str, sub: pd.DataFrame, family: str) -> str:
+    """A family's ``kind`` figure (``success`` or ``settling``): the SVG cached for exactly
+    what it is drawn from (the runs' :data:`_DRAWN` columns, the family, the threshold and the
+    reports code, :mod:`reports.figure_cache`), or drawn now and cached."""
+    key = cache.key("robustness", kind, family, THRESHOLD,
                     sub[list(_DRAWN)].reset_index(drop=True))
     hit = cache.get(key)
     if hit is not None and isinstance(hit.get("svg"), str):
         return hit["svg"]
-    svg = draw()
+    svg = {"success": success_figure, "settling": settling_figure}[kind](sub, family)
     cache.put(key, {"svg": svg})
     return svg
 
@@ -327,13 +304,9 @@ def _judged(df: pd.DataFrame) -> tuple[Table, list[str]] | None:
     """The thesis's robustness statements judged (docs/robustness.md, criterion v2), those
     whose cases the study has in both families at thesis fidelity for their own law: the
     table and, per statement, why (a list below it: a long text column would not fit)."""
-    ok = []
-    for st in STATEMENTS:
-        for case in st.cases:
-            have = df[(df["case"] == case) & (df["law"] == st.law)
-                      & (df["fidelity"] == "thesis")]
-            if {INPUT_GAIN, DISTURBANCE} <= set(have["family"]):
-                ok.append(case)
+    have = df[df["fidelity"] == "thesis"].groupby(["case", "law"])["family"].agg(set)
+    ok = [case for st in STATEMENTS for case in st.cases
+          if {INPUT_GAIN, DISTURBANCE} <= have.get((case, st.law), set())]
     if not ok:
         return None
     j = robustness_claims(df[df["case"].isin(ok)])
@@ -349,8 +322,7 @@ def _rejections(sub: pd.DataFrame) -> str:
     bad = sub[~sub["valid"]]
     if bad.empty:
         return ""
-    reasons = bad["reason"].fillna("").astype(str) if "reason" in bad else pd.Series(
-        "", index=bad.index)
+    reasons = bad.get("reason", pd.Series("", index=bad.index)).fillna("").astype(str)
     counts = reasons.replace("", "no reason recorded").value_counts()
     text = "; ".join(f"{n} × {why}" for why, n in counts.items())
     return (f" {len(bad)} draw{'s were' if len(bad) != 1 else ' was'} rejected (an invalid"
@@ -366,44 +338,18 @@ def _few_draws(n: int, family: str) -> str:
             " 0.95, so every margin above “fails nominally”/“trivial” is 0.")
 
 
-def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: robustness study",
-           command: str = "nhstab robustness", filename: str = "robustness.html",
-           provenance: pd.DataFrame | None = None, threshold: float = 0.95,
+def render(runs: pd.DataFrame, out_dir: str | Path, *, command: str = "nhstab robustness",
+           provenance: pd.DataFrame | None = None,
            figure_cache: str | Path | None = None) -> Path:
-    """Write the robustness report of a study's per-run frame.
+    """Write the robustness report of a study's per-run frame ``runs`` (the columns
+    :data:`REQUIRED`, optionally ``trivial`` and ``reason``) as ``out_dir/robustness.html`` and
+    return its path; a ValueError if a required column is missing or ``runs`` is empty.
 
-    Parameters
-    ----------
-    runs : pandas.DataFrame
-        One row per run with the columns :data:`REQUIRED` (``run_study``'s frame); a
-        ``trivial`` column marks the rows whose IC is the origin and that nothing moves; a
-        ``reason`` column says why a draw was rejected (``valid`` False).
-    out_dir : str or pathlib.Path
-        Directory of the report (created if absent).
-    title, command : str
-        Page title; the command that made the study, for the provenance block.
-    filename : str
-        The HTML file's name in ``out_dir`` (default ``robustness.html``).
-    provenance : pandas.DataFrame, optional
-        The runs' stored rows (``Store.load_runs``), whose version, source hash and git SHA
-        the provenance block counts; default the per-run frame itself.
-    threshold : float
-        The margin's lower-bound threshold (docs/robustness.md: 0.95).
-    figure_cache : str or pathlib.Path, optional
-        A directory where each figure is kept under a key of exactly what it is drawn from
-        (:mod:`reports.figure_cache`) and reused while that is unchanged (a repeated or
-        resumed study draws nothing again); entries this report did not use are removed.
-        Default: no cache, every figure drawn.
-
-    Returns
-    -------
-    pathlib.Path
-        The report's path.
-
-    Raises
-    ------
-    ValueError
-        If a required column is missing or ``runs`` is empty.
+    ``command`` goes in the provenance block, which counts the version, source hash and git
+    SHA of ``provenance`` (the runs' stored rows; default ``runs``). ``figure_cache``: a directory
+    where each figure is kept under a key of exactly what it is drawn from
+    (:mod:`reports.figure_cache`) and reused while that is unchanged; entries this report did
+    not use are removed (None: every figure drawn).
     """
     df = _check(runs)
     table = _table(df)
@@ -412,23 +358,23 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
     families = []
     for fam in _families(df):
         name, symbol, what = FAMILY_TEXT.get(fam, (fam, _symbol(fam), ""))
+        slug = re.sub(r"[^A-Za-z0-9_-]", "-", fam)
         sub = df[df["family"] == fam]
         fid = ", ".join(dict.fromkeys(sub["fidelity"].astype(str)))
         n = int(sub[sub["valid"]].groupby(["case", "law", "fidelity", "ic", "delta"]).size()
                 .max()) if sub["valid"].any() else 0
         n_ics = int(sub.groupby(["case", "law", "fidelity"])["ic"].nunique().max())
-        band = (f"one run per level and IC: no interval; dashed grey: {threshold:g}"
+        band = (f"one run per level and IC: no interval; dashed grey: {THRESHOLD:g}"
                 if n <= 1 or fam == DISTURBANCE else
                 f"shaded: the exact (Clopper–Pearson) 95% interval of each level of more than"
-                f" one run; dashed grey: {threshold:g}, which every level's lower bound must"
+                f" one run; dashed grey: {THRESHOLD:g}, which every level's lower bound must"
                 f" reach up to the margin")
-        sec = Section(f"family-{re.sub(r'[^A-Za-z0-9_-]', '-', fam)}", f"{name} ({fid})",
+        sec = Section(f"family-{slug}", f"{name} ({fid})",
                        note=(f"{what} {len(sub)} run{'s' * (len(sub) != 1)}, at most {n} valid"
                              f" draw{'s' * (n != 1)} per level and IC."
                              + _few_draws(n, fam) + _rejections(sub)).strip())
         sec.figures.append(figs.make(
-            _drawn(cache, "success", sub, fam, threshold,
-                   lambda sub=sub, fam=fam: success_figure(sub, fam, threshold=threshold)),
+            _drawn(cache, "success", sub, fam),
             f"{name}: the share of runs that succeed (status ok and ‖x‖∞ within"
             f" {ULTIMATE_BOUND:g} over the last {TAIL:.0%} of the horizon) against {symbol},"
             f" per law and fidelity (solid thesis, dashed chained, dotted physical)"
@@ -436,19 +382,18 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, title: str = "nhstab: rob
             + f"; {band}. The level {symbol} = 0 is the nominal run"
             + (" of each IC." if n_ics > 1 else ".")))
         sec.figures.append(figs.make(
-            _drawn(cache, "settling", sub, fam, threshold,
-                   lambda sub=sub, fam=fam: settling_figure(sub, fam)),
+            _drawn(cache, "settling", sub, fam),
             f"{name}: settling time of the successful runs against {symbol}: median (line)"
             " and 10–90% band (shaded); levels where no run succeeded are not drawn."))
         families.append({"section": sec, "table": family_table(df, table, fam),
-                         "id": f"margin-{re.sub(r'[^A-Za-z0-9_-]', '-', fam)}", "name": name})
+                         "id": f"margin-{slug}", "name": name})
     cache.prune()
     judged = _judged(df)
     prov = provenance if provenance is not None else df
     html = env().get_template("robustness.html.j2").render(
-        title=title, n_runs=int(df["run_id"].nunique()), families=families,
+        title="nhstab: robustness study", n_runs=int(df["run_id"].nunique()), families=families,
         judged=judged[0] if judged else None, why=judged[1] if judged else [],
         criterion=CRITERION_TEXT,
-        threshold=threshold, provenance=render_provenance(command, prov, grouped=True))
-    return write_page(Path(out_dir) / filename, html)
+        threshold=THRESHOLD, provenance=render_provenance(command, prov, grouped=True))
+    return write_page(Path(out_dir) / "robustness.html", html)
 

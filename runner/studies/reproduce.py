@@ -1,33 +1,14 @@
 """``nhstab reproduce``: the thesis's seven simulations at every fidelity, claims vs measurements.
 
-Runs every thesis case (technical notes §4; the ``case`` config group) at ``thesis`` and
-``chained`` fidelity from both IC mappings (positional, the thesis's reading, and the plant's
-chart, the IC of ``physical``; notes §1) and at ``physical`` fidelity, asmcbf_fl_1 also with
-``adaptation=oracle`` (what thesis fig. 5.13 needs), and the added law ``sigma_process`` from
-the same seven ICs at ``chained`` and ``physical`` fidelity — through the runner and the store,
-so the runs are deduplicated, resumable and queryable like any other. Where both mappings give
-the same chained state (e.g. a case that starts at the origin) the chart runs at ``thesis`` and
-``chained`` are left out and one row stands for both. Then writes ``reproduction.csv``,
-``reproduction.md`` and ``report.html`` (the reports layer) into ``--out``; the verdict rules
-are in :mod:`reports.reproduction`. With ``thesis`` among the fidelities it also judges the
-thesis's robustness words ("robust", "not robust") by the criterion of docs/robustness.md: a
-robustness study (:mod:`runner.studies.robustness`) of each case's own law — input-gain errors with
-``--robustness-draws`` draws per level (default 200) and the thesis disturbances scaled by α from
-each case's IC and 10 common random ICs — whose runs are stored like the others, judged once per
-thesis statement (criterion v2) in rows of their own (``robustness_claims.csv`` and a section of
-the report), apart from the settling claims.
-
-The σ-process rows use each case's IC with no disturbance: the law is a stabilizer, not a
-disturbance-rejection design (from the origin under the thesis disturbances its "already
-home" rule keeps it at 0 and the run drifts away; docs/laws/sigma_process.md).
-
-Every extra argument is a Hydra override passed to every run (e.g. ``sim.dt=0.0005``). An
-override of a key a case preset sets (``ic.*``, ``plant.*``, ``controller.*``, ``gains``,
-``disturbance``) or a horizon shorter than a claim makes the rows ``no claim``, saying why:
-they no longer reproduce the thesis's simulation. Numerics-only overrides (``sim.dt``,
-``sim.method``, ...) keep the claims. ``--step-check`` re-runs everything at half the step
-and adds, per row, the change in settling time, so a reader sees that the verdicts do not
-hang on the integrator.
+Runs every thesis case (technical notes §4; the ``case`` config group) at each fidelity from
+both IC mappings (notes §1; :func:`plan`), asmcbf_fl_1 also with ``adaptation=oracle`` (thesis
+fig. 5.13), and the added law ``sigma_process`` from each case's IC without disturbance (a
+stabilizer, not a disturbance-rejection design: docs/laws/sigma_process.md), through the runner
+and the store; then writes ``reproduction.csv``, ``reproduction.md`` and ``report.html`` into
+``--out`` (the verdicts: :mod:`reports.reproduction`). With ``thesis`` among the fidelities it
+also judges the thesis's robustness words by a robustness study (:func:`_robustness`). Which
+overrides make a row ``no claim`` and what ``--step-check`` adds: docs/reports.md, "No claim",
+and docs/cli.md.
 """
 
 from __future__ import annotations
@@ -35,6 +16,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,15 +26,20 @@ import pandas as pd
 
 from nhstab.vocabulary import FIDELITIES
 
-from ._common import Clock, StudyResult, comma_list, command_line, record_sweep, study_sweep_id
+from ._common import (
+    StudyResult,
+    comma_list,
+    command_errors,
+    command_line,
+    record_sweep,
+    study_sweep_id,
+)
 from .cases import ADDED_FIDELITIES, ADDED_LAW, CASES, ORACLE_CASE
 
 __all__ = ["add_parser", "plan", "reproduce", "ReproduceResult", "CASES", "FIDELITIES"]
 
 #: beside the report in ``--out``: its sections as last drawn, reused while unchanged
 FIGURE_CACHE = ".figures"
-
-
 #: the top-level config keys a case preset sets: overriding one leaves the thesis's simulation
 CASE_KEYS = ("ic", "plant", "controller", "gains", "disturbance")
 #: keys reproduce sets itself (``--fidelity``, ``--store``; both IC mappings are run)
@@ -72,20 +59,13 @@ def plan(fidelities=FIDELITIES, horizon: float = 20.0, extra=()) -> list[list[st
     jobs = []
     for case in CASES:
         variants = [[]] + ([["controller.adaptation=oracle"]] if case == ORACLE_CASE else [])
-        for v in variants:
-            for mapping in ("positional", "chart"):
-                for fid in fidelities:
-                    if fid == "physical" and mapping == "positional":
-                        continue
-                    if fid == "physical" or mapping == "positional":
-                        jobs.append([f"case={case}", f"fidelity={fid}", *v, *base])
-                    else:
-                        jobs.append([f"case={case}", f"fidelity={fid}", "ic.mapping=chart", *v,
-                                     *base])
-        for fid in ADDED_FIDELITIES:
-            if fid in fidelities:
-                jobs.append([f"case={case}", f"controller={ADDED_LAW}", "disturbance=none",
-                             f"fidelity={fid}", *base])
+        # physical: from the chart IC only, its only meaning
+        jobs += [[f"case={case}", f"fidelity={fid}",
+                  *(["ic.mapping=chart"] if chart and fid != "physical" else []), *v, *base]
+                 for v in variants for chart in (False, True) for fid in fidelities
+                 if chart or fid != "physical"]
+        jobs += [[f"case={case}", f"controller={ADDED_LAW}", "disturbance=none",
+                  f"fidelity={fid}", *base] for fid in ADDED_FIDELITIES if fid in fidelities]
     return jobs
 
 
@@ -93,15 +73,23 @@ def _override_key(ov: str) -> str:
     return ov.split("=", 1)[0].lstrip("+~")
 
 
+def _changing(overrides: Sequence[str], keys: Sequence[str]) -> str:
+    """``the override(s) A, B change(s)`` for the overrides of ``keys`` (or of their top-level
+    key), "" if none is."""
+    changed = [ov for ov in overrides if _override_key(ov) in keys
+               or _override_key(ov).split(".")[0] in keys]
+    many = len(changed) > 1
+    return (f"the override{'s' if many else ''} {', '.join(changed)} change{'' if many else 's'}"
+            if changed else "")
+
+
 def _no_claim_reason(exp: dict, meta: dict, extra: Sequence[str]) -> str:
     """Why a job's row must not carry the thesis's claim ("" if it may)."""
     from ..execute import metadata_columns
 
-    changed = [ov for ov in extra if _override_key(ov).split(".")[0] in CASE_KEYS]
+    changed = _changing(extra, CASE_KEYS)
     if changed:
-        many = len(changed) > 1
-        return (f"the override{'s' if many else ''} {', '.join(changed)}"
-                f" change{'' if many else 's'} what the case preset sets")
+        return f"{changed} what the case preset sets"
     claimed = metadata_columns(meta)["claimed_settling_s"]
     horizon = float(exp["sim"]["horizon"])
     if claimed is not None and horizon < float(claimed):
@@ -114,20 +102,6 @@ def _no_claim_reason(exp: dict, meta: dict, extra: Sequence[str]) -> str:
 #: value), the IC mapping and the adaptation; tests/test_reproduce.py checks that every job
 #: comes out as its own composition would
 PLAIN_KEYS = ("fidelity", "ic.mapping", "controller.adaptation")
-
-
-def _split(job: list[str]) -> tuple[tuple[str, ...], list[tuple[str, str]]]:
-    """A job's overrides -> (those composed, in order; the :data:`PLAIN_KEYS` ones as
-    ``(key, value)``, in order). Hydra applies value overrides after merging every config
-    group, in command-line order, so deferring these keeps Hydra's result."""
-    composed, plain = [], []
-    for ov in job:
-        key = _override_key(ov)
-        if key in PLAIN_KEYS and not ov.startswith(("+", "~")):
-            plain.append((key, ov.split("=", 1)[1]))
-        else:
-            composed.append(ov)
-    return tuple(composed), plain
 
 
 def _compose_jobs(jobs: list[list[str]]) -> list[tuple[dict, dict]]:
@@ -147,7 +121,11 @@ def _compose_jobs(jobs: list[list[str]]) -> list[tuple[dict, dict]]:
     composed: dict[tuple[str, ...], tuple] = {}
     out = []
     for ov in jobs:
-        key, plain = _split(ov)
+        # Hydra applies value overrides after merging every config group, in command-line
+        # order, so deferring the PLAIN_KEYS ones keeps Hydra's result
+        is_plain = [_override_key(o) in PLAIN_KEYS and not o.startswith(("+", "~")) for o in ov]
+        key = tuple(o for o, p in zip(ov, is_plain, strict=True) if not p)
+        plain = [o.split("=", 1) for o, p in zip(ov, is_plain, strict=True) if p]
         if key not in composed:
             cfg = compose_job(list(key))
             body = OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"])
@@ -167,27 +145,6 @@ def _compose_jobs(jobs: list[list[str]]) -> list[tuple[dict, dict]]:
     return out
 
 
-def _compose(jobs: list[list[str]]):
-    """Compose and validate every job; bad input (a non-positive step, an unknown key, ...)
-    stops reproduce before anything runs or is written, naming the key and value.
-
-    Returns the experiments, their metadata, their initial model states and their roles
-    (:func:`_role` of the normalized experiment)."""
-    from ..compose import hydra_context
-    from ..experiment import prepare
-
-    experiments, metas, x0s, roles = [], [], [], []
-    with hydra_context():
-        pairs = _compose_jobs(jobs)
-    for exp, meta in pairs:
-        prepared = prepare(exp)
-        x0s.append(prepared.x0)
-        roles.append(_role(prepared.experiment, meta))
-        experiments.append(exp)
-        metas.append(meta)
-    return experiments, metas, x0s, roles
-
-
 def _role(exp: dict, meta: dict) -> tuple:
     """(case, law, adaptation, fidelity, mapping) of a normalized experiment."""
     from ..execute import metadata_columns
@@ -205,9 +162,8 @@ def _merge_same_ic(roles, x0s):
     at = {r: i for i, r in enumerate(roles)}
     drop, both = set(), set()
     for i, (case, law, adapt, fid, mapping) in enumerate(roles):
-        if mapping != "chart" or fid == "physical":
-            continue
-        j = at.get((case, law, adapt, fid, "positional"))
+        chart = mapping == "chart" and fid != "physical"
+        j = at.get((case, law, adapt, fid, "positional")) if chart else None
         if j is None:
             continue
         a, b = np.asarray(x0s[i], dtype=float), np.asarray(x0s[j], dtype=float)
@@ -234,13 +190,21 @@ class ReproduceResult(StudyResult):
 
 
 def _run(store, jobs, sweep_id: str, command: str, rerun: bool, extra: Sequence[str]):
-    """Compose, merge the same-IC jobs, run what is not stored, record the sweep; the rows."""
+    """Compose and validate every job (bad input, e.g. a non-positive step or an unknown key,
+    stops reproduce before anything runs or is written, naming the key and value), merge the
+    same-IC jobs, run what is not stored, record the sweep; the rows."""
+    from ..compose import hydra_context
     from ..execute import run_and_store
+    from ..experiment import prepare
 
-    experiments, metas, x0s, roles = _compose(jobs)
-    keep, both = _merge_same_ic(roles, x0s)
-    experiments = [experiments[i] for i in keep]
-    metas = [metas[i] for i in keep]
+    with hydra_context():
+        pairs = _compose_jobs(jobs)
+    prepared = [prepare(exp) for exp, _ in pairs]
+    keep, both = _merge_same_ic(
+        [_role(p.experiment, meta) for p, (_, meta) in zip(prepared, pairs, strict=True)],
+        [p.x0 for p in prepared])
+    experiments = [pairs[i][0] for i in keep]
+    metas = [pairs[i][1] for i in keep]
     reasons = [_no_claim_reason(e, m, extra) for e, m in zip(experiments, metas, strict=True)]
     same = [i in both for i in keep]
     out = run_and_store(store, experiments, metas, sweep_id=sweep_id, rerun=rerun)
@@ -251,20 +215,19 @@ def _run(store, jobs, sweep_id: str, command: str, rerun: bool, extra: Sequence[
 
 def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: float = 20.0,
               overrides=(), step_check: bool = False, rerun: bool = False,
-              command: str = "nhstab reproduce", robustness_draws: int | None = None) -> dict:
+              command: str = "nhstab reproduce", robustness_draws: int | None = None
+              ) -> ReproduceResult:
     """Run (or find stored) every reproduction run and write the table and the report.
 
     ``robustness_draws``: N of the judged robustness words (:func:`_robustness`; default the
-    study's 200, 0 judges none).
-
-    Returns a :class:`ReproduceResult`.
+    study's 200, 0 judges none); returns a :class:`ReproduceResult`.
     """
     import reports
     from nhstab.store import Store
     from reports.reproduction import reproduction_table, summary_lines
     from reports.reproduction_files import write_table
 
-    clock = Clock()
+    t0 = time.perf_counter()
     store = Store(store_root)
     sweep_id = study_sweep_id("reproduce")
     out, runs = _run(store, plan(fidelities, horizon, overrides), sweep_id, command, rerun,
@@ -272,7 +235,7 @@ def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: 
     ids = list(dict.fromkeys(out.run_ids))
     table = reproduction_table(runs)
     if step_check:
-        dts = {float(r["sim_dt"]) for _, r in runs.iterrows()}
+        dts = set(runs["sim_dt"].astype(float))
         if len(dts) != 1:
             raise ValueError(f"--step-check needs one sim.dt across the runs, got {sorted(dts)}")
         half = dts.pop() / 2
@@ -283,14 +246,13 @@ def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: 
     claims, words, study = _robustness(store, fidelities, horizon, overrides, rerun, command,
                                        robustness_draws)
     out_path = Path(out_dir)
-    out_path.mkdir(parents=True, exist_ok=True)
-    csv_path, md_path = write_table(table, out_path, claims)
+    csv_path, md_path = write_table(table, out_path, claims)  # creates out_path
     html = reports.build_reproduction_report(store, table, ids, command=command,
                                              out_path=out_path / "report.html", claims=claims,
                                              figure_cache=out_path / FIGURE_CACHE)
     return ReproduceResult(
-        "reproduce", sweep_id, ids, len(out.ran), len(out.stored), clock.seconds, table,
-        summary_lines(table), paths={"csv": csv_path, "md": md_path, "html": html},
+        "reproduce", sweep_id, ids, len(out.ran), len(out.stored), time.perf_counter() - t0,
+        table, summary_lines(table), paths={"csv": csv_path, "md": md_path, "html": html},
         failed=int((runs["status"] == "failed").sum()), claims=claims, robustness=words,
         study=study)
 
@@ -314,14 +276,10 @@ def _robustness(store, fidelities, horizon: float, overrides: Sequence[str], rer
     draws = study.DRAWS if draws is None else draws
     if not draws or "thesis" not in fidelities:
         return None, [], None
-    own = (*CASE_KEYS, *study.OWN_KEYS)
-    changed = [ov for ov in overrides if _override_key(ov).split(".")[0] in own
-               or _override_key(ov) in own]
+    changed = _changing(overrides, (*CASE_KEYS, *study.OWN_KEYS))
     if changed:
-        many = len(changed) > 1
-        return None, [f"thesis robustness words: not judged (the override"
-                      f"{'s' if many else ''} {', '.join(changed)} change{'' if many else 's'}"
-                      f" what the case preset or the study sets)."], None
+        return None, [f"thesis robustness words: not judged ({changed} what the case preset"
+                      " or the study sets)."], None
     res = study.run_study(store, study.Options(
         laws=(study.OWN_LAW,), families=(INPUT_GAIN, DISTURBANCE), fidelities=("thesis",),
         draws=draws, horizon=horizon, overrides=tuple(overrides), rerun=rerun),
@@ -395,11 +353,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
     from ..cli import CommandError
     from ..interrupts import deferred_interrupts
-    from ._common import command_errors
 
     fids = comma_list(args.fidelity, "fidelity")
-    bad = [f for f in fids if f not in FIDELITIES]
-    if bad or not fids:
+    if not fids or not set(fids) <= set(FIDELITIES):
         raise CommandError(f"--fidelity {args.fidelity!r}: expected a comma-separated subset "
                            f"of {', '.join(FIDELITIES)}")
     if not (math.isfinite(args.horizon) and args.horizon > 0):

@@ -1,9 +1,8 @@
 """``nhstab robustness``: how wrong may the model be before a law stops stabilizing?
 
 A robustness study (issue 13; the uncertainty model, the success criterion and the margin are
-fixed in docs/robustness.md) runs, for each thesis case (technical notes §4; the ``case``
-config group) and each law of interest — the case's own law, ``sigma_process`` and every
-registered plug-in law, each with its default gains — three families, each its own table:
+fixed in docs/robustness.md) runs, for each thesis case (technical notes §4) and each law of
+interest (:func:`laws_of_interest`, each with its default gains) three families:
 
 * ``belief`` at ``physical`` fidelity: the true plant's physical parameters are the belief's
   times ``1 + δ·u`` (``uncertainty=random``, ``uncertainty.perturb=[plant]``);
@@ -14,32 +13,29 @@ registered plug-in law, each with its default gains — three families, each its
   random ICs ``ic=random_box ic.seed=0..K-1`` (:data:`RANDOM_ICS`); the per-run frame's
   ``delta`` holds α and ``ic`` the IC.
 
-A run succeeds by criterion v2 (:func:`reports.robustness.succeeds`): every run is stored with
-the settling band made absolute (``metrics.eps_rel`` tiny, ``metrics.eps_abs`` = 0.01), and
-succeeds when it ends ``ok`` and settled by half the horizon. The δ grid (default 0, 0.05, 0.1,
-0.2, 0.3, 0.5, 0.7, 0.9: toward 1, where the factors 1 + δu stay in (0, 2)) uses common random
-numbers: draw ``i`` of
-every level is ``uncertainty.seed = seed + i`` (:func:`nhstab.uncertainty.unit_vector`), so
-only δ changes between levels. At δ = 0 every draw is the nominal run, which runs first; a row
-whose nominal run does not succeed, or that is trivial (the IC is the origin and nothing moves
-it), is not run at δ > 0. Every run goes through the runner's sweep planner
-(:func:`runner.sweep.plan_sweep`: identified, deduplicated against the store) and
-:func:`runner.execute.run_and_store` (claimed, stored), so a killed study resumes where it
-stopped and a repeated one runs nothing.
+A run succeeds by criterion v2 (:func:`reports.robustness.succeeds`; its settling band made
+absolute). The δ grid (toward 1, where the factors 1 + δu stay in (0, 2)) uses common random
+numbers: draw ``i`` of every level is ``uncertainty.seed = seed + i``
+(:func:`nhstab.uncertainty.unit_vector`), so only δ changes between levels. The nominal runs
+(δ = 0) run first; a row whose nominal run does not succeed, or that is trivial, is not run at
+δ > 0. Every run goes through :func:`runner.sweep.plan_sweep` and
+:func:`runner.execute.run_and_store`, so a killed study resumes where it stopped and a
+repeated one runs nothing.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
+from functools import partial
 from pathlib import Path
 
 import pandas as pd
 
 from ._common import (
-    Clock,
     Progress,
     StudyResult,
     comma_list,
@@ -56,21 +52,13 @@ __all__ = ["DELTAS", "ALPHAS", "DRAWS", "Options", "Row",
            "write_outputs", "add_parser", "FRAME_COLUMNS", "RANDOM_ICS"]
 
 
-
-def _families() -> tuple[str, ...]:
-    """The families of a study, in the report's order (docs/robustness.md; named in
-    :mod:`reports.robustness`, imported on use: ``nhstab`` builds every subcommand's parser,
-    and ``nhstab query`` must load neither scipy nor matplotlib, tests/test_imports.py)."""
+def _family_fidelities() -> dict[str, tuple[str, ...]]:
+    """The families of a study in the report's order (docs/robustness.md), each with where it
+    is measured. Imported on use: ``nhstab query`` must load neither scipy nor matplotlib
+    (tests/test_imports.py)."""
     from reports.robustness import BELIEF, DISTURBANCE, INPUT_GAIN
 
-    return (BELIEF, INPUT_GAIN, DISTURBANCE)
-
-
-def _family_fidelities() -> dict[str, tuple[str, ...]]:
-    """Where each family is measured."""
-    belief, input_gain, disturbance = _families()
-    return {belief: ("physical",), input_gain: ("thesis", "physical"),
-            disturbance: ("thesis",)}
+    return {BELIEF: ("physical",), INPUT_GAIN: ("thesis", "physical"), DISTURBANCE: ("thesis",)}
 
 
 DELTAS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
@@ -101,9 +89,9 @@ class Options:
 
     cases: tuple[str, ...] = CASES
     laws: tuple[str, ...] | None = None
-    #: None: every family (:data:`FAMILIES`)
+    #: None: every family
     families: tuple[str, ...] | None = None
-    #: None: each family at every fidelity it is defined at (``FAMILY_FIDELITIES``); else only
+    #: None: each family at every fidelity it is defined at; else only
     #: these (e.g. ``("thesis",)``: what ``nhstab reproduce`` judges the thesis's words at)
     fidelities: tuple[str, ...] | None = None
     deltas: tuple[float, ...] = DELTAS
@@ -121,23 +109,22 @@ class Options:
 
     def check(self) -> Options:
         """Raise :class:`~runner.schema.ConfigError` naming the option and value."""
-        from ..schema import ConfigError
-
-        bad = [c for c in self.cases if c not in CASES]
-        if bad or not self.cases:
-            raise ConfigError(f"cases = {list(self.cases)!r}: expected a non-empty subset of "
-                              f"{', '.join(CASES)}")
         from reports.robustness import DISTURBANCE
 
+        from ..schema import ConfigError
+
+        if not self.cases or not set(self.cases) <= set(CASES):
+            raise ConfigError(f"cases = {list(self.cases)!r}: expected a non-empty subset of "
+                              f"{', '.join(CASES)}")
+        where = _family_fidelities()
         if self.families is None:
-            object.__setattr__(self, "families", _families())
-        bad = [f for f in self.families if f not in _families()]
-        if bad or not self.families:
+            object.__setattr__(self, "families", tuple(where))
+        if not self.families or not set(self.families) <= set(where):
             raise ConfigError(f"families = {list(self.families)!r}: expected a non-empty "
-                              f"subset of {', '.join(_families())}")
+                              f"subset of {', '.join(where)}")
         if self.fidelities is not None:
-            known = {f for fam in self.families for f in _family_fidelities()[fam]}
-            if not self.fidelities or any(f not in known for f in self.fidelities):
+            known = {f for fam in self.families for f in where[fam]}
+            if not self.fidelities or not set(self.fidelities) <= known:
                 raise ConfigError(f"fidelities = {list(self.fidelities)!r}: expected a "
                                   f"non-empty subset of {', '.join(sorted(known))} (the "
                                   "fidelities of the chosen families)")
@@ -242,25 +229,27 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
         # the case, so each is composed once per study (tests/test_robustness_study.py checks
         # the ids against compositions of each run)
         owns = {case: composed([f"case={case}"]) for case in options.cases}
-        thesis_dist = None
-        if DISTURBANCE in options.families:
-            thesis_dist = next((e["disturbance"] for e, m in owns.values()
-                                if m["disturbance"] == "thesis"), None)
-            if thesis_dist is None:
-                thesis_dist = composed([f"case={options.cases[0]}",
-                                        "disturbance=thesis"])[0]["disturbance"]
+        thesis_dist = next((e["disturbance"] for e, m in owns.values()
+                            if m["disturbance"] == "thesis"), None)
+        if thesis_dist is None and DISTURBANCE in options.families:
+            thesis_dist = composed([f"case={options.cases[0]}",
+                                    "disturbance=thesis"])[0]["disturbance"]
         random_ic = None
         if DISTURBANCE in options.families and options.random_ics:
             random_ic = composed(["ic=random_box"])[0]["ic"]  # no case: it sets ic.values
         gain_files = set(GlobalHydra.instance().config_loader().get_group_options("gains"))
         law_sections: dict[str, dict] = {}
+        where = {fam: [f for f in fids if options.fidelities is None or f in options.fidelities]
+                 for fam, fids in _family_fidelities().items()}
         for case in options.cases:
             own, own_meta = owns[case]
             case_law = check_component("controller", own["controller"], Controller)[0].name
             laws = dict.fromkeys(case_law if law == OWN_LAW else law
                                  for law in (options.laws or laws_of_interest(case_law)))
             for law in laws:
-                if law == case_law or law in plug:
+                if law in plug:  # its entry-point name and its declared default gains
+                    exp0, meta0 = dict(own, controller={"_target_": law}), own_meta
+                elif law == case_law:
                     exp0, meta0 = own, own_meta
                 elif f"{case}_{law}" in gain_files:
                     exp0, meta0 = composed([f"case={case}", f"controller={law}"])
@@ -269,13 +258,8 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
                         law_sections[law] = composed([f"case={case}",
                                                       f"controller={law}"])[0]["controller"]
                     exp0, meta0 = dict(own, controller=law_sections[law]), own_meta
-                # a plug-in law's section: its entry-point name and its declared default gains
-                exp0 = dict(exp0, controller={"_target_": law} if law in plug
-                            else exp0["controller"])
                 for family in options.families:
-                    for fid in _family_fidelities()[family]:
-                        if options.fidelities is not None and fid not in options.fidelities:
-                            continue
+                    for fid in where[family]:
                         exp = dict(exp0, fidelity=fid)
                         meta = dict(meta0, overrides=[f"case={case}", f"controller={law}",
                                                       f"fidelity={fid}", *base])
@@ -291,12 +275,10 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
                             continue
                         trivial = family != DISTURBANCE and _is_trivial(exp)
                         rows.append(Row(family, case, law, fid, exp, meta, trivial, OWN_IC))
-                        if family != DISTURBANCE or random_ic is None:
-                            continue
-                        for k in range(options.random_ics):  # the common random ICs
-                            rows.append(Row(family, case, law, fid,
-                                            dict(exp, ic=dict(random_ic, seed=k)),
-                                            meta, False, f"random_box:{k}"))
+                        if family == DISTURBANCE:  # and from the common random ICs
+                            rows += [Row(family, case, law, fid,
+                                         dict(exp, ic=dict(random_ic, seed=k)), meta, False,
+                                         f"random_box:{k}") for k in range(options.random_ics)]
     return rows, notes
 
 
@@ -327,25 +309,26 @@ class RobustnessResult(StudyResult):
     provenance: pd.DataFrame | None = None
 
 
-def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
-             options: Options, progress, counts: dict, all_ids: list[str]) -> list[str]:
-    """Plan (:func:`runner.sweep.plan_sweep`) and run one stage; the run id of every job."""
+def _execute(store, rows: list[Row], sweep_id: str, options: Options, progress, counts: dict,
+             all_ids: list[str], keys: list[tuple]) -> tuple[list[str], dict, pd.DataFrame]:
+    """Plan (:func:`runner.sweep.plan_sweep`) and run (or find stored) one stage's runs
+    ``(row, level, seed)``: the run id of every job, and :func:`_outcomes`."""
     from ..execute import run_and_store
     from ..interrupts import Interrupted
     from ..sweep import Job, plan_sweep
 
-    if not exps:  # e.g. a disturbance-only study has no draws: nothing to plan
-        return []
-    metas = [dict(m, store=dict(m["store"], rerun=options.rerun)) for m in metas]
-    jobs = [Job(e, m, []) for e, m in zip(exps, metas, strict=True)]
+    if not keys:  # e.g. a disturbance-only study has no draws: nothing to plan
+        return [], *_outcomes(store, [], options.horizon)
+    metas = [dict(rows[r].meta, store=dict(rows[r].meta["store"], rerun=options.rerun))
+             for r, _, _ in keys]
+    jobs = [Job(_draw(rows[r], level, seed), m, [])
+            for (r, level, seed), m in zip(keys, metas, strict=True)]
     p = plan_sweep(jobs, sweep_id)
     all_ids += p.distinct
     counts["skipped"] += len(p.skipped)
     counts["planned"] += len(p.distinct)
     counts["done"] += len(p.skipped)
-    first: dict[str, int] = {}
-    for i, rid in enumerate(p.run_ids):
-        first.setdefault(rid, i)
+    first = {rid: i for i, rid in reversed(list(enumerate(p.run_ids)))}  # each id's first job
     pending = [first[rid] for rid in p.todo]
     for lo in range(0, len(pending), options.chunk):
         part = pending[lo:lo + options.chunk]
@@ -361,7 +344,7 @@ def _execute(store, exps: list[dict], metas: list[dict], sweep_id: str,
         counts["done"] += len(part)
         if progress is not None:
             progress(counts["done"], counts["planned"])
-    return p.run_ids
+    return p.run_ids, *_outcomes(store, p.run_ids, options.horizon)
 
 
 def run_study(store, options: Options = Options(), *, progress: Progress | None = None,
@@ -386,19 +369,15 @@ def run_study(store, options: Options = Options(), *, progress: Progress | None 
     from nhstab.store import Store
     from reports.robustness import DISTURBANCE, per_level_table
 
-    clock = Clock()
+    from ..sweep import remove_leftovers
+
+    t0 = time.perf_counter()
     store = store if isinstance(store, Store) else Store(store)
     rows, notes = plan(options, store.root)
     sweep_id = study_sweep_id("robustness")
     counts = {"ran": 0, "skipped": 0, "done": 0, "planned": 0}
     all_ids: list[str] = []
-    def stage(keys: list[tuple]) -> tuple[list[str], dict, pd.DataFrame]:
-        """Run (or find stored) the runs ``(row, level, seed)``: ids, outcomes, provenance."""
-        ids = _execute(store, [_draw(rows[r], level, seed) for r, level, seed in keys],
-                       [rows[r].meta for r, _, _ in keys], sweep_id, options, progress, counts,
-                       all_ids)
-        return ids, *_outcomes(store, ids, options.horizon)
-
+    stage = partial(_execute, store, rows, sweep_id, options, progress, counts, all_ids)
     # stage 1: the nominal runs (δ = 0) and the deterministic disturbance levels
     keys1 = [(r, float(level), None) for r, row in enumerate(rows)
              for level in (options.alphas if row.family == DISTURBANCE else (0.0,))]
@@ -428,10 +407,8 @@ def run_study(store, options: Options = Options(), *, progress: Progress | None 
     record_sweep(store, result, command=command, n_jobs=len(keys1) + len(keys2),
                  options={k: list(v) if isinstance(v, tuple) else v
                           for k, v in options.__dict__.items()})
-    from ..sweep import remove_leftovers
-
     remove_leftovers(store, "nhstab robustness")
-    result.seconds = clock.seconds
+    result.seconds = time.perf_counter() - t0
     return result
 
 
@@ -445,6 +422,7 @@ def _outcomes(store, ids: Sequence[str], horizon: float) -> tuple[dict[str, dict
     :func:`reports.robustness.succeeds`), settling time,
     the rejection reason and the peak inputs, from the store (one read of
     :data:`OUTCOME_COLUMNS` and the provenance columns); and those stored rows."""
+    from nhstab.store import StoreFault
     from reports.robustness import succeeds
     from reports.robustness_report import PROVENANCE_COLUMNS
 
@@ -464,27 +442,22 @@ def _outcomes(store, ids: Sequence[str], horizon: float) -> tuple[dict[str, dict
             **{k: r[k] for k in _PEAKS}}
     missing = [r for r in want if r not in out]
     if missing:  # another process holds them, or they could not be stored
-        from nhstab.store import StoreFault
-
         raise StoreFault(f"robustness: {len(missing)} run(s) of the study are not stored "
                          f"(e.g. {missing[0]}); run the same command again")
     return out, df.drop(columns=[c for c in OUTCOME_COLUMNS if c != "run_id"])
 
 
 def _frame(rows: list[Row], keys: list[tuple], ids: list[str], status: dict) -> pd.DataFrame:
-    recs = []
-    for (r, level, seed), rid in zip(keys, ids, strict=True):
-        row, st = rows[r], status[rid]
-        recs.append({"run_id": rid, "family": row.family, "case": row.case, "law": row.law,
-                     "fidelity": row.fidelity, "ic": row.ic, "delta": level, "seed": seed,
-                     "valid": st["valid"], "reason": st["reason"], "success": st["success"],
-                     "status": st["status"], "settling_s": st["settling_s"],
-                     "trivial": row.trivial, **{k: st[k] for k in _PEAKS}})
+    """The per-run frame (:data:`FRAME_COLUMNS`): each run's row, level, seed and outcome."""
+    recs = [{"run_id": rid, "family": rows[r].family, "case": rows[r].case, "law": rows[r].law,
+             "fidelity": rows[r].fidelity, "ic": rows[r].ic, "delta": level, "seed": seed,
+             "trivial": rows[r].trivial, **status[rid]}
+            for (r, level, seed), rid in zip(keys, ids, strict=True)]
     return pd.DataFrame(recs, columns=list(FRAME_COLUMNS))
 
 
-def write_outputs(result: RobustnessResult, out_dir: str | Path, *, command: str,
-                  provenance: pd.DataFrame | None = None) -> dict[str, Path]:
+def write_outputs(result: RobustnessResult, out_dir: str | Path, *, command: str
+                  ) -> dict[str, Path]:
     """``robustness.csv`` (the per-level table), ``robustness_runs.csv`` (the per-run frame)
     and the HTML report (:func:`reports.robustness_report.render`) in ``out_dir``; its
     figures are kept in ``out_dir/.figures`` and reused while what they draw is unchanged."""
@@ -492,13 +465,12 @@ def write_outputs(result: RobustnessResult, out_dir: str | Path, *, command: str
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    csv = out / "robustness.csv"
-    result.table.to_csv(csv, index=False)
-    runs_csv = out / "robustness_runs.csv"
-    result.runs.to_csv(runs_csv, index=False)
-    html = render(result.runs, out, command=command, provenance=provenance,
-                  figure_cache=out / ".figures")
-    return {"csv": csv, "runs": runs_csv, "html": html}
+    paths = {"csv": out / "robustness.csv", "runs": out / "robustness_runs.csv"}
+    result.table.to_csv(paths["csv"], index=False)
+    result.runs.to_csv(paths["runs"], index=False)
+    paths["html"] = render(result.runs, out, command=command, provenance=result.provenance,
+                           figure_cache=out / ".figures")
+    return paths
 
 
 # --------------------------------------------------------------------------------------------
@@ -544,15 +516,15 @@ def add_parser(sub, parents) -> None:
 
 
 def cmd_robustness(args: argparse.Namespace) -> int:
+    from reports.robustness import min_draws
+
     from ..interrupts import deferred_interrupts
 
-    options = Options(cases=comma_list(args.cases, "cases"),
-                      laws=comma_list(args.laws, "laws"),
-                      families=comma_list(args.families, "families"),
-                      deltas=comma_list(args.deltas, "deltas", float),
-                      alphas=comma_list(args.alphas, "alphas", float), draws=args.draws,
-                      seed=args.seed, horizon=args.horizon, random_ics=args.random_ics,
-                      overrides=tuple(args.overrides), rerun=args.rerun, chunk=args.chunk)
+    names = {n: comma_list(getattr(args, n), n) for n in ("cases", "laws", "families")}
+    grids = {n: comma_list(getattr(args, n), n, float) for n in ("deltas", "alphas")}
+    options = Options(**names, **grids, draws=args.draws, seed=args.seed, horizon=args.horizon,
+                      random_ics=args.random_ics, overrides=tuple(args.overrides),
+                      rerun=args.rerun, chunk=args.chunk)
     command = command_line("robustness")
     with command_errors("robustness", args.store, words=_option_message):
         options.check()
@@ -560,7 +532,7 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     # Ctrl-C: stop in run_and_store, not inside Hydra
     with command_errors("robustness"), deferred_interrupts():
         res = run_study(args.store, options, progress=progress, command=command)
-    paths = write_outputs(res, args.out, command=command, provenance=res.provenance)
+    paths = write_outputs(res, args.out, command=command)
     rejected = int((~res.runs["valid"].astype(bool)).sum())
     print(f"robustness: {len(res.table)} rows, {res.n_runs} distinct runs ({res.ran} run, "
           f"{res.skipped} already stored), {rejected} rejected draw(s), in "
@@ -569,8 +541,6 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         print(f"  not run above δ = 0 ({len(res.gated)} rows): " + "; ".join(res.gated))
     for note in res.notes:
         print(f"  {note}")
-    from reports.robustness import min_draws
-
     if options.draws < min_draws():
         print(f"  note: with --draws {options.draws} < {min_draws()} no level's lower bound "
               "can reach 0.95, so every margin above 'fails nominally'/'trivial' is 0")
