@@ -109,7 +109,8 @@ def other_group_keys(runs: pd.DataFrame, keys: Sequence[str]) -> list[str]:
 
 def _hashed(df):
     """A Series or DataFrame whose values hash: lists, dicts and arrays as their repr (missing
-    values stay missing, and pandas treats them as one value when it counts or deduplicates)."""
+    values stay missing: ``drop_duplicates`` and a groupby's ``nunique`` take None and NaN as
+    one value, a Series' ``nunique(dropna=False)`` as two)."""
     if isinstance(df, pd.DataFrame):
         return pd.DataFrame({c: _hashed(df[c]) for c in df.columns}, index=df.index)
     if df.dtype != object:

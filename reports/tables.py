@@ -31,6 +31,7 @@ def key_metrics() -> tuple[str, ...]:
 
     return tuple(m.name for m in declared() if m.summary)
 
+
 #: configuration columns shown first (before status and metrics; other varying config after)
 IDENTITY = ("case", "plant", "controller", "fidelity", "ic_mapping", "adaptation", "disturbance")
 
@@ -48,6 +49,7 @@ NOT_CONFIG = frozenset({
     "schema_version", "versions", "pid", "utc_start", "utc_end", "batch_size",
 })
 _NOT_CONFIG_PREFIXES = ("prov_", "provenance", "meta_", "_")
+
 
 def is_settling(key: str) -> bool:
     """True for a column whose infinite value means "did not settle" (``settling_s``,

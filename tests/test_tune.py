@@ -163,6 +163,24 @@ def test_records_name_the_host_as_the_store_does(tmp_path, monkeypatch):
 # --------------------------------------------------------------------------------------------
 # Aggregates and constraints
 # --------------------------------------------------------------------------------------------
+def test_importances_leave_the_process_warning_filters_as_they_were(tmp_path):
+    import warnings
+
+    from runner.studies.tune import _outputs
+
+    spec = tune.load_spec(str(_preset(tmp_path, params={
+        "controller.k1": "interval(0.5, 5)", "controller.k2": "interval(0.5, 5)"})))
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=1))
+    for _ in range(8):
+        t = study.ask()
+        study.tell(t, t.suggest_float("controller.k1", 0.5, 5)
+                   + 0.1 * t.suggest_float("controller.k2", 0.5, 5))
+    before = list(warnings.filters)
+    imp = _outputs.importances(study, spec)
+    assert warnings.filters == before
+    assert set(imp["settling_s"]) == {"controller.k1", "controller.k2"}
+
+
 def test_aggregates_over_the_ics():
     v = [3.0, 1.0, 7.0, 5.0]
     assert tune.aggregate(v, "max") == 7.0

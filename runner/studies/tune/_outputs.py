@@ -64,18 +64,20 @@ def importances(study, spec: TuneSpec) -> dict[str, dict[str, float]]:
 
     if len(spec.params) < 2:
         return {}
-    # PED-ANOVA says it rates importance for low values: what minimized objectives are
-    warnings.filterwarnings("ignore", message="PedAnovaImportanceEvaluator computes",
-                            category=UserWarning)
     out = {}
     done = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
     for i, o in enumerate(spec.objectives):
         if sum(math.isfinite(t.values[i]) for t in done) < 2:
             continue
         try:
-            imp = optuna.importance.get_param_importances(
-                study, target=lambda t, i=i: t.values[i] if math.isfinite(t.values[i])
-                else math.nan)
+            with warnings.catch_warnings():  # only here, not for the rest of the process
+                # PED-ANOVA says it rates importance for low values: what minimized
+                # objectives are
+                warnings.filterwarnings("ignore", message="PedAnovaImportanceEvaluator "
+                                        "computes", category=UserWarning)
+                imp = optuna.importance.get_param_importances(
+                    study, target=lambda t, i=i: t.values[i] if math.isfinite(t.values[i])
+                    else math.nan)
         except (ValueError, RuntimeError, ZeroDivisionError):
             continue
         out[o] = {k: float(v) for k, v in imp.items() if math.isfinite(v)}
