@@ -330,7 +330,7 @@ def _reference_lines(table: pd.DataFrame) -> list[str]:
     if len(same):
         parts.append(f"in {_and(list(dict.fromkeys(same['case'].astype(str))))} both IC"
                      f" mappings give the same chained state, so one row stands for both")
-    lines = ["Not counted: " + "; ".join(parts) + "."] if len(ref) or len(same) else []
+    lines = ["Not counted: " + "; ".join(parts) + "."] if parts else []
     for (case, adaptation), rows in table[law & ~causal].groupby(["case", "adaptation"],
                                                                   sort=False):
         per = "; ".join(f"{r['fidelity']}" + (f" ({r['ic_mapping']} IC)"

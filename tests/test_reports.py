@@ -800,6 +800,21 @@ def test_reproduction_verdicts_compare_like_with_like():
     assert t.loc[t["settled"], "settling_s"].notna().all()
 
 
+def test_reproduction_summary_says_nothing_of_unjudged_references():
+    # a chart reference with no claim to judge, and no row standing for both mappings: no
+    # "Not counted" line at all (it was a bare "Not counted: .")
+    inf = math.inf
+    df = _synthetic([
+        _trow("a", "thesis", "positional", 5.0, math.nan),
+        _trow("a", "chained", "positional", inf, math.nan),
+        _trow("a", "physical", "chart", inf, math.nan),
+        _trow("a", "thesis", "chart", 5.0, math.nan),
+        _trow("a", "chained", "chart", 5.0, math.nan),
+    ])
+    lines = R.summary_lines(R.reproduction_table(df))
+    assert lines and not any(line.startswith("Not counted") for line in lines), lines
+
+
 def test_reproduction_summary_counts_cases_in_plain_words():
     inf = math.inf
     df = _synthetic([
