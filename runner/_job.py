@@ -61,7 +61,7 @@ def run_job(cfg: DictConfig) -> dict:
             _report_single(rid, action, status, rec, meta["store"]["root"])
             _LAST.update(code=1 if status in (None, "failed") else 0)
         return {"run_id": rid, "status": status, "action": action}
-    except Exception as exc:  # noqa: BLE001 - a job must never raise (see module docstring)
+    except Exception as exc:  # noqa: BLE001 - a job must never raise (see run_job)
         log.error("job failed outside any run: %s: %s", type(exc).__name__, exc)
         if not multirun:
             say(error_line(PROG, f"{type(exc).__name__}: {exc}"), err=True)

@@ -4,8 +4,8 @@ report and the line an interrupted sweep prints."""
 
 from __future__ import annotations
 
+import importlib
 import os
-import pkgutil
 import signal
 import sys
 
@@ -38,8 +38,9 @@ def _launcher_problem(first: DictConfig) -> str | None:
     imported, or the batched sweeper, which does not use a Hydra launcher, would ignore it."""
     target = str(first.hydra.launcher.get("_target_", ""))
     launcher = str(first.hydra.runtime.choices.get("hydra/launcher"))
+    module, _, name = target.rpartition(".")
     try:
-        pkgutil.resolve_name(target)
+        getattr(importlib.import_module(module), name)
     except (ImportError, AttributeError, ValueError):
         return (f"hydra/launcher={launcher}: its launcher class {target!r} cannot be imported;"
                 " install its plugin or choose basic, joblib, submitit_local or submitit_slurm")
@@ -98,7 +99,7 @@ def _finish(store: Store, sweep_id: str, first: DictConfig, ids: list[str] | Non
             say(f"{PROG}: the sweeper wrote no manifest for sweep {sweep_id}", err=True)
             return hydra_code or 1
     code = finish_sweep(store, sweep_id, ids, meta, hydra_code, first.store.get("wait_timeout"),
-                        skipped_before=skipped_before)
+                        skipped_before=skipped_before, prog=PROG)
     if not first.report.enabled:
         return code
     import reports  # the reports layer, only when a report is asked for

@@ -10,10 +10,11 @@ from typing import Any
 import numpy as np
 
 from nhstab.store import experiment_hashes
+from nhstab.vocabulary import IC_NAMES
 
 from ._memo import Memo
 from .experiment import ConfigError, Experiment, Realized, normalize_experiment, realize
-from .sections import IC_NAMES, INPUT_KEYS
+from .sections import INPUT_KEYS
 
 __all__ = ["config_columns", "RecordColumns"]
 

@@ -55,7 +55,11 @@ _PACKAGES = ("numpy", "scipy", "numba", "pandas", "pyarrow", "duckdb", "hydra-co
 @functools.lru_cache(maxsize=1)
 def _versions() -> str:
     out = {"python": platform.python_version(), "nhstab": nhstab.__version__}
-    out.update({name: metadata.version(name) for name in _PACKAGES})  # nhstab's dependencies
+    for name in _PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:  # a vendored or renamed copy: unknown, not fatal
+            out[name] = None
     return json.dumps(out, sort_keys=True)
 
 
@@ -154,8 +158,9 @@ def _run_parts(batch: list[Prepared], cols: RecordColumns | None = None, started
 
 
 def compile_kernels(prepared: Iterable[Prepared]) -> None:
-    """Compile the kernels these runs need that are not cached yet, saying so on stderr; a
-    law whose kernel does not compile is a ConfigError naming it, before any run is stored."""
+    """Compile the kernels these runs need that are not cached yet, saying so on stderr (a
+    first start on a machine compiles; issue 9); a law whose kernel does not compile is a
+    ConfigError naming it, before any run is stored."""
     from nhstab.kernels import KernelError, features_for
     from nhstab.kernels import compile_kernels as _compile
 
@@ -276,9 +281,10 @@ def run_experiments(experiments: Sequence[Any], metas: Sequence[Mapping | None] 
 
     ``metas``: each experiment's metadata for :func:`metadata_columns`; ``sweep_id``: every
     record's ``sweep_id``; ``max_batch``: most runs in one :func:`nhstab.simulate` call;
-    ``memory_budget_mb``: most MiB a batch's trajectories may take (:func:`memory_budget`),
-    larger batches split. The records come in input order; ``utc_start``, ``utc_end``,
-    ``wall_s`` and ``batch_size`` are those of the simulate call a run was part of.
+    ``memory_budget_mb``: most MiB a batch's trajectories may take (:func:`memory_budget`;
+    default 512, at most an eighth of the RAM), larger batches split. Every batch runs in this
+    thread. The records come in input order; ``utc_start``, ``utc_end``, ``wall_s`` and
+    ``batch_size`` are those of the simulate call a run was part of.
     """
     metas = _metas(metas, len(experiments))
     items = _prepare_all(experiments)
@@ -294,7 +300,7 @@ def run_experiments(experiments: Sequence[Any], metas: Sequence[Mapping | None] 
         if chunk is not None:
             tables.append(chunk.plain())
 
-    _run_groups(items, groups, budget, None, keep)
+    _run_groups(items, groups, budget, None, keep, threaded=False)
     traj = None
     if tables:
         import pyarrow as pa
@@ -387,28 +393,33 @@ def _pipelined(items: list[Prepared | dict], groups: list[list[int]], budget: in
 
 
 def _run_groups(items: list[Prepared | dict], groups: list[list[int]], budget: int,
-                cols: RecordColumns | None, write: Callable[[list[dict], Any], None]) -> None:
+                cols: RecordColumns | None, write: Callable[[list[dict], Any], None], *,
+                threaded: bool = True) -> None:
     """``write(records, chunk)`` of each part of ``groups`` as soon as it is done, in order:
     a group of failed records as it is, each batch as :func:`_run_parts` simulates it.
 
-    Each batch's kernel runs in a background thread, so that this thread takes Ctrl-C and
-    SIGTERM at once (not after the batch: past SLURM's SIGKILL, claims held); where
-    :func:`_pipelined`, the next batch's kernel (which releases the GIL) runs while this thread
-    writes the one before. At the end a batch not yet started is cancelled and the running one
-    waited for, except on an interrupt: its result is dropped and the claims are released
-    without waiting."""
+    ``threaded`` (the store's path): each batch's kernel runs in a background thread, so that
+    this thread takes Ctrl-C and SIGTERM at once (not after the batch: past SLURM's SIGKILL,
+    claims held); where :func:`_pipelined`, the next batch's kernel (which releases the GIL)
+    runs while this thread writes the one before. At the end a batch not yet started is
+    cancelled and the running one waited for, except on an interrupt: its result is dropped
+    and the claims are released without waiting. Otherwise every batch runs in this thread,
+    one after the other."""
     from concurrent.futures import ThreadPoolExecutor
 
     batches = [None if isinstance(items[idx[0]], dict) else [items[i] for i in idx]
                for idx in groups]
     pipelined = _pipelined(items, groups, budget)
-    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="nhstab-batch")
+    pool = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="nhstab-batch")
+            if threaded else None)
     running: dict[int, Any] = {}
     interrupted = False
     try:
         for k, idx in enumerate(groups):
             if batches[k] is None:
                 parts = iter([([items[i] for i in idx], None)])
+            elif pool is None:
+                parts = _run_parts(batches[k], cols)
             else:
                 if k not in running:
                     running[k] = pool.submit(_simulate_timed, batches[k])
@@ -422,4 +433,5 @@ def _run_groups(items: list[Prepared | dict], groups: list[list[int]], budget: i
         interrupted = True
         raise
     finally:
-        pool.shutdown(wait=not interrupted, cancel_futures=True)
+        if pool is not None:
+            pool.shutdown(wait=not interrupted, cancel_futures=True)

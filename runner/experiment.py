@@ -397,6 +397,8 @@ def prepare_many(experiments: Sequence[Any], ids: Sequence[str] | None = None
     section object several share checked, built and hashed once (~1 ms a job was most of a
     10,000-run sweep); the built nhstab objects are frozen and shared, the arrays copied, a
     drawn plant built per run. ``ids``: the experiments' run ids, if computed already."""
+    if ids is not None and len(ids) != len(experiments):
+        raise ValueError(f"ids: {len(ids)} run ids for {len(experiments)} experiments")
     one = _preparer()
     pairs = zip(experiments, [None] * len(experiments) if ids is None else ids, strict=True)
     # any exception: the caller records it as the run's failure

@@ -20,7 +20,6 @@ __all__ = ["EXIT_INTERRUPTED", "Interrupted", "report_interrupt", "deferred_inte
            "check_interrupt", "interruptible"]
 
 
-
 class Interrupted(KeyboardInterrupt):
     """Ctrl-C inside :func:`run_and_store`, after its claims were released; ``run_ids`` are
     the distinct runs it was asked for (some of them may be stored in ``store``)."""

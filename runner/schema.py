@@ -3,7 +3,8 @@
 
 :func:`register` stores the dataclasses below in Hydra's ConfigStore (each fixed-shape group's
 YAML names its schema, ``- sim_schema``); :func:`check_section` applies them to plain dicts
-without OmegaConf (~1.5 ms a job), coercing as OmegaConf does, so both give the same run id.
+without an OmegaConf pass (which costs ~1.5 ms a job), coercing as OmegaConf does, so both
+give the same run id.
 ``plant`` and ``controller`` are checked against the nhstab dataclass their ``_target_`` names
 (:func:`check_component`): no second registry of plants or laws, nor of their keys.
 """

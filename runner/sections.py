@@ -60,16 +60,18 @@ def _floats(path: str, value: Any, n: int, *, null: bool = True, words: str = ""
 
 def _of_kind(key: str, value: Any, kinds: dict, default: str) -> tuple[str, dict]:
     """The ``kind`` of a section (``default`` when absent) and the section checked by that
-    kind's schema (``kinds[kind]``), its ``seed`` (if the kind has one) >= 0."""
+    kind's schema (``kinds[kind]``)."""
     if not isinstance(value, dict):
         raise ConfigError(f"{key} = {value!r}: expected a mapping with a 'kind' key")
     kind = value.get("kind", default)
     if kind not in kinds:
         raise ConfigError(f"{key}.kind = {kind!r}: expected one of {', '.join(kinds)}")
-    out = check_section(key, value, kinds[kind])
-    if out.get("seed", 0) < 0:
-        raise ConfigError(f"{key}.seed = {out['seed']!r}: must be an integer >= 0")
-    return kind, out
+    return kind, check_section(key, value, kinds[kind])
+
+
+def _check_seed(key: str, section: dict) -> None:
+    if section["seed"] < 0:
+        raise ConfigError(f"{key}.seed = {section['seed']!r}: must be an integer >= 0")
 
 
 def check_ic(ic: Any, fidelity: str) -> dict:
@@ -79,6 +81,7 @@ def check_ic(ic: Any, fidelity: str) -> dict:
             raise ConfigError(
                 f"ic.{key} = {out[key]!r}: expected 6 entries [x, y, theta, x', y', theta']")
     if kind == "random_box":
+        _check_seed("ic", out)
         bad = [i for i in range(6) if not out["low"][i] <= out["high"][i]]
         if bad:
             raise ConfigError(
@@ -166,6 +169,7 @@ def check_uncertainty(unc: Any, fidelity: str) -> dict | None:
     if not (math.isfinite(delta) and 0 <= delta < 1):
         raise ConfigError(f"uncertainty.delta = {delta!r}: must be a number in [0, 1) (the "
                           "relative error; 1 would allow a zero parameter or gain)")
+    _check_seed("uncertainty", out)
     if any(t not in TARGETS for t in chosen) or not chosen or len(set(chosen)) != len(chosen):
         raise ConfigError(f"uncertainty.perturb = {chosen!r}: expected a non-empty list of "
                           f"distinct entries from {', '.join(TARGETS)}")

@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from nhstab.store import FINAL_STATUSES, STATUSES, QueryError, Store, run_ids
 from nhstab.vocabulary import REJECTED
 
-from .compose import plain_meta
 from .experiment import Experiment, normalize_many
 from .messages import fidelity_note, say
 from .schema import ConfigError
@@ -64,7 +63,7 @@ class Plan:
     #: the :func:`nhstab.store.run_ids` memo of :attr:`experiments`, which run_and_store in
     #: this process takes with the ids (``identified``) instead of identifying them again
     ids_memo: dict = field(default_factory=dict, repr=False)
-    #: ``store.warn_trajectory_bytes`` (checked): :meth:`trajectory_lines` warns past it
+    #: ``store.warn_trajectory_bytes`` (checked): :meth:`announce` warns past it
     warn_trajectory_bytes: float | None = None
 
     def count_line(self) -> str:
@@ -116,6 +115,8 @@ class Plan:
 
     def write_manifest(self, meta: Mapping):
         """Write the sweep manifest: the distinct run ids and ``meta``, state ``running``."""
+        from .compose import plain_meta  # loads Hydra: not at import
+
         return self.store.write_sweep_manifest(self.sweep_id, list(self.distinct),
                                                plain_meta(dict(meta, state="running")))
 
@@ -263,6 +264,8 @@ def finish_sweep(store: Store, sweep_id: str, ids: list[str], meta: Mapping | No
     """The end of every sweep: wait for runs other processes hold, print the summary, rewrite
     the manifest with the counts, remove leftovers, compact. 1 when a run failed or is
     missing (or ``hydra_code`` is non-zero), else 0."""
+    from .compose import plain_meta  # loads Hydra: not at import
+
     status = store.stored_status(ids)  # once: it reads the store
     missing = [r for r in ids if r not in status]
     if missing:

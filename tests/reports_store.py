@@ -22,8 +22,7 @@ from cases import CASES, Case, make_controller, make_plant
 
 import nhstab
 from nhstab.store import Store, run_id
-
-IC_NAMES = ("x", "y", "theta", "dx", "dy", "dtheta")
+from nhstab.vocabulary import IC_NAMES
 
 #: the claims of technical notes §4 (settling bound, surface time), as the case presets hold them
 CLAIMS = {

@@ -79,6 +79,10 @@ def test_failure_and_divergence_isolated_within_a_batch(tmp_path, capsys):
     ("+controller.kk=1,2", "unknown key(s) kk"),
     ("controller.kx=1,2", "controller.kx"),
     ("controller.k1=1,abc", "controller.k1 = 'abc'"),
+    # a sweep over nothing is refused (it was one job with every override dropped, or, for
+    # an empty glob, an IndexError traceback)
+    ("controller.k1=range(0)", "controller.k1=range(0): the sweep selects no value"),
+    ("controller=glob(zzz*)", "controller=glob(zzz*): the sweep selects no value"),
 ])
 def test_bad_swept_value_refuses_the_sweep_before_any_run(tmp_path, capsys, override, words):
     args = ["-m", "hydra/sweeper=batched", "plant=free_link", "controller=asmc", override,

@@ -298,6 +298,27 @@ def _traj_jobs(n: int) -> list[dict]:
     return [dict(j, sim={"horizon": 0.1, "store_trajectory": True}) for j in _jobs(n)]
 
 
+def test_run_experiments_runs_every_batch_in_the_calling_thread(monkeypatch):
+    """Without a store there are no claims to release on Ctrl-C: run_experiments runs its
+    batches one after the other in the caller's thread (no worker left running)."""
+    import threading
+
+    import runner.execute as execute_mod
+    from runner.execute import run_experiments
+
+    where, real = [], execute_mod._simulate
+
+    def spy(batch):
+        where.append((len(batch), threading.current_thread().name))
+        return real(batch)
+
+    monkeypatch.setattr(execute_mod, "_simulate", spy)
+    out = run_experiments(_jobs(7), max_batch=3)
+    assert [n for n, _ in where] == [3, 3, 1]
+    assert {name for _, name in where} == {threading.current_thread().name}
+    assert [r["status"] for r in out.records] == ["ok"] * 7
+
+
 def test_a_batchs_kernel_runs_while_the_one_before_is_written(tmp_path, monkeypatch):
     """With more than one batch, batch k+1's kernel runs in a background thread while batch k
     is written (runner.execute._run_groups); the records (but their timing) and trajectories equal

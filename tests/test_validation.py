@@ -120,6 +120,26 @@ def test_a_list_entry_is_checked_and_named_like_any_value(low, words):
     assert all(type(v) is float for v in ok["low"] + ok["high"])
 
 
+@pytest.mark.parametrize("check, section, words", [
+    ("check_ic", {"kind": "random_box", "seed": -1, "low": [0] * 5, "high": [1] * 6},
+     "ic.low = [0.0, 0.0, 0.0, 0.0, 0.0]: expected 6 entries"),
+    ("check_ic", {"kind": "random_box", "seed": -1, "low": [2] * 6, "high": [1] * 6},
+     "ic.seed = -1: must be an integer >= 0"),
+    ("check_uncertainty", {"kind": "random", "seed": -1, "delta": 2.0},
+     "uncertainty.delta = 2.0: must be a number in [0, 1)"),
+    ("check_uncertainty", {"kind": "random", "seed": -1, "delta": 0.1},
+     "uncertainty.seed = -1: must be an integer >= 0"),
+])
+def test_a_section_wrong_twice_names_the_same_key_first(check, section, words):
+    """Of two errors in one section, the message names the one it always named first."""
+    from runner import sections
+    from runner.schema import ConfigError
+
+    with pytest.raises(ConfigError) as info:
+        getattr(sections, check)(section, "thesis")
+    assert str(info.value).startswith(words), str(info.value)
+
+
 def test_an_integral_float_is_an_integer_in_the_stores_range():
     """``ic.seed = 3.0`` is the integer 3, and ``1e30`` (integral, too) is out of the store's
     64-bit range like the integer it equals: it was taken as is and failed at the write."""
