@@ -46,15 +46,23 @@ def _points(ax, d: pd.DataFrame, x, y, best: Sequence[int], objectives: Sequence
 def _with_titles(svg: str, groups: Mapping[str, Sequence[str]]) -> str:
     """Give each marker of the scatter collections ``groups`` (gid -> one title per point, in
     order) an SVG ``<title>`` child: a browser shows it when the pointer rests on the point.
-    Matplotlib writes a collection's ``<g id=gid>``, then its markers: one ``<use>`` each."""
+    Matplotlib writes one ``<use>`` per marker inside the collection's ``<g id=gid>``; only
+    that group's markers get titles."""
     for gid, titles in groups.items():
         start = svg.find(f'<g id="{gid}">')
         if start < 0 or not titles:
             continue
+        depth, end = 0, len(svg)
+        for tok in re.finditer(r"<g\b|</g>", svg[start:]):  # the group's own closing tag
+            depth += 1 if tok.group(0) == "<g" else -1
+            if depth == 0:
+                end = start + tok.end()
+                break
         it = iter(titles)
         svg = svg[:start] + re.sub(
             r"<use\b[^>]*/>", lambda u, it=it: u.group(0)[:-2].rstrip()
-            + f"><title>{escape(next(it))}</title></use>", svg[start:], count=len(titles))
+            + f"><title>{escape(next(it))}</title></use>", svg[start:end],
+            count=len(titles)) + svg[end:]
     return svg
 
 

@@ -84,6 +84,13 @@ def test_command_line_settings_use_hydras_sweep_syntax(tmp_path):
                       optuna.distributions.FloatDistribution)
 
 
+def test_an_empty_setting_is_an_empty_list(tmp_path):
+    preset = str(_preset(tmp_path, constraints=["settled"]))
+    assert tune.load_spec(preset, ["tune.constraints="]).constraints == ()
+    with pytest.raises(tune.TuneError, match=r"tune\.objectives = \[\]: expected a list"):
+        tune.load_spec(preset, ["tune.objectives="])
+
+
 @pytest.mark.parametrize("override, words", [
     ("tune.params.controller.k9=interval(0.1,2)", ["tune.params.controller.k9", "no such key"]),
     ("tune.params.controller.k1=interval(5,1)", ["tune.params.controller.k1", "LOW < HIGH"]),

@@ -11,7 +11,6 @@ tell), :mod:`._outputs` (gains files, the shown runs, the report); the command l
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import sys
 
 from ._journal import journal_backend, trial_table
@@ -57,7 +56,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from ...interrupts import deferred_interrupts
     from .._common import command_errors, command_line
 
-    if importlib.util.find_spec("optuna") is None:
+    try:  # imported, not only found: a broken install says the same
+        import optuna  # noqa: F401
+    except ModuleNotFoundError:
         print("nhstab: error: nhstab tune needs Optuna: pip install 'nhstab[tune]'",
               file=sys.stderr)
         return 1

@@ -251,7 +251,8 @@ def _int(key: str, value: Any, low: int) -> int:
 
 def _listed(value: Any) -> Any:
     """A setting that takes a list or one entry (``tune.objectives=settling_s``) as a list."""
-    return [value] if isinstance(value, str) else value or []
+    value = value or []  # an empty setting (``tune.constraints=``) is an empty list
+    return [value] if isinstance(value, str) else value
 
 
 def _validate(s: dict, experiment: list[str], default_name: str) -> TuneSpec:
