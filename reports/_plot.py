@@ -24,6 +24,10 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 STATE_CHANNELS = CHAINED_NAMES
+#: trajectory channels of the per-group bands (``norm_inf`` is ‖x‖∞, notes §6)
+BAND_CHANNELS = ("norm_inf", "v1", "v2")
+#: the bands' quantiles, by the column suffix that holds each
+BAND_QUANTILES = {"q10": 0.1, "q50": 0.5, "q90": 0.9}
 
 
 @lru_cache(maxsize=1)

@@ -21,7 +21,7 @@ import pandas as pd
 
 import nhstab
 
-from ._plot import STATE_CHANNELS
+from ._plot import BAND_CHANNELS, BAND_QUANTILES, STATE_CHANNELS
 from .stats import clopper_pearson
 from .sweep_figures import OUTCOMES, outcomes
 from .tables import IDENTITY, format_value, varying_columns
@@ -40,9 +40,6 @@ def group_metrics() -> list[tuple[str, str, str]]:
 
     return [(m.name, stat, m.group_header(stat)) for m in declared() for stat in m.group]
 
-
-#: trajectory channels of the per-group bands (``norm_inf`` is ‖x‖∞, notes §6)
-BAND_CHANNELS = ("norm_inf", "v1", "v2")
 
 
 def is_monte_carlo_axis(col: str) -> bool:
@@ -108,9 +105,10 @@ def other_group_keys(runs: pd.DataFrame, keys: Sequence[str]) -> list[str]:
 
 
 def _hashed(df):
-    """A Series or DataFrame whose values hash: lists, dicts and arrays as their repr (missing
-    values stay missing: ``drop_duplicates`` and a groupby's ``nunique`` take None and NaN as
-    one value, a Series' ``nunique(dropna=False)`` as two)."""
+    """A Series or DataFrame whose values hash: lists, dicts and arrays as their repr. An
+    object column goes through ``Series.map``, which turns None into NaN, so every missing
+    value counts as one when pandas counts or deduplicates (an object column as stored may
+    count None and NaN as two)."""
     if isinstance(df, pd.DataFrame):
         return pd.DataFrame({c: _hashed(df[c]) for c in df.columns}, index=df.index)
     if df.dtype != object:
@@ -232,7 +230,8 @@ def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
     groups = list(dict.fromkeys(labels))
     norm = "greatest(" + ", ".join(f"abs({c})" for c in STATE_CHANNELS) + ")"
     # one list-valued quantile per channel: DuckDB sorts each group's values once
-    qcols = ", ".join(f"quantile_cont({ch}, [0.1, 0.5, 0.9]) AS {ch}_q" for ch in BAND_CHANNELS)
+    qlist = "[" + ", ".join(repr(q) for q in BAND_QUANTILES.values()) + "]"
+    qcols = ", ".join(f"quantile_cont({ch}, {qlist}) AS {ch}_q" for ch in BAND_CHANNELS)
     sql = ("WITH g AS (SELECT unnest(?) AS run_id, unnest(?) AS grp), "
            f"s AS (SELECT g.grp, least(floor(tr.t / {width!r}), {int(max_points) - 1}) AS bin, "
            f"{norm} AS norm_inf, tr.v1, tr.v2 FROM trajectories tr "
@@ -243,9 +242,10 @@ def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
     if df.empty:
         return pd.DataFrame()
     for ch in BAND_CHANNELS:
-        q = np.array([list(v) if v is not None else [np.nan] * 3 for v in df.pop(f"{ch}_q")],
-                     dtype=float).reshape(len(df), 3)
-        for j, name in enumerate(("q10", "q50", "q90")):
+        n = len(BAND_QUANTILES)
+        q = np.array([list(v) if v is not None else [np.nan] * n for v in df.pop(f"{ch}_q")],
+                     dtype=float).reshape(len(df), n)
+        for j, name in enumerate(BAND_QUANTILES):
             df[f"{ch}_{name}"] = q[:, j]
     df.insert(0, "group", [groups[int(i)] for i in df["grp"]])
     df.insert(1, "t", (df["bin"].to_numpy(dtype=float) + 0.5) * width)

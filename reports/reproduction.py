@@ -161,9 +161,13 @@ def _origin_note(row: Mapping) -> str:
     return f"starts at the origin and is pushed out of the settling band{by}"
 
 
+#: the ``adaptation`` of a row whose law runs without an estimator or with the causal one
+#: (notes §4)
+_CAUSAL = ("", _ADAPTATION_ORDER[0])
+
+
 def _causal(row: Mapping) -> bool:
-    """The row's law runs without an estimator or with the causal one (notes §4)."""
-    return _text(row.get("adaptation")) in ("", _ADAPTATION_ORDER[0])
+    return _text(row.get("adaptation")) in _CAUSAL
 
 
 def _counted(row: Mapping) -> bool:
@@ -209,7 +213,9 @@ def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
 
     One row per (case, controller, fidelity, ic_mapping, adaptation), ordered by case (the
     thesis's order), law (thesis law first), adaptation, mapping (positional, both, chart) and
-    fidelity, so that each compared pair is adjacent. A ValueError if a column is missing or
+    fidelity, so that each compared pair is adjacent. ``settling_s`` is empty (NaN) when the
+    run did not settle, never a made-up number; ``surface_settling_s`` keeps ``inf`` for
+    surfaces that never settled (NaN: the law has none). A ValueError if a column is missing or
     two runs share one row's key.
     """
     need = [c for c in COLUMNS if c not in _DERIVED]
@@ -315,7 +321,7 @@ def _reference_lines(table: pd.DataFrame) -> list[str]:
     """The uncounted rows of the thesis law: the chart IC's references, the rows standing for
     both mappings and each non-causal estimator's rows."""
     law = ~table["controller"].isin(ADDED_LAWS)
-    causal = table["adaptation"].fillna("").isin(["", _ADAPTATION_ORDER[0]])
+    causal = table["adaptation"].fillna("").isin(_CAUSAL)
     at_thesis = law & causal & (table["fidelity"] == "thesis")
     ref = table[at_thesis & (table["ic_mapping"] == "chart") & ~table["counted"].astype(bool)]
     same = table[at_thesis & (table["ic_mapping"] == SAME_IC)]

@@ -187,7 +187,7 @@ def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None) -> s
     if bands.empty:
         raise ValueError("band_figure: no bands given")
     order = list(order) if order is not None else list(dict.fromkeys(bands["group"]))
-    channels = [c for c in ("norm_inf", "v1", "v2") if f"{c}_q50" in bands.columns]
+    channels = [c for c in P.BAND_CHANNELS if f"{c}_q50" in bands.columns]
     with P.style():
         fig, axs = P.grid_figure(1, len(channels), height=2.7)
         for j, (ax, ch) in enumerate(zip(axs, channels, strict=True)):

@@ -168,7 +168,11 @@ def summary_table(runs: pd.DataFrame) -> Table:
     identity columns (case, plant, law, fidelity, ...), status, the :func:`key_metrics` (one
     that is NaN for every run, e.g. forces without a ``physical`` run, left out), the other
     varying config (gains, IC, ...), run id."""
-    return frame_table(runs, summary_keys(runs), settled=[_flag(v) for v in runs["settled"]])
+    if "settled" in runs.columns:
+        settled = [_flag(v) for v in runs["settled"]]
+    else:  # a table from another writer: a finite settling time is a settled run
+        settled = [bool(np.isfinite(v)) for v in runs["settling_s"].to_numpy(dtype=float)]
+    return frame_table(runs, summary_keys(runs), settled=settled)
 
 
 def summary_keys(runs: pd.DataFrame) -> list[str]:

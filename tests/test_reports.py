@@ -267,6 +267,20 @@ def _check_cells_against(keys, rows, stored: pd.DataFrame, id_col: str = "run_id
     return checked
 
 
+def test_summary_table_of_runs_without_a_settled_column(runs):
+    """A runs table from another writer may lack ``settled``: a finite settling time is then a
+    settled run, and the settling cells read the same as with the column."""
+    from reports.tables import summary_table
+
+    some = runs.head(6)
+    with_col = summary_table(some)
+    without = summary_table(some.drop(columns="settled"))
+    assert len(without.rows) == len(some)
+    col = without.keys.index("settling_s")
+    assert [r[col] for r in without.rows] == [r[with_col.keys.index("settling_s")]
+                                              for r in with_col.rows]
+
+
 def test_summary_table_numbers_equal_the_store(store, runs, tmp_path):
     ids = reports.select_runs(store, where=_where(case="asmc_fl_1") + " AND sweep_id IS NULL")
     assert len(ids) == 7  # 3 fidelities + thesis and chained from the chart IC + 2 sigma_process
