@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import os
 import platform
 import time
@@ -25,6 +26,7 @@ import numpy as np
 
 import nhstab
 from nhstab.store import Store, hostname
+from nhstab.store.query import physical_memory
 
 from ._records import _chunk, _failed_record, _identify_all, _ok_records, _parse_all, _timed
 from .columns import RecordColumns
@@ -36,7 +38,6 @@ from .experiment import (
     run_kwargs,
 )
 from .interrupts import Interrupted, interruptible
-from .memory import memory_budget, run_memory_limit
 from .messages import say
 from .schema import CaseConfig, ConfigError
 
@@ -45,7 +46,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "RunOutput", "StoreOutcome", "run_experiments", "run_and_store", "provenance",
-    "metadata_columns",
+    "metadata_columns", "DEFAULT_MEMORY_BUDGET_MB", "memory_budget", "run_memory_limit",
 ]
 
 _PACKAGES = ("numpy", "scipy", "numba", "pandas", "pyarrow", "duckdb", "hydra-core",
@@ -110,19 +111,14 @@ class RunOutput:
     trajectories: pd.DataFrame | None
 
 
-def _simulate(batch: list[Prepared]) -> nhstab.SimulationResult:
-    p0 = batch[0]
-    return nhstab.simulate(
+def _simulate(batch: list[Prepared]) -> tuple[float, nhstab.SimulationResult, float]:
+    """``(start, result, end)`` of simulating a batch (wall-clock seconds since the epoch)."""
+    t0 = time.time()
+    result = nhstab.simulate(
         [p.model for p in batch], [p.controller for p in batch],
         np.stack([p.x0 for p in batch]), disturbance=[p.disturbance for p in batch],
-        **run_kwargs(batch), **p0.sim_kwargs,
+        **run_kwargs(batch), **batch[0].sim_kwargs,
     )
-
-
-def _simulate_timed(batch: list[Prepared]) -> tuple[float, nhstab.SimulationResult, float]:
-    """``(start, result, end)`` of :func:`_simulate` (wall-clock seconds since the epoch)."""
-    t0 = time.time()
-    result = _simulate(batch)
     return t0, result, time.time()
 
 
@@ -131,10 +127,10 @@ def _run_parts(batch: list[Prepared], cols: RecordColumns | None = None, started
     """Simulate one compatible batch; yield ``(records, trajectory chunk or None)`` as each
     part is done. A batch that raises is retried in parts, each yielded as soon as it is done:
     in halves after a MemoryError, else run by run, so that only the run that raises is
-    recorded failed. ``started``: this batch's :func:`_simulate_timed`, running."""
+    recorded failed. ``started``: this batch's :func:`_simulate`, running."""
     t0 = time.time()  # the failed records' start, should the batch raise
     try:
-        t0, result, t1 = _simulate_timed(batch) if started is None else started.result()
+        t0, result, t1 = _simulate(batch) if started is None else started.result()
     except Exception as exc:  # noqa: BLE001 - isolate the failing run(s) below
         if len(batch) == 1:
             p = batch[0]
@@ -198,67 +194,80 @@ def _prepare_all(experiments: Sequence[Any], ids: Sequence[str] | None = None
     return out
 
 
-def _batch_runs(p: Prepared, budget: int) -> tuple[int, int]:
-    """(runs per batch within ``budget``, bytes per run) for batches like ``p``."""
+#: default memory budget of one batch's trajectories (MiB; at most 1/8 of the machine's RAM)
+DEFAULT_MEMORY_BUDGET_MB = 512.0
+
+
+def memory_budget(mb: float | None = None) -> int:
+    """The memory budget of a batch's trajectories (``hydra.sweeper.memory_budget_mb``) in
+    bytes: ``mb`` MiB, or the default (:data:`DEFAULT_MEMORY_BUDGET_MB`, at most an eighth of
+    the physical memory)."""
+    if mb is not None:
+        if not (isinstance(mb, int | float) and math.isfinite(mb) and mb > 0):
+            raise ConfigError(f"hydra.sweeper.memory_budget_mb = {mb!r}: expected a number of "
+                              "MiB > 0 (or null for the default)")
+        return int(mb * 2**20)
+    budget = int(DEFAULT_MEMORY_BUDGET_MB * 2**20)
+    ram = physical_memory()
+    return budget if ram is None else min(budget, ram // 8)
+
+
+def run_memory_limit(budget: int) -> int:
+    """The most bytes one run's trajectory may take: the batch budget, or a quarter of the
+    physical memory if that is more (a batch splits down to one run; a run is not split)."""
+    ram = physical_memory()
+    return budget if ram is None else max(budget, ram // 4)
+
+
+def _run_bytes(p: Prepared) -> int:
+    """The bytes of one run's trajectory in batches like ``p`` (0: it stores none)."""
     if not p.sim_kwargs["store_trajectory"]:
-        return 2**62, 0
+        return 0
     from nhstab.trajectories import output_shape, trajectory_bytes
 
     kw = p.sim_kwargs
     rows, channels = output_shape(p.model, p.controller, horizon=kw["horizon"], dt=kw["dt"],
                                   output_dt=kw["output_dt"])
-    per_run = trajectory_bytes(1, rows, channels)
-    return max(1, budget // per_run), per_run
-
-
-def _refuse_too_big(items: list[Prepared | dict], budget: int) -> None:
-    """Replace each run whose trajectory alone exceeds :func:`run_memory_limit` by its failed
-    record naming the keys that size it, before anything is allocated."""
-    limit = run_memory_limit(budget)
-    seen: dict[tuple, str | None] = {}
-    for i, p in enumerate(items):
-        if not isinstance(p, Prepared) or not p.sim_kwargs["store_trajectory"]:
-            continue
-        kw = p.sim_kwargs
-        key = (p.batch_key, kw["horizon"], kw["dt"], kw["output_dt"])
-        if key not in seen:
-            per_run = _batch_runs(p, budget)[1]
-            seen[key] = None if per_run <= limit else (
-                f"sim.horizon = {kw['horizon']!r}, sim.dt = {kw['dt']!r}, sim.output_dt = "
-                f"{kw['output_dt']!r}: one run's trajectory needs {per_run / 2**20:,.0f} MiB, "
-                f"more than a run may take ({limit / 2**20:,.0f} MiB: a quarter of the memory"
-                ", or hydra.sweeper.memory_budget_mb); raise sim.output_dt, shorten "
-                "sim.horizon or set sim.store_trajectory=false")
-        if seen[key] is not None:
-            items[i] = _failed_record(p.run_id, p.experiment, ConfigError(seen[key]), None,
-                                      p.ic)
+    return trajectory_bytes(1, rows, channels)
 
 
 def _groups(items: list[Prepared | dict], max_batch: int, budget: int) -> list[list[int]]:
     """Indices of failed records (one group), then of compatible batches of at most
-    ``max_batch`` runs whose trajectories fit in ``budget`` bytes (a split said on stderr),
-    after :func:`_refuse_too_big`."""
-    _refuse_too_big(items, budget)
-    failed = [i for i, it in enumerate(items) if isinstance(it, dict)]
+    ``max_batch`` runs whose trajectories fit in ``budget`` bytes (a split said on stderr).
+    Each run whose trajectory alone exceeds :func:`run_memory_limit` is replaced by its failed
+    record naming the keys that size it first, before anything is allocated."""
+    limit = run_memory_limit(budget)
     by_key: dict[tuple, list[int]] = {}
     for i, it in enumerate(items):
         if isinstance(it, Prepared):
             by_key.setdefault(it.batch_key, []).append(i)
-    out = [failed] if failed else []
+    batches = []
     split = [0, 0, 0, 0, 0]  # runs, bytes, requested batch, batches, runs per batch
     for idx in by_key.values():
-        fit, per_run = _batch_runs(items[idx[0]], budget)
-        size = min(max_batch, fit)
+        per_run = _run_bytes(items[idx[0]])
+        if per_run > limit:  # the batch key holds the sim settings that size a run
+            kw = items[idx[0]].sim_kwargs
+            why = (f"sim.horizon = {kw['horizon']!r}, sim.dt = {kw['dt']!r}, sim.output_dt = "
+                   f"{kw['output_dt']!r}: one run's trajectory needs {per_run / 2**20:,.0f} MiB, "
+                   f"more than a run may take ({limit / 2**20:,.0f} MiB: a quarter of the memory"
+                   ", or hydra.sweeper.memory_budget_mb); raise sim.output_dt, shorten "
+                   "sim.horizon or set sim.store_trajectory=false")
+            for i in idx:
+                p = items[i]
+                items[i] = _failed_record(p.run_id, p.experiment, ConfigError(why), None, p.ic)
+            continue
+        size = min(max_batch, max(1, budget // per_run)) if per_run else max_batch
         if size < min(max_batch, len(idx)):
             split = [split[0] + len(idx), split[1] + len(idx) * per_run,
                      max(split[2], min(max_batch, len(idx))),
                      split[3] + -(-len(idx) // size), max(split[4], size)]
-        out += [idx[lo:lo + size] for lo in range(0, len(idx), size)]
+        batches += [idx[lo:lo + size] for lo in range(0, len(idx), size)]
     if split[0]:  # one line for the whole call, however many laws and plants it batches
         say(f"{split[0]} runs need {split[1] / 2**20:.0f} MiB of trajectories in batches of "
             f"{split[2]}: run as {split[3]} batch(es) of <= {split[4]} runs to stay within the "
             f"memory budget of {budget / 2**20:.3g} MiB (hydra.sweeper.memory_budget_mb)", err=True)
-    return out
+    failed = [i for i, it in enumerate(items) if isinstance(it, dict)]
+    return ([failed] if failed else []) + batches
 
 
 def _finish(records: list[dict], metas: list, sweep_id: str | None) -> list[dict]:
@@ -385,11 +394,9 @@ def run_and_store(store: Store | str | os.PathLike, experiments: Sequence[Any],
 def _pipelined(items: list[Prepared | dict], groups: list[list[int]], budget: int) -> bool:
     """Whether to run a batch's kernel while the one before is written (:func:`_run_groups`):
     more than one batch, and two of the largest batches' trajectories within ``budget``."""
-    sizes = [(len(idx), items[idx[0]]) for idx in groups if isinstance(items[idx[0]], Prepared)]
-    if len(sizes) < 2:
-        return False
-    need = max(n * _batch_runs(p, budget)[1] for n, p in sizes)
-    return 2 * need <= budget
+    need = [len(idx) * _run_bytes(items[idx[0]]) for idx in groups
+            if isinstance(items[idx[0]], Prepared)]
+    return len(need) > 1 and 2 * max(need) <= budget
 
 
 def _run_groups(items: list[Prepared | dict], groups: list[list[int]], budget: int,
@@ -407,26 +414,23 @@ def _run_groups(items: list[Prepared | dict], groups: list[list[int]], budget: i
     one after the other."""
     from concurrent.futures import ThreadPoolExecutor
 
-    batches = [None if isinstance(items[idx[0]], dict) else [items[i] for i in idx]
-               for idx in groups]
+    batches = [[items[i] for i in idx] for idx in groups]
     pipelined = _pipelined(items, groups, budget)
     pool = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="nhstab-batch")
             if threaded else None)
-    running: dict[int, Any] = {}
+    ahead = None  # the next batch's kernel, started while this one is written
     interrupted = False
     try:
-        for k, idx in enumerate(groups):
-            if batches[k] is None:
-                parts = iter([([items[i] for i in idx], None)])
+        for k, batch in enumerate(batches):
+            if isinstance(batch[0], dict):  # the failed records (the first group)
+                parts = [(batch, None)]
             elif pool is None:
-                parts = _run_parts(batches[k], cols)
+                parts = _run_parts(batch, cols)
             else:
-                if k not in running:
-                    running[k] = pool.submit(_simulate_timed, batches[k])
-                if pipelined and k + 1 < len(groups) and batches[k + 1] is not None:
-                    running[k + 1] = pool.submit(_simulate_timed, batches[k + 1])  # meanwhile
-                parts = _run_parts(batches[k], cols, running.pop(k))
-            batches[k] = None
+                started = ahead or pool.submit(_simulate, batch)
+                ahead = (pool.submit(_simulate, batches[k + 1])
+                         if pipelined and k + 1 < len(batches) else None)
+                parts = _run_parts(batch, cols, started)
             for recs, chunk in parts:
                 write(recs, chunk)
     except KeyboardInterrupt:

@@ -387,11 +387,11 @@ def test_a_batch_that_raises_in_the_background_is_run_by_run(tmp_path, monkeypat
 
 def test_pipelining_is_kept_within_the_memory_budget(tmp_path):
     """Two batches in flight only where two of the largest batches' trajectories fit."""
-    from runner.execute import _batch_runs, _groups, _pipelined, _prepare_all
+    from runner.execute import _groups, _pipelined, _prepare_all, _run_bytes
 
     items = _prepare_all(_traj_jobs(4))
     groups = _groups(items, 2, 2**40)
-    per_run = _batch_runs(items[0], 2**40)[1]
+    per_run = _run_bytes(items[0])
     assert _pipelined(items, groups, 4 * per_run)
     assert not _pipelined(items, groups, 4 * per_run - 1)
     assert not _pipelined(items, _groups(items, 4, 2**40), 2**40)  # one batch: nothing ahead

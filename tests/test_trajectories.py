@@ -16,9 +16,8 @@ import nhstab
 from nhstab.store import Store
 from nhstab.trajectories import output_shape, run_chunk
 from runner import execute
-from runner.execute import run_and_store, run_experiments
+from runner.execute import memory_budget, run_and_store, run_experiments
 from runner.experiment import prepare
-from runner.memory import memory_budget
 from runner.schema import ConfigError
 
 

@@ -155,7 +155,7 @@ class BatchedSweeper(_NhstabSweeper):
         super().__init__(max_batch_size, params, nullable=False)
         if int(workers) < 1:
             raise HydraException(f"hydra.sweeper.workers = {workers!r}: expected >= 1")
-        from runner.memory import memory_budget
+        from runner.execute import memory_budget
         from runner.schema import ConfigError
 
         try:
@@ -224,26 +224,26 @@ class BatchedSweeper(_NhstabSweeper):
 
         size = self.max_batch_size
         chunks = [pending[i:i + size] for i in range(0, len(pending), size)]
-        work = [([plan.experiments[i] for i in ch], [metas[i] for i in ch]) for ch in chunks]
-        store, sweep_id = plan.store, plan.sweep_id
         bar = tqdm(total=len(pending), unit="run", desc="batched sweep", dynamic_ncols=True,
                    file=sys.stderr, disable=not sys.stderr.isatty())
         try:
-            if self.executor == "submitit":
-                self._submitit(store, work, sweep_id, rerun, bar)
-            elif self.workers > 1:
-                self._pool(store, work, sweep_id, rerun, bar)
-            else:  # one call, so that a batch's kernel runs while the one before is written
+            if self.executor == "local" and self.workers == 1:
+                # one call, so that a batch's kernel runs while the one before is written
                 # (runner.execute._run_groups), with the planner's ids and memo (not identified
                 # again); workers and submitit jobs identify their chunk themselves
-                run_chunk(str(store.root), [plan.experiments[i] for i in pending],
-                          [metas[i] for i in pending], sweep_id, rerun, size,
+                run_chunk(str(plan.store.root), [plan.experiments[i] for i in pending],
+                          [metas[i] for i in pending], plan.sweep_id, rerun, size,
                           self.memory_budget_mb, progress=bar.update,
                           identified=([plan.run_ids[i] for i in pending], plan.ids_memo))
+            else:  # each chunk's run_chunk arguments
+                work = [(str(plan.store.root), [plan.experiments[i] for i in ch],
+                         [metas[i] for i in ch], plan.sweep_id, rerun, size,
+                         self.memory_budget_mb) for ch in chunks]
+                (self._submitit if self.executor == "submitit" else self._pool)(work, bar)
         finally:
             bar.close()
 
-    def _pool(self, store, work, sweep_id, rerun, bar) -> None:
+    def _pool(self, work: list[tuple], bar) -> None:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -252,9 +252,7 @@ class BatchedSweeper(_NhstabSweeper):
         threads = max(1, (os.cpu_count() or 1) // self.workers)
         with ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
                                  initializer=_worker_init, initargs=(threads,)) as pool:
-            futs = {pool.submit(_worker_chunk, str(store.root), exps, metas, sweep_id, rerun,
-                                self.max_batch_size, self.memory_budget_mb): len(exps)
-                    for exps, metas in work}
+            futs = {pool.submit(_worker_chunk, *args): len(args[1]) for args in work}
             try:
                 with interruptible():  # this process only waits
                     for fut in as_completed(futs):
@@ -267,7 +265,7 @@ class BatchedSweeper(_NhstabSweeper):
                 pool.shutdown(wait=True, cancel_futures=True)
                 raise
 
-    def _submitit(self, store, work, sweep_id, rerun, bar) -> None:
+    def _submitit(self, work: list[tuple], bar) -> None:
         try:
             import submitit
             from submitit.helpers import as_completed
@@ -284,10 +282,8 @@ class BatchedSweeper(_NhstabSweeper):
         ex = submitit.AutoExecutor(folder=folder, cluster=conf.pop("cluster"))
         ex.update_parameters(**{k: v for k, v in conf.items() if v not in (None, {})})
         with ex.batch():  # one array job (on SLURM: one sbatch), a task per chunk
-            jobs = [ex.submit(run_chunk, str(store.root), exps, metas, sweep_id, rerun,
-                              self.max_batch_size, self.memory_budget_mb)
-                    for exps, metas in work]
-        sizes = {job.job_id: len(exps) for job, (exps, _) in zip(jobs, work, strict=True)}
+            jobs = [ex.submit(run_chunk, *args) for args in work]
+        sizes = {job.job_id: len(args[1]) for job, args in zip(jobs, work, strict=True)}
         if jobs:  # an array task's id is <array>_<task>
             print(f"batched sweep: {len(jobs)} chunk(s) submitted as one array job "
                   f"{str(jobs[0].job_id).split('_')[0]} (submitit, {ex.cluster})", flush=True)
@@ -311,22 +307,22 @@ def _worker_init(threads: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # idle workers: see _worker_chunk
 
 
-def _worker_chunk(*args) -> dict:
+def _worker_chunk(*args) -> None:
     """:func:`run_chunk` in a local worker process. Ctrl-C interrupts the chunk it is running
-    (returned as ``interrupted``, not raised: the parent is interrupted itself) and is
-    ignored while the worker waits for work, where it would print a traceback."""
+    (not raised: the parent is interrupted itself) and is ignored while the worker waits for
+    work, where it would print a traceback."""
     signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        return run_chunk(*args)
+        run_chunk(*args)
     except KeyboardInterrupt:
-        return {"interrupted": True}
+        pass
     finally:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def run_chunk(store_root: str, experiments: list[dict], metas: list[dict], sweep_id: str,
               rerun: bool, max_batch: int, memory_budget_mb: float | None = None, *,
-              identified: tuple[list[str], dict] | None = None, progress=None) -> dict:
+              identified: tuple[list[str], dict] | None = None, progress=None) -> None:
     """Run one chunk of a batched sweep into the store (in this process, a local worker or a
     submitit job): the runner's own execution path, so ids, dedupe, claims and failure
     isolation are exactly the per-job path's (``identified``: the planner's ids of the
@@ -336,7 +332,6 @@ def run_chunk(store_root: str, experiments: list[dict], metas: list[dict], sweep
     from runner.stores import open_store
 
     settings = dict(metas[0]["store"], root=store_root) if metas else {"root": store_root}
-    out = run_and_store(open_store(settings), experiments, metas, sweep_id=sweep_id,
-                        rerun=rerun, max_batch=max_batch, memory_budget_mb=memory_budget_mb,
-                        identified=identified, progress=progress)
-    return {"ran": len(out.ran), "stored": len(out.stored), "busy": len(out.busy)}
+    run_and_store(open_store(settings), experiments, metas, sweep_id=sweep_id, rerun=rerun,
+                  max_batch=max_batch, memory_budget_mb=memory_budget_mb, identified=identified,
+                  progress=progress)
