@@ -1,6 +1,6 @@
-"""The pieces of ``nhstab-run -m`` around the launch (:func:`runner.app.main`): the job
-expander, the launcher check, the sweep's metadata, and after the launch its summary, its
-report and the line an interrupted sweep prints."""
+"""The pieces of ``nhstab-run -m`` around the launch (:func:`runner.app.main`): the launcher
+check, and after the launch the sweep's summary, its report and the line an interrupted sweep
+prints."""
 
 from __future__ import annotations
 
@@ -9,25 +9,15 @@ import os
 import signal
 import sys
 
-from hydra.core.global_hydra import GlobalHydra
 from omegaconf import DictConfig, OmegaConf
 
 from nhstab.store import Store
 
 from ._job import PROG
-from .compose import compose_job, plain_meta
-from .expand import Expander
+from .compose import plain_meta
 from .interrupts import report_interrupt
 from .messages import say
 from .sweep import finish_sweep
-
-
-def _expander(config_name: str) -> Expander:
-    """The sweep's :class:`Expander` on the compose API (inside :func:`hydra_context`), which
-    composes the first job once for both ``runner.app._multirun`` and the planner."""
-    return Expander(GlobalHydra.instance().config_loader(),
-                    lambda ov: compose_job(ov, config_name))
-
 
 #: the override that makes a sweep one Hydra job per run (the default sweeper is batched)
 PER_JOB = "hydra/sweeper=per_job"
@@ -80,17 +70,8 @@ def _interrupted(store: Store, sweep_id: str, ids: list[str] | None, meta: dict 
     return report_interrupt(PROG, store, ids, f" of sweep {sweep_id}")
 
 
-def _sweep_meta(argv: list[str], overrides: list[str], first: DictConfig, n_jobs: int) -> dict:
-    choices = first.hydra.runtime.choices
-    return {"command": " ".join([PROG, *argv]), "overrides": list(overrides), "n_jobs": n_jobs,
-            "launcher": str(choices.get("hydra/launcher")),
-            "sweeper": str(choices.get("hydra/sweeper")),
-            "hydra_sweep_dir": str(first.hydra.sweep.dir)}
-
-
 def _finish(store: Store, sweep_id: str, first: DictConfig, ids: list[str] | None,
-            hydra_code: int, sweep_dir: str, *, skipped_before=frozenset(),
-            meta: dict | None = None) -> int:
+            hydra_code: int, *, skipped_before=frozenset(), meta: dict | None = None) -> int:
     """:func:`runner.sweep.finish_sweep`, then the sweep's report if ``report.enabled``;
     ``ids is None``: the sweeper wrote the manifest (read it)."""
     if ids is None:
@@ -109,7 +90,7 @@ def _finish(store: Store, sweep_id: str, first: DictConfig, ids: list[str] | Non
         path = reports.build_report(
             store, [r for r in ids if r in status], title=f"Sweep {sweep_id}",
             command=" ".join([PROG, *sys.argv[1:]]),
-            out_path=first.report.output or os.path.join(sweep_dir, "report.html"),
+            out_path=first.report.output or os.path.join(str(first.hydra.sweep.dir), "report.html"),
             sweep_id=sweep_id, options=OmegaConf.to_container(first.report.options, resolve=True))
     except ValueError as exc:
         say(f"{PROG}: report not written: {exc}", err=True)

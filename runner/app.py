@@ -32,12 +32,10 @@ from . import _hydra as _hydra_private
 from ._job import _LAST, JOB_LOGGER, PROG, run_job
 from ._multirun import (
     PER_JOB,
-    _expander,
     _finish,
     _interrupted,
     _launcher_problem,
     _per_job_sweeper,
-    _sweep_meta,
 )
 from .compose import (
     COMPOSE_ERRORS,
@@ -50,7 +48,7 @@ from .compose import (
     hydra_context,
     quote_value,
 )
-from .entry import exit_process
+from .entry import exit_process, version_text
 from .expand import Expander
 from .experiment import prepare
 from .interrupts import (
@@ -62,8 +60,7 @@ from .interrupts import (
 from .messages import error_line, say
 from .schema import register
 from .stores import open_store
-from .sweep import new_sweep_id, plan_sweep, set_jobs_left
-from .version import version_text
+from .sweep import left_to_launch, new_sweep_id, plan_sweep
 
 __all__ = ["main", "hydra_app", "run_job"]
 
@@ -294,7 +291,8 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
         # sweeper dispatches its own batches, hydra.sweeper.executor; docs/cli.md)
         argv, overrides = [*argv, PER_JOB], [*overrides, PER_JOB]
     with hydra_context():  # one context: the first job is composed once for everything here
-        expander = _expander(config_name)
+        expander = Expander(GlobalHydra.instance().config_loader(),
+                            lambda ov: compose_job(ov, config_name))
         try:
             first = expander.first_config(overrides)
             open_store(first.store)
@@ -307,8 +305,7 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
         sweep_dir = str(first.hydra.sweep.dir)
         per_job = _per_job_sweeper(first)
         if not per_job and _has_key(overrides, "hydra.mode") is None:
-            return _batched(argv, overrides, config_name, first, expander, sweep_id, sweep_dir,
-                            dry_run, t0)
+            return _batched(argv, overrides, config_name, first, expander, sweep_id, dry_run, t0)
         if per_job:
             try:
                 plan = plan_sweep(expander.expand(overrides)[0], sweep_id, dry_run=dry_run,
@@ -326,35 +323,33 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
             return _interrupted(store, sweep_id, None, None)
         if dry_run or code == 2:  # 2: the sweeper refused bad input and said why
             return code
-        return _finish(store, sweep_id, first, None, code, sweep_dir)
+        return _finish(store, sweep_id, first, None, code)
     plan.announce()
     if dry_run:
         return 0
     store, ids = plan.store, plan.distinct
-    meta = _sweep_meta(argv, overrides, first, len(plan.run_ids))
+    choices = first.hydra.runtime.choices
+    meta = {"command": " ".join([PROG, *argv]), "overrides": list(overrides),
+            "n_jobs": len(plan.run_ids), "launcher": str(choices.get("hydra/launcher")),
+            "sweeper": str(choices.get("hydra/sweeper")), "hydra_sweep_dir": sweep_dir}
     plan.write_manifest(meta)
     code = 0
     if plan.todo:
-        # with another launcher the jobs run in other processes: Ctrl-C may stop this one
-        # anywhere (it only waits)
-        other = str(first.hydra.runtime.choices.get("hydra/launcher")) != "basic"
+        # the per-job sweeper launches only the jobs left; with another launcher the jobs run
+        # in other processes: Ctrl-C may stop this one anywhere (it only waits)
+        other = meta["launcher"] != "basic"
         try:
-            with _progress(store, sweep_id, len(plan.todo)), \
+            with _progress(store, sweep_id, len(plan.todo)), left_to_launch(plan), \
                     interruptible() if other else contextlib.nullcontext():
-                set_jobs_left(plan)  # the per-job sweeper launches only these
-                try:
-                    code = _hydra(argv + extra)
-                finally:
-                    set_jobs_left(None)
+                code = _hydra(argv + extra)
         except KeyboardInterrupt:
             return _interrupted(store, sweep_id, ids, meta)
-    return _finish(store, sweep_id, first, ids, code, sweep_dir,
+    return _finish(store, sweep_id, first, ids, code,
                    skipped_before=set(plan.skipped), meta=meta)
 
 
 def _batched(argv: list[str], overrides: list[str], config_name: str, first: DictConfig,
-             expander: Expander, sweep_id: str, sweep_dir: str, dry_run: bool,
-             t0: float) -> int:
+             expander: Expander, sweep_id: str, dry_run: bool, t0: float) -> int:
     """``hydra/sweeper=batched`` in this process: what Hydra's ``multirun`` does for a sweeper
     (logging, callbacks, the sweeper through Hydra's plugin API), with the first job composed
     once where Hydra's own path composes it three more times; then the summary."""
@@ -383,7 +378,7 @@ def _batched(argv: list[str], overrides: list[str], config_name: str, first: Dic
         return _interrupted(store, sweep_id, None, None)
     if dry_run or first.sweep.dry_run:
         return 0
-    return _finish(store, sweep_id, first, None, 0, sweep_dir)
+    return _finish(store, sweep_id, first, None, 0)
 
 
 class ConsoleHandler(logging.StreamHandler):

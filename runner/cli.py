@@ -1,23 +1,7 @@
-"""``nhstab``: query and maintain the results store, and write reports (docs/cli.md).
-
-Subcommands (each takes ``--store DIR``, default ``./results``)::
-
-    nhstab query "SQL" [--format table|csv|json|parquet] [-o FILE]
-    nhstab runs list [--where SQL] [--limit N] [--format ...]
-    nhstab runs show RUN_ID          (a unique prefix is enough)
-    nhstab runs verify [--deep] [--repair]  (exit 1 when a problem is found)
-    nhstab runs gc [--release-host HOST] [--release-older-than SECONDS]
-    nhstab compact
-    nhstab report [--sweep ID] [--where SQL] [RUN_ID ...] [--group-by KEYS] [-o report.html]
-    nhstab report --compare A B [--where SQL] [--group-by KEYS] [-o report.html]
-    nhstab tune PRESET [KEY=VALUE ...] [--out DIR]   (runner/studies/tune/; docs/tuning.md)
-
-Each module of :data:`PLUGIN_COMMANDS` (the studies) adds its subcommand with
-``add_parser(subparsers, parents)``, setting ``func(args) -> int`` as its default.
-
-Exit codes: 0 success, 1 the command found a problem (``runs verify``) or failed (a store that
-cannot be read or written), 2 bad input (bad SQL, unknown run id, missing store). Every error
-is one line on stderr.
+"""``nhstab``: query and maintain the results store, and write reports (docs/cli.md, "nhstab":
+the subcommands and their exit codes). Each module of :data:`PLUGIN_COMMANDS` (the studies)
+adds its subcommand with ``add_parser(subparsers, parents)``, setting ``func(args) -> int`` as
+its default. Every error is one line on stderr.
 """
 
 from __future__ import annotations
@@ -33,9 +17,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from . import DEFAULT_STORE
-from .entry import exit_process
+from .entry import VersionAction, exit_process
 from .messages import error_line
-from .version import VersionAction
 
 __all__ = ["main", "build_parser", "PLUGIN_COMMANDS", "CommandError", "CommandExit"]
 
@@ -103,11 +86,9 @@ def _memory_limit(text: str):
     if t == "none":
         return None
     m = re.fullmatch(r"([0-9]*\.?[0-9]+(?:e[0-9]+)?)\s*(%|[kmgt]i?b|b)?", t)
-    value = float(m.group(1)) if m else math.nan
-    unit = (m.group(2) or "") if m else ""
+    value, unit = (float(m.group(1)), m.group(2) or "") if m else (math.nan, "")
     ram = query.physical_memory()
-    if not (m and value > 0 and math.isfinite(value)) or (unit == "%" and (
-            value > 100 or ram is None)):
+    if not (value > 0 and math.isfinite(value)) or (unit == "%" and (value > 100 or ram is None)):
         raise CommandError(f"--memory-limit {text}: expected a size such as 25%, 4GB or 512MiB "
                            "(or none)")
     return int(ram * value / 100) if unit == "%" else int(value * _SIZE_UNITS[unit])
@@ -278,9 +259,8 @@ def cmd_runs_gc(args) -> int:
     summary = store.gc(release_host=args.release_host,
                        release_older_than=args.release_older_than)
     left = summary.pop("left_alone", [])
-    print("gc: " + ", ".join(
-        f"{k.replace('_', ' ')} {v:.2f}" if isinstance(v, float) else f"{k.replace('_', ' ')} {v}"
-        for k, v in summary.items() if not isinstance(v, dict | list)))
+    print("gc: " + ", ".join(f"{k.replace('_', ' ')} {v:{'.2f' if isinstance(v, float) else ''}}"
+                             for k, v in summary.items() if not isinstance(v, dict | list)))
     for item in left:
         print(f"left alone: {item}")
     return 0

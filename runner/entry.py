@@ -1,10 +1,12 @@
-"""The console scripts ``nhstab-run`` and ``nhstab`` (pyproject.toml). They import their
-command's module only here, so that Ctrl-C while Hydra, numpy and numba load is one line and
-exit code 130, not a traceback of the import; SIGTERM is handled as Ctrl-C is (exit 143).
+"""The console scripts ``nhstab-run`` and ``nhstab`` (pyproject.toml), and what both share:
+their exit, SIGTERM, their ``--version`` line. They import their command's module only here,
+so that Ctrl-C while Hydra, numpy and numba load is one line and exit code 130, not a traceback
+of the import; SIGTERM is handled as Ctrl-C is (exit 143).
 """
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import gc
 import importlib
@@ -13,10 +15,11 @@ import signal
 import sys
 import threading
 from collections.abc import Iterator
+from pathlib import Path
 from typing import NoReturn
 
 __all__ = ["nhstab_run", "nhstab", "exit_process", "sigterm_as_interrupt", "terminated",
-           "EXIT_TERMINATED", "EXIT_INTERRUPTED"]
+           "EXIT_TERMINATED", "EXIT_INTERRUPTED", "version_text", "VersionAction"]
 
 #: exit code of a command stopped by SIGTERM (128 + 15): what SLURM sends on ``scancel``, a
 #: time limit or preemption, and ``kill`` by default
@@ -78,6 +81,33 @@ def exit_process(code: int) -> NoReturn:
                 stream.flush()
         os._exit(code)
     sys.exit(code)
+
+
+def version_text(prog: str) -> str:
+    """The ``--version`` line: what a run id hashes (version and source hash), the Python and
+    Hydra it runs on, and where nhstab was imported from: ``PROG VERSION (source HASH; Python
+    X.Y.Z; Hydra X.Y.Z) from DIR``."""
+    import platform
+    from importlib.metadata import version as dist_version
+
+    import nhstab
+
+    where = Path(nhstab.__file__).resolve().parent
+    return (f"{prog} {nhstab.__version__} (source {nhstab.source_hash()}; "
+            f"Python {platform.python_version()}; Hydra {dist_version('hydra-core')}) from {where}")
+
+
+class VersionAction(argparse.Action):
+    """``--version``: print :func:`version_text` and exit 0 (computed only when asked, so that
+    building the parser does not import the numerics)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help="show the version, source hash and installation, and exit"):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        sys.stdout.write(version_text(parser.prog) + "\n")  # stdout, as argparse's own
+        parser.exit()
 
 
 def _main(prog: str, module: str) -> None:

@@ -61,12 +61,9 @@ def _main_thread() -> bool:
     return threading.current_thread() is threading.main_thread()
 
 
-class _Gate:
-    """State of :func:`deferred_interrupts`: ``open`` inside :func:`interruptible` code,
-    ``requested`` once Ctrl-C came while it was closed."""
-
-    open = False
-    requested = False
+#: the state of :func:`deferred_interrupts`: ``open`` inside :func:`interruptible` code,
+#: ``requested`` once Ctrl-C came while it was closed
+_GATE = {"open": False, "requested": False}
 
 
 @contextlib.contextmanager
@@ -79,9 +76,9 @@ def deferred_interrupts() -> Iterator[None]:
         return
 
     def handler(signum, frame):
-        if _Gate.open or _Gate.requested:
+        if _GATE["open"] or _GATE["requested"]:
             raise KeyboardInterrupt
-        _Gate.requested = True
+        _GATE["requested"] = True
 
     saved = signal.signal(signal.SIGINT, handler)
     try:
@@ -89,12 +86,12 @@ def deferred_interrupts() -> Iterator[None]:
             yield
     finally:
         signal.signal(signal.SIGINT, saved)
-        _Gate.requested = _Gate.open = False
+        _GATE.update(open=False, requested=False)
 
 
 def check_interrupt() -> None:
     """Raise the KeyboardInterrupt that :func:`deferred_interrupts` held back, if any."""
-    if _Gate.requested:
+    if _GATE["requested"]:
         raise KeyboardInterrupt
 
 
@@ -102,8 +99,8 @@ def check_interrupt() -> None:
 def interruptible() -> Iterator[None]:
     """Code that Ctrl-C may stop at any point (see :func:`deferred_interrupts`)."""
     check_interrupt()
-    was, _Gate.open = _Gate.open, True
+    was, _GATE["open"] = _GATE["open"], True
     try:
         yield
     finally:
-        _Gate.open = was
+        _GATE["open"] = was

@@ -1,6 +1,5 @@
 """Opening the results store a command names (:func:`open_store`, after
-:func:`check_store_root`), and the checks of the ``store`` settings beyond their schema
-(:class:`runner.schema.StoreConfig`)."""
+:func:`check_store_root`)."""
 
 from __future__ import annotations
 
@@ -9,7 +8,7 @@ from pathlib import Path
 
 from .schema import ConfigError
 
-__all__ = ["check_store_root", "open_store", "check_warn_trajectory_bytes"]
+__all__ = ["check_store_root", "open_store"]
 
 
 def check_store_root(root: str | os.PathLike, key: str = "store.root") -> Path:
@@ -35,11 +34,3 @@ def open_store(settings):
 
     check_store_root(settings["root"])
     return Store.from_settings(settings)
-
-
-def check_warn_trajectory_bytes(value: float | None) -> float | None:
-    """``store.warn_trajectory_bytes`` (null or a float: the schema's) if it is null or >= 0."""
-    if value is not None and not value >= 0:
-        raise ConfigError(f"store.warn_trajectory_bytes = {value!r}: expected a number of bytes"
-                          " >= 0 (e.g. 2e9) or null (never warn)")
-    return value

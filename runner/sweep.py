@@ -6,11 +6,12 @@ identified, deduplicated against the store, recorded in its manifest and summed 
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import os
 import secrets
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 
 from nhstab.store import FINAL_STATUSES, STATUSES, QueryError, Store, run_ids
@@ -19,9 +20,9 @@ from nhstab.vocabulary import REJECTED
 from .experiment import Experiment, normalize_many
 from .messages import fidelity_note, say
 from .schema import ConfigError
-from .stores import check_warn_trajectory_bytes, open_store
+from .stores import open_store
 
-__all__ = ["new_sweep_id", "Job", "Plan", "plan_sweep", "sweep_summary", "set_jobs_left",
+__all__ = ["new_sweep_id", "Job", "Plan", "plan_sweep", "sweep_summary", "left_to_launch",
            "jobs_left", "wait_for_busy", "finish_sweep", "remove_leftovers", "SUMMARY_KEYS"]
 
 #: the counts of a sweep's summary: every record status, then the runs it did not run itself
@@ -129,29 +130,28 @@ def _size(n: int) -> str:
     return f"{n} bytes"
 
 
-#: ``(number of jobs, indices of those to run)`` of a per-job sweep, set by ``nhstab-run -m``
-#: before Hydra starts it in this process (:func:`jobs_left`); None: all of them
-_JOBS_LEFT: tuple[int, list[int]] | None = None
+#: the indices of the jobs left to run of a per-job sweep, by its number of jobs, while
+#: ``nhstab-run -m`` has Hydra run it in this process (:func:`left_to_launch`)
+_JOBS_LEFT: dict[int, list[int]] = {}
 
 
-def set_jobs_left(plan: Plan | None) -> None:
-    """Record which jobs of ``plan`` are left to run for the per-job sweeper that Hydra starts
-    next in this process; None forgets it."""
-    global _JOBS_LEFT
-    if plan is None:
-        _JOBS_LEFT = None
-        return
+@contextlib.contextmanager
+def left_to_launch(plan: Plan) -> Iterator[None]:
+    """Inside this block the per-job sweeper that Hydra starts in this process launches only
+    the jobs of ``plan`` left to run (:func:`jobs_left`)."""
     todo = set(plan.todo)
-    _JOBS_LEFT = (len(plan.run_ids), [i for i, rid in enumerate(plan.run_ids) if rid in todo])
+    _JOBS_LEFT[len(plan.run_ids)] = [i for i, rid in enumerate(plan.run_ids) if rid in todo]
+    try:
+        yield
+    finally:
+        _JOBS_LEFT.clear()
 
 
 def jobs_left(n_jobs: int) -> list[int]:
     """The indices of the jobs to launch of a per-job sweep of ``n_jobs`` jobs: those
-    :func:`set_jobs_left` recorded (a resume launches only the jobs left), or all of them when
+    :func:`left_to_launch` recorded (a resume launches only the jobs left), or all of them when
     nothing was recorded or the count differs."""
-    if _JOBS_LEFT is None or _JOBS_LEFT[0] != n_jobs:
-        return list(range(n_jobs))
-    return list(_JOBS_LEFT[1])
+    return list(_JOBS_LEFT.get(n_jobs, range(n_jobs)))
 
 
 def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: bool = False,
@@ -172,7 +172,10 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
         raise ConfigError("store.root differs between the jobs of one sweep ("
                           + ", ".join(sorted(roots)) + "); a sweep writes one store")
     store = open_store(jobs[0].meta["store"])
-    warn = check_warn_trajectory_bytes(jobs[0].meta["store"].get("warn_trajectory_bytes"))
+    warn = jobs[0].meta["store"].get("warn_trajectory_bytes")  # null or a float: the schema's
+    if warn is not None and not warn >= 0:
+        raise ConfigError(f"store.warn_trajectory_bytes = {warn!r}: expected a number of bytes"
+                          " >= 0 (e.g. 2e9) or null (never warn)")
     distinct = list(dict.fromkeys(ids))
     rerun = {r for r, j in zip(ids, jobs, strict=True) if j.meta["store"].get("rerun")}
     before = store.stored_status(distinct)
@@ -218,13 +221,13 @@ def wait_for_busy(store: Store, missing: list[str], timeout: float | None,
             f"{hosts[0] if len(hosts) == 1 else 'HOST'}` and re-run", err=True)
 
 
-def sweep_summary(store: Store, sweep_id: str, run_ids: Sequence[str] | None = None,
+def sweep_summary(store: Store, sweep_id: str, run_ids: Sequence[str],
                   skipped_before: set[str] | frozenset = frozenset(),
                   status: Mapping[str, str] | None = None) -> dict:
     """A sweep's ``counts`` (:data:`SUMMARY_KEYS`; ``skipped``: stored before or by another
     process), its ``failed`` runs' ``(run_id, message)`` and its ``missing`` run ids.
-    ``run_ids`` defaults to the manifest's; ``status``: their stored status, if just read."""
-    ids = list(run_ids) if run_ids is not None else store.sweep_run_ids(sweep_id)
+    ``status``: the stored status of ``run_ids``, if just read."""
+    ids = list(run_ids)
     if status is None:
         status = store.stored_status(ids)
     ran = {r for (r,) in store.query("SELECT run_id FROM runs WHERE sweep_id = ?", [sweep_id],
