@@ -295,17 +295,17 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
                             lambda ov: compose_job(ov, config_name))
         try:
             first = expander.first_config(overrides)
-            open_store(first.store)
+            store = open_store(first.store)
         except COMPOSE_ERRORS as exc:
             return bad_input(_unknown_key(exc, overrides, config_name) or describe_error(exc))
-        problem = _launcher_problem(first)
-        if problem:
+        if problem := _launcher_problem(first):
             return bad_input(problem)
         sweep_id = _has_key(overrides, "sweep.id") or first.sweep.id or new_sweep_id()
         sweep_dir = str(first.hydra.sweep.dir)
         per_job = _per_job_sweeper(first)
         if not per_job and _has_key(overrides, "hydra.mode") is None:
-            return _batched(argv, overrides, config_name, first, expander, sweep_id, dry_run, t0)
+            return _batched(argv, overrides, config_name, first, expander, store, sweep_id,
+                            dry_run, t0)
         if per_job:
             try:
                 plan = plan_sweep(expander.expand(overrides)[0], sweep_id, dry_run=dry_run,
@@ -316,7 +316,6 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
     if _has_key(overrides, "hydra.sweep.dir") is None:
         extra.append(f"hydra.sweep.dir={quote_value(sweep_dir)}")
     if not per_job:  # another sweeper, or hydra.mode set: Hydra's own path
-        store = open_store(first.store)
         try:
             code = _hydra(argv + extra + (["sweep.dry_run=true"] if dry_run else []))
         except KeyboardInterrupt:
@@ -349,7 +348,7 @@ def _multirun(argv: list[str], overrides: list[str], config_name: str, dry_run: 
 
 
 def _batched(argv: list[str], overrides: list[str], config_name: str, first: DictConfig,
-             expander: Expander, sweep_id: str, dry_run: bool, t0: float) -> int:
+             expander: Expander, store: Store, sweep_id: str, dry_run: bool, t0: float) -> int:
     """``hydra/sweeper=batched`` in this process: what Hydra's ``multirun`` does for a sweeper
     (logging, callbacks, the sweeper through Hydra's plugin API), with the first job composed
     once where Hydra's own path composes it three more times; then the summary."""
@@ -357,7 +356,6 @@ def _batched(argv: list[str], overrides: list[str], config_name: str, first: Dic
     from hydra.core.utils import configure_log
     from hydra.types import HydraContext
 
-    store = open_store(first.store)
     configure_log(first.hydra.hydra_logging, first.hydra.verbose)
     callbacks = _hydra_private.callbacks(first)
     try:

@@ -141,9 +141,6 @@ def _emit(df, fmt: str, out: str | None) -> None:
     print(f"wrote {len(df)} row(s) to {out}")
 
 
-# --------------------------------------------------------------------------------------------
-# Subcommands
-# --------------------------------------------------------------------------------------------
 def cmd_query(args) -> int:
     limits = {"memory_limit": _memory_limit(args.memory_limit), "timeout": _timeout(args.timeout)}
     store = _open_store(args.store)
@@ -339,9 +336,6 @@ def cmd_report(args) -> int:
     return 0
 
 
-# --------------------------------------------------------------------------------------------
-# Parser
-# --------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--store", default=argparse.SUPPRESS, metavar="DIR",
@@ -456,8 +450,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 def run(argv: Sequence[str] | None = None) -> int:
     """:func:`main` without ``sys.exit``: the exit code."""
-    parser = build_parser()
-    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    args = build_parser().parse_args(argv)  # None: sys.argv[1:]
     try:
         return int(args.func(args) or 0)
     except CommandError as exc:

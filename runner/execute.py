@@ -68,9 +68,7 @@ def provenance() -> dict:
     """Provenance columns shared by every record of this process (never in the id):
     ``nhstab_version``, ``source_hash``, ``git_sha`` and ``git_dirty`` (null for an installed
     copy), ``versions`` (JSON: python and key packages), ``host``, ``pid``."""
-    from nhstab import git_revision
-
-    sha, dirty = git_revision()
+    sha, dirty = nhstab.git_revision()
     return {
         "nhstab_version": nhstab.__version__, "source_hash": nhstab.source_hash(),
         "git_sha": sha, "git_dirty": dirty, "versions": _versions(),

@@ -28,12 +28,8 @@ def elide(message: str, limit: int = LINE_LIMIT) -> str:
     text) shortened to their ends first, then the middle of the line if still too long."""
     text = " ".join(str(message).split())
     for _ in range(4):  # innermost values first: a list of long lists, then the outer list
-        if len(text) <= limit:
-            return text
-        shorter = _VALUE.sub(_short, text)
-        if shorter == text:
-            break
-        text = shorter
+        if len(text) > limit:
+            text = _VALUE.sub(_short, text)
     if len(text) <= limit:
         return text
     head = (limit - 5) * 2 // 3

@@ -181,16 +181,13 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
     before = store.stored_status(distinct)
     skipped = [r for r in distinct if before.get(r) in FINAL_STATUSES and r not in rerun]
     retried = [r for r in distinct if before.get(r) == "failed"]
-    gone = set(skipped)
-    return Plan(sweep_id or new_sweep_id(), store, ids, distinct, skipped, retried,
-                [r for r in distinct if r not in gone], time.perf_counter() - t0, dry_run,
-                normalized, memo, warn)
+    todo = [r for r in distinct if before.get(r) not in FINAL_STATUSES or r in rerun]
+    return Plan(sweep_id or new_sweep_id(), store, ids, distinct, skipped, retried, todo,
+                time.perf_counter() - t0, dry_run, normalized, memo, warn)
 
 
 def _fidelity_note(store: Store, ids: Sequence[str]) -> str:
     """:func:`runner.messages.fidelity_note` of the sweep's stored runs."""
-    if not ids:
-        return ""
     try:
         rows = store.query("SELECT DISTINCT fidelity FROM runs WHERE list_contains(?, run_id)",
                            [list(ids)], rows=True)
