@@ -145,7 +145,7 @@ class BatchedSweeper(_NhstabSweeper):
     """``hydra/sweeper=batched``: see the module docstring."""
 
     def __init__(self, max_batch_size: int = 2000, executor: str = "local", workers: int = 1,
-                 submitit: Any = None, params: dict[str, str] | None = None,
+                 submitit: DictConfig | None = None, params: dict[str, str] | None = None,
                  memory_budget_mb: float | None = None) -> None:
         if executor not in EXECUTORS:
             raise HydraException(
@@ -271,13 +271,8 @@ class BatchedSweeper(_NhstabSweeper):
             raise HydraException("hydra.sweeper.executor=submitit needs submitit, which comes "
                                  "with the optional extra: pip install 'nhstab[cluster]'") from None
 
-        sub = self.submitit if self.submitit is not None else SubmititConf()
-        conf = (OmegaConf.to_container(sub, resolve=True) if isinstance(sub, DictConfig)
-                else dict(vars(sub) if isinstance(sub, SubmititConf) else sub))
-        folder = str(conf.pop("folder"))
-        if "${" in folder:
-            folder = os.path.join(str(self.config.hydra.sweep.dir), ".submitit")
-        ex = submitit.AutoExecutor(folder=folder, cluster=conf.pop("cluster"))
+        conf = OmegaConf.to_container(self.submitit, resolve=True)  # the sweeper's node
+        ex = submitit.AutoExecutor(folder=str(conf.pop("folder")), cluster=conf.pop("cluster"))
         ex.update_parameters(**{k: v for k, v in conf.items() if v not in (None, {})})
         with ex.batch():  # one array job (on SLURM: one sbatch), a task per chunk
             jobs = [ex.submit(run_chunk, *args) for args in work]
