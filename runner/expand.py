@@ -1,12 +1,6 @@
 """Expanding a ``-m`` sweep into jobs (docs/architecture.md, "Sweeps"): the one place that
-reads a sweep's overrides.
-
-:class:`Expander` parses them with Hydra's own parser (the basic sweeper's syntax and job
-order), composes each distinct combination of config-group choices once and sets the swept
-scalar values on plain copies, each distinct value checked once on the typed config. On the
-per-job path with Hydra's basic launcher, :class:`JobConfigs` gives each job the config Hydra
-would compose, composing once per combination of config-group choices.
-"""
+reads a sweep's overrides (:class:`Expander`), and each job's config as Hydra's basic launcher
+composes it on the per-job path (:class:`JobConfigs`)."""
 
 from __future__ import annotations
 
@@ -125,28 +119,25 @@ class Expander:
         groups = group_names(self.loader, {ov.key_or_group for ov in parsed.values()})
         axes = []
         for key, ov in parsed.items():
-            is_group = ov.key_or_group in groups or ov.is_hydra_override()
-            value = not is_group and ov.package is None
-            if ov.is_sweep_override():
-                if ov.is_hydra_override():  # Hydra's own message (ConfigLoaderImpl)
-                    raise HydraException("Sweeping over Hydra's configuration is not "
-                                         f"supported : '{ov.input_line}'")
-                if not ov.is_discrete_sweep():
-                    raise HydraException(
-                        f"{key}: a sweep enumerates choice, range and glob sweeps only, not "
-                        f"{ov.value_type.name}")
-                if ov.is_delete():
-                    raise HydraException(f"{key}: a deletion cannot be swept")
-                strings = [f"{key}={v}" for v in ov.sweep_string_iterator()]
-                if not strings:
-                    raise HydraException(f"{ov.input_line}: the sweep selects no value")
-                values = [convert_value(v) for v in ov.sweep_iterator()]
-                axes.append(_Axis(ov.key_or_group, is_group, strings, values,
-                                  ov.is_add() or ov.is_force_add(), value))
-            else:
+            value = is_value_override(ov, groups)  # a sweep's value is a sweep, never a dict
+            if not ov.is_sweep_override():
                 axes.append(_Axis(key, True, [f"{key}={ov.get_value_element_as_str()}"], [None],
-                                  value=is_value_override(ov, groups),
-                                  hydra=ov.is_hydra_override()))
+                                  value=value, hydra=ov.is_hydra_override()))
+                continue
+            if ov.is_hydra_override():  # Hydra's own message (ConfigLoaderImpl)
+                raise HydraException("Sweeping over Hydra's configuration is not "
+                                     f"supported : '{ov.input_line}'")
+            if not ov.is_discrete_sweep():
+                raise HydraException(f"{key}: a sweep enumerates choice, range and glob sweeps "
+                                     f"only, not {ov.value_type.name}")
+            if ov.is_delete():
+                raise HydraException(f"{key}: a deletion cannot be swept")
+            strings = [f"{key}={v}" for v in ov.sweep_string_iterator()]
+            if not strings:
+                raise HydraException(f"{ov.input_line}: the sweep selects no value")
+            axes.append(_Axis(ov.key_or_group, ov.key_or_group in groups, strings,
+                              [convert_value(v) for v in ov.sweep_iterator()],
+                              ov.is_add() or ov.is_force_add(), value))
         return axes
 
     @staticmethod
@@ -164,19 +155,27 @@ class Expander:
         return [list(c) for c in itertools.product(*(a.strings
                                                      for a in self.axes(arguments, params)))]
 
+    def _sweep(self, arguments: Sequence[str], params: Sequence[str]
+               ) -> tuple[list[_Axis], list[bool], DictConfig]:
+        """The sweep's axes, whether each is applied at composition (else to plain copies),
+        and its first combination's composed config; the primary config's own
+        ``hydra.sweeper.params`` are read from it when ``params`` is empty."""
+        axes = self.axes(arguments, params)
+        whole = self._order_matters(axes)
+        composed = [a.compose or whole for a in axes]
+        cfg = self._compose([a.strings[0] for a, c in zip(axes, composed, strict=True) if c])
+        swept = cfg.hydra.sweeper.get("params") or {}
+        if swept and not params:  # the config's own sweep: expand again with it
+            return self._sweep(arguments, [f"{k}={v}" for k, v in swept.items()])
+        return axes, composed, cfg
+
     def first_config(self, arguments: Sequence[str], params: Sequence[str] = ()
                      ) -> DictConfig:
         """The sweep's first job's config as Hydra composes it, composing only what
         :meth:`expand` composes for it (kept for it); the first swept values are applied to a
-        copy with Hydra's own function. ``hydra.sweeper.params`` are read as :meth:`expand`
-        reads them."""
-        axes = self.axes(arguments, params)
-        whole = self._order_matters(axes)
-        cfg = self._compose([a.strings[0] for a in axes if a.compose or whole])
-        swept = cfg.hydra.sweeper.get("params") or {}
-        if swept and not params:
-            return self.first_config(arguments, [f"{k}={v}" for k, v in swept.items()])
-        scalar = [a.strings[0] for a in axes if not (a.compose or whole)]
+        copy with Hydra's own function."""
+        axes, composed, cfg = self._sweep(arguments, params)
+        scalar = [a.strings[0] for a, c in zip(axes, composed, strict=True) if not c]
         if not scalar:
             return cfg
         parser = OverridesParser.create(config_loader=self.loader)
@@ -211,21 +210,15 @@ class Expander:
         """Every job, in the basic sweeper's order, and the first composed config. When the
         primary config sets ``hydra.sweeper.params``, they are read from it and expanded
         too (``params`` given here take their place)."""
-        axes = self.axes(arguments, params)
-        whole = self._order_matters(axes)
-        comp = [i for i, a in enumerate(axes) if a.compose or whole]
-        scal = [i for i, a in enumerate(axes) if not (a.compose or whole)]
+        axes, at_composition, first = self._sweep(arguments, params)
+        comp = [i for i, c in enumerate(at_composition) if c]
+        scal = [i for i, c in enumerate(at_composition) if not c]
         composed: dict[tuple, tuple] = {}
         jobs: list[Job] = []
-        first: DictConfig | None = None
         for combo in itertools.product(*(range(len(a.strings)) for a in axes)):
             ckey = tuple(combo[i] for i in comp)
             if ckey not in composed:
                 cfg = self._compose([axes[i].strings[combo[i]] for i in comp])
-                if first is None and not params:
-                    swept = cfg.hydra.sweeper.get("params") or {}
-                    if swept:  # the config's own sweep: expand again with it
-                        return self.expand(arguments, [f"{k}={v}" for k, v in swept.items()])
                 referenced = _interpolated_keys(plain_config(cfg, resolve=False), set())
                 self._check_values(cfg, [axes[i] for i in scal])
                 # a dict value is merged into the composed node (Hydra's merge=True)
@@ -233,7 +226,6 @@ class Expander:
                            or any(isinstance(v, dict) for v in axes[i].values) for i in scal)
                 choices = OmegaConf.to_container(cfg.hydra.runtime.choices, resolve=False)
                 composed[ckey] = (cfg, None if slow else plain_config(cfg), choices)
-                first = first if first is not None else cfg
             cfg, plain, choices = composed[ckey]
             if plain is not None:
                 container = dict(plain)  # copy on write: only the dicts on a swept path
@@ -311,11 +303,10 @@ def launch_jobs(launcher, loader, master: DictConfig
 
     if not is_basic_launcher(launcher):
         def launch(jobs: Sequence[Sequence[str]], numbers: Sequence[int]) -> list:
-            out, lo = [], 0
-            for hi in range(1, len(numbers) + 1):
-                if hi == len(numbers) or numbers[hi] != numbers[hi - 1] + 1:
-                    out += launcher.launch(jobs[lo:hi], initial_job_idx=numbers[lo])
-                    lo = hi
+            out = []  # one launch per run of consecutive numbers (numbers[i] - i is constant)
+            for _, run in itertools.groupby(range(len(numbers)), lambda i: numbers[i] - i):
+                idx = list(run)
+                out += launcher.launch(jobs[idx[0]:idx[-1] + 1], initial_job_idx=numbers[idx[0]])
             return out
 
         return launch
