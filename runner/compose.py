@@ -71,14 +71,9 @@ def experiment_from_container(container: dict, choices: dict, overrides: Sequenc
     Hydra runtime ``choices`` and the job's override strings: the path of the batched sweeper,
     which applies a sweep's scalar overrides to plain dicts instead of re-composing."""
     experiment = {k: container[k] for k in EXPERIMENT_KEYS + OPTIONAL_KEYS if k in container}
-    meta = {
-        "case": container.get("case"),
-        "store": container.get("store"),
-        "sweep": container.get("sweep"),
-        "report": container.get("report"),
-        "disturbance": choices.get("disturbance"),
-        "overrides": [o for o in overrides if not str(o).startswith(RUNNER_OVERRIDES)],
-    }
+    meta = {key: container.get(key) for key in ("case", "store", "sweep", "report")}
+    meta["disturbance"] = choices.get("disturbance")  # the preset's name
+    meta["overrides"] = [o for o in overrides if not str(o).startswith(RUNNER_OVERRIDES)]
     return experiment, meta
 
 
@@ -168,34 +163,33 @@ _EXTRAS = {"ray": ("ray", "hydra-ray-launcher"),
            "joblib": ("cluster", "hydra-joblib-launcher")}
 
 
-def _hint(msg: str) -> str:
-    """What makes a missing config option visible: the extra that installs a launcher, or
-    the entry point of an installed plug-in law or plant whose config is not on the path."""
+def _hinted(msg: str) -> str:
+    """``msg`` and what makes a missing config option visible: the extra that installs a
+    launcher, or the entry point of an installed plug-in law or plant whose config is not on
+    the path (then the plug-in, not the other options, is news: they are left out)."""
     m = _MISSING_OPTION.search(msg)
     if m is None:
-        return ""
+        return msg
     group, name = m.groups()
     if group == "launcher" and name in _EXTRAS:
         extra, dists = _EXTRAS[name]
-        return (f" The {name} launcher comes with the optional extra: pip install "
+        return (f"{msg} The {name} launcher comes with the optional extra: pip install "
                 f"'nhstab[{extra}]' ({dists}).")
     if group in ("controller", "plant"):
         from nhstab.registry import plugins
 
         p = plugins(group).get(name)
         if p is not None:
-            return (f" The {p.label} is installed, but no {group}/{name}.yaml is on the "
-                    f"search path: list its configs under {PLUGIN_CONFIGS} (docs/plugins.md), "
-                    f"or pass --config-dir DIR (DIR/{group}/{name}.yaml).")
-    return ""
+            return (f"{msg.split(' Available options', 1)[0]} The {p.label} is installed, but no"
+                    f" {group}/{name}.yaml is on the search path: list its configs under "
+                    f"{PLUGIN_CONFIGS} (docs/plugins.md), or pass --config-dir DIR "
+                    f"(DIR/{group}/{name}.yaml).")
+    return msg
 
 
 def bad_input(msg: str, prog: str = "nhstab-run") -> int:
     """Print bad input as one line ``prog: error: msg`` on stderr; return its exit code, 2."""
-    hint = _hint(msg)
-    if hint and " is installed, but " in hint:  # the plug-in, not the other options, is news
-        msg = msg.split(" Available options", 1)[0]
-    print(error_line(prog, msg + hint), file=sys.stderr, flush=True)
+    print(error_line(prog, _hinted(msg)), file=sys.stderr, flush=True)
     return 2
 
 
@@ -244,12 +238,7 @@ def parse_setting(text: str) -> tuple[str, Any]:
     (``tag(log, interval(a, b))`` sets ``log``), ``range(a, b[, step])`` -> ``{"kind":
     "range", "values": [...]}`` (Hydra's range: ``b`` excluded), ``choice(...)`` or
     ``a,b,c`` -> ``{"kind": "choice", "values": [...]}``; any other value stays as parsed.
-
-    Raises
-    ------
-    hydra.errors.HydraException
-        If ``text`` is not an override (one of :data:`COMPOSE_ERRORS`).
-    """
+    Raises Hydra's HydraException (one of :data:`COMPOSE_ERRORS`) if ``text`` is not one."""
     from hydra.core.override_parser.overrides_parser import OverridesParser
     from hydra.core.override_parser.types import ChoiceSweep, IntervalSweep, RangeSweep
 
