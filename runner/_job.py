@@ -3,6 +3,7 @@ and what the command's modules share: its program name, logger and last single r
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import logging
 from pathlib import Path
@@ -79,14 +80,12 @@ def _remove_run_dir(hydra_cfg) -> None:
     dirs = [out, *itertools.takewhile(lambda d: cwd in d.resolve().parents, out.parents)]
     if (out / ".hydra").is_dir():
         dirs.insert(0, out / ".hydra")
-    try:
+    with contextlib.suppress(OSError):  # something else is in there: it and its parents stay
         for name in (".hydra/config.yaml", ".hydra/hydra.yaml", ".hydra/overrides.yaml",
                      f"{hydra_cfg.job.name}.log"):  # what Hydra wrote before the task ran
             (out / name).unlink(missing_ok=True)
         for d in dirs:  # innermost first, up to the first one that is not left empty
             d.rmdir()
-    except OSError:  # something else is in there: it and its parents stay
-        pass
 
 
 def _report_single(rid: str, action: str, status: str | None, rec: dict | None,

@@ -75,9 +75,8 @@ class RecordColumns:
         if ic is not None:
             cols.update({f"ic_{name}": v
                          for name, v in zip(IC_NAMES, np.asarray(ic, float).tolist(), strict=True)})
-        ds, sim, met = exp.disturbance, exp.sim, exp.metrics
-        cols.update(self._memo.once(("tail", exp.fidelity), (ds, sim, met, ps),
-                                    lambda: _tail_columns(exp)))
+        cols.update(self._memo.once(("tail", exp.fidelity), (
+            exp.disturbance, exp.sim, exp.metrics, ps), lambda: _tail_columns(exp)))
         return cols
 
 

@@ -109,26 +109,24 @@ _NOISE = (
 
 def _lines(text: str) -> list[str]:
     out: list[str] = []
-    pending: list[str] | None = None
+    items: list[str] | None = None  # the indented lines under a line ending in ':'
     for raw in text.splitlines():
         line = raw.strip()
+        if line.startswith("Config search path"):
+            break
         if not line or line.startswith(_NOISE):
-            if line.startswith("Config search path"):
-                break
             continue
         if line.startswith("In '") and "': " in line:  # "In 'config': Could not find ..."
             line = line.split("': ", 1)[1]
-        if pending is not None and raw.startswith(("\t", "    ")):
-            pending.append(line)
+        if items is not None and raw.startswith(("\t", "    ")):
+            items.append(line)
             continue
-        if pending is not None:
-            out[-1] += " " + ", ".join(pending)
-            pending = None
+        if items is not None:
+            out[-1] += " " + ", ".join(items)
         out.append(line)
-        if line.endswith(":"):
-            pending = []
-    if pending:
-        out[-1] += " " + ", ".join(pending)
+        items = [] if line.endswith(":") else None
+    if items:
+        out[-1] += " " + ", ".join(items)
     return out
 
 

@@ -93,14 +93,17 @@ class _Axis:
 
 
 class Expander:
-    """Expand a sweep's overrides into plain jobs (see the module docstring), on Hydra's
-    config ``loader``; ``compose(overrides)`` composes one config with its ``hydra`` node (None
-    when only :meth:`job_overrides` is needed). A composition is kept by its overrides, so
-    :meth:`first_config` and :meth:`expand` of one sweep compose its first combination once.
-    """
+    """Expand a sweep's overrides into plain jobs: parsed with Hydra's own parser (the basic
+    sweeper's syntax and job order), each distinct combination of config-group choices composed
+    once, the swept scalar values set on plain copies, each distinct value checked once on the
+    typed config. ``loader``: Hydra's config loader; ``compose(overrides)`` composes one config
+    with its ``hydra`` node (None when only :meth:`job_overrides` is needed). A composition is
+    kept by its overrides, so :meth:`first_config` and :meth:`expand` of one sweep compose its
+    first combination once."""
 
     def __init__(self, loader, compose: Callable[[list[str]], DictConfig] | None):
         self.loader, self.compose = loader, compose
+        self.parser = OverridesParser.create(config_loader=loader)
         self._composed: dict[tuple[str, ...], DictConfig] = {}
 
     def _compose(self, overrides: list[str]) -> DictConfig:
@@ -112,10 +115,8 @@ class Expander:
     def axes(self, arguments: Sequence[str], params: Sequence[str] = ()) -> list[_Axis]:
         """One axis per key: ``params`` (``hydra.sweeper.params``) first, then ``arguments``,
         a later key replacing an earlier one (the basic sweeper's ``split_arguments``)."""
-        parser = OverridesParser.create(config_loader=self.loader)
-        parsed: dict[str, Override] = {}  # a key set again keeps its first place
-        for ov in parser.parse_overrides(list(params) + list(arguments)):
-            parsed[ov.get_key_element()] = ov
+        parsed = {ov.get_key_element(): ov  # a key set again keeps its first place
+                  for ov in self.parser.parse_overrides([*params, *arguments])}
         groups = group_names(self.loader, {ov.key_or_group for ov in parsed.values()})
         axes = []
         for key, ov in parsed.items():
@@ -169,19 +170,17 @@ class Expander:
             return self._sweep(arguments, [f"{k}={v}" for k, v in swept.items()])
         return axes, composed, cfg
 
-    def first_config(self, arguments: Sequence[str], params: Sequence[str] = ()
-                     ) -> DictConfig:
+    def first_config(self, arguments: Sequence[str]) -> DictConfig:
         """The sweep's first job's config as Hydra composes it, composing only what
         :meth:`expand` composes for it (kept for it); the first swept values are applied to a
         copy with Hydra's own function."""
-        axes, composed, cfg = self._sweep(arguments, params)
+        axes, composed, cfg = self._sweep(arguments, ())
         scalar = [a.strings[0] for a, c in zip(axes, composed, strict=True) if not c]
         if not scalar:
             return cfg
-        parser = OverridesParser.create(config_loader=self.loader)
         job = copy.deepcopy(cfg)
-        apply_value_overrides(job, parser.parse_overrides(scalar))
-        _set_task(job, parser.parse_overrides([a.strings[0] for a in axes]))
+        apply_value_overrides(job, self.parser.parse_overrides(scalar))
+        _set_task(job, self.parser.parse_overrides([a.strings[0] for a in axes]))
         return job
 
     @staticmethod
