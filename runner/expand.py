@@ -157,25 +157,26 @@ class Expander:
                                                      for a in self.axes(arguments, params)))]
 
     def _sweep(self, arguments: Sequence[str], params: Sequence[str]
-               ) -> tuple[list[_Axis], list[bool], DictConfig]:
-        """The sweep's axes, whether each is applied at composition (else to plain copies),
-        and its first combination's composed config; the primary config's own
-        ``hydra.sweeper.params`` are read from it when ``params`` is empty."""
+               ) -> tuple[list[_Axis], list[int], list[int], DictConfig]:
+        """The sweep's axes, the indices of those applied at composition and of the others
+        (set on plain copies), and its first combination's composed config; the primary
+        config's own ``hydra.sweeper.params`` are read from it when ``params`` is empty."""
         axes = self.axes(arguments, params)
         whole = self._order_matters(axes)
-        composed = [a.compose or whole for a in axes]
-        cfg = self._compose([a.strings[0] for a, c in zip(axes, composed, strict=True) if c])
+        comp = [i for i, a in enumerate(axes) if a.compose or whole]
+        scal = [i for i, a in enumerate(axes) if not (a.compose or whole)]
+        cfg = self._compose([axes[i].strings[0] for i in comp])
         swept = cfg.hydra.sweeper.get("params") or {}
         if swept and not params:  # the config's own sweep: expand again with it
             return self._sweep(arguments, [f"{k}={v}" for k, v in swept.items()])
-        return axes, composed, cfg
+        return axes, comp, scal, cfg
 
     def first_config(self, arguments: Sequence[str]) -> DictConfig:
         """The sweep's first job's config as Hydra composes it, composing only what
         :meth:`expand` composes for it (kept for it); the first swept values are applied to a
         copy with Hydra's own function."""
-        axes, composed, cfg = self._sweep(arguments, ())
-        scalar = [a.strings[0] for a, c in zip(axes, composed, strict=True) if not c]
+        axes, _, scal, cfg = self._sweep(arguments, ())
+        scalar = [axes[i].strings[0] for i in scal]
         if not scalar:
             return cfg
         job = copy.deepcopy(cfg)
@@ -209,9 +210,7 @@ class Expander:
         """Every job, in the basic sweeper's order, and the first composed config. When the
         primary config sets ``hydra.sweeper.params``, they are read from it and expanded
         too (``params`` given here take their place)."""
-        axes, at_composition, first = self._sweep(arguments, params)
-        comp = [i for i, c in enumerate(at_composition) if c]
-        scal = [i for i, c in enumerate(at_composition) if not c]
+        axes, comp, scal, first = self._sweep(arguments, params)
         composed: dict[tuple, tuple] = {}
         jobs: list[Job] = []
         for combo in itertools.product(*(range(len(a.strings)) for a in axes)):

@@ -318,64 +318,58 @@ def _pack(controller: Controller, disturbance: nhstab.Disturbance) -> np.ndarray
         return controller.pack(disturbance)
 
 
-def _preparer():
-    """:func:`prepare` of ``(experiment, run id or None)``, remembering what it built from each
-    section object."""
-    memo, norm, ids = Memo(), Memo(), {}  # built objects, parsed sections, run_ids'
+def _prepare(experiment: Any, rid: str | None, memo: Memo, ids: dict) -> Prepared:
+    """:func:`prepare` of an experiment (``rid``: its run id, or None); ``memo`` remembers what
+    was parsed and built from each section object, ``ids`` is :func:`run_ids`' memo."""
+    exp = experiment if type(experiment) is Experiment else _normalized(experiment, memo)
+    if rid is None:
+        rid = run_ids([exp.config], ids)[0]
+    ps, cs, ds, fid = exp.plant, exp.controller, exp.disturbance, exp.fidelity
+    ctrl_cls, c_where = exp.controller_cls, f"controller ({cs['_target_']})"
 
-    def prepare_one(experiment: Any, rid: str | None = None) -> Prepared:
-        exp = experiment if type(experiment) is Experiment else _normalized(experiment, norm)
-        if rid is None:
-            rid = run_ids([exp.config], ids)[0]
-        ps, cs, ds, fid = exp.plant, exp.controller, exp.disturbance, exp.fidelity
-        ctrl_cls, c_where = exp.controller_cls, f"controller ({cs['_target_']})"
+    def configured():  # the configured plant, shared by the runs that name it
+        return memo.once("plant", (ps,), lambda: _make(exp.plant_cls, ps))
 
-        def configured():  # the configured plant, shared by the runs that name it
-            return memo.once("plant", (ps,), lambda: _make(exp.plant_cls, ps))
-
-        real = realize(exp, configured)  # a draw lies around the configured plant
-        if real.reason is not None:
-            raise Rejected(exp, f"is not a valid plant: {real.reason}", real)
-        # a random draw's plant is its own; the belief (a draw's: the configured plant) shared
-        plant = configured() if real.plant is ps else _make(exp.plant_cls, real.plant)
-        bs = real.belief
-        belief = None if bs == real.plant else configured() if bs is ps else memo.once(
-            "belief", (bs,), lambda: _make(exp.plant_cls, bs, "belief"))
-        controller = memo.once("controller", (cs,), lambda: _build(
-            c_where, ctrl_cls.from_config, {k: v for k, v in cs.items() if k != "_target_"}))
-        disturbance = memo.once("disturbance", (ds,), lambda: _build(
-            "disturbance (terms)", nhstab.Disturbance.from_config, ds))
-        model = memo.once(("model", fid), (plant, belief), lambda: _build(
-            f"belief ({ps['_target_']})", nhstab.Model, plant, fid, belief=belief))
-        sim, metrics = exp.sim, exp.metrics
-        kwargs, text = memo.once("sim_kwargs", (sim, metrics), lambda: _sim_kwargs(sim, metrics))
-        if sim["method"] in ADAPTIVE_METHODS and (controller.discrete or any(sim["noise_std"])):
-            raise ConfigError(
-                f"sim.method = {sim['method']!r} (adaptive) needs a law without discrete state"
-                f" and no measurement noise; controller {ctrl_cls.name} / sim.noise_std ="
-                f" {sim['noise_std']!r} do not qualify")
-        ics = exp.ic
-        try:
-            ic, x0 = memo.once("ic", (ics, model), lambda: _initial(ics, model))
-        except ConfigError as exc:
-            if real.plant == ps:
-                raise
-            # the drawn plant's chart cannot take the case's IC: the draw's fault, not the law's
-            raise Rejected(exp, f"cannot start from the IC: {exc}", real) from None
-        packed = memo.once("pack", (controller, disturbance),
-                           lambda: _build(c_where, _pack, controller, disturbance))
-        key = (fid, exp.plant_cls, ctrl_cls, controller.n_state, len(packed),
-               controller.n_work, text, exp.trajectory_dtype)
-        drawn = real.input_gain  # the loop applies sim.input_gain times the drawn gains
-        gains = sim["input_gain"] if drawn is None else [
-            c * d for c, d in zip(sim["input_gain"], drawn, strict=True)]
-        return Prepared(experiment=exp, run_id=rid, model=model, controller=controller,
-                        disturbance=disturbance, ic=ic.copy(), x0=np.array(x0, copy=True),
-                        sim_kwargs=dict(kwargs), noise_seed=sim["noise_seed"], batch_key=key,
-                        realized=real, input_gain=tuple(gains),
-                        input_bias=tuple(sim["input_bias"]))
-
-    return prepare_one
+    real = realize(exp, configured)  # a draw lies around the configured plant
+    if real.reason is not None:
+        raise Rejected(exp, f"is not a valid plant: {real.reason}", real)
+    # a random draw's plant is its own; the belief (a draw's: the configured plant) shared
+    plant = configured() if real.plant is ps else _make(exp.plant_cls, real.plant)
+    bs = real.belief
+    belief = None if bs == real.plant else configured() if bs is ps else memo.once(
+        "belief", (bs,), lambda: _make(exp.plant_cls, bs, "belief"))
+    controller = memo.once("controller", (cs,), lambda: _build(
+        c_where, ctrl_cls.from_config, {k: v for k, v in cs.items() if k != "_target_"}))
+    disturbance = memo.once("disturbance", (ds,), lambda: _build(
+        "disturbance (terms)", nhstab.Disturbance.from_config, ds))
+    model = memo.once(("model", fid), (plant, belief), lambda: _build(
+        f"belief ({ps['_target_']})", nhstab.Model, plant, fid, belief=belief))
+    sim, metrics = exp.sim, exp.metrics
+    kwargs, text = memo.once("sim_kwargs", (sim, metrics), lambda: _sim_kwargs(sim, metrics))
+    if sim["method"] in ADAPTIVE_METHODS and (controller.discrete or any(sim["noise_std"])):
+        raise ConfigError(
+            f"sim.method = {sim['method']!r} (adaptive) needs a law without discrete state"
+            f" and no measurement noise; controller {ctrl_cls.name} / sim.noise_std ="
+            f" {sim['noise_std']!r} do not qualify")
+    ics = exp.ic
+    try:
+        ic, x0 = memo.once("ic", (ics, model), lambda: _initial(ics, model))
+    except ConfigError as exc:
+        if real.plant == ps:
+            raise
+        # the drawn plant's chart cannot take the case's IC: the draw's fault, not the law's
+        raise Rejected(exp, f"cannot start from the IC: {exc}", real) from None
+    packed = memo.once("pack", (controller, disturbance),
+                       lambda: _build(c_where, _pack, controller, disturbance))
+    key = (fid, exp.plant_cls, ctrl_cls, controller.n_state, len(packed),
+           controller.n_work, text, exp.trajectory_dtype)
+    drawn = real.input_gain  # the loop applies sim.input_gain times the drawn gains
+    gains = sim["input_gain"] if drawn is None else [
+        c * d for c, d in zip(sim["input_gain"], drawn, strict=True)]
+    return Prepared(experiment=exp, run_id=rid, model=model, controller=controller,
+                    disturbance=disturbance, ic=ic.copy(), x0=np.array(x0, copy=True),
+                    sim_kwargs=dict(kwargs), noise_seed=sim["noise_seed"], batch_key=key,
+                    realized=real, input_gain=tuple(gains), input_bias=tuple(sim["input_bias"]))
 
 
 def _initial(ics: dict, model: nhstab.Model) -> tuple[np.ndarray, np.ndarray]:
@@ -388,7 +382,7 @@ def prepare(experiment: Any) -> Prepared:
     :class:`ConfigError` for bad structure (:func:`normalize_experiment`) or a bad value (a
     non-positive mass, step or horizon, singular PPR parameters, an IC outside the chart
     domain, ...), naming the key and the value."""
-    return _preparer()(experiment)
+    return _prepare(experiment, None, Memo(), {})
 
 
 def prepare_many(experiments: Sequence[Any], ids: Sequence[str] | None = None
@@ -399,7 +393,7 @@ def prepare_many(experiments: Sequence[Any], ids: Sequence[str] | None = None
     drawn plant built per run. ``ids``: the experiments' run ids, if computed already."""
     if ids is not None and len(ids) != len(experiments):
         raise ValueError(f"ids: {len(ids)} run ids for {len(experiments)} experiments")
-    one = _preparer()
+    memo, ids_memo = Memo(), {}
     pairs = zip(experiments, [None] * len(experiments) if ids is None else ids, strict=True)
     # any exception: the caller records it as the run's failure
-    return _each(lambda pair: one(*pair), list(pairs), Exception)
+    return _each(lambda pair: _prepare(*pair, memo, ids_memo), list(pairs), Exception)

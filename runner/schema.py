@@ -17,6 +17,8 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from nhstab.store.segments import INT_MAX, INT_MIN
+
 from . import DEFAULT_STORE
 
 __all__ = [
@@ -242,8 +244,6 @@ def _integer(path: str, value: Any) -> int:
 
 def _in_int_range(path: str, value: int) -> int:
     """``value`` if the results store can hold it (a 64-bit signed integer)."""
-    from nhstab.store.segments import INT_MAX, INT_MIN
-
     if not INT_MIN <= value <= INT_MAX:
         raise ConfigError(f"{path} = {value!r}: out of range (integers must lie in "
                           f"{INT_MIN}..{INT_MAX}, 64-bit)")
