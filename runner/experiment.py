@@ -234,13 +234,11 @@ def realize(exp: Experiment, nominal=None) -> Realized:
     physical parameters."""
     plant, unc, cls = exp.plant, exp.uncertainty, exp.plant_cls
     belief = exp.belief or plant
-    if unc is None:
-        return Realized(plant, belief)
-    gains = None
-    if "input_gain" in unc["perturb"]:  # every channel the loop applies, 1 + delta * u_i
+    perturbed, gains = unc["perturb"] if unc else (), None  # uncertainty=none: nothing
+    if "input_gain" in perturbed:  # every channel the loop applies, 1 + delta * u_i
         unit = unit_vector(unc["seed"], len(exp.channels), "input_gain")
         gains = tuple((1.0 + unc["delta"] * unit).tolist())
-    if "plant" not in unc["perturb"]:
+    if "plant" not in perturbed:
         return Realized(plant, belief, gains)
     base = nominal() if nominal is not None else _make(cls, plant)
     names = PHYSICAL.get(cls.name)
