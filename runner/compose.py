@@ -16,6 +16,7 @@ from typing import Any
 
 from hydra import compose, initialize_config_module
 from hydra.core.global_hydra import GlobalHydra
+from hydra.core.hydra_config import HydraConfig
 from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -55,9 +56,7 @@ def experiment_from_config(cfg: DictConfig) -> tuple[dict, dict]:
     container = plain_config(cfg)
     if "hydra" in cfg:
         hydra_node = OmegaConf.to_container(cfg.hydra, resolve=False)
-    else:
-        from hydra.core.hydra_config import HydraConfig
-
+    else:  # the task function's config: Hydra keeps its node aside
         hydra_node = (OmegaConf.to_container(HydraConfig.get(), resolve=False)
                       if HydraConfig.initialized() else {})
     choices = (hydra_node.get("runtime") or {}).get("choices") or {}
