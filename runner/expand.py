@@ -235,11 +235,10 @@ class Expander:
                     OmegaConf.update(job, axes[i].key, axes[i].values[combo[i]], merge=True,
                                      force_add=True)
                 container = plain_config(job)
-            overrides = [axes[i].strings[combo[i]] for i in range(len(axes))]
+            overrides = [a.strings[c] for a, c in zip(axes, combo, strict=True)]
             # the job's own overrides (Hydra's hydra.overrides.task): not the hydra.* ones
-            exp, meta = experiment_from_container(
-                container, choices, [o for o, a in zip(overrides, axes, strict=True)
-                                     if not a.hydra])
+            task = [o for o, a in zip(overrides, axes, strict=True) if not a.hydra]
+            exp, meta = experiment_from_container(container, choices, task)
             jobs.append(Job(exp, meta, overrides))
         return jobs, first
 

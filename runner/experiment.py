@@ -21,18 +21,9 @@ from nhstab.simulate import ADAPTIVE_METHODS
 from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, run_ids
 from nhstab.uncertainty import PHYSICAL, input_channels, perturb, plant_params, unit_vector
 
+from . import sections
 from ._memo import Memo
 from .schema import ConfigError, MetricsConfig, check_component, check_section
-from .sections import (
-    INPUT_KEYS,
-    check_belief,
-    check_disturbance,
-    check_ic,
-    check_sim,
-    check_sim_values,
-    check_uncertainty,
-    ic_values,
-)
 
 __all__ = [
     "EXPERIMENT_KEYS", "Experiment", "normalize_experiment", "normalize_many", "experiment_id",
@@ -131,13 +122,14 @@ def _normalized(experiment: Any, memo: Memo) -> Experiment:
     plant_cls, plant = section("plant", lambda v: check_component("plant", v, Plant))
     ctrl_cls, controller = section("controller",
                                    lambda v: check_component("controller", v, Controller))
-    sim = section("sim", lambda v: check_sim(v, fidelity, plant_cls), fidelity, plant_cls)
-    disturbance = section("disturbance", check_disturbance)
-    ic = section("ic", lambda v: _shared_lists(v, check_ic(v, fidelity), memo), fidelity)
+    sim = section("sim", lambda v: sections.check_sim(v, fidelity, plant_cls), fidelity, plant_cls)
+    disturbance = section("disturbance", sections.check_disturbance)
+    ic = section("ic", lambda v: _shared_lists(v, sections.check_ic(v, fidelity), memo), fidelity)
     metrics = section("metrics", lambda v: check_section("metrics", v, MetricsConfig))
+    belief = sections.check_belief(experiment.get("belief"), plant, plant_cls, fidelity)
+    uncertainty = sections.check_uncertainty(experiment.get("uncertainty"), fidelity)
     return Experiment(plant_cls, ctrl_cls, fidelity, plant, controller, disturbance, ic, sim,
-                      metrics, check_belief(experiment.get("belief"), plant, plant_cls, fidelity),
-                      check_uncertainty(experiment.get("uncertainty"), fidelity))
+                      metrics, belief, uncertainty)
 
 
 def normalize_experiment(experiment: Any) -> Experiment:
@@ -287,13 +279,13 @@ def run_kwargs(batch: list[Prepared]) -> dict:
 
 #: the sim keys that are not batch-wide ``simulate`` keywords: per run (:func:`run_kwargs`),
 #: or part of the batch key on their own
-_NOT_BATCH_WIDE = ("noise_seed", *INPUT_KEYS, "trajectory_dtype")
+_NOT_BATCH_WIDE = ("noise_seed", *sections.INPUT_KEYS, "trajectory_dtype")
 
 
 def _sim_kwargs(sim: dict, metrics: dict) -> tuple[dict, str]:
     """The ``simulate`` keywords of a run and their JSON (part of its batch key), after the
     range checks (:func:`runner.sections.check_sim_values`)."""
-    check_sim_values(sim, metrics)
+    sections.check_sim_values(sim, metrics)
     kwargs = {k: v for k, v in sim.items() if k not in _NOT_BATCH_WIDE}
     kwargs.update(eps_rel=metrics["eps_rel"], eps_abs=metrics["eps_abs"])
     return kwargs, json.dumps(kwargs, sort_keys=True)
@@ -371,7 +363,7 @@ def _prepare(experiment: Any, rid: str | None, memo: Memo, ids: dict) -> Prepare
 
 
 def _initial(ics: dict, model: nhstab.Model) -> tuple[np.ndarray, np.ndarray]:
-    ic = ic_values(ics)
+    ic = sections.ic_values(ics)
     return ic, _build(f"ic ({ics['kind']})", model.initial_state, ic, ics["mapping"])
 
 

@@ -19,16 +19,8 @@ from nhstab.trajectories import TRAJECTORY_DTYPES
 from nhstab.uncertainty import TARGETS, input_channels
 from nhstab.vocabulary import IC_NAMES
 
-from .schema import (
-    IC_KINDS,
-    UNCERTAINTY_KINDS,
-    ConfigError,
-    DisturbanceConfig,
-    SimConfig,
-    check_component,
-    check_section,
-    resolve_target,
-)
+from . import schema
+from .schema import ConfigError
 
 __all__ = ["IC_NAMES", "INPUT_KEYS", "check_ic", "ic_values", "check_disturbance", "check_sim",
            "check_belief", "check_uncertainty", "check_sim_values"]
@@ -65,7 +57,7 @@ def _of_kind(key: str, value: Any, kinds: dict, default: str) -> tuple[str, dict
     kind = value.get("kind", default)
     if kind not in kinds:
         raise ConfigError(f"{key}.kind = {kind!r}: expected one of {', '.join(kinds)}")
-    return kind, check_section(key, value, kinds[kind])
+    return kind, schema.check_section(key, value, kinds[kind])
 
 
 def _check_seed(key: str, section: dict) -> None:
@@ -74,7 +66,7 @@ def _check_seed(key: str, section: dict) -> None:
 
 
 def check_ic(ic: Any, fidelity: str) -> dict:
-    kind, out = _of_kind("ic", ic, IC_KINDS, "fixed")
+    kind, out = _of_kind("ic", ic, schema.IC_KINDS, "fixed")
     for key in ("values", "low", "high"):
         if key in out and len(out[key]) != 6:
             raise ConfigError(
@@ -105,7 +97,7 @@ def ic_values(ic: Mapping) -> np.ndarray:
 
 
 def check_disturbance(value: Any) -> dict:
-    dist = check_section("disturbance", value, DisturbanceConfig)
+    dist = schema.check_section("disturbance", value, schema.DisturbanceConfig)
     if not (math.isfinite(dist["scale"]) and dist["scale"] >= 0):
         raise ConfigError(f"disturbance.scale = {dist['scale']!r}: must be a finite number >= 0")
     if dist["scale"] == 1.0:  # as given: not part of the id, so nominal runs hash as before
@@ -114,7 +106,7 @@ def check_disturbance(value: Any) -> dict:
 
 
 def check_sim(value: Any, fidelity: str, plant_cls: type) -> dict:
-    sim = check_section("sim", value, SimConfig)
+    sim = schema.check_section("sim", value, schema.SimConfig)
     for key, n in (("v_limit", 3), ("force_limit", 2), ("noise_std", 6)):
         sim[key] = _floats(f"sim.{key}", sim[key], n, null=key != "noise_std")
     names = input_channels(fidelity, plant_cls)  # the input channels the loop applies
@@ -139,12 +131,12 @@ def check_belief(belief: Any, plant: dict, plant_cls: type, fidelity: str) -> di
         raise ConfigError(f"belief = {belief!r}: expected a mapping of the plant's parameters "
                           "(e.g. belief.m=1.2) or {} (the controller believes the plant)")
     target = belief.get("_target_", plant["_target_"])
-    if resolve_target("belief", target, Plant) is not plant_cls:
+    if schema.resolve_target("belief", target, Plant) is not plant_cls:
         raise ConfigError(f"belief._target_ = {target!r}: a belief is of the plant's class "
                           f"(plant._target_ = {plant['_target_']}); set belief to {{}} or to "
                           f"parameters of {plant['_target_']}")
-    _, merged = check_component("belief", {**plant, **belief, "_target_": plant["_target_"]},
-                                Plant)
+    _, merged = schema.check_component(
+        "belief", {**plant, **belief, "_target_": plant["_target_"]}, Plant)
     if merged == plant:
         return None
     if fidelity != "physical":
@@ -161,7 +153,7 @@ def check_uncertainty(unc: Any, fidelity: str) -> dict | None:
     or ``delta = 0``, whose draws are all the nominal run; docs/robustness.md)."""
     if unc is None:
         return None
-    kind, out = _of_kind("uncertainty", unc, UNCERTAINTY_KINDS, "none")
+    kind, out = _of_kind("uncertainty", unc, schema.UNCERTAINTY_KINDS, "none")
     if kind == "none":
         return None
     delta, chosen = out["delta"], out["perturb"]
