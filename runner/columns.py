@@ -86,11 +86,9 @@ def _head_columns(exp: Experiment) -> dict:
                             "fidelity": exp.fidelity,
                             "adaptation": exp.controller.get("adaptation")}
     for k, v in exp.controller.items():
-        if k in ("_target_", "adaptation"):
-            continue
         if k == "switch" and isinstance(v, dict):
             cols["switch_kind"], cols["switch_width"] = v.get("kind"), v.get("width")
-        else:
+        elif k not in ("_target_", "adaptation"):
             cols[k] = _column_value(v)
     return cols
 

@@ -46,13 +46,11 @@ COMPOSE_ERRORS = (HydraException, OmegaConfBaseException, ConfigError, SettingEr
 
 
 def experiment_from_config(cfg: DictConfig) -> tuple[dict, dict]:
-    """A composed config -> (plain experiment dict, plain metadata dict).
-
-    The experiment holds :data:`nhstab.store.EXPERIMENT_KEYS` (and the optional ones), as
-    composed; the metadata ``case``, ``store``, ``sweep``, ``report``, ``disturbance`` (the
-    preset's name) and ``overrides`` (the job's). An interpolation that cannot be resolved or
-    a missing value raises OmegaConf's error.
-    """
+    """A composed config -> (plain experiment dict, plain metadata dict): the experiment holds
+    :data:`nhstab.store.EXPERIMENT_KEYS` (and the optional ones), as composed; the metadata
+    ``case``, ``store``, ``sweep``, ``report``, ``disturbance`` (the preset's name) and
+    ``overrides`` (the job's). An unresolvable interpolation or a missing value raises
+    OmegaConf's error."""
     container = plain_config(cfg)
     if "hydra" in cfg:
         hydra_node = OmegaConf.to_container(cfg.hydra, resolve=False)
@@ -88,9 +86,7 @@ def plain_config(cfg: DictConfig, resolve: bool = True) -> dict:
 def hydra_context() -> Iterator[None]:
     """Hydra initialized on ``runner.conf`` (the compose API); restores the previous state."""
     register()
-    gh = GlobalHydra.instance()
-    if gh.is_initialized():  # e.g. inside a test that initialized Hydra itself
-        gh.clear()
+    GlobalHydra.instance().clear()  # e.g. inside a test that initialized Hydra itself
     with initialize_config_module(config_module=CONFIG_MODULE, version_base="1.3"):
         yield
 
@@ -161,9 +157,8 @@ _EXTRAS = {"ray": ("ray", "hydra-ray-launcher"),
 
 
 def _hinted(msg: str) -> str:
-    """``msg`` and what makes a missing config option visible: the extra that installs a
-    launcher, or the entry point of an installed plug-in law or plant whose config is not on
-    the path (then the plug-in, not the other options, is news: they are left out)."""
+    """``msg`` with what makes a missing config option visible: the extra that installs a
+    launcher, or the entry point of an installed plug-in law or plant whose config is not found."""
     m = _MISSING_OPTION.search(msg)
     if m is None:
         return msg
@@ -176,11 +171,11 @@ def _hinted(msg: str) -> str:
         from nhstab.registry import plugins
 
         p = plugins(group).get(name)
-        if p is not None:
-            return (f"{msg.split(' Available options', 1)[0]} The {p.label} is installed, but no"
-                    f" {group}/{name}.yaml is on the search path: list its configs under "
-                    f"{PLUGIN_CONFIGS} (docs/plugins.md), or pass --config-dir DIR "
-                    f"(DIR/{group}/{name}.yaml).")
+        if p is not None:  # the plug-in, not the other options, is news
+            msg = msg.split(" Available options", 1)[0]
+            return (f"{msg} The {p.label} is installed, but no {group}/{name}.yaml is on the "
+                    f"search path: list its configs under {PLUGIN_CONFIGS} (docs/plugins.md), "
+                    f"or pass --config-dir DIR (DIR/{group}/{name}.yaml).")
     return msg
 
 

@@ -76,9 +76,8 @@ def depends(key: str, referenced: set[str]) -> bool:
 def is_value_override(ov: Override, groups: set[str]) -> bool:
     """Whether Hydra applies ``ov`` to the composed config after its defaults list (its
     ``Overrides`` split: not a config group, or a dict value) rather than choosing configs."""
-    if ov.is_hydra_override() or ov.package is not None:
-        return False
-    return isinstance(ov.value(), dict) or ov.key_or_group not in groups
+    return (not ov.is_hydra_override() and ov.package is None
+            and (isinstance(ov.value(), dict) or ov.key_or_group not in groups))
 
 
 @dataclass
@@ -141,15 +140,6 @@ class Expander:
                               ov.is_add() or ov.is_force_add(), value))
         return axes
 
-    @staticmethod
-    def _order_matters(axes: list[_Axis]) -> bool:
-        """Whether a swept value key is, contains or lies inside another value override's key
-        (``a.b={x:1},{x:2} a.b.y=3``): Hydra applies value overrides in command-line order, so
-        such a sweep's jobs are each composed by Hydra in full."""
-        keys = [a.key for a in axes if a.value]
-        return any(depends(a.key, set(keys) - {a.key}) for a in axes
-                   if a.value and not a.compose)
-
     def job_overrides(self, arguments: Sequence[str], params: Sequence[str] = ()
                       ) -> list[list[str]]:
         """Every job's overrides, in the basic sweeper's order, without composing."""
@@ -158,11 +148,15 @@ class Expander:
 
     def _sweep(self, arguments: Sequence[str], params: Sequence[str]
                ) -> tuple[list[_Axis], list[int], list[int], DictConfig]:
-        """The sweep's axes, the indices of those applied at composition and of the others
-        (set on plain copies), and its first combination's composed config; the primary
-        config's own ``hydra.sweeper.params`` are read from it when ``params`` is empty."""
+        """The axes, the indices of those applied at composition and of the others (set on
+        plain copies), and the first combination's config; the primary config's own
+        ``hydra.sweeper.params`` are read from it when ``params`` is empty."""
         axes = self.axes(arguments, params)
-        whole = self._order_matters(axes)
+        # a swept value key that is, contains or lies inside another value override's key
+        # (a.b={x:1},{x:2} a.b.y=3): Hydra applies value overrides in command-line order, so
+        # such a sweep's jobs are each composed by Hydra in full
+        keys = {a.key for a in axes if a.value}
+        whole = any(depends(a.key, keys - {a.key}) for a in axes if a.value and not a.compose)
         comp = [i for i, a in enumerate(axes) if a.compose or whole]
         scal = [i for i, a in enumerate(axes) if not (a.compose or whole)]
         cfg = self._compose([axes[i].strings[0] for i in comp])
@@ -245,16 +239,12 @@ class Expander:
 
 class JobConfigs:
     """Each job's config exactly as Hydra's basic launcher composes it
-    (``loader.load_sweep_config(master, overrides)``: ``master`` is the sweep's primary config).
-
-    Hydra composes a job in two steps: the defaults list, which only config-group and
-    ``hydra.*`` overrides change, then the value overrides applied in order
-    (``ConfigLoaderImpl``). The first step is done once per distinct tuple of composition
-    overrides, the second on a copy for each job with Hydra's own function; interpolations
-    resolve against the job's values. A value override the copy refuses is composed again by
-    Hydra itself, which then says what is wrong (or composes a group only its search path
-    knows right).
-    """
+    (``loader.load_sweep_config(master, overrides)``, ``master`` the sweep's primary config),
+    in Hydra's two steps (``ConfigLoaderImpl``): the defaults list, which only config-group and
+    ``hydra.*`` overrides change, once per distinct tuple of them; then on a copy for each job
+    the value overrides in order, by Hydra's own function (interpolations resolve against the
+    job's values). A value override the copy refuses is composed again by Hydra itself, which
+    then says what is wrong (or composes a group only its search path knows right)."""
 
     def __init__(self, loader, master: DictConfig):
         self.loader, self.master = loader, master

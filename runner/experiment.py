@@ -80,19 +80,6 @@ class Experiment(Mapping):
 
 
 # Parsing: a plain dict -> Experiment
-def _check_keys(experiment: Any) -> None:
-    if not isinstance(experiment, dict):
-        raise ConfigError(f"experiment = {experiment!r}: expected a dict")
-    unknown = sorted(set(experiment) - set(EXPERIMENT_KEYS) - set(OPTIONAL_KEYS))
-    missing = [k for k in EXPERIMENT_KEYS if k not in experiment]
-    if unknown:
-        raise ConfigError(
-            f"experiment: unknown key(s) {', '.join(unknown)} (an experiment has exactly "
-            f"{', '.join(EXPERIMENT_KEYS)}; metadata such as case or store goes beside it)")
-    if missing:
-        raise ConfigError(f"experiment: missing key(s) {', '.join(missing)}")
-
-
 def _shared_lists(source: dict, out: dict, memo: Memo) -> dict:
     """``out`` (the parsed ``source`` section) with each list equal to the one parsed before
     from the same source list object replaced by that object: a sweep's swept section (its
@@ -110,7 +97,16 @@ def _normalized(experiment: Any, memo: Memo) -> Experiment:
     parsed section object (the jobs of a sweep share every section but the swept ones)."""
     if type(experiment) is Experiment:
         return experiment
-    _check_keys(experiment)
+    if not isinstance(experiment, dict):
+        raise ConfigError(f"experiment = {experiment!r}: expected a dict")
+    unknown = sorted(set(experiment) - set(EXPERIMENT_KEYS) - set(OPTIONAL_KEYS))
+    missing = [k for k in EXPERIMENT_KEYS if k not in experiment]
+    if unknown:
+        raise ConfigError(
+            f"experiment: unknown key(s) {', '.join(unknown)} (an experiment has exactly "
+            f"{', '.join(EXPERIMENT_KEYS)}; metadata such as case or store goes beside it)")
+    if missing:
+        raise ConfigError(f"experiment: missing key(s) {', '.join(missing)}")
     fidelity = experiment["fidelity"]
     if fidelity not in FIDELITIES:
         raise ConfigError(f"fidelity = {fidelity!r}: expected one of {', '.join(FIDELITIES)}")
@@ -341,9 +337,10 @@ def _prepare(experiment: Any, rid: str | None, memo: Memo, ids: dict) -> Prepare
             f"sim.method = {sim['method']!r} (adaptive) needs a law without discrete state"
             f" and no measurement noise; controller {ctrl_cls.name} / sim.noise_std ="
             f" {sim['noise_std']!r} do not qualify")
-    ics = exp.ic
+    ic = memo.once("ic", (exp.ic,), lambda: sections.ic_values(exp.ic))
     try:
-        ic, x0 = memo.once("ic", (ics, model), lambda: _initial(ics, model))
+        x0 = memo.once("x0", (exp.ic, model), lambda: _build(
+            f"ic ({exp.ic['kind']})", model.initial_state, ic, exp.ic["mapping"]))
     except ConfigError as exc:
         if real.plant == ps:
             raise
@@ -360,11 +357,6 @@ def _prepare(experiment: Any, rid: str | None, memo: Memo, ids: dict) -> Prepare
                     disturbance=disturbance, ic=ic.copy(), x0=np.array(x0, copy=True),
                     sim_kwargs=dict(kwargs), noise_seed=sim["noise_seed"], batch_key=key,
                     realized=real, input_gain=tuple(gains), input_bias=tuple(sim["input_bias"]))
-
-
-def _initial(ics: dict, model: nhstab.Model) -> tuple[np.ndarray, np.ndarray]:
-    ic = sections.ic_values(ics)
-    return ic, _build(f"ic ({ics['kind']})", model.initial_state, ic, ics["mapping"])
 
 
 def prepare(experiment: Any) -> Prepared:

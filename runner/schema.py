@@ -1,13 +1,10 @@
-"""The schema of ``nhstab-run``'s config, and the same checks on plain dicts
-(docs/configs.md, "What is checked, and when").
-
-:func:`register` stores the dataclasses below in Hydra's ConfigStore (each fixed-shape group's
-YAML names its schema, ``- sim_schema``); :func:`check_section` applies them to plain dicts
-without an OmegaConf pass (which costs ~1.5 ms a job), coercing as OmegaConf does, so both
-give the same run id.
-``plant`` and ``controller`` are checked against the nhstab dataclass their ``_target_`` names
-(:func:`check_component`): no second registry of plants or laws, nor of their keys.
-"""
+"""The schema of ``nhstab-run``'s config, and the same checks on plain dicts (docs/configs.md,
+"What is checked, and when"). :func:`register` stores the dataclasses below in Hydra's
+ConfigStore (each fixed-shape group's YAML names its schema, ``- sim_schema``);
+:func:`check_section` applies them to plain dicts without an OmegaConf pass (which costs ~1.5
+ms a job), coercing as OmegaConf does, so both give the same run id. ``plant`` and
+``controller`` are checked against the nhstab dataclass their ``_target_`` names
+(:func:`check_component`): no second registry of plants or laws, nor of their keys."""
 
 import dataclasses
 import functools
