@@ -75,9 +75,8 @@ class RecordColumns:
         if ic is not None:
             cols.update({f"ic_{name}": v
                          for name, v in zip(IC_NAMES, np.asarray(ic, float).tolist(), strict=True)})
-        ds, sim, met = exp.disturbance, exp.sim, exp.metrics
-        cols.update(self._memo.once(("tail", exp.fidelity), (ds, sim, met, ps),
-                                    lambda: _tail_columns(exp)))
+        cols.update(self._memo.once(("tail", exp.fidelity), (
+            exp.disturbance, exp.sim, exp.metrics, ps), lambda: _tail_columns(exp)))
         return cols
 
 
@@ -87,11 +86,9 @@ def _head_columns(exp: Experiment) -> dict:
                             "fidelity": exp.fidelity,
                             "adaptation": exp.controller.get("adaptation")}
     for k, v in exp.controller.items():
-        if k in ("_target_", "adaptation"):
-            continue
         if k == "switch" and isinstance(v, dict):
             cols["switch_kind"], cols["switch_width"] = v.get("kind"), v.get("width")
-        else:
+        elif k not in ("_target_", "adaptation"):
             cols[k] = _column_value(v)
     return cols
 

@@ -16,6 +16,7 @@ from typing import Any
 
 from hydra import compose, initialize_config_module
 from hydra.core.global_hydra import GlobalHydra
+from hydra.core.hydra_config import HydraConfig
 from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -45,19 +46,15 @@ COMPOSE_ERRORS = (HydraException, OmegaConfBaseException, ConfigError, SettingEr
 
 
 def experiment_from_config(cfg: DictConfig) -> tuple[dict, dict]:
-    """A composed config -> (plain experiment dict, plain metadata dict).
-
-    The experiment holds :data:`nhstab.store.EXPERIMENT_KEYS` (and the optional ones), as
-    composed; the metadata ``case``, ``store``, ``sweep``, ``report``, ``disturbance`` (the
-    preset's name) and ``overrides`` (the job's). An interpolation that cannot be resolved or
-    a missing value raises OmegaConf's error.
-    """
+    """A composed config -> (plain experiment dict, plain metadata dict): the experiment holds
+    :data:`nhstab.store.EXPERIMENT_KEYS` (and the optional ones), as composed; the metadata
+    ``case``, ``store``, ``sweep``, ``report``, ``disturbance`` (the preset's name) and
+    ``overrides`` (the job's). An unresolvable interpolation or a missing value raises
+    OmegaConf's error."""
     container = plain_config(cfg)
     if "hydra" in cfg:
         hydra_node = OmegaConf.to_container(cfg.hydra, resolve=False)
-    else:
-        from hydra.core.hydra_config import HydraConfig
-
+    else:  # the task function's config: Hydra keeps its node aside
         hydra_node = (OmegaConf.to_container(HydraConfig.get(), resolve=False)
                       if HydraConfig.initialized() else {})
     choices = (hydra_node.get("runtime") or {}).get("choices") or {}
@@ -71,14 +68,9 @@ def experiment_from_container(container: dict, choices: dict, overrides: Sequenc
     Hydra runtime ``choices`` and the job's override strings: the path of the batched sweeper,
     which applies a sweep's scalar overrides to plain dicts instead of re-composing."""
     experiment = {k: container[k] for k in EXPERIMENT_KEYS + OPTIONAL_KEYS if k in container}
-    meta = {
-        "case": container.get("case"),
-        "store": container.get("store"),
-        "sweep": container.get("sweep"),
-        "report": container.get("report"),
-        "disturbance": choices.get("disturbance"),
-        "overrides": [o for o in overrides if not str(o).startswith(RUNNER_OVERRIDES)],
-    }
+    meta = {key: container.get(key) for key in ("case", "store", "sweep", "report")}
+    meta["disturbance"] = choices.get("disturbance")  # the preset's name
+    meta["overrides"] = [o for o in overrides if not str(o).startswith(RUNNER_OVERRIDES)]
     return experiment, meta
 
 
@@ -94,9 +86,7 @@ def plain_config(cfg: DictConfig, resolve: bool = True) -> dict:
 def hydra_context() -> Iterator[None]:
     """Hydra initialized on ``runner.conf`` (the compose API); restores the previous state."""
     register()
-    gh = GlobalHydra.instance()
-    if gh.is_initialized():  # e.g. inside a test that initialized Hydra itself
-        gh.clear()
+    GlobalHydra.instance().clear()  # e.g. inside a test that initialized Hydra itself
     with initialize_config_module(config_module=CONFIG_MODULE, version_base="1.3"):
         yield
 
@@ -114,26 +104,24 @@ _NOISE = (
 
 def _lines(text: str) -> list[str]:
     out: list[str] = []
-    pending: list[str] | None = None
+    items: list[str] | None = None  # the indented lines under a line ending in ':'
     for raw in text.splitlines():
         line = raw.strip()
+        if line.startswith("Config search path"):
+            break
         if not line or line.startswith(_NOISE):
-            if line.startswith("Config search path"):
-                break
             continue
         if line.startswith("In '") and "': " in line:  # "In 'config': Could not find ..."
             line = line.split("': ", 1)[1]
-        if pending is not None and raw.startswith(("\t", "    ")):
-            pending.append(line)
+        if items is not None and raw.startswith(("\t", "    ")):
+            items.append(line)
             continue
-        if pending is not None:
-            out[-1] += " " + ", ".join(pending)
-            pending = None
+        if items is not None:
+            out[-1] += " " + ", ".join(items)
         out.append(line)
-        if line.endswith(":"):
-            pending = []
-    if pending:
-        out[-1] += " " + ", ".join(pending)
+        items = [] if line.endswith(":") else None
+    if items:
+        out[-1] += " " + ", ".join(items)
     return out
 
 
@@ -168,34 +156,32 @@ _EXTRAS = {"ray": ("ray", "hydra-ray-launcher"),
            "joblib": ("cluster", "hydra-joblib-launcher")}
 
 
-def _hint(msg: str) -> str:
-    """What makes a missing config option visible: the extra that installs a launcher, or
-    the entry point of an installed plug-in law or plant whose config is not on the path."""
+def _hinted(msg: str) -> str:
+    """``msg`` with what makes a missing config option visible: the extra that installs a
+    launcher, or the entry point of an installed plug-in law or plant whose config is not found."""
     m = _MISSING_OPTION.search(msg)
     if m is None:
-        return ""
+        return msg
     group, name = m.groups()
     if group == "launcher" and name in _EXTRAS:
         extra, dists = _EXTRAS[name]
-        return (f" The {name} launcher comes with the optional extra: pip install "
+        return (f"{msg} The {name} launcher comes with the optional extra: pip install "
                 f"'nhstab[{extra}]' ({dists}).")
     if group in ("controller", "plant"):
         from nhstab.registry import plugins
 
         p = plugins(group).get(name)
-        if p is not None:
-            return (f" The {p.label} is installed, but no {group}/{name}.yaml is on the "
+        if p is not None:  # the plug-in, not the other options, is news
+            msg = msg.split(" Available options", 1)[0]
+            return (f"{msg} The {p.label} is installed, but no {group}/{name}.yaml is on the "
                     f"search path: list its configs under {PLUGIN_CONFIGS} (docs/plugins.md), "
                     f"or pass --config-dir DIR (DIR/{group}/{name}.yaml).")
-    return ""
+    return msg
 
 
 def bad_input(msg: str, prog: str = "nhstab-run") -> int:
     """Print bad input as one line ``prog: error: msg`` on stderr; return its exit code, 2."""
-    hint = _hint(msg)
-    if hint and " is installed, but " in hint:  # the plug-in, not the other options, is news
-        msg = msg.split(" Available options", 1)[0]
-    print(error_line(prog, msg + hint), file=sys.stderr, flush=True)
+    print(error_line(prog, _hinted(msg)), file=sys.stderr, flush=True)
     return 2
 
 
@@ -244,12 +230,7 @@ def parse_setting(text: str) -> tuple[str, Any]:
     (``tag(log, interval(a, b))`` sets ``log``), ``range(a, b[, step])`` -> ``{"kind":
     "range", "values": [...]}`` (Hydra's range: ``b`` excluded), ``choice(...)`` or
     ``a,b,c`` -> ``{"kind": "choice", "values": [...]}``; any other value stays as parsed.
-
-    Raises
-    ------
-    hydra.errors.HydraException
-        If ``text`` is not an override (one of :data:`COMPOSE_ERRORS`).
-    """
+    Raises Hydra's HydraException (one of :data:`COMPOSE_ERRORS`) if ``text`` is not one."""
     from hydra.core.override_parser.overrides_parser import OverridesParser
     from hydra.core.override_parser.types import ChoiceSweep, IntervalSweep, RangeSweep
 

@@ -1,12 +1,6 @@
 """Expanding a ``-m`` sweep into jobs (docs/architecture.md, "Sweeps"): the one place that
-reads a sweep's overrides.
-
-:class:`Expander` parses them with Hydra's own parser (the basic sweeper's syntax and job
-order), composes each distinct combination of config-group choices once and sets the swept
-scalar values on plain copies, each distinct value checked once on the typed config. On the
-per-job path with Hydra's basic launcher, :class:`JobConfigs` gives each job the config Hydra
-would compose, composing once per combination of config-group choices.
-"""
+reads a sweep's overrides (:class:`Expander`), and each job's config as Hydra's basic launcher
+composes it on the per-job path (:class:`JobConfigs`)."""
 
 from __future__ import annotations
 
@@ -82,9 +76,8 @@ def depends(key: str, referenced: set[str]) -> bool:
 def is_value_override(ov: Override, groups: set[str]) -> bool:
     """Whether Hydra applies ``ov`` to the composed config after its defaults list (its
     ``Overrides`` split: not a config group, or a dict value) rather than choosing configs."""
-    if ov.is_hydra_override() or ov.package is not None:
-        return False
-    return isinstance(ov.value(), dict) or ov.key_or_group not in groups
+    return (not ov.is_hydra_override() and ov.package is None
+            and (isinstance(ov.value(), dict) or ov.key_or_group not in groups))
 
 
 @dataclass
@@ -99,14 +92,17 @@ class _Axis:
 
 
 class Expander:
-    """Expand a sweep's overrides into plain jobs (see the module docstring), on Hydra's
-    config ``loader``; ``compose(overrides)`` composes one config with its ``hydra`` node (None
-    when only :meth:`job_overrides` is needed). A composition is kept by its overrides, so
-    :meth:`first_config` and :meth:`expand` of one sweep compose its first combination once.
-    """
+    """Expand a sweep's overrides into plain jobs: parsed with Hydra's own parser (the basic
+    sweeper's syntax and job order), each distinct combination of config-group choices composed
+    once, the swept scalar values set on plain copies, each distinct value checked once on the
+    typed config. ``loader``: Hydra's config loader; ``compose(overrides)`` composes one config
+    with its ``hydra`` node (None when only :meth:`job_overrides` is needed). A composition is
+    kept by its overrides, so :meth:`first_config` and :meth:`expand` of one sweep compose its
+    first combination once."""
 
     def __init__(self, loader, compose: Callable[[list[str]], DictConfig] | None):
         self.loader, self.compose = loader, compose
+        self.parser = OverridesParser.create(config_loader=loader)
         self._composed: dict[tuple[str, ...], DictConfig] = {}
 
     def _compose(self, overrides: list[str]) -> DictConfig:
@@ -118,45 +114,31 @@ class Expander:
     def axes(self, arguments: Sequence[str], params: Sequence[str] = ()) -> list[_Axis]:
         """One axis per key: ``params`` (``hydra.sweeper.params``) first, then ``arguments``,
         a later key replacing an earlier one (the basic sweeper's ``split_arguments``)."""
-        parser = OverridesParser.create(config_loader=self.loader)
-        parsed: dict[str, Override] = {}  # a key set again keeps its first place
-        for ov in parser.parse_overrides(list(params) + list(arguments)):
-            parsed[ov.get_key_element()] = ov
+        parsed = {ov.get_key_element(): ov  # a key set again keeps its first place
+                  for ov in self.parser.parse_overrides([*params, *arguments])}
         groups = group_names(self.loader, {ov.key_or_group for ov in parsed.values()})
         axes = []
         for key, ov in parsed.items():
-            is_group = ov.key_or_group in groups or ov.is_hydra_override()
-            value = not is_group and ov.package is None
-            if ov.is_sweep_override():
-                if ov.is_hydra_override():  # Hydra's own message (ConfigLoaderImpl)
-                    raise HydraException("Sweeping over Hydra's configuration is not "
-                                         f"supported : '{ov.input_line}'")
-                if not ov.is_discrete_sweep():
-                    raise HydraException(
-                        f"{key}: a sweep enumerates choice, range and glob sweeps only, not "
-                        f"{ov.value_type.name}")
-                if ov.is_delete():
-                    raise HydraException(f"{key}: a deletion cannot be swept")
-                strings = [f"{key}={v}" for v in ov.sweep_string_iterator()]
-                if not strings:
-                    raise HydraException(f"{ov.input_line}: the sweep selects no value")
-                values = [convert_value(v) for v in ov.sweep_iterator()]
-                axes.append(_Axis(ov.key_or_group, is_group, strings, values,
-                                  ov.is_add() or ov.is_force_add(), value))
-            else:
+            value = is_value_override(ov, groups)  # a sweep's value is a sweep, never a dict
+            if not ov.is_sweep_override():
                 axes.append(_Axis(key, True, [f"{key}={ov.get_value_element_as_str()}"], [None],
-                                  value=is_value_override(ov, groups),
-                                  hydra=ov.is_hydra_override()))
+                                  value=value, hydra=ov.is_hydra_override()))
+                continue
+            if ov.is_hydra_override():  # Hydra's own message (ConfigLoaderImpl)
+                raise HydraException("Sweeping over Hydra's configuration is not "
+                                     f"supported : '{ov.input_line}'")
+            if not ov.is_discrete_sweep():
+                raise HydraException(f"{key}: a sweep enumerates choice, range and glob sweeps "
+                                     f"only, not {ov.value_type.name}")
+            if ov.is_delete():
+                raise HydraException(f"{key}: a deletion cannot be swept")
+            strings = [f"{key}={v}" for v in ov.sweep_string_iterator()]
+            if not strings:
+                raise HydraException(f"{ov.input_line}: the sweep selects no value")
+            axes.append(_Axis(ov.key_or_group, ov.key_or_group in groups, strings,
+                              [convert_value(v) for v in ov.sweep_iterator()],
+                              ov.is_add() or ov.is_force_add(), value))
         return axes
-
-    @staticmethod
-    def _order_matters(axes: list[_Axis]) -> bool:
-        """Whether a swept value key is, contains or lies inside another value override's key
-        (``a.b={x:1},{x:2} a.b.y=3``): Hydra applies value overrides in command-line order, so
-        such a sweep's jobs are each composed by Hydra in full."""
-        keys = [a.key for a in axes if a.value]
-        return any(depends(a.key, set(keys) - {a.key}) for a in axes
-                   if a.value and not a.compose)
 
     def job_overrides(self, arguments: Sequence[str], params: Sequence[str] = ()
                       ) -> list[list[str]]:
@@ -164,25 +146,36 @@ class Expander:
         return [list(c) for c in itertools.product(*(a.strings
                                                      for a in self.axes(arguments, params)))]
 
-    def first_config(self, arguments: Sequence[str], params: Sequence[str] = ()
-                     ) -> DictConfig:
+    def _sweep(self, arguments: Sequence[str], params: Sequence[str]
+               ) -> tuple[list[_Axis], list[int], list[int], DictConfig]:
+        """The axes, the indices of those applied at composition and of the others (set on
+        plain copies), and the first combination's config; the primary config's own
+        ``hydra.sweeper.params`` are read from it when ``params`` is empty."""
+        axes = self.axes(arguments, params)
+        # a swept value key that is, contains or lies inside another value override's key
+        # (a.b={x:1},{x:2} a.b.y=3): Hydra applies value overrides in command-line order, so
+        # such a sweep's jobs are each composed by Hydra in full
+        keys = {a.key for a in axes if a.value}
+        whole = any(depends(a.key, keys - {a.key}) for a in axes if a.value and not a.compose)
+        comp = [i for i, a in enumerate(axes) if a.compose or whole]
+        scal = [i for i, a in enumerate(axes) if not (a.compose or whole)]
+        cfg = self._compose([axes[i].strings[0] for i in comp])
+        swept = cfg.hydra.sweeper.get("params") or {}
+        if swept and not params:  # the config's own sweep: expand again with it
+            return self._sweep(arguments, [f"{k}={v}" for k, v in swept.items()])
+        return axes, comp, scal, cfg
+
+    def first_config(self, arguments: Sequence[str]) -> DictConfig:
         """The sweep's first job's config as Hydra composes it, composing only what
         :meth:`expand` composes for it (kept for it); the first swept values are applied to a
-        copy with Hydra's own function. ``hydra.sweeper.params`` are read as :meth:`expand`
-        reads them."""
-        axes = self.axes(arguments, params)
-        whole = self._order_matters(axes)
-        cfg = self._compose([a.strings[0] for a in axes if a.compose or whole])
-        swept = cfg.hydra.sweeper.get("params") or {}
-        if swept and not params:
-            return self.first_config(arguments, [f"{k}={v}" for k, v in swept.items()])
-        scalar = [a.strings[0] for a in axes if not (a.compose or whole)]
+        copy with Hydra's own function."""
+        axes, _, scal, cfg = self._sweep(arguments, ())
+        scalar = [axes[i].strings[0] for i in scal]
         if not scalar:
             return cfg
-        parser = OverridesParser.create(config_loader=self.loader)
         job = copy.deepcopy(cfg)
-        apply_value_overrides(job, parser.parse_overrides(scalar))
-        _set_task(job, parser.parse_overrides([a.strings[0] for a in axes]))
+        apply_value_overrides(job, self.parser.parse_overrides(scalar))
+        _set_task(job, self.parser.parse_overrides([a.strings[0] for a in axes]))
         return job
 
     @staticmethod
@@ -211,21 +204,13 @@ class Expander:
         """Every job, in the basic sweeper's order, and the first composed config. When the
         primary config sets ``hydra.sweeper.params``, they are read from it and expanded
         too (``params`` given here take their place)."""
-        axes = self.axes(arguments, params)
-        whole = self._order_matters(axes)
-        comp = [i for i, a in enumerate(axes) if a.compose or whole]
-        scal = [i for i, a in enumerate(axes) if not (a.compose or whole)]
+        axes, comp, scal, first = self._sweep(arguments, params)
         composed: dict[tuple, tuple] = {}
         jobs: list[Job] = []
-        first: DictConfig | None = None
         for combo in itertools.product(*(range(len(a.strings)) for a in axes)):
             ckey = tuple(combo[i] for i in comp)
             if ckey not in composed:
                 cfg = self._compose([axes[i].strings[combo[i]] for i in comp])
-                if first is None and not params:
-                    swept = cfg.hydra.sweeper.get("params") or {}
-                    if swept:  # the config's own sweep: expand again with it
-                        return self.expand(arguments, [f"{k}={v}" for k, v in swept.items()])
                 referenced = _interpolated_keys(plain_config(cfg, resolve=False), set())
                 self._check_values(cfg, [axes[i] for i in scal])
                 # a dict value is merged into the composed node (Hydra's merge=True)
@@ -233,7 +218,6 @@ class Expander:
                            or any(isinstance(v, dict) for v in axes[i].values) for i in scal)
                 choices = OmegaConf.to_container(cfg.hydra.runtime.choices, resolve=False)
                 composed[ckey] = (cfg, None if slow else plain_config(cfg), choices)
-                first = first if first is not None else cfg
             cfg, plain, choices = composed[ckey]
             if plain is not None:
                 container = dict(plain)  # copy on write: only the dicts on a swept path
@@ -245,27 +229,22 @@ class Expander:
                     OmegaConf.update(job, axes[i].key, axes[i].values[combo[i]], merge=True,
                                      force_add=True)
                 container = plain_config(job)
-            overrides = [axes[i].strings[combo[i]] for i in range(len(axes))]
+            overrides = [a.strings[c] for a, c in zip(axes, combo, strict=True)]
             # the job's own overrides (Hydra's hydra.overrides.task): not the hydra.* ones
-            exp, meta = experiment_from_container(
-                container, choices, [o for o, a in zip(overrides, axes, strict=True)
-                                     if not a.hydra])
+            task = [o for o, a in zip(overrides, axes, strict=True) if not a.hydra]
+            exp, meta = experiment_from_container(container, choices, task)
             jobs.append(Job(exp, meta, overrides))
         return jobs, first
 
 
 class JobConfigs:
     """Each job's config exactly as Hydra's basic launcher composes it
-    (``loader.load_sweep_config(master, overrides)``: ``master`` is the sweep's primary config).
-
-    Hydra composes a job in two steps: the defaults list, which only config-group and
-    ``hydra.*`` overrides change, then the value overrides applied in order
-    (``ConfigLoaderImpl``). The first step is done once per distinct tuple of composition
-    overrides, the second on a copy for each job with Hydra's own function; interpolations
-    resolve against the job's values. A value override the copy refuses is composed again by
-    Hydra itself, which then says what is wrong (or composes a group only its search path
-    knows right).
-    """
+    (``loader.load_sweep_config(master, overrides)``, ``master`` the sweep's primary config),
+    in Hydra's two steps (``ConfigLoaderImpl``): the defaults list, which only config-group and
+    ``hydra.*`` overrides change, once per distinct tuple of them; then on a copy for each job
+    the value overrides in order, by Hydra's own function (interpolations resolve against the
+    job's values). A value override the copy refuses is composed again by Hydra itself, which
+    then says what is wrong (or composes a group only its search path knows right)."""
 
     def __init__(self, loader, master: DictConfig):
         self.loader, self.master = loader, master
@@ -311,11 +290,10 @@ def launch_jobs(launcher, loader, master: DictConfig
 
     if not is_basic_launcher(launcher):
         def launch(jobs: Sequence[Sequence[str]], numbers: Sequence[int]) -> list:
-            out, lo = [], 0
-            for hi in range(1, len(numbers) + 1):
-                if hi == len(numbers) or numbers[hi] != numbers[hi - 1] + 1:
-                    out += launcher.launch(jobs[lo:hi], initial_job_idx=numbers[lo])
-                    lo = hi
+            out = []  # one launch per run of consecutive numbers (numbers[i] - i is constant)
+            for _, run in itertools.groupby(range(len(numbers)), lambda i: numbers[i] - i):
+                idx = list(run)
+                out += launcher.launch(jobs[idx[0]:idx[-1] + 1], initial_job_idx=numbers[idx[0]])
             return out
 
         return launch

@@ -21,18 +21,9 @@ from nhstab.simulate import ADAPTIVE_METHODS
 from nhstab.store import EXPERIMENT_KEYS, OPTIONAL_KEYS, run_ids
 from nhstab.uncertainty import PHYSICAL, input_channels, perturb, plant_params, unit_vector
 
+from . import sections
 from ._memo import Memo
 from .schema import ConfigError, MetricsConfig, check_component, check_section
-from .sections import (
-    INPUT_KEYS,
-    check_belief,
-    check_disturbance,
-    check_ic,
-    check_sim,
-    check_sim_values,
-    check_uncertainty,
-    ic_values,
-)
 
 __all__ = [
     "EXPERIMENT_KEYS", "Experiment", "normalize_experiment", "normalize_many", "experiment_id",
@@ -89,19 +80,6 @@ class Experiment(Mapping):
 
 
 # Parsing: a plain dict -> Experiment
-def _check_keys(experiment: Any) -> None:
-    if not isinstance(experiment, dict):
-        raise ConfigError(f"experiment = {experiment!r}: expected a dict")
-    unknown = sorted(set(experiment) - set(EXPERIMENT_KEYS) - set(OPTIONAL_KEYS))
-    missing = [k for k in EXPERIMENT_KEYS if k not in experiment]
-    if unknown:
-        raise ConfigError(
-            f"experiment: unknown key(s) {', '.join(unknown)} (an experiment has exactly "
-            f"{', '.join(EXPERIMENT_KEYS)}; metadata such as case or store goes beside it)")
-    if missing:
-        raise ConfigError(f"experiment: missing key(s) {', '.join(missing)}")
-
-
 def _shared_lists(source: dict, out: dict, memo: Memo) -> dict:
     """``out`` (the parsed ``source`` section) with each list equal to the one parsed before
     from the same source list object replaced by that object: a sweep's swept section (its
@@ -119,7 +97,16 @@ def _normalized(experiment: Any, memo: Memo) -> Experiment:
     parsed section object (the jobs of a sweep share every section but the swept ones)."""
     if type(experiment) is Experiment:
         return experiment
-    _check_keys(experiment)
+    if not isinstance(experiment, dict):
+        raise ConfigError(f"experiment = {experiment!r}: expected a dict")
+    unknown = sorted(set(experiment) - set(EXPERIMENT_KEYS) - set(OPTIONAL_KEYS))
+    missing = [k for k in EXPERIMENT_KEYS if k not in experiment]
+    if unknown:
+        raise ConfigError(
+            f"experiment: unknown key(s) {', '.join(unknown)} (an experiment has exactly "
+            f"{', '.join(EXPERIMENT_KEYS)}; metadata such as case or store goes beside it)")
+    if missing:
+        raise ConfigError(f"experiment: missing key(s) {', '.join(missing)}")
     fidelity = experiment["fidelity"]
     if fidelity not in FIDELITIES:
         raise ConfigError(f"fidelity = {fidelity!r}: expected one of {', '.join(FIDELITIES)}")
@@ -131,13 +118,14 @@ def _normalized(experiment: Any, memo: Memo) -> Experiment:
     plant_cls, plant = section("plant", lambda v: check_component("plant", v, Plant))
     ctrl_cls, controller = section("controller",
                                    lambda v: check_component("controller", v, Controller))
-    sim = section("sim", lambda v: check_sim(v, fidelity, plant_cls), fidelity, plant_cls)
-    disturbance = section("disturbance", check_disturbance)
-    ic = section("ic", lambda v: _shared_lists(v, check_ic(v, fidelity), memo), fidelity)
+    sim = section("sim", lambda v: sections.check_sim(v, fidelity, plant_cls), fidelity, plant_cls)
+    disturbance = section("disturbance", sections.check_disturbance)
+    ic = section("ic", lambda v: _shared_lists(v, sections.check_ic(v, fidelity), memo), fidelity)
     metrics = section("metrics", lambda v: check_section("metrics", v, MetricsConfig))
+    belief = sections.check_belief(experiment.get("belief"), plant, plant_cls, fidelity)
+    uncertainty = sections.check_uncertainty(experiment.get("uncertainty"), fidelity)
     return Experiment(plant_cls, ctrl_cls, fidelity, plant, controller, disturbance, ic, sim,
-                      metrics, check_belief(experiment.get("belief"), plant, plant_cls, fidelity),
-                      check_uncertainty(experiment.get("uncertainty"), fidelity))
+                      metrics, belief, uncertainty)
 
 
 def normalize_experiment(experiment: Any) -> Experiment:
@@ -234,13 +222,11 @@ def realize(exp: Experiment, nominal=None) -> Realized:
     physical parameters."""
     plant, unc, cls = exp.plant, exp.uncertainty, exp.plant_cls
     belief = exp.belief or plant
-    if unc is None:
-        return Realized(plant, belief)
-    gains = None
-    if "input_gain" in unc["perturb"]:  # every channel the loop applies, 1 + delta * u_i
+    perturbed, gains = unc["perturb"] if unc else (), None  # uncertainty=none: nothing
+    if "input_gain" in perturbed:  # every channel the loop applies, 1 + delta * u_i
         unit = unit_vector(unc["seed"], len(exp.channels), "input_gain")
         gains = tuple((1.0 + unc["delta"] * unit).tolist())
-    if "plant" not in unc["perturb"]:
+    if "plant" not in perturbed:
         return Realized(plant, belief, gains)
     base = nominal() if nominal is not None else _make(cls, plant)
     names = PHYSICAL.get(cls.name)
@@ -289,13 +275,13 @@ def run_kwargs(batch: list[Prepared]) -> dict:
 
 #: the sim keys that are not batch-wide ``simulate`` keywords: per run (:func:`run_kwargs`),
 #: or part of the batch key on their own
-_NOT_BATCH_WIDE = ("noise_seed", *INPUT_KEYS, "trajectory_dtype")
+_NOT_BATCH_WIDE = ("noise_seed", *sections.INPUT_KEYS, "trajectory_dtype")
 
 
 def _sim_kwargs(sim: dict, metrics: dict) -> tuple[dict, str]:
     """The ``simulate`` keywords of a run and their JSON (part of its batch key), after the
     range checks (:func:`runner.sections.check_sim_values`)."""
-    check_sim_values(sim, metrics)
+    sections.check_sim_values(sim, metrics)
     kwargs = {k: v for k, v in sim.items() if k not in _NOT_BATCH_WIDE}
     kwargs.update(eps_rel=metrics["eps_rel"], eps_abs=metrics["eps_abs"])
     return kwargs, json.dumps(kwargs, sort_keys=True)
@@ -318,69 +304,59 @@ def _pack(controller: Controller, disturbance: nhstab.Disturbance) -> np.ndarray
         return controller.pack(disturbance)
 
 
-def _preparer():
-    """:func:`prepare` of ``(experiment, run id or None)``, remembering what it built from each
-    section object."""
-    memo, norm, ids = Memo(), Memo(), {}  # built objects, parsed sections, run_ids'
+def _prepare(experiment: Any, rid: str | None, memo: Memo, ids: dict) -> Prepared:
+    """:func:`prepare` of an experiment (``rid``: its run id, or None); ``memo`` remembers what
+    was parsed and built from each section object, ``ids`` is :func:`run_ids`' memo."""
+    exp = experiment if type(experiment) is Experiment else _normalized(experiment, memo)
+    if rid is None:
+        rid = run_ids([exp.config], ids)[0]
+    ps, cs, ds, fid = exp.plant, exp.controller, exp.disturbance, exp.fidelity
+    ctrl_cls, c_where = exp.controller_cls, f"controller ({cs['_target_']})"
 
-    def prepare_one(experiment: Any, rid: str | None = None) -> Prepared:
-        exp = experiment if type(experiment) is Experiment else _normalized(experiment, norm)
-        if rid is None:
-            rid = run_ids([exp.config], ids)[0]
-        ps, cs, ds, fid = exp.plant, exp.controller, exp.disturbance, exp.fidelity
-        ctrl_cls, c_where = exp.controller_cls, f"controller ({cs['_target_']})"
+    def configured():  # the configured plant, shared by the runs that name it
+        return memo.once("plant", (ps,), lambda: _make(exp.plant_cls, ps))
 
-        def configured():  # the configured plant, shared by the runs that name it
-            return memo.once("plant", (ps,), lambda: _make(exp.plant_cls, ps))
-
-        real = realize(exp, configured)  # a draw lies around the configured plant
-        if real.reason is not None:
-            raise Rejected(exp, f"is not a valid plant: {real.reason}", real)
-        # a random draw's plant is its own; the belief (a draw's: the configured plant) shared
-        plant = configured() if real.plant is ps else _make(exp.plant_cls, real.plant)
-        bs = real.belief
-        belief = None if bs == real.plant else configured() if bs is ps else memo.once(
-            "belief", (bs,), lambda: _make(exp.plant_cls, bs, "belief"))
-        controller = memo.once("controller", (cs,), lambda: _build(
-            c_where, ctrl_cls.from_config, {k: v for k, v in cs.items() if k != "_target_"}))
-        disturbance = memo.once("disturbance", (ds,), lambda: _build(
-            "disturbance (terms)", nhstab.Disturbance.from_config, ds))
-        model = memo.once(("model", fid), (plant, belief), lambda: _build(
-            f"belief ({ps['_target_']})", nhstab.Model, plant, fid, belief=belief))
-        sim, metrics = exp.sim, exp.metrics
-        kwargs, text = memo.once("sim_kwargs", (sim, metrics), lambda: _sim_kwargs(sim, metrics))
-        if sim["method"] in ADAPTIVE_METHODS and (controller.discrete or any(sim["noise_std"])):
-            raise ConfigError(
-                f"sim.method = {sim['method']!r} (adaptive) needs a law without discrete state"
-                f" and no measurement noise; controller {ctrl_cls.name} / sim.noise_std ="
-                f" {sim['noise_std']!r} do not qualify")
-        ics = exp.ic
-        try:
-            ic, x0 = memo.once("ic", (ics, model), lambda: _initial(ics, model))
-        except ConfigError as exc:
-            if real.plant == ps:
-                raise
-            # the drawn plant's chart cannot take the case's IC: the draw's fault, not the law's
-            raise Rejected(exp, f"cannot start from the IC: {exc}", real) from None
-        packed = memo.once("pack", (controller, disturbance),
-                           lambda: _build(c_where, _pack, controller, disturbance))
-        key = (fid, exp.plant_cls, ctrl_cls, controller.n_state, len(packed),
-               controller.n_work, text, exp.trajectory_dtype)
-        drawn = real.input_gain  # the loop applies sim.input_gain times the drawn gains
-        gains = sim["input_gain"] if drawn is None else [
-            c * d for c, d in zip(sim["input_gain"], drawn, strict=True)]
-        return Prepared(experiment=exp, run_id=rid, model=model, controller=controller,
-                        disturbance=disturbance, ic=ic.copy(), x0=np.array(x0, copy=True),
-                        sim_kwargs=dict(kwargs), noise_seed=sim["noise_seed"], batch_key=key,
-                        realized=real, input_gain=tuple(gains),
-                        input_bias=tuple(sim["input_bias"]))
-
-    return prepare_one
-
-
-def _initial(ics: dict, model: nhstab.Model) -> tuple[np.ndarray, np.ndarray]:
-    ic = ic_values(ics)
-    return ic, _build(f"ic ({ics['kind']})", model.initial_state, ic, ics["mapping"])
+    real = realize(exp, configured)  # a draw lies around the configured plant
+    if real.reason is not None:
+        raise Rejected(exp, f"is not a valid plant: {real.reason}", real)
+    # a random draw's plant is its own; the belief (a draw's: the configured plant) shared
+    plant = configured() if real.plant is ps else _make(exp.plant_cls, real.plant)
+    bs = real.belief
+    belief = None if bs == real.plant else configured() if bs is ps else memo.once(
+        "belief", (bs,), lambda: _make(exp.plant_cls, bs, "belief"))
+    controller = memo.once("controller", (cs,), lambda: _build(
+        c_where, ctrl_cls.from_config, {k: v for k, v in cs.items() if k != "_target_"}))
+    disturbance = memo.once("disturbance", (ds,), lambda: _build(
+        "disturbance (terms)", nhstab.Disturbance.from_config, ds))
+    model = memo.once(("model", fid), (plant, belief), lambda: _build(
+        f"belief ({ps['_target_']})", nhstab.Model, plant, fid, belief=belief))
+    sim, metrics = exp.sim, exp.metrics
+    kwargs, text = memo.once("sim_kwargs", (sim, metrics), lambda: _sim_kwargs(sim, metrics))
+    if sim["method"] in ADAPTIVE_METHODS and (controller.discrete or any(sim["noise_std"])):
+        raise ConfigError(
+            f"sim.method = {sim['method']!r} (adaptive) needs a law without discrete state"
+            f" and no measurement noise; controller {ctrl_cls.name} / sim.noise_std ="
+            f" {sim['noise_std']!r} do not qualify")
+    ic = memo.once("ic", (exp.ic,), lambda: sections.ic_values(exp.ic))
+    try:
+        x0 = memo.once("x0", (exp.ic, model), lambda: _build(
+            f"ic ({exp.ic['kind']})", model.initial_state, ic, exp.ic["mapping"]))
+    except ConfigError as exc:
+        if real.plant == ps:
+            raise
+        # the drawn plant's chart cannot take the case's IC: the draw's fault, not the law's
+        raise Rejected(exp, f"cannot start from the IC: {exc}", real) from None
+    packed = memo.once("pack", (controller, disturbance),
+                       lambda: _build(c_where, _pack, controller, disturbance))
+    key = (fid, exp.plant_cls, ctrl_cls, controller.n_state, len(packed),
+           controller.n_work, text, exp.trajectory_dtype)
+    drawn = real.input_gain  # the loop applies sim.input_gain times the drawn gains
+    gains = sim["input_gain"] if drawn is None else [
+        c * d for c, d in zip(sim["input_gain"], drawn, strict=True)]
+    return Prepared(experiment=exp, run_id=rid, model=model, controller=controller,
+                    disturbance=disturbance, ic=ic.copy(), x0=np.array(x0, copy=True),
+                    sim_kwargs=dict(kwargs), noise_seed=sim["noise_seed"], batch_key=key,
+                    realized=real, input_gain=tuple(gains), input_bias=tuple(sim["input_bias"]))
 
 
 def prepare(experiment: Any) -> Prepared:
@@ -388,7 +364,7 @@ def prepare(experiment: Any) -> Prepared:
     :class:`ConfigError` for bad structure (:func:`normalize_experiment`) or a bad value (a
     non-positive mass, step or horizon, singular PPR parameters, an IC outside the chart
     domain, ...), naming the key and the value."""
-    return _preparer()(experiment)
+    return _prepare(experiment, None, Memo(), {})
 
 
 def prepare_many(experiments: Sequence[Any], ids: Sequence[str] | None = None
@@ -399,7 +375,7 @@ def prepare_many(experiments: Sequence[Any], ids: Sequence[str] | None = None
     drawn plant built per run. ``ids``: the experiments' run ids, if computed already."""
     if ids is not None and len(ids) != len(experiments):
         raise ValueError(f"ids: {len(ids)} run ids for {len(experiments)} experiments")
-    one = _preparer()
+    memo, ids_memo = Memo(), {}
     pairs = zip(experiments, [None] * len(experiments) if ids is None else ids, strict=True)
     # any exception: the caller records it as the run's failure
-    return _each(lambda pair: one(*pair), list(pairs), Exception)
+    return _each(lambda pair: _prepare(*pair, memo, ids_memo), list(pairs), Exception)

@@ -1,13 +1,10 @@
-"""The schema of ``nhstab-run``'s config, and the same checks on plain dicts
-(docs/configs.md, "What is checked, and when").
-
-:func:`register` stores the dataclasses below in Hydra's ConfigStore (each fixed-shape group's
-YAML names its schema, ``- sim_schema``); :func:`check_section` applies them to plain dicts
-without an OmegaConf pass (which costs ~1.5 ms a job), coercing as OmegaConf does, so both
-give the same run id.
-``plant`` and ``controller`` are checked against the nhstab dataclass their ``_target_`` names
-(:func:`check_component`): no second registry of plants or laws, nor of their keys.
-"""
+"""The schema of ``nhstab-run``'s config, and the same checks on plain dicts (docs/configs.md,
+"What is checked, and when"). :func:`register` stores the dataclasses below in Hydra's
+ConfigStore (each fixed-shape group's YAML names its schema, ``- sim_schema``);
+:func:`check_section` applies them to plain dicts without an OmegaConf pass (which costs ~1.5
+ms a job), coercing as OmegaConf does, so both give the same run id. ``plant`` and
+``controller`` are checked against the nhstab dataclass their ``_target_`` names
+(:func:`check_component`): no second registry of plants or laws, nor of their keys."""
 
 import dataclasses
 import functools
@@ -16,6 +13,8 @@ import types
 import typing
 from dataclasses import dataclass, field
 from typing import Any
+
+from nhstab.store.segments import INT_MAX, INT_MIN
 
 from . import DEFAULT_STORE
 
@@ -242,8 +241,6 @@ def _integer(path: str, value: Any) -> int:
 
 def _in_int_range(path: str, value: int) -> int:
     """``value`` if the results store can hold it (a 64-bit signed integer)."""
-    from nhstab.store.segments import INT_MAX, INT_MIN
-
     if not INT_MIN <= value <= INT_MAX:
         raise ConfigError(f"{path} = {value!r}: out of range (integers must lie in "
                           f"{INT_MIN}..{INT_MAX}, 64-bit)")
