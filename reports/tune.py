@@ -33,14 +33,13 @@ def trials_frame(table: pd.DataFrame) -> pd.DataFrame:
     return g[["state", "feasible", *keep]].first().assign(runs=g.size()).reset_index()
 
 
-def _points(ax, d: pd.DataFrame, x, y, best: Sequence[int], objectives: Sequence[str],
-            params: Sequence[str], groups: dict, gid: str, size: float = 14) -> None:
-    """The trials ``d`` as one scatter collection ``gid`` (best red, feasible blue, infeasible
-    grey); each point's title goes to ``groups[gid]`` (:func:`_with_titles`)."""
-    colors = [_BEST if t in best else (_FEASIBLE if f else _INFEASIBLE)
-              for t, f in zip(d["trial"], d["feasible"], strict=True)]
+def _points(ax, d: pd.DataFrame, x, y, groups: dict, gid: str, size: float = 14) -> None:
+    """The trials ``d`` as one scatter collection ``gid`` (``best`` red, feasible blue,
+    infeasible grey); their ``title`` goes to ``groups[gid]`` (:func:`_with_titles`)."""
+    colors = [_BEST if b else (_FEASIBLE if f else _INFEASIBLE)
+              for b, f in zip(d["best"], d["feasible"], strict=True)]
     ax.scatter(x, y, s=size, c=colors, linewidths=0).set_gid(gid)
-    groups[gid] = [_title_of(r, objectives, params) for _, r in d.iterrows()]
+    groups[gid] = list(d["title"])
 
 
 def _with_titles(svg: str, groups: Mapping[str, Sequence[str]]) -> str:
@@ -74,18 +73,15 @@ def _title_of(row, objectives: Sequence[str], params: Sequence[str]) -> str:
     return f"trial {int(row['trial'])} ({feas}): {vals}; {ps}"
 
 
-def history_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Sequence[str],
-                   best: Sequence[int]) -> str:
-    """Each objective against the trial number (feasible blue, infeasible grey, best red) and,
-    for one objective, the best feasible value so far."""
-    done = trials[trials["state"] == "COMPLETE"]
+def history_figure(done: pd.DataFrame, objectives: Sequence[str]) -> str:
+    """Each objective of the completed trials against the trial number (feasible blue,
+    infeasible grey, best red) and, for one objective, the best feasible value so far."""
     with P.style():
         fig, axs = P.grid_figure(len(objectives), 1, height=0.6 + 1.9 * len(objectives))
         groups = {}
         for i, (ax, o) in enumerate(zip(axs, objectives, strict=True)):
             d = done[np.isfinite(done[f"value_{o}"].astype(float))]
-            _points(ax, d, d["trial"], d[f"value_{o}"].astype(float), best, objectives, params,
-                    groups, f"hist{i}")
+            _points(ax, d, d["trial"], d[f"value_{o}"].astype(float), groups, f"hist{i}")
             if len(objectives) == 1:
                 feas = done[done["feasible"].astype(bool)].sort_values("trial")
                 if len(feas):
@@ -101,11 +97,9 @@ def history_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Sequ
         return _with_titles(P.to_svg(fig), groups)
 
 
-def pareto_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Sequence[str],
-                  best: Sequence[int]) -> str:
-    """The objectives pairwise (2 objectives: one panel; 3: three), feasible trials blue,
-    infeasible grey, the Pareto set red; hover a point for its trial."""
-    done = trials[trials["state"] == "COMPLETE"]
+def pareto_figure(done: pd.DataFrame, objectives: Sequence[str]) -> str:
+    """The objectives of the completed trials pairwise (2 objectives: one panel; 3: three),
+    feasible trials blue, infeasible grey, the Pareto set red; hover a point for its trial."""
     pairs = [(a, b) for i, a in enumerate(objectives) for b in objectives[i + 1:]]
     with P.style():
         fig, axs = P.panel_grid(len(pairs), height=3.0 if len(pairs) > 1 else 3.6)
@@ -113,10 +107,8 @@ def pareto_figure(trials: pd.DataFrame, objectives: Sequence[str], params: Seque
         for i, (ax, (a, b)) in enumerate(zip(axs, pairs, strict=True)):
             x, y = done[f"value_{a}"].astype(float), done[f"value_{b}"].astype(float)
             ok = np.isfinite(x) & np.isfinite(y)
-            d = done[ok].assign(_best=done[ok]["trial"].isin(list(best)))
-            d = d.sort_values("_best", kind="stable")  # the Pareto set drawn on top
-            _points(ax, d, d[f"value_{a}"], d[f"value_{b}"], best, objectives, params, groups,
-                    f"pareto{i}", size=16)
+            d = done[ok].sort_values("best", kind="stable")  # the Pareto set drawn on top
+            _points(ax, d, d[f"value_{a}"], d[f"value_{b}"], groups, f"pareto{i}", size=16)
             ax.set(xlabel=a, ylabel=b)
             P.axes_title(ax, f"{P.panel_letter(i)} {b} vs {a}")
         return _with_titles(P.to_svg(fig), groups)
@@ -153,19 +145,22 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
     ``gains``: trial -> gains file; ``importances``: objective -> {parameter: importance};
     ``shown``: (label, run id) of the trajectories drawn; ``settings``: (name, text) rows."""
     trials = trials_frame(table)
+    done = trials[trials["state"] == "COMPLETE"]  # with what the figures' points show
+    done = done.assign(best=done["trial"].isin(list(best)),
+                       title=[_title_of(r, objectives, params) for _, r in done.iterrows()])
     figs = Figures()
     sections = []
     if len(trials):
         sections.append(Section("history", "Optimization history", note=(
             "Each objective per trial; blue feasible, grey infeasible (a constraint not met), "
             "red the best trial or the Pareto set. Rest the pointer on a point for its trial."),
-            figures=[figs.make(history_figure(trials, objectives, params, best),
+            figures=[figs.make(history_figure(done, objectives),
                                "Objectives against the trial number")]))
     if len(objectives) > 1 and len(trials):
         sections.append(Section("pareto", "Pareto front", note=(
             "Objectives pairwise; red: the feasible Pareto set (no feasible trial is better in "
             "every objective). Rest the pointer on a point for its trial and gains."),
-            figures=[figs.make(pareto_figure(trials, objectives, params, best),
+            figures=[figs.make(pareto_figure(done, objectives),
                                "Pareto front, objectives pairwise")]))
     imp = {o: v for o, v in importances.items() if v}
     sec = Section("importance", "Parameter importances", note=(
@@ -193,7 +188,6 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
     values = [f"value_{o}" for o in objectives]
     best_rows = trials[trials["trial"].isin(list(best))].copy()
     best_rows["gains"] = [Path(gains.get(int(t), "")).name for t in best_rows["trial"]]
-    done = trials[trials["state"] == "COMPLETE"]
     top = done.sort_values([values[0], "trial"]).head(20) if len(done) else done
     constraints = [c for c in trials.columns if c.startswith("constraint_")]
     ids = list(dict.fromkeys(table["run_id"]))[:2000] if len(table) else [r for _, r in shown]
