@@ -70,14 +70,14 @@ def bench_optuna_floor(tmp: Path, trials: int, batch: int) -> dict:
     import optuna
 
     from runner.studies import tune
-    from runner.studies.tune import _journal
+    from runner.studies.tune import _loop
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     spec = tune.load_spec("asmc_fl_1_surface_fixed", ["tune.study=bench", f"tune.trials={trials}",
                                                       f"tune.batch={batch}"])
-    storage, _ = _journal._storage(spec, str(tmp / "results"))
+    storage, _ = _loop._storage(spec, str(tmp / "results"))
     told = optuna.load_study(study_name="bench", storage=storage).get_trials(deepcopy=False)
-    study = optuna.create_study(sampler=_journal._sampler(spec))
+    study = optuna.create_study(sampler=_loop._sampler(spec))
     dists = {p.key: p.distribution() for p in spec.params}
     ask_s = tell_s = 0.0
     per_batch = []  # ms per ask in each batch: the cost grows with the study

@@ -22,7 +22,7 @@ from runner_util import NHSTAB, NHSTAB_RUN, env, finish, start  # noqa: E402
 from nhstab.store import Store  # noqa: E402
 from runner.cli import run as cli_run  # noqa: E402
 from runner.studies import tune  # noqa: E402
-from runner.studies.tune import _journal, _loop, _spec  # noqa: E402
+from runner.studies.tune import _loop, _spec  # noqa: E402
 
 #: a short asmc_fl_1 (the case's IC, 10 s): every trial is one quick run
 QUICK = ["case=asmc_fl_1", "sim.horizon=10"]
@@ -361,7 +361,7 @@ def test_several_objectives_over_a_set_of_ics_give_a_pareto_set(tmp_path):
     assert t0["value_final_norm"].iloc[0] == worst  # max = the worst case over the ICs
     study = _study(tmp_path)
     spec = tune.load_spec(str(preset))
-    assert isinstance(_journal._sampler(spec), optuna.samplers.NSGAIISampler)
+    assert isinstance(_loop._sampler(spec), optuna.samplers.NSGAIISampler)
     pareto = sorted(t.number for t in study.best_trials)
     files = sorted(p.name for p in (tmp_path / "out" / "gains").iterdir())
     assert files == sorted(f"study_t{n}.yaml" for n in pareto)
@@ -415,7 +415,7 @@ def test_trials_of_a_killed_process_are_asked_again(tmp_path):
     spec = tune.load_spec(str(preset))
     (tmp_path / "results").mkdir()
     Store(tmp_path / "results")
-    study, _ = _journal._open_study(spec, str(tmp_path / "results"))
+    study, _ = _loop._open_study(spec, str(tmp_path / "results"))
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
     t = study.ask({p.key: p.distribution() for p in spec.params})
@@ -531,8 +531,8 @@ def test_a_journal_lock_left_by_a_killed_process_is_taken_over(tmp_path):
         "import optuna\n"
         "from runner.studies import tune\n"
         "spec = tune.load_spec(sys.argv[1])\n"
-        "from runner.studies.tune import _journal\n"
-        "storage, _ = _journal._storage(spec, 'results')\n"
+        "from runner.studies.tune import _loop\n"
+        "storage, _ = _loop._storage(spec, 'results')\n"
         "real = builtins.open\n"
         "def append(path, mode='r', *a, **k):\n"
         "    if str(path).endswith('journal.log') and os.path.islink(str(path) + '.lock'):\n"

@@ -4,8 +4,8 @@ where it lives, how it resumes). Every ask-batch of ``tune.batch`` trials x ICs 
 never a penalty on an objective.
 
 The package, by concern: :mod:`._spec` (the settings, a trial's experiments, the objectives
-and constraints), :mod:`._journal` (the journal and the study table), :mod:`._loop` (ask, run,
-tell), :mod:`._outputs` (gains files, the shown runs, the report); the command line is here.
+and constraints), :mod:`._loop` (the journal and the study table; ask, run, tell),
+:mod:`._outputs` (gains files, the shown runs, the report); the command line is here.
 """
 
 from __future__ import annotations
@@ -13,8 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ._journal import journal_backend, trial_table
-from ._loop import ORPHAN_AFTER_S, best_text, run_study
+from ._loop import ORPHAN_AFTER_S, best_text, journal_backend, run_study, trial_table
 from ._outputs import len_over, write_outputs
 from ._spec import (
     TuneError,
@@ -70,8 +69,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
         spec = load_spec(args.preset, args.overrides)
         with deferred_interrupts():
             res = run_study(args.store, spec)
-            out = write_outputs(args.store, spec, res, args.out or f"./tune/{spec.name}",
-                                command, report=not args.no_report)
+            out = write_outputs(spec, res, args.out or f"./tune/{spec.name}", command,
+                                report=not args.no_report)
     tot = {k: sum(b[k] for b in res["batches"])
            for k in ("trials", "runs", "ran", "seconds", "ask_s", "tell_s", "own_s")}
     if n_t := tot["trials"]:

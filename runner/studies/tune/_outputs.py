@@ -11,8 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from ._journal import trial_table
-from ._loop import _runs_of, best_trials
+from ._loop import _runs_of, best_trials, trial_table
 from ._spec import Base, TuneSpec, _set, trial_experiments
 
 
@@ -40,12 +39,9 @@ def write_gains(out_dir: Path, spec: TuneSpec, base: Base, trial) -> Path:
         f"gains={name}{(' ' + over) if over else ''}",
     ]
     for k, v in ctrl.items():
-        if k == "_target_":
-            continue
         if isinstance(v, dict):
-            lines.append(f"{k}:")
-            lines += [f"  {kk}: {_yaml_value(vv)}" for kk, vv in v.items()]
-        else:
+            lines += [f"{k}:", *(f"  {kk}: {_yaml_value(vv)}" for kk, vv in v.items())]
+        elif k != "_target_":
             lines.append(f"{k}: {_yaml_value(v)}")
     return write_page(out_dir / "gains" / f"{name}.yaml", "\n".join(lines) + "\n")
 
@@ -66,21 +62,20 @@ def importances(study, spec: TuneSpec) -> dict[str, dict[str, float]]:
         return {}
     out = {}
     done = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
-    for i, o in enumerate(spec.objectives):
-        if sum(math.isfinite(t.values[i]) for t in done) < 2:
-            continue
-        try:
-            with warnings.catch_warnings():  # only here, not for the rest of the process
-                # PED-ANOVA says it rates importance for low values: what minimized
-                # objectives are
-                warnings.filterwarnings("ignore", message="PedAnovaImportanceEvaluator "
-                                        "computes", category=UserWarning)
+    with warnings.catch_warnings():  # only here, not for the rest of the process
+        # PED-ANOVA says it rates importance for low values: what minimized objectives are
+        warnings.filterwarnings("ignore", message="PedAnovaImportanceEvaluator computes",
+                                category=UserWarning)
+        for i, o in enumerate(spec.objectives):
+            if sum(math.isfinite(t.values[i]) for t in done) < 2:
+                continue
+            try:
                 imp = optuna.importance.get_param_importances(
                     study, target=lambda t, i=i: t.values[i] if math.isfinite(t.values[i])
                     else math.nan)
-        except (ValueError, RuntimeError, ZeroDivisionError):
-            continue
-        out[o] = {k: float(v) for k, v in imp.items() if math.isfinite(v)}
+            except (ValueError, RuntimeError, ZeroDivisionError):
+                continue
+            out[o] = {k: float(v) for k, v in imp.items() if math.isfinite(v)}
     return out
 
 
@@ -112,20 +107,18 @@ def shown_runs(store, spec: TuneSpec, table, bases: Sequence[Base], best: list, 
     return [(label, rid) for rid, label in shown.items()]
 
 
-def write_outputs(store_root: str, spec: TuneSpec, res: dict, out_dir: str | Path,
-                  command: str, report: bool = True) -> dict:
+def write_outputs(spec: TuneSpec, res: dict, out_dir: str | Path, command: str,
+                  report: bool = True) -> dict:
     """Gains files of the best trial or the Pareto set, and (``report``) the HTML report."""
     import reports.tune
-    from nhstab.store import Store
 
-    store = Store(store_root)
     out = Path(out_dir)
-    study, bases = res["study"], res["bases"]
+    store, study, bases = res["store"], res["study"], res["bases"]
     best = best_trials(study, spec)
     gains = [(t.number, write_gains(out, spec, bases[0], t)) for t in best]
     if not report:
         return {"best": best, "gains": gains, "report": None}
-    table = trial_table(store_root, spec.name)
+    table = trial_table(store.root, spec.name)
     shown = shown_runs(store, spec, table, bases, best, res["sweep_id"])
     html = reports.tune.build_tune_report(
         store, table, objectives=list(spec.objectives), params=[p.column for p in spec.params],
