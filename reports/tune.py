@@ -148,43 +148,39 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
     done = trials[trials["state"] == "COMPLETE"]  # with what the figures' points show
     done = done.assign(best=done["trial"].isin(list(best)),
                        title=[_title_of(r, objectives, params) for _, r in done.iterrows()])
-    figs = Figures()
-    sections = []
+    figs, sections = Figures(), []
+
+    def section(sid: str, title: str, note: str, svg: str | None, caption: str,
+                skipped: str = "") -> None:
+        """The section ``sid`` of the figure ``svg``, or of the line ``skipped`` if None."""
+        sections.append(Section(sid, title, note=note, skipped=[] if svg else [skipped],
+                                figures=[figs.make(svg, caption)] if svg else []))
+
     if len(trials):
-        sections.append(Section("history", "Optimization history", note=(
-            "Each objective per trial; blue feasible, grey infeasible (a constraint not met), "
-            "red the best trial or the Pareto set. Rest the pointer on a point for its trial."),
-            figures=[figs.make(history_figure(done, objectives),
-                               "Objectives against the trial number")]))
+        section("history", "Optimization history", "Each objective per trial; blue feasible, "
+                "grey infeasible (a constraint not met), red the best trial or the Pareto set. "
+                "Rest the pointer on a point for its trial.", history_figure(done, objectives),
+                "Objectives against the trial number")
     if len(objectives) > 1 and len(trials):
-        sections.append(Section("pareto", "Pareto front", note=(
-            "Objectives pairwise; red: the feasible Pareto set (no feasible trial is better in "
-            "every objective). Rest the pointer on a point for its trial and gains."),
-            figures=[figs.make(pareto_figure(done, objectives),
-                               "Pareto front, objectives pairwise")]))
+        section("pareto", "Pareto front", "Objectives pairwise; red: the feasible Pareto set (no "
+                "feasible trial is better in every objective). Rest the pointer on a point for "
+                "its trial and gains.", pareto_figure(done, objectives),
+                "Pareto front, objectives pairwise")
     imp = {o: v for o, v in importances.items() if v}
-    sec = Section("importance", "Parameter importances", note=(
-        "Optuna's own (optuna.importance.get_param_importances, its default evaluator) on the "
-        "completed trials, per objective."))
-    if imp:
-        sec.figures.append(figs.make(importance_figure(imp), "Parameter importances"))
-    else:
-        sec.skipped.append("Not available: fewer than two tuned parameters or completed "
-                           "trials with finite objective values.")
-    sections.append(sec)
-    sec = Section("trajectories", "Trajectories of the best trials", note=(
-        "Each shown trial at the IC where its first objective is worst, beside the "
-        "experiment's own gains (the thesis's, for a thesis case) from the same IC; read from "
-        "the store."))
+    section("importance", "Parameter importances",
+            "Optuna's own (optuna.importance.get_param_importances, its default evaluator) on "
+            "the completed trials, per objective.", importance_figure(imp) if imp else None,
+            "Parameter importances", "Not available: fewer than two tuned parameters or "
+            "completed trials with finite objective values.")
     trajs = [(label, t) for label, rid in shown if (t := run_trajectory(store, rid)) is not None]
-    if trajs:
-        channels = [c for c in ("norm_inf", "x5", "v1", "v2", "force_x", "force_y")
-                    if c == "norm_inf" or any(P.has_channel(t, c) for _, t in trajs)]
-        sec.figures.append(figs.make(figures.overlay_figure(trajs, channels),
-                                     "Best trials beside the experiment's own gains"))
-    else:
-        sec.skipped.append("No trajectory stored for the shown trials (no feasible trial).")
-    sections.append(sec)
+    channels = [c for c in ("norm_inf", "x5", "v1", "v2", "force_x", "force_y")
+                if c == "norm_inf" or any(P.has_channel(t, c) for _, t in trajs)]
+    section("trajectories", "Trajectories of the best trials", "Each shown trial at the IC "
+            "where its first objective is worst, beside the experiment's own gains (the "
+            "thesis's, for a thesis case) from the same IC; read from the store.",
+            figures.overlay_figure(trajs, channels) if trajs else None,
+            "Best trials beside the experiment's own gains",
+            "No trajectory stored for the shown trials (no feasible trial).")
     values = [f"value_{o}" for o in objectives]
     best_rows = trials[trials["trial"].isin(list(best))].copy()
     best_rows["gains"] = [Path(gains.get(int(t), "")).name for t in best_rows["trial"]]
