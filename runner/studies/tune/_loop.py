@@ -1,7 +1,6 @@
-"""A tuning study's life (:mod:`runner.studies.tune`): where it lives, Optuna's journal (or an
-RDB) beside the store and the study table ``<store>/tune/<study>/trials/*.parquet``; and the
-loop: ask a batch of trials, run their experiments in one run_and_store call, tell Optuna the
-scores, write the study table."""
+"""A tuning study's storage and loop (:mod:`runner.studies.tune`): Optuna's journal (or an
+RDB) and the study table ``<store>/tune/<study>/trials/*.parquet``; ask a batch of trials, run
+their experiments in one run_and_store call, tell Optuna the scores, write the table."""
 
 from __future__ import annotations
 
