@@ -213,11 +213,10 @@ def _evaluate_batch(study, spec: TuneSpec, store, bases, trials: list, sweep_id:
     exps, metas = [e for es, _ in made for e in es], [m for _, ms in made for m in ms]
     t_run = time.perf_counter()
     out = run_and_store(store, exps, metas, sweep_id=sweep_id)
-    if out.busy:
-        missing, _ = store.wait_for(out.busy, timeout=spec.wait_timeout)
-        if missing:
-            raise TuneError(f"tune.wait_timeout = {spec.wait_timeout:g}: {len(missing)} run(s) "
-                            "held by another process are still not stored")
+    missing, _ = store.wait_for(out.busy, timeout=spec.wait_timeout)  # none busy: at once
+    if missing:
+        raise TuneError(f"tune.wait_timeout = {spec.wait_timeout:g}: {len(missing)} run(s) "
+                        "held by another process are still not stored")
     sim_s = time.perf_counter() - t_run
     all_ids += out.run_ids
     runs = _batch_records(store, out)
