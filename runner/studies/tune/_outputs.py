@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -54,8 +55,6 @@ def len_over(spec: TuneSpec) -> int:
 def importances(study, spec: TuneSpec) -> dict[str, dict[str, float]]:
     """Optuna's parameter importances per objective (its default evaluator), on the completed
     trials; an objective it cannot rate (too few trials, one parameter value) is left out."""
-    import warnings
-
     import optuna
 
     if len(spec.params) < 2:

@@ -5,6 +5,7 @@ objectives and constraints its runs are scored by (docs/tuning.md; :mod:`runner.
 from __future__ import annotations
 
 import copy
+import itertools
 import math
 import re
 from collections.abc import Mapping, Sequence
@@ -14,6 +15,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import pandas as pd
+
+import nhstab
 
 from ...schema import ConfigError
 
@@ -222,8 +225,6 @@ def _param(key: str, value: Any) -> Param:
 
 
 def _constraint(text: Any) -> Constraint:
-    import nhstab
-
     if text == "settled":
         return Constraint("settled", "settled")
     m = _CONSTRAINT.match(str(text))
@@ -256,7 +257,6 @@ def _listed(value: Any) -> Any:
 
 
 def _validate(s: dict, experiment: list[str], default_name: str) -> TuneSpec:
-    import nhstab
     import nhstab.store
 
     name = s.get("study") or default_name
@@ -344,8 +344,6 @@ def compose_bases(spec: TuneSpec) -> list[Base]:
     """The experiment composed once, one :class:`Base` per combination of ``over``, checked:
     every key exists, and the law accepts each end of every range (a gain that must be > 0
     with interval(-1, 5) stops here, naming the key and value, before anything runs)."""
-    import itertools
-
     from ...compose import compose_container, hydra_context
     from ...experiment import prepare
 
