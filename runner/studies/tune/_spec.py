@@ -18,7 +18,7 @@ import pandas as pd
 
 import nhstab
 
-from ...schema import ConfigError
+from ...schema import TUNE_PRESETS, ConfigError
 
 #: the settings of a study (``tune.<name>`` on the command line)
 SETTINGS = ("study", "params", "over", "objectives", "aggregate", "constraints", "trials",
@@ -118,8 +118,6 @@ class TuneSpec:
 
 
 def _presets_dir() -> Path:
-    from ...schema import TUNE_PRESETS
-
     return Path(__file__).resolve().parents[2] / "conf" / TUNE_PRESETS  # runner/conf/tune
 
 
