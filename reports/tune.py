@@ -17,13 +17,12 @@ from . import figures
 from .page import Figures, Section, env, load_runs, render_provenance, run_trajectory, write_page
 from .tables import frame_table
 
-__all__ = ["build_tune_report", "history_figure", "pareto_figure", "importance_figure",
-           "trials_frame"]
+__all__ = ["build_tune_report", "importance_figure"]
 
 _FEASIBLE, _INFEASIBLE, _BEST = "#1f77b4", "#bbbbbb", "#d62728"
 
 
-def trials_frame(table: pd.DataFrame) -> pd.DataFrame:
+def _trials_frame(table: pd.DataFrame) -> pd.DataFrame:
     """One row per trial (the study table has one per trial x IC): trial, state, feasible,
     the objective values, the parameter and constraint columns, the number of runs."""
     if table.empty:
@@ -73,7 +72,7 @@ def _title_of(row, objectives: Sequence[str], params: Sequence[str]) -> str:
     return f"trial {int(row['trial'])} ({feas}): {vals}; {ps}"
 
 
-def history_figure(done: pd.DataFrame, objectives: Sequence[str]) -> str:
+def _history_figure(done: pd.DataFrame, objectives: Sequence[str]) -> str:
     """Each objective of the completed trials against the trial number (feasible blue,
     infeasible grey, best red) and, for one objective, the best feasible value so far."""
     with P.style():
@@ -97,7 +96,7 @@ def history_figure(done: pd.DataFrame, objectives: Sequence[str]) -> str:
         return _with_titles(P.to_svg(fig), groups)
 
 
-def pareto_figure(done: pd.DataFrame, objectives: Sequence[str]) -> str:
+def _pareto_figure(done: pd.DataFrame, objectives: Sequence[str]) -> str:
     """The objectives of the completed trials pairwise (2 objectives: one panel; 3: three),
     feasible trials blue, infeasible grey, the Pareto set red; hover a point for its trial."""
     pairs = [(a, b) for i, a in enumerate(objectives) for b in objectives[i + 1:]]
@@ -144,7 +143,7 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
     ``objectives``, ``params`` its ``param_*`` columns); ``best``: the best or Pareto trials;
     ``gains``: trial -> gains file; ``importances``: objective -> {parameter: importance};
     ``shown``: (label, run id) of the trajectories drawn; ``settings``: (name, text) rows."""
-    trials = trials_frame(table)
+    trials = _trials_frame(table)
     done = trials[trials["state"] == "COMPLETE"]  # with what the figures' points show
     done = done.assign(best=done["trial"].isin(list(best)),
                        title=[_title_of(r, objectives, params) for _, r in done.iterrows()])
@@ -159,12 +158,12 @@ def build_tune_report(store, table: pd.DataFrame, *, objectives: Sequence[str],
     if len(trials):
         section("history", "Optimization history", "Each objective per trial; blue feasible, "
                 "grey infeasible (a constraint not met), red the best trial or the Pareto set. "
-                "Rest the pointer on a point for its trial.", history_figure(done, objectives),
+                "Rest the pointer on a point for its trial.", _history_figure(done, objectives),
                 "Objectives against the trial number")
     if len(objectives) > 1 and len(trials):
         section("pareto", "Pareto front", "Objectives pairwise; red: the feasible Pareto set (no "
                 "feasible trial is better in every objective). Rest the pointer on a point for "
-                "its trial and gains.", pareto_figure(done, objectives),
+                "its trial and gains.", _pareto_figure(done, objectives),
                 "Pareto front, objectives pairwise")
     imp = {o: v for o, v in importances.items() if v}
     section("importance", "Parameter importances",
