@@ -5,6 +5,7 @@ objectives and constraints its runs are scored by (docs/tuning.md; :mod:`runner.
 from __future__ import annotations
 
 import copy
+import itertools
 import math
 import re
 from collections.abc import Mapping, Sequence
@@ -15,7 +16,9 @@ from typing import Any, NamedTuple
 import numpy as np
 import pandas as pd
 
-from ...schema import ConfigError
+import nhstab
+
+from ...schema import TUNE_PRESETS, ConfigError
 
 #: the settings of a study (``tune.<name>`` on the command line)
 SETTINGS = ("study", "params", "over", "objectives", "aggregate", "constraints", "trials",
@@ -115,8 +118,6 @@ class TuneSpec:
 
 
 def _presets_dir() -> Path:
-    from ...schema import TUNE_PRESETS
-
     return Path(__file__).resolve().parents[2] / "conf" / TUNE_PRESETS  # runner/conf/tune
 
 
@@ -222,8 +223,6 @@ def _param(key: str, value: Any) -> Param:
 
 
 def _constraint(text: Any) -> Constraint:
-    import nhstab
-
     if text == "settled":
         return Constraint("settled", "settled")
     m = _CONSTRAINT.match(str(text))
@@ -256,7 +255,6 @@ def _listed(value: Any) -> Any:
 
 
 def _validate(s: dict, experiment: list[str], default_name: str) -> TuneSpec:
-    import nhstab
     import nhstab.store
 
     name = s.get("study") or default_name
@@ -344,8 +342,6 @@ def compose_bases(spec: TuneSpec) -> list[Base]:
     """The experiment composed once, one :class:`Base` per combination of ``over``, checked:
     every key exists, and the law accepts each end of every range (a gain that must be > 0
     with interval(-1, 5) stops here, naming the key and value, before anything runs)."""
-    import itertools
-
     from ...compose import compose_container, hydra_context
     from ...experiment import prepare
 
