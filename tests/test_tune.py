@@ -106,6 +106,7 @@ def test_an_empty_setting_is_an_empty_list(tmp_path):
     ("tune.sampler=cmaes", ["tune.sampler", "'cmaes'"]),
     ("tune.budget=3", ["tune.budget", "unknown setting"]),
     ("tune.over.ic.seed=interval(0,3)", ["tune.over.ic.seed", "range"]),
+    ("tune.over.ic.seed=range(0)", ["tune.over.ic.seed", "the range is empty"]),
     ("controller.k2=-2", ["experiment: controller", "k2", "-2"]),
 ])
 def test_bad_input_is_one_line_exit_2_and_stores_nothing(tmp_path, capsys, override, words):
@@ -120,6 +121,15 @@ def test_bad_input_is_one_line_exit_2_and_stores_nothing(tmp_path, capsys, overr
     results = tmp_path / "results"
     assert not results.exists() or Store(results).load_runs().empty
     assert not (tmp_path / "out").exists()
+
+
+def test_a_preset_whose_settings_are_not_a_mapping_is_one_line(tmp_path, capsys):
+    path = tmp_path / "study.yaml"
+    path.write_text(json.dumps({"experiment": list(QUICK), "tune": [1, 2]}))
+    assert cli_run(["tune", str(path), "--store", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("nhstab: error: tune = [1, 2]: expected a mapping") and \
+        err.count("\n") == 1, err
 
 
 def test_unknown_preset_names_the_presets(tmp_path, capsys):

@@ -164,7 +164,11 @@ def load_spec(preset: str, overrides: Sequence[str] = ()) -> TuneSpec:
     experiment = data.get("experiment") or []
     if not isinstance(experiment, list) or not all(isinstance(o, str) for o in experiment):
         raise TuneError(f"experiment = {experiment!r}: expected a list of Hydra overrides")
-    settings = dict(data.get("tune") or {})
+    settings = data.get("tune") or {}
+    if not isinstance(settings, Mapping):
+        raise TuneError(f"tune = {settings!r}: expected a mapping of the study's settings "
+                        f"({', '.join(SETTINGS)})")
+    settings = dict(settings)
     settings.update({k: _flatten("", settings.get(k) or {}) for k in ("params", "over")})
     experiment = [*experiment, *(ov for ov in overrides if not ov.startswith("tune."))]
     for ov in (ov for ov in overrides if ov.startswith("tune.")):
@@ -292,6 +296,8 @@ def _validate(s: dict, experiment: list[str], default_name: str) -> TuneSpec:
             raise TuneError(f"tune.over.{key}: expected an experiment key outside controller "
                             "(e.g. ic.seed)")
         over[key] = tuple(r["values"])
+        if not over[key]:
+            raise TuneError(f"tune.over.{key} = {value!r}: the range is empty")
     sampler = s.get("sampler", "auto")
     if sampler not in SAMPLERS:
         raise TuneError(f"tune.sampler = {sampler!r}: expected one of {', '.join(SAMPLERS)}")
