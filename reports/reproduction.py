@@ -36,9 +36,9 @@ from .robustness import (
 from .sweep_figures import STATUS_OUTCOME
 from .tables import format_value, key_metrics
 
-__all__ = ["COLUMNS", "KEY_COLUMNS", "VERDICTS", "JUDGED", "ADDED_LAWS", "SAME_IC", "verdict",
-           "passes", "reproduction_table", "verdict_counts", "summary_lines", "ROBUSTNESS_COLUMNS",
-           "ROBUSTNESS_CSV", "robustness_claims", "robustness_lines"]
+__all__ = ["COLUMNS", "KEY_COLUMNS", "ROW_KEY", "VERDICTS", "JUDGED", "ADDED_LAWS", "SAME_IC",
+           "verdict", "passes", "reproduction_table", "verdict_counts", "summary_lines",
+           "ROBUSTNESS_COLUMNS", "ROBUSTNESS_CSV", "robustness_claims", "robustness_lines"]
 
 #: the columns a reader needs first (case, law, fidelity, IC mapping, claim, measurement,
 #: verdict), then what tells rows apart and why; then every other measurement
@@ -201,7 +201,7 @@ def _note(row: Mapping) -> str:
 
 
 #: what tells the table's rows apart
-_ROW_KEY = ("case", "controller", "fidelity", "ic_mapping", "adaptation")
+ROW_KEY = ("case", "controller", "fidelity", "ic_mapping", "adaptation")
 #: columns the table derives (the rest come from the runs)
 _DERIVED = ("verdict", "counted", "note", NO_CLAIM_REASON)
 
@@ -228,10 +228,10 @@ def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
     df = runs[need].copy().reset_index(drop=True)
     df[NO_CLAIM_REASON] = (runs[NO_CLAIM_REASON].map(_text).to_numpy()
                            if NO_CLAIM_REASON in runs.columns else "")
-    keys = [tuple(map(_text, k)) for k in df[list(_ROW_KEY)].itertuples(index=False)]
+    keys = [tuple(map(_text, k)) for k in df[list(ROW_KEY)].itertuples(index=False)]
     if len(set(keys)) < len(keys):
         raise ValueError(
-            f"reproduction_table: two runs for one row ({', '.join(_ROW_KEY)})"
+            f"reproduction_table: two runs for one row ({', '.join(ROW_KEY)})"
             f" = {next(k for k in keys if keys.count(k) > 1)}: select one run per row")
     df["settled"] = [_flag(v) for v in df["settled"]]
     df["trivial_ic"] = [_flag(v) for v in df["trivial_ic"]]

@@ -145,20 +145,16 @@ def _compose_jobs(jobs: list[list[str]]) -> list[tuple[dict, dict]]:
     return out
 
 
-def _role(exp: dict, meta: dict) -> tuple:
-    """(case, law, adaptation, fidelity, mapping) of a normalized experiment."""
-    from ..execute import metadata_columns
-
-    ctrl = exp["controller"]
-    return (metadata_columns(meta)["case"], str(ctrl.get("_target_", "")),
-            str(ctrl.get("adaptation", "")), exp["fidelity"], exp["ic"]["mapping"])
-
-
-def _merge_same_ic(roles, x0s):
+def _merge_same_ic(prepared: list, metas: list[dict]) -> tuple[list[int], set[int]]:
     """Drop the chart jobs at ``thesis``/``chained`` whose chained state equals the positional
     one (same case, law and adaptation) and mark those positional jobs as standing for both.
 
     Returns the kept indices and the set of kept indices that stand for both mappings."""
+    from ..execute import metadata_columns
+
+    roles = [(metadata_columns(meta)["case"], str(e["controller"].get("_target_", "")),
+              str(e["controller"].get("adaptation", "")), e["fidelity"], e["ic"]["mapping"])
+             for e, meta in zip((p.experiment for p in prepared), metas, strict=True)]
     at = {r: i for i, r in enumerate(roles)}
     drop, both = set(), set()
     for i, (case, law, adapt, fid, mapping) in enumerate(roles):
@@ -166,7 +162,7 @@ def _merge_same_ic(roles, x0s):
         j = at.get((case, law, adapt, fid, "positional")) if chart else None
         if j is None:
             continue
-        a, b = np.asarray(x0s[i], dtype=float), np.asarray(x0s[j], dtype=float)
+        a, b = (np.asarray(prepared[k].x0, dtype=float) for k in (i, j))
         # equal up to rounding of the chart's arithmetic (notes §2/§3)
         if a.shape == b.shape and np.all(np.abs(a - b) <= 1e-12 * max(1.0, np.max(np.abs(b)))):
             drop.add(i)
@@ -200,9 +196,7 @@ def _run(store, jobs, sweep_id: str, command: str, rerun: bool, extra: Sequence[
     with hydra_context():
         pairs = _compose_jobs(jobs)
     prepared = [prepare(exp) for exp, _ in pairs]
-    keep, both = _merge_same_ic(
-        [_role(p.experiment, meta) for p, (_, meta) in zip(prepared, pairs, strict=True)],
-        [p.x0 for p in prepared])
+    keep, both = _merge_same_ic(prepared, [meta for _, meta in pairs])
     experiments = [pairs[i][0] for i in keep]
     metas = [pairs[i][1] for i in keep]
     reasons = [_no_claim_reason(e, m, extra) for e, m in zip(experiments, metas, strict=True)]
@@ -308,15 +302,14 @@ def _load(store, job_ids: list[str], metas: list[dict], reasons: list[str],
     return rows
 
 
-_KEY = ["case", "controller", "fidelity", "ic_mapping", "adaptation"]
-
-
 def _add_step_check(table: pd.DataFrame, half: pd.DataFrame, dt_half: float) -> pd.DataFrame:
     """Add ``settling_s_half_dt`` and ``delta_settling_s`` (half step minus full step; empty
     where either run did not settle) and ``verdict_half_dt``."""
-    h = half.set_index(_KEY)[["settling_s", "verdict"]].rename(
+    from reports.reproduction import ROW_KEY
+
+    h = half.set_index(list(ROW_KEY))[["settling_s", "verdict"]].rename(
         columns={"settling_s": "settling_s_half_dt", "verdict": "verdict_half_dt"})
-    merged = table.join(h, on=_KEY)
+    merged = table.join(h, on=list(ROW_KEY))
     merged["delta_settling_s"] = merged["settling_s_half_dt"] - merged["settling_s"]
     merged.attrs["dt_half"] = dt_half
     return merged

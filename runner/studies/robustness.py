@@ -309,10 +309,11 @@ class RobustnessResult(StudyResult):
     provenance: pd.DataFrame | None = None
 
 
-def _execute(store, rows: list[Row], sweep_id: str, options: Options, progress, counts: dict,
-             all_ids: list[str], keys: list[tuple]) -> tuple[list[str], dict, pd.DataFrame]:
+def _execute(store, rows: list[Row], options: Options, progress, result: RobustnessResult,
+             keys: list[tuple]) -> tuple[list[str], dict, pd.DataFrame]:
     """Plan (:func:`runner.sweep.plan_sweep`) and run (or find stored) one stage's runs
-    ``(row, level, seed)``: the run id of every job, and :func:`_outcomes`."""
+    ``(row, level, seed)``, counted into ``result``: the run id of every job, and
+    :func:`_outcomes`."""
     from ..execute import run_and_store
     from ..interrupts import Interrupted
     from ..sweep import Job, plan_sweep
@@ -323,13 +324,12 @@ def _execute(store, rows: list[Row], sweep_id: str, options: Options, progress, 
              for r, _, _ in keys]
     jobs = [Job(_draw(rows[r], level, seed), m, [])
             for (r, level, seed), m in zip(keys, metas, strict=True)]
-    p = plan_sweep(jobs, sweep_id)
-    all_ids += p.distinct
-    counts["skipped"] += len(p.skipped)
-    counts["planned"] += len(p.distinct)
-    counts["done"] += len(p.skipped)
+    p = plan_sweep(jobs, result.sweep_id)
+    result.run_ids += p.distinct
+    result.skipped += len(p.skipped)
     first = {rid: i for i, rid in reversed(list(enumerate(p.run_ids)))}  # each id's first job
     pending = [first[rid] for rid in p.todo]
+    done = len(result.run_ids) - len(pending)  # every earlier stage's runs, and those stored
     for lo in range(0, len(pending), options.chunk):
         part = pending[lo:lo + options.chunk]
         try:
@@ -337,13 +337,13 @@ def _execute(store, rows: list[Row], sweep_id: str, options: Options, progress, 
             # once; run_and_store takes them as they are)
             out = run_and_store(store, [p.experiments[i] for i in part],
                                 [metas[i] for i in part],
-                                sweep_id=sweep_id, rerun=options.rerun)
+                                sweep_id=result.sweep_id, rerun=options.rerun)
         except Interrupted:
-            raise Interrupted(store, list(dict.fromkeys(all_ids))) from None
-        counts["ran"] += len(out.ran)
-        counts["done"] += len(part)
+            raise Interrupted(store, list(dict.fromkeys(result.run_ids))) from None
+        result.ran += len(out.ran)
+        done += len(part)
         if progress is not None:
-            progress(counts["done"], counts["planned"])
+            progress(done, len(result.run_ids))
     return p.run_ids, *_outcomes(store, p.run_ids, options.horizon)
 
 
@@ -374,36 +374,33 @@ def run_study(store, options: Options = Options(), *, progress: Progress | None 
     t0 = time.perf_counter()
     store = store if isinstance(store, Store) else Store(store)
     rows, notes = plan(options, store.root)
-    sweep_id = study_sweep_id("robustness")
-    counts = {"ran": 0, "skipped": 0, "done": 0, "planned": 0}
-    all_ids: list[str] = []
-    stage = partial(_execute, store, rows, sweep_id, options, progress, counts, all_ids)
+    result = RobustnessResult("robustness", study_sweep_id("robustness"), notes=notes)
+    stage = partial(_execute, store, rows, options, progress, result)
     # stage 1: the nominal runs (δ = 0) and the deterministic disturbance levels
     keys1 = [(r, float(level), None) for r, row in enumerate(rows)
              for level in (options.alphas if row.family == DISTURBANCE else (0.0,))]
     ids1, status, prov1 = stage(keys1)
     # stage 2: the draws of the rows whose nominal run succeeds and that are not trivial
-    gated, keys2 = [], []
+    keys2 = []
     nominal = {k[0]: rid for k, rid in zip(keys1, ids1, strict=True) if k[1] == 0.0}
     for r, row in enumerate(rows):
         if row.family == DISTURBANCE:
             continue
         label = f"{row.family} {row.case} {row.law} {row.fidelity} {row.ic}"
         if row.trivial:
-            gated.append(f"{label}: trivial")
+            result.gated.append(f"{label}: trivial")
         elif not status[nominal[r]]["success"]:
-            gated.append(f"{label}: fails nominally")
+            result.gated.append(f"{label}: fails nominally")
         else:
             keys2 += [(r, float(level), options.seed + i) for level in options.deltas
                       if level != 0 for i in range(options.draws)]
     ids2, status2, prov2 = stage(keys2)
     status.update(status2)
     prov = pd.concat([prov1, prov2], ignore_index=True).drop_duplicates("run_id")
-    frame = _frame(rows, keys1 + keys2, ids1 + ids2, status)
-    result = RobustnessResult(
-        "robustness", sweep_id, list(dict.fromkeys(all_ids)), counts["ran"], counts["skipped"],
-        table=per_level_table(frame), notes=notes, runs=frame, gated=gated,
-        provenance=prov.reset_index(drop=True))
+    result.runs = _frame(rows, keys1 + keys2, ids1 + ids2, status)
+    result.run_ids = list(dict.fromkeys(result.run_ids))
+    result.table = per_level_table(result.runs)
+    result.provenance = prov.reset_index(drop=True)
     record_sweep(store, result, command=command, n_jobs=len(keys1) + len(keys2),
                  options={k: list(v) if isinstance(v, tuple) else v
                           for k, v in options.__dict__.items()})
