@@ -267,16 +267,12 @@ def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
     return df.loc[order, list(COLUMNS)].reset_index(drop=True)
 
 
-def _counted_rows(table: pd.DataFrame) -> pd.DataFrame:
-    return table[[_flag(v) for v in table["counted"]]]
-
-
 def verdict_counts(table: pd.DataFrame) -> pd.DataFrame:
     """Counts of each verdict among the counted rows (one per case) per fidelity.
 
     Rows: fidelities in order; columns: :data:`VERDICTS`.
     """
-    counted = _counted_rows(table)
+    counted = table[[_flag(v) for v in table["counted"]]]
     fids = [f for f in nhstab.FIDELITIES if (counted["fidelity"] == f).any()]
     return pd.crosstab(counted["fidelity"], counted["verdict"]).reindex(
         index=fids, columns=list(VERDICTS), fill_value=0).rename_axis(columns=None)
@@ -378,7 +374,7 @@ def summary_lines(table: pd.DataFrame) -> list[str]:
     one sentence per fidelity counting *cases* (the counted rows), naming the cases behind each
     verdict and what happened to runs that start at the origin; then the uncounted rows; then
     one per added law (distinct runs counted once)."""
-    counted = _counted_rows(table)
+    counted = table[[_flag(v) for v in table["counted"]]]
     lines = [_fidelity_line(fid, counted[counted["fidelity"] == fid])
              for fid in nhstab.FIDELITIES if (counted["fidelity"] == fid).any()]
     lines += _reference_lines(table)

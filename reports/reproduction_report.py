@@ -80,7 +80,7 @@ def _rms_error(traj: pd.DataFrame, ch: str, lo: float, hi: float) -> float:
 
 
 def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: Figures,
-                   max_points: int, cache: FigureCache) -> list[Section]:
+                   cache: FigureCache) -> list[Section]:
     """Per case: the thesis law at each fidelity — chained also from the chart IC, the IC of
     physical (dash-dot) — overlaid with sigma_process from the same IC (dashed): ‖x‖∞, x₅ and
     v₂; a chattering v₂ as envelope and mean with a zoomed inset; where two adaptations ran,
@@ -104,17 +104,16 @@ def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: Figures
         rows = by_id.loc[mine["run_id"]].reset_index(drop=True)
         rows["case"], rows["ic_mapping"] = case, mine["ic_mapping"].to_numpy()
         summary = table[table["case"] == case]
-        key = cache.key("case-section", str(case), summary, rows, max_points)
+        key = cache.key("case-section", str(case), summary, rows, MAX_POINTS)
         part = cache.get(key)
         if part is None:
-            part = _case_section(case, rows, summary, store, max_points)
+            part = _case_section(case, rows, summary, store)
             cache.put(key, part)
         sections.append(_replay(part, figs))
     return sections
 
 
-def _case_section(case, rows: pd.DataFrame, summary: pd.DataFrame, store,
-                  max_points: int) -> dict:
+def _case_section(case, rows: pd.DataFrame, summary: pd.DataFrame, store) -> dict:
     """One case's section (:func:`_case_sections`) from its runs and its table rows, as the
     cache keeps it: its figures' SVG, caption and thesis figure, not yet numbered."""
     sec = Section(f"case-{re.sub(r'[^A-Za-z0-9-]', '-', str(case))}", f"Case {case}")
@@ -124,8 +123,8 @@ def _case_section(case, rows: pd.DataFrame, summary: pd.DataFrame, store,
     groups = _curve_groups(_shown_rows(rows, law_rows, adapt), store, sec)
     sec.note = _case_note(law_rows, summary)
     if groups:
-        sec.figures += _overlay_figures(case, groups, several, max_points)
-    sec.figures += _estimate_figures(case, law_rows, adapt, store, max_points)
+        sec.figures += _overlay_figures(case, groups, several)
+    sec.figures += _estimate_figures(case, law_rows, adapt, store)
     return dataclasses.asdict(sec)
 
 
@@ -183,7 +182,7 @@ def _case_note(law_rows: pd.DataFrame, summary: pd.DataFrame) -> str:
     return note
 
 
-def _overlay_figures(case, groups: list[list], several: bool, max_points: int) -> list:
+def _overlay_figures(case, groups: list[list], several: bool) -> list:
     """The overlay of ‖x‖∞, x₅ and v₂, and a chattering v₂'s envelope figure."""
     pairs = [(_merged_label(g[0]) + (", leakage estimator" if several and g[0][0].get(
         "controller") not in ADDED_LAWS else ""), g[1]) for g in groups]
@@ -205,7 +204,7 @@ def _overlay_figures(case, groups: list[list], several: bool, max_points: int) -
                + " (x₁ … x₄ obey the same equations with and without w; every channel"
                " of every run is one nhstab report away.)")
     out = [_figure(F.overlay_figure(pairs, channels, styles=styles, band=bands,
-                                    max_points=max_points),
+                                    max_points=MAX_POINTS),
                    caption, ", ".join(r for r in refs if r) or None)]
     if chatter:
         out.append(_figure(
@@ -217,8 +216,7 @@ def _overlay_figures(case, groups: list[list], several: bool, max_points: int) -
     return out
 
 
-def _estimate_figures(case, law_rows: pd.DataFrame, adapt: pd.Series, store,
-                      max_points: int) -> list:
+def _estimate_figures(case, law_rows: pd.DataFrame, adapt: pd.Series, store) -> list:
     """Fig. 5.13: the estimates under each adaptation, at thesis fidelity (notes §4), where
     two adaptations ran."""
     est = law_rows[(law_rows["fidelity"] == "thesis") & (law_rows["ic_mapping"] != "chart")]
@@ -236,7 +234,7 @@ def _estimate_figures(case, law_rows: pd.DataFrame, adapt: pd.Series, store,
     rms = "; ".join(f"{lab.split(', ')[-1]}: " + ", ".join(
         f"{_rms_error(tr, f'd{i}', lo, t_end):.2g}" for i in (1, 2, 3)) for lab, tr in dp)
     return [_figure(
-        F.disturbance_figure(dp, max_points=max_points),
+        F.disturbance_figure(dp, max_points=MAX_POINTS),
         "Injected disturbances and their estimates at thesis fidelity under each"
         " estimator (leakage: causal, counted; oracle: the thesis's literal,"
         " non-causal error dynamics; technical notes §4). RMS of d̂ᵢ − dᵢ over"
@@ -273,7 +271,7 @@ def build_reproduction_report(store, table: pd.DataFrame, run_ids: Sequence[str]
     runs = load_runs(store, run_ids)
     figs = Figures()
     cache = FigureCache(figure_cache)
-    sections = _case_sections(runs, store, table, figs, MAX_POINTS, cache)
+    sections = _case_sections(runs, store, table, figs, cache)
     cache.prune()
     # the CSV's column order: the key columns first, so that they fit a laptop's width; the
     # rest scroll sideways inside the table's frame

@@ -188,9 +188,14 @@ class ReproduceResult(StudyResult):
 def _run(store, jobs, sweep_id: str, command: str, rerun: bool, extra: Sequence[str]):
     """Compose and validate every job (bad input, e.g. a non-positive step or an unknown key,
     stops reproduce before anything runs or is written, naming the key and value), merge the
-    same-IC jobs, run what is not stored, record the sweep; the rows."""
+    same-IC jobs, run what is not stored, record the sweep; the rows, one per job. Two jobs may
+    be one stored run (e.g. the σ-process from the origin for asmc_fl_2 and asmcbf_fl_1, both
+    free link with no disturbance): each row then carries its own job's case, claim and
+    disturbance label, not those recorded by the run's first writer."""
+    from reports.reproduction import NO_CLAIM_REASON, SAME_IC
+
     from ..compose import hydra_context
-    from ..execute import run_and_store
+    from ..execute import metadata_columns, run_and_store
     from ..experiment import prepare
 
     with hydra_context():
@@ -200,11 +205,16 @@ def _run(store, jobs, sweep_id: str, command: str, rerun: bool, extra: Sequence[
     experiments = [pairs[i][0] for i in keep]
     metas = [pairs[i][1] for i in keep]
     reasons = [_no_claim_reason(e, m, extra) for e, m in zip(experiments, metas, strict=True)]
-    same = [i in both for i in keep]
     out = run_and_store(store, experiments, metas, sweep_id=sweep_id, rerun=rerun)
     record_sweep(store, StudyResult("reproduce", sweep_id, list(out.run_ids), len(out.ran),
                                     len(out.stored)), command=command, n_jobs=len(experiments))
-    return out, _load(store, out.run_ids, metas, reasons, same)
+    runs = store.load_runs(run_ids=list(dict.fromkeys(out.run_ids))).set_index("run_id")
+    rows = runs.loc[list(out.run_ids)].reset_index()
+    for col in ("case", "claimed_settling_s", "claimed_surface_s", "trivial_ic", "disturbance"):
+        rows[col] = [metadata_columns(m)[col] for m in metas]
+    rows[NO_CLAIM_REASON] = reasons
+    rows.loc[[i in both for i in keep], "ic_mapping"] = SAME_IC
+    return out, rows
 
 
 def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: float = 20.0,
@@ -218,7 +228,7 @@ def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: 
     """
     import reports
     from nhstab.store import Store
-    from reports.reproduction import reproduction_table, summary_lines
+    from reports.reproduction import ROW_KEY, reproduction_table, summary_lines
     from reports.reproduction_files import write_table
 
     t0 = time.perf_counter()
@@ -236,7 +246,12 @@ def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: 
         half_ov = [*overrides, f"sim.dt={half!r}"]
         _, runs2 = _run(store, plan(fidelities, horizon, half_ov), sweep_id + "-half-dt",
                         command + " (half step)", rerun, half_ov)
-        table = _add_step_check(table, reproduction_table(runs2), half)
+        # settling_s_half_dt, verdict_half_dt and delta_settling_s (half step minus full
+        # step; empty where either run did not settle)
+        h = reproduction_table(runs2).set_index(list(ROW_KEY))[["settling_s", "verdict"]]
+        table = table.join(h.add_suffix("_half_dt"), on=list(ROW_KEY))
+        table["delta_settling_s"] = table["settling_s_half_dt"] - table["settling_s"]
+        table.attrs["dt_half"] = half
     claims, words, study = _robustness(store, fidelities, horizon, overrides, rerun, command,
                                        robustness_draws)
     out_path = Path(out_dir)
@@ -282,39 +297,6 @@ def _robustness(store, fidelities, horizon: float, overrides: Sequence[str], rer
     return claims, robustness_lines(claims), res
 
 
-def _load(store, job_ids: list[str], metas: list[dict], reasons: list[str],
-          same: list[bool]) -> pd.DataFrame:
-    """One row per job. Two jobs may be one stored run (e.g. the σ-process from the origin for
-    asmc_fl_2 and asmcbf_fl_1, both free link with no disturbance): each row then carries its
-    own job's case, claim and disturbance label, not those recorded by the run's first writer.
-    ``reasons``: why a job makes no claim (""); ``same``: the job stands for both mappings."""
-    from reports.reproduction import NO_CLAIM_REASON, SAME_IC
-
-    from ..execute import metadata_columns
-
-    ids = list(dict.fromkeys(job_ids))
-    runs = store.load_runs(run_ids=ids).set_index("run_id")
-    rows = runs.loc[list(job_ids)].reset_index()
-    for col in ("case", "claimed_settling_s", "claimed_surface_s", "trivial_ic", "disturbance"):
-        rows[col] = [metadata_columns(m)[col] for m in metas]
-    rows[NO_CLAIM_REASON] = reasons
-    rows.loc[same, "ic_mapping"] = SAME_IC
-    return rows
-
-
-def _add_step_check(table: pd.DataFrame, half: pd.DataFrame, dt_half: float) -> pd.DataFrame:
-    """Add ``settling_s_half_dt`` and ``delta_settling_s`` (half step minus full step; empty
-    where either run did not settle) and ``verdict_half_dt``."""
-    from reports.reproduction import ROW_KEY
-
-    h = half.set_index(list(ROW_KEY))[["settling_s", "verdict"]].rename(
-        columns={"settling_s": "settling_s_half_dt", "verdict": "verdict_half_dt"})
-    merged = table.join(h, on=list(ROW_KEY))
-    merged["delta_settling_s"] = merged["settling_s_half_dt"] - merged["settling_s"]
-    merged.attrs["dt_half"] = dt_half
-    return merged
-
-
 def add_parser(sub, parents) -> None:
     """The ``reproduce`` subcommand of ``nhstab`` (runner/cli.py)."""
     p = sub.add_parser(
@@ -357,8 +339,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         raise CommandError(f"--robustness-draws {args.robustness_draws!r}: expected an integer"
                            " >= 0")
     for ov in args.overrides:
-        key = _override_key(ov)
-        if "=" not in ov or key.split(".")[0] in OWN_KEYS or key in OWN_KEYS:
+        if "=" not in ov or _changing([ov], OWN_KEYS):
             raise CommandError(f"override {ov!r}: expected KEY=VALUE for a run setting "
                                f"({', '.join(OWN_KEYS)} are set by reproduce itself)")
     command = command_line("reproduce")

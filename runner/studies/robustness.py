@@ -194,12 +194,7 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
     """The rows of a study (nominal experiments: one composition per case, at most one more per
     other law and for the thesis disturbances; the rest are plain edits) and
     the notes on what was left out (a law that cannot run a case's plant, with its reason).
-
-    Raises
-    ------
-    ConfigError, hydra.errors.HydraException
-        Bad options or overrides, naming them.
-    """
+    Bad options or overrides raise ConfigError or hydra.errors.HydraException, naming them."""
     from hydra.core.global_hydra import GlobalHydra
 
     from nhstab.controllers.base import Controller
@@ -349,23 +344,11 @@ def _execute(store, rows: list[Row], options: Options, progress, result: Robustn
 
 def run_study(store, options: Options = Options(), *, progress: Progress | None = None,
               command: str = "nhstab robustness") -> RobustnessResult:
-    """Run (or find stored) every run of a study and return its frame and table.
-
-    Parameters
-    ----------
-    store
-        A :class:`nhstab.store.Store` or its root directory.
-    options
-        :class:`Options` (checked: bad values raise ConfigError naming them).
-    progress
-        Called with (distinct runs stored, distinct runs planned so far) after each chunk
-        (the draws are planned once the nominal runs are known).
-
-    Raises
-    ------
-    runner.interrupts.Interrupted
-        On Ctrl-C (every stored run is whole; the same call resumes).
-    """
+    """Run (or find stored) every run of a study into ``store`` (a :class:`nhstab.store.Store`
+    or its root) and return its frame and table; bad ``options`` raise ConfigError naming them.
+    ``progress(stored, planned so far)`` is called after each chunk (the draws are planned once
+    the nominal runs are known). Ctrl-C raises :class:`runner.interrupts.Interrupted` (every
+    stored run is whole; the same call resumes)."""
     from nhstab.store import Store
     from reports.robustness import DISTURBANCE, per_level_table
 
@@ -397,7 +380,13 @@ def run_study(store, options: Options = Options(), *, progress: Progress | None 
     ids2, status2, prov2 = stage(keys2)
     status.update(status2)
     prov = pd.concat([prov1, prov2], ignore_index=True).drop_duplicates("run_id")
-    result.runs = _frame(rows, keys1 + keys2, ids1 + ids2, status)
+    # the per-run frame: each run's row, level, seed and outcome
+    result.runs = pd.DataFrame([
+        {"run_id": rid, "family": rows[r].family, "case": rows[r].case, "law": rows[r].law,
+         "fidelity": rows[r].fidelity, "ic": rows[r].ic, "delta": level, "seed": seed,
+         "trivial": rows[r].trivial, **status[rid]}
+        for (r, level, seed), rid in zip(keys1 + keys2, ids1 + ids2, strict=True)],
+        columns=list(FRAME_COLUMNS))
     result.run_ids = list(dict.fromkeys(result.run_ids))
     result.table = per_level_table(result.runs)
     result.provenance = prov.reset_index(drop=True)
@@ -442,15 +431,6 @@ def _outcomes(store, ids: Sequence[str], horizon: float) -> tuple[dict[str, dict
         raise StoreFault(f"robustness: {len(missing)} run(s) of the study are not stored "
                          f"(e.g. {missing[0]}); run the same command again")
     return out, df.drop(columns=[c for c in OUTCOME_COLUMNS if c != "run_id"])
-
-
-def _frame(rows: list[Row], keys: list[tuple], ids: list[str], status: dict) -> pd.DataFrame:
-    """The per-run frame (:data:`FRAME_COLUMNS`): each run's row, level, seed and outcome."""
-    recs = [{"run_id": rid, "family": rows[r].family, "case": rows[r].case, "law": rows[r].law,
-             "fidelity": rows[r].fidelity, "ic": rows[r].ic, "delta": level, "seed": seed,
-             "trivial": rows[r].trivial, **status[rid]}
-            for (r, level, seed), rid in zip(keys, ids, strict=True)]
-    return pd.DataFrame(recs, columns=list(FRAME_COLUMNS))
 
 
 def write_outputs(result: RobustnessResult, out_dir: str | Path, *, command: str
