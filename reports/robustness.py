@@ -256,16 +256,13 @@ class Judgement:
 
 def _thesis_rows(runs: pd.DataFrame, family: str, cases: Sequence[str], law: str
                  ) -> pd.DataFrame:
+    """The runs of ``family``, ``cases`` and ``law`` at thesis fidelity, their IC as ``_ic``."""
     sel = runs[(runs["family"] == family) & (runs["case"].isin(list(cases)))
                & (runs["law"] == law) & (runs["fidelity"] == "thesis")]
     if sel.empty:
         raise ValueError(f"robustness: no {family} runs of {', '.join(cases)} ({law}) at thesis"
                          " fidelity")
-    return sel
-
-
-def _ic(rows: pd.DataFrame) -> pd.Series:
-    return rows["ic"].astype(str) if "ic" in rows else pd.Series(OWN_IC, index=rows.index)
+    return sel.assign(_ic=sel["ic"].astype(str) if "ic" in sel else OWN_IC)
 
 
 def judge(runs: pd.DataFrame, statement: Statement) -> Judgement:
@@ -285,7 +282,7 @@ def judge(runs: pd.DataFrame, statement: Statement) -> Judgement:
     """
     st = statement
     gains = _thesis_rows(runs, INPUT_GAIN, st.cases, st.law)
-    gains = gains[_ic(gains) == OWN_IC]
+    gains = gains[gains["_ic"] == OWN_IC]
     per_case, grid, draws = [], set(), 0
     for case in st.cases:
         g = gains[gains["case"] == case]
@@ -301,7 +298,6 @@ def judge(runs: pd.DataFrame, statement: Statement) -> Judgement:
         raise ValueError(f"robustness: no input-gain runs of {st.section} from its own ICs")
     d, d_cens, d_by = _smallest(per_case)
     dist = _thesis_rows(runs, DISTURBANCE, st.cases, st.law)
-    dist = dist.assign(_ic=_ic(dist))
     per_ic, fails, agrid = [], [], set()
     for (case, ic), g in dist.groupby(["case", "_ic"], sort=False):
         lv = levels_of(g["delta"], g["success"], g.get("valid"))

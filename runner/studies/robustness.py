@@ -29,7 +29,7 @@ import argparse
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
@@ -107,44 +107,48 @@ class Options:
     #: runs per call of run_and_store (one progress step, one claim, a few segments)
     chunk: int = 4000
 
-    def check(self) -> Options:
-        """Raise :class:`~runner.schema.ConfigError` naming the option and value."""
+    def check(self, *, flags: bool = False) -> Options:
+        """Raise :class:`~runner.schema.ConfigError` naming the option and value: ``draws = 0``,
+        or with ``flags`` as the command's option ``--draws 0``."""
         from reports.robustness import DISTURBANCE
 
         from ..schema import ConfigError
 
+        def bad(name: str, value, words: str) -> ConfigError:
+            label = f"--{name.replace('_', '-')} " if flags else f"{name} = "
+            return ConfigError(f"{label}{value!r}: {words}")
+
         if not self.cases or not set(self.cases) <= set(CASES):
-            raise ConfigError(f"cases = {list(self.cases)!r}: expected a non-empty subset of "
-                              f"{', '.join(CASES)}")
+            raise bad("cases", list(self.cases),
+                      f"expected a non-empty subset of {', '.join(CASES)}")
         where = _family_fidelities()
         if self.families is None:
             object.__setattr__(self, "families", tuple(where))
         if not self.families or not set(self.families) <= set(where):
-            raise ConfigError(f"families = {list(self.families)!r}: expected a non-empty "
-                              f"subset of {', '.join(where)}")
+            raise bad("families", list(self.families),
+                      f"expected a non-empty subset of {', '.join(where)}")
         if self.fidelities is not None:
             known = {f for fam in self.families for f in where[fam]}
             if not self.fidelities or not set(self.fidelities) <= known:
-                raise ConfigError(f"fidelities = {list(self.fidelities)!r}: expected a "
-                                  f"non-empty subset of {', '.join(sorted(known))} (the "
-                                  "fidelities of the chosen families)")
-        for name, grid in (("deltas", self.deltas), ("alphas", self.alphas)):
+                raise bad("fidelities", list(self.fidelities), "expected a non-empty subset of "
+                          f"{', '.join(sorted(known))} (the fidelities of the chosen families)")
+        for name in ("deltas", "alphas"):
+            grid = getattr(self, name)
             if not grid or any(not (math.isfinite(v) and v >= 0) for v in grid) \
                     or len(set(grid)) != len(grid):
-                raise ConfigError(f"{name} = {list(grid)!r}: expected distinct finite numbers "
-                                  ">= 0")
+                raise bad(name, list(grid), "expected distinct finite numbers >= 0")
         if DISTURBANCE in self.families and 0.0 not in self.alphas:
-            raise ConfigError(f"alphas = {list(self.alphas)!r}: the grid needs 0 (no "
-                              "disturbance), the family's first level")
+            raise bad("alphas", list(self.alphas), "the grid needs 0 (no disturbance), the "
+                      "family's first level")
         if 0.0 not in self.deltas or any(d >= 1 for d in self.deltas):
-            raise ConfigError(f"deltas = {list(self.deltas)!r}: the grid needs the nominal "
-                              "level 0 and levels below 1 (uncertainty.delta)")
+            raise bad("deltas", list(self.deltas), "the grid needs the nominal level 0 and "
+                      "levels below 1 (uncertainty.delta)")
         for name, low in (("draws", 1), ("seed", 0), ("random_ics", 0), ("chunk", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise ConfigError(f"{name} = {v!r}: expected an integer >= {low}")
+                raise bad(name, v, f"expected an integer >= {low}")
         if not (math.isfinite(self.horizon) and self.horizon > 0):
-            raise ConfigError(f"horizon = {self.horizon!r}: expected seconds > 0")
+            raise bad("horizon", self.horizon, "expected seconds > 0")
         for ov in self.overrides:
             key = ov.split("=", 1)[0].lstrip("+~")
             if "=" not in ov or any(key == k or key.startswith(k + ".") for k in OWN_KEYS):
@@ -503,8 +507,8 @@ def cmd_robustness(args: argparse.Namespace) -> int:
                       random_ics=args.random_ics, overrides=tuple(args.overrides),
                       rerun=args.rerun, chunk=args.chunk)
     command = command_line("robustness")
-    with command_errors("robustness", args.store, words=_option_message):
-        options.check()
+    with command_errors("robustness", args.store):
+        options.check(flags=True)
     progress = progress_printer("robustness")
     # Ctrl-C: stop in run_and_store, not inside Hydra
     with command_errors("robustness"), deferred_interrupts():
@@ -527,11 +531,3 @@ def cmd_robustness(args: argparse.Namespace) -> int:
               " bound, '≥ δmax' in the table: margin_censored)")
     print(f"table:  {paths['csv']}\n        {paths['runs']}\nreport: {paths['html']}")
     return 0
-
-
-def _option_message(text: str) -> str:
-    """A ConfigError of :meth:`Options.check` in the command's words (``--draws 0``)."""
-    for name in (f.name for f in fields(Options)):  # each option is a field of Options
-        if text.startswith(f"{name} = "):
-            return f"--{name.replace('_', '-')}" + text[len(name) + 2:]
-    return text
