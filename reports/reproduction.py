@@ -358,8 +358,7 @@ def _added_law_line(law: str, rows: pd.DataFrame) -> str:
         # the runs from the origin, as the first fidelity that has one groups them
         groups = groups or [list(grp["case"].astype(str)) for _, grp in
                             r[[_flag(v) for v in r["trivial_ic"]]].groupby("run_id", sort=False)]
-    text = f"{law} (added law, no thesis claim; run {run_with}) settled in " + ", ".join(
-        per_fid)
+    text = f"{law} (added law, no thesis claim; run {run_with}) settled in " + ", ".join(per_fid)
     if groups:
         desc = "; ".join(_and(g) + (" share one run" if len(g) > 1 else "") for g in groups)
         n = len(groups)

@@ -4,6 +4,7 @@ Markdown the README shows and the digest that names it."""
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -13,12 +14,7 @@ from nhstab.store import to_csv
 
 from ._cells import _flag
 from .page import write_page
-from .reproduction import (
-    KEY_COLUMNS,
-    ROBUSTNESS_CSV,
-    robustness_lines,
-    summary_lines,
-)
+from .reproduction import KEY_COLUMNS, ROBUSTNESS_CSV, robustness_lines, summary_lines
 from .tables import format_value, numeric_column
 
 __all__ = ["to_markdown", "write_table", "README_COLUMNS", "readme_markdown", "table_digest"]
@@ -93,6 +89,4 @@ def readme_markdown(table: pd.DataFrame, claims: pd.DataFrame | None = None) -> 
 
 def table_digest(table: pd.DataFrame) -> str:
     """sha256 of :func:`readme_markdown`: names the table a screenshot was rendered from."""
-    import hashlib
-
     return hashlib.sha256(readme_markdown(table).encode("utf-8")).hexdigest()

@@ -276,8 +276,7 @@ def build_reproduction_report(store, table: pd.DataFrame, run_ids: Sequence[str]
     # the CSV's column order: the key columns first, so that they fit a laptop's width; the
     # rest scroll sideways inside the table's frame
     keys = list(table.columns)
-    verdicts = frame_table(table, keys, labels=keys,
-                           settled=[bool(v) for v in table["settled"]])
+    verdicts = frame_table(table, keys, labels=keys, settled=[bool(v) for v in table["settled"]])
     extra = [c for c in ("case", "controller", "fidelity", "ic_mapping", "adaptation")
              if c in runs.columns]
     html = env().get_template("reproduction.html.j2").render(

@@ -153,8 +153,7 @@ def _margin_cell(m, is_censored: bool, levels) -> Cell:
     above 0 fails (a deterministic family's section says that each level is one run)."""
     if m in (FAILS_NOMINALLY, TRIVIAL):
         return Cell(str(m), "", "ns")
-    return Cell(margin_text(m, is_censored, sorted(x.delta for x in levels)),
-                repr(float(m)), "num")
+    return Cell(margin_text(m, is_censored, sorted(x.delta for x in levels)), repr(float(m)), "num")
 
 
 def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
@@ -277,8 +276,7 @@ def _drawn(cache: FigureCache, kind: str, sub: pd.DataFrame, family: str) -> str
     """A family's ``kind`` figure (``success`` or ``settling``): the SVG cached for exactly
     what it is drawn from (the runs' :data:`_DRAWN` columns, the family, the threshold and the
     reports code, :mod:`reports.figure_cache`), or drawn now and cached."""
-    key = cache.key("robustness", kind, family, THRESHOLD,
-                    sub[list(_DRAWN)].reset_index(drop=True))
+    key = cache.key("robustness", kind, family, THRESHOLD, sub[list(_DRAWN)].reset_index(drop=True))
     hit = cache.get(key)
     if hit is not None and isinstance(hit.get("svg"), str):
         return hit["svg"]

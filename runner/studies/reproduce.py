@@ -130,8 +130,7 @@ def _compose_jobs(jobs: list[list[str]]) -> list[tuple[dict, dict]]:
             cfg = compose_job(list(key))
             body = OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"])
             OmegaConf.set_struct(body, True)  # as composed: no new keys without "+"
-            composed[key] = (body, OmegaConf.to_container(cfg.hydra.runtime.choices,
-                                                          resolve=False))
+            composed[key] = (body, OmegaConf.to_container(cfg.hydra.runtime.choices, resolve=False))
         body, choices = composed[key]
         if plain:
             body = copy.deepcopy(body)
@@ -313,8 +312,7 @@ def add_parser(sub, parents) -> None:
                    help="simulated time of every run in seconds (default 20)")
     p.add_argument("--step-check", action="store_true",
                    help="re-run at half the integrator step and add the change in settling time")
-    p.add_argument("--rerun", action="store_true",
-                   help="run again even the runs already stored")
+    p.add_argument("--rerun", action="store_true", help="run again even the runs already stored")
     p.add_argument("--robustness-draws", type=int, default=None, metavar="N",
                    help="input-gain draws per level behind the judged robustness words "
                         "(default 200, the robustness study's; 0: do not judge them)")
