@@ -50,7 +50,6 @@ def write_table(table: pd.DataFrame, out_dir: str | Path,
     exactly), an empty cell for a run that did not settle and for NaN or infinite values
     (notes §6); booleans as ``True``/``False``."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     csv_path, md_path = out / "reproduction.csv", out / "reproduction.md"
     write_page(csv_path, to_csv(table))
     md = to_markdown(table)

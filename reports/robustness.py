@@ -209,7 +209,6 @@ def margin_table(runs: pd.DataFrame, by: Sequence[str], *, trivial: pd.Series | 
     (:func:`deterministic_margin`)."""
     rows = []
     for key, g in runs.groupby(list(by), sort=True, dropna=False):
-        key = key if isinstance(key, tuple) else (key,)
         lv = levels_of(g["delta"], g["success"], g.get("valid"))
         label = key if len(key) > 1 else key[0]  # how a Series indexed by the groups names it
         triv = trivial is not None and bool(trivial.get(label, False))

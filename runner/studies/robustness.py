@@ -318,7 +318,7 @@ def _execute(store, rows: list[Row], options: Options, progress, result: Robustn
     from ..sweep import Job, plan_sweep
 
     if not keys:  # e.g. a disturbance-only study has no draws: nothing to plan
-        return [], *_outcomes(store, [], options.horizon)
+        return [], {}, pd.DataFrame(columns=["run_id"])
     metas = [dict(rows[r].meta, store=dict(rows[r].meta["store"], rerun=options.rerun))
              for r, _, _ in keys]
     jobs = [Job(_draw(rows[r], level, seed), m, [])
@@ -417,8 +417,6 @@ def _outcomes(store, ids: Sequence[str], horizon: float) -> tuple[dict[str, dict
     from reports.robustness_report import PROVENANCE_COLUMNS
 
     want = list(dict.fromkeys(ids))
-    if not want:
-        return {}, pd.DataFrame(columns=["run_id"])
     df = store.load_runs(run_ids=want, columns=OUTCOME_COLUMNS,
                          column_pattern="^(" + "|".join(PROVENANCE_COLUMNS) + ")$")
     out = {}
