@@ -378,9 +378,7 @@ def summary_lines(table: pd.DataFrame) -> list[str]:
              for fid in nhstab.FIDELITIES if (counted["fidelity"] == fid).any()]
     lines += _reference_lines(table)
     added = table[table["controller"].isin(ADDED_LAWS)]
-    for law in sorted(set(added["controller"])):
-        lines.append(_added_law_line(law, added[added["controller"] == law]))
-    return lines
+    return lines + [_added_law_line(law, rows) for law, rows in added.groupby("controller")]
 
 
 # --------------------------------------------------------------------------------------------

@@ -340,19 +340,17 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         if "=" not in ov or _changing([ov], OWN_KEYS):
             raise CommandError(f"override {ov!r}: expected KEY=VALUE for a run setting "
                                f"({', '.join(OWN_KEYS)} are set by reproduce itself)")
-    command = command_line("reproduce")
     # Ctrl-C: stop in run_and_store, not inside Hydra
     with command_errors("reproduce", args.store), deferred_interrupts():
         res = reproduce(args.store, args.out, fidelities=fids, horizon=args.horizon,
                         overrides=args.overrides, step_check=args.step_check,
-                        rerun=args.rerun, command=command,
+                        rerun=args.rerun, command=command_line("reproduce"),
                         robustness_draws=args.robustness_draws)
     print(f"reproduce: {len(res.table)} rows ({res.ran} run, {res.skipped} already stored) "
           f"in {res.seconds:.1f} s; store {args.store}")
     for line in [*res.summary, *res.robustness]:  # the report's wording
         print(f"  - {line}")
-    if res.study is not None:
-        st = res.study
+    if (st := res.study) is not None:
         print(f"robustness words: {st.n_runs} runs ({st.ran} run, {st.skipped} already stored)"
               f" in {st.seconds:.1f} s")
     csv = res.paths["csv"]

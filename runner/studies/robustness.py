@@ -507,10 +507,10 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     command = command_line("robustness")
     with command_errors("robustness", args.store):
         options.check(flags=True)
-    progress = progress_printer("robustness")
     # Ctrl-C: stop in run_and_store, not inside Hydra
     with command_errors("robustness"), deferred_interrupts():
-        res = run_study(args.store, options, progress=progress, command=command)
+        res = run_study(args.store, options, progress=progress_printer("robustness"),
+                        command=command)
     paths = write_outputs(res, args.out, command=command)
     rejected = int((~res.runs["valid"].astype(bool)).sum())
     print(f"robustness: {len(res.table)} rows, {res.n_runs} distinct runs ({res.ran} run, "
