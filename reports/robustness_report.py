@@ -27,33 +27,12 @@ import pandas as pd
 
 from . import _plot as P
 from . import figures as F
+from . import robustness as R
 from ._cells import _rank
 from ._groups import pct
 from .figure_cache import FigureCache
 from .page import RUN_PROVENANCE, Figures, Section, env, render_provenance, write_page
 from .reproduction import robustness_claims
-from .robustness import (
-    BELIEF,
-    DISTURBANCE,
-    DISTURBANCE_SOURCE,
-    FAILS_NOMINALLY,
-    FAMILIES,
-    INPUT_GAIN,
-    OWN_IC,
-    ROBUST_ALPHA,
-    ROBUST_MARGIN,
-    STATEMENTS,
-    TAIL,
-    THESIS_WORDS,
-    THRESHOLD,
-    TRIVIAL,
-    ULTIMATE_BOUND,
-    levels_of,
-    margin_text,
-    min_draws,
-    per_level_table,
-    statement_of,
-)
 from .sweep_figures import group_color
 from .tables import Cell, Table, frame_table
 
@@ -70,16 +49,16 @@ PROVENANCE_COLUMNS = tuple(c for c in RUN_PROVENANCE if c != "experiment_hash")
 
 #: title, what the level means (axis label) and what the family perturbs, per family
 FAMILY_TEXT = {
-    BELIEF: ("Belief errors", "δ",
+    R.BELIEF: ("Belief errors", "δ",
              "The controller believes the nominal plant; each true physical parameter is the"
              " belief times 1 + δ·u with u uniform on [−1, 1] (common random numbers:"
              " the same u at every δ). Physical fidelity only."),
-    INPUT_GAIN: ("Input-gain errors", "δ",
+    R.INPUT_GAIN: ("Input-gain errors", "δ",
                  "Every input channel the loop applies is multiplied by its own gain"
                  " 1 + δ·u, u uniform on [−1, 1] (the same u at every δ)."),
-    DISTURBANCE: ("Disturbance scale", "α",
+    R.DISTURBANCE: ("Disturbance scale", "α",
                   "The thesis disturbances d₁…d₃ (thesis eq. 5.16, technical notes §4)"
-                  f" multiplied by α; nominal gains and inputs. Source: {DISTURBANCE_SOURCE}."
+                  f" multiplied by α; nominal gains and inputs. Source: {R.DISTURBANCE_SOURCE}."
                   " One deterministic run per case, law, IC and α; the ICs are each case's own"
                   " and the common random ICs (ic=random_box)."),
 }
@@ -105,19 +84,19 @@ def _check(runs: pd.DataFrame) -> pd.DataFrame:
     df["success"] = df["success"].fillna(False).astype(bool) & df["valid"]
     df["settling_s"] = pd.to_numeric(df["settling_s"], errors="coerce").astype(float)
     df["trivial"] = df["trivial"].fillna(False).astype(bool) if "trivial" in df else False
-    df["ic"] = df["ic"].fillna(OWN_IC).astype(str) if "ic" in df else OWN_IC
+    df["ic"] = df["ic"].fillna(R.OWN_IC).astype(str) if "ic" in df else R.OWN_IC
     return df
 
 
 def _families(df: pd.DataFrame) -> list[str]:
     have = list(dict.fromkeys(df["family"].astype(str)))
-    return [f for f in FAMILIES if f in have] + [f for f in have if f not in FAMILIES]
+    return [f for f in R.FAMILIES if f in have] + [f for f in have if f not in R.FAMILIES]
 
 
 def _table(df: pd.DataFrame) -> pd.DataFrame:
-    """:func:`per_level_table` of every row (family, case, law, fidelity, IC), in the page's
-    order: family, case, the thesis's own law first, law, fidelity, IC."""
-    t = per_level_table(df)
+    """:func:`reports.robustness.per_level_table` of every row (family, case, law, fidelity,
+    IC), in the page's order: family, case, the thesis's own law first, law, fidelity, IC."""
+    t = R.per_level_table(df)
     families = _families(df)  # once: it reads every run (it was once per sort key)
     order = sorted(range(len(t)), key=lambda i: (
         families.index(t.at[i, "family"]), _rank(t.at[i, "case"], _CASES),
@@ -128,7 +107,7 @@ def _table(df: pd.DataFrame) -> pd.DataFrame:
 
 def _ic_rank(ic: str) -> tuple:
     """The case's own IC first, then the random ICs by seed."""
-    if ic == OWN_IC:
+    if ic == R.OWN_IC:
         return (0, 0, "")
     seed = ic.rpartition(":")[2]
     return (1, int(seed), "") if seed.isdigit() else (2, 0, ic)
@@ -151,9 +130,10 @@ def _level_cell(x, single: bool) -> Cell:
 def _margin_cell(m, is_censored: bool, levels) -> Cell:
     """The margin in words: "≥ δmax (grid limit)" when censored, "< δ₁" when the first level
     above 0 fails (a deterministic family's section says that each level is one run)."""
-    if m in (FAILS_NOMINALLY, TRIVIAL):
+    if m in (R.FAILS_NOMINALLY, R.TRIVIAL):
         return Cell(str(m), "", "ns")
-    return Cell(margin_text(m, is_censored, sorted(x.delta for x in levels)), repr(float(m)), "num")
+    return Cell(R.margin_text(m, is_censored, sorted(x.delta for x in levels)),
+                repr(float(m)), "num")
 
 
 def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
@@ -171,7 +151,7 @@ def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
     for _, r in rows_t.iterrows():
         g = sub[(sub["case"] == r["case"]) & (sub["law"] == r["law"])
                 & (sub["fidelity"] == r["fidelity"]) & (sub["ic"] == r["ic"])]
-        lv = {x.delta: x for x in levels_of(g["delta"], g["success"], g["valid"])}
+        lv = {x.delta: x for x in R.levels_of(g["delta"], g["success"], g["valid"])}
         single = all(x.n <= 1 for x in lv.values() if x.delta > 0)  # a deterministic family
         word = r["thesis_word"]
         cells = [*(Cell(str(r[k]), str(r[k])) for k in keys[:4]),
@@ -179,8 +159,8 @@ def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
                  _margin_cell(r["margin"], bool(r["margin_censored"]), lv.values()),
                  Cell("yes" if r["margin_censored"] else "no",
                       "1" if r["margin_censored"] else "0", "")]
-        why = {FAILS_NOMINALLY: "not run (fails nominally)",
-               TRIVIAL: "not run (trivial)"}.get(r["margin"], "not run")
+        why = {R.FAILS_NOMINALLY: "not run (fails nominally)",
+               R.TRIVIAL: "not run (trivial)"}.get(r["margin"], "not run")
         cells += [_level_cell(lv[d], single) if d in lv else Cell(why, "", "na") for d in grid]
         rows.append(tuple(cells))
     numeric = tuple(k in ("margin", "margin_censored") or k.startswith("level@") for k in keys)
@@ -191,7 +171,7 @@ def _curves(sub: pd.DataFrame, case: str):
     """(law, fidelity, rows) of one case in a family, the thesis's law first."""
     g = sub[sub["case"] == case]
     pairs = list(dict.fromkeys(zip(g["law"], g["fidelity"], strict=True)))
-    pairs.sort(key=lambda p: (statement_of(case, p[0]) is None, p[0], p[1]))
+    pairs.sort(key=lambda p: (R.statement_of(case, p[0]) is None, p[0], p[1]))
     return [(law, fid, g[(g["law"] == law) & (g["fidelity"] == fid)]) for law, fid in pairs]
 
 
@@ -201,7 +181,7 @@ def _panels_of(sub: pd.DataFrame, family: str, ylabel: str):
     every panel the case, the family's grid (a row run at level 0 only included), the level's
     symbol and ``ylabel``."""
     cases = sorted(set(sub["case"]), key=lambda c: _rank(c, _CASES))
-    words = {w.law for w in THESIS_WORDS.values()}
+    words = {w.law for w in R.THESIS_WORDS.values()}
     laws = sorted(set(sub["law"].astype(str)), key=lambda law: (law not in words, law))
     fig, axs = P.panel_grid(len(cases), base=0.7, per_row=2.0)
     for i, (ax, case) in enumerate(zip(axs, cases, strict=True)):
@@ -221,25 +201,25 @@ def _curve(ax, color: str, fidelity, x, lo, mid, hi, label: str) -> None:
 
 def success_figure(sub: pd.DataFrame, family: str) -> str:
     """Success rate against the level, one panel per case, one curve per (law, fidelity) with
-    its Clopper–Pearson 95 % band (shaded) and the margin's :data:`THRESHOLD` line."""
+    its Clopper–Pearson 95 % band (shaded) and the margin's line (:data:`R.THRESHOLD`)."""
     with P.style():
         cases, colors, fig, axs = _panels_of(sub, family, "success rate")
         for i, (ax, case) in enumerate(zip(axs, cases, strict=True)):
-            ax.axhline(THRESHOLD, color="#555555", lw=0.8, ls="--",
-                       label=f"{THRESHOLD:g} (margin)" if i == 0 else None)
+            ax.axhline(R.THRESHOLD, color="#555555", lw=0.8, ls="--",
+                       label=f"{R.THRESHOLD:g} (margin)" if i == 0 else None)
             for law, fid, g in _curves(sub, case):
-                lv = [x for x in levels_of(g["delta"], g["success"], g["valid"]) if x.n]
+                lv = [x for x in R.levels_of(g["delta"], g["success"], g["valid"]) if x.n]
                 d = np.array([x.delta for x in lv])
                 rate = np.array([x.rate for x in lv])
                 # an interval of one run (the nominal level; a deterministic family) says
                 # nothing: no band there; nor over the ICs of the disturbance family (its own
                 # IC is no random draw)
-                banded = family != DISTURBANCE
+                banded = family != R.DISTURBANCE
                 lo = np.array([x.lo if x.n > 1 and banded else np.nan for x in lv])
                 hi = np.array([x.hi if x.n > 1 and banded else np.nan for x in lv])
                 fails = len(lv) == 1 and lv[0].delta == 0 and lv[0].successes < lv[0].n
-                note = (f" ({TRIVIAL})" if bool(g["trivial"].any())
-                        else f" ({FAILS_NOMINALLY})" if fails else "")
+                note = (f" ({R.TRIVIAL})" if bool(g["trivial"].any())
+                        else f" ({R.FAILS_NOMINALLY})" if fails else "")
                 _curve(ax, colors[str(law)], fid, d, lo, rate, hi, f"{law} · {fid}{note}")
             ax.set_ylim(-0.03, 1.03)
         P.legend_below(fig, axs, max_cols=3, fontsize=6, frameon=False)
@@ -276,7 +256,8 @@ def _drawn(cache: FigureCache, kind: str, sub: pd.DataFrame, family: str) -> str
     """A family's ``kind`` figure (``success`` or ``settling``): the SVG cached for exactly
     what it is drawn from (the runs' :data:`_DRAWN` columns, the family, the threshold and the
     reports code, :mod:`reports.figure_cache`), or drawn now and cached."""
-    key = cache.key("robustness", kind, family, THRESHOLD, sub[list(_DRAWN)].reset_index(drop=True))
+    key = cache.key("robustness", kind, family, R.THRESHOLD,
+                    sub[list(_DRAWN)].reset_index(drop=True))
     hit = cache.get(key)
     if hit is not None and isinstance(hit.get("svg"), str):
         return hit["svg"]
@@ -288,13 +269,13 @@ def _drawn(cache: FigureCache, kind: str, sub: pd.DataFrame, family: str) -> str
 #: criterion v2 in one paragraph (docs/robustness.md), above the judged statements
 CRITERION_TEXT = (
     f"At thesis fidelity, each statement's law over all of its cases: a run succeeds when it ends"
-    f" ok and ‖x‖∞ stays within {ULTIMATE_BOUND:g} over the last {TAIL:.0%} of the horizon (the"
+    f" ok and ‖x‖∞ stays within {R.ULTIMATE_BOUND:g} over the last {R.TAIL:.0%} of the horizon (the"
     f" same absolute bound from every IC). Robust when (1) the input-gain margin δ* (the"
     f" smallest of the cases' margins from their own ICs; trivial cases, whose state never"
-    f" moves, left out) is at least {ROBUST_MARGIN:g} and (2) the disturbance margin α* (the"
+    f" moves, left out) is at least {R.ROBUST_MARGIN:g} and (2) the disturbance margin α* (the"
     f" smallest over the cases and their own and common random ICs) is at least"
-    f" {ROBUST_ALPHA:g}. A margin at the top of its grid is a lower bound: “≥ …”. The"
-    f" disturbance: {DISTURBANCE_SOURCE}. The statement holds when its word says what the"
+    f" {R.ROBUST_ALPHA:g}. A margin at the top of its grid is a lower bound: “≥ …”. The"
+    f" disturbance: {R.DISTURBANCE_SOURCE}. The statement holds when its word says what the"
     f" criterion finds (docs/robustness.md, criterion v2, fixed before it was measured).")
 
 
@@ -303,8 +284,8 @@ def _judged(df: pd.DataFrame) -> tuple[Table, list[str]] | None:
     whose cases the study has in both families at thesis fidelity for their own law: the
     table and, per statement, why (a list below it: a long text column would not fit)."""
     have = df[df["fidelity"] == "thesis"].groupby(["case", "law"])["family"].agg(set)
-    ok = [case for st in STATEMENTS for case in st.cases
-          if {INPUT_GAIN, DISTURBANCE} <= have.get((case, st.law), set())]
+    ok = [case for st in R.STATEMENTS for case in st.cases
+          if {R.INPUT_GAIN, R.DISTURBANCE} <= have.get((case, st.law), set())]
     if not ok:
         return None
     j = robustness_claims(df[df["case"].isin(ok)])
@@ -330,9 +311,9 @@ def _rejections(sub: pd.DataFrame) -> str:
 def _few_draws(n: int, family: str) -> str:
     """The CLI's note: below :func:`~reports.robustness.min_draws` draws no level's lower
     bound can reach 0.95, so every margin is 0 (a family of single runs has no interval)."""
-    if family == DISTURBANCE or n <= 1 or n >= min_draws():
+    if family == R.DISTURBANCE or n <= 1 or n >= R.min_draws():
         return ""
-    return (f" With {n} draws per level (< {min_draws()}) no level's lower bound can reach"
+    return (f" With {n} draws per level (< {R.min_draws()}) no level's lower bound can reach"
             " 0.95, so every margin above “fails nominally”/“trivial” is 0.")
 
 
@@ -362,10 +343,10 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, command: str = "nhstab ro
         n = int(sub[sub["valid"]].groupby(["case", "law", "fidelity", "ic", "delta"]).size()
                 .max()) if sub["valid"].any() else 0
         n_ics = int(sub.groupby(["case", "law", "fidelity"])["ic"].nunique().max())
-        band = (f"one run per level and IC: no interval; dashed grey: {THRESHOLD:g}"
-                if n <= 1 or fam == DISTURBANCE else
+        band = (f"one run per level and IC: no interval; dashed grey: {R.THRESHOLD:g}"
+                if n <= 1 or fam == R.DISTURBANCE else
                 f"shaded: the exact (Clopper–Pearson) 95% interval of each level of more than"
-                f" one run; dashed grey: {THRESHOLD:g}, which every level's lower bound must"
+                f" one run; dashed grey: {R.THRESHOLD:g}, which every level's lower bound must"
                 f" reach up to the margin")
         sec = Section(f"family-{slug}", f"{name} ({fid})",
                        note=(f"{what} {len(sub)} run{'s' * (len(sub) != 1)}, at most {n} valid"
@@ -374,7 +355,7 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, command: str = "nhstab ro
         sec.figures.append(figs.make(
             _drawn(cache, "success", sub, fam),
             f"{name}: the share of runs that succeed (status ok and ‖x‖∞ within"
-            f" {ULTIMATE_BOUND:g} over the last {TAIL:.0%} of the horizon) against {symbol},"
+            f" {R.ULTIMATE_BOUND:g} over the last {R.TAIL:.0%} of the horizon) against {symbol},"
             f" per law and fidelity (solid thesis, dashed chained, dotted physical)"
             + (f", over the {n_ics} ICs of each case" if n_ics > 1 else "")
             + f"; {band}. The level {symbol} = 0 is the nominal run"
@@ -392,6 +373,6 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, command: str = "nhstab ro
         title="nhstab: robustness study", n_runs=int(df["run_id"].nunique()), families=families,
         judged=judged[0] if judged else None, why=judged[1] if judged else [],
         criterion=CRITERION_TEXT,
-        threshold=THRESHOLD, provenance=render_provenance(command, prov, grouped=True))
+        threshold=R.THRESHOLD, provenance=render_provenance(command, prov, grouped=True))
     return write_page(Path(out_dir) / "robustness.html", html)
 
