@@ -135,8 +135,7 @@ def _stays(row: Mapping) -> bool:
 
 
 def _disturbed(row: Mapping) -> bool:
-    dist = _text(row.get("disturbance"))
-    return bool(dist) and dist != "none"
+    return _text(row.get("disturbance")) not in ("", "none")
 
 
 def _never_left(row: Mapping) -> bool:
@@ -166,14 +165,10 @@ def _origin_note(row: Mapping) -> str:
 _CAUSAL = ("", _ADAPTATION_ORDER[0])
 
 
-def _causal(row: Mapping) -> bool:
-    return _text(row.get("adaptation")) in _CAUSAL
-
-
 def _counted(row: Mapping) -> bool:
     """The row the summary counts for its case at its fidelity (docs/reports.md, "Verdict
     rules")."""
-    if row.get("controller") in ADDED_LAWS or not _causal(row):
+    if row.get("controller") in ADDED_LAWS or _text(row.get("adaptation")) not in _CAUSAL:
         return False
     mapping = _text(row.get("ic_mapping"))
     return mapping == "chart" if row.get("fidelity") == "physical" else mapping in (
@@ -191,7 +186,7 @@ def _note(row: Mapping) -> str:
         parts.append("reference for chained and physical from the chart IC")
     elif mapping == "chart" and fidelity == "chained":
         parts.append("same IC and inputs as physical")
-    if not _causal(row):
+    if _text(row.get("adaptation")) not in _CAUSAL:
         parts.append(f"{row.get('adaptation')} estimator (non-causal, notes §4)")
     if _flag(row.get("trivial_ic")):
         parts.append(_origin_note(row))

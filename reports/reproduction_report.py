@@ -109,7 +109,10 @@ def _case_sections(runs: pd.DataFrame, store, table: pd.DataFrame, figs: Figures
         if part is None:
             part = _case_section(case, rows, summary, store)
             cache.put(key, part)
-        sections.append(_replay(part, figs))
+        # the cached section, its figures numbered in this page as when they were drawn
+        sec = Section(part["id"], part["title"], part["note"], skipped=list(part["skipped"]))
+        sec.figures = [figs.make(f["svg"], f["caption"], f["thesis"]) for f in part["figures"]]
+        sections.append(sec)
     return sections
 
 
@@ -244,15 +247,8 @@ def _estimate_figures(case, law_rows: pd.DataFrame, adapt: pd.Series, store) -> 
 
 
 def _figure(svg: str, caption: str, thesis: str | None = None) -> dict:
-    """A figure as drawn, numbered by :func:`_replay` (and kept so by the cache)."""
+    """A figure as drawn, numbered by :func:`_case_sections` (and kept so by the cache)."""
     return {"svg": svg, "caption": caption, "thesis": thesis}
-
-
-def _replay(part: dict, figs: Figures) -> Section:
-    """A cached section, its figures numbered in this page as when they were drawn."""
-    sec = Section(part["id"], part["title"], part["note"], skipped=list(part["skipped"]))
-    sec.figures = [figs.make(f["svg"], f["caption"], f["thesis"]) for f in part["figures"]]
-    return sec
 
 
 def build_reproduction_report(store, table: pd.DataFrame, run_ids: Sequence[str], *,

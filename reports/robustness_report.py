@@ -139,16 +139,14 @@ def _margin_cell(m, is_censored: bool, levels) -> Cell:
 def family_table(df: pd.DataFrame, table: pd.DataFrame, family: str) -> Table:
     """The margin table of one family as cells: case, law, fidelity, the thesis's word, the
     margin, then one column per grid level (a level a row did not run: "not run")."""
-    symbol = _symbol(family)
-    rows_t = table[table["family"] == family]
     sub = df[df["family"] == family]
     grid = sorted(set(sub["delta"]))
     keys = ["case", "law", "fidelity", "ic", "thesis_word", "margin", "margin_censored",
             *[f"level@{d:g}" for d in grid]]
     labels = ["case", "law", "fidelity", "IC", "thesis's word", "margin", "margin censored",
-              *[f"{symbol} = {d:g}" for d in grid]]
+              *[f"{_symbol(family)} = {d:g}" for d in grid]]
     rows = []
-    for _, r in rows_t.iterrows():
+    for _, r in table[table["family"] == family].iterrows():
         g = sub[(sub["case"] == r["case"]) & (sub["law"] == r["law"])
                 & (sub["fidelity"] == r["fidelity"]) & (sub["ic"] == r["ic"])]
         lv = {x.delta: x for x in R.levels_of(g["delta"], g["success"], g["valid"])}

@@ -87,8 +87,7 @@ def _no_claim_reason(exp: dict, meta: dict, extra: Sequence[str]) -> str:
     """Why a job's row must not carry the thesis's claim ("" if it may)."""
     from ..execute import metadata_columns
 
-    changed = _changing(extra, CASE_KEYS)
-    if changed:
+    if changed := _changing(extra, CASE_KEYS):
         return f"{changed} what the case preset sets"
     claimed = metadata_columns(meta)["claimed_settling_s"]
     horizon = float(exp["sim"]["horizon"])
@@ -284,8 +283,7 @@ def _robustness(store, fidelities, horizon: float, overrides: Sequence[str], rer
     draws = study.DRAWS if draws is None else draws
     if not draws or "thesis" not in fidelities:
         return None, [], None
-    changed = _changing(overrides, (*CASE_KEYS, *study.OWN_KEYS))
-    if changed:
+    if changed := _changing(overrides, (*CASE_KEYS, *study.OWN_KEYS)):
         return None, [f"thesis robustness words: not judged ({changed} what the case preset"
                       " or the study sets)."], None
     res = study.run_study(store, study.Options(
