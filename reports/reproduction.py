@@ -36,9 +36,9 @@ from .robustness import (
 from .sweep_figures import STATUS_OUTCOME
 from .tables import format_value, key_metrics
 
-__all__ = ["COLUMNS", "KEY_COLUMNS", "VERDICTS", "JUDGED", "ADDED_LAWS", "SAME_IC", "verdict",
-           "passes", "reproduction_table", "verdict_counts", "summary_lines", "ROBUSTNESS_COLUMNS",
-           "ROBUSTNESS_CSV", "robustness_claims", "robustness_lines"]
+__all__ = ["COLUMNS", "KEY_COLUMNS", "ROW_KEY", "VERDICTS", "JUDGED", "ADDED_LAWS", "SAME_IC",
+           "verdict", "passes", "reproduction_table", "verdict_counts", "summary_lines",
+           "ROBUSTNESS_COLUMNS", "ROBUSTNESS_CSV", "robustness_claims", "robustness_lines"]
 
 #: the columns a reader needs first (case, law, fidelity, IC mapping, claim, measurement,
 #: verdict), then what tells rows apart and why; then every other measurement
@@ -135,8 +135,7 @@ def _stays(row: Mapping) -> bool:
 
 
 def _disturbed(row: Mapping) -> bool:
-    dist = _text(row.get("disturbance"))
-    return bool(dist) and dist != "none"
+    return _text(row.get("disturbance")) not in ("", "none")
 
 
 def _never_left(row: Mapping) -> bool:
@@ -166,14 +165,10 @@ def _origin_note(row: Mapping) -> str:
 _CAUSAL = ("", _ADAPTATION_ORDER[0])
 
 
-def _causal(row: Mapping) -> bool:
-    return _text(row.get("adaptation")) in _CAUSAL
-
-
 def _counted(row: Mapping) -> bool:
     """The row the summary counts for its case at its fidelity (docs/reports.md, "Verdict
     rules")."""
-    if row.get("controller") in ADDED_LAWS or not _causal(row):
+    if row.get("controller") in ADDED_LAWS or _text(row.get("adaptation")) not in _CAUSAL:
         return False
     mapping = _text(row.get("ic_mapping"))
     return mapping == "chart" if row.get("fidelity") == "physical" else mapping in (
@@ -191,7 +186,7 @@ def _note(row: Mapping) -> str:
         parts.append("reference for chained and physical from the chart IC")
     elif mapping == "chart" and fidelity == "chained":
         parts.append("same IC and inputs as physical")
-    if not _causal(row):
+    if _text(row.get("adaptation")) not in _CAUSAL:
         parts.append(f"{row.get('adaptation')} estimator (non-causal, notes §4)")
     if _flag(row.get("trivial_ic")):
         parts.append(_origin_note(row))
@@ -201,7 +196,7 @@ def _note(row: Mapping) -> str:
 
 
 #: what tells the table's rows apart
-_ROW_KEY = ("case", "controller", "fidelity", "ic_mapping", "adaptation")
+ROW_KEY = ("case", "controller", "fidelity", "ic_mapping", "adaptation")
 #: columns the table derives (the rest come from the runs)
 _DERIVED = ("verdict", "counted", "note", NO_CLAIM_REASON)
 
@@ -228,10 +223,10 @@ def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
     df = runs[need].copy().reset_index(drop=True)
     df[NO_CLAIM_REASON] = (runs[NO_CLAIM_REASON].map(_text).to_numpy()
                            if NO_CLAIM_REASON in runs.columns else "")
-    keys = [tuple(map(_text, k)) for k in df[list(_ROW_KEY)].itertuples(index=False)]
+    keys = [tuple(map(_text, k)) for k in df[list(ROW_KEY)].itertuples(index=False)]
     if len(set(keys)) < len(keys):
         raise ValueError(
-            f"reproduction_table: two runs for one row ({', '.join(_ROW_KEY)})"
+            f"reproduction_table: two runs for one row ({', '.join(ROW_KEY)})"
             f" = {next(k for k in keys if keys.count(k) > 1)}: select one run per row")
     df["settled"] = [_flag(v) for v in df["settled"]]
     df["trivial_ic"] = [_flag(v) for v in df["trivial_ic"]]
@@ -267,16 +262,12 @@ def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
     return df.loc[order, list(COLUMNS)].reset_index(drop=True)
 
 
-def _counted_rows(table: pd.DataFrame) -> pd.DataFrame:
-    return table[[_flag(v) for v in table["counted"]]]
-
-
 def verdict_counts(table: pd.DataFrame) -> pd.DataFrame:
     """Counts of each verdict among the counted rows (one per case) per fidelity.
 
     Rows: fidelities in order; columns: :data:`VERDICTS`.
     """
-    counted = _counted_rows(table)
+    counted = table[[_flag(v) for v in table["counted"]]]
     fids = [f for f in nhstab.FIDELITIES if (counted["fidelity"] == f).any()]
     return pd.crosstab(counted["fidelity"], counted["verdict"]).reindex(
         index=fids, columns=list(VERDICTS), fill_value=0).rename_axis(columns=None)
@@ -362,8 +353,7 @@ def _added_law_line(law: str, rows: pd.DataFrame) -> str:
         # the runs from the origin, as the first fidelity that has one groups them
         groups = groups or [list(grp["case"].astype(str)) for _, grp in
                             r[[_flag(v) for v in r["trivial_ic"]]].groupby("run_id", sort=False)]
-    text = f"{law} (added law, no thesis claim; run {run_with}) settled in " + ", ".join(
-        per_fid)
+    text = f"{law} (added law, no thesis claim; run {run_with}) settled in " + ", ".join(per_fid)
     if groups:
         desc = "; ".join(_and(g) + (" share one run" if len(g) > 1 else "") for g in groups)
         n = len(groups)
@@ -378,14 +368,12 @@ def summary_lines(table: pd.DataFrame) -> list[str]:
     one sentence per fidelity counting *cases* (the counted rows), naming the cases behind each
     verdict and what happened to runs that start at the origin; then the uncounted rows; then
     one per added law (distinct runs counted once)."""
-    counted = _counted_rows(table)
+    counted = table[[_flag(v) for v in table["counted"]]]
     lines = [_fidelity_line(fid, counted[counted["fidelity"] == fid])
              for fid in nhstab.FIDELITIES if (counted["fidelity"] == fid).any()]
     lines += _reference_lines(table)
     added = table[table["controller"].isin(ADDED_LAWS)]
-    for law in sorted(set(added["controller"])):
-        lines.append(_added_law_line(law, added[added["controller"] == law]))
-    return lines
+    return lines + [_added_law_line(law, rows) for law, rows in added.groupby("controller")]
 
 
 # --------------------------------------------------------------------------------------------

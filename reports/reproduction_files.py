@@ -4,6 +4,7 @@ Markdown the README shows and the digest that names it."""
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -13,12 +14,7 @@ from nhstab.store import to_csv
 
 from ._cells import _flag
 from .page import write_page
-from .reproduction import (
-    KEY_COLUMNS,
-    ROBUSTNESS_CSV,
-    robustness_lines,
-    summary_lines,
-)
+from .reproduction import KEY_COLUMNS, ROBUSTNESS_CSV, robustness_lines, summary_lines
 from .tables import format_value, numeric_column
 
 __all__ = ["to_markdown", "write_table", "README_COLUMNS", "readme_markdown", "table_digest"]
@@ -54,7 +50,6 @@ def write_table(table: pd.DataFrame, out_dir: str | Path,
     exactly), an empty cell for a run that did not settle and for NaN or infinite values
     (notes §6); booleans as ``True``/``False``."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     csv_path, md_path = out / "reproduction.csv", out / "reproduction.md"
     write_page(csv_path, to_csv(table))
     md = to_markdown(table)
@@ -93,6 +88,4 @@ def readme_markdown(table: pd.DataFrame, claims: pd.DataFrame | None = None) -> 
 
 def table_digest(table: pd.DataFrame) -> str:
     """sha256 of :func:`readme_markdown`: names the table a screenshot was rendered from."""
-    import hashlib
-
     return hashlib.sha256(readme_markdown(table).encode("utf-8")).hexdigest()

@@ -209,7 +209,6 @@ def margin_table(runs: pd.DataFrame, by: Sequence[str], *, trivial: pd.Series | 
     (:func:`deterministic_margin`)."""
     rows = []
     for key, g in runs.groupby(list(by), sort=True, dropna=False):
-        key = key if isinstance(key, tuple) else (key,)
         lv = levels_of(g["delta"], g["success"], g.get("valid"))
         label = key if len(key) > 1 else key[0]  # how a Series indexed by the groups names it
         triv = trivial is not None and bool(trivial.get(label, False))
@@ -256,16 +255,13 @@ class Judgement:
 
 def _thesis_rows(runs: pd.DataFrame, family: str, cases: Sequence[str], law: str
                  ) -> pd.DataFrame:
+    """The runs of ``family``, ``cases`` and ``law`` at thesis fidelity, their IC as ``_ic``."""
     sel = runs[(runs["family"] == family) & (runs["case"].isin(list(cases)))
                & (runs["law"] == law) & (runs["fidelity"] == "thesis")]
     if sel.empty:
         raise ValueError(f"robustness: no {family} runs of {', '.join(cases)} ({law}) at thesis"
                          " fidelity")
-    return sel
-
-
-def _ic(rows: pd.DataFrame) -> pd.Series:
-    return rows["ic"].astype(str) if "ic" in rows else pd.Series(OWN_IC, index=rows.index)
+    return sel.assign(_ic=sel["ic"].astype(str) if "ic" in sel else OWN_IC)
 
 
 def judge(runs: pd.DataFrame, statement: Statement) -> Judgement:
@@ -285,7 +281,7 @@ def judge(runs: pd.DataFrame, statement: Statement) -> Judgement:
     """
     st = statement
     gains = _thesis_rows(runs, INPUT_GAIN, st.cases, st.law)
-    gains = gains[_ic(gains) == OWN_IC]
+    gains = gains[gains["_ic"] == OWN_IC]
     per_case, grid, draws = [], set(), 0
     for case in st.cases:
         g = gains[gains["case"] == case]
@@ -301,7 +297,6 @@ def judge(runs: pd.DataFrame, statement: Statement) -> Judgement:
         raise ValueError(f"robustness: no input-gain runs of {st.section} from its own ICs")
     d, d_cens, d_by = _smallest(per_case)
     dist = _thesis_rows(runs, DISTURBANCE, st.cases, st.law)
-    dist = dist.assign(_ic=_ic(dist))
     per_ic, fails, agrid = [], [], set()
     for (case, ic), g in dist.groupby(["case", "_ic"], sort=False):
         lv = levels_of(g["delta"], g["success"], g.get("valid"))
@@ -381,15 +376,10 @@ def judged_rows(runs: pd.DataFrame) -> pd.DataFrame:
         j = judge(runs, st)
         by_d = f" ({j.delta_by})" if j.delta_by else ""
         by_a = f" ({j.alpha_by})" if j.alpha_by else ""
-        rows.append({"statement": st.section, "controller": st.law, "cases": " ".join(cases),
-                     "fidelity": "thesis", "thesis_word": st.word,
-                     "input_gain_margin": j.delta, "input_gain_margin_censored": j.delta_censored,
-                     "input_gain_margin_shown": j.delta_text + by_d,
-                     "disturbance_margin": j.alpha,
-                     "disturbance_margin_censored": j.alpha_censored,
-                     "disturbance_margin_shown": j.alpha_text + by_a, "ics_per_case": j.ics,
-                     "disturbance_source": DISTURBANCE_SOURCE, "robust": j.robust,
-                     "holds": j.holds, "draws": j.draws, "reason": j.reason})
+        rows.append((st.section, st.law, " ".join(cases), "thesis", st.word, j.delta,
+                     j.delta_censored, j.delta_text + by_d, j.alpha, j.alpha_censored,
+                     j.alpha_text + by_a, j.ics, DISTURBANCE_SOURCE, j.robust, j.holds,
+                     j.draws, j.reason))  # in the order of JUDGED_COLUMNS
     return pd.DataFrame(rows, columns=list(JUDGED_COLUMNS))
 
 

@@ -87,8 +87,7 @@ def _no_claim_reason(exp: dict, meta: dict, extra: Sequence[str]) -> str:
     """Why a job's row must not carry the thesis's claim ("" if it may)."""
     from ..execute import metadata_columns
 
-    changed = _changing(extra, CASE_KEYS)
-    if changed:
+    if changed := _changing(extra, CASE_KEYS):
         return f"{changed} what the case preset sets"
     claimed = metadata_columns(meta)["claimed_settling_s"]
     horizon = float(exp["sim"]["horizon"])
@@ -130,8 +129,7 @@ def _compose_jobs(jobs: list[list[str]]) -> list[tuple[dict, dict]]:
             cfg = compose_job(list(key))
             body = OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"])
             OmegaConf.set_struct(body, True)  # as composed: no new keys without "+"
-            composed[key] = (body, OmegaConf.to_container(cfg.hydra.runtime.choices,
-                                                          resolve=False))
+            composed[key] = (body, OmegaConf.to_container(cfg.hydra.runtime.choices, resolve=False))
         body, choices = composed[key]
         if plain:
             body = copy.deepcopy(body)
@@ -145,20 +143,16 @@ def _compose_jobs(jobs: list[list[str]]) -> list[tuple[dict, dict]]:
     return out
 
 
-def _role(exp: dict, meta: dict) -> tuple:
-    """(case, law, adaptation, fidelity, mapping) of a normalized experiment."""
-    from ..execute import metadata_columns
-
-    ctrl = exp["controller"]
-    return (metadata_columns(meta)["case"], str(ctrl.get("_target_", "")),
-            str(ctrl.get("adaptation", "")), exp["fidelity"], exp["ic"]["mapping"])
-
-
-def _merge_same_ic(roles, x0s):
+def _merge_same_ic(prepared: list, metas: list[dict]) -> tuple[list[int], set[int]]:
     """Drop the chart jobs at ``thesis``/``chained`` whose chained state equals the positional
     one (same case, law and adaptation) and mark those positional jobs as standing for both.
 
     Returns the kept indices and the set of kept indices that stand for both mappings."""
+    from ..execute import metadata_columns
+
+    roles = [(metadata_columns(meta)["case"], str(e["controller"].get("_target_", "")),
+              str(e["controller"].get("adaptation", "")), e["fidelity"], e["ic"]["mapping"])
+             for e, meta in zip((p.experiment for p in prepared), metas, strict=True)]
     at = {r: i for i, r in enumerate(roles)}
     drop, both = set(), set()
     for i, (case, law, adapt, fid, mapping) in enumerate(roles):
@@ -166,7 +160,7 @@ def _merge_same_ic(roles, x0s):
         j = at.get((case, law, adapt, fid, "positional")) if chart else None
         if j is None:
             continue
-        a, b = np.asarray(x0s[i], dtype=float), np.asarray(x0s[j], dtype=float)
+        a, b = (np.asarray(prepared[k].x0, dtype=float) for k in (i, j))
         # equal up to rounding of the chart's arithmetic (notes §2/§3)
         if a.shape == b.shape and np.all(np.abs(a - b) <= 1e-12 * max(1.0, np.max(np.abs(b)))):
             drop.add(i)
@@ -192,25 +186,33 @@ class ReproduceResult(StudyResult):
 def _run(store, jobs, sweep_id: str, command: str, rerun: bool, extra: Sequence[str]):
     """Compose and validate every job (bad input, e.g. a non-positive step or an unknown key,
     stops reproduce before anything runs or is written, naming the key and value), merge the
-    same-IC jobs, run what is not stored, record the sweep; the rows."""
+    same-IC jobs, run what is not stored, record the sweep; the rows, one per job. Two jobs may
+    be one stored run (e.g. the σ-process from the origin for asmc_fl_2 and asmcbf_fl_1, both
+    free link with no disturbance): each row then carries its own job's case, claim and
+    disturbance label, not those recorded by the run's first writer."""
+    from reports.reproduction import NO_CLAIM_REASON, SAME_IC
+
     from ..compose import hydra_context
-    from ..execute import run_and_store
+    from ..execute import metadata_columns, run_and_store
     from ..experiment import prepare
 
     with hydra_context():
         pairs = _compose_jobs(jobs)
     prepared = [prepare(exp) for exp, _ in pairs]
-    keep, both = _merge_same_ic(
-        [_role(p.experiment, meta) for p, (_, meta) in zip(prepared, pairs, strict=True)],
-        [p.x0 for p in prepared])
+    keep, both = _merge_same_ic(prepared, [meta for _, meta in pairs])
     experiments = [pairs[i][0] for i in keep]
     metas = [pairs[i][1] for i in keep]
     reasons = [_no_claim_reason(e, m, extra) for e, m in zip(experiments, metas, strict=True)]
-    same = [i in both for i in keep]
     out = run_and_store(store, experiments, metas, sweep_id=sweep_id, rerun=rerun)
     record_sweep(store, StudyResult("reproduce", sweep_id, list(out.run_ids), len(out.ran),
                                     len(out.stored)), command=command, n_jobs=len(experiments))
-    return out, _load(store, out.run_ids, metas, reasons, same)
+    runs = store.load_runs(run_ids=list(dict.fromkeys(out.run_ids))).set_index("run_id")
+    rows = runs.loc[list(out.run_ids)].reset_index()
+    for col in ("case", "claimed_settling_s", "claimed_surface_s", "trivial_ic", "disturbance"):
+        rows[col] = [metadata_columns(m)[col] for m in metas]
+    rows[NO_CLAIM_REASON] = reasons
+    rows.loc[[i in both for i in keep], "ic_mapping"] = SAME_IC
+    return out, rows
 
 
 def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: float = 20.0,
@@ -224,7 +226,7 @@ def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: 
     """
     import reports
     from nhstab.store import Store
-    from reports.reproduction import reproduction_table, summary_lines
+    from reports.reproduction import ROW_KEY, reproduction_table, summary_lines
     from reports.reproduction_files import write_table
 
     t0 = time.perf_counter()
@@ -242,7 +244,12 @@ def reproduce(store_root: str, out_dir: str, *, fidelities=FIDELITIES, horizon: 
         half_ov = [*overrides, f"sim.dt={half!r}"]
         _, runs2 = _run(store, plan(fidelities, horizon, half_ov), sweep_id + "-half-dt",
                         command + " (half step)", rerun, half_ov)
-        table = _add_step_check(table, reproduction_table(runs2), half)
+        # settling_s_half_dt, verdict_half_dt and delta_settling_s (half step minus full
+        # step; empty where either run did not settle)
+        h = reproduction_table(runs2).set_index(list(ROW_KEY))[["settling_s", "verdict"]]
+        table = table.join(h.add_suffix("_half_dt"), on=list(ROW_KEY))
+        table["delta_settling_s"] = table["settling_s_half_dt"] - table["settling_s"]
+        table.attrs["dt_half"] = half
     claims, words, study = _robustness(store, fidelities, horizon, overrides, rerun, command,
                                        robustness_draws)
     out_path = Path(out_dir)
@@ -276,8 +283,7 @@ def _robustness(store, fidelities, horizon: float, overrides: Sequence[str], rer
     draws = study.DRAWS if draws is None else draws
     if not draws or "thesis" not in fidelities:
         return None, [], None
-    changed = _changing(overrides, (*CASE_KEYS, *study.OWN_KEYS))
-    if changed:
+    if changed := _changing(overrides, (*CASE_KEYS, *study.OWN_KEYS)):
         return None, [f"thesis robustness words: not judged ({changed} what the case preset"
                       " or the study sets)."], None
     res = study.run_study(store, study.Options(
@@ -286,40 +292,6 @@ def _robustness(store, fidelities, horizon: float, overrides: Sequence[str], rer
         command=f"{command} (robustness words)")
     claims = robustness_claims(res.runs[res.runs["fidelity"] == "thesis"])
     return claims, robustness_lines(claims), res
-
-
-def _load(store, job_ids: list[str], metas: list[dict], reasons: list[str],
-          same: list[bool]) -> pd.DataFrame:
-    """One row per job. Two jobs may be one stored run (e.g. the σ-process from the origin for
-    asmc_fl_2 and asmcbf_fl_1, both free link with no disturbance): each row then carries its
-    own job's case, claim and disturbance label, not those recorded by the run's first writer.
-    ``reasons``: why a job makes no claim (""); ``same``: the job stands for both mappings."""
-    from reports.reproduction import NO_CLAIM_REASON, SAME_IC
-
-    from ..execute import metadata_columns
-
-    ids = list(dict.fromkeys(job_ids))
-    runs = store.load_runs(run_ids=ids).set_index("run_id")
-    rows = runs.loc[list(job_ids)].reset_index()
-    for col in ("case", "claimed_settling_s", "claimed_surface_s", "trivial_ic", "disturbance"):
-        rows[col] = [metadata_columns(m)[col] for m in metas]
-    rows[NO_CLAIM_REASON] = reasons
-    rows.loc[same, "ic_mapping"] = SAME_IC
-    return rows
-
-
-_KEY = ["case", "controller", "fidelity", "ic_mapping", "adaptation"]
-
-
-def _add_step_check(table: pd.DataFrame, half: pd.DataFrame, dt_half: float) -> pd.DataFrame:
-    """Add ``settling_s_half_dt`` and ``delta_settling_s`` (half step minus full step; empty
-    where either run did not settle) and ``verdict_half_dt``."""
-    h = half.set_index(_KEY)[["settling_s", "verdict"]].rename(
-        columns={"settling_s": "settling_s_half_dt", "verdict": "verdict_half_dt"})
-    merged = table.join(h, on=_KEY)
-    merged["delta_settling_s"] = merged["settling_s_half_dt"] - merged["settling_s"]
-    merged.attrs["dt_half"] = dt_half
-    return merged
 
 
 def add_parser(sub, parents) -> None:
@@ -338,8 +310,7 @@ def add_parser(sub, parents) -> None:
                    help="simulated time of every run in seconds (default 20)")
     p.add_argument("--step-check", action="store_true",
                    help="re-run at half the integrator step and add the change in settling time")
-    p.add_argument("--rerun", action="store_true",
-                   help="run again even the runs already stored")
+    p.add_argument("--rerun", action="store_true", help="run again even the runs already stored")
     p.add_argument("--robustness-draws", type=int, default=None, metavar="N",
                    help="input-gain draws per level behind the judged robustness words "
                         "(default 200, the robustness study's; 0: do not judge them)")
@@ -364,23 +335,20 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         raise CommandError(f"--robustness-draws {args.robustness_draws!r}: expected an integer"
                            " >= 0")
     for ov in args.overrides:
-        key = _override_key(ov)
-        if "=" not in ov or key.split(".")[0] in OWN_KEYS or key in OWN_KEYS:
+        if "=" not in ov or _changing([ov], OWN_KEYS):
             raise CommandError(f"override {ov!r}: expected KEY=VALUE for a run setting "
                                f"({', '.join(OWN_KEYS)} are set by reproduce itself)")
-    command = command_line("reproduce")
     # Ctrl-C: stop in run_and_store, not inside Hydra
     with command_errors("reproduce", args.store), deferred_interrupts():
         res = reproduce(args.store, args.out, fidelities=fids, horizon=args.horizon,
                         overrides=args.overrides, step_check=args.step_check,
-                        rerun=args.rerun, command=command,
+                        rerun=args.rerun, command=command_line("reproduce"),
                         robustness_draws=args.robustness_draws)
     print(f"reproduce: {len(res.table)} rows ({res.ran} run, {res.skipped} already stored) "
           f"in {res.seconds:.1f} s; store {args.store}")
     for line in [*res.summary, *res.robustness]:  # the report's wording
         print(f"  - {line}")
-    if res.study is not None:
-        st = res.study
+    if (st := res.study) is not None:
         print(f"robustness words: {st.n_runs} runs ({st.ran} run, {st.skipped} already stored)"
               f" in {st.seconds:.1f} s")
     csv = res.paths["csv"]

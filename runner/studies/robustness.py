@@ -29,7 +29,7 @@ import argparse
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
@@ -107,44 +107,48 @@ class Options:
     #: runs per call of run_and_store (one progress step, one claim, a few segments)
     chunk: int = 4000
 
-    def check(self) -> Options:
-        """Raise :class:`~runner.schema.ConfigError` naming the option and value."""
+    def check(self, *, flags: bool = False) -> Options:
+        """Raise :class:`~runner.schema.ConfigError` naming the option and value: ``draws = 0``,
+        or with ``flags`` as the command's option ``--draws 0``."""
         from reports.robustness import DISTURBANCE
 
         from ..schema import ConfigError
 
+        def bad(name: str, value, words: str) -> ConfigError:
+            label = f"--{name.replace('_', '-')} " if flags else f"{name} = "
+            return ConfigError(f"{label}{value!r}: {words}")
+
         if not self.cases or not set(self.cases) <= set(CASES):
-            raise ConfigError(f"cases = {list(self.cases)!r}: expected a non-empty subset of "
-                              f"{', '.join(CASES)}")
+            raise bad("cases", list(self.cases),
+                      f"expected a non-empty subset of {', '.join(CASES)}")
         where = _family_fidelities()
         if self.families is None:
             object.__setattr__(self, "families", tuple(where))
         if not self.families or not set(self.families) <= set(where):
-            raise ConfigError(f"families = {list(self.families)!r}: expected a non-empty "
-                              f"subset of {', '.join(where)}")
+            raise bad("families", list(self.families),
+                      f"expected a non-empty subset of {', '.join(where)}")
         if self.fidelities is not None:
             known = {f for fam in self.families for f in where[fam]}
             if not self.fidelities or not set(self.fidelities) <= known:
-                raise ConfigError(f"fidelities = {list(self.fidelities)!r}: expected a "
-                                  f"non-empty subset of {', '.join(sorted(known))} (the "
-                                  "fidelities of the chosen families)")
-        for name, grid in (("deltas", self.deltas), ("alphas", self.alphas)):
+                raise bad("fidelities", list(self.fidelities), "expected a non-empty subset of "
+                          f"{', '.join(sorted(known))} (the fidelities of the chosen families)")
+        for name in ("deltas", "alphas"):
+            grid = getattr(self, name)
             if not grid or any(not (math.isfinite(v) and v >= 0) for v in grid) \
                     or len(set(grid)) != len(grid):
-                raise ConfigError(f"{name} = {list(grid)!r}: expected distinct finite numbers "
-                                  ">= 0")
+                raise bad(name, list(grid), "expected distinct finite numbers >= 0")
         if DISTURBANCE in self.families and 0.0 not in self.alphas:
-            raise ConfigError(f"alphas = {list(self.alphas)!r}: the grid needs 0 (no "
-                              "disturbance), the family's first level")
+            raise bad("alphas", list(self.alphas), "the grid needs 0 (no disturbance), the "
+                      "family's first level")
         if 0.0 not in self.deltas or any(d >= 1 for d in self.deltas):
-            raise ConfigError(f"deltas = {list(self.deltas)!r}: the grid needs the nominal "
-                              "level 0 and levels below 1 (uncertainty.delta)")
+            raise bad("deltas", list(self.deltas), "the grid needs the nominal level 0 and "
+                      "levels below 1 (uncertainty.delta)")
         for name, low in (("draws", 1), ("seed", 0), ("random_ics", 0), ("chunk", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise ConfigError(f"{name} = {v!r}: expected an integer >= {low}")
+                raise bad(name, v, f"expected an integer >= {low}")
         if not (math.isfinite(self.horizon) and self.horizon > 0):
-            raise ConfigError(f"horizon = {self.horizon!r}: expected seconds > 0")
+            raise bad("horizon", self.horizon, "expected seconds > 0")
         for ov in self.overrides:
             key = ov.split("=", 1)[0].lstrip("+~")
             if "=" not in ov or any(key == k or key.startswith(k + ".") for k in OWN_KEYS):
@@ -194,12 +198,7 @@ def plan(options: Options, store_root: str | Path) -> tuple[list[Row], list[str]
     """The rows of a study (nominal experiments: one composition per case, at most one more per
     other law and for the thesis disturbances; the rest are plain edits) and
     the notes on what was left out (a law that cannot run a case's plant, with its reason).
-
-    Raises
-    ------
-    ConfigError, hydra.errors.HydraException
-        Bad options or overrides, naming them.
-    """
+    Bad options or overrides raise ConfigError or hydra.errors.HydraException, naming them."""
     from hydra.core.global_hydra import GlobalHydra
 
     from nhstab.controllers.base import Controller
@@ -309,27 +308,27 @@ class RobustnessResult(StudyResult):
     provenance: pd.DataFrame | None = None
 
 
-def _execute(store, rows: list[Row], sweep_id: str, options: Options, progress, counts: dict,
-             all_ids: list[str], keys: list[tuple]) -> tuple[list[str], dict, pd.DataFrame]:
+def _execute(store, rows: list[Row], options: Options, progress, result: RobustnessResult,
+             keys: list[tuple]) -> tuple[list[str], dict, pd.DataFrame]:
     """Plan (:func:`runner.sweep.plan_sweep`) and run (or find stored) one stage's runs
-    ``(row, level, seed)``: the run id of every job, and :func:`_outcomes`."""
+    ``(row, level, seed)``, counted into ``result``: the run id of every job, and
+    :func:`_outcomes`."""
     from ..execute import run_and_store
     from ..interrupts import Interrupted
     from ..sweep import Job, plan_sweep
 
     if not keys:  # e.g. a disturbance-only study has no draws: nothing to plan
-        return [], *_outcomes(store, [], options.horizon)
+        return [], {}, pd.DataFrame(columns=["run_id"])
     metas = [dict(rows[r].meta, store=dict(rows[r].meta["store"], rerun=options.rerun))
              for r, _, _ in keys]
     jobs = [Job(_draw(rows[r], level, seed), m, [])
             for (r, level, seed), m in zip(keys, metas, strict=True)]
-    p = plan_sweep(jobs, sweep_id)
-    all_ids += p.distinct
-    counts["skipped"] += len(p.skipped)
-    counts["planned"] += len(p.distinct)
-    counts["done"] += len(p.skipped)
+    p = plan_sweep(jobs, result.sweep_id)
+    result.run_ids += p.distinct
+    result.skipped += len(p.skipped)
     first = {rid: i for i, rid in reversed(list(enumerate(p.run_ids)))}  # each id's first job
     pending = [first[rid] for rid in p.todo]
+    done = len(result.run_ids) - len(pending)  # every earlier stage's runs, and those stored
     for lo in range(0, len(pending), options.chunk):
         part = pending[lo:lo + options.chunk]
         try:
@@ -337,35 +336,23 @@ def _execute(store, rows: list[Row], sweep_id: str, options: Options, progress, 
             # once; run_and_store takes them as they are)
             out = run_and_store(store, [p.experiments[i] for i in part],
                                 [metas[i] for i in part],
-                                sweep_id=sweep_id, rerun=options.rerun)
+                                sweep_id=result.sweep_id, rerun=options.rerun)
         except Interrupted:
-            raise Interrupted(store, list(dict.fromkeys(all_ids))) from None
-        counts["ran"] += len(out.ran)
-        counts["done"] += len(part)
+            raise Interrupted(store, list(dict.fromkeys(result.run_ids))) from None
+        result.ran += len(out.ran)
+        done += len(part)
         if progress is not None:
-            progress(counts["done"], counts["planned"])
+            progress(done, len(result.run_ids))
     return p.run_ids, *_outcomes(store, p.run_ids, options.horizon)
 
 
 def run_study(store, options: Options = Options(), *, progress: Progress | None = None,
               command: str = "nhstab robustness") -> RobustnessResult:
-    """Run (or find stored) every run of a study and return its frame and table.
-
-    Parameters
-    ----------
-    store
-        A :class:`nhstab.store.Store` or its root directory.
-    options
-        :class:`Options` (checked: bad values raise ConfigError naming them).
-    progress
-        Called with (distinct runs stored, distinct runs planned so far) after each chunk
-        (the draws are planned once the nominal runs are known).
-
-    Raises
-    ------
-    runner.interrupts.Interrupted
-        On Ctrl-C (every stored run is whole; the same call resumes).
-    """
+    """Run (or find stored) every run of a study into ``store`` (a :class:`nhstab.store.Store`
+    or its root) and return its frame and table; bad ``options`` raise ConfigError naming them.
+    ``progress(stored, planned so far)`` is called after each chunk (the draws are planned once
+    the nominal runs are known). Ctrl-C raises :class:`runner.interrupts.Interrupted` (every
+    stored run is whole; the same call resumes)."""
     from nhstab.store import Store
     from reports.robustness import DISTURBANCE, per_level_table
 
@@ -374,36 +361,39 @@ def run_study(store, options: Options = Options(), *, progress: Progress | None 
     t0 = time.perf_counter()
     store = store if isinstance(store, Store) else Store(store)
     rows, notes = plan(options, store.root)
-    sweep_id = study_sweep_id("robustness")
-    counts = {"ran": 0, "skipped": 0, "done": 0, "planned": 0}
-    all_ids: list[str] = []
-    stage = partial(_execute, store, rows, sweep_id, options, progress, counts, all_ids)
+    result = RobustnessResult("robustness", study_sweep_id("robustness"), notes=notes)
+    stage = partial(_execute, store, rows, options, progress, result)
     # stage 1: the nominal runs (δ = 0) and the deterministic disturbance levels
     keys1 = [(r, float(level), None) for r, row in enumerate(rows)
              for level in (options.alphas if row.family == DISTURBANCE else (0.0,))]
     ids1, status, prov1 = stage(keys1)
     # stage 2: the draws of the rows whose nominal run succeeds and that are not trivial
-    gated, keys2 = [], []
+    keys2 = []
     nominal = {k[0]: rid for k, rid in zip(keys1, ids1, strict=True) if k[1] == 0.0}
     for r, row in enumerate(rows):
         if row.family == DISTURBANCE:
             continue
         label = f"{row.family} {row.case} {row.law} {row.fidelity} {row.ic}"
         if row.trivial:
-            gated.append(f"{label}: trivial")
+            result.gated.append(f"{label}: trivial")
         elif not status[nominal[r]]["success"]:
-            gated.append(f"{label}: fails nominally")
+            result.gated.append(f"{label}: fails nominally")
         else:
             keys2 += [(r, float(level), options.seed + i) for level in options.deltas
                       if level != 0 for i in range(options.draws)]
     ids2, status2, prov2 = stage(keys2)
     status.update(status2)
     prov = pd.concat([prov1, prov2], ignore_index=True).drop_duplicates("run_id")
-    frame = _frame(rows, keys1 + keys2, ids1 + ids2, status)
-    result = RobustnessResult(
-        "robustness", sweep_id, list(dict.fromkeys(all_ids)), counts["ran"], counts["skipped"],
-        table=per_level_table(frame), notes=notes, runs=frame, gated=gated,
-        provenance=prov.reset_index(drop=True))
+    # the per-run frame: each run's row, level, seed and outcome
+    result.runs = pd.DataFrame([
+        {"run_id": rid, "family": rows[r].family, "case": rows[r].case, "law": rows[r].law,
+         "fidelity": rows[r].fidelity, "ic": rows[r].ic, "delta": level, "seed": seed,
+         "trivial": rows[r].trivial, **status[rid]}
+        for (r, level, seed), rid in zip(keys1 + keys2, ids1 + ids2, strict=True)],
+        columns=list(FRAME_COLUMNS))
+    result.run_ids = list(dict.fromkeys(result.run_ids))
+    result.table = per_level_table(result.runs)
+    result.provenance = prov.reset_index(drop=True)
     record_sweep(store, result, command=command, n_jobs=len(keys1) + len(keys2),
                  options={k: list(v) if isinstance(v, tuple) else v
                           for k, v in options.__dict__.items()})
@@ -427,8 +417,6 @@ def _outcomes(store, ids: Sequence[str], horizon: float) -> tuple[dict[str, dict
     from reports.robustness_report import PROVENANCE_COLUMNS
 
     want = list(dict.fromkeys(ids))
-    if not want:
-        return {}, pd.DataFrame(columns=["run_id"])
     df = store.load_runs(run_ids=want, columns=OUTCOME_COLUMNS,
                          column_pattern="^(" + "|".join(PROVENANCE_COLUMNS) + ")$")
     out = {}
@@ -445,15 +433,6 @@ def _outcomes(store, ids: Sequence[str], horizon: float) -> tuple[dict[str, dict
         raise StoreFault(f"robustness: {len(missing)} run(s) of the study are not stored "
                          f"(e.g. {missing[0]}); run the same command again")
     return out, df.drop(columns=[c for c in OUTCOME_COLUMNS if c != "run_id"])
-
-
-def _frame(rows: list[Row], keys: list[tuple], ids: list[str], status: dict) -> pd.DataFrame:
-    """The per-run frame (:data:`FRAME_COLUMNS`): each run's row, level, seed and outcome."""
-    recs = [{"run_id": rid, "family": rows[r].family, "case": rows[r].case, "law": rows[r].law,
-             "fidelity": rows[r].fidelity, "ic": rows[r].ic, "delta": level, "seed": seed,
-             "trivial": rows[r].trivial, **status[rid]}
-            for (r, level, seed), rid in zip(keys, ids, strict=True)]
-    return pd.DataFrame(recs, columns=list(FRAME_COLUMNS))
 
 
 def write_outputs(result: RobustnessResult, out_dir: str | Path, *, command: str
@@ -526,12 +505,12 @@ def cmd_robustness(args: argparse.Namespace) -> int:
                       random_ics=args.random_ics, overrides=tuple(args.overrides),
                       rerun=args.rerun, chunk=args.chunk)
     command = command_line("robustness")
-    with command_errors("robustness", args.store, words=_option_message):
-        options.check()
-    progress = progress_printer("robustness")
+    with command_errors("robustness", args.store):
+        options.check(flags=True)
     # Ctrl-C: stop in run_and_store, not inside Hydra
     with command_errors("robustness"), deferred_interrupts():
-        res = run_study(args.store, options, progress=progress, command=command)
+        res = run_study(args.store, options, progress=progress_printer("robustness"),
+                        command=command)
     paths = write_outputs(res, args.out, command=command)
     rejected = int((~res.runs["valid"].astype(bool)).sum())
     print(f"robustness: {len(res.table)} rows, {res.n_runs} distinct runs ({res.ran} run, "
@@ -550,11 +529,3 @@ def cmd_robustness(args: argparse.Namespace) -> int:
               " bound, '≥ δmax' in the table: margin_censored)")
     print(f"table:  {paths['csv']}\n        {paths['runs']}\nreport: {paths['html']}")
     return 0
-
-
-def _option_message(text: str) -> str:
-    """A ConfigError of :meth:`Options.check` in the command's words (``--draws 0``)."""
-    for name in (f.name for f in fields(Options)):  # each option is a field of Options
-        if text.startswith(f"{name} = "):
-            return f"--{name.replace('_', '-')}" + text[len(name) + 2:]
-    return text
