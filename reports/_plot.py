@@ -106,11 +106,9 @@ def style():
     return mpl().rc_context(_RC)
 
 
-def to_svg(fig: Figure, title: str | None = None) -> str:
-    """A figure (built inside :func:`style`) with its ``title`` above its panels, as a
-    deterministic standalone SVG document: fixed hash salt for element ids, no date."""
-    if title:
-        fig.suptitle(title, fontsize=9)
+def to_svg(fig: Figure) -> str:
+    """A figure (built inside :func:`style`) as a deterministic standalone SVG document: fixed
+    hash salt for element ids, no date."""
     buf = io.StringIO()
     with style():
         fig.savefig(buf, format="svg", metadata={"Date": None})
@@ -230,14 +228,14 @@ def plot_channel(ax, traj: pd.DataFrame, ch: str, max_points: int, **kw) -> None
     ax.plot(t, y, **kw)
 
 
-def finish(axs, fig: Figure, title: str | None) -> str:
+def finish(axs, fig: Figure) -> str:
     # time label under each column's lowest used panel (a hidden panel may sit below one)
     n = len(axs)
     for ax in axs:
         ss = ax.get_subplotspec()
         if ss.num1 + ss.get_gridspec().ncols >= n:
             ax.set_xlabel("t (s)")
-    return to_svg(fig, title)
+    return to_svg(fig)
 
 
 _SUP = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")

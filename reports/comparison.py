@@ -21,6 +21,7 @@ import pandas as pd
 
 import nhstab
 
+from ._cells import _hashed
 from ._plot import BAND_CHANNELS, BAND_QUANTILES, STATE_CHANNELS
 from .stats import clopper_pearson
 from .sweep_figures import OUTCOMES, outcomes
@@ -102,18 +103,6 @@ def other_group_keys(runs: pd.DataFrame, keys: Sequence[str]) -> list[str]:
     keys = list(keys)
     return [c for c in _candidates(runs) if c not in keys
             and len(_independent(runs, [c], keys)) > len(keys)]
-
-
-def _hashed(df):
-    """A Series or DataFrame whose values hash: lists, dicts and arrays as their repr. An
-    object column goes through ``Series.map``, which turns None into NaN, so every missing
-    value counts as one when pandas counts or deduplicates (an object column as stored may
-    count None and NaN as two)."""
-    if isinstance(df, pd.DataFrame):
-        return pd.DataFrame({c: _hashed(df[c]) for c in df.columns}, index=df.index)
-    if df.dtype != object:
-        return df
-    return df.map(lambda v: repr(v) if isinstance(v, list | dict | np.ndarray) else v)
 
 
 def _sort_key(col: str, v):

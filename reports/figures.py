@@ -8,8 +8,8 @@ Output is deterministic (technical notes, ecosystem notes "HTML and browser test
 ``svg.hashsalt``, no date in the metadata, ``layout="constrained"``, text drawn as paths (so a
 page looks the same without any font installed). Long trajectories are thinned by keeping the
 minimum and the maximum of each bucket of samples, so a chattering input keeps its envelope and
-an SVG stays near 100 kB. The keywords every function shares: ``title`` (optional), the figure
-title; ``max_points``, the samples kept per line (min/max per bucket).
+an SVG stays near 100 kB. ``max_points``, a keyword every function shares, is the samples kept
+per line (min/max per bucket).
 
 The thesis figures each function matches: docs/reports.md, "Thesis figures and how to
 reproduce each"; :data:`THESIS_FIGURES` maps each case's figures.
@@ -53,8 +53,7 @@ ARMS = {"free_link": ("FreeLink", ("x", "y", "theta"), ("d", 2)),
         "ppr": ("PPR", ("q2", "q1", "q3"), ("l3", 1))}
 
 
-def states_figure(traj: pd.DataFrame, *, title: str | None = None,
-                  max_points: int = 600) -> str:
+def states_figure(traj: pd.DataFrame, *, max_points: int = 600) -> str:
     """Positions x1, x3, x5 and velocities x2, x4, x6 of one run's trajectory table (thesis
     figs 4.2, 5.2, ...)."""
     with P.style():
@@ -65,11 +64,10 @@ def states_figure(traj: pd.DataFrame, *, title: str | None = None,
             ax.set_ylabel(f"{name} ({P.UNITS[chans[0]]})")
             P.axes_title(ax, f"{P.panel_letter(i)} {name.capitalize()}")
             ax.legend(loc="best", ncols=3)
-        return P.finish(axs, fig, title)
+        return P.finish(axs, fig)
 
 
-def inputs_figure(traj: pd.DataFrame, *, title: str | None = None, w_applied: bool = True,
-                  max_points: int = 600) -> str:
+def inputs_figure(traj: pd.DataFrame, *, w_applied: bool = True, max_points: int = 600) -> str:
     """Control inputs v1, v2, the virtual input w where recorded, and forces where recorded.
 
     Thesis figs 4.3, 5.4, ... show u1 = v1 and u2 = v2. ``w`` (the virtual third input, notes
@@ -92,11 +90,10 @@ def inputs_figure(traj: pd.DataFrame, *, title: str | None = None, w_applied: bo
             ax.set_ylabel("force (N)" if chans == forces else P.channel_ylabel(chans[0]))
             if len(chans) > 1:
                 ax.legend(loc="best", ncols=len(chans))
-        return P.finish(axs, fig, title)
+        return P.finish(axs, fig)
 
 
-def surfaces_figure(traj: pd.DataFrame, *, title: str | None = None,
-                    max_points: int = 600) -> str:
+def surfaces_figure(traj: pd.DataFrame, *, max_points: int = 600) -> str:
     """Sliding surfaces s1, s2 (and s3 for ASMC-BF) of one run (thesis figs 5.3, 5.6, 5.9, 5.12).
     """
     chans = [c for c in ("s1", "s2", "s3") if P.has_channel(traj, c)]
@@ -108,10 +105,10 @@ def surfaces_figure(traj: pd.DataFrame, *, title: str | None = None,
             P.plot_channel(ax, traj, ch, max_points, color=P.COLORS[i])
             P.axes_title(ax, f"{P.panel_letter(i)} Sliding surface {P.channel_label(ch)}")
             ax.set_ylabel(P.channel_ylabel(ch))
-        return P.finish(axs, fig, title)
+        return P.finish(axs, fig)
 
 
-def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *, title: str | None = None,
+def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *,
                        styles: Sequence[Mapping] | None = None, max_points: int = 600) -> str:
     """Injected disturbances d1, d2, d3 against their estimates (thesis fig. 5.13).
 
@@ -140,13 +137,12 @@ def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *, title: str |
             ax.set_ylabel(P.channel_ylabel(ch))
             P.axes_title(ax, f"{P.panel_letter(i)} {P.channel_label(ch)} and its estimate")
         P.legend_below(fig, axs[:1])
-        return P.finish(axs, fig, title)
+        return P.finish(axs, fig)
 
 
 def overlay_figure(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[str], *,
-                   title: str | None = None, ncols: int | None = None,
-                   styles: Sequence[Mapping] | None = None, band: Sequence[float] | None = None,
-                   max_points: int = 600) -> str:
+                   ncols: int | None = None, styles: Sequence[Mapping] | None = None,
+                   band: Sequence[float] | None = None, max_points: int = 600) -> str:
     """Several runs on shared axes, one panel per channel, a legend naming each run.
 
     ``runs`` are (label, trajectory) pairs, the label naming what varies between them (e.g.
@@ -189,7 +185,7 @@ def overlay_figure(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[
             P.axes_title(ax, f"{P.panel_letter(i)} {P.channel_label(ch)}")
             ax.set_ylabel(P.channel_ylabel(ch))
         P.legend_below(fig, axs)  # every panel's runs: one may miss from the first (e.g. no w)
-        return P.finish(axs, fig, title)
+        return P.finish(axs, fig)
 
 
 def chatters(traj: pd.DataFrame, ch: str, *, share: float = 0.3) -> bool:
@@ -219,8 +215,7 @@ def _bins(t: np.ndarray, y: np.ndarray, n: int):
 
 def envelope_figure(runs: Sequence[tuple[str, pd.DataFrame]], channel: str, *,
                     styles: Sequence[Mapping] | None = None,
-                    zoom: tuple[float, float] | None = None, bins: int = 40,
-                    title: str | None = None) -> str:
+                    zoom: tuple[float, float] | None = None, bins: int = 40) -> str:
     """An input that chatters: per run its envelope (min–max per time bin, shaded) and its
     bin mean (line) over ``bins`` time bins, beside a panel of the stored samples over
     ``zoom`` (default: 0.5 s from a tenth of the horizon). A run of ``runs`` ((label,
@@ -256,7 +251,7 @@ def envelope_figure(runs: Sequence[tuple[str, pd.DataFrame]], channel: str, *,
         P.axes_title(zax, f"(b) stored samples, {zoom[0]:g}–{zoom[1]:g} s (shaded in a)")
         ax.set_ylabel(P.channel_ylabel(channel))
         P.legend_below(fig, [ax])
-        return P.finish(axs, fig, title)
+        return P.finish(axs, fig)
 
 
 def _symlog_ticks(ax, linthresh: float) -> None:
@@ -295,7 +290,7 @@ def _plot_channels(ax, traj: pd.DataFrame, chans: Sequence[str], max_points: int
 
 
 def arm_figure(traj: pd.DataFrame, *, plant: str, link_length: float, instants: int = 5,
-               title: str | None = None, max_points: int = 600) -> str:
+               max_points: int = 600) -> str:
     """Joint coordinates against time and an x–y sketch of the arm at a few instants.
 
     Free link (notes §2): the carriage of the two prismatic joints at (x, y), the passive link
@@ -355,6 +350,6 @@ def arm_figure(traj: pd.DataFrame, *, plant: str, link_length: float, instants: 
         ax_s.set_xlabel(f"{P.channel_label(xc)} (m)")
         ax_s.set_ylabel(f"{P.channel_label(yc)} (m)")
         P.axes_title(ax_s, "(c) Arm at a few instants")
-        return to_svg(fig, title)
+        return to_svg(fig)
 
 

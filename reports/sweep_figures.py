@@ -207,4 +207,4 @@ def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None) -> s
             P.axes_title(ax, f"{P.panel_letter(j)} {P.channel_label(ch)}: median, 10–90%")
             ax.set_ylabel(P.channel_ylabel(ch))
         fig.legend(loc="outside lower center", ncols=P.legend_cols(order))
-        return P.finish(axs, fig, None)
+        return P.finish(axs, fig)

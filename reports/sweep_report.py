@@ -31,36 +31,24 @@ __all__ = ["ReportOptions", "select_runs", "build_report", "build_compare_report
 
 @dataclass(frozen=True)
 class ReportOptions:
-    """What a comparison report shows; pass as a mapping ``options={"sweep_threshold": 50}``.
+    """What a comparison report shows; pass as a mapping ``options={"sweep_threshold": 50}``."""
 
-    Attributes
-    ----------
-    sweep_threshold : int
-        From this many runs on, the report shows sweep statistics instead of trajectories
-        (default 12).
-    detail_runs : int
-        Per-run thesis-style figures when the selection has at most this many runs (default 2).
-    max_points : int
-        Samples kept per plotted line (min/max per bucket; default 600).
-    arm_instants : int
-        Instants drawn in the arm sketch (default 5).
-    group_by : sequence of str, str or None
-        Columns the sweep statistics group the runs by (``"controller,fidelity"`` or a list;
-        ``[]``: one group of all runs). Default: the keys the selection varies other than
-        initial conditions and seeds (:func:`reports.comparison.group_keys`).
-    roa_axes : (str, str) or None
-        Two columns for the region-of-attraction panels (default: the two ``ic_*`` columns
-        with the most distinct values).
-    page_size : int
-        Rows per page of a sweep's per-run table (default 50).
-    """
-
+    #: from this many runs on, sweep statistics instead of trajectories
     sweep_threshold: int = 12
+    #: per-run thesis-style figures when the selection has at most this many runs
     detail_runs: int = 2
+    #: samples kept per plotted line (min/max per bucket)
     max_points: int = 600
+    #: instants drawn in the arm sketch
     arm_instants: int = 5
+    #: columns the sweep statistics group the runs by (``"controller,fidelity"`` or a list;
+    #: ``[]``: one group of all runs); None: the keys the selection varies other than initial
+    #: conditions and seeds (:func:`reports.comparison.group_keys`)
     group_by: tuple[str, ...] | None = None
+    #: two columns for the region-of-attraction panels; None: the two ``ic_*`` columns with
+    #: the most distinct values
     roa_axes: tuple[str, str] | None = None
+    #: rows per page of a sweep's per-run table
     page_size: int = 50
 
     @classmethod

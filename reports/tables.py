@@ -18,7 +18,7 @@ import pandas as pd
 
 from nhstab.store import STORE_COLUMNS
 
-from ._cells import _flag, _missing
+from ._cells import _flag, _hashed, _missing
 
 __all__ = ["Cell", "Table", "format_value", "cell", "varying_columns", "config_columns",
            "summary_table", "summary_keys", "frame_table", "numeric_column", "label", "key_metrics",
@@ -119,24 +119,9 @@ def config_columns(runs: pd.DataFrame) -> list[str]:
             and not c.startswith(_NOT_CONFIG_PREFIXES)]
 
 
-def _hashable(v):
-    if _missing(v):
-        return ("<missing>",)
-    if isinstance(v, list | dict | np.ndarray):
-        return repr(v)
-    return v
-
-
 def varying_columns(runs: pd.DataFrame) -> list[str]:
     """Configuration columns whose value is not the same for every run of ``runs``."""
-    return [c for c in config_columns(runs) if _varies(runs[c])]
-
-
-def _varies(col: pd.Series) -> bool:
-    """More than one value (every missing value counts as one: None, NaN, NA)."""
-    if col.dtype != object:  # hashable scalars: pandas counts them (NaN as one value) in C
-        return col.nunique(dropna=False) > 1
-    return len({_hashable(v) for v in col}) > 1
+    return [c for c in config_columns(runs) if _hashed(runs[c]).nunique(dropna=False) > 1]
 
 
 def frame_table(df: pd.DataFrame, keys: Sequence[str], *, labels: Sequence[str] | None = None,
