@@ -122,8 +122,7 @@ def channel_label(ch: str) -> str:
         return base[0] + "\u0302" + base[1:].translate(_SUB)
     if ch == "norm_inf":
         return "‖x‖∞"
-    m = re.fullmatch(r"([a-zA-Z]+)(\d+)", ch)
-    if m:
+    if m := re.fullmatch(r"([a-zA-Z]+)(\d+)", ch):
         return m.group(1) + m.group(2).translate(_SUB)
     return {"theta": "θ", "dtheta": "θ'", "dx": "x'", "dy": "y'", "force_x": "force along x",
             "force_y": "force along y"}.get(ch, ch)

@@ -58,8 +58,8 @@ def states_figure(traj: pd.DataFrame, *, max_points: int = 600) -> str:
     figs 4.2, 5.2, ...)."""
     with P.style():
         fig, axs = P.grid_figure(1, 2)
-        for i, (ax, chans, name) in enumerate(((axs[0], ("x1", "x3", "x5"), "positions"),
-                                               (axs[1], ("x2", "x4", "x6"), "velocities"))):
+        for i, (ax, name) in enumerate(zip(axs, ("positions", "velocities"), strict=True)):
+            chans = STATE_CHANNELS[i::2]  # x1, x3, x5; x2, x4, x6
             _plot_channels(ax, traj, chans, max_points)
             ax.set_ylabel(f"{name} ({P.UNITS[chans[0]]})")
             P.axes_title(ax, f"{P.panel_letter(i)} {name.capitalize()}")
@@ -214,11 +214,10 @@ def _bins(t: np.ndarray, y: np.ndarray, n: int):
 
 
 def envelope_figure(runs: Sequence[tuple[str, pd.DataFrame]], channel: str, *,
-                    styles: Sequence[Mapping] | None = None,
-                    zoom: tuple[float, float] | None = None, bins: int = 40) -> str:
+                    styles: Sequence[Mapping] | None = None, bins: int = 40) -> str:
     """An input that chatters: per run its envelope (min–max per time bin, shaded) and its
-    bin mean (line) over ``bins`` time bins, beside a panel of the stored samples over
-    ``zoom`` (default: 0.5 s from a tenth of the horizon). A run of ``runs`` ((label,
+    bin mean (line) over ``bins`` time bins, beside a panel of the stored samples over 0.5 s
+    from a tenth of the horizon. A run of ``runs`` ((label,
     trajectory) pairs) that does not record ``channel`` (e.g. ``v2``) is skipped; ``styles``:
     line properties per run (``color``, ``ls``, ``lw``).
     """
@@ -228,8 +227,7 @@ def envelope_figure(runs: Sequence[tuple[str, pd.DataFrame]], channel: str, *,
     if styles is None:
         styles = [dict(color=P.COLORS[i % 10]) for i in range(len(runs))]
     t_end = max(float(tr["t"].iloc[-1]) for _, tr in runs)
-    if zoom is None:
-        zoom = (0.1 * t_end, 0.1 * t_end + min(0.5, 0.1 * t_end))
+    zoom = (0.1 * t_end, 0.1 * t_end + min(0.5, 0.1 * t_end))
     with P.style():
         fig, axs = P.grid_figure(1, 2, height=2.9)
         ax, zax = axs
@@ -254,32 +252,28 @@ def envelope_figure(runs: Sequence[tuple[str, pd.DataFrame]], channel: str, *,
         return P.finish(axs, fig)
 
 
-def _symlog_ticks(ax, linthresh: float) -> None:
-    """0 and a few powers of ten above the linear band (matplotlib's symlog locator puts
-    ±linthresh next to 0, where their labels overlap)."""
-    lo, hi = ax.get_ylim()
-    top = max(abs(lo), abs(hi))
-    k0 = math.floor(math.log10(linthresh)) + 1
-    k1 = math.floor(math.log10(top)) if top > 0 else k0
-    if k1 < k0:
-        return
-    step = max(1, math.ceil((k1 - k0 + 1) / 3))
-    ks = list(range(k1, k0 - 1, -step))
-    ticks = [0.0] + [10.0**k for k in ks if 10.0**k <= hi] + [-(10.0**k) for k in ks
-                                                             if -(10.0**k) >= lo]
-    ax.yaxis.set_major_locator(P.mpl().ticker.FixedLocator(sorted(ticks)))
-
-
 def _symlog_if_wide(axes, peaks: Sequence[float]) -> None:
     """A symlog scale on ``axes`` when one line's peak is > 50x another's (e.g. sigma_process's
-    v2, notes §5), linear up to the smallest peak."""
+    v2, notes §5), linear up to the smallest peak, with ticks at 0 and a few powers of ten above
+    the linear band (matplotlib's symlog locator puts ±linthresh next to 0, where their labels
+    overlap)."""
     pos = [p for p in peaks if p > 0 and np.isfinite(p)]
     if not (len(pos) > 1 and max(pos) > 50 * min(pos)):
         return
     lin = max(min(p for p in peaks if p > 0), 1e-6)
+    k0 = math.floor(math.log10(lin)) + 1
     for ax in axes:
         P.log_axis(ax, "symlog", linthresh=lin)
-        _symlog_ticks(ax, lin)
+        lo, hi = ax.get_ylim()
+        top = max(abs(lo), abs(hi))
+        k1 = math.floor(math.log10(top)) if top > 0 else k0
+        if k1 < k0:
+            continue
+        step = max(1, math.ceil((k1 - k0 + 1) / 3))
+        ks = list(range(k1, k0 - 1, -step))
+        ticks = [0.0] + [10.0**k for k in ks if 10.0**k <= hi] + [-(10.0**k) for k in ks
+                                                                 if -(10.0**k) >= lo]
+        ax.yaxis.set_major_locator(P.mpl().ticker.FixedLocator(sorted(ticks)))
 
 
 def _plot_channels(ax, traj: pd.DataFrame, chans: Sequence[str], max_points: int) -> None:
@@ -314,8 +308,7 @@ def arm_figure(traj: pd.DataFrame, *, plant: str, link_length: float, instants: 
     X, Y, A = (traj[c].to_numpy(dtype=float) for c in (xc, yc, ac))
     with P.style():
         fig = P.new_figure(P.WIDTH, 2.7)
-        gs = fig.add_gridspec(1, 3, width_ratios=(1, 1, 1.15))
-        ax_q, ax_a, ax_s = (fig.add_subplot(gs[i]) for i in range(3))
+        ax_q, ax_a, ax_s = fig.subplots(1, 3, width_ratios=(1, 1, 1.15))
         for ax in (ax_q, ax_a, ax_s):
             ax.xaxis.set_major_locator(P.mpl().ticker.MaxNLocator(5))
             ax.yaxis.set_major_locator(P.mpl().ticker.MaxNLocator(5))

@@ -72,14 +72,12 @@ def settling_ecdf(groups: Sequence[tuple[str, np.ndarray, int]], *,
         ax = fig.subplots()
         t_max = max((float(np.max(s)) for _, s, _ in groups if len(s)), default=1.0)
         hi = xlim[1] if xlim else max(t_max * 1.05, 1e-9)
-        for i, (lab, st, n) in enumerate(groups):
+        for (lab, st, n), style in zip(groups, P.line_styles(len(groups)), strict=True):
             st = np.sort(np.asarray(st, dtype=float))
             k = len(st)
             xs = np.concatenate([[0.0], st, [hi]])
             ys = np.concatenate([[0.0], np.arange(1, k + 1) / max(n, 1), [k / max(n, 1)]])
-            ax.step(xs, 100 * ys, where="post", color=group_color(i),
-                    ls=P.LINESTYLES[i // len(P.COLORS) % 4],
-                    label=f"{lab}: {k} of {n} settled")
+            ax.step(xs, 100 * ys, where="post", **style, label=f"{lab}: {k} of {n} settled")
         ax.set_xlim(*(xlim or (0.0, hi)))
         ax.set_ylim(0, 102)
         ax.set_xlabel("settling time t (s)")
@@ -98,9 +96,8 @@ def success_interval_figure(frame: pd.DataFrame) -> str:
     if frame.empty:
         raise ValueError("success_interval_figure: no groups given")
     labels = [str(g) for g in frame["group"]]
-    rate = 100 * frame["success_rate"].to_numpy(dtype=float)
-    lo = 100 * frame["ci_low"].to_numpy(dtype=float)
-    hi = 100 * frame["ci_high"].to_numpy(dtype=float)
+    columns = ("success_rate", "ci_low", "ci_high")
+    rate, lo, hi = (100 * frame[c].to_numpy(dtype=float) for c in columns)
     with P.style():
         fig = P.new_figure(P.WIDTH, 0.9 + 0.3 * len(labels))
         ax = fig.subplots()
@@ -142,8 +139,7 @@ def roa_panels(runs: pd.DataFrame, labels: pd.Series, x: str, y: str, *,
             raise ValueError(f"roa_panels: no column {c!r} in the runs table")
     order = list(order) if order is not None else list(dict.fromkeys(labels))
     out = outcomes(runs)
-    xs_all = runs[x].to_numpy(dtype=float)
-    ys_all = runs[y].to_numpy(dtype=float)
+    xs_all, ys_all = (runs[c].to_numpy(dtype=float) for c in (x, y))
     lims = lims or (P.padded_range(xs_all), P.padded_range(ys_all))
     ncols = max(1, min(3, len(order)))
     # thousands of markers as SVG elements weigh ~140 bytes each: draw them as one embedded
@@ -196,8 +192,7 @@ def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None) -> s
                 if b.empty:
                     continue
                 t = b["t"].to_numpy(dtype=float)
-                lo, med, hi = (b[f"{ch}_{q}"].to_numpy(dtype=float)
-                               for q in ("q10", "q50", "q90"))
+                lo, med, hi = (b[f"{ch}_{q}"].to_numpy(dtype=float) for q in P.BAND_QUANTILES)
                 if ch == "norm_inf":
                     lo, med, hi = (np.where(a > 0, a, np.nan) for a in (lo, med, hi))
                 ax.fill_between(t, lo, hi, color=group_color(i), alpha=0.18, linewidth=0)
