@@ -1,15 +1,8 @@
 """reports: stored runs -> tables, SVG figures and self-contained HTML (issue 5). Imports
 :mod:`nhstab` only (never the runner, never Hydra) and never re-simulates: every number and
-curve comes from the results store.
-
-Public API (the ``nhstab report`` and ``nhstab reproduce`` commands call these):
-:func:`select_runs`, :func:`build_report`, :func:`build_compare_report` (two selections side by
-side), :func:`build_reproduction_report`; :mod:`reports.comparison` (groups of a sweep and
-their comparison rows), :func:`reports.stats.clopper_pearson` (the interval of a success
-rate), :mod:`reports.reproduction` (verdicts, the reproduction table),
-:func:`reports.reproduction_files.write_table`; :mod:`reports.figures` (trajectories) and
-:mod:`reports.sweep_figures` (runs tables): SVG figures; :mod:`reports.page`: what every
-report's page is built with (template environment, figures, sections, provenance).
+curve comes from the results store. The public API, which the ``nhstab report`` and ``nhstab
+reproduce`` commands call, is ``__all__`` below and its modules (docs/reports.md, "Python
+API"); :mod:`reports.page` is what every report's page is built with.
 """
 
 from . import comparison, figures, reproduction, stats, sweep_figures

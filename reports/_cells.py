@@ -9,8 +9,6 @@ import pandas as pd
 
 def _missing(v) -> bool:
     """None, NaN, NA or NaT; a list, dict or array is a value, never missing."""
-    if v is None:
-        return True
     if isinstance(v, list | dict | np.ndarray):
         return False
     try:

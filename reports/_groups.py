@@ -141,36 +141,31 @@ def group_sections(g: Grouped, store, opts: ReportOptions, figs: Figures, *,
                   " shared axes, in the colours of the comparison table's order. A run that"
                   " did not settle has no settling time: it keeps its group's curve below"
                   " 100%, never as a number.")
-    sec.figures.append(figs.make(S.settling_ecdf(g.settling(), xlim=xlim),
-                                 "Share of each group's runs settled by time t (settling time"
-                                 " as in technical notes §6); each curve ends at the group's"
-                                 " success rate."))
-    sec.figures.append(figs.make(S.success_interval_figure(g.frame),
-                                 "Success rate per group with its exact (Clopper–Pearson) 95%"
-                                 " interval."))
+    figs.add(sec, S.settling_ecdf(g.settling(), xlim=xlim), "Share of each group's runs settled"
+             " by time t (settling time as in technical notes §6); each curve ends at the"
+             " group's success rate.")
+    figs.add(sec, S.success_interval_figure(g.frame), "Success rate per group with its exact"
+             " (Clopper–Pearson) 95% interval.")
     axes = opts.roa_axes or auto_roa(g.runs)
     if axes is not None:
         for a in axes:
             if a not in g.runs.columns:
                 raise ValueError(f"report option roa_axes: no column {a!r} in the runs")
-        sec.figures.append(figs.make(
-            S.roa_panels(g.runs, g.labels, *axes, order=g.order, lims=roa_lims),
-            f"Runs that settled {within(g.runs)}, per group, by their initial {axes[0]} and"
-            f" {axes[1]} (thesis notation [x, y, θ, x', y', θ']; the other coordinates may vary"
-            " too), one panel per group on the same axes. Not a measured region of"
-            " attraction: a run that had not settled when the horizon ended may still"
-            " converge."))
+        figs.add(sec, S.roa_panels(g.runs, g.labels, *axes, order=g.order, lims=roa_lims),
+                 f"Runs that settled {within(g.runs)}, per group, by their initial {axes[0]} and"
+                 f" {axes[1]} (thesis notation [x, y, θ, x', y', θ']; the other coordinates may"
+                 " vary too), one panel per group on the same axes. Not a measured region of"
+                 " attraction: a run that had not settled when the horizon ended may still"
+                 " converge.")
     else:
         sec.skipped.append("settled by initial condition: fewer than two initial-condition"
                            " coordinates vary.")
     bands = C.trajectory_bands(store, g.runs, g.labels, max_points=opts.max_points)
     if not bands.empty:
-        sec.figures.append(figs.make(
-            S.band_figure(bands, order=g.order),
-            "Median (line) and 10–90% band of ‖x‖∞ (log scale) and of the inputs v₁, v₂ per"
-            " group against time, over the group's runs with a stored trajectory (quantiles"
-            " computed by DuckDB in the store; a run that stopped early counts up to its last"
-            " sample)."))
+        figs.add(sec, S.band_figure(bands, order=g.order), "Median (line) and 10–90% band of ‖x‖∞"
+                 " (log scale) and of the inputs v₁, v₂ per group against time, over the group's"
+                 " runs with a stored trajectory (quantiles computed by DuckDB in the store; a"
+                 " run that stopped early counts up to its last sample).")
     else:
         sec.skipped.append("bands of ‖x‖∞ and of the inputs: no run of the selection has a"
                            " stored trajectory (sim.store_trajectory=false).")

@@ -42,7 +42,6 @@ def group_metrics() -> list[tuple[str, str, str]]:
     return [(m.name, stat, m.group_header(stat)) for m in declared() for stat in m.group]
 
 
-
 def is_monte_carlo_axis(col: str) -> bool:
     """Initial conditions and seeds: what a Monte Carlo sweep draws, never a group."""
     return col.startswith("ic_") or "seed" in col
@@ -100,7 +99,6 @@ def per_group_constants(runs: pd.DataFrame, keys: Sequence[str],
 
 def other_group_keys(runs: pd.DataFrame, keys: Sequence[str]) -> list[str]:
     """Keys that would split the groups of ``keys`` further (choices for ``--group-by``)."""
-    keys = list(keys)
     return [c for c in _candidates(runs) if c not in keys
             and len(_independent(runs, [c], keys)) > len(keys)]
 
@@ -144,10 +142,6 @@ def group_labels(runs: pd.DataFrame, keys: Sequence[str]) -> pd.Series:
     return pd.Series(np.asarray(labels, dtype=object)[codes], index=runs.index)
 
 
-def _q(x: np.ndarray, q: float) -> float:
-    return float(np.quantile(x, q)) if len(x) else math.nan
-
-
 def comparison_frame(runs: pd.DataFrame, keys: Sequence[str]) -> pd.DataFrame:
     """One row per group: the numbers a reader compares.
 
@@ -160,7 +154,6 @@ def comparison_frame(runs: pd.DataFrame, keys: Sequence[str]) -> pd.DataFrame:
     :func:`group_metrics` present in the runs (NaN-skipping: forces exist at ``physical``
     only).
     """
-    keys = list(keys)
     codes, groups, names = _groups(runs, keys)
     out_all = outcomes(runs)
     rows = []
@@ -175,9 +168,10 @@ def comparison_frame(runs: pd.DataFrame, keys: Sequence[str]) -> pd.DataFrame:
         st = st[np.isfinite(st)]
         row = {**dict(zip(keys, values, strict=True)), "group": lab, "n": n,
                **{o: int((oc == o).sum()) for o in OUTCOMES}}
+        q25, q50, q75, q95 = np.quantile(st, (0.25, 0.5, 0.75, 0.95)) if len(st) else [math.nan] * 4
         row.update(success_rate=k / n if n else math.nan, ci_low=lo, ci_high=hi,
-                   settling_median=_q(st, 0.5), settling_iqr=_q(st, 0.75) - _q(st, 0.25),
-                   settling_p95=_q(st, 0.95))
+                   settling_median=float(q50), settling_iqr=float(q75 - q25),
+                   settling_p95=float(q95))
         for col, stat, _ in group_metrics():
             if col not in runs.columns:
                 continue
@@ -221,21 +215,14 @@ def trajectory_bands(store, runs: pd.DataFrame, labels: pd.Series, *,
     # one list-valued quantile per channel: DuckDB sorts each group's values once
     qlist = "[" + ", ".join(repr(q) for q in BAND_QUANTILES.values()) + "]"
     qcols = ", ".join(f"quantile_cont({ch}, {qlist}) AS {ch}_q" for ch in BAND_CHANNELS)
+    picks = ", ".join(f"{ch}_q[{j}] AS {ch}_{name}" for ch in BAND_CHANNELS
+                      for j, name in enumerate(BAND_QUANTILES, start=1))
     sql = ("WITH g AS (SELECT unnest(?) AS run_id, unnest(?) AS grp), "
            f"s AS (SELECT g.grp, least(floor(tr.t / {width!r}), {int(max_points) - 1}) AS bin, "
            f"{norm} AS norm_inf, tr.v1, tr.v2 FROM trajectories tr "
-           "JOIN g ON tr.run_id = g.run_id) "
-           f"SELECT grp, bin, count(*) AS samples, {qcols} FROM s "
-           "GROUP BY grp, bin ORDER BY grp, bin")
-    df = store.query(sql, [[str(r) for r in runs["run_id"]], [groups.index(g) for g in labels]])
-    if df.empty:
-        return pd.DataFrame()
-    for ch in BAND_CHANNELS:
-        n = len(BAND_QUANTILES)
-        q = np.array([list(v) if v is not None else [np.nan] * n for v in df.pop(f"{ch}_q")],
-                     dtype=float).reshape(len(df), n)
-        for j, name in enumerate(BAND_QUANTILES):
-            df[f"{ch}_{name}"] = q[:, j]
-    df.insert(0, "group", [groups[int(i)] for i in df["grp"]])
-    df.insert(1, "t", (df["bin"].to_numpy(dtype=float) + 0.5) * width)
-    return df.drop(columns=["grp", "bin"]).reset_index(drop=True)
+           "JOIN g ON tr.run_id = g.run_id), "
+           f"b AS (SELECT grp, bin, count(*) AS samples, {qcols} FROM s GROUP BY grp, bin) "
+           f'SELECT (?)[grp + 1] AS "group", (bin + 0.5) * {width!r} AS t, samples, {picks} '
+           "FROM b ORDER BY grp, bin")  # the bin's centre; the group's label by its number
+    return store.query(sql, [[str(r) for r in runs["run_id"]], [groups.index(g) for g in labels],
+                             [str(g) for g in groups]])

@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from contextlib import suppress
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -77,10 +78,8 @@ class FigureCache:
         if self.dir is None:
             return
         self.used.add(key)
-        try:
+        with suppress(OSError):  # a cache that cannot be written only costs the next build time
             write_page(self.dir / f"{key}.json", json.dumps(dict(value, key=key)))
-        except OSError:  # a cache that cannot be written only costs the next build time
-            pass
 
     def prune(self) -> None:
         """Remove the entries this build did not use (another report's, or stale ones)."""

@@ -78,17 +78,6 @@ def run_trajectory(store, run_id: str) -> pd.DataFrame | None:
     return traj.sort_values("t", kind="stable").reset_index(drop=True)
 
 
-def _config(row) -> dict:
-    """The run's stored config (a dict or its JSON text); {} when there is none readable."""
-    cfg = row.get("config")
-    if isinstance(cfg, str):
-        try:
-            cfg = json.loads(cfg)
-        except ValueError:
-            return {}
-    return cfg if isinstance(cfg, dict) else {}
-
-
 def settling_band(row, traj: pd.DataFrame) -> float:
     """max(eps_rel·‖x(0)‖∞, eps_abs), the run's settling band, with eps_rel and eps_abs from its
     stored config (notes §6; the simulator's defaults 0.02 and 0.01 when the record has
@@ -99,9 +88,15 @@ def settling_band(row, traj: pd.DataFrame) -> float:
 
 
 def _stored(row, section: str, key: str, default: float) -> float:
-    """``key`` of the stored config's ``section``, else the record's ``<section>_<key>``;
-    ``default`` when neither is a finite number."""
-    sec = _config(row).get(section)
+    """``key`` of the stored config's ``section`` (the record's ``config``, a dict or its JSON
+    text), else the record's ``<section>_<key>``; ``default`` when neither is a finite number."""
+    cfg = row.get("config")
+    if isinstance(cfg, str):
+        try:
+            cfg = json.loads(cfg)
+        except ValueError:
+            cfg = None
+    sec = cfg.get(section) if isinstance(cfg, dict) else None
     for v in (sec.get(key) if isinstance(sec, dict) else None, row.get(f"{section}_{key}")):
         try:
             f = float(v)
@@ -124,12 +119,6 @@ def link_length(row) -> tuple[float, str]:
     return factor * v, f"link length {shown} = {factor * v:.3g} m{note}"
 
 
-def _git_sha() -> str:
-    """HEAD of the checkout holding nhstab (``+dirty`` with tracked changes)."""
-    sha, dirty = nhstab.git_revision()
-    return sha + ("+dirty" if dirty else "") if sha else "unknown (not a git checkout)"
-
-
 def provenance_groups(runs: pd.DataFrame) -> Table:
     """Each distinct stored provenance (version, source hash, git SHA, dirty flag) of the
     runs with its run count, most runs first (the per-run ids are in the runs table)."""
@@ -150,10 +139,11 @@ def render_provenance(command: str, runs: pd.DataFrame, *, sweep_id: str | None 
     and stored provenance, with the ``extra`` columns beside it (e.g. case, fidelity); or, when
     ``grouped``, each distinct stored provenance once with its run count
     (:func:`provenance_groups`)."""
+    sha, dirty = nhstab.git_revision()  # HEAD of the checkout holding nhstab
     out = {
         "nhstab_version": nhstab.__version__,
         "source_hash": nhstab.source_hash(),
-        "git_sha": _git_sha(),
+        "git_sha": sha + ("+dirty" if dirty else "") if sha else "unknown (not a git checkout)",
         "command": command,
         "sweep_id": sweep_id,
         "n_runs": len(runs),
@@ -190,17 +180,15 @@ def inline_svg(svg: str, prefix: str, *, label: str = "") -> Markup:
     if root is None:
         raise ValueError("inline_svg: not an SVG document")
     s = svg[root.end():]
-    s = re.sub(r"<metadata>.*?</metadata>\s*", "", s, flags=re.S)
-    s = re.sub(r"<!--.*?-->\s*", "", s, flags=re.S)
-    s = re.sub(r"<style[^>]*>.*?</style>\s*", "", s, flags=re.S)
+    s = re.sub(r"(<metadata>.*?</metadata>|<!--.*?-->|<style[^>]*>.*?</style>)\s*", "", s,
+               flags=re.S)
     s = re.sub(r"<defs>\s*</defs>\s*", "", s)
     attrs = "".join(f' {m.group(1)}="{m.group(2)}"' for m in re.finditer(
         r'\s(width|height|viewBox)="([^"]+)"', root.group(0)))
     s = f'<svg{attrs} role="img" aria-label="{Markup.escape(label)}">' + s
-    s = re.sub(r'\bid="([^"]+)"', lambda m: f'id="{prefix}-{m.group(1)}"', s)
-    s = re.sub(r'((?:xlink:)?href)="#([^"]+)"', lambda m: f'{m.group(1)}="#{prefix}-{m.group(2)}"',
-               s)
-    s = re.sub(r"url\(#([^)]+)\)", lambda m: f"url(#{prefix}-{m.group(1)})", s)
+    s = re.sub(r'\bid="([^"]+)"', rf'id="{prefix}-\1"', s)  # prefix: nothing to escape
+    s = re.sub(r'((?:xlink:)?href)="#([^"]+)"', rf'\1="#{prefix}-\2"', s)
+    s = re.sub(r"url\(#([^)]+)\)", rf"url(#{prefix}-\1)", s)
     return Markup(s.strip())
 
 
@@ -213,14 +201,18 @@ class Section:
     skipped: list[str] = field(default_factory=list)
 
 
+@dataclass
 class Figures:
     """Numbers figure ids across a page and inlines their SVG."""
 
-    def __init__(self) -> None:
-        self.n = 0
+    n: int = 0
 
     def make(self, svg: str, caption: str, thesis: str | None = None) -> dict:
         self.n += 1
         fid = f"fig{self.n}"
         return {"id": fid, "svg": inline_svg(svg, fid, label=caption), "caption": caption,
                 "thesis": thesis}
+
+    def add(self, section: Section, svg: str, caption: str, thesis: str | None = None) -> None:
+        """:meth:`make` the figure and append it to ``section``."""
+        section.figures.append(self.make(svg, caption, thesis))

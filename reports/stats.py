@@ -1,8 +1,5 @@
-"""Small statistics shared by the reports (and by anything else that counts successes).
-
-One place for the interval of a success rate, so every page and every table computes it the
-same way.
-"""
+"""The interval of a success rate, in one place for every page and table of the reports (and
+anything else that counts successes)."""
 
 from __future__ import annotations
 

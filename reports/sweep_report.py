@@ -54,19 +54,17 @@ class ReportOptions:
     @classmethod
     def from_mapping(cls, options: Mapping | ReportOptions | None) -> ReportOptions:
         """Validate a plain mapping of options (unknown keys and bad values are errors)."""
-        if options is None:
-            return cls()
-        if isinstance(options, ReportOptions):
-            return options
+        if options is None or isinstance(options, ReportOptions):
+            return options or cls()
         if not isinstance(options, Mapping):
             raise ValueError(f"report options must be a mapping, got {options!r}")
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(options) - known)
+        types = {f.name: f.type for f in fields(cls)}
+        unknown = sorted(set(options) - set(types))
         if unknown:
             raise ValueError(f"unknown report option(s) {', '.join(unknown)}"
-                             f" (known: {', '.join(sorted(known))})")
+                             f" (known: {', '.join(sorted(types))})")
         kw = dict(options)
-        for key in (f.name for f in fields(cls) if f.type == "int" and f.name in kw):
+        for key in (k for k, t in types.items() if t == "int" and k in kw):
             v = kw[key]
             if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
                 raise ValueError(f"report option {key} must be an integer >= 0, got {v!r}")
@@ -98,24 +96,22 @@ def _group_by(v) -> tuple[str, ...]:
 _ORDER_COLUMNS = ("case", "controller", "fidelity", "ic_mapping", "adaptation", "run_id")
 
 
-def _ordered(runs: pd.DataFrame) -> pd.DataFrame:
-    """Runs sorted by :data:`_ORDER_COLUMNS`, fidelity as thesis, chained, physical."""
+def _ordered_ids(store, where: str | None) -> list[str]:
+    """Ids of the runs meeting ``where``, sorted by :data:`_ORDER_COLUMNS` (fidelity as thesis,
+    chained, physical). Only those columns are read: a sweep of 10,000 runs has ~100 columns;
+    reading them all cost more than the rest of the selection."""
+    have = set(store.query("SELECT * FROM runs LIMIT 0").columns)
+    cols = ", ".join(f'"{c}"' for c in _ORDER_COLUMNS if c in have)
+    runs = store.query(f"SELECT {cols} FROM runs" + (f" WHERE ({where})" if where else "")
+                       + " ORDER BY run_id")
     fid = {f: i for i, f in enumerate(nhstab.FIDELITIES)}
     keys = pd.DataFrame(index=runs.index)
     for c in (c for c in _ORDER_COLUMNS if c in runs):
         if c == "controller":
             keys["added"] = runs[c].isin(ADDED_LAWS)
         keys[c] = runs[c].map(fid).fillna(9) if c == "fidelity" else runs[c].fillna("").astype(str)
-    return runs.loc[keys.sort_values(list(keys.columns), kind="stable").index]
-
-
-def _order_columns(store, where: str | None) -> pd.DataFrame:
-    """The runs meeting ``where``, with only the columns :func:`_ordered` sorts by (a sweep of
-    10,000 runs has ~100 columns; reading them all cost more than the rest of the selection)."""
-    have = set(store.query("SELECT * FROM runs LIMIT 0").columns)
-    cols = ", ".join(f'"{c}"' for c in _ORDER_COLUMNS if c in have)
-    cond = f" WHERE ({where})" if where else ""
-    return store.query(f"SELECT {cols} FROM runs{cond} ORDER BY run_id")
+    order = keys.sort_values(list(keys.columns), kind="stable").index
+    return list(dict.fromkeys(runs.loc[order, "run_id"].astype(str)))
 
 
 def select_runs(store, *, sweep: str | None = None, where: str | None = None,
@@ -127,7 +123,7 @@ def select_runs(store, *, sweep: str | None = None, where: str | None = None,
     order is that of ``run_ids``, else the sweep's, else by case, law, fidelity, IC mapping,
     adaptation and run id. An explicit id not in the store is a ValueError.
     """
-    ids = list(dict.fromkeys(_ordered(_order_columns(store, where))["run_id"].astype(str)))
+    ids = _ordered_ids(store, where)
     if sweep is not None:
         allowed = set(ids)
         ids = [r for r in dict.fromkeys(map(str, store.sweep_run_ids(sweep))) if r in allowed]
@@ -180,43 +176,39 @@ def _overlay_sections(runs, trajs, opts, figs) -> list[page.Section]:
     sec = page.Section("overlays", "Runs overlaid",
                        note="All selected runs on shared axes; the legend names what differs.")
     sub = runs.iloc[have].reset_index(drop=True)
-    labs = _run_labels(sub)
-    pairs = [(lab, trajs[i]) for lab, i in zip(labs, have, strict=True)]
+    pairs = list(zip(_run_labels(sub), (trajs[i] for i in have), strict=True))
     styles = line_styles(len(have))
-    bands = [page.settling_band(sub.iloc[k], trajs[i]) for k, i in enumerate(have)]
+    bands = [page.settling_band(sub.iloc[k], tr) for k, (_, tr) in enumerate(pairs)]
     mp = opts.max_points
 
     def having(*channels: str) -> dict:  # the runs with a channel, each in its page colour
-        ks = [k for k, i in enumerate(have) if any(has_channel(trajs[i], c) for c in channels)]
+        ks = [k for k, (_, tr) in enumerate(pairs) if any(has_channel(tr, c) for c in channels)]
         return {"runs": [pairs[k] for k in ks], "styles": [styles[k] for k in ks]}
 
-    def overlay(channels, caption, thesis=None, chosen=None, **kw) -> None:
+    def overlay(channels, caption, kind=None, chosen=None, **kw) -> None:
         chosen = chosen or {"runs": pairs, "styles": styles}
         hidden = coinciding(chosen["runs"], channels)  # the legend says so too
         caption += "".join(f" {a} coincides with {b} (drawn over it)." for a, b in hidden.items())
-        sec.figures.append(figs.make(
-            F.overlay_figure(channels=channels, max_points=mp, **chosen, **kw), caption, thesis))
+        figs.add(sec, F.overlay_figure(channels=channels, max_points=mp, **chosen, **kw), caption,
+                 kind and _thesis_ref(sub, kind))
 
     overlay(["norm_inf", "x1", "x3", "x5"],
             "‖x‖∞ (log scale; dotted: each run's settling band) and the positions x₁, x₃, x₅.",
-            _thesis_ref(sub, "states"), ncols=2, band=bands)
+            "states", ncols=2, band=bands)
     overlay(["v1", "v2"] + (["w"] if having("w")["runs"] else []),
             "Control inputs (w: the virtual third input, applied only at thesis fidelity).",
-            _thesis_ref(sub, "inputs"))
+            "inputs")
     surf = [c for c in ("s1", "s2", "s3") if having(c)["runs"]]
     if surf:
-        overlay(surf, "Sliding surfaces of the sliding-mode runs.", _thesis_ref(sub, "surfaces"),
-                having("s1"))
+        overlay(surf, "Sliding surfaces of the sliding-mode runs.", "surfaces", having("s1"))
     if having("f_x", "F_x")["runs"]:
         overlay(["force_x", "force_y"], "Actuator forces of the physical-fidelity runs (free"
                 " link: f_x, f_y on the prismatic joints; PPR: F_x, F_y at the end effector).",
                 None, having("f_x", "F_x"))
     dist = having("d1_hat")
     if dist["runs"] and any(has_channel(tr, "d1") for _, tr in dist["runs"]):
-        sec.figures.append(figs.make(
-            F.disturbance_figure(max_points=mp, **dist),
-            "Injected disturbances (from the first run) and each run's estimate.",
-            _thesis_ref(sub, "disturbance")))
+        figs.add(sec, F.disturbance_figure(max_points=mp, **dist), "Injected disturbances (from"
+                 " the first run) and each run's estimate.", _thesis_ref(sub, "disturbance"))
     return [sec]
 
 
@@ -234,33 +226,28 @@ def _detail_sections(runs, trajs, opts, figs) -> list[page.Section]:
         if traj is None:
             sec.skipped.append("no trajectory is stored for this run (a metrics-only run).")
             continue
-        one = runs.iloc[[k]]
-        sec.figures.append(figs.make(F.states_figure(traj, max_points=mp),
-                                     "(a) Positions x₁, x₃, x₅ and (b) velocities x₂, x₄, x₆"
-                                     " of the chained state.", _thesis_ref(one, "states")))
-        sec.figures.append(figs.make(
-            F.inputs_figure(traj, w_applied=(row.get("fidelity") == "thesis"), max_points=mp),
-            "Control inputs u₁ = v₁, u₂ = v₂ (chained), the virtual input w where the law"
-            " computes it, and the actuator forces at physical fidelity.",
-            _thesis_ref(one, "inputs")))
+        refs = F.THESIS_FIGURES.get(str(row.get("case")), {})  # this run's case's figures
+        figs.add(sec, F.states_figure(traj, max_points=mp), "(a) Positions x₁, x₃, x₅ and (b)"
+                 " velocities x₂, x₄, x₆ of the chained state.", refs.get("states"))
+        figs.add(sec, F.inputs_figure(traj, w_applied=(row.get("fidelity") == "thesis"),
+                                      max_points=mp),
+                 "Control inputs u₁ = v₁, u₂ = v₂ (chained), the virtual input w where the law"
+                 " computes it, and the actuator forces at physical fidelity.", refs.get("inputs"))
         if has_channel(traj, "s1"):
-            sec.figures.append(figs.make(F.surfaces_figure(traj, max_points=mp),
-                                         "Sliding surfaces.", _thesis_ref(one, "surfaces")))
+            figs.add(sec, F.surfaces_figure(traj, max_points=mp), "Sliding surfaces.",
+                     refs.get("surfaces"))
         if has_channel(traj, "d1_hat") and has_channel(traj, "d1"):
-            sec.figures.append(figs.make(
-                F.disturbance_figure([(f"{row.get('adaptation', '')}".strip() or "estimate",
-                                       traj)], max_points=mp),
-                "Injected disturbances d₁, d₂, d₃ and the law's estimates.",
-                _thesis_ref(one, "disturbance")))
+            estimate = f"{row.get('adaptation', '')}".strip() or "estimate"
+            figs.add(sec, F.disturbance_figure([(estimate, traj)], max_points=mp), "Injected"
+                     " disturbances d₁, d₂, d₃ and the law's estimates.", refs.get("disturbance"))
         plant = str(row.get("plant"))
         coords = getattr(nhstab, F.ARMS[plant][0]).coord_names if plant in F.ARMS else ()
         if coords and all(has_channel(traj, c) for c in coords):
             length, note = page.link_length(row)
-            sec.figures.append(figs.make(
-                F.arm_figure(traj, plant=plant, link_length=length, instants=opts.arm_instants,
-                             max_points=mp),
-                f"The arm's motion: joint coordinates against time and the arm at"
-                f" {opts.arm_instants} instants ({note}; later instants darker)."))
+            figs.add(sec, F.arm_figure(traj, plant=plant, link_length=length,
+                                       instants=opts.arm_instants, max_points=mp),
+                     f"The arm's motion: joint coordinates against time and the arm at"
+                     f" {opts.arm_instants} instants ({note}; later instants darker).")
     return out
 
 
@@ -391,8 +378,7 @@ def build_compare_report(store, selections: Sequence[tuple[str, Sequence[str]]],
     diff, hl, only = _differences(sides_g[0].frame, sides_g[1].frame, names)
     figs = page.Figures()
     sides = []
-    for i, (nm, g) in enumerate(zip(names, sides_g, strict=True)):
-        suffix = "-" + "ab"[i]
+    for nm, g, suffix in zip(names, sides_g, ("-a", "-b"), strict=True):
         sides.append({"name": nm, "n_runs": len(g.runs),
                       "sweep": G.sweep_context(g, f"{title} {nm}", opts, highlight=hl,
                                                suffix=suffix),

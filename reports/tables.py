@@ -41,12 +41,10 @@ RUN_PROVENANCE = ("nhstab_version", "version", "source_hash", "git_sha", "git_di
 
 #: columns of the runs table that are never configuration (bookkeeping, metadata of claims)
 NOT_CONFIG = frozenset({
-    "run_id", "status", "message", "traceback", "config", "settled", *RUN_PROVENANCE,
-    *STORE_COLUMNS,
-    "claimed_settling_s", "claimed_surface_s", "trivial_ic", "sweep_id", "overrides",
-    "created", "created_at", "finished_at", "started_at", "wall_s", "elapsed_s", "host",
-    "command", "python_version", "numba_version", "numpy_version", "hostname", "user",
-    "schema_version", "versions", "pid", "utc_start", "utc_end", "batch_size",
+    *STORE_COLUMNS, *RUN_PROVENANCE, "settled", "claimed_settling_s", "claimed_surface_s",
+    "trivial_ic", "overrides", "created", "created_at", "finished_at", "started_at", "wall_s",
+    "elapsed_s", "host", "command", "python_version", "numba_version", "numpy_version",
+    "hostname", "user", "schema_version", "versions", "pid", "utc_start", "utc_end", "batch_size",
 })
 _NOT_CONFIG_PREFIXES = ("prov_", "provenance", "meta_", "_")
 
@@ -87,14 +85,8 @@ def format_value(key: str, v) -> str:
     return cell(key, v).text
 
 
-def cell(key: str, v, *, not_settled: bool = False) -> Cell:
-    """A :class:`Cell` for value ``v`` of column ``key``.
-
-    ``not_settled`` forces the "not settled" text (and an empty sort value) whatever ``v`` is,
-    for a settling time of a run whose ``settled`` flag is False.
-    """
-    if not_settled:
-        return Cell("not settled", "", "ns")
+def cell(key: str, v) -> Cell:
+    """A :class:`Cell` for value ``v`` of column ``key``."""
     if _missing(v):
         return Cell("—", "", "na")
     if isinstance(v, bool | np.bool_):
@@ -137,8 +129,8 @@ def frame_table(df: pd.DataFrame, keys: Sequence[str], *, labels: Sequence[str] 
     flags = list(settled) if settled is not None else [True] * len(df)
     for (_, r), ok in zip(df.iterrows(), flags, strict=True):
         ns = not ok and r.get("status") != "failed"
-        rows.append(tuple(cell(k, r[k], not_settled=(k == "settling_s" and ns))
-                          for k in keys))
+        rows.append(tuple(Cell("not settled", "", "ns") if k == "settling_s" and ns
+                          else cell(k, r[k]) for k in keys))
     return Table(keys, labels, tuple(rows), tuple(numeric_column(df, k) for k in keys))
 
 
