@@ -121,8 +121,7 @@ def _groups(runs: pd.DataFrame, keys: Sequence[str]) -> tuple[np.ndarray, list[t
     keys = list(keys)
     if not keys:
         return np.zeros(len(runs), dtype=int), [()], ["all runs"]
-    h = _hashed(runs[keys])
-    codes = h.groupby(keys, dropna=False, sort=False).ngroup().to_numpy()
+    codes = _hashed(runs[keys]).groupby(keys, dropna=False, sort=False).ngroup().to_numpy()
     first = pd.Series(np.arange(len(runs))).groupby(codes).first().to_numpy()
     values = [tuple(runs[k].iloc[i] for k in keys) for i in first]
     order = sorted(range(len(values)), key=lambda j: [
