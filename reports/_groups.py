@@ -122,8 +122,7 @@ def _comparison_table(frame: pd.DataFrame, keys: Sequence[str], *,
                 c = T.Cell("none settled", "", "ns")
             else:
                 c = T.cell(name, r[name])
-            cls = hl.get((str(r["group"]), name))
-            if cls:
+            if cls := hl.get((str(r["group"]), name)):
                 c = T.Cell(c.text, c.value, f"{c.cls} {cls}".strip())
             cells.append(c)
         rows.append(tuple(cells))

@@ -77,8 +77,7 @@ def inputs_figure(traj: pd.DataFrame, *, w_applied: bool = True, max_points: int
     """
     panels: list[tuple[tuple[str, ...], str]] = [(("v1",), "u₁ = v₁"), (("v2",), "u₂ = v₂")]
     if P.has_channel(traj, "w"):
-        panels.append((("w",), "w (virtual input)" if w_applied
-                       else "w (computed, not applied)"))
+        panels.append((("w",), "w (virtual input)" if w_applied else "w (computed, not applied)"))
     forces = tuple(f for f in ("f_x", "f_y", "F_x", "F_y") if P.has_channel(traj, f))
     if forces:
         panels.append((forces, "actuator forces"))
