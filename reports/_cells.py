@@ -9,14 +9,24 @@ import pandas as pd
 
 def _missing(v) -> bool:
     """None, NaN, NA or NaT; a list, dict or array is a value, never missing."""
-    if v is None:
-        return True
     if isinstance(v, list | dict | np.ndarray):
         return False
     try:
         return bool(pd.isna(v))
     except (TypeError, ValueError):
         return False
+
+
+def _hashed(df):
+    """A Series or DataFrame whose values hash and whose missing values are one (None, NaN, NA
+    and NaT as NaN): lists, dicts and arrays as their repr. Applied to object columns only, so
+    pandas counts and deduplicates every other column in C."""
+    if isinstance(df, pd.DataFrame):
+        return pd.DataFrame({c: _hashed(df[c]) for c in df.columns}, index=df.index)
+    if df.dtype != object:
+        return df
+    return df.map(lambda v: repr(v) if isinstance(v, list | dict | np.ndarray)
+                  else None if _missing(v) else v)  # Series.map turns None into NaN
 
 
 def _flag(v) -> bool:

@@ -106,11 +106,9 @@ def style():
     return mpl().rc_context(_RC)
 
 
-def to_svg(fig: Figure, title: str | None = None) -> str:
-    """A figure (built inside :func:`style`) with its ``title`` above its panels, as a
-    deterministic standalone SVG document: fixed hash salt for element ids, no date."""
-    if title:
-        fig.suptitle(title, fontsize=9)
+def to_svg(fig: Figure) -> str:
+    """A figure (built inside :func:`style`) as a deterministic standalone SVG document: fixed
+    hash salt for element ids, no date."""
     buf = io.StringIO()
     with style():
         fig.savefig(buf, format="svg", metadata={"Date": None})
@@ -124,8 +122,7 @@ def channel_label(ch: str) -> str:
         return base[0] + "\u0302" + base[1:].translate(_SUB)
     if ch == "norm_inf":
         return "‖x‖∞"
-    m = re.fullmatch(r"([a-zA-Z]+)(\d+)", ch)
-    if m:
+    if m := re.fullmatch(r"([a-zA-Z]+)(\d+)", ch):
         return m.group(1) + m.group(2).translate(_SUB)
     return {"theta": "θ", "dtheta": "θ'", "dx": "x'", "dy": "y'", "force_x": "force along x",
             "force_y": "force along y"}.get(ch, ch)
@@ -230,14 +227,14 @@ def plot_channel(ax, traj: pd.DataFrame, ch: str, max_points: int, **kw) -> None
     ax.plot(t, y, **kw)
 
 
-def finish(axs, fig: Figure, title: str | None) -> str:
+def finish(axs, fig: Figure) -> str:
     # time label under each column's lowest used panel (a hidden panel may sit below one)
     n = len(axs)
     for ax in axs:
         ss = ax.get_subplotspec()
         if ss.num1 + ss.get_gridspec().ncols >= n:
             ax.set_xlabel("t (s)")
-    return to_svg(fig, title)
+    return to_svg(fig)
 
 
 _SUP = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")

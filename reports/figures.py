@@ -8,8 +8,8 @@ Output is deterministic (technical notes, ecosystem notes "HTML and browser test
 ``svg.hashsalt``, no date in the metadata, ``layout="constrained"``, text drawn as paths (so a
 page looks the same without any font installed). Long trajectories are thinned by keeping the
 minimum and the maximum of each bucket of samples, so a chattering input keeps its envelope and
-an SVG stays near 100 kB. The keywords every function shares: ``title`` (optional), the figure
-title; ``max_points``, the samples kept per line (min/max per bucket).
+an SVG stays near 100 kB. ``max_points``, a keyword every function shares, is the samples kept
+per line (min/max per bucket).
 
 The thesis figures each function matches: docs/reports.md, "Thesis figures and how to
 reproduce each"; :data:`THESIS_FIGURES` maps each case's figures.
@@ -53,23 +53,21 @@ ARMS = {"free_link": ("FreeLink", ("x", "y", "theta"), ("d", 2)),
         "ppr": ("PPR", ("q2", "q1", "q3"), ("l3", 1))}
 
 
-def states_figure(traj: pd.DataFrame, *, title: str | None = None,
-                  max_points: int = 600) -> str:
+def states_figure(traj: pd.DataFrame, *, max_points: int = 600) -> str:
     """Positions x1, x3, x5 and velocities x2, x4, x6 of one run's trajectory table (thesis
     figs 4.2, 5.2, ...)."""
     with P.style():
         fig, axs = P.grid_figure(1, 2)
-        for i, (ax, chans, name) in enumerate(((axs[0], ("x1", "x3", "x5"), "positions"),
-                                               (axs[1], ("x2", "x4", "x6"), "velocities"))):
+        for i, (ax, name) in enumerate(zip(axs, ("positions", "velocities"), strict=True)):
+            chans = STATE_CHANNELS[i::2]  # x1, x3, x5; x2, x4, x6
             _plot_channels(ax, traj, chans, max_points)
             ax.set_ylabel(f"{name} ({P.UNITS[chans[0]]})")
             P.axes_title(ax, f"{P.panel_letter(i)} {name.capitalize()}")
             ax.legend(loc="best", ncols=3)
-        return P.finish(axs, fig, title)
+        return P.finish(axs, fig)
 
 
-def inputs_figure(traj: pd.DataFrame, *, title: str | None = None, w_applied: bool = True,
-                  max_points: int = 600) -> str:
+def inputs_figure(traj: pd.DataFrame, *, w_applied: bool = True, max_points: int = 600) -> str:
     """Control inputs v1, v2, the virtual input w where recorded, and forces where recorded.
 
     Thesis figs 4.3, 5.4, ... show u1 = v1 and u2 = v2. ``w`` (the virtual third input, notes
@@ -79,8 +77,7 @@ def inputs_figure(traj: pd.DataFrame, *, title: str | None = None, w_applied: bo
     """
     panels: list[tuple[tuple[str, ...], str]] = [(("v1",), "u₁ = v₁"), (("v2",), "u₂ = v₂")]
     if P.has_channel(traj, "w"):
-        panels.append((("w",), "w (virtual input)" if w_applied
-                       else "w (computed, not applied)"))
+        panels.append((("w",), "w (virtual input)" if w_applied else "w (computed, not applied)"))
     forces = tuple(f for f in ("f_x", "f_y", "F_x", "F_y") if P.has_channel(traj, f))
     if forces:
         panels.append((forces, "actuator forces"))
@@ -92,11 +89,10 @@ def inputs_figure(traj: pd.DataFrame, *, title: str | None = None, w_applied: bo
             ax.set_ylabel("force (N)" if chans == forces else P.channel_ylabel(chans[0]))
             if len(chans) > 1:
                 ax.legend(loc="best", ncols=len(chans))
-        return P.finish(axs, fig, title)
+        return P.finish(axs, fig)
 
 
-def surfaces_figure(traj: pd.DataFrame, *, title: str | None = None,
-                    max_points: int = 600) -> str:
+def surfaces_figure(traj: pd.DataFrame, *, max_points: int = 600) -> str:
     """Sliding surfaces s1, s2 (and s3 for ASMC-BF) of one run (thesis figs 5.3, 5.6, 5.9, 5.12).
     """
     chans = [c for c in ("s1", "s2", "s3") if P.has_channel(traj, c)]
@@ -108,10 +104,10 @@ def surfaces_figure(traj: pd.DataFrame, *, title: str | None = None,
             P.plot_channel(ax, traj, ch, max_points, color=P.COLORS[i])
             P.axes_title(ax, f"{P.panel_letter(i)} Sliding surface {P.channel_label(ch)}")
             ax.set_ylabel(P.channel_ylabel(ch))
-        return P.finish(axs, fig, title)
+        return P.finish(axs, fig)
 
 
-def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *, title: str | None = None,
+def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *,
                        styles: Sequence[Mapping] | None = None, max_points: int = 600) -> str:
     """Injected disturbances d1, d2, d3 against their estimates (thesis fig. 5.13).
 
@@ -140,13 +136,12 @@ def disturbance_figure(runs: Sequence[tuple[str, pd.DataFrame]], *, title: str |
             ax.set_ylabel(P.channel_ylabel(ch))
             P.axes_title(ax, f"{P.panel_letter(i)} {P.channel_label(ch)} and its estimate")
         P.legend_below(fig, axs[:1])
-        return P.finish(axs, fig, title)
+        return P.finish(axs, fig)
 
 
 def overlay_figure(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[str], *,
-                   title: str | None = None, ncols: int | None = None,
-                   styles: Sequence[Mapping] | None = None, band: Sequence[float] | None = None,
-                   max_points: int = 600) -> str:
+                   ncols: int | None = None, styles: Sequence[Mapping] | None = None,
+                   band: Sequence[float] | None = None, max_points: int = 600) -> str:
     """Several runs on shared axes, one panel per channel, a legend naming each run.
 
     ``runs`` are (label, trajectory) pairs, the label naming what varies between them (e.g.
@@ -189,7 +184,7 @@ def overlay_figure(runs: Sequence[tuple[str, pd.DataFrame]], channels: Sequence[
             P.axes_title(ax, f"{P.panel_letter(i)} {P.channel_label(ch)}")
             ax.set_ylabel(P.channel_ylabel(ch))
         P.legend_below(fig, axs)  # every panel's runs: one may miss from the first (e.g. no w)
-        return P.finish(axs, fig, title)
+        return P.finish(axs, fig)
 
 
 def chatters(traj: pd.DataFrame, ch: str, *, share: float = 0.3) -> bool:
@@ -218,12 +213,10 @@ def _bins(t: np.ndarray, y: np.ndarray, n: int):
 
 
 def envelope_figure(runs: Sequence[tuple[str, pd.DataFrame]], channel: str, *,
-                    styles: Sequence[Mapping] | None = None,
-                    zoom: tuple[float, float] | None = None, bins: int = 40,
-                    title: str | None = None) -> str:
+                    styles: Sequence[Mapping] | None = None, bins: int = 40) -> str:
     """An input that chatters: per run its envelope (min–max per time bin, shaded) and its
-    bin mean (line) over ``bins`` time bins, beside a panel of the stored samples over
-    ``zoom`` (default: 0.5 s from a tenth of the horizon). A run of ``runs`` ((label,
+    bin mean (line) over ``bins`` time bins, beside a panel of the stored samples over 0.5 s
+    from a tenth of the horizon. A run of ``runs`` ((label,
     trajectory) pairs) that does not record ``channel`` (e.g. ``v2``) is skipped; ``styles``:
     line properties per run (``color``, ``ls``, ``lw``).
     """
@@ -233,8 +226,7 @@ def envelope_figure(runs: Sequence[tuple[str, pd.DataFrame]], channel: str, *,
     if styles is None:
         styles = [dict(color=P.COLORS[i % 10]) for i in range(len(runs))]
     t_end = max(float(tr["t"].iloc[-1]) for _, tr in runs)
-    if zoom is None:
-        zoom = (0.1 * t_end, 0.1 * t_end + min(0.5, 0.1 * t_end))
+    zoom = (0.1 * t_end, 0.1 * t_end + min(0.5, 0.1 * t_end))
     with P.style():
         fig, axs = P.grid_figure(1, 2, height=2.9)
         ax, zax = axs
@@ -256,35 +248,31 @@ def envelope_figure(runs: Sequence[tuple[str, pd.DataFrame]], channel: str, *,
         P.axes_title(zax, f"(b) stored samples, {zoom[0]:g}–{zoom[1]:g} s (shaded in a)")
         ax.set_ylabel(P.channel_ylabel(channel))
         P.legend_below(fig, [ax])
-        return P.finish(axs, fig, title)
-
-
-def _symlog_ticks(ax, linthresh: float) -> None:
-    """0 and a few powers of ten above the linear band (matplotlib's symlog locator puts
-    ±linthresh next to 0, where their labels overlap)."""
-    lo, hi = ax.get_ylim()
-    top = max(abs(lo), abs(hi))
-    k0 = math.floor(math.log10(linthresh)) + 1
-    k1 = math.floor(math.log10(top)) if top > 0 else k0
-    if k1 < k0:
-        return
-    step = max(1, math.ceil((k1 - k0 + 1) / 3))
-    ks = list(range(k1, k0 - 1, -step))
-    ticks = [0.0] + [10.0**k for k in ks if 10.0**k <= hi] + [-(10.0**k) for k in ks
-                                                             if -(10.0**k) >= lo]
-    ax.yaxis.set_major_locator(P.mpl().ticker.FixedLocator(sorted(ticks)))
+        return P.finish(axs, fig)
 
 
 def _symlog_if_wide(axes, peaks: Sequence[float]) -> None:
     """A symlog scale on ``axes`` when one line's peak is > 50x another's (e.g. sigma_process's
-    v2, notes §5), linear up to the smallest peak."""
+    v2, notes §5), linear up to the smallest peak, with ticks at 0 and a few powers of ten above
+    the linear band (matplotlib's symlog locator puts ±linthresh next to 0, where their labels
+    overlap)."""
     pos = [p for p in peaks if p > 0 and np.isfinite(p)]
     if not (len(pos) > 1 and max(pos) > 50 * min(pos)):
         return
     lin = max(min(p for p in peaks if p > 0), 1e-6)
+    k0 = math.floor(math.log10(lin)) + 1
     for ax in axes:
         P.log_axis(ax, "symlog", linthresh=lin)
-        _symlog_ticks(ax, lin)
+        lo, hi = ax.get_ylim()
+        top = max(abs(lo), abs(hi))
+        k1 = math.floor(math.log10(top)) if top > 0 else k0
+        if k1 < k0:
+            continue
+        step = max(1, math.ceil((k1 - k0 + 1) / 3))
+        ks = list(range(k1, k0 - 1, -step))
+        ticks = [0.0] + [10.0**k for k in ks if 10.0**k <= hi] + [-(10.0**k) for k in ks
+                                                                 if -(10.0**k) >= lo]
+        ax.yaxis.set_major_locator(P.mpl().ticker.FixedLocator(sorted(ticks)))
 
 
 def _plot_channels(ax, traj: pd.DataFrame, chans: Sequence[str], max_points: int) -> None:
@@ -295,7 +283,7 @@ def _plot_channels(ax, traj: pd.DataFrame, chans: Sequence[str], max_points: int
 
 
 def arm_figure(traj: pd.DataFrame, *, plant: str, link_length: float, instants: int = 5,
-               title: str | None = None, max_points: int = 600) -> str:
+               max_points: int = 600) -> str:
     """Joint coordinates against time and an x–y sketch of the arm at a few instants.
 
     Free link (notes §2): the carriage of the two prismatic joints at (x, y), the passive link
@@ -319,8 +307,7 @@ def arm_figure(traj: pd.DataFrame, *, plant: str, link_length: float, instants: 
     X, Y, A = (traj[c].to_numpy(dtype=float) for c in (xc, yc, ac))
     with P.style():
         fig = P.new_figure(P.WIDTH, 2.7)
-        gs = fig.add_gridspec(1, 3, width_ratios=(1, 1, 1.15))
-        ax_q, ax_a, ax_s = (fig.add_subplot(gs[i]) for i in range(3))
+        ax_q, ax_a, ax_s = fig.subplots(1, 3, width_ratios=(1, 1, 1.15))
         for ax in (ax_q, ax_a, ax_s):
             ax.xaxis.set_major_locator(P.mpl().ticker.MaxNLocator(5))
             ax.yaxis.set_major_locator(P.mpl().ticker.MaxNLocator(5))
@@ -355,6 +342,6 @@ def arm_figure(traj: pd.DataFrame, *, plant: str, link_length: float, instants: 
         ax_s.set_xlabel(f"{P.channel_label(xc)} (m)")
         ax_s.set_ylabel(f"{P.channel_label(yc)} (m)")
         P.axes_title(ax_s, "(c) Arm at a few instants")
-        return to_svg(fig, title)
+        return to_svg(fig)
 
 
