@@ -30,10 +30,15 @@ from .layout import layout, names
 
 __all__ = [  # noqa: F822 - METRIC_NAMES is the module's __getattr__ (plug-ins load on use)
     "Metric", "BUILTIN", "BUILTIN_NAMES", "METRIC_NAMES", "N_METRICS", "OUT", "ACC", "PARTS",
-    "PART", "ALL_PARTS", "ACC_IN_X", "ACC_IN_U", "ACC_IN_F", "GROUP", "plugin_metrics",
-    "plugin_key", "declared", "metric_names", "kernel_binding", "plugin_references",
-    "metric_parts", "metrics_init", "metrics_surfaces", "metrics_sample", "metrics_final",
-    "metrics_from_samples"]
+    "PART", "ALL_PARTS", "ACC_IN_X", "ACC_IN_U", "ACC_IN_F", "GROUP", "GROUP_STATISTICS",
+    "plugin_metrics", "plugin_key", "declared", "metric_names", "kernel_binding",
+    "plugin_references", "metric_parts", "metrics_init", "metrics_surfaces", "metrics_sample",
+    "metrics_final", "metrics_from_samples"]
+
+
+#: the statistics a metric may declare over a group's runs (``Metric.group``): the comparison
+#: table's median and its worst run
+GROUP_STATISTICS = ("median", "max")
 
 
 @dataclass(frozen=True)
@@ -61,7 +66,8 @@ class Metric:
     part: str = ""
     #: shown in the reports' summary tables (per run)
     summary: bool = False
-    #: statistics over a group's runs in the sweep report's comparison table
+    #: statistics over a group's runs in the sweep report's comparison table (each one of
+    #: :data:`GROUP_STATISTICS`)
     group: tuple[str, ...] = ()
     n_acc: int = 0
     init: Callable | None = None
@@ -189,6 +195,9 @@ def plugin_metrics() -> tuple[Metric, ...]:
         if m.name != p.name or not m.name.isidentifier() or m.name in OUT._fields:
             raise PluginError(f"{p.label}: its name {m.name!r} must be the entry point's, a"
                               " Python identifier, and not a built-in metric's")
+        if not (isinstance(m.group, tuple) and set(m.group) <= set(GROUP_STATISTICS)):
+            raise PluginError(f"{p.label}: group = {m.group!r} must be a tuple of "
+                              f"{', '.join(map(repr, GROUP_STATISTICS))}")
         if not (isinstance(m.n_acc, int) and m.n_acc >= 1):
             raise PluginError(f"{p.label}: n_acc = {m.n_acc!r} must be an int >= 1")
         for role in _HOOKS:

@@ -68,6 +68,8 @@ BROKEN = {
     "not_a_metric": ("X = 1.0\n", "is not a nhstab.metrics.Metric"),
     "settling_s": ("from nhstab.metrics import Metric\nX = Metric('settling_s', 'mine')\n",
                    "must be the entry point's, a Python identifier, and not a built-in"),
+    "my_mean": ("from nhstab.metrics import Metric\nX = Metric('my_mean', 'mine', group=('mean',))"
+                "\n", "group = ('mean',) must be a tuple of 'median', 'max'"),
 }
 
 
