@@ -70,8 +70,8 @@ def test_command_errors_turn_a_studys_failures_into_its_exit(tmp_path, capsys):
             raise exc
         return info.value
 
-    got = outcome(ConfigError("sim.dt = 0: bad"), words=lambda t: "--" + t)
-    assert type(got) is CommandError and str(got).startswith("--sim.dt = 0: bad")
+    got = outcome(ConfigError("sim.dt = 0: bad"))
+    assert type(got) is CommandError and str(got).startswith("sim.dt = 0: bad")
     assert type(outcome(ValueError("x"), own=(ValueError,))) is CommandError
     assert type(outcome(TypeError("x"))) is TypeError  # not a study's error: as it is
     assert type(outcome(KeyboardInterrupt())) is KeyboardInterrupt

@@ -107,6 +107,8 @@ def test_an_empty_setting_is_an_empty_list(tmp_path):
     ("tune.budget=3", ["tune.budget", "unknown setting"]),
     ("tune.over.ic.seed=interval(0,3)", ["tune.over.ic.seed", "range"]),
     ("tune.over.ic.seed=range(0)", ["tune.over.ic.seed", "the range is empty"]),
+    ("tune.params.controller.k1=range(3,3)", ["tune.params.controller.k1 = range(...): the "
+                                              "range is empty"]),
     ("controller.k2=-2", ["experiment: controller", "k2", "-2"]),
 ])
 def test_bad_input_is_one_line_exit_2_and_stores_nothing(tmp_path, capsys, override, words):

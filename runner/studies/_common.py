@@ -113,11 +113,10 @@ def comma_list(text: str | None, option: str, kind: type = str) -> tuple | None:
 
 @contextlib.contextmanager
 def command_errors(name: str, store: str | None = None, *, own: tuple[type, ...] = (),
-                   words: Callable[[str], str] = str, resume: str | None = None
-                   ) -> Iterator[None]:
+                   resume: str | None = None) -> Iterator[None]:
     """The error handling of a study's command ``nhstab NAME`` around its block: ``--store``
-    checked first (:func:`runner.stores.check_store_root`); a config or Hydra error (reworded
-    by ``words``) or one of ``own`` a one-line :class:`runner.cli.CommandError`; Ctrl-C in
+    checked first (:func:`runner.stores.check_store_root`); a config or Hydra error or one of
+    ``own`` a one-line :class:`runner.cli.CommandError`; Ctrl-C in
     ``run_and_store`` reported (:func:`runner.interrupts.report_interrupt`), then a
     :class:`runner.cli.CommandExit` with its code. With ``resume``, any other Ctrl-C is
     "between batches" and ``resume`` follows either report; without, it propagates."""
@@ -134,7 +133,7 @@ def command_errors(name: str, store: str | None = None, *, own: tuple[type, ...]
     except own as exc:
         raise CommandError(str(exc)) from None
     except COMPOSE_ERRORS as exc:
-        raise CommandError(words(describe_error(exc))) from None
+        raise CommandError(describe_error(exc)) from None
     except KeyboardInterrupt as exc:
         if isinstance(exc, Interrupted):
             code = report_interrupt(prog, exc.store, exc.run_ids)

@@ -193,6 +193,7 @@ def load_spec(preset: str, overrides: Sequence[str] = ()) -> TuneSpec:
 def _range(key: str, value: Any) -> dict:
     from ...compose import COMPOSE_ERRORS, describe_error, parse_setting
 
+    text = value
     if isinstance(value, str):
         try:
             _, value = parse_setting(f"x={value}")
@@ -202,6 +203,9 @@ def _range(key: str, value: Any) -> dict:
         raise TuneError(f"{key} = {value!r}: expected a search range in Hydra's sweep syntax: "
                         "interval(LOW, HIGH), tag(log, interval(LOW, HIGH)), range(START, STOP"
                         "[, STEP]) or choice(A, B, ...)")
+    if value["kind"] != "interval" and not value["values"]:
+        shown = repr(text) if isinstance(text, str) else f"{value['kind']}(...)"
+        raise TuneError(f"{key} = {shown}: the range is empty")
     return value
 
 
@@ -220,10 +224,7 @@ def _param(key: str, value: Any) -> Param:
             raise TuneError(f"{path} = tag(log, interval({r['low']}, {r['high']})): a log "
                             "range needs LOW > 0")
         return Param(key, "interval", low, high, bool(r["log"]))
-    values = tuple(r["values"])
-    if not values:
-        raise TuneError(f"{path} = {value!r}: the range is empty")
-    return Param(key, r["kind"], log=bool(r["log"]), values=values)
+    return Param(key, r["kind"], log=bool(r["log"]), values=tuple(r["values"]))
 
 
 def _constraint(text: Any) -> Constraint:
@@ -296,8 +297,6 @@ def _validate(s: dict, experiment: list[str], default_name: str) -> TuneSpec:
             raise TuneError(f"tune.over.{key}: expected an experiment key outside controller "
                             "(e.g. ic.seed)")
         over[key] = tuple(r["values"])
-        if not over[key]:
-            raise TuneError(f"tune.over.{key} = {value!r}: the range is empty")
     sampler = s.get("sampler", "auto")
     if sampler not in SAMPLERS:
         raise TuneError(f"tune.sampler = {sampler!r}: expected one of {', '.join(SAMPLERS)}")
