@@ -19,14 +19,15 @@ def _missing(v) -> bool:
 
 def _hashed(df):
     """A Series or DataFrame whose values hash and whose missing values are one (None, NaN, NA
-    and NaT as NaN): lists, dicts and arrays as their repr. Applied to object columns only, so
+    and NaT become one value, None or NaN by the column's dtype): lists, dicts and arrays as
+    their repr. Applied to object columns only, so
     pandas counts and deduplicates every other column in C."""
     if isinstance(df, pd.DataFrame):
         return pd.DataFrame({c: _hashed(df[c]) for c in df.columns}, index=df.index)
     if df.dtype != object:
         return df
     return df.map(lambda v: repr(v) if isinstance(v, list | dict | np.ndarray)
-                  else None if _missing(v) else v)  # Series.map turns None into NaN
+                  else None if _missing(v) else v)
 
 
 def _flag(v) -> bool:

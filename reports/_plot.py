@@ -92,7 +92,8 @@ def panel_grid(n: int, ncols: int = 3, **kw):
 
 def line_styles(n: int) -> list[dict]:
     """Line properties of ``n`` runs: ten colours, then the next line style."""
-    return [dict(color=COLORS[i % 10], ls=LINESTYLES[i // 10 % 4]) for i in range(n)]
+    return [dict(color=COLORS[i % len(COLORS)], ls=LINESTYLES[i // len(COLORS) % 4])
+            for i in range(n)]
 
 
 def new_figure(width: float, height: float) -> Figure:

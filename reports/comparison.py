@@ -167,7 +167,9 @@ def comparison_frame(runs: pd.DataFrame, keys: Sequence[str]) -> pd.DataFrame:
         st = st[np.isfinite(st)]
         row = {**dict(zip(keys, values, strict=True)), "group": lab, "n": n,
                **{o: int((oc == o).sum()) for o in OUTCOMES}}
-        q25, q50, q75, q95 = np.quantile(st, (0.25, 0.5, 0.75, 0.95)) if len(st) else [math.nan] * 4
+        q25, q50, q75, q95 = [math.nan] * 4
+        if len(st):
+            q25, q50, q75, q95 = np.quantile(st, (0.25, 0.5, 0.75, 0.95))
         row.update(success_rate=k / n if n else math.nan, ci_low=lo, ci_high=hi,
                    settling_median=float(q50), settling_iqr=float(q75 - q25),
                    settling_p95=float(q95))

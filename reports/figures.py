@@ -8,8 +8,8 @@ Output is deterministic (technical notes, ecosystem notes "HTML and browser test
 ``svg.hashsalt``, no date in the metadata, ``layout="constrained"``, text drawn as paths (so a
 page looks the same without any font installed). Long trajectories are thinned by keeping the
 minimum and the maximum of each bucket of samples, so a chattering input keeps its envelope and
-an SVG stays near 100 kB. ``max_points``, a keyword every function shares, is the samples kept
-per line (min/max per bucket).
+an SVG stays near 100 kB. ``max_points``, a keyword of the functions that draw trajectories, is
+the samples kept per line (min/max per bucket).
 
 The thesis figures each function matches: docs/reports.md, "Thesis figures and how to
 reproduce each"; :data:`THESIS_FIGURES` maps each case's figures.
@@ -215,16 +215,18 @@ def _bins(t: np.ndarray, y: np.ndarray, n: int):
 def envelope_figure(runs: Sequence[tuple[str, pd.DataFrame]], channel: str, *,
                     styles: Sequence[Mapping] | None = None, bins: int = 40) -> str:
     """An input that chatters: per run its envelope (min–max per time bin, shaded) and its
-    bin mean (line) over ``bins`` time bins, beside a panel of the stored samples over 0.5 s
-    from a tenth of the horizon. A run of ``runs`` ((label,
-    trajectory) pairs) that does not record ``channel`` (e.g. ``v2``) is skipped; ``styles``:
-    line properties per run (``color``, ``ls``, ``lw``).
+    bin mean (line) over ``bins`` time bins, beside a panel of the stored samples over
+    min(0.5 s, a tenth of the horizon) from a tenth of the horizon. A run of ``runs`` ((label,
+    trajectory) pairs) that does not record ``channel`` (e.g. ``v2``) is skipped with its
+    style; ``styles``: line properties per run (``color``, ``ls``, ``lw``).
     """
-    runs = [(lab, tr) for lab, tr in runs if P.has_channel(tr, channel)]
+    if styles is None:
+        styles = [dict(color=P.COLORS[i % len(P.COLORS)]) for i in range(len(runs))]
+    kept = [(run, st) for run, st in zip(runs, styles, strict=False)
+            if P.has_channel(run[1], channel)]
+    runs, styles = [run for run, _ in kept], [st for _, st in kept]
     if not runs:
         raise ValueError(f"envelope_figure: no run records {channel!r}")
-    if styles is None:
-        styles = [dict(color=P.COLORS[i % 10]) for i in range(len(runs))]
     t_end = max(float(tr["t"].iloc[-1]) for _, tr in runs)
     zoom = (0.1 * t_end, 0.1 * t_end + min(0.5, 0.1 * t_end))
     with P.style():

@@ -140,10 +140,12 @@ def render_provenance(command: str, runs: pd.DataFrame, *, sweep_id: str | None 
     ``grouped``, each distinct stored provenance once with its run count
     (:func:`provenance_groups`)."""
     sha, dirty = nhstab.git_revision()  # HEAD of the checkout holding nhstab
+    if sha and dirty:
+        sha += "+dirty"
     out = {
         "nhstab_version": nhstab.__version__,
         "source_hash": nhstab.source_hash(),
-        "git_sha": sha + ("+dirty" if dirty else "") if sha else "unknown (not a git checkout)",
+        "git_sha": sha or "unknown (not a git checkout)",
         "command": command,
         "sweep_id": sweep_id,
         "n_runs": len(runs),

@@ -165,10 +165,14 @@ def _origin_note(row: Mapping) -> str:
 _CAUSAL = ("", _ADAPTATION_ORDER[0])
 
 
+def _causal(row: Mapping) -> bool:
+    return _text(row.get("adaptation")) in _CAUSAL
+
+
 def _counted(row: Mapping) -> bool:
     """The row the summary counts for its case at its fidelity (docs/reports.md, "Verdict
     rules")."""
-    if row.get("controller") in ADDED_LAWS or _text(row.get("adaptation")) not in _CAUSAL:
+    if row.get("controller") in ADDED_LAWS or not _causal(row):
         return False
     mapping = _text(row.get("ic_mapping"))
     return mapping == "chart" if row.get("fidelity") == "physical" else mapping in (
@@ -186,7 +190,7 @@ def _note(row: Mapping) -> str:
         parts.append("reference for chained and physical from the chart IC")
     elif mapping == "chart" and fidelity == "chained":
         parts.append("same IC and inputs as physical")
-    if _text(row.get("adaptation")) not in _CAUSAL:
+    if not _causal(row):
         parts.append(f"{row.get('adaptation')} estimator (non-causal, notes §4)")
     if _flag(row.get("trivial_ic")):
         parts.append(_origin_note(row))
@@ -262,12 +266,16 @@ def reproduction_table(runs: pd.DataFrame) -> pd.DataFrame:
     return df.loc[order, list(COLUMNS)].reset_index(drop=True)
 
 
+def _counted_rows(table: pd.DataFrame) -> pd.DataFrame:
+    return table[[_flag(v) for v in table["counted"]]]
+
+
 def verdict_counts(table: pd.DataFrame) -> pd.DataFrame:
     """Counts of each verdict among the counted rows (one per case) per fidelity.
 
     Rows: fidelities in order; columns: :data:`VERDICTS`.
     """
-    counted = table[[_flag(v) for v in table["counted"]]]
+    counted = _counted_rows(table)
     fids = [f for f in nhstab.FIDELITIES if (counted["fidelity"] == f).any()]
     return pd.crosstab(counted["fidelity"], counted["verdict"]).reindex(
         index=fids, columns=list(VERDICTS), fill_value=0).rename_axis(columns=None)
@@ -368,7 +376,7 @@ def summary_lines(table: pd.DataFrame) -> list[str]:
     one sentence per fidelity counting *cases* (the counted rows), naming the cases behind each
     verdict and what happened to runs that start at the origin; then the uncounted rows; then
     one per added law (distinct runs counted once)."""
-    counted = table[[_flag(v) for v in table["counted"]]]
+    counted = _counted_rows(table)
     lines = [_fidelity_line(fid, counted[counted["fidelity"] == fid])
              for fid in nhstab.FIDELITIES if (counted["fidelity"] == fid).any()]
     lines += _reference_lines(table)

@@ -376,10 +376,15 @@ def judged_rows(runs: pd.DataFrame) -> pd.DataFrame:
         j = judge(runs, st)
         by_d = f" ({j.delta_by})" if j.delta_by else ""
         by_a = f" ({j.alpha_by})" if j.alpha_by else ""
-        rows.append((st.section, st.law, " ".join(cases), "thesis", st.word, j.delta,
-                     j.delta_censored, j.delta_text + by_d, j.alpha, j.alpha_censored,
-                     j.alpha_text + by_a, j.ics, DISTURBANCE_SOURCE, j.robust, j.holds,
-                     j.draws, j.reason))  # in the order of JUDGED_COLUMNS
+        rows.append({"statement": st.section, "controller": st.law, "cases": " ".join(cases),
+                     "fidelity": "thesis", "thesis_word": st.word,
+                     "input_gain_margin": j.delta, "input_gain_margin_censored": j.delta_censored,
+                     "input_gain_margin_shown": j.delta_text + by_d,
+                     "disturbance_margin": j.alpha,
+                     "disturbance_margin_censored": j.alpha_censored,
+                     "disturbance_margin_shown": j.alpha_text + by_a, "ics_per_case": j.ics,
+                     "disturbance_source": DISTURBANCE_SOURCE, "robust": j.robust,
+                     "holds": j.holds, "draws": j.draws, "reason": j.reason})
     return pd.DataFrame(rows, columns=list(JUDGED_COLUMNS))
 
 

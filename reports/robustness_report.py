@@ -50,17 +50,17 @@ PROVENANCE_COLUMNS = tuple(c for c in RUN_PROVENANCE if c != "experiment_hash")
 #: title, what the level means (axis label) and what the family perturbs, per family
 FAMILY_TEXT = {
     R.BELIEF: ("Belief errors", "δ",
-             "The controller believes the nominal plant; each true physical parameter is the"
-             " belief times 1 + δ·u with u uniform on [−1, 1] (common random numbers:"
-             " the same u at every δ). Physical fidelity only."),
+               "The controller believes the nominal plant; each true physical parameter is the"
+               " belief times 1 + δ·u with u uniform on [−1, 1] (common random numbers:"
+               " the same u at every δ). Physical fidelity only."),
     R.INPUT_GAIN: ("Input-gain errors", "δ",
-                 "Every input channel the loop applies is multiplied by its own gain"
-                 " 1 + δ·u, u uniform on [−1, 1] (the same u at every δ)."),
+                   "Every input channel the loop applies is multiplied by its own gain"
+                   " 1 + δ·u, u uniform on [−1, 1] (the same u at every δ)."),
     R.DISTURBANCE: ("Disturbance scale", "α",
-                  "The thesis disturbances d₁…d₃ (thesis eq. 5.16, technical notes §4)"
-                  f" multiplied by α; nominal gains and inputs. Source: {R.DISTURBANCE_SOURCE}."
-                  " One deterministic run per case, law, IC and α; the ICs are each case's own"
-                  " and the common random ICs (ic=random_box)."),
+                    "The thesis disturbances d₁…d₃ (thesis eq. 5.16, technical notes §4)"
+                    f" multiplied by α; nominal gains and inputs. Source: "
+                    f"{R.DISTURBANCE_SOURCE}. One deterministic run per case, law, IC and α;"
+                    " the ICs are each case's own and the common random ICs (ic=random_box)."),
 }
 _CASES = tuple(F.THESIS_FIGURES)  # the thesis's order
 _FID_STYLE = {"thesis": "-", "chained": "--", "physical": ":"}
@@ -199,7 +199,8 @@ def _curve(ax, color: str, fidelity, x, lo, mid, hi, label: str) -> None:
 
 def success_figure(sub: pd.DataFrame, family: str) -> str:
     """Success rate against the level, one panel per case, one curve per (law, fidelity) with
-    its Clopper–Pearson 95 % band (shaded) and the margin's line (:data:`R.THRESHOLD`)."""
+    its Clopper–Pearson 95 % band (shaded) and the margin's line
+    (:data:`reports.robustness.THRESHOLD`)."""
     with P.style():
         cases, colors, fig, axs = _panels_of(sub, family, "success rate")
         for i, (ax, case) in enumerate(zip(axs, cases, strict=True)):
@@ -350,18 +351,18 @@ def render(runs: pd.DataFrame, out_dir: str | Path, *, command: str = "nhstab ro
                        note=(f"{what} {len(sub)} run{'s' * (len(sub) != 1)}, at most {n} valid"
                              f" draw{'s' * (n != 1)} per level and IC."
                              + _few_draws(n, fam) + _rejections(sub)).strip())
-        sec.figures.append(figs.make(
-            _drawn(cache, "success", sub, fam),
+        figs.add(
+            sec, _drawn(cache, "success", sub, fam),
             f"{name}: the share of runs that succeed (status ok and ‖x‖∞ within"
             f" {R.ULTIMATE_BOUND:g} over the last {R.TAIL:.0%} of the horizon) against {symbol},"
             f" per law and fidelity (solid thesis, dashed chained, dotted physical)"
             + (f", over the {n_ics} ICs of each case" if n_ics > 1 else "")
             + f"; {band}. The level {symbol} = 0 is the nominal run"
-            + (" of each IC." if n_ics > 1 else ".")))
-        sec.figures.append(figs.make(
-            _drawn(cache, "settling", sub, fam),
+            + (" of each IC." if n_ics > 1 else "."))
+        figs.add(
+            sec, _drawn(cache, "settling", sub, fam),
             f"{name}: settling time of the successful runs against {symbol}: median (line)"
-            " and 10–90% band (shaded); levels where no run succeeded are not drawn."))
+            " and 10–90% band (shaded); levels where no run succeeded are not drawn.")
         families.append({"section": sec, "table": family_table(df, table, fam),
                          "id": f"margin-{slug}", "name": name})
     cache.prune()

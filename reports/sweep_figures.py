@@ -187,17 +187,19 @@ def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None) -> s
     with P.style():
         fig, axs = P.grid_figure(1, len(channels), height=2.7)
         for j, (ax, ch) in enumerate(zip(axs, channels, strict=True)):
+            # a log scale needs a positive value (every run at the origin has none)
+            log = ch == "norm_inf" and bool((bands[f"{ch}_q90"] > 0).any())
             for i, g in enumerate(order):
                 b = bands[bands["group"] == g]
                 if b.empty:
                     continue
                 t = b["t"].to_numpy(dtype=float)
                 lo, med, hi = (b[f"{ch}_{q}"].to_numpy(dtype=float) for q in P.BAND_QUANTILES)
-                if ch == "norm_inf":
+                if log:
                     lo, med, hi = (np.where(a > 0, a, np.nan) for a in (lo, med, hi))
                 ax.fill_between(t, lo, hi, color=group_color(i), alpha=0.18, linewidth=0)
                 ax.plot(t, med, color=group_color(i), lw=1.1, label=g if j == 0 else None)
-            if ch == "norm_inf":
+            if log:
                 P.log_axis(ax, "log")
             P.axes_title(ax, f"{P.panel_letter(j)} {P.channel_label(ch)}: median, 10–90%")
             ax.set_ylabel(P.channel_ylabel(ch))

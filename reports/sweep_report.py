@@ -190,7 +190,7 @@ def _overlay_sections(runs, trajs, opts, figs) -> list[page.Section]:
         hidden = coinciding(chosen["runs"], channels)  # the legend says so too
         caption += "".join(f" {a} coincides with {b} (drawn over it)." for a, b in hidden.items())
         figs.add(sec, F.overlay_figure(channels=channels, max_points=mp, **chosen, **kw), caption,
-                 kind and _thesis_ref(sub, kind))
+                 _thesis_ref(sub, kind) if kind else None)
 
     overlay(["norm_inf", "x1", "x3", "x5"],
             "‖x‖∞ (log scale; dotted: each run's settling band) and the positions x₁, x₃, x₅.",

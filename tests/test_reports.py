@@ -1236,3 +1236,18 @@ def test_run_labels_name_what_differs_not_which_channels_a_fidelity_has():
                          "sim_input_gain_v1": [1.0, np.nan], "sim_input_gain_f_x": [np.nan, 1.0],
                          "k1": [1.0, 2.0]})
     assert _run_labels(runs) == ["fidelity=chained, k1=1", "fidelity=physical, k1=2"]
+
+
+@pytest.mark.parametrize("norm", [0.0, 0.5])
+def test_band_figure_of_runs_that_all_start_at_the_origin_draws(norm):
+    """‖x‖∞'s panel is on a log scale only where something is positive: groups whose every run
+    starts at the origin (all zeros) drew a traceback from matplotlib's log scale."""
+    from reports.sweep_figures import band_figure
+
+    t = np.linspace(0.0, 1.0, 5)
+    bands = pd.DataFrame({"group": ["a"] * 5 + ["b"] * 5, "t": np.tile(t, 2)})
+    for ch in _plot.BAND_CHANNELS:
+        for q in _plot.BAND_QUANTILES:
+            bands[f"{ch}_{q}"] = norm if ch == "norm_inf" else 0.1
+    svg = band_figure(bands)
+    assert "<svg" in svg and svg.rstrip().endswith("</svg>")
