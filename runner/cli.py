@@ -256,8 +256,9 @@ def cmd_runs_gc(args) -> int:
     summary = store.gc(release_host=args.release_host,
                        release_older_than=args.release_older_than)
     left = summary.pop("left_alone", [])
-    print("gc: " + ", ".join(f"{k.replace('_', ' ')} {v:{'.2f' if isinstance(v, float) else ''}}"
-                             for k, v in summary.items() if not isinstance(v, dict | list)))
+    shown = {k.replace("_", " "): f"{v:.2f}" if isinstance(v, float) else v
+             for k, v in summary.items() if not isinstance(v, dict | list)}
+    print("gc: " + ", ".join(f"{k} {v}" for k, v in shown.items()))
     for item in left:
         print(f"left alone: {item}")
     return 0

@@ -113,7 +113,7 @@ def _normalized(experiment: Any, memo: Memo) -> Experiment:
 
     def section(key: str, check, *depends):
         obj = experiment[key]
-        return memo.once((key, *depends), (obj,), lambda: check(obj))
+        return memo.once(("parsed", key, *depends), (obj,), lambda: check(obj))
 
     plant_cls, plant = section("plant", lambda v: check_component("plant", v, Plant))
     ctrl_cls, controller = section("controller",
@@ -222,7 +222,8 @@ def realize(exp: Experiment, nominal=None) -> Realized:
     physical parameters."""
     plant, unc, cls = exp.plant, exp.uncertainty, exp.plant_cls
     belief = exp.belief or plant
-    perturbed, gains = unc["perturb"] if unc else (), None  # uncertainty=none: nothing
+    perturbed = unc["perturb"] if unc else ()  # uncertainty=none: nothing
+    gains = None
     if "input_gain" in perturbed:  # every channel the loop applies, 1 + delta * u_i
         unit = unit_vector(unc["seed"], len(exp.channels), "input_gain")
         gains = tuple((1.0 + unc["delta"] * unit).tolist())

@@ -39,10 +39,11 @@ def _floats(path: str, value: Any, n: int, *, null: bool = True, words: str = ""
     (``null``) or refused; ``words``: what the error says is expected."""
     if value is None and null:
         return None
-    items = value if isinstance(value, list) else [value] * n
-    if len(items) == n and all(isinstance(v, int | float) and not isinstance(v, bool)
-                               for v in items):
-        return [float(v) for v in items]
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return [float(value)] * n
+    if isinstance(value, list) and len(value) == n and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+        return [float(v) for v in value]
     words = words or (f"expected one number or {n}" if value is None else
                       f"expected one number or a list of {n}"
                       + ("" if isinstance(value, bool) else " numbers"))

@@ -84,7 +84,7 @@ class _NhstabSweeper(Sweeper):
     def __init__(self, max_batch_size: int | None, params: dict[str, str] | None,
                  nullable: bool) -> None:
         super().__init__()
-        if (max_batch_size is not None or not nullable) and int(max_batch_size) < 1:
+        if not (max_batch_size is None and nullable) and int(max_batch_size) < 1:
             raise HydraException(f"hydra.sweeper.max_batch_size = {max_batch_size!r}: expected "
                                  "an integer >= 1" + (" or null" if nullable else ""))
         self.max_batch_size = None if max_batch_size is None else int(max_batch_size)
