@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import bisect
 import collections
+import functools
 import json
 import os
 import re
@@ -98,37 +99,43 @@ def _child(args) -> None:
         run()
 
 
-def _loops(obj: str, symbol: dict) -> list[tuple[int, int, str]]:
-    """(start, end, text) of the backward jumps' ranges in a function's disassembly."""
+@functools.cache
+def _instructions(obj: str) -> tuple[list[int], list[str]]:
+    """The addresses and the instructions of an object file's disassembly (read once)."""
     dis = subprocess.run(["objdump", "-d", "--no-show-raw-insn", obj], capture_output=True,
                          text=True, check=True).stdout
-    lo, hi = symbol["offset"], symbol["offset"] + symbol["size"]
     ins = [(int(m.group(1), 16), m.group(2)) for m in
            (re.match(r"\s+([0-9a-f]+):\s+(.*)", line) for line in dis.splitlines()) if m]
-    ins = [(a, t) for a, t in ins if lo <= a < hi]
+    return [a for a, _ in ins], [t for _, t in ins]
+
+
+def _loops(obj: str, symbol: dict) -> list[tuple[int, int, str]]:
+    """(start, end, text) of the backward jumps' ranges in a function's disassembly."""
+    addrs, texts = _instructions(obj)
+    lo = bisect.bisect_left(addrs, symbol["offset"])
+    hi = bisect.bisect_left(addrs, symbol["offset"] + symbol["size"])
     loops = []
-    for a, t in ins:
-        m = re.match(r"j\w+\s+([0-9a-f]+)", t)
-        if m and int(m.group(1), 16) < a:
+    for k in range(lo, hi):
+        m = re.match(r"j\w+\s+([0-9a-f]+)", texts[k])
+        if m and int(m.group(1), 16) < addrs[k]:
             start = int(m.group(1), 16)
-            body = [t for b, t in ins if start <= b <= a]
+            body = texts[bisect.bisect_left(addrs, start):k + 1]
             packed = sum(bool(re.match(r"v\w+pd\b", t)) and "ymm" in t for t in body)
             scalar = sum(bool(re.match(r"v?(add|sub|mul|div|f\w*madd\w*|f\w*msub\w*|max|min|"
                                        r"sqrt)sd\b", t)) for t in body)
-            loops.append((start, a, f"{len(body)} instructions, {packed} packed, "
-                                    f"{scalar} scalar"))
+            loops.append((start, addrs[k], f"{len(body)} instructions, {packed} packed, "
+                                           f"{scalar} scalar"))
     return loops
 
 
 def profile(args) -> dict:
     """Fill the cache, run the child under perf, map its samples."""
     work = Path(tempfile.mkdtemp(prefix="nhstab-profile-"))
-    env = {**os.environ}
     subprocess.run([sys.executable, __file__, "--runs", "8", "--horizon", "0.01",
-                    "--repeat", "0", "--warm-only"], check=True, env=env)
+                    "--repeat", "0", "--warm-only"], check=True)
     data = work / "perf.data"
     subprocess.run(["perf", "record", "-q", "-F", "1999", "-o", str(data), sys.executable,
-                    __file__, *sys.argv[1:]], check=True, env={**env, _CHILD: str(work)})
+                    __file__, *sys.argv[1:]], check=True, env={**os.environ, _CHILD: str(work)})
     ips = subprocess.run(["perf", "script", "-i", str(data), "-F", "ip,dso"],
                          capture_output=True, text=True, check=True).stdout.splitlines()
     syms = sorted(json.load((work / "symbols.json").open()), key=lambda s: s["address"])
@@ -155,15 +162,16 @@ def profile(args) -> dict:
             cache[i] = _loops(s["object"], s)
         inner = min((lp for lp in cache[i] if lp[0] <= off <= lp[1]),
                     key=lambda lp: lp[1] - lp[0], default=None)
-        key = (s["part"], inner[0] if inner else -1)
+        # a loop is its range: several backward jumps can share a start
+        key = (s["part"], *(inner[:2] if inner else (-1, -1)))
         loops[key] += n
         loop_text[key] = inner[2] if inner else "outside any loop"
     shutil.rmtree(work, ignore_errors=True)
     return {"samples_in_compiled_code": jit,
             "parts": {p: n / jit for p, n in parts.most_common()},
-            "loops": [{"part": p, "loop_at": hex(a), "share": n / jit,
-                       "ops": loop_text[(p, a)]}
-                      for (p, a), n in loops.most_common(args.top)]}
+            "loops": [{"part": p, "loop_at": f"{a:#x}-{b:#x}", "share": n / jit,
+                       "ops": loop_text[(p, a, b)]}
+                      for (p, a, b), n in loops.most_common(args.top)]}
 
 
 def main() -> None:
@@ -190,7 +198,7 @@ def main() -> None:
         print(f"  {100 * share:5.1f} %  {p}")
     print("# per innermost loop")
     for lp in res["loops"]:
-        print(f"  {100 * lp['share']:5.1f} %  {lp['part']:<18} {lp['loop_at']:>8}  {lp['ops']}")
+        print(f"  {100 * lp['share']:5.1f} %  {lp['part']:<18} {lp['loop_at']:>15}  {lp['ops']}")
     _common.write_json(args.json, res)
 
 
