@@ -188,7 +188,8 @@ def band_figure(bands: pd.DataFrame, *, order: Sequence[str] | None = None) -> s
         fig, axs = P.grid_figure(1, len(channels), height=2.7)
         for j, (ax, ch) in enumerate(zip(axs, channels, strict=True)):
             # a log scale needs a positive value (every run at the origin has none)
-            log = ch == "norm_inf" and bool((bands[f"{ch}_q90"] > 0).any())
+            log = ch == "norm_inf" and any((bands[f"{ch}_{q}"] > 0).any()
+                                           for q in P.BAND_QUANTILES)
             for i, g in enumerate(order):
                 b = bands[bands["group"] == g]
                 if b.empty:

@@ -181,8 +181,8 @@ def plan_sweep(jobs: Sequence[Job], sweep_id: str | None = None, *, dry_run: boo
     before = store.stored_status(distinct)
     skipped = [r for r in distinct if before.get(r) in FINAL_STATUSES and r not in rerun]
     retried = [r for r in distinct if before.get(r) == "failed"]
-    kept = set(skipped)
-    todo = [r for r in distinct if r not in kept]
+    skip = set(skipped)
+    todo = [r for r in distinct if r not in skip]
     return Plan(sweep_id or new_sweep_id(), store, ids, distinct, skipped, retried, todo,
                 time.perf_counter() - t0, dry_run, normalized, memo, warn)
 
